@@ -1,0 +1,57 @@
+"""rtfit: validate and invert a course-style recursive ray tracer on Mitsuba 3 and Dr.Jit.
+
+``import rtfit`` is light: it finds a libLLVM for Dr.Jit and registers the
+``course`` integrator and rtfit's BSDF plugins with Mitsuba as soon as a
+Mitsuba variant is set (now, if one already is). Mitsuba and JAX themselves are
+imported only by the functions that need them.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from rtfit import _llvm
+from rtfit.errors import CfgError, RtfitError
+
+__version__ = "0.1.0"
+
+try:
+    _llvm.ensure_libllvm()
+except _llvm.LLVMNotFoundError:
+    pass  # raised again, as one line, when Dr.Jit is first needed (rtfit._mitsuba)
+
+from rtfit import _mitsuba  # noqa: E402
+
+_mitsuba.install_registration_hook()
+
+_LAZY = {
+    "parse_cfg": "rtfit.cfg",
+    "load_cfg": "rtfit.cfg",
+    "dump_cfg": "rtfit.cfg",
+    "to_mitsuba": "rtfit.translate",
+    "to_mitsuba_stock": "rtfit.translate",
+    "render": "rtfit.render",
+    "Renderer": "rtfit.render",
+    "read_image": "rtfit.imageio",
+    "write_image": "rtfit.imageio",
+    "fit": "rtfit.fit",
+    "FitResult": "rtfit.fit",
+    "compare": "rtfit.compare",
+    "CompareReport": "rtfit.compare",
+}
+
+__all__ = ["CfgError", "RtfitError", "__version__", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'rtfit' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

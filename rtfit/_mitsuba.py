@@ -1,0 +1,97 @@
+"""Mitsuba access for rtfit: variant selection and plugin registration.
+
+``mitsuba(variant)`` imports Mitsuba, sets the variant and makes sure rtfit's
+plugins are registered for it. Importing rtfit installs a hook so that plugins
+are also registered whenever a user sets a variant themselves.
+"""
+
+from __future__ import annotations
+
+import importlib.abc
+import importlib.util
+import sys
+from typing import Any
+
+from rtfit import _llvm
+from rtfit.errors import RenderError
+
+DEFAULT_VARIANT = "llvm_ad_rgb"
+SUPPORTED_VARIANTS = ("llvm_ad_rgb", "cuda_ad_rgb")
+_registered: set[str] = set()
+
+
+def register_plugins(variant: str | None = None) -> None:
+    """Register ``course`` and rtfit's BSDFs for the current (or given) variant."""
+    import mitsuba as mi
+
+    variant = variant or mi.variant()
+    if variant is None or variant in _registered:
+        return
+    if not variant.endswith("_rgb") or variant.startswith("scalar"):
+        return  # rtfit's plugins need a vectorised RGB variant
+    from rtfit import integrator, plugins
+
+    plugins.register()
+    integrator.register()
+    _registered.add(variant)
+
+
+def _on_variant_change(old: str | None, new: str | None) -> None:
+    if new is not None:
+        register_plugins(new)
+
+
+def _attach(mi: Any) -> None:
+    mi.detail.add_variant_callback(_on_variant_change)
+    if mi.variant() is not None:
+        register_plugins(mi.variant())
+
+
+class _AfterImport(importlib.abc.MetaPathFinder):
+    """Runs ``_attach`` once ``import mitsuba`` has finished."""
+
+    def find_spec(self, fullname, path=None, target=None):  # noqa: ANN001
+        if fullname != "mitsuba":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(fullname)
+        if spec is None or spec.loader is None:
+            return spec
+        loader = spec.loader
+        exec_module = loader.exec_module
+
+        def exec_and_attach(module):  # noqa: ANN001
+            exec_module(module)
+            _attach(sys.modules[fullname])  # Mitsuba swaps in its own module object
+
+        loader.exec_module = exec_and_attach  # type: ignore[method-assign]
+        return spec
+
+
+def install_registration_hook() -> None:
+    if "mitsuba" in sys.modules:
+        _attach(sys.modules["mitsuba"])
+    elif not any(isinstance(f, _AfterImport) for f in sys.meta_path):
+        sys.meta_path.insert(0, _AfterImport())
+
+
+def mitsuba(variant: str | None = None) -> Any:
+    """Import Mitsuba with ``variant`` (default llvm_ad_rgb, or the one already set) active."""
+    _llvm.ensure_libllvm()
+    import mitsuba as mi
+
+    if variant is None:
+        variant = mi.variant() if mi.variant() in SUPPORTED_VARIANTS else DEFAULT_VARIANT
+    if variant not in SUPPORTED_VARIANTS:
+        raise RenderError(
+            f"unsupported variant {variant!r}; use one of {', '.join(SUPPORTED_VARIANTS)}"
+        )
+    if variant not in mi.variants():
+        raise RenderError(f"variant {variant!r} is not available in this Mitsuba build")
+    if mi.variant() != variant:
+        try:
+            mi.set_variant(variant)
+        except Exception as exc:  # CUDA missing, LLVM broken: one line for the user
+            raise RenderError(f"cannot use variant {variant!r}: {exc}".splitlines()[0]) from None
+    register_plugins(variant)
+    return mi

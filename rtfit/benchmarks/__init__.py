@@ -1,0 +1,67 @@
+"""Benchmarks run by ``rtfit bench``; results are recorded under ``reference/bench/``.
+
+Each module ``rtfit/benchmarks/NAME.py`` defines ``run(out_dir: pathlib.Path,
+quick: bool = False) -> dict``: it measures, writes ``NAME.json`` (the raw
+numbers, machine and versions included) and any charts ``NAME*.png`` into
+``out_dir`` atomically, and returns the JSON data. ``quick`` shrinks sizes so
+that a test can check the benchmark runs end to end.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import pathlib
+import platform
+import tempfile
+from typing import Any
+
+NAMES = ("integrator", "reference", "fitting")
+
+
+def load(name: str) -> Any:
+    return importlib.import_module(f"rtfit.benchmarks.{name}")
+
+
+def machine_info() -> dict[str, Any]:
+    """What a recorded number was measured on."""
+    import drjit as dr
+    import mitsuba as mi
+
+    return {
+        "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "mitsuba": mi.__version__,
+        "drjit": dr.__version__,
+        "variant": mi.variant(),
+    }
+
+
+def write_json(path: pathlib.Path, data: dict[str, Any]) -> None:
+    """Write ``data`` as JSON atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=True)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def save_figure(fig: Any, path: pathlib.Path) -> None:
+    """Save a matplotlib figure atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise

@@ -1,0 +1,1 @@
+"""Sub-commands of the ``rtfit`` command line, one module each (see ``rtfit.cli``)."""
