@@ -6,7 +6,7 @@
 // centre. `traceRec` follows the course handout's pseudo-code for the mirror and refraction
 // blocks line by line and keeps its variable names (L, N, c, g, n, eta, kr, Ir, It).
 //
-//   RecursiveRayTracer SCENE.cfg OUT.pfm [--fresnel schlick|exact] [--aov AOV.pfm]
+//   RecursiveRayTracer SCENE.cfg OUT.pfm [--fresnel schlick|exact] [--aov AOV.pfm] [--stats]
 //
 // OUT.pfm is a linear float PFM ("PF", little-endian, scale -1.0, rows bottom to top).
 // A malformed scene prints `FILE:LINE: message` on stderr and exits with status 1; bad
@@ -14,10 +14,13 @@
 //
 // --aov writes per-pixel diagnostics as one PFM of width W and height 3H: three W×H planes,
 // stacked top to bottom, each with three channels (see struct Aov below).
+// --stats prints one line to stdout: `render_seconds S rays R shadow_rays T threads N`
+// (the time of the render loop alone, without parsing or writing).
 //
 // Build: g++ -O2 -std=c++17 -fopenmp reference/*.cpp -o RecursiveRayTracer
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
@@ -710,9 +713,18 @@ struct Aov {
 class RecursiveRayTracer {
 public:
     RecursiveRayTracer(const Scene &scene, bool exact_fresnel)
-        : scene_(scene), exact_fresnel_(exact_fresnel), max_recursion_depth(scene.max_depth) {}
+        : scene_(scene), exact_fresnel_(exact_fresnel), max_recursion_depth(scene.max_depth) {
+        // SPEC 2 camera: forward f, right r = normalize(f × up), true up u = r × f.
+        f_ = normalize(scene.lookat - scene.eye);
+        r_ = normalize(cross(f_, scene.up));
+        u_ = cross(r_, f_);
+        tan_half_ = std::tan(scene.fovy * M_PI / 360.0);
+    }
 
     vec3 traceRec(const Ray &ray, int recursionDepth, Aov *aov = nullptr) const;
+    // Rays traced (intersected) and shadow rays tested, per thread (see main).
+    struct Counters { uint64_t rays = 0, shadow_rays = 0; };
+    static thread_local Counters counters;
     vec3 primaryDirection(Real x, Real y) const;
 
 private:
@@ -726,9 +738,14 @@ private:
     const Scene &scene_;
     bool exact_fresnel_;
     int max_recursion_depth;
+    vec3 f_, r_, u_;
+    Real tan_half_ = 1;
 };
 
+thread_local RecursiveRayTracer::Counters RecursiveRayTracer::counters;
+
 bool RecursiveRayTracer::intersect(const Ray &ray, HitRecord &record) const {
+    counters.rays++;
     bool hit = false;
     Real tmax = ray.tmax;
     HitRecord rec;
@@ -745,6 +762,7 @@ bool RecursiveRayTracer::intersect(const Ray &ray, HitRecord &record) const {
 
 // Any surface at all (mirrors, glass and emissive ones included) blocks a shadow ray.
 bool RecursiveRayTracer::occluded(const Ray &ray) const {
+    counters.shadow_rays++;
     HitRecord rec;
     for (const Object &obj : scene_.objects)
         if (intersectObject(obj, ray, ray.tmax, rec)) return true;
@@ -925,12 +943,8 @@ vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) 
 
 // SPEC 2 camera: the ray through image position (x, y) ∈ [0, W] × [0, H].
 vec3 RecursiveRayTracer::primaryDirection(Real x, Real y) const {
-    const vec3 f = normalize(scene_.lookat - scene_.eye);
-    const vec3 r = normalize(cross(f, scene_.up));
-    const vec3 u = cross(r, f);
-    const Real W = scene_.width, H = scene_.height;
-    const Real th = std::tan(scene_.fovy * M_PI / 360.0);
-    return normalize(f + (2 * x / W - 1) * th * (W / H) * r + (1 - 2 * y / H) * th * u);
+    const Real W = scene_.width, H = scene_.height, th = tan_half_;
+    return normalize(f_ + (2 * x / W - 1) * th * (W / H) * r_ + (1 - 2 * y / H) * th * u_);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -957,7 +971,8 @@ static bool writePfm(const std::string &path, int W, int H, const std::vector<fl
 
 static int usage(const char *prog) {
     std::fprintf(stderr,
-                 "usage: %s SCENE.cfg OUT.pfm [--fresnel schlick|exact] [--aov AOV.pfm]\n", prog);
+                 "usage: %s SCENE.cfg OUT.pfm [--fresnel schlick|exact] [--aov AOV.pfm] "
+                 "[--stats]\n", prog);
     return 2;
 }
 
@@ -975,12 +990,15 @@ int main(int argc, char **argv) {
     std::vector<std::string> pos;
     bool exact = false;
     std::string aov_path;
+    bool stats = false;
     for (int i = 1; i < argc; i++) {
         std::string a = argv[i];
         if (a == "--fresnel" && i + 1 < argc) {
             std::string v = argv[++i];
             if (v == "exact") exact = true;
             else if (v != "schlick") return usage(argv[0]);
+        } else if (a == "--stats") {
+            stats = true;
         } else if (a == "--aov" && i + 1 < argc) {
             aov_path = argv[++i];
         } else if (a.size() > 1 && a[0] == '-') {
@@ -1012,27 +1030,46 @@ int main(int argc, char **argv) {
     std::vector<float> aov_img(want_aov ? (size_t)W * H * 9 : 0);
     RecursiveRayTracer tracer(scene, exact);
 
-#pragma omp parallel for schedule(dynamic)
-    for (int j = 0; j < H; j++) {
-        for (int i = 0; i < W; i++) {
-            const Ray ray(scene.eye, tracer.primaryDirection(i + 0.5, j + 0.5));
-            Aov aov;
-            const vec3 I = tracer.traceRec(ray, 0, want_aov ? &aov : nullptr);
-            float *px = &image[((size_t)j * W + i) * 3];
-            px[0] = (float)I.x;
-            px[1] = (float)I.y;
-            px[2] = (float)I.z;
-            if (want_aov) {
-                const Real planes[3][3] = {
-                    {aov.first_id, aov.first_cos, aov.first_edge},
-                    {Aov::fold(aov.hit_hash), aov.min_cos, aov.min_edge},
-                    {Aov::fold(aov.vis_hash), aov.min_nsl, Aov::fold(aov.cell_hash)}};
-                for (int k = 0; k < 3; k++)
-                    for (int ch = 0; ch < 3; ch++)
-                        aov_img[(((size_t)k * H + j) * W + i) * 3 + ch] = (float)planes[k][ch];
-            }
+    // One ray through each pixel centre; OpenMP shares out the rows.
+    auto renderPixel = [&](int i, int j) {
+        const Ray ray(scene.eye, tracer.primaryDirection(i + 0.5, j + 0.5));
+        Aov aov;
+        const vec3 I = tracer.traceRec(ray, 0, want_aov ? &aov : nullptr);
+        float *px = &image[((size_t)j * W + i) * 3];
+        px[0] = (float)I.x;
+        px[1] = (float)I.y;
+        px[2] = (float)I.z;
+        if (want_aov) {
+            const Real planes[3][3] = {
+                {aov.first_id, aov.first_cos, aov.first_edge},
+                {Aov::fold(aov.hit_hash), aov.min_cos, aov.min_edge},
+                {Aov::fold(aov.vis_hash), aov.min_nsl, Aov::fold(aov.cell_hash)}};
+            for (int k = 0; k < 3; k++)
+                for (int ch = 0; ch < 3; ch++)
+                    aov_img[(((size_t)k * H + j) * W + i) * 3 + ch] = (float)planes[k][ch];
         }
+    };
+    const auto start = std::chrono::steady_clock::now();
+    unsigned long long rays = 0, shadow_rays = 0;
+    int threads = 1;
+#pragma omp parallel reduction(+ : rays, shadow_rays)
+    {
+#ifdef _OPENMP
+#pragma omp single
+        threads = omp_get_num_threads();
+#endif
+        RecursiveRayTracer::counters = RecursiveRayTracer::Counters();
+#pragma omp for schedule(dynamic)
+        for (int j = 0; j < H; j++)
+            for (int i = 0; i < W; i++) renderPixel(i, j);
+        rays += RecursiveRayTracer::counters.rays;
+        shadow_rays += RecursiveRayTracer::counters.shadow_rays;
     }
+    const double seconds =
+        std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+    if (stats)
+        std::printf("render_seconds %.6f rays %llu shadow_rays %llu threads %d\n", seconds,
+                    rays, shadow_rays, threads);
 
     if (!writePfm(pos[1], W, H, image)) {
         std::fprintf(stderr, "%s: cannot write the file\n", pos[1].c_str());

@@ -9,6 +9,8 @@ imported only by the functions that need them.
 from __future__ import annotations
 
 import importlib
+import sys
+import types
 from typing import Any
 
 from rtfit import _llvm
@@ -31,8 +33,8 @@ _LAZY = {
     "dump_cfg": "rtfit.cfg",
     "to_mitsuba": "rtfit.translate",
     "to_mitsuba_stock": "rtfit.translate",
-    "render": "rtfit.render",
-    "Renderer": "rtfit.render",
+    "render": "rtfit.rendering",
+    "Renderer": "rtfit.rendering",
     "read_image": "rtfit.imageio",
     "write_image": "rtfit.imageio",
     "fit": "rtfit.fit",
@@ -42,6 +44,18 @@ _LAZY = {
 }
 
 __all__ = ["CfgError", "RtfitError", "__version__", *_LAZY]
+
+
+class _Package(types.ModuleType):
+    """Keeps ``rtfit.fit`` and ``rtfit.compare`` the functions when their modules are imported."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in _LAZY and isinstance(value, types.ModuleType):
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
 
 
 def __getattr__(name: str) -> Any:

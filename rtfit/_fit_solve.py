@@ -75,12 +75,23 @@ def is_least_squares(solver: Any) -> bool:
 
 @dataclass(frozen=True)
 class Spec:
-    """Static (hashable) description of the residual; part of the jitted functions' key."""
+    """Static (hashable) description of the residual; part of the jitted functions' key.
+
+    Attributes:
+        params: the fitted scalars.
+        free_gain: whether a log-gain follows them in y.
+        loss: ``l2``, ``huber`` or ``cauchy``.
+        scale: robust-loss scale δ (unused for l2).
+        shape: (H, W) of the image.
+        smoothing: σ in pixels of the Gaussian applied to the residual image (0: none).
+    """
 
     params: tuple[fp.Param, ...]
     free_gain: bool
     loss: str
-    scale: float  # robust-loss scale δ (unused for l2)
+    scale: float
+    shape: tuple[int, int]
+    smoothing: float
 
 
 def psi(r: Any, loss: str, scale: float) -> Any:
@@ -108,11 +119,54 @@ def psi(r: Any, loss: str, scale: float) -> Any:
     raise ValueError(loss)
 
 
+def gaussian_kernel(sigma: float) -> np.ndarray:
+    """Normalised 1-D Gaussian taps out to 3σ (``[1.0]`` for σ = 0)."""
+    if sigma <= 0:
+        return np.ones(1)
+    radius = max(1, int(math.ceil(3.0 * sigma)))
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    k = np.exp(-0.5 * (x / sigma) ** 2)
+    return k / k.sum()
+
+
+def smooth(image: Any, sigma: float, xp: Any = None) -> Any:
+    """Separable Gaussian blur of an (H, W, ...) array with zero padding (linear in image)."""
+    if xp is None:
+        import jax.numpy as xp
+    k = gaussian_kernel(sigma)
+    if k.size == 1:
+        return image
+    radius = k.size // 2
+    out = image
+    for axis in (0, 1):
+        pad = [(0, 0)] * image.ndim
+        pad[axis] = (radius, radius)
+        padded = xp.pad(out, pad)
+        n = out.shape[axis]
+        acc = 0.0
+        for i, w in enumerate(k):
+            sl = [slice(None)] * image.ndim
+            sl[axis] = slice(i, i + n)
+            acc = acc + float(w) * padded[tuple(sl)]
+        out = acc
+    return out
+
+
+def _weighted(image: Any, args: Any) -> Any:
+    """√w · (image − target), smoothed: the residual before the robust loss."""
+    _render, target, weight, spec = args
+    r = (image - target) * weight
+    if spec.smoothing > 0:
+        h, w = spec.shape
+        r = smooth(r.reshape(h, w, 3), spec.smoothing).reshape(-1)
+    return r
+
+
 def model_output(y: Any, args: Any) -> Any:
     """The (gain-scaled) render at unconstrained ``y``: the part before the target."""
     import jax.numpy as jnp
 
-    render, _target, _sqrt_w, spec = args
+    render, _target, _weight, spec = args
     p = len(spec.params)
     theta = fp.to_physical(y[:p], spec.params, jnp)
     image = render(theta)
@@ -122,10 +176,46 @@ def model_output(y: Any, args: Any) -> Any:
 
 
 def residuals(y: Any, args: Any) -> Any:
-    """Weighted, robustified residuals ψ(√w · (gain · render(θ(y)) − target))."""
-    _render, target, sqrt_w, spec = args
-    r = (model_output(y, args) - target) * sqrt_w
-    return psi(r, spec.loss, spec.scale)
+    """Robustified, smoothed, weighted residuals ψ(B(w · (gain · render(θ(y)) − target)))."""
+    spec = args[3]
+    return psi(_weighted(model_output(y, args), args), spec.loss, spec.scale)
+
+
+def residuals_physical(x: Any, args: Any) -> Any:
+    """As :func:`residuals`, of the physical values ``x = (θ, [log gain])``."""
+    import jax.numpy as jnp
+
+    render, _target, _weight, spec = args
+    p = len(spec.params)
+    image = render(x[:p])
+    if spec.free_gain:
+        image = jnp.exp(x[p]) * image
+    return psi(_weighted(image, args), spec.loss, spec.scale)
+
+
+def loss_value(r: np.ndarray, loss: str, scale: float) -> float:
+    """½Σψ(r)² of host residuals (NumPy; the same losses as :func:`psi`)."""
+    r = np.asarray(r, dtype=np.float64)
+    a = np.abs(r)
+    if loss == "l2":
+        rho = 0.5 * r * r
+    elif loss == "huber":
+        rho = np.where(a <= scale, 0.5 * r * r, scale * a - 0.5 * scale * scale)
+    elif loss == "cauchy":
+        rho = 0.5 * scale * scale * np.log1p((r / scale) ** 2)
+    else:
+        raise ValueError(loss)
+    return float(np.sum(rho))
+
+
+def host_residual(image: np.ndarray, gain: float, target: np.ndarray, weight: np.ndarray,
+                  spec: Spec) -> np.ndarray:
+    """:func:`_weighted` on the host (NumPy), for scans and reports."""
+    r = (gain * image - target) * weight
+    if spec.smoothing > 0:
+        h, w = spec.shape
+        r = smooth(r.reshape(h, w, 3), spec.smoothing, np).reshape(-1)
+    return r
 
 
 def _lsq_fn(y: Any, args: Any) -> tuple[Any, None]:
@@ -160,7 +250,7 @@ def _functions() -> dict[str, Callable[..., Any]]:
 
     @eqx.filter_jit
     def init(solver: Any, fn: Any, y: Any, args: Any) -> Any:
-        f_struct, aux_struct = jax.eval_shape(fn, y, args)
+        f_struct, aux_struct = eqx.filter_eval_shape(fn, y, args)
         state = solver.init(fn, y, args, {}, f_struct, aux_struct, frozenset())
         terminate, result = solver.terminate(fn, y, args, {}, state, frozenset())
         return state, terminate, result
@@ -179,10 +269,14 @@ def _functions() -> dict[str, Callable[..., Any]]:
         return out if out.ndim == 0 else 0.5 * jnp.sum(out * out)
 
     @eqx.filter_jit
-    def jacobian(y: Any, args: Any) -> Any:
-        return jax.jacfwd(residuals)(y, args)
+    def jacobian(x: Any, args: Any) -> Any:
+        return jax.jacfwd(residuals_physical)(x, args)
 
-    _jitted.update(init=init, step=step, loss_at=loss_at, jacobian=jacobian)
+    @eqx.filter_jit
+    def resid(x: Any, args: Any) -> Any:
+        return residuals_physical(x, args)
+
+    _jitted.update(init=init, step=step, loss_at=loss_at, jacobian=jacobian, resid=resid)
     return _jitted
 
 
@@ -257,11 +351,18 @@ def loss_at(y: np.ndarray, args: Any) -> float:
     return float(value)
 
 
-def residual_jacobian(y: np.ndarray, args: Any) -> np.ndarray:
-    """d ψ / d y at ``y`` (one linearization of the model)."""
+def physical_jacobian(x: np.ndarray, args: Any) -> np.ndarray:
+    """dψ/dx at the physical values ``x = (θ, [log gain])`` (one model linearization)."""
     import jax.numpy as jnp
 
-    return np.asarray(_functions()["jacobian"](jnp.asarray(y, jnp.float64), args))
+    return np.asarray(_functions()["jacobian"](jnp.asarray(x, jnp.float64), args))
+
+
+def residuals_physical_np(x: np.ndarray, args: Any) -> np.ndarray:
+    """ψ at the physical values ``x`` as a NumPy array (one render, usually cached)."""
+    import jax.numpy as jnp
+
+    return np.asarray(_functions()["resid"](jnp.asarray(x, jnp.float64), args))
 
 
 def finite_or_nan(x: float) -> float:

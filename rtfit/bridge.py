@@ -138,7 +138,7 @@ def _linearize_cb(n_outputs: int, n_params: int, theta: Any,
     return model.linearize(theta)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def jax_function(n_params: int, n_outputs: int) -> Callable[[Any, Any], Any]:
     """The bridged JAX function ``f(theta, key) -> outputs`` for one problem shape.
 

@@ -12,9 +12,9 @@ Where the format leaves a choice, this parser decides as follows:
   sphere or a triangle is reported at the material name after that object's
   ``material`` keyword.
 * A missing required attribute is reported at the statement keyword (for a
-  material, at its TYPE); too few values at the token that follows them, or
-  just past the last token when the line ends; too many values at the first
-  extra value.
+  material, at its TYPE; for a light, at its type); too few values at the
+  token that follows them, or just past the last token when the line ends;
+  too many values at the first extra value.
 * Geometry is degenerate when a vector is exactly zero, when two directions
   are parallel (the sine of their angle is below ``1e-7``, about single
   precision), or when ``eye`` equals ``lookat``.
@@ -35,7 +35,7 @@ import difflib
 import math
 import os
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -152,14 +152,14 @@ def _decode(data: bytes, filename: str) -> str:
                        filename, line, column) from None
 
 
-def _lines(text: str) -> tuple[list[_Line], int]:
-    """The non-empty lines of ``text`` as tokens, and the number of lines in it."""
-    if text.startswith("\ufeff"):
-        text = text[1:]
-    raw = text.split("\n")
-    count = len(raw) - 1 if text.endswith("\n") or not text else len(raw)
-    lines: list[_Line] = []
-    for number, content in enumerate(raw, start=1):
+def _line_count(text: str) -> int:
+    """The number of lines in ``text`` (a final newline ends the last line, not a new one)."""
+    return text.count("\n") + (0 if text.endswith("\n") or not text else 1)
+
+
+def _lines(text: str) -> Iterator[_Line]:
+    """The lines of ``text`` that hold tokens, one at a time."""
+    for number, content in enumerate(text.split("\n"), start=1):
         if content.endswith("\r"):
             content = content[:-1]
         hash_at = content.find("#")
@@ -168,8 +168,7 @@ def _lines(text: str) -> tuple[list[_Line], int]:
         tokens = [_Token(m.group(), number, m.start() + 1) for m in _TOKEN_RE.finditer(content)]
         if tokens:
             last = tokens[-1]
-            lines.append(_Line(number, tokens, last.column + len(last.text)))
-    return lines, count
+            yield _Line(number, tokens, last.column + len(last.text))
 
 
 # --------------------------------------------------------------------------- values
@@ -367,18 +366,21 @@ class _Parser:
         out = []
         toks = line.tokens
         for _ in range(kind.arity):
-            short = f"{_quote(owner.text)} needs {kind.noun}"
-            if kind.arity > 1:
-                short += f", got {len(out)}"
             if i >= len(toks):
-                raise self.error_at(short + " before the end of the line", line.number,
-                                    line.end_column)
+                raise self.error_at(self.too_few(owner, kind, len(out)) + " before the end of "
+                                    "the line", line.number, line.end_column)
             tok = toks[i]
             if kind.numeric and tok.text in keys:
-                raise self.error(short + f" before {_quote(tok.text)}", tok)
+                raise self.error(
+                    self.too_few(owner, kind, len(out)) + f" before {_quote(tok.text)}", tok)
             out.append(kind.convert(self, tok, what))
             i += 1
         return out, i
+
+    @staticmethod
+    def too_few(owner: _Token, kind: _Kind, got: int) -> str:
+        counted = f", got {got}" if kind.arity > 1 else ""
+        return f"{_quote(owner.text)} needs {kind.noun}{counted}"
 
     def positional(self, line: _Line, kind: _Kind, count: int, what: str) -> list[Any]:
         """The ``count`` values of a statement written ``keyword v1 v2 …``."""
@@ -419,7 +421,7 @@ class _Parser:
                     tok,
                 )
             kind = table[tok.text][0]
-            vals, i = self.values(line, i + 1, tok, kind, _quote(tok.text), table)
+            vals, i = self.values(line, i + 1, tok, kind, f"'{tok.text}'", table)
             found[tok.text] = _Attr(tuple(vals) if kind.arity > 1 else vals[0], tok)
             last_key = tok
         for key, (_, required) in table.items():
@@ -663,12 +665,13 @@ def parse_cfg(text: str | bytes, filename: str | None = None) -> Scene:
         text = _decode(bytes(text), name)
     elif not isinstance(text, str):
         raise TypeError(f"parse_cfg() needs str or bytes, not {type(text).__name__}")
-    lines, count = _lines(text)
+    if text.startswith("\ufeff"):
+        text = text[1:]
     parser = _Parser(name)
-    for line in lines:
+    for line in _lines(text):
         parser.statement(line)
     parser.resolve()
-    return parser.scene(count)
+    return parser.scene(_line_count(text))
 
 
 def load_cfg(path: str | os.PathLike[str]) -> Scene:

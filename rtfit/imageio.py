@@ -394,13 +394,17 @@ def read_image(path: str | os.PathLike[str], *, transfer: str = "auto",
     oiio = _oiio()
     path = os.fspath(path)
     transfer = _check_transfer_name(transfer, ("auto", *TRANSFERS))
+    if size is not None:
+        try:
+            want_w, want_h = (int(v) for v in size)
+        except (TypeError, ValueError):
+            raise ImageError(f"size must be (width, height), not {size!r}") from None
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)  # keep stored colour when alpha exists
     inp = _open(path, config)
     try:
         spec = inp.spec()
         if size is not None:
-            want_w, want_h = (int(v) for v in size)
             if (spec.width, spec.height) != (want_w, want_h):
                 raise ImageError(f"{path}: image is {spec.width}x{spec.height}, "
                                  f"expected {want_w}x{want_h}")

@@ -61,7 +61,9 @@ class _SceneTables:
         material_of: dict[int, int] = {}
         shape_material = np.zeros(size, dtype=np.uint32)
         extent = np.ones((2, size), dtype=np.float32)
-        for sid, shape in zip(ids, shapes):
+        centre = np.zeros((3, size), dtype=np.float64)
+        inv_radius = np.zeros(size, dtype=np.float64)
+        for sid, shape in zip(ids, shapes, strict=True):
             bsdf = shape.bsdf()
             if not isinstance(bsdf, (plugins.CourseLocal, plugins.CourseMirror,
                                      plugins.CourseGlass, plugins.CourseEmissive)):
@@ -73,12 +75,19 @@ class _SceneTables:
                 material_of[key] = len(self.materials)
                 self.materials.append(_Material(len(self.materials), bsdf))
             shape_material[sid] = material_of[key]
+            if shape.class_name() == "Sphere":
+                m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64)[..., 0]
+                centre[:, sid] = m[:3, 3]
+                inv_radius[sid] = 1.0 / np.linalg.norm(m[:3, 0])
             if shape.class_name() == "Rectangle":
                 m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64)[..., 0]
                 extent[0, sid] = 2.0 * np.linalg.norm(m[:3, 0])
                 extent[1, sid] = 2.0 * np.linalg.norm(m[:3, 1])
         self.shape_material = mi.UInt32(shape_material)
         self.extent = mi.Vector2f(extent[0], extent[1])
+        self.any_sphere = bool(inv_radius.any())
+        self.sphere_centre = mi.Point3f(*centre)
+        self.sphere_inv_radius = mi.Float(inv_radius)
         self.by_code: dict[int, list[_Material]] = {}
         for m in self.materials:
             self.by_code.setdefault(m.bsdf.code, []).append(m)
@@ -175,7 +184,7 @@ def pixel_samples(width: int, height: int, spp: int, seed: int) -> tuple[Any, An
     if spp == 1:
         return px + 0.5, py + 0.5
     sub = idx % spp
-    rng = mi.PCG32(size=n, initstate=mi.sample_tea_64(idx, mi.UInt32(seed)),
+    rng = mi.PCG32(size=n, initstate=mi.sample_tea_64(idx, dr.opaque(mi.UInt32, seed)),
                    initseq=mi.UInt64(0xDA3E39CB94B95BDB))
     jx = mi.Float64(rng.next_float32())
     jy = mi.Float64(rng.next_float32())
@@ -183,7 +192,7 @@ def pixel_samples(width: int, height: int, spp: int, seed: int) -> tuple[Any, An
     if k * k == spp:
         sx, sy, strata = sub % k, sub // k, k
     else:
-        shift = mi.sample_tea_32(pixel, mi.UInt32(seed))[0] % spp
+        shift = mi.sample_tea_32(pixel, dr.opaque(mi.UInt32, seed))[0] % spp
         sx, sy, strata = sub, (sub * _coprime_step(spp) + shift) % spp, spp
     return px + (mi.Float64(sx) + jx) / strata, py + (mi.Float64(sy) + jy) / strata
 
@@ -274,6 +283,9 @@ class CourseIntegrator(mi.SamplingIntegrator):
         background = (t.background.eval(dr.zeros(mi.SurfaceInteraction3f, 1))
                       if t.background is not None else mi.Color3f(0.0))
         stochastic_glass = has_glass and not deterministic
+        flags = mi.RayFlags.Minimal | mi.RayFlags.DetachShape
+        if t.any_checker:
+            flags |= mi.RayFlags.UV
 
         zero_w = dr.zeros(mi.Color3f, n)
         stack = [(origin, direction, zero_w + 1.0, dr.zeros(mi.UInt32, n))]
@@ -285,7 +297,7 @@ class CourseIntegrator(mi.SamplingIntegrator):
         rays = dr.zeros(mi.UInt32, n)
         shadows = dr.zeros(mi.UInt32, n)
         rng = (mi.PCG32(size=n, initstate=mi.sample_tea_64(dr.arange(mi.UInt32, n),
-                                                           mi.UInt32(seed + 1)))
+                                                           dr.opaque(mi.UInt32, seed + 1)))
                if stochastic_glass else mi.UInt32(0))
 
         def pop(sp: Any, stack: list) -> tuple[Any, ...]:
@@ -304,7 +316,8 @@ class CourseIntegrator(mi.SamplingIntegrator):
         def push(sp: Any, stack: list, mask: Any, entry: tuple) -> Any:
             for i in range(slots):
                 put = mask & (sp == i) if slots > 1 else mask
-                stack[i] = tuple(dr.select(put, new, old) for new, old in zip(entry, stack[i]))
+                stack[i] = tuple(dr.select(put, new, old)
+                                 for new, old in zip(entry, stack[i], strict=True))
             return dr.select(mask, sp + 1, sp)
 
         def cond(sp, L, rays, shadows, rng, *flat):  # noqa: ANN001, ANN202
@@ -315,14 +328,16 @@ class CourseIntegrator(mi.SamplingIntegrator):
             sp = sp - 1
             o, d, w, k = pop(sp, stack)
             ray = mi.Ray3f(o, d)
-            si = scene.ray_intersect(ray)
+            si = scene.ray_intersect(ray, ray_flags=flags, coherent=False)
             rays += 1
             L += dr.select(si.is_valid(), 0.0, w * background)
 
             hit = si.is_valid()
-            mid = dr.gather(mi.UInt32, t.shape_material,
-                            dr.reinterpret_array(mi.UInt32, si.shape), hit)
+            sid = dr.reinterpret_array(mi.UInt32, si.shape)
+            mid = dr.gather(mi.UInt32, t.shape_material, sid, hit)
             code = dr.gather(mi.UInt32, t.codes, mid, hit)
+            if dr.grad_enabled(o, d):
+                self._follow_ray(si, o, d, sid, hit, t)
             N = si.n
 
             uv = si.uv
@@ -397,6 +412,21 @@ class CourseIntegrator(mi.SamplingIntegrator):
         state = dr.while_loop((sp, L, rays, shadows, rng, *flat0), cond, body,
                               label="course", max_iterations=max_pops)
         return state[1], state[2], state[3]
+
+    @staticmethod
+    def _follow_ray(si: Any, o: Any, d: Any, sid: Any, hit: Any, t: _SceneTables) -> None:
+        """Make the hit point (and a sphere's normal) differentiable in the ray.
+
+        The intersection itself is not differentiated; the tangent plane at the hit
+        moves the point exactly to first order: t = (p − o)·N / (d·N).
+        """
+        p0, n0 = dr.detach(si.p), dr.detach(si.n)
+        dist = dr.dot(p0 - o, n0) / dr.select(hit, dr.dot(d, n0), 1.0)
+        si.p = dr.select(hit, dr.fma(d, dist, o), p0)
+        if t.any_sphere:
+            inv_r = dr.gather(mi.Float, t.sphere_inv_radius, sid, hit)
+            c = dr.gather(mi.Point3f, t.sphere_centre, sid, hit)
+            si.n = dr.select(hit & (inv_r > 0), (si.p - c) * inv_r, n0)
 
     def _emitted(self, mid: Any, items: list[_Material], uv: Any) -> Any:
         radiance = _pick(mid, items, "radiance", mi.Color3f(0.0))

@@ -181,7 +181,8 @@ class CourseGlass(_CourseBSDF):
         self.eta = _float(props, "eta")
         self.parameters_changed()
         self.m_flags = (mi.BSDFFlags.DeltaReflection | mi.BSDFFlags.DeltaTransmission
-                        | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide | mi.BSDFFlags.NonSymmetric)
+                        | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
+                        | mi.BSDFFlags.NonSymmetric)
         self.m_components = [mi.BSDFFlags.DeltaReflection, mi.BSDFFlags.DeltaTransmission]
 
     def sample(self, ctx, si, sample1, sample2, active=True):  # noqa: ANN001, ANN201

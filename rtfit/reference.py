@@ -221,7 +221,8 @@ def regenerate(root: pathlib.Path | None = None, *, fresnel: str = "schlick") ->
     """Render ``scenes/reflect.cfg`` and ``scenes/refract.cfg`` into ``reference/images/``.
 
     Each scene gives ``NAME.exr`` (linear float32) and ``NAME.png`` (8-bit, sRGB
-    transfer, for people to look at).
+    transfer, for people to look at); ``manifest.json`` records how (scene checksums,
+    compiler, flags, command line).
 
     Args:
         root: the repository root (default: the one holding this package).
@@ -230,12 +231,16 @@ def regenerate(root: pathlib.Path | None = None, *, fresnel: str = "schlick") ->
     Returns:
         The files written.
     """
+    import hashlib
+    import json
+
     from rtfit.imageio import write_image
 
     root = root or REFERENCE_DIR.parent
     out_dir = REFERENCE_DIR / "images"
     out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
+    written: list[pathlib.Path] = []
+    images = []
     for rel in REGENERATED_SCENES:
         cfg = root / rel
         image = run(cfg, fresnel=fresnel)
@@ -243,6 +248,36 @@ def regenerate(root: pathlib.Path | None = None, *, fresnel: str = "schlick") ->
         write_image(out_dir / f"{stem}.exr", image)
         write_image(out_dir / f"{stem}.png", image, transfer="srgb")
         written += [out_dir / f"{stem}.exr", out_dir / f"{stem}.png"]
+        images.append({
+            "scene": rel,
+            "scene_sha256": hashlib.sha256(cfg.read_bytes()).hexdigest(),
+            "exr": f"reference/images/{stem}.exr",
+            "png": f"reference/images/{stem}.png",
+            "command": f"reference/bin/RecursiveRayTracer {rel} OUT.pfm --fresnel {fresnel}",
+        })
+    version = subprocess.run([_compiler(), "--version"], capture_output=True, text=True)
+    manifest = {
+        "program": "reference/RecursiveRayTracer.cpp",
+        "build": shlex.join(
+            [_compiler(), *CXXFLAGS, "reference/RecursiveRayTracer.cpp", "-o", "reference/bin/"
+             "RecursiveRayTracer"]),
+        "compiler": (version.stdout.splitlines() or ["unknown"])[0],
+        "fresnel": fresnel,
+        "spp": 1,
+        "regenerate": "python -m rtfit.reference --regenerate  (make reference)",
+        "images": images,
+    }
+    path = out_dir / "manifest.json"
+    fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=".manifest.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(manifest, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+    written.append(path)
     return written
 
 

@@ -2,13 +2,13 @@
 
 Pure Python: importing it loads neither Mitsuba nor JAX. Vectors are tuples of
 floats. Optional attributes that the file left out are ``None`` (``ka`` then
-follows ``kd`` cell by cell, see :meth:`Diffuse.ambient`).
+follows ``kd``, cell by cell on a checker).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Union
+from typing import Literal
 
 Vec3 = tuple[float, float, float]
 RGB = tuple[float, float, float]
@@ -41,7 +41,7 @@ class DirectionalLight:
     intensity: RGB
 
 
-Light = Union[PointLight, DirectionalLight]
+Light = PointLight | DirectionalLight
 
 
 @dataclass(frozen=True)
@@ -99,7 +99,7 @@ class Emissive:
     type = "emissive"
 
 
-Material = Union[Diffuse, BlinnPhong, PerfectSpecular, SpecularRefraction, Emissive]
+Material = Diffuse | BlinnPhong | PerfectSpecular | SpecularRefraction | Emissive
 MATERIAL_TYPES = ("diffuse", "blinn_phong", "perfect_specular", "specular_refraction", "emissive")
 
 
@@ -141,7 +141,7 @@ class Triangle:
     kind = "triangle"
 
 
-Object = Union[Sphere, Plane, Quad, Triangle]
+Object = Sphere | Plane | Quad | Triangle
 
 
 @dataclass(frozen=True)

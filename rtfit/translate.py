@@ -48,7 +48,8 @@ _RESERVED = ("background", "ambient", "sensor", "integrator")
 
 def _check_modes(fresnel: str, branching: str) -> None:
     if fresnel not in FRESNEL_MODES:
-        raise TranslationError(f"fresnel must be one of {', '.join(FRESNEL_MODES)}, not {fresnel!r}")
+        raise TranslationError(
+            f"fresnel must be one of {', '.join(FRESNEL_MODES)}, not {fresnel!r}")
     if branching not in BRANCHING_MODES:
         raise TranslationError(
             f"branching must be one of {', '.join(BRANCHING_MODES)}, not {branching!r}")
@@ -173,8 +174,11 @@ def plane_ring(p: sc.Plane, eye: sc.Vec3) -> tuple[np.ndarray, np.ndarray, np.nd
         radii.append(r)
         r *= RING_GROWTH
     radii.append(RING_REACH * scale)
-    ang = np.linspace(0.0, 2 * np.pi, RING_SEGMENTS, endpoint=False)
+    # Keep vertices and edges off the symmetric rays (straight down, centre rows/columns):
+    # a ray through an edge shared by two triangles may slip between them.
+    ang = np.linspace(0.0, 2 * np.pi, RING_SEGMENTS, endpoint=False) + 0.6180339887
     ring = np.cos(ang)[:, None] * t1 + np.sin(ang)[:, None] * t2
+    centre = centre + 0.0137 * scale * (0.6 * t1 + 0.8 * t2)
     verts = [centre[None, :]] + [centre + rad * ring for rad in radii[1:]]
     v = np.concatenate(verts, axis=0)
     faces = []
@@ -347,7 +351,7 @@ def _stock_material(m: sc.Material, obj: sc.Object, dielectric: str) -> dict:
 
 
 def stock_point_intensity(scene: sc.Scene, light: sc.PointLight) -> list[float]:
-    """Stock ``point`` lights fall off as 1/r²; for ``falloff none`` scale Il by r² at the look-at point."""
+    """Stock ``point`` intensity: as given for 1/r² falloff; for ``none``, Il·r² at the look-at."""
     if light.falloff == "inverse_square":
         return list(light.intensity)
     r2 = float(np.sum((np.array(light.position) - np.array(scene.camera.lookat)) ** 2))

@@ -477,3 +477,12 @@ def test_parser_imports_neither_mitsuba_nor_jax():
             "('mitsuba', 'drjit', 'jax', 'jaxlib', 'numpy')]\n"
             "assert not heavy, heavy\n")
     subprocess.run([sys.executable, "-c", code, str(SCENES[0])], check=True)
+
+
+def test_user_guide_example_parses():
+    guide = (ROOT / "scenes" / "README.md").read_text(encoding="utf-8")
+    example = guide.split("## A complete example", 1)[1].split("```", 2)[1]
+    scene = parse_cfg(example, "example.cfg")
+    assert (scene.image.width, scene.image.height, scene.max_depth) == (320, 240, 5)
+    assert [o.kind for o in scene.objects] == ["plane", "sphere"]
+    assert scene.material("floor").checker == Checker((0.1, 0.1, 0.1), 1.0)

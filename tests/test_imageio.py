@@ -450,3 +450,5 @@ def test_size_mismatch_names_both_sizes(tmp_path):
     assert read_image(path, size=(9, 6)).shape == (6, 9, 3)
     with pytest.raises(ImageError, match=r"is 9x6, expected 6x9"):
         read_image(path, size=(6, 9))
+    with pytest.raises(ImageError, match=r"size must be \(width, height\)"):
+        read_image(path, size=(9,))

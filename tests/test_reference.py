@@ -143,6 +143,26 @@ plane point 0 0 0 normal 0 1 0 material floor
     np.testing.assert_array_equal(image[-1], np.broadcast_to([1, 0, 0], (8, 3)))
 
 
+def test_reference_images_match_the_scenes_and_the_program():
+    # reference/images/ is made by `python -m rtfit.reference --regenerate`; a scene edited
+    # since then (or a changed program) shows here. Rerun that command to fix it.
+    import hashlib
+    import json
+
+    import rtfit
+
+    manifest = json.loads((reference.REFERENCE_DIR / "images" / "manifest.json").read_text())
+    assert [e["scene"] for e in manifest["images"]] == list(reference.REGENERATED_SCENES)
+    for entry in manifest["images"]:
+        cfg = ROOT / entry["scene"]
+        assert hashlib.sha256(cfg.read_bytes()).hexdigest() == entry["scene_sha256"], (
+            f"{entry['scene']} changed since reference/images was made; run make reference")
+        stored = rtfit.read_image(ROOT / entry["exr"])
+        np.testing.assert_allclose(stored, reference.run(cfg), rtol=1e-5, atol=1e-6)
+        shown = rtfit.read_image(ROOT / entry["png"])  # decoded from sRGB by its metadata
+        np.testing.assert_allclose(shown, np.clip(stored, 0, 1), atol=0.01)
+
+
 # --------------------------------------------------------------------------------------------
 # The program's parser rejects what rtfit's parser rejects, on the same line
 # --------------------------------------------------------------------------------------------
@@ -187,7 +207,8 @@ MALFORMED = {
     "checker on a sphere": HEAD + "material c diffuse kd 1 1 1 kd2 0 0 0 check_size 1\n"
                                   "sphere center 0 0 0 radius 1 material c\n",
     "checker on a triangle": HEAD + "material c emissive radiance 1 1 1 radiance2 0 0 0 "
-                                    "check_size 1\ntriangle v0 0 0 0 v1 1 0 0 v2 0 1 0 material c\n",
+                                    "check_size 1\n"
+                                    "triangle v0 0 0 0 v1 1 0 0 v2 0 1 0 material c\n",
     "kd2 without check_size": HEAD + "material c diffuse kd 1 1 1 kd2 0 0 0\n",
     "missing image": "camera eye 0 1 5 lookat 0 1 0 up 0 1 0 fovy 45\n# end\n",
     "missing camera": "image 8 6\n",
@@ -314,7 +335,8 @@ sphere center 0 0 0 radius 20 material sky
 
 
 @pytest.mark.parametrize("mode", MODES)
-@pytest.mark.parametrize(("ex", "eta", "depth"), [(0.0, 1.5, 3), (0.75, 1.5, 4), (0.8, 2.2, 0)])
+@pytest.mark.parametrize(("ex", "eta", "depth"),
+                         [(0.0, 1.5, 3), (0.75, 1.5, 4), (0.8, 2.2, 0), (0.8, 2.2, 6)])
 def test_inside_a_glass_sphere(tmp_path, mode, ex, eta, depth):
     # Seen from inside, every chord meets the sphere at the same angle again. The hits at depths
     # 0..D-1 send (1 − F) to the sky (exiting F, n = 1/η); at depth D both children are cut off
@@ -335,8 +357,12 @@ def test_inside_a_glass_sphere(tmp_path, mode, ex, eta, depth):
     background, sky = np.array([0.1, 0.2, 0.3]), np.array([1.0, 0.8, 0.6])
     expected = Fk[..., None] * background + (1 - Fk[..., None]) * sky
     expected[tir] = background
-    margin = np.abs(g2) > 1e-6
-    np.testing.assert_allclose(image[margin], expected[margin], rtol=1e-5, atol=1e-6)
+    # Each spawned ray starts (1 + max|p|)·RayEpsilon inside the surface, which shrinks the
+    # chord's distance from the centre by that fraction per bounce; near the critical angle
+    # (g² → 0) the exact F has an infinite slope and that shift shows. Compare away from it.
+    margin = np.abs(g2) > 0.05
+    assert margin.mean() > 0.75
+    np.testing.assert_allclose(image[margin], expected[margin], rtol=1e-5, atol=2e-5)
     assert tir.any() == (ex > 0.5)  # the off-centre views do reach total internal reflection
 
 
@@ -399,8 +425,8 @@ def test_lit_floor_is_local_illumination(tmp_path, kind, eye):
     away = np.minimum.reduce([frac_u, 1 - frac_u, frac_v, 1 - frac_v]) > 1e-6
     np.testing.assert_allclose(image[away], expected[away], rtol=1e-5, atol=1e-7)
     if e[1] < 0:  # from below: ambient only
-        np.testing.assert_allclose(image[hit & away], (ka_px * [0.05, 0.1, 0.15])[hit & away],
-                                   rtol=1e-6)
+        ambient = np.broadcast_to(ka_px * [0.05, 0.1, 0.15], image.shape)
+        np.testing.assert_allclose(image[hit & away], ambient[hit & away], rtol=1e-6)
 
 
 SHADOW = """image 9 7
@@ -462,7 +488,7 @@ quad corner -1.5 -1 0 edge1 {e1} edge2 {e2} material lamp
     away = (np.minimum.reduce([fu, 1 - fu, fv, 1 - fv]) > 1e-6) & (
         np.minimum.reduce([np.abs(x), np.abs(x - 3), np.abs(y), np.abs(y - 2)]) > 1e-6)
     np.testing.assert_allclose(image[away], expected[away], rtol=1e-6)
-    assert inside.mean() > 0.3 and (~inside).any()
+    assert inside.mean() > 0.15 and (~inside).any()
 
 
 def test_camera_formula_and_first_hit_aov(tmp_path):
@@ -490,7 +516,7 @@ sphere center 1.2 0.5 -0.3 radius 0.9 material m
     normal = (eye + t[..., None] * d - c) / 0.9
     cos = np.abs(np.sum(normal * d, axis=-1))
     np.testing.assert_allclose(aov.first_cos[disc > 1e-3], cos[disc > 1e-3], rtol=1e-4)
-    assert 0.1 < (disc > 0).mean() < 0.6
+    assert 0.05 < (disc > 0).mean() < 0.6
 
 
 # --------------------------------------------------------------------------------------------

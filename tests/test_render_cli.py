@@ -12,7 +12,7 @@ import pytest
 
 from rtfit.cli import main
 from rtfit.imageio import read_image, srgb_encode
-from rtfit.render import render
+from rtfit.rendering import render
 
 BACKGROUND = (0.2, 0.4, 0.6)
 LAMP = (0.25, 0.5, 0.75)
@@ -66,6 +66,7 @@ def test_render_to_exr_matches_the_library_and_known_pixels(tmp_path, capsys, sc
     out = tmp_path / "out.exr"
     code, stdout, err = render_cli(capsys, scene, "-o", out)
     assert code == 0, err
+    assert err == ""  # no progress bar when standard error is not a terminal
     match = LINE.match(stdout.strip())
     assert match, stdout
     assert match["path"] == str(out) and (match["w"], match["h"], match["spp"]) == ("16", "12", "1")
@@ -116,8 +117,12 @@ def test_max_depth_zero_shows_background_through_glass(tmp_path, capsys, scene):
     assert render_cli(capsys, scene, "-o", deep)[0] == 0
     assert render_cli(capsys, scene, "-o", flat, "--max-depth", "0")[0] == 0
     a, b = read_image(deep), read_image(flat)
-    # rays leaving the glass at depth 0 are cut off: background, unlike the full render
-    assert not np.array_equal(a, b)
+    # the lamp seen through the glass in the full render; at depth 0 the rays that leave
+    # the glass are cut off and return the background (F·bg + (1 − F)·bg)
+    changed = np.abs(a - b).max(axis=2) > 0.05
+    assert changed.sum() >= 2
+    np.testing.assert_allclose(b[changed], np.broadcast_to(BACKGROUND, b[changed].shape),
+                               rtol=1e-5)
     np.testing.assert_array_equal(a[CENTRE], b[CENTRE])  # direct view of the lamp unchanged
 
 
@@ -184,6 +189,15 @@ def test_output_dependent_options(tmp_path, capsys, scene, target, options, mess
     code, _, err = render_cli(capsys, scene, "-o", out, *options)
     assert code == 1
     assert re.search(message, assert_one_line_error(err))
+    assert out.read_bytes() == b"precious"
+
+
+def test_an_unknown_variant_is_a_one_line_error(tmp_path, capsys, scene):
+    out = tmp_path / "out.png"
+    out.write_bytes(b"precious")
+    code, stdout, err = render_cli(capsys, scene, "-o", out, "--variant", "bogus")
+    assert code == 1 and stdout == ""
+    assert "'bogus'" in assert_one_line_error(err)
     assert out.read_bytes() == b"precious"
 
 

@@ -1,4 +1,4 @@
-"""Tests of ``course_schlick_dielectric``: the Schlick dielectric for Mitsuba's stock integrators."""
+"""Tests of ``course_schlick_dielectric``, the Schlick dielectric for stock Mitsuba integrators."""
 
 from __future__ import annotations
 

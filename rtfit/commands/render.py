@@ -14,6 +14,7 @@ import argparse
 import os
 import re
 import sys
+import threading
 from typing import Any
 
 from rtfit.errors import ImageError, RenderError
@@ -125,6 +126,11 @@ def _rays_per_second(rays: float, seconds: float) -> str:
     return f"{rays / seconds / 1e6:.3g} Mrays/s"
 
 
+def _tick(bar: Any, stop: threading.Event) -> None:
+    while not stop.wait(0.25):
+        bar.update(0)
+
+
 def run(args: argparse.Namespace) -> int:
     from rtfit.cfg import load_cfg
     from rtfit.errors import CfgError
@@ -140,18 +146,32 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from rtfit.imageio import write_image
-    from rtfit.render import Renderer
+    from rtfit.rendering import Renderer
 
     renderer = Renderer(scene, **options)
-    with tqdm(total=1, desc="render", unit="pass", file=sys.stderr, leave=False,
-              delay=PROGRESS_DELAY_S, disable=None) as bar:
+    # The bar appears only on a terminal and only once the render has taken
+    # PROGRESS_DELAY_S; a ticker thread keeps its elapsed time current while one
+    # long kernel runs between two progress reports.
+    with tqdm(total=1, desc="render", file=sys.stderr, leave=False,
+              delay=PROGRESS_DELAY_S, miniters=0, mininterval=0.2, disable=None,
+              bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} "
+                         "passes [{elapsed}]") as bar:
 
         def progress(done: int, total: int) -> None:
             if bar.total != total:
                 bar.total = total
             bar.update(done - bar.n)
 
-        image = renderer.render(seed=seed, progress=progress)
+        stop = threading.Event()
+        ticker = threading.Thread(target=_tick, args=(bar, stop), daemon=True)
+        if not bar.disable:
+            ticker.start()
+        try:
+            image = renderer.render(seed=seed, progress=progress)
+        finally:
+            stop.set()
+            if ticker.is_alive():
+                ticker.join()
     write_image(args.output, image, transfer=args.transfer)
 
     height, width = image.shape[:2]

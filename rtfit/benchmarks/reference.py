@@ -1,0 +1,255 @@
+"""Benchmark: the C++ reference program against rtfit's ``course`` integrator.
+
+``rtfit bench reference`` times, on the same scenes and at one ray per pixel:
+
+* the C++ program (``reference/RecursiveRayTracer.cpp``: scalar, recursive,
+  brute-force intersection, double precision, OpenMP over rows with
+  ``OMP_NUM_THREADS=2``) — its render loop alone, as the program reports it with
+  ``--stats``, and the whole process (parse, render, write the PFM);
+* rtfit (``rtfit.Renderer``, deterministic branching, Schlick Fresnel): a warm
+  ``render_tensor()`` followed by ``dr.sync_thread()`` (Dr.Jit launches kernels
+  asynchronously), the kernel compiled by an earlier call, scene loading excluded;
+
+each the best of several runs, the two alternating so that load from other
+processes hits both alike. Scenes: ``scenes/refract.cfg`` at 640×480 and
+1024×768, and refract.cfg with 10, 100 and 1000 extra small spheres (same
+camera and lights) at 640×480, to see how each grows with the object count.
+The results go to ``reference.json`` and the log-log chart ``reference.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import math
+import os
+import pathlib
+import random
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+from rtfit.benchmarks import machine_info, save_figure, write_json
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+SCENE = ROOT / "scenes" / "refract.cfg"
+THREADS = 2
+SPHERE_COUNTS = (10, 100, 1000)
+SIZES = ((640, 480), (1024, 768))
+FIELD_SIZE = (640, 480)
+TARGET_SPEEDUP = 2.0
+
+
+def sphere_field(scene: Any, count: int, seed: int = 0) -> Any:
+    """``scene`` with ``count`` extra small spheres resting on its floor, behind and around it.
+
+    They use the scene's own diffuse, glossy and mirror materials in turn, so the
+    camera and lights stay as they are and only the object count changes.
+    """
+    from rtfit.scene import Sphere
+
+    rng = random.Random(seed)
+    names = [m.name for m in scene.materials
+             if m.type in ("diffuse", "blinn_phong", "perfect_specular")
+             and getattr(m, "checker", None) is None]  # no checkers on spheres
+    extra = []
+    for i in range(count):
+        r = rng.uniform(0.08, 0.22)
+        x, z = rng.uniform(-7.0, 7.0), rng.uniform(-14.0, 6.0)
+        extra.append(Sphere((x, r, z), r, names[i % len(names)]))
+    return dataclasses.replace(scene, objects=scene.objects + tuple(extra))
+
+
+def _cxx_version() -> str:
+    from rtfit.reference import _compiler
+
+    try:
+        out = subprocess.run([_compiler(), "--version"], capture_output=True, text=True)
+        return out.stdout.splitlines()[0] if out.stdout else "unknown"
+    except OSError:
+        return "unknown"
+
+
+def _time_cxx(binary: pathlib.Path, cfg: pathlib.Path, out: pathlib.Path) -> dict[str, float]:
+    env = dict(os.environ, OMP_NUM_THREADS=str(THREADS))
+    t0 = time.perf_counter()
+    proc = subprocess.run([str(binary), str(cfg), str(out), "--stats"], capture_output=True,
+                          text=True, env=env)
+    process_s = time.perf_counter() - t0
+    if proc.returncode != 0:
+        from rtfit.errors import ReferenceProgramError
+
+        raise ReferenceProgramError(f"reference program failed (exit {proc.returncode}): "
+                                    f"{proc.stderr.strip()}")
+    words = proc.stdout.split()
+    stats = dict(zip(words[::2], words[1::2], strict=True))
+    return {"render_s": float(stats["render_seconds"]), "process_s": process_s,
+            "rays": int(stats["rays"]), "shadow_rays": int(stats["shadow_rays"]),
+            "threads": int(stats["threads"])}
+
+
+def measure(scene: Any, label: str, repeats: int, tmp: pathlib.Path) -> dict[str, Any]:
+    """Best-of-``repeats`` times of both renderers on ``scene``."""
+    import drjit as dr
+
+    from rtfit import Renderer
+    from rtfit.cfg import dump_cfg
+    from rtfit.reference import build
+
+    binary = build()
+    cfg = tmp / "scene.cfg"
+    cfg.write_text(dump_cfg(scene), encoding="utf-8")
+    out = tmp / "out.pfm"
+
+    t0 = time.perf_counter()
+    renderer = Renderer(scene, spp=1, fresnel="schlick")
+    load_s = time.perf_counter() - t0
+    def render(r: Any) -> float:
+        # Dr.Jit's LLVM backend launches kernels asynchronously: wait for the result.
+        t0 = time.perf_counter()
+        r.render_tensor()
+        dr.sync_thread()
+        return time.perf_counter() - t0
+
+    first_s = render(renderer)  # compiles the kernel
+    renderer.render()
+    rt_stats = renderer.stats
+    cxx_runs, rt_runs = [], []
+    for _ in range(repeats):
+        cxx_runs.append(_time_cxx(binary, cfg, out))
+        rt_runs.append(render(renderer))
+    del renderer
+    gc.collect()
+
+    cxx_best = min(cxx_runs, key=lambda r: r["render_s"])
+    rtfit_s = min(rt_runs)
+    result = {
+        "label": label,
+        "width": scene.image.width,
+        "height": scene.image.height,
+        "objects": len(scene.objects),
+        "cxx_render_s": cxx_best["render_s"],
+        "cxx_process_s": min(r["process_s"] for r in cxx_runs),
+        "cxx_rays": cxx_best["rays"],
+        "cxx_shadow_rays": cxx_best["shadow_rays"],
+        "cxx_threads": cxx_best["threads"],
+        "rtfit_render_s": rtfit_s,
+        "rtfit_first_render_s": first_s,
+        "rtfit_load_s": load_s,
+        "rtfit_rays": rt_stats.rays if rt_stats else None,
+        "rtfit_shadow_rays": rt_stats.shadow_rays if rt_stats else None,
+        "speedup": cxx_best["render_s"] / rtfit_s,
+        "repeats": repeats,
+    }
+    total = cxx_best["rays"] + cxx_best["shadow_rays"]
+    result["cxx_mrays_per_s"] = total / cxx_best["render_s"] / 1e6
+    if rt_stats:
+        result["rtfit_mrays_per_s"] = (rt_stats.rays + rt_stats.shadow_rays) / rtfit_s / 1e6
+    print(f"   {label}: C++ {cxx_best['render_s']:.3f}s, rtfit {rtfit_s:.3f}s, "
+          f"rtfit/C++ speed-up {result['speedup']:.2f}x", flush=True)
+    return result
+
+
+def _slope(xs: list[float], ys: list[float]) -> float:
+    """Least-squares slope of log(y) against log(x)."""
+    lx, ly = [math.log(x) for x in xs], [math.log(y) for y in ys]
+    mx, my = sum(lx) / len(lx), sum(ly) / len(ly)
+    num = sum((a - mx) * (b - my) for a, b in zip(lx, ly, strict=True))
+    den = sum((a - mx) ** 2 for a in lx)
+    return num / den
+
+
+def chart(data: dict[str, Any], path: pathlib.Path) -> None:
+    """Log-log chart of render time against object count, both renderers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = data["sphere_field"]
+    objs = [r["objects"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    ax.loglog(objs, [r["cxx_render_s"] for r in rows], "o-",
+              label=f"C++ reference ({THREADS} threads, brute force)")
+    ax.loglog(objs, [r["rtfit_render_s"] for r in rows], "s-",
+              label="rtfit course integrator (Dr.Jit, Embree)")
+    ref = rows[0]["cxx_render_s"]
+    ax.loglog(objs, [ref * o / objs[0] for o in objs], ":", color="grey",
+              label="linear growth")
+    w, h = rows[0]["width"], rows[0]["height"]
+    ax.set_xlabel("objects in the scene (refract.cfg + extra spheres)")
+    ax.set_ylabel("render time, s (best of runs)")
+    ax.set_title(f"refract.cfg + N spheres, {w}x{h}, 1 spp")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
+    """Measure, write ``reference.json`` and ``reference.png`` into ``out_dir``, return the data."""
+    from rtfit.cfg import load_cfg
+
+    out_dir = pathlib.Path(out_dir)
+    base = load_cfg(SCENE)
+    repeats = 1 if quick else 5
+    sizes = ((160, 120),) if quick else SIZES
+    counts = (10, 30) if quick else SPHERE_COUNTS
+    field_size = (160, 120) if quick else FIELD_SIZE
+    load_before = os.getloadavg()
+    with tempfile.TemporaryDirectory(prefix="rtfit-bench-") as tmp:
+        tmpdir = pathlib.Path(tmp)
+        scenes = []
+        for w, h in sizes:
+            scene = dataclasses.replace(base, image=dataclasses.replace(base.image, width=w,
+                                                                        height=h))
+            scenes.append(measure(scene, f"refract.cfg {w}x{h}", repeats, tmpdir))
+        field = []
+        fw, fh = field_size
+        sized = dataclasses.replace(base, image=dataclasses.replace(base.image, width=fw,
+                                                                    height=fh))
+        field.append(dict(measure(sized, f"refract.cfg {fw}x{fh} (+0 spheres)", repeats, tmpdir),
+                          extra_spheres=0))
+        for n in counts:
+            scene = sphere_field(sized, n)
+            # Fewer repeats for the slowest brute-force case.
+            reps = max(1, repeats // 2) if n >= 1000 else repeats
+            field.append(dict(measure(scene, f"refract.cfg {fw}x{fh} +{n} spheres", reps,
+                                      tmpdir), extra_spheres=n))
+    objs = [r["objects"] for r in field]
+    growth = {
+        "cxx_time_exponent": _slope(objs, [r["cxx_render_s"] for r in field]),
+        "rtfit_time_exponent": _slope(objs, [r["rtfit_render_s"] for r in field]),
+        "cxx_slowdown_at_max": field[-1]["cxx_render_s"] / field[0]["cxx_render_s"],
+        "rtfit_slowdown_at_max": field[-1]["rtfit_render_s"] / field[0]["rtfit_render_s"],
+        "note": "exponent k of time ∝ objects^k, least squares over the sphere series",
+    }
+    largest = scenes[-1]
+    data = {
+        "benchmark": "reference",
+        "quick": quick,
+        "machine": machine_info(),
+        "load_average_before": list(load_before),
+        "load_average_after": list(os.getloadavg()),
+        "cxx": {"compiler": _cxx_version(), "flags": ["-O2", "-std=c++17", "-fopenmp"],
+                "omp_num_threads": THREADS},
+        "rtfit": {"integrator": "course", "branching": "deterministic", "fresnel": "schlick",
+                  "spp": 1,
+                  "timed": "warm Renderer.render_tensor() + dr.sync_thread(), best of runs"},
+        "refract": scenes,
+        "sphere_field": field,
+        "growth": growth,
+        "targets": {
+            "speedup_target": TARGET_SPEEDUP,
+            "speedup_measured": largest["speedup"],
+            "speedup_at": largest["label"],
+            "speedup_met": largest["speedup"] >= TARGET_SPEEDUP,
+            "sublinear_growth_met": growth["rtfit_time_exponent"] < 1.0,
+        },
+        "python": sys.version.split()[0],
+    }
+    write_json(out_dir / "reference.json", data)
+    chart(data, out_dir / "reference.png")
+    return data

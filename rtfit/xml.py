@@ -1,0 +1,128 @@
+"""Write a translated scene dict as Mitsuba XML (``rtfit convert``)."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import shutil
+import tempfile
+from typing import Any
+from xml.sax.saxutils import quoteattr
+
+from rtfit.errors import TranslationError
+
+_TAGS = {
+    "integrator": ("course", "path"),
+    "sensor": ("perspective",),
+    "film": ("hdrfilm",),
+    "rfilter": ("box",),
+    "sampler": ("independent",),
+    "emitter": ("constant", "course_ambient", "course_point", "course_directional", "point",
+                "directional", "area"),
+    "shape": ("sphere", "rectangle", "ply"),
+    "texture": ("checkerboard",),
+}
+_POINTS = ("center", "position")
+
+
+def _tag(plugin: str) -> str:
+    for tag, types in _TAGS.items():
+        if plugin in types:
+            return tag
+    if plugin.startswith("course_") or plugin in ("diffuse", "roughplastic", "conductor",
+                                                   "dielectric"):
+        return "bsdf"
+    raise TranslationError(f"no XML form for plugin type {plugin!r}")
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x))
+
+
+def _property(name: str, value: Any, pad: str) -> str:
+    n = quoteattr(name)
+    if isinstance(value, bool):
+        return f'{pad}<boolean name={n} value="{str(value).lower()}"/>'
+    if isinstance(value, int):
+        return f'{pad}<integer name={n} value="{value}"/>'
+    if isinstance(value, float):
+        return f'{pad}<float name={n} value="{_fmt(value)}"/>'
+    if isinstance(value, str):
+        return f"{pad}<string name={n} value={quoteattr(value)}/>"
+    if isinstance(value, (list, tuple)) and len(value) == 3:
+        tag = "point" if name in _POINTS else "vector"
+        return f'{pad}<{tag} name={n} value="{", ".join(_fmt(v) for v in value)}"/>'
+    if hasattr(value, "matrix"):
+        import numpy as np
+
+        m = np.array(value.matrix, dtype=np.float64).reshape(4, 4)
+        flat = " ".join(_fmt(v) for v in m.ravel())
+        return f'{pad}<transform name={n}>\n{pad}    <matrix value="{flat}"/>\n{pad}</transform>'
+    raise TranslationError(f"no XML form for property {name!r} = {value!r}")
+
+
+def _object(key: str | None, d: dict, pad: str, meshes: dict[str, str], mesh_dir: str) -> str:
+    plugin = d["type"]
+    if plugin == "ref":
+        name = "" if key is None else f" name={quoteattr(key)}"
+        return f"{pad}<ref{name} id={quoteattr(d['id'])}/>"
+    if plugin == "rgb":
+        return f'{pad}<rgb name={quoteattr(key)} value="{", ".join(_fmt(v) for v in d["value"])}"/>'
+    tag = _tag(plugin)
+    attrs = f" type={quoteattr(plugin)}"
+    if key is not None and tag in ("texture",):
+        attrs += f" name={quoteattr(key)}"
+    elif key is not None:
+        attrs += f" id={quoteattr(key)}" if pad == "    " else f" name={quoteattr(key)}"
+    lines = [f"{pad}<{tag}{attrs}>"]
+    for name, value in d.items():
+        if name == "type":
+            continue
+        if name == "filename" and plugin == "ply":
+            value = f"{mesh_dir}/" + meshes.setdefault(value, f"{len(meshes)}.ply")
+        if isinstance(value, dict):
+            lines.append(_object(name, value, pad + "    ", meshes, mesh_dir))
+        else:
+            lines.append(_property(name, value, pad + "    "))
+    lines.append(f"{pad}</{tag}>")
+    return "\n".join(lines)
+
+
+def scene_to_xml(scene_dict: dict, mesh_dir: str = "meshes") -> tuple[str, dict[str, str]]:
+    """XML text for a scene dict, and the mesh files it references (source → name in mesh_dir)."""
+    meshes: dict[str, str] = {}
+    body = []
+    for key, value in scene_dict.items():
+        if key == "type":
+            continue
+        body.append(_object(key, value, "    ", meshes, mesh_dir))
+    text = '<?xml version="1.0" encoding="utf-8"?>\n<scene version="3.0.0">\n'
+    text += "\n".join(body) + "\n</scene>\n"
+    return text, meshes
+
+
+def write_xml(scene_dict: dict, path: str | os.PathLike) -> pathlib.Path:
+    """Write ``scene_dict`` as Mitsuba XML at ``path``, meshes into ``<stem>_meshes/``.
+
+    The XML is written last and atomically, so a failure leaves no XML behind.
+    """
+    path = pathlib.Path(path)
+    if not path.parent.exists():
+        raise TranslationError(f"cannot write {path}: directory {path.parent} does not exist")
+    mesh_dir = f"{path.stem}_meshes"
+    text, meshes = scene_to_xml(scene_dict, mesh_dir)
+    if meshes:
+        target = path.parent / mesh_dir
+        target.mkdir(exist_ok=True)
+        for src, name in meshes.items():
+            shutil.copyfile(src, target / name)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path

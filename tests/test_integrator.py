@@ -1,0 +1,329 @@
+"""The course integrator against analytic answers (SPEC section 2), with real Mitsuba renders."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import rtfit
+from rtfit.rendering import Renderer
+
+W, H = 33, 25  # odd sizes: the centre pixel's ray is the view direction
+
+
+def cfg(body: str, *, size: tuple[int, int] = (W, H), eye="0 0 5", lookat="0 0 0",
+        up="0 1 0", fovy=40, background="0 0 0", ambient="0 0 0", depth=5) -> rtfit.scene.Scene:
+    text = (f"image {size[0]} {size[1]}\ncamera eye {eye} lookat {lookat} up {up} fovy {fovy}\n"
+            f"background {background}\nambient {ambient}\nmax_depth {depth}\n{body}\n")
+    return rtfit.parse_cfg(text, "test.cfg")
+
+
+def camera_rays(scene: rtfit.scene.Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Eye and unit directions (H, W, 3) through pixel centres, by SPEC section 2 in float64."""
+    c = scene.camera
+    eye, look, up = (np.array(v, dtype=np.float64) for v in (c.eye, c.lookat, c.up))
+    f = (look - eye) / np.linalg.norm(look - eye)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    w, h = scene.image.width, scene.image.height
+    t = math.tan(math.radians(c.fovy) / 2)
+    x = (np.arange(w) + 0.5)[None, :, None]
+    y = (np.arange(h) + 0.5)[:, None, None]
+    d = f + (2 * x / w - 1) * t * (w / h) * r + (1 - 2 * y / h) * t * u
+    return eye, d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def schlick(n: np.ndarray, c: np.ndarray) -> np.ndarray:
+    r0 = ((n - 1) / (n + 1)) ** 2
+    return r0 + (1 - r0) * (1 - c) ** 5
+
+
+def test_mirror_before_constant_background_gives_kr_times_background():
+    s = cfg("material m perfect_specular kr 0.8 0.5 0.25\n"
+            "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material m",
+            background="0.5 0.6 1")
+    img = rtfit.render(s)
+    np.testing.assert_allclose(img, np.broadcast_to([0.4, 0.3, 0.25], img.shape), atol=1e-6)
+
+
+def test_max_depth_zero_mirror_shows_kr_times_background():
+    body = ("material m perfect_specular kr 0.5 0.5 0.5\nmaterial e emissive radiance 1 1 1\n"
+            "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material m\n"
+            "quad corner -50 -50 20 edge1 100 0 0 edge2 0 100 0 material e\n")
+    deep = rtfit.render(cfg(body, background="0.2 0.2 0.2", depth=1))
+    cut = rtfit.render(cfg(body, background="0.2 0.2 0.2", depth=0))
+    np.testing.assert_allclose(deep, 0.5, atol=1e-6)  # reflection sees the emitter behind
+    np.testing.assert_allclose(cut, 0.1, atol=1e-6)  # k = 1 > D: background
+
+
+@pytest.mark.parametrize("fresnel", ["schlick", "exact"])
+@pytest.mark.parametrize("eta", [1.33, 1.5, 2.42])
+def test_glass_at_normal_incidence_reflects_r0(fresnel, eta):
+    # Glass quad facing the camera; an emitter behind the camera sees only reflection.
+    s = cfg(f"material g specular_refraction eta {eta}\nmaterial e emissive radiance 1 1 1\n"
+            "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material g\n"
+            "quad corner -50 -50 20 edge1 100 0 0 edge2 0 100 0 material e\n")
+    img = rtfit.render(s, fresnel=fresnel)
+    r0 = ((eta - 1) / (eta + 1)) ** 2
+    np.testing.assert_allclose(img[H // 2, W // 2], r0, rtol=2e-5)
+
+
+def test_inside_glass_beyond_critical_angle_reflects_totally_and_schlick_elsewhere():
+    # The camera is below a glass quad (normal +y): its rays leave the glass (d·N > 0, n = 1/η).
+    eta, bg, emit = 1.5, 0.25, 1.0
+    s = cfg(f"material g specular_refraction eta {eta}\nmaterial e emissive radiance 1 1 1\n"
+            "quad corner -100 0 -100 edge1 0 0 200 edge2 200 0 0 material g\n"
+            "quad corner -400 5 -400 edge1 800 0 0 edge2 0 0 800 material e\n",
+            size=(41, 41), eye="0 -1 0", lookat="0 0 -1", fovy=80, background=f"{bg} {bg} {bg}")
+    img = rtfit.render(s)[..., 0].astype(np.float64)
+    eye, d = camera_rays(s)
+    up = d[..., 1] > 1e-3
+    c = d[..., 1]  # cosine with the flipped normal (0, -1, 0) seen from inside: -d·(-N)
+    n = 1 / eta
+    g2 = n * n + c * c - 1
+    tir = up & (g2 <= 0)
+    refr = up & (g2 > 1e-3)
+    assert tir.sum() > 50 and refr.sum() > 50
+    np.testing.assert_allclose(img[tir], bg, atol=1e-6)
+    F = schlick(n, c[refr])
+    # Transmitted rays reach the emitter above; reflected rays go down to the background.
+    np.testing.assert_allclose(img[refr], F * bg + (1 - F) * emit, atol=2e-5)
+
+
+@pytest.mark.parametrize("falloff", ["none", "inverse_square"])
+def test_diffuse_plane_under_point_light_follows_kd_il_cos(falloff):
+    s = cfg("material f diffuse kd 0.5 0.4 0.3\nplane point 0 0 0 normal 0 1 0 material f\n"
+            f"light point position 0.5 3 -1 intensity 1 0.5 2 falloff {falloff}",
+            eye="0 4 6", lookat="0 0 0", fovy=60, size=(48, 36))
+    img = rtfit.render(s).astype(np.float64)
+    eye, d = camera_rays(s)
+    t = -eye[1] / d[..., 1]
+    hit = (d[..., 1] < -0.05)
+    p = eye + t[..., None] * d
+    to_l = np.array([0.5, 3, -1]) - p
+    dist2 = (to_l ** 2).sum(-1)
+    cos = to_l[..., 1] / np.sqrt(dist2)
+    il = np.array([1, 0.5, 2]) / (dist2[..., None] if falloff == "inverse_square" else 1)
+    expected = np.array([0.5, 0.4, 0.3]) * il * np.maximum(cos, 0)[..., None]
+    np.testing.assert_allclose(img[hit], expected[hit], rtol=2e-4, atol=2e-6)
+
+
+def test_blinn_phong_highlight_and_ambient():
+    s = cfg("material b blinn_phong kd 0.2 0.2 0.2 ks 0.5 0.5 0.5 shininess 20 ka 0.1 0.2 0.3\n"
+            "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material b\n"
+            "light directional direction 0 0 -1 intensity 1 1 1", ambient="0.5 0.5 0.5")
+    img = rtfit.render(s).astype(np.float64)
+    eye, d = camera_rays(s)
+    V = -d
+    Hv = V + np.array([0, 0, 1.0])
+    Hv /= np.linalg.norm(Hv, axis=-1, keepdims=True)
+    expected = (np.array([0.05, 0.1, 0.15]) + 0.2 + 0.5 * (Hv[..., 2] ** 20)[..., None])
+    np.testing.assert_allclose(img, expected, rtol=1e-4)
+
+
+@pytest.mark.parametrize("blocker", ["specular_refraction eta 1.5", "perfect_specular kr 1 1 1"])
+def test_glass_and_mirrors_cast_shadows(blocker):
+    s = cfg(f"material f diffuse kd 0.5 0.5 0.5 ka 0.2 0.2 0.2\nmaterial b {blocker}\n"
+            "plane point 0 0 0 normal 0 1 0 material f\nsphere center 0 1 0 radius 0.5 material b\n"
+            "light point position 0 2 0 intensity 1 1 1", ambient="1 1 1",
+            eye="0 8 0.01", lookat="0 0 0", up="0 0 -1", fovy=30, size=(41, 41))
+    img = rtfit.render(s)
+    # Seen from above, the sphere hides the floor below it; look just beside it, in its shadow.
+    eye, d = camera_rays(s)
+    p = eye + (-eye[1] / d[..., 1])[..., None] * d
+    r = np.hypot(p[..., 0], p[..., 2])
+    # The camera sees the floor beyond r ≈ 0.57; the ball's shadow reaches r = 2·tan(30°).
+    in_shadow = (r > 0.62) & (r < 1.1)
+    lit = r > 1.25
+    assert in_shadow.sum() > 5
+    np.testing.assert_allclose(img[in_shadow], 0.2, atol=1e-6)
+    assert (img[lit][:, 0] > 0.2 + 0.5 * 0.5).all()  # ka·Ia + kd·cosθ with cosθ > 0.5
+
+
+def _checker_expected(u: np.ndarray, v: np.ndarray, size: float) -> np.ndarray:
+    return (np.floor(u / size) + np.floor(v / size)) % 2 == 1
+
+
+@pytest.mark.parametrize("normal,axes", [("0 1 0", (0, 2)), ("1 1 0", (1, 2)),
+                                         ("0 0.3 -1", (0, 1))])
+def test_plane_checker_cells_land_where_spec_says(normal, axes):
+    s = cfg(f"material f diffuse kd 1 1 1 kd2 0 0 0 check_size 0.7 ka 0 0 0\n"
+            f"plane point 0.1 0.2 0.3 normal {normal} material f\n"
+            "light directional direction 0 -1 0 intensity 1 1 1\n"
+            "light directional direction 0 1 0 intensity 1 1 1\n"
+            "light directional direction 0 0 1 intensity 1 1 1\n"
+            "light directional direction 0 0 -1 intensity 1 1 1\n"
+            "light directional direction -1 0 0 intensity 1 1 1",
+            eye="2 3 4", lookat="0.1 0.2 0.3", fovy=70, size=(64, 48))
+    img = rtfit.render(s)
+    eye, d = camera_rays(s)
+    n = np.array([float(x) for x in normal.split()])
+    n /= np.linalg.norm(n)
+    t = np.dot(np.array([0.1, 0.2, 0.3]) - eye, n) / (d @ n)
+    p = eye + t[..., None] * d
+    u, v = p[..., axes[0]], p[..., axes[1]]
+    dist_edge = np.minimum(np.abs(u / 0.7 - np.round(u / 0.7)), np.abs(v / 0.7 - np.round(v / 0.7)))
+    ok = (t > 0) & (dist_edge > 0.02) & (t < 30)
+    odd = _checker_expected(u, v, 0.7)
+    dark = img[..., 0] < 1e-6
+    assert ok.sum() > 500
+    assert (dark[ok] == odd[ok]).mean() == 1.0
+
+
+def test_quad_and_emissive_checker_use_edge_lengths():
+    s = cfg("material e emissive radiance 1 1 1 radiance2 0 0 0 check_size 0.5\n"
+            "quad corner -2 -1.5 0 edge1 4 0 0 edge2 0 3 0 material e", fovy=50, size=(64, 48))
+    img = rtfit.render(s)
+    eye, d = camera_rays(s)
+    t = -eye[2] / d[..., 2]
+    p = eye + t[..., None] * d
+    sx, ty = (p[..., 0] + 2) / 4, (p[..., 1] + 1.5) / 3
+    inside = (sx > 0) & (sx < 1) & (ty > 0) & (ty < 1)
+    u, v = sx * 4, ty * 3
+    near = np.minimum(np.abs(u / 0.5 - np.round(u / 0.5)), np.abs(v / 0.5 - np.round(v / 0.5)))
+    ok = inside & (near > 0.02)
+    odd = _checker_expected(u, v, 0.5)
+    assert ok.sum() > 500
+    assert ((img[..., 0] < 0.5)[ok] == odd[ok]).all()
+
+
+def test_emissive_surfaces_show_radiance_from_both_sides():
+    front = cfg("material e emissive radiance 0.3 0.6 0.9\n"
+                "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material e")
+    back = cfg("material e emissive radiance 0.3 0.6 0.9\n"
+               "quad corner -10 -10 0 edge1 0 20 0 edge2 20 0 0 material e")
+    np.testing.assert_allclose(rtfit.render(front), rtfit.render(back), atol=0)
+    np.testing.assert_allclose(rtfit.render(front)[0, 0], [0.3, 0.6, 0.9], rtol=1e-6)
+
+
+def test_spp_one_is_pixel_centres_and_seeds_reproduce():
+    s = rtfit.load_cfg("scenes/refract.cfg")
+    a = rtfit.render(s, spp=4, seed=3, size=(64, 48))
+    b = rtfit.render(s, spp=4, seed=3, size=(64, 48))
+    c = rtfit.render(s, spp=4, seed=4, size=(64, 48))
+    np.testing.assert_array_equal(a, b)
+    assert np.abs(a - c).max() > 0
+    one = rtfit.render(s, spp=1, seed=0, size=(64, 48))
+    np.testing.assert_array_equal(one, rtfit.render(s, spp=1, seed=9, size=(64, 48)))
+
+
+def test_stochastic_branching_has_the_deterministic_expectation():
+    s = cfg("material g specular_refraction eta 1.5\nmaterial e emissive radiance 1 0.5 0.2\n"
+            "material e2 emissive radiance 0.1 0.8 0.3\n"
+            "sphere center 0 0 0 radius 1.2 material g\n"
+            "quad corner -50 -50 20 edge1 100 0 0 edge2 0 100 0 material e2\n"
+            "quad corner -50 -50 -10 edge1 0 100 0 edge2 100 0 0 material e",
+            size=(24, 18), background="0.3 0.3 0.3")
+    # Both sides integrate over the pixel: the deterministic one finely, the stochastic one
+    # over 32 independent renders whose spread gives the standard error.
+    det = rtfit.render(s, spp=1024, seed=0).astype(np.float64)
+    runs = np.stack([rtfit.render(s, spp=64, branching="stochastic", seed=i + 1)
+                     for i in range(32)]).astype(np.float64)
+    mean = runs.mean(0)
+    se = runs.std(0, ddof=1) / np.sqrt(len(runs))
+    z = (mean - det) / np.sqrt(se ** 2 + 1e-4 ** 2)  # floor: the deterministic side's own error
+    assert (np.abs(z) < 4).mean() > 0.99, np.abs(z).max()
+    image_means = runs.mean(axis=(1, 2, 3))
+    assert abs(image_means.mean() - det.mean()) < 3 * image_means.std(ddof=1) / np.sqrt(32) + 1e-4
+
+
+def test_no_nan_or_inf_in_images_or_derivatives_at_tir_and_grazing():
+    import drjit as dr
+    import mitsuba as mi
+
+    r = Renderer("scenes/refract.cfg", size=(96, 72), fresnel="exact")
+    for key in ("glass.eta", "water.eta", "mirror.kr", "floor.kd", "green.shininess"):
+        p = r.params
+        dr.enable_grad(p[key])
+        p.update()
+        img = mi.render(r.mi_scene, p, spp=1)
+        dr.forward(p[key])
+        g = np.array(dr.grad(img))
+        assert np.isfinite(np.array(img)).all() and np.isfinite(g).all(), key
+        dr.disable_grad(p[key])
+        p.update()
+
+
+def _fd(r: Renderer, key: str, value: float, h: float) -> np.ndarray:
+    import mitsuba as mi
+
+    out = []
+    for v in (value + h, value - h):
+        r.params[key] = mi.Float(v)
+        r.params.update()
+        out.append(r.render().astype(np.float64))
+    r.params[key] = mi.Float(value)
+    r.params.update()
+    return (out[0] - out[1]) / (2 * h)
+
+
+def test_forward_reverse_and_finite_differences_agree_for_eta():
+    import drjit as dr
+    import mitsuba as mi
+
+    r = Renderer("scenes/refract.cfg", size=(80, 60))
+    p = r.params
+    dr.enable_grad(p["glass.eta"])
+    p.update()
+    img = mi.render(r.mi_scene, p, spp=1)
+    dr.forward(p["glass.eta"])
+    fwd = np.array(dr.grad(img), dtype=np.float64)
+    dr.disable_grad(p["glass.eta"])
+
+    weights = np.random.default_rng(0).random(fwd.shape)
+    dr.enable_grad(p["glass.eta"])
+    p.update()
+    img = mi.render(r.mi_scene, p, spp=1)
+    dr.backward(dr.sum(img * mi.TensorXf(weights.astype(np.float32)), axis=None))
+    rev = float(dr.grad(p["glass.eta"])[0])
+    dr.disable_grad(p["glass.eta"])
+    p.update()
+    # Reverse = Σ w·(forward image derivative), to float32 accumulation accuracy.
+    assert rev == pytest.approx(float((weights * fwd).sum()), rel=1e-4)
+
+    # Smooth pixels: no texture edge or silhouette crosses them for η in [1.5 ± 1e-3]; there
+    # central differences with three steps agree (a crossing makes them scale like 1/h).
+    fds = [_fd(r, "glass.eta", 1.5, h) for h in (1e-3, 2.5e-4, 6.25e-5)]
+    from scipy.ndimage import minimum_filter
+    scale = np.maximum(1.0, np.abs(fds[1]))
+    agree = (np.abs(fds[0] - fds[1]) < 2e-3 * scale) & (np.abs(fds[2] - fds[1]) < 2e-3 * scale)
+    smooth = minimum_filter(agree.all(-1), size=3)
+    assert smooth.mean() > 0.8
+    # Tolerance: float32 radiance (≈1e-7 relative) over 2h = 5e-4 gives ≈1e-3 noise at most,
+    # plus O(h²) curvature; 1e-2 absolute + 2 % relative leaves a margin for both.
+    fd1 = fds[1]
+    err = np.abs(fwd - fd1)
+    assert (err <= 1e-2 + 0.02 * np.abs(fd1))[smooth].all(), err[smooth].max()
+    # Where they differ, an edge moves with η: AD (without boundary terms) sees none of it.
+    assert abs(fd1.sum() - fwd.sum()) > 0.1 * abs(fd1.sum())
+
+
+def test_changing_a_parameter_compiles_no_new_kernel():
+    import drjit as dr
+    import mitsuba as mi
+
+    r = Renderer("scenes/refract.cfg", size=(64, 48))
+    r.render_tensor()
+    r.params["glass.eta"] = mi.Float(1.6)
+    r.params["mirror.kr"] = mi.Color3f(0.5, 0.6, 0.7)
+    r.params.update()
+    r.render_tensor()  # first render with the new values: may launch, must not compile
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    r.params["glass.eta"] = mi.Float(1.7)
+    r.params.update()
+    r.render_tensor(seed=5)
+    hist = dr.kernel_history()
+    dr.set_flag(dr.JitFlag.KernelHistory, False)
+    compiled = [k for k in hist if k.get("type") == dr.KernelType.JIT and not k.get("cache_hit")]
+    assert hist and not compiled, compiled
+
+
+def test_unsupported_variant_is_one_clear_error():
+    from rtfit.errors import RenderError
+
+    with pytest.raises(RenderError, match="variant"):
+        rtfit.render("scenes/reflect.cfg", variant="scalar_rgb")
