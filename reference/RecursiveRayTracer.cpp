@@ -958,7 +958,7 @@ static bool writePfm(const std::string &path, int W, int H, const std::vector<fl
     if (!f) return false;
     std::fprintf(f, "PF\n%d %d\n-1.0\n", W, H);
     bool ok = true;
-    for (int j = H - 1; j >= 0; j--)  // PFM stores the bottom row first
+    for (int j = 0; j < H; j++)  // PFM stores the bottom row first
         ok = ok && std::fwrite(&rgb[(size_t)j * W * 3], sizeof(float), (size_t)W * 3, f) ==
                        (size_t)W * 3;
     ok = (std::fclose(f) == 0) && ok;

@@ -141,6 +141,13 @@ def compare_batches(a: Batches, b: Batches) -> dict[str, Any]:
     }
     stochastic = a.stochastic or b.stochastic
     out["kind"] = "stochastic" if stochastic else "deterministic"
+    if stochastic and not d.any():  # e.g. the two stock renders of a scene without glass
+        out.update({"se_mean": 0.0, "t_mean": 0.0, "fraction_noisy": 0.0,
+                    "fraction_abs_z_gt_3": 0.0, "expected_fraction_abs_z_gt_3": 0.0,
+                    "bound_fraction_abs_z_gt_3": 0.0, "verdict": IDENTICAL,
+                    "reasons": ["every batch difference is exactly zero"],
+                    "_z": np.zeros_like(diff), "_abs_diff": absd, "_diff": diff})
+        return out
     if not stochastic:
         within = absd <= floor
         out.update({

@@ -28,8 +28,11 @@ from rtfit import _fit_params as fp
 from rtfit.bridge import ForwardModel
 
 JACOBIANS = ("fd", "ad")
-# central-difference step: relative to |θ| (at least _FD_FLOOR of one unit)
+# central-difference steps, relative to |θ| (at least _FD_FLOOR of one unit): the
+# adaptive step follows the solver's last step between FD_MIN and FD_MAX
 FD_STEP = 1e-3
+FD_MIN = 1e-4
+FD_MAX = 2e-2
 _FD_FLOOR = 0.05
 _CACHE = 6
 
@@ -68,6 +71,7 @@ class RenderModel(ForwardModel):
         self.seed = int(seed)
         self.jacobian = jacobian
         self.fd_step = float(fd_step)
+        self.adaptive: np.ndarray | None = None  # absolute FD steps set by the fit loop
         self.renders = 0
         self.render_seconds = 0.0
         self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
@@ -146,11 +150,26 @@ class RenderModel(ForwardModel):
     def _evaluate(self, theta: np.ndarray) -> np.ndarray:
         return self._render(theta)
 
-    def step_sizes(self, theta: np.ndarray) -> np.ndarray:
-        """Central-difference steps: relative ``fd_step``, kept inside the bounds."""
+    def scale(self, theta: np.ndarray) -> np.ndarray:
+        """The unit of each parameter that relative FD steps refer to."""
+        return np.maximum(np.abs(np.asarray(theta, dtype=np.float64)), _FD_FLOOR)
+
+    def adapt(self, theta: np.ndarray, distance: np.ndarray) -> None:
+        """Set FD steps to the expected distance to the solution, within [FD_MIN, FD_MAX]."""
+        unit = self.scale(theta)
+        self.adaptive = np.clip(np.abs(distance), FD_MIN * unit, FD_MAX * unit)
+
+    def step_sizes(self, theta: np.ndarray, adaptive: bool = True) -> np.ndarray:
+        """Central-difference steps, kept inside the bounds.
+
+        The adaptive steps (:meth:`adapt`) when set and ``adaptive``, else relative
+        ``fd_step``.
+        """
         out = []
-        for p, t in zip(self.fit_params, theta, strict=True):
-            h = self.fd_step * max(abs(float(t)), _FD_FLOOR)
+        use = self.adaptive if adaptive else None
+        for j, (p, t) in enumerate(zip(self.fit_params, theta, strict=True)):
+            h = (float(use[j]) if use is not None
+                 else self.fd_step * max(abs(float(t)), _FD_FLOOR))
             room = min(t - p.lo, p.hi - t)
             if math.isfinite(room) and room > 0:
                 h = min(h, 0.5 * room)
@@ -159,6 +178,8 @@ class RenderModel(ForwardModel):
 
     def _linearize(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         key = np.asarray(theta, dtype=np.float64).tobytes()
+        if self.adaptive is not None:
+            key += self.adaptive.tobytes()
         hit = self._jac_cache.get(key)
         if hit is not None:
             return self._render(theta), hit

@@ -318,8 +318,13 @@ class LoopOutcome:
 
 
 def run(solver: Any, y0: np.ndarray, args: Any, *, max_steps: int,
-        on_step: Callable[[StepInfo], None] | None = None) -> LoopOutcome:
-    """Run ``solver`` from ``y0`` step by step (optimistix semantics, Python loop)."""
+        on_step: Callable[[StepInfo], None] | None = None,
+        before_step: Callable[[np.ndarray, np.ndarray], None] | None = None) -> LoopOutcome:
+    """Run ``solver`` from ``y0`` step by step (optimistix semantics, Python loop).
+
+    ``before_step(y, y_eval)`` is called before each step with the last accepted point
+    and the point the step will evaluate (and linearize) the residual at.
+    """
     import jax.numpy as jnp
 
     funcs = _functions()
@@ -331,6 +336,9 @@ def run(solver: Any, y0: np.ndarray, args: Any, *, max_steps: int,
     steps = 0
     name = result_name(result)
     while not bool(terminate) and name == "successful" and steps < max_steps:
+        if before_step is not None:
+            y_eval = getattr(state, "y_eval", y)
+            before_step(np.asarray(y, dtype=np.float64), np.asarray(y_eval, dtype=np.float64))
         y, state, terminate, result, cost = funcs["step"](solver, fn, y, args, state)
         steps += 1
         name = result_name(result)

@@ -259,12 +259,13 @@ def _course_centres(scene: sc.Scene, *, fresnel: str, depth: int,
 
 def _stock(scene: sc.Scene, *, dielectric: str, depth: int, mitsuba_depth: int, spp: int,
            batches: int, size: tuple[int, int], progress: _Progress, stage: str,
-           seed0: int = _STOCK_SEED) -> tuple[Batches, float]:
+           seed0: int | None = None) -> tuple[Batches, float]:
     """Stock ``path`` renders: ``batches`` independent seeds × ``spp/batches`` samples."""
     from rtfit import _mitsuba
     from rtfit.translate import to_mitsuba_stock
 
     mi = _mitsuba.mitsuba()
+    seed0 = _STOCK_SEED if seed0 is None else seed0
     t0 = time.perf_counter()
     per = spp // batches
     try:

@@ -31,7 +31,6 @@ from rtfit import _fit_params as fp
 from rtfit import _fit_solve as fs
 from rtfit.errors import (
     ConvergenceError,
-    FitError,
     IdentifiabilityError,
     ImageError,
     ParameterError,
@@ -471,7 +470,18 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
                                             target_flat, weight, spec, scans)
                 y = _y_of(theta, fit_params, log_gain, free_gain)
                 history.append(fs.loss_at(y, args))
-            outcome = fs.run(solver_obj, y, args, max_steps=max_steps, on_step=progress)
+            before = None
+            if jacobian == "fd" and fd_step is None:
+                model.adapt(theta, fm.FD_MAX * model.scale(theta))
+
+                def before(y_acc: np.ndarray, y_eval: np.ndarray) -> None:
+                    t_acc = fp.to_physical(y_acc[:p], fit_params)
+                    t_eval = fp.to_physical(y_eval[:p], fit_params)
+                    if np.any(y_acc != y_eval):
+                        model.adapt(t_eval, t_eval - t_acc)
+
+            outcome = fs.run(solver_obj, y, args, max_steps=max_steps, on_step=progress,
+                             before_step=before)
             y = outcome.y
             history += outcome.cost
             steps = outcome.steps
@@ -659,13 +669,11 @@ def _statistics(y: np.ndarray, args: Any, model: Any, params: Sequence[fp.Param]
     if not (np.all(np.isfinite(jac)) and np.all(np.isfinite(raw))):
         return out
     # identifiability: does one FD step of the parameter change the render measurably?
-    raw_jac = jac if spec.smoothing <= 0 else None
     h = model.step_sizes(theta)
-    image_norm = float(np.linalg.norm(image * weight))
+    image_norm = float(np.linalg.norm(fs.host_residual(image, gain, 0.0, weight, spec)))
     unconstrained = []
     for j, prm in enumerate(params):
-        col = raw_jac[:, j] if raw_jac is not None else _unsmoothed_column(jac[:, j], spec)
-        change = float(np.linalg.norm(col)) * h[j]
+        change = float(np.linalg.norm(jac[:, j])) * h[j]
         if not change > _SENSITIVITY_FLOOR * max(image_norm, 1e-30):
             unconstrained.append(prm.name)
     out["unconstrained"] = unconstrained
@@ -706,10 +714,5 @@ def _statistics(y: np.ndarray, args: Any, model: Any, params: Sequence[fp.Param]
                     f"{names[a]} and {names[b]} are not separately constrained "
                     f"(correlation {corr[a, b]:+.4f})")
     return out
-
-
-def _unsmoothed_column(col: np.ndarray, spec: fs.Spec) -> np.ndarray:
-    """A smoothed Jacobian column (its norm is what the identifiability test needs)."""
-    return col
 
 

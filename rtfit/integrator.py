@@ -60,7 +60,6 @@ class _SceneTables:
         self.materials: list[_Material] = []
         material_of: dict[int, int] = {}
         shape_material = np.zeros(size, dtype=np.uint32)
-        extent = np.ones((2, size), dtype=np.float32)
         centre = np.zeros((3, size), dtype=np.float64)
         inv_radius = np.zeros(size, dtype=np.float64)
         for sid, shape in zip(ids, shapes, strict=True):
@@ -79,12 +78,7 @@ class _SceneTables:
                 m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64)[..., 0]
                 centre[:, sid] = m[:3, 3]
                 inv_radius[sid] = 1.0 / np.linalg.norm(m[:3, 0])
-            if shape.class_name() == "Rectangle":
-                m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64)[..., 0]
-                extent[0, sid] = 2.0 * np.linalg.norm(m[:3, 0])
-                extent[1, sid] = 2.0 * np.linalg.norm(m[:3, 1])
         self.shape_material = mi.UInt32(shape_material)
-        self.extent = mi.Vector2f(extent[0], extent[1])
         self.any_sphere = bool(inv_radius.any())
         self.sphere_centre = mi.Point3f(*centre)
         self.sphere_inv_radius = mi.Float(inv_radius)
@@ -220,8 +214,9 @@ class CourseIntegrator(mi.SamplingIntegrator):
                develop: bool = True, evaluate: bool = True) -> mi.TensorXf:
         with dr.suspend_grad():
             image = self.trace(scene, sensor, seed, spp)
-            if evaluate:
-                dr.eval(image)
+            # Evaluate now, whatever ``evaluate`` says: the kernel calls into the scene's
+            # ray-tracing structures, which must still exist when it runs.
+            dr.eval(image)
         return image
 
     def render_forward(self, scene: mi.Scene, params: Any, sensor: Any = 0, seed: Any = 0,
@@ -340,11 +335,7 @@ class CourseIntegrator(mi.SamplingIntegrator):
                 self._follow_ray(si, o, d, sid, hit, t)
             N = si.n
 
-            uv = si.uv
-            if t.any_checker:
-                ext = dr.gather(mi.Vector2f, t.extent,
-                                dr.reinterpret_array(mi.UInt32, si.shape), hit)
-                uv = mi.Point2f(uv.x * ext.x, uv.y * ext.y)
+            uv = si.uv  # checker coordinates (rtfit's translation puts them in the uv)
 
             emissive = t.by_code.get(plugins.EMISSIVE, [])
             if emissive:

@@ -241,6 +241,35 @@ class _CourseEmitter(mi.Emitter):
 
     def __init__(self, props: Any):
         mi.Emitter.__init__(self, props)
+        self.m_flags = mi.EmitterFlags.DeltaPosition
+
+    # Stock integrators trace every emitter instance alive in the process: emit nothing.
+    def sample_ray(self, time, sample1, sample2, sample3, active=True):  # noqa: ANN001, ANN201
+        return dr.zeros(mi.Ray3f), mi.Color3f(0.0)
+
+    def sample_direction(self, it, sample, active=True):  # noqa: ANN001, ANN201
+        return dr.zeros(mi.DirectionSample3f), mi.Color3f(0.0)
+
+    def pdf_direction(self, it, ds, active=True):  # noqa: ANN001, ANN201
+        return mi.Float(0.0)
+
+    def eval_direction(self, it, ds, active=True):  # noqa: ANN001, ANN201
+        return mi.Color3f(0.0)
+
+    def sample_position(self, time, sample, active=True):  # noqa: ANN001, ANN201
+        return dr.zeros(mi.PositionSample3f), mi.Float(0.0)
+
+    def pdf_position(self, ps, active=True):  # noqa: ANN001, ANN201
+        return mi.Float(0.0)
+
+    def eval(self, si, active=True):  # noqa: ANN001, ANN201
+        return mi.Color3f(0.0)
+
+    def sample_wavelengths(self, si, sample, active=True):  # noqa: ANN001, ANN201
+        return dr.zeros(mi.Color0f), mi.Color3f(0.0)
+
+    def bbox(self) -> Any:
+        return mi.ScalarBoundingBox3f()
 
     def traverse(self, callback: Any) -> None:
         _put_fields(self, callback)

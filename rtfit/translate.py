@@ -9,8 +9,9 @@ Two translations share the geometry:
   comparisons with physically based transport.
 
 Geometry: spheres are analytic ``sphere`` shapes, quads are ``rectangle`` shapes
-(affine ``to_world``, so their front normal is ``edge1 × edge2`` and uv = (s, t)),
-triangles are one-face meshes. An infinite plane becomes a *ring mesh*: a disc
+(affine ``to_world``, so their front normal is ``edge1 × edge2``) — or, when their
+material is a checker, two-triangle meshes whose uv are the checker coordinates —
+triangles are one-face meshes (PLY files in a content-addressed cache). An infinite plane becomes a *ring mesh*: a disc
 of concentric rings around the point below the camera whose radii grow
 geometrically up to 10⁷ times the camera height, so that it reaches beyond the
 horizon by far less than a pixel while vertices near the camera stay exact in
@@ -149,6 +150,18 @@ def _triangle_mesh(name: str, t: sc.Triangle) -> dict:
     return _mesh_file(name, np.array([t.v0, t.v1, t.v2], dtype=np.float64), np.array([[0, 1, 2]]))
 
 
+def _checkered_quad_mesh(name: str, q: sc.Quad) -> dict:
+    """Two triangles whose uv are the checker coordinates (s·|edge1|, t·|edge2|) (SPEC 2.6).
+
+    Unlike a ``rectangle``'s [0, 1]² uv, these survive Mitsuba's merging of shapes.
+    """
+    c, e1, e2 = (np.array(v, dtype=np.float64) for v in (q.corner, q.edge1, q.edge2))
+    v = np.array([c, c + e1, c + e1 + e2, c + e2])
+    a, b = float(np.linalg.norm(e1)), float(np.linalg.norm(e2))
+    uv = np.array([[0, 0], [a, 0], [a, b], [0, b]], dtype=np.float64)
+    return _mesh_file(name, v, np.array([[0, 1, 2], [0, 2, 3]]), uv)
+
+
 def plane_axes(normal: sc.Vec3) -> tuple[int, int]:
     """World axes used as checker coordinates: all but the largest |normal| component."""
     drop = max(range(3), key=lambda i: (abs(normal[i]), -i))
@@ -211,6 +224,8 @@ def _shape(i: int, obj: sc.Object, scene: sc.Scene) -> tuple[str, dict]:
     if isinstance(obj, sc.Sphere):
         return name, {"type": "sphere", "center": list(obj.center), "radius": float(obj.radius)}
     if isinstance(obj, sc.Quad):
+        if getattr(scene.material_of(obj), "checker", None) is not None:
+            return name, _checkered_quad_mesh(name, obj)
         return name, {"type": "rectangle", "to_world": _rectangle_to_world(obj)}
     if isinstance(obj, sc.Triangle):
         return name, _triangle_mesh(name, obj)
@@ -219,22 +234,14 @@ def _shape(i: int, obj: sc.Object, scene: sc.Scene) -> tuple[str, dict]:
     raise TranslationError(f"unknown object {obj!r}")
 
 
-def _uv_extent(obj: sc.Object) -> tuple[float, float]:
-    """Lengths that turn a shape's uv into checker coordinates (1 for planes: uv is world)."""
-    if isinstance(obj, sc.Quad):
-        return float(np.linalg.norm(obj.edge1)), float(np.linalg.norm(obj.edge2))
-    return 1.0, 1.0
-
-
 def _checker_texture(base: sc.RGB, checker: sc.Checker, obj: sc.Object) -> dict:
     import mitsuba as mi
 
-    ex, ey = _uv_extent(obj)
-    s = 2.0 * checker.size
+    s = 2.0 * checker.size  # the texture's period holds two cells
     return {"type": "checkerboard",
             "color0": {"type": "rgb", "value": list(base)},
             "color1": {"type": "rgb", "value": list(checker.color2)},
-            "to_uv": mi.ScalarTransform4f().scale([ex / s, ey / s, 1.0])}
+            "to_uv": mi.ScalarTransform4f().scale([1.0 / s, 1.0 / s, 1.0])}
 
 
 def _area_emitter(m: sc.Emissive, obj: sc.Object) -> dict:

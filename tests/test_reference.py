@@ -589,7 +589,6 @@ def check_agreement(scene, mode: str, label: str) -> None:
         assert counts[name] <= bound * total, report
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("path", SCENES, ids=[p.stem for p in SCENES])
 def test_course_integrator_agrees_on_scene_files(path, mode):
@@ -597,7 +596,6 @@ def test_course_integrator_agrees_on_scene_files(path, mode):
     check_agreement(scene, mode, path.name)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("seed", RANDOM_SEEDS)
 def test_course_integrator_agrees_on_random_scenes(seed, mode):
