@@ -734,6 +734,7 @@ private:
                            const Ray &ray, Aov *aov) const;
     bool checkerCell(const Object &obj, const HitRecord &record, const vec3 &hitPos,
                      const Material &m, Real *edge) const;
+    void noteHit(Aov &aov, const Ray &ray, const HitRecord &record, const vec3 &hitPos) const;
 
     const Scene &scene_;
     bool exact_fresnel_;
@@ -816,18 +817,18 @@ vec3 RecursiveRayTracer::localIllumination(const Material &m, const HitRecord &r
 
     vec3 I = mul(ka, scene_.ambient);
     for (const Light &light : scene_.lights) {
+        // L: unit direction to the light; the shadow ray is offset from the surface along N.
         vec3 L, Il = light.intensity;
-        Ray shadow(hitPos, d);
         if (light.directional) {
             L = -light.direction;
-            shadow = spawn_ray(hitPos, N, L);
         } else {
-            vec3 toLight = light.position - hitPos;
-            Real dist = length(toLight);
+            const vec3 toLight = light.position - hitPos;
+            const Real dist = length(toLight);
             L = toLight / dist;
             if (light.inverse_square) Il = Il / (dist * dist);
-            shadow = spawn_ray_to(hitPos, N, light.position);
         }
+        const Ray shadow = light.directional ? spawn_ray(hitPos, N, L)
+                                             : spawn_ray_to(hitPos, N, light.position);
         const Real NsL = dot(Ns, L);
         if (aov) aov->min_nsl = std::min(aov->min_nsl, std::fabs(NsL));
         if (NsL <= 0) continue;
@@ -842,6 +843,25 @@ vec3 RecursiveRayTracer::localIllumination(const Material &m, const HitRecord &r
         I += mul(Il, term);
     }
     return I;
+}
+
+// --aov bookkeeping for one hit along the ray tree.
+void RecursiveRayTracer::noteHit(Aov &aov, const Ray &ray, const HitRecord &record,
+                                 const vec3 &hitPos) const {
+    const Object &obj = scene_.objects[record.object];
+    const Material &m = scene_.materials[obj.material];
+    const Real cosine = std::fabs(dot(ray.getUnitDir(), record.normal));
+    Real edge = 1;
+    if (m.checker) checkerCell(obj, record, hitPos, m, &edge);
+    Aov::mix(aov.hit_hash, (uint32_t)record.object);
+    aov.min_cos = std::min(aov.min_cos, cosine);
+    aov.min_edge = std::min(aov.min_edge, edge);
+    if (aov.first) {
+        aov.first = false;
+        aov.first_id = record.object;
+        aov.first_cos = cosine;
+        aov.first_edge = edge;
+    }
 }
 
 vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) const {
@@ -863,20 +883,7 @@ vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) 
     const Object &obj = scene_.objects[record.object];
     const Material *material = &scene_.materials[obj.material];
 
-    if (aov) {
-        Real cosine = std::fabs(dot(ray.getUnitDir(), record.normal));
-        Real edge = 1;
-        if (material->checker) checkerCell(obj, record, hitPos, *material, &edge);
-        Aov::mix(aov->hit_hash, (uint32_t)record.object);
-        aov->min_cos = std::min(aov->min_cos, cosine);
-        aov->min_edge = std::min(aov->min_edge, edge);
-        if (aov->first) {
-            aov->first = false;
-            aov->first_id = record.object;
-            aov->first_cos = cosine;
-            aov->first_edge = edge;
-        }
-    }
+    if (aov) noteHit(*aov, ray, record, hitPos);
 
     if (material->type == Material::Perfect_Specular_Type) {
         // Get the reflectance kr of the object the ray hit.
@@ -930,12 +937,9 @@ vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) 
         return kr * Ir + (1 - kr) * It;
     } else if (material->type == Material::Emissive_Type) {
         // Emissive surfaces show their radiance from both sides and light nothing else.
-        if (material->checker && checkerCell(obj, record, hitPos, *material, nullptr)) {
-            if (aov) Aov::mix(aov->cell_hash, 2u);
-            return material->color2;
-        }
-        if (aov && material->checker) Aov::mix(aov->cell_hash, 1u);
-        return material->radiance;
+        const bool odd = material->checker && checkerCell(obj, record, hitPos, *material, nullptr);
+        if (aov && material->checker) Aov::mix(aov->cell_hash, odd ? 2u : 1u);
+        return odd ? material->color2 : material->radiance;
     }
     // Diffuse and Blinn-Phong: local illumination, no recursion.
     return localIllumination(*material, record, hitPos, ray, aov);
@@ -958,7 +962,7 @@ static bool writePfm(const std::string &path, int W, int H, const std::vector<fl
     if (!f) return false;
     std::fprintf(f, "PF\n%d %d\n-1.0\n", W, H);
     bool ok = true;
-    for (int j = 0; j < H; j++)  // PFM stores the bottom row first
+    for (int j = H - 1; j >= 0; j--)  // PFM stores the bottom row first
         ok = ok && std::fwrite(&rgb[(size_t)j * W * 3], sizeof(float), (size_t)W * 3, f) ==
                        (size_t)W * 3;
     ok = (std::fclose(f) == 0) && ok;

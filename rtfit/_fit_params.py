@@ -304,6 +304,22 @@ def to_unconstrained(x: np.ndarray, params: Sequence[Param]) -> np.ndarray:
     return np.asarray(out, dtype=np.float64)
 
 
+def derivative(u: np.ndarray, params: Sequence[Param]) -> np.ndarray:
+    """dθ/du of :func:`to_physical` at ``u`` (NumPy)."""
+    out = []
+    for ui, p in zip(np.asarray(u, dtype=np.float64), params, strict=True):
+        if math.isfinite(p.lo) and math.isfinite(p.hi):
+            s = _sigmoid(ui, np)
+            out.append((p.hi - p.lo) * s * (1 - s))
+        elif math.isfinite(p.lo):
+            out.append(_sigmoid(ui, np))
+        elif math.isfinite(p.hi):
+            out.append(_sigmoid(-ui, np))
+        else:
+            out.append(1.0)
+    return np.asarray(out, dtype=np.float64)
+
+
 def _sigmoid(u: Any, xp: Any) -> Any:
     return 0.5 * (xp.tanh(0.5 * u) + 1.0)
 

@@ -25,8 +25,12 @@ _ALIASES = {
     "levenberg-marquardt": "lm", "levenbergmarquardt": "lm", "levenberg_marquardt": "lm",
     "gaussnewton": "gauss-newton", "gauss_newton": "gauss-newton", "gn": "gauss-newton",
 }
-RTOL = 1e-5
-ATOL = 1e-7
+# optimistix's own (Cauchy) test needs both y and every residual to settle; with
+# float32 renders it rarely fires, and the parameter test in `run` ends the solve
+RTOL = 1e-8
+ATOL = 1e-8
+# parameter tolerance: |Δθ| ≤ XTOL · max(|θ|, 0.05) for every parameter
+XTOL = 1e-5
 ADAM_LEARNING_RATE = 0.02
 
 
@@ -154,7 +158,7 @@ def smooth(image: Any, sigma: float, xp: Any = None) -> Any:
 
 def _weighted(image: Any, args: Any) -> Any:
     """√w · (image − target), smoothed: the residual before the robust loss."""
-    _render, target, weight, spec = args
+    _render, target, weight, _scale, spec = args
     r = (image - target) * weight
     if spec.smoothing > 0:
         h, w = spec.shape
@@ -163,21 +167,27 @@ def _weighted(image: Any, args: Any) -> Any:
 
 
 def model_output(y: Any, args: Any) -> Any:
-    """The (gain-scaled) render at unconstrained ``y``: the part before the target."""
+    """The (gain-scaled) render at the solver's ``y``: the part before the target.
+
+    ``y = D ⊙ (u, [log gain])`` with u the unconstrained parameters and D the fixed
+    preconditioning scale in ``args`` (it makes Levenberg–Marquardt's damping λ·I
+    comparable across parameters).
+    """
     import jax.numpy as jnp
 
-    render, _target, _weight, spec = args
+    render, _target, _weight, scale, spec = args
     p = len(spec.params)
-    theta = fp.to_physical(y[:p], spec.params, jnp)
+    v = y / scale
+    theta = fp.to_physical(v[:p], spec.params, jnp)
     image = render(theta)
     if spec.free_gain:
-        image = jnp.exp(y[p]) * image
+        image = jnp.exp(v[p]) * image
     return image
 
 
 def residuals(y: Any, args: Any) -> Any:
     """Robustified, smoothed, weighted residuals ψ(B(w · (gain · render(θ(y)) − target)))."""
-    spec = args[3]
+    spec = args[-1]
     return psi(_weighted(model_output(y, args), args), spec.loss, spec.scale)
 
 
@@ -185,7 +195,7 @@ def residuals_physical(x: Any, args: Any) -> Any:
     """As :func:`residuals`, of the physical values ``x = (θ, [log gain])``."""
     import jax.numpy as jnp
 
-    render, _target, _weight, spec = args
+    render, _target, _weight, _scale, spec = args
     p = len(spec.params)
     image = render(x[:p])
     if spec.free_gain:
@@ -315,12 +325,21 @@ class LoopOutcome:
     steps: int
     cost: list[float]
     seconds: float
+    reason: str
 
 
 def run(solver: Any, y0: np.ndarray, args: Any, *, max_steps: int,
         on_step: Callable[[StepInfo], None] | None = None,
-        before_step: Callable[[np.ndarray, np.ndarray], None] | None = None) -> LoopOutcome:
+        before_step: Callable[[np.ndarray, np.ndarray], None] | None = None,
+        small_step: Callable[[np.ndarray, np.ndarray], bool] | None = None) -> LoopOutcome:
     """Run ``solver`` from ``y0`` step by step (optimistix semantics, Python loop).
+
+    The solve ends when optimistix's own test says so, or (``small_step``) when a
+    step no longer moves the parameters by more than their tolerance: an accepted
+    step that small, or — after a rejected step — a next trial point that close
+    (the trust region has shrunk below the tolerance, as MINPACK's ``xtol`` test).
+    Renders are float32 and edges make the loss a fine staircase, so such a
+    parameter-space test is the one that ends a converged fit reliably.
 
     ``before_step(y, y_eval)`` is called before each step with the last accepted point
     and the point the step will evaluate (and linearize) the residual at.
@@ -335,20 +354,35 @@ def run(solver: Any, y0: np.ndarray, args: Any, *, max_steps: int,
     history: list[float] = []
     steps = 0
     name = result_name(result)
-    while not bool(terminate) and name == "successful" and steps < max_steps:
+    reason = ""
+    done = bool(terminate)
+    while not done and name == "successful" and steps < max_steps:
+        y_prev = np.asarray(y, dtype=np.float64)
         if before_step is not None:
             y_eval = getattr(state, "y_eval", y)
-            before_step(np.asarray(y, dtype=np.float64), np.asarray(y_eval, dtype=np.float64))
+            before_step(y_prev, np.asarray(y_eval, dtype=np.float64))
         y, state, terminate, result, cost = funcs["step"](solver, fn, y, args, state)
         steps += 1
         name = result_name(result)
         history.append(float(cost))
+        done = bool(terminate)
+        if done:
+            reason = "optimistix's tolerance test"
+        elif name == "successful" and small_step is not None:
+            y_now = np.asarray(y, dtype=np.float64)
+            if np.any(y_now != y_prev):
+                if small_step(y_prev, y_now):
+                    done, reason = True, "a step below the parameter tolerance"
+            else:
+                y_next = np.asarray(getattr(state, "y_eval", y), dtype=np.float64)
+                if small_step(y_now, y_next):
+                    done, reason = True, "the trust region shrank below the parameter tolerance"
         if on_step is not None:
             on_step(StepInfo(steps, float(cost), np.asarray(y), time.perf_counter() - t0))
-    if name == "successful" and not bool(terminate):
+    if name == "successful" and not done:
         name = "nonlinear_max_steps_reached"
     return LoopOutcome(np.asarray(y, dtype=np.float64), name, steps, history,
-                       time.perf_counter() - t0)
+                       time.perf_counter() - t0, reason)
 
 
 def loss_at(y: np.ndarray, args: Any) -> float:

@@ -43,6 +43,26 @@ every systematic difference between the two sides:
 * ``local_vs_global_illumination`` — for scenes with diffuse or glossy
   surfaces, which the stock side lights globally (not an agreement test).
 
+Measured on ``scenes/crosscheck.cfg`` (320×240, 256 spp in 16 batches, course
+D = 8 ↔ Mitsuba 9; llvm_ad_rgb on 2 CPU cores; about a minute in all):
+
+* (2) vs (3): mean difference +2.9e-6 (+0.12 SE), RMSE 0.0072, |z| > 3 in 0.25 %
+  of pixel-channels (null 0.20 %, bound 0.43 %): agree within noise. (1) vs (4):
+  −2.3e-5 (−0.98 SE), 0.26 %: agree. The noise calibration used 0.97 of its null
+  expectation.
+* Depth counting, background 0, D = 1 (160×120, 128 spp): Mitsuba 2 agrees
+  (+8.7e-5, +0.84 SE); Mitsuba 1 is +0.0073 (+71 SE) off, Mitsuba 3 −0.062 (−637 SE).
+* Cut-off value at D = 1 with the scene's background: +0.049 (+459 SE); none with
+  a black background, and none measurable at D = 8.
+* η²: camera inside an η = 1.5 ball: stock / Schlick plugin = 2.2500 (η² = 2.25).
+* Black BSDF: with emission off, the stock render is exactly 0 on the 13 949 pixels
+  that are dark in the course render.
+* Pixel centres: a 1-spp course render against the stock render has |z| > 3 in
+  12 % of pixel-channels (and a mean off by 11 SE).
+* Schlick vs exact (course, pixel centres): mean +7.2e-4, max |diff| 0.15 on the
+  glass rim; |F_Schlick − F_exact| is at most 0.036 entering η = 1.5 glass (at
+  85°) but 0.94 leaving it, at the critical angle.
+
 Example:
     >>> report = compare("scenes/crosscheck.cfg", spp=256, size=(96, 72))  # doctest: +SKIP
     >>> report.pair("course_exact", "stock_dielectric")["verdict"]        # doctest: +SKIP
@@ -95,13 +115,15 @@ class CompareReport:
         renders: per render: label, seconds, image mean, spp, batches, files.
         pairs: per compared pair: ``a``, ``b``, ``label``, ``expected`` ("agree",
             "differ" or "informational"), the statistics, ``verdict`` and
-            ``as_expected``.
+            ``as_expected`` (None for informational pairs).
         noise_calibration: two halves of the stock render compared with the same rule.
         fresnel: largest Schlick − exact errors per η and side (chart data).
         explanations: every systematic difference, with what was measured.
         files: written files by role (empty when nothing was written).
-        ok: every pair with an expectation met it.
-        surprises: the pairs that did not.
+        ok: every pair expected to agree did (the agreement tests passed).
+        surprises: pairs expected to agree that differ.
+        unresolved: pairs expected to differ whose difference is below the noise at
+            this spp (not a failure: more samples would resolve it).
     """
 
     scene: str
@@ -114,6 +136,7 @@ class CompareReport:
     files: dict[str, Any] = field(default_factory=dict)
     ok: bool = True
     surprises: list[str] = field(default_factory=list)
+    unresolved: list[str] = field(default_factory=list)
 
     def pair(self, a: str, b: str) -> dict[str, Any]:
         """The entry for pair (a, b) in either order; KeyError if it was not compared."""
@@ -175,10 +198,6 @@ def _load(scene_or_path: sc.Scene | str | os.PathLike[str]) -> sc.Scene:
     from rtfit.cfg import load_cfg
 
     return load_cfg(scene_or_path)
-
-
-def _used_types(scene: sc.Scene) -> frozenset[str]:
-    return scene.material_types
 
 
 def _glass_etas(scene: sc.Scene) -> list[float]:
@@ -446,7 +465,7 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
     stock_side = scene if stock_scene is None else _load(stock_scene)
     if stock_scene is not None:
         _check_stock_scene(scene, stock_side)
-    types = _used_types(scene)
+    types = scene.material_types
     etas = _glass_etas(scene)
     if not etas and not allow_no_glass:
         raise CompareError(
@@ -457,9 +476,9 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
     spp = int(spp)
     k = int(batches) if batches is not None else min(DEFAULT_BATCHES,
                                                       spp // MIN_SAMPLES_PER_BATCH)
-    if k < 2 or spp // k < 1:
-        raise CompareError(f"need at least 2 batches of samples; spp {spp} with {k} batches is "
-                           f"too few (use spp >= {2 * MIN_SAMPLES_PER_BATCH})")
+    if k < 2 or spp // k < 2:
+        raise CompareError(f"need at least 2 batches of at least 2 samples; spp {spp} with {k} "
+                           f"batches is too few (use spp >= {2 * MIN_SAMPLES_PER_BATCH})")
     spp = (spp // k) * k
     depth = scene.max_depth if max_depth is None else int(max_depth)
     if not 0 <= depth <= 63:
@@ -549,12 +568,14 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
               "spp": b.spp, "batches": b.count, "stochastic": b.stochastic}
         for key, b in renders.items()
     }
-    surprises = [f"{p['a']} vs {p['b']}: expected {p['expected']}, verdict {p['verdict']}"
-                 for p in pairs if p["as_expected"] is False]
+    surprises = [f"{p['a']} vs {p['b']}: expected to agree, verdict {p['verdict']}"
+                 for p in pairs if p["as_expected"] is False and p["expected"] == "agree"]
+    unresolved = [f"{p['a']} vs {p['b']}: expected to differ, but {p['verdict']} at {spp} spp"
+                  for p in pairs if p["as_expected"] is False and p["expected"] == "differ"]
     report = CompareReport(
         scene=name, settings=settings, renders=render_info, pairs=pairs,
         noise_calibration=calibration, fresnel=fresnel_summary(), explanations=explanations,
-        ok=not surprises, surprises=surprises)
+        ok=not surprises, surprises=surprises, unresolved=unresolved)
     if out_dir is not None:
         _write_outputs(report, pathlib.Path(out_dir), renders, centres, raw)
     if json_path is not None or out_dir is not None:

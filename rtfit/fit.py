@@ -39,6 +39,7 @@ from rtfit.scene import Scene
 
 __all__ = [
     "FitResult",
+    "FitStep",
     "FitWarning",
     "IdentifiabilityWarning",
     "TargetSizeWarning",
@@ -313,7 +314,7 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
         max_steps: int = DEFAULT_MAX_STEPS,
         seed: int = 0,
         smoothing: float | None = None,
-        progress: Callable[[fs.StepInfo], None] | None = None,
+        progress: Callable[[FitStep], None] | None = None,
         throw: bool = True) -> FitResult:
     """Fit scene coefficients so that the course render matches ``target``.
 
@@ -354,7 +355,8 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
             the best, which makes the fit global; False: start from ``init``.
         max_steps: the solver's step budget.
         seed: the sampler seed (the same for every render, so renders are deterministic).
-        progress: called after each solver step with a ``StepInfo`` (step, cost, y).
+        progress: called after each solver step with a :class:`FitStep` (step number,
+            cost, parameter values).
         throw: raise on failure (see *Raises*); with False the failure is in the result.
 
     Returns:
@@ -454,12 +456,14 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
     with bridge.bridged(model) as render_fn:
         import jax.numpy as jnp
 
-        args = (render_fn, jnp.asarray(target_flat), jnp.asarray(weight), spec)
+        coords = _Coords(fit_params, free_gain)
+        args = [render_fn, jnp.asarray(target_flat), jnp.asarray(weight),
+                jnp.ones(coords.size), spec]
         theta = theta0.copy()
         log_gain = (_best_log_gain(model.evaluate(theta), target_flat, weight)
                     if free_gain else 0.0)
-        y = _y_of(theta, fit_params, log_gain, free_gain)
-        history.append(fs.loss_at(y, args))
+        v = coords.v_of(theta, log_gain)
+        history.append(fs.loss_at(v, tuple(args)))
         steps = 0
         if not math.isfinite(history[0]):
             result_name = "nonfinite"
@@ -468,32 +472,33 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
             if scan is True or (scan == "auto" and any(q.is_eta for q in fit_params)):
                 theta, log_gain = _scan_eta(model, fit_params, theta, log_gain, free_gain,
                                             target_flat, weight, spec, scans)
-                y = _y_of(theta, fit_params, log_gain, free_gain)
-                history.append(fs.loss_at(y, args))
-            before = None
-            if jacobian == "fd" and fd_step is None:
+                v = coords.v_of(theta, log_gain)
+                history.append(fs.loss_at(v, tuple(args)))
+            adaptive = jacobian == "fd" and fd_step is None
+            if adaptive:
                 model.adapt(theta, fm.FD_MAX * model.scale(theta))
-
-                def before(y_acc: np.ndarray, y_eval: np.ndarray) -> None:
-                    t_acc = fp.to_physical(y_acc[:p], fit_params)
-                    t_eval = fp.to_physical(y_eval[:p], fit_params)
-                    if np.any(y_acc != y_eval):
-                        model.adapt(t_eval, t_eval - t_acc)
-
-            outcome = fs.run(solver_obj, y, args, max_steps=max_steps, on_step=progress,
-                             before_step=before)
-            y = outcome.y
+            # precondition: unit-ish Jacobian columns in the solver's coordinates
+            args[3] = jnp.asarray(coords.preconditioner(v, tuple(args)))
+            args = tuple(args)
+            d = np.asarray(args[3])
+            outcome = fs.run(
+                solver_obj, v * d, args, max_steps=max_steps,
+                on_step=None if progress is None else coords.progress(progress, d),
+                before_step=coords.adapter(model, d) if adaptive else None,
+                small_step=coords.small_step(model, d))
+            v = outcome.y / d
             history += outcome.cost
             steps = outcome.steps
             result_name = outcome.result
             message = fs.result_message(result_name)
+            if result_name == "successful" and outcome.reason:
+                message = f"converged ({outcome.reason})"
             if result_name == "nonfinite" and model.error is not None:
                 message += f" (the renderer failed: {model.error})"
-        finite = bool(np.all(np.isfinite(y)))
-        theta = fp.to_physical(y[:p], fit_params) if finite else np.full(p, np.nan)
-        gain = float(np.exp(y[p])) if (free_gain and finite) else (math.nan if free_gain
-                                                                  else 1.0)
-        stats = _statistics(y, args, model, fit_params, spec, weight, target_flat)
+        finite = bool(np.all(np.isfinite(v)))
+        theta, log_gain = coords.split(v) if finite else (np.full(p, np.nan), math.nan)
+        gain = math.exp(log_gain) if free_gain else 1.0
+        stats = _statistics(v, tuple(args), model, fit_params, spec, weight, target_flat)
 
     if finite:
         final = model.evaluate(theta)
@@ -593,10 +598,89 @@ def _nonfinite_message(model: Any, target: np.ndarray, weight: np.ndarray) -> st
     return "the residuals are not finite at the starting point"
 
 
-def _y_of(theta: np.ndarray, params: Sequence[fp.Param], log_gain: float,
-          free_gain: bool) -> np.ndarray:
-    u = fp.to_unconstrained(theta, params)
-    return np.concatenate([u, [log_gain]]) if free_gain else u
+class _Coords:
+    """Conversions between physical values, unconstrained v and the solver's y = D ⊙ v.
+
+    v = (u, [log gain]) with u the unconstrained parameters (:mod:`rtfit._fit_params`).
+    """
+
+    PRECONDITION = 10.0  # column norms of the Jacobian in y at the start
+
+    def __init__(self, params: Sequence[fp.Param], free_gain: bool):
+        self.params = tuple(params)
+        self.free_gain = free_gain
+        self.p = len(self.params)
+        self.size = self.p + (1 if free_gain else 0)
+
+    def v_of(self, theta: np.ndarray, log_gain: float) -> np.ndarray:
+        u = fp.to_unconstrained(theta, self.params)
+        return np.concatenate([u, [log_gain]]) if self.free_gain else u
+
+    def split(self, v: np.ndarray) -> tuple[np.ndarray, float]:
+        theta = fp.to_physical(np.asarray(v[:self.p], dtype=np.float64), self.params)
+        return theta, (float(v[self.p]) if self.free_gain else 0.0)
+
+    def preconditioner(self, v: np.ndarray, args: Any) -> np.ndarray:
+        """D with ‖∂ψ/∂y_j‖ = PRECONDITION at v (1 where a column is zero or not finite)."""
+        theta, log_gain = self.split(v)
+        x = np.concatenate([theta, [log_gain]]) if self.free_gain else theta
+        jac = fs.physical_jacobian(x, args)
+        dx_dv = np.ones(self.size)
+        dx_dv[:self.p] = fp.derivative(np.asarray(v[:self.p]), self.params)
+        norms = np.linalg.norm(jac, axis=0) * np.abs(dx_dv)
+        d = norms / self.PRECONDITION
+        return np.where(np.isfinite(d) & (d > 0), d, 1.0)
+
+    def progress(self, callback: Callable[[FitStep], None],
+                 d: np.ndarray) -> Callable[[fs.StepInfo], None]:
+        names = [q.name for q in self.params]
+
+        def report(info: fs.StepInfo) -> None:
+            theta, log_gain = self.split(info.y / d)
+            values = dict(zip(names, (float(t) for t in theta), strict=True))
+            exposure = math.exp(log_gain) if self.free_gain else None
+            callback(FitStep(info.step, info.cost, values, exposure, info.seconds))
+
+        return report
+
+    def adapter(self, model: Any, d: np.ndarray) -> Callable[[np.ndarray, np.ndarray], None]:
+        """Before each step: FD steps as large as the solver's last move (adaptive FD)."""
+
+        def before(y_acc: np.ndarray, y_eval: np.ndarray) -> None:
+            if np.any(y_acc != y_eval):
+                t_acc, _ = self.split(y_acc / d)
+                t_eval, _ = self.split(y_eval / d)
+                model.adapt(t_eval, t_eval - t_acc)
+
+        return before
+
+    def small_step(self, model: Any, d: np.ndarray) -> Callable[[np.ndarray, np.ndarray], bool]:
+        def small(y_a: np.ndarray, y_b: np.ndarray) -> bool:
+            t_a, g_a = self.split(y_a / d)
+            t_b, g_b = self.split(y_b / d)
+            ok = bool(np.all(np.abs(t_b - t_a) <= fs.XTOL * model.scale(t_a)))
+            return ok and abs(g_b - g_a) <= fs.XTOL
+
+        return small
+
+
+@dataclass(frozen=True)
+class FitStep:
+    """What the ``progress`` callback of :func:`fit` receives after each solver step.
+
+    Attributes:
+        step: the step number (1, 2, …).
+        cost: the loss at the last accepted point.
+        values: ``name -> value`` at the last accepted point.
+        exposure: the gain there (None when the exposure is fixed).
+        seconds: time since the solver started.
+    """
+
+    step: int
+    cost: float
+    values: Mapping[str, float]
+    exposure: float | None
+    seconds: float
 
 
 def _best_log_gain(render: np.ndarray, target: np.ndarray, weight: np.ndarray) -> float:
@@ -644,7 +728,7 @@ def _scan_eta(model: Any, params: Sequence[fp.Param], theta: np.ndarray, log_gai
     return theta, (best_lg if free_gain else log_gain)
 
 
-def _statistics(y: np.ndarray, args: Any, model: Any, params: Sequence[fp.Param],
+def _statistics(v: np.ndarray, args: Any, model: Any, params: Sequence[fp.Param],
                 spec: fs.Spec, weight: np.ndarray, target: np.ndarray) -> dict[str, Any]:
     """Standard errors, correlations, conditioning and identifiability at ``y``.
 
@@ -658,13 +742,13 @@ def _statistics(y: np.ndarray, args: Any, model: Any, params: Sequence[fp.Param]
     nan = np.full((q, q), np.nan)
     out: dict[str, Any] = {"stderr": [math.nan] * q, "covariance": nan, "correlation": nan,
                            "condition": math.nan, "unconstrained": [], "warnings": []}
-    if not np.all(np.isfinite(y)):
+    if not np.all(np.isfinite(v)):
         return out
-    theta = fp.to_physical(y[:p], params)
-    x = np.concatenate([theta, y[p:]])
+    theta = fp.to_physical(v[:p], params)
+    x = np.concatenate([theta, v[p:]])
     jac = fs.physical_jacobian(x, args)  # (n, q)
     image = model.evaluate(theta)
-    gain = math.exp(y[p]) if spec.free_gain else 1.0
+    gain = math.exp(v[p]) if spec.free_gain else 1.0
     raw = (gain * image - target) * weight
     if not (np.all(np.isfinite(jac)) and np.all(np.isfinite(raw))):
         return out

@@ -448,9 +448,10 @@ class CourseIntegrator(mi.SamplingIntegrator):
                 ka = dr.select(_flag(mid, explicit, lambda b: True),
                                _pick(mid, explicit, "ka", mi.Color3f(0.0)), kd)
             I += ka * t.ambient.radiance
-        glossy = [m for m in items if m.bsdf.glossy]
-        ks = _pick(mid, glossy, "ks", mi.Color3f(0.0)) if glossy else None
-        shininess = _pick(mid, glossy, "shininess", mi.Float(1.0)) if glossy else None
+        glossy = any(m.bsdf.glossy for m in items)
+        # Picked among all local materials: ks = 0 on the diffuse ones.
+        ks = _pick(mid, items, "ks", mi.Color3f(0.0)) if glossy else None
+        shininess = _pick(mid, items, "shininess", mi.Float(1.0)) if glossy else None
         nshadow = mi.UInt32(0)
 
         def add(Ldir: Any, Il: Any, shadow_ray: Any) -> None:

@@ -19,6 +19,10 @@ float32 (one huge rectangle would misplace hits near the camera). Its uv are the
 plane's checker coordinates (SPEC 2.6). The sensor's far clip is set beyond the
 ring, so nothing clips the horizon.
 
+Emission: in :func:`to_mitsuba` an emissive material is rtfit's ``course_emissive``
+BSDF (its radiance, and checker, are read by the ``course`` integrator); the stock
+translation uses ``area`` emitters with ``checkerboard`` radiance.
+
 Ids: materials keep their .cfg names (so ``mi.traverse`` shows ``glass.eta``),
 lights are ``light0``, ``light1``… in file order, the background emitter is
 ``background``, the ambient light ``ambient``, and objects ``obj<N>_<kind>``.
@@ -245,6 +249,10 @@ def _checker_texture(base: sc.RGB, checker: sc.Checker, obj: sc.Object) -> dict:
 
 
 def _area_emitter(m: sc.Emissive, obj: sc.Object) -> dict:
+    if m.checker is not None and max(*m.radiance, *m.checker.color2) > 1.0:
+        raise TranslationError(
+            f"material {m.name!r}: Mitsuba's stock checkerboard texture holds values <= 1 only; "
+            "a checkered emitter brighter than 1 has no stock form")
     if m.checker is None:
         radiance: dict = {"type": "rgb", "value": list(m.radiance)}
     else:
@@ -328,9 +336,6 @@ def to_mitsuba(scene: sc.Scene, *, fresnel: str = "schlick", branching: str = "d
     for i, obj in enumerate(scene.objects):
         name, shape = _shape(i, obj, scene)
         shape["bsdf"] = {"type": "ref", "id": obj.material}
-        m = scene.material_of(obj)
-        if isinstance(m, sc.Emissive):
-            shape["emitter"] = _area_emitter(m, obj)
         out[name] = shape
     return out
 
@@ -380,8 +385,8 @@ def to_mitsuba_stock(scene: sc.Scene, *, spp: int = 64, max_depth: int | None = 
 
     Args:
         max_depth: the course depth D (rays k = 0..D are traced); default the scene's.
-        mitsuba_max_depth: the ``path`` integrator's own ``max_depth`` (vertices); default
-            D + 2 so that the k = D ray still collects emission where it lands.
+        mitsuba_max_depth: the ``path`` integrator's own ``max_depth`` (it counts vertices);
+            default D + 1, which matches the course's k = 0..D rays (measured).
     """
     from rtfit import _mitsuba
 
@@ -390,7 +395,7 @@ def to_mitsuba_stock(scene: sc.Scene, *, spp: int = 64, max_depth: int | None = 
     if dielectric not in ("stock", "schlick"):
         raise TranslationError(f"dielectric must be 'stock' or 'schlick', not {dielectric!r}")
     depth = scene.max_depth if max_depth is None else int(max_depth)
-    mdepth = depth + 2 if mitsuba_max_depth is None else int(mitsuba_max_depth)
+    mdepth = depth + 1 if mitsuba_max_depth is None else int(mitsuba_max_depth)
     out: dict[str, Any] = {
         "type": "scene",
         "integrator": {"type": "path", "max_depth": mdepth, "rr_depth": mdepth + 1,

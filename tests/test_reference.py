@@ -232,6 +232,33 @@ def test_malformed_scene_is_rejected_on_the_same_line(case, tmp_path, binary):
     assert not (tmp_path / "out.pfm").exists()
 
 
+def test_program_reads_valid_files_as_rtfit_does(tmp_path):
+    # A byte-order mark, CRLF line ends, tabs, comments, signs and exponents, attributes in
+    # any order, a material defined after its use, a non-unit plane normal: the program's
+    # render of the file equals its render of rtfit's canonical dump of the parsed scene.
+    from rtfit.cfg import dump_cfg
+
+    text = (
+        "\ufeff# odd but valid\r\n"
+        "image\t+24 18\r\n"
+        "camera fovy 4.5e1 up 0 1 0 lookat 0 .5 0 eye 0 2. 6   # trailing comment\r\n"
+        "background 0.1 0.2 0.3\r\nambient 0.2 0.2 0.2\r\nmax_depth 3\r\n"
+        "light point intensity 0.7 0.7 0.7 position 2 5 3 falloff none\r\n"
+        "sphere material ball radius 0.8 center 0 0.8 0\r\n"
+        "plane normal 0 3 0 point 0 0 0 material floor\r\n"
+        "material floor diffuse kd2 0.1 0.1 0.1 check_size 0.5 kd 0.9 0.9 0.9\r\n"
+        "material ball specular_refraction eta 1.5\r\n"
+    )
+    original = tmp_path / "odd.cfg"
+    original.write_bytes(text.encode("utf-8"))
+    canonical = tmp_path / "canonical.cfg"
+    canonical.write_text(dump_cfg(parse_cfg(text)), encoding="utf-8")
+    a, b = reference.run(original), reference.run(canonical)
+    assert a.shape == (18, 24, 3)
+    np.testing.assert_array_equal(a, b)
+    assert len(np.unique(a.reshape(-1, 3), axis=0)) > 20  # a real picture, not a blank
+
+
 def test_invalid_utf8_is_rejected_at_its_line(tmp_path, binary):
     path = tmp_path / "bad.cfg"
     path.write_bytes(HEAD.encode() + b"# caf\xe9\n")
@@ -619,3 +646,24 @@ def test_random_scenes_cover_every_feature():
     depths = {s.max_depth for s in scenes}
     assert 0 in depths and max(depths) >= 6
     assert random_scene(5) == random_scene(5)
+
+
+def test_benchmark_runs_end_to_end(tmp_path):
+    # Only that it runs and records what it should; speed itself is not tested.
+    import json
+
+    from rtfit.benchmarks import reference as bench
+
+    data = bench.run(tmp_path, quick=True)
+    stored = json.loads((tmp_path / "reference.json").read_text())
+    assert stored["benchmark"] == "reference" and stored["quick"] is True
+    assert (tmp_path / "reference.png").stat().st_size > 1000
+    rows = stored["refract"] + stored["sphere_field"]
+    for row in rows:
+        assert row["cxx_render_s"] > 0 and row["rtfit_render_s"] > 0
+        assert row["cxx_threads"] == bench.THREADS
+        # The same ray trees on both sides: equal counts of rays and shadow rays.
+        assert (row["cxx_rays"], row["cxx_shadow_rays"]) == (row["rtfit_rays"],
+                                                            row["rtfit_shadow_rays"])
+    assert [r["extra_spheres"] for r in stored["sphere_field"]] == [0, 10, 30]
+    assert set(data["targets"]) >= {"speedup_measured", "speedup_met", "sublinear_growth_met"}

@@ -32,10 +32,13 @@ SCENE = pathlib.Path(__file__).resolve().parents[2] / "scenes" / "refract.cfg"
 
 
 def _best(fn: Any, repeats: int) -> float:
+    import drjit as dr
+
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
+        dr.sync_thread()  # kernels run asynchronously: wait for them
         times.append(time.perf_counter() - t0)
     return min(times)
 

@@ -4,8 +4,9 @@ Renders the scene four ways (course Schlick, course exact, stock ``path`` with
 stock ``dielectric``, stock ``path`` with ``course_schlick_dielectric``), writes
 the renders (EXR), false-colour difference and z-score images and the F(θ)
 chart (PNG) and ``report.json`` into ``--out``, and prints one line per
-compared pair with its verdict. Exit status 0 when every pair with an
-expectation met it, 3 when one did not, 1 for bad input.
+compared pair with its verdict. Exit status 0 when every pair expected to
+agree does, 3 when one does not, 1 for bad input. A pair expected to differ
+whose difference is below the noise is marked "unresolved" (more samples).
 """
 
 from __future__ import annotations
@@ -128,7 +129,8 @@ def run(args: argparse.Namespace) -> int:
                  f"{100 * p['fraction_abs_z_gt_3']:.2f} % (bound "
                  f"{100 * p['bound_fraction_abs_z_gt_3']:.2f} %)" if p["kind"] == "stochastic"
                  else f", mean diff {p['mean_diff']:+.3g}, max |diff| {p['max_abs_diff']:.3g}")
-        mark = {True: "ok", False: "UNEXPECTED", None: "info"}[p["as_expected"]]
+        mark = {True: "ok", None: "info"}.get(
+            p["as_expected"], "FAILED" if p["expected"] == "agree" else "unresolved")
         print(f"  [{mark}] {p['a']} vs {p['b']}: {p['verdict']} (expected {p['expected']})"
               f"; RMSE {p['rmse']:.3g}{extra}")
     print(f"wrote {out}/ and {report.files.get('report')}")

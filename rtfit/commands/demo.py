@@ -1,0 +1,56 @@
+"""``rtfit demo``: render the course scenes and recover η from a photo-like target."""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+
+SCENES = pathlib.Path(__file__).resolve().parents[2] / "scenes"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="render reflect.cfg and refract.cfg, then fit η")
+    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("out"),
+                   help="directory for the pictures (default: out)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    import rtfit
+    from rtfit.errors import RenderError
+    from rtfit.fit import make_photo_target
+    from rtfit.imageio import write_image
+    from rtfit.rendering import Renderer
+
+    out = args.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RenderError(f"cannot create {out}: {exc.strerror}") from None
+    for name in ("reflect", "refract"):
+        r = Renderer(SCENES / f"{name}.cfg")
+        image = r.render()
+        write_image(out / f"{name}.exr", image)
+        write_image(out / f"{name}.png", image, transfer="srgb")
+        s = r.stats
+        print(f"rendered {name}.cfg: {r.width}x{r.height} in {s.seconds:.2f} s "
+              f"({s.rays_per_second / 1e6:.1f} Mrays/s) -> {out / name}.png, {out / name}.exr")
+
+    # A photo-like target: η = 1.5, exposure 0.8, noise, 8-bit sRGB.
+    scene = rtfit.load_cfg(SCENES / "refract.cfg")
+    truth = Renderer(scene, size=(320, 240), spp=16).render(seed=7)
+    target = make_photo_target(truth, exposure=0.8, noise=0.01, seed=1)
+    write_image(out / "target.png", target, transfer="srgb")
+    print(f"target: refract.cfg at glass.eta = 1.5, exposure 0.8, noise 0.01, 8-bit sRGB "
+          f"-> {out / 'target.png'}")
+    result = rtfit.fit(scene, out / "target.png", params=["glass.eta"],
+                       init={"glass.eta": 1.3}, exposure="free")
+    eta, se = result.estimates["glass.eta"], result.stderr["glass.eta"]
+    print(f"fit from glass.eta = 1.3: {eta:.4f} ± {se:.4f} (exposure {result.exposure:.3f}); "
+          f"{result.steps} steps, {result.renders} renders, {result.seconds:.1f} s")
+    write_image(out / "fit.png", np.clip(result.render * result.exposure, 0, None),
+                transfer="srgb")
+    print(f"pictures are in {out.resolve()}")
+    return 0 if result.converged else 1
