@@ -31,7 +31,7 @@ JACOBIANS = ("fd", "ad")
 # central-difference steps, relative to |θ| (at least _FD_FLOOR of one unit): the
 # adaptive step follows the solver's last step between FD_MIN and FD_MAX
 FD_STEP = 1e-3
-FD_MIN = 1e-5
+FD_MIN = 1e-4
 FD_MAX = 2e-2
 _FD_FLOOR = 0.05
 _CACHE = 6

@@ -16,6 +16,7 @@ from pathlib import Path
 import nbformat
 import pytest
 from nbclient import NotebookClient
+from nbclient.exceptions import CellExecutionError
 
 REPO = Path(__file__).resolve().parent.parent
 NOTEBOOKS = REPO / "notebooks"
@@ -82,7 +83,15 @@ def test_kernel_runs_this_interpreter(kernel_env: None) -> None:
     assert Path(cwd).resolve() == REPO
 
 
-@pytest.mark.slow
+def test_a_failing_assert_fails_the_run(kernel_env: None) -> None:
+    nb = nbformat.v4.new_notebook()
+    nb.cells.append(nbformat.v4.new_code_cell("x = 1.49\nassert abs(x - 1.5) < 0.001, x"))
+    nb.cells.append(nbformat.v4.new_code_cell("print('not reached')"))
+    with pytest.raises(CellExecutionError, match="AssertionError"):
+        execute(nb)
+    assert not nb.cells[1].get("outputs")
+
+
 def test_render_and_check(kernel_env: None) -> None:
     out = execute(notebook("01_render_and_check.ipynb"))
     assert "all checks passed" in stdout_of(out.cells[-1])

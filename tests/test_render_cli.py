@@ -127,7 +127,7 @@ def test_max_depth_zero_shows_background_through_glass(tmp_path, capsys, scene):
 
 
 def test_an_interrupted_render_leaves_the_output_untouched(tmp_path, capsys, scene, monkeypatch):
-    from rtfit import render as render_module
+    from rtfit import rendering as render_module
 
     out = tmp_path / "out.png"
     out.write_bytes(b"precious")
