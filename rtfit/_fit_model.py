@@ -6,12 +6,15 @@ its Jacobian by
 
 * ``"fd"`` — central finite differences, 2 renders per parameter. They see the
   motion of edges (checker edges and object borders seen through glass) that plain
-  AD misses;
+  AD misses. The step is relative (``fd_step``) or set by the fit loop
+  (:meth:`RenderModel.adapt`) to follow the solver;
 * ``"ad"`` — Dr.Jit forward-mode AD through the integrator, one differentiated
   render per parameter. Exact for the smooth part of the image only.
 
-Renders are cached by θ (a few entries), so the render at the solution, the
-linearization at the same point and the final report cost nothing extra.
+Renders are cached by the float32 values the scene receives (a few entries), so the
+render at the solution, the linearization at the same point and the final report
+cost nothing extra. The fit loop may also set :attr:`RenderModel.skip_jacobian` to
+skip the Jacobian renders of a trial point that the solver is going to reject.
 """
 
 from __future__ import annotations
@@ -31,8 +34,10 @@ JACOBIANS = ("fd", "ad")
 # central-difference steps, relative to |θ| (at least _FD_FLOOR of one unit): the
 # adaptive step follows the solver's last step between FD_MIN and FD_MAX
 FD_STEP = 1e-3
-FD_MIN = 1e-4
+FD_MIN = 3e-4
 FD_MAX = 2e-2
+# the step for the Jacobian behind the error bars (edges move about a pixel)
+FD_STATS = 1e-2
 _FD_FLOOR = 0.05
 _CACHE = 6
 
@@ -46,6 +51,7 @@ class RenderModel(ForwardModel):
         params: ``mi.traverse(mi_scene)``.
         fit_params: the fitted scalars.
         base: the scene's values of every fitted attribute (``key -> tuple``).
+        shape: (H, W) of the render.
         select: flat indices into the (H·W·3) image of the residual entries, or None.
         spp: samples per pixel.
         seed: sampler seed (fixed for every render).
@@ -72,6 +78,11 @@ class RenderModel(ForwardModel):
         self.jacobian = jacobian
         self.fd_step = float(fd_step)
         self.adaptive: np.ndarray | None = None  # absolute FD steps set by the fit loop
+        # set by the fit loop: (theta, image) -> True when the solver will reject this
+        # trial point and so never use its Jacobian
+        self.skip_jacobian: Any = None
+        self.skipped = 0
+        self._last_jac: np.ndarray | None = None
         self.renders = 0
         self.render_seconds = 0.0
         self._cache: OrderedDict[bytes, np.ndarray] = OrderedDict()
@@ -130,8 +141,18 @@ class RenderModel(ForwardModel):
         img = self.mi.render(self.scene, self.params, spp=self.spp, seed=self.seed)
         return np.asarray(img, dtype=np.float32).reshape(self.shape[0], self.shape[1], 3)
 
+    def key_of(self, theta: np.ndarray) -> bytes:
+        """The cache key of θ (equal keys: the same float32 values reach the scene)."""
+        return self._key(theta)
+
+    @staticmethod
+    def _key(theta: np.ndarray, extra: np.ndarray | None = None) -> bytes:
+        """Cache key: the float32 values the scene receives (equal keys, equal renders)."""
+        key = np.asarray(theta, dtype=np.float32).tobytes()
+        return key if extra is None else key + np.asarray(extra, dtype=np.float32).tobytes()
+
     def _render(self, theta: np.ndarray) -> np.ndarray:
-        key = np.asarray(theta, dtype=np.float64).tobytes()
+        key = self._key(theta)
         hit = self._cache.get(key)
         if hit is not None:
             self._cache.move_to_end(key)
@@ -177,17 +198,21 @@ class RenderModel(ForwardModel):
         return np.asarray(out)
 
     def _linearize(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        key = np.asarray(theta, dtype=np.float64).tobytes()
-        if self.adaptive is not None:
-            key += self.adaptive.tobytes()
+        key = self._key(theta, self.adaptive)
         hit = self._jac_cache.get(key)
         if hit is not None:
             return self._render(theta), hit
         f = self._render(theta)
+        if self.skip_jacobian is not None and self.skip_jacobian(theta, f):
+            self.skipped += 1
+            stand_in = self._last_jac
+            return f, (stand_in if stand_in is not None
+                       else np.zeros((self.n_outputs, self.n_params)))
         if self.jacobian == "ad":
             jac = self._jacobian_ad(theta)
         else:
             jac = self._jacobian_fd(theta)
+        self._last_jac = jac
         self._jac_cache[key] = jac
         if len(self._jac_cache) > _CACHE:
             self._jac_cache.popitem(last=False)

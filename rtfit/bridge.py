@@ -62,6 +62,9 @@ class ForwardModel:
         self.evaluations = 0
         self.linearizations = 0
         self.error: BaseException | None = None
+        # XLA may run independent callbacks of one jitted call on several threads at once;
+        # a model that sets scene parameters and renders must see one call at a time
+        self._call_lock = threading.RLock()
 
     # -- to implement --------------------------------------------------------------------
 
@@ -76,26 +79,31 @@ class ForwardModel:
     def evaluate(self, theta: Any) -> np.ndarray:
         """Outputs at ``theta`` as float64 (n_outputs,); NaN if the model fails."""
         theta = np.asarray(theta, dtype=np.float64).reshape(self.n_params)
-        self.evaluations += 1
-        try:
-            out = np.asarray(self._evaluate(theta)).astype(np.float64).reshape(self.n_outputs)
-        except Exception as exc:  # noqa: BLE001  (a callback must not raise)
-            self._record(exc)
-            out = np.full(self.n_outputs, np.nan)
+        with self._call_lock:
+            self.evaluations += 1
+            try:
+                # always a fresh array: XLA may keep (and reuse) a buffer a callback returns
+                out = np.array(self._evaluate(theta), dtype=np.float64, copy=True)
+                out = out.reshape(self.n_outputs)
+            except Exception as exc:  # noqa: BLE001  (a callback must not raise)
+                self._record(exc)
+                out = np.full(self.n_outputs, np.nan)
         return out
 
     def linearize(self, theta: Any) -> tuple[np.ndarray, np.ndarray]:
         """Outputs (n_outputs,) and Jacobian (n_outputs, n_params) at ``theta``, float64."""
         theta = np.asarray(theta, dtype=np.float64).reshape(self.n_params)
-        self.linearizations += 1
-        try:
-            out, jac = self._linearize(theta)
-            out = np.asarray(out).astype(np.float64).reshape(self.n_outputs)
-            jac = np.asarray(jac).astype(np.float64).reshape(self.n_outputs, self.n_params)
-        except Exception as exc:  # noqa: BLE001
-            self._record(exc)
-            out = np.full(self.n_outputs, np.nan)
-            jac = np.full((self.n_outputs, self.n_params), np.nan)
+        with self._call_lock:
+            self.linearizations += 1
+            try:
+                out, jac = self._linearize(theta)
+                out = np.array(out, dtype=np.float64, copy=True).reshape(self.n_outputs)
+                jac = np.array(jac, dtype=np.float64, copy=True).reshape(self.n_outputs,
+                                                                         self.n_params)
+            except Exception as exc:  # noqa: BLE001
+                self._record(exc)
+                out = np.full(self.n_outputs, np.nan)
+                jac = np.full((self.n_outputs, self.n_params), np.nan)
         return out, jac
 
     def _record(self, exc: BaseException) -> None:
@@ -175,12 +183,13 @@ def jax_function(n_params: int, n_outputs: int) -> Callable[[Any, Any], Any]:
 def bridged(model: ForwardModel) -> Iterator[Callable[[Any], Any]]:
     """Register ``model`` and yield a JAX function ``theta -> outputs`` for it.
 
-    The yielded function is a :class:`functools.partial` (a JAX pytree whose leaf is
-    the model's key), so it can be passed into jitted code as data: code jitted over
-    it is not recompiled for another model of the same shape. The model is
+    The yielded function is a :class:`jax.tree_util.Partial` (a pytree whose array
+    leaf is the model's key), so it can be passed into jitted code as data: code
+    jitted over it is not recompiled for another model of the same shape. The model is
     unregistered when the block ends; a function called after that returns NaN.
     """
     import jax.numpy as jnp
+    from jax.tree_util import Partial
 
     with _lock:
         key = next(_keys)
@@ -188,7 +197,7 @@ def bridged(model: ForwardModel) -> Iterator[Callable[[Any], Any]]:
     f = jax_function(model.n_params, model.n_outputs)
     key_array = jnp.asarray(key, dtype=jnp.int64)
     try:
-        yield functools.partial(_call, f, key_array)
+        yield Partial(_call, f, key_array)
     finally:
         with _lock:
             _models.pop(key, None)

@@ -57,9 +57,16 @@ DEFAULT_MAX_STEPS = 64
 # the η scan: points uniform in 1/η between these (within the parameter's bounds)
 SCAN_ETA = (1.02, 3.0)
 SCAN_POINTS = 24
-SMOOTHING_PER_ROW = 1.0 / 120.0
-# a parameter whose FD-step changes the image by less than this (relative to the
-# image's norm, ~20 float32 rounding steps) is not constrained by the image
+# a scan that would trace more than SCAN_PIXELS·SCAN_SPP samples per render runs on a
+# box-downsampled copy of at most SCAN_PIXELS pixels, at SCAN_SPP
+SCAN_PIXELS = 160 * 120
+SCAN_SPP = 1
+# pixel-integrated (spp > 1) fits run on a box-downsampled copy of at most this many pixels
+FIT_PIXELS = 320 * 240
+# fresh starts of the solver after a trust-region collapse (fits of several coefficients)
+RESTARTS = 2
+# a parameter whose 1 % change moves the image by less than this (relative to the
+# image's norm: ~20 float32 rounding steps) is not constrained by the image
 _SENSITIVITY_FLOOR = 20 * 2.0**-24
 _CORRELATION_WARN = 0.999
 
@@ -141,7 +148,6 @@ class FitResult:
     loss: str = "l2"
     fresnel: str = "schlick"
     spp: int = 1
-    smoothing: float = 0.0
     warnings: tuple[str, ...] = ()
 
     def __getitem__(self, name: str) -> float:
@@ -311,9 +317,9 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
         loss_scale: float | None = None,
         bounds: Mapping[str, tuple[float | None, float | None]] | None = None,
         scan: bool | str = "auto",
+        downsample: int | None = None,
         max_steps: int = DEFAULT_MAX_STEPS,
         seed: int = 0,
-        smoothing: float | None = None,
         progress: Callable[[FitStep], None] | None = None,
         throw: bool = True) -> FitResult:
     """Fit scene coefficients so that the course render matches ``target``.
@@ -331,10 +337,15 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
             (``mirror.kr:grey``) or one channel (``mirror.kr:g``).
         init: starting values ``{name: value}`` overriding the scene's (an RGB attribute
             takes one number or three).
-        solver: ``"lm"`` (default, optimistix ``LevenbergMarquardt``), ``"gauss-newton"``,
-            ``"dogleg"``, ``"bfgs"``, ``"adam"`` (an optax baseline), or an optimistix
-            solver object.
+        solver: ``"lm"`` (default: Levenberg–Marquardt composed of optimistix's
+            ``DampedNewtonDescent`` and ``ClassicalTrustRegion``, with a floor on the
+            damping), ``"gauss-newton"``, ``"dogleg"``, ``"bfgs"`` (optimistix's), ``"adam"``
+            (optax's, a first-order baseline), or an optimistix solver object. rtfit's
+            Gauss–Newton-type solvers use Cholesky/SVD linear solves: with jaxlib 0.10.2 a
+            QR solve (optimistix's default) of a Jacobian from a host callback sometimes
+            returns a wrong step.
         jacobian: ``"fd"`` (default) or ``"ad"``; see *Jacobians* below.
+        fd_step: a fixed relative central-difference step instead of the adaptive one.
         fresnel: ``"schlick"`` (the course) or ``"exact"`` (handout eq. 11).
         spp: samples per pixel of the model. None: 1 for a linear float target with a
             fixed exposure, 16 (pixel-integrated, like a camera) for 8-bit targets or
@@ -352,7 +363,14 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
             [0, 1], other colours ≥ 0); ``None`` leaves a side open.
         scan: ``"auto"``/True: before the solver, scan each fitted η over
             [1.02, 3.0] (within its bounds) at 24 points uniform in 1/η and start from
-            the best, which makes the fit global; False: start from ``init``.
+            the best, which makes the fit global; False: start from ``init``. A scan
+            that would be expensive (pixel-integrated models, large images) runs on a
+            box-downsampled copy of at most 160×120 pixels at 1 spp.
+        downsample: fit a k×k box-downsampled copy of the target (k must divide its
+            size). None: for pixel-integrated models (spp > 1) the smallest k that
+            leaves at most 320×240 pixels, else 1. A box-downsampled photo is exactly
+            the photo of a camera with k× larger pixels, so nothing is biased; the
+            result's ``render``, ``residual`` and ``mask`` have the fitted size.
         max_steps: the solver's step budget.
         seed: the sampler seed (the same for every render, so renders are deterministic).
         progress: called after each solver step with a :class:`FitStep` (step number,
@@ -375,18 +393,43 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
 
     Jacobians:
         When η changes, checker edges and object borders seen through the glass move.
-        Plain AD differentiates the smooth part of the image only: on refract.cfg at
-        320×240 d(Σ pixels)/dη is MEASURED_AD by AD and MEASURED_FD by central finite
-        differences. Renders are deterministic (pixel centres or a fixed seed), so
-        finite differences are exact up to float32 rounding and cost two renders per
-        parameter; the default is therefore ``"fd"`` (relative step 1e-3). ``"ad"``
-        (forward-mode Dr.Jit AD, one differentiated render per parameter) is exact for
-        smooth dependence such as kr, kd or Fresnel weights.
+        Plain AD differentiates the smooth part of the image only. Measured on
+        refract.cfg at 320×240 (``reference/bench/fitting.json``): d(Σ pixels)/dη is
+        913 by AD and 2388, 3118, 5495, 692, −4681, −10132 by central differences with
+        relative steps 3e-2 … 1e-4; the FD and AD Jacobian columns correlate by less
+        than 0.06, and ‖J_FD‖² grows as 1/h (1.3e5 … 1.1e8) because at one sample per
+        pixel every edge crossing is a jump. The loss near the solution is therefore a
+        fine staircase of edge flips, and what a Gauss–Newton step needs is the secant
+        at the scale of the remaining distance. ``"fd"`` (the default) gives exactly
+        that: renders are deterministic (pixel centres or a fixed seed), and the
+        central-difference step follows the solver, twice its last move, between
+        3e-4 and 2e-2 of the value (the first step uses 2e-2). Measured from
+        η₀ = 1.47 without the scan: adaptive FD 9 steps / 25 renders to |Δη| = 7e-6;
+        a fixed 1e-3 step 38 steps / 112 renders; AD 20 steps to 9e-5, and from
+        η₀ = 1.53 AD stalls 3e-2 away. ``"ad"`` (forward-mode Dr.Jit AD, one
+        differentiated render per parameter) is exact where dependence is smooth
+        (kr, kd, intensities: it gives the same fits there).
+
+    Convergence:
+        The solver ends when a step moves every parameter by less than 1e-5 of its
+        value, or when after a rejected step the next trial point is that close (the
+        trust region has collapsed, as MINPACK's ``xtol`` test), or when the loss can
+        no longer fall by 1 % of the noise variance s² (≈ 0.14 standard errors). With
+        several coefficients a collapse is followed by up to two fresh starts (one
+        staircase parameter must not freeze a smooth one). Speed (320×240, η from
+        25 % off, after warm-up, 2 cores): 7 steps, 49 renders, 1.7–1.9 s with LM.
 
     Uncertainty:
-        ``cov = s² (JᵀJ)⁻¹`` at the solution, with ``s² = Σψ²/(n − p)``; honest when
-        the residual is noise (the deterministic model adds none). A parameter whose
-        Jacobian column is below float32 resolution is *unconstrained*.
+        ``cov = s² (JᵀJ)⁻¹`` at the solution, s² = Σψ²/(n − q), with J from central
+        differences of 1 % (edges then move by about a pixel, so J is the derivative
+        of the pixel-integrated image rather than a sum of jumps); the exposure is one
+        of the q parameters. Calibration (tests): photo-like targets (16 spp model,
+        8-bit sRGB, noise 0.02) 10 of 10 seeds within 2 SE; kr under Gaussian noise
+        ≥ 8 of 10. On 1-spp targets with Gaussian noise η lands in a neighbouring
+        stair of the staircase more often than the SE says (5 of 10 within 2 SE at
+        120×90), so use pixel-integrated targets for error bars on η. A parameter
+        whose 1 % change moves the render by less than ~20 float32 rounding steps is
+        *unconstrained*; pairs correlated beyond 0.999 are reported too.
 
     Note:
         The bridge needs JAX's 64-bit mode; :func:`fit` switches it on for the process
@@ -423,6 +466,15 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
                   else _load_mask(mask, (height, width)))
     if spp is None:
         spp = PHOTO_SPP if (photo or exposure == "free") else 1
+    if downsample is None:
+        downsample = _factor(width, height, FIT_PIXELS) if spp > 1 else 1
+    elif not isinstance(downsample, int) or downsample < 1 or width % downsample \
+            or height % downsample:
+        raise ParameterError(f"downsample must be a positive integer dividing the target's "
+                             f"size {width}x{height}, not {downsample!r}")
+    if downsample > 1:
+        image, pixel_mask = _box(image, downsample), _box_mask(pixel_mask, downsample)
+        height, width = image.shape[:2]
 
     mi = _mitsuba.mitsuba()
     from rtfit.translate import to_mitsuba
@@ -444,21 +496,19 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
         used = target_flat[(weight > 0) & np.isfinite(target_flat)]
         top = float(np.percentile(used, 99)) if used.size else 1.0
         loss_scale = 0.02 * (top if top > 0 else 1.0)
-    if smoothing is None:
-        smoothing = default_smoothing(height)
-    spec = fs.Spec(tuple(fit_params), free_gain, loss, float(loss_scale), (height, width),
-                   float(smoothing))
+    spec = fs.Spec(tuple(fit_params), free_gain, loss, float(loss_scale))
     names = tuple(q.name for q in fit_params)
     initial = {q.name: float(v) for q, v in zip(fit_params, theta0, strict=True)}
     scans: dict[str, tuple[tuple[float, float], ...]] = {}
     history: list[float] = []
 
+    adaptive_fd = jacobian == "fd" and fd_step is None
     with bridge.bridged(model) as render_fn:
         import jax.numpy as jnp
 
         coords = _Coords(fit_params, free_gain)
         args = [render_fn, jnp.asarray(target_flat), jnp.asarray(weight),
-                jnp.ones(coords.size), spec]
+                jnp.ones(coords.size), jnp.asarray(float(loss_scale)), spec]
         theta = theta0.copy()
         log_gain = (_best_log_gain(model.evaluate(theta), target_flat, weight)
                     if free_gain else 0.0)
@@ -470,12 +520,28 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
             message = _nonfinite_message(model, target_flat, weight)
         else:
             if scan is True or (scan == "auto" and any(q.is_eta for q in fit_params)):
-                theta, log_gain = _scan_eta(model, fit_params, theta, log_gain, free_gain,
-                                            target_flat, weight, spec, scans)
+                if width * height * spp > SCAN_PIXELS * SCAN_SPP:
+                    # scan a box-downsampled copy with a cheap pixel-integrated model
+                    k = _factor(width, height, SCAN_PIXELS)
+                    s_img, s_mask = _box(image, k), _box_mask(pixel_mask, k)
+                    s_scene = mi.load_dict(to_mitsuba(scene, fresnel=fresnel, spp=SCAN_SPP,
+                                                      size=(width // k, height // k)))
+                    s_model = fm.RenderModel(mi, s_scene, mi.traverse(s_scene), fit_params,
+                                             base, s_img.shape[:2], None, spp=SCAN_SPP,
+                                             seed=seed)
+                    s_weight = np.repeat(s_mask.reshape(-1), 3).astype(np.float64)
+                    s_target = np.where(s_weight > 0, s_img.reshape(-1).astype(np.float64), 0.0)
+                else:  # cheap enough: scan with the model itself
+                    s_model, s_weight, s_target = model, weight, target_flat
+                theta, log_gain = _scan_eta(s_model, fit_params, theta, log_gain, free_gain,
+                                            s_target, s_weight, spec, scans)
+                if s_model is not model:
+                    model.renders += s_model.renders
+                    if free_gain:  # the gain at full resolution
+                        log_gain = _best_log_gain(model.evaluate(theta), target_flat, weight)
                 v = coords.v_of(theta, log_gain)
                 history.append(fs.loss_at(v, tuple(args)))
-            adaptive = jacobian == "fd" and fd_step is None
-            if adaptive:
+            if adaptive_fd:
                 model.adapt(theta, fm.FD_MAX * model.scale(theta))
             # precondition: unit-ish Jacobian columns in the solver's coordinates
             args[3] = jnp.asarray(coords.preconditioner(v, tuple(args)))
@@ -483,9 +549,14 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
             d = np.asarray(args[3])
             outcome = fs.run(
                 solver_obj, v * d, args, max_steps=max_steps,
-                on_step=None if progress is None else coords.progress(progress, d),
-                before_step=coords.adapter(model, d) if adaptive else None,
-                small_step=coords.small_step(model, d))
+                on_step=None if progress is None else coords.progress(progress, d, model),
+                before_step=coords.before_step(model, d, adaptive_fd,
+                                               fs.is_gauss_newton(solver_obj), target_flat,
+                                               weight, loss, float(loss_scale)),
+                small_step=coords.small_step(model, d) if fs.takes_steps(solver_obj) else None,
+                restarts=RESTARTS if coords.p > 1 else 0,
+                dof=max(int(np.count_nonzero(weight)) - coords.size, 0),
+                on_restart=coords.restarter(model, d) if adaptive_fd else None)
             v = outcome.y / d
             history += outcome.cost
             steps = outcome.steps
@@ -498,6 +569,8 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
         finite = bool(np.all(np.isfinite(v)))
         theta, log_gain = coords.split(v) if finite else (np.full(p, np.nan), math.nan)
         gain = math.exp(log_gain) if free_gain else 1.0
+        if adaptive_fd and finite:  # error bars from differences over ~a pixel of edge motion
+            model.adapt(theta, fm.FD_STATS * model.scale(theta))
         stats = _statistics(v, tuple(args), model, fit_params, spec, weight, target_flat)
 
     if finite:
@@ -507,9 +580,10 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
     r = (gain * final - target_flat) * weight
     n_used = int(np.count_nonzero(weight))
     rms = float(np.sqrt(np.sum(r * r) / max(n_used, 1)))
-    final_cost = fs.loss_value(fs.host_residual(final, gain, target_flat, weight, spec), loss,
-                               float(loss_scale))
-    given += stats["warnings"]
+    final_cost = fs.loss_value(r, loss, float(loss_scale))
+    for text in stats["correlated"]:
+        given.append(text)
+        warnings.warn(text, IdentifiabilityWarning, stacklevel=2)
     result = FitResult(
         names=names,
         estimates=types.MappingProxyType({n: float(v) for n, v in zip(names, theta,
@@ -541,7 +615,6 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
         loss=loss,
         fresnel=fresnel,
         spp=int(spp),
-        smoothing=float(smoothing),
         warnings=tuple(given),
     )
     return _report(result, throw)
@@ -554,9 +627,6 @@ def _report(result: FitResult, throw: bool) -> FitResult:
         if throw:
             raise IdentifiabilityError(text, result)
         warnings.warn(text, IdentifiabilityWarning, stacklevel=3)
-    for w in result.warnings:
-        if w.startswith("correlated:") and not throw:
-            warnings.warn(w.removeprefix("correlated: "), IdentifiabilityWarning, stacklevel=3)
     if not result.converged and throw:
         raise ConvergenceError(f"the fit did not converge: {result.message}", result)
     return result
@@ -583,9 +653,28 @@ def _check_size(scene: Scene, width: int, height: int, given: list[str]) -> None
     warnings.warn(text, TargetSizeWarning, stacklevel=3)
 
 
-def default_smoothing(height: int) -> float:
-    """σ (pixels) of the residual smoothing: 1 pixel per 120 image rows (2 at 240)."""
-    return SMOOTHING_PER_ROW * height
+def _factor(width: int, height: int, pixels: int) -> int:
+    """The smallest k dividing both sides with (W/k)·(H/k) ≤ pixels (1 if none does)."""
+    for k in range(1, min(width, height) + 1):
+        if width % k == 0 and height % k == 0 and (width // k) * (height // k) <= pixels:
+            return k
+    return 1
+
+
+def _box(image: np.ndarray, k: int) -> np.ndarray:
+    """Box-downsample (H, W, 3) by k (a pixel-integrated image stays pixel-integrated)."""
+    h, w = image.shape[0] // k, image.shape[1] // k
+    return image.reshape(h, k, w, k, 3).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
+
+
+def _box_mask(mask: np.ndarray, k: int) -> np.ndarray:
+    """A coarse pixel is used when all its k×k fine pixels are."""
+    h, w = mask.shape[0] // k, mask.shape[1] // k
+    out = mask.reshape(h, k, w, k).all(axis=(1, 3))
+    if not out.any():
+        raise ImageError(f"the mask selects no whole {k}x{k} block of pixels; use "
+                         f"downsample=1")
+    return out
 
 
 def _nonfinite_message(model: Any, target: np.ndarray, weight: np.ndarray) -> str:
@@ -596,6 +685,12 @@ def _nonfinite_message(model: Any, target: np.ndarray, weight: np.ndarray) -> st
         return (f"the residuals are not finite: the target has {bad} non-finite value(s) "
                 f"inside the mask")
     return "the residuals are not finite at the starting point"
+
+
+def fm_stats() -> float:
+    from rtfit import _fit_model as fm
+
+    return fm.FD_STATS
 
 
 class _Coords:
@@ -631,28 +726,62 @@ class _Coords:
         d = norms / self.PRECONDITION
         return np.where(np.isfinite(d) & (d > 0), d, 1.0)
 
-    def progress(self, callback: Callable[[FitStep], None],
-                 d: np.ndarray) -> Callable[[fs.StepInfo], None]:
+    def progress(self, callback: Callable[[FitStep], None], d: np.ndarray,
+                 model: Any) -> Callable[[fs.StepInfo], None]:
         names = [q.name for q in self.params]
 
         def report(info: fs.StepInfo) -> None:
             theta, log_gain = self.split(info.y / d)
             values = dict(zip(names, (float(t) for t in theta), strict=True))
             exposure = math.exp(log_gain) if self.free_gain else None
-            callback(FitStep(info.step, info.cost, values, exposure, info.seconds))
+            callback(FitStep(info.step, info.cost, values, exposure, info.seconds,
+                             model.renders))
 
         return report
 
-    def adapter(self, model: Any, d: np.ndarray) -> Callable[[np.ndarray, np.ndarray], None]:
-        """Before each step: FD steps as large as the solver's last move (adaptive FD)."""
+    def before_step(self, model: Any, d: np.ndarray, adaptive: bool, gauss_newton: bool,
+                    target: np.ndarray, weight: np.ndarray, loss: str,
+                    delta: float) -> Callable[[np.ndarray, np.ndarray, float], None]:
+        """Before each step: adaptive FD steps, and no Jacobian for a trial that fails.
 
-        def before(y_acc: np.ndarray, y_eval: np.ndarray) -> None:
-            if np.any(y_acc != y_eval):
-                t_acc, _ = self.split(y_acc / d)
-                t_eval, _ = self.split(y_eval / d)
-                model.adapt(t_eval, t_eval - t_acc)
+        FD steps are made as large as the solver's last move (twice it). And a
+        Gauss–Newton-type step discards the Jacobian of a trial point it rejects — as it
+        does whenever the loss there is not below the accepted one — so the model
+        renders the trial point first and skips its Jacobian renders in that case.
+        """
+        def before(y_acc: np.ndarray, y_eval: np.ndarray, accepted_loss: float) -> None:
+            if np.all(y_acc == y_eval):
+                model.skip_jacobian = None
+                return
+            t_acc, _ = self.split(y_acc / d)
+            t_eval, g_eval = self.split(y_eval / d)
+            if adaptive:
+                model.adapt(t_eval, 2.0 * (t_eval - t_acc))
+            if gauss_newton and math.isfinite(accepted_loss):
+                gain = math.exp(g_eval) if self.free_gain else 1.0
+                key = model.key_of(t_eval)
+
+                def fails(theta: np.ndarray, image: np.ndarray) -> bool:
+                    if model.key_of(theta) != key:
+                        return False
+                    r = (gain * image - target) * weight
+                    value = fs.loss_value(r, loss, delta)
+                    return value >= accepted_loss * (1 - 1e-10)
+
+                model.skip_jacobian = fails
+            else:
+                model.skip_jacobian = None
 
         return before
+
+    def restarter(self, model: Any, d: np.ndarray) -> Callable[[np.ndarray], None]:
+        """On a restart: FD steps back to the error-bar scale (see through a staircase)."""
+
+        def restart(y: np.ndarray) -> None:
+            theta, _ = self.split(y / d)
+            model.adapt(theta, fm_stats() * model.scale(theta))
+
+        return restart
 
     def small_step(self, model: Any, d: np.ndarray) -> Callable[[np.ndarray, np.ndarray], bool]:
         def small(y_a: np.ndarray, y_b: np.ndarray) -> bool:
@@ -674,6 +803,7 @@ class FitStep:
         values: ``name -> value`` at the last accepted point.
         exposure: the gain there (None when the exposure is fixed).
         seconds: time since the solver started.
+        renders: renders made so far (the scan's included).
     """
 
     step: int
@@ -681,6 +811,7 @@ class FitStep:
     values: Mapping[str, float]
     exposure: float | None
     seconds: float
+    renders: int = 0
 
 
 def _best_log_gain(render: np.ndarray, target: np.ndarray, weight: np.ndarray) -> float:
@@ -702,7 +833,7 @@ def _scan_eta(model: Any, params: Sequence[fp.Param], theta: np.ndarray, log_gai
     def loss_of(th: np.ndarray) -> tuple[float, float]:
         img = model.evaluate(th)
         lg = _best_log_gain(img, target, weight) if free_gain else log_gain
-        r = fs.host_residual(img, math.exp(lg), target, weight, spec)
+        r = (math.exp(lg) * img - target) * weight
         return fs.loss_value(r, spec.loss, spec.scale), lg
 
     best_loss, best_lg = loss_of(theta)
@@ -730,18 +861,12 @@ def _scan_eta(model: Any, params: Sequence[fp.Param], theta: np.ndarray, log_gai
 
 def _statistics(v: np.ndarray, args: Any, model: Any, params: Sequence[fp.Param],
                 spec: fs.Spec, weight: np.ndarray, target: np.ndarray) -> dict[str, Any]:
-    """Standard errors, correlations, conditioning and identifiability at ``y``.
-
-    With residual smoothing B the estimate is a weighted least-squares one, so the
-    covariance is the sandwich ``(JᵀJ)⁻¹ Jᵀ(s² B W Bᵀ)J (JᵀJ)⁻¹`` with J = dψ/dx of the
-    smoothed residual and s² from the unsmoothed residual; without smoothing that is
-    ``s²(JᵀJ)⁻¹``.
-    """
+    """Standard errors, correlations, conditioning and identifiability at ``v``."""
     p = len(params)
     q = p + (1 if spec.free_gain else 0)
     nan = np.full((q, q), np.nan)
     out: dict[str, Any] = {"stderr": [math.nan] * q, "covariance": nan, "correlation": nan,
-                           "condition": math.nan, "unconstrained": [], "warnings": []}
+                           "condition": math.nan, "unconstrained": [], "correlated": []}
     if not np.all(np.isfinite(v)):
         return out
     theta = fp.to_physical(v[:p], params)
@@ -752,9 +877,11 @@ def _statistics(v: np.ndarray, args: Any, model: Any, params: Sequence[fp.Param]
     raw = (gain * image - target) * weight
     if not (np.all(np.isfinite(jac)) and np.all(np.isfinite(raw))):
         return out
-    # identifiability: does one FD step of the parameter change the render measurably?
-    h = model.step_sizes(theta)
-    image_norm = float(np.linalg.norm(fs.host_residual(image, gain, 0.0, weight, spec)))
+    # identifiability: does a 1 % change of the parameter change the render by more than
+    # ~20 float32 rounding steps? (An FD column of a parameter without effect is rounding
+    # noise of exactly that size; an AD column is zero.)
+    h = fm_stats() * model.scale(theta)
+    image_norm = float(np.linalg.norm(gain * image * weight))
     unconstrained = []
     for j, prm in enumerate(params):
         change = float(np.linalg.norm(jac[:, j])) * h[j]
@@ -773,15 +900,7 @@ def _statistics(v: np.ndarray, args: Any, model: Any, params: Sequence[fp.Param]
     jtj = scaled.T @ scaled
     eig = np.linalg.eigvalsh(jtj)
     out["condition"] = float(eig[-1] / eig[0]) if eig[0] > 0 else math.inf
-    inv = np.linalg.pinv(jtj)
-    if spec.smoothing > 0:
-        h_, w_ = spec.shape
-        v = np.stack([fs.smooth(scaled[:, k].reshape(h_, w_, 3), spec.smoothing,
-                                np).reshape(-1) * weight for k in range(len(keep))], axis=1)
-        middle = s2 * (v.T @ v)
-        cov_s = inv @ middle @ inv
-    else:
-        cov_s = s2 * inv
+    cov_s = s2 * np.linalg.pinv(jtj)
     cov = np.full((q, q), np.nan)
     cov[np.ix_(keep, keep)] = cov_s / np.outer(norms, norms)
     diag = np.sqrt(np.clip(np.diag(cov), 0, None))
@@ -794,7 +913,7 @@ def _statistics(v: np.ndarray, args: Any, model: Any, params: Sequence[fp.Param]
     for a in range(q):
         for b in range(a + 1, q):
             if abs(corr[a, b]) > _CORRELATION_WARN:
-                out["warnings"].append(
+                out["correlated"].append(
                     f"{names[a]} and {names[b]} are not separately constrained "
                     f"(correlation {corr[a, b]:+.4f})")
     return out

@@ -11,13 +11,13 @@ Two translations share the geometry:
 Geometry: spheres are analytic ``sphere`` shapes, quads are ``rectangle`` shapes
 (affine ``to_world``, so their front normal is ``edge1 × edge2``) — or, when their
 material is a checker, two-triangle meshes whose uv are the checker coordinates —
-triangles are one-face meshes (PLY files in a content-addressed cache). An infinite plane becomes a *ring mesh*: a disc
-of concentric rings around the point below the camera whose radii grow
-geometrically up to 10⁷ times the camera height, so that it reaches beyond the
-horizon by far less than a pixel while vertices near the camera stay exact in
-float32 (one huge rectangle would misplace hits near the camera). Its uv are the
-plane's checker coordinates (SPEC 2.6). The sensor's far clip is set beyond the
-ring, so nothing clips the horizon.
+triangles are one-face meshes (PLY files in a content-addressed cache). An
+infinite plane becomes a *ring mesh*: a disc of concentric rings around the point
+below the camera whose radii grow geometrically up to 10⁷ times the camera
+height, so that it reaches beyond the horizon by far less than a pixel while
+vertices near the camera stay exact in float32 (one huge rectangle would misplace
+hits near the camera). Its uv are the plane's checker coordinates (SPEC 2.6). The
+sensor's far clip is set beyond the ring, so nothing clips the horizon.
 
 Emission: in :func:`to_mitsuba` an emissive material is rtfit's ``course_emissive``
 BSDF (its radiance, and checker, are read by the ``course`` integrator); the stock

@@ -16,6 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
     import numpy as np
 
     import rtfit
@@ -23,6 +25,7 @@ def run(args: argparse.Namespace) -> int:
     from rtfit.fit import make_photo_target
     from rtfit.imageio import write_image
     from rtfit.rendering import Renderer
+    from rtfit.scene import Image
 
     out = args.out
     try:
@@ -38,9 +41,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"rendered {name}.cfg: {r.width}x{r.height} in {s.seconds:.2f} s "
               f"({s.rays_per_second / 1e6:.1f} Mrays/s) -> {out / name}.png, {out / name}.exr")
 
-    # A photo-like target: η = 1.5, exposure 0.8, noise, 8-bit sRGB.
-    scene = rtfit.load_cfg(SCENES / "refract.cfg")
-    truth = Renderer(scene, size=(320, 240), spp=16).render(seed=7)
+    # A photo-like target: η = 1.5, exposure 0.8, noise, 8-bit sRGB, at 320×240.
+    scene = dataclasses.replace(rtfit.load_cfg(SCENES / "refract.cfg"), image=Image(320, 240))
+    truth = Renderer(scene, spp=16).render(seed=7)
     target = make_photo_target(truth, exposure=0.8, noise=0.01, seed=1)
     write_image(out / "target.png", target, transfer="srgb")
     print(f"target: refract.cfg at glass.eta = 1.5, exposure 0.8, noise 0.01, 8-bit sRGB "
@@ -48,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     result = rtfit.fit(scene, out / "target.png", params=["glass.eta"],
                        init={"glass.eta": 1.3}, exposure="free")
     eta, se = result.estimates["glass.eta"], result.stderr["glass.eta"]
-    print(f"fit from glass.eta = 1.3: {eta:.4f} ± {se:.4f} (exposure {result.exposure:.3f}); "
+    print(f"fit from glass.eta = 1.3: {eta:.5f} ± {se:.2g} (exposure {result.exposure:.3f}); "
           f"{result.steps} steps, {result.renders} renders, {result.seconds:.1f} s")
     write_image(out / "fit.png", np.clip(result.render * result.exposure, 0, None),
                 transfer="srgb")
