@@ -6,12 +6,12 @@ display needed); every figure is written atomically.
 
 from __future__ import annotations
 
-import os
 import pathlib
-import tempfile
 from typing import Any
 
 import numpy as np
+
+from rtfit import _atomic
 
 CHART_ETAS = (1.33, 1.5, 2.42)
 
@@ -68,15 +68,8 @@ def fresnel_summary(etas: tuple[float, ...] = CHART_ETAS, samples: int = 9001) -
 def save(fig: Any, path: pathlib.Path, dpi: int = 110) -> None:
     """Save a figure atomically (temporary file in the same directory, then replace)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    try:
+    with _atomic.replacing(path) as tmp:
         fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _figure(width: float, height: float) -> Any:

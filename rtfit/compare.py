@@ -73,10 +73,8 @@ from __future__ import annotations
 
 import dataclasses
 import gc
-import json
 import os
 import pathlib
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -84,6 +82,7 @@ from typing import Any
 
 import numpy as np
 
+from rtfit import _atomic
 from rtfit import scene as sc
 from rtfit._compare_stats import AGREE, IDENTICAL, Batches, compare_batches, public
 from rtfit.errors import CompareError, RtfitError
@@ -180,16 +179,7 @@ def _jsonable(x: Any) -> Any:
 
 def _write_json(path: pathlib.Path, data: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=2, ensure_ascii=False, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    _atomic.write_json(path, data, ensure_ascii=False, allow_nan=False)
 
 
 def _load(scene_or_path: sc.Scene | str | os.PathLike[str]) -> sc.Scene:

@@ -122,13 +122,23 @@ def _pick(mid: Any, items: list[_Material], attr: str, default: Any) -> Any:
     return value
 
 
-def _flag(mid: Any, items: list[_Material], test: Any) -> Any:
-    """Mask of lanes whose material (among ``items``) satisfies ``test(bsdf)``."""
-    chosen = [m.index for m in items if test(m.bsdf)]
+def _among(mid: Any, items: list[_Material]) -> Any:
+    """Mask of lanes whose material is one of ``items``."""
     mask = mi.Bool(False)
-    for i in chosen:
-        mask |= mid == i
+    for m in items:
+        mask |= mid == m.index
     return mask
+
+
+def _checker_colour(mid: Any, items: list[_Material], uv: Any, base: str, odd_attr: str) -> Any:
+    """``base`` of the material ``mid``, or ``odd_attr`` on the odd cells of its checker."""
+    colour = _pick(mid, items, base, mi.Color3f(0.0))
+    checkered = [m for m in items if m.bsdf.has_checker]
+    if not checkered:
+        return colour
+    size = _pick(mid, checkered, "check_size", mi.Float(1.0))
+    odd = plugins.checker_odd(uv, size) & _among(mid, checkered)
+    return dr.select(odd, _pick(mid, checkered, odd_attr, mi.Color3f(0.0)), colour)
 
 
 class _Camera:
@@ -340,7 +350,7 @@ class CourseIntegrator(mi.SamplingIntegrator):
             emissive = t.by_code.get(plugins.EMISSIVE, [])
             if emissive:
                 is_e = hit & (code == plugins.EMISSIVE)
-                L += dr.select(is_e, w * self._emitted(mid, emissive, uv), 0.0)
+                L += dr.select(is_e, w * _checker_colour(mid, emissive, uv, "radiance", "radiance2"), 0.0)
 
             local = t.by_code.get(plugins.LOCAL, [])
             if local:
@@ -419,24 +429,10 @@ class CourseIntegrator(mi.SamplingIntegrator):
             c = dr.gather(mi.Point3f, t.sphere_centre, sid, hit)
             si.n = dr.select(hit & (inv_r > 0), (si.p - c) * inv_r, n0)
 
-    def _emitted(self, mid: Any, items: list[_Material], uv: Any) -> Any:
-        radiance = _pick(mid, items, "radiance", mi.Color3f(0.0))
-        checkered = [m for m in items if m.bsdf.has_checker]
-        if not checkered:
-            return radiance
-        size = _pick(mid, checkered, "check_size", mi.Float(1.0))
-        odd = plugins.checker_odd(uv, size) & _flag(mid, checkered, lambda b: True)
-        return dr.select(odd, _pick(mid, checkered, "radiance2", mi.Color3f(0.0)), radiance)
-
     def _local(self, scene: mi.Scene, t: _SceneTables, si: Any, d: Any, mid: Any,
                items: list[_Material], uv: Any, active: Any) -> tuple[Any, Any]:
         """Ambient plus shadow-tested point and directional lights; no recursion."""
-        kd = _pick(mid, items, "kd", mi.Color3f(0.0))
-        checkered = [m for m in items if m.bsdf.has_checker]
-        if checkered:
-            size = _pick(mid, checkered, "check_size", mi.Float(1.0))
-            odd = plugins.checker_odd(uv, size) & _flag(mid, checkered, lambda b: True)
-            kd = dr.select(odd, _pick(mid, checkered, "kd2", mi.Color3f(0.0)), kd)
+        kd = _checker_colour(mid, items, uv, "kd", "kd2")
         N = si.n
         Ns = dr.select(dr.dot(d, N) < 0, N, -N)
         V = -d
@@ -445,7 +441,7 @@ class CourseIntegrator(mi.SamplingIntegrator):
             explicit = [m for m in items if not m.bsdf.ka_follows_kd]
             ka = kd
             if explicit:
-                ka = dr.select(_flag(mid, explicit, lambda b: True),
+                ka = dr.select(_among(mid, explicit),
                                _pick(mid, explicit, "ka", mi.Color3f(0.0)), kd)
             I += ka * t.ambient.radiance
         glossy = any(m.bsdf.glossy for m in items)

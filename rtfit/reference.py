@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
+from rtfit import _atomic
 from rtfit.errors import ReferenceProgramError, RtfitError
 
 if TYPE_CHECKING:
@@ -120,10 +121,8 @@ def build(force: bool = False) -> pathlib.Path:
             "(install g++ or set CXX)"
         )
     BINARY.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=BINARY.parent, prefix=f".{BINARY.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        proc = subprocess.run(build_command(tmp), capture_output=True, text=True)
+    with _atomic.replacing(BINARY, suffix=".tmp") as tmp:
+        proc = subprocess.run(build_command(str(tmp)), capture_output=True, text=True)
         if proc.returncode != 0:
             lines = [ln for ln in proc.stderr.splitlines() if "error" in ln.lower()]
             first = (lines or proc.stderr.strip().splitlines() or ["(no output)"])[0]
@@ -131,10 +130,6 @@ def build(force: bool = False) -> pathlib.Path:
                 f"building the reference program failed ({shlex.join(build_command())}): {first}"
             )
         os.chmod(tmp, 0o755)
-        os.replace(tmp, BINARY)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return BINARY
 
 
@@ -232,7 +227,6 @@ def regenerate(root: pathlib.Path | None = None, *, fresnel: str = "schlick") ->
         The files written.
     """
     import hashlib
-    import json
 
     from rtfit.imageio import write_image
 
@@ -268,15 +262,7 @@ def regenerate(root: pathlib.Path | None = None, *, fresnel: str = "schlick") ->
         "images": images,
     }
     path = out_dir / "manifest.json"
-    fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=".manifest.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(manifest, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    _atomic.write_json(path, manifest)
     written.append(path)
     return written
 

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from rtfit import _atomic
 from rtfit import scene as sc
 from rtfit.errors import TranslationError
 
@@ -138,15 +139,8 @@ def _mesh_file(name: str, vertices: np.ndarray, faces: np.ndarray,
         if t is not None:
             params["vertex_texcoords"] = t.ravel()
         params.update()
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".ply")
-        os.close(fd)
-        try:
-            mesh.write_ply(tmp)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with _atomic.replacing(path) as tmp:
+            mesh.write_ply(str(tmp))
     return {"type": "ply", "filename": str(path), "face_normals": True}
 
 

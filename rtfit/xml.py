@@ -5,10 +5,10 @@ from __future__ import annotations
 import os
 import pathlib
 import shutil
-import tempfile
 from typing import Any
 from xml.sax.saxutils import quoteattr
 
+from rtfit import _atomic
 from rtfit.errors import TranslationError
 
 _TAGS = {
@@ -116,13 +116,5 @@ def write_xml(scene_dict: dict, path: str | os.PathLike) -> pathlib.Path:
         target.mkdir(exist_ok=True)
         for src, name in meshes.items():
             shutil.copyfile(src, target / name)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    _atomic.write_text(path, text)
     return path

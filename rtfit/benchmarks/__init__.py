@@ -10,12 +10,12 @@ that a test can check the benchmark runs end to end.
 from __future__ import annotations
 
 import importlib
-import json
 import os
 import pathlib
 import platform
-import tempfile
 from typing import Any
+
+from rtfit import _atomic
 
 NAMES = ("integrator", "reference", "fitting")
 
@@ -43,25 +43,11 @@ def machine_info() -> dict[str, Any]:
 def write_json(path: pathlib.Path, data: dict[str, Any]) -> None:
     """Write ``data`` as JSON atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    _atomic.write_json(path, data, sort_keys=True)
 
 
 def save_figure(fig: Any, path: pathlib.Path) -> None:
     """Save a matplotlib figure atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    try:
+    with _atomic.replacing(path) as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight")
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise

@@ -10,14 +10,13 @@ unconstrained (the JSON is still written); 1 for bad input.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import sys
-import tempfile
 import warnings
 from typing import Any
 
+from rtfit import _atomic
 from rtfit.errors import ParameterError
 
 METHODS = ("lm", "gauss-newton", "dogleg", "bfgs", "adam")
@@ -132,16 +131,7 @@ def write_json_atomic(path: str, data: dict[str, Any]) -> None:
     directory = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(directory):
         raise ImageError(f"{path}: the directory {directory} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".rtfit-", suffix=".json.tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    _atomic.write_json(path, data)
 
 
 def _progress(step: Any) -> None:
