@@ -350,7 +350,8 @@ class CourseIntegrator(mi.SamplingIntegrator):
             emissive = t.by_code.get(plugins.EMISSIVE, [])
             if emissive:
                 is_e = hit & (code == plugins.EMISSIVE)
-                L += dr.select(is_e, w * _checker_colour(mid, emissive, uv, "radiance", "radiance2"), 0.0)
+                radiance = _checker_colour(mid, emissive, uv, "radiance", "radiance2")
+                L += dr.select(is_e, w * radiance, 0.0)
 
             local = t.by_code.get(plugins.LOCAL, [])
             if local:
