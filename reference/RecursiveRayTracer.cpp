@@ -92,6 +92,7 @@ struct Object {
     Real radius = 1;
     vec3 N;         // front normal (plane, quad, triangle)
     std::string material_name;
+    std::string name;   // the name statement's, or the default sphere0, quad1, ...
     int line = 0;
     int material = -1;
 };
@@ -102,6 +103,7 @@ struct Light {
     vec3 direction;     // directional light: unit direction the light travels
     vec3 intensity;
     bool inverse_square = false;
+    std::string name;   // the name statement's, or the default light0, light1, ...
 };
 
 struct Scene {
@@ -159,12 +161,17 @@ private:
     void light(const std::vector<Token> &toks);
     void material(const std::vector<Token> &toks);
     void object(const std::vector<Token> &toks);
+    // The statement's name (or the default PREFIXn), claimed in the shared namespace.
+    std::string named(std::map<std::string, std::vector<Token>> &a, const std::string &prefix);
+    void claim(const std::string &name);
 
     std::string filename_;
     std::string text_;
     int line_ = 0;
     Scene scene_;
     std::map<std::string, int> header_seen_;
+    std::map<std::string, int> kind_count_;  // default names count per kind
+    std::map<std::string, int> names_;       // name -> line first used
 };
 
 static bool validName(const std::string &s) {
@@ -348,7 +355,8 @@ void Parser::light(const std::vector<Token> &toks) {
     Light l;
     if (toks[1].text == "point") {
         auto a = attributes(toks, 2, {{"position", K_VEC3}, {"intensity", K_RGB},
-                                      {"falloff", K_WORD}});
+                                      {"falloff", K_WORD}, {"name", K_NAME}});
+        l.name = named(a, "light");
         require(a, {"position", "intensity"}, "point light");
         l.position = vec(a["position"]);
         l.intensity = vec(a["intensity"]);
@@ -358,7 +366,9 @@ void Parser::light(const std::vector<Token> &toks) {
             else if (f != "none") fail("falloff must be none or inverse_square, got '" + f + "'");
         }
     } else if (toks[1].text == "directional") {
-        auto a = attributes(toks, 2, {{"direction", K_VEC3}, {"intensity", K_RGB}});
+        auto a = attributes(toks, 2, {{"direction", K_VEC3}, {"intensity", K_RGB},
+                                      {"name", K_NAME}});
+        l.name = named(a, "light");
         require(a, {"direction", "intensity"}, "directional light");
         l.directional = true;
         vec3 d = vec(a["direction"]);
@@ -371,14 +381,36 @@ void Parser::light(const std::vector<Token> &toks) {
     scene_.lights.push_back(l);
 }
 
+void Parser::claim(const std::string &name) {
+    if (name == "camera" || name == "background" || name == "ambient" || name == "integrator")
+        fail("the name '" + name + "' is reserved");
+    if (names_.count(name))
+        fail("duplicate name '" + name + "' (first used at line " +
+             std::to_string(names_[name]) + ")");
+    names_[name] = line_;
+}
+
+std::string Parser::named(std::map<std::string, std::vector<Token>> &a,
+                          const std::string &prefix) {
+    std::string name = prefix + std::to_string(kind_count_[prefix]++);
+    if (a.count("name")) {
+        name = a["name"][0].text;
+        if (!validName(name)) fail("'" + name + "' is not a valid name");
+    }
+    claim(name);
+    return name;
+}
+
 void Parser::material(const std::vector<Token> &toks) {
     if (toks.size() < 2) fail("material needs a name and a type");
     Material m;
     m.name = toks[1].text;
     m.line = line_;
     if (!validName(m.name)) fail("'" + m.name + "' is not a valid material name");
+
     for (const Material &other : scene_.materials)
         if (other.name == m.name) fail("duplicate material name '" + m.name + "'");
+    claim(m.name);
     if (toks.size() < 3) fail("material needs a type");
     const std::string &type = toks[2].text;
     auto checker = [&](std::map<std::string, std::vector<Token>> &a, const char *key2) {
@@ -438,7 +470,8 @@ void Parser::object(const std::vector<Token> &toks) {
     const std::string &kw = toks[0].text;
     if (kw == "sphere") {
         auto a = attributes(toks, 1, {{"center", K_VEC3}, {"radius", K_POS},
-                                      {"material", K_NAME}});
+                                      {"material", K_NAME}, {"name", K_NAME}});
+        o.name = named(a, "sphere");
         require(a, {"center", "radius", "material"}, "sphere");
         o.kind = Object::Sphere;
         o.a = vec(a["center"]);
@@ -446,7 +479,8 @@ void Parser::object(const std::vector<Token> &toks) {
         o.material_name = a["material"][0].text;
     } else if (kw == "plane") {
         auto a = attributes(toks, 1, {{"point", K_VEC3}, {"normal", K_VEC3},
-                                      {"material", K_NAME}});
+                                      {"material", K_NAME}, {"name", K_NAME}});
+        o.name = named(a, "plane");
         require(a, {"point", "normal", "material"}, "plane");
         o.kind = Object::Plane;
         o.a = vec(a["point"]);
@@ -456,7 +490,8 @@ void Parser::object(const std::vector<Token> &toks) {
         o.material_name = a["material"][0].text;
     } else if (kw == "quad") {
         auto a = attributes(toks, 1, {{"corner", K_VEC3}, {"edge1", K_VEC3}, {"edge2", K_VEC3},
-                                      {"material", K_NAME}});
+                                      {"material", K_NAME}, {"name", K_NAME}});
+        o.name = named(a, "quad");
         require(a, {"corner", "edge1", "edge2", "material"}, "quad");
         o.kind = Object::Quad;
         o.a = vec(a["corner"]);
@@ -468,7 +503,8 @@ void Parser::object(const std::vector<Token> &toks) {
         o.material_name = a["material"][0].text;
     } else {  // triangle
         auto a = attributes(toks, 1, {{"v0", K_VEC3}, {"v1", K_VEC3}, {"v2", K_VEC3},
-                                      {"material", K_NAME}});
+                                      {"material", K_NAME}, {"name", K_NAME}});
+        o.name = named(a, "triangle");
         require(a, {"v0", "v1", "v2", "material"}, "triangle");
         o.kind = Object::Triangle;
         o.a = vec(a["v0"]);

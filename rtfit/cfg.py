@@ -31,34 +31,25 @@ Where the format leaves a choice, this parser decides as follows:
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 import os
 import re
+import types
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
-from rtfit.errors import CfgError
+from rtfit import scene as sc
+from rtfit.errors import CfgError, SceneError
 from rtfit.scene import (
     MATERIAL_TYPES,
-    BlinnPhong,
     Camera,
-    Checker,
-    Diffuse,
-    DirectionalLight,
-    Emissive,
     Image,
     Material,
     Object,
-    PerfectSpecular,
-    Plane,
-    PointLight,
-    Quad,
     Scene,
-    SpecularRefraction,
-    Sphere,
-    Triangle,
 )
 
 __all__ = ["parse_cfg", "load_cfg", "dump_cfg", "STATEMENTS"]
@@ -70,12 +61,10 @@ STATEMENTS = (
 )
 _HEADERS = ("image", "camera", "background", "ambient", "max_depth")
 _REQUIRED = ("image", "camera")
-_LIGHT_TYPES = ("point", "directional")
-_FALLOFFS = ("none", "inverse_square")
-_MAX_IMAGE = 16384
-_MAX_DEPTH = 64
-_PARALLEL_SINE = 1e-7  # below this sine, two directions count as parallel
-_UNIT_TOLERANCE = 4 * 2.220446049250313e-16
+_LIGHT_CLASSES = {cls.type: cls for cls in sc.LIGHT_CLASSES}
+_MATERIAL_CLASSES = {cls.type: cls for cls in sc.MATERIAL_CLASSES}
+_OBJECT_CLASSES = {cls.kind: cls for cls in sc.OBJECT_CLASSES}
+_LIGHT_TYPES = tuple(_LIGHT_CLASSES)
 
 _NUMBER_RE = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 _INTEGER_RE = re.compile(r"[+-]?[0-9]+")
@@ -87,15 +76,13 @@ _TOKEN_RE = re.compile(r"[^ \t]+")
 # --------------------------------------------------------------------------- tokens
 
 
-@dataclass(frozen=True)
-class _Token:
+class _Token(NamedTuple):
     text: str
     line: int
     column: int
 
 
-@dataclass(frozen=True)
-class _Line:
+class _Line(NamedTuple):
     number: int
     tokens: list[_Token]
     end_column: int  # the column just past the last token
@@ -186,9 +173,9 @@ class _Kind:
 
 def _number(p: _Parser, tok: _Token, what: str) -> float:
     text = tok.text
-    if _NONFINITE_RE.fullmatch(text):
-        raise p.error(f"{_quote(text)} is not a finite number (for {what})", tok)
     if not _NUMBER_RE.fullmatch(text):
+        if _NONFINITE_RE.fullmatch(text):
+            raise p.error(f"{_quote(text)} is not a finite number (for {what})", tok)
         raise p.error(f"{_quote(text)} is not a number (for {what})", tok)
     value = float(text)
     if not math.isfinite(value):
@@ -196,29 +183,17 @@ def _number(p: _Parser, tok: _Token, what: str) -> float:
     return value
 
 
-def _real(p: _Parser, tok: _Token, what: str) -> float:
-    return _number(p, tok, what)
+def _ruled(rule: Callable[[float], str | None]) -> Callable[[_Parser, _Token, str], float]:
+    """A number converter that applies one of the model's range rules (rtfit.scene)."""
 
+    def convert(p: _Parser, tok: _Token, what: str) -> float:
+        value = _number(p, tok, what)
+        reason = rule(value)
+        if reason:
+            raise p.error(f"{_quote(tok.text)} is out of range: {what} {reason}", tok)
+        return value
 
-def _nonneg(p: _Parser, tok: _Token, what: str) -> float:
-    value = _number(p, tok, what)
-    if value < 0:
-        raise p.error(f"{_quote(tok.text)} is out of range: {what} must be >= 0", tok)
-    return value
-
-
-def _positive(p: _Parser, tok: _Token, what: str) -> float:
-    value = _number(p, tok, what)
-    if not value > 0:
-        raise p.error(f"{_quote(tok.text)} is out of range: {what} must be > 0", tok)
-    return value
-
-
-def _degrees(p: _Parser, tok: _Token, what: str) -> float:
-    value = _number(p, tok, what)
-    if not 0 < value < 180:
-        raise p.error(f"{_quote(tok.text)} is out of range: {what} must lie in 0 < DEG < 180", tok)
-    return value
+    return convert
 
 
 def _integer(low: int, high: int) -> Callable[[_Parser, _Token, str], int]:
@@ -248,91 +223,44 @@ def _word(choices: Sequence[str]) -> Callable[[_Parser, _Token, str], str]:
 
 def _name(p: _Parser, tok: _Token, what: str) -> str:
     if not _NAME_RE.fullmatch(tok.text):
+        noun = "material name" if what in ("material name", "'material'") else "name"
         raise p.error(
-            f"{_quote(tok.text)} is not a valid material name: a NAME is a letter or '_' "
+            f"{_quote(tok.text)} is not a valid {noun}: a NAME is a letter or '_' "
             "followed by letters, digits, '_' or '-'", tok,
         )
     return tok.text
 
 
-VEC3 = _Kind(3, "3 numbers", _real)
-RGB = _Kind(3, "3 numbers >= 0", _nonneg)
-POS = _Kind(1, "a number > 0", _positive)
-DEG = _Kind(1, "an angle in degrees", _degrees)
-FALLOFF = _Kind(1, "'none' or 'inverse_square'", _word(_FALLOFFS), numeric=False)
-NAME = _Kind(1, "a material name", _name, numeric=False)
+def _parser_kind(kind: sc.Kind) -> _Kind:
+    """The parser's reading of a value kind declared in the scene schema."""
+    if kind.name == "word":
+        return _Kind(kind.arity, kind.noun, _word(kind.choices), numeric=False)
+    if kind.name == "name":
+        return _Kind(kind.arity, kind.noun, _name, numeric=False)
+    assert kind.rule is not None
+    return _Kind(kind.arity, kind.noun, _ruled(kind.rule))
 
-# Attribute tables: name -> (kind, required).
-_CAMERA = {"eye": (VEC3, True), "lookat": (VEC3, True), "up": (VEC3, True), "fovy": (DEG, True)}
-_LIGHTS = {
-    "point": {"position": (VEC3, True), "intensity": (RGB, True), "falloff": (FALLOFF, False)},
-    "directional": {"direction": (VEC3, True), "intensity": (RGB, True)},
-}
-_MATERIALS = {
-    "diffuse": {
-        "kd": (RGB, True), "ka": (RGB, False), "kd2": (RGB, False), "check_size": (POS, False),
-    },
-    "blinn_phong": {
-        "kd": (RGB, True), "ks": (RGB, True), "shininess": (POS, True), "ka": (RGB, False),
-        "kd2": (RGB, False), "check_size": (POS, False),
-    },
-    "perfect_specular": {"kr": (RGB, True)},
-    "specular_refraction": {"eta": (POS, True)},
-    "emissive": {"radiance": (RGB, True), "radiance2": (RGB, False), "check_size": (POS, False)},
-}
-assert tuple(_MATERIALS) == MATERIAL_TYPES
-_OBJECTS = {
-    "sphere": {"center": (VEC3, True), "radius": (POS, True), "material": (NAME, True)},
-    "plane": {"point": (VEC3, True), "normal": (VEC3, True), "material": (NAME, True)},
-    "quad": {
-        "corner": (VEC3, True), "edge1": (VEC3, True), "edge2": (VEC3, True),
-        "material": (NAME, True),
-    },
-    "triangle": {
-        "v0": (VEC3, True), "v1": (VEC3, True), "v2": (VEC3, True), "material": (NAME, True),
-    },
-}
-_CHECKER_OBJECTS = ("plane", "quad")
+
+RGB = _parser_kind(sc.RGB_KIND)
+_NAME_ATTRIBUTE = (_Kind(1, "a name", _name, numeric=False), False)
+
+
+def _table(cls: type, named: bool) -> dict[str, tuple[_Kind, bool]]:
+    """Attribute name -> (how to read it, required), from the class's schema."""
+    table = {key: (_parser_kind(a.kind), a.required) for key, a in sc.schema(cls).items()}
+    if named:
+        table["name"] = _NAME_ATTRIBUTE
+    return table
+
+
+_CAMERA = _table(Camera, named=False)
+_LIGHTS = {t: _table(cls, named=True) for t, cls in _LIGHT_CLASSES.items()}
+_MATERIALS = {t: _table(cls, named=False) for t, cls in _MATERIAL_CLASSES.items()}
+_OBJECTS = {k: _table(cls, named=True) for k, cls in _OBJECT_CLASSES.items()}
 
 
 def _looks_numeric(text: str) -> bool:
     return text[0] in "0123456789+-." or bool(_NONFINITE_RE.fullmatch(text))
-
-
-# --------------------------------------------------------------------------- vectors
-
-
-def _unit(v: tuple[float, float, float]) -> tuple[float, float, float] | None:
-    """``v`` scaled to unit length (overflow-safe), or None for the zero vector."""
-    m = max(abs(c) for c in v)
-    if m == 0:
-        return None
-    s = tuple(c / m for c in v)
-    h = math.hypot(*s)
-    return (s[0] / h, s[1] / h, s[2] / h)
-
-
-def _normalised(v: tuple[float, float, float]) -> tuple[float, float, float] | None:
-    """``v`` with unit length; kept as written when it already has unit length."""
-    m = max(abs(c) for c in v)
-    if m == 0:
-        return None
-    if m <= 1 and abs(math.hypot(*v) - 1) <= _UNIT_TOLERANCE:
-        return v
-    return _unit(v)
-
-
-def _sine(a: tuple[float, float, float], b: tuple[float, float, float]) -> float:
-    """The sine of the angle between the non-zero vectors ``a`` and ``b``."""
-    ua, ub = _unit(a), _unit(b)
-    assert ua is not None and ub is not None
-    return math.hypot(
-        ua[1] * ub[2] - ua[2] * ub[1], ua[2] * ub[0] - ua[0] * ub[2], ua[0] * ub[1] - ua[1] * ub[0]
-    )
-
-
-def _sub(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, ...]:
-    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
 
 
 # --------------------------------------------------------------------------- parser
@@ -349,8 +277,11 @@ class _Parser:
         self.filename = filename
         self.headers: dict[str, tuple[Any, _Line]] = {}
         self.lights: list[Any] = []
-        self.materials: dict[str, tuple[Material, _Token, bool]] = {}  # name -> (m, tok, checker)
+        self.materials: dict[str, tuple[Material, _Token]] = {}
         self.objects: list[tuple[Object, _Token]] = []  # with the token of its material name
+        self.names: dict[str, tuple[str, int]] = {}  # name -> (what, line)
+        self.statements: dict[str, int] = dict.fromkeys(STATEMENTS, 0)
+        self.kind_counts: dict[str, int] = {}
 
     def error(self, reason: str, tok: _Token) -> CfgError:
         return CfgError(reason, self.filename, tok.line, tok.column)
@@ -437,6 +368,56 @@ class _Parser:
         return f"unknown attribute {_quote(text)} for {what}" + (
             hint or f"; expected {_one_of(list(table))}")
 
+    def model(self, cls: type, values: dict[str, Any], blame: _Token, **extra: Any) -> Any:
+        """``cls(**values)``; the model's own checks have been made token by token already."""
+        try:
+            return cls(**values, **extra)
+        except SceneError as exc:  # a rule the token checks above do not cover
+            raise self.error(str(exc), blame) from None
+
+    def units(self, cls: type, a: dict[str, _Attr], statement: str) -> None:
+        """Normalise direction attributes; the zero vector is an error at its key."""
+        for key, spec in sc.schema(cls).items():
+            if spec.unit and key in a:
+                unit = sc.normalised(a[key].value)
+                if unit is None:
+                    raise self.error(f"{statement} {_quote(key)} is the zero vector", a[key].key)
+                a[key].value = unit
+
+    def claim(self, name: str, what: str, tok: _Token) -> None:
+        """Record ``name`` in the shared namespace of materials, lights and objects."""
+        if name in sc.RESERVED_NAMES:
+            raise self.error(f"the name {_quote(name)} is reserved: "
+                             f"{_one_of(sc.RESERVED_NAMES)} name rtfit's own objects", tok)
+        if name in self.names:
+            first_what, first_line = self.names[name]
+            if what == first_what == "material":
+                raise self.error(f"duplicate material name {_quote(name)} "
+                                 f"(first defined at line {first_line})", tok)
+            raise self.error(f"duplicate name {_quote(name)}: the {first_what} at line "
+                             f"{first_line} has it already", tok)
+        self.names[name] = (what, tok.line)
+
+    def default_name(self, prefix: str) -> str:
+        n = self.kind_counts.get(prefix, 0)
+        self.kind_counts[prefix] = n + 1
+        return f"{prefix}{n}"
+
+    def own_name(self, line: _Line, a: dict[str, _Attr], prefix: str, what: str) -> str:
+        """The statement's explicit or default name, claimed in the namespace."""
+        default = self.default_name(prefix)
+        if "name" in a:
+            name = a.pop("name")
+            self.claim(name.value, what, self.value_token(line, name.key))
+            return name.value
+        self.claim(default, what, line.tokens[0])
+        return default
+
+    @staticmethod
+    def value_token(line: _Line, key: _Token) -> _Token:
+        """The token after attribute key ``key`` (the first of its values)."""
+        return line.tokens[line.tokens.index(key) + 1]
+
     # ----------------------------------------------------------------- statements
 
     def statement(self, line: _Line) -> None:
@@ -444,36 +425,30 @@ class _Parser:
         name = keyword.text
         if name not in STATEMENTS:
             raise self.error(_unknown("statement", name, STATEMENTS), keyword)
+        self.statements[name] += 1
         if name in _HEADERS:
             if name in self.headers:
                 first = self.headers[name][1].number
                 raise self.error(f"repeated statement {_quote(name)} (first given at line {first})",
                                  keyword)
             self.headers[name] = (getattr(self, "s_" + name)(line), line)
+        elif name in _OBJECTS:
+            self.s_object(line)
         else:
             getattr(self, "s_" + name)(line)
 
     def s_image(self, line: _Line) -> Image:
-        kind = _Kind(2, "2 integers, width and height", _integer(1, _MAX_IMAGE))
+        kind = _Kind(2, "2 integers, width and height", _integer(1, sc.MAX_IMAGE))
         w, h = self.positional(line, kind, 2, "the image size")
         return Image(w, h)
 
     def s_camera(self, line: _Line) -> Camera:
         kw = line.tokens[0]
         a = self.attributes(line, 1, _CAMERA, kw, "'camera'")
-        eye, lookat, up = a["eye"].value, a["lookat"].value, a["up"].value
-        forward = _sub(lookat, eye)
-        if forward == (0.0, 0.0, 0.0):
-            raise self.error("camera 'lookat' equals 'eye': the view direction is undefined",
-                             a["lookat"].key)
-        if not all(math.isfinite(c) for c in forward):
-            raise self.error("camera 'lookat' - 'eye' overflows", a["lookat"].key)
-        if up == (0.0, 0.0, 0.0):
-            raise self.error("camera 'up' is the zero vector", a["up"].key)
-        if _sine(forward, up) < _PARALLEL_SINE:
-            raise self.error("camera 'up' is parallel to the view direction 'lookat' - 'eye'",
-                             a["up"].key)
-        return Camera(eye, lookat, up, a["fovy"].value)
+        problem = sc.camera_problem(a["eye"].value, a["lookat"].value, a["up"].value)
+        if problem:
+            raise self.error(problem[1], a[problem[0]].key)
+        return self.model(Camera, {k: v.value for k, v in a.items()}, kw)
 
     def s_background(self, line: _Line) -> tuple[float, ...]:
         return tuple(self.positional(line, RGB, 3, "'background'"))
@@ -482,7 +457,7 @@ class _Parser:
         return tuple(self.positional(line, RGB, 3, "'ambient'"))
 
     def s_max_depth(self, line: _Line) -> int:
-        kind = _Kind(1, "an integer", _integer(0, _MAX_DEPTH))
+        kind = _Kind(1, "an integer", _integer(0, sc.MAX_DEPTH))
         return self.positional(line, kind, 1, "'max_depth'")[0]
 
     def s_light(self, line: _Line) -> None:
@@ -493,15 +468,12 @@ class _Parser:
         kind = type_tok.text
         if kind not in _LIGHTS:
             raise self.error(_unknown("light type", kind, _LIGHT_TYPES), type_tok)
+        cls = _LIGHT_CLASSES[kind]
         a = self.attributes(line, 2, _LIGHTS[kind], type_tok, f"'light {kind}'")
-        if kind == "point":
-            falloff = a["falloff"].value if "falloff" in a else "none"
-            self.lights.append(PointLight(a["position"].value, a["intensity"].value, falloff))
-        else:
-            direction = _normalised(a["direction"].value)
-            if direction is None:
-                raise self.error("light 'direction' is the zero vector", a["direction"].key)
-            self.lights.append(DirectionalLight(direction, a["intensity"].value))
+        self.units(cls, a, "light")
+        name = self.own_name(line, a, "light", "light")
+        self.lights.append(self.model(cls, {k: v.value for k, v in a.items()}, type_tok,
+                                      name=name))
 
     def s_material(self, line: _Line) -> None:
         toks = line.tokens
@@ -517,82 +489,35 @@ class _Parser:
         mtype = type_tok.text
         if mtype not in _MATERIALS:
             raise self.error(_unknown("material type", mtype, MATERIAL_TYPES), type_tok)
-        if name in self.materials:
-            first = self.materials[name][1].line
-            raise self.error(f"duplicate material name {_quote(name)} "
-                             f"(first defined at line {first})", name_tok)
+        cls = _MATERIAL_CLASSES[mtype]
+        self.claim(name, "material", name_tok)
         a = self.attributes(line, 3, _MATERIALS[mtype], type_tok, f"{mtype} material '{name}'")
-        checker = self.checker(a, "radiance2" if mtype == "emissive" else "kd2")
-        v = {k: attr.value for k, attr in a.items()}
-        material: Material
-        if mtype == "diffuse":
-            material = Diffuse(name, v["kd"], v.get("ka"), checker)
-        elif mtype == "blinn_phong":
-            material = BlinnPhong(name, v["kd"], v["ks"], v["shininess"], v.get("ka"), checker)
-        elif mtype == "perfect_specular":
-            material = PerfectSpecular(name, v["kr"])
-        elif mtype == "specular_refraction":
-            material = SpecularRefraction(name, v["eta"])
-        else:
-            material = Emissive(name, v["radiance"], checker)
-        self.materials[name] = (material, name_tok, checker is not None)
+        self.checker(cls, a)
+        material = self.model(cls, {k: v.value for k, v in a.items()}, type_tok, name=name)
+        self.materials[name] = (material, name_tok)
 
-    def checker(self, a: dict[str, _Attr], color_key: str) -> Checker | None:
-        has_color, has_size = color_key in a, "check_size" in a
-        if has_color and not has_size:
-            raise self.error(f"{_quote(color_key)} needs 'check_size' (a checker takes both)",
-                             a[color_key].key)
-        if has_size and not has_color:
-            raise self.error(f"'check_size' needs {_quote(color_key)} (a checker takes both)",
-                             a["check_size"].key)
-        return Checker(a[color_key].value, a["check_size"].value) if has_color else None
+    def checker(self, cls: type, a: dict[str, _Attr]) -> None:
+        """A checker's attributes come together (``kd2``/``radiance2`` with ``check_size``)."""
+        members = [k for k, s in sc.schema(cls).items() if s.group == "checker"]
+        given = [k for k in members if k in a]
+        if given and len(given) != len(members):
+            have = given[0]
+            lack = next(k for k in members if k not in a)
+            raise self.error(f"{_quote(have)} needs {_quote(lack)} (a checker takes both)",
+                             a[have].key)
 
-    def _object(self, line: _Line) -> dict[str, _Attr]:
+    def s_object(self, line: _Line) -> None:
         kw = line.tokens[0]
-        return self.attributes(line, 1, _OBJECTS[kw.text], kw, _quote(kw.text))
-
-    def s_sphere(self, line: _Line) -> None:
-        a = self._object(line)
-        self.objects.append((Sphere(a["center"].value, a["radius"].value, a["material"].value),
-                             self.material_token(line, a)))
-
-    def s_plane(self, line: _Line) -> None:
-        a = self._object(line)
-        normal = _normalised(a["normal"].value)
-        if normal is None:
-            raise self.error("plane 'normal' is the zero vector", a["normal"].key)
-        self.objects.append((Plane(a["point"].value, normal, a["material"].value),
-                             self.material_token(line, a)))
-
-    def s_quad(self, line: _Line) -> None:
-        a = self._object(line)
-        e1, e2 = a["edge1"].value, a["edge2"].value
-        for key, edge in (("edge1", e1), ("edge2", e2)):
-            if edge == (0.0, 0.0, 0.0):
-                raise self.error(f"quad {_quote(key)} is the zero vector", a[key].key)
-        if _sine(e1, e2) < _PARALLEL_SINE:
-            raise self.error("quad 'edge2' is parallel to 'edge1': the quad has no area",
-                             a["edge2"].key)
-        self.objects.append((Quad(a["corner"].value, e1, e2, a["material"].value),
-                             self.material_token(line, a)))
-
-    def s_triangle(self, line: _Line) -> None:
-        a = self._object(line)
-        v0, v1, v2 = a["v0"].value, a["v1"].value, a["v2"].value
-        e1, e2 = _sub(v1, v0), _sub(v2, v0)
-        if not all(math.isfinite(c) for c in e1 + e2):
-            raise self.error("triangle edges overflow: coordinates too large", line.tokens[0])
-        zero = (0.0, 0.0, 0.0)
-        if e1 == zero or e2 == zero or _sub(v2, v1) == zero or _sine(e1, e2) < _PARALLEL_SINE:
-            raise self.error("'triangle' has zero area: v0, v1 and v2 are collinear or repeated",
-                             line.tokens[0])
-        self.objects.append((Triangle(v0, v1, v2, a["material"].value),
-                             self.material_token(line, a)))
-
-    @staticmethod
-    def material_token(line: _Line, a: dict[str, _Attr]) -> _Token:
-        key = a["material"].key
-        return line.tokens[line.tokens.index(key) + 1]
+        cls = _OBJECT_CLASSES[kw.text]
+        a = self.attributes(line, 1, _OBJECTS[kw.text], kw, _quote(kw.text))
+        self.units(cls, a, kw.text)
+        values = {k: v.value for k, v in a.items() if k != "name"}
+        problem = sc.geometry_problem(kw.text, values)
+        if problem:
+            raise self.error(problem[1], a[problem[0]].key if problem[0] else kw)
+        material_tok = self.value_token(line, a["material"].key)
+        name = self.own_name(line, a, kw.text, kw.text)
+        self.objects.append((self.model(cls, values, kw, name=name), material_tok))
 
     # ----------------------------------------------------------------- whole file
 
@@ -602,8 +527,8 @@ class _Parser:
             if obj.material not in self.materials:
                 raise self.error(f"undefined material {_quote(obj.material)}"
                                  + _suggest(obj.material, names), tok)
-            _, _, has_checker = self.materials[obj.material]
-            if has_checker and obj.kind not in _CHECKER_OBJECTS:
+            material, _ = self.materials[obj.material]
+            if material.checker is not None and obj.kind not in sc.CHECKER_OBJECTS:
                 raise self.error(
                     f"material {_quote(obj.material)} has a checker, which is allowed on planes "
                     f"and quads only, not on a {obj.kind}", tok,
@@ -622,9 +547,10 @@ class _Parser:
             ambient=h.get("ambient", (0.0, 0.0, 0.0)),
             max_depth=h.get("max_depth", 5),
             lights=tuple(self.lights),
-            materials=tuple(m for m, _, _ in self.materials.values()),
+            materials=tuple(m for m, _ in self.materials.values()),
             objects=tuple(o for o, _ in self.objects),
             filename=None if self.filename == "<string>" else self.filename,
+            statements=types.MappingProxyType(self.statements),
         )
 
 
@@ -710,41 +636,28 @@ def _vec(v: Sequence[float]) -> str:
     return " ".join(_num(c) for c in v)
 
 
-def _material_line(m: Material) -> str:
-    head = f"material {m.name} {m.type}"
-    if isinstance(m, (Diffuse, BlinnPhong)):
-        parts = [f"kd {_vec(m.kd)}"]
-        if isinstance(m, BlinnPhong):
-            parts += [f"ks {_vec(m.ks)}", f"shininess {_num(m.shininess)}"]
-        if m.ka is not None:
-            parts.append(f"ka {_vec(m.ka)}")
-        if m.checker is not None:
-            parts.append(f"kd2 {_vec(m.checker.color2)} check_size {_num(m.checker.size)}")
-    elif isinstance(m, PerfectSpecular):
-        parts = [f"kr {_vec(m.kr)}"]
-    elif isinstance(m, SpecularRefraction):
-        parts = [f"eta {_num(m.eta)}"]
-    elif isinstance(m, Emissive):
-        parts = [f"radiance {_vec(m.radiance)}"]
-        if m.checker is not None:
-            parts.append(f"radiance2 {_vec(m.checker.color2)} check_size {_num(m.checker.size)}")
-    else:
-        raise TypeError(f"not a material: {m!r}")
-    return " ".join([head, *parts])
+def _attributes(item: Any, skip: Sequence[str] = ()) -> list[str]:
+    """``key value…`` for every attribute of ``item`` that differs from its default."""
+    parts = []
+    for f in dataclasses.fields(item):
+        spec = f.metadata.get("cfg")
+        value = getattr(item, f.name)
+        if spec is None or f.name in skip or value is None:
+            continue
+        if not spec.required and value == f.default:
+            continue
+        if spec.kind.numeric:
+            text = _num(value) if spec.kind.arity == 1 else _vec(value)
+        else:
+            text = str(value)
+        parts.append(f"{f.name} {text}")
+    return parts
 
 
-def _object_line(o: Object) -> str:
-    if isinstance(o, Sphere):
-        body = f"center {_vec(o.center)} radius {_num(o.radius)}"
-    elif isinstance(o, Plane):
-        body = f"point {_vec(o.point)} normal {_vec(o.normal)}"
-    elif isinstance(o, Quad):
-        body = f"corner {_vec(o.corner)} edge1 {_vec(o.edge1)} edge2 {_vec(o.edge2)}"
-    elif isinstance(o, Triangle):
-        body = f"v0 {_vec(o.v0)} v1 {_vec(o.v1)} v2 {_vec(o.v2)}"
-    else:
-        raise TypeError(f"not an object: {o!r}")
-    return f"{o.kind} {body} material {o.material}"
+def _with_name(parts: list[str], item: Any, default: str) -> str:
+    if item.name != default:
+        parts.append(f"name {item.name}")
+    return " ".join(parts)
 
 
 def dump_cfg(scene: Scene) -> str:
@@ -774,28 +687,25 @@ def dump_cfg(scene: Scene) -> str:
     c = scene.camera
     lines = [
         f"image {int(scene.image.width)} {int(scene.image.height)}",
-        f"camera eye {_vec(c.eye)} lookat {_vec(c.lookat)} up {_vec(c.up)} fovy {_num(c.fovy)}",
+        " ".join(["camera", *_attributes(c)]),
         f"background {_vec(scene.background)}",
         f"ambient {_vec(scene.ambient)}",
         f"max_depth {int(scene.max_depth)}",
     ]
     if scene.lights:
         lines.append("")
-    for light in scene.lights:
-        if isinstance(light, PointLight):
-            text = f"light point position {_vec(light.position)} intensity {_vec(light.intensity)}"
-            if light.falloff != "none":
-                text += f" falloff {light.falloff}"
-        elif isinstance(light, DirectionalLight):
-            text = (f"light directional direction {_vec(light.direction)} "
-                    f"intensity {_vec(light.intensity)}")
-        else:
-            raise TypeError(f"not a light: {light!r}")
-        lines.append(text)
+    for i, light in enumerate(scene.lights):
+        lines.append(_with_name(["light", light.type, *_attributes(light)], light, f"light{i}"))
     if scene.materials:
         lines.append("")
-    lines += [_material_line(m) for m in scene.materials]
+    for m in scene.materials:
+        lines.append(" ".join(["material", m.name, m.type, *_attributes(m)]))
     if scene.objects:
         lines.append("")
-    lines += [_object_line(o) for o in scene.objects]
+    counts: dict[str, int] = {}
+    for o in scene.objects:
+        n = counts.get(o.kind, 0)
+        counts[o.kind] = n + 1
+        parts = [o.kind, *_attributes(o, skip=("material",)), f"material {o.material}"]
+        lines.append(_with_name(parts, o, f"{o.kind}{n}"))
     return "\n".join(lines) + "\n"

@@ -202,8 +202,7 @@ def _with_background(scene: sc.Scene, rgb: sc.RGB) -> sc.Scene:
 
 def _without_emission(scene: sc.Scene) -> sc.Scene:
     mats = tuple(dataclasses.replace(m, radiance=(0.0, 0.0, 0.0),
-                                     checker=None if m.checker is None else
-                                     dataclasses.replace(m.checker, color2=(0.0, 0.0, 0.0)))
+                                     radiance2=None if m.radiance2 is None else (0.0, 0.0, 0.0))
                  if isinstance(m, sc.Emissive) else m for m in scene.materials)
     return dataclasses.replace(scene, materials=mats)
 

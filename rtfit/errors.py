@@ -34,6 +34,10 @@ class CfgError(RtfitError, ValueError):
         super().__init__(f"{self.filename}:{line}:{column}: {reason}")
 
 
+class SceneError(RtfitError, ValueError):
+    """Raised when a scene model built in Python breaks a rule of the .cfg format (SPEC 1)."""
+
+
 class ImageError(RtfitError, OSError):
     """Raised when an image cannot be read or written, or does not match what is needed."""
 

@@ -477,9 +477,9 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
         height, width = image.shape[:2]
 
     mi = _mitsuba.mitsuba()
-    from rtfit.translate import to_mitsuba
+    from rtfit.translate import load, to_mitsuba
 
-    mi_scene = mi.load_dict(to_mitsuba(scene, fresnel=fresnel, spp=spp, size=(width, height)))
+    mi_scene = load(to_mitsuba(scene, fresnel=fresnel, spp=spp, size=(width, height)))
     mi_params = mi.traverse(mi_scene)
     fit_params = fp.resolve(scene, params, bounds, available=set(mi_params.keys()))
     theta0 = fp.initial_values(scene, fit_params, init)
@@ -524,7 +524,7 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
                     # scan a box-downsampled copy with a cheap pixel-integrated model
                     k = _factor(width, height, SCAN_PIXELS)
                     s_img, s_mask = _box(image, k), _box_mask(pixel_mask, k)
-                    s_scene = mi.load_dict(to_mitsuba(scene, fresnel=fresnel, spp=SCAN_SPP,
+                    s_scene = load(to_mitsuba(scene, fresnel=fresnel, spp=SCAN_SPP,
                                                       size=(width // k, height // k)))
                     s_model = fm.RenderModel(mi, s_scene, mi.traverse(s_scene), fit_params,
                                              base, s_img.shape[:2], None, spp=SCAN_SPP,

@@ -53,7 +53,7 @@ class _Material:
 class _SceneTables:
     """What the kernel needs to know about a scene, gathered by shape id."""
 
-    def __init__(self, scene: mi.Scene):
+    def __init__(self, scene: mi.Scene, planes: frozenset[str] = frozenset()):
         shapes = scene.shapes()
         ids = [int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(s))[0]) for s in shapes]
         size = max(ids, default=0) + 1
@@ -62,6 +62,10 @@ class _SceneTables:
         shape_material = np.zeros(size, dtype=np.uint32)
         centre = np.zeros((3, size), dtype=np.float64)
         inv_radius = np.zeros(size, dtype=np.float64)
+        # planes: the two world axes that are their checker coordinates (SPEC 2.6)
+        plane_u = np.zeros(size, dtype=np.uint32)
+        plane_v = np.zeros(size, dtype=np.uint32)
+        is_plane = np.zeros(size, dtype=bool)
         for sid, shape in zip(ids, shapes, strict=True):
             bsdf = shape.bsdf()
             if not isinstance(bsdf, (plugins.CourseLocal, plugins.CourseMirror,
@@ -78,7 +82,17 @@ class _SceneTables:
                 m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64)[..., 0]
                 centre[:, sid] = m[:3, 3]
                 inv_radius[sid] = 1.0 / np.linalg.norm(m[:3, 0])
+            if shape.id() in planes:
+                m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64)[..., 0]
+                normal = m[:3, 2] / np.linalg.norm(m[:3, 2])
+                drop = max(range(3), key=lambda i: (abs(normal[i]), -i))
+                plane_u[sid], plane_v[sid] = (i for i in range(3) if i != drop)
+                is_plane[sid] = True
         self.shape_material = mi.UInt32(shape_material)
+        self.any_plane = bool(is_plane.any())
+        self.is_plane = mi.Bool(is_plane)
+        self.plane_u = mi.UInt32(plane_u)
+        self.plane_v = mi.UInt32(plane_v)
         self.any_sphere = bool(inv_radius.any())
         self.sphere_centre = mi.Point3f(*centre)
         self.sphere_inv_radius = mi.Float(inv_radius)
@@ -216,6 +230,7 @@ class CourseIntegrator(mi.SamplingIntegrator):
         if self.branching not in BRANCHING_MODES:
             raise ValueError(f"course: branching must be deterministic or stochastic, "
                              f"not {self.branching!r}")
+        self.planes = frozenset(str(props.get("planes", "")).split())
         self.count_rays = False
         self.ray_counts: tuple[Any, Any] | None = None
 
@@ -260,7 +275,7 @@ class CourseIntegrator(mi.SamplingIntegrator):
             spp = sensor.sampler().sample_count()
         seed = int(seed[0] if hasattr(seed, "__len__") else seed)
         width, height = (int(v) for v in sensor.film().crop_size())
-        tables = _SceneTables(scene)
+        tables = _SceneTables(scene, self.planes)
         camera = _Camera(sensor)
 
         x, y = pixel_samples(width, height, spp, seed)
@@ -346,6 +361,14 @@ class CourseIntegrator(mi.SamplingIntegrator):
             N = si.n
 
             uv = si.uv  # checker coordinates (rtfit's translation puts them in the uv)
+            if t.any_plane:  # planes: two world coordinates of the hit point
+                on_plane = dr.gather(mi.Bool, t.is_plane, sid, hit)
+                iu = dr.gather(mi.UInt32, t.plane_u, sid, hit)
+                iv = dr.gather(mi.UInt32, t.plane_v, sid, hit)
+                p = si.p
+                pu = dr.select(iu == 0, p.x, dr.select(iu == 1, p.y, p.z))
+                pv = dr.select(iv == 0, p.x, dr.select(iv == 1, p.y, p.z))
+                uv = dr.select(on_plane, mi.Point2f(pu, pv), uv)
 
             emissive = t.by_code.get(plugins.EMISSIVE, [])
             if emissive:

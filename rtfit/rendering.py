@@ -60,7 +60,7 @@ class Renderer:
                  max_depth: int | None = None, variant: str | None = None,
                  size: tuple[int, int] | None = None):
         from rtfit import _mitsuba
-        from rtfit.translate import to_mitsuba
+        from rtfit.translate import load, to_mitsuba
 
         if int(spp) < 1:
             raise RenderError(f"spp must be at least 1, not {spp}")
@@ -68,7 +68,7 @@ class Renderer:
         self.spp = int(spp)
         self.mi = _mitsuba.mitsuba(variant)
         try:
-            self.mi_scene = self.mi.load_dict(to_mitsuba(
+            self.mi_scene = load(to_mitsuba(
                 self.scene, fresnel=fresnel, branching=branching, max_depth=max_depth,
                 spp=self.spp, size=size))
         except RtfitError:

@@ -1,4 +1,4 @@
-"""Translate a parsed .cfg scene into Mitsuba scene dictionaries.
+"""Translate a parsed .cfg scene into Mitsuba scenes.
 
 Two translations share the geometry:
 
@@ -8,156 +8,137 @@ Two translations share the geometry:
   ``roughplastic``, ``conductor``, ``dielectric``, area emitters, ``path``) for
   comparisons with physically based transport.
 
-Geometry: spheres are analytic ``sphere`` shapes, quads are ``rectangle`` shapes
-(affine ``to_world``, so their front normal is ``edge1 × edge2``) — or, when their
-material is a checker, two-triangle meshes whose uv are the checker coordinates —
-triangles are one-face meshes (PLY files in a content-addressed cache). An
-infinite plane becomes a *ring mesh*: a disc of concentric rings around the point
-below the camera whose radii grow geometrically up to 10⁷ times the camera
-height, so that it reaches beyond the horizon by far less than a pixel while
-vertices near the camera stay exact in float32 (one huge rectangle would misplace
-hits near the camera). Its uv are the plane's checker coordinates (SPEC 2.6). The
+Each is built in two steps: a *description* (:func:`course_description`,
+:func:`stock_description`) — plain dicts in Mitsuba's ``load_dict`` form, except
+that meshes are ``{"type": "mesh", "vertices", "faces", "uv"}`` entries holding
+float64 arrays — and its instantiation (:func:`instantiate`), which builds the
+meshes in memory (``mi.Mesh``) and the materials they need. Translation writes no
+files; ``rtfit convert`` writes the description as XML with PLY files
+(:mod:`rtfit.xml`).
+
+Ids are the scene's names (SPEC 1): materials (``glass``), lights (``light0``),
+objects (``sphere0``, ``floor``), the sensor ``camera``, the emitters
+``background`` and ``ambient`` and the ``integrator``; ``mi.traverse`` therefore
+shows ``glass.eta``, ``light0.intensity``, ``sphere0.to_world``, ``quad0.vertex_positions``,
+``camera.to_world``. :func:`mitsuba_values` gives the Mitsuba value of every
+fittable parameter (SPEC 4) of a scene under those keys. Load with
+``mi.load_dict(d, optimize=False)`` (as :func:`load` does) to keep one Mitsuba
+shape per object: Mitsuba merges meshes that share a material otherwise.
+
+Geometry: spheres are analytic ``sphere`` shapes; quads are two-triangle meshes
+whose uv are the checker coordinates (s·|edge1|, t·|edge2|) (SPEC 2.6) and
+triangles one-face meshes. An infinite plane is, for the ``course`` integrator, a
+``disk`` whose ``to_world`` maps the unit disk onto the plane (columns R·t1, R·t2,
+the unit normal; translation the plane's point); the integrator, told the plane
+ids by its ``planes`` property, intersects the exact unbounded plane. Stock
+integrators get a *ring mesh* instead: concentric rings around the point below
+the camera whose radii grow geometrically up to 10⁷ times the camera height, so
+that it reaches the horizon to far less than a pixel while vertices near the
+camera stay exact in float32; its uv are the plane's checker coordinates. The
 sensor's far clip is set beyond the ring, so nothing clips the horizon.
 
 Emission: in :func:`to_mitsuba` an emissive material is rtfit's ``course_emissive``
 BSDF (its radiance, and checker, are read by the ``course`` integrator); the stock
 translation uses ``area`` emitters with ``checkerboard`` radiance.
-
-Ids: materials keep their .cfg names (so ``mi.traverse`` shows ``glass.eta``),
-lights are ``light0``, ``light1``… in file order, the background emitter is
-``background``, the ambient light ``ambient``, and objects ``obj<N>_<kind>``.
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import pathlib
-import tempfile
 from typing import Any
 
 import numpy as np
 
-from rtfit import _atomic
+from rtfit import modes
 from rtfit import scene as sc
 from rtfit.errors import TranslationError
 
 RING_SEGMENTS = 96
 RING_GROWTH = 1.25
 RING_REACH = 1e7  # outer radius in units of the camera's height above the plane
+PLANE_DISK_REACH = 1e7  # the course disk's radius in units of the camera's distance to it
 FAR_CLIP = 1e12
-FRESNEL_MODES = ("schlick", "exact")
-BRANCHING_MODES = ("deterministic", "stochastic")
-_RESERVED = ("background", "ambient", "sensor", "integrator")
+SENSOR_ID = "camera"
+INTEGRATOR_ID = "integrator"
+MATERIAL_PLUGINS = {
+    "diffuse": "course_diffuse",
+    "blinn_phong": "course_blinn_phong",
+    "perfect_specular": "course_mirror",
+    "specular_refraction": "course_glass",
+    "emissive": "course_emissive",
+}
+LIGHT_PLUGINS = {"point": "course_point", "directional": "course_directional"}
 
 
-def _check_modes(fresnel: str, branching: str) -> None:
-    if fresnel not in FRESNEL_MODES:
-        raise TranslationError(
-            f"fresnel must be one of {', '.join(FRESNEL_MODES)}, not {fresnel!r}")
-    if branching not in BRANCHING_MODES:
-        raise TranslationError(
-            f"branching must be one of {', '.join(BRANCHING_MODES)}, not {branching!r}")
-
-
-def _check_ids(scene: sc.Scene) -> None:
-    for m in scene.materials:
-        if m.name in _RESERVED or m.name.startswith(("light", "obj")) and m.name[-1:].isdigit():
-            raise TranslationError(
-                f"material name {m.name!r} clashes with an id rtfit gives to Mitsuba objects "
-                f"({', '.join(_RESERVED)}, lightN, objN_*); rename it")
+# --------------------------------------------------------------------------- helpers
 
 
 def _size(scene: sc.Scene, size: tuple[int, int] | None) -> tuple[int, int]:
     if size is None:
         return scene.image.width, scene.image.height
     w, h = (int(size[0]), int(size[1]))
-    if not (1 <= w <= 16384 and 1 <= h <= 16384):
-        raise TranslationError(f"image size must be 1..16384 in each axis, not {w}x{h}")
+    if not (1 <= w <= sc.MAX_IMAGE and 1 <= h <= sc.MAX_IMAGE):
+        raise TranslationError(f"image size must be 1..{sc.MAX_IMAGE} in each axis, not {w}x{h}")
     return w, h
+
+
+def _depth(scene: sc.Scene, max_depth: int | None) -> int:
+    depth = scene.max_depth if max_depth is None else max_depth
+    if isinstance(depth, bool) or not isinstance(depth, int) or not 0 <= depth <= sc.MAX_DEPTH:
+        raise TranslationError(f"max_depth must be an integer 0..{sc.MAX_DEPTH}, not {depth!r}")
+    return depth
+
+
+def x_fov(fovy: float, width: int, height: int) -> float:
+    """Mitsuba's horizontal field of view (degrees) for a vertical ``fovy`` and an aspect."""
+    return math.degrees(2.0 * math.atan(math.tan(math.radians(fovy) / 2.0) * width / height))
+
+
+def camera_to_world(camera: sc.Camera) -> Any:
+    import mitsuba as mi
+
+    return mi.ScalarTransform4f().look_at(origin=list(camera.eye), target=list(camera.lookat),
+                                          up=list(camera.up))
 
 
 def sensor_dict(scene: sc.Scene, *, spp: int = 1, size: tuple[int, int] | None = None) -> dict:
     """A perspective sensor: vertical ``fovy``, box-filtered film, far clip beyond the planes."""
-    import mitsuba as mi
-
     w, h = _size(scene, size)
-    cam = scene.camera
     return {
         "type": "perspective",
         "fov_axis": "y",
-        "fov": float(cam.fovy),
+        "fov": float(scene.camera.fovy),
         "near_clip": 1e-4,
         "far_clip": FAR_CLIP,
-        "to_world": mi.ScalarTransform4f().look_at(
-            origin=list(cam.eye), target=list(cam.lookat), up=list(cam.up)),
+        "to_world": camera_to_world(scene.camera),
         "film": {"type": "hdrfilm", "width": w, "height": h, "pixel_format": "rgb",
                  "rfilter": {"type": "box"}},
         "sampler": {"type": "independent", "sample_count": int(spp)},
     }
 
 
-def _rectangle_to_world(q: sc.Quad) -> Any:
-    """Affine map of Mitsuba's [-1, 1]² rectangle onto corner + s·edge1 + t·edge2."""
-    import mitsuba as mi
-
-    c, e1, e2 = (np.array(v, dtype=np.float64) for v in (q.corner, q.edge1, q.edge2))
-    n = np.cross(e1, e2)
+def _frame(normal: sc.Vec3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An orthonormal frame (t1, t2, n) with n the unit ``normal`` and t1 × t2 = n."""
+    n = np.array(normal, dtype=np.float64)
     n /= np.linalg.norm(n)
-    m = np.eye(4)
-    m[:3, 0] = e1 / 2
-    m[:3, 1] = e2 / 2
-    m[:3, 2] = n
-    m[:3, 3] = c + (e1 + e2) / 2
-    return mi.ScalarTransform4f(m.tolist())
+    helper = np.eye(3)[int(np.argmin(np.abs(n)))]
+    t1 = np.cross(helper, n)
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(n, t1)
+    return t1, t2, n
 
 
-def mesh_cache_dir() -> pathlib.Path:
-    """Where translated meshes are kept as PLY files (``$RTFIT_CACHE`` or the temp dir)."""
-    root = os.environ.get("RTFIT_CACHE") or os.path.join(tempfile.gettempdir(), "rtfit-cache")
-    return pathlib.Path(root) / "meshes"
-
-
-def _mesh_file(name: str, vertices: np.ndarray, faces: np.ndarray,
-               uv: np.ndarray | None = None) -> dict:
-    """A ``ply`` shape dict for a mesh, written once into the cache (content-addressed)."""
+def plane_disk_to_world(p: sc.Plane, eye: sc.Vec3) -> Any:
+    """The ``to_world`` of the disk that stands in for plane ``p`` (course translation)."""
     import mitsuba as mi
 
-    v = np.ascontiguousarray(vertices, dtype=np.float32)
-    f = np.ascontiguousarray(faces, dtype=np.uint32)
-    t = None if uv is None else np.ascontiguousarray(uv, dtype=np.float32)
-    digest = hashlib.sha1(v.tobytes() + f.tobytes() + (b"" if t is None else t.tobytes()))
-    path = mesh_cache_dir() / f"{digest.hexdigest()}.ply"
-    if not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        mesh = mi.Mesh(name, vertex_count=len(v), face_count=len(f), has_vertex_normals=False,
-                       has_vertex_texcoords=t is not None)
-        params = mi.traverse(mesh)
-        params["vertex_positions"] = v.ravel()
-        params["faces"] = f.ravel()
-        if t is not None:
-            params["vertex_texcoords"] = t.ravel()
-        params.update()
-        with _atomic.replacing(path) as tmp:
-            mesh.write_ply(str(tmp))
-    return {"type": "ply", "filename": str(path), "face_normals": True}
-
-
-def _triangle_mesh(name: str, t: sc.Triangle) -> dict:
-    return _mesh_file(name, np.array([t.v0, t.v1, t.v2], dtype=np.float64), np.array([[0, 1, 2]]))
-
-
-def _checkered_quad_mesh(name: str, q: sc.Quad) -> dict:
-    """Two triangles whose uv are the checker coordinates (s·|edge1|, t·|edge2|) (SPEC 2.6).
-
-    Unlike a ``rectangle``'s [0, 1]² uv, these survive Mitsuba's merging of shapes.
-    """
-    c, e1, e2 = (np.array(v, dtype=np.float64) for v in (q.corner, q.edge1, q.edge2))
-    v = np.array([c, c + e1, c + e1 + e2, c + e2])
-    a, b = float(np.linalg.norm(e1)), float(np.linalg.norm(e2))
-    uv = np.array([[0, 0], [a, 0], [a, b], [0, b]], dtype=np.float64)
-    return _mesh_file(name, v, np.array([[0, 1, 2], [0, 2, 3]]), uv)
+    t1, t2, n = _frame(p.normal)
+    p0 = np.array(p.point, dtype=np.float64)
+    reach = PLANE_DISK_REACH * max(float(np.linalg.norm(np.array(eye) - p0)), 1e-6)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = reach * t1, reach * t2, n, p0
+    # float32 entries first, as XML gives them, so both routes build the same transform
+    return mi.ScalarTransform4f(m.astype(np.float32).astype(np.float64).tolist())
 
 
 def plane_axes(normal: sc.Vec3) -> tuple[int, int]:
@@ -211,28 +192,102 @@ def plane_ring(p: sc.Plane, eye: sc.Vec3) -> tuple[np.ndarray, np.ndarray, np.nd
     return v, f, uv
 
 
-def _plane_mesh(name: str, p: sc.Plane, eye: sc.Vec3) -> dict:
-    v, f, uv = plane_ring(p, eye)
-    return _mesh_file(name, v, f, uv)
+def quad_mesh(q: sc.Quad) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two triangles whose uv are the checker coordinates (s·|edge1|, t·|edge2|) (SPEC 2.6)."""
+    c, e1, e2 = (np.array(v, dtype=np.float64) for v in (q.corner, q.edge1, q.edge2))
+    v = np.array([c, c + e1, c + e1 + e2, c + e2])
+    a, b = float(np.linalg.norm(e1)), float(np.linalg.norm(e2))
+    uv = np.array([[0, 0], [a, 0], [a, b], [0, b]], dtype=np.float64)
+    return v, np.array([[0, 1, 2], [0, 2, 3]]), uv
 
 
-def _shape(i: int, obj: sc.Object, scene: sc.Scene) -> tuple[str, dict]:
+def triangle_mesh(t: sc.Triangle) -> tuple[np.ndarray, np.ndarray, None]:
+    return np.array([t.v0, t.v1, t.v2], dtype=np.float64), np.array([[0, 1, 2]]), None
+
+
+def _mesh(vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None) -> dict:
+    return {"type": "mesh", "vertices": vertices, "faces": faces, "uv": uv}
+
+
+def _shape(obj: sc.Object, scene: sc.Scene, stock: bool) -> dict:
     """The Mitsuba shape of ``obj`` (without its BSDF)."""
-    name = f"obj{i}_{obj.kind}"
     if isinstance(obj, sc.Sphere):
-        return name, {"type": "sphere", "center": list(obj.center), "radius": float(obj.radius)}
+        return {"type": "sphere", "center": list(obj.center), "radius": float(obj.radius)}
     if isinstance(obj, sc.Quad):
-        if getattr(scene.material_of(obj), "checker", None) is not None:
-            return name, _checkered_quad_mesh(name, obj)
-        return name, {"type": "rectangle", "to_world": _rectangle_to_world(obj)}
+        return _mesh(*quad_mesh(obj))
     if isinstance(obj, sc.Triangle):
-        return name, _triangle_mesh(name, obj)
+        return _mesh(*triangle_mesh(obj))
     if isinstance(obj, sc.Plane):
-        return name, _plane_mesh(name, obj, scene.camera.eye)
+        if stock:
+            return _mesh(*plane_ring(obj, scene.camera.eye))
+        return {"type": "disk", "to_world": plane_disk_to_world(obj, scene.camera.eye)}
     raise TranslationError(f"unknown object {obj!r}")
 
 
-def _checker_texture(base: sc.RGB, checker: sc.Checker, obj: sc.Object) -> dict:
+def _value(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def course_material(m: sc.Material) -> dict:
+    """rtfit's plugin for material ``m``: its .cfg attributes as plugin properties."""
+    d: dict[str, Any] = {"type": MATERIAL_PLUGINS[m.type]}
+    for key in sc.schema(type(m)):
+        value = getattr(m, key)
+        if value is not None:
+            d[key] = _value(value)
+    return d
+
+
+def course_light(light: sc.Light) -> dict:
+    d: dict[str, Any] = {"type": LIGHT_PLUGINS[light.type]}
+    for key in sc.schema(type(light)):
+        d[key] = _value(getattr(light, key))
+    return d
+
+
+# --------------------------------------------------------------------------- descriptions
+
+
+def course_description(scene: sc.Scene, *, fresnel: str = "schlick",
+                       branching: str = "deterministic", max_depth: int | None = None,
+                       spp: int = 1, size: tuple[int, int] | None = None) -> dict:
+    """The course translation as plain data (meshes as arrays); see the module docstring."""
+    from rtfit import _mitsuba
+
+    _mitsuba.mitsuba()  # transforms are Mitsuba's ScalarTransform4f
+    try:
+        modes.check("fresnel", fresnel, modes.FRESNELS)
+        modes.check("branching", branching, modes.BRANCHINGS)
+    except ValueError as exc:
+        raise TranslationError(str(exc)) from None
+    planes = [o.name for o in scene.objects if isinstance(o, sc.Plane)]
+    out: dict[str, Any] = {
+        "type": "scene",
+        INTEGRATOR_ID: {"type": "course", "max_depth": _depth(scene, max_depth),
+                        "fresnel": fresnel, "branching": branching},
+        SENSOR_ID: sensor_dict(scene, spp=spp, size=size),
+        "background": {"type": "constant",
+                       "radiance": {"type": "rgb", "value": list(scene.background)}},
+        "ambient": {"type": "course_ambient", "radiance": list(scene.ambient)},
+    }
+    if planes:
+        out[INTEGRATOR_ID]["planes"] = " ".join(planes)
+    for light in scene.lights:
+        out[light.name] = course_light(light)
+    used = {o.material for o in scene.objects}
+    for m in scene.materials:
+        if m.name in used:
+            out[m.name] = course_material(m)
+    for obj in scene.objects:
+        shape = _shape(obj, scene, stock=False)
+        shape["bsdf"] = {"type": "ref", "id": obj.material}
+        if shape["type"] == "mesh":
+            shape["face_normals"] = True
+        out[obj.name] = shape
+    return out
+
+
+def _checker_texture(base: sc.RGB, checker: sc.Checker) -> dict:
     import mitsuba as mi
 
     s = 2.0 * checker.size  # the texture's period holds two cells
@@ -242,102 +297,24 @@ def _checker_texture(base: sc.RGB, checker: sc.Checker, obj: sc.Object) -> dict:
             "to_uv": mi.ScalarTransform4f().scale([1.0 / s, 1.0 / s, 1.0])}
 
 
-def _area_emitter(m: sc.Emissive, obj: sc.Object) -> dict:
-    if m.checker is not None and max(*m.radiance, *m.checker.color2) > 1.0:
+def _area_emitter(m: sc.Emissive) -> dict:
+    checker = m.checker
+    if checker is not None and max(*m.radiance, *checker.color2) > 1.0:
         raise TranslationError(
             f"material {m.name!r}: Mitsuba's stock checkerboard texture holds values <= 1 only; "
             "a checkered emitter brighter than 1 has no stock form")
-    if m.checker is None:
+    if checker is None:
         radiance: dict = {"type": "rgb", "value": list(m.radiance)}
     else:
-        radiance = _checker_texture(m.radiance, m.checker, obj)
+        radiance = _checker_texture(m.radiance, checker)
     return {"type": "area", "radiance": radiance}
 
 
-def _course_material(m: sc.Material) -> dict:
-    if isinstance(m, (sc.Diffuse, sc.BlinnPhong)):
-        d: dict = {"type": "course_diffuse" if isinstance(m, sc.Diffuse) else "course_blinn_phong",
-                   "kd": list(m.kd)}
-        if isinstance(m, sc.BlinnPhong):
-            d["ks"] = list(m.ks)
-            d["shininess"] = float(m.shininess)
-        if m.ka is not None:
-            d["ka"] = list(m.ka)
-        if m.checker is not None:
-            d["kd2"] = list(m.checker.color2)
-            d["check_size"] = float(m.checker.size)
-        return d
-    if isinstance(m, sc.PerfectSpecular):
-        return {"type": "course_mirror", "kr": list(m.kr)}
-    if isinstance(m, sc.SpecularRefraction):
-        return {"type": "course_glass", "eta": float(m.eta)}
-    if isinstance(m, sc.Emissive):
-        d = {"type": "course_emissive", "radiance": list(m.radiance)}
-        if m.checker is not None:
-            d["radiance2"] = list(m.checker.color2)
-            d["check_size"] = float(m.checker.size)
-        return d
-    raise TranslationError(f"unknown material {m!r}")
-
-
-def _course_light(light: sc.Light) -> dict:
-    if isinstance(light, sc.PointLight):
-        return {"type": "course_point", "position": list(light.position),
-                "intensity": list(light.intensity), "falloff": light.falloff}
-    return {"type": "course_directional", "direction": list(light.direction),
-            "intensity": list(light.intensity)}
-
-
-def to_mitsuba(scene: sc.Scene, *, fresnel: str = "schlick", branching: str = "deterministic",
-               max_depth: int | None = None, spp: int = 1,
-               size: tuple[int, int] | None = None) -> dict:
-    """The scene as a Mitsuba dict for rtfit's ``course`` integrator.
-
-    Args:
-        scene: a parsed scene (``rtfit.load_cfg``).
-        fresnel: ``"schlick"`` (the course default) or ``"exact"``.
-        branching: ``"deterministic"`` or ``"stochastic"``.
-        max_depth: overrides the scene's ``max_depth``.
-        spp: samples per pixel of the sensor's sampler.
-        size: ``(width, height)`` overriding the image size (same field of view).
-
-    Returns:
-        A dict for ``mi.load_dict``; materials keep their .cfg names as ids.
-    """
-    from rtfit import _mitsuba
-
-    _mitsuba.mitsuba()
-    _check_modes(fresnel, branching)
-    _check_ids(scene)
-    depth = scene.max_depth if max_depth is None else int(max_depth)
-    if not 0 <= depth <= 64:
-        raise TranslationError(f"max_depth must be 0..64, not {depth}")
-    out: dict[str, Any] = {
-        "type": "scene",
-        "integrator": {"type": "course", "max_depth": depth, "fresnel": fresnel,
-                       "branching": branching},
-        "sensor": sensor_dict(scene, spp=spp, size=size),
-        "background": {"type": "constant",
-                       "radiance": {"type": "rgb", "value": list(scene.background)}},
-        "ambient": {"type": "course_ambient", "radiance": list(scene.ambient)},
-    }
-    for i, light in enumerate(scene.lights):
-        out[f"light{i}"] = _course_light(light)
-    used = {o.material for o in scene.objects}
-    for m in scene.materials:
-        if m.name in used:
-            out[m.name] = _course_material(m)
-    for i, obj in enumerate(scene.objects):
-        name, shape = _shape(i, obj, scene)
-        shape["bsdf"] = {"type": "ref", "id": obj.material}
-        out[name] = shape
-    return out
-
-
-def _stock_material(m: sc.Material, obj: sc.Object, dielectric: str) -> dict:
-    if isinstance(m, (sc.Diffuse, sc.BlinnPhong)):
-        refl: dict = ({"type": "rgb", "value": list(m.kd)} if m.checker is None
-                      else _checker_texture(m.kd, m.checker, obj))
+def _stock_material(m: sc.Material, dielectric: str) -> dict:
+    if isinstance(m, sc.Diffuse | sc.BlinnPhong):
+        checker = m.checker
+        refl: dict = ({"type": "rgb", "value": list(m.kd)} if checker is None
+                      else _checker_texture(m.kd, checker))
         if isinstance(m, sc.Diffuse):
             return {"type": "diffuse", "reflectance": refl}
         alpha = math.sqrt(2.0 / (m.shininess + 2.0))  # Blinn-Phong exponent ↔ Beckmann roughness
@@ -364,6 +341,120 @@ def stock_point_intensity(scene: sc.Scene, light: sc.PointLight) -> list[float]:
     return [c * r2 for c in light.intensity]
 
 
+def stock_description(scene: sc.Scene, *, spp: int = 64, max_depth: int | None = None,
+                      dielectric: str = "stock", size: tuple[int, int] | None = None,
+                      mitsuba_max_depth: int | None = None) -> dict:
+    """The stock translation as plain data (meshes as arrays); see :func:`to_mitsuba_stock`."""
+    from rtfit import _mitsuba
+
+    _mitsuba.mitsuba()
+    if dielectric not in ("stock", "schlick"):
+        raise TranslationError(f"dielectric must be 'stock' or 'schlick', not {dielectric!r}")
+    depth = _depth(scene, max_depth)
+    mdepth = depth + 1 if mitsuba_max_depth is None else int(mitsuba_max_depth)
+    out: dict[str, Any] = {
+        "type": "scene",
+        INTEGRATOR_ID: {"type": "path", "max_depth": mdepth, "rr_depth": mdepth + 1,
+                        "hide_emitters": False},
+        SENSOR_ID: sensor_dict(scene, spp=spp, size=size),
+        "background": {"type": "constant",
+                       "radiance": {"type": "rgb", "value": list(scene.background)}},
+    }
+    for light in scene.lights:
+        if isinstance(light, sc.PointLight):
+            out[light.name] = {"type": "point", "position": list(light.position),
+                               "intensity": {"type": "rgb",
+                                             "value": stock_point_intensity(scene, light)}}
+        else:
+            out[light.name] = {"type": "directional", "direction": list(light.direction),
+                               "irradiance": {"type": "rgb", "value": list(light.intensity)}}
+    for obj in scene.objects:
+        shape = _shape(obj, scene, stock=True)
+        m = scene.material_of(obj)
+        shape["bsdf"] = _stock_material(m, dielectric)
+        if isinstance(m, sc.Emissive):
+            shape["emitter"] = _area_emitter(m)
+        if shape["type"] == "mesh":
+            shape["face_normals"] = True
+        out[obj.name] = shape
+    return out
+
+
+# --------------------------------------------------------------------------- instantiation
+
+
+def mesh_object(mi: Any, name: str, d: dict, objects: dict[str, Any]) -> Any:
+    """An in-memory ``mi.Mesh`` for a ``{"type": "mesh"}`` entry, with its BSDF and emitter."""
+    props = mi.Properties()
+    for key in ("bsdf", "emitter"):
+        if key in d:
+            ref = d[key]
+            props[key] = objects[ref["id"]] if ref.get("type") == "ref" else mi.load_dict(ref)
+    props["face_normals"] = bool(d.get("face_normals", True))
+    v, f, uv = d["vertices"], d["faces"], d["uv"]
+    mesh = mi.Mesh(name, vertex_count=len(v), face_count=len(f), props=props,
+                   has_vertex_normals=False, has_vertex_texcoords=uv is not None)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = np.ascontiguousarray(v, dtype=np.float32).ravel()
+    params["faces"] = np.ascontiguousarray(f, dtype=np.uint32).ravel()
+    if uv is not None:
+        params["vertex_texcoords"] = np.ascontiguousarray(uv, dtype=np.float32).ravel()
+    params.update()
+    return mesh
+
+
+def instantiate(description: dict) -> dict:
+    """A ``load_dict``-ready dict: meshes built in memory, with the materials they reference.
+
+    Top-level materials become Mitsuba objects (meshes hold them); everything else
+    stays a dict. Load the result once (its objects belong to one scene).
+    """
+    from rtfit import _mitsuba
+
+    mi = _mitsuba.mitsuba()
+    objects: dict[str, Any] = {}
+    out: dict[str, Any] = {}
+    for key, d in description.items():
+        if isinstance(d, dict) and d.get("type") in MATERIAL_PLUGINS.values():
+            objects[key] = mi.load_dict(d)
+            objects[key].set_id(key)
+    for key, d in description.items():
+        if key in objects:
+            out[key] = objects[key]
+        elif isinstance(d, dict) and d.get("type") == "mesh":
+            out[key] = mesh_object(mi, key, d, objects)
+        elif isinstance(d, dict) and isinstance(d.get("bsdf"), dict) \
+                and d["bsdf"].get("type") == "ref" and d["bsdf"]["id"] in objects:
+            # A ref cannot name an object; a shape built around it keeps the material's id.
+            material = objects[d["bsdf"]["id"]]
+            out[key] = mi.load_dict({**d, "bsdf": material})
+            out[key].set_id(key)
+            material.set_id(d["bsdf"]["id"])
+        else:
+            out[key] = d
+    return out
+
+
+def to_mitsuba(scene: sc.Scene, *, fresnel: str = "schlick", branching: str = "deterministic",
+               max_depth: int | None = None, spp: int = 1,
+               size: tuple[int, int] | None = None) -> dict:
+    """The scene as a Mitsuba dict for rtfit's ``course`` integrator.
+
+    Args:
+        scene: a parsed scene (``rtfit.load_cfg``).
+        fresnel: ``"schlick"`` (the course default) or ``"exact"``.
+        branching: ``"deterministic"`` or ``"stochastic"``.
+        max_depth: overrides the scene's ``max_depth``.
+        spp: samples per pixel of the sensor's sampler.
+        size: ``(width, height)`` overriding the image size (same vertical field of view).
+
+    Returns:
+        A dict for ``mi.load_dict(d, optimize=False)``; ids are the scene's names.
+    """
+    return instantiate(course_description(scene, fresnel=fresnel, branching=branching,
+                                          max_depth=max_depth, spp=spp, size=size))
+
+
 def to_mitsuba_stock(scene: sc.Scene, *, spp: int = 64, max_depth: int | None = None,
                      dielectric: str = "stock", size: tuple[int, int] | None = None,
                      mitsuba_max_depth: int | None = None) -> dict:
@@ -382,35 +473,78 @@ def to_mitsuba_stock(scene: sc.Scene, *, spp: int = 64, max_depth: int | None = 
         mitsuba_max_depth: the ``path`` integrator's own ``max_depth`` (it counts vertices);
             default D + 1, which matches the course's k = 0..D rays (measured).
     """
+    return instantiate(stock_description(scene, spp=spp, max_depth=max_depth,
+                                         dielectric=dielectric, size=size,
+                                         mitsuba_max_depth=mitsuba_max_depth))
+
+
+def load(scene_dict: dict) -> Any:
+    """``mi.load_dict`` without shape merging, so every object keeps its own shape and id."""
     from rtfit import _mitsuba
 
-    _mitsuba.mitsuba()
-    _check_ids(scene)
-    if dielectric not in ("stock", "schlick"):
-        raise TranslationError(f"dielectric must be 'stock' or 'schlick', not {dielectric!r}")
-    depth = scene.max_depth if max_depth is None else int(max_depth)
-    mdepth = depth + 1 if mitsuba_max_depth is None else int(mitsuba_max_depth)
-    out: dict[str, Any] = {
-        "type": "scene",
-        "integrator": {"type": "path", "max_depth": mdepth, "rr_depth": mdepth + 1,
-                       "hide_emitters": False},
-        "sensor": sensor_dict(scene, spp=spp, size=size),
-        "background": {"type": "constant",
-                       "radiance": {"type": "rgb", "value": list(scene.background)}},
-    }
-    for i, light in enumerate(scene.lights):
-        if isinstance(light, sc.PointLight):
-            out[f"light{i}"] = {"type": "point", "position": list(light.position),
-                                "intensity": {"type": "rgb",
-                                              "value": stock_point_intensity(scene, light)}}
+    mi = _mitsuba.mitsuba()
+    return mi.load_dict(scene_dict, optimize=False)
+
+
+# --------------------------------------------------------------------------- parameter values
+
+
+def mitsuba_keys(scene: sc.Scene, name: str) -> tuple[str, ...]:
+    """The ``mi.traverse`` keys of a course scene that fittable parameter ``name`` sets."""
+    if name == "background":
+        return ("background.radiance.value",)
+    if name == "ambient":
+        return ("ambient.radiance",)
+    owner, _, attr = name.partition(".")
+    if owner == "camera":
+        return (f"{SENSOR_ID}.x_fov",) if attr == "fovy" else (f"{SENSOR_ID}.to_world",)
+    item = scene.owner(owner)
+    if isinstance(item, sc.Sphere | sc.Plane):
+        return (f"{owner}.to_world",)
+    if isinstance(item, sc.Quad):
+        return (f"{owner}.vertex_positions", f"{owner}.vertex_texcoords")
+    if isinstance(item, sc.Triangle):
+        return (f"{owner}.vertex_positions",)
+    return (name,)
+
+
+def mitsuba_values(scene: sc.Scene, names: Any, size: tuple[int, int] | None = None
+                   ) -> dict[str, Any]:
+    """``{mi.traverse key: value}`` that put the values of ``names`` into a course scene.
+
+    Values are Python floats, float lists (RGB and points), flat float32 arrays
+    (mesh vertices and uv) or ``mi.ScalarTransform4f`` (spheres, planes, the camera);
+    assign them to ``mi.traverse(scene)`` and call ``update()``.
+    """
+    import mitsuba as mi
+
+    width, height = _size(scene, size)
+    out: dict[str, Any] = {}
+    for name in names:
+        keys = mitsuba_keys(scene, name)
+        if keys[0] in out:
+            continue
+        if name in ("background", "ambient"):
+            out[keys[0]] = list(getattr(scene, name))
+            continue
+        owner, _, attr = name.partition(".")
+        if owner == "camera":
+            cam = scene.camera
+            out[keys[0]] = (x_fov(cam.fovy, width, height) if attr == "fovy"
+                            else camera_to_world(cam))
+            continue
+        item = scene.owner(owner)
+        if isinstance(item, sc.Sphere):
+            out[keys[0]] = (mi.ScalarTransform4f().translate(list(item.center))
+                            @ mi.ScalarTransform4f().scale(float(item.radius)))
+        elif isinstance(item, sc.Plane):
+            out[keys[0]] = plane_disk_to_world(item, scene.camera.eye)
+        elif isinstance(item, sc.Quad | sc.Triangle):
+            v, _, uv = quad_mesh(item) if isinstance(item, sc.Quad) else triangle_mesh(item)
+            out[keys[0]] = np.ascontiguousarray(v, dtype=np.float32).ravel()
+            if uv is not None:
+                out[keys[1]] = np.ascontiguousarray(uv, dtype=np.float32).ravel()
         else:
-            out[f"light{i}"] = {"type": "directional", "direction": list(light.direction),
-                                "irradiance": {"type": "rgb", "value": list(light.intensity)}}
-    for i, obj in enumerate(scene.objects):
-        name, shape = _shape(i, obj, scene)
-        m = scene.material_of(obj)
-        shape["bsdf"] = _stock_material(m, obj, dielectric)
-        if isinstance(m, sc.Emissive):
-            shape["emitter"] = _area_emitter(m, obj)
-        out[name] = shape
+            value = getattr(item, attr)
+            out[keys[0]] = list(value) if isinstance(value, tuple) else float(value)
     return out

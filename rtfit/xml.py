@@ -1,10 +1,13 @@
-"""Write a translated scene dict as Mitsuba XML (``rtfit convert``)."""
+"""Write a scene description (:func:`rtfit.translate.course_description`) as Mitsuba XML.
+
+``rtfit convert`` uses it: meshes become PLY files beside the XML, everything else
+XML elements, so that ``mi.load_file`` (after ``import rtfit``) loads the same scene.
+"""
 
 from __future__ import annotations
 
 import os
 import pathlib
-import shutil
 from typing import Any
 from xml.sax.saxutils import quoteattr
 
@@ -19,7 +22,7 @@ _TAGS = {
     "sampler": ("independent",),
     "emitter": ("constant", "course_ambient", "course_point", "course_directional", "point",
                 "directional", "area"),
-    "shape": ("sphere", "rectangle", "ply"),
+    "shape": ("sphere", "rectangle", "disk", "ply"),
     "texture": ("checkerboard",),
 }
 _POINTS = ("center", "position")
@@ -61,7 +64,12 @@ def _property(name: str, value: Any, pad: str) -> str:
     raise TranslationError(f"no XML form for property {name!r} = {value!r}")
 
 
-def _object(key: str | None, d: dict, pad: str, meshes: dict[str, str], mesh_dir: str) -> str:
+def _object(key: str | None, d: dict, pad: str, meshes: dict[str, dict], mesh_dir: str) -> str:
+    if d["type"] == "mesh":  # arrays in the description: a PLY file beside the XML
+        assert key is not None
+        meshes[f"{key}.ply"] = d
+        d = {"type": "ply", "filename": f"{mesh_dir}/{key}.ply",
+             **{k: v for k, v in d.items() if k not in ("type", "vertices", "faces", "uv")}}
     plugin = d["type"]
     if plugin == "ref":
         name = "" if key is None else f" name={quoteattr(key)}"
@@ -78,8 +86,6 @@ def _object(key: str | None, d: dict, pad: str, meshes: dict[str, str], mesh_dir
     for name, value in d.items():
         if name == "type":
             continue
-        if name == "filename" and plugin == "ply":
-            value = f"{mesh_dir}/" + meshes.setdefault(value, f"{len(meshes)}.ply")
         if isinstance(value, dict):
             lines.append(_object(name, value, pad + "    ", meshes, mesh_dir))
         else:
@@ -88,9 +94,9 @@ def _object(key: str | None, d: dict, pad: str, meshes: dict[str, str], mesh_dir
     return "\n".join(lines)
 
 
-def scene_to_xml(scene_dict: dict, mesh_dir: str = "meshes") -> tuple[str, dict[str, str]]:
-    """XML text for a scene dict, and the mesh files it references (source → name in mesh_dir)."""
-    meshes: dict[str, str] = {}
+def scene_to_xml(scene_dict: dict, mesh_dir: str = "meshes") -> tuple[str, dict[str, dict]]:
+    """XML text for a scene description, and its meshes (file name in mesh_dir → mesh entry)."""
+    meshes: dict[str, dict] = {}
     body = []
     for key, value in scene_dict.items():
         if key == "type":
@@ -101,8 +107,19 @@ def scene_to_xml(scene_dict: dict, mesh_dir: str = "meshes") -> tuple[str, dict[
     return text, meshes
 
 
-def write_xml(scene_dict: dict, path: str | os.PathLike) -> pathlib.Path:
-    """Write ``scene_dict`` as Mitsuba XML at ``path``, meshes into ``<stem>_meshes/``.
+def _write_ply(path: pathlib.Path, entry: dict) -> None:
+    """A mesh entry of a description as a PLY file (written atomically)."""
+    from rtfit import _mitsuba, translate
+
+    mi = _mitsuba.mitsuba()
+    geometry = {k: v for k, v in entry.items() if k not in ("bsdf", "emitter")}
+    mesh = translate.mesh_object(mi, path.stem, geometry, {})
+    with _atomic.replacing(path) as tmp:
+        mesh.write_ply(str(tmp))
+
+
+def write_xml(description: dict, path: str | os.PathLike) -> pathlib.Path:
+    """Write a scene description as Mitsuba XML at ``path``, meshes into ``<stem>_meshes/``.
 
     The XML is written last and atomically, so a failure leaves no XML behind.
     """
@@ -110,11 +127,11 @@ def write_xml(scene_dict: dict, path: str | os.PathLike) -> pathlib.Path:
     if not path.parent.exists():
         raise TranslationError(f"cannot write {path}: directory {path.parent} does not exist")
     mesh_dir = f"{path.stem}_meshes"
-    text, meshes = scene_to_xml(scene_dict, mesh_dir)
+    text, meshes = scene_to_xml(description, mesh_dir)
     if meshes:
         target = path.parent / mesh_dir
         target.mkdir(exist_ok=True)
-        for src, name in meshes.items():
-            shutil.copyfile(src, target / name)
+        for name, entry in meshes.items():
+            _write_ply(target / name, entry)
     _atomic.write_text(path, text)
     return path

@@ -21,7 +21,6 @@ import random
 from rtfit.scene import (
     BlinnPhong,
     Camera,
-    Checker,
     Diffuse,
     DirectionalLight,
     Emissive,
@@ -60,14 +59,14 @@ def _flat_material(rng: random.Random, name: str, checker: bool) -> Material:
     """A diffuse, Blinn-Phong or emissive material, optionally checkered."""
     kind = rng.choices(("diffuse", "blinn_phong", "emissive"),
                        weights=(3, 2, 1 if checker else 0))[0]
-    chk = Checker(_rgb(rng, 0.05, 0.9), rng.uniform(0.3, 1.2)) if checker else None
+    chk = (_rgb(rng, 0.05, 0.9), rng.uniform(0.3, 1.2)) if checker else (None, None)
     if kind == "emissive":
-        return Emissive(name, _rgb(rng, 0.2, 1.5), chk)
+        return Emissive(name, _rgb(rng, 0.2, 1.5), *chk)
     ka = _rgb(rng, 0.0, 0.6) if rng.random() < 0.4 else None
     if kind == "diffuse":
-        return Diffuse(name, _rgb(rng, 0.1, 0.9), ka, chk)
+        return Diffuse(name, _rgb(rng, 0.1, 0.9), ka, *chk)
     return BlinnPhong(name, _rgb(rng, 0.1, 0.8), _rgb(rng, 0.1, 0.7), rng.uniform(2.0, 120.0),
-                      ka, chk)
+                      ka, *chk)
 
 
 def _any_material(rng: random.Random, name: str) -> Material:

@@ -90,15 +90,16 @@ def test_every_statement_and_attribute():
             DirectionalLight((0.0, -0.6, 0.8), (0.3, 0.3, 0.3)),  # 0 -3 4 normalised
         ),
         materials=(
-            Diffuse("floor", kd=(0.8, 0.8, 0.8), ka=None, checker=Checker((0.1, 0.1, 0.1), 0.5)),
+            Diffuse("floor", kd=(0.8, 0.8, 0.8), ka=None, kd2=(0.1, 0.1, 0.1), check_size=0.5),
             Diffuse("matte", kd=(0.6, 0.3, 0.1), ka=(0.2, 0.2, 0.2)),
             BlinnPhong("shiny", kd=(0.1, 0.2, 0.9), ks=(0.5, 0.5, 0.5), shininess=32.0),
             BlinnPhong("tiles", kd=(1.0, 1.0, 1.0), ks=(0.2, 0.2, 0.2), shininess=8.0,
-                       ka=(0.0, 0.0, 0.0), checker=Checker((0.0, 0.0, 0.0), 2.0)),
+                       ka=(0.0, 0.0, 0.0), kd2=(0.0, 0.0, 0.0), check_size=2.0),
             PerfectSpecular("chrome", kr=(0.9, 0.8, 0.7)),
             SpecularRefraction("glass", eta=1.5),
             Emissive("lamp", radiance=(4.0, 4.0, 4.0)),
-            Emissive("sign", radiance=(1.0, 1.0, 0.0), checker=Checker((0.0, 0.0, 1.0), 0.25)),
+            Emissive("sign", radiance=(1.0, 1.0, 0.0), radiance2=(0.0, 0.0, 1.0),
+                     check_size=0.25),
             Diffuse("unused-material_2", kd=(0.0, 0.0, 0.0)),
         ),
         objects=(
@@ -257,7 +258,7 @@ def test_unknown_statement_without_a_near_miss_lists_the_statements():
     ("light point position 0 1 0 intensity 1 1 1 fallof none", 44, "did you mean 'falloff'?"),
     ("light directional dir 0 -1 0 intensity 1 1 1", 19, "did you mean 'direction'?"),
     ("quad corner 0 0 0 edge_1 1 0 0", 19, "did you mean 'edge1'?"),
-    ("triangle v0 0 0 0 v3 1 0 0", 19, "expected 'v0', 'v1', 'v2' or 'material'"),
+    ("triangle v0 0 0 0 v3 1 0 0", 19, "expected 'v0', 'v1', 'v2', 'material' or 'name'"),
     ("light point pos 0 1 0 intensity 1 1 1", 13, "did you mean 'position'?"),
     ("plane point 0 0 0 norm 0 1 0", 19, "did you mean 'normal'?"),
 ])
@@ -362,12 +363,21 @@ def test_nearly_parallel_is_degenerate_but_slightly_tilted_is_fine():
     assert "'up' is the zero vector" in err.reason
 
 
-def test_overflowing_differences_are_errors_not_crashes():
-    err = error_of("image 4 4\ncamera eye -1e308 0 0 lookat 1e308 0 0 up 0 1 0 fovy 45")
-    assert "overflows" in err.reason
-    err = error_of(HEAD + "material m diffuse kd 1 1 1\n"
-                          "triangle v0 -1e308 0 0 v1 1e308 0 0 v2 0 1 0 material m")
-    assert "overflow" in err.reason and (err.line, err.column) == (4, 1)
+@pytest.mark.parametrize(("text", "column"), [
+    ("camera eye -1e308 0 0 lookat 1e308 0 0 up 0 1 0 fovy 45", 12),
+    ("camera eye 0 0 1e39 lookat 0 0 0 up 0 1 0 fovy 45", 16),
+    ("sphere center 0 0 0 radius 1e-30 material m", 28),
+    ("sphere center 0 0 0 radius 1e30 material m", 28),
+    ("sphere center 0 0 0 radius 1e20 material m", 28),
+    ("triangle v0 -1e308 0 0 v1 1e308 0 0 v2 0 1 0 material m", 13),
+    ("material g specular_refraction eta 1e10", 36),
+    ("camera eye 0 0 1 lookat 0 0 0 up 0 1 0 fovy 1e-7", 45),
+])
+def test_values_outside_the_representable_range_are_errors_at_their_token(text, column):
+    head = "image 4 4\n" if text.startswith("camera") else HEAD + "material m diffuse kd 1 1 1\n"
+    err = error_of(head + text)
+    assert "representable range" in err.reason
+    assert (err.line, err.column) == (head.count("\n") + 1, column)
 
 
 def test_huge_integer_is_out_of_range_not_a_crash():
@@ -440,7 +450,7 @@ def test_dump_of_a_hand_built_scene():
         camera=Camera((0, 0, 1), (0, 0, 0), (0, 1, 0), 50),
         max_depth=3,
         lights=(PointLight((1, 2, 3), (1, 1, 1), "inverse_square"),),
-        materials=(Emissive("e", (1, 2, 3), Checker((0, 0, 0), 0.5)),),
+        materials=(Emissive("e", (1, 2, 3), (0, 0, 0), 0.5),),
         objects=(Quad((0, 0, 0), (1, 0, 0), (0, 1, 0), "e"),),
     )
     back = parse_cfg(dump_cfg(scene))

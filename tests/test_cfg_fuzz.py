@@ -4,13 +4,14 @@
 from __future__ import annotations
 
 import math
+import re
 
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from rtfit.cfg import STATEMENTS, dump_cfg, parse_cfg
 from rtfit.errors import CfgError
-from rtfit.scene import MATERIAL_TYPES, Scene
+from rtfit.scene import MATERIAL_TYPES, RESERVED_NAMES, Scene
 
 FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -70,12 +71,16 @@ def test_token_soup(lines: list[str], with_head: bool, newline: str):
 
 # --------------------------------------------------------------------------- valid scenes
 
-finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+# every value inside rtfit's representable range (rtfit.scene: |x| <= 1e9, positive >= 1e-9)
+finite = st.floats(min_value=-1e9, max_value=1e9, allow_nan=False, width=64)
 moderate = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False)
 coord = st.one_of(moderate, finite)
-nonneg = st.floats(min_value=0, max_value=1e300, allow_nan=False)
-positive = st.floats(min_value=0, max_value=1e300, exclude_min=True, allow_nan=False)
-name = st.from_regex(r"[A-Za-z_][A-Za-z0-9_-]{0,8}", fullmatch=True)
+nonneg = st.floats(min_value=0, max_value=1e9, allow_nan=False)
+positive = st.floats(min_value=1e-9, max_value=1e9, allow_nan=False)
+# material names that cannot collide with the default names of lights and objects
+name = st.from_regex(r"[A-Za-z_][A-Za-z0-9_-]{0,8}", fullmatch=True).filter(
+    lambda n: n not in RESERVED_NAMES
+    and not re.fullmatch(r"(light|sphere|plane|quad|triangle)[0-9]+", n))
 
 
 def fmt(x: float) -> str:
@@ -129,7 +134,7 @@ def scene_text(draw) -> str:
     lines = [
         f"image {draw(st.integers(1, 16384))} {draw(st.integers(1, 16384))}",
         f"camera eye {draw(vec())} lookat {draw(vec())} up {draw(vec())} "
-        f"fovy {fmt(draw(st.floats(0, 180, exclude_min=True, exclude_max=True)))}",
+        f"fovy {fmt(draw(st.floats(1e-6, 180 - 1e-6)))}",
     ]
     if draw(st.booleans()):
         lines.append(f"background {draw(vec(nonneg))}")

@@ -55,8 +55,11 @@ def test_check_summary_of_every_statement(capsys: pytest.CaptureFixture[str]):
     assert "background  (0.25, 0.5, 0.75)" in out and "ambient     (0.05, 0.06, 0.07)" in out
     assert "falloff inverse_square" in out
     assert "directional  direction (0, -0.6, 0.8)  intensity (0.3, 0.3, 0.3)" in out
-    assert "checker kd2 (0.1, 0.1, 0.1) size 0.5" in out
-    assert "checker radiance2 (0, 0, 1) size 0.25" in out
+    assert "kd2 (0.1, 0.1, 0.1)  check_size 0.5" in out
+    assert "radiance2 (0, 0, 1)  check_size 0.25" in out
+    assert "statements  26: 1 image, 1 camera, 1 background, 1 ambient, 1 max_depth, " \
+        "4 light, 9 material, 3 sphere, 2 plane, 2 quad, 1 triangle" in out
+    assert "  light3  directional" in out and "  triangle0  triangle" in out
     assert "ka (0.2, 0.2, 0.2)" in out and "ka = kd" in out
     assert "eta 1.5" in out and "kr (0.9, 0.8, 0.7)" in out and "shininess 32" in out
     assert "objects     8 (3 spheres, 2 planes, 2 quads, 1 triangle)" in out

@@ -12,7 +12,6 @@ import pytest
 import rtfit
 from rtfit import scene as sc
 from rtfit.cli import main
-from rtfit.errors import TranslationError
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCENES = sorted((ROOT / "scenes").glob("*.cfg"))
@@ -126,10 +125,10 @@ def test_camera_rays_follow_the_spec_formula():
     np.testing.assert_allclose(got.T, want, atol=2e-7)
 
 
-def test_plane_reaches_the_horizon_and_keeps_checker_coordinates():
+def test_stock_plane_reaches_the_horizon_and_keeps_checker_coordinates():
     mi = _mi()
     scene = rtfit.load_cfg(ROOT / "scenes" / "refract.cfg")
-    loaded = mi.load_dict(rtfit.to_mitsuba(scene))
+    loaded = rtfit.translate.load(rtfit.to_mitsuba_stock(scene))
     eye = np.array(scene.camera.eye)
     # 1e-5 rad below the horizon: the floor is 2.4e5 away; it must still be hit.
     d = np.array([0.0, -1e-5, -1.0])
@@ -152,7 +151,9 @@ def test_convert_writes_xml_that_mitsuba_loads_and_renders_identically(tmp_path)
     loaded = mi.load_file(str(out))
     img = np.array(mi.render(loaded))
     ref = rtfit.render(ROOT / "scenes" / "refract.cfg")
-    np.testing.assert_array_equal(img, ref)
+    # The XML reader inverts the plane's disk transform in double precision, the Python
+    # route in single: hits on the floor may differ by one float32 rounding step.
+    np.testing.assert_allclose(img, ref, rtol=0, atol=2 * 2.0**-24)
     assert "glass.eta" in mi.traverse(loaded)
     stock = tmp_path / "stock.xml"
     assert main(["convert", str(ROOT / "scenes" / "crosscheck.cfg"), "--stock", "-o",
@@ -187,11 +188,30 @@ def test_mitsuba_native_dict_with_course_integrator_and_bad_properties():
         mi.load_dict(d)
 
 
-def test_material_names_that_clash_with_generated_ids_are_rejected():
+def test_ids_are_the_scene_names_and_traverse_keys_follow_them():
+    mi = _mi()
     text = ("image 8 8\ncamera eye 0 0 5 lookat 0 0 0 up 0 1 0 fovy 40\n"
-            "material light0 diffuse kd 1 1 1\nsphere center 0 0 0 radius 1 material light0\n")
-    with pytest.raises(TranslationError, match="light0"):
-        rtfit.to_mitsuba(rtfit.parse_cfg(text))
+            "light point position 0 1 0 intensity 1 1 1 name sun\n"
+            "material m diffuse kd 1 1 1\nmaterial g specular_refraction eta 1.4\n"
+            "sphere center 0 0 0 radius 1 material g name ball\n"
+            "sphere center 2 0 0 radius 1 material m\n"
+            "quad corner 0 0 -1 edge1 1 0 0 edge2 0 1 0 material m\n"
+            "triangle v0 0 0 -2 v1 1 0 -2 v2 0 1 -2 material m\n"
+            "plane point 0 -1 0 normal 0 1 0 material m name floor\n")
+    scene = rtfit.parse_cfg(text)
+    loaded = rtfit.translate.load(rtfit.to_mitsuba(scene))
+    assert [s.id() for s in loaded.shapes()] == ["ball", "sphere1", "quad0", "triangle0",
+                                                 "floor"]
+    keys = set(mi.traverse(loaded).keys())
+    for key in ("sun.position", "sun.intensity", "g.eta", "m.kd", "ball.to_world",
+                "quad0.vertex_positions", "triangle0.vertex_positions", "floor.to_world",
+                "camera.to_world", "camera.x_fov", "background.radiance.value",
+                "ambient.radiance"):
+        assert key in keys, key
+    # every fittable parameter maps onto existing keys
+    for name in scene.parameters():
+        for key in rtfit.translate.mitsuba_keys(scene, name):
+            assert key in keys, (name, key)
 
 
 def test_import_rtfit_registers_course_after_or_before_mitsuba():
@@ -202,3 +222,20 @@ def test_import_rtfit_registers_course_after_or_before_mitsuba():
         out = subprocess.run([sys.executable, "-c", code.format(first=first, second=second)],
                              capture_output=True, text=True, check=True)
         assert out.stdout.strip() == "CourseIntegrator"
+
+
+def test_mitsuba_values_put_a_changed_scene_into_a_loaded_one():
+    mi = _mi()
+    scene = rtfit.load_cfg(ROOT / "scenes" / "reflect.cfg")
+    changes = {"sphere0.center": (-2.0, 1.1, 0.4), "sphere0.radius": 0.9,
+               "plane0.normal": (0.0, 1.0, 0.1), "quad0.edge1": (7.0, 0.0, 0.5),
+               "camera.fovy": 35.0, "camera.eye": (0.1, 2.5, 9.2), "light0.position": (4, 7, 5),
+               "background": (0.1, 0.2, 0.3), "blue.ks": (0.4, 0.3, 0.2)}
+    changed = scene.with_values(changes)
+    loaded = rtfit.translate.load(rtfit.to_mitsuba(scene, size=(48, 36)))
+    params = mi.traverse(loaded)
+    for key, value in rtfit.translate.mitsuba_values(changed, changes, size=(48, 36)).items():
+        params[key] = value
+    params.update()
+    fresh = rtfit.translate.load(rtfit.to_mitsuba(changed, size=(48, 36)))
+    np.testing.assert_array_equal(np.array(mi.render(loaded)), np.array(mi.render(fresh)))

@@ -9,9 +9,10 @@ from __future__ import annotations
 import argparse
 import sys
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
-MAX_OBJECT_LINES = 15
+MAX_ITEM_LINES = 15  # lights, materials or objects listed before '... and N more'
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,73 +35,62 @@ def _v(v: Sequence[float]) -> str:
     return "(" + ", ".join(_g(c) for c in v) + ")"
 
 
-def _material(m) -> str:
+def _attributes(item: Any, skip: Sequence[str] = ()) -> str:
+    """``key value`` for each attribute the item has, in the order the schema declares them."""
     from rtfit import scene as sc
 
-    if isinstance(m, (sc.Diffuse, sc.BlinnPhong)):
-        parts = [f"kd {_v(m.kd)}"]
-        if isinstance(m, sc.BlinnPhong):
-            parts += [f"ks {_v(m.ks)}", f"shininess {_g(m.shininess)}"]
-        parts.append(f"ka {_v(m.ka)}" if m.ka is not None else "ka = kd")
-        if m.checker is not None:
-            parts.append(f"checker kd2 {_v(m.checker.color2)} size {_g(m.checker.size)}")
-    elif isinstance(m, sc.PerfectSpecular):
-        parts = [f"kr {_v(m.kr)}"]
-    elif isinstance(m, sc.SpecularRefraction):
-        parts = [f"eta {_g(m.eta)}"]
-    else:
-        parts = [f"radiance {_v(m.radiance)}"]
-        if m.checker is not None:
-            parts.append(f"checker radiance2 {_v(m.checker.color2)} size {_g(m.checker.size)}")
+    parts = []
+    for key, spec in sc.schema(type(item)).items():
+        value = getattr(item, key)
+        if key in skip:
+            continue
+        if value is None:
+            if key == "ka":
+                parts.append("ka = kd")
+            continue
+        text = (_g(value) if spec.kind.arity == 1 else _v(value)) if spec.kind.numeric \
+            else str(value)
+        parts.append(f"{key} {text}")
     return "  ".join(parts)
 
 
-def _object(o) -> str:
-    from rtfit import scene as sc
-
-    if isinstance(o, sc.Sphere):
-        body = f"center {_v(o.center)}  radius {_g(o.radius)}"
-    elif isinstance(o, sc.Plane):
-        body = f"point {_v(o.point)}  normal {_v(o.normal)}"
-    elif isinstance(o, sc.Quad):
-        body = f"corner {_v(o.corner)}  edge1 {_v(o.edge1)}  edge2 {_v(o.edge2)}"
-    else:
-        body = f"v0 {_v(o.v0)}  v1 {_v(o.v1)}  v2 {_v(o.v2)}"
-    return f"{o.kind:<9} {body}  material {o.material}"
+def _limited(lines: list[str]) -> list[str]:
+    if len(lines) <= MAX_ITEM_LINES:
+        return lines
+    return lines[: MAX_ITEM_LINES - 1] + [f"  ... and {len(lines) - MAX_ITEM_LINES + 1} more"]
 
 
-def summary(scene) -> str:
-    """A one-screen description of ``scene`` (a :class:`rtfit.scene.Scene`)."""
-    from rtfit import scene as sc
+def summary(scene: Any, statements: Mapping[str, int] | None = None) -> str:
+    """A one-screen description of ``scene`` (a :class:`rtfit.scene.Scene`).
 
-    c = scene.camera
-    out = [
+    ``statements`` (statement keyword -> count) adds a line saying what the file held.
+    """
+    out = []
+    if statements is not None:
+        total = sum(statements.values())
+        counted = ", ".join(f"{n} {k}" for k, n in statements.items() if n)
+        out.append(f"statements  {total}: {counted}")
+    out += [
         f"image       {scene.image.width} x {scene.image.height}",
-        f"camera      eye {_v(c.eye)}  lookat {_v(c.lookat)}  up {_v(c.up)}  fovy {_g(c.fovy)}",
+        f"camera      {_attributes(scene.camera)}",
         f"background  {_v(scene.background)}",
         f"ambient     {_v(scene.ambient)}",
         f"max_depth   {scene.max_depth}",
         f"lights      {len(scene.lights)}",
     ]
-    for light in scene.lights:
-        if isinstance(light, sc.PointLight):
-            out.append(f"  point        position {_v(light.position)}  "
-                       f"intensity {_v(light.intensity)}  falloff {light.falloff}")
-        else:
-            out.append(f"  directional  direction {_v(light.direction)}  "
-                       f"intensity {_v(light.intensity)}")
+    width = max((len(x.name) for x in scene.lights), default=0)
+    out += _limited([f"  {x.name:<{width}}  {x.type:<12} {_attributes(x)}" for x in scene.lights])
     out.append(f"materials   {len(scene.materials)}")
     width = max((len(m.name) for m in scene.materials), default=0)
-    for m in scene.materials:
-        out.append(f"  {m.name:<{width}}  {m.type:<19} {_material(m)}")
+    out += _limited([f"  {m.name:<{width}}  {m.type:<19} {_attributes(m)}"
+                     for m in scene.materials])
     counts = Counter(o.kind for o in scene.objects)
     kinds = ", ".join(f"{n} {k}{'s' if n > 1 else ''}" for k, n in counts.items())
     out.append(f"objects     {len(scene.objects)}" + (f" ({kinds})" if kinds else ""))
-    shown = scene.objects if len(scene.objects) <= MAX_OBJECT_LINES else \
-        scene.objects[: MAX_OBJECT_LINES - 1]
-    out += [f"  {_object(o)}" for o in shown]
-    if len(shown) < len(scene.objects):
-        out.append(f"  ... and {len(scene.objects) - len(shown)} more")
+    width = max((len(o.name) for o in scene.objects), default=0)
+    out += _limited([f"  {o.name:<{width}}  {o.kind:<8}  {_attributes(o, skip=('material',))}"
+                     f"  material {o.material}" for o in scene.objects])
+    out.append(f"fittable    {len(scene.parameters())} parameters (OWNER.ATTRIBUTE, SPEC 4)")
     return "\n".join(out)
 
 
@@ -115,5 +105,5 @@ def run(args: argparse.Namespace) -> int:
         return 1
     print(f"{args.file}: ok")
     if not args.quiet:
-        print(summary(scene))
+        print(summary(scene, scene.statements))
     return 0

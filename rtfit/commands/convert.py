@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from rtfit.cfg import load_cfg
     from rtfit.errors import TranslationError
-    from rtfit.translate import to_mitsuba, to_mitsuba_stock
+    from rtfit.translate import course_description, stock_description
     from rtfit.xml import write_xml
 
     if args.output.suffix.lower() != ".xml":
@@ -31,9 +31,10 @@ def run(args: argparse.Namespace) -> int:
         raise TranslationError(f"--spp must be at least 1, not {args.spp}")
     scene = load_cfg(args.scene)
     if args.stock:
-        d = to_mitsuba_stock(scene, spp=args.spp)
+        d = stock_description(scene, spp=args.spp)
     else:
-        d = to_mitsuba(scene, fresnel=args.fresnel, branching=args.branching, spp=args.spp)
+        d = course_description(scene, fresnel=args.fresnel, branching=args.branching,
+                               spp=args.spp)
     out = write_xml(d, args.output)
     print(f"wrote {out}")
     return 0
