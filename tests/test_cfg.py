@@ -496,3 +496,19 @@ def test_user_guide_example_parses():
     assert (scene.image.width, scene.image.height, scene.max_depth) == (320, 240, 5)
     assert [o.kind for o in scene.objects] == ["plane", "sphere"]
     assert scene.material("floor").checker == Checker((0.1, 0.1, 0.1), 1.0)
+
+
+def test_user_guide_has_a_parsing_example_for_every_statement():
+    guide = (ROOT / "scenes" / "README.md").read_text(encoding="utf-8")
+    blocks = guide.split("```")[1::2]
+    kinds = ("light", "material", "sphere", "plane", "quad", "triangle")
+    examples = [b.strip() for b in blocks
+                if b.strip() and all(line.split()[0] in kinds
+                                     for line in b.strip().splitlines())]
+    scene = parse_cfg(HEAD + "\n".join(examples) + "\n", "guide.cfg")
+    assert {s.split()[0] for e in examples for s in e.splitlines()} == set(kinds)
+    assert [x.name for x in scene.lights] == ["light0", "lamp", "sun"]
+    assert [o.name for o in scene.objects] == ["sphere0", "ball", "plane0", "quad0", "triangle0"]
+    assert {m.type for m in scene.materials} == set(rtfit.scene.MATERIAL_TYPES)
+    for name in ("sun.direction", "ball.radius", "floor.check_size", "camera.fovy"):
+        assert name in scene.parameters()
