@@ -507,7 +507,7 @@ def test_user_guide_has_a_parsing_example_for_every_statement():
                                      for line in b.strip().splitlines())]
     scene = parse_cfg(HEAD + "\n".join(examples) + "\n", "guide.cfg")
     assert {s.split()[0] for e in examples for s in e.splitlines()} == set(kinds)
-    assert [x.name for x in scene.lights] == ["light0", "lamp", "sun"]
+    assert [x.name for x in scene.lights] == ["light0", "bulb", "sun"]
     assert [o.name for o in scene.objects] == ["sphere0", "ball", "plane0", "quad0", "triangle0"]
     assert {m.type for m in scene.materials} == set(rtfit.scene.MATERIAL_TYPES)
     for name in ("sun.direction", "ball.radius", "floor.check_size", "camera.fovy"):
