@@ -1,19 +1,58 @@
-"""The ``course`` integrator: the course's ``traceRec`` rules (SPEC section 2) as one Dr.Jit kernel.
+"""The ``course`` integrator: the course's ``traceRec`` rules (SPEC section 2) as Dr.Jit kernels.
 
-Each lane (one sample of one pixel) runs a symbolic loop over a small explicit
-stack of pending rays ``(origin, direction, weight, depth)``: pop a ray, find its
-nearest hit, add the radiance of what ends there (background, emission, local
-illumination) times the ray's weight, and push the rays it spawns (mirror
-reflection; Fresnel-weighted reflection and refraction at glass). Children
-beyond ``max_depth`` add ``weight · background`` at once instead of being pushed,
-so the stack needs ``max_depth + 1`` slots and a lane pops at most
-``2^(max_depth+1) − 1`` rays.
+How a render runs
+-----------------
+*Primal renders* (``mi.render`` without derivatives, :class:`rtfit.Renderer`) run one
+symbolic Dr.Jit loop in which each lane owns one pixel. An iteration traces one ray:
+find its nearest hit, add what ends there (background, emission, local illumination)
+times the ray's weight, and spawn its children (mirror reflection; Fresnel-weighted
+reflection and refraction at glass). The lane continues with one child and pushes the
+other onto a stack in Dr.Jit local memory (``dr.alloc_local``: O(1) per push and pop,
+``max_depth`` slots); when nothing is left it starts the pixel's next sample, whose
+camera ray it generates itself. Lanes therefore never wait for a pixel's samples, and
+throughput does not depend on the sample count. Children beyond ``max_depth`` add
+``weight · background`` at once.
 
-Only what the scene uses is traced into the kernel: material branches, light
-types, checker lookups and the stack itself (a scene without glass needs one
-slot). Coefficients are opaque Dr.Jit variables read from rtfit's plugins, so a
-new value re-uses the compiled kernel, and derivatives flow to exactly the
-parameters on which gradients are enabled.
+*Derivative renders* (``render_forward``/``render_backward``, i.e. ``dr.forward`` and
+``dr.backward`` through ``mi.render``) cannot use local memory (Dr.Jit does not
+differentiate it). They trace the same rules breadth first: one evaluated kernel per
+depth level over all rays of that level, compressed to the live ones, contributions
+scattered into the image. Dr.Jit's AD differentiates this like any array program,
+forward and reverse, without a bound on the loop's iteration count.
+
+Intersection is chosen by the scene. Spheres, meshes (quads are recognised as
+parallelograms, other faces are triangles) and disks are intersected analytically in
+the kernel (an unrolled nearest-hit test) as long as the scene is small: below
+:data:`ANALYTIC_BUDGET` units of cost, where a sphere costs 1, a quad or disk 0.6 and a
+triangle 0.5 (measured: ``rtfit bench integrator``, ``crossover``). Beyond it, Embree's
+BVH (``scene.ray_intersect``/``ray_test``) finds hits on the bounded shapes. The disks
+listed in the ``planes`` property are infinite planes and are always intersected
+analytically (SPEC 2.5: no clipping at any distance); a disk not listed there is a
+finite disk. On the analytic path hit distance, point and normal are differentiable
+functions of the shapes' parameters (``to_world`` of spheres and disks, mesh
+``vertex_positions``) and the camera rays of the sensor's ``to_world`` and ``x_fov``
+(evaluated in float64, then rounded to float32).
+
+Secondary rays start at the hit point moved along the geometric normal, towards the
+side the new ray travels, by ``RAY_EPSILON · s`` where ``s`` is the largest
+coordinate magnitude of the hit point (or the sphere's radius, if larger): a
+relative offset, so that a uniformly scaled scene renders like the original. Shadow
+rays to a point light stop ``SHADOW_EPSILON`` of their length short of it. The C++
+reference program uses the same rule.
+
+Lights are unrolled into the kernel up to :data:`UNROLL_LIGHTS`; beyond that a loop
+runs over a table of lights. Only what the scene uses is traced into the kernel
+(material branches, light types, checker lookups, the stack). Coefficients are opaque
+Dr.Jit variables, so a new value re-uses the compiled kernel.
+
+Deterministic branching doubles the rays at every glass hit: a sample can trace up to
+2^(D+1) − 1 rays. When a render's ray tree can exceed :data:`TREE_WARN_RAYS` rays per
+sample, a :class:`RayTreeWarning` says so once, with an estimate. The optional weight
+cut-off ``cutoff`` = τ > 0 replaces a child whose weight bound w (the largest of its
+RGB weights times the largest factor a subtree can gain, ``max(1, kr)^levels``) times
+the scene's largest radiance M is below τ by ``w · background``: each cut changes a
+pixel by less than τ, so a pixel's error is below τ times the number of cuts made for
+it (and below M times the cut weights' sum). It is off by default (τ = 0: exact).
 
 .. list-table:: Plugin parameters
    :header-rows: 1
@@ -25,11 +64,19 @@ parameters on which gradients are enabled.
    * - ``branching``
      - ``"deterministic"`` (default; both branches at every glass hit) or
        ``"stochastic"`` (one branch, chosen with probability F, weight 1)
+   * - ``planes``
+     - string: space-separated ids of the disks that stand for infinite planes
+   * - ``cutoff``
+     - float ≥ 0 (default 0, off): the weight cut-off τ described above
 """
 
 from __future__ import annotations
 
 import math
+import threading
+import time
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,11 +84,32 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from rtfit import optics, plugins
+from rtfit import modes, optics, plugins
 
-FRESNEL_MODES = ("schlick", "exact")
-BRANCHING_MODES = ("deterministic", "stochastic")
+#: Secondary-ray origins move RAY_EPSILON × the hit's scale along the normal (SPEC 2.5).
+RAY_EPSILON = 2.0**-16
+#: Shadow rays to a point light end this fraction of their length short of it.
+SHADOW_EPSILON = 2.0**-13
+#: Analytic intersection up to this cost (sphere 1, quad/disk 0.6, triangle 0.5).
+ANALYTIC_BUDGET = 48.0
+COST = {"sphere": 1.0, "quad": 0.6, "disk": 0.6, "triangle": 0.5}
+#: Lights unrolled into the kernel up to this count; a table loop beyond.
+UNROLL_LIGHTS = 8
+#: Warn when a sample's ray tree can exceed this many rays.
+TREE_WARN_RAYS = 2**20
+#: Pieces: renders of more samples than this are split into bands of rows ...
+SINGLE_PIECE_SAMPLES = 2**20
+#: ... each aiming at this many seconds; a pixel's samples run in passes of at most:
+PIECE_SECONDS = 0.25
+PASS_SAMPLES = 4096
+
 _TINY = 1e-30
+_NONE = 0xFFFFFFFF
+_lock = threading.RLock()
+
+
+class RayTreeWarning(UserWarning):
+    """A sample's deterministic ray tree can grow beyond :data:`TREE_WARN_RAYS` rays."""
 
 
 @dataclass
@@ -50,58 +118,218 @@ class _Material:
     bsdf: Any
 
 
-class _SceneTables:
-    """What the kernel needs to know about a scene, gathered by shape id."""
+@dataclass
+class Result:
+    """One render: the image (H, W, 3) float32 and the rays it traced."""
 
-    def __init__(self, scene: mi.Scene, planes: frozenset[str] = frozenset()):
+    image: np.ndarray
+    rays: int  # nearest-hit rays: camera, reflected, refracted
+    shadow_rays: int  # visibility tests towards lights
+
+
+def _opaque(value: Any) -> Any:
+    """A copy of a parameter that keeps its derivatives and is opaque to the kernel cache."""
+    copy = type(value)(value)
+    dr.make_opaque(copy)
+    return copy
+
+
+# ---------------------------------------------------------------------------- geometry
+
+
+@dataclass
+class _Sphere:
+    centre: Any
+    radius: Any
+    mid: int
+
+
+@dataclass
+class _Flat:
+    """A flat primitive: plane, quad (parallelogram), triangle or disk.
+
+    ``origin`` is the plane's point, quad corner, triangle's first vertex or disk
+    centre; ``normal`` the unit front normal and ``h`` = normal·origin; ``A``/``B`` map
+    ``p − origin`` to the local coordinates (s, t); ``uv0``/``du``/``dv`` give the
+    texture coordinates uv0 + s·du + t·dv, or for planes ``axes`` the two world axes.
+    """
+
+    kind: str
+    mid: int
+    origin: Any
+    normal: Any
+    h: Any
+    A: Any = None
+    B: Any = None
+    uv0: Any = None
+    du: Any = None
+    dv: Any = None
+    axes: tuple[int, int] = (0, 2)
+
+
+def _frame_coefficients(e1: Any, e2: Any) -> tuple[Any, Any, Any]:
+    """Unit normal and the reciprocal vectors A, B with (p − origin) = s·e1 + t·e2."""
+    n = dr.cross(e1, e2)
+    nn = dr.squared_norm(n)
+    return dr.normalize(n), dr.cross(e2, n) / nn, dr.cross(n, e1) / nn
+
+
+def _plane_axes(normal: np.ndarray) -> tuple[int, int]:
+    """SPEC 2.6: all but the largest |normal| component, ties broken x before y before z."""
+    drop = max(range(3), key=lambda i: (abs(float(normal[i])), -i))
+    a, b = (i for i in range(3) if i != drop)
+    return a, b
+
+
+def _columns(matrix: Any) -> list[Any]:
+    return [mi.Vector3f(matrix[0, j], matrix[1, j], matrix[2, j]) for j in range(4)]
+
+
+def _mesh_primitives(shape: Any, mid: int) -> list[_Flat]:
+    """A mesh's faces: consecutive pairs (a,b,c),(a,c,d) on a parallelogram as one quad."""
+    params = mi.traverse(shape)
+    positions = params["vertex_positions"]
+    faces = np.array(params["faces"], dtype=np.int64).reshape(-1, 3)
+    pos = np.array(positions, dtype=np.float64).reshape(-1, 3)
+    has_uv = shape.has_vertex_texcoords()
+    texcoords = params["vertex_texcoords"] if has_uv else None
+    out: list[_Flat] = []
+
+    def vertex(i: int) -> Any:
+        return dr.gather(mi.Point3f, positions, mi.UInt32(i))
+
+    def texcoord(i: int) -> Any:
+        return dr.gather(mi.Point2f, texcoords, mi.UInt32(i))
+
+    f = 0
+    while f < len(faces):
+        a, b, c = (int(v) for v in faces[f])
+        quad = False
+        if f + 1 < len(faces):
+            a2, c2, d = (int(v) for v in faces[f + 1])
+            if a2 == a and c2 == c:
+                size = np.abs(pos[[a, b, c, d]]).max() + 1e-30
+                quad = np.abs(pos[a] + pos[c] - pos[b] - pos[d]).max() <= 1e-5 * size
+        if quad:
+            corner, e1, e2 = vertex(a), vertex(b) - vertex(a), vertex(d) - vertex(a)
+            kind, third = "quad", d
+        else:
+            corner, e1, e2 = vertex(a), vertex(b) - vertex(a), vertex(c) - vertex(a)
+            kind, third = "triangle", c
+        normal, A, B = _frame_coefficients(e1, e2)
+        prim = _Flat(kind, mid, corner, normal, dr.dot(normal, corner), A, B)
+        if texcoords is not None:
+            prim.uv0 = texcoord(a)
+            prim.du = texcoord(b) - prim.uv0
+            prim.dv = texcoord(third) - prim.uv0
+        else:  # Mitsuba's default uv of a face: its barycentrics
+            prim.uv0, prim.du, prim.dv = mi.Point2f(0, 0), mi.Vector2f(1, 0), mi.Vector2f(0, 1)
+        out.append(prim)
+        f += 2 if quad else 1
+    return out
+
+
+def _disk_primitive(shape: Any, mid: int, plane: bool) -> _Flat:
+    m = _opaque(mi.traverse(shape)["to_world"].matrix)
+    a1, a2, _, origin = _columns(m)
+    normal, A, B = _frame_coefficients(a1, a2)
+    origin = mi.Point3f(origin)
+    if plane:
+        n64 = np.array([float(v[0]) for v in normal])
+        prim = _Flat("plane", mid, origin, normal, 0.0, axes=_plane_axes(n64))
+        # h = n·p0 in float64: exact enough for planes far from the origin
+        n_d, o_d = mi.Vector3d(normal), mi.Vector3d(origin)
+        prim.h = mi.Float(dr.dot(n_d, o_d))
+        return prim
+    prim = _Flat("disk", mid, origin, normal, dr.dot(normal, origin), A, B)
+    return prim
+
+
+class _SceneTables:
+    """What the kernel needs to know about a scene: materials, lights, primitives."""
+
+    def __init__(self, scene: mi.Scene, planes: frozenset[str]):
         shapes = scene.shapes()
-        ids = [int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(s))[0]) for s in shapes]
-        size = max(ids, default=0) + 1
         self.materials: list[_Material] = []
-        material_of: dict[int, int] = {}
-        shape_material = np.zeros(size, dtype=np.uint32)
-        centre = np.zeros((3, size), dtype=np.float64)
-        inv_radius = np.zeros(size, dtype=np.float64)
-        # planes: the two world axes that are their checker coordinates (SPEC 2.6)
-        plane_u = np.zeros(size, dtype=np.uint32)
-        plane_v = np.zeros(size, dtype=np.uint32)
-        is_plane = np.zeros(size, dtype=bool)
-        for sid, shape in zip(ids, shapes, strict=True):
+        by_bsdf: dict[int, int] = {}
+        shape_mid: list[int] = []
+        for shape in shapes:
             bsdf = shape.bsdf()
-            if not isinstance(bsdf, (plugins.CourseLocal, plugins.CourseMirror,
-                                     plugins.CourseGlass, plugins.CourseEmissive)):
+            if not isinstance(bsdf, plugins.CourseBSDF):
                 raise ValueError(
                     f"shape {shape.id()!r} has BSDF {type(bsdf).__name__}; the course integrator "
                     "needs rtfit's course_* materials (use rtfit.to_mitsuba)")
-            key = id(bsdf)
-            if key not in material_of:
-                material_of[key] = len(self.materials)
+            if id(bsdf) not in by_bsdf:
+                by_bsdf[id(bsdf)] = len(self.materials)
                 self.materials.append(_Material(len(self.materials), bsdf))
-            shape_material[sid] = material_of[key]
-            if shape.class_name() == "Sphere":
-                m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64)[..., 0]
-                centre[:, sid] = m[:3, 3]
-                inv_radius[sid] = 1.0 / np.linalg.norm(m[:3, 0])
-            if shape.id() in planes:
-                m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64)[..., 0]
-                normal = m[:3, 2] / np.linalg.norm(m[:3, 2])
-                drop = max(range(3), key=lambda i: (abs(normal[i]), -i))
-                plane_u[sid], plane_v[sid] = (i for i in range(3) if i != drop)
-                is_plane[sid] = True
-        self.shape_material = mi.UInt32(shape_material)
-        self.any_plane = bool(is_plane.any())
-        self.is_plane = mi.Bool(is_plane)
-        self.plane_u = mi.UInt32(plane_u)
-        self.plane_v = mi.UInt32(plane_v)
-        self.any_sphere = bool(inv_radius.any())
-        self.sphere_centre = mi.Point3f(*centre)
-        self.sphere_inv_radius = mi.Float(inv_radius)
+            shape_mid.append(by_bsdf[id(bsdf)])
         self.by_code: dict[int, list[_Material]] = {}
         for m in self.materials:
             self.by_code.setdefault(m.bsdf.code, []).append(m)
-        self.codes = mi.UInt32([m.bsdf.code for m in self.materials])
         self.any_checker = any(getattr(m.bsdf, "has_checker", False) for m in self.materials)
+        self.has_glass = plugins.GLASS in self.by_code
+        self.has_mirror = plugins.MIRROR in self.by_code
 
+        # Analytic when every bounded shape is a sphere, mesh or disk and the scene is small.
+        kinds = [self._kind(s, planes) for s in shapes]
+        cost = 0.0
+        for shape, kind in zip(shapes, kinds, strict=True):
+            if kind == "mesh":
+                cost += COST["triangle"] * shape.face_count()
+            elif kind in COST:
+                cost += COST[kind]
+        self.analytic = all(k in ("sphere", "mesh", "disk", "plane") for k in kinds) and (
+            cost <= ANALYTIC_BUDGET)
+        self.cost = cost
+        self.spheres: list[_Sphere] = []
+        self.flats: list[_Flat] = []
+        self.planes: list[_Flat] = []
+        for shape, kind, mid in zip(shapes, kinds, shape_mid, strict=True):
+            if kind == "plane":
+                self.planes.append(_disk_primitive(shape, mid, plane=True))
+            elif not self.analytic:
+                continue
+            elif kind == "sphere":
+                m = _opaque(mi.traverse(shape)["to_world"].matrix)
+                col0, _, _, centre = _columns(m)
+                self.spheres.append(_Sphere(mi.Point3f(centre), dr.norm(col0), mid))
+            elif kind == "mesh":
+                self.flats.extend(_mesh_primitives(shape, mid))
+            else:
+                self.flats.append(_disk_primitive(shape, mid, plane=False))
+        if not self.analytic:
+            self._embree_tables(shapes, kinds, shape_mid)
+        self._lights(scene)
+
+    @staticmethod
+    def _kind(shape: Any, planes: frozenset[str]) -> str:
+        name = shape.class_name()
+        if name == "Disk":
+            return "plane" if shape.id() in planes else "disk"
+        if name == "Sphere":
+            return "sphere"
+        if shape.is_mesh():
+            return "mesh"
+        return name
+
+    def _embree_tables(self, shapes: list, kinds: list[str], shape_mid: list[int]) -> None:
+        """Per Mitsuba shape id: material, whether it is a plane's disk, a sphere's radius."""
+        ids = [int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(s))[0]) for s in shapes]
+        size = max(ids, default=0) + 1
+        mids = np.zeros(size, dtype=np.uint32)
+        is_plane = np.zeros(size, dtype=np.uint32)
+        radius = np.zeros(size, dtype=np.float32)
+        for sid, shape, kind, mid in zip(ids, shapes, kinds, shape_mid, strict=True):
+            mids[sid] = mid
+            is_plane[sid] = kind == "plane"
+            if kind == "sphere":
+                m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64)[..., 0]
+                radius[sid] = np.linalg.norm(m[:3, 0])
+        self.shape_mid = mi.UInt32(mids)
+        self.shape_is_plane = mi.UInt32(is_plane)
+        self.shape_radius = mi.Float(radius)
+
+    def _lights(self, scene: mi.Scene) -> None:
         self.points: list[Any] = []
         self.directionals: list[Any] = []
         self.ambient = None
@@ -119,6 +347,60 @@ class _SceneTables:
                 raise ValueError(
                     f"emitter {e.id()!r} ({e.class_name()}) is not supported by the course "
                     "integrator; use course_point, course_directional, course_ambient, constant")
+        self.n_lights = len(self.points) + len(self.directionals)
+
+    def background_radiance(self) -> Any:
+        if self.background is None:
+            return mi.Color3f(0.0)
+        return self.background.eval(dr.zeros(mi.SurfaceInteraction3f, 1))
+
+    def light_table(self) -> tuple[Any, Any, Any, Any]:
+        """All lights as arrays: position or direction, intensity, is-point, inverse-square."""
+        pos = [e.position for e in self.points] + [-e.direction for e in self.directionals]
+        il = [e.intensity for e in self.points + self.directionals]
+        cat = [dr.concat([mi.Float(v[i]) for v in pos]) for i in range(3)]
+        cil = [dr.concat([mi.Float(v[i]) for v in il]) for i in range(3)]
+        point = np.array([1] * len(self.points) + [0] * len(self.directionals), dtype=np.uint32)
+        inv2 = np.array([e.falloff == "inverse_square" for e in self.points]
+                        + [False] * len(self.directionals), dtype=np.uint32)
+        return mi.Vector3f(*cat), mi.Color3f(*cil), mi.UInt32(point), mi.UInt32(inv2)
+
+    def largest_radiance(self) -> float:
+        """An upper bound of the radiance any ray can return (for the weight cut-off)."""
+        values = [0.0]
+        bg = self.background_radiance()
+        values.append(float(dr.max(bg, axis=None)[0]) if dr.width(bg) else 0.0)
+        for m in self.materials:
+            b = m.bsdf
+            if b.code == plugins.EMISSIVE:
+                values.append(float(np.max(np.array(b.radiance))))
+                if b.has_checker:
+                    values.append(float(np.max(np.array(b.radiance2))))
+            elif b.code == plugins.LOCAL:
+                kd = np.max(np.array(b.kd))
+                if b.has_checker:
+                    kd = max(kd, np.max(np.array(b.kd2)))
+                ka = kd if b.ka_follows_kd else np.max(np.array(b.ka))
+                ks = np.max(np.array(b.ks)) if b.glossy else 0.0
+                ia = np.max(np.array(self.ambient.radiance)) if self.ambient else 0.0
+                total = ka * ia
+                for e in self.points + self.directionals:
+                    il = float(np.max(np.array(e.intensity)))
+                    if getattr(e, "falloff", "none") == "inverse_square":
+                        il = math.inf  # 1/r² has no bound near the light
+                    total += il * (kd + ks)
+                values.append(total)
+        return max(values)
+
+    def largest_gain(self) -> float:
+        """The largest factor one bounce can multiply a weight by (max kr, at least 1)."""
+        gain = 1.0
+        for m in self.by_code.get(plugins.MIRROR, []):
+            gain = max(gain, float(np.max(np.array(m.bsdf.kr))))
+        return gain
+
+
+# ---------------------------------------------------------------------------- material lookups
 
 
 def _pick(mid: Any, items: list[_Material], attr: str, default: Any) -> Any:
@@ -155,30 +437,41 @@ def _checker_colour(mid: Any, items: list[_Material], uv: Any, base: str, odd_at
     return dr.select(odd, _pick(mid, checkered, odd_attr, mi.Color3f(0.0)), colour)
 
 
+# ---------------------------------------------------------------------------- camera
+
+
 class _Camera:
-    """Pinhole camera from a Mitsuba perspective sensor, evaluated in float64 (SPEC 2)."""
+    """Pinhole camera from a Mitsuba perspective sensor (SPEC 2), evaluated in float64.
+
+    ``eye``, ``right``, ``up``, ``forward`` and ``tan_x`` are differentiable views of the
+    sensor's ``to_world`` and ``x_fov``; :meth:`directions` maps image positions to unit
+    directions, computed in float64 and rounded to float32.
+    """
 
     def __init__(self, sensor: mi.Sensor):
         if sensor.class_name() != "PerspectiveCamera":
             raise ValueError(f"the course integrator needs a perspective sensor, "
                              f"not {sensor.class_name()}")
         params = mi.traverse(sensor)
-        m = np.array(params["to_world"].matrix, dtype=np.float64)[..., 0]
-        self.eye = m[:3, 3]
-        self.right = -m[:3, 0] / np.linalg.norm(m[:3, 0])
-        self.up = m[:3, 1] / np.linalg.norm(m[:3, 1])
-        self.forward = m[:3, 2] / np.linalg.norm(m[:3, 2])
-        self.tan_x = math.tan(math.radians(float(params["x_fov"][0])) / 2)
+        col0, col1, col2, eye = _columns(_opaque(params["to_world"].matrix))
+        self.eye = mi.Point3f(eye)
+        self.right = -dr.normalize(mi.Vector3d(col0))
+        self.up = dr.normalize(mi.Vector3d(col1))
+        self.forward = dr.normalize(mi.Vector3d(col2))
+        self.tan_x = dr.tan(mi.Float64(_opaque(params["x_fov"])) * (math.pi / 360.0))
+        self.width, self.height = (int(v) for v in sensor.film().crop_size())
 
-    def directions(self, x: Any, y: Any, width: int, height: int) -> Any:
+    def directions(self, x: Any, y: Any, width: int | None = None,
+                   height: int | None = None) -> Any:
+        """Unit directions through image positions (x, y) ∈ [0, W] × [0, H] (Float64)."""
+        width = width or self.width
+        height = height or self.height
         tx = self.tan_x
-        ty = tx * height / width
-        a = (2.0 * x / width - 1.0) * tx
-        b = (1.0 - 2.0 * y / height) * ty
-        f, r, u = (tuple(float(c) for c in v) for v in (self.forward, self.right, self.up))
-        d = [f[i] + a * r[i] + b * u[i] for i in range(3)]
-        inv = 1.0 / dr.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-        return mi.Vector3f(mi.Float(d[0] * inv), mi.Float(d[1] * inv), mi.Float(d[2] * inv))
+        ty = tx * (height / width)
+        a = (2.0 * mi.Float64(x) / width - 1.0) * tx
+        b = (1.0 - 2.0 * mi.Float64(y) / height) * ty
+        d = self.forward + a * self.right + b * self.up
+        return mi.Vector3f(dr.normalize(d))
 
 
 def _coprime_step(n: int) -> int:
@@ -188,31 +481,608 @@ def _coprime_step(n: int) -> int:
     return 1
 
 
-def pixel_samples(width: int, height: int, spp: int, seed: int) -> tuple[Any, Any]:
-    """Image positions (x, y) ∈ [0, W] × [0, H] of every sample, pixel-major, in float64.
+def _unit_float(bits: Any) -> Any:
+    """A float in [0, 1) from the top 24 bits of a UInt32."""
+    return mi.Float(bits >> 8) * (1.0 / 16777216.0)
+
+
+def sample_offset(pixel: Any, sub: Any, spp: int, seed: Any) -> tuple[Any, Any]:
+    """Position (x, y) ∈ [0, 1)² of sample ``sub`` within pixel ``pixel`` (SPEC 2).
 
     One sample: the pixel centre. A square count: jittered k×k strata. Otherwise
     Latin-hypercube strata (x stratum s, y stratum a permutation of s), jittered.
+    The jitter is a hash of (pixel, sample, seed), so any split of a render into
+    pieces gives the same positions.
     """
-    n = width * height * spp
-    idx = dr.arange(mi.UInt32, n)
-    pixel = idx // spp if spp > 1 else idx
-    px = mi.Float64(pixel % width)
-    py = mi.Float64(pixel // width)
     if spp == 1:
-        return px + 0.5, py + 0.5
-    sub = idx % spp
-    rng = mi.PCG32(size=n, initstate=mi.sample_tea_64(idx, dr.opaque(mi.UInt32, seed)),
-                   initseq=mi.UInt64(0xDA3E39CB94B95BDB))
-    jx = mi.Float64(rng.next_float32())
-    jy = mi.Float64(rng.next_float32())
+        return mi.Float64(0.5), mi.Float64(0.5)
+    jx, jy = mi.sample_tea_32(pixel, sub ^ (seed * 0x9E3779B9))
+    fx, fy = mi.Float64(_unit_float(jx)), mi.Float64(_unit_float(jy))
     k = math.isqrt(spp)
     if k * k == spp:
         sx, sy, strata = sub % k, sub // k, k
     else:
-        shift = mi.sample_tea_32(pixel, dr.opaque(mi.UInt32, seed))[0] % spp
-        sx, sy, strata = sub, (sub * _coprime_step(spp) + shift) % spp, spp
-    return px + (mi.Float64(sx) + jx) / strata, py + (mi.Float64(sy) + jy) / strata
+        shift = mi.sample_tea_32(pixel, seed)[0] % spp
+        step = _coprime_step(spp)
+        sy = mi.UInt32((mi.UInt64(sub) * step + mi.UInt64(shift)) % spp)
+        sx, strata = sub, spp
+    return (mi.Float64(sx) + fx) / strata, (mi.Float64(sy) + fy) / strata
+
+
+# ---------------------------------------------------------------------------- the rules
+
+
+_branching = threading.local()
+
+
+def _when(mask: Any, fn: Callable[[], tuple], zeros: tuple) -> tuple:
+    """``fn()`` where ``mask`` holds, ``zeros`` elsewhere.
+
+    In primal renders a symbolic branch, which packets of lanes without such a lane
+    skip entirely; in derivative renders a select (Dr.Jit does not differentiate
+    the inputs a symbolic branch reads from its enclosing scope).
+    """
+    if getattr(_branching, "select", False):
+        return tuple(dr.select(mask, v, z) for v, z in zip(fn(), zeros, strict=True))
+    return dr.if_stmt((), mask, fn, lambda: tuple(type(z)(z) for z in zeros), mode="symbolic")
+
+
+@dataclass
+class _Hit:
+    valid: Any
+    t: Any
+    mid: Any
+    N: Any  # geometric front normal
+    p: Any
+    uv: Any
+    scale: Any  # for the secondary-ray offset
+
+
+@dataclass
+class _Child:
+    d: Any
+    w: Any
+    mask: Any
+
+
+def _spawn(hit: _Hit, d: Any) -> Any:
+    """Origin of a secondary ray along ``d``: the hit moved to ``d``'s side (SPEC 2.5)."""
+    mag = dr.detach(hit.scale) * RAY_EPSILON
+    mag = dr.mulsign(mag, dr.dot(dr.detach(hit.N), d))
+    return dr.fma(mag, dr.detach(hit.N), hit.p)
+
+
+def mirror_rule(d: Any, hit: _Hit, w: Any, kr: Any) -> _Child:
+    """Perfect mirror: I = kr ⊙ trace(R), R = d − 2(d·N)N."""
+    return _Child(optics.reflect(d, hit.N), w * kr, mi.Bool(True))
+
+
+def glass_rule(d: Any, hit: _Hit, eta: Any, fresnel: str) -> tuple[Any, Any, Any, Any]:
+    """Dielectric: I = F·trace(R) + (1 − F)·trace(T); total internal reflection: trace(R).
+
+    Returns (R, T, F, tir).
+    """
+    n, N = optics.orient_for_refraction(d, hit.N, eta)
+    c, g2 = optics.refraction_terms(d, N, n)
+    tir = optics.total_internal_reflection(g2)
+    F = optics.fresnel(fresnel, n, c, g2)
+    T = dr.normalize(optics.refract(d, N, n, c, dr.safe_sqrt(g2)))
+    return optics.reflect(d, N), T, F, tir
+
+
+class _Kernel:
+    """The per-render pieces of the course rules, traced into whichever loop calls them."""
+
+    def __init__(self, integrator: CourseIntegrator, scene: mi.Scene, tables: _SceneTables,
+                 camera: _Camera, seed: Any, spp: int):
+        self.scene = scene
+        self.t = tables
+        self.camera = camera
+        self.seed = seed
+        self.spp = spp
+        self.fresnel = integrator.fresnel
+        self.deterministic = integrator.branching == "deterministic"
+        self.D = integrator.max_depth
+        self.cutoff = float(integrator.cutoff)
+        self.background = tables.background_radiance()
+        self.flags = mi.RayFlags.Minimal | mi.RayFlags.DetachShape
+        if tables.any_checker:
+            self.flags |= mi.RayFlags.UV
+        if self.cutoff > 0:
+            self.radiance_bound = tables.largest_radiance()
+            self.gain = tables.largest_gain()
+        self.light_table = tables.light_table() if tables.n_lights > UNROLL_LIGHTS else None
+
+    # -- camera -------------------------------------------------------------------------
+    def camera_ray(self, pixel: Any, sub: Any) -> tuple[Any, Any]:
+        w = self.camera.width
+        fx, fy = sample_offset(pixel, sub, self.spp, self.seed)
+        x = mi.Float64(pixel % w) + fx
+        y = mi.Float64(pixel // w) + fy
+        d = self.camera.directions(x, y)
+        return dr.zeros(mi.Point3f, dr.width(d)) + self.camera.eye, d
+
+    # -- intersection -----------------------------------------------------------------
+    def intersect(self, o: Any, d: Any, active: Any, coherent: bool = False) -> _Hit:
+        """The nearest hit along the ray (o, d) (SPEC 2.2)."""
+        n = dr.width(active)
+        inf = dr.full(mi.Float, dr.inf, n)
+        hit = _Hit(valid=dr.full(mi.Bool, False, n), t=inf, mid=dr.zeros(mi.UInt32, n),
+                   N=dr.zeros(mi.Vector3f, n), p=dr.zeros(mi.Point3f, n),
+                   uv=dr.zeros(mi.Point2f, n) if self.t.any_checker else None,
+                   scale=dr.zeros(mi.Float, n))
+        centre = dr.zeros(mi.Point3f, n)
+        radius = dr.zeros(mi.Float, n)  # a sphere's radius, or 0 on a flat hit
+        h = dr.zeros(mi.Float, n)
+        if not self.t.analytic:
+            si = self.scene.ray_intersect(mi.Ray3f(o, d), ray_flags=self.flags,
+                                          coherent=coherent, active=active)
+            sid = dr.reinterpret_array(mi.UInt32, si.shape)
+            plane = dr.gather(mi.UInt32, self.t.shape_is_plane, sid, si.is_valid()) != 0
+            valid = si.is_valid() & ~plane  # planes are found analytically below
+            hit.valid = valid
+            hit.t = dr.select(valid, si.t, inf)
+            hit.mid = dr.gather(mi.UInt32, self.t.shape_mid, sid, valid)
+            hit.N = si.n
+            hit.p = si.p
+            radius = dr.gather(mi.Float, self.t.shape_radius, sid, valid)
+            if hit.uv is not None:
+                hit.uv = si.uv
+            if dr.grad_enabled(o, d):  # the hit moves with the ray along its tangent plane
+                p0, n0 = dr.detach(si.p), dr.detach(si.n)
+                dist = dr.dot(p0 - o, n0) / dr.select(valid, dr.dot(d, n0), 1.0)
+                hit.p = dr.select(valid, dr.fma(d, dist, o), p0)
+        for s in self.t.spheres:
+            t, ok = self._sphere_t(o, d, s.centre, s.radius)
+            ok &= t < hit.t
+            hit.valid |= ok
+            hit.t = dr.select(ok, t, hit.t)
+            hit.mid = dr.select(ok, s.mid, hit.mid)
+            centre = dr.select(ok, s.centre, centre)
+            radius = dr.select(ok, s.radius, radius)
+        for f in self.t.flats + self.t.planes:
+            t, ok, uv = self._flat_t(o, d, f, hit.uv is not None)
+            ok &= t < hit.t
+            hit.valid |= ok
+            hit.t = dr.select(ok, t, hit.t)
+            hit.mid = dr.select(ok, f.mid, hit.mid)
+            hit.N = dr.select(ok, f.normal, hit.N)
+            h = dr.select(ok, f.h, h)
+            radius = dr.select(ok, 0.0, radius)
+            if uv is not None:
+                hit.uv = dr.select(ok, uv, hit.uv)
+        analytic = self.t.spheres or self.t.flats or self.t.planes
+        if analytic:
+            p = dr.fma(d, hit.t, o)
+            if self.t.analytic:
+                on_sphere = radius > 0
+            else:  # Embree hits keep Mitsuba's point and normal
+                on_sphere = mi.Bool(False)
+                from_embree = hit.t == dr.select(hit.valid, hit.t, inf)
+                p = dr.select(from_embree & (h == 0) & (radius >= 0), hit.p, p)
+            # Refine onto the surface: the error along N no longer grows with |o| + t.
+            if self.t.spheres:
+                N = dr.normalize(p - centre)
+                p_s = dr.fma(N, radius, centre)
+                hit.N = dr.select(on_sphere, N, hit.N)
+                p = dr.select(on_sphere, p_s, p)
+            flat = hit.valid & ~on_sphere
+            if self.t.flats or self.t.planes:
+                off = dr.dot(hit.N, p) - h
+                p = dr.select(flat & (radius == 0), p - off * hit.N, p)
+            hit.p = p if self.t.analytic else dr.select(hit.valid, p, hit.p)
+        hit.scale = dr.maximum(dr.max(dr.abs(dr.detach(hit.p))), radius)
+        return hit
+
+    @staticmethod
+    def _sphere_roots(o: Any, d: Any, c: Any, r: Any) -> tuple[Any, Any, Any]:
+        """Both roots t0 ≤ t1 of |o + t·d − c| = r, and whether they exist."""
+        oc = o - c
+        b = dr.dot(oc, d)
+        disc = dr.fma(b, b, r * r - dr.squared_norm(oc))
+        sq = dr.sqrt(dr.maximum(disc, 0.0))
+        return -b - sq, sq - b, disc >= 0
+
+    @classmethod
+    def _sphere_t(cls, o: Any, d: Any, c: Any, r: Any) -> tuple[Any, Any]:
+        """Nearest t > 0 on a sphere (the hit point is then refined onto the surface)."""
+        t0, t1, real = cls._sphere_roots(o, d, c, r)
+        t = dr.select(t0 > 0, t0, t1)
+        return t, real & (t > 0)
+
+    @staticmethod
+    def _flat_t(o: Any, d: Any, f: _Flat, want_uv: bool) -> tuple[Any, Any, Any]:
+        t = (f.h - dr.dot(f.normal, o)) / dr.dot(f.normal, d)
+        ok = t > 0
+        uv = None
+        if f.kind == "plane":
+            if want_uv:
+                p = dr.fma(d, t, o)
+                uv = mi.Point2f(p[f.axes[0]], p[f.axes[1]])
+            return t, ok, uv
+        w = dr.fma(d, t, o) - f.origin
+        s, v = dr.dot(w, f.A), dr.dot(w, f.B)
+        if f.kind == "quad":
+            ok &= (s >= 0) & (s <= 1) & (v >= 0) & (v <= 1)
+        elif f.kind == "triangle":
+            ok &= (s >= 0) & (v >= 0) & (s + v <= 1)
+        else:
+            ok &= s * s + v * v <= 1
+        if want_uv:
+            if f.kind == "disk":  # Mitsuba's disk: (radius, angle / 2π)
+                phi = dr.atan2(v, s) * (0.5 / math.pi)
+                uv = mi.Point2f(dr.sqrt(s * s + v * v), dr.select(phi < 0, phi + 1, phi))
+            else:
+                uv = f.uv0 + s * f.du + v * f.dv
+        return t, ok, uv
+
+    def occluded(self, o: Any, d: Any, tmax: Any, active: Any) -> Any:
+        """True where any surface lies on the ray within (0, tmax) (shadow rays, SPEC 2.4)."""
+        blocked = mi.Bool(False)
+        if not self.t.analytic:
+            ray = mi.Ray3f(o, d, tmax, 0.0, mi.Color0f())
+            blocked = self.scene.ray_test(ray, active)
+        for s in self.t.spheres:
+            t0, t1, real = self._sphere_roots(o, d, s.centre, s.radius)
+            blocked |= real & (((t0 > 0) & (t0 < tmax)) | ((t1 > 0) & (t1 < tmax)))
+        for f in self.t.flats + self.t.planes:
+            t, ok, _ = self._flat_t(o, d, f, False)
+            blocked |= ok & (t < tmax)
+        return blocked & active
+
+    # -- what ends at a hit ---------------------------------------------------------------
+    def codes(self, hit: _Hit) -> Any:
+        """The material type code of each hit (None when the scene has one type)."""
+        t = self.t
+        if len(t.by_code) == 1:
+            return None
+        return dr.gather(mi.UInt32, mi.UInt32([m.bsdf.code for m in t.materials]), hit.mid,
+                         hit.valid)
+
+    def radiance(self, hit: _Hit, d: Any, w: Any, active: Any,
+                 code: Any) -> tuple[Any, Any]:
+        """w × (background on a miss, emission, local illumination); and the shadow rays."""
+        t = self.t
+        n = dr.width(active)
+        L = dr.select(active & ~hit.valid, w * self.background, 0.0)
+        nshadow = dr.zeros(mi.UInt32, n)
+        here = active & hit.valid
+
+        def is_code(c: int) -> Any:
+            return here if code is None else here & (code == c)
+
+        emissive = t.by_code.get(plugins.EMISSIVE, [])
+        if emissive:
+            (Le,) = _when(is_code(plugins.EMISSIVE), lambda: (w * _checker_colour(
+                hit.mid, emissive, hit.uv, "radiance", "radiance2"),), (dr.zeros(mi.Color3f, n),))
+            L += Le
+        local = t.by_code.get(plugins.LOCAL, [])
+        if local:
+            is_l = is_code(plugins.LOCAL)
+
+            def shade() -> tuple[Any, Any]:
+                I, ns = self.local_illumination(hit, d, local, is_l)
+                return w * I, ns
+
+            Ll, nshadow = _when(is_l, shade, (dr.zeros(mi.Color3f, n), dr.zeros(mi.UInt32, n)))
+            L += Ll
+        return L, nshadow
+
+    def local_illumination(self, hit: _Hit, d: Any, items: list[_Material],
+                           active: Any) -> tuple[Any, Any]:
+        """Ambient plus shadow-tested point and directional lights; no recursion (SPEC 2.4)."""
+        t = self.t
+        n = dr.width(active)
+        kd = _checker_colour(hit.mid, items, hit.uv, "kd", "kd2")
+        N = hit.N
+        Ns = dr.select(dr.dot(d, N) < 0, N, -N)
+        V = -d
+        I = dr.zeros(mi.Color3f, n)
+        if t.ambient is not None:
+            explicit = [m for m in items if not m.bsdf.ka_follows_kd]
+            ka = kd
+            if explicit:
+                ka = dr.select(_among(hit.mid, explicit),
+                               _pick(hit.mid, explicit, "ka", mi.Color3f(0.0)), kd)
+            I += ka * t.ambient.radiance
+        glossy = any(m.bsdf.glossy for m in items)
+        ks = _pick(hit.mid, items, "ks", mi.Color3f(0.0)) if glossy else None
+        shininess = _pick(hit.mid, items, "shininess", mi.Float(1.0)) if glossy else None
+
+        def term(Ldir: Any, Il: Any, o: Any, sd: Any, tmax: Any, mask: Any) -> tuple[Any, Any]:
+            """One light's contribution, shadow ray (o, sd, tmax) tested; and its lit mask."""
+            NL = dr.dot(Ns, Ldir)
+            lit = mask & (NL > 0)
+
+            def visible() -> tuple[Any]:
+                blocked = self.occluded(o, sd, tmax, lit)
+                value = kd * NL
+                if ks is not None:
+                    H = dr.normalize(Ldir + V)
+                    NH = dr.dot(Ns, H)
+                    value += ks * dr.select(NH > 0, dr.power(dr.maximum(NH, _TINY), shininess),
+                                            0.0)
+                return (dr.select(~blocked, Il * value, 0.0),)
+
+            (value,) = _when(lit, visible, (dr.zeros(mi.Color3f, n),))
+            return value, lit
+
+        def point(pos: Any, Il: Any, inverse_square: Any, mask: Any) -> tuple[Any, Any]:
+            to_light = pos - hit.p
+            dist2 = dr.squared_norm(to_light)
+            Ldir = to_light * dr.rsqrt(dr.maximum(dist2, _TINY))
+            Il = dr.select(inverse_square, Il / dr.maximum(dist2, _TINY), Il)
+            o = _spawn(hit, Ldir)
+            to = pos - o
+            dist = dr.norm(to)
+            return term(Ldir, Il, o, to / dist, dist * (1.0 - SHADOW_EPSILON), mask)
+
+        def directional(Ldir: Any, Il: Any, mask: Any) -> tuple[Any, Any]:
+            o = _spawn(hit, Ldir)
+            return term(Ldir, Il, o, Ldir, dr.full(mi.Float, dr.inf, n), mask)
+
+        nshadow = dr.zeros(mi.UInt32, n)
+        if self.light_table is None:
+            for light in t.points:
+                v, lit = point(light.position, light.intensity,
+                               mi.Bool(light.falloff == "inverse_square"), active)
+                I += v
+                nshadow += dr.select(lit, 1, 0)
+            for light in t.directionals:
+                v, lit = directional(-light.direction, light.intensity, active)
+                I += v
+                nshadow += dr.select(lit, 1, 0)
+            return I, nshadow
+
+        pos, il, is_point, inv2 = self.light_table
+        count = t.n_lights
+
+        def cond(i: Any, I: Any, ns: Any) -> Any:
+            return active & (i < count)
+
+        def body(i: Any, I: Any, ns: Any) -> tuple[Any, Any, Any]:
+            v = dr.gather(mi.Vector3f, pos, i)
+            c = dr.gather(mi.Color3f, il, i)
+            pt = dr.gather(mi.UInt32, is_point, i) != 0
+            sq = dr.gather(mi.UInt32, inv2, i) != 0
+            vp, litp = point(v, c, sq, active & pt)
+            vd, litd = directional(v, c, active & ~pt)
+            I = I + dr.select(pt, vp, vd)
+            ns = ns + dr.select(dr.select(pt, litp, litd), 1, 0)
+            return i + 1, I, ns
+
+        _, I2, nshadow = dr.while_loop((dr.zeros(mi.UInt32, dr.width(active)), I, nshadow),
+                                       cond, body, label="course lights", max_iterations=-1)
+        return I2, nshadow
+
+    # -- what a hit spawns ----------------------------------------------------------------
+    def children(self, hit: _Hit, d: Any, w: Any, k: Any, key: Any, active: Any,
+                 code: Any) -> tuple[_Child, _Child]:
+        """The rays a mirror or glass hit spawns (a: reflected, b: refracted)."""
+        t = self.t
+        n = dr.width(active)
+        none = dr.full(mi.Bool, False, n)
+        a = _Child(d, dr.zeros(mi.Color3f, n), none)
+        b = _Child(d, dr.zeros(mi.Color3f, n), none)
+        here = active & hit.valid
+
+        def is_code(c: int) -> Any:
+            return here if code is None else here & (code == c)
+
+        is_m = is_code(plugins.MIRROR) if t.has_mirror else none
+        is_g = is_code(plugins.GLASS) if t.has_glass else none
+
+        def specular() -> tuple[Any, ...]:
+            ra = rb = _Child(d, dr.zeros(mi.Color3f, n), none)
+            if t.has_mirror:
+                kr = _pick(hit.mid, t.by_code[plugins.MIRROR], "kr", mi.Color3f(0.0))
+                ra = mirror_rule(d, hit, w, kr)
+                ra.mask = is_m
+            if t.has_glass:
+                eta = _pick(hit.mid, t.by_code[plugins.GLASS], "eta", mi.Float(1.5))
+                R, T, F, tir = glass_rule(d, hit, eta, self.fresnel)
+                if self.deterministic:
+                    wa, ma, wb, mb = w * F, is_g, w * (1.0 - F), is_g & ~tir
+                else:
+                    take_r = tir | (self.uniform(key, k) < F)
+                    wa, ma, wb, mb = w, is_g & take_r, w, is_g & ~take_r
+                ra = _Child(dr.select(is_g, R, ra.d), dr.select(is_g, wa, ra.w), ra.mask | ma)
+                rb = _Child(T, wb, mb)
+            return ra.d, ra.w, ra.mask, rb.d, rb.w, rb.mask
+
+        if t.has_mirror or t.has_glass:
+            zeros = (dr.zeros(mi.Vector3f, n), dr.zeros(mi.Color3f, n), none)
+            out = _when(is_m | is_g, specular, zeros + zeros)
+            a, b = _Child(*out[:3]), _Child(*out[3:])
+        return a, b
+
+    def uniform(self, key: Any, k: Any) -> Any:
+        """A uniform number for the glass choice at depth k of the sample ``key``."""
+        bits, _ = mi.sample_tea_32(key[0] ^ (k * 0x9E3779B9), key[1] ^ self.seed)
+        return _unit_float(bits)
+
+    def sample_key(self, pixel: Any, sub: Any) -> tuple[Any, Any]:
+        return mi.sample_tea_32(pixel, sub)
+
+    def cut(self, child: _Child, k_child: Any) -> Any:
+        """Children whose weight bound × the largest radiance is below the cut-off."""
+        if self.cutoff <= 0:
+            return dr.full(mi.Bool, False, dr.width(child.mask))
+        levels = mi.Float(self.D) - mi.Float(k_child)
+        bound = dr.max(dr.detach(child.w)) * self.radiance_bound
+        if self.gain > 1:
+            bound = bound * dr.power(self.gain, levels)
+        return child.mask & (bound < self.cutoff)
+
+
+
+# ---------------------------------------------------------------------------- primal: one loop
+
+_PENDING: dict[str, type] = {}
+
+
+def _pending_type() -> type:
+    """A pending ray on a lane's local-memory stack (one class per Mitsuba variant)."""
+    variant = mi.variant()
+    if variant not in _PENDING:
+        class Pending:
+            DRJIT_STRUCT = {"o": mi.Point3f, "d": mi.Vector3f, "w": mi.Color3f, "k": mi.UInt32}
+
+            def __init__(self, o: Any = None, d: Any = None, w: Any = None, k: Any = None):
+                self.o, self.d, self.w, self.k = o, d, w, k
+
+        _PENDING[variant] = Pending
+    return _PENDING[variant]
+
+
+def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
+            ray_cap: int = 0) -> tuple[Any, Any, Any]:
+    """Radiance summed over samples s0..s1-1 of pixels pixel0.., and ray counts, per lane.
+
+    Each iteration traces one ray; the lane continues with one child and keeps the other
+    on its local-memory stack, then moves on to its pixel's next sample. ``ray_cap`` > 0
+    stops a lane after that many rays (the ray-tree probe).
+    """
+    D = K.D
+    multi = s1 - s0 > 1
+    branching = K.t.has_glass and K.deterministic and D > 0
+    stack = dr.alloc_local(_pending_type(), D) if branching else None
+    Pending = _pending_type()
+    bg = K.background
+    pixel = dr.arange(mi.UInt32, lanes) + dr.opaque(mi.UInt32, pixel0)
+    sub = dr.zeros(mi.UInt32, lanes) + dr.opaque(mi.UInt32, s0)
+    last = dr.opaque(mi.UInt32, s1)
+    o, d = K.camera_ray(pixel, sub)
+    key0, key1 = K.sample_key(pixel, sub) if not K.deterministic else (mi.UInt32(0),) * 2
+    state = (o, d, dr.full(mi.Color3f, 1.0, lanes), dr.zeros(mi.UInt32, lanes),
+             dr.zeros(mi.UInt32, lanes), dr.full(mi.Bool, True, lanes),
+             dr.zeros(mi.Color3f, lanes), dr.zeros(mi.UInt64, lanes), dr.zeros(mi.UInt64, lanes),
+             sub, key0, key1)
+
+    def cond(o, d, w, k, sp, alive, L, rays, shadows, sub, key0, key1):  # noqa: ANN001, ANN202
+        return alive
+
+    def body(o, d, w, k, sp, alive, L, rays, shadows, sub, key0, key1):  # noqa: ANN001, ANN202
+        hit = K.intersect(o, d, alive, coherent=not (branching or multi))
+        rays += dr.select(alive, 1, 0)
+        code = K.codes(hit)
+        Lh, ns = K.radiance(hit, d, w, alive, code)
+        L += Lh
+        shadows += mi.UInt64(ns)
+        a, b = K.children(hit, d, w, k, (key0, key1), alive, code)
+        kc = k + 1
+        for child in (a, b):
+            end = child.mask & ((kc > D) | K.cut(child, kc))
+            L += dr.select(end, child.w * bg, 0.0)
+            child.mask &= ~end
+        oa = _spawn(hit, a.d)
+        ob = _spawn(hit, b.d)
+        # Continue with a; keep b for later when both exist.
+        next_o = dr.select(a.mask, oa, ob)
+        next_d = dr.select(a.mask, a.d, b.d)
+        next_w = dr.select(a.mask, a.w, b.w)
+        more = a.mask | b.mask
+        if stack is not None:
+            push = a.mask & b.mask
+            stack.write(Pending(ob, b.d, b.w, kc), sp, push)
+            sp = dr.select(push, sp + 1, sp)
+            pop = ~more & (sp > 0) & alive
+            sp = dr.select(pop, sp - 1, sp)
+            e = stack.read(dr.select(pop, sp, 0), pop)
+            next_o = dr.select(pop, e.o, next_o)
+            next_d = dr.select(pop, e.d, next_d)
+            next_w = dr.select(pop, e.w, next_w)
+            kc = dr.select(pop, e.k, kc)
+            more |= pop
+        done = alive & ~more
+        if ray_cap:
+            done |= alive & (rays >= ray_cap)
+        if multi:  # the pixel's next sample
+            sub = dr.select(done, sub + 1, sub)
+            again = done & (sub < last)
+            co, cd = K.camera_ray(pixel, sub)
+            next_o = dr.select(again, co, next_o)
+            next_d = dr.select(again, cd, next_d)
+            next_w = dr.select(again, 1.0, next_w)
+            kc = dr.select(again, 0, kc)
+            if stack is not None:
+                sp = dr.select(again, 0, sp)
+            if not K.deterministic:
+                n0, n1 = K.sample_key(pixel, sub)
+                key0, key1 = dr.select(again, n0, key0), dr.select(again, n1, key1)
+            done &= ~again
+        alive &= ~done
+        return next_o, next_d, next_w, kc, sp, alive, L, rays, shadows, sub, key0, key1
+
+    out = dr.while_loop(state, cond, body, label="course")
+    return out[6], out[7], out[8]
+
+
+# ---------------------------------------------------------------------------- derivatives: by depth
+
+
+def _join(x: Any, y: Any) -> Any:
+    """The lanes of ``x`` followed by those of ``y`` (differentiable)."""
+    if dr.depth_v(x) > 1:
+        return type(x)(*(dr.concat([x[i], y[i]]) for i in range(len(x))))
+    return dr.concat([x, y])
+
+
+def _breadth_first(K: _Kernel) -> Any:
+    """The image traced level by level (differentiable forward and reverse); (H, W, 3)."""
+    _branching.select = True
+    try:
+        return _breadth_first_levels(K)
+    finally:
+        _branching.select = False
+
+
+def _breadth_first_levels(K: _Kernel) -> Any:
+    W, H, spp = K.camera.width, K.camera.height, K.spp
+    n = W * H * spp
+    idx = dr.arange(mi.UInt32, n)
+    pixel = idx // spp if spp > 1 else idx
+    sub = idx % spp if spp > 1 else dr.zeros(mi.UInt32, n)
+    o, d = K.camera_ray(pixel, sub)
+    w = dr.full(mi.Color3f, 1.0, n)
+    key = K.sample_key(pixel, sub) if not K.deterministic else (mi.UInt32(0), mi.UInt32(0))
+    image = dr.zeros(mi.Color3f, W * H)
+    bg = K.background
+    for level in range(K.D + 1):
+        alive = dr.full(mi.Bool, True, dr.width(pixel))
+        hit = K.intersect(o, d, alive, coherent=level == 0)
+        code = K.codes(hit)
+        L, _ = K.radiance(hit, d, w, alive, code)
+        k = dr.full(mi.UInt32, level, dr.width(pixel))
+        a, b = K.children(hit, d, w, k, key, alive, code)
+        for child in (a, b):
+            end = child.mask & (mi.Bool(level + 1 > K.D) | K.cut(child, k + 1))
+            L += dr.select(end, child.w * bg, 0.0)
+            child.mask &= ~end
+        dr.scatter_reduce(dr.ReduceOp.Add, image, L, pixel)
+        if level == K.D or not (K.t.has_mirror or K.t.has_glass):
+            break
+        oa, ob = _spawn(hit, a.d), _spawn(hit, b.d)
+        dr.eval(image, oa, ob, a.d, b.d, a.w, b.w, a.mask, b.mask)
+        ia, ib = dr.compress(a.mask), dr.compress(b.mask)
+        if dr.width(ia) + dr.width(ib) == 0:
+            break
+
+        def both(x: Any, y: Any, t: type, ia: Any = ia, ib: Any = ib) -> Any:
+            return _join(dr.gather(t, x, ia), dr.gather(t, y, ib))
+
+        o = both(oa, ob, mi.Point3f)
+        d = both(a.d, b.d, mi.Vector3f)
+        w = both(a.w, b.w, mi.Color3f)
+        pixel = both(pixel, pixel, mi.UInt32)
+        if not K.deterministic:
+            key = (both(key[0], key[0], mi.UInt32), both(key[1], key[1], mi.UInt32))
+    if spp > 1:
+        image = image / spp
+    return mi.TensorXf(dr.ravel(image), shape=(H, W, 3))
+
+
+# ---------------------------------------------------------------------------- the plugin
 
 
 class CourseIntegrator(mi.SamplingIntegrator):
@@ -223,38 +1093,38 @@ class CourseIntegrator(mi.SamplingIntegrator):
         self.max_depth = int(props.get("max_depth", 5))
         self.fresnel = str(props.get("fresnel", "schlick"))
         self.branching = str(props.get("branching", "deterministic"))
+        self.cutoff = float(props.get("cutoff", 0.0))
         if not 0 <= self.max_depth <= 64:
             raise ValueError(f"course: max_depth must be 0..64, not {self.max_depth}")
-        if self.fresnel not in FRESNEL_MODES:
-            raise ValueError(f"course: fresnel must be schlick or exact, not {self.fresnel!r}")
-        if self.branching not in BRANCHING_MODES:
-            raise ValueError(f"course: branching must be deterministic or stochastic, "
-                             f"not {self.branching!r}")
+        for name, value, choices in (("fresnel", self.fresnel, modes.FRESNELS),
+                                     ("branching", self.branching, modes.BRANCHINGS)):
+            modes.check(f"course: {name}", value, choices)
+        if not (math.isfinite(self.cutoff) and self.cutoff >= 0):
+            raise ValueError(f"course: cutoff must be a finite number >= 0, not {self.cutoff}")
         self.planes = frozenset(str(props.get("planes", "")).split())
-        self.count_rays = False
-        self.ray_counts: tuple[Any, Any] | None = None
+        self._warned: set[tuple[int, int]] = set()
 
     # -- Mitsuba's integrator interface -------------------------------------------------
     def render(self, scene: mi.Scene, sensor: Any = 0, seed: Any = 0, spp: int = 0,
                develop: bool = True, evaluate: bool = True) -> mi.TensorXf:
-        with dr.suspend_grad():
-            image = self.trace(scene, sensor, seed, spp)
-            # Evaluate now, whatever ``evaluate`` says: the kernel calls into the scene's
+        with _lock, dr.suspend_grad():
+            image = self._render(scene, sensor, seed, spp, None)[0]
+            # Evaluate now, whatever ``evaluate`` says: the kernel may call into the scene's
             # ray-tracing structures, which must still exist when it runs.
             dr.eval(image)
         return image
 
     def render_forward(self, scene: mi.Scene, params: Any, sensor: Any = 0, seed: Any = 0,
                        spp: int = 0) -> mi.TensorXf:
-        with dr.resume_grad():
-            image = self.trace(scene, sensor, seed, spp)
+        with _lock, dr.resume_grad():
+            image = _breadth_first(self._kernel(scene, sensor, seed, spp))
             dr.forward_to(image)
             return dr.grad(image)
 
     def render_backward(self, scene: mi.Scene, params: Any, grad_in: mi.TensorXf,
                         sensor: Any = 0, seed: Any = 0, spp: int = 0) -> None:
-        with dr.resume_grad():
-            image = self.trace(scene, sensor, seed, spp)
+        with _lock, dr.resume_grad():
+            image = _breadth_first(self._kernel(scene, sensor, seed, spp))
             dr.set_grad(image, grad_in)
             dr.enqueue(dr.ADMode.Backward, image)
             dr.traverse(dr.ADMode.Backward)
@@ -264,241 +1134,118 @@ class CourseIntegrator(mi.SamplingIntegrator):
 
     def to_string(self) -> str:
         return (f"CourseIntegrator[max_depth={self.max_depth}, fresnel={self.fresnel}, "
-                f"branching={self.branching}]")
+                f"branching={self.branching}, cutoff={self.cutoff}]")
 
-    # -- the kernel -----------------------------------------------------------------------
-    def trace(self, scene: mi.Scene, sensor: Any = 0, seed: Any = 0, spp: int = 0) -> mi.TensorXf:
-        """Trace the whole image; returns an (H, W, 3) tensor (not yet evaluated)."""
+    # -- rtfit's interface ----------------------------------------------------------------
+    def render_image(self, scene: mi.Scene, sensor: Any = 0, seed: int = 0, spp: int = 0,
+                     progress: Callable[[int, int], None] | None = None) -> Result:
+        """Render in pieces where the render is large; returns the image and ray counts.
+
+        ``progress(done, total)`` is called after each piece with the samples done so
+        far; a ``KeyboardInterrupt`` raised between pieces stops the render.
+        """
+        with _lock, dr.suspend_grad():
+            image, rays, shadows = self._render(scene, sensor, seed, spp, progress)
+            return Result(np.array(image, dtype=np.float32), rays, shadows)
+
+    # -- the kernels ----------------------------------------------------------------------
+    def _kernel(self, scene: mi.Scene, sensor: Any, seed: Any, spp: int) -> _Kernel:
         if isinstance(sensor, int):
             sensor = scene.sensors()[sensor]
         if spp == 0:
             spp = sensor.sampler().sample_count()
         seed = int(seed[0] if hasattr(seed, "__len__") else seed)
-        width, height = (int(v) for v in sensor.film().crop_size())
         tables = _SceneTables(scene, self.planes)
-        camera = _Camera(sensor)
+        K = _Kernel(self, scene, tables, _Camera(sensor), dr.opaque(mi.UInt32, seed), int(spp))
+        self._check_tree(K, scene)
+        return K
 
-        x, y = pixel_samples(width, height, spp, seed)
-        direction = camera.directions(x, y, width, height)
-        n = width * height * spp
-        origin = dr.zeros(mi.Point3f, n) + mi.Point3f(*(float(v) for v in camera.eye))
+    def _render(self, scene: mi.Scene, sensor: Any, seed: Any, spp: int,
+                progress: Callable[[int, int], None] | None) -> tuple[Any, int, int]:
+        K = self._kernel(scene, sensor, seed, spp)
+        W, H, spp = K.camera.width, K.camera.height, K.spp
+        total = W * H * spp
+        passes = [(s, min(s + PASS_SAMPLES, spp)) for s in range(0, spp, PASS_SAMPLES)]
+        if total <= SINGLE_PIECE_SAMPLES and len(passes) == 1:
+            L, rays, shadows = _primal(K, W * H, 0, 0, spp)
+            if spp > 1:
+                L = L / spp
+            image = mi.TensorXf(dr.ravel(L), shape=(H, W, 3))
+            dr.schedule(image, rays, shadows)
+            n_rays, n_shadows = int(dr.sum(rays)[0]), int(dr.sum(shadows)[0])
+            if progress is not None:
+                progress(total, total)
+            return image, n_rays, n_shadows
 
-        L, rays, shadow_rays = self._loop(scene, tables, origin, direction, n, seed)
-        if spp > 1:
-            L = dr.block_sum(L, spp) / spp
-        image = mi.TensorXf(dr.ravel(L), shape=(height, width, 3))
-        if self.count_rays:
-            self.ray_counts = (rays, shadow_rays)
-            dr.schedule(image, rays, shadow_rays)
-        return image
+        acc = np.zeros((H, W, 3), dtype=np.float64 if len(passes) > 1 else np.float32)
+        n_rays = n_shadows = done = 0
+        rate = None  # seconds per sample, measured on the pieces so far
+        for s0, s1 in passes:
+            row = 0
+            while row < H:
+                per_row = W * (s1 - s0)
+                if rate is None:
+                    rows = max(1, SINGLE_PIECE_SAMPLES // 4 // per_row)
+                else:
+                    rows = max(1, int(PIECE_SECONDS / (rate * per_row)))
+                rows = min(rows, H - row)
+                t0 = time.perf_counter()
+                L, rays, shadows = _primal(K, rows * W, row * W, s0, s1)
+                if len(passes) == 1 and spp > 1:
+                    L = L / spp
+                dr.eval(L, rays, shadows)
+                band = np.array(dr.ravel(L)).reshape(rows, W, 3)
+                acc[row:row + rows] += band
+                n_rays += int(dr.sum(rays)[0])
+                n_shadows += int(dr.sum(shadows)[0])
+                seconds = time.perf_counter() - t0
+                rate = seconds / (rows * per_row)
+                row += rows
+                done += rows * per_row
+                if progress is not None:
+                    progress(done, total)
+        if len(passes) > 1:
+            acc = (acc / spp).astype(np.float32)
+        return mi.TensorXf(acc), n_rays, n_shadows
 
-    def _loop(self, scene: mi.Scene, t: _SceneTables, origin: Any, direction: Any, n: int,
-              seed: int) -> tuple[Any, Any, Any]:
-        D = self.max_depth
-        has_glass = plugins.GLASS in t.by_code
-        has_mirror = plugins.MIRROR in t.by_code
-        deterministic = self.branching == "deterministic"
-        slots = D + 1 if (has_glass and deterministic) else 1
-        max_pops = (2 ** (D + 1) - 1) if slots > 1 else D + 1
-        background = (t.background.eval(dr.zeros(mi.SurfaceInteraction3f, 1))
-                      if t.background is not None else mi.Color3f(0.0))
-        stochastic_glass = has_glass and not deterministic
-        flags = mi.RayFlags.Minimal | mi.RayFlags.DetachShape
-        if t.any_checker:
-            flags |= mi.RayFlags.UV
-
-        zero_w = dr.zeros(mi.Color3f, n)
-        stack = [(origin, direction, zero_w + 1.0, dr.zeros(mi.UInt32, n))]
-        for _ in range(slots - 1):
-            stack.append((dr.zeros(mi.Point3f, n), dr.zeros(mi.Vector3f, n), zero_w,
-                          dr.zeros(mi.UInt32, n)))
-        sp = dr.zeros(mi.UInt32, n) + 1
-        L = dr.zeros(mi.Color3f, n)
-        rays = dr.zeros(mi.UInt32, n)
-        shadows = dr.zeros(mi.UInt32, n)
-        rng = (mi.PCG32(size=n, initstate=mi.sample_tea_64(dr.arange(mi.UInt32, n),
-                                                           dr.opaque(mi.UInt32, seed + 1)))
-               if stochastic_glass else mi.UInt32(0))
-
-        def pop(sp: Any, stack: list) -> tuple[Any, ...]:
-            if slots == 1:
-                return stack[0]
-            o, d, w, k = stack[0]
-            for i in range(1, slots):
-                hit = sp == i
-                oi, di, wi, ki = stack[i]
-                o = dr.select(hit, oi, o)
-                d = dr.select(hit, di, d)
-                w = dr.select(hit, wi, w)
-                k = dr.select(hit, ki, k)
-            return o, d, w, k
-
-        def push(sp: Any, stack: list, mask: Any, entry: tuple) -> Any:
-            for i in range(slots):
-                put = mask & (sp == i) if slots > 1 else mask
-                stack[i] = tuple(dr.select(put, new, old)
-                                 for new, old in zip(entry, stack[i], strict=True))
-            return dr.select(mask, sp + 1, sp)
-
-        def cond(sp, L, rays, shadows, rng, *flat):  # noqa: ANN001, ANN202
-            return sp > 0
-
-        def body(sp, L, rays, shadows, rng, *flat):  # noqa: ANN001, ANN202
-            stack = [tuple(flat[4 * i:4 * i + 4]) for i in range(slots)]
-            sp = sp - 1
-            o, d, w, k = pop(sp, stack)
-            ray = mi.Ray3f(o, d)
-            si = scene.ray_intersect(ray, ray_flags=flags, coherent=False)
-            rays += 1
-            L += dr.select(si.is_valid(), 0.0, w * background)
-
-            hit = si.is_valid()
-            sid = dr.reinterpret_array(mi.UInt32, si.shape)
-            mid = dr.gather(mi.UInt32, t.shape_material, sid, hit)
-            code = dr.gather(mi.UInt32, t.codes, mid, hit)
-            if dr.grad_enabled(o, d):
-                self._follow_ray(si, o, d, sid, hit, t)
-            N = si.n
-
-            uv = si.uv  # checker coordinates (rtfit's translation puts them in the uv)
-            if t.any_plane:  # planes: two world coordinates of the hit point
-                on_plane = dr.gather(mi.Bool, t.is_plane, sid, hit)
-                iu = dr.gather(mi.UInt32, t.plane_u, sid, hit)
-                iv = dr.gather(mi.UInt32, t.plane_v, sid, hit)
-                p = si.p
-                pu = dr.select(iu == 0, p.x, dr.select(iu == 1, p.y, p.z))
-                pv = dr.select(iv == 0, p.x, dr.select(iv == 1, p.y, p.z))
-                uv = dr.select(on_plane, mi.Point2f(pu, pv), uv)
-
-            emissive = t.by_code.get(plugins.EMISSIVE, [])
-            if emissive:
-                is_e = hit & (code == plugins.EMISSIVE)
-                radiance = _checker_colour(mid, emissive, uv, "radiance", "radiance2")
-                L += dr.select(is_e, w * radiance, 0.0)
-
-            local = t.by_code.get(plugins.LOCAL, [])
-            if local:
-                is_l = hit & (code == plugins.LOCAL)
-                I, nshadow = self._local(scene, t, si, d, mid, local, uv, is_l)
-                L += dr.select(is_l, w * I, 0.0)
-                shadows += nshadow
-
-            if has_mirror or has_glass:
-                child_k = k + 1
-                beyond = child_k > D
-                R = optics.reflect(d, N)
-                wa = dr.zeros(mi.Color3f, dr.width(w))
-                is_m = mi.Bool(False)
-                if has_mirror:
-                    is_m = hit & (code == plugins.MIRROR)
-                    kr = _pick(mid, t.by_code[plugins.MIRROR], "kr", mi.Color3f(0.0))
-                    wa = dr.select(is_m, w * kr, wa)
-                a_mask = is_m
-                b_mask = mi.Bool(False)
-                wb = dr.zeros(mi.Color3f, dr.width(w))
-                Tdir = R
-                if has_glass:
-                    is_g = hit & (code == plugins.GLASS)
-                    eta = _pick(mid, t.by_code[plugins.GLASS], "eta", mi.Float(1.5))
-                    eta = dr.select(is_g, eta, 1.5)
-                    nrel, Nf = optics.orient_for_refraction(d, N, eta)
-                    c, g2 = optics.refraction_terms(d, Nf, nrel)
-                    tir = g2 <= 0
-                    g = dr.safe_sqrt(g2)
-                    if self.fresnel == "schlick":
-                        F = optics.fresnel_schlick(nrel, c)
-                    else:
-                        F = optics.fresnel_exact(nrel, c, dr.maximum(g, _TINY))
-                    F = dr.select(tir, 1.0, F)
-                    Tdir = dr.normalize(optics.refract(d, Nf, nrel, c, g))
-                    if deterministic:
-                        wa = dr.select(is_g, w * F, wa)
-                        wb = dr.select(is_g, w * (1.0 - F), wb)
-                        a_mask |= is_g
-                        b_mask = is_g & ~tir
-                    else:
-                        take_r = tir | (rng.next_float32() < F)
-                        a_mask |= is_g & take_r
-                        b_mask = is_g & ~take_r
-                        wa = dr.select(is_g, w, wa)
-                        wb = dr.select(is_g, w, wb)
-                # Children beyond the depth limit see the background.
-                L += dr.select(beyond & a_mask, wa * background, 0.0)
-                L += dr.select(beyond & b_mask, wb * background, 0.0)
-                ray_a = si.spawn_ray(R)
-                sp = push(sp, stack, a_mask & ~beyond, (ray_a.o, ray_a.d, wa, child_k))
-                if has_glass:
-                    ray_b = si.spawn_ray(Tdir)
-                    sp = push(sp, stack, b_mask & ~beyond, (ray_b.o, ray_b.d, wb, child_k))
-            flat = [v for entry in stack for v in entry]
-            return (sp, L, rays, shadows, rng, *flat)
-
-        flat0 = [v for entry in stack for v in entry]
-        state = dr.while_loop((sp, L, rays, shadows, rng, *flat0), cond, body,
-                              label="course", max_iterations=max_pops)
-        return state[1], state[2], state[3]
+    def _check_tree(self, K: _Kernel, scene: mi.Scene) -> None:
+        """Warn once when a deterministic ray tree can exceed TREE_WARN_RAYS rays."""
+        D = K.D
+        if not (K.deterministic and K.t.has_glass) or 2 ** (D + 1) - 1 <= TREE_WARN_RAYS:
+            return
+        key = (id(scene), D)
+        if key in self._warned:
+            return
+        self._warned.add(key)
+        estimate = self.estimate_tree(K)
+        if estimate > TREE_WARN_RAYS:
+            warnings.warn(
+                f"course: at max_depth {D} a sample's ray tree can grow to about {estimate:.2g} "
+                f"rays (deterministic branching doubles the rays at every glass hit); lower "
+                "max_depth, use branching='stochastic', or set the weight cut-off",
+                RayTreeWarning, stacklevel=4)
 
     @staticmethod
-    def _follow_ray(si: Any, o: Any, d: Any, sid: Any, hit: Any, t: _SceneTables) -> None:
-        """Make the hit point (and a sphere's normal) differentiable in the ray.
-
-        The intersection itself is not differentiated; the tangent plane at the hit
-        moves the point exactly to first order: t = (p − o)·N / (d·N).
-        """
-        p0, n0 = dr.detach(si.p), dr.detach(si.n)
-        dist = dr.dot(p0 - o, n0) / dr.select(hit, dr.dot(d, n0), 1.0)
-        si.p = dr.select(hit, dr.fma(d, dist, o), p0)
-        if t.any_sphere:
-            inv_r = dr.gather(mi.Float, t.sphere_inv_radius, sid, hit)
-            c = dr.gather(mi.Point3f, t.sphere_centre, sid, hit)
-            si.n = dr.select(hit & (inv_r > 0), (si.p - c) * inv_r, n0)
-
-    def _local(self, scene: mi.Scene, t: _SceneTables, si: Any, d: Any, mid: Any,
-               items: list[_Material], uv: Any, active: Any) -> tuple[Any, Any]:
-        """Ambient plus shadow-tested point and directional lights; no recursion."""
-        kd = _checker_colour(mid, items, uv, "kd", "kd2")
-        N = si.n
-        Ns = dr.select(dr.dot(d, N) < 0, N, -N)
-        V = -d
-        I = dr.zeros(mi.Color3f, dr.width(kd))
-        if t.ambient is not None:
-            explicit = [m for m in items if not m.bsdf.ka_follows_kd]
-            ka = kd
-            if explicit:
-                ka = dr.select(_among(mid, explicit),
-                               _pick(mid, explicit, "ka", mi.Color3f(0.0)), kd)
-            I += ka * t.ambient.radiance
-        glossy = any(m.bsdf.glossy for m in items)
-        # Picked among all local materials: ks = 0 on the diffuse ones.
-        ks = _pick(mid, items, "ks", mi.Color3f(0.0)) if glossy else None
-        shininess = _pick(mid, items, "shininess", mi.Float(1.0)) if glossy else None
-        nshadow = mi.UInt32(0)
-
-        def add(Ldir: Any, Il: Any, shadow_ray: Any) -> None:
-            nonlocal I, nshadow
-            NL = dr.dot(Ns, Ldir)
-            lit = active & (NL > 0)
-            blocked = scene.ray_test(shadow_ray, lit)
-            nshadow = nshadow + dr.select(lit, mi.UInt32(1), mi.UInt32(0))
-            term = kd * NL
-            if ks is not None:
-                H = dr.normalize(Ldir + V)
-                NH = dr.dot(Ns, H)
-                term += ks * dr.select(NH > 0, dr.power(dr.maximum(NH, _TINY), shininess), 0.0)
-            I += dr.select(lit & ~blocked, Il * term, 0.0)
-
-        for light in t.points:
-            to_light = light.position - si.p
-            dist2 = dr.squared_norm(to_light)
-            Ldir = to_light * dr.rsqrt(dr.maximum(dist2, _TINY))
-            Il = light.intensity
-            if light.falloff == "inverse_square":
-                Il = Il / dr.maximum(dist2, _TINY)
-            add(Ldir, Il, si.spawn_ray_to(light.position))
-        for light in t.directionals:
-            Ldir = -light.direction
-            add(Ldir, light.intensity, si.spawn_ray(Ldir))
-        return I, nshadow
+    def estimate_tree(K: _Kernel, depths: tuple[int, int] = (8, 10)) -> float:
+        """Largest rays per sample at max_depth D, extrapolated from probes at two depths."""
+        W, H = K.camera.width, K.camera.height
+        gx, gy = min(W, 32), min(H, 24)
+        counts = []
+        saved = K.D, K.spp
+        try:
+            K.spp = 1
+            for depth in depths:
+                K.D = depth
+                _, rays, _ = _primal(K, W * H, 0, 0, 1, ray_cap=2 ** (depth + 1))
+                rays = np.array(rays).reshape(H, W)
+                ys = np.linspace(0, H - 1, gy).astype(int)
+                xs = np.linspace(0, W - 1, gx).astype(int)
+                counts.append(float(rays[np.ix_(ys, xs)].max()))
+        finally:
+            K.D, K.spp = saved
+        lo, hi = max(counts[0], 1.0), max(counts[1], 1.0)
+        growth = (hi / lo) ** (1.0 / (depths[1] - depths[0]))
+        return hi * growth ** (K.D - depths[1])
 
 
 def register() -> None:

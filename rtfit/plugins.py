@@ -6,18 +6,11 @@ under the names of the .cfg (``glass.eta``, ``mirror.kr``, ``floor.kd``,
 also implement ``eval``/``sample`` so that stock integrators can render them
 (Lambertian local materials, delta mirror, delta Schlick dielectric).
 
-=====================  ====================================================
-plugin                 properties (all differentiable)
-=====================  ====================================================
-course_diffuse         kd, [ka], [kd2, check_size]
-course_blinn_phong     kd, ks, shininess, [ka], [kd2, check_size]
-course_mirror          kr
-course_glass           eta
-course_emissive        radiance, [radiance2, check_size]
-course_point           position, intensity, falloff ("none" | "inverse_square")
-course_directional     direction, intensity
-course_ambient         radiance
-=====================  ====================================================
+Each plugin's properties are the attributes of its .cfg statement, read from the
+scene schema (:func:`rtfit.scene.schema`): which ones, RGB or float, required or
+optional, and which go together (a checker's second colour and cell size). The
+plugin names are :data:`rtfit.translate.MATERIAL_PLUGINS` and ``LIGHT_PLUGINS``;
+``course_ambient`` takes ``radiance``.
 """
 
 from __future__ import annotations
@@ -27,26 +20,54 @@ from typing import Any
 import drjit as dr
 import mitsuba as mi
 
-from rtfit import optics
+from rtfit import optics, schlick_bsdf
+from rtfit import scene as sc
+from rtfit.translate import LIGHT_PLUGINS, MATERIAL_PLUGINS
 
 # Type codes shared with the integrator.
 EMISSIVE, LOCAL, MIRROR, GLASS = 0, 1, 2, 3
 
-
-def _rgb(props: Any, name: str, default: Any = None) -> Any:
-    if name not in props:
-        if default is None:
-            raise ValueError(f"property {name!r} is required")
-        return mi.Color3f(default)
-    return mi.Color3f(props[name])
+_MATERIAL_CLASS = {c.type: c for c in sc.MATERIAL_CLASSES}
+_LIGHT_CLASS = {c.type: c for c in sc.LIGHT_CLASSES}
 
 
-def _float(props: Any, name: str, default: float | None = None) -> Any:
-    if name not in props:
-        if default is None:
-            raise ValueError(f"property {name!r} is required")
-        return mi.Float(default)
+def _value(props: Any, name: str, kind: str) -> Any:
+    if kind == "rgb":
+        return mi.Color3f(props[name])
+    if kind == "vec3":
+        return mi.Vector3f(props[name])
+    if kind == "word":
+        return str(props[name])
     return mi.Float(props[name])
+
+
+def read_schema(obj: Any, props: Any, cls: type) -> tuple[str, ...]:
+    """Set ``obj``'s attributes from ``props`` by the schema of model class ``cls``.
+
+    Returns the differentiable fields that were given; raises ValueError for a
+    missing required property. A group (a checker) counts only when complete.
+    """
+    fields = []
+    groups: dict[str, list[str]] = {}
+    for name, spec in sc.schema(cls).items():
+        if spec.group:
+            groups.setdefault(spec.group, []).append(name)
+        if name not in props:
+            if spec.required:
+                raise ValueError(f"property {name!r} is required")
+            if spec.kind.name == "word":
+                setattr(obj, name, sc.schema(cls)[name].kind.choices[0])
+            continue
+        setattr(obj, name, _value(props, name, spec.kind.name))
+        if spec.kind.name != "word":
+            fields.append(name)
+    for group, members in groups.items():
+        given = [m for m in members if m in props]
+        if given and len(given) != len(members):
+            missing = [m for m in members if m not in props]
+            raise ValueError(f"property {given[0]!r} needs {missing[0]!r} (a {group} takes both)")
+    obj.has_checker = bool(groups.get("checker")) and all(m in props for m in groups["checker"])
+    return tuple(fields)
 
 
 def _put_fields(obj: Any, callback: Any) -> None:
@@ -65,14 +86,20 @@ def _describe(obj: Any) -> str:
     return f"{type(obj).__name__}[{inner}]"
 
 
-class _CourseBSDF(mi.BSDF):
+class CourseBSDF(mi.BSDF):
+    """Base of the course materials: coefficients from the schema, nothing for stock lights."""
+
     code = LOCAL
     _fields: tuple[str, ...] = ()
+    has_checker = False
 
-    def __init__(self, props: Any):
+    def __init__(self, props: Any, material_type: str | None = None):
         mi.BSDF.__init__(self, props)
         self.m_flags = mi.BSDFFlags.Empty
         self.m_components = [mi.BSDFFlags.Empty]
+        if material_type is not None:
+            self._fields = read_schema(self, props, _MATERIAL_CLASS[material_type])
+            self.parameters_changed()
 
     def traverse(self, callback: Any) -> None:
         _put_fields(self, callback)
@@ -93,29 +120,13 @@ class _CourseBSDF(mi.BSDF):
         return _describe(self)
 
 
-class CourseLocal(_CourseBSDF):
+class CourseLocal(CourseBSDF):
     """Local illumination (diffuse or Blinn-Phong); Lambertian ``kd`` for stock integrators."""
 
     def __init__(self, props: Any, glossy: bool):
-        super().__init__(props)
+        super().__init__(props, "blinn_phong" if glossy else "diffuse")
         self.glossy = glossy
-        self.kd = _rgb(props, "kd")
-        fields = ["kd"]
-        if glossy:
-            self.ks = _rgb(props, "ks")
-            self.shininess = _float(props, "shininess")
-            fields += ["ks", "shininess"]
         self.ka_follows_kd = "ka" not in props
-        if not self.ka_follows_kd:
-            self.ka = _rgb(props, "ka")
-            fields.append("ka")
-        self.has_checker = "kd2" in props
-        if self.has_checker:
-            self.kd2 = _rgb(props, "kd2")
-            self.check_size = _float(props, "check_size")
-            fields += ["kd2", "check_size"]
-        self._fields = tuple(fields)
-        self.parameters_changed()
         self.m_flags = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide
         self.m_components = [self.m_flags]
 
@@ -146,16 +157,13 @@ class CourseLocal(_CourseBSDF):
         return bs, dr.select(ok & (bs.pdf > 0), self.albedo(si), 0.0)
 
 
-class CourseMirror(_CourseBSDF):
+class CourseMirror(CourseBSDF):
     """Perfect mirror I = kr ⊙ Ir."""
 
     code = MIRROR
-    _fields = ("kr",)
 
     def __init__(self, props: Any):
-        super().__init__(props)
-        self.kr = _rgb(props, "kr")
-        self.parameters_changed()
+        super().__init__(props, "perfect_specular")
         self.m_flags = mi.BSDFFlags.DeltaReflection | mi.BSDFFlags.FrontSide
         self.m_components = [self.m_flags]
 
@@ -170,16 +178,13 @@ class CourseMirror(_CourseBSDF):
         return bs, dr.select(ok, self.kr, 0.0)
 
 
-class CourseGlass(_CourseBSDF):
-    """Specular refraction with the outside at index 1 (handout eqs. 4-13)."""
+class CourseGlass(CourseBSDF):
+    """Specular refraction with the outside at index 1 (handout eqs. 4-13), Schlick's F."""
 
     code = GLASS
-    _fields = ("eta",)
 
     def __init__(self, props: Any):
-        super().__init__(props)
-        self.eta = _float(props, "eta")
-        self.parameters_changed()
+        super().__init__(props, "specular_refraction")
         self.m_flags = (mi.BSDFFlags.DeltaReflection | mi.BSDFFlags.DeltaTransmission
                         | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
                         | mi.BSDFFlags.NonSymmetric)
@@ -190,12 +195,11 @@ class CourseGlass(_CourseBSDF):
         d = -si.wi
         n, N = optics.orient_for_refraction(d, mi.Vector3f(0, 0, 1), self.eta)
         c, g2 = optics.refraction_terms(d, N, n)
-        tir = g2 <= 0
-        g = dr.safe_sqrt(g2)
-        F = dr.select(tir, 1.0, optics.fresnel_schlick(n, c))
+        F = optics.fresnel("schlick", n, c, g2)
         reflected = sample1 < F
         bs = dr.zeros(mi.BSDFSample3f)
-        bs.wo = dr.select(reflected, optics.reflect(d, N), optics.refract(d, N, n, c, g))
+        T = optics.refract(d, N, n, c, dr.safe_sqrt(g2))
+        bs.wo = dr.select(reflected, optics.reflect(d, N), T)
         bs.pdf = dr.select(reflected, F, 1.0 - F)
         bs.eta = dr.select(reflected, 1.0, n)
         bs.sampled_type = dr.select(reflected, mi.UInt32(+mi.BSDFFlags.DeltaReflection),
@@ -204,22 +208,13 @@ class CourseGlass(_CourseBSDF):
         return bs, mi.Color3f(dr.select(active, 1.0, 0.0))
 
 
-class CourseEmissive(_CourseBSDF):
+class CourseEmissive(CourseBSDF):
     """An emitting surface: shows ``radiance`` (or its checker) from both sides."""
 
     code = EMISSIVE
 
     def __init__(self, props: Any):
-        super().__init__(props)
-        self.radiance = _rgb(props, "radiance")
-        fields = ["radiance"]
-        self.has_checker = "radiance2" in props
-        if self.has_checker:
-            self.radiance2 = _rgb(props, "radiance2")
-            self.check_size = _float(props, "check_size")
-            fields += ["radiance2", "check_size"]
-        self._fields = tuple(fields)
-        self.parameters_changed()
+        super().__init__(props, "emissive")
 
     def emitted(self, si: Any) -> Any:
         if not self.has_checker:
@@ -282,25 +277,18 @@ class _CourseEmitter(mi.Emitter):
 
 
 class CoursePoint(_CourseEmitter):
-    _fields = ("position", "intensity")
-
     def __init__(self, props: Any):
         super().__init__(props)
-        self.position = mi.Point3f(props["position"])
-        self.intensity = _rgb(props, "intensity")
-        self.falloff = props.get("falloff", "none")
-        if self.falloff not in ("none", "inverse_square"):
-            raise ValueError(f"falloff must be 'none' or 'inverse_square', not {self.falloff!r}")
+        self._fields = read_schema(self, props, _LIGHT_CLASS["point"])
+        self.position = mi.Point3f(self.position)
         self.parameters_changed()
 
 
 class CourseDirectional(_CourseEmitter):
-    _fields = ("direction", "intensity")
-
     def __init__(self, props: Any):
         super().__init__(props)
-        self.direction = dr.normalize(mi.Vector3f(props["direction"]))
-        self.intensity = _rgb(props, "intensity")
+        self._fields = read_schema(self, props, _LIGHT_CLASS["directional"])
+        self.direction = dr.normalize(self.direction)
         self.parameters_changed()
 
 
@@ -309,22 +297,23 @@ class CourseAmbient(_CourseEmitter):
 
     def __init__(self, props: Any):
         super().__init__(props)
-        self.radiance = _rgb(props, "radiance")
+        if "radiance" not in props:
+            raise ValueError("property 'radiance' is required")
+        self.radiance = mi.Color3f(props["radiance"])
         self.parameters_changed()
 
 
-BSDFS = {
-    "course_diffuse": lambda props: CourseLocal(props, glossy=False),
-    "course_blinn_phong": lambda props: CourseLocal(props, glossy=True),
-    "course_mirror": CourseMirror,
-    "course_glass": CourseGlass,
-    "course_emissive": CourseEmissive,
+_BSDF_CLASSES = {
+    "diffuse": lambda props: CourseLocal(props, glossy=False),
+    "blinn_phong": lambda props: CourseLocal(props, glossy=True),
+    "perfect_specular": CourseMirror,
+    "specular_refraction": CourseGlass,
+    "emissive": CourseEmissive,
 }
-EMITTERS = {
-    "course_point": CoursePoint,
-    "course_directional": CourseDirectional,
-    "course_ambient": CourseAmbient,
-}
+_EMITTER_CLASSES = {"point": CoursePoint, "directional": CourseDirectional}
+BSDFS = {MATERIAL_PLUGINS[t]: make for t, make in _BSDF_CLASSES.items()}
+EMITTERS = {**{LIGHT_PLUGINS[t]: make for t, make in _EMITTER_CLASSES.items()},
+            "course_ambient": CourseAmbient}
 
 
 def register() -> None:
@@ -333,8 +322,4 @@ def register() -> None:
         mi.register_bsdf(name, make)
     for name, make in EMITTERS.items():
         mi.register_emitter(name, make)
-    try:
-        from rtfit import schlick_bsdf
-    except ImportError:
-        return
     schlick_bsdf.register()

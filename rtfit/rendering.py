@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 import os
 import time
 from collections.abc import Callable
@@ -42,12 +43,29 @@ def as_scene(scene_or_path: sc.Scene | str | os.PathLike) -> sc.Scene:
     return load_cfg(scene_or_path)
 
 
+def check_spp(spp: Any) -> int:
+    """``spp`` as an int >= 1; RenderError for anything else (floats and bools included)."""
+    if isinstance(spp, bool) or not isinstance(spp, numbers.Integral) or int(spp) < 1:
+        raise RenderError(f"spp must be an integer >= 1, not {spp!r}")
+    return int(spp)
+
+
 class Renderer:
     """A scene loaded once into Mitsuba for repeated course renders.
 
     ``params`` (``mi.SceneParameters``) holds the materials' and lights'
     coefficients (``glass.eta``, ``mirror.kr``, ``light0.intensity`` …); change
     them, call ``params.update()``, and render again without recompiling.
+
+    Large renders run in pieces (bands of rows, and passes of at most 4096 samples
+    per pixel), each a fraction of a second: :meth:`render` reports progress after
+    each and a ``KeyboardInterrupt`` stops it between two. The image does not depend
+    on how a render was split.
+
+    Threads: renders are serialised by a process-wide lock in the integrator, so
+    two threads may render the same scene or share one ``Renderer``; their renders
+    run one after the other. Changing ``params`` while another thread renders is
+    not safe.
 
     Example:
         >>> r = Renderer("scenes/refract.cfg", size=(160, 120))   # doctest: +SKIP
@@ -58,19 +76,22 @@ class Renderer:
     def __init__(self, scene_or_path: sc.Scene | str | os.PathLike, *, spp: int = 1,
                  fresnel: str = "schlick", branching: str = "deterministic",
                  max_depth: int | None = None, variant: str | None = None,
-                 size: tuple[int, int] | None = None):
+                 size: tuple[int, int] | None = None, cutoff: float = 0.0):
         from rtfit import _mitsuba
-        from rtfit.translate import load, to_mitsuba
+        from rtfit.translate import INTEGRATOR_ID, load, to_mitsuba
 
-        if int(spp) < 1:
-            raise RenderError(f"spp must be at least 1, not {spp}")
+        self.spp = check_spp(spp)
+        if isinstance(cutoff, bool) or not isinstance(cutoff, numbers.Real) or not (
+                np.isfinite(cutoff) and cutoff >= 0):
+            raise RenderError(f"cutoff must be a finite number >= 0, not {cutoff!r}")
         self.scene = as_scene(scene_or_path)
-        self.spp = int(spp)
         self.mi = _mitsuba.mitsuba(variant)
         try:
-            self.mi_scene = load(to_mitsuba(
-                self.scene, fresnel=fresnel, branching=branching, max_depth=max_depth,
-                spp=self.spp, size=size))
+            description = to_mitsuba(self.scene, fresnel=fresnel, branching=branching,
+                                     max_depth=max_depth, spp=self.spp, size=size)
+            if cutoff:
+                description[INTEGRATOR_ID]["cutoff"] = float(cutoff)
+            self.mi_scene = load(description)
         except RtfitError:
             raise
         except Exception as exc:  # Mitsuba reports plugin errors as RuntimeError
@@ -81,41 +102,32 @@ class Renderer:
         self.width, self.height = (int(v) for v in film.crop_size())
         self.stats: RenderStats | None = None
 
-    def render_tensor(self, seed: int = 0, count_rays: bool = False) -> Any:
-        """The image as an evaluated Dr.Jit tensor (H, W, 3)."""
+    def render_tensor(self, seed: int = 0) -> Any:
+        """The image as an evaluated Dr.Jit tensor (H, W, 3) (``mi.render``'s result)."""
         import drjit as dr
 
-        self.integrator.count_rays = count_rays
-        try:
-            image = self.integrator.render(self.mi_scene, seed=seed, spp=self.spp)
-            dr.eval(image)
-        finally:
-            self.integrator.count_rays = False
+        image = self.integrator.render(self.mi_scene, seed=seed, spp=self.spp)
+        dr.eval(image)
         return image
 
     def render(self, seed: int = 0, progress: ProgressCallback | None = None) -> np.ndarray:
-        """Render and return a linear (H, W, 3) float32 array; sets ``self.stats``."""
-        import drjit as dr
+        """Render and return a linear (H, W, 3) float32 array; sets ``self.stats``.
 
+        ``progress(done, total)`` is called after each piece with the samples done.
+        """
         t0 = time.perf_counter()
         if progress is not None:
-            progress(0, 1)
-        image = self.render_tensor(seed, count_rays=True)
-        rays, shadows = self.integrator.ray_counts
-        out = np.array(image, dtype=np.float32)
-        seconds = time.perf_counter() - t0
-        n_rays = int(dr.sum(rays)[0]) if dr.width(rays) else 0
-        n_shadows = int(dr.sum(shadows)[0]) if dr.width(shadows) else 0
-        self.integrator.ray_counts = None
-        self.stats = RenderStats(seconds, n_rays, n_shadows)
-        if progress is not None:
-            progress(1, 1)
-        return out
+            progress(0, self.width * self.height * self.spp)
+        result = self.integrator.render_image(self.mi_scene, seed=seed, spp=self.spp,
+                                              progress=progress)
+        self.stats = RenderStats(time.perf_counter() - t0, result.rays, result.shadow_rays)
+        return result.image
 
 
 def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1, fresnel: str = "schlick",
            branching: str = "deterministic", max_depth: int | None = None, seed: int = 0,
-           variant: str | None = None, size: tuple[int, int] | None = None) -> np.ndarray:
+           variant: str | None = None, size: tuple[int, int] | None = None,
+           cutoff: float = 0.0) -> np.ndarray:
     """Render a scene with the course integrator.
 
     Args:
@@ -128,10 +140,13 @@ def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1, fresnel: s
         seed: seed of the sample positions and stochastic choices.
         variant: Mitsuba variant, ``llvm_ad_rgb`` (default) or ``cuda_ad_rgb``.
         size: ``(width, height)`` overriding the scene's image size.
+        cutoff: the integrator's weight cut-off τ (0, the default, is exact): a child
+            ray whose weight bound × the scene's largest radiance is below τ returns
+            its weight × the background instead; each cut changes a pixel by < τ.
 
     Returns:
         Linear RGB, float32, shape (H, W, 3).
     """
     renderer = Renderer(scene_or_path, spp=spp, fresnel=fresnel, branching=branching,
-                        max_depth=max_depth, variant=variant, size=size)
-    return np.array(renderer.render_tensor(seed), dtype=np.float32)
+                        max_depth=max_depth, variant=variant, size=size, cutoff=cutoff)
+    return renderer.render(seed)
