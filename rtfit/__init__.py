@@ -37,10 +37,12 @@ _LAZY = {
     "Renderer": "rtfit.rendering",
     "read_image": "rtfit.imageio",
     "write_image": "rtfit.imageio",
-    "fit": "rtfit.fit",
-    "FitResult": "rtfit.fit",
-    "compare": "rtfit.compare",
-    "CompareReport": "rtfit.compare",
+    "fit": "rtfit.fitting",
+    "FitResult": "rtfit.fitting",
+    "FitOptions": "rtfit.fitting",
+    "make_photo_target": "rtfit.fitting",
+    "compare": "rtfit.comparison",
+    "CompareReport": "rtfit.comparison",
 }
 
 __all__ = ["CfgError", "RtfitError", "__version__", *_LAZY]

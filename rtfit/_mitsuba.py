@@ -3,6 +3,12 @@
 ``mitsuba(variant)`` imports Mitsuba, sets the variant and makes sure rtfit's
 plugins are registered for it. Importing rtfit installs a hook so that plugins
 are also registered whenever a user sets a variant themselves.
+
+A Ctrl-C while Dr.Jit and Mitsuba initialise reaches Python as whatever their
+import machinery makes of it (an ImportError, a NameError of a half-imported
+module, a SystemError "returned a result with an exception set"), with the
+KeyboardInterrupt only in the exception's chain; ``mitsuba()`` raises it as the
+KeyboardInterrupt it is.
 """
 
 from __future__ import annotations
@@ -75,8 +81,34 @@ def install_registration_hook() -> None:
         sys.meta_path.insert(0, _AfterImport())
 
 
+def interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` is a KeyboardInterrupt or was caused by one (its chain holds one)."""
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
+
+
 def mitsuba(variant: str | None = None) -> Any:
-    """Import Mitsuba with ``variant`` (default llvm_ad_rgb, or the one already set) active."""
+    """Import Mitsuba with ``variant`` (default llvm_ad_rgb, or the one already set) active.
+
+    Raises:
+        RenderError: an unknown or unavailable variant, or one that cannot be set.
+        KeyboardInterrupt: Ctrl-C during the import or the variant's initialisation.
+    """
+    try:
+        return _mitsuba(variant)
+    except BaseException as exc:
+        if interrupted(exc) and not isinstance(exc, KeyboardInterrupt):
+            raise KeyboardInterrupt from None
+        raise
+
+
+def _mitsuba(variant: str | None) -> Any:
     _llvm.ensure_libllvm()
     import mitsuba as mi
 
@@ -92,6 +124,8 @@ def mitsuba(variant: str | None = None) -> Any:
         try:
             mi.set_variant(variant)
         except Exception as exc:  # CUDA missing, LLVM broken: one line for the user
+            if interrupted(exc):
+                raise KeyboardInterrupt from None
             raise RenderError(f"cannot use variant {variant!r}: {exc}".splitlines()[0]) from None
     register_plugins(variant)
     return mi

@@ -178,8 +178,9 @@ def _jsonable(x: Any) -> Any:
 
 
 def _write_json(path: pathlib.Path, data: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic.write_json(path, data, ensure_ascii=False, allow_nan=False)
+    with _atomic.outputs() as group:
+        group.directory(path.parent)
+        _atomic.write_json(path, data, ensure_ascii=False, allow_nan=False)
 
 
 def _load(scene_or_path: sc.Scene | str | os.PathLike[str]) -> sc.Scene:
@@ -431,7 +432,9 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
             Mitsuba ``max_depth`` D + 1.
         size: ``(width, height)`` overriding the scene's image size.
         out_dir: where to write renders (EXR), false-colour differences and the F(θ)
-            chart (PNG) and ``report.json``; nothing is written when None.
+            chart (PNG) and ``report.json``; nothing is written when None. The files
+            appear together at the end (``rtfit._atomic.outputs``): a failure or an
+            interrupt replaces none of them.
         json_path: where to write the JSON report (default ``out_dir/report.json``).
         allow_no_glass: compare a scene without glass (the Fresnel pairs are then void).
         experiments: run the small experiments that quantify each systematic difference.
@@ -565,13 +568,14 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
         scene=name, settings=settings, renders=render_info, pairs=pairs,
         noise_calibration=calibration, fresnel=fresnel_summary(), explanations=explanations,
         ok=not surprises, surprises=surprises, unresolved=unresolved)
-    if out_dir is not None:
-        _write_outputs(report, pathlib.Path(out_dir), renders, centres, raw)
-    if json_path is not None or out_dir is not None:
-        path = (pathlib.Path(json_path) if json_path is not None
-                else pathlib.Path(out_dir) / "report.json")  # type: ignore[arg-type]
-        report.files["report"] = str(path)
-        report.write_json(path)
+    with _atomic.outputs():  # every file appears when all are written, or none does
+        if out_dir is not None:
+            _write_outputs(report, pathlib.Path(out_dir), renders, centres, raw)
+        if json_path is not None or out_dir is not None:
+            path = (pathlib.Path(json_path) if json_path is not None
+                    else pathlib.Path(out_dir) / "report.json")  # type: ignore[arg-type]
+            report.files["report"] = str(path)
+            report.write_json(path)
     return report
 
 
@@ -753,7 +757,8 @@ def _write_outputs(report: CompareReport, out: pathlib.Path, renders: dict[str, 
     from rtfit._compare_figures import difference_figure, fresnel_chart, montage
     from rtfit.imageio import write_image
 
-    out.mkdir(parents=True, exist_ok=True)
+    with _atomic.outputs() as group:
+        group.directory(out)
     files: dict[str, Any] = {"renders": {}, "standard_errors": {}, "differences": {}}
     for key, b in renders.items():
         path = out / f"{key}.exr"

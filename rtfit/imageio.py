@@ -41,22 +41,27 @@ gives the same result. Primaries are never converted.
 Float-valued images are returned as stored. An explicit ``transfer="linear"``
 or ``"srgb"`` overrides all of that for any file.
 
-Writes are atomic: the image goes to a hidden temporary file in the target's
-directory, which then replaces the target; on any failure (including
-KeyboardInterrupt) the temporary file is removed and an existing target is left
-as it was.
+Writes go through rtfit's one atomic writer (:mod:`rtfit._atomic`): the image
+is written beside the target under a hidden temporary name, synced to disk and
+moved over the target; on any failure (KeyboardInterrupt included) nothing is
+left behind and an existing target is left as it was. New files get the mode
+the umask gives (``0o666 & ~umask``).
+
+Bad arguments (a path that is not a str or ``os.PathLike``, an array that is not
+real numbers or not (H, W[, 1 or 3]), an unknown transfer, a ``size`` that is
+not two positive integers) raise :class:`~rtfit.errors.ImageError` with one line.
 """
 
 from __future__ import annotations
 
 import os
 import re
-import tempfile
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
 
+from rtfit import _atomic
 from rtfit.errors import ImageError
 
 FLOAT_EXTENSIONS = (".exr", ".pfm", ".hdr", ".tif", ".tiff")
@@ -134,6 +139,21 @@ def _extension(path: str) -> str:
     return os.path.splitext(path)[1].lower()
 
 
+def _path(path: Any) -> str:
+    """``path`` as a str, or an ImageError naming what was given instead."""
+    try:
+        text = os.fspath(path)
+    except TypeError:
+        raise ImageError(f"an image path must be a str or os.PathLike, not "
+                         f"{type(path).__name__}") from None
+    if not isinstance(text, str):
+        raise ImageError(f"an image path must be a str or os.PathLike, not "
+                         f"{type(text).__name__}")
+    if not text or "\0" in text:
+        raise ImageError(f"{text!r} is not a file name")
+    return text
+
+
 def _check_transfer_name(transfer: str, allowed: tuple[str, ...]) -> str:
     if not isinstance(transfer, str) or transfer.lower() not in allowed:
         raise ImageError(f"unknown transfer {transfer!r}; choose from {', '.join(allowed)}")
@@ -143,9 +163,13 @@ def _check_transfer_name(transfer: str, allowed: tuple[str, ...]) -> str:
 def _as_pixels(image: Any, path: str) -> np.ndarray:
     """The image as float32 (H, W, C) with C = 1 or 3, or an ImageError."""
     try:
-        pixels = np.asarray(image, dtype=np.float32)
+        array = np.asarray(image)
     except (TypeError, ValueError) as exc:
         raise ImageError(f"{path}: cannot write an image that is not numeric: {exc}") from None
+    if array.dtype.kind not in "biuf":  # complex, object, strings, dates
+        raise ImageError(f"{path}: cannot write an image of dtype {array.dtype}; "
+                         "give real numbers")
+    pixels = array.astype(np.float32)
     if pixels.ndim == 3 and pixels.shape[2] == 1:
         pass
     elif pixels.ndim == 2:
@@ -209,11 +233,12 @@ def _is_float_type(oiio: Any, typedesc: Any) -> bool:
 
 def _open(path: str, config: Any = None) -> Any:
     oiio = _oiio()
-    path = os.fspath(path)
     if not os.path.exists(path):
         raise ImageError(f"{path}: no such file")
     if os.path.isdir(path):
         raise ImageError(f"{path}: is a directory, not an image")
+    if not os.access(path, os.R_OK, effective_ids=os.access in os.supports_effective_ids):
+        raise ImageError(f"{path}: permission denied")
     inp = oiio.ImageInput.open(path, config) if config is not None else oiio.ImageInput.open(path)
     if inp is None:
         message = _first_line(oiio.geterror(), "cannot be read as an image")
@@ -242,7 +267,7 @@ def write_image(path: str | os.PathLike[str], image: Any, *, transfer: str | Non
     Example:
         >>> write_image("out.png", np.full((2, 2, 3), 0.5), transfer="srgb")  # doctest: +SKIP
     """
-    path = os.fspath(path)
+    path = _path(path)
     ext = _extension(path)
     if ext not in WRITE_EXTENSIONS:
         raise ImageError(f"{path}: unknown image extension {ext or '(none)'!r}; "
@@ -255,11 +280,9 @@ def write_image(path: str | os.PathLike[str], image: Any, *, transfer: str | Non
         raise ImageError(f"{path}: {ext} holds linear values; transfer {transfer!r} applies "
                          f"only to {', '.join(EIGHT_BIT_EXTENSIONS)}")
     pixels = _as_pixels(image, path)
-    directory = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(directory):
-        raise ImageError(f"{path}: directory {directory} does not exist")
-    if os.path.isdir(path):
-        raise ImageError(f"{path}: is a directory")
+    problem = _atomic.target_problem(path)
+    if problem is not None:
+        raise ImageError(f"{path}: {problem}")
 
     if eight_bit:
         data = _encode_8bit(pixels, transfer, path)
@@ -269,7 +292,7 @@ def write_image(path: str | os.PathLike[str], image: Any, *, transfer: str | Non
         if ext == ".hdr" and pixels.shape[2] == 1:
             data = np.ascontiguousarray(np.repeat(pixels, 3, axis=2))  # RGBE is RGB only
         pixel_type = "float"
-    _write_atomic(path, ext, data, pixel_type, transfer)
+    _write_file(path, ext, data, pixel_type, transfer)
 
 
 def _spec_for(ext: str, data: np.ndarray, pixel_type: str, transfer: str) -> Any:
@@ -295,48 +318,26 @@ def _spec_for(ext: str, data: np.ndarray, pixel_type: str, transfer: str) -> Any
     return spec
 
 
-def _write_atomic(path: str, ext: str, data: np.ndarray, pixel_type: str, transfer: str) -> None:
+def _write_file(path: str, ext: str, data: np.ndarray, pixel_type: str, transfer: str) -> None:
+    """Write ``data`` with OpenImageIO through rtfit's one atomic writer (:mod:`rtfit._atomic`)."""
     oiio = _oiio()
-    directory, base = os.path.split(os.path.abspath(path))
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{base}.tmp-", suffix=ext, dir=directory)
-    except OSError as exc:
-        raise ImageError(f"{path}: cannot create a file in {directory}: "
-                         f"{exc.strerror or exc}") from None
-    try:
-        os.close(fd)
-        out = oiio.ImageOutput.create(tmp)
-        if out is None:
-            raise ImageError(f"{path}: {_first_line(oiio.geterror(), 'no writer for ' + ext)}")
-        try:
-            ok = out.open(tmp, _spec_for(ext, data, pixel_type, transfer))
-            ok = ok and out.write_image(data)
-        finally:
-            closed = out.close()
-        if not (ok and closed):
-            message = _first_line(out.geterror() or oiio.geterror(), "write failed")
-            raise ImageError(f"{path}: {message}")
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        _remove(tmp)
-        if isinstance(exc, OSError) and not isinstance(exc, ImageError):
-            raise ImageError(f"{path}: {exc.strerror or exc}") from None
+        with _atomic.replacing(path) as tmp:
+            out = oiio.ImageOutput.create(str(tmp))
+            if out is None:
+                raise ImageError(f"{path}: {_first_line(oiio.geterror(), 'no writer for ' + ext)}")
+            try:
+                ok = out.open(str(tmp), _spec_for(ext, data, pixel_type, transfer))
+                ok = ok and out.write_image(data)
+            finally:
+                closed = out.close()
+            if not (ok and closed):
+                message = _first_line(out.geterror() or oiio.geterror(), "write failed")
+                raise ImageError(f"{path}: {message}")
+    except ImageError:
         raise
-
-
-def _remove(tmp: str) -> None:
-    try:
-        os.unlink(tmp)
-    except FileNotFoundError:
-        pass
+    except OSError as exc:
+        raise ImageError(f"{path}: {exc.strerror or exc}") from None
 
 
 def read_image_info(path: str | os.PathLike[str]) -> ImageInfo:
@@ -346,7 +347,7 @@ def read_image_info(path: str | os.PathLike[str]) -> ImageInfo:
         ImageError: the file is missing or not a readable image.
     """
     oiio = _oiio()
-    path = os.fspath(path)
+    path = _path(path)
     inp = _open(path)
     try:
         spec = inp.spec()
@@ -354,6 +355,18 @@ def read_image_info(path: str | os.PathLike[str]) -> ImageInfo:
         return ImageInfo(spec.width, spec.height, spec.nchannels, str(spec.format), transfer)
     finally:
         inp.close()
+
+
+def _size(size: Any) -> tuple[int, int]:
+    """``size`` as (width, height) of positive integers, or an ImageError."""
+    try:
+        width, height = size
+    except (TypeError, ValueError):
+        raise ImageError(f"size must be (width, height), not {size!r}") from None
+    if not all(isinstance(v, int | np.integer) and not isinstance(v, bool) and v > 0
+               for v in (width, height)):
+        raise ImageError(f"size must be (width, height) of positive integers, not {size!r}")
+    return int(width), int(height)
 
 
 def _colour_channels(spec: Any, path: str) -> list[int]:
@@ -392,13 +405,10 @@ def read_image(path: str | os.PathLike[str], *, transfer: str = "auto",
             an unknown transfer name, or a size other than ``size``.
     """
     oiio = _oiio()
-    path = os.fspath(path)
+    path = _path(path)
     transfer = _check_transfer_name(transfer, ("auto", *TRANSFERS))
     if size is not None:
-        try:
-            want_w, want_h = (int(v) for v in size)
-        except (TypeError, ValueError):
-            raise ImageError(f"size must be (width, height), not {size!r}") from None
+        want_w, want_h = _size(size)
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)  # keep stored colour when alpha exists
     inp = _open(path, config)

@@ -108,30 +108,44 @@ def scene_to_xml(scene_dict: dict, mesh_dir: str = "meshes") -> tuple[str, dict[
 
 
 def _write_ply(path: pathlib.Path, entry: dict) -> None:
-    """A mesh entry of a description as a PLY file (written atomically)."""
+    """A mesh entry of a description as a PLY file."""
     from rtfit import _mitsuba, translate
 
     mi = _mitsuba.mitsuba()
     geometry = {k: v for k, v in entry.items() if k not in ("bsdf", "emitter")}
     mesh = translate.mesh_object(mi, path.stem, geometry, {})
-    with _atomic.replacing(path) as tmp:
-        mesh.write_ply(str(tmp))
+    mesh.write_ply(str(path))
+
+
+def mesh_directory(path: str | os.PathLike) -> pathlib.Path:
+    """Where :func:`write_xml` puts the meshes of the XML file ``path``: ``<stem>_meshes/``."""
+    path = pathlib.Path(path)
+    return path.parent / f"{path.stem}_meshes"
 
 
 def write_xml(description: dict, path: str | os.PathLike) -> pathlib.Path:
     """Write a scene description as Mitsuba XML at ``path``, meshes into ``<stem>_meshes/``.
 
-    The XML is written last and atomically, so a failure leaves no XML behind.
+    The XML and its meshes appear together or not at all (:func:`rtfit._atomic.outputs`):
+    a failure or an interrupt leaves existing files as they were and nothing new.
+
+    Raises:
+        TranslationError: ``path``'s directory does not exist, or the description has
+            no XML form.
+        OSError: a file cannot be written (its path in ``filename``).
     """
     path = pathlib.Path(path)
-    if not path.parent.exists():
-        raise TranslationError(f"cannot write {path}: directory {path.parent} does not exist")
-    mesh_dir = f"{path.stem}_meshes"
-    text, meshes = scene_to_xml(description, mesh_dir)
-    if meshes:
-        target = path.parent / mesh_dir
-        target.mkdir(exist_ok=True)
-        for name, entry in meshes.items():
-            _write_ply(target / name, entry)
-    _atomic.write_text(path, text)
+    problem = _atomic.target_problem(path)
+    if problem is not None:
+        raise TranslationError(f"cannot write {path}: {problem}")
+    meshes_at = mesh_directory(path)
+    text, meshes = scene_to_xml(description, meshes_at.name)
+    with _atomic.outputs() as group:
+        if meshes:
+            group.directory(meshes_at)
+            for name, entry in meshes.items():
+                with group.file(meshes_at / name) as tmp:
+                    _write_ply(tmp, entry)
+        with group.file(path) as tmp:
+            tmp.write_text(text, encoding="utf-8")
     return path

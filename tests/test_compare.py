@@ -1,9 +1,11 @@
-"""Tests of ``rtfit.compare`` / ``rtfit compare``: course integrator against Mitsuba's stock path.
+"""Tests of ``rtfit.compare`` (module ``rtfit.comparison``) and ``rtfit compare``.
 
 The agreement on ``scenes/crosscheck.cfg`` is asserted from the report's own
 statistics, and the verdict is shown to fail when the stock side's glass has
-η + 0.05. The statistics are also checked on synthetic batches with known
-noise.
+η + 0.05. The verdict rule is checked on constructed batches whose statistics
+are known exactly (a mean of t SE, a given number of |z| > 3 pixels), against
+the rule as the module documents it, with its null fraction computed here
+from the t density; and on synthetic batches with known noise.
 """
 
 from __future__ import annotations
@@ -61,16 +63,6 @@ def _eta_shifted(scene, delta):
     return dataclasses.replace(scene, materials=mats)
 
 
-def _rule(p):
-    """The verdict rule, restated: what the numbers in a pair entry imply."""
-    if p["kind"] == "deterministic":
-        return IDENTICAL if p["fraction_beyond_rounding"] == 0 else DIFFER
-    if p["verdict"] == IDENTICAL:
-        return IDENTICAL
-    ok = abs(p["t_mean"]) < 3 and p["fraction_abs_z_gt_3"] <= p["bound_fraction_abs_z_gt_3"]
-    return AGREE if ok else DIFFER
-
-
 # --- the agreement on crosscheck.cfg --------------------------------------------------------
 
 
@@ -89,11 +81,11 @@ def test_course_agrees_with_stock_path_within_noise(crosscheck, a, b):
 
 
 @pytest.mark.slow  # shares one ~15 s comparison at 96x72, 256 spp
-def test_every_verdict_follows_from_its_numbers(crosscheck):
+def test_the_report_is_ok_exactly_when_the_expected_agreements_hold(crosscheck):
     report, _, _ = crosscheck
-    for p in [*report.pairs, report.noise_calibration]:
-        assert p["verdict"] == _rule(p), p
     assert report.ok and not report.surprises
+    assert [p["as_expected"] for p in report.pairs if p["expected"] == "agree"] == [True, True]
+    assert report.noise_calibration["verdict"] == AGREE
 
 
 @pytest.mark.slow  # shares one ~15 s comparison at 96x72, 256 spp
@@ -198,7 +190,7 @@ def test_verdict_fails_for_a_depth_off_by_one():
     """Course depth 1 against Mitsuba max_depth 1 (vertex counting ignored): not noise."""
     scene = rtfit.load_cfg(CROSSCHECK)
     black = dataclasses.replace(scene, background=(0.0, 0.0, 0.0))
-    cmp = importlib.import_module("rtfit.compare")
+    cmp = importlib.import_module("rtfit.comparison")
     course, _ = cmp._course(black, fresnel="exact", depth=1, spp=64, batches=16, size=(48, 36),
                             progress=cmp._Progress(None), stage="course")
     results = {}
@@ -208,6 +200,113 @@ def test_verdict_fails_for_a_depth_off_by_one():
                               stage="stock")
         results[m] = compare_batches(course, stock)["verdict"]
     assert results == {1: DIFFER, 2: AGREE}
+
+
+# --- the verdict on constructed statistics with known answers -------------------------------
+
+K = 16  # batches: t with 15 degrees of freedom
+SHAPE = (40, 50, 3)  # 6000 pixel-channels
+S_PIXEL, S_MEAN = 0.04, 0.004  # per-batch noise: pixel by pixel, and shared by the image
+
+
+def t_tail(dof: int, threshold: float = 3.0) -> float:
+    """P(|T| > threshold) for Student's t, by the trapezoid rule on its density: 2·10⁶
+    steps leave a relative error near 1e-8; the tail beyond 400 is below 1e-30."""
+    c = math.lgamma((dof + 1) / 2) - math.lgamma(dof / 2) - 0.5 * math.log(dof * math.pi)
+    t = np.linspace(threshold, 400.0, 2_000_001)
+    return float(2 * np.trapezoid(np.exp(c - (dof + 1) / 2 * np.log1p(t * t / dof)), t))
+
+
+def unit_noise(count: int, seed: int = 0) -> np.ndarray:
+    """``count`` mutually orthogonal batch sequences (K, count), each of mean 0 and sample
+    standard deviation 1 exactly."""
+    x = np.random.default_rng(seed).standard_normal((K, count))
+    q, _ = np.linalg.qr(x - x.mean(axis=0))  # centred columns span a zero-mean space
+    return q * math.sqrt(K - 1)
+
+
+def constructed(mu: np.ndarray) -> tuple[Batches, Batches]:
+    """A stochastic render whose batch differences from a deterministic one are
+    d_k = mu + S_PIXEL·sign·e_k + S_MEAN·f_k, with sign = ±1 in equal numbers.
+
+    Then the mean difference is mu per pixel (and mu.mean() for the image), every pixel's
+    SE is sqrt(S_PIXEL² + S_MEAN²)/√K, and the image mean's SE is S_MEAN/√K (the ±e terms
+    cancel in it): z and t_mean are known exactly.
+    """
+    e, f = unit_noise(2).T
+    sign = np.where(np.arange(mu.size) % 2 == 0, 1.0, -1.0).reshape(mu.shape)
+    d = mu + S_PIXEL * sign * e[:, None, None, None] + S_MEAN * f[:, None, None, None]
+    base = np.full(mu.shape, 0.5)
+    return Batches(base + d, 256, True), Batches(base[None], 256, False)
+
+
+PIXEL_SE = math.hypot(S_PIXEL, S_MEAN) / math.sqrt(K)
+MEAN_SE = S_MEAN / math.sqrt(K)
+
+
+@pytest.mark.parametrize("t, verdict", [(0.0, AGREE), (2.9, AGREE), (-2.9, AGREE),
+                                        (3.1, DIFFER), (-3.1, DIFFER), (8.0, DIFFER)])
+def test_the_mean_alone_decides_when_every_pixel_is_within_noise(t, verdict):
+    st = compare_batches(*constructed(np.full(SHAPE, t * MEAN_SE)))
+    assert st["t_mean"] == pytest.approx(t, abs=1e-9)
+    assert st["se_mean"] == pytest.approx(MEAN_SE, rel=1e-9)
+    assert st["median_pixel_se"] == pytest.approx(PIXEL_SE, rel=1e-9)
+    assert st["fraction_abs_z_gt_3"] == 0  # |z| = |t|·MEAN_SE/PIXEL_SE < 0.8 everywhere
+    assert st["verdict"] == verdict
+
+
+def test_the_null_fraction_is_the_t_tail():
+    p0 = t_tail(K - 1)
+    assert p0 == pytest.approx(0.0090, abs=5e-5)  # the module's "0.90 % for t with 15 dof"
+    assert null_fraction(K - 1) == pytest.approx(p0, rel=1e-7)  # t_tail's own error: 1e-8
+    assert null_fraction(math.inf) == pytest.approx(math.erfc(3 / math.sqrt(2)), rel=1e-12)
+
+
+def hot_pixels(count: int, z: float = 5.0) -> np.ndarray:
+    """mu that puts ``count`` pixel-channels at |z| = ``z`` (alternating signs) and the rest
+    at 0."""
+    mu = np.zeros(SHAPE).ravel()
+    mu[:count] = z * PIXEL_SE * np.where(np.arange(count) % 2 == 0, 1.0, -1.0)
+    return mu.reshape(SHAPE)
+
+
+def test_the_count_of_large_z_decides_at_the_documented_bound():
+    m = math.prod(SHAPE)
+    p0 = t_tail(K - 1)
+    bound = 2 * p0 * m + 3 * math.sqrt(m * p0 * (1 - p0))  # 129.6 of 6000
+    assert 0.1 < bound % 1 < 0.9  # not on an integer: the answer does not hinge on rounding
+    for count, verdict in [(0, AGREE), (60, AGREE), (int(bound), AGREE),
+                           (int(bound) + 1, DIFFER), (200, DIFFER)]:
+        st = compare_batches(*constructed(hot_pixels(count)))
+        assert st["fraction_abs_z_gt_3"] == count / m
+        assert abs(st["t_mean"]) < 0.05  # the signs alternate: the mean stays near 0
+        assert st["fraction_noisy"] == 1.0
+        assert st["expected_fraction_abs_z_gt_3"] == pytest.approx(p0, rel=1e-7)
+        assert st["bound_fraction_abs_z_gt_3"] == pytest.approx(bound / m, rel=1e-7)
+        assert st["verdict"] == verdict, count
+
+
+def test_pixels_without_noise_must_agree_to_float32_rounding():
+    """A pixel whose batches are identical has no noise to hide in: its difference counts
+    against the rounding floor spp·2⁻²³·max(|a|, |b|)."""
+    a, b = constructed(np.zeros(SHAPE))
+    floor = 256 * 2.0**-23 * 0.5
+    quiet = a.images.copy()
+    quiet[:, :10] = 0.5 + 0.5 * floor  # 1500 noise-free pixel-channels, within rounding
+    st = compare_batches(Batches(quiet, 256, True), b)
+    assert st["fraction_noisy"] == pytest.approx(0.75)
+    assert st["fraction_abs_z_gt_3"] == 0 and st["verdict"] == AGREE
+    quiet[:, :10] = 0.5 + 4 * floor  # beyond rounding: z = 4 on every one of them
+    st = compare_batches(Batches(quiet, 256, True), b)
+    assert st["fraction_abs_z_gt_3"] == pytest.approx(0.25)
+    assert st["verdict"] == DIFFER
+
+
+def test_batches_that_do_not_differ_at_all_are_identical():
+    a, _ = constructed(np.zeros(SHAPE))
+    st = compare_batches(a, a)
+    assert st["verdict"] == IDENTICAL and st["reasons"] == ["every batch difference is "
+                                                            "exactly zero"]
 
 
 # --- the statistics on synthetic batches ----------------------------------------------------
@@ -311,9 +410,9 @@ def test_cli_writes_the_report_and_prints_verdicts(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--spp", "many"], "--spp must be an integer"),
-    (["--size", "0x3"], "--size must be WxH"),
-    (["--max-depth", "99"], "--max-depth must be 0..63"),
+    (["--spp", "many"], "argument --spp: must be an integer 2..1048576"),
+    (["--size", "0x3"], "argument --size: must be WxH"),
+    (["--max-depth", "99"], "argument --max-depth: must be an integer 0..63"),
 ])
 def test_cli_bad_options_are_one_line_errors(argv, message, capsys, tmp_path):
     rc = cli.main(["compare", str(CROSSCHECK), "--out", str(tmp_path / "x"), *argv])
@@ -329,5 +428,7 @@ def test_cli_scene_without_glass_is_a_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 1 and "has no glass" in err and "--allow-no-glass" in err
     assert err.count("\n") == 1
-    rc = cli.main(["compare", str(tmp_path / "missing.cfg")])
-    assert rc == 1 and capsys.readouterr().err.startswith("rtfit compare: error: ")
+    rc = cli.main(["compare", str(tmp_path / "missing.cfg"), "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc == 1 and err.startswith(f"{tmp_path / 'missing.cfg'}:1:1: cannot read the file")
+    assert not (tmp_path / "x").exists()

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import stat
+import subprocess
+import sys
 
 import numpy as np
 import OpenImageIO as oiio
@@ -364,32 +367,14 @@ def test_wrong_shape_is_an_error_and_leaves_the_target(tmp_path):
     assert listing(tmp_path) == ["out.exr"]
 
 
-@pytest.mark.parametrize("ext", [".png", ".exr", ".jpg"])
-def test_keyboard_interrupt_inside_the_oiio_write_leaves_nothing(tmp_path, monkeypatch, ext):
-    path, before = existing(tmp_path, f"out{ext}")
-    seen = []
-
-    def interrupted(self, *args, **kwargs):
-        seen.append(listing(tmp_path))  # the temporary file exists at this point
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(oiio.ImageOutput, "write_image", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        write(path, ramp())
-    assert len(seen) == 1 and len(seen[0]) == 2
-    tmp_name = next(n for n in seen[0] if n != f"out{ext}")
-    assert tmp_name.startswith(".out") and tmp_name.endswith(ext)
+def test_a_failed_oiio_write_is_an_image_error_and_leaves_nothing(tmp_path):
+    """A real refusal: JPEG holds at most 65500 pixels a side. (An interrupted write is
+    tested with a real signal in test_interrupts.py.)"""
+    path, before = existing(tmp_path, "out.jpg")
+    with pytest.raises(ImageError, match=r"^.*out\.jpg: jpeg image resolution may not exceed"):
+        write(path, np.zeros((1, 70000, 3), np.float32))
     assert path.read_bytes() == before
-    assert listing(tmp_path) == [f"out{ext}"]
-
-
-def test_a_failed_oiio_write_is_an_image_error_and_leaves_nothing(tmp_path, monkeypatch):
-    path, before = existing(tmp_path, "out.png")
-    monkeypatch.setattr(oiio.ImageOutput, "write_image", lambda self, *a, **k: False)
-    with pytest.raises(ImageError, match="out.png"):
-        write(path, ramp())
-    assert path.read_bytes() == before
-    assert listing(tmp_path) == ["out.png"]
+    assert listing(tmp_path) == ["out.jpg"]
 
 
 def test_a_successful_write_replaces_the_target_and_leaves_no_temp(tmp_path):
@@ -452,3 +437,84 @@ def test_size_mismatch_names_both_sizes(tmp_path):
         read_image(path, size=(6, 9))
     with pytest.raises(ImageError, match=r"size must be \(width, height\)"):
         read_image(path, size=(9,))
+
+
+# --- bad arguments: one ImageError line, nothing written -----------------------------------
+
+
+def one_line_error(call) -> str:
+    with pytest.raises(ImageError) as info:
+        call()
+    message = str(info.value)
+    assert "\n" not in message
+    return message
+
+
+@pytest.mark.parametrize("path, message", [
+    (None, "an image path must be a str or os.PathLike, not NoneType"),
+    (42, "an image path must be a str or os.PathLike, not int"),
+    (b"x.png", "an image path must be a str or os.PathLike, not bytes"),
+    ("", "'' is not a file name"),
+    ("a\0b.png", "is not a file name"),
+])
+def test_bad_paths_are_one_line_image_errors(path, message):
+    for call in (lambda: write(path, ramp()), lambda: read_image(path),
+                 lambda: read_image_info(path)):
+        assert message in one_line_error(call)
+
+
+@pytest.mark.parametrize("image, message", [
+    (np.zeros((2, 2, 3), complex), "dtype complex128; give real numbers"),
+    (np.array([["a", "b"]]), "dtype <U1"),
+    ([[None, None]], "dtype object"),
+    (np.zeros((2, 2, 3), "datetime64[s]"), "dtype datetime64[s]"),
+    ([[0.5, 0.5], [0.5]], "not numeric"),
+    (np.zeros((2, 2, 4)), "got (2, 2, 4)"),
+    (np.zeros((2, 2, 3, 1)), "got (2, 2, 3, 1)"),
+    (np.zeros((0, 2, 3)), "empty image"),
+])
+def test_bad_arrays_are_one_line_image_errors(tmp_path, image, message):
+    assert message in one_line_error(lambda: write(tmp_path / "x.exr", image))
+    assert listing(tmp_path) == []
+
+
+@pytest.mark.parametrize("size", [(0, 6), (9.0, 6), (9, -6), (True, 6), (9, 6, 1), "9x6", 9])
+def test_a_bad_size_is_a_one_line_image_error(tmp_path, size):
+    path = tmp_path / "s.png"
+    write(path, ramp(6, 9))
+    assert "size must be (width, height)" in one_line_error(lambda: read_image(path, size=size))
+
+
+@pytest.mark.parametrize("transfer", [3, None, "gamma", b"srgb"])
+def test_a_bad_read_transfer_is_a_one_line_image_error(tmp_path, transfer):
+    path = tmp_path / "s.png"
+    write(path, ramp())
+    assert "unknown transfer" in one_line_error(lambda: read_image(path, transfer=transfer))
+
+
+def test_targets_that_are_not_regular_files_are_refused(tmp_path):
+    os.mkfifo(tmp_path / "pipe.png")
+    assert "exists and is not a regular file" in one_line_error(
+        lambda: write(tmp_path / "pipe.png", ramp()))
+    (tmp_path / "f").write_text("")
+    assert "is not a directory" in one_line_error(lambda: write(tmp_path / "f" / "x.png", ramp()))
+    assert stat.S_ISFIFO(os.stat(tmp_path / "pipe.png").st_mode)
+
+
+def test_unreadable_and_unwritable_files_are_one_line_image_errors(tmp_path):
+    from test_cli import read_only_directory, unprivileged
+
+    secret = tmp_path / "secret.png"
+    write(secret, ramp())
+    secret.chmod(0o000)
+    ro = read_only_directory(tmp_path / "ro")
+    code = ("import numpy as np, rtfit\n"
+            f"for call in (lambda: rtfit.read_image({str(secret)!r}), "
+            f"lambda: rtfit.write_image({str(ro / 'x.png')!r}, np.zeros((2, 2, 3)))):\n"
+            "    try:\n        call()\n"
+            "    except rtfit.errors.ImageError as exc:\n        print(exc)\n")
+    proc = subprocess.run(unprivileged([sys.executable, "-c", code]), capture_output=True,
+                          text=True, timeout=60)
+    assert proc.stdout.splitlines() == [f"{secret}: permission denied",
+                                        f"{ro}/x.png: directory {ro} is not writable"]
+    assert listing(ro) == []

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from test_cli import listing, read_only_directory, rtfit_argv, unprivileged
 
 from rtfit.cli import main
 from rtfit.imageio import read_image, srgb_encode
@@ -126,41 +127,26 @@ def test_max_depth_zero_shows_background_through_glass(tmp_path, capsys, scene):
     np.testing.assert_array_equal(a[CENTRE], b[CENTRE])  # direct view of the lamp unchanged
 
 
-def test_an_interrupted_render_leaves_the_output_untouched(tmp_path, capsys, scene, monkeypatch):
-    from rtfit import rendering as render_module
-
-    out = tmp_path / "out.png"
-    out.write_bytes(b"precious")
-    original = render_module.Renderer.render
-
-    def interrupted(self, *args, **kwargs):
-        original(self, *args, **kwargs)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(render_module.Renderer, "render", interrupted)
-    code, stdout, err = render_cli(capsys, scene, "-o", out)
-    assert code == 130 and stdout == ""
-    assert "interrupted" in assert_one_line_error(err)
-    assert out.read_bytes() == b"precious"
-    assert sorted(os.listdir(tmp_path)) == ["out.png", "scene.cfg"]
-
-
 # --- bad input: one line, exit 1, nothing written -------------------------------------------
 
 BAD_OPTIONS = [
-    (["--spp", "0"], r"--spp must be 1\.\."),
-    (["--spp", "many"], r"--spp must be an integer"),
-    (["--size", "0x5"], r"--size 0x5: width and height must be 1\.\.16384"),
+    (["--spp", "0"], r"argument --spp: must be an integer 1\.\.2147483647, not '0'"),
+    (["--spp", "many"], r"argument --spp: must be an integer"),
+    (["--spp", "1.5"], r"argument --spp: must be an integer"),
+    (["--size", "0x5"], r"argument --size: must be WxH with width and height 1\.\.16384"),
     (["--size", "20000x10"], r"1\.\.16384"),
-    (["--size", "640"], r"--size must be WxH"),
-    (["--size=-3x4"], r"--size must be WxH"),
-    (["--max-depth", "65"], r"--max-depth must be 0\.\.64"),
-    (["--max-depth", "-1"], r"--max-depth must be 0\.\.64"),
-    (["--max-depth", "2.5"], r"--max-depth must be an integer"),
-    (["--fresnel", "fancy"], r"--fresnel must be one of schlick, exact"),
-    (["--branching", "both"], r"--branching must be one of deterministic, stochastic"),
-    (["--transfer", "gamma"], r"--transfer must be one of linear, srgb"),
-    (["--seed=-1"], r"--seed must be 0\.\."),
+    (["--size", "640"], r"argument --size: must be WxH"),
+    (["--size=-3x4"], r"argument --size: must be WxH"),
+    (["--max-depth", "65"], r"argument --max-depth: must be an integer 0\.\.64"),
+    (["--max-depth", "-1"], r"argument --max-depth: must be an integer 0\.\.64"),
+    (["--max-depth", "2.5"], r"argument --max-depth: must be an integer"),
+    (["--fresnel", "fancy"], r"argument --fresnel: invalid choice: 'fancy' \(choose from "
+                             r"'schlick', 'exact'\)"),
+    (["--branching", "both"], r"argument --branching: invalid choice: 'both'"),
+    (["--transfer", "gamma"], r"argument --transfer: invalid choice: 'gamma'"),
+    (["--seed=-1"], r"argument --seed: must be an integer 0\.\.4294967295"),
+    (["--variant", "bogus"], r"argument --variant: invalid choice: 'bogus'"),
+    (["--bogus"], r"unrecognized arguments: --bogus"),
 ]
 
 
@@ -192,21 +178,29 @@ def test_output_dependent_options(tmp_path, capsys, scene, target, options, mess
     assert out.read_bytes() == b"precious"
 
 
-def test_an_unknown_variant_is_a_one_line_error(tmp_path, capsys, scene):
-    out = tmp_path / "out.png"
-    out.write_bytes(b"precious")
-    code, stdout, err = render_cli(capsys, scene, "-o", out, "--variant", "bogus")
-    assert code == 1 and stdout == ""
-    assert "'bogus'" in assert_one_line_error(err)
-    assert out.read_bytes() == b"precious"
-
-
 def test_missing_output_and_missing_directory(tmp_path, capsys, scene):
     code, _, err = render_cli(capsys, scene)
-    assert code == 1 and "missing -o OUT" in assert_one_line_error(err)
+    assert code == 1
+    assert "the following arguments are required: -o/--output" in assert_one_line_error(err)
     code, _, err = render_cli(capsys, scene, "-o", tmp_path / "no" / "out.png")
     assert code == 1 and "does not exist" in assert_one_line_error(err)
     assert not (tmp_path / "no").exists()
+    code, _, err = render_cli(capsys, scene, "-o", tmp_path)
+    assert code == 1 and "unknown image extension" in assert_one_line_error(err)
+    (tmp_path / "d.png").mkdir()
+    code, _, err = render_cli(capsys, scene, "-o", tmp_path / "d.png")
+    assert code == 1 and "d.png: is a directory" in assert_one_line_error(err)
+
+
+def test_a_read_only_directory_is_refused_before_rendering(tmp_path, scene):
+    ro = read_only_directory(tmp_path / "ro")
+    proc = subprocess.run(unprivileged(rtfit_argv("render", scene, "-o", ro / "out.png")),
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and proc.stdout == ""
+    assert assert_one_line_error(proc.stderr) == (
+        f"rtfit render: error: argument -o/--output: {ro}/out.png: directory {ro} is not "
+        "writable")
+    assert listing(ro) == []
 
 
 def test_malformed_cfg_reports_file_line_column_and_touches_nothing(tmp_path, capsys):
@@ -233,7 +227,7 @@ def test_the_real_command_line_exits_1_without_a_traceback(tmp_path):
     out.write_bytes(b"precious")
     for argv, pattern in [
         ([str(bad), "-o", str(out)], rf"^{re.escape(str(bad))}:2:\d+: .*fovy"),
-        ([str(bad), "-o", str(out), "--spp", "0"], r"^rtfit render: error: --spp"),
+        ([str(bad), "-o", str(out), "--spp", "0"], r"^rtfit render: error: argument --spp"),
     ]:
         proc = subprocess.run([sys.executable, "-m", "rtfit.cli", "render", *argv],
                               capture_output=True, text=True, timeout=120)

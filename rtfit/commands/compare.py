@@ -3,9 +3,10 @@
 Renders the scene four ways (course Schlick, course exact, stock ``path`` with
 stock ``dielectric``, stock ``path`` with ``course_schlick_dielectric``), writes
 the renders (EXR), false-colour difference and z-score images and the F(θ)
-chart (PNG) and ``report.json`` into ``--out``, and prints one line per
-compared pair with its verdict. Exit status 0 when every pair expected to
-agree does, 3 when one does not, 1 for bad input. A pair expected to differ
+chart (PNG) and ``report.json`` into ``--out`` (all of them together, when the
+comparison has finished: an interrupted one replaces nothing), and prints one
+line per compared pair with its verdict. Exit status 0 when every pair expected
+to agree does, 3 when one does not, 1 for bad input. A pair expected to differ
 whose difference is below the noise is marked "unresolved" (more samples).
 """
 
@@ -13,13 +14,12 @@ from __future__ import annotations
 
 import argparse
 import pathlib
-import re
 import sys
 from typing import Any
 
-from rtfit.errors import CompareError
+from rtfit.commands import _args
 
-MAX_SIZE = 16384
+MAX_DEPTH = 63  # the stock side gets D + 1, and Mitsuba's max_depth is at most 64 here
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,20 +27,23 @@ def register(sub: argparse._SubParsersAction) -> None:
         "compare", help="compare the course integrator with Mitsuba's stock path tracer",
         description="Render a .cfg scene with the course integrator (Schlick and exact Fresnel) "
                     "and with Mitsuba's stock path tracer (stock dielectric and rtfit's Schlick "
-                    "dielectric), and report where they agree and why they differ.",
+                    "dielectric), and report where they agree and why they differ. Exit status "
+                    "0 when every pair expected to agree does, 3 when one does not.",
     )
     p.add_argument("scene", metavar="SCENE.cfg", help="the scene file")
-    p.add_argument("--spp", default="256", metavar="N",
+    p.add_argument("--spp", default=256, metavar="N", type=_args.integer(2, 1 << 20),
                    help="samples per pixel of every render (default 256)")
-    p.add_argument("--batches", default=None, metavar="K",
+    p.add_argument("--batches", default=None, metavar="K", type=_args.integer(2, 1024),
                    help="independent seeds per render for the noise estimate (default 16)")
-    p.add_argument("--max-depth", default=None, metavar="D",
-                   help="course depth limit 0..63 (Mitsuba gets D + 1; default: the scene's)")
-    p.add_argument("--size", default=None, metavar="WxH",
+    p.add_argument("--max-depth", default=None, metavar="D", type=_args.integer(0, MAX_DEPTH),
+                   help=f"course depth limit 0..{MAX_DEPTH} (Mitsuba gets D + 1; default: the "
+                        "scene's)")
+    p.add_argument("--size", default=None, metavar="WxH", type=_args.size,
                    help="image size in pixels (default: the scene's image statement)")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="output directory (default: SCENE_compare beside the current directory)")
-    p.add_argument("--json", default=None, metavar="FILE",
+    p.add_argument("--out", default=None, metavar="DIR", type=_args.output_directory,
+                   help="output directory, created if missing (default: SCENE_compare in the "
+                        "current directory)")
+    p.add_argument("--json", default=None, metavar="FILE", type=_args.output_file(None, "JSON"),
                    help="where to write the JSON report (default: DIR/report.json)")
     p.add_argument("--allow-no-glass", action="store_true",
                    help="compare a scene without glass (only the integrator pairs mean much)")
@@ -48,26 +51,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="skip the small experiments that quantify each systematic difference")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
-
-
-def _integer(text: str | None, option: str, low: int, high: int) -> int | None:
-    if text is None:
-        return None
-    if not re.fullmatch(r"\s*[+-]?\d+\s*", text):
-        raise CompareError(f"{option} must be an integer {low}..{high}, not {text!r}")
-    value = int(text)
-    if not low <= value <= high:
-        raise CompareError(f"{option} must be {low}..{high}, not {value}")
-    return value
-
-
-def _size(text: str | None) -> tuple[int, int] | None:
-    if text is None:
-        return None
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
-    if not m or not all(1 <= int(v) <= MAX_SIZE for v in m.groups()):
-        raise CompareError(f"--size must be WxH with 1..{MAX_SIZE} pixels each, not {text!r}")
-    return int(m.group(1)), int(m.group(2))
 
 
 class _Bars:
@@ -102,21 +85,17 @@ class _Bars:
 
 def run(args: argparse.Namespace) -> int:
     from rtfit.cfg import load_cfg
-    from rtfit.compare import compare
+    from rtfit.comparison import compare
 
-    spp = _integer(args.spp, "--spp", 2, 1 << 20)
-    batches = _integer(args.batches, "--batches", 2, 1024)
-    depth = _integer(args.max_depth, "--max-depth", 0, 63)
-    size = _size(args.size)
+    out = args.out if args.out is not None else _args.convert(
+        "--out", _args.output_directory, f"{pathlib.Path(args.scene).stem}_compare")
+    _args.distinct({"SCENE.cfg": args.scene}, {"--json": args.json})
     scene = load_cfg(args.scene)
-    out = pathlib.Path(args.out) if args.out else pathlib.Path(
-        f"{pathlib.Path(args.scene).stem}_compare")
-    if out.exists() and not out.is_dir():
-        raise CompareError(f"--out {out} exists and is not a directory")
     bars = _Bars(not args.quiet and sys.stderr.isatty())
     try:
-        report = compare(scene, spp=spp, batches=batches, max_depth=depth, size=size,
-                         out_dir=out, json_path=args.json, allow_no_glass=args.allow_no_glass,
+        report = compare(scene, spp=args.spp, batches=args.batches, max_depth=args.max_depth,
+                         size=args.size, out_dir=out, json_path=args.json,
+                         allow_no_glass=args.allow_no_glass,
                          experiments=not args.no_experiments, progress=bars)
     finally:
         bars.close()

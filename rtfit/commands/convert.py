@@ -1,34 +1,50 @@
-"""``rtfit convert``: a .cfg scene as Mitsuba XML, for ``mi.load_file`` after ``import rtfit``."""
+"""``rtfit convert SCENE.cfg -o OUT.xml``: a .cfg scene as Mitsuba XML.
+
+The XML loads with ``mi.load_file`` after ``import rtfit``; meshes (quads,
+triangles, checkered surfaces) go to PLY files in ``OUT_meshes/`` beside it.
+The output is checked before the scene is read, and the XML and its meshes
+appear together or not at all (``rtfit._atomic.outputs``).
+"""
 
 from __future__ import annotations
 
 import argparse
-import pathlib
+
+from rtfit import modes
+from rtfit.commands import _args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("convert", help="write a .cfg scene as Mitsuba XML")
-    p.add_argument("scene", type=pathlib.Path, help="the .cfg file")
-    p.add_argument("-o", "--output", type=pathlib.Path, required=True, help="the .xml file")
+    p = sub.add_parser(
+        "convert", help="write a .cfg scene as Mitsuba XML",
+        description="Write a .cfg scene as Mitsuba XML (meshes as PLY files in OUT_meshes/ "
+                    "beside it), for mi.load_file after 'import rtfit'.")
+    p.add_argument("scene", metavar="SCENE.cfg", help="the scene file")
+    p.add_argument("-o", "--output", metavar="OUT.xml", required=True,
+                   type=_args.output_file((".xml",), "XML"),
+                   help="the XML file to write (its directory must exist)")
     p.add_argument("--stock", action="store_true",
                    help="use Mitsuba's stock plugins and the path integrator")
-    p.add_argument("--fresnel", choices=("schlick", "exact"), default="schlick")
-    p.add_argument("--branching", choices=("deterministic", "stochastic"),
-                   default="deterministic")
-    p.add_argument("--spp", type=int, default=1)
+    p.add_argument("--fresnel", choices=modes.FRESNELS, default="schlick",
+                   help="Fresnel term of the course integrator (default schlick)")
+    p.add_argument("--branching", choices=modes.BRANCHINGS, default="deterministic",
+                   help="branching of the course integrator (default deterministic)")
+    p.add_argument("--spp", type=_args.integer(1), default=1, metavar="N",
+                   help="samples per pixel written into the XML (default 1)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from rtfit import _atomic
     from rtfit.cfg import load_cfg
-    from rtfit.errors import TranslationError
     from rtfit.translate import course_description, stock_description
-    from rtfit.xml import write_xml
+    from rtfit.xml import mesh_directory, write_xml
 
-    if args.output.suffix.lower() != ".xml":
-        raise TranslationError(f"output must end in .xml, not {args.output.name!r}")
-    if args.spp < 1:
-        raise TranslationError(f"--spp must be at least 1, not {args.spp}")
+    meshes = mesh_directory(args.output)
+    problem = _atomic.directory_problem(meshes)
+    if problem is not None:
+        raise _args.UsageError(f"{meshes} (for the meshes): {problem}")
+    _args.distinct({"SCENE.cfg": args.scene}, {"-o": args.output})
     scene = load_cfg(args.scene)
     if args.stock:
         d = stock_description(scene, spp=args.spp)

@@ -1,17 +1,24 @@
-"""``rtfit demo``: render the course scenes and recover η from a photo-like target."""
+"""``rtfit demo``: render the course scenes and recover η from a photo-like target.
+
+Each picture is written atomically as soon as it is made.
+"""
 
 from __future__ import annotations
 
 import argparse
 import pathlib
 
+from rtfit.commands import _args
+
 SCENES = pathlib.Path(__file__).resolve().parents[2] / "scenes"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="render reflect.cfg and refract.cfg, then fit η")
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("out"),
-                   help="directory for the pictures (default: out)")
+    p = sub.add_parser("demo", help="render reflect.cfg and refract.cfg, then fit η",
+                       description="Render reflect.cfg and refract.cfg, make a photo-like "
+                                   "target of refract.cfg and fit glass.eta to it.")
+    p.add_argument("--out", type=_args.output_directory, default="out", metavar="DIR",
+                   help="directory for the pictures, created if missing (default: out)")
     p.set_defaults(func=run)
 
 
@@ -21,17 +28,13 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     import rtfit
-    from rtfit.errors import RenderError
     from rtfit.fit import make_photo_target
     from rtfit.imageio import write_image
     from rtfit.rendering import Renderer
     from rtfit.scene import Image
 
-    out = args.out
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise RenderError(f"cannot create {out}: {exc.strerror}") from None
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     for name in ("reflect", "refract"):
         r = Renderer(SCENES / f"{name}.cfg")
         image = r.render()

@@ -1,0 +1,133 @@
+"""Ctrl-C and SIGTERM at any moment of a real ``rtfit`` process (``os.kill``, no mocks).
+
+Wanted (issue 11): exit status 130 (143 for SIGTERM) and one line within about a
+second, whether the signal comes during start-up, inside a long Dr.Jit kernel,
+inside JAX, or while the output is being written; an existing output is left
+as it was and nothing half-written is left behind.
+
+The moments are found from outside: rtfit catches SIGTERM (``/proc/PID/status``)
+once its ``main`` runs; Dr.Jit is mapped once Mitsuba is imported; the writer's
+hidden temporary directory appears beside the output while it is written.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import signal
+import subprocess
+import time
+
+import pytest
+from test_cli import handles_signals, has_loaded, listing, rtfit_argv, wait_until
+
+import rtfit
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+REFRACT = ROOT / "scenes" / "refract.cfg"
+PRECIOUS = b"an earlier result"
+LATENCY_S = 1.0  # "within about a second"; measured 0.01-0.04 s on 2 busy cores
+
+
+@pytest.fixture
+def workdir(tmp_path):
+    (tmp_path / "scene.cfg").write_text(REFRACT.read_text())
+    (tmp_path / "out.exr").write_bytes(PRECIOUS)
+    return tmp_path
+
+
+def start(*args: object, cwd: pathlib.Path) -> subprocess.Popen[str]:
+    return subprocess.Popen(rtfit_argv(*args), cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def interrupt(proc: subprocess.Popen[str], sig: signal.Signals = signal.SIGINT
+              ) -> tuple[float, str, str]:
+    """Send ``sig``; the seconds until the process ended, and its output."""
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    try:
+        out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        pytest.fail(f"still running 60 s after {sig.name}: {err}")
+    return time.monotonic() - t0, out, err
+
+
+def assert_interrupted(proc, seconds, out, err, command="render", status=130,
+                       word="interrupted"):
+    assert (proc.returncode, out, err) == (status, "", f"rtfit {command}: {word}\n")
+    assert seconds < LATENCY_S, seconds
+
+
+def render_args(size: str, spp: int) -> list[str]:
+    return ["render", "scene.cfg", "-o", "out.exr", "--size", size, "--spp", str(spp)]
+
+
+@pytest.mark.parametrize("after", [0.0, 0.25, 0.5, 1.0],
+                         ids=["parser", "imports", "mitsuba", "scene"])
+def test_sigint_during_start_up(workdir, after):
+    proc = start(*render_args("2048x1536", 16), cwd=workdir)
+    wait_until(proc, lambda: handles_signals(proc.pid), "rtfit caught signals")
+    time.sleep(after)  # the parser, numpy, Mitsuba and Dr.Jit, the scene: ~1.5 s in all
+    assert_interrupted(proc, *interrupt(proc))
+    assert (workdir / "out.exr").read_bytes() == PRECIOUS
+    assert listing(workdir) == ["out.exr", "scene.cfg"]
+
+
+def test_sigint_during_a_long_render(workdir):
+    """2048x1536 at 16 spp is one kernel of 30-120 s here; before this was fixed, rtfit
+    reacted only when it ended."""
+    proc = start(*render_args("2048x1536", 16), cwd=workdir)
+    wait_until(proc, lambda: has_loaded(proc.pid, "drjit"), "Dr.Jit was loaded")
+    time.sleep(4.0)  # scene loaded and kernel compiled (~0.5 s): deep inside the render
+    assert_interrupted(proc, *interrupt(proc))
+    assert (workdir / "out.exr").read_bytes() == PRECIOUS
+    assert listing(workdir) == ["out.exr", "scene.cfg"]
+
+
+def test_sigint_while_the_output_is_written(workdir):
+    proc = start(*render_args("2048x1536", 1), cwd=workdir)  # a 38 MB EXR: ~1 s to write
+    wait_until(proc, lambda: any(p.name.startswith(".out.exr.") for p in workdir.iterdir()),
+               "the output was being written")
+    assert_interrupted(proc, *interrupt(proc))
+    assert (workdir / "out.exr").read_bytes() == PRECIOUS
+    assert listing(workdir) == ["out.exr", "scene.cfg"]
+
+
+def test_sigterm_is_answered_the_same_way(workdir):
+    proc = start(*render_args("2048x1536", 16), cwd=workdir)
+    wait_until(proc, lambda: has_loaded(proc.pid, "drjit"), "Dr.Jit was loaded")
+    assert_interrupted(proc, *interrupt(proc, signal.SIGTERM), status=143, word="terminated")
+    assert listing(workdir) == ["out.exr", "scene.cfg"]
+
+
+def test_an_uninterrupted_render_still_replaces_the_output(workdir):
+    proc = start(*render_args("64x48", 1), cwd=workdir)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0 and err == "" and out.startswith("out.exr: 64x48, 1 spp, ")
+    assert rtfit.read_image(workdir / "out.exr").shape == (48, 64, 3)
+
+
+@pytest.fixture
+def fit_files(workdir):
+    target = workdir / "target.exr"
+    rtfit.write_image(target, rtfit.render(workdir / "scene.cfg", size=(64, 48)))
+    (workdir / "fit.json").write_bytes(PRECIOUS)
+    return workdir
+
+
+@pytest.mark.parametrize("moment", ["jax", "solver"])
+def test_sigint_during_a_fit(fit_files, moment):
+    """The command line's handler also covers the fit, JAX included."""
+    proc = start("fit", "scene.cfg", "--target", "target.exr", "--param", "glass.eta",
+                 "--init", "glass.eta=1.4", "--json", "fit.json", cwd=fit_files)
+    if moment == "jax":
+        wait_until(proc, lambda: has_loaded(proc.pid, "jaxlib"), "JAX was loaded")
+    else:
+        wait_until(proc, lambda: proc.stdout.readline().startswith("step "), "a solver step")
+    seconds, out, err = interrupt(proc)
+    assert proc.returncode == 130 and err.endswith("rtfit fit: interrupted\n"), err
+    assert "Traceback" not in err and seconds < LATENCY_S
+    assert (fit_files / "fit.json").read_bytes() == PRECIOUS
+    assert not [p for p in fit_files.iterdir() if p.name.startswith(".")]
