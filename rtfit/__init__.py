@@ -37,10 +37,8 @@ _LAZY = {
     "Renderer": "rtfit.rendering",
     "read_image": "rtfit.imageio",
     "write_image": "rtfit.imageio",
-    "fit": "rtfit.fitting",
-    "FitResult": "rtfit.fitting",
-    "FitOptions": "rtfit.fitting",
-    "make_photo_target": "rtfit.fitting",
+    "fit": "rtfit.fit",
+    "FitResult": "rtfit.fit",
     "compare": "rtfit.comparison",
     "CompareReport": "rtfit.comparison",
 }
