@@ -4,18 +4,24 @@
 plugins are registered for it. Importing rtfit installs a hook so that plugins
 are also registered whenever a user sets a variant themselves.
 
-A Ctrl-C while Dr.Jit and Mitsuba initialise reaches Python as whatever their
-import machinery makes of it (an ImportError, a NameError of a half-imported
-module, a SystemError "returned a result with an exception set"), with the
-KeyboardInterrupt only in the exception's chain; ``mitsuba()`` raises it as the
-KeyboardInterrupt it is.
+A KeyboardInterrupt raised inside Dr.Jit's and Mitsuba's native start-up leaves
+them half-imported (a NameError or SystemError with the interrupt only in its
+chain) or aborts the process (a C++ ``terminate``). So ``mitsuba()`` holds a
+Ctrl-C that comes while they initialise and raises it as a plain
+KeyboardInterrupt once they are done (a fraction of a second); where it cannot
+hold it (not the main thread, or another SIGINT handler), it still turns an
+error caused by one into the KeyboardInterrupt it is.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib.abc
 import importlib.util
+import signal
 import sys
+import threading
+from collections.abc import Iterator
 from typing import Any
 
 from rtfit import _llvm
@@ -93,6 +99,24 @@ def interrupted(exc: BaseException) -> bool:
     return False
 
 
+@contextlib.contextmanager
+def _interrupts_held() -> Iterator[None]:
+    """Hold SIGINT during the block and raise KeyboardInterrupt after it, if one came."""
+    held = (threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+    if not held:
+        yield
+        return
+    came: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda number, frame: came.append(number))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if came:
+        raise KeyboardInterrupt
+
+
 def mitsuba(variant: str | None = None) -> Any:
     """Import Mitsuba with ``variant`` (default llvm_ad_rgb, or the one already set) active.
 
@@ -101,7 +125,8 @@ def mitsuba(variant: str | None = None) -> Any:
         KeyboardInterrupt: Ctrl-C during the import or the variant's initialisation.
     """
     try:
-        return _mitsuba(variant)
+        with _interrupts_held():
+            return _mitsuba(variant)
     except BaseException as exc:
         if interrupted(exc) and not isinstance(exc, KeyboardInterrupt):
             raise KeyboardInterrupt from None

@@ -10,12 +10,16 @@ the other CLI test files (pytest puts tests/ on ``sys.path``).
 from __future__ import annotations
 
 import argparse
+import fcntl
 import os
 import pathlib
+import pty
 import shutil
 import stat
+import struct
 import subprocess
 import sys
+import termios
 import time
 
 import pytest
@@ -97,6 +101,41 @@ def has_loaded(pid: int, library: str) -> bool:
         return library in pathlib.Path(f"/proc/{pid}/maps").read_text()
     except OSError:
         return False
+
+
+class Terminal:
+    """A pseudo-terminal (100 columns) for a process's standard error, as a user sees it."""
+
+    def __init__(self) -> None:
+        self.master, self.slave = pty.openpty()
+        fcntl.ioctl(self.slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
+        os.set_blocking(self.master, False)
+        self.text = ""
+
+    def spawn(self, argv: list[str], **kwargs) -> subprocess.Popen[str]:
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self.slave, text=True,
+                                **kwargs)
+        os.close(self.slave)
+        return proc
+
+    def read(self) -> str:
+        """Everything written so far (a closed terminal reads as EIO on Linux)."""
+        while True:
+            try:
+                data = os.read(self.master, 65536)
+            except (BlockingIOError, OSError):
+                return self.text
+            if not data:
+                return self.text
+            self.text += data.decode(errors="replace")
+
+    def lines(self) -> list[str]:
+        """What is left on the screen line by line (carriage returns overwrite)."""
+        return [ln.rsplit("\r", 1)[-1].replace("\x1b[K", "")
+                for ln in self.read().replace("\r\n", "\n").split("\n") if ln.strip()]
+
+    def close(self) -> None:
+        os.close(self.master)
 
 
 def subparsers() -> dict[str, argparse.ArgumentParser]:

@@ -15,10 +15,11 @@ from __future__ import annotations
 import pathlib
 import signal
 import subprocess
+import sys
 import time
 
 import pytest
-from test_cli import handles_signals, has_loaded, listing, rtfit_argv, wait_until
+from test_cli import Terminal, handles_signals, has_loaded, listing, rtfit_argv, wait_until
 
 import rtfit
 
@@ -67,7 +68,7 @@ def render_args(size: str, spp: int) -> list[str]:
 @pytest.mark.parametrize("after", [0.0, 0.25, 0.5, 1.0],
                          ids=["parser", "imports", "mitsuba", "scene"])
 def test_sigint_during_start_up(workdir, after):
-    proc = start(*render_args("2048x1536", 16), cwd=workdir)
+    proc = start(*render_args("2048x1536", 64), cwd=workdir)
     wait_until(proc, lambda: handles_signals(proc.pid), "rtfit caught signals")
     time.sleep(after)  # the parser, numpy, Mitsuba and Dr.Jit, the scene: ~1.5 s in all
     assert_interrupted(proc, *interrupt(proc))
@@ -76,12 +77,17 @@ def test_sigint_during_start_up(workdir, after):
 
 
 def test_sigint_during_a_long_render(workdir):
-    """2048x1536 at 16 spp is one kernel of 30-120 s here; before this was fixed, rtfit
-    reacted only when it ended."""
-    proc = start(*render_args("2048x1536", 16), cwd=workdir)
-    wait_until(proc, lambda: has_loaded(proc.pid, "drjit"), "Dr.Jit was loaded")
-    time.sleep(4.0)  # scene loaded and kernel compiled (~0.5 s): deep inside the render
-    assert_interrupted(proc, *interrupt(proc))
+    """2048x1536 at 64 spp takes about a minute here, in pieces of a fraction of a second
+    each; before this was fixed, rtfit reacted only when its one kernel ended."""
+    terminal = Terminal()
+    proc = terminal.spawn(rtfit_argv(*render_args("2048x1536", 64)), cwd=workdir)
+    try:
+        wait_until(proc, lambda: "render:" in terminal.read(), "the progress bar showed")
+        seconds, out, _ = interrupt(proc)
+        assert (proc.returncode, out) == (130, "") and seconds < LATENCY_S
+        assert terminal.lines()[-1] == "rtfit render: interrupted"  # over the bar
+    finally:
+        terminal.close()
     assert (workdir / "out.exr").read_bytes() == PRECIOUS
     assert listing(workdir) == ["out.exr", "scene.cfg"]
 
@@ -96,7 +102,7 @@ def test_sigint_while_the_output_is_written(workdir):
 
 
 def test_sigterm_is_answered_the_same_way(workdir):
-    proc = start(*render_args("2048x1536", 16), cwd=workdir)
+    proc = start(*render_args("2048x1536", 64), cwd=workdir)
     wait_until(proc, lambda: has_loaded(proc.pid, "drjit"), "Dr.Jit was loaded")
     assert_interrupted(proc, *interrupt(proc, signal.SIGTERM), status=143, word="terminated")
     assert listing(workdir) == ["out.exr", "scene.cfg"]
@@ -131,3 +137,34 @@ def test_sigint_during_a_fit(fit_files, moment):
     assert "Traceback" not in err and seconds < LATENCY_S
     assert (fit_files / "fit.json").read_bytes() == PRECIOUS
     assert not [p for p in fit_files.iterdir() if p.name.startswith(".")]
+
+
+# --- the library: Ctrl-C while Dr.Jit and Mitsuba initialise ------------------------------
+
+LIBRARY_PROBE = """
+import os, signal, sys, threading, time
+import rtfit
+
+def interrupt_when_imported(name):
+    while name not in sys.modules:
+        time.sleep(0.0005)
+    os.kill(os.getpid(), signal.SIGINT)
+
+threading.Thread(target=interrupt_when_imported, args=(sys.argv[1],), daemon=True).start()
+try:
+    rtfit.render(sys.argv[2], size=(8, 6))
+    time.sleep(5)  # the module was imported, so the signal is on its way
+    print("no exception")
+except BaseException as exc:
+    print(type(exc).__name__, exc)
+"""
+
+
+@pytest.mark.parametrize("module", ["drjit.config", "drjit._drjit_ext", "mitsuba.mitsuba_ext",
+                                    "mitsuba.llvm_ad_rgb", "rtfit.integrator"])
+def test_a_ctrl_c_while_mitsuba_initialises_is_a_keyboard_interrupt(module):
+    """Before, these gave NameError "_drjit_ext is not defined", RenderError "cannot use
+    variant 'llvm_ad_rgb'", or a C++ abort (status 134)."""
+    proc = subprocess.run([sys.executable, "-c", LIBRARY_PROBE, module, str(REFRACT)],
+                          capture_output=True, text=True, timeout=120)
+    assert (proc.returncode, proc.stdout, proc.stderr) == (0, "KeyboardInterrupt \n", "")

@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from test_cli import listing, read_only_directory, rtfit_argv, unprivileged
+from test_cli import Terminal, listing, read_only_directory, rtfit_argv, unprivileged
 
 from rtfit.cli import main
 from rtfit.imageio import read_image, srgb_encode
@@ -125,6 +125,23 @@ def test_max_depth_zero_shows_background_through_glass(tmp_path, capsys, scene):
     np.testing.assert_allclose(b[changed], np.broadcast_to(BACKGROUND, b[changed].shape),
                                rtol=1e-5)
     np.testing.assert_array_equal(a[CENTRE], b[CENTRE])  # direct view of the lamp unchanged
+
+
+def test_a_terminal_shows_the_renderers_progress_and_then_clears_it(tmp_path, scene):
+    terminal = Terminal()
+    out = tmp_path / "big.exr"
+    proc = terminal.spawn(rtfit_argv("render", scene, "-o", out, "--size", "1024x768",
+                                     "--spp", "16"))
+    try:
+        stdout, _ = proc.communicate(timeout=300)
+        shown = terminal.read()
+    finally:
+        terminal.close()
+    assert proc.returncode == 0 and stdout.startswith(f"{out}: 1024x768, 16 spp, ")
+    fractions = [int(x) for x in re.findall(r"render: +(\d+)%", shown)]
+    assert fractions and fractions == sorted(fractions)
+    assert "/12.6M " in shown  # samples done of 1024 x 768 x 16
+    assert shown.rstrip(" ").endswith("\r")  # the bar is erased (tqdm leave=False)
 
 
 # --- bad input: one line, exit 1, nothing written -------------------------------------------

@@ -7,7 +7,6 @@ editors and compilers use), on standard error and exits with status 1.
 from __future__ import annotations
 
 import argparse
-import sys
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -96,13 +95,8 @@ def summary(scene: Any, statements: Mapping[str, int] | None = None) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from rtfit.cfg import load_cfg
-    from rtfit.errors import CfgError
 
-    try:
-        scene = load_cfg(args.file)
-    except CfgError as exc:
-        print(exc, file=sys.stderr)
-        return 1
+    scene = load_cfg(args.file)  # a CfgError is printed by rtfit.cli as FILE:LINE:COLUMN
     print(f"{args.file}: ok")
     if not args.quiet:
         print(summary(scene, scene.statements))

@@ -88,10 +88,9 @@ def run(args: argparse.Namespace) -> int:
     renderer = Renderer(scene, spp=args.spp, fresnel=args.fresnel, branching=args.branching,
                         max_depth=args.max_depth, size=args.size, variant=args.variant)
     # Only on a terminal, and only once the render has taken PROGRESS_DELAY_S; it moves
-    # when the renderer reports a finished piece (a render in one piece shows none).
-    with tqdm(total=1, desc="render", file=sys.stderr, leave=False, delay=PROGRESS_DELAY_S,
-              disable=None, bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} "
-                                       "[{elapsed}<{remaining}]") as bar:
+    # when the renderer reports a finished piece (samples done of all samples).
+    with tqdm(total=1, desc="render", unit=" samples", unit_scale=True, file=sys.stderr,
+              leave=False, delay=PROGRESS_DELAY_S, disable=None) as bar:
 
         def progress(done: int, total: int) -> None:
             if bar.total != total:
