@@ -266,27 +266,34 @@ def _course_centres(scene: sc.Scene, *, fresnel: str, depth: int,
     return Batches(np.asarray(image, np.float32)[None], 1, False)
 
 
-def _stock(scene: sc.Scene, *, dielectric: str, depth: int, mitsuba_depth: int, spp: int,
-           batches: int, size: tuple[int, int], progress: _Progress, stage: str,
-           seed0: int | None = None) -> tuple[Batches, float]:
-    """Stock ``path`` renders: ``batches`` independent seeds × ``spp/batches`` samples."""
-    from rtfit import _mitsuba
+def _load_stock(mi: Any, scene: sc.Scene, **options: Any) -> Any:
+    """The scene in Mitsuba's stock plugins (``to_mitsuba_stock(scene, **options)``), loaded
+    with Russian roulette off; a CompareError with one line where they cannot express it."""
     from rtfit.translate import to_mitsuba_stock
 
-    mi = _mitsuba.mitsuba()
-    seed0 = _STOCK_SEED if seed0 is None else seed0
-    t0 = time.perf_counter()
-    per = spp // batches
     try:
-        d = to_mitsuba_stock(scene, spp=per, max_depth=depth, mitsuba_max_depth=mitsuba_depth,
-                             dielectric=dielectric, size=size)
-        d["integrator"]["rr_depth"] = mitsuba_depth + 1  # no Russian roulette
-        mi_scene = mi.load_dict(d)
+        d = to_mitsuba_stock(scene, **options)
+        d["integrator"]["rr_depth"] = options["mitsuba_max_depth"] + 1  # no Russian roulette
+        return mi.load_dict(d)
     except RtfitError as exc:
         raise CompareError(f"the stock plugins cannot express this scene: {exc}") from None
     except Exception as exc:  # Mitsuba reports plugin errors as RuntimeError
         msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
         raise CompareError(f"the stock plugins cannot express this scene: {msg}") from None
+
+
+def _stock(scene: sc.Scene, *, dielectric: str, depth: int, mitsuba_depth: int, spp: int,
+           batches: int, size: tuple[int, int], progress: _Progress, stage: str,
+           seed0: int | None = None) -> tuple[Batches, float]:
+    """Stock ``path`` renders: ``batches`` independent seeds × ``spp/batches`` samples."""
+    from rtfit import _mitsuba
+
+    mi = _mitsuba.mitsuba()
+    seed0 = _STOCK_SEED if seed0 is None else seed0
+    t0 = time.perf_counter()
+    per = spp // batches
+    mi_scene = _load_stock(mi, scene, spp=per, max_depth=depth, mitsuba_max_depth=mitsuba_depth,
+                           dielectric=dielectric, size=size)
     try:
         images = []
         progress(stage, 0, batches)
@@ -389,7 +396,6 @@ def _check_stock_expressible(scene: sc.Scene, *, depth: int, mdepth: int,
                              size: tuple[int, int]) -> None:
     """Fail early, with one clear message, for what Mitsuba's stock plugins cannot show."""
     from rtfit import _mitsuba
-    from rtfit.translate import to_mitsuba_stock
 
     behind = _emitters_seen_from_behind(scene)
     if behind:
@@ -399,14 +405,7 @@ def _check_stock_expressible(scene: sc.Scene, *, depth: int, mdepth: int,
             "stock side cannot express it (turn its front towards the camera)")
     mi = _mitsuba.mitsuba()
     try:
-        d = to_mitsuba_stock(scene, spp=1, max_depth=depth, mitsuba_max_depth=mdepth,
-                             size=size)
-        mi.load_dict(d)
-    except RtfitError as exc:
-        raise CompareError(f"the stock plugins cannot express this scene: {exc}") from None
-    except Exception as exc:  # Mitsuba reports plugin errors as RuntimeError
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
-        raise CompareError(f"the stock plugins cannot express this scene: {msg}") from None
+        _load_stock(mi, scene, spp=1, max_depth=depth, mitsuba_max_depth=mdepth, size=size)
     finally:
         gc.collect()
 
