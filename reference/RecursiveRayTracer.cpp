@@ -624,34 +624,33 @@ struct HitRecord {
     Real u = 0, v = 0;  // quad: (s, t) in [0,1]²
 };
 
-// Mitsuba's spawn-ray offset, which the Dr.Jit `course` integrator uses through
-// SurfaceInteraction::spawn_ray / spawn_ray_to (mitsuba/render/interaction.h, Mitsuba 3.9.1):
+// The secondary-ray offset (SPEC 2.5), the same rule as rtfit's `course` integrator
+// (rtfit/integrator.py: RAY_EPSILON, SHADOW_EPSILON):
 //
-//   Point3f offset_p(const Vector3f &d) const {
-//       Float mag = (1.f + dr::max(dr::abs(p))) * math::RayEpsilon<Float>;
-//       mag = dr::detach(dr::mulsign(mag, dr::dot(n, d)));
-//       return dr::fmadd(mag, dr::detach(n), p);
-//   }
+//   o' = p + sign(N·d) · RayEpsilon · s · N,   s = max(|p_x|, |p_y|, |p_z|, r)
 //
-// i.e. the origin moves along the geometric normal n, towards the side the new ray travels,
-// by (1 + max|p_i|) * RayEpsilon. mitsuba/core/math.h defines RayEpsilon = Epsilon<float>
-// * 1500 and ShadowEpsilon = RayEpsilon * 10, where Dr.Jit's Epsilon<float> is 2^-24
-// (drjit/array_constants.h); `mi.math.RayEpsilon` prints 8.940696716308594e-05.
-// spawn_ray gives an unbounded ray; spawn_ray_to(t) aims from the offset origin o at t with
-// maxt = |t - o| * (1 - ShadowEpsilon). mulsign(mag, 0) keeps mag positive.
-static const Real RayEpsilon = 1500.0 * 5.9604644775390625e-08;  // 1500 * 2^-24
-static const Real ShadowEpsilon = RayEpsilon * 10;
+// i.e. the origin moves along the geometric normal N, towards the side the new ray
+// travels, by a fraction RayEpsilon = 2^-16 of the hit's scale s: its largest coordinate
+// magnitude, or the sphere's radius r if that is larger (r = 0 on flat shapes). The
+// offset is relative, so a uniformly scaled scene renders like the original; 2^-16 is
+// 256 float32 rounding steps of s, which is what the float32 kernel needs to stay off the
+// surface it leaves. A shadow ray to a point light ends SHADOW_EPSILON = 2^-13 of its
+// length short of the light; a shadow ray against a directional light is unbounded.
+// A ray parallel to the surface (N·d = 0) moves to the front side.
+static const Real RayEpsilon = 1.0 / 65536.0;     // 2^-16
+static const Real ShadowEpsilon = 1.0 / 8192.0;   // 2^-13
 
-static vec3 offset_p(const vec3 &p, const vec3 &N, const vec3 &d) {
-    Real mag = (1 + std::max({std::fabs(p.x), std::fabs(p.y), std::fabs(p.z)})) * RayEpsilon;
+static vec3 offset_p(const vec3 &p, const vec3 &N, const vec3 &d, Real radius) {
+    Real scale = std::max({std::fabs(p.x), std::fabs(p.y), std::fabs(p.z), radius});
+    Real mag = scale * RayEpsilon;
     if (dot(N, d) < 0) mag = -mag;
     return p + mag * N;
 }
-static Ray spawn_ray(const vec3 &p, const vec3 &N, const vec3 &d) {
-    return Ray(offset_p(p, N, d), d);
+static Ray spawn_ray(const vec3 &p, const vec3 &N, const vec3 &d, Real radius) {
+    return Ray(offset_p(p, N, d, radius), d);
 }
-static Ray spawn_ray_to(const vec3 &p, const vec3 &N, const vec3 &target) {
-    vec3 o = offset_p(p, N, target - p);
+static Ray spawn_ray_to(const vec3 &p, const vec3 &N, const vec3 &target, Real radius) {
+    vec3 o = offset_p(p, N, target - p, radius);
     vec3 d = target - o;
     Real dist = length(d);
     return Ray(o, d / dist, dist * (1 - ShadowEpsilon));
@@ -771,6 +770,11 @@ private:
     bool checkerCell(const Object &obj, const HitRecord &record, const vec3 &hitPos,
                      const Material &m, Real *edge) const;
     void noteHit(Aov &aov, const Ray &ray, const HitRecord &record, const vec3 &hitPos) const;
+    // The radius of the sphere a hit lies on (0 on flat shapes), for the ray offset.
+    Real hitRadius(const HitRecord &record) const {
+        const Object &obj = scene_.objects[record.object];
+        return obj.kind == Object::Sphere ? obj.radius : 0;
+    }
 
     const Scene &scene_;
     bool exact_fresnel_;
@@ -863,8 +867,9 @@ vec3 RecursiveRayTracer::localIllumination(const Material &m, const HitRecord &r
             L = toLight / dist;
             if (light.inverse_square) Il = Il / (dist * dist);
         }
-        const Ray shadow = light.directional ? spawn_ray(hitPos, N, L)
-                                             : spawn_ray_to(hitPos, N, light.position);
+        const Real radius = hitRadius(record);
+        const Ray shadow = light.directional ? spawn_ray(hitPos, N, L, radius)
+                                             : spawn_ray_to(hitPos, N, light.position, radius);
         const Real NsL = dot(Ns, L);
         if (aov) aov->min_nsl = std::min(aov->min_nsl, std::fabs(NsL));
         if (NsL <= 0) continue;
@@ -918,6 +923,7 @@ vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) 
     const vec3 hitPos = ray.getPosition(record.t);
     const Object &obj = scene_.objects[record.object];
     const Material *material = &scene_.materials[obj.material];
+    const Real radius = hitRadius(record);  // scales the secondary-ray offset
 
     if (aov) noteHit(*aov, ray, record, hitPos);
 
@@ -929,7 +935,8 @@ vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) 
         const vec3 N = record.normal;
         const vec3 d = L - 2 * dot(L, N) * N;
         // Trace a ray recursively in direction d and get the colour Ir at its hit.
-        const vec3 Ir = traceRec(spawn_ray(hitPos, record.normal, d), recursionDepth + 1, aov);
+        const vec3 Ir = traceRec(spawn_ray(hitPos, record.normal, d, radius), recursionDepth + 1,
+                                 aov);
         // Return kr and Ir multiplied element by element (eq. 2).
         return mul(kr, Ir);
     } else if (material->type == Material::Specular_Refraction_Type) {
@@ -951,7 +958,8 @@ vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) 
         if (g2 <= 0) {
             // Total internal reflection: trace the mirrored ray and return its colour Ir.
             if (aov) Aov::mix(aov->hit_hash, 0xFFFFFFFDu);
-            return traceRec(spawn_ray(hitPos, record.normal, R), recursionDepth + 1, aov);
+            return traceRec(spawn_ray(hitPos, record.normal, R, radius), recursionDepth + 1,
+                                 aov);
         }
         const Real g = std::sqrt(g2);
         // Compute the Fresnel coefficient kr.
@@ -965,10 +973,12 @@ vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) 
             kr = r0 + (1 - r0) * std::pow(1 - c, 5);
         }
         // Trace the mirrored ray recursively and get the colour Ir at its hit.
-        const vec3 Ir = traceRec(spawn_ray(hitPos, record.normal, R), recursionDepth + 1, aov);
+        const vec3 Ir = traceRec(spawn_ray(hitPos, record.normal, R, radius), recursionDepth + 1,
+                                 aov);
         // Trace the refracted ray recursively and get the colour It at its hit (eq. 4).
         const vec3 T = (L + (c - g) * N) / n;
-        const vec3 It = traceRec(spawn_ray(hitPos, record.normal, T), recursionDepth + 1, aov);
+        const vec3 It = traceRec(spawn_ray(hitPos, record.normal, T, radius), recursionDepth + 1,
+                                 aov);
         // Blend Ir and It with the Fresnel coefficient kr (eqs. 8-9) and return.
         return kr * Ir + (1 - kr) * It;
     } else if (material->type == Material::Emissive_Type) {
