@@ -168,10 +168,16 @@ class _Flat:
 
 
 def _frame_coefficients(e1: Any, e2: Any) -> tuple[Any, Any, Any]:
-    """Unit normal and the reciprocal vectors A, B with (p − origin) = s·e1 + t·e2."""
-    n = dr.cross(e1, e2)
-    nn = dr.squared_norm(n)
-    return dr.normalize(n), dr.cross(e2, n) / nn, dr.cross(n, e1) / nn
+    """Unit normal and the reciprocal vectors A, B with (p − origin) = s·e1 + t·e2.
+
+    Computed from the unit edges, so that no intermediate overflows float32 (a
+    plane's disk spans 1e7 times the camera distance).
+    """
+    l1, l2 = dr.norm(e1), dr.norm(e2)
+    u1, u2 = e1 / l1, e2 / l2
+    m = dr.cross(u1, u2)
+    mm = dr.squared_norm(m)
+    return dr.normalize(m), dr.cross(u2, m) / (mm * l1), dr.cross(m, u1) / (mm * l2)
 
 
 def _plane_axes(normal: np.ndarray) -> tuple[int, int]:
@@ -935,6 +941,10 @@ def _pending_type() -> type:
     return _PENDING[variant]
 
 
+def _fields(e: Any) -> tuple[Any, Any, Any, Any]:
+    return e.o, e.d, e.w, e.k
+
+
 def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
             ray_cap: int = 0) -> tuple[Any, Any, Any]:
     """Radiance summed over samples s0..s1-1 of pixels pixel0.., and ray counts, per lane.
@@ -984,15 +994,22 @@ def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         more = a.mask | b.mask
         if stack is not None:
             push = a.mask & b.mask
-            stack.write(Pending(ob, b.d, b.w, kc), sp, push)
+
+            def write() -> tuple:
+                stack.write(Pending(ob, b.d, b.w, kc), sp, push)
+                return ()
+
+            _when(push, write, ())
             sp = dr.select(push, sp + 1, sp)
             pop = ~more & (sp > 0) & alive
             sp = dr.select(pop, sp - 1, sp)
-            e = stack.read(dr.select(pop, sp, 0), pop)
-            next_o = dr.select(pop, e.o, next_o)
-            next_d = dr.select(pop, e.d, next_d)
-            next_w = dr.select(pop, e.w, next_w)
-            kc = dr.select(pop, e.k, kc)
+            e = _when(pop, lambda: _fields(stack.read(sp, pop)), (
+                dr.zeros(mi.Point3f, lanes), dr.zeros(mi.Vector3f, lanes),
+                dr.zeros(mi.Color3f, lanes), dr.zeros(mi.UInt32, lanes)))
+            next_o = dr.select(pop, e[0], next_o)
+            next_d = dr.select(pop, e[1], next_d)
+            next_w = dr.select(pop, e[2], next_w)
+            kc = dr.select(pop, e[3], kc)
             more |= pop
         done = alive & ~more
         if ray_cap:
@@ -1000,7 +1017,8 @@ def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         if multi:  # the pixel's next sample
             sub = dr.select(done, sub + 1, sub)
             again = done & (sub < last)
-            co, cd = K.camera_ray(pixel, sub)
+            co, cd = _when(again, lambda: K.camera_ray(pixel, sub),
+                           (dr.zeros(mi.Point3f, lanes), dr.zeros(mi.Vector3f, lanes)))
             next_o = dr.select(again, co, next_o)
             next_d = dr.select(again, cd, next_d)
             next_w = dr.select(again, 1.0, next_w)

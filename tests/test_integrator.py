@@ -327,3 +327,16 @@ def test_unsupported_variant_is_one_clear_error():
 
     with pytest.raises(RenderError, match="variant"):
         rtfit.render("scenes/reflect.cfg", variant="scalar_rgb")
+
+
+@pytest.mark.parametrize("below", [1e-5, 1e-8])
+def test_a_ray_just_below_the_horizon_still_sees_the_floor(below):
+    # The centre pixel (odd size) looks along the view direction, `below` rad under the
+    # horizon: the floor is 2.4/below away (2.4e8 for 1e-8, beyond any finite stand-in).
+    # SPEC 2.5: planes are unbounded, nothing clips the horizon. Just above it: the sky.
+    for angle, expected in ((below, 1.0), (-below, 0.25)):
+        s = cfg("material e emissive radiance 1 1 1\nplane point 0 0 0 normal 0 1 0 material e",
+                eye="0 2.4 9", lookat=f"0 {2.4 - math.tan(angle) * 1e3} {9 - 1e3}",
+                fovy=1, background="0.25 0.25 0.25")
+        img = rtfit.render(s)
+        assert img[H // 2, W // 2, 0] == expected, (angle, img[H // 2, W // 2])

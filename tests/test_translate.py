@@ -151,9 +151,9 @@ def test_convert_writes_xml_that_mitsuba_loads_and_renders_identically(tmp_path)
     loaded = mi.load_file(str(out))
     img = np.array(mi.render(loaded))
     ref = rtfit.render(ROOT / "scenes" / "refract.cfg")
-    # The XML reader inverts the plane's disk transform in double precision, the Python
-    # route in single: hits on the floor may differ by one float32 rounding step.
-    np.testing.assert_allclose(img, ref, rtol=0, atol=2 * 2.0**-24)
+    # Both routes give the integrator the same float32 disk transform, from which it
+    # intersects the plane analytically: the images are identical.
+    np.testing.assert_array_equal(img, ref)
     assert "glass.eta" in mi.traverse(loaded)
     stock = tmp_path / "stock.xml"
     assert main(["convert", str(ROOT / "scenes" / "crosscheck.cfg"), "--stock", "-o",
