@@ -40,8 +40,8 @@ from collections.abc import Sequence
 from types import FrameType, TracebackType
 
 from rtfit import __version__, _atomic
-from rtfit.commands._args import EXIT_BAD_INPUT, UsageError
-from rtfit.errors import CfgError, RtfitError
+from rtfit.commands._args import EXIT_BAD_INPUT
+from rtfit.errors import CfgError, RtfitError, UsageError
 
 COMMANDS = ("check", "convert", "render", "fit", "compare", "bench", "demo")
 EXIT_OK = 0

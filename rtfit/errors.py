@@ -12,6 +12,18 @@ class RtfitError(Exception):
     """Base class of every error rtfit raises on purpose."""
 
 
+class UsageError(RtfitError, ValueError):
+    """Raised when command-line arguments are invalid (printed as one line, exit status 1).
+
+    Attributes:
+        prog: the command that was given them (``"rtfit render"``), or None.
+    """
+
+    def __init__(self, message: str, prog: str | None = None):
+        super().__init__(message)
+        self.prog = prog
+
+
 class LLVMNotFoundError(RtfitError, RuntimeError):
     """Raised when no libLLVM >= 17 exists for Dr.Jit's CPU backend."""
 

@@ -26,6 +26,7 @@ import pytest
 
 from rtfit import cli
 from rtfit.commands import _args
+from rtfit.errors import UsageError
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCENES = ROOT / "scenes"
@@ -252,9 +253,9 @@ def test_distinct_refuses_to_overwrite_an_input(tmp_path, monkeypatch):
     target.write_bytes(b"photo")
     monkeypatch.chdir(tmp_path)
     _args.distinct({"--target": target}, {"--json": "fit.json", "--save-render": "r.png"})
-    with pytest.raises(_args.UsageError, match="--save-render target.png is the --target"):
+    with pytest.raises(UsageError, match="--save-render target.png is the --target"):
         _args.distinct({"--target": str(target)}, {"--save-render": "target.png"})
-    with pytest.raises(_args.UsageError, match="--json and --save-render name the same file"):
+    with pytest.raises(UsageError, match="--json and --save-render name the same file"):
         _args.distinct({}, {"--json": "x.out", "--save-render": "./x.out", "--other": None})
 
 

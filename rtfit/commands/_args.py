@@ -27,24 +27,12 @@ import re
 from collections.abc import Callable, Iterable, Mapping
 
 from rtfit import _atomic
-from rtfit.errors import RtfitError
+from rtfit.errors import UsageError
 
 EXIT_BAD_INPUT = 1
 MAX_SIZE = 16384  # SPEC 1: image width and height 1..16384
 MAX_SEED = 2**32 - 1
 MAX_INT = 2**31 - 1
-
-
-class UsageError(RtfitError, ValueError):
-    """Raised when command-line arguments are invalid (printed as one line, exit status 1).
-
-    Attributes:
-        prog: the command that was given them (``"rtfit render"``), or None.
-    """
-
-    def __init__(self, message: str, prog: str | None = None):
-        super().__init__(message)
-        self.prog = prog
 
 
 def _named(name: str, convert: Callable[[str], object]) -> Callable[[str], object]:

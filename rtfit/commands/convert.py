@@ -12,6 +12,7 @@ import argparse
 
 from rtfit import modes
 from rtfit.commands import _args
+from rtfit.errors import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     meshes = mesh_directory(args.output)
     problem = _atomic.directory_problem(meshes)
     if problem is not None:
-        raise _args.UsageError(f"{meshes} (for the meshes): {problem}")
+        raise UsageError(f"{meshes} (for the meshes): {problem}")
     _args.distinct({"SCENE.cfg": args.scene}, {"-o": args.output})
     scene = load_cfg(args.scene)
     if args.stock:

@@ -18,6 +18,7 @@ from typing import Any
 
 from rtfit import _mitsuba, modes
 from rtfit.commands import _args
+from rtfit.errors import UsageError
 
 MAX_DEPTH = 64  # SPEC 1: max_depth 0..64
 PROGRESS_DELAY_S = 0.5  # renders shorter than this show no progress bar
@@ -62,7 +63,7 @@ def _check(args: argparse.Namespace) -> None:
 
     ext = os.path.splitext(args.output)[1].lower()
     if args.transfer is not None and ext not in EIGHT_BIT_EXTENSIONS:
-        raise _args.UsageError(f"--transfer applies only to 8-bit outputs "
+        raise UsageError(f"--transfer applies only to 8-bit outputs "
                                f"({', '.join(EIGHT_BIT_EXTENSIONS)}); {ext} is linear float")
     _args.distinct({"SCENE.cfg": args.scene}, {"-o": args.output})
 
