@@ -85,23 +85,26 @@ import mitsuba as mi
 import numpy as np
 
 from rtfit import modes, optics, plugins
+from rtfit.errors import RenderError
 
 #: Secondary-ray origins move RAY_EPSILON × the hit's scale along the normal (SPEC 2.5).
 RAY_EPSILON = 2.0**-16
 #: Shadow rays to a point light end this fraction of their length short of it.
 SHADOW_EPSILON = 2.0**-13
-#: Analytic intersection up to this cost (sphere 1, quad/disk 0.6, triangle 0.5).
-ANALYTIC_BUDGET = 48.0
-COST = {"sphere": 1.0, "quad": 0.6, "disk": 0.6, "triangle": 0.5}
+#: Analytic intersection up to this cost (a sphere costs 1, a flat face 2.5); Embree beyond.
+ANALYTIC_BUDGET = 64.0
+COST = {"sphere": 1.0, "quad": 2.5, "disk": 2.5, "triangle": 2.5}
 #: Lights unrolled into the kernel up to this count; a table loop beyond.
 UNROLL_LIGHTS = 8
 #: Warn when a sample's ray tree can exceed this many rays.
-TREE_WARN_RAYS = 2**20
+TREE_WARN_RAYS = 2**16
 #: Pieces: renders of more samples than this are split into bands of rows ...
 SINGLE_PIECE_SAMPLES = 2**20
 #: ... each aiming at this many seconds; a pixel's samples run in passes of at most:
 PIECE_SECONDS = 0.25
 PASS_SAMPLES = 4096
+#: Derivative renders hold each depth level's rays in memory (about 200 bytes each).
+MAX_LEVEL_RAYS = 2**26
 
 _TINY = 1e-30
 _NONE = 0xFFFFFFFF
@@ -280,8 +283,8 @@ class _SceneTables:
         kinds = [self._kind(s, planes) for s in shapes]
         cost = 0.0
         for shape, kind in zip(shapes, kinds, strict=True):
-            if kind == "mesh":
-                cost += COST["triangle"] * shape.face_count()
+            if kind == "mesh":  # a quad's two faces are intersected as one parallelogram
+                cost += COST["triangle"] * (1 if shape.face_count() == 2 else shape.face_count())
             elif kind in COST:
                 cost += COST[kind]
         self.analytic = all(k in ("sphere", "mesh", "disk", "plane") for k in kinds) and (
@@ -361,15 +364,27 @@ class _SceneTables:
         return self.background.eval(dr.zeros(mi.SurfaceInteraction3f, 1))
 
     def light_table(self) -> tuple[Any, Any, Any, Any]:
-        """All lights as arrays: position or direction, intensity, is-point, inverse-square."""
-        pos = [e.position for e in self.points] + [-e.direction for e in self.directionals]
-        il = [e.intensity for e in self.points + self.directionals]
-        cat = [dr.concat([mi.Float(v[i]) for v in pos]) for i in range(3)]
-        cil = [dr.concat([mi.Float(v[i]) for v in il]) for i in range(3)]
+        """All lights as arrays: position or direction, intensity, is-point, inverse-square.
+
+        Values are read as NumPy (cheap for opaque variables); the lights whose
+        parameters carry derivatives are scattered in differentiably.
+        """
+        lights = self.points + self.directionals
+        where = [e.position for e in self.points] + [-e.direction for e in self.directionals]
+        il = [e.intensity for e in lights]
+        table_pos = np.array([np.array(v).ravel() for v in where], dtype=np.float32)
+        table_il = np.array([np.array(v).ravel() for v in il], dtype=np.float32)
+        pos = [mi.Float(np.ascontiguousarray(table_pos[:, i])) for i in range(3)]
+        cil = [mi.Float(np.ascontiguousarray(table_il[:, i])) for i in range(3)]
+        for i, (v, c) in enumerate(zip(where, il, strict=True)):
+            for src, dst in ((v, pos), (c, cil)):
+                if dr.grad_enabled(src):
+                    for k in range(3):
+                        dr.scatter(dst[k], src[k], mi.UInt32(i))
         point = np.array([1] * len(self.points) + [0] * len(self.directionals), dtype=np.uint32)
         inv2 = np.array([e.falloff == "inverse_square" for e in self.points]
                         + [False] * len(self.directionals), dtype=np.uint32)
-        return mi.Vector3f(*cat), mi.Color3f(*cil), mi.UInt32(point), mi.UInt32(inv2)
+        return mi.Vector3f(*pos), mi.Color3f(*cil), mi.UInt32(point), mi.UInt32(inv2)
 
     def largest_radiance(self) -> float:
         """An upper bound of the radiance any ray can return (for the weight cut-off)."""
@@ -629,8 +644,8 @@ class _Kernel:
             hit.valid = valid
             hit.t = dr.select(valid, si.t, inf)
             hit.mid = dr.gather(mi.UInt32, self.t.shape_mid, sid, valid)
-            hit.N = si.n
-            hit.p = si.p
+            hit.N = mi.Vector3f(si.n)
+            hit.p = mi.Point3f(si.p)
             radius = dr.gather(mi.Float, self.t.shape_radius, sid, valid)
             if hit.uv is not None:
                 hit.uv = si.uv
@@ -740,7 +755,7 @@ class _Kernel:
     def codes(self, hit: _Hit) -> Any:
         """The material type code of each hit (None when the scene has one type)."""
         t = self.t
-        if len(t.by_code) == 1:
+        if len(t.by_code) <= 1:
             return None
         return dr.gather(mi.UInt32, mi.UInt32([m.bsdf.code for m in t.materials]), hit.mid,
                          hit.valid)
@@ -1083,8 +1098,13 @@ def _breadth_first_levels(K: _Kernel) -> Any:
         oa, ob = _spawn(hit, a.d), _spawn(hit, b.d)
         dr.eval(image, oa, ob, a.d, b.d, a.w, b.w, a.mask, b.mask)
         ia, ib = dr.compress(a.mask), dr.compress(b.mask)
-        if dr.width(ia) + dr.width(ib) == 0:
+        live = dr.width(ia) + dr.width(ib)
+        if live == 0:
             break
+        if live > MAX_LEVEL_RAYS:
+            raise RenderError(
+                f"course: a derivative render needs {live} rays at depth {level + 1} (at most "
+                f"{MAX_LEVEL_RAYS} fit); lower max_depth, spp or the image size, or set cutoff")
 
         def both(x: Any, y: Any, t: type, ia: Any = ia, ib: Any = ib) -> Any:
             return _join(dr.gather(t, x, ia), dr.gather(t, y, ib))

@@ -340,3 +340,72 @@ def test_a_ray_just_below_the_horizon_still_sees_the_floor(below):
                 fovy=1, background="0.25 0.25 0.25")
         img = rtfit.render(s)
         assert img[H // 2, W // 2, 0] == expected, (angle, img[H // 2, W // 2])
+
+
+PANES = ("material g specular_refraction eta 1.5\nmaterial lamp emissive radiance 1 1 1\n"
+         "quad corner -50 -50 0 edge1 100 0 0 edge2 0 100 0 material g\n"
+         "quad corner -50 -50 -1 edge1 100 0 0 edge2 0 100 0 material g\n"
+         "quad corner -50 -50 -2 edge1 100 0 0 edge2 0 100 0 material g\n"
+         "quad corner -50 -50 -6 edge1 100 0 0 edge2 0 100 0 material lamp")
+
+
+def test_max_depth_64_renders_a_glass_sphere_and_facing_mirrors():
+    # One convex glass object: its ray tree grows linearly with depth, no warning.
+    ball = cfg("material g specular_refraction eta 1.5\nmaterial e emissive radiance 1 0.5 0.2 "
+               "radiance2 0.1 0.2 0.9 check_size 0.5\nsphere center 0 0 0 radius 1 material g\n"
+               "quad corner -4 -3 -2 edge1 8 0 0 edge2 0 6 0 material e", depth=64)
+    img = rtfit.render(ball, fresnel="exact")
+    assert np.isfinite(img).all()
+    # Inside a sphere a chord keeps its angle: a ray past the critical angle stays totally
+    # reflected (weight 1) until the depth cut returns the background, 0 here; any other
+    # keeps F^k < 0.2^k inside. Levels beyond 40 add far below float32 resolution.
+    np.testing.assert_allclose(img, rtfit.render(ball, fresnel="exact", max_depth=40), atol=1e-6)
+    # Facing mirrors: the primary hit and 64 reflections, then the background (SPEC 2.1).
+    hall = cfg("material a perfect_specular kr 0.99 0.98 0.97\n"
+               "material b perfect_specular kr 0.995 0.99 0.985\n"
+               "quad corner -50 -50 0 edge1 100 0 0 edge2 0 100 0 material a\n"
+               "quad corner -50 -50 10 edge1 0 100 0 edge2 100 0 0 material b",
+               background="0.2 0.4 0.8", depth=64)
+    a, b = np.array([0.99, 0.98, 0.97]), np.array([0.995, 0.99, 0.985])
+    expected = a ** 33 * b ** 32 * np.array([0.2, 0.4, 0.8])
+    np.testing.assert_allclose(rtfit.render(hall)[H // 2, W // 2], expected, rtol=1e-5)
+
+
+def test_an_exploding_ray_tree_warns_once_with_an_estimate():
+    from rtfit.integrator import TREE_WARN_RAYS, RayTreeWarning
+
+    # Three glass panes: every hit reflects and refracts, rays bounce between the panes,
+    # and the tree grows by ≈ √2 per level (253 rays per sample at depth 12).
+    r = Renderer(cfg(PANES, size=(4, 3), depth=32))
+    with pytest.warns(RayTreeWarning, match=r"max_depth 32 .* about [0-9.e+]+ rays") as caught:
+        r.render()
+    estimate = float(str(caught[0].message).split("about ")[1].split()[0])
+    assert estimate > TREE_WARN_RAYS
+    assert r.stats.rays / 12 > TREE_WARN_RAYS  # the estimate was right: it did explode
+    assert issubclass(RayTreeWarning, UserWarning)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        r.render()  # once per renderer: the second render is silent
+
+
+def test_weight_cutoff_is_off_by_default_and_bounded_when_on():
+    exact_r = Renderer(cfg(PANES, size=(16, 12), depth=16))
+    exact = exact_r.render().astype(np.float64)
+    np.testing.assert_array_equal(exact, rtfit.render(cfg(PANES, size=(16, 12), depth=16),
+                                                      cutoff=0.0))
+    tau = 1e-3
+    cut_r = Renderer(cfg(PANES, size=(16, 12), depth=16), cutoff=tau)
+    cut = cut_r.render().astype(np.float64)
+    saved = exact_r.stats.rays - cut_r.stats.rays
+    assert saved > 0.9 * exact_r.stats.rays  # most of this tree weighs almost nothing
+    # Each cut replaces a subtree worth at most τ by its weight × background (< τ), and each
+    # saves at least one ray: the image's total error is below τ × the rays saved.
+    assert np.abs(exact - cut).sum() <= tau * saved
+    assert np.abs(exact - cut).max() < 0.01
+    # At max_depth 64 the exact tree (≈ 1e10 rays per sample) cannot be traced; cut, it can.
+    deep = Renderer(cfg(PANES, size=(16, 12), depth=64), cutoff=tau)
+    img = deep.render()
+    assert np.isfinite(img).all() and deep.stats.rays < 100 * 16 * 12
+    np.testing.assert_allclose(img, cut, atol=0.01)
