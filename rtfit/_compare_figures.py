@@ -11,16 +11,16 @@ from typing import Any
 
 import numpy as np
 
-from rtfit import _atomic
+from rtfit import _atomic, optics
 
 CHART_ETAS = (1.33, 1.5, 2.42)
 
 
-# --- Fresnel terms in float64 (handout equations 11-13, incident-side cosine) -----------------
+# --- Fresnel terms in float64 (rtfit.optics: handout equations 11-13) --------------------------
 
 
 def fresnel_curves(eta: float, theta_deg: np.ndarray, side: str) -> dict[str, np.ndarray]:
-    """Schlick and exact F against the incident angle, as the course computes them.
+    """Schlick and exact F against the incident angle, by :mod:`rtfit.optics` in float64.
 
     Args:
         eta: the glass's index (outside is air, index 1).
@@ -31,17 +31,12 @@ def fresnel_curves(eta: float, theta_deg: np.ndarray, side: str) -> dict[str, np
         ``schlick``, ``exact`` and ``tir`` (bool: total internal reflection, F = 1
         in both rules) arrays.
     """
-    n = eta if side == "entering" else 1.0 / eta
-    c = np.cos(np.radians(theta_deg))
-    g2 = n * n + c * c - 1
-    tir = g2 <= 0
-    g = np.sqrt(np.where(tir, 0.0, g2))
-    r0 = ((n - 1) / (n + 1)) ** 2
-    schlick = np.where(tir, 1.0, r0 + (1 - r0) * (1 - c) ** 5)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        exact = 0.5 * (((c - g) / (c + g)) ** 2 + ((n * n * c - g) / (n * n * c + g)) ** 2)
-    exact = np.where(tir, 1.0, exact)
-    return {"schlick": schlick, "exact": exact, "tir": tir}
+    n = optics.relative_index(float(eta), side == "exiting")
+    c = np.cos(np.radians(np.asarray(theta_deg, dtype=np.float64)))
+    g2 = optics.g_squared(n, c)
+    return {"schlick": optics.fresnel("schlick", n, c, g2),
+            "exact": optics.fresnel("exact", n, c, g2),
+            "tir": optics.total_internal_reflection(g2)}
 
 
 def fresnel_summary(etas: tuple[float, ...] = CHART_ETAS, samples: int = 9001) -> dict[str, Any]:

@@ -73,10 +73,15 @@ def orient_for_refraction(d: Any, N: Any, eta: Any) -> tuple[Any, Any]:
     return relative_index(eta, out), _where(out, -N, N)
 
 
+def g_squared(n: Any, c: Any) -> Any:
+    """g² = n² + c² − 1 (eq. 7) for the incident-side cosine c."""
+    return n * n + c * c - 1.0
+
+
 def refraction_terms(d: Any, N: Any, n: Any) -> tuple[Any, Any]:
-    """c = −d·N (eq. 6) and g² = n² + c² − 1 (eq. 7), N facing the ray."""
+    """c = −d·N (eq. 6) and g² (eq. 7), N facing the ray."""
     c = -_dot(d, N)
-    return c, n * n + c * c - 1.0
+    return c, g_squared(n, c)
 
 
 def total_internal_reflection(g2: Any) -> Any:

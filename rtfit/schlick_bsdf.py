@@ -26,12 +26,13 @@ and Fresnel differences can be told apart (``rtfit compare``).
 
 Behaviour (SPEC section 2.4, with Mitsuba's conventions for everything else):
 
-* In the local frame ``wi`` points away from the surface. ``cos θi > 0`` means
+* In the local frame ``wi`` points away from the surface. ``cos θi ≥ 0`` means
   the light path is outside (entering): ``n = η``; otherwise it is inside
   (leaving): ``n = 1/η``. ``c = |cos θi|`` is the cosine on the incident side,
   as in the handout.
 * ``g² = n² + c² − 1``; ``g² ≤ 0`` is total internal reflection (F = 1);
   otherwise ``F = r0 + (1 − r0)(1 − c)^5`` with ``r0 = ((n − 1)/(n + 1))²``.
+  These rules are :mod:`rtfit.optics`', shared with the ``course`` integrator.
 * ``sample()`` picks reflection when ``sample1 ≤ F`` (probability F) and
   transmission otherwise; both lobes are delta lobes, so ``eval()`` and
   ``pdf()`` are zero. The returned weight is the lobe factor (1 by default),
@@ -61,6 +62,8 @@ from __future__ import annotations
 
 import math
 from typing import Any
+
+from rtfit import optics
 
 PLUGIN_NAME = "course_schlick_dielectric"
 
@@ -97,6 +100,9 @@ _classes: dict[str, type] = {}
 def schlick_fresnel(cos_theta_i: Any, eta: Any) -> tuple[Any, Any, Any, Any]:
     """The course's Schlick Fresnel term for a dielectric interface (Dr.Jit or NumPy arrays).
 
+    The rules are :mod:`rtfit.optics`' (entering/exiting test, relative index, TIR,
+    Schlick); this adds Mitsuba's conventions for the refracted cosine.
+
     Args:
         cos_theta_i: cosine between the incident direction ``wi`` (pointing
             away from the surface) and the front normal; negative inside.
@@ -110,17 +116,15 @@ def schlick_fresnel(cos_theta_i: Any, eta: Any) -> tuple[Any, Any, Any, Any]:
     """
     import drjit as dr
 
-    outside = cos_theta_i >= 0
-    eta_it = dr.select(outside, eta, dr.rcp(eta))
+    inside = optics.leaving(cos_theta_i)
+    eta_it = optics.relative_index(eta, inside)
     eta_ti = dr.rcp(eta_it)
     c = dr.abs(cos_theta_i)
-    g2 = dr.square(eta_it) + dr.square(c) - 1
-    tir = g2 <= 0
-    r0 = dr.square((eta_it - 1) / (eta_it + 1))
-    f = r0 + (1 - r0) * (1 - c) ** 5
-    f = dr.select(tir, 1, dr.clip(f, 0, 1))
+    g2 = optics.g_squared(eta_it, c)
+    tir = optics.total_internal_reflection(g2)
+    f = optics.fresnel("schlick", eta_it, c, g2)
     cos_t_abs = dr.safe_sqrt(g2) * eta_ti  # |cos θt| = g / n
-    cos_theta_t = dr.select(tir, 0, dr.select(outside, -cos_t_abs, cos_t_abs))
+    cos_theta_t = dr.select(tir, 0, dr.select(inside, cos_t_abs, -cos_t_abs))
     return f, cos_theta_t, eta_it, eta_ti
 
 
