@@ -904,9 +904,14 @@ class _Kernel:
                 R, T, F, tir = glass_rule(d, hit, eta, self.fresnel)
                 if self.deterministic:
                     wa, ma, wb, mb = w * F, is_g, w * (1.0 - F), is_g & ~tir
-                else:
+                else:  # weight 1; dF/dη rides on the choice (F/F, (1−F)/(1−F))
                     take_r = tir | (self.uniform(key, k) < F)
                     wa, ma, wb, mb = w, is_g & take_r, w, is_g & ~take_r
+                    if dr.grad_enabled(F):
+                        Fd = dr.detach(F)
+                        wa = w * dr.replace_grad(mi.Float(1.0), F / dr.maximum(Fd, _TINY))
+                        wb = w * dr.replace_grad(mi.Float(1.0),
+                                                 (1.0 - F) / dr.maximum(1.0 - Fd, _TINY))
                 ra = _Child(dr.select(is_g, R, ra.d), dr.select(is_g, wa, ra.w), ra.mask | ma)
                 rb = _Child(T, wb, mb)
             return ra.d, ra.w, ra.mask, rb.d, rb.w, rb.mask
@@ -1056,6 +1061,8 @@ def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
 
 def _join(x: Any, y: Any) -> Any:
     """The lanes of ``x`` followed by those of ``y`` (differentiable)."""
+    if dr.width(x) == 0 or dr.width(y) == 0:
+        return y if dr.width(x) == 0 else x
     if dr.depth_v(x) > 1:
         return type(x)(*(dr.concat([x[i], y[i]]) for i in range(len(x))))
     return dr.concat([x, y])
@@ -1156,7 +1163,9 @@ class CourseIntegrator(mi.SamplingIntegrator):
                        spp: int = 0) -> mi.TensorXf:
         with _lock, dr.resume_grad():
             image = _breadth_first(self._kernel(scene, sensor, seed, spp))
-            dr.forward_to(image)
+            # An image may not depend on the parameters (a checker seen through glass moves
+            # piecewise): its derivative is then zero, not an error.
+            dr.forward_to(image, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
             return dr.grad(image)
 
     def render_backward(self, scene: mi.Scene, params: Any, grad_in: mi.TensorXf,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -230,21 +231,59 @@ def test_stochastic_branching_has_the_deterministic_expectation():
     assert abs(image_means.mean() - det.mean()) < 3 * image_means.std(ddof=1) / np.sqrt(32) + 1e-4
 
 
-def test_no_nan_or_inf_in_images_or_derivatives_at_tir_and_grazing():
+def _grazing_primary_hits(scene: rtfit.scene.Scene, cos_below: float) -> int:
+    """Pixels whose camera ray first meets a sphere with |d·N| < cos_below (float64)."""
+    eye, d = camera_rays(scene)
+    best = np.full(d.shape[:2], np.inf)
+    cos = np.ones(d.shape[:2])
+    for o in scene.objects:
+        if isinstance(o, rtfit.scene.Sphere):
+            oc = eye - np.array(o.center)
+            b = d @ oc
+            disc = b * b - (oc @ oc - o.radius**2)
+            t = np.where(disc >= 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
+            near = (t > 0) & (t < best)
+            n = (eye + t[..., None] * d - np.array(o.center)) / o.radius
+            cos = np.where(near, np.abs(np.sum(n * d, axis=-1)), cos)
+            best = np.where(near, t, best)
+    return int((cos < cos_below).sum())
+
+
+@pytest.mark.parametrize("fresnel", ["schlick", "exact"])
+def test_no_nan_or_inf_in_images_or_derivatives_at_tir_and_grazing(fresnel):
     import drjit as dr
     import mitsuba as mi
 
-    r = Renderer("scenes/refract.cfg", size=(96, 72), fresnel="exact")
-    for key in ("glass.eta", "water.eta", "mirror.kr", "floor.kd", "green.shininess"):
-        p = r.params
-        dr.enable_grad(p[key])
-        p.update()
-        img = mi.render(r.mi_scene, p, spp=1)
-        dr.forward(p[key])
-        g = np.array(dr.grad(img))
-        assert np.isfinite(np.array(img)).all() and np.isfinite(g).all(), key
-        dr.disable_grad(p[key])
-        p.update()
+    # refract.cfg: its spheres' silhouettes are grazing hits (|d·N| < 0.1).
+    refract = dataclasses.replace(rtfit.load_cfg("scenes/refract.cfg"),
+                                  image=rtfit.scene.Image(96, 72))
+    assert _grazing_primary_hits(refract, 0.1) >= 5
+    # The camera inside a glass sphere, off centre: rays beyond the critical angle are
+    # totally reflected at every bounce (g² ≤ 0 computed here for the first one).
+    inside = cfg("material glass specular_refraction eta 1.5\n"
+                 "material sky emissive radiance 1 1 1\n"
+                 "sphere center 0 0 0 radius 1 material glass\n"
+                 "sphere center 0 0 0 radius 20 material sky",
+                 size=(41, 31), eye="0.75 0 0", lookat="0.75 0 -1", fovy=100, depth=6)
+    eye, d = camera_rays(inside)
+    b = d @ eye
+    t = -b + np.sqrt(b * b - (eye @ eye - 1))
+    c = np.sum(d * (eye + t[..., None] * d), axis=-1)
+    assert (1 / 1.5**2 + c * c - 1 <= 0).sum() > 100  # TIR pixels
+    for scene, keys in ((refract, ("glass.eta", "water.eta", "mirror.kr", "floor.kd",
+                                   "green.shininess")), (inside, ("glass.eta",))):
+        r = Renderer(scene, fresnel=fresnel)
+        for key in keys:
+            p = r.params
+            dr.enable_grad(p[key])
+            p.update()
+            img = mi.render(r.mi_scene, p, spp=1)
+            dr.forward(p[key])
+            g = np.array(dr.grad(img))
+            assert np.isfinite(np.array(img)).all() and np.isfinite(g).all(), key
+            assert np.abs(g).max() > 0, key  # a derivative that is there
+            dr.disable_grad(p[key])
+            p.update()
 
 
 def _fd(r: Renderer, key: str, value: float, h: float) -> np.ndarray:
