@@ -448,3 +448,30 @@ def test_weight_cutoff_is_off_by_default_and_bounded_when_on():
     img = deep.render()
     assert np.isfinite(img).all() and deep.stats.rays < 100 * 16 * 12
     np.testing.assert_allclose(img, cut, atol=0.01)
+
+
+def test_stochastic_derivatives_have_the_deterministic_expectation():
+    import drjit as dr
+    import mitsuba as mi
+
+    # With one branch chosen by F, dF/dη rides on the choice (F/F and (1 − F)/(1 − F) with
+    # derivatives): averaged over seeds, the derivative is the deterministic one.
+    s = cfg("material g specular_refraction eta 1.5\nmaterial e emissive radiance 1 0.5 0.2\n"
+            "material e2 emissive radiance 0.1 0.8 0.3\n"
+            "sphere center 0 0 0 radius 1.2 material g\n"
+            "quad corner -50 -50 20 edge1 100 0 0 edge2 0 100 0 material e2\n"
+            "quad corner -50 -50 -10 edge1 0 100 0 edge2 100 0 0 material e",
+            size=(12, 9), background="0.3 0.3 0.3")
+
+    def derivative(branching: str, seed: int) -> float:
+        r = Renderer(s, spp=64, branching=branching)
+        dr.enable_grad(r.params["g.eta"])
+        r.params.update()
+        img = mi.render(r.mi_scene, r.params, spp=64, seed=seed)
+        dr.forward(r.params["g.eta"])
+        return float(np.sum(np.array(dr.grad(img), dtype=np.float64)))
+
+    exact = derivative("deterministic", 0)
+    runs = np.array([derivative("stochastic", k + 1) for k in range(24)])
+    se = runs.std(ddof=1) / np.sqrt(len(runs))
+    assert abs(runs.mean() - exact) < 4 * se + 1e-3 * abs(exact), (runs.mean(), exact, se)
