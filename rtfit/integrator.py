@@ -613,6 +613,9 @@ class _Kernel:
             self.radiance_bound = tables.largest_radiance()
             self.gain = tables.largest_gain()
         self.light_table = tables.light_table() if tables.n_lights > UNROLL_LIGHTS else None
+        self.geometry_grad = any(
+            dr.grad_enabled(s.centre, s.radius) for s in tables.spheres) or any(
+            dr.grad_enabled(f.normal, f.h) for f in tables.flats + tables.planes)
 
     # -- camera -------------------------------------------------------------------------
     def camera_ray(self, pixel: Any, sub: Any) -> tuple[Any, Any]:
@@ -625,75 +628,123 @@ class _Kernel:
 
     # -- intersection -----------------------------------------------------------------
     def intersect(self, o: Any, d: Any, active: Any, coherent: bool = False) -> _Hit:
-        """The nearest hit along the ray (o, d) (SPEC 2.2)."""
+        """The nearest hit along the ray (o, d) (SPEC 2.2).
+
+        With derivatives, the search runs detached and the hit is re-attached to first
+        order through the surface's equation (:meth:`_attach`): the same values, and
+        derivatives of t, p and N that are exact, at the cost of a few operations
+        instead of differentiating every primitive's test.
+        """
+        if not (self.geometry_grad or dr.grad_enabled(o, d)):
+            return self._search(o, d, active, coherent)[0]
+        with dr.suspend_grad():
+            hit, pid, centre, radius, h = self._search(dr.detach(o), dr.detach(d), active,
+                                                       coherent)
+        return self._attach(hit, pid, o, d, centre, radius, h)
+
+    def _search(self, o: Any, d: Any, active: Any, coherent: bool) -> tuple[_Hit, ...]:
+        """The nearest hit; and its primitive, sphere centre and radius (0 if flat), n·p0."""
         n = dr.width(active)
         inf = dr.full(mi.Float, dr.inf, n)
         hit = _Hit(valid=dr.full(mi.Bool, False, n), t=inf, mid=dr.zeros(mi.UInt32, n),
                    N=dr.zeros(mi.Vector3f, n), p=dr.zeros(mi.Point3f, n),
                    uv=dr.zeros(mi.Point2f, n) if self.t.any_checker else None,
                    scale=dr.zeros(mi.Float, n))
+        pid = dr.full(mi.UInt32, _NONE, n)
         centre = dr.zeros(mi.Point3f, n)
         radius = dr.zeros(mi.Float, n)  # a sphere's radius, or 0 on a flat hit
         h = dr.zeros(mi.Float, n)
+        embree = mi.Bool(False)
         if not self.t.analytic:
             si = self.scene.ray_intersect(mi.Ray3f(o, d), ray_flags=self.flags,
                                           coherent=coherent, active=active)
             sid = dr.reinterpret_array(mi.UInt32, si.shape)
             plane = dr.gather(mi.UInt32, self.t.shape_is_plane, sid, si.is_valid()) != 0
-            valid = si.is_valid() & ~plane  # planes are found analytically below
-            hit.valid = valid
-            hit.t = dr.select(valid, si.t, inf)
-            hit.mid = dr.gather(mi.UInt32, self.t.shape_mid, sid, valid)
+            embree = si.is_valid() & ~plane  # planes are found analytically below
+            hit.valid = embree
+            hit.t = dr.select(embree, si.t, inf)
+            hit.mid = dr.gather(mi.UInt32, self.t.shape_mid, sid, embree)
             hit.N = mi.Vector3f(si.n)
             hit.p = mi.Point3f(si.p)
-            radius = dr.gather(mi.Float, self.t.shape_radius, sid, valid)
+            radius = dr.gather(mi.Float, self.t.shape_radius, sid, embree)
             if hit.uv is not None:
                 hit.uv = si.uv
-            if dr.grad_enabled(o, d):  # the hit moves with the ray along its tangent plane
-                p0, n0 = dr.detach(si.p), dr.detach(si.n)
-                dist = dr.dot(p0 - o, n0) / dr.select(valid, dr.dot(d, n0), 1.0)
-                hit.p = dr.select(valid, dr.fma(d, dist, o), p0)
-        for s in self.t.spheres:
+        for i, s in enumerate(self.t.spheres):
             t, ok = self._sphere_t(o, d, s.centre, s.radius)
             ok &= t < hit.t
             hit.valid |= ok
             hit.t = dr.select(ok, t, hit.t)
             hit.mid = dr.select(ok, s.mid, hit.mid)
+            pid = dr.select(ok, i, pid)
             centre = dr.select(ok, s.centre, centre)
             radius = dr.select(ok, s.radius, radius)
-        for f in self.t.flats + self.t.planes:
+        offset = len(self.t.spheres)
+        for i, f in enumerate(self.t.flats + self.t.planes):
             t, ok, uv = self._flat_t(o, d, f, hit.uv is not None)
             ok &= t < hit.t
             hit.valid |= ok
             hit.t = dr.select(ok, t, hit.t)
             hit.mid = dr.select(ok, f.mid, hit.mid)
+            pid = dr.select(ok, offset + i, pid)
             hit.N = dr.select(ok, f.normal, hit.N)
             h = dr.select(ok, f.h, h)
             radius = dr.select(ok, 0.0, radius)
+            embree &= ~ok
             if uv is not None:
                 hit.uv = dr.select(ok, uv, hit.uv)
-        analytic = self.t.spheres or self.t.flats or self.t.planes
-        if analytic:
-            p = dr.fma(d, hit.t, o)
-            if self.t.analytic:
-                on_sphere = radius > 0
-            else:  # Embree hits keep Mitsuba's point and normal
-                on_sphere = mi.Bool(False)
-                from_embree = hit.t == dr.select(hit.valid, hit.t, inf)
-                p = dr.select(from_embree & (h == 0) & (radius >= 0), hit.p, p)
+        if offset or self.t.flats or self.t.planes:
             # Refine onto the surface: the error along N no longer grows with |o| + t.
+            mine = hit.valid & ~embree
+            p = dr.fma(d, hit.t, o)
             if self.t.spheres:
+                on_sphere = mine & (radius > 0)
                 N = dr.normalize(p - centre)
-                p_s = dr.fma(N, radius, centre)
                 hit.N = dr.select(on_sphere, N, hit.N)
-                p = dr.select(on_sphere, p_s, p)
-            flat = hit.valid & ~on_sphere
-            if self.t.flats or self.t.planes:
-                off = dr.dot(hit.N, p) - h
-                p = dr.select(flat & (radius == 0), p - off * hit.N, p)
-            hit.p = p if self.t.analytic else dr.select(hit.valid, p, hit.p)
+                p = dr.select(on_sphere, dr.fma(N, radius, centre), p)
+            flat = mine & (pid >= offset)
+            p = dr.select(flat, p - (dr.dot(hit.N, p) - h) * hit.N, p)
+            hit.p = dr.select(mine, p, hit.p)
         hit.scale = dr.maximum(dr.max(dr.abs(dr.detach(hit.p))), radius)
-        return hit
+        return hit, pid, centre, radius, h
+
+    def _attach(self, hit: _Hit, pid: Any, o: Any, d: Any, centre: Any, radius: Any,
+                h: Any) -> _Hit:
+        """``hit`` (found detached) with first-order derivatives in the ray and the shape.
+
+        A surface f(p) = 0 moves the hit by dt = −f_lin / (N·d), with f_lin the
+        linearised f at the hit for the perturbed ray o + δo, d + δd and shape: sphere
+        f = N·(p − c) − r, flat f = n·p − h. Every added term is zero in value.
+        """
+        o0, d0 = dr.detach(o), dr.detach(d)
+        p0, N0, t0 = hit.p, hit.N, hit.t
+        delta = (o - o0) + t0 * (d - d0)
+        f = dr.dot(N0, delta)
+        on_sphere = radius > 0
+        dc = dr.zeros(mi.Vector3f, dr.width(pid))
+        dN = dr.zeros(mi.Vector3f, dr.width(pid))
+        if self.geometry_grad:
+            dr_ = dr.zeros(mi.Float, dr.width(pid))
+            dh = dr.zeros(mi.Float, dr.width(pid))
+            for i, s in enumerate(self.t.spheres):
+                mine = pid == i
+                dc = dr.select(mine, s.centre - dr.detach(s.centre), dc)
+                dr_ = dr.select(mine, s.radius - dr.detach(s.radius), dr_)
+            offset = len(self.t.spheres)
+            for i, fl in enumerate(self.t.flats + self.t.planes):
+                mine = pid == offset + i
+                dN = dr.select(mine, fl.normal - dr.detach(fl.normal), dN)
+                dh = dr.select(mine, fl.h - dr.detach(fl.h), dh)
+            f = f + dr.select(on_sphere, -dr.dot(N0, dc) - dr_, dr.dot(dN, p0) - dh)
+            dN = dr.select(on_sphere, -N0 * (dr_ / dr.maximum(radius, _TINY)), dN)
+        cos = dr.dot(N0, d0)
+        cos = dr.select(dr.abs(cos) > _TINY, cos, _TINY)
+        dt = -f / cos
+        p = p0 + delta + dt * d0
+        # A sphere's normal turns with the point: N = (p − c)/r.
+        N = N0 + dN + dr.select(on_sphere, ((p - p0) - dc) / dr.maximum(radius, _TINY), 0.0)
+        attached = _Hit(hit.valid, t0 + dt, hit.mid, dr.select(hit.valid, N, N0),
+                        dr.select(hit.valid, p, p0), hit.uv, hit.scale)
+        return attached
 
     @staticmethod
     def _sphere_roots(o: Any, d: Any, c: Any, r: Any) -> tuple[Any, Any, Any]:
@@ -1077,6 +1128,45 @@ def _breadth_first(K: _Kernel) -> Any:
         _branching.select = False
 
 
+class _Packed:
+    """The differentiated width-1 coefficients of a render, gathered from one array.
+
+    Used by width-n code, a width-1 variable's adjoint is a per-lane array reduced on its
+    own; Dr.Jit materialises (and recomputes up to) each separately. Read instead from one
+    packed array by a width-n gather per level, they share one scatter target, so a level's
+    backward pass evaluates one gradient array for all of them.
+    """
+
+    def __init__(self, K: _Kernel):
+        t = K.t
+        owners: list[Any] = [m.bsdf for m in t.materials] + t.points + t.directionals
+        if t.ambient is not None:
+            owners.append(t.ambient)
+        slots = [(o, a) for o in owners for a in getattr(o, "_fields", ())]
+        slots += [(s, a) for s in t.spheres for a in ("centre", "radius")]
+        slots += [(f, a) for f in t.flats + t.planes for a in ("normal", "h")]
+        slots.append((K, "background"))
+        self.slots = [(o, a, getattr(o, a)) for o, a in slots if dr.grad_enabled(getattr(o, a))]
+        parts, self.offsets = [], []
+        for _, _, value in self.slots:
+            self.offsets.append(sum(dr.width(x) for x in parts))
+            parts += [mi.Float(c) for c in value] if dr.depth_v(value) > 1 else [mi.Float(value)]
+        self.array = dr.concat(parts) if parts else None
+
+    def bind(self, width: int) -> None:
+        """Point every coefficient at its width-``width`` gather from the packed array."""
+        for (owner, attr, value), offset in zip(self.slots, self.offsets, strict=True):
+            n = len(value) if dr.depth_v(value) > 1 else 1
+            comps = [dr.gather(mi.Float, self.array, dr.full(mi.UInt32, offset + c, width))
+                     for c in range(n)]
+            setattr(owner, attr, type(value)(*comps) if n > 1 or dr.depth_v(value) > 1
+                    else comps[0])
+
+    def restore(self) -> None:
+        for owner, attr, value in self.slots:
+            setattr(owner, attr, value)
+
+
 def _breadth_first_levels(K: _Kernel) -> Any:
     W, H, spp = K.camera.width, K.camera.height, K.spp
     n = W * H * spp
@@ -1087,8 +1177,20 @@ def _breadth_first_levels(K: _Kernel) -> Any:
     w = dr.full(mi.Color3f, 1.0, n)
     key = K.sample_key(pixel, sub) if not K.deterministic else (mi.UInt32(0), mi.UInt32(0))
     image = dr.zeros(mi.Color3f, W * H)
-    bg = K.background
+    packed = _Packed(K)
+    try:
+        return _levels(K, packed, o, d, w, pixel, key, image)
+    finally:
+        packed.restore()
+
+
+def _levels(K: _Kernel, packed: _Packed, o: Any, d: Any, w: Any, pixel: Any, key: Any,
+            image: Any) -> Any:
+    W, H, spp = K.camera.width, K.camera.height, K.spp
     for level in range(K.D + 1):
+        if packed.slots:
+            packed.bind(dr.width(pixel))
+        bg = K.background
         alive = dr.full(mi.Bool, True, dr.width(pixel))
         hit = K.intersect(o, d, alive, coherent=level == 0)
         code = K.codes(hit)
@@ -1102,8 +1204,15 @@ def _breadth_first_levels(K: _Kernel) -> Any:
         dr.scatter_reduce(dr.ReduceOp.Add, image, L, pixel)
         if level == K.D or not (K.t.has_mirror or K.t.has_glass):
             break
-        oa, ob = _spawn(hit, a.d), _spawn(hit, b.d)
-        dr.eval(image, oa, ob, a.d, b.d, a.w, b.w, a.mask, b.mask)
+        # Both children's rays as one record of 18 floats per ray: the next level gathers
+        # from it, so the backward pass materialises one gradient array per level.
+        record = [*_spawn(hit, a.d), *a.d, *a.w, *_spawn(hit, b.d), *b.d, *b.w]
+        m = dr.width(pixel)
+        records = dr.zeros(mi.Float, 18 * m)
+        base = dr.arange(mi.UInt32, m) * 18
+        for c, value in enumerate(record):
+            dr.scatter(records, value, base + c, mode=dr.ReduceMode.Permute)
+        dr.eval(image, records, a.mask, b.mask)
         ia, ib = dr.compress(a.mask), dr.compress(b.mask)
         live = dr.width(ia) + dr.width(ib)
         if live == 0:
@@ -1112,16 +1221,13 @@ def _breadth_first_levels(K: _Kernel) -> Any:
             raise RenderError(
                 f"course: a derivative render needs {live} rays at depth {level + 1} (at most "
                 f"{MAX_LEVEL_RAYS} fit); lower max_depth, spp or the image size, or set cutoff")
-
-        def both(x: Any, y: Any, t: type, ia: Any = ia, ib: Any = ib) -> Any:
-            return _join(dr.gather(t, x, ia), dr.gather(t, y, ib))
-
-        o = both(oa, ob, mi.Point3f)
-        d = both(a.d, b.d, mi.Vector3f)
-        w = both(a.w, b.w, mi.Color3f)
-        pixel = both(pixel, pixel, mi.UInt32)
+        src = _join(ia * 18 if dr.width(ia) else ia, ib * 18 + 9 if dr.width(ib) else ib)
+        at = [dr.gather(mi.Float, records, src + c, mode=dr.ReduceMode.Permute) for c in range(9)]
+        o, d, w = mi.Point3f(*at[0:3]), mi.Vector3f(*at[3:6]), mi.Color3f(*at[6:9])
+        pixel = _join(dr.gather(mi.UInt32, pixel, ia), dr.gather(mi.UInt32, pixel, ib))
         if not K.deterministic:
-            key = (both(key[0], key[0], mi.UInt32), both(key[1], key[1], mi.UInt32))
+            key = tuple(_join(dr.gather(mi.UInt32, x, ia), dr.gather(mi.UInt32, x, ib))
+                        for x in key)
     if spp > 1:
         image = image / spp
     return mi.TensorXf(dr.ravel(image), shape=(H, W, 3))
