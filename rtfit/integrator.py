@@ -867,7 +867,12 @@ class _Kernel:
             lit = mask & (NL > 0)
 
             def visible() -> tuple[Any]:
-                blocked = self.occluded(o, sd, tmax, lit)
+                # Visibility has no derivative: tested detached, in a real branch always.
+                with dr.suspend_grad():
+                    (blocked,) = dr.if_stmt(
+                        (), lit, lambda: (self.occluded(dr.detach(o), dr.detach(sd),
+                                                        dr.detach(tmax), lit),),
+                        lambda: (dr.full(mi.Bool, False, n),), mode="symbolic")
                 value = kd * NL
                 if ks is not None:
                     H = dr.normalize(Ldir + V)
