@@ -8,7 +8,8 @@
   ``--stats``, and the whole process (parse, render, write the PFM);
 * rtfit (``rtfit.Renderer``, deterministic branching, Schlick Fresnel): a warm
   ``render_tensor()`` followed by ``dr.sync_thread()`` (Dr.Jit launches kernels
-  asynchronously), the kernel compiled by an earlier call, scene loading excluded;
+  asynchronously), the kernel compiled by an earlier call, scene loading excluded —
+  the render loop against the render loop;
 
 each the best of several runs, the two alternating so that load from other
 processes hits both alike. Scenes: ``scenes/refract.cfg`` at 640×480 and
@@ -39,7 +40,8 @@ THREADS = 2
 SPHERE_COUNTS = (10, 100, 1000)
 SIZES = ((640, 480), (1024, 768))
 FIELD_SIZE = (640, 480)
-TARGET_SPEEDUP = 2.0
+TARGET_SPEEDUP = 3.0  # issue 9: at 1024×768, warm render against the program's render loop
+STRETCH_SPEEDUP = 6.0
 
 
 def sphere_field(scene: Any, count: int, seed: int = 0) -> Any:
@@ -174,7 +176,7 @@ def chart(data: dict[str, Any], path: pathlib.Path) -> None:
     ax.loglog(objs, [r["cxx_render_s"] for r in rows], "o-",
               label=f"C++ reference ({THREADS} threads, brute force)")
     ax.loglog(objs, [r["rtfit_render_s"] for r in rows], "s-",
-              label="rtfit course integrator (Dr.Jit, Embree)")
+              label="rtfit course integrator (analytic in-kernel, Embree beyond)")
     ref = rows[0]["cxx_render_s"]
     ax.loglog(objs, [ref * o / objs[0] for o in objs], ":", color="grey",
               label="linear growth")
@@ -246,6 +248,8 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
             "speedup_measured": largest["speedup"],
             "speedup_at": largest["label"],
             "speedup_met": largest["speedup"] >= TARGET_SPEEDUP,
+            "speedup_stretch": STRETCH_SPEEDUP,
+            "speedup_stretch_met": largest["speedup"] >= STRETCH_SPEEDUP,
             "sublinear_growth_met": growth["rtfit_time_exponent"] < 1.0,
         },
         "python": sys.version.split()[0],
