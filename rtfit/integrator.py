@@ -17,21 +17,32 @@ throughput does not depend on the sample count. Children beyond ``max_depth`` ad
 ``dr.backward`` through ``mi.render``) cannot use local memory (Dr.Jit does not
 differentiate it). They trace the same rules breadth first: one evaluated kernel per
 depth level over all rays of that level, compressed to the live ones, contributions
-scattered into the image. Dr.Jit's AD differentiates this like any array program,
-forward and reverse, without a bound on the loop's iteration count.
+scattered into the image; Dr.Jit's AD differentiates this like any array program,
+forward and reverse, with no bound on the iteration count. Three arrangements keep its
+backward pass at one kernel per level: the nearest hit is found detached and re-attached
+to first order through the surface equation (exact derivatives of t, p and N for a few
+operations); both children of a level are one packed record that the next level
+gathers from; and the differentiated coefficients are read from one packed array.
+(A single symbolic loop differentiated by Dr.Jit 1.5's trajectory replay was measured
+too: its forward derivatives were wrong on some lanes and differentiating geometry broke
+LLVM code generation. Symbolic branches likewise lose derivatives here, so derivative
+renders use selects, except for shadow-ray visibility, which has no derivative.)
 
 Intersection is chosen by the scene. Spheres, meshes (quads are recognised as
 parallelograms, other faces are triangles) and disks are intersected analytically in
-the kernel (an unrolled nearest-hit test) as long as the scene is small: below
-:data:`ANALYTIC_BUDGET` units of cost, where a sphere costs 1, a quad or disk 0.6 and a
-triangle 0.5 (measured: ``rtfit bench integrator``, ``crossover``). Beyond it, Embree's
-BVH (``scene.ray_intersect``/``ray_test``) finds hits on the bounded shapes. The disks
-listed in the ``planes`` property are infinite planes and are always intersected
-analytically (SPEC 2.5: no clipping at any distance); a disk not listed there is a
-finite disk. On the analytic path hit distance, point and normal are differentiable
-functions of the shapes' parameters (``to_world`` of spheres and disks, mesh
-``vertex_positions``) and the camera rays of the sensor's ``to_world`` and ``x_fov``
-(evaluated in float64, then rounded to float32).
+the kernel (an unrolled nearest-hit test) while the scene's cost stays within
+:data:`ANALYTIC_BUDGET` = 64, a sphere costing 1 and a flat face 2.5; beyond it,
+Embree's BVH (``scene.ray_intersect``/``ray_test``) finds hits on the bounded shapes.
+Measured on refract.cfg plus N extra objects at 320×240 (``rtfit bench integrator``,
+``crossover``): the analytic path is faster warm up to about 64–128 extra spheres and
+32–64 extra triangles or quads, but each primitive also adds to the kernel's compile
+time (about 35 ms per sphere, 90 ms per flat face, against 0.6 s for the whole Embree
+kernel), which the budget includes. The disks listed in the ``planes`` property are
+infinite planes and are always intersected analytically (SPEC 2.5: no clipping at any
+distance); a disk not listed there is a finite disk. Hit distance, point and normal are
+differentiable functions of the shapes' parameters (``to_world`` of spheres and disks,
+mesh ``vertex_positions``), and camera rays of the sensor's ``to_world`` and ``x_fov``
+(evaluated in float64, then rounded to float32, which keeps the horizon rows stable).
 
 Secondary rays start at the hit point moved along the geometric normal, towards the
 side the new ray travels, by ``RAY_EPSILON · s`` where ``s`` is the largest
@@ -40,10 +51,15 @@ relative offset, so that a uniformly scaled scene renders like the original. Sha
 rays to a point light stop ``SHADOW_EPSILON`` of their length short of it. The C++
 reference program uses the same rule.
 
-Lights are unrolled into the kernel up to :data:`UNROLL_LIGHTS`; beyond that a loop
-runs over a table of lights. Only what the scene uses is traced into the kernel
-(material branches, light types, checker lookups, the stack). Coefficients are opaque
-Dr.Jit variables, so a new value re-uses the compiled kernel.
+Lights are unrolled into the kernel up to :data:`UNROLL_LIGHTS` = 8; beyond that a
+loop runs over a table of lights (``light_crossover``: unrolled lights render about 10 %
+faster warm, but each adds ~70 ms of compile time; at 64 lights the unrolled kernel
+compiles in 4.4 s, the loop in 0.7 s). A ``course_lights`` emitter holds many lights as
+one table (``rtfit.Renderer`` uses it beyond 4096 lights). Only what the scene uses is
+traced into the kernel (material branches, light types, checker lookups, the stack),
+and each material's code is a symbolic branch that packets of lanes without such a hit
+skip. Coefficients are opaque Dr.Jit variables, so a new value re-uses the compiled
+kernel.
 
 Deterministic branching doubles the rays at every glass hit: a sample can trace up to
 2^(D+1) − 1 rays. When a render's ray tree can exceed :data:`TREE_WARN_RAYS` rays per
@@ -341,10 +357,13 @@ class _SceneTables:
     def _lights(self, scene: mi.Scene) -> None:
         self.points: list[Any] = []
         self.directionals: list[Any] = []
+        self.sets: list[Any] = []  # course_lights tables
         self.ambient = None
         self.background = None
         for e in scene.emitters():
-            if isinstance(e, plugins.CoursePoint):
+            if isinstance(e, plugins.CourseLights):
+                self.sets.append(e)
+            elif isinstance(e, plugins.CoursePoint):
                 self.points.append(e)
             elif isinstance(e, plugins.CourseDirectional):
                 self.directionals.append(e)
@@ -356,7 +375,8 @@ class _SceneTables:
                 raise ValueError(
                     f"emitter {e.id()!r} ({e.class_name()}) is not supported by the course "
                     "integrator; use course_point, course_directional, course_ambient, constant")
-        self.n_lights = len(self.points) + len(self.directionals)
+        self.n_lights = (len(self.points) + len(self.directionals)
+                         + sum(e.count for e in self.sets))
 
     def background_radiance(self) -> Any:
         if self.background is None:
@@ -372,8 +392,8 @@ class _SceneTables:
         lights = self.points + self.directionals
         where = [e.position for e in self.points] + [-e.direction for e in self.directionals]
         il = [e.intensity for e in lights]
-        table_pos = np.array([np.array(v).ravel() for v in where], dtype=np.float32)
-        table_il = np.array([np.array(v).ravel() for v in il], dtype=np.float32)
+        table_pos = np.array([np.array(v).ravel() for v in where], dtype=np.float32).reshape(-1, 3)
+        table_il = np.array([np.array(v).ravel() for v in il], dtype=np.float32).reshape(-1, 3)
         pos = [mi.Float(np.ascontiguousarray(table_pos[:, i])) for i in range(3)]
         cil = [mi.Float(np.ascontiguousarray(table_il[:, i])) for i in range(3)]
         for i, (v, c) in enumerate(zip(where, il, strict=True)):
@@ -381,10 +401,23 @@ class _SceneTables:
                 if dr.grad_enabled(src):
                     for k in range(3):
                         dr.scatter(dst[k], src[k], mi.UInt32(i))
-        point = np.array([1] * len(self.points) + [0] * len(self.directionals), dtype=np.uint32)
-        inv2 = np.array([e.falloff == "inverse_square" for e in self.points]
-                        + [False] * len(self.directionals), dtype=np.uint32)
-        return mi.Vector3f(*pos), mi.Color3f(*cil), mi.UInt32(point), mi.UInt32(inv2)
+        point = [mi.UInt32([1] * len(self.points) + [0] * len(self.directionals))]
+        inv2 = [mi.UInt32([int(e.falloff == "inverse_square") for e in self.points]
+                          + [0] * len(self.directionals))]
+        for e in self.sets:  # tables: directions stored as travelled, negated like above
+            sign = dr.select(e.point != 0, 1.0, -1.0)
+            idx = dr.arange(mi.UInt32, e.count) * 3
+            for k in range(3):
+                part = dr.gather(mi.Float, e.position, idx + k) * sign
+                pos[k] = dr.concat([pos[k], part]) if dr.width(pos[k]) else part
+                c = dr.gather(mi.Float, e.intensity, idx + k)
+                cil[k] = dr.concat([cil[k], c]) if dr.width(cil[k]) else c
+            point.append(e.point)
+            inv2.append(e.inverse_square)
+        point = [x for x in point if dr.width(x)]
+        inv2 = [x for x in inv2 if dr.width(x)]
+        return (mi.Vector3f(*pos), mi.Color3f(*cil), dr.concat(point) if len(point) > 1
+                else point[0], dr.concat(inv2) if len(inv2) > 1 else inv2[0])
 
     def largest_radiance(self) -> float:
         """An upper bound of the radiance any ray can return (for the weight cut-off)."""
@@ -410,6 +443,10 @@ class _SceneTables:
                     if getattr(e, "falloff", "none") == "inverse_square":
                         il = math.inf  # 1/r² has no bound near the light
                     total += il * (kd + ks)
+                for e in self.sets:
+                    il = np.array(e.intensity).reshape(-1, 3).max(axis=1)
+                    il = np.where(np.array(e.inverse_square) != 0, np.inf, il)
+                    total += float(il.sum()) * (kd + ks)
                 values.append(total)
         return max(values)
 
@@ -612,7 +649,8 @@ class _Kernel:
         if self.cutoff > 0:
             self.radiance_bound = tables.largest_radiance()
             self.gain = tables.largest_gain()
-        self.light_table = tables.light_table() if tables.n_lights > UNROLL_LIGHTS else None
+        self.light_table = (tables.light_table() if tables.n_lights > UNROLL_LIGHTS or tables.sets
+                            else None)
         self.geometry_grad = any(
             dr.grad_enabled(s.centre, s.radius) for s in tables.spheres) or any(
             dr.grad_enabled(f.normal, f.h) for f in tables.flats + tables.planes)
@@ -1022,8 +1060,11 @@ def _fields(e: Any) -> tuple[Any, Any, Any, Any]:
 
 
 def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
-            ray_cap: int = 0) -> tuple[Any, Any, Any]:
+            ray_cap: int = 0, rows: Any = None, unit: int = 1) -> tuple[Any, Any, Any]:
     """Radiance summed over samples s0..s1-1 of pixels pixel0.., and ray counts, per lane.
+
+    With ``rows`` (a UInt32 array of the first pixels of blocks of ``unit`` pixels), the
+    lanes are those blocks' pixels.
 
     Each iteration traces one ray; the lane continues with one child and keeps the other
     on its local-memory stack, then moves on to its pixel's next sample. ``ray_cap`` > 0
@@ -1035,7 +1076,11 @@ def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
     stack = dr.alloc_local(_pending_type(), D) if branching else None
     Pending = _pending_type()
     bg = K.background
-    pixel = dr.arange(mi.UInt32, lanes) + dr.opaque(mi.UInt32, pixel0)
+    lane = dr.arange(mi.UInt32, lanes)
+    if rows is None:
+        pixel = lane + dr.opaque(mi.UInt32, pixel0)
+    else:
+        pixel = dr.gather(mi.UInt32, rows, lane // unit) + lane % unit
     sub = dr.zeros(mi.UInt32, lanes) + dr.opaque(mi.UInt32, s0)
     last = dr.opaque(mi.UInt32, s1)
     o, d = K.camera_ray(pixel, sub)
@@ -1324,7 +1369,9 @@ class CourseIntegrator(mi.SamplingIntegrator):
         W, H, spp = K.camera.width, K.camera.height, K.spp
         total = W * H * spp
         passes = [(s, min(s + PASS_SAMPLES, spp)) for s in range(0, spp, PASS_SAMPLES)]
-        if total <= SINGLE_PIECE_SAMPLES and len(passes) == 1:
+        # A sample's cost grows with the lights its shading tests (a few are cheap).
+        weight = max(1.0, K.t.n_lights / 4)
+        if total * weight <= SINGLE_PIECE_SAMPLES and len(passes) == 1:
             L, rays, shadows = _primal(K, W * H, 0, 0, spp)
             if spp > 1:
                 L = L / spp
@@ -1337,29 +1384,42 @@ class CourseIntegrator(mi.SamplingIntegrator):
 
         acc = np.zeros((H, W, 3), dtype=np.float64 if len(passes) > 1 else np.float32)
         n_rays = n_shadows = done = 0
+        # Units of U pixels (whole rows unless one row is already a big piece), in
+        # interleaved order (every 16th row first): each piece samples the whole image,
+        # so the cost of the pieces so far predicts the next one's.
+        budget = SINGLE_PIECE_SAMPLES / 4
+        U = W
+        while U > 1 and U * min(spp, PASS_SAMPLES) * weight > budget:
+            U = max(d for d in range(1, U) if W % d == 0)
+        per_row_units = W // U
+        firsts = np.array([r * W + b * U for phase in range(16) for r in range(phase, H, 16)
+                           for b in range(per_row_units)], dtype=np.uint32)
+        flat = acc.reshape(H * W, 3)
         rate = None  # seconds per sample, measured on the pieces so far
+        count = 1
         for s0, s1 in passes:
-            row = 0
-            while row < H:
-                per_row = W * (s1 - s0)
+            at = 0
+            while at < len(firsts):
+                per_unit = U * (s1 - s0)
                 if rate is None:
-                    rows = max(1, SINGLE_PIECE_SAMPLES // 4 // per_row)
+                    count = max(1, int(budget / (per_unit * weight)))
                 else:
-                    rows = max(1, int(PIECE_SECONDS / (rate * per_row)))
-                rows = min(rows, H - row)
+                    count = max(1, min(2 * count, int(PIECE_SECONDS / (rate * per_unit))))
+                count = min(count, len(firsts) - at)
+                chosen = firsts[at:at + count]
                 t0 = time.perf_counter()
-                L, rays, shadows = _primal(K, rows * W, row * W, s0, s1)
+                L, rays, shadows = _primal(K, count * U, 0, s0, s1, rows=mi.UInt32(chosen),
+                                           unit=U)
                 if len(passes) == 1 and spp > 1:
                     L = L / spp
                 dr.eval(L, rays, shadows)
-                band = np.array(dr.ravel(L)).reshape(rows, W, 3)
-                acc[row:row + rows] += band
+                where = (chosen[:, None] + np.arange(U, dtype=np.uint32)).ravel()
+                flat[where] += np.array(dr.ravel(L)).reshape(count * U, 3)
                 n_rays += int(dr.sum(rays)[0])
                 n_shadows += int(dr.sum(shadows)[0])
-                seconds = time.perf_counter() - t0
-                rate = seconds / (rows * per_row)
-                row += rows
-                done += rows * per_row
+                rate = (time.perf_counter() - t0) / (count * per_unit)
+                at += count
+                done += count * per_unit
                 if progress is not None:
                     progress(done, total)
         if len(passes) > 1:

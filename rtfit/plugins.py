@@ -303,6 +303,33 @@ class CourseAmbient(_CourseEmitter):
         self.parameters_changed()
 
 
+class CourseLights(_CourseEmitter):
+    """Many point and directional lights as one table (``course_lights``).
+
+    Properties: ``position`` (an N×3 tensor: a point light's position, or the direction
+    a directional light travels), ``intensity`` (N×3), ``point`` (N: 1 for a point light,
+    0 for a directional one) and ``inverse_square`` (N: 1 for 1/r² falloff). ``position``
+    and ``intensity`` are exposed as differentiable flat arrays. A few hundred bytes per
+    light instead of the ~16 KB of one Mitsuba object per light.
+    """
+
+    _fields = ("position", "intensity")
+
+    def __init__(self, props: Any):
+        super().__init__(props)
+        for key in ("position", "intensity", "point", "inverse_square"):
+            if key not in props:
+                raise ValueError(f"property {key!r} is required")
+        self.position = mi.Float(dr.ravel(props["position"].array))
+        self.intensity = mi.Float(dr.ravel(props["intensity"].array))
+        self.point = mi.UInt32(props["point"].array)
+        self.inverse_square = mi.UInt32(props["inverse_square"].array)
+        self.count = dr.width(self.point)
+        if dr.width(self.position) != 3 * self.count or dr.width(self.intensity) != 3 * self.count:
+            raise ValueError("position and intensity need 3 values per light")
+        self.parameters_changed()
+
+
 _BSDF_CLASSES = {
     "diffuse": lambda props: CourseLocal(props, glossy=False),
     "blinn_phong": lambda props: CourseLocal(props, glossy=True),
@@ -313,7 +340,7 @@ _BSDF_CLASSES = {
 _EMITTER_CLASSES = {"point": CoursePoint, "directional": CourseDirectional}
 BSDFS = {MATERIAL_PLUGINS[t]: make for t, make in _BSDF_CLASSES.items()}
 EMITTERS = {**{LIGHT_PLUGINS[t]: make for t, make in _EMITTER_CLASSES.items()},
-            "course_ambient": CourseAmbient}
+            "course_ambient": CourseAmbient, "course_lights": CourseLights}
 
 
 def register() -> None:

@@ -15,6 +15,8 @@ from rtfit import scene as sc
 from rtfit.errors import RenderError, RtfitError, TranslationError
 
 ProgressCallback = Callable[[int, int], None]
+#: Beyond this many lights a scene's lights become one ``course_lights`` table.
+LIGHT_TABLE_MIN = 4096
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,11 @@ class Renderer:
     each and a ``KeyboardInterrupt`` stops it between two. The image does not depend
     on how a render was split.
 
+    Scenes with more than :data:`LIGHT_TABLE_MIN` lights hold them as one
+    ``course_lights`` table (a few hundred bytes per light instead of a Mitsuba object
+    each); their parameters are then ``lights.position`` and ``lights.intensity``
+    (flat arrays, three values per light, in file order) instead of one key per light.
+
     Threads: renders are serialised by a process-wide lock in the integrator, so
     two threads may render the same scene or share one ``Renderer``; their renders
     run one after the other. Changing ``params`` while another thread renders is
@@ -91,6 +98,8 @@ class Renderer:
                                      max_depth=max_depth, spp=self.spp, size=size)
             if cutoff:
                 description[INTEGRATOR_ID]["cutoff"] = float(cutoff)
+            if len(self.scene.lights) > LIGHT_TABLE_MIN:
+                _pack_lights(self.scene, description, self.mi)
             self.mi_scene = load(description)
         except RtfitError:
             raise
@@ -122,6 +131,26 @@ class Renderer:
                                               progress=progress)
         self.stats = RenderStats(time.perf_counter() - t0, result.rays, result.shadow_rays)
         return result.image
+
+
+def _pack_lights(scene: sc.Scene, description: dict, mi: Any) -> None:
+    """Replace the lights of a course description by one ``course_lights`` table."""
+    rows = []
+    for light in scene.lights:
+        description.pop(light.name, None)
+        if isinstance(light, sc.PointLight):
+            rows.append((*light.position, *light.intensity, 1,
+                         int(light.falloff == "inverse_square")))
+        else:
+            rows.append((*light.direction, *light.intensity, 0, 0))
+    table = np.array(rows, dtype=np.float32)
+    description["lights"] = {
+        "type": "course_lights",
+        "position": mi.TensorXf(np.ascontiguousarray(table[:, 0:3])),
+        "intensity": mi.TensorXf(np.ascontiguousarray(table[:, 3:6])),
+        "point": mi.TensorXf(np.ascontiguousarray(table[:, 6])),
+        "inverse_square": mi.TensorXf(np.ascontiguousarray(table[:, 7])),
+    }
 
 
 def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1, fresnel: str = "schlick",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pathlib
 import threading
 
 import numpy as np
@@ -129,3 +130,37 @@ def test_threads_may_share_a_renderer_and_render_one_scene():
     assert len(images) == 40
     for image in images:
         np.testing.assert_array_equal(image, expected)
+
+
+def _lit(n: int) -> rtfit.scene.Scene:
+    import random
+
+    rng = random.Random(0)
+    lights = "\n".join(
+        f"light point position {rng.uniform(-9, 9):.3f} {rng.uniform(3, 9):.3f} "
+        f"{rng.uniform(-9, 9):.3f} intensity 0.01 0.02 0.03" for _ in range(n))
+    text = pathlib.Path("scenes/refract.cfg").read_text(encoding="utf-8")
+    return rtfit.parse_cfg(text + lights + "\nlight directional direction 1 -2 0.5 "
+                           "intensity 0.1 0.1 0.1\n")
+
+
+def test_many_lights_loop_over_a_table_as_the_unrolled_kernel_renders(monkeypatch, integrator):
+    scene = _lit(12)  # 15 lights: beyond UNROLL_LIGHTS, a loop over the light table
+    table = Renderer(scene, size=(48, 36)).render()
+    monkeypatch.setattr(integrator, "UNROLL_LIGHTS", 100)
+    unrolled = Renderer(scene, size=(48, 36)).render()
+    # The same terms in the same order; float32 contraction may differ by an ulp or two.
+    np.testing.assert_allclose(table, unrolled, rtol=1e-6, atol=1e-7)
+
+
+def test_lights_packed_into_one_table_render_the_same_image(monkeypatch):
+    from rtfit import rendering
+
+    scene = _lit(20)
+    separate = Renderer(scene, size=(48, 36))
+    monkeypatch.setattr(rendering, "LIGHT_TABLE_MIN", 8)
+    packed = Renderer(scene, size=(48, 36))
+    np.testing.assert_array_equal(packed.render(), separate.render())
+    keys = set(packed.params.keys())
+    assert {"lights.position", "lights.intensity"} <= keys and "light0.position" not in keys
+    assert "light0.position" in set(separate.params.keys())
