@@ -37,8 +37,10 @@ _LAZY = {
     "Renderer": "rtfit.rendering",
     "read_image": "rtfit.imageio",
     "write_image": "rtfit.imageio",
-    "fit": "rtfit.fit",
-    "FitResult": "rtfit.fit",
+    "fit": "rtfit.fitting",
+    "FitResult": "rtfit.fitting",
+    "FitOptions": "rtfit.fitting",
+    "make_photo_target": "rtfit.fitting",
     "compare": "rtfit.comparison",
     "CompareReport": "rtfit.comparison",
 }

@@ -30,6 +30,7 @@ Example::
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import functools
 import itertools
@@ -42,11 +43,13 @@ import numpy as np
 __all__ = ["ForwardModel", "bridged", "enable_x64", "jax_function"]
 
 
-class ForwardModel:
+class ForwardModel(abc.ABC):
     """A host-side model ``theta (n_params,) -> outputs (n_outputs,)`` with its Jacobian.
 
     Subclasses implement :meth:`_evaluate` and :meth:`_linearize`; the public
     methods add bookkeeping, float64 conversion, shape checks and the never-raise rule.
+    :class:`rtfit.fitting.RenderModel` is one: ``bridged(model)`` makes a fit's render a
+    differentiable JAX function.
 
     Attributes:
         n_params: number of inputs.
@@ -68,11 +71,13 @@ class ForwardModel:
 
     # -- to implement --------------------------------------------------------------------
 
+    @abc.abstractmethod
     def _evaluate(self, theta: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+        """The outputs at ``theta`` (any float array of n_outputs values)."""
 
+    @abc.abstractmethod
     def _linearize(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        raise NotImplementedError
+        """The outputs and the Jacobian (n_outputs, n_params) at ``theta``."""
 
     # -- called by the bridge ------------------------------------------------------------
 

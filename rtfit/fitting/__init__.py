@@ -1,0 +1,179 @@
+"""Inverse fitting: recover η, kr, geometry and the camera of a scene from a target image.
+
+:func:`fit` renders the scene with the ``course`` integrator, compares the render
+with the target value by value, and solves the least-squares problem with an
+optimistix solver. Any fittable parameter of SPEC section 4 can be fitted, alone or
+together with others and with an unknown exposure: materials (``glass.eta``,
+``mirror.kr:grey``), lights (``light0.intensity``, ``light0.position``), objects
+(``sphere0.center``, ``sphere0.radius``, ``quad0.corner``), the camera
+(``camera.fovy``, ``camera.eye``), ``background`` and ``ambient``.
+
+Example::
+
+    scene = rtfit.load_cfg("photo.cfg")                 # a rough description
+    first = rtfit.fit(scene, "photo.jpg", ["sphere0.center", "sphere0.radius"],
+                      exposure="free")                   # pose and size first
+    result = rtfit.fit(first.scene, "photo.jpg",
+                       ["glass.eta", "sphere0.center", "sphere0.radius"],
+                       exposure="free")                  # then η, with the geometry free
+    print(result.summary())
+
+The pieces, for custom workflows:
+
+* :class:`FitOptions` — how to fit (immutable); :class:`FitProblem` — what to fit:
+  the scene, the target, the fitted parameters and their starts, checked
+  (``FitProblem.build``);
+* :class:`RenderModel` — a function of the fitted values to a render and its
+  Jacobian, nothing else (a :class:`rtfit.bridge.ForwardModel`, so
+  ``rtfit.bridge.bridged(model)`` makes it a differentiable JAX function);
+* :func:`solve` — the stages of a fit on a problem (:mod:`rtfit.fitting._run`):
+  the solver steps are optimistix's, fed with the renders of the points they ask for;
+* :class:`FitResult` — estimates, error bars, convergence, diagnostics, the fitted
+  scene; :class:`Diagnostics` — noise, residual structure and what to free.
+
+How the error bars are made (noise, correlated residuals, the model's own sampling
+error) is described in :mod:`rtfit.fitting._stats`; when the solver counts as
+converged in :mod:`rtfit.fitting._solve`; how a mismatch is recognised in
+:mod:`rtfit.fitting._diagnose`. Measured accuracy, coverage of the error bars,
+basins of convergence and speed are recorded by ``rtfit bench fitting`` and
+``rtfit bench calibration`` in ``reference/bench/fitting.json`` and
+``reference/bench/calibration.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+from rtfit.errors import ConvergenceError, IdentifiabilityError, ParameterError
+from rtfit.fitting._diagnose import Diagnostics, Suggestion
+from rtfit.fitting._model import RenderModel
+from rtfit.fitting._params import FitParameter, resolve, valid_names
+from rtfit.fitting._problem import (
+    FIT_PIXELS,
+    PHOTO_SPP,
+    FitOptions,
+    FitProblem,
+    FitWarning,
+    IdentifiabilityWarning,
+    MismatchWarning,
+    TargetSizeWarning,
+)
+from rtfit.fitting._result import STATUSES, FitResult, FitStep
+from rtfit.fitting._targets import Target, load_target, make_photo_target
+from rtfit.scene import Scene
+
+__all__ = [
+    "FIT_PIXELS",
+    "PHOTO_SPP",
+    "STATUSES",
+    "Diagnostics",
+    "FitOptions",
+    "FitParameter",
+    "FitProblem",
+    "FitResult",
+    "FitStep",
+    "FitWarning",
+    "IdentifiabilityWarning",
+    "MismatchWarning",
+    "RenderModel",
+    "Suggestion",
+    "Target",
+    "TargetSizeWarning",
+    "fit",
+    "load_target",
+    "make_photo_target",
+    "resolve",
+    "solve",
+    "valid_names",
+]
+
+
+def solve(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:
+    """Fit a built :class:`FitProblem`; a failed fit is data in the result (no raise)."""
+    from rtfit.fitting._run import run
+
+    return run(problem, progress)
+
+
+def fit(scene: Scene | str | os.PathLike[str], target: Any,
+        params: Sequence[str] | str = ("glass.eta",), *,
+        init: Mapping[str, Any] | None = None,
+        bounds: Mapping[str, tuple[float | None, float | None]] | None = None,
+        mask: Any = None,
+        options: FitOptions | None = None,
+        progress: Callable[[FitStep], None] | None = None,
+        throw: bool = True,
+        **settings: Any) -> FitResult:
+    """Fit scene parameters so that the course render matches ``target``.
+
+    Args:
+        scene: a :class:`~rtfit.scene.Scene` or the path of a ``.cfg`` file; its values
+            are the start and the values of everything not fitted.
+        target: the image to match: an array (H, W, 3) (float: linear; ``uint8``: 8-bit
+            codes) or an image file. A target of another size than the scene's image is
+            matched by rendering at the target's size (a :class:`TargetSizeWarning` says
+            so; another aspect ratio also changes the horizontal field of view).
+        params: SPEC 4 names, with selectors (see :mod:`rtfit.fitting._params`):
+            ``glass.eta``, ``mirror.kr`` (3 channels), ``mirror.kr:grey`` (one value),
+            ``sphere0.center`` (x, y, z), ``sphere0.center:z``, ``camera.fovy`` …
+        init: starting values ``{name: value}`` overriding the scene's.
+        bounds: ``{name: (lo, hi)}`` replacing the default constraints (η > 1, kr in
+            [0, 1], colours ≥ 0, radius > 0, fovy in (0, 180)); None leaves a side open.
+        mask: an image or (H, W) array; pixels ≥ 0.5 are fitted, the rest ignored.
+            Values of an 8-bit target at its ceiling (clipped highlights) are always left
+            out.
+        options: a :class:`FitOptions`; ``settings`` (its field names as keywords:
+            ``exposure="free"``, ``spp=16``, ``solver="dogleg"`` …) replace its fields.
+        progress: called after each solver step with a :class:`FitStep`.
+        throw: raise on failure (see *Raises*); with False the failure is in the result.
+
+    Returns:
+        A :class:`FitResult`.
+
+    Raises:
+        ParameterError: an unknown parameter (the message lists the valid ones and
+            suggests the nearest), a bad option, init or bound.
+        ImageError: an unreadable target or mask, or one of the wrong shape.
+        ConvergenceError: (``throw``) the solver stalled, ran out of steps or met
+            non-finite residuals; ``.result`` holds the :class:`FitResult`.
+        IdentifiabilityError: (``throw``) the image does not constrain a parameter or
+            does not separate two (a hidden mirror, η before a uniform backdrop, η and
+            the exposure where only their product shows, a constant target);
+            ``.result`` holds the :class:`FitResult`. With ``throw=False`` an
+            :class:`IdentifiabilityWarning` is given instead.
+
+    Warnings:
+        :class:`MismatchWarning` when the residual is far above the noise expected
+        from the target and the model, or spatially structured; it names the
+        parameters whose freeing would lower it most (see :mod:`rtfit.fitting._diagnose`).
+    """
+    unknown = sorted(set(settings) - set(FitOptions.fields()))
+    if unknown:
+        raise ParameterError(f"fit() got unknown option(s) {', '.join(unknown)}; options: "
+                             f"{', '.join(FitOptions.fields())}")
+    if options is None:
+        options = FitOptions(**settings)
+    elif settings:
+        options = dataclasses.replace(options, **settings)
+    problem = FitProblem.build(scene, target, params, init=init, bounds=bounds, mask=mask,
+                               options=options)
+    return _report(solve(problem, progress), throw)
+
+
+def _report(result: FitResult, throw: bool) -> FitResult:
+    """Warn about (or raise for) what went wrong; return the result otherwise."""
+    text = None
+    if not result.identifiable:
+        text = next((w for w in result.warnings if "constrain" in w), result.message)
+        if throw:
+            raise IdentifiabilityError(text, result)
+        warnings.warn(text, IdentifiabilityWarning, stacklevel=3)
+    if result.converged and result.diagnostics is not None and result.diagnostics.mismatch:
+        warnings.warn(result.diagnostics.text(), MismatchWarning, stacklevel=3)
+    if not result.converged and result.status != "unidentifiable" and throw:
+        raise ConvergenceError(f"the fit did not converge: {result.message}", result)
+    return result

@@ -1,0 +1,236 @@
+"""Does the model fit the target? Noise level, residual structure, and what to free.
+
+* **Noise of the target**: where the fitted render is locally linear (its difference
+  from the mean of its four neighbours is below ``FLAT`` of the image's range: flat
+  regions and smooth shading), the target's difference from the mean of its four
+  neighbours is noise alone; its robust (MAD) spread, divided by √(1 + 1/4), estimates
+  the per-value noise σ (NaN where too few values are locally linear). An 8-bit target
+  cannot be known better than its rounding, so σ is at least the quantisation floor
+  (one code step at each value's level over √12).
+* **Noise of the model**: the spread of the renders of different sample patterns.
+* **Mismatch**: the residual's RMS against √(σ_target² + σ_model²); and its
+  structure: the correlation of neighbouring residuals (≈ 0 for noise, large when
+  edges or shading do not match) and the share of the residual on edge pixels.
+* **What to free**: for parameters that were not fitted, the fall of the residual
+  sum of squares if each were freed, from its forward-difference column with the
+  fitted columns projected out: (j⊥ᵀ r)² / ‖j⊥‖².
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FLAT = 2e-3
+EDGE_FRACTION = 0.1  # the pixels with the largest render gradient that count as edges
+MISMATCH = 2.0  # a residual RMS this many times the expected noise is a mismatch
+STRUCTURED = 0.5  # neighbour correlation of the residual beyond this is structure
+STRUCTURED_MISMATCH = 1.3  # ... together with an RMS this many times the noise
+GAIN_WORTH = 0.1  # suggest freeing a parameter that removes this share of the residual
+
+
+@dataclass(frozen=True)
+class Suggestion:
+    """A parameter whose freeing would lower the residual."""
+
+    name: str
+    rms_after: float
+    share: float  # of the residual sum of squares removed
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """How well the fitted render matches the target.
+
+    Attributes:
+        rms: the residual RMS (linear units; used values).
+        noise: the target's estimated noise σ (per value).
+        quantisation: the 8-bit rounding floor of σ (0 for float targets).
+        model_noise: the model's sampling noise (per value, of the reported render).
+        expected: √(noise² + model_noise²).
+        ratio: rms / expected.
+        neighbour_correlation: of the residual, between horizontal and vertical
+            neighbours.
+        edge_share: share of the residual sum of squares on edge pixels (the
+            ``EDGE_FRACTION`` with the largest render gradient).
+        mismatch: whether the residual is far above noise or structured.
+        suggestions: parameters whose freeing would lower it most.
+    """
+
+    rms: float
+    noise: float
+    quantisation: float
+    model_noise: float
+    expected: float
+    ratio: float
+    neighbour_correlation: float
+    edge_share: float
+    mismatch: bool
+    suggestions: tuple[Suggestion, ...] = field(default=())
+
+    def text(self) -> str:
+        """The warning text for a mismatch."""
+        where = []
+        if self.neighbour_correlation > STRUCTURED:
+            where.append(f"spatially structured (neighbour correlation "
+                         f"{self.neighbour_correlation:.2f})")
+        if self.edge_share > 2 * EDGE_FRACTION:
+            where.append(f"{100 * self.edge_share:.0f} % of it on the "
+                         f"{100 * EDGE_FRACTION:.0f} % of pixels at edges")
+        out = (f"the model does not match the target: residual RMS {self.rms:.3g} is "
+               f"{self.ratio:.1f}x the noise expected from the target ({self.noise:.2g}) and "
+               f"the model's sampling ({self.model_noise:.2g})")
+        if where:
+            out += "; " + ", ".join(where)
+        if self.suggestions:
+            out += "; freeing " + ", ".join(
+                f"{s.name} would lower it to {s.rms_after:.3g}" for s in self.suggestions)
+        else:
+            out += "; check the scene's geometry, camera and lights"
+        return out
+
+    def to_json(self) -> dict:
+        return {"rms": _num(self.rms), "noise": _num(self.noise),
+                "quantisation": _num(self.quantisation), "model_noise": _num(self.model_noise),
+                "expected": _num(self.expected), "ratio": _num(self.ratio),
+                "neighbour_correlation": _num(self.neighbour_correlation),
+                "edge_share": _num(self.edge_share), "mismatch": bool(self.mismatch),
+                "suggestions": [{"name": s.name, "rms_after": _num(s.rms_after),
+                                 "share": _num(s.share)} for s in self.suggestions]}
+
+
+def _num(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def target_noise(target: np.ndarray, render: np.ndarray, mask: np.ndarray,
+                 quantisation: np.ndarray | None = None) -> tuple[float, float]:
+    """(σ, quantisation floor) of the target's noise per value; see the module docstring.
+
+    Args:
+        target, render: (H, W, 3) linear images (the render as fitted, gain included).
+        mask: (H, W) used pixels.
+        quantisation: per-value σ of the 8-bit rounding, or None.
+    """
+    floor = 0.0
+    if quantisation is not None:
+        q = quantisation[mask]
+        floor = float(np.sqrt(np.mean(q * q))) if q.size else 0.0
+    h, w = mask.shape
+    if h < 3 or w < 3:
+        return (floor if floor > 0 else math.nan), floor
+    t = np.asarray(target, dtype=np.float64)
+    m = np.asarray(render, dtype=np.float64)
+    span = float(np.ptp(m[mask])) if mask.any() else 0.0
+    span = span if span > 0 else 1.0
+
+    def laplace(x: np.ndarray) -> np.ndarray:
+        c = x[1:-1, 1:-1]
+        return c - 0.25 * (x[:-2, 1:-1] + x[2:, 1:-1] + x[1:-1, :-2] + x[1:-1, 2:])
+
+    inner = mask[1:-1, 1:-1] & mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] \
+        & mask[1:-1, 2:]
+    flat = (np.abs(laplace(m)) < FLAT * span) & inner[:, :, None]
+    d = laplace(t)[flat]
+    if d.size < 50:
+        return (floor if floor > 0 else math.nan), floor
+    sigma = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(1.25)
+    return max(sigma, floor), floor
+
+
+def structure(residual: np.ndarray, render: np.ndarray, mask: np.ndarray) -> tuple[float,
+                                                                                     float]:
+    """(neighbour correlation, edge share) of an (H, W, 3) residual inside ``mask``."""
+    r = np.where(mask[:, :, None], np.asarray(residual, dtype=np.float64), 0.0)
+    num = float(np.sum(r[:, 1:] * r[:, :-1]) + np.sum(r[1:] * r[:-1]))
+    pairs = (mask[:, 1:] & mask[:, :-1]).sum() + (mask[1:] & mask[:-1]).sum()
+    energy = float(np.sum(r * r))
+    if energy <= 0 or pairs == 0:
+        return 0.0, 0.0
+    per_value = energy / (3 * mask.sum())
+    corr = num / (3 * pairs) / per_value
+    m = np.asarray(render, dtype=np.float64).mean(axis=2)
+    gy, gx = np.gradient(m)
+    grad = np.hypot(gx, gy)[mask]
+    cut = np.quantile(grad, 1 - EDGE_FRACTION) if grad.size else 0.0
+    edges = np.zeros(mask.shape, dtype=bool)
+    edges[mask] = grad > cut
+    share = float(np.sum(r[edges] ** 2)) / energy
+    return corr, share
+
+
+def suggest(columns: np.ndarray, names: Sequence[str], fitted: np.ndarray,
+            r: np.ndarray, top: int = 3) -> tuple[Suggestion, ...]:
+    """Candidates whose freeing lowers ‖r‖² most (each on its own), with the fitted
+    columns projected out."""
+    ssr = float(r @ r)
+    n = r.size
+    if ssr <= 0 or columns.size == 0:
+        return ()
+    if fitted.size:
+        basis, _ = np.linalg.qr(fitted)
+        cols = columns - basis @ (basis.T @ columns)
+        r = r - basis @ (basis.T @ r)
+        ssr = float(r @ r)
+    else:
+        cols = columns
+    out = []
+    for j, name in enumerate(names):
+        c = cols[:, j]
+        cc = float(c @ c)
+        if not cc > 0 or not np.isfinite(cc):
+            continue
+        gain = float(c @ r) ** 2 / cc
+        share = gain / ssr if ssr > 0 else 0.0
+        if share >= GAIN_WORTH:
+            out.append(Suggestion(name, math.sqrt(max(ssr - gain, 0.0) / n), share))
+    out.sort(key=lambda s: -s.share)
+    return tuple(out[:top])
+
+
+def candidates(scene, fitted: Sequence[str], free_gain: bool) -> list[str]:  # noqa: ANN001
+    """Parameters worth trying when a fit does not match: geometry, camera, other
+    refractive indices, mirrors and light intensities (as single scalars)."""
+    from rtfit import scene as sc
+
+    taken = set(fitted)
+    sources = {n.partition(":")[0] for n in fitted}
+    out: list[str] = []
+
+    def add(name: str) -> None:
+        if name not in taken and name.partition(":")[0] not in sources:
+            out.append(name)
+
+    add("camera.fovy")
+    for axis in "xyz":
+        add(f"camera.eye:{axis}")
+    for axis in "xy":
+        add(f"camera.lookat:{axis}")
+    for obj in scene.objects:
+        if isinstance(obj, sc.Sphere):
+            for axis in "xyz":
+                add(f"{obj.name}.center:{axis}")
+            add(f"{obj.name}.radius")
+        elif isinstance(obj, sc.Quad):
+            for axis in "xyz":
+                add(f"{obj.name}.corner:{axis}")
+        elif isinstance(obj, sc.Plane):
+            axis = "xyz"[max(range(3), key=lambda i: abs(obj.normal[i]))]
+            add(f"{obj.name}.point:{axis}")
+    used = {o.material for o in scene.objects}
+    for m in scene.materials:
+        if m.name not in used:
+            continue
+        if isinstance(m, sc.SpecularRefraction):
+            add(f"{m.name}.eta")
+        elif isinstance(m, sc.PerfectSpecular):
+            add(f"{m.name}.kr:grey")
+    for light in scene.lights:
+        add(f"{light.name}.intensity:grey")
+    if not free_gain:
+        out.append("exposure")
+    return out

@@ -1,0 +1,254 @@
+"""The forward model of a fit: fitted values θ → a course render, and its Jacobian.
+
+:class:`RenderModel` loads the scene into Mitsuba once, for one image size and
+sample count, and renders it with ``mi.render(scene, params, spp, seed)`` after
+putting the values of θ into the Mitsuba parameters (through
+:meth:`rtfit.scene.Scene.with_values` and :func:`rtfit.translate.mitsuba_values`,
+so every scene attribute reaches Mitsuba the way the translation puts it there).
+
+Jacobians:
+
+* ``"fd"`` — central differences with fixed steps that move edges by about a pixel
+  (:mod:`rtfit.fitting._steps`), with the same sample positions on both sides
+  (the seed is fixed), 2 renders per parameter. They include the motion of edges:
+  silhouettes, checker edges, edges seen through glass;
+* ``"ad"`` — Dr.Jit forward-mode AD, one differentiated render per parameter. It
+  differentiates the smooth part of the image only (edges that move are missed);
+  allowed for parameters that move no geometry.
+
+The model knows nothing of solvers: it is a function of θ (and of the seed of the
+sample pattern). Renders are memoised by their exact inputs, so the render at a
+solution, its Jacobian and the final report share work.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from rtfit import scene as sc
+from rtfit.bridge import ForwardModel
+from rtfit.fitting._params import FitParameter, scene_values
+
+_CACHE = 8  # renders kept per pattern
+
+
+class RenderModel(ForwardModel):
+    """θ (physical values of ``params``) → the flat (H·W·3) linear render, float64.
+
+    Args:
+        scene: the scene; its values are used for everything not fitted.
+        params: the fitted scalars.
+        size: ``(width, height)`` of the render.
+        spp: samples per pixel (1: pixel centres; more: stratified, box-filtered).
+        seed: the first sample pattern.
+        patterns: how many sample patterns (seeds ``seed``, ``seed + 1``, …) each render
+            averages: ``patterns`` × ``spp`` samples per pixel in all, and
+            :meth:`pattern_images` gives the patterns one by one.
+        fresnel: ``"schlick"`` or ``"exact"``.
+        steps: central-difference steps, one per parameter (physical units).
+        jacobian: ``"fd"`` or ``"ad"``.
+
+    Attributes:
+        renders: renders made so far (AD renders included).
+        render_seconds: wall time spent in them.
+    """
+
+    def __init__(self, scene: sc.Scene, params: Sequence[FitParameter], *,
+                 size: tuple[int, int], spp: int, seed: int = 0, patterns: int = 1,
+                 fresnel: str = "schlick", steps: np.ndarray, jacobian: str = "fd"):
+        from rtfit import _mitsuba
+        from rtfit.translate import load, to_mitsuba
+
+        width, height = int(size[0]), int(size[1])
+        super().__init__(len(params), width * height * 3)
+        self.mi = _mitsuba.mitsuba()
+        self.scene = scene
+        self.params = tuple(params)
+        self.size = (width, height)
+        self.spp = int(spp)
+        self.seed = int(seed)
+        self.patterns = int(patterns)
+        self.steps = np.asarray(steps, dtype=np.float64)
+        self.jacobian = jacobian
+        self.directions: np.ndarray | None = None
+        self.sources = tuple(dict.fromkeys(q.source for q in self.params))
+        self.mi_scene = load(to_mitsuba(scene, fresnel=fresnel, spp=self.spp, size=self.size))
+        self.mi_params = self.mi.traverse(self.mi_scene)
+        self.renders = 0
+        self.render_seconds = 0.0
+        self._images: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        self._jacobians: OrderedDict[bytes, np.ndarray] = OrderedDict()
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.size[1], self.size[0], 3)
+
+    # -- values -----------------------------------------------------------------------
+
+    def scene_at(self, theta: Sequence[float]) -> sc.Scene:
+        """The scene with the fitted values θ (validated like a parsed scene)."""
+        return self.scene.with_values(scene_values(self.scene, self.params, theta))
+
+    def _mitsuba_values(self, theta: Sequence[float]) -> dict[str, Any]:
+        from rtfit.translate import mitsuba_values
+
+        return mitsuba_values(self.scene_at(theta), self.sources, self.size)
+
+    def _assign(self, values: dict[str, Any]) -> None:
+        for key, value in values.items():
+            self.mi_params[key] = value
+        self.mi_params.update()
+
+    # -- renders ----------------------------------------------------------------------
+
+    def image(self, theta: Sequence[float], seed: int | None = None, *,
+              keep: bool = True) -> np.ndarray:
+        """The flat render at θ: the average of the model's patterns, or the one pattern
+        ``seed``; ``keep=False`` does not memoise it (finite-difference renders)."""
+        if seed is None:
+            if self.patterns == 1:
+                return self.image(theta, self.seed, keep=keep)
+            return np.mean([self.image(theta, self.seed + k, keep=keep)
+                            for k in range(self.patterns)], axis=0)
+        theta = np.asarray(theta, dtype=np.float64)
+        seed = int(seed)
+        key = theta.astype(np.float32).tobytes() + seed.to_bytes(8, "little", signed=True)
+        hit = self._images.get(key)
+        if hit is not None:
+            self._images.move_to_end(key)
+            return hit
+        t0 = time.perf_counter()
+        self._assign(self._mitsuba_values(theta))
+        img = self.mi.render(self.mi_scene, self.mi_params, spp=self.spp, seed=seed)
+        out = np.asarray(img, dtype=np.float64).reshape(-1)
+        out.setflags(write=False)
+        self.renders += 1
+        self.render_seconds += time.perf_counter() - t0
+        if keep:
+            self._images[key] = out
+            if len(self._images) > _CACHE * self.patterns:
+                self._images.popitem(last=False)
+        return out
+
+    def pattern_images(self, theta: Sequence[float]) -> list[np.ndarray]:
+        """The render of each of the model's sample patterns at θ."""
+        return [self.image(theta, self.seed + k) for k in range(self.patterns)]
+
+    def _evaluate(self, theta: np.ndarray) -> np.ndarray:
+        return self.image(theta)
+
+    def _linearize(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.image(theta), self.jacobian_at(theta)
+
+    def with_patterns(self, patterns: int) -> RenderModel:
+        """The same model averaging ``patterns`` sample patterns (sharing its renders)."""
+        other = copy.copy(self)
+        other.patterns = int(patterns)
+        return other
+
+    def with_steps(self, steps: np.ndarray) -> RenderModel:
+        """The same model with other central-difference steps (along each parameter)."""
+        other = copy.copy(self)
+        other.steps = np.asarray(steps, dtype=np.float64)
+        other.directions = None
+        other._jacobians = OrderedDict()
+        return other
+
+    def with_jacobian(self, jacobian: str) -> RenderModel:
+        """The same model with another Jacobian mode (``"fd"`` or ``"ad"``)."""
+        other = copy.copy(self)
+        other.jacobian = jacobian
+        other._jacobians = OrderedDict()
+        return other
+
+    def with_directions(self, directions: np.ndarray) -> RenderModel:
+        """The same model differencing along the columns of ``directions`` (p × p, physical
+        units) instead of along each parameter with its step; J = D·directions⁻¹ with D
+        the differences. Along a valley — a combination of parameters that barely changes
+        the image — the image's own change is then measured, instead of being the small
+        remainder of large columns that the FD's curvature error does not cancel."""
+        other = copy.copy(self)
+        other.directions = np.array(directions, dtype=np.float64)
+        other._jacobians = OrderedDict()
+        return other
+
+    def jacobian_at(self, theta: Sequence[float]) -> np.ndarray:
+        """d(render)/dθ (n_outputs × n_params), averaged over the model's patterns."""
+        return np.mean(self.pattern_jacobians(theta), axis=0)
+
+    def pattern_jacobians(self, theta: Sequence[float]) -> list[np.ndarray]:
+        """d(render)/dθ of each sample pattern (by the model's Jacobian mode)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        out = []
+        for k in range(self.patterns):
+            seed = self.seed + k
+            key = theta.astype(np.float32).tobytes() + seed.to_bytes(8, "little", signed=True)
+            jac = self._jacobians.get(key)
+            if jac is None:
+                jac = (self._jacobian_ad(theta, seed) if self.jacobian == "ad"
+                       else self._jacobian_fd(theta, seed))
+                jac.setflags(write=False)
+                self._jacobians[key] = jac
+                if len(self._jacobians) > 2 * max(self.patterns, 4):
+                    self._jacobians.popitem(last=False)
+            out.append(jac)
+        return out
+
+    def _jacobian_fd(self, theta: np.ndarray, seed: int) -> np.ndarray:
+        """Central differences with one sample pattern on both sides (common random
+        numbers), along each parameter or along :attr:`directions`."""
+        vectors = np.diag(self.steps) if self.directions is None else self.directions
+        cols = []
+        for e in vectors.T:
+            cols.append((self.image(theta + e, seed, keep=False)
+                         - self.image(theta - e, seed, keep=False)) / 2.0)
+        return np.stack(cols, axis=1) @ np.linalg.inv(vectors)
+
+    def _jacobian_ad(self, theta: np.ndarray, seed: int) -> np.ndarray:
+        """Forward-mode AD: each parameter's tangent pushed through its Mitsuba values.
+
+        The tangent of every Mitsuba value is a central difference of
+        :func:`rtfit.translate.mitsuba_values` in float64 (they are smooth functions of
+        the parameters), so this needs no second mapping from the scene to Mitsuba.
+        """
+        import drjit as dr
+
+        mi = self.mi
+        base = self._mitsuba_values(theta)
+        cols = []
+        for j in range(len(self.params)):
+            eps = 1e-6 * max(abs(theta[j]), 1.0)
+            e = np.zeros_like(theta)
+            e[j] = eps
+            plus, minus = self._mitsuba_values(theta + e), self._mitsuba_values(theta - e)
+            t0 = time.perf_counter()
+            leaf = mi.Float(0.0)
+            dr.enable_grad(leaf)
+            for key, value in base.items():
+                tangent = (_array(plus[key]) - _array(minus[key])) / (2 * eps)
+                if not np.any(tangent):
+                    self.mi_params[key] = value
+                    continue
+                current = self.mi_params[key]
+                v0 = _array(value)
+                self.mi_params[key] = type(current)(*[mi.Float(a) + leaf * float(b)
+                                                      for a, b in zip(v0, tangent,
+                                                                      strict=True)])
+            self.mi_params.update()
+            img = mi.render(self.mi_scene, self.mi_params, spp=self.spp, seed=seed)
+            dr.forward(leaf)
+            cols.append(np.asarray(dr.grad(img), dtype=np.float64).reshape(-1))
+            self.renders += 1
+            self.render_seconds += time.perf_counter() - t0
+        self._assign(base)  # leave no gradient-tracked values behind
+        return np.stack(cols, axis=1)
+
+
+def _array(value: Any) -> np.ndarray:
+    return np.atleast_1d(np.asarray(value, dtype=np.float64)).ravel()

@@ -1,0 +1,356 @@
+"""Fitted parameters: SPEC 4 names with selectors, bounds, starting values, reparameterisation.
+
+A request names a fittable scene parameter (:meth:`rtfit.scene.Scene.parameters`),
+optionally with a selector; each request becomes one or more fitted scalars:
+
+========================  ==================================================================
+request                   fitted scalars
+========================  ==================================================================
+``glass.eta``             ``glass.eta``
+``sphere0.center``        ``sphere0.center:x``, ``sphere0.center:y``, ``sphere0.center:z``
+``sphere0.center:z``      ``sphere0.center:z`` (the other components keep their values)
+``mirror.kr``             ``mirror.kr:r``, ``mirror.kr:g``, ``mirror.kr:b``
+``mirror.kr:grey``        ``mirror.kr:grey``: one value shared by the three channels
+``plane0.normal``         the two components other than the largest one (a direction has
+                          two degrees of freedom; it is normalised after each change)
+========================  ==================================================================
+
+A fitted scalar's name is itself a valid request, so a result's names can be passed
+back as ``params``, ``init`` or ``bounds`` keys.
+
+Constraints are reparameterisations, never clipping: the solver works on an
+unconstrained u and the physical value is ``lo + (hi − lo)·sigmoid(u)`` (two
+bounds), ``lo + softplus(u)`` (a lower bound), ``hi − softplus(−u)`` (an upper
+bound) or u (none). The default bounds are the schema's (:class:`rtfit.scene.Bounds`):
+η > 1, kr in [0, 1], colours ≥ 0, radius and other positive sizes > 0, fovy in
+(0, 180), positions free.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from rtfit import scene as sc
+from rtfit.errors import ParameterError
+
+_INF = math.inf
+# starting values this close to a finite bound are moved inside (u would be infinite)
+_INSIDE = 1e-4
+
+
+@dataclass(frozen=True)
+class FitParameter:
+    """One fitted scalar.
+
+    Attributes:
+        name: the reported name (``glass.eta``, ``sphere0.center:x``, ``mirror.kr:grey``).
+        source: the scene parameter it changes (``sphere0.center``).
+        components: indices into the source's value that it sets (all of them for
+            ``:grey``; ``()`` for a scalar parameter).
+        lo, hi: bounds of the physical value (either may be infinite).
+        attribute: the source's attribute (``eta``, ``center``, ``fovy`` …).
+        kind: the source's value kind (``vec3``, ``rgb``, ``pos``, ``deg``).
+        unit: the source is a direction (normalised after each change).
+    """
+
+    name: str
+    source: str
+    components: tuple[int, ...]
+    lo: float
+    hi: float
+    attribute: str
+    kind: str
+    unit: bool = False
+
+    @property
+    def is_eta(self) -> bool:
+        return self.attribute == "eta"
+
+
+def _selectors(p: sc.Parameter) -> tuple[str, ...]:
+    return p.kind.selectors
+
+
+def valid_names(scene: sc.Scene) -> list[str]:
+    """Every request the scene accepts, without and with selectors."""
+    out = []
+    for name, p in scene.parameters().items():
+        out.append(name)
+        out += [f"{name}:{s}" for s in _selectors(p)]
+    return out
+
+
+def _unknown(request: str, scene: sc.Scene) -> ParameterError:
+    params = scene.parameters()
+    choices = valid_names(scene)
+    near = difflib.get_close_matches(request, choices, n=1, cutoff=0.6)
+    hint = f"; did you mean {near[0]!r}?" if near else ""
+    listed = ", ".join(params) if params else "(none)"
+    return ParameterError(f"unknown parameter {request!r}{hint} valid parameters of this "
+                          f"scene: {listed} (vec3 take :x :y :z, rgb :r :g :b :grey)")
+
+
+def _is_unit(scene: sc.Scene, p: sc.Parameter) -> bool:
+    if not p.owner or p.owner == "camera":
+        return False
+    item = scene.owner(p.owner)
+    spec = sc.schema(type(item)).get(p.attribute)
+    return bool(spec is not None and spec.unit)
+
+
+def _split(request: str) -> tuple[str, str]:
+    name, _, selector = request.partition(":")
+    return name, selector
+
+
+def resolve(scene: sc.Scene, requests: Sequence[str] | str,
+            bounds: Mapping[str, tuple[float | None, float | None]] | None = None
+            ) -> tuple[FitParameter, ...]:
+    """Turn parameter requests into fitted scalars (see the module docstring).
+
+    Args:
+        scene: the scene whose parameters are fitted.
+        requests: names such as ``"glass.eta"``, ``"sphere0.center"``, ``"mirror.kr:grey"``.
+        bounds: optional ``{name: (lo, hi)}`` replacing default bounds; ``name`` is a
+            request or a fitted scalar's name; ``None`` leaves a side open.
+
+    Raises:
+        ParameterError: an unknown name (the message lists the valid ones and suggests
+            the nearest), a selector the value does not have, a parameter requested
+            twice, a material no object uses, or bad bounds.
+    """
+    if isinstance(requests, str):
+        requests = [requests]
+    requests = [str(r).strip() for r in requests]
+    if not requests:
+        raise ParameterError("no parameters to fit; name at least one, e.g. glass.eta")
+    table = scene.parameters()
+    used = {o.material for o in scene.objects}
+    out: list[FitParameter] = []
+    for request in requests:
+        name, selector = _split(request)
+        p = table.get(name)
+        if p is None:
+            raise _unknown(request, scene)
+        if p.owner and p.owner != "camera" and isinstance(scene.owner(p.owner),
+                                                            sc.MATERIAL_CLASSES):
+            if p.owner not in used:
+                raise ParameterError(f"{request}: no object uses material {p.owner!r}, so "
+                                     f"no image can constrain it")
+        out += _expand(scene, p, request, selector)
+    _check_overlap(out)
+    return tuple(_apply_bounds(out, bounds or {}, requests))
+
+
+def _expand(scene: sc.Scene, p: sc.Parameter, request: str,
+            selector: str) -> list[FitParameter]:
+    lo, hi = p.bounds.lo, p.bounds.hi
+    selectors = _selectors(p)
+    unit = _is_unit(scene, p)
+
+    def one(label: str, components: tuple[int, ...]) -> FitParameter:
+        return FitParameter(label, p.name, components, lo, hi, p.attribute, p.kind.name, unit)
+
+    if not selectors:
+        if selector:
+            raise ParameterError(f"{request!r}: {p.name} is a single number; it takes no "
+                                 f"selector")
+        return [one(p.name, ())]
+    if not selector:
+        axes = [i for i in range(3)]
+        if unit:  # a direction: hold its largest component, fit the other two
+            largest = max(range(3), key=lambda i: (abs(p.value[i]), -i))
+            axes.remove(largest)
+        return [one(f"{p.name}:{selectors[i]}", (i,)) for i in axes]
+    if selector == "grey" and p.kind.name == "rgb":
+        return [one(f"{p.name}:grey", (0, 1, 2))]
+    if selector in selectors[:3]:
+        i = selectors.index(selector)
+        return [one(f"{p.name}:{selector}", (i,))]
+    raise ParameterError(f"{request!r}: unknown selector {selector!r} for {p.name} "
+                         f"({p.kind.name}); use one of "
+                         f"{', '.join(':' + s for s in selectors)}")
+
+
+def _check_overlap(params: list[FitParameter]) -> None:
+    seen: dict[tuple[str, int], str] = {}
+    for q in params:
+        for c in q.components or (-1,):
+            other = seen.get((q.source, c))
+            if other is not None:
+                raise ParameterError(f"parameter {q.name} overlaps {other}; fit each value once")
+            seen[(q.source, c)] = q.name
+
+
+def _apply_bounds(params: list[FitParameter],
+                  bounds: Mapping[str, tuple[float | None, float | None]],
+                  requests: Sequence[str]) -> list[FitParameter]:
+    known = {q.name for q in params} | {q.source for q in params} | set(requests)
+    for name in bounds:
+        if name not in known:
+            raise ParameterError(f"bounds given for {name!r}, which is not fitted; fitted: "
+                                 f"{', '.join(q.name for q in params)}")
+    out = []
+    for q in params:
+        b = bounds.get(q.name, bounds.get(q.source))
+        if b is None:
+            out.append(q)
+            continue
+        try:
+            lo, hi = b
+            lo = -_INF if lo is None else float(lo)
+            hi = _INF if hi is None else float(hi)
+        except (TypeError, ValueError):
+            raise ParameterError(f"bounds for {q.name} must be (lo, hi), not {b!r}") from None
+        if math.isnan(lo) or math.isnan(hi) or not lo < hi:
+            raise ParameterError(f"bounds for {q.name} must have lo < hi, not ({lo}, {hi})")
+        out.append(FitParameter(q.name, q.source, q.components, lo, hi, q.attribute,
+                                q.kind, q.unit))
+    return out
+
+
+def _component_value(value: Sequence[float], q: FitParameter) -> float:
+    if not q.components:
+        return float(value[0])
+    return float(np.mean([value[c] for c in q.components]))
+
+
+def initial_values(scene: sc.Scene, params: Sequence[FitParameter],
+                   init: Mapping[str, Any] | None = None) -> np.ndarray:
+    """Starting physical values: ``init`` (by fitted name or source name) or the scene's.
+
+    A source's init is one number (all components) or a full value (3 numbers).
+
+    Raises:
+        ParameterError: an init for a parameter that is not fitted, a value of the
+            wrong length or not finite, or one outside the parameter's bounds.
+    """
+    table = scene.parameters()
+    init = dict(init or {})
+    names = {q.name for q in params} | {q.source for q in params}
+    for name in init:
+        if name not in names:
+            raise ParameterError(f"initial value given for {name!r}, which is not fitted; "
+                                 f"fitted: {', '.join(q.name for q in params)}")
+    out = []
+    for q in params:
+        size = len(table[q.source].value)
+        if q.name in init:
+            value = _numbers(q.name, init[q.name], 1)[0]
+        elif q.source in init:
+            value = _component_value(_numbers(q.source, init[q.source], size), q)
+        else:
+            value = _inside(q, _component_value(table[q.source].value, q))
+        if not q.lo <= value <= q.hi:
+            raise ParameterError(f"initial {q.name} = {value:g} is outside its bounds "
+                                 f"[{q.lo:g}, {q.hi:g}]")
+        out.append(_inside(q, value))
+    return np.asarray(out, dtype=np.float64)
+
+
+def _numbers(name: str, value: Any, n: int) -> list[float]:
+    try:
+        arr = np.atleast_1d(np.asarray(value, dtype=np.float64)).ravel()
+    except (TypeError, ValueError):
+        raise ParameterError(f"initial value of {name} must be numbers, not {value!r}") from None
+    if arr.size == 1 and n == 3:
+        arr = np.repeat(arr, 3)
+    if arr.size != n:
+        raise ParameterError(f"initial value of {name} needs {n} number(s), not {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise ParameterError(f"initial value of {name} must be finite, not {value!r}")
+    return [float(v) for v in arr]
+
+
+def _inside(q: FitParameter, value: float) -> float:
+    """A value on a finite bound, moved slightly inside."""
+    if math.isfinite(q.lo) and math.isfinite(q.hi):
+        eps = _INSIDE * (q.hi - q.lo)
+        return min(max(value, q.lo + eps), q.hi - eps)
+    if math.isfinite(q.lo):
+        return max(value, q.lo + _INSIDE * max(1.0, abs(q.lo)))
+    if math.isfinite(q.hi):
+        return min(value, q.hi - _INSIDE * max(1.0, abs(q.hi)))
+    return value
+
+
+def scene_values(scene: sc.Scene, params: Sequence[FitParameter],
+                 theta: Sequence[float]) -> dict[str, Any]:
+    """``{source: full value}`` for :meth:`Scene.with_values` with the fitted scalars at θ."""
+    table = scene.parameters()
+    values: dict[str, list[float]] = {}
+    for q, t in zip(params, theta, strict=True):
+        v = values.setdefault(q.source, list(table[q.source].value))
+        for c in q.components or (0,):
+            v[c] = float(t)
+    return {k: (v[0] if len(v) == 1 else tuple(v)) for k, v in values.items()}
+
+
+# -- reparameterisation ---------------------------------------------------------------------
+
+
+def to_physical(u: np.ndarray, params: Sequence[FitParameter]) -> np.ndarray:
+    """Physical values from unconstrained ``u``."""
+    out = np.empty(len(params))
+    for i, (ui, q) in enumerate(zip(np.asarray(u, dtype=np.float64), params, strict=True)):
+        if math.isfinite(q.lo) and math.isfinite(q.hi):
+            out[i] = q.lo + (q.hi - q.lo) * _sigmoid(ui)
+        elif math.isfinite(q.lo):
+            out[i] = q.lo + _softplus(ui)
+        elif math.isfinite(q.hi):
+            out[i] = q.hi - _softplus(-ui)
+        else:
+            out[i] = ui
+    return out
+
+
+def to_unconstrained(x: np.ndarray, params: Sequence[FitParameter]) -> np.ndarray:
+    """The inverse of :func:`to_physical` (values strictly inside their bounds)."""
+    out = np.empty(len(params))
+    for i, (xi, q) in enumerate(zip(np.asarray(x, dtype=np.float64), params, strict=True)):
+        if math.isfinite(q.lo) and math.isfinite(q.hi):
+            # a value the sigmoid rounded onto its bound stays a finite u
+            t = min(max((xi - q.lo) / (q.hi - q.lo), 1e-15), 1 - 1e-15)
+            out[i] = math.log(t) - math.log1p(-t)
+        elif math.isfinite(q.lo):
+            out[i] = _softplus_inv(max(xi - q.lo, 1e-300))
+        elif math.isfinite(q.hi):
+            out[i] = -_softplus_inv(max(q.hi - xi, 1e-300))
+        else:
+            out[i] = xi
+    return out
+
+
+def derivative(u: np.ndarray, params: Sequence[FitParameter]) -> np.ndarray:
+    """dθ/du of :func:`to_physical` at ``u``."""
+    out = np.empty(len(params))
+    for i, (ui, q) in enumerate(zip(np.asarray(u, dtype=np.float64), params, strict=True)):
+        if math.isfinite(q.lo) and math.isfinite(q.hi):
+            s = _sigmoid(ui)
+            out[i] = (q.hi - q.lo) * s * (1 - s)
+        elif math.isfinite(q.lo):
+            out[i] = _sigmoid(ui)
+        elif math.isfinite(q.hi):
+            out[i] = _sigmoid(-ui)
+        else:
+            out[i] = 1.0
+    return out
+
+
+def _sigmoid(u: float) -> float:
+    return 0.5 * (math.tanh(0.5 * u) + 1.0)
+
+
+def _softplus(u: float) -> float:
+    return float(np.logaddexp(u, 0.0))
+
+
+def _softplus_inv(y: float) -> float:
+    # log(exp(y) − 1), stable for small and large y
+    return y + math.log(-math.expm1(-y)) if y < 30 else y

@@ -1,0 +1,225 @@
+"""The residual of a fit: solver coordinates y → robust, masked residuals and their Jacobian.
+
+The unknowns are v = (u, [log gain]) — u the unconstrained fitted parameters
+(:mod:`rtfit.fitting._params`), the log of the exposure gain when it is free — and
+the solver sees y = D ⊙ v with a fixed diagonal D that gives every Jacobian column
+the same norm at the start (so Levenberg–Marquardt's damping λI treats the
+parameters alike). The residual on the used values (mask, not saturated) is
+ψ(w · (g · render(θ) − target)) with ψ the robust loss (``l2``: ψ(r) = r); its
+Jacobian is the chain rule through ψ, the gain and the reparameterisation, all on
+the host in float64.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtfit.fitting._model import RenderModel
+from rtfit.fitting._params import FitParameter, derivative, to_physical, to_unconstrained
+from rtfit.fitting._solve import Linearization, compress
+
+# column norms of the Jacobian in y at the start
+PRECONDITION = 10.0
+
+
+def psi(r: np.ndarray, loss: str, delta: float) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals whose half sum of squares is the loss, ½Σψ(r)² = Σρ(r), and dψ/dr.
+
+    l2: ρ = r²/2. huber: ρ = r²/2 for |r| ≤ δ, δ|r| − δ²/2 beyond. cauchy:
+    ρ = δ²/2 · log(1 + (r/δ)²). ψ keeps the sign of r and is smooth at 0.
+    """
+    r = np.asarray(r, dtype=np.float64)
+    if loss == "l2":
+        return r, np.ones_like(r)
+    a = np.abs(r)
+    if loss == "huber":
+        big = a > delta
+        root = np.sqrt(np.where(big, 2 * delta * a - delta * delta, 1.0))
+        return (np.where(big, np.sign(r) * root, r),
+                np.where(big, delta / root, 1.0))
+    x2 = (r / delta) ** 2
+    small = x2 < 1e-8
+    log = np.log1p(np.where(small, 1.0, x2))
+    root = np.sqrt(log)
+    value = np.where(small, r * (1 - x2 / 4), np.sign(r) * delta * root)
+    slope = np.where(small, 1 - 0.75 * x2, (a / delta) / (np.where(small, 1.0, root)
+                                                         * (1 + x2)))
+    return value, slope
+
+
+def loss_value(r: np.ndarray, loss: str, delta: float) -> float:
+    """½Σψ(r)² of raw residuals r."""
+    value, _ = psi(r, loss, delta)
+    return 0.5 * float(value @ value)
+
+
+@dataclass(frozen=True, eq=False)
+class Residual:
+    """The residual of one level of a fit (see the module docstring).
+
+    Attributes:
+        model: the render model.
+        params: the fitted scalars.
+        target: the used target values (flat, float64).
+        used: indices of the used values in the flat (H·W·3) image.
+        free_gain: whether a log gain follows the parameters in v.
+        loss, delta: the robust loss and its scale.
+        scale: the preconditioning D of y = D ⊙ v.
+    """
+
+    model: RenderModel
+    params: tuple[FitParameter, ...]
+    target: np.ndarray
+    used: np.ndarray
+    free_gain: bool
+    loss: str
+    delta: float
+    scale: np.ndarray
+
+    @property
+    def p(self) -> int:
+        return len(self.params)
+
+    @property
+    def q(self) -> int:
+        return self.p + (1 if self.free_gain else 0)
+
+    @property
+    def n(self) -> int:
+        return int(self.used.size)
+
+    # -- coordinates --------------------------------------------------------------------
+
+    def split(self, y: np.ndarray) -> tuple[np.ndarray, float]:
+        """Physical θ and the log gain at y."""
+        v = np.asarray(y, dtype=np.float64) / self.scale
+        theta = to_physical(v[:self.p], self.params)
+        return theta, (float(v[self.p]) if self.free_gain else 0.0)
+
+    def y_of(self, theta: np.ndarray, log_gain: float = 0.0) -> np.ndarray:
+        u = to_unconstrained(theta, self.params)
+        v = np.concatenate([u, [log_gain]]) if self.free_gain else u
+        return v * self.scale
+
+    def with_scale(self, scale: np.ndarray) -> Residual:
+        return Residual(self.model, self.params, self.target, self.used, self.free_gain,
+                        self.loss, self.delta, np.asarray(scale, dtype=np.float64))
+
+    def preconditioned(self, theta: np.ndarray, log_gain: float) -> Residual:
+        """This residual with D set so that every column of ∂r/∂y has norm PRECONDITION at
+        (θ, log gain) (1 where a column is zero or not finite)."""
+        unit = self.with_scale(np.ones(self.q))
+        jac = unit.linearize(unit.y_of(theta, log_gain)).jacobian
+        norms = np.linalg.norm(jac, axis=0) / PRECONDITION
+        return self.with_scale(np.where(np.isfinite(norms) & (norms > 0), norms, 1.0))
+
+    # -- evaluations --------------------------------------------------------------------
+
+    def raw(self, image: np.ndarray, log_gain: float) -> np.ndarray:
+        """g · render − target on the used values."""
+        return math.exp(log_gain) * image[self.used] - self.target
+
+    def _patterns(self, y: np.ndarray, jacobians: bool
+                  ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]] | None:
+        """ψ, dψ/dr and (with ``jacobians``) ∂ψ/∂y for each of the model's patterns."""
+        theta, log_gain = self.split(y)
+        try:
+            images = self.model.pattern_images(theta)
+            jacs = self.model.pattern_jacobians(theta) if jacobians else []
+        except Exception as exc:  # noqa: BLE001 (a failed render is a non-finite point)
+            self.model._record(exc)
+            return None
+        gain = math.exp(log_gain)
+        values, slopes, cols = [], [], []
+        v = np.asarray(y, dtype=np.float64) / self.scale
+        chain = derivative(v[:self.p], self.params)
+        for k, image in enumerate(images):
+            value, slope = psi(self.raw(image, log_gain), self.loss, self.delta)
+            values.append(value)
+            slopes.append(slope)
+            if jacobians:
+                c = gain * jacs[k][self.used] * chain
+                if self.free_gain:
+                    c = np.concatenate([c, (gain * image[self.used])[:, None]], axis=1)
+                cols.append(slope[:, None] * c / self.scale)
+        return values, slopes, cols
+
+    @staticmethod
+    def _loss(values: list[np.ndarray]) -> float:
+        """½‖mean ψ‖², less the part the patterns' own spread adds to it: an unbiased
+        estimate of the loss of the model's expectation (the render with infinitely many
+        samples). A finite sample pattern adds its variance to every value's squared
+        residual; that variance changes with the parameters, so left in, it pulls the
+        minimum towards parameters that render with less sampling noise."""
+        mean = np.mean(values, axis=0)
+        loss = 0.5 * float(mean @ mean)
+        k = len(values)
+        if k > 1:
+            loss -= 0.5 * float(np.sum(np.var(values, axis=0, ddof=1))) / k
+        return loss
+
+    def evaluate(self, y: np.ndarray) -> float:
+        """The loss at y (NaN when the render fails)."""
+        out = self._patterns(y, jacobians=False)
+        return math.nan if out is None else self._loss(out[0])
+
+    def linearize(self, y: np.ndarray) -> Linearization:
+        """The loss, its gradient and the Gauss–Newton matrix at y (all debiased for the
+        patterns' spread, see :meth:`_loss`), with the mean residual and Jacobian."""
+        out = self._patterns(y, jacobians=True)
+        if out is None:
+            nan = np.full((self.n, self.q), np.nan)
+            return compress(np.full(self.n, np.nan), nan)
+        values, _, cols = out
+        r = np.mean(values, axis=0)
+        jac = np.mean(cols, axis=0)
+        gradient = jac.T @ r
+        k = len(values)
+        if k > 1:  # the gradient of the spread term of the loss
+            spread = sum((c - jac).T @ (v - r) for c, v in zip(cols, values, strict=True))
+            gradient = gradient - spread / (k * (k - 1))
+        return compress(r, jac, gradient, self._loss(values))
+
+    def with_model(self, model: RenderModel) -> Residual:
+        return Residual(model, self.params, self.target, self.used, self.free_gain,
+                        self.loss, self.delta, self.scale)
+
+    def pattern_jacobians(self, y: np.ndarray) -> list[np.ndarray]:
+        """∂ψ/∂y of each of the model's sample patterns alone."""
+        out = self._patterns(y, jacobians=True)
+        return [] if out is None else out[2]
+
+    def below(self, y_a: np.ndarray, y_b: np.ndarray, xtol: float, gain: bool = True) -> bool:
+        """Whether y_a → y_b moves every parameter by less than ``xtol`` of its FD step
+        (and, with ``gain``, the gain by less than ``xtol`` of a percent)."""
+        t_a, g_a = self.split(y_a)
+        t_b, g_b = self.split(y_b)
+        ok = bool(np.all(np.abs(t_b - t_a) <= xtol * self.model.steps))
+        return ok and (not gain or abs(g_b - g_a) <= xtol * 1e-2)
+
+
+def best_log_gain(image: np.ndarray, target: np.ndarray) -> float:
+    """log of the least-squares gain ⟨I, T⟩/⟨I, I⟩ (0 when undefined)."""
+    ok = np.isfinite(image) & np.isfinite(target)
+    num = float(np.dot(image[ok], target[ok]))
+    den = float(np.dot(image[ok], image[ok]))
+    if den <= 0 or num <= 0:
+        return 0.0
+    return math.log(num / den)
+
+
+def used_indices(mask: np.ndarray, exclude: np.ndarray | None = None) -> np.ndarray:
+    """Flat indices of the used values: (H, W) mask, repeated over channels, minus
+    ``exclude`` (H, W, 3)."""
+    keep = np.repeat(mask[:, :, None], 3, axis=2)
+    if exclude is not None:
+        keep = keep & ~exclude
+    return np.flatnonzero(keep.reshape(-1))
+
+
+def sequence_names(params: Sequence[FitParameter], free_gain: bool) -> tuple[str, ...]:
+    return tuple(q.name for q in params) + (("exposure",) if free_gain else ())

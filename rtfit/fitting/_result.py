@@ -1,0 +1,223 @@
+"""What a fit returns: :class:`FitResult` (immutable) and the progress record :class:`FitStep`."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rtfit import scene as sc
+from rtfit.fitting._diagnose import Diagnostics
+
+#: What ``FitResult.status`` can be.
+STATUSES = ("converged", "stalled", "max_steps", "nonfinite", "unidentifiable")
+
+
+@dataclass(frozen=True)
+class FitStep:
+    """What the ``progress`` callback of :func:`rtfit.fit` receives after each solver step.
+
+    Attributes:
+        stage: ``"coarse"`` or ``"final"`` (the resolution being fitted) or ``"scan"``.
+        step: the step number within the stage (1, 2, …).
+        cost: the loss at the last accepted point.
+        values: ``name -> value`` at the last accepted point.
+        exposure: the gain there (None when the exposure is fixed).
+        accepted: whether this step moved to a new point.
+        seconds: time since the fit started.
+        renders: renders made so far (all stages).
+    """
+
+    stage: str
+    step: int
+    cost: float
+    values: Mapping[str, float]
+    exposure: float | None
+    accepted: bool
+    seconds: float
+    renders: int
+
+
+@dataclass(frozen=True, eq=False)
+class FitResult:
+    """The outcome of :func:`rtfit.fit` (immutable; arrays are read-only).
+
+    Attributes:
+        names: fitted parameter names, in order (``glass.eta``, ``sphere0.center:x`` …);
+            each is a valid ``params`` entry.
+        estimates: ``name -> value``; ``result[name]`` is the same.
+        stderr: ``name -> standard error`` (noise, correlated residuals and the
+            model's own sampling error together; NaN when undefined).
+        stderr_noise, stderr_model: its two parts (``name -> value``).
+        steps_px: ``name -> stderr`` in units of the parameter's FD step, which moves
+            edges by about a pixel: how strongly the image pins it down.
+        initial: ``name -> starting value`` (before any scan).
+        exposure, exposure_stderr: the gain on the render (1.0 and None when fixed).
+        matrix_names: rows and columns of ``covariance`` and ``correlation``.
+        covariance, correlation: of the estimates (exposure as a gain).
+        condition_number: of the column-normalised JᵀJ (large: parameters trade off).
+        unconstrained: names the image does not constrain (no visible effect).
+        degenerate: pairs ``(a, b, ρ)`` the image does not separate (|ρ| > 0.999).
+        converged: True for a minimum actually reached (see :mod:`rtfit.fitting._solve`).
+        status: one of :data:`STATUSES`.
+        message: the status in words.
+        steps: solver steps taken (all stages); accepted: steps that moved.
+        renders: renders made (Jacobians, scans and error bars included).
+        seconds: wall time of the whole fit; timing: its split (``imports``,
+            ``setup``, ``compile``, ``renders``, ``solver``, ``statistics``,
+            ``diagnostics``).
+        cost: the loss at the start and after each accepted step.
+        final_cost: the loss at the solution; rms: RMS of the residual there.
+        render: the final render (H, W, 3), linear, before the exposure gain (the
+            average of the sample patterns used for the error bars).
+        residual: ``exposure · render − target`` (H, W, 3); zero where not used.
+        mask: the (H, W) pixels used (all channels of a pixel may still be left out
+            where saturated).
+        scene: the scene with the fitted values (start a next fit from it).
+        diagnostics: noise, residual structure, suggestions
+            (:class:`~rtfit.fitting.Diagnostics`), or None.
+        scan: ``name -> ((value, loss), …)`` for each parameter that was scanned.
+        settings: what the fit used (solver, jacobian, loss, fresnel, spp, size, …).
+        warnings: the warnings given, as text.
+    """
+
+    names: tuple[str, ...]
+    estimates: Mapping[str, float]
+    stderr: Mapping[str, float]
+    stderr_noise: Mapping[str, float]
+    stderr_model: Mapping[str, float]
+    steps_px: Mapping[str, float]
+    initial: Mapping[str, float]
+    exposure: float
+    exposure_stderr: float | None
+    matrix_names: tuple[str, ...]
+    covariance: np.ndarray
+    correlation: np.ndarray
+    condition_number: float
+    unconstrained: tuple[str, ...]
+    degenerate: tuple[tuple[str, str, float], ...]
+    converged: bool
+    status: str
+    message: str
+    steps: int
+    accepted: int
+    renders: int
+    seconds: float
+    timing: Mapping[str, float]
+    cost: tuple[float, ...]
+    final_cost: float
+    rms: float
+    render: np.ndarray = field(repr=False)
+    residual: np.ndarray = field(repr=False)
+    mask: np.ndarray = field(repr=False)
+    scene: sc.Scene | None = field(repr=False, default=None)
+    diagnostics: Diagnostics | None = field(repr=False, default=None)
+    scan: Mapping[str, tuple[tuple[float, float], ...]] = field(repr=False, default_factory=dict)
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+    def __getitem__(self, name: str) -> float:
+        return self.estimates[name]
+
+    @property
+    def identifiable(self) -> bool:
+        """True when the image constrains every parameter and separates every pair."""
+        return not self.unconstrained and not self.degenerate and \
+            self.status != "unidentifiable"
+
+    @property
+    def ok(self) -> bool:
+        """Converged and identifiable: an answer to use."""
+        return self.converged and self.identifiable
+
+    def summary(self) -> str:
+        """A table ``name  estimate  ± stderr`` with its parts, the notable correlations
+        and the status."""
+        rows = [(n, self.estimates[n], self.stderr[n], self.stderr_noise[n],
+                 self.stderr_model[n], self.steps_px.get(n, math.nan)) for n in self.names]
+        if self.exposure_stderr is not None:
+            rows.append(("exposure", self.exposure, self.exposure_stderr,
+                         self.stderr_noise.get("exposure", math.nan),
+                         self.stderr_model.get("exposure", math.nan), math.nan))
+        width = max(len(r[0]) for r in rows)
+        lines = [f"{'parameter':<{width}}  {'estimate':>12}  {'± stderr':>11}  "
+                 f"{'(noise':>9}  {'model)':>9}  {'± pixels':>8}"]
+        for name, value, err, noise, model, px in rows:
+            px_text = f"{px:8.2g}" if math.isfinite(px) else f"{'':8}"
+            lines.append(f"{name:<{width}}  {value:12.6f}  ± {err:9.3g}  {noise:9.2g}  "
+                         f"{model:9.2g}  {px_text}")
+        corr = [(a, b, r) for a, b, r in self._pairs() if abs(r) > 0.5]
+        if corr:
+            lines.append("correlated: " + "; ".join(f"{a} and {b} ρ = {r:+.3f}"
+                                                    for a, b, r in corr[:6]))
+        if self.unconstrained:
+            lines.append(f"not constrained by the image: {', '.join(self.unconstrained)}")
+        for a, b, r in self.degenerate:
+            lines.append(f"not separately constrained: {a} and {b} (ρ = {r:+.5f})")
+        state = "converged" if self.converged else f"NOT converged ({self.status})"
+        lines.append(f"{state}: {self.steps} steps ({self.accepted} accepted), "
+                     f"{self.renders} renders, {self.seconds:.2f} s, rms residual "
+                     f"{self.rms:.3g}")
+        if self.diagnostics is not None and math.isfinite(self.diagnostics.expected):
+            d = self.diagnostics
+            lines.append(f"noise {d.expected:.2g} expected (target {d.noise:.2g}, model "
+                         f"{d.model_noise:.2g}): residual/noise {d.ratio:.2f}")
+        return "\n".join(lines)
+
+    def _pairs(self) -> list[tuple[str, str, float]]:
+        out = []
+        names = self.matrix_names
+        for a in range(len(names)):
+            for b in range(a + 1, len(names)):
+                value = float(self.correlation[a, b])
+                if math.isfinite(value):
+                    out.append((names[a], names[b], value))
+        return sorted(out, key=lambda t: -abs(t[2]))
+
+    def to_json(self) -> dict[str, Any]:
+        """The result as JSON-ready data (the ``rtfit fit --json`` layout)."""
+        return {
+            "params": {n: {"value": _num(self.estimates[n]), "stderr": _num(self.stderr[n]),
+                           "stderr_noise": _num(self.stderr_noise[n]),
+                           "stderr_model": _num(self.stderr_model[n]),
+                           "stderr_pixels": _num(self.steps_px.get(n, math.nan)),
+                           "initial": _num(self.initial[n])} for n in self.names},
+            "exposure": _num(self.exposure),
+            "exposure_stderr": None if self.exposure_stderr is None
+            else _num(self.exposure_stderr),
+            "converged": bool(self.converged),
+            "identifiable": bool(self.identifiable),
+            "status": self.status,
+            "message": self.message,
+            "steps": int(self.steps),
+            "accepted": int(self.accepted),
+            "renders": int(self.renders),
+            "seconds": _num(self.seconds),
+            "timing": {k: _num(v) for k, v in self.timing.items()},
+            "cost": [_num(c) for c in self.cost],
+            "final_cost": _num(self.final_cost),
+            "rms": _num(self.rms),
+            "correlation": {"names": list(self.matrix_names),
+                            "matrix": [[_num(v) for v in row] for row in self.correlation]},
+            "condition_number": _num(self.condition_number),
+            "unconstrained": list(self.unconstrained),
+            "degenerate": [{"a": a, "b": b, "correlation": _num(r)}
+                           for a, b, r in self.degenerate],
+            "diagnostics": None if self.diagnostics is None else self.diagnostics.to_json(),
+            "settings": dict(self.settings),
+            "warnings": list(self.warnings),
+        }
+
+
+def _num(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, copy=True)
+    a.setflags(write=False)
+    return a

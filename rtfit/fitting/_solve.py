@@ -1,0 +1,572 @@
+"""The solvers of a fit: optimistix objects driven step by step, and honest termination.
+
+Renders happen on the host, so the JAX side never calls back into them. Each
+optimistix step evaluates its function (and, for Gauss–Newton-type solvers, its
+Jacobian) at one point, the state's ``y_eval``. The driver renders the residual r
+and the Jacobian J there first and hands the step the same information in compact
+form: with the thin QR factorisation J = QR, the q+1 numbers ρ = (Qᵀr, ‖r − QQᵀr‖)
+and R make ``fn(y) = ρ + [R; 0](y − y_eval)`` a function whose value and Jacobian at
+``y_eval`` give exactly the loss ½‖r‖², the gradient Jᵀr and the Gauss–Newton
+matrix JᵀJ that the full residual gives. The jitted steps are therefore tiny, do not
+depend on the image size, contain no host callbacks (so JAX's persistent
+compilation cache can keep them), and the solver objects are optimistix's own.
+
+A Gauss–Newton-type or quasi-Newton step uses the Jacobian of a trial point only if
+it accepts the point, so the driver first runs the step with the loss alone; only
+when that step accepts does it render the Jacobian and run the step again.
+
+Termination (:func:`solve`): a fit has *converged* when, at the last accepted
+point, the Gauss–Newton model predicts that the rest of the way to its minimum is
+below ``gtol`` standard errors, the last accepted step was below ``stol`` standard
+errors, and the point was reached by an accepted step (or the start already passed
+both tests). A trust region that collapses before that, or a run of rejected steps,
+is a *stall*; a step budget that runs out is ``max_steps``; a non-finite residual at
+the start is ``nonfinite``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pathlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rtfit import modes
+from rtfit.errors import ParameterError
+
+# optimistix's own Cauchy test would need every residual to settle; its tolerances are
+# kept tiny, and the statistical tests in `solve` end the solve instead
+RTOL = 1e-10
+ATOL = 1e-12
+# Levenberg–Marquardt damping floor, relative to the mean diagonal of JᵀJ
+DAMPING_FLOOR = 1e-2
+ADAM_LEARNING_RATE = 0.02
+# a run of this many rejected steps is a stall
+MAX_REJECTIONS = 12
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """When a solve ends, in units of the standard error σ at the current point.
+
+    Attributes:
+        gtol: the Gauss–Newton step still predicted must be below √gtol standard errors
+            (the fit then takes that last step itself, averaged over sample patterns).
+        stol: the last accepted step must be below √stol standard errors.
+        xtol: a proposed step below ``xtol`` of every parameter's FD step is no move at
+            all (the trust region has collapsed).
+    """
+
+    gtol: float = 0.25
+    stol: float = 1.0
+    xtol: float = 1e-4
+    #: after a trust-region collapse: the point counts as a minimum when the model's
+    #: minimum lies within √ctol standard errors (on the fine staircase of a sample
+    #: pattern no smaller step lowers the loss)
+    ctol: float = 9.0
+    #: a solver that accepts every step (Gauss–Newton) is stopped when the loss rises this
+    #: many σ² above the best point seen (it is then not settling), None: never
+    rise: float | None = None
+
+
+def cache_directory() -> pathlib.Path | None:
+    """Where JAX's persistent compilation cache keeps rtfit's compiled solver steps:
+    ``$RTFIT_CACHE_DIR`` or the user's cache directory (``$XDG_CACHE_HOME/rtfit`` or
+    ``~/.cache/rtfit``), ``jax`` inside it; None when ``RTFIT_CACHE_DIR`` is empty."""
+    root = os.environ.get("RTFIT_CACHE_DIR")
+    if root == "":
+        return None
+    if root is None:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"),
+                                                                 ".cache")
+        root = os.path.join(base, "rtfit")
+    return pathlib.Path(root) / "jax"
+
+
+def configure_cache() -> None:
+    """Switch JAX's persistent compilation cache on (unless the user configured one):
+    a later process loads the solver steps instead of compiling them."""
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return
+    path = cache_directory()
+    if path is None:
+        return
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return  # no cache: compile every time
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+# -- solvers ------------------------------------------------------------------------------
+
+_lm_class: Any = None
+_solvers: dict[str, Any] = {}
+
+
+def _define_lm() -> Any:
+    import jax.numpy as jnp
+    import lineax as lx
+    import optimistix as optx
+
+    class _FlooredTrustRegion(optx.ClassicalTrustRegion):
+        """optimistix's trust region, with the LM damping kept above a floor."""
+
+        def step(self, first_step, y, y_eval, f_info, f_eval_info, state):  # noqa: ANN001, ANN201
+            step_size, accept, result, new_state = super().step(
+                first_step, y, y_eval, f_info, f_eval_info, state)
+            jac = jnp.where(accept, f_eval_info.jac.as_matrix(), f_info.jac.as_matrix())
+            scale = jnp.mean(jnp.sum(jac * jac, axis=0))
+            ceiling = jnp.where(scale > 0, 1.0 / (DAMPING_FLOOR * scale), jnp.inf)
+            step_size = jnp.minimum(step_size, ceiling)
+            return step_size, accept, result, type(new_state)(step_size=step_size)
+
+    class LevenbergMarquardt(optx.AbstractGaussNewton):
+        """Levenberg–Marquardt: optimistix's ``DampedNewtonDescent`` and
+        ``ClassicalTrustRegion``, with the damping λ kept ≥ ``DAMPING_FLOOR`` · mean
+        diag(JᵀJ) (without the floor a run of accepted steps shrinks λ so far that the
+        rejections near a staircase minimum take many steps to have any effect)."""
+
+        rtol: float
+        atol: float
+        norm: Callable[[Any], Any]
+        descent: optx.DampedNewtonDescent
+        search: _FlooredTrustRegion
+        verbose: Callable[..., None]
+
+        def __init__(self, rtol: float, atol: float):
+            self.rtol = rtol
+            self.atol = atol
+            self.norm = optx.rms_norm
+            self.descent = optx.DampedNewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
+            self.search = _FlooredTrustRegion()
+            self.verbose = _quiet
+
+    return LevenbergMarquardt
+
+
+def _quiet(**kwargs: Any) -> None:
+    """optimistix's ``verbose`` hook: rtfit reports progress itself."""
+
+
+def make_solver(solver: Any) -> tuple[Any, str]:
+    """An optimistix solver object and its name, from a name (:data:`rtfit.modes.SOLVERS`)
+    or a solver object (any ``optimistix.AbstractLeastSquaresSolver`` or
+    ``AbstractMinimiser``; its tolerances are its own)."""
+    import optimistix as optx
+
+    if solver is None:
+        solver = "lm"
+    if not isinstance(solver, str):
+        if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
+            raise ParameterError(f"solver must be one of {', '.join(modes.SOLVERS)} or an "
+                                 f"optimistix least-squares solver or minimiser, not {solver!r}")
+        return solver, type(solver).__name__
+    name = modes.check("solver", solver, modes.SOLVERS, ParameterError)
+    if name not in _solvers:  # one object per name: its jitted steps are reused
+        _solvers[name] = _new_solver(name)
+    return _solvers[name], name
+
+
+def _new_solver(name: str) -> Any:
+    import lineax as lx
+    import optimistix as optx
+
+    global _lm_class
+    if name == "lm":
+        if _lm_class is None:
+            _lm_class = _define_lm()
+        return _lm_class(RTOL, ATOL)
+    if name == "gauss-newton":
+        return optx.GaussNewton(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
+    if name == "dogleg":
+        return optx.Dogleg(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
+    if name == "bfgs":
+        return optx.BFGS(RTOL, ATOL, norm=optx.rms_norm)
+    import optax
+
+    return optx.OptaxMinimiser(optax.adam(ADAM_LEARNING_RATE), RTOL, ATOL, norm=optx.rms_norm)
+
+
+def _lazy(solver: Any) -> bool:
+    """Solvers whose step uses a trial point's Jacobian only if the step accepts it."""
+    import optimistix as optx
+
+    return isinstance(solver, optx.AbstractGaussNewton | optx.AbstractQuasiNewton)
+
+
+def _least_squares(solver: Any) -> bool:
+    import optimistix as optx
+
+    return isinstance(solver, optx.AbstractLeastSquaresSolver)
+
+
+# -- the compact problem on the JAX side ----------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Linearization:
+    """The residual at a point in the compact form the jitted steps take.
+
+    With the thin QR factorisation J = QR of the (n × q) Jacobian, ``rho`` = (ρ, ρ₊)
+    and ``big`` = [R; 0] satisfy ½‖rho‖² = ``loss``, bigᵀrho = the gradient and
+    bigᵀbig = JᵀJ; ``fn(y) = rho + big (y − y_eval)`` then has the loss, gradient and
+    Gauss–Newton matrix of the full residual at ``y_eval``.
+
+    Attributes:
+        loss: the loss at the point.
+        rho, big: see above.
+        n: the number of residuals (for the noise variance σ² = 2·loss/(n − q)).
+        residual, jacobian: r and J themselves (for statistics), or None.
+    """
+
+    loss: float
+    rho: np.ndarray
+    big: np.ndarray
+    n: int
+    residual: np.ndarray | None = None
+    jacobian: np.ndarray | None = None
+
+    @property
+    def q(self) -> int:
+        return int(self.big.shape[1])
+
+    @property
+    def finite(self) -> bool:
+        return bool(math.isfinite(self.loss) and np.all(np.isfinite(self.rho))
+                    and np.all(np.isfinite(self.big)))
+
+    def sigma2(self, floor: float = 0.0) -> float:
+        return max(2.0 * self.loss / max(self.n - self.q, 1), floor)
+
+    def decrement2(self) -> float:
+        """Twice the decrease the Gauss–Newton model still predicts (ρ's head, squared)."""
+        head = self.rho[:-1]
+        return float(head @ head)
+
+    def move2(self, step: np.ndarray) -> float:
+        """‖J·step‖²."""
+        m = self.big @ step
+        return float(m @ m)
+
+
+def compress(r: np.ndarray, jac: np.ndarray, gradient: np.ndarray | None = None,
+             loss: float | None = None) -> Linearization:
+    """The :class:`Linearization` of residual r with Jacobian J; ``gradient`` and ``loss``
+    replace Jᵀr and ½‖r‖² (a debiased estimate of them, say)."""
+    n, q = jac.shape
+    if n >= q:
+        _, rm = np.linalg.qr(jac)
+    else:  # fewer residuals than parameters
+        rm = np.vstack([jac, np.zeros((q - n, q))])
+    grad = jac.T @ r if gradient is None else gradient
+    value = 0.5 * float(r @ r) if loss is None else loss
+    try:
+        head = np.linalg.solve(rm.T, grad)
+    except np.linalg.LinAlgError:  # a zero column: least squares on the rest
+        head = np.linalg.lstsq(rm.T, grad, rcond=None)[0]
+    rest = math.sqrt(max(2.0 * value - float(head @ head), 0.0))
+    return Linearization(value, np.concatenate([head, [rest]]), np.vstack([rm, np.zeros((1, q))]),
+                         n, r, jac)
+
+
+def _stub(loss: float, q: int) -> tuple[np.ndarray, np.ndarray]:
+    """The loss at a trial point without its Jacobian (for the accept/reject decision)."""
+    rho = np.zeros(q + 1)
+    rho[-1] = math.sqrt(2.0 * loss)
+    return rho, np.zeros((q + 1, q))
+
+
+def _lsq_fn(y: Any, args: Any) -> tuple[Any, None]:
+    rho, big, y_eval = args
+    return rho + big @ (y - y_eval), None
+
+
+def _min_fn(y: Any, args: Any) -> tuple[Any, None]:
+    import jax.numpy as jnp
+
+    out, _ = _lsq_fn(y, args)
+    return 0.5 * jnp.sum(out * out), None
+
+
+_jitted: dict[str, Callable[..., Any]] = {}
+_statics: dict[Any, Any] = {}
+
+
+def _functions() -> dict[str, Callable[..., Any]]:
+    if _jitted:
+        return _jitted
+    import equinox as eqx
+
+    @eqx.filter_jit
+    def init(solver: Any, fn: Any, y: Any, args: Any) -> Any:
+        f_struct, aux_struct = eqx.filter_eval_shape(fn, y, args)
+        return solver.init(fn, y, args, {}, f_struct, aux_struct, frozenset())
+
+    @eqx.filter_jit
+    def step(solver: Any, fn: Any, y: Any, args: Any, state: Any) -> Any:
+        y, state, _aux = solver.step(fn, y, args, {}, state, frozenset())
+        return y, state
+
+    _jitted.update(init=init, step=step)
+    return _jitted
+
+
+def _reuse_static(solver: Any, fn: Any, state: Any) -> Any:
+    """The state with the static part (jaxprs) of the first state of this solver and shape.
+
+    A solver state holds traced jaxprs that compare by identity, so a fresh ``init``
+    would make the jitted ``step`` compile again for every solve.
+    """
+    import equinox as eqx
+    import jax
+
+    dynamic, static = eqx.partition(state, eqx.is_array)
+    shapes = tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(dynamic))
+    key = (id(solver), fn, jax.tree_util.tree_structure(dynamic), shapes)
+    cached = _statics.get(key)
+    if cached is None:
+        _statics[key] = (solver, static)  # keeps the solver alive, so its id stays unique
+        return state
+    return eqx.combine(dynamic, cached[1])
+
+
+def warm_up(solver: Any, q: int) -> None:
+    """Trace and compile ``solver``'s steps for q unknowns (what the first solve would)."""
+    import jax.numpy as jnp
+
+    funcs = _functions()
+    fn = _lsq_fn if _least_squares(solver) else _min_fn
+    y = jnp.zeros(q)
+    args = (jnp.ones(q + 1), jnp.eye(q + 1, q), y)
+    state = _reuse_static(solver, fn, funcs["init"](solver, fn, y, args))
+    funcs["step"](solver, fn, y, args, state)
+
+
+# -- the driver -----------------------------------------------------------------------------
+
+
+class Problem:
+    """What :func:`solve` needs from a residual (:class:`rtfit.fitting._residual.Residual`)."""
+
+    q: int  # unknowns
+
+    def evaluate(self, y: np.ndarray) -> float: ...  # pragma: no cover
+
+    def linearize(self, y: np.ndarray) -> Linearization: ...  # pragma: no cover
+
+    def below(self, y_a: np.ndarray, y_b: np.ndarray, xtol: float) -> bool: ...  # pragma: no cover
+
+
+@dataclass
+class Step:
+    """What the driver reports after each solver step."""
+
+    step: int
+    loss: float
+    y: np.ndarray
+    accepted: bool
+    seconds: float
+
+
+@dataclass
+class Outcome:
+    """How a solve ended.
+
+    Attributes:
+        y: the last accepted point; at: its :class:`Linearization`.
+        status: ``converged``, ``stalled``, ``max_steps`` or ``nonfinite``.
+        reason: why it ended, in words.
+        steps: solver steps taken; accepted: how many accepted a new point.
+        history: the loss at the start and at the accepted point after each step.
+        decrement: the predicted remaining step, in standard errors.
+    """
+
+    y: np.ndarray
+    status: str
+    reason: str
+    steps: int
+    accepted: int
+    history: list[float] = field(default_factory=list)
+    at: Linearization | None = None
+    decrement: float = math.nan
+    seconds: float = 0.0
+
+    @property
+    def residual(self) -> np.ndarray | None:
+        return None if self.at is None else self.at.residual
+
+    @property
+    def jacobian(self) -> np.ndarray | None:
+        return None if self.at is None else self.at.jacobian
+
+
+def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
+          tolerances: Tolerances = Tolerances(), restarts: int = 0, floor: float = 0.0,
+          limit: Callable[[np.ndarray, np.ndarray], bool] | None = None,
+          on_step: Callable[[Step], None] | None = None) -> Outcome:
+    """Minimise the loss from ``y0`` with the optimistix ``solver`` (see the module docstring).
+
+    Args:
+        problem: the residual (its ``evaluate``, ``linearize`` and ``below``).
+        y0: the start.
+        solver: an optimistix least-squares solver or minimiser.
+        max_steps: the step budget.
+        tolerances: the termination tests.
+        restarts: fresh starts of the solver allowed after a trust-region collapse that
+            followed accepted steps (with several parameters, one on a fine staircase
+            must not freeze the others).
+        floor: the smallest residual variance σ² the tests use (rounding).
+        limit: ``limit(y, y_eval)`` is False for a proposal the solve must not make (the
+            solve then ends as ``stalled``).
+        on_step: called after each step.
+    """
+    import jax.numpy as jnp
+
+    t0 = time.perf_counter()
+    funcs = _functions()
+    fn = _lsq_fn if _least_squares(solver) else _min_fn
+    lazy = _lazy(solver)
+    q = len(y0)
+    y = np.asarray(y0, dtype=np.float64)
+    here = problem.linearize(y)
+    history = [here.loss]
+    if not here.finite:
+        return Outcome(y, "nonfinite", "the residuals are not finite at the start", 0, 0,
+                       history, here, seconds=time.perf_counter() - t0)
+    failed = Linearization(1e300, np.concatenate([np.zeros(q), [math.sqrt(2e300)]]),
+                           np.zeros((q + 1, q)), here.n)
+    known: dict[bytes, tuple[float, Linearization | None]] = {y.tobytes(): (here.loss, here)}
+
+    def at(point: np.ndarray, with_jacobian: bool) -> tuple[float, Linearization | None]:
+        key = point.tobytes()
+        loss, lin = known.get(key, (None, None))
+        if loss is None or (with_jacobian and lin is None):
+            if with_jacobian:
+                lin = problem.linearize(point)
+                if not lin.finite:  # a failed trial point is a rejected one
+                    lin = failed
+                loss = lin.loss
+            else:
+                loss = problem.evaluate(point)
+                if not math.isfinite(loss):
+                    loss, lin = failed.loss, failed
+            if len(known) > 8:
+                known.pop(next(iter(known)))
+            known[key] = (loss, lin)
+        return loss, lin
+
+    def run_step(state: Any, y: np.ndarray, y_eval: np.ndarray, rho: np.ndarray,
+                 big: np.ndarray) -> tuple[np.ndarray, Any]:
+        args = (jnp.asarray(rho), jnp.asarray(big), jnp.asarray(y_eval))
+        new_y, new_state = funcs["step"](solver, fn, jnp.asarray(y), args, state)
+        return np.asarray(new_y, dtype=np.float64), new_state
+
+    def start(y: np.ndarray) -> Any:
+        args = (jnp.asarray(here.rho), jnp.asarray(here.big), jnp.asarray(y))
+        return _reuse_static(solver, fn, funcs["init"](solver, fn, jnp.asarray(y), args))
+
+    def tests(step: np.ndarray | None) -> tuple[bool, bool, float]:
+        s2 = here.sigma2(floor)
+        d2 = here.decrement2()
+        g = d2 <= tolerances.gtol * s2
+        dec = math.sqrt(d2 / s2)
+        if step is None:
+            return g, g, dec
+        return g, here.move2(step) <= tolerances.stol * s2, dec
+
+    state = start(y)
+    steps = accepted = accepted_since_start = rejections = 0
+    best = (here.loss, y, here)
+    g_ok, s_ok, dec = tests(None)
+    start_ok = g_ok
+    last_step: np.ndarray | None = None
+    while True:
+        if steps >= max_steps:
+            status, reason = "max_steps", f"the step budget ({max_steps}) ran out"
+            break
+        y_eval = np.asarray(getattr(state, "y_eval", y), dtype=np.float64)
+        if limit is not None and not limit(y, y_eval):
+            status = "stalled"
+            reason = "the next step would leave the region where the Jacobian holds"
+            break
+        loss_e, lin_e = at(y_eval, with_jacobian=not lazy)
+        new_y = new_state = None
+        if lin_e is None:  # decide on the loss alone; render the Jacobian only if accepted
+            rho, big = _stub(loss_e, q)
+            new_y, new_state = run_step(state, y, y_eval, rho, big)
+            if int(new_state.num_accepted_steps) > int(state.num_accepted_steps):
+                new_y = new_state = None
+                loss_e, lin_e = at(y_eval, with_jacobian=True)
+        if new_state is None:
+            new_y, new_state = run_step(state, y, y_eval, lin_e.rho, lin_e.big)
+        steps += 1
+        moved = not np.array_equal(new_y, y)
+        if moved:
+            _, lin_new = at(new_y, with_jacobian=True)
+            here = lin_new
+            last_step = new_y - y
+            y = new_y
+            accepted += 1
+            accepted_since_start += 1
+            rejections = 0
+        else:
+            rejections += 1
+        state = new_state
+        history.append(here.loss)
+        if on_step is not None:
+            on_step(Step(steps, here.loss, y.copy(), moved, time.perf_counter() - t0))
+        g_ok, s_ok, dec = tests(last_step)
+        if here.loss < best[0]:
+            best = (here.loss, y, here)
+        elif tolerances.rise is not None and \
+                here.loss > best[0] + tolerances.rise * here.sigma2(floor):
+            y, here = best[1], best[2]
+            g_ok, _, dec = tests(None)
+            if (accepted > 0 and dec * dec <= tolerances.ctol) or g_ok:
+                status = "converged"
+                reason = (f"the loss no longer falls, {dec:.2g} standard errors from the "
+                          f"minimum of the solver's model")
+            else:
+                status = "stalled"
+                reason = (f"the Gauss–Newton steps do not settle (the loss rose above its "
+                          f"best point, {dec:.3g} standard errors from the minimum the model "
+                          f"predicts)")
+            break
+        if g_ok and s_ok and (accepted > 0 or start_ok):
+            status = "converged"
+            reason = (f"the predicted remaining step is below {math.sqrt(tolerances.gtol):.2g} "
+                      f"standard errors")
+            break
+        proposal = np.asarray(getattr(state, "y_eval", y), dtype=np.float64)
+        collapsed = rejections >= MAX_REJECTIONS
+        if not moved and not collapsed:
+            collapsed = problem.below(y, proposal, tolerances.xtol) or \
+                here.move2(proposal - y) <= tolerances.gtol * here.sigma2(floor)
+        if collapsed:
+            if restarts > 0 and accepted_since_start > 0:
+                restarts -= 1
+                accepted_since_start = rejections = 0
+                state = start(y)
+                continue
+            if (accepted > 0 and dec * dec <= tolerances.ctol) or g_ok:
+                status = "converged"
+                reason = (f"no smaller step lowers the loss, {dec:.2g} standard errors from "
+                          f"the minimum of the solver's model")
+            else:
+                status = "stalled"
+                reason = (f"the solver stalled {dec:.3g} standard errors from the minimum "
+                          f"its own model predicts: the trust region closed after "
+                          f"{accepted} accepted step(s)")
+            break
+    return Outcome(y, status, reason, steps, accepted, history, here, dec,
+                   time.perf_counter() - t0)

@@ -1,0 +1,184 @@
+"""Error bars of a fit: noise, correlated residuals and the model's own sampling error.
+
+At the solution v̂ (unconstrained parameters and log gain) with Jacobian J = ∂r/∂v
+and residual r — both of the model averaged over its sample patterns — the
+covariance is the cluster-robust ("sandwich") estimate
+
+    (JᵀJ)⁻¹ [Σ_b (J_bᵀ r_b)(J_bᵀ r_b)ᵀ] (JᵀJ)⁻¹ · B/(B − q)
+
+over B blocks of ``BLOCK``×``BLOCK`` pixels, never taken below the classic
+s²(JᵀJ)⁻¹ parameter by parameter. It holds when residuals are correlated within a
+block (JPEG's 8×8 blocks, demosaicing, edges that do not quite match) and when their
+size varies from value to value (8-bit steps, noise that grows with brightness, and
+the model's own sampling error, which sits on edges — exactly where the Jacobian is
+large, so the classic estimate misses it).
+
+The model's share is reported apart: a pixel-integrated model renders each pixel
+from a finite sample pattern, and the variance v of each value across the model's
+patterns, divided by their number, is the variance of the averaged render; pushed
+through the fit, (JᵀJ)⁻¹ Jᵀ diag(v/P) J (JᵀJ)⁻¹ is the covariance the estimate owes
+to the model's sampling. The fit removes the bias that this variance would add to the
+loss (:meth:`rtfit.fitting._residual.Residual._loss`) with a correction estimated from
+the same patterns; that correction's own noise, value by value, is added to both the
+model's share and the total. Standard errors are carried to physical units through the
+reparameterisation's derivative.
+
+Identifiability: a parameter whose FD step changes the render by less than a few
+float32 rounding steps is *unconstrained*; two parameters correlated beyond
+``DEGENERATE`` are *not separately constrained* (the image fixes a combination only).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtfit.fitting._params import FitParameter, derivative
+
+BLOCK = 8
+DEGENERATE = 0.999
+NOTABLE = 0.5  # correlations worth a line in the summary
+# a parameter whose FD step moves the render by less than this (relative to the render's
+# norm: ~20 float32 rounding steps) is not constrained by the image
+_SENSITIVITY_FLOOR = 20 * 2.0**-24
+
+
+@dataclass(frozen=True, eq=False)
+class Uncertainty:
+    """Covariances (physical units; the exposure as a gain) and what they imply.
+
+    Attributes:
+        names: the rows and columns (parameters, then ``exposure`` when free).
+        covariance: the total.
+        model: the model's sampling share of it.
+        unconstrained: parameters the image does not constrain.
+        degenerate: pairs ``(a, b, ρ)`` with |ρ| > ``DEGENERATE``.
+        condition: condition number of the column-normalised JᵀJ.
+    """
+
+    names: tuple[str, ...]
+    covariance: np.ndarray
+    model: np.ndarray
+    unconstrained: tuple[str, ...] = ()
+    degenerate: tuple[tuple[str, str, float], ...] = ()
+    condition: float = math.nan
+
+    @property
+    def stderr(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.covariance), 0, None))
+
+    @property
+    def stderr_model(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.model), 0, None))
+
+    @property
+    def stderr_noise(self) -> np.ndarray:
+        """The rest of the standard error (target noise, mismatch), in quadrature."""
+        return np.sqrt(np.clip(np.diag(self.covariance) - np.diag(self.model), 0, None))
+
+    @property
+    def correlation(self) -> np.ndarray:
+        se = self.stderr
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return self.covariance / np.outer(se, se)
+
+
+def blocks(used: np.ndarray, width: int, block: int = BLOCK) -> np.ndarray:
+    """The block number of each used value (flat indices into an (H, W, 3) image)."""
+    pixel = used // 3
+    row, col = pixel // width, pixel % width
+    nbx = -(-width // block)
+    return (row // block) * nbx + col // block
+
+
+def _sandwich(jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
+              bread: np.ndarray) -> np.ndarray:
+    q = jac.shape[1]
+    labels, inverse = np.unique(groups, return_inverse=True)
+    scores = np.zeros((labels.size, q))
+    np.add.at(scores, inverse, jac * r[:, None])
+    count = labels.size
+    meat = scores.T @ scores * (count / max(count - q, 1))
+    return bread @ meat @ bread
+
+
+def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
+                jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
+                pattern_variance: np.ndarray | None, sensitivity: np.ndarray,
+                image_norm: float, debias: np.ndarray | None = None) -> Uncertainty:
+    """The covariance at v̂ (see the module docstring).
+
+    Args:
+        params: the fitted scalars; ``free_gain``: a log gain follows them in v.
+        v: v̂ (unconstrained parameters, log gain).
+        jac: ∂r/∂v at v̂ (n × q).
+        r: the residual at v̂.
+        groups: the block of each residual (:func:`blocks`).
+        pattern_variance: the variance of each residual owed to the model's sampling
+            (v/P), or None for a deterministic model.
+        sensitivity: the render's change for one FD step of each parameter (its norm).
+        image_norm: the norm of the (gain-scaled) render, for the sensitivity floor.
+        debias: per value, its term of the patterns' spread correction of the gradient
+            (n × q); that correction is itself estimated from the patterns, and its noise
+            joins the model's share.
+    """
+    p = len(params)
+    q = p + (1 if free_gain else 0)
+    names = tuple(x.name for x in params) + (("exposure",) if free_gain else ())
+    nan = np.full((q, q), np.nan)
+    if not (np.all(np.isfinite(jac)) and np.all(np.isfinite(r))):
+        return Uncertainty(names, nan, nan)
+    unconstrained = tuple(params[j].name for j in range(p)
+                          if not sensitivity[j] > _SENSITIVITY_FLOOR * max(image_norm, 1e-30))
+    keep = [j for j in range(q) if (j >= p or names[j] not in unconstrained)
+            and np.linalg.norm(jac[:, j]) > 0]
+    if not keep:
+        return Uncertainty(names, nan, nan, unconstrained)
+    jk = jac[:, keep]
+    norms = np.linalg.norm(jk, axis=0)
+    scaled = jk / norms
+    jtj_s = scaled.T @ scaled
+    eig = np.linalg.eigvalsh(jtj_s)
+    condition = float(eig[-1] / eig[0]) if eig[0] > 0 else math.inf
+    bread = np.linalg.pinv(jtj_s) / np.outer(norms, norms)
+    n = r.size
+    s2 = float(r @ r) / max(n - len(keep), 1)
+    classic = s2 * bread
+    robust = _sandwich(jk, r, groups, bread)
+    lift = np.sqrt(np.maximum(1.0, np.diag(classic) / np.maximum(np.diag(robust), 1e-300)))
+    total_k = robust * np.outer(lift, lift)
+    if pattern_variance is None:
+        model_k = np.zeros_like(total_k)
+    else:
+        weighted = jk * pattern_variance[:, None]
+        model_k = bread @ (jk.T @ weighted) @ bread
+    if debias is not None:  # the correction's own noise: its values are independent
+        dk = debias[:, keep]
+        noise_k = bread @ (dk.T @ dk) @ bread
+        model_k = model_k + noise_k
+        total_k = total_k + noise_k
+    # to physical units: dθ/du for the parameters, d(gain)/d(log gain) = gain
+    chain = np.ones(q)
+    chain[:p] = derivative(v[:p], params)
+    if free_gain:
+        chain[p] = math.exp(v[p])
+    c = chain[keep]
+
+    def full(block: np.ndarray) -> np.ndarray:
+        out = np.full((q, q), np.nan)
+        out[np.ix_(keep, keep)] = block * np.outer(c, c)
+        return out
+
+    total, model = full(total_k), full(model_k)
+    se = np.sqrt(np.clip(np.diag(total), 0, None))
+    degenerate = []
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = total / np.outer(se, se)
+    for a in range(q):
+        for b in range(a + 1, q):
+            if np.isfinite(corr[a, b]) and abs(corr[a, b]) > DEGENERATE:
+                degenerate.append((names[a], names[b], float(corr[a, b])))
+    return Uncertainty(names, total, model, unconstrained, tuple(degenerate), condition)

@@ -1,0 +1,173 @@
+"""Targets of a fit: reading, photo-like targets, masks and box downsampling."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from rtfit import modes
+from rtfit.errors import ImageError
+
+
+@dataclass(frozen=True, eq=False)
+class Target:
+    """A target image as the fit sees it.
+
+    Attributes:
+        image: linear float32 (H, W, 3), read-only.
+        bits: 8 for 8-bit files or ``uint8`` arrays (quantised: a photo), None for floats.
+        transfer: how 8-bit codes were decoded (``srgb``, ``linear``, ``gamma G``), or None.
+    """
+
+    image: np.ndarray
+    bits: int | None = None
+    transfer: str | None = None
+
+    @property
+    def photo(self) -> bool:
+        return self.bits is not None
+
+    def quantisation_sigma(self) -> np.ndarray | None:
+        """Per-value standard deviation of the 8-bit rounding, in linear units (None for
+        float targets): the size of one code step at that level over √12."""
+        if self.bits is None:
+            return None
+        from rtfit.imageio import srgb_decode, srgb_encode
+
+        step = 1.0 / (2**self.bits - 1)
+        x = np.clip(self.image.astype(np.float64), 0.0, 1.0)
+        if self.transfer == "linear":
+            return np.full(x.shape, step / np.sqrt(12.0))
+        if self.transfer and self.transfer.startswith("gamma"):
+            g = float(self.transfer.split()[1])
+            e = np.power(x, 1.0 / g)
+            lo, hi = np.power(np.clip(e - step / 2, 0, 1), g), np.power(np.clip(e + step / 2,
+                                                                                0, 1), g)
+        else:
+            e = srgb_encode(x)
+            lo, hi = srgb_decode(np.clip(e - step / 2, 0, 1)), srgb_decode(np.clip(e + step / 2,
+                                                                                   0, 1))
+        return (hi - lo) / np.sqrt(12.0)
+
+    def saturated(self) -> np.ndarray:
+        """(H, W, 3) values at the 8-bit ceiling (clipped: their true value is unknown)."""
+        if self.bits is None:
+            return np.zeros(self.image.shape, dtype=bool)
+        return self.image >= 1.0 - 1e-6
+
+
+def make_photo_target(image: Any, *, exposure: float = 0.8, noise: float = 0.01,
+                      seed: int = 0) -> np.ndarray:
+    """Make a render look like a photo: gain, sensor noise, 8-bit sRGB quantisation.
+
+    The linear image is multiplied by ``exposure``, Gaussian noise of standard
+    deviation ``noise`` (linear units) is added, and the result is clamped to [0, 1],
+    sRGB-encoded and quantised to 8 bits, as a camera JPEG/PNG would be.
+
+    Returns:
+        The *linear* float32 image that reading such an 8-bit sRGB file gives back
+        (``rtfit.write_image(path, it, transfer="srgb")`` writes those codes exactly).
+    """
+    from rtfit.imageio import srgb_decode, srgb_encode
+
+    x = np.asarray(image, dtype=np.float64) * float(exposure)
+    if noise > 0:
+        x = x + float(noise) * np.random.default_rng(seed).standard_normal(x.shape)
+    codes = np.rint(srgb_encode(np.clip(x, 0.0, 1.0)) * 255.0)
+    return srgb_decode(codes / 255.0).astype(np.float32)
+
+
+def load_target(target: Any, transfer: str = "auto") -> Target:
+    """A target as the fit sees it (:class:`Target`).
+
+    Args:
+        target: a path (read with OpenImageIO honouring its colour-space metadata; 8-bit
+            without metadata is sRGB), a :class:`Target`, or an array: float arrays are
+            linear, ``uint8`` arrays are 8-bit codes (sRGB unless ``transfer="linear"``).
+        transfer: ``"auto"``, ``"srgb"`` or ``"linear"``; overrides the file's metadata.
+
+    Raises:
+        ImageError: an unreadable file, a bad transfer or an array of the wrong shape.
+    """
+    from rtfit import imageio
+
+    modes.check("transfer", transfer, modes.READ_TRANSFERS, ImageError)
+    if isinstance(target, Target):
+        return target
+    if isinstance(target, str | os.PathLike):
+        info = imageio.read_image_info(target)
+        image = imageio.read_image(target, transfer=transfer)[:, :, :3]
+        eight = info.pixel_type in ("uint8", "int8")
+        used = info.transfer if transfer == "auto" else transfer
+        return Target(_frozen(image), 8 if eight else None, used if eight else None)
+    arr = np.asarray(target)
+    if arr.ndim == 2:
+        arr = np.repeat(arr[:, :, None], 3, axis=2)
+    if arr.ndim != 3 or arr.shape[2] not in (3, 4) or arr.shape[0] < 1 or arr.shape[1] < 1:
+        raise ImageError(f"a target image must have shape (H, W, 3); got {tuple(arr.shape)}")
+    arr = arr[:, :, :3]
+    if arr.dtype == np.uint8:
+        used = "linear" if transfer == "linear" else "srgb"
+        codes = arr.astype(np.float64) / 255.0
+        decoded = codes if used == "linear" else imageio.srgb_decode(codes)
+        return Target(_frozen(decoded.astype(np.float32)), 8, used)
+    if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
+        raise ImageError(f"a target image must be real numbers, not {arr.dtype}")
+    image = arr.astype(np.float32)
+    if transfer == "srgb":
+        image = imageio.srgb_decode(np.clip(image, 0, 1)).astype(np.float32)
+    return Target(_frozen(image))
+
+
+def load_mask(mask: Any, shape: tuple[int, int]) -> np.ndarray:
+    """A boolean (H, W) mask: pixels whose value (mean over channels) is ≥ 0.5."""
+    from rtfit import imageio
+
+    if isinstance(mask, str | os.PathLike):
+        arr = imageio.read_image(mask, transfer="linear")
+    else:
+        arr = np.asarray(mask)
+    if arr.dtype == bool:
+        arr = arr.astype(np.float32)
+    if arr.ndim == 3:
+        arr = arr.astype(np.float32).mean(axis=2)
+    if arr.ndim != 2 or arr.shape != shape:
+        raise ImageError(f"the mask must be {shape[1]}x{shape[0]} like the target; got shape "
+                         f"{tuple(np.shape(arr))}")
+    out = np.asarray(arr, dtype=np.float32) >= 0.5
+    if not out.any():
+        raise ImageError("the mask selects no pixels (pixels >= 0.5 are used)")
+    return _frozen(out)
+
+
+def factor(width: int, height: int, pixels: int) -> int:
+    """The smallest k dividing both sides with (W/k)·(H/k) ≤ pixels (1 if none does)."""
+    for k in range(1, min(width, height) + 1):
+        if width % k == 0 and height % k == 0 and (width // k) * (height // k) <= pixels:
+            return k
+    return 1
+
+
+def box(image: np.ndarray, k: int) -> np.ndarray:
+    """Box-downsample (H, W, C) by k: a pixel-integrated image stays pixel-integrated."""
+    if k == 1:
+        return image
+    h, w = image.shape[0] // k, image.shape[1] // k
+    return image.reshape(h, k, w, k, -1).mean(axis=(1, 3), dtype=np.float64)
+
+
+def box_all(mask: np.ndarray, k: int) -> np.ndarray:
+    """A coarse value is used when all of its k×k fine values are."""
+    if k == 1:
+        return mask
+    h, w = mask.shape[0] // k, mask.shape[1] // k
+    return mask.reshape(h, k, w, k, *mask.shape[2:]).all(axis=(1, 3))
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, copy=True)
+    a.setflags(write=False)
+    return a

@@ -1,0 +1,174 @@
+"""Error bars, honest convergence, unidentifiable fits and mismatch diagnostics.
+
+The covariance is checked against a closed form (a coefficient the render is linear
+in); convergence against fits that cannot converge; identifiability against images
+that do not constrain a parameter (issue 11's degenerate fits); the diagnostics
+against targets with a known noise level and a scene with a known error.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import rtfit
+from rtfit.errors import ConvergenceError, IdentifiabilityError
+from rtfit.fitting import IdentifiabilityWarning, MismatchWarning, make_photo_target
+
+FLOOR = """image 40 30
+camera eye 0 2 5 lookat 0 0 0 up 0 1 0 fovy 50
+light point position 1 4 2 intensity 0.8 0.8 0.8
+material floor diffuse kd 0.5 0.5 0.5
+plane point 0 0 0 normal 0 1 0 material floor
+"""
+BACKDROP = """image 64 48
+camera eye 0 0.3 6 lookat 0 0 0 up 0 1 0 fovy 40
+background 0.6 0.4 0.2
+max_depth 6
+material backdrop emissive radiance 0.9 0.9 0.9 radiance2 0.1 0.15 0.5 check_size 0.5
+material glass specular_refraction eta 1.5
+material mirror perfect_specular kr 0.8 0.8 0.8
+"""
+QUAD = "quad corner -5 -3.5 -3 edge1 10 0 0 edge2 0 7 0 material backdrop\n"
+GLASS = "sphere center -0.3 0 0 radius 1.1 material glass\n"
+
+
+def test_the_covariance_of_a_linear_coefficient_is_the_closed_form():
+    """The floor's render is kd times a fixed image B (one light, no ambient), so with
+    iid noise of known σ the least-squares kd is ⟨B, T⟩/⟨B, B⟩ and its standard error
+    σ/‖B‖. The fit must give the same estimate (to float32 rounding of B) and an error
+    bar within the sampling error of the noise estimates: σ̂² from n values is within
+    3·√(2/n) of σ², the block sandwich from B blocks within 3·√(2/B)."""
+    scene = rtfit.parse_cfg(FLOOR)
+    basis = rtfit.render(scene.with_values({"floor.kd": (1.0, 1.0, 1.0)})).astype(np.float64)
+    sigma = 0.02
+    target = 0.5 * basis + np.random.default_rng(4).normal(0.0, sigma, basis.shape)
+    result = rtfit.fit(scene, target.astype(np.float32), ["floor.kd:grey"],
+                       init={"floor.kd:grey": 0.3})
+    b, t = basis.ravel(), target.astype(np.float32).astype(np.float64).ravel()
+    kd = float(b @ t) / float(b @ b)
+    assert result["floor.kd:grey"] == pytest.approx(kd, rel=1e-5)
+    closed = sigma / math.sqrt(float(b @ b))
+    n = b.size
+    blocks = (40 // 8) * (30 // 8 + 1)
+    se = result.stderr["floor.kd:grey"]
+    assert closed * (1 - 3 * math.sqrt(2 / n)) < se < closed * (1 + 3 * math.sqrt(2 / blocks))
+    assert result.stderr_model["floor.kd:grey"] == 0.0  # 1 spp: a deterministic model
+    assert result.covariance[0, 0] == pytest.approx(se**2)
+
+
+def test_an_ad_jacobian_that_misses_the_edges_stalls_and_says_so():
+    """reference/bench/fitting.json once recorded this fit as converged at its start."""
+    scene = rtfit.parse_cfg(BACKDROP + QUAD + GLASS)
+    target = rtfit.render(scene)
+    kw = dict(init={"glass.eta": 1.53}, jacobian="ad", scan=False, diagnose=False)
+    result = rtfit.fit(scene, target, ["glass.eta"], throw=False, **kw)
+    assert not result.converged and result.status in ("stalled", "max_steps")
+    assert result.message.startswith(result.status)
+    with pytest.raises(ConvergenceError, match="did not converge"):
+        rtfit.fit(scene, target, ["glass.eta"], **kw)
+
+
+def test_an_all_black_target_is_unidentifiable():
+    scene = rtfit.parse_cfg(BACKDROP + QUAD + GLASS)
+    with pytest.warns(IdentifiabilityWarning, match="constant"):
+        result = rtfit.fit(scene, np.zeros((48, 64, 3), np.float32), ["glass.eta"],
+                           throw=False)
+    assert result.status == "unidentifiable" and not result.converged
+    assert not result.identifiable and math.isnan(result.stderr["glass.eta"])
+    assert "constant" in result.message and result.steps == 0
+    with pytest.raises(IdentifiabilityError, match="constant"):
+        rtfit.fit(scene, np.zeros((48, 64, 3), np.float32), ["glass.eta"])
+
+
+def test_a_hidden_mirror_is_unconstrained_while_eta_is_fitted():
+    hidden = "sphere center 0 0 -9 radius 1 material mirror\n"  # behind the backdrop
+    scene = rtfit.parse_cfg(BACKDROP + QUAD + GLASS + hidden)
+    target = rtfit.render(scene.with_values({"glass.eta": 1.48}), spp=16)
+    kw = dict(spp=16, patterns=1)  # the target's own samples: an exact model
+    with pytest.warns(IdentifiabilityWarning, match="does not constrain mirror.kr:grey"):
+        r = rtfit.fit(scene, target, ["glass.eta", "mirror.kr:grey"], throw=False, **kw)
+    assert r.unconstrained == ("mirror.kr:grey",) and not r.identifiable
+    assert abs(r["glass.eta"] - 1.48) < 2e-5  # as for any noise-free target (test_fit.py)
+    with pytest.raises(IdentifiabilityError, match="mirror.kr:grey"):
+        rtfit.fit(scene, target, ["glass.eta", "mirror.kr:grey"], **kw)
+
+
+def test_eta_and_the_exposure_on_an_image_that_cannot_separate_them():
+    """A glass pane seen head-on before a uniform emitter: every pixel is (1 − F(η))
+    times the emitter, so the image is one value and only gain · (1 − F) shows."""
+    scene = rtfit.parse_cfg(
+        "image 32 24\ncamera eye 0 0 10 lookat 0 0 0 up 0 1 0 fovy 2\n"
+        "material lamp emissive radiance 0.7 0.7 0.7\n"
+        "material glass specular_refraction eta 1.5\n"
+        "quad corner -2 -2 0 edge1 4 0 0 edge2 0 4 0 material glass\n"
+        "quad corner -5 -5 -3 edge1 10 0 0 edge2 0 10 0 material lamp\n")
+    target = rtfit.render(scene) * 0.9
+    kw = dict(exposure="free", init={"glass.eta": 1.6})
+    with pytest.warns(IdentifiabilityWarning, match="constrains none"):
+        r = rtfit.fit(scene, target, ["glass.eta"], throw=False, **kw)
+    assert not r.identifiable and not r.converged and r.status == "unidentifiable"
+    with pytest.raises(IdentifiabilityError):
+        rtfit.fit(scene, target, ["glass.eta"], **kw)
+
+
+def test_a_coefficient_and_a_light_that_only_show_as_a_product():
+    """kd · intensity is all a diffuse floor under one light shows."""
+    scene = rtfit.parse_cfg(FLOOR)
+    target = rtfit.render(scene)
+    with pytest.warns(IdentifiabilityWarning, match="not separately constrained"):
+        r = rtfit.fit(scene, target, ["floor.kd:grey", "light0.intensity:grey"],
+                      init={"floor.kd:grey": 0.3}, throw=False)
+    assert r.degenerate and r.degenerate[0][:2] == ("floor.kd:grey", "light0.intensity:grey")
+    assert r.correlation[0, 1] < -0.999 and r.condition_number > 1e8
+    assert r["floor.kd:grey"] * r["light0.intensity:grey"] == pytest.approx(0.4, rel=1e-4)
+    with pytest.raises(IdentifiabilityError, match="not separately constrained"):
+        rtfit.fit(scene, target, ["floor.kd:grey", "light0.intensity:grey"],
+                  init={"floor.kd:grey": 0.3})
+
+
+def test_the_noise_of_a_target_is_estimated_from_flat_regions():
+    """Gaussian noise of σ = 0.02 on a render: the flat regions' MAD estimate has ~2 %
+    sampling error on this many pixels; 10 % is allowed. The residual then sits at the
+    noise (ratio ≈ 1) and no mismatch is reported."""
+    scene = rtfit.parse_cfg(BACKDROP + QUAD + GLASS)
+    clean = rtfit.render(scene)
+    target = clean + np.random.default_rng(7).normal(0.0, 0.02, clean.shape)
+    r = rtfit.fit(scene, target.astype(np.float32), ["glass.eta"], init={"glass.eta": 1.48})
+    d = r.diagnostics
+    assert d.noise == pytest.approx(0.02, rel=0.10) and d.quantisation == 0.0
+    assert 0.8 < d.ratio < 1.25 and not d.mismatch
+    assert abs(d.neighbour_correlation) < 0.1
+
+
+def test_the_quantisation_floor_of_an_8bit_target():
+    """A noise-free 8-bit target: its noise is one code step over √12 at each level."""
+    scene = rtfit.parse_cfg(BACKDROP + QUAD + GLASS)
+    target = make_photo_target(rtfit.render(scene, spp=16), exposure=1.0, noise=0.0)
+    codes = np.rint(rtfit.imageio.srgb_encode(target.astype(np.float64)) * 255).astype(np.uint8)
+    r = rtfit.fit(scene, codes, ["glass.eta"], patterns=1, throw=False)
+    d = r.diagnostics
+    assert 0 < d.quantisation <= d.noise
+    assert d.quantisation < 0.003  # sRGB steps in these values: ~0.002 linear / √12
+
+
+def test_a_wrong_radius_is_reported_with_the_parameter_to_free():
+    """The scene says the (glowing) ball is 3 % larger than it is: fitting its radiance
+    alone leaves a residual far above the noise on its silhouette, and freeing the radius
+    would remove most of it."""
+    lamp = ("material lamp emissive radiance 0.3 0.3 0.3\n"
+            "sphere center -0.3 0 0 radius 1.1 material lamp\n")
+    # large checker cells: few edges, so the model's own sampling noise stays small
+    truth = rtfit.parse_cfg(BACKDROP.replace("check_size 0.5", "check_size 2.5") + QUAD + lamp)
+    wrong = truth.with_values({"sphere0.radius": 1.1 * 1.03})
+    clean = rtfit.render(truth, spp=64, seed=4)
+    target = make_photo_target(clean, exposure=1.0, noise=0.005, seed=1)
+    with pytest.warns(MismatchWarning, match="freeing sphere0.radius") as record:
+        r = rtfit.fit(wrong, target, ["lamp.radiance:grey"], spp=16, throw=False)
+    d = r.diagnostics
+    assert r.converged and d.mismatch and d.ratio > 2.0
+    assert d.suggestions[0].name == "sphere0.radius" and d.suggestions[0].share > 0.5
+    assert d.suggestions[0].rms_after < 0.7 * d.rms  # (moving the ball nearer does much the same)
+    assert "residual RMS" in str(record[0].message)

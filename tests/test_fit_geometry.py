@@ -1,0 +1,119 @@
+"""Fitting geometry and the camera: Jacobian columns that see moving edges, AD against
+finite differences (issue 11), and joint fits of η with a sphere's pose and size.
+
+The scene is a glass ball before an emissive checker: everything the ball shows is an
+edge that moves — its silhouette and the checker edges seen through it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import rtfit
+from rtfit.fitting import RenderModel, make_photo_target, resolve
+from rtfit.fitting._params import initial_values
+from rtfit.fitting._steps import fd_steps
+
+BALL = """image {w} {h}
+camera eye 0 0.3 6 lookat 0 0 0 up 0 1 0 fovy 40
+background 0.6 0.4 0.2
+max_depth 6
+material backdrop emissive radiance 0.9 0.9 0.9 radiance2 0.1 0.15 0.5 check_size 0.5
+material glass specular_refraction eta 1.5
+quad corner -5 -3.5 -3 edge1 10 0 0 edge2 0 7 0 material backdrop
+sphere center -0.3 0 0 radius 1.1 material glass
+"""
+
+
+def ball(width: int = 64, height: int = 48, **values: object) -> rtfit.scene.Scene:
+    return rtfit.parse_cfg(BALL.format(w=width, h=height)).with_values(values)
+
+
+def test_fd_columns_follow_the_converged_antialiased_image():
+    """Each column is compared on its own scale: the image change for one FD step of the
+    parameter, projected on the same change of a converged (1024-spp) render with the
+    same steps. That component sets the parameter's step and error bar; 16 spp × 4
+    patterns put it within 5 % (measured ≤ 1 %; the ball's depth, whose image barely
+    changes, within 1 %). The rest of each column is sampling noise orthogonal to it,
+    which the fit's error bars count as the model's share."""
+    scene = ball(48, 36)
+    params = resolve(scene, ["glass.eta", "sphere0.center:x", "sphere0.center:z",
+                             "sphere0.radius", "camera.fovy", "quad0.corner:x"])
+    theta = initial_values(scene, params)
+    steps = fd_steps(scene, params, theta, (48, 36))
+    reference = RenderModel(scene, params, size=(48, 36), spp=1024, steps=steps)
+    model = RenderModel(scene, params, size=(48, 36), spp=16, patterns=4, steps=steps)
+    ref = reference.jacobian_at(theta)
+    jac = model.jacobian_at(theta)
+    along = np.sum((jac - ref) * ref, axis=0) / np.sum(ref * ref, axis=0)
+    assert np.all(np.abs(along) <= 0.05), dict(zip([q.name for q in params], along, strict=False))
+    # every column sees its edges: none is the near-zero that AD of a checker gives
+    cosine = np.sum(jac * ref, axis=0) / np.linalg.norm(jac, axis=0) / np.linalg.norm(ref,
+                                                                                     axis=0)
+    assert np.all(cosine > 0.6), dict(zip([q.name for q in params], cosine, strict=False))
+
+
+def test_ad_agrees_with_fd_on_smooth_pixels_and_misses_moving_edges():
+    """Issue 11. At pixel centres (1 spp), a central difference with a tiny step either
+    sees a smooth change (the pixel's ray keeps hitting the same checker cell) or a jump
+    (an edge crosses the pixel centre). On the smooth pixels Dr.Jit's forward AD agrees
+    with it (float32 rounding over the step: ~1e-7/1e-4 = 1e-3 absolute, 4e-3 allowed);
+    the jumps carry almost all of the FD column and AD has none of them — why the fit
+    differences pixel-integrated renders over half a pixel of motion instead."""
+    scene = ball(64, 48)
+    params = resolve(scene, ["glass.eta"])
+    theta = initial_values(scene, params)
+    h, wide = 1e-4, 1e-2  # the derivative's step, and the range searched for jumps
+    fd_model = RenderModel(scene, params, size=(64, 48), spp=1, steps=np.array([h]))
+    ad_model = RenderModel(scene, params, size=(64, 48), spp=1, steps=np.array([h]),
+                           jacobian="ad")
+    fd = (fd_model.image(theta + h) - fd_model.image(theta - h)) / (2 * h)
+    half = (fd_model.image(theta + h / 2) - fd_model.image(theta - h / 2)) / h
+    ad = ad_model.jacobian_at(theta)[:, 0]
+    secant = (fd_model.image(theta + wide) - fd_model.image(theta - wide)) / (2 * wide)
+    # an edge crosses the pixel centre within ±1e-4 (the two small steps disagree) or
+    # within ±1e-2 (a jump of the wide secant)
+    jump = (np.abs(fd - half) * h > 1e-5) | (np.abs(secant) * 2 * wide > 5e-2)
+    smooth = ~jump
+    assert jump.sum() > 20 and smooth.sum() > 0.8 * smooth.size
+    np.testing.assert_allclose(ad[smooth], fd[smooth], atol=4e-3)
+    # over a step that moves edges, the edges carry almost all of the change; AD has none
+    assert np.sum(secant[jump] ** 2) > 0.9 * np.sum(secant ** 2)
+    assert np.sum(ad ** 2) < 0.05 * np.sum(secant ** 2)
+
+
+def test_a_joint_fit_of_eta_and_the_ball_position_from_a_noise_free_target():
+    """A target rendered with the model's own samples (16 spp, seed 0, patterns=1): the
+    fit refines its FD steps until the render matches to the sample staircase. Starts
+    1 % of the radius to the side and below. (With the radius free as well, η and the
+    radius form a shallow valley — both set how large the checker looks through the
+    ball — along which the solver stops early: reference/bench/calibration.json records
+    how far, and the error bars that then hold.)"""
+    truth = {"glass.eta": 1.5, "sphere0.center": (-0.3, 0.0, 0.0)}
+    target = rtfit.render(ball(96, 72, **truth), spp=16)
+    start = ball(96, 72, **{"sphere0.center": (-0.289, -0.011, 0.0)})
+    result = rtfit.fit(start, target, ["glass.eta", "sphere0.center:x", "sphere0.center:y"],
+                       spp=16, patterns=1)
+    assert result.converged, result.message
+    # an exact model's residual is zero at the truth; the staircase of 16 samples a pixel
+    # leaves a few sample flips, which the refined FD steps resolve to well under a
+    # hundredth of a pixel's footprint (0.06 here) and η to the noise-free bound
+    assert abs(result["glass.eta"] - 1.5) < 2e-5
+    assert abs(result["sphere0.center:x"] + 0.3) < 1e-3
+    assert abs(result["sphere0.center:y"]) < 1e-3
+
+
+def test_the_report_says_which_parameters_trade_off_and_how_strongly():
+    """η and the radius both change how large the checker looks through the ball."""
+    clean = rtfit.render(ball(), spp=64, seed=9)
+    target = make_photo_target(clean, exposure=0.9, noise=0.01, seed=3)
+    result = rtfit.fit(ball(), target, ["glass.eta", "sphere0.radius"], exposure="free",
+                       throw=False)
+    assert result.converged, result.message
+    names = list(result.matrix_names)
+    rho = result.correlation[names.index("glass.eta"), names.index("sphere0.radius")]
+    assert 0.5 < abs(rho) < 0.999  # correlated, yet separately constrained
+    assert f"glass.eta and sphere0.radius ρ = {rho:+.3f}" in result.summary()
+    assert result.identifiable
+    # each parameter's error bar, in pixels of motion of what it moves
+    assert 0 < result.steps_px["sphere0.radius"] < 0.1
