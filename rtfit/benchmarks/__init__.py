@@ -17,7 +17,7 @@ from typing import Any
 
 from rtfit import _atomic
 
-NAMES = ("integrator", "reference", "fitting")
+NAMES = ("integrator", "reference", "fitting", "calibration")
 
 
 def load(name: str) -> Any:

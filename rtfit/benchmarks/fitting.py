@@ -1,42 +1,51 @@
-"""Fitting benchmark: Jacobians, solvers and the speed target, recorded in fitting.json.
+"""Fitting benchmark: derivatives, basins of convergence, noise, speed (fitting.json).
 
-Measured on refract.cfg at 320×240 (``quick``: 80×60) with a noise-free course
-target at η = 1.5:
+* **derivatives** (issue 11) — d(render)/dη of a glass ball before a checker at pixel
+  centres: Dr.Jit forward AD against central differences; on pixels where no edge
+  crosses the pixel centre they agree, and the pixels where edges do cross carry
+  almost all of what a step of η changes, which AD does not see;
+* **basin** (issue 11) — the final η against the start η₀ ∈ [1.05, 3.0] for every
+  solver and Jacobian mode on a noise-free refract.cfg render (80 × 60, 1 spp);
+* **noise** (issue 11) — the error of η against the noise level of a photo-like target
+  and its 8-bit quantisation, with the reported standard error beside it;
+* **speed** (issue 10) — a photo fit (200 × 150 stock-Mitsuba JPEG, η and exposure,
+  16-spp model) warm in-process and as a whole ``rtfit fit`` process, and a whole-process
+  joint fit of η, the sphere's centre and radius, camera fovy and the exposure, each
+  with its time split (imports, compilation, renders, solver, statistics).
 
-* **d(Σ pixels)/dη** by Dr.Jit forward AD and by central finite differences at
-  several steps — AD sees only the smooth part of the image (moving edges are
-  missed);
-* **solvers** (LM, Gauss–Newton, Dogleg, BFGS, Adam) from η₀ = 1.875 (25 % off):
-  steps, renders and wall time (after warm-up) until |η − 1.5| < 1e-4, with the
-  default scan and, to compare the local solvers alone, without it from η₀ = 1.47;
-* **Jacobians**: LM with adaptive FD (the default), fixed-step FD and AD;
-* **speed target**: η alone from 25 % off in ≤ 8 steps and ≤ 3 s;
-* **photo**: an 8-bit sRGB target (64 spp, exposure 0.8, noise 0.01) fitted with
-  ``exposure="free"`` and the defaults.
-
-Charts: ``fitting.png`` (renders and seconds to 1e-4 per solver; |Δη| against
-renders).
+Charts: ``fitting.png``. ``quick`` shrinks everything so that a test runs it.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
+import json
+import os
 import pathlib
+import subprocess
+import sys
+import tempfile
 import time
 from typing import Any
 
 import numpy as np
 
-from rtfit.benchmarks import machine_info, save_figure, write_json
+from rtfit.benchmarks import calibration, machine_info, save_figure, write_json
 
 SCENE = pathlib.Path(__file__).resolve().parents[2] / "scenes" / "refract.cfg"
-TRUTH = 1.5
-TOLERANCE = 1e-4
 SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs", "adam")
+BALL = """image 64 48
+camera eye 0 0.3 6 lookat 0 0 0 up 0 1 0 fovy 40
+background 0.6 0.4 0.2
+max_depth 6
+material backdrop emissive radiance 0.9 0.9 0.9 radiance2 0.1 0.15 0.5 check_size 0.5
+material glass specular_refraction eta 1.5
+quad corner -5 -3.5 -3 edge1 10 0 0 edge2 0 7 0 material backdrop
+sphere center -0.3 0 0 radius 1.1 material glass
+"""
 
 
-def _scene(width: int, height: int) -> Any:
+def _refract(width: int, height: int) -> Any:
     import rtfit
 
     scene = rtfit.load_cfg(SCENE)
@@ -44,113 +53,158 @@ def _scene(width: int, height: int) -> Any:
                                                                 height=height))
 
 
-def _fit_trace(scene: Any, target: np.ndarray, **kw: Any) -> dict[str, Any]:
-    """One fit with its trajectory: per step |Δη|, renders and seconds since the start."""
-    from rtfit.fit import fit
+def _quiet_fit(*args: Any, **kw: Any) -> Any:
+    import warnings
 
-    trace: list[dict[str, float]] = []
+    import rtfit
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return rtfit.fit(*args, throw=False, **kw)
+
+
+def derivatives() -> dict[str, Any]:
+    """AD against central differences of η at pixel centres (the ball scene)."""
+    import rtfit
+    from rtfit.fitting import RenderModel, resolve
+    from rtfit.fitting._params import initial_values
+
+    scene = rtfit.parse_cfg(BALL)
+    params = resolve(scene, ["glass.eta"])
+    theta = initial_values(scene, params)
+    h, wide = 1e-4, 1e-2
+    fd_model = RenderModel(scene, params, size=(64, 48), spp=1, steps=np.array([h]))
+    ad = RenderModel(scene, params, size=(64, 48), spp=1, steps=np.array([h]),
+                     jacobian="ad").jacobian_at(theta)[:, 0]
+    fd = (fd_model.image(theta + h) - fd_model.image(theta - h)) / (2 * h)
+    half = (fd_model.image(theta + h / 2) - fd_model.image(theta - h / 2)) / h
+    secant = (fd_model.image(theta + wide) - fd_model.image(theta - wide)) / (2 * wide)
+    jump = (np.abs(fd - half) * h > 1e-5) | (np.abs(secant) * 2 * wide > 5e-2)
+    smooth = ~jump
+    return {"step": h, "wide_step": wide, "values": int(fd.size),
+            "jump_values": int(jump.sum()),
+            "smooth_max_abs_difference": float(np.max(np.abs(ad[smooth] - fd[smooth]))),
+            "smooth_ad_norm": float(np.linalg.norm(ad[smooth])),
+            "secant_energy_on_jumps": float(np.sum(secant[jump] ** 2) / np.sum(secant**2)),
+            "ad_energy_over_secant": float(np.sum(ad**2) / np.sum(secant**2)),
+            "d_sum_ad": float(ad.sum()), "d_sum_secant": float(secant.sum())}
+
+
+def basin(quick: bool) -> dict[str, Any]:
+    """Final η against η₀ for each solver and Jacobian mode."""
+    import rtfit
+
+    scene = _refract(40, 30) if quick else _refract(80, 60)
+    target = rtfit.render(scene)
+    starts = (1.5, 2.9) if quick else tuple(np.round(np.linspace(1.05, 3.0, 12), 3))
+    solvers = ("lm",) if quick else SOLVERS
+    modes = ("fd",) if quick else ("fd", "ad")
+    out: dict[str, Any] = {"truth": 1.5, "starts": list(map(float, starts)), "runs": {}}
+    for solver in solvers:
+        for jac in modes:
+            rows = []
+            for eta0 in starts:
+                r = _quiet_fit(scene, target, ["glass.eta"], init={"glass.eta": float(eta0)},
+                               solver=solver, jacobian=jac, max_steps=80)
+                rows.append({"start": float(eta0), "estimate": r["glass.eta"],
+                             "error": r["glass.eta"] - 1.5, "status": r.status,
+                             "scanned": bool(r.scan), "renders": r.renders,
+                             "seconds": r.seconds})
+            out["runs"][f"{solver}/{jac}"] = rows
+    default = out["runs"]["lm/fd"]
+    out["default_converges_everywhere"] = all(
+        row["status"] == "converged" and abs(row["error"]) < 1e-3 for row in default)
+    return out
+
+
+def noise(quick: bool) -> dict[str, Any]:
+    """η's error against the noise of a photo-like target, with the reported SE."""
+    import rtfit
+    from rtfit.fitting import make_photo_target
+    from rtfit.imageio import srgb_encode
+
+    scene = rtfit.parse_cfg(BALL)
+    clean = rtfit.render(scene, spp=256, seed=21)
+    levels = (0.01,) if quick else (0.003, 0.01, 0.03)
+    seeds = range(1) if quick else range(6)
+    out = []
+    for sigma in levels:
+        for eight in (False, True):
+            errors, ses = [], []
+            for seed in seeds:
+                linear = make_photo_target(clean, exposure=0.9, noise=sigma, seed=seed) \
+                    if eight else (0.9 * clean + np.random.default_rng(seed).normal(
+                        0, sigma, clean.shape)).astype(np.float32)
+                target = (np.rint(srgb_encode(linear.astype(np.float64)) * 255)
+                          .astype(np.uint8) if eight else linear)
+                r = _quiet_fit(scene, target, ["glass.eta"], exposure="free", spp=16)
+                errors.append(r["glass.eta"] - 1.5)
+                ses.append(r.stderr["glass.eta"])
+            errors_a, ses_a = np.array(errors), np.array(ses)
+            out.append({"noise": sigma, "eight_bit": eight, "errors": errors, "stderrs": ses,
+                        "rms_error": float(np.sqrt(np.mean(errors_a**2))),
+                        "mean_stderr": float(np.mean(ses_a)),
+                        "within_2se": int(np.sum(np.abs(errors_a) < 2 * ses_a))})
+    return {"truth": 1.5, "size": [64, 48], "levels": out}
+
+
+def _cli(args: list[str], cwd: pathlib.Path) -> tuple[float, dict[str, Any]]:
+    """Wall time of a whole ``rtfit fit`` process and its JSON."""
+    out = cwd / f"fit_{len(list(cwd.glob('fit_*.json')))}.json"
     t0 = time.perf_counter()
-
-    def progress(step: Any) -> None:
-        trace.append({"step": step.step, "error": abs(step.values["glass.eta"] - TRUTH),
-                      "renders": step.renders, "seconds": time.perf_counter() - t0})
-
-    r = fit(scene, target, ["glass.eta"], progress=progress, throw=False, **kw)
-    reached = next((t for t in trace if t["error"] < TOLERANCE), None)
-    return {
-        "estimate": r["glass.eta"], "error": abs(r["glass.eta"] - TRUTH),
-        "stderr": r.stderr["glass.eta"], "converged": r.converged, "result": r.result,
-        "steps": r.steps, "renders": r.renders, "seconds": r.seconds,
-        "steps_to_tol": None if reached is None else reached["step"],
-        "renders_to_tol": None if reached is None else reached["renders"],
-        "seconds_to_tol": None if reached is None else reached["seconds"],
-        "trace": trace,
-    }
+    proc = subprocess.run([sys.executable, "-m", "rtfit.cli", "fit", *args, "--json",
+                           str(out), "--quiet"], cwd=cwd, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONUNBUFFERED": "1"}, check=False)
+    wall = time.perf_counter() - t0
+    if not out.exists():
+        raise RuntimeError(f"rtfit fit failed: {proc.stderr.strip()[-500:]}")
+    return wall, json.loads(out.read_text())
 
 
-def _derivatives(scene: Any) -> dict[str, Any]:
-    """d(sum)/dη at η = 1.5 by AD and by central differences."""
-    import drjit as dr
+def speed(quick: bool) -> dict[str, Any]:
+    """The photo fit warm and whole-process; the joint fit whole-process."""
+    import rtfit
 
-    from rtfit import _mitsuba
-    from rtfit.translate import to_mitsuba
-
-    mi = _mitsuba.mitsuba()
-    s = mi.load_dict(to_mitsuba(scene))
-    params = mi.traverse(s)
-
-    def render(eta: float) -> np.ndarray:
-        params["glass.eta"] = mi.Float(eta)
-        params.update()
-        return np.asarray(mi.render(s, params, spp=1, seed=0)).astype(np.float64)
-
-    x = mi.Float(TRUTH)
-    dr.enable_grad(x)
-    params["glass.eta"] = x
-    params.update()
-    image = mi.render(s, params, spp=1, seed=0)
-    dr.forward(x)
-    ad = np.asarray(dr.grad(image)).astype(np.float64)
-    dr.disable_grad(x)
-    out: dict[str, Any] = {"ad_dsum": float(ad.sum()), "ad_norm2": float(np.sum(ad**2)),
-                           "fd": []}
-    for rel in (3e-2, 1e-2, 3e-3, 1e-3, 3e-4, 1e-4):
-        h = rel * TRUTH
-        fd = (render(TRUTH + h) - render(TRUTH - h)) / (2 * h)
-        out["fd"].append({"relative_step": rel, "dsum": float(fd.sum()),
-                          "norm2": float(np.sum(fd**2)),
-                          "correlation_with_ad": float(np.sum(fd * ad) / math.sqrt(
-                              np.sum(fd**2) * np.sum(ad**2)))})
+    size = (48, 36) if quick else (200, 150)
+    out: dict[str, Any] = {"size": list(size)}
+    with tempfile.TemporaryDirectory() as tmp:
+        d = pathlib.Path(tmp)
+        truth = calibration.photo_scene(calibration.TABLE_ETA, size)
+        linear = calibration.stock_render(truth, 32 if quick else 256, seed=7)
+        photo = calibration.write_photo(d / "photo.jpg", linear, 0.8, 0.01, 1)
+        cfg = d / "photo.cfg"
+        cfg.write_text(calibration.PHOTO_CFG.format(w=size[0], h=size[1], eta=1.5))
+        start = rtfit.load_cfg(cfg)
+        kw = dict(exposure="free", fresnel="exact")
+        _quiet_fit(start, photo, ["glass.eta"], **kw)  # warm-up: imports, compilation
+        warm = _quiet_fit(start, photo, ["glass.eta"], **kw)
+        out["photo_warm"] = {"seconds": warm.seconds, "timing": dict(warm.timing),
+                             "renders": warm.renders, "estimate": warm["glass.eta"],
+                             "stderr": warm.stderr["glass.eta"], "status": warm.status,
+                             "target_seconds": 3.0}
+        args = [str(cfg), "--target", str(photo), "--fresnel", "exact", "--exposure", "free"]
+        wall, data = _cli([*args, "--param", "glass.eta"], d)
+        out["photo_process"] = {"seconds": wall, "timing": data["timing"],
+                                "renders": data["renders"], "status": data["status"],
+                                "target_seconds": 8.0}
+        joint = ["--param", "glass.eta", "--param", "sphere0.center", "--param",
+                 "sphere0.radius", "--param", "camera.fovy"]
+        wall, data = _cli([*args, *joint], d)
+        out["joint_process"] = {"seconds": wall, "timing": data["timing"],
+                                "renders": data["renders"], "status": data["status"],
+                                "estimates": {k: v["value"] for k, v in data["params"].items()},
+                                "target_seconds": 20.0}
+    for key in ("photo_warm", "photo_process", "joint_process"):
+        out[key]["met"] = bool(out[key]["seconds"] <= out[key]["target_seconds"])
     return out
 
 
 def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
-    import rtfit
-    from rtfit.fit import fit, make_photo_target
-
-    width, height = (80, 60) if quick else (320, 240)
-    scene = _scene(width, height)
-    target = rtfit.render(scene)
-    start = TRUTH * 1.25
-    data: dict[str, Any] = {"machine": machine_info(), "size": [width, height],
-                            "truth": TRUTH, "start": start, "tolerance": TOLERANCE}
-    data["derivatives"] = _derivatives(scene)
-
-    fit(scene, target, ["glass.eta"], throw=False)  # warm-up: JAX compiles, kernels cache
-    solvers: dict[str, Any] = {}
-    local: dict[str, Any] = {}
-    for name in SOLVERS:
-        steps = 120 if quick else 400
-        fit(scene, target, ["glass.eta"], solver=name, max_steps=2, throw=False)  # warm-up
-        solvers[name] = _fit_trace(scene, target, init={"glass.eta": start}, solver=name,
-                                   max_steps=steps)
-        local[name] = _fit_trace(scene, target, init={"glass.eta": 1.47}, solver=name,
-                                 scan=False, max_steps=steps)
-    data["solvers_from_25_percent_off"] = solvers
-    data["solvers_without_scan_from_1.47"] = local
-
-    jac: dict[str, Any] = {}
-    for label, kw in (("fd (adaptive, default)", {}), ("fd (fixed 1e-3)", {"fd_step": 1e-3}),
-                      ("ad", {"jacobian": "ad"})):
-        jac[label] = {eta0: _fit_trace(scene, target, init={"glass.eta": eta0}, scan=False,
-                                       max_steps=60, **kw)
-                      for eta0 in (1.47, 1.53)}
-    data["jacobians_without_scan"] = jac
-
-    speed = solvers["lm"]
-    data["speed_target"] = {"steps": speed["steps"], "seconds": speed["seconds"],
-                            "met": bool(speed["converged"] and speed["error"] < TOLERANCE
-                                        and speed["steps"] <= 8 and speed["seconds"] <= 3.0)}
-
-    clean = rtfit.render(scene, spp=64)
-    photo = make_photo_target(clean, exposure=0.8, noise=0.01, seed=0)
-    r = fit(scene, photo, ["glass.eta"], init={"glass.eta": 1.3}, exposure="free",
-            throw=False)
-    data["photo"] = {"estimate": r["glass.eta"], "error": abs(r["glass.eta"] - TRUTH),
-                     "stderr": r.stderr["glass.eta"], "exposure": r.exposure,
-                     "exposure_stderr": r.exposure_stderr, "spp": r.spp, "steps": r.steps,
-                     "renders": r.renders, "seconds": r.seconds, "converged": r.converged}
-
+    data: dict[str, Any] = {"machine": machine_info(), "quick": quick}
+    data["derivatives"] = derivatives()
+    data["basin"] = basin(quick)
+    data["noise"] = noise(quick)
+    data["speed"] = speed(quick)
     out_dir = pathlib.Path(out_dir)
     write_json(out_dir / "fitting.json", data)
     _chart(data, out_dir / "fitting.png")
@@ -163,37 +217,43 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 3, figsize=(14, 8))
-    w, h = data["size"]
-    rows = (("solvers_from_25_percent_off", f"from η₀ = {data['start']:g}, scan first"),
-            ("solvers_without_scan_from_1.47", "from η₀ = 1.47, no scan"))
-    for row, (key, label) in zip(axes, rows, strict=True):
-        solvers = data[key]
-        names = list(solvers)
-        renders = [solvers[n]["renders_to_tol"] or solvers[n]["renders"] for n in names]
-        seconds = [solvers[n]["seconds_to_tol"] or solvers[n]["seconds"] for n in names]
-        colours = ["C0" if solvers[n]["renders_to_tol"] else "0.6" for n in names]
-        row[0].bar(names, renders, color=colours)
-        row[0].set_ylabel(f"renders to |Δη| < {data['tolerance']:g}")
-        row[0].set_title(label)
-        row[1].bar(names, seconds, color=colours)
-        row[1].set_ylabel("seconds (after warm-up)")
-        row[1].set_title(label)
-        for ax in row[:2]:
-            ax.set_yscale("log")
-            ax.tick_params(axis="x", rotation=30)
-        for n in names:
-            trace = solvers[n]["trace"]
-            if trace:
-                row[2].semilogy([t["renders"] for t in trace],
-                                [max(t["error"], 1e-8) for t in trace], label=n)
-        row[2].axhline(data["tolerance"], color="k", lw=0.8, ls="--")
-        row[2].set_xlabel("renders")
-        row[2].set_ylabel("|η − 1.5|")
-        row[2].set_title(label)
-        row[2].legend()
-    fig.suptitle(f"Fitting η on refract.cfg at {w}×{h} (noise-free course target; "
-                 f"grey bars: tolerance not reached)")
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.5))
+    ax = axes[0]
+    for label, rows in data["basin"]["runs"].items():
+        ax.plot([r["start"] for r in rows], [r["estimate"] for r in rows], "o-", label=label,
+                ms=4)
+    ax.axhline(data["basin"]["truth"], color="k", lw=0.8, ls="--")
+    ax.set_xlabel("η₀")
+    ax.set_ylabel("final η")
+    ax.set_title("basin: refract.cfg 80×60, noise-free")
+    ax.legend(fontsize=7)
+    ax = axes[1]
+    for eight in (False, True):
+        rows = [r for r in data["noise"]["levels"] if r["eight_bit"] == eight]
+        x = [r["noise"] for r in rows]
+        tag = "8-bit" if eight else "float"
+        ax.loglog(x, [r["rms_error"] for r in rows], "o-", label=f"RMS error ({tag})")
+        ax.loglog(x, [r["mean_stderr"] for r in rows], "s--", label=f"mean SE ({tag})")
+    ax.set_xlabel("noise σ (linear)")
+    ax.set_ylabel("η")
+    ax.set_title("error against noise; the SE beside it")
+    ax.legend(fontsize=7)
+    ax = axes[2]
+    sp = data["speed"]
+    names = ["photo_warm", "photo_process", "joint_process"]
+    parts = ("imports", "compile", "renders", "solver", "statistics", "diagnostics", "setup")
+    bottom = np.zeros(len(names))
+    for part in parts:
+        vals = np.array([sp[n]["timing"].get(part) or 0.0 for n in names])
+        ax.bar(names, vals, bottom=bottom, label=part)
+        bottom += vals
+    ax.scatter(names, [sp[n]["seconds"] for n in names], color="k", zorder=3,
+               label="wall (process: whole)")
+    ax.scatter(names, [sp[n]["target_seconds"] for n in names], marker="_", s=400,
+               color="C3", zorder=3, label="target")
+    ax.set_ylabel("seconds")
+    ax.set_title(f"speed ({sp['size'][0]}×{sp['size'][1]})")
+    ax.legend(fontsize=7)
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)

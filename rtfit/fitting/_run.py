@@ -1,15 +1,23 @@
-"""The stages of a fit: start, coarse solve, (η scan), final solve, error bars, diagnostics.
+"""The stages of a fit: search, (η scan), final stage, error bars, diagnostics.
 
-* **Levels.** The *final* level renders at the problem's size with its spp. When
-  that is expensive (more than ``COARSE_SAMPLES`` samples per render) a *coarse*
-  level — the target box-downsampled 2×, a quarter of the samples per pixel, 16×
-  cheaper — is solved first, to a looser tolerance; the final level then needs a
-  step or two. The estimate and its error bars come from the final level alone.
-* **Scan.** A fitted η has narrow basins. With ``scan="auto"`` the first solve starts
-  from the given values; only when it ends with a residual far above the noise
-  expected (``SCAN_RATIO``×), or does not converge, is each η scanned over
-  [1.02, 3.0] at 24 points uniform in 1/η on a cheap 1-spp copy, and the solve
-  repeated from the best point if that point fits better.
+* **Levels.** The *final* level renders at the problem's size with its spp, each
+  render and Jacobian the average of ``patterns`` sample patterns. When that is
+  expensive (more than ``COARSE_SAMPLES`` samples per render) the *search* runs on a
+  *coarse* level — the target box-downsampled 2×, a quarter of the samples per pixel —
+  and the final level only finishes; otherwise the search runs on the final level.
+* **Scan.** A fitted η has narrow basins. With ``scan="auto"`` the search starts from
+  the given values; only when it ends with a residual far above the noise expected
+  (``SCAN_RATIO``×), or does not converge, is each η scanned over [1.02, 3.0] at 24
+  points uniform in 1/η on a cheap 1-spp copy, and the search repeated from the best
+  point if that point fits better.
+* **Final stage.** On the final level, with FD steps along the principal axes of the
+  search's Jacobian (:func:`_rotated`), Levenberg–Marquardt on the patterns' debiased
+  loss (:meth:`rtfit.fitting._residual.Residual._loss`), kept inside the region where
+  the FD Jacobian holds (``LINEAR`` of every step); while the patterns' own Jacobians
+  disagree about the step by more than a standard error, the patterns are doubled (up to
+  ``MAX_PATTERNS``). A pixel-centre model (1 spp) keeps the search's answer. A target
+  without noise fitted by a one-pattern model (a render made with the model's samples)
+  is *refined* instead: FD steps shrink until the render matches to the staircase.
 * **Error bars** (:mod:`rtfit.fitting._stats`) and **diagnostics**
   (:mod:`rtfit.fitting._diagnose`) at the final level.
 """

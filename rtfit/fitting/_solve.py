@@ -246,7 +246,11 @@ class Linearization:
                     and np.all(np.isfinite(self.big)))
 
     def sigma2(self, floor: float = 0.0) -> float:
-        return max(2.0 * self.loss / max(self.n - self.q, 1), floor)
+        """The residual variance per value (of the mean residual where known: a debiased
+        loss says how well the model's expectation fits, not how noisy the data are)."""
+        total = float(self.residual @ self.residual) if self.residual is not None \
+            else 2.0 * self.loss
+        return max(total / max(self.n - self.q, 1), floor)
 
     def decrement2(self) -> float:
         """Twice the decrease the Gauss–Newton model still predicts (ρ's head, squared)."""
@@ -282,7 +286,7 @@ def compress(r: np.ndarray, jac: np.ndarray, gradient: np.ndarray | None = None,
 def _stub(loss: float, q: int) -> tuple[np.ndarray, np.ndarray]:
     """The loss at a trial point without its Jacobian (for the accept/reject decision)."""
     rho = np.zeros(q + 1)
-    rho[-1] = math.sqrt(2.0 * loss)
+    rho[-1] = math.sqrt(max(2.0 * loss, 0.0))  # a debiased loss may dip below zero
     return rho, np.zeros((q + 1, q))
 
 

@@ -1,0 +1,191 @@
+"""Calibration benchmark: do rtfit's error bars hold on photos it did not render?
+
+The "photos" are renders by Mitsuba's stock ``path`` integrator with its stock
+``dielectric`` (``rtfit.to_mitsuba_stock``), not by rtfit's integrator: a glass ball
+(η = 1.33, 1.5046, 1.8) before an emissive checker, 200 × 150,
+converged with 1024 spp (``quick``: 64 × 48 at 64 spp, two η, two photos each, one
+table row), then made photo-like — an exposure gain
+(0.6, 0.8, 1.0), sensor noise (σ = 0.01 linear, five seeds), 8-bit sRGB JPEG.
+
+* **coverage** — each photo is fitted with ``glass.eta`` and a free exposure
+  (``fresnel="exact"``, the scene's geometry exact); the share of fits whose truth lies
+  within 2 reported standard errors (target: ≥ 80 %);
+* **table** — issue 10's table redone: the scene file wrong by the sphere 1 % of its
+  radius to the side, 2 % nearer the camera, or its radius 1 % too large, fitted with
+  ``glass.eta``, ``sphere0.center``, ``sphere0.radius`` and a free exposure.
+
+Results: ``calibration.json`` (every fit: estimate, error bar and its parts, status,
+renders, seconds) and ``calibration.png``.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+
+from rtfit.benchmarks import machine_info, save_figure, write_json
+
+PHOTO_CFG = """image {w} {h}
+camera eye 0 0.4 6 lookat 0 0 0 up 0 1 0 fovy 40
+background 0.5 0.45 0.4
+max_depth 12
+material backdrop emissive radiance 0.95 0.9 0.85 radiance2 0.08 0.12 0.45 check_size 0.5
+material glass specular_refraction eta {eta}
+quad corner -6 -4.5 -3 edge1 12 0 0 edge2 0 9 0 material backdrop
+sphere center -0.2 -0.1 0 radius 1.3 material glass
+"""
+ETAS = (1.33, 1.5046, 1.8)
+TABLE_ETA = 1.5046
+VARIANTS = ((0.8, 0), (0.6, 1), (1.0, 2), (0.8, 3), (0.6, 4))  # (exposure, noise seed)
+NOISE = 0.01
+TABLE_ROWS = ("none", "sphere 1 % of its radius to the side",
+              "sphere 2 % of its radius nearer the camera", "radius 1 % too large")
+
+
+def photo_scene(eta: float = TABLE_ETA, size: tuple[int, int] = (200, 150)) -> Any:
+    """The photographed scene (rtfit's description of it)."""
+    import rtfit
+
+    return rtfit.parse_cfg(PHOTO_CFG.format(w=size[0], h=size[1], eta=eta))
+
+
+def stock_render(scene: Any, spp: int, seed: int) -> np.ndarray:
+    """The scene rendered by Mitsuba's stock path tracer and dielectric (linear)."""
+    import rtfit
+    from rtfit import _mitsuba
+
+    mi = _mitsuba.mitsuba()
+    stock = mi.load_dict(rtfit.to_mitsuba_stock(scene, spp=spp))
+    return np.asarray(mi.render(stock, spp=spp, seed=seed), dtype=np.float32)
+
+
+def write_photo(path: pathlib.Path, linear: np.ndarray, exposure: float, noise: float,
+                seed: int) -> pathlib.Path:
+    """A photo-like JPEG of a linear render (gain, noise, 8-bit sRGB)."""
+    import rtfit
+    from rtfit.fitting import make_photo_target
+
+    rtfit.write_image(path, make_photo_target(linear, exposure=exposure, noise=noise,
+                                              seed=seed), transfer="srgb")
+    return path
+
+
+def _row(result: Any, truth: float, **extra: Any) -> dict[str, Any]:
+    eta, se = result["glass.eta"], result.stderr["glass.eta"]
+    return {"estimate": eta, "truth": truth, "error": eta - truth, "stderr": se,
+            "stderr_noise": result.stderr_noise["glass.eta"],
+            "stderr_model": result.stderr_model["glass.eta"],
+            "error_in_se": (eta - truth) / se if se > 0 else None,
+            "within_2se": bool(abs(eta - truth) < 2 * se), "status": result.status,
+            "converged": result.converged, "exposure": result.exposure,
+            "renders": result.renders, "seconds": result.seconds,
+            "rms": result.rms, "estimates": dict(result.estimates),
+            "stderrs": dict(result.stderr), **extra}
+
+
+def table_scenes(base: Any) -> dict[str, Any]:
+    """The four scene files of issue 10's table (the photo's scene, three wrong ones)."""
+    s = base.owner("sphere0")
+    c, r = np.array(s.center), s.radius
+    return {TABLE_ROWS[0]: base,
+            TABLE_ROWS[1]: base.with_values({"sphere0.center": tuple(c + [0.01 * r, 0, 0])}),
+            TABLE_ROWS[2]: base.with_values({"sphere0.center": tuple(c + [0, 0, 0.02 * r])}),
+            TABLE_ROWS[3]: base.with_values({"sphere0.radius": 1.01 * r})}
+
+
+def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
+    import warnings
+
+    import rtfit
+
+    size = (64, 48) if quick else (200, 150)
+    spp = 64 if quick else 1024
+    etas = ETAS[1:] if quick else ETAS
+    variants = VARIANTS[:2] if quick else VARIANTS
+    rows = TABLE_ROWS[:1] if quick else TABLE_ROWS
+    data: dict[str, Any] = {"machine": machine_info(), "size": list(size), "stock_spp": spp,
+                            "noise": NOISE, "quick": quick}
+    fits: list[dict[str, Any]] = []
+    table: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp_dir = pathlib.Path(tmp)
+        photos: dict[float, np.ndarray] = {}
+        t0 = time.perf_counter()
+        for i, eta in enumerate(etas):
+            photos[eta] = stock_render(photo_scene(eta, size), spp, seed=100 + i)
+        data["stock_seconds"] = time.perf_counter() - t0
+        for eta in etas:
+            start = photo_scene(1.5, size)  # the scene file's η: a nominal value
+            for exposure, seed in variants:
+                path = write_photo(tmp_dir / f"photo_{eta}_{seed}.jpg", photos[eta], exposure,
+                                   NOISE, seed)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    r = rtfit.fit(start, path, ["glass.eta"], exposure="free",
+                                  fresnel="exact", throw=False)
+                fits.append(_row(r, eta, exposure_truth=exposure, noise_seed=seed))
+        if TABLE_ETA not in photos:
+            photos[TABLE_ETA] = stock_render(photo_scene(TABLE_ETA, size), spp, seed=200)
+        path = write_photo(tmp_dir / "table.jpg", photos[TABLE_ETA], 0.8, NOISE, 0)
+        scenes = table_scenes(photo_scene(1.5, size))
+        for name in rows:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                r = rtfit.fit(scenes[name], path, ["glass.eta", "sphere0.center",
+                                                   "sphere0.radius"],
+                              exposure="free", fresnel="exact", throw=False)
+            table[name] = _row(r, TABLE_ETA, correlation={
+                "names": list(r.matrix_names),
+                "matrix": [[None if not math.isfinite(v) else float(v) for v in row]
+                           for row in r.correlation]})
+    inside = sum(f["within_2se"] for f in fits)
+    data["coverage"] = {"fits": fits, "within_2se": inside, "count": len(fits),
+                        "share": inside / len(fits), "target": 0.8}
+    data["table"] = {"rows": table, "params": ["glass.eta", "sphere0.center",
+                                                "sphere0.radius", "exposure free"],
+                     "eta_within_1e-3": all(abs(t["error"]) < 1e-3 for t in table.values()),
+                     "truth_within_2se": all(t["within_2se"] for t in table.values())}
+    out_dir = pathlib.Path(out_dir)
+    write_json(out_dir / "calibration.json", data)
+    _chart(data, out_dir / "calibration.png")
+    return data
+
+
+def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5))
+    fits = data["coverage"]["fits"]
+    z = [f["error_in_se"] if f["error_in_se"] is not None else np.nan for f in fits]
+    labels = [f"η {f['truth']:g}\ng {f['exposure_truth']:g} s{f['noise_seed']}" for f in fits]
+    a.bar(range(len(z)), z, color=["C0" if abs(v) < 2 else "C3" for v in z])
+    a.axhline(2, color="k", lw=0.8, ls="--")
+    a.axhline(-2, color="k", lw=0.8, ls="--")
+    a.set_xticks(range(len(z)), labels, fontsize=6)
+    a.set_ylabel("(estimate − truth) / reported SE")
+    cov = data["coverage"]
+    a.set_title(f"η + exposure on stock-Mitsuba photos: {cov['within_2se']}/{cov['count']} "
+                f"within 2 SE")
+    rows = data["table"]["rows"]
+    names = list(rows)
+    errs = [rows[n]["error"] for n in names]
+    ses = [2 * rows[n]["stderr"] for n in names]
+    b.errorbar(range(len(names)), errs, yerr=ses, fmt="o", capsize=4)
+    b.axhline(0, color="k", lw=0.8)
+    b.set_xticks(range(len(names)), [n.replace(" of its", "\nof its") for n in names],
+                 fontsize=7)
+    b.set_ylabel("η − truth (bars: ±2 SE)")
+    b.set_title("issue 10's table with η, sphere0.center, sphere0.radius, exposure fitted")
+    fig.suptitle(f"Calibration on {data['size'][0]}×{data['size'][1]} stock-Mitsuba photos "
+                 f"({data['stock_spp']} spp, JPEG)")
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)

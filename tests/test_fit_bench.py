@@ -1,0 +1,34 @@
+"""The fitting and calibration benchmarks run end to end in their quick modes.
+
+The numbers they record (reference/bench/fitting.json, calibration.json) come from the
+full runs of ``rtfit bench fitting`` and ``rtfit bench calibration``; here only that
+every part runs, writes its JSON and chart, and says what it measured.
+"""
+
+from __future__ import annotations
+
+import json
+
+from rtfit.benchmarks import NAMES, load
+
+
+def test_the_fitting_benchmark_runs_quickly(tmp_path):
+    data = load("fitting").run(tmp_path, quick=True)
+    assert (tmp_path / "fitting.png").stat().st_size > 0
+    assert json.loads((tmp_path / "fitting.json").read_text())["quick"] is True
+    d = data["derivatives"]
+    assert d["secant_energy_on_jumps"] > 0.9 and d["ad_energy_over_secant"] < 0.05
+    assert data["basin"]["default_converges_everywhere"]
+    assert all(level["mean_stderr"] > 0 for level in data["noise"]["levels"])
+    for key in ("photo_warm", "photo_process", "joint_process"):
+        assert data["speed"][key]["seconds"] > 0 and "renders" in data["speed"][key]["timing"]
+
+
+def test_the_calibration_benchmark_runs_quickly(tmp_path):
+    assert "calibration" in NAMES
+    data = load("calibration").run(tmp_path, quick=True)
+    assert (tmp_path / "calibration.png").stat().st_size > 0
+    coverage = data["coverage"]
+    assert coverage["count"] == 4 and 0 <= coverage["share"] <= 1
+    assert all(f["stderr"] > 0 and f["status"] == "converged" for f in coverage["fits"])
+    assert set(data["table"]["rows"]) == {"none"}
