@@ -9,8 +9,6 @@ imported only by the functions that need them.
 from __future__ import annotations
 
 import importlib
-import sys
-import types
 from typing import Any
 
 from rtfit import _llvm
@@ -46,18 +44,6 @@ _LAZY = {
 }
 
 __all__ = ["CfgError", "RtfitError", "__version__", *_LAZY]
-
-
-class _Package(types.ModuleType):
-    """Keeps ``rtfit.fit`` and ``rtfit.compare`` the functions when their modules are imported."""
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name in _LAZY and isinstance(value, types.ModuleType):
-            return
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package
 
 
 def __getattr__(name: str) -> Any:

@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     import rtfit
-    from rtfit.fit import make_photo_target
+    from rtfit.fitting import make_photo_target
     from rtfit.imageio import write_image
     from rtfit.rendering import Renderer
     from rtfit.scene import Image
