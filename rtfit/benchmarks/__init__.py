@@ -1,48 +1,106 @@
 """Benchmarks run by ``rtfit bench``; results are recorded under ``reference/bench/``.
 
-Each module ``rtfit/benchmarks/NAME.py`` defines ``run(out_dir: pathlib.Path,
-quick: bool = False) -> dict``: it measures, writes ``NAME.json`` (the raw
-numbers, machine and versions included) and any charts ``NAME*.png`` into
-``out_dir`` atomically, and returns the JSON data. ``quick`` shrinks sizes so
-that a test can check the benchmark runs end to end.
+Each module ``rtfit/benchmarks/NAME.py`` defines
+
+* ``run(out_dir: pathlib.Path, quick: bool = False) -> dict``: it measures, writes
+  ``NAME.json`` (the raw numbers; :func:`machine_info` and :func:`write_json` add the
+  machine, versions, commit, date and load averages) and the chart ``NAME.png`` into
+  ``out_dir`` atomically, and returns the JSON data. ``quick`` shrinks sizes so that a
+  test can check the benchmark runs end to end.
+* ``summary(data: dict) -> str``: a markdown section for ``RESULTS.md`` (a
+  ``## N. Title`` heading and a table of the headline numbers) made from that JSON alone.
+
+:func:`report` writes ``RESULTS.md`` from every ``NAME.json`` in a directory, in
+:data:`NAMES` order.
 """
 
 from __future__ import annotations
 
+import datetime
 import importlib
+import json
 import os
 import pathlib
 import platform
+import subprocess
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 from rtfit import _atomic
 
-NAMES = ("integrator", "reference", "fitting", "calibration")
+#: Every benchmark, in the order of RESULTS.md (charts 1–7, then issue-9 targets).
+NAMES = ("accuracy", "throughput", "reference", "depth", "fresnel", "fitting", "calibration",
+         "startup", "integrator")
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def load(name: str) -> Any:
     return importlib.import_module(f"rtfit.benchmarks.{name}")
 
 
+def _cpu_model() -> str:
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _memory_gib() -> float | None:
+    try:
+        for line in pathlib.Path("/proc/meminfo").read_text(encoding="utf-8").splitlines():
+            if line.startswith("MemTotal:"):
+                return round(int(line.split()[1]) / 2**20, 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _git(*args: str) -> str | None:
+    try:
+        out = subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True,
+                             timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
 def machine_info() -> dict[str, Any]:
-    """What a recorded number was measured on."""
+    """What a recorded number was measured on, and when (call it before measuring).
+
+    ``commit`` is the checked-out commit, ``dirty`` whether the working tree differed
+    from it; ``load_average_before`` the 1/5/15-minute load averages now.
+    """
     import drjit as dr
     import mitsuba as mi
 
+    from rtfit import __version__
+
+    status = _git("status", "--porcelain", "--untracked-files=no")
     return {
         "machine": platform.machine(),
         "processor": platform.processor() or platform.machine(),
+        "cpu_model": _cpu_model(),
         "cpus": os.cpu_count(),
+        "memory_gib": _memory_gib(),
         "python": platform.python_version(),
+        "rtfit": __version__,
         "mitsuba": mi.__version__,
         "drjit": dr.__version__,
         "variant": mi.variant(),
+        "commit": _git("rev-parse", "HEAD"),
+        "dirty": None if status is None else bool(status),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "load_average_before": list(os.getloadavg()),
     }
 
 
 def write_json(path: pathlib.Path, data: dict[str, Any]) -> None:
-    """Write ``data`` as JSON atomically."""
+    """Write ``data`` as JSON atomically, with the load average at the end of the run."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    data.setdefault("load_average_after", list(os.getloadavg()))
     _atomic.write_json(path, data, sort_keys=True)
 
 
@@ -51,3 +109,124 @@ def save_figure(fig: Any, path: pathlib.Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with _atomic.replacing(path) as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight")
+
+
+def finish(fig: Any, path: pathlib.Path, axes: Iterable[Any] = (), grid: bool = True,
+                  legend: bool = True) -> None:
+    """Grid and legend on ``axes``, tight layout, save atomically, close."""
+    for ax in axes:
+        if grid:
+            ax.grid(True, which="both", alpha=0.3)
+        if legend:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, path)
+    pyplot().close(fig)
+
+
+def record(out_dir: pathlib.Path, name: str, data: dict[str, Any],
+           chart: Any) -> dict[str, Any]:
+    """Write ``NAME.json`` and the chart ``chart(data, NAME.png)``; return ``data``."""
+    out_dir = pathlib.Path(out_dir)
+    write_json(out_dir / f"{name}.json", data)
+    chart(data, out_dir / f"{name}.png")
+    return data
+
+
+def section(heading: str, *blocks: str) -> str:
+    """A RESULTS.md section: the heading, then the blocks, blank lines between."""
+    return "\n\n".join((heading, *blocks))
+
+
+def pyplot() -> Any:
+    """matplotlib's pyplot on the non-interactive Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+# ---------------------------------------------------------------------------- RESULTS.md
+
+
+def fmt(value: Any, digits: int = 3) -> str:
+    """A number for a table: ``digits`` significant digits; ``—`` for None."""
+    if value is None:
+        return "—"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if value == 0 or not (1e-3 <= abs(value) < 1e5):
+            return f"{value:.{digits - 1}e}" if value else "0"
+        return f"{value:.{digits}g}"
+    return str(value)
+
+
+def table(headers: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
+    """A markdown table; cells go through :func:`fmt`."""
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(fmt(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _header(datas: dict[str, dict[str, Any]]) -> str:
+    runs = []
+    for name, data in datas.items():
+        m = data.get("machine") or {}
+        runs.append([name, m.get("date"), (m.get("commit") or "")[:10] or None,
+                     m.get("dirty"), "yes" if data.get("quick") else "no",
+                     " / ".join(fmt(v, 2) for v in m.get("load_average_before", [])[:1]
+                                + data.get("load_average_after", [])[:1]) or None])
+    first = next(iter(datas.values()), {}).get("machine") or {}
+    cpu = first.get("cpu_model") or first.get("processor")
+    mem = first.get("memory_gib")
+    lines = [
+        "# rtfit benchmark results",
+        "",
+        "<!-- Generated by `rtfit bench` (or `rtfit bench --report`) from the NAME.json files "
+        "in this directory. Do not edit by hand: rerun the benchmark instead. -->",
+        "",
+        "This file is generated from the recorded JSON; every number below is in it.",
+        "",
+        f"- Machine: {cpu}, {first.get('cpus')} logical cores, "
+        f"{fmt(mem) if mem else '?'} GiB memory ({first.get('machine')})",
+        f"- Software: rtfit {first.get('rtfit', '?')}, Mitsuba {first.get('mitsuba')}, "
+        f"Dr.Jit {first.get('drjit')}, variant {first.get('variant')}, "
+        f"Python {first.get('python')}",
+        "- Absolute times are for this machine; ratios were measured side by side in one run.",
+        "",
+        table(["benchmark", "date (UTC)", "commit", "dirty tree", "quick", "load 1-min "
+               "before / after"], runs),
+    ]
+    return "\n".join(lines)
+
+
+def report(out_dir: pathlib.Path) -> pathlib.Path | None:
+    """Write ``out_dir/RESULTS.md`` from every ``NAME.json`` there (None if there is none)."""
+    out_dir = pathlib.Path(out_dir)
+    datas: dict[str, dict[str, Any]] = {}
+    for name in NAMES:
+        path = out_dir / f"{name}.json"
+        if path.is_file():
+            datas[name] = json.loads(path.read_text(encoding="utf-8"))
+    if not datas:
+        return None
+    sections = [_header(datas)]
+    for name, data in datas.items():
+        summary = getattr(load(name), "summary", None)
+        if summary is None:
+            sections.append(f"## {name}\n\n`{name}.json` is recorded; its module has no "
+                            "summary.")
+            continue
+        text = summary(data).strip()
+        chart = out_dir / f"{name}.png"
+        if chart.is_file():
+            text += f"\n\n![{name}]({chart.name})"
+        sections.append(text)
+    path = out_dir / "RESULTS.md"
+    _atomic.write_text(path, "\n\n".join(sections) + "\n")
+    return path

@@ -6,7 +6,7 @@ records ``integrator.json`` and ``integrator.png``. Ratios against *today's main
 side in the same run: the baseline is checked out into a temporary git worktree and
 both codes render in subprocesses, alternately, best of several runs each. With
 ``quick=True`` sizes shrink and the baseline is skipped (a test checks the benchmark
-runs). The C++ comparison lives in ``rtfit bench reference``.
+runs).
 
 Measurements:
 
@@ -18,11 +18,12 @@ Measurements:
 * :func:`sphere_field` — ``refract.cfg`` with 1 000 extra spheres at 640×480;
 * :func:`many_lights` — ``refract.cfg`` with 1 000 extra point lights at 80×60;
 * :func:`crossover` — analytic in-kernel intersection against Embree, per kind;
-* :func:`light_crossover` — lights unrolled into the kernel against a table loop;
-* :func:`time_to_accuracy` — ``crosscheck.cfg`` 256²: time to RMSE ≤ 0.005 against a
-  converged pixel-integrated reference, course integrator against stock ``path`` +
-  ``dielectric``;
-* :func:`startup` — ``rtfit render refract.cfg`` at 1024×768 from a fresh process.
+* :func:`light_crossover` — lights unrolled into the kernel against a table loop.
+
+``targets`` lists all of issue 9's targets met or not: the two that other benchmarks
+measure (the C++ program: ``reference``; time to accuracy against stock ``path``:
+``accuracy``) are read from their JSON in the same output directory when it was
+recorded from the same commit, and measured here otherwise.
 """
 
 from __future__ import annotations
@@ -34,18 +35,16 @@ import pathlib
 import random
 import shutil
 import subprocess
-import sys
 import tempfile
-import time
 from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 
-from rtfit.benchmarks import machine_info, save_figure, write_json
+from rtfit.benchmarks import _measure, finish, fmt, machine_info, pyplot, record, section, table
 
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-SCENES = ROOT / "scenes"
+ROOT = _measure.ROOT
+SCENES = _measure.SCENES
 #: Today's main before the kernel of issue 9 (the integrator the targets compare with).
 BASELINE_COMMIT = "446cb71182c5a4e77927b30375c569cb925ea2bd"
 DEEP_GLASS = """# one glass sphere before an emissive checker (a photo-fitting model)
@@ -59,8 +58,7 @@ sphere center 0 0 0 radius 1 material glass
 quad corner -4 -3 -2 edge1 8 0 0 edge2 0 6 0 material backdrop
 """
 TARGETS = {"spp_16_over_1": 0.8, "deep_glass_speedup": 8.0, "gradient_over_primal": 4.0,
-           "sphere_field_over_baseline": 1.0, "time_to_accuracy_speedup": 20.0,
-           "time_to_accuracy_stretch": 50.0, "rmse": 0.005}
+           "sphere_field_over_baseline": 1.0}
 
 # One measurement in a subprocess, with whichever rtfit is first on sys.path. The same
 # script drives the current code and the baseline, so both are timed alike.
@@ -108,16 +106,6 @@ print(json.dumps(out))
 """
 
 
-def _python(code: str, *args: str, root: pathlib.Path | None = None,
-            env: dict | None = None, timeout: float = 900) -> dict:
-    environ = dict(env or os.environ)
-    if root is not None:
-        environ["PYTHONPATH"] = str(root)
-    out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
-                         env=environ, check=True, cwd=str(root or ROOT), timeout=timeout)
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
 @contextlib.contextmanager
 def baseline_checkout(commit: str = BASELINE_COMMIT) -> Iterator[pathlib.Path | None]:
     """A temporary git worktree of ``commit``, or None where git or the commit is missing."""
@@ -142,9 +130,9 @@ def _side_by_side(spec: dict, baseline: pathlib.Path | None, rounds: int = 2) ->
     """The measurement ``spec`` for the current code and the baseline, alternately."""
     runs: dict[str, list[dict]] = {"current": [], "baseline": []}
     for _ in range(rounds):
-        runs["current"].append(_python(_MEASURE, json.dumps(spec)))
+        runs["current"].append(_measure.python_json(_MEASURE, json.dumps(spec)))
         if baseline is not None:
-            runs["baseline"].append(_python(_MEASURE, json.dumps(spec), root=baseline))
+            runs["baseline"].append(_measure.python_json(_MEASURE, json.dumps(spec), root=baseline))
 
     def best(items: list[dict]) -> dict | None:
         if not items:
@@ -171,14 +159,14 @@ def spp_throughput(baseline: pathlib.Path | None, quick: bool = False) -> dict:
     """Rays per second at 1, 4 and 16 spp on crosscheck.cfg 256²."""
     size = [64, 64] if quick else [256, 256]
     rows = []
-    for spp in (1, 4, 16):
+    for spp in (1, 16) if quick else (1, 4, 16):
         m = _side_by_side({"scene": str(SCENES / "crosscheck.cfg"), "size": size, "spp": spp},
-                          baseline)
+                          baseline, rounds=1 if quick else 2)
         rows.append({"spp": spp, "seconds": m["current"]["seconds"],
                      "mrays_per_s": _mrays(m["current"]),
                      "rays_per_sample": (m["current"]["rays"] / (size[0] * size[1] * spp)),
                      "baseline_mrays_per_s": _mrays(m["baseline"])})
-    ratio = rows[2]["mrays_per_s"] / rows[0]["mrays_per_s"]
+    ratio = rows[-1]["mrays_per_s"] / rows[0]["mrays_per_s"]
     return {"scene": "crosscheck.cfg", "size": size, "rows": rows, "ratio_16_over_1": ratio,
             "target": TARGETS["spp_16_over_1"], "met": ratio >= TARGETS["spp_16_over_1"]}
 
@@ -187,7 +175,7 @@ def deep_glass(baseline: pathlib.Path | None, quick: bool = False) -> dict:
     """Time per render of the depth-12 glass sphere (200×150, 16 spp, exact Fresnel)."""
     spec = {"cfg": DEEP_GLASS, "spp": 4 if quick else 16, "fresnel": "exact",
             "size": [50, 38] if quick else [200, 150]}
-    m = _side_by_side(spec, baseline)
+    m = _side_by_side(spec, baseline, rounds=1 if quick else 2)
     cur, base = m["current"], m["baseline"]
     speedup = base["seconds"] / cur["seconds"] if base else None
     return {"spec": {k: v for k, v in spec.items() if k != "cfg"}, "seconds": cur["seconds"],
@@ -202,7 +190,7 @@ def gradient(baseline: pathlib.Path | None, quick: bool = False) -> dict:
     spec = {"what": "gradient", "scene": str(SCENES / "refract.cfg"),
             "size": [256, 192] if quick else [1024, 768],
             "keys": ["glass.eta", "water.eta", "mirror.kr", "floor.kd", "red.kd"]}
-    m = _side_by_side(spec, baseline)
+    m = _side_by_side(spec, baseline, rounds=1 if quick else 2)
     cur, base = m["current"], m["baseline"]
     ratio = cur["gradient"] / cur["primal"]
     return {"spec": spec | {"scene": "refract.cfg"}, "primal": cur["primal"],
@@ -213,26 +201,11 @@ def gradient(baseline: pathlib.Path | None, quick: bool = False) -> dict:
             "met": ratio <= TARGETS["gradient_over_primal"]}
 
 
-def _field_cfg(count: int, kind: str = "sphere", seed: int = 0) -> str:
-    rng = random.Random(seed)
-    lines = [(SCENES / "refract.cfg").read_text(encoding="utf-8")]
-    for _ in range(count):
-        x, z, r = rng.uniform(-7.0, 7.0), rng.uniform(-14.0, 6.0), rng.uniform(0.08, 0.22)
-        if kind == "sphere":
-            lines.append(f"sphere center {x} {r} {z} radius {r} material red")
-        elif kind == "triangle":
-            lines.append(f"triangle v0 {x} 0.01 {z} v1 {x + 2 * r} 0.01 {z} v2 {x + r} {2 * r} "
-                         f"{z} material red")
-        else:
-            lines.append(f"quad corner {x} 0.01 {z} edge1 {2 * r} 0 0 edge2 0 {2 * r} {0.1 * r} "
-                         "material red")
-    return "\n".join(lines) + "\n"
-
-
 def sphere_field(baseline: pathlib.Path | None, quick: bool = False) -> dict:
     """refract.cfg with 1 000 extra spheres (Embree's BVH) at 640×480, against the baseline."""
     count = 100 if quick else 1000
-    m = _side_by_side({"cfg": _field_cfg(count), "size": [160, 120] if quick else [640, 480]},
+    m = _side_by_side({"cfg": _measure.field_cfg(count),
+                       "size": [160, 120] if quick else [640, 480]},
                       baseline, rounds=1 if quick else 2)
     cur, base = m["current"], m["baseline"]
     ratio = cur["seconds"] / base["seconds"] if base else None
@@ -276,6 +249,17 @@ print(json.dumps({"first": first, "cpu": min(cpu)}))
 """
 
 
+@contextlib.contextmanager
+def _kernel_cache(quick: bool) -> Iterator[dict]:
+    """The environment of a cold start: an empty kernel cache (a fresh ``$HOME``); with
+    ``quick``, the usual one (a check that it runs need not compile everything again)."""
+    if quick:
+        yield dict(os.environ)
+        return
+    with tempfile.TemporaryDirectory() as home:
+        yield dict(os.environ, HOME=home)
+
+
 def crossover(quick: bool = False) -> dict:
     """Analytic intersection against Embree's BVH: warm CPU time and cold compile, per kind.
 
@@ -288,10 +272,9 @@ def crossover(quick: bool = False) -> dict:
         for n in counts:
             row = {"kind": kind, "extra": n}
             for mode in ("analytic", "embree"):
-                with tempfile.TemporaryDirectory() as home:
-                    m = _python(_CROSS, _field_cfg(n, kind), mode, "8",
-                                env=dict(os.environ, HOME=home))
-                row[mode] = m
+                with _kernel_cache(quick) as env:
+                    row[mode] = _measure.python_json(_CROSS, _measure.field_cfg(n, kind), mode,
+                                                     "8", env=env)
             rows.append(row)
     return {"size": [320, 240], "rows": rows,
             "rule": "analytic while cost <= ANALYTIC_BUDGET (64): sphere 1, flat face 2.5"}
@@ -308,124 +291,121 @@ def light_crossover(quick: bool = False) -> dict:
             f"{rng.uniform(-9, 9):.3f} intensity 0.01 0.01 0.01" for _ in range(n - 2)) + "\n"
         row = {"lights": n}
         for mode, unroll in (("unrolled", 10**6), ("table", 0)):
-            with tempfile.TemporaryDirectory() as home:
-                row[mode] = _python(_CROSS, cfg, "auto", str(unroll),
-                                    env=dict(os.environ, HOME=home))
+            with _kernel_cache(quick) as env:
+                row[mode] = _measure.python_json(_CROSS, cfg, "auto", str(unroll), env=env)
         rows.append(row)
     return {"size": [320, 240], "rows": rows, "rule": "unrolled up to UNROLL_LIGHTS (8)"}
-
-
-def _rmse(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.sqrt(np.mean((a.astype(np.float64) - b) ** 2)))
-
-
-def time_to_accuracy(quick: bool = False) -> dict:
-    """crosscheck.cfg 256²: time to RMSE ≤ 0.005 against a converged reference.
-
-    The reference is the course integrator's deterministic render with exact Fresnel at
-    4096 spp (pixel-integrated, noise-free). The course integrator renders at increasing
-    square sample counts; Mitsuba's stock ``path`` + ``dielectric`` (exact Fresnel too) at
-    increasing spp. Times are warm renders.
-    """
-    import drjit as dr
-
-    from rtfit import _mitsuba
-    from rtfit.cfg import load_cfg
-    from rtfit.rendering import Renderer
-    from rtfit.translate import load, to_mitsuba_stock
-
-    mi = _mitsuba.mitsuba()
-    size = (64, 64) if quick else (256, 256)
-    scene = load_cfg(SCENES / "crosscheck.cfg")
-    reference = Renderer(scene, size=size, spp=256 if quick else 4096,
-                         fresnel="exact").render(seed=99).astype(np.float64)
-    course = []
-    for spp in (1, 4, 9, 16, 25, 36, 64):
-        r = Renderer(scene, size=size, spp=spp, fresnel="exact")
-        r.render(seed=1)
-        t0 = time.perf_counter()
-        image = r.render(seed=2)
-        course.append({"spp": spp, "seconds": time.perf_counter() - t0,
-                       "rmse": _rmse(image, reference)})
-    stock = []
-    mi_scene = load(to_mitsuba_stock(scene, size=size, spp=1, dielectric="stock"))
-    for spp in (16, 64, 256, 1024, 4096) if not quick else (16, 64):
-        dr.eval(mi.render(mi_scene, spp=spp, seed=0))
-        t0 = time.perf_counter()
-        image = np.array(mi.render(mi_scene, spp=spp, seed=1))
-        stock.append({"spp": spp, "seconds": time.perf_counter() - t0,
-                      "rmse": _rmse(image, reference)})
-
-    def first_below(rows: list[dict]) -> dict | None:
-        return next((r for r in rows if r["rmse"] <= TARGETS["rmse"]), None)
-
-    c, s = first_below(course), first_below(stock)
-    speedup = s["seconds"] / c["seconds"] if c and s else None
-    return {"size": list(size), "reference_spp": 256 if quick else 4096, "course": course,
-            "stock": stock, "course_at_target": c, "stock_at_target": s, "speedup": speedup,
-            "target": TARGETS["time_to_accuracy_speedup"],
-            "stretch": TARGETS["time_to_accuracy_stretch"],
-            "met": speedup is not None and speedup >= TARGETS["time_to_accuracy_speedup"]}
-
-
-def startup(quick: bool = False) -> dict:
-    """``rtfit render refract.cfg --size 1024x768`` from a fresh process: where the time goes.
-
-    Cold: an empty kernel cache (a fresh ``$HOME``); warm: the kernel cached on disk.
-    ``render_s`` is the render's own time as the command reports it.
-    """
-    size = "64x48" if quick else "1024x768"
-    out: dict[str, Any] = {"size": size}
-    with tempfile.TemporaryDirectory() as tmp:
-        env = dict(os.environ, HOME=tmp)
-        env.pop("PYTHONDONTWRITEBYTECODE", None)  # as users run it: bytecode cached
-        target = pathlib.Path(tmp) / "out.exr"
-        for label in ("cold", "warm") if quick else ("cold", "warm", "warm2"):
-            t0 = time.perf_counter()
-            proc = subprocess.run([sys.executable, "-m", "rtfit.cli", "render",
-                                   str(SCENES / "refract.cfg"), "-o", str(target), "--size",
-                                   size], capture_output=True, text=True, env=env, check=True)
-            wall = time.perf_counter() - t0
-            render_s = float(proc.stdout.split(" spp, ")[1].split(" s,")[0])
-            out[label] = {"wall_s": wall, "render_s": render_s, "other_s": wall - render_s}
-    if "warm2" in out:
-        out["warm"] = min(out["warm"], out.pop("warm2"), key=lambda m: m["wall_s"])
-    return out
 
 
 # ---------------------------------------------------------------------------- run and chart
 
 
+def _recorded(out_dir: pathlib.Path, name: str, quick: bool) -> dict | None:
+    """``NAME.json`` in ``out_dir`` if it was recorded from this commit in this mode."""
+    path = pathlib.Path(out_dir) / f"{name}.json"
+    if not path.is_file():
+        return None
+    data = json.loads(path.read_text(encoding="utf-8"))
+    here = machine_info()
+    m = data.get("machine") or {}
+    if m.get("commit") != here["commit"] or data.get("quick") != quick:
+        return None
+    return data
+
+
+def cxx_target(out_dir: pathlib.Path, quick: bool) -> dict:
+    """refract.cfg 1024×768, 1 spp, warm: rtfit against the C++ program's render time."""
+    from rtfit.benchmarks import reference
+
+    data = _recorded(out_dir, "reference", quick)
+    if data is not None:
+        t = data["targets"]
+        return {"speedup": t["speedup_measured"], "at": t["speedup_at"],
+                "source": "reference.json"}
+    from rtfit.cfg import load_cfg
+
+    w, h = (160, 120) if quick else reference.TARGET_SIZE
+    with tempfile.TemporaryDirectory(prefix="rtfit-bench-") as tmp:
+        row = reference.measure(_measure.resized(load_cfg(reference.SCENE), w, h),
+                                f"refract.cfg {w}x{h}", 1 if quick else 5, pathlib.Path(tmp))
+    return {"speedup": row["speedup"], "at": row["label"], "source": "measured here"}
+
+
+def accuracy_target(out_dir: pathlib.Path, quick: bool) -> dict:
+    """crosscheck.cfg 256²: time to RMSE ≤ 0.005, course against stock path."""
+    from rtfit.benchmarks import accuracy
+
+    data = _recorded(out_dir, "accuracy", quick)
+    source = "accuracy.json"
+    if data is None:
+        data, source = accuracy.measure(quick), "measured here"
+    return dict(data["target"], source=source)
+
+
+def _target(what: str, value: float | None, target: float, op: str,
+            stretch: float | None = None, source: str = "this run") -> dict:
+    """One target: its value, the bound, met or not (None counts as not met)."""
+    def meets(bound: float) -> bool:
+        return value is not None and (value >= bound if op == ">=" else value <= bound)
+
+    out = {"what": what, "value": value, "target": target, "op": op, "met": meets(target),
+           "source": source}
+    if stretch is not None:
+        out.update(stretch=stretch, stretch_met=meets(stretch))
+    return out
+
+
+def targets(data: dict, out_dir: pathlib.Path, quick: bool) -> dict:
+    """Issue 9's targets: value, target, met (and the stretch where there is one)."""
+    from rtfit.benchmarks import accuracy, reference
+
+    cxx = cxx_target(out_dir, quick)
+    acc = accuracy_target(out_dir, quick)
+    return {
+        "cxx_render_speedup": _target(
+            f"{cxx['at']}, 1 spp, warm: C++ render time / rtfit render time", cxx["speedup"],
+            reference.TARGET_SPEEDUP, ">=", reference.STRETCH_SPEEDUP, cxx["source"]),
+        "time_to_accuracy_speedup": _target(
+            f"crosscheck.cfg: time to RMSE <= {acc['rmse']}, stock path / course",
+            acc["speedup"], accuracy.TARGET_SPEEDUP, ">=", accuracy.STRETCH_SPEEDUP,
+            acc["source"]),
+        "deep_glass_speedup": _target(
+            "deep glass (depth 12, 200x150, 16 spp): baseline time / this time",
+            data["deep_glass"]["speedup"], TARGETS["deep_glass_speedup"], ">="),
+        "sphere_field_over_baseline": _target(
+            "refract.cfg + 1000 spheres, 640x480: this time / baseline time",
+            data["sphere_field"]["ratio_to_baseline"], TARGETS["sphere_field_over_baseline"],
+            "<="),
+        "gradient_over_primal": _target(
+            "reverse-mode gradient over five parameters / primal render",
+            data["gradient"]["ratio"], TARGETS["gradient_over_primal"], "<="),
+        "spp_16_over_1": _target(
+            "crosscheck.cfg 256²: Mrays/s at 16 spp / at 1 spp",
+            data["spp_throughput"]["ratio_16_over_1"], TARGETS["spp_16_over_1"], ">="),
+    }
+
+
 def run(out_dir: pathlib.Path, quick: bool = False) -> dict:
     print("   measuring (current code against the baseline side by side) ...", flush=True)
+    data: dict[str, Any] = {"benchmark": "integrator", "machine": machine_info(),
+                            "quick": quick}
     with (contextlib.nullcontext(None) if quick else baseline_checkout()) as baseline:
-        data: dict[str, Any] = {
-            "machine": machine_info(), "quick": quick,
+        data.update({
             "baseline_commit": BASELINE_COMMIT if baseline else None,
             "spp_throughput": spp_throughput(baseline, quick),
             "deep_glass": deep_glass(baseline, quick),
             "gradient": gradient(baseline, quick),
             "sphere_field": sphere_field(baseline, quick),
             "many_lights": many_lights(baseline, quick),
-        }
+        })
     data["crossover"] = crossover(quick)
     data["light_crossover"] = light_crossover(quick)
-    data["time_to_accuracy"] = time_to_accuracy(quick)
-    data["startup"] = startup(quick)
-    data["targets"] = {name: {"met": data[name]["met"], "target": data[name]["target"]}
-                       for name in ("spp_throughput", "deep_glass", "gradient", "sphere_field",
-                                    "time_to_accuracy")}
-    write_json(out_dir / "integrator.json", data)
-    chart(data, out_dir / "integrator.png")
-    return data
+    data["targets"] = targets(data, out_dir, quick)
+    return record(out_dir, "integrator", data, chart)
 
 
 def chart(data: dict, path: pathlib.Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, (a, b, c) = plt.subplots(1, 3, figsize=(15, 4.2))
     rows = data["spp_throughput"]["rows"]
     x = np.arange(len(rows))
@@ -434,20 +414,24 @@ def chart(data: dict, path: pathlib.Path) -> None:
         a.bar(x + 0.2, [r["baseline_mrays_per_s"] for r in rows], 0.4, label="baseline")
     a.set_xticks(x, [f"{r['spp']} spp" for r in rows])
     a.set_ylabel("Mrays/s")
-    a.set_title(f"crosscheck.cfg {data['spp_throughput']['size'][0]}²: throughput by spp")
-    a.legend()
-    tta = data["time_to_accuracy"]
-    for key, label in (("course", "course (deterministic)"), ("stock", "stock path + dielectric")):
-        pts = tta[key]
-        b.loglog([p["seconds"] for p in pts], [max(p["rmse"], 1e-6) for p in pts], "o-",
-                 label=label)
-        for p in pts:
-            b.annotate(f"{p['spp']}", (p["seconds"], max(p["rmse"], 1e-6)), fontsize=7)
-    b.axhline(TARGETS["rmse"], color="grey", ls=":")
-    b.set_xlabel("render time [s]")
-    b.set_ylabel(f"RMSE vs {tta['reference_spp']}-spp reference")
-    b.set_title("time to accuracy (labels: spp)")
-    b.legend()
+    a.set_title(f"crosscheck.cfg {data['spp_throughput']['size'][0]}²: throughput by spp",
+                fontsize=10)
+    cases = [("deep glass", data["deep_glass"]["seconds"],
+              data["deep_glass"]["baseline_seconds"]),
+             (f"+{data['sphere_field']['extra_spheres']} spheres", data["sphere_field"]["seconds"],
+              data["sphere_field"]["baseline_seconds"]),
+             ("gradient", data["gradient"]["gradient"],
+              (data["gradient"]["baseline"] or {}).get("gradient")),
+             ("primal", data["gradient"]["primal"],
+              (data["gradient"]["baseline"] or {}).get("primal"))]
+    x = np.arange(len(cases))
+    b.bar(x - 0.2, [cur for _, cur, _ in cases], 0.4, label="this kernel")
+    if all(base is not None for *_, base in cases):
+        b.bar(x + 0.2, [base for *_, base in cases], 0.4, label="baseline")
+    b.set_xticks(x, [name for name, *_ in cases])
+    b.set_yscale("log")
+    b.set_ylabel("seconds per render (warm)")
+    b.set_title("against the integrator before this kernel", fontsize=10)
     for kind, colour in (("sphere", "tab:blue"), ("triangle", "tab:orange"),
                          ("quad", "tab:green")):
         pts = [r for r in data["crossover"]["rows"] if r["kind"] == kind]
@@ -460,8 +444,34 @@ def chart(data: dict, path: pathlib.Path) -> None:
                label=f"{kind}: Embree")
     c.set_xlabel("extra objects in refract.cfg")
     c.set_ylabel("CPU seconds per render (320×240)")
-    c.set_title("intersection crossover")
-    c.legend(fontsize=7)
-    fig.tight_layout()
-    save_figure(fig, path)
-    plt.close(fig)
+    c.set_title("intersection crossover", fontsize=10)
+    finish(fig, path, [a, b, c], grid=False)
+
+
+def summary(data: dict) -> str:
+    def status(t: dict) -> str:
+        text = "met" if t["met"] else "**not met**"
+        if "stretch" in t:
+            text += f"; stretch {fmt(t['stretch'])}: {'met' if t['stretch_met'] else 'not met'}"
+        return text
+
+    rows = [[t["what"], t["value"], f"{t['op']} {fmt(t['target'])}", status(t),
+             t["source"]] for t in data["targets"].values()]
+    spp = data["spp_throughput"]["rows"]
+    dg, sf, ml = data["deep_glass"], data["sphere_field"], data["many_lights"]
+    cases = [[f"crosscheck.cfg {data['spp_throughput']['size'][0]}², {r['spp']} spp",
+              r["seconds"], None, r["mrays_per_s"], r["baseline_mrays_per_s"]] for r in spp]
+    cases += [["deep glass (depth 12)", dg["seconds"], dg["baseline_seconds"], dg["mrays_per_s"],
+               None],
+              [f"refract.cfg + {sf['extra_spheres']} spheres", sf["seconds"],
+               sf["baseline_seconds"], None, None],
+              [f"refract.cfg with {ml['lights']} lights (80×60)", ml["seconds"],
+               ml["baseline_seconds"], None, None]]
+    return section(
+        "## 8. Kernel targets",
+        "Baseline: the integrator before this kernel (commit "
+        f"`{(data.get('baseline_commit') or 'not measured')[:10]}`), run side by side in "
+        "subprocesses, best of runs.",
+        table(["target", "value", "target", "status", "measured in"], rows),
+        table(["case", "seconds", "baseline seconds", "Mrays/s", "baseline Mrays/s"], cases),
+    )

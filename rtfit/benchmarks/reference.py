@@ -12,33 +12,33 @@
   the render loop against the render loop;
 
 each the best of several runs, the two alternating so that load from other
-processes hits both alike. Scenes: ``scenes/refract.cfg`` at 640×480 and
-1024×768, and refract.cfg with 10, 100 and 1000 extra small spheres (same
-camera and lights) at 640×480, to see how each grows with the object count.
-The results go to ``reference.json`` and the log-log chart ``reference.png``.
+processes hits both alike. Scenes: ``scenes/refract.cfg`` at 320×240 … 2048×1536,
+and refract.cfg with 1 … 1000 extra small spheres (same camera and lights) at
+640×480, to see how each grows with the object count (the exponent k of
+time ∝ objects^k, fitted log-log). The results go to ``reference.json`` and the
+log-log chart ``reference.png``; the speed-up at 1024×768 is issue 9's target.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import gc
-import math
 import os
 import pathlib
 import random
 import subprocess
-import sys
 import tempfile
 import time
 from typing import Any
 
-from rtfit.benchmarks import machine_info, save_figure, write_json
+from rtfit.benchmarks import _measure, finish, fmt, machine_info, pyplot, record, section, table
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 SCENE = ROOT / "scenes" / "refract.cfg"
 THREADS = 2
-SPHERE_COUNTS = (10, 100, 1000)
-SIZES = ((640, 480), (1024, 768))
+SPHERE_COUNTS = (1, 3, 10, 30, 100, 300, 1000)
+SIZES = ((320, 240), (640, 480), (1024, 768), (2048, 1536))
+TARGET_SIZE = (1024, 768)
 FIELD_SIZE = (640, 480)
 TARGET_SPEEDUP = 3.0  # issue 9: at 1024×768, warm render against the program's render loop
 STRETCH_SPEEDUP = 6.0
@@ -154,40 +154,39 @@ def measure(scene: Any, label: str, repeats: int, tmp: pathlib.Path) -> dict[str
     return result
 
 
-def _slope(xs: list[float], ys: list[float]) -> float:
-    """Least-squares slope of log(y) against log(x)."""
-    lx, ly = [math.log(x) for x in xs], [math.log(y) for y in ys]
-    mx, my = sum(lx) / len(lx), sum(ly) / len(ly)
-    num = sum((a - mx) * (b - my) for a, b in zip(lx, ly, strict=True))
-    den = sum((a - mx) ** 2 for a in lx)
-    return num / den
-
-
 def chart(data: dict[str, Any], path: pathlib.Path) -> None:
-    """Log-log chart of render time against object count, both renderers."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Log-log charts: render time against pixels, and against object count."""
+    plt = pyplot()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.4))
+    rows = data["refract"]
+    px = [r["width"] * r["height"] for r in rows]
+    g = data["growth"]
+    a.loglog(px, [r["cxx_render_s"] for r in rows], "o-",
+             label=f"C++ reference ({THREADS} threads), k = {g['cxx_pixel_exponent']:.2f}")
+    a.loglog(px, [r["rtfit_render_s"] for r in rows], "s-",
+             label=f"rtfit course integrator, k = {g['rtfit_pixel_exponent']:.2f}")
+    a.set_xticks(px, [f"{r['width']}×{r['height']}" for r in rows], fontsize=7)
+    a.set_xlabel("image size")
+    a.set_ylabel("render time, s (best of runs)")
+    a.set_title("refract.cfg, 1 spp: time against pixels (time ∝ pixels^k)", fontsize=10)
     rows = data["sphere_field"]
     objs = [r["objects"] for r in rows]
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
-    ax.loglog(objs, [r["cxx_render_s"] for r in rows], "o-",
-              label=f"C++ reference ({THREADS} threads, brute force)")
-    ax.loglog(objs, [r["rtfit_render_s"] for r in rows], "s-",
-              label="rtfit course integrator (analytic in-kernel, Embree beyond)")
+    b.loglog(objs, [r["cxx_render_s"] for r in rows], "o-",
+             label=f"C++ reference (brute force), k = {g['cxx_time_exponent']:.2f}")
+    b.loglog(objs, [r["rtfit_render_s"] for r in rows], "s-",
+             label="rtfit (analytic in-kernel, Embree beyond), "
+                   f"k = {g['rtfit_time_exponent']:.2f}")
     ref = rows[0]["cxx_render_s"]
-    ax.loglog(objs, [ref * o / objs[0] for o in objs], ":", color="grey",
-              label="linear growth")
+    b.loglog(objs, [ref * o / objs[0] for o in objs], ":", color="grey", label="linear growth")
     w, h = rows[0]["width"], rows[0]["height"]
-    ax.set_xlabel("objects in the scene (refract.cfg + extra spheres)")
-    ax.set_ylabel("render time, s (best of runs)")
-    ax.set_title(f"refract.cfg + N spheres, {w}x{h}, 1 spp")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
-    save_figure(fig, path)
-    plt.close(fig)
+    b.set_xlabel("objects in the scene (refract.cfg + extra spheres)")
+    b.set_title(f"refract.cfg + N spheres, {w}×{h}, 1 spp (time ∝ objects^k)", fontsize=10)
+    finish(fig, path, [a, b])
+
+
+def target_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The row at :data:`TARGET_SIZE` (or the largest measured)."""
+    return next((r for r in rows if (r["width"], r["height"]) == TARGET_SIZE), rows[-1])
 
 
 def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
@@ -195,46 +194,42 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     from rtfit.cfg import load_cfg
 
     out_dir = pathlib.Path(out_dir)
+    machine = machine_info()
     base = load_cfg(SCENE)
     repeats = 1 if quick else 5
-    sizes = ((160, 120),) if quick else SIZES
+    sizes = ((80, 60), (160, 120)) if quick else SIZES
     counts = (10, 30) if quick else SPHERE_COUNTS
     field_size = (160, 120) if quick else FIELD_SIZE
-    load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="rtfit-bench-") as tmp:
         tmpdir = pathlib.Path(tmp)
-        scenes = []
-        for w, h in sizes:
-            scene = dataclasses.replace(base, image=dataclasses.replace(base.image, width=w,
-                                                                        height=h))
-            scenes.append(measure(scene, f"refract.cfg {w}x{h}", repeats, tmpdir))
+        scenes = [measure(_measure.resized(base, w, h), f"refract.cfg {w}x{h}", repeats, tmpdir)
+                  for w, h in sizes]
         field = []
+        sized = _measure.resized(base, *field_size)
         fw, fh = field_size
-        sized = dataclasses.replace(base, image=dataclasses.replace(base.image, width=fw,
-                                                                    height=fh))
         field.append(dict(measure(sized, f"refract.cfg {fw}x{fh} (+0 spheres)", repeats, tmpdir),
                           extra_spheres=0))
         for n in counts:
-            scene = sphere_field(sized, n)
-            # Fewer repeats for the slowest brute-force case.
-            reps = max(1, repeats // 2) if n >= 1000 else repeats
-            field.append(dict(measure(scene, f"refract.cfg {fw}x{fh} +{n} spheres", reps,
-                                      tmpdir), extra_spheres=n))
+            # Fewer repeats for the slowest brute-force cases.
+            reps = max(1, repeats // 2) if n >= 300 else repeats
+            field.append(dict(measure(sphere_field(sized, n), f"refract.cfg {fw}x{fh} +{n} "
+                                      "spheres", reps, tmpdir), extra_spheres=n))
     objs = [r["objects"] for r in field]
+    px = [r["width"] * r["height"] for r in scenes]
     growth = {
-        "cxx_time_exponent": _slope(objs, [r["cxx_render_s"] for r in field]),
-        "rtfit_time_exponent": _slope(objs, [r["rtfit_render_s"] for r in field]),
+        "cxx_time_exponent": _measure.slope(objs, [r["cxx_render_s"] for r in field]),
+        "rtfit_time_exponent": _measure.slope(objs, [r["rtfit_render_s"] for r in field]),
+        "cxx_pixel_exponent": _measure.slope(px, [r["cxx_render_s"] for r in scenes]),
+        "rtfit_pixel_exponent": _measure.slope(px, [r["rtfit_render_s"] for r in scenes]),
         "cxx_slowdown_at_max": field[-1]["cxx_render_s"] / field[0]["cxx_render_s"],
         "rtfit_slowdown_at_max": field[-1]["rtfit_render_s"] / field[0]["rtfit_render_s"],
-        "note": "exponent k of time ∝ objects^k, least squares over the sphere series",
+        "note": "exponent k of time ∝ objects^k (or pixels^k), least squares, log-log",
     }
-    largest = scenes[-1]
+    at = target_row(scenes)
     data = {
         "benchmark": "reference",
         "quick": quick,
-        "machine": machine_info(),
-        "load_average_before": list(load_before),
-        "load_average_after": list(os.getloadavg()),
+        "machine": machine,
         "cxx": {"compiler": _cxx_version(), "flags": ["-O2", "-std=c++17", "-fopenmp"],
                 "omp_num_threads": THREADS},
         "rtfit": {"integrator": "course", "branching": "deterministic", "fresnel": "schlick",
@@ -245,15 +240,36 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
         "growth": growth,
         "targets": {
             "speedup_target": TARGET_SPEEDUP,
-            "speedup_measured": largest["speedup"],
-            "speedup_at": largest["label"],
-            "speedup_met": largest["speedup"] >= TARGET_SPEEDUP,
+            "speedup_measured": at["speedup"],
+            "speedup_at": at["label"],
+            "speedup_met": at["speedup"] >= TARGET_SPEEDUP,
             "speedup_stretch": STRETCH_SPEEDUP,
-            "speedup_stretch_met": largest["speedup"] >= STRETCH_SPEEDUP,
+            "speedup_stretch_met": at["speedup"] >= STRETCH_SPEEDUP,
             "sublinear_growth_met": growth["rtfit_time_exponent"] < 1.0,
         },
-        "python": sys.version.split()[0],
     }
-    write_json(out_dir / "reference.json", data)
-    chart(data, out_dir / "reference.png")
-    return data
+    return record(out_dir, "reference", data, chart)
+
+
+def summary(data: dict[str, Any]) -> str:
+    t, g = data["targets"], data["growth"]
+    rows = [[r["label"], r["objects"], r["cxx_render_s"], r["rtfit_render_s"], r["speedup"],
+             r["cxx_process_s"], r.get("cxx_mrays_per_s"), r.get("rtfit_mrays_per_s")]
+            for r in data["refract"] + data["sphere_field"]]
+    heads = ["scene (1 spp)", "objects", "C++ render, s", "rtfit render, s", "C++ / rtfit",
+             "C++ process, s", "C++ Mrays/s", "rtfit Mrays/s"]
+    return section(
+        "## 3. Against the course program",
+        f"The C++ reference program ({data['cxx']['compiler']}, "
+        f"{' '.join(data['cxx']['flags'])}, {data['cxx']['omp_num_threads']} OpenMP threads; "
+        "its render loop as it reports it) against rtfit's warm render "
+        f"({data['rtfit']['branching']}, {data['rtfit']['fresnel']} Fresnel).",
+        table(heads, rows),
+        table(["growth exponent k (time ∝ n^k)", "C++", "rtfit"],
+              [["objects", g["cxx_time_exponent"], g["rtfit_time_exponent"]],
+               ["pixels", g["cxx_pixel_exponent"], g["rtfit_pixel_exponent"]]]),
+        f"At {t['speedup_at']}: rtfit **{fmt(t['speedup_measured'])}×** faster than the C++ "
+        f"render (target ≥ {fmt(t['speedup_target'])}×: "
+        f"{'met' if t['speedup_met'] else 'not met'}; stretch {fmt(t['speedup_stretch'])}×: "
+        f"{'met' if t['speedup_stretch_met'] else 'not met'}).",
+    )

@@ -1,13 +1,16 @@
 """``rtfit bench``: run the benchmarks and record their results under reference/bench/.
 
-Each benchmark's JSON and charts appear together when it finishes
+Each benchmark's JSON and chart appear together when it finishes
 (``rtfit._atomic.outputs``); an interrupted or failed benchmark replaces nothing.
+After the runs, ``RESULTS.md`` is regenerated from every ``NAME.json`` in the output
+directory (``--report`` only regenerates it).
 """
 
 from __future__ import annotations
 
 import argparse
 import pathlib
+import time
 
 from rtfit.commands import _args
 
@@ -16,26 +19,42 @@ def register(sub: argparse._SubParsersAction) -> None:
     from rtfit.benchmarks import NAMES
 
     p = sub.add_parser("bench", help="run benchmarks; results go to reference/bench/",
-                       description="Run benchmarks and record NAME.json and charts.")
+                       description="Run benchmarks, record NAME.json and NAME.png, and "
+                                   "regenerate RESULTS.md from all the JSON there.")
     p.add_argument("names", nargs="*", metavar="NAME", type=_args.one_of(NAMES),
                    help=f"benchmarks to run (default: all of {', '.join(NAMES)})")
     p.add_argument("--out", type=_args.output_directory, default="reference/bench",
                    metavar="DIR",
-                   help="directory for NAME.json and charts, created if missing "
+                   help="directory for NAME.json, charts and RESULTS.md, created if missing "
                         "(default: reference/bench)")
     p.add_argument("--quick", action="store_true", help="small sizes, to check it runs")
+    p.add_argument("--report", action="store_true",
+                   help="run nothing: regenerate DIR/RESULTS.md from the NAME.json there")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtfit import _atomic, _mitsuba
-    from rtfit.benchmarks import NAMES, load
+    from rtfit import _atomic
+    from rtfit.benchmarks import NAMES, load, report
+    from rtfit.errors import UsageError
 
     out = pathlib.Path(args.out)
-    _mitsuba.mitsuba()
-    for name in args.names or NAMES:
-        print(f"== bench {name}", flush=True)
-        with _atomic.outputs():
-            load(name).run(out, quick=args.quick)
-        print(f"   wrote {out / (name + '.json')}", flush=True)
+    if args.report and (args.names or args.quick):
+        raise UsageError("--report runs nothing: give it no benchmark names and no --quick")
+    if not args.report:
+        from rtfit import _mitsuba
+
+        _mitsuba.mitsuba()
+        for name in args.names or NAMES:
+            print(f"== bench {name}", flush=True)
+            t0 = time.perf_counter()
+            with _atomic.outputs():
+                load(name).run(out, quick=args.quick)
+            print(f"   wrote {out / (name + '.json')} ({time.perf_counter() - t0:.0f} s)",
+                  flush=True)
+    path = report(out)
+    if path is None:
+        print(f"no NAME.json in {out}: no RESULTS.md written", flush=True)
+        return 1 if args.report else 0
+    print(f"   wrote {path}", flush=True)
     return 0
