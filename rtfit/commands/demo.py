@@ -1,22 +1,29 @@
 """``rtfit demo``: render the course scenes and recover η from a photo-like target.
 
-Each picture is written atomically as soon as it is made.
+Each picture is written atomically as soon as it is made. Exit status 0 when the fit
+converged to an identifiable answer, 3 when it did not (the pictures are still written).
 """
 
 from __future__ import annotations
 
 import argparse
 import pathlib
+import sys
 
 from rtfit.commands import _args
 
 SCENES = pathlib.Path(__file__).resolve().parents[2] / "scenes"
+EXIT_OK = 0
+EXIT_FAILED = 3
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="render reflect.cfg and refract.cfg, then fit η",
                        description="Render reflect.cfg and refract.cfg, make a photo-like "
-                                   "target of refract.cfg and fit glass.eta to it.")
+                                   "target of refract.cfg and fit glass.eta to it.",
+                       epilog="exit status: 0 the fit converged, 3 it did not (the pictures "
+                              "are still written), 1 an unwritable directory, 130 "
+                              "interrupted.")
     p.add_argument("--out", type=_args.output_directory, default="out", metavar="DIR",
                    help="directory for the pictures, created if missing (default: out)")
     p.set_defaults(func=run)
@@ -52,11 +59,14 @@ def run(args: argparse.Namespace) -> int:
     print(f"target: refract.cfg at glass.eta = 1.5, exposure 0.8, noise 0.01, 8-bit sRGB "
           f"-> {out / 'target.png'}")
     result = rtfit.fit(scene, out / "target.png", params=["glass.eta"],
-                       init={"glass.eta": 1.3}, exposure="free")
+                       init={"glass.eta": 1.3}, exposure="free", throw=False)
     eta, se = result.estimates["glass.eta"], result.stderr["glass.eta"]
     print(f"fit from glass.eta = 1.3: {eta:.5f} ± {se:.2g} (exposure {result.exposure:.3f}); "
           f"{result.steps} steps, {result.renders} renders, {result.seconds:.1f} s")
     write_image(out / "fit.png", np.clip(result.render * result.exposure, 0, None),
                 transfer="srgb")
     print(f"pictures are in {out.resolve()}")
-    return 0 if result.converged else 1
+    if not result.ok:
+        print(f"rtfit demo: the fit failed: {result.message}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
