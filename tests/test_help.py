@@ -128,3 +128,14 @@ def test_version_answers_without_importing_the_heavy_libraries() -> None:
     assert "rtfit.cli" in imported  # the log is there
     heavy = {m for m in imported if m.split(".")[0] in HEAVY}
     assert not heavy, f"rtfit --version imports {sorted(heavy)}"
+
+
+def test_the_readme_exit_status_table_is_the_command_lines() -> None:
+    from rtfit import cli
+
+    rows = re.findall(r"^\| (\d+) \|", section(README.read_text(encoding="utf-8"),
+                                              "Command line"), re.M)
+    assert [int(r) for r in rows] == sorted({
+        cli.EXIT_OK, cli.EXIT_BAD_INPUT, cli.EXIT_FAILED, cli.EXIT_INTERRUPTED,
+        cli.EXIT_BROKEN_PIPE, cli.EXIT_TERMINATED})
+    assert main(["fit"]) == cli.EXIT_BAD_INPUT  # an argument error is bad input
