@@ -62,3 +62,14 @@ def test_the_readme_names_modules_that_exist() -> None:
         import rtfit
 
         assert hasattr(rtfit, name) or (REPO / "rtfit" / f"{name}.py").exists(), name
+
+
+def test_the_tests_the_readme_names_exist() -> None:
+    text = README.read_text(encoding="utf-8")
+    named = re.findall(r"`(test_\w+\.py)::(test_\w+)`", text)
+    named += [(None, name) for name in re.findall(r"`::(test_\w+)`", text)]
+    assert len(named) > 10
+    for module, name in named:
+        files = [REPO / "tests" / module] if module else sorted((REPO / "tests").glob("test_*.py"))
+        assert any(re.search(rf"^def {name}\(", f.read_text(encoding="utf-8"), re.M)
+                   for f in files if f.exists()), (module, name)
