@@ -73,3 +73,14 @@ def test_the_tests_the_readme_names_exist() -> None:
         files = [REPO / "tests" / module] if module else sorted((REPO / "tests").glob("test_*.py"))
         assert any(re.search(rf"^def {name}\(", f.read_text(encoding="utf-8"), re.M)
                    for f in files if f.exists()), (module, name)
+
+
+def test_the_scene_guide_shows_what_rtfit_check_prints(capsys: pytest.CaptureFixture[str],
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    from rtfit.cli import main
+
+    guide = (REPO / "scenes" / "README.md").read_text(encoding="utf-8")
+    shown = guide.split("$ rtfit check scenes/crosscheck.cfg\n", 1)[1].split("```", 1)[0]
+    monkeypatch.chdir(REPO)
+    assert main(["check", "scenes/crosscheck.cfg"]) == 0
+    assert capsys.readouterr().out == shown
