@@ -112,6 +112,10 @@ ANALYTIC_BUDGET = 64.0
 COST = {"sphere": 1.0, "quad": 2.5, "disk": 2.5, "triangle": 2.5}
 #: Lights unrolled into the kernel up to this count; a table loop beyond.
 UNROLL_LIGHTS = 8
+#: Beyond this many lights a pixel's lights are split over several lanes (at most
+#: MAX_LIGHT_CHUNKS), each shading its share of the light table.
+LIGHTS_PER_LANE = 4096
+MAX_LIGHT_CHUNKS = 256
 #: Warn when a sample's ray tree can exceed this many rays.
 TREE_WARN_RAYS = 2**16
 #: Pieces: renders of more samples than this are split into bands of rows ...
@@ -651,6 +655,13 @@ class _Kernel:
             self.gain = tables.largest_gain()
         self.light_table = (tables.light_table() if tables.n_lights > UNROLL_LIGHTS or tables.sets
                             else None)
+        if self.light_table is not None:  # which light types the table loop must trace
+            kinds = np.array(self.light_table[2], dtype=np.uint32)
+            self.table_kinds = (bool(kinds.any()), not bool(kinds.all()))
+        #: Set by a loop whose lanes each shade a share of the lights: per lane, the
+        #: first and end index into the light table, and whether it owns everything else
+        #: (background, emission, ambient, ray counts).
+        self.chunk: tuple[Any, Any, Any] | None = None
         self.geometry_grad = any(
             dr.grad_enabled(s.centre, s.radius) for s in tables.spheres) or any(
             dr.grad_enabled(f.normal, f.h) for f in tables.flats + tables.planes)
@@ -854,7 +865,8 @@ class _Kernel:
         """w × (background on a miss, emission, local illumination); and the shadow rays."""
         t = self.t
         n = dr.width(active)
-        L = dr.select(active & ~hit.valid, w * self.background, 0.0)
+        owner = self.owner(active)
+        L = dr.select(owner & ~hit.valid, w * self.background, 0.0)
         nshadow = dr.zeros(mi.UInt32, n)
         here = active & hit.valid
 
@@ -863,7 +875,7 @@ class _Kernel:
 
         emissive = t.by_code.get(plugins.EMISSIVE, [])
         if emissive:
-            (Le,) = _when(is_code(plugins.EMISSIVE), lambda: (w * _checker_colour(
+            (Le,) = _when(is_code(plugins.EMISSIVE) & owner, lambda: (w * _checker_colour(
                 hit.mid, emissive, hit.uv, "radiance", "radiance2"),), (dr.zeros(mi.Color3f, n),))
             L += Le
         local = t.by_code.get(plugins.LOCAL, [])
@@ -894,7 +906,7 @@ class _Kernel:
             if explicit:
                 ka = dr.select(_among(hit.mid, explicit),
                                _pick(hit.mid, explicit, "ka", mi.Color3f(0.0)), kd)
-            I += ka * t.ambient.radiance
+            I += dr.select(self.owner(active), ka * t.ambient.radiance, 0.0)
         glossy = any(m.bsdf.glossy for m in items)
         ks = _pick(hit.mid, items, "ks", mi.Color3f(0.0)) if glossy else None
         shininess = _pick(hit.mid, items, "shininess", mi.Float(1.0)) if glossy else None
@@ -950,23 +962,34 @@ class _Kernel:
             return I, nshadow
 
         pos, il, is_point, inv2 = self.light_table
-        count = t.n_lights
+        any_point, any_directional = self.table_kinds
+        if self.chunk is None:
+            first, stop = dr.zeros(mi.UInt32, n), mi.UInt32(t.n_lights)
+        else:
+            first, stop, _ = self.chunk
 
         def cond(i: Any, I: Any, ns: Any) -> Any:
-            return active & (i < count)
+            return active & (i < stop)
 
         def body(i: Any, I: Any, ns: Any) -> tuple[Any, Any, Any]:
             v = dr.gather(mi.Vector3f, pos, i)
             c = dr.gather(mi.Color3f, il, i)
-            pt = dr.gather(mi.UInt32, is_point, i) != 0
-            sq = dr.gather(mi.UInt32, inv2, i) != 0
-            vp, litp = point(v, c, sq, active & pt)
-            vd, litd = directional(v, c, active & ~pt)
-            I = I + dr.select(pt, vp, vd)
-            ns = ns + dr.select(dr.select(pt, litp, litd), 1, 0)
-            return i + 1, I, ns
+            if any_point and any_directional:
+                pt = dr.gather(mi.UInt32, is_point, i) != 0
+                sq = dr.gather(mi.UInt32, inv2, i) != 0
+                vp, litp = point(v, c, sq, active & pt)
+                vd, litd = directional(v, c, active & ~pt)
+                I = I + dr.select(pt, vp, vd)
+                lit = dr.select(pt, litp, litd)
+            elif any_point:
+                vp, lit = point(v, c, dr.gather(mi.UInt32, inv2, i) != 0, active)
+                I = I + vp
+            else:
+                vd, lit = directional(v, c, active)
+                I = I + vd
+            return i + 1, I, ns + dr.select(lit, 1, 0)
 
-        _, I2, nshadow = dr.while_loop((dr.zeros(mi.UInt32, dr.width(active)), I, nshadow),
+        _, I2, nshadow = dr.while_loop((mi.UInt32(first), I, nshadow),
                                        cond, body, label="course lights", max_iterations=-1)
         return I2, nshadow
 
@@ -1016,6 +1039,16 @@ class _Kernel:
             a, b = _Child(*out[:3]), _Child(*out[3:])
         return a, b
 
+    def owner(self, active: Any) -> Any:
+        """Lanes that add the terms other than lights (all of them unless lights are split)."""
+        return active if self.chunk is None else active & self.chunk[2]
+
+    def light_chunks(self) -> int:
+        """Lanes per sample that share its lights (1 unless the light table is long)."""
+        if self.light_table is None:
+            return 1
+        return max(1, min(MAX_LIGHT_CHUNKS, -(-self.t.n_lights // LIGHTS_PER_LANE)))
+
     def uniform(self, key: Any, k: Any) -> Any:
         """A uniform number for the glass choice at depth k of the sample ``key``."""
         bits, _ = mi.sample_tea_32(key[0] ^ (k * 0x9E3779B9), key[1] ^ self.seed)
@@ -1060,11 +1093,14 @@ def _fields(e: Any) -> tuple[Any, Any, Any, Any]:
 
 
 def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
-            ray_cap: int = 0, rows: Any = None, unit: int = 1) -> tuple[Any, Any, Any]:
-    """Radiance summed over samples s0..s1-1 of pixels pixel0.., and ray counts, per lane.
+            ray_cap: int = 0, rows: Any = None, unit: int = 1,
+            chunks: int = 1) -> tuple[Any, Any, Any]:
+    """Radiance summed over samples s0..s1-1 of pixels pixel0.., and ray counts, per pixel.
 
     With ``rows`` (a UInt32 array of the first pixels of blocks of ``unit`` pixels), the
-    lanes are those blocks' pixels.
+    pixels are those blocks' pixels. With ``chunks`` > 1 each pixel runs on that many
+    lanes, each tracing the pixel's rays but shading only its share of the light table
+    (so a pixel's million lights run in parallel); their sums are added up at the end.
 
     Each iteration traces one ray; the lane continues with one child and keeps the other
     on its local-memory stack, then moves on to its pixel's next sample. ``ray_cap`` > 0
@@ -1076,7 +1112,17 @@ def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
     stack = dr.alloc_local(_pending_type(), D) if branching else None
     Pending = _pending_type()
     bg = K.background
+    pixels = lanes
     lane = dr.arange(mi.UInt32, lanes)
+    if chunks > 1:
+        lanes = pixels * chunks
+        share = -(-K.t.n_lights // chunks)
+        slot = dr.arange(mi.UInt32, lanes)
+        # Pixel-major: a SIMD packet's lanes trace the same few pixels (measured 1.7x
+        # faster than share-major, where they read the same lights).
+        lane, part = slot // chunks, slot % chunks
+        first = part * share
+        K.chunk = (first, dr.minimum(first + share, K.t.n_lights), part == 0)
     if rows is None:
         pixel = lane + dr.opaque(mi.UInt32, pixel0)
     else:
@@ -1095,7 +1141,8 @@ def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
 
     def body(o, d, w, k, sp, alive, L, rays, shadows, sub, key0, key1):  # noqa: ANN001, ANN202
         hit = K.intersect(o, d, alive, coherent=not (branching or multi))
-        rays += dr.select(alive, 1, 0)
+        owner = K.owner(alive)
+        rays += dr.select(owner, 1, 0)
         code = K.codes(hit)
         Lh, ns = K.radiance(hit, d, w, alive, code)
         L += Lh
@@ -1104,7 +1151,7 @@ def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         kc = k + 1
         for child in (a, b):
             end = child.mask & ((kc > D) | K.cut(child, kc))
-            L += dr.select(end, child.w * bg, 0.0)
+            L += dr.select(end & owner, child.w * bg, 0.0)
             child.mask &= ~end
         oa = _spawn(hit, a.d)
         ob = _spawn(hit, b.d)
@@ -1153,8 +1200,14 @@ def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         alive &= ~done
         return next_o, next_d, next_w, kc, sp, alive, L, rays, shadows, sub, key0, key1
 
-    out = dr.while_loop(state, cond, body, label="course")
-    return out[6], out[7], out[8]
+    try:
+        out = dr.while_loop(state, cond, body, label="course")
+    finally:
+        K.chunk = None
+    if chunks == 1:
+        return out[6], out[7], out[8]
+    dr.eval(out[6:9])  # one kernel for the three (block_sum evaluates its input alone)
+    return tuple(dr.block_sum(x, chunks) for x in out[6:9])
 
 
 # ---------------------------------------------------------------------------- derivatives: by depth
@@ -1371,8 +1424,9 @@ class CourseIntegrator(mi.SamplingIntegrator):
         passes = [(s, min(s + PASS_SAMPLES, spp)) for s in range(0, spp, PASS_SAMPLES)]
         # A sample's cost grows with the lights its shading tests (a few are cheap).
         weight = max(1.0, K.t.n_lights / 4)
+        chunks = K.light_chunks()
         if total * weight <= SINGLE_PIECE_SAMPLES and len(passes) == 1:
-            L, rays, shadows = _primal(K, W * H, 0, 0, spp)
+            L, rays, shadows = _primal(K, W * H, 0, 0, spp, chunks=chunks)
             if spp > 1:
                 L = L / spp
             image = mi.TensorXf(dr.ravel(L), shape=(H, W, 3))
@@ -1409,7 +1463,7 @@ class CourseIntegrator(mi.SamplingIntegrator):
                 chosen = firsts[at:at + count]
                 t0 = time.perf_counter()
                 L, rays, shadows = _primal(K, count * U, 0, s0, s1, rows=mi.UInt32(chosen),
-                                           unit=U)
+                                           unit=U, chunks=chunks)
                 if len(passes) == 1 and spp > 1:
                     L = L / spp
                 dr.eval(L, rays, shadows)

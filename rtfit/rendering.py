@@ -95,11 +95,10 @@ class Renderer:
         self.mi = _mitsuba.mitsuba(variant)
         try:
             description = to_mitsuba(self.scene, fresnel=fresnel, branching=branching,
-                                     max_depth=max_depth, spp=self.spp, size=size)
+                                     max_depth=max_depth, spp=self.spp, size=size,
+                                     light_table=len(self.scene.lights) > LIGHT_TABLE_MIN)
             if cutoff:
                 description[INTEGRATOR_ID]["cutoff"] = float(cutoff)
-            if len(self.scene.lights) > LIGHT_TABLE_MIN:
-                _pack_lights(self.scene, description, self.mi)
             self.mi_scene = load(description)
         except RtfitError:
             raise
@@ -131,26 +130,6 @@ class Renderer:
                                               progress=progress)
         self.stats = RenderStats(time.perf_counter() - t0, result.rays, result.shadow_rays)
         return result.image
-
-
-def _pack_lights(scene: sc.Scene, description: dict, mi: Any) -> None:
-    """Replace the lights of a course description by one ``course_lights`` table."""
-    rows = []
-    for light in scene.lights:
-        description.pop(light.name, None)
-        if isinstance(light, sc.PointLight):
-            rows.append((*light.position, *light.intensity, 1,
-                         int(light.falloff == "inverse_square")))
-        else:
-            rows.append((*light.direction, *light.intensity, 0, 0))
-    table = np.array(rows, dtype=np.float32)
-    description["lights"] = {
-        "type": "course_lights",
-        "position": mi.TensorXf(np.ascontiguousarray(table[:, 0:3])),
-        "intensity": mi.TensorXf(np.ascontiguousarray(table[:, 3:6])),
-        "point": mi.TensorXf(np.ascontiguousarray(table[:, 6])),
-        "inverse_square": mi.TensorXf(np.ascontiguousarray(table[:, 7])),
-    }
 
 
 def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1, fresnel: str = "schlick",

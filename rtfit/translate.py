@@ -245,13 +245,38 @@ def course_light(light: sc.Light) -> dict:
     return d
 
 
+def course_light_table(lights: Any) -> dict:
+    """All ``lights`` as one ``course_lights`` table (a few hundred bytes per light).
+
+    Built column by column with NumPy, without a dict per light: 1 M lights take about
+    a second.
+    """
+    import mitsuba as mi
+
+    point = np.fromiter((isinstance(x, sc.PointLight) for x in lights), dtype=np.float32,
+                        count=len(lights))
+    where = np.array([x.position if p else x.direction for x, p in zip(lights, point, strict=True)],
+                     dtype=np.float32).reshape(-1, 3)
+    il = np.array([x.intensity for x in lights], dtype=np.float32).reshape(-1, 3)
+    inv2 = np.fromiter((getattr(x, "falloff", "none") == "inverse_square" for x in lights),
+                       dtype=np.float32, count=len(lights))
+    return {"type": "course_lights", "position": mi.TensorXf(where),
+            "intensity": mi.TensorXf(il), "point": mi.TensorXf(point),
+            "inverse_square": mi.TensorXf(inv2)}
+
+
 # --------------------------------------------------------------------------- descriptions
 
 
 def course_description(scene: sc.Scene, *, fresnel: str = "schlick",
                        branching: str = "deterministic", max_depth: int | None = None,
-                       spp: int = 1, size: tuple[int, int] | None = None) -> dict:
-    """The course translation as plain data (meshes as arrays); see the module docstring."""
+                       spp: int = 1, size: tuple[int, int] | None = None,
+                       light_table: bool = False) -> dict:
+    """The course translation as plain data (meshes as arrays); see the module docstring.
+
+    With ``light_table`` the lights become one ``course_lights`` entry named ``lights``
+    (see :func:`course_light_table`) instead of one entry per light.
+    """
     from rtfit import _mitsuba
 
     _mitsuba.mitsuba()  # transforms are Mitsuba's ScalarTransform4f
@@ -272,8 +297,11 @@ def course_description(scene: sc.Scene, *, fresnel: str = "schlick",
     }
     if planes:
         out[INTEGRATOR_ID]["planes"] = " ".join(planes)
-    for light in scene.lights:
-        out[light.name] = course_light(light)
+    if light_table:
+        out["lights"] = course_light_table(scene.lights)
+    else:
+        for light in scene.lights:
+            out[light.name] = course_light(light)
     used = {o.material for o in scene.objects}
     for m in scene.materials:
         if m.name in used:
@@ -437,7 +465,7 @@ def instantiate(description: dict) -> dict:
 
 def to_mitsuba(scene: sc.Scene, *, fresnel: str = "schlick", branching: str = "deterministic",
                max_depth: int | None = None, spp: int = 1,
-               size: tuple[int, int] | None = None) -> dict:
+               size: tuple[int, int] | None = None, light_table: bool = False) -> dict:
     """The scene as a Mitsuba dict for rtfit's ``course`` integrator.
 
     Args:
@@ -447,12 +475,17 @@ def to_mitsuba(scene: sc.Scene, *, fresnel: str = "schlick", branching: str = "d
         max_depth: overrides the scene's ``max_depth``.
         spp: samples per pixel of the sensor's sampler.
         size: ``(width, height)`` overriding the image size (same vertical field of view).
+        light_table: hold the lights as one ``course_lights`` table named ``lights``
+            (parameters ``lights.position``/``lights.intensity``, three values per light
+            in file order) instead of one emitter per light; :class:`rtfit.Renderer`
+            does this beyond 4096 lights.
 
     Returns:
         A dict for ``mi.load_dict(d, optimize=False)``; ids are the scene's names.
     """
     return instantiate(course_description(scene, fresnel=fresnel, branching=branching,
-                                          max_depth=max_depth, spp=spp, size=size))
+                                          max_depth=max_depth, spp=spp, size=size,
+                                          light_table=light_table))
 
 
 def to_mitsuba_stock(scene: sc.Scene, *, spp: int = 64, max_depth: int | None = None,
