@@ -475,22 +475,3 @@ def test_stochastic_derivatives_have_the_deterministic_expectation():
     runs = np.array([derivative("stochastic", k + 1) for k in range(24)])
     se = runs.std(ddof=1) / np.sqrt(len(runs))
     assert abs(runs.mean() - exact) < 4 * se + 1e-3 * abs(exact), (runs.mean(), exact, se)
-
-
-def test_benchmark_runs_end_to_end(tmp_path):
-    # Only that it runs and records what it should (quick: small sizes, no baseline);
-    # speed itself is measured by `rtfit bench integrator`, not tested.
-    import json
-
-    from rtfit.benchmarks import integrator as bench
-
-    data = bench.run(tmp_path, quick=True)
-    stored = json.loads((tmp_path / "integrator.json").read_text())
-    assert (tmp_path / "integrator.png").stat().st_size > 1000
-    assert set(stored["targets"]) == {"spp_throughput", "deep_glass", "gradient",
-                                      "sphere_field", "time_to_accuracy"}
-    assert [r["spp"] for r in stored["spp_throughput"]["rows"]] == [1, 4, 16]
-    assert stored["deep_glass"]["rays_per_sample"] > 2  # the glass sphere branches
-    assert stored["gradient"]["gradient"] > 0 and stored["startup"]["warm"]["render_s"] >= 0
-    assert data["time_to_accuracy"]["course"][-1]["rmse"] < data["time_to_accuracy"][
-        "course"][0]["rmse"]

@@ -408,6 +408,9 @@ def test_square_sample_counts_put_one_sample_in_each_stratum(spp):
     cells = np.floor(xy * k).astype(int)
     assert len({(a, b) for a, b in cells}) == spp  # every k×k cell exactly once
     assert not np.allclose(xy * k % 1, 0.5)  # jittered, not cell centres
+    for axis in (0, 1):  # multi-jittered: each axis also in k² distinct strata
+        strata = np.sort(np.floor(xy[:, axis] * spp).astype(int))
+        np.testing.assert_array_equal(strata, np.arange(spp))
 
 
 @pytest.mark.parametrize("spp", [2, 7, 10, 33])
