@@ -35,9 +35,12 @@ SCENES = pathlib.Path(__file__).resolve().parents[1] / "scenes"
 # float32 renders: a linear coefficient fitted to a noise-free render of itself comes
 # back to the rounding of the image, ~1e-7 relative; 1e-5 leaves a factor 100
 LINEAR_EXACT = 1e-5
-# issue 10: noise-free targets from any start come back to 2e-5 (rtfit's pixel-integrated
-# noise-free fits refine their FD steps down to the sample staircase; 80x60 at 16 spp
-# measured 1.4e-5 at worst; the refined fits' own stated precision is that staircase)
+# issue 10's bound for noise-free targets from any start. Why it holds on any machine: a
+# target rendered with the model's own samples is *refined* (rtfit.fitting._run) with FD
+# steps shrinking to 1e-6 of the usual ones until the render matches it exactly or no
+# step lowers the loss, so where it ends is set by the steps of the sample staircase, and
+# those lie where the sample positions (the seed) put them: another CPU's rounding moves
+# them by float32 amounts only (~1e-7), not by a share of the bound
 NOISE_FREE_ETA = 2e-5
 
 

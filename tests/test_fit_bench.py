@@ -22,6 +22,12 @@ def test_the_fitting_benchmark_runs_quickly(tmp_path):
     assert all(level["mean_stderr"] > 0 for level in data["noise"]["levels"])
     for key in ("photo_warm", "photo_process", "joint_process"):
         assert data["speed"][key]["seconds"] > 0 and "renders" in data["speed"][key]["timing"]
+    conv = data["convergence"]
+    assert set(conv["eta"]["runs"]) == {"lm/fd", "lm/ad"} and set(conv["joint"]["runs"]) == {
+        "lm/fd"}
+    assert conv["eta"]["runs"]["lm/fd"]["reached"]  # a noise-free target: η comes back
+    text = load("fitting").summary(data)
+    assert text.startswith("## 6. Fitting\n") and "| lm/ad |" in text
 
 
 def test_the_calibration_benchmark_runs_quickly(tmp_path):
@@ -32,3 +38,5 @@ def test_the_calibration_benchmark_runs_quickly(tmp_path):
     assert coverage["count"] == 4 and 0 <= coverage["share"] <= 1
     assert all(f["stderr"] > 0 and f["status"] == "converged" for f in coverage["fits"])
     assert set(data["table"]["rows"]) == {"none"}
+    text = load("calibration").summary(data)
+    assert text.startswith("## 8. Calibration") and f"{coverage['within_2se']}/4" in text

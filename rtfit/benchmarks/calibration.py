@@ -3,9 +3,10 @@
 The "photos" are renders by Mitsuba's stock ``path`` integrator with its stock
 ``dielectric`` (``rtfit.to_mitsuba_stock``), not by rtfit's integrator: a glass ball
 (η = 1.33, 1.5046, 1.8) before an emissive checker, 200 × 150,
-converged with 1024 spp (``quick``: 64 × 48 at 64 spp, two η, two photos each, one
-table row), then made photo-like — an exposure gain
-(0.6, 0.8, 1.0), sensor noise (σ = 0.01 linear, five seeds), 8-bit sRGB JPEG.
+converged with 1024 spp, one render (its own Monte Carlo seed) per photo (``quick``:
+64 × 48 at 64 spp, two η, two photos each, one table row), then made photo-like — an
+exposure gain (0.6, 0.8, 1.0), sensor noise (σ = 0.01 linear, five seeds), 8-bit sRGB
+JPEG.
 
 * **coverage** — each photo is fitted with ``glass.eta`` and a free exposure
   (``fresnel="exact"``, the scene's geometry exact); the share of fits whose truth lies
@@ -15,11 +16,12 @@ table row), then made photo-like — an exposure gain
   ``glass.eta``, ``sphere0.center``, ``sphere0.radius`` and a free exposure.
 
 Results: ``calibration.json`` (every fit: estimate, error bar and its parts, status,
-renders, seconds) and ``calibration.png``.
+renders, seconds) and ``calibration.png``; :func:`summary` is section 8 of ``RESULTS.md``.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
 import pathlib
 import tempfile
@@ -28,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from rtfit.benchmarks import machine_info, save_figure, write_json
+from rtfit.benchmarks import fmt, machine_info, pyplot, save_figure, table, write_json
 
 PHOTO_CFG = """image {w} {h}
 camera eye 0 0.4 6 lookat 0 0 0 up 0 1 0 fovy 40
@@ -66,12 +68,18 @@ def stock_render(scene: Any, spp: int, seed: int) -> np.ndarray:
 
 def write_photo(path: pathlib.Path, linear: np.ndarray, exposure: float, noise: float,
                 seed: int) -> pathlib.Path:
-    """A photo-like JPEG of a linear render (gain, noise, 8-bit sRGB)."""
+    """A photo-like JPEG of a linear render (gain, noise, 8-bit sRGB), on disk at once.
+
+    ``rtfit bench`` runs a benchmark inside one output group (:func:`rtfit._atomic.outputs`),
+    which holds every file back until the benchmark ends; a scratch photo has to exist
+    now, so it is written from another thread (groups belong to their thread).
+    """
     import rtfit
     from rtfit.fitting import make_photo_target
 
-    rtfit.write_image(path, make_photo_target(linear, exposure=exposure, noise=noise,
-                                              seed=seed), transfer="srgb")
+    image = make_photo_target(linear, exposure=exposure, noise=noise, seed=seed)
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        pool.submit(rtfit.write_image, path, image, transfer="srgb").result()
     return path
 
 
@@ -114,24 +122,26 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     table: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp_dir = pathlib.Path(tmp)
-        photos: dict[float, np.ndarray] = {}
-        t0 = time.perf_counter()
+        stock_seconds = 0.0
         for i, eta in enumerate(etas):
-            photos[eta] = stock_render(photo_scene(eta, size), spp, seed=100 + i)
-        data["stock_seconds"] = time.perf_counter() - t0
-        for eta in etas:
             start = photo_scene(1.5, size)  # the scene file's η: a nominal value
             for exposure, seed in variants:
-                path = write_photo(tmp_dir / f"photo_{eta}_{seed}.jpg", photos[eta], exposure,
+                # every photo its own stock render: the renders' own Monte Carlo error
+                # varies from photo to photo as a camera's would, so the fits are
+                # independent trials of the error bars
+                t0 = time.perf_counter()
+                linear = stock_render(photo_scene(eta, size), spp, seed=100 + 10 * i + seed)
+                stock_seconds += time.perf_counter() - t0
+                path = write_photo(tmp_dir / f"photo_{eta}_{seed}.jpg", linear, exposure,
                                    NOISE, seed)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
                     r = rtfit.fit(start, path, ["glass.eta"], exposure="free",
                                   fresnel="exact", throw=False)
                 fits.append(_row(r, eta, exposure_truth=exposure, noise_seed=seed))
-        if TABLE_ETA not in photos:
-            photos[TABLE_ETA] = stock_render(photo_scene(TABLE_ETA, size), spp, seed=200)
-        path = write_photo(tmp_dir / "table.jpg", photos[TABLE_ETA], 0.8, NOISE, 0)
+        data["stock_seconds"] = stock_seconds
+        linear = stock_render(photo_scene(TABLE_ETA, size), spp, seed=200)
+        path = write_photo(tmp_dir / "table.jpg", linear, 0.8, NOISE, 0)
         scenes = table_scenes(photo_scene(1.5, size))
         for name in rows:
             with warnings.catch_warnings():
@@ -157,11 +167,7 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
 
 
 def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5))
     fits = data["coverage"]["fits"]
     z = [f["error_in_se"] if f["error_in_se"] is not None else np.nan for f in fits]
@@ -189,3 +195,42 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
+
+
+def summary(data: dict[str, Any]) -> str:
+    """Section 8 of ``RESULTS.md``: coverage of the error bars and issue 10's table."""
+    cov, tab = data["coverage"], data["table"]
+    by_eta: dict[float, list[dict[str, Any]]] = {}
+    for f in cov["fits"]:
+        by_eta.setdefault(f["truth"], []).append(f)
+    eta_rows = [[f"{truth:g}", f"{sum(f['within_2se'] for f in fits)}/{len(fits)}",
+                 float(np.mean([f["error"] for f in fits])),
+                 float(np.sqrt(np.mean([f["error"] ** 2 for f in fits]))),
+                 float(np.mean([f["stderr"] for f in fits])),
+                 max(abs(f["error_in_se"] or math.inf) for f in fits),
+                 sum(f["status"] == "converged" for f in fits)]
+                for truth, fits in by_eta.items()]
+    table_rows = [[name, f"{r['estimate']:.5f}", r["error"], r["stderr"], r["error_in_se"],
+                   r["status"], r["seconds"]] for name, r in tab["rows"].items()]
+    w, h = data["size"]
+    return "\n".join([
+        "## 8. Calibration of the error bars",
+        "",
+        f"Stock-Mitsuba photos ({w}×{h}, `path` + `dielectric` at {data['stock_spp']} spp, one "
+        f"render per photo, exposure gain, σ = {data['noise']} noise, 8-bit sRGB JPEG) fitted "
+        "with `glass.eta` and a free exposure, exact Fresnel, the geometry exact. Coverage: "
+        f"**{cov['within_2se']}/{cov['count']} = {fmt(100 * cov['share'])} %** within 2 "
+        f"reported SE (target ≥ {fmt(100 * cov['target'])} %: "
+        f"{'met' if cov['share'] >= cov['target'] else 'not met'}).",
+        "",
+        table(["η", "within 2 SE", "mean error", "RMS error", "mean SE", "largest error / SE",
+               "converged"], eta_rows),
+        "",
+        f"Issue 10's table redone (η = {TABLE_ETA}): the scene file wrong as named, fitted "
+        f"with {', '.join(tab['params'])}. η within 1e-3 in every row: "
+        f"{fmt(tab['eta_within_1e-3'])}; the truth within 2 SE in every row: "
+        f"{fmt(tab['truth_within_2se'])}.",
+        "",
+        table(["scene file", "fitted η", "error", "reported SE", "error / SE", "status",
+               "seconds"], table_rows),
+    ])

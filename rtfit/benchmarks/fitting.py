@@ -8,12 +8,17 @@
   solver and Jacobian mode on a noise-free refract.cfg render (80 × 60, 1 spp);
 * **noise** (issue 11) — the error of η against the noise level of a photo-like target
   and its 8-bit quantisation, with the reported standard error beside it;
+* **convergence** (issue 12, chart 6) — renders and wall time until η first lies within
+  1e-4 of the truth, for every solver and both Jacobian modes, on a noise-free 16-spp
+  render of refract.cfg fitted by the same model (``patterns=1``); and the same for a
+  joint fit of η, the ball's centre and radius (FD only: AD misses moving edges);
 * **speed** (issue 10) — a photo fit (200 × 150 stock-Mitsuba JPEG, η and exposure,
   16-spp model) warm in-process and as a whole ``rtfit fit`` process, and a whole-process
   joint fit of η, the sphere's centre and radius, camera fovy and the exposure, each
   with its time split (imports, compilation, renders, solver, statistics).
 
-Charts: ``fitting.png``. ``quick`` shrinks everything so that a test runs it.
+Charts: ``fitting.png``; :func:`summary` is section 6 of ``RESULTS.md``. ``quick``
+shrinks everything so that a test runs it.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from rtfit.benchmarks import calibration, machine_info, save_figure, write_json
+from rtfit.benchmarks import calibration, fmt, machine_info, pyplot, save_figure, table, write_json
 
 SCENE = pathlib.Path(__file__).resolve().parents[2] / "scenes" / "refract.cfg"
 SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs", "adam")
@@ -148,6 +153,64 @@ def noise(quick: bool) -> dict[str, Any]:
     return {"truth": 1.5, "size": [64, 48], "levels": out}
 
 
+REACH = 1e-4  # chart 6: renders and time until |η − truth| < REACH
+
+
+def _to_reach(scene: Any, target: np.ndarray, params: list[str], truth: float,
+              init: dict[str, Any], **kw: Any) -> dict[str, Any]:
+    """One fit, with the renders and seconds at the first step that brings η within
+    :data:`REACH` of the truth (None if none does)."""
+    first: list[Any] = []
+
+    def progress(step: Any) -> None:
+        if not first and abs(step.values["glass.eta"] - truth) < REACH:
+            first.append(step)
+
+    r = _quiet_fit(scene, target, params, init=init, progress=progress, **kw)
+    reached = first[0] if first else None
+    return {"reached": reached is not None,
+            "renders_to_reach": None if reached is None else reached.renders,
+            "seconds_to_reach": None if reached is None else reached.seconds,
+            "stage_reached": None if reached is None else reached.stage,
+            "final_error": r["glass.eta"] - truth, "status": r.status, "renders": r.renders,
+            "seconds": r.seconds, "steps": r.steps, "timing": dict(r.timing)}
+
+
+def convergence(quick: bool) -> dict[str, Any]:
+    """Chart 6: time and renders to |Δη| < 1e-4 per solver and Jacobian mode; a joint fit."""
+    import rtfit
+
+    solvers = ("lm",) if quick else SOLVERS
+    size = (80, 60)  # the size at which tests check the 2e-5 of noise-free fits
+    scene = _refract(*size)
+    target = rtfit.render(scene, spp=16)  # seed 0: the model's own first pattern
+    eta0 = 1.45
+    single: dict[str, Any] = {}
+    for solver in solvers:
+        for jac in ("fd", "ad"):
+            single[f"{solver}/{jac}"] = _to_reach(
+                scene, target, ["glass.eta"], 1.5, {"glass.eta": eta0}, solver=solver,
+                jacobian=jac, spp=16, patterns=1)
+    jsize = (64, 48) if quick else (100, 75)
+    truth = calibration.photo_scene(calibration.TABLE_ETA, jsize)
+    jtarget = rtfit.render(truth, spp=16)
+    ball = truth.owner("sphere0")
+    r0 = ball.radius
+    start = {"glass.eta": 1.48, "sphere0.radius": 1.01 * r0,
+             "sphere0.center": tuple(np.array(ball.center) + [0.01 * r0, 0, 0.02 * r0])}
+    params = ["glass.eta", "sphere0.center", "sphere0.radius"]
+    joint = {f"{solver}/fd": _to_reach(truth, jtarget, params, calibration.TABLE_ETA, start,
+                                       solver=solver, spp=16, patterns=1)
+             for solver in solvers}
+    return {"reach": REACH, "eta": {"scene": "refract.cfg", "size": list(size), "spp": 16,
+                                    "truth": 1.5, "start": eta0, "runs": single},
+            "joint": {"scene": "calibration photo scene", "size": list(jsize), "spp": 16,
+                      "truth": calibration.TABLE_ETA, "params": params,
+                      "start": {k: v if isinstance(v, float) else list(v)
+                                for k, v in start.items()},
+                      "runs": joint, "ad": "not allowed: AD misses the motion of edges"}}
+
+
 def _cli(args: list[str], cwd: pathlib.Path) -> tuple[float, dict[str, Any]]:
     """Wall time of a whole ``rtfit fit`` process and its JSON."""
     out = cwd / f"fit_{len(list(cwd.glob('fit_*.json')))}.json"
@@ -204,6 +267,7 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     data["derivatives"] = derivatives()
     data["basin"] = basin(quick)
     data["noise"] = noise(quick)
+    data["convergence"] = convergence(quick)
     data["speed"] = speed(quick)
     out_dir = pathlib.Path(out_dir)
     write_json(out_dir / "fitting.json", data)
@@ -212,22 +276,18 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
 
 
 def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.5))
-    ax = axes[0]
+    plt = pyplot()
+    fig, axes = plt.subplots(2, 2, figsize=(14, 9))
+    ax = axes[0, 0]
     for label, rows in data["basin"]["runs"].items():
         ax.plot([r["start"] for r in rows], [r["estimate"] for r in rows], "o-", label=label,
                 ms=4)
     ax.axhline(data["basin"]["truth"], color="k", lw=0.8, ls="--")
     ax.set_xlabel("η₀")
     ax.set_ylabel("final η")
-    ax.set_title("basin: refract.cfg 80×60, noise-free")
-    ax.legend(fontsize=7)
-    ax = axes[1]
+    ax.set_title("basin: refract.cfg, noise-free, 1 spp")
+    ax.legend(fontsize=7, ncol=2)
+    ax = axes[0, 1]
     for eight in (False, True):
         rows = [r for r in data["noise"]["levels"] if r["eight_bit"] == eight]
         x = [r["noise"] for r in rows]
@@ -236,12 +296,27 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
         ax.loglog(x, [r["mean_stderr"] for r in rows], "s--", label=f"mean SE ({tag})")
     ax.set_xlabel("noise σ (linear)")
     ax.set_ylabel("η")
-    ax.set_title("error against noise; the SE beside it")
+    ax.set_title("error against noise; the reported SE beside it")
     ax.legend(fontsize=7)
-    ax = axes[2]
+    ax = axes[1, 0]
+    conv = data["convergence"]
+    runs = {f"η {k}": v for k, v in conv["eta"]["runs"].items()}
+    runs.update({f"joint {k}": v for k, v in conv["joint"]["runs"].items()})
+    names = list(runs)
+    x = np.arange(len(names))
+    secs = [runs[n]["seconds_to_reach"] or 0.0 for n in names]
+    ax.bar(x, secs, color=["C0" if runs[n]["reached"] else "C3" for n in names])
+    for xi, n in zip(x, names, strict=True):
+        r = runs[n]
+        ax.annotate(f"{r['renders_to_reach']}" if r["reached"] else "never", (xi, secs[xi]),
+                    ha="center", va="bottom", fontsize=7)
+    ax.set_xticks(x, names, rotation=60, ha="right", fontsize=7)
+    ax.set_ylabel(f"seconds to |Δη| < {conv['reach']:g} (labels: renders)")
+    ax.set_title("chart 6: time and renders to reach η (red: never)")
+    ax = axes[1, 1]
     sp = data["speed"]
     names = ["photo_warm", "photo_process", "joint_process"]
-    parts = ("imports", "compile", "renders", "solver", "statistics", "diagnostics", "setup")
+    parts = ("imports", "setup", "compile", "renders", "solver", "statistics", "diagnostics")
     bottom = np.zeros(len(names))
     for part in parts:
         vals = np.array([sp[n]["timing"].get(part) or 0.0 for n in names])
@@ -252,8 +327,80 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
     ax.scatter(names, [sp[n]["target_seconds"] for n in names], marker="_", s=400,
                color="C3", zorder=3, label="target")
     ax.set_ylabel("seconds")
-    ax.set_title(f"speed ({sp['size'][0]}×{sp['size'][1]})")
+    ax.set_title(f"speed ({sp['size'][0]}×{sp['size'][1]} photo): the split of a fit's time")
     ax.legend(fontsize=7)
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
+
+
+def summary(data: dict[str, Any]) -> str:
+    """Section 6 of ``RESULTS.md``: chart 6 and issue 10/11's fitting targets."""
+    conv = data["convergence"]
+    reach = conv["reach"]
+
+    def rows(runs: dict[str, Any]) -> list[list[Any]]:
+        return [[name, r["renders_to_reach"], r["seconds_to_reach"], abs(r["final_error"]),
+                 r["status"], r["renders"], r["seconds"]] for name, r in runs.items()]
+
+    head = ["solver / Jacobian", f"renders to abs(Δη) < {reach:g}", "seconds to it",
+            "final abs(Δη)", "status", "renders in all", "seconds in all"]
+    e, j = conv["eta"], conv["joint"]
+    sp = data["speed"]
+    speed_rows = []
+    for key, label in (("photo_warm", "photo fit, warm in-process"),
+                       ("photo_process", "photo fit, whole `rtfit fit` process"),
+                       ("joint_process", "joint fit (η, centre, radius, fovy, exposure), "
+                                         "whole process")):
+        t = sp[key]["timing"]
+        speed_rows.append([label, sp[key]["seconds"], sp[key]["target_seconds"],
+                           sp[key]["met"], t.get("imports"), t.get("compile"),
+                           t.get("renders"), t.get("solver"), sp[key]["renders"]])
+    basin = data["basin"]
+    basin_rows = [[name, sum(r["status"] == "converged" and abs(r["error"]) < 1e-3
+                             for r in runs), len(runs),
+                   max(abs(r["error"]) for r in runs)]
+                  for name, runs in basin["runs"].items()]
+    noise_rows = [[r["noise"], "8-bit sRGB" if r["eight_bit"] else "float", r["rms_error"],
+                   r["mean_stderr"], f"{r['within_2se']}/{len(r['errors'])}"]
+                  for r in data["noise"]["levels"]]
+    d = data["derivatives"]
+    w, h = sp["size"]
+    return "\n".join([
+        "## 6. Fitting",
+        "",
+        f"Renders and wall time until η first lies within {reach:g} of the truth (warm, in "
+        f"process): `{e['scene']}` {e['size'][0]}×{e['size'][1]}, a noise-free {e['spp']}-spp "
+        f"render fitted by the same model from η₀ = {e['start']}:",
+        "",
+        table(head, rows(e["runs"])),
+        "",
+        f"Joint fit of {', '.join(j['params'])} ({j['scene']}, {j['size'][0]}×{j['size'][1]}, "
+        f"noise-free {j['spp']} spp, start η 1.48, centre off by 1 % and 2 % of the radius, "
+        f"radius 1 % large); AD is {j['ad']}:",
+        "",
+        table(head, rows(j["runs"])),
+        "",
+        f"Speed (issue 10) on a {w}×{h} stock-Mitsuba JPEG, η and a free exposure, 16-spp "
+        "model; seconds, with the split of the fit's own time:",
+        "",
+        table(["fit", "seconds", "target", "met", "imports", "compile", "renders", "solver",
+               "renders made"], speed_rows),
+        "",
+        f"Basin (issue 11): final η from η₀ in [{min(basin['starts']):g}, "
+        f"{max(basin['starts']):g}], noise-free refract.cfg, 1 spp; converged within 1e-3. "
+        f"The default (lm/fd) converges from every start: "
+        f"{fmt(basin['default_converges_everywhere'])}.",
+        "",
+        table(["solver / Jacobian", "converged", "starts", "largest abs(Δη)"], basin_rows),
+        "",
+        "Noise (issue 11): η's error against the target's noise, with the reported SE:",
+        "",
+        table(["σ (linear)", "target", "RMS error", "mean reported SE", "within 2 SE"],
+              noise_rows),
+        "",
+        f"Derivatives: AD and central differences agree to {fmt(d['smooth_max_abs_difference'])} "
+        f"on smooth values; the {d['jump_values']} values where an edge crosses the pixel "
+        f"centre carry {fmt(100 * d['secant_energy_on_jumps'])} % of a secant's change, and "
+        f"AD sees {fmt(100 * d['ad_energy_over_secant'])} % of it.",
+    ])

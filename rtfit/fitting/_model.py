@@ -18,7 +18,8 @@ Jacobians:
 
 The model knows nothing of solvers: it is a function of θ (and of the seed of the
 sample pattern). Renders are memoised by their exact inputs, so the render at a
-solution, its Jacobian and the final report share work.
+solution, its Jacobian and the final report share work; a finite-difference Jacobian
+also serves points within a twentieth of its steps (:meth:`RenderModel.pattern_jacobians`).
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ from rtfit.bridge import ForwardModel
 from rtfit.fitting._params import FitParameter, scene_values
 
 _CACHE = 8  # renders kept per pattern
+# a finite-difference Jacobian centred this close to θ (in units of each step) serves at θ
+REUSE = 0.05
 
 
 class RenderModel(ForwardModel):
@@ -183,22 +186,50 @@ class RenderModel(ForwardModel):
         return np.mean(self.pattern_jacobians(theta), axis=0)
 
     def pattern_jacobians(self, theta: Sequence[float]) -> list[np.ndarray]:
-        """d(render)/dθ of each sample pattern (by the model's Jacobian mode)."""
+        """d(render)/dθ of each sample pattern (by the model's Jacobian mode).
+
+        A central difference over ±h of a pixel-integrated render is the secant of the
+        anti-aliased image across that interval, so one taken within :data:`REUSE` of every
+        step from θ serves at θ as well as a new one would (its centre moves edges by a few
+        hundredths of a pixel): the solvers' last small steps and the error bars then reuse
+        it instead of rendering 2 per parameter and pattern.
+        """
         theta = np.asarray(theta, dtype=np.float64)
         out = []
         for k in range(self.patterns):
             seed = self.seed + k
             key = theta.astype(np.float32).tobytes() + seed.to_bytes(8, "little", signed=True)
-            jac = self._jacobians.get(key)
-            if jac is None:
+            hit = self._jacobians.get(key) or self._nearby_jacobian(theta, seed)
+            if hit is None:
                 jac = (self._jacobian_ad(theta, seed) if self.jacobian == "ad"
                        else self._jacobian_fd(theta, seed))
                 jac.setflags(write=False)
-                self._jacobians[key] = jac
-                if len(self._jacobians) > 2 * max(self.patterns, 4):
+                hit = (theta, seed, jac)
+                if len(self._jacobians) >= 2 * max(self.patterns, 4):
                     self._jacobians.popitem(last=False)
-            out.append(jac)
+            self._jacobians[key] = hit
+            self._jacobians.move_to_end(key)
+            out.append(hit[2])
         return out
+
+    def _nearby_jacobian(self, theta: np.ndarray, seed: int
+                         ) -> tuple[np.ndarray, int, np.ndarray] | None:
+        """A finite-difference Jacobian of pattern ``seed`` centred within :data:`REUSE` of
+        every step from θ (the nearest), or None."""
+        if self.jacobian != "fd" or self.spp == 1:
+            # AD is the derivative at its point; at pixel centres (1 spp) the secant jumps
+            # whenever an edge crosses a pixel centre at either end of its interval
+            return None
+        vectors = np.diag(self.steps) if self.directions is None else self.directions
+        reach = REUSE * np.max(np.abs(vectors), axis=1)
+        best = None
+        for centre, s, jac in self._jacobians.values():
+            gap = np.abs(centre - theta)
+            if s == seed and np.all(gap <= reach):
+                d = float(np.max(gap / np.maximum(reach, 1e-300)))
+                if best is None or d < best[0]:
+                    best = (d, (centre, s, jac))
+        return None if best is None else best[1]
 
     def _jacobian_fd(self, theta: np.ndarray, seed: int) -> np.ndarray:
         """Central differences with one sample pattern on both sides (common random

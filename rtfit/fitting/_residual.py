@@ -13,7 +13,6 @@ the host in float64.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -220,6 +219,3 @@ def used_indices(mask: np.ndarray, exclude: np.ndarray | None = None) -> np.ndar
         keep = keep & ~exclude
     return np.flatnonzero(keep.reshape(-1))
 
-
-def sequence_names(params: Sequence[FitParameter], free_gain: bool) -> tuple[str, ...]:
-    return tuple(q.name for q in params) + (("exposure",) if free_gain else ())

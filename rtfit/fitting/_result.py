@@ -11,6 +11,7 @@ import numpy as np
 
 from rtfit import scene as sc
 from rtfit.fitting._diagnose import Diagnostics
+from rtfit.fitting._stats import NOTABLE
 
 #: What ``FitResult.status`` can be.
 STATUSES = ("converged", "stalled", "max_steps", "nonfinite", "unidentifiable")
@@ -149,7 +150,7 @@ class FitResult:
             px_text = f"{px:8.2g}" if math.isfinite(px) else f"{'':8}"
             lines.append(f"{name:<{width}}  {value:12.6f}  ± {err:9.3g}  {noise:9.2g}  "
                          f"{model:9.2g}  {px_text}")
-        corr = [(a, b, r) for a, b, r in self._pairs() if abs(r) > 0.5]
+        corr = [(a, b, r) for a, b, r in self._pairs() if abs(r) > NOTABLE]
         if corr:
             lines.append("correlated: " + "; ".join(f"{a} and {b} ρ = {r:+.3f}"
                                                     for a, b, r in corr[:6]))

@@ -488,6 +488,7 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
                 "coarse":
             # the coarse answer lies outside the final level's linear region: search there
             searched, res, theta, log_gain = stage(final, theta, log_gain, polish=False)
+            same_level = True  # the search's verdict is now the final level's own
             if searched.status != "nonfinite":
                 polished = polish(theta, log_gain)
         outcome = polished[0] if polished[0].status != "nonfinite" else searched

@@ -8,8 +8,9 @@ form: with the thin QR factorisation J = QR, the q+1 numbers ρ = (Qᵀr, ‖r �
 and R make ``fn(y) = ρ + [R; 0](y − y_eval)`` a function whose value and Jacobian at
 ``y_eval`` give exactly the loss ½‖r‖², the gradient Jᵀr and the Gauss–Newton
 matrix JᵀJ that the full residual gives. The jitted steps are therefore tiny, do not
-depend on the image size, contain no host callbacks (so JAX's persistent
-compilation cache can keep them), and the solver objects are optimistix's own.
+depend on the image size, contain no host callbacks, and the solver objects are
+optimistix's own; each is traced once, exported with ``jax.export`` and kept on disk
+(:class:`_Steps`), so a later process neither traces nor compiles it again.
 
 A Gauss–Newton-type or quasi-Newton step uses the Jacobian of a trial point only if
 it accepts the point, so the driver first runs the step with the loss alone; only
@@ -302,58 +303,144 @@ def _min_fn(y: Any, args: Any) -> tuple[Any, None]:
     return 0.5 * jnp.sum(out * out), None
 
 
-_jitted: dict[str, Callable[..., Any]] = {}
-_statics: dict[Any, Any] = {}
+@dataclass(frozen=True, eq=False)
+class _State:
+    """A solver's state as the driver keeps it: the arrays of optimistix's state, with the
+    two things the driver reads from it (the point the next step evaluates, and for
+    Gauss–Newton-type and quasi-Newton solvers the count of accepted steps)."""
+
+    y_eval: np.ndarray
+    num_accepted_steps: int
+    leaves: tuple[Any, ...]
 
 
-def _functions() -> dict[str, Callable[..., Any]]:
-    if _jitted:
-        return _jitted
-    import equinox as eqx
+class _Steps:
+    """One solver's ``init`` and ``step`` for q unknowns as jitted functions of arrays alone.
 
-    @eqx.filter_jit
-    def init(solver: Any, fn: Any, y: Any, args: Any) -> Any:
-        f_struct, aux_struct = eqx.filter_eval_shape(fn, y, args)
-        return solver.init(fn, y, args, {}, f_struct, aux_struct, frozenset())
-
-    @eqx.filter_jit
-    def step(solver: Any, fn: Any, y: Any, args: Any, state: Any) -> Any:
-        y, state, _aux = solver.step(fn, y, args, {}, state, frozenset())
-        return y, state
-
-    _jitted.update(init=init, step=step)
-    return _jitted
-
-
-def _reuse_static(solver: Any, fn: Any, state: Any) -> Any:
-    """The state with the static part (jaxprs) of the first state of this solver and shape.
-
-    A solver state holds traced jaxprs that compare by identity, so a fresh ``init``
-    would make the jitted ``step`` compile again for every solve.
+    optimistix states hold traced jaxprs (static data compared by identity), so the steps
+    are traced once per solver and q, with the state flattened to its arrays, and exported
+    (``jax.export``). For the named solvers the exported steps are kept beside JAX's
+    persistent compilation cache (:func:`cache_directory`): a later process loads them
+    instead of tracing optimistix again, and XLA's own cache supplies the machine code.
     """
+
+    def __init__(self, init: Callable[..., Any], step: Callable[..., Any]):
+        import jax
+
+        self._init = jax.jit(init)
+        self._step = jax.jit(step)
+
+    def init(self, y: np.ndarray, args: tuple[np.ndarray, ...]) -> _State:
+        y_eval, accepted, *leaves = self._init(y, *args)
+        return _State(np.asarray(y_eval, dtype=np.float64), int(accepted), tuple(leaves))
+
+    def step(self, y: np.ndarray, args: tuple[np.ndarray, ...], state: _State
+             ) -> tuple[np.ndarray, _State]:
+        new_y, y_eval, accepted, *leaves = self._step(y, *args, *state.leaves)
+        return (np.asarray(new_y, dtype=np.float64),
+                _State(np.asarray(y_eval, dtype=np.float64), int(accepted), tuple(leaves)))
+
+
+_steps: dict[Any, tuple[Any, _Steps]] = {}
+
+
+def _example(q: int) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    y = np.zeros(q)
+    return y, (np.ones(q + 1), np.eye(q + 1, q), y)
+
+
+def _trace(solver: Any, fn: Any, q: int) -> tuple[Any, Any]:
+    """``init`` and ``step`` of ``solver`` on flat arrays, exported."""
     import equinox as eqx
     import jax
+    from jax import export
 
+    def extract(y: Any, state: Any) -> tuple[Any, ...]:
+        dynamic, _ = eqx.partition(state, eqx.is_array)
+        return (getattr(state, "y_eval", y),
+                getattr(state, "num_accepted_steps", jax.numpy.zeros((), "int32")),
+                *jax.tree_util.tree_leaves(dynamic))
+
+    def init(y: Any, *args: Any) -> tuple[Any, ...]:
+        f_struct, aux_struct = eqx.filter_eval_shape(fn, y, args)
+        return extract(y, solver.init(fn, y, args, {}, f_struct, aux_struct, frozenset()))
+
+    y, args = _example(q)
+    state = eqx.filter_jit(lambda y, args: solver.init(
+        fn, y, args, {}, *eqx.filter_eval_shape(fn, y, args), frozenset()))(y, args)
     dynamic, static = eqx.partition(state, eqx.is_array)
-    shapes = tuple((x.shape, str(x.dtype)) for x in jax.tree_util.tree_leaves(dynamic))
-    key = (id(solver), fn, jax.tree_util.tree_structure(dynamic), shapes)
-    cached = _statics.get(key)
-    if cached is None:
-        _statics[key] = (solver, static)  # keeps the solver alive, so its id stays unique
-        return state
-    return eqx.combine(dynamic, cached[1])
+    treedef = jax.tree_util.tree_structure(dynamic)
+
+    def step(y: Any, *flat: Any) -> tuple[Any, ...]:
+        args, leaves = flat[:3], flat[3:]
+        state = eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static)
+        new_y, new_state, _aux = solver.step(fn, y, args, {}, state, frozenset())
+        return (new_y, *extract(new_y, new_state))
+
+    leaves = jax.tree_util.tree_leaves(dynamic)
+    return (export.export(jax.jit(init))(y, *args),
+            export.export(jax.jit(step))(y, *args, *leaves))
+
+
+def _stored(name: str, fn: Any, q: int) -> pathlib.Path | None:
+    """Where the exported steps of the named solver are kept (None: no cache)."""
+    import hashlib
+    import importlib.metadata as md
+
+    root = cache_directory()
+    if root is None:
+        return None
+    parts = [pathlib.Path(__file__).read_bytes()]
+    for dist in ("jax", "jaxlib", "optimistix", "equinox", "lineax", "optax"):
+        try:
+            parts.append(md.version(dist).encode())
+        except md.PackageNotFoundError:
+            parts.append(b"-")
+    digest = hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
+    return root.parent / "steps" / f"{name}-{fn.__name__}-q{q}-{digest}.pickle"
+
+
+def _compiled(solver: Any, fn: Any, q: int) -> _Steps:
+    """The steps of ``solver`` for q unknowns: this process's, the stored ones, or traced."""
+    import dataclasses
+    import pickle
+
+    key = (id(solver), fn, q)
+    hit = _steps.get(key)
+    if hit is not None:
+        return hit[1]
+    name = next((n for n, obj in _solvers.items() if obj is solver), None)
+    path = None if name is None else _stored(name, fn, q)
+    exported = None
+    if path is not None and path.is_file():
+        try:
+            exported = pickle.loads(path.read_bytes())  # rtfit's own cache file
+        except Exception:  # noqa: BLE001 (stale or damaged: trace again)
+            exported = None
+    if exported is None:
+        exported = _trace(solver, fn, q)
+        if path is not None:
+            # the VJP rule is a closure and cannot be stored; the steps are never
+            # differentiated
+            data = pickle.dumps(tuple(dataclasses.replace(e, _get_vjp=None) for e in exported))
+            try:
+                from rtfit import _atomic
+
+                path.parent.mkdir(parents=True, exist_ok=True)
+                with _atomic.replacing(path) as tmp:
+                    tmp.write_bytes(data)
+            except OSError:
+                pass  # no cache: trace again next time
+    steps = _Steps(exported[0].call, exported[1].call)
+    _steps[key] = (solver, steps)  # keeps the solver alive, so its id stays unique
+    return steps
 
 
 def warm_up(solver: Any, q: int) -> None:
-    """Trace and compile ``solver``'s steps for q unknowns (what the first solve would)."""
-    import jax.numpy as jnp
-
-    funcs = _functions()
-    fn = _lsq_fn if _least_squares(solver) else _min_fn
-    y = jnp.zeros(q)
-    args = (jnp.ones(q + 1), jnp.eye(q + 1, q), y)
-    state = _reuse_static(solver, fn, funcs["init"](solver, fn, y, args))
-    funcs["step"](solver, fn, y, args, state)
+    """Load or trace, and compile, ``solver``'s steps for q unknowns."""
+    steps = _compiled(solver, _lsq_fn if _least_squares(solver) else _min_fn, q)
+    y, args = _example(q)
+    steps.step(y, args, steps.init(y, args))
 
 
 # -- the driver -----------------------------------------------------------------------------
@@ -434,13 +521,11 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
             solve then ends as ``stalled``).
         on_step: called after each step.
     """
-    import jax.numpy as jnp
-
     t0 = time.perf_counter()
-    funcs = _functions()
     fn = _lsq_fn if _least_squares(solver) else _min_fn
     lazy = _lazy(solver)
     q = len(y0)
+    compiled = _compiled(solver, fn, q)
     y = np.asarray(y0, dtype=np.float64)
     here = problem.linearize(y)
     history = [here.loss]
@@ -469,15 +554,12 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
             known[key] = (loss, lin)
         return loss, lin
 
-    def run_step(state: Any, y: np.ndarray, y_eval: np.ndarray, rho: np.ndarray,
-                 big: np.ndarray) -> tuple[np.ndarray, Any]:
-        args = (jnp.asarray(rho), jnp.asarray(big), jnp.asarray(y_eval))
-        new_y, new_state = funcs["step"](solver, fn, jnp.asarray(y), args, state)
-        return np.asarray(new_y, dtype=np.float64), new_state
+    def run_step(state: _State, y: np.ndarray, y_eval: np.ndarray, rho: np.ndarray,
+                 big: np.ndarray) -> tuple[np.ndarray, _State]:
+        return compiled.step(y, (rho, big, y_eval), state)
 
-    def start(y: np.ndarray) -> Any:
-        args = (jnp.asarray(here.rho), jnp.asarray(here.big), jnp.asarray(y))
-        return _reuse_static(solver, fn, funcs["init"](solver, fn, jnp.asarray(y), args))
+    def start(y: np.ndarray) -> _State:
+        return compiled.init(y, (here.rho, here.big, y))
 
     def tests(step: np.ndarray | None) -> tuple[bool, bool, float]:
         s2 = here.sigma2(floor)
@@ -498,7 +580,7 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
         if steps >= max_steps:
             status, reason = "max_steps", f"the step budget ({max_steps}) ran out"
             break
-        y_eval = np.asarray(getattr(state, "y_eval", y), dtype=np.float64)
+        y_eval = state.y_eval
         if limit is not None and not limit(y, y_eval):
             status = "stalled"
             reason = "the next step would leave the region where the Jacobian holds"
@@ -508,7 +590,7 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
         if lin_e is None:  # decide on the loss alone; render the Jacobian only if accepted
             rho, big = _stub(loss_e, q)
             new_y, new_state = run_step(state, y, y_eval, rho, big)
-            if int(new_state.num_accepted_steps) > int(state.num_accepted_steps):
+            if new_state.num_accepted_steps > state.num_accepted_steps:
                 new_y = new_state = None
                 loss_e, lin_e = at(y_eval, with_jacobian=True)
         if new_state is None:
@@ -551,7 +633,7 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
             reason = (f"the predicted remaining step is below {math.sqrt(tolerances.gtol):.2g} "
                       f"standard errors")
             break
-        proposal = np.asarray(getattr(state, "y_eval", y), dtype=np.float64)
+        proposal = state.y_eval
         collapsed = rejections >= MAX_REJECTIONS
         if not moved and not collapsed:
             collapsed = problem.below(y, proposal, tolerances.xtol) or \

@@ -180,11 +180,6 @@ def fd_steps(scene: sc.Scene, params: Sequence[FitParameter], theta: np.ndarray,
     return np.asarray(out, dtype=np.float64)
 
 
-def moves_edges(q: FitParameter) -> bool:
-    """Whether changing ``q`` moves edges in the image (then AD misses part of its effect)."""
-    return not (q.kind == "rgb" or q.attribute == "shininess")
-
-
 def is_geometry(q: FitParameter) -> bool:
     """Objects, lights' positions and directions, and the camera."""
     return q.kind == "vec3" or q.attribute in ("radius", "fovy")
