@@ -1385,6 +1385,7 @@ class CourseIntegrator(mi.SamplingIntegrator):
             raise ValueError(f"course: cutoff must be a finite number >= 0, not {self.cutoff}")
         self.planes = frozenset(str(props.get("planes", "")).split())
         self._warned: set[tuple[int, int]] = set()
+        self._rates: dict[tuple, float] = {}  # seconds per sample of recent renders
 
     # -- Mitsuba's integrator interface -------------------------------------------------
     def render(self, scene: mi.Scene, sensor: Any = 0, seed: Any = 0, spp: int = 0,
@@ -1453,13 +1454,20 @@ class CourseIntegrator(mi.SamplingIntegrator):
         # A sample's cost grows with the lights its shading tests (a few are cheap).
         weight = max(1.0, K.t.n_lights / 4)
         chunks = K.light_chunks()
-        if total * weight <= SINGLE_PIECE_SAMPLES and len(passes) == 1:
+        # Seconds per sample of this scene's last render at this size: a render known to
+        # take at most two pieces' time runs as one (each piece re-traces the kernel).
+        key = (id(scene), W, H, spp, chunks, K.D)
+        known = self._rates.get(key)
+        started = time.perf_counter()
+        if len(passes) == 1 and (total * weight <= SINGLE_PIECE_SAMPLES or (
+                known is not None and known * total <= 2 * PIECE_SECONDS)):
             L, rays, shadows = _primal(K, W * H, 0, 0, spp, chunks=chunks)
             if spp > 1:
                 L = L / spp
             image = mi.TensorXf(dr.ravel(L), shape=(H, W, 3))
             dr.schedule(image, rays, shadows)
             n_rays, n_shadows = int(dr.sum(rays)[0]), int(dr.sum(shadows)[0])
+            self._rates[key] = (time.perf_counter() - started) / total
             if progress is not None:
                 progress(total, total)
             return image, n_rays, n_shadows
@@ -1477,8 +1485,8 @@ class CourseIntegrator(mi.SamplingIntegrator):
         firsts = np.array([r * W + b * U for phase in range(16) for r in range(phase, H, 16)
                            for b in range(per_row_units)], dtype=np.uint32)
         flat = acc.reshape(H * W, 3)
-        rate = None  # seconds per sample, measured on the pieces so far
-        count = 1
+        rate = known  # seconds per sample, measured on the pieces so far
+        count = 0
         for s0, s1 in passes:
             at = 0
             while at < len(firsts):
@@ -1486,7 +1494,8 @@ class CourseIntegrator(mi.SamplingIntegrator):
                 if rate is None:
                     count = max(1, int(budget / (per_unit * weight)))
                 else:
-                    count = max(1, min(2 * count, int(PIECE_SECONDS / (rate * per_unit))))
+                    fit = int(PIECE_SECONDS / (rate * per_unit))
+                    count = max(1, min(2 * count, fit) if count else fit)
                 count = min(count, len(firsts) - at)
                 chosen = firsts[at:at + count]
                 t0 = time.perf_counter()
@@ -1504,6 +1513,7 @@ class CourseIntegrator(mi.SamplingIntegrator):
                 done += count * per_unit
                 if progress is not None:
                     progress(done, total)
+        self._rates[key] = (time.perf_counter() - started) / total
         if len(passes) > 1:
             acc = (acc / spp).astype(np.float32)
         return mi.TensorXf(acc), n_rays, n_shadows
