@@ -54,13 +54,13 @@ def test_quick_bench_writes_every_chart_and_section_from_its_json(tmp_path):
     assert f"**{fmt(ref)}×**" in results
     assert fmt(datas["throughput"]["by_size"][0]["course_mrays_per_s"]) in results
     assert fmt(datas["depth"]["scenes"][0]["deterministic"][0]["rmse"]) in results
-    assert fmt(datas["fresnel"]["eta"][0]["schlick"]["estimate"]) in results
+    assert f"{datas['fresnel']['eta'][0]['schlick']['estimate']:.5f}" in results
     assert fmt(datas["startup"]["warm_command"]["wall_s"]) in results
     targets = datas["integrator"]["targets"]
     assert len(targets) == 6 and all(isinstance(t["met"], bool) for t in targets.values())
     assert targets["cxx_render_speedup"]["value"] == ref  # read from reference.json
-    assert targets["cxx_render_speedup"]["source"] == "reference.json"
-    assert targets["time_to_accuracy_speedup"]["source"] == "accuracy.json"
+    assert targets["cxx_render_speedup"]["source"].startswith("reference.json (")
+    assert targets["time_to_accuracy_speedup"]["source"].startswith("accuracy.json (")
     for t in targets.values():
         assert fmt(t["value"]) in results
 

@@ -113,7 +113,7 @@ def chart(data: dict[str, Any], path: pathlib.Path) -> None:
     ref = data["scenes"][0]["reference_depth"]
     w, h = data["scenes"][0]["size"]
     a.set_xlabel("max_depth D")
-    a.set_ylabel(f"RMSE against D = {ref}")
+    a.set_ylabel(f"RMSE against D = {ref} (0 drawn at 1e-7)")
     a.set_title(f"truncation error ({w}×{h}, Schlick)", fontsize=10)
     b.set_xlabel(f"max_depth D (at D = {ref}: ★ exact, × weight cut-off τ)")
     b.set_ylabel("warm render time, s")

@@ -117,11 +117,16 @@ def chart(data: dict[str, Any], path: pathlib.Path) -> None:
 def summary(data: dict[str, Any]) -> str:
     imgs = [[name, f"{v['width']}×{v['height']}", v["rmse"], v["max_abs"],
              v["share_over_8bit_step"]] for name, v in data["images"].items()]
-    etas = [[r["truth"], r["schlick"]["estimate"], r["schlick"]["error"], r["schlick"]["stderr"],
-             r["exact"]["estimate"], r["exact"]["error"], r["exact"]["stderr"]]
+    etas = [[str(r["truth"]), f"{r['schlick']['estimate']:.5f}", r["schlick"]["error"],
+             r["schlick"]["stderr"], f"{r['exact']['estimate']:.5f}", r["exact"]["error"],
+             r["exact"]["stderr"], f"{r['schlick']['status']} / {r['exact']['status']}"]
             for r in data["eta"]]
     w, h = data["photo_size"]
-    worst = max(data["eta"], key=lambda r: abs(r["schlick"]["error"]))
+    def worst(key: str) -> dict:
+        return max(data["eta"], key=lambda r: abs(r[key]["error"]))
+
+    ws, we = worst("schlick"), worst("exact")
+    inside = all(abs(r["schlick"]["error"]) <= 2 * r["schlick"]["stderr"] for r in data["eta"])
     return section(
         "## 5. Fresnel: Schlick against exact",
         "Image difference between the course render with Schlick's approximation and with "
@@ -131,8 +136,9 @@ def summary(data: dict[str, Any]) -> str:
         f"η fitted to stock Mitsuba `path` + `dielectric` renders of the photo scene ({w}×{h}, "
         f"{data['stock_spp']} spp, linear, exposure fixed; {data['model_spp']}-spp model):",
         table(["true η", "Schlick fit", "Schlick error", "Schlick SE", "exact fit",
-               "exact error", "exact SE"], etas),
-        f"Schlick's approximation biases η by up to **{fmt(worst['schlick']['error'])}** "
-        f"(at η = {worst['truth']}); the exact fit's error there is "
-        f"{fmt(worst['exact']['error'])}.",
+               "exact error", "exact SE", "status (Schlick / exact)"], etas),
+        f"Largest |error| of the Schlick fits: **{fmt(abs(ws['schlick']['error']))}** (at η = "
+        f"{ws['truth']}, SE {fmt(ws['schlick']['stderr'])}); of the exact fits: "
+        f"{fmt(abs(we['exact']['error']))} (at η = {we['truth']}). Every Schlick fit is "
+        f"{'within' if inside else 'not always within'} 2 SE of the truth.",
     )

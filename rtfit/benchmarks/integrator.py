@@ -22,8 +22,9 @@ Measurements:
 
 ``targets`` lists all of issue 9's targets met or not: the two that other benchmarks
 measure (the C++ program: ``reference``; time to accuracy against stock ``path``:
-``accuracy``) are read from their JSON in the same output directory when it was
-recorded from the same commit, and measured here otherwise.
+``accuracy``) are read from their JSON in the same output directory (``rtfit bench``
+runs them first; the source, commit and date are recorded), and measured here if it
+is missing.
 """
 
 from __future__ import annotations
@@ -300,28 +301,27 @@ def light_crossover(quick: bool = False) -> dict:
 # ---------------------------------------------------------------------------- run and chart
 
 
-def _recorded(out_dir: pathlib.Path, name: str, quick: bool) -> dict | None:
-    """``NAME.json`` in ``out_dir`` if it was recorded from this commit in this mode."""
+def _recorded(out_dir: pathlib.Path, name: str, quick: bool) -> tuple[dict, str] | None:
+    """``NAME.json`` in ``out_dir`` if it is there and from the same mode (quick or full),
+    and where it came from (file, commit, date)."""
     path = pathlib.Path(out_dir) / f"{name}.json"
     if not path.is_file():
         return None
     data = json.loads(path.read_text(encoding="utf-8"))
-    here = machine_info()
-    m = data.get("machine") or {}
-    if m.get("commit") != here["commit"] or data.get("quick") != quick:
+    if data.get("quick") != quick:
         return None
-    return data
+    m = data.get("machine") or {}
+    return data, f"{name}.json ({(m.get('commit') or '?')[:10]}, {m.get('date', '?')})"
 
 
 def cxx_target(out_dir: pathlib.Path, quick: bool) -> dict:
     """refract.cfg 1024×768, 1 spp, warm: rtfit against the C++ program's render time."""
     from rtfit.benchmarks import reference
 
-    data = _recorded(out_dir, "reference", quick)
-    if data is not None:
-        t = data["targets"]
-        return {"speedup": t["speedup_measured"], "at": t["speedup_at"],
-                "source": "reference.json"}
+    found = _recorded(out_dir, "reference", quick)
+    if found is not None:
+        t = found[0]["targets"]
+        return {"speedup": t["speedup_measured"], "at": t["speedup_at"], "source": found[1]}
     from rtfit.cfg import load_cfg
 
     w, h = (160, 120) if quick else reference.TARGET_SIZE
@@ -335,10 +335,8 @@ def accuracy_target(out_dir: pathlib.Path, quick: bool) -> dict:
     """crosscheck.cfg 256²: time to RMSE ≤ 0.005, course against stock path."""
     from rtfit.benchmarks import accuracy
 
-    data = _recorded(out_dir, "accuracy", quick)
-    source = "accuracy.json"
-    if data is None:
-        data, source = accuracy.measure(quick), "measured here"
+    found = _recorded(out_dir, "accuracy", quick)
+    data, source = found if found is not None else (accuracy.measure(quick), "measured here")
     return dict(data["target"], source=source)
 
 
