@@ -222,7 +222,11 @@ def report(out_dir: pathlib.Path) -> pathlib.Path | None:
             sections.append(f"## {name}\n\n`{name}.json` is recorded; its module has no "
                             "summary.")
             continue
-        text = summary(data).strip()
+        try:
+            text = summary(data).strip()
+        except (KeyError, IndexError, TypeError, ValueError) as exc:  # an older JSON layout
+            text = (f"## {name}\n\n`{name}.json` does not have the layout its module reads "
+                    f"now ({type(exc).__name__}: {exc}); rerun `rtfit bench {name}`.")
         chart = out_dir / f"{name}.png"
         if chart.is_file():
             text += f"\n\n![{name}]({chart.name})"

@@ -340,6 +340,11 @@ def accuracy_target(out_dir: pathlib.Path, quick: bool) -> dict:
     return dict(data["target"], source=source)
 
 
+#: Issue 9's targets in its order (the JSON's keys are sorted).
+TARGET_ORDER = ("cxx_render_speedup", "time_to_accuracy_speedup", "deep_glass_speedup",
+                "sphere_field_over_baseline", "gradient_over_primal", "spp_16_over_1")
+
+
 def _target(what: str, value: float | None, target: float, op: str,
             stretch: float | None = None, source: str = "this run") -> dict:
     """One target: its value, the bound, met or not (None counts as not met)."""
@@ -454,7 +459,7 @@ def summary(data: dict) -> str:
         return text
 
     rows = [[t["what"], t["value"], f"{t['op']} {fmt(t['target'])}", status(t),
-             t["source"]] for t in data["targets"].values()]
+             t["source"]] for t in (data["targets"][k] for k in TARGET_ORDER)]
     spp = data["spp_throughput"]["rows"]
     dg, sf, ml = data["deep_glass"], data["sphere_field"], data["many_lights"]
     cases = [[f"crosscheck.cfg {data['spp_throughput']['size'][0]}², {r['spp']} spp",
