@@ -75,30 +75,40 @@ def _rays_per_second(rays: float, seconds: float) -> str:
     return f"{rays / seconds / 1e6:.3g} Mrays/s"
 
 
+def _is_terminal(stream: Any) -> bool:
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):  # replaced or closed streams
+        return False
+
+
 def run(args: argparse.Namespace) -> int:
     _check(args)
     from rtfit.cfg import load_cfg
 
     scene = load_cfg(args.scene)
 
-    from tqdm import tqdm
-
     from rtfit.imageio import write_image
     from rtfit.rendering import Renderer
 
     renderer = Renderer(scene, spp=args.spp, fresnel=args.fresnel, branching=args.branching,
                         max_depth=args.max_depth, size=args.size, variant=args.variant)
-    # Only on a terminal, and only once the render has taken PROGRESS_DELAY_S; it moves
-    # when the renderer reports a finished piece (samples done of all samples).
-    with tqdm(total=1, desc="render", unit=" samples", unit_scale=True, file=sys.stderr,
-              leave=False, delay=PROGRESS_DELAY_S, disable=None) as bar:
+    if not _is_terminal(sys.stderr):  # no bar: tqdm is not even imported (~0.1 s)
+        image = renderer.render(seed=args.seed)
+    else:
+        from tqdm import tqdm
 
-        def progress(done: int, total: int) -> None:
-            if bar.total != total:
-                bar.total = total
-            bar.update(done - bar.n)
+        # Only once the render has taken PROGRESS_DELAY_S; it moves when the renderer
+        # reports a finished piece (samples done of all samples).
+        with tqdm(total=1, desc="render", unit=" samples", unit_scale=True, file=sys.stderr,
+                  leave=False, delay=PROGRESS_DELAY_S) as bar:
 
-        image = renderer.render(seed=args.seed, progress=progress)
+            def progress(done: int, total: int) -> None:
+                if bar.total != total:
+                    bar.total = total
+                bar.update(done - bar.n)
+
+            image = renderer.render(seed=args.seed, progress=progress)
     write_image(args.output, image, transfer=args.transfer)
 
     height, width = image.shape[:2]
