@@ -1339,7 +1339,7 @@ def _levels(K: _Kernel, packed: _Packed, o: Any, d: Any, w: Any, pixel: Any, key
         # from it, so the backward pass materialises one gradient array per level.
         record = [*_spawn(hit, a.d), *a.d, *a.w, *_spawn(hit, b.d), *b.d, *b.w]
         m = dr.width(pixel)
-        records = dr.zeros(mi.Float, 18 * m)
+        records = dr.empty(mi.Float, 18 * m)  # every entry is written below
         base = dr.arange(mi.UInt32, m) * 18
         for c, value in enumerate(record):
             dr.scatter(records, value, base + c, mode=dr.ReduceMode.Permute)
