@@ -681,7 +681,8 @@ class _Kernel:
                             else None)
         if self.light_table is not None:  # which light types the table loop must trace
             kinds = np.array(self.light_table[2], dtype=np.uint32)
-            self.table_kinds = (bool(kinds.any()), not bool(kinds.all()))
+            inverse_square = bool(np.array(self.light_table[3], dtype=np.uint32).any())
+            self.table_kinds = (bool(kinds.any()), not bool(kinds.all()), inverse_square)
         #: Set by a loop whose lanes each shade a share of the lights: per lane, the
         #: first and end index into the light table, and whether it owns everything else
         #: (background, emission, ambient, ray counts).
@@ -987,7 +988,7 @@ class _Kernel:
             return I, nshadow
 
         pos, il, is_point, inv2 = self.light_table
-        any_point, any_directional = self.table_kinds
+        any_point, any_directional, any_inverse_square = self.table_kinds
         if self.chunk is None:
             first, stop = dr.zeros(mi.UInt32, n), mi.UInt32(t.n_lights)
         else:
@@ -1006,8 +1007,10 @@ class _Kernel:
                 vd, litd = directional(v, c, active & ~pt)
                 I = I + dr.select(pt, vp, vd)
                 lit = dr.select(pt, litp, litd)
-            elif any_point:
-                vp, lit = point(v, c, dr.gather(mi.UInt32, inv2, i) != 0, active)
+            elif any_point:  # (a literal False drops the 1/r² division from the kernel)
+                sq = (dr.gather(mi.UInt32, inv2, i) != 0 if any_inverse_square
+                      else mi.Bool(False))
+                vp, lit = point(v, c, sq, active)
                 I = I + vp
             else:
                 vd, lit = directional(v, c, active)

@@ -49,10 +49,15 @@ def _random_lights(n: int, copies: int = 1, seed: int = 0) -> list[sc.Light]:
     return out
 
 
-def test_lights_split_over_lanes_render_as_one_lane_renders(monkeypatch, integrator):
+@pytest.mark.parametrize("kinds", ["mixed", "points", "points 1/r2"])
+def test_lights_split_over_lanes_render_as_one_lane_renders(monkeypatch, integrator, kinds):
     from rtfit import rendering
 
-    scene = _refract_with(_random_lights(41))
+    lights = _random_lights(41)
+    if kinds != "mixed":  # the table loop traces only the light types a table holds
+        lights = [dataclasses.replace(x, falloff="inverse_square" if "1/r2" in kinds
+                                      else "none") for x in lights[1:]]
+    scene = _refract_with(lights)
     one_lane = Renderer(scene, size=SIZE, spp=4).render()
     monkeypatch.setattr(rendering, "LIGHT_TABLE_MIN", 8)
     monkeypatch.setattr(integrator, "LIGHTS_PER_LANE", 5)  # 41 lights on 9 lanes per sample
