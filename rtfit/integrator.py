@@ -55,7 +55,10 @@ Lights are unrolled into the kernel up to :data:`UNROLL_LIGHTS` = 8; beyond that
 loop runs over a table of lights (``light_crossover``: unrolled lights render about 10 %
 faster warm, but each adds ~70 ms of compile time; at 64 lights the unrolled kernel
 compiles in 4.4 s, the loop in 0.7 s). A ``course_lights`` emitter holds many lights as
-one table (``rtfit.Renderer`` uses it beyond 4096 lights). Only what the scene uses is
+one table (``rtfit.Renderer`` uses it beyond 4096 lights). Beyond :data:`LIGHTS_PER_LANE`
+= 4096 lights a pixel runs on several lanes, each tracing its rays and shading a share of
+the table, so that an 80×60 image of a million lights fills both cores and whole SIMD
+packets. Only what the scene uses is
 traced into the kernel (material branches, light types, checker lookups, the stack),
 and each material's code is a symbolic branch that packets of lanes without such a hit
 skip. Coefficients are opaque Dr.Jit variables, so a new value re-uses the compiled
