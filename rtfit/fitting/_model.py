@@ -80,6 +80,7 @@ class RenderModel(ForwardModel):
         self.steps = np.asarray(steps, dtype=np.float64)
         self.jacobian = jacobian
         self.directions: np.ndarray | None = None
+        self.shrunk = False  # steps other than those that move edges by half a pixel
         self.sources = tuple(dict.fromkeys(q.source for q in self.params))
         self.mi_scene = load(to_mitsuba(scene, fresnel=fresnel, spp=self.spp, size=self.size))
         self.mi_params = self.mi.traverse(self.mi_scene)
@@ -159,6 +160,7 @@ class RenderModel(ForwardModel):
         """The same model with other central-difference steps (along each parameter)."""
         other = copy.copy(self)
         other.steps = np.asarray(steps, dtype=np.float64)
+        other.shrunk = True
         other.directions = None
         other._jacobians = OrderedDict()
         return other
@@ -216,9 +218,10 @@ class RenderModel(ForwardModel):
                          ) -> tuple[np.ndarray, int, np.ndarray] | None:
         """A finite-difference Jacobian of pattern ``seed`` centred within :data:`REUSE` of
         every step from θ (the nearest), or None."""
-        if self.jacobian != "fd" or self.spp == 1:
-            # AD is the derivative at its point; at pixel centres (1 spp) the secant jumps
-            # whenever an edge crosses a pixel centre at either end of its interval
+        if self.jacobian != "fd" or self.spp == 1 or self.shrunk:
+            # AD is the derivative at its point; at pixel centres (1 spp), and over steps
+            # shrunk below the sample staircase, the secant jumps whenever an edge crosses
+            # a sample at either end of its interval
             return None
         vectors = np.diag(self.steps) if self.directions is None else self.directions
         reach = REUSE * np.max(np.abs(vectors), axis=1)

@@ -24,8 +24,9 @@ model's share and the total. Standard errors are carried to physical units throu
 reparameterisation's derivative.
 
 Identifiability: a parameter whose FD step changes the render by less than a few
-float32 rounding steps is *unconstrained*; two parameters correlated beyond
-``DEGENERATE`` are *not separately constrained* (the image fixes a combination only).
+float32 rounding steps is *unconstrained*; two parameters whose columns of J are
+correlated beyond ``DEGENERATE`` in (JᵀJ)⁻¹ are *not separately constrained* (the image
+fixes a combination only).
 """
 
 from __future__ import annotations
@@ -173,10 +174,14 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
         return out
 
     total, model = full(total_k), full(model_k)
-    se = np.sqrt(np.clip(np.diag(total), 0, None))
+    # whether the image separates two parameters is a property of its Jacobian: judged on
+    # (JᵀJ)⁻¹, not on the sandwich, whose meat is rank-deficient when the residual lives in
+    # a few blocks only (a noise-free target matched but for a few sample flips)
+    design = full(bread)
+    de = np.sqrt(np.clip(np.diag(design), 0, None))
     degenerate = []
     with np.errstate(invalid="ignore", divide="ignore"):
-        corr = total / np.outer(se, se)
+        corr = design / np.outer(de, de)
     for a in range(q):
         for b in range(a + 1, q):
             if np.isfinite(corr[a, b]) and abs(corr[a, b]) > DEGENERATE:
