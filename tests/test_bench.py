@@ -20,7 +20,7 @@ from rtfit.benchmarks import NAMES, fmt, load
 MINE = ("accuracy", "throughput", "reference", "depth", "fresnel", "startup", "integrator")
 HEADINGS = {"accuracy": "## 1. ", "throughput": "## 2. ", "reference": "## 3. ",
             "depth": "## 4. ", "fresnel": "## 5. ", "startup": "## 7. ",
-            "integrator": "## 8. "}
+            "integrator": "## 9. "}
 
 
 def _bench(*args: str) -> subprocess.CompletedProcess:

@@ -471,7 +471,7 @@ def summary(data: dict) -> str:
               [f"refract.cfg with {ml['lights']} lights (80×60)", ml["seconds"],
                ml["baseline_seconds"], None, None]]
     return section(
-        "## 8. Kernel targets",
+        "## 9. Kernel targets",
         "Baseline: the integrator before this kernel (commit "
         f"`{(data.get('baseline_commit') or 'not measured')[:10]}`), run side by side in "
         "subprocesses, best of runs.",
