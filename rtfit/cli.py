@@ -67,7 +67,8 @@ def build_parser() -> ArgumentParser:
         prog="rtfit",
         description="Render, check, compare and invert course-style .cfg ray-tracing scenes.",
         epilog="exit status: 0 success, 1 bad input or unreadable/unwritable file, 3 a fit "
-               "that did not converge or a comparison that failed, 130 interrupted. "
+               "that did not converge or a comparison that failed, 130 interrupted (Ctrl-C), "
+               "141 standard output closed by its reader, 143 terminated (SIGTERM). "
                "'rtfit COMMAND --help' describes each command.",
     )
     parser.add_argument("--version", action="version", version=f"rtfit {__version__}")
