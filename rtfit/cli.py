@@ -217,6 +217,11 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool | None = Non
             with _SignalExit(handle_signals) as signals:
                 status = _run(argv, signals)
         sys.stdout.flush()  # a closed pipe shows here, not at exit
+        sys.stderr.flush()
+        if handle_signals and "drjit" in sys.modules:
+            # Every output is written and synced: skip Dr.Jit's and Mitsuba's teardown
+            # at interpreter exit (0.3-0.45 s of a short command).
+            os._exit(status)
         return status
     except BrokenPipeError:
         # The reader of standard output has gone (| head): say nothing, and keep the
