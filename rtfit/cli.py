@@ -164,9 +164,6 @@ def _os_message(exc: OSError) -> str:
 
 
 def _run(argv: Sequence[str], signals: _SignalExit) -> int:
-    named = next((a for a in argv if not a.startswith("-")), None)
-    if named in COMMANDS:  # for a signal that comes while the parser is built
-        signals.command = f"rtfit {named}"
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -214,7 +211,11 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool | None = Non
             print(f"rtfit {__version__}")
             status = EXIT_OK
         else:
-            with _SignalExit(handle_signals) as signals:
+            signals = _SignalExit(handle_signals)
+            named = next((a for a in argv if not a.startswith("-")), None)
+            if named in COMMANDS:  # for a signal that comes before the parser has run
+                signals.command = f"rtfit {named}"
+            with signals:
                 status = _run(argv, signals)
         sys.stdout.flush()  # a closed pipe shows here, not at exit
         sys.stderr.flush()
