@@ -182,6 +182,20 @@ def outputs() -> Iterator[Outputs]:
 
 
 @contextlib.contextmanager
+def independent() -> Iterator[None]:
+    """Files written in the block commit at its end, outside any open :func:`outputs` group.
+
+    For files that later steps of the same group run or read (a compiled program).
+    """
+    outer = getattr(_local, "group", None)
+    _local.group = None
+    try:
+        yield
+    finally:
+        _local.group = outer
+
+
+@contextlib.contextmanager
 def replacing(path: str | os.PathLike[str], suffix: str | None = None) -> Iterator[pathlib.Path]:
     """A temporary path whose file replaces ``path`` when the block succeeds.
 

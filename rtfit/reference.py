@@ -121,7 +121,7 @@ def build(force: bool = False) -> pathlib.Path:
             "(install g++ or set CXX)"
         )
     BINARY.parent.mkdir(parents=True, exist_ok=True)
-    with _atomic.replacing(BINARY, suffix=".tmp") as tmp:
+    with _atomic.independent(), _atomic.replacing(BINARY, suffix=".tmp") as tmp:
         proc = subprocess.run(build_command(str(tmp)), capture_output=True, text=True)
         if proc.returncode != 0:
             lines = [ln for ln in proc.stderr.splitlines() if "error" in ln.lower()]

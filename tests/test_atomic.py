@@ -106,6 +106,18 @@ def test_a_group_replaces_all_of_its_files_or_none(tmp_path):
     assert listing(tmp_path) == ["a.txt", "sub", "sub/b.txt"]
 
 
+def test_an_independent_file_is_there_while_its_group_is_still_open(tmp_path):
+    """A file a later step runs (the reference program built inside ``rtfit bench``)."""
+    tool, result = tmp_path / "tool", tmp_path / "result.txt"
+    with pytest.raises(RuntimeError), _atomic.outputs():
+        with _atomic.independent():
+            _atomic.write_text(tool, "built")
+        assert tool.read_text() == "built"  # before the group ends
+        _atomic.write_text(result, "partial")
+        raise RuntimeError("a later step failed")
+    assert listing(tmp_path) == ["tool"]  # the group's own file never appeared
+
+
 def test_target_problems_are_found_before_writing(tmp_path):
     (tmp_path / "d").mkdir()
     (tmp_path / "f").write_text("")

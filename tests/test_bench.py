@@ -35,6 +35,8 @@ def test_quick_bench_writes_every_chart_and_section_from_its_json(tmp_path):
     assert proc.returncode == 0, proc.stderr
     results = (tmp_path / "RESULTS.md").read_text(encoding="utf-8")
     assert "Do not edit by hand" in results.splitlines()[2]
+    absent = [n for n in NAMES if n not in MINE]  # the report names what it lacks
+    assert "Not recorded: " + ", ".join(f"`{n}`" for n in absent) in results
     datas = {}
     for name in MINE:
         assert (tmp_path / f"{name}.png").stat().st_size > 1000, name

@@ -216,6 +216,10 @@ def report(out_dir: pathlib.Path) -> pathlib.Path | None:
     if not datas:
         return None
     sections = [_header(datas)]
+    missing = [name for name in NAMES if name not in datas]
+    if missing:
+        sections.append("Not recorded: " + ", ".join(f"`{n}`" for n in missing)
+                        + " (run `rtfit bench " + " ".join(missing) + "`).")
     for name, data in datas.items():
         summary = getattr(load(name), "summary", None)
         if summary is None:
