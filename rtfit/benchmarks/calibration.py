@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from rtfit.benchmarks import fmt, machine_info, pyplot, save_figure, table, write_json
+from rtfit.benchmarks import fmt, machine_info, pyplot, record, save_figure, table
 
 PHOTO_CFG = """image {w} {h}
 camera eye 0 0.4 6 lookat 0 0 0 up 0 1 0 fovy 40
@@ -160,10 +160,7 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
                                                 "sphere0.radius", "exposure free"],
                      "eta_within_1e-3": all(abs(t["error"]) < 1e-3 for t in table.values()),
                      "truth_within_2se": all(t["within_2se"] for t in table.values())}
-    out_dir = pathlib.Path(out_dir)
-    write_json(out_dir / "calibration.json", data)
-    _chart(data, out_dir / "calibration.png")
-    return data
+    return record(out_dir, "calibration", data, _chart)
 
 
 def _chart(data: dict[str, Any], path: pathlib.Path) -> None:

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from rtfit.benchmarks import calibration, fmt, machine_info, pyplot, save_figure, table, write_json
+from rtfit.benchmarks import calibration, fmt, machine_info, pyplot, record, save_figure, table
 
 SCENE = pathlib.Path(__file__).resolve().parents[2] / "scenes" / "refract.cfg"
 SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs", "adam")
@@ -269,10 +269,7 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     data["noise"] = noise(quick)
     data["convergence"] = convergence(quick)
     data["speed"] = speed(quick)
-    out_dir = pathlib.Path(out_dir)
-    write_json(out_dir / "fitting.json", data)
-    _chart(data, out_dir / "fitting.png")
-    return data
+    return record(out_dir, "fitting", data, _chart)
 
 
 def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
