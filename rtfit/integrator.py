@@ -49,7 +49,11 @@ side the new ray travels, by ``RAY_EPSILON · s`` where ``s`` is the largest
 coordinate magnitude of the hit point (or the sphere's radius, if larger): a
 relative offset, so that a uniformly scaled scene renders like the original. Shadow
 rays to a point light stop ``SHADOW_EPSILON`` of their length short of it. The C++
-reference program uses the same rule.
+reference program uses the same rule. ``ray_offset="mitsuba"`` uses Mitsuba's own
+rule instead, (1 + max|p|) · 1500 · 2⁻²⁴ (about 2 · 10⁻⁴ for a unit-sized scene): stock
+Mitsuba renders are made with it, and it moves refracted rays by about 10⁻⁴ of a
+sphere's radius, which biases η fitted to a stock render by about −10⁻⁴ unless the
+model uses the same rule.
 
 Lights are unrolled into the kernel up to :data:`UNROLL_LIGHTS` = 8; beyond that a
 loop runs over a table of lights (``light_crossover``: unrolled lights render about 10 %
@@ -87,6 +91,8 @@ it (and below M times the cut weights' sum). It is off by default (τ = 0: exact
      - string: space-separated ids of the disks that stand for infinite planes
    * - ``cutoff``
      - float ≥ 0 (default 0, off): the weight cut-off τ described above
+   * - ``ray_offset``
+     - ``"relative"`` (default) or ``"mitsuba"``: the secondary-ray offset rule above
 """
 
 from __future__ import annotations
@@ -108,6 +114,8 @@ from rtfit.errors import RenderError
 
 #: Secondary-ray origins move RAY_EPSILON × the hit's scale along the normal (SPEC 2.5).
 RAY_EPSILON = 2.0**-16
+#: ``ray_offset="mitsuba"``: Mitsuba's own spawn_ray rule, (1 + max|p|) × 1500 × 2⁻²⁴.
+MITSUBA_RAY_EPSILON = 1500 * 2.0**-24
 #: Shadow rays to a point light end this fraction of their length short of it.
 SHADOW_EPSILON = 2.0**-13
 #: Analytic intersection up to this cost (a sphere costs 1, a flat face 2.5); Embree beyond.
@@ -673,6 +681,7 @@ class _Kernel:
         self.deterministic = integrator.branching == "deterministic"
         self.D = integrator.max_depth
         self.cutoff = float(integrator.cutoff)
+        self.mitsuba_offset = integrator.ray_offset == "mitsuba"
         self.background = tables.background_radiance()
         self.flags = mi.RayFlags.Minimal | mi.RayFlags.DetachShape
         if tables.any_checker:
@@ -782,7 +791,11 @@ class _Kernel:
             flat = mine & (pid >= offset)
             p = dr.select(flat, p - (dr.dot(hit.N, p) - h) * hit.N, p)
             hit.p = dr.select(mine, p, hit.p)
-        hit.scale = dr.maximum(dr.max(dr.abs(dr.detach(hit.p))), radius)
+        if self.mitsuba_offset:  # _spawn's RAY_EPSILON × scale is then Mitsuba's offset
+            hit.scale = (1.0 + dr.max(dr.abs(dr.detach(hit.p)))) * (
+                MITSUBA_RAY_EPSILON / RAY_EPSILON)
+        else:
+            hit.scale = dr.maximum(dr.max(dr.abs(dr.detach(hit.p))), radius)
         return hit, pid, centre, radius, h
 
     def _attach(self, hit: _Hit, pid: Any, o: Any, d: Any, centre: Any, radius: Any,
@@ -1382,10 +1395,12 @@ class CourseIntegrator(mi.SamplingIntegrator):
         self.fresnel = str(props.get("fresnel", "schlick"))
         self.branching = str(props.get("branching", "deterministic"))
         self.cutoff = float(props.get("cutoff", 0.0))
+        self.ray_offset = str(props.get("ray_offset", "relative"))
         if not 0 <= self.max_depth <= 64:
             raise ValueError(f"course: max_depth must be 0..64, not {self.max_depth}")
         for name, value, choices in (("fresnel", self.fresnel, modes.FRESNELS),
-                                     ("branching", self.branching, modes.BRANCHINGS)):
+                                     ("branching", self.branching, modes.BRANCHINGS),
+                                     ("ray_offset", self.ray_offset, modes.RAY_OFFSETS)):
             modes.check(f"course: {name}", value, choices)
         if not (math.isfinite(self.cutoff) and self.cutoff >= 0):
             raise ValueError(f"course: cutoff must be a finite number >= 0, not {self.cutoff}")
@@ -1425,7 +1440,8 @@ class CourseIntegrator(mi.SamplingIntegrator):
 
     def to_string(self) -> str:
         return (f"CourseIntegrator[max_depth={self.max_depth}, fresnel={self.fresnel}, "
-                f"branching={self.branching}, cutoff={self.cutoff}]")
+                f"branching={self.branching}, cutoff={self.cutoff}, "
+                f"ray_offset={self.ray_offset}]")
 
     # -- rtfit's interface ----------------------------------------------------------------
     def render_image(self, scene: mi.Scene, sensor: Any = 0, seed: int = 0, spp: int = 0,

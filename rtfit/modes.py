@@ -17,6 +17,7 @@ Loss = Literal["l2", "huber", "cauchy"]
 Exposure = Literal["fixed", "free"]
 ReadTransfer = Literal["auto", "srgb", "linear"]  # decoding a target image
 WriteTransfer = Literal["linear", "srgb"]  # encoding an 8-bit output
+RayOffset = Literal["relative", "mitsuba"]  # secondary-ray origins (integrator docs)
 
 FRESNELS: tuple[str, ...] = get_args(Fresnel)
 BRANCHINGS: tuple[str, ...] = get_args(Branching)
@@ -27,6 +28,7 @@ LOSSES: tuple[str, ...] = get_args(Loss)
 EXPOSURES: tuple[str, ...] = get_args(Exposure)
 READ_TRANSFERS: tuple[str, ...] = get_args(ReadTransfer)
 WRITE_TRANSFERS: tuple[str, ...] = get_args(WriteTransfer)
+RAY_OFFSETS: tuple[str, ...] = get_args(RayOffset)
 
 def check(name: str, value: object, choices: tuple[str, ...],
           error: type[Exception] = ValueError) -> str:

@@ -83,7 +83,8 @@ class Renderer:
     def __init__(self, scene_or_path: sc.Scene | str | os.PathLike, *, spp: int = 1,
                  fresnel: str = "schlick", branching: str = "deterministic",
                  max_depth: int | None = None, variant: str | None = None,
-                 size: tuple[int, int] | None = None, cutoff: float = 0.0):
+                 size: tuple[int, int] | None = None, cutoff: float = 0.0,
+                 ray_offset: str = "relative"):
         from rtfit import _mitsuba
         from rtfit.translate import INTEGRATOR_ID, load, to_mitsuba
 
@@ -96,7 +97,8 @@ class Renderer:
         try:
             description = to_mitsuba(self.scene, fresnel=fresnel, branching=branching,
                                      max_depth=max_depth, spp=self.spp, size=size,
-                                     light_table=len(self.scene.lights) > LIGHT_TABLE_MIN)
+                                     light_table=len(self.scene.lights) > LIGHT_TABLE_MIN,
+                                     ray_offset=ray_offset)
             if cutoff:
                 description[INTEGRATOR_ID]["cutoff"] = float(cutoff)
             self.mi_scene = load(description)
@@ -135,7 +137,7 @@ class Renderer:
 def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1, fresnel: str = "schlick",
            branching: str = "deterministic", max_depth: int | None = None, seed: int = 0,
            variant: str | None = None, size: tuple[int, int] | None = None,
-           cutoff: float = 0.0) -> np.ndarray:
+           cutoff: float = 0.0, ray_offset: str = "relative") -> np.ndarray:
     """Render a scene with the course integrator.
 
     Args:
@@ -151,10 +153,13 @@ def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1, fresnel: s
         cutoff: the integrator's weight cut-off τ (0, the default, is exact): a child
             ray whose weight bound × the scene's largest radiance is below τ returns
             its weight × the background instead; each cut changes a pixel by < τ.
+        ray_offset: ``"relative"`` (default) or ``"mitsuba"``: where secondary rays
+            start (:mod:`rtfit.integrator`); ``"mitsuba"`` renders as stock Mitsuba does.
 
     Returns:
         Linear RGB, float32, shape (H, W, 3).
     """
     renderer = Renderer(scene_or_path, spp=spp, fresnel=fresnel, branching=branching,
-                        max_depth=max_depth, variant=variant, size=size, cutoff=cutoff)
+                        max_depth=max_depth, variant=variant, size=size, cutoff=cutoff,
+                        ray_offset=ray_offset)
     return renderer.render(seed)

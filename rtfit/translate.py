@@ -271,7 +271,7 @@ def course_light_table(lights: Any) -> dict:
 def course_description(scene: sc.Scene, *, fresnel: str = "schlick",
                        branching: str = "deterministic", max_depth: int | None = None,
                        spp: int = 1, size: tuple[int, int] | None = None,
-                       light_table: bool = False) -> dict:
+                       light_table: bool = False, ray_offset: str = "relative") -> dict:
     """The course translation as plain data (meshes as arrays); see the module docstring.
 
     With ``light_table`` the lights become one ``course_lights`` entry named ``lights``
@@ -283,6 +283,7 @@ def course_description(scene: sc.Scene, *, fresnel: str = "schlick",
     try:
         modes.check("fresnel", fresnel, modes.FRESNELS)
         modes.check("branching", branching, modes.BRANCHINGS)
+        modes.check("ray_offset", ray_offset, modes.RAY_OFFSETS)
     except ValueError as exc:
         raise TranslationError(str(exc)) from None
     planes = [o.name for o in scene.objects if isinstance(o, sc.Plane)]
@@ -297,6 +298,8 @@ def course_description(scene: sc.Scene, *, fresnel: str = "schlick",
     }
     if planes:
         out[INTEGRATOR_ID]["planes"] = " ".join(planes)
+    if ray_offset != "relative":
+        out[INTEGRATOR_ID]["ray_offset"] = ray_offset
     if light_table:
         out["lights"] = course_light_table(scene.lights)
     else:
@@ -465,7 +468,8 @@ def instantiate(description: dict) -> dict:
 
 def to_mitsuba(scene: sc.Scene, *, fresnel: str = "schlick", branching: str = "deterministic",
                max_depth: int | None = None, spp: int = 1,
-               size: tuple[int, int] | None = None, light_table: bool = False) -> dict:
+               size: tuple[int, int] | None = None, light_table: bool = False,
+               ray_offset: str = "relative") -> dict:
     """The scene as a Mitsuba dict for rtfit's ``course`` integrator.
 
     Args:
@@ -479,13 +483,15 @@ def to_mitsuba(scene: sc.Scene, *, fresnel: str = "schlick", branching: str = "d
             (parameters ``lights.position``/``lights.intensity``, three values per light
             in file order) instead of one emitter per light; :class:`rtfit.Renderer`
             does this beyond 4096 lights.
+        ray_offset: ``"relative"`` (rtfit's) or ``"mitsuba"`` (stock Mitsuba's
+            secondary-ray offset; see :mod:`rtfit.integrator`).
 
     Returns:
         A dict for ``mi.load_dict(d, optimize=False)``; ids are the scene's names.
     """
     return instantiate(course_description(scene, fresnel=fresnel, branching=branching,
                                           max_depth=max_depth, spp=spp, size=size,
-                                          light_table=light_table))
+                                          light_table=light_table, ray_offset=ray_offset))
 
 
 def to_mitsuba_stock(scene: sc.Scene, *, spp: int = 64, max_depth: int | None = None,

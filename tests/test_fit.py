@@ -188,6 +188,7 @@ def test_robust_residuals_reproduce_their_loss_and_slope(loss):
     ("spp", 1.5, "spp must be a positive integer"), ("spp", True, "spp must be"),
     ("patterns", 0, "patterns must be"), ("scan", "sometimes", "scan must be"),
     ("loss_scale", -1.0, "loss_scale must be"), ("exposure", "auto", "exposure must be"),
+    ("ray_offset", "none", "ray_offset must be one of relative, mitsuba"),
 ])
 def test_options_are_checked_on_construction(option, value, fragment):
     with pytest.raises(ParameterError, match=fragment):
@@ -452,3 +453,27 @@ def test_warnings_are_given_without_throw():
     assert any("does not constrain glass.eta" in str(w.message) for w in caught)
     with pytest.raises(IdentifiabilityError, match="glass.eta"):
         rtfit.fit(scene, target, ["glass.eta"])
+
+
+def test_mitsubas_ray_offset_removes_the_bias_it_puts_into_stock_targets():
+    """Stock Mitsuba starts secondary rays (1 + max|p|)·1500·2⁻²⁴ off the surface, ~10×
+    rtfit's offset: refracted rays shift by ~1e-4 of the ball's radius, which a model
+    with rtfit's offset reads as a lower η. ``ray_offset="mitsuba"`` renders as stock
+    Mitsuba does, so the two fits of one stock target differ by that shift."""
+    from rtfit import _mitsuba
+
+    mi = _mitsuba.mitsuba()
+    scene = rtfit.parse_cfg(BACKDROP)
+    stock = mi.load_dict(rtfit.to_mitsuba_stock(scene, spp=256))
+    target = np.asarray(mi.render(stock, spp=256, seed=3), dtype=np.float32)
+    fits = {offset: rtfit.fit(scene, target, ["glass.eta"], fresnel="exact", spp=16,
+                              ray_offset=offset)
+            for offset in ("relative", "mitsuba")}
+    assert fits["mitsuba"].settings["ray_offset"] == "mitsuba"
+    # the offsets differ by ~2e-4 here (ball radius 1, |p| up to ~2): refracted rays move
+    # by that order, and η by 1e-4 to 3e-4 (1.6e-4 measured). Both fits see one target
+    # and one sample pattern, so their noise cancels in the difference; the bounds leave
+    # a factor 3 either way.
+    shift = fits["mitsuba"]["glass.eta"] - fits["relative"]["glass.eta"]
+    assert 5e-5 < shift < 5e-4
+    assert abs(fits["mitsuba"]["glass.eta"] - 1.5) < 3 * fits["mitsuba"].stderr["glass.eta"]

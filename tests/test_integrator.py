@@ -475,3 +475,17 @@ def test_stochastic_derivatives_have_the_deterministic_expectation():
     runs = np.array([derivative("stochastic", k + 1) for k in range(24)])
     se = runs.std(ddof=1) / np.sqrt(len(runs))
     assert abs(runs.mean() - exact) < 4 * se + 1e-3 * abs(exact), (runs.mean(), exact, se)
+
+
+def test_mitsubas_ray_offset_is_an_option_that_moves_only_refracted_detail():
+    """``ray_offset="mitsuba"`` starts secondary rays where stock Mitsuba does (~10×
+    further off the surface): a few pixels at refracted edges change, nothing else."""
+    from rtfit.errors import TranslationError
+
+    scene = rtfit.load_cfg("scenes/refract.cfg")
+    ours = rtfit.render(scene, size=(160, 120))
+    theirs = rtfit.render(scene, size=(160, 120), ray_offset="mitsuba")
+    changed = np.abs(ours - theirs).max(axis=-1) > 1e-3
+    assert np.isfinite(theirs).all() and 0 < changed.mean() < 0.05
+    with pytest.raises(TranslationError, match="ray_offset must be one of relative, mitsuba"):
+        rtfit.render(scene, size=(8, 6), ray_offset="none")

@@ -10,10 +10,15 @@ JPEG.
 
 * **coverage** — each photo is fitted with ``glass.eta`` and a free exposure
   (``fresnel="exact"``, the scene's geometry exact); the share of fits whose truth lies
-  within 2 reported standard errors (target: ≥ 80 %);
+  within 2 reported standard errors (target: ≥ 80 %). The model uses stock Mitsuba's
+  secondary-ray offset (``ray_offset="mitsuba"``), as the photos were made with it; the
+  same fits with rtfit's own offset are recorded beside them (``coverage_relative``):
+  Mitsuba's larger offset moves refracted rays by ~10⁻⁴ of the ball's radius and so
+  shifts η by ~−10⁻⁴, an artefact of the photo's renderer that no real photo has;
 * **table** — issue 10's table redone: the scene file wrong by the sphere 1 % of its
   radius to the side, 2 % nearer the camera, or its radius 1 % too large, fitted with
-  ``glass.eta``, ``sphere0.center``, ``sphere0.radius`` and a free exposure.
+  ``glass.eta``, ``sphere0.center``, ``sphere0.radius`` and a free exposure
+  (``ray_offset="mitsuba"``).
 
 Results: ``calibration.json`` (every fit: estimate, error bar and its parts, status,
 renders, seconds) and ``calibration.png``; :func:`summary` is section 8 of ``RESULTS.md``.
@@ -96,6 +101,23 @@ def _row(result: Any, truth: float, **extra: Any) -> dict[str, Any]:
             "stderrs": dict(result.stderr), **extra}
 
 
+def _fit(scene: Any, photo: pathlib.Path, params: list[str], ray_offset: str) -> Any:
+    import warnings
+
+    import rtfit
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return rtfit.fit(scene, photo, params, exposure="free", fresnel="exact",
+                         ray_offset=ray_offset, throw=False)
+
+
+def _coverage(fits: list[dict[str, Any]]) -> dict[str, Any]:
+    inside = sum(f["within_2se"] for f in fits)
+    return {"fits": fits, "within_2se": inside, "count": len(fits),
+            "share": inside / len(fits), "target": 0.8}
+
+
 def table_scenes(base: Any) -> dict[str, Any]:
     """The four scene files of issue 10's table (the photo's scene, three wrong ones)."""
     s = base.owner("sphere0")
@@ -107,10 +129,6 @@ def table_scenes(base: Any) -> dict[str, Any]:
 
 
 def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
-    import warnings
-
-    import rtfit
-
     size = (64, 48) if quick else (200, 150)
     spp = 64 if quick else 1024
     etas = ETAS[1:] if quick else ETAS
@@ -119,6 +137,7 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     data: dict[str, Any] = {"machine": machine_info(), "size": list(size), "stock_spp": spp,
                             "noise": NOISE, "quick": quick}
     fits: list[dict[str, Any]] = []
+    fits_relative: list[dict[str, Any]] = []
     table: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp_dir = pathlib.Path(tmp)
@@ -134,28 +153,22 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
                 stock_seconds += time.perf_counter() - t0
                 path = write_photo(tmp_dir / f"photo_{eta}_{seed}.jpg", linear, exposure,
                                    NOISE, seed)
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    r = rtfit.fit(start, path, ["glass.eta"], exposure="free",
-                                  fresnel="exact", throw=False)
-                fits.append(_row(r, eta, exposure_truth=exposure, noise_seed=seed))
+                for offset, out in (("mitsuba", fits), ("relative", fits_relative)):
+                    r = _fit(start, path, ["glass.eta"], offset)
+                    out.append(_row(r, eta, exposure_truth=exposure, noise_seed=seed))
         data["stock_seconds"] = stock_seconds
         linear = stock_render(photo_scene(TABLE_ETA, size), spp, seed=200)
         path = write_photo(tmp_dir / "table.jpg", linear, 0.8, NOISE, 0)
         scenes = table_scenes(photo_scene(1.5, size))
         for name in rows:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                r = rtfit.fit(scenes[name], path, ["glass.eta", "sphere0.center",
-                                                   "sphere0.radius"],
-                              exposure="free", fresnel="exact", throw=False)
+            r = _fit(scenes[name], path, ["glass.eta", "sphere0.center", "sphere0.radius"],
+                     "mitsuba")
             table[name] = _row(r, TABLE_ETA, correlation={
                 "names": list(r.matrix_names),
                 "matrix": [[None if not math.isfinite(v) else float(v) for v in row]
                            for row in r.correlation]})
-    inside = sum(f["within_2se"] for f in fits)
-    data["coverage"] = {"fits": fits, "within_2se": inside, "count": len(fits),
-                        "share": inside / len(fits), "target": 0.8}
+    data["coverage"] = _coverage(fits) | {"ray_offset": "mitsuba"}
+    data["coverage_relative"] = _coverage(fits_relative) | {"ray_offset": "relative"}
     data["table"] = {"rows": table, "params": ["glass.eta", "sphere0.center",
                                                 "sphere0.radius", "exposure free"],
                      "eta_within_1e-3": all(abs(t["error"]) < 1e-3 for t in table.values()),
@@ -194,19 +207,27 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
     plt.close(fig)
 
 
-def summary(data: dict[str, Any]) -> str:
-    """Section 8 of ``RESULTS.md``: coverage of the error bars and issue 10's table."""
-    cov, tab = data["coverage"], data["table"]
+def _by_eta(cov: dict[str, Any]) -> list[list[Any]]:
     by_eta: dict[float, list[dict[str, Any]]] = {}
     for f in cov["fits"]:
         by_eta.setdefault(f["truth"], []).append(f)
-    eta_rows = [[f"{truth:g}", f"{sum(f['within_2se'] for f in fits)}/{len(fits)}",
-                 float(np.mean([f["error"] for f in fits])),
-                 float(np.sqrt(np.mean([f["error"] ** 2 for f in fits]))),
-                 float(np.mean([f["stderr"] for f in fits])),
-                 max(abs(f["error_in_se"] or math.inf) for f in fits),
-                 sum(f["status"] == "converged" for f in fits)]
-                for truth, fits in by_eta.items()]
+    offset = cov.get("ray_offset", "relative")
+    return [[offset, f"{truth:g}", f"{sum(f['within_2se'] for f in fits)}/{len(fits)}",
+             float(np.mean([f["error"] for f in fits])),
+             float(np.sqrt(np.mean([f["error"] ** 2 for f in fits]))),
+             float(np.mean([f["stderr"] for f in fits])),
+             max(abs(f["error_in_se"] or math.inf) for f in fits),
+             sum(f["status"] == "converged" for f in fits)]
+            for truth, fits in by_eta.items()]
+
+
+def summary(data: dict[str, Any]) -> str:
+    """Section 8 of ``RESULTS.md``: coverage of the error bars and issue 10's table."""
+    cov, tab = data["coverage"], data["table"]
+    eta_rows = _by_eta(cov)
+    other = data.get("coverage_relative")
+    if other:
+        eta_rows += _by_eta(other)
     table_rows = [[name, f"{r['estimate']:.5f}", r["error"], r["stderr"], r["error_in_se"],
                    r["status"], r["seconds"]] for name, r in tab["rows"].items()]
     w, h = data["size"]
@@ -218,10 +239,16 @@ def summary(data: dict[str, Any]) -> str:
         "with `glass.eta` and a free exposure, exact Fresnel, the geometry exact. Coverage: "
         f"**{cov['within_2se']}/{cov['count']} = {fmt(100 * cov['share'])} %** within 2 "
         f"reported SE (target ≥ {fmt(100 * cov['target'])} %: "
-        f"{'met' if cov['share'] >= cov['target'] else 'not met'}).",
+        f"{'met' if cov['share'] >= cov['target'] else 'not met'}), the model using "
+        f"Mitsuba's secondary-ray offset (`ray_offset={cov.get('ray_offset', 'relative')}`) "
+        "as the photos' renderer does."
+        + (f" With rtfit's own offset: {other['within_2se']}/{other['count']} = "
+           f"{fmt(100 * other['share'])} % — Mitsuba's offset (≈ 2·10⁻⁴ here, ~10× rtfit's) "
+           "moves refracted rays and biases every such fit low; a real photo has no "
+           "offset." if other else ""),
         "",
-        table(["η", "within 2 SE", "mean error", "RMS error", "mean SE", "largest error / SE",
-               "converged"], eta_rows),
+        table(["model's ray offset", "η", "within 2 SE", "mean error", "RMS error",
+               "mean SE", "largest error / SE", "converged"], eta_rows),
         "",
         f"Issue 10's table redone (η = {TABLE_ETA}): the scene file wrong as named, fitted "
         f"with {', '.join(tab['params'])}. η within 1e-3 in every row: "

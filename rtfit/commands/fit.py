@@ -63,6 +63,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(smooth part of the image only; not for geometry)")
     p.add_argument("--fresnel", default="schlick", choices=modes.FRESNELS,
                    help="Fresnel term of dielectrics (default schlick)")
+    p.add_argument("--ray-offset", default="relative", choices=modes.RAY_OFFSETS,
+                   help="where the model's secondary rays start (default relative: rtfit's; "
+                        "mitsuba: stock Mitsuba's, for targets that stock Mitsuba rendered)")
     p.add_argument("--spp", default=None, metavar="N", type=_args.integer(1, 4096),
                    help="samples per pixel of the model (default 1 for float targets with a "
                         "fixed exposure, else 16)")
@@ -172,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
     settings = {"solver": args.method, "jacobian": args.jacobian, "fresnel": args.fresnel,
                 "spp": args.spp, "seed": args.seed, "transfer": args.transfer,
                 "exposure": args.exposure, "loss": args.loss, "max_steps": args.max_steps,
-                "scan": args.scan}
+                "scan": args.scan, "ray_offset": args.ray_offset}
     if args.patterns is not None:
         settings["patterns"] = args.patterns
     with warnings.catch_warnings(record=True) as caught:

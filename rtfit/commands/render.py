@@ -44,6 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--branching", default="deterministic", choices=modes.BRANCHINGS,
                    help="trace both dielectric branches, or one chosen by F (default "
                         "deterministic)")
+    p.add_argument("--ray-offset", default="relative", choices=modes.RAY_OFFSETS,
+                   help="where secondary rays start (default relative: rtfit's; mitsuba: "
+                        "as stock Mitsuba does)")
     p.add_argument("--max-depth", default=None, metavar="D", type=_args.integer(0, MAX_DEPTH),
                    help=f"recursion depth limit 0..{MAX_DEPTH} (default: the scene's max_depth)")
     p.add_argument("--size", default=None, metavar="WxH", type=_args.size,
@@ -92,7 +95,8 @@ def run(args: argparse.Namespace) -> int:
     from rtfit.rendering import Renderer
 
     renderer = Renderer(scene, spp=args.spp, fresnel=args.fresnel, branching=args.branching,
-                        max_depth=args.max_depth, size=args.size, variant=args.variant)
+                        max_depth=args.max_depth, size=args.size, variant=args.variant,
+                        ray_offset=args.ray_offset)
     if not _is_terminal(sys.stderr):  # no bar: tqdm is not even imported (~0.1 s)
         image = renderer.render(seed=args.seed)
     else:

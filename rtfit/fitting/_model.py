@@ -56,6 +56,7 @@ class RenderModel(ForwardModel):
         fresnel: ``"schlick"`` or ``"exact"``.
         steps: central-difference steps, one per parameter (physical units).
         jacobian: ``"fd"`` or ``"ad"``.
+        ray_offset: the integrator's secondary-ray offset rule.
 
     Attributes:
         renders: renders made so far (AD renders included).
@@ -64,7 +65,8 @@ class RenderModel(ForwardModel):
 
     def __init__(self, scene: sc.Scene, params: Sequence[FitParameter], *,
                  size: tuple[int, int], spp: int, seed: int = 0, patterns: int = 1,
-                 fresnel: str = "schlick", steps: np.ndarray, jacobian: str = "fd"):
+                 fresnel: str = "schlick", steps: np.ndarray, jacobian: str = "fd",
+                 ray_offset: str = "relative"):
         from rtfit import _mitsuba
         from rtfit.translate import load, to_mitsuba
 
@@ -82,7 +84,8 @@ class RenderModel(ForwardModel):
         self.directions: np.ndarray | None = None
         self.shrunk = False  # steps other than those that move edges by half a pixel
         self.sources = tuple(dict.fromkeys(q.source for q in self.params))
-        self.mi_scene = load(to_mitsuba(scene, fresnel=fresnel, spp=self.spp, size=self.size))
+        self.mi_scene = load(to_mitsuba(scene, fresnel=fresnel, spp=self.spp, size=self.size,
+                                        ray_offset=ray_offset))
         self.mi_params = self.mi.traverse(self.mi_scene)
         self.renders = 0
         self.render_seconds = 0.0

@@ -83,6 +83,10 @@ class FitOptions:
         coarse: ``"auto"``: solve a 2×-downsampled, 4×-fewer-sample copy first when
             the full problem is expensive; True/False force it.
         diagnose: estimate noise and look for model mismatch after the fit.
+        ray_offset: the model's secondary-ray offset rule, ``"relative"`` (rtfit's,
+            about 1.5·10⁻⁵ of the scene's size) or ``"mitsuba"`` (stock Mitsuba's, about
+            10⁻⁴: use it for targets rendered by stock Mitsuba, whose offset otherwise
+            biases η by about −10⁻⁴; see :mod:`rtfit.integrator`).
     """
 
     solver: Any = "lm"
@@ -100,11 +104,13 @@ class FitOptions:
     patterns: int = 2
     coarse: bool | str = "auto"
     diagnose: bool = True
+    ray_offset: str = "relative"
 
     def __post_init__(self) -> None:
         for name, choices in (("jacobian", modes.JACOBIANS), ("fresnel", modes.FRESNELS),
                               ("transfer", modes.READ_TRANSFERS),
-                              ("exposure", modes.EXPOSURES), ("loss", modes.LOSSES)):
+                              ("exposure", modes.EXPOSURES), ("loss", modes.LOSSES),
+                              ("ray_offset", modes.RAY_OFFSETS)):
             modes.check(name, getattr(self, name), choices, ParameterError)
         if isinstance(self.solver, str):
             modes.check("solver", self.solver, modes.SOLVERS, ParameterError)

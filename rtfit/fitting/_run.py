@@ -136,7 +136,7 @@ def _level(problem: FitProblem, name: str, k: int, spp: int, clock: _Clock,
     opts = problem.options
     model = RenderModel(problem.scene, params, size=size, spp=spp, seed=opts.seed,
                         patterns=patterns, fresnel=opts.fresnel, steps=steps,
-                        jacobian=opts.jacobian)
+                        jacobian=opts.jacobian, ray_offset=opts.ray_offset)
     clock.models.append(model)
     residual = Residual(model, params, image.reshape(-1)[used], used, problem.free_gain,
                         opts.loss, delta, np.ones(len(params) + problem.free_gain))
@@ -519,8 +519,9 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
 def _settings(problem: FitProblem, solver_name: str, delta: float) -> dict[str, Any]:
     o = problem.options
     return {"solver": solver_name, "jacobian": o.jacobian, "loss": o.loss, "loss_scale": delta,
-            "fresnel": o.fresnel, "spp": o.spp, "exposure": o.exposure,
-            "size": list(problem.size), "downsample": o.downsample, "seed": o.seed,
+            "fresnel": o.fresnel, "ray_offset": o.ray_offset, "spp": o.spp,
+            "exposure": o.exposure, "size": list(problem.size), "downsample": o.downsample,
+            "seed": o.seed,
             "patterns": o.patterns if o.spp > 1 else 1}
 
 
