@@ -22,7 +22,11 @@ forward and reverse, with no bound on the iteration count. Three arrangements ke
 backward pass at one kernel per level: the nearest hit is found detached and re-attached
 to first order through the surface equation (exact derivatives of t, p and N for a few
 operations); both children of a level are one packed record that the next level
-gathers from; and the differentiated coefficients are read from one packed array.
+gathers from; and the differentiated coefficients are read from one packed array. What
+has no derivative (the nearest-hit search, shadow-ray visibility of unrolled lights) runs
+first in a detached kernel whose results the differentiated kernel and its backward pass
+read instead of re-tracing them; and ``render_backward`` forms no image: each level's
+radiance receives its pixels' adjoint directly.
 (A single symbolic loop differentiated by Dr.Jit 1.5's trajectory replay was measured
 too: its forward derivatives were wrong on some lanes and differentiating geometry broke
 LLVM code generation. Symbolic branches likewise lose derivatives here, so derivative
@@ -667,6 +671,15 @@ def glass_rule(d: Any, hit: _Hit, eta: Any, fresnel: str) -> tuple[Any, Any, Any
     return optics.reflect(d, N), T, F, tir
 
 
+class _ShadowLog:
+    """The shadow-ray visibility masks of one depth level, in the order shading tests them."""
+
+    def __init__(self) -> None:
+        self.masks: list[Any] = []
+        self.replay = False
+        self.at = 0
+
+
 class _Kernel:
     """The per-render pieces of the course rules, traced into whichever loop calls them."""
 
@@ -702,6 +715,9 @@ class _Kernel:
         self.geometry_grad = any(
             dr.grad_enabled(s.centre, s.radius) for s in tables.spheres) or any(
             dr.grad_enabled(f.normal, f.h) for f in tables.flats + tables.planes)
+        #: Derivative renders: the shadow tests of one depth level, recorded by its
+        #: detached pass and replayed by its differentiated one (:class:`_ShadowLog`).
+        self.shadow_log: _ShadowLog | None = None
 
     # -- camera -------------------------------------------------------------------------
     def camera_ray(self, pixel: Any, sub: Any, shift: Any = None) -> tuple[Any, Any]:
@@ -959,12 +975,19 @@ class _Kernel:
             lit = mask & (NL > 0)
 
             def visible() -> tuple[Any]:
-                # Visibility has no derivative: tested detached, in a real branch always.
-                with dr.suspend_grad():
-                    (blocked,) = dr.if_stmt(
-                        (), lit, lambda: (self.occluded(dr.detach(o), dr.detach(sd),
-                                                        dr.detach(tmax), lit),),
-                        lambda: (dr.full(mi.Bool, False, n),), mode="symbolic")
+                log = self.shadow_log
+                if log is not None and log.replay:  # tested by an earlier (detached) pass
+                    blocked = log.masks[log.at]
+                    log.at += 1
+                else:
+                    # Visibility has no derivative: tested detached, in a real branch always.
+                    with dr.suspend_grad():
+                        (blocked,) = dr.if_stmt(
+                            (), lit, lambda: (self.occluded(dr.detach(o), dr.detach(sd),
+                                                            dr.detach(tmax), lit),),
+                            lambda: (dr.full(mi.Bool, False, n),), mode="symbolic")
+                    if log is not None:
+                        log.masks.append(blocked)
                 value = kd * NL
                 if ks is not None:
                     H = dr.normalize(Ldir + V)
@@ -1269,11 +1292,15 @@ def _join(x: Any, y: Any) -> Any:
     return dr.concat([x, y])
 
 
-def _breadth_first(K: _Kernel) -> Any:
-    """The image traced level by level (differentiable forward and reverse); (H, W, 3)."""
+def _breadth_first(K: _Kernel, grad_in: Any = None) -> Any:
+    """The image traced level by level (differentiable forward and reverse); (H, W, 3).
+
+    With ``grad_in`` (the image's adjoint), no image is formed: each level's radiance
+    receives its pixels' adjoint and the backward pass runs (``render_backward``).
+    """
     _branching.select = True
     try:
-        return _breadth_first_levels(K)
+        return _breadth_first_levels(K, grad_in)
     finally:
         _branching.select = False
 
@@ -1317,7 +1344,7 @@ class _Packed:
             setattr(owner, attr, value)
 
 
-def _breadth_first_levels(K: _Kernel) -> Any:
+def _breadth_first_levels(K: _Kernel, grad_in: Any) -> Any:
     W, H, spp = K.camera.width, K.camera.height, K.spp
     n = W * H * spp
     idx = dr.arange(mi.UInt32, n)
@@ -1329,29 +1356,76 @@ def _breadth_first_levels(K: _Kernel) -> Any:
     image = dr.zeros(mi.Color3f, W * H)
     packed = _Packed(K)
     try:
-        return _levels(K, packed, o, d, w, pixel, key, image)
+        return _levels(K, packed, o, d, w, pixel, key, image, grad_in)
     finally:
         packed.restore()
 
 
+def _level_hits(K: _Kernel, o: Any, d: Any, w: Any, alive: Any,
+                coherent: bool) -> tuple[_Hit, Any]:
+    """A level's nearest hits and material codes, and (in ``K.shadow_log``) its shadow tests.
+
+    Everything that has no derivative runs first, detached, as one evaluated kernel: the
+    nearest-hit search and the shadow rays of lights unrolled into the kernel (their
+    visibility masks are recorded, then replayed by the differentiated shading). The
+    differentiated kernel and its backward pass then read these results instead of
+    re-tracing the level's rays (the backward pass would otherwise recompute them).
+    """
+    with dr.suspend_grad():
+        o0, d0 = dr.detach(o), dr.detach(d)
+        found = K._search(o0, d0, alive, coherent)
+        hit0 = found[0]
+        code = K.codes(hit0)
+        log = None
+        local = K.t.by_code.get(plugins.LOCAL, [])
+        if local and K.light_table is None:
+            log = K.shadow_log = _ShadowLog()
+            try:
+                K.radiance(hit0, d0, dr.detach(w), alive, code)
+            finally:
+                K.shadow_log = None
+        fields = [hit0.valid, hit0.t, hit0.mid, hit0.N, hit0.p, hit0.scale, *found[1:],
+                  *(() if hit0.uv is None else (hit0.uv,)), *(() if code is None else (code,))]
+        dr.eval(*fields, *(() if log is None else log.masks))
+    if log is not None:
+        log.replay = True
+        K.shadow_log = log
+    if K.geometry_grad or dr.grad_enabled(o, d):
+        return K._attach(found[0], found[1], o, d, *found[2:]), code
+    return hit0, code
+
+
 def _levels(K: _Kernel, packed: _Packed, o: Any, d: Any, w: Any, pixel: Any, key: Any,
-            image: Any) -> Any:
+            image: Any, grad_in: Any = None) -> Any:
     W, H, spp = K.camera.width, K.camera.height, K.spp
+    if grad_in is not None:  # each level's radiance gets its pixels' adjoint instead
+        adjoint = dr.ravel(dr.detach(grad_in)) * (1.0 / spp if spp > 1 else 1.0)
+        dr.eval(adjoint)
+        pending = []
     for level in range(K.D + 1):
         if packed.slots:
             packed.bind(dr.width(pixel))
         bg = K.background
         alive = dr.full(mi.Bool, True, dr.width(pixel))
-        hit = K.intersect(o, d, alive, coherent=level == 0)
-        code = K.codes(hit)
-        L, _ = K.radiance(hit, d, w, alive, code)
+        hit, code = _level_hits(K, o, d, w, alive, level == 0)
+        try:
+            L, _ = K.radiance(hit, d, w, alive, code)
+        finally:
+            K.shadow_log = None
         k = dr.full(mi.UInt32, level, dr.width(pixel))
         a, b = K.children(hit, d, w, k, key, alive, code)
         for child in (a, b):
             end = child.mask & (mi.Bool(level + 1 > K.D) | K.cut(child, k + 1))
             L += dr.select(end, child.w * bg, 0.0)
             child.mask &= ~end
-        dr.scatter_reduce(dr.ReduceOp.Add, image, L, pixel)
+        if grad_in is None:
+            dr.scatter_reduce(dr.ReduceOp.Add, image, L, pixel)
+        elif dr.grad_enabled(L):
+            # The image's adjoint at each ray's pixel: what the scatter's backward pass
+            # would gather, without forming the image (only its derivative is wanted).
+            dr.set_grad(L, dr.gather(mi.Color3f, adjoint, pixel))
+            dr.enqueue(dr.ADMode.Backward, L)
+            pending.append(L)
         if level == K.D or not (K.t.has_mirror or K.t.has_glass):
             break
         # Both children's rays as one record of 18 floats per ray: the next level gathers
@@ -1362,7 +1436,8 @@ def _levels(K: _Kernel, packed: _Packed, o: Any, d: Any, w: Any, pixel: Any, key
         base = dr.arange(mi.UInt32, m) * 18
         for c, value in enumerate(record):
             dr.scatter(records, value, base + c, mode=dr.ReduceMode.Permute)
-        dr.eval(image, records, a.mask, b.mask)
+        dr.eval(records, a.mask, b.mask) if grad_in is not None else dr.eval(
+            image, records, a.mask, b.mask)
         ia, ib = dr.compress(a.mask), dr.compress(b.mask)
         live = dr.width(ia) + dr.width(ib)
         if live == 0:
@@ -1378,6 +1453,9 @@ def _levels(K: _Kernel, packed: _Packed, o: Any, d: Any, w: Any, pixel: Any, key
         if not K.deterministic:
             key = tuple(_join(dr.gather(mi.UInt32, x, ia), dr.gather(mi.UInt32, x, ib))
                         for x in key)
+    if grad_in is not None:
+        dr.traverse(dr.ADMode.Backward)
+        return None
     if spp > 1:
         image = image / spp
     return mi.TensorXf(dr.ravel(image), shape=(H, W, 3))
@@ -1430,10 +1508,7 @@ class CourseIntegrator(mi.SamplingIntegrator):
     def render_backward(self, scene: mi.Scene, params: Any, grad_in: mi.TensorXf,
                         sensor: Any = 0, seed: Any = 0, spp: int = 0) -> None:
         with _lock, dr.resume_grad():
-            image = _breadth_first(self._kernel(scene, sensor, seed, spp))
-            dr.set_grad(image, grad_in)
-            dr.enqueue(dr.ADMode.Backward, image)
-            dr.traverse(dr.ADMode.Backward)
+            _breadth_first(self._kernel(scene, sensor, seed, spp), grad_in)
 
     def aov_names(self) -> list[str]:
         return []
