@@ -172,3 +172,26 @@ def test_a_wrong_radius_is_reported_with_the_parameter_to_free():
     assert d.suggestions[0].name == "sphere0.radius" and d.suggestions[0].share > 0.5
     assert d.suggestions[0].rms_after < 0.7 * d.rms  # (moving the ball nearer does much the same)
     assert "residual RMS" in str(record[0].message)
+
+
+def test_a_valley_of_correlated_parameters_is_named_in_the_warnings():
+    """Constructed covariances with known correlations: beyond VALLEY a pair is named
+    (not the exposure, not a pair already reported as not separately constrained)."""
+    from rtfit.fitting import _run, _stats
+
+    def warned(rho_ab: float, rho_gain: float = 0.0, degenerate: bool = False) -> list[str]:
+        corr = np.array([[1.0, rho_ab, rho_gain], [rho_ab, 1.0, 0.0], [rho_gain, 0.0, 1.0]])
+        se = np.array([3e-4, 2e-4, 1e-2])
+        names = ("glass.eta", "sphere0.radius", "exposure")
+        pairs = (("glass.eta", "sphere0.radius", rho_ab),) if degenerate else ()
+        unc = _stats.Uncertainty(names, corr * np.outer(se, se), np.zeros((3, 3)),
+                                 degenerate=pairs)
+        return _run._valley_warnings(unc)
+
+    (text,) = warned(0.995)
+    assert "glass.eta and sphere0.radius are correlated +0.9950" in text
+    assert "another seed or more spp" in text
+    assert warned(-0.995)[0].startswith("glass.eta and sphere0.radius are correlated -0.9950")
+    assert warned(0.98) == []
+    assert warned(0.5, rho_gain=0.999) == []  # the exposure's own correlations are not a valley
+    assert warned(0.9995, degenerate=True) == []  # said already, more strongly

@@ -663,6 +663,8 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
     for a, b, rho in unc.degenerate:
         given.append(f"{a} and {b} are not separately constrained (correlation {rho:+.5f}): "
                      f"the image fixes a combination of them only")
+    if model.spp > 1:
+        given.extend(_valley_warnings(unc))
     if diagnostics is not None and diagnostics.mismatch and converged:
         given.append(diagnostics.text())
     shape = model.shape
@@ -684,6 +686,31 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
         scan=types.MappingProxyType(scans),
         settings=types.MappingProxyType(_settings(problem, solver_name, delta)),
         warnings=tuple(given))
+
+
+def _valley_warnings(unc: _stats.Uncertainty) -> list[str]:
+    """Pairs of fitted parameters correlated beyond ``_stats.VALLEY`` (and not degenerate).
+
+    Along such a valley the image changes so little that a pixel-sampled model's own
+    staircase (edges crossing its fixed sample positions) decides where the solver stops:
+    on the calibration photos of ``rtfit bench calibration``, η fitted with a sphere's
+    centre and radius moved by several standard errors with the model's seed alone.
+    """
+    corr = unc.correlation
+    names = unc.names
+    seen = {(a, b) for a, b, _ in unc.degenerate}
+    out = []
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            rho = corr[i, j]
+            if "exposure" in (names[i], names[j]) or (names[i], names[j]) in seen or \
+                    not (np.isfinite(rho) and abs(rho) > _stats.VALLEY):
+                continue
+            out.append(f"{names[i]} and {names[j]} are correlated {rho:+.4f}: along their "
+                       f"combination the estimate depends on the model's sample pattern by "
+                       f"more than the error bars say; refit with another seed or more spp "
+                       f"to see how far, or fix one of them")
+    return out
 
 
 def _unconstrained_text(names: tuple[str, ...]) -> str:
