@@ -4,14 +4,20 @@
   centres: Dr.Jit forward AD against central differences; on pixels where no edge
   crosses the pixel centre they agree, and the pixels where edges do cross carry
   almost all of what a step of η changes, which AD does not see;
-* **basin** (issue 11) — the final η against the start η₀ ∈ [1.05, 3.0] for every
-  solver and Jacobian mode on a noise-free refract.cfg render (80 × 60, 1 spp);
-* **noise** (issue 11) — the error of η against the noise level of a photo-like target
-  and its 8-bit quantisation, with the reported standard error beside it;
+* **basin** (issue 11) — the final η against 6 starts η₀ spread evenly over [1.05, 3.0]
+  for every solver and Jacobian mode on a noise-free refract.cfg render (80 × 60, 1 spp);
+* **noise** (issue 11) — the error of η against the noise level (σ = 0.003, 0.01, 0.03)
+  of a photo-like target of the ball scene (64 × 48, 6 noise seeds each) and its 8-bit
+  quantisation, with the reported standard error beside it;
 * **convergence** (issue 12, chart 6) — renders and wall time until η first lies within
   1e-4 of the truth, for every solver and both Jacobian modes, on a noise-free 16-spp
-  render of refract.cfg fitted by the same model (``patterns=1``); and the same for a
-  joint fit of η, the ball's centre and radius (FD only: AD misses moving edges);
+  render of refract.cfg (80 × 60) fitted by the same model (``patterns=1``); and the
+  same for a joint fit of η, the ball's centre and radius on the calibration photo scene
+  (80 × 60, FD only: AD misses moving edges). A fit that has reached is stopped
+  :data:`TAIL` renders later (the time to reach is what chart 6 measures; the long
+  refinements after it, up to thousands of renders for Adam and the AD Jacobians, are
+  not): its status is then ``stopped``, and its final error, renders and seconds are
+  those at the stop;
 * **speed** (issue 10) — a photo fit (200 × 150 stock-Mitsuba JPEG, η and exposure,
   16-spp model) warm in-process and as a whole ``rtfit fit`` process, and a whole-process
   joint fit of η, the sphere's centre and radius, camera fovy and the exposure, each
@@ -101,7 +107,7 @@ def basin(quick: bool) -> dict[str, Any]:
 
     scene = _refract(40, 30) if quick else _refract(80, 60)
     target = rtfit.render(scene)
-    starts = (1.5, 2.9) if quick else tuple(np.round(np.linspace(1.05, 3.0, 12), 3))
+    starts = (1.5, 2.9) if quick else tuple(np.round(np.linspace(1.05, 3.0, 6), 3))
     solvers = ("lm",) if quick else SOLVERS
     modes = ("fd",) if quick else ("fd", "ad")
     out: dict[str, Any] = {"truth": 1.5, "starts": list(map(float, starts)), "runs": {}}
@@ -154,26 +160,44 @@ def noise(quick: bool) -> dict[str, Any]:
 
 
 REACH = 1e-4  # chart 6: renders and time until |η − truth| < REACH
+TAIL = 500  # renders a fit that has reached goes on before it is stopped
+
+
+class _Stop(Exception):
+    """Raised by the progress callback to end a fit :data:`TAIL` renders after reaching."""
 
 
 def _to_reach(scene: Any, target: np.ndarray, params: list[str], truth: float,
               init: dict[str, Any], **kw: Any) -> dict[str, Any]:
     """One fit, with the renders and seconds at the first step that brings η within
-    :data:`REACH` of the truth (None if none does)."""
+    :data:`REACH` of the truth (None if none does); stopped :data:`TAIL` renders after
+    that step (status ``stopped``, the last step's values, renders and seconds)."""
     first: list[Any] = []
+    last: list[Any] = []
+    steps = [0]
 
     def progress(step: Any) -> None:
+        last[:] = [step]
+        steps[0] += 1
         if not first and abs(step.values["glass.eta"] - truth) < REACH:
             first.append(step)
+        if first and step.renders > first[0].renders + TAIL:
+            raise _Stop
 
-    r = _quiet_fit(scene, target, params, init=init, progress=progress, **kw)
+    try:
+        r = _quiet_fit(scene, target, params, init=init, progress=progress, **kw)
+        end = {"final_error": r["glass.eta"] - truth, "status": r.status,
+               "renders": r.renders, "seconds": r.seconds, "steps": r.steps,
+               "timing": dict(r.timing)}
+    except _Stop:
+        s = last[0]
+        end = {"final_error": s.values["glass.eta"] - truth, "status": "stopped",
+               "renders": s.renders, "seconds": s.seconds, "steps": steps[0], "timing": None}
     reached = first[0] if first else None
     return {"reached": reached is not None,
             "renders_to_reach": None if reached is None else reached.renders,
             "seconds_to_reach": None if reached is None else reached.seconds,
-            "stage_reached": None if reached is None else reached.stage,
-            "final_error": r["glass.eta"] - truth, "status": r.status, "renders": r.renders,
-            "seconds": r.seconds, "steps": r.steps, "timing": dict(r.timing)}
+            "stage_reached": None if reached is None else reached.stage, **end}
 
 
 def convergence(quick: bool) -> dict[str, Any]:
@@ -191,7 +215,7 @@ def convergence(quick: bool) -> dict[str, Any]:
             single[f"{solver}/{jac}"] = _to_reach(
                 scene, target, ["glass.eta"], 1.5, {"glass.eta": eta0}, solver=solver,
                 jacobian=jac, spp=16, patterns=1)
-    jsize = (64, 48) if quick else (100, 75)
+    jsize = (64, 48) if quick else (80, 60)
     truth = calibration.photo_scene(calibration.TABLE_ETA, jsize)
     jtarget = rtfit.render(truth, spp=16)
     ball = truth.owner("sphere0")
@@ -202,8 +226,9 @@ def convergence(quick: bool) -> dict[str, Any]:
     joint = {f"{solver}/fd": _to_reach(truth, jtarget, params, calibration.TABLE_ETA, start,
                                        solver=solver, spp=16, patterns=1)
              for solver in solvers}
-    return {"reach": REACH, "eta": {"scene": "refract.cfg", "size": list(size), "spp": 16,
-                                    "truth": 1.5, "start": eta0, "runs": single},
+    return {"reach": REACH, "tail": TAIL,
+            "eta": {"scene": "refract.cfg", "size": list(size), "spp": 16, "truth": 1.5,
+                    "start": eta0, "runs": single},
             "joint": {"scene": "calibration photo scene", "size": list(jsize), "spp": 16,
                       "truth": calibration.TABLE_ETA, "params": params,
                       "start": {k: v if isinstance(v, float) else list(v)
@@ -368,7 +393,9 @@ def summary(data: dict[str, Any]) -> str:
         "",
         f"Renders and wall time until η first lies within {reach:g} of the truth (warm, in "
         f"process): `{e['scene']}` {e['size'][0]}×{e['size'][1]}, a noise-free {e['spp']}-spp "
-        f"render fitted by the same model from η₀ = {e['start']}:",
+        f"render fitted by the same model from η₀ = {e['start']}; a fit that has reached "
+        f"is stopped {conv.get('tail', 'no')} renders later (status `stopped`: the final "
+        f"columns are those at the stop):",
         "",
         table(head, rows(e["runs"])),
         "",
@@ -384,8 +411,9 @@ def summary(data: dict[str, Any]) -> str:
         table(["fit", "seconds", "target", "met", "imports", "compile", "renders", "solver",
                "renders made"], speed_rows),
         "",
-        f"Basin (issue 11): final η from η₀ in [{min(basin['starts']):g}, "
-        f"{max(basin['starts']):g}], noise-free refract.cfg, 1 spp; converged within 1e-3. "
+        f"Basin (issue 11): final η from {len(basin['starts'])} starts η₀ in "
+        f"[{min(basin['starts']):g}, {max(basin['starts']):g}], noise-free refract.cfg, "
+        f"1 spp; converged within 1e-3. "
         f"The default (lm/fd) converges from every start: "
         f"{fmt(basin['default_converges_everywhere'])}.",
         "",
