@@ -5,7 +5,9 @@
   crosses the pixel centre they agree, and the pixels where edges do cross carry
   almost all of what a step of η changes, which AD does not see;
 * **basin** (issue 11) — the final η against 6 starts η₀ spread evenly over [1.05, 3.0]
-  for every solver and Jacobian mode on a noise-free refract.cfg render (80 × 60, 1 spp);
+  (every other one for Adam and the AD Jacobian, whose refinement of a noise-free target
+  takes thousands of renders) for every solver and Jacobian mode on a noise-free
+  refract.cfg render (80 × 60, 1 spp);
 * **noise** (issue 11) — the error of η against the noise level (σ = 0.003, 0.01, 0.03)
   of a photo-like target of the ball scene (64 × 48, 6 noise seeds each) and its 8-bit
   quantisation, with the reported standard error beside it;
@@ -114,7 +116,8 @@ def basin(quick: bool) -> dict[str, Any]:
     for solver in solvers:
         for jac in modes:
             rows = []
-            for eta0 in starts:
+            costly = solver == "adam" or jac == "ad"
+            for eta0 in (starts[::2] if costly and not quick else starts):
                 r = _quiet_fit(scene, target, ["glass.eta"], init={"glass.eta": float(eta0)},
                                solver=solver, jacobian=jac, max_steps=80)
                 rows.append({"start": float(eta0), "estimate": r["glass.eta"],
@@ -411,8 +414,9 @@ def summary(data: dict[str, Any]) -> str:
         table(["fit", "seconds", "target", "met", "imports", "compile", "renders", "solver",
                "renders made"], speed_rows),
         "",
-        f"Basin (issue 11): final η from {len(basin['starts'])} starts η₀ in "
-        f"[{min(basin['starts']):g}, {max(basin['starts']):g}], noise-free refract.cfg, "
+        f"Basin (issue 11): final η from up to {len(basin['starts'])} starts η₀ in "
+        f"[{min(basin['starts']):g}, {max(basin['starts']):g}] (column *starts*), "
+        "noise-free refract.cfg, "
         f"1 spp; converged within 1e-3. "
         f"The default (lm/fd) converges from every start: "
         f"{fmt(basin['default_converges_everywhere'])}.",
