@@ -173,17 +173,24 @@ def table(headers: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
     return "\n".join(lines)
 
 
+def _machine_name(m: dict[str, Any]) -> str:
+    cpu = m.get("cpu_model") or m.get("processor") or "?"
+    mem = m.get("memory_gib")
+    return (f"{cpu}, {m.get('cpus')} logical cores, {fmt(mem) if mem else '?'} GiB memory "
+            f"({m.get('machine')})")
+
+
 def _header(datas: dict[str, dict[str, Any]]) -> str:
     runs = []
+    machines: dict[str, str] = {}
     for name, data in datas.items():
         m = data.get("machine") or {}
-        runs.append([name, m.get("date"), (m.get("commit") or "")[:10] or None,
+        label = machines.setdefault(_machine_name(m), f"M{len(machines) + 1}")
+        runs.append([name, label, m.get("date"), (m.get("commit") or "")[:10] or None,
                      m.get("dirty"), "yes" if data.get("quick") else "no",
                      " / ".join(fmt(v, 2) for v in m.get("load_average_before", [])[:1]
                                 + data.get("load_average_after", [])[:1]) or None])
     first = next(iter(datas.values()), {}).get("machine") or {}
-    cpu = first.get("cpu_model") or first.get("processor")
-    mem = first.get("memory_gib")
     lines = [
         "# rtfit benchmark results",
         "",
@@ -192,15 +199,15 @@ def _header(datas: dict[str, dict[str, Any]]) -> str:
         "",
         "This file is generated from the recorded JSON; every number below is in it.",
         "",
-        f"- Machine: {cpu}, {first.get('cpus')} logical cores, "
-        f"{fmt(mem) if mem else '?'} GiB memory ({first.get('machine')})",
+        *[f"- Machine {label}: {name}" for name, label in machines.items()],
         f"- Software: rtfit {first.get('rtfit', '?')}, Mitsuba {first.get('mitsuba')}, "
         f"Dr.Jit {first.get('drjit')}, variant {first.get('variant')}, "
         f"Python {first.get('python')}",
-        "- Absolute times are for this machine; ratios were measured side by side in one run.",
+        "- Absolute times are for the machine each benchmark ran on (column *machine*); "
+        "ratios were measured side by side in one run, on one machine.",
         "",
-        table(["benchmark", "date (UTC)", "commit", "dirty tree", "quick", "load 1-min "
-               "before / after"], runs),
+        table(["benchmark", "machine", "date (UTC)", "commit", "dirty tree", "quick",
+               "load 1-min before / after"], runs),
     ]
     return "\n".join(lines)
 
