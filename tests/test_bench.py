@@ -72,6 +72,14 @@ def test_quick_bench_writes_every_chart_and_section_from_its_json(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "RESULTS.md").read_text(encoding="utf-8") == results
 
+    # A re-recorded reference.json reaches the kernel targets' table at the next report.
+    path = tmp_path / "reference.json"
+    rerecorded = json.loads(path.read_text())
+    rerecorded["targets"]["speedup_measured"] = 123.0
+    path.write_text(json.dumps(rerecorded))
+    assert _bench("--report", "--out", str(tmp_path)).returncode == 0
+    assert "| 123 | >= 3 | met" in (tmp_path / "RESULTS.md").read_text(encoding="utf-8")
+
 
 def test_report_without_json_says_so(tmp_path):
     proc = _bench("--report", "--out", str(tmp_path))

@@ -8,7 +8,9 @@ Each module ``rtfit/benchmarks/NAME.py`` defines
   ``out_dir`` atomically, and returns the JSON data. ``quick`` shrinks sizes so that a
   test can check the benchmark runs end to end.
 * ``summary(data: dict) -> str``: a markdown section for ``RESULTS.md`` (a
-  ``## N. Title`` heading and a table of the headline numbers) made from that JSON alone.
+  ``## N. Title`` heading and a table of the headline numbers) made from that JSON alone;
+* optionally ``refresh(data: dict, out_dir: pathlib.Path) -> dict``: the data with what it
+  quotes from other benchmarks' JSON in ``out_dir`` read again (the report calls it).
 
 :func:`report` writes ``RESULTS.md`` from every ``NAME.json`` in a directory, in
 :data:`NAMES` order.
@@ -228,7 +230,11 @@ def report(out_dir: pathlib.Path) -> pathlib.Path | None:
         sections.append("Not recorded: " + ", ".join(f"`{n}`" for n in missing)
                         + " (run `rtfit bench " + " ".join(missing) + "`).")
     for name, data in datas.items():
-        summary = getattr(load(name), "summary", None)
+        module = load(name)
+        refresh = getattr(module, "refresh", None)  # re-reads what it takes from others
+        if refresh is not None:
+            data = refresh(data, out_dir)
+        summary = getattr(module, "summary", None)
         if summary is None:
             sections.append(f"## {name}\n\n`{name}.json` is recorded; its module has no "
                             "summary.")

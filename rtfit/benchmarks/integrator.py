@@ -388,6 +388,17 @@ def targets(data: dict, out_dir: pathlib.Path, quick: bool) -> dict:
     }
 
 
+def refresh(data: dict, out_dir: pathlib.Path) -> dict:
+    """``data`` with its C++ and time-to-accuracy targets read again from the
+    ``reference.json`` and ``accuracy.json`` recorded beside it (the report's view of
+    them is then the one sections 1 and 3 show); unchanged where either is missing."""
+    quick = bool(data.get("quick"))
+    if _recorded(out_dir, "reference", quick) is None or \
+            _recorded(out_dir, "accuracy", quick) is None:
+        return data
+    return dict(data, targets=targets(data, out_dir, quick))
+
+
 def run(out_dir: pathlib.Path, quick: bool = False) -> dict:
     print("   measuring (current code against the baseline side by side) ...", flush=True)
     data: dict[str, Any] = {"benchmark": "integrator", "machine": machine_info(),
