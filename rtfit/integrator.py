@@ -636,7 +636,7 @@ class _Hit:
     N: Any  # geometric front normal
     p: Any
     uv: Any
-    scale: Any  # for the secondary-ray offset
+    offset: Any  # how far secondary rays start off the surface (SPEC 2.5)
 
 
 @dataclass
@@ -648,8 +648,7 @@ class _Child:
 
 def _spawn(hit: _Hit, d: Any) -> Any:
     """Origin of a secondary ray along ``d``: the hit moved to ``d``'s side (SPEC 2.5)."""
-    mag = dr.detach(hit.scale) * RAY_EPSILON
-    mag = dr.mulsign(mag, dr.dot(dr.detach(hit.N), d))
+    mag = dr.mulsign(dr.detach(hit.offset), dr.dot(dr.detach(hit.N), d))
     return dr.fma(mag, dr.detach(hit.N), hit.p)
 
 
@@ -752,7 +751,7 @@ class _Kernel:
         hit = _Hit(valid=dr.full(mi.Bool, False, n), t=inf, mid=dr.zeros(mi.UInt32, n),
                    N=dr.zeros(mi.Vector3f, n), p=dr.zeros(mi.Point3f, n),
                    uv=dr.zeros(mi.Point2f, n) if self.t.any_checker else None,
-                   scale=dr.zeros(mi.Float, n))
+                   offset=dr.zeros(mi.Float, n))
         pid = dr.full(mi.UInt32, _NONE, n)
         centre = dr.zeros(mi.Point3f, n)
         radius = dr.zeros(mi.Float, n)  # a sphere's radius, or 0 on a flat hit
@@ -807,11 +806,11 @@ class _Kernel:
             flat = mine & (pid >= offset)
             p = dr.select(flat, p - (dr.dot(hit.N, p) - h) * hit.N, p)
             hit.p = dr.select(mine, p, hit.p)
-        if self.mitsuba_offset:  # _spawn's RAY_EPSILON × scale is then Mitsuba's offset
-            hit.scale = (1.0 + dr.max(dr.abs(dr.detach(hit.p)))) * (
-                MITSUBA_RAY_EPSILON / RAY_EPSILON)
+        extent = dr.max(dr.abs(dr.detach(hit.p)))
+        if self.mitsuba_offset:
+            hit.offset = (1.0 + extent) * MITSUBA_RAY_EPSILON
         else:
-            hit.scale = dr.maximum(dr.max(dr.abs(dr.detach(hit.p))), radius)
+            hit.offset = dr.maximum(extent, radius) * RAY_EPSILON
         return hit, pid, centre, radius, h
 
     def _attach(self, hit: _Hit, pid: Any, o: Any, d: Any, centre: Any, radius: Any,
@@ -850,7 +849,7 @@ class _Kernel:
         # A sphere's normal turns with the point: N = (p − c)/r.
         N = N0 + dN + dr.select(on_sphere, ((p - p0) - dc) / dr.maximum(radius, _TINY), 0.0)
         attached = _Hit(hit.valid, t0 + dt, hit.mid, dr.select(hit.valid, N, N0),
-                        dr.select(hit.valid, p, p0), hit.uv, hit.scale)
+                        dr.select(hit.valid, p, p0), hit.uv, hit.offset)
         return attached
 
     @staticmethod
@@ -1384,7 +1383,7 @@ def _level_hits(K: _Kernel, o: Any, d: Any, w: Any, alive: Any,
                 K.radiance(hit0, d0, dr.detach(w), alive, code)
             finally:
                 K.shadow_log = None
-        fields = [hit0.valid, hit0.t, hit0.mid, hit0.N, hit0.p, hit0.scale, *found[1:],
+        fields = [hit0.valid, hit0.t, hit0.mid, hit0.N, hit0.p, hit0.offset, *found[1:],
                   *(() if hit0.uv is None else (hit0.uv,)), *(() if code is None else (code,))]
         dr.eval(*fields, *(() if log is None else log.masks))
     if log is not None:
@@ -1401,7 +1400,7 @@ def _levels(K: _Kernel, packed: _Packed, o: Any, d: Any, w: Any, pixel: Any, key
     if grad_in is not None:  # each level's radiance gets its pixels' adjoint instead
         adjoint = dr.ravel(dr.detach(grad_in)) * (1.0 / spp if spp > 1 else 1.0)
         dr.eval(adjoint)
-        pending = []
+        enqueued = []  # each level's radiance, held until the backward traversal
     for level in range(K.D + 1):
         if packed.slots:
             packed.bind(dr.width(pixel))
@@ -1425,7 +1424,7 @@ def _levels(K: _Kernel, packed: _Packed, o: Any, d: Any, w: Any, pixel: Any, key
             # would gather, without forming the image (only its derivative is wanted).
             dr.set_grad(L, dr.gather(mi.Color3f, adjoint, pixel))
             dr.enqueue(dr.ADMode.Backward, L)
-            pending.append(L)
+            enqueued.append(L)
         if level == K.D or not (K.t.has_mirror or K.t.has_glass):
             break
         # Both children's rays as one record of 18 floats per ray: the next level gathers
@@ -1436,8 +1435,7 @@ def _levels(K: _Kernel, packed: _Packed, o: Any, d: Any, w: Any, pixel: Any, key
         base = dr.arange(mi.UInt32, m) * 18
         for c, value in enumerate(record):
             dr.scatter(records, value, base + c, mode=dr.ReduceMode.Permute)
-        dr.eval(records, a.mask, b.mask) if grad_in is not None else dr.eval(
-            image, records, a.mask, b.mask)
+        dr.eval(*(() if grad_in is not None else (image,)), records, a.mask, b.mask)
         ia, ib = dr.compress(a.mask), dr.compress(b.mask)
         live = dr.width(ia) + dr.width(ib)
         if live == 0:

@@ -23,7 +23,6 @@ def test_reverse_is_the_adjoint_weighted_forward_derivative(spp):
     for k in keys:
         dr.enable_grad(p[k])
         p.update()
-        img = mi.render(r.mi_scene, p, spp=spp)
         comps = 3 if k != "glass.eta" else 1
         fwd[k] = []
         for c in range(comps):
@@ -45,6 +44,8 @@ def test_reverse_is_the_adjoint_weighted_forward_derivative(spp):
     for k in keys:
         rev = np.array(dr.grad(p[k]), dtype=np.float64).ravel()
         expect = np.array([(weights * f).sum() for f in fwd[k]])
+        # the reverse pass sums ~5k float32 terms by atomic adds in a thread-dependent
+        # order: typically √N·2⁻²⁴ ≈ 4e-6 relative; 1e-4 leaves a factor 25
         assert rev == pytest.approx(expect, rel=1e-4, abs=1e-6), k
         dr.disable_grad(p[k])
     p.update()
