@@ -24,9 +24,14 @@ to first order through the surface equation (exact derivatives of t, p and N for
 operations); both children of a level are one packed record that the next level
 gathers from; and the differentiated coefficients are read from one packed array. What
 has no derivative (the nearest-hit search, shadow-ray visibility of unrolled lights) runs
-first in a detached kernel whose results the differentiated kernel and its backward pass
-read instead of re-tracing them; and ``render_backward`` forms no image: each level's
-radiance receives its pixels' adjoint directly.
+first in a detached kernel whose results the differentiated kernels and their backward
+pass read instead of re-tracing them; each level's rays are then differentiated in three
+groups of their own width (misses: background only; emissive and local materials:
+shading, no children; mirror and glass: children only), so that no lane evaluates and
+differentiates the other materials' rules (measured on refract.cfg 1024×768, five
+parameters, quiet 2-core machine: the gradient's kernels 363 ms against 406 ms); and
+``render_backward`` forms no image: each level's radiance receives its pixels' adjoint
+directly.
 (A single symbolic loop differentiated by Dr.Jit 1.5's trajectory replay was measured
 too: its forward derivatives were wrong on some lanes and differentiating geometry broke
 LLVM code generation. Symbolic branches likewise lose derivatives here, so derivative
@@ -1349,30 +1354,28 @@ def _breadth_first_levels(K: _Kernel, grad_in: Any) -> Any:
     idx = dr.arange(mi.UInt32, n)
     pixel = idx // spp if spp > 1 else idx
     sub = idx % spp if spp > 1 else dr.zeros(mi.UInt32, n)
-    o, d = K.camera_ray(pixel, sub)
-    w = dr.full(mi.Color3f, 1.0, n)
     key = K.sample_key(pixel, sub) if not K.deterministic else (mi.UInt32(0), mi.UInt32(0))
     image = dr.zeros(mi.Color3f, W * H)
     packed = _Packed(K)
     try:
-        return _levels(K, packed, o, d, w, pixel, key, image, grad_in)
+        return _levels(K, packed, pixel, sub, key, image, grad_in)
     finally:
         packed.restore()
 
 
-def _level_hits(K: _Kernel, o: Any, d: Any, w: Any, alive: Any,
-                coherent: bool) -> tuple[_Hit, Any]:
-    """A level's nearest hits and material codes, and (in ``K.shadow_log``) its shadow tests.
+def _level_search(K: _Kernel, o: Any, d: Any, w: Any,
+                  coherent: bool) -> tuple[tuple, Any, _ShadowLog | None]:
+    """A level's nearest hits (``_search``'s tuple), material codes and shadow tests.
 
     Everything that has no derivative runs first, detached, as one evaluated kernel: the
     nearest-hit search and the shadow rays of lights unrolled into the kernel (their
     visibility masks are recorded, then replayed by the differentiated shading). The
-    differentiated kernel and its backward pass then read these results instead of
+    differentiated kernels and their backward pass then read these results instead of
     re-tracing the level's rays (the backward pass would otherwise recompute them).
     """
     with dr.suspend_grad():
-        o0, d0 = dr.detach(o), dr.detach(d)
-        found = K._search(o0, d0, alive, coherent)
+        alive = dr.full(mi.Bool, True, dr.width(o))
+        found = K._search(o, d, alive, coherent)
         hit0 = found[0]
         code = K.codes(hit0)
         log = None
@@ -1380,63 +1383,140 @@ def _level_hits(K: _Kernel, o: Any, d: Any, w: Any, alive: Any,
         if local and K.light_table is None:
             log = K.shadow_log = _ShadowLog()
             try:
-                K.radiance(hit0, d0, dr.detach(w), alive, code)
+                K.radiance(hit0, d, w, alive, code)
             finally:
                 K.shadow_log = None
         fields = [hit0.valid, hit0.t, hit0.mid, hit0.N, hit0.p, hit0.offset, *found[1:],
                   *(() if hit0.uv is None else (hit0.uv,)), *(() if code is None else (code,))]
         dr.eval(*fields, *(() if log is None else log.masks))
-    if log is not None:
-        log.replay = True
-        K.shadow_log = log
-    if K.geometry_grad or dr.grad_enabled(o, d):
-        return K._attach(found[0], found[1], o, d, *found[2:]), code
-    return hit0, code
+    return found, code, log
 
 
-def _levels(K: _Kernel, packed: _Packed, o: Any, d: Any, w: Any, pixel: Any, key: Any,
-            image: Any, grad_in: Any = None) -> Any:
+_SPECULAR = (plugins.MIRROR, plugins.GLASS)
+
+
+def _groups(K: _Kernel, hit: _Hit, code: Any) -> list[tuple[str, Any]]:
+    """A level's lanes by what their derivative needs: ``(kind, lanes)``, ``lanes`` None for all.
+
+    ``"miss"``: the background times the weight; ``"local"`` (emissive and local
+    materials): shading, no children; ``"specular"`` (mirror, glass): children only.
+    Each group is differentiated at its own width, so that no lane evaluates (and
+    differentiates) the selects of the other materials' rules.
+    """
+    codes = set(K.t.by_code)
+    with dr.suspend_grad():
+        if code is None:
+            spec = hit.valid if codes & set(_SPECULAR) else dr.full(mi.Bool, False,
+                                                                     dr.width(hit.valid))
+        else:
+            spec = hit.valid & ((code == plugins.MIRROR) | (code == plugins.GLASS))
+        masks = [("miss", ~hit.valid), ("local", hit.valid & ~spec), ("specular", spec)]
+        if not codes - set(_SPECULAR):
+            masks.pop(1)
+        if not codes & set(_SPECULAR):
+            masks.pop()
+        n = dr.width(hit.valid)
+        out = []
+        for kind, mask in masks:
+            lanes = dr.compress(mask)
+            if dr.width(lanes) == n:
+                return [(kind, None)]
+            if dr.width(lanes):
+                out.append((kind, lanes))
+        return out
+
+
+def _levels(K: _Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: Any,
+            grad_in: Any = None) -> Any:
     W, H, spp = K.camera.width, K.camera.height, K.spp
     if grad_in is not None:  # each level's radiance gets its pixels' adjoint instead
         adjoint = dr.ravel(dr.detach(grad_in)) * (1.0 / spp if spp > 1 else 1.0)
         dr.eval(adjoint)
         enqueued = []  # each level's radiance, held until the backward traversal
+    records = src = None  # level 0: camera rays; then the parent level's packed children
+
+    def rays(lanes: Any) -> tuple[Any, Any, Any]:
+        """Origin, direction and weight of the level's rays ``lanes`` (all if None)."""
+        if records is None:
+            p = pixel if lanes is None else dr.gather(mi.UInt32, pixel, lanes)
+            s = sub if lanes is None else dr.gather(mi.UInt32, sub, lanes)
+            o, d = K.camera_ray(p, s)
+            return o, d, dr.full(mi.Color3f, 1.0, dr.width(p))
+        at = src if lanes is None else dr.gather(mi.UInt32, src, lanes)
+        c = [dr.gather(mi.Float, records, at + i, mode=dr.ReduceMode.Permute) for i in range(9)]
+        return mi.Point3f(*c[0:3]), mi.Vector3f(*c[3:6]), mi.Color3f(*c[6:9])
+
     for level in range(K.D + 1):
-        if packed.slots:
-            packed.bind(dr.width(pixel))
-        bg = K.background
-        alive = dr.full(mi.Bool, True, dr.width(pixel))
-        hit, code = _level_hits(K, o, d, w, alive, level == 0)
-        try:
-            L, _ = K.radiance(hit, d, w, alive, code)
-        finally:
-            K.shadow_log = None
-        k = dr.full(mi.UInt32, level, dr.width(pixel))
-        a, b = K.children(hit, d, w, k, key, alive, code)
-        for child in (a, b):
-            end = child.mask & (mi.Bool(level + 1 > K.D) | K.cut(child, k + 1))
-            L += dr.select(end, child.w * bg, 0.0)
-            child.mask &= ~end
-        if grad_in is None:
-            dr.scatter_reduce(dr.ReduceOp.Add, image, L, pixel)
-        elif dr.grad_enabled(L):
-            # The image's adjoint at each ray's pixel: what the scatter's backward pass
-            # would gather, without forming the image (only its derivative is wanted).
-            dr.set_grad(L, dr.gather(mi.Color3f, adjoint, pixel))
-            dr.enqueue(dr.ADMode.Backward, L)
-            enqueued.append(L)
-        if level == K.D or not (K.t.has_mirror or K.t.has_glass):
+        packed.restore()  # the search runs at the level's width, detached
+        with dr.suspend_grad():
+            o0, d0, w0 = rays(None)
+        found, code, log = _level_search(K, o0, d0, w0, level == 0)
+        next_level = None
+        for kind, lanes in _groups(K, found[0], code):
+            m = dr.width(pixel) if lanes is None else dr.width(lanes)
+
+            def take(x: Any, lanes: Any = lanes) -> Any:
+                return x if lanes is None or x is None else dr.gather(type(x), x, lanes)
+
+            if packed.slots:
+                packed.bind(m)
+            bg = K.background
+            o, d, w = rays(lanes)
+            pix = take(pixel)
+            if kind == "miss":
+                L = w * bg
+            else:
+                h0 = found[0]
+                hit = _Hit(take(h0.valid), take(h0.t), take(h0.mid), take(h0.N), take(h0.p),
+                           take(h0.uv), take(h0.offset))
+                pid, centre, radius, h = (take(x) for x in found[1:])
+                if K.geometry_grad or dr.grad_enabled(o, d):
+                    hit = K._attach(hit, pid, o, d, centre, radius, h)
+                cg = take(code)
+                alive = dr.full(mi.Bool, True, m)
+                if kind == "local":
+                    if log is not None:
+                        K.shadow_log = _ShadowLog()
+                        K.shadow_log.masks = [take(x) for x in log.masks]
+                        K.shadow_log.replay = True
+                    try:
+                        L, _ = K.radiance(hit, d, w, alive, cg)
+                    finally:
+                        K.shadow_log = None
+                else:
+                    k = dr.full(mi.UInt32, level, m)
+                    kg = key if K.deterministic else tuple(take(x) for x in key)
+                    a, b = K.children(hit, d, w, k, kg, alive, cg)
+                    L = dr.zeros(mi.Color3f, m)
+                    for child in (a, b):
+                        end = child.mask & (mi.Bool(level + 1 > K.D) | K.cut(child, k + 1))
+                        L += dr.select(end, child.w * bg, 0.0)
+                        child.mask &= ~end
+                    if level < K.D:
+                        # Both children's rays as one record of 18 floats per ray: the next
+                        # level gathers from it, so the backward pass materialises one
+                        # gradient array per level.
+                        record = [*_spawn(hit, a.d), *a.d, *a.w, *_spawn(hit, b.d), *b.d, *b.w]
+                        recs = dr.empty(mi.Float, 18 * m)  # every entry is written below
+                        base = dr.arange(mi.UInt32, m) * 18
+                        for c, value in enumerate(record):
+                            dr.scatter(recs, value, base + c, mode=dr.ReduceMode.Permute)
+                        next_level = (recs, a.mask, b.mask, pix, kg)
+            if grad_in is None:
+                dr.scatter_reduce(dr.ReduceOp.Add, image, L, pix)
+            elif dr.grad_enabled(L):
+                # The image's adjoint at each ray's pixel: what the scatter's backward pass
+                # would gather, without forming the image (only its derivative is wanted).
+                dr.set_grad(L, dr.gather(mi.Color3f, adjoint, pix))
+                dr.enqueue(dr.ADMode.Backward, L)
+                enqueued.append(L)
+        if next_level is None:
+            if grad_in is None:
+                dr.eval(image)
             break
-        # Both children's rays as one record of 18 floats per ray: the next level gathers
-        # from it, so the backward pass materialises one gradient array per level.
-        record = [*_spawn(hit, a.d), *a.d, *a.w, *_spawn(hit, b.d), *b.d, *b.w]
-        m = dr.width(pixel)
-        records = dr.empty(mi.Float, 18 * m)  # every entry is written below
-        base = dr.arange(mi.UInt32, m) * 18
-        for c, value in enumerate(record):
-            dr.scatter(records, value, base + c, mode=dr.ReduceMode.Permute)
-        dr.eval(*(() if grad_in is not None else (image,)), records, a.mask, b.mask)
-        ia, ib = dr.compress(a.mask), dr.compress(b.mask)
+        records, ma, mb, pix, kg = next_level
+        dr.eval(*(() if grad_in is not None else (image,)), records, ma, mb)
+        ia, ib = dr.compress(ma), dr.compress(mb)
         live = dr.width(ia) + dr.width(ib)
         if live == 0:
             break
@@ -1445,12 +1525,10 @@ def _levels(K: _Kernel, packed: _Packed, o: Any, d: Any, w: Any, pixel: Any, key
                 f"course: a derivative render needs {live} rays at depth {level + 1} (at most "
                 f"{MAX_LEVEL_RAYS} fit); lower max_depth, spp or the image size, or set cutoff")
         src = _join(ia * 18 if dr.width(ia) else ia, ib * 18 + 9 if dr.width(ib) else ib)
-        at = [dr.gather(mi.Float, records, src + c, mode=dr.ReduceMode.Permute) for c in range(9)]
-        o, d, w = mi.Point3f(*at[0:3]), mi.Vector3f(*at[3:6]), mi.Color3f(*at[6:9])
-        pixel = _join(dr.gather(mi.UInt32, pixel, ia), dr.gather(mi.UInt32, pixel, ib))
+        pixel = _join(dr.gather(mi.UInt32, pix, ia), dr.gather(mi.UInt32, pix, ib))
         if not K.deterministic:
             key = tuple(_join(dr.gather(mi.UInt32, x, ia), dr.gather(mi.UInt32, x, ib))
-                        for x in key)
+                        for x in kg)
     if grad_in is not None:
         dr.traverse(dr.ADMode.Backward)
         return None
