@@ -19,23 +19,30 @@ differentiate it). They trace the same rules breadth first: one evaluated kernel
 depth level over all rays of that level, compressed to the live ones, contributions
 scattered into the image; Dr.Jit's AD differentiates this like any array program,
 forward and reverse, with no bound on the iteration count. Three arrangements keep its
-backward pass at one kernel per level: the nearest hit is found detached and re-attached
-to first order through the surface equation (exact derivatives of t, p and N for a few
-operations); both children of a level are one packed record that the next level
-gathers from; and the differentiated coefficients are read from one packed array. What
-has no derivative (the nearest-hit search, shadow-ray visibility of unrolled lights) runs
-first in a detached kernel whose results the differentiated kernels and their backward
-pass read instead of re-tracing them; each level's rays are then differentiated in three
-groups of their own width (misses: background only; emissive and local materials:
-shading, no children; mirror and glass: children only), so that no lane evaluates and
-differentiates the other materials' rules (measured on refract.cfg 1024×768, five
-parameters, quiet 2-core machine: the gradient's kernels 363 ms against 406 ms); and
-``render_backward`` forms no image: each level's radiance receives its pixels' adjoint
-directly.
-(A single symbolic loop differentiated by Dr.Jit 1.5's trajectory replay was measured
-too: its forward derivatives were wrong on some lanes and differentiating geometry broke
-LLVM code generation. Symbolic branches likewise lose derivatives here, so derivative
-renders use selects, except for shadow-ray visibility, which has no derivative.)
+backward pass at one kernel per level and group (below): the nearest hit is found
+detached and re-attached to first order through the surface equation (exact derivatives
+of t, p and N for a few operations); both children of a level are one packed record that
+the next level gathers from; and the differentiated coefficients are read from one
+packed array. What has no derivative (the nearest-hit search, shadow-ray visibility of
+unrolled lights) runs first in a detached kernel whose results the differentiated
+kernels and their backward pass read instead of re-tracing them; each level's rays are
+then differentiated in three groups of their own width (misses: background only;
+emissive and local materials: shading, no children; mirror and glass: children only), so
+that no lane evaluates and differentiates the other materials' rules, and each group
+gathers only the hit data its rules read (a gathered value costs about as much as tens
+of arithmetic operations on this CPU; the secondary-ray offset is recomputed instead).
+Measured on refract.cfg 1024×768, five parameters, a quiet 2-core machine: the
+gradient's kernels 363 ms against 406 ms for one kernel over all lanes, and the trimmed
+gathers a further 5–15 % off the gradient's time. ``render_backward`` forms no image:
+each level's radiance receives its pixels' adjoint directly.
+(A replayed backward pass, each level's rays traced detached by ``mi.render``'s primal
+and made fresh leaves level by level from the deepest, was measured slower: the
+breadth-first primal and the leaves' gathers cost more than the search and forward
+kernels it saves. A single symbolic loop differentiated by Dr.Jit 1.5's trajectory
+replay was measured too: its forward derivatives were wrong on some lanes and
+differentiating geometry broke LLVM code generation. Symbolic branches likewise lose
+derivatives here, so derivative renders use selects, except for shadow-ray visibility,
+which has no derivative.)
 
 Intersection is chosen by the scene. Spheres, meshes (quads are recognised as
 parallelograms, other faces are triangles) and disks are intersected analytically in
@@ -811,12 +818,15 @@ class _Kernel:
             flat = mine & (pid >= offset)
             p = dr.select(flat, p - (dr.dot(hit.N, p) - h) * hit.N, p)
             hit.p = dr.select(mine, p, hit.p)
-        extent = dr.max(dr.abs(dr.detach(hit.p)))
-        if self.mitsuba_offset:
-            hit.offset = (1.0 + extent) * MITSUBA_RAY_EPSILON
-        else:
-            hit.offset = dr.maximum(extent, radius) * RAY_EPSILON
+        hit.offset = self.ray_offset(hit.p, radius)
         return hit, pid, centre, radius, h
+
+    def ray_offset(self, p: Any, radius: Any) -> Any:
+        """How far secondary rays start off a hit at ``p`` (a sphere's ``radius``, 0 if flat)."""
+        extent = dr.max(dr.abs(dr.detach(p)))
+        if self.mitsuba_offset:
+            return (1.0 + extent) * MITSUBA_RAY_EPSILON
+        return dr.maximum(extent, radius) * RAY_EPSILON
 
     def _attach(self, hit: _Hit, pid: Any, o: Any, d: Any, centre: Any, radius: Any,
                 h: Any) -> _Hit:
@@ -831,11 +841,12 @@ class _Kernel:
         delta = (o - o0) + t0 * (d - d0)
         f = dr.dot(N0, delta)
         on_sphere = radius > 0
-        dc = dr.zeros(mi.Vector3f, dr.width(pid))
-        dN = dr.zeros(mi.Vector3f, dr.width(pid))
+        n = dr.width(radius)
+        dc = dr.zeros(mi.Vector3f, n)
+        dN = dr.zeros(mi.Vector3f, n)
         if self.geometry_grad:
-            dr_ = dr.zeros(mi.Float, dr.width(pid))
-            dh = dr.zeros(mi.Float, dr.width(pid))
+            dr_ = dr.zeros(mi.Float, n)
+            dh = dr.zeros(mi.Float, n)
             for i, s in enumerate(self.t.spheres):
                 mine = pid == i
                 dc = dr.select(mine, s.centre - dr.detach(s.centre), dc)
@@ -1466,13 +1477,20 @@ def _levels(K: _Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: 
             if kind == "miss":
                 L = w * bg
             else:
-                h0 = found[0]
-                hit = _Hit(take(h0.valid), take(h0.t), take(h0.mid), take(h0.N), take(h0.p),
-                           take(h0.uv), take(h0.offset))
-                pid, centre, radius, h = (take(x) for x in found[1:])
+                # Only what the group's rules read is gathered (each gathered value costs
+                # about as much as tens of arithmetic operations here).
+                h0, radius = found[0], take(found[3])
+                p = take(h0.p)
+                hit = _Hit(dr.full(mi.Bool, True, m), take(h0.t), take(h0.mid), take(h0.N), p,
+                           take(h0.uv) if kind == "local" else None, K.ray_offset(p, radius))
+                pid, centre, h = ((take(x) for x in (found[1], found[2], found[4]))
+                                  if K.geometry_grad else (None,) * 3)
                 if K.geometry_grad or dr.grad_enabled(o, d):
                     hit = K._attach(hit, pid, o, d, centre, radius, h)
-                cg = take(code)
+                # The material code, unless the group's lanes all have the same one.
+                present = set(K.t.by_code) & set(_SPECULAR if kind == "specular" else
+                                                  (plugins.EMISSIVE, plugins.LOCAL))
+                cg = take(code) if len(present) > 1 else None
                 alive = dr.full(mi.Bool, True, m)
                 if kind == "local":
                     if log is not None:
