@@ -301,6 +301,24 @@ def _disk_primitive(shape: Any, mid: int, plane: bool) -> _Flat:
     return prim
 
 
+#: A sphere's radius by (shape, bounding box): reading ``to_world`` through ``mi.traverse``
+#: took 0.2 s a render for 1000 spheres, the bounding box 3 ms. The box moves with the
+#: centre and the radius, so an entry changes whenever the radius can.
+_RADII: dict[tuple, float] = {}
+
+
+def _sphere_radius(shape: Any) -> float:
+    b = shape.bbox()
+    key = (id(shape), b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z)
+    r = _RADII.get(key)
+    if r is None:
+        if len(_RADII) > 1 << 16:
+            _RADII.clear()
+        m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64)[..., 0]
+        r = _RADII[key] = float(np.linalg.norm(m[:3, 0]))
+    return r
+
+
 class _SceneTables:
     """What the kernel needs to know about a scene: materials, lights, primitives."""
 
@@ -379,8 +397,7 @@ class _SceneTables:
             mids[sid] = mid
             is_plane[sid] = kind == "plane"
             if kind == "sphere":
-                m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64)[..., 0]
-                radius[sid] = np.linalg.norm(m[:3, 0])
+                radius[sid] = _sphere_radius(shape)
         self.shape_mid = mi.UInt32(mids)
         self.shape_is_plane = mi.UInt32(is_plane)
         self.shape_radius = mi.Float(radius)
