@@ -190,7 +190,7 @@ def test_a_valley_of_correlated_parameters_is_named_in_the_warnings():
 
     (text,) = warned(0.995)
     assert "glass.eta and sphere0.radius are correlated +0.9950" in text
-    assert "another seed or more spp" in text
+    assert "refits=4" in text
     assert warned(-0.995)[0].startswith("glass.eta and sphere0.radius are correlated -0.9950")
     assert warned(0.98) == []
     assert warned(0.5, rho_gain=0.999) == []  # the exposure's own correlations are not a valley

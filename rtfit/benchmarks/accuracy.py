@@ -6,10 +6,13 @@ Fresnel. Each renderer runs at increasing sample counts; each point is a warm re
 (its kernel compiled by an earlier render) and its RMSE against a converged,
 pixel-integrated reference:
 
-* course integrator, deterministic branching, stratified 1, 4, 16, 64, 256 spp;
+* course integrator, deterministic branching, stratified 1 … 256 spp;
 * course integrator, stochastic branching, 1 … 1024 spp;
 * Mitsuba's stock ``path`` + ``dielectric`` (``rtfit.to_mitsuba_stock``), 1 … 4096 spp,
   in passes of at most 256 spp (independent seeds, averaged; their times summed).
+
+Every point's time is the best of up to :data:`REPEATS` runs within
+:data:`REPEAT_BUDGET` seconds, the same rule for every renderer.
 
 The reference is the course integrator's deterministic render at
 :data:`REFERENCE_SPP` stratified samples per pixel: no Monte-Carlo noise, only the
@@ -34,10 +37,12 @@ from rtfit.benchmarks import _measure, finish, fmt, machine_info, pyplot, record
 
 SIZE = (256, 256)
 REFERENCE_SPP = 1024
-DETERMINISTIC_SPP = (1, 4, 16, 64, 256)
-STOCHASTIC_SPP = (1, 4, 16, 64, 256, 1024)
-STOCK_SPP = (1, 4, 16, 64, 256, 1024, 4096)
+DETERMINISTIC_SPP = (1, 4, 9, 16, 25, 36, 64, 256)
+STOCHASTIC_SPP = (1, 4, 16, 64, 128, 256, 512, 1024)
+STOCK_SPP = (1, 4, 16, 64, 256, 512, 1024, 2048, 4096)
 STOCK_PASS = 256
+REPEATS = 3
+REPEAT_BUDGET = 20.0
 #: Issue 9: time to RMSE ≤ 0.005, course against stock path + dielectric.
 TARGET_RMSE = 0.005
 TARGET_SPEEDUP = 20.0
@@ -53,7 +58,7 @@ def _course_curve(scene: Any, size: tuple[int, int], reference: np.ndarray, spps
     for spp in spps:
         r = Renderer(scene, size=size, spp=spp, fresnel="exact", branching=branching)
         r.render(seed=1)  # compiles
-        seconds = _measure.best_time(lambda r=r: r.render(seed=2), 3 if spp <= 16 else 1)
+        seconds = _measure.best_time(lambda r=r: r.render(seed=2), REPEATS, REPEAT_BUDGET)
         image = r.render(seed=2)
         rows.append({"spp": spp, "seconds": seconds, "rmse": _measure.rmse(image, reference),
                      "rays_per_sample": r.stats.rays / (size[0] * size[1] * spp)})
@@ -83,9 +88,13 @@ def _stock_curve(scene: Any, size: tuple[int, int], reference: np.ndarray,
         per = min(spp, STOCK_PASS)
         passes = spp // per
         render(per, 0)  # compiles this pass size
-        t0 = time.perf_counter()
-        acc = sum(np.asarray(render(per, 1 + i), np.float64) for i in range(passes))
-        seconds = time.perf_counter() - t0
+        images: list[np.ndarray] = []
+
+        def run(per: int = per, passes: int = passes, images: list = images) -> None:
+            images[:] = [np.asarray(render(per, 1 + i), np.float64) for i in range(passes)]
+
+        seconds = _measure.best_time(run, REPEATS, REPEAT_BUDGET)
+        acc = sum(images)
         rows.append({"spp": spp, "seconds": seconds,
                      "rmse": _measure.rmse(acc / passes, reference), "passes": passes})
         print(f"   stock {spp} spp: {seconds:.3f} s, RMSE {rows[-1]['rmse']:.5f}", flush=True)

@@ -74,6 +74,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "is the model's own error)")
     p.add_argument("--seed", default=0, metavar="S", type=_args.seed,
                    help="the model's first sample pattern (default 0)")
+    p.add_argument("--refits", default=0, metavar="N", type=_args.integer(0, 64),
+                   help="fit N more times with other sample patterns and report their mean, "
+                        "their spread joining the error bars (default 0; for valleys of "
+                        "correlated parameters)")
     p.add_argument("--mask", default=None, metavar="IMAGE",
                    help="fit only pixels where this image is >= 0.5")
     p.add_argument("--transfer", default="auto", choices=modes.READ_TRANSFERS,
@@ -175,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
     settings = {"solver": args.method, "jacobian": args.jacobian, "fresnel": args.fresnel,
                 "spp": args.spp, "seed": args.seed, "transfer": args.transfer,
                 "exposure": args.exposure, "loss": args.loss, "max_steps": args.max_steps,
-                "scan": args.scan, "ray_offset": args.ray_offset}
+                "scan": args.scan, "ray_offset": args.ray_offset, "refits": args.refits}
     if args.patterns is not None:
         settings["patterns"] = args.patterns
     with warnings.catch_warnings(record=True) as caught:

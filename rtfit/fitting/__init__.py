@@ -94,9 +94,10 @@ __all__ = [
 
 def solve(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:
     """Fit a built :class:`FitProblem`; a failed fit is data in the result (no raise)."""
+    from rtfit.fitting import _refits
     from rtfit.fitting._run import run
 
-    return run(problem, progress)
+    return _refits.solve(problem, run, progress)
 
 
 def fit(scene: Scene | str | os.PathLike[str], target: Any,

@@ -23,6 +23,7 @@ from rtfit.scene import Scene
 PHOTO_SPP = 16
 #: Pixel-integrated fits run on a box-downsampled copy of at most this many pixels.
 FIT_PIXELS = 320 * 240
+MAX_REFITS = 64
 
 
 class FitWarning(UserWarning):
@@ -87,6 +88,11 @@ class FitOptions:
             about 1.5·10⁻⁵ of the scene's size) or ``"mitsuba"`` (stock Mitsuba's, about
             10⁻⁴: use it for targets rendered by stock Mitsuba, whose offset otherwise
             biases η by about −10⁻⁴; see :mod:`rtfit.integrator`).
+        refits: run the whole fit this many more times with other sample patterns and
+            return their mean, their spread joining the error bars (pixel-integrated
+            models only; see :mod:`rtfit.fitting._refits`): for fits along a valley of
+            correlated parameters, whose estimate one sample pattern decides by more
+            than one fit's error bars say (a valley warning names such pairs).
     """
 
     solver: Any = "lm"
@@ -105,6 +111,7 @@ class FitOptions:
     coarse: bool | str = "auto"
     diagnose: bool = True
     ray_offset: str = "relative"
+    refits: int = 0
 
     def __post_init__(self) -> None:
         for name, choices in (("jacobian", modes.JACOBIANS), ("fresnel", modes.FRESNELS),
@@ -118,6 +125,10 @@ class FitOptions:
         _positive_int("downsample", self.downsample, allow_none=True)
         _positive_int("max_steps", self.max_steps)
         _positive_int("patterns", self.patterns)
+        if isinstance(self.refits, bool) or not isinstance(self.refits, int) or \
+                not 0 <= self.refits <= MAX_REFITS:
+            raise ParameterError(f"refits must be an integer in [0, {MAX_REFITS}], not "
+                                 f"{self.refits!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ParameterError(f"seed must be a non-negative integer, not {self.seed!r}")
         if self.loss_scale is not None and not (isinstance(self.loss_scale, int | float)
@@ -211,6 +222,9 @@ class FitProblem:
         spp = options.spp
         if spp is None:
             spp = PHOTO_SPP if (tgt.photo or options.exposure == "free") else 1
+        if options.refits and spp == 1:
+            raise ParameterError("refits need a pixel-integrated model (spp > 1): at pixel "
+                                 "centres every sample pattern renders the same image")
         k = options.downsample
         if k is None:
             k = factor(width, height, FIT_PIXELS) if spp > 1 else 1

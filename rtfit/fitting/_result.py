@@ -83,6 +83,8 @@ class FitResult:
         scan: ``name -> ((value, loss), …)`` for each parameter that was scanned.
         settings: what the fit used (solver, jacobian, loss, fresnel, spp, size, …).
         warnings: the warnings given, as text.
+        refits: with ``refits`` > 0, each fit's seed, status and estimates (the result
+            is their mean, see :mod:`rtfit.fitting._refits`); else empty.
     """
 
     names: tuple[str, ...]
@@ -119,6 +121,7 @@ class FitResult:
     scan: Mapping[str, tuple[tuple[float, float], ...]] = field(repr=False, default_factory=dict)
     settings: Mapping[str, Any] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    refits: tuple[Mapping[str, Any], ...] = ()
 
     def __getitem__(self, name: str) -> float:
         return self.estimates[name]
@@ -210,6 +213,8 @@ class FitResult:
             "diagnostics": None if self.diagnostics is None else self.diagnostics.to_json(),
             "settings": dict(self.settings),
             "warnings": list(self.warnings),
+            "refits": [{k: (v if isinstance(v, str) else _num(v)) for k, v in r.items()}
+                       for r in self.refits],
         }
 
 

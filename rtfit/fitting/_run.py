@@ -522,7 +522,7 @@ def _settings(problem: FitProblem, solver_name: str, delta: float) -> dict[str, 
             "fresnel": o.fresnel, "ray_offset": o.ray_offset, "spp": o.spp,
             "exposure": o.exposure, "size": list(problem.size), "downsample": o.downsample,
             "seed": o.seed,
-            "patterns": o.patterns if o.spp > 1 else 1}
+            "patterns": o.patterns if o.spp > 1 else 1, "refits": o.refits}
 
 
 def _mapping(names: tuple[str, ...], values: Any) -> types.MappingProxyType:
@@ -707,9 +707,9 @@ def _valley_warnings(unc: _stats.Uncertainty) -> list[str]:
                     not (np.isfinite(rho) and abs(rho) > _stats.VALLEY):
                 continue
             out.append(f"{names[i]} and {names[j]} are correlated {rho:+.4f}: along their "
-                       f"combination the estimate depends on the model's sample pattern by "
-                       f"more than the error bars say; refit with another seed or more spp "
-                       f"to see how far, or fix one of them")
+                       f"combination the estimate depends on the model's sample pattern and "
+                       f"on the start by more than the error bars say; fit with refits=4 "
+                       f"(--refits 4) to measure the pattern's share, or fix one of them")
     return out
 
 

@@ -1,0 +1,144 @@
+"""Refits with other sample patterns: the model's own pattern error, measured.
+
+A pixel-integrated model renders each pixel from a finite sample pattern, and moving
+edges cross its samples one by one: the loss is a staircase. Where the image constrains
+parameters well that staircase is far finer than the error bars; along a *valley* — a
+combination of correlated parameters the image barely changes with (a glass ball's η,
+radius and distance: ρ ≈ 0.99) — the solver stops wherever the pattern's steps happen to
+hold it, and the error bars of one fit, computed at its end point, cannot see how far
+that is. Measured on the table photo of ``rtfit bench calibration`` (η, the ball's
+centre and radius, exposure, the scene file exact): four fits that differ only in their
+seed spread η by 1.4·10⁻³ (standard deviation), five times their own reported error.
+The start matters too, and refits do not measure that: begun with the ball 2 % of its
+radius nearer, fits end 2.6–3.8·10⁻³ low whatever their seed. (Rendered with 32 sample
+patterns, the loss at the truth is lower than at any of these end points by hundreds of
+σ²: the solver stops where one pattern's staircase holds it, short of the minimum.)
+
+With ``refits = N`` the whole fit runs N more times with other sample patterns (seeds
+``seed + REFIT_SEED_STRIDE · k``), and the result is their mean. Its covariance is the
+fits' own covariance (their mean: the target's noise is the same in every fit, so it
+does not average down) plus the covariance of the mean owed to the patterns, estimated
+from the fits' spread (S / (N + 1)); the latter joins the model's share of the error
+bars. With few refits that spread is itself uncertain: with N = 4 its standard error is
+about a third of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import types
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from rtfit.fitting import _steps
+from rtfit.fitting._problem import FitProblem
+from rtfit.fitting._result import FitResult, FitStep, frozen
+
+REFIT_SEED_STRIDE = 1000
+
+
+def solve(problem: FitProblem, run: Callable[[FitProblem, Callable[[FitStep], None] | None],
+                                             FitResult],
+          progress: Callable[[FitStep], None] | None = None) -> FitResult:
+    """``run`` the problem once per sample pattern set and combine the results."""
+    count = problem.options.refits + 1
+    if count == 1:
+        return run(problem, progress)
+    t0 = time.perf_counter()
+    results = []
+    for k in range(count):
+        opts = dataclasses.replace(problem.options,
+                                   seed=problem.options.seed + REFIT_SEED_STRIDE * k)
+        results.append(run(dataclasses.replace(problem, options=opts), progress))
+        if not _usable(results[-1]):
+            return results[-1]
+    return combine(problem, results, time.perf_counter() - t0)
+
+
+def _usable(result: FitResult) -> bool:
+    return result.status not in ("nonfinite", "unidentifiable") and all(
+        math.isfinite(result.estimates[n]) for n in result.names)
+
+
+def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -> FitResult:
+    """The mean of fits that differ only in their sample patterns (see the module
+    docstring); render, residual, diagnostics and costs are the first fit's."""
+    from rtfit.fitting._params import scene_values
+
+    first = results[0]
+    k = len(results)
+    names = first.names
+    mnames = first.matrix_names
+    q = len(mnames)
+    free = first.exposure_stderr is not None
+
+    def vector(r: FitResult) -> np.ndarray:
+        values = [r.estimates[n] for n in names]
+        return np.array(values + ([r.exposure] if free else []), dtype=np.float64)
+
+    points = np.stack([vector(r) for r in results])
+    mean = points.mean(axis=0)
+    spread = np.cov(points, rowvar=False, ddof=1).reshape(q, q) / k
+    own = np.mean([np.nan_to_num(r.covariance, nan=0.0) for r in results], axis=0)
+    total = own + spread
+    se = np.sqrt(np.clip(np.diag(total), 0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        correlation = total / np.outer(se, se)
+
+    def part(attr: str) -> np.ndarray:
+        return np.array([np.mean([getattr(r, attr)[n] ** 2 for r in results]) for n in mnames])
+
+    se_model = np.sqrt(part("stderr_model") + np.diag(spread))
+    se_noise = np.sqrt(part("stderr_noise"))
+    p = len(names)
+    estimates = mean[:p]
+    try:
+        scene = problem.scene.with_values(scene_values(problem.scene, problem.params,
+                                                       estimates))
+    except Exception:  # noqa: BLE001 (a value outside the representable range)
+        scene = None
+    converged = all(r.converged for r in results)
+    failed = [r for r in results if not r.converged]
+    if converged:
+        status, message = "converged", f"all {k} fits converged; {first.message}"
+    else:
+        status = failed[0].status
+        message = (f"{k - len(failed)} of {k} fits converged; {failed[0].message}")
+    seeds = [problem.options.seed + REFIT_SEED_STRIDE * i for i in range(k)]
+    eta_like = names[int(np.argmax(np.sqrt(np.diag(spread))[:p] / np.maximum(se[:p], 1e-300)))]
+    j = names.index(eta_like)
+    note = (f"the estimates are the mean of {k} fits with other sample patterns (seeds "
+            f"{', '.join(map(str, seeds))}); their spread adds ±{math.sqrt(spread[j, j]):.3g} "
+            f"to {eta_like}'s error bar (its single fits: ±{math.sqrt(own[j, j]):.3g})")
+    given = [note] + [w for w in dict.fromkeys(w for r in results for w in r.warnings)
+                      if "refits" not in w]
+    timing = {key: sum(r.timing.get(key, 0.0) for r in results) for key in first.timing}
+    timing["total"] = seconds
+    mapping = types.MappingProxyType
+
+    def named(values: np.ndarray, keys: Sequence[str]) -> types.MappingProxyType:
+        return mapping({n: float(v) for n, v in zip(keys, values, strict=True)})
+
+    return dataclasses.replace(
+        first, estimates=named(estimates, names), stderr=named(se[:p], names),
+        stderr_noise=named(se_noise, mnames), stderr_model=named(se_model, mnames),
+        steps_px=named(se[:p] / problem.steps * _steps.PIXELS, names),
+        exposure=float(mean[p]) if free else 1.0,
+        exposure_stderr=float(se[p]) if free else None,
+        covariance=frozen(total), correlation=frozen(correlation),
+        unconstrained=tuple(dict.fromkeys(n for r in results for n in r.unconstrained)),
+        degenerate=tuple({(a, b): (a, b, rho) for r in results
+                          for a, b, rho in r.degenerate}.values()),
+        converged=converged, status=status, message=message,
+        steps=sum(r.steps for r in results), accepted=sum(r.accepted for r in results),
+        renders=sum(r.renders for r in results), seconds=seconds,
+        timing=mapping(timing), scene=scene,
+        settings=mapping(dict(first.settings) | {"seed": problem.options.seed,
+                                                  "refits": k - 1, "seeds": seeds}),
+        refits=tuple(mapping({"seed": s, "status": r.status, **dict(r.estimates),
+                              **({"exposure": r.exposure} if free else {})})
+                     for s, r in zip(seeds, results, strict=True)),
+        warnings=tuple(given))

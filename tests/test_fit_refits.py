@@ -1,0 +1,100 @@
+"""``refits``: the whole fit again with other sample patterns, their mean and spread.
+
+The combination is checked against the single fits it is made of (the same seeds run
+alone: renders are deterministic, so they give the same numbers), on a small photo-like
+target of a glass ball before a checker (pixel-integrated model, free exposure).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+import rtfit
+from rtfit.cli import main
+from rtfit.errors import ParameterError
+from rtfit.fitting import _refits
+
+BALL = """image 64 48
+camera eye 0 0.4 6 lookat 0 0 0 up 0 1 0 fovy 40
+background 0.5 0.45 0.4
+max_depth 6
+material backdrop emissive radiance 0.95 0.9 0.85 radiance2 0.08 0.12 0.45 check_size 0.5
+material glass specular_refraction eta {eta}
+quad corner -6 -4.5 -3 edge1 12 0 0 edge2 0 9 0 material backdrop
+sphere center -0.2 -0.1 0 radius 1.3 material glass
+"""
+
+
+@pytest.fixture(scope="module")
+def ball(tmp_path_factory: pytest.TempPathFactory):
+    d = tmp_path_factory.mktemp("refits")
+    cfg = d / "ball.cfg"
+    cfg.write_text(BALL.format(eta=1.5))
+    truth = rtfit.parse_cfg(BALL.format(eta=1.52))
+    target = d / "target.exr"
+    rtfit.write_image(target, 0.8 * rtfit.render(truth, spp=256, fresnel="exact", seed=9))
+    return cfg, target
+
+
+def _fit(cfg, target, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return rtfit.fit(cfg, target, ["glass.eta", "sphere0.radius"], exposure="free",
+                         fresnel="exact", throw=False, **kw)
+
+
+def test_the_result_is_the_mean_of_the_single_fits_and_their_spread_joins_the_error_bars(ball):
+    cfg, target = ball
+    combined = _fit(*ball, refits=2)
+    singles = [_fit(cfg, target, seed=_refits.REFIT_SEED_STRIDE * k) for k in range(3)]
+    assert [r["seed"] for r in combined.refits] == [0, 1000, 2000]
+    names = combined.names
+    points = np.array([[s[n] for n in names] + [s.exposure] for s in singles])
+    # the same seeds render the same images: the single fits are reproduced exactly
+    np.testing.assert_array_equal([[r[n] for n in names] + [r["exposure"]]
+                                   for r in combined.refits], points)
+    np.testing.assert_allclose([combined[n] for n in names], points[:, :-1].mean(axis=0),
+                               rtol=1e-15)
+    assert combined.exposure == pytest.approx(points[:, -1].mean(), rel=1e-15)
+    own = np.mean([s.covariance for s in singles], axis=0)
+    spread = np.cov(points, rowvar=False, ddof=1) / 3
+    np.testing.assert_allclose(combined.covariance, own + spread, rtol=1e-12)
+    for j, n in enumerate(names):
+        assert combined.stderr[n] ** 2 == pytest.approx(own[j, j] + spread[j, j], rel=1e-12)
+        model = np.mean([s.stderr_model[n] ** 2 for s in singles]) + spread[j, j]
+        assert combined.stderr_model[n] ** 2 == pytest.approx(model, rel=1e-12)
+    assert combined.renders == sum(s.renders for s in singles)
+    assert combined.settings["refits"] == 2 and combined.settings["seeds"] == [0, 1000, 2000]
+    assert combined.converged == all(s.converged for s in singles)
+    assert any(w.startswith("the estimates are the mean of 3 fits") for w in combined.warnings)
+    assert combined.scene.owner("glass").eta == pytest.approx(combined["glass.eta"])
+    # the patterns do move this fit: the spread is a measured, non-zero term
+    assert spread[0, 0] > 0
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True, 65, "2"])
+def test_refits_must_be_a_small_non_negative_integer(ball, value):
+    with pytest.raises(ParameterError, match="refits must be"):
+        _fit(*ball, refits=value)
+
+
+def test_refits_need_a_pixel_integrated_model(ball):
+    with pytest.raises(ParameterError, match="pixel-integrated"):
+        _fit(*ball, refits=1, spp=1)
+
+
+def test_refits_on_the_command_line(ball, tmp_path, capsys):
+    cfg, target = ball
+    out = tmp_path / "fit.json"
+    code = main(["fit", str(cfg), "--target", str(target), "--param", "glass.eta",
+                 "--exposure", "free", "--fresnel", "exact", "--refits", "1", "--quiet",
+                 "--json", str(out)])
+    assert code in (0, 3), capsys.readouterr().err
+    data = json.loads(out.read_text())
+    assert data["settings"]["refits"] == 1 and len(data["refits"]) == 2
+    assert data["params"]["glass.eta"]["value"] == pytest.approx(
+        np.mean([r["glass.eta"] for r in data["refits"]]), rel=1e-12)
