@@ -37,6 +37,8 @@ def test_the_calibration_benchmark_runs_quickly(tmp_path):
     coverage = data["coverage"]
     assert coverage["count"] == 4 and 0 <= coverage["share"] <= 1
     assert all(f["stderr"] > 0 and f["status"] == "converged" for f in coverage["fits"])
-    assert set(data["table"]["rows"]) == {"none"}
+    assert set(data["table"]["rows"]) == set(data["table"]["rows_refits"]) == {"none"}
+    assert len(data["table"]["rows_refits"]["none"]["refits"]) == 2
     text = load("calibration").summary(data)
+    assert "With `refits=1`" in text
     assert text.startswith("## 8. Calibration") and f"{coverage['within_2se']}/4" in text

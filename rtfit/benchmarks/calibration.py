@@ -18,7 +18,8 @@ JPEG.
 * **table** — issue 10's table redone: the scene file wrong by the sphere 1 % of its
   radius to the side, 2 % nearer the camera, or its radius 1 % too large, fitted with
   ``glass.eta``, ``sphere0.center``, ``sphere0.radius`` and a free exposure
-  (``ray_offset="mitsuba"``).
+  (``ray_offset="mitsuba"``), once as it is and once with ``refits=REFITS`` (the mean of
+  REFITS + 1 fits with other sample patterns, their spread in the error bars).
 
 Results: ``calibration.json`` (every fit: estimate, error bar and its parts, status,
 renders, seconds) and ``calibration.png``; :func:`summary` is section 8 of ``RESULTS.md``.
@@ -50,6 +51,7 @@ ETAS = (1.33, 1.5046, 1.8)
 TABLE_ETA = 1.5046
 VARIANTS = ((0.8, 0), (0.6, 1), (1.0, 2), (0.8, 3), (0.6, 4))  # (exposure, noise seed)
 NOISE = 0.01
+REFITS = 3
 TABLE_ROWS = ("none", "sphere 1 % of its radius to the side",
               "sphere 2 % of its radius nearer the camera", "radius 1 % too large")
 
@@ -101,7 +103,8 @@ def _row(result: Any, truth: float, **extra: Any) -> dict[str, Any]:
             "stderrs": dict(result.stderr), **extra}
 
 
-def _fit(scene: Any, photo: pathlib.Path, params: list[str], ray_offset: str) -> Any:
+def _fit(scene: Any, photo: pathlib.Path, params: list[str], ray_offset: str,
+         refits: int = 0) -> Any:
     import warnings
 
     import rtfit
@@ -109,7 +112,7 @@ def _fit(scene: Any, photo: pathlib.Path, params: list[str], ray_offset: str) ->
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return rtfit.fit(scene, photo, params, exposure="free", fresnel="exact",
-                         ray_offset=ray_offset, throw=False)
+                         ray_offset=ray_offset, refits=refits, throw=False)
 
 
 def _coverage(fits: list[dict[str, Any]]) -> dict[str, Any]:
@@ -139,6 +142,7 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     fits: list[dict[str, Any]] = []
     fits_relative: list[dict[str, Any]] = []
     table: dict[str, Any] = {}
+    refitted: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp_dir = pathlib.Path(tmp)
         stock_seconds = 0.0
@@ -160,19 +164,26 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
         linear = stock_render(photo_scene(TABLE_ETA, size), spp, seed=200)
         path = write_photo(tmp_dir / "table.jpg", linear, 0.8, NOISE, 0)
         scenes = table_scenes(photo_scene(1.5, size))
+        joint = ["glass.eta", "sphere0.center", "sphere0.radius"]
         for name in rows:
-            r = _fit(scenes[name], path, ["glass.eta", "sphere0.center", "sphere0.radius"],
-                     "mitsuba")
+            r = _fit(scenes[name], path, joint, "mitsuba")
             table[name] = _row(r, TABLE_ETA, correlation={
                 "names": list(r.matrix_names),
                 "matrix": [[None if not math.isfinite(v) else float(v) for v in row]
                            for row in r.correlation]})
+            r = _fit(scenes[name], path, joint, "mitsuba", refits=1 if quick else REFITS)
+            refitted[name] = _row(r, TABLE_ETA, refits=[dict(f) for f in r.refits])
     data["coverage"] = _coverage(fits) | {"ray_offset": "mitsuba"}
     data["coverage_relative"] = _coverage(fits_relative) | {"ray_offset": "relative"}
     data["table"] = {"rows": table, "params": ["glass.eta", "sphere0.center",
                                                 "sphere0.radius", "exposure free"],
                      "eta_within_1e-3": all(abs(t["error"]) < 1e-3 for t in table.values()),
-                     "truth_within_2se": all(t["within_2se"] for t in table.values())}
+                     "truth_within_2se": all(t["within_2se"] for t in table.values()),
+                     "refits": REFITS if not quick else 1, "rows_refits": refitted,
+                     "refits_eta_within_1e-3": all(abs(t["error"]) < 1e-3
+                                                   for t in refitted.values()),
+                     "refits_truth_within_2se": all(t["within_2se"]
+                                                    for t in refitted.values())}
     return record(out_dir, "calibration", data, _chart)
 
 
@@ -194,7 +205,13 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
     names = list(rows)
     errs = [rows[n]["error"] for n in names]
     ses = [2 * rows[n]["stderr"] for n in names]
-    b.errorbar(range(len(names)), errs, yerr=ses, fmt="o", capsize=4)
+    b.errorbar(range(len(names)), errs, yerr=ses, fmt="o", capsize=4, label="one fit")
+    more = data["table"].get("rows_refits")
+    if more:
+        b.errorbar([i + 0.15 for i in range(len(names))], [more[n]["error"] for n in names],
+                   yerr=[2 * more[n]["stderr"] for n in names], fmt="s", capsize=4,
+                   label=f"mean of {data['table']['refits'] + 1} fits (refits)")
+        b.legend(fontsize=7)
     b.axhline(0, color="k", lw=0.8)
     b.set_xticks(range(len(names)), [n.replace(" of its", "\nof its") for n in names],
                  fontsize=7)
@@ -228,8 +245,12 @@ def summary(data: dict[str, Any]) -> str:
     other = data.get("coverage_relative")
     if other:
         eta_rows += _by_eta(other)
-    table_rows = [[name, f"{r['estimate']:.5f}", r["error"], r["stderr"], r["error_in_se"],
-                   r["status"], r["seconds"]] for name, r in tab["rows"].items()]
+    table_rows = [[name, "—", f"{r['estimate']:.5f}", r["error"], r["stderr"],
+                   r["error_in_se"], r["status"], r["seconds"]]
+                  for name, r in tab["rows"].items()]
+    for name, r in tab.get("rows_refits", {}).items():
+        table_rows.append([name, str(tab["refits"]), f"{r['estimate']:.5f}", r["error"],
+                           r["stderr"], r["error_in_se"], r["status"], r["seconds"]])
     w, h = data["size"]
     return "\n".join([
         "## 8. Calibration of the error bars",
@@ -253,8 +274,12 @@ def summary(data: dict[str, Any]) -> str:
         f"Issue 10's table redone (η = {TABLE_ETA}): the scene file wrong as named, fitted "
         f"with {', '.join(tab['params'])}. η within 1e-3 in every row: "
         f"{fmt(tab['eta_within_1e-3'])}; the truth within 2 SE in every row: "
-        f"{fmt(tab['truth_within_2se'])}.",
+        f"{fmt(tab['truth_within_2se'])}."
+        + (f" With `refits={tab['refits']}` (the mean of {tab['refits'] + 1} fits with "
+           f"other sample patterns, their spread in the error bars): η within 1e-3 "
+           f"{fmt(tab['refits_eta_within_1e-3'])}, the truth within 2 SE "
+           f"{fmt(tab['refits_truth_within_2se'])}." if "rows_refits" in tab else ""),
         "",
-        table(["scene file", "fitted η", "error", "reported SE", "error / SE", "status",
-               "seconds"], table_rows),
+        table(["scene file", "refits", "fitted η", "error", "reported SE", "error / SE",
+               "status", "seconds"], table_rows),
     ])
