@@ -82,7 +82,7 @@ def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -
     points = np.stack([vector(r) for r in results])
     mean = points.mean(axis=0)
     spread = np.cov(points, rowvar=False, ddof=1).reshape(q, q) / k
-    own = np.mean([np.nan_to_num(r.covariance, nan=0.0) for r in results], axis=0)
+    own = np.mean([r.covariance for r in results], axis=0)  # NaN stays NaN (undefined)
     total = own + spread
     se = np.sqrt(np.clip(np.diag(total), 0, None))
     with np.errstate(invalid="ignore", divide="ignore"):
