@@ -15,26 +15,29 @@ throughput does not depend on the sample count. Children beyond ``max_depth`` ad
 
 *Derivative renders* (``render_forward``/``render_backward``, i.e. ``dr.forward`` and
 ``dr.backward`` through ``mi.render``) cannot use local memory (Dr.Jit does not
-differentiate it). They trace the same rules breadth first: one evaluated kernel per
-depth level over all rays of that level, compressed to the live ones, contributions
-scattered into the image; Dr.Jit's AD differentiates this like any array program,
-forward and reverse, with no bound on the iteration count. Three arrangements keep its
-backward pass at one kernel per level and group (below): the nearest hit is found
-detached and re-attached to first order through the surface equation (exact derivatives
-of t, p and N for a few operations); both children of a level are one packed record that
-the next level gathers from; and the differentiated coefficients are read from one
-packed array. What has no derivative (the nearest-hit search, shadow-ray visibility of
-unrolled lights) runs first in a detached kernel whose results the differentiated
-kernels and their backward pass read instead of re-tracing them; each level's rays are
-then differentiated in three groups of their own width (misses: background only;
-emissive and local materials: shading, no children; mirror and glass: children only), so
-that no lane evaluates and differentiates the other materials' rules, and each group
-gathers only the hit data its rules read (a gathered value costs about as much as tens
-of arithmetic operations on this CPU; the secondary-ray offset is recomputed instead).
-Measured on refract.cfg 1024×768, five parameters, a quiet 2-core machine: the
-gradient's kernels 363 ms against 406 ms for one kernel over all lanes, and the trimmed
-gathers a further 5–15 % off the gradient's time. ``render_backward`` forms no image:
-each level's radiance receives its pixels' adjoint directly.
+differentiate it). They trace the same rules breadth first, level by level over all rays
+of a depth level, compressed to the live ones, contributions scattered into the image;
+Dr.Jit's AD differentiates this like any array program, forward and reverse, with no
+bound on the iteration count. A level's first kernel, detached, computes everything that
+has no derivative and every value the next level needs: the nearest hits, the shadow-ray
+visibility of unrolled lights (masks the differentiated shading replays) and both
+children's rays. The level's rays are then differentiated in three groups of their own
+width (misses: background only; emissive and local materials: shading, no children;
+mirror and glass: children only), so that no lane evaluates and differentiates the other
+materials' rules, and each group gathers only the hit data its rules read (a gathered
+value costs about as much as tens of arithmetic operations on this CPU; the
+secondary-ray offset is recomputed). The mirror-and-glass group's differentiated
+children are literal zeros carrying their derivatives (``dr.replace_grad``), attached
+where the next level reads the detached values: no kernel computes the children twice.
+The nearest hit is re-attached to first order through the surface equation (exact
+derivatives of t, p and N for a few operations) and the differentiated coefficients are
+read from one packed array, so the backward pass runs one kernel per level and group;
+``render_backward`` forms no image: each level's radiance receives its pixels' adjoint
+directly. Measured on refract.cfg 1024×768, five parameters, 2-core machine, side by
+side with the single kernel per level these replace, each in its own process: the sum of
+a gradient's kernels (each one's fastest of 8 runs) 171 ms against 244 ms, and
+gradient/primal 3.1–3.7× against 4.7–5.2× (fastest of 8); ``rtfit bench integrator``'s
+measurement under heavy load from other processes gave 5.5×.
 (A replayed backward pass, each level's rays traced detached by ``mi.render``'s primal
 and made fresh leaves level by level from the deepest, was measured slower: the
 breadth-first primal and the leaves' gathers cost more than the search and forward
@@ -1391,19 +1394,24 @@ def _breadth_first_levels(K: _Kernel, grad_in: Any) -> Any:
         packed.restore()
 
 
-def _level_search(K: _Kernel, o: Any, d: Any, w: Any,
-                  coherent: bool) -> tuple[tuple, Any, _ShadowLog | None]:
-    """A level's nearest hits (``_search``'s tuple), material codes and shadow tests.
+def _level_search(K: _Kernel, o: Any, d: Any, w: Any, key: Any,
+                  level: int) -> tuple[tuple, Any, _ShadowLog | None, tuple | None]:
+    """A level's nearest hits (``_search``'s tuple), material codes, shadow tests and
+    children.
 
-    Everything that has no derivative runs first, detached, as one evaluated kernel: the
-    nearest-hit search and the shadow rays of lights unrolled into the kernel (their
-    visibility masks are recorded, then replayed by the differentiated shading). The
-    differentiated kernels and their backward pass then read these results instead of
-    re-tracing the level's rays (the backward pass would otherwise recompute them).
+    Everything that has no derivative, and the values the next level needs, runs first,
+    detached, as one evaluated kernel: the nearest-hit search, the shadow rays of lights
+    unrolled into the kernel (their visibility masks are recorded, then replayed by the
+    differentiated shading) and the children's rays as 18 arrays (origin, direction,
+    weight; a then b) with their masks. The differentiated kernels and their backward
+    pass read these results instead of re-tracing the level's rays (the backward pass
+    would otherwise recompute them); the children's derivatives are attached to these
+    values where the next level reads them (:func:`_levels`).
     """
     with dr.suspend_grad():
-        alive = dr.full(mi.Bool, True, dr.width(o))
-        found = K._search(o, d, alive, coherent)
+        n = dr.width(o)
+        alive = dr.full(mi.Bool, True, n)
+        found = K._search(o, d, alive, level == 0)
         hit0 = found[0]
         code = K.codes(hit0)
         log = None
@@ -1414,10 +1422,27 @@ def _level_search(K: _Kernel, o: Any, d: Any, w: Any,
                 K.radiance(hit0, d, w, alive, code)
             finally:
                 K.shadow_log = None
+        children = None
+        if level < K.D and (K.t.has_mirror or K.t.has_glass):
+            k = dr.full(mi.UInt32, level, n)
+            _branching.select = False  # no shadow log inside: real branches
+            try:
+                a, b = K.children(hit0, d, w, k, key, alive, code)
+            finally:
+                _branching.select = True
+            for child in (a, b):
+                child.mask &= ~K.cut(child, k + 1)
+            children = (_record(hit0, a, b), a.mask, b.mask)
         fields = [hit0.valid, hit0.t, hit0.mid, hit0.N, hit0.p, hit0.offset, *found[1:],
                   *(() if hit0.uv is None else (hit0.uv,)), *(() if code is None else (code,))]
-        dr.eval(*fields, *(() if log is None else log.masks))
-    return found, code, log
+        dr.eval(*fields, *(() if log is None else log.masks),
+                *(() if children is None else (*children[0], *children[1:])))
+    return found, code, log, children
+
+
+def _record(hit: _Hit, a: _Child, b: _Child) -> list[Any]:
+    """Both children's rays as 18 floats (origin, direction, weight; a then b)."""
+    return [*_spawn(hit, a.d), *a.d, *a.w, *_spawn(hit, b.d), *b.d, *b.w]
 
 
 _SPECULAR = (plugins.MIRROR, plugins.GLASS)
@@ -1461,25 +1486,45 @@ def _levels(K: _Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: 
         adjoint = dr.ravel(dr.detach(grad_in)) * (1.0 / spp if spp > 1 else 1.0)
         dr.eval(adjoint)
         enqueued = []  # each level's radiance, held until the backward traversal
-    records = src = None  # level 0: camera rays; then the parent level's packed children
+    # Level 0: camera rays. Then the parent level's children: their values read from its
+    # 18 children arrays at the parent's lane ``src`` (child a for the first ``na`` rays,
+    # b after), their derivatives from the parent's differentiated children ``parents``
+    # (literal zeros carrying the 18 values' derivatives) at its lane in its group, ``par``.
+    records = src = parents = par = None
+    na = 0
 
-    def rays(lanes: Any) -> tuple[Any, Any, Any]:
+    def rays(lanes: Any, ad: bool = True) -> tuple[Any, Any, Any]:
         """Origin, direction and weight of the level's rays ``lanes`` (all if None)."""
         if records is None:
             p = pixel if lanes is None else dr.gather(mi.UInt32, pixel, lanes)
             s = sub if lanes is None else dr.gather(mi.UInt32, sub, lanes)
             o, d = K.camera_ray(p, s)
             return o, d, dr.full(mi.Color3f, 1.0, dr.width(p))
+        j = dr.arange(mi.UInt32, dr.width(src)) if lanes is None else lanes
+        is_a = j < na
         at = src if lanes is None else dr.gather(mi.UInt32, src, lanes)
-        c = [dr.gather(mi.Float, records, at + i, mode=dr.ReduceMode.Permute) for i in range(9)]
+        c = [dr.select(is_a, dr.gather(mi.Float, records[i], at, is_a),
+                       dr.gather(mi.Float, records[9 + i], at, ~is_a)) for i in range(9)]
+        if ad and parents is not None:
+            pj = dr.gather(mi.UInt32, par, j)
+            for i in range(9):
+                da, db = parents[i], parents[9 + i]
+                if da is None and db is None:
+                    continue
+                zero = dr.zeros(mi.Float, dr.width(j))
+                ga = zero if da is None else dr.gather(mi.Float, da, pj, is_a,
+                                                       mode=dr.ReduceMode.Permute)
+                gb = zero if db is None else dr.gather(mi.Float, db, pj, ~is_a,
+                                                       mode=dr.ReduceMode.Permute)
+                c[i] = dr.replace_grad(c[i], dr.select(is_a, ga, gb))
         return mi.Point3f(*c[0:3]), mi.Vector3f(*c[3:6]), mi.Color3f(*c[6:9])
 
     for level in range(K.D + 1):
         packed.restore()  # the search runs at the level's width, detached
         with dr.suspend_grad():
-            o0, d0, w0 = rays(None)
-        found, code, log = _level_search(K, o0, d0, w0, level == 0)
-        next_level = None
+            o0, d0, w0 = rays(None, ad=False)
+        found, code, log, children = _level_search(K, o0, d0, w0, key, level)
+        spec = None  # the specular group: its lanes, width and differentiated children
         for kind, lanes in _groups(K, found[0], code):
             m = dr.width(pixel) if lanes is None else dr.width(lanes)
 
@@ -1526,17 +1571,13 @@ def _levels(K: _Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: 
                     for child in (a, b):
                         end = child.mask & (mi.Bool(level + 1 > K.D) | K.cut(child, k + 1))
                         L += dr.select(end, child.w * bg, 0.0)
-                        child.mask &= ~end
-                    if level < K.D:
-                        # Both children's rays as one record of 18 floats per ray: the next
-                        # level gathers from it, so the backward pass materialises one
-                        # gradient array per level.
-                        record = [*_spawn(hit, a.d), *a.d, *a.w, *_spawn(hit, b.d), *b.d, *b.w]
-                        recs = dr.empty(mi.Float, 18 * m)  # every entry is written below
-                        base = dr.arange(mi.UInt32, m) * 18
-                        for c, value in enumerate(record):
-                            dr.scatter(recs, value, base + c, mode=dr.ReduceMode.Permute)
-                        next_level = (recs, a.mask, b.mask, pix, kg)
+                    if children is not None:
+                        # Literal zeros with the children's derivatives: no kernel computes
+                        # their values again (the search kernel wrote them).
+                        ad = [dr.replace_grad(dr.zeros(mi.Float, m), v) if dr.grad_enabled(v)
+                              else None for v in _record(hit, a, b)]
+                        if any(x is not None for x in ad):
+                            spec = (lanes, m, ad)
             if grad_in is None:
                 dr.scatter_reduce(dr.ReduceOp.Add, image, L, pix)
             elif dr.grad_enabled(L):
@@ -1545,25 +1586,33 @@ def _levels(K: _Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: 
                 dr.set_grad(L, dr.gather(mi.Color3f, adjoint, pix))
                 dr.enqueue(dr.ADMode.Backward, L)
                 enqueued.append(L)
-        if next_level is None:
-            if grad_in is None:
-                dr.eval(image)
+        if grad_in is None:
+            dr.eval(image)
+        if children is None:
             break
-        records, ma, mb, pix, kg = next_level
-        dr.eval(*(() if grad_in is not None else (image,)), records, ma, mb)
+        records, ma, mb = children
         ia, ib = dr.compress(ma), dr.compress(mb)
-        live = dr.width(ia) + dr.width(ib)
+        na, live = dr.width(ia), dr.width(ia) + dr.width(ib)
         if live == 0:
             break
         if live > MAX_LEVEL_RAYS:
             raise RenderError(
                 f"course: a derivative render needs {live} rays at depth {level + 1} (at most "
                 f"{MAX_LEVEL_RAYS} fit); lower max_depth, spp or the image size, or set cutoff")
-        src = _join(ia * 18 if dr.width(ia) else ia, ib * 18 + 9 if dr.width(ib) else ib)
-        pixel = _join(dr.gather(mi.UInt32, pix, ia), dr.gather(mi.UInt32, pix, ib))
+        parent = src = _join(ia, ib)
+        parents = par = None
+        if spec is not None:
+            lanes, m, parents = spec
+            if lanes is None:
+                par = parent
+            else:  # each parent's lane within the specular group
+                at = dr.zeros(mi.UInt32, dr.width(pixel))
+                dr.scatter(at, dr.arange(mi.UInt32, m), lanes)
+                par = dr.gather(mi.UInt32, at, parent)
+            dr.eval(par)
+        pixel = dr.gather(mi.UInt32, pixel, parent)
         if not K.deterministic:
-            key = tuple(_join(dr.gather(mi.UInt32, x, ia), dr.gather(mi.UInt32, x, ib))
-                        for x in kg)
+            key = tuple(dr.gather(mi.UInt32, x, parent) for x in key)
     if grad_in is not None:
         dr.traverse(dr.ADMode.Backward)
         return None
