@@ -14,27 +14,23 @@ import numpy as np
 import pytest
 
 import rtfit
+from rtfit.benchmarks.calibration import PHOTO_CFG
 from rtfit.cli import main
 from rtfit.errors import ParameterError
 from rtfit.fitting import _refits
 
-BALL = """image 64 48
-camera eye 0 0.4 6 lookat 0 0 0 up 0 1 0 fovy 40
-background 0.5 0.45 0.4
-max_depth 6
-material backdrop emissive radiance 0.95 0.9 0.85 radiance2 0.08 0.12 0.45 check_size 0.5
-material glass specular_refraction eta {eta}
-quad corner -6 -4.5 -3 edge1 12 0 0 edge2 0 9 0 material backdrop
-sphere center -0.2 -0.1 0 radius 1.3 material glass
-"""
+
+def _ball(eta: float) -> str:
+    # the calibration photo's scene, small and with max_depth 6 (a faster test)
+    return PHOTO_CFG.format(w=64, h=48, eta=eta).replace("max_depth 12", "max_depth 6")
 
 
 @pytest.fixture(scope="module")
 def ball(tmp_path_factory: pytest.TempPathFactory):
     d = tmp_path_factory.mktemp("refits")
     cfg = d / "ball.cfg"
-    cfg.write_text(BALL.format(eta=1.5))
-    truth = rtfit.parse_cfg(BALL.format(eta=1.52))
+    cfg.write_text(_ball(1.5))
+    truth = rtfit.parse_cfg(_ball(1.52))
     target = d / "target.exr"
     rtfit.write_image(target, 0.8 * rtfit.render(truth, spp=256, fresnel="exact", seed=9))
     return cfg, target
