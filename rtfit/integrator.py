@@ -1395,9 +1395,9 @@ def _breadth_first_levels(K: _Kernel, grad_in: Any) -> Any:
 
 
 def _level_search(K: _Kernel, o: Any, d: Any, w: Any, key: Any,
-                  level: int) -> tuple[tuple, Any, _ShadowLog | None, tuple | None]:
-    """A level's nearest hits (``_search``'s tuple), material codes, shadow tests and
-    children.
+                  level: int) -> tuple[tuple, Any, _ShadowLog | None, tuple | None, list]:
+    """A level's nearest hits (``_search``'s tuple), material codes, shadow tests,
+    children and group masks (:func:`_group_masks`).
 
     Everything that has no derivative, and the values the next level needs, runs first,
     detached, as one evaluated kernel: the nearest-hit search, the shadow rays of lights
@@ -1435,9 +1435,10 @@ def _level_search(K: _Kernel, o: Any, d: Any, w: Any, key: Any,
             children = (_record(hit0, a, b), a.mask, b.mask)
         fields = [hit0.valid, hit0.t, hit0.mid, hit0.N, hit0.p, hit0.offset, *found[1:],
                   *(() if hit0.uv is None else (hit0.uv,)), *(() if code is None else (code,))]
-        dr.eval(*fields, *(() if log is None else log.masks),
+        groups = _group_masks(K, hit0, code)
+        dr.eval(*fields, *(() if log is None else log.masks), *(m for _, m in groups),
                 *(() if children is None else (*children[0], *children[1:])))
-    return found, code, log, children
+    return found, code, log, children, groups
 
 
 def _record(hit: _Hit, a: _Child, b: _Child) -> list[Any]:
@@ -1448,8 +1449,8 @@ def _record(hit: _Hit, a: _Child, b: _Child) -> list[Any]:
 _SPECULAR = (plugins.MIRROR, plugins.GLASS)
 
 
-def _groups(K: _Kernel, hit: _Hit, code: Any) -> list[tuple[str, Any]]:
-    """A level's lanes by what their derivative needs: ``(kind, lanes)``, ``lanes`` None for all.
+def _group_masks(K: _Kernel, hit: _Hit, code: Any) -> list[tuple[str, Any]]:
+    """A level's lanes by what their derivative needs, as masks: ``(kind, mask)``.
 
     ``"miss"``: the background times the weight; ``"local"`` (emissive and local
     materials): shading, no children; ``"specular"`` (mirror, glass): children only.
@@ -1457,26 +1458,29 @@ def _groups(K: _Kernel, hit: _Hit, code: Any) -> list[tuple[str, Any]]:
     differentiates) the selects of the other materials' rules.
     """
     codes = set(K.t.by_code)
-    with dr.suspend_grad():
-        if code is None:
-            spec = hit.valid if codes & set(_SPECULAR) else dr.full(mi.Bool, False,
-                                                                     dr.width(hit.valid))
-        else:
-            spec = hit.valid & ((code == plugins.MIRROR) | (code == plugins.GLASS))
-        masks = [("miss", ~hit.valid), ("local", hit.valid & ~spec), ("specular", spec)]
-        if not codes - set(_SPECULAR):
-            masks.pop(1)
-        if not codes & set(_SPECULAR):
-            masks.pop()
-        n = dr.width(hit.valid)
-        out = []
-        for kind, mask in masks:
-            lanes = dr.compress(mask)
-            if dr.width(lanes) == n:
-                return [(kind, None)]
-            if dr.width(lanes):
-                out.append((kind, lanes))
-        return out
+    if code is None:
+        spec = hit.valid if codes & set(_SPECULAR) else dr.full(mi.Bool, False,
+                                                                 dr.width(hit.valid))
+    else:
+        spec = hit.valid & ((code == plugins.MIRROR) | (code == plugins.GLASS))
+    masks = [("miss", ~hit.valid), ("local", hit.valid & ~spec), ("specular", spec)]
+    if not codes - set(_SPECULAR):
+        masks.pop(1)
+    if not codes & set(_SPECULAR):
+        masks.pop()
+    return masks
+
+
+def _groups(masks: list[tuple[str, Any]]) -> list[tuple[str, Any]]:
+    """The groups' lanes (evaluated masks compressed): ``(kind, lanes)``, None for all."""
+    out = []
+    for kind, mask in masks:
+        lanes = dr.compress(mask)
+        if dr.width(lanes) == dr.width(mask):
+            return [(kind, None)]
+        if dr.width(lanes):
+            out.append((kind, lanes))
+    return out
 
 
 def _levels(K: _Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: Any,
@@ -1523,9 +1527,9 @@ def _levels(K: _Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: 
         packed.restore()  # the search runs at the level's width, detached
         with dr.suspend_grad():
             o0, d0, w0 = rays(None, ad=False)
-        found, code, log, children = _level_search(K, o0, d0, w0, key, level)
+        found, code, log, children, masks = _level_search(K, o0, d0, w0, key, level)
         spec = None  # the specular group: its lanes, width and differentiated children
-        for kind, lanes in _groups(K, found[0], code):
+        for kind, lanes in _groups(masks):
             m = dr.width(pixel) if lanes is None else dr.width(lanes)
 
             def take(x: Any, lanes: Any = lanes) -> Any:
@@ -1609,10 +1613,10 @@ def _levels(K: _Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: 
                 at = dr.zeros(mi.UInt32, dr.width(pixel))
                 dr.scatter(at, dr.arange(mi.UInt32, m), lanes)
                 par = dr.gather(mi.UInt32, at, parent)
-            dr.eval(par)
         pixel = dr.gather(mi.UInt32, pixel, parent)
         if not K.deterministic:
             key = tuple(dr.gather(mi.UInt32, x, parent) for x in key)
+        dr.eval(pixel, *(() if par is None else (par,)), *(() if K.deterministic else key))
     if grad_in is not None:
         dr.traverse(dr.ADMode.Backward)
         return None
