@@ -8,11 +8,11 @@ radius and distance: ρ ≈ 0.99) — the solver stops wherever the pattern's st
 hold it, and the error bars of one fit, computed at its end point, cannot see how far
 that is. Measured on the table photo of ``rtfit bench calibration`` (η, the ball's
 centre and radius, exposure, the scene file exact): four fits that differ only in their
-seed spread η by 1.4·10⁻³ (standard deviation), five times their own reported error.
+seed spread η by 2.1·10⁻³ (standard deviation), seven times their own reported error.
 The start matters too, and refits do not measure that: begun with the ball 2 % of its
-radius nearer, fits end 2.6–3.8·10⁻³ low whatever their seed. (Rendered with 32 sample
-patterns, the loss at the truth is lower than at any of these end points by hundreds of
-σ²: the solver stops where one pattern's staircase holds it, short of the minimum.)
+radius nearer, each of four fits ends 2.6–6.9·10⁻³ low. (Rendered with 32 sample
+patterns, the loss at the truth is lower than at such end points by hundreds of σ²: the
+solver stops where one pattern's staircase holds it, short of the minimum.)
 
 With ``refits = N`` the whole fit runs N more times with other sample patterns (seeds
 ``seed + REFIT_SEED_STRIDE · k``), and the result is their mean. Its covariance is the
