@@ -33,11 +33,11 @@ The nearest hit is re-attached to first order through the surface equation (exac
 derivatives of t, p and N for a few operations) and the differentiated coefficients are
 read from one packed array, so the backward pass runs one kernel per level and group;
 ``render_backward`` forms no image: each level's radiance receives its pixels' adjoint
-directly. Measured on refract.cfg 1024×768, five parameters, 2-core machine, side by
-side with the single kernel per level these replace, each in its own process: the sum of
-a gradient's kernels (each one's fastest of 8 runs) 171 ms against 244 ms, and
-gradient/primal 3.1–3.7× against 4.7–5.2× (fastest of 8); ``rtfit bench integrator``'s
-measurement under heavy load from other processes gave 5.5×.
+directly. Measured on refract.cfg 1024×768, five parameters, on a 2-core machine shared
+with other work, side by side with the single kernel per level these replace, in four
+alternating rounds of ``rtfit bench integrator``'s measurement: gradient 0.191 s against
+0.278 s, gradient/primal 3.9–4.5× a round (best 3.94×) against 4.9–5.6× (best 5.41×);
+the sum of a gradient's kernels (each one's fastest of 8 runs) 171 ms against 244 ms.
 (A replayed backward pass, each level's rays traced detached by ``mi.render``'s primal
 and made fresh leaves level by level from the deepest, was measured slower: the
 breadth-first primal and the leaves' gathers cost more than the search and forward
