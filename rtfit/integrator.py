@@ -1229,30 +1229,48 @@ def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         pixel = lane + dr.opaque(mi.UInt32, pixel0)
     else:
         pixel = dr.gather(mi.UInt32, rows, lane // unit) + lane % unit
-    sub = dr.zeros(mi.UInt32, lanes) + dr.opaque(mi.UInt32, s0)
+    sub0 = sub = dr.zeros(mi.UInt32, lanes) + dr.opaque(mi.UInt32, s0)
     last = dr.opaque(mi.UInt32, s1)
     # The pixel's share of the sample pattern, once before the loop (a hash per sample
     # less: measured 15 % of a 16-spp render).
     shift = pixel_shift(pixel, K.spp, K.seed) if multi else None
     o, d = K.camera_ray(pixel, sub, shift)
     key0, key1 = K.sample_key(pixel, sub) if not K.deterministic else (mi.UInt32(0),) * 2
-    state = (o, d, dr.full(mi.Color3f, 1.0, lanes), dr.zeros(mi.UInt32, lanes),
-             dr.zeros(mi.UInt32, lanes), dr.full(mi.Bool, True, lanes),
-             dr.zeros(mi.Color3f, lanes), dr.zeros(mi.UInt64, lanes), dr.zeros(mi.UInt64, lanes),
-             sub, key0, key1)
+    # Only what the body changes is loop state: an unchanged state variable makes
+    # Dr.Jit trace the body twice, and the first trace's local-memory writes stay in
+    # the kernel (seen in its IR: intersection, children and push done twice an
+    # iteration). The stack is loop state too: then a second trace drops those writes.
+    start = {"o": o, "d": d, "w": dr.full(mi.Color3f, 1.0, lanes),
+             "k": dr.zeros(mi.UInt32, lanes), "alive": dr.full(mi.Bool, True, lanes),
+             "L": dr.zeros(mi.Color3f, lanes), "rays": dr.zeros(mi.UInt64, lanes)}
+    if stack is not None:
+        start |= {"sp": dr.zeros(mi.UInt32, lanes), "stack": stack}
+    if K.t.by_code.get(plugins.LOCAL):
+        start["shadows"] = dr.zeros(mi.UInt64, lanes)
+    if multi:
+        start["sub"] = sub
+    if not K.deterministic:
+        start |= {"key0": key0, "key1": key1}
+    names = tuple(start)
+    state = tuple(start.values())
 
-    def cond(o, d, w, k, sp, alive, L, rays, shadows, sub, key0, key1):  # noqa: ANN001, ANN202
-        return alive
+    def cond(*values):  # noqa: ANN002, ANN202
+        return values[names.index("alive")]
 
-    def body(o, d, w, k, sp, alive, L, rays, shadows, sub, key0, key1):  # noqa: ANN001, ANN202
+    def body(*values):  # noqa: ANN002, ANN202
+        s = dict(zip(names, values, strict=True))
+        o, d, w, k, alive = s["o"], s["d"], s["w"], s["k"], s["alive"]
+        sub, stack, sp = s.get("sub", sub0), s.get("stack"), s.get("sp")
+        key = (s.get("key0", key0), s.get("key1", key1))
         hit = K.intersect(o, d, alive, coherent=not (branching or multi))
         owner = K.owner(alive)
-        rays += dr.select(owner, 1, 0)
+        s["rays"] += dr.select(owner, 1, 0)
         code = K.codes(hit)
         Lh, ns = K.radiance(hit, d, w, alive, code)
-        L += Lh
-        shadows += mi.UInt64(ns)
-        a, b = K.children(hit, d, w, k, (key0, key1), alive, code)
+        L = s["L"] + Lh
+        if "shadows" in s:
+            s["shadows"] += mi.UInt64(ns)
+        a, b = K.children(hit, d, w, k, key, alive, code)
         kc = k + 1
         for child in (a, b):
             end = child.mask & ((kc > D) | K.cut(child, kc))
@@ -1286,7 +1304,7 @@ def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
             more |= pop
         done = alive & ~more
         if ray_cap:
-            done |= alive & (rays >= ray_cap)
+            done |= alive & (s["rays"] >= ray_cap)
         if multi:  # the pixel's next sample
             sub = dr.select(done, sub + 1, sub)
             again = done & (sub < last)
@@ -1300,19 +1318,26 @@ def _primal(K: _Kernel, lanes: int, pixel0: int, s0: int, s1: int,
                 sp = dr.select(again, 0, sp)
             if not K.deterministic:
                 n0, n1 = K.sample_key(pixel, sub)
-                key0, key1 = dr.select(again, n0, key0), dr.select(again, n1, key1)
+                s["key0"] = dr.select(again, n0, s["key0"])
+                s["key1"] = dr.select(again, n1, s["key1"])
             done &= ~again
-        alive &= ~done
-        return next_o, next_d, next_w, kc, sp, alive, L, rays, shadows, sub, key0, key1
+        s |= {"o": next_o, "d": next_d, "w": next_w, "k": kc, "alive": alive & ~done, "L": L}
+        if stack is not None:
+            s["sp"] = sp
+        if multi:
+            s["sub"] = sub
+        return tuple(s[name] for name in names)
 
     try:
         out = dr.while_loop(state, cond, body, label="course")
     finally:
         K.chunk = None
+    result = dict(zip(names, out, strict=True))
+    sums = (result["L"], result["rays"], result.get("shadows", dr.zeros(mi.UInt64, lanes)))
     if chunks == 1:
-        return out[6], out[7], out[8]
-    dr.eval(out[6:9])  # one kernel for the three (block_sum evaluates its input alone)
-    return tuple(dr.block_sum(x, chunks) for x in out[6:9])
+        return sums
+    dr.eval(sums)  # one kernel for the three (block_sum evaluates its input alone)
+    return tuple(dr.block_sum(x, chunks) for x in sums)
 
 
 # ---------------------------------------------------------------------------- derivatives: by depth
