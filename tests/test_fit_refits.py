@@ -94,3 +94,14 @@ def test_refits_on_the_command_line(ball, tmp_path, capsys):
     assert data["settings"]["refits"] == 1 and len(data["refits"]) == 2
     assert data["params"]["glass.eta"]["value"] == pytest.approx(
         np.mean([r["glass.eta"] for r in data["refits"]]), rel=1e-12)
+
+
+def test_seeds_wrap_at_32_bits(ball):
+    """The largest seed the CLI accepts: its second pattern (seed + 1) and its refit wrap
+    around as the renders' 32-bit seeds do, instead of failing."""
+    assert _refits.seeds(7, 3) == [7, 1007, 2007]
+    assert _refits.seeds(2**32 - 1, 2) == [2**32 - 1, _refits.REFIT_SEED_STRIDE - 1]
+    result = _fit(*ball, seed=2**32 - 1, refits=1)
+    assert result.settings["seeds"] == [2**32 - 1, _refits.REFIT_SEED_STRIDE - 1]
+    assert all(r["status"] in ("converged", "stalled") for r in result.refits)
+    assert abs(result["glass.eta"] - 1.52) < 0.01  # a sanity bound: this test is about seeds

@@ -124,7 +124,7 @@ class RenderModel(ForwardModel):
             return np.mean([self.image(theta, self.seed + k, keep=keep)
                             for k in range(self.patterns)], axis=0)
         theta = np.asarray(theta, dtype=np.float64)
-        seed = int(seed)
+        seed = int(seed) % 2**32  # patterns seed, seed + 1, … wrap like the renders' UInt32
         key = theta.astype(np.float32).tobytes() + seed.to_bytes(8, "little", signed=True)
         hit = self._images.get(key)
         if hit is not None:

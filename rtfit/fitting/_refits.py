@@ -15,7 +15,7 @@ patterns, the loss at the truth is lower than at such end points by hundreds of 
 solver stops where one pattern's staircase holds it, short of the minimum.)
 
 With ``refits = N`` the whole fit runs N more times with other sample patterns (seeds
-``seed + REFIT_SEED_STRIDE · k``), and the result is their mean. Its covariance is the
+``seed + REFIT_SEED_STRIDE · k`` mod 2³²), and the result is their mean. Its covariance is the
 fits' own covariance (their mean: the target's noise is the same in every fit, so it
 does not average down) plus the covariance of the mean owed to the patterns, estimated
 from the fits' spread (S / (N + 1)); the latter joins the model's share of the error
@@ -40,6 +40,11 @@ from rtfit.fitting._result import FitResult, FitStep, frozen
 REFIT_SEED_STRIDE = 1000
 
 
+def seeds(seed: int, count: int) -> list[int]:
+    """The first seed of each fit's sample patterns (32-bit, as the renders take them)."""
+    return [(seed + REFIT_SEED_STRIDE * k) % 2**32 for k in range(count)]
+
+
 def solve(problem: FitProblem, run: Callable[[FitProblem, Callable[[FitStep], None] | None],
                                              FitResult],
           progress: Callable[[FitStep], None] | None = None) -> FitResult:
@@ -49,9 +54,8 @@ def solve(problem: FitProblem, run: Callable[[FitProblem, Callable[[FitStep], No
         return run(problem, progress)
     t0 = time.perf_counter()
     results = []
-    for k in range(count):
-        opts = dataclasses.replace(problem.options,
-                                   seed=problem.options.seed + REFIT_SEED_STRIDE * k)
+    for seed in seeds(problem.options.seed, count):
+        opts = dataclasses.replace(problem.options, seed=seed)
         results.append(run(dataclasses.replace(problem, options=opts), progress))
         if not _usable(results[-1]):
             return results[-1]
@@ -107,11 +111,11 @@ def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -
     else:
         status = failed[0].status
         message = (f"{k - len(failed)} of {k} fits converged; {failed[0].message}")
-    seeds = [problem.options.seed + REFIT_SEED_STRIDE * i for i in range(k)]
+    used = seeds(problem.options.seed, k)
     eta_like = names[int(np.argmax(np.sqrt(np.diag(spread))[:p] / np.maximum(se[:p], 1e-300)))]
     j = names.index(eta_like)
     note = (f"the estimates are the mean of {k} fits with other sample patterns (seeds "
-            f"{', '.join(map(str, seeds))}); their spread adds ±{math.sqrt(spread[j, j]):.3g} "
+            f"{', '.join(map(str, used))}); their spread adds ±{math.sqrt(spread[j, j]):.3g} "
             f"to {eta_like}'s error bar (its single fits: ±{math.sqrt(own[j, j]):.3g})")
     given = [note] + [w for w in dict.fromkeys(w for r in results for w in r.warnings)
                       if "refits" not in w]
@@ -137,8 +141,8 @@ def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -
         renders=sum(r.renders for r in results), seconds=seconds,
         timing=mapping(timing), scene=scene,
         settings=mapping(dict(first.settings) | {"seed": problem.options.seed,
-                                                  "refits": k - 1, "seeds": seeds}),
+                                                  "refits": k - 1, "seeds": used}),
         refits=tuple(mapping({"seed": s, "status": r.status, **dict(r.estimates),
                               **({"exposure": r.exposure} if free else {})})
-                     for s, r in zip(seeds, results, strict=True)),
+                     for s, r in zip(used, results, strict=True)),
         warnings=tuple(given))
