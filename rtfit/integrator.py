@@ -38,6 +38,8 @@ with other work, side by side with the single kernel per level these replace, in
 alternating rounds of ``rtfit bench integrator``'s measurement: gradient 0.191 s against
 0.278 s, gradient/primal 3.9–4.5× a round (best 3.94×) against 4.9–5.6× (best 5.41×);
 the sum of a gradient's kernels (each one's fastest of 8 runs) 171 ms against 244 ms.
+The primal loop has since become about 30 % faster (it carries only the state its body
+changes), so the ratio to today's primal is larger: 5.2–6.3× (``rtfit bench integrator``).
 (A replayed backward pass, each level's rays traced detached by ``mi.render``'s primal
 and made fresh leaves level by level from the deepest, was measured slower: the
 breadth-first primal and the leaves' gathers cost more than the search and forward
