@@ -41,6 +41,12 @@ _CACHE = 8  # renders kept per pattern
 REUSE = 0.05
 
 
+def pattern_seed(seed: int) -> int:
+    """A sample pattern's seed as the renders take it: 32 bits, so that ``seed + k`` (a
+    model's patterns, a refit's) wraps around instead of failing."""
+    return int(seed) % 2**32
+
+
 class RenderModel(ForwardModel):
     """θ (physical values of ``params``) → the flat (H·W·3) linear render, float64.
 
@@ -124,7 +130,7 @@ class RenderModel(ForwardModel):
             return np.mean([self.image(theta, self.seed + k, keep=keep)
                             for k in range(self.patterns)], axis=0)
         theta = np.asarray(theta, dtype=np.float64)
-        seed = int(seed) % 2**32  # patterns seed, seed + 1, … wrap like the renders' UInt32
+        seed = pattern_seed(seed)
         key = theta.astype(np.float32).tobytes() + seed.to_bytes(8, "little", signed=True)
         hit = self._images.get(key)
         if hit is not None:

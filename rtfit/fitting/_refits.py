@@ -34,6 +34,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from rtfit.fitting import _steps
+from rtfit.fitting._model import pattern_seed
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._result import FitResult, FitStep, frozen
 
@@ -41,8 +42,8 @@ REFIT_SEED_STRIDE = 1000
 
 
 def seeds(seed: int, count: int) -> list[int]:
-    """The first seed of each fit's sample patterns (32-bit, as the renders take them)."""
-    return [(seed + REFIT_SEED_STRIDE * k) % 2**32 for k in range(count)]
+    """The first seed of each fit's sample patterns."""
+    return [pattern_seed(seed + REFIT_SEED_STRIDE * k) for k in range(count)]
 
 
 def solve(problem: FitProblem, run: Callable[[FitProblem, Callable[[FitStep], None] | None],
@@ -112,11 +113,12 @@ def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -
         status = failed[0].status
         message = (f"{k - len(failed)} of {k} fits converged; {failed[0].message}")
     used = seeds(problem.options.seed, k)
-    eta_like = names[int(np.argmax(np.sqrt(np.diag(spread))[:p] / np.maximum(se[:p], 1e-300)))]
-    j = names.index(eta_like)
+    # the parameter whose error bar the spread widens most
+    j = int(np.argmax(np.sqrt(np.diag(spread))[:p] / np.maximum(se[:p], 1e-300)))
+    widest = names[j]
     note = (f"the estimates are the mean of {k} fits with other sample patterns (seeds "
             f"{', '.join(map(str, used))}); their spread adds ±{math.sqrt(spread[j, j]):.3g} "
-            f"to {eta_like}'s error bar (its single fits: ±{math.sqrt(own[j, j]):.3g})")
+            f"to {widest}'s error bar (its single fits: ±{math.sqrt(own[j, j]):.3g})")
     given = [note] + [w for w in dict.fromkeys(w for r in results for w in r.warnings)
                       if "refits" not in w]
     timing = {key: sum(r.timing.get(key, 0.0) for r in results) for key in first.timing}
