@@ -77,7 +77,7 @@ def test_sigint_during_start_up(workdir, after):
 
 
 def test_sigint_during_a_long_render(workdir):
-    """2048x1536 at 64 spp takes about a minute here, in pieces of a fraction of a second
+    """2048x1536 at 64 spp takes about 11 s here, in pieces of a fraction of a second
     each; before this was fixed, rtfit reacted only when its one kernel ended."""
     terminal = Terminal()
     proc = terminal.spawn(rtfit_argv(*render_args("2048x1536", 64)), cwd=workdir)

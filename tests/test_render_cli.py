@@ -130,17 +130,19 @@ def test_max_depth_zero_shows_background_through_glass(tmp_path, capsys, scene):
 def test_a_terminal_shows_the_renderers_progress_and_then_clears_it(tmp_path, scene):
     terminal = Terminal()
     out = tmp_path / "big.exr"
-    proc = terminal.spawn(rtfit_argv("render", scene, "-o", out, "--size", "1024x768",
-                                     "--spp", "16"))
+    # big enough to outlast the bar's delay (PROGRESS_DELAY_S) on machines several times
+    # faster than a 2-core one (here ~5 s; at 1024x768 and 16 spp it took 0.34 s)
+    proc = terminal.spawn(rtfit_argv("render", scene, "-o", out, "--size", "2048x1536",
+                                     "--spp", "64"))
     try:
         stdout, _ = proc.communicate(timeout=300)
         shown = terminal.read()
     finally:
         terminal.close()
-    assert proc.returncode == 0 and stdout.startswith(f"{out}: 1024x768, 16 spp, ")
+    assert proc.returncode == 0 and stdout.startswith(f"{out}: 2048x1536, 64 spp, ")
     fractions = [int(x) for x in re.findall(r"render: +(\d+)%", shown)]
     assert fractions and fractions == sorted(fractions)
-    assert "/12.6M " in shown  # samples done of 1024 x 768 x 16
+    assert "/201M " in shown  # samples done of 2048 x 1536 x 64
     assert shown.rstrip(" ").endswith("\r")  # the bar is erased (tqdm leave=False)
 
 
