@@ -179,18 +179,21 @@ def test_a_valley_of_correlated_parameters_is_named_in_the_warnings():
     (not the exposure, not a pair already reported as not separately constrained)."""
     from rtfit.fitting import _run, _stats
 
-    def warned(rho_ab: float, rho_gain: float = 0.0, degenerate: bool = False) -> list[str]:
+    def warned(rho_ab: float, rho_gain: float = 0.0, degenerate: bool = False,
+               searched: bool = False) -> list[str]:
         corr = np.array([[1.0, rho_ab, rho_gain], [rho_ab, 1.0, 0.0], [rho_gain, 0.0, 1.0]])
         se = np.array([3e-4, 2e-4, 1e-2])
         names = ("glass.eta", "sphere0.radius", "exposure")
         pairs = (("glass.eta", "sphere0.radius", rho_ab),) if degenerate else ()
         unc = _stats.Uncertainty(names, corr * np.outer(se, se), np.zeros((3, 3)),
                                  degenerate=pairs)
-        return _run._valley_warnings(unc)
+        return _run._valley_warnings(unc, searched)
 
     (text,) = warned(0.995)
     assert "glass.eta and sphere0.radius are correlated +0.9950" in text
-    assert "refits=4" in text
+    assert "--valley-patterns 16" in text and "refits=4" in text
+    (text,) = warned(0.995, searched=True)
+    assert "valley search settled it" in text and "refits" not in text
     assert warned(-0.995)[0].startswith("glass.eta and sphere0.radius are correlated -0.9950")
     assert warned(0.98) == []
     assert warned(0.5, rho_gain=0.999) == []  # the exposure's own correlations are not a valley

@@ -78,6 +78,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="fit N more times with other sample patterns and report their mean, "
                         "their spread joining the error bars (default 0; for valleys of "
                         "correlated parameters)")
+    p.add_argument("--valley-patterns", default=16, metavar="N", type=_args.integer(0, 64),
+                   help="sample patterns of the valley search that ends a fit whose "
+                        "parameters correlate beyond 0.95 (default 16; 0: no search)")
     p.add_argument("--mask", default=None, metavar="IMAGE",
                    help="fit only pixels where this image is >= 0.5")
     p.add_argument("--transfer", default="auto", choices=modes.READ_TRANSFERS,
@@ -179,7 +182,8 @@ def run(args: argparse.Namespace) -> int:
     settings = {"solver": args.method, "jacobian": args.jacobian, "fresnel": args.fresnel,
                 "spp": args.spp, "seed": args.seed, "transfer": args.transfer,
                 "exposure": args.exposure, "loss": args.loss, "max_steps": args.max_steps,
-                "scan": args.scan, "ray_offset": args.ray_offset, "refits": args.refits}
+                "scan": args.scan, "ray_offset": args.ray_offset, "refits": args.refits,
+                "valley_patterns": args.valley_patterns}
     if args.patterns is not None:
         settings["patterns"] = args.patterns
     with warnings.catch_warnings(record=True) as caught:

@@ -159,15 +159,30 @@ class RenderModel(ForwardModel):
     def _linearize(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.image(theta), self.jacobian_at(theta)
 
+    def _copy(self) -> RenderModel:
+        """A shallow copy sharing the Mitsuba scene and the memoised renders, counting its
+        own renders from zero (a fit's clock sums its models' counts)."""
+        other = copy.copy(self)
+        other.renders = 0
+        other.render_seconds = 0.0
+        return other
+
     def with_patterns(self, patterns: int) -> RenderModel:
         """The same model averaging ``patterns`` sample patterns (sharing its renders)."""
-        other = copy.copy(self)
+        other = self._copy()
         other.patterns = int(patterns)
+        return other
+
+    def with_seed(self, seed: int) -> RenderModel:
+        """The same model with its patterns starting at ``seed``."""
+        other = self._copy()
+        other.seed = pattern_seed(seed)
+        other._jacobians = OrderedDict()
         return other
 
     def with_steps(self, steps: np.ndarray) -> RenderModel:
         """The same model with other central-difference steps (along each parameter)."""
-        other = copy.copy(self)
+        other = self._copy()
         other.steps = np.asarray(steps, dtype=np.float64)
         other.shrunk = True
         other.directions = None
@@ -176,7 +191,7 @@ class RenderModel(ForwardModel):
 
     def with_jacobian(self, jacobian: str) -> RenderModel:
         """The same model with another Jacobian mode (``"fd"`` or ``"ad"``)."""
-        other = copy.copy(self)
+        other = self._copy()
         other.jacobian = jacobian
         other._jacobians = OrderedDict()
         return other
@@ -187,7 +202,7 @@ class RenderModel(ForwardModel):
         the differences. Along a valley — a combination of parameters that barely changes
         the image — the image's own change is then measured, instead of being the small
         remainder of large columns that the FD's curvature error does not cancel."""
-        other = copy.copy(self)
+        other = self._copy()
         other.directions = np.array(directions, dtype=np.float64)
         other._jacobians = OrderedDict()
         return other

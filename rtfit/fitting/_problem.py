@@ -24,6 +24,8 @@ PHOTO_SPP = 16
 #: Pixel-integrated fits run on a box-downsampled copy of at most this many pixels.
 FIT_PIXELS = 320 * 240
 MAX_REFITS = 64
+VALLEY_PATTERNS = 16
+MAX_VALLEY_PATTERNS = 64
 
 
 class FitWarning(UserWarning):
@@ -93,6 +95,11 @@ class FitOptions:
             models only; see :mod:`rtfit.fitting._refits`): for fits along a valley of
             correlated parameters, whose estimate one sample pattern decides by more
             than one fit's error bars say (a valley warning names such pairs).
+        valley_patterns: sample patterns of the valley search's loss (0: no search). When
+            two fitted parameters correlate beyond 0.95, the fit ends with a search of
+            their valley judged by that many patterns of its own, whose profile's width
+            joins the error bars (pixel-integrated models with FD Jacobians only; see
+            :mod:`rtfit.fitting._valley`).
     """
 
     solver: Any = "lm"
@@ -112,6 +119,7 @@ class FitOptions:
     diagnose: bool = True
     ray_offset: str = "relative"
     refits: int = 0
+    valley_patterns: int = VALLEY_PATTERNS
 
     def __post_init__(self) -> None:
         for name, choices in (("jacobian", modes.JACOBIANS), ("fresnel", modes.FRESNELS),
@@ -129,6 +137,11 @@ class FitOptions:
                 not 0 <= self.refits <= MAX_REFITS:
             raise ParameterError(f"refits must be an integer in [0, {MAX_REFITS}], not "
                                  f"{self.refits!r}")
+        if isinstance(self.valley_patterns, bool) or \
+                not isinstance(self.valley_patterns, int) or \
+                not 0 <= self.valley_patterns <= MAX_VALLEY_PATTERNS:
+            raise ParameterError(f"valley_patterns must be an integer in "
+                                 f"[0, {MAX_VALLEY_PATTERNS}], not {self.valley_patterns!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ParameterError(f"seed must be a non-negative integer, not {self.seed!r}")
         if self.loss_scale is not None and not (isinstance(self.loss_scale, int | float)

@@ -85,6 +85,11 @@ class FitResult:
         warnings: the warnings given, as text.
         refits: with ``refits`` > 0, each fit's seed, status and estimates (the result
             is their mean, see :mod:`rtfit.fitting._refits`); else empty.
+        valley: when the fit ended with a valley search (:mod:`rtfit.fitting._valley`):
+            ``moved`` (``name -> change`` of each estimate), ``t`` and ``sigma_t`` (the
+            move and the vertex's scatter, in standard errors the Jacobian gives the
+            valley), ``curvature`` (the profile's, 1: as the Jacobian predicts),
+            ``profile`` (``(t, loss / σ²)`` pairs) and ``renders``; else None.
     """
 
     names: tuple[str, ...]
@@ -122,6 +127,7 @@ class FitResult:
     settings: Mapping[str, Any] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
     refits: tuple[Mapping[str, Any], ...] = ()
+    valley: Mapping[str, Any] | None = None
 
     def __getitem__(self, name: str) -> float:
         return self.estimates[name]
@@ -215,7 +221,16 @@ class FitResult:
             "warnings": list(self.warnings),
             "refits": [{k: (v if isinstance(v, str) else _num(v)) for k, v in r.items()}
                        for r in self.refits],
+            "valley": None if self.valley is None else _json_valley(self.valley),
         }
+
+
+def _json_valley(valley: Mapping[str, Any]) -> dict[str, Any]:
+    return {"moved": {k: _num(v) for k, v in valley["moved"].items()},
+            "t": _num(valley["t"]), "sigma_t": _num(valley["sigma_t"]),
+            "curvature": _num(valley["curvature"]),
+            "profile": [[_num(t), _num(v)] for t, v in valley["profile"]],
+            "renders": int(valley["renders"])}
 
 
 def _num(x: float) -> float | None:

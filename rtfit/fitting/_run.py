@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from rtfit.fitting import _diagnose, _solve, _stats, _steps
+from rtfit.fitting import _diagnose, _solve, _stats, _steps, _valley
 from rtfit.fitting._model import RenderModel
 from rtfit.fitting._params import FitParameter, derivative, resolve
 from rtfit.fitting._problem import FitProblem
@@ -235,6 +235,24 @@ def _rotated(level: _Level, res: Residual, outcome: _solve.Outcome, clock: _Cloc
     clock.models.append(model)
     return _Level(level.name, model, level.residual.with_model(model), level.mask, level.image,
                   level.quantisation)
+
+
+def _after_valley(outcome: _solve.Outcome, valley: _valley.Valley, at: _solve.Linearization,
+                  problem: FitProblem, moved: np.ndarray) -> _solve.Outcome:
+    """The outcome at the valley search's point. The search found its profile's minimum
+    inside the points it measured, with the other directions re-solved at every point:
+    a polish that converged or stalled on its patterns' staircase has then reached a
+    minimum (one that ran out of steps keeps its status)."""
+    j = int(np.argmax(np.abs(moved) / np.maximum(problem.steps, 1e-300)))
+    text = (f"a valley search ({len(valley.profile)} points of a "
+            f"{problem.options.valley_patterns}-pattern loss) moved {problem.names[j]} by "
+            f"{moved[j]:+.3g}")
+    out = dataclasses.replace(outcome, y=valley.y, at=at)
+    if outcome.status in ("converged", "stalled"):
+        return dataclasses.replace(out, status="converged",
+                                   reason=f"{text} to the minimum of its profile, the other "
+                                          f"directions re-solved at each of its points")
+    return dataclasses.replace(out, reason=f"{outcome.reason}; {text}")
 
 
 def _verify_ad(level: _Level, res: Residual, outcome: _solve.Outcome,
@@ -504,6 +522,19 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
             # linearization in the polish's coordinates, are the same)
             outcome = dataclasses.replace(outcome, status=searched.status,
                                           reason=searched.reason)
+    valley, moved = None, None
+    if outcome.status != "nonfinite" and opts.valley_patterns and final.model.spp > 1 \
+            and final.model.patterns > 1 and opts.jacobian == "fd":
+        # (one pattern: the target was rendered with the model's own samples)
+        with clock.phase("solver"):
+            judge = _valley.judge_model(final.model, opts.valley_patterns)
+            clock.models.append(judge)
+            valley = _valley.search(res, res.with_model(judge), outcome)
+            if valley is not None:
+                moved = res.split(valley.y)[0] - theta
+                outcome = _after_valley(outcome, valley, res.linearize(valley.y), problem,
+                                        moved)
+                theta, log_gain = res.split(valley.y)
     if outcome.status == "converged" and opts.jacobian == "ad":
         outcome = _verify_ad(final, res, outcome, clock)
     steps, accepted = counts
@@ -513,7 +544,7 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
                        _nonfinite_message(level, problem), history, steps, accepted, clock,
                        solver_name, delta, scans)
     return _finish(problem, final, res, outcome, theta, log_gain, history, steps, accepted,
-                   clock, solver_name, delta, scans)
+                   clock, solver_name, delta, scans, valley, moved)
 
 
 # -- results ------------------------------------------------------------------------------------
@@ -525,7 +556,8 @@ def _settings(problem: FitProblem, solver_name: str, delta: float) -> dict[str, 
             "fresnel": o.fresnel, "ray_offset": o.ray_offset, "spp": o.spp,
             "exposure": o.exposure, "size": list(problem.size), "downsample": o.downsample,
             "seed": o.seed,
-            "patterns": o.patterns if o.spp > 1 else 1, "refits": o.refits}
+            "patterns": o.patterns if o.spp > 1 else 1, "refits": o.refits,
+            "valley_patterns": o.valley_patterns}
 
 
 def _mapping(names: tuple[str, ...], values: Any) -> types.MappingProxyType:
@@ -607,7 +639,9 @@ def _failed(problem: FitProblem, final: _Level, theta: np.ndarray, log_gain: flo
 def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.Outcome,
             theta: np.ndarray, log_gain: float, history: list[float], steps: int,
             accepted: int, clock: _Clock, solver_name: str, delta: float,
-            scans: dict[str, tuple[tuple[float, float], ...]]) -> FitResult:
+            scans: dict[str, tuple[tuple[float, float], ...]],
+            valley: _valley.Valley | None = None,
+            moved: np.ndarray | None = None) -> FitResult:
     opts = problem.options
     model = final.model
     p = len(problem.params)
@@ -645,7 +679,8 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
                             for c, val in zip(cols, vals, strict=True)) / (k * (k - 1))
                 debias = terms * res.scale  # ∂/∂v, like jac_v
         unc = _stats.uncertainty(problem.params, problem.free_gain, v, jac_v, r, groups,
-                                 variance, sens, image_norm, debias)
+                                 variance, sens, image_norm, debias,
+                                 None if valley is None else valley.extra_covariance(res.scale))
         raw = np.zeros(model.n_outputs)
         raw[res.used] = res.raw(mean_image, log_gain)
         final_cost = loss_value(raw[res.used], res.loss, res.delta)
@@ -666,8 +701,14 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
     for a, b, rho in unc.degenerate:
         given.append(f"{a} and {b} are not separately constrained (correlation {rho:+.5f}): "
                      f"the image fixes a combination of them only")
+    valley_info = None
+    if valley is not None and moved is not None:
+        valley_info = types.MappingProxyType({
+            "moved": _mapping(names, moved), "t": valley.t, "sigma_t": valley.sigma_t,
+            "curvature": valley.curvature, "profile": valley.profile,
+            "renders": valley.renders})
     if model.spp > 1:
-        given.extend(_valley_warnings(unc))
+        given.extend(_valley_warnings(unc, searched=valley is not None))
     if diagnostics is not None and diagnostics.mismatch and converged:
         given.append(diagnostics.text())
     shape = model.shape
@@ -688,16 +729,17 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
         scene=_fitted_scene(problem, theta_bar), diagnostics=diagnostics,
         scan=types.MappingProxyType(scans),
         settings=types.MappingProxyType(_settings(problem, solver_name, delta)),
-        warnings=tuple(given))
+        warnings=tuple(given), valley=valley_info)
 
 
-def _valley_warnings(unc: _stats.Uncertainty) -> list[str]:
+def _valley_warnings(unc: _stats.Uncertainty, searched: bool = False) -> list[str]:
     """Pairs of fitted parameters correlated beyond ``_stats.VALLEY`` (and not degenerate).
 
     Along such a valley the image changes so little that a pixel-sampled model's own
     staircase (edges crossing its fixed sample positions) decides where the solver stops:
     on the calibration photos of ``rtfit bench calibration``, η fitted with a sphere's
-    centre and radius moved by several standard errors with the model's seed alone.
+    centre and radius moved by several standard errors with the model's seed alone. A
+    valley search (``searched``) settles it; without one the warning says how to.
     """
     corr = unc.correlation
     names = unc.names
@@ -709,10 +751,16 @@ def _valley_warnings(unc: _stats.Uncertainty) -> list[str]:
             if "exposure" in (names[i], names[j]) or (names[i], names[j]) in seen or \
                     not (np.isfinite(rho) and abs(rho) > _stats.VALLEY):
                 continue
-            out.append(f"{names[i]} and {names[j]} are correlated {rho:+.4f}: along their "
-                       f"combination the estimate depends on the model's sample pattern and "
-                       f"on the start by more than the error bars say; fit with refits=4 "
-                       f"(--refits 4) to measure the pattern's share, or fix one of them")
+            head = f"{names[i]} and {names[j]} are correlated {rho:+.4f}: "
+            if searched:
+                out.append(head + "the image fixes their combination far better than "
+                           "either; a valley search settled it, and the error bars include "
+                           "the width of its profile")
+            else:
+                out.append(head + "along their combination the estimate depends on the "
+                           "model's sample pattern and on the start by more than the error "
+                           "bars say; fit with valley_patterns=16 (--valley-patterns 16) or "
+                           "refits=4 (--refits 4), or fix one of them")
     return out
 
 

@@ -112,7 +112,8 @@ def _sandwich(jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
 def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
                 jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
                 pattern_variance: np.ndarray | None, sensitivity: np.ndarray,
-                image_norm: float, debias: np.ndarray | None = None) -> Uncertainty:
+                image_norm: float, debias: np.ndarray | None = None,
+                extra: np.ndarray | None = None) -> Uncertainty:
     """The covariance at v̂ (see the module docstring).
 
     Args:
@@ -164,6 +165,10 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
         noise_k = bread @ (dk.T @ dk) @ bread
         model_k = model_k + noise_k
         total_k = total_k + noise_k
+    if extra is not None:
+        ek = extra[np.ix_(keep, keep)]
+        model_k = model_k + ek
+        total_k = total_k + ek
     # to physical units: dθ/du for the parameters, d(gain)/d(log gain) = gain
     chain = np.ones(q)
     chain[:p] = derivative(v[:p], params)

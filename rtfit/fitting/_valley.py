@@ -1,0 +1,194 @@
+"""The valley search: the weakest direction of a fit settled by a many-pattern loss.
+
+Where fitted parameters are strongly correlated (η, a sphere's distance and radius),
+the image changes so little along their valley that a pixel-sampled model's staircase
+— edges crossing its fixed sample positions — decides where Levenberg–Marquardt stops:
+on issue 10's calibration photos anywhere within tens of standard errors. The FD
+Jacobian, whose steps move edges by half a pixel, also misjudges the valley: its
+weakest column is the small remainder of large ones.
+
+So after the polish, with the Jacobian J = UΣVᵀ at its end point ŷ, the search walks
+the weakest direction v (the last column of V, in units of the standard error σ/σ_min
+that J gives it) and measures the *profile* there: at each t the strong directions are
+re-solved (``CORRECTIONS`` Gauss–Newton steps with J's strong part, on the polish's own
+patterns), and the loss is evaluated with ``patterns`` sample patterns of their own
+(seeds ``seed + JUDGE_SEED`` …, disjoint from the polish's, so that its staircase does
+not pull the judge), the strong part of the residual projected out and the patterns'
+spread debiased (:meth:`Residual._loss`). Points ``SPACING`` apart are added on the
+lower side until the lowest point is inside; a least-squares parabola through the points
+within ``WINDOW`` spacings of it gives the estimate (its vertex) and two error terms
+that J does not know: the profile's own curvature (its width, 1/curvature in units of
+J's variance), and the vertex's scatter from the points' deviations about it (the
+judge's own staircase).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtfit.fitting._model import pattern_seed
+from rtfit.fitting._residual import Residual
+from rtfit.fitting._solve import Outcome
+
+# a fit searches its weakest direction when a pair of fitted parameters correlates beyond
+# this (issue 10's table: η with a sphere's radius at 0.986 stopped 4 standard errors off)
+CORRELATION = 0.95
+SPACING = 4.0  # between profile points, in standard errors that J gives the direction
+WINDOW = 3  # points within this many spacings of the lowest one shape the parabola
+CORRECTIONS = 2
+MAX_POINTS = 24
+RISE = 8.0  # loss / σ² the parabola should rise across the points it is fitted to
+MAX_REACH = 40.0
+JUDGE_SEED = 100  # the judge's patterns: seeds seed + 100 …; refits are 1000 apart
+
+
+@dataclass(frozen=True)
+class Valley:
+    """What the valley search found.
+
+    Attributes:
+        y: the new point (the polish's coordinates).
+        t: how far along the weakest direction it lies from the polish's end point, in
+            standard errors that the Jacobian gives that direction.
+        sigma_t: the vertex's own scatter (same units).
+        curvature: the profile's curvature (1: as the Jacobian predicts).
+        profile: ``(t, loss / σ²)`` of every point measured.
+        direction: one unit of t in the polish's coordinates.
+        renders: renders the search made.
+    """
+
+    y: np.ndarray
+    t: float
+    sigma_t: float
+    curvature: float
+    profile: tuple[tuple[float, float], ...]
+    direction: np.ndarray
+    renders: int
+
+    def extra_covariance(self, scale: np.ndarray) -> np.ndarray:
+        """Covariance (in the preconditioned problem's v = y/scale) to add to the
+        Jacobian's: the profile's width beyond the one unit of t that J gives the
+        direction, and the vertex's scatter."""
+        d = self.direction / scale
+        var = max(1.0 / self.curvature, 1.0) - 1.0 + self.sigma_t ** 2
+        return var * np.outer(d, d)
+
+
+def correlated(jac: np.ndarray, p: int, limit: float = CORRELATION) -> bool:
+    """Whether two of the fitted parameters (jac's first p columns) correlate beyond
+    ``limit`` in (JᵀJ)⁻¹."""
+    if p < 2:
+        return False
+    try:
+        cov = np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        return False
+    d = np.sqrt(np.abs(np.diag(cov)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = np.abs(cov / np.outer(d, d))[:p, :p] - np.eye(p)
+    return bool(np.nanmax(corr) > limit)
+
+
+def judge_model(model, patterns: int):  # noqa: ANN001, ANN201
+    """The model with ``patterns`` sample patterns of the valley search's own."""
+    return model.with_patterns(patterns).with_seed(pattern_seed(model.seed + JUDGE_SEED))
+
+
+def search(res: Residual, judge: Residual, outcome: Outcome) -> Valley | None:
+    """The valley search from the polish's end point (see the module docstring); None
+    when there is no valley, or its profile has no minimum within ``MAX_POINTS``."""
+    jac, at = outcome.jacobian, outcome.at
+    if jac is None or at is None or not correlated(jac, res.p):
+        return None
+    u_mat, s, vt = np.linalg.svd(jac, full_matrices=False)
+    if not (s[-1] > 0 and np.all(np.isfinite(s))):
+        return None
+    strong, s_strong, v_strong = u_mat[:, :-1], s[:-1], vt[:-1].T
+    s2 = at.sigma2()
+    if not s2 > 0:
+        return None
+    unit = math.sqrt(s2) / s[-1] * vt[-1]
+    y0 = outcome.y
+    renders0 = judge.model.renders + res.model.renders
+    seen: dict[float, tuple[float, np.ndarray]] = {}
+
+    def point(t: float) -> None:
+        y = y0 + t * unit
+        for _ in range(CORRECTIONS):
+            out = res._patterns(y, jacobians=False)
+            if out is None:
+                seen[t] = (math.nan, y)
+                return
+            y = y - v_strong @ ((strong.T @ np.mean(out[0], axis=0)) / s_strong)
+        out = judge._patterns(y, jacobians=False)
+        if out is None:
+            seen[t] = (math.nan, y)
+            return
+        projected = [v - strong @ (strong.T @ v) for v in out[0]]
+        mean = np.mean(out[0], axis=0)
+        seen[t] = (Residual._loss(projected) / s2,
+                   y - v_strong @ ((strong.T @ mean) / s_strong))
+
+    for k in range(-2, 3):
+        point(k * SPACING)
+    window = WINDOW * SPACING
+    while len(seen) <= MAX_POINTS:
+        ts = np.array(sorted(seen))
+        ls = np.array([seen[t][0] for t in ts])
+        if not np.all(np.isfinite(ls)):
+            return None
+        lo, hi = float(ts[0]), float(ts[-1])
+        i = int(np.argmin(ls))
+        if i == 0:
+            point(lo - SPACING)
+            continue
+        if i == ts.size - 1:
+            point(hi + SPACING)
+            continue
+        centre = float(ts[i])
+        near = np.abs(ts - centre) <= window
+        fit = _parabola(ts[near] - centre, ls[near])
+        if fit is None or not lo <= centre + fit[0] <= hi:
+            # a dip of the judge's staircase, or a minimum beyond the points: look on
+            # both sides
+            point(lo - SPACING)
+            point(hi + SPACING)
+            continue
+        vertex, var, curvature = centre + fit[0], fit[1], fit[2]
+        # the parabola is judged where it rises RISE above its vertex: a flat profile
+        # needs points further out than the judge's staircase noise
+        reach = min(math.sqrt(2 * RISE / curvature), MAX_REACH)
+        if reach <= window + 1e-9:
+            break
+        window = reach
+        if vertex - reach < lo:
+            point(lo - SPACING)
+        if vertex + reach > hi:
+            point(hi + SPACING)
+    else:
+        return None
+    point(vertex)
+    if not math.isfinite(seen[vertex][0]):
+        return None
+    return Valley(seen[vertex][1], float(vertex), math.sqrt(var), float(curvature),
+                  tuple((float(t), float(seen[t][0])) for t in sorted(seen)), unit,
+                  judge.model.renders + res.model.renders - renders0)
+
+
+def _parabola(t: np.ndarray, loss: np.ndarray) -> tuple[float, float, float] | None:
+    """The vertex of the least-squares parabola through (t, loss), the vertex's variance
+    from the points' scatter about it, and the curvature; None unless it opens upwards."""
+    if t.size < 4:
+        return None
+    x = np.stack([t * t, t, np.ones_like(t)], axis=1)
+    coef, *_ = np.linalg.lstsq(x, loss, rcond=None)
+    a, b, _ = coef
+    if not a > 0:
+        return None
+    rest = loss - x @ coef
+    cov = float(rest @ rest) / max(t.size - 3, 1) * np.linalg.inv(x.T @ x)
+    g = np.array([b / (2 * a * a), -1 / (2 * a), 0.0])
+    return float(-b / (2 * a)), float(g @ cov @ g), float(2 * a)
