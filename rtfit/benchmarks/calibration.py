@@ -18,8 +18,10 @@ JPEG.
 * **table** — issue 10's table redone: the scene file wrong by the sphere 1 % of its
   radius to the side, 2 % nearer the camera, or its radius 1 % too large, fitted with
   ``glass.eta``, ``sphere0.center``, ``sphere0.radius`` and a free exposure
-  (``ray_offset="mitsuba"``), once as it is and once with ``refits=REFITS`` (the mean of
-  REFITS + 1 fits with other sample patterns, their spread in the error bars).
+  (``ray_offset="mitsuba"``): as it is (the fit ends with a valley search, η, distance
+  and radius correlating beyond 0.95), with ``refits=REFITS`` (the mean of REFITS + 1
+  fits with other sample patterns, their spread in the error bars), with the model seeds
+  ``OTHER_SEEDS``, and without the valley search (``valley_patterns=0``).
 
 Results: ``calibration.json`` (every fit: estimate, error bar and its parts, status,
 renders, seconds) and ``calibration.png``; :func:`summary` is section 8 of ``RESULTS.md``.
@@ -52,6 +54,7 @@ TABLE_ETA = 1.5046
 VARIANTS = ((0.8, 0), (0.6, 1), (1.0, 2), (0.8, 3), (0.6, 4))  # (exposure, noise seed)
 NOISE = 0.01
 REFITS = 3
+OTHER_SEEDS = [1, 2]  # the table again with these model seeds
 TABLE_ROWS = ("none", "sphere 1 % of its radius to the side",
               "sphere 2 % of its radius nearer the camera", "radius 1 % too large")
 
@@ -100,11 +103,13 @@ def _row(result: Any, truth: float, **extra: Any) -> dict[str, Any]:
             "converged": result.converged, "exposure": result.exposure,
             "renders": result.renders, "seconds": result.seconds,
             "rms": result.rms, "estimates": dict(result.estimates),
-            "stderrs": dict(result.stderr), **extra}
+            "stderrs": dict(result.stderr),
+            "valley_moved_eta": None if result.valley is None
+            else result.valley["moved"]["glass.eta"], **extra}
 
 
 def _fit(scene: Any, photo: pathlib.Path, params: list[str], ray_offset: str,
-         refits: int = 0) -> Any:
+         **options: Any) -> Any:
     import warnings
 
     import rtfit
@@ -112,7 +117,7 @@ def _fit(scene: Any, photo: pathlib.Path, params: list[str], ray_offset: str,
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return rtfit.fit(scene, photo, params, exposure="free", fresnel="exact",
-                         ray_offset=ray_offset, refits=refits, throw=False)
+                         ray_offset=ray_offset, throw=False, **options)
 
 
 def _coverage(fits: list[dict[str, Any]]) -> dict[str, Any]:
@@ -143,6 +148,8 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     fits_relative: list[dict[str, Any]] = []
     table: dict[str, Any] = {}
     refitted: dict[str, Any] = {}
+    searchless: dict[str, Any] = {}
+    seeded: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp_dir = pathlib.Path(tmp)
         stock_seconds = 0.0
@@ -173,6 +180,11 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
                            for row in r.correlation]})
             r = _fit(scenes[name], path, joint, "mitsuba", refits=1 if quick else REFITS)
             refitted[name] = _row(r, TABLE_ETA, refits=[dict(f) for f in r.refits])
+            r = _fit(scenes[name], path, joint, "mitsuba", valley_patterns=0)
+            searchless[name] = _row(r, TABLE_ETA)
+            for seed in () if quick else OTHER_SEEDS:
+                r = _fit(scenes[name], path, joint, "mitsuba", seed=seed)
+                seeded.append(_row(r, TABLE_ETA, row=name, seed=seed))
     data["coverage"] = _coverage(fits) | {"ray_offset": "mitsuba"}
     data["coverage_relative"] = _coverage(fits_relative) | {"ray_offset": "relative"}
     data["table"] = {"rows": table, "params": ["glass.eta", "sphere0.center",
@@ -183,7 +195,10 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
                      "refits_eta_within_1e-3": all(abs(t["error"]) < 1e-3
                                                    for t in refitted.values()),
                      "refits_truth_within_2se": all(t["within_2se"]
-                                                    for t in refitted.values())}
+                                                    for t in refitted.values()),
+                     "rows_without_valley_search": searchless,
+                     "other_seeds": OTHER_SEEDS if not quick else [],
+                     "rows_other_seeds": seeded}
     return record(out_dir, "calibration", data, _chart)
 
 
@@ -206,6 +221,11 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
     errs = [rows[n]["error"] for n in names]
     ses = [2 * rows[n]["stderr"] for n in names]
     b.errorbar(range(len(names)), errs, yerr=ses, fmt="o", capsize=4, label="one fit")
+    plain = data["table"].get("rows_without_valley_search")
+    if plain:
+        b.errorbar([i - 0.15 for i in range(len(names))], [plain[n]["error"] for n in names],
+                   yerr=[2 * plain[n]["stderr"] for n in names], fmt="x", capsize=4,
+                   color="0.5", label="one fit, no valley search")
     more = data["table"].get("rows_refits")
     if more:
         b.errorbar([i + 0.15 for i in range(len(names))], [more[n]["error"] for n in names],
@@ -245,12 +265,30 @@ def summary(data: dict[str, Any]) -> str:
     other = data.get("coverage_relative")
     if other:
         eta_rows += _by_eta(other)
-    table_rows = [[name, "—", f"{r['estimate']:.5f}", r["error"], r["stderr"],
-                   r["error_in_se"], r["status"], r["seconds"]]
-                  for name, r in tab["rows"].items()]
-    for name, r in tab.get("rows_refits", {}).items():
-        table_rows.append([name, str(tab["refits"]), f"{r['estimate']:.5f}", r["error"],
-                           r["stderr"], r["error_in_se"], r["status"], r["seconds"]])
+    def line(name: str, how: str, r: dict[str, Any]) -> list[Any]:
+        return [name, how, f"{r['estimate']:.5f}", r["error"], r["stderr"], r["error_in_se"],
+                r["valley_moved_eta"], r["status"], r["seconds"]]
+
+    table_rows = [line(name, "one fit", r) for name, r in tab["rows"].items()]
+    table_rows += [line(name, f"refits={tab['refits']}", r)
+                   for name, r in tab.get("rows_refits", {}).items()]
+    table_rows += [line(r["row"], f"seed {r['seed']}", r)
+                   for r in tab.get("rows_other_seeds", [])]
+    table_rows += [line(name, "no valley search", r)
+                   for name, r in tab.get("rows_without_valley_search", {}).items()]
+    seeded = list(tab["rows"].values()) + list(tab.get("rows_other_seeds", []))
+    seeds_text = ""
+    if tab.get("rows_other_seeds"):
+        seeds_text = (f" Over the model seeds 0, {', '.join(map(str, tab['other_seeds']))} "
+                      f"({len(seeded)} fits): η within 1e-3 in "
+                      f"{sum(abs(r['error']) < 1e-3 for r in seeded)}, the truth within 2 SE "
+                      f"in {sum(r['within_2se'] for r in seeded)}.")
+    plain = tab.get("rows_without_valley_search")
+    if plain:
+        seeds_text += (f" Without the valley search (`valley_patterns=0`): η within 1e-3 in "
+                       f"{sum(abs(r['error']) < 1e-3 for r in plain.values())} of "
+                       f"{len(plain)} rows, the truth within 2 SE in "
+                       f"{sum(r['within_2se'] for r in plain.values())}.")
     w, h = data["size"]
     return "\n".join([
         "## 8. Calibration of the error bars",
@@ -278,8 +316,9 @@ def summary(data: dict[str, Any]) -> str:
         + (f" With `refits={tab['refits']}` (the mean of {tab['refits'] + 1} fits with "
            f"other sample patterns, their spread in the error bars): η within 1e-3 "
            f"{fmt(tab['refits_eta_within_1e-3'])}, the truth within 2 SE "
-           f"{fmt(tab['refits_truth_within_2se'])}." if "rows_refits" in tab else ""),
+           f"{fmt(tab['refits_truth_within_2se'])}." if "rows_refits" in tab else "")
+        + seeds_text,
         "",
-        table(["scene file", "refits", "fitted η", "error", "reported SE", "error / SE",
-               "status", "seconds"], table_rows),
+        table(["scene file", "fit", "fitted η", "error", "reported SE", "error / SE",
+               "valley search moved η", "status", "seconds"], table_rows),
     ])

@@ -33,7 +33,8 @@ The pieces, for custom workflows:
 
 How the error bars are made (noise, correlated residuals, the model's own sampling
 error) is described in :mod:`rtfit.fitting._stats`; when the solver counts as
-converged in :mod:`rtfit.fitting._solve`; how a mismatch is recognised in
+converged in :mod:`rtfit.fitting._solve`; how a valley of strongly correlated
+parameters is settled in :mod:`rtfit.fitting._valley`; how a mismatch is recognised in
 :mod:`rtfit.fitting._diagnose`. Measured accuracy, coverage of the error bars,
 basins of convergence and speed are recorded by ``rtfit bench fitting`` and
 ``rtfit bench calibration`` in ``reference/bench/fitting.json`` and

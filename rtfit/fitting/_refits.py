@@ -70,7 +70,8 @@ def _usable(result: FitResult) -> bool:
 
 def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -> FitResult:
     """The mean of fits that differ only in their sample patterns (see the module
-    docstring); render, residual, diagnostics and costs are the first fit's."""
+    docstring); render, residual, diagnostics, costs and the valley search's report are
+    the first fit's."""
     from rtfit.fitting._params import scene_values
 
     first = results[0]

@@ -22,9 +22,11 @@ class FitStep:
     """What the ``progress`` callback of :func:`rtfit.fit` receives after each solver step.
 
     Attributes:
-        stage: ``"coarse"`` or ``"final"`` (the resolution being fitted) or ``"scan"``.
+        stage: ``"coarse"`` or ``"final"`` (the search at that resolution), ``"polish"``,
+            ``"refine"`` or ``"valley"`` (a point of the valley search's profile).
         step: the step number within the stage (1, 2, …).
-        cost: the loss at the last accepted point.
+        cost: the loss at the last accepted point (the valley search: the profile's loss
+            at the point, the strong directions' part projected out).
         values: ``name -> value`` at the last accepted point.
         exposure: the gain there (None when the exposure is fixed).
         accepted: whether this step moved to a new point.

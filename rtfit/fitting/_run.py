@@ -18,6 +18,10 @@
   ``MAX_PATTERNS``). A pixel-centre model (1 spp) keeps the search's answer. A target
   without noise fitted by a one-pattern model (a render made with the model's samples)
   is *refined* instead: FD steps shrink until the render matches to the staircase.
+* **Valley search.** When two fitted parameters correlate beyond 0.95, the polish's
+  end point is only where its patterns' staircase held it along their valley: the
+  weakest direction is settled by its profile under a many-pattern loss
+  (:mod:`rtfit.fitting._valley`), whose width joins the error bars.
 * **Error bars** (:mod:`rtfit.fitting._stats`) and **diagnostics**
   (:mod:`rtfit.fitting._diagnose`) at the final level.
 """
@@ -180,17 +184,11 @@ def _solve_level(level: _Level, theta: np.ndarray, log_gain: float, solver: Any,
                  ) -> tuple[_solve.Outcome, Residual, np.ndarray, float]:
     with clock.phase("solver"):
         res = level.residual.preconditioned(theta, log_gain)
-        names = [q.name for q in problem.params]
 
         def report(step: _solve.Step) -> None:
-            if progress is None:
-                return
-            t, g = res.split(step.y)
-            progress(FitStep(name or level.name, step.step, step.loss,
-                             types.MappingProxyType(dict(zip(names, map(float, t),
-                                                             strict=True))),
-                             math.exp(g) if problem.free_gain else None, step.accepted,
-                             time.perf_counter() - clock.start, clock.renders()))
+            if progress is not None:
+                progress(_fit_step(problem, res, clock, name or level.name, step.step,
+                                   step.loss, step.y, step.accepted))
 
         floor = (2.0**-23 * float(np.sqrt(np.mean(level.residual.target ** 2)))) ** 2
 
@@ -205,6 +203,15 @@ def _solve_level(level: _Level, theta: np.ndarray, log_gain: float, solver: Any,
                                on_step=report)
         theta, log_gain = res.split(outcome.y)
     return outcome, res, theta, log_gain
+
+
+def _fit_step(problem: FitProblem, res: Residual, clock: _Clock, stage: str, step: int,
+              loss: float, y: np.ndarray, accepted: bool) -> FitStep:
+    t, g = res.split(y)
+    return FitStep(stage, step, loss, types.MappingProxyType(
+        {q.name: float(v) for q, v in zip(problem.params, t, strict=True)}),
+        math.exp(g) if problem.free_gain else None, accepted,
+        time.perf_counter() - clock.start, clock.renders())
 
 
 def _rotated(level: _Level, res: Residual, outcome: _solve.Outcome, clock: _Clock,
@@ -529,7 +536,11 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
         with clock.phase("solver"):
             judge = _valley.judge_model(final.model, opts.valley_patterns)
             clock.models.append(judge)
-            valley = _valley.search(res, res.with_model(judge), outcome)
+            def on_point(k: int, loss: float, y: np.ndarray) -> None:
+                if progress is not None:
+                    progress(_fit_step(problem, res, clock, "valley", k, loss, y, False))
+
+            valley = _valley.search(res, res.with_model(judge), outcome, on_point)
             if valley is not None:
                 moved = res.split(valley.y)[0] - theta
                 outcome = _after_valley(outcome, valley, res.linearize(valley.y), problem,

@@ -570,6 +570,11 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
             return g, g, dec
         return g, here.move2(step) <= tolerances.stol * s2, dec
 
+    def settled(dec: float, g_ok: bool) -> bool:
+        """A minimum on a staircase: reached by an accepted step and within √ctol of the
+        model's minimum, or passing the gradient test."""
+        return (accepted > 0 and dec * dec <= tolerances.ctol) or g_ok
+
     state = start(y)
     steps = accepted = accepted_since_start = rejections = 0
     best = (here.loss, y, here)
@@ -618,7 +623,7 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
                 here.loss > best[0] + tolerances.rise * here.sigma2(floor):
             y, here = best[1], best[2]
             g_ok, _, dec = tests(None)
-            if (accepted > 0 and dec * dec <= tolerances.ctol) or g_ok:
+            if settled(dec, g_ok):
                 status = "converged"
                 reason = (f"the loss no longer falls, {dec:.2g} standard errors from the "
                           f"minimum of the solver's model")
@@ -644,7 +649,7 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
                 accepted_since_start = rejections = 0
                 state = start(y)
                 continue
-            if (accepted > 0 and dec * dec <= tolerances.ctol) or g_ok:
+            if settled(dec, g_ok):
                 status = "converged"
                 reason = (f"no smaller step lowers the loss, {dec:.2g} standard errors from "
                           f"the minimum of the solver's model")

@@ -3,28 +3,31 @@
 Where fitted parameters are strongly correlated (η, a sphere's distance and radius),
 the image changes so little along their valley that a pixel-sampled model's staircase
 — edges crossing its fixed sample positions — decides where Levenberg–Marquardt stops:
-on issue 10's calibration photos anywhere within tens of standard errors. The FD
-Jacobian, whose steps move edges by half a pixel, also misjudges the valley: its
-weakest column is the small remainder of large ones.
+on issue 10's calibration photo up to 30 standard errors along it, by the model's seed
+and by the start. The FD Jacobian, whose steps move edges by half a pixel, misjudges
+the valley too: its weakest column is the small remainder of large ones, and the
+profile measured along it is 2–7 times flatter than the Jacobian says.
 
-So after the polish, with the Jacobian J = UΣVᵀ at its end point ŷ, the search walks
-the weakest direction v (the last column of V, in units of the standard error σ/σ_min
-that J gives it) and measures the *profile* there: at each t the strong directions are
-re-solved (``CORRECTIONS`` Gauss–Newton steps with J's strong part, on the polish's own
-patterns), and the loss is evaluated with ``patterns`` sample patterns of their own
-(seeds ``seed + JUDGE_SEED`` …, disjoint from the polish's, so that its staircase does
-not pull the judge), the strong part of the residual projected out and the patterns'
-spread debiased (:meth:`Residual._loss`). Points ``SPACING`` apart are added on the
-lower side until the lowest point is inside; a least-squares parabola through the points
-within ``WINDOW`` spacings of it gives the estimate (its vertex) and two error terms
-that J does not know: the profile's own curvature (its width, 1/curvature in units of
-J's variance), and the vertex's scatter from the points' deviations about it (the
-judge's own staircase).
+So after the polish, with the Jacobian J = UΣVᵀ at its end point, the search walks the
+weakest direction (the last column of V, in units t of the standard error that J gives
+it) and measures the *profile* there: at each t the other directions are re-solved
+(``CORRECTIONS`` Gauss–Newton steps with J's strong part, on the polish's patterns),
+and the loss is judged with ``valley_patterns`` sample patterns of its own (seeds from
+``seed + JUDGE_SEED``, disjoint from the polish's, whose staircase would otherwise pull
+the judge back to where the polish stopped), the strong part of the residual projected
+out and the patterns' spread debiased (:meth:`Residual._loss`). Points ``SPACING``
+apart are added on the lower side until the lowest one is inside, and further out
+until the points reach ``RISE`` above the vertex. The least-squares parabola through
+them gives the estimate (its vertex) and two error terms J does not know: the
+profile's width (1/curvature, in units of J's variance along the direction) and the
+vertex's scatter from the points' deviations about the parabola (the judge's own
+staircase). Both join the error bars (:meth:`Valley.extra_covariance`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,9 +100,11 @@ def judge_model(model, patterns: int):  # noqa: ANN001, ANN201
     return model.with_patterns(patterns).with_seed(pattern_seed(model.seed + JUDGE_SEED))
 
 
-def search(res: Residual, judge: Residual, outcome: Outcome) -> Valley | None:
+def search(res: Residual, judge: Residual, outcome: Outcome,
+           on_point: Callable[[int, float, np.ndarray], None] | None = None) -> Valley | None:
     """The valley search from the polish's end point (see the module docstring); None
-    when there is no valley, or its profile has no minimum within ``MAX_POINTS``."""
+    when there is no valley, or its profile has no minimum within ``MAX_POINTS``.
+    ``on_point(k, loss, y)`` is called after each point of the profile."""
     jac, at = outcome.jacobian, outcome.at
     if jac is None or at is None or not correlated(jac, res.p):
         return None
@@ -131,6 +136,8 @@ def search(res: Residual, judge: Residual, outcome: Outcome) -> Valley | None:
         mean = np.mean(out[0], axis=0)
         seen[t] = (Residual._loss(projected) / s2,
                    y - v_strong @ ((strong.T @ mean) / s_strong))
+        if on_point is not None:
+            on_point(len(seen), seen[t][0] * s2, seen[t][1])
 
     for k in range(-2, 3):
         point(k * SPACING)
