@@ -45,6 +45,7 @@ CORRECTIONS = 2
 MAX_POINTS = 24
 RISE = 8.0  # loss / σ² the parabola should rise across the points it is fitted to
 MAX_REACH = 40.0
+REFINEMENTS = 4  # points added between the others while the vertex is uncertain
 JUDGE_SEED = 100  # the judge's patterns: seeds seed + 100 …; refits are 1000 apart
 
 
@@ -177,6 +178,26 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
             point(hi + SPACING)
     else:
         return None
+    # a vertex known to worse than half a spacing: points in between, nearest it first
+    half = SPACING / 2
+    for _ in range(REFINEMENTS):
+        if var <= (half / 2) ** 2 or len(seen) >= MAX_POINTS:
+            break
+        below = math.floor(vertex / half) * half
+        for t in (below, below + half, below - half, below + 2 * half):
+            if t not in seen:
+                point(t)
+                break
+        ts = np.array(sorted(seen))
+        ls = np.array([seen[t][0] for t in ts])
+        if not np.all(np.isfinite(ls)):
+            return None
+        centre = float(ts[np.argmin(ls)])
+        near = np.abs(ts - centre) <= window
+        fit = _parabola(ts[near] - centre, ls[near])
+        if fit is None or not ts[0] <= centre + fit[0] <= ts[-1]:
+            break
+        vertex, var, curvature = centre + fit[0], fit[1], fit[2]
     point(vertex)
     if not math.isfinite(seen[vertex][0]):
         return None
