@@ -180,7 +180,7 @@ def test_a_valley_of_correlated_parameters_is_named_in_the_warnings():
     from rtfit.fitting import _run, _stats
 
     def warned(rho_ab: float, rho_gain: float = 0.0, degenerate: bool = False,
-               searched: bool = False) -> list[str]:
+               searched: str = "off") -> list[str]:
         corr = np.array([[1.0, rho_ab, rho_gain], [rho_ab, 1.0, 0.0], [rho_gain, 0.0, 1.0]])
         se = np.array([3e-4, 2e-4, 1e-2])
         names = ("glass.eta", "sphere0.radius", "exposure")
@@ -192,8 +192,10 @@ def test_a_valley_of_correlated_parameters_is_named_in_the_warnings():
     (text,) = warned(0.995)
     assert "glass.eta and sphere0.radius are correlated +0.9950" in text
     assert "--valley-patterns 16" in text and "refits=4" in text
-    (text,) = warned(0.995, searched=True)
+    (text,) = warned(0.995, searched="settled")
     assert "valley search settled it" in text and "refits" not in text
+    (text,) = warned(0.995, searched="failed")
+    assert "found no minimum" in text and "refits=4" in text and "valley-patterns" not in text
     assert warned(-0.995)[0].startswith("glass.eta and sphere0.radius are correlated -0.9950")
     assert warned(0.98) == []
     assert warned(0.5, rho_gain=0.999) == []  # the exposure's own correlations are not a valley

@@ -530,12 +530,14 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
             outcome = dataclasses.replace(outcome, status=searched.status,
                                           reason=searched.reason)
     valley, moved = None, None
-    if outcome.status != "nonfinite" and opts.valley_patterns and final.model.spp > 1 \
-            and final.model.patterns > 1 and opts.jacobian == "fd":
+    searched = outcome.status != "nonfinite" and opts.valley_patterns > 0 and \
+        final.model.spp > 1 and final.model.patterns > 1 and opts.jacobian == "fd"
+    if searched:
         # (one pattern: the target was rendered with the model's own samples)
         with clock.phase("solver"):
             judge = _valley.judge_model(final.model, opts.valley_patterns)
             clock.models.append(judge)
+
             def on_point(k: int, loss: float, y: np.ndarray) -> None:
                 if progress is not None:
                     progress(_fit_step(problem, res, clock, "valley", k, loss, y, False))
@@ -555,7 +557,7 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
                        _nonfinite_message(level, problem), history, steps, accepted, clock,
                        solver_name, delta, scans)
     return _finish(problem, final, res, outcome, theta, log_gain, history, steps, accepted,
-                   clock, solver_name, delta, scans, valley, moved)
+                   clock, solver_name, delta, scans, valley, moved, searched)
 
 
 # -- results ------------------------------------------------------------------------------------
@@ -652,7 +654,7 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
             accepted: int, clock: _Clock, solver_name: str, delta: float,
             scans: dict[str, tuple[tuple[float, float], ...]],
             valley: _valley.Valley | None = None,
-            moved: np.ndarray | None = None) -> FitResult:
+            moved: np.ndarray | None = None, searched: bool = False) -> FitResult:
     opts = problem.options
     model = final.model
     p = len(problem.params)
@@ -719,7 +721,8 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
             "curvature": valley.curvature, "profile": valley.profile,
             "renders": valley.renders})
     if model.spp > 1:
-        given.extend(_valley_warnings(unc, searched=valley is not None))
+        given.extend(_valley_warnings(unc, "settled" if valley is not None else
+                                      "failed" if searched else "off"))
     if diagnostics is not None and diagnostics.mismatch and converged:
         given.append(diagnostics.text())
     shape = model.shape
@@ -743,14 +746,15 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
         warnings=tuple(given), valley=valley_info)
 
 
-def _valley_warnings(unc: _stats.Uncertainty, searched: bool = False) -> list[str]:
+def _valley_warnings(unc: _stats.Uncertainty, searched: str = "off") -> list[str]:
     """Pairs of fitted parameters correlated beyond ``_stats.VALLEY`` (and not degenerate).
 
     Along such a valley the image changes so little that a pixel-sampled model's own
     staircase (edges crossing its fixed sample positions) decides where the solver stops:
     on the calibration photos of ``rtfit bench calibration``, η fitted with a sphere's
     centre and radius moved by several standard errors with the model's seed alone. A
-    valley search (``searched``) settles it; without one the warning says how to.
+    valley search settles it (``searched``: ``"settled"``, ``"failed"`` — its profile
+    had no minimum in reach — or ``"off"``); without one the warning says what to do.
     """
     corr = unc.correlation
     names = unc.names
@@ -763,10 +767,15 @@ def _valley_warnings(unc: _stats.Uncertainty, searched: bool = False) -> list[st
                     not (np.isfinite(rho) and abs(rho) > _stats.VALLEY):
                 continue
             head = f"{names[i]} and {names[j]} are correlated {rho:+.4f}: "
-            if searched:
+            if searched == "settled":
                 out.append(head + "the image fixes their combination far better than "
                            "either; a valley search settled it, and the error bars include "
                            "the width of its profile")
+            elif searched == "failed":
+                out.append(head + "a valley search found no minimum of its profile within "
+                           "reach, so along their combination the estimate depends on the "
+                           "model's sample pattern and on the start by more than the error "
+                           "bars say; fit with refits=4 (--refits 4), or fix one of them")
             else:
                 out.append(head + "along their combination the estimate depends on the "
                            "model's sample pattern and on the start by more than the error "
