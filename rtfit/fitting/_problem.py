@@ -98,8 +98,8 @@ class FitOptions:
         valley_patterns: sample patterns of the valley search's loss (0: no search). When
             two fitted parameters correlate beyond 0.95, the fit ends with a search of
             their valley judged by that many patterns of its own, whose profile's width
-            joins the error bars (pixel-integrated models with FD Jacobians only; see
-            :mod:`rtfit.fitting._valley`).
+            joins the error bars (pixel-integrated models of more than one pattern with FD
+            Jacobians only; see :mod:`rtfit.fitting._valley`).
     """
 
     solver: Any = "lm"

@@ -484,8 +484,20 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
         """Gauss–Newton on the final level; more sample patterns while their Jacobians
         disagree by more than a standard error about the step."""
         nonlocal final
+        moved: _solve.Outcome | None = None  # the last round that accepted a step
+        accepted = 0
         while True:
             out = stage(final, theta, log_gain, polish=True)
+            accepted += out[0].accepted
+            if moved is not None and out[0].accepted == 0 and out[0].status != "nonfinite":
+                # more patterns found no better point: the last round's verdict stands, at
+                # this round's linearization of the same point
+                return (dataclasses.replace(
+                    out[0], status=moved.status, accepted=accepted,
+                    reason=f"{moved.reason}; with {final.model.patterns} sample patterns no "
+                           f"step lowers the loss further"), *out[1:])
+            if out[0].accepted:
+                moved = out[0]
             if out[0].status == "nonfinite" or final.model.patterns >= MAX_PATTERNS \
                     or final.model.patterns < 2 or (out[0].status == "stalled"
                                                     and out[0].accepted == 0):
