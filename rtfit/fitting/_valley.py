@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtfit.fitting._model import pattern_seed
+from rtfit.fitting._model import RenderModel, pattern_seed
 from rtfit.fitting._residual import Residual
 from rtfit.fitting._solve import Outcome
 
@@ -96,7 +96,7 @@ def correlated(jac: np.ndarray, p: int, limit: float = CORRELATION) -> bool:
     return bool(np.nanmax(corr) > limit)
 
 
-def judge_model(model, patterns: int):  # noqa: ANN001, ANN201
+def judge_model(model: RenderModel, patterns: int) -> RenderModel:
     """The model with ``patterns`` sample patterns of the valley search's own."""
     return model.with_patterns(patterns).with_seed(pattern_seed(model.seed + JUDGE_SEED))
 
