@@ -20,8 +20,10 @@ through the fit, (JᵀJ)⁻¹ Jᵀ diag(v/P) J (JᵀJ)⁻¹ is the covariance th
 to the model's sampling. The fit removes the bias that this variance would add to the
 loss (:meth:`rtfit.fitting._residual.Residual._loss`) with a correction estimated from
 the same patterns; that correction's own noise, value by value, is added to both the
-model's share and the total. Standard errors are carried to physical units through the
-reparameterisation's derivative.
+model's share and the total. After a valley search, the width of its measured profile
+and the scatter of its vertex, which J does not know, join both as well
+(:mod:`rtfit.fitting._valley`). Standard errors are carried to physical units through
+the reparameterisation's derivative.
 
 Identifiability: a parameter whose FD step changes the render by less than a few
 float32 rounding steps is *unconstrained*; two parameters whose columns of J are
@@ -129,6 +131,9 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
         debias: per value, its term of the patterns' spread correction of the gradient
             (n × q); that correction is itself estimated from the patterns, and its noise
             joins the model's share.
+        extra: covariance (v coordinates, q × q) the model owes beyond what J says: the
+            valley search's (:meth:`rtfit.fitting._valley.Valley.extra_covariance`); it
+            joins the model's share and the total.
     """
     p = len(params)
     q = p + (1 if free_gain else 0)
