@@ -556,10 +556,10 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
 
             valley = _valley.search(res, res.with_model(judge), outcome, on_point)
             if valley is not None:
-                moved = res.split(valley.y)[0] - theta
+                found, log_gain = res.split(valley.y)
+                moved, theta = found - theta, found
                 outcome = _after_valley(outcome, valley, res.linearize(valley.y), problem,
                                         moved)
-                theta, log_gain = res.split(valley.y)
     if outcome.status == "converged" and opts.jacobian == "ad":
         outcome = _verify_ad(final, res, outcome, clock)
     steps, accepted = counts

@@ -121,6 +121,10 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
     renders0 = judge.model.renders + res.model.renders
     seen: dict[float, tuple[float, np.ndarray]] = {}
 
+    def strong_step(values: list[np.ndarray]) -> np.ndarray:
+        """The Gauss–Newton step of the strong directions for these patterns' residuals."""
+        return -v_strong @ ((strong.T @ np.mean(values, axis=0)) / s_strong)
+
     def point(t: float) -> None:
         y = y0 + t * unit
         for _ in range(CORRECTIONS):
@@ -128,15 +132,13 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
             if out is None:
                 seen[t] = (math.nan, y)
                 return
-            y = y - v_strong @ ((strong.T @ np.mean(out[0], axis=0)) / s_strong)
+            y = y + strong_step(out[0])
         out = judge._patterns(y, jacobians=False)
         if out is None:
             seen[t] = (math.nan, y)
             return
         projected = [v - strong @ (strong.T @ v) for v in out[0]]
-        mean = np.mean(out[0], axis=0)
-        seen[t] = (Residual._loss(projected) / s2,
-                   y - v_strong @ ((strong.T @ mean) / s_strong))
+        seen[t] = (Residual._loss(projected) / s2, y + strong_step(out[0]))
         if on_point is not None:
             on_point(len(seen), seen[t][0] * s2, seen[t][1])
 
@@ -144,28 +146,24 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         point(k * SPACING)
     window = WINDOW * SPACING
     while len(seen) <= MAX_POINTS:
-        ts = np.array(sorted(seen))
-        ls = np.array([seen[t][0] for t in ts])
-        if not np.all(np.isfinite(ls)):
+        found = _around_lowest(seen, window)
+        if found is None:
             return None
+        ts, i, fit = found
         lo, hi = float(ts[0]), float(ts[-1])
-        i = int(np.argmin(ls))
         if i == 0:
             point(lo - SPACING)
             continue
         if i == ts.size - 1:
             point(hi + SPACING)
             continue
-        centre = float(ts[i])
-        near = np.abs(ts - centre) <= window
-        fit = _parabola(ts[near] - centre, ls[near])
-        if fit is None or not lo <= centre + fit[0] <= hi:
+        if fit is None or not lo <= fit[0] <= hi:
             # a dip of the judge's staircase, or a minimum beyond the points: look on
             # both sides
             point(lo - SPACING)
             point(hi + SPACING)
             continue
-        vertex, var, curvature = centre + fit[0], fit[1], fit[2]
+        vertex, var, curvature = fit
         # the parabola is judged where it rises RISE above its vertex: a flat profile
         # needs points further out than the judge's staircase noise
         reach = min(math.sqrt(2 * RISE / curvature), MAX_REACH)
@@ -188,22 +186,35 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
             if t not in seen:
                 point(t)
                 break
-        ts = np.array(sorted(seen))
-        ls = np.array([seen[t][0] for t in ts])
-        if not np.all(np.isfinite(ls)):
+        found = _around_lowest(seen, window)
+        if found is None:
             return None
-        centre = float(ts[np.argmin(ls)])
-        near = np.abs(ts - centre) <= window
-        fit = _parabola(ts[near] - centre, ls[near])
-        if fit is None or not ts[0] <= centre + fit[0] <= ts[-1]:
+        ts, _, fit = found
+        if fit is None or not ts[0] <= fit[0] <= ts[-1]:
             break
-        vertex, var, curvature = centre + fit[0], fit[1], fit[2]
+        vertex, var, curvature = fit
     point(vertex)
     if not math.isfinite(seen[vertex][0]):
         return None
     return Valley(seen[vertex][1], float(vertex), math.sqrt(var), float(curvature),
                   tuple((float(t), float(seen[t][0])) for t in sorted(seen)), unit,
                   judge.model.renders + res.model.renders - renders0)
+
+
+def _around_lowest(seen: dict[float, tuple[float, np.ndarray]], window: float
+                   ) -> tuple[np.ndarray, int, tuple[float, float, float] | None] | None:
+    """The profile's points t in order, the lowest one's index, and :func:`_parabola`
+    through the points within ``window`` of it (its vertex as a t); None when a point
+    failed to render."""
+    ts = np.array(sorted(seen))
+    ls = np.array([seen[t][0] for t in ts])
+    if not np.all(np.isfinite(ls)):
+        return None
+    i = int(np.argmin(ls))
+    centre = float(ts[i])
+    near = np.abs(ts - centre) <= window
+    fit = _parabola(ts[near] - centre, ls[near])
+    return ts, i, None if fit is None else (centre + fit[0], fit[1], fit[2])
 
 
 def _parabola(t: np.ndarray, loss: np.ndarray) -> tuple[float, float, float] | None:
