@@ -4,20 +4,8 @@ Each sub-command lives in ``rtfit/commands/NAME.py`` with ``register(subparsers)
 that adds its parser and sets ``func(args) -> int``; heavy imports happen inside
 ``func``. A command module that cannot be imported is an error, never skipped.
 
-Exit status (every command):
-
-===  ========================================================================
-0    success
-1    bad input or a file that cannot be read or written; one line on standard
-     error: ``FILE:LINE:COLUMN: message`` for a malformed .cfg, otherwise
-     ``rtfit CMD: error: message`` (argument errors included)
-3    the work ran but its result failed: the fit did not converge or left a
-     parameter unconstrained; the comparison found an unexpected difference
-130  interrupted (SIGINT, Ctrl-C): ``rtfit CMD: interrupted``
-141  standard output was closed by its reader (``rtfit check … | head -1``);
-     nothing is printed
-143  terminated (SIGTERM): ``rtfit CMD: terminated``
-===  ========================================================================
+Exit status (every command): :class:`rtfit.errors.ExitCode`, its one table.
+Every parser refuses abbreviated options (``--si`` for ``--size``).
 
 Signals: as a program (``main()`` without arguments), rtfit answers SIGINT and
 SIGTERM within moments, whatever it is doing: a watcher thread, woken through
@@ -38,24 +26,28 @@ import sys
 import threading
 from collections.abc import Sequence
 from types import FrameType, TracebackType
+from typing import Any
 
 from rtfit import __version__, _atomic
-from rtfit.commands._args import EXIT_BAD_INPUT
-from rtfit.errors import CfgError, RtfitError, UsageError
+from rtfit.errors import CfgError, ExitCode, RtfitError, UsageError, exit_statuses
 
 COMMANDS = ("check", "convert", "render", "fit", "compare", "bench", "demo")
-EXIT_OK = 0
-EXIT_FAILED = 3
-EXIT_INTERRUPTED = 128 + signal.SIGINT
-EXIT_BROKEN_PIPE = 128 + signal.SIGPIPE
-EXIT_TERMINATED = 128 + signal.SIGTERM
-_ENDINGS = {signal.SIGINT: (EXIT_INTERRUPTED, "interrupted"),
-            signal.SIGTERM: (EXIT_TERMINATED, "terminated")}
+# ExitCode's members under the names callers have used
+EXIT_OK, EXIT_BAD_INPUT, EXIT_FAILED = ExitCode.OK, ExitCode.BAD_INPUT, ExitCode.FAILED
+EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = ExitCode.INTERRUPTED, ExitCode.BROKEN_PIPE
+EXIT_TERMINATED = ExitCode.TERMINATED
+_ENDINGS = {signal.SIGINT: (ExitCode.INTERRUPTED, "interrupted"),
+            signal.SIGTERM: (ExitCode.TERMINATED, "terminated")}
 _STOP = b"\0"  # not a signal number: tells the watcher to return
 
 
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse with one error path: an invalid argument raises UsageError (one line)."""
+    """argparse with one error path: an invalid argument raises UsageError (one line);
+    abbreviated long options are refused (every sub-command's parser is one of these)."""
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str):  # type: ignore[override]
         raise UsageError(message, self.prog)
@@ -66,10 +58,7 @@ def build_parser() -> ArgumentParser:
     parser = ArgumentParser(
         prog="rtfit",
         description="Render, check, compare and invert course-style .cfg ray-tracing scenes.",
-        epilog="exit status: 0 success, 1 bad input or unreadable/unwritable file, 3 a fit "
-               "that did not converge or a comparison that failed, 130 interrupted (Ctrl-C), "
-               "141 standard output closed by its reader, 143 terminated (SIGTERM). "
-               "'rtfit COMMAND --help' describes each command.",
+        epilog=f"{exit_statuses()}. 'rtfit COMMAND --help' describes each command.",
     )
     parser.add_argument("--version", action="version", version=f"rtfit {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
@@ -151,7 +140,7 @@ def _flush_stdout() -> None:
 
 def _error(prog: str, message: str) -> int:
     print(f"{prog}: error: {message}", file=sys.stderr)
-    return EXIT_BAD_INPUT
+    return ExitCode.BAD_INPUT
 
 
 def _os_message(exc: OSError) -> str:
@@ -168,17 +157,17 @@ def _run(argv: Sequence[str], signals: _SignalExit) -> int:
     try:
         args = parser.parse_args(argv)
     except SystemExit as done:  # --help or --version printed their text
-        return done.code if isinstance(done.code, int) else EXIT_OK
+        return done.code if isinstance(done.code, int) else ExitCode.OK
     except UsageError as exc:  # the top-level parser reports a command's stray arguments
         return _error(signals.command if exc.prog in (None, "rtfit") else exc.prog, str(exc))
     if not getattr(args, "func", None):
         return _error("rtfit", f"choose a command: {', '.join(COMMANDS)} (see rtfit --help)")
     prog = signals.command = f"rtfit {args.command}"
     try:
-        status = int(args.func(args) or 0)
+        status = int(args.func(args) or ExitCode.OK)
     except CfgError as exc:
         print(exc, file=sys.stderr)  # FILE:LINE:COLUMN: message, as compilers print it
-        return EXIT_BAD_INPUT
+        return ExitCode.BAD_INPUT
     except UsageError as exc:
         return _error(exc.prog or prog, str(exc))
     except RtfitError as exc:
@@ -191,7 +180,7 @@ def _run(argv: Sequence[str], signals: _SignalExit) -> int:
         return _error(prog, "out of memory")
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return ExitCode.INTERRUPTED
     return status
 
 
@@ -209,7 +198,7 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool | None = Non
     try:
         if argv == ["--version"]:  # answered before any command module is imported
             print(f"rtfit {__version__}")
-            status = EXIT_OK
+            status = ExitCode.OK
         else:
             signals = _SignalExit(handle_signals)
             named = next((a for a in argv if not a.startswith("-")), None)
@@ -233,7 +222,7 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool | None = Non
             os.close(devnull)
         except (OSError, ValueError):
             pass  # standard output is not a file descriptor (captured by a caller)
-        return EXIT_BROKEN_PIPE
+        return ExitCode.BROKEN_PIPE
 
 
 if __name__ == "__main__":

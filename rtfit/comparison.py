@@ -82,7 +82,7 @@ from typing import Any
 
 import numpy as np
 
-from rtfit import _atomic
+from rtfit import _atomic, seeds
 from rtfit import scene as sc
 from rtfit._compare_stats import AGREE, IDENTICAL, Batches, compare_batches, public
 from rtfit.errors import CompareError, RtfitError
@@ -100,8 +100,8 @@ LOCAL_TYPES = frozenset({"diffuse", "blinn_phong"})
 DEFAULT_SPP = 256
 DEFAULT_BATCHES = 16
 MIN_SAMPLES_PER_BATCH = 4
-_COURSE_SEED = 0
-_STOCK_SEED = 1_000_003  # disjoint from the course seeds
+_COURSE_SEED = seeds.seed("compare-course")  # batch k: seeds.seed("compare-course", k)
+_STOCK_SEED = seeds.seed("compare-stock")
 
 
 @dataclass
@@ -242,7 +242,8 @@ def _course(scene: sc.Scene, *, fresnel: str, depth: int, spp: int, batches: int
         images = []
         progress(stage, 0, batches)
         for k in range(batches):
-            images.append(np.array(renderer.render_tensor(seed=_COURSE_SEED + k), np.float32))
+            seed = seeds.seed("compare-course", k)
+            images.append(np.array(renderer.render_tensor(seed=seed), np.float32))
             progress(stage, k + 1, batches)
             if k == 1 and np.array_equal(images[0], images[1]):
                 # Sample positions do not depend on the seed: one render is the whole estimate.
@@ -339,8 +340,8 @@ def _eta_squared_experiment(etas: list[float], spp: int, batches: int) -> dict[s
                                     "rfilter": {"type": "box"}},
                            "sampler": {"type": "independent", "sample_count": per}},
             })
-            m = np.array([np.array(mi.render(scene, seed=_STOCK_SEED + k), np.float64).mean()
-                          for k in range(batches)])
+            m = np.array([np.array(mi.render(scene, seed=seeds.seed("compare-stock", k)),
+                                   np.float64).mean() for k in range(batches)])
             means[kind] = (float(m.mean()), float(m.std(ddof=1) / np.sqrt(batches)))
             del scene
         (s, s_se), (c, c_se) = means["stock"], means["schlick"]
@@ -472,8 +473,8 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
                            f"batches is too few (use spp >= {2 * MIN_SAMPLES_PER_BATCH})")
     spp = (spp // k) * k
     depth = scene.max_depth if max_depth is None else int(max_depth)
-    if not 0 <= depth <= 63:
-        raise CompareError(f"max_depth must be 0..63, not {depth}")
+    if not 0 <= depth <= sc.MAX_DEPTH:
+        raise CompareError(f"max_depth must be 0..{sc.MAX_DEPTH}, not {depth}")
     w, h = size if size is not None else (scene.image.width, scene.image.height)
     size = (int(w), int(h))
     mdepth = depth + 1

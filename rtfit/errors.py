@@ -1,11 +1,59 @@
-"""rtfit's exceptions: one class per failure, each a subclass of RtfitError.
+"""rtfit's exceptions (one class per failure, each a subclass of RtfitError) and exit codes.
 
-The command line prints ``str(error)`` as one line and exits with status 1.
+The command line prints ``str(error)`` as one line and exits with
+:attr:`ExitCode.BAD_INPUT`; :class:`ExitCode` is the one table of its exit statuses.
 """
 
 from __future__ import annotations
 
+import enum
+import signal
 from typing import Any
+
+
+class ExitCode(enum.IntEnum):
+    """The exit statuses of every ``rtfit`` command (:data:`EXIT_MEANINGS` in short words).
+
+    ===========  ===  ==============================================================
+    OK           0    success
+    BAD_INPUT    1    bad input or a file that cannot be read or written; one line on
+                      standard error: ``FILE:LINE:COLUMN: message`` for a malformed
+                      .cfg, otherwise ``rtfit CMD: error: message`` (argument errors
+                      included)
+    FAILED       3    the work ran but its result failed: the fit did not converge or
+                      left a parameter unconstrained; the comparison found an
+                      unexpected difference
+    INTERRUPTED  130  interrupted (SIGINT, Ctrl-C): ``rtfit CMD: interrupted``
+    BROKEN_PIPE  141  standard output was closed by its reader
+                      (``rtfit check … | head -1``); nothing is printed
+    TERMINATED   143  terminated (SIGTERM): ``rtfit CMD: terminated``
+    ===========  ===  ==============================================================
+    """
+
+    OK = 0
+    BAD_INPUT = 1
+    FAILED = 3
+    INTERRUPTED = 128 + signal.SIGINT
+    BROKEN_PIPE = 128 + signal.SIGPIPE
+    TERMINATED = 128 + signal.SIGTERM
+
+
+#: What each exit status means, in the words of ``rtfit --help``.
+EXIT_MEANINGS: dict[ExitCode, str] = {
+    ExitCode.OK: "success",
+    ExitCode.BAD_INPUT: "bad input or unreadable/unwritable file",
+    ExitCode.FAILED: "a fit that did not converge or a comparison that failed",
+    ExitCode.INTERRUPTED: "interrupted (Ctrl-C)",
+    ExitCode.BROKEN_PIPE: "standard output closed by its reader",
+    ExitCode.TERMINATED: "terminated (SIGTERM)",
+}
+
+
+def exit_statuses(meanings: dict[ExitCode, str] | None = None) -> str:
+    """``exit status: 0 success, 1 …`` for a help text: ``meanings`` (a command's own words,
+    in their order) or else every status of :data:`EXIT_MEANINGS`."""
+    table = EXIT_MEANINGS if meanings is None else meanings
+    return "exit status: " + ", ".join(f"{int(code)} {text}" for code, text in table.items())
 
 
 class RtfitError(Exception):

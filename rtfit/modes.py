@@ -1,7 +1,8 @@
-"""Every named choice rtfit offers, defined once: a ``Literal`` type and its values.
+"""Every named choice rtfit offers, defined once: a ``Literal`` type, its values, its default.
 
-The integrator, the translator, the fit, the CLI's ``choices=`` and the docs read
-these tuples; :func:`check` is the one validation of a choice.
+The integrator, the translator, the fit, the CLI's ``choices=`` and ``default=`` and
+the docs read these tuples and ``DEFAULT_*`` values; :func:`check` is the one
+validation of a choice.
 """
 
 from __future__ import annotations
@@ -30,6 +31,14 @@ READ_TRANSFERS: tuple[str, ...] = get_args(ReadTransfer)
 WRITE_TRANSFERS: tuple[str, ...] = get_args(WriteTransfer)
 RAY_OFFSETS: tuple[str, ...] = get_args(RayOffset)
 
+# The defaults of the fit's choices (the scene's and renderer's are at the end).
+DEFAULT_SOLVER = "lm"
+DEFAULT_JACOBIAN = "fd"
+DEFAULT_LOSS = "l2"
+DEFAULT_EXPOSURE = "fixed"
+DEFAULT_READ_TRANSFER = "auto"
+DEFAULT_WRITE_TRANSFER = "linear"
+
 def check(name: str, value: object, choices: tuple[str, ...],
           error: type[Exception] = ValueError) -> str:
     """``value`` when it is one of ``choices``; otherwise ``error`` with one clear line.
@@ -45,3 +54,9 @@ def check(name: str, value: object, choices: tuple[str, ...],
     if not isinstance(value, str) or value not in choices:
         raise error(f"{name} must be one of {', '.join(choices)}, not {value!r}")
     return value
+
+
+DEFAULT_FRESNEL = "schlick"
+DEFAULT_BRANCHING = "deterministic"
+DEFAULT_RAY_OFFSET = "relative"
+DEFAULT_FALLOFF = "none"

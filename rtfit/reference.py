@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from rtfit import _atomic
+from rtfit import _atomic, modes
 from rtfit.errors import ReferenceProgramError, RtfitError
 
 if TYPE_CHECKING:
@@ -50,7 +50,7 @@ BINARY = REFERENCE_DIR / "bin" / "RecursiveRayTracer"
 CXXFLAGS = ("-O2", "-std=c++17", "-fopenmp")
 #: Scenes whose renders :func:`regenerate` writes, relative to the repository root.
 REGENERATED_SCENES = ("scenes/reflect.cfg", "scenes/refract.cfg")
-FRESNEL_MODES = ("schlick", "exact")
+FRESNEL_MODES = modes.FRESNELS
 
 
 class Aov(NamedTuple):
@@ -177,7 +177,7 @@ def _render(scene_or_path: Scene | str | os.PathLike[str], fresnel: str, threads
     return image, planes
 
 
-def run(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str = "schlick",
+def run(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str = modes.DEFAULT_FRESNEL,
         threads: int | None = None) -> np.ndarray:
     """Render a scene with the C++ reference program (building it first if needed).
 
@@ -197,7 +197,8 @@ def run(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str = "schlic
     return _render(scene_or_path, fresnel, threads, aov=False)[0]
 
 
-def run_with_aov(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str = "schlick",
+def run_with_aov(scene_or_path: Scene | str | os.PathLike[str], *,
+                 fresnel: str = modes.DEFAULT_FRESNEL,
                  threads: int | None = None) -> tuple[np.ndarray, Aov]:
     """Like :func:`run`, and also return the program's per-pixel diagnostics (:class:`Aov`)."""
     image, planes = _render(scene_or_path, fresnel, threads, aov=True)
@@ -212,7 +213,8 @@ def run_with_aov(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str 
     return image, Aov(*fields)
 
 
-def regenerate(root: pathlib.Path | None = None, *, fresnel: str = "schlick") -> list[pathlib.Path]:
+def regenerate(root: pathlib.Path | None = None, *,
+               fresnel: str = modes.DEFAULT_FRESNEL) -> list[pathlib.Path]:
     """Render ``scenes/reflect.cfg`` and ``scenes/refract.cfg`` into ``reference/images/``.
 
     Each scene gives ``NAME.exr`` (linear float32) and ``NAME.png`` (8-bit, sRGB

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from rtfit import modes
 from rtfit import scene as sc
 from rtfit.errors import RenderError, RtfitError, TranslationError
 
@@ -81,10 +82,11 @@ class Renderer:
     """
 
     def __init__(self, scene_or_path: sc.Scene | str | os.PathLike, *, spp: int = 1,
-                 fresnel: str = "schlick", branching: str = "deterministic",
+                 fresnel: str = modes.DEFAULT_FRESNEL,
+                 branching: str = modes.DEFAULT_BRANCHING,
                  max_depth: int | None = None, variant: str | None = None,
                  size: tuple[int, int] | None = None, cutoff: float = 0.0,
-                 ray_offset: str = "relative"):
+                 ray_offset: str = modes.DEFAULT_RAY_OFFSET):
         from rtfit import _mitsuba
         from rtfit.translate import INTEGRATOR_ID, load, to_mitsuba
 
@@ -134,10 +136,11 @@ class Renderer:
         return result.image
 
 
-def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1, fresnel: str = "schlick",
-           branching: str = "deterministic", max_depth: int | None = None, seed: int = 0,
+def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1,
+           fresnel: str = modes.DEFAULT_FRESNEL, branching: str = modes.DEFAULT_BRANCHING,
+           max_depth: int | None = None, seed: int = 0,
            variant: str | None = None, size: tuple[int, int] | None = None,
-           cutoff: float = 0.0, ray_offset: str = "relative") -> np.ndarray:
+           cutoff: float = 0.0, ray_offset: str = modes.DEFAULT_RAY_OFFSET) -> np.ndarray:
     """Render a scene with the course integrator.
 
     Args:

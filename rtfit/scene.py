@@ -27,10 +27,10 @@ import numbers
 import re
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 from rtfit.errors import SceneError
-from rtfit.modes import FALLOFFS
+from rtfit.modes import DEFAULT_FALLOFF, FALLOFFS, Falloff
 
 Vec3 = tuple[float, float, float]
 RGB = tuple[float, float, float]
@@ -323,7 +323,7 @@ class Camera:
 class PointLight:
     position: Vec3 = attribute(VEC3, fit=Bounds())
     intensity: RGB = attribute(RGB_KIND, fit=Bounds(0.0))
-    falloff: Literal["none", "inverse_square"] = attribute(FALLOFF, default="none")
+    falloff: Falloff = attribute(FALLOFF, default=DEFAULT_FALLOFF)
     name: str | None = None
 
     type: ClassVar[str] = "point"

@@ -258,7 +258,8 @@ def course_light_table(lights: Any) -> dict:
     where = np.array([x.position if p else x.direction for x, p in zip(lights, point, strict=True)],
                      dtype=np.float32).reshape(-1, 3)
     il = np.array([x.intensity for x in lights], dtype=np.float32).reshape(-1, 3)
-    inv2 = np.fromiter((getattr(x, "falloff", "none") == "inverse_square" for x in lights),
+    inv2 = np.fromiter((getattr(x, "falloff", modes.DEFAULT_FALLOFF) == "inverse_square"
+                        for x in lights),
                        dtype=np.float32, count=len(lights))
     return {"type": "course_lights", "position": mi.TensorXf(where),
             "intensity": mi.TensorXf(il), "point": mi.TensorXf(point),
@@ -268,10 +269,11 @@ def course_light_table(lights: Any) -> dict:
 # --------------------------------------------------------------------------- descriptions
 
 
-def course_description(scene: sc.Scene, *, fresnel: str = "schlick",
-                       branching: str = "deterministic", max_depth: int | None = None,
+def course_description(scene: sc.Scene, *, fresnel: str = modes.DEFAULT_FRESNEL,
+                       branching: str = modes.DEFAULT_BRANCHING, max_depth: int | None = None,
                        spp: int = 1, size: tuple[int, int] | None = None,
-                       light_table: bool = False, ray_offset: str = "relative") -> dict:
+                       light_table: bool = False,
+                       ray_offset: str = modes.DEFAULT_RAY_OFFSET) -> dict:
     """The course translation as plain data (meshes as arrays); see the module docstring.
 
     With ``light_table`` the lights become one ``course_lights`` entry named ``lights``
@@ -298,7 +300,7 @@ def course_description(scene: sc.Scene, *, fresnel: str = "schlick",
     }
     if planes:
         out[INTEGRATOR_ID]["planes"] = " ".join(planes)
-    if ray_offset != "relative":
+    if ray_offset != modes.DEFAULT_RAY_OFFSET:
         out[INTEGRATOR_ID]["ray_offset"] = ray_offset
     if light_table:
         out["lights"] = course_light_table(scene.lights)
@@ -466,10 +468,11 @@ def instantiate(description: dict) -> dict:
     return out
 
 
-def to_mitsuba(scene: sc.Scene, *, fresnel: str = "schlick", branching: str = "deterministic",
+def to_mitsuba(scene: sc.Scene, *, fresnel: str = modes.DEFAULT_FRESNEL,
+               branching: str = modes.DEFAULT_BRANCHING,
                max_depth: int | None = None, spp: int = 1,
                size: tuple[int, int] | None = None, light_table: bool = False,
-               ray_offset: str = "relative") -> dict:
+               ray_offset: str = modes.DEFAULT_RAY_OFFSET) -> dict:
     """The scene as a Mitsuba dict for rtfit's ``course`` integrator.
 
     Args:

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from rtfit import modes
 from rtfit import scene as sc
 from rtfit.bridge import ForwardModel
 from rtfit.fitting._params import FitParameter, scene_values
@@ -71,8 +72,9 @@ class RenderModel(ForwardModel):
 
     def __init__(self, scene: sc.Scene, params: Sequence[FitParameter], *,
                  size: tuple[int, int], spp: int, seed: int = 0, patterns: int = 1,
-                 fresnel: str = "schlick", steps: np.ndarray, jacobian: str = "fd",
-                 ray_offset: str = "relative"):
+                 fresnel: str = modes.DEFAULT_FRESNEL, steps: np.ndarray,
+                 jacobian: str = modes.DEFAULT_JACOBIAN,
+                 ray_offset: str = modes.DEFAULT_RAY_OFFSET):
         from rtfit import _mitsuba
         from rtfit.translate import load, to_mitsuba
 
