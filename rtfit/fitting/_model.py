@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from rtfit import modes
+from rtfit import modes, seeds
 from rtfit import scene as sc
 from rtfit.bridge import ForwardModel
 from rtfit.fitting._params import FitParameter, scene_values
@@ -40,12 +40,6 @@ from rtfit.fitting._params import FitParameter, scene_values
 _CACHE = 8  # renders kept per pattern
 # a finite-difference Jacobian centred this close to θ (in units of each step) serves at θ
 REUSE = 0.05
-
-
-def pattern_seed(seed: int) -> int:
-    """A sample pattern's seed as the renders take it: 32 bits, so that ``seed + k`` (a
-    model's patterns, a refit's) wraps around instead of failing."""
-    return int(seed) % 2**32
 
 
 class RenderModel(ForwardModel):
@@ -57,7 +51,7 @@ class RenderModel(ForwardModel):
         size: ``(width, height)`` of the render.
         spp: samples per pixel (1: pixel centres; more: stratified, box-filtered).
         seed: the first sample pattern.
-        patterns: how many sample patterns (seeds ``seed``, ``seed + 1``, …) each render
+        patterns: how many sample patterns (``rtfit.seeds.seed("pattern", k, seed)``) each render
             averages: ``patterns`` × ``spp`` samples per pixel in all, and
             :meth:`pattern_images` gives the patterns one by one.
         fresnel: ``"schlick"`` or ``"exact"``.
@@ -85,7 +79,7 @@ class RenderModel(ForwardModel):
         self.params = tuple(params)
         self.size = (width, height)
         self.spp = int(spp)
-        self.seed = int(seed)
+        self.seed = int(seed) % seeds.SEED_RANGE
         self.patterns = int(patterns)
         self.steps = np.asarray(steps, dtype=np.float64)
         self.jacobian = jacobian
@@ -129,10 +123,10 @@ class RenderModel(ForwardModel):
         if seed is None:
             if self.patterns == 1:
                 return self.image(theta, self.seed, keep=keep)
-            return np.mean([self.image(theta, self.seed + k, keep=keep)
+            return np.mean([self.image(theta, seeds.seed("pattern", k, self.seed), keep=keep)
                             for k in range(self.patterns)], axis=0)
         theta = np.asarray(theta, dtype=np.float64)
-        seed = pattern_seed(seed)
+        seed = int(seed) % seeds.SEED_RANGE
         key = theta.astype(np.float32).tobytes() + seed.to_bytes(8, "little", signed=True)
         hit = self._images.get(key)
         if hit is not None:
@@ -153,7 +147,8 @@ class RenderModel(ForwardModel):
 
     def pattern_images(self, theta: Sequence[float]) -> list[np.ndarray]:
         """The render of each of the model's sample patterns at θ."""
-        return [self.image(theta, self.seed + k) for k in range(self.patterns)]
+        return [self.image(theta, seeds.seed("pattern", k, self.seed))
+                for k in range(self.patterns)]
 
     def _evaluate(self, theta: np.ndarray) -> np.ndarray:
         return self.image(theta)
@@ -178,7 +173,7 @@ class RenderModel(ForwardModel):
     def with_seed(self, seed: int) -> RenderModel:
         """The same model with its patterns starting at ``seed``."""
         other = self._copy()
-        other.seed = pattern_seed(seed)
+        other.seed = int(seed) % seeds.SEED_RANGE
         other._jacobians = OrderedDict()
         return other
 
@@ -225,7 +220,7 @@ class RenderModel(ForwardModel):
         theta = np.asarray(theta, dtype=np.float64)
         out = []
         for k in range(self.patterns):
-            seed = self.seed + k
+            seed = seeds.seed("pattern", k, self.seed)
             key = theta.astype(np.float32).tobytes() + seed.to_bytes(8, "little", signed=True)
             hit = self._jacobians.get(key) or self._nearby_jacobian(theta, seed)
             if hit is None:

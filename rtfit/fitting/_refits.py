@@ -16,12 +16,12 @@ pattern still leaves (one of the table's 28 searched fits was 2.6·10⁻³ off),
 measure.
 
 With ``refits = N`` the whole fit runs N more times with other sample patterns (seeds
-``seed + REFIT_SEED_STRIDE · k`` mod 2³²), and the result is their mean. Its covariance is the
-fits' own covariance (their mean: the target's noise is the same in every fit, so it
-does not average down) plus the covariance of the mean owed to the patterns, estimated
-from the fits' spread (S / (N + 1)); the latter joins the model's share of the error
-bars. With few refits that spread is itself uncertain: with N = 4 its standard error is
-about a third of it.
+``rtfit.seeds.seed("refit", k, seed)``: ``seed + 1000·k`` mod 2³²), and the result is
+their mean. Its covariance is the fits' own covariance (their mean: the target's noise
+is the same in every fit, so it does not average down) plus the covariance of the mean
+owed to the patterns, estimated from the fits' spread (S / (N + 1)); the latter joins
+the model's share of the error bars. With few refits that spread is itself uncertain:
+with N = 4 its standard error is about a third of it.
 """
 
 from __future__ import annotations
@@ -34,17 +34,17 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from rtfit import seeds as seed_plan
 from rtfit.fitting import _steps
-from rtfit.fitting._model import pattern_seed
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._result import FitResult, FitStep, frozen
 
-REFIT_SEED_STRIDE = 1000
+REFIT_SEED_STRIDE = seed_plan.FIT_SPAN
 
 
 def seeds(seed: int, count: int) -> list[int]:
-    """The first seed of each fit's sample patterns."""
-    return [pattern_seed(seed + REFIT_SEED_STRIDE * k) for k in range(count)]
+    """The first seed of each fit's sample patterns (the first fit's and its refits')."""
+    return [seed_plan.seed("refit", k, seed) for k in range(count)]
 
 
 def solve(problem: FitProblem, run: Callable[[FitProblem, Callable[[FitStep], None] | None],

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from rtfit import seeds
 from rtfit.fitting import _diagnose, _solve, _stats, _steps, _valley
 from rtfit.fitting._model import RenderModel
 from rtfit.fitting._params import FitParameter, derivative, resolve
@@ -325,7 +326,7 @@ def _quality(level: _Level, theta: np.ndarray, log_gain: float) -> float:
     sigma = 0.0 if math.isnan(sigma) else sigma
     model_sigma = 0.0
     if model.spp > 1:
-        other = model.image(theta, seed=model.seed + 1)
+        other = model.image(theta, seed=seeds.seed("pattern", 1, model.seed))
         d = gain * (other - image)[res.used]
         model_sigma = math.sqrt(0.5 * float(d @ d) / max(d.size, 1))
     expected = math.hypot(sigma, model_sigma)

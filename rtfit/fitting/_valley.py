@@ -11,14 +11,14 @@ profile measured along it is 2–7 times flatter than the Jacobian says.
 So after the polish, with the Jacobian J = UΣVᵀ at its end point, the search walks the
 weakest direction (the last column of V, in units t of the standard error that J gives
 it) and measures the *profile* there: at each t the other directions are re-solved
-(``CORRECTIONS`` Gauss–Newton steps with J's strong part, on the polish's patterns),
-and the loss is judged with ``valley_patterns`` sample patterns of its own (seeds from
-``seed + JUDGE_SEED``, disjoint from the polish's, whose staircase would otherwise pull
-the judge back to where the polish stopped), the strong part of the residual projected
-out and the patterns' spread debiased (:meth:`Residual._loss`). Points ``SPACING``
-apart are added on the lower side until the lowest one is inside, and further out
-until the points reach ``RISE`` above the vertex. The least-squares parabola through
-them gives the estimate (its vertex) and two error terms J does not know: the
+(``CORRECTIONS`` Gauss–Newton steps with J's strong part, on the polish's patterns), and
+the loss is judged with ``valley_patterns`` sample patterns of its own (seeds
+``rtfit.seeds.seed("valley", k, seed)``, disjoint from the polish's, whose staircase
+would otherwise pull the judge back to where the polish stopped), the strong part of the
+residual projected out and the patterns' spread debiased (:meth:`Residual._loss`).
+Points ``SPACING`` apart are added on the lower side until the lowest one is inside, and
+further out until the points reach ``RISE`` above the vertex. The least-squares parabola
+through them gives the estimate (its vertex) and two error terms J does not know: the
 profile's width (1/curvature, in units of J's variance along the direction) and the
 vertex's scatter from the points' deviations about the parabola (the judge's own
 staircase). Both join the error bars (:meth:`Valley.extra_covariance`).
@@ -32,7 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtfit.fitting._model import RenderModel, pattern_seed
+from rtfit import seeds
+from rtfit.fitting._model import RenderModel
 from rtfit.fitting._residual import Residual
 from rtfit.fitting._solve import Outcome
 
@@ -46,7 +47,6 @@ MAX_POINTS = 24
 RISE = 8.0  # loss / σ² the parabola should rise across the points it is fitted to
 MAX_REACH = 40.0
 REFINEMENTS = 4  # points added between the others while the vertex is uncertain
-JUDGE_SEED = 100  # the judge's patterns: seeds seed + 100 …; refits are 1000 apart
 
 
 @dataclass(frozen=True)
@@ -98,7 +98,7 @@ def correlated(jac: np.ndarray, p: int, limit: float = CORRELATION) -> bool:
 
 def judge_model(model: RenderModel, patterns: int) -> RenderModel:
     """The model with ``patterns`` sample patterns of the valley search's own."""
-    return model.with_patterns(patterns).with_seed(pattern_seed(model.seed + JUDGE_SEED))
+    return model.with_patterns(patterns).with_seed(seeds.seed("valley", 0, model.seed))
 
 
 def search(res: Residual, judge: Residual, outcome: Outcome,
