@@ -222,7 +222,7 @@ def test_no_command_is_a_one_line_error(capsys):
 
 
 def test_converters_accept_what_they_promise(tmp_path):
-    assert _args.size(" 640 x 480 ") == (640, 480) and _args.size("1X16384") == (1, 16384)
+    assert _args.size("640x480") == (640, 480) and _args.size("1x16384") == (1, 16384)
     assert _args.integer(0, 64)("+7") == 7 and _args.seed(str(2**32 - 1)) == 2**32 - 1
     for text in ("0x5", "16385x2", "640", "-3x4", "3.5x2"):
         with pytest.raises(argparse.ArgumentTypeError, match="must be WxH"):

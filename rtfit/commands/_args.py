@@ -1,10 +1,15 @@
-"""Argument checks shared by the commands: argparse ``type=`` converters and one error path.
+"""Options and argument checks shared by the commands: argparse ``type=`` converters,
+the options several commands offer (``add_*``), and one error path.
 
 Each converter turns the text of one option into its value or raises
 ``argparse.ArgumentTypeError`` with a short reason; ``rtfit.cli`` prints it as one
 line, ``rtfit CMD: error: argument OPTION: reason``, and exits with status 1
-(:data:`EXIT_BAD_INPUT`), the same as for every :class:`rtfit.errors.RtfitError`.
-Named choices come from :mod:`rtfit.modes` (``choices=modes.FRESNELS``).
+(:attr:`ExitCode.BAD_INPUT`), the same as for every :class:`rtfit.errors.RtfitError`.
+Named choices and their defaults come from :mod:`rtfit.modes`; an option that several
+commands offer (``--spp``, ``--seed``, ``--fresnel``, ``--branching``, ``--ray-offset``,
+``--max-depth``, ``--size``, ``--variant``, ``--transfer``, ``-q``/``--quiet``) is
+defined once here, and ``rtfit fit``'s model options come from the metadata of
+:class:`rtfit.fitting.FitOptions`' fields (:func:`add_fields`).
 
 Output converters check, before any work, what can be known about a destination:
 its extension, that its directory exists and is writable, that it is not a
@@ -22,16 +27,19 @@ Example:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import re
 from collections.abc import Callable, Iterable, Mapping
+from typing import Any
 
-from rtfit import _atomic
-from rtfit.errors import UsageError
+from rtfit import _atomic, modes, seeds
+from rtfit import scene as sc
+from rtfit.errors import ExitCode, UsageError
 
-EXIT_BAD_INPUT = 1
-MAX_SIZE = 16384  # SPEC 1: image width and height 1..16384
-MAX_SEED = 2**32 - 1
+EXIT_BAD_INPUT = ExitCode.BAD_INPUT
+MAX_SIZE = sc.MAX_IMAGE
+MAX_SEED = seeds.SEED_RANGE - 1
 MAX_INT = 2**31 - 1
 
 
@@ -70,9 +78,10 @@ def one_of(values: Iterable[str]) -> Callable[[str], str]:
 
 
 def size(text: str) -> tuple[int, int]:
-    """``WxH`` (each 1..16384) as ``(width, height)``."""
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
-    if not m or not all(1 <= int(v) <= MAX_SIZE for v in m.groups()):
+    """``WxH`` as ``(width, height)``: decimal integers 1..16384 without leading zeros or
+    spaces, and a lowercase ``x``."""
+    m = re.fullmatch(r"([1-9][0-9]*)x([1-9][0-9]*)", text)
+    if not m or not all(int(v) <= MAX_SIZE for v in m.groups()):
         raise argparse.ArgumentTypeError(
             f"must be WxH with width and height 1..{MAX_SIZE} (e.g. 320x240), not {text!r}")
     return int(m.group(1)), int(m.group(2))
@@ -148,3 +157,103 @@ def distinct(inputs: Mapping[str, str | os.PathLike[str] | None],
         for b_name, b in names[i + 1:]:
             if _same(a, b):
                 raise UsageError(f"{a_name} and {b_name} name the same file {a}")
+
+
+# --- options several commands offer ------------------------------------------------------
+
+def add_quiet(p: argparse.ArgumentParser, what: str = "no progress output") -> None:
+    """``-q``/``--quiet``; ``what`` says what it leaves out."""
+    p.add_argument("-q", "--quiet", action="store_true", help=what)
+
+
+def add_spp(p: argparse.ArgumentParser, *, default: int, help: str, low: int = 1,
+            high: int = MAX_INT) -> None:
+    """``--spp N``: samples per pixel in ``low..high``."""
+    p.add_argument("--spp", default=default, metavar="N", type=integer(low, high), help=help)
+
+
+def add_seed(p: argparse.ArgumentParser) -> None:
+    """``--seed S``: the render's random seed."""
+    p.add_argument("--seed", default=0, metavar="S", type=seed,
+                   help=f"random seed 0..{MAX_SEED} (default 0)")
+
+
+def add_fresnel(p: argparse.ArgumentParser, of: str = "dielectrics") -> None:
+    """``--fresnel``: the Fresnel term (:data:`rtfit.modes.FRESNELS`)."""
+    p.add_argument("--fresnel", default=modes.DEFAULT_FRESNEL, choices=modes.FRESNELS,
+                   help=f"Fresnel term of {of} (default {modes.DEFAULT_FRESNEL})")
+
+
+def add_branching(p: argparse.ArgumentParser) -> None:
+    """``--branching``: both dielectric branches or one (:data:`rtfit.modes.BRANCHINGS`)."""
+    p.add_argument("--branching", default=modes.DEFAULT_BRANCHING, choices=modes.BRANCHINGS,
+                   help="trace both dielectric branches, or one chosen by F (default "
+                        f"{modes.DEFAULT_BRANCHING})")
+
+
+def add_ray_offset(p: argparse.ArgumentParser) -> None:
+    """``--ray-offset``: where secondary rays start (:data:`rtfit.modes.RAY_OFFSETS`)."""
+    p.add_argument("--ray-offset", default=modes.DEFAULT_RAY_OFFSET, choices=modes.RAY_OFFSETS,
+                   help=f"where secondary rays start (default {modes.DEFAULT_RAY_OFFSET}: "
+                        "rtfit's; mitsuba: as stock Mitsuba does)")
+
+
+def add_max_depth(p: argparse.ArgumentParser, what: str = "recursion depth limit",
+                  note: str = "") -> None:
+    """``--max-depth D``: 0..:data:`rtfit.scene.MAX_DEPTH`, default the scene's."""
+    p.add_argument("--max-depth", default=None, metavar="D",
+                   type=integer(0, sc.MAX_DEPTH),
+                   help=f"{what} 0..{sc.MAX_DEPTH} ({note}default: the scene's max_depth)")
+
+
+def add_size(p: argparse.ArgumentParser) -> None:
+    """``--size WxH``: the image size (:func:`size`)."""
+    p.add_argument("--size", default=None, metavar="WxH", type=size,
+                   help=f"image size in pixels, each 1..{MAX_SIZE} (default: the scene's "
+                        "image statement)")
+
+
+def add_variant(p: argparse.ArgumentParser) -> None:
+    """``--variant``: the Mitsuba variant."""
+    from rtfit import _mitsuba
+
+    p.add_argument("--variant", default=None, choices=_mitsuba.SUPPORTED_VARIANTS,
+                   help=f"Mitsuba variant (default {_mitsuba.DEFAULT_VARIANT})")
+
+
+def add_write_transfer(p: argparse.ArgumentParser) -> None:
+    """``--transfer``: the encoding of 8-bit outputs (:data:`rtfit.modes.WRITE_TRANSFERS`)."""
+    p.add_argument("--transfer", default=None, choices=modes.WRITE_TRANSFERS,
+                   help=f"transfer of 8-bit outputs (default {modes.DEFAULT_WRITE_TRANSFER}, "
+                        "the course convention)")
+
+
+def add_fields(p: argparse.ArgumentParser, cls: type) -> tuple[str, ...]:
+    """An option for each field of the dataclass ``cls`` whose metadata has a ``help``
+    (see :func:`rtfit.fitting._options.option`): its flag, help, default, range or
+    choices. Returns the fields' names (the namespace's ``dest`` of each)."""
+    names = []
+    for f in dataclasses.fields(cls):
+        meta = f.metadata
+        if meta.get("help") is None:
+            continue
+        names.append(f.name)
+        flag = meta["flag"] or "--" + f.name.replace("_", "-")
+        if isinstance(flag, tuple):  # (on, off): True / False, the default otherwise
+            on_help, off_help = meta["help"]
+            group = p.add_mutually_exclusive_group()
+            group.add_argument(flag[0], action="store_const", const=True, dest=f.name,
+                               default=f.default, help=on_help)
+            group.add_argument(flag[1], action="store_const", const=False, dest=f.name,
+                               help=off_help)
+            continue
+        kwargs: dict[str, Any] = {"dest": f.name, "default": f.default,
+                                  "help": meta["help"].replace("{default}", str(f.default))}
+        if meta["choices"] is not None:
+            kwargs["choices"] = meta["choices"]
+        if meta["range"] is not None:
+            low, high = meta["range"]
+            kwargs["type"] = integer(low, MAX_INT if high is None else high)
+            kwargs["metavar"] = meta["metavar"]
+        p.add_argument(flag, **kwargs)
+    return tuple(names)

@@ -30,13 +30,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="small sizes, to check it runs")
     p.add_argument("--report", action="store_true",
                    help="run nothing: regenerate DIR/RESULTS.md from the NAME.json there")
+    _args.add_quiet(p, "no progress lines: only the files written")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    import contextlib
+    import io
+
     from rtfit import _atomic
     from rtfit.benchmarks import NAMES, load, report
-    from rtfit.errors import UsageError
+    from rtfit.errors import ExitCode, UsageError
 
     out = pathlib.Path(args.out)
     if args.report and (args.names or args.quick):
@@ -46,15 +50,18 @@ def run(args: argparse.Namespace) -> int:
 
         _mitsuba.mitsuba()
         for name in args.names or NAMES:
-            print(f"== bench {name}", flush=True)
+            if not args.quiet:
+                print(f"== bench {name}", flush=True)
             t0 = time.perf_counter()
-            with _atomic.outputs():
+            quiet = contextlib.redirect_stdout(io.StringIO()) if args.quiet else \
+                contextlib.nullcontext()
+            with _atomic.outputs(), quiet:
                 load(name).run(out, quick=args.quick)
             print(f"   wrote {out / (name + '.json')} ({time.perf_counter() - t0:.0f} s)",
                   flush=True)
     path = report(out)
     if path is None:
         print(f"no NAME.json in {out}: no RESULTS.md written", flush=True)
-        return 1 if args.report else 0
+        return ExitCode.BAD_INPUT if args.report else ExitCode.OK
     print(f"   wrote {path}", flush=True)
-    return 0
+    return ExitCode.OK

@@ -11,6 +11,9 @@ from collections import Counter
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from rtfit.commands import _args
+from rtfit.errors import ExitCode
+
 MAX_ITEM_LINES = 15  # lights, materials or objects listed before '... and N more'
 
 
@@ -21,8 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "Errors are reported as FILE:LINE:COLUMN: message; the exit status is 1.",
     )
     p.add_argument("file", metavar="FILE", help="the .cfg scene file")
-    p.add_argument("-q", "--quiet", action="store_true",
-                   help="print only 'FILE: ok' for a valid file")
+    _args.add_quiet(p, "print only 'FILE: ok' for a valid file")
     p.set_defaults(func=run)
 
 
@@ -100,4 +102,4 @@ def run(args: argparse.Namespace) -> int:
     print(f"{args.file}: ok")
     if not args.quiet:
         print(summary(scene, scene.statements))
-    return 0
+    return ExitCode.OK

@@ -18,8 +18,7 @@ import sys
 from typing import Any
 
 from rtfit.commands import _args
-
-MAX_DEPTH = 63  # the stock side gets D + 1, and Mitsuba's max_depth is at most 64 here
+from rtfit.errors import ExitCode, exit_statuses
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,19 +26,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         "compare", help="compare the course integrator with Mitsuba's stock path tracer",
         description="Render a .cfg scene with the course integrator (Schlick and exact Fresnel) "
                     "and with Mitsuba's stock path tracer (stock dielectric and rtfit's Schlick "
-                    "dielectric), and report where they agree and why they differ. Exit status "
-                    "0 when every pair expected to agree does, 3 when one does not.",
+                    "dielectric), and report where they agree and why they differ.",
+        epilog=exit_statuses({ExitCode.OK: "every pair expected to agree does",
+                              ExitCode.FAILED: "one does not", ExitCode.BAD_INPUT: "bad input",
+                              ExitCode.INTERRUPTED: "interrupted"}) + ".",
     )
     p.add_argument("scene", metavar="SCENE.cfg", help="the scene file")
-    p.add_argument("--spp", default=256, metavar="N", type=_args.integer(2, 1 << 20),
-                   help="samples per pixel of every render (default 256)")
+    _args.add_spp(p, default=256, low=2, high=1 << 20,
+                  help="samples per pixel of every render (default 256)")
     p.add_argument("--batches", default=None, metavar="K", type=_args.integer(2, 1024),
                    help="independent seeds per render for the noise estimate (default 16)")
-    p.add_argument("--max-depth", default=None, metavar="D", type=_args.integer(0, MAX_DEPTH),
-                   help=f"course depth limit 0..{MAX_DEPTH} (Mitsuba gets D + 1; default: the "
-                        "scene's)")
-    p.add_argument("--size", default=None, metavar="WxH", type=_args.size,
-                   help="image size in pixels (default: the scene's image statement)")
+    _args.add_max_depth(p, "course depth limit", "Mitsuba gets D + 1; ")
+    _args.add_size(p)
     p.add_argument("--out", default=None, metavar="DIR", type=_args.output_directory,
                    help="output directory, created if missing (default: SCENE_compare in the "
                         "current directory)")
@@ -49,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="compare a scene without glass (only the integrator pairs mean much)")
     p.add_argument("--no-experiments", action="store_true",
                    help="skip the small experiments that quantify each systematic difference")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _args.add_quiet(p, "no progress bars")
     p.set_defaults(func=run)
 
 
@@ -113,4 +111,4 @@ def run(args: argparse.Namespace) -> int:
         print(f"  [{mark}] {p['a']} vs {p['b']}: {p['verdict']} (expected {p['expected']})"
               f"; RMSE {p['rmse']:.3g}{extra}")
     print(f"wrote {out}/ and {report.files.get('report')}")
-    return 0 if report.ok else 3
+    return ExitCode.OK if report.ok else ExitCode.FAILED

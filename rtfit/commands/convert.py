@@ -10,9 +10,8 @@ from __future__ import annotations
 
 import argparse
 
-from rtfit import modes
 from rtfit.commands import _args
-from rtfit.errors import UsageError
+from rtfit.errors import ExitCode, UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,12 +25,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the XML file to write (its directory must exist)")
     p.add_argument("--stock", action="store_true",
                    help="use Mitsuba's stock plugins and the path integrator")
-    p.add_argument("--fresnel", choices=modes.FRESNELS, default="schlick",
-                   help="Fresnel term of the course integrator (default schlick)")
-    p.add_argument("--branching", choices=modes.BRANCHINGS, default="deterministic",
-                   help="branching of the course integrator (default deterministic)")
-    p.add_argument("--spp", type=_args.integer(1), default=1, metavar="N",
-                   help="samples per pixel written into the XML (default 1)")
+    _args.add_fresnel(p, "the course integrator's dielectrics")
+    _args.add_branching(p)
+    _args.add_spp(p, default=1, help="samples per pixel written into the XML (default 1)")
+    _args.add_quiet(p, "print nothing on success")
     p.set_defaults(func=run)
 
 
@@ -53,5 +50,6 @@ def run(args: argparse.Namespace) -> int:
         d = course_description(scene, fresnel=args.fresnel, branching=args.branching,
                                spp=args.spp)
     out = write_xml(d, args.output)
-    print(f"wrote {out}")
-    return 0
+    if not args.quiet:
+        print(f"wrote {out}")
+    return ExitCode.OK

@@ -1,7 +1,8 @@
 """``rtfit demo``: render the course scenes and recover η from a photo-like target.
 
-Each picture is written atomically as soon as it is made. Exit status 0 when the fit
-converged to an identifiable answer, 3 when it did not (the pictures are still written).
+Each picture is written atomically as soon as it is made. Exit status
+:attr:`~rtfit.errors.ExitCode.OK` when the fit converged to an identifiable answer,
+``FAILED`` when it did not (the pictures are still written).
 """
 
 from __future__ import annotations
@@ -11,21 +12,23 @@ import pathlib
 import sys
 
 from rtfit.commands import _args
+from rtfit.errors import ExitCode, exit_statuses
 
 SCENES = pathlib.Path(__file__).resolve().parents[2] / "scenes"
-EXIT_OK = 0
-EXIT_FAILED = 3
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="render reflect.cfg and refract.cfg, then fit η",
                        description="Render reflect.cfg and refract.cfg, make a photo-like "
                                    "target of refract.cfg and fit glass.eta to it.",
-                       epilog="exit status: 0 the fit converged, 3 it did not (the pictures "
-                              "are still written), 1 an unwritable directory, 130 "
-                              "interrupted.")
+                       epilog=exit_statuses({
+                           ExitCode.OK: "the fit converged",
+                           ExitCode.FAILED: "it did not (the pictures are still written)",
+                           ExitCode.BAD_INPUT: "an unwritable directory",
+                           ExitCode.INTERRUPTED: "interrupted"}) + ".")
     p.add_argument("--out", type=_args.output_directory, default="out", metavar="DIR",
                    help="directory for the pictures, created if missing (default: out)")
+    _args.add_quiet(p, "no progress lines: only the fit's result and where the pictures are")
     p.set_defaults(func=run)
 
 
@@ -48,16 +51,19 @@ def run(args: argparse.Namespace) -> int:
         write_image(out / f"{name}.exr", image)
         write_image(out / f"{name}.png", image, transfer="srgb")
         s = r.stats
-        print(f"rendered {name}.cfg: {r.width}x{r.height} in {s.seconds:.2f} s "
-              f"({s.rays_per_second / 1e6:.1f} Mrays/s) -> {out / name}.png, {out / name}.exr")
+        if not args.quiet:
+            print(f"rendered {name}.cfg: {r.width}x{r.height} in {s.seconds:.2f} s "
+                  f"({s.rays_per_second / 1e6:.1f} Mrays/s) -> {out / name}.png, "
+                  f"{out / name}.exr")
 
     # A photo-like target: η = 1.5, exposure 0.8, noise, 8-bit sRGB, at 320×240.
     scene = dataclasses.replace(rtfit.load_cfg(SCENES / "refract.cfg"), image=Image(320, 240))
     truth = Renderer(scene, spp=16).render(seed=7)
     target = make_photo_target(truth, exposure=0.8, noise=0.01, seed=1)
     write_image(out / "target.png", target, transfer="srgb")
-    print(f"target: refract.cfg at glass.eta = 1.5, exposure 0.8, noise 0.01, 8-bit sRGB "
-          f"-> {out / 'target.png'}")
+    if not args.quiet:
+        print(f"target: refract.cfg at glass.eta = 1.5, exposure 0.8, noise 0.01, 8-bit sRGB "
+              f"-> {out / 'target.png'}")
     result = rtfit.fit(scene, out / "target.png", params=["glass.eta"],
                        init={"glass.eta": 1.3}, exposure="free", throw=False)
     eta, se = result.estimates["glass.eta"], result.stderr["glass.eta"]
@@ -68,5 +74,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"pictures are in {out.resolve()}")
     if not result.ok:
         print(f"rtfit demo: the fit failed: {result.message}", file=sys.stderr)
-        return EXIT_FAILED
-    return EXIT_OK
+        return ExitCode.FAILED
+    return ExitCode.OK

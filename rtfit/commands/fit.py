@@ -7,10 +7,10 @@ checked before the fit (extension, directory, not the scene, target or mask);
 outputs are written together and atomically after it, also when the fit fails,
 so an interrupted fit leaves earlier files as they were.
 
-Exit status: 0 when the fit converged and the image constrains every parameter;
-3 when it did not converge (stalled, ran out of steps, met non-finite values) or
-a parameter or pair of parameters is not constrained (the outputs are still
-written); 1 for bad input; 130 when interrupted.
+Exit status (:class:`rtfit.errors.ExitCode`): OK when the fit converged and the
+image constrains every parameter; FAILED when it did not converge (stalled, ran
+out of steps, met non-finite values) or a parameter or pair of parameters is not
+constrained (the outputs are still written); BAD_INPUT; INTERRUPTED.
 """
 
 from __future__ import annotations
@@ -22,16 +22,14 @@ import sys
 import warnings
 from typing import Any
 
-from rtfit import modes
 from rtfit.commands import _args
-from rtfit.errors import UsageError
+from rtfit.errors import ExitCode, UsageError, exit_statuses
 
-EXIT_OK = 0
-EXIT_FAILED = 3
 _NUMBER = r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from rtfit.fitting._options import FitOptions
     from rtfit.imageio import WRITE_EXTENSIONS
 
     p = sub.add_parser(
@@ -41,8 +39,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "background, …) so that the course render of SCENE matches the target "
                     "image. A rough scene is a start: fit pose and size first, then η, or "
                     "all together.",
-        epilog="exit status: 0 converged and every parameter constrained, 3 not converged "
-               "or not constrained (outputs still written), 1 bad input, 130 interrupted.")
+        epilog=exit_statuses({
+            ExitCode.OK: "converged and every parameter constrained",
+            ExitCode.FAILED: "not converged or not constrained (outputs still written)",
+            ExitCode.BAD_INPUT: "bad input", ExitCode.INTERRUPTED: "interrupted"}) + ".")
     p.add_argument("scene", metavar="SCENE.cfg", help="the scene file (its values are the start)")
     p.add_argument("--target", required=True, metavar="IMAGE",
                    help="the image to match (any format OpenImageIO reads)")
@@ -56,48 +56,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    type=_bound_item,
                    help="bounds replacing the defaults (eta > 1, kr in [0,1], colours >= 0, "
                         "radius > 0, fovy in (0,180)); leave LO or HI empty for an open side")
-    p.add_argument("--method", default="lm", choices=modes.SOLVERS,
-                   help="solver of the search (default lm: Levenberg-Marquardt)")
-    p.add_argument("--jacobian", default="fd", choices=modes.JACOBIANS,
-                   help="finite differences (default; they see moving edges) or Dr.Jit AD "
-                        "(smooth part of the image only; not for geometry)")
-    p.add_argument("--fresnel", default="schlick", choices=modes.FRESNELS,
-                   help="Fresnel term of dielectrics (default schlick)")
-    p.add_argument("--ray-offset", default="relative", choices=modes.RAY_OFFSETS,
-                   help="where the model's secondary rays start (default relative: rtfit's; "
-                        "mitsuba: stock Mitsuba's, for targets that stock Mitsuba rendered)")
-    p.add_argument("--spp", default=None, metavar="N", type=_args.integer(1, 4096),
-                   help="samples per pixel of the model (default 1 for float targets with a "
-                        "fixed exposure, else 16)")
-    p.add_argument("--patterns", default=None, metavar="N", type=_args.integer(1, 64),
-                   help="sample patterns the final renders average (default 2; their spread "
-                        "is the model's own error)")
-    p.add_argument("--seed", default=0, metavar="S", type=_args.seed,
-                   help="the model's first sample pattern (default 0)")
-    p.add_argument("--refits", default=0, metavar="N", type=_args.integer(0, 64),
-                   help="fit N more times with other sample patterns and report their mean, "
-                        "their spread joining the error bars (default 0; for valleys of "
-                        "correlated parameters)")
-    p.add_argument("--valley-patterns", default=16, metavar="N", type=_args.integer(0, 64),
-                   help="sample patterns of the valley search that ends a fit whose "
-                        "parameters correlate beyond 0.95 (default 16; 0: no search)")
+    options = _args.add_fields(p, FitOptions)  # the model's options: FitOptions' fields
+    p.set_defaults(fit_options=options)
     p.add_argument("--mask", default=None, metavar="IMAGE",
                    help="fit only pixels where this image is >= 0.5")
-    p.add_argument("--transfer", default="auto", choices=modes.READ_TRANSFERS,
-                   help="decoding of the target (default auto: its metadata; 8-bit without "
-                        "metadata is sRGB)")
-    p.add_argument("--exposure", default="fixed", choices=modes.EXPOSURES,
-                   help="fit an unknown gain on the render (free) or not (default fixed)")
-    p.add_argument("--loss", default="l2", choices=modes.LOSSES,
-                   help="per-value loss (default l2; huber/cauchy resist outliers)")
-    p.add_argument("--max-steps", default=64, metavar="N", type=_args.integer(1, 100000),
-                   help="step budget of each solver stage (default 64)")
-    scan = p.add_mutually_exclusive_group()
-    scan.add_argument("--scan", action="store_const", const=True, dest="scan", default="auto",
-                      help="scan each fitted eta over [1.02, 3] before solving (default: only "
-                           "when the first solve leaves the residual far above noise)")
-    scan.add_argument("--no-scan", action="store_const", const=False, dest="scan",
-                      help="never scan eta")
     p.add_argument("--json", default=None, metavar="FILE", type=_args.output_file((".json",),
                                                                                  "JSON file"),
                    help="write the result as JSON (timing split included)")
@@ -111,7 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--save-scene", default=None, metavar="FILE",
                    type=_args.output_file((".cfg",), "scene file"),
                    help="write the scene with the fitted values (a start for the next fit)")
-    p.add_argument("--quiet", action="store_true", help="no per-step progress")
+    _args.add_quiet(p, "no per-step progress")
     p.set_defaults(func=run)
 
 
@@ -179,13 +141,7 @@ def run(args: argparse.Namespace) -> int:
 
     from rtfit.fitting import FitOptions, fit
 
-    settings = {"solver": args.method, "jacobian": args.jacobian, "fresnel": args.fresnel,
-                "spp": args.spp, "seed": args.seed, "transfer": args.transfer,
-                "exposure": args.exposure, "loss": args.loss, "max_steps": args.max_steps,
-                "scan": args.scan, "ray_offset": args.ray_offset, "refits": args.refits,
-                "valley_patterns": args.valley_patterns}
-    if args.patterns is not None:
-        settings["patterns"] = args.patterns
+    settings = {name: getattr(args, name) for name in args.fit_options}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         result = fit(scene, args.target, args.param, init=init or None, bounds=bounds or None,
@@ -197,14 +153,14 @@ def run(args: argparse.Namespace) -> int:
     _write(args, result)
     if not result.converged:
         print(f"rtfit fit: the fit did not converge: {result.message}", file=sys.stderr)
-        return EXIT_FAILED
+        return ExitCode.FAILED
     if not result.identifiable:
         problems = list(result.unconstrained) + [f"{a} and {b} together"
                                                  for a, b, _ in result.degenerate]
         print(f"rtfit fit: the image does not constrain {', '.join(problems)}",
               file=sys.stderr)
-        return EXIT_FAILED
-    return EXIT_OK
+        return ExitCode.FAILED
+    return ExitCode.OK
 
 
 def _write(args: argparse.Namespace, result: Any) -> None:

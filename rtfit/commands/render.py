@@ -6,7 +6,7 @@ the output's directory included; a bad one is reported in one line (exit status
 output is written atomically after the render, so a failed or interrupted
 render leaves an existing file as it was. On a terminal a progress bar shows
 the renderer's pieces as they finish. On success one line is printed: output
-path, size, samples per pixel, time and ray throughput.
+path, size, samples per pixel, time and ray throughput (``--quiet``: neither).
 """
 
 from __future__ import annotations
@@ -16,11 +16,9 @@ import os
 import sys
 from typing import Any
 
-from rtfit import _mitsuba, modes
 from rtfit.commands import _args
-from rtfit.errors import UsageError
+from rtfit.errors import ExitCode, UsageError
 
-MAX_DEPTH = 64  # SPEC 1: max_depth 0..64
 PROGRESS_DELAY_S = 0.5  # renders shorter than this show no progress bar
 
 
@@ -37,26 +35,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", metavar="OUT", required=True,
                    type=_args.output_file(WRITE_EXTENSIONS, "image"),
                    help="the output image (its directory must exist)")
-    p.add_argument("--spp", default=1, metavar="N", type=_args.integer(1),
-                   help="samples per pixel, >= 1 (default 1: one ray through each pixel centre)")
-    p.add_argument("--fresnel", default="schlick", choices=modes.FRESNELS,
-                   help="Fresnel term of dielectrics (default schlick)")
-    p.add_argument("--branching", default="deterministic", choices=modes.BRANCHINGS,
-                   help="trace both dielectric branches, or one chosen by F (default "
-                        "deterministic)")
-    p.add_argument("--ray-offset", default="relative", choices=modes.RAY_OFFSETS,
-                   help="where secondary rays start (default relative: rtfit's; mitsuba: "
-                        "as stock Mitsuba does)")
-    p.add_argument("--max-depth", default=None, metavar="D", type=_args.integer(0, MAX_DEPTH),
-                   help=f"recursion depth limit 0..{MAX_DEPTH} (default: the scene's max_depth)")
-    p.add_argument("--size", default=None, metavar="WxH", type=_args.size,
-                   help="image size in pixels (default: the scene's image statement)")
-    p.add_argument("--seed", default=0, metavar="S", type=_args.seed,
-                   help=f"random seed 0..{_args.MAX_SEED} (default 0)")
-    p.add_argument("--variant", default=None, choices=_mitsuba.SUPPORTED_VARIANTS,
-                   help=f"Mitsuba variant (default {_mitsuba.DEFAULT_VARIANT})")
-    p.add_argument("--transfer", default=None, choices=modes.WRITE_TRANSFERS,
-                   help="transfer of 8-bit outputs (default linear, the course convention)")
+    _args.add_spp(p, default=1, help="samples per pixel, >= 1 (default 1: one ray through "
+                                     "each pixel centre)")
+    _args.add_fresnel(p)
+    _args.add_branching(p)
+    _args.add_ray_offset(p)
+    _args.add_max_depth(p)
+    _args.add_size(p)
+    _args.add_seed(p)
+    _args.add_variant(p)
+    _args.add_write_transfer(p)
+    _args.add_quiet(p, "no progress bar and no summary line")
     p.set_defaults(func=run)
 
 
@@ -97,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     renderer = Renderer(scene, spp=args.spp, fresnel=args.fresnel, branching=args.branching,
                         max_depth=args.max_depth, size=args.size, variant=args.variant,
                         ray_offset=args.ray_offset)
-    if not _is_terminal(sys.stderr):  # no bar: tqdm is not even imported (~0.1 s)
+    if args.quiet or not _is_terminal(sys.stderr):  # no bar: tqdm is not even imported (~0.1 s)
         image = renderer.render(seed=args.seed)
     else:
         from tqdm import tqdm
@@ -115,8 +104,10 @@ def run(args: argparse.Namespace) -> int:
             image = renderer.render(seed=args.seed, progress=progress)
     write_image(args.output, image, transfer=args.transfer)
 
+    if args.quiet:
+        return ExitCode.OK
     height, width = image.shape[:2]
     stats: Any = renderer.stats
     print(f"{args.output}: {width}x{height}, {args.spp} spp, {stats.seconds:.2f} s, "
           f"{_rays_per_second(stats.total_rays, stats.seconds)}")
-    return 0
+    return ExitCode.OK

@@ -44,28 +44,32 @@ basins of convergence and speed are recorded by ``rtfit bench fitting`` and
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import os
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rtfit.errors import ConvergenceError, IdentifiabilityError, ParameterError
-from rtfit.fitting._diagnose import Diagnostics, Suggestion
-from rtfit.fitting._model import RenderModel
-from rtfit.fitting._params import FitParameter, resolve, valid_names
-from rtfit.fitting._problem import (
-    FIT_PIXELS,
-    PHOTO_SPP,
-    FitOptions,
-    FitProblem,
-    FitWarning,
-    IdentifiabilityWarning,
-    MismatchWarning,
-    TargetSizeWarning,
-)
-from rtfit.fitting._result import STATUSES, FitResult, FitStep
-from rtfit.fitting._targets import Target, load_target, make_photo_target
-from rtfit.scene import Scene
+from rtfit.fitting._options import FIT_PIXELS, PHOTO_SPP, FitOptions
+
+if TYPE_CHECKING:
+    from rtfit.fitting._problem import FitProblem
+    from rtfit.fitting._result import FitResult, FitStep
+    from rtfit.scene import Scene
+
+# The rest is imported when first asked for: ``rtfit.fitting._options`` (which the
+# command line reads while it builds its parser) stays light.
+_LAZY = {
+    "Diagnostics": "_diagnose", "Suggestion": "_diagnose",
+    "RenderModel": "_model",
+    "FitParameter": "_params", "resolve": "_params", "valid_names": "_params",
+    "FitProblem": "_problem", "FitWarning": "_problem",
+    "IdentifiabilityWarning": "_problem", "MismatchWarning": "_problem",
+    "TargetSizeWarning": "_problem",
+    "STATUSES": "_result", "FitResult": "_result", "FitStep": "_result",
+    "Target": "_targets", "load_target": "_targets", "make_photo_target": "_targets",
+}
 
 __all__ = [
     "FIT_PIXELS",
@@ -91,6 +95,19 @@ __all__ = [
     "solve",
     "valid_names",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'rtfit.fitting' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"rtfit.fitting.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(__all__) | set(globals()))
 
 
 def solve(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:
@@ -161,6 +178,8 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
         options = FitOptions(**settings)
     elif settings:
         options = dataclasses.replace(options, **settings)
+    from rtfit.fitting._problem import FitProblem
+
     problem = FitProblem.build(scene, target, params, init=init, bounds=bounds, mask=mask,
                                options=options)
     return _report(solve(problem, progress), throw)
@@ -168,6 +187,8 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
 
 def _report(result: FitResult, throw: bool) -> FitResult:
     """Warn about (or raise for) what went wrong; return the result otherwise."""
+    from rtfit.fitting._problem import IdentifiabilityWarning, MismatchWarning
+
     text = None
     if not result.identifiable:
         text = next((w for w in result.warnings if "constrain" in w), result.message)

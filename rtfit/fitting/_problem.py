@@ -1,9 +1,9 @@
-"""The immutable description of a fit: :class:`FitOptions` and :class:`FitProblem`."""
+"""The immutable description of a fit: :class:`FitProblem`, with its :class:`FitOptions`
+(defined in :mod:`rtfit.fitting._options`)."""
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import warnings
 from collections.abc import Mapping, Sequence
@@ -12,20 +12,14 @@ from typing import Any
 
 import numpy as np
 
-from rtfit import modes
 from rtfit.errors import ParameterError
 from rtfit.fitting import _steps
+from rtfit.fitting._options import FIT_PIXELS, PHOTO_SPP, FitOptions
 from rtfit.fitting._params import FitParameter, initial_values, resolve
 from rtfit.fitting._targets import Target, box, box_all, factor, load_mask, load_target
 from rtfit.scene import Scene
 
-#: The model's samples per pixel for photos (8-bit targets) and free exposures.
-PHOTO_SPP = 16
-#: Pixel-integrated fits run on a box-downsampled copy of at most this many pixels.
-FIT_PIXELS = 320 * 240
-MAX_REFITS = 64
-VALLEY_PATTERNS = 16
-MAX_VALLEY_PATTERNS = 64
+_DEFAULT_OPTIONS = FitOptions()
 
 
 class FitWarning(UserWarning):
@@ -42,123 +36,6 @@ class IdentifiabilityWarning(FitWarning):
 
 class MismatchWarning(FitWarning):
     """The fitted render does not match the target within its noise."""
-
-
-def _positive_int(name: str, value: Any, allow_none: bool = False) -> None:
-    if value is None and allow_none:
-        return
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ParameterError(f"{name} must be a positive integer, not {value!r}")
-
-
-@dataclass(frozen=True)
-class FitOptions:
-    """How to fit (immutable; every field is also a keyword of :func:`rtfit.fit`).
-
-    Attributes:
-        solver: ``"lm"`` (Levenberg–Marquardt, default), ``"gauss-newton"``,
-            ``"dogleg"``, ``"bfgs"``, ``"adam"`` (a first-order baseline), or an
-            optimistix solver object.
-        jacobian: ``"fd"`` (default: central differences over a step that moves edges
-            by about a pixel, with common random numbers) or ``"ad"`` (Dr.Jit forward
-            AD: the smooth part of the image only; not for geometry).
-        fresnel: ``"schlick"`` (the course) or ``"exact"`` (handout eq. 11).
-        spp: samples per pixel of the model; None: 1 for a float target with a fixed
-            exposure (as ``rtfit.render`` makes them), else :data:`PHOTO_SPP`.
-        transfer: decoding of an image file: ``"auto"`` (its metadata; 8-bit without
-            metadata is sRGB), ``"srgb"`` or ``"linear"``.
-        exposure: ``"fixed"`` or ``"free"`` (an unknown gain on the render, fitted).
-        loss: ``"l2"``, ``"huber"`` or ``"cauchy"`` (robust to outliers).
-        loss_scale: δ of the robust losses (linear units); default 2 % of the target's
-            99th percentile.
-        scan: ``"auto"``: scan each fitted η over [1.02, 3] only when the first solve
-            leaves the residual far above noise (the basin was not known); True: scan
-            first; False: never.
-        downsample: fit a k×k box-downsampled copy of the target (k divides its size);
-            None: for pixel-integrated models the smallest k that leaves at most
-            :data:`FIT_PIXELS` pixels, else 1.
-        max_steps: the solver's step budget per stage.
-        seed: the model's sample pattern.
-        patterns: sample patterns (seeds ``seed``, ``seed + 1`` …) that the final
-            renders and Jacobians average, ``patterns × spp`` samples per pixel; their
-            spread measures the model's own sampling error (pixel-integrated models only;
-            use 1 for a target rendered by rtfit with the model's spp and seed).
-        coarse: ``"auto"``: solve a 2×-downsampled, 4×-fewer-sample copy first when
-            the full problem is expensive; True/False force it.
-        diagnose: estimate noise and look for model mismatch after the fit.
-        ray_offset: the model's secondary-ray offset rule, ``"relative"`` (rtfit's,
-            about 1.5·10⁻⁵ of the scene's size) or ``"mitsuba"`` (stock Mitsuba's, about
-            10⁻⁴: use it for targets rendered by stock Mitsuba, whose offset otherwise
-            biases η by about −10⁻⁴; see :mod:`rtfit.integrator`).
-        refits: run the whole fit this many more times with other sample patterns and
-            return their mean, their spread joining the error bars (pixel-integrated
-            models only; see :mod:`rtfit.fitting._refits`): for fits along a valley of
-            correlated parameters, whose estimate one sample pattern decides by more
-            than one fit's error bars say (a valley warning names such pairs).
-        valley_patterns: sample patterns of the valley search's loss (0: no search). When
-            two fitted parameters correlate beyond 0.95, the fit ends with a search of
-            their valley judged by that many patterns of its own, whose profile's width
-            joins the error bars (pixel-integrated models of more than one pattern with FD
-            Jacobians only; see :mod:`rtfit.fitting._valley`).
-    """
-
-    solver: Any = "lm"
-    jacobian: str = "fd"
-    fresnel: str = "schlick"
-    spp: int | None = None
-    transfer: str = "auto"
-    exposure: str = "fixed"
-    loss: str = "l2"
-    loss_scale: float | None = None
-    scan: bool | str = "auto"
-    downsample: int | None = None
-    max_steps: int = 64
-    seed: int = 0
-    patterns: int = 2
-    coarse: bool | str = "auto"
-    diagnose: bool = True
-    ray_offset: str = "relative"
-    refits: int = 0
-    valley_patterns: int = VALLEY_PATTERNS
-
-    def __post_init__(self) -> None:
-        for name, choices in (("jacobian", modes.JACOBIANS), ("fresnel", modes.FRESNELS),
-                              ("transfer", modes.READ_TRANSFERS),
-                              ("exposure", modes.EXPOSURES), ("loss", modes.LOSSES),
-                              ("ray_offset", modes.RAY_OFFSETS)):
-            modes.check(name, getattr(self, name), choices, ParameterError)
-        if isinstance(self.solver, str):
-            modes.check("solver", self.solver, modes.SOLVERS, ParameterError)
-        _positive_int("spp", self.spp, allow_none=True)
-        _positive_int("downsample", self.downsample, allow_none=True)
-        _positive_int("max_steps", self.max_steps)
-        _positive_int("patterns", self.patterns)
-        if isinstance(self.refits, bool) or not isinstance(self.refits, int) or \
-                not 0 <= self.refits <= MAX_REFITS:
-            raise ParameterError(f"refits must be an integer in [0, {MAX_REFITS}], not "
-                                 f"{self.refits!r}")
-        if isinstance(self.valley_patterns, bool) or \
-                not isinstance(self.valley_patterns, int) or \
-                not 0 <= self.valley_patterns <= MAX_VALLEY_PATTERNS:
-            raise ParameterError(f"valley_patterns must be an integer in "
-                                 f"[0, {MAX_VALLEY_PATTERNS}], not {self.valley_patterns!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ParameterError(f"seed must be a non-negative integer, not {self.seed!r}")
-        if self.loss_scale is not None and not (isinstance(self.loss_scale, int | float)
-                                                and math.isfinite(self.loss_scale)
-                                                and self.loss_scale > 0):
-            raise ParameterError(f"loss_scale must be a positive number, not "
-                                 f"{self.loss_scale!r}")
-        for name in ("scan", "coarse"):
-            if getattr(self, name) not in (True, False, "auto"):
-                raise ParameterError(f"{name} must be True, False or 'auto', not "
-                                     f"{getattr(self, name)!r}")
-        if not isinstance(self.diagnose, bool):
-            raise ParameterError(f"diagnose must be True or False, not {self.diagnose!r}")
-
-    @classmethod
-    def fields(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in dataclasses.fields(cls))
 
 
 @dataclass(frozen=True, eq=False)
@@ -207,7 +84,7 @@ class FitProblem:
     def build(cls, scene: Scene | str | os.PathLike[str], target: Any,
               params: Sequence[str] | str, *, init: Mapping[str, Any] | None = None,
               bounds: Mapping[str, tuple[float | None, float | None]] | None = None,
-              mask: Any = None, options: FitOptions = FitOptions()) -> FitProblem:
+              mask: Any = None, options: FitOptions = _DEFAULT_OPTIONS) -> FitProblem:
         """Check and assemble a fit (see :func:`rtfit.fit` for the arguments).
 
         Raises:

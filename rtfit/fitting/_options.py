@@ -1,0 +1,191 @@
+"""How to fit: :class:`FitOptions`, whose fields carry their own help, range and choices.
+
+Each field's ``metadata`` (:func:`option`) is the one home of what the field accepts:
+``FitOptions`` checks its values against it, and ``rtfit fit`` builds its options
+from it (flag, help, default, range, choices). This module imports nothing heavy, so
+the command line can read it while it builds its parser.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from rtfit import modes, seeds
+from rtfit.errors import ParameterError
+
+#: The model's samples per pixel for photos (8-bit targets) and free exposures.
+PHOTO_SPP = 16
+#: Pixel-integrated fits run on a box-downsampled copy of at most this many pixels.
+FIT_PIXELS = 320 * 240
+MAX_SPP = 4096
+MAX_STEPS = 100_000
+MAX_PATTERNS = 64
+MAX_REFITS = 64
+VALLEY_PATTERNS = 16
+MAX_VALLEY_PATTERNS = 64
+MAX_SEED = seeds.SEED_RANGE - 1
+
+
+def option(default: Any, help: str | tuple[str, str] | None = None, *,
+           flag: str | tuple[str, str] | None = None,
+           metavar: str | None = None, range: tuple[int, int | None] | None = None,
+           choices: tuple[str, ...] | None = None, optional: bool = False) -> Any:
+    """A :class:`FitOptions` field: ``default`` with what it accepts and how ``rtfit fit``
+    offers it.
+
+    Args:
+        default: the field's default.
+        help: the command line's help text; ``{default}`` is replaced by the default.
+            None: the field has no command-line option.
+        flag: the option (default ``--`` and the field's name with ``-`` for ``_``); a
+            pair ``(on, off)`` for a True/False/"auto" field: two exclusive flags setting
+            True and False, ``help`` then a pair too.
+        metavar: the option's placeholder (``N``).
+        range: an integer field's ``(low, high)``, high None for no upper limit.
+        choices: a string field's allowed values.
+        optional: None is allowed too (``range`` fields).
+    """
+    meta = {"help": help, "flag": flag, "metavar": metavar, "range": range,
+            "choices": choices, "optional": optional}
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def integer_problem(name: str, value: Any, low: int, high: int | None) -> str | None:
+    """Why ``value`` is not an integer in ``low..high`` (one line), or None when it is."""
+    if not isinstance(value, bool) and isinstance(value, int) and low <= value and (
+            high is None or value <= high):
+        return None
+    kind = {0: "a non-negative integer", 1: "a positive integer"}.get(low, "an integer")
+    limits = f"{low}..{high}" if high is not None else (f">= {low}" if low > 1 else "")
+    return f"{name} must be {kind}{' ' + limits if limits else ''}, not {value!r}"
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """How to fit (immutable; every field is also a keyword of :func:`rtfit.fit`).
+
+    Attributes:
+        solver: ``"lm"`` (Levenberg–Marquardt, default), ``"gauss-newton"``,
+            ``"dogleg"``, ``"bfgs"``, ``"adam"`` (a first-order baseline), or an
+            optimistix solver object.
+        jacobian: ``"fd"`` (default: central differences over a step that moves edges
+            by about a pixel, with common random numbers) or ``"ad"`` (Dr.Jit forward
+            AD: the smooth part of the image only; not for geometry).
+        fresnel: ``"schlick"`` (the course) or ``"exact"`` (handout eq. 11).
+        spp: samples per pixel of the model; None: 1 for a float target with a fixed
+            exposure (as ``rtfit.render`` makes them), else :data:`PHOTO_SPP`.
+        transfer: decoding of an image file: ``"auto"`` (its metadata; 8-bit without
+            metadata is sRGB), ``"srgb"`` or ``"linear"``.
+        exposure: ``"fixed"`` or ``"free"`` (an unknown gain on the render, fitted).
+        loss: ``"l2"``, ``"huber"`` or ``"cauchy"`` (robust to outliers).
+        loss_scale: δ of the robust losses (linear units); default 2 % of the target's
+            99th percentile.
+        scan: ``"auto"``: scan each fitted η over [1.02, 3] only when the first solve
+            leaves the residual far above noise (the basin was not known); True: scan
+            first; False: never.
+        downsample: fit a k×k box-downsampled copy of the target (k divides its size);
+            None: for pixel-integrated models the smallest k that leaves at most
+            :data:`FIT_PIXELS` pixels, else 1.
+        max_steps: the solver's step budget per stage.
+        seed: the model's sample pattern.
+        patterns: sample patterns (seeds ``rtfit.seeds.seed("pattern", k, seed)``) that
+            the final renders and Jacobians average, ``patterns × spp`` samples per pixel;
+            their spread measures the model's own sampling error (pixel-integrated models
+            only; use 1 for a target rendered by rtfit with the model's spp and seed).
+        coarse: ``"auto"``: solve a 2×-downsampled, 4×-fewer-sample copy first when
+            the full problem is expensive; True/False force it.
+        diagnose: estimate noise and look for model mismatch after the fit.
+        ray_offset: the model's secondary-ray offset rule, ``"relative"`` (rtfit's,
+            about 1.5·10⁻⁵ of the scene's size) or ``"mitsuba"`` (stock Mitsuba's, about
+            10⁻⁴: use it for targets rendered by stock Mitsuba, whose offset otherwise
+            biases η by about −10⁻⁴; see :mod:`rtfit.integrator`).
+        refits: run the whole fit this many more times with other sample patterns and
+            return their mean, their spread joining the error bars (pixel-integrated
+            models only; see :mod:`rtfit.fitting._refits`): for fits along a valley of
+            correlated parameters, whose estimate one sample pattern decides by more
+            than one fit's error bars say (a valley warning names such pairs).
+        valley_patterns: sample patterns of the valley search's loss (0: no search). When
+            two fitted parameters correlate beyond 0.95, the fit ends with a search of
+            their valley judged by that many patterns of its own, whose profile's width
+            joins the error bars (pixel-integrated models of more than one pattern with FD
+            Jacobians only; see :mod:`rtfit.fitting._valley`).
+    """
+
+    solver: Any = option(modes.DEFAULT_SOLVER, "solver of the search (default {default}: "
+                         "Levenberg-Marquardt)", flag="--method", choices=modes.SOLVERS)
+    jacobian: str = option(modes.DEFAULT_JACOBIAN, "finite differences (default; they see "
+                           "moving edges) or Dr.Jit AD (smooth part of the image only; not "
+                           "for geometry)", choices=modes.JACOBIANS)
+    fresnel: str = option(modes.DEFAULT_FRESNEL, "Fresnel term of dielectrics (default "
+                          "{default})", choices=modes.FRESNELS)
+    spp: int | None = option(None, "samples per pixel of the model (default 1 for float "
+                             f"targets with a fixed exposure, else {PHOTO_SPP})",
+                             metavar="N", range=(1, MAX_SPP), optional=True)
+    transfer: str = option(modes.DEFAULT_READ_TRANSFER, "decoding of the target (default "
+                           "{default}: its metadata; 8-bit without metadata is sRGB)",
+                           choices=modes.READ_TRANSFERS)
+    exposure: str = option(modes.DEFAULT_EXPOSURE, "fit an unknown gain on the render "
+                           "(free) or not (default {default})", choices=modes.EXPOSURES)
+    loss: str = option(modes.DEFAULT_LOSS, "per-value loss (default {default}; huber/cauchy "
+                       "resist outliers)", choices=modes.LOSSES)
+    loss_scale: float | None = option(None)
+    scan: bool | str = option("auto", flag=("--scan", "--no-scan"), help=(
+        "scan each fitted eta over [1.02, 3] before solving (default: only when the first "
+        "solve leaves the residual far above noise)", "never scan eta"))
+    downsample: int | None = option(None, range=(1, None), optional=True)
+    max_steps: int = option(64, "step budget of each solver stage (default {default})",
+                            metavar="N", range=(1, MAX_STEPS))
+    seed: int = option(0, "the model's first sample pattern (default {default})",
+                       metavar="S", range=(0, MAX_SEED))
+    patterns: int = option(2, "sample patterns the final renders average (default "
+                           "{default}; their spread is the model's own error)", metavar="N",
+                           range=(1, MAX_PATTERNS))
+    coarse: bool | str = option("auto")
+    diagnose: bool = option(True)
+    ray_offset: str = option(modes.DEFAULT_RAY_OFFSET, "where the model's secondary rays "
+                             "start (default {default}: rtfit's; mitsuba: stock Mitsuba's, "
+                             "for targets that stock Mitsuba rendered)",
+                             choices=modes.RAY_OFFSETS)
+    refits: int = option(0, "fit N more times with other sample patterns and report their "
+                         "mean, their spread joining the error bars (default {default}; for "
+                         "valleys of correlated parameters)", metavar="N",
+                         range=(0, MAX_REFITS))
+    valley_patterns: int = option(VALLEY_PATTERNS, "sample patterns of the valley search "
+                                  "that ends a fit whose parameters correlate beyond 0.95 "
+                                  "(default {default}; 0: no search)", metavar="N",
+                                  range=(0, MAX_VALLEY_PATTERNS))
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value, meta = getattr(self, f.name), f.metadata
+            if meta["choices"] is not None and not (f.name == "solver"
+                                                    and not isinstance(value, str)):
+                modes.check(f.name, value, meta["choices"], ParameterError)
+            if meta["range"] is not None and not (value is None and meta["optional"]):
+                problem = integer_problem(f.name, value, *meta["range"])
+                if problem is not None:
+                    raise ParameterError(problem)
+        if self.loss_scale is not None and not (isinstance(self.loss_scale, int | float)
+                                                and math.isfinite(self.loss_scale)
+                                                and self.loss_scale > 0):
+            raise ParameterError(f"loss_scale must be a positive number, not "
+                                 f"{self.loss_scale!r}")
+        for name in ("scan", "coarse"):
+            if getattr(self, name) not in (True, False, "auto"):
+                raise ParameterError(f"{name} must be True, False or 'auto', not "
+                                     f"{getattr(self, name)!r}")
+        if not isinstance(self.diagnose, bool):
+            raise ParameterError(f"diagnose must be True or False, not {self.diagnose!r}")
+
+    @classmethod
+    def fields(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+
+# Every seed a fit's options can ask for lies in its seed plan's blocks.
+assert MAX_PATTERNS <= seeds.PLAN["pattern"].size
+assert MAX_VALLEY_PATTERNS <= seeds.PLAN["valley"].size
+assert MAX_REFITS + 1 <= seeds.PLAN["refit"].size
