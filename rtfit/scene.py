@@ -25,7 +25,7 @@ import functools
 import math
 import numbers
 import re
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, NamedTuple
 
@@ -352,10 +352,35 @@ LIGHT_CLASSES: tuple[type, ...] = (PointLight, DirectionalLight)
 
 
 class Checker(NamedTuple):
-    """A checkerboard: cells of side ``size`` alternate between the base colour and ``color2``."""
+    """A checkerboard: cells of side ``size`` alternate between the base colour and ``color2``
+    (``color2`` where :func:`checker_parity` is true)."""
 
     color2: RGB
     size: float
+
+
+def checker_parity(u: Any, v: Any, size: Any) -> Any:
+    """True where the checker cell ``(floor(u/size), floor(v/size))`` has an odd index sum:
+    the cells of ``color2``. Works on numbers and, elementwise, on NumPy arrays.
+
+    Examples:
+        >>> [checker_parity(u, 0.5, 1.0) for u in (0.5, 1.5, -0.5)]
+        [False, True, True]
+    """
+    return ((u / size) // 1 + (v / size) // 1) % 2 == 1
+
+
+def plane_axes(normal: Sequence[float]) -> tuple[int, int]:
+    """The world axes a plane's checker coordinates (u, v) are taken along: all but the
+    largest |normal| component, ties broken x before y before z.
+
+    Examples:
+        >>> plane_axes((0.0, 1.0, 0.0)), plane_axes((1.0, 0.0, 1.0))
+        ((0, 2), (1, 2))
+    """
+    drop = max(range(3), key=lambda i: (abs(float(normal[i])), -i))
+    a, b = (i for i in range(3) if i != drop)
+    return a, b
 
 
 _COLOUR = Bounds(0.0)

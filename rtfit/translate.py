@@ -141,12 +141,6 @@ def plane_disk_to_world(p: sc.Plane, eye: sc.Vec3) -> Any:
     return mi.ScalarTransform4f(m.astype(np.float32).astype(np.float64).tolist())
 
 
-def plane_axes(normal: sc.Vec3) -> tuple[int, int]:
-    """World axes used as checker coordinates: all but the largest |normal| component."""
-    drop = max(range(3), key=lambda i: (abs(normal[i]), -i))
-    return tuple(i for i in range(3) if i != drop)  # type: ignore[return-value]
-
-
 def plane_ring(p: sc.Plane, eye: sc.Vec3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vertices, faces and uv of the ring mesh that stands in for plane ``p`` (float64)."""
     n = np.array(p.normal, dtype=np.float64)
@@ -187,7 +181,7 @@ def plane_ring(p: sc.Plane, eye: sc.Vec3) -> tuple[np.ndarray, np.ndarray, np.nd
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     flip = fn @ n < 0
     f[flip] = f[flip][:, [0, 2, 1]]
-    i, j = plane_axes(p.normal)
+    i, j = sc.plane_axes(p.normal)
     uv = v[:, [i, j]]
     return v, f, uv
 
