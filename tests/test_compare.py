@@ -380,7 +380,7 @@ def test_emitter_seen_from_behind_cannot_be_expressed():
 
 @pytest.mark.parametrize("kwargs, message", [
     ({"spp": 1}, "at least 2 batches"),
-    ({"max_depth": 64}, "max_depth must be 0..63"),
+    ({"max_depth": 65}, "max_depth must be 0..64"),
     ({"stock_scene": "other"}, "same camera"),
 ])
 def test_bad_settings_are_reported(kwargs, message):
@@ -412,7 +412,7 @@ def test_cli_writes_the_report_and_prints_verdicts(tmp_path, capsys):
 @pytest.mark.parametrize("argv, message", [
     (["--spp", "many"], "argument --spp: must be an integer 2..1048576"),
     (["--size", "0x3"], "argument --size: must be WxH"),
-    (["--max-depth", "99"], "argument --max-depth: must be an integer 0..63"),
+    (["--max-depth", "99"], "argument --max-depth: must be an integer 0..64"),
 ])
 def test_cli_bad_options_are_one_line_errors(argv, message, capsys, tmp_path):
     rc = cli.main(["compare", str(CROSSCHECK), "--out", str(tmp_path / "x"), *argv])
