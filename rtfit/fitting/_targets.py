@@ -80,7 +80,7 @@ def make_photo_target(image: Any, *, exposure: float = 0.8, noise: float = 0.01,
     return srgb_decode(codes / 255.0).astype(np.float32)
 
 
-def load_target(target: Any, transfer: str = "auto") -> Target:
+def load_target(target: Any, transfer: str = modes.DEFAULT_READ_TRANSFER) -> Target:
     """A target as the fit sees it (:class:`Target`).
 
     Args:
