@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from rtfit import _atomic, optics
+from rtfit.errors import require_matplotlib
 
 CHART_ETAS = (1.33, 1.5, 2.42)
 
@@ -68,6 +69,7 @@ def save(fig: Any, path: pathlib.Path, dpi: int = 110) -> None:
 
 
 def _figure(width: float, height: float) -> Any:
+    require_matplotlib()
     from matplotlib.figure import Figure
 
     return Figure(figsize=(width, height), layout="constrained")
@@ -141,6 +143,7 @@ def difference_figure(path: pathlib.Path, title: str, abs_diff: np.ndarray,
     with |z| = 3 marked on the colour bar; a deterministic pair shows the signed
     mean-over-channels difference instead.
     """
+    require_matplotlib()
     from matplotlib.colors import TwoSlopeNorm
 
     fig = _figure(11, 4.6 * abs_diff.shape[0] / abs_diff.shape[1] + 0.9)

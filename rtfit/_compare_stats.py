@@ -91,9 +91,62 @@ def null_fraction(dof: int, threshold: float = Z_THRESHOLD) -> float:
     """P(|T| > threshold) for Student's t with ``dof`` degrees of freedom (Gaussian if inf)."""
     if not math.isfinite(dof):
         return math.erfc(threshold / math.sqrt(2.0))
-    from scipy.special import stdtr
+    # P(|T| > t) = I_x(dof/2, 1/2) at x = dof / (dof + t²)
+    return regularized_beta(dof / (dof + threshold * threshold), dof / 2.0, 0.5)
 
-    return float(2.0 * stdtr(dof, -threshold))
+
+def regularized_beta(x: float, a: float, b: float) -> float:
+    """The regularized incomplete beta function I_x(a, b) in float64, for a, b > 0.
+
+    Its continued fraction (modified Lentz) converges quickly for x < (a + 1)/(a + b + 2);
+    beyond that I_x(a, b) = 1 − I_{1−x}(b, a). The result is exact to float64 rounding
+    apart from the rounding of ``x`` itself, which a large ``a`` magnifies (a·δx/x).
+    """
+    if not 0.0 <= x <= 1.0:
+        raise ValueError(f"x must lie in [0, 1], not {x}")
+    if x in (0.0, 1.0):
+        return x
+    if x > (a + 1.0) / (a + b + 2.0):
+        return 1.0 - regularized_beta(1.0 - x, b, a)
+    log_front = a * math.log(x) + b * math.log1p(-x) - _log_beta(a, b)
+    tiny = 1e-300
+    c, d = 1.0, 1.0 - (a + b) * x / (a + 1.0)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    fraction = d
+    for m in range(1, 10_000):
+        # the even and the odd step of the fraction's m-th pair of terms
+        for numerator in (m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+                          -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))):
+            d = 1.0 + numerator * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + numerator / c
+            c = c if abs(c) > tiny else tiny
+            fraction *= c * d
+        if abs(c * d - 1.0) < 1e-16:
+            break
+    return math.exp(log_front) * fraction / a
+
+
+def _stirling_remainder(x: float) -> float:
+    """lnΓ(x) − [(x − ½)ln x − x + ½ln 2π] for x ≥ 10 (Stirling's series, 8 terms)."""
+    coefficients = (1 / 12, -1 / 360, 1 / 1260, -1 / 1680, 1 / 1188, -691 / 360360,
+                    1 / 156, -3617 / 122400)
+    inv2 = 1.0 / (x * x)
+    return sum(c * inv2**k for k, c in enumerate(coefficients)) / x
+
+
+def _log_beta(a: float, b: float) -> float:
+    """ln B(a, b) without the cancellation of lnΓ(a) + lnΓ(b) − lnΓ(a + b) at large a, b."""
+    p, q = min(a, b), max(a, b)
+    if p >= 10:
+        corr = _stirling_remainder(p) + _stirling_remainder(q) - _stirling_remainder(p + q)
+        return (-0.5 * math.log(q) + 0.5 * math.log(2 * math.pi) + corr
+                + (p - 0.5) * math.log(p / (p + q)) + q * math.log1p(-p / (p + q)))
+    if q >= 10:
+        corr = _stirling_remainder(q) - _stirling_remainder(p + q)
+        return (math.lgamma(p) + corr + p - p * math.log(p + q)
+                + (q - 0.5) * math.log1p(-p / (p + q)))
+    return math.lgamma(p) + math.lgamma(q) - math.lgamma(p + q)
 
 
 def fraction_bound(p0: float, n: int) -> float:

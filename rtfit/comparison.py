@@ -89,7 +89,6 @@ from rtfit.errors import CompareError, RtfitError
 
 ProgressCallback = Callable[[str, int, int], None]
 
-RENDERS = ("course_schlick", "course_exact", "stock_dielectric", "stock_schlick")
 LABELS = {
     "course_schlick": "(1) course integrator, Schlick Fresnel",
     "course_exact": "(2) course integrator, exact Fresnel",
@@ -754,8 +753,10 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
 def _write_outputs(report: CompareReport, out: pathlib.Path, renders: dict[str, Batches],
                    centres: dict[str, Batches], raw: dict[tuple[str, str], dict[str, Any]]) -> None:
     from rtfit._compare_figures import difference_figure, fresnel_chart, montage
+    from rtfit.errors import require_matplotlib
     from rtfit.imageio import write_image
 
+    require_matplotlib()  # before anything is written
     with _atomic.outputs() as group:
         group.directory(out)
     files: dict[str, Any] = {"renders": {}, "standard_errors": {}, "differences": {}}

@@ -91,3 +91,16 @@ class ReferenceProgramError(RtfitError, RuntimeError):
 
 class CompareError(RtfitError, ValueError):
     """Raised when a scene cannot be compared (e.g. no glass, or inexpressible in stock plugins)."""
+
+
+class MissingExtraError(RtfitError, ImportError):
+    """Raised when a feature needs a package of an optional extra that is not installed."""
+
+
+def require_matplotlib() -> None:
+    """Raise :class:`MissingExtraError` (one line) unless matplotlib can be imported."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise MissingExtraError("charts and figures need matplotlib: "
+                                "pip install 'rtfit[bench]'") from None

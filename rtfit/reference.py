@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from rtfit import _atomic
+from rtfit import _atomic, _paths
 from rtfit.errors import ReferenceProgramError, RtfitError
 
 if TYPE_CHECKING:
@@ -42,8 +42,9 @@ __all__ = [
     "regenerate", "main",
 ]
 
-#: The folder that holds the program's sources, ``bin/``, ``images/`` and ``bench/``.
-REFERENCE_DIR = pathlib.Path(__file__).resolve().parent.parent / "reference"
+#: The folder that holds the program's sources, ``bin/``, ``images/`` and ``bench/`` (in the
+#: repository only: an installed rtfit lacks it, and :func:`build` says so).
+REFERENCE_DIR = _paths.reference_path()
 #: Where :func:`build` puts the program (ignored by git).
 BINARY = REFERENCE_DIR / "bin" / "RecursiveRayTracer"
 #: Compiler flags (the compiler is ``$CXX``, or ``g++``).
@@ -107,6 +108,8 @@ def build(force: bool = False) -> pathlib.Path:
         ReferenceProgramError: no sources, no C++ compiler, or the compilation failed
             (the message holds the compiler's first error line).
     """
+    if not REFERENCE_DIR.is_dir():
+        raise ReferenceProgramError(_paths.REPOSITORY_ONLY)
     sources = _sources()
     if not any(p.suffix == ".cpp" for p in sources):
         raise ReferenceProgramError(f"no C++ sources in {REFERENCE_DIR}")
@@ -230,6 +233,8 @@ def regenerate(root: pathlib.Path | None = None, *, fresnel: str = "schlick") ->
 
     from rtfit.imageio import write_image
 
+    if not REFERENCE_DIR.is_dir():
+        raise ReferenceProgramError(_paths.REPOSITORY_ONLY)
     root = root or REFERENCE_DIR.parent
     out_dir = REFERENCE_DIR / "images"
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -111,13 +111,6 @@ def _degrees_rule(x: float) -> str | None:
     return None
 
 
-def integer_rule(low: int, high: int) -> Callable[[float], str | None]:
-    def rule(x: float) -> str | None:
-        return None if low <= x <= high else f"must be {low}..{high}"
-
-    return rule
-
-
 VEC3 = Kind("vec3", 3, "3 numbers", _real_rule)
 DIRECTION = Kind("vec3", 3, "3 numbers", _any_rule)  # normalised on load: any finite size
 RGB_KIND = Kind("rgb", 3, "3 numbers >= 0", _nonneg_rule)

@@ -28,12 +28,11 @@ import subprocess
 from collections.abc import Iterable, Sequence
 from typing import Any
 
-from rtfit import _atomic
+from rtfit import _atomic, _paths
 
 #: Every benchmark, in the order of RESULTS.md (charts 1–7, then issue-9 targets).
 NAMES = ("accuracy", "throughput", "reference", "depth", "fresnel", "fitting", "calibration",
          "startup", "integrator")
-ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def load(name: str) -> Any:
@@ -61,8 +60,11 @@ def _memory_gib() -> float | None:
 
 
 def _git(*args: str) -> str | None:
+    root = _paths.checkout()
+    if root is None:  # an installed rtfit: no commit to record
+        return None
     try:
-        out = subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True,
+        out = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True,
                              timeout=10)
     except (OSError, subprocess.SubprocessError):
         return None
@@ -142,6 +144,9 @@ def section(heading: str, *blocks: str) -> str:
 
 def pyplot() -> Any:
     """matplotlib's pyplot on the non-interactive Agg backend."""
+    from rtfit.errors import require_matplotlib
+
+    require_matplotlib()
     import matplotlib
 
     matplotlib.use("Agg")

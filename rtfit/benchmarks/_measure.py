@@ -17,8 +17,11 @@ from typing import Any
 
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-SCENES = ROOT / "scenes"
+from rtfit import _paths
+
+#: The repository root (the current directory in an installed rtfit); the shipped scenes.
+ROOT = _paths.checkout() or pathlib.Path.cwd()
+SCENES = _paths.scenes_dir()
 
 
 def python_json(code: str, *args: str, root: pathlib.Path | None = None,

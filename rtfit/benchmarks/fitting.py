@@ -43,9 +43,18 @@ from typing import Any
 
 import numpy as np
 
-from rtfit.benchmarks import calibration, fmt, machine_info, pyplot, record, save_figure, table
+from rtfit.benchmarks import (
+    _measure,
+    calibration,
+    fmt,
+    machine_info,
+    pyplot,
+    record,
+    save_figure,
+    table,
+)
 
-SCENE = pathlib.Path(__file__).resolve().parents[2] / "scenes" / "refract.cfg"
+SCENE = _measure.SCENES / "refract.cfg"
 SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs", "adam")
 BALL = """image 64 48
 camera eye 0 0.3 6 lookat 0 0 0 up 0 1 0 fovy 40

@@ -33,8 +33,7 @@ from typing import Any
 
 from rtfit.benchmarks import _measure, finish, fmt, machine_info, pyplot, record, section, table
 
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-SCENE = ROOT / "scenes" / "refract.cfg"
+SCENE = _measure.SCENES / "refract.cfg"
 THREADS = 2
 SPHERE_COUNTS = (1, 3, 10, 30, 100, 300, 1000)
 SIZES = ((320, 240), (640, 480), (1024, 768), (2048, 1536))

@@ -54,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 class _Bars:
-    """One tqdm bar per render stage, on standard error."""
+    """One progress bar per render stage, on standard error."""
 
     def __init__(self, enabled: bool):
         self.enabled = enabled
@@ -64,13 +64,12 @@ class _Bars:
     def __call__(self, stage: str, done: int, total: int) -> None:
         if not self.enabled:
             return
-        from tqdm import tqdm
+        from rtfit.commands._progress import Bar
 
         if stage != self.stage:
             self.close()
             self.stage = stage
-            self.bar = tqdm(total=total, desc=stage, unit="batch", file=sys.stderr,
-                            leave=False, dynamic_ncols=True)
+            self.bar = Bar(total=total, desc=stage, unit=" batches", file=sys.stderr)
         self.bar.n = done
         self.bar.refresh()
         if done >= total:

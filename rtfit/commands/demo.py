@@ -12,7 +12,6 @@ import sys
 
 from rtfit.commands import _args
 
-SCENES = pathlib.Path(__file__).resolve().parents[2] / "scenes"
 EXIT_OK = 0
 EXIT_FAILED = 3
 
@@ -35,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     import rtfit
+    from rtfit._paths import scene_file
     from rtfit.fitting import make_photo_target
     from rtfit.imageio import write_image
     from rtfit.rendering import Renderer
@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for name in ("reflect", "refract"):
-        r = Renderer(SCENES / f"{name}.cfg")
+        r = Renderer(scene_file(name))
         image = r.render()
         write_image(out / f"{name}.exr", image)
         write_image(out / f"{name}.png", image, transfer="srgb")
@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
               f"({s.rays_per_second / 1e6:.1f} Mrays/s) -> {out / name}.png, {out / name}.exr")
 
     # A photo-like target: η = 1.5, exposure 0.8, noise, 8-bit sRGB, at 320×240.
-    scene = dataclasses.replace(rtfit.load_cfg(SCENES / "refract.cfg"), image=Image(320, 240))
+    scene = dataclasses.replace(rtfit.load_cfg(scene_file("refract")), image=Image(320, 240))
     truth = Renderer(scene, spp=16).render(seed=7)
     target = make_photo_target(truth, exposure=0.8, noise=0.01, seed=1)
     write_image(out / "target.png", target, transfer="srgb")

@@ -97,15 +97,15 @@ def run(args: argparse.Namespace) -> int:
     renderer = Renderer(scene, spp=args.spp, fresnel=args.fresnel, branching=args.branching,
                         max_depth=args.max_depth, size=args.size, variant=args.variant,
                         ray_offset=args.ray_offset)
-    if not _is_terminal(sys.stderr):  # no bar: tqdm is not even imported (~0.1 s)
+    if not _is_terminal(sys.stderr):  # no bar
         image = renderer.render(seed=args.seed)
     else:
-        from tqdm import tqdm
+        from rtfit.commands._progress import Bar
 
         # Only once the render has taken PROGRESS_DELAY_S; it moves when the renderer
         # reports a finished piece (samples done of all samples).
-        with tqdm(total=1, desc="render", unit=" samples", unit_scale=True, file=sys.stderr,
-                  leave=False, delay=PROGRESS_DELAY_S) as bar:
+        with Bar(total=1, desc="render", unit=" samples", unit_scale=True, file=sys.stderr,
+                 delay=PROGRESS_DELAY_S) as bar:
 
             def progress(done: int, total: int) -> None:
                 if bar.total != total:

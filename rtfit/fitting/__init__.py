@@ -24,8 +24,7 @@ The pieces, for custom workflows:
   the scene, the target, the fitted parameters and their starts, checked
   (``FitProblem.build``);
 * :class:`RenderModel` — a function of the fitted values to a render and its
-  Jacobian, nothing else (a :class:`rtfit.bridge.ForwardModel`, so
-  ``rtfit.bridge.bridged(model)`` makes it a differentiable JAX function);
+  Jacobian, nothing else (a :class:`rtfit.bridge.ForwardModel`);
 * :func:`solve` — the stages of a fit on a problem (:mod:`rtfit.fitting._run`):
   the solver steps are optimistix's, fed with the renders of the points they ask for;
 * :class:`FitResult` — estimates, error bars, convergence, diagnostics, the fitted
