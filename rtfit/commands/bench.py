@@ -43,6 +43,9 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--report runs nothing: give it no benchmark names and no --quick")
     if not args.report:
         from rtfit import _mitsuba
+        from rtfit.errors import require_matplotlib
+
+        require_matplotlib()  # the charts: say so before the first benchmark runs
 
         _mitsuba.mitsuba()
         for name in args.names or NAMES:

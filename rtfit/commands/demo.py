@@ -42,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    print(f"scenes from {scene_file('refract').parent}")
     for name in ("reflect", "refract"):
         r = Renderer(scene_file(name))
         image = r.render()

@@ -397,13 +397,16 @@ def _stored(name: str, fn: Any, q: int) -> pathlib.Path | None:
         except md.PackageNotFoundError:
             parts.append(b"-")
     digest = hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
-    return root.parent / "steps" / f"{name}-{fn.__name__}-q{q}-{digest}.pickle"
+    return root.parent / "steps" / f"{name}-{fn.__name__}-q{q}-{digest}.stablehlo"
 
 
 def _compiled(solver: Any, fn: Any, q: int) -> _Steps:
-    """The steps of ``solver`` for q unknowns: this process's, the stored ones, or traced."""
-    import dataclasses
-    import pickle
+    """The steps of ``solver`` for q unknowns: this process's, the stored ones, or traced.
+
+    The stored form is :meth:`jax.export.Exported.serialize`'s: the StableHLO program
+    and its signature, data that XLA compiles (no Python objects are unpickled).
+    """
+    from jax import export
 
     key = (id(solver), fn, q)
     hit = _steps.get(key)
@@ -414,26 +417,48 @@ def _compiled(solver: Any, fn: Any, q: int) -> _Steps:
     exported = None
     if path is not None and path.is_file():
         try:
-            exported = pickle.loads(path.read_bytes())  # rtfit's own cache file
+            exported = _read_steps(path.read_bytes())
         except Exception:  # noqa: BLE001 (stale or damaged: trace again)
             exported = None
     if exported is None:
         exported = _trace(solver, fn, q)
         if path is not None:
-            # the VJP rule is a closure and cannot be stored; the steps are never
-            # differentiated
-            data = pickle.dumps(tuple(dataclasses.replace(e, _get_vjp=None) for e in exported))
             try:
+                # no VJP is stored (vjp_order 0): the steps are never differentiated
+                data = _write_steps(tuple(export.Exported.serialize(e) for e in exported))
                 from rtfit import _atomic
 
                 path.parent.mkdir(parents=True, exist_ok=True)
                 with _atomic.replacing(path) as tmp:
                     tmp.write_bytes(data)
-            except OSError:
-                pass  # no cache: trace again next time
+            except (OSError, ImportError):
+                pass  # no cache (or no flatbuffers to write it): trace again next time
     steps = _Steps(exported[0].call, exported[1].call)
     _steps[key] = (solver, steps)  # keeps the solver alive, so its id stays unique
     return steps
+
+
+def _write_steps(blobs: tuple[bytes | bytearray, ...]) -> bytes:
+    """The serialized exports, each preceded by its length (8 bytes, little-endian)."""
+    return b"".join(len(b).to_bytes(8, "little") + bytes(b) for b in blobs)
+
+
+def _read_steps(data: bytes) -> tuple[Any, ...]:
+    """The exports :func:`_write_steps` stored (``init``, ``step``)."""
+    from jax import export
+
+    out = []
+    at = 0
+    while at < len(data):
+        size = int.from_bytes(data[at:at + 8], "little")
+        blob = data[at + 8:at + 8 + size]
+        if len(blob) != size:
+            raise ValueError("truncated steps file")
+        out.append(export.deserialize(bytearray(blob)))
+        at += 8 + size
+    if len(out) != 2:
+        raise ValueError(f"a steps file holds 2 exports, not {len(out)}")
+    return tuple(out)
 
 
 def warm_up(solver: Any, q: int) -> None:
