@@ -1,4 +1,4 @@
-"""Parser and writer of the ``.cfg`` scene format, version 1 (SPEC section 1).
+"""Parser and writer of the ``.cfg`` scene format, version 1 (scenes/README.md §1).
 
 The parser turns text into the immutable model of :mod:`rtfit.scene`; it never
 imports Mitsuba or JAX and runs in time linear in the size of its input.

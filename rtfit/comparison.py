@@ -616,11 +616,11 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
     cutoff: dict[str, Any] = {
         "id": "depth_cutoff_value",
         "title": "A cut-off ray gives the background in the course, nothing in Mitsuba",
-        "text": ("SPEC 2.1: a ray beyond the depth limit returns the background colour; "
-                 "Mitsuba ends the path with no contribution. The difference is background x "
-                 "(throughput of the cut-off rays); it is large at a small depth, vanishes "
-                 "when the background is black, and at the comparison depth it is bounded by "
-                 "the main pair's mean difference."),
+        "text": ("scenes/README.md §2.1: a ray beyond the depth limit returns the background "
+                 "colour; Mitsuba ends the path with no contribution. The difference is "
+                 "background x (throughput of the cut-off rays); it is large at a small "
+                 "depth, vanishes when the background is black, and at the comparison depth "
+                 "it is bounded by the main pair's mean difference."),
         "comparison_depth_pair": _brief(pair_main),
     }
     if experiments:
@@ -699,10 +699,10 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
     out.append({
         "id": "one_sided_area_emitters",
         "title": "Mitsuba's area emitters shine from the front only",
-        "text": ("SPEC 2.5: emissive surfaces show their radiance from both sides; a Mitsuba "
-                 "area emitter is black from behind. A scene whose camera sees an emitter "
-                 "from behind is refused; one seen from behind only through a mirror or glass "
-                 "would show as a difference there."),
+        "text": ("scenes/README.md §2.3: emissive surfaces show their radiance from both "
+                 "sides; a Mitsuba area emitter is black from behind. A scene whose camera "
+                 "sees an emitter from behind is refused; one seen from behind only through "
+                 "a mirror or glass would show as a difference there."),
         "effect_on_this_scene": "none: every emitter faces the camera",
     })
 

@@ -47,7 +47,8 @@ class CfgError(RtfitError, ValueError):
 
 
 class SceneError(RtfitError, ValueError):
-    """Raised when a scene model built in Python breaks a rule of the .cfg format (SPEC 1)."""
+    """Raised when a scene model built in Python breaks a rule of the .cfg format
+    (scenes/README.md §1)."""
 
 
 class ImageError(RtfitError, OSError):

@@ -1,4 +1,5 @@
-"""Reading and writing images with OpenImageIO, with explicit colour transfer (SPEC section 3).
+"""Reading and writing images with OpenImageIO, with explicit colour transfer
+(scenes/README.md §3).
 
 rtfit works in linear RGB float32 throughout. Files are either *float* (linear
 values as stored) or *8-bit* (clamped to [0, 1], encoded with a transfer

@@ -3,7 +3,8 @@
 The program is a plain course-style recursive ray tracer (scalar, brute force,
 double precision, OpenMP over rows) with its own ``.cfg`` parser. rtfit uses it
 to check the ``course`` integrator against a second, independent implementation
-of SPEC section 2, and as the speed baseline in ``rtfit bench reference``.
+of the rendering rules (scenes/README.md §2), and as the speed baseline in
+``rtfit bench reference``.
 
 :func:`build` compiles it with the system C++ compiler into
 ``reference/bin/RecursiveRayTracer``; :func:`run` renders a scene with it and

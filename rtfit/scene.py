@@ -1,4 +1,4 @@
-"""The immutable scene model that ``parse_cfg`` returns (SPEC section 1), and its schema.
+"""The immutable scene model that ``parse_cfg`` returns (scenes/README.md §1), and its schema.
 
 Pure Python: importing it loads neither Mitsuba nor JAX. Vectors are tuples of
 floats. Optional attributes that the file left out are ``None`` (``ka`` then
@@ -41,7 +41,7 @@ MIN_FOVY = 1e-6
 MAX_IMAGE = 16384
 MAX_DEPTH = 64
 PARALLEL_SINE = 1e-7  # below this sine, two directions count as parallel
-#: Owner names that the fittable parameters use for themselves (SPEC 4).
+#: Owner names that the fittable parameters use for themselves (scenes/README.md §4.2).
 RESERVED_NAMES = ("camera", "background", "ambient", "integrator")
 _UNIT_TOLERANCE = 4 * 2.220446049250313e-16
 _INF = math.inf
@@ -75,7 +75,7 @@ class Kind:
 
     @property
     def selectors(self) -> tuple[str, ...]:
-        """Suffixes that select part of a fitted value (SPEC 4)."""
+        """Suffixes that select part of a fitted value (scenes/README.md §4.2)."""
         return {"vec3": ("x", "y", "z"), "rgb": ("r", "g", "b", "grey")}.get(self.name, ())
 
 
@@ -517,7 +517,7 @@ class Triangle(_ObjectBase):
 
 Object = Sphere | Plane | Quad | Triangle
 OBJECT_CLASSES: tuple[type, ...] = (Sphere, Plane, Quad, Triangle)
-#: Objects that may carry a checker material (SPEC 1).
+#: Objects that may carry a checker material (scenes/README.md §1.4).
 CHECKER_OBJECTS = ("plane", "quad")
 
 
@@ -526,7 +526,7 @@ CHECKER_OBJECTS = ("plane", "quad")
 
 @dataclass(frozen=True)
 class Parameter:
-    """One fittable attribute of a scene (SPEC 4): ``glass.eta``, ``sphere0.center``, ``ambient``.
+    """One fittable attribute of a scene (scenes/README.md §4.2): ``glass.eta``, ``ambient`` …
 
     Attributes:
         name: ``OWNER.ATTRIBUTE``, or ``background`` / ``ambient``.
@@ -670,7 +670,7 @@ class Scene:
     # -- fittable parameters ------------------------------------------------------------
 
     def parameters(self) -> dict[str, Parameter]:
-        """Every fittable attribute with a value, keyed by its SPEC 4 name, in file order.
+        """Every fittable attribute with a value, by name (scenes/README.md §4.2), in file order.
 
         Optional attributes the scene leaves out (a ``ka`` that follows ``kd``, a checker
         that is absent) are not listed.

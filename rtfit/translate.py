@@ -3,7 +3,7 @@
 Two translations share the geometry:
 
 * :func:`to_mitsuba` — rtfit's own plugins and the ``course`` integrator, which
-  follow the course rules of SPEC section 2 exactly;
+  follow the course rules of scenes/README.md §2 exactly;
 * :func:`to_mitsuba_stock` — Mitsuba's stock plugins (``diffuse``,
   ``roughplastic``, ``conductor``, ``dielectric``, area emitters, ``path``) for
   comparisons with physically based transport.
@@ -16,17 +16,17 @@ meshes in memory (``mi.Mesh``) and the materials they need. Translation writes n
 files; ``rtfit convert`` writes the description as XML with PLY files
 (:mod:`rtfit.xml`).
 
-Ids are the scene's names (SPEC 1): materials (``glass``), lights (``light0``),
+Ids are the scene's names (scenes/README.md §1.5): materials (``glass``), lights (``light0``),
 objects (``sphere0``, ``floor``), the sensor ``camera``, the emitters
 ``background`` and ``ambient`` and the ``integrator``; ``mi.traverse`` therefore
 shows ``glass.eta``, ``light0.intensity``, ``sphere0.to_world``, ``quad0.vertex_positions``,
 ``camera.to_world``. :func:`mitsuba_values` gives the Mitsuba value of every
-fittable parameter (SPEC 4) of a scene under those keys. Load with
+fittable parameter (scenes/README.md §4.2) of a scene under those keys. Load with
 ``mi.load_dict(d, optimize=False)`` (as :func:`load` does) to keep one Mitsuba
 shape per object: Mitsuba merges meshes that share a material otherwise.
 
 Geometry: spheres are analytic ``sphere`` shapes; quads are two-triangle meshes
-whose uv are the checker coordinates (s·|edge1|, t·|edge2|) (SPEC 2.6) and
+whose uv are the checker coordinates (s·|edge1|, t·|edge2|) (scenes/README.md §2.8) and
 triangles one-face meshes. An infinite plane is, for the ``course`` integrator, a
 ``disk`` whose ``to_world`` maps the unit disk onto the plane (columns R·t1, R·t2,
 the unit normal; translation the plane's point); the integrator, told the plane
@@ -193,7 +193,8 @@ def plane_ring(p: sc.Plane, eye: sc.Vec3) -> tuple[np.ndarray, np.ndarray, np.nd
 
 
 def quad_mesh(q: sc.Quad) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Two triangles whose uv are the checker coordinates (s·|edge1|, t·|edge2|) (SPEC 2.6)."""
+    """Two triangles whose uv are the checker coordinates (s·|edge1|, t·|edge2|)
+    (scenes/README.md §2.8)."""
     c, e1, e2 = (np.array(v, dtype=np.float64) for v in (q.corner, q.edge1, q.edge2))
     v = np.array([c, c + e1, c + e1 + e2, c + e2])
     a, b = float(np.linalg.norm(e1)), float(np.linalg.norm(e2))

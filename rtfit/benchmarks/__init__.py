@@ -30,7 +30,7 @@ from typing import Any
 
 from rtfit import _atomic, _paths
 
-#: Every benchmark, in the order of RESULTS.md (charts 1–7, then issue-9 targets).
+#: Every benchmark, in the order of RESULTS.md (charts 1–7, then the kernel targets).
 NAMES = ("accuracy", "throughput", "reference", "depth", "fresnel", "fitting", "calibration",
          "startup", "integrator")
 
@@ -219,16 +219,126 @@ def _header(datas: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def report(out_dir: pathlib.Path) -> pathlib.Path | None:
-    """Write ``out_dir/RESULTS.md`` from every ``NAME.json`` there (None if there is none)."""
-    out_dir = pathlib.Path(out_dir)
+# ---------------------------------------------------------------------------- README.md
+
+#: The markers of README.md's block of headline numbers, which :func:`report` rewrites.
+README_BEGIN = "<!-- bench:begin -->"
+README_END = "<!-- bench:end -->"
+
+
+def _met(flag: Any) -> str:
+    return "met" if flag else "not met"
+
+
+def readme_block(datas: dict[str, dict[str, Any]]) -> str:
+    """README.md's headline numbers, made from the recorded JSON alone (``datas`` by name).
+
+    Each paragraph comes from one benchmark and is left out when its JSON is missing.
+    """
+    parts: list[str] = []
+    first = next(iter(datas.values()), {}).get("machine") or {}
+    parts.append(f"Recorded on {_machine_name(first)}, Mitsuba {first.get('mitsuba')}, "
+                 f"Dr.Jit {first.get('drjit')}, `{first.get('variant')}` "
+                 "(`reference/bench/RESULTS.md` has every number and the machine of each).")
+    if "accuracy" in datas:
+        d = datas["accuracy"]
+        t, (w, h) = d["target"], d["size"]
+        rows = {r["rmse"]: r for r in d["at_error"]}
+        ratios = ", ".join(f"{fmt(r['stock_over_deterministic'])}× at {rmse}"
+                           for rmse, r in sorted(rows.items(), reverse=True)
+                           if r.get("stock_over_deterministic") is not None and rmse != t["rmse"])
+        parts.append(
+            f"**Chart 1 — error against time** (`reference/bench/accuracy.png`, "
+            f"`RESULTS.md` §1). `crosscheck.cfg` at {w} × {h}, exact Fresnel, warm renders. "
+            f"To reach an RMSE of {t['rmse']} the course integrator (deterministic, "
+            f"stratified samples) takes {fmt(t['deterministic_seconds'])} s and Mitsuba's "
+            f"stock path tracer {fmt(t['stock_seconds'])} s: **{fmt(t['speedup'])}×** faster "
+            f"(target ≥ {fmt(t['target'])}×: {_met(t['met'])}; stretch "
+            f"{fmt(t['stretch'])}×: {_met(t['stretch_met'])}); at other errors {ratios}.")
+    if "reference" in datas:
+        d = datas["reference"]
+        t = d["targets"]
+        ratios = [r["speedup"] for r in d["refract"]]
+        widest = d["sphere_field"][-1]
+        line = (
+            f"**Chart 3 — rtfit against the C++ reference program** "
+            f"(`reference/bench/reference.png`, `RESULTS.md` §3). `refract.cfg` at 1 spp, "
+            f"render loops only. At {t['speedup_at'].split()[-1]} rtfit is "
+            f"**{fmt(t['speedup_measured'])}×** faster (target ≥ {fmt(t['speedup_target'])}×: "
+            f"{_met(t['speedup_met'])}; stretch {fmt(t['speedup_stretch'])}×: "
+            f"{_met(t['speedup_stretch_met'])}); {fmt(min(ratios), 2)}–{fmt(max(ratios), 2)}× "
+            f"over the image sizes measured, {fmt(widest['speedup'], 2)}× with "
+            f"{widest['objects']} objects.")
+        if "startup" in datas:
+            s = datas["startup"]
+            line += (f" A whole `rtfit render` process takes "
+                     f"{fmt(s['command_over_cxx_process'], 2)}× the C++ program's whole "
+                     f"process ({fmt(s['warm_command']['wall_s'])} s against "
+                     f"{fmt(s['cxx_process_s'])} s, `RESULTS.md` §7).")
+        parts.append(line)
+    if "fitting" in datas:
+        s = datas["fitting"]["speed"]
+        w, h = s["size"]
+        pw, pp, jp = s["photo_warm"], s["photo_process"], s["joint_process"]
+        parts.append(
+            f"**Fitting** (`RESULTS.md` §6). A {w} × {h} photo fit of η and the exposure "
+            f"takes {fmt(pw['seconds'], 2)} s warm (target {fmt(pw['target_seconds'], 2)} s) "
+            f"and {fmt(pp['seconds'], 2)} s as a whole `rtfit fit` process (target "
+            f"{fmt(pp['target_seconds'], 2)} s); a joint fit of η, a sphere's centre and "
+            f"radius, fovy and the exposure {fmt(jp['seconds'], 3)} s with its valley search "
+            f"(target {fmt(jp['target_seconds'], 2)} s).")
+    if "calibration" in datas:
+        c, r = datas["calibration"]["coverage"], datas["calibration"]["coverage_relative"]
+        tab = datas["calibration"]["table"]
+        parts.append(
+            f"**Error bars** (`RESULTS.md` §8). On {c['count']} stock-Mitsuba photos of a glass "
+            f"ball, the geometry exact, the truth lies within 2 reported standard errors in "
+            f"{c['within_2se']} fits ({fmt(100 * c['share'], 2)} %; target "
+            f"{fmt(100 * c['target'], 2)} %) with the model's ray offset "
+            f"`{c['ray_offset']}`, in {r['within_2se']} with rtfit's own. On the wrong-scene "
+            f"table every row ends within 1e-3 of the truth: "
+            f"{'yes' if tab['eta_within_1e-3'] else 'no'}; within 2 standard errors: "
+            f"{'yes' if tab['truth_within_2se'] else 'no'}.")
+    return "\n\n".join(parts)
+
+
+def update_readme(readme: pathlib.Path, datas: dict[str, dict[str, Any]]) -> bool:
+    """Rewrite the block between :data:`README_BEGIN` and :data:`README_END` in ``readme``
+    (atomically); False when the file or its markers are missing."""
+    try:
+        text = readme.read_text(encoding="utf-8")
+    except OSError:
+        return False
+    start, end = text.find(README_BEGIN), text.find(README_END)
+    if start < 0 or end < start:
+        return False
+    new = (text[:start] + README_BEGIN + "\n" + readme_block(datas) + "\n" + text[end:])
+    if new != text:
+        _atomic.write_text(readme, new)
+    return True
+
+
+def recorded(out_dir: pathlib.Path) -> dict[str, dict[str, Any]]:
+    """Every ``NAME.json`` in ``out_dir``, by name, in :data:`NAMES` order."""
     datas: dict[str, dict[str, Any]] = {}
     for name in NAMES:
-        path = out_dir / f"{name}.json"
+        path = pathlib.Path(out_dir) / f"{name}.json"
         if path.is_file():
             datas[name] = json.loads(path.read_text(encoding="utf-8"))
+    return datas
+
+
+def report(out_dir: pathlib.Path) -> pathlib.Path | None:
+    """Write ``out_dir/RESULTS.md`` from every ``NAME.json`` there (None if there is none);
+    when ``out_dir`` is the repository's ``reference/bench``, README.md's block of
+    headline numbers too (:func:`update_readme`)."""
+    out_dir = pathlib.Path(out_dir)
+    datas = recorded(out_dir)
     if not datas:
         return None
+    root = _paths.checkout()
+    if root is not None and out_dir.resolve() == (root / "reference" / "bench").resolve():
+        update_readme(root / "README.md", datas)
     sections = [_header(datas)]
     missing = [name for name in NAMES if name not in datas]
     if missing:

@@ -43,7 +43,7 @@ STOCK_SPP = (1, 4, 16, 64, 256, 512, 1024, 2048, 4096)
 STOCK_PASS = 256
 REPEATS = 3
 REPEAT_BUDGET = 20.0
-#: Issue 9: time to RMSE ≤ 0.005, course against stock path + dielectric.
+#: Kernel target (RESULTS.md §9): time to RMSE ≤ 0.005, course against stock path + dielectric.
 TARGET_RMSE = 0.005
 TARGET_SPEEDUP = 20.0
 STRETCH_SPEEDUP = 50.0

@@ -15,7 +15,7 @@ JPEG.
   same fits with rtfit's own offset are recorded beside them (``coverage_relative``):
   Mitsuba's larger offset moves refracted rays by ~10⁻⁴ of the ball's radius and so
   shifts η by ~−10⁻⁴, an artefact of the photo's renderer that no real photo has;
-* **table** — issue 10's table redone: the scene file wrong by the sphere 1 % of its
+* **table** — the wrong-scene table: the scene file wrong by the sphere 1 % of its
   radius to the side, 2 % nearer the camera, or its radius 1 % too large, fitted with
   ``glass.eta``, ``sphere0.center``, ``sphere0.radius`` and a free exposure
   (``ray_offset="mitsuba"``): as it is (the fit ends with a valley search, η, distance
@@ -24,7 +24,7 @@ JPEG.
   ``OTHER_SEEDS``, and without the valley search (``valley_patterns=0``).
 
 Results: ``calibration.json`` (every fit: estimate, error bar and its parts, status,
-renders, seconds) and ``calibration.png``; :func:`summary` is section 8 of ``RESULTS.md``.
+renders, seconds) and ``calibration.png``; :func:`summary` is ``RESULTS.md`` §8.
 """
 
 from __future__ import annotations
@@ -127,7 +127,7 @@ def _coverage(fits: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def table_scenes(base: Any) -> dict[str, Any]:
-    """The four scene files of issue 10's table (the photo's scene, three wrong ones)."""
+    """The four scene files of the wrong-scene table (the photo's scene, three wrong ones)."""
     s = base.owner("sphere0")
     c, r = np.array(s.center), s.radius
     return {TABLE_ROWS[0]: base,
@@ -236,7 +236,7 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
     b.set_xticks(range(len(names)), [n.replace(" of its", "\nof its") for n in names],
                  fontsize=7)
     b.set_ylabel("η − truth (bars: ±2 SE)")
-    b.set_title("issue 10's table with η, sphere0.center, sphere0.radius, exposure fitted")
+    b.set_title("wrong-scene table with η, sphere0.center, sphere0.radius, exposure fitted")
     fig.suptitle(f"Calibration on {data['size'][0]}×{data['size'][1]} stock-Mitsuba photos "
                  f"({data['stock_spp']} spp, JPEG)")
     fig.tight_layout()
@@ -259,7 +259,7 @@ def _by_eta(cov: dict[str, Any]) -> list[list[Any]]:
 
 
 def summary(data: dict[str, Any]) -> str:
-    """Section 8 of ``RESULTS.md``: coverage of the error bars and issue 10's table."""
+    """``RESULTS.md`` §8: coverage of the error bars and the wrong-scene table."""
     cov, tab = data["coverage"], data["table"]
     eta_rows = _by_eta(cov)
     other = data.get("coverage_relative")
@@ -309,7 +309,7 @@ def summary(data: dict[str, Any]) -> str:
         table(["model's ray offset", "η", "within 2 SE", "mean error", "RMS error",
                "mean SE", "largest error / SE", "converged"], eta_rows),
         "",
-        f"Issue 10's table redone (η = {TABLE_ETA}): the scene file wrong as named, fitted "
+        f"The wrong-scene table (η = {TABLE_ETA}): the scene file wrong as named, fitted "
         f"with {', '.join(tab['params'])}. η within 1e-3 in every row: "
         f"{fmt(tab['eta_within_1e-3'])}; the truth within 2 SE in every row: "
         f"{fmt(tab['truth_within_2se'])}."

@@ -1,17 +1,17 @@
 """Fitting benchmark: derivatives, basins of convergence, noise, speed (fitting.json).
 
-* **derivatives** (issue 11) — d(render)/dη of a glass ball before a checker at pixel
+* **derivatives** — d(render)/dη of a glass ball before a checker at pixel
   centres: Dr.Jit forward AD against central differences; on pixels where no edge
   crosses the pixel centre they agree, and the pixels where edges do cross carry
   almost all of what a step of η changes, which AD does not see;
-* **basin** (issue 11) — the final η against 6 starts η₀ spread evenly over [1.05, 3.0]
+* **basin** — the final η against 6 starts η₀ spread evenly over [1.05, 3.0]
   (every other one for Adam and the AD Jacobian, whose refinement of a noise-free target
   takes thousands of renders) for every solver and Jacobian mode on a noise-free
   refract.cfg render (80 × 60, 1 spp);
-* **noise** (issue 11) — the error of η against the noise level (σ = 0.003, 0.01, 0.03)
+* **noise** — the error of η against the noise level (σ = 0.003, 0.01, 0.03)
   of a photo-like target of the ball scene (64 × 48, 6 noise seeds each) and its 8-bit
   quantisation, with the reported standard error beside it;
-* **convergence** (issue 12, chart 6) — renders and wall time until η first lies within
+* **convergence** (chart 6) — renders and wall time until η first lies within
   1e-4 of the truth, for every solver and both Jacobian modes, on a noise-free 16-spp
   render of refract.cfg (80 × 60) fitted by the same model (``patterns=1``); and the
   same for a joint fit of η, the ball's centre and radius on the calibration photo scene
@@ -20,12 +20,12 @@
   refinements after it, up to thousands of renders for Adam and the AD Jacobians, are
   not): its status is then ``stopped``, and its final error, renders and seconds are
   those at the stop;
-* **speed** (issue 10) — a photo fit (200 × 150 stock-Mitsuba JPEG, η and exposure,
+* **speed** — a photo fit (200 × 150 stock-Mitsuba JPEG, η and exposure,
   16-spp model) warm in-process and as a whole ``rtfit fit`` process, and a whole-process
   joint fit of η, the sphere's centre and radius, camera fovy and the exposure, each
   with its time split (imports, compilation, renders, solver, statistics).
 
-Charts: ``fitting.png``; :func:`summary` is section 6 of ``RESULTS.md``. ``quick``
+Charts: ``fitting.png``; :func:`summary` is ``RESULTS.md`` §6. ``quick``
 shrinks everything so that a test runs it.
 """
 
@@ -369,7 +369,7 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
 
 
 def summary(data: dict[str, Any]) -> str:
-    """Section 6 of ``RESULTS.md``: chart 6 and issue 10/11's fitting targets."""
+    """``RESULTS.md`` §6: chart 6 and the fitting targets."""
     conv = data["convergence"]
     reach = conv["reach"]
 
@@ -417,13 +417,13 @@ def summary(data: dict[str, Any]) -> str:
         "",
         table(head, rows(j["runs"])),
         "",
-        f"Speed (issue 10) on a {w}×{h} stock-Mitsuba JPEG, η and a free exposure, 16-spp "
+        f"Speed on a {w}×{h} stock-Mitsuba JPEG, η and a free exposure, 16-spp "
         "model; seconds, with the split of the fit's own time:",
         "",
         table(["fit", "seconds", "target", "met", "imports", "compile", "renders", "solver",
                "renders made"], speed_rows),
         "",
-        f"Basin (issue 11): final η from up to {len(basin['starts'])} starts η₀ in "
+        f"Basin: final η from up to {len(basin['starts'])} starts η₀ in "
         f"[{min(basin['starts']):g}, {max(basin['starts']):g}] (column *starts*), "
         "noise-free refract.cfg, "
         f"1 spp; converged within 1e-3. "
@@ -432,7 +432,7 @@ def summary(data: dict[str, Any]) -> str:
         "",
         table(["solver / Jacobian", "converged", "starts", "largest abs(Δη)"], basin_rows),
         "",
-        "Noise (issue 11): η's error against the target's noise, with the reported SE:",
+        "Noise: η's error against the target's noise, with the reported SE:",
         "",
         table(["σ (linear)", "target", "RMS error", "mean reported SE", "within 2 SE"],
               noise_rows),

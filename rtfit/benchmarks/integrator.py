@@ -1,4 +1,5 @@
-"""Benchmark of the ``course`` integrator (``rtfit bench integrator``): the targets of issue 9.
+"""Benchmark of the ``course`` integrator (``rtfit bench integrator``): the kernel targets
+(``RESULTS.md`` §9).
 
 Each measurement is a function returning a dict; :func:`run` calls them all and
 records ``integrator.json`` and ``integrator.png``. Ratios against *today's main*
@@ -20,7 +21,7 @@ Measurements:
 * :func:`crossover` — analytic in-kernel intersection against Embree, per kind;
 * :func:`light_crossover` — lights unrolled into the kernel against a table loop.
 
-``targets`` lists all of issue 9's targets met or not: the two that other benchmarks
+``targets`` lists all the kernel targets met or not: the two that other benchmarks
 measure (the C++ program: ``reference``; time to accuracy against stock ``path``:
 ``accuracy``) are read from their JSON in the same output directory (``rtfit bench``
 runs them first; the source, commit and date are recorded), and measured here if it
@@ -46,7 +47,7 @@ from rtfit.benchmarks import _measure, finish, fmt, machine_info, pyplot, record
 
 ROOT = _measure.ROOT
 SCENES = _measure.SCENES
-#: Today's main before the kernel of issue 9 (the integrator the targets compare with).
+#: The commit before the current kernel (the integrator the targets compare with).
 BASELINE_COMMIT = "446cb71182c5a4e77927b30375c569cb925ea2bd"
 DEEP_GLASS = """# one glass sphere before an emissive checker (a photo-fitting model)
 image 200 150
@@ -340,7 +341,7 @@ def accuracy_target(out_dir: pathlib.Path, quick: bool) -> dict:
     return dict(data["target"], source=source)
 
 
-#: Issue 9's targets in its order (the JSON's keys are sorted).
+#: The kernel targets in the order RESULTS.md lists them (the JSON's keys are sorted).
 TARGET_ORDER = ("cxx_render_speedup", "time_to_accuracy_speedup", "deep_glass_speedup",
                 "sphere_field_over_baseline", "gradient_over_primal", "spp_16_over_1")
 
@@ -359,7 +360,7 @@ def _target(what: str, value: float | None, target: float, op: str,
 
 
 def targets(data: dict, out_dir: pathlib.Path, quick: bool) -> dict:
-    """Issue 9's targets: value, target, met (and the stretch where there is one)."""
+    """The kernel targets: value, target, met (and the stretch where there is one)."""
     from rtfit.benchmarks import accuracy, reference
 
     cxx = cxx_target(out_dir, quick)
@@ -391,7 +392,7 @@ def targets(data: dict, out_dir: pathlib.Path, quick: bool) -> dict:
 def refresh(data: dict, out_dir: pathlib.Path) -> dict:
     """``data`` with its C++ and time-to-accuracy targets read again from the
     ``reference.json`` and ``accuracy.json`` recorded beside it (the report's view of
-    them is then the one sections 1 and 3 show); unchanged where either is missing."""
+    them is then the one ``RESULTS.md`` §1 and §3 show); unchanged where either is missing."""
     quick = bool(data.get("quick"))
     if _recorded(out_dir, "reference", quick) is None or \
             _recorded(out_dir, "accuracy", quick) is None:

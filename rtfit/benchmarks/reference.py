@@ -16,7 +16,7 @@ processes hits both alike. Scenes: ``scenes/refract.cfg`` at 320×240 … 2048×
 and refract.cfg with 1 … 1000 extra small spheres (same camera and lights) at
 640×480, to see how each grows with the object count (the exponent k of
 time ∝ objects^k, fitted log-log). The results go to ``reference.json`` and the
-log-log chart ``reference.png``; the speed-up at 1024×768 is issue 9's target.
+log-log chart ``reference.png``; the speed-up at 1024×768 is a kernel target (RESULTS.md §9).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ SPHERE_COUNTS = (1, 3, 10, 30, 100, 300, 1000)
 SIZES = ((320, 240), (640, 480), (1024, 768), (2048, 1536))
 TARGET_SIZE = (1024, 768)
 FIELD_SIZE = (640, 480)
-TARGET_SPEEDUP = 3.0  # issue 9: at 1024×768, warm render against the program's render loop
+TARGET_SPEEDUP = 3.0  # at 1024×768, warm render against the program's render loop
 STRETCH_SPEEDUP = 6.0
 
 

@@ -30,7 +30,7 @@ from rtfit import _atomic
 from rtfit.errors import UsageError
 
 EXIT_BAD_INPUT = 1
-MAX_SIZE = 16384  # SPEC 1: image width and height 1..16384
+MAX_SIZE = 16384  # image width and height 1..16384 (scenes/README.md §1.2)
 MAX_SEED = 2**32 - 1
 MAX_INT = 2**31 - 1
 

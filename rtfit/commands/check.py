@@ -89,7 +89,8 @@ def summary(scene: Any, statements: Mapping[str, int] | None = None) -> str:
     width = max((len(o.name) for o in scene.objects), default=0)
     out += _limited([f"  {o.name:<{width}}  {o.kind:<8}  {_attributes(o, skip=('material',))}"
                      f"  material {o.material}" for o in scene.objects])
-    out.append(f"fittable    {len(scene.parameters())} parameters (OWNER.ATTRIBUTE, SPEC 4)")
+    out.append(f"fittable    {len(scene.parameters())} parameters "
+               "(OWNER.ATTRIBUTE, scenes/README.md §4.2)")
     return "\n".join(out)
 
 

@@ -1,6 +1,8 @@
 """``rtfit demo``: render the course scenes and recover η from a photo-like target.
 
-Each picture is written atomically as soon as it is made. Exit status 0 when the fit
+Each picture is written atomically as soon as it is made, and ``demo.json`` holds the
+fit's numbers (the README's demo caption quotes the recorded
+``reference/images/demo/demo.json``). Exit status 0 when the fit
 converged to an identifiable answer, 3 when it did not (the pictures are still written).
 """
 
@@ -34,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     import rtfit
+    from rtfit import _atomic
     from rtfit._paths import scene_file
     from rtfit.fitting import make_photo_target
     from rtfit.imageio import write_image
@@ -66,6 +69,10 @@ def run(args: argparse.Namespace) -> int:
           f"{result.steps} steps, {result.renders} renders, {result.seconds:.1f} s")
     write_image(out / "fit.png", np.clip(result.render * result.exposure, 0, None),
                 transfer="srgb")
+    _atomic.write_json(out / "demo.json", {
+        "glass.eta": eta, "stderr": se, "exposure": result.exposure, "truth": 1.5,
+        "start": 1.3, "steps": result.steps, "renders": result.renders,
+        "seconds": result.seconds, "ok": bool(result.ok)}, sort_keys=True)
     print(f"pictures are in {out.resolve()}")
     if not result.ok:
         print(f"rtfit demo: the fit failed: {result.message}", file=sys.stderr)

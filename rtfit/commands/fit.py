@@ -36,11 +36,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "fit", help="fit η, kr, geometry or the camera of a scene to a target image",
-        description="Fit scene parameters (SPEC 4 names: glass.eta, mirror.kr:grey, "
-                    "sphere0.center, sphere0.radius, camera.fovy, light0.intensity, "
-                    "background, …) so that the course render of SCENE matches the target "
-                    "image. A rough scene is a start: fit pose and size first, then η, or "
-                    "all together.",
+        description="Fit scene parameters (names as in scenes/README.md §4.2: glass.eta, "
+                    "mirror.kr:grey, sphere0.center, sphere0.radius, camera.fovy, "
+                    "light0.intensity, background, …) so that the course render of SCENE "
+                    "matches the target image. A rough scene is a start: fit pose and size "
+                    "first, then η, or all together.",
         epilog="exit status: 0 converged and every parameter constrained, 3 not converged "
                "or not constrained (outputs still written), 1 bad input, 130 interrupted.")
     p.add_argument("scene", metavar="SCENE.cfg", help="the scene file (its values are the start)")

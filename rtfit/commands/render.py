@@ -20,7 +20,7 @@ from rtfit import _mitsuba, modes
 from rtfit.commands import _args
 from rtfit.errors import UsageError
 
-MAX_DEPTH = 64  # SPEC 1: max_depth 0..64
+MAX_DEPTH = 64  # max_depth 0..64 (scenes/README.md §1.2)
 PROGRESS_DELAY_S = 0.5  # renders shorter than this show no progress bar
 
 

@@ -2,7 +2,7 @@
 
 :func:`fit` renders the scene with the ``course`` integrator, compares the render
 with the target value by value, and solves the least-squares problem with an
-optimistix solver. Any fittable parameter of SPEC section 4 can be fitted, alone or
+optimistix solver. Any fittable parameter (scenes/README.md §4.2) can be fitted, alone or
 together with others and with an unknown exposure: materials (``glass.eta``,
 ``mirror.kr:grey``), lights (``light0.intensity``, ``light0.position``), objects
 (``sphere0.center``, ``sphere0.radius``, ``quad0.corner``), the camera
@@ -118,7 +118,8 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
             codes) or an image file. A target of another size than the scene's image is
             matched by rendering at the target's size (a :class:`TargetSizeWarning` says
             so; another aspect ratio also changes the horizontal field of view).
-        params: SPEC 4 names, with selectors (see :mod:`rtfit.fitting._params`):
+        params: parameter names (scenes/README.md §4.2), with selectors (see
+            :mod:`rtfit.fitting._params`):
             ``glass.eta``, ``mirror.kr`` (3 channels), ``mirror.kr:grey`` (one value),
             ``sphere0.center`` (x, y, z), ``sphere0.center:z``, ``camera.fovy`` …
         init: starting values ``{name: value}`` overriding the scene's.

@@ -1,4 +1,5 @@
-"""Fitted parameters: SPEC 4 names with selectors, bounds, starting values, reparameterisation.
+"""Fitted parameters: names (scenes/README.md §4.2) with selectors, bounds, starting values,
+reparameterisation.
 
 A request names a fittable scene parameter (:meth:`rtfit.scene.Scene.parameters`),
 optionally with a selector; each request becomes one or more fitted scalars:

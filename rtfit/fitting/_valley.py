@@ -3,10 +3,11 @@
 Where fitted parameters are strongly correlated (η, a sphere's distance and radius),
 the image changes so little along their valley that a pixel-sampled model's staircase
 — edges crossing its fixed sample positions — decides where Levenberg–Marquardt stops:
-on issue 10's calibration photo up to 30 standard errors along it, by the model's seed
-and by the start. The FD Jacobian, whose steps move edges by half a pixel, misjudges
-the valley too: its weakest column is the small remainder of large ones, and the
-profile measured along it is 2–7 times flatter than the Jacobian says.
+on the calibration photo (``rtfit bench calibration``, RESULTS.md §8) many standard
+errors along it, by the model's seed and by the start. The FD Jacobian, whose steps move
+edges by half a pixel, misjudges the valley too: its weakest column is the small
+remainder of large ones, and the profile measured along it is several times flatter
+than the Jacobian says.
 
 So after the polish, with the Jacobian J = UΣVᵀ at its end point, the search walks the
 weakest direction (the last column of V, in units t of the standard error that J gives
@@ -37,7 +38,8 @@ from rtfit.fitting._residual import Residual
 from rtfit.fitting._solve import Outcome
 
 # a fit searches its weakest direction when a pair of fitted parameters correlates beyond
-# this (issue 10's table: η with a sphere's radius at 0.986 stopped 4 standard errors off)
+# this (on the wrong-scene table, RESULTS.md §8, η and a sphere's radius correlate beyond it
+# and stop standard errors off without the search)
 CORRELATION = 0.95
 SPACING = 4.0  # between profile points, in standard errors that J gives the direction
 WINDOW = 3  # points within this many spacings of the lowest one shape the parabola
