@@ -4,7 +4,7 @@ VENV := .venv
 STAMP := $(VENV)/.installed
 PY := $(VENV)/bin/python
 
-.PHONY: setup demo test bench reference lint clean
+.PHONY: setup demo test bench reference notebooks lint clean
 
 setup: $(STAMP)
 
@@ -23,6 +23,10 @@ bench: setup
 
 reference: setup
 	$(PY) -m rtfit.reference --regenerate
+
+# run the notebooks at full size and store them with their outputs
+notebooks: setup
+	$(PY) tests/test_notebooks.py
 
 lint: setup
 	$(VENV)/bin/ruff check rtfit tests

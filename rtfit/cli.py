@@ -221,7 +221,7 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool | None = Non
         sys.stderr.flush()
         if handle_signals and "drjit" in sys.modules:
             # Every output is written and synced: skip Dr.Jit's and Mitsuba's teardown
-            # at interpreter exit (0.3-0.45 s of a short command).
+            # at interpreter exit (a large part of a short command's time).
             os._exit(status)
         return status
     except BrokenPipeError:

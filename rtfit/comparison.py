@@ -43,25 +43,9 @@ every systematic difference between the two sides:
 * ``local_vs_global_illumination`` — for scenes with diffuse or glossy
   surfaces, which the stock side lights globally (not an agreement test).
 
-Measured on ``scenes/crosscheck.cfg`` (320×240, 256 spp in 16 batches, course
-D = 8 ↔ Mitsuba 9; llvm_ad_rgb on 2 CPU cores; about a minute in all):
-
-* (2) vs (3): mean difference +2.9e-6 (+0.12 SE), RMSE 0.0072, |z| > 3 in 0.25 %
-  of pixel-channels (null 0.20 %, bound 0.43 %): agree within noise. (1) vs (4):
-  −2.3e-5 (−0.98 SE), 0.26 %: agree. The noise calibration used 0.97 of its null
-  expectation.
-* Depth counting, background 0, D = 1 (160×120, 128 spp): Mitsuba 2 agrees
-  (+8.7e-5, +0.84 SE); Mitsuba 1 is +0.0073 (+71 SE) off, Mitsuba 3 −0.062 (−637 SE).
-* Cut-off value at D = 1 with the scene's background: +0.049 (+459 SE); none with
-  a black background, and none measurable at D = 8.
-* η²: camera inside an η = 1.5 ball: stock / Schlick plugin = 2.2500 (η² = 2.25).
-* Black BSDF: with emission off, the stock render is exactly 0 on the 13 949 pixels
-  that are dark in the course render.
-* Pixel centres: a 1-spp course render against the stock render has |z| > 3 in
-  12 % of pixel-channels (and a mean off by 11 SE).
-* Schlick vs exact (course, pixel centres): mean +7.2e-4, max |diff| 0.15 on the
-  glass rim; |F_Schlick − F_exact| is at most 0.036 entering η = 1.5 glass (at
-  85°) but 0.94 leaving it, at the critical angle.
+On ``scenes/crosscheck.cfg`` the pairs that share their optics, (2) vs (3) and (1) vs
+(4), agree within noise, and each experiment measures its difference; the numbers of a
+run are in its report (``--json``), and notebook 04 shows one, stored with its outputs.
 
 Example:
     >>> report = compare("scenes/crosscheck.cfg", spp=256, size=(96, 72))  # doctest: +SKIP

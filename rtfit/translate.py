@@ -511,7 +511,8 @@ def to_mitsuba_stock(scene: sc.Scene, *, spp: int = 64, max_depth: int | None = 
     Args:
         max_depth: the course depth D (rays k = 0..D are traced); default the scene's.
         mitsuba_max_depth: the ``path`` integrator's own ``max_depth`` (it counts vertices);
-            default D + 1, which matches the course's k = 0..D rays (measured).
+            default D + 1, which matches the course's k = 0..D rays (the comparison's
+            depth-counting experiment checks it).
     """
     return instantiate(stock_description(scene, spp=spp, max_depth=max_depth,
                                          dielectric=dielectric, size=size,

@@ -6,16 +6,22 @@ tests use for that kind of result (see ``CHECKS``). The notebooks run at
 ``RTFIT_NOTEBOOK_SIZE`` = :data:`SIZE` (they read it; their default is larger), each in a
 fresh ``python3`` kernel started from a kernelspec written into a temporary directory
 for this interpreter, so the kernel is always this virtual environment's Python
-whatever other kernelspecs the machine has. The notebooks are stored stripped: no
-outputs, no execution counts.
+whatever other kernelspecs the machine has. The tests run copies in memory and never
+rewrite the files.
+
+The notebooks are stored with the outputs of a full-size run, top to bottom, so that
+their pictures and plots show where the repository is browsed. ``python
+tests/test_notebooks.py`` (``make notebooks``) makes that run and stores it.
 """
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 import os
 import sys
+import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -27,7 +33,9 @@ from nbclient.exceptions import CellExecutionError
 REPO = Path(__file__).resolve().parent.parent
 NOTEBOOKS = REPO / "notebooks"
 CELL_TIMEOUT_S = 300
-SIZE = "64x48"  # small: the notebooks take ~2.5 min together on 2 cores at this size
+SIZE = "64x48"  # small: the test runs take minutes, not the full size's
+MAX_IMAGE_BYTES = 300_000  # a stored picture or plot (PNG)
+MAX_NOTEBOOK_BYTES = 1_500_000
 
 # notebook -> (variable read back, check, why this tolerance)
 CHECKS: dict[str, tuple[str, Callable[[float], bool], str]] = {
@@ -53,30 +61,35 @@ CHECKS: dict[str, tuple[str, Callable[[float], bool], str]] = {
 }
 
 
+def _kernelspec(prefix: Path) -> str:
+    """Install a ``python3`` kernelspec for ``sys.executable`` under ``prefix``; its
+    ``JUPYTER_PATH`` with it first."""
+    from ipykernel.kernelspec import install
+
+    install(kernel_name="python3", prefix=str(prefix))
+    return os.pathsep.join([str(prefix / "share" / "jupyter"),
+                            os.environ.get("JUPYTER_PATH", "")]).rstrip(os.pathsep)
+
+
 @pytest.fixture(scope="module")
 def kernel_env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
     """A ``python3`` kernelspec for ``sys.executable``, first on ``JUPYTER_PATH``."""
-    from ipykernel.kernelspec import install
-
-    prefix = tmp_path_factory.mktemp("jupyter")
-    install(kernel_name="python3", prefix=str(prefix))
+    path = _kernelspec(tmp_path_factory.mktemp("jupyter"))
     with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("JUPYTER_PATH", os.pathsep.join(
-            [str(prefix / "share" / "jupyter"), os.environ.get("JUPYTER_PATH", "")]).rstrip(
-            os.pathsep))
+        mp.setenv("JUPYTER_PATH", path)
         mp.setenv("RTFIT_NOTEBOOK_SIZE", SIZE)
         # the kernel must not draw to a window; the notebooks draw inline
         mp.delenv("MPLBACKEND", raising=False)
         yield
 
 
-def execute(nb: nbformat.NotebookNode) -> nbformat.NotebookNode:
+def execute(nb: nbformat.NotebookNode, timeout: int = CELL_TIMEOUT_S) -> nbformat.NotebookNode:
     """Run every cell of ``nb`` in a python3 kernel with the repository root as cwd.
 
     Raises:
         nbclient.exceptions.CellExecutionError: a cell raised (an assert included).
     """
-    client = NotebookClient(nb, kernel_name="python3", timeout=CELL_TIMEOUT_S,
+    client = NotebookClient(nb, kernel_name="python3", timeout=timeout, record_timing=False,
                             resources={"metadata": {"path": str(REPO)}})
     return client.execute()
 
@@ -90,7 +103,12 @@ def stdout_of(cell: nbformat.NotebookNode) -> str:
                    if o.get("output_type") == "stream" and o.get("name") == "stdout")
 
 
-def test_notebooks_are_listed_and_stripped() -> None:
+def images(cell: nbformat.NotebookNode) -> list[bytes]:
+    return [base64.b64decode("".join(o["data"]["image/png"])) for o in cell.get("outputs", [])
+            if "image/png" in o.get("data", {})]
+
+
+def test_notebooks_are_listed_and_stored_with_their_outputs() -> None:
     names = sorted(p.name for p in NOTEBOOKS.glob("*.ipynb"))
     assert names == sorted(CHECKS)
     readme = (NOTEBOOKS / "README.md").read_text(encoding="utf-8")
@@ -102,10 +120,19 @@ def test_notebooks_are_listed_and_stripped() -> None:
         assert set(nb.metadata) <= {"kernelspec", "language_info"}, name
         code = [c for c in nb.cells if c.cell_type == "code"]
         assert code, name
+        # run top to bottom once, in one kernel, without an error
+        assert [c.execution_count for c in code] == list(range(1, len(code) + 1)), \
+            f"{name} is not stored as one full run: python tests/test_notebooks.py"
+        pictures = []
         for cell in code:
-            assert not cell.outputs and cell.execution_count is None, \
-                f"{name} is stored with outputs; store it stripped"
             assert not cell.metadata, f"{name}: a cell carries metadata {dict(cell.metadata)}"
+            assert not [o for o in cell.outputs if o.output_type == "error"], name
+            pictures += images(cell)
+        assert pictures, f"{name} shows no picture or plot"
+        for png in pictures:
+            assert png.startswith(b"\x89PNG") and len(png) <= MAX_IMAGE_BYTES, \
+                (name, len(png))
+        assert (NOTEBOOKS / name).stat().st_size <= MAX_NOTEBOOK_BYTES, name
         assert "assert " in code[-1].source, f"the last cell of {name} must check something"
         variable = CHECKS[name][0]
         assert f"{variable} =" in code[-1].source, f"{name} must set {variable} at the end"
@@ -140,6 +167,29 @@ def test_notebook_runs_and_its_number_holds(kernel_env: None, name: str) -> None
     nb = notebook(name)
     nb.cells.append(nbformat.v4.new_code_cell(
         f"import json as _json\nprint(_json.dumps({{'value': float({variable})}}))"))
+    stored = (NOTEBOOKS / name).read_bytes()
     out = execute(nb)
     value = json.loads(stdout_of(out.cells[-1]).strip().splitlines()[-1])["value"]
     assert math.isfinite(value) and holds(value), f"{name}: {variable} = {value} ({why})"
+    assert (NOTEBOOKS / name).read_bytes() == stored  # the test ran a copy
+
+
+def store(names: list[str]) -> None:
+    """Run each notebook at its full size in a fresh kernel and store it with its outputs."""
+    os.environ.pop("RTFIT_NOTEBOOK_SIZE", None)
+    os.environ.pop("MPLBACKEND", None)
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["JUPYTER_PATH"] = _kernelspec(Path(tmp))
+        for name in names:
+            nb = execute(notebook(name), timeout=3600)
+            nb.metadata = {k: v for k, v in nb.metadata.items()
+                           if k in ("kernelspec", "language_info")}
+            path = NOTEBOOKS / name
+            tmp_path = path.with_suffix(".ipynb.tmp")
+            nbformat.write(nb, tmp_path)
+            tmp_path.replace(path)
+            print(f"stored {path.relative_to(REPO)} ({path.stat().st_size // 1024} KiB)")
+
+
+if __name__ == "__main__":
+    store(sys.argv[1:] or sorted(CHECKS))

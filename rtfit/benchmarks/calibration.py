@@ -13,8 +13,8 @@ JPEG.
   within 2 reported standard errors (target: ≥ 80 %). The model uses stock Mitsuba's
   secondary-ray offset (``ray_offset="mitsuba"``), as the photos were made with it; the
   same fits with rtfit's own offset are recorded beside them (``coverage_relative``):
-  Mitsuba's larger offset moves refracted rays by ~10⁻⁴ of the ball's radius and so
-  shifts η by ~−10⁻⁴, an artefact of the photo's renderer that no real photo has;
+  Mitsuba's larger offset moves refracted rays and so shifts η low, an artefact of the
+  photo's renderer that no real photo has (``RESULTS.md`` §8 has the numbers);
 * **table** — the wrong-scene table: the scene file wrong by the sphere 1 % of its
   radius to the side, 2 % nearer the camera, or its radius 1 % too large, fitted with
   ``glass.eta``, ``sphere0.center``, ``sphere0.radius`` and a free exposure

@@ -4,16 +4,13 @@ A pixel-integrated model renders each pixel from a finite sample pattern, and mo
 edges cross its samples one by one: the loss is a staircase. Where the image constrains
 parameters well that staircase is far finer than the error bars; along a *valley* — a
 combination of correlated parameters the image barely changes with (a glass ball's η,
-radius and distance: ρ ≈ 0.99) — the solver stops wherever the pattern's steps happen to
+radius and distance, correlated near 1) — the solver stops wherever the pattern's steps happen to
 hold it, and the error bars of one fit, computed at its end point, cannot see how far
-that is. Measured on the table photo of ``rtfit bench calibration`` (η, the ball's
-centre and radius, exposure, the scene file exact) without the valley search: four fits
-that differ only in their seed spread η by 2.1·10⁻³ (standard deviation), seven times
-their own reported error; begun with the ball 2 % of its radius nearer, each ended
-2.6–6.9·10⁻³ low. The valley search (:mod:`rtfit.fitting._valley`, on by default) now
-settles such a valley and widens the error bars by its profile; what spread the
-pattern still leaves (one of the table's 28 searched fits was 2.6·10⁻³ off), refits
-measure.
+that is: on the table photo of ``rtfit bench calibration`` (η, the ball's centre and
+radius, exposure) fits that differ only in their seed spread η by several times their
+own reported error without the valley search (``RESULTS.md`` §8). The valley search
+(:mod:`rtfit.fitting._valley`, on by default) settles such a valley and widens the
+error bars by its profile; what spread the pattern still leaves, refits measure.
 
 With ``refits = N`` the whole fit runs N more times with other sample patterns (seeds
 ``seed + REFIT_SEED_STRIDE · k`` mod 2³²), and the result is their mean. Its covariance is the

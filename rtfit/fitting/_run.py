@@ -62,8 +62,8 @@ COARSE_TOLERANCES = _solve.Tolerances(gtol=1.0, stol=4.0, xtol=1e-3)
 POLISH_TOLERANCES = _solve.Tolerances(gtol=0.25, stol=math.inf)
 POLISH_STEPS = 16
 LINEAR = 0.5
-# more patterns cost up to twice the renders on the wrong-scene table's fits (RESULTS.md §8)
-# for errors of the same size: the valley's pattern error dominates both
+# more patterns cost renders without shrinking the errors of the wrong-scene table's fits
+# (RESULTS.md §8): the valley's pattern error dominates them
 MAX_PATTERNS = 4
 REFINE_TOLERANCES = _solve.Tolerances(gtol=0.0, stol=0.0, xtol=1e-3, ctol=0.0)
 ROTATION_CAP = 3.0
