@@ -146,3 +146,19 @@ def test_the_demo_caption_quotes_the_recorded_demo() -> None:
                f"{demo['exposure']:.3f}")
     assert caption in readme
     assert demo["ok"] and abs(demo["glass.eta"] - demo["truth"]) < 3 * demo["stderr"]
+
+
+def test_the_report_rewrites_only_the_block_between_the_markers(tmp_path: Path) -> None:
+    readme = tmp_path / "README.md"
+    before, after = "# Title\n\nText before.\n\n", "\n\nText after.\n"
+    readme.write_text(f"{before}{benchmarks.README_BEGIN}\nstale 1.23 s\n"
+                      f"{benchmarks.README_END}{after}", encoding="utf-8")
+    datas = benchmarks.recorded(BENCH)
+    assert benchmarks.update_readme(readme, datas)
+    assert readme.read_text(encoding="utf-8") == (
+        f"{before}{benchmarks.README_BEGIN}\n{benchmarks.readme_block(datas)}\n"
+        f"{benchmarks.README_END}{after}")
+    unmarked = tmp_path / "other.md"
+    unmarked.write_text("no markers\n", encoding="utf-8")
+    assert not benchmarks.update_readme(unmarked, datas)
+    assert unmarked.read_text(encoding="utf-8") == "no markers\n"
