@@ -683,7 +683,7 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
     out.append({
         "id": "one_sided_area_emitters",
         "title": "Mitsuba's area emitters shine from the front only",
-        "text": ("scenes/README.md §2.3: emissive surfaces show their radiance from both "
+        "text": ("scenes/README.md §2.5: emissive surfaces show their radiance from both "
                  "sides; a Mitsuba area emitter is black from behind. A scene whose camera "
                  "sees an emitter from behind is refused; one seen from behind only through "
                  "a mirror or glass would show as a difference there."),

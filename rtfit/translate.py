@@ -26,7 +26,7 @@ fittable parameter (scenes/README.md §4.2) of a scene under those keys. Load wi
 shape per object: Mitsuba merges meshes that share a material otherwise.
 
 Geometry: spheres are analytic ``sphere`` shapes; quads are two-triangle meshes
-whose uv are the checker coordinates (s·|edge1|, t·|edge2|) (scenes/README.md §2.8) and
+whose uv are the checker coordinates (s·|edge1|, t·|edge2|) (scenes/README.md §2.6) and
 triangles one-face meshes. An infinite plane is, for the ``course`` integrator, a
 ``disk`` whose ``to_world`` maps the unit disk onto the plane (columns R·t1, R·t2,
 the unit normal; translation the plane's point); the integrator, told the plane
@@ -194,7 +194,7 @@ def plane_ring(p: sc.Plane, eye: sc.Vec3) -> tuple[np.ndarray, np.ndarray, np.nd
 
 def quad_mesh(q: sc.Quad) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Two triangles whose uv are the checker coordinates (s·|edge1|, t·|edge2|)
-    (scenes/README.md §2.8)."""
+    (scenes/README.md §2.6)."""
     c, e1, e2 = (np.array(v, dtype=np.float64) for v in (q.corner, q.edge1, q.edge2))
     v = np.array([c, c + e1, c + e1 + e2, c + e2])
     a, b = float(np.linalg.norm(e1)), float(np.linalg.norm(e2))
