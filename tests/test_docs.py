@@ -103,7 +103,8 @@ def test_no_file_cites_issues_or_an_outside_specification(path: Path) -> None:
 
 def test_the_scene_guide_numbers_the_sections_others_cite() -> None:
     headings = _headings(ROOT / "scenes" / "README.md")
-    assert {"1", "1.1", "1.7", "2", "2.1", "2.4.4", "2.5", "2.6", "2.7", "3", "4", "4.2", "5"} <= headings
+    assert {"1", "1.1", "1.7", "2", "2.1", "2.4.4", "2.5", "2.6", "2.7", "3", "4", "4.2",
+            "5"} <= headings
 
 
 def test_a_citation_of_a_missing_section_is_found(tmp_path: Path) -> None:
