@@ -41,6 +41,8 @@ _LAZY = {
     "make_photo_target": "rtfit.fitting",
     "compare": "rtfit.comparison",
     "CompareReport": "rtfit.comparison",
+    "scenes_dir": "rtfit._paths",
+    "scene_file": "rtfit._paths",
 }
 
 __all__ = ["CfgError", "RtfitError", "__version__", *_LAZY]
