@@ -28,6 +28,10 @@ SCENES = sorted(p.name for p in (ROOT / "scenes").iterdir() if p.suffix == ".cfg
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    import importlib.util
+
+    assert importlib.util.find_spec("wheel"), \
+        "the test extra's wheel package is missing: pip install -e '.[test,bench]'"
     src = tmp_path_factory.mktemp("src")
     for name in ("pyproject.toml", "README.md"):
         shutil.copy(ROOT / name, src / name)
