@@ -43,25 +43,9 @@ every systematic difference between the two sides:
 * ``local_vs_global_illumination`` — for scenes with diffuse or glossy
   surfaces, which the stock side lights globally (not an agreement test).
 
-Measured on ``scenes/crosscheck.cfg`` (320×240, 256 spp in 16 batches, course
-D = 8 ↔ Mitsuba 9; llvm_ad_rgb on 2 CPU cores; about a minute in all):
-
-* (2) vs (3): mean difference +2.9e-6 (+0.12 SE), RMSE 0.0072, |z| > 3 in 0.25 %
-  of pixel-channels (null 0.20 %, bound 0.43 %): agree within noise. (1) vs (4):
-  −2.3e-5 (−0.98 SE), 0.26 %: agree. The noise calibration used 0.97 of its null
-  expectation.
-* Depth counting, background 0, D = 1 (160×120, 128 spp): Mitsuba 2 agrees
-  (+8.7e-5, +0.84 SE); Mitsuba 1 is +0.0073 (+71 SE) off, Mitsuba 3 −0.062 (−637 SE).
-* Cut-off value at D = 1 with the scene's background: +0.049 (+459 SE); none with
-  a black background, and none measurable at D = 8.
-* η²: camera inside an η = 1.5 ball: stock / Schlick plugin = 2.2500 (η² = 2.25).
-* Black BSDF: with emission off, the stock render is exactly 0 on the 13 949 pixels
-  that are dark in the course render.
-* Pixel centres: a 1-spp course render against the stock render has |z| > 3 in
-  12 % of pixel-channels (and a mean off by 11 SE).
-* Schlick vs exact (course, pixel centres): mean +7.2e-4, max |diff| 0.15 on the
-  glass rim; |F_Schlick − F_exact| is at most 0.036 entering η = 1.5 glass (at
-  85°) but 0.94 leaving it, at the critical angle.
+On ``scenes/crosscheck.cfg`` the pairs that share their optics, (2) vs (3) and (1) vs
+(4), agree within noise, and each experiment measures its difference; the numbers of a
+run are in its report (``--json``), and notebook 04 shows one, stored with its outputs.
 
 Example:
     >>> report = compare("scenes/crosscheck.cfg", spp=256, size=(96, 72))  # doctest: +SKIP
@@ -89,7 +73,6 @@ from rtfit.errors import CompareError, RtfitError
 
 ProgressCallback = Callable[[str, int, int], None]
 
-RENDERS = ("course_schlick", "course_exact", "stock_dielectric", "stock_schlick")
 LABELS = {
     "course_schlick": "(1) course integrator, Schlick Fresnel",
     "course_exact": "(2) course integrator, exact Fresnel",
@@ -618,11 +601,11 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
     cutoff: dict[str, Any] = {
         "id": "depth_cutoff_value",
         "title": "A cut-off ray gives the background in the course, nothing in Mitsuba",
-        "text": ("SPEC 2.1: a ray beyond the depth limit returns the background colour; "
-                 "Mitsuba ends the path with no contribution. The difference is background x "
-                 "(throughput of the cut-off rays); it is large at a small depth, vanishes "
-                 "when the background is black, and at the comparison depth it is bounded by "
-                 "the main pair's mean difference."),
+        "text": ("scenes/README.md §2.1: a ray beyond the depth limit returns the background "
+                 "colour; Mitsuba ends the path with no contribution. The difference is "
+                 "background x (throughput of the cut-off rays); it is large at a small "
+                 "depth, vanishes when the background is black, and at the comparison depth "
+                 "it is bounded by the main pair's mean difference."),
         "comparison_depth_pair": _brief(pair_main),
     }
     if experiments:
@@ -701,10 +684,10 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
     out.append({
         "id": "one_sided_area_emitters",
         "title": "Mitsuba's area emitters shine from the front only",
-        "text": ("SPEC 2.5: emissive surfaces show their radiance from both sides; a Mitsuba "
-                 "area emitter is black from behind. A scene whose camera sees an emitter "
-                 "from behind is refused; one seen from behind only through a mirror or glass "
-                 "would show as a difference there."),
+        "text": ("scenes/README.md §2.5: emissive surfaces show their radiance from both "
+                 "sides; a Mitsuba area emitter is black from behind. A scene whose camera "
+                 "sees an emitter from behind is refused; one seen from behind only through "
+                 "a mirror or glass would show as a difference there."),
         "effect_on_this_scene": "none: every emitter faces the camera",
     })
 
@@ -755,8 +738,10 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
 def _write_outputs(report: CompareReport, out: pathlib.Path, renders: dict[str, Batches],
                    centres: dict[str, Batches], raw: dict[tuple[str, str], dict[str, Any]]) -> None:
     from rtfit._compare_figures import difference_figure, fresnel_chart, montage
+    from rtfit.errors import require_matplotlib
     from rtfit.imageio import write_image
 
+    require_matplotlib()  # before anything is written
     with _atomic.outputs() as group:
         group.directory(out)
     files: dict[str, Any] = {"renders": {}, "standard_errors": {}, "differences": {}}

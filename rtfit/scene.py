@@ -1,4 +1,4 @@
-"""The immutable scene model that ``parse_cfg`` returns (SPEC section 1), and its schema.
+"""The immutable scene model that ``parse_cfg`` returns (scenes/README.md §1), and its schema.
 
 Pure Python: importing it loads neither Mitsuba nor JAX. Vectors are tuples of
 floats. Optional attributes that the file left out are ``None`` (``ka`` then
@@ -41,7 +41,7 @@ MIN_FOVY = 1e-6
 MAX_IMAGE = 16384
 MAX_DEPTH = 64
 PARALLEL_SINE = 1e-7  # below this sine, two directions count as parallel
-#: Owner names that the fittable parameters use for themselves (SPEC 4).
+#: Owner names that the fittable parameters use for themselves (scenes/README.md §4.2).
 RESERVED_NAMES = ("camera", "background", "ambient", "integrator")
 _UNIT_TOLERANCE = 4 * 2.220446049250313e-16
 _INF = math.inf
@@ -75,7 +75,7 @@ class Kind:
 
     @property
     def selectors(self) -> tuple[str, ...]:
-        """Suffixes that select part of a fitted value (SPEC 4)."""
+        """Suffixes that select part of a fitted value (scenes/README.md §4.2)."""
         return {"vec3": ("x", "y", "z"), "rgb": ("r", "g", "b", "grey")}.get(self.name, ())
 
 
@@ -109,13 +109,6 @@ def _degrees_rule(x: float) -> str | None:
     if not MIN_FOVY <= x <= 180 - MIN_FOVY:
         return "must lie in [1e-6, 180 - 1e-6] (rtfit's representable range)"
     return None
-
-
-def integer_rule(low: int, high: int) -> Callable[[float], str | None]:
-    def rule(x: float) -> str | None:
-        return None if low <= x <= high else f"must be {low}..{high}"
-
-    return rule
 
 
 VEC3 = Kind("vec3", 3, "3 numbers", _real_rule)
@@ -549,7 +542,7 @@ class Triangle(_ObjectBase):
 
 Object = Sphere | Plane | Quad | Triangle
 OBJECT_CLASSES: tuple[type, ...] = (Sphere, Plane, Quad, Triangle)
-#: Objects that may carry a checker material (SPEC 1).
+#: Objects that may carry a checker material (scenes/README.md §1.4).
 CHECKER_OBJECTS = ("plane", "quad")
 
 
@@ -558,7 +551,7 @@ CHECKER_OBJECTS = ("plane", "quad")
 
 @dataclass(frozen=True)
 class Parameter:
-    """One fittable attribute of a scene (SPEC 4): ``glass.eta``, ``sphere0.center``, ``ambient``.
+    """One fittable attribute of a scene (scenes/README.md §4.2): ``glass.eta``, ``ambient`` …
 
     Attributes:
         name: ``OWNER.ATTRIBUTE``, or ``background`` / ``ambient``.
@@ -702,7 +695,7 @@ class Scene:
     # -- fittable parameters ------------------------------------------------------------
 
     def parameters(self) -> dict[str, Parameter]:
-        """Every fittable attribute with a value, keyed by its SPEC 4 name, in file order.
+        """Every fittable attribute with a value, by name (scenes/README.md §4.2), in file order.
 
         Optional attributes the scene leaves out (a ``ka`` that follows ``kd``, a checker
         that is absent) are not listed.

@@ -1,8 +1,10 @@
 """``rtfit demo``: render the course scenes and recover η from a photo-like target.
 
-Each picture is written atomically as soon as it is made. Exit status
-:attr:`~rtfit.errors.ExitCode.OK` when the fit converged to an identifiable answer,
-``FAILED`` when it did not (the pictures are still written).
+Each picture is written atomically as soon as it is made, and ``demo.json`` holds the
+fit's numbers (the README's demo caption quotes the recorded
+``reference/images/demo/demo.json``). Exit status :attr:`~rtfit.errors.ExitCode.OK` when
+the fit converged to an identifiable answer, ``FAILED`` when it did not (the pictures are
+still written).
 """
 
 from __future__ import annotations
@@ -13,8 +15,6 @@ import sys
 
 from rtfit.commands import _args
 from rtfit.errors import ExitCode, exit_statuses
-
-SCENES = pathlib.Path(__file__).resolve().parents[2] / "scenes"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,6 +38,8 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     import rtfit
+    from rtfit import _atomic
+    from rtfit._paths import scene_file
     from rtfit.fitting import make_photo_target
     from rtfit.imageio import write_image
     from rtfit.rendering import Renderer
@@ -45,8 +47,9 @@ def run(args: argparse.Namespace) -> int:
 
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    print(f"scenes from {scene_file('refract').parent}")
     for name in ("reflect", "refract"):
-        r = Renderer(SCENES / f"{name}.cfg")
+        r = Renderer(scene_file(name))
         image = r.render()
         write_image(out / f"{name}.exr", image)
         write_image(out / f"{name}.png", image, transfer="srgb")
@@ -57,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
                   f"{out / name}.exr")
 
     # A photo-like target: η = 1.5, exposure 0.8, noise, 8-bit sRGB, at 320×240.
-    scene = dataclasses.replace(rtfit.load_cfg(SCENES / "refract.cfg"), image=Image(320, 240))
+    scene = dataclasses.replace(rtfit.load_cfg(scene_file("refract")), image=Image(320, 240))
     truth = Renderer(scene, spp=16).render(seed=7)
     target = make_photo_target(truth, exposure=0.8, noise=0.01, seed=1)
     write_image(out / "target.png", target, transfer="srgb")
@@ -71,6 +74,10 @@ def run(args: argparse.Namespace) -> int:
           f"{result.steps} steps, {result.renders} renders, {result.seconds:.1f} s")
     write_image(out / "fit.png", np.clip(result.render * result.exposure, 0, None),
                 transfer="srgb")
+    _atomic.write_json(out / "demo.json", {
+        "glass.eta": eta, "stderr": se, "exposure": result.exposure, "truth": 1.5,
+        "start": 1.3, "steps": result.steps, "renders": result.renders,
+        "seconds": result.seconds, "ok": bool(result.ok)}, sort_keys=True)
     print(f"pictures are in {out.resolve()}")
     if not result.ok:
         print(f"rtfit demo: the fit failed: {result.message}", file=sys.stderr)
