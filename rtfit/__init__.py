@@ -8,11 +8,15 @@ imported only by the functions that need them.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from rtfit import _signals
 
-from rtfit import _llvm
-from rtfit.errors import CfgError, RtfitError
+_signals.install_early()  # the rtfit program: Ctrl-C ends it cleanly from here on
+
+import importlib  # noqa: E402
+from typing import Any  # noqa: E402
+
+from rtfit import _llvm  # noqa: E402
+from rtfit.errors import CfgError, RtfitError  # noqa: E402
 
 __version__ = "0.1.0"
 

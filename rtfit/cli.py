@@ -15,17 +15,26 @@ Exit status (every command):
      parameter unconstrained; the comparison found an unexpected difference
 130  interrupted (SIGINT, Ctrl-C): ``rtfit CMD: interrupted``
 141  standard output was closed by its reader (``rtfit check … | head -1``);
-     nothing is printed
+     nothing more is printed. Files are written before anything is printed
+     about them, so a fit's or a render's outputs are kept
 143  terminated (SIGTERM): ``rtfit CMD: terminated``
 ===  ========================================================================
+
+Standard output that cannot be written (started without it, ``>&-``; a full
+disk, ``> /dev/full``) is status 1 with ``rtfit CMD: error: standard output:
+REASON``. Warnings are one line each, ``rtfit CMD: warning: message``, and
+messages name the command's options (``--jacobian fd``), not the library's
+keyword arguments.
 
 Signals: as a program (``main()`` without arguments), rtfit answers SIGINT and
 SIGTERM within moments, whatever it is doing: a watcher thread, woken through
 ``signal.set_wakeup_fd`` even while a Dr.Jit kernel, JAX or an import holds the
 main thread, removes every output still being written (``rtfit._atomic.abandon``),
-prints the line and ends the process. Finished outputs stay; unfinished ones
-never replace anything. Called with ``argv`` (as tests do), ``main`` leaves
-signals alone and returns 130 for a KeyboardInterrupt.
+prints the line and ends the process (:mod:`rtfit._signals`). The ``rtfit``
+program starts this handling in the first line of ``import rtfit``, before any
+heavy import. Finished outputs stay; unfinished ones never replace anything.
+Called with ``argv`` (as tests do), ``main`` leaves signals alone and returns
+130 for a KeyboardInterrupt.
 """
 
 from __future__ import annotations
@@ -35,23 +44,20 @@ import importlib
 import os
 import signal
 import sys
-import threading
 from collections.abc import Sequence
-from types import FrameType, TracebackType
 
-from rtfit import __version__, _atomic
+from rtfit import __version__, _signals
+from rtfit._signals import EXIT_INTERRUPTED, EXIT_TERMINATED, SignalExit
+from rtfit.commands import _messages
 from rtfit.commands._args import EXIT_BAD_INPUT
 from rtfit.errors import CfgError, RtfitError, UsageError
 
 COMMANDS = ("check", "convert", "render", "fit", "compare", "bench", "demo")
 EXIT_OK = 0
 EXIT_FAILED = 3
-EXIT_INTERRUPTED = 128 + signal.SIGINT
 EXIT_BROKEN_PIPE = 128 + signal.SIGPIPE
-EXIT_TERMINATED = 128 + signal.SIGTERM
-_ENDINGS = {signal.SIGINT: (EXIT_INTERRUPTED, "interrupted"),
-            signal.SIGTERM: (EXIT_TERMINATED, "terminated")}
-_STOP = b"\0"  # not a signal number: tells the watcher to return
+__all__ = ["EXIT_BAD_INPUT", "EXIT_BROKEN_PIPE", "EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_OK",
+           "EXIT_TERMINATED", "build_parser", "main"]
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -78,79 +84,18 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
-class _SignalExit:
-    """While active, SIGINT and SIGTERM end the process at once, outputs cleaned up."""
-
-    def __init__(self, active: bool):
-        self.active = active and threading.current_thread() is threading.main_thread()
-        self.command = "rtfit"
-
-    def __enter__(self) -> _SignalExit:
-        if not self.active:
-            return self
-        self._read, self._write = os.pipe()
-        os.set_blocking(self._write, False)
-        self._old_fd = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
-        # A Python-level handler must exist for the wakeup fd to be written; it does
-        # nothing, so no KeyboardInterrupt ever lands inside a library.
-        self._old = {s: signal.signal(s, _note) for s in _ENDINGS}
-        self._thread = threading.Thread(target=self._watch, name="rtfit-signals", daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        if not self.active:
-            return
-        signal.set_wakeup_fd(self._old_fd)
-        for s, handler in self._old.items():
-            signal.signal(s, handler)
-        os.write(self._write, _STOP)
-        self._thread.join()
-        os.close(self._read)
-        os.close(self._write)
-
-    def _watch(self) -> None:
-        while True:
-            for number in os.read(self._read, 64):
-                if number in _ENDINGS:
-                    self._end(*_ENDINGS[number])
-                elif number == _STOP[0]:
-                    return
-
-    def _end(self, status: int, what: str) -> None:
-        _atomic.abandon()
-        clear = "\r\x1b[K" if _isatty(2) else ""  # over a progress bar
-        try:
-            os.write(2, f"{clear}{self.command}: {what}\n".encode())
-        except OSError:
-            pass
-        flush = threading.Thread(target=_flush_stdout, daemon=True)
-        flush.start()
-        flush.join(0.5)  # a reader that stopped reading must not keep us alive
-        os._exit(status)
-
-
-def _note(signum: int, frame: FrameType | None) -> None:
-    """The Python-level handler: the watcher thread does the work."""
-
-
-def _isatty(fd: int) -> bool:
-    try:
-        return os.isatty(fd)
-    except OSError:
-        return False
-
-
-def _flush_stdout() -> None:
-    try:
-        sys.stdout.flush()
-    except (OSError, ValueError):
-        pass
+def _option_strings(parser: argparse.ArgumentParser, command: str) -> set[str]:
+    """Every option string of ``command``'s parser (``--max-depth``, ``-o``, …)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            sub = action.choices[command]
+            return {o for a in sub._actions for o in a.option_strings}
+    return set()
 
 
 def _error(prog: str, message: str) -> int:
-    print(f"{prog}: error: {message}", file=sys.stderr)
+    if sys.stderr is not None:  # started without standard error (2>&-): nowhere to say it
+        print(f"{prog}: error: {_messages.cli_text(message)}", file=sys.stderr)
     return EXIT_BAD_INPUT
 
 
@@ -163,7 +108,7 @@ def _os_message(exc: OSError) -> str:
     return f"{exc.filename}: {reason}"
 
 
-def _run(argv: Sequence[str], signals: _SignalExit) -> int:
+def _run(argv: Sequence[str], signals: SignalExit) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -174,6 +119,7 @@ def _run(argv: Sequence[str], signals: _SignalExit) -> int:
     if not getattr(args, "func", None):
         return _error("rtfit", f"choose a command: {', '.join(COMMANDS)} (see rtfit --help)")
     prog = signals.command = f"rtfit {args.command}"
+    _messages.use_options(_option_strings(parser, args.command))
     try:
         status = int(args.func(args) or 0)
     except CfgError as exc:
@@ -206,34 +152,33 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool | None = Non
     if handle_signals is None:
         handle_signals = argv is None
     argv = sys.argv[1:] if argv is None else list(argv)
+    if handle_signals:
+        _signals.occupy_closed_descriptors()
+    streams = _messages.NamedStreams()
+    prog = _signals.command_name(argv, COMMANDS)
     try:
-        if argv == ["--version"]:  # answered before any command module is imported
-            print(f"rtfit {__version__}")
-            status = EXIT_OK
-        else:
-            signals = _SignalExit(handle_signals)
-            named = next((a for a in argv if not a.startswith("-")), None)
-            if named in COMMANDS:  # for a signal that comes before the parser has run
-                signals.command = f"rtfit {named}"
-            with signals:
-                status = _run(argv, signals)
-        sys.stdout.flush()  # a closed pipe shows here, not at exit
-        sys.stderr.flush()
-        if handle_signals and "drjit" in sys.modules:
-            # Every output is written and synced: skip Dr.Jit's and Mitsuba's teardown
-            # at interpreter exit (0.3-0.45 s of a short command).
-            os._exit(status)
-        return status
-    except BrokenPipeError:
-        # The reader of standard output has gone (| head): say nothing, and keep the
-        # interpreter's final flush from printing "Exception ignored".
-        try:
-            devnull = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(devnull, sys.stdout.fileno())
-            os.close(devnull)
-        except (OSError, ValueError):
-            pass  # standard output is not a file descriptor (captured by a caller)
+        with streams, _messages.warnings_as_lines(lambda: prog):
+            if argv == ["--version"]:  # answered before any command module is imported
+                print(f"rtfit {__version__}")
+                status = EXIT_OK
+            else:
+                signals = _signals.early() if handle_signals else None
+                signals = signals or SignalExit(handle_signals)
+                signals.command = prog  # for a signal that comes before the parser has run
+                with signals:
+                    status = _run(argv, signals)
+                    prog = signals.command
+            sys.stdout.flush()  # a closed pipe or a full disk shows here, not at exit
+            sys.stderr.flush()
+    except BrokenPipeError:  # the reader of standard output has gone (| head): say nothing
         return EXIT_BROKEN_PIPE
+    except OSError as exc:  # standard output cannot be written (>&-, /dev/full)
+        return _error(prog, _os_message(exc))
+    if handle_signals and "drjit" in sys.modules:
+        # Every output is written and synced: skip Dr.Jit's and Mitsuba's teardown
+        # at interpreter exit (0.3-0.45 s of a short command).
+        os._exit(status)
+    return status
 
 
 if __name__ == "__main__":

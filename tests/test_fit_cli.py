@@ -45,7 +45,8 @@ def test_a_converged_fit_prints_progress_and_writes_every_output(files, capsys):
     captured = capsys.readouterr()
     assert code == 0, captured.err
     lines = captured.out.splitlines()
-    assert any(line.startswith("step   1  cost") and "glass.eta=" in line for line in lines)
+    assert any(line.startswith("step   1  cost") and "glass.eta=" in line
+               for line in captured.err.splitlines())  # progress goes to standard error
     assert any(line.startswith("glass.eta") and "±" in line for line in lines)
     assert any(line.startswith("converged:") for line in lines)
     data = json.loads((d / "result.json").read_text())
@@ -69,7 +70,7 @@ def test_a_fit_that_does_not_converge_exits_3_and_still_writes_json(files, capsy
     captured = capsys.readouterr()
     assert code == 3
     assert "did not converge" in captured.err and "step budget" in captured.err
-    assert "step   1" not in captured.out  # --quiet
+    assert "step   1" not in captured.err  # --quiet
     data = json.loads(out_json.read_text())
     assert data["converged"] is False and data["status"] == "max_steps"
 
@@ -121,7 +122,7 @@ def test_destinations_are_checked_before_the_fit(files, capsys, tmp_path):
             code = main(fit_args(files, "--param", "glass.eta", *option))
             captured = capsys.readouterr()
             assert code == 1 and fragment in captured.err, captured.err
-            assert "step" not in captured.out
+            assert "step" not in captured.err
             assert files["scene"].read_bytes() == before
     finally:
         readonly.chmod(0o755)

@@ -131,7 +131,7 @@ def test_sigint_during_a_fit(fit_files, moment):
     if moment == "jax":
         wait_until(proc, lambda: has_loaded(proc.pid, "jaxlib"), "JAX was loaded")
     else:
-        wait_until(proc, lambda: proc.stdout.readline().startswith("step "), "a solver step")
+        wait_until(proc, lambda: proc.stderr.readline().startswith("step "), "a solver step")
     seconds, out, err = interrupt(proc)
     assert proc.returncode == 130 and err.endswith("rtfit fit: interrupted\n"), err
     assert "Traceback" not in err and seconds < LATENCY_S

@@ -1,5 +1,7 @@
 """``rtfit bench``: run the benchmarks and record their results under reference/bench/.
 
+Results go to ``--out DIR``, by default ``reference/bench`` of the source checkout
+rtfit runs from (elsewhere ``--out`` is required), whatever the current directory.
 Each benchmark's JSON and chart appear together when it finishes
 (``rtfit._atomic.outputs``); an interrupted or failed benchmark replaces nothing.
 After the runs, ``RESULTS.md`` is regenerated from every ``NAME.json`` in the output
@@ -10,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import pathlib
+import sys
 import time
 
 from rtfit.commands import _args
@@ -23,14 +26,23 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "regenerate RESULTS.md from all the JSON there.")
     p.add_argument("names", nargs="*", metavar="NAME", type=_args.one_of(NAMES),
                    help=f"benchmarks to run (default: all of {', '.join(NAMES)})")
-    p.add_argument("--out", type=_args.output_directory, default="reference/bench",
-                   metavar="DIR",
+    p.add_argument("--out", type=_args.output_directory, default=None, metavar="DIR",
                    help="directory for NAME.json, charts and RESULTS.md, created if missing "
-                        "(default: reference/bench)")
+                        "(default: reference/bench of the rtfit checkout being run; "
+                        "required elsewhere)")
     p.add_argument("--quick", action="store_true", help="small sizes, to check it runs")
     p.add_argument("--report", action="store_true",
                    help="run nothing: regenerate DIR/RESULTS.md from the NAME.json there")
     p.set_defaults(func=run)
+
+
+def checkout_directory() -> pathlib.Path | None:
+    """``reference/bench`` of the source checkout rtfit runs from, or None when rtfit is
+    installed elsewhere (no ``pyproject.toml`` and ``reference/`` beside the package)."""
+    root = pathlib.Path(__file__).resolve().parents[2]
+    if (root / "pyproject.toml").is_file() and (root / "reference").is_dir():
+        return root / "reference" / "bench"
+    return None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,9 +50,15 @@ def run(args: argparse.Namespace) -> int:
     from rtfit.benchmarks import NAMES, load, report
     from rtfit.errors import UsageError
 
-    out = pathlib.Path(args.out)
     if args.report and (args.names or args.quick):
         raise UsageError("--report runs nothing: give it no benchmark names and no --quick")
+    if args.out is None:
+        default = checkout_directory()
+        if default is None:
+            raise UsageError("give --out DIR: rtfit is not run from its source checkout, "
+                             "which holds reference/bench")
+        args.out = _args.convert("--out", _args.output_directory, str(default))
+    out = pathlib.Path(args.out)
     if not args.report:
         from rtfit import _mitsuba
 
@@ -54,7 +72,9 @@ def run(args: argparse.Namespace) -> int:
                   flush=True)
     path = report(out)
     if path is None:
-        print(f"no NAME.json in {out}: no RESULTS.md written", flush=True)
-        return 1 if args.report else 0
+        if args.report:
+            raise UsageError(f"--report: no NAME.json in {out}, so no RESULTS.md written")
+        print(f"rtfit bench: no NAME.json in {out}: no RESULTS.md written", file=sys.stderr)
+        return 0
     print(f"   wrote {path}", flush=True)
     return 0

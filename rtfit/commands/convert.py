@@ -1,6 +1,9 @@
 """``rtfit convert SCENE.cfg -o OUT.xml``: a .cfg scene as Mitsuba XML.
 
-The XML loads with ``mi.load_file`` after ``import rtfit``; meshes (quads,
+With ``--stock`` the XML uses Mitsuba's own plugins and ``path`` integrator;
+``--fresnel`` then picks the dielectric (exact, the default: Mitsuba's
+``dielectric``; schlick: rtfit's Schlick dielectric), and ``--branching`` is
+refused. The XML loads with ``mi.load_file`` after ``import rtfit``; meshes (quads,
 triangles, checkered surfaces) go to PLY files in ``OUT_meshes/`` beside it.
 The output is checked before the scene is read, and the XML and its meshes
 appear together or not at all (``rtfit._atomic.outputs``).
@@ -26,10 +29,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the XML file to write (its directory must exist)")
     p.add_argument("--stock", action="store_true",
                    help="use Mitsuba's stock plugins and the path integrator")
-    p.add_argument("--fresnel", choices=modes.FRESNELS, default="schlick",
-                   help="Fresnel term of the course integrator (default schlick)")
-    p.add_argument("--branching", choices=modes.BRANCHINGS, default="deterministic",
-                   help="branching of the course integrator (default deterministic)")
+    p.add_argument("--fresnel", choices=modes.FRESNELS, default=None,
+                   help="Fresnel term of dielectrics (default schlick; with --stock: exact, "
+                        "Mitsuba's dielectric, and schlick is rtfit's Schlick dielectric)")
+    p.add_argument("--branching", choices=modes.BRANCHINGS, default=None,
+                   help="branching of the course integrator (default deterministic; not "
+                        "with --stock)")
     p.add_argument("--spp", type=_args.integer(1), default=1, metavar="N",
                    help="samples per pixel written into the XML (default 1)")
     p.set_defaults(func=run)
@@ -41,6 +46,9 @@ def run(args: argparse.Namespace) -> int:
     from rtfit.translate import course_description, stock_description
     from rtfit.xml import mesh_directory, write_xml
 
+    if args.stock and args.branching is not None:
+        raise UsageError("--branching applies to the course integrator; --stock writes "
+                         "Mitsuba's path integrator, which chooses one branch by itself")
     meshes = mesh_directory(args.output)
     problem = _atomic.directory_problem(meshes)
     if problem is not None:
@@ -48,10 +56,11 @@ def run(args: argparse.Namespace) -> int:
     _args.distinct({"SCENE.cfg": args.scene}, {"-o": args.output})
     scene = load_cfg(args.scene)
     if args.stock:
-        d = stock_description(scene, spp=args.spp)
+        dielectric = "schlick" if args.fresnel == "schlick" else "stock"  # stock is exact
+        d = stock_description(scene, spp=args.spp, dielectric=dielectric)
     else:
-        d = course_description(scene, fresnel=args.fresnel, branching=args.branching,
-                               spp=args.spp)
+        d = course_description(scene, fresnel=args.fresnel or "schlick",
+                               branching=args.branching or "deterministic", spp=args.spp)
     out = write_xml(d, args.output)
     print(f"wrote {out}")
     return 0

@@ -1,10 +1,12 @@
 """``rtfit fit SCENE.cfg --target IMAGE --param NAME …``: fit a scene to an image.
 
-Prints one line per solver step (``step N  cost …  name=value …``) and a final
-table ``name  estimate  ± stderr`` with the error bar's parts, the notable
+Prints one line per solver step on standard error (``step N  cost …  name=value
+…``; a rejected step, which leaves cost and values as they were, prints none) and, on standard
+output, a final table ``name  estimate  ± stderr`` with the error bar's parts, the notable
 correlations, the status and the noise diagnosis. Every output destination is
 checked before the fit (extension, directory, not the scene, target or mask);
 outputs are written together and atomically after it, also when the fit fails,
+and before the table is printed (a closed standard output loses none of them),
 so an interrupted fit leaves earlier files as they were.
 
 Exit status: 0 when the fit converged and the image constrains every parameter;
@@ -23,7 +25,7 @@ import warnings
 from typing import Any
 
 from rtfit import modes
-from rtfit.commands import _args
+from rtfit.commands import _args, _messages
 from rtfit.errors import UsageError
 
 EXIT_OK = 0
@@ -148,11 +150,20 @@ def _mapping(items: list[tuple[str, Any]], option: str) -> dict[str, Any]:
     return out
 
 
-def _progress(step: Any) -> None:
-    values = "  ".join(f"{k}={v:.6f}" for k, v in step.values.items())
-    extra = f"  exposure={step.exposure:.5f}" if step.exposure is not None else ""
-    print(f"step {step.step:3d}  cost {step.cost:.6e}  {values}{extra}  [{step.stage}]",
-          flush=True)
+class _Progress:
+    """One line per solver step on standard error; a step whose cost and values are those of
+    the line before (a rejected step leaves them as they were) prints nothing."""
+
+    def __init__(self) -> None:
+        self.last: str | None = None
+
+    def __call__(self, step: Any) -> None:
+        values = "  ".join(f"{k}={v:.6f}" for k, v in step.values.items())
+        extra = f"  exposure={step.exposure:.5f}" if step.exposure is not None else ""
+        state = f"cost {step.cost:.6e}  {values}{extra}  [{step.stage}]"
+        if state != self.last:
+            print(f"step {step.step:3d}  {state}", file=sys.stderr, flush=True)
+            self.last = state
 
 
 def _residual_image(result: Any, path: str) -> Any:
@@ -190,11 +201,12 @@ def run(args: argparse.Namespace) -> int:
         warnings.simplefilter("always")
         result = fit(scene, args.target, args.param, init=init or None, bounds=bounds or None,
                      mask=args.mask, options=FitOptions(**settings),
-                     progress=None if args.quiet else _progress, throw=False)
+                     progress=None if args.quiet else _Progress(), throw=False)
     for w in caught:
-        print(f"rtfit fit: warning: {w.message}", file=sys.stderr)
+        print(f"rtfit fit: warning: {_messages.warning_text(w.category, w.message)}",
+              file=sys.stderr)
+    _write(args, result)  # before printing: a closed standard output must not lose them
     print(result.summary(), flush=True)
-    _write(args, result)
     if not result.converged:
         print(f"rtfit fit: the fit did not converge: {result.message}", file=sys.stderr)
         return EXIT_FAILED

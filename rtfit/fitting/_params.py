@@ -183,6 +183,8 @@ def _check_overlap(params: list[FitParameter]) -> None:
     for q in params:
         for c in q.components or (-1,):
             other = seen.get((q.source, c))
+            if other == q.name:
+                raise ParameterError(f"parameter {q.name} is given twice; give it once")
             if other is not None:
                 raise ParameterError(f"parameter {q.name} overlaps {other}; fit each value once")
             seen[(q.source, c)] = q.name

@@ -429,6 +429,10 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
             use, limit, steps, name = solver, None, None, level.name
         out = _solve_level(level, theta, log_gain, use, problem, tol, clock, progress,
                            limit=limit, max_steps=steps, name=name)
+        if polish and out[0].status == "max_steps":  # its budget is not max_steps: say so
+            out = (dataclasses.replace(out[0], reason=(
+                f"the polish ran out of its {POLISH_STEPS} steps (Levenberg-Marquardt; the "
+                f"search's step budget is {problem.options.max_steps})")), *out[1:])
         history.extend(out[0].history)
         counts[0] += out[0].steps
         counts[1] += out[0].accepted
