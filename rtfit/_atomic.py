@@ -16,7 +16,13 @@ synced too. Readers see the old file or the new one, never a part of either.
 * :func:`abandon` removes everything still being written; the command line
   calls it when a signal ends the process (``rtfit.cli``).
 
-Errors are ``OSError`` with the target's path in ``filename``.
+A target that is a symbolic link is written through it: the file the link points
+to is replaced (atomically, from a temporary directory beside it) and the link
+stays, as the shell's ``>`` would leave it.
+
+Errors are ``OSError`` with the target's path in ``filename``, as the caller
+named it: never the hidden temporary file's (``No space left on device``
+names ``out.exr``).
 """
 
 from __future__ import annotations
@@ -50,6 +56,34 @@ def _fsync(path: str, directory: bool = False) -> None:
 def _rmdir(path: pathlib.Path) -> None:
     with contextlib.suppress(OSError):
         path.rmdir()  # only while empty
+
+
+def written(path: str | os.PathLike[str]) -> pathlib.Path:
+    """The file that writing ``path`` replaces: ``path`` itself, or for a symbolic link the
+    file it points to (followed to the end, as the shell's ``>`` does; the link stays)."""
+    path = pathlib.Path(path)
+    if path.is_symlink():
+        return pathlib.Path(os.path.realpath(path))
+    return path
+
+
+def _named(exc: OSError, tmp: pathlib.Path, path: pathlib.Path) -> OSError:
+    """``exc`` about the user's ``path`` instead of its hidden temporary file ``tmp``."""
+    hidden = (str(tmp), str(tmp.parent))
+    if exc.errno is not None:
+        filename = exc.filename
+        if filename is None or os.fspath(filename) in hidden:
+            filename = str(path)
+        return OSError(exc.errno, exc.strerror, filename)
+    text = str(exc)
+    for h in hidden:
+        text = text.replace(h, str(path))
+    if text == str(exc):
+        return exc
+    try:
+        return type(exc)(text)
+    except TypeError:  # a subclass with another constructor
+        return exc
 
 
 def _rmtree(path: str) -> None:
@@ -102,15 +136,22 @@ class Outputs:
         that choose a format by extension still work. The block must create it.
         """
         path = pathlib.Path(path)
+        target = written(path)
         name = path.name if suffix is None else path.name + suffix
-        tmp = pathlib.Path(self._temporary_dir(path)) / name
-        yield tmp
+        tmp = pathlib.Path(self._temporary_dir(target)) / name
+        try:
+            yield tmp
+        except OSError as exc:
+            raise _named(exc, tmp, path) from None
         if _abandoned:
             raise KeyboardInterrupt
         if not tmp.is_file():
             raise OSError(errno.ENOENT, "the writer created no file", str(path))
-        _fsync(str(tmp))
-        self._staged = [(t, p) for t, p in self._staged if p != path] + [(tmp, path)]
+        try:
+            _fsync(str(tmp))
+        except OSError as exc:
+            raise _named(exc, tmp, path) from None
+        self._staged = [(t, p) for t, p in self._staged if p != target] + [(tmp, target)]
 
     def _temporary_dir(self, path: pathlib.Path) -> str:
         parent = path.parent
@@ -249,7 +290,7 @@ def target_problem(path: str | os.PathLike[str]) -> str | None:
     Checks what can be known before any work: the directory exists, is a directory and
     is writable; ``path`` itself is not a directory or another non-regular file.
     """
-    p = pathlib.Path(path)
+    p = written(path)
     parent = p.parent
     if p.is_dir():
         return "is a directory"

@@ -25,6 +25,9 @@ Where the format leaves a choice, this parser decides as follows:
   defined after the objects using it. Errors found then (undefined material,
   checker on a sphere/triangle) come after every error found line by line;
   a missing ``image`` or ``camera`` statement is reported last.
+* A line may hold at most 65536 characters (its comment included) and 256
+  words: a longer one is an error at the first character or word beyond, found
+  before the line is read further.
 * A UTF-8 byte-order mark at the start of the text is ignored; a carriage
   return before a line feed ends the line as well.
 """
@@ -42,7 +45,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from rtfit import scene as sc
-from rtfit.errors import CfgError, SceneError
+from rtfit.errors import ArgumentError, CfgError, SceneError
 from rtfit.scene import (
     MATERIAL_TYPES,
     Camera,
@@ -71,6 +74,8 @@ _INTEGER_RE = re.compile(r"[+-]?[0-9]+")
 _NONFINITE_RE = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 _NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
 _TOKEN_RE = re.compile(r"[^ \t]+")
+MAX_LINE_LENGTH = 65536  # characters of one line, comment included
+MAX_TOKENS = 256  # words of one line; the longest statement has about 30
 
 
 # --------------------------------------------------------------------------- tokens
@@ -144,15 +149,24 @@ def _line_count(text: str) -> int:
     return text.count("\n") + (0 if text.endswith("\n") or not text else 1)
 
 
-def _lines(text: str) -> Iterator[_Line]:
-    """The lines of ``text`` that hold tokens, one at a time."""
+def _lines(text: str, name: str) -> Iterator[_Line]:
+    """The lines of ``text`` that hold tokens, one at a time; a CfgError for a line longer
+    than :data:`MAX_LINE_LENGTH` or with more than :data:`MAX_TOKENS` tokens."""
     for number, content in enumerate(text.split("\n"), start=1):
         if content.endswith("\r"):
             content = content[:-1]
+        if len(content) > MAX_LINE_LENGTH:
+            raise CfgError(f"line is longer than {MAX_LINE_LENGTH} characters", name, number,
+                           MAX_LINE_LENGTH + 1)
         hash_at = content.find("#")
         if hash_at >= 0:
             content = content[:hash_at]
-        tokens = [_Token(m.group(), number, m.start() + 1) for m in _TOKEN_RE.finditer(content)]
+        tokens = []
+        for m in _TOKEN_RE.finditer(content):
+            if len(tokens) == MAX_TOKENS:
+                raise CfgError(f"more than {MAX_TOKENS} words on one line (no statement has "
+                               "that many)", name, number, m.start() + 1)
+            tokens.append(_Token(m.group(), number, m.start() + 1))
         if tokens:
             last = tokens[-1]
             yield _Line(number, tokens, last.column + len(last.text))
@@ -590,11 +604,11 @@ def parse_cfg(text: str | bytes, filename: str | None = None) -> Scene:
     if isinstance(text, (bytes, bytearray, memoryview)):
         text = _decode(bytes(text), name)
     elif not isinstance(text, str):
-        raise TypeError(f"parse_cfg() needs str or bytes, not {type(text).__name__}")
+        raise ArgumentError(f"parse_cfg needs str or bytes, not {type(text).__name__}")
     if text.startswith("\ufeff"):
         text = text[1:]
     parser = _Parser(name)
-    for line in _lines(text):
+    for line in _lines(text, name):
         parser.statement(line)
     parser.resolve()
     return parser.scene(_line_count(text))
@@ -618,7 +632,11 @@ def load_cfg(path: str | os.PathLike[str]) -> Scene:
         ...
         rtfit.errors.CfgError: no/such/file.cfg:1:1: cannot read the file: No such file or directory
     """
+    if not isinstance(path, str | os.PathLike):
+        raise ArgumentError(f"load_cfg needs the path of a .cfg file, not {type(path).__name__}")
     name = os.fspath(path)
+    if not isinstance(name, str):
+        raise ArgumentError(f"load_cfg needs a str path, not {type(name).__name__}")
     try:
         with open(name, "rb") as f:
             data = f.read()
@@ -684,6 +702,9 @@ def dump_cfg(scene: Scene) -> str:
         >>> parse_cfg(dump_cfg(s)) == s
         True
     """
+    if not isinstance(scene, Scene):
+        hint = " (parse_cfg turns .cfg text into one)" if isinstance(scene, str | bytes) else ""
+        raise ArgumentError(f"dump_cfg needs a Scene, not {type(scene).__name__}{hint}")
     c = scene.camera
     lines = [
         f"image {int(scene.image.width)} {int(scene.image.height)}",

@@ -24,6 +24,11 @@ class UsageError(RtfitError, ValueError):
         self.prog = prog
 
 
+class ArgumentError(RtfitError, TypeError):
+    """Raised when a function is given an argument of the wrong type (a path where a Scene
+    is needed, a number where text is)."""
+
+
 class LLVMNotFoundError(RtfitError, RuntimeError):
     """Raised when no libLLVM >= 17 exists for Dr.Jit's CPU backend."""
 

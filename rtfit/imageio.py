@@ -369,19 +369,53 @@ def _size(size: Any) -> tuple[int, int]:
     return int(width), int(height)
 
 
+def _alpha_channel(spec: Any) -> int | None:
+    """The index of the alpha channel (OpenImageIO's, or one named A or alpha), or None."""
+    if spec.alpha_channel >= 0:
+        return int(spec.alpha_channel)
+    names = [n.upper() for n in spec.channelnames]
+    return next((i for i, n in enumerate(names) if n in ("A", "ALPHA")), None)
+
+
 def _colour_channels(spec: Any, path: str) -> list[int]:
-    """Indices of the channels that give R, G, B (one index three times for grey)."""
+    """Indices of the channels that give R, G, B (one index three times for grey).
+
+    Two colour channels (R and G without B, say) are neither RGB nor grey: an ImageError.
+    """
     names = [n.upper() for n in spec.channelnames]
     n = spec.nchannels
     if all(c in names for c in "RGB"):
         return [names.index(c) for c in "RGB"]
-    alpha = spec.alpha_channel
+    alpha = _alpha_channel(spec)
     colour = [i for i in range(n) if i != alpha]
     if len(colour) >= 3:
         return colour[:3]
+    if len(colour) == 2:
+        raise ImageError(f"{path}: 2 colour channels ({', '.join(spec.channelnames)}) are "
+                         "neither RGB nor grey; give an image with 3 colour channels, or 1 "
+                         "(grey, with or without alpha)")
     if colour:
         return [colour[0]] * 3
     raise ImageError(f"{path}: cannot find colour channels among {', '.join(spec.channelnames)}")
+
+
+class AlphaIgnoredWarning(UserWarning):
+    """An image read as a target or input has an alpha channel that is not opaque
+    everywhere; :func:`read_image` returns the colour channels as stored."""
+
+
+def _warn_if_transparent(pixels: np.ndarray, spec: Any, path: str) -> None:
+    alpha = _alpha_channel(spec)
+    if alpha is None:
+        return
+    clear = int(np.count_nonzero(pixels[:, :, alpha] < 1.0))
+    if clear:
+        import warnings
+
+        warnings.warn(f"{path}: its alpha channel is ignored ({clear} of "
+                      f"{spec.width * spec.height} pixels are not opaque): the colour channels "
+                      "are used as stored; give a mask to leave pixels out", AlphaIgnoredWarning,
+                      stacklevel=3)
 
 
 def read_image(path: str | os.PathLike[str], *, transfer: str = "auto",
@@ -392,7 +426,8 @@ def read_image(path: str | os.PathLike[str], *, transfer: str = "auto",
     are normalised to [0, 1] and decoded by their colour-space metadata (see the module
     docstring), or as sRGB when they have none. Grey images are replicated to three
     channels; an alpha channel is dropped (the colour channels are returned as stored,
-    not multiplied by alpha).
+    not multiplied by alpha), with an :class:`AlphaIgnoredWarning` when some pixel is
+    not opaque. An image with exactly two colour channels is refused.
 
     Args:
         path: the image file (any format OpenImageIO reads).
@@ -402,7 +437,7 @@ def read_image(path: str | os.PathLike[str], *, transfer: str = "auto",
 
     Raises:
         ImageError: missing, unreadable or corrupt file (with OpenImageIO's message),
-            an unknown transfer name, or a size other than ``size``.
+            an unknown transfer name, a size other than ``size``, or two colour channels.
     """
     oiio = _oiio()
     path = _path(path)
@@ -429,6 +464,7 @@ def read_image(path: str | os.PathLike[str], *, transfer: str = "auto",
         inp.close()
     pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
     rgb = pixels[:, :, _colour_channels(spec, path)]
+    _warn_if_transparent(pixels, spec, path)
     if transfer != "linear":
         rgb = _decoder(transfer)(rgb)
     return np.ascontiguousarray(rgb, dtype=np.float32)

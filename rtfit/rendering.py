@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import numbers
 import os
 import time
@@ -12,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from rtfit import scene as sc
-from rtfit.errors import RenderError, RtfitError, TranslationError
+from rtfit.errors import ParameterError, RenderError, RtfitError, TranslationError
 
 ProgressCallback = Callable[[int, int], None]
 #: Beyond this many lights a scene's lights become one ``course_lights`` table.
@@ -36,10 +37,16 @@ class RenderStats:
         return self.total_rays / self.seconds if self.seconds > 0 else float("nan")
 
 
+MAX_SEED = 2**32 - 1
+
+
 def as_scene(scene_or_path: sc.Scene | str | os.PathLike) -> sc.Scene:
-    """A Scene from a Scene or a .cfg path."""
+    """A Scene from a Scene or a .cfg path; RenderError for anything else."""
     if isinstance(scene_or_path, sc.Scene):
         return scene_or_path
+    if not isinstance(scene_or_path, str | os.PathLike):
+        raise RenderError(f"a scene must be a Scene or the path of a .cfg file, not "
+                          f"{type(scene_or_path).__name__}")
     from rtfit.cfg import load_cfg
 
     return load_cfg(scene_or_path)
@@ -47,9 +54,43 @@ def as_scene(scene_or_path: sc.Scene | str | os.PathLike) -> sc.Scene:
 
 def check_spp(spp: Any) -> int:
     """``spp`` as an int >= 1; RenderError for anything else (floats and bools included)."""
-    if isinstance(spp, bool) or not isinstance(spp, numbers.Integral) or int(spp) < 1:
+    if not sc.is_integer(spp) or int(spp) < 1:
         raise RenderError(f"spp must be an integer >= 1, not {spp!r}")
     return int(spp)
+
+
+def check_seed(seed: Any) -> int:
+    """``seed`` as an int 0..2³²−1; RenderError for anything else (floats and bools included)."""
+    if not sc.is_integer(seed) or not 0 <= int(seed) <= MAX_SEED:
+        raise RenderError(f"seed must be an integer 0..{MAX_SEED}, not {seed!r}")
+    return int(seed)
+
+
+def _finite_or_raise(key: str, value: Any) -> None:
+    """ParameterError unless every number of ``value`` is finite (values that are not
+    numbers, such as textures, pass)."""
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, RuntimeError):
+        return
+    if not np.isfinite(array).all():
+        shown = repr(value) if array.size <= 3 else f"{array.size} values, some not finite"
+        raise ParameterError(f"{key} must be finite, not {shown}")
+
+
+@functools.cache
+def _checked_parameters(base: type) -> type:
+    """``mi.SceneParameters`` that refuse non-finite values when they are set."""
+
+    class CheckedParameters(base):  # type: ignore[misc, valid-type]
+        __doc__ = base.__doc__
+
+        def __setitem__(self, key: str, value: Any) -> None:
+            _finite_or_raise(key, value)
+            super().__setitem__(key, value)
+
+    CheckedParameters.__name__ = CheckedParameters.__qualname__ = base.__name__
+    return CheckedParameters
 
 
 class Renderer:
@@ -57,7 +98,8 @@ class Renderer:
 
     ``params`` (``mi.SceneParameters``) holds the materials' and lights'
     coefficients (``glass.eta``, ``mirror.kr``, ``light0.intensity`` …); change
-    them, call ``params.update()``, and render again without recompiling.
+    them, call ``params.update()``, and render again without recompiling. A value
+    that is not finite (NaN, ±inf) is refused with a ParameterError when it is set.
 
     Large renders run in pieces (bands of rows, and passes of at most 4096 samples
     per pixel), each a fraction of a second: :meth:`render` reports progress after
@@ -86,9 +128,11 @@ class Renderer:
                  size: tuple[int, int] | None = None, cutoff: float = 0.0,
                  ray_offset: str = "relative"):
         from rtfit import _mitsuba
-        from rtfit.translate import INTEGRATOR_ID, load, to_mitsuba
+        from rtfit.translate import INTEGRATOR_ID, image_size, load, to_mitsuba
 
         self.spp = check_spp(spp)
+        if size is not None:
+            size = image_size(size, RenderError)
         if isinstance(cutoff, bool) or not isinstance(cutoff, numbers.Real) or not (
                 np.isfinite(cutoff) and cutoff >= 0):
             raise RenderError(f"cutoff must be a finite number >= 0, not {cutoff!r}")
@@ -108,6 +152,7 @@ class Renderer:
             raise TranslationError(str(exc).strip().splitlines()[-1]) from None
         self.integrator = self.mi_scene.integrator()
         self.params = self.mi.traverse(self.mi_scene)
+        self.params.__class__ = _checked_parameters(type(self.params))
         film = self.mi_scene.sensors()[0].film()
         self.width, self.height = (int(v) for v in film.crop_size())
         self.stats: RenderStats | None = None
@@ -116,7 +161,7 @@ class Renderer:
         """The image as an evaluated Dr.Jit tensor (H, W, 3) (``mi.render``'s result)."""
         import drjit as dr
 
-        image = self.integrator.render(self.mi_scene, seed=seed, spp=self.spp)
+        image = self.integrator.render(self.mi_scene, seed=check_seed(seed), spp=self.spp)
         dr.eval(image)
         return image
 
@@ -125,6 +170,7 @@ class Renderer:
 
         ``progress(done, total)`` is called after each piece with the samples done.
         """
+        seed = check_seed(seed)
         t0 = time.perf_counter()
         if progress is not None:
             progress(0, self.width * self.height * self.spp)
@@ -147,7 +193,7 @@ def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1, fresnel: s
         fresnel: ``"schlick"`` (course default) or ``"exact"``.
         branching: ``"deterministic"`` (both branches at glass) or ``"stochastic"``.
         max_depth: overrides the scene's ``max_depth``.
-        seed: seed of the sample positions and stochastic choices.
+        seed: seed of the sample positions and stochastic choices, an integer 0..2³²−1.
         variant: Mitsuba variant, ``llvm_ad_rgb`` (default) or ``cuda_ad_rgb``.
         size: ``(width, height)`` overriding the scene's image size.
         cutoff: the integrator's weight cut-off τ (0, the default, is exact): a child

@@ -272,6 +272,11 @@ def sub(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float
 # --------------------------------------------------------------------------- header
 
 
+def is_integer(value: Any) -> bool:
+    """Whether ``value`` is an integer: a Python or numpy integer, not a bool or a float."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 @dataclass(frozen=True)
 class Image:
     width: int
@@ -280,8 +285,7 @@ class Image:
     def __post_init__(self) -> None:
         for key in ("width", "height"):
             value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, int) and not (
-                    isinstance(value, float) and value.is_integer()):
+            if not is_integer(value):
                 raise SceneError(f"image {key} must be an integer, not {value!r}")
             if not 1 <= value <= MAX_IMAGE:
                 raise SceneError(f"image {key} must be 1..{MAX_IMAGE}, not {value}")
@@ -605,8 +609,9 @@ class Scene:
         for key in ("background", "ambient"):
             object.__setattr__(self, key, _BACKGROUND.check(key, getattr(self, key)))
         depth = self.max_depth
-        if isinstance(depth, bool) or not isinstance(depth, int) or not 0 <= depth <= MAX_DEPTH:
+        if not is_integer(depth) or not 0 <= depth <= MAX_DEPTH:
             raise SceneError(f"max_depth must be an integer 0..{MAX_DEPTH}, not {depth!r}")
+        object.__setattr__(self, "max_depth", int(depth))
         for key, classes in (("lights", LIGHT_CLASSES), ("materials", MATERIAL_CLASSES),
                              ("objects", OBJECT_CLASSES)):
             items = tuple(getattr(self, key))

@@ -45,6 +45,7 @@ translation uses ``area`` emitters with ``checkerboard`` radiance.
 from __future__ import annotations
 
 import math
+import os
 from typing import Any
 
 import numpy as np
@@ -73,20 +74,39 @@ LIGHT_PLUGINS = {"point": "course_point", "directional": "course_directional"}
 # --------------------------------------------------------------------------- helpers
 
 
+def image_size(size: Any, error: type[Exception] = TranslationError) -> tuple[int, int]:
+    """``size`` as ``(width, height)``, two integers 1..16384, or ``error`` with one line."""
+    try:
+        w, h = size
+    except (TypeError, ValueError):
+        raise error(f"size must be (width, height), not {size!r}") from None
+    if not (sc.is_integer(w) and sc.is_integer(h)):
+        raise error(f"size must be (width, height) of integers, not {size!r}")
+    if not (1 <= w <= sc.MAX_IMAGE and 1 <= h <= sc.MAX_IMAGE):
+        raise error(f"image size must be 1..{sc.MAX_IMAGE} in each axis, not {w}x{h}")
+    return int(w), int(h)
+
+
 def _size(scene: sc.Scene, size: tuple[int, int] | None) -> tuple[int, int]:
     if size is None:
         return scene.image.width, scene.image.height
-    w, h = (int(size[0]), int(size[1]))
-    if not (1 <= w <= sc.MAX_IMAGE and 1 <= h <= sc.MAX_IMAGE):
-        raise TranslationError(f"image size must be 1..{sc.MAX_IMAGE} in each axis, not {w}x{h}")
-    return w, h
+    return image_size(size)
 
 
 def _depth(scene: sc.Scene, max_depth: int | None) -> int:
     depth = scene.max_depth if max_depth is None else max_depth
-    if isinstance(depth, bool) or not isinstance(depth, int) or not 0 <= depth <= sc.MAX_DEPTH:
+    if not sc.is_integer(depth) or not 0 <= depth <= sc.MAX_DEPTH:
         raise TranslationError(f"max_depth must be an integer 0..{sc.MAX_DEPTH}, not {depth!r}")
-    return depth
+    return int(depth)
+
+
+def _scene(scene: Any, function: str) -> sc.Scene:
+    """``scene`` if it is a Scene, else a TranslationError saying how to get one."""
+    if not isinstance(scene, sc.Scene):
+        hint = " (read the file with rtfit.load_cfg first)" if isinstance(
+            scene, str | os.PathLike) else ""
+        raise TranslationError(f"{function} needs a Scene, not {type(scene).__name__}{hint}")
+    return scene
 
 
 def x_fov(fovy: float, width: int, height: int) -> float:
@@ -104,6 +124,8 @@ def camera_to_world(camera: sc.Camera) -> Any:
 def sensor_dict(scene: sc.Scene, *, spp: int = 1, size: tuple[int, int] | None = None) -> dict:
     """A perspective sensor: vertical ``fovy``, box-filtered film, far clip beyond the planes."""
     w, h = _size(scene, size)
+    if not sc.is_integer(spp) or spp < 1:
+        raise TranslationError(f"spp must be an integer >= 1, not {spp!r}")
     return {
         "type": "perspective",
         "fov_axis": "y",
@@ -279,6 +301,7 @@ def course_description(scene: sc.Scene, *, fresnel: str = "schlick",
     """
     from rtfit import _mitsuba
 
+    scene = _scene(scene, "course_description")
     _mitsuba.mitsuba()  # transforms are Mitsuba's ScalarTransform4f
     try:
         modes.check("fresnel", fresnel, modes.FRESNELS)
@@ -378,6 +401,7 @@ def stock_description(scene: sc.Scene, *, spp: int = 64, max_depth: int | None =
     """The stock translation as plain data (meshes as arrays); see :func:`to_mitsuba_stock`."""
     from rtfit import _mitsuba
 
+    scene = _scene(scene, "stock_description")
     _mitsuba.mitsuba()
     if dielectric not in ("stock", "schlick"):
         raise TranslationError(f"dielectric must be 'stock' or 'schlick', not {dielectric!r}")
@@ -489,6 +513,7 @@ def to_mitsuba(scene: sc.Scene, *, fresnel: str = "schlick", branching: str = "d
     Returns:
         A dict for ``mi.load_dict(d, optimize=False)``; ids are the scene's names.
     """
+    scene = _scene(scene, "to_mitsuba")
     return instantiate(course_description(scene, fresnel=fresnel, branching=branching,
                                           max_depth=max_depth, spp=spp, size=size,
                                           light_table=light_table, ray_offset=ray_offset))
@@ -512,6 +537,7 @@ def to_mitsuba_stock(scene: sc.Scene, *, spp: int = 64, max_depth: int | None = 
         mitsuba_max_depth: the ``path`` integrator's own ``max_depth`` (it counts vertices);
             default D + 1, which matches the course's k = 0..D rays (measured).
     """
+    scene = _scene(scene, "to_mitsuba_stock")
     return instantiate(stock_description(scene, spp=spp, max_depth=max_depth,
                                          dielectric=dielectric, size=size,
                                          mitsuba_max_depth=mitsuba_max_depth))

@@ -15,6 +15,7 @@ import rtfit
 from rtfit.errors import ImageError
 from rtfit.imageio import (
     WRITE_EXTENSIONS,
+    AlphaIgnoredWarning,
     read_image,
     read_image_info,
     srgb_decode,
@@ -44,6 +45,10 @@ def oiio_write(path, data: np.ndarray, pixel_type: str, **attributes) -> None:
     h, w = data.shape[:2]
     c = 1 if data.ndim == 2 else data.shape[2]
     spec = oiio.ImageSpec(w, h, c, pixel_type)
+    names = attributes.pop("channelnames", None)
+    if names is not None:
+        spec.channelnames = names
+        spec.alpha_channel = names.index("A") if "A" in names else -1
     for key, value in attributes.items():
         spec.attribute(key.replace("__", ":"), value)
     out = oiio.ImageOutput.create(str(path))
@@ -306,21 +311,33 @@ def test_grey_images_are_replicated_to_three_channels(tmp_path):
     np.testing.assert_array_equal(read_image(tmp_path / "g1.exr")[..., 1], grey)
 
 
-def test_alpha_is_dropped_and_colour_kept_as_stored(tmp_path):
+def test_alpha_is_dropped_with_a_warning_and_colour_kept_as_stored(tmp_path):
     rgba = np.zeros((2, 3, 4), np.uint8)
     rgba[..., :3] = [200, 100, 50]
     rgba[..., 3] = 128
     path = tmp_path / "a.png"
     oiio_write(path, rgba, "uint8", oiio__ColorSpace="lin_rec709_scene",
                oiio__UnassociatedAlpha=1)
-    back = read_image(path)
+    with pytest.warns(AlphaIgnoredWarning, match=r"a\.png: its alpha channel is ignored "
+                                                 r"\(6 of 6 pixels are not opaque\)"):
+        back = read_image(path)
     assert back.shape == (2, 3, 3)
     np.testing.assert_allclose(back[0, 0], np.array([200, 100, 50]) / 255, atol=1e-6)
+    # grey and an opaque alpha (channels Y, A): grey, and nothing to warn about
     ga = np.zeros((2, 2, 2), np.float32)
     ga[..., 0], ga[..., 1] = 0.25, 1.0
     path = tmp_path / "ga.exr"
-    oiio_write(path, ga, "float")
+    oiio_write(path, ga, "float", channelnames=("Y", "A"))
     np.testing.assert_array_equal(read_image(path), np.full((2, 2, 3), 0.25, np.float32))
+
+
+def test_two_colour_channels_are_refused_not_read_as_grey(tmp_path):
+    """Before, R and G without B were read as grey from R, G dropped."""
+    path = tmp_path / "rg.exr"
+    oiio_write(path, np.full((2, 2, 2), 0.5, np.float32), "float")  # channels R, G
+    with pytest.raises(ImageError, match=r"rg\.exr: 2 colour channels \(R, G\) are neither "
+                                         r"RGB nor grey"):
+        read_image(path)
 
 
 def test_write_accepts_anything_numpy_accepts_and_top_level_names(tmp_path):

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from rtfit import scene as sc
+from rtfit.errors import ParameterError
 from rtfit.fitting._diagnose import Diagnostics
 from rtfit.fitting._stats import NOTABLE
 
@@ -132,7 +133,18 @@ class FitResult:
     valley: Mapping[str, Any] | None = None
 
     def __getitem__(self, name: str) -> float:
-        return self.estimates[name]
+        """The estimate of a fitted parameter; a name without its selector
+        (``mirror.kr`` for ``mirror.kr:grey``) names its only fitted component."""
+        if name in self.estimates:
+            return self.estimates[name]
+        parts = [k for k in self.estimates if isinstance(name, str) and
+                 k.startswith(name + ":")]
+        if len(parts) == 1:
+            return self.estimates[parts[0]]
+        if parts:
+            raise ParameterError(f"{name} was fitted as {', '.join(parts)}; ask for one of them")
+        raise ParameterError(f"{name!r} was not fitted; the fitted parameters are "
+                             f"{', '.join(self.estimates)}")
 
     @property
     def identifiable(self) -> bool:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -67,13 +69,32 @@ def make_photo_target(image: Any, *, exposure: float = 0.8, noise: float = 0.01,
     deviation ``noise`` (linear units) is added, and the result is clamped to [0, 1],
     sRGB-encoded and quantised to 8 bits, as a camera JPEG/PNG would be.
 
+    Raises:
+        ImageError: ``exposure`` not finite and > 0, ``noise`` not finite and >= 0,
+            ``seed`` not an integer >= 0, or an image that is not real numbers (H, W[, C]).
+
     Returns:
         The *linear* float32 image that reading such an 8-bit sRGB file gives back
         (``rtfit.write_image(path, it, transfer="srgb")`` writes those codes exactly).
     """
     from rtfit.imageio import srgb_decode, srgb_encode
+    from rtfit.scene import is_integer
 
-    x = np.asarray(image, dtype=np.float64) * float(exposure)
+    for name, value, low in (("exposure", exposure, "> 0"), ("noise", noise, ">= 0")):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (
+                math.isfinite(value) and (value > 0 if low == "> 0" else value >= 0)):
+            raise ImageError(f"{name} must be a finite number {low}, not {value!r}")
+    if not is_integer(seed) or seed < 0:
+        raise ImageError(f"seed must be an integer >= 0, not {seed!r}")
+    try:
+        x = np.asarray(image, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ImageError(f"a photo target is made from an image of real numbers, not "
+                         f"{type(image).__name__}") from None
+    if x.ndim not in (2, 3) or x.size == 0:
+        raise ImageError(f"a photo target is made from an (H, W, 3) or (H, W) image, not "
+                         f"shape {x.shape}")
+    x = x * float(exposure)
     if noise > 0:
         x = x + float(noise) * np.random.default_rng(seed).standard_normal(x.shape)
     codes = np.rint(srgb_encode(np.clip(x, 0.0, 1.0)) * 255.0)
