@@ -69,6 +69,8 @@ def check_seed(seed: Any) -> int:
 def _finite_or_raise(key: str, value: Any) -> None:
     """ParameterError unless every number of ``value`` is finite (values that are not
     numbers, such as textures, pass)."""
+    if value is None or isinstance(value, str | bytes | bool):
+        raise ParameterError(f"{key} must be numbers, not {value!r}")
     try:
         array = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError, RuntimeError):
@@ -78,14 +80,30 @@ def _finite_or_raise(key: str, value: Any) -> None:
         raise ParameterError(f"{key} must be finite, not {shown}")
 
 
+def _known_or_raise(params: Any, key: str) -> None:
+    """ParameterError naming some of the parameters when ``key`` is not one of them."""
+    if key not in params.properties:
+        import difflib
+
+        near = difflib.get_close_matches(str(key), list(params.properties), n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else " (see Renderer.params.keys())"
+        raise ParameterError(f"{key!r} is not a parameter of this scene{hint}")
+
+
 @functools.cache
 def _checked_parameters(base: type) -> type:
-    """``mi.SceneParameters`` that refuse non-finite values when they are set."""
+    """``mi.SceneParameters`` that refuse unknown keys and, when they are set, values that
+    are not finite numbers (ParameterError, one line)."""
 
     class CheckedParameters(base):  # type: ignore[misc, valid-type]
         __doc__ = base.__doc__
 
+        def __getitem__(self, key: str) -> Any:
+            _known_or_raise(self, key)
+            return super().__getitem__(key)
+
         def __setitem__(self, key: str, value: Any) -> None:
+            _known_or_raise(self, key)
             _finite_or_raise(key, value)
             super().__setitem__(key, value)
 
@@ -98,8 +116,9 @@ class Renderer:
 
     ``params`` (``mi.SceneParameters``) holds the materials' and lights'
     coefficients (``glass.eta``, ``mirror.kr``, ``light0.intensity`` …); change
-    them, call ``params.update()``, and render again without recompiling. A value
-    that is not finite (NaN, ±inf) is refused with a ParameterError when it is set.
+    them, call ``params.update()``, and render again without recompiling. An
+    unknown key, or a value that is not finite numbers (NaN, ±inf, text), is refused
+    with a ParameterError.
 
     Large renders run in pieces (bands of rows, and passes of at most 4096 samples
     per pixel), each a fraction of a second: :meth:`render` reports progress after

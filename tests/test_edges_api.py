@@ -236,3 +236,33 @@ def test_a_full_disk_names_the_users_file_not_the_hidden_one(tmp_path):
     assert lines[0] == f"[Errno 28] No space left on device: '{full}/a.txt'", proc.stdout
     assert lines[1].startswith(f"{full}/b.exr: ") and f"{full}/." not in lines[1], lines[1]
     assert lines[2:] == [], "nothing was left behind"
+
+
+def test_renderer_parameters_refuse_unknown_keys_and_text(scene):
+    r = rtfit.Renderer(scene)
+    with pytest.raises(ParameterError) as info:
+        r.params["glass.etta"] = 1.6
+    assert one_line(info.value) == "'glass.etta' is not a parameter of this scene (did you " \
+                                   "mean 'glass.eta'?)"
+    with pytest.raises(ParameterError, match="is not a parameter of this scene"):
+        r.params["nothing.like.it"]
+    with pytest.raises(ParameterError) as info:
+        r.params["glass.eta"] = "1.6"
+    assert one_line(info.value) == "glass.eta must be numbers, not '1.6'"
+
+
+def test_fit_refuses_an_options_mapping_and_a_missing_target(scene):
+    with pytest.raises(ParameterError, match=r"options must be a FitOptions .*not dict"):
+        rtfit.fit(scene, np.zeros((6, 8, 3)), ["glass.eta"], options={"spp": 2})
+    with pytest.raises(ImageError) as info:
+        rtfit.fit(scene, None, ["glass.eta"])
+    assert one_line(info.value) == ("a target must be an image file's path or an (H, W, 3) "
+                                    "array, not NoneType")
+
+
+def test_fit_options_take_numpy_integers_as_ints():
+    options = rtfit.FitOptions(max_steps=np.int64(3), seed=np.uint32(2), spp=np.int16(4))
+    assert (options.max_steps, options.seed, options.spp) == (3, 2, 4)
+    assert type(options.max_steps) is int
+    with pytest.raises(ParameterError, match="max_steps must be a positive integer"):
+        rtfit.FitOptions(max_steps=3.0)

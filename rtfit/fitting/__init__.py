@@ -159,6 +159,9 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
                              f"{', '.join(FitOptions.fields())}")
     if options is None:
         options = FitOptions(**settings)
+    elif not isinstance(options, FitOptions):
+        raise ParameterError(f"options must be a FitOptions (or give its fields as keywords: "
+                             f"fit(..., spp=2)), not {type(options).__name__}")
     elif settings:
         options = dataclasses.replace(options, **settings)
     problem = FitProblem.build(scene, target, params, init=init, bounds=bounds, mask=mask,

@@ -17,7 +17,7 @@ from rtfit.errors import ParameterError
 from rtfit.fitting import _steps
 from rtfit.fitting._params import FitParameter, initial_values, resolve
 from rtfit.fitting._targets import Target, box, box_all, factor, load_mask, load_target
-from rtfit.scene import Scene
+from rtfit.scene import Scene, is_integer
 
 #: The model's samples per pixel for photos (8-bit targets) and free exposures.
 PHOTO_SPP = 16
@@ -47,7 +47,7 @@ class MismatchWarning(FitWarning):
 def _positive_int(name: str, value: Any, allow_none: bool = False) -> None:
     if value is None and allow_none:
         return
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+    if not is_integer(value) or value < 1:
         raise ParameterError(f"{name} must be a positive integer, not {value!r}")
 
 
@@ -133,17 +133,19 @@ class FitOptions:
         _positive_int("downsample", self.downsample, allow_none=True)
         _positive_int("max_steps", self.max_steps)
         _positive_int("patterns", self.patterns)
-        if isinstance(self.refits, bool) or not isinstance(self.refits, int) or \
-                not 0 <= self.refits <= MAX_REFITS:
+        if not is_integer(self.refits) or not 0 <= self.refits <= MAX_REFITS:
             raise ParameterError(f"refits must be an integer in [0, {MAX_REFITS}], not "
                                  f"{self.refits!r}")
-        if isinstance(self.valley_patterns, bool) or \
-                not isinstance(self.valley_patterns, int) or \
+        if not is_integer(self.valley_patterns) or \
                 not 0 <= self.valley_patterns <= MAX_VALLEY_PATTERNS:
             raise ParameterError(f"valley_patterns must be an integer in "
                                  f"[0, {MAX_VALLEY_PATTERNS}], not {self.valley_patterns!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+        if not is_integer(self.seed) or self.seed < 0:
             raise ParameterError(f"seed must be a non-negative integer, not {self.seed!r}")
+        for name in ("spp", "downsample", "max_steps", "patterns", "refits", "valley_patterns",
+                     "seed"):  # numpy integers are accepted and kept as int
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, int(getattr(self, name)))
         if self.loss_scale is not None and not (isinstance(self.loss_scale, int | float)
                                                 and math.isfinite(self.loss_scale)
                                                 and self.loss_scale > 0):

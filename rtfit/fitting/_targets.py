@@ -124,6 +124,9 @@ def load_target(target: Any, transfer: str = "auto") -> Target:
         eight = info.pixel_type in ("uint8", "int8")
         used = info.transfer if transfer == "auto" else transfer
         return Target(_frozen(image), 8 if eight else None, used if eight else None)
+    if target is None or isinstance(target, str | bytes | bool | int | float):
+        raise ImageError(f"a target must be an image file's path or an (H, W, 3) array, not "
+                         f"{type(target).__name__}")
     arr = np.asarray(target)
     if arr.ndim == 2:
         arr = np.repeat(arr[:, :, None], 3, axis=2)
