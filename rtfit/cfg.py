@@ -27,13 +27,15 @@ Where the format leaves a choice, this parser decides as follows:
   a missing ``image`` or ``camera`` statement is reported last.
 * A line may hold at most 65536 characters (its comment included) and 256
   words: a longer one is an error at the first character or word beyond, found
-  before the line is read further.
+  before the line is read further; ``load_cfg`` reads at most 1 GiB and stops
+  reading at the first such line or byte that is not UTF-8.
 * A UTF-8 byte-order mark at the start of the text is ignored; a carriage
   return before a line feed ends the line as well.
 """
 
 from __future__ import annotations
 
+import codecs
 import dataclasses
 import difflib
 import math
@@ -76,6 +78,8 @@ _NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
 _TOKEN_RE = re.compile(r"[^ \t]+")
 MAX_LINE_LENGTH = 65536  # characters of one line, comment included
 MAX_TOKENS = 256  # words of one line; the longest statement has about 30
+MAX_FILE_BYTES = 1 << 30  # what load_cfg reads
+_READ_CHUNK = 1 << 20
 
 
 # --------------------------------------------------------------------------- tokens
@@ -638,12 +642,39 @@ def load_cfg(path: str | os.PathLike[str]) -> Scene:
     if not isinstance(name, str):
         raise ArgumentError(f"load_cfg needs a str path, not {type(name).__name__}")
     try:
-        with open(name, "rb") as f:
-            data = f.read()
+        data = _read(name)
     except OSError as exc:
         reason = exc.strerror or type(exc).__name__
         raise CfgError(f"cannot read the file: {reason}", name, 1, 1) from None
     return parse_cfg(data, name)
+
+
+def _read(name: str) -> bytes:
+    """The file's bytes, read in pieces that stop early where the parser will stop anyway:
+    at the first byte that is not UTF-8, or once a line is surely longer than
+    :data:`MAX_LINE_LENGTH` (so ``/dev/zero`` or ``/dev/urandom`` end in a moment).
+    More than :data:`MAX_FILE_BYTES` is a CfgError."""
+    decoder = codecs.getincrementaldecoder("utf-8")()
+    chunks: list[bytes] = []
+    total = line = 0
+    with open(name, "rb") as f:
+        while chunk := f.read(_READ_CHUNK):
+            chunks.append(chunk)
+            total += len(chunk)
+            try:
+                decoder.decode(chunk)
+            except UnicodeDecodeError:
+                break  # parse_cfg reports the first bad byte
+            end = chunk.rfind(b"\n")
+            line = line + len(chunk) if end < 0 else len(chunk) - end - 1
+            if line > 4 * MAX_LINE_LENGTH:  # a character is at most 4 bytes
+                pending = len(decoder.getstate()[0])  # a character cut in two: drop it
+                chunks[-1] = chunk[:len(chunk) - pending]
+                break
+            if total > MAX_FILE_BYTES:
+                raise CfgError(f"the file is larger than {MAX_FILE_BYTES >> 20} MiB, more than "
+                               "any scene needs", name, 1, 1)
+    return b"".join(chunks)
 
 
 def _num(x: float) -> str:

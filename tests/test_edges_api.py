@@ -266,3 +266,17 @@ def test_fit_options_take_numpy_integers_as_ints():
     assert type(options.max_steps) is int
     with pytest.raises(ParameterError, match="max_steps must be a positive integer"):
         rtfit.FitOptions(max_steps=3.0)
+
+
+def test_load_cfg_stops_reading_an_endless_or_huge_line(tmp_path):
+    """``/dev/zero`` was read until memory ran out; now reading stops where the parser
+    would (a line surely too long), also when a character straddles the last piece read."""
+    with pytest.raises(CfgError) as info:
+        rtfit.load_cfg("/dev/zero")
+    assert str(info.value) == (f"/dev/zero:1:{cfg.MAX_LINE_LENGTH + 1}: line is longer than "
+                               f"{cfg.MAX_LINE_LENGTH} characters")
+    euros = tmp_path / "euros.cfg"
+    euros.write_text("€" * 400_000, encoding="utf-8")  # 3 bytes each: pieces cut one in two
+    assert (1 << 20) % 3 != 0
+    with pytest.raises(CfgError, match=rf"euros.cfg:1:{cfg.MAX_LINE_LENGTH + 1}: line is "):
+        rtfit.load_cfg(euros)
