@@ -83,7 +83,7 @@ def test_quick_bench_writes_every_chart_and_section_from_its_json(tmp_path):
 
 def test_report_without_json_says_so(tmp_path):
     proc = _bench("--report", "--out", str(tmp_path))
-    assert proc.returncode == 1 and "no NAME.json" in proc.stdout
+    assert proc.returncode == 1 and "no NAME.json" in proc.stderr and proc.stdout == ""
     assert not (tmp_path / "RESULTS.md").exists()
     proc = _bench("--report", "accuracy", "--out", str(tmp_path))
     assert proc.returncode != 0 and "--report runs nothing" in proc.stderr

@@ -63,8 +63,8 @@ def _tree_advice() -> str:
 def warning_text(category: type[Warning], message: Any) -> str:
     """One line for a warning, its advice in the running command's options."""
     text = " ".join(str(message).split())
-    if category.__name__ == "RayTreeWarning":
-        text = _TREE_ADVICE.sub("", text) + _tree_advice()
+    if category.__name__ == "RayTreeWarning" and _TREE_ADVICE.search(text):
+        text = _TREE_ADVICE.sub("", text) + _tree_advice()  # the library's advice: its kwargs
     return cli_text(text)
 
 
