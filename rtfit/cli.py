@@ -174,6 +174,9 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool | None = Non
         return EXIT_BROKEN_PIPE
     except OSError as exc:  # standard output cannot be written (>&-, /dev/full)
         return _error(prog, _os_message(exc))
+    swallowed = streams.unreported()
+    if status == EXIT_OK and swallowed is not None:  # --help > /dev/full
+        status = _error(prog, _os_message(swallowed))
     if handle_signals and "drjit" in sys.modules:
         # Every output is written and synced: skip Dr.Jit's and Mitsuba's teardown
         # at interpreter exit (0.3-0.45 s of a short command).

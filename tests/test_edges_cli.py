@@ -62,12 +62,16 @@ def closed_pipe() -> int:
 # --- standard output that cannot be written --------------------------------------------------
 
 
-def test_version_into_a_full_disk_is_one_line():
+@pytest.mark.parametrize("args, prog", [(["--version"], "rtfit"), (["--help"], "rtfit"),
+                                        (["render", "--help"], "rtfit render")])
+def test_text_into_a_full_disk_is_one_line(args, prog):
+    """Before: an OSError traceback for --version; argparse swallows the failed write of a
+    long help text, so that was status 0 and nothing said."""
     with open("/dev/full", "w") as full:
-        proc = subprocess.run(rtfit_argv("--version"), stdout=full, stderr=subprocess.PIPE,
+        proc = subprocess.run(rtfit_argv(*args), stdout=full, stderr=subprocess.PIPE,
                               text=True, timeout=120)
     assert proc.returncode == 1
-    assert one_line(proc.stderr) == "rtfit: error: standard output: No space left on device"
+    assert one_line(proc.stderr) == f"{prog}: error: standard output: No space left on device"
 
 
 @pytest.mark.parametrize("args", [["check", SCENES / "refract.cfg"], ["--version"]])

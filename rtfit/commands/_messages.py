@@ -94,6 +94,7 @@ class _Named:
         self._name = name
         self._swallow = swallow  # standard error: there is nowhere left to report to
         self._failed = False
+        self.error: OSError | None = None  # the first failure, as raised (named)
 
     def _call(self, method: str, *args: Any) -> Any:
         if self._failed:
@@ -109,9 +110,10 @@ class _Named:
             self._to_null()
             if self._swallow:
                 return None
-            if isinstance(exc, BrokenPipeError):
-                raise
-            raise OSError(exc.errno, exc.strerror or str(exc), self._name) from None
+            if not isinstance(exc, BrokenPipeError):
+                exc = OSError(exc.errno, exc.strerror or str(exc), self._name)
+            self.error = exc
+            raise exc from None
 
     def _to_null(self) -> None:
         try:
@@ -141,9 +143,16 @@ class NamedStreams:
 
     def __enter__(self) -> NamedStreams:
         self._saved = (sys.stdout, sys.stderr)
-        sys.stdout = _Named(sys.stdout, "standard output", swallow=False)  # type: ignore
+        self.stdout = _Named(sys.stdout, "standard output", swallow=False)
+        sys.stdout = self.stdout  # type: ignore[assignment]
         sys.stderr = _Named(sys.stderr, "standard error", swallow=True)  # type: ignore
         return self
+
+    def unreported(self) -> OSError | None:
+        """A failed write to standard output that its writer swallowed (argparse does for
+        ``--help``), other than a closed pipe; None if there was none."""
+        error = self.stdout.error
+        return None if error is None or isinstance(error, BrokenPipeError) else error
 
     def __exit__(self, *exc: object) -> None:
         sys.stdout, sys.stderr = self._saved
