@@ -292,6 +292,8 @@ def target_problem(path: str | os.PathLike[str]) -> str | None:
     """
     p = written(path)
     parent = p.parent
+    if p.is_symlink():  # still a link once resolved: links that lead to each other
+        return "is a loop of symbolic links"
     if p.is_dir():
         return "is a directory"
     if p.exists() and not p.is_file():

@@ -46,10 +46,12 @@ class SignalExit:
     def __init__(self, active: bool, command: str = PROGRAM):
         self.active = active and threading.current_thread() is threading.main_thread()
         self.command = command
+        self._entered = False
 
     def __enter__(self) -> SignalExit:
-        if not self.active:
+        if not self.active or self._entered:  # the early one is entered once, at import
             return self
+        self._entered = True
         self._read, self._write = os.pipe()
         os.set_blocking(self._write, False)
         self._old_fd = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
@@ -62,8 +64,9 @@ class SignalExit:
 
     def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        if not self.active or self is _early:  # the early one lasts as long as the process
+        if not self.active or not self._entered or self is _early:  # _early: the process
             return
+        self._entered = False
         signal.set_wakeup_fd(self._old_fd)
         for s, handler in self._old.items():
             signal.signal(s, handler)

@@ -204,6 +204,11 @@ def test_an_output_that_is_a_symbolic_link_is_written_through_it(tmp_path):
     rtfit.write_image(dangling, np.zeros((1, 1, 3)))
     assert dangling.is_symlink() and (tmp_path / "data" / "made.exr").is_file()
     assert sorted(p.name for p in (tmp_path / "data").iterdir()) == ["made.exr", "render.exr"]
+    (tmp_path / "a.exr").symlink_to(tmp_path / "b.exr")
+    (tmp_path / "b.exr").symlink_to(tmp_path / "a.exr")
+    with pytest.raises(ImageError, match=r"a\.exr: is a loop of symbolic links"):
+        rtfit.write_image(tmp_path / "a.exr", np.zeros((1, 1, 3)))
+    assert (tmp_path / "a.exr").is_symlink()
 
 
 FULL_DISK = """
