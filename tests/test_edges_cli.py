@@ -216,3 +216,17 @@ def test_bench_outside_a_checkout_asks_for_out(tmp_path):
                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1 and proc.stdout == ""
     assert one_line(proc.stderr).startswith("rtfit bench: error: give --out DIR")
+
+
+def test_convert_through_a_symbolic_link_loads_by_the_link(tmp_path, capsys):
+    """The XML replaces the link's target; the meshes go beside the path given, where
+    Mitsuba looks for them when the XML is loaded by that path."""
+    (tmp_path / "data").mkdir()
+    link = tmp_path / "scene.xml"
+    link.symlink_to(tmp_path / "data" / "real.xml")
+    assert main(["convert", str(SCENES / "tir.cfg"), "-o", str(link)]) == 0
+    assert link.is_symlink() and listing(tmp_path / "data") == ["real.xml"]
+    assert (tmp_path / "scene_meshes").is_dir()
+    import mitsuba as mi
+
+    mi.load_file(str(link))
