@@ -15,8 +15,8 @@ PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "rtfit"
 
 #: Each module may import (at module level) only modules of a lower layer or its own.
 LAYERS = (
-    ("rtfit.errors", "rtfit.modes", "rtfit.optics", "rtfit._atomic", "rtfit._compare_stats",
-     "rtfit.bridge"),
+    ("rtfit.errors", "rtfit.modes", "rtfit.optics", "rtfit._atomic", "rtfit._signals",
+     "rtfit._compare_stats", "rtfit.bridge"),
     ("rtfit._llvm", "rtfit.scene"),
     ("rtfit.cfg", "rtfit._mitsuba", "rtfit.imageio"),
     ("rtfit.translate", "rtfit.schlick_bsdf", "rtfit.reference", "rtfit.xml",
@@ -29,7 +29,7 @@ LAYERS = (
 TOP = ("rtfit.fitting", "rtfit.comparison", "rtfit.benchmarks", "rtfit.commands", "rtfit.cli")
 #: Model layers never import the heavy libraries at module level (``import rtfit`` is light).
 LIGHT = ("rtfit", "rtfit.errors", "rtfit.modes", "rtfit.scene", "rtfit.cfg", "rtfit._llvm",
-         "rtfit._atomic", "rtfit.cli")
+         "rtfit._atomic", "rtfit._signals", "rtfit.cli")
 HEAVY = ("mitsuba", "drjit", "jax", "optimistix", "OpenImageIO", "matplotlib")
 
 
