@@ -128,6 +128,9 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
     if isinstance(requests, str):
         requests = [requests]
     requests = [str(r).strip() for r in requests]
+    twice = next((r for i, r in enumerate(requests) if r in requests[:i]), None)
+    if twice is not None:
+        raise ParameterError(f"parameter {twice} is given twice; give it once")
     if not requests:
         raise ParameterError("no parameters to fit; name at least one, e.g. glass.eta")
     table = scene.parameters()
@@ -183,8 +186,6 @@ def _check_overlap(params: list[FitParameter]) -> None:
     for q in params:
         for c in q.components or (-1,):
             other = seen.get((q.source, c))
-            if other == q.name:
-                raise ParameterError(f"parameter {q.name} is given twice; give it once")
             if other is not None:
                 raise ParameterError(f"parameter {q.name} overlaps {other}; fit each value once")
             seen[(q.source, c)] = q.name
