@@ -157,6 +157,9 @@ def test_messages_name_options_not_keyword_arguments(small, capsys):
                  "--param", "sphere0.center", "--jacobian", "ad"])
     err = capsys.readouterr().err
     assert code == 1 and "needs --jacobian fd" in one_line(err) and "jacobian=" not in err
+    code = main(["compare", str(SCENES / "reflect.cfg"), "--out", str(small["dir"] / "cmp")])
+    err = one_line(capsys.readouterr().err)
+    assert code == 1 and "; pass --allow-no-glass to compare" in err and "=True" not in err
 
 
 def test_a_parameter_given_twice_is_said_plainly(small, capsys):
