@@ -15,8 +15,9 @@ Exit status (every command):
      parameter unconstrained; the comparison found an unexpected difference
 130  interrupted (SIGINT, Ctrl-C): ``rtfit CMD: interrupted``
 141  standard output was closed by its reader (``rtfit check … | head -1``);
-     nothing more is printed. Files are written before anything is printed
-     about them, so a fit's or a render's outputs are kept
+     nothing more is printed (``--help``, which argparse prints, stays 0).
+     Files are written before anything is printed about them, so a fit's or a
+     render's outputs are kept
 143  terminated (SIGTERM): ``rtfit CMD: terminated``
 ===  ========================================================================
 
