@@ -37,8 +37,9 @@ def use_options(options: Iterable[str]) -> None:
     _options = frozenset(options)
 
 
-def cli_text(text: str) -> str:
-    """``text`` on one line, its keyword arguments spelled as the command's options."""
+def option_words(text: str) -> str:
+    """``text`` with its keyword arguments spelled as the command's options (its layout
+    kept: for tables)."""
 
     def spelled(m: re.Match[str]) -> str:
         option = "--" + m.group(1).replace("_", "-")
@@ -46,7 +47,12 @@ def cli_text(text: str) -> str:
             return m.group(0)
         return option if m.group(3) else f"{option} {m.group(2)}"
 
-    return " ".join(_KEYWORD.sub(spelled, str(text)).split())
+    return _KEYWORD.sub(spelled, str(text))
+
+
+def cli_text(text: str) -> str:
+    """``text`` on one line, its keyword arguments spelled as the command's options."""
+    return " ".join(option_words(text).split())
 
 
 def _tree_advice() -> str:

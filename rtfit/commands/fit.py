@@ -206,9 +206,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"rtfit fit: warning: {_messages.warning_text(w.category, w.message)}",
               file=sys.stderr)
     _write(args, result)  # before printing: a closed standard output must not lose them
-    print(result.summary(), flush=True)
+    print(_messages.option_words(result.summary()), flush=True)
     if not result.converged:
-        print(f"rtfit fit: the fit did not converge: {result.message}", file=sys.stderr)
+        print(f"rtfit fit: the fit did not converge: {_messages.cli_text(result.message)}",
+              file=sys.stderr)
         return EXIT_FAILED
     if not result.identifiable:
         problems = list(result.unconstrained) + [f"{a} and {b} together"
