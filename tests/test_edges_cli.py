@@ -110,9 +110,12 @@ def test_a_fit_whose_reader_has_gone_keeps_its_outputs(small):
 # --- Ctrl-C from the first moment ------------------------------------------------------------
 
 
-@pytest.mark.parametrize("args", [["check", SCENES / "refract.cfg"],
-                                  ["render", SCENES / "refract.cfg", "-o", "out.exr"]])
-def test_ctrl_c_during_the_first_imports_is_one_line_and_130(tmp_path, args):
+@pytest.mark.parametrize("args, sig", [
+    (["check", SCENES / "refract.cfg"], signal.SIGINT),
+    (["render", SCENES / "refract.cfg", "-o", "out.exr"], signal.SIGINT),
+    (["render", SCENES / "refract.cfg", "-o", "out.exr"], signal.SIGTERM),
+])
+def test_ctrl_c_during_the_first_imports_is_one_line_and_130(tmp_path, args, sig):
     """The signal comes once rtfit reports, from the first line of ``import rtfit``, that
     its handling is installed: before the rest of rtfit, numpy, Mitsuba are imported.
     Before, a KeyboardInterrupt traceback from an import (exit 1)."""
@@ -124,9 +127,10 @@ def test_ctrl_c_during_the_first_imports_is_one_line_and_130(tmp_path, args):
     ready, _, _ = select.select([read], [], [], 120)
     assert ready and os.read(read, 1) == b"s", "rtfit never reported its start"
     os.close(read)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
-    assert (proc.returncode, out, err) == (130, "", f"rtfit {args[0]}: interrupted\n")
+    status, word = (130, "interrupted") if sig == signal.SIGINT else (143, "terminated")
+    assert (proc.returncode, out, err) == (status, "", f"rtfit {args[0]}: {word}\n")
     assert listing(tmp_path) == []
 
 
