@@ -301,3 +301,12 @@ def test_a_polish_that_runs_out_of_steps_names_its_own_budget(monkeypatch):
     assert result.status == "max_steps", result.message
     assert result.message.endswith("the polish ran out of its 1 steps (Levenberg-Marquardt; "
                                    "the search's step budget is 64)"), result.message
+
+
+def test_fit_init_and_bounds_must_be_mappings(scene):
+    with pytest.raises(ParameterError) as info:
+        rtfit.fit(scene, np.zeros((6, 8, 3)), ["glass.eta"], init="glass.eta=1.4")
+    assert one_line(info.value) == ("init must map parameter names to values "
+                                    "({'glass.eta': 1.4}), not str")
+    with pytest.raises(ParameterError, match=r"bounds must map parameter names to \(lo, hi\)"):
+        rtfit.fit(scene, np.zeros((6, 8, 3)), ["glass.eta"], bounds=[(1.2, 2.0)])

@@ -148,6 +148,9 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
                                      f"no image can constrain it")
         out += _expand(scene, p, request, selector)
     _check_overlap(out)
+    if bounds is not None and not isinstance(bounds, Mapping):
+        raise ParameterError(f"bounds must map parameter names to (lo, hi) "
+                             f"({{'glass.eta': (1.2, 2.0)}}), not {type(bounds).__name__}")
     return tuple(_apply_bounds(out, bounds or {}, requests))
 
 
@@ -235,6 +238,9 @@ def initial_values(scene: sc.Scene, params: Sequence[FitParameter],
             wrong length or not finite, or one outside the parameter's bounds.
     """
     table = scene.parameters()
+    if init is not None and not isinstance(init, Mapping):
+        raise ParameterError(f"init must map parameter names to values ({{'glass.eta': 1.4}}), "
+                             f"not {type(init).__name__}")
     init = dict(init or {})
     names = {q.name for q in params} | {q.source for q in params}
     for name in init:
