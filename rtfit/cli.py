@@ -7,13 +7,21 @@ that adds its parser and sets ``func(args) -> int``; heavy imports happen inside
 Exit status (every command): :class:`rtfit.errors.ExitCode`, its one table.
 Every parser refuses abbreviated options (``--si`` for ``--size``).
 
+Standard output that cannot be written (started without it, ``>&-``; a full
+disk, ``> /dev/full``) is status 1 with ``rtfit CMD: error: standard output:
+REASON``. Warnings are one line each, ``rtfit CMD: warning: message``, and
+messages name the command's options (``--jacobian fd``), not the library's
+keyword arguments.
+
 Signals: as a program (``main()`` without arguments), rtfit answers SIGINT and
 SIGTERM within moments, whatever it is doing: a watcher thread, woken through
 ``signal.set_wakeup_fd`` even while a Dr.Jit kernel, JAX or an import holds the
 main thread, removes every output still being written (``rtfit._atomic.abandon``),
-prints the line and ends the process. Finished outputs stay; unfinished ones
-never replace anything. Called with ``argv`` (as tests do), ``main`` leaves
-signals alone and returns 130 for a KeyboardInterrupt.
+prints the line and ends the process (:mod:`rtfit._signals`). The ``rtfit``
+program starts this handling in the first line of ``import rtfit``, before any
+heavy import. Finished outputs stay; unfinished ones never replace anything.
+Called with ``argv`` (as tests do), ``main`` leaves signals alone and returns
+130 for a KeyboardInterrupt.
 """
 
 from __future__ import annotations
@@ -21,14 +29,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
-import signal
 import sys
-import threading
 from collections.abc import Sequence
-from types import FrameType, TracebackType
 from typing import Any
 
-from rtfit import __version__, _atomic
+from rtfit import __version__, _signals
+from rtfit._signals import SignalExit
+from rtfit.commands import _messages
 from rtfit.errors import CfgError, ExitCode, RtfitError, UsageError, exit_statuses
 
 COMMANDS = ("check", "convert", "render", "fit", "compare", "bench", "demo")
@@ -36,9 +43,8 @@ COMMANDS = ("check", "convert", "render", "fit", "compare", "bench", "demo")
 EXIT_OK, EXIT_BAD_INPUT, EXIT_FAILED = ExitCode.OK, ExitCode.BAD_INPUT, ExitCode.FAILED
 EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = ExitCode.INTERRUPTED, ExitCode.BROKEN_PIPE
 EXIT_TERMINATED = ExitCode.TERMINATED
-_ENDINGS = {signal.SIGINT: (ExitCode.INTERRUPTED, "interrupted"),
-            signal.SIGTERM: (ExitCode.TERMINATED, "terminated")}
-_STOP = b"\0"  # not a signal number: tells the watcher to return
+__all__ = ["EXIT_BAD_INPUT", "EXIT_BROKEN_PIPE", "EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_OK",
+           "EXIT_TERMINATED", "build_parser", "main"]
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -67,80 +73,19 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
-class _SignalExit:
-    """While active, SIGINT and SIGTERM end the process at once, outputs cleaned up."""
-
-    def __init__(self, active: bool):
-        self.active = active and threading.current_thread() is threading.main_thread()
-        self.command = "rtfit"
-
-    def __enter__(self) -> _SignalExit:
-        if not self.active:
-            return self
-        self._read, self._write = os.pipe()
-        os.set_blocking(self._write, False)
-        self._old_fd = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
-        # A Python-level handler must exist for the wakeup fd to be written; it does
-        # nothing, so no KeyboardInterrupt ever lands inside a library.
-        self._old = {s: signal.signal(s, _note) for s in _ENDINGS}
-        self._thread = threading.Thread(target=self._watch, name="rtfit-signals", daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        if not self.active:
-            return
-        signal.set_wakeup_fd(self._old_fd)
-        for s, handler in self._old.items():
-            signal.signal(s, handler)
-        os.write(self._write, _STOP)
-        self._thread.join()
-        os.close(self._read)
-        os.close(self._write)
-
-    def _watch(self) -> None:
-        while True:
-            for number in os.read(self._read, 64):
-                if number in _ENDINGS:
-                    self._end(*_ENDINGS[number])
-                elif number == _STOP[0]:
-                    return
-
-    def _end(self, status: int, what: str) -> None:
-        _atomic.abandon()
-        clear = "\r\x1b[K" if _isatty(2) else ""  # over a progress bar
-        try:
-            os.write(2, f"{clear}{self.command}: {what}\n".encode())
-        except OSError:
-            pass
-        flush = threading.Thread(target=_flush_stdout, daemon=True)
-        flush.start()
-        flush.join(0.5)  # a reader that stopped reading must not keep us alive
-        os._exit(status)
-
-
-def _note(signum: int, frame: FrameType | None) -> None:
-    """The Python-level handler: the watcher thread does the work."""
-
-
-def _isatty(fd: int) -> bool:
-    try:
-        return os.isatty(fd)
-    except OSError:
-        return False
-
-
-def _flush_stdout() -> None:
-    try:
-        sys.stdout.flush()
-    except (OSError, ValueError):
-        pass
+def _option_strings(parser: argparse.ArgumentParser, command: str) -> set[str]:
+    """Every option string of ``command``'s parser (``--max-depth``, ``-o``, …)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            sub = action.choices[command]
+            return {o for a in sub._actions for o in a.option_strings}
+    return set()
 
 
 def _error(prog: str, message: str) -> int:
-    print(f"{prog}: error: {message}", file=sys.stderr)
-    return ExitCode.BAD_INPUT
+    if sys.stderr is not None:  # started without standard error (2>&-): nowhere to say it
+        print(f"{prog}: error: {_messages.cli_text(message)}", file=sys.stderr)
+    return EXIT_BAD_INPUT
 
 
 def _os_message(exc: OSError) -> str:
@@ -152,22 +97,23 @@ def _os_message(exc: OSError) -> str:
     return f"{exc.filename}: {reason}"
 
 
-def _run(argv: Sequence[str], signals: _SignalExit) -> int:
+def _run(argv: Sequence[str], signals: SignalExit) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as done:  # --help or --version printed their text
-        return done.code if isinstance(done.code, int) else ExitCode.OK
+        return done.code if isinstance(done.code, int) else EXIT_OK
     except UsageError as exc:  # the top-level parser reports a command's stray arguments
         return _error(signals.command if exc.prog in (None, "rtfit") else exc.prog, str(exc))
     if not getattr(args, "func", None):
         return _error("rtfit", f"choose a command: {', '.join(COMMANDS)} (see rtfit --help)")
     prog = signals.command = f"rtfit {args.command}"
+    _messages.use_options(_option_strings(parser, args.command))
     try:
-        status = int(args.func(args) or ExitCode.OK)
+        status = int(args.func(args) or 0)
     except CfgError as exc:
         print(exc, file=sys.stderr)  # FILE:LINE:COLUMN: message, as compilers print it
-        return ExitCode.BAD_INPUT
+        return EXIT_BAD_INPUT
     except UsageError as exc:
         return _error(exc.prog or prog, str(exc))
     except RtfitError as exc:
@@ -180,7 +126,7 @@ def _run(argv: Sequence[str], signals: _SignalExit) -> int:
         return _error(prog, "out of memory")
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
-        return ExitCode.INTERRUPTED
+        return EXIT_INTERRUPTED
     return status
 
 
@@ -195,34 +141,36 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool | None = Non
     if handle_signals is None:
         handle_signals = argv is None
     argv = sys.argv[1:] if argv is None else list(argv)
+    if handle_signals:
+        _signals.occupy_closed_descriptors()
+    streams = _messages.NamedStreams()
+    prog = _signals.command_name(argv, COMMANDS)
     try:
-        if argv == ["--version"]:  # answered before any command module is imported
-            print(f"rtfit {__version__}")
-            status = ExitCode.OK
-        else:
-            signals = _SignalExit(handle_signals)
-            named = next((a for a in argv if not a.startswith("-")), None)
-            if named in COMMANDS:  # for a signal that comes before the parser has run
-                signals.command = f"rtfit {named}"
-            with signals:
-                status = _run(argv, signals)
-        sys.stdout.flush()  # a closed pipe shows here, not at exit
-        sys.stderr.flush()
-        if handle_signals and "drjit" in sys.modules:
-            # Every output is written and synced: skip Dr.Jit's and Mitsuba's teardown
-            # at interpreter exit (a large part of a short command's time).
-            os._exit(status)
-        return status
-    except BrokenPipeError:
-        # The reader of standard output has gone (| head): say nothing, and keep the
-        # interpreter's final flush from printing "Exception ignored".
-        try:
-            devnull = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(devnull, sys.stdout.fileno())
-            os.close(devnull)
-        except (OSError, ValueError):
-            pass  # standard output is not a file descriptor (captured by a caller)
-        return ExitCode.BROKEN_PIPE
+        with streams, _messages.warnings_as_lines(lambda: prog):
+            if argv == ["--version"]:  # answered before any command module is imported
+                print(f"rtfit {__version__}")
+                status = EXIT_OK
+            else:
+                signals = _signals.early() if handle_signals else None
+                signals = signals or SignalExit(handle_signals)
+                signals.command = prog  # for a signal that comes before the parser has run
+                with signals:
+                    status = _run(argv, signals)
+                    prog = signals.command
+            sys.stdout.flush()  # a closed pipe or a full disk shows here, not at exit
+            sys.stderr.flush()
+    except BrokenPipeError:  # the reader of standard output has gone (| head): say nothing
+        return EXIT_BROKEN_PIPE
+    except OSError as exc:  # standard output cannot be written (>&-, /dev/full)
+        return _error(prog, _os_message(exc))
+    swallowed = streams.unreported()
+    if status == EXIT_OK and swallowed is not None:  # --help > /dev/full
+        status = _error(prog, _os_message(swallowed))
+    if handle_signals and "drjit" in sys.modules:
+        # Every output is written and synced: skip Dr.Jit's and Mitsuba's teardown
+        # at interpreter exit (a large part of a short command's time).
+        os._exit(status)
+    return status
 
 
 if __name__ == "__main__":

@@ -25,7 +25,10 @@ class ExitCode(enum.IntEnum):
                       unexpected difference
     INTERRUPTED  130  interrupted (SIGINT, Ctrl-C): ``rtfit CMD: interrupted``
     BROKEN_PIPE  141  standard output was closed by its reader
-                      (``rtfit check … | head -1``); nothing is printed
+                      (``rtfit check … | head -1``); nothing more is printed
+                      (``--help``, which argparse prints, stays 0). Files are
+                      written before anything is printed about them, so a
+                      fit's or a render's outputs are kept
     TERMINATED   143  terminated (SIGTERM): ``rtfit CMD: terminated``
     ===========  ===  ==============================================================
     """
@@ -70,6 +73,11 @@ class UsageError(RtfitError, ValueError):
     def __init__(self, message: str, prog: str | None = None):
         super().__init__(message)
         self.prog = prog
+
+
+class ArgumentError(RtfitError, TypeError):
+    """Raised when a function is given an argument of the wrong type (a path where a Scene
+    is needed, a number where text is)."""
 
 
 class LLVMNotFoundError(RtfitError, RuntimeError):

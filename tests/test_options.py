@@ -178,10 +178,14 @@ def test_mode_defaults_are_among_their_choices_and_used_everywhere() -> None:
         assert params["ray_offset"].default == modes.DEFAULT_RAY_OFFSET, function
     assert sc.PointLight.__dataclass_fields__["falloff"].default == modes.DEFAULT_FALLOFF
     parsers = subparsers()
-    for name in ("render", "convert", "fit"):
+    for name in ("render", "fit"):
         assert option(parsers[name], "--fresnel").default == modes.DEFAULT_FRESNEL
-    for name in ("render", "convert"):
-        assert option(parsers[name], "--branching").default == modes.DEFAULT_BRANCHING
+    assert option(parsers["render"], "--branching").default == modes.DEFAULT_BRANCHING
+    # convert's defaults depend on --stock (its dielectric): None, and the help names both
+    for flag, default in (("--fresnel", modes.DEFAULT_FRESNEL),
+                          ("--branching", modes.DEFAULT_BRANCHING)):
+        assert option(parsers["convert"], flag).default is None
+        assert f"default {default}" in option(parsers["convert"], flag).help
     for name in ("render", "fit"):
         assert option(parsers[name], "--ray-offset").default == modes.DEFAULT_RAY_OFFSET
 

@@ -178,17 +178,19 @@ def add_seed(p: argparse.ArgumentParser) -> None:
                    help=f"random seed 0..{MAX_SEED} (default 0)")
 
 
-def add_fresnel(p: argparse.ArgumentParser, of: str = "dielectrics") -> None:
+def add_fresnel(p: argparse.ArgumentParser, of: str = "dielectrics",
+                default: str | None = modes.DEFAULT_FRESNEL, help: str | None = None) -> None:
     """``--fresnel``: the Fresnel term (:data:`rtfit.modes.FRESNELS`)."""
-    p.add_argument("--fresnel", default=modes.DEFAULT_FRESNEL, choices=modes.FRESNELS,
-                   help=f"Fresnel term of {of} (default {modes.DEFAULT_FRESNEL})")
+    p.add_argument("--fresnel", default=default, choices=modes.FRESNELS,
+                   help=help or f"Fresnel term of {of} (default {modes.DEFAULT_FRESNEL})")
 
 
-def add_branching(p: argparse.ArgumentParser) -> None:
+def add_branching(p: argparse.ArgumentParser, default: str | None = modes.DEFAULT_BRANCHING,
+                  help: str | None = None) -> None:
     """``--branching``: both dielectric branches or one (:data:`rtfit.modes.BRANCHINGS`)."""
-    p.add_argument("--branching", default=modes.DEFAULT_BRANCHING, choices=modes.BRANCHINGS,
-                   help="trace both dielectric branches, or one chosen by F (default "
-                        f"{modes.DEFAULT_BRANCHING})")
+    p.add_argument("--branching", default=default, choices=modes.BRANCHINGS,
+                   help=help or "trace both dielectric branches, or one chosen by F (default "
+                                f"{modes.DEFAULT_BRANCHING})")
 
 
 def add_ray_offset(p: argparse.ArgumentParser) -> None:

@@ -15,6 +15,7 @@ from typing import Any
 
 from rtfit import modes, seeds
 from rtfit.errors import ParameterError
+from rtfit.scene import is_integer
 
 #: The model's samples per pixel for photos (8-bit targets) and free exposures.
 PHOTO_SPP = 16
@@ -55,8 +56,7 @@ def option(default: Any, help: str | tuple[str, str] | None = None, *,
 
 def integer_problem(name: str, value: Any, low: int, high: int | None) -> str | None:
     """Why ``value`` is not an integer in ``low..high`` (one line), or None when it is."""
-    if not isinstance(value, bool) and isinstance(value, int) and low <= value and (
-            high is None or value <= high):
+    if is_integer(value) and low <= value and (high is None or value <= high):
         return None
     kind = {0: "a non-negative integer", 1: "a positive integer"}.get(low, "an integer")
     limits = f"{low}..{high}" if high is not None else (f">= {low}" if low > 1 else "")
@@ -168,6 +168,8 @@ class FitOptions:
                 problem = integer_problem(f.name, value, *meta["range"])
                 if problem is not None:
                     raise ParameterError(problem)
+                if value is not None:  # numpy integers are accepted and kept as int
+                    object.__setattr__(self, f.name, int(value))
         if self.loss_scale is not None and not (isinstance(self.loss_scale, int | float)
                                                 and math.isfinite(self.loss_scale)
                                                 and self.loss_scale > 0):
