@@ -491,7 +491,7 @@ def test_parser_imports_neither_mitsuba_nor_jax():
 
 def test_user_guide_example_parses():
     guide = (ROOT / "scenes" / "README.md").read_text(encoding="utf-8")
-    example = guide.split("## A complete example", 1)[1].split("```", 2)[1]
+    example = guide.split("### 1.6 A complete example", 1)[1].split("```", 2)[1]
     scene = parse_cfg(example, "example.cfg")
     assert (scene.image.width, scene.image.height, scene.max_depth) == (320, 240, 5)
     assert [o.kind for o in scene.objects] == ["plane", "sphere"]
