@@ -1,9 +1,10 @@
 """rtfit: validate and invert a course-style recursive ray tracer on Mitsuba 3 and Dr.Jit.
 
-``import rtfit`` is light: it finds a libLLVM for Dr.Jit and registers the
-``course`` integrator and rtfit's BSDF plugins with Mitsuba as soon as a
-Mitsuba variant is set (now, if one already is). Mitsuba and JAX themselves are
-imported only by the functions that need them.
+``import rtfit`` is light: it finds a libLLVM for Dr.Jit, and, if Mitsuba is imported
+already, registers the ``course`` integrator and rtfit's plugins for the variant set
+and every variant set later. Mitsuba and JAX themselves are imported only by the
+functions that need them; those that render register the plugins themselves.
+:func:`register` registers them for programs that import rtfit before Mitsuba.
 """
 
 from __future__ import annotations
@@ -23,7 +24,18 @@ except _llvm.LLVMNotFoundError:
 
 from rtfit import _mitsuba  # noqa: E402
 
-_mitsuba.install_registration_hook()
+_mitsuba.attach_if_imported()
+
+
+def register(variant: str | None = None) -> Any:
+    """Import Mitsuba, set ``variant`` (default: the one set, else llvm_ad_rgb) and register
+    rtfit's plugins for it and for every variant set later; returns the ``mitsuba`` module.
+
+    Raises:
+        RenderError: an unknown or unavailable variant.
+    """
+    return _mitsuba.mitsuba(variant)
+
 
 _LAZY = {
     "parse_cfg": "rtfit.cfg",
@@ -43,7 +55,7 @@ _LAZY = {
     "CompareReport": "rtfit.comparison",
 }
 
-__all__ = ["CfgError", "RtfitError", "__version__", *_LAZY]
+__all__ = ["CfgError", "RtfitError", "__version__", "register", *_LAZY]
 
 
 def __getattr__(name: str) -> Any:

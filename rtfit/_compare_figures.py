@@ -31,12 +31,13 @@ def fresnel_curves(eta: float, theta_deg: np.ndarray, side: str) -> dict[str, np
         ``schlick``, ``exact`` and ``tir`` (bool: total internal reflection, F = 1
         in both rules) arrays.
     """
-    n = optics.relative_index(float(eta), side == "exiting")
-    c = np.cos(np.radians(np.asarray(theta_deg, dtype=np.float64)))
-    g2 = optics.g_squared(n, c)
-    return {"schlick": optics.fresnel("schlick", n, c, g2),
-            "exact": optics.fresnel("exact", n, c, g2),
-            "tir": optics.total_internal_reflection(g2)}
+    theta = np.radians(np.asarray(theta_deg, dtype=np.float64))
+    towards = 1.0 if side == "exiting" else -1.0  # d·N > 0: the ray leaves the glass
+    d = np.stack([np.sin(theta), np.zeros_like(theta), towards * np.cos(theta)], axis=-1)
+    N = np.array([0.0, 0.0, 1.0])
+    schlick, exact = (optics.glass_interface(d, N, float(eta), mode)
+                      for mode in ("schlick", "exact"))
+    return {"schlick": schlick.F, "exact": exact.F, "tir": schlick.tir}
 
 
 def fresnel_summary(etas: tuple[float, ...] = CHART_ETAS, samples: int = 9001) -> dict[str, Any]:

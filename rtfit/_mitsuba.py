@@ -1,8 +1,10 @@
 """Mitsuba access for rtfit: variant selection and plugin registration.
 
 ``mitsuba(variant)`` imports Mitsuba, sets the variant and makes sure rtfit's
-plugins are registered for it. Importing rtfit installs a hook so that plugins
-are also registered whenever a user sets a variant themselves.
+plugins are registered for it; every rtfit entry point that renders calls it.
+Importing rtfit after Mitsuba registers the plugins for the variant already set, and
+for every variant set later, through Mitsuba's variant callback; a program that
+imports rtfit first and sets a variant itself calls :func:`rtfit.register`.
 
 A KeyboardInterrupt raised inside Dr.Jit's and Mitsuba's native start-up leaves
 them half-imported (a NameError or SystemError with the interrupt only in its
@@ -16,8 +18,6 @@ error caused by one into the KeyboardInterrupt it is.
 from __future__ import annotations
 
 import contextlib
-import importlib.abc
-import importlib.util
 import signal
 import sys
 import threading
@@ -30,14 +30,20 @@ from rtfit.errors import RenderError
 DEFAULT_VARIANT = "llvm_ad_rgb"
 SUPPORTED_VARIANTS = ("llvm_ad_rgb", "cuda_ad_rgb")
 _registered: set[str] = set()
+_attached = False
 
 
 def register_plugins(variant: str | None = None) -> None:
-    """Register ``course`` and rtfit's BSDFs for the current (or given) variant."""
+    """Register ``course`` and rtfit's BSDFs for the current (or given) variant, once.
+
+    A given variant other than the current one is registered when it is set (the
+    variant callback), or by :func:`mitsuba`.
+    """
     import mitsuba as mi
 
-    variant = variant or mi.variant()
-    if variant is None or variant in _registered:
+    current = mi.variant()
+    variant = variant or current
+    if variant is None or variant in _registered or variant != current:
         return
     if not variant.endswith("_rgb") or variant.startswith("scalar"):
         return  # rtfit's plugins need a vectorised RGB variant
@@ -53,38 +59,18 @@ def _on_variant_change(old: str | None, new: str | None) -> None:
         register_plugins(new)
 
 
-def _attach(mi: Any) -> None:
-    mi.detail.add_variant_callback(_on_variant_change)
+def attach_if_imported() -> None:
+    """If Mitsuba is imported already: register for its current variant and for every
+    variant set later (Mitsuba's variant callback)."""
+    mi = sys.modules.get("mitsuba")
+    if mi is None:
+        return
+    global _attached
+    if not _attached:
+        mi.detail.add_variant_callback(_on_variant_change)
+        _attached = True
     if mi.variant() is not None:
         register_plugins(mi.variant())
-
-
-class _AfterImport(importlib.abc.MetaPathFinder):
-    """Runs ``_attach`` once ``import mitsuba`` has finished."""
-
-    def find_spec(self, fullname, path=None, target=None):  # noqa: ANN001
-        if fullname != "mitsuba":
-            return None
-        sys.meta_path.remove(self)
-        spec = importlib.util.find_spec(fullname)
-        if spec is None or spec.loader is None:
-            return spec
-        loader = spec.loader
-        exec_module = loader.exec_module
-
-        def exec_and_attach(module):  # noqa: ANN001
-            exec_module(module)
-            _attach(sys.modules[fullname])  # Mitsuba swaps in its own module object
-
-        loader.exec_module = exec_and_attach  # type: ignore[method-assign]
-        return spec
-
-
-def install_registration_hook() -> None:
-    if "mitsuba" in sys.modules:
-        _attach(sys.modules["mitsuba"])
-    elif not any(isinstance(f, _AfterImport) for f in sys.meta_path):
-        sys.meta_path.insert(0, _AfterImport())
 
 
 def interrupted(exc: BaseException) -> bool:
@@ -137,6 +123,7 @@ def _mitsuba(variant: str | None) -> Any:
     _llvm.ensure_libllvm()
     import mitsuba as mi
 
+    attach_if_imported()
     if variant is None:
         variant = mi.variant() if mi.variant() in SUPPORTED_VARIANTS else DEFAULT_VARIANT
     if variant not in SUPPORTED_VARIANTS:

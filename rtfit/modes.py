@@ -45,3 +45,8 @@ def check(name: str, value: object, choices: tuple[str, ...],
     if not isinstance(value, str) or value not in choices:
         raise error(f"{name} must be one of {', '.join(choices)}, not {value!r}")
     return value
+
+DEFAULT_FRESNEL = "schlick"
+DEFAULT_BRANCHING = "deterministic"
+DEFAULT_RAY_OFFSET = "relative"
+DEFAULT_FALLOFF = "none"

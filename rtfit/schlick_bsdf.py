@@ -24,7 +24,7 @@ and Fresnel differences can be told apart (``rtfit compare``).
      - texture
      - optional factors on the two lobes, as in the stock plugin (default 1)
 
-Behaviour (SPEC section 2.4, with Mitsuba's conventions for everything else):
+Behaviour (the course's glass rule, with Mitsuba's conventions for everything else):
 
 * In the local frame ``wi`` points away from the surface. ``cos θi ≥ 0`` means
   the light path is outside (entering): ``n = η``; otherwise it is inside
@@ -63,7 +63,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from rtfit import optics
+from rtfit import modes, optics
 
 PLUGIN_NAME = "course_schlick_dielectric"
 
@@ -98,10 +98,11 @@ _classes: dict[str, type] = {}
 
 
 def schlick_fresnel(cos_theta_i: Any, eta: Any) -> tuple[Any, Any, Any, Any]:
-    """The course's Schlick Fresnel term for a dielectric interface (Dr.Jit or NumPy arrays).
+    """The course's Schlick Fresnel term for a dielectric interface (Dr.Jit arrays).
 
-    The rules are :mod:`rtfit.optics`' (entering/exiting test, relative index, TIR,
-    Schlick); this adds Mitsuba's conventions for the refracted cosine.
+    The rule is :func:`rtfit.optics.glass_interface` (entering/exiting test, relative
+    index, TIR, Schlick) for a ray along the local z axis; this adds Mitsuba's
+    conventions for the refracted cosine.
 
     Args:
         cos_theta_i: cosine between the incident direction ``wi`` (pointing
@@ -115,17 +116,16 @@ def schlick_fresnel(cos_theta_i: Any, eta: Any) -> tuple[Any, Any, Any, Any]:
         reciprocal.
     """
     import drjit as dr
+    import mitsuba as mi
 
+    zero = dr.zeros(type(cos_theta_i), dr.width(cos_theta_i))
+    glass = optics.glass_interface(mi.Vector3f(zero, zero, -cos_theta_i), mi.Vector3f(0, 0, 1),
+                                   eta, modes.DEFAULT_FRESNEL)
     inside = optics.leaving(cos_theta_i)
-    eta_it = optics.relative_index(eta, inside)
-    eta_ti = dr.rcp(eta_it)
-    c = dr.abs(cos_theta_i)
-    g2 = optics.g_squared(eta_it, c)
-    tir = optics.total_internal_reflection(g2)
-    f = optics.fresnel("schlick", eta_it, c, g2)
-    cos_t_abs = dr.safe_sqrt(g2) * eta_ti  # |cos θt| = g / n
-    cos_theta_t = dr.select(tir, 0, dr.select(inside, cos_t_abs, -cos_t_abs))
-    return f, cos_theta_t, eta_it, eta_ti
+    eta_ti = dr.rcp(glass.n)
+    cos_t_abs = dr.safe_sqrt(glass.g2) * eta_ti  # |cos θt| = g / n
+    cos_theta_t = dr.select(glass.tir, 0, dr.select(inside, cos_t_abs, -cos_t_abs))
+    return glass.F, cos_theta_t, glass.n, eta_ti
 
 
 def _read_ior(props: Any, mi: Any, name: str, default: float) -> float:
@@ -201,8 +201,7 @@ def _make_class(mi: Any) -> type:
                 bs.pdf = dr.detach(dr.select(selected_r, f, t))
                 weight = mi.Spectrum(1.0)
                 if dr.grad_enabled(f):  # carry dF/dη through the discrete lobe choice
-                    r_diff = dr.replace_grad(mi.Float(1.0), f / dr.detach(f))
-                    t_diff = dr.replace_grad(mi.Float(1.0), t / dr.detach(t))
+                    r_diff, t_diff = optics.choice_weights(f)
                     weight = mi.Spectrum(dr.select(selected_r, r_diff, t_diff))
             else:
                 selected_r = mi.Bool(has_r) & active

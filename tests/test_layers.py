@@ -7,7 +7,10 @@ registration, the lazy ``rtfit._mitsuba`` accessor) runs after every module exis
 from __future__ import annotations
 
 import ast
+import os
 import pathlib
+import subprocess
+import sys
 
 import pytest
 
@@ -70,7 +73,7 @@ def _rtfit_imports(name: str) -> set[str]:
 
 def _layer(name: str) -> int:
     for i, layer in enumerate(LAYERS):
-        if name in layer:
+        if name in layer or any(name.startswith(f"{m}.") for m in layer):  # a package's modules
             return i
     if name.startswith(TOP):
         return len(LAYERS)
@@ -104,3 +107,70 @@ def test_the_module_level_import_graph_has_no_cycle():
 def test_the_model_layers_do_not_import_heavy_libraries(name):
     heavy = {m for m in MODULES[name] if m.split(".")[0] in HEAVY}
     assert not heavy, f"{name} imports {sorted(heavy)} at module level"
+
+
+def _run(code: str) -> str:
+    """``code`` run by a fresh Python with this checkout's rtfit; its stdout."""
+    env = {**os.environ, "PYTHONPATH": str(PACKAGE.parent)}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def test_import_rtfit_changes_no_import_machinery_and_needs_no_variant():
+    out = _run("""
+import sys
+finders = list(sys.meta_path)
+import rtfit, rtfit.plugins, rtfit.integrator
+assert sys.meta_path == finders, sys.meta_path
+import mitsuba as mi
+assert mi.variant() is None
+print("ok")
+""")
+    assert out.split() == ["ok"]
+
+
+def test_plugins_register_after_mitsuba_or_by_rtfit_register():
+    # Mitsuba first (the README's order): import rtfit registers for every variant set.
+    out = _run("""
+import mitsuba as mi
+import rtfit
+mi.set_variant("llvm_ad_rgb")
+print(type(mi.load_dict({"type": "course"})).__name__)
+""")
+    assert out.split() == ["CourseIntegrator"]
+    # rtfit first: nothing is registered until rtfit.register().
+    out = _run("""
+import rtfit
+import mitsuba as mi
+mi.set_variant("llvm_ad_rgb")
+try:
+    mi.load_dict({"type": "course"})
+    print("registered")
+except Exception:
+    print("unregistered")
+rtfit.register()
+print(type(mi.load_dict({"type": "course"})).__name__)
+""")
+    assert out.split() == ["unregistered", "CourseIntegrator"]
+
+
+def test_plugin_classes_are_built_per_variant():
+    out = _run("""
+import mitsuba as mi
+from rtfit import plugins
+from rtfit.integrator import plugin
+built = {}
+for variant in ("llvm_ad_rgb", "scalar_rgb"):
+    mi.set_variant(variant)
+    built[variant] = (plugins.classes().bsdf, plugin.integrator_class())
+    assert issubclass(built[variant][0], mi.BSDF), variant
+    assert issubclass(built[variant][1], mi.SamplingIntegrator), variant
+assert built["llvm_ad_rgb"][0] is not built["scalar_rgb"][0]
+assert built["llvm_ad_rgb"][1] is not built["scalar_rgb"][1]
+mi.set_variant("llvm_ad_rgb")
+assert plugins.classes().bsdf is built["llvm_ad_rgb"][0]
+print("ok")
+""")
+    assert out.split() == ["ok"]

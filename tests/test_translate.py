@@ -76,9 +76,9 @@ def test_every_scene_translates_loads_and_hits_where_the_cfg_says(path):
                    "emissive": "radiance"}.get(m.type, "kd")
             assert f"{m.name}.{key}" in params
     # Rays through a grid of pixel centres hit what a brute-force float64 tracer hits.
-    from rtfit.integrator import _Camera
+    from rtfit.integrator import Camera
 
-    cam = _Camera(loaded.sensors()[0])
+    cam = Camera(loaded.sensors()[0])
     xs, ys = np.meshgrid(np.arange(65) + 0.5, np.arange(49) + 0.5)
     xs, ys = xs.ravel()[::7], ys.ravel()[::7]
     d = cam.directions(mi.Float64(xs), mi.Float64(ys), 65, 49)
@@ -104,12 +104,12 @@ def test_every_scene_translates_loads_and_hits_where_the_cfg_says(path):
 
 def test_camera_rays_follow_the_spec_formula():
     mi = _mi()
-    from rtfit.integrator import _Camera
+    from rtfit.integrator import Camera
 
     scene = rtfit.load_cfg(ROOT / "scenes" / "refract.cfg")
     loaded = mi.load_dict(rtfit.to_mitsuba(scene))
     w, h = scene.image.width, scene.image.height
-    cam = _Camera(loaded.sensors()[0])
+    cam = Camera(loaded.sensors()[0])
     x = np.array([0.5, w - 0.5, w / 2, 13.5])
     y = np.array([0.5, h - 0.5, h / 2, 400.5])
     got = np.array(cam.directions(mi.Float64(x), mi.Float64(y), w, h))

@@ -236,7 +236,7 @@ import json, sys, time
 import rtfit
 from rtfit import _mitsuba
 _mitsuba.mitsuba()
-from rtfit import integrator as I
+from rtfit.integrator import limits as I
 from rtfit.rendering import Renderer
 cfg, mode, unroll = sys.argv[1], sys.argv[2], int(sys.argv[3])
 I.ANALYTIC_BUDGET = {"analytic": 1e18, "embree": -1.0, "auto": I.ANALYTIC_BUDGET}[mode]

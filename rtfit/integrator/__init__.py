@@ -1,0 +1,89 @@
+"""The ``course`` integrator: the course's recursive ray tracer as Dr.Jit kernels.
+
+A ray's radiance follows the course rules (scenes/README.md): find the nearest hit
+(:mod:`~rtfit.integrator.intersect`); a ray that hits nothing, or a child beyond
+``max_depth``, returns its weight times the background; an emitter returns its radiance,
+a local material its local illumination (ambient, and per light a Lambert and
+Blinn-Phong term if a shadow ray reaches the light); a mirror adds kr times its
+reflected ray, glass F times its reflected and 1 − F times its refracted ray (total
+internal reflection: the reflected ray alone) (:mod:`~rtfit.integrator.rules`,
+:func:`rtfit.optics.glass_interface`).
+
+The package's modules:
+
+* :mod:`~rtfit.integrator.tables` — the scene as the kernel sees it: materials, lights,
+  analytic primitives or Embree tables;
+* :mod:`~rtfit.integrator.camera` — camera rays and the sample pattern in a pixel;
+* :mod:`~rtfit.integrator.kernel` — a render's fixed inputs and the per-call context;
+* :mod:`~rtfit.integrator.intersect` and :mod:`~rtfit.integrator.rules` — the rules;
+* :mod:`~rtfit.integrator.primal` — primal renders: one loop, a lane per pixel;
+* :mod:`~rtfit.integrator.derivative` — derivative renders, level by level;
+* :mod:`~rtfit.integrator.schedule` — primal renders in pieces; the ray-tree warning;
+* :mod:`~rtfit.integrator.plugin` — the Mitsuba plugin, built and registered per variant.
+
+Deterministic branching doubles the rays at every glass hit: a sample can trace up to
+2^(D+1) − 1 rays; when a render's tree can exceed :data:`TREE_WARN_RAYS` rays per
+sample, a :class:`RayTreeWarning` says so once, with an estimate. The optional weight
+cut-off τ > 0 replaces a child whose weight bound w (the largest of its RGB weights
+times the largest factor a subtree can gain, ``max(1, kr)^levels``) times the scene's
+largest radiance M is below τ by ``w · background``: each cut changes a pixel by less
+than τ. It is off by default (τ = 0: exact). How fast the kernels run is recorded in
+reference/bench/RESULTS.md (the integrator section).
+
+.. list-table:: Plugin parameters
+   :header-rows: 1
+
+   * - ``max_depth``
+     - int, 0..64 (default 5): rays of depth k > max_depth return the background
+   * - ``fresnel``
+     - ``"schlick"`` (default) or ``"exact"``
+   * - ``branching``
+     - ``"deterministic"`` (default; both branches at every glass hit) or
+       ``"stochastic"`` (one branch, chosen with probability F, weight 1)
+   * - ``planes``
+     - string: space-separated ids of the disks that stand for infinite planes
+   * - ``cutoff``
+     - float ≥ 0 (default 0, off): the weight cut-off τ described above
+   * - ``ray_offset``
+     - ``"relative"`` (default) or ``"mitsuba"``: the secondary-ray offset rule
+       (:mod:`~rtfit.integrator.intersect`)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rtfit.integrator.camera import Camera, pixel_shift, sample_offset
+from rtfit.integrator.limits import (
+    ANALYTIC_BUDGET,
+    COST,
+    LIGHTS_PER_LANE,
+    MAX_DEPTH,
+    MAX_LEVEL_RAYS,
+    MAX_LIGHT_CHUNKS,
+    MITSUBA_RAY_EPSILON,
+    PASS_SAMPLES,
+    PIECE_SECONDS,
+    RAY_EPSILON,
+    SHADOW_EPSILON,
+    SINGLE_PIECE_SAMPLES,
+    TREE_WARN_RAYS,
+    UNROLL_LIGHTS,
+)
+from rtfit.integrator.plugin import Result, integrator_class, register
+from rtfit.integrator.rules import glass_rule, mirror_rule
+from rtfit.integrator.schedule import RayTreeWarning, estimate_tree
+
+__all__ = [
+    "ANALYTIC_BUDGET", "COST", "LIGHTS_PER_LANE", "MAX_DEPTH", "MAX_LEVEL_RAYS",
+    "MAX_LIGHT_CHUNKS", "MITSUBA_RAY_EPSILON", "PASS_SAMPLES", "PIECE_SECONDS", "RAY_EPSILON",
+    "SHADOW_EPSILON", "SINGLE_PIECE_SAMPLES", "TREE_WARN_RAYS", "UNROLL_LIGHTS", "Camera",
+    "CourseIntegrator", "RayTreeWarning", "Result", "estimate_tree", "glass_rule",
+    "integrator_class", "mirror_rule", "pixel_shift", "register", "sample_offset",
+]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "CourseIntegrator":  # the current variant's class
+        return integrator_class()
+    raise AttributeError(f"module 'rtfit.integrator' has no attribute {name!r}")

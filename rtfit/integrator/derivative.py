@@ -1,0 +1,335 @@
+"""Derivative renders (``render_forward``/``render_backward``): the rules level by level.
+
+Dr.Jit does not differentiate local memory, so derivative renders trace the same rules
+breadth first: all rays of a depth level at once, compressed to the live ones, their
+contributions scattered into the image. Dr.Jit's AD differentiates this like any array
+program, forward and reverse. A level's first kernel, detached, computes everything
+that has no derivative and every value the next level needs: the nearest hits, the
+shadow-ray visibility of unrolled lights (masks the differentiated shading replays) and
+both children's rays. The level's rays are then differentiated in three groups of their
+own width (misses: background; emissive and local materials: shading; mirror and glass:
+children), each gathering only the hit data its rules read. The mirror-and-glass group's
+differentiated children are literal zeros carrying their derivatives
+(``dr.replace_grad``), attached where the next level reads the detached values, and the
+nearest hit is re-attached to first order through the surface equation
+(:func:`~rtfit.integrator.intersect.attach`). Derivative renders use selects instead of
+symbolic branches, except for shadow-ray visibility, which has no derivative.
+``render_backward`` forms no image: each level's radiance receives its pixels' adjoint.
+"""
+
+from __future__ import annotations
+
+import types
+from typing import Any
+
+import drjit as dr
+import mitsuba as mi
+
+from rtfit import plugins
+from rtfit.errors import RenderError
+from rtfit.integrator import limits, rules
+from rtfit.integrator.intersect import Found, Hit, attach, ray_offset, search, spawn
+from rtfit.integrator.kernel import Context, Kernel, ShadowRecord, ShadowReplay
+
+
+def breadth_first(K: Kernel, grad_in: Any = None) -> Any:
+    """The image traced level by level (differentiable forward and reverse); (H, W, 3).
+
+    With ``grad_in`` (the image's adjoint), no image is formed: each level's radiance
+    receives its pixels' adjoint and the backward pass runs (``render_backward``).
+    """
+    W, H, spp = K.camera.width, K.camera.height, K.spp
+    n = W * H * spp
+    idx = dr.arange(mi.UInt32, n)
+    pixel = idx // spp if spp > 1 else idx
+    sub = idx % spp if spp > 1 else dr.zeros(mi.UInt32, n)
+    key = rules.sample_key(pixel, sub) if not K.deterministic else (mi.UInt32(0), mi.UInt32(0))
+    image = dr.zeros(mi.Color3f, W * H)
+    return _levels(K, _Packed(K), pixel, sub, key, image, grad_in)
+
+
+class _Packed:
+    """The differentiated width-1 coefficients of a render, gathered from one array.
+
+    Used by width-n code, a width-1 variable's adjoint is a per-lane array reduced on its
+    own; Dr.Jit materialises (and recomputes up to) each separately. Read instead from one
+    packed array by a width-n gather per group, they share one scatter target, so a
+    level's backward pass evaluates one gradient array for all of them.
+    """
+
+    def __init__(self, K: Kernel):
+        t = K.t
+        owners: list[Any] = [m.bsdf for m in t.materials] + t.points + t.directionals
+        if t.ambient is not None:
+            owners.append(t.ambient)
+        slots = [(o, a) for o in owners for a in getattr(o, "_fields", ())]
+        slots += [(s, a) for s in t.spheres for a in ("centre", "radius")]
+        slots += [(f, a) for f in t.flat_primitives for a in ("normal", "h")]
+        slots.append((K, "background"))
+        self.slots = [(o, a, getattr(o, a)) for o, a in slots if dr.grad_enabled(getattr(o, a))]
+        parts, self.offsets = [], []
+        for _, _, value in self.slots:
+            self.offsets.append(sum(dr.width(x) for x in parts))
+            parts += [mi.Float(c) for c in value] if dr.depth_v(value) > 1 else [mi.Float(value)]
+        self.array = dr.concat(parts) if parts else None
+
+    def values(self, width: int) -> Any:
+        """Every coefficient as its width-``width`` gather from the packed array, by
+        (id(owner), attr) (:attr:`Context.values`)."""
+        out = {}
+        for (owner, attr, value), offset in zip(self.slots, self.offsets, strict=True):
+            n = len(value) if dr.depth_v(value) > 1 else 1
+            comps = [dr.gather(mi.Float, self.array, dr.full(mi.UInt32, offset + c, width))
+                     for c in range(n)]
+            out[(id(owner), attr)] = (type(value)(*comps) if n > 1 or dr.depth_v(value) > 1
+                                      else comps[0])
+        return types.MappingProxyType(out)
+
+
+def _level_search(K: Kernel, o: Any, d: Any, w: Any, key: Any,
+                  level: int) -> tuple[Found, Any, ShadowRecord | None, tuple | None, list]:
+    """A level's nearest hits, material codes, shadow tests, children and group masks
+    (:func:`_group_masks`).
+
+    Everything that has no derivative, and the values the next level needs, runs first,
+    detached, as one evaluated kernel: the nearest-hit search, the shadow rays of lights
+    unrolled into the kernel (their visibility masks are recorded, then replayed by the
+    differentiated shading) and the children's rays as 18 arrays (origin, direction,
+    weight; a then b) with their masks. The differentiated kernels and their backward
+    pass read these results instead of re-tracing the level's rays; the children's
+    derivatives are attached to these values where the next level reads them.
+    """
+    with dr.suspend_grad():
+        n = dr.width(o)
+        alive = dr.full(mi.Bool, True, n)
+        found = search(K, o, d, alive, level == 0)
+        hit0 = found.hit
+        code = K.codes(hit0.valid, hit0.mid)
+        log = None
+        local = K.t.by_code.get(plugins.LOCAL, [])
+        if local and K.light_table is None:
+            log = ShadowRecord()
+            rules.radiance(K, Context(select=True, shadows=log), hit0, d, w, alive, code)
+        children = None
+        if level < K.D and (K.t.has_mirror or K.t.has_glass):
+            k = dr.full(mi.UInt32, level, n)
+            # No shadow log inside: real branches.
+            a, b = rules.children(K, Context(), hit0, d, w, k, key, alive, code)
+            for child in (a, b):
+                child.mask &= ~rules.cut(K, child, k + 1)
+            children = (_record(hit0, a, b), a.mask, b.mask)
+        fields = [hit0.valid, hit0.t, hit0.mid, hit0.N, hit0.p, hit0.offset, found.pid,
+                  found.centre, found.radius, found.h,
+                  *(() if hit0.uv is None else (hit0.uv,)), *(() if code is None else (code,))]
+        groups = _group_masks(K, hit0, code)
+        dr.eval(*fields, *(() if log is None else log.masks), *(m for _, m in groups),
+                *(() if children is None else (*children[0], *children[1:])))
+    return found, code, log, children, groups
+
+
+def _record(hit: Hit, a: rules.Child, b: rules.Child) -> list[Any]:
+    """Both children's rays as 18 floats (origin, direction, weight; a then b)."""
+    return [*spawn(hit, a.d), *a.d, *a.w, *spawn(hit, b.d), *b.d, *b.w]
+
+
+def _group_masks(K: Kernel, hit: Hit, code: Any) -> list[tuple[str, Any]]:
+    """A level's lanes by what their derivative needs, as masks: ``(kind, mask)``.
+
+    ``"miss"``: the background times the weight; ``"local"`` (emissive and local
+    materials): shading, no children; ``"specular"`` (mirror, glass): children only.
+    Each group is differentiated at its own width, so that no lane evaluates (and
+    differentiates) the selects of the other materials' rules.
+    """
+    codes = set(K.t.by_code)
+    specular = set(rules.SPECULAR)
+    if code is None:
+        spec = hit.valid if codes & specular else dr.full(mi.Bool, False, dr.width(hit.valid))
+    else:
+        spec = hit.valid & ((code == plugins.MIRROR) | (code == plugins.GLASS))
+    masks = [("miss", ~hit.valid), ("local", hit.valid & ~spec), ("specular", spec)]
+    if not codes - specular:
+        masks.pop(1)
+    if not codes & specular:
+        masks.pop()
+    return masks
+
+
+def _groups(masks: list[tuple[str, Any]]) -> list[tuple[str, Any]]:
+    """The groups' lanes (evaluated masks compressed): ``(kind, lanes)``, None for all."""
+    out = []
+    for kind, mask in masks:
+        lanes = dr.compress(mask)
+        if dr.width(lanes) == dr.width(mask):
+            return [(kind, None)]
+        if dr.width(lanes):
+            out.append((kind, lanes))
+    return out
+
+
+def _join(x: Any, y: Any) -> Any:
+    """The lanes of ``x`` followed by those of ``y`` (differentiable)."""
+    if dr.width(x) == 0 or dr.width(y) == 0:
+        return y if dr.width(x) == 0 else x
+    if dr.depth_v(x) > 1:
+        return type(x)(*(dr.concat([x[i], y[i]]) for i in range(len(x))))
+    return dr.concat([x, y])
+
+
+class _Rays:
+    """A level's rays: camera rays at level 0, then the parent level's children.
+
+    Their values are read from the parent's 18 children arrays at the parent's lane
+    ``src`` (child a for the first ``na`` rays, b after), their derivatives from the
+    parent's differentiated children ``parents`` (literal zeros carrying the 18 values'
+    derivatives) at its lane in its group, ``par``.
+    """
+
+    def __init__(self, K: Kernel, pixel: Any, sub: Any):
+        self.K, self.pixel, self.sub = K, pixel, sub
+        self.records = self.src = self.parents = self.par = None
+        self.na = 0
+
+    def __call__(self, lanes: Any, ad: bool = True) -> tuple[Any, Any, Any]:
+        """Origin, direction and weight of the level's rays ``lanes`` (all if None)."""
+        pixel, sub = self.pixel, self.sub
+        if self.records is None:
+            p = pixel if lanes is None else dr.gather(mi.UInt32, pixel, lanes)
+            s = sub if lanes is None else dr.gather(mi.UInt32, sub, lanes)
+            o, d = self.K.camera_ray(p, s)
+            return o, d, dr.full(mi.Color3f, 1.0, dr.width(p))
+        records, src, na = self.records, self.src, self.na
+        j = dr.arange(mi.UInt32, dr.width(src)) if lanes is None else lanes
+        is_a = j < na
+        at = src if lanes is None else dr.gather(mi.UInt32, src, lanes)
+        c = [dr.select(is_a, dr.gather(mi.Float, records[i], at, is_a),
+                       dr.gather(mi.Float, records[9 + i], at, ~is_a)) for i in range(9)]
+        if ad and self.parents is not None:
+            pj = dr.gather(mi.UInt32, self.par, j)
+            for i in range(9):
+                da, db = self.parents[i], self.parents[9 + i]
+                if da is None and db is None:
+                    continue
+                zero = dr.zeros(mi.Float, dr.width(j))
+                ga = zero if da is None else dr.gather(mi.Float, da, pj, is_a,
+                                                       mode=dr.ReduceMode.Permute)
+                gb = zero if db is None else dr.gather(mi.Float, db, pj, ~is_a,
+                                                       mode=dr.ReduceMode.Permute)
+                c[i] = dr.replace_grad(c[i], dr.select(is_a, ga, gb))
+        return mi.Point3f(*c[0:3]), mi.Vector3f(*c[3:6]), mi.Color3f(*c[6:9])
+
+
+def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: Any,
+            grad_in: Any = None) -> Any:
+    W, H, spp = K.camera.width, K.camera.height, K.spp
+    if grad_in is not None:  # each level's radiance gets its pixels' adjoint instead
+        adjoint = dr.ravel(dr.detach(grad_in)) * (1.0 / spp if spp > 1 else 1.0)
+        dr.eval(adjoint)
+        enqueued = []  # each level's radiance, held until the backward traversal
+    rays = _Rays(K, pixel, sub)
+    for level in range(K.D + 1):
+        with dr.suspend_grad():  # the search runs at the level's width, detached
+            o0, d0, w0 = rays(None, ad=False)
+        found, code, log, children, masks = _level_search(K, o0, d0, w0, key, level)
+        spec = None  # the specular group: its lanes, width and differentiated children
+        for kind, lanes in _groups(masks):
+            m = dr.width(pixel) if lanes is None else dr.width(lanes)
+
+            def take(x: Any, lanes: Any = lanes) -> Any:
+                return x if lanes is None or x is None else dr.gather(type(x), x, lanes)
+
+            ctx = (Context(select=True, values=packed.values(m)) if packed.slots
+                   else Context(select=True))
+            bg = ctx.value(K, "background")
+            o, d, w = rays(lanes)
+            pix = take(pixel)
+            if kind == "miss":
+                L = rules.terminate(w, bg)
+            else:
+                L, spec = _shade_group(K, ctx, kind, level, found, code, log, children, key,
+                                       take, m, lanes, o, d, w, bg, spec)
+            if grad_in is None:
+                dr.scatter_reduce(dr.ReduceOp.Add, image, L, pix)
+            elif dr.grad_enabled(L):
+                # The image's adjoint at each ray's pixel: what the scatter's backward pass
+                # would gather, without forming the image (only its derivative is wanted).
+                dr.set_grad(L, dr.gather(mi.Color3f, adjoint, pix))
+                dr.enqueue(dr.ADMode.Backward, L)
+                enqueued.append(L)
+        if grad_in is None:
+            dr.eval(image)
+        if children is None:
+            break
+        records, ma, mb = children
+        ia, ib = dr.compress(ma), dr.compress(mb)
+        na, live = dr.width(ia), dr.width(ia) + dr.width(ib)
+        if live == 0:
+            break
+        if live > limits.MAX_LEVEL_RAYS:
+            raise RenderError(
+                f"course: a derivative render needs {live} rays at depth {level + 1} (at most "
+                f"{limits.MAX_LEVEL_RAYS} fit); lower max_depth, spp or the image size, or set "
+                "cutoff")
+        parent = src = _join(ia, ib)
+        parents = par = None
+        if spec is not None:
+            lanes, m, parents = spec
+            if lanes is None:
+                par = parent
+            else:  # each parent's lane within the specular group
+                at = dr.zeros(mi.UInt32, dr.width(pixel))
+                dr.scatter(at, dr.arange(mi.UInt32, m), lanes)
+                par = dr.gather(mi.UInt32, at, parent)
+        rays.records, rays.src, rays.na, rays.parents, rays.par = records, src, na, parents, par
+        pixel = rays.pixel = dr.gather(mi.UInt32, pixel, parent)
+        if not K.deterministic:
+            key = tuple(dr.gather(mi.UInt32, x, parent) for x in key)
+        dr.eval(pixel, *(() if par is None else (par,)), *(() if K.deterministic else key))
+    if grad_in is not None:
+        dr.traverse(dr.ADMode.Backward)
+        return None
+    if spp > 1:
+        image = image / spp
+    return mi.TensorXf(dr.ravel(image), shape=(H, W, 3))
+
+
+def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, code: Any,
+                 log: ShadowRecord | None, children: tuple | None, key: Any, take: Any,
+                 m: int, lanes: Any, o: Any, d: Any, w: Any, bg: Any,
+                 spec: tuple | None) -> tuple[Any, tuple | None]:
+    """A hit group's differentiated radiance: shading (``"local"``) or the background
+    of children that end here (``"specular"``); and the specular group's children."""
+    # Only what the group's rules read is gathered.
+    h0, radius = found.hit, take(found.radius)
+    p = take(h0.p)
+    hit = Hit(dr.full(mi.Bool, True, m), take(h0.t), take(h0.mid), take(h0.N), p,
+              take(h0.uv) if kind == "local" else None, ray_offset(K, p, radius))
+    if K.geometry_grad:
+        pid, centre, h = take(found.pid), take(found.centre), take(found.h)
+    else:
+        pid = centre = h = None
+    if K.geometry_grad or dr.grad_enabled(o, d):
+        hit = attach(K, ctx, Found(hit, pid, centre, radius, h), o, d)
+    # The material code, unless the group's lanes all have the same one.
+    present = set(K.t.by_code) & set(rules.SPECULAR if kind == "specular" else
+                                     (plugins.EMISSIVE, plugins.LOCAL))
+    cg = take(code) if len(present) > 1 else None
+    alive = dr.full(mi.Bool, True, m)
+    if kind == "local":
+        if log is not None:
+            ctx = ctx.replace(shadows=ShadowReplay([take(x) for x in log.masks]))
+        L, _ = rules.radiance(K, ctx, hit, d, w, alive, cg)
+        return L, spec
+    k = dr.full(mi.UInt32, level, m)
+    kg = key if K.deterministic else tuple(take(x) for x in key)
+    a, b = rules.children(K, ctx, hit, d, w, k, kg, alive, cg)
+    L = dr.zeros(mi.Color3f, m)
+    for child in (a, b):
+        L += rules.terminate(child.w, bg, rules.ends(K, child, k + 1))
+    if children is not None:
+        # Literal zeros with the children's derivatives: no kernel computes their values
+        # again (the search kernel wrote them).
+        ad = [dr.replace_grad(dr.zeros(mi.Float, m), v) if dr.grad_enabled(v) else None
+              for v in _record(hit, a, b)]
+        if any(x is not None for x in ad):
+            spec = (lanes, m, ad)
+    return L, spec

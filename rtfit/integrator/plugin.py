@@ -1,0 +1,129 @@
+"""The ``course`` Mitsuba plugin: its properties, its render entry points, its registration.
+
+The plugin class derives from the current variant's ``mi.SamplingIntegrator``, so it
+is built once per variant (:func:`integrator_class`) and :func:`register` registers it
+for the current variant.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from rtfit.integrator import schedule
+from rtfit.integrator.derivative import breadth_first
+from rtfit.integrator.kernel import Kernel, Settings, make_kernel
+
+#: Renders are serialised: one at a time in the process.
+_lock = threading.RLock()
+
+
+@dataclass
+class Result:
+    """One render: the image (H, W, 3) float32 and the rays it traced."""
+
+    image: np.ndarray
+    rays: int  # nearest-hit rays: camera, reflected, refracted
+    shadow_rays: int  # visibility tests towards lights
+
+
+def kernel(settings: Settings, memory: schedule.Memory, scene: mi.Scene, sensor: Any,
+           seed: Any, spp: int) -> Kernel:
+    """The kernel of one render (warns once when its ray tree can grow very large)."""
+    if isinstance(sensor, int):
+        sensor = scene.sensors()[sensor]
+    if spp == 0:
+        spp = sensor.sampler().sample_count()
+    seed = int(seed[0] if hasattr(seed, "__len__") else seed)
+    K = make_kernel(settings, scene, sensor, seed, spp)
+    schedule.check_tree(K, memory)
+    return K
+
+
+def _make_class() -> type:
+    class CourseIntegrator(mi.SamplingIntegrator):
+        """Mitsuba plugin ``course``: the course's ray tracer (:mod:`rtfit.integrator`)."""
+
+        def __init__(self, props: mi.Properties):
+            super().__init__(props)
+            self.settings = Settings.from_props(props)
+            self.memory = schedule.Memory()
+
+        # -- Mitsuba's integrator interface ---------------------------------------------
+        def render(self, scene: mi.Scene, sensor: Any = 0, seed: Any = 0, spp: int = 0,
+                   develop: bool = True, evaluate: bool = True) -> mi.TensorXf:
+            with _lock, dr.suspend_grad():
+                image = schedule.render(self._kernel(scene, sensor, seed, spp), self.memory,
+                                        None)[0]
+                # Evaluate now, whatever ``evaluate`` says: the kernel may call into the
+                # scene's ray-tracing structures, which must still exist when it runs.
+                dr.eval(image)
+            return image
+
+        def render_forward(self, scene: mi.Scene, params: Any, sensor: Any = 0,
+                           seed: Any = 0, spp: int = 0) -> mi.TensorXf:
+            with _lock, dr.resume_grad():
+                image = breadth_first(self._kernel(scene, sensor, seed, spp))
+                # An image may not depend on the parameters (a checker seen through glass
+                # moves piecewise): its derivative is then zero, not an error.
+                dr.forward_to(image, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
+                return dr.grad(image)
+
+        def render_backward(self, scene: mi.Scene, params: Any, grad_in: mi.TensorXf,
+                            sensor: Any = 0, seed: Any = 0, spp: int = 0) -> None:
+            with _lock, dr.resume_grad():
+                breadth_first(self._kernel(scene, sensor, seed, spp), grad_in)
+
+        def aov_names(self) -> list[str]:
+            return []
+
+        def to_string(self) -> str:
+            s = self.settings
+            return (f"CourseIntegrator[max_depth={s.max_depth}, fresnel={s.fresnel}, "
+                    f"branching={s.branching}, cutoff={s.cutoff}, ray_offset={s.ray_offset}]")
+
+        # -- rtfit's interface --------------------------------------------------------------
+        def render_image(self, scene: mi.Scene, sensor: Any = 0, seed: int = 0, spp: int = 0,
+                         progress: Callable[[int, int], None] | None = None) -> Result:
+            """Render in pieces where the render is large; returns the image and ray counts.
+
+            ``progress(done, total)`` is called after each piece with the samples done so
+            far; a ``KeyboardInterrupt`` raised between pieces stops the render.
+            """
+            with _lock, dr.suspend_grad():
+                image, rays, shadows = schedule.render(
+                    self._kernel(scene, sensor, seed, spp), self.memory, progress)
+                return Result(np.array(image, dtype=np.float32), rays, shadows)
+
+        def _kernel(self, scene: mi.Scene, sensor: Any, seed: Any, spp: int) -> Kernel:
+            return kernel(self.settings, self.memory, scene, sensor, seed, spp)
+
+    return CourseIntegrator
+
+
+_CLASSES: dict[str, type] = {}
+
+
+def integrator_class(variant: str | None = None) -> type:
+    """The ``course`` plugin class of ``variant`` (default: the current one)."""
+    variant = variant or mi.variant()
+    if variant is None:
+        raise RuntimeError("the course integrator needs a Mitsuba variant: call "
+                           "mi.set_variant first")
+    if variant not in _CLASSES:
+        if variant != mi.variant():
+            raise RuntimeError(f"the course integrator for {variant!r} is built while it is set")
+        _CLASSES[variant] = _make_class()
+    return _CLASSES[variant]
+
+
+def register() -> None:
+    """Register the ``course`` integrator for the current Mitsuba variant."""
+    cls = integrator_class()
+    mi.register_integrator("course", lambda props: cls(props))

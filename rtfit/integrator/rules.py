@@ -1,0 +1,340 @@
+"""The course's rules at a hit, traced into whichever loop calls them.
+
+* :func:`terminate`: a ray that hits nothing, or a child beyond ``max_depth`` (or cut
+  off by the weight cut-off), returns its weight times the background.
+* :func:`radiance`: what ends at a hit: an emitter's radiance (or its checker), or
+  local illumination: ambient plus, per light, the Lambert and Blinn-Phong terms of
+  a light that a shadow ray reaches; no recursion.
+* :func:`children`: the rays a hit spawns: a mirror's kr-weighted reflection, glass's
+  Fresnel-weighted reflection and refraction (total internal reflection: reflection
+  only). Stochastic branching follows one of glass's two rays, reflection with
+  probability F, at weight 1.
+
+Each material's code is a symbolic branch that packets of lanes without such a hit
+skip; coefficients are read through the call's :class:`~rtfit.integrator.kernel.Context`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import drjit as dr
+import mitsuba as mi
+
+from rtfit import modes, optics, plugins
+from rtfit.integrator import limits
+from rtfit.integrator.camera import unit_float
+from rtfit.integrator.intersect import Hit, occluded, spawn
+from rtfit.integrator.kernel import Context, Kernel
+from rtfit.integrator.tables import Material
+
+SPECULAR = (plugins.MIRROR, plugins.GLASS)
+
+
+@dataclass
+class Child:
+    d: Any
+    w: Any
+    mask: Any
+
+
+def when(ctx: Context, mask: Any, fn: Callable[[], tuple], zeros: tuple) -> tuple:
+    """``fn()`` where ``mask`` holds, ``zeros`` elsewhere.
+
+    A symbolic branch, which packets of lanes without such a lane skip entirely; with
+    ``ctx.select``, a select.
+    """
+    if ctx.select:
+        return tuple(dr.select(mask, v, z) for v, z in zip(fn(), zeros, strict=True))
+    return dr.if_stmt((), mask, fn, lambda: tuple(type(z)(z) for z in zeros), mode="symbolic")
+
+
+# ---------------------------------------------------------------------------- material lookups
+
+
+def _pick(ctx: Context, mid: Any, items: list[Material], attr: str, default: Any) -> Any:
+    """The attribute ``attr`` of the material ``mid`` among ``items`` (a short select chain)."""
+    present = [m for m in items if hasattr(m.bsdf, attr)]
+    if not present:
+        return default
+    value = ctx.value(present[-1].bsdf, attr)
+    if len(present) == 1 and len(present) == len(items):
+        return value
+    if len(present) < len(items):
+        value = dr.select(mid == present[-1].index, value, default)
+    for m in reversed(present[:-1]):
+        value = dr.select(mid == m.index, ctx.value(m.bsdf, attr), value)
+    return value
+
+
+def _among(mid: Any, items: list[Material]) -> Any:
+    """Mask of lanes whose material is one of ``items``."""
+    mask = mi.Bool(False)
+    for m in items:
+        mask |= mid == m.index
+    return mask
+
+
+def _checker_colour(ctx: Context, mid: Any, items: list[Material], uv: Any, base: str,
+                    second: str) -> Any:
+    """``base`` of the material ``mid``, or ``second`` on the odd cells of its checker."""
+    colour = _pick(ctx, mid, items, base, mi.Color3f(0.0))
+    checkered = [m for m in items if m.bsdf.has_checker]
+    if not checkered:
+        return colour
+    size = _pick(ctx, mid, checkered, "check_size", mi.Float(1.0))
+    return plugins.checker_pick(uv, size, colour,
+                                _pick(ctx, mid, checkered, second, mi.Color3f(0.0)),
+                                _among(mid, checkered))
+
+
+# ---------------------------------------------------------------------------- ends of rays
+
+
+def terminate(w: Any, background: Any, ends: Any = None) -> Any:
+    """What a ray that ends without a hit or beyond max_depth returns: w × background
+    (where ``ends``, if given; 0 elsewhere)."""
+    if ends is None:
+        return w * background
+    return dr.select(ends, w * background, 0.0)
+
+
+def ends(K: Kernel, child: Child, k_child: Any) -> Any:
+    """Children that end at once: beyond max_depth, or cut off by the weight cut-off."""
+    return child.mask & ((k_child > K.D) | cut(K, child, k_child))
+
+
+def cut(K: Kernel, child: Child, k_child: Any) -> Any:
+    """Children whose weight bound × the largest radiance is below the cut-off."""
+    if K.cutoff <= 0:
+        return dr.full(mi.Bool, False, dr.width(child.mask))
+    levels = mi.Float(K.D) - mi.Float(k_child)
+    bound = dr.max(dr.detach(child.w)) * K.radiance_bound
+    if K.gain > 1:
+        bound = bound * dr.power(K.gain, levels)
+    return child.mask & (bound < K.cutoff)
+
+
+# ---------------------------------------------------------------------------- what ends at a hit
+
+
+def radiance(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, active: Any,
+             code: Any) -> tuple[Any, Any]:
+    """w × (background on a miss, emission, local illumination); and the shadow rays."""
+    t = K.t
+    n = dr.width(active)
+    owner = ctx.owner(active)
+    L = terminate(w, ctx.value(K, "background"), owner & ~hit.valid)
+    nshadow = dr.zeros(mi.UInt32, n)
+    here = active & hit.valid
+
+    def is_code(c: int) -> Any:
+        return here if code is None else here & (code == c)
+
+    emissive = t.by_code.get(plugins.EMISSIVE, [])
+    if emissive:
+        (Le,) = when(ctx, is_code(plugins.EMISSIVE) & owner, lambda: (w * _checker_colour(
+            ctx, hit.mid, emissive, hit.uv, "radiance", "radiance2"),),
+            (dr.zeros(mi.Color3f, n),))
+        L += Le
+    local = t.by_code.get(plugins.LOCAL, [])
+    if local:
+        is_l = is_code(plugins.LOCAL)
+
+        def shade() -> tuple[Any, Any]:
+            I, ns = local_illumination(K, ctx, hit, d, local, is_l)
+            return w * I, ns
+
+        Ll, nshadow = when(ctx, is_l, shade, (dr.zeros(mi.Color3f, n), dr.zeros(mi.UInt32, n)))
+        L += Ll
+    return L, nshadow
+
+
+def _visibility(K: Kernel, ctx: Context, o: Any, sd: Any, tmax: Any, lit: Any) -> Any:
+    """Shadow-ray test: blocked lanes (recorded, or replayed, by the call's shadow log)."""
+    log = ctx.shadows
+    if log is not None and log.replay:  # tested by an earlier (detached) pass
+        return log.next()
+    # Visibility has no derivative: tested detached, in a real branch always.
+    n = dr.width(lit)
+    with dr.suspend_grad():
+        (blocked,) = dr.if_stmt(
+            (), lit, lambda: (occluded(K, dr.detach(o), dr.detach(sd), dr.detach(tmax), lit),),
+            lambda: (dr.full(mi.Bool, False, n),), mode="symbolic")
+    if log is not None:
+        log.add(blocked)
+    return blocked
+
+
+def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Material],
+                       active: Any) -> tuple[Any, Any]:
+    """Ambient plus shadow-tested point and directional lights; no recursion."""
+    t = K.t
+    n = dr.width(active)
+    kd = _checker_colour(ctx, hit.mid, items, hit.uv, "kd", "kd2")
+    N = hit.N
+    Ns = dr.select(dr.dot(d, N) < 0, N, -N)
+    V = -d
+    I = dr.zeros(mi.Color3f, n)
+    if t.ambient is not None:
+        explicit = [m for m in items if not m.bsdf.ka_follows_kd]
+        ka = kd
+        if explicit:
+            ka = dr.select(_among(hit.mid, explicit),
+                           _pick(ctx, hit.mid, explicit, "ka", mi.Color3f(0.0)), kd)
+        I += dr.select(ctx.owner(active), ka * ctx.value(t.ambient, "radiance"), 0.0)
+    glossy = any(m.bsdf.glossy for m in items)
+    ks = _pick(ctx, hit.mid, items, "ks", mi.Color3f(0.0)) if glossy else None
+    shininess = _pick(ctx, hit.mid, items, "shininess", mi.Float(1.0)) if glossy else None
+
+    def term(Ldir: Any, Il: Any, o: Any, sd: Any, tmax: Any, mask: Any) -> tuple[Any, Any]:
+        """One light's contribution, shadow ray (o, sd, tmax) tested; and its lit mask."""
+        NL = dr.dot(Ns, Ldir)
+        lit = mask & (NL > 0)
+
+        def visible() -> tuple[Any]:
+            blocked = _visibility(K, ctx, o, sd, tmax, lit)
+            value = kd * NL
+            if ks is not None:
+                H = dr.normalize(Ldir + V)
+                NH = dr.dot(Ns, H)
+                value += ks * dr.select(NH > 0, dr.power(dr.maximum(NH, limits.TINY), shininess),
+                                        0.0)
+            return (dr.select(~blocked, Il * value, 0.0),)
+
+        (value,) = when(ctx, lit, visible, (dr.zeros(mi.Color3f, n),))
+        return value, lit
+
+    def point(pos: Any, Il: Any, inverse_square: Any, mask: Any) -> tuple[Any, Any]:
+        to_light = pos - hit.p
+        dist2 = dr.squared_norm(to_light)
+        Ldir = to_light * dr.rsqrt(dr.maximum(dist2, limits.TINY))
+        Il = dr.select(inverse_square, Il / dr.maximum(dist2, limits.TINY), Il)
+        o = spawn(hit, Ldir)
+        to = pos - o
+        dist = dr.norm(to)
+        return term(Ldir, Il, o, to / dist, dist * (1.0 - limits.SHADOW_EPSILON), mask)
+
+    def directional(Ldir: Any, Il: Any, mask: Any) -> tuple[Any, Any]:
+        o = spawn(hit, Ldir)
+        return term(Ldir, Il, o, Ldir, dr.full(mi.Float, dr.inf, n), mask)
+
+    nshadow = dr.zeros(mi.UInt32, n)
+    if K.light_table is None:
+        for light in t.points:
+            v, lit = point(ctx.value(light, "position"), ctx.value(light, "intensity"),
+                           mi.Bool(light.falloff == "inverse_square"), active)
+            I += v
+            nshadow += dr.select(lit, 1, 0)
+        for light in t.directionals:
+            v, lit = directional(-ctx.value(light, "direction"), ctx.value(light, "intensity"),
+                                 active)
+            I += v
+            nshadow += dr.select(lit, 1, 0)
+        return I, nshadow
+
+    pos, il, is_point, inv2 = K.light_table
+    any_point, any_directional, any_inverse_square = K.table_kinds
+    if ctx.chunk is None:
+        first, stop = dr.zeros(mi.UInt32, n), mi.UInt32(t.n_lights)
+    else:
+        first, stop = ctx.chunk.first, ctx.chunk.stop
+
+    def cond(i: Any, I: Any, ns: Any) -> Any:
+        return active & (i < stop)
+
+    def body(i: Any, I: Any, ns: Any) -> tuple[Any, Any, Any]:
+        v = dr.gather(mi.Vector3f, pos, i)
+        c = dr.gather(mi.Color3f, il, i)
+        if any_point and any_directional:
+            pt = dr.gather(mi.UInt32, is_point, i) != 0
+            sq = dr.gather(mi.UInt32, inv2, i) != 0
+            vp, litp = point(v, c, sq, active & pt)
+            vd, litd = directional(v, c, active & ~pt)
+            I = I + dr.select(pt, vp, vd)
+            lit = dr.select(pt, litp, litd)
+        elif any_point:  # (a literal False drops the 1/r² division from the kernel)
+            sq = (dr.gather(mi.UInt32, inv2, i) != 0 if any_inverse_square
+                  else mi.Bool(False))
+            vp, lit = point(v, c, sq, active)
+            I = I + vp
+        else:
+            vd, lit = directional(v, c, active)
+            I = I + vd
+        return i + 1, I, ns + dr.select(lit, 1, 0)
+
+    _, I2, nshadow = dr.while_loop((mi.UInt32(first), I, nshadow),
+                                   cond, body, label="course lights", max_iterations=-1)
+    return I2, nshadow
+
+
+# ---------------------------------------------------------------------------- what a hit spawns
+
+
+def mirror_rule(d: Any, hit: Hit, w: Any, kr: Any) -> Child:
+    """Perfect mirror: I = kr ⊙ trace(R), R = d − 2(d·N)N."""
+    return Child(optics.reflect(d, hit.N), w * kr, mi.Bool(True))
+
+
+def glass_rule(d: Any, hit: Hit, eta: Any, fresnel: str = modes.DEFAULT_FRESNEL
+               ) -> optics.Interface:
+    """Dielectric: I = F·trace(R) + (1 − F)·trace(T); total internal reflection: trace(R)."""
+    return optics.glass_interface(d, hit.N, eta, fresnel)
+
+
+def uniform(K: Kernel, key: Any, k: Any) -> Any:
+    """A uniform number for the glass choice at depth k of the sample ``key``."""
+    bits, _ = mi.sample_tea_32(key[0] ^ (k * 0x9E3779B9), key[1] ^ K.seed)
+    return unit_float(bits)
+
+
+def sample_key(pixel: Any, sub: Any) -> tuple[Any, Any]:
+    """The two words that seed a sample's stochastic choices."""
+    return mi.sample_tea_32(pixel, sub)
+
+
+def children(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, k: Any, key: Any, active: Any,
+             code: Any) -> tuple[Child, Child]:
+    """The rays a mirror or glass hit spawns (a: reflected, b: refracted)."""
+    t = K.t
+    n = dr.width(active)
+    none = dr.full(mi.Bool, False, n)
+    a = Child(d, dr.zeros(mi.Color3f, n), none)
+    b = Child(d, dr.zeros(mi.Color3f, n), none)
+    here = active & hit.valid
+
+    def is_code(c: int) -> Any:
+        return here if code is None else here & (code == c)
+
+    is_m = is_code(plugins.MIRROR) if t.has_mirror else none
+    is_g = is_code(plugins.GLASS) if t.has_glass else none
+
+    def specular() -> tuple[Any, ...]:
+        ra = rb = Child(d, dr.zeros(mi.Color3f, n), none)
+        if t.has_mirror:
+            kr = _pick(ctx, hit.mid, t.by_code[plugins.MIRROR], "kr", mi.Color3f(0.0))
+            ra = mirror_rule(d, hit, w, kr)
+            ra.mask = is_m
+        if t.has_glass:
+            eta = _pick(ctx, hit.mid, t.by_code[plugins.GLASS], "eta", mi.Float(1.5))
+            glass = glass_rule(d, hit, eta, K.fresnel)
+            F, tir = glass.F, glass.tir
+            if K.deterministic:
+                wa, ma, wb, mb = w * F, is_g, w * (1.0 - F), is_g & ~tir
+            else:  # weight 1; dF/dη rides on the choice
+                take_r = tir | (uniform(K, key, k) < F)
+                wa, ma, wb, mb = w, is_g & take_r, w, is_g & ~take_r
+                if dr.grad_enabled(F):
+                    fr, ft = optics.choice_weights(F)
+                    wa, wb = w * fr, w * ft
+            ra = Child(dr.select(is_g, glass.R, ra.d), dr.select(is_g, wa, ra.w), ra.mask | ma)
+            rb = Child(glass.T, wb, mb)
+        return ra.d, ra.w, ra.mask, rb.d, rb.w, rb.mask
+
+    if t.has_mirror or t.has_glass:
+        zeros = (dr.zeros(mi.Vector3f, n), dr.zeros(mi.Color3f, n), none)
+        out = when(ctx, is_m | is_g, specular, zeros + zeros)
+        a, b = Child(*out[:3]), Child(*out[3:])
+    return a, b
