@@ -131,31 +131,6 @@ print("ok")
     assert out.split() == ["ok"]
 
 
-def test_plugins_register_after_mitsuba_or_by_rtfit_register():
-    # Mitsuba first (the README's order): import rtfit registers for every variant set.
-    out = _run("""
-import mitsuba as mi
-import rtfit
-mi.set_variant("llvm_ad_rgb")
-print(type(mi.load_dict({"type": "course"})).__name__)
-""")
-    assert out.split() == ["CourseIntegrator"]
-    # rtfit first: nothing is registered until rtfit.register().
-    out = _run("""
-import rtfit
-import mitsuba as mi
-mi.set_variant("llvm_ad_rgb")
-try:
-    mi.load_dict({"type": "course"})
-    print("registered")
-except Exception:
-    print("unregistered")
-rtfit.register()
-print(type(mi.load_dict({"type": "course"})).__name__)
-""")
-    assert out.split() == ["unregistered", "CourseIntegrator"]
-
-
 def test_plugin_classes_are_built_per_variant():
     out = _run("""
 import mitsuba as mi

@@ -21,9 +21,9 @@ def integrator():
     from rtfit import _mitsuba
 
     _mitsuba.mitsuba()
-    from rtfit import integrator
+    from rtfit.integrator import limits
 
-    return integrator
+    return limits
 
 
 def _refract_with(lights: list[sc.Light]) -> sc.Scene:

@@ -18,13 +18,13 @@ EMPTY = ("image {w} {h}\ncamera eye 0 0 5 lookat 0 0 0 up 0 1 0 fovy 40\n"
 
 @pytest.fixture(scope="module")
 def integrator():
-    """rtfit's integrator module (importable once a Mitsuba variant is set)."""
+    """The integrator's limits (``rtfit.integrator.limits``), which a test may change."""
     from rtfit import _mitsuba
 
     _mitsuba.mitsuba()
-    from rtfit import integrator
+    from rtfit.integrator import limits
 
-    return integrator
+    return limits
 
 
 @pytest.mark.parametrize("spp", [1.5, True, 0, -3, "4", 2.0, None])

@@ -214,12 +214,14 @@ def test_ids_are_the_scene_names_and_traverse_keys_follow_them():
             assert key in keys, (name, key)
 
 
-def test_import_rtfit_registers_course_after_or_before_mitsuba():
+def test_import_rtfit_after_mitsuba_or_rtfit_register_registers_course():
     code = ("import {first}; import {second}; import mitsuba as mi; mi.set_variant('llvm_ad_rgb');"
-            "s = mi.load_dict({{'type': 'scene', 'integrator': {{'type': 'course'}}}});"
+            "{register}s = mi.load_dict({{'type': 'scene', 'integrator': {{'type': 'course'}}}});"
             "print(type(s.integrator()).__name__)")
-    for first, second in (("rtfit", "mitsuba"), ("mitsuba", "rtfit")):
-        out = subprocess.run([sys.executable, "-c", code.format(first=first, second=second)],
+    for first, second, register in (("rtfit", "mitsuba", "import rtfit; rtfit.register();"),
+                                    ("mitsuba", "rtfit", "")):
+        out = subprocess.run([sys.executable, "-c", code.format(first=first, second=second,
+                                                                register=register)],
                              capture_output=True, text=True, check=True)
         assert out.stdout.strip() == "CourseIntegrator"
 

@@ -19,7 +19,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from rtfit import plugins
+from rtfit import modes, plugins
 from rtfit.integrator import limits
 from rtfit.translate import plane_axes
 
@@ -327,7 +327,7 @@ class SceneTables:
                 total = ka * ia
                 for e in self.points + self.directionals:
                     il = float(np.max(np.array(e.intensity)))
-                    if getattr(e, "falloff", "none") == "inverse_square":
+                    if getattr(e, "falloff", modes.DEFAULT_FALLOFF) == "inverse_square":
                         il = math.inf  # 1/r² has no bound near the light
                     total += il * (kd + ks)
                 for e in self.sets:
