@@ -90,7 +90,7 @@ def _nearest(o, d):
     t, obj = np.where(ok, tq, t), np.where(ok, 2, obj)
     N = np.zeros_like(o)
     N[obj == 2] = normal
-    for i, (c, r, _) in enumerate(SPHERES):
+    for i, (c, _r, _) in enumerate(SPHERES):
         mine = obj == i
         N[mine] = _normalize(o[mine] + t[mine, None] * d[mine] - c)
     return t, obj, N, margin
@@ -123,7 +123,7 @@ def evaluate(max_depth: int, mode: str) -> tuple[np.ndarray, np.ndarray]:
         np.add.at(image, pixel[lit], w[lit] * RADIANCE)
         p = o + t[:, None] * d
         kids = []
-        for i, (c, r, kind) in enumerate(SPHERES):
+        for i, (_c, r, kind) in enumerate(SPHERES):
             mine = obj == i
             pm, dm, Nm, wm, pix = p[mine], d[mine], N[mine], w[mine], pixel[mine]
             scale = np.maximum(np.abs(pm).max(axis=1), r) * OFFSET

@@ -10,8 +10,12 @@
   only). Stochastic branching follows one of glass's two rays, reflection with
   probability F, at weight 1.
 
-Each material's code is a symbolic branch that packets of lanes without such a hit
-skip; coefficients are read through the call's :class:`~rtfit.integrator.kernel.Context`.
+Only what the scene uses is traced (material branches, light types, checker lookups),
+and each material's code is a symbolic branch that packets of lanes without such a hit
+skip. Lights are unrolled into the kernel up to ``UNROLL_LIGHTS``; beyond, a loop runs
+over a table of lights (``course_lights`` holds many lights as one such table).
+Coefficients are opaque Dr.Jit variables, so a new value re-uses the compiled kernel;
+the rules read them through the call's :class:`~rtfit.integrator.kernel.Context`.
 """
 
 from __future__ import annotations
