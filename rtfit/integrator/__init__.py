@@ -73,13 +73,14 @@ from rtfit.integrator.limits import (
 from rtfit.integrator.plugin import Result, integrator_class, register
 from rtfit.integrator.rules import glass_rule, mirror_rule
 from rtfit.integrator.schedule import RayTreeWarning, estimate_tree
+from rtfit.integrator.shapes import PrecisionWarning
 
 __all__ = [
     "ANALYTIC_BUDGET", "COST", "LIGHTS_PER_LANE", "MAX_DEPTH", "MAX_LEVEL_RAYS",
     "MAX_LIGHT_CHUNKS", "MITSUBA_RAY_EPSILON", "PASS_SAMPLES", "PIECE_SECONDS", "RAY_EPSILON",
     "SHADOW_EPSILON", "SINGLE_PIECE_SAMPLES", "TREE_WARN_RAYS", "UNROLL_LIGHTS", "Camera",
-    "CourseIntegrator", "RayTreeWarning", "Result", "estimate_tree", "glass_rule",
-    "integrator_class", "mirror_rule", "pixel_shift", "register", "sample_offset",
+    "CourseIntegrator", "PrecisionWarning", "RayTreeWarning", "Result", "estimate_tree",
+    "glass_rule", "integrator_class", "mirror_rule", "pixel_shift", "register", "sample_offset",
 ]
 
 

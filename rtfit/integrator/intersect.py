@@ -22,7 +22,7 @@ from typing import Any
 import drjit as dr
 import mitsuba as mi
 
-from rtfit.integrator import limits
+from rtfit.integrator import limits, shapes
 from rtfit.integrator.kernel import Context, Kernel
 from rtfit.integrator.tables import Flat
 
@@ -92,20 +92,8 @@ def search(K: Kernel, o: Any, d: Any, active: Any, coherent: bool) -> Found:
     radius = dr.zeros(mi.Float, n)  # a sphere's radius, or 0 on a flat hit
     h = dr.zeros(mi.Float, n)
     embree = mi.Bool(False)
-    if not t_.analytic:
-        si = K.scene.ray_intersect(mi.Ray3f(o, d), ray_flags=K.flags, coherent=coherent,
-                                   active=active)
-        sid = dr.reinterpret_array(mi.UInt32, si.shape)
-        plane = dr.gather(mi.UInt32, t_.shape_is_plane, sid, si.is_valid()) != 0
-        embree = si.is_valid() & ~plane  # planes are found analytically below
-        hit.valid = embree
-        hit.t = dr.select(embree, si.t, inf)
-        hit.mid = dr.gather(mi.UInt32, t_.shape_mid, sid, embree)
-        hit.N = mi.Vector3f(si.n)
-        hit.p = mi.Point3f(si.p)
-        radius = dr.gather(mi.Float, t_.shape_radius, sid, embree)
-        if hit.uv is not None:
-            hit.uv = si.uv
+    if t_.embree is not None:
+        embree, radius = _embree_hit(K, hit, o, d, active, coherent)
     for i, s in enumerate(t_.spheres):
         t, ok = _sphere_t(o, d, s.centre, s.radius)
         ok &= t < hit.t
@@ -143,6 +131,51 @@ def search(K: Kernel, o: Any, d: Any, active: Any, coherent: bool) -> Found:
         hit.p = dr.select(mine, p, hit.p)
     hit.offset = ray_offset(K, hit.p, radius)
     return Found(hit, pid, centre, radius, h)
+
+
+def _embree_hit(K: Kernel, hit: Hit, o: Any, d: Any, active: Any,
+                coherent: bool) -> tuple[Any, Any]:
+    """Embree's nearest hit on the bounded shapes into ``hit``; which lanes it found, and
+    the sphere radius of each (0 elsewhere)."""
+    e = K.t.embree
+    ray = mi.Ray3f(o, d)
+    if not e.complete:  # shapes the tables do not describe: Mitsuba's surface interaction
+        si = K.scene.ray_intersect(ray, ray_flags=K.flags, coherent=coherent, active=active)
+        sid = dr.reinterpret_array(mi.UInt32, si.shape)
+        kind = dr.gather(mi.UInt32, e.shape_kind, sid, si.is_valid())
+        embree = si.is_valid() & (kind != shapes.PLANE)  # planes are found analytically
+        hit.N, hit.p, t = mi.Vector3f(si.n), mi.Point3f(si.p), si.t
+        if hit.uv is not None:
+            hit.uv = si.uv
+    else:
+        pi = K.scene.ray_intersect_preliminary(ray, coherent=coherent, active=active)
+        sid = dr.reinterpret_array(mi.UInt32, pi.shape)
+        kind = dr.gather(mi.UInt32, e.shape_kind, sid, pi.is_valid())
+        embree = pi.is_valid() & (kind != shapes.PLANE)  # planes are found analytically
+        on_sphere = embree & (kind == shapes.SPHERE)
+        on_mesh = embree & (kind == shapes.MESH)
+        p = dr.fma(d, pi.t, o)
+        # Onto the surface, as for analytic hits: a sphere's point from its normal, a
+        # face's point moved along its normal onto its plane.
+        c = dr.gather(mi.Point3f, e.shape_centre, sid, on_sphere)
+        Ns = dr.normalize(p - c)
+        face = dr.gather(mi.UInt32, e.shape_face, sid, on_mesh) + pi.prim_index
+        Nf = dr.gather(mi.Vector3f, e.face_normal, face, on_mesh) if e.faces else Ns
+        hf = dr.gather(mi.Float, e.face_h, face, on_mesh) if e.faces else 0.0
+        r = dr.gather(mi.Float, e.shape_radius, sid, on_sphere)
+        hit.N = mi.Vector3f(dr.select(on_sphere, Ns, Nf))
+        hit.p = mi.Point3f(dr.select(on_sphere, dr.fma(Ns, r, c), p - (dr.dot(Nf, p) - hf) * Nf))
+        if hit.uv is not None and e.faces:
+            b = pi.prim_uv
+            uv = (dr.gather(mi.Point2f, e.face_uv0, face, on_mesh)
+                  + b.x * dr.gather(mi.Vector2f, e.face_du, face, on_mesh)
+                  + b.y * dr.gather(mi.Vector2f, e.face_dv, face, on_mesh))
+            hit.uv = dr.select(on_mesh, uv, hit.uv)
+        t = pi.t
+    hit.valid = mi.Bool(embree)  # a copy: ``embree`` changes in place below
+    hit.t = dr.select(embree, t, dr.inf)
+    hit.mid = dr.gather(mi.UInt32, e.shape_mid, sid, embree)
+    return embree, dr.gather(mi.Float, e.shape_radius, sid, embree)
 
 
 def attach(K: Kernel, ctx: Context, found: Found, o: Any, d: Any) -> Hit:

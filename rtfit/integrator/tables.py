@@ -3,10 +3,10 @@
 Spheres, meshes (consecutive faces (a,b,c),(a,c,d) on a parallelogram are one quad,
 other faces triangles) and disks become primitives the kernel intersects itself while
 the scene's cost stays within :data:`~rtfit.integrator.limits.ANALYTIC_BUDGET`;
-beyond it Embree's BVH finds hits on the bounded shapes and per-shape tables give
-each Embree hit its material and sphere radius. Disks listed in the ``planes``
-property are infinite planes and always analytic. Every primitive's values are
-differentiable functions of the shape's parameters (``to_world``, ``vertex_positions``).
+beyond it Embree's BVH finds hits on the bounded shapes (:mod:`~rtfit.integrator.shapes`).
+Disks listed in the ``planes`` property are infinite planes and always analytic. Every
+primitive's values are differentiable functions of the shape's parameters
+(``to_world``, ``vertex_positions``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import mitsuba as mi
 import numpy as np
 
 from rtfit import modes, plugins
-from rtfit.integrator import limits
+from rtfit.integrator import limits, shapes
 from rtfit.translate import plane_axes
 
 
@@ -134,54 +134,13 @@ def _disk_primitive(shape: Any, mid: int, plane: bool) -> Flat:
     return Flat("disk", mid, origin, normal, dr.dot(normal, origin), A, B)
 
 
-#: A sphere's radius by (shape, bounding box): the bounding box is far cheaper to read
-#: than ``to_world`` through ``mi.traverse``. The box moves with the centre and the
-#: radius, so an entry changes whenever the radius can.
-_RADII: dict[tuple, float] = {}
-
-
-def _sphere_radius(shape: Any) -> float:
-    b = shape.bbox()
-    key = (id(shape), b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z)
-    r = _RADII.get(key)
-    if r is None:
-        if len(_RADII) > 1 << 16:
-            _RADII.clear()
-        m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64)[..., 0]
-        r = _RADII[key] = float(np.linalg.norm(m[:3, 0]))
-    return r
-
-
-def _kind(shape: Any, planes: frozenset[str]) -> str:
-    name = shape.class_name()
-    if name == "Disk":
-        return "plane" if shape.id() in planes else "disk"
-    if name == "Sphere":
-        return "sphere"
-    if shape.is_mesh():
-        return "mesh"
-    return name
-
-
 class SceneTables:
     """What the kernel needs to know about a scene: materials, lights, primitives."""
 
     def __init__(self, scene: mi.Scene, planes: frozenset[str]):
         P = plugins.classes()
-        shapes = scene.shapes()
-        self.materials: list[Material] = []
-        by_bsdf: dict[int, int] = {}
-        shape_mid: list[int] = []
-        for shape in shapes:
-            bsdf = shape.bsdf()
-            if not isinstance(bsdf, P.bsdf):
-                raise ValueError(
-                    f"shape {shape.id()!r} has BSDF {type(bsdf).__name__}; the course integrator "
-                    "needs rtfit's course_* materials (use rtfit.to_mitsuba)")
-            if id(bsdf) not in by_bsdf:
-                by_bsdf[id(bsdf)] = len(self.materials)
-                self.materials.append(Material(len(self.materials), bsdf))
-            shape_mid.append(by_bsdf[id(bsdf)])
+        known = shapes.facts(scene, planes, P.bsdf)
+        self.materials = [Material(i, bsdf) for i, bsdf in enumerate(known.bsdfs)]
         self.by_code: dict[int, list[Material]] = {}
         for m in self.materials:
             self.by_code.setdefault(m.bsdf.code, []).append(m)
@@ -190,21 +149,16 @@ class SceneTables:
         self.has_mirror = plugins.MIRROR in self.by_code
 
         # Analytic when every bounded shape is a sphere, mesh or disk and the scene is small.
-        kinds = [_kind(s, planes) for s in shapes]
-        cost = 0.0
-        for shape, kind in zip(shapes, kinds, strict=True):
-            if kind == "mesh":  # a quad's two faces are intersected as one parallelogram
-                cost += limits.COST["triangle"] * (1 if shape.face_count() == 2
-                                                   else shape.face_count())
-            elif kind in limits.COST:
-                cost += limits.COST[kind]
+        kinds = known.kinds
         self.analytic = all(k in ("sphere", "mesh", "disk", "plane") for k in kinds) and (
-            cost <= limits.ANALYTIC_BUDGET)
-        self.cost = cost
+            known.cost <= limits.ANALYTIC_BUDGET)
+        self.cost = known.cost
         self.spheres: list[Sphere] = []
         self.flats: list[Flat] = []
         self.planes: list[Flat] = []
-        for shape, kind, mid in zip(shapes, kinds, shape_mid, strict=True):
+        self.embree: shapes.EmbreeTables | None = None
+        all_shapes = scene.shapes()
+        for shape, kind, mid in zip(all_shapes, kinds, known.mids, strict=True):
             if kind == "plane":
                 self.planes.append(_disk_primitive(shape, mid, plane=True))
             elif not self.analytic:
@@ -217,29 +171,13 @@ class SceneTables:
             else:
                 self.flats.append(_disk_primitive(shape, mid, plane=False))
         if not self.analytic:
-            self._embree_tables(shapes, kinds, shape_mid)
+            self.embree = shapes.EmbreeTables(all_shapes, known)
         self._lights(scene, P)
 
     @property
     def flat_primitives(self) -> list[Flat]:
         """Flats then planes: the order of primitive indices after the spheres."""
         return self.flats + self.planes
-
-    def _embree_tables(self, shapes: list, kinds: list[str], shape_mid: list[int]) -> None:
-        """Per Mitsuba shape id: material, whether it is a plane's disk, a sphere's radius."""
-        ids = [int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(s))[0]) for s in shapes]
-        size = max(ids, default=0) + 1
-        mids = np.zeros(size, dtype=np.uint32)
-        is_plane = np.zeros(size, dtype=np.uint32)
-        radius = np.zeros(size, dtype=np.float32)
-        for sid, shape, kind, mid in zip(ids, shapes, kinds, shape_mid, strict=True):
-            mids[sid] = mid
-            is_plane[sid] = kind == "plane"
-            if kind == "sphere":
-                radius[sid] = _sphere_radius(shape)
-        self.shape_mid = mi.UInt32(mids)
-        self.shape_is_plane = mi.UInt32(is_plane)
-        self.shape_radius = mi.Float(radius)
 
     def _lights(self, scene: mi.Scene, P: plugins.Plugins) -> None:
         self.points: list[Any] = []
