@@ -102,25 +102,38 @@ def facts(scene: Any, planes: frozenset[str], bsdf_class: type) -> Facts:
 
 
 def _check_precision(scene: Any, shapes: list, kinds: list[str]) -> None:
-    """Warn when the scene's extent × 2⁻²⁴ exceeds a fraction of its smallest object."""
+    """Warn when a sphere's intersection test cannot resolve the scene's smallest objects.
+
+    The test subtracts squares of the ray origin's distance to the centre and of the
+    radius: a hit's distance is good to about max(distance, radius) × 2⁻²⁴.
+    """
     boxes = [s.bbox() for s, k in zip(shapes, kinds, strict=True) if k != "plane"]
-    if not boxes:
+    spheres = [s.bbox() for s, k in zip(shapes, kinds, strict=True) if k == "sphere"]
+    if not spheres:
         return
-    lo = np.array([[b.min.x, b.min.y, b.min.z] for b in boxes], dtype=np.float64)
-    hi = np.array([[b.max.x, b.max.y, b.max.z] for b in boxes], dtype=np.float64)
-    extent = float(np.abs(np.concatenate([lo, hi])).max())
+    lo, hi = (np.array([[getattr(b, side).x, getattr(b, side).y, getattr(b, side).z]
+                        for b in boxes], dtype=np.float64) for side in ("min", "max"))
+    sizes = (hi - lo).max(axis=1)
+    if not (sizes > 0).any():
+        return
+    smallest = float(sizes[sizes > 0].min())
+    eyes = []
     for sensor in scene.sensors():
         eye = sensor.world_transform().translation()
-        extent = max(extent, float(np.abs(np.array([eye.x, eye.y, eye.z])).max()))
-    sizes = (hi - lo).max(axis=1)
-    smallest = float(sizes[sizes > 0].min()) if (sizes > 0).any() else 0.0
-    resolution = extent * 2.0**-24
-    if smallest > 0 and resolution > PRECISION_FRACTION * smallest:
+        eyes.append([float(eye.x[0]), float(eye.y[0]), float(eye.z[0])])
+    slo, shi = (np.array([[getattr(b, side).x, getattr(b, side).y, getattr(b, side).z]
+                          for b in spheres], dtype=np.float64) for side in ("min", "max"))
+    centre, radius = (slo + shi) / 2, (shi - slo).max(axis=1) / 2
+    distance = np.max([np.linalg.norm(centre - np.array(e), axis=1) for e in eyes] or [0.0],
+                      axis=0)
+    scale = float(np.maximum(distance, radius).max())
+    resolution = scale * 2.0**-24
+    if resolution > PRECISION_FRACTION * smallest:
         warnings.warn(
-            f"course: the scene spans {extent:.3g} units but its smallest object is "
-            f"{smallest:.3g} across: float32 resolves {resolution:.2g} at that extent, more "
-            f"than {PRECISION_FRACTION:g} of the small objects, whose hits and shading will "
-            "be wrong; scale the large objects down (a plane for a huge sphere)",
+            f"course: a sphere's intersection works at a scale of {scale:.3g} units, where "
+            f"float32 resolves {resolution:.2g}, more than {PRECISION_FRACTION:g} of the "
+            f"scene's smallest object ({smallest:.3g} across): its hits and shading will be "
+            "wrong; scale the large spheres down (a plane for a huge ground sphere)",
             PrecisionWarning, stacklevel=6)
 
 
