@@ -85,3 +85,14 @@ def test_a_scene_float32_cannot_resolve_warns(limits):
                         "sphere center 0 -1e7 0 radius 1e7 material red")
     with pytest.warns(PrecisionWarning, match="float32"):
         Renderer(_scene(huge), size=(16, 12)).render()
+
+
+def test_a_new_scene_on_reused_ids_renders_its_own_materials(limits):
+    # Mitsuba reuses a freed scene's shape ids (and Python may reuse its address): what
+    # the integrator knows about a scene's shapes must not carry over to the next one.
+    text = ("image 8 6\ncamera eye 0 0 5 lookat 0 0 0 up 0 1 0 fovy 40\nbackground 0 0 0\n"
+            "material m emissive radiance {c} {c} {c}\n"
+            "sphere center 0 0 0 radius 3 material m\n")
+    for c in (0.25, 0.5, 0.75):
+        image = Renderer(rtfit.parse_cfg(text.format(c=c), "ids.cfg")).render()
+        np.testing.assert_array_equal(image[3, 4], np.float32([c, c, c]))

@@ -39,13 +39,14 @@ class PrecisionWarning(UserWarning):
 
 @dataclass(frozen=True)
 class Facts:
-    """What does not change while a scene lives."""
+    """What does not change while a scene's shapes live."""
 
     ids: np.ndarray  # each shape's Mitsuba registry id (what a hit's shape pointer holds)
     mids: list[int]  # each shape's material index
     bsdfs: list[Any]  # the materials, by index
     kinds: list[str]
     cost: float  # the analytic intersection cost
+    shapes: list[Any]  # held, so that no other shape takes one of their ids
 
 
 def _kind(shape: Any, planes: frozenset[str]) -> str:
@@ -63,11 +64,11 @@ _FACTS: OrderedDict[tuple, Facts] = OrderedDict()
 
 
 def facts(scene: Any, planes: frozenset[str], bsdf_class: type) -> Facts:
-    """The scene's :class:`Facts` (read once per scene; checked by its shapes' ids)."""
+    """The scene's :class:`Facts`, read once for a scene's shapes (known by their ids)."""
     ids = np.array(dr.reinterpret_array(mi.UInt32, scene.shapes_dr()), dtype=np.uint32)
-    key = (id(scene), planes)
+    key = (ids.tobytes(), planes)
     known = _FACTS.get(key)
-    if known is not None and np.array_equal(known.ids, ids):
+    if known is not None:
         _FACTS.move_to_end(key)
         return known
     shapes = scene.shapes()
@@ -95,8 +96,9 @@ def facts(scene: Any, planes: frozenset[str], bsdf_class: type) -> Facts:
     ids = np.array([int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(s))[0]) for s in shapes],
                    dtype=np.uint32)
     _check_precision(scene, shapes, kinds)
-    found = _FACTS[key] = Facts(ids, mids, bsdfs, kinds, cost)
-    while len(_FACTS) > 8:
+    found = Facts(ids, mids, bsdfs, kinds, cost, shapes)
+    _FACTS[key] = found
+    while len(_FACTS) > 4:
         _FACTS.popitem(last=False)
     return found
 
