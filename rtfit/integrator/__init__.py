@@ -11,8 +11,10 @@ internal reflection: the reflected ray alone) (:mod:`~rtfit.integrator.rules`,
 
 The package's modules:
 
+* :mod:`~rtfit.integrator.limits` — the numeric rules and size limits;
 * :mod:`~rtfit.integrator.tables` — the scene as the kernel sees it: materials, lights,
-  analytic primitives or Embree tables;
+  analytic primitives; :mod:`~rtfit.integrator.shapes` — its shapes' fixed facts and the
+  tables that complete Embree's hits;
 * :mod:`~rtfit.integrator.camera` — camera rays and the sample pattern in a pixel;
 * :mod:`~rtfit.integrator.kernel` — a render's fixed inputs and the per-call context;
 * :mod:`~rtfit.integrator.intersect` and :mod:`~rtfit.integrator.rules` — the rules;

@@ -1,7 +1,7 @@
 """A scene's shapes as the kernel sees them: per-scene facts, and the tables of Embree hits.
 
-What does not change while a scene lives (each shape's material, kind and Mitsuba
-registry id, the scene's analytic cost) is read once per scene. On scenes beyond the
+What does not change while a scene's shapes live (each shape's material, kind and
+Mitsuba registry id, the scene's analytic cost) is read once for them. On scenes beyond the
 analytic budget, Embree's preliminary intersection (distance, shape and primitive,
 barycentrics) is completed by the kernel from per-shape and per-face tables: a
 sphere's centre and radius, a mesh face's normal, plane offset and texture
@@ -9,8 +9,9 @@ coordinates. A sphere's come from its bounding box, a mesh's are read again only
 it holds other buffers, so a render's host work is a few operations per shape. Scenes
 with other bounded shapes use Mitsuba's full surface interaction instead.
 
-A scene whose extent makes float32 too coarse for its smallest objects renders wrong
-(hits shift by up to the extent × 2⁻²⁴): :class:`PrecisionWarning` says so once.
+A sphere whose intersection test works at a scale (its radius, or its distance from the
+camera) where float32 is too coarse for the scene's smallest objects renders wrong
+(its hits shift by up to that scale × 2⁻²⁴): :class:`PrecisionWarning` says so once.
 """
 
 from __future__ import annotations
@@ -28,13 +29,13 @@ from rtfit.integrator import limits
 
 #: Kind codes of the per-shape Embree table.
 OTHER, SPHERE, MESH, PLANE = 0, 1, 2, 3
-#: Warn when float32's resolution at the scene's extent exceeds this fraction of its
-#: smallest object's size.
+#: Warn when float32's resolution at a sphere's scale exceeds this fraction of the
+#: scene's smallest object.
 PRECISION_FRACTION = 1e-3
 
 
 class PrecisionWarning(UserWarning):
-    """A scene spans more than float32 can resolve at the size of its smallest objects."""
+    """A sphere's intersection cannot resolve the scene's smallest objects in float32."""
 
 
 @dataclass(frozen=True)
