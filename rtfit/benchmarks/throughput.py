@@ -65,8 +65,10 @@ def rates(scene: Any, size: tuple[int, int], spp: int, repeats: int = 3) -> dict
         dr.eval(pi.t, pi.prim_index, pi.shape_index)
         dr.sync_thread()
 
+    from rtfit.integrator.intersect import search
+
     def analytic() -> None:
-        hit = K._search(o, d, active, False)[0]
+        hit = search(K, o, d, active, False).hit
         dr.eval(hit.t, hit.mid)
         dr.sync_thread()
 
