@@ -76,9 +76,9 @@ def test_every_scene_translates_loads_and_hits_where_the_cfg_says(path):
                    "emissive": "radiance"}.get(m.type, "kd")
             assert f"{m.name}.{key}" in params
     # Rays through a grid of pixel centres hit what a brute-force float64 tracer hits.
-    from rtfit.integrator import _Camera
+    from rtfit.integrator import Camera
 
-    cam = _Camera(loaded.sensors()[0])
+    cam = Camera(loaded.sensors()[0])
     xs, ys = np.meshgrid(np.arange(65) + 0.5, np.arange(49) + 0.5)
     xs, ys = xs.ravel()[::7], ys.ravel()[::7]
     d = cam.directions(mi.Float64(xs), mi.Float64(ys), 65, 49)
@@ -104,12 +104,12 @@ def test_every_scene_translates_loads_and_hits_where_the_cfg_says(path):
 
 def test_camera_rays_follow_the_spec_formula():
     mi = _mi()
-    from rtfit.integrator import _Camera
+    from rtfit.integrator import Camera
 
     scene = rtfit.load_cfg(ROOT / "scenes" / "refract.cfg")
     loaded = mi.load_dict(rtfit.to_mitsuba(scene))
     w, h = scene.image.width, scene.image.height
-    cam = _Camera(loaded.sensors()[0])
+    cam = Camera(loaded.sensors()[0])
     x = np.array([0.5, w - 0.5, w / 2, 13.5])
     y = np.array([0.5, h - 0.5, h / 2, 400.5])
     got = np.array(cam.directions(mi.Float64(x), mi.Float64(y), w, h))
@@ -214,12 +214,14 @@ def test_ids_are_the_scene_names_and_traverse_keys_follow_them():
             assert key in keys, (name, key)
 
 
-def test_import_rtfit_registers_course_after_or_before_mitsuba():
+def test_import_rtfit_after_mitsuba_or_rtfit_register_registers_course():
     code = ("import {first}; import {second}; import mitsuba as mi; mi.set_variant('llvm_ad_rgb');"
-            "s = mi.load_dict({{'type': 'scene', 'integrator': {{'type': 'course'}}}});"
+            "{register}s = mi.load_dict({{'type': 'scene', 'integrator': {{'type': 'course'}}}});"
             "print(type(s.integrator()).__name__)")
-    for first, second in (("rtfit", "mitsuba"), ("mitsuba", "rtfit")):
-        out = subprocess.run([sys.executable, "-c", code.format(first=first, second=second)],
+    for first, second, register in (("rtfit", "mitsuba", "import rtfit; rtfit.register();"),
+                                    ("mitsuba", "rtfit", "")):
+        out = subprocess.run([sys.executable, "-c", code.format(first=first, second=second,
+                                                                register=register)],
                              capture_output=True, text=True, check=True)
         assert out.stdout.strip() == "CourseIntegrator"
 
