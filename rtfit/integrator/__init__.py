@@ -30,7 +30,7 @@ cut-off τ > 0 replaces a child whose weight bound w (the largest of its RGB wei
 times the largest factor a subtree can gain, ``max(1, kr)^levels``) times the scene's
 largest radiance M is below τ by ``w · background``: each cut changes a pixel by less
 than τ. It is off by default (τ = 0: exact). How fast the kernels run is recorded in
-reference/bench/RESULTS.md, sections 2 (throughput) and 9 (kernel targets).
+reference/bench/RESULTS.md §2 (throughput) and §9 (kernel targets).
 
 .. list-table:: Plugin parameters
    :header-rows: 1
