@@ -170,3 +170,34 @@ def difference_figure(path: pathlib.Path, title: str, abs_diff: np.ndarray,
     ax2.set_axis_off()
     fig.suptitle(title, fontsize=10)
     save(fig, path)
+
+
+EDGE_COLOUR = (1.0, 0.55, 0.0)  # differing pixel on an edge: orange
+OTHER_COLOUR = (0.85, 0.0, 0.85)  # differing pixel elsewhere: magenta
+
+
+def differing_pixels_figure(path: pathlib.Path, title: str, reference: np.ndarray,
+                            differing: np.ndarray, edges: np.ndarray) -> None:
+    """Where a pair differs: the reference render in grey, its edge pixels tinted blue, the
+    differing pixels orange on edges and magenta elsewhere."""
+    from matplotlib.patches import Patch
+
+    grey = _display(np.asarray(reference, np.float64)).mean(axis=2)
+    rgb = np.repeat((0.25 + 0.5 * grey)[..., None], 3, axis=2)
+    rgb[edges] = 0.6 * rgb[edges] + 0.4 * np.array([0.3, 0.6, 1.0])
+    rgb[differing & edges] = EDGE_COLOUR
+    rgb[differing & ~edges] = OTHER_COLOUR
+    h, w = differing.shape
+    fig = _figure(6.5, 6.5 * h / w + 0.9)
+    ax = fig.subplots()
+    ax.imshow(rgb, interpolation="nearest")
+    n, on = int(differing.sum()), int((differing & edges).sum())
+    ax.set_title(f"{n} differing pixels, {on} on edges ({100 * edges.mean():.3g} % of the image "
+                 "are edge pixels)", fontsize=9)
+    ax.legend(handles=[Patch(color=EDGE_COLOUR, label="differs, edge pixel"),
+                       Patch(color=OTHER_COLOUR, label="differs, elsewhere"),
+                       Patch(color=(0.45, 0.6, 0.8), label="edge pixel")],
+              fontsize=7, loc="lower right", framealpha=0.8)
+    ax.set_axis_off()
+    fig.suptitle(title, fontsize=9)
+    save(fig, path)

@@ -3,33 +3,52 @@
 A render is a stack of ``K`` independent *batches* (``K`` seeds, ``spp/K`` samples
 each), or a single deterministic image. A pair ``(a, b)`` is compared through
 its batch differences ``d_k = a_k − b_k`` (a deterministic side repeats its one
-image), which are independent and identically distributed over ``k``:
+image), which are independent and identically distributed over ``k``.
 
-* per pixel and channel: ``d̄ = mean_k d_k``, ``SE = sd_k(d_k)/√K`` and
-  ``z = d̄ / max(SE, floor)``; under "no systematic difference" and Gaussian
-  batch means, ``z`` follows Student's t with ``K − 1`` degrees of freedom;
-* image mean: ``m_k = mean_pixels d_k``, ``SE(mean) = sd_k(m_k)/√K``,
-  ``t_mean = mean_k m_k / SE(mean)``.
+Per pixel, for the mean over RGB and for each channel: ``d̄ = mean_k d_k`` and
+its standard error, taken as the larger of the pixel's own ``sd_k(d_k)/√K`` and
+the pooled SE of its 3×3 neighbourhood (root mean square of the neighbours' SEs).
+The pooled SE guards against a pixel whose own batches happen to be quiet: a rare
+path (a reflection chosen with probability F at glass) that none of its few samples
+drew leaves the pixel's own SE far too small, while its neighbours drew it. The
+larger SE only makes the per-pixel test conservative. A floor
+``N·ε₃₂·max(|a|, |b|)`` (``ε₃₂ = 2⁻²³``, ``N`` = samples per pixel; float32 rounding of
+an ``N``-sample average) applies where neither the pixel nor its neighbours carry
+noise (a directly seen emitter, the background): there any ``|d̄|`` beyond 3 floors
+is a real difference. ``z = d̄ / SE``; with Gaussian batch means and no difference,
+the own-SE ``z`` follows Student's t with ``K − 1`` degrees of freedom.
 
-The SE floor is the float32 rounding of a ``N``-sample average,
-``N·ε₃₂·max(|a|, |b|)`` (``ε₃₂ = 2⁻²³``, ``N`` = samples per pixel): pixels
-whose batches are bit-identical (a directly seen flat emitter, the background)
-then count as agreeing when their difference is rounding, and as a real
-difference otherwise.
+Three tests, each with false-alarm probability at most 1 % when the renders agree
+(so at most 3 % together), decide whether the pair differs:
 
-Verdict of a stochastic pair: "agree within noise" only when
-``|t_mean| < 3`` *and* the number of pixel-channels with ``|z| > 3`` is at
-most ``2·p₀·m + 3·√(m·p₀(1 − p₀))``. Here ``p₀ = P(|t_{K−1}| > 3)`` is the
-null expectation (0.27 % for a Gaussian; 0.90 % for t with 15 dof) and ``m``
-the number of pixel-channels whose SE is above the floor; the others carry no
-measurable noise, so any ``|z| > 3`` there is a real difference. The factor 2
-leaves room for batch means that are not Gaussian (few samples per batch,
-rare bright paths); the second term is the binomial 3σ of the count. The noise
-calibration (two halves of one stochastic render compared with the same rule)
-measures how much of that room real renders use.
+* image mean: ``m_k = mean_pixels d_k``; ``|t_mean| = |mean_k m_k| / (sd_k(m_k)/√K)``
+  beyond ``max(3, t_{K−1} quantile 0.995)`` (the mean of thousands of pixels is
+  Gaussian however skewed the pixels are);
+* tail count: the number of noisy pixels whose RGB-mean ``|z| > 3`` beyond the 0.99
+  quantile of Binomial(noisy pixels, ``P(|t_{K−1}| > 3)``) (pixels are independent:
+  each has its own samples; the channels of one pixel are not, hence one count per
+  pixel);
+* extremes: per pixel, the smallest of the four two-sided t p-values (RGB mean and
+  the three channels) times 4 (Bonferroni over them); Benjamini–Hochberg at 1 % over
+  all pixels finds any pixel at all (under no difference, with probability ≤ 1 %).
+
+A pair that passes all three "agrees within noise". Otherwise the *differing
+pixels* are those Benjamini–Hochberg finds at a false-discovery rate of 5 %, and the
+pair is judged by its effect, against the reference's *edge pixels* (a step of
+more than 10 % of the image's 99th percentile to a 4-neighbour in a noise-free
+render: silhouettes, checker edges, their reflections and refractions):
+
+* "differs by less than X at N edge pixels" (a localised, small difference) when
+  the three tests pass on every pixel outside the differing pixels' 3×3
+  neighbourhood, the differing pixels are at most 1 % of the image, at least half
+  of them are edge pixels, and the image-level effect (the sum of ``|d̄|`` over that
+  neighbourhood per image pixel) is at most 0.1 % of the image mean. X is the
+  largest ``|d̄|`` there, rounded up to two digits;
+* "differs, materially" otherwise.
 
 A deterministic pair has no noise: it is "identical" when every difference is
-within the rounding floor, and "differ" otherwise.
+within the rounding floor; otherwise its differing pixels are those beyond the
+floor, judged as above.
 """
 
 from __future__ import annotations
@@ -42,12 +61,21 @@ import numpy as np
 
 EPS32 = float(np.finfo(np.float32).eps)  # 2^-23
 Z_THRESHOLD = 3.0
-MEAN_THRESHOLD = 3.0
-EXCESS_FACTOR = 2.0
+MEAN_THRESHOLD = 3.0  # the image-mean test's smallest threshold, in SE(mean)
+ALPHA_MEAN = 0.01  # false-alarm probability of each of the three tests
+ALPHA_COUNT = 0.01
+ALPHA_EXTREMES = 0.01
+FDR_MAP = 0.05  # false-discovery rate of the differing-pixel map
+MATERIAL_EFFECT = 1e-3  # image-level effect, relative to the image mean, that is material
+MAX_LOCAL_FRACTION = 0.01  # a localised difference covers at most this share of the pixels
+MIN_EDGE_SHARE = 0.5  # and at least this share of its pixels are edge pixels
+EDGE_STEP = 0.1  # an edge: a step to a 4-neighbour > EDGE_STEP x the 99th percentile
 
 AGREE = "agree within noise"
-DIFFER = "differ"
 IDENTICAL = "identical"
+MATERIAL = "differs, materially"
+#: ``difference`` of a pair: none (agree or identical), localised or material.
+NONE, LOCALISED, MATERIAL_KIND = "none", "localised", "material"
 
 
 @dataclass(frozen=True)
@@ -87,7 +115,7 @@ class Batches:
                 Batches(self.images[k:2 * k], self.spp // 2, True))
 
 
-def null_fraction(dof: int, threshold: float = Z_THRESHOLD) -> float:
+def null_fraction(dof: float, threshold: float = Z_THRESHOLD) -> float:
     """P(|T| > threshold) for Student's t with ``dof`` degrees of freedom (Gaussian if inf)."""
     if not math.isfinite(dof):
         return math.erfc(threshold / math.sqrt(2.0))
@@ -96,9 +124,64 @@ def null_fraction(dof: int, threshold: float = Z_THRESHOLD) -> float:
     return float(2.0 * stdtr(dof, -threshold))
 
 
-def fraction_bound(p0: float, n: int) -> float:
-    """Largest |z|>3 fraction still called noise: 2·p0 plus the binomial 3σ of the count."""
-    return EXCESS_FACTOR * p0 + 3.0 * math.sqrt(p0 * (1.0 - p0) / max(n, 1))
+def mean_threshold(dof: int) -> float:
+    """|t_mean| beyond which the image means differ: max(3, the t quantile 1 − ALPHA_MEAN/2)."""
+    from scipy.special import stdtrit
+
+    return max(MEAN_THRESHOLD, float(stdtrit(dof, 1.0 - ALPHA_MEAN / 2)))
+
+
+def count_bound(noisy: int, p0: float) -> int:
+    """Largest count of |z| > 3 pixels still called noise: the 1 − ALPHA_COUNT quantile of
+    Binomial(noisy, p0)."""
+    from scipy.stats import binom
+
+    return int(binom.ppf(1.0 - ALPHA_COUNT, noisy, p0)) if noisy else 0
+
+
+def benjamini_hochberg(p: np.ndarray, q: float) -> np.ndarray:
+    """Discoveries (bool, shape of ``p``) of the Benjamini–Hochberg procedure at level q."""
+    flat = p.ravel()
+    order = np.argsort(flat, kind="stable")
+    ranked = flat[order]
+    below = ranked <= q * np.arange(1, flat.size + 1) / max(flat.size, 1)
+    out = np.zeros(flat.size, bool)
+    if below.any():
+        out[order[:int(np.nonzero(below)[0][-1]) + 1]] = True
+    return out.reshape(p.shape)
+
+
+def _neighbourhood(x: np.ndarray, reduce: Any) -> np.ndarray:
+    """``reduce`` over each pixel's 3×3 neighbourhood (edges replicated), axes 0 and 1."""
+    h, w = x.shape[:2]
+    pad = np.pad(x, ((1, 1), (1, 1)) + ((0, 0),) * (x.ndim - 2), mode="edge")
+    return reduce(np.stack([pad[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+                            for dy in (-1, 0, 1) for dx in (-1, 0, 1)]), axis=0)
+
+
+def pooled_se(se: np.ndarray) -> np.ndarray:
+    """Root mean square of the SEs over each pixel's 3×3 neighbourhood."""
+    return np.sqrt(_neighbourhood(se * se, np.mean))
+
+
+def dilate(mask: np.ndarray) -> np.ndarray:
+    """The pixels of ``mask`` (H, W) and their 8 neighbours."""
+    return _neighbourhood(mask, np.any)
+
+
+def edge_mask(image: np.ndarray) -> np.ndarray:
+    """Edge pixels (H, W) of an image: a step of more than EDGE_STEP × the image's 99th
+    percentile (any channel) to one of the four neighbours; both sides of a step count."""
+    x = np.asarray(image, np.float64)
+    scale = max(float(np.percentile(x, 99)), 1e-12)
+    dy = np.abs(np.diff(x, axis=0)).max(axis=2) > EDGE_STEP * scale
+    dx = np.abs(np.diff(x, axis=1)).max(axis=2) > EDGE_STEP * scale
+    out = np.zeros(x.shape[:2], bool)
+    out[1:] |= dy
+    out[:-1] |= dy
+    out[:, 1:] |= dx
+    out[:, :-1] |= dx
+    return out
 
 
 def _differences(a: Batches, b: Batches) -> np.ndarray:
@@ -110,104 +193,238 @@ def _differences(a: Batches, b: Batches) -> np.ndarray:
     return ai.astype(np.float64) - bi.astype(np.float64)
 
 
-def compare_batches(a: Batches, b: Batches) -> dict[str, Any]:
+def _ceil2(x: float) -> float:
+    """``x`` rounded up to two significant digits."""
+    if x <= 0 or not math.isfinite(x):
+        return x
+    e = math.floor(math.log10(x)) - 1
+    return math.ceil(x / 10.0**e - 1e-9) * 10.0**e
+
+
+def _pixel_tests(d: np.ndarray, z_lum: np.ndarray, noisy_lum: np.ndarray, p_pixel: np.ndarray,
+                 where: np.ndarray) -> dict[str, Any]:
+    """The three tests on the pixels in ``where`` (H, W)."""
+    k = d.shape[0]
+    n_px = int(where.sum())
+    means = d[:, where].mean(axis=1) if n_px else np.zeros(k)
+    mean = float(means.mean())
+    se_mean = float(means.std(ddof=1) / math.sqrt(k))
+    t_mean = (mean / se_mean if se_mean > 0
+              else 0.0 if mean == 0 else math.copysign(math.inf, mean))
+    threshold = mean_threshold(k - 1)
+    p0 = null_fraction(k - 1)
+    noisy = noisy_lum & where
+    n_noisy = int(noisy.sum())
+    count = int(np.count_nonzero(np.abs(z_lum[noisy]) > Z_THRESHOLD))
+    bound = count_bound(n_noisy, p0)
+    extremes = int(benjamini_hochberg(p_pixel[where], ALPHA_EXTREMES).sum()) if n_px else 0
+    return {"pixels": n_px, "mean_diff": mean, "se_mean": se_mean, "t_mean": t_mean,
+            "mean_threshold": threshold, "mean_ok": bool(abs(t_mean) <= threshold),
+            "noisy_pixels": n_noisy, "count_abs_z_gt_3": count, "expected_count": p0 * n_noisy,
+            "count_bound": bound, "count_ok": count <= bound,
+            "extreme_pixels": extremes, "extremes_ok": extremes == 0}
+
+
+def _tests_pass(t: dict[str, Any]) -> bool:
+    return t["mean_ok"] and t["count_ok"] and t["extremes_ok"]
+
+
+def _test_reasons(t: dict[str, Any], where: str) -> list[str]:
+    k_dof = "t with K - 1 dof"
+    return [
+        f"{where}: mean difference {t['mean_diff']:.4g} = {t['t_mean']:.3g} SE(mean) (SE "
+        f"{t['se_mean']:.3g}); " + ("within" if t["mean_ok"] else "beyond")
+        + f" ±{t['mean_threshold']:.3g} SE",
+        f"{where}: RGB-mean |z| > {Z_THRESHOLD:g} at {t['count_abs_z_gt_3']} of "
+        f"{t['noisy_pixels']} noisy pixels; null expectation {t['expected_count']:.3g} "
+        f"({k_dof}), bound {t['count_bound']} (binomial 0.99 quantile): "
+        + ("consistent with noise" if t["count_ok"] else "too many"),
+        f"{where}: {t['extreme_pixels']} pixels beyond noise at a false-discovery rate of "
+        f"{ALPHA_EXTREMES:g} (Benjamini-Hochberg over {t['pixels']} pixels)",
+    ]
+
+
+def _judge(stats: dict[str, Any], diff: np.ndarray, differing: np.ndarray, region: np.ndarray,
+           edges: np.ndarray, mean_b: float, residual_ok: bool) -> None:
+    """Effect sizes of the differing pixels and the localised/material verdict, into stats."""
+    n_px = differing.size
+    n = int(differing.sum())
+    mag = np.abs(diff).max(axis=2)
+    on_edges = int((differing & edges).sum())
+    effect = float(np.abs(diff[region]).mean(axis=1).sum() / n_px) if region.any() else 0.0
+    scale = max(abs(mean_b), 1e-30)
+    ys, xs = np.nonzero(differing)
+    share = on_edges / n if n else 0.0
+    stats["differing_pixels"] = {
+        "count": n, "fraction": n / n_px, "on_edges": on_edges, "edge_share": share,
+        "edge_fraction_of_image": float(edges.mean()),
+        "max_abs_diff": float(mag[differing].max()) if n else 0.0,
+        "mean_abs_diff": float(np.abs(diff[differing]).mean()) if n else 0.0,
+        "bbox_xywh": ([int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1),
+                       int(ys.max() - ys.min() + 1)] if n else None),
+        "centroid_xy": [float(xs.mean()), float(ys.mean())] if n else None,
+        "neighbourhood_pixels": int(region.sum()),
+        "image_effect": effect,
+        "relative_image_effect": effect / scale,
+    }
+    why = []
+    if not residual_ok:
+        why.append("beyond the differing pixels' neighbourhood the images still differ")
+    if n == 0:
+        why.append("no single pixel stands out: the difference is spread over the image")
+    if n > MAX_LOCAL_FRACTION * n_px:
+        why.append(f"{100 * n / n_px:.3g} % of the pixels differ (localised: at most "
+                   f"{100 * MAX_LOCAL_FRACTION:g} %)")
+    if n and share < MIN_EDGE_SHARE:
+        why.append(f"{100 * share:.3g} % of the differing pixels are edge pixels (localised: "
+                   f"at least {100 * MIN_EDGE_SHARE:g} %; edges are "
+                   f"{100 * edges.mean():.3g} % of the image)")
+    if effect > MATERIAL_EFFECT * scale:
+        why.append(f"image-level effect {effect:.3g} = {100 * effect / scale:.3g} % of the "
+                   f"image mean (material above {100 * MATERIAL_EFFECT:g} %)")
+    x = _ceil2(stats["differing_pixels"]["max_abs_diff"])
+    where = (f"{n} edge pixels" if on_edges == n else f"{n} pixels ({on_edges} on edges)")
+    stats["reasons"].append(
+        f"{n} differing pixels (false-discovery rate {FDR_MAP:g}), {on_edges} on edges; "
+        f"largest |diff| {stats['differing_pixels']['max_abs_diff']:.3g}; image-level "
+        f"effect {100 * effect / scale:.3g} % of the image mean")
+    if why:
+        stats.update(verdict=MATERIAL, difference=MATERIAL_KIND)
+        stats["reasons"] += why
+    else:
+        stats.update(verdict=f"differs by less than {x:.2g} at {where}", difference=LOCALISED,
+                     localised_bound=x)
+
+
+def _edge_reference(a: Batches, b: Batches) -> np.ndarray:
+    if not a.stochastic:
+        return a.mean
+    if not b.stochastic:
+        return b.mean
+    return 0.5 * (a.mean + b.mean)
+
+
+def compare_batches(a: Batches, b: Batches, edges: np.ndarray | None = None) -> dict[str, Any]:
     """Statistics of ``a − b`` and the verdict (see the module docstring).
 
+    Args:
+        a, b: the two renders.
+        edges: edge pixels (H, W) of a noise-free reference render (:func:`edge_mask`);
+            by default those of the deterministic side, or of the two means.
+
     Returns:
-        A JSON-ready dict; ``z`` and ``abs_diff`` images are returned under the
-        private keys ``_z`` and ``_abs_diff`` (arrays, not for JSON).
+        A JSON-ready dict with ``verdict`` (text), ``difference`` ("none", "localised" or
+        "material") and the effect sizes; images are returned under private keys
+        (``_z``, ``_abs_diff``, ``_diff``, ``_differing``, ``_edges``; not for JSON).
     """
     if a.images.shape[1:] != b.images.shape[1:]:
         raise ValueError(f"image shapes differ: {a.images.shape[1:]} vs {b.images.shape[1:]}")
+    if a.stochastic and b.stochastic and a.count != b.count:
+        raise ValueError(f"paired batches need equal counts, not {a.count} and {b.count}")
+    stochastic = a.stochastic or b.stochastic
+    if stochastic and max(a.count, b.count) < 2:
+        raise ValueError("a stochastic comparison needs at least 2 batches")
     d = _differences(a, b)
     k = d.shape[0]
     diff = d.mean(axis=0)
     absd = np.abs(diff)
-    n = int(diff.size)
     spp = max(a.spp, b.spp)
     floor = spp * EPS32 * np.maximum(np.abs(a.mean), np.abs(b.mean))
+    edges = edge_mask(_edge_reference(a, b)) if edges is None else np.asarray(edges, bool)
+    if edges.shape != diff.shape[:2]:
+        raise ValueError(f"edge mask shape {edges.shape} is not the images' {diff.shape[:2]}")
+    mean_b = float(b.mean.mean())
     out: dict[str, Any] = {
         "rmse": float(np.sqrt(np.mean(diff * diff))),
         "mean_diff": float(diff.mean()),
         "mean_abs_diff": float(absd.mean()),
         "max_abs_diff": float(absd.max()),
         "mean_a": float(a.mean.mean()),
-        "mean_b": float(b.mean.mean()),
-        "relative_mean_diff": float(diff.mean() / max(abs(b.mean.mean()), 1e-30)),
+        "mean_b": mean_b,
+        "relative_mean_diff": float(diff.mean() / max(abs(mean_b), 1e-30)),
         "batches": k,
         "spp": spp,
         "pixels": int(diff.shape[0] * diff.shape[1]),
         "se_floor": "spp * 2^-23 * max(|a|, |b|) per pixel-channel (float32 rounding)",
+        "kind": "stochastic" if stochastic else "deterministic",
+        "reasons": [],
+        "_abs_diff": absd, "_diff": diff, "_edges": edges,
     }
-    stochastic = a.stochastic or b.stochastic
-    out["kind"] = "stochastic" if stochastic else "deterministic"
-    if stochastic and not d.any():  # e.g. the two stock renders of a scene without glass
-        out.update({"se_mean": 0.0, "t_mean": 0.0, "fraction_noisy": 0.0,
-                    "fraction_abs_z_gt_3": 0.0, "expected_fraction_abs_z_gt_3": 0.0,
-                    "bound_fraction_abs_z_gt_3": 0.0, "verdict": IDENTICAL,
+    no_pixels = np.zeros(diff.shape[:2], bool)
+    if not d.any():  # e.g. the two stock renders of a scene without glass
+        out.update({"se_mean": 0.0, "t_mean": 0.0, "verdict": IDENTICAL, "difference": NONE,
                     "reasons": ["every batch difference is exactly zero"],
-                    "_z": np.zeros_like(diff), "_abs_diff": absd, "_diff": diff})
+                    "_z": np.zeros_like(diff) if stochastic else None,
+                    "_differing": no_pixels})
+        if stochastic:
+            out.update({"fraction_noisy": 0.0, "fraction_abs_z_gt_3": 0.0,
+                        "expected_fraction_abs_z_gt_3": 0.0, "bound_fraction_abs_z_gt_3": 0.0})
+        else:
+            out["fraction_beyond_rounding"] = 0.0
         return out
     if not stochastic:
-        within = absd <= floor
-        out.update({
-            "fraction_beyond_rounding": float(1.0 - within.mean()),
-            "verdict": IDENTICAL if within.all() else DIFFER,
-            "reasons": ["no noise: every difference is float32 rounding"] if within.all() else [
-                f"no noise: {100 * (1 - within.mean()):.3g} % of pixel-channels differ beyond "
-                f"float32 rounding; mean difference {diff.mean():.4g}, "
-                f"max |diff| {absd.max():.4g}"],
-            "_z": None,
-            "_abs_diff": absd,
-            "_diff": diff,
-        })
+        beyond = absd > floor
+        differing = beyond.any(axis=2)
+        out.update({"fraction_beyond_rounding": float(beyond.mean()), "_z": None,
+                    "_differing": differing})
+        if not differing.any():
+            out.update(verdict=IDENTICAL, difference=NONE,
+                       reasons=["no noise: every difference is float32 rounding"])
+            return out
+        out["reasons"].append(
+            f"no noise: {100 * beyond.mean():.3g} % of pixel-channels differ beyond float32 "
+            f"rounding; mean difference {diff.mean():.4g}, max |diff| {absd.max():.4g}")
+        _judge(out, diff, differing, differing, edges, mean_b, residual_ok=True)
         return out
-    if k < 2:
-        raise ValueError("a stochastic comparison needs at least 2 batches")
-    se = d.std(axis=0, ddof=1) / math.sqrt(k)
-    noisy = se > floor  # pixel-channels with measurable noise; the rest must match to rounding
-    se_eff = np.maximum(se, floor)
-    # floor > 0 wherever diff != 0 (diff != 0 implies max(|a|, |b|) > 0), so z is finite.
-    z = np.divide(diff, se_eff, out=np.zeros_like(diff), where=diff != 0)
-    frac = float(np.mean(np.abs(z) > Z_THRESHOLD))
-    p0 = null_fraction(k - 1)
-    n_noisy = int(noisy.sum())
-    expected = p0 * n_noisy / n
-    bound = fraction_bound(p0, n_noisy) * n_noisy / n
-    means = d.reshape(k, -1).mean(axis=1)
-    se_mean = float(means.std(ddof=1) / math.sqrt(k))
-    t_mean = float(diff.mean() / se_mean) if se_mean > 0 else (
-        0.0 if diff.mean() == 0 else math.copysign(math.inf, diff.mean()))
-    reasons = []
-    mean_ok = abs(t_mean) < MEAN_THRESHOLD
-    frac_ok = frac <= bound
-    reasons.append(
-        f"mean difference {diff.mean():.4g} = {t_mean:.3g} SE(mean) (SE {se_mean:.3g}); "
-        + ("within" if mean_ok else "beyond") + f" ±{MEAN_THRESHOLD:g} SE")
-    reasons.append(
-        f"|z| > {Z_THRESHOLD:g} in {100 * frac:.3g} % of pixel-channels; null expectation "
-        f"{100 * expected:.3g} % ({100 * p0:.3g} % of the {100 * n_noisy / n:.3g} % with noise, "
-        f"t with {k - 1} dof), bound {100 * bound:.3g} %: "
-        + ("consistent with noise" if frac_ok else "too many"))
+
+    # Per-pixel statistics: the RGB mean (index 0) and the three channels.
+    comp = np.concatenate([d.mean(axis=3, keepdims=True), d], axis=3)  # (K, H, W, 4)
+    comp_floor = np.concatenate([floor.mean(axis=2, keepdims=True), floor], axis=2)
+    c_mean = comp.mean(axis=0)
+    own = comp.std(axis=0, ddof=1) / math.sqrt(k)
+    se = np.maximum(own, pooled_se(own))
+    noisy = se > comp_floor
+    se_eff = np.maximum(se, comp_floor)
+    # floor > 0 wherever the mean difference is nonzero, so z is finite.
+    z = np.divide(c_mean, se_eff, out=np.zeros_like(c_mean), where=c_mean != 0)
+    from scipy.special import stdtr
+
+    p = np.where(noisy, 2.0 * stdtr(k - 1, -np.abs(z)),
+                 np.where(np.abs(z) > Z_THRESHOLD, 0.0, 1.0))
+    p_pixel = np.minimum(1.0, 4.0 * p.min(axis=2))
+    z_lum, noisy_lum = z[..., 0], noisy[..., 0]
+
+    every = np.ones(diff.shape[:2], bool)
+    whole = _pixel_tests(comp[..., 0], z_lum, noisy_lum, p_pixel, every)
+    n_px = whole["pixels"]
     out.update({
-        "se_mean": se_mean,
-        "t_mean": t_mean,
-        "median_pixel_se": float(np.median(se)),
-        "fraction_noisy": n_noisy / n,
-        "fraction_abs_z_gt_3": frac,
-        "fraction_abs_z_gt_3_noise_free": float(np.mean(np.abs(z[~noisy]) > Z_THRESHOLD))
-        if n_noisy < n else 0.0,
-        "null_fraction_per_noisy_pixel": p0,
-        "expected_fraction_abs_z_gt_3": expected,
-        "bound_fraction_abs_z_gt_3": bound,
-        "mean_abs_z": float(np.mean(np.abs(z))),
-        "max_abs_z": float(np.max(np.abs(z))),
-        "verdict": AGREE if (mean_ok and frac_ok) else DIFFER,
-        "reasons": reasons,
-        "_z": z,
-        "_abs_diff": absd,
-        "_diff": diff,
+        "se_mean": whole["se_mean"],
+        "t_mean": whole["t_mean"],
+        "mean_threshold": whole["mean_threshold"],
+        "median_pixel_se": float(np.median(own[..., 0])),
+        "fraction_noisy": whole["noisy_pixels"] / n_px,
+        "fraction_abs_z_gt_3": whole["count_abs_z_gt_3"] / n_px,
+        "null_fraction_per_noisy_pixel": null_fraction(k - 1),
+        "expected_fraction_abs_z_gt_3": whole["expected_count"] / n_px,
+        "bound_fraction_abs_z_gt_3": whole["count_bound"] / n_px,
+        "mean_abs_z": float(np.mean(np.abs(z_lum))),
+        "max_abs_z": float(np.max(np.abs(z[..., 1:]))),
+        "tests": whole,
+        "_z": z[..., 1:],
     })
+    out["reasons"] += _test_reasons(whole, "whole image")
+    if _tests_pass(whole):
+        out.update(verdict=AGREE, difference=NONE, _differing=np.zeros_like(every))
+        return out
+    differing = benjamini_hochberg(p_pixel, FDR_MAP)
+    region = dilate(differing)
+    residual = _pixel_tests(comp[..., 0], z_lum, noisy_lum, p_pixel, ~region)
+    out["residual_tests"] = residual
+    out["_differing"] = differing
+    if region.any():
+        out["reasons"] += _test_reasons(residual, "outside the differing pixels")
+    _judge(out, diff, differing, region, edges, mean_b,
+           residual_ok=_tests_pass(residual) and region.any())
     return out
 
 

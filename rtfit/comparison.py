@@ -82,9 +82,9 @@ from typing import Any
 
 import numpy as np
 
-from rtfit import _atomic
+from rtfit import _atomic, modes
 from rtfit import scene as sc
-from rtfit._compare_stats import AGREE, IDENTICAL, Batches, compare_batches, public
+from rtfit._compare_stats import NONE, Batches, compare_batches, edge_mask, public
 from rtfit.errors import CompareError, RtfitError
 
 ProgressCallback = Callable[[str, int, int], None]
@@ -99,7 +99,9 @@ LABELS = {
 LOCAL_TYPES = frozenset({"diffuse", "blinn_phong"})
 DEFAULT_SPP = 256
 DEFAULT_BATCHES = 16
-MIN_SAMPLES_PER_BATCH = 4
+MIN_SAMPLES_PER_BATCH = 4  # what the default number of batches leaves at least
+MIN_BATCH_SAMPLES = 2  # what any batch needs (a stratified course batch of 1 is no estimate)
+MAX_BATCHES = 1024
 _COURSE_SEED = 0
 _STOCK_SEED = 1_000_003  # disjoint from the course seeds
 
@@ -120,9 +122,12 @@ class CompareReport:
         explanations: every systematic difference, with what was measured.
         files: written files by role (empty when nothing was written).
         ok: every pair expected to agree did (the agreement tests passed).
-        surprises: pairs expected to agree that differ.
+        surprises: pairs expected to agree that differ materially.
         unresolved: pairs expected to differ whose difference is below the noise at
             this spp (not a failure: more samples would resolve it).
+        localised: pairs expected to agree that differ only at a few pixels, mostly
+            edge pixels, with an image-level effect below the material threshold (not a
+            failure; the report's differing-pixel maps show where).
     """
 
     scene: str
@@ -136,6 +141,7 @@ class CompareReport:
     ok: bool = True
     surprises: list[str] = field(default_factory=list)
     unresolved: list[str] = field(default_factory=list)
+    localised: list[str] = field(default_factory=list)
 
     def pair(self, a: str, b: str) -> dict[str, Any]:
         """The entry for pair (a, b) in either order; KeyError if it was not compared."""
@@ -229,7 +235,8 @@ class _Progress:
 
 
 def _course(scene: sc.Scene, *, fresnel: str, depth: int, spp: int, batches: int,
-            size: tuple[int, int], progress: _Progress, stage: str) -> tuple[Batches, float]:
+            size: tuple[int, int], progress: _Progress, stage: str,
+            ray_offset: str = "relative") -> tuple[Batches, float]:
     """Course renders: ``batches`` seeds × ``spp/batches`` stratified samples each."""
     from rtfit.rendering import Renderer
 
@@ -238,7 +245,7 @@ def _course(scene: sc.Scene, *, fresnel: str, depth: int, spp: int, batches: int
     renderer = None
     try:
         renderer = Renderer(scene, spp=per, fresnel=fresnel, branching="deterministic",
-                            max_depth=depth, size=size)
+                            max_depth=depth, size=size, ray_offset=ray_offset)
         images = []
         progress(stage, 0, batches)
         for k in range(batches):
@@ -247,7 +254,7 @@ def _course(scene: sc.Scene, *, fresnel: str, depth: int, spp: int, batches: int
             if k == 1 and np.array_equal(images[0], images[1]):
                 # Sample positions do not depend on the seed: one render is the whole estimate.
                 renderer = Renderer(scene, spp=spp, fresnel=fresnel, branching="deterministic",
-                                    max_depth=depth, size=size)
+                                    max_depth=depth, size=size, ray_offset=ray_offset)
                 image = np.array(renderer.render_tensor(seed=_COURSE_SEED), np.float32)
                 progress(stage, batches, batches)
                 return Batches(image[None], spp, False), time.perf_counter() - t0
@@ -257,12 +264,13 @@ def _course(scene: sc.Scene, *, fresnel: str, depth: int, spp: int, batches: int
     return Batches(np.stack(images), spp, True), time.perf_counter() - t0
 
 
-def _course_centres(scene: sc.Scene, *, fresnel: str, depth: int,
-                    size: tuple[int, int]) -> Batches:
+def _course_centres(scene: sc.Scene, *, fresnel: str, depth: int, size: tuple[int, int],
+                    ray_offset: str = "relative") -> Batches:
     """One course render through the pixel centres (1 spp, the course's own reference)."""
     from rtfit.rendering import render
 
-    image = render(scene, spp=1, fresnel=fresnel, max_depth=depth, size=size)
+    image = render(scene, spp=1, fresnel=fresnel, max_depth=depth, size=size,
+                   ray_offset=ray_offset)
     return Batches(np.asarray(image, np.float32)[None], 1, False)
 
 
@@ -282,6 +290,31 @@ def _load_stock(mi: Any, scene: sc.Scene, **options: Any) -> Any:
         raise CompareError(f"the stock plugins cannot express this scene: {msg}") from None
 
 
+def _render_stock(mi: Any, mi_scene: Any, seed: int) -> np.ndarray:
+    """``mi.render`` of a stock scene as a float32 array.
+
+    Mitsuba's sampling integrators take SIGINT for themselves while they render (they
+    wind down and log a coloured warning on standard output): the warning is held back
+    (log level Error during the render), and an interrupt Mitsuba caught is raised as
+    the KeyboardInterrupt it is.
+    """
+    logger = mi.logger()
+    level = logger.log_level()
+    logger.set_log_level(mi.LogLevel.Error)
+    try:
+        try:
+            image = np.array(mi.render(mi_scene, seed=seed), np.float32)
+        except RuntimeError:
+            if mi_scene.integrator().should_stop():
+                raise KeyboardInterrupt from None
+            raise
+    finally:
+        logger.set_log_level(level)
+    if mi_scene.integrator().should_stop():
+        raise KeyboardInterrupt
+    return image
+
+
 def _stock(scene: sc.Scene, *, dielectric: str, depth: int, mitsuba_depth: int, spp: int,
            batches: int, size: tuple[int, int], progress: _Progress, stage: str,
            seed0: int | None = None) -> tuple[Batches, float]:
@@ -298,7 +331,7 @@ def _stock(scene: sc.Scene, *, dielectric: str, depth: int, mitsuba_depth: int, 
         images = []
         progress(stage, 0, batches)
         for k in range(batches):
-            images.append(np.array(mi.render(mi_scene, seed=seed0 + k), np.float32))
+            images.append(_render_stock(mi, mi_scene, seed0 + k))
             progress(stage, k + 1, batches)
     finally:
         del mi_scene
@@ -310,7 +343,7 @@ def _stock(scene: sc.Scene, *, dielectric: str, depth: int, mitsuba_depth: int, 
 
 
 def _brief(stats: dict[str, Any]) -> dict[str, Any]:
-    keys = ("verdict", "mean_diff", "se_mean", "t_mean", "rmse", "max_abs_diff",
+    keys = ("verdict", "difference", "mean_diff", "se_mean", "t_mean", "rmse", "max_abs_diff",
             "fraction_abs_z_gt_3", "expected_fraction_abs_z_gt_3", "bound_fraction_abs_z_gt_3")
     return {k: stats[k] for k in keys if k in stats}
 
@@ -339,7 +372,7 @@ def _eta_squared_experiment(etas: list[float], spp: int, batches: int) -> dict[s
                                     "rfilter": {"type": "box"}},
                            "sampler": {"type": "independent", "sample_count": per}},
             })
-            m = np.array([np.array(mi.render(scene, seed=_STOCK_SEED + k), np.float64).mean()
+            m = np.array([_render_stock(mi, scene, _STOCK_SEED + k).mean(dtype=np.float64)
                           for k in range(batches)])
             means[kind] = (float(m.mean()), float(m.std(ddof=1) / np.sqrt(batches)))
             del scene
@@ -413,32 +446,60 @@ def _check_stock_expressible(scene: sc.Scene, *, depth: int, mdepth: int,
 # --- the comparison ---------------------------------------------------------------------------
 
 
+def _whole(name: str, value: Any, low: int, high: int | None = None) -> int:
+    """``value`` as an int in low..high, or a CompareError with one line."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low or (
+            high is not None and value > high):
+        span = f"{low}..{high}" if high is not None else f">= {low}"
+        raise CompareError(f"{name} must be an integer {span}, not {value!r}")
+    return int(value)
+
+
+def _settings(spp: Any, batches: Any) -> tuple[int, int]:
+    """Samples per pixel (a multiple of the batches) and batches, checked."""
+    spp = _whole("spp", spp, 2 * MIN_BATCH_SAMPLES)
+    if batches is None:
+        k = max(2, min(DEFAULT_BATCHES, spp // MIN_SAMPLES_PER_BATCH))
+    else:
+        k = _whole("batches", batches, 2, MAX_BATCHES)
+    if spp // k < MIN_BATCH_SAMPLES:
+        raise CompareError(f"spp {spp} with {k} batches leaves fewer than "
+                           f"{MIN_BATCH_SAMPLES} samples per batch: use spp >= "
+                           f"{k * MIN_BATCH_SAMPLES} or fewer batches")
+    return (spp // k) * k, k
+
+
 def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
             batches: int | None = None, max_depth: int | None = None,
             size: tuple[int, int] | None = None, out_dir: str | os.PathLike[str] | None = None,
             json_path: str | os.PathLike[str] | None = None, allow_no_glass: bool = False,
             experiments: bool = True, stock_scene: sc.Scene | str | os.PathLike[str] | None = None,
+            ray_offset: str = "relative",
             progress: ProgressCallback | None = None) -> CompareReport:
     """Render a scene with the course integrator and with Mitsuba's stock plugins, and compare.
 
     Args:
         scene: a Scene or the path of a .cfg file.
-        spp: samples per pixel of every render (course stratified, stock independent);
-            rounded down to a multiple of ``batches``.
-        batches: independent seeds per render for the noise estimate (default 16, fewer
-            when ``spp`` is small; at least 4 samples per batch).
+        spp: samples per pixel of every render (course stratified, stock independent),
+            at least 4; rounded down to a multiple of ``batches``.
+        batches: independent seeds per render for the noise estimate, 2..1024 (default
+            16, fewer when ``spp`` is small: at least 4 samples per batch); every batch
+            needs at least 2 samples.
         max_depth: the course depth D (default: the scene's); the stock side gets
             Mitsuba ``max_depth`` D + 1.
         size: ``(width, height)`` overriding the scene's image size.
-        out_dir: where to write renders (EXR), false-colour differences and the F(θ)
-            chart (PNG) and ``report.json``; nothing is written when None. The files
-            appear together at the end (``rtfit._atomic.outputs``): a failure or an
-            interrupt replaces none of them.
+        out_dir: where to write renders (EXR), false-colour differences, maps of the
+            differing pixels and the F(θ) chart (PNG) and ``report.json``; nothing is
+            written when None. The files appear together at the end
+            (``rtfit._atomic.outputs``): a failure or an interrupt replaces none of them.
         json_path: where to write the JSON report (default ``out_dir/report.json``).
         allow_no_glass: compare a scene without glass (the Fresnel pairs are then void).
         experiments: run the small experiments that quantify each systematic difference.
         stock_scene: render the stock side from this scene instead (same camera and
             objects), e.g. with a different η, to see the verdict fail.
+        ray_offset: where the course integrator starts secondary rays: ``"relative"``
+            (rtfit's rule) or ``"mitsuba"`` (stock Mitsuba's, which removes that
+            difference between the two sides; :mod:`rtfit.integrator`).
         progress: ``callback(stage, done, total)`` called as batches finish.
 
     Returns:
@@ -451,6 +512,8 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
     """
     from rtfit._compare_figures import fresnel_summary
 
+    spp, k = _settings(spp, batches)
+    modes.check("ray_offset", ray_offset, modes.RAY_OFFSETS, CompareError)
     scene = _load(scene)
     name = scene.filename or "<scene>"
     stock_side = scene if stock_scene is None else _load(stock_scene)
@@ -464,18 +527,14 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
             "empty; pass allow_no_glass=True (--allow-no-glass) to compare the integrators alone")
     if not scene.objects:
         raise CompareError(f"{name} has no objects to compare")
-    spp = int(spp)
-    k = int(batches) if batches is not None else min(DEFAULT_BATCHES,
-                                                      spp // MIN_SAMPLES_PER_BATCH)
-    if k < 2 or spp // k < 2:
-        raise CompareError(f"need at least 2 batches of at least 2 samples; spp {spp} with {k} "
-                           f"batches is too few (use spp >= {2 * MIN_SAMPLES_PER_BATCH})")
-    spp = (spp // k) * k
-    depth = scene.max_depth if max_depth is None else int(max_depth)
-    if not 0 <= depth <= 63:
-        raise CompareError(f"max_depth must be 0..63, not {depth}")
-    w, h = size if size is not None else (scene.image.width, scene.image.height)
-    size = (int(w), int(h))
+    depth = scene.max_depth if max_depth is None else _whole("max_depth", max_depth, 0, 63)
+    if size is None:
+        size = (scene.image.width, scene.image.height)
+    try:
+        w, h = size
+    except (TypeError, ValueError):
+        raise CompareError(f"size must be (width, height), not {size!r}") from None
+    size = (_whole("width", w, 1, 1 << 14), _whole("height", h, 1, 1 << 14))
     mdepth = depth + 1
     local = bool(types & LOCAL_TYPES)
     prog = _Progress(progress)
@@ -485,16 +544,21 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
     # --- the four renders, and the course's own pixel-centre images ---
     renders: dict[str, Batches] = {}
     seconds: dict[str, float] = {}
-    centres = {f"course_{f}": _course_centres(scene, fresnel=f, depth=depth, size=size)
+    centres = {f"course_{f}": _course_centres(scene, fresnel=f, depth=depth, size=size,
+                                              ray_offset=ray_offset)
                for f in ("schlick", "exact")}
     for fresnel in ("schlick", "exact"):
         key = f"course_{fresnel}"
         renders[key], seconds[key] = _course(scene, fresnel=fresnel, depth=depth, spp=spp,
-                                             batches=k, size=size, progress=prog, stage=key)
+                                             batches=k, size=size, progress=prog, stage=key,
+                                             ray_offset=ray_offset)
     for dielectric, key in (("stock", "stock_dielectric"), ("schlick", "stock_schlick")):
         renders[key], seconds[key] = _stock(stock_side, dielectric=dielectric, depth=depth,
                                             mitsuba_depth=mdepth, spp=spp, batches=k, size=size,
                                             progress=prog, stage=key)
+    # Edge pixels: steps in the noise-free pixel-centre render (silhouettes, checker edges,
+    # and what mirrors and glass show of them).
+    edges = edge_mask(centres["course_exact"].mean)
 
     # --- pairs ---
     integrator_expectation = "informational" if local else "agree"
@@ -515,24 +579,18 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
     for a, b, expected, label in pair_specs:
         deterministic = a.startswith("course") and b.startswith("course")
         st = compare_batches(*((centres[a], centres[b]) if deterministic
-                               else (renders[a], renders[b])))
+                               else (renders[a], renders[b])), edges=edges)
         raw[(a, b)] = st
         entry = {"a": a, "b": b, "label": label, "expected": expected, **public(st)}
         if deterministic:
             entry["images"] = "1-spp pixel-centre renders, the course's own reference images"
-            entry["pixel_integrated"] = _brief(compare_batches(renders[a], renders[b]))
+            entry["pixel_integrated"] = _brief(compare_batches(renders[a], renders[b],
+                                                               edges=edges))
         entry["as_expected"] = (None if expected == "informational" else
-                                (st["verdict"] in (AGREE, IDENTICAL)) == (expected == "agree"))
+                                st["difference"] != "material" if expected == "agree" else
+                                st["difference"] != NONE)
         pairs.append(entry)
-    a_half, b_half = renders["stock_dielectric"].halves()
-    calib = public(compare_batches(a_half, b_half))
-    calibration = {
-        "what": "stock_dielectric batches 1..K/2 against K/2+1..K: the same estimator, so "
-                "everything beyond the null expectation is the statistics' own excess",
-        **calib,
-        "excess_ratio": (calib["fraction_abs_z_gt_3"] / calib["expected_fraction_abs_z_gt_3"]
-                         if calib.get("expected_fraction_abs_z_gt_3") else None),
-    }
+    calibration = _noise_calibration(renders["stock_dielectric"], edges)
 
     # --- explanations ---
     pair_main = raw[("course_exact", "stock_dielectric")]
@@ -540,19 +598,24 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
                                  spp=spp, batches=k, size=size, local=local,
                                  experiments=experiments, pair_main=pair_main,
                                  pair_schlick=raw[("course_schlick", "course_exact")],
-                                 renders=renders, centres=centres, progress=prog)
+                                 renders=renders, centres=centres, progress=prog,
+                                 ray_offset=ray_offset)
 
     settings = {
         "size": list(size), "spp": spp, "batches": k, "samples_per_batch": spp // k,
         "course_max_depth": depth, "mitsuba_max_depth": mdepth, "mitsuba_rr_depth": mdepth + 1,
+        "ray_offset": ray_offset,
         "course": "course integrator, deterministic branching, spp stratified samples per "
-                  "pixel (jittered per seed), box filter",
+                  f"pixel (jittered per seed), box filter, ray_offset {ray_offset}",
         "stock": "Mitsuba path, independent sampler, box filter; dielectric int_ior = eta, "
                  "ext_ior = 1; mirrors as conductor (material none) x kr; emissive as black "
                  "diffuse + area emitter; background as constant emitter",
         "scene_kind": "local_illumination" if local else "specular_only",
         "glass_etas": etas,
         "stock_scene": None if stock_scene is None else (stock_side.filename or "<scene>"),
+        "edge_pixels": {"fraction": float(edges.mean()),
+                        "rule": "a step of more than 10 % of the 99th percentile to a "
+                                "4-neighbour in the course_exact pixel-centre render"},
     }
     render_info = {
         key: {"label": LABELS[key], "seconds": seconds[key], "mean": float(b.mean.mean()),
@@ -563,10 +626,12 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
                  for p in pairs if p["as_expected"] is False and p["expected"] == "agree"]
     unresolved = [f"{p['a']} vs {p['b']}: expected to differ, but {p['verdict']} at {spp} spp"
                   for p in pairs if p["as_expected"] is False and p["expected"] == "differ"]
+    localised = [f"{p['a']} vs {p['b']}: {p['verdict']}" for p in pairs
+                 if p["expected"] == "agree" and p["difference"] == "localised"]
     report = CompareReport(
         scene=name, settings=settings, renders=render_info, pairs=pairs,
         noise_calibration=calibration, fresnel=fresnel_summary(), explanations=explanations,
-        ok=not surprises, surprises=surprises, unresolved=unresolved)
+        ok=not surprises, surprises=surprises, unresolved=unresolved, localised=localised)
     with _atomic.outputs():  # every file appears when all are written, or none does
         if out_dir is not None:
             _write_outputs(report, pathlib.Path(out_dir), renders, centres, raw)
@@ -578,11 +643,25 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
     return report
 
 
+def _noise_calibration(stock: Batches, edges: np.ndarray) -> dict[str, Any]:
+    """The stock render's two halves compared with the same rule (at least 2 batches each)."""
+    what = ("stock_dielectric batches 1..K/2 against K/2+1..K: the same estimator, so any "
+            "difference found is a false alarm of the statistics")
+    if stock.count < 4:
+        return {"what": what, "verdict": None,
+                "note": f"not measured: {stock.count} batches make halves of fewer than 2"}
+    a_half, b_half = stock.halves()
+    calib = public(compare_batches(a_half, b_half, edges=edges))
+    return {"what": what, **calib,
+            "excess_ratio": (calib["fraction_abs_z_gt_3"] / calib["expected_fraction_abs_z_gt_3"]
+                             if calib.get("expected_fraction_abs_z_gt_3") else None)}
+
+
 def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], depth: int,
                   mdepth: int, spp: int, batches: int, size: tuple[int, int], local: bool,
                   experiments: bool, pair_main: dict[str, Any], pair_schlick: dict[str, Any],
                   renders: dict[str, Batches], centres: dict[str, Batches],
-                  progress: _Progress) -> list[dict[str, Any]]:
+                  progress: _Progress, ray_offset: str) -> list[dict[str, Any]]:
     from rtfit._compare_figures import fresnel_summary
 
     out: list[dict[str, Any]] = []
@@ -594,7 +673,7 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
 
     def course_e(s: sc.Scene, d: int, stage: str) -> Batches:
         return _course(s, fresnel="exact", depth=d, spp=espp, batches=k, size=esize,
-                       progress=progress, stage=stage)[0]
+                       progress=progress, stage=stage, ray_offset=ray_offset)[0]
 
     def stock_e(s: sc.Scene, d: int, m: int, stage: str, dielectric: str = "stock") -> Batches:
         return _stock(s, dielectric=dielectric, depth=d, mitsuba_depth=m, spp=espp, batches=k,
@@ -678,7 +757,8 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
     }
     if experiments and any(isinstance(m, sc.Emissive) for m in scene.materials):
         dark = _without_emission(scene)
-        c_dark = _course_centres(dark, fresnel="exact", depth=depth, size=esize).mean
+        c_dark = _course_centres(dark, fresnel="exact", depth=depth, size=esize,
+                                 ray_offset=ray_offset).mean
         s_dark = stock_e(_without_emission(stock_side), depth, mdepth,
                          "experiment: emitters off, Mitsuba").mean
         zero = np.all(c_dark == 0, axis=2)
@@ -708,7 +788,8 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
     })
 
     # Pixel integration.
-    st_c = compare_batches(centres["course_exact"], renders["stock_dielectric"])
+    st_c = compare_batches(centres["course_exact"], renders["stock_dielectric"],
+                           edges=pair_main["_edges"])
     out.append({
         "id": "pixel_integration",
         "title": "Both sides integrate over the pixel; a pixel-centre render would not match",
@@ -753,12 +834,18 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
 
 def _write_outputs(report: CompareReport, out: pathlib.Path, renders: dict[str, Batches],
                    centres: dict[str, Batches], raw: dict[tuple[str, str], dict[str, Any]]) -> None:
-    from rtfit._compare_figures import difference_figure, fresnel_chart, montage
+    from rtfit._compare_figures import (
+        difference_figure,
+        differing_pixels_figure,
+        fresnel_chart,
+        montage,
+    )
     from rtfit.imageio import write_image
 
     with _atomic.outputs() as group:
         group.directory(out)
-    files: dict[str, Any] = {"renders": {}, "standard_errors": {}, "differences": {}}
+    files: dict[str, Any] = {"renders": {}, "standard_errors": {}, "differences": {},
+                             "differing_pixels": {}}
     for key, b in renders.items():
         path = out / f"{key}.exr"
         write_image(path, b.mean.astype(np.float32))
@@ -782,6 +869,11 @@ def _write_outputs(report: CompareReport, out: pathlib.Path, renders: dict[str, 
         difference_figure(path, title, st["_abs_diff"], st["_z"], st["_diff"])
         entry["figure"] = path.name
         files["differences"][f"{a}__{b}"] = path.name
+        path = out / f"differing_{a}__{b}.png"
+        differing_pixels_figure(path, f"{a} vs {b}: {entry['verdict']}",
+                                centres["course_exact"].mean, st["_differing"], st["_edges"])
+        entry["differing_pixels_figure"] = path.name
+        files["differing_pixels"][f"{a}__{b}"] = path.name
     fresnel_chart(out / "fresnel.png")
     files["fresnel_chart"] = "fresnel.png"
     report.fresnel["chart"] = "fresnel.png"

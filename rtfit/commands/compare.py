@@ -5,9 +5,12 @@ stock ``dielectric``, stock ``path`` with ``course_schlick_dielectric``), writes
 the renders (EXR), false-colour difference and z-score images and the F(θ)
 chart (PNG) and ``report.json`` into ``--out`` (all of them together, when the
 comparison has finished: an interrupted one replaces nothing), and prints one
-line per compared pair with its verdict. Exit status 0 when every pair expected
-to agree does, 3 when one does not, 1 for bad input. A pair expected to differ
-whose difference is below the noise is marked "unresolved" (more samples).
+line per compared pair with its verdict and effect sizes. A verdict is "agree
+within noise", "differs by less than X at N edge pixels" (a small difference at a
+few pixels, mostly edges, which agree elsewhere) or "differs, materially". Exit
+status 0 when no pair expected to agree differs materially, 3 when one does, 1 for
+bad input. A pair expected to differ whose difference is below the noise is
+marked "unresolved" (more samples).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import pathlib
 import sys
 from typing import Any
 
+from rtfit import modes
 from rtfit.commands import _args
 
 MAX_DEPTH = 63  # the stock side gets D + 1, and Mitsuba's max_depth is at most 64 here
@@ -28,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Render a .cfg scene with the course integrator (Schlick and exact Fresnel) "
                     "and with Mitsuba's stock path tracer (stock dielectric and rtfit's Schlick "
                     "dielectric), and report where they agree and why they differ. Exit status "
-                    "0 when every pair expected to agree does, 3 when one does not.",
+                    "0 when no pair expected to agree differs materially, 3 when one does.",
     )
     p.add_argument("scene", metavar="SCENE.cfg", help="the scene file")
     p.add_argument("--spp", default=256, metavar="N", type=_args.integer(2, 1 << 20),
@@ -49,6 +53,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="compare a scene without glass (only the integrator pairs mean much)")
     p.add_argument("--no-experiments", action="store_true",
                    help="skip the small experiments that quantify each systematic difference")
+    p.add_argument("--ray-offset", default="relative", choices=modes.RAY_OFFSETS,
+                   help="where the course integrator starts secondary rays: rtfit's relative "
+                        "rule (default) or stock Mitsuba's, which removes that difference")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -96,21 +103,35 @@ def run(args: argparse.Namespace) -> int:
         report = compare(scene, spp=args.spp, batches=args.batches, max_depth=args.max_depth,
                          size=args.size, out_dir=out, json_path=args.json,
                          allow_no_glass=args.allow_no_glass,
-                         experiments=not args.no_experiments, progress=bars)
+                         experiments=not args.no_experiments, ray_offset=args.ray_offset,
+                         progress=bars)
     finally:
         bars.close()
     s = report.settings
     print(f"{report.scene}: {s['size'][0]}x{s['size'][1]}, {s['spp']} spp in {s['batches']} "
           f"batches, course depth {s['course_max_depth']} = Mitsuba max_depth "
-          f"{s['mitsuba_max_depth']}")
+          f"{s['mitsuba_max_depth']}, ray offset {s['ray_offset']}; edge pixels "
+          f"{100 * s['edge_pixels']['fraction']:.3g} % of the image")
     for p in report.pairs:
-        extra = (f", mean diff {p['mean_diff']:+.3g} ({p['t_mean']:+.2f} SE), |z|>3 "
-                 f"{100 * p['fraction_abs_z_gt_3']:.2f} % (bound "
-                 f"{100 * p['bound_fraction_abs_z_gt_3']:.2f} %)" if p["kind"] == "stochastic"
-                 else f", mean diff {p['mean_diff']:+.3g}, max |diff| {p['max_abs_diff']:.3g}")
         mark = {True: "ok", None: "info"}.get(
             p["as_expected"], "FAILED" if p["expected"] == "agree" else "unresolved")
-        print(f"  [{mark}] {p['a']} vs {p['b']}: {p['verdict']} (expected {p['expected']})"
-              f"; RMSE {p['rmse']:.3g}{extra}")
+        print(f"  [{mark}] {p['a']} vs {p['b']}: {p['verdict']} (expected {p['expected']})")
+        print(f"      {_effects(p)}")
     print(f"wrote {out}/ and {report.files.get('report')}")
     return 0 if report.ok else 3
+
+
+def _effects(p: dict[str, Any]) -> str:
+    """The effect sizes of one pair, on one line."""
+    if p["kind"] == "stochastic":
+        text = (f"mean diff {p['mean_diff']:+.3g} ({p['t_mean']:+.2f} SE, "
+                f"{100 * p['relative_mean_diff']:+.2g} % of the mean), RMSE {p['rmse']:.3g}")
+    else:
+        text = (f"mean diff {p['mean_diff']:+.3g}, max |diff| {p['max_abs_diff']:.3g}, "
+                f"RMSE {p['rmse']:.3g} (no noise)")
+    d = p.get("differing_pixels")
+    if d:
+        text += (f"; {d['count']} differing pixels ({100 * d['fraction']:.2g} %), "
+                 f"{100 * d['edge_share']:.0f} % on edges, largest |diff| {d['max_abs_diff']:.3g}, "
+                 f"image-level effect {100 * d['relative_image_effect']:.2g} % of the mean")
+    return text
