@@ -2,10 +2,8 @@
 
 The agreement on ``scenes/crosscheck.cfg`` is asserted from the report's own
 statistics, and the verdict is shown to fail when the stock side's glass has
-η + 0.05. The verdict rule is checked on constructed batches whose statistics
-are known exactly (a mean of t SE, a given number of |z| > 3 pixels), against
-the rule as the module documents it, with its null fraction computed here
-from the t density; and on synthetic batches with known noise.
+η + 0.05. The verdict rule itself is checked on constructed batches in
+``test_compare_verdict.py``.
 """
 
 from __future__ import annotations
@@ -15,6 +13,8 @@ import importlib
 import json
 import math
 import pathlib
+import signal
+import time
 
 import numpy as np
 import pytest
@@ -24,11 +24,9 @@ from rtfit import cli
 from rtfit import scene as sc
 from rtfit._compare_stats import (
     AGREE,
-    DIFFER,
     IDENTICAL,
-    Batches,
+    MATERIAL,
     compare_batches,
-    null_fraction,
 )
 from rtfit.errors import CompareError
 
@@ -92,7 +90,7 @@ def test_the_report_is_ok_exactly_when_the_expected_agreements_hold(crosscheck):
 def test_schlick_error_is_a_deterministic_difference(crosscheck):
     report, _, _ = crosscheck
     p = report.pair("course_schlick", "course_exact")
-    assert p["kind"] == "deterministic" and p["verdict"] == DIFFER and p["as_expected"]
+    assert p["kind"] == "deterministic" and p["verdict"] == MATERIAL and p["as_expected"]
     schlick = rtfit.render(CROSSCHECK, fresnel="schlick", size=SIZE)
     exact = rtfit.render(CROSSCHECK, fresnel="exact", size=SIZE)
     diff = np.abs(schlick.astype(np.float64) - exact)
@@ -100,7 +98,7 @@ def test_schlick_error_is_a_deterministic_difference(crosscheck):
     assert p["fraction_beyond_rounding"] == pytest.approx(np.mean(diff > 0), abs=0.02)
     # Schlick against exact Fresnel in the path tracer: a real difference there too.
     q = report.pair("stock_schlick", "stock_dielectric")
-    assert q["verdict"] == DIFFER and abs(q["t_mean"]) > 5
+    assert q["verdict"] == MATERIAL and abs(q["t_mean"]) > 5
 
 
 @pytest.mark.slow  # shares one ~15 s comparison at 96x72, 256 spp
@@ -117,13 +115,13 @@ def test_explanations_quantify_each_systematic_difference(crosscheck):
     report, _, _ = crosscheck
     counting = report.explanation("max_depth_counts_vertices")["measured"]
     assert counting["course_1_vs_mitsuba_2"]["verdict"] == AGREE
-    assert counting["course_1_vs_mitsuba_1"]["verdict"] == DIFFER
+    assert counting["course_1_vs_mitsuba_1"]["verdict"] == MATERIAL
     assert counting["course_1_vs_mitsuba_1"]["mean_diff"] > 0  # Mitsuba 1 misses a ray
-    assert counting["course_1_vs_mitsuba_3"]["verdict"] == DIFFER
+    assert counting["course_1_vs_mitsuba_3"]["verdict"] == MATERIAL
     assert counting["course_1_vs_mitsuba_3"]["mean_diff"] < 0  # Mitsuba 3 adds one
 
     cutoff = report.explanation("depth_cutoff_value")["measured"]
-    assert cutoff["with_scene_background"]["verdict"] == DIFFER
+    assert cutoff["with_scene_background"]["verdict"] == MATERIAL
     assert cutoff["with_scene_background"]["mean_diff"] > 0  # background for cut-off rays
     assert cutoff["with_black_background"]["verdict"] == AGREE
 
@@ -138,7 +136,7 @@ def test_explanations_quantify_each_systematic_difference(crosscheck):
     assert black["mean_stock_radiance_elsewhere"] > 0.01
 
     pix = report.explanation("pixel_integration")["measured"]
-    assert pix["pixel_centre_course_vs_stock"]["verdict"] == DIFFER
+    assert pix["pixel_centre_course_vs_stock"]["verdict"] == MATERIAL
     assert pix["pixel_integrated_course_vs_stock"]["verdict"] == AGREE
 
     errors = report.fresnel
@@ -161,8 +159,8 @@ def test_outputs_are_written_and_match_the_report(crosscheck):
     for name in report.files["standard_errors"].values():
         assert rtfit.read_image(out / name).min() >= 0
     pngs = [report.files["montage"], report.files["fresnel_chart"],
-            *report.files["differences"].values()]
-    assert len(pngs) == 2 + len(report.pairs)
+            *report.files["differences"].values(), *report.files["differing_pixels"].values()]
+    assert len(pngs) == 2 + 2 * len(report.pairs)
     for name in pngs:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary files
@@ -181,7 +179,7 @@ def test_verdict_fails_when_eta_differs_by_005(delta):
                            stock_scene=_eta_shifted(scene, delta))
     for a, b in (("course_exact", "stock_dielectric"), ("course_schlick", "stock_schlick")):
         p = report.pair(a, b)
-        assert p["verdict"] == DIFFER and p["as_expected"] is False
+        assert p["verdict"] == MATERIAL and p["as_expected"] is False
         assert p["fraction_abs_z_gt_3"] > 2 * p["bound_fraction_abs_z_gt_3"]
     assert not report.ok and len(report.surprises) == 2
 
@@ -199,160 +197,7 @@ def test_verdict_fails_for_a_depth_off_by_one():
                               batches=16, size=(48, 36), progress=cmp._Progress(None),
                               stage="stock")
         results[m] = compare_batches(course, stock)["verdict"]
-    assert results == {1: DIFFER, 2: AGREE}
-
-
-# --- the verdict on constructed statistics with known answers -------------------------------
-
-K = 16  # batches: t with 15 degrees of freedom
-SHAPE = (40, 50, 3)  # 6000 pixel-channels
-S_PIXEL, S_MEAN = 0.04, 0.004  # per-batch noise: pixel by pixel, and shared by the image
-
-
-def t_tail(dof: int, threshold: float = 3.0) -> float:
-    """P(|T| > threshold) for Student's t, by the trapezoid rule on its density: 2·10⁶
-    steps leave a relative error near 1e-8; the tail beyond 400 is below 1e-30."""
-    c = math.lgamma((dof + 1) / 2) - math.lgamma(dof / 2) - 0.5 * math.log(dof * math.pi)
-    t = np.linspace(threshold, 400.0, 2_000_001)
-    return float(2 * np.trapezoid(np.exp(c - (dof + 1) / 2 * np.log1p(t * t / dof)), t))
-
-
-def unit_noise(count: int, seed: int = 0) -> np.ndarray:
-    """``count`` mutually orthogonal batch sequences (K, count), each of mean 0 and sample
-    standard deviation 1 exactly."""
-    x = np.random.default_rng(seed).standard_normal((K, count))
-    q, _ = np.linalg.qr(x - x.mean(axis=0))  # centred columns span a zero-mean space
-    return q * math.sqrt(K - 1)
-
-
-def constructed(mu: np.ndarray) -> tuple[Batches, Batches]:
-    """A stochastic render whose batch differences from a deterministic one are
-    d_k = mu + S_PIXEL·sign·e_k + S_MEAN·f_k, with sign = ±1 in equal numbers.
-
-    Then the mean difference is mu per pixel (and mu.mean() for the image), every pixel's
-    SE is sqrt(S_PIXEL² + S_MEAN²)/√K, and the image mean's SE is S_MEAN/√K (the ±e terms
-    cancel in it): z and t_mean are known exactly.
-    """
-    e, f = unit_noise(2).T
-    sign = np.where(np.arange(mu.size) % 2 == 0, 1.0, -1.0).reshape(mu.shape)
-    d = mu + S_PIXEL * sign * e[:, None, None, None] + S_MEAN * f[:, None, None, None]
-    base = np.full(mu.shape, 0.5)
-    return Batches(base + d, 256, True), Batches(base[None], 256, False)
-
-
-PIXEL_SE = math.hypot(S_PIXEL, S_MEAN) / math.sqrt(K)
-MEAN_SE = S_MEAN / math.sqrt(K)
-
-
-@pytest.mark.parametrize("t, verdict", [(0.0, AGREE), (2.9, AGREE), (-2.9, AGREE),
-                                        (3.1, DIFFER), (-3.1, DIFFER), (8.0, DIFFER)])
-def test_the_mean_alone_decides_when_every_pixel_is_within_noise(t, verdict):
-    st = compare_batches(*constructed(np.full(SHAPE, t * MEAN_SE)))
-    assert st["t_mean"] == pytest.approx(t, abs=1e-9)
-    assert st["se_mean"] == pytest.approx(MEAN_SE, rel=1e-9)
-    assert st["median_pixel_se"] == pytest.approx(PIXEL_SE, rel=1e-9)
-    assert st["fraction_abs_z_gt_3"] == 0  # |z| = |t|·MEAN_SE/PIXEL_SE < 0.8 everywhere
-    assert st["verdict"] == verdict
-
-
-def test_the_null_fraction_is_the_t_tail():
-    p0 = t_tail(K - 1)
-    assert p0 == pytest.approx(0.0090, abs=5e-5)  # the module's "0.90 % for t with 15 dof"
-    assert null_fraction(K - 1) == pytest.approx(p0, rel=1e-7)  # t_tail's own error: 1e-8
-    assert null_fraction(math.inf) == pytest.approx(math.erfc(3 / math.sqrt(2)), rel=1e-12)
-
-
-def hot_pixels(count: int, z: float = 5.0) -> np.ndarray:
-    """mu that puts ``count`` pixel-channels at |z| = ``z`` (alternating signs) and the rest
-    at 0."""
-    mu = np.zeros(SHAPE).ravel()
-    mu[:count] = z * PIXEL_SE * np.where(np.arange(count) % 2 == 0, 1.0, -1.0)
-    return mu.reshape(SHAPE)
-
-
-def test_the_count_of_large_z_decides_at_the_documented_bound():
-    m = math.prod(SHAPE)
-    p0 = t_tail(K - 1)
-    bound = 2 * p0 * m + 3 * math.sqrt(m * p0 * (1 - p0))  # 129.6 of 6000
-    assert 0.1 < bound % 1 < 0.9  # not on an integer: the answer does not hinge on rounding
-    for count, verdict in [(0, AGREE), (60, AGREE), (int(bound), AGREE),
-                           (int(bound) + 1, DIFFER), (200, DIFFER)]:
-        st = compare_batches(*constructed(hot_pixels(count)))
-        assert st["fraction_abs_z_gt_3"] == count / m
-        assert abs(st["t_mean"]) < 0.05  # the signs alternate: the mean stays near 0
-        assert st["fraction_noisy"] == 1.0
-        assert st["expected_fraction_abs_z_gt_3"] == pytest.approx(p0, rel=1e-7)
-        assert st["bound_fraction_abs_z_gt_3"] == pytest.approx(bound / m, rel=1e-7)
-        assert st["verdict"] == verdict, count
-
-
-def test_pixels_without_noise_must_agree_to_float32_rounding():
-    """A pixel whose batches are identical has no noise to hide in: its difference counts
-    against the rounding floor spp·2⁻²³·max(|a|, |b|)."""
-    a, b = constructed(np.zeros(SHAPE))
-    floor = 256 * 2.0**-23 * 0.5
-    quiet = a.images.copy()
-    quiet[:, :10] = 0.5 + 0.5 * floor  # 1500 noise-free pixel-channels, within rounding
-    st = compare_batches(Batches(quiet, 256, True), b)
-    assert st["fraction_noisy"] == pytest.approx(0.75)
-    assert st["fraction_abs_z_gt_3"] == 0 and st["verdict"] == AGREE
-    quiet[:, :10] = 0.5 + 4 * floor  # beyond rounding: z = 4 on every one of them
-    st = compare_batches(Batches(quiet, 256, True), b)
-    assert st["fraction_abs_z_gt_3"] == pytest.approx(0.25)
-    assert st["verdict"] == DIFFER
-
-
-def test_batches_that_do_not_differ_at_all_are_identical():
-    a, _ = constructed(np.zeros(SHAPE))
-    st = compare_batches(a, a)
-    assert st["verdict"] == IDENTICAL and st["reasons"] == ["every batch difference is "
-                                                            "exactly zero"]
-
-
-# --- the statistics on synthetic batches ----------------------------------------------------
-
-
-def test_statistics_hold_their_false_alarm_rate_on_gaussian_noise():
-    rng = np.random.default_rng(12345)
-    k, shape = 16, (30, 40, 3)
-    truth = rng.uniform(0.2, 0.8, shape)
-    alarms, fracs = 0, []
-    for _ in range(100):
-        a = Batches(truth + rng.normal(0, 0.01, (k, *shape)), 256, True)
-        b = Batches(truth[None] + rng.normal(0, 0.02, (k, *shape)), 256, True)
-        st = compare_batches(a, b)
-        alarms += st["verdict"] != AGREE
-        fracs.append(st["fraction_abs_z_gt_3"])
-    assert alarms <= 5  # the mean test alone has a 0.9 % false-alarm rate at 15 dof
-    assert np.mean(fracs) == pytest.approx(null_fraction(k - 1), rel=0.15)
-
-
-def test_statistics_detect_a_small_systematic_shift():
-    rng = np.random.default_rng(7)
-    k, shape = 16, (30, 40, 3)
-    truth = rng.uniform(0.2, 0.8, shape)
-    noise = rng.normal(0, 0.02, (k, *shape))
-    st = compare_batches(Batches(truth[None], 256, False),
-                         Batches(truth + 0.002 + noise, 256, True))  # 0.4 SE per pixel
-    assert st["verdict"] == DIFFER and st["t_mean"] < -3
-    # A difference in a pixel without noise counts, however small against the others' SE.
-    exact = truth.copy()
-    exact[0, 0, 0] += 1e-3
-    det = Batches(exact[None], 256, False)
-    flat = Batches(np.repeat(truth[None], k, axis=0), 256, True)
-    st = compare_batches(det, flat)
-    assert st["verdict"] == DIFFER and st["fraction_abs_z_gt_3"] > 0
-
-
-def test_deterministic_pairs_have_no_noise_and_honour_rounding():
-    img = np.random.default_rng(1).uniform(0, 1, (8, 8, 3)).astype(np.float32)
-    a = Batches(img[None], 1, False)
-    assert compare_batches(a, a)["verdict"] == IDENTICAL
-    nudged = Batches(np.nextafter(img, np.float32(2))[None], 1, False)  # one ulp
-    assert compare_batches(a, nudged)["verdict"] == IDENTICAL
-    moved = Batches((img + 1e-4)[None], 1, False)
-    st = compare_batches(a, moved)
-    assert st["verdict"] == DIFFER and st["mean_diff"] == pytest.approx(-1e-4, rel=1e-3)
+    assert results == {1: MATERIAL, 2: AGREE}
 
 
 # --- bad input ------------------------------------------------------------------------------
@@ -379,8 +224,15 @@ def test_emitter_seen_from_behind_cannot_be_expressed():
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"spp": 1}, "at least 2 batches"),
-    ({"max_depth": 64}, "max_depth must be 0..63"),
+    ({"spp": 1}, r"spp must be an integer >= 4, not 1"),
+    ({"spp": 0}, r"spp must be an integer >= 4, not 0"),
+    ({"spp": 16, "batches": 16}, "spp 16 with 16 batches leaves fewer than 2 samples per "
+                                 "batch: use spp >= 32 or fewer batches"),
+    ({"batches": 1}, r"batches must be an integer 2..1024, not 1"),
+    ({"spp": 64.5}, r"spp must be an integer >= 4, not 64.5"),
+    ({"size": (0, 6)}, r"width must be an integer 1..16384, not 0"),
+    ({"ray_offset": "far"}, "ray_offset must be one of relative, mitsuba, not 'far'"),
+    ({"max_depth": 64}, "max_depth must be an integer 0..63, not 64"),
     ({"stock_scene": "other"}, "same camera"),
 ])
 def test_bad_settings_are_reported(kwargs, message):
@@ -389,7 +241,7 @@ def test_bad_settings_are_reported(kwargs, message):
         kwargs = {"stock_scene": dataclasses.replace(
             scene, camera=dataclasses.replace(scene.camera, fovy=30.0))}
     with pytest.raises(CompareError, match=message):
-        rtfit.compare(scene, size=(8, 6), **kwargs)
+        rtfit.compare(scene, **{"size": (8, 6), **kwargs})
 
 
 # --- the command line -----------------------------------------------------------------------
@@ -432,3 +284,68 @@ def test_cli_scene_without_glass_is_a_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 1 and err.startswith(f"{tmp_path / 'missing.cfg'}:1:1: cannot read the file")
     assert not (tmp_path / "x").exists()
+
+
+def test_cli_two_batches_compare_without_a_noise_calibration(tmp_path, capsys):
+    js = tmp_path / "r.json"
+    rc = cli.main(["compare", str(CROSSCHECK), "--spp", "64", "--size", "32x24", "--batches",
+                   "2", "--no-experiments", "--out", str(tmp_path / "cmp"), "--json", str(js)])
+    text = capsys.readouterr().out
+    assert rc == 0 and "64 spp in 2 batches" in text
+    data = json.loads(js.read_text(encoding="utf-8"))
+    assert data["settings"]["samples_per_batch"] == 32
+    assert data["noise_calibration"]["verdict"] is None
+    assert "2 batches make halves of fewer than 2" in data["noise_calibration"]["note"]
+    main = next(p for p in data["pairs"] if p["b"] == "stock_dielectric" and p["expected"]
+                == "agree")
+    assert main["mean_threshold"] == pytest.approx(63.657, abs=1e-3)  # t with 1 dof at 0.995
+
+
+def test_ray_offset_mitsuba_moves_only_the_course_side():
+    kw = {"spp": 16, "size": (32, 24), "experiments": False}
+    rel = rtfit.compare(CROSSCHECK, **kw)
+    mit = rtfit.compare(CROSSCHECK, ray_offset="mitsuba", **kw)
+    assert (rel.settings["ray_offset"], mit.settings["ray_offset"]) == ("relative", "mitsuba")
+    # Same seeds: the stock renders are the same, the course renders start their secondary
+    # rays elsewhere.
+    assert mit.renders["stock_dielectric"]["mean"] == rel.renders["stock_dielectric"]["mean"]
+    assert mit.renders["course_exact"]["mean"] != rel.renders["course_exact"]["mean"]
+    assert mit.ok and rel.ok
+
+
+def test_cli_prints_effect_sizes_and_ray_offset(tmp_path, capsys):
+    rc = cli.main(["compare", str(CROSSCHECK), "--spp", "16", "--size", "32x24",
+                   "--no-experiments", "--ray-offset", "mitsuba", "--out", str(tmp_path / "c")])
+    text = capsys.readouterr().out
+    assert rc == 0 and "ray offset mitsuba" in text
+    assert "[ok] course_schlick vs course_exact: differs, materially (expected differ)" in text
+    assert "differing pixels" in text and "% on edges" in text and "image-level effect" in text
+    assert (tmp_path / "c" / "differing_course_schlick__course_exact.png").exists()
+
+
+def test_ctrl_c_in_a_stock_render_is_one_line_on_stderr(tmp_path):
+    """Mitsuba's path tracer takes SIGINT for itself while it renders (and logs a coloured
+    warning on standard output); rtfit compare still ends as an interrupted command."""
+    from test_cli import Terminal, rtfit_argv
+
+    term = Terminal()
+    proc = term.spawn(rtfit_argv("compare", CROSSCHECK, "--size", "320x240", "--spp", "64",
+                                 "--batches", "2", "--no-experiments", "--out", tmp_path / "o"),
+                      cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 300
+        # The bar is drawn twice (created, then at 0 of 2 batches) before the first
+        # batch's render starts.
+        while term.read().count("stock_dielectric:") < 2:
+            assert proc.poll() is None and time.monotonic() < deadline, term.read()
+            time.sleep(0.002)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        lines, text = term.lines(), term.text
+        term.close()
+    assert (proc.returncode, out) == (130, "")
+    assert lines[-1] == "rtfit compare: interrupted" and "WARN" not in text
+    assert not (tmp_path / "o").exists()
