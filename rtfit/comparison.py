@@ -15,7 +15,16 @@ edge pixels are no excuse for a difference. Every render is made of ``K``
 independent batches (seeds), and each pair is judged from its batch
 differences: RMSE, mean and max absolute difference, per-pixel z-scores, the
 mean difference against its standard error, and a verdict that follows from
-those numbers (see :mod:`rtfit._compare_stats`).
+those numbers (see :mod:`rtfit._compare_stats`): "agree within noise", "differs
+by less than X at N edge pixels" (a small difference at a few pixels, mostly on
+silhouettes and other edges of the noise-free course render, with the images
+agreeing elsewhere) or "differs, materially". Only a material difference fails a
+pair expected to agree; every pair reports its effect sizes (mean difference,
+RMSE, the differing pixels: how many, where, how many on edges, their largest
+difference and their image-level effect). ``ray_offset="mitsuba"`` starts the
+course side's secondary rays where stock Mitsuba does. ``rtfit bench compare``
+measures the false-alarm rate over scenes whose optics agree, and the power
+where they do not (reference/bench/RESULTS.md).
 
 Depth: the course traces rays of depth k = 0..D (D = ``max_depth``) and returns
 the background for a ray cut off beyond D. Mitsuba's ``max_depth`` counts path
@@ -46,10 +55,8 @@ every systematic difference between the two sides:
 Measured on ``scenes/crosscheck.cfg`` (320×240, 256 spp in 16 batches, course
 D = 8 ↔ Mitsuba 9; llvm_ad_rgb on 2 CPU cores; about a minute in all):
 
-* (2) vs (3): mean difference +2.9e-6 (+0.12 SE), RMSE 0.0072, |z| > 3 in 0.25 %
-  of pixel-channels (null 0.20 %, bound 0.43 %): agree within noise. (1) vs (4):
-  −2.3e-5 (−0.98 SE), 0.26 %: agree. The noise calibration used 0.97 of its null
-  expectation.
+* (2) vs (3): mean difference +2.9e-6 (+0.12 SE), RMSE 0.0072: agree within noise.
+  (1) vs (4): −2.3e-5 (−0.98 SE): agree.
 * Depth counting, background 0, D = 1 (160×120, 128 spp): Mitsuba 2 agrees
   (+8.7e-5, +0.84 SE); Mitsuba 1 is +0.0073 (+71 SE) off, Mitsuba 3 −0.062 (−637 SE).
 * Cut-off value at D = 1 with the scene's background: +0.049 (+459 SE); none with

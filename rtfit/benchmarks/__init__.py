@@ -32,7 +32,7 @@ from rtfit import _atomic
 
 #: Every benchmark, in the order of RESULTS.md (charts 1–7, then issue-9 targets).
 NAMES = ("accuracy", "throughput", "reference", "depth", "fresnel", "fitting", "calibration",
-         "startup", "integrator")
+         "startup", "integrator", "compare")
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
