@@ -33,18 +33,25 @@ Three tests, each with false-alarm probability at most 1 % when the renders agre
   all pixels finds any pixel at all (under no difference, with probability ≤ 1 %).
 
 A pair that passes all three "agrees within noise". Otherwise the *differing
-pixels* are those Benjamini–Hochberg finds at a false-discovery rate of 5 %, and the
-pair is judged by its effect, against the reference's *edge pixels* (a step of
-more than 10 % of the image's 99th percentile to a 4-neighbour in a noise-free
-render: silhouettes, checker edges, their reflections and refractions):
+pixels* are those Benjamini–Hochberg finds at a false-discovery rate of 5 %, the
+three tests are run again on the pixels outside their 3×3 neighbourhood, and the
+pair is judged by its effect. The *image-level effect* is the sum of ``|d̄|`` over
+that neighbourhood per image pixel, plus the mean difference outside it where the
+mean test still finds one; *edge pixels* are those of a noise-free reference
+render with a step of more than 10 % of the image's 99th percentile to a
+4-neighbour (silhouettes, checker edges, their reflections and refractions).
+The pair "differs, materially" when any of these holds:
 
-* "differs by less than X at N edge pixels" (a localised, small difference) when
-  the three tests pass on every pixel outside the differing pixels' 3×3
-  neighbourhood, the differing pixels are at most 1 % of the image, at least half
-  of them are edge pixels, and the image-level effect (the sum of ``|d̄|`` over that
-  neighbourhood per image pixel) is at most 0.1 % of the image mean. X is the
-  largest ``|d̄|`` there, rounded up to two digits;
-* "differs, materially" otherwise.
+* outside the neighbourhood the tail count or the extremes test still fails
+  (with no differing pixels: the difference is spread over the image);
+* more than 1 % of the pixels differ, or fewer than half of them are edge pixels;
+* the image-level effect is more than 0.1 % of the image mean.
+
+Otherwise it "differs by less than X at N edge pixels" (X: the largest ``|d̄|``
+there, rounded up to two digits; "N pixels (M on edges)" when some are not), or,
+with no differing pixels, "differs by less than X % of the image mean" (a mean
+shift below the material threshold). Only a material difference fails a pair
+expected to agree.
 
 A deterministic pair has no noise: it is "identical" when every difference is
 within the rounding floor; otherwise its differing pixels are those beyond the
@@ -74,8 +81,9 @@ EDGE_STEP = 0.1  # an edge: a step to a 4-neighbour > EDGE_STEP x the 99th perce
 AGREE = "agree within noise"
 IDENTICAL = "identical"
 MATERIAL = "differs, materially"
-#: ``difference`` of a pair: none (agree or identical), localised or material.
-NONE, LOCALISED, MATERIAL_KIND = "none", "localised", "material"
+#: ``difference`` of a pair: none (agree or identical), localised (a few pixels), small (a
+#: mean shift below the material threshold) or material.
+NONE, LOCALISED, SMALL, MATERIAL_KIND = "none", "localised", "small", "material"
 
 
 @dataclass(frozen=True)
@@ -245,13 +253,21 @@ def _test_reasons(t: dict[str, Any], where: str) -> list[str]:
 
 
 def _judge(stats: dict[str, Any], diff: np.ndarray, differing: np.ndarray, region: np.ndarray,
-           edges: np.ndarray, mean_b: float, residual_ok: bool) -> None:
-    """Effect sizes of the differing pixels and the localised/material verdict, into stats."""
+           edges: np.ndarray, mean_b: float, residual: dict[str, Any] | None) -> None:
+    """Effect sizes of the differing pixels and the verdict, into ``stats``.
+
+    ``residual``: the three tests outside ``region`` (None for a deterministic pair,
+    which has no difference outside its differing pixels).
+    """
     n_px = differing.size
     n = int(differing.sum())
     mag = np.abs(diff).max(axis=2)
     on_edges = int((differing & edges).sum())
-    effect = float(np.abs(diff[region]).mean(axis=1).sum() / n_px) if region.any() else 0.0
+    local = float(np.abs(diff[region]).mean(axis=1).sum() / n_px) if region.any() else 0.0
+    shift = 0.0  # a mean difference left outside the region, as a share of the whole image
+    if residual is not None and not residual["mean_ok"]:
+        shift = abs(residual["mean_diff"]) * residual["pixels"] / n_px
+    effect = local + shift
     scale = max(abs(mean_b), 1e-30)
     ys, xs = np.nonzero(differing)
     share = on_edges / n if n else 0.0
@@ -264,14 +280,16 @@ def _judge(stats: dict[str, Any], diff: np.ndarray, differing: np.ndarray, regio
                        int(ys.max() - ys.min() + 1)] if n else None),
         "centroid_xy": [float(xs.mean()), float(ys.mean())] if n else None,
         "neighbourhood_pixels": int(region.sum()),
+        "local_effect": local,
+        "global_shift": shift,
         "image_effect": effect,
         "relative_image_effect": effect / scale,
     }
     why = []
-    if not residual_ok:
-        why.append("beyond the differing pixels' neighbourhood the images still differ")
-    if n == 0:
-        why.append("no single pixel stands out: the difference is spread over the image")
+    if residual is not None and not (residual["count_ok"] and residual["extremes_ok"]):
+        why.append("beyond the differing pixels' neighbourhood the images still differ pixel "
+                   "by pixel" if n else
+                   "no single pixel stands out: the difference is spread over the image")
     if n > MAX_LOCAL_FRACTION * n_px:
         why.append(f"{100 * n / n_px:.3g} % of the pixels differ (localised: at most "
                    f"{100 * MAX_LOCAL_FRACTION:g} %)")
@@ -282,18 +300,23 @@ def _judge(stats: dict[str, Any], diff: np.ndarray, differing: np.ndarray, regio
     if effect > MATERIAL_EFFECT * scale:
         why.append(f"image-level effect {effect:.3g} = {100 * effect / scale:.3g} % of the "
                    f"image mean (material above {100 * MATERIAL_EFFECT:g} %)")
-    x = _ceil2(stats["differing_pixels"]["max_abs_diff"])
-    where = (f"{n} edge pixels" if on_edges == n else f"{n} pixels ({on_edges} on edges)")
     stats["reasons"].append(
         f"{n} differing pixels (false-discovery rate {FDR_MAP:g}), {on_edges} on edges; "
         f"largest |diff| {stats['differing_pixels']['max_abs_diff']:.3g}; image-level "
-        f"effect {100 * effect / scale:.3g} % of the image mean")
+        f"effect {100 * effect / scale:.3g} % of the image mean"
+        + (f" (of which a mean shift elsewhere {100 * shift / scale:.3g} %)" if shift else ""))
     if why:
         stats.update(verdict=MATERIAL, difference=MATERIAL_KIND)
         stats["reasons"] += why
-    else:
+    elif n:
+        x = _ceil2(stats["differing_pixels"]["max_abs_diff"])
+        where = f"{n} edge pixels" if on_edges == n else f"{n} pixels ({on_edges} on edges)"
         stats.update(verdict=f"differs by less than {x:.2g} at {where}", difference=LOCALISED,
                      localised_bound=x)
+    else:
+        x = _ceil2(100 * shift / scale)
+        stats.update(verdict=f"differs by less than {x:.2g} % of the image mean",
+                     difference=SMALL, localised_bound=x)
 
 
 def _edge_reference(a: Batches, b: Batches) -> np.ndarray:
@@ -374,7 +397,7 @@ def compare_batches(a: Batches, b: Batches, edges: np.ndarray | None = None) -> 
         out["reasons"].append(
             f"no noise: {100 * beyond.mean():.3g} % of pixel-channels differ beyond float32 "
             f"rounding; mean difference {diff.mean():.4g}, max |diff| {absd.max():.4g}")
-        _judge(out, diff, differing, differing, edges, mean_b, residual_ok=True)
+        _judge(out, diff, differing, differing, edges, mean_b, residual=None)
         return out
 
     # Per-pixel statistics: the RGB mean (index 0) and the three channels.
@@ -423,8 +446,7 @@ def compare_batches(a: Batches, b: Batches, edges: np.ndarray | None = None) -> 
     out["_differing"] = differing
     if region.any():
         out["reasons"] += _test_reasons(residual, "outside the differing pixels")
-    _judge(out, diff, differing, region, edges, mean_b,
-           residual_ok=_tests_pass(residual) and region.any())
+    _judge(out, diff, differing, region, edges, mean_b, residual=residual)
     return out
 
 

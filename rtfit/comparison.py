@@ -128,13 +128,13 @@ class CompareReport:
         fresnel: largest Schlick − exact errors per η and side (chart data).
         explanations: every systematic difference, with what was measured.
         files: written files by role (empty when nothing was written).
-        ok: every pair expected to agree did (the agreement tests passed).
+        ok: no pair expected to agree differs materially (the agreement tests passed).
         surprises: pairs expected to agree that differ materially.
         unresolved: pairs expected to differ whose difference is below the noise at
             this spp (not a failure: more samples would resolve it).
         localised: pairs expected to agree that differ only at a few pixels, mostly
-            edge pixels, with an image-level effect below the material threshold (not a
-            failure; the report's differing-pixel maps show where).
+            edge pixels, or by a mean shift, with an image-level effect below the
+            material threshold (not a failure; the differing-pixel maps show where).
     """
 
     scene: str
@@ -634,7 +634,7 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
     unresolved = [f"{p['a']} vs {p['b']}: expected to differ, but {p['verdict']} at {spp} spp"
                   for p in pairs if p["as_expected"] is False and p["expected"] == "differ"]
     localised = [f"{p['a']} vs {p['b']}: {p['verdict']}" for p in pairs
-                 if p["expected"] == "agree" and p["difference"] == "localised"]
+                 if p["expected"] == "agree" and p["difference"] in ("localised", "small")]
     report = CompareReport(
         scene=name, settings=settings, renders=render_info, pairs=pairs,
         noise_calibration=calibration, fresnel=fresnel_summary(), explanations=explanations,

@@ -61,7 +61,7 @@ def unit_noise(count: int, seed: int = 0) -> np.ndarray:
     return q * math.sqrt(K - 1)
 
 
-def constructed(mu: np.ndarray) -> tuple[Batches, Batches]:
+def constructed(mu: np.ndarray, s_mean: float = S_MEAN) -> tuple[Batches, Batches]:
     """A stochastic render whose batch differences from a deterministic one are
     d_k = mu + S_PIXEL·sign·e_k + S_MEAN·f_k, sign = ±1 per pixel in a checkerboard.
 
@@ -72,7 +72,7 @@ def constructed(mu: np.ndarray) -> tuple[Batches, Batches]:
     e, f = unit_noise(2).T
     yy, xx = np.indices((H, W))
     sign = np.where((yy + xx) % 2 == 0, 1.0, -1.0)[..., None]
-    d = mu + S_PIXEL * sign * e[:, None, None, None] + S_MEAN * f[:, None, None, None]
+    d = mu + S_PIXEL * sign * e[:, None, None, None] + s_mean * f[:, None, None, None]
     base = np.full(mu.shape, BASE)
     return Batches(base + d, 256, True), Batches(base[None], 256, False)
 
@@ -111,9 +111,21 @@ def test_a_global_offset_is_material_when_the_image_mean_detects_it(t, verdict):
     assert st["median_pixel_se"] == pytest.approx(PIXEL_SE, rel=1e-9)
     assert st["fraction_abs_z_gt_3"] == 0  # |z| = |t|·MEAN_SE/PIXEL_SE < 0.8 everywhere
     assert st["verdict"] == verdict
-    if verdict == MATERIAL:  # no pixel stands out: the offset is everywhere
-        assert st["differing_pixels"]["count"] == 0
-        assert "the difference is spread over the image" in " ".join(st["reasons"])
+    if verdict == MATERIAL:  # no pixel stands out: the offset is everywhere, and large
+        d = st["differing_pixels"]
+        assert d["count"] == 0
+        assert d["relative_image_effect"] == pytest.approx(abs(t) * MEAN_SE / BASE, rel=1e-9)
+        assert d["relative_image_effect"] > 1e-3  # 3.1 SE = 0.31 % of the image mean
+        assert "image-level effect" in " ".join(st["reasons"])
+
+
+def test_a_significant_mean_shift_below_the_material_threshold_is_small():
+    s_mean = 1e-4  # SE(mean) 2.5e-5: 5 SE is 0.0125 % of the image mean
+    st = compare_batches(*constructed(np.full(SHAPE, 5 * s_mean / math.sqrt(K)), s_mean))
+    assert st["t_mean"] == pytest.approx(5.0, abs=1e-9)
+    assert st["difference"] == "small"
+    assert st["verdict"] == "differs by less than 0.013 % of the image mean"
+    assert st["differing_pixels"]["relative_image_effect"] == pytest.approx(1.25e-4, rel=1e-9)
 
 
 def test_the_count_of_large_z_decides_at_the_binomial_bound():

@@ -110,9 +110,9 @@ POWER_SCENES: dict[str, tuple[str, str, dict[str, Any], tuple[str, str]]] = {
     "schlick_grazing": ("Schlick against exact Fresnel: a dense glass ball filling the view",
                         _scene(GLASS, eta=2.0, eye="0 0.2 3.2"), {},
                         ("course_schlick", "stock_dielectric")),
-    "schlick_many_balls": ("Schlick against exact Fresnel: glass of eta 2.0 and 1.2, a mirror",
-                           AGREE_SCENES["three_balls"][1], {},
-                           ("course_schlick", "stock_dielectric")),
+    "schlick_close_glass": ("Schlick against exact Fresnel: an eta 1.5 ball filling the view",
+                            _scene(GLASS, eye="0 0.2 3.2"), {},
+                            ("course_schlick", "stock_dielectric")),
 }
 
 QUICK_AGREE = ("ball_eta_1.5", "glass_and_mirror")
@@ -254,6 +254,7 @@ def _summarise(agree: list[dict[str, Any]], power: list[dict[str, Any]]) -> dict
             "agree_pairs": len(pairs),
             "pairs_agree_within_noise": sum(p["difference"] == "none" for p in pairs),
             "pairs_localised": sum(p["difference"] == "localised" for p in pairs),
+            "pairs_small_shift": sum(p["difference"] == "small" for p in pairs),
             "pairs_material": sum(p["difference"] == "material" for p in pairs),
             "calibrations": len(calib),
             "calibration_false_alarms": sum(c["difference"] != "none" for c in calib),
@@ -282,7 +283,8 @@ def _summarise(agree: list[dict[str, Any]], power: list[dict[str, Any]]) -> dict
             }}
 
 
-_COLOURS = {"none": "tab:green", "localised": "tab:orange", "material": "tab:red"}
+_COLOURS = {"none": "tab:green", "localised": "tab:orange", "small": "tab:olive",
+            "material": "tab:red"}
 
 
 def chart(data: dict[str, Any], path: pathlib.Path) -> None:
@@ -304,6 +306,7 @@ def chart(data: dict[str, Any], path: pathlib.Path) -> None:
     for kind, colour in _COLOURS.items():
         a.bar([0], [0], color=colour, label={"none": "agree within noise",
                                              "localised": "differs locally",
+                                             "small": "small mean shift",
                                              "material": "differs, materially"}[kind])
     thr = data["thresholds"]["material_effect"]
     for r in data["power"]:
@@ -330,7 +333,8 @@ def summary(data: dict[str, Any]) -> str:
     w, h = st["size"]
     rows = [[off, v["scenes"], v["false_alarms"], v["false_alarm_rate"],
              v["course_scene_false_alarms"], v["pairs_agree_within_noise"], v["pairs_localised"],
-             v["pairs_material"], f"{v['calibration_false_alarms']} of {v['calibrations']}"]
+             v["pairs_small_shift"], v["pairs_material"],
+             f"{v['calibration_false_alarms']} of {v['calibrations']}"]
             for off, v in sorted(s["by_ray_offset"].items(),
                                  key=lambda item: RAY_OFFSETS.index(item[0]))]
     t = s["targets"]
@@ -362,7 +366,8 @@ def summary(data: dict[str, Any]) -> str:
         "judged by the same rule (any difference found is a false alarm of the statistics).",
         "",
         table(["ray offset", "scenes", "false alarms", "rate", "course scenes", "pairs agree",
-               "pairs localised", "pairs material", "calibration false alarms"], rows), "",
+               "pairs localised", "pairs small shift", "pairs material",
+               "calibration false alarms"], rows), "",
         table(["target", "measured", "target", "status"], targets), "",
         "Per scene (ray offset relative; course exact vs stock dielectric):", "",
         table(["scene", "kind", "verdict", "t_mean", "pixels with z beyond 3 / bound",

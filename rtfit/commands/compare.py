@@ -7,7 +7,9 @@ chart (PNG) and ``report.json`` into ``--out`` (all of them together, when the
 comparison has finished: an interrupted one replaces nothing), and prints one
 line per compared pair with its verdict and effect sizes. A verdict is "agree
 within noise", "differs by less than X at N edge pixels" (a small difference at a
-few pixels, mostly edges, which agree elsewhere) or "differs, materially". Exit
+few pixels, mostly edges, which agree elsewhere), "differs by less than X % of the
+image mean" (a mean shift below the material threshold) or "differs,
+materially". Exit
 status 0 when no pair expected to agree differs materially, 3 when one does, 1 for
 bad input. A pair expected to differ whose difference is below the noise is
 marked "unresolved" (more samples).
