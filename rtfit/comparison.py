@@ -703,7 +703,7 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
     cutoff: dict[str, Any] = {
         "id": "depth_cutoff_value",
         "title": "A cut-off ray gives the background in the course, nothing in Mitsuba",
-        "text": ("SPEC 2.1: a ray beyond the depth limit returns the background colour; "
+        "text": ("In the course, a ray beyond the depth limit returns the background colour; "
                  "Mitsuba ends the path with no contribution. The difference is background x "
                  "(throughput of the cut-off rays); it is large at a small depth, vanishes "
                  "when the background is black, and at the comparison depth it is bounded by "
@@ -787,7 +787,7 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
     out.append({
         "id": "one_sided_area_emitters",
         "title": "Mitsuba's area emitters shine from the front only",
-        "text": ("SPEC 2.5: emissive surfaces show their radiance from both sides; a Mitsuba "
+        "text": ("In the course, emissive surfaces show their radiance from both sides; a Mitsuba "
                  "area emitter is black from behind. A scene whose camera sees an emitter "
                  "from behind is refused; one seen from behind only through a mirror or glass "
                  "would show as a difference there."),

@@ -169,6 +169,33 @@ def test_outputs_are_written_and_match_the_report(crosscheck):
     assert stock[0][1] == 0 and stock[-1][1] == stock[-1][2] == report.settings["batches"]
 
 
+GLASS_BALL = """image 200 150
+camera eye 0.4 0.8 5 lookat 0 0 0 up 0 1 0 fovy 38
+background 0.3 0.5 0.7
+max_depth 8
+material backdrop emissive radiance 0.95 0.9 0.8 radiance2 0.15 0.1 0.4 check_size 0.6
+material glass specular_refraction eta 1.5
+quad corner -5 -3.5 -2.5 edge1 10 0 0 edge2 0 7 0 material backdrop
+sphere center 0 0 0 radius 1.2 material glass
+"""
+
+
+@pytest.mark.slow  # about 15 s: 200x150 at 64 spp
+def test_an_unseen_glass_ball_at_64_spp_is_no_false_alarm():
+    """At 4 samples per batch, a path tracer's pixel misses a reflection chosen with
+    probability F in all its samples now and then; its own SE then says nothing. The
+    pooled SE keeps that from reading as a difference (the per-pixel-channel count of
+    |z| > 3 against a fixed bound called this scene different)."""
+    scene = rtfit.parse_cfg(GLASS_BALL, "ball.cfg")
+    report = rtfit.compare(scene, spp=64, batches=16, experiments=False)
+    assert report.ok and not report.surprises
+    for a, b in (("course_exact", "stock_dielectric"), ("course_schlick", "stock_schlick")):
+        p = report.pair(a, b)
+        assert p["difference"] != "material", p["reasons"]
+        assert p["tests"]["count_abs_z_gt_3"] <= p["tests"]["count_bound"]
+    assert report.noise_calibration["verdict"] == AGREE
+
+
 # --- the verdict must fail when it should ---------------------------------------------------
 
 
@@ -265,6 +292,10 @@ def test_cli_writes_the_report_and_prints_verdicts(tmp_path, capsys):
     (["--spp", "many"], "argument --spp: must be an integer 2..1048576"),
     (["--size", "0x3"], "argument --size: must be WxH"),
     (["--max-depth", "99"], "argument --max-depth: must be an integer 0..63"),
+    (["--spp", "8", "--batches", "16"], "spp 8 with 16 batches leaves fewer than 2 samples "
+                                        "per batch: use spp >= 32 or fewer batches"),
+    (["--spp", "2"], "spp must be an integer >= 4, not 2"),
+    (["--ray-offset", "far"], "argument --ray-offset: invalid choice: 'far'"),
 ])
 def test_cli_bad_options_are_one_line_errors(argv, message, capsys, tmp_path):
     rc = cli.main(["compare", str(CROSSCHECK), "--out", str(tmp_path / "x"), *argv])
