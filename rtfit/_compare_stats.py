@@ -44,7 +44,8 @@ The pair "differs, materially" when any of these holds:
 
 * outside the neighbourhood the tail count or the extremes test still fails
   (with no differing pixels: the difference is spread over the image);
-* more than 1 % of the pixels differ, or fewer than half of them are edge pixels;
+* more than 1 % of the pixels differ, or fewer than half of them are edge pixels,
+  or no larger a share of them than of the whole image;
 * the image-level effect is more than 0.1 % of the image mean.
 
 Otherwise it "differs by less than X at N edge pixels" (X: the largest ``|d̄|``
@@ -293,10 +294,11 @@ def _judge(stats: dict[str, Any], diff: np.ndarray, differing: np.ndarray, regio
     if n > MAX_LOCAL_FRACTION * n_px:
         why.append(f"{100 * n / n_px:.3g} % of the pixels differ (localised: at most "
                    f"{100 * MAX_LOCAL_FRACTION:g} %)")
-    if n and share < MIN_EDGE_SHARE:
+    base = float(edges.mean())
+    if n and (share < MIN_EDGE_SHARE or share <= base):
         why.append(f"{100 * share:.3g} % of the differing pixels are edge pixels (localised: "
-                   f"at least {100 * MIN_EDGE_SHARE:g} %; edges are "
-                   f"{100 * edges.mean():.3g} % of the image)")
+                   f"at least {100 * MIN_EDGE_SHARE:g} %, and more than the "
+                   f"{100 * base:.3g} % of the image that are edge pixels)")
     if effect > MATERIAL_EFFECT * scale:
         why.append(f"image-level effect {effect:.3g} = {100 * effect / scale:.3g} % of the "
                    f"image mean (material above {100 * MATERIAL_EFFECT:g} %)")
@@ -310,7 +312,8 @@ def _judge(stats: dict[str, Any], diff: np.ndarray, differing: np.ndarray, regio
         stats["reasons"] += why
     elif n:
         x = _ceil2(stats["differing_pixels"]["max_abs_diff"])
-        where = f"{n} edge pixels" if on_edges == n else f"{n} pixels ({on_edges} on edges)"
+        px = "pixel" if n == 1 else "pixels"
+        where = f"{n} edge {px}" if on_edges == n else f"{n} {px} ({on_edges} on edges)"
         stats.update(verdict=f"differs by less than {x:.2g} at {where}", difference=LOCALISED,
                      localised_bound=x)
     else:

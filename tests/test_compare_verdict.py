@@ -265,8 +265,11 @@ def test_a_small_systematic_shift_is_found():
     exact[0, 0, 0] += 1e-3
     det = Batches(exact[None], 256, False)
     flat = Batches(np.repeat(truth[None], K, axis=0), 256, True)
-    st = compare_batches(det, flat)
+    corner = np.zeros(shape[:2], bool)
+    corner[0, 0] = True  # that pixel is an edge pixel, as few others are
+    st = compare_batches(det, flat, edges=corner)
     assert st["differing_pixels"]["count"] == 1 and st["difference"] == "localised"
+    assert st["verdict"] == "differs by less than 0.001 at 1 edge pixel"
 
 
 def test_deterministic_pairs_have_no_noise_and_honour_rounding():
