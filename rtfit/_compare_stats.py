@@ -18,8 +18,8 @@ noise (a directly seen emitter, the background): there any ``|d̄|`` beyond 3 fl
 is a real difference. ``z = d̄ / SE``; with Gaussian batch means and no difference,
 the own-SE ``z`` follows Student's t with ``K − 1`` degrees of freedom.
 
-Three tests, each with false-alarm probability at most 1 % when the renders agree
-(so at most 3 % together), decide whether the pair differs:
+Four tests, each with false-alarm probability at most 1 % when the renders agree
+(so at most 4 % together), decide whether the pair differs:
 
 * image mean: ``m_k = mean_pixels d_k``; ``|t_mean| = |mean_k m_k| / (sd_k(m_k)/√K)``
   beyond ``max(3, t_{K−1} quantile 0.995)`` (the mean of thousands of pixels is
@@ -30,29 +30,36 @@ Three tests, each with false-alarm probability at most 1 % when the renders agre
   pixel);
 * extremes: per pixel, the smallest of the four two-sided t p-values (RGB mean and
   the three channels) times 4 (Bonferroni over them); Benjamini–Hochberg at 1 % over
-  all pixels finds any pixel at all (under no difference, with probability ≤ 1 %).
+  all pixels finds any pixel at all (under no difference, with probability ≤ 1 %);
+* edge tail count: the tail count on the edge pixels alone (defined below), where
+  a moved silhouette or a refracted edge shows first.
 
-A pair that passes all three "agrees within noise". Otherwise the *differing
-pixels* are those Benjamini–Hochberg finds at a false-discovery rate of 5 %, the
-three tests are run again on the pixels outside their 3×3 neighbourhood, and the
-pair is judged by its effect. The *image-level effect* is the sum of ``|d̄|`` over
-that neighbourhood per image pixel, plus the mean difference outside it where the
-mean test still finds one; *edge pixels* are those of a noise-free reference
-render with a step of more than 10 % of the image's 99th percentile to a
-4-neighbour (silhouettes, checker edges, their reflections and refractions).
-The pair "differs, materially" when any of these holds:
+A pair that passes all four "agrees within noise". Otherwise it is judged by
+where it differs and by how much. *Edge pixels* are those of a noise-free
+reference render with a step of more than 10 % of the image's 99th percentile to
+a 4-neighbour (silhouettes, checker edges, their reflections and refractions).
+The *differing pixels* are those Benjamini–Hochberg finds one by one at a
+false-discovery rate of 5 %, plus, where the other edge pixels fail a tail count
+of their own, as many edge pixels as their count of ``|z| > 3`` exceeds its null
+expectation (a silhouette moved by a fraction of a pixel shows so). The
+*image-level effect* is the sum of ``|d̄|`` (mean over RGB) over the differing
+pixels (the weak edge pixels' in that share) per image pixel, plus the mean
+difference outside the differing pixels' 3×3 neighbourhood where the mean test
+still finds one there. The pair "differs, materially" when
+any of these holds:
 
-* outside the neighbourhood the tail count or the extremes test still fails
-  (with no differing pixels: the difference is spread over the image);
+* away from the edges and the differing pixels' neighbourhood, the tail count
+  or the extremes test still fails (with no differing pixels: the difference is
+  spread over the image);
 * more than 1 % of the pixels differ, or fewer than half of them are edge pixels,
   or no larger a share of them than of the whole image;
 * the image-level effect is more than 0.1 % of the image mean.
 
 Otherwise it "differs by less than X at N edge pixels" (X: the largest ``|d̄|``
-there, rounded up to two digits; "N pixels (M on edges)" when some are not), or,
-with no differing pixels, "differs by less than X % of the image mean" (a mean
-shift below the material threshold). Only a material difference fails a pair
-expected to agree.
+among them, rounded up to two digits; "N pixels (M on edges)" when some are not),
+or, with no differing pixels, "differs by less than X % of the image mean" (a
+mean shift below the material threshold). Only a material difference fails a
+pair expected to agree.
 
 A deterministic pair has no noise: it is "identical" when every difference is
 within the rounding floor; otherwise its differing pixels are those beyond the
@@ -253,34 +260,45 @@ def _test_reasons(t: dict[str, Any], where: str) -> list[str]:
     ]
 
 
-def _judge(stats: dict[str, Any], diff: np.ndarray, differing: np.ndarray, region: np.ndarray,
-           edges: np.ndarray, mean_b: float, residual: dict[str, Any] | None) -> None:
+def _judge(stats: dict[str, Any], diff: np.ndarray, differing: np.ndarray, weak: np.ndarray,
+           excess: float, edges: np.ndarray, mean_b: float,
+           residual: dict[str, Any] | None, outside: dict[str, Any] | None = None) -> None:
     """Effect sizes of the differing pixels and the verdict, into ``stats``.
 
-    ``residual``: the three tests outside ``region`` (None for a deterministic pair,
-    which has no difference outside its differing pixels).
+    ``weak``: edge pixels with |z| > 3 where the edges' tail count failed, of which
+    ``excess`` more than the null expects; ``residual``: the three tests away from the
+    edges and the differing pixels' neighbourhood, ``outside``: outside that
+    neighbourhood (None for a deterministic pair, which has no difference outside
+    its differing pixels).
     """
     n_px = differing.size
-    n = int(differing.sum())
+    n_strong = int(differing.sum())
+    n_weak = round(excess)
+    n = n_strong + n_weak
     mag = np.abs(diff).max(axis=2)
-    on_edges = int((differing & edges).sum())
-    local = float(np.abs(diff[region]).mean(axis=1).sum() / n_px) if region.any() else 0.0
-    shift = 0.0  # a mean difference left outside the region, as a share of the whole image
-    if residual is not None and not residual["mean_ok"]:
-        shift = abs(residual["mean_diff"]) * residual["pixels"] / n_px
+    on_edges = int((differing & edges).sum()) + n_weak
+    local = float(np.abs(diff[differing]).mean(axis=1).sum()) / n_px if n_strong else 0.0
+    if weak.any():  # the share of the weak pixels beyond noise
+        local += float(np.abs(diff[weak]).mean(axis=1).sum()) * excess / int(weak.sum()) / n_px
+    shift = 0.0  # a mean difference left outside, as a share of the whole image
+    if outside is not None and not outside["mean_ok"]:
+        shift = abs(outside["mean_diff"]) * outside["pixels"] / n_px
     effect = local + shift
+    shown = differing | weak
     scale = max(abs(mean_b), 1e-30)
-    ys, xs = np.nonzero(differing)
+    ys, xs = np.nonzero(shown)
     share = on_edges / n if n else 0.0
     stats["differing_pixels"] = {
         "count": n, "fraction": n / n_px, "on_edges": on_edges, "edge_share": share,
         "edge_fraction_of_image": float(edges.mean()),
-        "max_abs_diff": float(mag[differing].max()) if n else 0.0,
-        "mean_abs_diff": float(np.abs(diff[differing]).mean()) if n else 0.0,
+        "beyond_noise_one_by_one": n_strong,
+        "edge_pixels_beyond_noise_together": n_weak,
+        "edge_pixels_with_abs_z_gt_3": int(weak.sum()),
+        "max_abs_diff": float(mag[shown].max()) if shown.any() else 0.0,
+        "mean_abs_diff": float(np.abs(diff[shown]).mean()) if shown.any() else 0.0,
         "bbox_xywh": ([int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1),
-                       int(ys.max() - ys.min() + 1)] if n else None),
-        "centroid_xy": [float(xs.mean()), float(ys.mean())] if n else None,
-        "neighbourhood_pixels": int(region.sum()),
+                       int(ys.max() - ys.min() + 1)] if shown.any() else None),
+        "centroid_xy": [float(xs.mean()), float(ys.mean())] if shown.any() else None,
         "local_effect": local,
         "global_shift": shift,
         "image_effect": effect,
@@ -288,8 +306,8 @@ def _judge(stats: dict[str, Any], diff: np.ndarray, differing: np.ndarray, regio
     }
     why = []
     if residual is not None and not (residual["count_ok"] and residual["extremes_ok"]):
-        why.append("beyond the differing pixels' neighbourhood the images still differ pixel "
-                   "by pixel" if n else
+        why.append("away from the edges and the differing pixels the images still differ "
+                   "pixel by pixel" if n else
                    "no single pixel stands out: the difference is spread over the image")
     if n > MAX_LOCAL_FRACTION * n_px:
         why.append(f"{100 * n / n_px:.3g} % of the pixels differ (localised: at most "
@@ -303,7 +321,9 @@ def _judge(stats: dict[str, Any], diff: np.ndarray, differing: np.ndarray, regio
         why.append(f"image-level effect {effect:.3g} = {100 * effect / scale:.3g} % of the "
                    f"image mean (material above {100 * MATERIAL_EFFECT:g} %)")
     stats["reasons"].append(
-        f"{n} differing pixels (false-discovery rate {FDR_MAP:g}), {on_edges} on edges; "
+        f"{n} differing pixels ({n_strong} one by one at a false-discovery rate of "
+        f"{FDR_MAP:g}, {n_weak} more edge pixels than noise puts beyond |z| = 3), "
+        f"{on_edges} on edges; "
         f"largest |diff| {stats['differing_pixels']['max_abs_diff']:.3g}; image-level "
         f"effect {100 * effect / scale:.3g} % of the image mean"
         + (f" (of which a mean shift elsewhere {100 * shift / scale:.3g} %)" if shift else ""))
@@ -400,7 +420,8 @@ def compare_batches(a: Batches, b: Batches, edges: np.ndarray | None = None) -> 
         out["reasons"].append(
             f"no noise: {100 * beyond.mean():.3g} % of pixel-channels differ beyond float32 "
             f"rounding; mean difference {diff.mean():.4g}, max |diff| {absd.max():.4g}")
-        _judge(out, diff, differing, differing, edges, mean_b, residual=None)
+        _judge(out, diff, differing, np.zeros_like(differing), 0.0, edges, mean_b,
+               residual=None)
         return out
 
     # Per-pixel statistics: the RGB mean (index 0) and the three channels.
@@ -439,17 +460,34 @@ def compare_batches(a: Batches, b: Batches, edges: np.ndarray | None = None) -> 
         "_z": z[..., 1:],
     })
     out["reasons"] += _test_reasons(whole, "whole image")
-    if _tests_pass(whole):
+    on_edges = _pixel_tests(comp[..., 0], z_lum, noisy_lum, p_pixel, edges)
+    out["edge_count"] = {k: on_edges[k] for k in ("noisy_pixels", "count_abs_z_gt_3",
+                                                  "expected_count", "count_bound", "count_ok")}
+    out["reasons"] += _test_reasons(on_edges, "edge pixels")[1:2]
+    if _tests_pass(whole) and on_edges["count_ok"]:
         out.update(verdict=AGREE, difference=NONE, _differing=np.zeros_like(every))
         return out
     differing = benjamini_hochberg(p_pixel, FDR_MAP)
     region = dilate(differing)
-    residual = _pixel_tests(comp[..., 0], z_lum, noisy_lum, p_pixel, ~region)
-    out["residual_tests"] = residual
-    out["_differing"] = differing
-    if region.any():
-        out["reasons"] += _test_reasons(residual, "outside the differing pixels")
-    _judge(out, diff, differing, region, edges, mean_b, residual=residual)
+    # Edge pixels beyond the differing ones: a tail count of their own, whose excess over
+    # the null expectation is a weak difference along the edges (a silhouette moved by a
+    # fraction of a pixel).
+    edge_tests = _pixel_tests(comp[..., 0], z_lum, noisy_lum, p_pixel, edges & ~region)
+    weak = np.zeros_like(differing)
+    if not edge_tests["count_ok"]:
+        weak = edges & ~region & noisy_lum & (np.abs(z_lum) > Z_THRESHOLD)
+    excess = max(0.0, edge_tests["count_abs_z_gt_3"] - edge_tests["expected_count"]) \
+        if weak.any() else 0.0
+    residual = _pixel_tests(comp[..., 0], z_lum, noisy_lum, p_pixel, ~(region | edges))
+    outside = _pixel_tests(comp[..., 0], z_lum, noisy_lum, p_pixel, ~region)
+    out.update(residual_tests=residual, edge_tests=edge_tests, outside_tests=outside,
+               _differing=differing | weak)
+    out["reasons"] += _test_reasons(edge_tests, "other edge pixels")
+    out["reasons"] += _test_reasons(residual, "away from edges and differing pixels")
+    if not outside["mean_ok"]:
+        out["reasons"] += _test_reasons(outside, "outside the differing pixels")[:1]
+    _judge(out, diff, differing, weak, excess, edges, mean_b, residual=residual,
+           outside=outside)
     return out
 
 

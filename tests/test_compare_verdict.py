@@ -164,6 +164,29 @@ def test_a_few_edge_pixels_that_differ_are_a_localised_difference():
     assert np.array_equal(np.argwhere(st["_differing"]), ON_EDGE)
 
 
+def test_many_weak_differences_along_an_edge_are_a_localised_difference():
+    """16 edge pixels at z = 3.5 (none beyond noise one by one: their p-value, x 4, is above
+    the 5 % false-discovery rate) are too many for the edges' own tail count."""
+    weak = [(2 + 2 * i, 22) for i in range(16)]
+    st = compare_batches(*constructed(at_pixels(weak, 3.5)), edges=EDGES)
+    expected = EDGES.sum() * t_tail(K - 1)  # 160 noisy edge pixels x 0.90 %
+    assert st["edge_tests"]["count_abs_z_gt_3"] == 16
+    assert st["edge_tests"]["expected_count"] == pytest.approx(expected, rel=1e-7)
+    assert st["edge_tests"]["count_bound"] == binomial_quantile(160, t_tail(K - 1), 0.99)
+    d = st["differing_pixels"]
+    assert d["beyond_noise_one_by_one"] == 0 and d["edge_pixels_with_abs_z_gt_3"] == 16
+    assert d["count"] == d["on_edges"] == round(16 - expected) == 15
+    assert d["relative_image_effect"] == pytest.approx(
+        (16 - expected) * 3.5 * PIXEL_SE / (H * W), rel=1e-9)
+    x = math.ceil(3.5 * PIXEL_SE * 1000) / 1000  # 0.0352 rounded up to two digits
+    assert st["verdict"] == f"differs by less than {x:.2g} at 15 edge pixels"
+    # The same pixels away from the edges are within what noise gives 2000 pixels (28).
+    off = [(y, x + 18) for y, x in weak]
+    st = compare_batches(*constructed(at_pixels(off, 3.5)), edges=EDGES)
+    assert st["tests"]["count_abs_z_gt_3"] == 16 and st["edge_count"]["count_abs_z_gt_3"] == 0
+    assert st["verdict"] == AGREE
+
+
 @pytest.mark.parametrize("pixels, z, why", [
     (OFF_EDGE, 8.0, "0 % of the differing pixels are edge pixels"),
     (ON_EDGE, 30.0, "image-level effect"),  # 12 x 30 SE / 2000 = 1.8e-3 of the mean
