@@ -369,7 +369,9 @@ def summary(data: dict[str, Any]) -> str:
                "pairs localised", "pairs small shift", "pairs material",
                "calibration false alarms"], rows), "",
         table(["target", "measured", "target", "status"], targets), "",
-        "Per scene (ray offset relative; course exact vs stock dielectric):", "",
+        "Per scene (ray offset relative; course exact vs stock dielectric; in the lit course "
+        "scenes that pair is informational, the path tracer lighting them globally, and the "
+        "pairs expected to agree are the Fresnel pairs):", "",
         table(["scene", "kind", "verdict", "t_mean", "pixels with z beyond 3 / bound",
                "scene verdict"],
               scenes), "",
