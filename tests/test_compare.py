@@ -354,9 +354,11 @@ def test_cli_prints_effect_sizes_and_ray_offset(tmp_path, capsys):
     assert (tmp_path / "c" / "differing_course_schlick__course_exact.png").exists()
 
 
-def test_ctrl_c_in_a_stock_render_is_one_line_on_stderr(tmp_path):
+@pytest.mark.parametrize("draws", [1, 2], ids=["drawing its bar", "rendering"])
+def test_ctrl_c_in_a_stock_render_is_one_line_on_stderr(tmp_path, draws):
     """Mitsuba's path tracer takes SIGINT for itself while it renders (and logs a coloured
-    warning on standard output); rtfit compare still ends as an interrupted command."""
+    warning on standard output); rtfit compare still ends as an interrupted command, and
+    a progress bar a Ctrl-C cut short is not drawn again after its last line."""
     from test_cli import Terminal, rtfit_argv
 
     term = Terminal()
@@ -367,7 +369,7 @@ def test_ctrl_c_in_a_stock_render_is_one_line_on_stderr(tmp_path):
         deadline = time.monotonic() + 300
         # The bar is drawn twice (created, then at 0 of 2 batches) before the first
         # batch's render starts.
-        while term.read().count("stock_dielectric:") < 2:
+        while term.read().count("stock_dielectric:") < draws:
             assert proc.poll() is None and time.monotonic() < deadline, term.read()
             time.sleep(0.002)
         proc.send_signal(signal.SIGINT)
