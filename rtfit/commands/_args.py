@@ -193,11 +193,11 @@ def add_branching(p: argparse.ArgumentParser, default: str | None = modes.DEFAUL
                                 f"{modes.DEFAULT_BRANCHING})")
 
 
-def add_ray_offset(p: argparse.ArgumentParser) -> None:
+def add_ray_offset(p: argparse.ArgumentParser, help: str | None = None) -> None:
     """``--ray-offset``: where secondary rays start (:data:`rtfit.modes.RAY_OFFSETS`)."""
     p.add_argument("--ray-offset", default=modes.DEFAULT_RAY_OFFSET, choices=modes.RAY_OFFSETS,
-                   help=f"where secondary rays start (default {modes.DEFAULT_RAY_OFFSET}: "
-                        "rtfit's; mitsuba: as stock Mitsuba does)")
+                   help=help or f"where secondary rays start (default {modes.DEFAULT_RAY_OFFSET}: "
+                                "rtfit's; mitsuba: as stock Mitsuba does)")
 
 
 def add_max_depth(p: argparse.ArgumentParser, what: str = "recursion depth limit",
