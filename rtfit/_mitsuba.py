@@ -33,6 +33,21 @@ _registered: set[str] = set()
 _attached = False
 
 
+def per_variant(cache: dict[str, Any], build: Any, what: str, variant: str | None = None) -> Any:
+    """``cache[variant]``, built by ``build()`` once while ``variant`` (default: the current
+    one) is set: Mitsuba's base classes differ per variant."""
+    import mitsuba as mi
+
+    variant = variant or mi.variant()
+    if variant is None:
+        raise RuntimeError(f"{what} needs a Mitsuba variant: call mi.set_variant first")
+    if variant not in cache:
+        if variant != mi.variant():
+            raise RuntimeError(f"{what} for {variant!r} is built while it is set")
+        cache[variant] = build()
+    return cache[variant]
+
+
 def register_plugins(variant: str | None = None) -> None:
     """Register ``course`` and rtfit's BSDFs for the current (or given) variant, once.
 

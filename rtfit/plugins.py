@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 import drjit as dr
 import mitsuba as mi
 
-from rtfit import modes, optics, schlick_bsdf
+from rtfit import _mitsuba, modes, optics, schlick_bsdf
 from rtfit import scene as sc
 from rtfit.translate import LIGHT_PLUGINS, MATERIAL_PLUGINS
 
@@ -365,14 +365,7 @@ _CLASSES: dict[str, Plugins] = {}
 
 def classes(variant: str | None = None) -> Plugins:
     """The plugin classes of ``variant`` (default: the current one), built once per variant."""
-    variant = variant or mi.variant()
-    if variant is None:
-        raise RuntimeError("rtfit's plugins need a Mitsuba variant: call mi.set_variant first")
-    if variant not in _CLASSES:
-        if variant != mi.variant():
-            raise RuntimeError(f"rtfit's plugins for {variant!r} are built while it is set")
-        _CLASSES[variant] = _make_classes()
-    return _CLASSES[variant]
+    return _mitsuba.per_variant(_CLASSES, _make_classes, "rtfit's plugins", variant)
 
 
 def register() -> None:

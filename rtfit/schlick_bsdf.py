@@ -63,7 +63,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from rtfit import modes, optics
+from rtfit import _mitsuba, modes, optics
 
 PLUGIN_NAME = "course_schlick_dielectric"
 
@@ -265,10 +265,7 @@ def register() -> None:
     """
     import mitsuba as mi
 
-    variant = mi.variant()
-    if variant is None:
+    if mi.variant() is None:
         return
-    cls = _classes.get(variant)
-    if cls is None:
-        cls = _classes[variant] = _make_class(mi)
+    cls = _mitsuba.per_variant(_classes, lambda: _make_class(mi), PLUGIN_NAME)
     mi.register_bsdf(PLUGIN_NAME, lambda props: cls(props))

@@ -16,6 +16,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from rtfit import _mitsuba
 from rtfit.integrator import schedule
 from rtfit.integrator.derivative import breadth_first
 from rtfit.integrator.kernel import Kernel, Settings, make_kernel
@@ -112,15 +113,7 @@ _CLASSES: dict[str, type] = {}
 
 def integrator_class(variant: str | None = None) -> type:
     """The ``course`` plugin class of ``variant`` (default: the current one)."""
-    variant = variant or mi.variant()
-    if variant is None:
-        raise RuntimeError("the course integrator needs a Mitsuba variant: call "
-                           "mi.set_variant first")
-    if variant not in _CLASSES:
-        if variant != mi.variant():
-            raise RuntimeError(f"the course integrator for {variant!r} is built while it is set")
-        _CLASSES[variant] = _make_class()
-    return _CLASSES[variant]
+    return _mitsuba.per_variant(_CLASSES, _make_class, "the course integrator", variant)
 
 
 def register() -> None:
