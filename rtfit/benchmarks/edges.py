@@ -1,0 +1,315 @@
+"""How much of each pixel-integrated derivative rtfit's AD sees (``rtfit bench edges``).
+
+For one parameter θ of each kind (``glass.eta``, ``mirror.kr:grey``, a diffuse ``kd``, a
+sphere's centre and radius, a quad's corner, the camera's eye and ``fovy``, a light's
+position) on the course scenes (``crosscheck.cfg``: glass and mirror balls before an
+emissive checker; ``refract.cfg``; ``reflect.cfg``) and on the photo scene of the
+calibration benchmark (a glass ball before an emissive checker), at a small size:
+
+* **AD, forward**: Dr.Jit forward mode through ``mi.render`` (``dr.forward``) of an
+  ``AD_SPP`` render; θ enters the Mitsuba parameters as ``v0 + δ·v'`` with ``δ`` the
+  differentiated variable (at 0) and ``v'`` the tangent of
+  :func:`rtfit.translate.mitsuba_values` (a float64 central difference: the values are
+  smooth functions of θ), as a fit's AD Jacobian does. The image-summed derivative is
+  the sum of the derivative image over pixels and channels;
+* **AD, reverse**: ``dr.backward`` of the image's sum, same render and seed;
+* **finite differences**: central differences of ``FD_SPP`` renders with common random
+  numbers (the same seed on both sides), with the step a fit uses
+  (:func:`rtfit.fitting._steps.fd_steps`: edges move by about half a pixel; 1 % for
+  colours; where an object behind the camera makes a camera step degenerate,
+  :func:`camera_step`), for two seeds. Their mean is the reference, their difference
+  its noise;
+* **per-pixel correlation** (Pearson, over every pixel and channel) of AD with the first
+  seed's differences, and the differences' own seed-to-seed correlation — an unbiased
+  derivative as noisy as one finite-difference estimate would reach the latter.
+
+The target an edge-aware derivative is judged by: the image-summed derivative within 5 %
+of the differences', and a per-pixel correlation at least 0.9 of their own.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import time
+from typing import Any
+
+import numpy as np
+
+from rtfit.benchmarks import _measure, finish, fmt, machine_info, pyplot, record, section, table
+
+SIZE = (100, 75)
+AD_SPP = 64
+FD_SPP = 512
+FD_SEEDS = (11, 12)
+AD_SEED = 5
+QUICK_SIZE = (40, 30)
+QUICK_AD_SPP = 4
+QUICK_FD_SPP = 64
+#: the image-summed derivative within this share of the differences' ...
+SUM_TOLERANCE = 0.05
+#: ... and a correlation with them at least this share of their own seed-to-seed one
+CORRELATION_SHARE = 0.9
+
+#: a fit's camera step below this share of :func:`camera_step` is degenerate (an object
+#: behind the camera projects to infinity); :func:`camera_step` replaces it
+DEGENERATE = 1e-3
+
+#: (label, scene: a file in scenes/ or "photo", parameters), in the order of the table
+CASES = (
+    ("ball", "crosscheck.cfg", ("glass.eta", "mirror.kr:grey", "sphere0.center:x",
+                                "sphere0.radius", "quad0.corner:x", "camera.eye:x",
+                                "camera.fovy")),
+    ("photo", "photo", ("glass.eta", "sphere0.center:x", "sphere0.radius", "camera.fovy")),
+    ("refract", "refract.cfg", ("glass.eta", "mirror.kr:grey", "red.kd:grey",
+                                "sphere0.center:x", "sphere0.radius", "camera.eye:x",
+                                "camera.fovy", "light0.position:x")),
+    ("reflect", "reflect.cfg", ("mirror.kr:grey", "red.kd:grey", "sphere0.center:x",
+                                "quad0.corner:x", "camera.eye:x", "camera.fovy",
+                                "light0.position:x")),
+)
+
+
+def _scene(source: str, size: tuple[int, int]) -> Any:
+    from rtfit.benchmarks import calibration
+    from rtfit.cfg import load_cfg
+
+    if source == "photo":
+        return calibration.photo_scene(calibration.TABLE_ETA, size)
+    return load_cfg(_measure.SCENES / source)
+
+
+def camera_step(scene: Any, attribute: str, size: tuple[int, int]) -> float | None:
+    """A camera step that moves the image centre (``eye``) or its rim (``fovy``) by about
+    half a pixel; None for other parameters."""
+    cam = scene.camera
+    if attribute == "fovy":
+        return 0.5 * float(cam.fovy) / size[1]
+    if attribute != "eye":
+        return None
+    distance = float(np.linalg.norm(np.subtract(cam.lookat, cam.eye)))
+    return 0.5 * distance * 2 * math.tan(math.radians(cam.fovy) / 2) / size[1]
+
+
+def correlation(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Pearson correlation of two derivative images over every pixel and channel (None
+    when either is constant)."""
+    a = np.asarray(a, dtype=np.float64).ravel() - np.mean(a)
+    b = np.asarray(b, dtype=np.float64).ravel() - np.mean(b)
+    den = float(np.sqrt(np.dot(a, a) * np.dot(b, b)))
+    return float(np.dot(a, b) / den) if den > 0 else None
+
+
+class Probe:
+    """One scene loaded into Mitsuba, and one fitted scalar θ of it to differentiate."""
+
+    def __init__(self, scene: Any, name: str, size: tuple[int, int], ad_spp: int):
+        from rtfit.fitting._params import initial_values, resolve
+        from rtfit.fitting._steps import fd_steps
+        from rtfit.rendering import Renderer
+
+        self.scene, self.name, self.size = scene, name, size
+        self.params = resolve(scene, [name])
+        self.theta = float(initial_values(scene, self.params)[0])
+        self.step = float(fd_steps(scene, self.params, np.array([self.theta]), size)[0])
+        self.step_source = "fit"
+        floor = camera_step(scene, self.params[0].attribute, size)
+        if floor is not None and self.step < DEGENERATE * floor:
+            self.step, self.step_source = floor, "camera"
+        self.renderer = Renderer(scene, size=size, spp=ad_spp)
+        self.mi = self.renderer.mi
+
+    def values(self, theta: float) -> dict[str, Any]:
+        """The Mitsuba values that put θ into the scene."""
+        from rtfit.fitting._params import scene_values
+        from rtfit.translate import mitsuba_values
+
+        at = self.scene.with_values(scene_values(self.scene, self.params, [theta]))
+        return mitsuba_values(at, [q.source for q in self.params], self.size)
+
+    def assign(self, values: dict[str, Any]) -> None:
+        p = self.renderer.params
+        for key, value in values.items():
+            p[key] = value
+        p.update()
+
+    def linearised(self) -> Any:
+        """Put ``v0 + δ·v'`` into the parameters; return δ (grad-enabled, at 0)."""
+        import drjit as dr
+
+        mi, p = self.mi, self.renderer.params
+        eps = 1e-6 * max(abs(self.theta), 1.0)
+        base = self.values(self.theta)
+        plus, minus = self.values(self.theta + eps), self.values(self.theta - eps)
+        delta = mi.Float(0.0)
+        dr.enable_grad(delta)
+        for key, value in base.items():
+            v0 = _flat(value)
+            tangent = (_flat(plus[key]) - _flat(minus[key])) / (2 * eps)
+            kind = type(p[key])
+            if not np.any(tangent):
+                p[key] = value
+            elif kind is mi.Float:  # scalars and flat arrays (mesh vertices)
+                p[key] = mi.Float(v0.astype(np.float32)) + delta * mi.Float(
+                    tangent.astype(np.float32))
+            else:
+                entries = [mi.Float(float(a)) + delta * float(b)
+                           for a, b in zip(v0, tangent, strict=True)]
+                p[key] = (kind(mi.Matrix4f([entries[4 * i:4 * i + 4] for i in range(4)]))
+                          if hasattr(value, "matrix") else kind(*entries))  # 4×4, by rows
+        p.update()
+        return delta
+
+    def ad(self, seed: int) -> tuple[np.ndarray, float]:
+        """The forward-mode derivative image and the reverse-mode derivative of its sum."""
+        import drjit as dr
+
+        mi, r = self.mi, self.renderer
+        delta = self.linearised()
+        image = mi.render(r.mi_scene, r.params, spp=r.spp, seed=seed)
+        dr.forward(delta)
+        forward = np.asarray(dr.grad(image), dtype=np.float64)
+        delta = self.linearised()
+        image = mi.render(r.mi_scene, r.params, spp=r.spp, seed=seed)
+        dr.backward(dr.sum(image, axis=None))
+        reverse = float(dr.grad(delta)[0])
+        self.assign(self.values(self.theta))  # no gradient-tracked values left behind
+        return forward, reverse
+
+    def fd(self, spp: int, seed: int) -> np.ndarray:
+        """Central differences of ``spp`` renders at θ ± step, both with ``seed``."""
+        r = self.renderer
+        out = []
+        for theta in (self.theta + self.step, self.theta - self.step):
+            self.assign(self.values(theta))
+            out.append(r.integrator.render_image(r.mi_scene, seed=seed, spp=spp).image
+                       .astype(np.float64))
+        self.assign(self.values(self.theta))
+        return (out[0] - out[1]) / (2 * self.step)
+
+
+def _flat(value: Any) -> np.ndarray:
+    if hasattr(value, "matrix"):
+        value = np.asarray(value.matrix)
+    return np.atleast_1d(np.asarray(value, dtype=np.float64)).ravel()
+
+
+def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: int,
+            fd_spp: int) -> dict[str, Any]:
+    """One row of the table: AD (forward and reverse) against finite differences."""
+    t0 = time.perf_counter()
+    probe = Probe(scene, name, size, ad_spp)
+    forward, reverse = probe.ad(AD_SEED)
+    t_ad = time.perf_counter() - t0
+    fds = [probe.fd(fd_spp, s) for s in FD_SEEDS]
+    sums = [float(f.sum()) for f in fds]
+    fd_sum = float(np.mean(sums))
+    ad_sum = float(forward.sum())
+    corr = correlation(forward, fds[0])
+    self_corr = correlation(fds[0], fds[1])
+    row = {
+        "scene": label, "parameter": name, "value": probe.theta, "step": probe.step,
+        "step_source": probe.step_source,
+        "ad_forward_sum": ad_sum, "ad_reverse_sum": reverse,
+        "ad_forward_abs_sum": float(np.abs(forward).sum()),
+        "forward_reverse_relative": (abs(ad_sum - reverse) / max(abs(ad_sum), abs(reverse))
+                                     if max(abs(ad_sum), abs(reverse)) > 0 else 0.0),
+        "fd_sum": fd_sum, "fd_sums": sums, "fd_sum_spread": abs(sums[0] - sums[1]),
+        "ad_over_fd": ad_sum / fd_sum if fd_sum else None,
+        "correlation_ad_fd": corr, "correlation_fd_fd": self_corr,
+        "correlation_share": (corr / self_corr if corr is not None and self_corr else None),
+        "ad_seconds": t_ad, "fd_seconds": time.perf_counter() - t0 - t_ad,
+    }
+    row["sum_within_tolerance"] = bool(fd_sum and abs(ad_sum - fd_sum)
+                                       <= SUM_TOLERANCE * abs(fd_sum))
+    row["correlation_met"] = bool(row["correlation_share"] is not None
+                                  and row["correlation_share"] >= CORRELATION_SHARE)
+    row["met"] = row["sum_within_tolerance"] and row["correlation_met"]
+    print(f"   {label} {name}: AD {fmt(ad_sum)} (reverse {fmt(reverse)}), FD {fmt(fd_sum)}, "
+          f"corr {fmt(corr)} (FD self {fmt(self_corr)})", flush=True)
+    return row
+
+
+def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
+    size = QUICK_SIZE if quick else SIZE
+    ad_spp = QUICK_AD_SPP if quick else AD_SPP
+    fd_spp = QUICK_FD_SPP if quick else FD_SPP
+    data: dict[str, Any] = {"benchmark": "edges", "quick": quick, "machine": machine_info(),
+                            "size": list(size), "ad_spp": ad_spp, "fd_spp": fd_spp,
+                            "fd_seeds": list(FD_SEEDS), "ad_seed": AD_SEED,
+                            "sum_tolerance": SUM_TOLERANCE,
+                            "correlation_share_target": CORRELATION_SHARE}
+    rows = []
+    t0 = time.perf_counter()
+    for label, source, names in CASES:
+        scene = _scene(source, size)
+        rows += [measure(label, scene, name, size, ad_spp, fd_spp) for name in names]
+    data["rows"] = rows
+    data["seconds"] = time.perf_counter() - t0
+    data["met"] = sum(r["met"] for r in rows)
+    return record(out_dir, "edges", data, chart)
+
+
+def _label(row: dict[str, Any]) -> str:
+    return f"{row['scene']}: {row['parameter']}"
+
+
+def chart(data: dict[str, Any], path: pathlib.Path) -> None:
+    plt = pyplot()
+    rows = data["rows"]
+    y = np.arange(len(rows))[::-1]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 0.32 * len(rows) + 1.6), sharey=True)
+    ratio = [r["ad_over_fd"] if r["ad_over_fd"] is not None else np.nan for r in rows]
+    a.barh(y, ratio, color=["tab:green" if r["sum_within_tolerance"] else "tab:red"
+                            for r in rows])
+    a.axvspan(1 - data["sum_tolerance"], 1 + data["sum_tolerance"], color="grey", alpha=0.3,
+              label=f"±{fmt(100 * data['sum_tolerance'])} %")
+    a.axvline(0, color="black", lw=0.8)
+    a.set_xscale("symlog", linthresh=0.1)
+    a.set_yticks(y, [_label(r) for r in rows], fontsize=7)
+    a.set_xlabel("image-summed derivative: AD / finite differences")
+    a.set_title("How much of the derivative AD sees", fontsize=10)
+    a.legend(fontsize=7)
+    b.scatter([r["correlation_fd_fd"] if r["correlation_fd_fd"] is not None else np.nan
+               for r in rows], y, marker="|", s=120, color="black",
+              label="finite differences, seed to seed")
+    b.scatter([r["correlation_ad_fd"] if r["correlation_ad_fd"] is not None else np.nan
+               for r in rows], y, marker="o", s=18, color="tab:blue",
+              label="AD against finite differences")
+    b.axvline(0, color="grey", lw=0.8)
+    b.set_xlim(-0.3, 1.05)
+    b.set_xlabel("per-pixel correlation")
+    w, h = data["size"]
+    b.set_title(f"{w}×{h}: AD {data['ad_spp']} spp, differences {data['fd_spp']} spp",
+                fontsize=10)
+    finish(fig, path, [b])
+
+
+def summary(data: dict[str, Any]) -> str:
+    rows = data["rows"]
+    body = [[r["scene"], f"`{r['parameter']}`", r["step"], r["ad_forward_sum"],
+             r["ad_reverse_sum"], f"{fmt(r['fd_sum'])} ± {fmt(r['fd_sum_spread'] / 2, 2)}",
+             r["ad_over_fd"], r["correlation_ad_fd"], r["correlation_fd_fd"], r["met"]]
+            for r in rows]
+    w, h = data["size"]
+    worst = max(rows, key=lambda r: r["forward_reverse_relative"])
+    smooth = [r for r in rows if r["sum_within_tolerance"]]
+    return section(
+        "## 11. Edge derivatives: what AD sees",
+        f"Image-summed derivative (over pixels and channels) of {w}×{h} course renders: "
+        f"Dr.Jit AD of a {data['ad_spp']}-spp render (forward `dr.forward`, reverse "
+        f"`dr.backward` of the sum) against central differences of {data['fd_spp']}-spp "
+        f"renders (common random numbers, the step a fit uses; mean of seeds "
+        f"{' and '.join(str(s) for s in data['fd_seeds'])} ± half their difference). "
+        "Correlations are per pixel and channel: AD against one seed's differences, and "
+        "the differences' own seed to seed. *met*: the sum within "
+        f"{fmt(100 * data['sum_tolerance'])} % and the correlation at least "
+        f"{fmt(data['correlation_share_target'])} of the differences' own.",
+        table(["scene", "parameter", "step", "AD forward", "AD reverse", "differences",
+               "AD / differences", "corr. AD", "corr. differences", "met"], body),
+        f"**{data['met']} of {len(rows)}** rows meet the target; the image-summed AD "
+        f"derivative is within {fmt(100 * data['sum_tolerance'])} % of the differences' in "
+        f"{len(smooth)} ({', '.join(_label(r) for r in smooth) or 'none'}). Forward and "
+        f"reverse mode differ by at most {fmt(worst['forward_reverse_relative'], 2)} "
+        f"(relative, {_label(worst)}).",
+    )

@@ -1,0 +1,99 @@
+"""``rtfit bench edges --quick``: every row of the table of AD against finite differences,
+forward mode equal to reverse mode, and finite differences that agree with themselves
+across seeds (the recorded numbers in reference/bench/edges.json come from a full run)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rtfit.benchmarks import NAMES, load
+from rtfit.benchmarks import edges as bench
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory) -> tuple[dict, str]:
+    out = tmp_path_factory.mktemp("edges")
+    proc = subprocess.run([sys.executable, "-m", "rtfit.cli", "bench", "--quick", "edges",
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert (out / "edges.png").stat().st_size > 1000
+    return (json.loads((out / "edges.json").read_text(encoding="utf-8")),
+            (out / "RESULTS.md").read_text(encoding="utf-8"))
+
+
+def test_the_cases_cover_every_parameter_kind_on_the_ball_and_course_scenes():
+    assert "edges" in NAMES
+    names = [name for _, _, names in bench.CASES for name in names]
+    for kind in ("glass.eta", ".kr:grey", ".kd:grey", ".center:x", ".radius", ".corner:x",
+                 "camera.eye:x", "camera.fovy", ".position:x"):
+        assert any(name.endswith(kind) for name in names), kind
+    assert [source for _, source, _ in bench.CASES] == ["crosscheck.cfg", "photo", "refract.cfg",
+                                                         "reflect.cfg"]
+
+
+@pytest.mark.slow  # about 30 s with Dr.Jit's kernel cache warm, a few minutes cold
+def test_quick_run_has_every_row_and_its_section(quick):
+    data, results = quick
+    assert data["quick"] is True
+    expected = [(label, name) for label, _, names in bench.CASES for name in names]
+    assert [(r["scene"], r["parameter"]) for r in data["rows"]] == expected
+    for r in data["rows"]:
+        for key in ("ad_forward_sum", "ad_reverse_sum", "fd_sum", "step"):
+            assert math.isfinite(r[key]), (r["parameter"], key)
+        assert r["step"] > 0 and r["correlation_fd_fd"] is not None
+        assert r["met"] == (r["sum_within_tolerance"] and r["correlation_met"])
+    assert data["met"] == sum(r["met"] for r in data["rows"])
+    section = load("edges").summary(data).strip()
+    assert section.startswith("## 11. Edge derivatives") and "|---|" in section
+    assert section in results and "![edges](edges.png)" in results
+
+
+@pytest.mark.slow
+def test_forward_mode_equals_reverse_mode(quick):
+    data, _ = quick
+    for r in data["rows"]:
+        # The same per-sample derivatives, accumulated in float32 in another order: a
+        # rounding of ~6e-8 per addition over ~1e4 samples; 1e-5 of Σ|dI| (plus 1e-6 for an
+        # image AD sees no change in) leaves a margin of 10× over its typical √N growth.
+        tol = 1e-5 * r["ad_forward_abs_sum"] + 1e-6
+        assert abs(r["ad_forward_sum"] - r["ad_reverse_sum"]) <= tol, r["parameter"]
+    assert any(abs(r["ad_forward_sum"]) > 1 for r in data["rows"])  # not vacuous
+
+
+@pytest.mark.slow
+def test_finite_differences_agree_with_themselves_and_with_ad_where_no_edge_moves(quick):
+    data, _ = quick
+    for r in data["rows"]:
+        # Geometry and η move silhouettes and edges seen through glass by half a pixel:
+        # with 64 common samples per pixel two seeds agree pixel by pixel (measured ≥ 0.96).
+        # A light moves shadow edges by less (a step of ~1 % of its distance), which few
+        # of a 40×30 image's samples cross: those rows are noisier (measured 0.4–0.7).
+        floor = 0.3 if r["parameter"].startswith("light") else 0.9
+        assert r["correlation_fd_fd"] >= floor, (r["scene"], r["parameter"])
+    # Colours move no edge: there AD is the whole derivative, and the harness says so (the
+    # sums differ by the 4-spp AD render's noise, 1–2 % here, against a 5 % target).
+    colours = [r for r in data["rows"] if r["parameter"].endswith(("kd:grey", "kr:grey"))]
+    assert len(colours) == 5
+    for r in colours:
+        assert r["met"], (r["scene"], r["parameter"], r["ad_over_fd"], r["correlation_ad_fd"])
+    # An edge moving is seen by the differences only: the quad's corner moves the emissive
+    # checker's borders, whose colour is piecewise constant, so AD sees nothing there.
+    ball_quad = next(r for r in data["rows"]
+                     if (r["scene"], r["parameter"]) == ("ball", "quad0.corner:x"))
+    assert ball_quad["ad_forward_sum"] == 0 and abs(ball_quad["fd_sum"]) > 1
+
+
+def test_correlation_is_pearson_over_pixels_and_channels():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(5, 4, 3))
+    assert bench.correlation(a, 2 * a + 1) == pytest.approx(1.0)
+    assert bench.correlation(a, -a) == pytest.approx(-1.0)
+    assert bench.correlation(a, np.zeros_like(a)) is None
+    b = rng.normal(size=a.shape)
+    assert bench.correlation(a, b) == pytest.approx(np.corrcoef(a.ravel(), b.ravel())[0, 1])
