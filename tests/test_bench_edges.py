@@ -34,7 +34,7 @@ def test_the_cases_cover_every_parameter_kind_on_the_ball_and_course_scenes():
                  "camera.eye:x", "camera.fovy", ".position:x"):
         assert any(name.endswith(kind) for name in names), kind
     assert [source for _, source, _ in bench.CASES] == ["crosscheck.cfg", "photo", "refract.cfg",
-                                                         "reflect.cfg"]
+                                                         "reflect.cfg", "lamp"]
 
 
 @pytest.mark.slow  # about 30 s with Dr.Jit's kernel cache warm, a few minutes cold
@@ -97,3 +97,22 @@ def test_correlation_is_pearson_over_pixels_and_channels():
     assert bench.correlation(a, np.zeros_like(a)) is None
     b = rng.normal(size=a.shape)
     assert bench.correlation(a, b) == pytest.approx(np.corrcoef(a.ravel(), b.ravel())[0, 1])
+
+
+@pytest.mark.slow
+def test_the_silhouette_column_is_filled_where_the_prototype_applies(quick):
+    data, _ = quick
+    for r in data["rows"]:
+        sphere = r["parameter"].startswith("sphere")
+        assert (r["silhouette_share"] is not None) == sphere, r["parameter"]
+        if sphere:
+            assert 0 < r["silhouette_share"] <= 1
+            # evaluated exactly where the ball and what lies behind it are emissive
+            assert (r["edge_sum"] is None) == (r["scene"] != "lamp"), r["scene"]
+            assert (r["edge_unsupported"] is None) == (r["scene"] == "lamp")
+    radius = next(r for r in data["rows"] if (r["scene"], r["parameter"])
+                  == ("lamp", "sphere0.radius"))
+    # AD sees nothing of a uniform emitter's motion; the silhouette term sees it all (the
+    # quick run's differences agree with it to 0.2 %; 5 % is the target).
+    assert radius["ad_forward_sum"] == 0 and not radius["met"]
+    assert radius["edge_over_fd"] == pytest.approx(1.0, abs=0.05) and radius["edge_met"]

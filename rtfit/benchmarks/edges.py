@@ -3,8 +3,9 @@
 For one parameter θ of each kind (``glass.eta``, ``mirror.kr:grey``, a diffuse ``kd``, a
 sphere's centre and radius, a quad's corner, the camera's eye and ``fovy``, a light's
 position) on the course scenes (``crosscheck.cfg``: glass and mirror balls before an
-emissive checker; ``refract.cfg``; ``reflect.cfg``) and on the photo scene of the
-calibration benchmark (a glass ball before an emissive checker), at a small size:
+emissive checker; ``refract.cfg``; ``reflect.cfg``), on the photo scene of the
+calibration benchmark (a glass ball before an emissive checker) and on an emissive ball
+(:data:`LAMP_CFG`), at a small size:
 
 * **AD, forward**: Dr.Jit forward mode through ``mi.render`` (``dr.forward``) of an
   ``AD_SPP`` render; θ enters the Mitsuba parameters as ``v0 + δ·v'`` with ``δ`` the
@@ -25,6 +26,11 @@ calibration benchmark (a glass ball before an emissive checker), at a small size
 
 The target an edge-aware derivative is judged by: the image-summed derivative within 5 %
 of the differences', and a per-pixel correlation at least 0.9 of their own.
+
+For a sphere's centre and radius two more columns: the share of the differences' |dI| on
+the pixels the sphere's silhouette crosses (what silhouette edge sampling alone could
+recover), and AD plus the silhouette term of the prototype :mod:`rtfit.integrator.edges`
+where it applies (an emissive ball, the ``lamp`` scene: :data:`LAMP_CFG`).
 """
 
 from __future__ import annotations
@@ -55,7 +61,19 @@ CORRELATION_SHARE = 0.9
 #: behind the camera projects to infinity); :func:`camera_step` replaces it
 DEGENERATE = 1e-3
 
-#: (label, scene: a file in scenes/ or "photo", parameters), in the order of the table
+#: an emissive ball before an emissive checker and the background: its silhouette is the
+#: only edge that moves with it, and :mod:`rtfit.integrator.edges` evaluates its term
+LAMP_CFG = """image {w} {h}
+camera eye 0 0.3 6 lookat 0 0 0 up 0 1 0 fovy 40
+background 0.6 0.4 0.2
+max_depth 2
+material backdrop emissive radiance 0.9 0.9 0.9 radiance2 0.1 0.15 0.5 check_size 0.5
+material lamp emissive radiance 2 1.6 1.2
+quad corner -3.2 -1.7 -3 edge1 5.5 0 0 edge2 0 3.4 0 material backdrop
+sphere center -1.1 0.2 0 radius 0.9 material lamp
+"""
+
+#: (label, scene: a file in scenes/, "photo" or "lamp", parameters), in the table's order
 CASES = (
     ("ball", "crosscheck.cfg", ("glass.eta", "mirror.kr:grey", "sphere0.center:x",
                                 "sphere0.radius", "quad0.corner:x", "camera.eye:x",
@@ -67,6 +85,7 @@ CASES = (
     ("reflect", "reflect.cfg", ("mirror.kr:grey", "red.kd:grey", "sphere0.center:x",
                                 "quad0.corner:x", "camera.eye:x", "camera.fovy",
                                 "light0.position:x")),
+    ("lamp", "lamp", ("sphere0.center:x", "sphere0.radius")),
 )
 
 
@@ -76,6 +95,10 @@ def _scene(source: str, size: tuple[int, int]) -> Any:
 
     if source == "photo":
         return calibration.photo_scene(calibration.TABLE_ETA, size)
+    if source == "lamp":
+        import rtfit
+
+        return rtfit.parse_cfg(LAMP_CFG.format(w=size[0], h=size[1]), "lamp.cfg")
     return load_cfg(_measure.SCENES / source)
 
 
@@ -220,6 +243,7 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
         "correlation_share": (corr / self_corr if corr is not None and self_corr else None),
         "ad_seconds": t_ad, "fd_seconds": time.perf_counter() - t0 - t_ad,
     }
+    row.update(silhouette(probe, forward, fds))
     row["sum_within_tolerance"] = bool(fd_sum and abs(ad_sum - fd_sum)
                                        <= SUM_TOLERANCE * abs(fd_sum))
     row["correlation_met"] = bool(row["correlation_share"] is not None
@@ -228,6 +252,50 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
     print(f"   {label} {name}: AD {fmt(ad_sum)} (reverse {fmt(reverse)}), FD {fmt(fd_sum)}, "
           f"corr {fmt(corr)} (FD self {fmt(self_corr)})", flush=True)
     return row
+
+
+def _meets(total: float, fd_sum: float, corr: float | None, self_corr: float | None) -> bool:
+    return bool(fd_sum and abs(total - fd_sum) <= SUM_TOLERANCE * abs(fd_sum)
+                and corr is not None and self_corr
+                and corr >= CORRELATION_SHARE * self_corr)
+
+
+def silhouette(probe: Probe, forward: np.ndarray, fds: list[np.ndarray]) -> dict[str, Any]:
+    """For a sphere's centre or radius: the share of the differences' |dI| on the pixels
+    its silhouette crosses (and their neighbours), and AD plus the silhouette term of
+    :func:`rtfit.integrator.edges.silhouette_derivative` against the differences (or why
+    the prototype cannot evaluate it)."""
+    from scipy.ndimage import binary_dilation
+
+    from rtfit import scene as sc
+    from rtfit.integrator import edges
+
+    q = probe.params[0]
+    owner = q.source.partition(".")[0]
+    out: dict[str, Any] = {"silhouette_share": None, "edge_sum": None, "edge_over_fd": None,
+                           "edge_correlation": None, "edge_met": None,
+                           "edge_unsupported": None}
+    if q.attribute not in ("center", "radius") or not isinstance(probe.scene.owner(owner),
+                                                                 sc.Sphere):
+        return out
+    mask = binary_dilation(edges.silhouette_pixels(probe.scene, owner, probe.size))
+    weight = np.abs(fds[0]).sum(axis=-1)
+    out["silhouette_share"] = float(weight[mask].sum() / weight.sum()) if weight.any() else None
+    try:
+        term = edges.silhouette_derivative(probe.scene, owner, q.attribute,
+                                           q.components[0] if q.attribute == "center" else None,
+                                           probe.size)
+    except edges.Unsupported as exc:
+        out["edge_unsupported"] = str(exc)
+        return out
+    fd_sum = float(np.mean([f.sum() for f in fds]))
+    total = forward + term
+    out["edge_sum"] = float(total.sum())
+    out["edge_over_fd"] = out["edge_sum"] / fd_sum if fd_sum else None
+    out["edge_correlation"] = correlation(total, fds[0])
+    out["edge_met"] = _meets(out["edge_sum"], fd_sum, out["edge_correlation"],
+                             correlation(fds[0], fds[1]))
+    return out
 
 
 def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
@@ -262,6 +330,9 @@ def chart(data: dict[str, Any], path: pathlib.Path) -> None:
     ratio = [r["ad_over_fd"] if r["ad_over_fd"] is not None else np.nan for r in rows]
     a.barh(y, ratio, color=["tab:green" if r["sum_within_tolerance"] else "tab:red"
                             for r in rows])
+    edge = [(yy, r) for yy, r in zip(y, rows, strict=True) if r.get("edge_sum") is not None]
+    a.scatter([r["edge_over_fd"] for _, r in edge], [yy for yy, _ in edge], marker="D", s=28,
+              color="black", zorder=3, label="AD + silhouette term (prototype)")
     a.axvspan(1 - data["sum_tolerance"], 1 + data["sum_tolerance"], color="grey", alpha=0.3,
               label=f"±{fmt(100 * data['sum_tolerance'])} %")
     a.axvline(0, color="black", lw=0.8)
@@ -276,6 +347,8 @@ def chart(data: dict[str, Any], path: pathlib.Path) -> None:
     b.scatter([r["correlation_ad_fd"] if r["correlation_ad_fd"] is not None else np.nan
                for r in rows], y, marker="o", s=18, color="tab:blue",
               label="AD against finite differences")
+    b.scatter([r["edge_correlation"] for _, r in edge], [yy for yy, _ in edge], marker="D",
+              s=28, color="black", label="AD + silhouette term (prototype)")
     b.axvline(0, color="grey", lw=0.8)
     b.set_xlim(-0.3, 1.05)
     b.set_xlabel("per-pixel correlation")
@@ -291,6 +364,13 @@ def summary(data: dict[str, Any]) -> str:
              r["ad_reverse_sum"], f"{fmt(r['fd_sum'])} ± {fmt(r['fd_sum_spread'] / 2, 2)}",
              r["ad_over_fd"], r["correlation_ad_fd"], r["correlation_fd_fd"], r["met"]]
             for r in rows]
+    spheres = [r for r in rows if r.get("silhouette_share") is not None]
+    edge_body = [[r["scene"], f"`{r['parameter']}`", r["silhouette_share"], r["edge_sum"],
+                  r["edge_over_fd"], r["edge_correlation"], r["edge_met"],
+                  r["edge_unsupported"] or ""] for r in spheres]
+    noisy = [r for r in rows if r["fd_sum"] and r["fd_sum_spread"] / 2
+             > data["sum_tolerance"] * abs(r["fd_sum"])]
+    evaluated = [r for r in spheres if r["edge_sum"] is not None]
     w, h = data["size"]
     worst = max(rows, key=lambda r: r["forward_reverse_relative"])
     smooth = [r for r in rows if r["sum_within_tolerance"]]
@@ -311,5 +391,17 @@ def summary(data: dict[str, Any]) -> str:
         f"derivative is within {fmt(100 * data['sum_tolerance'])} % of the differences' in "
         f"{len(smooth)} ({', '.join(_label(r) for r in smooth) or 'none'}). Forward and "
         f"reverse mode differ by at most {fmt(worst['forward_reverse_relative'], 2)} "
-        f"(relative, {_label(worst)}).",
+        f"(relative, {_label(worst)}). In {len(noisy)} rows the differences' own sum is not "
+        f"known to {fmt(100 * data['sum_tolerance'])} % (half the seeds' difference is "
+        "larger): a translation's image sum is a small difference of the gains and losses "
+        "on either side of what moves.",
+        "Spheres' silhouettes: the share of the differences' |dI| (summed over channels) on "
+        "the pixels a sphere's silhouette crosses and their neighbours, and Dr.Jit AD plus "
+        "the silhouette term of the prototype `rtfit.integrator.edges` (edge sampling of "
+        "the silhouette conic in screen space; closed form where the sphere and what lies "
+        "behind it are emissive) against the differences:",
+        table(["scene", "parameter", "share on the silhouette", "AD + silhouette",
+               "/ differences", "corr.", "met", "not evaluated"], edge_body),
+        f"The prototype evaluates {len(evaluated)} of these rows; it meets the target in "
+        f"{sum(bool(r['edge_met']) for r in evaluated)}.",
     )
