@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import re
 from collections.abc import Callable, Iterable, Mapping
@@ -58,6 +59,19 @@ def integer(low: int, high: int = MAX_INT) -> Callable[[str], int]:
 
     return _named(f"integer {low}..{high}", convert)  # type: ignore[return-value]
 
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, not {text!r}")
+    return value
+
+
+non_negative = _named("number >= 0", _non_negative)
+"""A converter to a finite number >= 0."""
 
 seed = integer(0, MAX_SEED)
 """A random seed, 0..2³²−1."""
@@ -253,6 +267,9 @@ def add_fields(p: argparse.ArgumentParser, cls: type) -> tuple[str, ...]:
                                   "help": meta["help"].replace("{default}", str(f.default))}
         if meta["choices"] is not None:
             kwargs["choices"] = meta["choices"]
+        if meta.get("real"):
+            kwargs["type"] = non_negative
+            kwargs["metavar"] = meta["metavar"]
         if meta["range"] is not None:
             low, high = meta["range"]
             kwargs["type"] = integer(low, MAX_INT if high is None else high)

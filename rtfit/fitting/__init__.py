@@ -67,6 +67,7 @@ _LAZY = {
     "IdentifiabilityWarning": "_problem", "MismatchWarning": "_problem",
     "TargetSizeWarning": "_problem",
     "STATUSES": "_result", "FitResult": "_result", "FitStep": "_result",
+    "FitStatus": "_result", "FitNote": "_result",
     "Target": "_targets", "load_target": "_targets", "make_photo_target": "_targets",
 }
 
@@ -75,10 +76,12 @@ __all__ = [
     "PHOTO_SPP",
     "STATUSES",
     "Diagnostics",
+    "FitNote",
     "FitOptions",
     "FitParameter",
     "FitProblem",
     "FitResult",
+    "FitStatus",
     "FitStep",
     "FitWarning",
     "IdentifiabilityWarning",

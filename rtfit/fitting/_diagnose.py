@@ -30,6 +30,14 @@ MISMATCH = 2.0  # a residual RMS this many times the expected noise is a mismatc
 STRUCTURED = 0.5  # neighbour correlation of the residual beyond this is structure
 STRUCTURED_MISMATCH = 1.3  # ... together with an RMS this many times the noise
 GAIN_WORTH = 0.1  # suggest freeing a parameter that removes this share of the residual
+# a fitted render that explains less than this share of the target's variance (about its
+# mean) does not explain the target at all: pure noise, an unrelated image
+EXPLAINED = 0.5
+# a noise-free target matches a deterministic model exactly but for pixels its staircase
+# flips; residuals beyond EXACT_VALUE of the target's RMS on more than EXACT_SHARE of the
+# values are a mismatch (a pixel-integrated target fitted at pixel centres: every edge)
+EXACT_VALUE = 1e-4
+EXACT_SHARE = 0.1
 
 
 @dataclass(frozen=True)
@@ -58,6 +66,12 @@ class Diagnostics:
             ``EDGE_FRACTION`` with the largest render gradient).
         mismatch: whether the residual is far above noise or structured.
         suggestions: parameters whose freeing would lower it most.
+        explained: the share of the target's variance (about its mean) the fitted render
+            explains, 1 − Σr²/Σ(t − t̄)².
+        noise_source: where ``noise`` comes from: ``"estimated"`` (from the target),
+            ``"given"`` (the ``noise`` option), ``"target_spp"`` (the model's sampling error
+            at the target's samples per pixel) or ``"none"`` (a noise-free target matched
+            by a deterministic model, judged by the share of values it does not match).
     """
 
     rms: float
@@ -70,6 +84,18 @@ class Diagnostics:
     edge_share: float
     mismatch: bool
     suggestions: tuple[Suggestion, ...] = field(default=())
+    explained: float = math.nan
+    noise_source: str = "estimated"
+
+    @property
+    def unexplained(self) -> bool:
+        """The fitted render explains almost none of the target (see :data:`EXPLAINED`)."""
+        return bool(self.explained < EXPLAINED)
+
+    def unexplained_text(self) -> str:
+        return (f"the scene does not explain the target: the fitted render accounts for "
+                f"{100 * max(self.explained, 0.0):.0f} % of its variance (residual RMS "
+                f"{self.rms:.3g}); is it an image of this scene?")
 
     def text(self) -> str:
         """The warning text for a mismatch."""
@@ -80,9 +106,16 @@ class Diagnostics:
         if self.edge_share > 2 * EDGE_FRACTION:
             where.append(f"{100 * self.edge_share:.0f} % of it on the "
                          f"{100 * EDGE_FRACTION:.0f} % of pixels at edges")
-        out = (f"the model does not match the target: residual RMS {self.rms:.3g} is "
-               f"{self.ratio:.1f}x the noise expected from the target ({self.noise:.2g}) and "
-               f"the model's sampling ({self.model_noise:.2g})")
+        if self.noise_source == "none":
+            out = (f"the model does not match the target: the target shows no noise, yet the "
+                   f"residual (RMS {self.rms:.3g}) is not confined to the few pixels a "
+                   f"pixel-centre model's staircase flips; for a target rendered with N "
+                   f"samples per pixel give target_spp=N (--target-spp N), else its noise "
+                   f"(--noise SIGMA)")
+        else:
+            out = (f"the model does not match the target: residual RMS {self.rms:.3g} is "
+                   f"{self.ratio:.1f}x the noise expected from the target ({self.noise:.2g}, "
+                   f"{self.noise_source}) and the model's sampling ({self.model_noise:.2g})")
         if where:
             out += "; " + ", ".join(where)
         if self.suggestions:
@@ -98,6 +131,7 @@ class Diagnostics:
                 "expected": _num(self.expected), "ratio": _num(self.ratio),
                 "neighbour_correlation": _num(self.neighbour_correlation),
                 "edge_share": _num(self.edge_share), "mismatch": bool(self.mismatch),
+                "explained": _num(self.explained), "noise_source": self.noise_source,
                 "suggestions": [{"name": s.name, "rms_after": _num(s.rms_after),
                                  "share": _num(s.share)} for s in self.suggestions]}
 

@@ -33,7 +33,8 @@ MAX_SEED = seeds.SEED_RANGE - 1
 def option(default: Any, help: str | tuple[str, str] | None = None, *,
            flag: str | tuple[str, str] | None = None,
            metavar: str | None = None, range: tuple[int, int | None] | None = None,
-           choices: tuple[str, ...] | None = None, optional: bool = False) -> Any:
+           choices: tuple[str, ...] | None = None, optional: bool = False,
+           real: bool = False) -> Any:
     """A :class:`FitOptions` field: ``default`` with what it accepts and how ``rtfit fit``
     offers it.
 
@@ -48,9 +49,10 @@ def option(default: Any, help: str | tuple[str, str] | None = None, *,
         range: an integer field's ``(low, high)``, high None for no upper limit.
         choices: a string field's allowed values.
         optional: None is allowed too (``range`` fields).
+        real: a field that is None or a finite number >= 0 (the command line reads a float).
     """
     meta = {"help": help, "flag": flag, "metavar": metavar, "range": range,
-            "choices": choices, "optional": optional}
+            "choices": choices, "optional": optional, "real": real}
     return dataclasses.field(default=default, metadata=meta)
 
 
@@ -98,6 +100,11 @@ class FitOptions:
         coarse: ``"auto"``: solve a 2×-downsampled, 4×-fewer-sample copy first when
             the full problem is expensive; True/False force it.
         diagnose: estimate noise and look for model mismatch after the fit.
+        noise: the target's noise σ per value (linear units); None: estimated from the
+            target (:func:`rtfit.fitting._diagnose.target_noise`).
+        target_spp: the target is a render with this many samples per pixel: its noise is
+            the model's own sampling error at that spp (the model then renders
+            :data:`PHOTO_SPP` spp unless ``spp`` says).
         ray_offset: the model's secondary-ray offset rule, ``"relative"`` (rtfit's,
             about 1.5·10⁻⁵ of the scene's size) or ``"mitsuba"`` (stock Mitsuba's, about
             10⁻⁴: use it for targets rendered by stock Mitsuba, whose offset otherwise
@@ -158,6 +165,14 @@ class FitOptions:
                                   "(default {default}; 0: no search)", metavar="N",
                                   range=(0, MAX_VALLEY_PATTERNS))
 
+    noise: float | None = option(None, "the target's noise, sigma per value in linear units "
+                                 "(default: estimated from the target)", metavar="SIGMA",
+                                 real=True)
+    target_spp: int | None = option(None, "the target is a render with N samples per pixel: "
+                                    "its noise is the model's sampling error at N (the model "
+                                    f"then renders {PHOTO_SPP} spp unless --spp says)",
+                                    metavar="N", range=(1, MAX_SPP), optional=True)
+
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value, meta = getattr(self, f.name), f.metadata
@@ -170,6 +185,9 @@ class FitOptions:
                     raise ParameterError(problem)
                 if value is not None:  # numpy integers are accepted and kept as int
                     object.__setattr__(self, f.name, int(value))
+        if self.noise is not None and (isinstance(self.noise, bool) or not isinstance(
+                self.noise, int | float) or not math.isfinite(self.noise) or self.noise < 0):
+            raise ParameterError(f"noise must be a finite number >= 0, not {self.noise!r}")
         if self.loss_scale is not None and not (isinstance(self.loss_scale, int | float)
                                                 and math.isfinite(self.loss_scale)
                                                 and self.loss_scale > 0):

@@ -16,6 +16,7 @@ from rtfit.errors import ParameterError
 from rtfit.fitting import _steps
 from rtfit.fitting._options import FIT_PIXELS, PHOTO_SPP, FitOptions
 from rtfit.fitting._params import FitParameter, initial_values, resolve
+from rtfit.fitting._result import FitNote
 from rtfit.fitting._targets import Target, box, box_all, factor, load_mask, load_target
 from rtfit.scene import Scene
 
@@ -111,7 +112,8 @@ class FitProblem:
                       else load_mask(mask, (height, width)))
         spp = options.spp
         if spp is None:
-            spp = PHOTO_SPP if (tgt.photo or options.exposure == "free") else 1
+            spp = PHOTO_SPP if (tgt.photo or options.exposure == "free"
+                                or options.target_spp is not None) else 1
         if options.refits and spp == 1:
             raise ParameterError("refits need a pixel-integrated model (spp > 1): at pixel "
                                  "centres every sample pattern renders the same image")
@@ -151,7 +153,7 @@ def _check_size(scene: Scene, width: int, height: int, given: list[str]) -> None
     if not same_aspect:
         text += (f" (aspect {width / height:.3f} instead of {sw / sh:.3f}: the horizontal "
                  f"field of view changes, so the fit is probably wrong)")
-    given.append(text)
+    given.append(FitNote("target_size", text))
     warnings.warn(text, TargetSizeWarning, stacklevel=4)
 
 

@@ -34,7 +34,7 @@ import numpy as np
 from rtfit import seeds as seed_plan
 from rtfit.fitting import _steps
 from rtfit.fitting._problem import FitProblem
-from rtfit.fitting._result import FitResult, FitStep, frozen
+from rtfit.fitting._result import FitNote, FitResult, FitStep, frozen
 
 REFIT_SEED_STRIDE = seed_plan.FIT_SPAN
 
@@ -118,8 +118,8 @@ def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -
     note = (f"the estimates are the mean of {k} fits with other sample patterns (seeds "
             f"{', '.join(map(str, used))}); their spread adds ±{math.sqrt(spread[j, j]):.3g} "
             f"to {widest}'s error bar (its single fits: ±{math.sqrt(own[j, j]):.3g})")
-    given = [note] + [w for w in dict.fromkeys(w for r in results for w in r.warnings)
-                      if "refits" not in w]
+    given = [FitNote("refits", note)] + [
+        w for w in dict.fromkeys(w for r in results for w in r.warnings) if "refits" not in w]
     timing = {key: sum(r.timing.get(key, 0.0) for r in results) for key in first.timing}
     timing["total"] = seconds
     mapping = types.MappingProxyType

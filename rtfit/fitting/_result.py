@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -14,8 +15,42 @@ from rtfit.errors import ParameterError
 from rtfit.fitting._diagnose import Diagnostics
 from rtfit.fitting._stats import NOTABLE
 
+
+class FitStatus(enum.StrEnum):
+    """How a fit ended (``FitResult.status``); each value is its JSON text."""
+
+    CONVERGED = "converged"
+    STALLED = "stalled"  # the solver stopped short of a minimum
+    MAX_STEPS = "max_steps"  # the step budget ran out
+    NONFINITE = "nonfinite"  # the renderer or the residuals gave non-finite values
+    UNIDENTIFIABLE = "unidentifiable"  # the image does not constrain a parameter
+    MISMATCH = "mismatch"  # the scene does not explain the target at any parameter value
+    AT_BOUND = "at_bound"  # an estimate ended pinned at one of its bounds
+
+
 #: What ``FitResult.status`` can be.
-STATUSES = ("converged", "stalled", "max_steps", "nonfinite", "unidentifiable")
+STATUSES = tuple(s.value for s in FitStatus)
+
+
+class FitNote(str):
+    """A warning a fit gives: its text (the ``str`` itself) and a ``code`` naming its kind
+    (``"mismatch"``, ``"unconstrained"``, ``"degenerate"``, ``"valley"``, ``"refits"``,
+    ``"target_size"``, ``"at_bound"``, ``"unexplained"``, ``"noise"``)."""
+
+    code: str
+
+    def __new__(cls, code: str, text: str) -> FitNote:
+        note = super().__new__(cls, text)
+        note.code = code
+        return note
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return FitNote, (self.code, str(self))
+
+
+def note(code: str, text: str) -> FitNote:
+    """``text`` as a :class:`FitNote` of ``code`` (a note keeps its own code)."""
+    return text if isinstance(text, FitNote) else FitNote(code, text)
 
 
 @dataclass(frozen=True)
@@ -66,7 +101,7 @@ class FitResult:
         unconstrained: names the image does not constrain (no visible effect).
         degenerate: pairs ``(a, b, ρ)`` the image does not separate (|ρ| > 0.999).
         converged: True for a minimum actually reached (see :mod:`rtfit.fitting._solve`).
-        status: one of :data:`STATUSES`.
+        status: a :class:`FitStatus` (a ``str``: one of :data:`STATUSES`).
         message: the status in words.
         steps: solver steps taken (all stages); accepted: steps that moved.
         renders: renders made (Jacobians, scans and error bars included).
@@ -85,7 +120,7 @@ class FitResult:
             (:class:`~rtfit.fitting.Diagnostics`), or None.
         scan: ``name -> ((value, loss), …)`` for each parameter that was scanned.
         settings: what the fit used (solver, jacobian, loss, fresnel, spp, size, …).
-        warnings: the warnings given, as text.
+        warnings: the warnings given (:class:`FitNote`: text with a ``code``).
         refits: with ``refits`` > 0, each fit's seed, status and estimates (the result
             is their mean, see :mod:`rtfit.fitting._refits`); else empty.
         valley: when the fit ended with a valley search (:mod:`rtfit.fitting._valley`):
@@ -111,7 +146,7 @@ class FitResult:
     unconstrained: tuple[str, ...]
     degenerate: tuple[tuple[str, str, float], ...]
     converged: bool
-    status: str
+    status: FitStatus
     message: str
     steps: int
     accepted: int
@@ -128,9 +163,13 @@ class FitResult:
     diagnostics: Diagnostics | None = field(repr=False, default=None)
     scan: Mapping[str, tuple[tuple[float, float], ...]] = field(repr=False, default_factory=dict)
     settings: Mapping[str, Any] = field(default_factory=dict)
-    warnings: tuple[str, ...] = ()
+    warnings: tuple[FitNote, ...] = ()
     refits: tuple[Mapping[str, Any], ...] = ()
     valley: Mapping[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "status", FitStatus(self.status))
+        object.__setattr__(self, "warnings", tuple(note("fit", w) for w in self.warnings))
 
     def __getitem__(self, name: str) -> float:
         """The estimate of a fitted parameter; a name without its selector
@@ -214,7 +253,7 @@ class FitResult:
             else _num(self.exposure_stderr),
             "converged": bool(self.converged),
             "identifiable": bool(self.identifiable),
-            "status": self.status,
+            "status": self.status.value,
             "message": self.message,
             "steps": int(self.steps),
             "accepted": int(self.accepted),
@@ -232,7 +271,7 @@ class FitResult:
                            for a, b, r in self.degenerate],
             "diagnostics": None if self.diagnostics is None else self.diagnostics.to_json(),
             "settings": dict(self.settings),
-            "warnings": list(self.warnings),
+            "warnings": [{"code": w.code, "text": str(w)} for w in self.warnings],
             "refits": [{k: (v if isinstance(v, str) else _num(v)) for k, v in r.items()}
                        for r in self.refits],
             "valley": None if self.valley is None else _json_valley(self.valley),

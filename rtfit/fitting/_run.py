@@ -45,7 +45,7 @@ from rtfit.fitting._model import RenderModel
 from rtfit.fitting._params import FitParameter, derivative, resolve
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, best_log_gain, loss_value, psi, used_indices
-from rtfit.fitting._result import FitResult, FitStep, frozen
+from rtfit.fitting._result import FitNote, FitResult, FitStep, frozen
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import box, box_all, factor
 
@@ -68,6 +68,16 @@ LINEAR = 0.5
 MAX_PATTERNS = 4
 REFINE_TOLERANCES = _solve.Tolerances(gtol=0.0, stol=0.0, xtol=1e-3, ctol=0.0)
 ROTATION_CAP = 3.0
+# a stall whose predicted remaining step is at most STAIRCASE standard errors, with the
+# residual at most STAIRCASE_RATIO times the noise, is a minimum on the staircase
+STAIRCASE = 8.0
+STAIRCASE_RATIO = 1.1
+STEPS_AGAIN = 2.0  # FD steps this far from those at the search's end are chosen again
+LOCAL_PARAMS = 3  # fits of at most this many parameters get a local scan
+LOCAL_POINTS = 13  # ... of this many points per parameter
+LOCAL_REACH = 0.6  # ... within this many FD steps
+WEAK = 0.25  # an error bar of FD steps moving edges by this share of the image: no constraint
+AT_BOUND = 0.1  # an estimate within this many FD steps of a bound is pinned there
 
 
 class _Clock:
@@ -284,11 +294,46 @@ def _verify_ad(level: _Level, res: Residual, outcome: _solve.Outcome,
                 f"(use jacobian='fd')"))
 
 
-def _noise_free(level: _Level, theta: np.ndarray, log_gain: float) -> bool:
+def _on_staircase(outcome: _solve.Outcome, res: Residual
+                  ) -> tuple[_solve.Outcome, np.ndarray]:
+    """A stall where the residual sits at the noise: no step lowers the loss, though the
+    solver's linear model puts its minimum a few standard errors away (the model's
+    sampling staircase, whose steps the FD Jacobian does not see). The point is a minimum
+    of the loss actually rendered; the predicted step (in v = y/scale) joins the error
+    bars, so that the minimum the model predicts lies within them."""
+    r, jac = outcome.residual, outcome.jacobian
+    step, *_ = np.linalg.lstsq(jac, -r, rcond=None)
+    reason = (f"no step lowers the loss and the residual is at the noise; the solver's "
+              f"model puts the minimum {outcome.decrement:.2g} standard errors away, on the "
+              f"model's sampling staircase, and the error bars include that step")
+    return dataclasses.replace(outcome, status="converged", reason=reason), step / res.scale
+
+
+def _wide_covariance(problem: FitProblem, wide: RenderModel, res: Residual,
+                     theta: np.ndarray, log_gain: float) -> np.ndarray:
+    """The staircase's share of a noise-free fit's covariance (in v = y/scale): a model
+    sampled at pixel centres matches a target only to the pixels its staircase flips.
+    The whole residual, taken as one systematic error and carried through the usual FD
+    steps' Jacobian (whose secant sees edges move smoothly, as the flips do), bounds how
+    far the estimate may sit from where the flips vanish: ‖r‖² (JᵀJ)⁻¹."""
+    gain = math.exp(log_gain)
+    jac = gain * wide.jacobian_at(theta)[res.used]
+    r = res.raw(wide.image(theta), log_gain)
+    bread = np.linalg.pinv(jac.T @ jac)
+    cov = float(r @ r) * bread
+    v = res.y_of(theta, log_gain) / res.scale
+    chain = 1.0 / derivative(v[:res.p], res.params)
+    out = np.zeros((res.q, res.q))
+    out[:res.p, :res.p] = cov * np.outer(chain, chain)
+    return out
+
+
+def _noise_free(level: _Level, theta: np.ndarray, log_gain: float,
+                noise: float | None = None) -> bool:
     """Whether the target shows no noise where the render is locally linear: together with a
     model of one sample pattern, a target that this model can match exactly (a render
     made with the same samples)."""
-    if level.quantisation is not None:
+    if level.quantisation is not None or noise:
         return False
     image = math.exp(log_gain) * level.model.image(theta).reshape(level.model.shape)
     sigma, _ = _diagnose.target_noise(level.image, image, level.mask, None)
@@ -312,8 +357,10 @@ def _jacobian_scatter(res: Residual, outcome: _solve.Outcome) -> float:
     return math.sqrt(worst)
 
 
-def _quality(level: _Level, theta: np.ndarray, log_gain: float) -> float:
-    """Residual RMS over the noise expected from the target and the model's sampling."""
+def _quality(level: _Level, theta: np.ndarray, log_gain: float, noise: float | None = None,
+             target_spp: int | None = None) -> float:
+    """Residual RMS over the noise expected from the target (``noise``, or the model's own
+    sampling error at ``target_spp``, or estimated) and the model's sampling."""
     model = level.model
     res = level.residual
     image = model.image(theta)
@@ -328,6 +375,10 @@ def _quality(level: _Level, theta: np.ndarray, log_gain: float) -> float:
         other = model.image(theta, seed=seeds.seed("pattern", 1, model.seed))
         d = gain * (other - image)[res.used]
         model_sigma = math.sqrt(0.5 * float(d @ d) / max(d.size, 1))
+    if noise is not None:
+        sigma = max(noise, sigma if level.quantisation is not None else 0.0)
+    elif target_spp is not None:
+        sigma = model_sigma * math.sqrt(model.spp / target_spp)
     expected = math.hypot(sigma, model_sigma)
     floor = 1e-3 * math.sqrt(float(res.target @ res.target) / max(res.n, 1))
     return rms / max(expected, floor, 1e-12)
@@ -366,6 +417,38 @@ def _scan(level: _Level, problem: FitProblem, theta: np.ndarray, log_gain: float
         theta[j] = best_value
         scans[q.name] = tuple(points)
     return theta, best < 0.99 * current
+
+
+def _frozen_steps(steps: np.ndarray) -> np.ndarray:
+    return frozen(np.asarray(steps, dtype=np.float64))
+
+
+def _local_scan(level: _Level, problem: FitProblem, theta: np.ndarray, log_gain: float
+                ) -> tuple[np.ndarray, bool]:
+    """Each fitted parameter on its own at ``LOCAL_POINTS`` points within ±``LOCAL_REACH``
+    FD steps: the FD Jacobian averages the loss over a step, so a minimum closer than
+    that to the search's end is found by looking (the best point, and whether it beats
+    the current one by more than the noise would)."""
+    res = level.residual
+
+    def loss(th: np.ndarray) -> float:
+        image = level.model.image(th)
+        lg = best_log_gain(image[res.used], res.target) if problem.free_gain else log_gain
+        return loss_value(res.raw(image, lg), res.loss, res.delta)
+
+    current = best = loss(theta)
+    best_theta = theta
+    steps = fd_steps(problem.scene, problem.params, theta, level.model.size)
+    for j, q in enumerate(problem.params):
+        for t in np.linspace(-LOCAL_REACH, LOCAL_REACH, LOCAL_POINTS):
+            trial = best_theta.copy()
+            trial[j] = theta[j] + t * steps[j]
+            if t == 0 or not q.lo < trial[j] < q.hi:
+                continue
+            cost = loss(trial)
+            if cost < best:
+                best, best_theta = cost, trial
+    return best_theta, best < 0.99 * current
 
 
 def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:
@@ -444,11 +527,41 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
     if outcome.status != "nonfinite" and opts.scan == "auto" and has_eta:
         with clock.phase("solver"):
             poor = outcome.status != "converged" or \
-                _quality(search, theta, log_gain) > SCAN_RATIO
+                _quality(search, theta, log_gain, opts.noise, opts.target_spp) > SCAN_RATIO
         if poor:
             best, best_gain, better = scan(search, theta, log_gain)
             if better:
                 outcome, res, theta, log_gain = stage(search, best, best_gain, polish=False)
+            elif outcome.status != "converged" and not np.array_equal(best, theta):
+                # a stall in a narrow basin, or at a minimum the staircase hides: search
+                # again from the scan's best point, and keep the end with the lower loss
+                again = stage(search, best, best_gain, polish=False)
+                if again[0].status == "converged" and again[0].history[-1] <= \
+                        outcome.history[-1] * (1 + 1e-3) + 1e-300:
+                    outcome, res, theta, log_gain = again
+    if outcome.status != "nonfinite":
+        # FD steps are chosen at the start; a start far from the answer (η at its bound)
+        # gives steps that do not fit it: choose them again there and search again
+        here = fd_steps(problem.scene, problem.params, theta, problem.size)
+        ratio = here / np.maximum(problem.steps, 1e-300)
+        if np.any((ratio > STEPS_AGAIN) | (ratio < 1 / STEPS_AGAIN)):
+            problem = dataclasses.replace(problem, steps=_frozen_steps(here))
+            for level in {id(search): search, id(final): final}.values():
+                level.model = level.model.with_steps(
+                    fd_steps(problem.scene, problem.params, theta, level.model.size))
+                clock.models.append(level.model)
+                level.residual = level.residual.with_model(level.model)
+            outcome, res, theta, log_gain = stage(search, theta, log_gain, polish=False)
+    if outcome.status != "nonfinite" and opts.scan is not False and len(problem.params) <= \
+            LOCAL_PARAMS:
+        with clock.phase("solver"):
+            above = _quality(search, theta, log_gain, opts.noise, opts.target_spp) > \
+                STAIRCASE_RATIO
+            best, better = _local_scan(search, problem, theta, log_gain) if above \
+                else (theta, False)
+        if better:
+            outcome, res, theta, log_gain = stage(search, best, log_gain, polish=False)
+
     def refine(theta: np.ndarray, log_gain: float, outcome: _solve.Outcome, res: Residual
                ) -> tuple[_solve.Outcome, Residual, np.ndarray, float]:
         """A target without noise (a render) is fitted down to the model's float32
@@ -475,9 +588,10 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
                 break
             moved = np.abs(out[2] - best[2])
             if out[0].accepted and out[0].history[-1] < best[0].history[-1]:
-                done = dataclasses.replace(out[0], status="converged",
-                                           reason=f"{best[0].reason}; refined to the model's "
-                                                  f"precision (a target without noise)")
+                done = dataclasses.replace(
+                    out[0], status="converged",
+                    reason="refined to the model's precision (a target without noise): FD "
+                           "steps shrunk until no step lowers the loss")
                 best = (done, *out[1:])
                 final = level
             steps = np.clip(4 * moved, steps / 64, steps / 8)
@@ -518,11 +632,14 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
                 theta, log_gain = out[2], out[3]
 
     same_level = search is final
+    wide = None  # a noise-free fit's model with the usual FD steps, before refinement
     if outcome.status != "nonfinite" and opts.jacobian == "fd":
         final = _rotated(final, res, outcome, clock)
     if outcome.status != "nonfinite":
         searched = outcome
-        if final.model.patterns == 1 and _noise_free(final, theta, log_gain):
+        if final.model.patterns == 1 and opts.target_spp is None and \
+                _noise_free(final, theta, log_gain, opts.noise):
+            wide = final.model
             polished = refine(theta, log_gain, outcome, res)
         elif final.model.spp > 1:
             polished = polish(theta, log_gain)
@@ -564,6 +681,17 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
                 moved, theta = found - theta, found
                 outcome = _after_valley(outcome, valley, res.linearize(valley.y), problem,
                                         moved)
+    staircase = []
+    if outcome.status == "stalled" and math.isfinite(outcome.decrement) and \
+            outcome.decrement <= STAIRCASE and outcome.at is not None:
+        with clock.phase("solver"):
+            quality = _quality(final, theta, log_gain, opts.noise, opts.target_spp)
+        if quality <= STAIRCASE_RATIO:
+            outcome, step = _on_staircase(outcome, res)
+            staircase.append(np.outer(step, step))
+    if wide is not None and outcome.status != "nonfinite":
+        with clock.phase("statistics"):
+            staircase.append(_wide_covariance(problem, wide, res, theta, log_gain))
     if outcome.status == "converged" and opts.jacobian == "ad":
         outcome = _verify_ad(final, res, outcome, clock)
     steps, accepted = counts
@@ -573,7 +701,7 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
                        _nonfinite_message(level, problem), history, steps, accepted, clock,
                        solver_name, delta, scans)
     return _finish(problem, final, res, outcome, theta, log_gain, history, steps, accepted,
-                   clock, solver_name, delta, scans, valley, moved, searched)
+                   clock, solver_name, delta, scans, valley, moved, searched, staircase)
 
 
 # -- results ------------------------------------------------------------------------------------
@@ -670,7 +798,8 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
             accepted: int, clock: _Clock, solver_name: str, delta: float,
             scans: dict[str, tuple[tuple[float, float], ...]],
             valley: _valley.Valley | None = None,
-            moved: np.ndarray | None = None, searched: bool = False) -> FitResult:
+            moved: np.ndarray | None = None, searched: bool = False,
+            staircase: list[np.ndarray] | None = None) -> FitResult:
     opts = problem.options
     model = final.model
     p = len(problem.params)
@@ -707,9 +836,11 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
                 terms = sum((c - mean_c) * (val - mean_v)[:, None]
                             for c, val in zip(cols, vals, strict=True)) / (k * (k - 1))
                 debias = terms * res.scale  # ∂/∂v, like jac_v
+        extra = None if valley is None else valley.extra_covariance(res.scale)
+        for more in staircase or ():
+            extra = more + (0.0 if extra is None else extra)
         unc = _stats.uncertainty(problem.params, problem.free_gain, v, jac_v, r, groups,
-                                 variance, sens, image_norm, debias,
-                                 None if valley is None else valley.extra_covariance(res.scale))
+                                 variance, sens, image_norm, debias, extra)
         raw = np.zeros(model.n_outputs)
         raw[res.used] = res.raw(mean_image, log_gain)
         final_cost = loss_value(raw[res.used], res.loss, res.delta)
@@ -722,14 +853,26 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
         with clock.phase("diagnostics"):
             diagnostics = _diagnostics(problem, final, theta_bar, gain_bar, mean_image, raw,
                                        images, clock, delta)
-    converged = outcome.status == "converged"
-    message = outcome.reason if converged else f"{outcome.status}: {outcome.reason}"
-    unconstrained = unc.unconstrained
+    status, reason = outcome.status, outcome.reason
+    unconstrained = unc.unconstrained + _weak(problem, theta_bar, se, unc.unconstrained)
     if unconstrained:
-        given.append(_unconstrained_text(unconstrained))
+        given.append(FitNote("unconstrained", _unconstrained_text(unconstrained)))
     for a, b, rho in unc.degenerate:
-        given.append(f"{a} and {b} are not separately constrained (correlation {rho:+.5f}): "
-                     f"the image fixes a combination of them only")
+        given.append(FitNote("degenerate", f"{a} and {b} are not separately constrained "
+                                           f"(correlation {rho:+.5f}): the image fixes a "
+                                           f"combination of them only"))
+    pinned = _at_bound(problem, theta_bar)
+    if status == "converged":
+        if unconstrained:
+            status, reason = "unidentifiable", _unconstrained_text(unconstrained)
+        elif diagnostics is not None and diagnostics.unexplained:
+            status, reason = "mismatch", diagnostics.unexplained_text()
+            given.append(FitNote("unexplained", reason))
+        elif pinned:
+            status, reason = "at_bound", pinned
+            given.append(FitNote("at_bound", pinned))
+    converged = status == "converged"
+    message = reason if converged else f"{status}: {reason}"
     valley_info = None
     if valley is not None and moved is not None:
         valley_info = types.MappingProxyType({
@@ -737,10 +880,10 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
             "curvature": valley.curvature, "profile": valley.profile,
             "renders": valley.renders})
     if model.spp > 1:
-        given.extend(_valley_warnings(unc, "settled" if valley is not None else
-                                      "failed" if searched else "off"))
+        state = "settled" if valley is not None else "failed" if searched else "off"
+        given.extend(FitNote("valley", w) for w in _valley_warnings(unc, state))
     if diagnostics is not None and diagnostics.mismatch and converged:
-        given.append(diagnostics.text())
+        given.append(FitNote("mismatch", diagnostics.text()))
     shape = model.shape
     return FitResult(
         names=names, estimates=_mapping(names, theta_bar), stderr=_mapping(names, se[:p]),
@@ -751,7 +894,7 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
         exposure_stderr=float(se[p]) if problem.free_gain else None, matrix_names=mnames,
         covariance=frozen(unc.covariance), correlation=frozen(unc.correlation),
         condition_number=unc.condition, unconstrained=unconstrained, degenerate=unc.degenerate,
-        converged=converged, status=outcome.status, message=message, steps=steps,
+        converged=converged, status=status, message=message, steps=steps,
         accepted=accepted, renders=clock.renders(), seconds=time.perf_counter() - clock.start,
         timing=types.MappingProxyType(clock.total()), cost=tuple(history),
         final_cost=final_cost, rms=rms, render=frozen(mean_image.reshape(shape).astype(np.float32)),
@@ -800,6 +943,37 @@ def _valley_warnings(unc: _stats.Uncertainty, searched: str = "off") -> list[str
     return out
 
 
+def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
+          known: tuple[str, ...]) -> tuple[str, ...]:
+    """Fitted parameters whose error bar is as wide as what they could be: it moves edges
+    by more than a quarter of the image's size (``WEAK``), or spans half the range their
+    bounds allow (a glass the camera does not see, whose η only faintly changes a
+    shadow)."""
+    size = WEAK * max(problem.size)
+    steps = fd_steps(problem.scene, problem.params, theta, problem.size)
+    out = []
+    for j, q in enumerate(problem.params):
+        if q.name in known or not math.isfinite(se[j]):
+            continue
+        span = q.hi - q.lo
+        if se[j] > size * steps[j] or (math.isfinite(span) and se[j] > 0.5 * span):
+            out.append(q.name)
+    return tuple(out)
+
+
+def _at_bound(problem: FitProblem, theta: np.ndarray) -> str | None:
+    """Why an estimate is pinned at one of its bounds (within a tenth of its FD step), or
+    None."""
+    steps = fd_steps(problem.scene, problem.params, theta, problem.size)
+    for j, q in enumerate(problem.params):
+        for side, bound in (("lower", q.lo), ("upper", q.hi)):
+            if math.isfinite(bound) and abs(theta[j] - bound) <= AT_BOUND * steps[j]:
+                return (f"{q.name} ended at its {side} bound {bound:g}: the loss falls "
+                        f"towards the bound, so the minimum is not inside the range; check "
+                        f"the scene, the target or the bound")
+    return None
+
+
 def _unconstrained_text(names: tuple[str, ...]) -> str:
     one = len(names) == 1
     return (f"the target image does not constrain {', '.join(names)}: changing "
@@ -818,26 +992,53 @@ def _diagnostics(problem: FitProblem, final: _Level, theta: np.ndarray, gain: fl
     used_mask = np.zeros(model.n_outputs, dtype=bool)
     used_mask[res.used] = True
     pixel_used = used_mask.reshape(shape).all(axis=2) & final.mask
-    sigma, floor = _diagnose.target_noise(final.image, render, pixel_used, final.quantisation)
+    sigma, source, floor = _target_sigma(problem, final, render, pixel_used, gain, images)
     model_sigma = 0.0
     if len(images) > 1:
         spread = np.var(np.array(images)[:, res.used], axis=0, ddof=1) / len(images)
         model_sigma = gain * math.sqrt(float(np.mean(spread)))
     expected = math.hypot(sigma, model_sigma)  # NaN when the target's noise is unknown
-    rms = math.sqrt(float(raw[res.used] @ raw[res.used]) / max(res.n, 1))
+    used_raw = raw[res.used]
+    rms = math.sqrt(float(used_raw @ used_raw) / max(res.n, 1))
     scale = math.sqrt(float(res.target @ res.target) / max(res.n, 1))
+    centred = res.target - float(np.mean(res.target)) if res.n else res.target
+    total = float(centred @ centred)
+    explained = 1.0 - float(used_raw @ used_raw) / total if total > 0 else math.nan
     # no noise in the target nor in the model (a render fitted by a deterministic model):
-    # no scale to judge a residual by
-    exact = len(images) == 1 and sigma <= 1e-5 * scale  # a render fitted with its samples
+    # it matches but for the pixels the staircase flips, or it does not match
+    exact = len(images) == 1 and source == "estimated" and sigma <= 1e-5 * scale
     ratio = rms / max(expected, 1e-6 * scale) if expected > 0 and not exact else math.nan
     corr, share = _diagnose.structure(raw.reshape(shape), render, pixel_used)
-    mismatch = bool(ratio > _diagnose.MISMATCH or (ratio > _diagnose.STRUCTURED_MISMATCH
-                                                   and corr > _diagnose.STRUCTURED))
+    if exact:
+        source = "none"
+        off = float(np.mean(np.abs(used_raw) > _diagnose.EXACT_VALUE * scale)) if res.n else 0.0
+        mismatch = off > _diagnose.EXACT_SHARE
+    else:
+        mismatch = bool(ratio > _diagnose.MISMATCH or (ratio > _diagnose.STRUCTURED_MISMATCH
+                                                       and corr > _diagnose.STRUCTURED))
     suggestions: tuple[_diagnose.Suggestion, ...] = ()
     if mismatch:
         suggestions = _suggestions(problem, theta, gain, clock, delta, rms)
     return _diagnose.Diagnostics(rms, sigma, floor, model_sigma, expected, ratio, corr, share,
-                                 mismatch, suggestions)
+                                 mismatch, suggestions, explained, source)
+
+
+def _target_sigma(problem: FitProblem, level: _Level, render: np.ndarray, pixels: np.ndarray,
+                  gain: float, images: list[np.ndarray] | None = None
+                  ) -> tuple[float, str, float]:
+    """(σ, its source, the 8-bit floor) of the target's noise per value: the ``noise``
+    option, the model's sampling error at ``target_spp`` (from the spread of the model's
+    ``images``, each of ``model.spp`` samples), or estimated from the target."""
+    opts = problem.options
+    sigma, floor = _diagnose.target_noise(level.image, render, pixels, level.quantisation)
+    if opts.noise is not None:
+        return max(float(opts.noise), floor), "given", floor
+    if opts.target_spp is not None and images is not None and len(images) > 1:
+        used = level.residual.used
+        per_pattern = float(np.mean(np.var(np.array(images)[:, used], axis=0, ddof=1)))
+        at_target = per_pattern * level.model.spp / opts.target_spp
+        return max(gain * math.sqrt(at_target), floor), "target_spp", floor
+    return sigma, "estimated", floor
 
 
 def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: _Clock,

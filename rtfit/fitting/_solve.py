@@ -49,6 +49,7 @@ DAMPING_FLOOR = 1e-2
 ADAM_LEARNING_RATE = 0.02
 # a run of this many rejected steps is a stall
 MAX_REJECTIONS = 12
+_OUTSIDE = 1e12  # the loss a step outside the allowed region is rejected with (relative)
 
 
 @dataclass(frozen=True)
@@ -611,16 +612,20 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
             status, reason = "max_steps", f"the step budget ({max_steps}) ran out"
             break
         y_eval = state.y_eval
-        if limit is not None and not limit(y, y_eval):
+        outside = limit is not None and not limit(y, y_eval)
+        if outside and rejections + 1 >= MAX_REJECTIONS:
             status = "stalled"
             reason = "the next step would leave the region where the Jacobian holds"
             break
-        loss_e, lin_e = at(y_eval, with_jacobian=not lazy)
+        # a step beyond the region where the Jacobian holds is rejected unrendered: the
+        # trust region shrinks until the step lies inside it
+        loss_e, lin_e = ((_OUTSIDE * (1.0 + abs(here.loss)), None) if outside
+                         else at(y_eval, with_jacobian=not lazy))
         new_y = new_state = None
         if lin_e is None:  # decide on the loss alone; render the Jacobian only if accepted
             rho, big = _stub(loss_e, q)
             new_y, new_state = run_step(state, y, y_eval, rho, big)
-            if new_state.num_accepted_steps > state.num_accepted_steps:
+            if new_state.num_accepted_steps > state.num_accepted_steps and not outside:
                 new_y = new_state = None
                 loss_e, lin_e = at(y_eval, with_jacobian=True)
         if new_state is None:
