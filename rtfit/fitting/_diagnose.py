@@ -176,6 +176,14 @@ def target_noise(target: np.ndarray, render: np.ndarray, mask: np.ndarray,
     return max(sigma, floor), floor
 
 
+def off_share(residual: np.ndarray, target: np.ndarray) -> float:
+    """The share of values whose residual exceeds ``EXACT_VALUE`` of the target's RMS."""
+    if residual.size == 0:
+        return 0.0
+    scale = math.sqrt(float(target @ target) / target.size)
+    return float(np.mean(np.abs(residual) > EXACT_VALUE * scale))
+
+
 def structure(residual: np.ndarray, render: np.ndarray, mask: np.ndarray) -> tuple[float,
                                                                                      float]:
     """(neighbour correlation, edge share) of an (H, W, 3) residual inside ``mask``."""

@@ -315,15 +315,17 @@ def _wide_covariance(problem: FitProblem, wide: RenderModel, res: Residual,
     sampled at pixel centres matches a target only to the pixels its staircase flips.
     The whole residual, taken as one systematic error and carried through the usual FD
     steps' Jacobian (whose secant sees edges move smoothly, as the flips do), bounds how
-    far the estimate may sit from where the flips vanish: ‖r‖² (JᵀJ)⁻¹."""
-    gain = math.exp(log_gain)
-    jac = gain * wide.jacobian_at(theta)[res.used]
+    far the estimate may sit from where the flips vanish: ‖r‖² (JᵀJ)⁻¹ (an l2 fit whose
+    residual is confined to a few values only; else zero)."""
+    out = np.zeros((res.q, res.q))
     r = res.raw(wide.image(theta), log_gain)
+    if res.loss != "l2" or _diagnose.off_share(r, res.target) > _diagnose.EXACT_SHARE:
+        return out  # not the staircase: outliers, or a model that does not match
+    jac = math.exp(log_gain) * wide.jacobian_at(theta)[res.used]
     bread = np.linalg.pinv(jac.T @ jac)
     cov = float(r @ r) * bread
     v = res.y_of(theta, log_gain) / res.scale
     chain = 1.0 / derivative(v[:res.p], res.params)
-    out = np.zeros((res.q, res.q))
     out[:res.p, :res.p] = cov * np.outer(chain, chain)
     return out
 
@@ -854,7 +856,9 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
             diagnostics = _diagnostics(problem, final, theta_bar, gain_bar, mean_image, raw,
                                        images, clock, delta)
     status, reason = outcome.status, outcome.reason
-    unconstrained = unc.unconstrained + _weak(problem, theta_bar, se, unc.unconstrained)
+    unconstrained = unc.unconstrained
+    if status == "converged" and opts.jacobian == "fd":  # an AD Jacobian misses edges
+        unconstrained += _weak(problem, theta_bar, se, unconstrained)
     if unconstrained:
         given.append(FitNote("unconstrained", _unconstrained_text(unconstrained)))
     for a, b, rho in unc.degenerate:
@@ -1011,8 +1015,7 @@ def _diagnostics(problem: FitProblem, final: _Level, theta: np.ndarray, gain: fl
     corr, share = _diagnose.structure(raw.reshape(shape), render, pixel_used)
     if exact:
         source = "none"
-        off = float(np.mean(np.abs(used_raw) > _diagnose.EXACT_VALUE * scale)) if res.n else 0.0
-        mismatch = off > _diagnose.EXACT_SHARE
+        mismatch = _diagnose.off_share(used_raw, res.target) > _diagnose.EXACT_SHARE
     else:
         mismatch = bool(ratio > _diagnose.MISMATCH or (ratio > _diagnose.STRUCTURED_MISMATCH
                                                        and corr > _diagnose.STRUCTURED))

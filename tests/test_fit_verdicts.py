@@ -1,0 +1,184 @@
+"""A fit is right or says so: targets the scene cannot explain, parameters the image
+does not show, estimates at a bound, starts anywhere inside the bounds, float targets
+with a noise model, noise-free targets whose error bars include the staircase, the
+status as an enum and warnings with codes.
+
+The scene is scenes/refract.cfg at 64×48 or 96×72 (true η 1.5).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+import rtfit
+from rtfit.cli import main
+from rtfit.errors import ParameterError
+from rtfit.fitting import (
+    FitOptions,
+    FitStatus,
+    IdentifiabilityWarning,
+    MismatchWarning,
+    make_photo_target,
+)
+
+SCENES = pathlib.Path(__file__).resolve().parents[1] / "scenes"
+TEXT = (SCENES / "refract.cfg").read_text()
+GLASS = "sphere center 0.7 1.1 2.2 radius 1.1 material glass\n"
+SMALL_GLASS = "sphere center -1.3 0.6 3.8 radius 0.6 material glass\n"
+# how far from the truth an estimate may be: 3 of its standard errors (a normal error
+# beyond 3 σ happens in 0.3 % of fits)
+WITHIN = 3.0
+
+
+def refract(width: int, height: int, text: str = TEXT) -> rtfit.Scene:
+    return rtfit.parse_cfg(text.replace("image 640 480", f"image {width} {height}"))
+
+
+@pytest.fixture(scope="module")
+def photo() -> np.ndarray:
+    """A photo-like 8-bit target at 96×72: η 1.5, exposure 0.8, noise 0.01."""
+    return make_photo_target(rtfit.render(refract(96, 72), spp=16), exposure=0.8,
+                             noise=0.01, seed=1)
+
+
+def photo_fit(photo: np.ndarray, start: float) -> rtfit.FitResult:
+    return rtfit.fit(refract(96, 72), photo, ["glass.eta"], init={"glass.eta": start},
+                     exposure="free", throw=False)
+
+
+def off_by(result: rtfit.FitResult, truth: float = 1.5) -> float:
+    """The estimate's distance from the truth in its standard errors."""
+    return abs(result["glass.eta"] - truth) / result.stderr["glass.eta"]
+
+
+@pytest.mark.slow
+def test_a_start_at_the_lower_bound_reaches_the_truth(photo):
+    """η = 1 is the bound itself; the FD steps chosen there fit no other η."""
+    assert off_by(photo_fit(photo, 1.0)) < WITHIN
+
+
+@pytest.mark.slow
+def test_a_start_at_the_truth_converges(photo):
+    """No step lowers the loss at the truth, though the solver's linear model puts its
+    minimum a few standard errors away (the model's sampling staircase)."""
+    assert photo_fit(photo, 1.5).status == FitStatus.CONVERGED
+
+
+@pytest.mark.slow
+def test_a_start_beyond_the_truth_reaches_it(photo):
+    assert off_by(photo_fit(photo, 2.5)) < WITHIN
+
+
+def test_a_pixel_integrated_float_target_fitted_at_pixel_centres_is_a_mismatch(tmp_path):
+    """rtfit's own 16-spp EXR fitted by the default 1-spp model: the target shows no
+    noise, so a residual on every edge is no staircase."""
+    path = tmp_path / "target.exr"
+    rtfit.write_image(path, rtfit.render(refract(64, 48), spp=16))
+    with pytest.warns(MismatchWarning, match="target_spp"):
+        rtfit.fit(refract(64, 48), path, ["glass.eta"], init={"glass.eta": 1.45},
+                  throw=False)
+
+
+def test_a_render_of_stated_spp_is_fitted_within_its_error_bars(tmp_path):
+    """With target_spp the model's own sampling error at that spp is the noise."""
+    path = tmp_path / "target.exr"
+    rtfit.write_image(path, rtfit.render(refract(64, 48), spp=16))
+    r = rtfit.fit(refract(64, 48), path, ["glass.eta"], init={"glass.eta": 1.45},
+                  target_spp=16, throw=False)
+    assert off_by(r) < WITHIN
+
+
+def test_the_noise_of_a_target_can_be_given():
+    target = rtfit.render(refract(64, 48))
+    r = rtfit.fit(refract(64, 48), target, ["glass.eta"], init={"glass.eta": 1.45},
+                  noise=0.02, throw=False)
+    assert (r.diagnostics.noise_source, r.diagnostics.noise) == ("given", 0.02)
+
+
+def test_a_negative_noise_is_refused():
+    with pytest.raises(ParameterError, match="noise must be a finite number >= 0"):
+        FitOptions(noise=-0.1)
+
+
+def test_an_unrelated_smooth_image_is_not_explained(tmp_path):
+    path = tmp_path / "gradient.exr"
+    ramp = np.linspace(0.0, 1.0, 64, dtype=np.float32)
+    rtfit.write_image(path, np.tile(ramp[None, :, None], (48, 1, 3)))
+    r = rtfit.fit(refract(64, 48), path, ["glass.eta"], throw=False)
+    assert r.status == FitStatus.MISMATCH
+
+
+def test_pure_noise_is_not_explained(tmp_path):
+    """A noise image's own noise explains its residual: the render explains none of it."""
+    path = tmp_path / "noise.png"
+    rtfit.write_image(path, np.random.default_rng(0).uniform(0, 1, (48, 64, 3)),
+                      transfer="srgb")
+    r = rtfit.fit(refract(64, 48), path, ["glass.eta"], throw=False)
+    assert r.status == FitStatus.MISMATCH
+
+
+def test_a_glass_the_camera_does_not_see_is_unconstrained():
+    """The glass hangs above the camera: only its faint shadow shows, whose η moves no
+    edge by a pixel within a quarter of the image."""
+    text = TEXT.replace(GLASS, "sphere center 0 8 9 radius 0.5 material glass\n") \
+        .replace(SMALL_GLASS, "")
+    scene = refract(64, 48, text)
+    target = make_photo_target(rtfit.render(scene, spp=16), exposure=0.8, noise=0.01, seed=1)
+    with pytest.warns(IdentifiabilityWarning, match="does not constrain glass.eta"):
+        rtfit.fit(scene, target, ["glass.eta"], init={"glass.eta": 1.4}, exposure="free",
+                  throw=False)
+
+
+def test_an_estimate_pinned_at_its_bound_is_not_converged():
+    """η bounded below 1.6 on a target of η 1.5: the loss falls towards the bound."""
+    target = rtfit.render(refract(64, 48))
+    r = rtfit.fit(refract(64, 48), target, ["glass.eta"], init={"glass.eta": 1.8},
+                  bounds={"glass.eta": (1.6, None)}, throw=False)
+    assert r.status == FitStatus.AT_BOUND
+
+
+def test_a_noise_free_fit_stuck_on_the_staircase_has_error_bars_that_reach_the_truth():
+    """From 1.3 the refinement ends a few 10⁻⁵ from η 1.5 (pixels flipped by the
+    pixel-centre staircase): its error bar must cover that."""
+    target = rtfit.render(refract(64, 48))
+    r = rtfit.fit(refract(64, 48), target, ["glass.eta"], init={"glass.eta": 1.3},
+                  throw=False)
+    assert off_by(r) < WITHIN
+
+
+def test_a_converged_noise_free_fit_does_not_say_it_stalled():
+    target = rtfit.render(refract(64, 48))
+    r = rtfit.fit(refract(64, 48), target, ["glass.eta"], init={"glass.eta": 1.6},
+                  throw=False)
+    assert (r.status, "stall" in r.message) == ("converged", False)
+
+
+def test_the_status_is_an_enum_whose_json_is_its_text():
+    target = rtfit.render(refract(64, 48))
+    r = rtfit.fit(refract(64, 48), target, ["glass.eta"], throw=False)
+    assert (type(r.status), json.dumps(r.to_json()["status"])) == (FitStatus, '"converged"')
+
+
+def test_warnings_carry_a_code_in_json_too(tmp_path):
+    path = tmp_path / "gradient.exr"
+    ramp = np.linspace(0.0, 1.0, 64, dtype=np.float32)
+    rtfit.write_image(path, np.tile(ramp[None, :, None], (48, 1, 3)))
+    r = rtfit.fit(refract(64, 48), path, ["glass.eta"], throw=False)
+    assert "unexplained" in [w["code"] for w in r.to_json()["warnings"]]
+
+
+@pytest.mark.slow
+def test_the_command_line_exits_3_for_an_image_the_scene_does_not_explain(tmp_path, capsys):
+    scene = tmp_path / "small.cfg"
+    scene.write_text(TEXT.replace("image 640 480", "image 64 48"))
+    target = tmp_path / "gradient.exr"
+    ramp = np.linspace(0.0, 1.0, 64, dtype=np.float32)
+    rtfit.write_image(target, np.tile(ramp[None, :, None], (48, 1, 3)))
+    code = main(["fit", str(scene), "--target", str(target), "--param", "glass.eta",
+                 "--noise", "0.01", "--quiet"])
+    capsys.readouterr()
+    assert code == 3
