@@ -865,16 +865,17 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
         given.append(FitNote("degenerate", f"{a} and {b} are not separately constrained "
                                            f"(correlation {rho:+.5f}): the image fixes a "
                                            f"combination of them only"))
-    pinned = _at_bound(problem, theta_bar)
+    pinned = _at_bound(problem, theta_bar, gain * jac_theta[res.used, :p],
+                       raw[res.used]) if status == "converged" else None
     if status == "converged":
-        if unconstrained:
+        if pinned:
+            status, reason = "at_bound", pinned
+            given.append(FitNote("at_bound", pinned))
+        elif unconstrained:
             status, reason = "unidentifiable", _unconstrained_text(unconstrained)
         elif diagnostics is not None and diagnostics.unexplained:
             status, reason = "mismatch", diagnostics.unexplained_text()
             given.append(FitNote("unexplained", reason))
-        elif pinned:
-            status, reason = "at_bound", pinned
-            given.append(FitNote("at_bound", pinned))
     converged = status == "converged"
     message = reason if converged else f"{status}: {reason}"
     valley_info = None
@@ -954,7 +955,7 @@ def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
     bounds allow (a glass the camera does not see, whose η only faintly changes a
     shadow)."""
     size = WEAK * max(problem.size)
-    steps = fd_steps(problem.scene, problem.params, theta, problem.size)
+    steps = _open_steps(problem, theta)
     out = []
     for j, q in enumerate(problem.params):
         if q.name in known or not math.isfinite(se[j]):
@@ -965,13 +966,28 @@ def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
     return tuple(out)
 
 
-def _at_bound(problem: FitProblem, theta: np.ndarray) -> str | None:
-    """Why an estimate is pinned at one of its bounds (within a tenth of its FD step), or
-    None."""
-    steps = fd_steps(problem.scene, problem.params, theta, problem.size)
+def _open_steps(problem: FitProblem, theta: np.ndarray) -> np.ndarray:
+    """The FD steps at ``theta`` as if no bound were near (those kept inside the bounds
+    shrink to nothing at a bound)."""
+    params = [dataclasses.replace(q, lo=-math.inf, hi=math.inf) for q in problem.params]
+    return fd_steps(problem.scene, params, theta, problem.size)
+
+
+def _at_bound(problem: FitProblem, theta: np.ndarray, jac: np.ndarray,
+              r: np.ndarray) -> str | None:
+    """Why an estimate is pinned at one of its bounds, or None: it lies within a tenth of
+    its FD step of the bound, or the Gauss–Newton step of the physical parameters (``jac``
+    = ∂r/∂θ at the residual ``r``) would cross it (the reparameterisation's derivative
+    vanishes there, so the solver stops short of the bound)."""
+    steps = _open_steps(problem, theta)
+    ok = np.all(np.isfinite(jac)) and np.all(np.isfinite(r))
+    step = np.linalg.lstsq(jac, -r, rcond=None)[0] if ok else np.zeros(len(theta))
     for j, q in enumerate(problem.params):
         for side, bound in (("lower", q.lo), ("upper", q.hi)):
-            if math.isfinite(bound) and abs(theta[j] - bound) <= AT_BOUND * steps[j]:
+            if not math.isfinite(bound):
+                continue
+            beyond = (theta[j] + step[j] - bound) * (1 if side == "upper" else -1) >= 0
+            if abs(theta[j] - bound) <= AT_BOUND * steps[j] or beyond:
                 return (f"{q.name} ended at its {side} bound {bound:g}: the loss falls "
                         f"towards the bound, so the minimum is not inside the range; check "
                         f"the scene, the target or the bound")
