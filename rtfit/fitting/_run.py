@@ -703,7 +703,7 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
                        _nonfinite_message(level, problem), history, steps, accepted, clock,
                        solver_name, delta, scans)
     return _finish(problem, final, res, outcome, theta, log_gain, history, steps, accepted,
-                   clock, solver_name, delta, scans, valley, moved, searched, staircase)
+                   clock, solver_name, delta, scans, valley, moved, searched, staircase, wide)
 
 
 # -- results ------------------------------------------------------------------------------------
@@ -801,7 +801,8 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
             scans: dict[str, tuple[tuple[float, float], ...]],
             valley: _valley.Valley | None = None,
             moved: np.ndarray | None = None, searched: bool = False,
-            staircase: list[np.ndarray] | None = None) -> FitResult:
+            staircase: list[np.ndarray] | None = None,
+            wide: RenderModel | None = None) -> FitResult:
     opts = problem.options
     model = final.model
     p = len(problem.params)
@@ -825,7 +826,8 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
             variance = (gain * slope) ** 2 * spread
         jac_theta = model.jacobian_at(theta)
         # one standard FD step (half a pixel of motion), whatever steps a refinement used
-        sens = np.linalg.norm(gain * jac_theta[res.used], axis=0) * problem.steps
+        jac_wide = jac_theta if wide is None else wide.jacobian_at(theta)
+        sens = np.linalg.norm(gain * jac_wide[res.used], axis=0) * problem.steps
         image_norm = float(np.linalg.norm(gain * mean_image[res.used]))
         groups = _stats.blocks(res.used, model.size[0])
         debias = None
