@@ -315,12 +315,12 @@ def _wide_covariance(problem: FitProblem, wide: RenderModel, res: Residual,
     sampled at pixel centres matches a target only to the pixels its staircase flips.
     The whole residual, taken as one systematic error and carried through the usual FD
     steps' Jacobian (whose secant sees edges move smoothly, as the flips do), bounds how
-    far the estimate may sit from where the flips vanish: ‖r‖² (JᵀJ)⁻¹ (an l2 fit whose
-    residual is confined to a few values only; else zero)."""
+    far the estimate may sit from where the flips vanish, ‖r‖² (JᵀJ)⁻¹, and as much from
+    where a mismatch leaves it (l2 fits; zero for the robust losses)."""
     out = np.zeros((res.q, res.q))
     r = res.raw(wide.image(theta), log_gain)
-    if res.loss != "l2" or _diagnose.off_share(r, res.target) > _diagnose.EXACT_SHARE:
-        return out  # not the staircase: outliers, or a model that does not match
+    if res.loss != "l2":
+        return out  # a robust loss: the residual holds outliers the loss sets aside
     jac = math.exp(log_gain) * wide.jacobian_at(theta)[res.used]
     bread = np.linalg.pinv(jac.T @ jac)
     cov = float(r @ r) * bread
@@ -841,10 +841,12 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
                             for c, val in zip(cols, vals, strict=True)) / (k * (k - 1))
                 debias = terms * res.scale  # ∂/∂v, like jac_v
         extra = None if valley is None else valley.extra_covariance(res.scale)
+        args = (problem.params, problem.free_gain, v, jac_v, r, groups, variance, sens,
+                image_norm, debias)
+        plain = _stats.uncertainty(*args, extra)  # what the image constrains
         for more in staircase or ():
             extra = more + (0.0 if extra is None else extra)
-        unc = _stats.uncertainty(problem.params, problem.free_gain, v, jac_v, r, groups,
-                                 variance, sens, image_norm, debias, extra)
+        unc = _stats.uncertainty(*args, extra) if staircase else plain
         raw = np.zeros(model.n_outputs)
         raw[res.used] = res.raw(mean_image, log_gain)
         final_cost = loss_value(raw[res.used], res.loss, res.delta)
@@ -860,7 +862,7 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
     status, reason = outcome.status, outcome.reason
     unconstrained = unc.unconstrained
     if status == "converged" and opts.jacobian == "fd":  # an AD Jacobian misses edges
-        unconstrained += _weak(problem, theta_bar, se, unconstrained)
+        unconstrained += _weak(problem, theta_bar, plain.stderr, unconstrained)
     if unconstrained:
         given.append(FitNote("unconstrained", _unconstrained_text(unconstrained)))
     for a, b, rho in unc.degenerate:
@@ -978,11 +980,11 @@ def _open_steps(problem: FitProblem, theta: np.ndarray) -> np.ndarray:
 def _at_bound(problem: FitProblem, theta: np.ndarray, jac: np.ndarray,
               r: np.ndarray) -> str | None:
     """Why an estimate is pinned at one of its bounds, or None: it lies within a tenth of
-    its FD step of the bound, or the Gauss–Newton step of the physical parameters (``jac``
-    = ∂r/∂θ at the residual ``r``) would cross it (the reparameterisation's derivative
-    vanishes there, so the solver stops short of the bound)."""
+    its FD step of the bound, or (l2 fits) the Gauss–Newton step of the physical
+    parameters (``jac`` = ∂r/∂θ at the residual ``r``) would cross it (the
+    reparameterisation's derivative vanishes there, so the solver stops short of it)."""
     steps = _open_steps(problem, theta)
-    ok = np.all(np.isfinite(jac)) and np.all(np.isfinite(r))
+    ok = problem.options.loss == "l2" and np.all(np.isfinite(jac)) and np.all(np.isfinite(r))
     step = np.linalg.lstsq(jac, -r, rcond=None)[0] if ok else np.zeros(len(theta))
     for j, q in enumerate(problem.params):
         for side, bound in (("lower", q.lo), ("upper", q.hi)):
