@@ -176,7 +176,9 @@ def test_a_fit_result_is_indexed_by_what_was_fitted(scene, tmp_path):
     target = tmp_path / "t.exr"
     small = rtfit.parse_cfg(REFRACT.read_text().replace("image 640 480", "image 40 30"))
     rtfit.write_image(target, rtfit.render(small))
-    result = rtfit.fit(small, target, ["background:grey"], init={"background": (0.3,) * 3})
+    # one grey value cannot match the blue background: diagnosing would say so
+    result = rtfit.fit(small, target, ["background:grey"], init={"background": (0.3,) * 3},
+                       diagnose=False)
     value = result.estimates["background:grey"]
     assert result["background"] == result["background:grey"] == value  # its one component
     with pytest.raises(ParameterError) as info:
