@@ -11,8 +11,9 @@ so an interrupted fit leaves earlier files as they were.
 
 Exit status (:class:`rtfit.errors.ExitCode`): OK when the fit converged and the
 image constrains every parameter; FAILED when it did not converge (stalled, ran
-out of steps, met non-finite values) or a parameter or pair of parameters is not
-constrained (the outputs are still written); BAD_INPUT; INTERRUPTED.
+out of steps, met non-finite values), a parameter or pair of parameters is not
+constrained, an estimate ended at a bound or the scene does not explain the target
+(the outputs are still written); BAD_INPUT; INTERRUPTED.
 """
 
 from __future__ import annotations
@@ -164,7 +165,9 @@ def run(args: argparse.Namespace) -> int:
     _write(args, result)  # before printing: a closed standard output must not lose them
     print(_messages.option_words(result.summary()), flush=True)
     if not result.converged:
-        print(f"rtfit fit: the fit did not converge: {_messages.cli_text(result.message)}",
+        what = "has no answer to use" if result.status in ("mismatch", "at_bound") \
+            else "did not converge"
+        print(f"rtfit fit: the fit {what}: {_messages.cli_text(result.message)}",
               file=sys.stderr)
         return ExitCode.FAILED
     if not result.identifiable:

@@ -161,7 +161,9 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
             suggests the nearest), a bad option, init or bound.
         ImageError: an unreadable target or mask, or one of the wrong shape.
         ConvergenceError: (``throw``) the solver stalled, ran out of steps or met
-            non-finite residuals; ``.result`` holds the :class:`FitResult`.
+            non-finite residuals, an estimate ended at a bound (status ``at_bound``) or
+            the fitted render explains almost none of the target (``mismatch``: pure
+            noise, an unrelated image); ``.result`` holds the :class:`FitResult`.
         IdentifiabilityError: (``throw``) the image does not constrain a parameter or
             does not separate two (a hidden mirror, η before a uniform backdrop, η and
             the exposure where only their product shows, a constant target);
@@ -204,5 +206,7 @@ def _report(result: FitResult, throw: bool) -> FitResult:
     if result.converged and result.diagnostics is not None and result.diagnostics.mismatch:
         warnings.warn(result.diagnostics.text(), MismatchWarning, stacklevel=3)
     if not result.converged and result.status != "unidentifiable" and throw:
-        raise ConvergenceError(f"the fit did not converge: {result.message}", result)
+        what = "has no answer to use" if result.status in ("mismatch", "at_bound") \
+            else "did not converge"
+        raise ConvergenceError(f"the fit {what}: {result.message}", result)
     return result

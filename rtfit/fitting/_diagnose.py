@@ -7,10 +7,15 @@
   the per-value noise σ (NaN where too few values are locally linear). An 8-bit target
   cannot be known better than its rounding, so σ is at least the quantisation floor
   (one code step at each value's level over √12).
+  The ``noise`` option replaces the estimate; with ``target_spp`` (a render of that
+  many samples per pixel) it is the model's own sampling error at that spp.
 * **Noise of the model**: the spread of the renders of different sample patterns.
 * **Mismatch**: the residual's RMS against √(σ_target² + σ_model²); and its
   structure: the correlation of neighbouring residuals (≈ 0 for noise, large when
-  edges or shading do not match) and the share of the residual on edge pixels.
+  edges or shading do not match) and the share of the residual on edge pixels. A
+  noise-free target fitted by a deterministic model matches on all but the few values
+  its staircase flips (``EXACT_SHARE``), else it is a mismatch. A fitted render that
+  explains less than ``EXPLAINED`` of the target's variance explains nothing.
 * **What to free**: for parameters that were not fitted, the fall of the residual
   sum of squares if each were freed, from its forward-difference column with the
   fitted columns projected out: (j⊥ᵀ r)² / ‖j⊥‖².

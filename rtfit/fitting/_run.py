@@ -10,6 +10,11 @@
   (``SCAN_RATIO``×), or does not converge, is each η scanned over [1.02, 3.0] at 24
   points uniform in 1/η on a cheap 1-spp copy, and the search repeated from the best
   point if that point fits better.
+* **Again near the answer.** FD steps are chosen at the start; when the search ends
+  where they would be chosen more than ``STEPS_AGAIN``× otherwise (a start at η's
+  bound), they are chosen there again and the search repeated. While the residual stays
+  above ``STAIRCASE_RATIO`` × the noise, each parameter is scanned within ±``LOCAL_REACH``
+  FD steps (a minimum closer than one FD step, which the FD Jacobian averages over).
 * **Final stage.** On the final level, with FD steps along the principal axes of the
   search's Jacobian (:func:`_rotated`), Levenberg–Marquardt on the patterns' debiased
   loss (:meth:`rtfit.fitting._residual.Residual._loss`), kept inside the region where
@@ -22,8 +27,16 @@
   end point is only where its patterns' staircase held it along their valley: the
   weakest direction is settled by its profile under a many-pattern loss
   (:mod:`rtfit.fitting._valley`), whose width joins the error bars.
+* **Staircase.** A stall within ``STAIRCASE`` standard errors of the solver's predicted
+  minimum, with the residual at the noise, is a minimum of the sampled loss: converged,
+  its predicted step joining the error bars. A noise-free fit's error bars include
+  its residual carried through the usual FD steps' Jacobian (:func:`_wide_covariance`).
 * **Error bars** (:mod:`rtfit.fitting._stats`) and **diagnostics**
   (:mod:`rtfit.fitting._diagnose`) at the final level.
+* **Verdict.** A converged fit whose estimate sits at a bound is ``at_bound``; one
+  with a parameter the image does not constrain (or whose error bar moves edges by
+  more than ``WEAK`` of the image) ``unidentifiable``; one whose render explains less
+  than :data:`rtfit.fitting._diagnose.EXPLAINED` of the target's variance ``mismatch``.
 """
 
 from __future__ import annotations
