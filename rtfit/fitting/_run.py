@@ -434,10 +434,6 @@ def _scan(level: _Level, problem: FitProblem, theta: np.ndarray, log_gain: float
     return theta, best < 0.99 * current
 
 
-def _frozen_steps(steps: np.ndarray) -> np.ndarray:
-    return frozen(np.asarray(steps, dtype=np.float64))
-
-
 def _local_scan(level: _Level, problem: FitProblem, theta: np.ndarray, log_gain: float
                 ) -> tuple[np.ndarray, bool]:
     """Each fitted parameter on its own at ``LOCAL_POINTS`` points within ±``LOCAL_REACH``
@@ -547,20 +543,13 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
             best, best_gain, better = scan(search, theta, log_gain)
             if better:
                 outcome, res, theta, log_gain = stage(search, best, best_gain, polish=False)
-            elif outcome.status != "converged" and not np.array_equal(best, theta):
-                # a stall in a narrow basin, or at a minimum the staircase hides: search
-                # again from the scan's best point, and keep the end with the lower loss
-                again = stage(search, best, best_gain, polish=False)
-                if again[0].status == "converged" and again[0].history[-1] <= \
-                        outcome.history[-1] * (1 + 1e-3) + 1e-300:
-                    outcome, res, theta, log_gain = again
     if outcome.status != "nonfinite":
         # FD steps are chosen at the start; a start far from the answer (η at its bound)
         # gives steps that do not fit it: choose them again there and search again
         here = fd_steps(problem.scene, problem.params, theta, problem.size)
         ratio = here / np.maximum(problem.steps, 1e-300)
         if np.any((ratio > STEPS_AGAIN) | (ratio < 1 / STEPS_AGAIN)):
-            problem = dataclasses.replace(problem, steps=_frozen_steps(here))
+            problem = dataclasses.replace(problem, steps=frozen(here))
             for level in {id(search): search, id(final): final}.values():
                 level.model = level.model.with_steps(
                     fd_steps(problem.scene, problem.params, theta, level.model.size))
@@ -729,7 +718,7 @@ def _settings(problem: FitProblem, solver_name: str, delta: float) -> dict[str, 
             "exposure": o.exposure, "size": list(problem.size), "downsample": o.downsample,
             "seed": o.seed,
             "patterns": o.patterns if o.spp > 1 else 1, "refits": o.refits,
-            "valley_patterns": o.valley_patterns}
+            "valley_patterns": o.valley_patterns, "noise": o.noise, "target_spp": o.target_spp}
 
 
 def _mapping(names: tuple[str, ...], values: Any) -> types.MappingProxyType:
