@@ -182,3 +182,12 @@ def test_the_command_line_exits_3_for_an_image_the_scene_does_not_explain(tmp_pa
                  "--noise", "0.01", "--quiet"])
     capsys.readouterr()
     assert code == 3
+
+
+def test_the_command_line_refuses_a_negative_noise(tmp_path, capsys):
+    scene = tmp_path / "small.cfg"
+    scene.write_text(TEXT.replace("image 640 480", "image 64 48"))
+    code = main(["fit", str(scene), "--target", str(scene), "--param", "glass.eta",
+                 "--noise", "-1"])
+    assert (code, "--noise: must be a finite number >= 0" in capsys.readouterr().err) == \
+        (1, True)
