@@ -191,3 +191,9 @@ def test_the_command_line_refuses_a_negative_noise(tmp_path, capsys):
                  "--noise", "-1"])
     assert (code, "--noise: must be a finite number >= 0" in capsys.readouterr().err) == \
         (1, True)
+
+
+def test_target_spp_needs_a_pixel_integrated_model():
+    with pytest.raises(ParameterError, match="target_spp needs a pixel-integrated model"):
+        rtfit.fit(refract(64, 48), np.zeros((48, 64, 3), np.float32), ["glass.eta"],
+                  target_spp=16, spp=1)

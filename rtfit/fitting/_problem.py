@@ -114,6 +114,10 @@ class FitProblem:
         if spp is None:
             spp = PHOTO_SPP if (tgt.photo or options.exposure == "free"
                                 or options.target_spp is not None) else 1
+        if options.target_spp is not None and (spp == 1 or options.patterns < 2):
+            raise ParameterError("target_spp needs a pixel-integrated model of at least 2 "
+                                 "sample patterns (spp > 1, patterns >= 2): their spread is "
+                                 "the sampling error it scales to the target's spp")
         if options.refits and spp == 1:
             raise ParameterError("refits need a pixel-integrated model (spp > 1): at pixel "
                                  "centres every sample pattern renders the same image")
