@@ -177,7 +177,7 @@ def test_a_wrong_radius_is_reported_with_the_parameter_to_free():
 def test_a_valley_of_correlated_parameters_is_named_in_the_warnings():
     """Constructed covariances with known correlations: beyond VALLEY a pair is named
     (not the exposure, not a pair already reported as not separately constrained)."""
-    from rtfit.fitting import _run, _stats
+    from rtfit.fitting import _stats, _verdict
 
     def warned(rho_ab: float, rho_gain: float = 0.0, degenerate: bool = False,
                searched: str = "off") -> list[str]:
@@ -187,7 +187,7 @@ def test_a_valley_of_correlated_parameters_is_named_in_the_warnings():
         pairs = (("glass.eta", "sphere0.radius", rho_ab),) if degenerate else ()
         unc = _stats.Uncertainty(names, corr * np.outer(se, se), np.zeros((3, 3)),
                                  degenerate=pairs)
-        return _run._valley_warnings(unc, searched)
+        return _verdict.valley_warnings(unc, searched)
 
     (text,) = warned(0.995)
     assert "glass.eta and sphere0.radius are correlated +0.9950" in text

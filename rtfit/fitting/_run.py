@@ -31,44 +31,38 @@
   minimum, with the residual at the noise, is a minimum of the sampled loss: converged,
   its predicted step joining the error bars. A noise-free fit's error bars include
   its residual carried through the usual FD steps' Jacobian (:func:`_wide_covariance`).
-* **Error bars** (:mod:`rtfit.fitting._stats`) and **diagnostics**
-  (:mod:`rtfit.fitting._diagnose`) at the final level.
-* **Verdict.** A converged fit whose estimate sits at a bound is ``at_bound``; one
-  with a parameter the image does not constrain (or whose error bar moves edges by
-  more than ``WEAK`` of the image) ``unidentifiable``; one whose render explains less
-  than :data:`rtfit.fitting._diagnose.EXPLAINED` of the target's variance ``mismatch``.
+* **Error bars, diagnostics and verdict** at the final level: :mod:`rtfit.fitting._verdict`
+  (with :mod:`rtfit.fitting._stats` and :mod:`rtfit.fitting._diagnose`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
 import time
 import types
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from rtfit import seeds
-from rtfit.fitting import _diagnose, _solve, _stats, _steps, _valley
+from rtfit.fitting import _diagnose, _solve, _valley
+from rtfit.fitting._levels import Clock, Level, imports, make_level
 from rtfit.fitting._model import RenderModel
-from rtfit.fitting._params import FitParameter, derivative, resolve
+from rtfit.fitting._params import derivative
 from rtfit.fitting._problem import FitProblem
-from rtfit.fitting._residual import Residual, best_log_gain, loss_value, psi, used_indices
-from rtfit.fitting._result import FitNote, FitResult, FitStep, frozen
+from rtfit.fitting._residual import Residual, best_log_gain, loss_value
+from rtfit.fitting._result import FitResult, FitStep, frozen
 from rtfit.fitting._steps import fd_steps
-from rtfit.fitting._targets import box, box_all, factor
+from rtfit.fitting._targets import factor
+from rtfit.fitting._verdict import constant, failed, finish
 
 SCAN_ETA = (1.02, 3.0)
 SCAN_POINTS = 24
 SCAN_PIXELS = 160 * 120
 SCAN_RATIO = 1.5
 COARSE_SAMPLES = 150_000
-DIAGNOSE_PIXELS = 100 * 75
-SUGGEST_STEP = 1.0  # FD steps of candidate parameters, in units of the usual ones
 RESTARTS = 2
 COARSE_TOLERANCES = _solve.Tolerances(gtol=1.0, stol=4.0, xtol=1e-3)
 # the polish: Levenberg–Marquardt on the final level, inside the region where the FD
@@ -89,93 +83,8 @@ STEPS_AGAIN = 2.0  # FD steps this far from those at the search's end are chosen
 LOCAL_PARAMS = 3  # fits of at most this many parameters get a local scan
 LOCAL_POINTS = 13  # ... of this many points per parameter
 LOCAL_REACH = 0.6  # ... within this many FD steps
-WEAK = 0.25  # an error bar of FD steps moving edges by this share of the image: no constraint
-AT_BOUND = 0.1  # an estimate within this many FD steps of a bound is pinned there
 
 
-class _Clock:
-    """Wall time of a fit by phase, render time counted apart."""
-
-    PHASES = ("imports", "setup", "compile", "renders", "solver", "statistics", "diagnostics")
-
-    def __init__(self) -> None:
-        self.start = time.perf_counter()
-        self.split = dict.fromkeys(self.PHASES, 0.0)
-        self.models: list[RenderModel] = []
-
-    def rendered(self) -> float:
-        return sum(m.render_seconds for m in self.models)
-
-    def renders(self) -> int:
-        return sum(m.renders for m in self.models)
-
-    @contextlib.contextmanager
-    def phase(self, name: str) -> Iterator[None]:
-        t, r = time.perf_counter(), self.rendered()
-        try:
-            yield
-        finally:
-            spent = self.rendered() - r
-            self.split[name] += time.perf_counter() - t - spent
-            self.split["renders"] += spent
-
-    def total(self) -> dict[str, float]:
-        out = dict(self.split)
-        out["total"] = time.perf_counter() - self.start
-        return out
-
-
-@dataclass
-class _Level:
-    name: str
-    model: RenderModel
-    residual: Residual
-    mask: np.ndarray
-    image: np.ndarray  # the level's target (H, W, 3), float64
-    quantisation: np.ndarray | None
-
-
-def _imports(clock: _Clock) -> None:
-    with clock.phase("imports"):
-        import equinox  # noqa: F401
-        import jax  # noqa: F401
-        import lineax  # noqa: F401
-        import optimistix  # noqa: F401
-
-        from rtfit import _mitsuba
-
-        _mitsuba.mitsuba()
-        _solve.configure_cache()
-
-
-def _level(problem: FitProblem, name: str, k: int, spp: int, clock: _Clock,
-           delta: float, params: tuple[FitParameter, ...] | None = None,
-           values: np.ndarray | None = None, patterns: int = 1) -> _Level:
-    params = problem.params if params is None else params
-    values = problem.theta0 if values is None else values
-    width, height = problem.size
-    size = (width // k, height // k)
-    image = box(np.asarray(problem.target.image, dtype=np.float64), k)
-    mask = box_all(np.asarray(problem.mask), k)
-    excluded = ~box_all(~np.asarray(problem.excluded), k)
-    quant = problem.quantisation
-    if quant is not None and k > 1:
-        quant = np.sqrt(box(quant * quant, k)) / k
-    used = used_indices(mask, excluded)
-    steps = fd_steps(problem.scene, params, values, size)
-    opts = problem.options
-    model = RenderModel(problem.scene, params, size=size, spp=spp, seed=opts.seed,
-                        patterns=patterns, fresnel=opts.fresnel, steps=steps,
-                        jacobian=opts.jacobian, ray_offset=opts.ray_offset)
-    clock.models.append(model)
-    residual = Residual(model, params, image.reshape(-1)[used], used, problem.free_gain,
-                        opts.loss, delta, np.ones(len(params) + problem.free_gain))
-    return _Level(name, model, residual, mask, image, quant)
-
-
-def _start(problem: FitProblem, q: FitParameter) -> float:
-    value = problem.scene.parameters()[q.source].value
-    return float(np.mean([value[c] for c in q.components])) if q.components else value[0]
 
 
 def _default_delta(problem: FitProblem) -> float:
@@ -187,7 +96,7 @@ def _default_delta(problem: FitProblem) -> float:
     return 0.02 * (top if top > 0 else 1.0)
 
 
-def _nonfinite_message(level: _Level, problem: FitProblem) -> str:
+def _nonfinite_message(level: Level, problem: FitProblem) -> str:
     if level.model.error is not None:
         return f"the renderer failed: {level.model.error}"
     bad = int(np.count_nonzero(~np.isfinite(level.residual.target)))
@@ -200,8 +109,8 @@ def _nonfinite_message(level: _Level, problem: FitProblem) -> str:
 # -- stages -------------------------------------------------------------------------------------
 
 
-def _solve_level(level: _Level, theta: np.ndarray, log_gain: float, solver: Any,
-                 problem: FitProblem, tolerances: _solve.Tolerances, clock: _Clock,
+def _solve_level(level: Level, theta: np.ndarray, log_gain: float, solver: Any,
+                 problem: FitProblem, tolerances: _solve.Tolerances, clock: Clock,
                  progress: Callable[[FitStep], None] | None, limit: float | None = None,
                  max_steps: int | None = None, name: str | None = None
                  ) -> tuple[_solve.Outcome, Residual, np.ndarray, float]:
@@ -228,7 +137,7 @@ def _solve_level(level: _Level, theta: np.ndarray, log_gain: float, solver: Any,
     return outcome, res, theta, log_gain
 
 
-def _fit_step(problem: FitProblem, res: Residual, clock: _Clock, stage: str, step: int,
+def _fit_step(problem: FitProblem, res: Residual, clock: Clock, stage: str, step: int,
               loss: float, y: np.ndarray, accepted: bool) -> FitStep:
     t, g = res.split(y)
     return FitStep(stage, step, loss, types.MappingProxyType(
@@ -237,8 +146,8 @@ def _fit_step(problem: FitProblem, res: Residual, clock: _Clock, stage: str, ste
         time.perf_counter() - clock.start, clock.renders())
 
 
-def _rotated(level: _Level, res: Residual, outcome: _solve.Outcome, clock: _Clock,
-             cap: float = ROTATION_CAP) -> _Level:
+def _rotated(level: Level, res: Residual, outcome: _solve.Outcome, clock: Clock,
+             cap: float = ROTATION_CAP) -> Level:
     """The level with its FD directions along the principal axes of the Jacobian found
     by the search (the gain projected out), each step scaled so that it changes the
     image about as much as one FD step of the strongest axis (at most ``cap`` times the
@@ -263,7 +172,7 @@ def _rotated(level: _Level, res: Residual, outcome: _solve.Outcome, clock: _Cloc
     directions = (vec * scale) * h[:, None]
     model = level.model.with_directions(directions)
     clock.models.append(model)
-    return _Level(level.name, model, level.residual.with_model(model), level.mask, level.image,
+    return Level(level.name, model, level.residual.with_model(model), level.mask, level.image,
                   level.quantisation)
 
 
@@ -285,8 +194,8 @@ def _after_valley(outcome: _solve.Outcome, valley: _valley.Valley, at: _solve.Li
     return dataclasses.replace(out, reason=f"{outcome.reason}; {text}")
 
 
-def _verify_ad(level: _Level, res: Residual, outcome: _solve.Outcome,
-               clock: _Clock) -> _solve.Outcome:
+def _verify_ad(level: Level, res: Residual, outcome: _solve.Outcome,
+               clock: Clock) -> _solve.Outcome:
     """An AD Jacobian sees the smooth part of the render only, so a fit with it can
     stop where that part is flat while moving edges still pull: check the solution with
     central differences (2 renders a parameter)."""
@@ -343,7 +252,7 @@ def _wide_covariance(problem: FitProblem, wide: RenderModel, res: Residual,
     return out
 
 
-def _noise_free(level: _Level, theta: np.ndarray, log_gain: float,
+def _noise_free(level: Level, theta: np.ndarray, log_gain: float,
                 noise: float | None = None) -> bool:
     """Whether the target shows no noise where the render is locally linear: together with a
     model of one sample pattern, a target that this model can match exactly (a render
@@ -372,7 +281,7 @@ def _jacobian_scatter(res: Residual, outcome: _solve.Outcome) -> float:
     return math.sqrt(worst)
 
 
-def _quality(level: _Level, theta: np.ndarray, log_gain: float, noise: float | None = None,
+def _quality(level: Level, theta: np.ndarray, log_gain: float, noise: float | None = None,
              target_spp: int | None = None) -> float:
     """Residual RMS over the noise expected from the target (``noise``, or the model's own
     sampling error at ``target_spp``, or estimated) and the model's sampling."""
@@ -399,7 +308,7 @@ def _quality(level: _Level, theta: np.ndarray, log_gain: float, noise: float | N
     return rms / max(expected, floor, 1e-12)
 
 
-def _scan(level: _Level, problem: FitProblem, theta: np.ndarray, log_gain: float,
+def _scan(level: Level, problem: FitProblem, theta: np.ndarray, log_gain: float,
           scans: dict[str, tuple[tuple[float, float], ...]]) -> tuple[np.ndarray, bool]:
     """Scan each fitted η (24 points uniform in 1/η); the best point and whether it beats
     the current one."""
@@ -434,7 +343,7 @@ def _scan(level: _Level, problem: FitProblem, theta: np.ndarray, log_gain: float
     return theta, best < 0.99 * current
 
 
-def _local_scan(level: _Level, problem: FitProblem, theta: np.ndarray, log_gain: float
+def _local_scan(level: Level, problem: FitProblem, theta: np.ndarray, log_gain: float
                 ) -> tuple[np.ndarray, bool]:
     """Each fitted parameter on its own at ``LOCAL_POINTS`` points within ±``LOCAL_REACH``
     FD steps: the FD Jacobian averages the loss over a step, so a minimum closer than
@@ -466,8 +375,8 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
     """Fit ``problem`` (see the module docstring); never raises for a failed fit."""
     from rtfit import bridge
 
-    clock = _Clock()
-    _imports(clock)
+    clock = Clock()
+    imports(clock)
     opts = problem.options
     with clock.phase("setup"):
         bridge.enable_x64()
@@ -480,9 +389,9 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
         coarse = opts.coarse is True or (
             opts.coarse == "auto" and width * height * spp > COARSE_SAMPLES and spp >= 4)
         coarse = coarse and width % 2 == 0 and height % 2 == 0 and min(width, height) >= 32
-        final = _level(problem, "final", 1, spp, clock, delta, patterns=patterns)
+        final = make_level(problem, "final", 1, spp, clock, delta, patterns=patterns)
         coarse_spp = max(spp // 4, 1)
-        search = (_level(problem, "coarse", 2, coarse_spp, clock, delta,
+        search = (make_level(problem, "coarse", 2, coarse_spp, clock, delta,
                          patterns=patterns if coarse_spp > 1 else 1) if coarse else final)
     with clock.phase("compile"):
         _solve.warm_up(solver, final.residual.q)
@@ -490,7 +399,7 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
     theta = np.array(problem.theta0, dtype=np.float64)
     target = search.residual.target
     if target.size == 0 or (np.all(np.isfinite(target)) and np.ptp(target) == 0):
-        return _constant(problem, final, theta, clock, solver_name, delta)
+        return constant(problem, final, theta, clock, solver_name, delta)
     with clock.phase("solver"):
         log_gain = (best_log_gain(search.model.image(theta)[search.residual.used], target)
                     if problem.free_gain else 0.0)
@@ -498,21 +407,21 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
     has_eta = any(q.is_eta for q in problem.params)
     history: list[float] = []
     counts = [0, 0]  # steps, accepted
-    scan_level: list[_Level] = []
+    scan_level: list[Level] = []
 
-    def scan(level: _Level, theta: np.ndarray, log_gain: float
+    def scan(level: Level, theta: np.ndarray, log_gain: float
              ) -> tuple[np.ndarray, float, bool]:
         with clock.phase("solver"):
             if not scan_level:
                 k = factor(width, height, SCAN_PIXELS)
-                scan_level.append(_level(problem, "scan", k, 1, clock, delta))
+                scan_level.append(make_level(problem, "scan", k, 1, clock, delta))
             best, better = _scan(scan_level[0], problem, theta, log_gain, scans)
             if better and problem.free_gain:
                 log_gain = best_log_gain(level.model.image(best)[level.residual.used],
                                          level.residual.target)
         return best, log_gain, better
 
-    def stage(level: _Level, theta: np.ndarray, log_gain: float, polish: bool
+    def stage(level: Level, theta: np.ndarray, log_gain: float, polish: bool
               ) -> tuple[_solve.Outcome, Residual, np.ndarray, float]:
         if polish:
             tol, use, limit, steps, name = POLISH_TOLERANCES, polisher, LINEAR, POLISH_STEPS, \
@@ -581,7 +490,7 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
         while np.all(steps >= 1e-6 * h0) and best[0].history[-1] > 0.0:
             model = final.model.with_steps(steps)
             clock.models.append(model)
-            level = _Level(final.name, model, final.residual.with_model(model), final.mask,
+            level = Level(final.name, model, final.residual.with_model(model), final.mask,
                            final.image, final.quantisation)
             out = _solve_level(level, best[2], best[3], solver, problem, REFINE_TOLERANCES,
                                clock, progress, name="refine")
@@ -630,7 +539,7 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
                 return out
             model = final.model.with_patterns(2 * final.model.patterns)
             clock.models.append(model)
-            final = _Level(final.name, model, final.residual.with_model(model), final.mask,
+            final = Level(final.name, model, final.residual.with_model(model), final.mask,
                            final.image, final.quantisation)
             if out[0].accepted:
                 theta, log_gain = out[2], out[3]
@@ -701,406 +610,11 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
     steps, accepted = counts
     if outcome.status == "nonfinite":
         level = final if res.model is final.model else search
-        return _failed(problem, final, theta, log_gain, outcome,
+        return failed(problem, final, theta, log_gain, outcome,
                        _nonfinite_message(level, problem), history, steps, accepted, clock,
                        solver_name, delta, scans)
-    return _finish(problem, final, res, outcome, theta, log_gain, history, steps, accepted,
+    return finish(problem, final, res, outcome, theta, log_gain, history, steps, accepted,
                    clock, solver_name, delta, scans, valley, moved, searched, staircase, wide)
 
 
 # -- results ------------------------------------------------------------------------------------
-
-
-def _settings(problem: FitProblem, solver_name: str, delta: float) -> dict[str, Any]:
-    o = problem.options
-    return {"solver": solver_name, "jacobian": o.jacobian, "loss": o.loss, "loss_scale": delta,
-            "fresnel": o.fresnel, "ray_offset": o.ray_offset, "spp": o.spp,
-            "exposure": o.exposure, "size": list(problem.size), "downsample": o.downsample,
-            "seed": o.seed,
-            "patterns": o.patterns if o.spp > 1 else 1, "refits": o.refits,
-            "valley_patterns": o.valley_patterns, "noise": o.noise, "target_spp": o.target_spp}
-
-
-def _mapping(names: tuple[str, ...], values: Any) -> types.MappingProxyType:
-    return types.MappingProxyType({n: float(v) for n, v in zip(names, values, strict=True)})
-
-
-def _fitted_scene(problem: FitProblem, theta: np.ndarray) -> Any:
-    from rtfit.fitting._params import scene_values
-
-    if not np.all(np.isfinite(theta)):
-        return None
-    try:
-        return problem.scene.with_values(scene_values(problem.scene, problem.params, theta))
-    except Exception:  # noqa: BLE001 (a value outside the representable range)
-        return None
-
-
-def _empty_result(problem: FitProblem, final: _Level, theta: np.ndarray, log_gain: float,
-                  status: str, message: str, history: list[float], steps: int, accepted: int,
-                  clock: _Clock, solver_name: str, delta: float,
-                  scans: dict[str, tuple[tuple[float, float], ...]],
-                  unconstrained: tuple[str, ...] = ()) -> FitResult:
-    names = problem.names
-    q = len(names) + problem.free_gain
-    nan = np.full(q, np.nan)
-    mnames = names + (("exposure",) if problem.free_gain else ())
-    try:
-        image = final.model.image(theta) if np.all(np.isfinite(theta)) else None
-    except Exception:  # noqa: BLE001
-        image = None
-    gain = math.exp(log_gain) if math.isfinite(log_gain) else math.nan
-    shape = final.model.shape
-    render = np.full(shape, np.nan) if image is None else image.reshape(shape)
-    residual = np.zeros(shape)
-    flat = residual.reshape(-1)
-    if image is not None:
-        flat[final.residual.used] = final.residual.raw(image, log_gain)
-    return FitResult(
-        names=names, estimates=_mapping(names, theta), stderr=_mapping(names, nan[:len(names)]),
-        stderr_noise=_mapping(mnames, nan), stderr_model=_mapping(mnames, nan),
-        steps_px=_mapping(names, nan[:len(names)]),
-        initial=_mapping(names, problem.theta0),
-        exposure=gain if problem.free_gain else 1.0,
-        exposure_stderr=math.nan if problem.free_gain else None, matrix_names=mnames,
-        covariance=frozen(np.full((q, q), np.nan)), correlation=frozen(np.full((q, q), np.nan)),
-        condition_number=math.nan, unconstrained=unconstrained, degenerate=(),
-        converged=False, status=status, message=message, steps=steps, accepted=accepted,
-        renders=clock.renders(), seconds=time.perf_counter() - clock.start,
-        timing=types.MappingProxyType(clock.total()), cost=tuple(history),
-        final_cost=history[-1] if history else math.nan,
-        rms=math.sqrt(float(flat @ flat) / max(final.residual.n, 1)),
-        render=frozen(render.astype(np.float32)), residual=frozen(residual.astype(np.float32)),
-        mask=frozen(final.mask), scene=_fitted_scene(problem, theta), diagnostics=None,
-        scan=types.MappingProxyType(scans), settings=types.MappingProxyType(
-            _settings(problem, solver_name, delta)),
-        warnings=problem.warnings)
-
-
-def _constant(problem: FitProblem, final: _Level, theta: np.ndarray, clock: _Clock,
-              solver_name: str, delta: float) -> FitResult:
-    target = final.residual.target
-    if target.size == 0:
-        what = "no value of the target can be used (the mask is empty or every value is clipped)"
-    else:
-        what = (f"the target is constant (every used value is {float(target[0]):.6g}): it "
-                f"constrains none of the parameters")
-    return _empty_result(problem, final, theta, 0.0, "unidentifiable", what, [], 0, 0, clock,
-                         solver_name, delta, {}, unconstrained=problem.names)
-
-
-def _failed(problem: FitProblem, final: _Level, theta: np.ndarray, log_gain: float,
-            outcome: _solve.Outcome, message: str, history: list[float], steps: int,
-            accepted: int, clock: _Clock, solver_name: str, delta: float,
-            scans: dict[str, tuple[tuple[float, float], ...]]) -> FitResult:
-    return _empty_result(problem, final, theta, log_gain, outcome.status, message, history,
-                         steps, accepted, clock, solver_name, delta, scans)
-
-
-def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.Outcome,
-            theta: np.ndarray, log_gain: float, history: list[float], steps: int,
-            accepted: int, clock: _Clock, solver_name: str, delta: float,
-            scans: dict[str, tuple[tuple[float, float], ...]],
-            valley: _valley.Valley | None = None,
-            moved: np.ndarray | None = None, searched: bool = False,
-            staircase: list[np.ndarray] | None = None,
-            wide: RenderModel | None = None) -> FitResult:
-    opts = problem.options
-    model = final.model
-    p = len(problem.params)
-    names = problem.names
-    mnames = names + (("exposure",) if problem.free_gain else ())
-    with clock.phase("statistics"):
-        y = outcome.y
-        r, jac_y = outcome.residual, outcome.jacobian
-        if r is None or jac_y is None:
-            lin = res.linearize(y)
-            r, jac_y = lin.residual, lin.jacobian
-        jac_v = jac_y * res.scale  # ∂r/∂v
-        v = y / res.scale
-        images = model.pattern_images(theta)
-        mean_image = np.mean(images, axis=0)
-        gain = math.exp(log_gain)
-        variance = None
-        if len(images) > 1:
-            _, slope = psi(res.raw(mean_image, log_gain), res.loss, res.delta)
-            spread = np.var(np.array(images)[:, res.used], axis=0, ddof=1) / len(images)
-            variance = (gain * slope) ** 2 * spread
-        jac_theta = model.jacobian_at(theta)
-        # one standard FD step (half a pixel of motion), whatever steps a refinement used
-        jac_wide = jac_theta if wide is None else wide.jacobian_at(theta)
-        sens = np.linalg.norm(gain * jac_wide[res.used], axis=0) * problem.steps
-        image_norm = float(np.linalg.norm(gain * mean_image[res.used]))
-        groups = _stats.blocks(res.used, model.size[0])
-        debias = None
-        if len(images) > 1:
-            pats = res._patterns(y, jacobians=True)
-            if pats is not None:
-                vals, _, cols = pats
-                k = len(vals)
-                mean_v, mean_c = np.mean(vals, axis=0), np.mean(cols, axis=0)
-                terms = sum((c - mean_c) * (val - mean_v)[:, None]
-                            for c, val in zip(cols, vals, strict=True)) / (k * (k - 1))
-                debias = terms * res.scale  # ∂/∂v, like jac_v
-        extra = None if valley is None else valley.extra_covariance(res.scale)
-        args = (problem.params, problem.free_gain, v, jac_v, r, groups, variance, sens,
-                image_norm, debias)
-        plain = _stats.uncertainty(*args, extra)  # what the image constrains
-        for more in staircase or ():
-            extra = more + (0.0 if extra is None else extra)
-        unc = _stats.uncertainty(*args, extra) if staircase else plain
-        raw = np.zeros(model.n_outputs)
-        raw[res.used] = res.raw(mean_image, log_gain)
-        final_cost = loss_value(raw[res.used], res.loss, res.delta)
-        rms = math.sqrt(float(raw[res.used] @ raw[res.used]) / max(res.n, 1))
-        se, se_noise, se_model = unc.stderr, unc.stderr_noise, unc.stderr_model
-        theta_bar, gain_bar = theta, gain
-    given = list(problem.warnings)
-    diagnostics = None
-    if opts.diagnose:
-        with clock.phase("diagnostics"):
-            diagnostics = _diagnostics(problem, final, theta_bar, gain_bar, mean_image, raw,
-                                       images, clock, delta)
-    status, reason = outcome.status, outcome.reason
-    unconstrained = unc.unconstrained
-    if status == "converged" and opts.jacobian == "fd":  # an AD Jacobian misses edges
-        unconstrained += _weak(problem, theta_bar, plain.stderr, unconstrained)
-    if unconstrained:
-        given.append(FitNote("unconstrained", _unconstrained_text(unconstrained)))
-    for a, b, rho in unc.degenerate:
-        given.append(FitNote("degenerate", f"{a} and {b} are not separately constrained "
-                                           f"(correlation {rho:+.5f}): the image fixes a "
-                                           f"combination of them only"))
-    pinned = _at_bound(problem, theta_bar, gain * jac_theta[res.used, :p],
-                       raw[res.used]) if status == "converged" else None
-    if status == "converged":
-        if pinned:
-            status, reason = "at_bound", pinned
-            given.append(FitNote("at_bound", pinned))
-        elif unconstrained:
-            status, reason = "unidentifiable", _unconstrained_text(unconstrained)
-        elif diagnostics is not None and diagnostics.unexplained:
-            status, reason = "mismatch", diagnostics.unexplained_text()
-            given.append(FitNote("unexplained", reason))
-    converged = status == "converged"
-    message = reason if converged else f"{status}: {reason}"
-    valley_info = None
-    if valley is not None and moved is not None:
-        valley_info = types.MappingProxyType({
-            "moved": _mapping(names, moved), "t": valley.t, "sigma_t": valley.sigma_t,
-            "curvature": valley.curvature, "profile": valley.profile,
-            "renders": valley.renders})
-    if model.spp > 1:
-        state = "settled" if valley is not None else "failed" if searched else "off"
-        given.extend(FitNote("valley", w) for w in _valley_warnings(unc, state))
-    if diagnostics is not None and diagnostics.mismatch and converged:
-        given.append(FitNote("mismatch", diagnostics.text()))
-    shape = model.shape
-    return FitResult(
-        names=names, estimates=_mapping(names, theta_bar), stderr=_mapping(names, se[:p]),
-        stderr_noise=_mapping(mnames, se_noise), stderr_model=_mapping(mnames, se_model),
-        steps_px=_mapping(names, se[:p] / problem.steps * _steps.PIXELS),
-        initial=_mapping(names, problem.theta0),
-        exposure=gain_bar if problem.free_gain else 1.0,
-        exposure_stderr=float(se[p]) if problem.free_gain else None, matrix_names=mnames,
-        covariance=frozen(unc.covariance), correlation=frozen(unc.correlation),
-        condition_number=unc.condition, unconstrained=unconstrained, degenerate=unc.degenerate,
-        converged=converged, status=status, message=message, steps=steps,
-        accepted=accepted, renders=clock.renders(), seconds=time.perf_counter() - clock.start,
-        timing=types.MappingProxyType(clock.total()), cost=tuple(history),
-        final_cost=final_cost, rms=rms, render=frozen(mean_image.reshape(shape).astype(np.float32)),
-        residual=frozen(raw.reshape(shape).astype(np.float32)), mask=frozen(final.mask),
-        scene=_fitted_scene(problem, theta_bar), diagnostics=diagnostics,
-        scan=types.MappingProxyType(scans),
-        settings=types.MappingProxyType(_settings(problem, solver_name, delta)),
-        warnings=tuple(given), valley=valley_info)
-
-
-def _valley_warnings(unc: _stats.Uncertainty, searched: str = "off") -> list[str]:
-    """Pairs of fitted parameters correlated beyond ``_stats.VALLEY`` (and not degenerate).
-
-    Along such a valley the image changes so little that a pixel-sampled model's own
-    staircase (edges crossing its fixed sample positions) decides where the solver stops:
-    on the calibration photos of ``rtfit bench calibration``, η fitted with a sphere's
-    centre and radius moved by several standard errors with the model's seed alone. A
-    valley search settles it (``searched``: ``"settled"``, ``"failed"`` — its profile
-    had no minimum in reach — or ``"off"``); without one the warning says what to do.
-    """
-    corr = unc.correlation
-    names = unc.names
-    seen = {(a, b) for a, b, _ in unc.degenerate}
-    out = []
-    for i in range(len(names)):
-        for j in range(i + 1, len(names)):
-            rho = corr[i, j]
-            if "exposure" in (names[i], names[j]) or (names[i], names[j]) in seen or \
-                    not (np.isfinite(rho) and abs(rho) > _stats.VALLEY):
-                continue
-            head = f"{names[i]} and {names[j]} are correlated {rho:+.4f}: "
-            if searched == "settled":
-                out.append(head + "the image fixes their combination far better than "
-                           "either; a valley search settled it, and the error bars include "
-                           "the width of its profile")
-            elif searched == "failed":
-                out.append(head + "a valley search found no minimum of its profile within "
-                           "reach, so along their combination the estimate depends on the "
-                           "model's sample pattern and on the start by more than the error "
-                           "bars say; fit with refits=4 (--refits 4), or fix one of them")
-            else:
-                out.append(head + "along their combination the estimate depends on the "
-                           "model's sample pattern and on the start by more than the error "
-                           "bars say; fit with valley_patterns=16 (--valley-patterns 16) or "
-                           "refits=4 (--refits 4), or fix one of them")
-    return out
-
-
-def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
-          known: tuple[str, ...]) -> tuple[str, ...]:
-    """Fitted parameters whose error bar is as wide as what they could be: it moves edges
-    by more than a quarter of the image's size (``WEAK``), or spans half the range their
-    bounds allow (a glass the camera does not see, whose η only faintly changes a
-    shadow)."""
-    size = WEAK * max(problem.size)
-    steps = _open_steps(problem, theta)
-    out = []
-    for j, q in enumerate(problem.params):
-        if q.name in known or not math.isfinite(se[j]):
-            continue
-        span = q.hi - q.lo
-        if se[j] > size * steps[j] or (math.isfinite(span) and se[j] > 0.5 * span):
-            out.append(q.name)
-    return tuple(out)
-
-
-def _open_steps(problem: FitProblem, theta: np.ndarray) -> np.ndarray:
-    """The FD steps at ``theta`` as if no bound were near (those kept inside the bounds
-    shrink to nothing at a bound)."""
-    params = [dataclasses.replace(q, lo=-math.inf, hi=math.inf) for q in problem.params]
-    return fd_steps(problem.scene, params, theta, problem.size)
-
-
-def _at_bound(problem: FitProblem, theta: np.ndarray, jac: np.ndarray,
-              r: np.ndarray) -> str | None:
-    """Why an estimate is pinned at one of its bounds, or None: it lies within a tenth of
-    its FD step of the bound, or (l2 fits) the Gauss–Newton step of the physical
-    parameters (``jac`` = ∂r/∂θ at the residual ``r``) would cross it (the
-    reparameterisation's derivative vanishes there, so the solver stops short of it)."""
-    steps = _open_steps(problem, theta)
-    ok = problem.options.loss == "l2" and np.all(np.isfinite(jac)) and np.all(np.isfinite(r))
-    step = np.linalg.lstsq(jac, -r, rcond=None)[0] if ok else np.zeros(len(theta))
-    for j, q in enumerate(problem.params):
-        for side, bound in (("lower", q.lo), ("upper", q.hi)):
-            if not math.isfinite(bound):
-                continue
-            beyond = (theta[j] + step[j] - bound) * (1 if side == "upper" else -1) >= 0
-            if abs(theta[j] - bound) <= AT_BOUND * steps[j] or beyond:
-                return (f"{q.name} ended at its {side} bound {bound:g}: the loss falls "
-                        f"towards the bound, so the minimum is not inside the range; check "
-                        f"the scene, the target or the bound")
-    return None
-
-
-def _unconstrained_text(names: tuple[str, ...]) -> str:
-    one = len(names) == 1
-    return (f"the target image does not constrain {', '.join(names)}: changing "
-            f"{'it' if one else 'them'} leaves the render unchanged (not visible, or seen "
-            f"only against a uniform backdrop); fix {'it' if one else 'them'} or use another "
-            f"image")
-
-
-def _diagnostics(problem: FitProblem, final: _Level, theta: np.ndarray, gain: float,
-                 mean_image: np.ndarray, raw: np.ndarray, images: list[np.ndarray],
-                 clock: _Clock, delta: float) -> _diagnose.Diagnostics:
-    model = final.model
-    res = final.residual
-    shape = model.shape
-    render = (gain * mean_image).reshape(shape)
-    used_mask = np.zeros(model.n_outputs, dtype=bool)
-    used_mask[res.used] = True
-    pixel_used = used_mask.reshape(shape).all(axis=2) & final.mask
-    sigma, source, floor = _target_sigma(problem, final, render, pixel_used, gain, images)
-    model_sigma = 0.0
-    if len(images) > 1:
-        spread = np.var(np.array(images)[:, res.used], axis=0, ddof=1) / len(images)
-        model_sigma = gain * math.sqrt(float(np.mean(spread)))
-    expected = math.hypot(sigma, model_sigma)  # NaN when the target's noise is unknown
-    used_raw = raw[res.used]
-    rms = math.sqrt(float(used_raw @ used_raw) / max(res.n, 1))
-    scale = math.sqrt(float(res.target @ res.target) / max(res.n, 1))
-    centred = res.target - float(np.mean(res.target)) if res.n else res.target
-    total = float(centred @ centred)
-    explained = 1.0 - float(used_raw @ used_raw) / total if total > 0 else math.nan
-    # no noise in the target nor in the model (a render fitted by a deterministic model):
-    # it matches but for the pixels the staircase flips, or it does not match
-    exact = len(images) == 1 and source == "estimated" and sigma <= 1e-5 * scale
-    ratio = rms / max(expected, 1e-6 * scale) if expected > 0 and not exact else math.nan
-    corr, share = _diagnose.structure(raw.reshape(shape), render, pixel_used)
-    if exact:
-        source = "none"
-        mismatch = _diagnose.off_share(used_raw, res.target) > _diagnose.EXACT_SHARE
-    else:
-        mismatch = bool(ratio > _diagnose.MISMATCH or (ratio > _diagnose.STRUCTURED_MISMATCH
-                                                       and corr > _diagnose.STRUCTURED))
-    suggestions: tuple[_diagnose.Suggestion, ...] = ()
-    if mismatch:
-        suggestions = _suggestions(problem, theta, gain, clock, delta, rms)
-    return _diagnose.Diagnostics(rms, sigma, floor, model_sigma, expected, ratio, corr, share,
-                                 mismatch, suggestions, explained, source)
-
-
-def _target_sigma(problem: FitProblem, level: _Level, render: np.ndarray, pixels: np.ndarray,
-                  gain: float, images: list[np.ndarray] | None = None
-                  ) -> tuple[float, str, float]:
-    """(σ, its source, the 8-bit floor) of the target's noise per value: the ``noise``
-    option, the model's sampling error at ``target_spp`` (from the spread of the model's
-    ``images``, each of ``model.spp`` samples), or estimated from the target."""
-    opts = problem.options
-    sigma, floor = _diagnose.target_noise(level.image, render, pixels, level.quantisation)
-    if opts.noise is not None:
-        return max(float(opts.noise), floor), "given", floor
-    if opts.target_spp is not None and images is not None and len(images) > 1:
-        used = level.residual.used
-        per_pattern = float(np.mean(np.var(np.array(images)[:, used], axis=0, ddof=1)))
-        at_target = per_pattern * level.model.spp / opts.target_spp
-        return max(gain * math.sqrt(at_target), floor), "target_spp", floor
-    return sigma, "estimated", floor
-
-
-def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: _Clock,
-                 delta: float, rms: float) -> tuple[_diagnose.Suggestion, ...]:
-    """Forward-difference columns of candidate parameters on a cheap copy."""
-    names = _diagnose.candidates(problem.scene, problem.names, problem.free_gain)
-    extra: list[FitParameter] = []
-    for name in names:
-        if name == "exposure":
-            continue
-        try:
-            extra += resolve(problem.scene, [name])
-        except Exception:  # noqa: BLE001 (a name this scene cannot fit)
-            continue
-    params = tuple(problem.params) + tuple(extra)
-    width, height = problem.size
-    k = factor(width, height, DIAGNOSE_PIXELS)
-    values = np.concatenate([theta, [_start(problem, q) for q in extra]])
-    level = _level(problem, "diagnose", k, max(min(int(problem.options.spp), 16), 1), clock,
-                   delta, params=params, values=values)
-    model, res = level.model, level.residual
-    base = model.image(values)[res.used]
-    cols = []
-    for j, h in enumerate(model.steps * SUGGEST_STEP):  # a wide secant: the sampling's
-        e = np.zeros_like(values)                      # staircase hardly shows in it
-        e[j] = h
-        cols.append(gain * (model.image(values + e)[res.used]
-                            - model.image(values - e)[res.used]) / (2 * h))
-    cols.append(base * gain)  # the exposure
-    cols = np.stack(cols, axis=1)
-    r = gain * base - res.target
-    p = len(problem.params)
-    fitted = np.concatenate([cols[:, :p], cols[:, -1:]], axis=1) if problem.free_gain \
-        else cols[:, :p]
-    cand = cols[:, p:] if "exposure" in names else cols[:, p:-1]
-    cand_names = [q.name for q in extra] + (["exposure"] if "exposure" in names else [])
-    found = _diagnose.suggest(cand, cand_names, fitted, r)
-    return tuple(_diagnose.Suggestion(s.name, rms * math.sqrt(max(1 - s.share, 0.0)), s.share)
-                 for s in found)
-

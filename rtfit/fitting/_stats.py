@@ -44,7 +44,7 @@ from rtfit.fitting._params import FitParameter, derivative
 BLOCK = 8
 DEGENERATE = 0.999
 # beyond this correlation a pixel-sampled model's pattern moves the estimates along the
-# pair's valley by more than the error bars (see rtfit.fitting._run._valley_warnings)
+# pair's valley by more than the error bars (see rtfit.fitting._verdict.valley_warnings)
 VALLEY = 0.99
 NOTABLE = 0.5  # correlations worth a line in the summary
 # a parameter whose FD step moves the render by less than this (relative to the render's

@@ -1,0 +1,108 @@
+"""A fit's levels (the target at one size, its render model and residual) and its clock.
+
+A *level* is the target box-downsampled k× with the render model and the residual that
+fit it; :class:`Clock` splits a fit's wall time by phase, render time counted apart, and
+counts the renders of every model it was given.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtfit.fitting import _solve
+from rtfit.fitting._model import RenderModel
+from rtfit.fitting._params import FitParameter
+from rtfit.fitting._problem import FitProblem
+from rtfit.fitting._residual import Residual, used_indices
+from rtfit.fitting._steps import fd_steps
+from rtfit.fitting._targets import box, box_all
+
+
+class Clock:
+    """Wall time of a fit by phase, render time counted apart."""
+
+    PHASES = ("imports", "setup", "compile", "renders", "solver", "statistics", "diagnostics")
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self.split = dict.fromkeys(self.PHASES, 0.0)
+        self.models: list[RenderModel] = []
+
+    def rendered(self) -> float:
+        return sum(m.render_seconds for m in self.models)
+
+    def renders(self) -> int:
+        return sum(m.renders for m in self.models)
+
+    @contextlib.contextmanager
+    def phase(self, name: str) -> Iterator[None]:
+        t, r = time.perf_counter(), self.rendered()
+        try:
+            yield
+        finally:
+            spent = self.rendered() - r
+            self.split[name] += time.perf_counter() - t - spent
+            self.split["renders"] += spent
+
+    def total(self) -> dict[str, float]:
+        out = dict(self.split)
+        out["total"] = time.perf_counter() - self.start
+        return out
+
+
+@dataclass
+class Level:
+    name: str
+    model: RenderModel
+    residual: Residual
+    mask: np.ndarray
+    image: np.ndarray  # the level's target (H, W, 3), float64
+    quantisation: np.ndarray | None
+
+
+def imports(clock: Clock) -> None:
+    with clock.phase("imports"):
+        import equinox  # noqa: F401
+        import jax  # noqa: F401
+        import lineax  # noqa: F401
+        import optimistix  # noqa: F401
+
+        from rtfit import _mitsuba
+
+        _mitsuba.mitsuba()
+        _solve.configure_cache()
+
+
+def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,
+           delta: float, params: tuple[FitParameter, ...] | None = None,
+           values: np.ndarray | None = None, patterns: int = 1) -> Level:
+    params = problem.params if params is None else params
+    values = problem.theta0 if values is None else values
+    width, height = problem.size
+    size = (width // k, height // k)
+    image = box(np.asarray(problem.target.image, dtype=np.float64), k)
+    mask = box_all(np.asarray(problem.mask), k)
+    excluded = ~box_all(~np.asarray(problem.excluded), k)
+    quant = problem.quantisation
+    if quant is not None and k > 1:
+        quant = np.sqrt(box(quant * quant, k)) / k
+    used = used_indices(mask, excluded)
+    steps = fd_steps(problem.scene, params, values, size)
+    opts = problem.options
+    model = RenderModel(problem.scene, params, size=size, spp=spp, seed=opts.seed,
+                        patterns=patterns, fresnel=opts.fresnel, steps=steps,
+                        jacobian=opts.jacobian, ray_offset=opts.ray_offset)
+    clock.models.append(model)
+    residual = Residual(model, params, image.reshape(-1)[used], used, problem.free_gain,
+                        opts.loss, delta, np.ones(len(params) + problem.free_gain))
+    return Level(name, model, residual, mask, image, quant)
+
+
+def start(problem: FitProblem, q: FitParameter) -> float:
+    value = problem.scene.parameters()[q.source].value
+    return float(np.mean([value[c] for c in q.components])) if q.components else value[0]

@@ -1,0 +1,426 @@
+"""The end of a fit: its error bars, diagnostics and verdict, as a :class:`FitResult`.
+
+A converged fit whose estimate sits at a bound is ``at_bound``; one with a parameter the
+image does not constrain (or whose error bar moves edges by more than ``WEAK`` of the
+image) ``unidentifiable``; one whose render explains less than
+:data:`rtfit.fitting._diagnose.EXPLAINED` of the target's variance ``mismatch``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import types
+from typing import Any
+
+import numpy as np
+
+from rtfit.fitting import _diagnose, _solve, _stats, _steps, _valley
+from rtfit.fitting._levels import Clock, Level, make_level, start
+from rtfit.fitting._model import RenderModel
+from rtfit.fitting._params import FitParameter, resolve
+from rtfit.fitting._problem import FitProblem
+from rtfit.fitting._residual import Residual, loss_value, psi
+from rtfit.fitting._result import FitNote, FitResult, frozen
+from rtfit.fitting._steps import fd_steps
+from rtfit.fitting._targets import factor
+
+DIAGNOSE_PIXELS = 100 * 75
+SUGGEST_STEP = 1.0  # FD steps of candidate parameters, in units of the usual ones
+WEAK = 0.25  # an error bar of FD steps moving edges by this share of the image: no constraint
+AT_BOUND = 0.1  # an estimate within this many FD steps of a bound is pinned there
+
+
+def _settings(problem: FitProblem, solver_name: str, delta: float) -> dict[str, Any]:
+    o = problem.options
+    return {"solver": solver_name, "jacobian": o.jacobian, "loss": o.loss, "loss_scale": delta,
+            "fresnel": o.fresnel, "ray_offset": o.ray_offset, "spp": o.spp,
+            "exposure": o.exposure, "size": list(problem.size), "downsample": o.downsample,
+            "seed": o.seed,
+            "patterns": o.patterns if o.spp > 1 else 1, "refits": o.refits,
+            "valley_patterns": o.valley_patterns, "noise": o.noise, "target_spp": o.target_spp}
+
+
+def _mapping(names: tuple[str, ...], values: Any) -> types.MappingProxyType:
+    return types.MappingProxyType({n: float(v) for n, v in zip(names, values, strict=True)})
+
+
+def _fitted_scene(problem: FitProblem, theta: np.ndarray) -> Any:
+    from rtfit.fitting._params import scene_values
+
+    if not np.all(np.isfinite(theta)):
+        return None
+    try:
+        return problem.scene.with_values(scene_values(problem.scene, problem.params, theta))
+    except Exception:  # noqa: BLE001 (a value outside the representable range)
+        return None
+
+
+def _empty_result(problem: FitProblem, final: Level, theta: np.ndarray, log_gain: float,
+                  status: str, message: str, history: list[float], steps: int, accepted: int,
+                  clock: Clock, solver_name: str, delta: float,
+                  scans: dict[str, tuple[tuple[float, float], ...]],
+                  unconstrained: tuple[str, ...] = ()) -> FitResult:
+    names = problem.names
+    q = len(names) + problem.free_gain
+    nan = np.full(q, np.nan)
+    mnames = names + (("exposure",) if problem.free_gain else ())
+    try:
+        image = final.model.image(theta) if np.all(np.isfinite(theta)) else None
+    except Exception:  # noqa: BLE001
+        image = None
+    gain = math.exp(log_gain) if math.isfinite(log_gain) else math.nan
+    shape = final.model.shape
+    render = np.full(shape, np.nan) if image is None else image.reshape(shape)
+    residual = np.zeros(shape)
+    flat = residual.reshape(-1)
+    if image is not None:
+        flat[final.residual.used] = final.residual.raw(image, log_gain)
+    return FitResult(
+        names=names, estimates=_mapping(names, theta), stderr=_mapping(names, nan[:len(names)]),
+        stderr_noise=_mapping(mnames, nan), stderr_model=_mapping(mnames, nan),
+        steps_px=_mapping(names, nan[:len(names)]),
+        initial=_mapping(names, problem.theta0),
+        exposure=gain if problem.free_gain else 1.0,
+        exposure_stderr=math.nan if problem.free_gain else None, matrix_names=mnames,
+        covariance=frozen(np.full((q, q), np.nan)), correlation=frozen(np.full((q, q), np.nan)),
+        condition_number=math.nan, unconstrained=unconstrained, degenerate=(),
+        converged=False, status=status, message=message, steps=steps, accepted=accepted,
+        renders=clock.renders(), seconds=time.perf_counter() - clock.start,
+        timing=types.MappingProxyType(clock.total()), cost=tuple(history),
+        final_cost=history[-1] if history else math.nan,
+        rms=math.sqrt(float(flat @ flat) / max(final.residual.n, 1)),
+        render=frozen(render.astype(np.float32)), residual=frozen(residual.astype(np.float32)),
+        mask=frozen(final.mask), scene=_fitted_scene(problem, theta), diagnostics=None,
+        scan=types.MappingProxyType(scans), settings=types.MappingProxyType(
+            _settings(problem, solver_name, delta)),
+        warnings=problem.warnings)
+
+
+def constant(problem: FitProblem, final: Level, theta: np.ndarray, clock: Clock,
+              solver_name: str, delta: float) -> FitResult:
+    target = final.residual.target
+    if target.size == 0:
+        what = "no value of the target can be used (the mask is empty or every value is clipped)"
+    else:
+        what = (f"the target is constant (every used value is {float(target[0]):.6g}): it "
+                f"constrains none of the parameters")
+    return _empty_result(problem, final, theta, 0.0, "unidentifiable", what, [], 0, 0, clock,
+                         solver_name, delta, {}, unconstrained=problem.names)
+
+
+def failed(problem: FitProblem, final: Level, theta: np.ndarray, log_gain: float,
+            outcome: _solve.Outcome, message: str, history: list[float], steps: int,
+            accepted: int, clock: Clock, solver_name: str, delta: float,
+            scans: dict[str, tuple[tuple[float, float], ...]]) -> FitResult:
+    return _empty_result(problem, final, theta, log_gain, outcome.status, message, history,
+                         steps, accepted, clock, solver_name, delta, scans)
+
+
+def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Outcome,
+            theta: np.ndarray, log_gain: float, history: list[float], steps: int,
+            accepted: int, clock: Clock, solver_name: str, delta: float,
+            scans: dict[str, tuple[tuple[float, float], ...]],
+            valley: _valley.Valley | None = None,
+            moved: np.ndarray | None = None, searched: bool = False,
+            staircase: list[np.ndarray] | None = None,
+            wide: RenderModel | None = None) -> FitResult:
+    opts = problem.options
+    model = final.model
+    p = len(problem.params)
+    names = problem.names
+    mnames = names + (("exposure",) if problem.free_gain else ())
+    with clock.phase("statistics"):
+        y = outcome.y
+        r, jac_y = outcome.residual, outcome.jacobian
+        if r is None or jac_y is None:
+            lin = res.linearize(y)
+            r, jac_y = lin.residual, lin.jacobian
+        jac_v = jac_y * res.scale  # ∂r/∂v
+        v = y / res.scale
+        images = model.pattern_images(theta)
+        mean_image = np.mean(images, axis=0)
+        gain = math.exp(log_gain)
+        variance = None
+        if len(images) > 1:
+            _, slope = psi(res.raw(mean_image, log_gain), res.loss, res.delta)
+            spread = np.var(np.array(images)[:, res.used], axis=0, ddof=1) / len(images)
+            variance = (gain * slope) ** 2 * spread
+        jac_theta = model.jacobian_at(theta)
+        # one standard FD step (half a pixel of motion), whatever steps a refinement used
+        jac_wide = jac_theta if wide is None else wide.jacobian_at(theta)
+        sens = np.linalg.norm(gain * jac_wide[res.used], axis=0) * problem.steps
+        image_norm = float(np.linalg.norm(gain * mean_image[res.used]))
+        groups = _stats.blocks(res.used, model.size[0])
+        debias = None
+        if len(images) > 1:
+            pats = res._patterns(y, jacobians=True)
+            if pats is not None:
+                vals, _, cols = pats
+                k = len(vals)
+                mean_v, mean_c = np.mean(vals, axis=0), np.mean(cols, axis=0)
+                terms = sum((c - mean_c) * (val - mean_v)[:, None]
+                            for c, val in zip(cols, vals, strict=True)) / (k * (k - 1))
+                debias = terms * res.scale  # ∂/∂v, like jac_v
+        extra = None if valley is None else valley.extra_covariance(res.scale)
+        args = (problem.params, problem.free_gain, v, jac_v, r, groups, variance, sens,
+                image_norm, debias)
+        plain = _stats.uncertainty(*args, extra)  # what the image constrains
+        for more in staircase or ():
+            extra = more + (0.0 if extra is None else extra)
+        unc = _stats.uncertainty(*args, extra) if staircase else plain
+        raw = np.zeros(model.n_outputs)
+        raw[res.used] = res.raw(mean_image, log_gain)
+        final_cost = loss_value(raw[res.used], res.loss, res.delta)
+        rms = math.sqrt(float(raw[res.used] @ raw[res.used]) / max(res.n, 1))
+        se, se_noise, se_model = unc.stderr, unc.stderr_noise, unc.stderr_model
+        theta_bar, gain_bar = theta, gain
+    given = list(problem.warnings)
+    diagnostics = None
+    if opts.diagnose:
+        with clock.phase("diagnostics"):
+            diagnostics = _diagnostics(problem, final, theta_bar, gain_bar, mean_image, raw,
+                                       images, clock, delta)
+    status, reason = outcome.status, outcome.reason
+    unconstrained = unc.unconstrained
+    if status == "converged" and opts.jacobian == "fd":  # an AD Jacobian misses edges
+        unconstrained += _weak(problem, theta_bar, plain.stderr, unconstrained)
+    if unconstrained:
+        given.append(FitNote("unconstrained", _unconstrained_text(unconstrained)))
+    for a, b, rho in unc.degenerate:
+        given.append(FitNote("degenerate", f"{a} and {b} are not separately constrained "
+                                           f"(correlation {rho:+.5f}): the image fixes a "
+                                           f"combination of them only"))
+    pinned = _at_bound(problem, theta_bar, gain * jac_theta[res.used, :p],
+                       raw[res.used]) if status == "converged" else None
+    if status == "converged":
+        if pinned:
+            status, reason = "at_bound", pinned
+            given.append(FitNote("at_bound", pinned))
+        elif unconstrained:
+            status, reason = "unidentifiable", _unconstrained_text(unconstrained)
+        elif diagnostics is not None and diagnostics.unexplained:
+            status, reason = "mismatch", diagnostics.unexplained_text()
+            given.append(FitNote("unexplained", reason))
+    converged = status == "converged"
+    message = reason if converged else f"{status}: {reason}"
+    valley_info = None
+    if valley is not None and moved is not None:
+        valley_info = types.MappingProxyType({
+            "moved": _mapping(names, moved), "t": valley.t, "sigma_t": valley.sigma_t,
+            "curvature": valley.curvature, "profile": valley.profile,
+            "renders": valley.renders})
+    if model.spp > 1:
+        state = "settled" if valley is not None else "failed" if searched else "off"
+        given.extend(FitNote("valley", w) for w in valley_warnings(unc, state))
+    if diagnostics is not None and diagnostics.mismatch and converged:
+        given.append(FitNote("mismatch", diagnostics.text()))
+    shape = model.shape
+    return FitResult(
+        names=names, estimates=_mapping(names, theta_bar), stderr=_mapping(names, se[:p]),
+        stderr_noise=_mapping(mnames, se_noise), stderr_model=_mapping(mnames, se_model),
+        steps_px=_mapping(names, se[:p] / problem.steps * _steps.PIXELS),
+        initial=_mapping(names, problem.theta0),
+        exposure=gain_bar if problem.free_gain else 1.0,
+        exposure_stderr=float(se[p]) if problem.free_gain else None, matrix_names=mnames,
+        covariance=frozen(unc.covariance), correlation=frozen(unc.correlation),
+        condition_number=unc.condition, unconstrained=unconstrained, degenerate=unc.degenerate,
+        converged=converged, status=status, message=message, steps=steps,
+        accepted=accepted, renders=clock.renders(), seconds=time.perf_counter() - clock.start,
+        timing=types.MappingProxyType(clock.total()), cost=tuple(history),
+        final_cost=final_cost, rms=rms, render=frozen(mean_image.reshape(shape).astype(np.float32)),
+        residual=frozen(raw.reshape(shape).astype(np.float32)), mask=frozen(final.mask),
+        scene=_fitted_scene(problem, theta_bar), diagnostics=diagnostics,
+        scan=types.MappingProxyType(scans),
+        settings=types.MappingProxyType(_settings(problem, solver_name, delta)),
+        warnings=tuple(given), valley=valley_info)
+
+
+def valley_warnings(unc: _stats.Uncertainty, searched: str = "off") -> list[str]:
+    """Pairs of fitted parameters correlated beyond ``_stats.VALLEY`` (and not degenerate).
+
+    Along such a valley the image changes so little that a pixel-sampled model's own
+    staircase (edges crossing its fixed sample positions) decides where the solver stops:
+    on the calibration photos of ``rtfit bench calibration``, η fitted with a sphere's
+    centre and radius moved by several standard errors with the model's seed alone. A
+    valley search settles it (``searched``: ``"settled"``, ``"failed"`` — its profile
+    had no minimum in reach — or ``"off"``); without one the warning says what to do.
+    """
+    corr = unc.correlation
+    names = unc.names
+    seen = {(a, b) for a, b, _ in unc.degenerate}
+    out = []
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            rho = corr[i, j]
+            if "exposure" in (names[i], names[j]) or (names[i], names[j]) in seen or \
+                    not (np.isfinite(rho) and abs(rho) > _stats.VALLEY):
+                continue
+            head = f"{names[i]} and {names[j]} are correlated {rho:+.4f}: "
+            if searched == "settled":
+                out.append(head + "the image fixes their combination far better than "
+                           "either; a valley search settled it, and the error bars include "
+                           "the width of its profile")
+            elif searched == "failed":
+                out.append(head + "a valley search found no minimum of its profile within "
+                           "reach, so along their combination the estimate depends on the "
+                           "model's sample pattern and on the start by more than the error "
+                           "bars say; fit with refits=4 (--refits 4), or fix one of them")
+            else:
+                out.append(head + "along their combination the estimate depends on the "
+                           "model's sample pattern and on the start by more than the error "
+                           "bars say; fit with valley_patterns=16 (--valley-patterns 16) or "
+                           "refits=4 (--refits 4), or fix one of them")
+    return out
+
+
+def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
+          known: tuple[str, ...]) -> tuple[str, ...]:
+    """Fitted parameters whose error bar is as wide as what they could be: it moves edges
+    by more than a quarter of the image's size (``WEAK``), or spans half the range their
+    bounds allow (a glass the camera does not see, whose η only faintly changes a
+    shadow)."""
+    size = WEAK * max(problem.size)
+    steps = _open_steps(problem, theta)
+    out = []
+    for j, q in enumerate(problem.params):
+        if q.name in known or not math.isfinite(se[j]):
+            continue
+        span = q.hi - q.lo
+        if se[j] > size * steps[j] or (math.isfinite(span) and se[j] > 0.5 * span):
+            out.append(q.name)
+    return tuple(out)
+
+
+def _open_steps(problem: FitProblem, theta: np.ndarray) -> np.ndarray:
+    """The FD steps at ``theta`` as if no bound were near (those kept inside the bounds
+    shrink to nothing at a bound)."""
+    params = [dataclasses.replace(q, lo=-math.inf, hi=math.inf) for q in problem.params]
+    return fd_steps(problem.scene, params, theta, problem.size)
+
+
+def _at_bound(problem: FitProblem, theta: np.ndarray, jac: np.ndarray,
+              r: np.ndarray) -> str | None:
+    """Why an estimate is pinned at one of its bounds, or None: it lies within a tenth of
+    its FD step of the bound, or (l2 fits) the Gauss–Newton step of the physical
+    parameters (``jac`` = ∂r/∂θ at the residual ``r``) would cross it (the
+    reparameterisation's derivative vanishes there, so the solver stops short of it)."""
+    steps = _open_steps(problem, theta)
+    ok = problem.options.loss == "l2" and np.all(np.isfinite(jac)) and np.all(np.isfinite(r))
+    step = np.linalg.lstsq(jac, -r, rcond=None)[0] if ok else np.zeros(len(theta))
+    for j, q in enumerate(problem.params):
+        for side, bound in (("lower", q.lo), ("upper", q.hi)):
+            if not math.isfinite(bound):
+                continue
+            beyond = (theta[j] + step[j] - bound) * (1 if side == "upper" else -1) >= 0
+            if abs(theta[j] - bound) <= AT_BOUND * steps[j] or beyond:
+                return (f"{q.name} ended at its {side} bound {bound:g}: the loss falls "
+                        f"towards the bound, so the minimum is not inside the range; check "
+                        f"the scene, the target or the bound")
+    return None
+
+
+def _unconstrained_text(names: tuple[str, ...]) -> str:
+    one = len(names) == 1
+    return (f"the target image does not constrain {', '.join(names)}: changing "
+            f"{'it' if one else 'them'} leaves the render unchanged (not visible, or seen "
+            f"only against a uniform backdrop); fix {'it' if one else 'them'} or use another "
+            f"image")
+
+
+def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: float,
+                 mean_image: np.ndarray, raw: np.ndarray, images: list[np.ndarray],
+                 clock: Clock, delta: float) -> _diagnose.Diagnostics:
+    model = final.model
+    res = final.residual
+    shape = model.shape
+    render = (gain * mean_image).reshape(shape)
+    used_mask = np.zeros(model.n_outputs, dtype=bool)
+    used_mask[res.used] = True
+    pixel_used = used_mask.reshape(shape).all(axis=2) & final.mask
+    sigma, source, floor = _target_sigma(problem, final, render, pixel_used, gain, images)
+    model_sigma = 0.0
+    if len(images) > 1:
+        spread = np.var(np.array(images)[:, res.used], axis=0, ddof=1) / len(images)
+        model_sigma = gain * math.sqrt(float(np.mean(spread)))
+    expected = math.hypot(sigma, model_sigma)  # NaN when the target's noise is unknown
+    used_raw = raw[res.used]
+    rms = math.sqrt(float(used_raw @ used_raw) / max(res.n, 1))
+    scale = math.sqrt(float(res.target @ res.target) / max(res.n, 1))
+    centred = res.target - float(np.mean(res.target)) if res.n else res.target
+    total = float(centred @ centred)
+    explained = 1.0 - float(used_raw @ used_raw) / total if total > 0 else math.nan
+    # no noise in the target nor in the model (a render fitted by a deterministic model):
+    # it matches but for the pixels the staircase flips, or it does not match
+    exact = len(images) == 1 and source == "estimated" and sigma <= 1e-5 * scale
+    ratio = rms / max(expected, 1e-6 * scale) if expected > 0 and not exact else math.nan
+    corr, share = _diagnose.structure(raw.reshape(shape), render, pixel_used)
+    if exact:
+        source = "none"
+        mismatch = _diagnose.off_share(used_raw, res.target) > _diagnose.EXACT_SHARE
+    else:
+        mismatch = bool(ratio > _diagnose.MISMATCH or (ratio > _diagnose.STRUCTURED_MISMATCH
+                                                       and corr > _diagnose.STRUCTURED))
+    suggestions: tuple[_diagnose.Suggestion, ...] = ()
+    if mismatch:
+        suggestions = _suggestions(problem, theta, gain, clock, delta, rms)
+    return _diagnose.Diagnostics(rms, sigma, floor, model_sigma, expected, ratio, corr, share,
+                                 mismatch, suggestions, explained, source)
+
+
+def _target_sigma(problem: FitProblem, level: Level, render: np.ndarray, pixels: np.ndarray,
+                  gain: float, images: list[np.ndarray] | None = None
+                  ) -> tuple[float, str, float]:
+    """(σ, its source, the 8-bit floor) of the target's noise per value: the ``noise``
+    option, the model's sampling error at ``target_spp`` (from the spread of the model's
+    ``images``, each of ``model.spp`` samples), or estimated from the target."""
+    opts = problem.options
+    sigma, floor = _diagnose.target_noise(level.image, render, pixels, level.quantisation)
+    if opts.noise is not None:
+        return max(float(opts.noise), floor), "given", floor
+    if opts.target_spp is not None and images is not None and len(images) > 1:
+        used = level.residual.used
+        per_pattern = float(np.mean(np.var(np.array(images)[:, used], axis=0, ddof=1)))
+        at_target = per_pattern * level.model.spp / opts.target_spp
+        return max(gain * math.sqrt(at_target), floor), "target_spp", floor
+    return sigma, "estimated", floor
+
+
+def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clock,
+                 delta: float, rms: float) -> tuple[_diagnose.Suggestion, ...]:
+    """Forward-difference columns of candidate parameters on a cheap copy."""
+    names = _diagnose.candidates(problem.scene, problem.names, problem.free_gain)
+    extra: list[FitParameter] = []
+    for name in names:
+        if name == "exposure":
+            continue
+        try:
+            extra += resolve(problem.scene, [name])
+        except Exception:  # noqa: BLE001 (a name this scene cannot fit)
+            continue
+    params = tuple(problem.params) + tuple(extra)
+    width, height = problem.size
+    k = factor(width, height, DIAGNOSE_PIXELS)
+    values = np.concatenate([theta, [start(problem, q) for q in extra]])
+    level = make_level(problem, "diagnose", k, max(min(int(problem.options.spp), 16), 1), clock,
+                   delta, params=params, values=values)
+    model, res = level.model, level.residual
+    base = model.image(values)[res.used]
+    cols = []
+    for j, h in enumerate(model.steps * SUGGEST_STEP):  # a wide secant: the sampling's
+        e = np.zeros_like(values)                      # staircase hardly shows in it
+        e[j] = h
+        cols.append(gain * (model.image(values + e)[res.used]
+                            - model.image(values - e)[res.used]) / (2 * h))
+    cols.append(base * gain)  # the exposure
+    cols = np.stack(cols, axis=1)
+    r = gain * base - res.target
+    p = len(problem.params)
+    fitted = np.concatenate([cols[:, :p], cols[:, -1:]], axis=1) if problem.free_gain \
+        else cols[:, :p]
+    cand = cols[:, p:] if "exposure" in names else cols[:, p:-1]
+    cand_names = [q.name for q in extra] + (["exposure"] if "exposure" in names else [])
+    found = _diagnose.suggest(cand, cand_names, fitted, r)
+    return tuple(_diagnose.Suggestion(s.name, rms * math.sqrt(max(1 - s.share, 0.0)), s.share)
+                 for s in found)
