@@ -68,19 +68,17 @@ import dataclasses
 import gc
 import os
 import pathlib
-import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from rtfit import _atomic, modes, seeds
+from rtfit import _compare_sides as sides
 from rtfit import scene as sc
+from rtfit._compare_sides import ProgressCallback
 from rtfit._compare_stats import NONE, Batches, compare_batches, edge_mask, public
-from rtfit.errors import CompareError, RtfitError
-
-ProgressCallback = Callable[[str, int, int], None]
+from rtfit.errors import CompareError
 
 LABELS = {
     "course_schlick": "(1) course integrator, Schlick Fresnel",
@@ -94,8 +92,6 @@ DEFAULT_BATCHES = 16
 MIN_SAMPLES_PER_BATCH = 4  # what the default number of batches leaves at least
 MIN_BATCH_SAMPLES = 2  # what any batch needs (a stratified course batch of 1 is no estimate)
 MAX_BATCHES = 1024
-_COURSE_SEED = seeds.seed("compare-course")  # batch k: seeds.seed("compare-course", k)
-_STOCK_SEED = seeds.seed("compare-stock")
 
 
 @dataclass
@@ -195,15 +191,6 @@ def _glass_etas(scene: sc.Scene) -> list[float]:
                    if isinstance(m, sc.SpecularRefraction) and m.name in used})
 
 
-def _with_background(scene: sc.Scene, rgb: sc.RGB) -> sc.Scene:
-    return dataclasses.replace(scene, background=tuple(float(c) for c in rgb))
-
-
-def _without_emission(scene: sc.Scene) -> sc.Scene:
-    mats = tuple(dataclasses.replace(m, radiance=(0.0, 0.0, 0.0),
-                                     radiance2=None if m.radiance2 is None else (0.0, 0.0, 0.0))
-                 if isinstance(m, sc.Emissive) else m for m in scene.materials)
-    return dataclasses.replace(scene, materials=mats)
 
 
 def _check_stock_scene(scene: sc.Scene, other: sc.Scene) -> None:
@@ -214,122 +201,6 @@ def _check_stock_scene(scene: sc.Scene, other: sc.Scene) -> None:
         raise CompareError("the stock-side scene must have the same objects as the scene")
 
 
-# --- rendering --------------------------------------------------------------------------------
-
-
-class _Progress:
-    def __init__(self, callback: ProgressCallback | None):
-        self.callback = callback
-
-    def __call__(self, stage: str, done: int, total: int) -> None:
-        if self.callback is not None:
-            self.callback(stage, done, total)
-
-
-def _course(scene: sc.Scene, *, fresnel: str, depth: int, spp: int, batches: int,
-            size: tuple[int, int], progress: _Progress, stage: str,
-            ray_offset: str = "relative") -> tuple[Batches, float]:
-    """Course renders: ``batches`` seeds × ``spp/batches`` stratified samples each."""
-    from rtfit.rendering import Renderer
-
-    t0 = time.perf_counter()
-    per = spp // batches
-    renderer = None
-    try:
-        renderer = Renderer(scene, spp=per, fresnel=fresnel, branching="deterministic",
-                            max_depth=depth, size=size, ray_offset=ray_offset)
-        images = []
-        progress(stage, 0, batches)
-        for k in range(batches):
-            seed = seeds.seed("compare-course", k)
-            images.append(np.array(renderer.render_tensor(seed=seed), np.float32))
-            progress(stage, k + 1, batches)
-            if k == 1 and np.array_equal(images[0], images[1]):
-                # Sample positions do not depend on the seed: one render is the whole estimate.
-                renderer = Renderer(scene, spp=spp, fresnel=fresnel, branching="deterministic",
-                                    max_depth=depth, size=size, ray_offset=ray_offset)
-                image = np.array(renderer.render_tensor(seed=_COURSE_SEED), np.float32)
-                progress(stage, batches, batches)
-                return Batches(image[None], spp, False), time.perf_counter() - t0
-    finally:
-        del renderer
-        gc.collect()
-    return Batches(np.stack(images), spp, True), time.perf_counter() - t0
-
-
-def _course_centres(scene: sc.Scene, *, fresnel: str, depth: int, size: tuple[int, int],
-                    ray_offset: str = "relative") -> Batches:
-    """One course render through the pixel centres (1 spp, the course's own reference)."""
-    from rtfit.rendering import render
-
-    image = render(scene, spp=1, fresnel=fresnel, max_depth=depth, size=size,
-                   ray_offset=ray_offset)
-    return Batches(np.asarray(image, np.float32)[None], 1, False)
-
-
-def _load_stock(mi: Any, scene: sc.Scene, **options: Any) -> Any:
-    """The scene in Mitsuba's stock plugins (``to_mitsuba_stock(scene, **options)``), loaded
-    with Russian roulette off; a CompareError with one line where they cannot express it."""
-    from rtfit.translate import to_mitsuba_stock
-
-    try:
-        d = to_mitsuba_stock(scene, **options)
-        d["integrator"]["rr_depth"] = options["mitsuba_max_depth"] + 1  # no Russian roulette
-        return mi.load_dict(d)
-    except RtfitError as exc:
-        raise CompareError(f"the stock plugins cannot express this scene: {exc}") from None
-    except Exception as exc:  # Mitsuba reports plugin errors as RuntimeError
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
-        raise CompareError(f"the stock plugins cannot express this scene: {msg}") from None
-
-
-def _render_stock(mi: Any, mi_scene: Any, seed: int) -> np.ndarray:
-    """``mi.render`` of a stock scene as a float32 array.
-
-    Mitsuba's sampling integrators take SIGINT for themselves while they render (they
-    wind down and log a coloured warning on standard output): the warning is held back
-    (log level Error during the render), and an interrupt Mitsuba caught is raised as
-    the KeyboardInterrupt it is.
-    """
-    logger = mi.logger()
-    level = logger.log_level()
-    logger.set_log_level(mi.LogLevel.Error)
-    try:
-        try:
-            image = np.array(mi.render(mi_scene, seed=seed), np.float32)
-        except RuntimeError:
-            if mi_scene.integrator().should_stop():
-                raise KeyboardInterrupt from None
-            raise
-    finally:
-        logger.set_log_level(level)
-    if mi_scene.integrator().should_stop():
-        raise KeyboardInterrupt
-    return image
-
-
-def _stock(scene: sc.Scene, *, dielectric: str, depth: int, mitsuba_depth: int, spp: int,
-           batches: int, size: tuple[int, int], progress: _Progress, stage: str,
-           seed0: int | None = None) -> tuple[Batches, float]:
-    """Stock ``path`` renders: ``batches`` independent seeds × ``spp/batches`` samples."""
-    from rtfit import _mitsuba
-
-    mi = _mitsuba.mitsuba()
-    seed0 = _STOCK_SEED if seed0 is None else seed0
-    t0 = time.perf_counter()
-    per = spp // batches
-    mi_scene = _load_stock(mi, scene, spp=per, max_depth=depth, mitsuba_max_depth=mitsuba_depth,
-                           dielectric=dielectric, size=size)
-    try:
-        images = []
-        progress(stage, 0, batches)
-        for k in range(batches):
-            images.append(_render_stock(mi, mi_scene, seed0 + k))
-            progress(stage, k + 1, batches)
-    finally:
-        del mi_scene
-        gc.collect()
-    return Batches(np.stack(images), spp, True), time.perf_counter() - t0
 
 
 # --- experiments for the explanations ---------------------------------------------------------
@@ -365,7 +236,7 @@ def _eta_squared_experiment(etas: list[float], spp: int, batches: int) -> dict[s
                                     "rfilter": {"type": "box"}},
                            "sampler": {"type": "independent", "sample_count": per}},
             })
-            m = np.array([_render_stock(mi, scene, seeds.seed("compare-stock", k))
+            m = np.array([sides.render_stock(mi, scene, seeds.seed("compare-stock", k))
                           .mean(dtype=np.float64) for k in range(batches)])
             means[kind] = (float(m.mean()), float(m.std(ddof=1) / np.sqrt(batches)))
             del scene
@@ -431,7 +302,7 @@ def _check_stock_expressible(scene: sc.Scene, *, depth: int, mdepth: int,
             "stock side cannot express it (turn its front towards the camera)")
     mi = _mitsuba.mitsuba()
     try:
-        _load_stock(mi, scene, spp=1, max_depth=depth, mitsuba_max_depth=mdepth, size=size)
+        sides.load_stock(mi, scene, spp=1, max_depth=depth, mitsuba_max_depth=mdepth, size=size)
     finally:
         gc.collect()
 
@@ -531,23 +402,23 @@ def compare(scene: sc.Scene | str | os.PathLike[str], *, spp: int = DEFAULT_SPP,
     size = (_whole("width", w, 1, 1 << 14), _whole("height", h, 1, 1 << 14))
     mdepth = depth + 1
     local = bool(types & LOCAL_TYPES)
-    prog = _Progress(progress)
+    prog = sides.Progress(progress)
 
     _check_stock_expressible(stock_side, depth=depth, mdepth=mdepth, size=size)
 
     # --- the four renders, and the course's own pixel-centre images ---
     renders: dict[str, Batches] = {}
     seconds: dict[str, float] = {}
-    centres = {f"course_{f}": _course_centres(scene, fresnel=f, depth=depth, size=size,
+    centres = {f"course_{f}": sides.course_centres(scene, fresnel=f, depth=depth, size=size,
                                               ray_offset=ray_offset)
                for f in ("schlick", "exact")}
     for fresnel in ("schlick", "exact"):
         key = f"course_{fresnel}"
-        renders[key], seconds[key] = _course(scene, fresnel=fresnel, depth=depth, spp=spp,
+        renders[key], seconds[key] = sides.course(scene, fresnel=fresnel, depth=depth, spp=spp,
                                              batches=k, size=size, progress=prog, stage=key,
                                              ray_offset=ray_offset)
     for dielectric, key in (("stock", "stock_dielectric"), ("schlick", "stock_schlick")):
-        renders[key], seconds[key] = _stock(stock_side, dielectric=dielectric, depth=depth,
+        renders[key], seconds[key] = sides.stock(stock_side, dielectric=dielectric, depth=depth,
                                             mitsuba_depth=mdepth, spp=spp, batches=k, size=size,
                                             progress=prog, stage=key)
     # Edge pixels: steps in the noise-free pixel-centre render (silhouettes, checker edges,
@@ -655,7 +526,7 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
                   mdepth: int, spp: int, batches: int, size: tuple[int, int], local: bool,
                   experiments: bool, pair_main: dict[str, Any], pair_schlick: dict[str, Any],
                   renders: dict[str, Batches], centres: dict[str, Batches],
-                  progress: _Progress, ray_offset: str) -> list[dict[str, Any]]:
+                  progress: sides.Progress, ray_offset: str) -> list[dict[str, Any]]:
     from rtfit._compare_figures import fresnel_summary
 
     out: list[dict[str, Any]] = []
@@ -666,11 +537,11 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
     d_e = 1  # a depth where truncation matters everywhere the glass or mirror is seen
 
     def course_e(s: sc.Scene, d: int, stage: str) -> Batches:
-        return _course(s, fresnel="exact", depth=d, spp=espp, batches=k, size=esize,
+        return sides.course(s, fresnel="exact", depth=d, spp=espp, batches=k, size=esize,
                        progress=progress, stage=stage, ray_offset=ray_offset)[0]
 
     def stock_e(s: sc.Scene, d: int, m: int, stage: str, dielectric: str = "stock") -> Batches:
-        return _stock(s, dielectric=dielectric, depth=d, mitsuba_depth=m, spp=espp, batches=k,
+        return sides.stock(s, dielectric=dielectric, depth=d, mitsuba_depth=m, spp=espp, batches=k,
                       size=esize, progress=progress, stage=stage)[0]
 
     # Depth counting and the cut-off value.
@@ -699,8 +570,8 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
         "comparison_depth_pair": _brief(pair_main),
     }
     if experiments:
-        black = _with_background(scene, (0.0, 0.0, 0.0))
-        black_stock = _with_background(stock_side, (0.0, 0.0, 0.0))
+        black = sides.with_background(scene, (0.0, 0.0, 0.0))
+        black_stock = sides.with_background(stock_side, (0.0, 0.0, 0.0))
         c0 = course_e(black, d_e, "experiment: depth counting, course")
         measured = {}
         for m in (d_e, d_e + 1, d_e + 2):
@@ -751,10 +622,10 @@ def _explanations(scene: sc.Scene, stock_side: sc.Scene, *, etas: list[float], d
                  "returns its radiance and traces nothing further."),
     }
     if experiments and any(isinstance(m, sc.Emissive) for m in scene.materials):
-        dark = _without_emission(scene)
-        c_dark = _course_centres(dark, fresnel="exact", depth=depth, size=esize,
+        dark = sides.without_emission(scene)
+        c_dark = sides.course_centres(dark, fresnel="exact", depth=depth, size=esize,
                                  ray_offset=ray_offset).mean
-        s_dark = stock_e(_without_emission(stock_side), depth, mdepth,
+        s_dark = stock_e(sides.without_emission(stock_side), depth, mdepth,
                          "experiment: emitters off, Mitsuba").mean
         zero = np.all(c_dark == 0, axis=2)
         core = zero.copy()  # pixels whose 3x3 neighbourhood is all zero in the course render

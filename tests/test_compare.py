@@ -215,14 +215,14 @@ def test_verdict_fails_for_a_depth_off_by_one():
     """Course depth 1 against Mitsuba max_depth 1 (vertex counting ignored): not noise."""
     scene = rtfit.load_cfg(CROSSCHECK)
     black = dataclasses.replace(scene, background=(0.0, 0.0, 0.0))
-    cmp = importlib.import_module("rtfit.comparison")
-    course, _ = cmp._course(black, fresnel="exact", depth=1, spp=64, batches=16, size=(48, 36),
-                            progress=cmp._Progress(None), stage="course")
+    sides = importlib.import_module("rtfit._compare_sides")
+    course, _ = sides.course(black, fresnel="exact", depth=1, spp=64, batches=16, size=(48, 36),
+                             progress=sides.Progress(None), stage="course")
     results = {}
     for m in (1, 2):
-        stock, _ = cmp._stock(black, dielectric="stock", depth=1, mitsuba_depth=m, spp=64,
-                              batches=16, size=(48, 36), progress=cmp._Progress(None),
-                              stage="stock")
+        stock, _ = sides.stock(black, dielectric="stock", depth=1, mitsuba_depth=m, spp=64,
+                               batches=16, size=(48, 36), progress=sides.Progress(None),
+                               stage="stock")
         results[m] = compare_batches(course, stock)["verdict"]
     assert results == {1: MATERIAL, 2: AGREE}
 

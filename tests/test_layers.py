@@ -23,7 +23,7 @@ LAYERS = (
     ("rtfit._llvm", "rtfit.scene"),
     ("rtfit.cfg", "rtfit._mitsuba", "rtfit.imageio"),
     ("rtfit.translate", "rtfit.schlick_bsdf", "rtfit.reference", "rtfit.xml",
-     "rtfit._compare_figures"),
+     "rtfit._compare_figures", "rtfit._compare_sides"),
     ("rtfit.plugins",),
     ("rtfit.integrator",),
     ("rtfit.rendering",),
