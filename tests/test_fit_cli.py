@@ -16,6 +16,19 @@ import rtfit
 from rtfit.cli import main
 
 SCENES = pathlib.Path(__file__).resolve().parents[1] / "scenes"
+# A 1-spp fit stops on the staircase of pixel centres that edges cross: at 80×60, 1e-3 of
+# η moves the edges seen through the large ball by ~1/40 pixel (its FD step, 0.03, moves
+# them half a pixel); a free gain, fitted with it, is held by the same few pixels.
+ETA_STAIRCASE = 1e-3
+GAIN_STAIRCASE = 1e-3
+# a fit of a noise-free target leaves no pixel centre on the wrong side of an edge (that
+# would differ by the edge's contrast, ≫ this): only the rounding of near-exact values
+FITTED_RENDER = 0.05
+# error bars cover the truth within this many standard errors (a normal deviate beyond
+# 4 σ: once in 16 000)
+COVERAGE = 4.0
+# residual.exr is render − target in float32: ulp ≤ 6e-8 for values ≤ 1, with margin
+FLOAT32_DIFFERENCE = 1e-5
 
 
 @pytest.fixture(scope="module")
@@ -50,14 +63,15 @@ def test_a_converged_fit_prints_progress_and_writes_every_output(files, capsys):
     assert any(line.startswith("converged:") for line in lines)
     data = json.loads((d / "result.json").read_text())
     eta = data["params"]["glass.eta"]
-    assert abs(eta["value"] - 1.5) < 1e-3 and eta["initial"] == pytest.approx(1.45)
+    assert abs(eta["value"] - 1.5) < ETA_STAIRCASE and eta["initial"] == pytest.approx(1.45)
     assert data["converged"] is True and data["status"] == "converged"
     assert set(data["timing"]) >= {"imports", "compile", "renders", "solver", "total"}
     assert data["steps"] >= 1 and data["renders"] >= data["steps"]
     render = rtfit.read_image(d / "fit.exr")
-    np.testing.assert_allclose(render, rtfit.read_image(files["target"]), atol=0.05)
+    np.testing.assert_allclose(render, rtfit.read_image(files["target"]), atol=FITTED_RENDER)
     residual = rtfit.read_image(d / "residual.exr")
-    np.testing.assert_allclose(residual, render - rtfit.read_image(files["target"]), atol=1e-5)
+    np.testing.assert_allclose(residual, render - rtfit.read_image(files["target"]),
+                               atol=FLOAT32_DIFFERENCE)
     fitted = rtfit.load_cfg(d / "fit.cfg")
     assert fitted.parameters()["glass.eta"].value[0] == pytest.approx(eta["value"])
 
@@ -134,9 +148,12 @@ def test_geometry_and_camera_parameters_on_the_command_line(files, capsys):
                          "--quiet", "--json", out_json))
     captured = capsys.readouterr()
     data = json.loads(out_json.read_text())
+    assert code == 0, captured.err
     assert set(data["params"]) == {"glass.eta", "sphere4.radius", "camera.fovy"}
     assert data["correlation"]["names"] == ["glass.eta", "sphere4.radius", "camera.fovy"]
-    assert code in (0, 3) and "Traceback" not in captured.err
+    for name, truth in (("glass.eta", 1.5), ("sphere4.radius", 0.7), ("camera.fovy", 40.0)):
+        value, se = data["params"][name]["value"], data["params"][name]["stderr"]
+        assert abs(value - truth) < COVERAGE * se, (name, value, se)
 
 
 def test_bounds_mask_exposure_and_loss_options(files, capsys):
@@ -145,11 +162,13 @@ def test_bounds_mask_exposure_and_loss_options(files, capsys):
     m[:, :10] = 0.0
     rtfit.write_image(mask, m)
     out_json = files["dir"] / "options.json"
+    # (the start is near the truth: this checks that the options reach the fit, not the
+    # basin of a robust loss on a pixel-centre staircase)
     code = main(fit_args(files, "--param", "glass.eta", "--bound", "glass.eta=1.2:2.0",
-                         "--init", "glass.eta=1.45", "--mask", mask, "--exposure", "free",
+                         "--init", "glass.eta=1.49", "--mask", mask, "--exposure", "free",
                          "--spp", "1", "--loss", "huber", "--quiet", "--json", out_json))
     assert code == 0, capsys.readouterr().err
     data = json.loads(out_json.read_text())
-    assert abs(data["params"]["glass.eta"]["value"] - 1.5) < 1e-3
-    assert data["exposure"] == pytest.approx(1.0, abs=1e-3)
+    assert abs(data["params"]["glass.eta"]["value"] - 1.5) < ETA_STAIRCASE
+    assert data["exposure"] == pytest.approx(1.0, abs=GAIN_STAIRCASE)
     assert data["settings"]["loss"] == "huber" and data["settings"]["spp"] == 1

@@ -200,3 +200,30 @@ def test_a_valley_of_correlated_parameters_is_named_in_the_warnings():
     assert warned(0.98) == []
     assert warned(0.5, rho_gain=0.999) == []  # the exposure's own correlations are not a valley
     assert warned(0.9995, degenerate=True) == []  # said already, more strongly
+
+
+def test_an_exactly_fitted_value_is_constrained_whatever_steps_refined_it():
+    """A noise-free target fitted to float32 precision: the refinement ends with FD steps
+    below the float32 resolution of the value (1e-6 of the standard ones), over which the
+    render does not change at all. The value moves the render far above its rounding, so
+    it is constrained and its error bar is finite (before, its zero column read as
+    "not constrained by the image")."""
+    from rtfit.fitting import FitProblem, _run, _solve
+
+    scene = rtfit.parse_cfg(FLOOR)
+    target = rtfit.render(scene)  # kd 0.5: the exact answer
+    problem = FitProblem.build(scene, target, ["floor.kd:grey"], init={"floor.kd:grey": 0.5})
+    clock = _run._Clock()
+    delta = _run._default_delta(problem)
+    level = _run._level(problem, "final", 1, 1, clock, delta)
+    refined = level.model.with_steps(problem.steps * 1e-6)
+    assert np.all(refined.jacobian_at(problem.theta0) == 0.0)  # the premise: rounding only
+    res = level.residual.with_model(refined)
+    final = _run._Level("final", refined, res, level.mask, level.image, level.quantisation)
+    y = res.y_of(np.asarray(problem.theta0))
+    outcome = _solve.Outcome(y=y, status="converged", reason="constructed", steps=0,
+                             accepted=0, history=[0.0], at=res.linearize(y))
+    result = _run._finish(problem, final, res, outcome, np.asarray(problem.theta0), 0.0,
+                          [0.0], 0, 0, clock, "lm", delta, {})
+    assert result.unconstrained == () and result.identifiable
+    assert result.rms == 0.0 and math.isfinite(result.stderr["floor.kd:grey"])

@@ -675,6 +675,14 @@ def _finish(problem: FitProblem, final: _Level, res: Residual, outcome: _solve.O
     with clock.phase("statistics"):
         y = outcome.y
         r, jac_y = outcome.residual, outcome.jacobian
+        if model.shrunk:
+            # error bars and identifiability over the standard steps: a refinement's
+            # steps end below the float32 resolution of the values, where differences
+            # are rounding (an exactly fitted value's column reads 0)
+            model = model.with_steps(problem.steps)
+            clock.models.append(model)
+            res = res.with_model(model)
+            jac_y = None
         if r is None or jac_y is None:
             lin = res.linearize(y)
             r, jac_y = lin.residual, lin.jacobian
