@@ -12,7 +12,7 @@ import sys
 
 import numpy as np
 import pytest
-from test_cli import listing, read_only_directory, unprivileged
+from helpers import listing, read_only_directory, unprivileged
 
 import rtfit
 from rtfit import _atomic

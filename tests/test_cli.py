@@ -1,167 +1,42 @@
-"""Tests of ``rtfit.cli`` and ``rtfit.commands._args``: help, version, argument errors, one
+"""Tests of ``rtfit.cli`` and ``rtfit.commands._args``: help, argument errors, one
 error path, closed pipes, unwritable outputs, and ``rtfit convert``.
 
 Processes are real (the ``rtfit`` program or ``python -m rtfit.cli``). Permission tests
 run the program without the capabilities that let root ignore file modes (``setpriv``),
-so they mean the same as root and as a normal user. The helpers here are imported by
-the other CLI test files (pytest puts tests/ on ``sys.path``).
+so they mean the same as root and as a normal user. The helpers are shared with
+the other test files (``tests/helpers.py``).
 """
 
 from __future__ import annotations
 
 import argparse
-import fcntl
 import os
-import pathlib
-import pty
-import shutil
+import signal
 import stat
-import struct
 import subprocess
 import sys
-import termios
-import time
 
 import pytest
+from helpers import (
+    HANG_S,
+    SCENES,
+    is_stopped,
+    listing,
+    one_line,
+    read_only_directory,
+    rtfit_argv,
+    run,
+    stopping_at_argv,
+    subparsers,
+    unprivileged,
+    wait_until,
+)
 
 from rtfit import cli
 from rtfit.commands import _args
 from rtfit.errors import UsageError
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-SCENES = ROOT / "scenes"
-PROGRAM = pathlib.Path(sys.executable).with_name("rtfit")
-HEAVY = ("numpy", "mitsuba", "drjit", "jax", "OpenImageIO", "matplotlib", "scipy")
-
-
-def rtfit_argv(*args: object) -> list[str]:
-    """The rtfit program with ``args`` (``python -m rtfit.cli`` where no script is installed)."""
-    base = [str(PROGRAM)] if PROGRAM.exists() else [sys.executable, "-m", "rtfit.cli"]
-    return [*base, *map(str, args)]
-
-
-def unprivileged(argv: list[str]) -> list[str]:
-    """``argv`` run so that file modes bind: as it is for a normal user; for root without
-    CAP_DAC_OVERRIDE and CAP_DAC_READ_SEARCH (setpriv), which otherwise ignore them."""
-    if os.geteuid() != 0:
-        return argv
-    setpriv = shutil.which("setpriv")
-    if setpriv is None:
-        pytest.skip("root without setpriv: file modes cannot be made to bind")
-    return [setpriv, "--bounding-set=-dac_override,-dac_read_search", *argv]
-
-
-def run(argv: list[str], **kwargs) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(argv, capture_output=True, text=True, timeout=300, **kwargs)
-
-
-def one_line(err: str) -> str:
-    lines = err.splitlines()
-    assert len(lines) == 1 and "Traceback" not in err, err
-    return lines[0]
-
-
-def read_only_directory(path: pathlib.Path) -> pathlib.Path:
-    path.mkdir()
-    path.chmod(0o555)
-    return path
-
-
-def listing(directory: pathlib.Path) -> list[str]:
-    return sorted(str(p.relative_to(directory)) for p in directory.rglob("*"))
-
-
-def wait_until(proc: subprocess.Popen, ready, what: str, timeout: float = 120.0) -> float:
-    """Poll ``ready()`` until true (returns the time it was); fail if ``proc`` ends first."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if ready():
-            return time.monotonic()
-        if proc.poll() is not None:
-            pytest.fail(f"rtfit ended (status {proc.returncode}) before {what}: "
-                        f"{proc.stderr.read() if proc.stderr else ''}")
-        time.sleep(0.002)
-    pytest.fail(f"timed out waiting until {what}")
-
-
-def handles_signals(pid: int) -> bool:
-    """Whether process ``pid`` catches SIGTERM, which rtfit does once its main() runs
-    (Python itself leaves SIGTERM alone)."""
-    try:
-        status = pathlib.Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return False
-    caught = int(next(ln for ln in status.splitlines() if ln.startswith("SigCgt:")).split()[1],
-                 16)
-    return bool(caught & (1 << (15 - 1)))  # bit n - 1 for signal n; SIGTERM is 15
-
-
-def has_loaded(pid: int, library: str) -> bool:
-    """Whether process ``pid`` has mapped a shared library whose path contains ``library``."""
-    try:
-        return library in pathlib.Path(f"/proc/{pid}/maps").read_text()
-    except OSError:
-        return False
-
-
-class Terminal:
-    """A pseudo-terminal (100 columns) for a process's standard error, as a user sees it."""
-
-    def __init__(self) -> None:
-        self.master, self.slave = pty.openpty()
-        fcntl.ioctl(self.slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
-        os.set_blocking(self.master, False)
-        self.text = ""
-
-    def spawn(self, argv: list[str], **kwargs) -> subprocess.Popen[str]:
-        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self.slave, text=True,
-                                **kwargs)
-        os.close(self.slave)
-        return proc
-
-    def read(self) -> str:
-        """Everything written so far (a closed terminal reads as EIO on Linux)."""
-        while True:
-            try:
-                data = os.read(self.master, 65536)
-            except (BlockingIOError, OSError):
-                return self.text
-            if not data:
-                return self.text
-            self.text += data.decode(errors="replace")
-
-    def lines(self) -> list[str]:
-        """What is left on the screen line by line (carriage returns overwrite)."""
-        return [ln.rsplit("\r", 1)[-1].replace("\x1b[K", "")
-                for ln in self.read().replace("\r\n", "\n").split("\n") if ln.strip()]
-
-    def close(self) -> None:
-        os.close(self.master)
-
-
-def subparsers() -> dict[str, argparse.ArgumentParser]:
-    parser = cli.build_parser()
-    (group,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-    return dict(group.choices)
-
-
-# --- version and help ----------------------------------------------------------------------
-
-
-def test_version_answers_fast_without_heavy_imports():
-    code = ("import sys; sys.argv = ['rtfit', '--version']; from rtfit.cli import main; "
-            "status = main(); "
-            f"print(sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r})), "
-            "file=sys.stderr); sys.exit(status)")
-    proc = run([sys.executable, "-c", code])
-    assert proc.returncode == 0 and proc.stdout == f"rtfit {cli.__version__}\n"
-    assert proc.stderr.strip() == "[]"  # none of the heavy modules was imported
-    seconds = []
-    for _ in range(3):  # best of three: a fresh process each, on a shared 2-core machine
-        t0 = time.perf_counter()
-        assert run(rtfit_argv("--version")).stdout == f"rtfit {cli.__version__}\n"
-        seconds.append(time.perf_counter() - t0)
-    assert min(seconds) < 1.0  # about 0.2 s here (interpreter start-up and import rtfit)
+# --- help ----------------------------------------------------------------------
 
 
 def test_help_of_every_command_lists_every_option_argparse_knows(capsys):
@@ -287,7 +162,7 @@ def test_a_closed_standard_output_ends_quietly(args, status):
     os.close(read)  # the reader has gone before rtfit writes, as with | head
     proc = subprocess.Popen(rtfit_argv(*args), stdout=write, stderr=subprocess.PIPE, text=True)
     os.close(write)
-    _, err = proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=HANG_S)
     assert (proc.returncode, err) == (status, "")
 
 
@@ -310,13 +185,14 @@ def test_a_directory_made_read_only_during_the_render_is_one_line(tmp_path):
     out_dir.mkdir()
     scene = tmp_path / "scene.cfg"
     scene.write_text((SCENES / "refract.cfg").read_text())
-    proc = subprocess.Popen(unprivileged(rtfit_argv("render", scene, "-o", out_dir / "x.exr",
-                                                    "--size", "1024x768", "--spp", "8")),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    # Dr.Jit is loaded after the arguments are checked, seconds before the render ends.
-    wait_until(proc, lambda: has_loaded(proc.pid, "drjit"), "Dr.Jit was loaded")
+    # stopped as Dr.Jit begins to load: after the arguments were checked, before the render
+    proc = subprocess.Popen(unprivileged(stopping_at_argv(
+        "drjit", "render", scene, "-o", out_dir / "x.exr", "--size", "64x48")),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_until(proc, lambda: is_stopped(proc.pid), "rtfit stopped as Dr.Jit began to load")
     out_dir.chmod(0o555)
-    out, err = proc.communicate(timeout=300)
+    proc.send_signal(signal.SIGCONT)
+    out, err = proc.communicate(timeout=HANG_S)
     out_dir.chmod(0o755)
     assert proc.returncode == 1 and out == "", err
     line = one_line(err)

@@ -15,19 +15,13 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import HEAVY, subparsers
 
-from rtfit.cli import COMMANDS, build_parser, main
+from rtfit.cli import COMMANDS, main
 
 REPO = Path(__file__).resolve().parent.parent
 README = REPO / "README.md"
 OPTION = re.compile(r"(?<![\w-])(--?[a-z][a-z0-9-]*)")
-HEAVY = ("numpy", "mitsuba", "drjit", "jax", "matplotlib", "scipy", "OpenImageIO")
-
-
-def subparsers() -> dict[str, argparse.ArgumentParser]:
-    parser = build_parser()
-    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    return dict(action.choices)
 
 
 def real_options(parser: argparse.ArgumentParser) -> set[str]:

@@ -502,7 +502,7 @@ def test_targets_that_are_not_regular_files_are_refused(tmp_path):
 
 
 def test_unreadable_and_unwritable_files_are_one_line_image_errors(tmp_path):
-    from test_cli import read_only_directory, unprivileged
+    from helpers import read_only_directory, unprivileged
 
     secret = tmp_path / "secret.png"
     write(secret, ramp())

@@ -5,9 +5,10 @@ second, whether the signal comes during start-up, inside a long Dr.Jit kernel,
 inside JAX, or while the output is being written; an existing output is left
 as it was and nothing half-written is left behind.
 
-The moments are found from outside: rtfit catches SIGTERM (``/proc/PID/status``)
-once its ``main`` runs; Dr.Jit is mapped once Mitsuba is imported; the writer's
-hidden temporary directory appears beside the output while it is written.
+The moments are what the process reports, never a guess of how long it takes: a
+process stopped by an import hook as a named module begins to execute (start-up,
+:data:`helpers.STOP_AT`), a library it has mapped (``/proc/PID/maps``), a line it
+printed, the writer's hidden temporary directory beside the output.
 """
 
 from __future__ import annotations
@@ -19,14 +20,26 @@ import sys
 import time
 
 import pytest
-from test_cli import Terminal, handles_signals, has_loaded, listing, rtfit_argv, wait_until
+from helpers import (
+    SCENES,
+    Terminal,
+    has_loaded,
+    is_stopped,
+    listing,
+    rtfit_argv,
+    signal_stopped,
+    start_stopping_at,
+    wait_until,
+)
 
 import rtfit
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-REFRACT = ROOT / "scenes" / "refract.cfg"
+REFRACT = SCENES / "refract.cfg"
 PRECIOUS = b"an earlier result"
-LATENCY_S = 1.0  # "within about a second"; measured 0.01-0.04 s on 2 busy cores
+# "within about a second", as promised: rtfit's watcher thread answers at once, not when
+# a kernel or an import ends, so a loaded machine adds only scheduling delays (ms)
+LATENCY_S = 1.0
+HANG_S = 60  # a process still running this long after a signal hangs
 
 
 @pytest.fixture
@@ -41,17 +54,19 @@ def start(*args: object, cwd: pathlib.Path) -> subprocess.Popen[str]:
                             stderr=subprocess.PIPE, text=True)
 
 
-def interrupt(proc: subprocess.Popen[str], sig: signal.Signals = signal.SIGINT
-              ) -> tuple[float, str, str]:
-    """Send ``sig``; the seconds until the process ended, and its output."""
-    t0 = time.monotonic()
-    proc.send_signal(sig)
+def interrupt(proc: subprocess.Popen[str], sig: signal.Signals | None = signal.SIGINT,
+              t0: float | None = None) -> tuple[float, str, str]:
+    """Send ``sig`` (None: sent already, at ``t0``); the seconds until the process ended,
+    and its output."""
+    if sig is not None:
+        t0 = time.monotonic()
+        proc.send_signal(sig)
     try:
-        out, err = proc.communicate(timeout=60)
+        out, err = proc.communicate(timeout=HANG_S)
     except subprocess.TimeoutExpired:
         proc.kill()
         out, err = proc.communicate()
-        pytest.fail(f"still running 60 s after {sig.name}: {err}")
+        pytest.fail(f"still running {HANG_S} s after the signal: {err}")
     return time.monotonic() - t0, out, err
 
 
@@ -65,13 +80,20 @@ def render_args(size: str, spp: int) -> list[str]:
     return ["render", "scene.cfg", "-o", "out.exr", "--size", size, "--spp", str(spp)]
 
 
-@pytest.mark.parametrize("after", [0.0, 0.25, 0.5, 1.0],
-                         ids=["parser", "imports", "mitsuba", "scene"])
-def test_sigint_during_start_up(workdir, after):
-    proc = start(*render_args("2048x1536", 64), cwd=workdir)
-    wait_until(proc, lambda: handles_signals(proc.pid), "rtfit caught signals")
-    time.sleep(after)  # the parser, numpy, Mitsuba and Dr.Jit, the scene: ~1.5 s in all
-    assert_interrupted(proc, *interrupt(proc))
+# phases of start-up, by the module that begins to execute there (in this order)
+START_UP = {"parser": "rtfit.commands.render", "imports": "numpy", "scene": "rtfit.cfg",
+            "mitsuba": "drjit", "variant": "mitsuba.llvm_ad_rgb",
+            "plugins": "rtfit.integrator"}
+
+
+@pytest.mark.parametrize("phase", START_UP)
+def test_sigint_during_start_up(workdir, phase):
+    proc = start_stopping_at(START_UP[phase], *render_args("2048x1536", 64), cwd=workdir)
+    wait_until(proc, lambda: is_stopped(proc.pid), f"rtfit stopped at {START_UP[phase]}")
+    t0 = time.monotonic()
+    signal_stopped(proc, signal.SIGINT)
+    seconds, out, err = interrupt(proc, None, t0)
+    assert_interrupted(proc, seconds, out, err)
     assert (workdir / "out.exr").read_bytes() == PRECIOUS
     assert listing(workdir) == ["out.exr", "scene.cfg"]
 
@@ -141,19 +163,33 @@ def test_sigint_during_a_fit(fit_files, moment):
 
 # --- the library: Ctrl-C while Dr.Jit and Mitsuba initialise ------------------------------
 
+# Ctrl-C (SIGINT to itself) exactly as the named module begins to execute, from an
+# import hook in the importing thread; Python runs the handler before the next bytecode.
 LIBRARY_PROBE = """
-import os, signal, sys, threading, time
+import importlib.abc, os, signal, sys
 import rtfit
+phase = sys.argv[1]
 
-def interrupt_when_imported(name):
-    while name not in sys.modules:
-        time.sleep(0.0005)
-    os.kill(os.getpid(), signal.SIGINT)
+class InterruptAt(importlib.abc.MetaPathFinder):
+    def find_spec(self, fullname, path=None, target=None):
+        if fullname != phase:
+            return None
+        sys.meta_path.remove(self)
+        spec = next(filter(None, (f.find_spec(fullname, path, target) for f in sys.meta_path
+                                  if hasattr(f, "find_spec"))), None)
+        exec_module = spec.loader.exec_module
 
-threading.Thread(target=interrupt_when_imported, args=(sys.argv[1],), daemon=True).start()
+        def interrupt_then_exec(module):
+            print("signalled", flush=True)
+            os.kill(os.getpid(), signal.SIGINT)
+            exec_module(module)
+
+        spec.loader.exec_module = interrupt_then_exec
+        return spec
+
+sys.meta_path.insert(0, InterruptAt())
 try:
     rtfit.render(sys.argv[2], size=(8, 6))
-    time.sleep(5)  # the module was imported, so the signal is on its way
     print("no exception")
 except BaseException as exc:
     print(type(exc).__name__, exc)
@@ -166,5 +202,6 @@ def test_a_ctrl_c_while_mitsuba_initialises_is_a_keyboard_interrupt(module):
     """Before, these gave NameError "_drjit_ext is not defined", RenderError "cannot use
     variant 'llvm_ad_rgb'", or a C++ abort (status 134)."""
     proc = subprocess.run([sys.executable, "-c", LIBRARY_PROBE, module, str(REFRACT)],
-                          capture_output=True, text=True, timeout=120)
-    assert (proc.returncode, proc.stdout, proc.stderr) == (0, "KeyboardInterrupt \n", "")
+                          capture_output=True, text=True, timeout=HANG_S)
+    assert (proc.returncode, proc.stdout, proc.stderr) == (
+        0, "signalled\nKeyboardInterrupt \n", "")

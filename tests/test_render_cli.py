@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from test_cli import Terminal, listing, read_only_directory, rtfit_argv, unprivileged
+from helpers import Terminal, listing, read_only_directory, rtfit_argv, unprivileged
 
 from rtfit.cli import main
 from rtfit.imageio import read_image, srgb_encode

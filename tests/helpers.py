@@ -1,0 +1,309 @@
+"""Helpers shared by the test files (pytest puts tests/ on ``sys.path``: ``from helpers import``).
+
+* scenes: the repository's ``scenes/`` folder and its ball scenes;
+* independent float64 NumPy references (camera rays, Schlick and exact Fresnel) — they
+  must not use ``rtfit.optics`` or the integrator, so that they check them;
+* real ``rtfit`` processes: the program's argv, running without root's file-mode
+  override, a pseudo-terminal, waiting for what a process reports, and stopping a
+  process at a named phase of its start-up (for signals sent at that phase).
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import math
+import os
+import pathlib
+import pty
+import re
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import termios
+import time
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SCENES = ROOT / "scenes"
+DATA = ROOT / "tests" / "data"
+PROGRAM = pathlib.Path(sys.executable).with_name("rtfit")
+HEAVY = ("numpy", "mitsuba", "drjit", "jax", "OpenImageIO", "matplotlib", "scipy")
+
+
+# --- scenes -------------------------------------------------------------------------------
+
+
+def scene_text(name: str, **fields: object) -> str:
+    """The text of ``scenes/<name>``; ``fields`` fill its ``{w}``-style placeholders, if any.
+
+    The ball scenes (``ball.cfg``, ``ball_photo.cfg``) have an ``image`` line of
+    ``{w} {h}`` only when asked: ``scene_text("ball.cfg", w=64, h=48)``.
+    """
+    text = (SCENES / name).read_text()
+    if not fields:
+        return text
+    lines = []
+    for line in text.splitlines(keepends=True):
+        if line.startswith("image ") and "w" in fields and "h" in fields:
+            line = f"image {fields['w']} {fields['h']}\n"
+        elif line.startswith("material glass ") and "eta" in fields:
+            line = f"material glass specular_refraction eta {fields['eta']}\n"
+        lines.append(line)
+    return "".join(lines)
+
+
+# --- independent float64 references ---------------------------------------------------------
+
+
+def camera_rays(eye, lookat, up, fovy: float, w: int, h: int) -> np.ndarray:
+    """Unit directions (H, W, 3) through the pixel centres of the course camera, in float64."""
+    eye, lookat, up = (np.asarray(v, dtype=np.float64) for v in (eye, lookat, up))
+    f = (lookat - eye) / np.linalg.norm(lookat - eye)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    t = math.tan(math.radians(fovy) / 2)
+    x = (np.arange(w) + 0.5)[None, :, None]
+    y = (np.arange(h) + 0.5)[:, None, None]
+    d = f + (2 * x / w - 1) * t * (w / h) * r + (1 - 2 * y / h) * t * u
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def scene_rays(scene) -> tuple[np.ndarray, np.ndarray]:
+    """The eye and the unit pixel-centre directions (H, W, 3) of a ``rtfit.Scene``."""
+    c = scene.camera
+    d = camera_rays(c.eye, c.lookat, c.up, c.fovy, scene.image.width, scene.image.height)
+    return np.array(c.eye, dtype=np.float64), d
+
+
+def r0(n):
+    """Reflectance at normal incidence, ((n − 1)/(n + 1))²."""
+    return ((np.asarray(n, dtype=np.float64) - 1) / (np.asarray(n, dtype=np.float64) + 1)) ** 2
+
+
+def schlick(n, c):
+    """The handout's Schlick reflectance for relative index ``n`` and incident cosine ``c``
+    (no total internal reflection: see :func:`schlick_tir`)."""
+    c = np.asarray(c, dtype=np.float64)
+    f0 = r0(n)
+    return f0 + (1 - f0) * (1 - c) ** 5
+
+
+def schlick_tir(n, c):
+    """Schlick, and 1 where n² + c² − 1 ≤ 0 (total internal reflection)."""
+    n, c = np.asarray(n, dtype=np.float64), np.asarray(c, dtype=np.float64)
+    return np.where(n * n + c * c - 1 <= 0, 1.0, schlick(n, c))
+
+
+def schlick_by_side(cos_i, eta: float):
+    """Schlick with n by side (η entering, 1/η leaving: ``cos_i`` < 0) and TIR."""
+    cos_i = np.asarray(cos_i, dtype=np.float64)
+    return schlick_tir(np.where(cos_i >= 0, eta, 1.0 / eta), np.abs(cos_i))
+
+
+def exact_fresnel(n, c):
+    """The unpolarised dielectric Fresnel reflectance (g = √(n² + c² − 1); no TIR)."""
+    n, c = np.asarray(n, dtype=np.float64), np.asarray(c, dtype=np.float64)
+    g = np.sqrt(n * n + c * c - 1)
+    return 0.5 * (((c - g) / (c + g)) ** 2 + ((n * n * c - g) / (n * n * c + g)) ** 2)
+
+
+FRESNEL = {"schlick": schlick, "exact": exact_fresnel}
+
+
+# --- cfg test data --------------------------------------------------------------------------
+
+
+def expectation(path: pathlib.Path) -> tuple[int, int, str]:
+    """The ``# expect: LINE:COLUMN substring`` header of a bad_*.cfg file."""
+    first = path.read_bytes().split(b"\n", 1)[0].decode()
+    m = re.fullmatch(r"# expect: (\d+):(\d+) (.+)", first.strip())
+    assert m, f"{path.name} has no '# expect:' line"
+    return int(m[1]), int(m[2]), m[3]
+
+
+# --- the command line -----------------------------------------------------------------------
+
+
+def subparsers() -> dict[str, argparse.ArgumentParser]:
+    """Each command's parser, by name."""
+    from rtfit import cli
+
+    parser = cli.build_parser()
+    (group,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return dict(group.choices)
+
+
+def rtfit_argv(*args: object) -> list[str]:
+    """The rtfit program with ``args`` (``python -m rtfit.cli`` where no script is installed)."""
+    base = [str(PROGRAM)] if PROGRAM.exists() else [sys.executable, "-m", "rtfit.cli"]
+    return [*base, *map(str, args)]
+
+
+def unprivileged(argv: list[str]) -> list[str]:
+    """``argv`` run so that file modes bind: as it is for a normal user; for root without
+    CAP_DAC_OVERRIDE and CAP_DAC_READ_SEARCH (setpriv), which otherwise ignore them."""
+    if os.geteuid() != 0:
+        return argv
+    setpriv = shutil.which("setpriv")
+    if setpriv is None:
+        pytest.skip("root without setpriv: file modes cannot be made to bind")
+    return [setpriv, "--bounding-set=-dac_override,-dac_read_search", *argv]
+
+
+def run(argv: list[str], **kwargs) -> subprocess.CompletedProcess[str]:
+    # the timeout only ends a process that hangs; nothing here is timed
+    return subprocess.run(argv, capture_output=True, text=True, timeout=600, **kwargs)
+
+
+def one_line(err: str) -> str:
+    lines = err.splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def read_only_directory(path: pathlib.Path) -> pathlib.Path:
+    path.mkdir()
+    path.chmod(0o555)
+    return path
+
+
+def listing(directory: pathlib.Path) -> list[str]:
+    """Every path under ``directory`` (recursively, hidden ones included), sorted."""
+    return sorted(str(p.relative_to(directory)) for p in directory.rglob("*"))
+
+
+HANG_S = 600.0  # waiting longer than this means the process hangs (not a speed limit)
+
+
+def wait_until(proc: subprocess.Popen, ready: Callable[[], bool], what: str,
+               timeout: float = HANG_S) -> None:
+    """Wait until ``ready()`` holds, a state the process reports and keeps (a file that
+    exists, a library it mapped, a line it printed); fail if ``proc`` ends first."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if ready():
+            return
+        if proc.poll() is not None:
+            pytest.fail(f"rtfit ended (status {proc.returncode}) before {what}: "
+                        f"{proc.stderr.read() if proc.stderr else ''}")
+        time.sleep(0.002)  # a poll interval: the state persists, so any interval sees it
+    pytest.fail(f"{what}: not after {timeout:.0f} s (the process hangs)")
+
+
+def handles_signals(pid: int) -> bool:
+    """Whether process ``pid`` catches SIGTERM, which rtfit does once its main() runs
+    (Python itself leaves SIGTERM alone)."""
+    try:
+        status = pathlib.Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    caught = int(next(ln for ln in status.splitlines() if ln.startswith("SigCgt:")).split()[1],
+                 16)
+    return bool(caught & (1 << (15 - 1)))  # bit n - 1 for signal n; SIGTERM is 15
+
+
+def has_loaded(pid: int, library: str) -> bool:
+    """Whether process ``pid`` has mapped a shared library whose path contains ``library``."""
+    try:
+        return library in pathlib.Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
+def is_stopped(pid: int) -> bool:
+    """Whether process ``pid`` is stopped (state T in ``/proc/PID/stat``)."""
+    try:
+        stat = pathlib.Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] == "T"
+
+
+# Runs the rtfit program, stopping itself (SIGSTOP) as the module named by its first
+# argument begins to execute: a phase of start-up that the test then signals exactly.
+STOP_AT = """
+import importlib.abc, os, signal, sys
+phase = sys.argv.pop(1)
+
+class StopAt(importlib.abc.MetaPathFinder):
+    def find_spec(self, fullname, path=None, target=None):
+        if fullname != phase:
+            return None
+        sys.meta_path.remove(self)
+        spec = next(filter(None, (f.find_spec(fullname, path, target) for f in sys.meta_path
+                                  if hasattr(f, "find_spec"))), None)
+        if spec is not None and spec.loader is not None:
+            exec_module = spec.loader.exec_module
+
+            def stop_then_exec(module):
+                os.kill(os.getpid(), signal.SIGSTOP)
+                exec_module(module)
+
+            spec.loader.exec_module = stop_then_exec
+        return spec
+
+sys.meta_path.insert(0, StopAt())
+from rtfit.cli import main
+sys.exit(main())
+"""
+
+
+def stopping_at_argv(module: str, *args: object) -> list[str]:
+    """The rtfit program with ``args``, to stop as ``module`` begins to execute."""
+    return [sys.executable, "-c", STOP_AT, module, *map(str, args)]
+
+
+def start_stopping_at(module: str, *args: object, **kwargs) -> subprocess.Popen[str]:
+    """The rtfit program with ``args``, stopped as ``module`` begins to execute (wait for
+    :func:`is_stopped`, signal it, then ``SIGCONT``)."""
+    return subprocess.Popen(stopping_at_argv(module, *args), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+def signal_stopped(proc: subprocess.Popen, sig: signal.Signals) -> None:
+    """Send ``sig`` to a process stopped by :data:`STOP_AT` and let it go on: the signal is
+    pending when it resumes, so it arrives at exactly the phase where it stopped."""
+    proc.send_signal(sig)
+    proc.send_signal(signal.SIGCONT)
+
+
+class Terminal:
+    """A pseudo-terminal (100 columns) for a process's standard error, as a user sees it."""
+
+    def __init__(self) -> None:
+        self.master, self.slave = pty.openpty()
+        fcntl.ioctl(self.slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
+        os.set_blocking(self.master, False)
+        self.text = ""
+
+    def spawn(self, argv: list[str], **kwargs) -> subprocess.Popen[str]:
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self.slave, text=True,
+                                **kwargs)
+        os.close(self.slave)
+        return proc
+
+    def read(self) -> str:
+        """Everything written so far (a closed terminal reads as EIO on Linux)."""
+        while True:
+            try:
+                data = os.read(self.master, 65536)
+            except (BlockingIOError, OSError):
+                return self.text
+            if not data:
+                return self.text
+            self.text += data.decode(errors="replace")
+
+    def lines(self) -> list[str]:
+        """What is left on the screen line by line (carriage returns overwrite)."""
+        return [ln.rsplit("\r", 1)[-1].replace("\x1b[K", "")
+                for ln in self.read().replace("\r\n", "\n").split("\n") if ln.strip()]
+
+    def close(self) -> None:
+        os.close(self.master)
