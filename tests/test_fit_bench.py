@@ -35,8 +35,11 @@ def test_the_calibration_benchmark_runs_quickly(tmp_path):
     data = load("calibration").run(tmp_path, quick=True)
     assert (tmp_path / "calibration.png").stat().st_size > 0
     coverage = data["coverage"]
-    assert coverage["count"] == 4 and 0 <= coverage["share"] <= 1
+    assert coverage["count"] == len(coverage["fits"]) == 4
     assert all(f["stderr"] > 0 and f["status"] == "converged" for f in coverage["fits"])
+    # the count is of the fits' own errors, in their own error bars
+    inside = sum(abs(f["estimate"] - f["truth"]) < 2 * f["stderr"] for f in coverage["fits"])
+    assert coverage["within_2se"] == inside and coverage["share"] == inside / 4
     assert set(data["table"]["rows"]) == set(data["table"]["rows_refits"]) == {"none"}
     assert len(data["table"]["rows_refits"]["none"]["refits"]) == 2
     text = load("calibration").summary(data)

@@ -100,7 +100,8 @@ def test_the_search_settles_the_valley_whichever_distance_the_scene_file_gives(p
         assert r.converged or r.status == "max_steps", r.message
         v = r.valley
         assert v is not None and len(v["profile"]) >= 5 and v["renders"] >= 5 * 16
-        assert v["curvature"] > 0 and v["sigma_t"] >= 0
+        # a profile of sampled losses: its vertex scatters, by a finite amount
+        assert v["curvature"] > 0 and 0 < v["sigma_t"] < math.inf
         assert "a valley search" in r.message
         assert any("a valley search settled it" in w for w in r.warnings)
         # the error bars hold. Bound: 4 standard errors. The calibration benchmark puts

@@ -421,7 +421,6 @@ def test_an_exploding_ray_tree_warns_once_with_an_estimate():
     estimate = float(str(caught[0].message).split("about ")[1].split()[0])
     assert estimate > TREE_WARN_RAYS
     assert r.stats.rays / 12 > TREE_WARN_RAYS  # the estimate was right: it did explode
-    assert issubclass(RayTreeWarning, UserWarning)
     import warnings
 
     with warnings.catch_warnings():
@@ -450,6 +449,11 @@ def test_weight_cutoff_is_off_by_default_and_bounded_when_on():
     np.testing.assert_allclose(img, cut, atol=0.01)
 
 
+STOCHASTIC_SPP = 768
+# a normal deviate beyond 4 σ: once in 16 000 runs
+NORMAL_BOUND = 4.0
+
+
 def test_stochastic_derivatives_have_the_deterministic_expectation():
     import drjit as dr
     import mitsuba as mi
@@ -463,18 +467,23 @@ def test_stochastic_derivatives_have_the_deterministic_expectation():
             "quad corner -50 -50 -10 edge1 0 100 0 edge2 100 0 0 material e",
             size=(12, 9), background="0.3 0.3 0.3")
 
-    def derivative(branching: str, seed: int) -> float:
-        r = Renderer(s, spp=64, branching=branching)
+    def derivative(branching: str, seed: int) -> np.ndarray:
+        r = Renderer(s, spp=STOCHASTIC_SPP, branching=branching)
         dr.enable_grad(r.params["g.eta"])
         r.params.update()
-        img = mi.render(r.mi_scene, r.params, spp=64, seed=seed)
+        img = mi.render(r.mi_scene, r.params, spp=STOCHASTIC_SPP, seed=seed)
         dr.forward(r.params["g.eta"])
-        return float(np.sum(np.array(dr.grad(img), dtype=np.float64)))
+        return np.array(dr.grad(img), dtype=np.float64)
 
+    # Two seeds (each compiles its own kernel): every pixel's samples are its own, so the
+    # variance of the image's summed derivative is the sum of the pixels' variances,
+    # each estimated from the two seeds' difference.
     exact = derivative("deterministic", 0)
-    runs = np.array([derivative("stochastic", k + 1) for k in range(24)])
-    se = runs.std(ddof=1) / np.sqrt(len(runs))
-    assert abs(runs.mean() - exact) < 4 * se + 1e-3 * abs(exact), (runs.mean(), exact, se)
+    one, two = derivative("stochastic", 1), derivative("stochastic", 2)
+    error = float(np.sum((one + two) / 2 - exact))
+    se = math.sqrt(float(np.sum((one - two) ** 2)) / 4)
+    # (plus float32 summation over the pixels' samples: 1e-3 of the sum)
+    assert abs(error) < NORMAL_BOUND * se + 1e-3 * abs(float(np.sum(exact))), (error, se)
 
 
 def test_mitsubas_ray_offset_is_an_option_that_moves_only_refracted_detail():

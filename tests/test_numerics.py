@@ -485,7 +485,9 @@ def test_no_nan_or_inf_in_images_or_derivatives(case, mode, branching):
     import drjit as dr
 
     body, camera = TROUBLE[case]
-    r = Renderer(cfg(body, size=(48, 36), depth=8, **camera), fresnel=mode, branching=branching,
+    # depth 5 reaches every trouble spot (TIR inside the glass, grazing and touching hits)
+    # several bounces deep; each level more multiplies the AD kernel's compile time
+    r = Renderer(cfg(body, size=(48, 36), depth=5, **camera), fresnel=mode, branching=branching,
                  spp=2)
     assert np.isfinite(r.render()).all()
     p = r.params
