@@ -89,7 +89,7 @@ def test_refits_on_the_command_line(ball, tmp_path, capsys):
     code = main(["fit", str(cfg), "--target", str(target), "--param", "glass.eta",
                  "--exposure", "free", "--fresnel", "exact", "--refits", "1", "--quiet",
                  "--json", str(out)])
-    assert code in (0, 3), capsys.readouterr().err
+    assert code == 0, capsys.readouterr().err
     data = json.loads(out.read_text())
     assert data["settings"]["refits"] == 1 and len(data["refits"]) == 2
     assert data["params"]["glass.eta"]["value"] == pytest.approx(

@@ -144,5 +144,5 @@ def test_no_search_without_a_valley_or_when_switched_off(photo, tmp_path):
                  "free", "--fresnel", "exact", "--valley-patterns", "0", "--quiet",
                  "--json", str(out)])
     data = json.loads(out.read_text())
-    assert code in (0, 3) and data["valley"] is None
+    assert code == 0 and data["valley"] is None
     assert data["settings"]["valley_patterns"] == 0
