@@ -1,6 +1,6 @@
 """Helpers shared by the test files (pytest puts tests/ on ``sys.path``: ``from helpers import``).
 
-* scenes: the repository's ``scenes/`` folder and its ball scenes;
+* scenes: the repository's ``scenes/`` folder and its ball scenes at other sizes;
 * independent float64 NumPy references (camera rays, Schlick and exact Fresnel) — they
   must not use ``rtfit.optics`` or the integrator, so that they check them;
 * real ``rtfit`` processes: the program's argv, running without root's file-mode
@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import fcntl
 import math
 import os
@@ -39,23 +40,20 @@ HEAVY = ("numpy", "mitsuba", "drjit", "jax", "OpenImageIO", "matplotlib", "scipy
 # --- scenes -------------------------------------------------------------------------------
 
 
-def scene_text(name: str, **fields: object) -> str:
-    """The text of ``scenes/<name>``; ``fields`` fill its ``{w}``-style placeholders, if any.
+def ball_scene(name: str = "ball.cfg", size: tuple[int, int] | None = None, *,
+               max_depth: int | None = None, values: dict | None = None):
+    """``scenes/<name>`` (``ball.cfg``: a glass ball before a checker lamp; ``photo.cfg``:
+    the calibration photo's ball) at another ``size`` and ``max_depth``, with ``values``
+    (``{"glass.eta": 1.52}``)."""
+    import rtfit
 
-    The ball scenes (``ball.cfg``, ``ball_photo.cfg``) have an ``image`` line of
-    ``{w} {h}`` only when asked: ``scene_text("ball.cfg", w=64, h=48)``.
-    """
-    text = (SCENES / name).read_text()
-    if not fields:
-        return text
-    lines = []
-    for line in text.splitlines(keepends=True):
-        if line.startswith("image ") and "w" in fields and "h" in fields:
-            line = f"image {fields['w']} {fields['h']}\n"
-        elif line.startswith("material glass ") and "eta" in fields:
-            line = f"material glass specular_refraction eta {fields['eta']}\n"
-        lines.append(line)
-    return "".join(lines)
+    scene = rtfit.load_cfg(SCENES / name)
+    if size is not None:
+        scene = dataclasses.replace(scene, image=dataclasses.replace(
+            scene.image, width=size[0], height=size[1]))
+    if max_depth is not None:
+        scene = dataclasses.replace(scene, max_depth=max_depth)
+    return scene.with_values(values) if values else scene
 
 
 # --- independent float64 references ---------------------------------------------------------

@@ -5,11 +5,11 @@ from __future__ import annotations
 import dataclasses
 import doctest
 import pathlib
-import re
 import subprocess
 import sys
 
 import pytest
+from helpers import expectation
 
 import rtfit
 import rtfit.cfg
@@ -46,14 +46,6 @@ def error_of(text: str | bytes, filename: str | None = "t.cfg") -> CfgError:
     with pytest.raises(CfgError) as info:
         parse_cfg(text, filename)
     return info.value
-
-
-def expectation(path: pathlib.Path) -> tuple[int, int, str]:
-    """The ``# expect: LINE:COLUMN substring`` header of a bad_*.cfg file."""
-    first = path.read_bytes().split(b"\n", 1)[0].decode()
-    m = re.fullmatch(r"# expect: (\d+):(\d+) (.+)", first.strip())
-    assert m, f"{path.name} has no '# expect:' line"
-    return int(m[1]), int(m[2]), m[3]
 
 
 # --------------------------------------------------------------------------- valid input

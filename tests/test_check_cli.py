@@ -4,31 +4,21 @@ from __future__ import annotations
 
 import pathlib
 import re
-import subprocess
 
 import pytest
+from helpers import DATA, SCENES, expectation, rtfit_argv, run
 
 from rtfit.cli import main
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-DATA = ROOT / "tests" / "data"
-SCENES = sorted((ROOT / "scenes").glob("*.cfg"))
+SCENE_FILES = sorted(SCENES.glob("*.cfg"))
 BAD = sorted(DATA.glob("bad_*.cfg"))
-RTFIT = ROOT / ".venv" / "bin" / "rtfit"
-
-
-def expectation(path: pathlib.Path) -> tuple[int, int, str]:
-    first = path.read_bytes().split(b"\n", 1)[0].decode()
-    m = re.fullmatch(r"# expect: (\d+):(\d+) (.+)", first.strip())
-    assert m
-    return int(m[1]), int(m[2]), m[3]
 
 
 def test_the_three_course_scenes_exist():
-    assert {p.name for p in SCENES} >= {"reflect.cfg", "refract.cfg", "crosscheck.cfg"}
+    assert {p.name for p in SCENE_FILES} >= {"reflect.cfg", "refract.cfg", "crosscheck.cfg"}
 
 
-@pytest.mark.parametrize("path", SCENES, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", SCENE_FILES, ids=lambda p: p.name)
 def test_check_summarises_each_scene(path: pathlib.Path, capsys: pytest.CaptureFixture[str]):
     assert main(["check", str(path)]) == 0
     out, err = capsys.readouterr()
@@ -81,8 +71,8 @@ def test_check_truncates_a_long_object_list(tmp_path: pathlib.Path,
 
 
 def test_check_quiet(capsys: pytest.CaptureFixture[str]):
-    assert main(["check", "-q", str(SCENES[0])]) == 0
-    assert capsys.readouterr().out == f"{SCENES[0]}: ok\n"
+    assert main(["check", "-q", str(SCENE_FILES[0])]) == 0
+    assert capsys.readouterr().out == f"{SCENE_FILES[0]}: ok\n"
 
 
 @pytest.mark.parametrize("path", BAD, ids=lambda p: p.stem)
@@ -104,13 +94,11 @@ def test_check_missing_file(tmp_path: pathlib.Path, capsys: pytest.CaptureFixtur
 
 
 def test_check_as_a_program():
-    good = subprocess.run([str(RTFIT), "check", str(SCENES[0])], capture_output=True, text=True,
-                          timeout=60)
-    assert good.returncode == 0 and good.stdout.startswith(f"{SCENES[0]}: ok")
+    good = run(rtfit_argv("check", SCENE_FILES[0]))
+    assert good.returncode == 0 and good.stdout.startswith(f"{SCENE_FILES[0]}: ok")
     bad_file = DATA / "bad_undefined_material.cfg"
     line, column, substring = expectation(bad_file)
-    bad = subprocess.run([str(RTFIT), "check", str(bad_file)], capture_output=True, text=True,
-                         timeout=60)
+    bad = run(rtfit_argv("check", bad_file))
     assert bad.returncode == 1 and bad.stdout == ""
     assert bad.stderr.startswith(f"{bad_file}:{line}:{column}: ")
     assert substring in bad.stderr and "Traceback" not in bad.stderr

@@ -15,6 +15,7 @@ import warnings
 
 import numpy as np
 import pytest
+from helpers import ball_scene
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -296,17 +297,8 @@ def test_eta_and_kr_from_an_8bit_noisy_target_with_a_free_exposure():
     assert abs(result.exposure - 0.8) < 3 * result.exposure_stderr
 
 
-BACKDROP = """image 80 60
-camera eye 0 0.3 6 lookat 0 0 0 up 0 1 0 fovy 40
-background 0.6 0.4 0.2
-max_depth 6
-material backdrop emissive radiance 0.9 0.9 0.9 radiance2 0.1 0.15 0.5 check_size 0.5
-material glass specular_refraction eta 1.5
-material mirror perfect_specular kr 0.8 0.8 0.8
-quad corner -5 -3.5 -3 edge1 10 0 0 edge2 0 7 0 material backdrop
-sphere center -1.1 0 0 radius 1 material glass
-sphere center 1.2 0 0 radius 0.9 material mirror
-"""
+# the glass and the mirror ball before the checker lamp, small and at depth 6
+BACKDROP = ball_scene("crosscheck.cfg", (80, 60), max_depth=6)
 
 
 def test_eta_from_a_stock_path_tracer_target_with_exact_fresnel():
@@ -315,7 +307,7 @@ def test_eta_from_a_stock_path_tracer_target_with_exact_fresnel():
     from rtfit import _mitsuba
 
     mi = _mitsuba.mitsuba()
-    scene = rtfit.parse_cfg(BACKDROP)
+    scene = BACKDROP
     stock = mi.load_dict(rtfit.to_mitsuba_stock(scene, spp=256))
     target = np.asarray(mi.render(stock, spp=256, seed=3), dtype=np.float32)
     result = rtfit.fit(scene, target, ["glass.eta"], init={"glass.eta": 1.45},
@@ -463,7 +455,7 @@ def test_mitsubas_ray_offset_removes_the_bias_it_puts_into_stock_targets():
     from rtfit import _mitsuba
 
     mi = _mitsuba.mitsuba()
-    scene = rtfit.parse_cfg(BACKDROP)
+    scene = BACKDROP
     stock = mi.load_dict(rtfit.to_mitsuba_stock(scene, spp=256))
     target = np.asarray(mi.render(stock, spp=256, seed=3), dtype=np.float32)
     fits = {offset: rtfit.fit(scene, target, ["glass.eta"], fresnel="exact", spp=16,

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import SCENES
 
 import rtfit
 from rtfit.errors import ConvergenceError, IdentifiabilityError
@@ -23,16 +24,8 @@ light point position 1 4 2 intensity 0.8 0.8 0.8
 material floor diffuse kd 0.5 0.5 0.5
 plane point 0 0 0 normal 0 1 0 material floor
 """
-BACKDROP = """image 64 48
-camera eye 0 0.3 6 lookat 0 0 0 up 0 1 0 fovy 40
-background 0.6 0.4 0.2
-max_depth 6
-material backdrop emissive radiance 0.9 0.9 0.9 radiance2 0.1 0.15 0.5 check_size 0.5
-material glass specular_refraction eta 1.5
-material mirror perfect_specular kr 0.8 0.8 0.8
-"""
-QUAD = "quad corner -5 -3.5 -3 edge1 10 0 0 edge2 0 7 0 material backdrop\n"
-GLASS = "sphere center -0.3 0 0 radius 1.1 material glass\n"
+BALL = (SCENES / "ball.cfg").read_text()  # a glass ball before a checker lamp, 64×48
+MIRROR = "material mirror perfect_specular kr 0.8 0.8 0.8\n"
 
 
 def test_the_covariance_of_a_linear_coefficient_is_the_closed_form():
@@ -61,7 +54,7 @@ def test_the_covariance_of_a_linear_coefficient_is_the_closed_form():
 
 def test_an_ad_jacobian_that_misses_the_edges_stalls_and_says_so():
     """reference/bench/fitting.json once recorded this fit as converged at its start."""
-    scene = rtfit.parse_cfg(BACKDROP + QUAD + GLASS)
+    scene = rtfit.parse_cfg(BALL)
     target = rtfit.render(scene)
     kw = dict(init={"glass.eta": 1.53}, jacobian="ad", scan=False, diagnose=False)
     result = rtfit.fit(scene, target, ["glass.eta"], throw=False, **kw)
@@ -72,7 +65,7 @@ def test_an_ad_jacobian_that_misses_the_edges_stalls_and_says_so():
 
 
 def test_an_all_black_target_is_unidentifiable():
-    scene = rtfit.parse_cfg(BACKDROP + QUAD + GLASS)
+    scene = rtfit.parse_cfg(BALL)
     with pytest.warns(IdentifiabilityWarning, match="constant"):
         result = rtfit.fit(scene, np.zeros((48, 64, 3), np.float32), ["glass.eta"],
                            throw=False)
@@ -85,7 +78,7 @@ def test_an_all_black_target_is_unidentifiable():
 
 def test_a_hidden_mirror_is_unconstrained_while_eta_is_fitted():
     hidden = "sphere center 0 0 -9 radius 1 material mirror\n"  # behind the backdrop
-    scene = rtfit.parse_cfg(BACKDROP + QUAD + GLASS + hidden)
+    scene = rtfit.parse_cfg(BALL + MIRROR + hidden)
     target = rtfit.render(scene.with_values({"glass.eta": 1.48}), spp=16)
     kw = dict(spp=16, patterns=1)  # the target's own samples: an exact model
     with pytest.warns(IdentifiabilityWarning, match="does not constrain mirror.kr:grey"):
@@ -133,7 +126,7 @@ def test_the_noise_of_a_target_is_estimated_from_flat_regions():
     """Gaussian noise of σ = 0.02 on a render: the flat regions' MAD estimate has ~2 %
     sampling error on this many pixels; 10 % is allowed. The residual then sits at the
     noise (ratio ≈ 1) and no mismatch is reported."""
-    scene = rtfit.parse_cfg(BACKDROP + QUAD + GLASS)
+    scene = rtfit.parse_cfg(BALL)
     clean = rtfit.render(scene)
     target = clean + np.random.default_rng(7).normal(0.0, 0.02, clean.shape)
     r = rtfit.fit(scene, target.astype(np.float32), ["glass.eta"], init={"glass.eta": 1.48})
@@ -145,7 +138,7 @@ def test_the_noise_of_a_target_is_estimated_from_flat_regions():
 
 def test_the_quantisation_floor_of_an_8bit_target():
     """A noise-free 8-bit target: its noise is one code step over √12 at each level."""
-    scene = rtfit.parse_cfg(BACKDROP + QUAD + GLASS)
+    scene = rtfit.parse_cfg(BALL)
     target = make_photo_target(rtfit.render(scene, spp=16), exposure=1.0, noise=0.0)
     codes = np.rint(rtfit.imageio.srgb_encode(target.astype(np.float64)) * 255).astype(np.uint8)
     r = rtfit.fit(scene, codes, ["glass.eta"], patterns=1, throw=False)
@@ -158,10 +151,11 @@ def test_a_wrong_radius_is_reported_with_the_parameter_to_free():
     """The scene says the (glowing) ball is 3 % larger than it is: fitting its radiance
     alone leaves a residual far above the noise on its silhouette, and freeing the radius
     would remove most of it."""
-    lamp = ("material lamp emissive radiance 0.3 0.3 0.3\n"
-            "sphere center -0.3 0 0 radius 1.1 material lamp\n")
-    # large checker cells: few edges, so the model's own sampling noise stays small
-    truth = rtfit.parse_cfg(BACKDROP.replace("check_size 0.5", "check_size 2.5") + QUAD + lamp)
+    # the ball glows instead; large checker cells: few edges, so the model's own sampling
+    # noise stays small
+    text = BALL.replace("check_size 0.5", "check_size 2.5").replace(
+        "radius 1.1 material glass", "radius 1.1 material lamp")
+    truth = rtfit.parse_cfg(text + "material lamp emissive radiance 0.3 0.3 0.3\n")
     wrong = truth.with_values({"sphere0.radius": 1.1 * 1.03})
     clean = rtfit.render(truth, spp=64, seed=4)
     target = make_photo_target(clean, exposure=1.0, noise=0.005, seed=1)

@@ -8,25 +8,16 @@ edge that moves — its silhouette and the checker edges seen through it.
 from __future__ import annotations
 
 import numpy as np
+from helpers import ball_scene
 
 import rtfit
 from rtfit.fitting import RenderModel, make_photo_target, resolve
 from rtfit.fitting._params import initial_values
 from rtfit.fitting._steps import fd_steps
 
-BALL = """image {w} {h}
-camera eye 0 0.3 6 lookat 0 0 0 up 0 1 0 fovy 40
-background 0.6 0.4 0.2
-max_depth 6
-material backdrop emissive radiance 0.9 0.9 0.9 radiance2 0.1 0.15 0.5 check_size 0.5
-material glass specular_refraction eta 1.5
-quad corner -5 -3.5 -3 edge1 10 0 0 edge2 0 7 0 material backdrop
-sphere center -0.3 0 0 radius 1.1 material glass
-"""
-
 
 def ball(width: int = 64, height: int = 48, **values: object) -> rtfit.scene.Scene:
-    return rtfit.parse_cfg(BALL.format(w=width, h=height)).with_values(values)
+    return ball_scene("ball.cfg", (width, height), values=values)
 
 
 def test_fd_columns_follow_the_converged_antialiased_image():

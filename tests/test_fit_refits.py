@@ -12,25 +12,25 @@ import warnings
 
 import numpy as np
 import pytest
+from helpers import ball_scene
 
 import rtfit
-from rtfit.benchmarks.calibration import PHOTO_CFG
 from rtfit.cli import main
 from rtfit.errors import ParameterError
 from rtfit.fitting import _refits
 
 
-def _ball(eta: float) -> str:
+def _ball(eta: float) -> rtfit.Scene:
     # the calibration photo's scene, small and with max_depth 6 (a faster test)
-    return PHOTO_CFG.format(w=64, h=48, eta=eta).replace("max_depth 12", "max_depth 6")
+    return ball_scene("photo.cfg", (64, 48), max_depth=6, values={"glass.eta": eta})
 
 
 @pytest.fixture(scope="module")
 def ball(tmp_path_factory: pytest.TempPathFactory):
     d = tmp_path_factory.mktemp("refits")
     cfg = d / "ball.cfg"
-    cfg.write_text(_ball(1.5))
-    truth = rtfit.parse_cfg(_ball(1.52))
+    cfg.write_text(rtfit.dump_cfg(_ball(1.5)))
+    truth = _ball(1.52)
     target = d / "target.exr"
     rtfit.write_image(target, 0.8 * rtfit.render(truth, spp=256, fresnel="exact", seed=9))
     return cfg, target

@@ -14,9 +14,9 @@ import warnings
 
 import numpy as np
 import pytest
+from helpers import ball_scene
 
 import rtfit
-from rtfit.benchmarks.calibration import PHOTO_CFG
 from rtfit.cli import main
 from rtfit.errors import ParameterError
 from rtfit.fitting import _valley, make_photo_target
@@ -69,8 +69,8 @@ def test_the_profile_widens_the_error_bars_and_never_narrows_them():
 
 def _ball(eta: float, z: float = 0.0, radius: float = 1.3) -> rtfit.Scene:
     # the calibration photo's scene at 100×76 (a faster test)
-    scene = rtfit.parse_cfg(PHOTO_CFG.format(w=100, h=76, eta=eta))
-    return scene.with_values({"sphere0.center": (-0.2, -0.1, z), "sphere0.radius": radius})
+    return ball_scene("photo.cfg", (100, 76), values={
+        "glass.eta": eta, "sphere0.center": (-0.2, -0.1, z), "sphere0.radius": radius})
 
 
 @pytest.fixture(scope="module")
@@ -137,7 +137,7 @@ def test_no_search_without_a_valley_or_when_switched_off(photo, tmp_path):
     target = tmp_path / "photo.exr"
     rtfit.write_image(target, photo)
     cfg = tmp_path / "ball.cfg"
-    cfg.write_text(PHOTO_CFG.format(w=100, h=76, eta=1.5))
+    cfg.write_text(rtfit.dump_cfg(_ball(1.5)))
     out = tmp_path / "fit.json"
     code = main(["fit", str(cfg), "--target", str(target), "--param", "glass.eta",
                  "--param", "sphere0.center", "--param", "sphere0.radius", "--exposure",

@@ -38,17 +38,9 @@ from typing import Any
 
 import numpy as np
 
-from rtfit.benchmarks import fmt, machine_info, pyplot, record, save_figure, table
+from rtfit.benchmarks import _measure, fmt, machine_info, pyplot, record, save_figure, table
 
-PHOTO_CFG = """image {w} {h}
-camera eye 0 0.4 6 lookat 0 0 0 up 0 1 0 fovy 40
-background 0.5 0.45 0.4
-max_depth 12
-material backdrop emissive radiance 0.95 0.9 0.85 radiance2 0.08 0.12 0.45 check_size 0.5
-material glass specular_refraction eta {eta}
-quad corner -6 -4.5 -3 edge1 12 0 0 edge2 0 9 0 material backdrop
-sphere center -0.2 -0.1 0 radius 1.3 material glass
-"""
+PHOTO_SCENE = _measure.SCENES / "photo.cfg"
 ETAS = (1.33, 1.5046, 1.8)
 TABLE_ETA = 1.5046
 VARIANTS = ((0.8, 0), (0.6, 1), (1.0, 2), (0.8, 3), (0.6, 4))  # (exposure, noise seed)
@@ -63,7 +55,8 @@ def photo_scene(eta: float = TABLE_ETA, size: tuple[int, int] = (200, 150)) -> A
     """The photographed scene (rtfit's description of it)."""
     import rtfit
 
-    return rtfit.parse_cfg(PHOTO_CFG.format(w=size[0], h=size[1], eta=eta))
+    scene = _measure.resized(rtfit.load_cfg(PHOTO_SCENE), *size)
+    return scene.with_values({"glass.eta": eta})
 
 
 def stock_render(scene: Any, spp: int, seed: int) -> np.ndarray:

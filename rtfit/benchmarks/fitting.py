@@ -43,19 +43,20 @@ from typing import Any
 
 import numpy as np
 
-from rtfit.benchmarks import calibration, fmt, machine_info, pyplot, record, save_figure, table
+from rtfit.benchmarks import (
+    _measure,
+    calibration,
+    fmt,
+    machine_info,
+    pyplot,
+    record,
+    save_figure,
+    table,
+)
 
-SCENE = pathlib.Path(__file__).resolve().parents[2] / "scenes" / "refract.cfg"
+SCENE = _measure.SCENES / "refract.cfg"
 SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs", "adam")
-BALL = """image 64 48
-camera eye 0 0.3 6 lookat 0 0 0 up 0 1 0 fovy 40
-background 0.6 0.4 0.2
-max_depth 6
-material backdrop emissive radiance 0.9 0.9 0.9 radiance2 0.1 0.15 0.5 check_size 0.5
-material glass specular_refraction eta 1.5
-quad corner -5 -3.5 -3 edge1 10 0 0 edge2 0 7 0 material backdrop
-sphere center -0.3 0 0 radius 1.1 material glass
-"""
+BALL = _measure.SCENES / "ball.cfg"
 
 
 def _refract(width: int, height: int) -> Any:
@@ -82,7 +83,7 @@ def derivatives() -> dict[str, Any]:
     from rtfit.fitting import RenderModel, resolve
     from rtfit.fitting._params import initial_values
 
-    scene = rtfit.parse_cfg(BALL)
+    scene = rtfit.load_cfg(BALL)
     params = resolve(scene, ["glass.eta"])
     theta = initial_values(scene, params)
     h, wide = 1e-4, 1e-2
@@ -137,7 +138,7 @@ def noise(quick: bool) -> dict[str, Any]:
     from rtfit.fitting import make_photo_target
     from rtfit.imageio import srgb_encode
 
-    scene = rtfit.parse_cfg(BALL)
+    scene = rtfit.load_cfg(BALL)
     clean = rtfit.render(scene, spp=256, seed=21)
     levels = (0.01,) if quick else (0.003, 0.01, 0.03)
     seeds = range(1) if quick else range(6)
@@ -264,7 +265,7 @@ def speed(quick: bool) -> dict[str, Any]:
         linear = calibration.stock_render(truth, 32 if quick else 256, seed=7)
         photo = calibration.write_photo(d / "photo.jpg", linear, 0.8, 0.01, 1)
         cfg = d / "photo.cfg"
-        cfg.write_text(calibration.PHOTO_CFG.format(w=size[0], h=size[1], eta=1.5))
+        cfg.write_text(rtfit.dump_cfg(calibration.photo_scene(1.5, size)))
         start = rtfit.load_cfg(cfg)
         kw = dict(exposure="free", fresnel="exact")
         _quiet_fit(start, photo, ["glass.eta"], **kw)  # warm-up: imports, compilation
