@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import r0, scene_rays, schlick
 
 import rtfit
 from rtfit.rendering import Renderer
@@ -19,27 +20,6 @@ def cfg(body: str, *, size: tuple[int, int] = (W, H), eye="0 0 5", lookat="0 0 0
     text = (f"image {size[0]} {size[1]}\ncamera eye {eye} lookat {lookat} up {up} fovy {fovy}\n"
             f"background {background}\nambient {ambient}\nmax_depth {depth}\n{body}\n")
     return rtfit.parse_cfg(text, "test.cfg")
-
-
-def camera_rays(scene: rtfit.scene.Scene) -> tuple[np.ndarray, np.ndarray]:
-    """Eye and unit directions (H, W, 3) through pixel centres, by SPEC section 2 in float64."""
-    c = scene.camera
-    eye, look, up = (np.array(v, dtype=np.float64) for v in (c.eye, c.lookat, c.up))
-    f = (look - eye) / np.linalg.norm(look - eye)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    u = np.cross(r, f)
-    w, h = scene.image.width, scene.image.height
-    t = math.tan(math.radians(c.fovy) / 2)
-    x = (np.arange(w) + 0.5)[None, :, None]
-    y = (np.arange(h) + 0.5)[:, None, None]
-    d = f + (2 * x / w - 1) * t * (w / h) * r + (1 - 2 * y / h) * t * u
-    return eye, d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-
-def schlick(n: np.ndarray, c: np.ndarray) -> np.ndarray:
-    r0 = ((n - 1) / (n + 1)) ** 2
-    return r0 + (1 - r0) * (1 - c) ** 5
 
 
 def test_mirror_before_constant_background_gives_kr_times_background():
@@ -68,8 +48,7 @@ def test_glass_at_normal_incidence_reflects_r0(fresnel, eta):
             "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material g\n"
             "quad corner -50 -50 20 edge1 100 0 0 edge2 0 100 0 material e\n")
     img = rtfit.render(s, fresnel=fresnel)
-    r0 = ((eta - 1) / (eta + 1)) ** 2
-    np.testing.assert_allclose(img[H // 2, W // 2], r0, rtol=2e-5)
+    np.testing.assert_allclose(img[H // 2, W // 2], r0(eta), rtol=2e-5)
 
 
 def test_inside_glass_beyond_critical_angle_reflects_totally_and_schlick_elsewhere():
@@ -80,7 +59,7 @@ def test_inside_glass_beyond_critical_angle_reflects_totally_and_schlick_elsewhe
             "quad corner -400 5 -400 edge1 800 0 0 edge2 0 0 800 material e\n",
             size=(41, 41), eye="0 -1 0", lookat="0 0 -1", fovy=80, background=f"{bg} {bg} {bg}")
     img = rtfit.render(s)[..., 0].astype(np.float64)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     up = d[..., 1] > 1e-3
     c = d[..., 1]  # cosine with the flipped normal (0, -1, 0) seen from inside: -d·(-N)
     n = 1 / eta
@@ -100,7 +79,7 @@ def test_diffuse_plane_under_point_light_follows_kd_il_cos(falloff):
             f"light point position 0.5 3 -1 intensity 1 0.5 2 falloff {falloff}",
             eye="0 4 6", lookat="0 0 0", fovy=60, size=(48, 36))
     img = rtfit.render(s).astype(np.float64)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     t = -eye[1] / d[..., 1]
     hit = (d[..., 1] < -0.05)
     p = eye + t[..., None] * d
@@ -117,7 +96,7 @@ def test_blinn_phong_highlight_and_ambient():
             "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material b\n"
             "light directional direction 0 0 -1 intensity 1 1 1", ambient="0.5 0.5 0.5")
     img = rtfit.render(s).astype(np.float64)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     V = -d
     Hv = V + np.array([0, 0, 1.0])
     Hv /= np.linalg.norm(Hv, axis=-1, keepdims=True)
@@ -133,7 +112,7 @@ def test_glass_and_mirrors_cast_shadows(blocker):
             eye="0 8 0.01", lookat="0 0 0", up="0 0 -1", fovy=30, size=(41, 41))
     img = rtfit.render(s)
     # Seen from above, the sphere hides the floor below it; look just beside it, in its shadow.
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     p = eye + (-eye[1] / d[..., 1])[..., None] * d
     r = np.hypot(p[..., 0], p[..., 2])
     # The camera sees the floor beyond r ≈ 0.57; the ball's shadow reaches r = 2·tan(30°).
@@ -160,7 +139,7 @@ def test_plane_checker_cells_land_where_spec_says(normal, axes):
             "light directional direction -1 0 0 intensity 1 1 1",
             eye="2 3 4", lookat="0.1 0.2 0.3", fovy=70, size=(64, 48))
     img = rtfit.render(s)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     n = np.array([float(x) for x in normal.split()])
     n /= np.linalg.norm(n)
     t = np.dot(np.array([0.1, 0.2, 0.3]) - eye, n) / (d @ n)
@@ -178,7 +157,7 @@ def test_quad_and_emissive_checker_use_edge_lengths():
     s = cfg("material e emissive radiance 1 1 1 radiance2 0 0 0 check_size 0.5\n"
             "quad corner -2 -1.5 0 edge1 4 0 0 edge2 0 3 0 material e", fovy=50, size=(64, 48))
     img = rtfit.render(s)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     t = -eye[2] / d[..., 2]
     p = eye + t[..., None] * d
     sx, ty = (p[..., 0] + 2) / 4, (p[..., 1] + 1.5) / 3
@@ -233,7 +212,7 @@ def test_stochastic_branching_has_the_deterministic_expectation():
 
 def _grazing_primary_hits(scene: rtfit.scene.Scene, cos_below: float) -> int:
     """Pixels whose camera ray first meets a sphere with |d·N| < cos_below (float64)."""
-    eye, d = camera_rays(scene)
+    eye, d = scene_rays(scene)
     best = np.full(d.shape[:2], np.inf)
     cos = np.ones(d.shape[:2])
     for o in scene.objects:
@@ -265,7 +244,7 @@ def test_no_nan_or_inf_in_images_or_derivatives_at_tir_and_grazing(fresnel):
                  "sphere center 0 0 0 radius 1 material glass\n"
                  "sphere center 0 0 0 radius 20 material sky",
                  size=(41, 31), eye="0.75 0 0", lookat="0.75 0 -1", fovy=100, depth=6)
-    eye, d = camera_rays(inside)
+    eye, d = scene_rays(inside)
     b = d @ eye
     t = -b + np.sqrt(b * b - (eye @ eye - 1))
     c = np.sum(d * (eye + t[..., None] * d), axis=-1)

@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import scene_rays, schlick
 
 import rtfit
 from rtfit import optics
@@ -32,22 +33,6 @@ def cfg(body: str, *, size=(33, 25), eye="0 0 5", lookat="0 0 0", up="0 1 0", fo
     return rtfit.parse_cfg(text, "numerics.cfg")
 
 
-def camera_rays(scene: sc.Scene) -> tuple[np.ndarray, np.ndarray]:
-    """Eye and unit directions (H, W, 3) through pixel centres (SPEC 2), in float64."""
-    c = scene.camera
-    eye, look, up = (np.array(v, dtype=np.float64) for v in (c.eye, c.lookat, c.up))
-    f = (look - eye) / np.linalg.norm(look - eye)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    u = np.cross(r, f)
-    w, h = scene.image.width, scene.image.height
-    t = math.tan(math.radians(c.fovy) / 2)
-    x = (np.arange(w) + 0.5)[None, :, None]
-    y = (np.arange(h) + 0.5)[:, None, None]
-    d = f + (2 * x / w - 1) * t * (w / h) * r + (1 - 2 * y / h) * t * u
-    return eye, d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-
 # ------------------------------------------------------------------ the Fresnel rules themselves
 
 
@@ -61,8 +46,7 @@ def test_schlick_jumps_at_the_critical_angle_and_exact_fresnel_does_not(eta):
     above, below = c_star * (1 + 1e-9), c_star * (1 - 1e-9)
     f_refr = optics.fresnel("schlick", n, above, optics.g_squared(n, above))
     assert optics.fresnel("schlick", n, below, optics.g_squared(n, below)) == 1.0
-    r0 = ((n - 1) / (n + 1)) ** 2
-    assert f_refr == pytest.approx(r0 + (1 - r0) * (1 - above) ** 5, rel=1e-12)
+    assert f_refr == pytest.approx(schlick(n, above), rel=1e-12)
     assert 1 - f_refr > 0.8  # the jump: 0.975 (η 1.33), 0.959 (η 1.5), 0.828 (η 2.42)
     exact = [optics.fresnel("exact", n, c_star + e, optics.g_squared(n, c_star + e))
              for e in (1e-2, 1e-4, 1e-6, 1e-8)]
@@ -88,15 +72,14 @@ def test_the_schlick_jump_stays_in_the_image_while_exact_fresnel_converges():
             s = cfg(body, size=(3, height), eye="0 -1 0", lookat=look, fovy=20,
                     background="0.25 0.25 0.25", depth=1)
             column = rtfit.render(s, fresnel=mode)[:, 1, 0].astype(np.float64)
-            _, d = camera_rays(s)
+            _, d = scene_rays(s)
             tir = optics.total_internal_reflection(optics.g_squared(1 / 1.5, d[:, 1, 1]))
             edge = np.flatnonzero(np.diff(tir.astype(int)))
             assert len(edge) == 1  # exactly one boundary in the column
             steps[mode, height] = abs(column[edge[0] + 1] - column[edge[0]])
     n = 1 / 1.5
     c_star = math.sqrt(1 - n * n)
-    r0 = ((n - 1) / (n + 1)) ** 2
-    jump = (1 - (r0 + (1 - r0) * (1 - c_star) ** 5)) * (1 - 0.25)  # 0.719
+    jump = (1 - schlick(n, c_star)) * (1 - 0.25)  # 0.719
     for height in (64, 512):
         assert steps["schlick", height] == pytest.approx(jump, abs=0.02)
     assert steps["exact", 512] < 0.5 * steps["exact", 64]
@@ -112,7 +95,7 @@ def test_exact_fresnel_at_oblique_angles_and_exact_total_internal_reflection():
             "quad corner -50 -50 8 edge1 0 100 0 edge2 100 0 0 material c",
             size=(41, 31), fovy=100, depth=2)
     img = rtfit.render(s, fresnel="exact").astype(np.float64)
-    _, d = camera_rays(s)
+    _, d = scene_rays(s)
     c = -d[..., 2]
     g = np.sqrt(1.7**2 + c * c - 1)
     F = 0.5 * (((c - g) / (c + g)) ** 2 + ((1.7**2 * c - g) / (1.7**2 * c + g)) ** 2)
@@ -127,7 +110,7 @@ def test_exact_fresnel_at_oblique_angles_and_exact_total_internal_reflection():
                  size=(41, 41), eye="0 -1 0", lookat="0 0 -1", fovy=80,
                  background="0.25 0.25 0.25", depth=3)
     img = rtfit.render(inside, fresnel="exact")[..., 0].astype(np.float64)
-    _, d = camera_rays(inside)
+    _, d = scene_rays(inside)
     up = d[..., 1] > 1e-3
     c = d[..., 1]
     g2 = optics.g_squared(1 / 1.5, c)
@@ -154,14 +137,14 @@ def test_eta_one_is_invisible_with_exact_fresnel_but_reflects_at_grazing_with_sc
     # η = 1: no refraction (T = d), exact F = 0 everywhere; the handout's Schlick has r0 = 0
     # but F = (1 − c)^5 > 0 away from normal incidence.
     s = _pane(1.0)
-    _, d = camera_rays(s)
+    _, d = scene_rays(s)
     c = -d[..., 2]
     exact = rtfit.render(s, fresnel="exact").astype(np.float64)
     np.testing.assert_allclose(exact, np.broadcast_to([0.2, 0.5, 1.0], exact.shape), rtol=1e-6)
-    schlick = rtfit.render(s, fresnel="schlick").astype(np.float64)
-    F = (1 - c) ** 5
+    reflecting = rtfit.render(s, fresnel="schlick").astype(np.float64)
+    F = schlick(1.0, c)  # r0 = 0
     expected = F[..., None] * [3, 2, 1] + (1 - F[..., None]) * [0.2, 0.5, 1.0]
-    np.testing.assert_allclose(schlick, expected, rtol=1e-5, atol=2e-6)
+    np.testing.assert_allclose(reflecting, expected, rtol=1e-5, atol=2e-6)
     assert F.max() > 0.1  # at 120° field of view the corner pixels reflect an eighth
 
 
@@ -181,7 +164,7 @@ def test_eta_below_one_and_large_eta_follow_the_formulas(mode, eta):
     # the critical angle; large η reflects r0 = ((η−1)/(η+1))² at normal incidence.
     s = _pane(eta)
     img = rtfit.render(s, fresnel=mode).astype(np.float64)
-    _, d = camera_rays(s)
+    _, d = scene_rays(s)
     c = -d[..., 2]
     g2 = optics.g_squared(eta, c)
     F = optics.fresnel(mode, eta, c, g2)
@@ -209,7 +192,7 @@ def test_grazing_and_tangent_rays_on_a_sphere_are_finite(mode, branching):
             "sphere center -0.6 0 0 radius 0.5 material g\nsphere center 0.6 0 0 radius 0.5 "
             "material m\nquad corner -4 -3 -2 edge1 8 0 0 edge2 0 6 0 material e")
     s = cfg(body, size=(200, 150), fovy=20)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     for centre in ((-0.6, 0, 0), (0.6, 0, 0)):
         oc = eye - np.array(centre)
         b = d @ oc
@@ -274,7 +257,7 @@ def test_camera_inside_a_glass_sphere(mode, ex, eta, depth):
             size=(41, 31), eye=f"{ex} 0 0", lookat=f"{ex} 0 -1", fovy=100,
             background="0.1 0.2 0.3", depth=depth)
     img = rtfit.render(s, fresnel=mode).astype(np.float64)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     b = d @ eye
     t = -b + np.sqrt(b * b - (eye @ eye - 1))
     normal = eye + t[..., None] * d

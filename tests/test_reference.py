@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from helpers import FRESNEL, camera_rays, r0  # noqa: E402
 from scenegen import random_scene  # noqa: E402
 
 from rtfit import reference  # noqa: E402
@@ -45,34 +46,6 @@ def render_text(tmp_path: pathlib.Path, text: str, **kwargs) -> np.ndarray:
     return reference.run(path, **kwargs)
 
 
-def camera_rays(eye, lookat, up, fovy, w, h) -> np.ndarray:
-    """Unit directions through the pixel centres, (H, W, 3), by SPEC section 2 (camera)."""
-    eye, lookat, up = (np.asarray(v, dtype=float) for v in (eye, lookat, up))
-    f = lookat - eye
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    u = np.cross(r, f)
-    x = np.arange(w) + 0.5
-    y = np.arange(h) + 0.5
-    th = np.tan(np.radians(fovy) / 2)
-    a = ((2 * x / w - 1) * th * (w / h))[None, :, None]
-    b = ((1 - 2 * y / h) * th)[:, None, None]
-    d = f + a * r + b * u
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-
-def schlick(n, c):
-    r0 = ((n - 1) / (n + 1)) ** 2
-    return r0 + (1 - r0) * (1 - c) ** 5
-
-
-def exact_fresnel(n, c):
-    g = np.sqrt(n * n + c * c - 1)
-    return 0.5 * (((c - g) / (c + g)) ** 2 + ((n * n * c - g) / (n * n * c + g)) ** 2)
-
-
-FRESNEL = {"schlick": schlick, "exact": exact_fresnel}
 
 
 # --------------------------------------------------------------------------------------------
@@ -345,8 +318,8 @@ def test_glass_pane_blends_reflection_and_transmission(tmp_path, mode, eta):
     expected = F * np.array([3, 2, 1]) + (1 - F) * np.array([0.2, 0.5, 1.0])
     np.testing.assert_allclose(image, expected, rtol=2e-6)
     # At normal incidence (the centre pixel looks straight along the axis) F = r0 in both modes.
-    r0 = ((eta - 1) / (eta + 1)) ** 2
-    np.testing.assert_allclose(image[10, 15], r0 * np.array([3, 2, 1]) + (1 - r0) * np.array(
+    f0 = r0(eta)
+    np.testing.assert_allclose(image[10, 15], f0 * np.array([3, 2, 1]) + (1 - f0) * np.array(
         [0.2, 0.5, 1.0]), rtol=1e-6)
 
 

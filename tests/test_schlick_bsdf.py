@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import schlick_by_side
 
 from rtfit import _mitsuba, schlick_bsdf
 
@@ -15,15 +16,6 @@ def mi():
     mi = _mitsuba.mitsuba()
     schlick_bsdf.register()
     return mi
-
-
-def handout_schlick(cos_i: np.ndarray, eta: float) -> np.ndarray:
-    """Equations 12-13 of the handout with n by side and TIR (SPEC 2.4), in float64."""
-    n = np.where(cos_i >= 0, eta, 1.0 / eta)
-    c = np.abs(cos_i)
-    g2 = n * n + c * c - 1
-    r0 = ((n - 1) / (n + 1)) ** 2
-    return np.where(g2 <= 0, 1.0, r0 + (1 - r0) * (1 - c) ** 5)
 
 
 def _interactions(mi, wi: np.ndarray):
@@ -45,7 +37,7 @@ def _directions(n: int = 257) -> np.ndarray:
 def test_fresnel_term_is_the_handout_schlick(mi, eta):
     wi = _directions()
     f, cos_t, eta_it, eta_ti = schlick_bsdf.schlick_fresnel(mi.Float(wi[:, 2]), mi.Float(eta))
-    np.testing.assert_allclose(np.array(f), handout_schlick(wi[:, 2], eta), atol=2e-6)
+    np.testing.assert_allclose(np.array(f), schlick_by_side(wi[:, 2], eta), atol=2e-6)
     n = np.where(wi[:, 2] >= 0, eta, 1 / eta)
     np.testing.assert_allclose(np.array(eta_it), n, rtol=1e-6)
     np.testing.assert_allclose(np.array(eta_ti) * n, 1.0, rtol=1e-6)
@@ -62,7 +54,7 @@ def test_sample_picks_reflection_below_F_and_transmission_above(mi, eta):
     bsdf = mi.load_dict({"type": schlick_bsdf.PLUGIN_NAME, "eta": eta})
     ctx = mi.BSDFContext()
     si = _interactions(mi, wi)
-    f = handout_schlick(wi[:, 2], eta)
+    f = schlick_by_side(wi[:, 2], eta)
     n = np.where(wi[:, 2] >= 0, eta, 1 / eta)
 
     below = mi.Float((f * (1 - 1e-4)).astype(np.float32))
@@ -167,7 +159,7 @@ def test_path_tracer_sees_schlick_reflectance_of_a_ball(mi):
         g = np.sqrt(n * n + c * c - 1)
         return 0.5 * (((c - g) / (c + g)) ** 2 + ((n * n * c - g) / (n * n * c + g)) ** 2)
 
-    m = expected(lambda c: handout_schlick(c, 1.5))
+    m = expected(lambda c: schlick_by_side(c, 1.5))
     se = np.sqrt(np.maximum(m * (1 - m), 1e-12) / spp)
     z = (img - m) / se
     ball = m < 0.999
