@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import schlick_by_side
+from helpers import exact_fresnel, r0, schlick_by_side
 
 from rtfit import _mitsuba, schlick_bsdf
 
@@ -155,10 +155,6 @@ def test_path_tracer_sees_schlick_reflectance_of_a_ball(mi):
         v = np.where(r2 < 1, fresnel(c), 1.0)
         return v.reshape(w, sub, w, sub).mean(axis=(1, 3))
 
-    def exact(c, n=1.5):
-        g = np.sqrt(n * n + c * c - 1)
-        return 0.5 * (((c - g) / (c + g)) ** 2 + ((n * n * c - g) / (n * n * c + g)) ** 2)
-
     m = expected(lambda c: schlick_by_side(c, 1.5))
     se = np.sqrt(np.maximum(m * (1 - m), 1e-12) / spp)
     z = (img - m) / se
@@ -166,7 +162,7 @@ def test_path_tracer_sees_schlick_reflectance_of_a_ball(mi):
     assert np.mean(np.abs(z[ball]) > 4) < 0.002
     assert abs(np.mean(img[ball] - m[ball])) < 4 * np.sqrt(np.sum(se[ball] ** 2)) / ball.sum()
     # The exact Fresnel term predicts a measurably different ball.
-    m_exact = expected(exact)
+    m_exact = expected(lambda c: exact_fresnel(1.5, c))
     bias = np.mean(img[ball] - m_exact[ball]) / (np.sqrt(np.sum(se[ball] ** 2)) / ball.sum())
     assert abs(bias) > 8
 
@@ -189,8 +185,7 @@ def test_no_eta_squared_scaling_unlike_stock_dielectric(mi, eta):
                                      max_depth=3, sensor=sensor), seed=1), dtype=np.float64)
     stock = np.array(mi.render(_scene(mi, {"type": "dielectric", "int_ior": eta, "ext_ior": 1.0},
                                       max_depth=3, sensor=sensor), seed=2), dtype=np.float64)
-    r0 = ((eta - 1) / (eta + 1)) ** 2
-    p = 1 - r0 * r0
+    p = 1 - r0(eta) ** 2
     se = np.sqrt(p * (1 - p) / ours[..., 0].size / 256)
     assert abs(ours.mean() - p) < 4 * se
     assert abs(stock.mean() - eta**2 * p) < 4 * eta**2 * se
