@@ -14,6 +14,22 @@ from rtfit.rendering import Renderer
 
 W, H = 33, 25  # odd sizes: the centre pixel's ray is the view direction
 
+# Tolerances, from float32 rendering (unit roundoff u = 2⁻²⁴ ≈ 6e-8), with margin for
+# other CPUs (FMA, AVX2 and AVX-512 round differently):
+# a value ≤ 1 formed by a few float32 products (kr·background, kd·ka·I): ~16 u
+FEW_ROUNDINGS = 1e-6
+# a Fresnel weight of a float32 direction: (1 − c)⁵ and the ray's normalisation, ~300 u
+FRESNEL_ROUNDING = 2e-5
+# shading at a float32 hit point: its rounding (|p|·u) enters through cos and 1/d², and a
+# light near grazing amplifies it; the absolute part is for pixels near black
+HIT_POINT = {"rtol": 2e-4, "atol": 2e-6}
+# Blinn–Phong: cos^20 of the half vector multiplies its float32 error by 20
+HIGHLIGHT_RTOL = 1e-4
+# 65 products of reflectances < 1 (facing mirrors): 65 roundings of ~u each
+LONG_PRODUCT_RTOL = 1e-5
+# reverse against forward mode: two float32 sums of 4800 weighted terms each
+ACCUMULATION_RTOL = 1e-4
+
 
 def cfg(body: str, *, size: tuple[int, int] = (W, H), eye="0 0 5", lookat="0 0 0",
         up="0 1 0", fovy=40, background="0 0 0", ambient="0 0 0", depth=5) -> rtfit.scene.Scene:
@@ -27,7 +43,8 @@ def test_mirror_before_constant_background_gives_kr_times_background():
             "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material m",
             background="0.5 0.6 1")
     img = rtfit.render(s)
-    np.testing.assert_allclose(img, np.broadcast_to([0.4, 0.3, 0.25], img.shape), atol=1e-6)
+    np.testing.assert_allclose(img, np.broadcast_to([0.4, 0.3, 0.25], img.shape),
+                               atol=FEW_ROUNDINGS)
 
 
 def test_max_depth_zero_mirror_shows_kr_times_background():
@@ -36,8 +53,8 @@ def test_max_depth_zero_mirror_shows_kr_times_background():
             "quad corner -50 -50 20 edge1 100 0 0 edge2 0 100 0 material e\n")
     deep = rtfit.render(cfg(body, background="0.2 0.2 0.2", depth=1))
     cut = rtfit.render(cfg(body, background="0.2 0.2 0.2", depth=0))
-    np.testing.assert_allclose(deep, 0.5, atol=1e-6)  # reflection sees the emitter behind
-    np.testing.assert_allclose(cut, 0.1, atol=1e-6)  # k = 1 > D: background
+    np.testing.assert_allclose(deep, 0.5, atol=FEW_ROUNDINGS)  # reflection sees the emitter behind
+    np.testing.assert_allclose(cut, 0.1, atol=FEW_ROUNDINGS)  # k = 1 > D: background
 
 
 @pytest.mark.parametrize("fresnel", ["schlick", "exact"])
@@ -48,7 +65,7 @@ def test_glass_at_normal_incidence_reflects_r0(fresnel, eta):
             "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material g\n"
             "quad corner -50 -50 20 edge1 100 0 0 edge2 0 100 0 material e\n")
     img = rtfit.render(s, fresnel=fresnel)
-    np.testing.assert_allclose(img[H // 2, W // 2], r0(eta), rtol=2e-5)
+    np.testing.assert_allclose(img[H // 2, W // 2], r0(eta), rtol=FRESNEL_ROUNDING)
 
 
 def test_inside_glass_beyond_critical_angle_reflects_totally_and_schlick_elsewhere():
@@ -67,10 +84,10 @@ def test_inside_glass_beyond_critical_angle_reflects_totally_and_schlick_elsewhe
     tir = up & (g2 <= 0)
     refr = up & (g2 > 1e-3)
     assert tir.sum() > 50 and refr.sum() > 50
-    np.testing.assert_allclose(img[tir], bg, atol=1e-6)
+    np.testing.assert_allclose(img[tir], bg, atol=FEW_ROUNDINGS)
     F = schlick(n, c[refr])
     # Transmitted rays reach the emitter above; reflected rays go down to the background.
-    np.testing.assert_allclose(img[refr], F * bg + (1 - F) * emit, atol=2e-5)
+    np.testing.assert_allclose(img[refr], F * bg + (1 - F) * emit, atol=FRESNEL_ROUNDING)
 
 
 @pytest.mark.parametrize("falloff", ["none", "inverse_square"])
@@ -88,7 +105,7 @@ def test_diffuse_plane_under_point_light_follows_kd_il_cos(falloff):
     cos = to_l[..., 1] / np.sqrt(dist2)
     il = np.array([1, 0.5, 2]) / (dist2[..., None] if falloff == "inverse_square" else 1)
     expected = np.array([0.5, 0.4, 0.3]) * il * np.maximum(cos, 0)[..., None]
-    np.testing.assert_allclose(img[hit], expected[hit], rtol=2e-4, atol=2e-6)
+    np.testing.assert_allclose(img[hit], expected[hit], **HIT_POINT)
 
 
 def test_blinn_phong_highlight_and_ambient():
@@ -101,7 +118,7 @@ def test_blinn_phong_highlight_and_ambient():
     Hv = V + np.array([0, 0, 1.0])
     Hv /= np.linalg.norm(Hv, axis=-1, keepdims=True)
     expected = (np.array([0.05, 0.1, 0.15]) + 0.2 + 0.5 * (Hv[..., 2] ** 20)[..., None])
-    np.testing.assert_allclose(img, expected, rtol=1e-4)
+    np.testing.assert_allclose(img, expected, rtol=HIGHLIGHT_RTOL)
 
 
 @pytest.mark.parametrize("blocker", ["specular_refraction eta 1.5", "perfect_specular kr 1 1 1"])
@@ -119,7 +136,7 @@ def test_glass_and_mirrors_cast_shadows(blocker):
     in_shadow = (r > 0.62) & (r < 1.1)
     lit = r > 1.25
     assert in_shadow.sum() > 5
-    np.testing.assert_allclose(img[in_shadow], 0.2, atol=1e-6)
+    np.testing.assert_allclose(img[in_shadow], 0.2, atol=FEW_ROUNDINGS)
     assert (img[lit][:, 0] > 0.2 + 0.5 * 0.5).all()  # ka·Ia + kd·cosθ with cosθ > 0.5
 
 
@@ -148,7 +165,7 @@ def test_plane_checker_cells_land_where_spec_says(normal, axes):
     dist_edge = np.minimum(np.abs(u / 0.7 - np.round(u / 0.7)), np.abs(v / 0.7 - np.round(v / 0.7)))
     ok = (t > 0) & (dist_edge > 0.02) & (t < 30)
     odd = _checker_expected(u, v, 0.7)
-    dark = img[..., 0] < 1e-6
+    dark = img[..., 0] < FEW_ROUNDINGS  # kd2 = 0: black to rounding
     assert ok.sum() > 500
     assert (dark[ok] == odd[ok]).mean() == 1.0
 
@@ -175,8 +192,8 @@ def test_emissive_surfaces_show_radiance_from_both_sides():
                 "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material e")
     back = cfg("material e emissive radiance 0.3 0.6 0.9\n"
                "quad corner -10 -10 0 edge1 0 20 0 edge2 20 0 0 material e")
-    np.testing.assert_allclose(rtfit.render(front), rtfit.render(back), atol=0)
-    np.testing.assert_allclose(rtfit.render(front)[0, 0], [0.3, 0.6, 0.9], rtol=1e-6)
+    np.testing.assert_array_equal(rtfit.render(front), rtfit.render(back))
+    np.testing.assert_allclose(rtfit.render(front)[0, 0], [0.3, 0.6, 0.9], atol=FEW_ROUNDINGS)
 
 
 def test_spp_one_is_pixel_centres_and_seeds_reproduce():
@@ -300,13 +317,14 @@ def test_forward_reverse_and_finite_differences_agree_for_eta():
     dr.disable_grad(p["glass.eta"])
     p.update()
     # Reverse = Σ w·(forward image derivative), to float32 accumulation accuracy.
-    assert rev == pytest.approx(float((weights * fwd).sum()), rel=1e-4)
+    assert rev == pytest.approx(float((weights * fwd).sum()), rel=ACCUMULATION_RTOL)
 
     # Smooth pixels: no texture edge or silhouette crosses them for η in [1.5 ± 1e-3]; there
     # central differences with three steps agree (a crossing makes them scale like 1/h).
     fds = [_fd(r, "glass.eta", 1.5, h) for h in (1e-3, 2.5e-4, 6.25e-5)]
     from scipy.ndimage import minimum_filter
     scale = np.maximum(1.0, np.abs(fds[1]))
+    # (2e-3: float32 radiance, ≈1e-7 relative, over the smallest 2h = 1.25e-4, with margin)
     agree = (np.abs(fds[0] - fds[1]) < 2e-3 * scale) & (np.abs(fds[2] - fds[1]) < 2e-3 * scale)
     smooth = minimum_filter(agree.all(-1), size=3)
     assert smooth.mean() > 0.8
@@ -377,7 +395,8 @@ def test_max_depth_64_renders_a_glass_sphere_and_facing_mirrors():
     # Inside a sphere a chord keeps its angle: a ray past the critical angle stays totally
     # reflected (weight 1) until the depth cut returns the background, 0 here; any other
     # keeps F^k < 0.2^k inside. Levels beyond 40 add far below float32 resolution.
-    np.testing.assert_allclose(img, rtfit.render(ball, fresnel="exact", max_depth=40), atol=1e-6)
+    np.testing.assert_allclose(img, rtfit.render(ball, fresnel="exact", max_depth=40),
+                               atol=FEW_ROUNDINGS)
     # Facing mirrors: the primary hit and 64 reflections, then the background (SPEC 2.1).
     hall = cfg("material a perfect_specular kr 0.99 0.98 0.97\n"
                "material b perfect_specular kr 0.995 0.99 0.985\n"
@@ -386,7 +405,8 @@ def test_max_depth_64_renders_a_glass_sphere_and_facing_mirrors():
                background="0.2 0.4 0.8", depth=64)
     a, b = np.array([0.99, 0.98, 0.97]), np.array([0.995, 0.99, 0.985])
     expected = a ** 33 * b ** 32 * np.array([0.2, 0.4, 0.8])
-    np.testing.assert_allclose(rtfit.render(hall)[H // 2, W // 2], expected, rtol=1e-5)
+    np.testing.assert_allclose(rtfit.render(hall)[H // 2, W // 2], expected,
+                               rtol=LONG_PRODUCT_RTOL)
 
 
 def test_an_exploding_ray_tree_warns_once_with_an_estimate():
@@ -425,7 +445,7 @@ def test_weight_cutoff_is_off_by_default_and_bounded_when_on():
     deep = Renderer(cfg(PANES, size=(16, 12), depth=64), cutoff=tau)
     img = deep.render()
     assert np.isfinite(img).all() and deep.stats.rays < 100 * 16 * 12
-    np.testing.assert_allclose(img, cut, atol=0.01)
+    np.testing.assert_allclose(img, cut, atol=0.01)  # the cut's bound above, per pixel
 
 
 STOCHASTIC_SPP = 768
