@@ -25,6 +25,26 @@ from rtfit.rendering import Renderer
 MODES = ("schlick", "exact")
 BRANCHINGS = ("deterministic", "stochastic")
 
+# Tolerances, from float32 rendering (unit roundoff u = 2⁻²⁴ ≈ 6e-8), with margin for
+# other CPUs (FMA, AVX2 and AVX-512 round differently):
+# float64 arithmetic of a closed form (optics in NumPy): ~1e4 ulp of 1e-16
+FLOAT64_RTOL = 1e-12
+# a value ≤ 1 formed by a few float32 products: ~16 u
+FEW_ROUNDINGS = 1e-6
+# radiance ≤ 3 weighted by a float32 Fresnel term of a float32 direction: 1e-6 relative
+# in F and in c, 2e-6 absolute where the weights nearly cancel; ×10 margin
+FRESNEL = {"rtol": 1e-5, "atol": 2e-6}
+# the same near total internal reflection, where exact F's slope (→ ∞ at g = 0)
+# multiplies the refracted ray's offset and rounding
+STEEP_FRESNEL = {"rtol": 1e-5, "atol": 2e-5}
+# a Fresnel weight at normal incidence through (1 − c)⁵ and the normalised ray: ~300 u
+NORMAL_INCIDENCE_RTOL = 2e-5
+# 65 float32 products of reflectances: ≤ 65 roundings of u each
+LONG_PRODUCT_RTOL = 1e-5
+# rtfit against the C++ reference program (float32 against float64): the agreement
+# criterion of the reference tests
+AGREEMENT = 2e-3
+
 
 def cfg(body: str, *, size=(33, 25), eye="0 0 5", lookat="0 0 0", up="0 1 0", fovy=40,
         background="0 0 0", ambient="0 0 0", depth=5) -> sc.Scene:
@@ -46,7 +66,7 @@ def test_schlick_jumps_at_the_critical_angle_and_exact_fresnel_does_not(eta):
     above, below = c_star * (1 + 1e-9), c_star * (1 - 1e-9)
     f_refr = optics.fresnel("schlick", n, above, optics.g_squared(n, above))
     assert optics.fresnel("schlick", n, below, optics.g_squared(n, below)) == 1.0
-    assert f_refr == pytest.approx(schlick(n, above), rel=1e-12)
+    assert f_refr == pytest.approx(schlick(n, above), rel=FLOAT64_RTOL)
     assert 1 - f_refr > 0.8  # the jump: 0.975 (η 1.33), 0.959 (η 1.5), 0.828 (η 2.42)
     exact = [optics.fresnel("exact", n, c_star + e, optics.g_squared(n, c_star + e))
              for e in (1e-2, 1e-4, 1e-6, 1e-8)]
@@ -81,6 +101,7 @@ def test_the_schlick_jump_stays_in_the_image_while_exact_fresnel_converges():
     c_star = math.sqrt(1 - n * n)
     jump = (1 - schlick(n, c_star)) * (1 - 0.25)  # 0.719
     for height in (64, 512):
+        # (the step is read across one pixel, whose 2 % of the ray's angle moves F)
         assert steps["schlick", height] == pytest.approx(jump, abs=0.02)
     assert steps["exact", 512] < 0.5 * steps["exact", 64]
 
@@ -101,8 +122,7 @@ def test_exact_fresnel_at_oblique_angles_and_exact_total_internal_reflection():
     F = 0.5 * (((c - g) / (c + g)) ** 2 + ((1.7**2 * c - g) / (1.7**2 * c + g)) ** 2)
     assert c.min() < 0.55  # oblique: incidence beyond 56°
     expected = F[..., None] * [3, 2, 1] + (1 - F[..., None]) * [0.2, 0.5, 1.0]
-    # float32 radiance of values ≤ 3: 1e-6 relative, 2e-6 absolute.
-    np.testing.assert_allclose(img, expected, rtol=1e-5, atol=2e-6)
+    np.testing.assert_allclose(img, expected, **FRESNEL)
     # Leaving glass beyond the critical angle (exact mode): the background, exactly.
     inside = cfg("material g specular_refraction eta 1.5\nmaterial e emissive radiance 1 1 1\n"
                  "quad corner -100 0 -100 edge1 0 0 200 edge2 200 0 0 material g\n"
@@ -117,9 +137,10 @@ def test_exact_fresnel_at_oblique_angles_and_exact_total_internal_reflection():
     tir = up & (g2 <= -1e-3)
     refr = up & (g2 > 1e-3)
     assert tir.sum() > 50 and refr.sum() > 50
-    np.testing.assert_allclose(img[tir], 0.25, atol=1e-6)
+    np.testing.assert_allclose(img[tir], 0.25, atol=FEW_ROUNDINGS)
     F = optics.fresnel("exact", 1 / 1.5, c[refr], g2[refr])
-    np.testing.assert_allclose(img[refr], F * 0.25 + (1 - F) * 1.0, atol=2e-5)
+    np.testing.assert_allclose(img[refr], F * 0.25 + (1 - F) * 1.0,
+                               atol=STEEP_FRESNEL["atol"])
 
 
 # ------------------------------------------------------------------ incidence and indices
@@ -140,11 +161,12 @@ def test_eta_one_is_invisible_with_exact_fresnel_but_reflects_at_grazing_with_sc
     _, d = scene_rays(s)
     c = -d[..., 2]
     exact = rtfit.render(s, fresnel="exact").astype(np.float64)
-    np.testing.assert_allclose(exact, np.broadcast_to([0.2, 0.5, 1.0], exact.shape), rtol=1e-6)
+    np.testing.assert_allclose(exact, np.broadcast_to([0.2, 0.5, 1.0], exact.shape),
+                               atol=FEW_ROUNDINGS)
     reflecting = rtfit.render(s, fresnel="schlick").astype(np.float64)
     F = schlick(1.0, c)  # r0 = 0
     expected = F[..., None] * [3, 2, 1] + (1 - F[..., None]) * [0.2, 0.5, 1.0]
-    np.testing.assert_allclose(reflecting, expected, rtol=1e-5, atol=2e-6)
+    np.testing.assert_allclose(reflecting, expected, **FRESNEL)
     assert F.max() > 0.1  # at 120° field of view the corner pixels reflect an eighth
 
 
@@ -153,7 +175,7 @@ def test_eta_just_above_one_is_continuous_with_eta_one(mode):
     a = rtfit.render(_pane(1.0), fresnel=mode).astype(np.float64)
     b = rtfit.render(_pane(1.0 + 1e-6), fresnel=mode).astype(np.float64)
     # dI/dη is O(1) per unit η (F and T vary smoothly near η = 1): 1e-6 in η moves values
-    # by ~1e-6; float32 rounding of values ≤ 3 adds ~4e-7.
+    # by ~1e-6; float32 rounding of values ≤ 3 adds ~4e-7 (×10 margin).
     np.testing.assert_allclose(a, b, atol=1e-5)
 
 
@@ -170,13 +192,13 @@ def test_eta_below_one_and_large_eta_follow_the_formulas(mode, eta):
     F = optics.fresnel(mode, eta, c, g2)
     expected = F[..., None] * [3, 2, 1] + (1 - F[..., None]) * [0.2, 0.5, 1.0]
     away = np.abs(g2) > 1e-4  # the TIR boundary itself is decided by rounding
-    np.testing.assert_allclose(img[away], expected[away], rtol=1e-5, atol=2e-6)
+    np.testing.assert_allclose(img[away], expected[away], **FRESNEL)
     tir = optics.total_internal_reflection(g2)
     assert tir.any() == (eta < 1)
     r0 = optics.schlick_r0(eta)
     centre = img[15, 20]
     np.testing.assert_allclose(centre, r0 * np.array([3, 2, 1]) + (1 - r0) * np.array(
-        [0.2, 0.5, 1.0]), rtol=2e-5)
+        [0.2, 0.5, 1.0]), rtol=NORMAL_INCIDENCE_RTOL)
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -197,7 +219,7 @@ def test_grazing_and_tangent_rays_on_a_sphere_are_finite(mode, branching):
         oc = eye - np.array(centre)
         b = d @ oc
         disc = b * b - (oc @ oc - 0.25)
-        assert ((disc > 0) & (disc < 1e-3)).sum() > 20  # grazing pixels exist
+        assert ((disc > 0) & (disc < 1e-3)).sum() > 20  # grazing pixels exist (|d·N| < 0.07)
     r = Renderer(s, fresnel=mode, branching=branching)
     assert np.isfinite(r.render()).all()
     p = r.params
@@ -240,8 +262,7 @@ def test_facing_mirrors_at_depth_zero_and_64(depth):
     hits = depth + 1  # the primary hit and D reflections, then the background
     a, b = np.array([0.99, 0.98, 0.97]), np.array([0.995, 0.99, 0.985])
     expected = a ** ((hits + 1) // 2) * b ** (hits // 2) * np.array([0.2, 0.4, 0.8])
-    # 65 float32 products: ≤ 65 roundings of 6e-8 relative each, < 1e-5.
-    np.testing.assert_allclose(img, np.broadcast_to(expected, img.shape), rtol=1e-5)
+    np.testing.assert_allclose(img, np.broadcast_to(expected, img.shape), rtol=LONG_PRODUCT_RTOL)
     assert r.stats.rays == hits * 33 * 25
 
 
@@ -271,7 +292,7 @@ def test_camera_inside_a_glass_sphere(mode, ex, eta, depth):
     # Away from the critical angle, where exact F's infinite slope magnifies the secondary
     # rays' offset (2^-16 of the scale) into visible differences.
     away = np.abs(g2) > 0.05
-    np.testing.assert_allclose(img[away], expected[away], rtol=1e-5, atol=2e-5)
+    np.testing.assert_allclose(img[away], expected[away], **STEEP_FRESNEL)
     assert away.mean() > 0.75
     assert tir.any() == (ex > 0.5)
 
@@ -285,7 +306,7 @@ def _agreement(scene: sc.Scene, mode: str = "schlick") -> float:
     ours = rtfit.render(scene, fresnel=mode)
     theirs = reference.run(scene, fresnel=mode)
     assert np.isfinite(ours).all()
-    return float((np.abs(ours - theirs) <= 2e-3).all(-1).mean())
+    return float((np.abs(ours - theirs) <= AGREEMENT).all(-1).mean())
 
 
 def test_overlapping_and_touching_objects_render_as_their_union():
@@ -361,7 +382,7 @@ def test_uniformly_scaled_scenes_render_like_the_original(k):
     original = rtfit.render(base, size=(160, 120))
     img = rtfit.render(scaled(base, k), size=(160, 120))
     assert np.isfinite(img).all()
-    differ = (np.abs(img - original) > 2e-3).any(-1)
+    differ = (np.abs(img - original) > AGREEMENT).any(-1)
     assert differ.mean() < 0.003, differ.mean()
 
 
@@ -429,7 +450,9 @@ def test_an_edge_pixel_converges_to_its_covered_fraction():
         errors[spp] = abs(value - covered)
         k = math.isqrt(spp)
         bound = 2.0 / k if k * k == spp else 1.0 / spp
-        assert errors[spp] <= bound + 1e-6, (spp, value, covered)
+        assert errors[spp] <= bound + FEW_ROUNDINGS, (spp, value, covered)
+    # a vertical edge splits one column of the 16×16 strata: its 16 jittered samples err by
+    # a fraction of 1/16 (the bound above, 2/16, is for any edge)
     assert errors[256] < 0.02
 
 
