@@ -22,7 +22,18 @@ from rtfit.imageio import (
 )
 from rtfit.imageio import write_image as write
 
-STEP = 1 / 255
+STEP = 1 / 255  # one 8-bit code
+# Tolerances:
+# a float32 image read back as float32 (decoded codes, normalised integers): a few
+# float32 roundings of values ≤ 1 (u ≈ 6e-8), with margin
+FLOAT32_READ = 1e-6
+# one float32 rounding of a value ≤ 1 (u = 6e-8), with margin
+ONE_ROUNDING = 1e-7
+# the sRGB curve evaluated in float64: exact to ~1e3 ulp
+FLOAT64_CURVE = 1e-12
+# RGBE (.hdr): 8-bit mantissas sharing the largest channel's exponent, so a value is
+# within 1/128 of that channel (half a step of 1/256 of its power of two, times 2)
+RGBE_STEP = 1 / 128
 
 
 def ramp(h: int = 6, w: int = 9) -> np.ndarray:
@@ -84,9 +95,9 @@ def test_srgb_curve_known_values_and_inverse():
     assert srgb_encode(np.array(0.0)) == 0.0
     assert srgb_encode(np.array(1.0)) == pytest.approx(1.0)
     assert srgb_encode(np.array(0.002)) == pytest.approx(0.02584)
-    assert srgb_encode(np.array(0.5)) == pytest.approx(0.735357, abs=1e-6)
+    assert srgb_encode(np.array(0.5)) == pytest.approx(0.735357, abs=1e-6)  # 6 digits given
     x = np.linspace(0, 1, 1001)
-    np.testing.assert_allclose(srgb_decode(srgb_encode(x)), x, atol=1e-12)
+    np.testing.assert_allclose(srgb_decode(srgb_encode(x)), x, atol=FLOAT64_CURVE)
 
 
 # --- float formats --------------------------------------------------------------------------
@@ -122,11 +133,10 @@ def test_hdr_round_trip_within_rgbe_precision(tmp_path):
     path = tmp_path / "x.hdr"
     write(path, img)
     back = read_image(path)
-    # RGBE: 8-bit mantissas sharing the largest channel's exponent
-    np.testing.assert_allclose(back, img, atol=float(img.max()) / 128)
+    np.testing.assert_allclose(back, img, atol=float(img.max()) * RGBE_STEP)
     assert back.shape == img.shape
     write(path, np.array([[[-1.0, 0.5, 0.25]]], np.float32))  # RGBE has no sign
-    np.testing.assert_allclose(read_image(path), [[[0.0, 0.5, 0.25]]], atol=1 / 256)
+    np.testing.assert_allclose(read_image(path), [[[0.0, 0.5, 0.25]]], atol=STEP)
 
 
 def test_float_formats_write_non_finite_values(tmp_path):
@@ -176,8 +186,8 @@ def test_png_round_trip_within_half_a_step_in_the_encoded_domain(tmp_path, trans
     assert back.dtype == np.float32 and back.shape == img.shape
     encode = srgb_encode if transfer == "srgb" else np.asarray
     err = np.abs(encode(back.astype(np.float64)) - encode(img.astype(np.float64)))
-    assert err.max() <= 0.5 * STEP + 1e-6
-    assert back[0, 0, 0] == 0 and back.max() == pytest.approx(1.0, abs=1e-7)
+    assert err.max() <= 0.5 * STEP + FLOAT32_READ  # rounded to the nearest code
+    assert back[0, 0, 0] == 0 and back.max() == pytest.approx(1.0, abs=ONE_ROUNDING)
     info = read_image_info(path)
     assert info == (9, 6, 3, "uint8", transfer)
 
@@ -236,12 +246,13 @@ def test_metadata_is_overridden_by_an_explicit_transfer(tmp_path):
         write(path, img, transfer="linear")
         as_linear = read_image(path)
         as_srgb = read_image(path, transfer="srgb")
-        np.testing.assert_allclose(as_srgb, srgb_decode(as_linear), atol=1e-6)
-        assert not np.allclose(as_srgb, as_linear, atol=0.01)
+        np.testing.assert_allclose(as_srgb, srgb_decode(as_linear), atol=FLOAT32_READ)
+        assert not np.allclose(as_srgb, as_linear, atol=0.01)  # the curves differ by up to 0.2
     path = tmp_path / "s.png"
     write(path, img, transfer="srgb")
     codes = read_image(path, transfer="linear")
-    np.testing.assert_allclose(codes * 255, np.rint(srgb_encode(img) * 255), atol=1e-4)
+    np.testing.assert_allclose(codes * 255, np.rint(srgb_encode(img) * 255),
+                               atol=255 * FLOAT32_READ)
 
 
 def test_8bit_without_colour_space_metadata_is_read_as_srgb(tmp_path):
@@ -256,22 +267,25 @@ def test_8bit_without_colour_space_metadata_is_read_as_srgb(tmp_path):
     assert "Exif:ColorSpace" not in oiio_attrs(jpg)
     for path in (png, jpg):
         assert read_image_info(path).transfer == "srgb"
-    np.testing.assert_allclose(read_image(png), srgb_decode(codes / 255.0), atol=1e-6)
-    np.testing.assert_allclose(read_image(png, transfer="linear"), codes / 255.0, atol=1e-6)
+    np.testing.assert_allclose(read_image(png), srgb_decode(codes / 255.0), atol=FLOAT32_READ)
+    np.testing.assert_allclose(read_image(png, transfer="linear"), codes / 255.0,
+                               atol=FLOAT32_READ)
     jpeg_back = read_image(jpg, transfer="linear")
-    np.testing.assert_allclose(read_image(jpg), srgb_decode(jpeg_back), atol=1e-6)
+    np.testing.assert_allclose(read_image(jpg), srgb_decode(jpeg_back), atol=FLOAT32_READ)
 
 
 def test_16bit_png_is_normalised_with_the_same_transfer_rules(tmp_path):
     codes = np.linspace(0, 65535, 4 * 5 * 3).round().astype(np.uint16).reshape(4, 5, 3)
     tagged = tmp_path / "lin16.png"
     oiio_write(tagged, codes, "uint16", oiio__ColorSpace="lin_rec709_scene")
-    np.testing.assert_allclose(read_image(tagged), codes / 65535.0, atol=1e-6)
+    np.testing.assert_allclose(read_image(tagged), codes / 65535.0, atol=FLOAT32_READ)
     assert read_image_info(tagged).pixel_type == "uint16"
     plain = tmp_path / "plain16.png"
     oiio_write(plain, codes, "uint16", oiio__ColorSpace="unknown")
-    np.testing.assert_allclose(read_image(plain), srgb_decode(codes / 65535.0), atol=1e-6)
-    np.testing.assert_allclose(read_image(plain, transfer="linear"), codes / 65535.0, atol=1e-6)
+    np.testing.assert_allclose(read_image(plain), srgb_decode(codes / 65535.0),
+                               atol=FLOAT32_READ)
+    np.testing.assert_allclose(read_image(plain, transfer="linear"), codes / 65535.0,
+                               atol=FLOAT32_READ)
 
 
 def test_gamma_tagged_png_is_decoded_as_a_power_law(tmp_path):
@@ -280,7 +294,8 @@ def test_gamma_tagged_png_is_decoded_as_a_power_law(tmp_path):
     oiio_write(path, codes, "uint8", oiio__ColorSpace="g22_rec709_scene")
     assert png_chunks(path)[b"gAMA"] == [(45455).to_bytes(4, "big")]
     assert read_image_info(path).transfer == "gamma 2.2"
-    np.testing.assert_allclose(read_image(path), (codes / 255.0) ** 2.2, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(read_image(path), (codes / 255.0) ** 2.2, rtol=1e-4,
+                               atol=FLOAT32_READ)  # (rtol: float32 pow)
 
 
 def test_values_are_clamped_in_8bit_formats(tmp_path):
@@ -288,7 +303,7 @@ def test_values_are_clamped_in_8bit_formats(tmp_path):
     path = tmp_path / "c.png"
     write(path, img)
     back = read_image(path)
-    np.testing.assert_allclose(back, [[[0, 1, 64 / 255], [1, 0, 1]]], atol=1e-7)
+    np.testing.assert_allclose(back, [[[0, 1, 64 / 255], [1, 0, 1]]], atol=ONE_ROUNDING)
 
 
 def test_grey_images_are_replicated_to_three_channels(tmp_path):
@@ -300,8 +315,9 @@ def test_grey_images_are_replicated_to_three_channels(tmp_path):
         assert back.shape == (3, 4, 3)
         np.testing.assert_array_equal(back[..., 0], back[..., 1])
         np.testing.assert_array_equal(back[..., 0], back[..., 2])
-        tol = {".png": 0.5 * STEP, ".jpg": 3 * STEP, ".hdr": 1 / 128}.get(ext, 0)
-        np.testing.assert_allclose(back[..., 0], grey, atol=tol + 1e-7)
+        # half a code; JPEG's quantised DCT of a flat grey, a few codes; RGBE's mantissa
+        tol = {".png": 0.5 * STEP, ".jpg": 3 * STEP, ".hdr": RGBE_STEP}.get(ext, 0)
+        np.testing.assert_allclose(back[..., 0], grey, atol=tol + ONE_ROUNDING)
     write(tmp_path / "g1.exr", grey[:, :, None])
     np.testing.assert_array_equal(read_image(tmp_path / "g1.exr")[..., 1], grey)
 
@@ -315,7 +331,7 @@ def test_alpha_is_dropped_and_colour_kept_as_stored(tmp_path):
                oiio__UnassociatedAlpha=1)
     back = read_image(path)
     assert back.shape == (2, 3, 3)
-    np.testing.assert_allclose(back[0, 0], np.array([200, 100, 50]) / 255, atol=1e-6)
+    np.testing.assert_allclose(back[0, 0], np.array([200, 100, 50]) / 255, atol=FLOAT32_READ)
     ga = np.zeros((2, 2, 2), np.float32)
     ga[..., 0], ga[..., 1] = 0.25, 1.0
     path = tmp_path / "ga.exr"
