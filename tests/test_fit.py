@@ -43,6 +43,22 @@ LINEAR_EXACT = 1e-5
 # those lie where the sample positions (the seed) put them: another CPU's rounding moves
 # them by float32 amounts only (~1e-7), not by a share of the bound
 NOISE_FREE_ETA = 2e-5
+# A 1-spp fit from afar stops on the staircase of pixel centres that the edges seen
+# through the glass cross: at 80×60, 1e-3 of η moves them by ~1/40 pixel (the η FD
+# step, 0.03, moves them half a pixel)
+PIXEL_CENTRE_ETA = 1e-3
+# the truth within 3 reported standard errors (2 SE is the 95 % interval; the margin keeps
+# another CPU's rounding of the same numbers from failing the test)
+COVERAGE = 3.0
+# float64 maps (sigmoid, softplus) and their inverses: ~1e7 ulp of cancellation, with margin
+FLOAT64_MAP = 1e-9
+# central difference over h = 1e-6 in float64: rounding 1e-16/h = 1e-10 relative, O(h²)
+# truncation 1e-12; margin where the map is steep
+FD_FLOAT64 = {"rel": 1e-4, "abs": 1e-8}
+# the same over h = 1e-7 for the loss's ψ (δ = 0.05): rounding 1e-9, truncation h²·ψ‴ ≪ 1e-6
+FD_PSI = {"rtol": 1e-5, "atol": 1e-6}
+# one float32 rounding of a value ≤ 1 (u = 6e-8), with margin
+ONE_ROUNDING = 1e-7
 
 
 def scene_at(path: pathlib.Path, width: int, height: int, **values: object) -> rtfit.scene.Scene:
@@ -163,23 +179,24 @@ def test_reparameterisation_round_trips_and_respects_bounds(lo, width, t, kind):
     q = fp.FitParameter("x", "m.x", (), *bounds, "x", "pos")
     x = lo + t * width
     u = fp.to_unconstrained(np.array([x]), [q])
-    assert fp.to_physical(u, [q])[0] == pytest.approx(x, rel=1e-9, abs=1e-9)
+    assert fp.to_physical(u, [q])[0] == pytest.approx(x, rel=FLOAT64_MAP, abs=FLOAT64_MAP)
     for far in (-50.0, 50.0):  # far in u, still within the bounds
         assert q.lo <= fp.to_physical(np.array([far]), [q])[0] <= q.hi
     eps = 1e-6
     numeric = (fp.to_physical(u + eps, [q]) - fp.to_physical(u - eps, [q]))[0] / (2 * eps)
-    assert fp.derivative(u, [q])[0] == pytest.approx(numeric, rel=1e-4, abs=1e-8)
+    assert fp.derivative(u, [q])[0] == pytest.approx(numeric, **FD_FLOAT64)
 
 
 @pytest.mark.parametrize("loss", ["l2", "huber", "cauchy"])
 def test_robust_residuals_reproduce_their_loss_and_slope(loss):
     r = np.linspace(-0.5, 0.5, 101)
     value, slope = psi(r, loss, 0.05)
-    assert 0.5 * float(value @ value) == pytest.approx(loss_value(r, loss, 0.05), rel=1e-12)
+    assert 0.5 * float(value @ value) == pytest.approx(loss_value(r, loss, 0.05),
+                                                  rel=1e-12)  # float64 sums
     assert np.all(np.sign(value) == np.sign(r))
     eps = 1e-7
     numeric = (psi(r + eps, loss, 0.05)[0] - psi(r - eps, loss, 0.05)[0]) / (2 * eps)
-    np.testing.assert_allclose(slope, numeric, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(slope, numeric, **FD_PSI)
     if loss != "l2":  # outliers count less than under l2
         assert abs(value[-1]) < abs(r[-1])
 
@@ -215,9 +232,9 @@ def test_make_photo_target_is_an_8bit_srgb_image_back_in_linear():
     c = make_photo_target(image, exposure=0.8, noise=0.01, seed=4)
     codes = srgb_encode(a.astype(np.float64)) * 255
     assert a.dtype == np.float32 and a.shape == image.shape
-    np.testing.assert_allclose(codes, np.rint(codes), atol=1e-3)
+    np.testing.assert_allclose(codes, np.rint(codes), atol=1e-3)  # float32 of codes ≤ 255
     assert np.array_equal(a, b) and not np.array_equal(a, c)
-    assert float(a.mean()) == pytest.approx(0.4, abs=0.005)
+    assert float(a.mean()) == pytest.approx(0.4, abs=0.005)  # 1800 draws of σ 0.01, 8 bits
     assert float(make_photo_target(image, exposure=2.5, noise=0.0).max()) == 1.0  # clipped
 
 
@@ -232,18 +249,19 @@ def test_load_target_honours_metadata_and_raw_codes(tmp_path):
     linear = load_target(tmp_path / "linear.png")
     flt = load_target(tmp_path / "float.exr")
     assert srgb.photo and srgb.transfer == "srgb" and not flt.photo
+    # half an 8-bit code (linear: 0.002; through sRGB at ≤ 0.95: below 0.01); EXR: float32
     np.testing.assert_allclose(srgb.image, image, atol=0.01)
     np.testing.assert_allclose(linear.image, image, atol=0.005)
-    np.testing.assert_allclose(flt.image, image, atol=1e-7)
+    np.testing.assert_allclose(flt.image, image, atol=ONE_ROUNDING)
     forced = load_target(tmp_path / "linear.png", transfer="srgb")
     assert float(forced.image.mean()) < float(linear.image.mean()) - 0.05
     raw = load_target(np.full((2, 2, 3), 128, dtype=np.uint8))  # untagged 8-bit: sRGB
     assert raw.photo
-    np.testing.assert_allclose(raw.image, srgb_decode(128 / 255), rtol=1e-6)
+    np.testing.assert_allclose(raw.image, srgb_decode(128 / 255), rtol=16 * ONE_ROUNDING)
     # the rounding of an 8-bit sRGB value: one code step at its level over √12
     sigma = raw.quantisation_sigma()
     step = srgb_decode(128.5 / 255) - srgb_decode(127.5 / 255)
-    np.testing.assert_allclose(sigma, step / math.sqrt(12), rtol=1e-6)  # float32 codes
+    np.testing.assert_allclose(sigma, step / math.sqrt(12), rtol=16 * ONE_ROUNDING)  # float32
     with pytest.raises(ImageError, match="shape"):
         load_target(np.zeros((4, 4, 2)))
 
@@ -290,11 +308,9 @@ def test_eta_and_kr_from_an_8bit_noisy_target_with_a_free_exposure():
                        init={"glass.eta": 1.45, "mirror.kr:grey": 0.6}, exposure="free")
     assert result.settings["spp"] == 16  # photo-like targets get a pixel-integrated model
     assert result.converged and result.exposure_stderr > 0
-    # the truth inside 3 reported standard errors (2 SE is the 95 % interval; the margin
-    # keeps the test from failing on another CPU's rounding of the same numbers)
     for name, truth in (("glass.eta", 1.5), ("mirror.kr:grey", 0.9)):
-        assert abs(result[name] - truth) < 3 * result.stderr[name], name
-    assert abs(result.exposure - 0.8) < 3 * result.exposure_stderr
+        assert abs(result[name] - truth) < COVERAGE * result.stderr[name], name
+    assert abs(result.exposure - 0.8) < COVERAGE * result.exposure_stderr
 
 
 # the glass and the mirror ball before the checker lamp, small and at depth 6
@@ -314,8 +330,8 @@ def test_eta_from_a_stock_path_tracer_target_with_exact_fresnel():
                        fresnel="exact", spp=16)
     assert result.converged and result.settings["fresnel"] == "exact"
     # stock Mitsuba's own Monte Carlo noise is the target's noise here: the error bar
-    # (3 SE, see above) must hold it
-    assert abs(result["glass.eta"] - 1.5) < 3 * result.stderr["glass.eta"]
+    # must hold it
+    assert abs(result["glass.eta"] - 1.5) < COVERAGE * result.stderr["glass.eta"]
 
 
 # -- the result ----------------------------------------------------------------------------
@@ -355,7 +371,7 @@ def test_every_solver_recovers_eta(solver):
     r = rtfit.fit(refract(), target, ["glass.eta"], init={"glass.eta": 1.42}, solver=solver,
                   scan=False)
     assert r.converged, r.message
-    assert abs(r["glass.eta"] - 1.5) < 1e-3  # 1 spp: the pixel-centre staircase
+    assert abs(r["glass.eta"] - 1.5) < PIXEL_CENTRE_ETA
     assert r.settings["solver"] == solver
 
 
@@ -365,7 +381,7 @@ def test_a_mask_excludes_pixels():
     mask[:, :20] = False
     target[:, :20] = 5.0  # garbage where the mask is off
     r = rtfit.fit(refract(), target, ["glass.eta"], init={"glass.eta": 1.45}, mask=mask)
-    assert abs(r["glass.eta"] - 1.5) < 1e-3
+    assert abs(r["glass.eta"] - 1.5) < PIXEL_CENTRE_ETA
     assert np.all(r.residual[:, :20] == 0) and not r.mask[:, :20].any()
     with pytest.raises(ImageError, match="selects no pixels"):
         rtfit.fit(refract(), target, ["glass.eta"], mask=np.zeros((60, 80)))
@@ -374,7 +390,7 @@ def test_a_mask_excludes_pixels():
 def test_robust_losses_resist_outliers():
     target = rtfit.render(reflect(kr=0.7)).copy()
     other = rtfit.render(reflect(kr=0.3))
-    mirror = np.abs(target - other).sum(axis=2) > 1e-3
+    mirror = np.abs(target - other).sum(axis=2) > 1e-3  # kr 0.7 vs 0.3: ≫ float32 rounding
     rows = np.flatnonzero(mirror.any(axis=1))
     blown = mirror & (np.arange(60)[:, None] < rows[0] + (rows[-1] - rows[0]) // 4)
     target[blown] = 1.0  # a blown-out highlight the scene does not have
@@ -392,7 +408,7 @@ def test_a_target_of_another_size_warns():
     with pytest.warns(TargetSizeWarning, match="80x60") as record:
         r = rtfit.fit(refract(120, 90), target, ["glass.eta"], init={"glass.eta": 1.45})
     assert "aspect" not in str(record[0].message)
-    assert r.render.shape == (60, 80, 3) and abs(r["glass.eta"] - 1.5) < 1e-3
+    assert r.render.shape == (60, 80, 3) and abs(r["glass.eta"] - 1.5) < PIXEL_CENTRE_ETA
     wide = rtfit.render(refract(), size=(100, 60))
     with pytest.warns(TargetSizeWarning, match="aspect"):
         rtfit.fit(refract(), wide, ["glass.eta"], throw=False, max_steps=2, diagnose=False)
@@ -468,4 +484,5 @@ def test_mitsubas_ray_offset_removes_the_bias_it_puts_into_stock_targets():
     # a factor 3 either way.
     shift = fits["mitsuba"]["glass.eta"] - fits["relative"]["glass.eta"]
     assert 5e-5 < shift < 5e-4
-    assert abs(fits["mitsuba"]["glass.eta"] - 1.5) < 3 * fits["mitsuba"].stderr["glass.eta"]
+    assert abs(fits["mitsuba"]["glass.eta"] - 1.5) < COVERAGE * fits["mitsuba"].stderr[
+        "glass.eta"]
