@@ -30,9 +30,24 @@ SCENES = sorted((ROOT / "scenes").glob("*.cfg"))
 RANDOM_SEEDS = range(12)
 MODES = ("schlick", "exact")
 
-# Agreement criterion of rtfit issue 4.
+# Agreement of rtfit (float32) with the C++ program (float64): per value, and the share
+# of pixels that must meet it (the rest: edges that rounding moves across a pixel centre)
 TOLERANCE = 2e-3
 MIN_AGREEING = 0.99
+# The program computes in double and writes float32: its values carry one float32
+# rounding (u = 6e-8) of a double result; analytic answers here are float64 too.
+# one rounding of a value, with margin for the few roundings before it: 16 u
+WRITTEN_RTOL = 1e-6
+# a Fresnel-weighted radiance (values ≤ 3, F of a double ray direction): 2e-6
+FRESNEL_RTOL = 2e-6
+# long products (mirror halls) and Phong powers in double, then float32: 1e-5
+PRODUCT_RTOL = 1e-5
+# near total internal reflection the spawned ray's offset (RayEpsilon) moves exact F
+STEEP_FRESNEL = {"rtol": 1e-5, "atol": 2e-5}
+# shading through a double hit point, written as float32; black pixels exactly 0 ± 1e-7
+SHADING = {"rtol": 1e-5, "atol": 1e-7}
+# the AOV's float32 cosine of a double normal, where the hit is not grazing (disc > 1e-3)
+COSINE_RTOL = 1e-4
 
 
 @pytest.fixture(scope="module")
@@ -131,9 +146,10 @@ def test_reference_images_match_the_scenes_and_the_program():
         assert hashlib.sha256(cfg.read_bytes()).hexdigest() == entry["scene_sha256"], (
             f"{entry['scene']} changed since reference/images was made; run make reference")
         stored = rtfit.read_image(ROOT / entry["exr"])
-        np.testing.assert_allclose(stored, reference.run(cfg), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(stored, reference.run(cfg), rtol=PRODUCT_RTOL,
+                                   atol=WRITTEN_RTOL)
         shown = rtfit.read_image(ROOT / entry["png"])  # decoded from sRGB by its metadata
-        np.testing.assert_allclose(shown, np.clip(stored, 0, 1), atol=0.01)
+        np.testing.assert_allclose(shown, np.clip(stored, 0, 1), atol=0.01)  # 8-bit sRGB: ≤ 0.01
 
 
 # --------------------------------------------------------------------------------------------
@@ -270,7 +286,8 @@ def test_mirror_before_constant_background_is_kr_background(tmp_path, depth):
     text = MIRROR_HALL.format(depth=depth, back="diffuse kd 1 1 1").replace(
         "quad corner -50 -50 10", "quad corner -50 -50 -20")
     image = render_text(tmp_path, text)
-    np.testing.assert_allclose(image, np.broadcast_to([0.18, 0.28, 0.4], image.shape), rtol=1e-6)
+    np.testing.assert_allclose(image, np.broadcast_to([0.18, 0.28, 0.4], image.shape),
+                               rtol=WRITTEN_RTOL)
 
 
 @pytest.mark.parametrize("depth", [0, 1, 4])
@@ -280,7 +297,7 @@ def test_mirror_depth_limit(tmp_path, depth):
         depth=depth, back="emissive radiance 1 2 3"))
     kr = np.array([0.9, 0.7, 0.5])
     seen = [0.2, 0.4, 0.8] if depth == 0 else [1, 2, 3]
-    np.testing.assert_allclose(image, np.broadcast_to(kr * seen, image.shape), rtol=1e-6)
+    np.testing.assert_allclose(image, np.broadcast_to(kr * seen, image.shape), rtol=WRITTEN_RTOL)
 
 
 @pytest.mark.parametrize("depth", [0, 1, 2, 7])
@@ -290,7 +307,7 @@ def test_facing_mirrors_hit_exactly_depth_plus_one_times(tmp_path, depth):
     front, back = np.array([0.9, 0.7, 0.5]), np.array([0.5, 0.6, 0.8])
     hits = depth + 1  # the primary hit and D reflections, then the depth cut-off
     expected = front ** ((hits + 1) // 2) * back ** (hits // 2) * np.array([0.2, 0.4, 0.8])
-    np.testing.assert_allclose(image, np.broadcast_to(expected, image.shape), rtol=1e-5)
+    np.testing.assert_allclose(image, np.broadcast_to(expected, image.shape), rtol=PRODUCT_RTOL)
 
 
 GLASS_PANE = """image 31 21
@@ -316,11 +333,11 @@ def test_glass_pane_blends_reflection_and_transmission(tmp_path, mode, eta):
     c = -d[..., 2]
     F = FRESNEL[mode](eta, c)[..., None]
     expected = F * np.array([3, 2, 1]) + (1 - F) * np.array([0.2, 0.5, 1.0])
-    np.testing.assert_allclose(image, expected, rtol=2e-6)
+    np.testing.assert_allclose(image, expected, rtol=FRESNEL_RTOL)
     # At normal incidence (the centre pixel looks straight along the axis) F = r0 in both modes.
     f0 = r0(eta)
     np.testing.assert_allclose(image[10, 15], f0 * np.array([3, 2, 1]) + (1 - f0) * np.array(
-        [0.2, 0.5, 1.0]), rtol=1e-6)
+        [0.2, 0.5, 1.0]), rtol=WRITTEN_RTOL)
 
 
 INSIDE_GLASS = """image 41 31
@@ -362,7 +379,7 @@ def test_inside_a_glass_sphere(tmp_path, mode, ex, eta, depth):
     # (g² → 0) the exact F has an infinite slope and that shift shows. Compare away from it.
     margin = np.abs(g2) > 0.05
     assert margin.mean() > 0.75
-    np.testing.assert_allclose(image[margin], expected[margin], rtol=1e-5, atol=2e-5)
+    np.testing.assert_allclose(image[margin], expected[margin], **STEEP_FRESNEL)
     assert tir.any() == (ex > 0.5)  # the off-centre views do reach total internal reflection
 
 
@@ -423,10 +440,10 @@ def test_lit_floor_is_local_illumination(tmp_path, kind, eye):
     expected = np.where(hit[..., None], expected, [0.3, 0.3, 0.3])
     frac_u, frac_v = u - np.floor(u), v - np.floor(v)
     away = np.minimum.reduce([frac_u, 1 - frac_u, frac_v, 1 - frac_v]) > 1e-6
-    np.testing.assert_allclose(image[away], expected[away], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(image[away], expected[away], **SHADING)
     if e[1] < 0:  # from below: ambient only
         ambient = np.broadcast_to(ka_px * [0.05, 0.1, 0.15], image.shape)
-        np.testing.assert_allclose(image[hit & away], ambient[hit & away], rtol=1e-6)
+        np.testing.assert_allclose(image[hit & away], ambient[hit & away], rtol=WRITTEN_RTOL)
 
 
 SHADOW = """image 9 7
@@ -455,14 +472,15 @@ def test_any_surface_blocks_shadow_rays(tmp_path, blocker, light):
         text = SHADOW.format(light=light, blocker=BLOCKERS[blocker], center=center)
         return render_text(tmp_path, text)[3, 4]
 
-    np.testing.assert_allclose(centre("0 1 0"), [0.05, 0.05, 0.05], rtol=1e-6)  # ka·Ia only
-    np.testing.assert_allclose(centre("3 1 0"), [0.45, 0.45, 0.45], rtol=1e-6)  # + kd·Il
+    np.testing.assert_allclose(centre("0 1 0"), [0.05, 0.05, 0.05], rtol=WRITTEN_RTOL)  # ka·Ia only
+    np.testing.assert_allclose(centre("3 1 0"), [0.45, 0.45, 0.45], rtol=WRITTEN_RTOL)  # + kd·Il
 
 
 def test_point_light_shadow_rays_end_at_the_light(tmp_path):
     text = SHADOW.format(light="point position 0 4 0 intensity 0.8 0.8 0.8",
                          blocker=BLOCKERS["diffuse"], center="0 6 0")
-    np.testing.assert_allclose(render_text(tmp_path, text)[3, 4], [0.45, 0.45, 0.45], rtol=1e-6)
+    np.testing.assert_allclose(render_text(tmp_path, text)[3, 4], [0.45, 0.45, 0.45],
+                               rtol=WRITTEN_RTOL)
 
 
 @pytest.mark.parametrize("flip", [False, True])
@@ -487,7 +505,7 @@ quad corner -1.5 -1 0 edge1 {e1} edge2 {e2} material lamp
     fu, fv = (u / 0.5) % 1, (v / 0.5) % 1
     away = (np.minimum.reduce([fu, 1 - fu, fv, 1 - fv]) > 1e-6) & (
         np.minimum.reduce([np.abs(x), np.abs(x - 3), np.abs(y), np.abs(y - 2)]) > 1e-6)
-    np.testing.assert_allclose(image[away], expected[away], rtol=1e-6)
+    np.testing.assert_allclose(image[away], expected[away], rtol=WRITTEN_RTOL)
     assert inside.mean() > 0.15 and (~inside).any()
 
 
@@ -515,7 +533,7 @@ sphere center 1.2 0.5 -0.3 radius 0.9 material m
     t = -b - np.sqrt(np.maximum(disc, 0))
     normal = (eye + t[..., None] * d - c) / 0.9
     cos = np.abs(np.sum(normal * d, axis=-1))
-    np.testing.assert_allclose(aov.first_cos[disc > 1e-3], cos[disc > 1e-3], rtol=1e-4)
+    np.testing.assert_allclose(aov.first_cos[disc > 1e-3], cos[disc > 1e-3], rtol=COSINE_RTOL)
     assert 0.05 < (disc > 0).mean() < 0.6
 
 
