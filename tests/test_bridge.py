@@ -15,6 +15,14 @@ from rtfit import _mitsuba, bridge
 
 W, H = 40, 30
 
+# Blob evaluates exp(−((x − a)² + y²)·b) ≤ 1 in float32 (u = 6e-8): a few roundings of
+# the exponent (|·| ≤ 8) and of exp; its AD derivatives (factors ≤ 8) the same, ×8
+FLOAT32_VALUE = 1e-6
+FLOAT32_DERIVATIVE = 1e-5
+# least squares of a float32 model: the minimum is found to ~√u of the parameters' scale
+FLOAT32_SOLUTION = 1e-4
+
+
 
 class Blob(bridge.ForwardModel):
     """exp(−((x − a)² + y²)·b) on a grid, in Dr.Jit."""
@@ -76,11 +84,11 @@ def test_values_and_jvp_match_the_analytic_model():
         jac = np.asarray(jax.jacfwd(f)(jnp.asarray(theta)))
     f_ref, j_ref = analytic(theta)
     assert value.dtype == np.float64 and value.shape == (W * H,)
-    np.testing.assert_allclose(value, f_ref, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(primal), f_ref, atol=1e-6)
+    np.testing.assert_allclose(value, f_ref, atol=FLOAT32_VALUE)
+    np.testing.assert_allclose(np.asarray(primal), f_ref, atol=FLOAT32_VALUE)
     np.testing.assert_allclose(np.asarray(out_tangent), j_ref @ np.array([0.3, -0.5]),
-                               atol=1e-5)
-    np.testing.assert_allclose(jac, j_ref, atol=1e-5)
+                               atol=FLOAT32_DERIVATIVE)
+    np.testing.assert_allclose(jac, j_ref, atol=FLOAT32_DERIVATIVE)
     assert model.linearizations >= 1
 
 
@@ -92,7 +100,8 @@ def test_reverse_mode_works_through_the_transposed_jvp():
     f_ref, j_ref = analytic(theta)
     with bridge.bridged(Blob()) as f:
         grad = jax.grad(lambda t: 0.5 * jnp.sum(f(t) ** 2))(jnp.asarray(theta))
-    np.testing.assert_allclose(np.asarray(grad), j_ref.T @ f_ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(grad), j_ref.T @ f_ref, rtol=FLOAT32_DERIVATIVE,
+                               atol=FLOAT32_VALUE)
 
 
 @pytest.mark.parametrize("solver", ["lm", "gn", "dogleg", "bfgs"])
@@ -119,7 +128,7 @@ def test_optimistix_solvers_recover_the_parameters(solver):
                  "dogleg": optx.Dogleg(1e-7, 1e-9, linear_solver=lx.SVD())}[solver]
             sol = optx.least_squares(residual, s, y0, args=target, max_steps=100, throw=False)
     assert sol.result == optx.RESULTS.successful
-    np.testing.assert_allclose(np.asarray(sol.value), truth, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(sol.value), truth, atol=FLOAT32_SOLUTION)
 
 
 def test_a_failing_model_returns_nan_and_keeps_the_error():

@@ -19,6 +19,11 @@ from rtfit.cli import main
 from rtfit.errors import ParameterError
 from rtfit.fitting import _refits
 
+# the combination is float64 arithmetic of the single fits' numbers: a mean of three
+# (a few ulp, 1e-15) and sums of 3×3 covariances (cancellation: 1e-12)
+MEAN_RTOL = 1e-15
+SUM_RTOL = 1e-12
+
 
 def _ball(eta: float) -> rtfit.Scene:
     # the calibration photo's scene, small and with max_depth 6 (a faster test)
@@ -54,15 +59,15 @@ def test_the_result_is_the_mean_of_the_single_fits_and_their_spread_joins_the_er
     np.testing.assert_array_equal([[r[n] for n in names] + [r["exposure"]]
                                    for r in combined.refits], points)
     np.testing.assert_allclose([combined[n] for n in names], points[:, :-1].mean(axis=0),
-                               rtol=1e-15)
-    assert combined.exposure == pytest.approx(points[:, -1].mean(), rel=1e-15)
+                               rtol=MEAN_RTOL)
+    assert combined.exposure == pytest.approx(points[:, -1].mean(), rel=MEAN_RTOL)
     own = np.mean([s.covariance for s in singles], axis=0)
     spread = np.cov(points, rowvar=False, ddof=1) / 3
-    np.testing.assert_allclose(combined.covariance, own + spread, rtol=1e-12)
+    np.testing.assert_allclose(combined.covariance, own + spread, rtol=SUM_RTOL)
     for j, n in enumerate(names):
-        assert combined.stderr[n] ** 2 == pytest.approx(own[j, j] + spread[j, j], rel=1e-12)
+        assert combined.stderr[n] ** 2 == pytest.approx(own[j, j] + spread[j, j], rel=SUM_RTOL)
         model = np.mean([s.stderr_model[n] ** 2 for s in singles]) + spread[j, j]
-        assert combined.stderr_model[n] ** 2 == pytest.approx(model, rel=1e-12)
+        assert combined.stderr_model[n] ** 2 == pytest.approx(model, rel=SUM_RTOL)
     assert combined.renders == sum(s.renders for s in singles)
     assert combined.settings["refits"] == 2 and combined.settings["seeds"] == [0, 1000, 2000]
     assert combined.converged == all(s.converged for s in singles)
@@ -93,7 +98,7 @@ def test_refits_on_the_command_line(ball, tmp_path, capsys):
     data = json.loads(out.read_text())
     assert data["settings"]["refits"] == 1 and len(data["refits"]) == 2
     assert data["params"]["glass.eta"]["value"] == pytest.approx(
-        np.mean([r["glass.eta"] for r in data["refits"]]), rel=1e-12)
+        np.mean([r["glass.eta"] for r in data["refits"]]), rel=SUM_RTOL)  # via JSON
 
 
 def test_seeds_wrap_at_32_bits(ball):

@@ -9,6 +9,15 @@ from helpers import exact_fresnel, r0, schlick_by_side
 from rtfit import _mitsuba, schlick_bsdf
 
 ETAS = (1.33, 1.5, 2.42)
+# Tolerances of float32 BSDF evaluation (u = 6e-8), with margin for other CPUs:
+# a Fresnel weight or a pdf: (1 − c)⁵ and a square root of float32 inputs, ~30 u
+FLOAT32_FRESNEL = 2e-6
+# a float32 value or direction formed in a few operations: ~16 u
+FEW_ROUNDINGS = 1e-6
+# the length of a refracted float32 direction (a square root of 1 − sin²/n²)
+UNIT_LENGTH = 1e-5
+# a float32 property read back (η = 1.33 stored as float32: one rounding)
+STORED = 1e-7
 
 
 @pytest.fixture(scope="module")
@@ -37,14 +46,15 @@ def _directions(n: int = 257) -> np.ndarray:
 def test_fresnel_term_is_the_handout_schlick(mi, eta):
     wi = _directions()
     f, cos_t, eta_it, eta_ti = schlick_bsdf.schlick_fresnel(mi.Float(wi[:, 2]), mi.Float(eta))
-    np.testing.assert_allclose(np.array(f), schlick_by_side(wi[:, 2], eta), atol=2e-6)
+    np.testing.assert_allclose(np.array(f), schlick_by_side(wi[:, 2], eta), atol=FLOAT32_FRESNEL)
     n = np.where(wi[:, 2] >= 0, eta, 1 / eta)
-    np.testing.assert_allclose(np.array(eta_it), n, rtol=1e-6)
-    np.testing.assert_allclose(np.array(eta_ti) * n, 1.0, rtol=1e-6)
+    np.testing.assert_allclose(np.array(eta_it), n, rtol=FEW_ROUNDINGS)
+    np.testing.assert_allclose(np.array(eta_ti) * n, 1.0, rtol=FEW_ROUNDINGS)
     # Snell: sin θt = sin θi / n, and the refracted cosine has the opposite sign.
     refr = np.array(f) < 1
     cos_t_snell = np.sqrt(np.maximum(0, 1 - (wi[:, 0] / n) ** 2))
-    np.testing.assert_allclose(np.abs(np.array(cos_t))[refr], cos_t_snell[refr], atol=2e-6)
+    np.testing.assert_allclose(np.abs(np.array(cos_t))[refr], cos_t_snell[refr],
+                               atol=FLOAT32_FRESNEL)
     assert np.all(np.sign(np.array(cos_t)[refr]) == -np.sign(wi[refr, 2]))
 
 
@@ -60,8 +70,8 @@ def test_sample_picks_reflection_below_F_and_transmission_above(mi, eta):
     below = mi.Float((f * (1 - 1e-4)).astype(np.float32))
     bs, w = bsdf.sample(ctx, si, below, mi.Point2f(0.5, 0.5), True)
     wo = np.array(bs.wo).T
-    np.testing.assert_allclose(wo, wi * [-1, -1, 1], atol=1e-6)  # mirror direction
-    np.testing.assert_allclose(np.array(bs.pdf), f, atol=2e-6)
+    np.testing.assert_allclose(wo, wi * [-1, -1, 1], atol=FEW_ROUNDINGS)  # mirror direction
+    np.testing.assert_allclose(np.array(bs.pdf), f, atol=FLOAT32_FRESNEL)
     np.testing.assert_allclose(np.array(bs.eta), 1.0)
     assert np.all(np.array(bs.sampled_type) == int(mi.BSDFFlags.DeltaReflection))
     np.testing.assert_allclose(np.broadcast_to(np.array(w), (3, len(wi))), 1.0)
@@ -71,11 +81,12 @@ def test_sample_picks_reflection_below_F_and_transmission_above(mi, eta):
     bs, w = bsdf.sample(ctx, si, above, mi.Point2f(0.5, 0.5), True)
     wo = np.array(bs.wo).T[refr]
     assert np.all(np.array(bs.sampled_type)[refr] == int(mi.BSDFFlags.DeltaTransmission))
-    np.testing.assert_allclose(np.array(bs.pdf)[refr], 1 - f[refr], atol=2e-6)
-    np.testing.assert_allclose(np.array(bs.eta)[refr], n[refr], rtol=1e-6)
-    np.testing.assert_allclose(np.linalg.norm(wo, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.array(bs.pdf)[refr], 1 - f[refr], atol=FLOAT32_FRESNEL)
+    np.testing.assert_allclose(np.array(bs.eta)[refr], n[refr], rtol=FEW_ROUNDINGS)
+    np.testing.assert_allclose(np.linalg.norm(wo, axis=1), 1.0, atol=UNIT_LENGTH)
     assert np.all(np.sign(wo[:, 2]) == -np.sign(wi[refr, 2]))  # crosses the surface
-    np.testing.assert_allclose(wo[:, 0] * -n[refr], wi[refr, 0], atol=2e-6)  # Snell, in plane
+    np.testing.assert_allclose(wo[:, 0] * -n[refr], wi[refr, 0],
+                               atol=FLOAT32_FRESNEL)  # Snell, in plane
     # The course rule: no η² factor on transmitted radiance.
     np.testing.assert_allclose(np.broadcast_to(np.array(w), (3, len(wi)))[:, refr], 1.0)
     # Beyond the critical angle (leaving a dense medium) every sample reflects.
@@ -100,12 +111,12 @@ def test_ior_interface_matches_stock_dielectric(mi):
         return float(mi.traverse(mi.load_dict(d))["eta"][0])
 
     name = schlick_bsdf.PLUGIN_NAME
-    assert eta_of({"type": name, "eta": 1.33}) == pytest.approx(1.33, rel=1e-7)
+    assert eta_of({"type": name, "eta": 1.33}) == pytest.approx(1.33, rel=STORED)
     assert eta_of({"type": name, "eta": 2}) == 2.0
     for d in ({"int_ior": 1.7, "ext_ior": 1.2}, {"int_ior": "diamond", "ext_ior": "water"},
               {"int_ior": "BK7"}, {}):
         stock = mi.traverse(mi.load_dict({"type": "dielectric", **d}))["eta"]
-        assert eta_of({"type": name, **d}) == pytest.approx(float(stock), rel=1e-6), d
+        assert eta_of({"type": name, **d}) == pytest.approx(float(stock), rel=FEW_ROUNDINGS), d
 
 
 @pytest.mark.parametrize("props, message", [
@@ -189,4 +200,4 @@ def test_no_eta_squared_scaling_unlike_stock_dielectric(mi, eta):
     se = np.sqrt(p * (1 - p) / ours[..., 0].size / 256)
     assert abs(ours.mean() - p) < 4 * se
     assert abs(stock.mean() - eta**2 * p) < 4 * eta**2 * se
-    assert stock.mean() / ours.mean() == pytest.approx(eta**2, rel=8 * se / p)
+    assert stock.mean() / ours.mean() == pytest.approx(eta**2, rel=8 * se / p)  # 4 SE of each
