@@ -17,4 +17,6 @@ def test_demo_renders_both_scenes_and_recovers_eta(tmp_path, capsys):
     assert read_image(tmp_path / "target.png").shape == (240, 320, 3)
     line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("fit from"))
     eta = float(line.split(":")[1].split("±")[0])
+    # the demo's target: noise 0.01 and 8-bit codes at 320×240; 1e-3 is over 10 of the
+    # error bars its fit reports
     assert abs(eta - 1.5) < 1e-3

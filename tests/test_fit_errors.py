@@ -42,7 +42,7 @@ def test_the_covariance_of_a_linear_coefficient_is_the_closed_form():
                        init={"floor.kd:grey": 0.3})
     b, t = basis.ravel(), target.astype(np.float32).astype(np.float64).ravel()
     kd = float(b @ t) / float(b @ b)
-    assert result["floor.kd:grey"] == pytest.approx(kd, rel=1e-5)
+    assert result["floor.kd:grey"] == pytest.approx(kd, rel=1e-5)  # B in float32: 1e-7, ×100
     closed = sigma / math.sqrt(float(b @ b))
     n = b.size
     blocks = (40 // 8) * (30 // 8 + 1)
@@ -116,6 +116,7 @@ def test_a_coefficient_and_a_light_that_only_show_as_a_product():
                       init={"floor.kd:grey": 0.3}, throw=False)
     assert r.degenerate and r.degenerate[0][:2] == ("floor.kd:grey", "light0.intensity:grey")
     assert r.correlation[0, 1] < -0.999 and r.condition_number > 1e8
+    # the product the image fixes, to the fit's float32 precision along the valley
     assert r["floor.kd:grey"] * r["light0.intensity:grey"] == pytest.approx(0.4, rel=1e-4)
     with pytest.raises(IdentifiabilityError, match="not separately constrained"):
         rtfit.fit(scene, target, ["floor.kd:grey", "light0.intensity:grey"],

@@ -28,6 +28,7 @@ PARAMS = ["glass.eta", "sphere0.center", "sphere0.radius"]
 def test_the_parabola_through_the_profile_gives_its_vertex_and_the_vertex_scatter():
     t = np.arange(-8.0, 9.0, 4.0)
     vertex, var, curvature = _valley._parabola(t, 0.15 * (t - 1.5) ** 2 + 7.0)
+    # an exact parabola fitted in float64 (a 3×3 least-squares solve): ~1e6 ulp at worst
     assert vertex == pytest.approx(1.5, abs=1e-9)
     assert curvature == pytest.approx(0.3, rel=1e-9)
     assert var == pytest.approx(0.0, abs=1e-12)

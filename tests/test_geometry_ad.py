@@ -131,7 +131,7 @@ def test_the_plane_construction_is_the_translations(renderer):
     reach = float(np.linalg.norm(np.array(renderer.params["plane0.to_world"].matrix)[:3, 0, 0]))
     ours = np.array(_plane(mi, dr, 0.0, 0.0, reach).matrix)[..., 0]
     np.testing.assert_allclose(ours, np.array(renderer.params["plane0.to_world"].matrix)[..., 0],
-                               rtol=1e-6, atol=1e-6)
+                               rtol=1e-6, atol=1e-6)  # float32 matrices: ~16 u
 
 
 @pytest.mark.parametrize("name", ["sphere0.center:x", "sphere0.radius",
@@ -145,6 +145,7 @@ def test_forward_ad_matches_finite_differences_on_smooth_pixels(renderer, name):
     # Smooth pixels: the three central differences agree (an edge crossing the pixel makes
     # them scale like 1/h), and so do those of the 8 neighbours.
     scale = np.maximum(1.0, np.abs(fds[1]))
+    # (2e-3: float32 radiance, ≈1e-7 relative, over the smallest step, with margin)
     agree = (np.abs(fds[0] - fds[1]) < 2e-3 * scale) & (np.abs(fds[2] - fds[1]) < 2e-3 * scale)
     smooth = minimum_filter(agree.all(-1), size=3)
     assert smooth.mean() > 0.5, smooth.mean()
@@ -185,4 +186,5 @@ def test_reverse_mode_is_the_weighted_forward_derivative(renderer):
         value, put = setters[name]
         ad, _ = _ad_and_fd(renderer, value, put)
         # Σ w·(forward derivative) in float64 against float32 accumulation: 1e-4 relative.
+        # (float32 sums of the image's weighted terms, in another order: √N·u ≪ 1e-4)
         assert rev == pytest.approx(float((weights * ad).sum()), rel=1e-4), name

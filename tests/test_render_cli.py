@@ -73,6 +73,7 @@ def test_render_to_exr_matches_the_library_and_known_pixels(tmp_path, capsys, sc
     assert match["path"] == str(out) and (match["w"], match["h"], match["spp"]) == ("16", "12", "1")
     assert float(match["mrays"]) > 0
     image = read_image(out, size=(16, 12))
+    # an emitter and the background seen directly: their float32 values (one rounding)
     np.testing.assert_allclose(image[CENTRE], LAMP, rtol=1e-6)
     for corner in CORNERS:
         np.testing.assert_allclose(image[corner], BACKGROUND, rtol=1e-6)
@@ -110,7 +111,7 @@ def test_render_options_reach_the_renderer(tmp_path, capsys, scene):
                             max_depth=2, seed=7, size=(8, 6))
     np.testing.assert_array_equal(image, expected)
     for corner in CORNERS:
-        np.testing.assert_allclose(image[corner], BACKGROUND, rtol=1e-6)
+        np.testing.assert_allclose(image[corner], BACKGROUND, rtol=1e-6)  # float32 value
 
 
 def test_max_depth_zero_shows_background_through_glass(tmp_path, capsys, scene):
@@ -123,7 +124,7 @@ def test_max_depth_zero_shows_background_through_glass(tmp_path, capsys, scene):
     changed = np.abs(a - b).max(axis=2) > 0.05
     assert changed.sum() >= 2
     np.testing.assert_allclose(b[changed], np.broadcast_to(BACKGROUND, b[changed].shape),
-                               rtol=1e-5)
+                               rtol=1e-5)  # F·bg + (1 − F)·bg in float32: a few u
     np.testing.assert_array_equal(a[CENTRE], b[CENTRE])  # direct view of the lamp unchanged
 
 

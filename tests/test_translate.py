@@ -91,6 +91,7 @@ def test_every_scene_translates_loads_and_hits_where_the_cfg_says(path):
     for k in range(len(xs)):
         t, _ = analytic_hit(scene, eye, dirs[k] / np.linalg.norm(dirs[k]))
         if np.isfinite(t) and t < 1e4:
+            # float32 ray-shape intersection (Mitsuba refines t to ~1e-6 of |o|; ×100)
             assert t_mi[k] == pytest.approx(t, rel=1e-4, abs=1e-4)
             checked += 1
         else:
@@ -122,7 +123,7 @@ def test_camera_rays_follow_the_spec_formula():
     t = np.tan(np.radians(c.fovy) / 2)
     want = f + (2 * x / w - 1)[:, None] * t * (w / h) * r + (1 - 2 * y / h)[:, None] * t * u
     want /= np.linalg.norm(want, axis=1, keepdims=True)
-    np.testing.assert_allclose(got.T, want, atol=2e-7)
+    np.testing.assert_allclose(got.T, want, atol=2e-7)  # unit vectors in float32: ~3 u
 
 
 def test_stock_plane_reaches_the_horizon_and_keeps_checker_coordinates():
@@ -135,13 +136,15 @@ def test_stock_plane_reaches_the_horizon_and_keeps_checker_coordinates():
     d /= np.linalg.norm(d)
     si = loaded.ray_intersect(mi.Ray3f(mi.Point3f(*map(float, eye)), mi.Vector3f(*map(float, d))))
     assert bool(si.is_valid()[0])
+    # t = eye_y / |d_y|: float32 roundings of d_y and of the division, a few u; 1e-3 asks
+    # only that the far hit is found where the plane is
     assert float(si.t[0]) == pytest.approx(eye[1] / 1e-5, rel=1e-3)
     # Near the camera, the uv of a plane hit are its world x, z.
     d = np.array([0.3, -1.0, -0.4])
     d /= np.linalg.norm(d)
     si = loaded.ray_intersect(mi.Ray3f(mi.Point3f(*map(float, eye)), mi.Vector3f(*map(float, d))))
     p = eye + d * eye[1] / -d[1]
-    np.testing.assert_allclose(np.array(si.uv).ravel(), p[[0, 2]], atol=1e-5)
+    np.testing.assert_allclose(np.array(si.uv).ravel(), p[[0, 2]], atol=1e-5)  # float32, |p| ≈ 3
 
 
 def test_convert_writes_xml_that_mitsuba_loads_and_renders_identically(tmp_path):
