@@ -21,6 +21,7 @@ import time
 
 import pytest
 from helpers import (
+    HANG_S,
     SCENES,
     Terminal,
     has_loaded,
@@ -39,7 +40,6 @@ PRECIOUS = b"an earlier result"
 # "within about a second", as promised: rtfit's watcher thread answers at once, not when
 # a kernel or an import ends, so a loaded machine adds only scheduling delays (ms)
 LATENCY_S = 1.0
-HANG_S = 60  # a process still running this long after a signal hangs
 
 
 @pytest.fixture
