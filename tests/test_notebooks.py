@@ -36,11 +36,11 @@ CHECKS: dict[str, tuple[str, Callable[[float], bool], str]] = {
         "share of pixels within 2e-3 of the C++ program's image: tests/test_reference.py "
         "requires 99 % (TOLERANCE, MIN_AGREEING)"),
     "02_fit_eta_from_a_photo.ipynb": (
-        "eta_error_in_se", lambda v: 0 <= v < 3,
+        "eta_error_in_se", lambda v: v < 3,  # (an absolute value: NaN fails too)
         "|η − truth| in standard errors on a stock-Mitsuba photo: tests/test_fit.py holds "
         "fitted values to 3 standard errors"),
     "03_fit_with_a_rough_scene.ipynb": (
-        "eta_error_in_se", lambda v: 0 <= v < 3,
+        "eta_error_in_se", lambda v: v < 3,  # (an absolute value: NaN fails too)
         "|η − truth| in standard errors with geometry and camera fitted too: 3 standard "
         "errors, as tests/test_fit.py"),
     "04_crosscheck_with_mitsuba.ipynb": (
