@@ -224,15 +224,34 @@ def is_stopped(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] == "T"
 
 
-# Runs the rtfit program, stopping itself (SIGSTOP) as the module named by its first
-# argument begins to execute: a phase of start-up that the test then signals exactly.
+# Runs the rtfit program, stopping itself (SIGSTOP) at the phase named by its first
+# argument: ``module`` as that module begins to execute, ``module:Class.method`` as that
+# method is first called (the call then goes on unchanged). The test signals it there.
 STOP_AT = """
 import importlib.abc, os, signal, sys
 phase = sys.argv.pop(1)
+name, _, attribute = phase.partition(":")
+
+def stop():
+    os.kill(os.getpid(), signal.SIGSTOP)
+
+def stop_at_first_call(module):
+    owner_name, _, method_name = attribute.rpartition(".")
+    owner = getattr(module, owner_name) if owner_name else module
+    method = getattr(owner, method_name)
+    calls = []
+
+    def stopping(*args, **kwargs):
+        if not calls:
+            calls.append(1)
+            stop()
+        return method(*args, **kwargs)
+
+    setattr(owner, method_name, stopping)
 
 class StopAt(importlib.abc.MetaPathFinder):
     def find_spec(self, fullname, path=None, target=None):
-        if fullname != phase:
+        if fullname != name:
             return None
         sys.meta_path.remove(self)
         spec = next(filter(None, (f.find_spec(fullname, path, target) for f in sys.meta_path
@@ -240,11 +259,14 @@ class StopAt(importlib.abc.MetaPathFinder):
         if spec is not None and spec.loader is not None:
             exec_module = spec.loader.exec_module
 
-            def stop_then_exec(module):
-                os.kill(os.getpid(), signal.SIGSTOP)
+            def exec_at_phase(module):
+                if not attribute:
+                    stop()
                 exec_module(module)
+                if attribute:
+                    stop_at_first_call(module)
 
-            spec.loader.exec_module = stop_then_exec
+            spec.loader.exec_module = exec_at_phase
         return spec
 
 sys.meta_path.insert(0, StopAt())
@@ -253,15 +275,15 @@ sys.exit(main())
 """
 
 
-def stopping_at_argv(module: str, *args: object) -> list[str]:
-    """The rtfit program with ``args``, to stop as ``module`` begins to execute."""
-    return [sys.executable, "-c", STOP_AT, module, *map(str, args)]
+def stopping_at_argv(phase: str, *args: object) -> list[str]:
+    """The rtfit program with ``args``, to stop at ``phase`` (see :data:`STOP_AT`)."""
+    return [sys.executable, "-c", STOP_AT, phase, *map(str, args)]
 
 
-def start_stopping_at(module: str, *args: object, **kwargs) -> subprocess.Popen[str]:
-    """The rtfit program with ``args``, stopped as ``module`` begins to execute (wait for
-    :func:`is_stopped`, signal it, then ``SIGCONT``)."""
-    return subprocess.Popen(stopping_at_argv(module, *args), stdout=subprocess.PIPE,
+def start_stopping_at(phase: str, *args: object, **kwargs) -> subprocess.Popen[str]:
+    """The rtfit program with ``args``, stopped at ``phase`` (wait for :func:`is_stopped`,
+    signal it, then ``SIGCONT``)."""
+    return subprocess.Popen(stopping_at_argv(phase, *args), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, **kwargs)
 
 

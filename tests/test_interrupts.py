@@ -30,6 +30,7 @@ from helpers import (
     rtfit_argv,
     signal_stopped,
     start_stopping_at,
+    stopping_at_argv,
     wait_until,
 )
 
@@ -99,11 +100,19 @@ def test_sigint_during_start_up(workdir, phase):
 
 
 def test_sigint_during_a_long_render(workdir):
-    """2048x1536 at 64 spp takes about 11 s here, in pieces of a fraction of a second
-    each; before this was fixed, rtfit reacted only when its one kernel ended."""
+    """A render of 2048x1536 at 64 spp, in pieces of a fraction of a second each, once its
+    progress bar shows that pieces are done; before this was fixed, rtfit reacted only
+    when its one kernel ended. (rtfit is stopped as the render begins until the bar's
+    delay has passed, so the bar shows at the first piece on any machine.)"""
+    from rtfit.commands.render import PROGRESS_DELAY_S
+
     terminal = Terminal()
-    proc = terminal.spawn(rtfit_argv(*render_args("2048x1536", 64)), cwd=workdir)
+    proc = terminal.spawn(stopping_at_argv("rtfit.rendering:Renderer.render",
+                                           *render_args("2048x1536", 64)), cwd=workdir)
     try:
+        wait_until(proc, lambda: is_stopped(proc.pid), "rtfit stopped as the render began")
+        time.sleep(2 * PROGRESS_DELAY_S)  # not a guess: the stopped process waits it out
+        proc.send_signal(signal.SIGCONT)
         wait_until(proc, lambda: "render:" in terminal.read(), "the progress bar showed")
         seconds, out, _ = interrupt(proc)
         assert (proc.returncode, out) == (130, "") and seconds < LATENCY_S

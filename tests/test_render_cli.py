@@ -4,12 +4,24 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
-from helpers import Terminal, listing, read_only_directory, rtfit_argv, unprivileged
+from helpers import (
+    HANG_S,
+    Terminal,
+    is_stopped,
+    listing,
+    read_only_directory,
+    rtfit_argv,
+    stopping_at_argv,
+    unprivileged,
+    wait_until,
+)
 
 from rtfit.cli import main
 from rtfit.imageio import read_image, srgb_encode
@@ -129,21 +141,27 @@ def test_max_depth_zero_shows_background_through_glass(tmp_path, capsys, scene):
 
 
 def test_a_terminal_shows_the_renderers_progress_and_then_clears_it(tmp_path, scene):
+    """The bar appears once a render has taken PROGRESS_DELAY_S. rtfit is stopped as the
+    render begins (its bar already made) and resumed once that delay has passed, so the
+    render's reports show the bar on any machine, however fast."""
+    from rtfit.commands.render import PROGRESS_DELAY_S
+
     terminal = Terminal()
     out = tmp_path / "big.exr"
-    # big enough to outlast the bar's delay (PROGRESS_DELAY_S) on machines several times
-    # faster than a 2-core one (here ~5 s; at 1024x768 and 16 spp it took 0.34 s)
-    proc = terminal.spawn(rtfit_argv("render", scene, "-o", out, "--size", "2048x1536",
-                                     "--spp", "64"))
+    proc = terminal.spawn(stopping_at_argv("rtfit.rendering:Renderer.render", "render", scene,
+                                           "-o", out, "--size", "320x240", "--spp", "16"))
     try:
-        stdout, _ = proc.communicate(timeout=300)
+        wait_until(proc, lambda: is_stopped(proc.pid), "rtfit stopped as the render began")
+        time.sleep(2 * PROGRESS_DELAY_S)  # not a guess: the stopped process waits it out
+        proc.send_signal(signal.SIGCONT)
+        stdout, _ = proc.communicate(timeout=HANG_S)
         shown = terminal.read()
     finally:
         terminal.close()
-    assert proc.returncode == 0 and stdout.startswith(f"{out}: 2048x1536, 64 spp, ")
+    assert proc.returncode == 0 and stdout.startswith(f"{out}: 320x240, 16 spp, ")
     fractions = [int(x) for x in re.findall(r"render: +(\d+)%", shown)]
     assert fractions and fractions == sorted(fractions)
-    assert "/201M " in shown  # samples done of 2048 x 1536 x 64
+    assert "/1.23M " in shown  # samples done of 320 x 240 x 16
     assert shown.rstrip(" ").endswith("\r")  # the bar is erased (tqdm leave=False)
 
 
