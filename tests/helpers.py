@@ -327,3 +327,44 @@ class Terminal:
 
     def close(self) -> None:
         os.close(self.master)
+
+
+# --- derivatives of renders -----------------------------------------------------------------
+
+
+def forward_derivatives(renderer, directions: list[dict], spp: int = 1) -> list[np.ndarray]:
+    """The forward-mode derivative image along each direction ``{key: tangent}`` of the
+    renderer's Mitsuba parameters (a float, or a 3-tuple for a colour).
+
+    Every key of every direction has its gradient enabled at once and the tangents are
+    opaque values, so one compiled kernel serves all directions (a tangent baked in as a
+    literal compiles a kernel per direction and parameter).
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    p = renderer.params
+    keys = list(dict.fromkeys(k for d in directions for k in d))
+    for k in keys:
+        dr.enable_grad(p[k])
+    p.update()
+
+    def opaque(value, tangent: float | tuple[float, ...]):
+        if dr.size_v(value) == 3:  # a colour: one tangent per channel
+            channels = tangent if isinstance(tangent, tuple) else (tangent,) * 3
+            return type(value)(*(dr.opaque(mi.Float, float(t)) for t in channels))
+        return dr.opaque(type(value), float(tangent))
+
+    out = []
+    try:
+        for direction in directions:
+            img = mi.render(renderer.mi_scene, p, spp=spp)
+            for k in keys:
+                dr.set_grad(p[k], opaque(p[k], direction.get(k, 0.0)))
+            dr.forward_to(img)
+            out.append(np.array(dr.grad(img), dtype=np.float64))
+    finally:
+        for k in keys:
+            dr.disable_grad(p[k])
+        p.update()
+    return out

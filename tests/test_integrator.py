@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from helpers import r0, scene_rays, schlick
+from helpers import forward_derivatives, r0, scene_rays, schlick
 
 import rtfit
 from rtfit.rendering import Renderer
@@ -247,8 +247,6 @@ def _grazing_primary_hits(scene: rtfit.scene.Scene, cos_below: float) -> int:
 
 @pytest.mark.parametrize("fresnel", ["schlick", "exact"])
 def test_no_nan_or_inf_in_images_or_derivatives_at_tir_and_grazing(fresnel):
-    import drjit as dr
-    import mitsuba as mi
 
     # refract.cfg: its spheres' silhouettes are grazing hits (|d·N| < 0.1).
     refract = dataclasses.replace(rtfit.load_cfg("scenes/refract.cfg"),
@@ -269,17 +267,11 @@ def test_no_nan_or_inf_in_images_or_derivatives_at_tir_and_grazing(fresnel):
     for scene, keys in ((refract, ("glass.eta", "water.eta", "mirror.kr", "floor.kd",
                                    "green.shininess")), (inside, ("glass.eta",))):
         r = Renderer(scene, fresnel=fresnel)
-        for key in keys:
-            p = r.params
-            dr.enable_grad(p[key])
-            p.update()
-            img = mi.render(r.mi_scene, p, spp=1)
-            dr.forward(p[key])
-            g = np.array(dr.grad(img))
-            assert np.isfinite(np.array(img)).all() and np.isfinite(g).all(), key
+        assert np.isfinite(r.render()).all()
+        for key, g in zip(keys, forward_derivatives(r, [{key: 1.0} for key in keys]),
+                          strict=True):
+            assert np.isfinite(g).all(), key
             assert np.abs(g).max() > 0, key  # a derivative that is there
-            dr.disable_grad(p[key])
-            p.update()
 
 
 def _fd(r: Renderer, key: str, value: float, h: float) -> np.ndarray:

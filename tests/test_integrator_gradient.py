@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import forward_derivatives
 
 from rtfit.rendering import Renderer
 
@@ -19,21 +20,12 @@ def test_reverse_is_the_adjoint_weighted_forward_derivative(spp):
     r = Renderer("scenes/refract.cfg", size=(48, 36))
     p = r.params
     keys = ["glass.eta", "floor.kd", "mirror.kr"]
-    fwd = {}
-    for k in keys:
-        dr.enable_grad(p[k])
-        p.update()
-        comps = 3 if k != "glass.eta" else 1
-        fwd[k] = []
-        for c in range(comps):
-            seed = [0.0] * comps
-            seed[c] = 1.0
-            dr.set_grad(p[k], type(p[k])(*seed) if comps > 1 else mi.Float(1.0))
-            img = mi.render(r.mi_scene, p, spp=spp)
-            dr.forward_to(img)
-            fwd[k].append(np.array(dr.grad(img), dtype=np.float64))
-        dr.disable_grad(p[k])
-        p.update()
+    # each channel of each parameter alone
+    directions = {"glass.eta": [{"glass.eta": 1.0}]}
+    for k in ("floor.kd", "mirror.kr"):
+        directions[k] = [{k: tuple(float(i == c) for i in range(3))} for c in range(3)]
+    images = iter(forward_derivatives(r, [d for k in keys for d in directions[k]], spp=spp))
+    fwd = {k: [next(images) for _ in directions[k]] for k in keys}
 
     weights = np.random.default_rng(1).random(fwd[keys[0]][0].shape)
     for k in keys:
