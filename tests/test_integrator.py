@@ -291,22 +291,21 @@ def test_forward_reverse_and_finite_differences_agree_for_eta():
     import drjit as dr
     import mitsuba as mi
 
-    r = Renderer("scenes/refract.cfg", size=(80, 60))
+    # the parameters and size of tests/test_integrator_gradient.py: the same kernels
+    r = Renderer("scenes/refract.cfg", size=(48, 36))
     p = r.params
-    dr.enable_grad(p["glass.eta"])
-    p.update()
-    img = mi.render(r.mi_scene, p, spp=1)
-    dr.forward(p["glass.eta"])
-    fwd = np.array(dr.grad(img), dtype=np.float64)
-    dr.disable_grad(p["glass.eta"])
+    keys = ["glass.eta", "floor.kd", "mirror.kr"]
+    (fwd,) = forward_derivatives(r, [{"glass.eta": 1.0, "floor.kd": 0.0, "mirror.kr": 0.0}])
 
     weights = np.random.default_rng(0).random(fwd.shape)
-    dr.enable_grad(p["glass.eta"])
+    for k in keys:
+        dr.enable_grad(p[k])
     p.update()
     img = mi.render(r.mi_scene, p, spp=1)
     dr.backward(dr.sum(img * mi.TensorXf(weights.astype(np.float32)), axis=None))
     rev = float(dr.grad(p["glass.eta"])[0])
-    dr.disable_grad(p["glass.eta"])
+    for k in keys:
+        dr.disable_grad(p[k])
     p.update()
     # Reverse = Σ w·(forward image derivative), to float32 accumulation accuracy.
     assert rev == pytest.approx(float((weights * fwd).sum()), rel=ACCUMULATION_RTOL)
