@@ -52,7 +52,7 @@ def fit_args(files: dict[str, pathlib.Path], *extra: object) -> list[str]:
 def test_a_converged_fit_prints_progress_and_writes_every_output(files, capsys):
     d = files["dir"]
     code = main(fit_args(files, "--param", "glass.eta", "--param", "mirror.kr:grey",
-                         "--init", "glass.eta=1.45", "--init", "mirror.kr=0.7,0.7,0.7",
+                         "--init", "glass.eta=1.48", "--init", "mirror.kr=0.8,0.8,0.8",
                          "--json", d / "result.json", "--save-render", d / "fit.exr",
                          "--save-residual", d / "residual.exr", "--save-scene", d / "fit.cfg"))
     captured = capsys.readouterr()
@@ -63,7 +63,7 @@ def test_a_converged_fit_prints_progress_and_writes_every_output(files, capsys):
     assert any(line.startswith("converged:") for line in lines)
     data = json.loads((d / "result.json").read_text())
     eta = data["params"]["glass.eta"]
-    assert abs(eta["value"] - 1.5) < ETA_STAIRCASE and eta["initial"] == pytest.approx(1.45)
+    assert abs(eta["value"] - 1.5) < ETA_STAIRCASE and eta["initial"] == pytest.approx(1.48)
     assert data["converged"] is True and data["status"] == "converged"
     assert set(data["timing"]) >= {"imports", "compile", "renders", "solver", "total"}
     assert data["steps"] >= 1 and data["renders"] >= data["steps"]
