@@ -99,18 +99,10 @@ def _setters(renderer: Renderer) -> dict:
     }
 
 
-def _ad_and_fd(renderer: Renderer, value: float, put) -> tuple[np.ndarray, list[np.ndarray]]:
+def _fd(renderer: Renderer, value: float, put) -> list[np.ndarray]:
+    """Central differences of primal renders at each of ``STEPS``."""
     mi = _mi()
-    import drjit as dr
-
     p = renderer.params
-    theta = mi.Float(value)
-    dr.enable_grad(theta)
-    put(theta)
-    p.update()
-    image = mi.render(renderer.mi_scene, p, spp=1)
-    dr.forward(theta)
-    ad = np.array(dr.grad(image), dtype=np.float64)
     fds = []
     for h in STEPS:
         out = []
@@ -121,7 +113,53 @@ def _ad_and_fd(renderer: Renderer, value: float, put) -> tuple[np.ndarray, list[
         fds.append((out[0] - out[1]) / (2 * h))
     put(mi.Float(value))
     p.update()
-    return ad, fds
+    return fds
+
+
+@pytest.fixture(scope="module")
+def forward(renderer) -> dict[str, np.ndarray]:
+    """Forward-mode AD of every parameter of ``_setters``, from one compiled kernel: each
+    is its own leaf, all enabled and written into the scene together, and each image
+    seeds one leaf's tangent (opaque values: a literal tangent compiles a kernel each)."""
+    mi = _mi()
+    import drjit as dr
+
+    p = renderer.params
+    setters = _setters(renderer)
+    leaves = {name: mi.Float(value) for name, (value, _) in setters.items()}
+    for leaf in leaves.values():
+        dr.enable_grad(leaf)
+    out = {}
+    for name in setters:
+        _put_all(renderer, leaves)  # anew: a forward pass clears the edges it traversed
+        image = mi.render(renderer.mi_scene, p, spp=1)
+        for other, leaf in leaves.items():
+            dr.set_grad(leaf, dr.opaque(mi.Float, float(other == name)))
+        dr.forward_to(image)
+        out[name] = np.array(dr.grad(image), dtype=np.float64)
+    for value, put in setters.values():
+        put(mi.Float(value))
+    p.update()
+    return out
+
+
+def _put_all(renderer: Renderer, leaves: dict) -> None:
+    """Every parameter of ``_setters`` at once (the sphere's centre and radius share its
+    ``to_world``, the plane's point and normal its disk)."""
+    mi = _mi()
+    import drjit as dr
+
+    p = renderer.params
+    setters = _setters(renderer)
+    reach = float(np.linalg.norm(np.array(p["plane0.to_world"].matrix)[:3, 0, 0]))
+    p["sphere0.to_world"] = _sphere(mi, (leaves["sphere0.center:x"], 1.0, 0.0),
+                                    leaves["sphere0.radius"])
+    p["plane0.to_world"] = _plane(mi, dr, leaves["plane0.point:y"], leaves["plane0.normal:z"],
+                                  reach)
+    for name in ("sphere1.center:y (glass)", "quad0.corner:z", "camera.eye:x",
+                 "camera.fov (x_fov)"):
+        setters[name][1](leaves[name])
+    p.update()
 
 
 def test_the_plane_construction_is_the_translations(renderer):
@@ -138,9 +176,9 @@ def test_the_plane_construction_is_the_translations(renderer):
                                   "sphere1.center:y (glass)", "plane0.point:y",
                                   "plane0.normal:z", "quad0.corner:z", "camera.eye:x",
                                   "camera.fov (x_fov)"])
-def test_forward_ad_matches_finite_differences_on_smooth_pixels(renderer, name):
+def test_forward_ad_matches_finite_differences_on_smooth_pixels(renderer, forward, name):
     value, put = _setters(renderer)[name]
-    ad, fds = _ad_and_fd(renderer, value, put)
+    ad, fds = forward[name], _fd(renderer, value, put)
     assert np.isfinite(ad).all()
     # Smooth pixels: the three central differences agree (an edge crossing the pixel makes
     # them scale like 1/h), and so do those of the 8 neighbours.
@@ -160,7 +198,7 @@ def test_forward_ad_matches_finite_differences_on_smooth_pixels(renderer, name):
     assert ok[smooth].all(), (name, err[smooth].max(), np.argwhere(~ok & smooth[..., None])[:3])
 
 
-def test_reverse_mode_is_the_weighted_forward_derivative(renderer):
+def test_reverse_mode_is_the_weighted_forward_derivative(renderer, forward):
     mi = _mi()
     import drjit as dr
 
@@ -183,8 +221,7 @@ def test_reverse_mode_is_the_weighted_forward_derivative(renderer):
         setters[name][1](mi.Float(setters[name][0]))
     p.update()
     for name, rev in zip(names, reverse, strict=True):
-        value, put = setters[name]
-        ad, _ = _ad_and_fd(renderer, value, put)
+        ad = forward[name]
         # Σ w·(forward derivative) in float64 against float32 accumulation: 1e-4 relative.
         # (float32 sums of the image's weighted terms, in another order: √N·u ≪ 1e-4)
         assert rev == pytest.approx(float((weights * ad).sum()), rel=1e-4), name
