@@ -171,4 +171,5 @@ def test_dump_of_a_random_valid_scene_parses_back_equal(text: str):
     assert dump_cfg(again) == dumped
     for obj in scene.objects:
         if obj.kind == "plane":
+            # normalised in float64: a few ulp (2.2e-16 each)
             assert math.isclose(math.hypot(*obj.normal), 1.0, rel_tol=1e-15)

@@ -38,7 +38,8 @@ def test_fd_columns_follow_the_converged_antialiased_image():
     jac = model.jacobian_at(theta)
     along = np.sum((jac - ref) * ref, axis=0) / np.sum(ref * ref, axis=0)
     assert np.all(np.abs(along) <= 0.05), dict(zip([q.name for q in params], along, strict=False))
-    # every column sees its edges: none is the near-zero that AD of a checker gives
+    # every column sees its edges: none is the near-zero that AD of a checker gives (the
+    # rest of a column, 4 patterns of 16 samples' noise, leaves the cosine well above 0.6)
     cosine = np.sum(jac * ref, axis=0) / np.linalg.norm(jac, axis=0) / np.linalg.norm(ref,
                                                                                      axis=0)
     assert np.all(cosine > 0.6), dict(zip([q.name for q in params], cosine, strict=False))
@@ -89,7 +90,7 @@ def test_a_joint_fit_of_eta_and_the_ball_position_from_a_noise_free_target():
     # an exact model's residual is zero at the truth; the staircase of 16 samples a pixel
     # leaves a few sample flips, which the refined FD steps resolve to well under a
     # hundredth of a pixel's footprint (0.06 here) and η to the noise-free bound
-    assert abs(result["glass.eta"] - 1.5) < 2e-5
+    assert abs(result["glass.eta"] - 1.5) < 2e-5  # test_fit.NOISE_FREE_ETA
     assert abs(result["sphere0.center:x"] + 0.3) < 1e-3
     assert abs(result["sphere0.center:y"]) < 1e-3
 
