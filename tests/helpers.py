@@ -5,7 +5,9 @@
   must not use ``rtfit.optics`` or the integrator, so that they check them;
 * real ``rtfit`` processes: the program's argv, running without root's file-mode
   override, a pseudo-terminal, waiting for what a process reports, and stopping a
-  process at a named phase of its start-up (for signals sent at that phase).
+  process at a named phase (for signals sent, or delays waited out, at that phase);
+* Mitsuba with rtfit's variant, and forward derivatives of several parameters from one
+  compiled kernel.
 """
 
 from __future__ import annotations
@@ -329,7 +331,14 @@ class Terminal:
         os.close(self.master)
 
 
-# --- derivatives of renders -----------------------------------------------------------------
+# --- Mitsuba and derivatives of renders ------------------------------------------------------
+
+
+def load_mitsuba():
+    """The ``mitsuba`` module with rtfit's variant set and its plugins registered."""
+    from rtfit import _mitsuba
+
+    return _mitsuba.mitsuba()
 
 
 def forward_derivatives(renderer, directions: list[dict], spp: int = 1) -> list[np.ndarray]:

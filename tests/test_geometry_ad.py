@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import load_mitsuba
 from scipy.ndimage import minimum_filter
 
 import rtfit
@@ -40,15 +41,9 @@ quad corner -3 0 -2 edge1 6 0 0 edge2 0 3 0.5 material wall
 STEPS = (4e-3, 2e-3, 1e-3)
 
 
-def _mi():
-    from rtfit import _mitsuba
-
-    return _mitsuba.mitsuba()
-
-
 @pytest.fixture(scope="module")
 def renderer() -> Renderer:
-    _mi()
+    load_mitsuba()
     return Renderer(rtfit.parse_cfg(SCENE, "geometry.cfg"))
 
 
@@ -67,7 +62,7 @@ def _plane(mi, dr, point_y, tilt, reach):
 
 
 def _setters(renderer: Renderer) -> dict:
-    mi = _mi()
+    mi = load_mitsuba()
     import drjit as dr
 
     p = renderer.params
@@ -101,7 +96,7 @@ def _setters(renderer: Renderer) -> dict:
 
 def _fd(renderer: Renderer, value: float, put) -> list[np.ndarray]:
     """Central differences of primal renders at each of ``STEPS``."""
-    mi = _mi()
+    mi = load_mitsuba()
     p = renderer.params
     fds = []
     for h in STEPS:
@@ -121,7 +116,7 @@ def forward(renderer) -> dict[str, np.ndarray]:
     """Forward-mode AD of every parameter of ``_setters``, from one compiled kernel: each
     is its own leaf, all enabled and written into the scene together, and each image
     seeds one leaf's tangent (opaque values: a literal tangent compiles a kernel each)."""
-    mi = _mi()
+    mi = load_mitsuba()
     import drjit as dr
 
     p = renderer.params
@@ -146,7 +141,7 @@ def forward(renderer) -> dict[str, np.ndarray]:
 def _put_all(renderer: Renderer, leaves: dict) -> None:
     """Every parameter of ``_setters`` at once (the sphere's centre and radius share its
     ``to_world``, the plane's point and normal its disk)."""
-    mi = _mi()
+    mi = load_mitsuba()
     import drjit as dr
 
     p = renderer.params
@@ -163,7 +158,7 @@ def _put_all(renderer: Renderer, leaves: dict) -> None:
 
 
 def test_the_plane_construction_is_the_translations(renderer):
-    mi = _mi()
+    mi = load_mitsuba()
     import drjit as dr
 
     reach = float(np.linalg.norm(np.array(renderer.params["plane0.to_world"].matrix)[:3, 0, 0]))
@@ -199,7 +194,7 @@ def test_forward_ad_matches_finite_differences_on_smooth_pixels(renderer, forwar
 
 
 def test_reverse_mode_is_the_weighted_forward_derivative(renderer, forward):
-    mi = _mi()
+    mi = load_mitsuba()
     import drjit as dr
 
     p = renderer.params

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 import pytest
-from helpers import scene_rays, schlick
+from helpers import load_mitsuba, scene_rays, schlick
 
 import rtfit
 from rtfit import optics
@@ -206,7 +206,7 @@ def test_eta_below_one_and_large_eta_follow_the_formulas(mode, eta):
 def test_grazing_and_tangent_rays_on_a_sphere_are_finite(mode, branching):
     # The sphere's silhouette: rays with |d·N| → 0, and the outermost ones tangent (the
     # discriminant is 0 to rounding). Every pixel and derivative stays finite.
-    mi = _mi()
+    mi = load_mitsuba()
     import drjit as dr
 
     body = ("material g specular_refraction eta 1.5\nmaterial m perfect_specular kr 0.9 0.9 0.9\n"
@@ -230,12 +230,6 @@ def test_grazing_and_tangent_rays_on_a_sphere_are_finite(mode, branching):
     assert np.isfinite(np.array(img)).all() and np.isfinite(np.array(dr.grad(img))).all()
     dr.disable_grad(p["g.eta"])
     p.update()
-
-
-def _mi():
-    from rtfit import _mitsuba
-
-    return _mitsuba.mitsuba()
 
 
 # ------------------------------------------------------------------ mirrors
@@ -396,7 +390,7 @@ def test_a_scaled_scene_agrees_with_the_reference_program():
 # ------------------------------------------------------------------ stratified sampling
 
 def _offsets(spp: int, pixel: int = 7, seed: int = 3) -> np.ndarray:
-    mi = _mi()
+    mi = load_mitsuba()
     from rtfit.integrator import sample_offset
 
     sub = mi.UInt32(np.arange(spp, dtype=np.uint32))
@@ -487,7 +481,7 @@ TROUBLE = {
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("branching", BRANCHINGS)
 def test_no_nan_or_inf_in_images_or_derivatives(case, mode, branching):
-    mi = _mi()
+    mi = load_mitsuba()
     import drjit as dr
 
     body, camera = TROUBLE[case]

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import load_mitsuba
 
 import rtfit
 from rtfit import scene as sc
@@ -15,12 +16,6 @@ from rtfit.cli import main
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCENES = sorted((ROOT / "scenes").glob("*.cfg"))
-
-
-def _mi():
-    from rtfit import _mitsuba
-
-    return _mitsuba.mitsuba()
 
 
 def analytic_hit(scene: sc.Scene, o: np.ndarray, d: np.ndarray) -> tuple[float, int]:
@@ -63,7 +58,7 @@ def analytic_hit(scene: sc.Scene, o: np.ndarray, d: np.ndarray) -> tuple[float, 
 
 @pytest.mark.parametrize("path", SCENES, ids=[p.name for p in SCENES])
 def test_every_scene_translates_loads_and_hits_where_the_cfg_says(path):
-    mi = _mi()
+    mi = load_mitsuba()
     import drjit as dr
 
     scene = rtfit.load_cfg(path)
@@ -104,7 +99,7 @@ def test_every_scene_translates_loads_and_hits_where_the_cfg_says(path):
 
 
 def test_camera_rays_follow_the_spec_formula():
-    mi = _mi()
+    mi = load_mitsuba()
     from rtfit.integrator import _Camera
 
     scene = rtfit.load_cfg(ROOT / "scenes" / "refract.cfg")
@@ -127,7 +122,7 @@ def test_camera_rays_follow_the_spec_formula():
 
 
 def test_stock_plane_reaches_the_horizon_and_keeps_checker_coordinates():
-    mi = _mi()
+    mi = load_mitsuba()
     scene = rtfit.load_cfg(ROOT / "scenes" / "refract.cfg")
     loaded = rtfit.translate.load(rtfit.to_mitsuba_stock(scene))
     eye = np.array(scene.camera.eye)
@@ -148,7 +143,7 @@ def test_stock_plane_reaches_the_horizon_and_keeps_checker_coordinates():
 
 
 def test_convert_writes_xml_that_mitsuba_loads_and_renders_identically(tmp_path):
-    mi = _mi()
+    mi = load_mitsuba()
     out = tmp_path / "refract.xml"
     assert main(["convert", str(ROOT / "scenes" / "refract.cfg"), "-o", str(out)]) == 0
     loaded = mi.load_file(str(out))
@@ -177,7 +172,7 @@ def test_convert_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys):
 
 
 def test_mitsuba_native_dict_with_course_integrator_and_bad_properties():
-    mi = _mi()
+    mi = load_mitsuba()
     scene = rtfit.load_cfg(ROOT / "scenes" / "reflect.cfg")
     d = rtfit.to_mitsuba(scene, size=(40, 30))
     d["integrator"] = {"type": "course", "max_depth": 2, "fresnel": "exact"}
@@ -192,7 +187,7 @@ def test_mitsuba_native_dict_with_course_integrator_and_bad_properties():
 
 
 def test_ids_are_the_scene_names_and_traverse_keys_follow_them():
-    mi = _mi()
+    mi = load_mitsuba()
     text = ("image 8 8\ncamera eye 0 0 5 lookat 0 0 0 up 0 1 0 fovy 40\n"
             "light point position 0 1 0 intensity 1 1 1 name sun\n"
             "material m diffuse kd 1 1 1\nmaterial g specular_refraction eta 1.4\n"
@@ -228,7 +223,7 @@ def test_import_rtfit_registers_course_after_or_before_mitsuba():
 
 
 def test_mitsuba_values_put_a_changed_scene_into_a_loaded_one():
-    mi = _mi()
+    mi = load_mitsuba()
     scene = rtfit.load_cfg(ROOT / "scenes" / "reflect.cfg")
     changes = {"sphere0.center": (-2.0, 1.1, 0.4), "sphere0.radius": 0.9,
                "plane0.normal": (0.0, 1.0, 0.1), "quad0.edge1": (7.0, 0.0, 0.5),
