@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from rtfit import _atomic, optics
+from rtfit.errors import require_matplotlib
 
 CHART_ETAS = (1.33, 1.5, 2.42)
 
@@ -31,12 +32,13 @@ def fresnel_curves(eta: float, theta_deg: np.ndarray, side: str) -> dict[str, np
         ``schlick``, ``exact`` and ``tir`` (bool: total internal reflection, F = 1
         in both rules) arrays.
     """
-    n = optics.relative_index(float(eta), side == "exiting")
-    c = np.cos(np.radians(np.asarray(theta_deg, dtype=np.float64)))
-    g2 = optics.g_squared(n, c)
-    return {"schlick": optics.fresnel("schlick", n, c, g2),
-            "exact": optics.fresnel("exact", n, c, g2),
-            "tir": optics.total_internal_reflection(g2)}
+    theta = np.radians(np.asarray(theta_deg, dtype=np.float64))
+    towards = 1.0 if side == "exiting" else -1.0  # d·N > 0: the ray leaves the glass
+    d = np.stack([np.sin(theta), np.zeros_like(theta), towards * np.cos(theta)], axis=-1)
+    N = np.array([0.0, 0.0, 1.0])
+    schlick, exact = (optics.glass_interface(d, N, float(eta), mode)
+                      for mode in ("schlick", "exact"))
+    return {"schlick": schlick.F, "exact": exact.F, "tir": schlick.tir}
 
 
 def fresnel_summary(etas: tuple[float, ...] = CHART_ETAS, samples: int = 9001) -> dict[str, Any]:
@@ -68,6 +70,7 @@ def save(fig: Any, path: pathlib.Path, dpi: int = 110) -> None:
 
 
 def _figure(width: float, height: float) -> Any:
+    require_matplotlib()
     from matplotlib.figure import Figure
 
     return Figure(figsize=(width, height), layout="constrained")
@@ -141,6 +144,7 @@ def difference_figure(path: pathlib.Path, title: str, abs_diff: np.ndarray,
     with |z| = 3 marked on the colour bar; a deterministic pair shows the signed
     mean-over-channels difference instead.
     """
+    require_matplotlib()
     from matplotlib.colors import TwoSlopeNorm
 
     fig = _figure(11, 4.6 * abs_diff.shape[0] / abs_diff.shape[1] + 0.9)
@@ -169,4 +173,35 @@ def difference_figure(path: pathlib.Path, title: str, abs_diff: np.ndarray,
         ax2.set_title("signed difference (deterministic pair: no noise)", fontsize=9)
     ax2.set_axis_off()
     fig.suptitle(title, fontsize=10)
+    save(fig, path)
+
+
+EDGE_COLOUR = (1.0, 0.55, 0.0)  # differing pixel on an edge: orange
+OTHER_COLOUR = (0.85, 0.0, 0.85)  # differing pixel elsewhere: magenta
+
+
+def differing_pixels_figure(path: pathlib.Path, title: str, reference: np.ndarray,
+                            differing: np.ndarray, edges: np.ndarray) -> None:
+    """Where a pair differs: the reference render in grey, its edge pixels tinted blue, the
+    differing pixels orange on edges and magenta elsewhere."""
+    from matplotlib.patches import Patch
+
+    grey = _display(np.asarray(reference, np.float64)).mean(axis=2)
+    rgb = np.repeat((0.25 + 0.5 * grey)[..., None], 3, axis=2)
+    rgb[edges] = 0.6 * rgb[edges] + 0.4 * np.array([0.3, 0.6, 1.0])
+    rgb[differing & edges] = EDGE_COLOUR
+    rgb[differing & ~edges] = OTHER_COLOUR
+    h, w = differing.shape
+    fig = _figure(6.5, 6.5 * h / w + 0.9)
+    ax = fig.subplots()
+    ax.imshow(rgb, interpolation="nearest")
+    n, on = int(differing.sum()), int((differing & edges).sum())
+    ax.set_title(f"{n} differing pixels, {on} on edges ({100 * edges.mean():.3g} % of the image "
+                 "are edge pixels)", fontsize=9)
+    ax.legend(handles=[Patch(color=EDGE_COLOUR, label="differs, edge pixel"),
+                       Patch(color=OTHER_COLOUR, label="differs, elsewhere"),
+                       Patch(color=(0.45, 0.6, 0.8), label="edge pixel")],
+              fontsize=7, loc="lower right", framealpha=0.8)
+    ax.set_axis_off()
+    fig.suptitle(title, fontsize=9)
     save(fig, path)

@@ -1,4 +1,4 @@
-"""Parser and writer of the ``.cfg`` scene format, version 1 (SPEC section 1).
+"""Parser and writer of the ``.cfg`` scene format, version 1 (scenes/README.md §1).
 
 The parser turns text into the immutable model of :mod:`rtfit.scene`; it never
 imports Mitsuba or JAX and runs in time linear in the size of its input.
@@ -25,12 +25,17 @@ Where the format leaves a choice, this parser decides as follows:
   defined after the objects using it. Errors found then (undefined material,
   checker on a sphere/triangle) come after every error found line by line;
   a missing ``image`` or ``camera`` statement is reported last.
+* A line may hold at most 65536 characters (its comment included) and 256
+  words: a longer one is an error at the first character or word beyond, found
+  before the line is read further; ``load_cfg`` reads at most 1 GiB and stops
+  reading at the first such line or byte that is not UTF-8.
 * A UTF-8 byte-order mark at the start of the text is ignored; a carriage
   return before a line feed ends the line as well.
 """
 
 from __future__ import annotations
 
+import codecs
 import dataclasses
 import difflib
 import math
@@ -42,7 +47,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from rtfit import scene as sc
-from rtfit.errors import CfgError, SceneError
+from rtfit.errors import ArgumentError, CfgError, SceneError
 from rtfit.scene import (
     MATERIAL_TYPES,
     Camera,
@@ -71,6 +76,10 @@ _INTEGER_RE = re.compile(r"[+-]?[0-9]+")
 _NONFINITE_RE = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 _NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
 _TOKEN_RE = re.compile(r"[^ \t]+")
+MAX_LINE_LENGTH = 65536  # characters of one line, comment included
+MAX_TOKENS = 256  # words of one line; the longest statement has about 30
+MAX_FILE_BYTES = 1 << 30  # what load_cfg reads
+_READ_CHUNK = 1 << 20
 
 
 # --------------------------------------------------------------------------- tokens
@@ -144,15 +153,24 @@ def _line_count(text: str) -> int:
     return text.count("\n") + (0 if text.endswith("\n") or not text else 1)
 
 
-def _lines(text: str) -> Iterator[_Line]:
-    """The lines of ``text`` that hold tokens, one at a time."""
+def _lines(text: str, name: str) -> Iterator[_Line]:
+    """The lines of ``text`` that hold tokens, one at a time; a CfgError for a line longer
+    than :data:`MAX_LINE_LENGTH` or with more than :data:`MAX_TOKENS` tokens."""
     for number, content in enumerate(text.split("\n"), start=1):
         if content.endswith("\r"):
             content = content[:-1]
+        if len(content) > MAX_LINE_LENGTH:
+            raise CfgError(f"line is longer than {MAX_LINE_LENGTH} characters", name, number,
+                           MAX_LINE_LENGTH + 1)
         hash_at = content.find("#")
         if hash_at >= 0:
             content = content[:hash_at]
-        tokens = [_Token(m.group(), number, m.start() + 1) for m in _TOKEN_RE.finditer(content)]
+        tokens = []
+        for m in _TOKEN_RE.finditer(content):
+            if len(tokens) == MAX_TOKENS:
+                raise CfgError(f"more than {MAX_TOKENS} words on one line (no statement has "
+                               "that many)", name, number, m.start() + 1)
+            tokens.append(_Token(m.group(), number, m.start() + 1))
         if tokens:
             last = tokens[-1]
             yield _Line(number, tokens, last.column + len(last.text))
@@ -590,11 +608,11 @@ def parse_cfg(text: str | bytes, filename: str | None = None) -> Scene:
     if isinstance(text, (bytes, bytearray, memoryview)):
         text = _decode(bytes(text), name)
     elif not isinstance(text, str):
-        raise TypeError(f"parse_cfg() needs str or bytes, not {type(text).__name__}")
+        raise ArgumentError(f"parse_cfg needs str or bytes, not {type(text).__name__}")
     if text.startswith("\ufeff"):
         text = text[1:]
     parser = _Parser(name)
-    for line in _lines(text):
+    for line in _lines(text, name):
         parser.statement(line)
     parser.resolve()
     return parser.scene(_line_count(text))
@@ -618,14 +636,45 @@ def load_cfg(path: str | os.PathLike[str]) -> Scene:
         ...
         rtfit.errors.CfgError: no/such/file.cfg:1:1: cannot read the file: No such file or directory
     """
+    if not isinstance(path, str | os.PathLike):
+        raise ArgumentError(f"load_cfg needs the path of a .cfg file, not {type(path).__name__}")
     name = os.fspath(path)
+    if not isinstance(name, str):
+        raise ArgumentError(f"load_cfg needs a str path, not {type(name).__name__}")
     try:
-        with open(name, "rb") as f:
-            data = f.read()
+        data = _read(name)
     except OSError as exc:
         reason = exc.strerror or type(exc).__name__
         raise CfgError(f"cannot read the file: {reason}", name, 1, 1) from None
     return parse_cfg(data, name)
+
+
+def _read(name: str) -> bytes:
+    """The file's bytes, read in pieces that stop early where the parser will stop anyway:
+    at the first byte that is not UTF-8, or once a line is surely longer than
+    :data:`MAX_LINE_LENGTH` (so ``/dev/zero`` or ``/dev/urandom`` end in a moment).
+    More than :data:`MAX_FILE_BYTES` is a CfgError."""
+    decoder = codecs.getincrementaldecoder("utf-8")()
+    chunks: list[bytes] = []
+    total = line = 0
+    with open(name, "rb") as f:
+        while chunk := f.read(_READ_CHUNK):
+            chunks.append(chunk)
+            total += len(chunk)
+            try:
+                decoder.decode(chunk)
+            except UnicodeDecodeError:
+                break  # parse_cfg reports the first bad byte
+            end = chunk.rfind(b"\n")
+            line = line + len(chunk) if end < 0 else len(chunk) - end - 1
+            if line > 4 * MAX_LINE_LENGTH:  # a character is at most 4 bytes
+                pending = len(decoder.getstate()[0])  # a character cut in two: drop it
+                chunks[-1] = chunk[:len(chunk) - pending]
+                break
+            if total > MAX_FILE_BYTES:
+                raise CfgError(f"the file is larger than {MAX_FILE_BYTES >> 20} MiB, more than "
+                               "any scene needs", name, 1, 1)
+    return b"".join(chunks)
 
 
 def _num(x: float) -> str:
@@ -684,6 +733,9 @@ def dump_cfg(scene: Scene) -> str:
         >>> parse_cfg(dump_cfg(s)) == s
         True
     """
+    if not isinstance(scene, Scene):
+        hint = " (parse_cfg turns .cfg text into one)" if isinstance(scene, str | bytes) else ""
+        raise ArgumentError(f"dump_cfg needs a Scene, not {type(scene).__name__}{hint}")
     c = scene.camera
     lines = [
         f"image {int(scene.image.width)} {int(scene.image.height)}",

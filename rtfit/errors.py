@@ -1,11 +1,62 @@
-"""rtfit's exceptions: one class per failure, each a subclass of RtfitError.
+"""rtfit's exceptions (one class per failure, each a subclass of RtfitError) and exit codes.
 
-The command line prints ``str(error)`` as one line and exits with status 1.
+The command line prints ``str(error)`` as one line and exits with
+:attr:`ExitCode.BAD_INPUT`; :class:`ExitCode` is the one table of its exit statuses.
 """
 
 from __future__ import annotations
 
+import enum
+import signal
 from typing import Any
+
+
+class ExitCode(enum.IntEnum):
+    """The exit statuses of every ``rtfit`` command (:data:`EXIT_MEANINGS` in short words).
+
+    ===========  ===  ==============================================================
+    OK           0    success
+    BAD_INPUT    1    bad input or a file that cannot be read or written; one line on
+                      standard error: ``FILE:LINE:COLUMN: message`` for a malformed
+                      .cfg, otherwise ``rtfit CMD: error: message`` (argument errors
+                      included)
+    FAILED       3    the work ran but its result failed: the fit did not converge or
+                      left a parameter unconstrained; the comparison found an
+                      unexpected difference
+    INTERRUPTED  130  interrupted (SIGINT, Ctrl-C): ``rtfit CMD: interrupted``
+    BROKEN_PIPE  141  standard output was closed by its reader
+                      (``rtfit check … | head -1``); nothing more is printed
+                      (``--help``, which argparse prints, stays 0). Files are
+                      written before anything is printed about them, so a
+                      fit's or a render's outputs are kept
+    TERMINATED   143  terminated (SIGTERM): ``rtfit CMD: terminated``
+    ===========  ===  ==============================================================
+    """
+
+    OK = 0
+    BAD_INPUT = 1
+    FAILED = 3
+    INTERRUPTED = 128 + signal.SIGINT
+    BROKEN_PIPE = 128 + signal.SIGPIPE
+    TERMINATED = 128 + signal.SIGTERM
+
+
+#: What each exit status means, in the words of ``rtfit --help``.
+EXIT_MEANINGS: dict[ExitCode, str] = {
+    ExitCode.OK: "success",
+    ExitCode.BAD_INPUT: "bad input or unreadable/unwritable file",
+    ExitCode.FAILED: "a fit that did not converge or a comparison that failed",
+    ExitCode.INTERRUPTED: "interrupted (Ctrl-C)",
+    ExitCode.BROKEN_PIPE: "standard output closed by its reader",
+    ExitCode.TERMINATED: "terminated (SIGTERM)",
+}
+
+
+def exit_statuses(meanings: dict[ExitCode, str] | None = None) -> str:
+    """``exit status: 0 success, 1 …`` for a help text: ``meanings`` (a command's own words,
+    in their order) or else every status of :data:`EXIT_MEANINGS`."""
+    table = EXIT_MEANINGS if meanings is None else meanings
+    return "exit status: " + ", ".join(f"{int(code)} {text}" for code, text in table.items())
 
 
 class RtfitError(Exception):
@@ -22,6 +73,11 @@ class UsageError(RtfitError, ValueError):
     def __init__(self, message: str, prog: str | None = None):
         super().__init__(message)
         self.prog = prog
+
+
+class ArgumentError(RtfitError, TypeError):
+    """Raised when a function is given an argument of the wrong type (a path where a Scene
+    is needed, a number where text is)."""
 
 
 class LLVMNotFoundError(RtfitError, RuntimeError):
@@ -47,7 +103,8 @@ class CfgError(RtfitError, ValueError):
 
 
 class SceneError(RtfitError, ValueError):
-    """Raised when a scene model built in Python breaks a rule of the .cfg format (SPEC 1)."""
+    """Raised when a scene model built in Python breaks a rule of the .cfg format
+    (scenes/README.md §1)."""
 
 
 class ImageError(RtfitError, OSError):
@@ -91,3 +148,16 @@ class ReferenceProgramError(RtfitError, RuntimeError):
 
 class CompareError(RtfitError, ValueError):
     """Raised when a scene cannot be compared (e.g. no glass, or inexpressible in stock plugins)."""
+
+
+class MissingExtraError(RtfitError, ImportError):
+    """Raised when a feature needs a package of an optional extra that is not installed."""
+
+
+def require_matplotlib() -> None:
+    """Raise :class:`MissingExtraError` (one line) unless matplotlib can be imported."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise MissingExtraError("charts and figures need matplotlib: "
+                                "pip install 'rtfit[bench]'") from None

@@ -3,7 +3,8 @@
 The program is a plain course-style recursive ray tracer (scalar, brute force,
 double precision, OpenMP over rows) with its own ``.cfg`` parser. rtfit uses it
 to check the ``course`` integrator against a second, independent implementation
-of SPEC section 2, and as the speed baseline in ``rtfit bench reference``.
+of the rendering rules (scenes/README.md §2), and as the speed baseline in
+``rtfit bench reference``.
 
 :func:`build` compiles it with the system C++ compiler into
 ``reference/bin/RecursiveRayTracer``; :func:`run` renders a scene with it and
@@ -31,7 +32,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from rtfit import _atomic
+from rtfit import _atomic, _paths, modes
 from rtfit.errors import ReferenceProgramError, RtfitError
 
 if TYPE_CHECKING:
@@ -42,15 +43,16 @@ __all__ = [
     "regenerate", "main",
 ]
 
-#: The folder that holds the program's sources, ``bin/``, ``images/`` and ``bench/``.
-REFERENCE_DIR = pathlib.Path(__file__).resolve().parent.parent / "reference"
+#: The folder that holds the program's sources, ``bin/``, ``images/`` and ``bench/`` (in the
+#: repository only: an installed rtfit lacks it, and :func:`build` says so).
+REFERENCE_DIR = _paths.reference_path()
 #: Where :func:`build` puts the program (ignored by git).
 BINARY = REFERENCE_DIR / "bin" / "RecursiveRayTracer"
 #: Compiler flags (the compiler is ``$CXX``, or ``g++``).
 CXXFLAGS = ("-O2", "-std=c++17", "-fopenmp")
 #: Scenes whose renders :func:`regenerate` writes, relative to the repository root.
 REGENERATED_SCENES = ("scenes/reflect.cfg", "scenes/refract.cfg")
-FRESNEL_MODES = ("schlick", "exact")
+FRESNEL_MODES = modes.FRESNELS
 
 
 class Aov(NamedTuple):
@@ -107,6 +109,8 @@ def build(force: bool = False) -> pathlib.Path:
         ReferenceProgramError: no sources, no C++ compiler, or the compilation failed
             (the message holds the compiler's first error line).
     """
+    if not REFERENCE_DIR.is_dir():
+        raise ReferenceProgramError(_paths.REPOSITORY_ONLY)
     sources = _sources()
     if not any(p.suffix == ".cpp" for p in sources):
         raise ReferenceProgramError(f"no C++ sources in {REFERENCE_DIR}")
@@ -177,7 +181,7 @@ def _render(scene_or_path: Scene | str | os.PathLike[str], fresnel: str, threads
     return image, planes
 
 
-def run(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str = "schlick",
+def run(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str = modes.DEFAULT_FRESNEL,
         threads: int | None = None) -> np.ndarray:
     """Render a scene with the C++ reference program (building it first if needed).
 
@@ -197,7 +201,8 @@ def run(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str = "schlic
     return _render(scene_or_path, fresnel, threads, aov=False)[0]
 
 
-def run_with_aov(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str = "schlick",
+def run_with_aov(scene_or_path: Scene | str | os.PathLike[str], *,
+                 fresnel: str = modes.DEFAULT_FRESNEL,
                  threads: int | None = None) -> tuple[np.ndarray, Aov]:
     """Like :func:`run`, and also return the program's per-pixel diagnostics (:class:`Aov`)."""
     image, planes = _render(scene_or_path, fresnel, threads, aov=True)
@@ -212,7 +217,8 @@ def run_with_aov(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str 
     return image, Aov(*fields)
 
 
-def regenerate(root: pathlib.Path | None = None, *, fresnel: str = "schlick") -> list[pathlib.Path]:
+def regenerate(root: pathlib.Path | None = None, *,
+               fresnel: str = modes.DEFAULT_FRESNEL) -> list[pathlib.Path]:
     """Render ``scenes/reflect.cfg`` and ``scenes/refract.cfg`` into ``reference/images/``.
 
     Each scene gives ``NAME.exr`` (linear float32) and ``NAME.png`` (8-bit, sRGB
@@ -230,6 +236,8 @@ def regenerate(root: pathlib.Path | None = None, *, fresnel: str = "schlick") ->
 
     from rtfit.imageio import write_image
 
+    if not REFERENCE_DIR.is_dir():
+        raise ReferenceProgramError(_paths.REPOSITORY_ONLY)
     root = root or REFERENCE_DIR.parent
     out_dir = REFERENCE_DIR / "images"
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,4 @@
-"""The immutable scene model that ``parse_cfg`` returns (SPEC section 1), and its schema.
+"""The immutable scene model that ``parse_cfg`` returns (scenes/README.md §1), and its schema.
 
 Pure Python: importing it loads neither Mitsuba nor JAX. Vectors are tuples of
 floats. Optional attributes that the file left out are ``None`` (``ka`` then
@@ -25,12 +25,12 @@ import functools
 import math
 import numbers
 import re
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 from rtfit.errors import SceneError
-from rtfit.modes import FALLOFFS
+from rtfit.modes import DEFAULT_FALLOFF, FALLOFFS, Falloff
 
 Vec3 = tuple[float, float, float]
 RGB = tuple[float, float, float]
@@ -41,7 +41,7 @@ MIN_FOVY = 1e-6
 MAX_IMAGE = 16384
 MAX_DEPTH = 64
 PARALLEL_SINE = 1e-7  # below this sine, two directions count as parallel
-#: Owner names that the fittable parameters use for themselves (SPEC 4).
+#: Owner names that the fittable parameters use for themselves (scenes/README.md §4.2).
 RESERVED_NAMES = ("camera", "background", "ambient", "integrator")
 _UNIT_TOLERANCE = 4 * 2.220446049250313e-16
 _INF = math.inf
@@ -75,7 +75,7 @@ class Kind:
 
     @property
     def selectors(self) -> tuple[str, ...]:
-        """Suffixes that select part of a fitted value (SPEC 4)."""
+        """Suffixes that select part of a fitted value (scenes/README.md §4.2)."""
         return {"vec3": ("x", "y", "z"), "rgb": ("r", "g", "b", "grey")}.get(self.name, ())
 
 
@@ -109,13 +109,6 @@ def _degrees_rule(x: float) -> str | None:
     if not MIN_FOVY <= x <= 180 - MIN_FOVY:
         return "must lie in [1e-6, 180 - 1e-6] (rtfit's representable range)"
     return None
-
-
-def integer_rule(low: int, high: int) -> Callable[[float], str | None]:
-    def rule(x: float) -> str | None:
-        return None if low <= x <= high else f"must be {low}..{high}"
-
-    return rule
 
 
 VEC3 = Kind("vec3", 3, "3 numbers", _real_rule)
@@ -272,6 +265,11 @@ def sub(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float
 # --------------------------------------------------------------------------- header
 
 
+def is_integer(value: Any) -> bool:
+    """Whether ``value`` is an integer: a Python or numpy integer, not a bool or a float."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 @dataclass(frozen=True)
 class Image:
     width: int
@@ -280,8 +278,7 @@ class Image:
     def __post_init__(self) -> None:
         for key in ("width", "height"):
             value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, int) and not (
-                    isinstance(value, float) and value.is_integer()):
+            if not is_integer(value):
                 raise SceneError(f"image {key} must be an integer, not {value!r}")
             if not 1 <= value <= MAX_IMAGE:
                 raise SceneError(f"image {key} must be 1..{MAX_IMAGE}, not {value}")
@@ -323,7 +320,7 @@ class Camera:
 class PointLight:
     position: Vec3 = attribute(VEC3, fit=Bounds())
     intensity: RGB = attribute(RGB_KIND, fit=Bounds(0.0))
-    falloff: Literal["none", "inverse_square"] = attribute(FALLOFF, default="none")
+    falloff: Falloff = attribute(FALLOFF, default=DEFAULT_FALLOFF)
     name: str | None = None
 
     type: ClassVar[str] = "point"
@@ -352,10 +349,35 @@ LIGHT_CLASSES: tuple[type, ...] = (PointLight, DirectionalLight)
 
 
 class Checker(NamedTuple):
-    """A checkerboard: cells of side ``size`` alternate between the base colour and ``color2``."""
+    """A checkerboard: cells of side ``size`` alternate between the base colour and ``color2``
+    (``color2`` where :func:`checker_parity` is true)."""
 
     color2: RGB
     size: float
+
+
+def checker_parity(u: Any, v: Any, size: Any) -> Any:
+    """True where the checker cell ``(floor(u/size), floor(v/size))`` has an odd index sum:
+    the cells of ``color2``. Works on numbers and, elementwise, on NumPy arrays.
+
+    Examples:
+        >>> [checker_parity(u, 0.5, 1.0) for u in (0.5, 1.5, -0.5)]
+        [False, True, True]
+    """
+    return ((u / size) // 1 + (v / size) // 1) % 2 == 1
+
+
+def plane_axes(normal: Sequence[float]) -> tuple[int, int]:
+    """The world axes a plane's checker coordinates (u, v) are taken along: all but the
+    largest |normal| component, ties broken x before y before z.
+
+    Examples:
+        >>> plane_axes((0.0, 1.0, 0.0)), plane_axes((1.0, 0.0, 1.0))
+        ((0, 2), (1, 2))
+    """
+    drop = max(range(3), key=lambda i: (abs(float(normal[i])), -i))
+    a, b = (i for i in range(3) if i != drop)
+    return a, b
 
 
 _COLOUR = Bounds(0.0)
@@ -524,7 +546,7 @@ class Triangle(_ObjectBase):
 
 Object = Sphere | Plane | Quad | Triangle
 OBJECT_CLASSES: tuple[type, ...] = (Sphere, Plane, Quad, Triangle)
-#: Objects that may carry a checker material (SPEC 1).
+#: Objects that may carry a checker material (scenes/README.md §1.4).
 CHECKER_OBJECTS = ("plane", "quad")
 
 
@@ -533,7 +555,7 @@ CHECKER_OBJECTS = ("plane", "quad")
 
 @dataclass(frozen=True)
 class Parameter:
-    """One fittable attribute of a scene (SPEC 4): ``glass.eta``, ``sphere0.center``, ``ambient``.
+    """One fittable attribute of a scene (scenes/README.md §4.2): ``glass.eta``, ``ambient`` …
 
     Attributes:
         name: ``OWNER.ATTRIBUTE``, or ``background`` / ``ambient``.
@@ -605,8 +627,9 @@ class Scene:
         for key in ("background", "ambient"):
             object.__setattr__(self, key, _BACKGROUND.check(key, getattr(self, key)))
         depth = self.max_depth
-        if isinstance(depth, bool) or not isinstance(depth, int) or not 0 <= depth <= MAX_DEPTH:
+        if not is_integer(depth) or not 0 <= depth <= MAX_DEPTH:
             raise SceneError(f"max_depth must be an integer 0..{MAX_DEPTH}, not {depth!r}")
+        object.__setattr__(self, "max_depth", int(depth))
         for key, classes in (("lights", LIGHT_CLASSES), ("materials", MATERIAL_CLASSES),
                              ("objects", OBJECT_CLASSES)):
             items = tuple(getattr(self, key))
@@ -677,7 +700,7 @@ class Scene:
     # -- fittable parameters ------------------------------------------------------------
 
     def parameters(self) -> dict[str, Parameter]:
-        """Every fittable attribute with a value, keyed by its SPEC 4 name, in file order.
+        """Every fittable attribute with a value, by name (scenes/README.md §4.2), in file order.
 
         Optional attributes the scene leaves out (a ``ka`` that follows ``kd``, a checker
         that is absent) are not listed.

@@ -3,7 +3,7 @@
 Two translations share the geometry:
 
 * :func:`to_mitsuba` — rtfit's own plugins and the ``course`` integrator, which
-  follow the course rules of SPEC section 2 exactly;
+  follow the course rules of scenes/README.md §2 exactly;
 * :func:`to_mitsuba_stock` — Mitsuba's stock plugins (``diffuse``,
   ``roughplastic``, ``conductor``, ``dielectric``, area emitters, ``path``) for
   comparisons with physically based transport.
@@ -16,17 +16,17 @@ meshes in memory (``mi.Mesh``) and the materials they need. Translation writes n
 files; ``rtfit convert`` writes the description as XML with PLY files
 (:mod:`rtfit.xml`).
 
-Ids are the scene's names (SPEC 1): materials (``glass``), lights (``light0``),
+Ids are the scene's names (scenes/README.md §1.5): materials (``glass``), lights (``light0``),
 objects (``sphere0``, ``floor``), the sensor ``camera``, the emitters
 ``background`` and ``ambient`` and the ``integrator``; ``mi.traverse`` therefore
 shows ``glass.eta``, ``light0.intensity``, ``sphere0.to_world``, ``quad0.vertex_positions``,
 ``camera.to_world``. :func:`mitsuba_values` gives the Mitsuba value of every
-fittable parameter (SPEC 4) of a scene under those keys. Load with
+fittable parameter (scenes/README.md §4.2) of a scene under those keys. Load with
 ``mi.load_dict(d, optimize=False)`` (as :func:`load` does) to keep one Mitsuba
 shape per object: Mitsuba merges meshes that share a material otherwise.
 
 Geometry: spheres are analytic ``sphere`` shapes; quads are two-triangle meshes
-whose uv are the checker coordinates (s·|edge1|, t·|edge2|) (SPEC 2.6) and
+whose uv are the checker coordinates (s·|edge1|, t·|edge2|) (scenes/README.md §2.6) and
 triangles one-face meshes. An infinite plane is, for the ``course`` integrator, a
 ``disk`` whose ``to_world`` maps the unit disk onto the plane (columns R·t1, R·t2,
 the unit normal; translation the plane's point); the integrator, told the plane
@@ -45,6 +45,7 @@ translation uses ``area`` emitters with ``checkerboard`` radiance.
 from __future__ import annotations
 
 import math
+import os
 from typing import Any
 
 import numpy as np
@@ -73,20 +74,39 @@ LIGHT_PLUGINS = {"point": "course_point", "directional": "course_directional"}
 # --------------------------------------------------------------------------- helpers
 
 
+def image_size(size: Any, error: type[Exception] = TranslationError) -> tuple[int, int]:
+    """``size`` as ``(width, height)``, two integers 1..16384, or ``error`` with one line."""
+    try:
+        w, h = size
+    except (TypeError, ValueError):
+        raise error(f"size must be (width, height), not {size!r}") from None
+    if not (sc.is_integer(w) and sc.is_integer(h)):
+        raise error(f"size must be (width, height) of integers, not {size!r}")
+    if not (1 <= w <= sc.MAX_IMAGE and 1 <= h <= sc.MAX_IMAGE):
+        raise error(f"image size must be 1..{sc.MAX_IMAGE} in each axis, not {w}x{h}")
+    return int(w), int(h)
+
+
 def _size(scene: sc.Scene, size: tuple[int, int] | None) -> tuple[int, int]:
     if size is None:
         return scene.image.width, scene.image.height
-    w, h = (int(size[0]), int(size[1]))
-    if not (1 <= w <= sc.MAX_IMAGE and 1 <= h <= sc.MAX_IMAGE):
-        raise TranslationError(f"image size must be 1..{sc.MAX_IMAGE} in each axis, not {w}x{h}")
-    return w, h
+    return image_size(size)
 
 
 def _depth(scene: sc.Scene, max_depth: int | None) -> int:
     depth = scene.max_depth if max_depth is None else max_depth
-    if isinstance(depth, bool) or not isinstance(depth, int) or not 0 <= depth <= sc.MAX_DEPTH:
+    if not sc.is_integer(depth) or not 0 <= depth <= sc.MAX_DEPTH:
         raise TranslationError(f"max_depth must be an integer 0..{sc.MAX_DEPTH}, not {depth!r}")
-    return depth
+    return int(depth)
+
+
+def _scene(scene: Any, function: str) -> sc.Scene:
+    """``scene`` if it is a Scene, else a TranslationError saying how to get one."""
+    if not isinstance(scene, sc.Scene):
+        hint = " (read the file with rtfit.load_cfg first)" if isinstance(
+            scene, str | os.PathLike) else ""
+        raise TranslationError(f"{function} needs a Scene, not {type(scene).__name__}{hint}")
+    return scene
 
 
 def x_fov(fovy: float, width: int, height: int) -> float:
@@ -104,6 +124,8 @@ def camera_to_world(camera: sc.Camera) -> Any:
 def sensor_dict(scene: sc.Scene, *, spp: int = 1, size: tuple[int, int] | None = None) -> dict:
     """A perspective sensor: vertical ``fovy``, box-filtered film, far clip beyond the planes."""
     w, h = _size(scene, size)
+    if not sc.is_integer(spp) or spp < 1:
+        raise TranslationError(f"spp must be an integer >= 1, not {spp!r}")
     return {
         "type": "perspective",
         "fov_axis": "y",
@@ -139,12 +161,6 @@ def plane_disk_to_world(p: sc.Plane, eye: sc.Vec3) -> Any:
     m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = reach * t1, reach * t2, n, p0
     # float32 entries first, as XML gives them, so both routes build the same transform
     return mi.ScalarTransform4f(m.astype(np.float32).astype(np.float64).tolist())
-
-
-def plane_axes(normal: sc.Vec3) -> tuple[int, int]:
-    """World axes used as checker coordinates: all but the largest |normal| component."""
-    drop = max(range(3), key=lambda i: (abs(normal[i]), -i))
-    return tuple(i for i in range(3) if i != drop)  # type: ignore[return-value]
 
 
 def plane_ring(p: sc.Plane, eye: sc.Vec3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -187,13 +203,14 @@ def plane_ring(p: sc.Plane, eye: sc.Vec3) -> tuple[np.ndarray, np.ndarray, np.nd
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     flip = fn @ n < 0
     f[flip] = f[flip][:, [0, 2, 1]]
-    i, j = plane_axes(p.normal)
+    i, j = sc.plane_axes(p.normal)
     uv = v[:, [i, j]]
     return v, f, uv
 
 
 def quad_mesh(q: sc.Quad) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Two triangles whose uv are the checker coordinates (s·|edge1|, t·|edge2|) (SPEC 2.6)."""
+    """Two triangles whose uv are the checker coordinates (s·|edge1|, t·|edge2|)
+    (scenes/README.md §2.6)."""
     c, e1, e2 = (np.array(v, dtype=np.float64) for v in (q.corner, q.edge1, q.edge2))
     v = np.array([c, c + e1, c + e1 + e2, c + e2])
     a, b = float(np.linalg.norm(e1)), float(np.linalg.norm(e2))
@@ -258,7 +275,8 @@ def course_light_table(lights: Any) -> dict:
     where = np.array([x.position if p else x.direction for x, p in zip(lights, point, strict=True)],
                      dtype=np.float32).reshape(-1, 3)
     il = np.array([x.intensity for x in lights], dtype=np.float32).reshape(-1, 3)
-    inv2 = np.fromiter((getattr(x, "falloff", "none") == "inverse_square" for x in lights),
+    inv2 = np.fromiter((getattr(x, "falloff", modes.DEFAULT_FALLOFF) == "inverse_square"
+                        for x in lights),
                        dtype=np.float32, count=len(lights))
     return {"type": "course_lights", "position": mi.TensorXf(where),
             "intensity": mi.TensorXf(il), "point": mi.TensorXf(point),
@@ -268,10 +286,11 @@ def course_light_table(lights: Any) -> dict:
 # --------------------------------------------------------------------------- descriptions
 
 
-def course_description(scene: sc.Scene, *, fresnel: str = "schlick",
-                       branching: str = "deterministic", max_depth: int | None = None,
+def course_description(scene: sc.Scene, *, fresnel: str = modes.DEFAULT_FRESNEL,
+                       branching: str = modes.DEFAULT_BRANCHING, max_depth: int | None = None,
                        spp: int = 1, size: tuple[int, int] | None = None,
-                       light_table: bool = False, ray_offset: str = "relative") -> dict:
+                       light_table: bool = False,
+                       ray_offset: str = modes.DEFAULT_RAY_OFFSET) -> dict:
     """The course translation as plain data (meshes as arrays); see the module docstring.
 
     With ``light_table`` the lights become one ``course_lights`` entry named ``lights``
@@ -279,6 +298,7 @@ def course_description(scene: sc.Scene, *, fresnel: str = "schlick",
     """
     from rtfit import _mitsuba
 
+    scene = _scene(scene, "course_description")
     _mitsuba.mitsuba()  # transforms are Mitsuba's ScalarTransform4f
     try:
         modes.check("fresnel", fresnel, modes.FRESNELS)
@@ -298,7 +318,7 @@ def course_description(scene: sc.Scene, *, fresnel: str = "schlick",
     }
     if planes:
         out[INTEGRATOR_ID]["planes"] = " ".join(planes)
-    if ray_offset != "relative":
+    if ray_offset != modes.DEFAULT_RAY_OFFSET:
         out[INTEGRATOR_ID]["ray_offset"] = ray_offset
     if light_table:
         out["lights"] = course_light_table(scene.lights)
@@ -378,6 +398,7 @@ def stock_description(scene: sc.Scene, *, spp: int = 64, max_depth: int | None =
     """The stock translation as plain data (meshes as arrays); see :func:`to_mitsuba_stock`."""
     from rtfit import _mitsuba
 
+    scene = _scene(scene, "stock_description")
     _mitsuba.mitsuba()
     if dielectric not in ("stock", "schlick"):
         raise TranslationError(f"dielectric must be 'stock' or 'schlick', not {dielectric!r}")
@@ -466,10 +487,11 @@ def instantiate(description: dict) -> dict:
     return out
 
 
-def to_mitsuba(scene: sc.Scene, *, fresnel: str = "schlick", branching: str = "deterministic",
+def to_mitsuba(scene: sc.Scene, *, fresnel: str = modes.DEFAULT_FRESNEL,
+               branching: str = modes.DEFAULT_BRANCHING,
                max_depth: int | None = None, spp: int = 1,
                size: tuple[int, int] | None = None, light_table: bool = False,
-               ray_offset: str = "relative") -> dict:
+               ray_offset: str = modes.DEFAULT_RAY_OFFSET) -> dict:
     """The scene as a Mitsuba dict for rtfit's ``course`` integrator.
 
     Args:
@@ -489,6 +511,7 @@ def to_mitsuba(scene: sc.Scene, *, fresnel: str = "schlick", branching: str = "d
     Returns:
         A dict for ``mi.load_dict(d, optimize=False)``; ids are the scene's names.
     """
+    scene = _scene(scene, "to_mitsuba")
     return instantiate(course_description(scene, fresnel=fresnel, branching=branching,
                                           max_depth=max_depth, spp=spp, size=size,
                                           light_table=light_table, ray_offset=ray_offset))
@@ -510,8 +533,10 @@ def to_mitsuba_stock(scene: sc.Scene, *, spp: int = 64, max_depth: int | None = 
     Args:
         max_depth: the course depth D (rays k = 0..D are traced); default the scene's.
         mitsuba_max_depth: the ``path`` integrator's own ``max_depth`` (it counts vertices);
-            default D + 1, which matches the course's k = 0..D rays (measured).
+            default D + 1, which matches the course's k = 0..D rays (the comparison's
+            depth-counting experiment checks it).
     """
+    scene = _scene(scene, "to_mitsuba_stock")
     return instantiate(stock_description(scene, spp=spp, max_depth=max_depth,
                                          dielectric=dielectric, size=size,
                                          mitsuba_max_depth=mitsuba_max_depth))

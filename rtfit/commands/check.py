@@ -11,6 +11,9 @@ from collections import Counter
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from rtfit.commands import _args
+from rtfit.errors import ExitCode
+
 MAX_ITEM_LINES = 15  # lights, materials or objects listed before '... and N more'
 
 
@@ -21,8 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "Errors are reported as FILE:LINE:COLUMN: message; the exit status is 1.",
     )
     p.add_argument("file", metavar="FILE", help="the .cfg scene file")
-    p.add_argument("-q", "--quiet", action="store_true",
-                   help="print only 'FILE: ok' for a valid file")
+    _args.add_quiet(p, "print only 'FILE: ok' for a valid file")
     p.set_defaults(func=run)
 
 
@@ -89,7 +91,8 @@ def summary(scene: Any, statements: Mapping[str, int] | None = None) -> str:
     width = max((len(o.name) for o in scene.objects), default=0)
     out += _limited([f"  {o.name:<{width}}  {o.kind:<8}  {_attributes(o, skip=('material',))}"
                      f"  material {o.material}" for o in scene.objects])
-    out.append(f"fittable    {len(scene.parameters())} parameters (OWNER.ATTRIBUTE, SPEC 4)")
+    out.append(f"fittable    {len(scene.parameters())} parameters "
+               "(OWNER.ATTRIBUTE, scenes/README.md §4.2)")
     return "\n".join(out)
 
 
@@ -100,4 +103,4 @@ def run(args: argparse.Namespace) -> int:
     print(f"{args.file}: ok")
     if not args.quiet:
         print(summary(scene, scene.statements))
-    return 0
+    return ExitCode.OK

@@ -5,9 +5,14 @@ stock ``dielectric``, stock ``path`` with ``course_schlick_dielectric``), writes
 the renders (EXR), false-colour difference and z-score images and the F(θ)
 chart (PNG) and ``report.json`` into ``--out`` (all of them together, when the
 comparison has finished: an interrupted one replaces nothing), and prints one
-line per compared pair with its verdict. Exit status 0 when every pair expected
-to agree does, 3 when one does not, 1 for bad input. A pair expected to differ
-whose difference is below the noise is marked "unresolved" (more samples).
+line per compared pair with its verdict and effect sizes. A verdict is "agree
+within noise", "differs by less than X at N edge pixels" (a small difference at a
+few pixels, mostly edges, which agree elsewhere), "differs by less than X % of the
+image mean" (a mean shift below the material threshold) or "differs,
+materially". Exit
+status 0 when no pair expected to agree differs materially, 3 when one does, 1 for
+bad input. A pair expected to differ whose difference is below the noise is
+marked "unresolved" (more samples).
 """
 
 from __future__ import annotations
@@ -18,8 +23,7 @@ import sys
 from typing import Any
 
 from rtfit.commands import _args
-
-MAX_DEPTH = 63  # the stock side gets D + 1, and Mitsuba's max_depth is at most 64 here
+from rtfit.errors import ExitCode, exit_statuses
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,19 +31,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         "compare", help="compare the course integrator with Mitsuba's stock path tracer",
         description="Render a .cfg scene with the course integrator (Schlick and exact Fresnel) "
                     "and with Mitsuba's stock path tracer (stock dielectric and rtfit's Schlick "
-                    "dielectric), and report where they agree and why they differ. Exit status "
-                    "0 when every pair expected to agree does, 3 when one does not.",
+                    "dielectric), and report where they agree and why they differ.",
+        epilog=exit_statuses({ExitCode.OK: "no pair expected to agree differs materially",
+                              ExitCode.FAILED: "one differs materially",
+                              ExitCode.BAD_INPUT: "bad input",
+                              ExitCode.INTERRUPTED: "interrupted"}) + ".",
     )
     p.add_argument("scene", metavar="SCENE.cfg", help="the scene file")
-    p.add_argument("--spp", default=256, metavar="N", type=_args.integer(2, 1 << 20),
-                   help="samples per pixel of every render (default 256)")
+    _args.add_spp(p, default=256, low=2, high=1 << 20,
+                  help="samples per pixel of every render (default 256)")
     p.add_argument("--batches", default=None, metavar="K", type=_args.integer(2, 1024),
                    help="independent seeds per render for the noise estimate (default 16)")
-    p.add_argument("--max-depth", default=None, metavar="D", type=_args.integer(0, MAX_DEPTH),
-                   help=f"course depth limit 0..{MAX_DEPTH} (Mitsuba gets D + 1; default: the "
-                        "scene's)")
-    p.add_argument("--size", default=None, metavar="WxH", type=_args.size,
-                   help="image size in pixels (default: the scene's image statement)")
+    _args.add_max_depth(p, "course depth limit", "Mitsuba gets D + 1; ")
+    _args.add_size(p)
     p.add_argument("--out", default=None, metavar="DIR", type=_args.output_directory,
                    help="output directory, created if missing (default: SCENE_compare in the "
                         "current directory)")
@@ -49,12 +53,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="compare a scene without glass (only the integrator pairs mean much)")
     p.add_argument("--no-experiments", action="store_true",
                    help="skip the small experiments that quantify each systematic difference")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _args.add_ray_offset(p, help=(
+        "where the course integrator starts secondary rays: rtfit's relative rule "
+        "(default) or stock Mitsuba's, which removes that difference"))
+    _args.add_quiet(p, "no progress bars")
     p.set_defaults(func=run)
 
 
 class _Bars:
-    """One tqdm bar per render stage, on standard error."""
+    """One progress bar per render stage, on standard error."""
 
     def __init__(self, enabled: bool):
         self.enabled = enabled
@@ -64,13 +71,12 @@ class _Bars:
     def __call__(self, stage: str, done: int, total: int) -> None:
         if not self.enabled:
             return
-        from tqdm import tqdm
+        from rtfit.commands._progress import Bar
 
         if stage != self.stage:
             self.close()
             self.stage = stage
-            self.bar = tqdm(total=total, desc=stage, unit="batch", file=sys.stderr,
-                            leave=False, dynamic_ncols=True)
+            self.bar = Bar(total=total, desc=stage, unit=" batches", file=sys.stderr)
         self.bar.n = done
         self.bar.refresh()
         if done >= total:
@@ -81,6 +87,13 @@ class _Bars:
             self.bar.close()
             self.bar = None
             self.stage = None
+        if self.enabled:
+            # A bar whose construction a Ctrl-C cut short was never handed back; closed
+            # now, it is not drawn again after the command's last line.
+            from tqdm import tqdm
+
+            for orphan in list(getattr(tqdm, "_instances", ())):
+                orphan.close()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -96,21 +109,35 @@ def run(args: argparse.Namespace) -> int:
         report = compare(scene, spp=args.spp, batches=args.batches, max_depth=args.max_depth,
                          size=args.size, out_dir=out, json_path=args.json,
                          allow_no_glass=args.allow_no_glass,
-                         experiments=not args.no_experiments, progress=bars)
+                         experiments=not args.no_experiments, ray_offset=args.ray_offset,
+                         progress=bars)
     finally:
         bars.close()
     s = report.settings
     print(f"{report.scene}: {s['size'][0]}x{s['size'][1]}, {s['spp']} spp in {s['batches']} "
           f"batches, course depth {s['course_max_depth']} = Mitsuba max_depth "
-          f"{s['mitsuba_max_depth']}")
+          f"{s['mitsuba_max_depth']}, ray offset {s['ray_offset']}; edge pixels "
+          f"{100 * s['edge_pixels']['fraction']:.3g} % of the image")
     for p in report.pairs:
-        extra = (f", mean diff {p['mean_diff']:+.3g} ({p['t_mean']:+.2f} SE), |z|>3 "
-                 f"{100 * p['fraction_abs_z_gt_3']:.2f} % (bound "
-                 f"{100 * p['bound_fraction_abs_z_gt_3']:.2f} %)" if p["kind"] == "stochastic"
-                 else f", mean diff {p['mean_diff']:+.3g}, max |diff| {p['max_abs_diff']:.3g}")
         mark = {True: "ok", None: "info"}.get(
             p["as_expected"], "FAILED" if p["expected"] == "agree" else "unresolved")
-        print(f"  [{mark}] {p['a']} vs {p['b']}: {p['verdict']} (expected {p['expected']})"
-              f"; RMSE {p['rmse']:.3g}{extra}")
+        print(f"  [{mark}] {p['a']} vs {p['b']}: {p['verdict']} (expected {p['expected']})")
+        print(f"      {_effects(p)}")
     print(f"wrote {out}/ and {report.files.get('report')}")
-    return 0 if report.ok else 3
+    return ExitCode.OK if report.ok else ExitCode.FAILED
+
+
+def _effects(p: dict[str, Any]) -> str:
+    """The effect sizes of one pair, on one line."""
+    if p["kind"] == "stochastic":
+        text = (f"mean diff {p['mean_diff']:+.3g} ({p['t_mean']:+.2f} SE, "
+                f"{100 * p['relative_mean_diff']:+.2g} % of the mean), RMSE {p['rmse']:.3g}")
+    else:
+        text = (f"mean diff {p['mean_diff']:+.3g}, max |diff| {p['max_abs_diff']:.3g}, "
+                f"RMSE {p['rmse']:.3g} (no noise)")
+    d = p.get("differing_pixels")
+    if d:
+        text += (f"; {d['count']} differing pixels ({100 * d['fraction']:.2g} %), "
+                 f"{100 * d['edge_share']:.0f} % on edges, largest |diff| {d['max_abs_diff']:.3g}, "
+                 f"image-level effect {100 * d['relative_image_effect']:.2g} % of the mean")
+    return text

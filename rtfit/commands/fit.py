@@ -1,16 +1,18 @@
 """``rtfit fit SCENE.cfg --target IMAGE --param NAME …``: fit a scene to an image.
 
-Prints one line per solver step (``step N  cost …  name=value …``) and a final
-table ``name  estimate  ± stderr`` with the error bar's parts, the notable
+Prints one line per solver step on standard error (``step N  cost …  name=value
+…``; a rejected step, which leaves cost and values as they were, prints none) and, on standard
+output, a final table ``name  estimate  ± stderr`` with the error bar's parts, the notable
 correlations, the status and the noise diagnosis. Every output destination is
 checked before the fit (extension, directory, not the scene, target or mask);
 outputs are written together and atomically after it, also when the fit fails,
+and before the table is printed (a closed standard output loses none of them),
 so an interrupted fit leaves earlier files as they were.
 
-Exit status: 0 when the fit converged and the image constrains every parameter;
-3 when it did not converge (stalled, ran out of steps, met non-finite values) or
-a parameter or pair of parameters is not constrained (the outputs are still
-written); 1 for bad input; 130 when interrupted.
+Exit status (:class:`rtfit.errors.ExitCode`): OK when the fit converged and the
+image constrains every parameter; FAILED when it did not converge (stalled, ran
+out of steps, met non-finite values) or a parameter or pair of parameters is not
+constrained (the outputs are still written); BAD_INPUT; INTERRUPTED.
 """
 
 from __future__ import annotations
@@ -22,27 +24,27 @@ import sys
 import warnings
 from typing import Any
 
-from rtfit import modes
-from rtfit.commands import _args
-from rtfit.errors import UsageError
+from rtfit.commands import _args, _messages
+from rtfit.errors import ExitCode, UsageError, exit_statuses
 
-EXIT_OK = 0
-EXIT_FAILED = 3
 _NUMBER = r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from rtfit.fitting._options import FitOptions
     from rtfit.imageio import WRITE_EXTENSIONS
 
     p = sub.add_parser(
         "fit", help="fit η, kr, geometry or the camera of a scene to a target image",
-        description="Fit scene parameters (SPEC 4 names: glass.eta, mirror.kr:grey, "
-                    "sphere0.center, sphere0.radius, camera.fovy, light0.intensity, "
-                    "background, …) so that the course render of SCENE matches the target "
-                    "image. A rough scene is a start: fit pose and size first, then η, or "
-                    "all together.",
-        epilog="exit status: 0 converged and every parameter constrained, 3 not converged "
-               "or not constrained (outputs still written), 1 bad input, 130 interrupted.")
+        description="Fit scene parameters (names as in scenes/README.md §4.2: glass.eta, "
+                    "mirror.kr:grey, sphere0.center, sphere0.radius, camera.fovy, "
+                    "light0.intensity, background, …) so that the course render of SCENE "
+                    "matches the target image. A rough scene is a start: fit pose and size "
+                    "first, then η, or all together.",
+        epilog=exit_statuses({
+            ExitCode.OK: "converged and every parameter constrained",
+            ExitCode.FAILED: "not converged or not constrained (outputs still written)",
+            ExitCode.BAD_INPUT: "bad input", ExitCode.INTERRUPTED: "interrupted"}) + ".")
     p.add_argument("scene", metavar="SCENE.cfg", help="the scene file (its values are the start)")
     p.add_argument("--target", required=True, metavar="IMAGE",
                    help="the image to match (any format OpenImageIO reads)")
@@ -56,48 +58,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    type=_bound_item,
                    help="bounds replacing the defaults (eta > 1, kr in [0,1], colours >= 0, "
                         "radius > 0, fovy in (0,180)); leave LO or HI empty for an open side")
-    p.add_argument("--method", default="lm", choices=modes.SOLVERS,
-                   help="solver of the search (default lm: Levenberg-Marquardt)")
-    p.add_argument("--jacobian", default="fd", choices=modes.JACOBIANS,
-                   help="finite differences (default; they see moving edges) or Dr.Jit AD "
-                        "(smooth part of the image only; not for geometry)")
-    p.add_argument("--fresnel", default="schlick", choices=modes.FRESNELS,
-                   help="Fresnel term of dielectrics (default schlick)")
-    p.add_argument("--ray-offset", default="relative", choices=modes.RAY_OFFSETS,
-                   help="where the model's secondary rays start (default relative: rtfit's; "
-                        "mitsuba: stock Mitsuba's, for targets that stock Mitsuba rendered)")
-    p.add_argument("--spp", default=None, metavar="N", type=_args.integer(1, 4096),
-                   help="samples per pixel of the model (default 1 for float targets with a "
-                        "fixed exposure, else 16)")
-    p.add_argument("--patterns", default=None, metavar="N", type=_args.integer(1, 64),
-                   help="sample patterns the final renders average (default 2; their spread "
-                        "is the model's own error)")
-    p.add_argument("--seed", default=0, metavar="S", type=_args.seed,
-                   help="the model's first sample pattern (default 0)")
-    p.add_argument("--refits", default=0, metavar="N", type=_args.integer(0, 64),
-                   help="fit N more times with other sample patterns and report their mean, "
-                        "their spread joining the error bars (default 0; for valleys of "
-                        "correlated parameters)")
-    p.add_argument("--valley-patterns", default=16, metavar="N", type=_args.integer(0, 64),
-                   help="sample patterns of the valley search that ends a fit whose "
-                        "parameters correlate beyond 0.95 (default 16; 0: no search)")
+    options = _args.add_fields(p, FitOptions)  # the model's options: FitOptions' fields
+    p.set_defaults(fit_options=options)
     p.add_argument("--mask", default=None, metavar="IMAGE",
                    help="fit only pixels where this image is >= 0.5")
-    p.add_argument("--transfer", default="auto", choices=modes.READ_TRANSFERS,
-                   help="decoding of the target (default auto: its metadata; 8-bit without "
-                        "metadata is sRGB)")
-    p.add_argument("--exposure", default="fixed", choices=modes.EXPOSURES,
-                   help="fit an unknown gain on the render (free) or not (default fixed)")
-    p.add_argument("--loss", default="l2", choices=modes.LOSSES,
-                   help="per-value loss (default l2; huber/cauchy resist outliers)")
-    p.add_argument("--max-steps", default=64, metavar="N", type=_args.integer(1, 100000),
-                   help="step budget of each solver stage (default 64)")
-    scan = p.add_mutually_exclusive_group()
-    scan.add_argument("--scan", action="store_const", const=True, dest="scan", default="auto",
-                      help="scan each fitted eta over [1.02, 3] before solving (default: only "
-                           "when the first solve leaves the residual far above noise)")
-    scan.add_argument("--no-scan", action="store_const", const=False, dest="scan",
-                      help="never scan eta")
     p.add_argument("--json", default=None, metavar="FILE", type=_args.output_file((".json",),
                                                                                  "JSON file"),
                    help="write the result as JSON (timing split included)")
@@ -111,7 +75,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--save-scene", default=None, metavar="FILE",
                    type=_args.output_file((".cfg",), "scene file"),
                    help="write the scene with the fitted values (a start for the next fit)")
-    p.add_argument("--quiet", action="store_true", help="no per-step progress")
+    _args.add_quiet(p, "no per-step progress")
     p.set_defaults(func=run)
 
 
@@ -148,11 +112,20 @@ def _mapping(items: list[tuple[str, Any]], option: str) -> dict[str, Any]:
     return out
 
 
-def _progress(step: Any) -> None:
-    values = "  ".join(f"{k}={v:.6f}" for k, v in step.values.items())
-    extra = f"  exposure={step.exposure:.5f}" if step.exposure is not None else ""
-    print(f"step {step.step:3d}  cost {step.cost:.6e}  {values}{extra}  [{step.stage}]",
-          flush=True)
+class _Progress:
+    """One line per solver step on standard error; a step whose cost and values are those of
+    the line before (a rejected step leaves them as they were) prints nothing."""
+
+    def __init__(self) -> None:
+        self.last: str | None = None
+
+    def __call__(self, step: Any) -> None:
+        values = "  ".join(f"{k}={v:.6f}" for k, v in step.values.items())
+        extra = f"  exposure={step.exposure:.5f}" if step.exposure is not None else ""
+        state = f"cost {step.cost:.6e}  {values}{extra}  [{step.stage}]"
+        if state != self.last:
+            print(f"step {step.step:3d}  {state}", file=sys.stderr, flush=True)
+            self.last = state
 
 
 def _residual_image(result: Any, path: str) -> Any:
@@ -179,32 +152,28 @@ def run(args: argparse.Namespace) -> int:
 
     from rtfit.fitting import FitOptions, fit
 
-    settings = {"solver": args.method, "jacobian": args.jacobian, "fresnel": args.fresnel,
-                "spp": args.spp, "seed": args.seed, "transfer": args.transfer,
-                "exposure": args.exposure, "loss": args.loss, "max_steps": args.max_steps,
-                "scan": args.scan, "ray_offset": args.ray_offset, "refits": args.refits,
-                "valley_patterns": args.valley_patterns}
-    if args.patterns is not None:
-        settings["patterns"] = args.patterns
+    settings = {name: getattr(args, name) for name in args.fit_options}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         result = fit(scene, args.target, args.param, init=init or None, bounds=bounds or None,
                      mask=args.mask, options=FitOptions(**settings),
-                     progress=None if args.quiet else _progress, throw=False)
+                     progress=None if args.quiet else _Progress(), throw=False)
     for w in caught:
-        print(f"rtfit fit: warning: {w.message}", file=sys.stderr)
-    print(result.summary(), flush=True)
-    _write(args, result)
+        print(f"rtfit fit: warning: {_messages.warning_text(w.category, w.message)}",
+              file=sys.stderr)
+    _write(args, result)  # before printing: a closed standard output must not lose them
+    print(_messages.option_words(result.summary()), flush=True)
     if not result.converged:
-        print(f"rtfit fit: the fit did not converge: {result.message}", file=sys.stderr)
-        return EXIT_FAILED
+        print(f"rtfit fit: the fit did not converge: {_messages.cli_text(result.message)}",
+              file=sys.stderr)
+        return ExitCode.FAILED
     if not result.identifiable:
         problems = list(result.unconstrained) + [f"{a} and {b} together"
                                                  for a, b, _ in result.degenerate]
         print(f"rtfit fit: the image does not constrain {', '.join(problems)}",
               file=sys.stderr)
-        return EXIT_FAILED
-    return EXIT_OK
+        return ExitCode.FAILED
+    return ExitCode.OK
 
 
 def _write(args: argparse.Namespace, result: Any) -> None:

@@ -2,7 +2,7 @@
 
 :func:`fit` renders the scene with the ``course`` integrator, compares the render
 with the target value by value, and solves the least-squares problem with an
-optimistix solver. Any fittable parameter of SPEC section 4 can be fitted, alone or
+optimistix solver. Any fittable parameter (scenes/README.md §4.2) can be fitted, alone or
 together with others and with an unknown exposure: materials (``glass.eta``,
 ``mirror.kr:grey``), lights (``light0.intensity``, ``light0.position``), objects
 (``sphere0.center``, ``sphere0.radius``, ``quad0.corner``), the camera
@@ -24,8 +24,7 @@ The pieces, for custom workflows:
   the scene, the target, the fitted parameters and their starts, checked
   (``FitProblem.build``);
 * :class:`RenderModel` — a function of the fitted values to a render and its
-  Jacobian, nothing else (a :class:`rtfit.bridge.ForwardModel`, so
-  ``rtfit.bridge.bridged(model)`` makes it a differentiable JAX function);
+  Jacobian, nothing else (a :class:`rtfit.bridge.ForwardModel`);
 * :func:`solve` — the stages of a fit on a problem (:mod:`rtfit.fitting._run`):
   the solver steps are optimistix's, fed with the renders of the points they ask for;
 * :class:`FitResult` — estimates, error bars, convergence, diagnostics, the fitted
@@ -44,28 +43,32 @@ basins of convergence and speed are recorded by ``rtfit bench fitting`` and
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import os
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rtfit.errors import ConvergenceError, IdentifiabilityError, ParameterError
-from rtfit.fitting._diagnose import Diagnostics, Suggestion
-from rtfit.fitting._model import RenderModel
-from rtfit.fitting._params import FitParameter, resolve, valid_names
-from rtfit.fitting._problem import (
-    FIT_PIXELS,
-    PHOTO_SPP,
-    FitOptions,
-    FitProblem,
-    FitWarning,
-    IdentifiabilityWarning,
-    MismatchWarning,
-    TargetSizeWarning,
-)
-from rtfit.fitting._result import STATUSES, FitResult, FitStep
-from rtfit.fitting._targets import Target, load_target, make_photo_target
-from rtfit.scene import Scene
+from rtfit.fitting._options import FIT_PIXELS, PHOTO_SPP, FitOptions
+
+if TYPE_CHECKING:
+    from rtfit.fitting._problem import FitProblem
+    from rtfit.fitting._result import FitResult, FitStep
+    from rtfit.scene import Scene
+
+# The rest is imported when first asked for: ``rtfit.fitting._options`` (which the
+# command line reads while it builds its parser) stays light.
+_LAZY = {
+    "Diagnostics": "_diagnose", "Suggestion": "_diagnose",
+    "RenderModel": "_model",
+    "FitParameter": "_params", "resolve": "_params", "valid_names": "_params",
+    "FitProblem": "_problem", "FitWarning": "_problem",
+    "IdentifiabilityWarning": "_problem", "MismatchWarning": "_problem",
+    "TargetSizeWarning": "_problem",
+    "STATUSES": "_result", "FitResult": "_result", "FitStep": "_result",
+    "Target": "_targets", "load_target": "_targets", "make_photo_target": "_targets",
+}
 
 __all__ = [
     "FIT_PIXELS",
@@ -91,6 +94,19 @@ __all__ = [
     "solve",
     "valid_names",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'rtfit.fitting' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"rtfit.fitting.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(__all__) | set(globals()))
 
 
 def solve(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:
@@ -119,7 +135,8 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
             codes) or an image file. A target of another size than the scene's image is
             matched by rendering at the target's size (a :class:`TargetSizeWarning` says
             so; another aspect ratio also changes the horizontal field of view).
-        params: SPEC 4 names, with selectors (see :mod:`rtfit.fitting._params`):
+        params: parameter names (scenes/README.md §4.2), with selectors (see
+            :mod:`rtfit.fitting._params`):
             ``glass.eta``, ``mirror.kr`` (3 channels), ``mirror.kr:grey`` (one value),
             ``sphere0.center`` (x, y, z), ``sphere0.center:z``, ``camera.fovy`` …
         init: starting values ``{name: value}`` overriding the scene's.
@@ -159,8 +176,13 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
                              f"{', '.join(FitOptions.fields())}")
     if options is None:
         options = FitOptions(**settings)
+    elif not isinstance(options, FitOptions):
+        raise ParameterError(f"options must be a FitOptions (or give its fields as keywords: "
+                             f"fit(..., spp=2)), not {type(options).__name__}")
     elif settings:
         options = dataclasses.replace(options, **settings)
+    from rtfit.fitting._problem import FitProblem
+
     problem = FitProblem.build(scene, target, params, init=init, bounds=bounds, mask=mask,
                                options=options)
     return _report(solve(problem, progress), throw)
@@ -168,6 +190,8 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
 
 def _report(result: FitResult, throw: bool) -> FitResult:
     """Warn about (or raise for) what went wrong; return the result otherwise."""
+    from rtfit.fitting._problem import IdentifiabilityWarning, MismatchWarning
+
     text = None
     if not result.identifiable:
         text = next((w for w in result.warnings if "constrain" in w), result.message)

@@ -1,4 +1,5 @@
-"""Fitted parameters: SPEC 4 names with selectors, bounds, starting values, reparameterisation.
+"""Fitted parameters: names (scenes/README.md §4.2) with selectors, bounds, starting values,
+reparameterisation.
 
 A request names a fittable scene parameter (:meth:`rtfit.scene.Scene.parameters`),
 optionally with a selector; each request becomes one or more fitted scalars:
@@ -90,9 +91,9 @@ def _unknown(request: str, scene: sc.Scene) -> ParameterError:
     params = scene.parameters()
     choices = valid_names(scene)
     near = difflib.get_close_matches(request, choices, n=1, cutoff=0.6)
-    hint = f"; did you mean {near[0]!r}?" if near else ""
+    hint = f"; did you mean {near[0]!r}? " if near else "; "
     listed = ", ".join(params) if params else "(none)"
-    return ParameterError(f"unknown parameter {request!r}{hint} valid parameters of this "
+    return ParameterError(f"unknown parameter {request!r}{hint}valid parameters of this "
                           f"scene: {listed} (vec3 take :x :y :z, rgb :r :g :b :grey)")
 
 
@@ -128,6 +129,9 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
     if isinstance(requests, str):
         requests = [requests]
     requests = [str(r).strip() for r in requests]
+    twice = next((r for i, r in enumerate(requests) if r in requests[:i]), None)
+    if twice is not None:
+        raise ParameterError(f"parameter {twice} is given twice; give it once")
     if not requests:
         raise ParameterError("no parameters to fit; name at least one, e.g. glass.eta")
     table = scene.parameters()
@@ -145,6 +149,9 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
                                      f"no image can constrain it")
         out += _expand(scene, p, request, selector)
     _check_overlap(out)
+    if bounds is not None and not isinstance(bounds, Mapping):
+        raise ParameterError(f"bounds must map parameter names to (lo, hi) "
+                             f"({{'glass.eta': (1.2, 2.0)}}), not {type(bounds).__name__}")
     return tuple(_apply_bounds(out, bounds or {}, requests))
 
 
@@ -232,6 +239,9 @@ def initial_values(scene: sc.Scene, params: Sequence[FitParameter],
             wrong length or not finite, or one outside the parameter's bounds.
     """
     table = scene.parameters()
+    if init is not None and not isinstance(init, Mapping):
+        raise ParameterError(f"init must map parameter names to values ({{'glass.eta': 1.4}}), "
+                             f"not {type(init).__name__}")
     init = dict(init or {})
     names = {q.name for q in params} | {q.source for q in params}
     for name in init:

@@ -4,24 +4,21 @@ A pixel-integrated model renders each pixel from a finite sample pattern, and mo
 edges cross its samples one by one: the loss is a staircase. Where the image constrains
 parameters well that staircase is far finer than the error bars; along a *valley* — a
 combination of correlated parameters the image barely changes with (a glass ball's η,
-radius and distance: ρ ≈ 0.99) — the solver stops wherever the pattern's steps happen to
+radius and distance, correlated near 1) — the solver stops wherever the pattern's steps happen to
 hold it, and the error bars of one fit, computed at its end point, cannot see how far
-that is. Measured on the table photo of ``rtfit bench calibration`` (η, the ball's
-centre and radius, exposure, the scene file exact) without the valley search: four fits
-that differ only in their seed spread η by 2.1·10⁻³ (standard deviation), seven times
-their own reported error; begun with the ball 2 % of its radius nearer, each ended
-2.6–6.9·10⁻³ low. The valley search (:mod:`rtfit.fitting._valley`, on by default) now
-settles such a valley and widens the error bars by its profile; what spread the
-pattern still leaves (one of the table's 28 searched fits was 2.6·10⁻³ off), refits
-measure.
+that is: on the table photo of ``rtfit bench calibration`` (η, the ball's centre and
+radius, exposure) fits that differ only in their seed spread η by several times their
+own reported error without the valley search (``RESULTS.md`` §8). The valley search
+(:mod:`rtfit.fitting._valley`, on by default) settles such a valley and widens the
+error bars by its profile; what spread the pattern still leaves, refits measure.
 
 With ``refits = N`` the whole fit runs N more times with other sample patterns (seeds
-``seed + REFIT_SEED_STRIDE · k`` mod 2³²), and the result is their mean. Its covariance is the
-fits' own covariance (their mean: the target's noise is the same in every fit, so it
-does not average down) plus the covariance of the mean owed to the patterns, estimated
-from the fits' spread (S / (N + 1)); the latter joins the model's share of the error
-bars. With few refits that spread is itself uncertain: with N = 4 its standard error is
-about a third of it.
+``rtfit.seeds.seed("refit", k, seed)``: ``seed + 1000·k`` mod 2³²), and the result is
+their mean. Its covariance is the fits' own covariance (their mean: the target's noise
+is the same in every fit, so it does not average down) plus the covariance of the mean
+owed to the patterns, estimated from the fits' spread (S / (N + 1)); the latter joins
+the model's share of the error bars. With few refits that spread is itself uncertain:
+with N = 4 its standard error is about a third of it.
 """
 
 from __future__ import annotations
@@ -34,17 +31,17 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from rtfit import seeds as seed_plan
 from rtfit.fitting import _steps
-from rtfit.fitting._model import pattern_seed
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._result import FitResult, FitStep, frozen
 
-REFIT_SEED_STRIDE = 1000
+REFIT_SEED_STRIDE = seed_plan.FIT_SPAN
 
 
 def seeds(seed: int, count: int) -> list[int]:
-    """The first seed of each fit's sample patterns."""
-    return [pattern_seed(seed + REFIT_SEED_STRIDE * k) for k in range(count)]
+    """The first seed of each fit's sample patterns (the first fit's and its refits')."""
+    return [seed_plan.seed("refit", k, seed) for k in range(count)]
 
 
 def solve(problem: FitProblem, run: Callable[[FitProblem, Callable[[FitStep], None] | None],

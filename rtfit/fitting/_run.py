@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from rtfit import seeds
 from rtfit.fitting import _diagnose, _solve, _stats, _steps, _valley
 from rtfit.fitting._model import RenderModel
 from rtfit.fitting._params import FitParameter, derivative, resolve
@@ -62,9 +63,8 @@ COARSE_TOLERANCES = _solve.Tolerances(gtol=1.0, stol=4.0, xtol=1e-3)
 POLISH_TOLERANCES = _solve.Tolerances(gtol=0.25, stol=math.inf)
 POLISH_STEPS = 16
 LINEAR = 0.5
-# up to 8 patterns was measured on the four scene files of issue 10's table (η, centre,
-# radius, exposure; rtfit bench calibration): 179–785 renders a fit against 179–331 with
-# up to 4, and errors of the same size (the valley's pattern error dominates both)
+# more patterns cost renders without shrinking the errors of the wrong-scene table's fits
+# (RESULTS.md §8): the valley's pattern error dominates them
 MAX_PATTERNS = 4
 REFINE_TOLERANCES = _solve.Tolerances(gtol=0.0, stol=0.0, xtol=1e-3, ctol=0.0)
 ROTATION_CAP = 3.0
@@ -325,7 +325,7 @@ def _quality(level: _Level, theta: np.ndarray, log_gain: float) -> float:
     sigma = 0.0 if math.isnan(sigma) else sigma
     model_sigma = 0.0
     if model.spp > 1:
-        other = model.image(theta, seed=model.seed + 1)
+        other = model.image(theta, seed=seeds.seed("pattern", 1, model.seed))
         d = gain * (other - image)[res.used]
         model_sigma = math.sqrt(0.5 * float(d @ d) / max(d.size, 1))
     expected = math.hypot(sigma, model_sigma)
@@ -429,6 +429,10 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
             use, limit, steps, name = solver, None, None, level.name
         out = _solve_level(level, theta, log_gain, use, problem, tol, clock, progress,
                            limit=limit, max_steps=steps, name=name)
+        if polish and out[0].status == "max_steps":  # its budget is not max_steps: say so
+            out = (dataclasses.replace(out[0], reason=(
+                f"the polish ran out of its {POLISH_STEPS} steps (Levenberg-Marquardt; the "
+                f"search's step budget is {problem.options.max_steps})")), *out[1:])
         history.extend(out[0].history)
         counts[0] += out[0].steps
         counts[1] += out[0].accepted

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -67,20 +69,39 @@ def make_photo_target(image: Any, *, exposure: float = 0.8, noise: float = 0.01,
     deviation ``noise`` (linear units) is added, and the result is clamped to [0, 1],
     sRGB-encoded and quantised to 8 bits, as a camera JPEG/PNG would be.
 
+    Raises:
+        ImageError: ``exposure`` not finite and > 0, ``noise`` not finite and >= 0,
+            ``seed`` not an integer >= 0, or an image that is not real numbers (H, W[, C]).
+
     Returns:
         The *linear* float32 image that reading such an 8-bit sRGB file gives back
         (``rtfit.write_image(path, it, transfer="srgb")`` writes those codes exactly).
     """
     from rtfit.imageio import srgb_decode, srgb_encode
+    from rtfit.scene import is_integer
 
-    x = np.asarray(image, dtype=np.float64) * float(exposure)
+    for name, value, low in (("exposure", exposure, "> 0"), ("noise", noise, ">= 0")):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (
+                math.isfinite(value) and (value > 0 if low == "> 0" else value >= 0)):
+            raise ImageError(f"{name} must be a finite number {low}, not {value!r}")
+    if not is_integer(seed) or seed < 0:
+        raise ImageError(f"seed must be an integer >= 0, not {seed!r}")
+    try:
+        x = np.asarray(image, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ImageError(f"a photo target is made from an image of real numbers, not "
+                         f"{type(image).__name__}") from None
+    if x.ndim not in (2, 3) or x.size == 0:
+        raise ImageError(f"a photo target is made from an (H, W, 3) or (H, W) image, not "
+                         f"shape {x.shape}")
+    x = x * float(exposure)
     if noise > 0:
         x = x + float(noise) * np.random.default_rng(seed).standard_normal(x.shape)
     codes = np.rint(srgb_encode(np.clip(x, 0.0, 1.0)) * 255.0)
     return srgb_decode(codes / 255.0).astype(np.float32)
 
 
-def load_target(target: Any, transfer: str = "auto") -> Target:
+def load_target(target: Any, transfer: str = modes.DEFAULT_READ_TRANSFER) -> Target:
     """A target as the fit sees it (:class:`Target`).
 
     Args:
@@ -103,6 +124,9 @@ def load_target(target: Any, transfer: str = "auto") -> Target:
         eight = info.pixel_type in ("uint8", "int8")
         used = info.transfer if transfer == "auto" else transfer
         return Target(_frozen(image), 8 if eight else None, used if eight else None)
+    if target is None or isinstance(target, str | bytes | bool | int | float):
+        raise ImageError(f"a target must be an image file's path or an (H, W, 3) array, not "
+                         f"{type(target).__name__}")
     arr = np.asarray(target)
     if arr.ndim == 2:
         arr = np.repeat(arr[:, :, None], 3, axis=2)

@@ -3,22 +3,23 @@
 Where fitted parameters are strongly correlated (η, a sphere's distance and radius),
 the image changes so little along their valley that a pixel-sampled model's staircase
 — edges crossing its fixed sample positions — decides where Levenberg–Marquardt stops:
-on issue 10's calibration photo up to 30 standard errors along it, by the model's seed
-and by the start. The FD Jacobian, whose steps move edges by half a pixel, misjudges
-the valley too: its weakest column is the small remainder of large ones, and the
-profile measured along it is 2–7 times flatter than the Jacobian says.
+on the calibration photo (``rtfit bench calibration``, RESULTS.md §8) many standard
+errors along it, by the model's seed and by the start. The FD Jacobian, whose steps move
+edges by half a pixel, misjudges the valley too: its weakest column is the small
+remainder of large ones, and the profile measured along it is several times flatter
+than the Jacobian says.
 
 So after the polish, with the Jacobian J = UΣVᵀ at its end point, the search walks the
 weakest direction (the last column of V, in units t of the standard error that J gives
 it) and measures the *profile* there: at each t the other directions are re-solved
-(``CORRECTIONS`` Gauss–Newton steps with J's strong part, on the polish's patterns),
-and the loss is judged with ``valley_patterns`` sample patterns of its own (seeds from
-``seed + JUDGE_SEED``, disjoint from the polish's, whose staircase would otherwise pull
-the judge back to where the polish stopped), the strong part of the residual projected
-out and the patterns' spread debiased (:meth:`Residual._loss`). Points ``SPACING``
-apart are added on the lower side until the lowest one is inside, and further out
-until the points reach ``RISE`` above the vertex. The least-squares parabola through
-them gives the estimate (its vertex) and two error terms J does not know: the
+(``CORRECTIONS`` Gauss–Newton steps with J's strong part, on the polish's patterns), and
+the loss is judged with ``valley_patterns`` sample patterns of its own (seeds
+``rtfit.seeds.seed("valley", k, seed)``, disjoint from the polish's, whose staircase
+would otherwise pull the judge back to where the polish stopped), the strong part of the
+residual projected out and the patterns' spread debiased (:meth:`Residual._loss`).
+Points ``SPACING`` apart are added on the lower side until the lowest one is inside, and
+further out until the points reach ``RISE`` above the vertex. The least-squares parabola
+through them gives the estimate (its vertex) and two error terms J does not know: the
 profile's width (1/curvature, in units of J's variance along the direction) and the
 vertex's scatter from the points' deviations about the parabola (the judge's own
 staircase). Both join the error bars (:meth:`Valley.extra_covariance`).
@@ -32,12 +33,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtfit.fitting._model import RenderModel, pattern_seed
+from rtfit import seeds
+from rtfit.fitting._model import RenderModel
 from rtfit.fitting._residual import Residual
 from rtfit.fitting._solve import Outcome
 
 # a fit searches its weakest direction when a pair of fitted parameters correlates beyond
-# this (issue 10's table: η with a sphere's radius at 0.986 stopped 4 standard errors off)
+# this (on the wrong-scene table, RESULTS.md §8, η and a sphere's radius correlate beyond it
+# and stop standard errors off without the search)
 CORRELATION = 0.95
 SPACING = 4.0  # between profile points, in standard errors that J gives the direction
 WINDOW = 3  # points within this many spacings of the lowest one shape the parabola
@@ -46,7 +49,6 @@ MAX_POINTS = 24
 RISE = 8.0  # loss / σ² the parabola should rise across the points it is fitted to
 MAX_REACH = 40.0
 REFINEMENTS = 4  # points added between the others while the vertex is uncertain
-JUDGE_SEED = 100  # the judge's patterns: seeds seed + 100 …; refits are 1000 apart
 
 
 @dataclass(frozen=True)
@@ -98,7 +100,7 @@ def correlated(jac: np.ndarray, p: int, limit: float = CORRELATION) -> bool:
 
 def judge_model(model: RenderModel, patterns: int) -> RenderModel:
     """The model with ``patterns`` sample patterns of the valley search's own."""
-    return model.with_patterns(patterns).with_seed(pattern_seed(model.seed + JUDGE_SEED))
+    return model.with_patterns(patterns).with_seed(seeds.seed("valley", 0, model.seed))
 
 
 def search(res: Residual, judge: Residual, outcome: Outcome,
