@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import exact_fresnel, schlick
 
 import rtfit
 from rtfit.rendering import Renderer
@@ -98,10 +99,9 @@ def _nearest(o, d):
 
 def _fresnel(mode, n, c, g2):
     if mode == "schlick":
-        r0 = ((n - 1) / (n + 1)) ** 2
-        return r0 + (1 - r0) * (1 - c) ** 5
-    g = np.sqrt(np.maximum(g2, 0))
-    return 0.5 * (((c - g) / (c + g)) ** 2 + ((n * n * c - g) / (n * n * c + g)) ** 2)
+        return schlick(n, c)
+    # (where g² ≤ 0 the caller takes total internal reflection, F = 1)
+    return exact_fresnel(n, np.where(g2 > 0, c, 1.0))
 
 
 def evaluate(max_depth: int, mode: str) -> tuple[np.ndarray, np.ndarray]:

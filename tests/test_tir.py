@@ -15,6 +15,7 @@ import pathlib
 
 import numpy as np
 import pytest
+from helpers import schlick
 
 import rtfit
 from rtfit import scene as sc
@@ -107,8 +108,7 @@ def trace(polys: list[dict], o: np.ndarray, d: np.ndarray, k: int, depth: int,
         return trace(polys, x, r, k + 1, depth, i, log)
     g = np.sqrt(g2)
     t = (d + (c - g) * n) / ratio
-    r0 = ((ratio - 1) / (ratio + 1)) ** 2
-    f = r0 + (1 - r0) * (1 - c) ** 5
+    f = float(schlick(ratio, c))
     return f * trace(polys, x, r, k + 1, depth, i, log) + \
         (1 - f) * trace(polys, x, t / np.linalg.norm(t), k + 1, depth, i, log)
 
