@@ -197,18 +197,6 @@ def wait_until(proc: subprocess.Popen, ready: Callable[[], bool], what: str,
     pytest.fail(f"{what}: not after {timeout:.0f} s (the process hangs)")
 
 
-def handles_signals(pid: int) -> bool:
-    """Whether process ``pid`` catches SIGTERM, which rtfit does once its main() runs
-    (Python itself leaves SIGTERM alone)."""
-    try:
-        status = pathlib.Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return False
-    caught = int(next(ln for ln in status.splitlines() if ln.startswith("SigCgt:")).split()[1],
-                 16)
-    return bool(caught & (1 << (15 - 1)))  # bit n - 1 for signal n; SIGTERM is 15
-
-
 def has_loaded(pid: int, library: str) -> bool:
     """Whether process ``pid`` has mapped a shared library whose path contains ``library``."""
     try:
