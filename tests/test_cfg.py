@@ -1,4 +1,4 @@
-"""Tests of the .cfg parser and writer (rtfit.cfg, SPEC section 1)."""
+"""Tests of the .cfg parser and writer (rtfit.cfg; the format of scenes/README.md §1)."""
 
 from __future__ import annotations
 

@@ -36,7 +36,7 @@ SCENES = pathlib.Path(__file__).resolve().parents[1] / "scenes"
 # float32 renders: a linear coefficient fitted to a noise-free render of itself comes
 # back to the rounding of the image, ~1e-7 relative; 1e-5 leaves a factor 100
 LINEAR_EXACT = 1e-5
-# issue 10's bound for noise-free targets from any start. Why it holds on any machine: a
+# The bound for noise-free targets from any start. Why it holds on any machine: a
 # target rendered with the model's own samples is *refined* (rtfit.fitting._run) with FD
 # steps shrinking to 1e-6 of the usual ones until the render matches it exactly or no
 # step lowers the loss, so where it ends is set by the steps of the sample staircase, and

@@ -2,7 +2,7 @@
 
 The covariance is checked against a closed form (a coefficient the render is linear
 in); convergence against fits that cannot converge; identifiability against images
-that do not constrain a parameter (issue 11's degenerate fits); the diagnostics
+that do not constrain a parameter (degenerate fits); the diagnostics
 against targets with a known noise level and a scene with a known error.
 """
 

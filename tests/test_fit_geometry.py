@@ -1,5 +1,5 @@
 """Fitting geometry and the camera: Jacobian columns that see moving edges, AD against
-finite differences (issue 11), and joint fits of η with a sphere's pose and size.
+finite differences, and joint fits of η with a sphere's pose and size.
 
 The scene is a glass ball before an emissive checker: everything the ball shows is an
 edge that moves — its silhouette and the checker edges seen through it.
@@ -46,7 +46,7 @@ def test_fd_columns_follow_the_converged_antialiased_image():
 
 
 def test_ad_agrees_with_fd_on_smooth_pixels_and_misses_moving_edges():
-    """Issue 11. At pixel centres (1 spp), a central difference with a tiny step either
+    """At pixel centres (1 spp), a central difference with a tiny step either
     sees a smooth change (the pixel's ray keeps hitting the same checker cell) or a jump
     (an edge crosses the pixel centre). On the smooth pixels Dr.Jit's forward AD agrees
     with it (float32 rounding over the step: ~1e-7/1e-4 = 1e-3 absolute, 4e-3 allowed);

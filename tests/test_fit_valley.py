@@ -2,8 +2,8 @@
 
 Its parts are checked on constructed inputs with exact answers; the whole search on a
 small photo-like target of a glass ball before a checker, where η, the ball's distance
-and its radius form a valley (issue 10's table), fitted from two scene files that put
-the ball at different distances.
+and its radius form a valley (the calibration's wrong-scene table), fitted from two
+scene files that put the ball at different distances.
 """
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ def _fit(scene: rtfit.Scene, target: np.ndarray, **kw):
 def test_the_search_settles_the_valley_whichever_distance_the_scene_file_gives(photo):
     """From the exact file and from one with the ball 2 % of its radius nearer. Without
     the search, where the polish stops along the valley depends on the start and on the
-    model's patterns by several of its error bars (issue 10's table: up to 30); with it,
+    model's patterns by several of its error bars (the wrong-scene table); with it,
     both fits agree within their error bars and contain the truth."""
     exact = _fit(_ball(1.5), photo)
     nearer = _fit(_ball(1.5, z=0.026), photo)

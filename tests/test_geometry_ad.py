@@ -70,7 +70,8 @@ def _setters(renderer: Renderer) -> dict:
     reach = float(np.linalg.norm(np.array(p["plane0.to_world"].matrix)[:3, 0, 0]))
 
     def quad(theta, axis):
-        # move every vertex along ``axis``: the quad's corner (SPEC 4: quad0.corner:z)
+        # move every vertex along ``axis``: the quad's corner (scenes/README.md §4.2:
+        # quad0.corner:z)
         step = np.zeros(12)
         step[axis::3] = 1.0
         return mi.Float(quad0.astype(np.float32)) + theta * mi.Float(step.astype(np.float32))

@@ -1,4 +1,5 @@
-"""The course integrator against analytic answers (SPEC section 2), with real Mitsuba renders."""
+"""The course integrator against analytic answers (scenes/README.md §2), with real Mitsuba
+renders."""
 
 from __future__ import annotations
 
@@ -360,7 +361,8 @@ def test_unsupported_variant_is_one_clear_error():
 def test_a_ray_just_below_the_horizon_still_sees_the_floor(below):
     # The centre pixel (odd size) looks along the view direction, `below` rad under the
     # horizon: the floor is 2.4/below away (2.4e8 for 1e-8, beyond any finite stand-in).
-    # SPEC 2.5: planes are unbounded, nothing clips the horizon. Just above it: the sky.
+    # scenes/README.md §2.5: planes are unbounded, nothing clips the horizon. Just above
+    # it: the sky.
     for angle, expected in ((below, 1.0), (-below, 0.25)):
         s = cfg("material e emissive radiance 1 1 1\nplane point 0 0 0 normal 0 1 0 material e",
                 eye="0 2.4 9", lookat=f"0 {2.4 - math.tan(angle) * 1e3} {9 - 1e3}",
@@ -388,7 +390,8 @@ def test_max_depth_64_renders_a_glass_sphere_and_facing_mirrors():
     # keeps F^k < 0.2^k inside. Levels beyond 40 add far below float32 resolution.
     np.testing.assert_allclose(img, rtfit.render(ball, fresnel="exact", max_depth=40),
                                atol=FEW_ROUNDINGS)
-    # Facing mirrors: the primary hit and 64 reflections, then the background (SPEC 2.1).
+    # Facing mirrors: the primary hit and 64 reflections, then the background
+    # (scenes/README.md §2.1).
     hall = cfg("material a perfect_specular kr 0.99 0.98 0.97\n"
                "material b perfect_specular kr 0.995 0.99 0.985\n"
                "quad corner -50 -50 0 edge1 100 0 0 edge2 0 100 0 material a\n"

@@ -1,6 +1,6 @@
 """Ctrl-C and SIGTERM at any moment of a real ``rtfit`` process (``os.kill``, no mocks).
 
-Wanted (issue 11): exit status 130 (143 for SIGTERM) and one line within about a
+Wanted: exit status 130 (143 for SIGTERM) and one line within about a
 second, whether the signal comes during start-up, inside a long Dr.Jit kernel,
 inside JAX, or while the output is being written; an existing output is left
 as it was and nothing half-written is left behind.

@@ -1,7 +1,7 @@
 """The C++ reference program: its build, its parser, analytic scenes, and agreement with rtfit.
 
 The first part checks the program on its own against answers computed here from
-SPEC section 2 (mirror before a constant background, glass at normal incidence,
+scenes/README.md §2 (mirror before a constant background, glass at normal incidence,
 a lit diffuse floor, shadows, total internal reflection, depth limits). The last
 part renders every scene in ``scenes/`` and seeded random scenes with both the C++
 program and rtfit's ``course`` integrator and requires them to agree.
@@ -510,7 +510,7 @@ quad corner -1.5 -1 0 edge1 {e1} edge2 {e2} material lamp
 
 
 def test_camera_formula_and_first_hit_aov(tmp_path):
-    # A wide image (aspect 2) of one sphere: which pixels hit it follows the SPEC camera.
+    # A wide image (aspect 2) of one sphere: which pixels hit it follows the course camera.
     text = """image 60 30
 camera eye 1 2 6 lookat 0.5 0.2 0 up 0 1 0 fovy 35
 background 0 0 0
