@@ -359,7 +359,7 @@ def test_ctrl_c_in_a_stock_render_is_one_line_on_stderr(tmp_path, draws):
     """Mitsuba's path tracer takes SIGINT for itself while it renders (and logs a coloured
     warning on standard output); rtfit compare still ends as an interrupted command, and
     a progress bar a Ctrl-C cut short is not drawn again after its last line."""
-    from test_cli import Terminal, rtfit_argv
+    from helpers import Terminal, rtfit_argv
 
     term = Terminal()
     proc = term.spawn(rtfit_argv("compare", CROSSCHECK, "--size", "320x240", "--spp", "64",

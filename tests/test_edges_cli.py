@@ -18,7 +18,7 @@ import subprocess
 import sys
 
 import pytest
-from test_cli import listing, one_line, rtfit_argv, run
+from helpers import listing, one_line, rtfit_argv, run
 
 import rtfit
 from rtfit import _signals

@@ -1,5 +1,5 @@
 """Fitting geometry and the camera: Jacobian columns that see moving edges, AD against
-finite differences (issue 11), and joint fits of η with a sphere's pose and size.
+finite differences, and joint fits of η with a sphere's pose and size.
 
 The scene is a glass ball before an emissive checker: everything the ball shows is an
 edge that moves — its silhouette and the checker edges seen through it.
@@ -8,25 +8,16 @@ edge that moves — its silhouette and the checker edges seen through it.
 from __future__ import annotations
 
 import numpy as np
+from helpers import ball_scene
 
 import rtfit
 from rtfit.fitting import RenderModel, make_photo_target, resolve
 from rtfit.fitting._params import initial_values
 from rtfit.fitting._steps import fd_steps
 
-BALL = """image {w} {h}
-camera eye 0 0.3 6 lookat 0 0 0 up 0 1 0 fovy 40
-background 0.6 0.4 0.2
-max_depth 6
-material backdrop emissive radiance 0.9 0.9 0.9 radiance2 0.1 0.15 0.5 check_size 0.5
-material glass specular_refraction eta 1.5
-quad corner -5 -3.5 -3 edge1 10 0 0 edge2 0 7 0 material backdrop
-sphere center -0.3 0 0 radius 1.1 material glass
-"""
-
 
 def ball(width: int = 64, height: int = 48, **values: object) -> rtfit.scene.Scene:
-    return rtfit.parse_cfg(BALL.format(w=width, h=height)).with_values(values)
+    return ball_scene("ball.cfg", (width, height), values=values)
 
 
 def test_fd_columns_follow_the_converged_antialiased_image():
@@ -47,14 +38,15 @@ def test_fd_columns_follow_the_converged_antialiased_image():
     jac = model.jacobian_at(theta)
     along = np.sum((jac - ref) * ref, axis=0) / np.sum(ref * ref, axis=0)
     assert np.all(np.abs(along) <= 0.05), dict(zip([q.name for q in params], along, strict=False))
-    # every column sees its edges: none is the near-zero that AD of a checker gives
+    # every column sees its edges: none is the near-zero that AD of a checker gives (the
+    # rest of a column, 4 patterns of 16 samples' noise, leaves the cosine well above 0.6)
     cosine = np.sum(jac * ref, axis=0) / np.linalg.norm(jac, axis=0) / np.linalg.norm(ref,
                                                                                      axis=0)
     assert np.all(cosine > 0.6), dict(zip([q.name for q in params], cosine, strict=False))
 
 
 def test_ad_agrees_with_fd_on_smooth_pixels_and_misses_moving_edges():
-    """Issue 11. At pixel centres (1 spp), a central difference with a tiny step either
+    """At pixel centres (1 spp), a central difference with a tiny step either
     sees a smooth change (the pixel's ray keeps hitting the same checker cell) or a jump
     (an edge crosses the pixel centre). On the smooth pixels Dr.Jit's forward AD agrees
     with it (float32 rounding over the step: ~1e-7/1e-4 = 1e-3 absolute, 4e-3 allowed);
@@ -98,7 +90,7 @@ def test_a_joint_fit_of_eta_and_the_ball_position_from_a_noise_free_target():
     # an exact model's residual is zero at the truth; the staircase of 16 samples a pixel
     # leaves a few sample flips, which the refined FD steps resolve to well under a
     # hundredth of a pixel's footprint (0.06 here) and η to the noise-free bound
-    assert abs(result["glass.eta"] - 1.5) < 2e-5
+    assert abs(result["glass.eta"] - 1.5) < 2e-5  # test_fit.NOISE_FREE_ETA
     assert abs(result["sphere0.center:x"] + 0.3) < 1e-3
     assert abs(result["sphere0.center:y"]) < 1e-3
 

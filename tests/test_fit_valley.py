@@ -2,8 +2,8 @@
 
 Its parts are checked on constructed inputs with exact answers; the whole search on a
 small photo-like target of a glass ball before a checker, where η, the ball's distance
-and its radius form a valley (issue 10's table), fitted from two scene files that put
-the ball at different distances.
+and its radius form a valley (the calibration's wrong-scene table), fitted from two
+scene files that put the ball at different distances.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import warnings
 
 import numpy as np
 import pytest
+from helpers import ball_scene
 
 import rtfit
-from rtfit.benchmarks.calibration import PHOTO_CFG
 from rtfit.cli import main
 from rtfit.errors import ParameterError
 from rtfit.fitting import _valley, make_photo_target
@@ -28,6 +28,7 @@ PARAMS = ["glass.eta", "sphere0.center", "sphere0.radius"]
 def test_the_parabola_through_the_profile_gives_its_vertex_and_the_vertex_scatter():
     t = np.arange(-8.0, 9.0, 4.0)
     vertex, var, curvature = _valley._parabola(t, 0.15 * (t - 1.5) ** 2 + 7.0)
+    # an exact parabola fitted in float64 (a 3×3 least-squares solve): ~1e6 ulp at worst
     assert vertex == pytest.approx(1.5, abs=1e-9)
     assert curvature == pytest.approx(0.3, rel=1e-9)
     assert var == pytest.approx(0.0, abs=1e-12)
@@ -69,8 +70,8 @@ def test_the_profile_widens_the_error_bars_and_never_narrows_them():
 
 def _ball(eta: float, z: float = 0.0, radius: float = 1.3) -> rtfit.Scene:
     # the calibration photo's scene at 100×76 (a faster test)
-    scene = rtfit.parse_cfg(PHOTO_CFG.format(w=100, h=76, eta=eta))
-    return scene.with_values({"sphere0.center": (-0.2, -0.1, z), "sphere0.radius": radius})
+    return ball_scene("photo.cfg", (100, 76), values={
+        "glass.eta": eta, "sphere0.center": (-0.2, -0.1, z), "sphere0.radius": radius})
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +91,7 @@ def _fit(scene: rtfit.Scene, target: np.ndarray, **kw):
 def test_the_search_settles_the_valley_whichever_distance_the_scene_file_gives(photo):
     """From the exact file and from one with the ball 2 % of its radius nearer. Without
     the search, where the polish stops along the valley depends on the start and on the
-    model's patterns by several of its error bars (issue 10's table: up to 30); with it,
+    model's patterns by several of its error bars (the wrong-scene table); with it,
     both fits agree within their error bars and contain the truth."""
     exact = _fit(_ball(1.5), photo)
     nearer = _fit(_ball(1.5, z=0.026), photo)
@@ -100,7 +101,8 @@ def test_the_search_settles_the_valley_whichever_distance_the_scene_file_gives(p
         assert r.converged or r.status == "max_steps", r.message
         v = r.valley
         assert v is not None and len(v["profile"]) >= 5 and v["renders"] >= 5 * 16
-        assert v["curvature"] > 0 and v["sigma_t"] >= 0
+        # a profile of sampled losses: its vertex scatters, by a finite amount
+        assert v["curvature"] > 0 and 0 < v["sigma_t"] < math.inf
         assert "a valley search" in r.message
         assert any("a valley search settled it" in w for w in r.warnings)
         # the error bars hold. Bound: 4 standard errors. The calibration benchmark puts
@@ -136,12 +138,12 @@ def test_no_search_without_a_valley_or_when_switched_off(photo, tmp_path):
     target = tmp_path / "photo.exr"
     rtfit.write_image(target, photo)
     cfg = tmp_path / "ball.cfg"
-    cfg.write_text(PHOTO_CFG.format(w=100, h=76, eta=1.5))
+    cfg.write_text(rtfit.dump_cfg(_ball(1.5)))
     out = tmp_path / "fit.json"
     code = main(["fit", str(cfg), "--target", str(target), "--param", "glass.eta",
                  "--param", "sphere0.center", "--param", "sphere0.radius", "--exposure",
                  "free", "--fresnel", "exact", "--valley-patterns", "0", "--quiet",
                  "--json", str(out)])
     data = json.loads(out.read_text())
-    assert code in (0, 3) and data["valley"] is None
+    assert code == 0 and data["valley"] is None
     assert data["settings"]["valley_patterns"] == 0

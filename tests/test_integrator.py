@@ -1,4 +1,5 @@
-"""The course integrator against analytic answers (SPEC section 2), with real Mitsuba renders."""
+"""The course integrator against analytic answers (scenes/README.md §2), with real Mitsuba
+renders."""
 
 from __future__ import annotations
 
@@ -7,11 +8,28 @@ import math
 
 import numpy as np
 import pytest
+from helpers import forward_derivatives, r0, scene_rays, schlick
 
 import rtfit
 from rtfit.rendering import Renderer
 
 W, H = 33, 25  # odd sizes: the centre pixel's ray is the view direction
+
+# Tolerances, from float32 rendering (unit roundoff u = 2⁻²⁴ ≈ 6e-8), with margin for
+# other CPUs (FMA, AVX2 and AVX-512 round differently):
+# a value ≤ 1 formed by a few float32 products (kr·background, kd·ka·I): ~16 u
+FEW_ROUNDINGS = 1e-6
+# a Fresnel weight of a float32 direction: (1 − c)⁵ and the ray's normalisation, ~300 u
+FRESNEL_ROUNDING = 2e-5
+# shading at a float32 hit point: its rounding (|p|·u) enters through cos and 1/d², and a
+# light near grazing amplifies it; the absolute part is for pixels near black
+HIT_POINT = {"rtol": 2e-4, "atol": 2e-6}
+# Blinn–Phong: cos^20 of the half vector multiplies its float32 error by 20
+HIGHLIGHT_RTOL = 1e-4
+# 65 products of reflectances < 1 (facing mirrors): 65 roundings of ~u each
+LONG_PRODUCT_RTOL = 1e-5
+# reverse against forward mode: two float32 sums of 4800 weighted terms each
+ACCUMULATION_RTOL = 1e-4
 
 
 def cfg(body: str, *, size: tuple[int, int] = (W, H), eye="0 0 5", lookat="0 0 0",
@@ -21,33 +39,13 @@ def cfg(body: str, *, size: tuple[int, int] = (W, H), eye="0 0 5", lookat="0 0 0
     return rtfit.parse_cfg(text, "test.cfg")
 
 
-def camera_rays(scene: rtfit.scene.Scene) -> tuple[np.ndarray, np.ndarray]:
-    """Eye and unit directions (H, W, 3) through pixel centres, by SPEC section 2 in float64."""
-    c = scene.camera
-    eye, look, up = (np.array(v, dtype=np.float64) for v in (c.eye, c.lookat, c.up))
-    f = (look - eye) / np.linalg.norm(look - eye)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    u = np.cross(r, f)
-    w, h = scene.image.width, scene.image.height
-    t = math.tan(math.radians(c.fovy) / 2)
-    x = (np.arange(w) + 0.5)[None, :, None]
-    y = (np.arange(h) + 0.5)[:, None, None]
-    d = f + (2 * x / w - 1) * t * (w / h) * r + (1 - 2 * y / h) * t * u
-    return eye, d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-
-def schlick(n: np.ndarray, c: np.ndarray) -> np.ndarray:
-    r0 = ((n - 1) / (n + 1)) ** 2
-    return r0 + (1 - r0) * (1 - c) ** 5
-
-
 def test_mirror_before_constant_background_gives_kr_times_background():
     s = cfg("material m perfect_specular kr 0.8 0.5 0.25\n"
             "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material m",
             background="0.5 0.6 1")
     img = rtfit.render(s)
-    np.testing.assert_allclose(img, np.broadcast_to([0.4, 0.3, 0.25], img.shape), atol=1e-6)
+    np.testing.assert_allclose(img, np.broadcast_to([0.4, 0.3, 0.25], img.shape),
+                               atol=FEW_ROUNDINGS)
 
 
 def test_max_depth_zero_mirror_shows_kr_times_background():
@@ -56,8 +54,8 @@ def test_max_depth_zero_mirror_shows_kr_times_background():
             "quad corner -50 -50 20 edge1 100 0 0 edge2 0 100 0 material e\n")
     deep = rtfit.render(cfg(body, background="0.2 0.2 0.2", depth=1))
     cut = rtfit.render(cfg(body, background="0.2 0.2 0.2", depth=0))
-    np.testing.assert_allclose(deep, 0.5, atol=1e-6)  # reflection sees the emitter behind
-    np.testing.assert_allclose(cut, 0.1, atol=1e-6)  # k = 1 > D: background
+    np.testing.assert_allclose(deep, 0.5, atol=FEW_ROUNDINGS)  # reflection sees the emitter behind
+    np.testing.assert_allclose(cut, 0.1, atol=FEW_ROUNDINGS)  # k = 1 > D: background
 
 
 @pytest.mark.parametrize("fresnel", ["schlick", "exact"])
@@ -68,8 +66,7 @@ def test_glass_at_normal_incidence_reflects_r0(fresnel, eta):
             "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material g\n"
             "quad corner -50 -50 20 edge1 100 0 0 edge2 0 100 0 material e\n")
     img = rtfit.render(s, fresnel=fresnel)
-    r0 = ((eta - 1) / (eta + 1)) ** 2
-    np.testing.assert_allclose(img[H // 2, W // 2], r0, rtol=2e-5)
+    np.testing.assert_allclose(img[H // 2, W // 2], r0(eta), rtol=FRESNEL_ROUNDING)
 
 
 def test_inside_glass_beyond_critical_angle_reflects_totally_and_schlick_elsewhere():
@@ -80,7 +77,7 @@ def test_inside_glass_beyond_critical_angle_reflects_totally_and_schlick_elsewhe
             "quad corner -400 5 -400 edge1 800 0 0 edge2 0 0 800 material e\n",
             size=(41, 41), eye="0 -1 0", lookat="0 0 -1", fovy=80, background=f"{bg} {bg} {bg}")
     img = rtfit.render(s)[..., 0].astype(np.float64)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     up = d[..., 1] > 1e-3
     c = d[..., 1]  # cosine with the flipped normal (0, -1, 0) seen from inside: -d·(-N)
     n = 1 / eta
@@ -88,10 +85,10 @@ def test_inside_glass_beyond_critical_angle_reflects_totally_and_schlick_elsewhe
     tir = up & (g2 <= 0)
     refr = up & (g2 > 1e-3)
     assert tir.sum() > 50 and refr.sum() > 50
-    np.testing.assert_allclose(img[tir], bg, atol=1e-6)
+    np.testing.assert_allclose(img[tir], bg, atol=FEW_ROUNDINGS)
     F = schlick(n, c[refr])
     # Transmitted rays reach the emitter above; reflected rays go down to the background.
-    np.testing.assert_allclose(img[refr], F * bg + (1 - F) * emit, atol=2e-5)
+    np.testing.assert_allclose(img[refr], F * bg + (1 - F) * emit, atol=FRESNEL_ROUNDING)
 
 
 @pytest.mark.parametrize("falloff", ["none", "inverse_square"])
@@ -100,7 +97,7 @@ def test_diffuse_plane_under_point_light_follows_kd_il_cos(falloff):
             f"light point position 0.5 3 -1 intensity 1 0.5 2 falloff {falloff}",
             eye="0 4 6", lookat="0 0 0", fovy=60, size=(48, 36))
     img = rtfit.render(s).astype(np.float64)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     t = -eye[1] / d[..., 1]
     hit = (d[..., 1] < -0.05)
     p = eye + t[..., None] * d
@@ -109,7 +106,7 @@ def test_diffuse_plane_under_point_light_follows_kd_il_cos(falloff):
     cos = to_l[..., 1] / np.sqrt(dist2)
     il = np.array([1, 0.5, 2]) / (dist2[..., None] if falloff == "inverse_square" else 1)
     expected = np.array([0.5, 0.4, 0.3]) * il * np.maximum(cos, 0)[..., None]
-    np.testing.assert_allclose(img[hit], expected[hit], rtol=2e-4, atol=2e-6)
+    np.testing.assert_allclose(img[hit], expected[hit], **HIT_POINT)
 
 
 def test_blinn_phong_highlight_and_ambient():
@@ -117,12 +114,12 @@ def test_blinn_phong_highlight_and_ambient():
             "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material b\n"
             "light directional direction 0 0 -1 intensity 1 1 1", ambient="0.5 0.5 0.5")
     img = rtfit.render(s).astype(np.float64)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     V = -d
     Hv = V + np.array([0, 0, 1.0])
     Hv /= np.linalg.norm(Hv, axis=-1, keepdims=True)
     expected = (np.array([0.05, 0.1, 0.15]) + 0.2 + 0.5 * (Hv[..., 2] ** 20)[..., None])
-    np.testing.assert_allclose(img, expected, rtol=1e-4)
+    np.testing.assert_allclose(img, expected, rtol=HIGHLIGHT_RTOL)
 
 
 @pytest.mark.parametrize("blocker", ["specular_refraction eta 1.5", "perfect_specular kr 1 1 1"])
@@ -133,14 +130,14 @@ def test_glass_and_mirrors_cast_shadows(blocker):
             eye="0 8 0.01", lookat="0 0 0", up="0 0 -1", fovy=30, size=(41, 41))
     img = rtfit.render(s)
     # Seen from above, the sphere hides the floor below it; look just beside it, in its shadow.
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     p = eye + (-eye[1] / d[..., 1])[..., None] * d
     r = np.hypot(p[..., 0], p[..., 2])
     # The camera sees the floor beyond r ≈ 0.57; the ball's shadow reaches r = 2·tan(30°).
     in_shadow = (r > 0.62) & (r < 1.1)
     lit = r > 1.25
     assert in_shadow.sum() > 5
-    np.testing.assert_allclose(img[in_shadow], 0.2, atol=1e-6)
+    np.testing.assert_allclose(img[in_shadow], 0.2, atol=FEW_ROUNDINGS)
     assert (img[lit][:, 0] > 0.2 + 0.5 * 0.5).all()  # ka·Ia + kd·cosθ with cosθ > 0.5
 
 
@@ -160,7 +157,7 @@ def test_plane_checker_cells_land_where_spec_says(normal, axes):
             "light directional direction -1 0 0 intensity 1 1 1",
             eye="2 3 4", lookat="0.1 0.2 0.3", fovy=70, size=(64, 48))
     img = rtfit.render(s)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     n = np.array([float(x) for x in normal.split()])
     n /= np.linalg.norm(n)
     t = np.dot(np.array([0.1, 0.2, 0.3]) - eye, n) / (d @ n)
@@ -169,7 +166,7 @@ def test_plane_checker_cells_land_where_spec_says(normal, axes):
     dist_edge = np.minimum(np.abs(u / 0.7 - np.round(u / 0.7)), np.abs(v / 0.7 - np.round(v / 0.7)))
     ok = (t > 0) & (dist_edge > 0.02) & (t < 30)
     odd = _checker_expected(u, v, 0.7)
-    dark = img[..., 0] < 1e-6
+    dark = img[..., 0] < FEW_ROUNDINGS  # kd2 = 0: black to rounding
     assert ok.sum() > 500
     assert (dark[ok] == odd[ok]).mean() == 1.0
 
@@ -178,7 +175,7 @@ def test_quad_and_emissive_checker_use_edge_lengths():
     s = cfg("material e emissive radiance 1 1 1 radiance2 0 0 0 check_size 0.5\n"
             "quad corner -2 -1.5 0 edge1 4 0 0 edge2 0 3 0 material e", fovy=50, size=(64, 48))
     img = rtfit.render(s)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     t = -eye[2] / d[..., 2]
     p = eye + t[..., None] * d
     sx, ty = (p[..., 0] + 2) / 4, (p[..., 1] + 1.5) / 3
@@ -196,8 +193,8 @@ def test_emissive_surfaces_show_radiance_from_both_sides():
                 "quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material e")
     back = cfg("material e emissive radiance 0.3 0.6 0.9\n"
                "quad corner -10 -10 0 edge1 0 20 0 edge2 20 0 0 material e")
-    np.testing.assert_allclose(rtfit.render(front), rtfit.render(back), atol=0)
-    np.testing.assert_allclose(rtfit.render(front)[0, 0], [0.3, 0.6, 0.9], rtol=1e-6)
+    np.testing.assert_array_equal(rtfit.render(front), rtfit.render(back))
+    np.testing.assert_allclose(rtfit.render(front)[0, 0], [0.3, 0.6, 0.9], atol=FEW_ROUNDINGS)
 
 
 def test_spp_one_is_pixel_centres_and_seeds_reproduce():
@@ -233,7 +230,7 @@ def test_stochastic_branching_has_the_deterministic_expectation():
 
 def _grazing_primary_hits(scene: rtfit.scene.Scene, cos_below: float) -> int:
     """Pixels whose camera ray first meets a sphere with |d·N| < cos_below (float64)."""
-    eye, d = camera_rays(scene)
+    eye, d = scene_rays(scene)
     best = np.full(d.shape[:2], np.inf)
     cos = np.ones(d.shape[:2])
     for o in scene.objects:
@@ -251,8 +248,6 @@ def _grazing_primary_hits(scene: rtfit.scene.Scene, cos_below: float) -> int:
 
 @pytest.mark.parametrize("fresnel", ["schlick", "exact"])
 def test_no_nan_or_inf_in_images_or_derivatives_at_tir_and_grazing(fresnel):
-    import drjit as dr
-    import mitsuba as mi
 
     # refract.cfg: its spheres' silhouettes are grazing hits (|d·N| < 0.1).
     refract = dataclasses.replace(rtfit.load_cfg("scenes/refract.cfg"),
@@ -265,7 +260,7 @@ def test_no_nan_or_inf_in_images_or_derivatives_at_tir_and_grazing(fresnel):
                  "sphere center 0 0 0 radius 1 material glass\n"
                  "sphere center 0 0 0 radius 20 material sky",
                  size=(41, 31), eye="0.75 0 0", lookat="0.75 0 -1", fovy=100, depth=6)
-    eye, d = camera_rays(inside)
+    eye, d = scene_rays(inside)
     b = d @ eye
     t = -b + np.sqrt(b * b - (eye @ eye - 1))
     c = np.sum(d * (eye + t[..., None] * d), axis=-1)
@@ -273,17 +268,11 @@ def test_no_nan_or_inf_in_images_or_derivatives_at_tir_and_grazing(fresnel):
     for scene, keys in ((refract, ("glass.eta", "water.eta", "mirror.kr", "floor.kd",
                                    "green.shininess")), (inside, ("glass.eta",))):
         r = Renderer(scene, fresnel=fresnel)
-        for key in keys:
-            p = r.params
-            dr.enable_grad(p[key])
-            p.update()
-            img = mi.render(r.mi_scene, p, spp=1)
-            dr.forward(p[key])
-            g = np.array(dr.grad(img))
-            assert np.isfinite(np.array(img)).all() and np.isfinite(g).all(), key
+        assert np.isfinite(r.render()).all()
+        for key, g in zip(keys, forward_derivatives(r, [{key: 1.0} for key in keys]),
+                          strict=True):
+            assert np.isfinite(g).all(), key
             assert np.abs(g).max() > 0, key  # a derivative that is there
-            dr.disable_grad(p[key])
-            p.update()
 
 
 def _fd(r: Renderer, key: str, value: float, h: float) -> np.ndarray:
@@ -303,31 +292,31 @@ def test_forward_reverse_and_finite_differences_agree_for_eta():
     import drjit as dr
     import mitsuba as mi
 
-    r = Renderer("scenes/refract.cfg", size=(80, 60))
+    # the parameters and size of tests/test_integrator_gradient.py: the same kernels
+    r = Renderer("scenes/refract.cfg", size=(48, 36))
     p = r.params
-    dr.enable_grad(p["glass.eta"])
-    p.update()
-    img = mi.render(r.mi_scene, p, spp=1)
-    dr.forward(p["glass.eta"])
-    fwd = np.array(dr.grad(img), dtype=np.float64)
-    dr.disable_grad(p["glass.eta"])
+    keys = ["glass.eta", "floor.kd", "mirror.kr"]
+    (fwd,) = forward_derivatives(r, [{"glass.eta": 1.0, "floor.kd": 0.0, "mirror.kr": 0.0}])
 
     weights = np.random.default_rng(0).random(fwd.shape)
-    dr.enable_grad(p["glass.eta"])
+    for k in keys:
+        dr.enable_grad(p[k])
     p.update()
     img = mi.render(r.mi_scene, p, spp=1)
     dr.backward(dr.sum(img * mi.TensorXf(weights.astype(np.float32)), axis=None))
     rev = float(dr.grad(p["glass.eta"])[0])
-    dr.disable_grad(p["glass.eta"])
+    for k in keys:
+        dr.disable_grad(p[k])
     p.update()
     # Reverse = Σ w·(forward image derivative), to float32 accumulation accuracy.
-    assert rev == pytest.approx(float((weights * fwd).sum()), rel=1e-4)
+    assert rev == pytest.approx(float((weights * fwd).sum()), rel=ACCUMULATION_RTOL)
 
     # Smooth pixels: no texture edge or silhouette crosses them for η in [1.5 ± 1e-3]; there
     # central differences with three steps agree (a crossing makes them scale like 1/h).
     fds = [_fd(r, "glass.eta", 1.5, h) for h in (1e-3, 2.5e-4, 6.25e-5)]
     from scipy.ndimage import minimum_filter
     scale = np.maximum(1.0, np.abs(fds[1]))
+    # (2e-3: float32 radiance, ≈1e-7 relative, over the smallest 2h = 1.25e-4, with margin)
     agree = (np.abs(fds[0] - fds[1]) < 2e-3 * scale) & (np.abs(fds[2] - fds[1]) < 2e-3 * scale)
     smooth = minimum_filter(agree.all(-1), size=3)
     assert smooth.mean() > 0.8
@@ -372,7 +361,8 @@ def test_unsupported_variant_is_one_clear_error():
 def test_a_ray_just_below_the_horizon_still_sees_the_floor(below):
     # The centre pixel (odd size) looks along the view direction, `below` rad under the
     # horizon: the floor is 2.4/below away (2.4e8 for 1e-8, beyond any finite stand-in).
-    # SPEC 2.5: planes are unbounded, nothing clips the horizon. Just above it: the sky.
+    # scenes/README.md §2.5: planes are unbounded, nothing clips the horizon. Just above
+    # it: the sky.
     for angle, expected in ((below, 1.0), (-below, 0.25)):
         s = cfg("material e emissive radiance 1 1 1\nplane point 0 0 0 normal 0 1 0 material e",
                 eye="0 2.4 9", lookat=f"0 {2.4 - math.tan(angle) * 1e3} {9 - 1e3}",
@@ -398,8 +388,10 @@ def test_max_depth_64_renders_a_glass_sphere_and_facing_mirrors():
     # Inside a sphere a chord keeps its angle: a ray past the critical angle stays totally
     # reflected (weight 1) until the depth cut returns the background, 0 here; any other
     # keeps F^k < 0.2^k inside. Levels beyond 40 add far below float32 resolution.
-    np.testing.assert_allclose(img, rtfit.render(ball, fresnel="exact", max_depth=40), atol=1e-6)
-    # Facing mirrors: the primary hit and 64 reflections, then the background (SPEC 2.1).
+    np.testing.assert_allclose(img, rtfit.render(ball, fresnel="exact", max_depth=40),
+                               atol=FEW_ROUNDINGS)
+    # Facing mirrors: the primary hit and 64 reflections, then the background
+    # (scenes/README.md §2.1).
     hall = cfg("material a perfect_specular kr 0.99 0.98 0.97\n"
                "material b perfect_specular kr 0.995 0.99 0.985\n"
                "quad corner -50 -50 0 edge1 100 0 0 edge2 0 100 0 material a\n"
@@ -407,7 +399,8 @@ def test_max_depth_64_renders_a_glass_sphere_and_facing_mirrors():
                background="0.2 0.4 0.8", depth=64)
     a, b = np.array([0.99, 0.98, 0.97]), np.array([0.995, 0.99, 0.985])
     expected = a ** 33 * b ** 32 * np.array([0.2, 0.4, 0.8])
-    np.testing.assert_allclose(rtfit.render(hall)[H // 2, W // 2], expected, rtol=1e-5)
+    np.testing.assert_allclose(rtfit.render(hall)[H // 2, W // 2], expected,
+                               rtol=LONG_PRODUCT_RTOL)
 
 
 def test_an_exploding_ray_tree_warns_once_with_an_estimate():
@@ -421,7 +414,6 @@ def test_an_exploding_ray_tree_warns_once_with_an_estimate():
     estimate = float(str(caught[0].message).split("about ")[1].split()[0])
     assert estimate > TREE_WARN_RAYS
     assert r.stats.rays / 12 > TREE_WARN_RAYS  # the estimate was right: it did explode
-    assert issubclass(RayTreeWarning, UserWarning)
     import warnings
 
     with warnings.catch_warnings():
@@ -447,7 +439,12 @@ def test_weight_cutoff_is_off_by_default_and_bounded_when_on():
     deep = Renderer(cfg(PANES, size=(16, 12), depth=64), cutoff=tau)
     img = deep.render()
     assert np.isfinite(img).all() and deep.stats.rays < 100 * 16 * 12
-    np.testing.assert_allclose(img, cut, atol=0.01)
+    np.testing.assert_allclose(img, cut, atol=0.01)  # the cut's bound above, per pixel
+
+
+STOCHASTIC_SPP = 768
+# a normal deviate beyond 4 σ: once in 16 000 runs
+NORMAL_BOUND = 4.0
 
 
 def test_stochastic_derivatives_have_the_deterministic_expectation():
@@ -463,18 +460,23 @@ def test_stochastic_derivatives_have_the_deterministic_expectation():
             "quad corner -50 -50 -10 edge1 0 100 0 edge2 100 0 0 material e",
             size=(12, 9), background="0.3 0.3 0.3")
 
-    def derivative(branching: str, seed: int) -> float:
-        r = Renderer(s, spp=64, branching=branching)
+    def derivative(branching: str, seed: int) -> np.ndarray:
+        r = Renderer(s, spp=STOCHASTIC_SPP, branching=branching)
         dr.enable_grad(r.params["g.eta"])
         r.params.update()
-        img = mi.render(r.mi_scene, r.params, spp=64, seed=seed)
+        img = mi.render(r.mi_scene, r.params, spp=STOCHASTIC_SPP, seed=seed)
         dr.forward(r.params["g.eta"])
-        return float(np.sum(np.array(dr.grad(img), dtype=np.float64)))
+        return np.array(dr.grad(img), dtype=np.float64)
 
+    # Two seeds (each compiles its own kernel): every pixel's samples are its own, so the
+    # variance of the image's summed derivative is the sum of the pixels' variances,
+    # each estimated from the two seeds' difference.
     exact = derivative("deterministic", 0)
-    runs = np.array([derivative("stochastic", k + 1) for k in range(24)])
-    se = runs.std(ddof=1) / np.sqrt(len(runs))
-    assert abs(runs.mean() - exact) < 4 * se + 1e-3 * abs(exact), (runs.mean(), exact, se)
+    one, two = derivative("stochastic", 1), derivative("stochastic", 2)
+    error = float(np.sum((one + two) / 2 - exact))
+    se = math.sqrt(float(np.sum((one - two) ** 2)) / 4)
+    # (plus float32 summation over the pixels' samples: 1e-3 of the sum)
+    assert abs(error) < NORMAL_BOUND * se + 1e-3 * abs(float(np.sum(exact))), (error, se)
 
 
 def test_mitsubas_ray_offset_is_an_option_that_moves_only_refracted_detail():

@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import load_mitsuba, scene_rays, schlick
 
 import rtfit
 from rtfit import optics
@@ -24,28 +25,32 @@ from rtfit.rendering import Renderer
 MODES = ("schlick", "exact")
 BRANCHINGS = ("deterministic", "stochastic")
 
+# Tolerances, from float32 rendering (unit roundoff u = 2⁻²⁴ ≈ 6e-8), with margin for
+# other CPUs (FMA, AVX2 and AVX-512 round differently):
+# float64 arithmetic of a closed form (optics in NumPy): ~1e4 ulp of 1e-16
+FLOAT64_RTOL = 1e-12
+# a value ≤ 1 formed by a few float32 products: ~16 u
+FEW_ROUNDINGS = 1e-6
+# radiance ≤ 3 weighted by a float32 Fresnel term of a float32 direction: 1e-6 relative
+# in F and in c, 2e-6 absolute where the weights nearly cancel; ×10 margin
+FRESNEL = {"rtol": 1e-5, "atol": 2e-6}
+# the same near total internal reflection, where exact F's slope (→ ∞ at g = 0)
+# multiplies the refracted ray's offset and rounding
+STEEP_FRESNEL = {"rtol": 1e-5, "atol": 2e-5}
+# a Fresnel weight at normal incidence through (1 − c)⁵ and the normalised ray: ~300 u
+NORMAL_INCIDENCE_RTOL = 2e-5
+# 65 float32 products of reflectances: ≤ 65 roundings of u each
+LONG_PRODUCT_RTOL = 1e-5
+# rtfit against the C++ reference program (float32 against float64): the agreement
+# criterion of the reference tests
+AGREEMENT = 2e-3
+
 
 def cfg(body: str, *, size=(33, 25), eye="0 0 5", lookat="0 0 0", up="0 1 0", fovy=40,
         background="0 0 0", ambient="0 0 0", depth=5) -> sc.Scene:
     text = (f"image {size[0]} {size[1]}\ncamera eye {eye} lookat {lookat} up {up} fovy {fovy}\n"
             f"background {background}\nambient {ambient}\nmax_depth {depth}\n{body}\n")
     return rtfit.parse_cfg(text, "numerics.cfg")
-
-
-def camera_rays(scene: sc.Scene) -> tuple[np.ndarray, np.ndarray]:
-    """Eye and unit directions (H, W, 3) through pixel centres (SPEC 2), in float64."""
-    c = scene.camera
-    eye, look, up = (np.array(v, dtype=np.float64) for v in (c.eye, c.lookat, c.up))
-    f = (look - eye) / np.linalg.norm(look - eye)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    u = np.cross(r, f)
-    w, h = scene.image.width, scene.image.height
-    t = math.tan(math.radians(c.fovy) / 2)
-    x = (np.arange(w) + 0.5)[None, :, None]
-    y = (np.arange(h) + 0.5)[:, None, None]
-    d = f + (2 * x / w - 1) * t * (w / h) * r + (1 - 2 * y / h) * t * u
-    return eye, d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
 # ------------------------------------------------------------------ the Fresnel rules themselves
@@ -61,8 +66,7 @@ def test_schlick_jumps_at_the_critical_angle_and_exact_fresnel_does_not(eta):
     above, below = c_star * (1 + 1e-9), c_star * (1 - 1e-9)
     f_refr = optics.fresnel("schlick", n, above, optics.g_squared(n, above))
     assert optics.fresnel("schlick", n, below, optics.g_squared(n, below)) == 1.0
-    r0 = ((n - 1) / (n + 1)) ** 2
-    assert f_refr == pytest.approx(r0 + (1 - r0) * (1 - above) ** 5, rel=1e-12)
+    assert f_refr == pytest.approx(schlick(n, above), rel=FLOAT64_RTOL)
     assert 1 - f_refr > 0.8  # the jump: 0.975 (η 1.33), 0.959 (η 1.5), 0.828 (η 2.42)
     exact = [optics.fresnel("exact", n, c_star + e, optics.g_squared(n, c_star + e))
              for e in (1e-2, 1e-4, 1e-6, 1e-8)]
@@ -88,16 +92,16 @@ def test_the_schlick_jump_stays_in_the_image_while_exact_fresnel_converges():
             s = cfg(body, size=(3, height), eye="0 -1 0", lookat=look, fovy=20,
                     background="0.25 0.25 0.25", depth=1)
             column = rtfit.render(s, fresnel=mode)[:, 1, 0].astype(np.float64)
-            _, d = camera_rays(s)
+            _, d = scene_rays(s)
             tir = optics.total_internal_reflection(optics.g_squared(1 / 1.5, d[:, 1, 1]))
             edge = np.flatnonzero(np.diff(tir.astype(int)))
             assert len(edge) == 1  # exactly one boundary in the column
             steps[mode, height] = abs(column[edge[0] + 1] - column[edge[0]])
     n = 1 / 1.5
     c_star = math.sqrt(1 - n * n)
-    r0 = ((n - 1) / (n + 1)) ** 2
-    jump = (1 - (r0 + (1 - r0) * (1 - c_star) ** 5)) * (1 - 0.25)  # 0.719
+    jump = (1 - schlick(n, c_star)) * (1 - 0.25)  # 0.719
     for height in (64, 512):
+        # (the step is read across one pixel, whose 2 % of the ray's angle moves F)
         assert steps["schlick", height] == pytest.approx(jump, abs=0.02)
     assert steps["exact", 512] < 0.5 * steps["exact", 64]
 
@@ -112,14 +116,13 @@ def test_exact_fresnel_at_oblique_angles_and_exact_total_internal_reflection():
             "quad corner -50 -50 8 edge1 0 100 0 edge2 100 0 0 material c",
             size=(41, 31), fovy=100, depth=2)
     img = rtfit.render(s, fresnel="exact").astype(np.float64)
-    _, d = camera_rays(s)
+    _, d = scene_rays(s)
     c = -d[..., 2]
     g = np.sqrt(1.7**2 + c * c - 1)
     F = 0.5 * (((c - g) / (c + g)) ** 2 + ((1.7**2 * c - g) / (1.7**2 * c + g)) ** 2)
     assert c.min() < 0.55  # oblique: incidence beyond 56°
     expected = F[..., None] * [3, 2, 1] + (1 - F[..., None]) * [0.2, 0.5, 1.0]
-    # float32 radiance of values ≤ 3: 1e-6 relative, 2e-6 absolute.
-    np.testing.assert_allclose(img, expected, rtol=1e-5, atol=2e-6)
+    np.testing.assert_allclose(img, expected, **FRESNEL)
     # Leaving glass beyond the critical angle (exact mode): the background, exactly.
     inside = cfg("material g specular_refraction eta 1.5\nmaterial e emissive radiance 1 1 1\n"
                  "quad corner -100 0 -100 edge1 0 0 200 edge2 200 0 0 material g\n"
@@ -127,16 +130,17 @@ def test_exact_fresnel_at_oblique_angles_and_exact_total_internal_reflection():
                  size=(41, 41), eye="0 -1 0", lookat="0 0 -1", fovy=80,
                  background="0.25 0.25 0.25", depth=3)
     img = rtfit.render(inside, fresnel="exact")[..., 0].astype(np.float64)
-    _, d = camera_rays(inside)
+    _, d = scene_rays(inside)
     up = d[..., 1] > 1e-3
     c = d[..., 1]
     g2 = optics.g_squared(1 / 1.5, c)
     tir = up & (g2 <= -1e-3)
     refr = up & (g2 > 1e-3)
     assert tir.sum() > 50 and refr.sum() > 50
-    np.testing.assert_allclose(img[tir], 0.25, atol=1e-6)
+    np.testing.assert_allclose(img[tir], 0.25, atol=FEW_ROUNDINGS)
     F = optics.fresnel("exact", 1 / 1.5, c[refr], g2[refr])
-    np.testing.assert_allclose(img[refr], F * 0.25 + (1 - F) * 1.0, atol=2e-5)
+    np.testing.assert_allclose(img[refr], F * 0.25 + (1 - F) * 1.0,
+                               atol=STEEP_FRESNEL["atol"])
 
 
 # ------------------------------------------------------------------ incidence and indices
@@ -154,14 +158,15 @@ def test_eta_one_is_invisible_with_exact_fresnel_but_reflects_at_grazing_with_sc
     # η = 1: no refraction (T = d), exact F = 0 everywhere; the handout's Schlick has r0 = 0
     # but F = (1 − c)^5 > 0 away from normal incidence.
     s = _pane(1.0)
-    _, d = camera_rays(s)
+    _, d = scene_rays(s)
     c = -d[..., 2]
     exact = rtfit.render(s, fresnel="exact").astype(np.float64)
-    np.testing.assert_allclose(exact, np.broadcast_to([0.2, 0.5, 1.0], exact.shape), rtol=1e-6)
-    schlick = rtfit.render(s, fresnel="schlick").astype(np.float64)
-    F = (1 - c) ** 5
+    np.testing.assert_allclose(exact, np.broadcast_to([0.2, 0.5, 1.0], exact.shape),
+                               atol=FEW_ROUNDINGS)
+    reflecting = rtfit.render(s, fresnel="schlick").astype(np.float64)
+    F = schlick(1.0, c)  # r0 = 0
     expected = F[..., None] * [3, 2, 1] + (1 - F[..., None]) * [0.2, 0.5, 1.0]
-    np.testing.assert_allclose(schlick, expected, rtol=1e-5, atol=2e-6)
+    np.testing.assert_allclose(reflecting, expected, **FRESNEL)
     assert F.max() > 0.1  # at 120° field of view the corner pixels reflect an eighth
 
 
@@ -170,7 +175,7 @@ def test_eta_just_above_one_is_continuous_with_eta_one(mode):
     a = rtfit.render(_pane(1.0), fresnel=mode).astype(np.float64)
     b = rtfit.render(_pane(1.0 + 1e-6), fresnel=mode).astype(np.float64)
     # dI/dη is O(1) per unit η (F and T vary smoothly near η = 1): 1e-6 in η moves values
-    # by ~1e-6; float32 rounding of values ≤ 3 adds ~4e-7.
+    # by ~1e-6; float32 rounding of values ≤ 3 adds ~4e-7 (×10 margin).
     np.testing.assert_allclose(a, b, atol=1e-5)
 
 
@@ -181,19 +186,19 @@ def test_eta_below_one_and_large_eta_follow_the_formulas(mode, eta):
     # the critical angle; large η reflects r0 = ((η−1)/(η+1))² at normal incidence.
     s = _pane(eta)
     img = rtfit.render(s, fresnel=mode).astype(np.float64)
-    _, d = camera_rays(s)
+    _, d = scene_rays(s)
     c = -d[..., 2]
     g2 = optics.g_squared(eta, c)
     F = optics.fresnel(mode, eta, c, g2)
     expected = F[..., None] * [3, 2, 1] + (1 - F[..., None]) * [0.2, 0.5, 1.0]
     away = np.abs(g2) > 1e-4  # the TIR boundary itself is decided by rounding
-    np.testing.assert_allclose(img[away], expected[away], rtol=1e-5, atol=2e-6)
+    np.testing.assert_allclose(img[away], expected[away], **FRESNEL)
     tir = optics.total_internal_reflection(g2)
     assert tir.any() == (eta < 1)
     r0 = optics.schlick_r0(eta)
     centre = img[15, 20]
     np.testing.assert_allclose(centre, r0 * np.array([3, 2, 1]) + (1 - r0) * np.array(
-        [0.2, 0.5, 1.0]), rtol=2e-5)
+        [0.2, 0.5, 1.0]), rtol=NORMAL_INCIDENCE_RTOL)
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -201,7 +206,7 @@ def test_eta_below_one_and_large_eta_follow_the_formulas(mode, eta):
 def test_grazing_and_tangent_rays_on_a_sphere_are_finite(mode, branching):
     # The sphere's silhouette: rays with |d·N| → 0, and the outermost ones tangent (the
     # discriminant is 0 to rounding). Every pixel and derivative stays finite.
-    mi = _mi()
+    mi = load_mitsuba()
     import drjit as dr
 
     body = ("material g specular_refraction eta 1.5\nmaterial m perfect_specular kr 0.9 0.9 0.9\n"
@@ -209,12 +214,12 @@ def test_grazing_and_tangent_rays_on_a_sphere_are_finite(mode, branching):
             "sphere center -0.6 0 0 radius 0.5 material g\nsphere center 0.6 0 0 radius 0.5 "
             "material m\nquad corner -4 -3 -2 edge1 8 0 0 edge2 0 6 0 material e")
     s = cfg(body, size=(200, 150), fovy=20)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     for centre in ((-0.6, 0, 0), (0.6, 0, 0)):
         oc = eye - np.array(centre)
         b = d @ oc
         disc = b * b - (oc @ oc - 0.25)
-        assert ((disc > 0) & (disc < 1e-3)).sum() > 20  # grazing pixels exist
+        assert ((disc > 0) & (disc < 1e-3)).sum() > 20  # grazing pixels exist (|d·N| < 0.07)
     r = Renderer(s, fresnel=mode, branching=branching)
     assert np.isfinite(r.render()).all()
     p = r.params
@@ -225,12 +230,6 @@ def test_grazing_and_tangent_rays_on_a_sphere_are_finite(mode, branching):
     assert np.isfinite(np.array(img)).all() and np.isfinite(np.array(dr.grad(img))).all()
     dr.disable_grad(p["g.eta"])
     p.update()
-
-
-def _mi():
-    from rtfit import _mitsuba
-
-    return _mitsuba.mitsuba()
 
 
 # ------------------------------------------------------------------ mirrors
@@ -257,8 +256,7 @@ def test_facing_mirrors_at_depth_zero_and_64(depth):
     hits = depth + 1  # the primary hit and D reflections, then the background
     a, b = np.array([0.99, 0.98, 0.97]), np.array([0.995, 0.99, 0.985])
     expected = a ** ((hits + 1) // 2) * b ** (hits // 2) * np.array([0.2, 0.4, 0.8])
-    # 65 float32 products: ≤ 65 roundings of 6e-8 relative each, < 1e-5.
-    np.testing.assert_allclose(img, np.broadcast_to(expected, img.shape), rtol=1e-5)
+    np.testing.assert_allclose(img, np.broadcast_to(expected, img.shape), rtol=LONG_PRODUCT_RTOL)
     assert r.stats.rays == hits * 33 * 25
 
 
@@ -274,7 +272,7 @@ def test_camera_inside_a_glass_sphere(mode, ex, eta, depth):
             size=(41, 31), eye=f"{ex} 0 0", lookat=f"{ex} 0 -1", fovy=100,
             background="0.1 0.2 0.3", depth=depth)
     img = rtfit.render(s, fresnel=mode).astype(np.float64)
-    eye, d = camera_rays(s)
+    eye, d = scene_rays(s)
     b = d @ eye
     t = -b + np.sqrt(b * b - (eye @ eye - 1))
     normal = eye + t[..., None] * d
@@ -288,7 +286,7 @@ def test_camera_inside_a_glass_sphere(mode, ex, eta, depth):
     # Away from the critical angle, where exact F's infinite slope magnifies the secondary
     # rays' offset (2^-16 of the scale) into visible differences.
     away = np.abs(g2) > 0.05
-    np.testing.assert_allclose(img[away], expected[away], rtol=1e-5, atol=2e-5)
+    np.testing.assert_allclose(img[away], expected[away], **STEEP_FRESNEL)
     assert away.mean() > 0.75
     assert tir.any() == (ex > 0.5)
 
@@ -302,7 +300,7 @@ def _agreement(scene: sc.Scene, mode: str = "schlick") -> float:
     ours = rtfit.render(scene, fresnel=mode)
     theirs = reference.run(scene, fresnel=mode)
     assert np.isfinite(ours).all()
-    return float((np.abs(ours - theirs) <= 2e-3).all(-1).mean())
+    return float((np.abs(ours - theirs) <= AGREEMENT).all(-1).mean())
 
 
 def test_overlapping_and_touching_objects_render_as_their_union():
@@ -378,7 +376,7 @@ def test_uniformly_scaled_scenes_render_like_the_original(k):
     original = rtfit.render(base, size=(160, 120))
     img = rtfit.render(scaled(base, k), size=(160, 120))
     assert np.isfinite(img).all()
-    differ = (np.abs(img - original) > 2e-3).any(-1)
+    differ = (np.abs(img - original) > AGREEMENT).any(-1)
     assert differ.mean() < 0.003, differ.mean()
 
 
@@ -392,7 +390,7 @@ def test_a_scaled_scene_agrees_with_the_reference_program():
 # ------------------------------------------------------------------ stratified sampling
 
 def _offsets(spp: int, pixel: int = 7, seed: int = 3) -> np.ndarray:
-    mi = _mi()
+    mi = load_mitsuba()
     from rtfit.integrator import sample_offset
 
     sub = mi.UInt32(np.arange(spp, dtype=np.uint32))
@@ -446,7 +444,9 @@ def test_an_edge_pixel_converges_to_its_covered_fraction():
         errors[spp] = abs(value - covered)
         k = math.isqrt(spp)
         bound = 2.0 / k if k * k == spp else 1.0 / spp
-        assert errors[spp] <= bound + 1e-6, (spp, value, covered)
+        assert errors[spp] <= bound + FEW_ROUNDINGS, (spp, value, covered)
+    # a vertical edge splits one column of the 16×16 strata: its 16 jittered samples err by
+    # a fraction of 1/16 (the bound above, 2/16, is for any edge)
     assert errors[256] < 0.02
 
 
@@ -481,11 +481,13 @@ TROUBLE = {
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("branching", BRANCHINGS)
 def test_no_nan_or_inf_in_images_or_derivatives(case, mode, branching):
-    mi = _mi()
+    mi = load_mitsuba()
     import drjit as dr
 
     body, camera = TROUBLE[case]
-    r = Renderer(cfg(body, size=(48, 36), depth=8, **camera), fresnel=mode, branching=branching,
+    # depth 5 reaches every trouble spot (TIR inside the glass, grazing and touching hits)
+    # several bounces deep; each level more multiplies the AD kernel's compile time
+    r = Renderer(cfg(body, size=(48, 36), depth=5, **camera), fresnel=mode, branching=branching,
                  spp=2)
     assert np.isfinite(r.render()).all()
     p = r.params

@@ -4,10 +4,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import exact_fresnel, r0, schlick_by_side
 
 from rtfit import _mitsuba, schlick_bsdf
 
 ETAS = (1.33, 1.5, 2.42)
+# Tolerances of float32 BSDF evaluation (u = 6e-8), with margin for other CPUs:
+# a Fresnel weight or a pdf: (1 − c)⁵ and a square root of float32 inputs, ~30 u
+FLOAT32_FRESNEL = 2e-6
+# a float32 value or direction formed in a few operations: ~16 u
+FEW_ROUNDINGS = 1e-6
+# the length of a refracted float32 direction (a square root of 1 − sin²/n²)
+UNIT_LENGTH = 1e-5
+# a float32 property read back (η = 1.33 stored as float32: one rounding)
+STORED = 1e-7
 
 
 @pytest.fixture(scope="module")
@@ -15,15 +25,6 @@ def mi():
     mi = _mitsuba.mitsuba()
     schlick_bsdf.register()
     return mi
-
-
-def handout_schlick(cos_i: np.ndarray, eta: float) -> np.ndarray:
-    """Equations 12-13 of the handout with n by side and TIR (SPEC 2.4), in float64."""
-    n = np.where(cos_i >= 0, eta, 1.0 / eta)
-    c = np.abs(cos_i)
-    g2 = n * n + c * c - 1
-    r0 = ((n - 1) / (n + 1)) ** 2
-    return np.where(g2 <= 0, 1.0, r0 + (1 - r0) * (1 - c) ** 5)
 
 
 def _interactions(mi, wi: np.ndarray):
@@ -45,14 +46,15 @@ def _directions(n: int = 257) -> np.ndarray:
 def test_fresnel_term_is_the_handout_schlick(mi, eta):
     wi = _directions()
     f, cos_t, eta_it, eta_ti = schlick_bsdf.schlick_fresnel(mi.Float(wi[:, 2]), mi.Float(eta))
-    np.testing.assert_allclose(np.array(f), handout_schlick(wi[:, 2], eta), atol=2e-6)
+    np.testing.assert_allclose(np.array(f), schlick_by_side(wi[:, 2], eta), atol=FLOAT32_FRESNEL)
     n = np.where(wi[:, 2] >= 0, eta, 1 / eta)
-    np.testing.assert_allclose(np.array(eta_it), n, rtol=1e-6)
-    np.testing.assert_allclose(np.array(eta_ti) * n, 1.0, rtol=1e-6)
+    np.testing.assert_allclose(np.array(eta_it), n, rtol=FEW_ROUNDINGS)
+    np.testing.assert_allclose(np.array(eta_ti) * n, 1.0, rtol=FEW_ROUNDINGS)
     # Snell: sin θt = sin θi / n, and the refracted cosine has the opposite sign.
     refr = np.array(f) < 1
     cos_t_snell = np.sqrt(np.maximum(0, 1 - (wi[:, 0] / n) ** 2))
-    np.testing.assert_allclose(np.abs(np.array(cos_t))[refr], cos_t_snell[refr], atol=2e-6)
+    np.testing.assert_allclose(np.abs(np.array(cos_t))[refr], cos_t_snell[refr],
+                               atol=FLOAT32_FRESNEL)
     assert np.all(np.sign(np.array(cos_t)[refr]) == -np.sign(wi[refr, 2]))
 
 
@@ -62,14 +64,14 @@ def test_sample_picks_reflection_below_F_and_transmission_above(mi, eta):
     bsdf = mi.load_dict({"type": schlick_bsdf.PLUGIN_NAME, "eta": eta})
     ctx = mi.BSDFContext()
     si = _interactions(mi, wi)
-    f = handout_schlick(wi[:, 2], eta)
+    f = schlick_by_side(wi[:, 2], eta)
     n = np.where(wi[:, 2] >= 0, eta, 1 / eta)
 
     below = mi.Float((f * (1 - 1e-4)).astype(np.float32))
     bs, w = bsdf.sample(ctx, si, below, mi.Point2f(0.5, 0.5), True)
     wo = np.array(bs.wo).T
-    np.testing.assert_allclose(wo, wi * [-1, -1, 1], atol=1e-6)  # mirror direction
-    np.testing.assert_allclose(np.array(bs.pdf), f, atol=2e-6)
+    np.testing.assert_allclose(wo, wi * [-1, -1, 1], atol=FEW_ROUNDINGS)  # mirror direction
+    np.testing.assert_allclose(np.array(bs.pdf), f, atol=FLOAT32_FRESNEL)
     np.testing.assert_allclose(np.array(bs.eta), 1.0)
     assert np.all(np.array(bs.sampled_type) == int(mi.BSDFFlags.DeltaReflection))
     np.testing.assert_allclose(np.broadcast_to(np.array(w), (3, len(wi))), 1.0)
@@ -79,11 +81,12 @@ def test_sample_picks_reflection_below_F_and_transmission_above(mi, eta):
     bs, w = bsdf.sample(ctx, si, above, mi.Point2f(0.5, 0.5), True)
     wo = np.array(bs.wo).T[refr]
     assert np.all(np.array(bs.sampled_type)[refr] == int(mi.BSDFFlags.DeltaTransmission))
-    np.testing.assert_allclose(np.array(bs.pdf)[refr], 1 - f[refr], atol=2e-6)
-    np.testing.assert_allclose(np.array(bs.eta)[refr], n[refr], rtol=1e-6)
-    np.testing.assert_allclose(np.linalg.norm(wo, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.array(bs.pdf)[refr], 1 - f[refr], atol=FLOAT32_FRESNEL)
+    np.testing.assert_allclose(np.array(bs.eta)[refr], n[refr], rtol=FEW_ROUNDINGS)
+    np.testing.assert_allclose(np.linalg.norm(wo, axis=1), 1.0, atol=UNIT_LENGTH)
     assert np.all(np.sign(wo[:, 2]) == -np.sign(wi[refr, 2]))  # crosses the surface
-    np.testing.assert_allclose(wo[:, 0] * -n[refr], wi[refr, 0], atol=2e-6)  # Snell, in plane
+    np.testing.assert_allclose(wo[:, 0] * -n[refr], wi[refr, 0],
+                               atol=FLOAT32_FRESNEL)  # Snell, in plane
     # The course rule: no η² factor on transmitted radiance.
     np.testing.assert_allclose(np.broadcast_to(np.array(w), (3, len(wi)))[:, refr], 1.0)
     # Beyond the critical angle (leaving a dense medium) every sample reflects.
@@ -108,12 +111,12 @@ def test_ior_interface_matches_stock_dielectric(mi):
         return float(mi.traverse(mi.load_dict(d))["eta"][0])
 
     name = schlick_bsdf.PLUGIN_NAME
-    assert eta_of({"type": name, "eta": 1.33}) == pytest.approx(1.33, rel=1e-7)
+    assert eta_of({"type": name, "eta": 1.33}) == pytest.approx(1.33, rel=STORED)
     assert eta_of({"type": name, "eta": 2}) == 2.0
     for d in ({"int_ior": 1.7, "ext_ior": 1.2}, {"int_ior": "diamond", "ext_ior": "water"},
               {"int_ior": "BK7"}, {}):
         stock = mi.traverse(mi.load_dict({"type": "dielectric", **d}))["eta"]
-        assert eta_of({"type": name, **d}) == pytest.approx(float(stock), rel=1e-6), d
+        assert eta_of({"type": name, **d}) == pytest.approx(float(stock), rel=FEW_ROUNDINGS), d
 
 
 @pytest.mark.parametrize("props, message", [
@@ -163,18 +166,14 @@ def test_path_tracer_sees_schlick_reflectance_of_a_ball(mi):
         v = np.where(r2 < 1, fresnel(c), 1.0)
         return v.reshape(w, sub, w, sub).mean(axis=(1, 3))
 
-    def exact(c, n=1.5):
-        g = np.sqrt(n * n + c * c - 1)
-        return 0.5 * (((c - g) / (c + g)) ** 2 + ((n * n * c - g) / (n * n * c + g)) ** 2)
-
-    m = expected(lambda c: handout_schlick(c, 1.5))
+    m = expected(lambda c: schlick_by_side(c, 1.5))
     se = np.sqrt(np.maximum(m * (1 - m), 1e-12) / spp)
     z = (img - m) / se
     ball = m < 0.999
     assert np.mean(np.abs(z[ball]) > 4) < 0.002
     assert abs(np.mean(img[ball] - m[ball])) < 4 * np.sqrt(np.sum(se[ball] ** 2)) / ball.sum()
     # The exact Fresnel term predicts a measurably different ball.
-    m_exact = expected(exact)
+    m_exact = expected(lambda c: exact_fresnel(1.5, c))
     bias = np.mean(img[ball] - m_exact[ball]) / (np.sqrt(np.sum(se[ball] ** 2)) / ball.sum())
     assert abs(bias) > 8
 
@@ -197,9 +196,8 @@ def test_no_eta_squared_scaling_unlike_stock_dielectric(mi, eta):
                                      max_depth=3, sensor=sensor), seed=1), dtype=np.float64)
     stock = np.array(mi.render(_scene(mi, {"type": "dielectric", "int_ior": eta, "ext_ior": 1.0},
                                       max_depth=3, sensor=sensor), seed=2), dtype=np.float64)
-    r0 = ((eta - 1) / (eta + 1)) ** 2
-    p = 1 - r0 * r0
+    p = 1 - r0(eta) ** 2
     se = np.sqrt(p * (1 - p) / ours[..., 0].size / 256)
     assert abs(ours.mean() - p) < 4 * se
     assert abs(stock.mean() - eta**2 * p) < 4 * eta**2 * se
-    assert stock.mean() / ours.mean() == pytest.approx(eta**2, rel=8 * se / p)
+    assert stock.mean() / ours.mean() == pytest.approx(eta**2, rel=8 * se / p)  # 4 SE of each

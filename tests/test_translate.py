@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import load_mitsuba
 
 import rtfit
 from rtfit import scene as sc
@@ -15,12 +16,6 @@ from rtfit.cli import main
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCENES = sorted((ROOT / "scenes").glob("*.cfg"))
-
-
-def _mi():
-    from rtfit import _mitsuba
-
-    return _mitsuba.mitsuba()
 
 
 def analytic_hit(scene: sc.Scene, o: np.ndarray, d: np.ndarray) -> tuple[float, int]:
@@ -63,7 +58,7 @@ def analytic_hit(scene: sc.Scene, o: np.ndarray, d: np.ndarray) -> tuple[float, 
 
 @pytest.mark.parametrize("path", SCENES, ids=[p.name for p in SCENES])
 def test_every_scene_translates_loads_and_hits_where_the_cfg_says(path):
-    mi = _mi()
+    mi = load_mitsuba()
     import drjit as dr
 
     scene = rtfit.load_cfg(path)
@@ -91,6 +86,7 @@ def test_every_scene_translates_loads_and_hits_where_the_cfg_says(path):
     for k in range(len(xs)):
         t, _ = analytic_hit(scene, eye, dirs[k] / np.linalg.norm(dirs[k]))
         if np.isfinite(t) and t < 1e4:
+            # float32 ray-shape intersection (Mitsuba refines t to ~1e-6 of |o|; ×100)
             assert t_mi[k] == pytest.approx(t, rel=1e-4, abs=1e-4)
             checked += 1
         else:
@@ -103,7 +99,7 @@ def test_every_scene_translates_loads_and_hits_where_the_cfg_says(path):
 
 
 def test_camera_rays_follow_the_spec_formula():
-    mi = _mi()
+    mi = load_mitsuba()
     from rtfit.integrator import Camera
 
     scene = rtfit.load_cfg(ROOT / "scenes" / "refract.cfg")
@@ -122,11 +118,11 @@ def test_camera_rays_follow_the_spec_formula():
     t = np.tan(np.radians(c.fovy) / 2)
     want = f + (2 * x / w - 1)[:, None] * t * (w / h) * r + (1 - 2 * y / h)[:, None] * t * u
     want /= np.linalg.norm(want, axis=1, keepdims=True)
-    np.testing.assert_allclose(got.T, want, atol=2e-7)
+    np.testing.assert_allclose(got.T, want, atol=2e-7)  # unit vectors in float32: ~3 u
 
 
 def test_stock_plane_reaches_the_horizon_and_keeps_checker_coordinates():
-    mi = _mi()
+    mi = load_mitsuba()
     scene = rtfit.load_cfg(ROOT / "scenes" / "refract.cfg")
     loaded = rtfit.translate.load(rtfit.to_mitsuba_stock(scene))
     eye = np.array(scene.camera.eye)
@@ -135,17 +131,19 @@ def test_stock_plane_reaches_the_horizon_and_keeps_checker_coordinates():
     d /= np.linalg.norm(d)
     si = loaded.ray_intersect(mi.Ray3f(mi.Point3f(*map(float, eye)), mi.Vector3f(*map(float, d))))
     assert bool(si.is_valid()[0])
+    # t = eye_y / |d_y|: float32 roundings of d_y and of the division, a few u; 1e-3 asks
+    # only that the far hit is found where the plane is
     assert float(si.t[0]) == pytest.approx(eye[1] / 1e-5, rel=1e-3)
     # Near the camera, the uv of a plane hit are its world x, z.
     d = np.array([0.3, -1.0, -0.4])
     d /= np.linalg.norm(d)
     si = loaded.ray_intersect(mi.Ray3f(mi.Point3f(*map(float, eye)), mi.Vector3f(*map(float, d))))
     p = eye + d * eye[1] / -d[1]
-    np.testing.assert_allclose(np.array(si.uv).ravel(), p[[0, 2]], atol=1e-5)
+    np.testing.assert_allclose(np.array(si.uv).ravel(), p[[0, 2]], atol=1e-5)  # float32, |p| ≈ 3
 
 
 def test_convert_writes_xml_that_mitsuba_loads_and_renders_identically(tmp_path):
-    mi = _mi()
+    mi = load_mitsuba()
     out = tmp_path / "refract.xml"
     assert main(["convert", str(ROOT / "scenes" / "refract.cfg"), "-o", str(out)]) == 0
     loaded = mi.load_file(str(out))
@@ -174,7 +172,7 @@ def test_convert_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys):
 
 
 def test_mitsuba_native_dict_with_course_integrator_and_bad_properties():
-    mi = _mi()
+    mi = load_mitsuba()
     scene = rtfit.load_cfg(ROOT / "scenes" / "reflect.cfg")
     d = rtfit.to_mitsuba(scene, size=(40, 30))
     d["integrator"] = {"type": "course", "max_depth": 2, "fresnel": "exact"}
@@ -189,7 +187,7 @@ def test_mitsuba_native_dict_with_course_integrator_and_bad_properties():
 
 
 def test_ids_are_the_scene_names_and_traverse_keys_follow_them():
-    mi = _mi()
+    mi = load_mitsuba()
     text = ("image 8 8\ncamera eye 0 0 5 lookat 0 0 0 up 0 1 0 fovy 40\n"
             "light point position 0 1 0 intensity 1 1 1 name sun\n"
             "material m diffuse kd 1 1 1\nmaterial g specular_refraction eta 1.4\n"
@@ -227,7 +225,7 @@ def test_import_rtfit_after_mitsuba_or_rtfit_register_registers_course():
 
 
 def test_mitsuba_values_put_a_changed_scene_into_a_loaded_one():
-    mi = _mi()
+    mi = load_mitsuba()
     scene = rtfit.load_cfg(ROOT / "scenes" / "reflect.cfg")
     changes = {"sphere0.center": (-2.0, 1.1, 0.4), "sphere0.radius": 0.9,
                "plane0.normal": (0.0, 1.0, 0.1), "quad0.edge1": (7.0, 0.0, 0.5),
