@@ -203,22 +203,22 @@ def test_an_exactly_fitted_value_is_constrained_whatever_steps_refined_it():
     render does not change at all. The value moves the render far above its rounding, so
     it is constrained and its error bar is finite (before, its zero column read as
     "not constrained by the image")."""
-    from rtfit.fitting import FitProblem, _run, _solve
+    from rtfit.fitting import FitProblem, _levels, _run, _solve, _verdict
 
     scene = rtfit.parse_cfg(FLOOR)
     target = rtfit.render(scene)  # kd 0.5: the exact answer
     problem = FitProblem.build(scene, target, ["floor.kd:grey"], init={"floor.kd:grey": 0.5})
-    clock = _run._Clock()
+    clock = _levels.Clock()
     delta = _run._default_delta(problem)
-    level = _run._level(problem, "final", 1, 1, clock, delta)
+    level = _levels.make_level(problem, "final", 1, 1, clock, delta)
     refined = level.model.with_steps(problem.steps * 1e-6)
     assert np.all(refined.jacobian_at(problem.theta0) == 0.0)  # the premise: rounding only
     res = level.residual.with_model(refined)
-    final = _run._Level("final", refined, res, level.mask, level.image, level.quantisation)
+    final = _levels.Level("final", refined, res, level.mask, level.image, level.quantisation)
     y = res.y_of(np.asarray(problem.theta0))
     outcome = _solve.Outcome(y=y, status="converged", reason="constructed", steps=0,
                              accepted=0, history=[0.0], at=res.linearize(y))
-    result = _run._finish(problem, final, res, outcome, np.asarray(problem.theta0), 0.0,
+    result = _verdict.finish(problem, final, res, outcome, np.asarray(problem.theta0), 0.0,
                           [0.0], 0, 0, clock, "lm", delta, {})
     assert result.unconstrained == () and result.identifiable
     assert result.rms == 0.0 and math.isfinite(result.stderr["floor.kd:grey"])
