@@ -58,6 +58,20 @@ def ball_scene(name: str = "ball.cfg", size: tuple[int, int] | None = None, *,
     return scene.with_values(values) if values else scene
 
 
+def small_refract(directory: pathlib.Path, width: int, height: int
+                  ) -> tuple[pathlib.Path, pathlib.Path]:
+    """``scenes/refract.cfg`` at ``width``×``height`` written into ``directory`` as
+    ``small.cfg``, and its noise-free render as ``target.exr``: the scene file and target."""
+    import rtfit
+
+    scene = directory / "small.cfg"
+    scene.write_text((SCENES / "refract.cfg").read_text().replace(
+        "image 640 480", f"image {width} {height}"))
+    target = directory / "target.exr"
+    rtfit.write_image(target, rtfit.render(scene))
+    return scene, target
+
+
 # --- independent float64 references ---------------------------------------------------------
 
 

@@ -18,7 +18,7 @@ import subprocess
 import sys
 
 import pytest
-from helpers import listing, one_line, rtfit_argv, run
+from helpers import listing, one_line, rtfit_argv, run, small_refract
 
 import rtfit
 from rtfit import _signals
@@ -44,11 +44,7 @@ quad corner -50 -50 -6 edge1 100 0 0 edge2 0 100 0 material lamp
 def small(tmp_path_factory: pytest.TempPathFactory) -> dict[str, pathlib.Path]:
     """refract.cfg at 40x30 and its render as a target."""
     d = tmp_path_factory.mktemp("edges")
-    scene = d / "small.cfg"
-    scene.write_text((SCENES / "refract.cfg").read_text().replace("image 640 480",
-                                                                  "image 40 30"))
-    target = d / "target.exr"
-    rtfit.write_image(target, rtfit.render(scene))
+    scene, target = small_refract(d, 40, 30)
     return {"dir": d, "scene": scene, "target": target}
 
 

@@ -11,11 +11,11 @@ import pathlib
 
 import numpy as np
 import pytest
+from helpers import small_refract
 
 import rtfit
 from rtfit.cli import main
 
-SCENES = pathlib.Path(__file__).resolve().parents[1] / "scenes"
 # A 1-spp fit stops on the staircase of pixel centres that edges cross: at 80×60, 1e-3 of
 # η moves the edges seen through the large ball by ~1/40 pixel (its FD step, 0.03, moves
 # them half a pixel); a free gain, fitted with it, is held by the same few pixels.
@@ -35,11 +35,7 @@ FLOAT32_DIFFERENCE = 1e-5
 def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, pathlib.Path]:
     """A small refract.cfg, its noise-free render as an EXR target, and a blank image."""
     d = tmp_path_factory.mktemp("fitcli")
-    scene = d / "small.cfg"
-    scene.write_text((SCENES / "refract.cfg").read_text().replace("image 640 480",
-                                                                  "image 80 60"))
-    target = d / "target.exr"
-    rtfit.write_image(target, rtfit.render(scene))
+    scene, target = small_refract(d, 80, 60)
     blank = d / "blank.exr"
     rtfit.write_image(blank, np.full((60, 80, 3), 0.5, dtype=np.float32))
     return {"dir": d, "scene": scene, "target": target, "blank": blank}
