@@ -162,7 +162,7 @@ def test_a_terminal_shows_the_renderers_progress_and_then_clears_it(tmp_path, sc
     fractions = [int(x) for x in re.findall(r"render: +(\d+)%", shown)]
     assert fractions and fractions == sorted(fractions)
     assert "/1.23M " in shown  # samples done of 320 x 240 x 16
-    assert shown.rstrip(" ").endswith("\r")  # the bar is erased (tqdm leave=False)
+    assert shown.rstrip(" ").endswith("\r")  # the bar is erased
 
 
 # --- bad input: one line, exit 1, nothing written -------------------------------------------

@@ -87,13 +87,6 @@ class _Bars:
             self.bar.close()
             self.bar = None
             self.stage = None
-        if self.enabled:
-            # A bar whose construction a Ctrl-C cut short was never handed back; closed
-            # now, it is not drawn again after the command's last line.
-            from tqdm import tqdm
-
-            for orphan in list(getattr(tqdm, "_instances", ())):
-                orphan.close()
 
 
 def run(args: argparse.Namespace) -> int:
