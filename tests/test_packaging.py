@@ -63,6 +63,9 @@ def test_the_wheel_holds_the_scenes_and_no_repository_files(wheel: Path) -> None
             assert f"rtfit/scenes/{name}" in names
             assert z.read(f"rtfit/scenes/{name}") == (ROOT / "scenes" / name).read_bytes()
         assert not [n for n in names if n.startswith(("reference/", "tests/", "notebooks/"))]
+        modules = {p.relative_to(ROOT).as_posix() for p in (ROOT / "rtfit").rglob("*.py")
+                   if "__pycache__" not in p.parts}
+        assert modules and modules <= names, sorted(modules - names)  # every subpackage ships
         metadata = z.read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
     core = [line.split(":", 1)[1].strip() for line in metadata.splitlines()
             if line.startswith("Requires-Dist:") and "extra ==" not in line]
@@ -99,6 +102,21 @@ def test_an_installed_copy_finds_its_scenes_and_says_it_lacks_reference(
     assert Path(scenes) == unpacked / "rtfit" / "scenes"
     assert image == "Image(width=640, height=480)"
     assert error == _paths.REPOSITORY_ONLY
+
+
+def test_an_installed_copy_renders(unpacked: Path, tmp_path: Path) -> None:
+    code = (
+        "import dataclasses, rtfit\n"
+        "from rtfit.scene import Image\n"
+        "scene = rtfit.load_cfg(rtfit.scene_file('refract'))\n"
+        "image = rtfit.render(dataclasses.replace(scene, image=Image(16, 12)))\n"
+        "print(rtfit.__file__, image.shape, float(image.max()) > 0)\n")
+    proc = _python(code, unpacked, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    module, shape, lit = proc.stdout.split(" ", 1)[0], *proc.stdout.split(" ", 1)[1].rsplit(
+        " ", 1)
+    assert Path(module).parent == unpacked / "rtfit"
+    assert (shape, lit.strip()) == ("(12, 16, 3)", "True")
 
 
 def test_a_checkout_uses_its_own_scenes_and_reference() -> None:
