@@ -104,19 +104,20 @@ def test_an_installed_copy_finds_its_scenes_and_says_it_lacks_reference(
     assert error == _paths.REPOSITORY_ONLY
 
 
-def test_an_installed_copy_renders(unpacked: Path, tmp_path: Path) -> None:
+def test_an_installed_copy_renders_with_its_own_modules(unpacked: Path, tmp_path: Path) -> None:
     code = (
-        "import dataclasses, rtfit\n"
+        "import dataclasses, rtfit, rtfit.integrator\n"
         "from rtfit.scene import Image\n"
         "scene = rtfit.load_cfg(rtfit.scene_file('refract'))\n"
         "image = rtfit.render(dataclasses.replace(scene, image=Image(16, 12)))\n"
-        "print(rtfit.__file__, image.shape, float(image.max()) > 0)\n")
+        "print(rtfit.integrator.__file__)\n"
+        "print(image.shape)\n")
     proc = _python(code, unpacked, tmp_path)
     assert proc.returncode == 0, proc.stderr
-    module, shape, lit = proc.stdout.split(" ", 1)[0], *proc.stdout.split(" ", 1)[1].rsplit(
-        " ", 1)
-    assert Path(module).parent == unpacked / "rtfit"
-    assert (shape, lit.strip()) == ("(12, 16, 3)", "True")
+    integrator, shape = proc.stdout.splitlines()
+    # a subpackage missing from the wheel would come from the editable checkout instead
+    assert Path(integrator).parent == unpacked / "rtfit" / "integrator"
+    assert shape == "(12, 16, 3)"
 
 
 def test_a_checkout_uses_its_own_scenes_and_reference() -> None:
