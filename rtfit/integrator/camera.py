@@ -42,16 +42,30 @@ class Camera:
     def directions(self, x: Any, y: Any, width: int | None = None,
                    height: int | None = None) -> Any:
         """Unit directions through image positions (x, y) ∈ [0, W] × [0, H] (Float64)."""
-        width = width or self.width
-        height = height or self.height
+        return mi.Vector3f(self._unit64(x, y, width or self.width, height or self.height))
+
+    def _unit64(self, x: Any, y: Any, width: int, height: int) -> Any:
         tx = self.tan_x
         ty = tx * (height / width)
         # (2x/W − 1)·tan and (1 − 2y/H)·tan, multiplied rather than divided: float64
         # keeps them exact to far below float32's ulp.
         a = dr.fma(mi.Float64(x), 2.0 / width, -1.0) * tx
         b = dr.fma(mi.Float64(y), -2.0 / height, 1.0) * ty
-        d = self.forward + a * self.right + b * self.up
-        return mi.Vector3f(dr.normalize(d))
+        return dr.normalize(self.forward + a * self.right + b * self.up)
+
+    def differentials(self, pixel: Any, sub: Any, spp: int, seed: Any,
+                      spacing: float) -> tuple[Any, Any]:
+        """How the direction of sample ``sub`` of ``pixel`` changes over ``spacing`` pixels
+        along x and along y (central differences in float64; detached)."""
+        with dr.suspend_grad():
+            fx, fy = sample_offset(pixel, sub, spp, seed)
+            x = mi.Float64(pixel % self.width) + fx
+            y = mi.Float64(pixel // self.width) + fy
+            h = 0.5 * spacing
+            W, H = self.width, self.height
+            dx = self._unit64(x + h, y, W, H) - self._unit64(x - h, y, W, H)
+            dy = self._unit64(x, y + h, W, H) - self._unit64(x, y - h, W, H)
+            return mi.Vector3f(dx), mi.Vector3f(dy)
 
     def ray(self, pixel: Any, sub: Any, spp: int, seed: Any,
             shift: Any = None) -> tuple[Any, Any]:

@@ -19,6 +19,7 @@ symbolic branches, except for shadow-ray visibility, which has no derivative.
 
 from __future__ import annotations
 
+import math
 import types
 from typing import Any
 
@@ -27,7 +28,7 @@ import mitsuba as mi
 
 from rtfit import plugins
 from rtfit.errors import RenderError
-from rtfit.integrator import limits, rules
+from rtfit.integrator import footprint, limits, rules
 from rtfit.integrator.intersect import Found, Hit, attach, ray_offset, search, spawn
 from rtfit.integrator.kernel import Context, Kernel, ShadowRecord, ShadowReplay
 
@@ -86,10 +87,12 @@ class _Packed:
         return types.MappingProxyType(out)
 
 
-def _level_search(K: Kernel, o: Any, d: Any, w: Any, key: Any,
-                  level: int) -> tuple[Found, Any, ShadowRecord | None, tuple | None, list]:
-    """A level's nearest hits, material codes, shadow tests, children and group masks
-    (:func:`_group_masks`).
+def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]], key: Any,
+                  level: int) -> tuple[Found, Any, ShadowRecord | None, tuple | None, list,
+                                   tuple[Any, Any]]:
+    """A level's nearest hits, material codes, shadow tests, children, group masks
+    (:func:`_group_masks`) and the samples' footprints at the hits (half-width, and
+    half-extents in texture units; :mod:`~rtfit.integrator.footprint`).
 
     Everything that has no derivative, and the values the next level needs, runs first,
     detached, as one evaluated kernel: the nearest-hit search, the shadow rays of lights
@@ -110,21 +113,29 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, key: Any,
         if local and K.light_table is None:
             log = ShadowRecord()
             rules.radiance(K, Context(select=True, shadows=log), hit0, d, w, alive, code)
+        k = dr.full(mi.UInt32, level, n)
+        specular = level < K.D and (K.t.has_mirror or K.t.has_glass)
+        spread = [footprint.spread(K, found, o, d, w, k, key, alive, code, dO, dD, specular)
+                  for dO, dD in diffs]
+        foot = footprint.at_hit(spread, hit0.uv is not None)
         children = None
-        if level < K.D and (K.t.has_mirror or K.t.has_glass):
-            k = dr.full(mi.UInt32, level, n)
+        if specular:
             # No shadow log inside: real branches.
             a, b = rules.children(K, Context(), hit0, d, w, k, key, alive, code)
             for child in (a, b):
                 child.mask &= ~rules.cut(K, child, k + 1)
-            children = (_record(hit0, a, b), a.mask, b.mask)
+            # The children's differentials: the hit's, and each direction's.
+            ray_diffs = [*spread[0].p, *spread[1].p, *spread[0].a, *spread[1].a,
+                         *spread[0].b, *spread[1].b]
+            children = (_record(hit0, a, b) + ray_diffs, a.mask, b.mask)
         fields = [hit0.valid, hit0.t, hit0.mid, hit0.N, hit0.p, hit0.offset, found.pid,
                   found.centre, found.radius, found.h,
                   *(() if hit0.uv is None else (hit0.uv,)), *(() if code is None else (code,))]
         groups = _group_masks(K, hit0, code)
         dr.eval(*fields, *(() if log is None else log.masks), *(m for _, m in groups),
-                *(() if children is None else (*children[0], *children[1:])))
-    return found, code, log, children, groups
+                *(() if children is None else (*children[0], *children[1:])),
+                *(x for x in foot if x is not None))
+    return found, code, log, children, groups, foot
 
 
 def _record(hit: Hit, a: rules.Child, b: rules.Child) -> list[Any]:
@@ -189,6 +200,29 @@ class _Rays:
         self.records = self.src = self.parents = self.par = None
         self.na = 0
 
+    def differentials(self) -> list[tuple[Any, Any]]:
+        """The level's rays' differentials (origin, direction) over one sample spacing
+        along x and along y (detached)."""
+        K = self.K
+        if self.records is None:
+            spacing = 1.0 / max(1, math.isqrt(K.spp))
+            dx, dy = K.camera.differentials(self.pixel, self.sub, K.spp, K.seed, spacing)
+            zero = dr.zeros(mi.Vector3f, dr.width(self.pixel))
+            return [(zero, dx), (zero, dy)]
+        records, src, na = self.records, self.src, self.na
+        is_a = dr.arange(mi.UInt32, dr.width(src)) < na
+
+        def read(first: int, second: int | None = None) -> Any:
+            second = first if second is None else second
+            return mi.Vector3f(*(dr.select(is_a, dr.gather(mi.Float, records[first + i], src,
+                                                           is_a),
+                                           dr.gather(mi.Float, records[second + i], src, ~is_a))
+                                 for i in range(3)))
+
+        base = 18  # after the children's rays: dP x, dP y, a's dD x, y, b's dD x, y
+        return [(read(base), read(base + 6, base + 12)),
+                (read(base + 3), read(base + 9, base + 15))]
+
     def __call__(self, lanes: Any, ad: bool = True) -> tuple[Any, Any, Any]:
         """Origin, direction and weight of the level's rays ``lanes`` (all if None)."""
         pixel, sub = self.pixel, self.sub
@@ -229,7 +263,9 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
     for level in range(K.D + 1):
         with dr.suspend_grad():  # the search runs at the level's width, detached
             o0, d0, w0 = rays(None, ad=False)
-        found, code, log, children, masks = _level_search(K, o0, d0, w0, key, level)
+            diffs = rays.differentials()
+        found, code, log, children, masks, foot = _level_search(K, o0, d0, w0, diffs, key,
+                                                                level)
         spec = None  # the specular group: its lanes, width and differentiated children
         for kind, lanes in _groups(masks):
             m = dr.width(pixel) if lanes is None else dr.width(lanes)
@@ -246,7 +282,7 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
                 L = rules.terminate(w, bg)
             else:
                 L, spec = _shade_group(K, ctx, kind, level, found, code, log, children, key,
-                                       take, m, lanes, o, d, w, bg, spec)
+                                       take, m, lanes, o, d, w, bg, spec, foot)
             if grad_in is None:
                 dr.scatter_reduce(dr.ReduceOp.Add, image, L, pix)
             elif dr.grad_enabled(L):
@@ -295,7 +331,7 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
 def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, code: Any,
                  log: ShadowRecord | None, children: tuple | None, key: Any, take: Any,
                  m: int, lanes: Any, o: Any, d: Any, w: Any, bg: Any,
-                 spec: tuple | None) -> tuple[Any, tuple | None]:
+                 spec: tuple | None, foot: tuple[Any, Any]) -> tuple[Any, tuple | None]:
     """A hit group's differentiated radiance: shading (``"local"``) or the background
     of children that end here (``"specular"``); and the specular group's children."""
     # Only what the group's rules read is gathered.
@@ -305,8 +341,9 @@ def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, c
               take(h0.uv) if kind == "local" else None, ray_offset(K, p, radius))
     if K.geometry_grad:
         pid, centre, h = take(found.pid), take(found.centre), take(found.h)
-    else:
-        pid = centre = h = None
+    else:  # the primitive still places a checker's texture coordinates
+        pid = take(found.pid) if hit.uv is not None else None
+        centre = h = None
     if K.geometry_grad or dr.grad_enabled(o, d):
         hit = attach(K, ctx, Found(hit, pid, centre, radius, h), o, d)
     # The material code, unless the group's lanes all have the same one.
@@ -315,6 +352,8 @@ def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, c
     cg = take(code) if len(present) > 1 else None
     alive = dr.full(mi.Bool, True, m)
     if kind == "local":
+        hit.width = take(foot[0])
+        hit.uv_width = take(foot[1])
         if log is not None:
             ctx = ctx.replace(shadows=ShadowReplay([take(x) for x in log.masks]))
         L, _ = rules.radiance(K, ctx, hit, d, w, alive, cg)

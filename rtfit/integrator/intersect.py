@@ -36,6 +36,10 @@ class Hit:
     p: Any
     uv: Any
     offset: Any  # how far secondary rays start off the surface
+    #: derivative renders: the sample's footprint at the hit (half-width, world units),
+    #: and its half-extents along the texture axes (:mod:`~rtfit.integrator.footprint`)
+    width: Any = None
+    uv_width: Any = None
 
 
 @dataclass
@@ -178,15 +182,18 @@ def _embree_hit(K: Kernel, hit: Hit, o: Any, d: Any, active: Any,
     return embree, dr.gather(mi.Float, e.shape_radius, sid, embree)
 
 
-def attach(K: Kernel, ctx: Context, found: Found, o: Any, d: Any) -> Hit:
+def attach(K: Kernel, ctx: Context, found: Found, o: Any, d: Any,
+           traced: tuple[Any, Any] | None = None) -> Hit:
     """The hit ``found`` detached, with first-order derivatives in the ray and the shape.
 
     A surface f(p) = 0 moves the hit by dt = −f_lin / (N·d), with f_lin the
     linearised f at the hit for the perturbed ray o + δo, d + δd and shape: sphere
-    f = N·(p − c) − r, flat f = n·p − h. Every added term is zero in value.
+    f = N·(p − c) − r, flat f = n·p − h. Every added term is zero in value, unless
+    ``traced`` gives the ray the hit was found for: then (o, d) is a nearby ray, and
+    the hit moves to first order in value.
     """
     hit, pid, radius = found.hit, found.pid, found.radius
-    o0, d0 = dr.detach(o), dr.detach(d)
+    o0, d0 = (dr.detach(o), dr.detach(d)) if traced is None else traced
     p0, N0, t0 = hit.p, hit.N, hit.t
     delta = (o - o0) + t0 * (d - d0)
     f = dr.dot(N0, delta)
@@ -216,8 +223,24 @@ def attach(K: Kernel, ctx: Context, found: Found, o: Any, d: Any) -> Hit:
     p = p0 + delta + dt * d0
     # A sphere's normal turns with the point: N = (p − c)/r.
     N = N0 + dN + dr.select(on_sphere, ((p - p0) - dc) / dr.maximum(radius, limits.TINY), 0.0)
+    uv = hit.uv if hit.uv is None else _attach_uv(K, pid, hit.uv, p - p0)
     return Hit(hit.valid, t0 + dt, hit.mid, dr.select(hit.valid, N, N0),
-               dr.select(hit.valid, p, p0), hit.uv, hit.offset)
+               dr.select(hit.valid, p, p0), uv, hit.offset)
+
+
+def _attach_uv(K: Kernel, pid: Any, uv: Any, dp: Any) -> Any:
+    """Texture coordinates that move with the hit point on flats (``dp``: zero in value)."""
+    first_flat = len(K.t.spheres)
+    duv = dr.zeros(mi.Vector2f, dr.width(pid))
+    for i, f in enumerate(K.t.flat_primitives):
+        if f.kind == "plane":
+            step = mi.Vector2f(dp[f.axes[0]], dp[f.axes[1]])
+        elif f.du is not None and f.kind != "disk":
+            step = dr.dot(dp, dr.detach(f.A)) * f.du + dr.dot(dp, dr.detach(f.B)) * f.dv
+        else:
+            continue
+        duv = dr.select(pid == first_flat + i, step, duv)
+    return uv + duv
 
 
 def _sphere_roots(o: Any, d: Any, c: Any, r: Any) -> tuple[Any, Any, Any]:

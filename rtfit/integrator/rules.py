@@ -28,7 +28,7 @@ import drjit as dr
 import mitsuba as mi
 
 from rtfit import modes, optics, plugins
-from rtfit.integrator import limits
+from rtfit.integrator import footprint, limits
 from rtfit.integrator.camera import unit_float
 from rtfit.integrator.intersect import Hit, occluded, spawn
 from rtfit.integrator.kernel import Context, Kernel
@@ -58,7 +58,7 @@ def when(ctx: Context, mask: Any, fn: Callable[[], tuple], zeros: tuple) -> tupl
 # ---------------------------------------------------------------------------- material lookups
 
 
-def _pick(ctx: Context, mid: Any, items: list[Material], attr: str, default: Any) -> Any:
+def pick(ctx: Context, mid: Any, items: list[Material], attr: str, default: Any) -> Any:
     """The attribute ``attr`` of the material ``mid`` among ``items`` (a short select chain)."""
     present = [m for m in items if hasattr(m.bsdf, attr)]
     if not present:
@@ -73,7 +73,7 @@ def _pick(ctx: Context, mid: Any, items: list[Material], attr: str, default: Any
     return value
 
 
-def _among(mid: Any, items: list[Material]) -> Any:
+def among(mid: Any, items: list[Material]) -> Any:
     """Mask of lanes whose material is one of ``items``."""
     mask = mi.Bool(False)
     for m in items:
@@ -81,17 +81,26 @@ def _among(mid: Any, items: list[Material]) -> Any:
     return mask
 
 
-def _checker_colour(ctx: Context, mid: Any, items: list[Material], uv: Any, base: str,
+def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
                     second: str) -> Any:
-    """``base`` of the material ``mid``, or ``second`` on the odd cells of its checker."""
-    colour = _pick(ctx, mid, items, base, mi.Color3f(0.0))
+    """``base`` of the hit's material, or ``second`` on the odd cells of its checker.
+
+    With the hit's footprint (derivative renders), the colour's derivative includes
+    the motion of the checker's borders across it (:func:`footprint.odd_share`).
+    """
+    mid = hit.mid
+    colour = pick(ctx, mid, items, base, mi.Color3f(0.0))
     checkered = [m for m in items if m.bsdf.has_checker]
     if not checkered:
         return colour
-    size = _pick(ctx, mid, checkered, "check_size", mi.Float(1.0))
-    return plugins.checker_pick(uv, size, colour,
-                                _pick(ctx, mid, checkered, second, mi.Color3f(0.0)),
-                                _among(mid, checkered))
+    size = pick(ctx, mid, checkered, "check_size", mi.Float(1.0))
+    other = pick(ctx, mid, checkered, second, mi.Color3f(0.0))
+    odd_ok = among(mid, checkered)
+    picked = plugins.checker_pick(hit.uv, size, colour, other, odd_ok)
+    if hit.uv_width is None:
+        return picked
+    moved = footprint.odd_share(hit.uv, dr.detach(size), hit.uv_width)
+    return picked + dr.select(odd_ok, moved * dr.detach(other - colour), 0.0)
 
 
 # ---------------------------------------------------------------------------- ends of rays
@@ -140,7 +149,7 @@ def radiance(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, active: Any,
     emissive = t.by_code.get(plugins.EMISSIVE, [])
     if emissive:
         (Le,) = when(ctx, is_code(plugins.EMISSIVE) & owner, lambda: (w * _checker_colour(
-            ctx, hit.mid, emissive, hit.uv, "radiance", "radiance2"),),
+            ctx, hit, emissive, "radiance", "radiance2"),),
             (dr.zeros(mi.Color3f, n),))
         L += Le
     local = t.by_code.get(plugins.LOCAL, [])
@@ -177,7 +186,7 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
     """Ambient plus shadow-tested point and directional lights; no recursion."""
     t = K.t
     n = dr.width(active)
-    kd = _checker_colour(ctx, hit.mid, items, hit.uv, "kd", "kd2")
+    kd = _checker_colour(ctx, hit, items, "kd", "kd2")
     N = hit.N
     Ns = dr.select(dr.dot(d, N) < 0, N, -N)
     V = -d
@@ -186,14 +195,15 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
         explicit = [m for m in items if not m.bsdf.ka_follows_kd]
         ka = kd
         if explicit:
-            ka = dr.select(_among(hit.mid, explicit),
-                           _pick(ctx, hit.mid, explicit, "ka", mi.Color3f(0.0)), kd)
+            ka = dr.select(among(hit.mid, explicit),
+                           pick(ctx, hit.mid, explicit, "ka", mi.Color3f(0.0)), kd)
         I += dr.select(ctx.owner(active), ka * ctx.value(t.ambient, "radiance"), 0.0)
     glossy = any(m.bsdf.glossy for m in items)
-    ks = _pick(ctx, hit.mid, items, "ks", mi.Color3f(0.0)) if glossy else None
-    shininess = _pick(ctx, hit.mid, items, "shininess", mi.Float(1.0)) if glossy else None
+    ks = pick(ctx, hit.mid, items, "ks", mi.Color3f(0.0)) if glossy else None
+    shininess = pick(ctx, hit.mid, items, "shininess", mi.Float(1.0)) if glossy else None
 
-    def term(Ldir: Any, Il: Any, o: Any, sd: Any, tmax: Any, mask: Any) -> tuple[Any, Any]:
+    def term(Ldir: Any, Il: Any, o: Any, sd: Any, tmax: Any, mask: Any,
+             to_point: bool) -> tuple[Any, Any]:
         """One light's contribution, shadow ray (o, sd, tmax) tested; and its lit mask."""
         NL = dr.dot(Ns, Ldir)
         lit = mask & (NL > 0)
@@ -206,7 +216,13 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
                 NH = dr.dot(Ns, H)
                 value += ks * dr.select(NH > 0, dr.power(dr.maximum(NH, limits.TINY), shininess),
                                         0.0)
-            return (dr.select(~blocked, Il * value, 0.0),)
+            if hit.width is None:
+                return (dr.select(~blocked, Il * value, 0.0),)
+            # The shadow's borders moving across the footprint (value 0).
+            across = hit.width * dr.sqrt(dr.abs(dr.dot(Ns, sd)) / dr.maximum(
+                dr.abs(dr.dot(Ns, d)), 0.05))
+            moved = footprint.visible_share(K, ctx, o, sd, tmax, across, to_point)
+            return (Il * value * (dr.select(~blocked, 1.0, 0.0) + moved),)
 
         (value,) = when(ctx, lit, visible, (dr.zeros(mi.Color3f, n),))
         return value, lit
@@ -219,11 +235,11 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
         o = spawn(hit, Ldir)
         to = pos - o
         dist = dr.norm(to)
-        return term(Ldir, Il, o, to / dist, dist * (1.0 - limits.SHADOW_EPSILON), mask)
+        return term(Ldir, Il, o, to / dist, dist * (1.0 - limits.SHADOW_EPSILON), mask, True)
 
     def directional(Ldir: Any, Il: Any, mask: Any) -> tuple[Any, Any]:
         o = spawn(hit, Ldir)
-        return term(Ldir, Il, o, Ldir, dr.full(mi.Float, dr.inf, n), mask)
+        return term(Ldir, Il, o, Ldir, dr.full(mi.Float, dr.inf, n), mask, False)
 
     nshadow = dr.zeros(mi.UInt32, n)
     if K.light_table is None:
@@ -318,11 +334,11 @@ def children(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, k: Any, key: Any
     def specular() -> tuple[Any, ...]:
         ra = rb = Child(d, dr.zeros(mi.Color3f, n), none)
         if t.has_mirror:
-            kr = _pick(ctx, hit.mid, t.by_code[plugins.MIRROR], "kr", mi.Color3f(0.0))
+            kr = pick(ctx, hit.mid, t.by_code[plugins.MIRROR], "kr", mi.Color3f(0.0))
             ra = mirror_rule(d, hit, w, kr)
             ra.mask = is_m
         if t.has_glass:
-            eta = _pick(ctx, hit.mid, t.by_code[plugins.GLASS], "eta", mi.Float(1.5))
+            eta = pick(ctx, hit.mid, t.by_code[plugins.GLASS], "eta", mi.Float(1.5))
             glass = glass_rule(d, hit, eta, K.fresnel)
             F, tir = glass.F, glass.tir
             if K.deterministic:

@@ -1,0 +1,139 @@
+"""Edge terms of derivative renders: what a sample's footprint sees move.
+
+A pixel-integrated image changes with a parameter where an edge crosses the pixel
+(a checker border, a shadow's boundary), which a point sample's derivative misses: the
+colour or visibility jumps, so its derivative is zero almost everywhere. Derivative
+renders therefore differentiate, in place of each jump, its box filter over the
+sample's footprint, and keep the point sample's value:
+
+    value = f(x),   derivative = d/dθ [f ⊛ box_footprint](x).
+
+Summed over the samples near an edge, that derivative is the jump times the edge's
+motion, as for the pixel integral; renders (their values) do not change.
+
+The footprint is the cell of one sample (a pixel over √spp on each axis) carried
+through reflection and refraction as ray differentials: the central difference of the
+rays through the cell's sides, meeting the same surfaces by the same rules
+(:func:`spread`). On a surface it is a parallelogram; its extent along the texture axes
+gives the checker's box filter (:func:`odd_share`). For a shadow ray, the cone converges
+from the hit's footprint to the point light, and each sphere or quad on the ray
+blocks the share of the footprint it covers (:func:`visible_share`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import drjit as dr
+import mitsuba as mi
+
+from rtfit.integrator import limits
+from rtfit.integrator.intersect import Found, attach
+from rtfit.integrator.kernel import Context
+
+
+@dataclass
+class Spread:
+    """How a level's hits and children change over one sample spacing along one image
+    axis: the hit point, its texture coordinates and both children's directions."""
+
+    p: Any
+    uv: Any
+    a: Any
+    b: Any
+
+
+def spread(K: Any, found: Found, o: Any, d: Any, w: Any, k: Any, key: Any, alive: Any,
+           code: Any, dO: Any, dD: Any, children: bool) -> Spread:
+    """The central difference of the rays (o ± dO/2, d ± dD/2) meeting the same surfaces
+    (to first order, :func:`~rtfit.integrator.intersect.attach`) by the same rules."""
+    from rtfit.integrator import rules  # (rules reads this module)
+
+    out = []
+    for sign in (0.5, -0.5):
+        o2, d2 = dr.fma(dO, sign, o), dr.normalize(dr.fma(dD, sign, d))
+        hit = attach(K, Context(), found, o2, d2, traced=(o, d))
+        a = b = None
+        if children:
+            a, b = rules.children(K, Context(select=True), hit, d2, w, k, key, alive, code)
+        out.append((hit.p, hit.uv, None if a is None else a.d, None if b is None else b.d))
+    (p1, uv1, a1, b1), (p2, uv2, a2, b2) = out
+    return Spread(p1 - p2, None if uv1 is None else uv1 - uv2,
+                  None if a1 is None else a1 - a2, None if b1 is None else b1 - b2)
+
+
+def at_hit(spreads: list[Spread], want_uv: bool) -> tuple[Any, Any]:
+    """The footprint at the hits: its half-width (world units) and its half-extents along
+    the texture axes (the box around the parallelogram the sample's cell maps to)."""
+    x, y = spreads
+    width = 0.5 * dr.maximum(dr.norm(x.p), dr.norm(y.p))
+    if not want_uv:
+        return width, None
+    return width, 0.5 * (dr.abs(x.uv) + dr.abs(y.uv))
+
+
+def _ramp_integral(x: Any) -> Any:
+    """∫₀ˣ of the square wave that is +1 on even cells [2k, 2k+1), −1 on odd ones."""
+    m = x - 2.0 * dr.floor(x * 0.5)
+    return 1.0 - dr.abs(m - 1.0)
+
+
+def _filtered_wave(x: Any, h: Any) -> Any:
+    """The square wave box-filtered over [x − h, x + h] (h > 0)."""
+    return (_ramp_integral(x + h) - _ramp_integral(x - h)) / (2.0 * h)
+
+
+def odd_share(uv: Any, size: Any, extent: Any) -> Any:
+    """The share of the footprint (half-extents ``extent``, texture units) on the checker's
+    odd cells: value 0, derivative that of the box-filtered checker."""
+    h = dr.maximum(dr.detach(extent) / size, limits.TINY)
+    x, y = uv.x / size, uv.y / size
+    share = 0.5 * (1.0 - _filtered_wave(x, h.x) * _filtered_wave(y, h.y))
+    return share - dr.detach(share)
+
+
+def _covered(depth: Any, half_width: Any) -> Any:
+    """Share of a footprint of ``half_width`` on the inside of an edge it is ``depth``
+    inside of (negative: outside): the box filter of a straight edge."""
+    return dr.clip(0.5 + depth / (2.0 * dr.maximum(half_width, limits.TINY)), 0.0, 1.0)
+
+
+def visible_share(K: Any, ctx: Any, o: Any, sd: Any, tmax: Any, width: Any,
+                  to_point: bool) -> Any:
+    """The share of a shadow ray's footprint no sphere or bounded flat covers: value 0,
+    derivative that of the box-filtered visibility.
+
+    ``width`` is the footprint's half-width at ``o``; towards a point light (at ``tmax``)
+    the cone converges to the light, towards a directional light it keeps its width.
+    """
+    share = dr.full(mi.Float, 1.0, dr.width(o))
+    width = dr.detach(width)
+
+    def width_at(t: Any) -> Any:
+        return width * (1.0 - t / tmax) if to_point else width
+
+    for s in K.t.spheres:
+        c, r = ctx.value(s, "centre"), ctx.value(s, "radius")
+        tc = dr.dot(c - o, sd)
+        ahead = (tc > 0) & (tc < tmax)
+        miss = dr.norm(o + tc * sd - c)
+        share *= dr.select(ahead, 1.0 - _covered(r - miss, width_at(dr.detach(tc))), 1.0)
+    for f in K.t.flat_primitives:
+        if f.kind not in ("quad", "triangle"):
+            continue
+        normal, h = ctx.value(f, "normal"), ctx.value(f, "h")
+        cos = dr.dot(normal, sd)
+        cos = dr.select(dr.abs(cos) > limits.TINY, cos, limits.TINY)
+        t = (h - dr.dot(normal, o)) / cos
+        ahead = (t > 0) & (t < tmax)
+        w = dr.fma(sd, t, o) - f.origin
+        a, b = dr.dot(w, f.A), dr.dot(w, f.B)
+        la, lb = dr.rcp(dr.norm(f.A)), dr.rcp(dr.norm(f.B))  # the edges' lengths
+        if f.kind == "quad":
+            inside = dr.minimum(dr.minimum(a, 1.0 - a) * la, dr.minimum(b, 1.0 - b) * lb)
+        else:
+            inside = dr.minimum(dr.minimum(a * la, b * lb), (1.0 - a - b) * dr.minimum(la, lb))
+        on_plane = width_at(dr.detach(t)) / dr.maximum(dr.abs(dr.detach(cos)), 0.05)
+        share *= dr.select(ahead, 1.0 - _covered(inside, on_plane), 1.0)
+    return share - dr.detach(share)
