@@ -197,8 +197,31 @@ class _Rays:
 
     def __init__(self, K: Kernel, pixel: Any, sub: Any):
         self.K, self.pixel, self.sub = K, pixel, sub
-        self.records = self.src = self.parents = self.par = None
-        self.na = 0
+        self.records = self.src = self.parents = self.par = self.is_a = None
+        self.silhouettes: footprint.Silhouettes | None = None
+
+    def next_level(self, records: list, src: Any, na: int, parents: Any, par: Any,
+                   pixel: Any) -> None:
+        """The children ``src`` of the level just traced become the rays (a before b)."""
+        self.records, self.src, self.parents, self.par = records, src, parents, par
+        self.is_a = dr.arange(mi.UInt32, dr.width(src)) < na
+        self.pixel, self.silhouettes = pixel, None
+
+    def add_twins(self, near: Any, silhouettes: footprint.Silhouettes) -> Any:
+        """Append the twins of the rays ``near``; the lanes' sources (for other per-lane
+        arrays to follow)."""
+        n = dr.width(self.pixel)
+        at = dr.concat([dr.arange(mi.UInt32, n), near])
+        self.pixel = dr.gather(mi.UInt32, self.pixel, at)
+        if self.records is None:
+            self.sub = dr.gather(mi.UInt32, self.sub, at)
+        else:
+            self.src = dr.gather(mi.UInt32, self.src, at)
+            self.is_a = dr.gather(mi.Bool, self.is_a, at)
+            if self.par is not None:
+                self.par = dr.gather(mi.UInt32, self.par, at)
+        self.silhouettes = silhouettes
+        return at
 
     def differentials(self) -> list[tuple[Any, Any]]:
         """The level's rays' differentials (origin, direction) over one sample spacing
@@ -209,8 +232,7 @@ class _Rays:
             dx, dy = K.camera.differentials(self.pixel, self.sub, K.spp, K.seed, spacing)
             zero = dr.zeros(mi.Vector3f, dr.width(self.pixel))
             return [(zero, dx), (zero, dy)]
-        records, src, na = self.records, self.src, self.na
-        is_a = dr.arange(mi.UInt32, dr.width(src)) < na
+        records, src, is_a = self.records, self.src, self.is_a
 
         def read(first: int, second: int | None = None) -> Any:
             second = first if second is None else second
@@ -230,11 +252,13 @@ class _Rays:
             p = pixel if lanes is None else dr.gather(mi.UInt32, pixel, lanes)
             s = sub if lanes is None else dr.gather(mi.UInt32, sub, lanes)
             o, d = self.K.camera_ray(p, s)
-            return o, d, dr.full(mi.Color3f, 1.0, dr.width(p))
-        records, src, na = self.records, self.src, self.na
+            return o, self._turned(d, lanes), dr.full(mi.Color3f, 1.0, dr.width(p))
+        records, src = self.records, self.src
         j = dr.arange(mi.UInt32, dr.width(src)) if lanes is None else lanes
-        is_a = j < na
+        is_a = self.is_a if lanes is None else dr.gather(mi.Bool, self.is_a, lanes)
         at = src if lanes is None else dr.gather(mi.UInt32, src, lanes)
+        # A lane's parent is read once, unless twins read it again.
+        mode = dr.ReduceMode.Permute if self.silhouettes is None else dr.ReduceMode.Auto
         c = [dr.select(is_a, dr.gather(mi.Float, records[i], at, is_a),
                        dr.gather(mi.Float, records[9 + i], at, ~is_a)) for i in range(9)]
         if ad and self.parents is not None:
@@ -244,12 +268,20 @@ class _Rays:
                 if da is None and db is None:
                     continue
                 zero = dr.zeros(mi.Float, dr.width(j))
-                ga = zero if da is None else dr.gather(mi.Float, da, pj, is_a,
-                                                       mode=dr.ReduceMode.Permute)
-                gb = zero if db is None else dr.gather(mi.Float, db, pj, ~is_a,
-                                                       mode=dr.ReduceMode.Permute)
+                ga = zero if da is None else dr.gather(mi.Float, da, pj, is_a, mode=mode)
+                gb = zero if db is None else dr.gather(mi.Float, db, pj, ~is_a, mode=mode)
                 c[i] = dr.replace_grad(c[i], dr.select(is_a, ga, gb))
-        return mi.Point3f(*c[0:3]), mi.Vector3f(*c[3:6]), mi.Color3f(*c[6:9])
+        return (mi.Point3f(*c[0:3]), self._turned(mi.Vector3f(*c[3:6]), lanes),
+                mi.Color3f(*c[6:9]))
+
+    def _turned(self, d: Any, lanes: Any) -> Any:
+        """Twins' directions turned across their silhouettes."""
+        sil = self.silhouettes
+        if sil is None:
+            return d
+        turn = sil.turn if lanes is None else dr.gather(mi.Vector3f, sil.turn, lanes)
+        kept = sil.kept if lanes is None else dr.gather(mi.Float, sil.kept, lanes)
+        return dr.select(kept > 0, d, dr.normalize(d + turn))
 
 
 def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: Any,
@@ -264,6 +296,14 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
         with dr.suspend_grad():  # the search runs at the level's width, detached
             o0, d0, w0 = rays(None, ad=False)
             diffs = rays.differentials()
+            twins = footprint.silhouettes(K, o0, d0, w0, diffs) if K.t.spheres else None
+            if twins is not None:
+                at = rays.add_twins(*twins)
+                pixel = rays.pixel
+                if not K.deterministic:
+                    key = tuple(dr.gather(mi.UInt32, x, at) for x in key)
+                o0, d0, w0 = rays(None, ad=False)
+                diffs = rays.differentials()
         found, code, log, children, masks, foot = _level_search(K, o0, d0, w0, diffs, key,
                                                                 level)
         spec = None  # the specular group: its lanes, width and differentiated children
@@ -277,6 +317,8 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
                    else Context(select=True))
             bg = ctx.value(K, "background")
             o, d, w = rays(lanes)
+            if rays.silhouettes is not None:
+                w = w * rays.silhouettes.weight(K, ctx, take, o, d)
             pix = take(pixel)
             if kind == "miss":
                 L = rules.terminate(w, bg)
@@ -315,8 +357,8 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
                 at = dr.zeros(mi.UInt32, dr.width(pixel))
                 dr.scatter(at, dr.arange(mi.UInt32, m), lanes)
                 par = dr.gather(mi.UInt32, at, parent)
-        rays.records, rays.src, rays.na, rays.parents, rays.par = records, src, na, parents, par
-        pixel = rays.pixel = dr.gather(mi.UInt32, pixel, parent)
+        pixel = dr.gather(mi.UInt32, pixel, parent)
+        rays.next_level(records, src, na, parents, par, pixel)
         if not K.deterministic:
             key = tuple(dr.gather(mi.UInt32, x, parent) for x in key)
         dr.eval(pixel, *(() if par is None else (par,)), *(() if K.deterministic else key))

@@ -137,3 +137,102 @@ def visible_share(K: Any, ctx: Any, o: Any, sd: Any, tmax: Any, width: Any,
         on_plane = width_at(dr.detach(t)) / dr.maximum(dr.abs(dr.detach(cos)), 0.05)
         share *= dr.select(ahead, 1.0 - _covered(inside, on_plane), 1.0)
     return share - dr.detach(share)
+
+
+#: how far inside and outside a silhouette its twins pass, as a share of the footprint's
+#: half-width
+TWIN_GAP = 0.05
+
+
+@dataclass
+class Silhouettes:
+    """Rays whose footprint a sphere's silhouette crosses, and their twins.
+
+    For each such ray two twins are added to its level: the same ray turned to pass just
+    inside and just outside the silhouette, which see either side at the edge. They
+    carry the coverage c of the ray's footprint by the sphere, linear across it:
+    c = −g/(2·width), g the ray's distance from the sphere's surface (> 0 outside).
+    A lane's weight is multiplied by ``kept + sign·(c − c̄)`` (c̄ detached): 1 for the
+    ray and 0 for its twins in value, and together the derivative
+    dc·(L_inside − L_outside) of the box-filtered coverage.
+    """
+
+    sphere: Any  # the sphere, per lane (limits.NONE where none)
+    kept: Any  # 1 for the level's rays, 0 for twins
+    sign: Any  # +1 for inside twins, −1 for outside twins, 0 for the level's rays
+    width: Any  # the footprint's half-width at the silhouette
+    turn: Any  # twins: what their direction adds (0 elsewhere)
+
+    def weight(self, K: Any, ctx: Any, take: Any, o: Any, d: Any) -> Any:
+        """The lanes' weight factor (differentiable in the rays and the spheres)."""
+        sphere = take(self.sphere)
+        g = dr.zeros(mi.Float, dr.width(sphere))
+        for i, s in enumerate(K.t.spheres):
+            c, r = ctx.value(s, "centre"), ctx.value(s, "radius")
+            co = c - o
+            g = dr.select(sphere == i, dr.norm(co - dr.dot(co, d) * d) - r, g)
+        cover = -g / (2.0 * take(self.width))
+        return take(self.kept) + take(self.sign) * (cover - dr.detach(cover))
+
+
+def silhouettes(K: Any, o: Any, d: Any, w: Any,
+                diffs: list[tuple[Any, Any]]) -> tuple[Any, Silhouettes] | None:
+    """The lanes with a silhouette in their footprint (detached): their indices, and the
+    level's :class:`Silhouettes` with those lanes' twins appended; None if none.
+
+    A sphere's silhouette counts where the ray passes it ahead within the footprint's
+    half-width, nothing lies between, and the ray does not start on or in it. Twins
+    (weight 0) and their descendants add no twins.
+    """
+    from rtfit.integrator.intersect import occluded
+
+    n = dr.width(o)
+    best = dr.full(mi.UInt32, limits.NONE, n)
+    closest = dr.full(mi.Float, 1.0, n)  # |g| / width of the best so far
+    g_best = dr.zeros(mi.Float, n)
+    width_best = dr.full(mi.Float, 1.0, n)
+    ahead = dr.zeros(mi.Float, n)
+    toward = dr.zeros(mi.Vector3f, n)
+    live = dr.max(w) > 0
+    (dOx, dDx), (dOy, dDy) = diffs
+    for i, s in enumerate(K.t.spheres):
+        co = s.centre - o
+        tc = dr.dot(co, d)
+        perp = co - tc * d
+        m = dr.norm(perp)
+        g = m - s.radius
+        width = 0.5 * dr.maximum(dr.norm(dr.fma(dDx, tc, dOx)), dr.norm(dr.fma(dDy, tc, dOy)))
+        q = dr.abs(g) / dr.maximum(width, limits.TINY)
+        outside = dr.squared_norm(co) > dr.square(s.radius * (1.0 + 1e-4))
+        ok = live & outside & (tc > 0) & (q < closest) & (width > 0)
+        best = dr.select(ok, i, best)
+        closest = dr.select(ok, q, closest)
+        g_best, width_best = dr.select(ok, g, g_best), dr.select(ok, width, width_best)
+        # The first surface at the silhouette: the sphere's entry, or its closest point.
+        t0 = tc - dr.sqrt(dr.maximum(dr.square(s.radius) - m * m, 0.0))
+        ahead = dr.select(ok, dr.select(g < 0, t0, tc), ahead)
+        toward = dr.select(ok, perp / dr.maximum(m, limits.TINY), toward)
+    found = best != limits.NONE
+    found &= ~occluded(K, o, d, ahead * (1.0 - 1e-4), found)
+    best = dr.select(found, best, limits.NONE)
+    near = dr.compress(found)
+    if dr.width(near) == 0:
+        return None
+    # Two twins pass just inside and just outside the silhouette: the radiance on
+    # either side at the edge itself (glass changes fast near its rim).
+    g = dr.gather(mi.Float, g_best, near)
+    width = dr.gather(mi.Float, width_best, near)
+    tc = dr.maximum(dr.gather(mi.Float, ahead, near), limits.TINY)
+    toward = dr.gather(mi.Vector3f, toward, near)
+    t = dr.width(near)
+    turns = [toward * ((g + side * TWIN_GAP * width) / tc) for side in (1.0, -1.0)]
+    near2 = dr.concat([near, near])
+    sil = Silhouettes(
+        sphere=dr.concat([best, dr.gather(mi.UInt32, best, near2)]),
+        kept=dr.concat([dr.full(mi.Float, 1.0, n), dr.zeros(mi.Float, 2 * t)]),
+        sign=dr.concat([dr.zeros(mi.Float, n), dr.full(mi.Float, 1.0, t),
+                        dr.full(mi.Float, -1.0, t)]),
+        width=dr.concat([width_best, width, width]),
+        turn=mi.Vector3f(*(dr.concat([dr.zeros(mi.Float, n), turns[0][k], turns[1][k]])
+                           for k in range(3))))
+    return near2, sil
