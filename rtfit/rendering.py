@@ -131,6 +131,10 @@ class Renderer:
     each); their parameters are then ``lights.position`` and ``lights.intensity``
     (flat arrays, three values per light, in file order) instead of one key per light.
 
+    Derivative renders (``mi.render`` with ``dr.forward``/``dr.backward``) include the
+    motion of edges across each sample's footprint; ``edges=False`` differentiates the
+    point samples alone.
+
     Threads: renders are serialised by a process-wide lock in the integrator, so
     two threads may render the same scene or share one ``Renderer``; their renders
     run one after the other. Changing ``params`` while another thread renders is
@@ -147,7 +151,7 @@ class Renderer:
                  branching: str = modes.DEFAULT_BRANCHING,
                  max_depth: int | None = None, variant: str | None = None,
                  size: tuple[int, int] | None = None, cutoff: float = 0.0,
-                 ray_offset: str = modes.DEFAULT_RAY_OFFSET):
+                 ray_offset: str = modes.DEFAULT_RAY_OFFSET, edges: bool = True):
         from rtfit import _mitsuba
         from rtfit.translate import INTEGRATOR_ID, image_size, load, to_mitsuba
 
@@ -166,6 +170,8 @@ class Renderer:
                                      ray_offset=ray_offset)
             if cutoff:
                 description[INTEGRATOR_ID]["cutoff"] = float(cutoff)
+            if not edges:
+                description[INTEGRATOR_ID]["edges"] = False
             self.mi_scene = load(description)
         except RtfitError:
             raise

@@ -44,7 +44,9 @@ STEPS = (4e-3, 2e-3, 1e-3)
 @pytest.fixture(scope="module")
 def renderer() -> Renderer:
     load_mitsuba()
-    return Renderer(rtfit.parse_cfg(SCENE, "geometry.cfg"))
+    # The point samples' own derivative: what their central differences converge to on
+    # smooth pixels (edge terms spread an edge's motion over the pixels near it).
+    return Renderer(rtfit.parse_cfg(SCENE, "geometry.cfg"), edges=False)
 
 
 def _sphere(mi, centre, radius):

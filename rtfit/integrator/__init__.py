@@ -20,6 +20,9 @@ The package's modules:
 * :mod:`~rtfit.integrator.intersect` and :mod:`~rtfit.integrator.rules` — the rules;
 * :mod:`~rtfit.integrator.primal` — primal renders: one loop, a lane per pixel;
 * :mod:`~rtfit.integrator.derivative` — derivative renders, level by level;
+* :mod:`~rtfit.integrator.footprint` — the edges derivative renders see move: checker
+  borders, shadow boundaries, spheres' rims and quads' edges across each sample's
+  footprint, seen directly and through mirrors and glass;
 * :mod:`~rtfit.integrator.schedule` — primal renders in pieces; the ray-tree warning;
 * :mod:`~rtfit.integrator.plugin` — the Mitsuba plugin, built and registered per variant.
 
@@ -49,6 +52,10 @@ reference/bench/RESULTS.md §2 (throughput) and §9 (kernel targets).
    * - ``ray_offset``
      - ``"relative"`` (default) or ``"mitsuba"``: the secondary-ray offset rule
        (:mod:`~rtfit.integrator.intersect`)
+   * - ``edges``
+     - bool (default true): derivative renders include the motion of edges
+       (:mod:`~rtfit.integrator.footprint`); false: the derivative of the point samples
+       alone, zero where only an edge moves
 """
 
 from __future__ import annotations

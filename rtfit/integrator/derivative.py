@@ -65,7 +65,7 @@ class _Packed:
             owners.append(t.ambient)
         slots = [(o, a) for o in owners for a in getattr(o, "_fields", ())]
         slots += [(s, a) for s in t.spheres for a in ("centre", "radius")]
-        slots += [(f, a) for f in t.flat_primitives for a in ("normal", "h")]
+        slots += [(f, a) for f in t.flat_primitives for a in ("normal", "h", "origin", "A", "B")]
         slots.append((K, "background"))
         self.slots = [(o, a, getattr(o, a)) for o, a in slots if dr.grad_enabled(getattr(o, a))]
         parts, self.offsets = [], []
@@ -87,7 +87,8 @@ class _Packed:
         return types.MappingProxyType(out)
 
 
-def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]], key: Any,
+def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]] | None,
+                  key: Any,
                   level: int) -> tuple[Found, Any, ShadowRecord | None, tuple | None, list,
                                    tuple[Any, Any]]:
     """A level's nearest hits, material codes, shadow tests, children, group masks
@@ -115,9 +116,11 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
             rules.radiance(K, Context(select=True, shadows=log), hit0, d, w, alive, code)
         k = dr.full(mi.UInt32, level, n)
         specular = level < K.D and (K.t.has_mirror or K.t.has_glass)
-        spread = [footprint.spread(K, found, o, d, w, k, key, alive, code, dO, dD, specular)
-                  for dO, dD in diffs]
-        foot = footprint.at_hit(spread, hit0.uv is not None)
+        foot, spread = (None, None), None
+        if diffs is not None:
+            spread = [footprint.spread(K, found, o, d, w, k, key, alive, code, dO, dD,
+                                       specular) for dO, dD in diffs]
+            foot = footprint.at_hit(spread, hit0.uv is not None)
         children = None
         if specular:
             # No shadow log inside: real branches.
@@ -125,8 +128,8 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
             for child in (a, b):
                 child.mask &= ~rules.cut(K, child, k + 1)
             # The children's differentials: the hit's, and each direction's.
-            ray_diffs = [*spread[0].p, *spread[1].p, *spread[0].a, *spread[1].a,
-                         *spread[0].b, *spread[1].b]
+            ray_diffs = [] if spread is None else [*spread[0].p, *spread[1].p, *spread[0].a,
+                                                   *spread[1].a, *spread[0].b, *spread[1].b]
             children = (_record(hit0, a, b) + ray_diffs, a.mask, b.mask)
         fields = [hit0.valid, hit0.t, hit0.mid, hit0.N, hit0.p, hit0.offset, found.pid,
                   found.centre, found.radius, found.h,
@@ -295,8 +298,8 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
     for level in range(K.D + 1):
         with dr.suspend_grad():  # the search runs at the level's width, detached
             o0, d0, w0 = rays(None, ad=False)
-            diffs = rays.differentials()
-            twins = footprint.silhouettes(K, o0, d0, w0, diffs) if K.t.spheres else None
+            diffs = rays.differentials() if K.settings.edges else None
+            twins = None if diffs is None else footprint.silhouettes(K, o0, d0, w0, diffs)
             if twins is not None:
                 at = rays.add_twins(*twins)
                 pixel = rays.pixel
@@ -394,8 +397,8 @@ def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, c
     cg = take(code) if len(present) > 1 else None
     alive = dr.full(mi.Bool, True, m)
     if kind == "local":
-        hit.width = take(foot[0])
-        hit.uv_width = take(foot[1])
+        if K.settings.edges:
+            hit.width, hit.uv_width = take(foot[0]), take(foot[1])
         if log is not None:
             ctx = ctx.replace(shadows=ShadowReplay([take(x) for x in log.masks]))
         L, _ = rules.radiance(K, ctx, hit, d, w, alive, cg)

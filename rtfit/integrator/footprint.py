@@ -139,6 +139,9 @@ def visible_share(K: Any, ctx: Any, o: Any, sd: Any, tmax: Any, width: Any,
     return share - dr.detach(share)
 
 
+#: rays within this distance (relative to their origin's magnitude) of a quad start on it
+START = 1e-4
+
 #: how far inside and outside a silhouette its twins pass, as a share of the footprint's
 #: half-width
 TWIN_GAP = 0.05
@@ -157,7 +160,7 @@ class Silhouettes:
     dc·(L_inside − L_outside) of the box-filtered coverage.
     """
 
-    sphere: Any  # the sphere, per lane (limits.NONE where none)
+    prim: Any  # the sphere or quad, per lane (primitive index; limits.NONE where none)
     kept: Any  # 1 for the level's rays, 0 for twins
     sign: Any  # +1 for inside twins, −1 for outside twins, 0 for the level's rays
     width: Any  # the footprint's half-width at the silhouette
@@ -165,74 +168,123 @@ class Silhouettes:
 
     def weight(self, K: Any, ctx: Any, take: Any, o: Any, d: Any) -> Any:
         """The lanes' weight factor (differentiable in the rays and the spheres)."""
-        sphere = take(self.sphere)
-        g = dr.zeros(mi.Float, dr.width(sphere))
+        prim = take(self.prim)
+        g = dr.zeros(mi.Float, dr.width(prim))
         for i, s in enumerate(K.t.spheres):
             c, r = ctx.value(s, "centre"), ctx.value(s, "radius")
             co = c - o
-            g = dr.select(sphere == i, dr.norm(co - dr.dot(co, d) * d) - r, g)
+            g = dr.select(prim == i, dr.norm(co - dr.dot(co, d) * d) - r, g)
+        first_flat = len(K.t.spheres)
+        for i, f in enumerate(K.t.flat_primitives):
+            if f.kind == "quad":
+                values = [ctx.value(f, a) for a in ("origin", "A", "B", "normal", "h")]
+                g = dr.select(prim == first_flat + i, _quad_distance(*values, o, d)[0], g)
         cover = -g / (2.0 * take(self.width))
         return take(self.kept) + take(self.sign) * (cover - dr.detach(cover))
 
 
-def silhouettes(K: Any, o: Any, d: Any, w: Any,
-                diffs: list[tuple[Any, Any]]) -> tuple[Any, Silhouettes] | None:
-    """The lanes with a silhouette in their footprint (detached): their indices, and the
-    level's :class:`Silhouettes` with those lanes' twins appended; None if none.
-
-    A sphere's silhouette counts where the ray passes it ahead within the footprint's
-    half-width, nothing lies between, and the ray does not start on or in it. Twins
-    (weight 0) and their descendants add no twins.
-    """
-    from rtfit.integrator.intersect import occluded
-
-    n = dr.width(o)
-    best = dr.full(mi.UInt32, limits.NONE, n)
-    closest = dr.full(mi.Float, 1.0, n)  # |g| / width of the best so far
-    g_best = dr.zeros(mi.Float, n)
-    width_best = dr.full(mi.Float, 1.0, n)
-    ahead = dr.zeros(mi.Float, n)
-    toward = dr.zeros(mi.Vector3f, n)
-    live = dr.max(w) > 0
-    (dOx, dDx), (dOy, dDy) = diffs
+def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
+    """Per sphere: (index, g, footprint half-width, the closest point's t, the first
+    surface's t, the outward direction there; where the rim is ahead)."""
     for i, s in enumerate(K.t.spheres):
         co = s.centre - o
         tc = dr.dot(co, d)
         perp = co - tc * d
         m = dr.norm(perp)
         g = m - s.radius
-        width = 0.5 * dr.maximum(dr.norm(dr.fma(dDx, tc, dOx)), dr.norm(dr.fma(dDy, tc, dOy)))
-        q = dr.abs(g) / dr.maximum(width, limits.TINY)
         outside = dr.squared_norm(co) > dr.square(s.radius * (1.0 + 1e-4))
-        ok = live & outside & (tc > 0) & (q < closest) & (width > 0)
-        best = dr.select(ok, i, best)
+        t0 = tc - dr.sqrt(dr.maximum(dr.square(s.radius) - m * m, 0.0))  # its entry
+        yield (i, g, footprint_at(tc), tc, dr.select(g < 0, t0, tc),
+               -perp / dr.maximum(m, limits.TINY), outside & (tc > 0))
+
+
+def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
+    """Per quad: as :func:`_sphere_rims`, the edge nearest the ray's crossing of its
+    plane (g > 0 outside; the outward direction in the plane)."""
+    first_flat = len(K.t.spheres)
+    for i, f in enumerate(K.t.flat_primitives):
+        if f.kind != "quad":
+            continue
+        g, out, t, cos = _quad_distance(f.origin, f.A, f.B, f.normal, f.h, o, d)
+        width = footprint_at(t) / dr.maximum(dr.abs(cos), 0.05)
+        # (not the quad a ray starts on)
+        yield first_flat + i, g, width, t, t, out, t > START * (1.0 + dr.max(dr.abs(o)))
+
+
+def _quad_distance(origin: Any, A: Any, B: Any, normal: Any, h: Any, o: Any,
+                   d: Any) -> tuple[Any, Any, Any, Any]:
+    """Where the ray crosses a quad's plane: the distance from the quad's boundary
+    (> 0 outside), the nearest edge's outward normal, t and the cosine with the normal."""
+    cos = dr.dot(normal, d)
+    t = (h - dr.dot(normal, o)) / dr.select(dr.abs(cos) > limits.TINY, cos, limits.TINY)
+    q = dr.fma(d, t, o) - origin
+    la, lb = dr.rcp(dr.norm(A)), dr.rcp(dr.norm(B))
+    a, b = dr.dot(q, A), dr.dot(q, B)
+    sides = [(a * la, -A * la), ((1.0 - a) * la, A * la), (b * lb, -B * lb),
+             ((1.0 - b) * lb, B * lb)]
+    inside, out = sides[0]
+    for depth, normal_out in sides[1:]:
+        nearer = depth < inside
+        inside = dr.select(nearer, depth, inside)
+        out = dr.select(nearer, normal_out, out)
+    return -inside, out, t, cos
+
+
+def silhouettes(K: Any, o: Any, d: Any, w: Any,
+                diffs: list[tuple[Any, Any]]) -> tuple[Any, Silhouettes] | None:
+    """The lanes with a silhouette in their footprint (detached): the lanes' sources (the
+    level's rays, then their twins), and the level's :class:`Silhouettes`; None if none.
+
+    A sphere's rim or a quad's edge counts where the ray passes it ahead within the
+    footprint's half-width, nothing lies between, and the ray does not start on or in
+    the sphere. Twins (weight 0) and their descendants add no twins.
+    """
+    from rtfit.integrator.intersect import occluded
+
+    n = dr.width(o)
+    (dOx, dDx), (dOy, dDy) = diffs
+
+    def footprint_at(t: Any) -> Any:
+        return 0.5 * dr.maximum(dr.norm(dr.fma(dDx, t, dOx)), dr.norm(dr.fma(dDy, t, dOy)))
+
+    best = dr.full(mi.UInt32, limits.NONE, n)
+    closest = dr.full(mi.Float, 1.0, n)  # |g| / width of the best so far
+    g_best = dr.zeros(mi.Float, n)
+    width_best = dr.full(mi.Float, 1.0, n)
+    t_turn = dr.zeros(mi.Float, n)
+    t_block = dr.zeros(mi.Float, n)
+    out_best = dr.zeros(mi.Vector3f, n)
+    live = dr.max(w) > 0
+    rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at)]
+    for index, g, width, tt, tb, out, ahead in rims:
+        q = dr.abs(g) / dr.maximum(width, limits.TINY)
+        ok = live & ahead & (q < closest) & (width > 0)
+        best = dr.select(ok, index, best)
         closest = dr.select(ok, q, closest)
         g_best, width_best = dr.select(ok, g, g_best), dr.select(ok, width, width_best)
-        # The first surface at the silhouette: the sphere's entry, or its closest point.
-        t0 = tc - dr.sqrt(dr.maximum(dr.square(s.radius) - m * m, 0.0))
-        ahead = dr.select(ok, dr.select(g < 0, t0, tc), ahead)
-        toward = dr.select(ok, perp / dr.maximum(m, limits.TINY), toward)
+        t_turn, t_block = dr.select(ok, tt, t_turn), dr.select(ok, tb, t_block)
+        out_best = dr.select(ok, out, out_best)
     found = best != limits.NONE
-    found &= ~occluded(K, o, d, ahead * (1.0 - 1e-4), found)
+    found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)
     best = dr.select(found, best, limits.NONE)
     near = dr.compress(found)
     if dr.width(near) == 0:
         return None
-    # Two twins pass just inside and just outside the silhouette: the radiance on
-    # either side at the edge itself (glass changes fast near its rim).
+    # Two twins pass just inside and just outside the edge: the radiance on either
+    # side at the edge itself (glass changes fast near its rim).
     g = dr.gather(mi.Float, g_best, near)
     width = dr.gather(mi.Float, width_best, near)
-    tc = dr.maximum(dr.gather(mi.Float, ahead, near), limits.TINY)
-    toward = dr.gather(mi.Vector3f, toward, near)
-    t = dr.width(near)
-    turns = [toward * ((g + side * TWIN_GAP * width) / tc) for side in (1.0, -1.0)]
+    t = dr.maximum(dr.gather(mi.Float, t_turn, near), limits.TINY)
+    out = dr.gather(mi.Vector3f, out_best, near)
+    k = dr.width(near)
+    turns = [out * (-(g + side * TWIN_GAP * width) / t) for side in (1.0, -1.0)]
     near2 = dr.concat([near, near])
     sil = Silhouettes(
-        sphere=dr.concat([best, dr.gather(mi.UInt32, best, near2)]),
-        kept=dr.concat([dr.full(mi.Float, 1.0, n), dr.zeros(mi.Float, 2 * t)]),
-        sign=dr.concat([dr.zeros(mi.Float, n), dr.full(mi.Float, 1.0, t),
-                        dr.full(mi.Float, -1.0, t)]),
+        prim=dr.concat([best, dr.gather(mi.UInt32, best, near2)]),
+        kept=dr.concat([dr.full(mi.Float, 1.0, n), dr.zeros(mi.Float, 2 * k)]),
+        sign=dr.concat([dr.zeros(mi.Float, n), dr.full(mi.Float, 1.0, k),
+                        dr.full(mi.Float, -1.0, k)]),
         width=dr.concat([width_best, width, width]),
-        turn=mi.Vector3f(*(dr.concat([dr.zeros(mi.Float, n), turns[0][k], turns[1][k]])
-                           for k in range(3))))
+        turn=mi.Vector3f(*(dr.concat([dr.zeros(mi.Float, n), turns[0][c], turns[1][c]])
+                           for c in range(3))))
     return near2, sil

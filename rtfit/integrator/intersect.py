@@ -223,24 +223,29 @@ def attach(K: Kernel, ctx: Context, found: Found, o: Any, d: Any,
     p = p0 + delta + dt * d0
     # A sphere's normal turns with the point: N = (p − c)/r.
     N = N0 + dN + dr.select(on_sphere, ((p - p0) - dc) / dr.maximum(radius, limits.TINY), 0.0)
-    uv = hit.uv if hit.uv is None else _attach_uv(K, pid, hit.uv, p - p0)
+    uv = hit.uv
+    if uv is not None:  # texture coordinates move with the point (in value for ``traced``)
+        mapped = _uv_map(K, ctx, pid, p)
+        uv = uv + (mapped - (dr.detach(mapped) if traced is None else _uv_map(K, ctx, pid, p0)))
     return Hit(hit.valid, t0 + dt, hit.mid, dr.select(hit.valid, N, N0),
                dr.select(hit.valid, p, p0), uv, hit.offset)
 
 
-def _attach_uv(K: Kernel, pid: Any, uv: Any, dp: Any) -> Any:
-    """Texture coordinates that move with the hit point on flats (``dp``: zero in value)."""
+def _uv_map(K: Kernel, ctx: Context, pid: Any, p: Any) -> Any:
+    """The texture mapping of the flat ``pid`` at ``p`` (0 elsewhere), differentiable in
+    the point and the flat."""
     first_flat = len(K.t.spheres)
-    duv = dr.zeros(mi.Vector2f, dr.width(pid))
+    out = dr.zeros(mi.Vector2f, dr.width(pid))
     for i, f in enumerate(K.t.flat_primitives):
         if f.kind == "plane":
-            step = mi.Vector2f(dp[f.axes[0]], dp[f.axes[1]])
+            mapped = mi.Vector2f(p[f.axes[0]], p[f.axes[1]])
         elif f.du is not None and f.kind != "disk":
-            step = dr.dot(dp, dr.detach(f.A)) * f.du + dr.dot(dp, dr.detach(f.B)) * f.dv
+            q = p - ctx.value(f, "origin")
+            mapped = dr.dot(q, ctx.value(f, "A")) * f.du + dr.dot(q, ctx.value(f, "B")) * f.dv
         else:
             continue
-        duv = dr.select(pid == first_flat + i, step, duv)
-    return uv + duv
+        out = dr.select(pid == first_flat + i, mapped, out)
+    return out
 
 
 def _sphere_roots(o: Any, d: Any, c: Any, r: Any) -> tuple[Any, Any, Any]:

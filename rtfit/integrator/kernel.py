@@ -38,6 +38,8 @@ class Settings:
     cutoff: float = 0.0
     ray_offset: str = modes.DEFAULT_RAY_OFFSET
     planes: frozenset[str] = frozenset()
+    #: derivative renders include the motion of edges (:mod:`~rtfit.integrator.footprint`)
+    edges: bool = True
 
     def __post_init__(self) -> None:
         if not 0 <= self.max_depth <= limits.MAX_DEPTH:
@@ -56,7 +58,8 @@ class Settings:
                    branching=str(props.get("branching", cls.branching)),
                    cutoff=float(props.get("cutoff", cls.cutoff)),
                    ray_offset=str(props.get("ray_offset", cls.ray_offset)),
-                   planes=frozenset(str(props.get("planes", "")).split()))
+                   planes=frozenset(str(props.get("planes", "")).split()),
+                   edges=bool(props.get("edges", cls.edges)))
 
 
 @dataclass(frozen=True)

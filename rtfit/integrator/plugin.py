@@ -87,7 +87,8 @@ def _make_class() -> type:
         def to_string(self) -> str:
             s = self.settings
             return (f"CourseIntegrator[max_depth={s.max_depth}, fresnel={s.fresnel}, "
-                    f"branching={s.branching}, cutoff={s.cutoff}, ray_offset={s.ray_offset}]")
+                    f"branching={s.branching}, cutoff={s.cutoff}, ray_offset={s.ray_offset}, "
+                    f"edges={s.edges}]")
 
         # -- rtfit's interface --------------------------------------------------------------
         def render_image(self, scene: mi.Scene, sensor: Any = 0, seed: int = 0, spp: int = 0,
