@@ -1,4 +1,4 @@
-"""How much of each pixel-integrated derivative rtfit's AD sees (``rtfit bench edges``).
+"""How well rtfit's AD sees each pixel-integrated derivative (``rtfit bench edges``).
 
 For one parameter θ of each kind (``glass.eta``, ``mirror.kr:grey``, a diffuse ``kd``, a
 sphere's centre and radius, a quad's corner, the camera's eye and ``fovy``, a light's
@@ -8,12 +8,15 @@ calibration benchmark (a glass ball before an emissive checker) and on an emissi
 (:data:`LAMP_CFG`), at a small size:
 
 * **AD, forward**: Dr.Jit forward mode through ``mi.render`` (``dr.forward``) of an
-  ``AD_SPP`` render; θ enters the Mitsuba parameters as ``v0 + δ·v'`` with ``δ`` the
+  ``AD_SPP`` render, edges included (:mod:`rtfit.integrator.footprint`); θ enters the
+  Mitsuba parameters as ``v0 + δ·v'`` with ``δ`` the
   differentiated variable (at 0) and ``v'`` the tangent of
   :func:`rtfit.translate.mitsuba_values` (a float64 central difference: the values are
   smooth functions of θ), as a fit's AD Jacobian does. The image-summed derivative is
   the sum of the derivative image over pixels and channels;
 * **AD, reverse**: ``dr.backward`` of the image's sum, same render and seed;
+* **AD, point samples**: forward mode with ``edges=False``: the point samples' own
+  derivative, which misses every edge's motion;
 * **finite differences**: central differences of ``FD_SPP`` renders with common random
   numbers (the same seed on both sides), with the step a fit uses
   (:func:`rtfit.fitting._steps.fd_steps`: edges move by about half a pixel; 1 % for
@@ -26,11 +29,6 @@ calibration benchmark (a glass ball before an emissive checker) and on an emissi
 
 The target an edge-aware derivative is judged by: the image-summed derivative within 5 %
 of the differences', and a per-pixel correlation at least 0.9 of their own.
-
-For a sphere's centre and radius two more columns: the share of the differences' |dI| on
-the pixels the sphere's silhouette crosses (what silhouette edge sampling alone could
-recover), and AD plus the silhouette term of the prototype :mod:`rtfit.integrator.edges`
-where it applies (an emissive ball, the ``lamp`` scene: :data:`LAMP_CFG`).
 """
 
 from __future__ import annotations
@@ -62,7 +60,7 @@ CORRELATION_SHARE = 0.9
 DEGENERATE = 1e-3
 
 #: an emissive ball before an emissive checker and the background: its silhouette is the
-#: only edge that moves with it, and :mod:`rtfit.integrator.edges` evaluates its term
+#: only edge that moves with it
 LAMP_CFG = """image {w} {h}
 camera eye 0 0.3 6 lookat 0 0 0 up 0 1 0 fovy 40
 background 0.6 0.4 0.2
@@ -126,7 +124,8 @@ def correlation(a: np.ndarray, b: np.ndarray) -> float | None:
 class Probe:
     """One scene loaded into Mitsuba, and one fitted scalar θ of it to differentiate."""
 
-    def __init__(self, scene: Any, name: str, size: tuple[int, int], ad_spp: int):
+    def __init__(self, scene: Any, name: str, size: tuple[int, int], ad_spp: int,
+                 edges: bool = True):
         from rtfit.fitting._params import initial_values, resolve
         from rtfit.fitting._steps import fd_steps
         from rtfit.rendering import Renderer
@@ -139,7 +138,7 @@ class Probe:
         floor = camera_step(scene, self.params[0].attribute, size)
         if floor is not None and self.step < DEGENERATE * floor:
             self.step, self.step_source = floor, "camera"
-        self.renderer = Renderer(scene, size=size, spp=ad_spp)
+        self.renderer = Renderer(scene, size=size, spp=ad_spp, edges=edges)
         self.mi = self.renderer.mi
 
     def values(self, theta: float) -> dict[str, Any]:
@@ -224,6 +223,10 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
     probe = Probe(scene, name, size, ad_spp)
     forward, reverse = probe.ad(AD_SEED)
     t_ad = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    points, _ = Probe(scene, name, size, ad_spp, edges=False).ad(AD_SEED)
+    t_points = time.perf_counter() - t1
+    t2 = time.perf_counter()
     fds = [probe.fd(fd_spp, s) for s in FD_SEEDS]
     sums = [float(f.sum()) for f in fds]
     fd_sum = float(np.mean(sums))
@@ -237,13 +240,16 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
         "ad_forward_abs_sum": float(np.abs(forward).sum()),
         "forward_reverse_relative": (abs(ad_sum - reverse) / max(abs(ad_sum), abs(reverse))
                                      if max(abs(ad_sum), abs(reverse)) > 0 else 0.0),
+        "points_sum": float(points.sum()),
+        "points_over_fd": float(points.sum()) / fd_sum if fd_sum else None,
+        "points_correlation": correlation(points, fds[0]),
         "fd_sum": fd_sum, "fd_sums": sums, "fd_sum_spread": abs(sums[0] - sums[1]),
         "ad_over_fd": ad_sum / fd_sum if fd_sum else None,
         "correlation_ad_fd": corr, "correlation_fd_fd": self_corr,
         "correlation_share": (corr / self_corr if corr is not None and self_corr else None),
-        "ad_seconds": t_ad, "fd_seconds": time.perf_counter() - t0 - t_ad,
+        "ad_seconds": t_ad, "points_seconds": t_points,
+        "fd_seconds": time.perf_counter() - t2,
     }
-    row.update(silhouette(probe, forward, fds))
     row["sum_within_tolerance"] = bool(fd_sum and abs(ad_sum - fd_sum)
                                        <= SUM_TOLERANCE * abs(fd_sum))
     row["correlation_met"] = bool(row["correlation_share"] is not None
@@ -252,50 +258,6 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
     print(f"   {label} {name}: AD {fmt(ad_sum)} (reverse {fmt(reverse)}), FD {fmt(fd_sum)}, "
           f"corr {fmt(corr)} (FD self {fmt(self_corr)})", flush=True)
     return row
-
-
-def _meets(total: float, fd_sum: float, corr: float | None, self_corr: float | None) -> bool:
-    return bool(fd_sum and abs(total - fd_sum) <= SUM_TOLERANCE * abs(fd_sum)
-                and corr is not None and self_corr
-                and corr >= CORRELATION_SHARE * self_corr)
-
-
-def silhouette(probe: Probe, forward: np.ndarray, fds: list[np.ndarray]) -> dict[str, Any]:
-    """For a sphere's centre or radius: the share of the differences' |dI| on the pixels
-    its silhouette crosses (and their neighbours), and AD plus the silhouette term of
-    :func:`rtfit.integrator.edges.silhouette_derivative` against the differences (or why
-    the prototype cannot evaluate it)."""
-    from scipy.ndimage import binary_dilation
-
-    from rtfit import scene as sc
-    from rtfit.integrator import edges
-
-    q = probe.params[0]
-    owner = q.source.partition(".")[0]
-    out: dict[str, Any] = {"silhouette_share": None, "edge_sum": None, "edge_over_fd": None,
-                           "edge_correlation": None, "edge_met": None,
-                           "edge_unsupported": None}
-    if q.attribute not in ("center", "radius") or not isinstance(probe.scene.owner(owner),
-                                                                 sc.Sphere):
-        return out
-    mask = binary_dilation(edges.silhouette_pixels(probe.scene, owner, probe.size))
-    weight = np.abs(fds[0]).sum(axis=-1)
-    out["silhouette_share"] = float(weight[mask].sum() / weight.sum()) if weight.any() else None
-    try:
-        term = edges.silhouette_derivative(probe.scene, owner, q.attribute,
-                                           q.components[0] if q.attribute == "center" else None,
-                                           probe.size)
-    except edges.Unsupported as exc:
-        out["edge_unsupported"] = str(exc)
-        return out
-    fd_sum = float(np.mean([f.sum() for f in fds]))
-    total = forward + term
-    out["edge_sum"] = float(total.sum())
-    out["edge_over_fd"] = out["edge_sum"] / fd_sum if fd_sum else None
-    out["edge_correlation"] = correlation(total, fds[0])
-    out["edge_met"] = _meets(out["edge_sum"], fd_sum, out["edge_correlation"],
-                             correlation(fds[0], fds[1]))
-    return out
 
 
 def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
@@ -327,12 +289,14 @@ def chart(data: dict[str, Any], path: pathlib.Path) -> None:
     rows = data["rows"]
     y = np.arange(len(rows))[::-1]
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 0.32 * len(rows) + 1.6), sharey=True)
-    ratio = [r["ad_over_fd"] if r["ad_over_fd"] is not None else np.nan for r in rows]
-    a.barh(y, ratio, color=["tab:green" if r["sum_within_tolerance"] else "tab:red"
-                            for r in rows])
-    edge = [(yy, r) for yy, r in zip(y, rows, strict=True) if r.get("edge_sum") is not None]
-    a.scatter([r["edge_over_fd"] for _, r in edge], [yy for yy, _ in edge], marker="D", s=28,
-              color="black", zorder=3, label="AD + silhouette term (prototype)")
+
+    def values(key: str) -> list[float]:
+        return [r[key] if r.get(key) is not None else np.nan for r in rows]
+
+    a.barh(y, values("ad_over_fd"), color=["tab:green" if r["sum_within_tolerance"]
+                                           else "tab:red" for r in rows])
+    a.scatter(values("points_over_fd"), y, marker="x", s=24, color="black", zorder=3,
+              label="point samples' AD (edges off)")
     a.axvspan(1 - data["sum_tolerance"], 1 + data["sum_tolerance"], color="grey", alpha=0.3,
               label=f"±{fmt(100 * data['sum_tolerance'])} %")
     a.axvline(0, color="black", lw=0.8)
@@ -341,14 +305,12 @@ def chart(data: dict[str, Any], path: pathlib.Path) -> None:
     a.set_xlabel("image-summed derivative: AD / finite differences")
     a.set_title("How much of the derivative AD sees", fontsize=10)
     a.legend(fontsize=7)
-    b.scatter([r["correlation_fd_fd"] if r["correlation_fd_fd"] is not None else np.nan
-               for r in rows], y, marker="|", s=120, color="black",
+    b.scatter(values("correlation_fd_fd"), y, marker="|", s=120, color="black",
               label="finite differences, seed to seed")
-    b.scatter([r["correlation_ad_fd"] if r["correlation_ad_fd"] is not None else np.nan
-               for r in rows], y, marker="o", s=18, color="tab:blue",
+    b.scatter(values("correlation_ad_fd"), y, marker="o", s=18, color="tab:blue",
               label="AD against finite differences")
-    b.scatter([r["edge_correlation"] for _, r in edge], [yy for yy, _ in edge], marker="D",
-              s=28, color="black", label="AD + silhouette term (prototype)")
+    b.scatter(values("points_correlation"), y, marker="x", s=24, color="grey",
+              label="point samples' AD against finite differences")
     b.axvline(0, color="grey", lw=0.8)
     b.set_xlim(-0.3, 1.05)
     b.set_xlabel("per-pixel correlation")
@@ -360,48 +322,39 @@ def chart(data: dict[str, Any], path: pathlib.Path) -> None:
 
 def summary(data: dict[str, Any]) -> str:
     rows = data["rows"]
-    body = [[r["scene"], f"`{r['parameter']}`", r["step"], r["ad_forward_sum"],
-             r["ad_reverse_sum"], f"{fmt(r['fd_sum'])} ± {fmt(r['fd_sum_spread'] / 2, 2)}",
-             r["ad_over_fd"], r["correlation_ad_fd"], r["correlation_fd_fd"], r["met"]]
-            for r in rows]
-    spheres = [r for r in rows if r.get("silhouette_share") is not None]
-    edge_body = [[r["scene"], f"`{r['parameter']}`", r["silhouette_share"], r["edge_sum"],
-                  r["edge_over_fd"], r["edge_correlation"], r["edge_met"],
-                  r["edge_unsupported"] or ""] for r in spheres]
+    body = [[r["scene"], f"`{r['parameter']}`", r["step"], r.get("points_sum"),
+             r["ad_forward_sum"], r["ad_reverse_sum"],
+             f"{fmt(r['fd_sum'])} ± {fmt(r['fd_sum_spread'] / 2, 2)}",
+             r["ad_over_fd"], r.get("points_correlation"), r["correlation_ad_fd"],
+             r["correlation_fd_fd"], r["met"]] for r in rows]
     noisy = [r for r in rows if r["fd_sum"] and r["fd_sum_spread"] / 2
              > data["sum_tolerance"] * abs(r["fd_sum"])]
-    evaluated = [r for r in spheres if r["edge_sum"] is not None]
     w, h = data["size"]
     worst = max(rows, key=lambda r: r["forward_reverse_relative"])
-    smooth = [r for r in rows if r["sum_within_tolerance"]]
+    within = [r for r in rows if r["sum_within_tolerance"]]
+    correlated = [r for r in rows if r["correlation_met"]]
     return section(
-        "## 11. Edge derivatives: what AD sees",
+        "## 11. Edge derivatives",
         f"Image-summed derivative (over pixels and channels) of {w}×{h} course renders: "
         f"Dr.Jit AD of a {data['ad_spp']}-spp render (forward `dr.forward`, reverse "
-        f"`dr.backward` of the sum) against central differences of {data['fd_spp']}-spp "
+        f"`dr.backward` of the sum), with the motion of edges across each sample's "
+        "footprint (`rtfit.integrator.footprint`) and without it (the point samples' own "
+        f"derivative, `edges=False`), against central differences of {data['fd_spp']}-spp "
         f"renders (common random numbers, the step a fit uses; mean of seeds "
         f"{' and '.join(str(s) for s in data['fd_seeds'])} ± half their difference). "
         "Correlations are per pixel and channel: AD against one seed's differences, and "
         "the differences' own seed to seed. *met*: the sum within "
         f"{fmt(100 * data['sum_tolerance'])} % and the correlation at least "
         f"{fmt(data['correlation_share_target'])} of the differences' own.",
-        table(["scene", "parameter", "step", "AD forward", "AD reverse", "differences",
-               "AD / differences", "corr. AD", "corr. differences", "met"], body),
+        table(["scene", "parameter", "step", "AD, point samples", "AD forward", "AD reverse",
+               "differences", "AD / differences", "corr. point samples", "corr. AD",
+               "corr. differences", "met"], body),
         f"**{data['met']} of {len(rows)}** rows meet the target; the image-summed AD "
         f"derivative is within {fmt(100 * data['sum_tolerance'])} % of the differences' in "
-        f"{len(smooth)} ({', '.join(_label(r) for r in smooth) or 'none'}). Forward and "
+        f"{len(within)} and the correlation target is met in {len(correlated)}. Forward and "
         f"reverse mode differ by at most {fmt(worst['forward_reverse_relative'], 2)} "
         f"(relative, {_label(worst)}). In {len(noisy)} rows the differences' own sum is not "
         f"known to {fmt(100 * data['sum_tolerance'])} % (half the seeds' difference is "
         "larger): a translation's image sum is a small difference of the gains and losses "
         "on either side of what moves.",
-        "Spheres' silhouettes: the share of the differences' |dI| (summed over channels) on "
-        "the pixels a sphere's silhouette crosses and their neighbours, and Dr.Jit AD plus "
-        "the silhouette term of the prototype `rtfit.integrator.edges` (edge sampling of "
-        "the silhouette conic in screen space; closed form where the sphere and what lies "
-        "behind it are emissive) against the differences:",
-        table(["scene", "parameter", "share on the silhouette", "AD + silhouette",
-               "/ differences", "corr.", "met", "not evaluated"], edge_body),
-        f"The prototype evaluates {len(evaluated)} of these rows; it meets the target in "
-        f"{sum(bool(r['edge_met']) for r in evaluated)}.",
     )

@@ -142,6 +142,10 @@ def visible_share(K: Any, ctx: Any, o: Any, sd: Any, tmax: Any, width: Any,
 #: rays within this distance (relative to their origin's magnitude) of a quad start on it
 START = 1e-4
 
+#: edges count where the footprint's half-width is below this share of the sphere's
+#: radius (the quad's shorter side): a wider footprint does not see a straight edge
+LARGEST = 0.25
+
 #: how far inside and outside a silhouette its twins pass, as a share of the footprint's
 #: half-width
 TWIN_GAP = 0.05
@@ -194,8 +198,10 @@ def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
         g = m - s.radius
         outside = dr.squared_norm(co) > dr.square(s.radius * (1.0 + 1e-4))
         t0 = tc - dr.sqrt(dr.maximum(dr.square(s.radius) - m * m, 0.0))  # its entry
-        yield (i, g, footprint_at(tc), tc, dr.select(g < 0, t0, tc),
-               -perp / dr.maximum(m, limits.TINY), outside & (tc > 0))
+        width = footprint_at(tc)
+        # (a footprint as wide as the sphere does not see a straight edge)
+        yield (i, g, width, tc, dr.select(g < 0, t0, tc), -perp / dr.maximum(m, limits.TINY),
+               outside & (tc > 0) & (width < LARGEST * s.radius))
 
 
 def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
@@ -207,8 +213,10 @@ def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
             continue
         g, out, t, cos = _quad_distance(f.origin, f.A, f.B, f.normal, f.h, o, d)
         width = footprint_at(t) / dr.maximum(dr.abs(cos), 0.05)
+        small = width < LARGEST * dr.minimum(dr.rcp(dr.norm(f.A)), dr.rcp(dr.norm(f.B)))
         # (not the quad a ray starts on)
-        yield first_flat + i, g, width, t, t, out, t > START * (1.0 + dr.max(dr.abs(o)))
+        yield (first_flat + i, g, width, t, t, out,
+               small & (t > START * (1.0 + dr.max(dr.abs(o)))))
 
 
 def _quad_distance(origin: Any, A: Any, B: Any, normal: Any, h: Any, o: Any,
