@@ -82,11 +82,14 @@ def test_finite_differences_agree_with_themselves_and_with_ad_where_no_edge_move
     assert len(colours) == 5
     for r in colours:
         assert r["met"], (r["scene"], r["parameter"], r["ad_over_fd"], r["correlation_ad_fd"])
-    # An edge moving is seen by the differences only: the quad's corner moves the emissive
-    # checker's borders, whose colour is piecewise constant, so AD sees nothing there.
-    ball_quad = next(r for r in data["rows"]
-                     if (r["scene"], r["parameter"]) == ("ball", "quad0.corner:x"))
-    assert ball_quad["ad_forward_sum"] == 0 and abs(ball_quad["fd_sum"]) > 1
+    # Where only an edge moves (the quad's corner moves the emissive checker's borders,
+    # whose colour is piecewise constant; the emitter's rim), the point samples' AD is
+    # exactly zero and the edge-aware AD is not.
+    only_edges = [r for r in data["rows"] if (r["scene"], r["parameter"]) in
+                  (("ball", "quad0.corner:x"), ("lamp", "sphere0.radius"))]
+    for r in only_edges:
+        assert r["points_sum"] == 0 and abs(r["fd_sum"]) > 1, r["parameter"]
+        assert abs(r["ad_forward_sum"]) > 0.1 * abs(r["fd_sum"]), r["parameter"]
 
 
 def test_correlation_is_pearson_over_pixels_and_channels():
@@ -100,19 +103,13 @@ def test_correlation_is_pearson_over_pixels_and_channels():
 
 
 @pytest.mark.slow
-def test_the_silhouette_column_is_filled_where_the_prototype_applies(quick):
+def test_a_rim_moving_is_the_edge_aware_derivative(quick):
     data, _ = quick
-    for r in data["rows"]:
-        sphere = r["parameter"].startswith("sphere")
-        assert (r["silhouette_share"] is not None) == sphere, r["parameter"]
-        if sphere:
-            assert 0 < r["silhouette_share"] <= 1
-            # evaluated exactly where the ball and what lies behind it are emissive
-            assert (r["edge_sum"] is None) == (r["scene"] != "lamp"), r["scene"]
-            assert (r["edge_unsupported"] is None) == (r["scene"] == "lamp")
     radius = next(r for r in data["rows"] if (r["scene"], r["parameter"])
                   == ("lamp", "sphere0.radius"))
-    # AD sees nothing of a uniform emitter's motion; the silhouette term sees it all (the
-    # quick run's differences agree with it to 0.2 %; 5 % is the target).
-    assert radius["ad_forward_sum"] == 0 and not radius["met"]
-    assert radius["edge_over_fd"] == pytest.approx(1.0, abs=0.05) and radius["edge_met"]
+    # A uniform emitter's radius moves its rim only. The quick run puts 4 samples in each
+    # pixel of a 40×30 image, ~2 on each pixel the rim crosses: the edge term's noise is a
+    # few per cent of its sum (5.5 % measured), so 15 % is the bound here (the full run's
+    # target is 5 %).
+    assert radius["ad_over_fd"] == pytest.approx(1.0, abs=0.15)
+    assert radius["correlation_ad_fd"] >= 0.8 * radius["correlation_fd_fd"]

@@ -299,7 +299,8 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
         with dr.suspend_grad():  # the search runs at the level's width, detached
             o0, d0, w0 = rays(None, ad=False)
             diffs = rays.differentials() if K.settings.edges else None
-            twins = None if diffs is None else footprint.silhouettes(K, o0, d0, w0, diffs)
+            twins = (None if diffs is None
+                     else footprint.silhouettes(K, o0, d0, w0, diffs, primary=level == 0))
             if twins is not None:
                 at = rays.add_twins(*twins)
                 pixel = rays.pixel

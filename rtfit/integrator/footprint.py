@@ -238,14 +238,16 @@ def _quad_distance(origin: Any, A: Any, B: Any, normal: Any, h: Any, o: Any,
     return -inside, out, t, cos
 
 
-def silhouettes(K: Any, o: Any, d: Any, w: Any,
-                diffs: list[tuple[Any, Any]]) -> tuple[Any, Silhouettes] | None:
+def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
+                primary: bool) -> tuple[Any, Silhouettes] | None:
     """The lanes with a silhouette in their footprint (detached): the lanes' sources (the
     level's rays, then their twins), and the level's :class:`Silhouettes`; None if none.
 
-    A sphere's rim or a quad's edge counts where the ray passes it ahead within the
-    footprint's half-width, nothing lies between, and the ray does not start on or in
-    the sphere. Twins (weight 0) and their descendants add no twins.
+    A sphere's rim, or for camera rays (``primary``) a quad's edge, counts where the ray
+    passes it ahead within the footprint's half-width, nothing lies between, and the
+    ray does not start on or in the sphere. Twins (weight 0) and their descendants add
+    no twins. (Quads' edges seen in mirrors and through glass are not included: their
+    terms there disagree with central differences.)
     """
     from rtfit.integrator.intersect import occluded
 
@@ -263,7 +265,8 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
     t_block = dr.zeros(mi.Float, n)
     out_best = dr.zeros(mi.Vector3f, n)
     live = dr.max(w) > 0
-    rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at)]
+    rims = [*_sphere_rims(K, o, d, footprint_at),
+            *(_quad_rims(K, o, d, footprint_at) if primary else ())]
     for index, g, width, tt, tb, out, ahead in rims:
         q = dr.abs(g) / dr.maximum(width, limits.TINY)
         ok = live & ahead & (q < closest) & (width > 0)

@@ -1,0 +1,89 @@
+"""Derivative renders see edges move: a sphere's rim, a checker's borders through glass,
+a shadow's boundary; ``edges=False`` differentiates the point samples alone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import rtfit
+from rtfit.benchmarks import edges as bench
+
+SIZE = (48, 36)
+AD_SPP = 16
+FD_SPP = 256
+FD_SEEDS = (11, 12)
+
+#: a diffuse ball on a checkered floor, lit by one point light: its rim, its shadow's
+#: boundary and the floor's borders seen past it move with its centre
+FLOOR_CFG = """image 48 36
+camera eye 0 2 7 lookat 0 0.7 0 up 0 1 0 fovy 40
+background 0.2 0.3 0.45
+ambient 0.1 0.1 0.1
+max_depth 2
+light point position 3 6 4 intensity 0.8 0.8 0.8
+material floor diffuse kd 0.9 0.9 0.85 kd2 0.15 0.15 0.2 check_size 1
+material red diffuse kd 0.8 0.15 0.1
+plane point 0 0 0 normal 0 1 0 material floor
+sphere center 0.2 1 0 radius 1 material red
+"""
+
+
+def _compare(scene, name: str, edges: bool = True) -> dict:
+    probe = bench.Probe(scene, name, SIZE, AD_SPP, edges=edges)
+    forward, reverse = probe.ad(bench.AD_SEED)
+    fds = [probe.fd(FD_SPP, seed) for seed in FD_SEEDS]
+    fd_sum = float(np.mean([f.sum() for f in fds]))
+    return {"forward": forward, "reverse": reverse, "sum": float(forward.sum()),
+            "fd_sum": fd_sum, "fd_spread": abs(float(fds[0].sum() - fds[1].sum())),
+            "corr": bench.correlation(forward, fds[0]),
+            "self_corr": bench.correlation(fds[0], fds[1])}
+
+
+@pytest.fixture(scope="module")
+def lamp():
+    return rtfit.parse_cfg(bench.LAMP_CFG.format(w=SIZE[0], h=SIZE[1]), "lamp.cfg")
+
+
+def test_a_uniform_emitters_radius_moves_only_its_rim(lamp):
+    points = _compare(lamp, "sphere0.radius", edges=False)
+    assert points["sum"] == 0 and abs(points["fd_sum"]) > 10  # nothing but the rim moves
+    seen = _compare(lamp, "sphere0.radius")
+    # The rim's term is a box filter over each of 16 samples' footprints: its image sum
+    # is the rim's motion up to the samples' noise along it (≈2 % at this size). 5 % is the
+    # edge-derivative target; the differences' own seed-to-seed spread is added to it.
+    assert abs(seen["sum"] - seen["fd_sum"]) <= 0.05 * abs(seen["fd_sum"]) + seen["fd_spread"]
+    assert seen["corr"] >= 0.85 * seen["self_corr"]
+    # forward and reverse mode: the same derivatives summed in another order (float32)
+    assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
+
+
+def test_a_balls_motion_moves_its_rim_its_shadow_and_the_floor_past_it():
+    scene = rtfit.parse_cfg(FLOOR_CFG, "floor.cfg")
+    points = _compare(scene, "sphere0.center:x", edges=False)
+    seen = _compare(scene, "sphere0.center:x")
+    # The point samples see the shading change on the ball only; the edges' motion is
+    # most of the derivative, pixel by pixel.
+    assert seen["corr"] >= 0.85 * seen["self_corr"], (seen["corr"], seen["self_corr"])
+    assert points["corr"] < 0.5 * seen["corr"], (points["corr"], seen["corr"])
+    assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
+
+
+def test_checker_borders_seen_through_glass_move_with_eta():
+    text = rtfit.scene_file("crosscheck.cfg").read_text(encoding="utf-8")
+    # (depth 3: light through the ball and back; deeper trees cost time, not coverage)
+    scene = rtfit.parse_cfg(text.replace("max_depth 8", "max_depth 3"), "crosscheck.cfg")
+    points = _compare(scene, "glass.eta", edges=False)
+    seen = _compare(scene, "glass.eta")
+    # η moves the checker seen through the ball: the point samples see only the Fresnel
+    # weights change.
+    assert seen["corr"] >= 0.8 * seen["self_corr"], (seen["corr"], seen["self_corr"])
+    assert points["corr"] < 0.3, points["corr"]
+    assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
+
+
+def test_the_plugin_reports_and_keeps_its_edges_setting(lamp):
+    from rtfit.rendering import Renderer
+
+    assert "edges=False" in str(Renderer(lamp, edges=False).integrator)
+    assert "edges=True" in str(Renderer(lamp).integrator)
