@@ -165,7 +165,8 @@ def run(args: argparse.Namespace) -> int:
     _write(args, result)  # before printing: a closed standard output must not lose them
     print(_messages.option_words(result.summary()), flush=True)
     if not result.converged:
-        what = "has no answer to use" if result.status in ("mismatch", "at_bound") \
+        what = "has no answer to use" if result.status in ("mismatch", "at_bound",
+                                                            "unidentifiable") \
             else "did not converge"
         print(f"rtfit fit: the fit {what}: {_messages.cli_text(result.message)}",
               file=sys.stderr)

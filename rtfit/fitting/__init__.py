@@ -190,7 +190,41 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
 
     problem = FitProblem.build(scene, target, params, init=init, bounds=bounds, mask=mask,
                                options=options)
-    return _report(solve(problem, progress), throw)
+    result = solve(problem, progress)
+    if options.spp is None and _not_pixel_centres(result):
+        from rtfit.fitting._problem import TargetSizeWarning
+
+        with warnings.catch_warnings():  # the first build said it
+            warnings.simplefilter("ignore", TargetSizeWarning)
+            again = FitProblem.build(problem.scene, problem.target, params, init=init,
+                                     bounds=bounds, mask=mask,
+                                     options=dataclasses.replace(options, spp=PHOTO_SPP))
+        result = _pixel_integrated(result, again, progress)
+    return _report(result, throw)
+
+
+def _not_pixel_centres(result: FitResult) -> bool:
+    """Whether a fit at pixel centres (1 spp) found a target without noise that it does
+    not match: a pixel-integrated render (rtfit's own at several samples per pixel)."""
+    d = result.diagnostics
+    return result.settings["spp"] == 1 and d is not None and d.noise_source == "none" \
+        and d.mismatch
+
+
+def _pixel_integrated(first: FitResult, problem: FitProblem,
+                      progress: Callable[[FitStep], None] | None) -> FitResult:
+    """The fit again with a pixel-integrated model of ``PHOTO_SPP`` samples per pixel, its
+    warnings led by why (the first fit's own, at pixel centres, are set aside)."""
+    from rtfit.fitting._result import FitNote
+
+    result = solve(problem, progress)
+    why = FitNote("pixel_integrated", (
+        f"the target shows no noise, yet a model of pixel centres (1 spp) leaves a "
+        f"residual beyond the few pixels its staircase flips (RMS "
+        f"{first.diagnostics.rms:.3g}): it is pixel-integrated, and was fitted again with "
+        f"{PHOTO_SPP} samples per pixel; for a render of N samples per pixel give "
+        f"target_spp=N (--target-spp N)"))
+    return dataclasses.replace(result, warnings=(why, *result.warnings))
 
 
 def _report(result: FitResult, throw: bool) -> FitResult:

@@ -35,7 +35,8 @@ STATUSES = tuple(s.value for s in FitStatus)
 class FitNote(str):
     """A warning a fit gives: its text (the ``str`` itself) and a ``code`` naming its kind
     (``"mismatch"``, ``"unconstrained"``, ``"degenerate"``, ``"valley"``, ``"refits"``,
-    ``"target_size"``, ``"at_bound"``, ``"unexplained"``, ``"noise"``)."""
+    ``"target_size"``, ``"at_bound"``, ``"unexplained"``, ``"noise"``,
+    ``"pixel_integrated"``)."""
 
     code: str
 

@@ -28,7 +28,8 @@
   weakest direction is settled by its profile under a many-pattern loss
   (:mod:`rtfit.fitting._valley`), whose width joins the error bars.
 * **Staircase.** A stall within ``STAIRCASE`` standard errors of the solver's predicted
-  minimum, with the residual at the noise, is a minimum of the sampled loss: converged,
+  minimum, with the residual within ``STAIRCASE_VERDICT``× the noise (the target's own
+  sampling on edges is not in its estimate), is a minimum of the sampled loss: converged,
   its predicted step joining the error bars. A noise-free fit's error bars include
   its residual carried through the usual FD steps' Jacobian (:func:`_wide_covariance`).
 * **Error bars, diagnostics and verdict** at the final level: :mod:`rtfit.fitting._verdict`
@@ -76,9 +77,12 @@ MAX_PATTERNS = 4
 REFINE_TOLERANCES = _solve.Tolerances(gtol=0.0, stol=0.0, xtol=1e-3, ctol=0.0)
 ROTATION_CAP = 3.0
 # a stall whose predicted remaining step is at most STAIRCASE standard errors, with the
-# residual at most STAIRCASE_RATIO times the noise, is a minimum on the staircase
+# residual at most STAIRCASE_VERDICT times the noise, is a minimum on the staircase: the
+# noise estimate (flat regions) misses the target's own sampling error on edges (a 64-spp
+# render against the 2×16-spp model: √1.5 of it), so the bar is the scan's, not 1
 STAIRCASE = 8.0
-STAIRCASE_RATIO = 1.1
+STAIRCASE_VERDICT = SCAN_RATIO
+STAIRCASE_RATIO = 1.1  # the local scan runs while the residual is above this
 STEPS_AGAIN = 2.0  # FD steps this far from those at the search's end are chosen again
 LOCAL_PARAMS = 3  # fits of at most this many parameters get a local scan
 LOCAL_POINTS = 13  # ... of this many points per parameter
@@ -294,15 +298,19 @@ def _quality(level: Level, theta: np.ndarray, log_gain: float, noise: float | No
     render = (gain * image).reshape(model.shape)
     sigma, _ = _diagnose.target_noise(level.image, render, level.mask, level.quantisation)
     sigma = 0.0 if math.isnan(sigma) else sigma
-    model_sigma = 0.0
-    if model.spp > 1:
+    per_pattern = model_sigma = 0.0  # the sampling error of one pattern, of their mean
+    if model.spp > 1 and model.patterns > 1:
+        images = np.array(model.pattern_images(theta))[:, res.used]
+        per_pattern = gain * math.sqrt(float(np.mean(np.var(images, axis=0, ddof=1))))
+        model_sigma = per_pattern / math.sqrt(model.patterns)
+    elif model.spp > 1:
         other = model.image(theta, seed=seeds.seed("pattern", 1, model.seed))
         d = gain * (other - image)[res.used]
-        model_sigma = math.sqrt(0.5 * float(d @ d) / max(d.size, 1))
+        per_pattern = model_sigma = math.sqrt(0.5 * float(d @ d) / max(d.size, 1))
     if noise is not None:
         sigma = max(noise, sigma if level.quantisation is not None else 0.0)
     elif target_spp is not None:
-        sigma = model_sigma * math.sqrt(model.spp / target_spp)
+        sigma = per_pattern * math.sqrt(model.spp / target_spp)
     expected = math.hypot(sigma, model_sigma)
     floor = 1e-3 * math.sqrt(float(res.target @ res.target) / max(res.n, 1))
     return rms / max(expected, floor, 1e-12)
@@ -599,7 +607,7 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
             outcome.decrement <= STAIRCASE and outcome.at is not None:
         with clock.phase("solver"):
             quality = _quality(final, theta, log_gain, opts.noise, opts.target_spp)
-        if quality <= STAIRCASE_RATIO:
+        if quality <= STAIRCASE_VERDICT:
             outcome, step = _on_staircase(outcome, res)
             staircase.append(np.outer(step, step))
     if wide is not None and outcome.status != "nonfinite":

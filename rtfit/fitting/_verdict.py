@@ -30,6 +30,11 @@ DIAGNOSE_PIXELS = 100 * 75
 SUGGEST_STEP = 1.0  # FD steps of candidate parameters, in units of the usual ones
 WEAK = 0.25  # an error bar of FD steps moving edges by this share of the image: no constraint
 AT_BOUND = 0.1  # an estimate within this many FD steps of a bound is pinned there
+# a parameter whose FD step changes fewer pixels than this (each by more than CHANGED of
+# the target's RMS) is seen in a speck only: not constrained by the image
+MIN_PIXELS = 16
+CHANGED = 1e-4
+_STOPPED = {"stalled": "stalled", "max_steps": "ran out of steps"}
 
 
 def _settings(problem: FitProblem, solver_name: str, delta: float) -> dict[str, Any]:
@@ -194,8 +199,11 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
     unconstrained = unc.unconstrained
     if status == "converged" and opts.jacobian == "fd":  # an AD Jacobian misses edges
         unconstrained += _weak(problem, theta_bar, plain.stderr, unconstrained)
+    specks = _specks(problem, gain * jac_wide[res.used, :p], res, unconstrained)
+    unconstrained += tuple(specks)
+    why = _unconstrained_text(unconstrained, tuple(specks.values()))
     if unconstrained:
-        given.append(FitNote("unconstrained", _unconstrained_text(unconstrained)))
+        given.append(FitNote("unconstrained", why))
     for a, b, rho in unc.degenerate:
         given.append(FitNote("degenerate", f"{a} and {b} are not separately constrained "
                                            f"(correlation {rho:+.5f}): the image fixes a "
@@ -207,10 +215,19 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
             status, reason = "at_bound", pinned
             given.append(FitNote("at_bound", pinned))
         elif unconstrained:
-            status, reason = "unidentifiable", _unconstrained_text(unconstrained)
+            status, reason = "unidentifiable", why
         elif diagnostics is not None and diagnostics.unexplained:
             status, reason = "mismatch", diagnostics.unexplained_text()
             given.append(FitNote("unexplained", reason))
+        elif diagnostics is not None and diagnostics.mismatch and \
+                diagnostics.noise_source == "none":
+            # no noise in the target nor in the model: a residual beyond the staircase's
+            # flips is the model's, and no error bar covers it
+            status, reason = "mismatch", diagnostics.text()
+            given.append(FitNote("mismatch", reason))
+    elif status in ("stalled", "max_steps") and unconstrained:
+        # a loss the parameter hardly changes stops any solver: say why
+        status, reason = "unidentifiable", f"{why} (the solver {_STOPPED[status]})"
     converged = status == "converged"
     message = reason if converged else f"{status}: {reason}"
     valley_info = None
@@ -301,6 +318,25 @@ def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
     return tuple(out)
 
 
+def _specks(problem: FitProblem, jac: np.ndarray, res: Residual,
+            known: tuple[str, ...]) -> dict[str, str]:
+    """Fitted parameters whose FD step (``jac`` = ∂(gain·render)/∂θ of the used values)
+    changes fewer than ``MIN_PIXELS`` pixels by more than ``CHANGED`` of the target's RMS,
+    with why: a glass seen only as a speck (in a mirror, through a sample or two at the
+    edge of a pixel). Their loss is a staircase of a few sample flips with a minimum at
+    each, so no solver finds the minimum and no error bar of a linearisation holds."""
+    scale = math.sqrt(float(res.target @ res.target) / max(res.n, 1))
+    moved = np.abs(jac * problem.steps) > CHANGED * scale
+    pixel = res.used // 3
+    total = np.unique(pixel).size
+    out = {}
+    for j, q in enumerate(problem.params):
+        count = np.unique(pixel[moved[:, j]]).size
+        if q.name not in known and count < min(MIN_PIXELS, total):
+            out[q.name] = f"{q.name} changes only {count} of the {total} pixels of the render"
+    return out
+
+
 def _open_steps(problem: FitProblem, theta: np.ndarray) -> np.ndarray:
     """The FD steps at ``theta`` as if no bound were near (those kept inside the bounds
     shrink to nothing at a bound)."""
@@ -329,12 +365,13 @@ def _at_bound(problem: FitProblem, theta: np.ndarray, jac: np.ndarray,
     return None
 
 
-def _unconstrained_text(names: tuple[str, ...]) -> str:
+def _unconstrained_text(names: tuple[str, ...], specks: tuple[str, ...] = ()) -> str:
     one = len(names) == 1
+    seen = f" ({'; '.join(specks)})" if specks else ""
     return (f"the target image does not constrain {', '.join(names)}: changing "
             f"{'it' if one else 'them'} leaves the render unchanged (not visible, or seen "
-            f"only against a uniform backdrop); fix {'it' if one else 'them'} or use another "
-            f"image")
+            f"only against a uniform backdrop or as a speck{seen}); fix "
+            f"{'it' if one else 'them'} or use another image")
 
 
 def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: float,
