@@ -21,7 +21,6 @@ from rtfit.fitting import (
     FitOptions,
     FitStatus,
     IdentifiabilityWarning,
-    MismatchWarning,
     make_photo_target,
 )
 
@@ -74,13 +73,24 @@ def test_a_start_beyond_the_truth_reaches_it(photo):
 
 
 def test_a_pixel_integrated_float_target_fitted_at_pixel_centres_is_a_mismatch(tmp_path):
-    """rtfit's own 16-spp EXR fitted by the default 1-spp model: the target shows no
-    noise, so a residual on every edge is no staircase."""
+    """rtfit's own 16-spp EXR fitted by a 1-spp model: the target shows no noise, so a
+    residual on every edge is no staircase, and no error bar covers it."""
     path = tmp_path / "target.exr"
     rtfit.write_image(path, rtfit.render(refract(64, 48), spp=16))
-    with pytest.warns(MismatchWarning, match="target_spp"):
-        rtfit.fit(refract(64, 48), path, ["glass.eta"], init={"glass.eta": 1.45},
+    r = rtfit.fit(refract(64, 48), path, ["glass.eta"], init={"glass.eta": 1.45}, spp=1,
                   throw=False)
+    assert (r.status, "target_spp" in r.message) == (FitStatus.MISMATCH, True)
+
+
+def test_a_pixel_integrated_float_target_is_fitted_pixel_integrated_by_default(tmp_path):
+    """The default model of a float target (pixel centres) cannot match rtfit's own
+    16-spp render: the fit is made again with a pixel-integrated model, and says so."""
+    path = tmp_path / "target.exr"
+    rtfit.write_image(path, rtfit.render(refract(64, 48), spp=16))
+    r = rtfit.fit(refract(64, 48), path, ["glass.eta"], init={"glass.eta": 1.45},
+                  throw=False)
+    assert (r.settings["spp"], [w.code for w in r.warnings][:1]) == (16, ["pixel_integrated"])
+    assert r.ok and off_by(r) < WITHIN
 
 
 def test_a_render_of_stated_spp_is_fitted_within_its_error_bars(tmp_path):
@@ -138,6 +148,15 @@ def test_an_estimate_pinned_at_its_bound_is_not_converged():
     target = rtfit.render(refract(64, 48))
     r = rtfit.fit(refract(64, 48), target, ["glass.eta"], init={"glass.eta": 1.8},
                   bounds={"glass.eta": (1.6, None)}, throw=False)
+    assert r.status == FitStatus.AT_BOUND
+
+
+def test_a_pixel_integrated_estimate_pinned_at_its_bound_is_at_bound():
+    """The same with 16 spp: the FD steps chosen again at the bound have no room there,
+    so the ones chosen at the start stay (no singular FD directions)."""
+    target = rtfit.render(refract(64, 48))
+    r = rtfit.fit(refract(64, 48), target, ["glass.eta"], init={"glass.eta": 1.8},
+                  bounds={"glass.eta": (1.6, None)}, spp=16, throw=False)
     assert r.status == FitStatus.AT_BOUND
 
 

@@ -204,11 +204,13 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
 
 
 def _not_pixel_centres(result: FitResult) -> bool:
-    """Whether a fit at pixel centres (1 spp) found a target without noise that it does
-    not match: a pixel-integrated render (rtfit's own at several samples per pixel)."""
+    """Whether a fit at pixel centres (1 spp) ended a mismatch only because the target,
+    without noise, is no pixel-centre render: a pixel-integrated one (rtfit's own at
+    several samples per pixel). A render the fit explains nothing of, or an estimate at a
+    bound, is no such mismatch."""
     d = result.diagnostics
-    return result.settings["spp"] == 1 and d is not None and d.noise_source == "none" \
-        and d.mismatch
+    return result.settings["spp"] == 1 and result.status == "mismatch" and d is not None \
+        and d.noise_source == "none" and not d.unexplained
 
 
 def _pixel_integrated(first: FitResult, problem: FitProblem,

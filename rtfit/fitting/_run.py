@@ -463,9 +463,10 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
     if outcome.status != "nonfinite":
         # FD steps are chosen at the start; a start far from the answer (η at its bound)
         # gives steps that do not fit it: choose them again there and search again
+        # (not at a bound, where a step kept inside it is none: the verdict sees the bound)
         here = fd_steps(problem.scene, problem.params, theta, problem.size)
         ratio = here / np.maximum(problem.steps, 1e-300)
-        if np.any((ratio > STEPS_AGAIN) | (ratio < 1 / STEPS_AGAIN)):
+        if np.all(here > 0) and np.any((ratio > STEPS_AGAIN) | (ratio < 1 / STEPS_AGAIN)):
             problem = dataclasses.replace(problem, steps=frozen(here))
             for level in {id(search): search, id(final): final}.values():
                 level.model = level.model.with_steps(

@@ -454,7 +454,10 @@ def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clo
     base = model.image(values)[res.used]
     cols = []
     for j, h in enumerate(model.steps * SUGGEST_STEP):  # a wide secant: the sampling's
-        e = np.zeros_like(values)                      # staircase hardly shows in it
+        if not h > 0:                                  # staircase hardly shows in it
+            cols.append(np.zeros_like(base))  # a value at its bound: no room for a secant
+            continue
+        e = np.zeros_like(values)
         e[j] = h
         cols.append(gain * (model.image(values + e)[res.used]
                             - model.image(values - e)[res.used]) / (2 * h))

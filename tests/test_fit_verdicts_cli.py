@@ -1,0 +1,122 @@
+"""Verdicts of ``rtfit fit`` as a new user meets them: targets made with ``rtfit render``,
+fits run through the command line, the exit status and the JSON it writes.
+
+The scene is scenes/refract.cfg at 64×48 or 96×72 (true η 1.5).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import pytest
+
+from rtfit.cli import main
+
+SCENES = pathlib.Path(__file__).resolve().parents[1] / "scenes"
+TEXT = (SCENES / "refract.cfg").read_text()
+GLASS = "sphere center 0.7 1.1 2.2 radius 1.1 material glass\n"
+SMALL_GLASS = "sphere center -1.3 0.6 3.8 radius 0.6 material glass\n"
+# how far from the truth an estimate may be: 3 of its standard errors (a normal error
+# beyond 3 σ happens in 0.3 % of fits)
+WITHIN = 3.0
+
+
+def scene_file(directory: pathlib.Path, width: int, height: int, text: str = TEXT,
+               name: str = "scene.cfg") -> pathlib.Path:
+    path = directory / name
+    path.write_text(text.replace("image 640 480", f"image {width} {height}"))
+    return path
+
+
+def render(scene: pathlib.Path, out: pathlib.Path, *args: str) -> pathlib.Path:
+    assert main(["render", str(scene), "-o", str(out), "-q", *args]) == 0
+    return out
+
+
+def fit(scene: pathlib.Path, target: pathlib.Path, *args: str) -> tuple[int, dict]:
+    """``rtfit fit`` of glass.eta: (exit status, its JSON)."""
+    out = target.parent / "fit.json"
+    code = main(["fit", str(scene), "--target", str(target), "--param", "glass.eta",
+                 "--json", str(out), "-q", *args])
+    return code, json.loads(out.read_text())
+
+
+def off_by(data: dict, truth: float = 1.5) -> float:
+    eta = data["params"]["glass.eta"]
+    return abs(eta["value"] - truth) / eta["stderr"]
+
+
+def test_a_16spp_exr_with_default_options_is_fitted_pixel_integrated(tmp_path, capsys):
+    """rtfit's own 16-spp render: the 1-spp model of pixel centres cannot match it, so the
+    fit is made again with 16 spp, and lands within its error bars."""
+    scene = scene_file(tmp_path, 64, 48)
+    target = render(scene, tmp_path / "target.exr", "--spp", "16")
+    code, data = fit(scene, target, "--init", "glass.eta=1.45")
+    err = capsys.readouterr().err
+    assert (code, data["settings"]["spp"]) == (0, 16)
+    assert "pixel_integrated" in [w["code"] for w in data["warnings"]]
+    assert "--target-spp" in err
+    assert off_by(data) < WITHIN
+
+
+def test_a_16spp_exr_fitted_at_pixel_centres_exits_3_naming_target_spp(tmp_path, capsys):
+    scene = scene_file(tmp_path, 64, 48)
+    target = render(scene, tmp_path / "target.exr", "--spp", "16")
+    code, data = fit(scene, target, "--init", "glass.eta=1.45", "--spp", "1")
+    err = capsys.readouterr().err
+    assert (code, data["status"]) == (3, "mismatch")
+    assert "has no answer to use" in err and "--target-spp N" in err
+
+
+def test_a_photo_started_at_the_truth_converges(tmp_path, capsys):
+    """An 8-bit sRGB render of 64 spp: at the truth no step lowers the loss; its residual
+    is 1.17x the noise estimated from flat regions (which misses the target's own
+    sampling on edges), within the staircase's bar."""
+    scene = scene_file(tmp_path, 96, 72)
+    target = render(scene, tmp_path / "photo.png", "--spp", "64", "--transfer", "srgb")
+    code, data = fit(scene, target, "--init", "glass.eta=1.5", "--exposure", "free")
+    capsys.readouterr()
+    assert (code, data["status"]) == (0, "converged")
+    assert off_by(data) < WITHIN
+
+
+def hidden(directory: pathlib.Path, where: str) -> tuple[pathlib.Path, pathlib.Path]:
+    """The scene with one glass ball at ``where`` (the other removed), and a 16-spp
+    8-bit photo of it."""
+    text = TEXT.replace(GLASS, f"sphere center {where} material glass\n").replace(
+        SMALL_GLASS, "")
+    scene = scene_file(directory, 96, 72, text)
+    return scene, render(scene, directory / "photo.png", "--spp", "16", "--transfer", "srgb")
+
+
+def test_a_glass_seen_as_a_speck_is_unconstrained(tmp_path, capsys):
+    """Above the camera the glass shows in the mirror ball as a speck of a few samples:
+    its loss is a staircase with a minimum at each flip (from 1.8 the fit stopped at
+    2.006 ± 0.008, 63 standard errors from the truth)."""
+    scene, target = hidden(tmp_path, "0 8 9 radius 0.5")
+    code, data = fit(scene, target, "--init", "glass.eta=1.8", "--exposure", "free")
+    err = capsys.readouterr().err
+    assert (code, data["status"], data["identifiable"]) == (3, "unidentifiable", False)
+    assert "does not constrain glass.eta" in err and "pixels of the render" in err
+
+
+def test_a_stall_on_a_parameter_the_image_hardly_shows_says_why(tmp_path, capsys):
+    """Far to the side the glass changes a few samples only: the solver stalls, and the
+    verdict says that the image does not constrain η."""
+    scene, target = hidden(tmp_path, "20 1 0 radius 1")
+    code, data = fit(scene, target, "--init", "glass.eta=1.4", "--exposure", "free")
+    err = capsys.readouterr().err
+    assert (code, data["status"], data["identifiable"]) == (3, "unidentifiable", False)
+    assert "does not constrain glass.eta" in err and "the solver stalled" in err
+
+
+@pytest.mark.parametrize("start", [1.0, 3.0])
+def test_any_start_reaches_the_truth_of_a_noise_free_render(tmp_path, capsys, start):
+    """Starts at η's lower bound, below and above the truth."""
+    scene = scene_file(tmp_path, 64, 48)
+    target = render(scene, tmp_path / "target.exr")
+    code, data = fit(scene, target, "--init", f"glass.eta={start}")
+    capsys.readouterr()
+    assert (code, data["status"]) == (0, "converged")
+    assert off_by(data) < WITHIN
