@@ -21,6 +21,7 @@ from rtfit.fitting import (
     FitOptions,
     FitStatus,
     IdentifiabilityWarning,
+    PixelIntegratedWarning,
     make_photo_target,
 )
 
@@ -87,8 +88,9 @@ def test_a_pixel_integrated_float_target_is_fitted_pixel_integrated_by_default(t
     16-spp render: the fit is made again with a pixel-integrated model, and says so."""
     path = tmp_path / "target.exr"
     rtfit.write_image(path, rtfit.render(refract(64, 48), spp=16))
-    r = rtfit.fit(refract(64, 48), path, ["glass.eta"], init={"glass.eta": 1.45},
-                  throw=False)
+    with pytest.warns(PixelIntegratedWarning, match="fitted again with 16 samples"):
+        r = rtfit.fit(refract(64, 48), path, ["glass.eta"], init={"glass.eta": 1.45},
+                      throw=False)
     assert (r.settings["spp"], [w.code for w in r.warnings][:1]) == (16, ["pixel_integrated"])
     assert r.ok and off_by(r) < WITHIN
 

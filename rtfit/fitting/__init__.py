@@ -65,6 +65,7 @@ _LAZY = {
     "FitParameter": "_params", "resolve": "_params", "valid_names": "_params",
     "FitProblem": "_problem", "FitWarning": "_problem",
     "IdentifiabilityWarning": "_problem", "MismatchWarning": "_problem",
+    "PixelIntegratedWarning": "_problem",
     "TargetSizeWarning": "_problem",
     "STATUSES": "_result", "FitResult": "_result", "FitStep": "_result",
     "FitStatus": "_result", "FitNote": "_result",
@@ -86,6 +87,7 @@ __all__ = [
     "FitWarning",
     "IdentifiabilityWarning",
     "MismatchWarning",
+    "PixelIntegratedWarning",
     "RenderModel",
     "Suggestion",
     "Target",
@@ -174,6 +176,9 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
         :class:`MismatchWarning` when the residual is far above the noise expected
         from the target and the model, or spatially structured; it names the
         parameters whose freeing would lower it most (see :mod:`rtfit.fitting._diagnose`).
+        :class:`PixelIntegratedWarning` when ``spp`` was left to its default, the target
+        is float, shows no noise and a model of pixel centres could not match it: the
+        result is then that of a fit with :data:`PHOTO_SPP` samples per pixel.
     """
     unknown = sorted(set(settings) - set(FitOptions.fields()))
     if unknown:
@@ -231,8 +236,15 @@ def _pixel_integrated(first: FitResult, problem: FitProblem,
 
 def _report(result: FitResult, throw: bool) -> FitResult:
     """Warn about (or raise for) what went wrong; return the result otherwise."""
-    from rtfit.fitting._problem import IdentifiabilityWarning, MismatchWarning
+    from rtfit.fitting._problem import (
+        IdentifiabilityWarning,
+        MismatchWarning,
+        PixelIntegratedWarning,
+    )
 
+    for note in result.warnings:
+        if getattr(note, "code", None) == "pixel_integrated":
+            warnings.warn(str(note), PixelIntegratedWarning, stacklevel=3)
     text = None
     if not result.identifiable:
         text = next((w for w in result.warnings if "constrain" in w), result.message)

@@ -78,7 +78,9 @@ class FitOptions:
             AD: the smooth part of the image only; not for geometry).
         fresnel: ``"schlick"`` (the course) or ``"exact"`` (handout eq. 11).
         spp: samples per pixel of the model; None: 1 for a float target with a fixed
-            exposure (as ``rtfit.render`` makes them), else :data:`PHOTO_SPP`.
+            exposure (as ``rtfit.render`` makes them), else :data:`PHOTO_SPP`; a float
+            target without noise that the 1-spp model cannot match (a render of several
+            samples per pixel) is fitted again with :data:`PHOTO_SPP`.
         transfer: decoding of an image file: ``"auto"`` (its metadata; 8-bit without
             metadata is sRGB), ``"srgb"`` or ``"linear"``.
         exposure: ``"fixed"`` or ``"free"`` (an unknown gain on the render, fitted).
@@ -129,7 +131,8 @@ class FitOptions:
     fresnel: str = option(modes.DEFAULT_FRESNEL, "Fresnel term of dielectrics (default "
                           "{default})", choices=modes.FRESNELS)
     spp: int | None = option(None, "samples per pixel of the model (default 1 for float "
-                             f"targets with a fixed exposure, else {PHOTO_SPP})",
+                             "targets with a fixed exposure, again at "
+                             f"{PHOTO_SPP} if it cannot match them; else {PHOTO_SPP})",
                              metavar="N", range=(1, MAX_SPP), optional=True)
     transfer: str = option(modes.DEFAULT_READ_TRANSFER, "decoding of the target (default "
                            "{default}: its metadata; 8-bit without metadata is sRGB)",

@@ -39,6 +39,11 @@ class MismatchWarning(FitWarning):
     """The fitted render does not match the target within its noise."""
 
 
+class PixelIntegratedWarning(FitWarning):
+    """A float target was fitted again with a pixel-integrated model: a model of pixel
+    centres could not match it, though it shows no noise."""
+
+
 @dataclass(frozen=True, eq=False)
 class FitProblem:
     """Everything a fit works on, checked and immutable (build it with :meth:`build`).
