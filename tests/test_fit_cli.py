@@ -159,10 +159,11 @@ def test_bounds_mask_exposure_and_loss_options(files, capsys):
     m[:, :10] = 0.0
     rtfit.write_image(mask, m)
     out_json = files["dir"] / "options.json"
-    # (the start is near the truth: this checks that the options reach the fit, not the
-    # basin of a robust loss on a pixel-centre staircase)
+    # (the start is the truth: this checks that the options reach the fit, not the basin
+    # of a robust loss on a pixel-centre staircase, whose local minima near the answer
+    # test_fit_verdicts_cli.py meets)
     code = main(fit_args(files, "--param", "glass.eta", "--bound", "glass.eta=1.2:2.0",
-                         "--init", "glass.eta=1.49", "--mask", mask, "--exposure", "free",
+                         "--init", "glass.eta=1.5", "--mask", mask, "--exposure", "free",
                          "--spp", "1", "--loss", "huber", "--quiet", "--json", out_json))
     assert code == 0, capsys.readouterr().err
     data = json.loads(out_json.read_text())

@@ -120,3 +120,16 @@ def test_any_start_reaches_the_truth_of_a_noise_free_render(tmp_path, capsys, st
     capsys.readouterr()
     assert (code, data["status"]) == (0, "converged")
     assert off_by(data) < WITHIN
+
+
+def test_a_robust_loss_stopped_off_a_noise_free_answer_is_no_converged_fit(tmp_path, capsys):
+    """Huber on a pixel-centre render from η 1.49 stops at a local minimum of the
+    staircase, 1.4992 ± 4e-5 (18 standard errors from the truth): a noise-free target
+    left a residual on a quarter of its values, so there is no answer to use."""
+    scene = scene_file(tmp_path, 80, 60)
+    target = render(scene, tmp_path / "target.exr")
+    code, data = fit(scene, target, "--init", "glass.eta=1.49", "--exposure", "free",
+                     "--spp", "1", "--loss", "huber")
+    err = capsys.readouterr().err
+    assert (code, data["status"]) == (3, "mismatch")
+    assert "local minimum" in err

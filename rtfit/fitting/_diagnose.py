@@ -116,7 +116,8 @@ class Diagnostics:
                    f"residual (RMS {self.rms:.3g}) is not confined to the few pixels a "
                    f"pixel-centre model's staircase flips; for a target rendered with N "
                    f"samples per pixel give target_spp=N (--target-spp N), else its noise "
-                   f"(--noise SIGMA)")
+                   f"(--noise SIGMA); else the fit stopped at a local minimum of that "
+                   f"staircase (a robust loss has them near the answer): start elsewhere")
         else:
             out = (f"the model does not match the target: residual RMS {self.rms:.3g} is "
                    f"{self.ratio:.1f}x the noise expected from the target ({self.noise:.2g}, "

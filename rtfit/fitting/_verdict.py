@@ -199,7 +199,7 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
     unconstrained = unc.unconstrained
     if status == "converged" and opts.jacobian == "fd":  # an AD Jacobian misses edges
         unconstrained += _weak(problem, theta_bar, plain.stderr, unconstrained)
-    specks = _specks(problem, gain * jac_wide[res.used, :p], res, unconstrained)
+    specks = _specks(problem, theta_bar, gain * jac_wide[res.used, :p], res, unconstrained)
     unconstrained += tuple(specks)
     why = _unconstrained_text(unconstrained, tuple(specks.values()))
     if unconstrained:
@@ -318,7 +318,7 @@ def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
     return tuple(out)
 
 
-def _specks(problem: FitProblem, jac: np.ndarray, res: Residual,
+def _specks(problem: FitProblem, theta: np.ndarray, jac: np.ndarray, res: Residual,
             known: tuple[str, ...]) -> dict[str, str]:
     """Fitted parameters whose FD step (``jac`` = ∂(gain·render)/∂θ of the used values)
     changes fewer than ``MIN_PIXELS`` pixels by more than ``CHANGED`` of the target's RMS,
@@ -326,7 +326,7 @@ def _specks(problem: FitProblem, jac: np.ndarray, res: Residual,
     edge of a pixel). Their loss is a staircase of a few sample flips with a minimum at
     each, so no solver finds the minimum and no error bar of a linearisation holds."""
     scale = math.sqrt(float(res.target @ res.target) / max(res.n, 1))
-    moved = np.abs(jac * problem.steps) > CHANGED * scale
+    moved = np.abs(jac * _open_steps(problem, theta)) > CHANGED * scale  # (near a bound too)
     pixel = res.used // 3
     total = np.unique(pixel).size
     out = {}
