@@ -3,7 +3,11 @@
 A converged fit whose estimate sits at a bound is ``at_bound``; one with a parameter the
 image does not constrain (or whose error bar moves edges by more than ``WEAK`` of the
 image) ``unidentifiable``; one whose render explains less than
-:data:`rtfit.fitting._diagnose.EXPLAINED` of the target's variance ``mismatch``.
+:data:`rtfit.fitting._diagnose.EXPLAINED` of the target's variance, or that leaves a
+target without noise unmatched beyond its staircase's flips (deterministic model and
+target: no error bar covers that residual), ``mismatch``. A parameter whose FD step
+changes fewer than ``MIN_PIXELS`` pixels is ``unidentifiable`` also when the solver
+stalled on it or ran out of steps (its loss is a staircase of a few sample flips).
 """
 
 from __future__ import annotations
@@ -199,7 +203,8 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
     unconstrained = unc.unconstrained
     if status == "converged" and opts.jacobian == "fd":  # an AD Jacobian misses edges
         unconstrained += _weak(problem, theta_bar, plain.stderr, unconstrained)
-    specks = _specks(problem, theta_bar, gain * jac_wide[res.used, :p], res, unconstrained)
+    specks = {} if opts.jacobian != "fd" else \
+        _specks(problem, theta_bar, gain * jac_wide[res.used, :p], res, unconstrained)
     unconstrained += tuple(specks)
     why = _unconstrained_text(unconstrained, tuple(specks.values()))
     if unconstrained:
