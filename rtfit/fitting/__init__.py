@@ -231,7 +231,11 @@ def _pixel_integrated(first: FitResult, problem: FitProblem,
         f"{first.diagnostics.rms:.3g}): it is pixel-integrated, and was fitted again with "
         f"{PHOTO_SPP} samples per pixel; for a render of N samples per pixel give "
         f"target_spp=N (--target-spp N)"))
-    return dataclasses.replace(result, warnings=(why, *result.warnings))
+    message = result.message
+    if not result.converged:
+        message += ("; the target is pixel-integrated: for a render of N samples per pixel "
+                    "give target_spp=N (--target-spp N)")
+    return dataclasses.replace(result, warnings=(why, *result.warnings), message=message)
 
 
 def _report(result: FitResult, throw: bool) -> FitResult:
