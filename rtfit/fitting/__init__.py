@@ -65,6 +65,7 @@ _LAZY = {
     "FitParameter": "_params", "resolve": "_params", "valid_names": "_params",
     "FitProblem": "_problem", "FitWarning": "_problem",
     "IdentifiabilityWarning": "_problem", "MismatchWarning": "_problem",
+    "PixelIntegratedWarning": "_problem",
     "TargetSizeWarning": "_problem",
     "STATUSES": "_result", "FitResult": "_result", "FitStep": "_result",
     "FitStatus": "_result", "FitNote": "_result",
@@ -86,6 +87,7 @@ __all__ = [
     "FitWarning",
     "IdentifiabilityWarning",
     "MismatchWarning",
+    "PixelIntegratedWarning",
     "RenderModel",
     "Suggestion",
     "Target",
@@ -174,6 +176,9 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
         :class:`MismatchWarning` when the residual is far above the noise expected
         from the target and the model, or spatially structured; it names the
         parameters whose freeing would lower it most (see :mod:`rtfit.fitting._diagnose`).
+        :class:`PixelIntegratedWarning` when ``spp`` was left to its default, the target
+        is float, shows no noise and a model of pixel centres could not match it: the
+        result is then that of a fit with :data:`PHOTO_SPP` samples per pixel.
     """
     unknown = sorted(set(settings) - set(FitOptions.fields()))
     if unknown:
@@ -190,13 +195,60 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
 
     problem = FitProblem.build(scene, target, params, init=init, bounds=bounds, mask=mask,
                                options=options)
-    return _report(solve(problem, progress), throw)
+    result = solve(problem, progress)
+    if options.spp is None and _not_pixel_centres(result):
+        from rtfit.fitting._problem import TargetSizeWarning
+
+        with warnings.catch_warnings():  # the first build said it
+            warnings.simplefilter("ignore", TargetSizeWarning)
+            again = FitProblem.build(problem.scene, problem.target, params, init=init,
+                                     bounds=bounds, mask=mask,
+                                     options=dataclasses.replace(options, spp=PHOTO_SPP))
+        result = _pixel_integrated(result, again, progress)
+    return _report(result, throw)
+
+
+def _not_pixel_centres(result: FitResult) -> bool:
+    """Whether a fit at pixel centres (1 spp) ended a mismatch only because the target,
+    without noise, is no pixel-centre render: a pixel-integrated one (rtfit's own at
+    several samples per pixel). A render the fit explains nothing of, or an estimate at a
+    bound, is no such mismatch."""
+    d = result.diagnostics
+    return result.settings["spp"] == 1 and result.status == "mismatch" and d is not None \
+        and d.noise_source == "none" and not d.unexplained
+
+
+def _pixel_integrated(first: FitResult, problem: FitProblem,
+                      progress: Callable[[FitStep], None] | None) -> FitResult:
+    """The fit again with a pixel-integrated model of ``PHOTO_SPP`` samples per pixel, its
+    warnings led by why (the first fit's own, at pixel centres, are set aside)."""
+    from rtfit.fitting._result import FitNote
+
+    result = solve(problem, progress)
+    why = FitNote("pixel_integrated", (
+        f"the target shows no noise, yet a model of pixel centres (1 spp) leaves a "
+        f"residual beyond the few pixels its staircase flips (RMS "
+        f"{first.diagnostics.rms:.3g}): it is pixel-integrated, and was fitted again with "
+        f"{PHOTO_SPP} samples per pixel; for a render of N samples per pixel give "
+        f"target_spp=N (--target-spp N)"))
+    message = result.message
+    if not result.converged:
+        message += ("; the target is pixel-integrated: for a render of N samples per pixel "
+                    "give target_spp=N (--target-spp N)")
+    return dataclasses.replace(result, warnings=(why, *result.warnings), message=message)
 
 
 def _report(result: FitResult, throw: bool) -> FitResult:
     """Warn about (or raise for) what went wrong; return the result otherwise."""
-    from rtfit.fitting._problem import IdentifiabilityWarning, MismatchWarning
+    from rtfit.fitting._problem import (
+        IdentifiabilityWarning,
+        MismatchWarning,
+        PixelIntegratedWarning,
+    )
 
+    for note in result.warnings:
+        if getattr(note, "code", None) == "pixel_integrated":
+            warnings.warn(str(note), PixelIntegratedWarning, stacklevel=3)
     text = None
     if not result.identifiable:
         text = next((w for w in result.warnings if "constrain" in w), result.message)
