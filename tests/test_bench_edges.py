@@ -41,7 +41,7 @@ def test_the_cases_cover_every_parameter_kind_on_the_ball_and_course_scenes():
 def test_quick_run_has_every_row_and_its_section(quick):
     data, results = quick
     assert data["quick"] is True
-    expected = [(label, name) for label, _, names in bench.CASES for name in names]
+    expected = [(label, name) for label, _, names in bench.QUICK_CASES for name in names]
     assert [(r["scene"], r["parameter"]) for r in data["rows"]] == expected
     for r in data["rows"]:
         for key in ("ad_forward_sum", "ad_reverse_sum", "fd_sum", "step"):
@@ -79,7 +79,7 @@ def test_finite_differences_agree_with_themselves_and_with_ad_where_no_edge_move
     # Colours move no edge: there AD is the whole derivative, and the harness says so (the
     # sums differ by the 4-spp AD render's noise, 1–2 % here, against a 5 % target).
     colours = [r for r in data["rows"] if r["parameter"].endswith(("kd:grey", "kr:grey"))]
-    assert len(colours) == 5
+    assert len(colours) == 2
     for r in colours:
         assert r["met"], (r["scene"], r["parameter"], r["ad_over_fd"], r["correlation_ad_fd"])
     # Where only an edge moves (the quad's corner moves the emissive checker's borders,

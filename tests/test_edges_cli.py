@@ -153,10 +153,6 @@ def test_a_ray_tree_warning_is_one_line_with_the_commands_options(tmp_path):
 
 
 def test_messages_name_options_not_keyword_arguments(small, capsys):
-    code = main(["fit", str(small["scene"]), "--target", str(small["target"]),
-                 "--param", "sphere0.center", "--jacobian", "ad"])
-    err = capsys.readouterr().err
-    assert code == 1 and "needs --jacobian fd" in one_line(err) and "jacobian=" not in err
     code = main(["compare", str(SCENES / "reflect.cfg"), "--out", str(small["dir"] / "cmp")])
     err = one_line(capsys.readouterr().err)
     assert code == 1 and "; pass --allow-no-glass to compare" in err and "=True" not in err

@@ -87,6 +87,15 @@ CASES = (
 )
 
 
+#: the quick run's rows: an edge through glass, a colour, a quad's edges, a shadow's
+#: boundary, a rim (a test of the harness, not a measurement)
+QUICK_CASES = (
+    ("ball", "crosscheck.cfg", ("glass.eta", "mirror.kr:grey", "quad0.corner:x")),
+    ("refract", "refract.cfg", ("red.kd:grey", "light0.position:x")),
+    ("lamp", "lamp", ("sphere0.center:x", "sphere0.radius")),
+)
+
+
 def _scene(source: str, size: tuple[int, int]) -> Any:
     from rtfit.benchmarks import calibration
     from rtfit.cfg import load_cfg
@@ -157,30 +166,11 @@ class Probe:
 
     def linearised(self) -> Any:
         """Put ``v0 + δ·v'`` into the parameters; return δ (grad-enabled, at 0)."""
-        import drjit as dr
+        from rtfit.fitting._model import linearise
 
-        mi, p = self.mi, self.renderer.params
         eps = 1e-6 * max(abs(self.theta), 1.0)
-        base = self.values(self.theta)
-        plus, minus = self.values(self.theta + eps), self.values(self.theta - eps)
-        delta = mi.Float(0.0)
-        dr.enable_grad(delta)
-        for key, value in base.items():
-            v0 = _flat(value)
-            tangent = (_flat(plus[key]) - _flat(minus[key])) / (2 * eps)
-            kind = type(p[key])
-            if not np.any(tangent):
-                p[key] = value
-            elif kind is mi.Float:  # scalars and flat arrays (mesh vertices)
-                p[key] = mi.Float(v0.astype(np.float32)) + delta * mi.Float(
-                    tangent.astype(np.float32))
-            else:
-                entries = [mi.Float(float(a)) + delta * float(b)
-                           for a, b in zip(v0, tangent, strict=True)]
-                p[key] = (kind(mi.Matrix4f([entries[4 * i:4 * i + 4] for i in range(4)]))
-                          if hasattr(value, "matrix") else kind(*entries))  # 4×4, by rows
-        p.update()
-        return delta
+        return linearise(self.mi, self.renderer.params, self.values(self.theta),
+                         self.values(self.theta + eps), self.values(self.theta - eps), eps)
 
     def ad(self, seed: int) -> tuple[np.ndarray, float]:
         """The forward-mode derivative image and the reverse-mode derivative of its sum."""
@@ -208,12 +198,6 @@ class Probe:
                        .astype(np.float64))
         self.assign(self.values(self.theta))
         return (out[0] - out[1]) / (2 * self.step)
-
-
-def _flat(value: Any) -> np.ndarray:
-    if hasattr(value, "matrix"):
-        value = np.asarray(value.matrix)
-    return np.atleast_1d(np.asarray(value, dtype=np.float64)).ravel()
 
 
 def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: int,
@@ -271,7 +255,7 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
                             "correlation_share_target": CORRELATION_SHARE}
     rows = []
     t0 = time.perf_counter()
-    for label, source, names in CASES:
+    for label, source, names in QUICK_CASES if quick else CASES:
         scene = _scene(source, size)
         rows += [measure(label, scene, name, size, ad_spp, fd_spp) for name in names]
     data["rows"] = rows

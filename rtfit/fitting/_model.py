@@ -12,9 +12,9 @@ Jacobians:
   (:mod:`rtfit.fitting._steps`), with the same sample positions on both sides
   (the seed is fixed), 2 renders per parameter. They include the motion of edges:
   silhouettes, checker edges, edges seen through glass;
-* ``"ad"`` — Dr.Jit forward-mode AD, one differentiated render per parameter. It
-  differentiates the smooth part of the image only (edges that move are missed);
-  allowed for parameters that move no geometry.
+* ``"ad"`` — Dr.Jit forward-mode AD, one differentiated render per parameter,
+  including the motion of edges across each sample's footprint
+  (:mod:`rtfit.integrator.footprint`).
 
 The model knows nothing of solvers: it is a function of θ (and of the seed of the
 sample pattern). Renders are memoised by their exact inputs, so the render at a
@@ -283,19 +283,7 @@ class RenderModel(ForwardModel):
             e[j] = eps
             plus, minus = self._mitsuba_values(theta + e), self._mitsuba_values(theta - e)
             t0 = time.perf_counter()
-            leaf = mi.Float(0.0)
-            dr.enable_grad(leaf)
-            for key, value in base.items():
-                tangent = (_array(plus[key]) - _array(minus[key])) / (2 * eps)
-                if not np.any(tangent):
-                    self.mi_params[key] = value
-                    continue
-                current = self.mi_params[key]
-                v0 = _array(value)
-                self.mi_params[key] = type(current)(*[mi.Float(a) + leaf * float(b)
-                                                      for a, b in zip(v0, tangent,
-                                                                      strict=True)])
-            self.mi_params.update()
+            leaf = linearise(mi, self.mi_params, base, plus, minus, eps)
             img = mi.render(self.mi_scene, self.mi_params, spp=self.spp, seed=seed)
             dr.forward(leaf)
             cols.append(np.asarray(dr.grad(img), dtype=np.float64).reshape(-1))
@@ -306,4 +294,34 @@ class RenderModel(ForwardModel):
 
 
 def _array(value: Any) -> np.ndarray:
+    if hasattr(value, "matrix"):  # a transform: its 4×4 matrix
+        value = np.asarray(value.matrix)
     return np.atleast_1d(np.asarray(value, dtype=np.float64)).ravel()
+
+
+def linearise(mi: Any, mi_params: Any, base: dict[str, Any], plus: dict[str, Any],
+              minus: dict[str, Any], eps: float) -> Any:
+    """Put ``v0 + δ·v'`` into ``mi_params`` for every value (``v'`` the central difference
+    of ``plus`` and ``minus`` over ``2·eps``) and return δ: a differentiated variable at 0.
+    Scalars, vectors, flat arrays (mesh vertices) and transforms (by the rows of their
+    matrix) are linearised; values without a tangent are set as they are."""
+    import drjit as dr
+
+    delta = mi.Float(0.0)
+    dr.enable_grad(delta)
+    for key, value in base.items():
+        v0 = _array(value)
+        tangent = (_array(plus[key]) - _array(minus[key])) / (2 * eps)
+        kind = type(mi_params[key])
+        if not np.any(tangent):
+            mi_params[key] = value
+        elif kind is mi.Float:
+            mi_params[key] = mi.Float(v0.astype(np.float32)) + delta * mi.Float(
+                tangent.astype(np.float32))
+        else:
+            entries = [mi.Float(float(a)) + delta * float(b)
+                       for a, b in zip(v0, tangent, strict=True)]
+            mi_params[key] = (kind(mi.Matrix4f([entries[4 * i:4 * i + 4] for i in range(4)]))
+                              if hasattr(value, "matrix") else kind(*entries))
+    mi_params.update()
+    return delta

@@ -75,7 +75,7 @@ class FitOptions:
             optimistix solver object.
         jacobian: ``"fd"`` (default: central differences over a step that moves edges
             by about a pixel, with common random numbers) or ``"ad"`` (Dr.Jit forward
-            AD: the smooth part of the image only; not for geometry).
+            AD, edges included: :mod:`rtfit.integrator.footprint`).
         fresnel: ``"schlick"`` (the course) or ``"exact"`` (handout eq. 11).
         spp: samples per pixel of the model; None: 1 for a float target with a fixed
             exposure (as ``rtfit.render`` makes them), else :data:`PHOTO_SPP`; a float
@@ -125,9 +125,8 @@ class FitOptions:
 
     solver: Any = option(modes.DEFAULT_SOLVER, "solver of the search (default {default}: "
                          "Levenberg-Marquardt)", flag="--method", choices=modes.SOLVERS)
-    jacobian: str = option(modes.DEFAULT_JACOBIAN, "finite differences (default; they see "
-                           "moving edges) or Dr.Jit AD (smooth part of the image only; not "
-                           "for geometry)", choices=modes.JACOBIANS)
+    jacobian: str = option(modes.DEFAULT_JACOBIAN, "finite differences (default) or Dr.Jit "
+                           "AD (edges included)", choices=modes.JACOBIANS)
     fresnel: str = option(modes.DEFAULT_FRESNEL, "Fresnel term of dielectrics (default "
                           "{default})", choices=modes.FRESNELS)
     spp: int | None = option(None, "samples per pixel of the model (default 1 for float "

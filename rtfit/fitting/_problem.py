@@ -102,12 +102,6 @@ class FitProblem:
 
             scene = load_cfg(scene)
         fitted = resolve(scene, params, bounds)
-        if options.jacobian == "ad":
-            edges = [q.name for q in fitted if _steps.is_geometry(q)]
-            if edges:
-                raise ParameterError(
-                    f"jacobian='ad' differentiates the smooth part of the image only; "
-                    f"{', '.join(edges)} move silhouettes, which needs jacobian='fd'")
         theta0 = initial_values(scene, fitted, init)
         tgt = load_target(target, options.transfer)
         height, width = tgt.image.shape[:2]

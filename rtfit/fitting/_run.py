@@ -200,9 +200,10 @@ def _after_valley(outcome: _solve.Outcome, valley: _valley.Valley, at: _solve.Li
 
 def _verify_ad(level: Level, res: Residual, outcome: _solve.Outcome,
                clock: Clock) -> _solve.Outcome:
-    """An AD Jacobian sees the smooth part of the render only, so a fit with it can
-    stop where that part is flat while moving edges still pull: check the solution with
-    central differences (2 renders a parameter)."""
+    """An AD Jacobian's edge terms approximate the motion of edges (quads' edges in
+    mirrors and through glass are not among them), so a fit with it can stop where
+    moving edges still pull: check the solution with central differences (2 renders a
+    parameter)."""
     fd = level.model.with_jacobian("fd")
     clock.models.append(fd)
     with clock.phase("solver"):
@@ -215,8 +216,8 @@ def _verify_ad(level: Level, res: Residual, outcome: _solve.Outcome,
         return outcome
     return dataclasses.replace(
         outcome, status="stalled", decrement=dec,
-        reason=(f"the AD Jacobian misses the image's moving edges: central differences at "
-                f"the end point put the minimum {dec:.3g} standard errors away "
+        reason=(f"central differences at the end point of the AD Jacobian's fit put the "
+                f"minimum {dec:.3g} standard errors away "
                 f"(use jacobian='fd')"))
 
 

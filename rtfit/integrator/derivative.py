@@ -399,7 +399,10 @@ def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, c
     alive = dr.full(mi.Bool, True, m)
     if kind == "local":
         if K.settings.edges:
-            hit.width, hit.uv_width = take(foot[0]), take(foot[1])
+            # Shadows' boundaries count where the camera sees them (deeper, through glass,
+            # their first-order footprints are too narrow near caustics).
+            hit.width = take(foot[0]) if level == 0 else None
+            hit.uv_width = take(foot[1])
         if log is not None:
             ctx = ctx.replace(shadows=ShadowReplay([take(x) for x in log.masks]))
         L, _ = rules.radiance(K, ctx, hit, d, w, alive, cg)

@@ -15,9 +15,10 @@ The footprint is the cell of one sample (a pixel over √spp on each axis) carri
 through reflection and refraction as ray differentials: the central difference of the
 rays through the cell's sides, meeting the same surfaces by the same rules
 (:func:`spread`). On a surface it is a parallelogram; its extent along the texture axes
-gives the checker's box filter (:func:`odd_share`). For a shadow ray, the cone converges
-from the hit's footprint to the point light, and each sphere or quad on the ray
-blocks the share of the footprint it covers (:func:`visible_share`).
+gives the checker's box filter (:func:`odd_share`). For a shadow ray of a point the camera
+sees, the footprint converges to the point light, and each sphere or quad on the ray
+blocks the share of it it covers (:func:`visible_share`); a sphere's rim, and a quad's
+edge seen by the camera, count through twin rays (:func:`silhouettes`).
 """
 
 from __future__ import annotations
