@@ -292,8 +292,9 @@ def test_forward_reverse_and_finite_differences_agree_for_eta():
     import drjit as dr
     import mitsuba as mi
 
-    # the parameters and size of tests/test_integrator_gradient.py: the same kernels
-    r = Renderer("scenes/refract.cfg", size=(48, 36))
+    # The point samples' own derivative (edges=False): what central differences converge
+    # to on smooth pixels (tests/test_edge_derivatives.py tests the edges' motion).
+    r = Renderer("scenes/refract.cfg", size=(48, 36), edges=False)
     p = r.params
     keys = ["glass.eta", "floor.kd", "mirror.kr"]
     (fwd,) = forward_derivatives(r, [{"glass.eta": 1.0, "floor.kd": 0.0, "mirror.kr": 0.0}])
@@ -325,7 +326,7 @@ def test_forward_reverse_and_finite_differences_agree_for_eta():
     fd1 = fds[1]
     err = np.abs(fwd - fd1)
     assert (err <= 1e-2 + 0.02 * np.abs(fd1))[smooth].all(), err[smooth].max()
-    # Where they differ, an edge moves with η: AD (without boundary terms) sees none of it.
+    # Where they differ, an edge moves with η: the point samples' AD sees none of it.
     assert abs(fd1.sum() - fwd.sum()) > 0.1 * abs(fd1.sum())
 
 
