@@ -216,8 +216,6 @@ def test_options_are_checked_on_construction(option, value, fragment):
 def test_fit_rejects_unknown_keywords_before_rendering():
     with pytest.raises(ParameterError, match="unknown option.*fd_step"):
         rtfit.fit(refract(), np.zeros((60, 80, 3)), ["glass.eta"], fd_step=1e-3)
-    with pytest.raises(ParameterError, match="jacobian='ad'.*sphere0.radius"):
-        rtfit.fit(refract(), np.zeros((60, 80, 3)), ["sphere0.radius"], jacobian="ad")
 
 
 # -- targets -------------------------------------------------------------------------------

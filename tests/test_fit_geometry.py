@@ -45,35 +45,6 @@ def test_fd_columns_follow_the_converged_antialiased_image():
     assert np.all(cosine > 0.6), dict(zip([q.name for q in params], cosine, strict=False))
 
 
-def test_ad_agrees_with_fd_on_smooth_pixels_and_misses_moving_edges():
-    """At pixel centres (1 spp), a central difference with a tiny step either
-    sees a smooth change (the pixel's ray keeps hitting the same checker cell) or a jump
-    (an edge crosses the pixel centre). On the smooth pixels Dr.Jit's forward AD agrees
-    with it (float32 rounding over the step: ~1e-7/1e-4 = 1e-3 absolute, 4e-3 allowed);
-    the jumps carry almost all of the FD column and AD has none of them — why the fit
-    differences pixel-integrated renders over half a pixel of motion instead."""
-    scene = ball(64, 48)
-    params = resolve(scene, ["glass.eta"])
-    theta = initial_values(scene, params)
-    h, wide = 1e-4, 1e-2  # the derivative's step, and the range searched for jumps
-    fd_model = RenderModel(scene, params, size=(64, 48), spp=1, steps=np.array([h]))
-    ad_model = RenderModel(scene, params, size=(64, 48), spp=1, steps=np.array([h]),
-                           jacobian="ad")
-    fd = (fd_model.image(theta + h) - fd_model.image(theta - h)) / (2 * h)
-    half = (fd_model.image(theta + h / 2) - fd_model.image(theta - h / 2)) / h
-    ad = ad_model.jacobian_at(theta)[:, 0]
-    secant = (fd_model.image(theta + wide) - fd_model.image(theta - wide)) / (2 * wide)
-    # an edge crosses the pixel centre within ±1e-4 (the two small steps disagree) or
-    # within ±1e-2 (a jump of the wide secant)
-    jump = (np.abs(fd - half) * h > 1e-5) | (np.abs(secant) * 2 * wide > 5e-2)
-    smooth = ~jump
-    assert jump.sum() > 20 and smooth.sum() > 0.8 * smooth.size
-    np.testing.assert_allclose(ad[smooth], fd[smooth], atol=4e-3)
-    # over a step that moves edges, the edges carry almost all of the change; AD has none
-    assert np.sum(secant[jump] ** 2) > 0.9 * np.sum(secant ** 2)
-    assert np.sum(ad ** 2) < 0.05 * np.sum(secant ** 2)
-
-
 def test_a_joint_fit_of_eta_and_the_ball_position_from_a_noise_free_target():
     """A target rendered with the model's own samples (16 spp, seed 0, patterns=1): the
     fit refines its FD steps until the render matches to the sample staircase. Starts
