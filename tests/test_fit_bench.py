@@ -16,8 +16,6 @@ def test_the_fitting_benchmark_runs_quickly(tmp_path):
     data = load("fitting").run(tmp_path, quick=True)
     assert (tmp_path / "fitting.png").stat().st_size > 0
     assert json.loads((tmp_path / "fitting.json").read_text())["quick"] is True
-    d = data["derivatives"]
-    assert d["secant_energy_on_jumps"] > 0.9 and d["ad_energy_over_secant"] < 0.05
     assert data["basin"]["default_converges_everywhere"]
     assert all(level["mean_stderr"] > 0 for level in data["noise"]["levels"])
     for key in ("photo_warm", "photo_process", "joint_process"):

@@ -1,9 +1,5 @@
-"""Fitting benchmark: derivatives, basins of convergence, noise, speed (fitting.json).
+"""Fitting benchmark: basins of convergence, noise, speed (fitting.json).
 
-* **derivatives** — d(render)/dη of a glass ball before a checker at pixel
-  centres: Dr.Jit forward AD against central differences; on pixels where no edge
-  crosses the pixel centre they agree, and the pixels where edges do cross carry
-  almost all of what a step of η changes, which AD does not see;
 * **basin** — the final η against 6 starts η₀ spread evenly over [1.05, 3.0]
   (every other one for Adam and the AD Jacobian, whose refinement of a noise-free target
   takes thousands of renders) for every solver and Jacobian mode on a noise-free
@@ -75,33 +71,6 @@ def _quiet_fit(*args: Any, **kw: Any) -> Any:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return rtfit.fit(*args, throw=False, **kw)
-
-
-def derivatives() -> dict[str, Any]:
-    """AD against central differences of η at pixel centres (the ball scene)."""
-    import rtfit
-    from rtfit.fitting import RenderModel, resolve
-    from rtfit.fitting._params import initial_values
-
-    scene = rtfit.load_cfg(BALL)
-    params = resolve(scene, ["glass.eta"])
-    theta = initial_values(scene, params)
-    h, wide = 1e-4, 1e-2
-    fd_model = RenderModel(scene, params, size=(64, 48), spp=1, steps=np.array([h]))
-    ad = RenderModel(scene, params, size=(64, 48), spp=1, steps=np.array([h]),
-                     jacobian="ad").jacobian_at(theta)[:, 0]
-    fd = (fd_model.image(theta + h) - fd_model.image(theta - h)) / (2 * h)
-    half = (fd_model.image(theta + h / 2) - fd_model.image(theta - h / 2)) / h
-    secant = (fd_model.image(theta + wide) - fd_model.image(theta - wide)) / (2 * wide)
-    jump = (np.abs(fd - half) * h > 1e-5) | (np.abs(secant) * 2 * wide > 5e-2)
-    smooth = ~jump
-    return {"step": h, "wide_step": wide, "values": int(fd.size),
-            "jump_values": int(jump.sum()),
-            "smooth_max_abs_difference": float(np.max(np.abs(ad[smooth] - fd[smooth]))),
-            "smooth_ad_norm": float(np.linalg.norm(ad[smooth])),
-            "secant_energy_on_jumps": float(np.sum(secant[jump] ** 2) / np.sum(secant**2)),
-            "ad_energy_over_secant": float(np.sum(ad**2) / np.sum(secant**2)),
-            "d_sum_ad": float(ad.sum()), "d_sum_secant": float(secant.sum())}
 
 
 def basin(quick: bool) -> dict[str, Any]:
@@ -293,7 +262,6 @@ def speed(quick: bool) -> dict[str, Any]:
 
 def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     data: dict[str, Any] = {"machine": machine_info(), "quick": quick}
-    data["derivatives"] = derivatives()
     data["basin"] = basin(quick)
     data["noise"] = noise(quick)
     data["convergence"] = convergence(quick)
@@ -390,7 +358,6 @@ def summary(data: dict[str, Any]) -> str:
     noise_rows = [[r["noise"], "8-bit sRGB" if r["eight_bit"] else "float", r["rms_error"],
                    r["mean_stderr"], f"{r['within_2se']}/{len(r['errors'])}"]
                   for r in data["noise"]["levels"]]
-    d = data["derivatives"]
     w, h = sp["size"]
     return "\n".join([
         "## 6. Fitting",
@@ -429,8 +396,4 @@ def summary(data: dict[str, Any]) -> str:
         table(["σ (linear)", "target", "RMS error", "mean reported SE", "within 2 SE"],
               noise_rows),
         "",
-        f"Derivatives: AD and central differences agree to {fmt(d['smooth_max_abs_difference'])} "
-        f"on smooth values; the {d['jump_values']} values where an edge crosses the pixel "
-        f"centre carry {fmt(100 * d['secant_energy_on_jumps'])} % of a secant's change, and "
-        f"AD sees {fmt(100 * d['ad_energy_over_secant'])} % of it.",
     ])
