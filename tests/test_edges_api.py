@@ -289,20 +289,20 @@ def test_load_cfg_stops_reading_an_endless_or_huge_line(tmp_path):
         rtfit.load_cfg(euros)
 
 
-@pytest.mark.slow
 def test_a_polish_that_runs_out_of_steps_names_its_own_budget(monkeypatch):
     """Before: "the step budget (16) ran out" under max_steps=64 — the polish's fixed
-    budget, not the one the user set. Its budget is made 1 step here so that it runs out."""
+    budget, not the one the user set. Its budget is made 1 step here so that it runs out;
+    the user's is 8 (a short adam search: its answer leaves the polish work)."""
     from rtfit.fitting import _run
 
     monkeypatch.setattr(_run, "POLISH_STEPS", 1)
     small = rtfit.parse_cfg(REFRACT.read_text().replace("image 640 480", "image 40 30"))
     target = rtfit.make_photo_target(rtfit.render(small, spp=16), exposure=0.8, noise=0.01)
     result = rtfit.fit(small, target, ["glass.eta"], init={"glass.eta": 1.4}, exposure="free",
-                       solver="adam", throw=False)  # adam's answer leaves the polish work
+                       solver="adam", max_steps=8, throw=False)
     assert result.status == "max_steps", result.message
     assert result.message.endswith("the polish ran out of its 1 steps (Levenberg-Marquardt; "
-                                   "the search's step budget is 64)"), result.message
+                                   "the search's step budget is 8)"), result.message
 
 
 def test_fit_init_and_bounds_must_be_mappings(scene):

@@ -4,7 +4,8 @@ The "photos" are renders by Mitsuba's stock ``path`` integrator with its stock
 ``dielectric`` (``rtfit.to_mitsuba_stock``), not by rtfit's integrator: a glass ball
 (η = 1.33, 1.5046, 1.8) before an emissive checker, 200 × 150,
 converged with 1024 spp, one render (its own Monte Carlo seed) per photo (``quick``:
-64 × 48 at 64 spp, two η, two photos each, one table row), then made photo-like — an
+64 × 48 at 64 spp, two η, two photos each, one table row on a 48 × 36 photo), then made
+photo-like — an
 exposure gain (0.6, 0.8, 1.0), sensor noise (σ = 0.01 linear, five seeds), 8-bit sRGB
 JPEG.
 
@@ -131,6 +132,7 @@ def table_scenes(base: Any) -> dict[str, Any]:
 
 def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     size = (64, 48) if quick else (200, 150)
+    table_size = (48, 36) if quick else size  # quick: the table's joint fits take most time
     spp = 64 if quick else 1024
     etas = ETAS[1:] if quick else ETAS
     variants = VARIANTS[:2] if quick else VARIANTS
@@ -161,9 +163,9 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
                     r = _fit(start, path, ["glass.eta"], offset)
                     out.append(_row(r, eta, exposure_truth=exposure, noise_seed=seed))
         data["stock_seconds"] = stock_seconds
-        linear = stock_render(photo_scene(TABLE_ETA, size), spp, seed=200)
+        linear = stock_render(photo_scene(TABLE_ETA, table_size), spp, seed=200)
         path = write_photo(tmp_dir / "table.jpg", linear, 0.8, NOISE, 0)
-        scenes = table_scenes(photo_scene(1.5, size))
+        scenes = table_scenes(photo_scene(1.5, table_size))
         joint = ["glass.eta", "sphere0.center", "sphere0.radius"]
         for name in rows:
             r = _fit(scenes[name], path, joint, "mitsuba")
@@ -180,8 +182,9 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
                 seeded.append(_row(r, TABLE_ETA, row=name, seed=seed))
     data["coverage"] = _coverage(fits) | {"ray_offset": "mitsuba"}
     data["coverage_relative"] = _coverage(fits_relative) | {"ray_offset": "relative"}
-    data["table"] = {"rows": table, "params": ["glass.eta", "sphere0.center",
-                                                "sphere0.radius", "exposure free"],
+    data["table"] = {"rows": table, "size": list(table_size),
+                     "params": ["glass.eta", "sphere0.center", "sphere0.radius",
+                                "exposure free"],
                      "eta_within_1e-3": all(abs(t["error"]) < 1e-3 for t in table.values()),
                      "truth_within_2se": all(t["within_2se"] for t in table.values()),
                      "refits": REFITS if not quick else 1, "rows_refits": refitted,
@@ -283,6 +286,8 @@ def summary(data: dict[str, Any]) -> str:
                        f"{len(plain)} rows, the truth within 2 SE in "
                        f"{sum(r['within_2se'] for r in plain.values())}.")
     w, h = data["size"]
+    tw, th = tab.get("size", data["size"])
+    table_photo = f", a {tw}×{th} photo" if [tw, th] != [w, h] else ""
     return "\n".join([
         "## 8. Calibration of the error bars",
         "",
@@ -302,7 +307,8 @@ def summary(data: dict[str, Any]) -> str:
         table(["model's ray offset", "η", "within 2 SE", "mean error", "RMS error",
                "mean SE", "largest error / SE", "converged"], eta_rows),
         "",
-        f"The wrong-scene table (η = {TABLE_ETA}): the scene file wrong as named, fitted "
+        f"The wrong-scene table (η = {TABLE_ETA}{table_photo}): the scene file wrong as "
+        f"named, fitted "
         f"with {', '.join(tab['params'])}. η within 1e-3 in every row: "
         f"{fmt(tab['eta_within_1e-3'])}; the truth within 2 SE in every row: "
         f"{fmt(tab['truth_within_2se'])}."

@@ -26,7 +26,10 @@
   with its time split (imports, compilation, renders, solver, statistics).
 
 Charts: ``fitting.png``; :func:`summary` is ``RESULTS.md`` §6. ``quick``
-shrinks everything so that a test runs it.
+shrinks everything so that a test runs it: smaller images, fewer solvers, starts and
+noise levels, no diagnostics after the convergence fits, and the joint fit of **speed**
+warm in-process without a valley search (``"process": false``; the photo fit's is then
+the one whole process).
 """
 
 from __future__ import annotations
@@ -209,17 +212,20 @@ def convergence(quick: bool) -> dict[str, Any]:
     import rtfit
 
     solvers = ("lm",) if quick else SOLVERS
-    size = (80, 60)  # the size at which tests check the 2e-5 of noise-free fits
+    size = (40, 30) if quick else (80, 60)  # full: where tests check noise-free fits' 2e-5
     scene = _refract(*size)
     target = rtfit.render(scene, spp=16)  # seed 0: the model's own first pattern
     eta0 = 1.45
+    # quick: no diagnostics after the fits (up to 80 renders each; chart 6 counts the
+    # renders to reach)
+    extra = {"diagnose": False} if quick else {}
     single: dict[str, Any] = {}
     for solver in solvers:
         for jac in ("fd", "ad"):
             single[f"{solver}/{jac}"] = _to_reach(
                 scene, target, ["glass.eta"], 1.5, {"glass.eta": eta0}, solver=solver,
-                jacobian=jac, spp=16, patterns=1)
-    jsize = (64, 48) if quick else (80, 60)
+                jacobian=jac, spp=16, patterns=1, **extra)
+    jsize = (40, 30) if quick else (80, 60)
     truth = calibration.photo_scene(calibration.TABLE_ETA, jsize)
     jtarget = rtfit.render(truth, spp=16)
     ball = truth.owner("sphere0")
@@ -228,9 +234,9 @@ def convergence(quick: bool) -> dict[str, Any]:
              "sphere0.center": tuple(np.array(ball.center) + [0.01 * r0, 0, 0.02 * r0])}
     params = ["glass.eta", "sphere0.center", "sphere0.radius"]
     joint = {f"{solver}/fd": _to_reach(truth, jtarget, params, calibration.TABLE_ETA, start,
-                                       solver=solver, spp=16, patterns=1)
+                                       solver=solver, spp=16, patterns=1, **extra)
              for solver in solvers}
-    return {"reach": REACH, "tail": TAIL,
+    return {"reach": REACH, "tail": TAIL, "diagnose": not quick,
             "eta": {"scene": "refract.cfg", "size": list(size), "spp": 16, "truth": 1.5,
                     "start": eta0, "runs": single},
             "joint": {"scene": "calibration photo scene", "size": list(jsize), "spp": 16,
@@ -254,7 +260,7 @@ def _cli(args: list[str], cwd: pathlib.Path) -> tuple[float, dict[str, Any]]:
 
 
 def speed(quick: bool) -> dict[str, Any]:
-    """The photo fit warm and whole-process; the joint fit whole-process."""
+    """The photo fit warm and whole-process; the joint fit whole-process (quick: warm)."""
     import rtfit
 
     size = (48, 36) if quick else (200, 150)
@@ -279,13 +285,22 @@ def speed(quick: bool) -> dict[str, Any]:
         out["photo_process"] = {"seconds": wall, "timing": data["timing"],
                                 "renders": data["renders"], "status": data["status"],
                                 "target_seconds": 8.0}
-        joint = ["--param", "glass.eta", "--param", "sphere0.center", "--param",
-                 "sphere0.radius", "--param", "camera.fovy"]
-        wall, data = _cli([*args, *joint], d)
-        out["joint_process"] = {"seconds": wall, "timing": data["timing"],
-                                "renders": data["renders"], "status": data["status"],
-                                "estimates": {k: v["value"] for k, v in data["params"].items()},
-                                "target_seconds": 20.0}
+        joint = ["glass.eta", "sphere0.center", "sphere0.radius", "camera.fovy"]
+        if quick:  # one whole process (the photo fit's) shows that path runs; the
+            # valley search (tests of its own) would take half of this fit's renders
+            r = _quiet_fit(start, photo, joint, valley_patterns=0, **kw)
+            out["joint_process"] = {"seconds": r.seconds, "timing": dict(r.timing),
+                                    "renders": r.renders, "status": r.status,
+                                    "estimates": dict(r.estimates), "process": False,
+                                    "valley_patterns": 0}
+        else:
+            wall, data = _cli([*args, *(a for p in joint for a in ("--param", p))], d)
+            out["joint_process"] = {"seconds": wall, "timing": data["timing"],
+                                    "renders": data["renders"], "status": data["status"],
+                                    "estimates": {k: v["value"]
+                                                  for k, v in data["params"].items()},
+                                    "process": True}
+        out["joint_process"]["target_seconds"] = 20.0
     for key in ("photo_warm", "photo_process", "joint_process"):
         out[key]["met"] = bool(out[key]["seconds"] <= out[key]["target_seconds"])
     return out
@@ -377,7 +392,8 @@ def summary(data: dict[str, Any]) -> str:
     for key, label in (("photo_warm", "photo fit, warm in-process"),
                        ("photo_process", "photo fit, whole `rtfit fit` process"),
                        ("joint_process", "joint fit (η, centre, radius, fovy, exposure), "
-                                         "whole process")):
+                        + ("whole process" if sp["joint_process"].get("process", True)
+                           else "warm in-process"))):
         t = sp[key]["timing"]
         speed_rows.append([label, sp[key]["seconds"], sp[key]["target_seconds"],
                            sp[key]["met"], t.get("imports"), t.get("compile"),
