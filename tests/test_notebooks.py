@@ -37,12 +37,7 @@ SIZE = "64x48"  # small: the test runs take minutes, not the full size's
 MAX_IMAGE_BYTES = 300_000  # a stored picture or plot (PNG)
 MAX_NOTEBOOK_BYTES = 1_500_000
 #: Notebooks that cannot yet be stored as a full-size run, and why (stored stripped).
-NOT_YET_STORED = {
-    "03_fit_with_a_rough_scene.ipynb":
-        "at its full size (200x150) the joint fit's final polish runs out of its step "
-        "budget (status max_steps) with every estimate within 3 standard errors, so the "
-        "check cell's `assert result.ok` fails",
-}
+NOT_YET_STORED: dict[str, str] = {}
 
 # notebook -> (variable read back, check, why this tolerance)
 CHECKS: dict[str, tuple[str, Callable[[float], bool], str]] = {
