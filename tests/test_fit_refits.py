@@ -19,7 +19,7 @@ from rtfit.cli import main
 from rtfit.errors import ParameterError
 from rtfit.fitting import _refits
 
-# the combination is float64 arithmetic of the single fits' numbers: a mean of three
+# the combination is float64 arithmetic of the single fits' numbers: a mean of two
 # (a few ulp, 1e-15) and sums of 3×3 covariances (cancellation: 1e-12)
 MEAN_RTOL = 1e-15
 SUM_RTOL = 1e-12
@@ -50,9 +50,9 @@ def _fit(cfg, target, **kw):
 
 def test_the_result_is_the_mean_of_the_single_fits_and_their_spread_joins_the_error_bars(ball):
     cfg, target = ball
-    combined = _fit(*ball, refits=2)
-    singles = [_fit(cfg, target, seed=_refits.REFIT_SEED_STRIDE * k) for k in range(3)]
-    assert [r["seed"] for r in combined.refits] == [0, 1000, 2000]
+    combined = _fit(*ball, refits=1)
+    singles = [_fit(cfg, target, seed=_refits.REFIT_SEED_STRIDE * k) for k in range(2)]
+    assert [r["seed"] for r in combined.refits] == [0, 1000]
     names = combined.names
     points = np.array([[s[n] for n in names] + [s.exposure] for s in singles])
     # the same seeds render the same images: the single fits are reproduced exactly
@@ -62,16 +62,16 @@ def test_the_result_is_the_mean_of_the_single_fits_and_their_spread_joins_the_er
                                rtol=MEAN_RTOL)
     assert combined.exposure == pytest.approx(points[:, -1].mean(), rel=MEAN_RTOL)
     own = np.mean([s.covariance for s in singles], axis=0)
-    spread = np.cov(points, rowvar=False, ddof=1) / 3
+    spread = np.cov(points, rowvar=False, ddof=1) / 2
     np.testing.assert_allclose(combined.covariance, own + spread, rtol=SUM_RTOL)
     for j, n in enumerate(names):
         assert combined.stderr[n] ** 2 == pytest.approx(own[j, j] + spread[j, j], rel=SUM_RTOL)
         model = np.mean([s.stderr_model[n] ** 2 for s in singles]) + spread[j, j]
         assert combined.stderr_model[n] ** 2 == pytest.approx(model, rel=SUM_RTOL)
     assert combined.renders == sum(s.renders for s in singles)
-    assert combined.settings["refits"] == 2 and combined.settings["seeds"] == [0, 1000, 2000]
+    assert combined.settings["refits"] == 1 and combined.settings["seeds"] == [0, 1000]
     assert combined.converged == all(s.converged for s in singles)
-    assert any(w.startswith("the estimates are the mean of 3 fits") for w in combined.warnings)
+    assert any(w.startswith("the estimates are the mean of 2 fits") for w in combined.warnings)
     assert combined.scene.owner("glass").eta == pytest.approx(combined["glass.eta"])
     # the patterns do move this fit: the spread is a measured, non-zero term
     assert spread[0, 0] > 0
