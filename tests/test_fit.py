@@ -360,8 +360,9 @@ def test_the_result_is_frozen_and_reports_its_history_timing_and_scene():
 
 def test_fits_are_deterministic():
     target = make_photo_target(rtfit.render(refract(), spp=32, seed=5), noise=0.01, seed=1)
-    a = rtfit.fit(refract(), target, ["glass.eta"], exposure="free", solver="gauss-newton")
-    b = rtfit.fit(refract(), target, ["glass.eta"], exposure="free", solver="gauss-newton")
+    kw = dict(exposure="free", solver="gauss-newton", diagnose=False)  # (the fits alone)
+    a = rtfit.fit(refract(), target, ["glass.eta"], **kw)
+    b = rtfit.fit(refract(), target, ["glass.eta"], **kw)
     assert a["glass.eta"] == b["glass.eta"] and a.steps == b.steps
 
 
@@ -369,7 +370,7 @@ def test_fits_are_deterministic():
 def test_every_solver_recovers_eta(solver):
     target = rtfit.render(refract())
     r = rtfit.fit(refract(), target, ["glass.eta"], init={"glass.eta": 1.42}, solver=solver,
-                  scan=False)
+                  scan=False, diagnose=False)  # (the solvers: no diagnostics afterwards)
     assert r.converged, r.message
     assert abs(r["glass.eta"] - 1.5) < PIXEL_CENTRE_ETA
     assert r.settings["solver"] == solver
@@ -419,7 +420,7 @@ def test_a_target_of_another_size_warns():
 
 def test_a_step_budget_that_runs_out():
     target = rtfit.render(refract())
-    kw = dict(init={"glass.eta": 1.3}, scan=False, max_steps=1)
+    kw = dict(init={"glass.eta": 1.3}, scan=False, max_steps=1, diagnose=False)
     r = rtfit.fit(refract(), target, ["glass.eta"], throw=False, **kw)
     assert not r.converged and r.status == "max_steps" and "step budget" in r.message
     with pytest.raises(ConvergenceError, match="did not converge") as info:
