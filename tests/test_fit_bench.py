@@ -40,6 +40,7 @@ def test_the_calibration_benchmark_runs_quickly(tmp_path):
     # the count is of the fits' own errors, in their own error bars
     inside = sum(abs(f["estimate"] - f["truth"]) < 2 * f["stderr"] for f in coverage["fits"])
     assert coverage["within_2se"] == inside and coverage["share"] == inside / 4
+    assert data["coverage_relative"]["count"] == 1  # quick: one fit with rtfit's offset
     assert set(data["table"]["rows"]) == set(data["table"]["rows_refits"]) == {"none"}
     assert len(data["table"]["rows_refits"]["none"]["refits"]) == 2
     text = load("calibration").summary(data)

@@ -4,8 +4,8 @@ The "photos" are renders by Mitsuba's stock ``path`` integrator with its stock
 ``dielectric`` (``rtfit.to_mitsuba_stock``), not by rtfit's integrator: a glass ball
 (η = 1.33, 1.5046, 1.8) before an emissive checker, 200 × 150,
 converged with 1024 spp, one render (its own Monte Carlo seed) per photo (``quick``:
-64 × 48 at 64 spp, two η, two photos each, one table row on a 48 × 36 photo), then made
-photo-like — an
+64 × 48 at 64 spp, two η, two photos each, one of them also fitted with rtfit's own
+ray offset, one table row on a 48 × 36 photo), then made photo-like — an
 exposure gain (0.6, 0.8, 1.0), sensor noise (σ = 0.01 linear, five seeds), 8-bit sRGB
 JPEG.
 
@@ -160,6 +160,8 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
                 path = write_photo(tmp_dir / f"photo_{eta}_{seed}.jpg", linear, exposure,
                                    NOISE, seed)
                 for offset, out in (("mitsuba", fits), ("relative", fits_relative)):
+                    if quick and offset == "relative" and fits_relative:
+                        continue  # quick: one fit with rtfit's own offset shows that runs
                     r = _fit(start, path, ["glass.eta"], offset)
                     out.append(_row(r, eta, exposure_truth=exposure, noise_seed=seed))
         data["stock_seconds"] = stock_seconds
