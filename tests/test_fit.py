@@ -369,8 +369,10 @@ def test_fits_are_deterministic():
 @pytest.mark.parametrize("solver", ["lm", "gauss-newton", "dogleg", "bfgs"])
 def test_every_solver_recovers_eta(solver):
     target = rtfit.render(refract())
+    # the solvers alone: no diagnostics afterwards, and 16 steps a stage (Gauss–Newton
+    # accepts every step, so each round of its noise-free refinement used all 64)
     r = rtfit.fit(refract(), target, ["glass.eta"], init={"glass.eta": 1.42}, solver=solver,
-                  scan=False, diagnose=False)  # (the solvers: no diagnostics afterwards)
+                  scan=False, diagnose=False, max_steps=16)
     assert r.converged, r.message
     assert abs(r["glass.eta"] - 1.5) < PIXEL_CENTRE_ETA
     assert r.settings["solver"] == solver
