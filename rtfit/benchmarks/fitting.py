@@ -27,9 +27,9 @@
 
 Charts: ``fitting.png``; :func:`summary` is ``RESULTS.md`` §6. ``quick``
 shrinks everything so that a test runs it: smaller images, fewer solvers, starts and
-noise levels, no diagnostics after the convergence fits, and the joint fit of **speed**
-warm in-process without a valley search (``"process": false``; the photo fit's is then
-the one whole process).
+noise levels, no diagnostics after the basin and convergence fits, and the joint fit of
+**speed** warm in-process without a valley search (``"process": false``; the photo fit's
+is then the one whole process).
 """
 
 from __future__ import annotations
@@ -123,7 +123,8 @@ def basin(quick: bool) -> dict[str, Any]:
             costly = solver == "adam" or jac == "ad"
             for eta0 in (starts[::2] if costly and not quick else starts):
                 r = _quiet_fit(scene, target, ["glass.eta"], init={"glass.eta": float(eta0)},
-                               solver=solver, jacobian=jac, max_steps=80)
+                               solver=solver, jacobian=jac, max_steps=80,
+                               **({"diagnose": False} if quick else {}))
                 rows.append({"start": float(eta0), "estimate": r["glass.eta"],
                              "error": r["glass.eta"] - 1.5, "status": r.status,
                              "scanned": bool(r.scan), "renders": r.renders,
