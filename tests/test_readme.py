@@ -58,10 +58,22 @@ def test_the_readme_names_modules_that_exist() -> None:
     text = README.read_text(encoding="utf-8")
     for path in re.findall(r"`(rtfit/[\w/.]+)`", text):
         assert (REPO / path).exists(), path
-    for name in re.findall(r"`rtfit\.(\w+)", text):
-        import rtfit
+    import importlib
+    import importlib.util
 
-        assert hasattr(rtfit, name) or (REPO / "rtfit" / f"{name}.py").exists(), name
+    for dotted in re.findall(r"`(rtfit\.[\w.]+)", text):
+        parts = dotted.split(".")
+        # a module, or a name of the deepest module the path reaches
+        for k in range(len(parts), 0, -1):
+            module = ".".join(parts[:k])
+            if importlib.util.find_spec(module) is not None:
+                obj = importlib.import_module(module)
+                for attr in parts[k:]:
+                    assert hasattr(obj, attr), dotted
+                    obj = getattr(obj, attr)
+                break
+        else:
+            raise AssertionError(dotted)
 
 
 def test_the_tests_the_readme_names_exist() -> None:
