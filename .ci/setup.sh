@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # Set-up for rtfit: a libLLVM >= 17 for Dr.Jit's CPU backend, then .venv with rtfit editable.
+# (--no-compile: Python compiles what is imported, on first import, instead of every file)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -38,5 +39,5 @@ fi
 if [ ! -x .venv/bin/python ]; then
     "$PYTHON" -m venv .venv
 fi
-.venv/bin/python -m pip install -q --disable-pip-version-check -e '.[test,bench]'
+.venv/bin/python -m pip install -q --disable-pip-version-check --no-compile -e '.[test,bench]'
 echo "setup: done (.venv ready)"
