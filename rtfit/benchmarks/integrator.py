@@ -190,7 +190,7 @@ def deep_glass(baseline: pathlib.Path | None, quick: bool = False) -> dict:
 def gradient(baseline: pathlib.Path | None, quick: bool = False) -> dict:
     """Reverse-mode gradient of mean((I − 0.5)²) over five parameters, against the primal."""
     spec = {"what": "gradient", "scene": str(SCENES / "refract.cfg"),
-            "size": [256, 192] if quick else [1024, 768],
+            "size": [128, 96] if quick else [1024, 768],
             "keys": ["glass.eta", "water.eta", "mirror.kr", "floor.kd", "red.kd"]}
     m = _side_by_side(spec, baseline, rounds=1 if quick else 2)
     cur, base = m["current"], m["baseline"]
