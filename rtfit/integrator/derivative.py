@@ -235,14 +235,10 @@ class _Rays:
             dx, dy = K.camera.differentials(self.pixel, self.sub, K.spp, K.seed, spacing)
             zero = dr.zeros(mi.Vector3f, dr.width(self.pixel))
             return [(zero, dx), (zero, dy)]
-        records, src, is_a = self.records, self.src, self.is_a
 
         def read(first: int, second: int | None = None) -> Any:
-            second = first if second is None else second
-            return mi.Vector3f(*(dr.select(is_a, dr.gather(mi.Float, records[first + i], src,
-                                                           is_a),
-                                           dr.gather(mi.Float, records[second + i], src, ~is_a))
-                                 for i in range(3)))
+            return mi.Vector3f(*_read(self.records, first, first if second is None else second,
+                                      3, self.src, self.is_a))
 
         base = 18  # after the children's rays: dP x, dP y, a's dD x, y, b's dD x, y
         return [(read(base), read(base + 6, base + 12)),
@@ -262,8 +258,7 @@ class _Rays:
         at = src if lanes is None else dr.gather(mi.UInt32, src, lanes)
         # A lane's parent is read once, unless twins read it again.
         mode = dr.ReduceMode.Permute if self.silhouettes is None else dr.ReduceMode.Auto
-        c = [dr.select(is_a, dr.gather(mi.Float, records[i], at, is_a),
-                       dr.gather(mi.Float, records[9 + i], at, ~is_a)) for i in range(9)]
+        c = _read(records, 0, 9, 9, at, is_a)
         if ad and self.parents is not None:
             pj = dr.gather(mi.UInt32, self.par, j)
             for i in range(9):
@@ -285,6 +280,13 @@ class _Rays:
         turn = sil.turn if lanes is None else dr.gather(mi.Vector3f, sil.turn, lanes)
         kept = sil.kept if lanes is None else dr.gather(mi.Float, sil.kept, lanes)
         return dr.select(kept > 0, d, dr.normalize(d + turn))
+
+
+def _read(records: list, a: int, b: int, count: int, at: Any, is_a: Any) -> list[Any]:
+    """``count`` consecutive record arrays at the parents' lanes ``at``: from index ``a``
+    for the lanes of child a, from ``b`` for those of child b."""
+    return [dr.select(is_a, dr.gather(mi.Float, records[a + i], at, is_a),
+                      dr.gather(mi.Float, records[b + i], at, ~is_a)) for i in range(count)]
 
 
 def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: Any,

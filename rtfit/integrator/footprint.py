@@ -123,20 +123,11 @@ def visible_share(K: Any, ctx: Any, o: Any, sd: Any, tmax: Any, width: Any,
     for f in K.t.flat_primitives:
         if f.kind not in ("quad", "triangle"):
             continue
-        normal, h = ctx.value(f, "normal"), ctx.value(f, "h")
-        cos = dr.dot(normal, sd)
-        cos = dr.select(dr.abs(cos) > limits.TINY, cos, limits.TINY)
-        t = (h - dr.dot(normal, o)) / cos
+        values = [ctx.value(f, a) for a in ("origin", "A", "B", "normal", "h")]
+        g, _, t, cos = _flat_distance(f.kind, *values, o, sd)
         ahead = (t > 0) & (t < tmax)
-        w = dr.fma(sd, t, o) - f.origin
-        a, b = dr.dot(w, f.A), dr.dot(w, f.B)
-        la, lb = dr.rcp(dr.norm(f.A)), dr.rcp(dr.norm(f.B))  # the edges' lengths
-        if f.kind == "quad":
-            inside = dr.minimum(dr.minimum(a, 1.0 - a) * la, dr.minimum(b, 1.0 - b) * lb)
-        else:
-            inside = dr.minimum(dr.minimum(a * la, b * lb), (1.0 - a - b) * dr.minimum(la, lb))
         on_plane = width_at(dr.detach(t)) / dr.maximum(dr.abs(dr.detach(cos)), 0.05)
-        share *= dr.select(ahead, 1.0 - _covered(inside, on_plane), 1.0)
+        share *= dr.select(ahead, 1.0 - _covered(-g, on_plane), 1.0)
     return share - dr.detach(share)
 
 
@@ -183,7 +174,7 @@ class Silhouettes:
         for i, f in enumerate(K.t.flat_primitives):
             if f.kind == "quad":
                 values = [ctx.value(f, a) for a in ("origin", "A", "B", "normal", "h")]
-                g = dr.select(prim == first_flat + i, _quad_distance(*values, o, d)[0], g)
+                g = dr.select(prim == first_flat + i, _flat_distance("quad", *values, o, d)[0], g)
         cover = -g / (2.0 * take(self.width))
         return take(self.kept) + take(self.sign) * (cover - dr.detach(cover))
 
@@ -212,7 +203,7 @@ def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
     for i, f in enumerate(K.t.flat_primitives):
         if f.kind != "quad":
             continue
-        g, out, t, cos = _quad_distance(f.origin, f.A, f.B, f.normal, f.h, o, d)
+        g, out, t, cos = _flat_distance("quad", f.origin, f.A, f.B, f.normal, f.h, o, d)
         width = footprint_at(t) / dr.maximum(dr.abs(cos), 0.05)
         small = width < LARGEST * dr.minimum(dr.rcp(dr.norm(f.A)), dr.rcp(dr.norm(f.B)))
         # (not the quad a ray starts on)
@@ -220,15 +211,19 @@ def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
                small & (t > START * (1.0 + dr.max(dr.abs(o)))))
 
 
-def _quad_distance(origin: Any, A: Any, B: Any, normal: Any, h: Any, o: Any,
+def _flat_distance(kind: str, origin: Any, A: Any, B: Any, normal: Any, h: Any, o: Any,
                    d: Any) -> tuple[Any, Any, Any, Any]:
-    """Where the ray crosses a quad's plane: the distance from the quad's boundary
-    (> 0 outside), the nearest edge's outward normal, t and the cosine with the normal."""
+    """Where the ray crosses a quad's or triangle's plane: the distance from its boundary
+    (> 0 outside), the nearest edge's outward normal (quads), t and the cosine with the
+    normal."""
     cos = dr.dot(normal, d)
     t = (h - dr.dot(normal, o)) / dr.select(dr.abs(cos) > limits.TINY, cos, limits.TINY)
     q = dr.fma(d, t, o) - origin
-    la, lb = dr.rcp(dr.norm(A)), dr.rcp(dr.norm(B))
+    la, lb = dr.rcp(dr.norm(A)), dr.rcp(dr.norm(B))  # the edges' lengths
     a, b = dr.dot(q, A), dr.dot(q, B)
+    if kind == "triangle":
+        inside = dr.minimum(dr.minimum(a * la, b * lb), (1.0 - a - b) * dr.minimum(la, lb))
+        return -inside, None, t, cos
     sides = [(a * la, -A * la), ((1.0 - a) * la, A * la), (b * lb, -B * lb),
              ((1.0 - b) * lb, B * lb)]
     inside, out = sides[0]
