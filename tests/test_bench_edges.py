@@ -109,7 +109,7 @@ def test_a_rim_moving_is_the_edge_aware_derivative(quick):
                   == ("lamp", "sphere0.radius"))
     # A uniform emitter's radius moves its rim only. The quick run puts 4 samples in each
     # pixel of a 40×30 image, ~2 on each pixel the rim crosses: the edge term's noise is a
-    # few per cent of its sum (5.5 % measured), so 15 % is the bound here (the full run's
-    # target is 5 %).
+    # few per cent of its sum (about 1/√(samples along the rim)), so 15 % is the bound
+    # here (the full run's target is 5 %).
     assert radius["ad_over_fd"] == pytest.approx(1.0, abs=0.15)
     assert radius["correlation_ad_fd"] >= 0.8 * radius["correlation_fd_fd"]

@@ -186,7 +186,7 @@ def convergence(quick: bool) -> dict[str, Any]:
     scene = _refract(*size)
     target = rtfit.render(scene, spp=16)  # seed 0: the model's own first pattern
     eta0 = 1.45
-    # quick: no diagnostics after the fits (up to 80 renders each; chart 6 counts the
+    # quick: no diagnostics after the fits (they cost renders; chart 6 counts the
     # renders to reach)
     extra = {"diagnose": False} if quick else {}
     single: dict[str, Any] = {}
