@@ -16,7 +16,7 @@ demo: setup
 	$(VENV)/bin/rtfit demo --out out
 
 test: setup
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist loadfile
 
 bench: setup
 	$(VENV)/bin/rtfit bench
