@@ -80,3 +80,30 @@ def test_the_report_says_which_parameters_trade_off_and_how_strongly():
     assert result.identifiable
     # each parameter's error bar, in pixels of motion of what it moves
     assert 0 < result.steps_px["sphere0.radius"] < 0.1
+
+
+def test_an_ad_jacobian_at_new_values_reuses_the_compiled_kernels():
+    """Scene values and their tangents enter the kernels as opaque variables, and so do the
+    sizes of the ray levels: a Jacobian at other values (which move edges, so other rays
+    meet twins) launches only kernels the first one launched (by their hashes, which do
+    not depend on the kernel caches' state)."""
+    import drjit as dr
+
+    scene = ball(32, 24)
+    params = resolve(scene, ["glass.eta", "sphere0.center:x", "sphere0.radius"])
+    theta = np.array(initial_values(scene, params), dtype=np.float64)
+    model = RenderModel(scene, params, size=(32, 24), spp=4,
+                        steps=fd_steps(scene, params, theta, (32, 24)), jacobian="ad")
+
+    def kernels(at: np.ndarray) -> set[str]:
+        dr.kernel_history()  # clears it
+        model.jacobian_at(at)
+        return {e["hash"] for e in dr.kernel_history() if e["type"] == dr.KernelType.JIT}
+
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        first = kernels(theta)
+        second = kernels(theta * (1 + 1e-3))
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert first and second <= first, len(second - first)

@@ -316,10 +316,12 @@ def linearise(mi: Any, mi_params: Any, base: dict[str, Any], plus: dict[str, Any
         if not np.any(tangent):
             mi_params[key] = value
         elif kind is mi.Float:
-            mi_params[key] = mi.Float(v0.astype(np.float32)) + delta * mi.Float(
+            base_value, slope = mi.Float(v0.astype(np.float32)), mi.Float(
                 tangent.astype(np.float32))
+            dr.make_opaque(base_value, slope)
+            mi_params[key] = base_value + delta * slope
         else:
-            entries = [mi.Float(float(a)) + delta * float(b)
+            entries = [dr.opaque(mi.Float, float(a)) + delta * dr.opaque(mi.Float, float(b))
                        for a, b in zip(v0, tangent, strict=True)]
             mi_params[key] = (kind(mi.Matrix4f([entries[4 * i:4 * i + 4] for i in range(4)]))
                               if hasattr(value, "matrix") else kind(*entries))

@@ -28,7 +28,7 @@ import mitsuba as mi
 
 from rtfit import plugins
 from rtfit.errors import RenderError
-from rtfit.integrator import footprint, limits, rules
+from rtfit.integrator import footprint, limits, rules, tables
 from rtfit.integrator.intersect import Found, Hit, attach, ray_offset, search, spawn
 from rtfit.integrator.kernel import Context, Kernel, ShadowRecord, ShadowReplay
 
@@ -184,9 +184,7 @@ def _join(x: Any, y: Any) -> Any:
     """The lanes of ``x`` followed by those of ``y`` (differentiable)."""
     if dr.width(x) == 0 or dr.width(y) == 0:
         return y if dr.width(x) == 0 else x
-    if dr.depth_v(x) > 1:
-        return type(x)(*(dr.concat([x[i], y[i]]) for i in range(len(x))))
-    return dr.concat([x, y])
+    return tables.concat([x, y])
 
 
 class _Rays:
@@ -207,14 +205,14 @@ class _Rays:
                    pixel: Any) -> None:
         """The children ``src`` of the level just traced become the rays (a before b)."""
         self.records, self.src, self.parents, self.par = records, src, parents, par
-        self.is_a = dr.arange(mi.UInt32, dr.width(src)) < na
+        self.is_a = dr.arange(mi.UInt32, dr.width(src)) < dr.opaque(mi.UInt32, na)
         self.pixel, self.silhouettes = pixel, None
 
     def add_twins(self, near: Any, silhouettes: footprint.Silhouettes) -> Any:
         """Append the twins of the rays ``near``; the lanes' sources (for other per-lane
         arrays to follow)."""
         n = dr.width(self.pixel)
-        at = dr.concat([dr.arange(mi.UInt32, n), near])
+        at = tables.concat([dr.arange(mi.UInt32, n), near])
         self.pixel = dr.gather(mi.UInt32, self.pixel, at)
         if self.records is None:
             self.sub = dr.gather(mi.UInt32, self.sub, at)

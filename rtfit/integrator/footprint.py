@@ -29,7 +29,7 @@ from typing import Any
 import drjit as dr
 import mitsuba as mi
 
-from rtfit.integrator import limits
+from rtfit.integrator import limits, tables
 from rtfit.integrator.intersect import Found, attach
 from rtfit.integrator.kernel import Context
 
@@ -285,13 +285,13 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     out = dr.gather(mi.Vector3f, out_best, near)
     k = dr.width(near)
     turns = [out * (-(g + side * TWIN_GAP * width) / t) for side in (1.0, -1.0)]
-    near2 = dr.concat([near, near])
+    near2 = tables.concat([near, near])
     sil = Silhouettes(
-        prim=dr.concat([best, dr.gather(mi.UInt32, best, near2)]),
-        kept=dr.concat([dr.full(mi.Float, 1.0, n), dr.zeros(mi.Float, 2 * k)]),
-        sign=dr.concat([dr.zeros(mi.Float, n), dr.full(mi.Float, 1.0, k),
+        prim=tables.concat([best, dr.gather(mi.UInt32, best, near2)]),
+        kept=tables.concat([dr.full(mi.Float, 1.0, n), dr.zeros(mi.Float, 2 * k)]),
+        sign=tables.concat([dr.zeros(mi.Float, n), dr.full(mi.Float, 1.0, k),
                         dr.full(mi.Float, -1.0, k)]),
-        width=dr.concat([width_best, width, width]),
-        turn=mi.Vector3f(*(dr.concat([dr.zeros(mi.Float, n), turns[0][c], turns[1][c]])
+        width=tables.concat([width_best, width, width]),
+        turn=mi.Vector3f(*(tables.concat([dr.zeros(mi.Float, n), turns[0][c], turns[1][c]])
                            for c in range(3))))
     return near2, sil

@@ -67,6 +67,26 @@ def opaque(value: Any) -> Any:
     return copy
 
 
+def concat(parts: list[Any]) -> Any:
+    """The lanes of ``parts`` one after another (differentiable, vectors by component).
+    Unlike ``dr.concat``, the parts' widths reach the kernels as opaque values, so that
+    parts of other widths reuse the compiled kernels."""
+    parts = [x for x in parts if dr.width(x)]
+    if len(parts) <= 1:
+        return parts[0] if parts else None
+    if dr.depth_v(parts[0]) > 1:
+        return type(parts[0])(*(concat([x[c] for x in parts]) for c in range(len(parts[0]))))
+    lane = dr.arange(mi.UInt32, sum(dr.width(x) for x in parts))
+    out, start = None, 0
+    for x in parts:
+        at = lane - dr.opaque(mi.UInt32, start)
+        inside = (lane >= dr.opaque(mi.UInt32, start)) & (at < dr.opaque(mi.UInt32, dr.width(x)))
+        value = dr.gather(type(x), x, at, inside)
+        out = value if out is None else dr.select(inside, value, out)
+        start += dr.width(x)
+    return out
+
+
 def columns(matrix: Any) -> list[Any]:
     return [mi.Vector3f(matrix[0, j], matrix[1, j], matrix[2, j]) for j in range(4)]
 
