@@ -18,6 +18,11 @@
 // (the time of the render loop alone, without parsing or writing).
 //
 // Build: g++ -O2 -std=c++17 -fopenmp reference/*.cpp -o RecursiveRayTracer
+//
+// Built with -DRTFIT_MISTAKES (a test-only build, reference/bin/RecursiveRayTracer-mistakes),
+// the program also accepts `--mistake ID`, repeatable: each switches on one common mistake of
+// a student's traceRec (the ids of rtfit/integrator/mistakes.py), implemented here on its
+// own. Without the define, mistake(ID) is a constant false and the program is the plain one.
 
 #include <algorithm>
 #include <chrono>
@@ -38,7 +43,34 @@
 #include <omp.h>
 #endif
 
+#ifdef RTFIT_MISTAKES
+#include <set>
+#endif
+
 typedef double Real;
+
+// ---------------------------------------------------------------------------------------------
+// Mistakes (the -DRTFIT_MISTAKES build only)
+// ---------------------------------------------------------------------------------------------
+
+#ifdef RTFIT_MISTAKES
+static const char *const MistakeIds[] = {
+    "eta-not-inverted",     // eta not inverted when the ray leaves the glass
+    "normal-not-flipped",   // N not flipped for rays inside the glass
+    "no-tir",               // no total-internal-reflection branch: g = sqrt(g2 < 0) is NaN
+    "fresnel-swapped",      // (1 - kr)·Ir + kr·It
+    "no-one-minus-f",       // kr·Ir + It
+    "schlick-wrong-cosine", // Schlick with the transmitted cosine g/n
+    "schlick-wrong-r0",     // r0 = (n - 1)/(n + 1), not squared
+    "mirror-sign",          // mirror direction normalize(L + 2(L·N)N)
+    "depth-off-by-one",     // recursion one level deeper than max_depth
+    "glass-no-shadow",      // shadow rays pass through glass
+};
+static std::set<std::string> mistakes_on;
+static bool mistake(const char *id) { return mistakes_on.count(id) != 0; }
+#else
+static constexpr bool mistake(const char *) { return false; }
+#endif
 
 // ---------------------------------------------------------------------------------------------
 // Vectors
@@ -748,7 +780,8 @@ struct Aov {
 class RecursiveRayTracer {
 public:
     RecursiveRayTracer(const Scene &scene, bool exact_fresnel)
-        : scene_(scene), exact_fresnel_(exact_fresnel), max_recursion_depth(scene.max_depth) {
+        : scene_(scene), exact_fresnel_(exact_fresnel),
+          max_recursion_depth(scene.max_depth + (mistake("depth-off-by-one") ? 1 : 0)) {
         // SPEC 2 camera: forward f, right r = normalize(f × up), true up u = r × f.
         f_ = normalize(scene.lookat - scene.eye);
         r_ = normalize(cross(f_, scene.up));
@@ -805,8 +838,12 @@ bool RecursiveRayTracer::intersect(const Ray &ray, HitRecord &record) const {
 bool RecursiveRayTracer::occluded(const Ray &ray) const {
     counters.shadow_rays++;
     HitRecord rec;
-    for (const Object &obj : scene_.objects)
+    for (const Object &obj : scene_.objects) {
+        if (mistake("glass-no-shadow") &&
+            scene_.materials[obj.material].type == Material::Specular_Refraction_Type)
+            continue;
         if (intersectObject(obj, ray, ray.tmax, rec)) return true;
+    }
     return false;
 }
 
@@ -933,7 +970,8 @@ vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) 
         // Compute the direction d of perfect specular reflection (eq. 1).
         const vec3 L = ray.getUnitDir();
         const vec3 N = record.normal;
-        const vec3 d = L - 2 * dot(L, N) * N;
+        const vec3 d = mistake("mirror-sign") ? normalize(L + 2 * dot(L, N) * N)
+                                              : L - 2 * dot(L, N) * N;
         // Trace a ray recursively in direction d and get the colour Ir at its hit.
         const vec3 Ir = traceRec(spawn_ray(hitPos, record.normal, d, radius), recursionDepth + 1,
                                  aov);
@@ -948,20 +986,20 @@ vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) 
         const vec3 L = ray.getUnitDir();
         // If the ray leaves the object into the air: eta = 1/eta, N = -N.
         if (dot(L, N) > 0) {
-            eta = 1 / eta;
-            N = -N;
+            if (!mistake("eta-not-inverted")) eta = 1 / eta;
+            if (!mistake("normal-not-flipped")) N = -N;
         }
         const Real n = eta;                     // relative refractive index n = n2/n1
         const Real c = -dot(L, N);              // eq. 6
         const Real g2 = n * n + c * c - 1;      // eq. 7, before the square root
         const vec3 R = L + 2 * c * N;           // eq. 5
-        if (g2 <= 0) {
+        if (g2 <= 0 && !mistake("no-tir")) {
             // Total internal reflection: trace the mirrored ray and return its colour Ir.
             if (aov) Aov::mix(aov->hit_hash, 0xFFFFFFFDu);
             return traceRec(spawn_ray(hitPos, record.normal, R, radius), recursionDepth + 1,
                                  aov);
         }
-        const Real g = std::sqrt(g2);
+        const Real g = std::sqrt(g2);  // NaN for g2 < 0 (only with the mistake no-tir)
         // Compute the Fresnel coefficient kr.
         Real kr;
         if (exact_fresnel_) {  // eq. 11
@@ -969,8 +1007,10 @@ vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) 
             const Real b = (n * n * c - g) / (n * n * c + g);
             kr = 0.5 * (a * a + b * b);
         } else {               // Schlick, eqs. 12-13, with the incident-side cosine c
-            const Real r0 = ((n - 1) / (n + 1)) * ((n - 1) / (n + 1));
-            kr = r0 + (1 - r0) * std::pow(1 - c, 5);
+            const Real r0 = mistake("schlick-wrong-r0") ? (n - 1) / (n + 1)
+                                                        : ((n - 1) / (n + 1)) * ((n - 1) / (n + 1));
+            const Real cosine = mistake("schlick-wrong-cosine") ? g / n : c;
+            kr = r0 + (1 - r0) * std::pow(1 - cosine, 5);
         }
         // Trace the mirrored ray recursively and get the colour Ir at its hit.
         const vec3 Ir = traceRec(spawn_ray(hitPos, record.normal, R, radius), recursionDepth + 1,
@@ -980,7 +1020,13 @@ vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) 
         const vec3 It = traceRec(spawn_ray(hitPos, record.normal, T, radius), recursionDepth + 1,
                                  aov);
         // Blend Ir and It with the Fresnel coefficient kr (eqs. 8-9) and return.
-        return kr * Ir + (1 - kr) * It;
+        Real wr = kr, wt = 1 - kr;
+        if (mistake("fresnel-swapped")) {
+            wr = 1 - kr;
+            wt = kr;
+        }
+        if (mistake("no-one-minus-f")) wt = 1;
+        return wr * Ir + wt * It;
     } else if (material->type == Material::Emissive_Type) {
         // Emissive surfaces show their radiance from both sides and light nothing else.
         const bool odd = material->checker && checkerCell(obj, record, hitPos, *material, nullptr);
@@ -1022,7 +1068,11 @@ static bool writePfm(const std::string &path, int W, int H, const std::vector<fl
 static int usage(const char *prog) {
     std::fprintf(stderr,
                  "usage: %s SCENE.cfg OUT.pfm [--fresnel schlick|exact] [--aov AOV.pfm] "
-                 "[--stats]\n", prog);
+                 "[--stats]"
+#ifdef RTFIT_MISTAKES
+                 " [--mistake ID]..."
+#endif
+                 "\n", prog);
     return 2;
 }
 
@@ -1051,6 +1101,22 @@ int main(int argc, char **argv) {
             stats = true;
         } else if (a == "--aov" && i + 1 < argc) {
             aov_path = argv[++i];
+#ifdef RTFIT_MISTAKES
+        } else if (a == "--mistake" && i + 1 < argc) {
+            const std::string id = argv[++i];
+            bool known = false;
+            std::string valid;
+            for (const char *m : MistakeIds) {
+                known = known || id == m;
+                valid += (valid.empty() ? "" : ", ") + std::string(m);
+            }
+            if (!known) {
+                std::fprintf(stderr, "unknown mistake '%s'; valid: %s\n", id.c_str(),
+                             valid.c_str());
+                return 2;
+            }
+            mistakes_on.insert(id);
+#endif
         } else if (a.size() > 1 && a[0] == '-') {
             return usage(argv[0]);
         } else {

@@ -8,7 +8,10 @@ of the rendering rules (scenes/README.md §2), and as the speed baseline in
 
 :func:`build` compiles it with the system C++ compiler into
 ``reference/bin/RecursiveRayTracer``; :func:`run` renders a scene with it and
-returns the image as numpy. ``python -m rtfit.reference --regenerate`` (``make
+returns the image as numpy. ``build(mistakes=True)`` compiles the test-only mistakes
+build (``-DRTFIT_MISTAKES``, ``reference/bin/RecursiveRayTracer-mistakes``), and
+``run(..., mistakes=(ID, ...))`` renders with it, making those mistakes of
+:mod:`rtfit.integrator.mistakes`. ``python -m rtfit.reference --regenerate`` (``make
 reference``) rewrites the reference images in ``reference/images/``.
 
 Example:
@@ -28,6 +31,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from collections.abc import Iterable
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -39,8 +43,8 @@ if TYPE_CHECKING:
     from rtfit.scene import Scene
 
 __all__ = [
-    "REFERENCE_DIR", "BINARY", "CXXFLAGS", "Aov", "build", "build_command", "run", "run_with_aov",
-    "regenerate", "main",
+    "REFERENCE_DIR", "BINARY", "MISTAKES_BINARY", "CXXFLAGS", "Aov", "build", "build_command",
+    "run", "run_with_aov", "regenerate", "main",
 ]
 
 #: The folder that holds the program's sources, ``bin/``, ``images/`` and ``bench/`` (in the
@@ -48,6 +52,9 @@ __all__ = [
 REFERENCE_DIR = _paths.reference_path()
 #: Where :func:`build` puts the program (ignored by git).
 BINARY = REFERENCE_DIR / "bin" / "RecursiveRayTracer"
+#: The mistakes build (``-DRTFIT_MISTAKES``: the option ``--mistake ID``), for tests only.
+MISTAKES_BINARY = REFERENCE_DIR / "bin" / "RecursiveRayTracer-mistakes"
+MISTAKES_DEFINE = "-DRTFIT_MISTAKES"
 #: Compiler flags (the compiler is ``$CXX``, or ``g++``).
 CXXFLAGS = ("-O2", "-std=c++17", "-fopenmp")
 #: Scenes whose renders :func:`regenerate` writes, relative to the repository root.
@@ -90,20 +97,25 @@ def _compiler() -> str:
     return os.environ.get("CXX") or "g++"
 
 
-def build_command(output: os.PathLike[str] | str = BINARY) -> list[str]:
-    """The compiler command line :func:`build` runs (to ``output``)."""
+def build_command(output: os.PathLike[str] | str = BINARY, mistakes: bool = False
+                  ) -> list[str]:
+    """The compiler command line :func:`build` runs (to ``output``; with ``mistakes``, the
+    mistakes build's)."""
     cpp = [str(p) for p in _sources() if p.suffix == ".cpp"]
-    return [_compiler(), *CXXFLAGS, *cpp, "-o", os.fspath(output)]
+    define = [MISTAKES_DEFINE] if mistakes else []
+    return [_compiler(), *CXXFLAGS, *define, *cpp, "-o", os.fspath(output)]
 
 
-def build(force: bool = False) -> pathlib.Path:
+def build(force: bool = False, mistakes: bool = False) -> pathlib.Path:
     """Compile the reference program when it is missing or older than its sources.
 
     Args:
         force: compile even when the binary is up to date.
+        mistakes: the test-only mistakes build instead (``-DRTFIT_MISTAKES``).
 
     Returns:
-        The path of the executable, ``reference/bin/RecursiveRayTracer``.
+        The path of the executable, ``reference/bin/RecursiveRayTracer`` (or
+        ``RecursiveRayTracer-mistakes``).
 
     Raises:
         ReferenceProgramError: no sources, no C++ compiler, or the compilation failed
@@ -114,27 +126,29 @@ def build(force: bool = False) -> pathlib.Path:
     sources = _sources()
     if not any(p.suffix == ".cpp" for p in sources):
         raise ReferenceProgramError(f"no C++ sources in {REFERENCE_DIR}")
-    if not force and BINARY.exists():
+    binary = MISTAKES_BINARY if mistakes else BINARY
+    if not force and binary.exists():
         newest = max(p.stat().st_mtime for p in sources)
-        if BINARY.stat().st_mtime >= newest:
-            return BINARY
+        if binary.stat().st_mtime >= newest:
+            return binary
     compiler = _compiler()
     if shutil.which(compiler) is None:
         raise ReferenceProgramError(
             f"cannot build the reference program: C++ compiler {compiler!r} not found "
             "(install g++ or set CXX)"
         )
-    BINARY.parent.mkdir(parents=True, exist_ok=True)
-    with _atomic.independent(), _atomic.replacing(BINARY, suffix=".tmp") as tmp:
-        proc = subprocess.run(build_command(str(tmp)), capture_output=True, text=True)
+    binary.parent.mkdir(parents=True, exist_ok=True)
+    with _atomic.independent(), _atomic.replacing(binary, suffix=".tmp") as tmp:
+        proc = subprocess.run(build_command(str(tmp), mistakes), capture_output=True, text=True)
         if proc.returncode != 0:
             lines = [ln for ln in proc.stderr.splitlines() if "error" in ln.lower()]
             first = (lines or proc.stderr.strip().splitlines() or ["(no output)"])[0]
+            command = shlex.join(build_command(binary, mistakes))
             raise ReferenceProgramError(
-                f"building the reference program failed ({shlex.join(build_command())}): {first}"
+                f"building the reference program failed ({command}): {first}"
             )
         os.chmod(tmp, 0o755)
-    return BINARY
+    return binary
 
 
 def _read_pfm(path: pathlib.Path) -> np.ndarray:
@@ -144,14 +158,15 @@ def _read_pfm(path: pathlib.Path) -> np.ndarray:
 
 
 def _render(scene_or_path: Scene | str | os.PathLike[str], fresnel: str, threads: int | None,
-            aov: bool) -> tuple[np.ndarray, np.ndarray | None]:
+            aov: bool, mistakes: Iterable[str] = ()) -> tuple[np.ndarray, np.ndarray | None]:
     if fresnel not in FRESNEL_MODES:
         raise ReferenceProgramError(
             f"unknown fresnel mode {fresnel!r}; choose {' or '.join(FRESNEL_MODES)}"
         )
     if threads is not None and (not isinstance(threads, int) or threads < 1):
         raise ReferenceProgramError(f"threads must be a positive integer, got {threads!r}")
-    binary = build()
+    mistakes = [mistakes] if isinstance(mistakes, str) else list(mistakes)
+    binary = build(mistakes=bool(mistakes))
     env = dict(os.environ)
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
@@ -170,6 +185,8 @@ def _render(scene_or_path: Scene | str | os.PathLike[str], fresnel: str, threads
         cmd = [str(binary), str(cfg), str(out), "--fresnel", fresnel]
         if aov:
             cmd += ["--aov", str(tmpdir / "aov.pfm")]
+        for mistake in mistakes:
+            cmd += ["--mistake", mistake]
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if proc.returncode != 0:
             first = (proc.stderr.strip().splitlines() or ["(no message)"])[0]
@@ -182,7 +199,7 @@ def _render(scene_or_path: Scene | str | os.PathLike[str], fresnel: str, threads
 
 
 def run(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str = modes.DEFAULT_FRESNEL,
-        threads: int | None = None) -> np.ndarray:
+        threads: int | None = None, mistakes: Iterable[str] = ()) -> np.ndarray:
     """Render a scene with the C++ reference program (building it first if needed).
 
     Args:
@@ -190,6 +207,8 @@ def run(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str = modes.D
             temporary file) or the path of a ``.cfg`` file (read by the program's own parser).
         fresnel: ``"schlick"`` (default) or ``"exact"`` (handout equation 11).
         threads: OpenMP threads (``OMP_NUM_THREADS``); None keeps the environment's.
+        mistakes: ids of :mod:`rtfit.integrator.mistakes` (or one id): render with the
+            mistakes build, making them (the program refuses an unknown id).
 
     Returns:
         The linear image, (H, W, 3) float32, row 0 at the top.
@@ -198,14 +217,15 @@ def run(scene_or_path: Scene | str | os.PathLike[str], *, fresnel: str = modes.D
         ReferenceProgramError: the program cannot be built, or it rejects the scene
             (the message is its ``FILE:LINE: message`` line) or fails otherwise.
     """
-    return _render(scene_or_path, fresnel, threads, aov=False)[0]
+    return _render(scene_or_path, fresnel, threads, aov=False, mistakes=mistakes)[0]
 
 
 def run_with_aov(scene_or_path: Scene | str | os.PathLike[str], *,
                  fresnel: str = modes.DEFAULT_FRESNEL,
-                 threads: int | None = None) -> tuple[np.ndarray, Aov]:
+                 threads: int | None = None, mistakes: Iterable[str] = ()
+                 ) -> tuple[np.ndarray, Aov]:
     """Like :func:`run`, and also return the program's per-pixel diagnostics (:class:`Aov`)."""
-    image, planes = _render(scene_or_path, fresnel, threads, aov=True)
+    image, planes = _render(scene_or_path, fresnel, threads, aov=True, mistakes=mistakes)
     assert planes is not None
     h = image.shape[0]
     if planes.shape[0] != 3 * h:

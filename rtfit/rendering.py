@@ -6,7 +6,7 @@ import functools
 import numbers
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -135,6 +135,10 @@ class Renderer:
     motion of edges across each sample's footprint; ``edges=False`` differentiates the
     point samples alone.
 
+    ``mistakes`` (ids of :mod:`rtfit.integrator.mistakes`, or one space-separated
+    string) renders with those common mistakes in place of the course rules (primal
+    renders with deterministic branching only).
+
     Threads: renders are serialised by a process-wide lock in the integrator, so
     two threads may render the same scene or share one ``Renderer``; their renders
     run one after the other. Changing ``params`` while another thread renders is
@@ -151,11 +155,14 @@ class Renderer:
                  branching: str = modes.DEFAULT_BRANCHING,
                  max_depth: int | None = None, variant: str | None = None,
                  size: tuple[int, int] | None = None, cutoff: float = 0.0,
-                 ray_offset: str = modes.DEFAULT_RAY_OFFSET, edges: bool = True):
+                 ray_offset: str = modes.DEFAULT_RAY_OFFSET, edges: bool = True,
+                 mistakes: str | Iterable[str] = ()):
         from rtfit import _mitsuba
+        from rtfit.integrator import mistakes as catalogue
         from rtfit.translate import INTEGRATOR_ID, image_size, load, to_mitsuba
 
         self.spp = check_spp(spp)
+        made = catalogue.parse(mistakes, RenderError)
         if size is not None:
             size = image_size(size, RenderError)
         if isinstance(cutoff, bool) or not isinstance(cutoff, numbers.Real) or not (
@@ -172,6 +179,8 @@ class Renderer:
                 description[INTEGRATOR_ID]["cutoff"] = float(cutoff)
             if not edges:
                 description[INTEGRATOR_ID]["edges"] = False
+            if made:
+                description[INTEGRATOR_ID]["mistakes"] = " ".join(sorted(made))
             self.mi_scene = load(description)
         except RtfitError:
             raise
@@ -211,7 +220,8 @@ def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1,
            fresnel: str = modes.DEFAULT_FRESNEL, branching: str = modes.DEFAULT_BRANCHING,
            max_depth: int | None = None, seed: int = 0,
            variant: str | None = None, size: tuple[int, int] | None = None,
-           cutoff: float = 0.0, ray_offset: str = modes.DEFAULT_RAY_OFFSET) -> np.ndarray:
+           cutoff: float = 0.0, ray_offset: str = modes.DEFAULT_RAY_OFFSET,
+           mistakes: str | Iterable[str] = ()) -> np.ndarray:
     """Render a scene with the course integrator.
 
     Args:
@@ -229,11 +239,13 @@ def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1,
             its weight × the background instead; each cut changes a pixel by < τ.
         ray_offset: ``"relative"`` (default) or ``"mitsuba"``: where secondary rays
             start (:mod:`rtfit.integrator`); ``"mitsuba"`` renders as stock Mitsuba does.
+        mistakes: ids of common mistakes (:mod:`rtfit.integrator.mistakes`) to make in
+            place of the course rules, or one space-separated string; none by default.
 
     Returns:
         Linear RGB, float32, shape (H, W, 3).
     """
     renderer = Renderer(scene_or_path, spp=spp, fresnel=fresnel, branching=branching,
                         max_depth=max_depth, variant=variant, size=size, cutoff=cutoff,
-                        ray_offset=ray_offset)
+                        ray_offset=ray_offset, mistakes=mistakes)
     return renderer.render(seed)

@@ -24,6 +24,7 @@ import numpy as np
 
 from rtfit import modes
 from rtfit.integrator import limits
+from rtfit.integrator import mistakes as catalogue
 from rtfit.integrator.camera import Camera
 from rtfit.integrator.tables import SceneTables
 
@@ -40,6 +41,8 @@ class Settings:
     planes: frozenset[str] = frozenset()
     #: derivative renders include the motion of edges (:mod:`~rtfit.integrator.footprint`)
     edges: bool = True
+    #: ids of :mod:`~rtfit.integrator.mistakes` the rules make (none: the course rules)
+    mistakes: frozenset[str] = frozenset()
 
     def __post_init__(self) -> None:
         if not 0 <= self.max_depth <= limits.MAX_DEPTH:
@@ -50,6 +53,16 @@ class Settings:
             modes.check(f"course: {name}", getattr(self, name), choices)
         if not (math.isfinite(self.cutoff) and self.cutoff >= 0):
             raise ValueError(f"course: cutoff must be a finite number >= 0, not {self.cutoff}")
+        try:
+            catalogue.parse(self.mistakes)
+        except ValueError as exc:
+            raise ValueError(f"course: {exc}") from None
+        if self.mistakes and self.branching != "deterministic":
+            raise ValueError("course: mistakes need branching=deterministic")
+        schlick = sorted(self.mistakes & catalogue.SCHLICK)
+        if schlick and self.fresnel != "schlick":
+            raise ValueError(f"course: {' '.join(schlick)} alter Schlick's F and need "
+                             "fresnel=schlick")
 
     @classmethod
     def from_props(cls, props: Any) -> Settings:
@@ -59,7 +72,8 @@ class Settings:
                    cutoff=float(props.get("cutoff", cls.cutoff)),
                    ray_offset=str(props.get("ray_offset", cls.ray_offset)),
                    planes=frozenset(str(props.get("planes", "")).split()),
-                   edges=bool(props.get("edges", cls.edges)))
+                   edges=bool(props.get("edges", cls.edges)),
+                   mistakes=frozenset(str(props.get("mistakes", "")).split()))
 
 
 @dataclass(frozen=True)

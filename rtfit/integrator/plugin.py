@@ -17,7 +17,7 @@ import mitsuba as mi
 import numpy as np
 
 from rtfit import _mitsuba
-from rtfit.integrator import schedule
+from rtfit.integrator import rules, schedule
 from rtfit.integrator.derivative import breadth_first
 from rtfit.integrator.kernel import Kernel, Settings, make_kernel
 
@@ -43,6 +43,8 @@ def kernel(settings: Settings, memory: schedule.Memory, scene: mi.Scene, sensor:
         spp = sensor.sampler().sample_count()
     seed = int(seed[0] if hasattr(seed, "__len__") else seed)
     K = make_kernel(settings, scene, sensor, seed, spp)
+    if rules.depth_limit(settings) != K.D:
+        K = K.with_depth(rules.depth_limit(settings), spp)
     schedule.check_tree(K, memory)
     return K
 
@@ -69,6 +71,7 @@ def _make_class() -> type:
 
         def render_forward(self, scene: mi.Scene, params: Any, sensor: Any = 0,
                            seed: Any = 0, spp: int = 0) -> mi.TensorXf:
+            self._primal_only()
             with _lock, dr.resume_grad():
                 image = breadth_first(self._kernel(scene, sensor, seed, spp))
                 # An image may not depend on the parameters (a checker seen through glass
@@ -78,17 +81,25 @@ def _make_class() -> type:
 
         def render_backward(self, scene: mi.Scene, params: Any, grad_in: mi.TensorXf,
                             sensor: Any = 0, seed: Any = 0, spp: int = 0) -> None:
+            self._primal_only()
             with _lock, dr.resume_grad():
                 breadth_first(self._kernel(scene, sensor, seed, spp), grad_in)
+
+        def _primal_only(self) -> None:
+            if self.settings.mistakes:
+                raise RuntimeError("course: derivative renders do not make mistakes (mistakes "
+                                   f"{' '.join(sorted(self.settings.mistakes))}); render "
+                                   "without them")
 
         def aov_names(self) -> list[str]:
             return []
 
         def to_string(self) -> str:
             s = self.settings
+            made = f", mistakes={' '.join(sorted(s.mistakes))}" if s.mistakes else ""
             return (f"CourseIntegrator[max_depth={s.max_depth}, fresnel={s.fresnel}, "
                     f"branching={s.branching}, cutoff={s.cutoff}, ray_offset={s.ray_offset}, "
-                    f"edges={s.edges}]")
+                    f"edges={s.edges}{made}]")
 
         # -- rtfit's interface --------------------------------------------------------------
         def render_image(self, scene: mi.Scene, sensor: Any = 0, seed: int = 0, spp: int = 0,

@@ -29,9 +29,10 @@ import mitsuba as mi
 
 from rtfit import modes, optics, plugins
 from rtfit.integrator import footprint, limits
+from rtfit.integrator import mistakes as catalogue
 from rtfit.integrator.camera import unit_float
-from rtfit.integrator.intersect import Hit, occluded, spawn
-from rtfit.integrator.kernel import Context, Kernel
+from rtfit.integrator.intersect import Hit, intersect, occluded, spawn
+from rtfit.integrator.kernel import Context, Kernel, Settings
 from rtfit.integrator.tables import Material
 
 SPECULAR = (plugins.MIRROR, plugins.GLASS)
@@ -42,6 +43,8 @@ class Child:
     d: Any
     w: Any
     mask: Any
+    #: children that see the background whatever their depth (a NaN direction: ``no-tir``)
+    lost: Any = None
 
 
 def when(ctx: Context, mask: Any, fn: Callable[[], tuple], zeros: tuple) -> tuple:
@@ -115,8 +118,22 @@ def terminate(w: Any, background: Any, ends: Any = None) -> Any:
 
 
 def ends(K: Kernel, child: Child, k_child: Any) -> Any:
-    """Children that end at once: beyond max_depth, or cut off by the weight cut-off."""
-    return child.mask & ((k_child > K.D) | cut(K, child, k_child))
+    """Children that end at once: beyond max_depth, or cut off by the weight cut-off
+    (or lost)."""
+    end = (k_child > K.D) | cut(K, child, k_child)
+    if child.lost is not None:
+        end |= child.lost
+    return child.mask & end
+
+
+def depth_limit(settings: Settings) -> int:
+    """The depth D beyond which children see the background: max_depth.
+
+    ``depth-off-by-one``: max_depth + 1.
+    """
+    if "depth-off-by-one" in settings.mistakes:
+        return settings.max_depth + 1
+    return settings.max_depth
 
 
 def cut(K: Kernel, child: Child, k_child: Any) -> Any:
@@ -172,13 +189,38 @@ def _visibility(K: Kernel, ctx: Context, o: Any, sd: Any, tmax: Any, lit: Any) -
         return log.next()
     # Visibility has no derivative: tested detached, in a real branch always.
     n = dr.width(lit)
+    test = occluded
+    if "glass-no-shadow" in K.settings.mistakes and K.t.has_glass:
+        test = _occluded_past_glass
     with dr.suspend_grad():
         (blocked,) = dr.if_stmt(
-            (), lit, lambda: (occluded(K, dr.detach(o), dr.detach(sd), dr.detach(tmax), lit),),
+            (), lit, lambda: (test(K, dr.detach(o), dr.detach(sd), dr.detach(tmax), lit),),
             lambda: (dr.full(mi.Bool, False, n),), mode="symbolic")
     if log is not None:
         log.add(blocked)
     return blocked
+
+
+def _occluded_past_glass(K: Kernel, o: Any, d: Any, tmax: Any, active: Any) -> Any:
+    """``glass-no-shadow``: True where a surface other than glass lies on the ray within
+    (0, tmax); the nearest-hit search steps past each glass surface it meets."""
+    glass = K.t.by_code[plugins.GLASS]
+    n = dr.width(active)
+
+    def cond(o: Any, tmax: Any, blocked: Any, going: Any) -> Any:
+        return going
+
+    def body(o: Any, tmax: Any, blocked: Any, going: Any) -> tuple[Any, Any, Any, Any]:
+        hit = intersect(K, o, d, going)
+        near = going & hit.valid & (hit.t < tmax)
+        through = near & among(hit.mid, glass)
+        past = spawn(hit, d)
+        tmax = dr.select(through, tmax - dr.norm(past - o), tmax)
+        return dr.select(through, past, o), tmax, blocked | (near & ~through), through
+
+    out = dr.while_loop((mi.Point3f(o), mi.Float(tmax), dr.full(mi.Bool, False, n),
+                         mi.Bool(active)), cond, body, label="shadow past glass")
+    return out[2]
 
 
 def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Material],
@@ -293,15 +335,61 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
 # ---------------------------------------------------------------------------- what a hit spawns
 
 
-def mirror_rule(d: Any, hit: Hit, w: Any, kr: Any) -> Child:
-    """Perfect mirror: I = kr ⊙ trace(R), R = d − 2(d·N)N."""
+def mirror_rule(d: Any, hit: Hit, w: Any, kr: Any, mistakes: frozenset[str] = frozenset()
+                ) -> Child:
+    """Perfect mirror: I = kr ⊙ trace(R), R = d − 2(d·N)N.
+
+    ``mirror-sign``: R = normalize(d + 2(d·N)N).
+    """
+    if "mirror-sign" in mistakes:
+        return Child(dr.normalize(d + 2.0 * dr.dot(d, hit.N) * hit.N), w * kr, mi.Bool(True))
     return Child(optics.reflect(d, hit.N), w * kr, mi.Bool(True))
 
 
-def glass_rule(d: Any, hit: Hit, eta: Any, fresnel: str = modes.DEFAULT_FRESNEL
-               ) -> optics.Interface:
-    """Dielectric: I = F·trace(R) + (1 − F)·trace(T); total internal reflection: trace(R)."""
+def glass_rule(d: Any, hit: Hit, eta: Any, fresnel: str = modes.DEFAULT_FRESNEL,
+               mistakes: frozenset[str] = frozenset()) -> optics.Interface:
+    """Dielectric: I = F·trace(R) + (1 − F)·trace(T); total internal reflection: trace(R).
+
+    With ``mistakes`` (:data:`~rtfit.integrator.mistakes.GLASS`), the same steps with
+    their mistaken variants: see :func:`_mistaken_glass`.
+    """
+    if mistakes & catalogue.GLASS:
+        return _mistaken_glass(d, hit.N, eta, fresnel, mistakes)
     return optics.glass_interface(d, hit.N, eta, fresnel)
+
+
+def _mistaken_glass(d: Any, N: Any, eta: Any, fresnel: str, mistakes: frozenset[str]
+                    ) -> optics.Interface:
+    """:func:`rtfit.optics.glass_interface` with the glass rule's mistakes.
+
+    ``eta-not-inverted``: n = η leaving the glass too. ``normal-not-flipped``: N stays
+    outward inside the glass (c = −d·N < 0 there). ``no-tir``: F is not 1 where g² ≤ 0
+    (``tir`` stays the mask of those lanes; :func:`children` traces their refracted ray
+    as lost). ``schlick-wrong-cosine``: Schlick with g/n, the transmitted cosine.
+    ``schlick-wrong-r0``: r0 = (n − 1)/(n + 1).
+    """
+    out = optics.leaving(-dr.dot(d, N))
+    n = eta if "eta-not-inverted" in mistakes else optics.relative_index(eta, out)
+    if "normal-not-flipped" not in mistakes:
+        N = dr.select(out, -N, N)
+    c, g2 = optics.refraction_terms(d, N, n)
+    tir = optics.total_internal_reflection(g2)
+    g = dr.safe_sqrt(g2)
+    if fresnel == "schlick":
+        F = optics.fresnel_schlick(n, c)
+        if mistakes & catalogue.SCHLICK:
+            r0 = ((n - 1.0) / (n + 1.0) if "schlick-wrong-r0" in mistakes
+                  else optics.schlick_r0(n))
+            m = 1.0 - (g / n if "schlick-wrong-cosine" in mistakes else c)
+            F = r0 + (1.0 - r0) * (dr.square(dr.square(m)) * m)
+    else:
+        F = optics.fresnel(fresnel, n, c, g2)
+    if "no-tir" not in mistakes:
+        F = dr.select(tir, 1.0, F)
+    elif fresnel == "exact" or "schlick-wrong-cosine" in mistakes:
+        F = dr.select(tir, dr.nan, F)  # F of g = √(g² < 0), NaN
+    T = dr.normalize(optics.refract(d, N, n, c, g))
+    return optics.Interface(n, N, c, g2, tir, F, optics.reflect(d, N), T)
 
 
 def uniform(K: Kernel, key: Any, k: Any) -> Any:
@@ -319,6 +407,8 @@ def children(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, k: Any, key: Any
              code: Any) -> tuple[Child, Child]:
     """The rays a mirror or glass hit spawns (a: reflected, b: refracted)."""
     t = K.t
+    mistakes = K.settings.mistakes
+    lose = "no-tir" in mistakes and t.has_glass  # b.lost comes out of the branch too
     n = dr.width(active)
     none = dr.full(mi.Bool, False, n)
     a = Child(d, dr.zeros(mi.Color3f, n), none)
@@ -335,13 +425,15 @@ def children(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, k: Any, key: Any
         ra = rb = Child(d, dr.zeros(mi.Color3f, n), none)
         if t.has_mirror:
             kr = pick(ctx, hit.mid, t.by_code[plugins.MIRROR], "kr", mi.Color3f(0.0))
-            ra = mirror_rule(d, hit, w, kr)
+            ra = mirror_rule(d, hit, w, kr, mistakes)
             ra.mask = is_m
         if t.has_glass:
             eta = pick(ctx, hit.mid, t.by_code[plugins.GLASS], "eta", mi.Float(1.5))
-            glass = glass_rule(d, hit, eta, K.fresnel)
+            glass = glass_rule(d, hit, eta, K.fresnel, mistakes)
             F, tir = glass.F, glass.tir
-            if K.deterministic:
+            if mistakes:
+                wa, ma, wb, mb = _mistaken_weights(w, F, tir, is_g, mistakes)
+            elif K.deterministic:
                 wa, ma, wb, mb = w * F, is_g, w * (1.0 - F), is_g & ~tir
             else:  # weight 1; dF/dη rides on the choice
                 take_r = tir | (uniform(K, key, k) < F)
@@ -351,10 +443,34 @@ def children(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, k: Any, key: Any
                     wa, wb = w * fr, w * ft
             ra = Child(dr.select(is_g, glass.R, ra.d), dr.select(is_g, wa, ra.w), ra.mask | ma)
             rb = Child(glass.T, wb, mb)
-        return ra.d, ra.w, ra.mask, rb.d, rb.w, rb.mask
+            if "no-tir" in mistakes:  # T of a negative g² is NaN: it meets nothing
+                rb.lost = mb & tir
+        lost = () if not lose else (none if rb.lost is None else rb.lost,)
+        return ra.d, ra.w, ra.mask, rb.d, rb.w, rb.mask, *lost
 
     if t.has_mirror or t.has_glass:
         zeros = (dr.zeros(mi.Vector3f, n), dr.zeros(mi.Color3f, n), none)
-        out = when(ctx, is_m | is_g, specular, zeros + zeros)
-        a, b = Child(*out[:3]), Child(*out[3:])
+        out = when(ctx, is_m | is_g, specular, zeros + zeros + ((none,) if lose else ()))
+        a, b = Child(*out[:3]), Child(*out[3:6])
+        if lose:
+            b.lost = out[6]
     return a, b
+
+
+def _mistaken_weights(w: Any, F: Any, tir: Any, is_g: Any, mistakes: frozenset[str]
+                      ) -> tuple[Any, Any, Any, Any]:
+    """Deterministic branching's weights and masks of glass's two rays, with mistakes.
+
+    ``fresnel-swapped``: (1 − F) for R and F for T (R alone, weight 1, under total
+    internal reflection); ``no-one-minus-f``: 1 for T; ``no-tir``: T traced under total
+    internal reflection too.
+    """
+    wa, wb = w * F, w * (1.0 - F)
+    if "fresnel-swapped" in mistakes:
+        wa, wb = w * (1.0 - F), w * F
+        if "no-tir" not in mistakes:
+            wa = dr.select(tir, w, wa)
+    if "no-one-minus-f" in mistakes:
+        wb = w
+    mb = is_g if "no-tir" in mistakes else is_g & ~tir
+    return wa, is_g, wb, mb

@@ -1,0 +1,105 @@
+"""The catalogue of common mistakes in a course ray tracer's ``traceRec``.
+
+Each mistake is a variant of one of the course rules (:mod:`rtfit.integrator.rules`),
+named by a stable kebab-case id. The plugin property ``mistakes`` (a space-separated
+list of ids; ``Renderer(..., mistakes=(...))`` and ``render(..., mistakes=...)`` from
+Python) switches them on for a render; the rules read them while the kernel is traced,
+so a render without mistakes traces exactly the correct rules. Each rule that a
+mistake alters has its branch beside it in :mod:`~rtfit.integrator.rules` (or, for
+the depth limit, in :func:`rules.depth_limit`), under ``if ID in mistakes``.
+
+Primal renders only, and only with deterministic branching (a student's ``traceRec``
+follows both rays at glass): derivative renders and ``branching="stochastic"`` refuse
+settings with mistakes. The Schlick mistakes alter Schlick's F and need
+``fresnel="schlick"``.
+
+A refracted direction computed from a negative g² (``no-tir``) is, in C++, made of
+``std::sqrt`` of a negative number: NaN. A ray with a NaN direction meets nothing
+(every comparison with NaN is false), so it sees the background; rtfit ends such a ray
+at once with its weight times the background. With exact Fresnel the NaN g also makes
+F NaN, and the pixel NaN, as in C++.
+
+The C++ reference program implements each mistake independently: built with
+``-DRTFIT_MISTAKES`` (``rtfit.reference.build(mistakes=True)``), it accepts
+``--mistake ID`` once per mistake (reference/README.md); tests/test_mistakes.py
+requires the two to agree.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Mistake:
+    """One mistake: its id, what a student reads, and the rule it alters."""
+
+    id: str
+    description: str
+    rule: str  # the function of rtfit.integrator.rules whose branch it is
+
+
+CATALOGUE: tuple[Mistake, ...] = (
+    Mistake("eta-not-inverted",
+            "the index is not inverted (eta instead of 1/eta) when the ray leaves the glass",
+            "glass_rule"),
+    Mistake("normal-not-flipped",
+            "the normal is not flipped (N instead of -N) for rays inside the glass",
+            "glass_rule"),
+    Mistake("no-tir",
+            "no total-internal-reflection branch: the refracted ray is traced even when "
+            "g^2 < 0 (its direction is NaN, so it sees the background)",
+            "glass_rule"),
+    Mistake("fresnel-swapped",
+            "reflection weighted by (1 - F) and refraction by F",
+            "children"),
+    Mistake("no-one-minus-f",
+            "the refracted ray is weighted by 1 instead of (1 - F)",
+            "children"),
+    Mistake("schlick-wrong-cosine",
+            "Schlick's F uses the transmitted cosine g/n instead of the incident cosine c",
+            "glass_rule"),
+    Mistake("schlick-wrong-r0",
+            "Schlick's r0 = (n - 1)/(n + 1), not squared",
+            "glass_rule"),
+    Mistake("mirror-sign",
+            "the mirror direction d + 2(d.N)N instead of d - 2(d.N)N",
+            "mirror_rule"),
+    Mistake("depth-off-by-one",
+            "the recursion goes one level deeper than max_depth",
+            "depth_limit"),
+    Mistake("glass-no-shadow",
+            "glass casts no shadow: shadow rays pass through glass",
+            "local_illumination"),
+)
+BY_ID: dict[str, Mistake] = {m.id: m for m in CATALOGUE}
+IDS: tuple[str, ...] = tuple(BY_ID)
+#: Mistakes that alter Schlick's approximation (they need fresnel="schlick").
+SCHLICK = frozenset({"schlick-wrong-cosine", "schlick-wrong-r0"})
+#: Mistakes that alter how the glass rule orients, refracts and weighs.
+GLASS = frozenset(m.id for m in CATALOGUE if m.rule == "glass_rule")
+
+
+def parse(value: str | Iterable[str] | None, error: type[Exception] = ValueError
+          ) -> frozenset[str]:
+    """The ids of ``value`` (a space-separated string, or strings), checked against
+    the catalogue; ``error`` with one line naming the valid ids for an unknown one.
+
+    Examples:
+        >>> sorted(parse("no-tir mirror-sign"))
+        ['mirror-sign', 'no-tir']
+        >>> parse(["no-such-mistake"])
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown mistake 'no-such-mistake'; valid: eta-not-inverted, \
+normal-not-flipped, no-tir, fresnel-swapped, no-one-minus-f, schlick-wrong-cosine, \
+schlick-wrong-r0, mirror-sign, depth-off-by-one, glass-no-shadow
+    """
+    if value is None:
+        return frozenset()
+    items = value.split() if isinstance(value, str) else list(value)
+    for item in items:
+        if not isinstance(item, str) or item not in BY_ID:
+            raise error(f"unknown mistake {item!r}; valid: {', '.join(IDS)}")
+    return frozenset(items)

@@ -1,0 +1,156 @@
+"""The catalogue of common mistakes: each agrees with the C++ program's own implementation.
+
+For every mistake of :mod:`rtfit.integrator.mistakes`, rtfit's render with that mistake
+must agree with the C++ reference program's mistakes build (``-DRTFIT_MISTAKES``,
+``--mistake ID``) by the agreement rule tests/test_reference.py holds the correct rules
+to, and must differ visibly from the correct render, so that the comparison can fail.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from helpers import ball_scene  # noqa: E402
+from test_reference import CLASS_BOUNDS, MIN_AGREEING, TOLERANCE, classify  # noqa: E402
+
+import rtfit  # noqa: E402
+from rtfit import reference  # noqa: E402
+from rtfit.errors import ReferenceProgramError, RenderError  # noqa: E402
+from rtfit.integrator import mistakes, rules  # noqa: E402
+
+SIZE = (64, 48)
+# The scene (and max_depth, None: the scene's) on which each mistake shows.
+CASES = {
+    "eta-not-inverted": ("refract.cfg", None),
+    # Inside the glass c = −d·N < 0, so Schlick's F = r0 + (1 − r0)(1 − c)^5 reaches 32 and
+    # the weights F and 1 − F grow by up to 32 (with opposite signs) per level: float32's
+    # rounding grows with them, and beyond depth 2 it exceeds the tolerance, where the C++
+    # program's float64 does not. Depth 2 still shows the mistake on every glass pixel.
+    "normal-not-flipped": ("refract.cfg", 2),
+    "no-tir": ("tir.cfg", None),  # refract.cfg has no total internal reflection
+    "fresnel-swapped": ("refract.cfg", None),
+    "no-one-minus-f": ("refract.cfg", None),
+    "schlick-wrong-cosine": ("refract.cfg", None),
+    "schlick-wrong-r0": ("refract.cfg", None),
+    "mirror-sign": ("reflect.cfg", None),
+    # At the scene's depth only the far end of the mirror corridor changes; at depth 0 every
+    # mirror shows a reflection instead of the background.
+    "depth-off-by-one": ("reflect.cfg", 0),
+    "glass-no-shadow": ("refract.cfg", None),
+}
+PAIRS = {
+    ("eta-not-inverted", "glass-no-shadow"): "refract.cfg",
+    ("no-tir", "schlick-wrong-r0"): "tir.cfg",
+}
+# A mistake is visible when more pixels than the agreement lets differ (1 − MIN_AGREEING),
+# twice over, change by more than VISIBLE from the correct render: ten times the agreement
+# tolerance, about 5 of 255 levels.
+VISIBLE = 10 * TOLERANCE
+VISIBLE_SHARE = 2 * (1 - MIN_AGREEING)
+
+
+@pytest.fixture(scope="module")
+def mistakes_binary() -> pathlib.Path:
+    return reference.build(mistakes=True)
+
+
+def check_agreement(scene, made: tuple[str, ...], label: str) -> None:
+    """rtfit and the C++ program agree on ``scene`` with the mistakes ``made``, as
+    tests/test_reference.py requires of the correct rules; and the mistakes show."""
+    ours = rtfit.render(scene, mistakes=made)
+    theirs, aov = reference.run_with_aov(scene, mistakes=made)
+    assert ours.shape == theirs.shape
+    assert np.isfinite(ours).all() and np.isfinite(theirs).all()
+    bad = (np.abs(ours - theirs) > TOLERANCE).any(axis=-1)
+    counts = classify(bad, aov)
+    report = (f"{label}: {np.count_nonzero(bad)}/{bad.size} pixels differ by > {TOLERANCE} "
+              f"({', '.join(f'{k} {v}' for k, v in counts.items())})")
+    assert np.count_nonzero(bad) <= (1 - MIN_AGREEING) * bad.size, report
+    for name, bound in CLASS_BOUNDS.items():
+        assert counts[name] <= bound * bad.size, report
+    correct = rtfit.render(scene)
+    changed = (np.abs(ours - correct) > VISIBLE).any(axis=-1).mean()
+    assert changed > VISIBLE_SHARE, f"{label}: only {changed:.2%} of the pixels change"
+
+
+def test_the_catalogue_names_each_mistake_once_with_its_rule():
+    assert set(CASES) == set(mistakes.IDS)
+    assert len(mistakes.IDS) == len(mistakes.CATALOGUE)
+    for m in mistakes.CATALOGUE:
+        assert m.id.replace("-", "").isalnum() and m.id == m.id.lower(), m.id
+        assert m.description and "\n" not in m.description
+        assert callable(getattr(rules, m.rule)), m.rule
+
+
+@pytest.mark.parametrize("mistake", list(CASES))
+def test_each_mistake_agrees_with_the_cpp_program(mistake, mistakes_binary):
+    name, depth = CASES[mistake]
+    scene = ball_scene(name, SIZE, max_depth=depth)
+    check_agreement(scene, (mistake,), f"{mistake} on {name}")
+
+
+@pytest.mark.parametrize("pair", list(PAIRS), ids="+".join)
+def test_two_mistakes_at_once(pair, mistakes_binary):
+    scene = ball_scene(PAIRS[pair], SIZE)
+    check_agreement(scene, pair, f"{' + '.join(pair)} on {PAIRS[pair]}")
+    # Each of the two shows: the pair differs from either alone.
+    both = rtfit.render(scene, mistakes=pair)
+    for one in pair:
+        alone = rtfit.render(scene, mistakes=(one,))
+        assert (np.abs(both - alone) > VISIBLE).any(axis=-1).mean() > VISIBLE_SHARE, one
+
+
+def test_no_mistakes_is_the_course_render():
+    scene = ball_scene("refract.cfg", SIZE)
+    np.testing.assert_array_equal(rtfit.render(scene, mistakes=()), rtfit.render(scene))
+    assert rtfit.Renderer(scene, size=SIZE).integrator.settings.mistakes == frozenset()
+
+
+def test_an_unknown_mistake_is_refused_with_one_line(mistakes_binary, tmp_path):
+    scene = ball_scene("refract.cfg", SIZE)
+    for given in (["no-such-mistake"], "mirror-sign no-such-mistake"):
+        with pytest.raises(RenderError) as info:
+            rtfit.render(scene, mistakes=given)
+        message = str(info.value)
+        assert message.startswith("unknown mistake 'no-such-mistake'; valid: ")
+        assert "\n" not in message and all(i in message for i in mistakes.IDS)
+    import mitsuba as mi
+
+    with pytest.raises(RuntimeError, match="course: unknown mistake 'typo'; valid: "):
+        mi.load_dict({"type": "course", "mistakes": "no-tir typo"})
+    # The C++ program's own check: exit 2, one line naming the valid ids.
+    cfg = tmp_path / "scene.cfg"
+    cfg.write_text(rtfit.dump_cfg(scene))
+    proc = subprocess.run([str(mistakes_binary), str(cfg), str(tmp_path / "o.pfm"),
+                           "--mistake", "typo"], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("unknown mistake 'typo'; valid: eta-not-inverted, ")
+    assert len(proc.stderr.splitlines()) == 1
+    with pytest.raises(ReferenceProgramError, match="unknown mistake 'typo'"):
+        reference.run(cfg, mistakes=("typo",))
+
+
+def test_the_plain_program_has_no_mistakes(tmp_path):
+    # Without -DRTFIT_MISTAKES the program knows no --mistake option.
+    cfg = tmp_path / "scene.cfg"
+    cfg.write_text(rtfit.dump_cfg(ball_scene("refract.cfg", (8, 6))))
+    proc = subprocess.run([str(reference.build()), str(cfg), str(tmp_path / "o.pfm"),
+                           "--mistake", "no-tir"], capture_output=True, text=True)
+    assert proc.returncode == 2 and proc.stderr.startswith("usage:")
+
+
+def test_settings_that_cannot_make_mistakes_are_refused():
+    scene = ball_scene("refract.cfg", SIZE)
+    with pytest.raises(rtfit.errors.RtfitError, match="mistakes need branching=deterministic"):
+        rtfit.render(scene, branching="stochastic", mistakes=("no-tir",))
+    with pytest.raises(rtfit.errors.RtfitError, match="schlick-wrong-r0 alter Schlick's F"):
+        rtfit.render(scene, fresnel="exact", mistakes=("schlick-wrong-r0",))
+    r = rtfit.Renderer(scene, size=SIZE, mistakes=("no-tir",))
+    with pytest.raises(RuntimeError, match="derivative renders do not make mistakes"):
+        r.integrator.render_forward(r.mi_scene, r.params)
