@@ -65,6 +65,10 @@ static const char *const MistakeIds[] = {
     "mirror-sign",          // mirror direction normalize(L + 2(L·N)N)
     "depth-off-by-one",     // recursion one level deeper than max_depth
     "glass-no-shadow",      // shadow rays pass through glass
+    "ambient-per-light",    // ka·Ia added in every light's term
+    "falloff-distance",     // inverse_square lights divided by dist, not dist²
+    "camera-handedness",    // right = normalize(up × f): the image mirrored
+    "fov-axis",             // fovy spans the width
 };
 static std::set<std::string> mistakes_on;
 static bool mistake(const char *id) { return mistakes_on.count(id) != 0; }
@@ -787,6 +791,7 @@ public:
         r_ = normalize(cross(f_, scene.up));
         u_ = cross(r_, f_);
         tan_half_ = std::tan(scene.fovy * M_PI / 360.0);
+        if (mistake("camera-handedness")) r_ = normalize(cross(scene.up, f_));
     }
 
     vec3 traceRec(const Ray &ray, int recursionDepth, Aov *aov = nullptr) const;
@@ -892,7 +897,7 @@ vec3 RecursiveRayTracer::localIllumination(const Material &m, const HitRecord &r
     const vec3 Ns = dot(d, N) < 0 ? N : -N;  // shade the side that is seen
     const vec3 V = -d;
 
-    vec3 I = mul(ka, scene_.ambient);
+    vec3 I = mistake("ambient-per-light") ? vec3() : mul(ka, scene_.ambient);
     for (const Light &light : scene_.lights) {
         // L: unit direction to the light; the shadow ray is offset from the surface along N.
         vec3 L, Il = light.intensity;
@@ -902,11 +907,13 @@ vec3 RecursiveRayTracer::localIllumination(const Material &m, const HitRecord &r
             const vec3 toLight = light.position - hitPos;
             const Real dist = length(toLight);
             L = toLight / dist;
-            if (light.inverse_square) Il = Il / (dist * dist);
+            if (light.inverse_square)
+                Il = Il / (mistake("falloff-distance") ? dist : dist * dist);
         }
         const Real radius = hitRadius(record);
         const Ray shadow = light.directional ? spawn_ray(hitPos, N, L, radius)
                                              : spawn_ray_to(hitPos, N, light.position, radius);
+        if (mistake("ambient-per-light")) I += mul(ka, scene_.ambient);
         const Real NsL = dot(Ns, L);
         if (aov) aov->min_nsl = std::min(aov->min_nsl, std::fabs(NsL));
         if (NsL <= 0) continue;
@@ -1040,6 +1047,8 @@ vec3 RecursiveRayTracer::traceRec(const Ray &ray, int recursionDepth, Aov *aov) 
 // SPEC 2 camera: the ray through image position (x, y) ∈ [0, W] × [0, H].
 vec3 RecursiveRayTracer::primaryDirection(Real x, Real y) const {
     const Real W = scene_.width, H = scene_.height, th = tan_half_;
+    if (mistake("fov-axis"))  // tan(fovy/2) across the width, scaled by H/W up the height
+        return normalize(f_ + (2 * x / W - 1) * th * r_ + (1 - 2 * y / H) * th * (H / W) * u_);
     return normalize(f_ + (2 * x / W - 1) * th * (W / H) * r_ + (1 - 2 * y / H) * th * u_);
 }
 

@@ -43,7 +43,16 @@ CASES = {
     # mirror shows a reflection instead of the background.
     "depth-off-by-one": ("reflect.cfg", 0),
     "glass-no-shadow": ("refract.cfg", None),
+    "ambient-per-light": ("refract.cfg", None),
+    "falloff-distance": ("refract.cfg", None),  # its lights made inverse_square (EDITS)
+    "camera-handedness": ("reflect.cfg", None),
+    "fov-axis": ("refract.cfg", None),
 }
+# Edits of a case's scene text: refract.cfg's lights made inverse_square, about as bright
+# at the balls (some 10 units away) as before.
+EDITS = {"falloff-distance": (
+    ("intensity 0.6 0.6 0.6", "intensity 60 60 60 falloff inverse_square"),
+    ("intensity 0.35 0.35 0.4", "intensity 35 35 40 falloff inverse_square"))}
 PAIRS = {
     ("eta-not-inverted", "glass-no-shadow"): "refract.cfg",
     ("no-tir", "schlick-wrong-r0"): "tir.cfg",
@@ -58,6 +67,19 @@ VISIBLE_SHARE = 2 * (1 - MIN_AGREEING)
 @pytest.fixture(scope="module")
 def mistakes_binary() -> pathlib.Path:
     return reference.build(mistakes=True)
+
+
+def case_scene(mistake: str):
+    """The scene of ``CASES[mistake]`` at ``SIZE``."""
+    name, depth = CASES[mistake]
+    scene = ball_scene(name, SIZE, max_depth=depth)
+    if mistake not in EDITS:
+        return scene
+    text = rtfit.dump_cfg(scene)
+    for old, new in EDITS[mistake]:
+        assert old in text
+        text = text.replace(old, new)
+    return rtfit.parse_cfg(text)
 
 
 def check_agreement(scene, made: tuple[str, ...], label: str) -> None:
@@ -90,9 +112,7 @@ def test_the_catalogue_names_each_mistake_once_with_its_rule():
 
 @pytest.mark.parametrize("mistake", list(CASES))
 def test_each_mistake_agrees_with_the_cpp_program(mistake, mistakes_binary):
-    name, depth = CASES[mistake]
-    scene = ball_scene(name, SIZE, max_depth=depth)
-    check_agreement(scene, (mistake,), f"{mistake} on {name}")
+    check_agreement(case_scene(mistake), (mistake,), f"{mistake} on {CASES[mistake][0]}")
 
 
 @pytest.mark.parametrize("pair", list(PAIRS), ids="+".join)

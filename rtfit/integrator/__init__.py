@@ -17,6 +17,7 @@ The package's modules:
   tables that complete Embree's hits;
 * :mod:`~rtfit.integrator.camera` — camera rays and the sample pattern in a pixel;
 * :mod:`~rtfit.integrator.kernel` — a render's fixed inputs and the per-call context;
+* :mod:`~rtfit.integrator.mistakes` — the catalogue of common mistakes the rules can make;
 * :mod:`~rtfit.integrator.intersect` and :mod:`~rtfit.integrator.rules` — the rules;
 * :mod:`~rtfit.integrator.primal` — primal renders: one loop, a lane per pixel;
 * :mod:`~rtfit.integrator.derivative` — derivative renders, level by level;
@@ -56,6 +57,9 @@ reference/bench/RESULTS.md §2 (throughput) and §9 (kernel targets).
      - bool (default true): derivative renders include the motion of edges
        (:mod:`~rtfit.integrator.footprint`); false: the derivative of the point samples
        alone, zero where only an edge moves
+   * - ``mistakes``
+     - string (default empty): space-separated ids of common mistakes to make in place
+       of the course rules (:mod:`~rtfit.integrator.mistakes`; primal renders only)
 """
 
 from __future__ import annotations

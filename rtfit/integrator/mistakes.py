@@ -1,12 +1,12 @@
 """The catalogue of common mistakes in a course ray tracer's ``traceRec``.
 
-Each mistake is a variant of one of the course rules (:mod:`rtfit.integrator.rules`),
-named by a stable kebab-case id. The plugin property ``mistakes`` (a space-separated
+Each mistake is a variant of one of the course rules, named by a stable kebab-case id,
+with a line a student understands and the function of :mod:`rtfit.integrator.rules`
+it alters (:attr:`Mistake.rule`); that function holds its branch, under ``if ID in
+mistakes``, beside the correct rule. The plugin property ``mistakes`` (a space-separated
 list of ids; ``Renderer(..., mistakes=(...))`` and ``render(..., mistakes=...)`` from
-Python) switches them on for a render; the rules read them while the kernel is traced,
-so a render without mistakes traces exactly the correct rules. Each rule that a
-mistake alters has its branch beside it in :mod:`~rtfit.integrator.rules` (or, for
-the depth limit, in :func:`rules.depth_limit`), under ``if ID in mistakes``.
+Python) switches them on for a render. The rules read them while the kernel is traced,
+in Python, so a render without mistakes traces exactly the correct rules.
 
 Primal renders only, and only with deterministic branching (a student's ``traceRec``
 follows both rays at glass): derivative renders and ``branching="stochastic"`` refuse
@@ -72,6 +72,18 @@ CATALOGUE: tuple[Mistake, ...] = (
     Mistake("glass-no-shadow",
             "glass casts no shadow: shadow rays pass through glass",
             "local_illumination"),
+    Mistake("ambient-per-light",
+            "the ambient term is added once per light instead of once",
+            "local_illumination"),
+    Mistake("falloff-distance",
+            "an inverse_square light is divided by the distance, not its square",
+            "local_illumination"),
+    Mistake("camera-handedness",
+            "the camera's right vector is up x f instead of f x up: the image is mirrored",
+            "camera_rule"),
+    Mistake("fov-axis",
+            "fovy is used as the horizontal field of view",
+            "camera_rule"),
 )
 BY_ID: dict[str, Mistake] = {m.id: m for m in CATALOGUE}
 IDS: tuple[str, ...] = tuple(BY_ID)
@@ -94,7 +106,8 @@ def parse(value: str | Iterable[str] | None, error: type[Exception] = ValueError
         ...
         ValueError: unknown mistake 'no-such-mistake'; valid: eta-not-inverted, \
 normal-not-flipped, no-tir, fresnel-swapped, no-one-minus-f, schlick-wrong-cosine, \
-schlick-wrong-r0, mirror-sign, depth-off-by-one, glass-no-shadow
+schlick-wrong-r0, mirror-sign, depth-off-by-one, glass-no-shadow, ambient-per-light, \
+falloff-distance, camera-handedness, fov-axis
     """
     if value is None:
         return frozenset()

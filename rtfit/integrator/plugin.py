@@ -7,6 +7,7 @@ for the current variant.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -45,6 +46,9 @@ def kernel(settings: Settings, memory: schedule.Memory, scene: mi.Scene, sensor:
     K = make_kernel(settings, scene, sensor, seed, spp)
     if rules.depth_limit(settings) != K.D:
         K = K.with_depth(rules.depth_limit(settings), spp)
+    camera = rules.camera_rule(K.camera, settings)
+    if camera is not K.camera:
+        K = dataclasses.replace(K, camera=camera)
     schedule.check_tree(K, memory)
     return K
 

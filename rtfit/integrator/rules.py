@@ -20,6 +20,7 @@ the rules read them through the call's :class:`~rtfit.integrator.kernel.Context`
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -30,7 +31,7 @@ import mitsuba as mi
 from rtfit import modes, optics, plugins
 from rtfit.integrator import footprint, limits
 from rtfit.integrator import mistakes as catalogue
-from rtfit.integrator.camera import unit_float
+from rtfit.integrator.camera import Camera, unit_float
 from rtfit.integrator.intersect import Hit, intersect, occluded, spawn
 from rtfit.integrator.kernel import Context, Kernel, Settings
 from rtfit.integrator.tables import Material
@@ -239,7 +240,10 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
         if explicit:
             ka = dr.select(among(hit.mid, explicit),
                            pick(ctx, hit.mid, explicit, "ka", mi.Color3f(0.0)), kd)
-        I += dr.select(ctx.owner(active), ka * ctx.value(t.ambient, "radiance"), 0.0)
+        ambient = ka * ctx.value(t.ambient, "radiance")
+        if "ambient-per-light" in K.settings.mistakes:  # once in each light's term
+            ambient = ambient * t.n_lights
+        I += dr.select(ctx.owner(active), ambient, 0.0)
     glossy = any(m.bsdf.glossy for m in items)
     ks = pick(ctx, hit.mid, items, "ks", mi.Color3f(0.0)) if glossy else None
     shininess = pick(ctx, hit.mid, items, "shininess", mi.Float(1.0)) if glossy else None
@@ -273,7 +277,10 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
         to_light = pos - hit.p
         dist2 = dr.squared_norm(to_light)
         Ldir = to_light * dr.rsqrt(dr.maximum(dist2, limits.TINY))
-        Il = dr.select(inverse_square, Il / dr.maximum(dist2, limits.TINY), Il)
+        falloff = dr.maximum(dist2, limits.TINY)
+        if "falloff-distance" in K.settings.mistakes:  # 1/r for 1/r²
+            falloff = dr.sqrt(falloff)
+        Il = dr.select(inverse_square, Il / falloff, Il)
         o = spawn(hit, Ldir)
         to = pos - o
         dist = dr.norm(to)
@@ -330,6 +337,26 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
     _, I2, nshadow = dr.while_loop((mi.UInt32(first), I, nshadow),
                                    cond, body, label="course lights", max_iterations=-1)
     return I2, nshadow
+
+
+# ---------------------------------------------------------------------------- the camera's mistakes
+
+
+def camera_rule(camera: Camera, settings: Settings) -> Camera:
+    """The camera the rays start from: the course camera (:mod:`~rtfit.integrator.camera`).
+
+    ``camera-handedness``: the right vector up × f instead of f × up (the image mirrored
+    left to right); ``fov-axis``: fovy spans the width instead of the height.
+    """
+    made = settings.mistakes & {"camera-handedness", "fov-axis"}
+    if not made:
+        return camera
+    camera = copy.copy(camera)
+    if "camera-handedness" in made:
+        camera.right = -camera.right
+    if "fov-axis" in made:
+        camera.tan_x = camera.tan_x * (camera.height / camera.width)
+    return camera
 
 
 # ---------------------------------------------------------------------------- what a hit spawns
