@@ -8,6 +8,7 @@ to, and must differ visibly from the correct render, so that the comparison can 
 
 from __future__ import annotations
 
+import doctest
 import pathlib
 import subprocess
 import sys
@@ -99,6 +100,11 @@ def check_agreement(scene, made: tuple[str, ...], label: str) -> None:
     correct = rtfit.render(scene)
     changed = (np.abs(ours - correct) > VISIBLE).any(axis=-1).mean()
     assert changed > VISIBLE_SHARE, f"{label}: only {changed:.2%} of the pixels change"
+
+
+def test_docstring_examples():
+    result = doctest.testmod(mistakes, optionflags=doctest.ELLIPSIS)
+    assert result.attempted >= 2 and result.failed == 0
 
 
 def test_the_catalogue_names_each_mistake_once_with_its_rule():

@@ -104,10 +104,7 @@ def parse(value: str | Iterable[str] | None, error: type[Exception] = ValueError
         >>> parse(["no-such-mistake"])
         Traceback (most recent call last):
         ...
-        ValueError: unknown mistake 'no-such-mistake'; valid: eta-not-inverted, \
-normal-not-flipped, no-tir, fresnel-swapped, no-one-minus-f, schlick-wrong-cosine, \
-schlick-wrong-r0, mirror-sign, depth-off-by-one, glass-no-shadow, ambient-per-light, \
-falloff-distance, camera-handedness, fov-axis
+        ValueError: unknown mistake 'no-such-mistake'; valid: eta-not-inverted, ...
     """
     if value is None:
         return frozenset()

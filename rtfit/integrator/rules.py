@@ -16,6 +16,11 @@ skip. Lights are unrolled into the kernel up to ``UNROLL_LIGHTS``; beyond, a loo
 over a table of lights (``course_lights`` holds many lights as one such table).
 Coefficients are opaque Dr.Jit variables, so a new value re-uses the compiled kernel;
 the rules read them through the call's :class:`~rtfit.integrator.kernel.Context`.
+
+The settings' ``mistakes`` (:mod:`~rtfit.integrator.mistakes`) make the rules they
+name trace a mistaken variant, each a Python-level branch beside the correct rule (and
+:func:`camera_rule`, :func:`depth_limit` give the camera and the depth limit that the
+kernel's rays follow); without mistakes the rules trace as they always do.
 """
 
 from __future__ import annotations
