@@ -121,6 +121,19 @@ def test_each_mistake_agrees_with_the_cpp_program(mistake, mistakes_binary):
     check_agreement(case_scene(mistake), (mistake,), f"{mistake} on {CASES[mistake][0]}")
 
 
+def test_no_tir_with_exact_fresnel_is_nan_where_the_cpp_program_writes_nan(mistakes_binary):
+    # Exact F of g = sqrt(g² < 0) is NaN in C++, and so is every pixel whose tree meets
+    # total internal reflection; rtfit's pixels are NaN there too, and agree elsewhere.
+    scene = ball_scene("tir.cfg", SIZE)
+    ours = rtfit.render(scene, fresnel="exact", mistakes=("no-tir",))
+    theirs = reference.run(scene, fresnel="exact", mistakes=("no-tir",))
+    nan = np.isnan(theirs).any(axis=-1)
+    assert nan.mean() > VISIBLE_SHARE
+    np.testing.assert_array_equal(np.isnan(ours).any(axis=-1), nan)
+    bad = (np.abs(ours - theirs)[~nan] > TOLERANCE).any(axis=-1)
+    assert np.count_nonzero(bad) <= (1 - MIN_AGREEING) * nan.size
+
+
 @pytest.mark.parametrize("pair", list(PAIRS), ids="+".join)
 def test_two_mistakes_at_once(pair, mistakes_binary):
     scene = ball_scene(PAIRS[pair], SIZE)
