@@ -57,6 +57,8 @@ _LAZY = {
     "make_photo_target": "rtfit.fitting",
     "compare": "rtfit.comparison",
     "CompareReport": "rtfit.comparison",
+    "diagnose": "rtfit.diagnosis",
+    "Diagnosis": "rtfit.diagnosis",
     "scenes_dir": "rtfit._paths",
     "scene_file": "rtfit._paths",
 }

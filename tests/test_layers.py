@@ -29,7 +29,8 @@ LAYERS = (
     ("rtfit.rendering",),
 )
 #: Modules that build on everything above (the fit, the comparison, benchmarks, the CLI).
-TOP = ("rtfit.fitting", "rtfit.comparison", "rtfit.benchmarks", "rtfit.commands", "rtfit.cli")
+TOP = ("rtfit.fitting", "rtfit.comparison", "rtfit.diagnosis", "rtfit.benchmarks",
+       "rtfit.commands", "rtfit.cli")
 #: Model layers never import the heavy libraries at module level (``import rtfit`` is light).
 LIGHT = ("rtfit", "rtfit.errors", "rtfit.modes", "rtfit.scene", "rtfit.cfg", "rtfit._llvm",
          "rtfit._atomic", "rtfit._signals", "rtfit.cli")

@@ -1,0 +1,266 @@
+"""Diagnose a student's image of a scene: the course rules, or which common mistakes.
+
+:func:`diagnose` renders the scene by the course rules at one sample per pixel centre
+(as a course program does) and compares the image with it pixel by pixel, within
+what the file can hold (:mod:`rtfit.diagnosis._agreement`: float rounding, or half a
+code of an 8-bit image's transfer). The verdict is one of:
+
+* ``"matches"``: the image agrees with the course rules;
+* ``"mistakes"``: it agrees with a render that makes one catalogued mistake
+  (:mod:`rtfit.integrator.mistakes`), or else two at once, named in ``mistakes``;
+* ``"unrelated"``: neither the course rules nor any variant comes near (most pixels
+  differ and the values hardly correlate): an image of another scene;
+* ``"unexplained"``: none of the above.
+
+Every variant's effect is reported: the share of the pixels that differ from the
+course rules that it explains, and the RMS difference after it. Variants that do
+not change the scene's render (glass mistakes without glass) are not tried in pairs,
+nor are pairs the renderer refuses. Differing pixels are grouped by a coarse class of
+their course ray tree (:mod:`rtfit.diagnosis._paths`).
+
+Example:
+    >>> import rtfit
+    >>> d = rtfit.diagnose("student.png", "scenes/refract.cfg")   # doctest: +SKIP
+    >>> d.verdict, d.mistakes                                      # doctest: +SKIP
+    ('mistakes', ('eta-not-inverted',))
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rtfit import modes
+from rtfit.diagnosis import _paths
+from rtfit.diagnosis._agreement import MIN_AGREEING, TOLERANCE, Observed, observe
+from rtfit.errors import ImageError, RtfitError
+
+__all__ = ["Diagnosis", "Candidate", "diagnose", "VERDICTS", "TOLERANCE", "MIN_AGREEING",
+           "UNRELATED_AGREEING", "UNRELATED_CORRELATION"]
+
+VERDICTS = ("matches", "mistakes", "unexplained", "unrelated")
+#: An image is unrelated when no candidate makes more than this share of its pixels agree…
+UNRELATED_AGREEING = 0.5
+#: … and none correlates with it more than this (a shifted or mirrored camera of the
+#: same scene still correlates; another scene does not).
+UNRELATED_CORRELATION = 0.5
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One render compared with the image: the course rules (no mistakes) or a variant."""
+
+    mistakes: tuple[str, ...]
+    agreeing: float  # share of the image's pixels it explains
+    explained: float  # share of the pixels differing from the course rules it explains
+    rms: float  # RMS difference from the image
+    correlation: float
+    changes: bool  # its render differs from the course rules' (at some pixel)
+
+    def matches(self) -> bool:
+        return self.agreeing >= MIN_AGREEING
+
+    def to_json(self) -> dict[str, Any]:
+        return {"mistakes": list(self.mistakes), "agreeing": self.agreeing,
+                "explained": self.explained, "rms": self.rms,
+                "correlation": self.correlation, "changes_render": self.changes}
+
+
+@dataclass
+class Diagnosis:
+    """What :func:`diagnose` found (see the module docstring)."""
+
+    verdict: str
+    mistakes: tuple[str, ...]
+    explained: float  # share of the differing pixels the named mistakes explain (1 if none)
+    size: tuple[int, int]
+    image: str
+    kind: str  # "float", "8-bit", "16-bit"
+    fresnel: str
+    differing: int  # pixels that differ from the course rules
+    rms_before: float
+    rms_after: float
+    candidates: list[Candidate]
+    skipped: dict[str, str] = field(default_factory=dict)  # mistake id -> why not tried
+    paths: dict[str, int] = field(default_factory=dict)  # class -> differing pixels in it
+    path_summary: str = ""
+    first_differing: tuple[int, int] | None = None  # (x, y) of the first, row by row
+    files: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def pixels(self) -> int:
+        return self.size[0] * self.size[1]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "verdict": self.verdict, "mistakes": list(self.mistakes),
+            "explained": self.explained, "image": self.image, "kind": self.kind,
+            "size": list(self.size), "fresnel": self.fresnel,
+            "tolerance": {"value": TOLERANCE, "min_agreeing": MIN_AGREEING},
+            "differing_pixels": self.differing, "rms_before": self.rms_before,
+            "rms_after": self.rms_after,
+            "first_differing": list(self.first_differing) if self.first_differing else None,
+            "paths": self.paths, "path_summary": self.path_summary,
+            "candidates": [c.to_json() for c in self.candidates],
+            "skipped": self.skipped, "files": self.files,
+        }
+
+    def lines(self) -> list[str]:
+        """The report, as the command line prints it."""
+        w, h = self.size
+        head = f"{self.image}: {w}x{h} {self.kind}"
+        if self.verdict == "matches":
+            return [f"{head}: matches the course rules"]
+        share = self.differing / self.pixels
+        out = [f"{head}: {self.differing} pixels ({100 * share:.1f} %) differ from the course "
+               f"rules, RMS {self.rms_before:.3g}"]
+        if self.verdict == "mistakes":
+            out.append(f"  explained by {' + '.join(self.mistakes)}: "
+                       f"{100 * self.explained:.1f} % of the differing pixels, "
+                       f"RMS {self.rms_before:.3g} -> {self.rms_after:.3g}")
+        elif self.verdict == "unrelated":
+            out.append("  unrelated: neither the course rules nor any catalogued mistake "
+                       "comes near; an image of another scene?")
+        else:
+            out.append("  unexplained: no catalogued mistake, alone or in pairs, explains it")
+        if self.path_summary:
+            out.append(f"  where: {self.path_summary}")
+        if self.verdict != "unrelated":
+            singles = sorted((c for c in self.candidates if len(c.mistakes) == 1 and c.changes),
+                             key=lambda c: -c.explained)
+            out.append("  each mistake alone explains: " + ", ".join(
+                f"{c.mistakes[0]} {100 * c.explained:.0f} %" for c in singles[:5]))
+        if self.first_differing is not None and self.verdict != "mistakes":
+            out.append(f"  first differing pixel: x={self.first_differing[0]}, "
+                       f"y={self.first_differing[1]}")
+        return out
+
+
+def _size_check(observed: Observed, scene: Any) -> None:
+    want = (scene.image.width, scene.image.height)
+    if observed.size != want:
+        raise ImageError(f"{observed.source}: image is {observed.size[0]}x{observed.size[1]}, "
+                         f"but the scene's image statement is {want[0]}x{want[1]}")
+
+
+def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
+             fresnel: str = modes.DEFAULT_FRESNEL, out_dir: str | os.PathLike[str] | None = None,
+             json_path: str | os.PathLike[str] | None = None,
+             mistakes: Iterable[str] | None = None) -> Diagnosis:
+    """Diagnose ``image`` (a file, or a linear (H, W, 3) array), made for ``scene`` (a
+    :class:`~rtfit.scene.Scene` or a ``.cfg`` path).
+
+    Args:
+        fresnel: the Fresnel term the student's program was to use (the Schlick mistakes
+            are tried only with ``"schlick"``).
+        out_dir: write ``difference.png`` there: the differing pixels coloured by path class.
+        json_path: write :meth:`Diagnosis.to_json` there (atomically).
+        mistakes: the ids to try (default: the whole catalogue).
+
+    Raises:
+        ImageError: an unreadable image, or one of another size than the scene's.
+        CfgError: a malformed scene file.
+    """
+    from rtfit import _atomic
+    from rtfit.integrator import mistakes as catalogue
+    from rtfit.rendering import as_scene, render
+
+    scene = as_scene(scene)
+    modes.check("fresnel", fresnel, modes.FRESNELS, RtfitError)
+    ids = catalogue.IDS if mistakes is None else tuple(sorted(catalogue.parse(mistakes,
+                                                                              RtfitError)))
+    observed = observe(image)
+    _size_check(observed, scene)
+
+    def draw(s: Any = scene, made: tuple[str, ...] = (), max_depth: int | None = None
+             ) -> np.ndarray:
+        return render(s, fresnel=fresnel, mistakes=made, max_depth=max_depth)
+
+    course = draw()
+    agree0 = observed.agrees(course)
+    differing = ~agree0
+    n_diff = int(np.count_nonzero(differing))
+
+    def candidate(made: tuple[str, ...], picture: np.ndarray) -> Candidate:
+        ok = observed.agrees(picture)
+        explained = (float(np.count_nonzero(ok & differing)) / n_diff) if n_diff else 1.0
+        with np.errstate(invalid="ignore"):
+            changes = bool(made) and not (np.abs(picture - course) <= TOLERANCE).all()
+        return Candidate(made, float(ok.mean()), explained, observed.rms(picture),
+                         observed.correlation(picture), changes)
+
+    base = candidate((), course)
+    candidates = [base]
+    skipped: dict[str, str] = {}
+    found: Candidate | None = base if base.matches() else None
+    if found is None:
+        singles = []
+        for m in ids:
+            if m in catalogue.SCHLICK and fresnel != "schlick":
+                skipped[m] = "alters Schlick's F (the image is diagnosed with exact Fresnel)"
+                continue
+            c = candidate((m,), draw(made=(m,)))
+            candidates.append(c)
+            if not c.changes:
+                skipped[m] = "does not change this scene's render"
+            singles.append(c)
+        matching = [c for c in singles if c.changes and c.matches()]
+        if matching:
+            found = max(matching, key=lambda c: (c.agreeing, -c.rms))
+        else:
+            pairs = []
+            applying = [c.mistakes[0] for c in singles if c.changes]
+            for a, b in itertools.combinations(applying, 2):
+                try:
+                    picture = draw(made=(a, b))
+                except RtfitError:  # a pair the renderer refuses
+                    continue
+                pairs.append(candidate((a, b), picture))
+            candidates += pairs
+            matching = [c for c in pairs if c.matches()]
+            if matching:
+                found = max(matching, key=lambda c: (c.agreeing, -c.rms))
+    if found is base:
+        verdict = "matches"
+    elif found is not None:
+        verdict = "mistakes"
+    elif (max(c.agreeing for c in candidates) < UNRELATED_AGREEING
+          and max(c.correlation for c in candidates) < UNRELATED_CORRELATION):
+        verdict = "unrelated"
+    else:
+        verdict = "unexplained"
+    best = found or min(candidates, key=lambda c: c.rms)
+    first = None
+    if n_diff:
+        y, x = np.argwhere(differing)[0]
+        first = (int(x), int(y))
+    result = Diagnosis(
+        verdict=verdict, mistakes=found.mistakes if found else (),
+        explained=found.explained if found else 0.0, size=observed.size,
+        image=observed.source, kind=observed.kind, fresnel=fresnel, differing=n_diff,
+        rms_before=base.rms, rms_after=best.rms, candidates=candidates, skipped=skipped,
+        first_differing=first)
+    classes = None
+    if verdict != "matches":
+        classes = _paths.classify(scene, course, lambda s, max_depth=None: draw(
+            s, max_depth=max_depth))
+        result.paths = _paths.counts(classes, differing)
+        result.path_summary = _paths.summary(result.paths, n_diff)
+    with _atomic.outputs() as group:
+        if out_dir is not None:
+            group.directory(out_dir)
+            path = os.path.join(os.fspath(out_dir), "difference.png")
+            if classes is None:
+                classes = {name: np.zeros(differing.shape, dtype=bool)
+                           for name in _paths.CLASSES}
+            _paths.write_map(path, _paths.difference_map(classes, differing, course))
+            result.files["difference"] = path
+        if json_path is not None:
+            result.files["json"] = os.fspath(json_path)
+            _atomic.write_json(json_path, result.to_json())
+    return result
