@@ -38,7 +38,7 @@ from rtfit._signals import SignalExit
 from rtfit.commands import _messages
 from rtfit.errors import CfgError, ExitCode, RtfitError, UsageError, exit_statuses
 
-COMMANDS = ("check", "convert", "render", "fit", "compare", "bench", "demo")
+COMMANDS = ("check", "convert", "render", "fit", "compare", "diagnose", "bench", "demo")
 # ExitCode's members under the names callers have used
 EXIT_OK, EXIT_BAD_INPUT, EXIT_FAILED = ExitCode.OK, ExitCode.BAD_INPUT, ExitCode.FAILED
 EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = ExitCode.INTERRUPTED, ExitCode.BROKEN_PIPE

@@ -130,10 +130,10 @@ class Diagnosis:
             out.append("  unexplained: no catalogued mistake, alone or in pairs, explains it")
         if self.path_summary:
             out.append(f"  where: {self.path_summary}")
-        if self.verdict != "unrelated":
-            singles = sorted((c for c in self.candidates if len(c.mistakes) == 1 and c.changes),
-                             key=lambda c: -c.explained)
-            out.append("  each mistake alone explains: " + ", ".join(
+        singles = sorted((c for c in self.candidates if len(c.mistakes) == 1
+                          and c.changes and c.explained > 0), key=lambda c: -c.explained)
+        if singles and self.verdict != "unrelated" and len(self.mistakes) != 1:
+            out.append("  alone, each mistake explains: " + ", ".join(
                 f"{c.mistakes[0]} {100 * c.explained:.0f} %" for c in singles[:5]))
         if self.first_differing is not None and self.verdict != "mistakes":
             out.append(f"  first differing pixel: x={self.first_differing[0]}, "

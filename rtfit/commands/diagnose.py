@@ -1,0 +1,82 @@
+"""``rtfit diagnose IMAGE SCENE.cfg``: does a student's image follow the course rules?
+
+Renders the scene by the course rules at one sample per pixel centre, at the scene's
+image size, and compares the image with it within what the file can hold (float
+rounding, or half a code of an 8-bit image); if it differs, renders each catalogued
+mistake (alone, then in pairs) and names the one that explains it
+(:mod:`rtfit.diagnosis`). Prints the verdict, how much each mistake explains and
+where the differing pixels' rays go; ``--json`` writes the same as JSON (to a file,
+atomically, or with ``-`` to standard output instead of the text), ``--out DIR`` a
+difference map, ``DIR/difference.png``. Exit status 0 when the image matches the
+course rules, 3 when it does not (the verdict says how), 1 for bad input: an
+unreadable image, one of another size than the scene's, a malformed scene.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from rtfit.commands import _args
+from rtfit.errors import ExitCode, exit_statuses
+
+STDOUT = "-"
+
+
+def _json_target(text: str) -> str:
+    return text if text == STDOUT else _args.output_file((".json",), "JSON")(text)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "diagnose", help="tell whether a student's image follows the course rules, "
+                         "or which common mistake it makes",
+        description="Compare IMAGE, what a student's ray tracer wrote for SCENE.cfg, with "
+                    "rtfit's render of the course rules (one ray per pixel centre) within "
+                    "float rounding or half a code of an 8-bit image; if it differs, name "
+                    "the catalogued mistake (or pair of mistakes) that explains it, and say "
+                    "which pixels differ by the path of their rays.",
+        epilog=exit_statuses({
+            ExitCode.OK: "the image matches the course rules",
+            ExitCode.FAILED: "it does not (verdict mistakes, unexplained or unrelated)",
+            ExitCode.BAD_INPUT: "bad input (an unreadable image, one of another size than "
+                                "the scene's, a malformed scene)",
+            ExitCode.INTERRUPTED: "interrupted"}) + ".",
+    )
+    p.add_argument("image", metavar="IMAGE",
+                   help="the student's image (.exr, .pfm, .png, .ppm, …: any OpenImageIO "
+                        "reads; 8-bit images in their transfer, the course's linear by "
+                        "default)")
+    p.add_argument("scene", metavar="SCENE.cfg", help="the scene file it was rendered from")
+    _args.add_fresnel(p, help="the Fresnel term the student's program was to use (default "
+                              "schlick; the Schlick mistakes need it)")
+    p.add_argument("--out", default=None, metavar="DIR", type=_args.output_directory,
+                   help="write DIR/difference.png: differing pixels coloured by the path "
+                        "of their rays (created if missing)")
+    p.add_argument("--json", default=None, metavar="FILE", type=_json_target,
+                   help="write the diagnosis as JSON to FILE (.json), or with '-' to "
+                        "standard output instead of the text")
+    _args.add_quiet(p, "print nothing (the exit status and --json tell the verdict)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    to_stdout = args.json == STDOUT
+    json_file = None if to_stdout else args.json
+    _args.distinct({"IMAGE": args.image, "SCENE.cfg": args.scene}, {"--json": json_file})
+    from rtfit.cfg import load_cfg
+    from rtfit.diagnosis import diagnose
+
+    scene = load_cfg(args.scene)
+    result = diagnose(args.image, scene, fresnel=args.fresnel, out_dir=args.out,
+                      json_path=json_file)
+    if to_stdout:
+        json.dump(result.to_json(), sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    elif not args.quiet:
+        for line in result.lines():
+            print(line)
+        for path in result.files.values():
+            print(f"wrote {path}")
+    return ExitCode.OK if result.verdict == "matches" else ExitCode.FAILED
