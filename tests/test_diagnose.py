@@ -1,0 +1,234 @@
+"""``rtfit.diagnose`` and ``rtfit diagnose`` on images made by the C++ program.
+
+The images come from the independent C++ reference program (its mistakes build for
+the mistaken ones), never from rtfit: each catalogued mistake must be named, alone
+and in pairs, on the scene that shows it (tests/test_mistakes.py's cases); a correct
+image must match, as a float PFM and as an 8-bit PNG; an image of another scene is
+unrelated; a scene's own edit that no mistake makes is unexplained.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from helpers import ball_scene, one_line, rtfit_argv, run  # noqa: E402
+from test_mistakes import CASES, PAIRS, SIZE, case_scene  # noqa: E402
+
+import rtfit  # noqa: E402
+from rtfit import reference  # noqa: E402
+from rtfit.cli import main  # noqa: E402
+from rtfit.diagnosis import MIN_AGREEING, VERDICTS, _paths  # noqa: E402
+from rtfit.errors import ExitCode, ImageError  # noqa: E402
+from rtfit.integrator import mistakes as catalogue  # noqa: E402
+
+# Mistakes whose differing pixels all have rays that meet one kind of material.
+WHERE = {**{m: "glass" for m in catalogue.GLASS},
+         "fresnel-swapped": "glass", "no-one-minus-f": "glass", "mirror-sign": "mirror"}
+MORE_PAIRS = {("camera-handedness", "ambient-per-light"): "reflect.cfg"}
+# A scene no other test renders: a mirror quad, a glass triangle, a checkered emitter, a
+# directional and an inverse-square light, a glossy ball, and a square image.
+OWN_SCENE = """image 40 40
+camera eye 0.5 2 7 lookat 0 0.8 0 up 0 1 0 fovy 45
+background 0.1 0.15 0.2
+ambient 0.05 0.05 0.05
+max_depth 4
+light directional direction -1 -2 -1 intensity 0.5 0.5 0.45
+light point position 2 4 3 intensity 20 20 20 falloff inverse_square
+material floor blinn_phong kd 0.7 0.7 0.6 ks 0.3 0.3 0.3 shininess 20
+material lamp emissive radiance 1 0.8 0.5 radiance2 0.2 0.1 0 check_size 0.5
+material mirror perfect_specular kr 0.85 0.9 0.9
+material glass specular_refraction eta 1.45
+plane point 0 0 0 normal 0 1 0 material floor
+quad corner -3 0 -2 edge1 6 0 0 edge2 0 2.5 0 material mirror
+triangle v0 -1.5 0.2 1 v1 0.5 0.2 1.5 v2 -0.5 2 1.2 material glass
+quad corner 1 0.1 0 edge1 1.5 0 0 edge2 0 1.5 0 material lamp
+sphere center 1.6 0.6 1.8 radius 0.5 material floor
+"""
+
+
+@pytest.fixture(scope="module")
+def mistakes_binary() -> pathlib.Path:
+    return reference.build(mistakes=True)
+
+
+@pytest.fixture(scope="module")
+def refract() -> rtfit.scene.Scene:
+    return ball_scene("refract.cfg", SIZE)
+
+
+def write_cfg(directory: pathlib.Path, scene, name: str = "scene.cfg") -> pathlib.Path:
+    path = directory / name
+    path.write_text(rtfit.dump_cfg(scene), encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("mistake", list(CASES))
+def test_each_mistake_the_cpp_program_makes_is_named(mistake, mistakes_binary):
+    scene = case_scene(mistake)
+    d = rtfit.diagnose(reference.run(scene, mistakes=(mistake,)), scene)
+    label = f"{mistake} on {CASES[mistake][0]}: {d.lines()}"
+    assert d.verdict == "mistakes" and d.mistakes == (mistake,), label
+    assert d.explained >= MIN_AGREEING and d.rms_after < d.rms_before / 10, label
+    assert d.differing > 0 and sum(d.paths.values()) >= d.differing, label
+    if mistake in WHERE:
+        assert d.paths[WHERE[mistake]] == d.differing, label
+        assert d.path_summary.startswith(f"only pixels whose rays {_paths.WORDS[WHERE[mistake]]}")
+
+
+@pytest.mark.parametrize("pair", [*PAIRS, *MORE_PAIRS], ids="+".join)
+def test_two_mistakes_at_once_are_named_together(pair, mistakes_binary):
+    scene = ball_scene({**PAIRS, **MORE_PAIRS}[pair], SIZE)
+    d = rtfit.diagnose(reference.run(scene, mistakes=pair), scene)
+    assert d.verdict == "mistakes" and set(d.mistakes) == set(pair), d.lines()
+    singles = {c.mistakes: c for c in d.candidates if len(c.mistakes) == 1}
+    assert not any(c.matches() for c in singles.values())  # neither alone explains it
+    assert all(singles[(m,)].explained < d.explained for m in pair)
+
+
+def test_a_correct_image_matches_as_float_and_as_8_bit(tmp_path, refract):
+    image = reference.run(refract)
+    for name in ("student.pfm", "student.png"):
+        rtfit.write_image(tmp_path / name, image)  # PNG: the course's linear transfer
+        d = rtfit.diagnose(tmp_path / name, refract)
+        assert d.verdict == "matches" and d.mistakes == () and d.differing <= (
+            1 - MIN_AGREEING) * d.pixels, (name, d.lines())
+        assert d.lines() == [f"{tmp_path / name}: 64x48 "
+                             f"{'float' if name.endswith('pfm') else '8-bit'}: "
+                             "matches the course rules"]
+    # An sRGB-encoded PNG says so in its metadata and matches too.
+    rtfit.write_image(tmp_path / "srgb.png", image, transfer="srgb")
+    assert rtfit.diagnose(tmp_path / "srgb.png", refract).verdict == "matches"
+
+
+def test_a_mistake_in_an_8_bit_image_is_named(tmp_path, mistakes_binary):
+    scene = case_scene("mirror-sign")
+    rtfit.write_image(tmp_path / "s.png", reference.run(scene, mistakes=("mirror-sign",)))
+    d = rtfit.diagnose(tmp_path / "s.png", scene)
+    assert (d.verdict, d.mistakes, d.kind) == ("mistakes", ("mirror-sign",), "8-bit")
+
+
+def test_an_image_of_another_scene_is_unrelated(refract):
+    d = rtfit.diagnose(reference.run(ball_scene("reflect.cfg", SIZE)), refract)
+    assert d.verdict == "unrelated" and d.mistakes == (), d.lines()
+    assert d.differing > d.pixels / 2
+
+
+def test_a_difference_no_mistake_makes_is_unexplained(refract):
+    # The gold ball's colour changed: no catalogued mistake, alone or paired, does that.
+    red = refract.with_values({"gold.kd": (0.2, 0.6, 0.1)})
+    d = rtfit.diagnose(reference.run(red), refract)
+    assert d.verdict == "unexplained" and d.mistakes == (), d.lines()
+    assert any(len(c.mistakes) == 2 for c in d.candidates)  # pairs were tried
+    x, y = d.first_differing
+    assert not np.allclose(reference.run(red)[y, x], reference.run(refract)[y, x])
+    assert d.paths["direct"] > 0 and "first differing pixel" in d.lines()[-1]
+
+
+def test_a_scene_of_its_own(tmp_path, mistakes_binary):
+    scene = rtfit.parse_cfg(OWN_SCENE)
+    assert rtfit.diagnose(reference.run(scene), scene).verdict == "matches"
+    for mistake in ("falloff-distance", "mirror-sign", "eta-not-inverted"):
+        d = rtfit.diagnose(reference.run(scene, mistakes=(mistake,)), scene)
+        assert (d.verdict, d.mistakes) == ("mistakes", (mistake,)), (mistake, d.lines())
+    # A square image: fovy as the horizontal field of view changes nothing.
+    assert "fov-axis" in d.skipped and "does not change" in d.skipped["fov-axis"]
+
+
+def test_pairs_skip_mistakes_that_do_not_change_the_scene(refract):
+    d = rtfit.diagnose(reference.run(refract.with_values({"red.kd": (0, 0, 1)})), refract)
+    tried = {m for c in d.candidates if len(c.mistakes) == 2 for m in c.mistakes}
+    assert {"no-tir", "falloff-distance"} <= set(d.skipped)  # no TIR, no 1/r² light
+    assert tried and not tried & set(d.skipped)
+    exact = rtfit.diagnose(reference.run(refract, fresnel="exact"), refract, fresnel="exact")
+    assert exact.verdict == "matches"
+    assert all(m not in catalogue.SCHLICK for c in exact.candidates for m in c.mistakes)
+
+
+# --- the command line ---------------------------------------------------------------------
+
+
+def test_the_command_line_exit_status_json_and_difference_map(tmp_path, capsys, refract,
+                                                               mistakes_binary):
+    cfg = write_cfg(tmp_path, refract)
+    rtfit.write_image(tmp_path / "ok.pfm", reference.run(refract))
+    assert main(["diagnose", str(tmp_path / "ok.pfm"), str(cfg)]) == ExitCode.OK
+    assert capsys.readouterr().out.endswith("matches the course rules\n")
+
+    rtfit.write_image(tmp_path / "eta.png", reference.run(refract, mistakes=("eta-not-inverted",)))
+    out, report = tmp_path / "maps", tmp_path / "report.json"
+    status = main(["diagnose", str(tmp_path / "eta.png"), str(cfg), "--out", str(out),
+                   "--json", str(report)])
+    assert status == ExitCode.FAILED
+    text = capsys.readouterr().out
+    assert "explained by eta-not-inverted" in text
+    assert "only pixels whose rays pass through glass" in text
+    data = json.loads(report.read_text())
+    assert data["verdict"] == "mistakes" and data["mistakes"] == ["eta-not-inverted"]
+    assert data["explained"] >= MIN_AGREEING and data["verdict"] in VERDICTS
+    assert set(data["paths"]) == set(_paths.CLASSES)
+    assert data["files"] == {"difference": str(out / "difference.png"), "json": str(report)}
+    picture = rtfit.read_image(out / "difference.png", transfer="linear")
+    assert picture.shape == (48, 64, 3)
+    glass = np.all(np.abs(picture - np.array(_paths.COLOURS["glass"]) ** (1 / 2.2)) < 0.1,
+                   axis=-1) | np.all(picture[..., :2] > 0.9, axis=-1)  # glass or deep
+    assert glass.sum() >= data["differing_pixels"] * MIN_AGREEING
+
+    # --json - prints the JSON alone.
+    status = main(["diagnose", str(tmp_path / "eta.png"), str(cfg), "--json", "-"])
+    assert status == ExitCode.FAILED
+    assert json.loads(capsys.readouterr().out)["mistakes"] == ["eta-not-inverted"]
+    assert main(["diagnose", str(tmp_path / "eta.png"), str(cfg), "-q"]) == ExitCode.FAILED
+    assert capsys.readouterr().out == ""
+
+
+def test_the_program_says_unrelated_with_status_3(tmp_path, refract):
+    cfg = write_cfg(tmp_path, refract)
+    rtfit.write_image(tmp_path / "other.exr", reference.run(ball_scene("reflect.cfg", SIZE)))
+    proc = run(rtfit_argv("diagnose", tmp_path / "other.exr", cfg, "--json", "-"))
+    assert proc.returncode == ExitCode.FAILED, proc.stderr
+    assert json.loads(proc.stdout)["verdict"] == "unrelated"
+
+
+@pytest.mark.parametrize("case", ["unreadable", "wrong size", "malformed cfg", "missing"])
+def test_bad_input_is_one_line_and_writes_nothing(case, tmp_path, capsys, refract):
+    cfg = write_cfg(tmp_path, refract)
+    image = tmp_path / "student.pfm"
+    rtfit.write_image(image, reference.run(refract))
+    if case == "unreadable":
+        image = tmp_path / "student.png"
+        image.write_text("not an image\n")
+    elif case == "wrong size":
+        image = tmp_path / "small.pfm"
+        rtfit.write_image(image, np.zeros((24, 32, 3)))
+    elif case == "malformed cfg":
+        cfg.write_text(rtfit.dump_cfg(refract) + "sphere center 0 0 0 radius -1 material red\n")
+    else:
+        image = tmp_path / "none.exr"
+    before = sorted(p.name for p in tmp_path.iterdir())
+    status = main(["diagnose", str(image), str(cfg), "--out", str(tmp_path / "maps"),
+                   "--json", str(tmp_path / "report.json")])
+    assert status == ExitCode.BAD_INPUT
+    captured = capsys.readouterr()
+    line = one_line(captured.err)
+    assert captured.out == ""
+    expected = {"unreadable": f"rtfit diagnose: error: {image}: ",
+                "wrong size": f"rtfit diagnose: error: {image}: image is 32x24, but the "
+                              "scene's image statement is 64x48",
+                "malformed cfg": f"{cfg}:",
+                "missing": f"rtfit diagnose: error: {image}: no such file"}[case]
+    assert line.startswith(expected), line
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written
+
+
+def test_the_library_refuses_a_wrong_size_in_one_line(refract):
+    with pytest.raises(ImageError, match=r"^<array>: image is 32x24, but the scene's image "
+                                         r"statement is 64x48$"):
+        rtfit.diagnose(np.zeros((24, 32, 3)), refract)
+    with pytest.raises(ImageError, match=r"^an image must have shape \(H, W, 3\)"):
+        rtfit.diagnose(np.zeros((48, 64)), refract)
