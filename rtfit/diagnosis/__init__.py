@@ -27,6 +27,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
 from collections.abc import Iterable
@@ -168,7 +169,7 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
     """
     from rtfit import _atomic
     from rtfit.integrator import mistakes as catalogue
-    from rtfit.rendering import as_scene, render
+    from rtfit.rendering import Renderer, as_scene, render
 
     scene = as_scene(scene)
     modes.check("fresnel", fresnel, modes.FRESNELS, RtfitError)
@@ -177,9 +178,13 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
     observed = observe(image)
     _size_check(observed, scene)
 
-    def draw(s: Any = scene, made: tuple[str, ...] = (), max_depth: int | None = None
-             ) -> np.ndarray:
-        return render(s, fresnel=fresnel, mistakes=made, max_depth=max_depth)
+    def draw(s: Any = scene, made: tuple[str, ...] = (), max_depth: int | None = None,
+             shadows: bool = True) -> np.ndarray:
+        if shadows:
+            return render(s, fresnel=fresnel, mistakes=made, max_depth=max_depth)
+        r = Renderer(s, fresnel=fresnel, max_depth=max_depth)
+        r.integrator.settings = dataclasses.replace(r.integrator.settings, shadows=False)
+        return r.render()
 
     course = draw()
     agree0 = observed.agrees(course)
@@ -247,8 +252,8 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
         first_differing=first)
     classes = None
     if verdict != "matches":
-        classes = _paths.classify(scene, course, lambda s, max_depth=None: draw(
-            s, max_depth=max_depth))
+        classes = _paths.classify(scene, course, lambda s, max_depth=None, shadows=True: draw(
+            s, max_depth=max_depth, shadows=shadows))
         result.paths = _paths.counts(classes, differing)
         result.path_summary = _paths.summary(result.paths, n_diff)
     with _atomic.outputs() as group:

@@ -8,12 +8,16 @@ Each class is found by one primal render of the scene with its materials replace
 * ``mirror``: the same with the roles of mirror and glass swapped (glass kept);
 * ``deep``: the course render cut at depth 2 differs from the full one (rays of depth
   3 or more matter there);
+* ``shadowed``: every local material white diffuse (no ambient, no emitters, mirrors at
+  kr 1, background black), rendered with shadow rays and without (the integrator's
+  ``shadows`` setting): darker with them where a light is hidden from a surface the
+  tree meets;
 * ``background``: every material white emissive at depth 0: dark where the camera
   ray meets nothing;
 * ``direct``: a surface seen directly, reaching no mirror or glass.
 
-A pixel may be in several of ``glass``, ``mirror`` and ``deep``; :data:`PRIORITY`
-picks the one a difference map shows.
+A pixel may be in several of ``glass``, ``mirror``, ``deep`` and ``shadowed``;
+:data:`PRIORITY` picks the one a difference map shows.
 """
 
 from __future__ import annotations
@@ -27,25 +31,27 @@ import numpy as np
 from rtfit import scene as sc
 from rtfit.diagnosis._agreement import TOLERANCE
 
-CLASSES = ("glass", "mirror", "deep", "direct", "background")
+CLASSES = ("glass", "mirror", "deep", "shadowed", "direct", "background")
 #: What each class's pixels do, for "only pixels whose rays …".
 WORDS = {
     "glass": "pass through glass",
     "mirror": "reflect in a mirror",
     "deep": "go three or more bounces deep",
+    "shadowed": "meet a surface in shadow",
     "direct": "see a surface directly (no mirror or glass)",
     "background": "see the background directly",
 }
 #: Short names of the classes, for the report.
 LABELS = {"glass": "through glass", "mirror": "via mirror", "deep": "deep (3+ bounces)",
-          "direct": "direct only", "background": "background"}
+          "shadowed": "shadowed", "direct": "direct only", "background": "background"}
 #: The class a difference map colours a pixel by, first first.
-PRIORITY = ("deep", "glass", "mirror", "direct", "background")
+PRIORITY = ("deep", "glass", "mirror", "shadowed", "direct", "background")
 #: Colours of a difference map (linear RGB).
 COLOURS = {
     "deep": (1.0, 0.9, 0.0),
     "glass": (0.0, 0.75, 1.0),
     "mirror": (1.0, 0.2, 1.0),
+    "shadowed": (0.2, 0.3, 1.0),
     "direct": (1.0, 0.25, 0.1),
     "background": (0.8, 0.8, 0.8),
 }
@@ -79,9 +85,26 @@ def _reaches(scene: sc.Scene, target: type, kept: type, render: Render) -> np.nd
     return (render(edited) > 0).any(axis=-1)
 
 
+def _shadowed(scene: sc.Scene, render: Render) -> np.ndarray:
+    """(H, W) mask of the pixels whose tree meets a surface that some light cannot reach."""
+    def edit(m: sc.Material) -> sc.Material:
+        if isinstance(m, sc.PerfectSpecular):
+            return sc.PerfectSpecular(m.name, (1.0, 1.0, 1.0))
+        if isinstance(m, sc.SpecularRefraction):
+            return m
+        if isinstance(m, sc.Emissive):
+            return _black(m)
+        return sc.Diffuse(m.name, (1.0, 1.0, 1.0))
+
+    lit = dataclasses.replace(scene, background=(0.0, 0.0, 0.0), ambient=(0.0, 0.0, 0.0),
+                              materials=tuple(edit(m) for m in scene.materials))
+    with np.errstate(invalid="ignore"):
+        return (render(lit) < render(lit, shadows=False) - TOLERANCE).any(axis=-1)
+
+
 def classify(scene: sc.Scene, course: np.ndarray, render: Render) -> dict[str, np.ndarray]:
     """Each class's (H, W) mask for ``scene``; ``course`` is its course render, ``render``
-    renders a scene (``render(scene, max_depth=None)``) as ``course`` was."""
+    renders a scene (``render(scene, max_depth=None, shadows=True)``) as ``course`` was."""
     h, w = course.shape[:2]
     none = np.zeros((h, w), dtype=bool)
     types = {type(m) for m in scene.materials}
@@ -97,9 +120,10 @@ def classify(scene: sc.Scene, course: np.ndarray, render: Render) -> dict[str, n
     white = dataclasses.replace(scene, background=(0.0, 0.0, 0.0),
                                 materials=tuple(_white(m) for m in scene.materials))
     background = ~(render(white, max_depth=0) > 0).any(axis=-1)
+    shadowed = _shadowed(scene, render) if scene.lights else none
     direct = ~(glass | mirror | deep | background)
-    return {"glass": glass, "mirror": mirror, "deep": deep, "direct": direct,
-            "background": background}
+    return {"glass": glass, "mirror": mirror, "deep": deep, "shadowed": shadowed,
+            "direct": direct, "background": background}
 
 
 def counts(classes: dict[str, np.ndarray], differing: np.ndarray) -> dict[str, int]:

@@ -43,6 +43,9 @@ class Settings:
     edges: bool = True
     #: ids of :mod:`~rtfit.integrator.mistakes` the rules make (none: the course rules)
     mistakes: frozenset[str] = frozenset()
+    #: shadow rays are tested (False: every light reaches every surface it faces; the
+    #: path classes of :mod:`rtfit.diagnosis` compare the two)
+    shadows: bool = True
 
     def __post_init__(self) -> None:
         if not 0 <= self.max_depth <= limits.MAX_DEPTH:
@@ -73,7 +76,8 @@ class Settings:
                    ray_offset=str(props.get("ray_offset", cls.ray_offset)),
                    planes=frozenset(str(props.get("planes", "")).split()),
                    edges=bool(props.get("edges", cls.edges)),
-                   mistakes=frozenset(str(props.get("mistakes", "")).split()))
+                   mistakes=frozenset(str(props.get("mistakes", "")).split()),
+                   shadows=bool(props.get("shadows", cls.shadows)))
 
 
 @dataclass(frozen=True)

@@ -198,10 +198,13 @@ def _visibility(K: Kernel, ctx: Context, o: Any, sd: Any, tmax: Any, lit: Any) -
     test = occluded
     if "glass-no-shadow" in K.settings.mistakes and K.t.has_glass:
         test = _occluded_past_glass
-    with dr.suspend_grad():
-        (blocked,) = dr.if_stmt(
-            (), lit, lambda: (test(K, dr.detach(o), dr.detach(sd), dr.detach(tmax), lit),),
-            lambda: (dr.full(mi.Bool, False, n),), mode="symbolic")
+    if not K.settings.shadows:  # every light seen
+        blocked = dr.full(mi.Bool, False, n)
+    else:
+        with dr.suspend_grad():
+            (blocked,) = dr.if_stmt(
+                (), lit, lambda: (test(K, dr.detach(o), dr.detach(sd), dr.detach(tmax), lit),),
+                lambda: (dr.full(mi.Bool, False, n),), mode="symbolic")
     if log is not None:
         log.add(blocked)
     return blocked
