@@ -23,7 +23,7 @@ from test_mistakes import CASES, PAIRS, SIZE, case_scene  # noqa: E402
 import rtfit  # noqa: E402
 from rtfit import reference  # noqa: E402
 from rtfit.cli import main  # noqa: E402
-from rtfit.diagnosis import MIN_AGREEING, VERDICTS, _paths  # noqa: E402
+from rtfit.diagnosis import MIN_AGREEING, VERDICTS, _paths, _tree  # noqa: E402
 from rtfit.errors import ExitCode, ImageError  # noqa: E402
 from rtfit.integrator import mistakes as catalogue  # noqa: E402
 
@@ -128,7 +128,29 @@ def test_a_difference_no_mistake_makes_is_unexplained(refract):
     assert any(len(c.mistakes) == 2 for c in d.candidates)  # pairs were tried
     x, y = d.first_differing
     assert not np.allclose(reference.run(red)[y, x], reference.run(refract)[y, x])
-    assert d.paths["direct"] > 0 and "first differing pixel" in d.lines()[-1]
+    assert d.paths["direct"] > 0
+    # Its course ray tree is listed, and meets the material that changed.
+    assert d.tree[0].kind == "camera" and d.tree[0].depth == 0
+    assert any("(gold, blinn_phong)" in n.meets for n in d.tree), [n.line() for n in d.tree]
+    text = d.lines()
+    assert any(line.startswith(f"  first differing pixel: x={x}, y={y}: image ")
+               for line in text)
+    assert "  its ray tree by the course rules:" in text
+
+
+def test_the_ray_tree_meets_what_the_cpp_program_meets(refract):
+    # The camera ray's object, traced in float64 here, is the C++ program's first hit
+    # (its --aov), but at the rims where the two programs' rounding differs.
+    _, aov = reference.run_with_aov(refract)
+    first = np.full((SIZE[1], SIZE[0]), -1)
+    for y in range(SIZE[1]):
+        for x in range(SIZE[0]):
+            hit = _tree.nearest(refract, *_tree.camera_ray(refract, x, y))
+            if hit is not None:
+                first[y, x] = refract.objects.index(hit[1])
+    assert (first == aov.first_id).mean() >= MIN_AGREEING
+    assert set(np.unique(first)) == set(np.unique(aov.first_id).astype(int))
+    assert len(np.unique(first)) > len(refract.objects) / 2  # many objects, and misses
 
 
 def test_a_scene_of_its_own(tmp_path, mistakes_binary):

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from rtfit import modes
-from rtfit.diagnosis import _paths
+from rtfit.diagnosis import _paths, _tree
 from rtfit.diagnosis._agreement import MIN_AGREEING, TOLERANCE, Observed, observe
 from rtfit.errors import ImageError, RtfitError
 
@@ -91,6 +91,9 @@ class Diagnosis:
     paths: dict[str, int] = field(default_factory=dict)  # class -> differing pixels in it
     path_summary: str = ""
     first_differing: tuple[int, int] | None = None  # (x, y) of the first, row by row
+    #: there: the image's value and the course rules' (linear, or code/N of an integer image)
+    first_values: tuple[list[float], list[float]] | None = None
+    tree: list[_tree.Node] = field(default_factory=list)  # its course ray tree (unexplained)
     files: dict[str, str] = field(default_factory=dict)
 
     @property
@@ -106,6 +109,9 @@ class Diagnosis:
             "differing_pixels": self.differing, "rms_before": self.rms_before,
             "rms_after": self.rms_after,
             "first_differing": list(self.first_differing) if self.first_differing else None,
+            "first_values": ({"image": self.first_values[0], "course": self.first_values[1]}
+                             if self.first_values else None),
+            "tree": [n.to_json() for n in self.tree],
             "paths": self.paths, "path_summary": self.path_summary,
             "candidates": [c.to_json() for c in self.candidates],
             "skipped": self.skipped, "files": self.files,
@@ -137,8 +143,15 @@ class Diagnosis:
             out.append("  alone, each mistake explains: " + ", ".join(
                 f"{c.mistakes[0]} {100 * c.explained:.0f} %" for c in singles[:5]))
         if self.first_differing is not None and self.verdict != "mistakes":
-            out.append(f"  first differing pixel: x={self.first_differing[0]}, "
-                       f"y={self.first_differing[1]}")
+            x, y = self.first_differing
+            line = f"  first differing pixel: x={x}, y={y}"
+            if self.first_values:
+                seen, course = (", ".join(f"{v:.4g}" for v in vs) for vs in self.first_values)
+                line += f": image {seen}, course rules {course}"
+            out.append(line)
+            if self.tree:
+                out.append("  its ray tree by the course rules:")
+                out += [f"    {n.line()}" for n in self.tree]
         return out
 
 
@@ -250,6 +263,12 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
         image=observed.source, kind=observed.kind, fresnel=fresnel, differing=n_diff,
         rms_before=base.rms, rms_after=best.rms, candidates=candidates, skipped=skipped,
         first_differing=first)
+    if first is not None:
+        x, y = first
+        result.first_values = ([float(v) for v in observed.values[y, x]],
+                               [float(v) for v in observed.encode(course)[y, x]])
+        if verdict == "unexplained":
+            result.tree = _tree.ray_tree(scene, x, y, fresnel)
     classes = None
     if verdict != "matches":
         classes = _paths.classify(scene, course, lambda s, max_depth=None, shadows=True: draw(
