@@ -60,6 +60,10 @@ CHECKS: dict[str, tuple[str, Callable[[float], bool], str]] = {
     "05_speed_vs_accuracy.ipynb": (
         "benchmarks_read", lambda v: v >= 1,
         "benchmark files read from reference/bench/: at least one is committed"),
+    "06_diagnose_a_students_image.ipynb": (
+        "diagnosed_right", lambda v: v == 1,
+        "share of the C++ program's images whose mistakes the diagnosis names: every one, "
+        "as tests/test_diagnose.py requires"),
 }
 
 

@@ -182,7 +182,7 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
     """
     from rtfit import _atomic
     from rtfit.integrator import mistakes as catalogue
-    from rtfit.rendering import Renderer, as_scene, render
+    from rtfit.rendering import Renderer, as_scene
 
     scene = as_scene(scene)
     modes.check("fresnel", fresnel, modes.FRESNELS, RtfitError)
@@ -191,12 +191,19 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
     observed = observe(image)
     _size_check(observed, scene)
 
+    loaded: dict[int, tuple[Any, Any, Any]] = {}  # id(scene) -> (scene, Renderer, Settings)
+
     def draw(s: Any = scene, made: tuple[str, ...] = (), max_depth: int | None = None,
              shadows: bool = True) -> np.ndarray:
-        if shadows:
-            return render(s, fresnel=fresnel, mistakes=made, max_depth=max_depth)
-        r = Renderer(s, fresnel=fresnel, max_depth=max_depth)
-        r.integrator.settings = dataclasses.replace(r.integrator.settings, shadows=False)
+        """``s`` rendered with the mistakes ``made``: one Renderer per scene, its course
+        plugin's settings replaced per render (the kernels are cached by Dr.Jit)."""
+        if id(s) not in loaded:
+            r = Renderer(s, fresnel=fresnel)
+            loaded[id(s)] = (s, r, r.integrator.settings)
+        _, r, settings = loaded[id(s)]
+        depth = settings.max_depth if max_depth is None else max_depth
+        r.integrator.settings = dataclasses.replace(
+            settings, mistakes=frozenset(made), max_depth=depth, shadows=shadows)
         return r.render()
 
     course = draw()
@@ -236,7 +243,7 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
             for a, b in itertools.combinations(applying, 2):
                 try:
                     picture = draw(made=(a, b))
-                except RtfitError:  # a pair the renderer refuses
+                except (RtfitError, ValueError):  # a pair the course plugin refuses
                     continue
                 pairs.append(candidate((a, b), picture))
             candidates += pairs
