@@ -173,6 +173,18 @@ def test_pairs_skip_mistakes_that_do_not_change_the_scene(refract):
     assert all(m not in catalogue.SCHLICK for c in exact.candidates for m in c.mistakes)
 
 
+def test_the_path_summary_names_a_class_that_holds_the_differing_pixels():
+    none = dict.fromkeys(_paths.CLASSES, 0)
+    assert _paths.summary({**none, "glass": 500, "deep": 500}, 500) == (
+        "only pixels whose rays pass through glass and go three or more bounces deep")
+    # Up to 1 - MIN_AGREEING of them may be edges that rounding moved.
+    assert _paths.summary({**none, "mirror": 996, "direct": 4}, 1000) == (
+        "all but 4 of the 1000 differing pixels' rays reflect in a mirror")
+    assert _paths.summary({**none, "mirror": 600, "direct": 400}, 1000) == (
+        "by path: via mirror 600 (60 %), direct only 400 (40 %)")
+    assert _paths.summary(none, 0) == "no pixel differs"
+
+
 # --- the command line ---------------------------------------------------------------------
 
 

@@ -90,7 +90,9 @@ class Diagnosis:
     skipped: dict[str, str] = field(default_factory=dict)  # mistake id -> why not tried
     paths: dict[str, int] = field(default_factory=dict)  # class -> differing pixels in it
     path_summary: str = ""
-    first_differing: tuple[int, int] | None = None  # (x, y) of the first, row by row
+    #: (x, y) of the first differing pixel, row by row, whose 8 neighbours differ too
+    #: (of any differing pixel where none has)
+    first_differing: tuple[int, int] | None = None
     #: there: the image's value and the course rules' (linear, or code/N of an integer image)
     first_values: tuple[list[float], list[float]] | None = None
     tree: list[_tree.Node] = field(default_factory=list)  # its course ray tree (unexplained)
@@ -138,7 +140,7 @@ class Diagnosis:
         if self.path_summary:
             out.append(f"  where: {self.path_summary}")
         singles = sorted((c for c in self.candidates if len(c.mistakes) == 1
-                          and c.changes and c.explained > 0), key=lambda c: -c.explained)
+                          and c.changes and c.explained >= 0.005), key=lambda c: -c.explained)
         if singles and self.verdict != "unrelated" and len(self.mistakes) != 1:
             out.append("  alone, each mistake explains: " + ", ".join(
                 f"{c.mistakes[0]} {100 * c.explained:.0f} %" for c in singles[:5]))
@@ -153,6 +155,18 @@ class Diagnosis:
                 out.append("  its ray tree by the course rules:")
                 out += [f"    {n.line()}" for n in self.tree]
         return out
+
+
+def _inside(mask: np.ndarray) -> np.ndarray:
+    """``mask`` without the pixels that have a neighbour (of 8) outside it, where any
+    remain: a lone differing pixel is usually an edge that rounding moved."""
+    padded = np.pad(mask, 1, constant_values=False)
+    h, w = mask.shape
+    inner = mask.copy()
+    for dy in range(3):
+        for dx in range(3):
+            inner &= padded[dy:dy + h, dx:dx + w]
+    return inner if inner.any() else mask
 
 
 def _size_check(observed: Observed, scene: Any) -> None:
@@ -262,7 +276,7 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
     best = found or min(candidates, key=lambda c: c.rms)
     first = None
     if n_diff:
-        y, x = np.argwhere(differing)[0]
+        y, x = np.argwhere(_inside(differing))[0]
         first = (int(x), int(y))
     result = Diagnosis(
         verdict=verdict, mistakes=found.mistakes if found else (),

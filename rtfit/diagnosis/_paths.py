@@ -29,7 +29,7 @@ from collections.abc import Callable
 import numpy as np
 
 from rtfit import scene as sc
-from rtfit.diagnosis._agreement import TOLERANCE
+from rtfit.diagnosis._agreement import MIN_AGREEING, TOLERANCE
 
 CLASSES = ("glass", "mirror", "deep", "shadowed", "direct", "background")
 #: What each class's pixels do, for "only pixels whose rays …".
@@ -139,6 +139,11 @@ def summary(by_class: dict[str, int], total: int) -> str:
     whole = [c for c in CLASSES if by_class.get(c, 0) == total]
     if whole:
         return "only pixels whose rays " + " and ".join(WORDS[c] for c in whole)
+    # all but the few pixels whose edges rounding moves (MIN_AGREEING's allowance)
+    most = [c for c in CLASSES if by_class.get(c, 0) >= MIN_AGREEING * total]
+    if most:
+        return (f"all but {total - min(by_class[c] for c in most)} of the {total} differing "
+                "pixels' rays " + " and ".join(WORDS[c] for c in most))
     parts = [f"{LABELS[c]} {by_class[c]} ({100 * by_class[c] / total:.0f} %)"
              for c in CLASSES if by_class.get(c, 0)]
     return "by path: " + ", ".join(parts)
