@@ -99,9 +99,13 @@ def test_a_correct_image_matches_as_float_and_as_8_bit(tmp_path, refract):
         d = rtfit.diagnose(tmp_path / name, refract)
         assert d.verdict == "matches" and d.mistakes == () and d.differing <= (
             1 - MIN_AGREEING) * d.pixels, (name, d.lines())
+        assert d.explained is None and d.to_json()["explained"] is None
         assert d.lines() == [f"{tmp_path / name}: 64x48 "
                              f"{'float' if name.endswith('pfm') else '8-bit'}: "
                              "matches the course rules"]
+    # RGBE's shared exponent rounds each value to 1/256 of it.
+    rtfit.write_image(tmp_path / "student.hdr", image)
+    assert rtfit.diagnose(tmp_path / "student.hdr", refract).verdict == "matches"
     # An sRGB-encoded PNG says so in its metadata and matches too.
     rtfit.write_image(tmp_path / "srgb.png", image, transfer="srgb")
     assert rtfit.diagnose(tmp_path / "srgb.png", refract).verdict == "matches"
@@ -125,6 +129,7 @@ def test_a_difference_no_mistake_makes_is_unexplained(refract):
     red = refract.with_values({"gold.kd": (0.2, 0.6, 0.1)})
     d = rtfit.diagnose(reference.run(red), refract)
     assert d.verdict == "unexplained" and d.mistakes == (), d.lines()
+    assert d.explained < MIN_AGREEING  # the most any mistake or pair explains
     assert any(len(c.mistakes) == 2 for c in d.candidates)  # pairs were tried
     x, y = d.first_differing
     assert not np.allclose(reference.run(red)[y, x], reference.run(refract)[y, x])

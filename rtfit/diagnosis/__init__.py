@@ -78,7 +78,9 @@ class Diagnosis:
 
     verdict: str
     mistakes: tuple[str, ...]
-    explained: float  # share of the differing pixels the named mistakes explain (1 if none)
+    #: share of the differing pixels the named mistakes explain; without a verdict
+    #: "mistakes", the most any mistake or pair explains (None: the image matches)
+    explained: float | None
     size: tuple[int, int]
     image: str
     kind: str  # "float", "8-bit", "16-bit"
@@ -280,7 +282,8 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
         first = (int(x), int(y))
     result = Diagnosis(
         verdict=verdict, mistakes=found.mistakes if found else (),
-        explained=found.explained if found else 0.0, size=observed.size,
+        explained=None if found is base else found.explained if found else max(
+            c.explained for c in candidates), size=observed.size,
         image=observed.source, kind=observed.kind, fresnel=fresnel, differing=n_diff,
         rms_before=base.rms, rms_after=best.rms, candidates=candidates, skipped=skipped,
         first_differing=first)

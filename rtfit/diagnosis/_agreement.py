@@ -6,8 +6,8 @@ across a pixel centre, so an image agrees with a render when at least
 :data:`MIN_AGREEING` of its pixels agree in every channel.
 
 * A float image (EXR, PFM, TIFF, HDR) agrees at a pixel where ``|image − render|`` is at
-  most :data:`TOLERANCE` plus the rounding of the file's float type (half floats:
-  2⁻¹¹ relative); NaN agrees with NaN only.
+  most :data:`TOLERANCE` plus the rounding of the file's float type, relative to the
+  pixel's largest channel (half floats 2⁻¹¹, RGBE 2⁻⁷); NaN agrees with NaN only.
 * An integer image (8- or 16-bit PNG, PPM, JPEG, …) holds ``round(T(clip(v, 0, 1)) · N)``
   for its transfer T (the course's ``linear``, or sRGB or a gamma, from its metadata)
   and N = 2^bits − 1. A pixel agrees where its code lies within half a code of the
@@ -35,6 +35,9 @@ MIN_AGREEING = 0.99
 CODE_ROUNDING = 1e-6
 #: Relative rounding of the float types an image file may hold.
 FLOAT_EPS = {"half": 2.0 ** -11, "float": 2.0 ** -24, "double": 2.0 ** -53}
+#: Radiance HDR (RGBE) files give a pixel's three channels one exponent and 8-bit
+#: mantissas: each value is within 2⁻⁷ of the pixel's largest channel.
+RGBE_EPS = 2.0 ** -7
 #: Codes per unit of the integer pixel types.
 LEVELS = {"uint8": 255, "uint16": 65535, "int8": 127, "int16": 32767}
 
@@ -84,7 +87,8 @@ class Observed:
         r = render.astype(np.float64)
         v = self.values
         if self.levels is None:
-            tol = TOLERANCE + self.eps * np.abs(r)
+            # a float type's rounding, relative to the pixel's largest channel (RGBE's)
+            tol = TOLERANCE + self.eps * np.abs(np.nan_to_num(r)).max(axis=-1, keepdims=True)
             close = np.abs(v - r) <= tol
             close |= np.isnan(v) & np.isnan(r)
             return close.all(axis=-1)
@@ -131,4 +135,5 @@ def observe(image: str | os.PathLike[str] | np.ndarray) -> Observed:
         raise ImageError(f"{path}: pixels of type {info.pixel_type} cannot be diagnosed; "
                          "give a float or an 8- or 16-bit image")
     values = read_image(path).astype(np.float64)
-    return Observed(values, None, "linear", FLOAT_EPS[info.pixel_type], path)
+    eps = RGBE_EPS if path.lower().endswith(".hdr") else FLOAT_EPS[info.pixel_type]
+    return Observed(values, None, "linear", eps, path)
