@@ -106,9 +106,22 @@ def test_a_correct_image_matches_as_float_and_as_8_bit(tmp_path, refract):
     # RGBE's shared exponent rounds each value to 1/256 of it.
     rtfit.write_image(tmp_path / "student.hdr", image)
     assert rtfit.diagnose(tmp_path / "student.hdr", refract).verdict == "matches"
-    # An sRGB-encoded PNG says so in its metadata and matches too.
+    # An sRGB-encoded PNG matches when told so, or by its metadata; not as the course's.
     rtfit.write_image(tmp_path / "srgb.png", image, transfer="srgb")
-    assert rtfit.diagnose(tmp_path / "srgb.png", refract).verdict == "matches"
+    for transfer, verdict in (("srgb", "matches"), ("auto", "matches"),
+                              ("linear", "unexplained")):
+        d = rtfit.diagnose(tmp_path / "srgb.png", refract, transfer=transfer)
+        assert d.verdict == verdict, (transfer, d.lines())
+
+
+def test_a_ppm_a_course_program_writes_is_read_as_its_linear_codes(tmp_path, refract):
+    # P6, code = round(255 clip(v)), as a course program writes it (no colour metadata:
+    # rtfit.read_image's "auto" would take it as sRGB; the diagnosis takes the course's).
+    codes = np.rint(np.clip(reference.run(refract), 0, 1) * 255).astype(np.uint8)
+    ppm = tmp_path / "student.ppm"
+    ppm.write_bytes(b"P6\n64 48\n255\n" + codes.tobytes())
+    d = rtfit.diagnose(ppm, refract)
+    assert (d.verdict, d.kind) == ("matches", "8-bit"), d.lines()
 
 
 def test_a_mistake_in_an_8_bit_image_is_named(tmp_path, mistakes_binary):

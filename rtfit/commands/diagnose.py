@@ -2,7 +2,8 @@
 
 Renders the scene by the course rules at one sample per pixel centre, at the scene's
 image size, and compares the image with it within what the file can hold (float
-rounding, or half a code of an 8-bit image); if it differs, renders each catalogued
+rounding, or half a code of an 8-bit image, whose codes are the course's linear ones
+unless ``--transfer`` says otherwise); if it differs, renders each catalogued
 mistake (alone, then in pairs) and names the one that explains it
 (:mod:`rtfit.diagnosis`). Prints the verdict, how much each mistake explains and
 where the differing pixels' rays go; ``--json`` writes the same as JSON (to a file,
@@ -18,6 +19,7 @@ import argparse
 import json
 import sys
 
+from rtfit import modes
 from rtfit.commands import _args
 from rtfit.errors import ExitCode, exit_statuses
 
@@ -45,12 +47,14 @@ def register(sub: argparse._SubParsersAction) -> None:
             ExitCode.INTERRUPTED: "interrupted"}) + ".",
     )
     p.add_argument("image", metavar="IMAGE",
-                   help="the student's image (.exr, .pfm, .png, .ppm, …: any OpenImageIO "
-                        "reads; 8-bit images in their transfer, the course's linear by "
-                        "default)")
+                   help="the student's image (.exr, .pfm, .ppm, .png, …: any image "
+                        "OpenImageIO reads)")
     p.add_argument("scene", metavar="SCENE.cfg", help="the scene file it was rendered from")
     _args.add_fresnel(p, help="the Fresnel term the student's program was to use (default "
                               "schlick; the Schlick mistakes need it)")
+    p.add_argument("--transfer", default="linear", choices=modes.READ_TRANSFERS,
+                   help="what an 8-bit image's codes encode: linear (default: the course's, "
+                        "code = round(255 v)), srgb, or auto (the file's metadata)")
     p.add_argument("--out", default=None, metavar="DIR", type=_args.output_directory,
                    help="write DIR/difference.png: differing pixels coloured by the path "
                         "of their rays (created if missing)")
@@ -70,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
 
     scene = load_cfg(args.scene)
     result = diagnose(args.image, scene, fresnel=args.fresnel, out_dir=args.out,
-                      json_path=json_file)
+                      json_path=json_file, transfer=args.transfer)
     if to_stdout:
         json.dump(result.to_json(), sys.stdout, indent=2)
         sys.stdout.write("\n")

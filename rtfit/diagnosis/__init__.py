@@ -181,7 +181,7 @@ def _size_check(observed: Observed, scene: Any) -> None:
 def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
              fresnel: str = modes.DEFAULT_FRESNEL, out_dir: str | os.PathLike[str] | None = None,
              json_path: str | os.PathLike[str] | None = None,
-             mistakes: Iterable[str] | None = None) -> Diagnosis:
+             mistakes: Iterable[str] | None = None, transfer: str = "linear") -> Diagnosis:
     """Diagnose ``image`` (a file, or a linear (H, W, 3) array), made for ``scene`` (a
     :class:`~rtfit.scene.Scene` or a ``.cfg`` path).
 
@@ -191,6 +191,9 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
         out_dir: write ``difference.png`` there: the differing pixels coloured by path class.
         json_path: write :meth:`Diagnosis.to_json` there (atomically).
         mistakes: the ids to try (default: the whole catalogue).
+        transfer: what an 8- or 16-bit image's codes encode: ``"linear"`` (default: the
+            course's, code = round(255 v)), ``"srgb"``, or ``"auto"`` (the file's
+            metadata, as :func:`rtfit.read_image` reads it).
 
     Raises:
         ImageError: an unreadable image, or one of another size than the scene's.
@@ -204,7 +207,8 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
     modes.check("fresnel", fresnel, modes.FRESNELS, RtfitError)
     ids = catalogue.IDS if mistakes is None else tuple(sorted(catalogue.parse(mistakes,
                                                                               RtfitError)))
-    observed = observe(image)
+    modes.check("transfer", transfer, modes.READ_TRANSFERS, RtfitError)
+    observed = observe(image, transfer)
     _size_check(observed, scene)
 
     loaded: dict[int, tuple[Any, Any, Any]] = {}  # id(scene) -> (scene, Renderer, Settings)

@@ -9,9 +9,10 @@ across a pixel centre, so an image agrees with a render when at least
   most :data:`TOLERANCE` plus the rounding of the file's float type, relative to the
   pixel's largest channel (half floats 2⁻¹¹, RGBE 2⁻⁷); NaN agrees with NaN only.
 * An integer image (8- or 16-bit PNG, PPM, JPEG, …) holds ``round(T(clip(v, 0, 1)) · N)``
-  for its transfer T (the course's ``linear``, or sRGB or a gamma, from its metadata)
-  and N = 2^bits − 1. A pixel agrees where its code lies within half a code of the
-  interval ``T(clip(render ± TOLERANCE))`` · N, plus float rounding of the division.
+  for its transfer T (the course's ``linear`` unless told otherwise, or sRGB, or what
+  its metadata says) and N = 2^bits − 1. A pixel agrees where its code lies within half
+  a code of the interval ``T(clip(render ± TOLERANCE))`` · N, plus float rounding of
+  the division.
 """
 
 from __future__ import annotations
@@ -115,9 +116,10 @@ class Observed:
         return float(np.corrcoef(a, b)[0, 1])
 
 
-def observe(image: str | os.PathLike[str] | np.ndarray) -> Observed:
+def observe(image: str | os.PathLike[str] | np.ndarray, transfer: str = "linear") -> Observed:
     """The image to diagnose: a file (read with :mod:`rtfit.imageio`) or a linear
-    float array (H, W, 3)."""
+    float array (H, W, 3). An integer image's codes encode ``transfer``: ``"linear"``
+    (the course's: code = round(255 v)), ``"srgb"``, or ``"auto"`` (its metadata)."""
     if isinstance(image, np.ndarray):
         values = np.asarray(image, dtype=np.float64)
         if values.ndim != 3 or values.shape[2] != 3 or 0 in values.shape:
@@ -130,7 +132,8 @@ def observe(image: str | os.PathLike[str] | np.ndarray) -> Observed:
     if info.pixel_type in LEVELS:
         # The stored codes, as code/N: compared with the render encoded the same way.
         values = read_image(path, transfer="linear").astype(np.float64)
-        return Observed(values, LEVELS[info.pixel_type], info.transfer, 0.0, path)
+        encoded = info.transfer if transfer == "auto" else transfer
+        return Observed(values, LEVELS[info.pixel_type], encoded, 0.0, path)
     if info.pixel_type not in FLOAT_EPS:
         raise ImageError(f"{path}: pixels of type {info.pixel_type} cannot be diagnosed; "
                          "give a float or an 8- or 16-bit image")
