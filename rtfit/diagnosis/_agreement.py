@@ -17,9 +17,12 @@ across a pixel centre, so an image agrees with a render when at least
 
 from __future__ import annotations
 
+import functools
+import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -39,6 +42,8 @@ FLOAT_EPS = {"half": 2.0 ** -11, "float": 2.0 ** -24, "double": 2.0 ** -53}
 #: Radiance HDR (RGBE) files give a pixel's three channels one exponent and 8-bit
 #: mantissas: each value is within 2⁻⁷ of the pixel's largest channel.
 RGBE_EPS = 2.0 ** -7
+#: Values a correlation is computed from (evenly spaced over the image).
+CORRELATION_VALUES = 1 << 16
 #: Codes per unit of the integer pixel types.
 LEVELS = {"uint8": 255, "uint16": 65535, "int8": 127, "int16": 32767}
 
@@ -55,9 +60,14 @@ def _encoder(transfer: str) -> Callable[[np.ndarray], np.ndarray]:
     return lambda x: np.power(x, 1.0 / gamma)
 
 
+def _every_channel(mask: np.ndarray) -> np.ndarray:
+    """(H, W): where all three channels of ``mask`` hold (faster than ``all(axis=-1)``)."""
+    return mask[..., 0] & mask[..., 1] & mask[..., 2]
+
+
 @dataclass(frozen=True)
 class Observed:
-    """A student's image as compared: ``values`` (H, W, 3) float64 — linear values of a
+    """A student's image as compared: ``values`` (H, W, 3) float32 — linear values of a
     float image, or code/N of an integer one — and how the file stores them."""
 
     values: np.ndarray
@@ -77,43 +87,69 @@ class Observed:
             return "float"
         return f"{int(np.log2(self.levels + 1))}-bit"
 
+    @functools.cached_property
+    def _finite(self) -> np.ndarray | None:
+        """Where the values are finite; None when they all are."""
+        finite = np.isfinite(self.values)
+        return None if finite.all() else finite
+
     def encode(self, render: np.ndarray) -> np.ndarray:
-        """``render`` as this image would store it (before rounding to codes)."""
+        """``render`` as this image would store it (before rounding to codes), float32."""
+        r = np.asarray(render, dtype=np.float32)
         if self.levels is None:
-            return render.astype(np.float64)
-        return _encoder(self.transfer)(np.clip(render.astype(np.float64), 0.0, 1.0))
+            return r
+        return _encoder(self.transfer)(np.clip(r, 0.0, 1.0)).astype(np.float32, copy=False)
 
     def agrees(self, render: np.ndarray) -> np.ndarray:
         """(H, W) mask of the pixels where ``render`` explains this image (every channel)."""
-        r = render.astype(np.float64)
+        r = np.asarray(render, dtype=np.float32)
         v = self.values
-        if self.levels is None:
-            # a float type's rounding, relative to the pixel's largest channel (RGBE's)
-            tol = TOLERANCE + self.eps * np.abs(np.nan_to_num(r)).max(axis=-1, keepdims=True)
-            close = np.abs(v - r) <= tol
-            close |= np.isnan(v) & np.isnan(r)
-            return close.all(axis=-1)
-        encode = _encoder(self.transfer)
-        slack = 0.5 / self.levels + CODE_ROUNDING
         with np.errstate(invalid="ignore"):
-            lo = encode(np.clip(r - TOLERANCE, 0.0, 1.0)) - slack
-            hi = encode(np.clip(r + TOLERANCE, 0.0, 1.0)) + slack
-            return ((v >= lo) & (v <= hi)).all(axis=-1)
+            if self.levels is None:
+                tol: Any = TOLERANCE
+                if self.eps > FLOAT_EPS["float"]:  # relative to the pixel's largest channel
+                    tol = TOLERANCE + self.eps * np.abs(np.nan_to_num(r)).max(
+                        axis=-1, keepdims=True)
+                close = np.abs(v - r) <= tol
+                if self._finite is not None or not np.isfinite(r).all():
+                    close |= np.isnan(v) & np.isnan(r)
+                return _every_channel(close)
+            slack = 0.5 / self.levels + CODE_ROUNDING
+            if self.transfer == "linear":
+                lo = np.clip(r - TOLERANCE, 0.0, 1.0) - slack
+                hi = np.clip(r + TOLERANCE, 0.0, 1.0) + slack
+            else:
+                encode = _encoder(self.transfer)
+                lo = encode(np.clip(r - TOLERANCE, 0.0, 1.0)) - slack
+                hi = encode(np.clip(r + TOLERANCE, 0.0, 1.0)) + slack
+            return _every_channel((v >= lo) & (v <= hi))
+
+    def _pairs(self, render: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The image's values and ``render``'s, encoded, flat, where both are finite."""
+        a, b = self.values.ravel(), self.encode(render).ravel()
+        if self._finite is None and np.isfinite(b).all():
+            return a, b
+        ok = np.isfinite(a) & np.isfinite(b)
+        return a[ok], b[ok]
 
     def rms(self, render: np.ndarray) -> float:
         """Root mean square of the difference, where both are finite (in the file's units)."""
-        d = self.values - self.encode(render)
-        d = d[np.isfinite(d)]
-        return float(np.sqrt(np.mean(d * d))) if d.size else 0.0
+        a, b = self._pairs(render)
+        d = (a - b).astype(np.float64)
+        return float(np.sqrt(d @ d / d.size)) if d.size else 0.0
 
     def correlation(self, render: np.ndarray) -> float:
-        """Pearson correlation of the pixels' values with ``render``'s (0 for a flat one)."""
-        a, b = self.values.ravel(), self.encode(render).ravel()
-        ok = np.isfinite(a) & np.isfinite(b)
-        a, b = a[ok], b[ok]
-        if a.size < 2 or a.std() == 0 or b.std() == 0:
+        """Pearson correlation of the pixels' values with ``render``'s (0 for a flat one),
+        from at most :data:`CORRELATION_VALUES` of them, evenly spaced (its standard
+        error, below 0.01, is far below what the unrelated verdict's bound needs)."""
+        a, b = self._pairs(render)
+        step = max(1, a.size // CORRELATION_VALUES)
+        a, b = a[::step].astype(np.float64), b[::step].astype(np.float64)
+        if a.size < 2:
             return 0.0
-        return float(np.corrcoef(a, b)[0, 1])
+        a, b = a - a.mean(), b - b.mean()
+        norm = math.sqrt(float(a @ a) * float(b @ b))
+        return float(a @ b) / norm if norm > 0 else 0.0
 
 
 def observe(image: str | os.PathLike[str] | np.ndarray, transfer: str = "linear") -> Observed:
@@ -121,7 +157,7 @@ def observe(image: str | os.PathLike[str] | np.ndarray, transfer: str = "linear"
     float array (H, W, 3). An integer image's codes encode ``transfer``: ``"linear"``
     (the course's: code = round(255 v)), ``"srgb"``, or ``"auto"`` (its metadata)."""
     if isinstance(image, np.ndarray):
-        values = np.asarray(image, dtype=np.float64)
+        values = np.asarray(image, dtype=np.float32)
         if values.ndim != 3 or values.shape[2] != 3 or 0 in values.shape:
             raise ImageError(f"an image must have shape (H, W, 3), not {values.shape}")
         return Observed(values, None, "linear", FLOAT_EPS["float"], "<array>")
@@ -131,12 +167,12 @@ def observe(image: str | os.PathLike[str] | np.ndarray, transfer: str = "linear"
     info = read_image_info(path)
     if info.pixel_type in LEVELS:
         # The stored codes, as code/N: compared with the render encoded the same way.
-        values = read_image(path, transfer="linear").astype(np.float64)
+        values = read_image(path, transfer="linear")
         encoded = info.transfer if transfer == "auto" else transfer
         return Observed(values, LEVELS[info.pixel_type], encoded, 0.0, path)
     if info.pixel_type not in FLOAT_EPS:
         raise ImageError(f"{path}: pixels of type {info.pixel_type} cannot be diagnosed; "
                          "give a float or an 8- or 16-bit image")
-    values = read_image(path).astype(np.float64)
+    values = read_image(path)
     eps = RGBE_EPS if path.lower().endswith(".hdr") else FLOAT_EPS[info.pixel_type]
     return Observed(values, None, "linear", eps, path)
