@@ -129,6 +129,12 @@ def test_a_mistake_in_an_8_bit_image_is_named(tmp_path, mistakes_binary):
     rtfit.write_image(tmp_path / "s.png", reference.run(scene, mistakes=("mirror-sign",)))
     d = rtfit.diagnose(tmp_path / "s.png", scene)
     assert (d.verdict, d.mistakes, d.kind) == ("mistakes", ("mirror-sign",), "8-bit")
+    # Only the mistakes asked for are tried; an unknown one is refused in one line.
+    some = rtfit.diagnose(tmp_path / "s.png", scene, mistakes=["fov-axis", "mirror-sign"])
+    assert {c.mistakes for c in some.candidates} == {(), ("fov-axis",), ("mirror-sign",)}
+    assert some.mistakes == ("mirror-sign",)
+    with pytest.raises(rtfit.RtfitError, match=r"^unknown mistake 'typo'; valid: "):
+        rtfit.diagnose(tmp_path / "s.png", scene, mistakes=["typo"])
 
 
 def test_an_image_of_another_scene_is_unrelated(refract):
