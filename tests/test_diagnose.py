@@ -124,6 +124,17 @@ def test_a_ppm_a_course_program_writes_is_read_as_its_linear_codes(tmp_path, ref
     assert (d.verdict, d.kind) == ("matches", "8-bit"), d.lines()
 
 
+def test_nan_pixels_agree_only_with_nan(mistakes_binary):
+    # no-tir with exact Fresnel: the C++ program's F of sqrt(g² < 0) is NaN, and so are
+    # the pixels whose trees meet total internal reflection; rtfit's too.
+    scene = ball_scene("tir.cfg", SIZE)
+    image = reference.run(scene, fresnel="exact", mistakes=("no-tir",))
+    assert np.isnan(image).any()
+    d = rtfit.diagnose(image, scene, fresnel="exact")
+    assert (d.verdict, d.mistakes) == ("mistakes", ("no-tir",)), d.lines()
+    json.dumps(d.to_json(), allow_nan=False)  # the report is strict JSON
+
+
 def test_a_mistake_in_an_8_bit_image_is_named(tmp_path, mistakes_binary):
     scene = case_scene("mirror-sign")
     rtfit.write_image(tmp_path / "s.png", reference.run(scene, mistakes=("mirror-sign",)))

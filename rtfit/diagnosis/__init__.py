@@ -93,10 +93,11 @@ class Diagnosis:
     paths: dict[str, int] = field(default_factory=dict)  # class -> differing pixels in it
     path_summary: str = ""
     #: (x, y) of the first differing pixel, row by row, whose 8 neighbours differ too
-    #: (of any differing pixel where none has)
+    #: (the first differing pixel where no such pixel exists)
     first_differing: tuple[int, int] | None = None
-    #: there: the image's value and the course rules' (linear, or code/N of an integer image)
-    first_values: tuple[list[float], list[float]] | None = None
+    #: there: the image's value and the course rules' (linear, or code/N of an integer
+    #: image; None for a value that is not finite, as JSON has no NaN)
+    first_values: tuple[list[float | None], list[float | None]] | None = None
     tree: list[_tree.Node] = field(default_factory=list)  # its course ray tree (unexplained)
     files: dict[str, str] = field(default_factory=dict)
 
@@ -150,13 +151,18 @@ class Diagnosis:
             x, y = self.first_differing
             line = f"  first differing pixel: x={x}, y={y}"
             if self.first_values:
-                seen, course = (", ".join(f"{v:.4g}" for v in vs) for vs in self.first_values)
+                seen, course = (", ".join("NaN" if v is None else f"{v:.4g}" for v in vs)
+                                for vs in self.first_values)
                 line += f": image {seen}, course rules {course}"
             out.append(line)
             if self.tree:
                 out.append("  its ray tree by the course rules:")
                 out += [f"    {n.line()}" for n in self.tree]
         return out
+
+
+def _finite_or_none(values: np.ndarray) -> list[float | None]:
+    return [float(v) if np.isfinite(v) else None for v in values]
 
 
 def _inside(mask: np.ndarray) -> np.ndarray:
@@ -293,8 +299,8 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
         first_differing=first)
     if first is not None:
         x, y = first
-        result.first_values = ([float(v) for v in observed.values[y, x]],
-                               [float(v) for v in observed.encode(course)[y, x]])
+        result.first_values = (_finite_or_none(observed.values[y, x]),
+                               _finite_or_none(observed.encode(course)[y, x]))
         if verdict == "unexplained":
             result.tree = _tree.ray_tree(scene, x, y, fresnel)
     classes = None
