@@ -270,25 +270,26 @@ class RenderModel(ForwardModel):
 
         The tangent of every Mitsuba value is a central difference of
         :func:`rtfit.translate.mitsuba_values` in float64 (they are smooth functions of
-        the parameters), so this needs no second mapping from the scene to Mitsuba.
+        the parameters), so this needs no second mapping from the scene to Mitsuba. One
+        differentiated render serves every column (one source per parameter); its
+        samples are those ``mi.render`` gives its derivative render.
         """
-        import drjit as dr
-
         mi = self.mi
         base = self._mitsuba_values(theta)
-        cols = []
+        slopes = []
         for j in range(len(self.params)):
             eps = 1e-6 * max(abs(theta[j]), 1.0)
             e = np.zeros_like(theta)
             e[j] = eps
-            plus, minus = self._mitsuba_values(theta + e), self._mitsuba_values(theta - e)
-            t0 = time.perf_counter()
-            leaf = linearise(mi, self.mi_params, base, plus, minus, eps)
-            img = mi.render(self.mi_scene, self.mi_params, spp=self.spp, seed=seed)
-            dr.forward(leaf)
-            cols.append(np.asarray(dr.grad(img), dtype=np.float64).reshape(-1))
-            self.renders += 1
-            self.render_seconds += time.perf_counter() - t0
+            slopes.append(_slopes(base, self._mitsuba_values(theta + e),
+                                  self._mitsuba_values(theta - e), eps))
+        t0 = time.perf_counter()
+        deltas = linearise_along(mi, self.mi_params, base, slopes)
+        images = self.mi_scene.integrator().render_forward_columns(
+            self.mi_scene, deltas, seed=mi.sample_tea_32(seed, 1)[0], spp=self.spp)
+        cols = [np.asarray(img, dtype=np.float64).reshape(-1) for img in images]
+        self.renders += 1
+        self.render_seconds += time.perf_counter() - t0
         self._assign(base)  # leave no gradient-tracked values behind
         return np.stack(cols, axis=1)
 
@@ -299,31 +300,51 @@ def _array(value: Any) -> np.ndarray:
     return np.atleast_1d(np.asarray(value, dtype=np.float64)).ravel()
 
 
+def _slopes(base: dict[str, Any], plus: dict[str, Any], minus: dict[str, Any],
+            eps: float) -> dict[str, np.ndarray]:
+    """Every value's central difference of ``plus`` and ``minus`` over ``2·eps``."""
+    return {key: (_array(plus[key]) - _array(minus[key])) / (2 * eps) for key in base}
+
+
 def linearise(mi: Any, mi_params: Any, base: dict[str, Any], plus: dict[str, Any],
               minus: dict[str, Any], eps: float) -> Any:
     """Put ``v0 + δ·v'`` into ``mi_params`` for every value (``v'`` the central difference
-    of ``plus`` and ``minus`` over ``2·eps``) and return δ: a differentiated variable at 0.
-    Scalars, vectors, flat arrays (mesh vertices) and transforms (by the rows of their
-    matrix) are linearised; values without a tangent are set as they are."""
+    of ``plus`` and ``minus`` over ``2·eps``) and return δ: a differentiated variable at 0
+    (:func:`linearise_along` with one tangent)."""
+    return linearise_along(mi, mi_params, base, [_slopes(base, plus, minus, eps)])[0]
+
+
+def linearise_along(mi: Any, mi_params: Any, base: dict[str, Any],
+                    slopes: list[dict[str, np.ndarray]]) -> list[Any]:
+    """Put ``v0 + Σⱼ δⱼ·v'ⱼ`` into ``mi_params`` for every value (``v'ⱼ`` its tangent in
+    ``slopes[j]``) and return the δⱼ: differentiated variables at 0. Scalars, vectors,
+    flat arrays (mesh vertices) and transforms (by the rows of their matrix) are
+    linearised; values without a tangent are set as they are."""
     import drjit as dr
 
-    delta = mi.Float(0.0)
-    dr.enable_grad(delta)
+    deltas = [mi.Float(0.0) for _ in slopes]
+    dr.enable_grad(deltas)
     for key, value in base.items():
         v0 = _array(value)
-        tangent = (_array(plus[key]) - _array(minus[key])) / (2 * eps)
+        terms = [(delta, slope[key]) for delta, slope in zip(deltas, slopes, strict=True)
+                 if np.any(slope[key])]
         kind = type(mi_params[key])
-        if not np.any(tangent):
+        if not terms:
             mi_params[key] = value
         elif kind is mi.Float:
-            base_value, slope = mi.Float(v0.astype(np.float32)), mi.Float(
-                tangent.astype(np.float32))
-            dr.make_opaque(base_value, slope)
-            mi_params[key] = base_value + delta * slope
+            out = mi.Float(v0.astype(np.float32))
+            dr.make_opaque(out)
+            for delta, tangent in terms:
+                slope = mi.Float(tangent.astype(np.float32))
+                dr.make_opaque(slope)
+                out = out + delta * slope
+            mi_params[key] = out
         else:
-            entries = [dr.opaque(mi.Float, float(a)) + delta * dr.opaque(mi.Float, float(b))
-                       for a, b in zip(v0, tangent, strict=True)]
+            entries = [dr.opaque(mi.Float, float(a)) for a in v0]
+            for delta, tangent in terms:
+                entries = [x + delta * dr.opaque(mi.Float, float(b))
+                           for x, b in zip(entries, tangent, strict=True)]
             mi_params[key] = (kind(mi.Matrix4f([entries[4 * i:4 * i + 4] for i in range(4)]))
                               if hasattr(value, "matrix") else kind(*entries))
     mi_params.update()
-    return delta
+    return deltas

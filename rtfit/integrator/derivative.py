@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import types
+from collections.abc import Sequence
 from typing import Any
 
 import drjit as dr
@@ -39,14 +40,82 @@ def breadth_first(K: Kernel, grad_in: Any = None) -> Any:
     With ``grad_in`` (the image's adjoint), no image is formed: each level's radiance
     receives its pixels' adjoint and the backward pass runs (``render_backward``).
     """
+    return _levels(K, *_samples(K), image_grad=grad_in)
+
+
+def forward_columns(K: Kernel, sources: Sequence[Any]) -> list[Any]:
+    """The image's forward-mode derivative along each of ``sources`` (grad-enabled
+    variables at 0 that the scene's values depend on); (H, W, 3) each.
+
+    One render serves every column: each level's graph is built once and traversed once
+    per column (:class:`_Tangents`).
+    """
     W, H, spp = K.camera.width, K.camera.height, K.spp
-    n = W * H * spp
+    tangents = _Tangents(sources, W * H)
+    _levels(K, *_samples(K), tangents=tangents)
+    scale = 1.0 / spp if spp > 1 else 1.0
+    return [mi.TensorXf(dr.ravel(image * scale), shape=(H, W, 3)) for image in tangents.images]
+
+
+def _samples(K: Kernel) -> tuple[Any, Any, Any]:
+    """Every sample's pixel, sub-pixel index and branching key."""
+    n = K.camera.width * K.camera.height * K.spp
     idx = dr.arange(mi.UInt32, n)
-    pixel = idx // spp if spp > 1 else idx
-    sub = idx % spp if spp > 1 else dr.zeros(mi.UInt32, n)
+    pixel = idx // K.spp if K.spp > 1 else idx
+    sub = idx % K.spp if K.spp > 1 else dr.zeros(mi.UInt32, n)
     key = rules.sample_key(pixel, sub) if not K.deterministic else (mi.UInt32(0), mi.UInt32(0))
-    image = dr.zeros(mi.Color3f, W * H)
-    return _levels(K, _Packed(K), pixel, sub, key, image, grad_in)
+    return pixel, sub, key
+
+
+class _Tangents:
+    """Forward-mode derivative images along several sources, pushed level by level.
+
+    Column j's derivative starts at ``sources[j]`` (gradient 1). A level's graph is
+    built once and traversed once per column (``dr.forward_to``, its edges kept), from
+    the column's source and from the level's leaves: fresh variables standing for the
+    parent level's differentiated children, whose gradients are the column's tangents of
+    them. No traversal reaches past one level, the level's primal work serves every
+    column, and each level's tangents are evaluated together instead of one array at a
+    time where the next level gathers them.
+    """
+
+    def __init__(self, sources: Sequence[Any], pixels: int):
+        self.sources = list(sources)
+        self.images = [dr.zeros(mi.Color3f, pixels) for _ in self.sources]
+        self.tangents: list[list | None] = [None] * len(self.sources)
+        self.leaves: list | None = None
+
+    def level(self, outputs: list[tuple[Any, Any]], children: list | None) -> list | None:
+        """Push each column through a level: its radiance ``outputs`` ((L, pixels) per
+        group) into the images, its differentiated ``children`` (None where a value has
+        no derivative) into the next level's leaves, which are returned."""
+        targets = [L for L, _ in outputs if dr.grad_enabled(L)]
+        targets += [x for x in children or () if x is not None]
+        flags = dr.ADFlag.ClearInterior | dr.ADFlag.ClearInput | dr.ADFlag.AllowNoGrad
+        for j, source in enumerate(self.sources):
+            dr.set_grad(source, 1.0)
+            for leaf, tangent in zip(self.leaves or (), self.tangents[j] or (), strict=True):
+                if leaf is not None:
+                    dr.set_grad(leaf, tangent)
+            if targets:
+                dr.forward_to(*targets, flags=flags)
+            for L, pix in outputs:
+                if dr.grad_enabled(L):
+                    dr.scatter_reduce(dr.ReduceOp.Add, self.images[j], dr.grad(L), pix)
+            self.tangents[j] = (None if children is None else
+                                [None if x is None else dr.grad(x) for x in children])
+            dr.eval(self.images[j], *(t for t in self.tangents[j] or () if t is not None))
+            dr.clear_grad(source)
+            for x in targets:
+                dr.clear_grad(x)
+        self.leaves = None
+        if children is not None:
+            self.leaves = [None if x is None else dr.zeros(mi.Float, dr.width(x))
+                           for x in children]
+            for leaf in self.leaves:
+                if leaf is not None:
+                    dr.enable_grad(leaf)
+        return self.leaves
 
 
 class _Packed:
@@ -287,9 +356,13 @@ def _read(records: list, a: int, b: int, count: int, at: Any, is_a: Any) -> list
                       dr.gather(mi.Float, records[b + i], at, ~is_a)) for i in range(count)]
 
 
-def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: Any,
-            grad_in: Any = None) -> Any:
+def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, image_grad: Any = None,
+            tangents: _Tangents | None = None) -> Any:
+    """The levels traced one after another: the image (AD), or with ``image_grad`` the
+    backward pass, or with ``tangents`` each column's forward pass."""
     W, H, spp = K.camera.width, K.camera.height, K.spp
+    packed, grad_in = _Packed(K), image_grad
+    image = dr.zeros(mi.Color3f, W * H) if grad_in is None and tangents is None else None
     if grad_in is not None:  # each level's radiance gets its pixels' adjoint instead
         adjoint = dr.ravel(dr.detach(grad_in)) * (1.0 / spp if spp > 1 else 1.0)
         dr.eval(adjoint)
@@ -311,6 +384,7 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
         found, code, log, children, masks, foot = _level_search(K, o0, d0, w0, diffs, key,
                                                                 level)
         spec = None  # the specular group: its lanes, width and differentiated children
+        outputs = []  # the groups' radiance and pixels (forward columns)
         for kind, lanes in _groups(masks):
             m = dr.width(pixel) if lanes is None else dr.width(lanes)
 
@@ -329,7 +403,9 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
             else:
                 L, spec = _shade_group(K, ctx, kind, level, found, code, log, children, key,
                                        take, m, lanes, o, d, w, bg, spec, foot)
-            if grad_in is None:
+            if tangents is not None:
+                outputs.append((L, pix))
+            elif grad_in is None:
                 dr.scatter_reduce(dr.ReduceOp.Add, image, L, pix)
             elif dr.grad_enabled(L):
                 # The image's adjoint at each ray's pixel: what the scatter's backward pass
@@ -337,7 +413,12 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
                 dr.set_grad(L, dr.gather(mi.Color3f, adjoint, pix))
                 dr.enqueue(dr.ADMode.Backward, L)
                 enqueued.append(L)
-        if grad_in is None:
+        if tangents is not None:
+            leaves = tangents.level(outputs, None if spec is None else spec[2])
+            if spec is not None and leaves is not None:
+                spec = (spec[0], spec[1], leaves)
+            del outputs
+        elif grad_in is None:
             dr.eval(image)
         if children is None:
             break
@@ -368,6 +449,8 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
         dr.eval(pixel, *(() if par is None else (par,)), *(() if K.deterministic else key))
     if grad_in is not None:
         dr.traverse(dr.ADMode.Backward)
+        return None
+    if tangents is not None:
         return None
     if spp > 1:
         image = image / spp

@@ -18,7 +18,7 @@ import numpy as np
 
 from rtfit import _mitsuba
 from rtfit.integrator import schedule
-from rtfit.integrator.derivative import breadth_first
+from rtfit.integrator.derivative import breadth_first, forward_columns
 from rtfit.integrator.kernel import Kernel, Settings, make_kernel
 
 #: Renders are serialised: one at a time in the process.
@@ -75,6 +75,13 @@ def _make_class() -> type:
                 # moves piecewise): its derivative is then zero, not an error.
                 dr.forward_to(image, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
                 return dr.grad(image)
+
+        def render_forward_columns(self, scene: mi.Scene, sources: list[Any], sensor: Any = 0,
+                                   seed: Any = 0, spp: int = 0) -> list[mi.TensorXf]:
+            """The image's forward-mode derivative along each of ``sources`` (grad-enabled
+            variables at 0 that the scene's parameters depend on), from one render."""
+            with _lock, dr.resume_grad():
+                return forward_columns(self._kernel(scene, sensor, seed, spp), sources)
 
         def render_backward(self, scene: mi.Scene, params: Any, grad_in: mi.TensorXf,
                             sensor: Any = 0, seed: Any = 0, spp: int = 0) -> None:
