@@ -74,9 +74,10 @@ class _Tangents:
     built once and traversed once per column (``dr.forward_to``, its edges kept), from
     the column's source and from the level's leaves: fresh variables standing for the
     parent level's differentiated children, whose gradients are the column's tangents of
-    them. No traversal reaches past one level, the level's primal work serves every
-    column, and each level's tangents are evaluated together instead of one array at a
-    time where the next level gathers them.
+    them. No traversal reaches past one level, and a level's primal work serves every
+    column: the search runs once, and the tangents of all columns are evaluated together
+    (kernels share the primal values their derivatives' weights read), not one array at
+    a time where the next level gathers them.
     """
 
     def __init__(self, sources: Sequence[Any], pixels: int):
@@ -92,6 +93,7 @@ class _Tangents:
         targets = [L for L, _ in outputs if dr.grad_enabled(L)]
         targets += [x for x in children or () if x is not None]
         flags = dr.ADFlag.ClearInterior | dr.ADFlag.ClearInput | dr.ADFlag.AllowNoGrad
+        radiance = []
         for j, source in enumerate(self.sources):
             dr.set_grad(source, 1.0)
             for leaf, tangent in zip(self.leaves or (), self.tangents[j] or (), strict=True):
@@ -99,15 +101,18 @@ class _Tangents:
                     dr.set_grad(leaf, tangent)
             if targets:
                 dr.forward_to(*targets, flags=flags)
-            for L, pix in outputs:
-                if dr.grad_enabled(L):
-                    dr.scatter_reduce(dr.ReduceOp.Add, self.images[j], dr.grad(L), pix)
+            # (unevaluated: all columns' tangents are evaluated below, in the same kernels)
+            radiance.append([dr.grad(L) if dr.grad_enabled(L) else None for L, _ in outputs])
             self.tangents[j] = (None if children is None else
                                 [None if x is None else dr.grad(x) for x in children])
-            dr.eval(self.images[j], *(t for t in self.tangents[j] or () if t is not None))
             dr.clear_grad(source)
             for x in targets:
                 dr.clear_grad(x)
+        for image, grads in zip(self.images, radiance, strict=True):
+            for (_, pix), g in zip(outputs, grads, strict=True):
+                if g is not None:
+                    dr.scatter_reduce(dr.ReduceOp.Add, image, g, pix)
+        dr.eval(self.images, [t for ts in self.tangents for t in ts or () if t is not None])
         self.leaves = None
         if children is not None:
             self.leaves = [None if x is None else dr.zeros(mi.Float, dr.width(x))
