@@ -300,6 +300,17 @@ def _array(value: Any) -> np.ndarray:
     return np.atleast_1d(np.asarray(value, dtype=np.float64)).ravel()
 
 
+def _owned(mi: Any, values: np.ndarray) -> Any:
+    """``values`` as an opaque float32 array in Dr.Jit's own memory: an array made from
+    NumPy's reads NumPy's memory, whose alignment (and with it the kernels that read it)
+    varies from call to call."""
+    import drjit as dr
+
+    out = mi.Float(values.astype(np.float32).tolist())
+    dr.make_opaque(out)
+    return out
+
+
 def _slopes(base: dict[str, Any], plus: dict[str, Any], minus: dict[str, Any],
             eps: float) -> dict[str, np.ndarray]:
     """Every value's central difference of ``plus`` and ``minus`` over ``2·eps``."""
@@ -332,12 +343,9 @@ def linearise_along(mi: Any, mi_params: Any, base: dict[str, Any],
         if not terms:
             mi_params[key] = value
         elif kind is mi.Float:
-            out = mi.Float(v0.astype(np.float32))
-            dr.make_opaque(out)
+            out = _owned(mi, v0)
             for delta, tangent in terms:
-                slope = mi.Float(tangent.astype(np.float32))
-                dr.make_opaque(slope)
-                out = out + delta * slope
+                out = out + delta * _owned(mi, tangent)
             mi_params[key] = out
         else:
             entries = [dr.opaque(mi.Float, float(a)) for a in v0]
