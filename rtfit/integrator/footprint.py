@@ -274,6 +274,8 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     found = best != limits.NONE
     found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)
     best = dr.select(found, best, limits.NONE)
+    # One kernel evaluates the mask and what the twins read (not one kernel each).
+    dr.schedule(best, g_best, width_best, t_turn, out_best)
     near = dr.compress(found)
     if dr.width(near) == 0:
         return None
