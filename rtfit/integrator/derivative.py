@@ -14,7 +14,10 @@ differentiated children are literal zeros carrying their derivatives
 nearest hit is re-attached to first order through the surface equation
 (:func:`~rtfit.integrator.intersect.attach`). Derivative renders use selects instead of
 symbolic branches, except for shadow-ray visibility, which has no derivative.
-``render_backward`` forms no image: each level's radiance receives its pixels' adjoint.
+Forward derivatives (``render_forward``, and the columns of an AD Jacobian, all from one
+render) are pushed through one level at a time: the next level reads the children's
+tangents as the gradients of fresh leaves (:class:`_Tangents`). ``render_backward``
+forms no image: each level's radiance receives its pixels' adjoint.
 """
 
 from __future__ import annotations
@@ -34,18 +37,22 @@ from rtfit.integrator.intersect import Found, Hit, attach, ray_offset, search, s
 from rtfit.integrator.kernel import Context, Kernel, ShadowRecord, ShadowReplay
 
 
-def breadth_first(K: Kernel, grad_in: Any = None) -> Any:
-    """The image traced level by level (differentiable forward and reverse); (H, W, 3).
+def backward(K: Kernel, grad_in: Any) -> None:
+    """The reverse-mode pass of the image's adjoint ``grad_in`` (``render_backward``).
 
-    With ``grad_in`` (the image's adjoint), no image is formed: each level's radiance
-    receives its pixels' adjoint and the backward pass runs (``render_backward``).
+    No image is formed: each level's radiance receives its pixels' adjoint, and one
+    backward traversal follows the last level.
     """
-    return _levels(K, *_samples(K), image_grad=grad_in)
+    adjoint = dr.ravel(dr.detach(grad_in)) * (1.0 / K.spp if K.spp > 1 else 1.0)
+    dr.eval(adjoint)
+    _levels(K, *_samples(K), adjoint=adjoint)
+    dr.traverse(dr.ADMode.Backward)
 
 
-def forward_columns(K: Kernel, sources: Sequence[Any]) -> list[Any]:
+def forward_columns(K: Kernel, sources: Sequence[Any] | None = None) -> list[Any]:
     """The image's forward-mode derivative along each of ``sources`` (grad-enabled
-    variables at 0 that the scene's values depend on); (H, W, 3) each.
+    variables at 0 that the scene's values depend on), or with None the one derivative
+    of the gradients already set (``render_forward``); (H, W, 3) each.
 
     One render serves every column: each level's graph is built once and traversed once
     per column (:class:`_Tangents`).
@@ -78,10 +85,19 @@ class _Tangents:
     column: the search runs once, and the tangents of all columns are evaluated together
     (kernels share the primal values their derivatives' weights read), not one array at
     a time where the next level gathers them.
+
+    Without sources, the one column starts at the gradients already set upstream
+    (``render_forward``): each traversal then deletes the edges it crossed and keeps the
+    gradients it formed, so that a later level reads the gradients of the values it
+    shares with earlier ones (the scene's, the coefficients') instead of crossing their
+    edges again.
     """
 
-    def __init__(self, sources: Sequence[Any], pixels: int):
-        self.sources = list(sources)
+    def __init__(self, sources: Sequence[Any] | None, pixels: int):
+        self.sources = [None] if sources is None else list(sources)
+        self.flags = dr.ADFlag.AllowNoGrad | (
+            dr.ADFlag.ClearEdges if sources is None
+            else dr.ADFlag.ClearInterior | dr.ADFlag.ClearInput)
         self.images = [dr.zeros(mi.Color3f, pixels) for _ in self.sources]
         self.tangents: list[list | None] = [None] * len(self.sources)
         self.leaves: list | None = None
@@ -92,20 +108,21 @@ class _Tangents:
         no derivative) into the next level's leaves, which are returned."""
         targets = [L for L, _ in outputs if dr.grad_enabled(L)]
         targets += [x for x in children or () if x is not None]
-        flags = dr.ADFlag.ClearInterior | dr.ADFlag.ClearInput | dr.ADFlag.AllowNoGrad
         radiance = []
         for j, source in enumerate(self.sources):
-            dr.set_grad(source, 1.0)
+            if source is not None:
+                dr.set_grad(source, 1.0)
             for leaf, tangent in zip(self.leaves or (), self.tangents[j] or (), strict=True):
                 if leaf is not None:
                     dr.set_grad(leaf, tangent)
             if targets:
-                dr.forward_to(*targets, flags=flags)
+                dr.forward_to(*targets, flags=self.flags)
             # (unevaluated: all columns' tangents are evaluated below, in the same kernels)
             radiance.append([dr.grad(L) if dr.grad_enabled(L) else None for L, _ in outputs])
             self.tangents[j] = (None if children is None else
                                 [None if x is None else dr.grad(x) for x in children])
-            dr.clear_grad(source)
+            if source is not None:
+                dr.clear_grad(source)
             for x in targets:
                 dr.clear_grad(x)
         for image, grads in zip(self.images, radiance, strict=True):
@@ -361,17 +378,13 @@ def _read(records: list, a: int, b: int, count: int, at: Any, is_a: Any) -> list
                       dr.gather(mi.Float, records[b + i], at, ~is_a)) for i in range(count)]
 
 
-def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, image_grad: Any = None,
-            tangents: _Tangents | None = None) -> Any:
-    """The levels traced one after another: the image (AD), or with ``image_grad`` the
-    backward pass, or with ``tangents`` each column's forward pass."""
-    W, H, spp = K.camera.width, K.camera.height, K.spp
-    packed, grad_in = _Packed(K), image_grad
-    image = dr.zeros(mi.Color3f, W * H) if grad_in is None and tangents is None else None
-    if grad_in is not None:  # each level's radiance gets its pixels' adjoint instead
-        adjoint = dr.ravel(dr.detach(grad_in)) * (1.0 / spp if spp > 1 else 1.0)
-        dr.eval(adjoint)
-        enqueued = []  # each level's radiance, held until the backward traversal
+def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
+            tangents: _Tangents | None = None) -> None:
+    """The levels traced one after another: each level's radiance gets its pixels'
+    ``adjoint`` and is enqueued for the backward traversal, or ``tangents`` pushes each
+    column's forward pass through the level."""
+    packed = _Packed(K)
+    enqueued = []  # each level's radiance, held until the backward traversal
     rays = _Rays(K, pixel, sub)
     for level in range(K.D + 1):
         with dr.suspend_grad():  # the search runs at the level's width, detached
@@ -410,8 +423,6 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, image_grad: Any = None,
                                        take, m, lanes, o, d, w, bg, spec, foot)
             if tangents is not None:
                 outputs.append((L, pix))
-            elif grad_in is None:
-                dr.scatter_reduce(dr.ReduceOp.Add, image, L, pix)
             elif dr.grad_enabled(L):
                 # The image's adjoint at each ray's pixel: what the scatter's backward pass
                 # would gather, without forming the image (only its derivative is wanted).
@@ -423,8 +434,6 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, image_grad: Any = None,
             if spec is not None and leaves is not None:
                 spec = (spec[0], spec[1], leaves)
             del outputs
-        elif grad_in is None:
-            dr.eval(image)
         if children is None:
             break
         records, ma, mb = children
@@ -452,14 +461,6 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, image_grad: Any = None,
         if not K.deterministic:
             key = tuple(dr.gather(mi.UInt32, x, parent) for x in key)
         dr.eval(pixel, *(() if par is None else (par,)), *(() if K.deterministic else key))
-    if grad_in is not None:
-        dr.traverse(dr.ADMode.Backward)
-        return None
-    if tangents is not None:
-        return None
-    if spp > 1:
-        image = image / spp
-    return mi.TensorXf(dr.ravel(image), shape=(H, W, 3))
 
 
 def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, code: Any,

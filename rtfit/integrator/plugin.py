@@ -18,7 +18,7 @@ import numpy as np
 
 from rtfit import _mitsuba
 from rtfit.integrator import schedule
-from rtfit.integrator.derivative import breadth_first, forward_columns
+from rtfit.integrator.derivative import backward, forward_columns
 from rtfit.integrator.kernel import Kernel, Settings, make_kernel
 
 #: Renders are serialised: one at a time in the process.
@@ -70,11 +70,7 @@ def _make_class() -> type:
         def render_forward(self, scene: mi.Scene, params: Any, sensor: Any = 0,
                            seed: Any = 0, spp: int = 0) -> mi.TensorXf:
             with _lock, dr.resume_grad():
-                image = breadth_first(self._kernel(scene, sensor, seed, spp))
-                # An image may not depend on the parameters (a checker seen through glass
-                # moves piecewise): its derivative is then zero, not an error.
-                dr.forward_to(image, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
-                return dr.grad(image)
+                return forward_columns(self._kernel(scene, sensor, seed, spp))[0]
 
         def render_forward_columns(self, scene: mi.Scene, sources: list[Any], sensor: Any = 0,
                                    seed: Any = 0, spp: int = 0) -> list[mi.TensorXf]:
@@ -86,7 +82,7 @@ def _make_class() -> type:
         def render_backward(self, scene: mi.Scene, params: Any, grad_in: mi.TensorXf,
                             sensor: Any = 0, seed: Any = 0, spp: int = 0) -> None:
             with _lock, dr.resume_grad():
-                breadth_first(self._kernel(scene, sensor, seed, spp), grad_in)
+                backward(self._kernel(scene, sensor, seed, spp), grad_in)
 
         def aov_names(self) -> list[str]:
             return []
