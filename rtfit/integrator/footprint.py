@@ -56,8 +56,8 @@ def spread(K: Any, found: Found, o: Any, d: Any, w: Any, k: Any, key: Any, alive
         o2, d2 = dr.fma(dO, sign, o), dr.normalize(dr.fma(dD, sign, d))
         hit = attach(K, Context(), found, o2, d2, traced=(o, d))
         a = b = None
-        if children:
-            a, b = rules.children(K, Context(select=True), hit, d2, w, k, key, alive, code)
+        if children:  # (detached: real branches, which lanes without such hits skip)
+            a, b = rules.children(K, Context(), hit, d2, w, k, key, alive, code)
         out.append((hit.p, hit.uv, None if a is None else a.d, None if b is None else b.d))
     (p1, uv1, a1, b1), (p2, uv2, a2, b2) = out
     return Spread(p1 - p2, None if uv1 is None else uv1 - uv2,
