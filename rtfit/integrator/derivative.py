@@ -284,7 +284,8 @@ class _Rays:
     Their values are read from the parent's 18 children arrays at the parent's lane
     ``src`` (child a for the first ``na`` rays, b after), their derivatives from the
     parent's differentiated children ``parents`` (literal zeros carrying the 18 values'
-    derivatives) at its lane in its group, ``par``.
+    derivatives; forward passes: leaves holding their tangents) at its lane in its
+    group, ``par``.
     """
 
     def __init__(self, K: Kernel, pixel: Any, sub: Any):
