@@ -12,8 +12,8 @@ Jacobians:
   (:mod:`rtfit.fitting._steps`), with the same sample positions on both sides
   (the seed is fixed), 2 renders per parameter. They include the motion of edges:
   silhouettes, checker edges, edges seen through glass;
-* ``"ad"`` — Dr.Jit forward-mode AD, one differentiated render per parameter,
-  including the motion of edges across each sample's footprint
+* ``"ad"`` — Dr.Jit forward-mode AD, one differentiated render for all parameters
+  (a column each), including the motion of edges across each sample's footprint
   (:mod:`rtfit.integrator.footprint`).
 
 The model knows nothing of solvers: it is a function of θ (and of the seed of the
@@ -60,7 +60,7 @@ class RenderModel(ForwardModel):
         ray_offset: the integrator's secondary-ray offset rule.
 
     Attributes:
-        renders: renders made so far (AD renders included).
+        renders: renders made so far (an AD Jacobian is one, whatever its columns).
         render_seconds: wall time spent in them.
     """
 
