@@ -14,13 +14,17 @@ differentiated children are literal zeros carrying their derivatives
 nearest hit is re-attached to first order through the surface equation
 (:func:`~rtfit.integrator.intersect.attach`). Derivative renders use selects instead of
 symbolic branches, except for shadow-ray visibility, which has no derivative.
-``render_backward`` forms no image: each level's radiance receives its pixels' adjoint.
+Forward derivatives (``render_forward``, and the columns of an AD Jacobian, all from one
+render) are pushed through one level at a time: the next level reads the children's
+tangents as the gradients of fresh leaves (:class:`_Tangents`). ``render_backward``
+forms no image: each level's radiance receives its pixels' adjoint.
 """
 
 from __future__ import annotations
 
 import math
 import types
+from collections.abc import Sequence
 from typing import Any
 
 import drjit as dr
@@ -33,20 +37,107 @@ from rtfit.integrator.intersect import Found, Hit, attach, ray_offset, search, s
 from rtfit.integrator.kernel import Context, Kernel, ShadowRecord, ShadowReplay
 
 
-def breadth_first(K: Kernel, grad_in: Any = None) -> Any:
-    """The image traced level by level (differentiable forward and reverse); (H, W, 3).
+def backward(K: Kernel, grad_in: Any) -> None:
+    """The reverse-mode pass of the image's adjoint ``grad_in`` (``render_backward``).
 
-    With ``grad_in`` (the image's adjoint), no image is formed: each level's radiance
-    receives its pixels' adjoint and the backward pass runs (``render_backward``).
+    No image is formed: each level's radiance receives its pixels' adjoint, and one
+    backward traversal follows the last level.
+    """
+    adjoint = dr.ravel(dr.detach(grad_in)) * (1.0 / K.spp if K.spp > 1 else 1.0)
+    dr.eval(adjoint)
+    _levels(K, *_samples(K), adjoint=adjoint)
+    dr.traverse(dr.ADMode.Backward)
+
+
+def forward_columns(K: Kernel, sources: Sequence[Any] | None = None) -> list[Any]:
+    """The image's forward-mode derivative along each of ``sources`` (grad-enabled
+    variables at 0 that the scene's values depend on), or with None the one derivative
+    of the gradients already set (``render_forward``); (H, W, 3) each.
+
+    One render serves every column: each level's graph is built once and traversed once
+    per column (:class:`_Tangents`).
     """
     W, H, spp = K.camera.width, K.camera.height, K.spp
-    n = W * H * spp
+    tangents = _Tangents(sources, W * H)
+    _levels(K, *_samples(K), tangents=tangents)
+    scale = 1.0 / spp if spp > 1 else 1.0
+    return [mi.TensorXf(dr.ravel(image * scale), shape=(H, W, 3)) for image in tangents.images]
+
+
+def _samples(K: Kernel) -> tuple[Any, Any, Any]:
+    """Every sample's pixel, sub-pixel index and branching key."""
+    n = K.camera.width * K.camera.height * K.spp
     idx = dr.arange(mi.UInt32, n)
-    pixel = idx // spp if spp > 1 else idx
-    sub = idx % spp if spp > 1 else dr.zeros(mi.UInt32, n)
+    pixel = idx // K.spp if K.spp > 1 else idx
+    sub = idx % K.spp if K.spp > 1 else dr.zeros(mi.UInt32, n)
     key = rules.sample_key(pixel, sub) if not K.deterministic else (mi.UInt32(0), mi.UInt32(0))
-    image = dr.zeros(mi.Color3f, W * H)
-    return _levels(K, _Packed(K), pixel, sub, key, image, grad_in)
+    return pixel, sub, key
+
+
+class _Tangents:
+    """Forward-mode derivative images along several sources, pushed level by level.
+
+    Column j's derivative starts at ``sources[j]`` (gradient 1). A level's graph is
+    built once and traversed once per column (``dr.forward_to``, its edges kept), from
+    the column's source and from the level's leaves: fresh variables standing for the
+    parent level's differentiated children, whose gradients are the column's tangents of
+    them. No traversal reaches past one level, and a level's primal work serves every
+    column: the search runs once, and the tangents of all columns are evaluated together
+    (kernels share the primal values their derivatives' weights read), not one array at
+    a time where the next level gathers them.
+
+    Without sources, the one column starts at the gradients already set upstream
+    (``render_forward``): each traversal then deletes the edges it crossed and keeps the
+    gradients it formed, so that a later level reads the gradients of the values it
+    shares with earlier ones (the scene's, the coefficients') instead of crossing their
+    edges again.
+    """
+
+    def __init__(self, sources: Sequence[Any] | None, pixels: int):
+        self.sources = [None] if sources is None else list(sources)
+        self.flags = dr.ADFlag.AllowNoGrad | (
+            dr.ADFlag.ClearEdges if sources is None
+            else dr.ADFlag.ClearInterior | dr.ADFlag.ClearInput)
+        self.images = [dr.zeros(mi.Color3f, pixels) for _ in self.sources]
+        self.tangents: list[list | None] = [None] * len(self.sources)
+        self.leaves: list | None = None
+
+    def level(self, outputs: list[tuple[Any, Any]], children: list | None) -> list | None:
+        """Push each column through a level: its radiance ``outputs`` ((L, pixels) per
+        group) into the images, its differentiated ``children`` (None where a value has
+        no derivative) into the next level's leaves, which are returned."""
+        targets = [L for L, _ in outputs if dr.grad_enabled(L)]
+        targets += [x for x in children or () if x is not None]
+        radiance = []
+        for j, source in enumerate(self.sources):
+            if source is not None:
+                dr.set_grad(source, 1.0)
+            for leaf, tangent in zip(self.leaves or (), self.tangents[j] or (), strict=True):
+                if leaf is not None:
+                    dr.set_grad(leaf, tangent)
+            if targets:
+                dr.forward_to(*targets, flags=self.flags)
+            # (unevaluated: all columns' tangents are evaluated below, in the same kernels)
+            radiance.append([dr.grad(L) if dr.grad_enabled(L) else None for L, _ in outputs])
+            self.tangents[j] = (None if children is None else
+                                [None if x is None else dr.grad(x) for x in children])
+            if source is not None:
+                dr.clear_grad(source)
+            for x in targets:
+                dr.clear_grad(x)
+        for image, grads in zip(self.images, radiance, strict=True):
+            for (_, pix), g in zip(outputs, grads, strict=True):
+                if g is not None:
+                    dr.scatter_reduce(dr.ReduceOp.Add, image, g, pix)
+        dr.eval(self.images, [t for ts in self.tangents for t in ts or () if t is not None])
+        self.leaves = None
+        if children is not None:
+            self.leaves = [None if x is None else dr.zeros(mi.Float, dr.width(x))
+                           for x in children]
+            for leaf in self.leaves:
+                if leaf is not None:
+                    dr.enable_grad(leaf)
+        return self.leaves
 
 
 class _Packed:
@@ -193,7 +284,8 @@ class _Rays:
     Their values are read from the parent's 18 children arrays at the parent's lane
     ``src`` (child a for the first ``na`` rays, b after), their derivatives from the
     parent's differentiated children ``parents`` (literal zeros carrying the 18 values'
-    derivatives) at its lane in its group, ``par``.
+    derivatives; forward passes: leaves holding their tangents) at its lane in its
+    group, ``par``.
     """
 
     def __init__(self, K: Kernel, pixel: Any, sub: Any):
@@ -287,13 +379,13 @@ def _read(records: list, a: int, b: int, count: int, at: Any, is_a: Any) -> list
                       dr.gather(mi.Float, records[b + i], at, ~is_a)) for i in range(count)]
 
 
-def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: Any,
-            grad_in: Any = None) -> Any:
-    W, H, spp = K.camera.width, K.camera.height, K.spp
-    if grad_in is not None:  # each level's radiance gets its pixels' adjoint instead
-        adjoint = dr.ravel(dr.detach(grad_in)) * (1.0 / spp if spp > 1 else 1.0)
-        dr.eval(adjoint)
-        enqueued = []  # each level's radiance, held until the backward traversal
+def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
+            tangents: _Tangents | None = None) -> None:
+    """The levels traced one after another: each level's radiance gets its pixels'
+    ``adjoint`` and is enqueued for the backward traversal, or ``tangents`` pushes each
+    column's forward pass through the level."""
+    packed = _Packed(K)
+    enqueued = []  # each level's radiance, held until the backward traversal
     rays = _Rays(K, pixel, sub)
     for level in range(K.D + 1):
         with dr.suspend_grad():  # the search runs at the level's width, detached
@@ -311,6 +403,7 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
         found, code, log, children, masks, foot = _level_search(K, o0, d0, w0, diffs, key,
                                                                 level)
         spec = None  # the specular group: its lanes, width and differentiated children
+        outputs = []  # the groups' radiance and pixels (forward columns)
         for kind, lanes in _groups(masks):
             m = dr.width(pixel) if lanes is None else dr.width(lanes)
 
@@ -329,16 +422,19 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
             else:
                 L, spec = _shade_group(K, ctx, kind, level, found, code, log, children, key,
                                        take, m, lanes, o, d, w, bg, spec, foot)
-            if grad_in is None:
-                dr.scatter_reduce(dr.ReduceOp.Add, image, L, pix)
+            if tangents is not None:
+                outputs.append((L, pix))
             elif dr.grad_enabled(L):
                 # The image's adjoint at each ray's pixel: what the scatter's backward pass
                 # would gather, without forming the image (only its derivative is wanted).
                 dr.set_grad(L, dr.gather(mi.Color3f, adjoint, pix))
                 dr.enqueue(dr.ADMode.Backward, L)
                 enqueued.append(L)
-        if grad_in is None:
-            dr.eval(image)
+        if tangents is not None:
+            leaves = tangents.level(outputs, None if spec is None else spec[2])
+            if spec is not None and leaves is not None:
+                spec = (spec[0], spec[1], leaves)
+            del outputs
         if children is None:
             break
         records, ma, mb = children
@@ -366,12 +462,6 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
         if not K.deterministic:
             key = tuple(dr.gather(mi.UInt32, x, parent) for x in key)
         dr.eval(pixel, *(() if par is None else (par,)), *(() if K.deterministic else key))
-    if grad_in is not None:
-        dr.traverse(dr.ADMode.Backward)
-        return None
-    if spp > 1:
-        image = image / spp
-    return mi.TensorXf(dr.ravel(image), shape=(H, W, 3))
 
 
 def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, code: Any,
