@@ -107,3 +107,18 @@ def test_an_ad_jacobian_at_new_values_reuses_the_compiled_kernels():
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     assert first and second <= first, len(second - first)
+
+
+def test_copies_of_a_model_add_their_renders_to_one_tally():
+    """A fit counts the renders of every model copy it makes (other steps, patterns, a
+    Jacobian mode) without being told of each: they share the original's tally."""
+    scene = ball(16, 12)
+    params = resolve(scene, ["glass.eta"])
+    theta = np.array(initial_values(scene, params), dtype=np.float64)
+    model = RenderModel(scene, params, size=(16, 12), spp=1,
+                        steps=fd_steps(scene, params, theta, (16, 12)))
+    model.image(theta)
+    other = model.with_steps(model.steps / 2).with_patterns(2)
+    other.jacobian_at(theta)  # 2 patterns x 2 sides
+    assert (model.renders, other.renders, model.tally.renders) == (1, 4, 5)
+    assert model.tally is other.tally

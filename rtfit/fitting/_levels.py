@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rtfit.fitting import _solve
-from rtfit.fitting._model import RenderModel
+from rtfit.fitting._model import RenderModel, Tally
 from rtfit.fitting._params import FitParameter
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, used_indices
@@ -24,20 +24,21 @@ from rtfit.fitting._targets import box, box_all
 
 
 class Clock:
-    """Wall time of a fit by phase, render time counted apart."""
+    """Wall time of a fit by phase, render time counted apart; its :attr:`tally` counts the
+    renders of every model made for the fit (:func:`make_level`) and of their copies."""
 
     PHASES = ("imports", "setup", "compile", "renders", "solver", "statistics", "diagnostics")
 
     def __init__(self) -> None:
         self.start = time.perf_counter()
         self.split = dict.fromkeys(self.PHASES, 0.0)
-        self.models: list[RenderModel] = []
+        self.tally = Tally()
 
     def rendered(self) -> float:
-        return sum(m.render_seconds for m in self.models)
+        return self.tally.seconds
 
     def renders(self) -> int:
-        return sum(m.renders for m in self.models)
+        return self.tally.renders
 
     @contextlib.contextmanager
     def phase(self, name: str) -> Iterator[None]:
@@ -96,8 +97,8 @@ def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,
     opts = problem.options
     model = RenderModel(problem.scene, params, size=size, spp=spp, seed=opts.seed,
                         patterns=patterns, fresnel=opts.fresnel, steps=steps,
-                        jacobian=opts.jacobian, ray_offset=opts.ray_offset)
-    clock.models.append(model)
+                        jacobian=opts.jacobian, ray_offset=opts.ray_offset,
+                        tally=clock.tally)
     residual = Residual(model, params, image.reshape(-1)[used], used, problem.free_gain,
                         opts.loss, delta, np.ones(len(params) + problem.free_gain))
     return Level(name, model, residual, mask, image, quant)

@@ -25,6 +25,7 @@ also serves points within a twentieth of its steps (:meth:`RenderModel.pattern_j
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -40,6 +41,14 @@ from rtfit.fitting._params import FitParameter, scene_values
 _CACHE = 8  # renders kept per pattern
 # a finite-difference Jacobian centred this close to θ (in units of each step) serves at θ
 REUSE = 0.05
+
+
+@dataclasses.dataclass
+class Tally:
+    """Renders made by a model and by every copy of it, and the wall time they took."""
+
+    renders: int = 0
+    seconds: float = 0.0
 
 
 class RenderModel(ForwardModel):
@@ -58,9 +67,11 @@ class RenderModel(ForwardModel):
         steps: central-difference steps, one per parameter (physical units).
         jacobian: ``"fd"`` or ``"ad"``.
         ray_offset: the integrator's secondary-ray offset rule.
+        tally: where this model and its copies add their renders (default: a new one).
 
     Attributes:
-        renders: renders made so far (an AD Jacobian is one, whatever its columns).
+        renders: renders this model made (an AD Jacobian is one, whatever its columns);
+            a copy counts its own from zero, and :attr:`tally` counts them all.
         render_seconds: wall time spent in them.
     """
 
@@ -68,7 +79,7 @@ class RenderModel(ForwardModel):
                  size: tuple[int, int], spp: int, seed: int = 0, patterns: int = 1,
                  fresnel: str = modes.DEFAULT_FRESNEL, steps: np.ndarray,
                  jacobian: str = modes.DEFAULT_JACOBIAN,
-                 ray_offset: str = modes.DEFAULT_RAY_OFFSET):
+                 ray_offset: str = modes.DEFAULT_RAY_OFFSET, tally: Tally | None = None):
         from rtfit import _mitsuba
         from rtfit.translate import load, to_mitsuba
 
@@ -89,6 +100,7 @@ class RenderModel(ForwardModel):
         self.mi_scene = load(to_mitsuba(scene, fresnel=fresnel, spp=self.spp, size=self.size,
                                         ray_offset=ray_offset))
         self.mi_params = self.mi.traverse(self.mi_scene)
+        self.tally = Tally() if tally is None else tally
         self.renders = 0
         self.render_seconds = 0.0
         self._images: OrderedDict[bytes, np.ndarray] = OrderedDict()
@@ -137,8 +149,7 @@ class RenderModel(ForwardModel):
         img = self.mi.render(self.mi_scene, self.mi_params, spp=self.spp, seed=seed)
         out = np.asarray(img, dtype=np.float64).reshape(-1)
         out.setflags(write=False)
-        self.renders += 1
-        self.render_seconds += time.perf_counter() - t0
+        self._count(t0)
         if keep:
             self._images[key] = out
             if len(self._images) > _CACHE * self.patterns:
@@ -156,9 +167,16 @@ class RenderModel(ForwardModel):
     def _linearize(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.image(theta), self.jacobian_at(theta)
 
+    def _count(self, t0: float) -> None:
+        seconds = time.perf_counter() - t0
+        self.renders += 1
+        self.render_seconds += seconds
+        self.tally.renders += 1
+        self.tally.seconds += seconds
+
     def _copy(self) -> RenderModel:
-        """A shallow copy sharing the Mitsuba scene and the memoised renders, counting its
-        own renders from zero (a fit's clock sums its models' counts)."""
+        """A shallow copy sharing the Mitsuba scene, the memoised renders and the tally,
+        counting its own renders from zero."""
         other = copy.copy(self)
         other.renders = 0
         other.render_seconds = 0.0
@@ -288,8 +306,7 @@ class RenderModel(ForwardModel):
         images = self.mi_scene.integrator().render_forward_columns(
             self.mi_scene, deltas, seed=mi.sample_tea_32(seed, 1)[0], spp=self.spp)
         cols = [np.asarray(img, dtype=np.float64).reshape(-1) for img in images]
-        self.renders += 1
-        self.render_seconds += time.perf_counter() - t0
+        self._count(t0)
         self._assign(base)  # leave no gradient-tracked values behind
         return np.stack(cols, axis=1)
 

@@ -150,7 +150,7 @@ def _fit_step(problem: FitProblem, res: Residual, clock: Clock, stage: str, step
         time.perf_counter() - clock.start, clock.renders())
 
 
-def _rotated(level: Level, res: Residual, outcome: _solve.Outcome, clock: Clock,
+def _rotated(level: Level, res: Residual, outcome: _solve.Outcome,
              cap: float = ROTATION_CAP) -> Level:
     """The level with its FD directions along the principal axes of the Jacobian found
     by the search (the gain projected out), each step scaled so that it changes the
@@ -175,7 +175,6 @@ def _rotated(level: Level, res: Residual, outcome: _solve.Outcome, clock: Clock,
     scale = np.minimum(cap, 1.0 / np.sqrt(np.maximum(lam, 1e-12)))
     directions = (vec * scale) * h[:, None]
     model = level.model.with_directions(directions)
-    clock.models.append(model)
     return Level(level.name, model, level.residual.with_model(model), level.mask, level.image,
                   level.quantisation)
 
@@ -205,7 +204,6 @@ def _verify_ad(level: Level, res: Residual, outcome: _solve.Outcome,
     moving edges still pull: check the solution with central differences (2 renders a
     parameter)."""
     fd = level.model.with_jacobian("fd")
-    clock.models.append(fd)
     with clock.phase("solver"):
         lin = res.with_model(fd).linearize(outcome.y)
     if not lin.finite:
@@ -472,7 +470,6 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
             for level in {id(search): search, id(final): final}.values():
                 level.model = level.model.with_steps(
                     fd_steps(problem.scene, problem.params, theta, level.model.size))
-                clock.models.append(level.model)
                 level.residual = level.residual.with_model(level.model)
             outcome, res, theta, log_gain = stage(search, theta, log_gain, polish=False)
     if outcome.status != "nonfinite" and opts.scan is not False and len(problem.params) <= \
@@ -499,7 +496,6 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
         level = final
         while np.all(steps >= 1e-6 * h0) and best[0].history[-1] > 0.0:
             model = final.model.with_steps(steps)
-            clock.models.append(model)
             level = Level(final.name, model, final.residual.with_model(model), final.mask,
                            final.image, final.quantisation)
             out = _solve_level(level, best[2], best[3], solver, problem, REFINE_TOLERANCES,
@@ -548,7 +544,6 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
             if scatter <= 1.0:
                 return out
             model = final.model.with_patterns(2 * final.model.patterns)
-            clock.models.append(model)
             final = Level(final.name, model, final.residual.with_model(model), final.mask,
                            final.image, final.quantisation)
             if out[0].accepted:
@@ -557,7 +552,7 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
     same_level = search is final
     wide = None  # a noise-free fit's model with the usual FD steps, before refinement
     if outcome.status != "nonfinite" and opts.jacobian == "fd":
-        final = _rotated(final, res, outcome, clock)
+        final = _rotated(final, res, outcome)
     if outcome.status != "nonfinite":
         searched = outcome
         if final.model.patterns == 1 and opts.target_spp is None and \
@@ -592,7 +587,6 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
         # (one pattern: the target was rendered with the model's own samples)
         with clock.phase("solver"):
             judge = _valley.judge_model(final.model, opts.valley_patterns)
-            clock.models.append(judge)
 
             def on_point(k: int, loss: float, y: np.ndarray) -> None:
                 if progress is not None:

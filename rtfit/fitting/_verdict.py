@@ -148,7 +148,6 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
             # steps end below the float32 resolution of the values, where differences
             # are rounding (an exactly fitted value's column reads 0)
             model = model.with_steps(problem.steps)
-            clock.models.append(model)
             res = res.with_model(model)
             jac_y = None
         if r is None or jac_y is None:
