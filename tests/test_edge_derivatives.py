@@ -87,3 +87,22 @@ def test_the_plugin_reports_and_keeps_its_edges_setting(lamp):
 
     assert "edges=False" in str(Renderer(lamp, edges=False).integrator)
     assert "edges=True" in str(Renderer(lamp).integrator)
+
+
+def test_silhouette_twins_and_their_descendants_carry_no_value():
+    import drjit as dr
+
+    from rtfit.integrator import derivative
+    from rtfit.rendering import Renderer
+
+    # A mirror ball's rim and the backdrop's edges have twins; the mirror's children of
+    # twins are traced further, as zero-weight rays.
+    text = rtfit.scene_file("crosscheck.cfg").read_text(encoding="utf-8")
+    scene = rtfit.parse_cfg(text.replace("max_depth 8", "max_depth 3"), "crosscheck.cfg")
+    r = Renderer(scene, size=SIZE, spp=AD_SPP)
+    with dr.suspend_grad():
+        traced = np.array(derivative.breadth_first(r.integrator._kernel(r.mi_scene, 0, 5,
+                                                                        AD_SPP)))
+    primal = r.integrator.render_image(r.mi_scene, seed=5, spp=AD_SPP).image
+    # the same rays summed level by level instead of along each path (float32)
+    np.testing.assert_allclose(traced, primal, rtol=0, atol=1e-5)

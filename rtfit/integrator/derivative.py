@@ -88,9 +88,9 @@ class _Packed:
 
 
 def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]] | None,
-                  key: Any,
-                  level: int) -> tuple[Found, Any, ShadowRecord | None, tuple | None, list,
-                                   tuple[Any, Any]]:
+                  key: Any, level: int, kept: Any = None
+                  ) -> tuple[Found, Any, ShadowRecord | None, tuple | None, list,
+                             tuple[Any, Any]]:
     """A level's nearest hits, material codes, shadow tests, children, group masks
     (:func:`_group_masks`) and the samples' footprints at the hits (half-width, and
     half-extents in texture units; :mod:`~rtfit.integrator.footprint`).
@@ -101,7 +101,9 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
     differentiated shading) and the children's rays as 18 arrays (origin, direction,
     weight; a then b) with their masks. The differentiated kernels and their backward
     pass read these results instead of re-tracing the level's rays; the children's
-    derivatives are attached to these values where the next level reads them.
+    derivatives are attached to these values where the next level reads them. ``kept``
+    (silhouette twins: 0, the level's rays: 1) scales the children's recorded weights:
+    a twin's descendants carry no value, only its weight's derivative.
     """
     with dr.suspend_grad():
         n = dr.width(o)
@@ -127,6 +129,8 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
             a, b = rules.children(K, Context(), hit0, d, w, k, key, alive, code)
             for child in (a, b):
                 child.mask &= ~rules.cut(K, child, k + 1)
+                if kept is not None:
+                    child.w = child.w * kept
             # The children's differentials: the hit's, and each direction's.
             ray_diffs = [] if spread is None else [*spread[0].p, *spread[1].p, *spread[0].a,
                                                    *spread[1].a, *spread[0].b, *spread[1].b]
@@ -308,8 +312,9 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
                     key = tuple(dr.gather(mi.UInt32, x, at) for x in key)
                 o0, d0, w0 = rays(None, ad=False)
                 diffs = rays.differentials()
-        found, code, log, children, masks, foot = _level_search(K, o0, d0, w0, diffs, key,
-                                                                level)
+        found, code, log, children, masks, foot = _level_search(
+            K, o0, d0, w0, diffs, key, level,
+            None if rays.silhouettes is None else rays.silhouettes.kept)
         spec = None  # the specular group: its lanes, width and differentiated children
         for kind, lanes in _groups(masks):
             m = dr.width(pixel) if lanes is None else dr.width(lanes)

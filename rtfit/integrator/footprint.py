@@ -29,6 +29,7 @@ from typing import Any
 import drjit as dr
 import mitsuba as mi
 
+from rtfit import plugins
 from rtfit.integrator import limits, tables
 from rtfit.integrator.intersect import Found, attach
 from rtfit.integrator.kernel import Context
@@ -107,6 +108,7 @@ def visible_share(K: Any, ctx: Any, o: Any, sd: Any, tmax: Any, width: Any,
 
     ``width`` is the footprint's half-width at ``o``; towards a point light (at ``tmax``)
     the cone converges to the light, towards a directional light it keeps its width.
+    A blocker counts where the footprint is narrower than :data:`LARGEST` of its size.
     """
     share = dr.full(mi.Float, 1.0, dr.width(o))
     width = dr.detach(width)
@@ -117,16 +119,18 @@ def visible_share(K: Any, ctx: Any, o: Any, sd: Any, tmax: Any, width: Any,
     for s in K.t.spheres:
         c, r = ctx.value(s, "centre"), ctx.value(s, "radius")
         tc = dr.dot(c - o, sd)
-        ahead = (tc > 0) & (tc < tmax)
+        at_c = width_at(dr.detach(tc))
+        # (a footprint as wide as the blocker does not see a straight edge)
+        ahead = (tc > 0) & (tc < tmax) & (at_c < LARGEST * dr.detach(r))
         miss = dr.norm(o + tc * sd - c)
-        share *= dr.select(ahead, 1.0 - _covered(r - miss, width_at(dr.detach(tc))), 1.0)
+        share *= dr.select(ahead, 1.0 - _covered(r - miss, at_c), 1.0)
     for f in K.t.flat_primitives:
         if f.kind not in ("quad", "triangle"):
             continue
         values = [ctx.value(f, a) for a in ("origin", "A", "B", "normal", "h")]
         g, _, t, cos = _flat_distance(f.kind, *values, o, sd)
-        ahead = (t > 0) & (t < tmax)
         on_plane = width_at(dr.detach(t)) / dr.maximum(dr.abs(dr.detach(cos)), 0.05)
+        ahead = (t > 0) & (t < tmax) & (on_plane < LARGEST * _shorter_side(*values[1:3]))
         share *= dr.select(ahead, 1.0 - _covered(-g, on_plane), 1.0)
     return share - dr.detach(share)
 
@@ -181,8 +185,15 @@ class Silhouettes:
 
 def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
     """Per sphere: (index, g, footprint half-width, the closest point's t, the first
-    surface's t, the outward direction there; where the rim is ahead)."""
+    surface's t, the outward direction there; where the rim is ahead).
+
+    Glass spheres have none: at a grazing hit F = 1 and the reflection goes on along
+    the ray, so the radiance is continuous across their silhouettes.
+    """
+    glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
     for i, s in enumerate(K.t.spheres):
+        if s.mid in glass:
+            continue
         co = s.centre - o
         tc = dr.dot(co, d)
         perp = co - tc * d
@@ -205,10 +216,15 @@ def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
             continue
         g, out, t, cos = _flat_distance("quad", f.origin, f.A, f.B, f.normal, f.h, o, d)
         width = footprint_at(t) / dr.maximum(dr.abs(cos), 0.05)
-        small = width < LARGEST * dr.minimum(dr.rcp(dr.norm(f.A)), dr.rcp(dr.norm(f.B)))
+        small = width < LARGEST * _shorter_side(f.A, f.B)
         # (not the quad a ray starts on)
         yield (first_flat + i, g, width, t, t, out,
                small & (t > START * (1.0 + dr.max(dr.abs(o)))))
+
+
+def _shorter_side(A: Any, B: Any) -> Any:
+    """A quad's (or triangle's) shorter side, from its edge maps A, B (|A| = 1/length)."""
+    return dr.detach(dr.minimum(dr.rcp(dr.norm(A)), dr.rcp(dr.norm(B))))
 
 
 def _flat_distance(kind: str, origin: Any, A: Any, B: Any, normal: Any, h: Any, o: Any,
