@@ -122,7 +122,7 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
         if diffs is not None:
             spread = [footprint.spread(K, found, o, d, w, k, key, alive, code, dO, dD,
                                        specular) for dO, dD in diffs]
-            foot = footprint.at_hit(spread, hit0.uv is not None)
+            foot = footprint.at_hit(K, spread, hit0.uv is not None)
         children = None
         if specular:
             # No shadow log inside: real branches.
@@ -304,7 +304,7 @@ def _levels(K: Kernel, packed: _Packed, pixel: Any, sub: Any, key: Any, image: A
             o0, d0, w0 = rays(None, ad=False)
             diffs = rays.differentials() if K.settings.edges else None
             twins = (None if diffs is None
-                     else footprint.silhouettes(K, o0, d0, w0, diffs, primary=level == 0))
+                     else footprint.silhouettes(K, o0, d0, w0, diffs))
             if twins is not None:
                 at = rays.add_twins(*twins)
                 pixel = rays.pixel

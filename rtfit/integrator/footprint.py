@@ -14,15 +14,17 @@ motion, as for the pixel integral; renders (their values) do not change.
 The footprint is the cell of one sample (a pixel over √spp on each axis) carried
 through reflection and refraction as ray differentials: the central difference of the
 rays through the cell's sides, meeting the same surfaces by the same rules
-(:func:`spread`). On a surface it is a parallelogram; its extent along the texture axes
-gives the checker's box filter (:func:`odd_share`). For a shadow ray of a point the camera
-sees, the footprint converges to the point light, and each sphere or quad on the ray
-blocks the share of it it covers (:func:`visible_share`); a sphere's rim, and a quad's
-edge seen by the camera, count through twin rays (:func:`silhouettes`).
+(:func:`spread`). On a surface it is a parallelogram; its extent along the texture axes,
+over a pixel (:data:`TEXTURE_PIXELS`), gives the checker's box filter (:func:`odd_share`).
+For a shadow ray of a point the camera sees, the footprint converges to the point light,
+and each sphere or quad on the ray blocks the share of it it covers
+(:func:`visible_share`); a sphere's rim and a quad's edge, seen directly, in mirrors or
+through glass, count through twin rays (:func:`silhouettes`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -65,14 +67,22 @@ def spread(K: Any, found: Found, o: Any, d: Any, w: Any, k: Any, key: Any, alive
                   None if a1 is None else a1 - a2, None if b1 is None else b1 - b2)
 
 
-def at_hit(spreads: list[Spread], want_uv: bool) -> tuple[Any, Any]:
+def at_hit(K: Any, spreads: list[Spread], want_uv: bool) -> tuple[Any, Any]:
     """The footprint at the hits: its half-width (world units) and its half-extents along
-    the texture axes (the box around the parallelogram the sample's cell maps to)."""
+    the texture axes (the box around the parallelogram that :data:`TEXTURE_PIXELS`
+    pixels map to; ``spreads`` are over one sample's cell)."""
     x, y = spreads
     width = 0.5 * dr.maximum(dr.norm(x.p), dr.norm(y.p))
     if not want_uv:
         return width, None
-    return width, 0.5 * (dr.abs(x.uv) + dr.abs(y.uv))
+    cells = TEXTURE_PIXELS * max(1, math.isqrt(K.spp))
+    return width, (0.5 * cells) * (dr.abs(x.uv) + dr.abs(y.uv))
+
+
+#: the checker's box filter spans this many pixels on each axis (the rims' and shadows'
+#: terms keep the sample's cell): a sample sees the borders within a pixel of it, so that
+#: more samples, each with a smaller share, see each border move
+TEXTURE_PIXELS = 1.0
 
 
 def _ramp_integral(x: Any) -> Any:
@@ -250,16 +260,15 @@ def _flat_distance(kind: str, origin: Any, A: Any, B: Any, normal: Any, h: Any, 
     return -inside, out, t, cos
 
 
-def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
-                primary: bool) -> tuple[Any, Silhouettes] | None:
+def silhouettes(K: Any, o: Any, d: Any, w: Any,
+                diffs: list[tuple[Any, Any]]) -> tuple[Any, Silhouettes] | None:
     """The lanes with a silhouette in their footprint (detached): the lanes' sources (the
     level's rays, then their twins), and the level's :class:`Silhouettes`; None if none.
 
-    A sphere's rim, or for camera rays (``primary``) a quad's edge, counts where the ray
-    passes it ahead within the footprint's half-width, nothing lies between, and the
-    ray does not start on or in the sphere. Twins (weight 0) and their descendants add
-    no twins. (Quads' edges seen in mirrors and through glass are not included: their
-    terms there disagree with central differences.)
+    A sphere's rim (not glass: :func:`_sphere_rims`) or a quad's edge counts where the
+    ray passes it ahead within the footprint's half-width, nothing lies between, and the
+    ray does not start on or in the sphere (on the quad). Twins (weight 0) and their
+    descendants add no twins.
     """
     from rtfit.integrator.intersect import occluded
 
@@ -277,8 +286,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     t_block = dr.zeros(mi.Float, n)
     out_best = dr.zeros(mi.Vector3f, n)
     live = dr.max(w) > 0
-    rims = [*_sphere_rims(K, o, d, footprint_at),
-            *(_quad_rims(K, o, d, footprint_at) if primary else ())]
+    rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at)]
     for index, g, width, tt, tb, out, ahead in rims:
         q = dr.abs(g) / dr.maximum(width, limits.TINY)
         ok = live & ahead & (q < closest) & (width > 0)
