@@ -14,21 +14,24 @@ motion, as for the pixel integral; renders (their values) do not change.
 The footprint is the cell of one sample (a pixel over √spp on each axis) carried
 through reflection and refraction as ray differentials: the central difference of the
 rays through the cell's sides, meeting the same surfaces by the same rules
-(:func:`spread`). On a surface it is a parallelogram; its extent along the texture axes
-gives the checker's box filter (:func:`odd_share`). For a shadow ray of a point the camera
-sees, the footprint converges to the point light, and each sphere or quad on the ray
-blocks the share of it it covers (:func:`visible_share`); a sphere's rim, and a quad's
-edge seen by the camera, count through twin rays (:func:`silhouettes`).
+(:func:`spread`). On a surface it is a parallelogram; its extent along the texture axes,
+over a pixel (:data:`TEXTURE_PIXELS`), gives the checker's box filter (:func:`odd_share`).
+For a shadow ray of a point the camera sees, the footprint converges to the point light,
+and each sphere or quad on the ray blocks the share of it it covers
+(:func:`visible_share`); a sphere's rim and a quad's edge, seen directly, in mirrors or
+through glass, count through twin rays (:func:`silhouettes`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import drjit as dr
 import mitsuba as mi
 
+from rtfit import plugins
 from rtfit.integrator import limits, tables
 from rtfit.integrator.intersect import Found, attach
 from rtfit.integrator.kernel import Context
@@ -64,14 +67,22 @@ def spread(K: Any, found: Found, o: Any, d: Any, w: Any, k: Any, key: Any, alive
                   None if a1 is None else a1 - a2, None if b1 is None else b1 - b2)
 
 
-def at_hit(spreads: list[Spread], want_uv: bool) -> tuple[Any, Any]:
+def at_hit(K: Any, spreads: list[Spread], want_uv: bool) -> tuple[Any, Any]:
     """The footprint at the hits: its half-width (world units) and its half-extents along
-    the texture axes (the box around the parallelogram the sample's cell maps to)."""
+    the texture axes (the box around the parallelogram that :data:`TEXTURE_PIXELS`
+    pixels map to; ``spreads`` are over one sample's cell)."""
     x, y = spreads
     width = 0.5 * dr.maximum(dr.norm(x.p), dr.norm(y.p))
     if not want_uv:
         return width, None
-    return width, 0.5 * (dr.abs(x.uv) + dr.abs(y.uv))
+    cells = TEXTURE_PIXELS * max(1, math.isqrt(K.spp))
+    return width, (0.5 * cells) * (dr.abs(x.uv) + dr.abs(y.uv))
+
+
+#: the checker's box filter spans this many pixels on each axis (the rims' and shadows'
+#: terms keep the sample's cell): a sample sees the borders within a pixel of it, so that
+#: more samples, each with a smaller share, see each border move
+TEXTURE_PIXELS = 1.0
 
 
 def _ramp_integral(x: Any) -> Any:
@@ -107,6 +118,7 @@ def visible_share(K: Any, ctx: Any, o: Any, sd: Any, tmax: Any, width: Any,
 
     ``width`` is the footprint's half-width at ``o``; towards a point light (at ``tmax``)
     the cone converges to the light, towards a directional light it keeps its width.
+    A blocker counts where the footprint is narrower than :data:`LARGEST` of its size.
     """
     share = dr.full(mi.Float, 1.0, dr.width(o))
     width = dr.detach(width)
@@ -117,16 +129,18 @@ def visible_share(K: Any, ctx: Any, o: Any, sd: Any, tmax: Any, width: Any,
     for s in K.t.spheres:
         c, r = ctx.value(s, "centre"), ctx.value(s, "radius")
         tc = dr.dot(c - o, sd)
-        ahead = (tc > 0) & (tc < tmax)
+        at_c = width_at(dr.detach(tc))
+        # (a footprint as wide as the blocker does not see a straight edge)
+        ahead = (tc > 0) & (tc < tmax) & (at_c < LARGEST * dr.detach(r))
         miss = dr.norm(o + tc * sd - c)
-        share *= dr.select(ahead, 1.0 - _covered(r - miss, width_at(dr.detach(tc))), 1.0)
+        share *= dr.select(ahead, 1.0 - _covered(r - miss, at_c), 1.0)
     for f in K.t.flat_primitives:
         if f.kind not in ("quad", "triangle"):
             continue
         values = [ctx.value(f, a) for a in ("origin", "A", "B", "normal", "h")]
         g, _, t, cos = _flat_distance(f.kind, *values, o, sd)
-        ahead = (t > 0) & (t < tmax)
         on_plane = width_at(dr.detach(t)) / dr.maximum(dr.abs(dr.detach(cos)), 0.05)
+        ahead = (t > 0) & (t < tmax) & (on_plane < LARGEST * _shorter_side(*values[1:3]))
         share *= dr.select(ahead, 1.0 - _covered(-g, on_plane), 1.0)
     return share - dr.detach(share)
 
@@ -181,8 +195,15 @@ class Silhouettes:
 
 def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
     """Per sphere: (index, g, footprint half-width, the closest point's t, the first
-    surface's t, the outward direction there; where the rim is ahead)."""
+    surface's t, the outward direction there; where the rim is ahead).
+
+    Glass spheres have none: at a grazing hit F = 1 and the reflection goes on along
+    the ray, so the radiance is continuous across their silhouettes.
+    """
+    glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
     for i, s in enumerate(K.t.spheres):
+        if s.mid in glass:
+            continue
         co = s.centre - o
         tc = dr.dot(co, d)
         perp = co - tc * d
@@ -205,10 +226,15 @@ def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
             continue
         g, out, t, cos = _flat_distance("quad", f.origin, f.A, f.B, f.normal, f.h, o, d)
         width = footprint_at(t) / dr.maximum(dr.abs(cos), 0.05)
-        small = width < LARGEST * dr.minimum(dr.rcp(dr.norm(f.A)), dr.rcp(dr.norm(f.B)))
+        small = width < LARGEST * _shorter_side(f.A, f.B)
         # (not the quad a ray starts on)
         yield (first_flat + i, g, width, t, t, out,
                small & (t > START * (1.0 + dr.max(dr.abs(o)))))
+
+
+def _shorter_side(A: Any, B: Any) -> Any:
+    """A quad's (or triangle's) shorter side, from its edge maps A, B (|A| = 1/length)."""
+    return dr.detach(dr.minimum(dr.rcp(dr.norm(A)), dr.rcp(dr.norm(B))))
 
 
 def _flat_distance(kind: str, origin: Any, A: Any, B: Any, normal: Any, h: Any, o: Any,
@@ -234,16 +260,15 @@ def _flat_distance(kind: str, origin: Any, A: Any, B: Any, normal: Any, h: Any, 
     return -inside, out, t, cos
 
 
-def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
-                primary: bool) -> tuple[Any, Silhouettes] | None:
+def silhouettes(K: Any, o: Any, d: Any, w: Any,
+                diffs: list[tuple[Any, Any]]) -> tuple[Any, Silhouettes] | None:
     """The lanes with a silhouette in their footprint (detached): the lanes' sources (the
     level's rays, then their twins), and the level's :class:`Silhouettes`; None if none.
 
-    A sphere's rim, or for camera rays (``primary``) a quad's edge, counts where the ray
-    passes it ahead within the footprint's half-width, nothing lies between, and the
-    ray does not start on or in the sphere. Twins (weight 0) and their descendants add
-    no twins. (Quads' edges seen in mirrors and through glass are not included: their
-    terms there disagree with central differences.)
+    A sphere's rim (not glass: :func:`_sphere_rims`) or a quad's edge counts where the
+    ray passes it ahead within the footprint's half-width, nothing lies between, and the
+    ray does not start on or in the sphere (on the quad). Twins (weight 0) and their
+    descendants add no twins.
     """
     from rtfit.integrator.intersect import occluded
 
@@ -261,8 +286,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     t_block = dr.zeros(mi.Float, n)
     out_best = dr.zeros(mi.Vector3f, n)
     live = dr.max(w) > 0
-    rims = [*_sphere_rims(K, o, d, footprint_at),
-            *(_quad_rims(K, o, d, footprint_at) if primary else ())]
+    rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at)]
     for index, g, width, tt, tb, out, ahead in rims:
         q = dr.abs(g) / dr.maximum(width, limits.TINY)
         ok = live & ahead & (q < closest) & (width > 0)
