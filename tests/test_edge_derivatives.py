@@ -90,19 +90,33 @@ def test_the_plugin_reports_and_keeps_its_edges_setting(lamp):
 
 
 def test_silhouette_twins_and_their_descendants_carry_no_value():
+    """The image is linear in the backdrop's radiance, so central differences over two
+    renders with the same samples are its exact derivative. The AD derivative's box
+    filters only move each border's share within a footprint, so the image sums agree to
+    a fraction of the share of border pixels (0.5 %); twins (and, through the mirror and
+    the glass, their children) traced as real samples would add their own shading."""
     import drjit as dr
+    import mitsuba as mi
 
-    from rtfit.integrator import derivative
     from rtfit.rendering import Renderer
 
-    # A mirror ball's rim and the backdrop's edges have twins; the mirror's children of
-    # twins are traced further, as zero-weight rays.
     text = rtfit.scene_file("crosscheck.cfg").read_text(encoding="utf-8")
     scene = rtfit.parse_cfg(text.replace("max_depth 8", "max_depth 3"), "crosscheck.cfg")
     r = Renderer(scene, size=SIZE, spp=AD_SPP)
-    with dr.suspend_grad():
-        traced = np.array(derivative.breadth_first(r.integrator._kernel(r.mi_scene, 0, 5,
-                                                                        AD_SPP)))
-    primal = r.integrator.render_image(r.mi_scene, seed=5, spp=AD_SPP).image
-    # the same rays summed level by level instead of along each path (float32)
-    np.testing.assert_allclose(traced, primal, rtol=0, atol=1e-5)
+    key, h = "backdrop.radiance", 1e-2
+    value = float(np.mean(scene.parameters()[key].value))
+
+    def render(v):
+        r.params[key] = v
+        r.params.update()
+        return mi.render(r.mi_scene, r.params, spp=AD_SPP, seed=5)
+
+    fd = (render(mi.Color3f(value + h)).numpy().astype(np.float64)
+          - render(mi.Color3f(value - h)).numpy().astype(np.float64)) / (2 * h)
+    x = mi.Color3f(value)
+    dr.enable_grad(x)
+    image = render(x)
+    dr.forward(x)
+    ad = dr.grad(image).numpy().astype(np.float64)
+    assert abs(ad.sum() / fd.sum() - 1) < 0.005, (ad.sum(), fd.sum())
+

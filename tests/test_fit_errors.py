@@ -15,7 +15,7 @@ import pytest
 from helpers import SCENES
 
 import rtfit
-from rtfit.errors import ConvergenceError, IdentifiabilityError
+from rtfit.errors import IdentifiabilityError
 from rtfit.fitting import IdentifiabilityWarning, MismatchWarning, make_photo_target
 
 FLOOR = """image 40 30
@@ -52,16 +52,17 @@ def test_the_covariance_of_a_linear_coefficient_is_the_closed_form():
     assert result.covariance[0, 0] == pytest.approx(se**2)
 
 
-def test_an_ad_jacobian_that_misses_the_edges_stalls_and_says_so():
-    """reference/bench/fitting.json once recorded this fit as converged at its start."""
+def test_an_ad_jacobian_fit_of_a_noise_free_render_is_right_within_its_error_bars():
+    """The AD Jacobian includes the edges' motion, so the fit converges; on a noise-free
+    pixel-centre target its answer is as precise as the model's staircase, which its error
+    bars say (the truth within 2 of them; a fit with central differences is exact)."""
     scene = rtfit.parse_cfg(BALL)
     target = rtfit.render(scene)
     kw = dict(init={"glass.eta": 1.53}, jacobian="ad", scan=False, diagnose=False)
-    result = rtfit.fit(scene, target, ["glass.eta"], throw=False, **kw)
-    assert not result.converged and result.status in ("stalled", "max_steps")
-    assert result.message.startswith(result.status)
-    with pytest.raises(ConvergenceError, match="did not converge"):
-        rtfit.fit(scene, target, ["glass.eta"], **kw)
+    result = rtfit.fit(scene, target, ["glass.eta"], **kw)
+    assert result.converged
+    assert abs(result["glass.eta"] - 1.5) < 2 * result.stderr["glass.eta"], (
+        result["glass.eta"], result.stderr["glass.eta"])
 
 
 def test_an_all_black_target_is_unidentifiable():
