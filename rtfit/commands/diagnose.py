@@ -1,4 +1,4 @@
-"""``rtfit diagnose IMAGE SCENE.cfg``: does a student's image follow the course rules?
+"""``rtfit diagnose IMAGE... SCENE.cfg``: does a student's image follow the course rules?
 
 Renders the scene by the course rules at one sample per pixel centre, at the scene's
 image size, and compares the image with it within what the file can hold (float
@@ -11,6 +11,14 @@ atomically, or with ``-`` to standard output instead of the text), ``--out DIR``
 difference map, ``DIR/difference.png``. Exit status 0 when the image matches the
 course rules, 3 when it does not (the verdict says how), 1 for bad input: an
 unreadable image, one of another size than the scene's, a malformed scene.
+
+Several images of one scene (a class's) are one batch, the scene last: every render
+is made once for all of them. The text has one block per image, then a count of the
+verdicts; ``--json`` writes an array of the diagnoses, in the images' order; ``--out
+DIR`` one map per image, named by :func:`rtfit.diagnosis.map_names` (``alice/out.png``
+→ ``DIR/alice/out-difference.png``). Exit status 0 only when every image matches, 3
+when any does not, 1 for bad input in any image (every image is read before anything
+is rendered, and nothing is written).
 """
 
 from __future__ import annotations
@@ -40,15 +48,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "the catalogued mistake (or pair of mistakes) that explains it, and say "
                     "which pixels differ by the path of their rays.",
         epilog=exit_statuses({
-            ExitCode.OK: "the image matches the course rules",
-            ExitCode.FAILED: "it does not (verdict mistakes, unexplained or unrelated)",
+            ExitCode.OK: "the image (every image of a batch) matches the course rules",
+            ExitCode.FAILED: "it does not, or one of the batch does not (verdict mistakes, "
+                             "unexplained or unrelated)",
             ExitCode.BAD_INPUT: "bad input (an unreadable image, one of another size than "
                                 "the scene's, a malformed scene)",
             ExitCode.INTERRUPTED: "interrupted"}) + ".",
     )
-    p.add_argument("image", metavar="IMAGE",
+    p.add_argument("images", nargs="+", metavar="IMAGE",
                    help="the student's image (.exr, .pfm, .ppm, .png, …: any image "
-                        "OpenImageIO reads)")
+                        "OpenImageIO reads); several: a batch, each diagnosed, sharing the "
+                        "renders")
     p.add_argument("scene", metavar="SCENE.cfg", help="the scene file it was rendered from")
     _args.add_fresnel(p, help="the Fresnel term the student's program was to use (default "
                               "schlick; the Schlick mistakes need it)")
@@ -57,10 +67,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "code = round(255 v)), srgb, or auto (the file's metadata)")
     p.add_argument("--out", default=None, metavar="DIR", type=_args.output_directory,
                    help="write DIR/difference.png: differing pixels coloured by the path "
-                        "of their rays (created if missing)")
+                        "of their rays (created if missing); for several images one map "
+                        "each, DIR/STEM-difference.png (STEM: the image's path relative to "
+                        "the images' common directory, without its suffix)")
     p.add_argument("--json", default=None, metavar="FILE", type=_json_target,
                    help="write the diagnosis as JSON to FILE (.json), or with '-' to "
-                        "standard output instead of the text")
+                        "standard output instead of the text; for several images a JSON "
+                        "array of them, in order")
     _args.add_quiet(p, "print nothing (the exit status and --json tell the verdict)")
     p.set_defaults(func=run)
 
@@ -68,19 +81,32 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     to_stdout = args.json == STDOUT
     json_file = None if to_stdout else args.json
-    _args.distinct({"IMAGE": args.image, "SCENE.cfg": args.scene}, {"--json": json_file})
+    batch = len(args.images) > 1
+    inputs = ({f"IMAGE {i}": path for i, path in enumerate(args.images, start=1)} if batch
+              else {"IMAGE": args.images[0]})
+    _args.distinct({**inputs, "SCENE.cfg": args.scene}, {"--json": json_file})
     from rtfit.cfg import load_cfg
-    from rtfit.diagnosis import diagnose
+    from rtfit.diagnosis import VERDICTS, diagnose
 
     scene = load_cfg(args.scene)
-    result = diagnose(args.image, scene, fresnel=args.fresnel, out_dir=args.out,
-                      json_path=json_file, transfer=args.transfer)
+    found = diagnose(args.images if batch else args.images[0], scene, fresnel=args.fresnel,
+                     out_dir=args.out, json_path=json_file, transfer=args.transfer)
+    results = found if batch else [found]
     if to_stdout:
-        json.dump(result.to_json(), sys.stdout, indent=2)
+        data = [r.to_json() for r in results]
+        json.dump(data if batch else data[0], sys.stdout, indent=2)
         sys.stdout.write("\n")
     elif not args.quiet:
-        for line in result.lines():
-            print(line)
-        for path in result.files.values():
+        for i, result in enumerate(results):
+            if i:
+                print()
+            for line in result.lines():
+                print(line)
+        if batch:
+            counts = {v: sum(r.verdict == v for r in results) for v in VERDICTS}
+            print(f"\n{len(results)} images: " + ", ".join(
+                f"{n} {v}" for v, n in counts.items() if n))
+        for path in dict.fromkeys(p for r in results for p in r.files.values()):
             print(f"wrote {path}")
-    return ExitCode.OK if result.verdict == "matches" else ExitCode.FAILED
+    ok = all(r.verdict == "matches" for r in results)
+    return ExitCode.OK if ok else ExitCode.FAILED

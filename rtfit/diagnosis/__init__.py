@@ -18,11 +18,17 @@ not change the scene's render (glass mistakes without glass) are not tried in pa
 nor are pairs the renderer refuses. Differing pixels are grouped by a coarse class of
 their course ray tree (:mod:`rtfit.diagnosis._paths`).
 
+A batch (a list of images of one scene, a teacher's class) shares every render that
+does not depend on the image (:class:`Variants`): the course render, each mistake's
+and each pair's, made once and only when some image needs it, and the path classes.
+
 Example:
     >>> import rtfit
     >>> d = rtfit.diagnose("student.png", "scenes/refract.cfg")   # doctest: +SKIP
     >>> d.verdict, d.mistakes                                      # doctest: +SKIP
     ('mistakes', ('eta-not-inverted',))
+    >>> [d.verdict for d in rtfit.diagnose(["a.png", "b.png"], "scenes/refract.cfg")]
+    ['matches', 'mistakes']                                        # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -30,7 +36,8 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import os
-from collections.abc import Iterable
+import time
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,8 +48,8 @@ from rtfit.diagnosis import _paths, _tree
 from rtfit.diagnosis._agreement import MIN_AGREEING, TOLERANCE, Observed, observe
 from rtfit.errors import ImageError, RtfitError
 
-__all__ = ["Diagnosis", "Candidate", "diagnose", "VERDICTS", "TOLERANCE", "MIN_AGREEING",
-           "UNRELATED_AGREEING", "UNRELATED_CORRELATION"]
+__all__ = ["Diagnosis", "Candidate", "Variants", "diagnose", "map_names", "VERDICTS",
+           "TOLERANCE", "MIN_AGREEING", "UNRELATED_AGREEING", "UNRELATED_CORRELATION"]
 
 VERDICTS = ("matches", "mistakes", "unexplained", "unrelated")
 #: An image is unrelated when no candidate makes more than this share of its pixels agree…
@@ -100,6 +107,11 @@ class Diagnosis:
     first_values: tuple[list[float | None], list[float | None]] | None = None
     tree: list[_tree.Node] = field(default_factory=list)  # its course ray tree (unexplained)
     files: dict[str, str] = field(default_factory=dict)
+    #: renders made for this image (in a batch, not those an earlier image made) and
+    #: their seconds; the seconds of its whole diagnosis (renders, comparisons, map)
+    renders: int = field(default=0, compare=False)
+    render_seconds: float = field(default=0.0, compare=False)
+    seconds: float = field(default=0.0, compare=False)
 
     @property
     def pixels(self) -> int:
@@ -120,6 +132,8 @@ class Diagnosis:
             "paths": self.paths, "path_summary": self.path_summary,
             "candidates": [c.to_json() for c in self.candidates],
             "skipped": self.skipped, "files": self.files,
+            "renders": self.renders, "render_seconds": self.render_seconds,
+            "seconds": self.seconds,
         }
 
     def lines(self) -> list[str]:
@@ -184,55 +198,89 @@ def _size_check(observed: Observed, scene: Any) -> None:
                          f"but the scene's image statement is {want[0]}x{want[1]}")
 
 
-def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
-             fresnel: str = modes.DEFAULT_FRESNEL, out_dir: str | os.PathLike[str] | None = None,
-             json_path: str | os.PathLike[str] | None = None,
-             mistakes: Iterable[str] | None = None, transfer: str = "linear") -> Diagnosis:
-    """Diagnose ``image`` (a file, or a linear (H, W, 3) array), made for ``scene`` (a
-    :class:`~rtfit.scene.Scene` or a ``.cfg`` path).
+class Variants:
+    """The renders of one scene that images are compared with, each made once.
 
-    Args:
-        fresnel: the Fresnel term the student's program was to use (the Schlick mistakes
-            are tried only with ``"schlick"``).
-        out_dir: write ``difference.png`` there: the differing pixels coloured by path class.
-        json_path: write :meth:`Diagnosis.to_json` there (atomically).
-        mistakes: the ids to try (default: the whole catalogue).
-        transfer: what an 8- or 16-bit image's codes encode: ``"linear"`` (default: the
-            course's, code = round(255 v)), ``"srgb"``, or ``"auto"`` (the file's
-            metadata, as :func:`rtfit.read_image` reads it).
-
-    Raises:
-        ImageError: an unreadable image, or one of another size than the scene's.
-        CfgError: a malformed scene file.
+    One :class:`~rtfit.rendering.Renderer` per scene (the course plugin's settings
+    replaced per render; Dr.Jit caches the kernels). :meth:`render` keeps each set of
+    mistakes' render (and a refusal), :meth:`classes` the path classes; ``count`` and
+    ``seconds`` say how many renders were made and how long they took.
     """
-    from rtfit import _atomic
-    from rtfit.integrator import mistakes as catalogue
-    from rtfit.rendering import Renderer, as_scene
 
-    scene = as_scene(scene)
-    modes.check("fresnel", fresnel, modes.FRESNELS, RtfitError)
-    ids = catalogue.IDS if mistakes is None else tuple(sorted(catalogue.parse(mistakes,
-                                                                              RtfitError)))
-    modes.check("transfer", transfer, modes.READ_TRANSFERS, RtfitError)
-    observed = observe(image, transfer)
-    _size_check(observed, scene)
+    def __init__(self, scene: Any, fresnel: str) -> None:
+        self.scene = scene
+        self.fresnel = fresnel
+        self.count = 0
+        self.seconds = 0.0
+        self._loaded: dict[int, tuple[Any, Any, Any]] = {}  # id(scene) -> (scene, R, settings)
+        self._renders: dict[tuple[str, ...], np.ndarray | Exception] = {}
+        self._changes: dict[tuple[str, ...], bool] = {}
+        self._classes: dict[str, np.ndarray] | None = None
 
-    loaded: dict[int, tuple[Any, Any, Any]] = {}  # id(scene) -> (scene, Renderer, Settings)
-
-    def draw(s: Any = scene, made: tuple[str, ...] = (), max_depth: int | None = None,
+    def draw(self, s: Any = None, made: tuple[str, ...] = (), max_depth: int | None = None,
              shadows: bool = True) -> np.ndarray:
-        """``s`` rendered with the mistakes ``made``: one Renderer per scene, its course
-        plugin's settings replaced per render (the kernels are cached by Dr.Jit)."""
-        if id(s) not in loaded:
-            r = Renderer(s, fresnel=fresnel)
-            loaded[id(s)] = (s, r, r.integrator.settings)
-        _, r, settings = loaded[id(s)]
-        depth = settings.max_depth if max_depth is None else max_depth
-        r.integrator.settings = dataclasses.replace(
-            settings, mistakes=frozenset(made), max_depth=depth, shadows=shadows)
-        return r.render()
+        """``s`` (default: the scene) rendered with the mistakes ``made`` (not kept)."""
+        from rtfit.rendering import Renderer
 
-    course = draw()
+        s = self.scene if s is None else s
+        t0 = time.perf_counter()
+        try:
+            if id(s) not in self._loaded:
+                r = Renderer(s, fresnel=self.fresnel)
+                self._loaded[id(s)] = (s, r, r.integrator.settings)
+            _, r, settings = self._loaded[id(s)]
+            depth = settings.max_depth if max_depth is None else max_depth
+            r.integrator.settings = dataclasses.replace(
+                settings, mistakes=frozenset(made), max_depth=depth, shadows=shadows)
+            return r.render()
+        finally:
+            self.count += 1
+            self.seconds += time.perf_counter() - t0
+
+    def render(self, made: tuple[str, ...] = ()) -> np.ndarray:
+        """The scene with the mistakes ``made``, rendered once.
+
+        Raises:
+            RtfitError, ValueError: the course plugin refuses them (again at every call).
+        """
+        key = tuple(sorted(made))
+        if key not in self._renders:
+            try:
+                self._renders[key] = self.draw(made=key)
+            except (RtfitError, ValueError) as exc:
+                self._renders[key] = exc
+        picture = self._renders[key]
+        if isinstance(picture, Exception):
+            raise picture
+        return picture
+
+    def changes(self, made: tuple[str, ...]) -> bool:
+        """Whether the mistakes ``made`` change the scene's render (at some pixel)."""
+        key = tuple(sorted(made))
+        if key not in self._changes:
+            with np.errstate(invalid="ignore"):
+                self._changes[key] = bool(key) and not (
+                    np.abs(self.render(key) - self.render()) <= TOLERANCE).all()
+        return self._changes[key]
+
+    def classes(self) -> dict[str, np.ndarray]:
+        """Each path class's (H, W) mask (:func:`rtfit.diagnosis._paths.classify`)."""
+        if self._classes is None:
+            self._classes = _paths.classify(
+                self.scene, self.render(),
+                lambda s, max_depth=None, shadows=True: self.draw(s, max_depth=max_depth,
+                                                                   shadows=shadows))
+        return self._classes
+
+
+def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
+                  want_map: bool) -> tuple[Diagnosis, np.ndarray | None]:
+    """The diagnosis of one image, and (``want_map``) its difference map."""
+    from rtfit.integrator import mistakes as catalogue
+
+    t0, renders0, seconds0 = time.perf_counter(), variants.count, variants.seconds
+    scene, fresnel = variants.scene, variants.fresnel
+    course = variants.render()
     agree0 = observed.agrees(course)
     differing = ~agree0
     n_diff = int(np.count_nonzero(differing))
@@ -240,10 +288,8 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
     def candidate(made: tuple[str, ...], picture: np.ndarray) -> Candidate:
         ok = observed.agrees(picture)
         explained = (float(np.count_nonzero(ok & differing)) / n_diff) if n_diff else 1.0
-        with np.errstate(invalid="ignore"):
-            changes = bool(made) and not (np.abs(picture - course) <= TOLERANCE).all()
         return Candidate(made, float(ok.mean()), explained, observed.rms(picture),
-                         observed.correlation(picture), changes)
+                         observed.correlation(picture), variants.changes(made))
 
     base = candidate((), course)
     candidates = [base]
@@ -255,7 +301,7 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
             if m in catalogue.SCHLICK and fresnel != "schlick":
                 skipped[m] = "alters Schlick's F (the image is diagnosed with exact Fresnel)"
                 continue
-            c = candidate((m,), draw(made=(m,)))
+            c = candidate((m,), variants.render((m,)))
             candidates.append(c)
             if not c.changes:
                 skipped[m] = "does not change this scene's render"
@@ -268,7 +314,7 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
             applying = [c.mistakes[0] for c in singles if c.changes]
             for a, b in itertools.combinations(applying, 2):
                 try:
-                    picture = draw(made=(a, b))
+                    picture = variants.render((a, b))
                 except (RtfitError, ValueError):  # a pair the course plugin refuses
                     continue
                 pairs.append(candidate((a, b), picture))
@@ -303,22 +349,113 @@ def diagnose(image: str | os.PathLike[str] | np.ndarray, scene: Any, *,
                                _finite_or_none(observed.encode(course)[y, x]))
         if verdict == "unexplained":
             result.tree = _tree.ray_tree(scene, x, y, fresnel)
+    picture = None
     classes = None
     if verdict != "matches":
-        classes = _paths.classify(scene, course, lambda s, max_depth=None, shadows=True: draw(
-            s, max_depth=max_depth, shadows=shadows))
+        classes = variants.classes()
         result.paths = _paths.counts(classes, differing)
         result.path_summary = _paths.summary(result.paths, n_diff)
+    if want_map:  # a match's few differing (edge) pixels are in no class's colour
+        if classes is None:
+            classes = {name: np.zeros(differing.shape, dtype=bool) for name in _paths.CLASSES}
+        picture = _paths.difference_map(classes, differing, course)
+    result.renders = variants.count - renders0
+    result.render_seconds = variants.seconds - seconds0
+    result.seconds = time.perf_counter() - t0
+    return result, picture
+
+
+def map_names(sources: Sequence[str]) -> list[str]:
+    """The difference maps' names in a batch's ``out_dir``: each image file's path
+    relative to the images' common directory, its suffix replaced by
+    ``-difference.png`` (``alice/out.png`` → ``alice/out-difference.png``); an array's
+    ``image<N>-difference.png`` (N its place in the batch, from 1).
+
+    Raises:
+        RtfitError: two images would share a name (the same stem in one directory).
+    """
+    files = [os.path.abspath(s) for s in sources if s != "<array>"]
+    common = os.path.commonpath(files) if files else ""
+    if len(files) == 1 or (files and os.path.isfile(common)):
+        common = os.path.dirname(common)
+    names: list[str] = []
+    seen: dict[str, str] = {}
+    for i, source in enumerate(sources, start=1):
+        if source == "<array>":
+            name = f"image{i}-difference.png"
+        else:
+            stem = os.path.splitext(os.path.relpath(os.path.abspath(source), common))[0]
+            name = stem + "-difference.png"
+        if name in seen:
+            raise RtfitError(f"{seen[name]} and {source} would share the difference map "
+                             f"{name}; rename one")
+        seen[name] = source
+        names.append(name)
+    return names
+
+
+def diagnose(image: Any, scene: Any, *, fresnel: str = modes.DEFAULT_FRESNEL,
+             out_dir: str | os.PathLike[str] | None = None,
+             json_path: str | os.PathLike[str] | None = None,
+             mistakes: Iterable[str] | None = None, transfer: str = "linear"
+             ) -> Diagnosis | list[Diagnosis]:
+    """Diagnose ``image`` (a file, or a linear (H, W, 3) array), made for ``scene`` (a
+    :class:`~rtfit.scene.Scene` or a ``.cfg`` path); or a batch, a list (any iterable
+    that is not a path or an array) of such images: a list of diagnoses, in order,
+    sharing every render (:class:`Variants`). Each image of a batch is read and its
+    size checked before anything is rendered.
+
+    Args:
+        fresnel: the Fresnel term the student's program was to use (the Schlick mistakes
+            are tried only with ``"schlick"``).
+        out_dir: write a difference map there, the differing pixels coloured by path
+            class: ``difference.png`` for one image; for a batch, one per image, named
+            by :func:`map_names`.
+        json_path: write :meth:`Diagnosis.to_json` there, for a batch a JSON array of
+            them in order (atomically, with the maps).
+        mistakes: the ids to try (default: the whole catalogue).
+        transfer: what an 8- or 16-bit image's codes encode: ``"linear"`` (default: the
+            course's, code = round(255 v)), ``"srgb"``, or ``"auto"`` (the file's
+            metadata, as :func:`rtfit.read_image` reads it).
+
+    Raises:
+        ImageError: an unreadable image, or one of another size than the scene's.
+        CfgError: a malformed scene file.
+        RtfitError: two images of a batch whose difference maps would share a name.
+    """
+    from rtfit import _atomic
+    from rtfit.integrator import mistakes as catalogue
+    from rtfit.rendering import as_scene
+
+    batch = isinstance(image, Iterable) and not isinstance(image, (str, os.PathLike,
+                                                                   np.ndarray))
+    images = list(image) if batch else [image]
+    scene = as_scene(scene)
+    modes.check("fresnel", fresnel, modes.FRESNELS, RtfitError)
+    ids = catalogue.IDS if mistakes is None else tuple(sorted(catalogue.parse(mistakes,
+                                                                              RtfitError)))
+    modes.check("transfer", transfer, modes.READ_TRANSFERS, RtfitError)
+    observed = [observe(i, transfer) for i in images]
+    for o in observed:
+        _size_check(o, scene)
+    names = (map_names([o.source for o in observed]) if batch else ["difference.png"])
+    if out_dir is None:
+        names = []
+    variants = Variants(scene, fresnel)
+    results, pictures = [], []
+    for o in observed:
+        result, picture = _diagnose_one(o, variants, ids, out_dir is not None)
+        results.append(result)
+        pictures.append(picture)
     with _atomic.outputs() as group:
-        if out_dir is not None:
-            group.directory(out_dir)
-            path = os.path.join(os.fspath(out_dir), "difference.png")
-            if classes is None:
-                classes = {name: np.zeros(differing.shape, dtype=bool)
-                           for name in _paths.CLASSES}
-            _paths.write_map(path, _paths.difference_map(classes, differing, course))
+        for result, picture, name in zip(results, pictures, names, strict=False):
+            path = os.path.join(os.fspath(out_dir), name)  # type: ignore[arg-type]
+            group.directory(os.path.dirname(path))
+            _paths.write_map(path, picture)
             result.files["difference"] = path
         if json_path is not None:
-            result.files["json"] = os.fspath(json_path)
-            _atomic.write_json(json_path, result.to_json())
-    return result
+            for result in results:
+                result.files["json"] = os.fspath(json_path)
+            data = [r.to_json() for r in results]
+            _atomic.write_json(json_path, data if batch else data[0])
+    return results if batch else results[0]

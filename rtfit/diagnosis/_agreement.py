@@ -138,17 +138,34 @@ class Observed:
         d = (a - b).astype(np.float64)
         return float(np.sqrt(d @ d / d.size)) if d.size else 0.0
 
+    @functools.cached_property
+    def _sample(self) -> tuple[int, np.ndarray, float]:
+        """For an all-finite image: the step of its correlation sample, the sample (float64,
+        mean removed) and its norm²."""
+        step = max(1, self.values.size // CORRELATION_VALUES)
+        a = self.values.reshape(-1)[::step].astype(np.float64)
+        a = a - a.mean()
+        return step, a, float(a @ a)
+
     def correlation(self, render: np.ndarray) -> float:
         """Pearson correlation of the pixels' values with ``render``'s (0 for a flat one),
         from at most :data:`CORRELATION_VALUES` of them, evenly spaced (its standard
         error, below 0.01, is far below what the unrelated verdict's bound needs)."""
-        a, b = self._pairs(render)
-        step = max(1, a.size // CORRELATION_VALUES)
-        a, b = a[::step].astype(np.float64), b[::step].astype(np.float64)
+        r = np.asarray(render, dtype=np.float32)
+        if self._finite is None and r.size == self.values.size and np.isfinite(r).all():
+            step, a, aa = self._sample  # the same values as below, without encoding them all
+            b = self.encode(r.reshape(-1)[::step]).astype(np.float64)
+        else:
+            a, b = self._pairs(r)
+            step = max(1, a.size // CORRELATION_VALUES)
+            a = a[::step].astype(np.float64)
+            a = a - a.mean() if a.size else a
+            aa = float(a @ a)
+            b = b[::step].astype(np.float64)
         if a.size < 2:
             return 0.0
-        a, b = a - a.mean(), b - b.mean()
-        norm = math.sqrt(float(a @ a) * float(b @ b))
+        b = b - b.mean()
+        norm = math.sqrt(aa * float(b @ b))
         return float(a @ b) / norm if norm > 0 else 0.0
 
 
