@@ -6,10 +6,11 @@
   C++ reference program's mistakes build: every catalogued mistake alone, and every pair
   of mistakes that both change the scene's render (pairs that rtfit or the C++ program
   refuses are skipped and counted). A single is right when the verdict names exactly
-  it; a mistake that does not change the scene's render (its image is the correct one)
-  is right when the image is called a match. A pair is right when exactly its two ids
-  are named; a miss whose named render agrees with the pair's own rtfit render (at
-  :data:`~rtfit.diagnosis.MIN_AGREEING` of the pixels) is marked indistinguishable.
+  it; one whose render agrees with the course rules' at
+  :data:`~rtfit.diagnosis.MIN_AGREEING` of the pixels (it changes nothing, or fewer
+  pixels than the agreement lets differ) is right when the image is called a match. A
+  pair is right when exactly its two ids are named; a miss whose named render agrees
+  with the pair's own rtfit render in the same way is marked indistinguishable.
   The correct image must match, and an image of another course scene be unrelated.
   Each scene's images are one batch (:func:`rtfit.diagnose` with a list).
 * **Speed**: a teacher's batch of :data:`BATCH` 8-bit PNGs of ``scenes/refract.cfg`` at
@@ -124,8 +125,11 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
     results = diagnose(images, scene, mistakes=ids)
     seconds = time.perf_counter() - t0
     rows = []
+    # A single is visible when its render differs from the course rules' at more pixels
+    # than the agreement allows (a change below that is a match, by design).
+    shown = {m for m in changing if not _agree(variants.render((m,)), variants.render())}
     for (kind, made), d in zip(cases, results, strict=True):
-        visible = kind == "pair" or (kind == "single" and made[0] in changing)
+        visible = kind == "pair" or (kind == "single" and made[0] in shown)
         if kind == "correct" or (kind == "single" and not visible):
             right = d.verdict == "matches"
         elif kind == "other":
@@ -282,9 +286,10 @@ def summary(data: dict[str, Any]) -> str:
     rows = []
     for s in data["accuracy"]:
         w, h = s["size"]
+        alike = sum(bool(r.get("indistinguishable")) for r in s["misses"])
         rows.append([s["scene"], f"{w}×{h}", f"{s['singles'][0]} / {s['singles'][1]}",
                      f"{s['invisible_singles'][0]} / {s['invisible_singles'][1]}",
-                     f"{s['pairs'][0]} / {s['pairs'][1]}", len(s["pairs_refused"]),
+                     f"{s['pairs'][0]} / {s['pairs'][1]}", alike, len(s["pairs_refused"]),
                      s["correct_matches"], s["other_unrelated"], s["diagnose_seconds"]])
     misses = []
     for s in data["accuracy"]:
@@ -303,15 +308,19 @@ def summary(data: dict[str, Any]) -> str:
     parts = [
         "## 12. Diagnosis", "",
         "`rtfit diagnose` on images made by the C++ reference program's mistakes build "
-        f"({data['fresnel']} Fresnel). Per scene: every catalogued mistake alone (those that "
-        "change the scene's render must be named; the others leave the correct image, which "
-        "must match) and every pair of mistakes that both change it (right when exactly its "
-        "two ids are named); the correct image must match, another course scene's image be "
+        f"({data['fresnel']} Fresnel). Per scene: every catalogued mistake alone (named "
+        "right when exactly it is named; one whose render agrees with the course rules' at "
+        "the share of pixels the diagnosis requires, changing nothing or too few pixels, "
+        "must be called a match) and every pair of mistakes that both change the render "
+        "(right when exactly its two ids are named; a miss is indistinguishable when the "
+        "named mistakes' render agrees with the pair's in the same way); the correct image "
+        "must match, another course scene's image be "
         "unrelated. `own` is this benchmark's scene (a glass prism, a mirror ball, an "
         "inverse-square and a directional light). Each scene's images are one batch; "
         "seconds are that batch's diagnosis.", "",
-        table(["scene", "size", "singles named", "invisible singles matched", "pairs named",
-               "pairs refused", "correct matches", "other scene unrelated", "seconds"], rows),
+        table(["scene", "size", "singles named", "singles below the agreement matched",
+               "pairs named", "pair misses indistinguishable", "pairs refused",
+               "correct matches", "other scene unrelated", "seconds"], rows),
         "",
         ("Misses:" if misses else "Misses: none."),
     ]

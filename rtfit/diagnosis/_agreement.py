@@ -100,10 +100,35 @@ class Observed:
             return r
         return _encoder(self.transfer)(np.clip(r, 0.0, 1.0)).astype(np.float32, copy=False)
 
+    @functools.cached_property
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per value, the interval of render values that agree with it, where it does not
+        depend on the render: a finite float image of float32 rounding or finer, or a
+        course-coded integer image (None otherwise)."""
+        v = self.values
+        if self._finite is not None:
+            return None
+        if self.levels is None:
+            if self.eps > FLOAT_EPS["float"]:
+                return None
+            return v - np.float32(TOLERANCE), v + np.float32(TOLERANCE)
+        if self.transfer != "linear":
+            return None
+        # v within half a code of clip(r ± TOLERANCE): r ≥ v − slack − TOLERANCE (none
+        # when v − slack ≤ 0) and r ≤ v + slack + TOLERANCE (none when v + slack ≥ 1).
+        slack = np.float32(0.5 / self.levels + CODE_ROUNDING)
+        tol = np.float32(TOLERANCE)
+        lo = np.where(v - slack <= 0, -np.inf, v - slack - tol).astype(np.float32)
+        hi = np.where(v + slack >= 1, np.inf, v + slack + tol).astype(np.float32)
+        return lo, hi
+
     def agrees(self, render: np.ndarray) -> np.ndarray:
         """(H, W) mask of the pixels where ``render`` explains this image (every channel)."""
         r = np.asarray(render, dtype=np.float32)
         v = self.values
+        if self._bounds is not None and r.shape == v.shape:
+            lo, hi = self._bounds  # NaN in the render agrees with nothing here
+            return _every_channel((r >= lo) & (r <= hi))
         with np.errstate(invalid="ignore"):
             if self.levels is None:
                 tol: Any = TOLERANCE
@@ -133,10 +158,11 @@ class Observed:
         return a[ok], b[ok]
 
     def rms(self, render: np.ndarray) -> float:
-        """Root mean square of the difference, where both are finite (in the file's units)."""
+        """Root mean square of the difference, where both are finite (in the file's units;
+        the squares summed in float64)."""
         a, b = self._pairs(render)
-        d = (a - b).astype(np.float64)
-        return float(np.sqrt(d @ d / d.size)) if d.size else 0.0
+        d = a - b
+        return float(np.sqrt(np.square(d).sum(dtype=np.float64) / d.size)) if d.size else 0.0
 
     @functools.cached_property
     def _sample(self) -> tuple[int, np.ndarray, float]:
