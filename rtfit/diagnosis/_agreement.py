@@ -60,6 +60,11 @@ def _encoder(transfer: str) -> Callable[[np.ndarray], np.ndarray]:
     return lambda x: np.power(x, 1.0 / gamma)
 
 
+def _dot(x: np.ndarray, y: np.ndarray) -> float:
+    """``x · y`` by numpy's own summation, not BLAS (whose threads wait on Dr.Jit's)."""
+    return float(np.multiply(x, y).sum())
+
+
 def _every_channel(mask: np.ndarray) -> np.ndarray:
     """(H, W): where all three channels of ``mask`` hold (faster than ``all(axis=-1)``)."""
     return mask[..., 0] & mask[..., 1] & mask[..., 2]
@@ -171,7 +176,7 @@ class Observed:
         step = max(1, self.values.size // CORRELATION_VALUES)
         a = self.values.reshape(-1)[::step].astype(np.float64)
         a = a - a.mean()
-        return step, a, float(a @ a)
+        return step, a, _dot(a, a)
 
     def correlation(self, render: np.ndarray) -> float:
         """Pearson correlation of the pixels' values with ``render``'s (0 for a flat one),
@@ -186,13 +191,13 @@ class Observed:
             step = max(1, a.size // CORRELATION_VALUES)
             a = a[::step].astype(np.float64)
             a = a - a.mean() if a.size else a
-            aa = float(a @ a)
+            aa = _dot(a, a)
             b = b[::step].astype(np.float64)
         if a.size < 2:
             return 0.0
         b = b - b.mean()
-        norm = math.sqrt(aa * float(b @ b))
-        return float(a @ b) / norm if norm > 0 else 0.0
+        norm = math.sqrt(aa * _dot(b, b))
+        return _dot(a, b) / norm if norm > 0 else 0.0
 
 
 def observe(image: str | os.PathLike[str] | np.ndarray, transfer: str = "linear") -> Observed:
