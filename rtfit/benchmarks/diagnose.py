@@ -163,6 +163,7 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
 
 
 def _batch_cases(batch: dict[str, int], changing: list[str]) -> list[tuple[str, ...]]:
+    """The batch's mistakes: none, then the ``changing`` ones in turn, then pairs."""
     singles = list(itertools.islice(itertools.cycle(changing), batch["single"]))
     pairs = [p for p in (*SPEED_PAIRS, *itertools.combinations(changing, 2))
              if set(p) <= set(changing)][:batch["pair"]]
@@ -201,8 +202,9 @@ def speed(quick: bool) -> dict[str, Any]:
 
     probe = Variants(_scene(SPEED_SCENE, QUICK_SIZE if quick else ACCURACY_SIZE),
                      "schlick")  # which mistakes show
-    changing = [m for m in (ids or catalogue.IDS) if probe.changes((m,))]
-    cases = _batch_cases(batch, changing)
+    shown = [m for m in (ids or catalogue.IDS) if probe.changes((m,))
+             and not _agree(probe.render((m,)), probe.render())]
+    cases = _batch_cases(batch, shown)
     with tempfile.TemporaryDirectory(prefix="rtfit-bench-diagnose-") as tmp:
         d = pathlib.Path(tmp)
         cfg = d / SPEED_SCENE
@@ -219,14 +221,17 @@ def speed(quick: bool) -> dict[str, Any]:
         wall, diagnoses = _process([*map(str, paths), str(cfg)], d / "batch.json")
         pair_path = paths[-1]
         alone_wall, _ = _process([str(pair_path), str(cfg)], d / "alone.json")
-    right = sum(dg["verdict"] == ("matches" if not c else "mistakes")
-                and set(dg["mistakes"]) == set(c) for c, dg in zip(cases, diagnoses,
-                                                                   strict=True))
+    misses = [{"mistakes": list(c), "verdict": dg["verdict"], "named": dg["mistakes"]}
+              for c, dg in zip(cases, diagnoses, strict=True)
+              if dg["verdict"] != ("mistakes" if c else "matches")
+              or set(dg["mistakes"]) != set(c)]
+    right = len(cases) - len(misses)
     diagnosing = sum(dg["seconds"] for dg in diagnoses)
     rendering = sum(dg["render_seconds"] for dg in diagnoses)
     out = {"scene": SPEED_SCENE, "size": [w, h], "images": len(cases),
            "correct": batch["correct"], "single": batch["single"],
            "pair": len(cases) - batch["correct"] - batch["single"], "named_right": right,
+           "misses": misses,
            "wall_s": wall, "diagnose_s": diagnosing, "render_s": rendering,
            "comparison_s": diagnosing - rendering, "startup_and_reading_s": wall - diagnosing,
            "renders": sum(dg["renders"] for dg in diagnoses),
@@ -332,5 +337,9 @@ def summary(data: dict[str, Any]) -> str:
               "alone in its own process:", "",
               table(["images", "size", "named right", "wall s", "rendering s", "comparing s",
                      "start-up, reading s", "renders", "one image alone s", "target s",
-                     "status"], speed_rows)]
+                     "status"], speed_rows), "",
+              "The one-mistake images take, in turn, the mistakes that show in the scene "
+              "(beyond the agreement). Misses in the batch: " + (", ".join(
+                  f"{'+'.join(m['mistakes']) or 'correct'} called {m['verdict']} "
+                  f"{'+'.join(m['named'])}".rstrip() for m in sp["misses"]) or "none") + "."]
     return "\n".join(parts)
