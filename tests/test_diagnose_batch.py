@@ -60,6 +60,8 @@ def test_a_batch_gives_the_single_results_and_renders_each_variant_once(refract,
     assert batch[2].renders == alone[2].renders - alone[1].renders  # and singles, classes
     assert sum(d.renders for d in batch) == alone[2].renders
     assert all(0 < d.render_seconds <= d.seconds for d in alone)
+    # Any iterable that is not a path or an array is a batch, of one image too.
+    assert rtfit.diagnose(iter([images["correct"]]), refract) == [alone[0]]
 
 
 def test_the_maps_of_a_batch_are_named_by_the_images_paths():
