@@ -60,6 +60,11 @@ def _encoder(transfer: str) -> Callable[[np.ndarray], np.ndarray]:
     return lambda x: np.power(x, 1.0 / gamma)
 
 
+def _dot(x: np.ndarray, y: np.ndarray) -> float:
+    """``x · y`` by numpy's own summation, not BLAS (whose threads wait on Dr.Jit's)."""
+    return float(np.multiply(x, y).sum())
+
+
 def _every_channel(mask: np.ndarray) -> np.ndarray:
     """(H, W): where all three channels of ``mask`` hold (faster than ``all(axis=-1)``)."""
     return mask[..., 0] & mask[..., 1] & mask[..., 2]
@@ -100,10 +105,35 @@ class Observed:
             return r
         return _encoder(self.transfer)(np.clip(r, 0.0, 1.0)).astype(np.float32, copy=False)
 
+    @functools.cached_property
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per value, the interval of render values that agree with it, where it does not
+        depend on the render: a finite float image of float32 rounding or finer, or a
+        course-coded integer image (None otherwise)."""
+        v = self.values
+        if self._finite is not None:
+            return None
+        if self.levels is None:
+            if self.eps > FLOAT_EPS["float"]:
+                return None
+            return v - np.float32(TOLERANCE), v + np.float32(TOLERANCE)
+        if self.transfer != "linear":
+            return None
+        # v within half a code of clip(r ± TOLERANCE): r ≥ v − slack − TOLERANCE (none
+        # when v − slack ≤ 0) and r ≤ v + slack + TOLERANCE (none when v + slack ≥ 1).
+        slack = np.float32(0.5 / self.levels + CODE_ROUNDING)
+        tol = np.float32(TOLERANCE)
+        lo = np.where(v - slack <= 0, -np.inf, v - slack - tol).astype(np.float32)
+        hi = np.where(v + slack >= 1, np.inf, v + slack + tol).astype(np.float32)
+        return lo, hi
+
     def agrees(self, render: np.ndarray) -> np.ndarray:
         """(H, W) mask of the pixels where ``render`` explains this image (every channel)."""
         r = np.asarray(render, dtype=np.float32)
         v = self.values
+        if self._bounds is not None and r.shape == v.shape:
+            lo, hi = self._bounds  # NaN in the render agrees with nothing here
+            return _every_channel((r >= lo) & (r <= hi))
         with np.errstate(invalid="ignore"):
             if self.levels is None:
                 tol: Any = TOLERANCE
@@ -133,23 +163,41 @@ class Observed:
         return a[ok], b[ok]
 
     def rms(self, render: np.ndarray) -> float:
-        """Root mean square of the difference, where both are finite (in the file's units)."""
+        """Root mean square of the difference, where both are finite (in the file's units;
+        the squares summed in float64)."""
         a, b = self._pairs(render)
-        d = (a - b).astype(np.float64)
-        return float(np.sqrt(d @ d / d.size)) if d.size else 0.0
+        d = a - b
+        return float(np.sqrt(np.square(d).sum(dtype=np.float64) / d.size)) if d.size else 0.0
+
+    @functools.cached_property
+    def _sample(self) -> tuple[int, np.ndarray, float]:
+        """For an all-finite image: the step of its correlation sample, the sample (float64,
+        mean removed) and its norm²."""
+        step = max(1, self.values.size // CORRELATION_VALUES)
+        a = self.values.reshape(-1)[::step].astype(np.float64)
+        a = a - a.mean()
+        return step, a, _dot(a, a)
 
     def correlation(self, render: np.ndarray) -> float:
         """Pearson correlation of the pixels' values with ``render``'s (0 for a flat one),
         from at most :data:`CORRELATION_VALUES` of them, evenly spaced (its standard
         error, below 0.01, is far below what the unrelated verdict's bound needs)."""
-        a, b = self._pairs(render)
-        step = max(1, a.size // CORRELATION_VALUES)
-        a, b = a[::step].astype(np.float64), b[::step].astype(np.float64)
+        r = np.asarray(render, dtype=np.float32)
+        if self._finite is None and r.size == self.values.size and np.isfinite(r).all():
+            step, a, aa = self._sample  # the same values as below, without encoding them all
+            b = self.encode(r.reshape(-1)[::step]).astype(np.float64)
+        else:
+            a, b = self._pairs(r)
+            step = max(1, a.size // CORRELATION_VALUES)
+            a = a[::step].astype(np.float64)
+            a = a - a.mean() if a.size else a
+            aa = _dot(a, a)
+            b = b[::step].astype(np.float64)
         if a.size < 2:
             return 0.0
-        a, b = a - a.mean(), b - b.mean()
-        norm = math.sqrt(float(a @ a) * float(b @ b))
-        return float(a @ b) / norm if norm > 0 else 0.0
+        b = b - b.mean()
+        norm = math.sqrt(aa * _dot(b, b))
+        return _dot(a, b) / norm if norm > 0 else 0.0
 
 
 def observe(image: str | os.PathLike[str] | np.ndarray, transfer: str = "linear") -> Observed:
