@@ -158,11 +158,9 @@ class Renderer:
                  ray_offset: str = modes.DEFAULT_RAY_OFFSET, edges: bool = True,
                  mistakes: str | Iterable[str] = ()):
         from rtfit import _mitsuba
-        from rtfit.integrator import mistakes as catalogue
         from rtfit.translate import INTEGRATOR_ID, image_size, load, to_mitsuba
 
         self.spp = check_spp(spp)
-        made = catalogue.parse(mistakes, RenderError)
         if size is not None:
             size = image_size(size, RenderError)
         if isinstance(cutoff, bool) or not isinstance(cutoff, numbers.Real) or not (
@@ -170,6 +168,10 @@ class Renderer:
             raise RenderError(f"cutoff must be a finite number >= 0, not {cutoff!r}")
         self.scene = as_scene(scene_or_path)
         self.mi = _mitsuba.mitsuba(variant)
+        # the integrator package imports Mitsuba: only once _mitsuba has initialised it
+        from rtfit.integrator import mistakes as catalogue
+
+        made = catalogue.parse(mistakes, RenderError)
         try:
             description = to_mitsuba(self.scene, fresnel=fresnel, branching=branching,
                                      max_depth=max_depth, spp=self.spp, size=size,

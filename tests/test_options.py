@@ -35,7 +35,7 @@ CROSSCHECK = pathlib.Path(__file__).resolve().parents[1] / "scenes" / "crosschec
 REQUIRED = {
     "check": ["s.cfg"], "convert": ["s.cfg", "-o", "s.xml"], "render": ["s.cfg", "-o", "s.exr"],
     "fit": ["s.cfg", "--target", "t.exr", "--param", "glass.eta"], "compare": ["s.cfg"],
-    "bench": [], "demo": [],
+    "bench": [], "demo": [], "diagnose": ["i.png", "s.cfg"],
 }
 
 

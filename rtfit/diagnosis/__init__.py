@@ -423,7 +423,9 @@ def diagnose(image: Any, scene: Any, *, fresnel: str = modes.DEFAULT_FRESNEL,
         CfgError: a malformed scene file.
         RtfitError: two images of a batch whose difference maps would share a name.
     """
-    from rtfit import _atomic
+    from rtfit import _atomic, _mitsuba
+
+    _mitsuba.mitsuba()  # before the integrator package, which imports Mitsuba itself
     from rtfit.integrator import mistakes as catalogue
     from rtfit.rendering import as_scene
 
