@@ -23,7 +23,7 @@ from test_mistakes import CASES, PAIRS, SIZE, case_scene  # noqa: E402
 import rtfit  # noqa: E402
 from rtfit import reference  # noqa: E402
 from rtfit.cli import main  # noqa: E402
-from rtfit.diagnosis import MIN_AGREEING, VERDICTS, _paths, _tree  # noqa: E402
+from rtfit.diagnosis import MAX_WIDENED, MIN_AGREEING, VERDICTS, _paths, _tree  # noqa: E402
 from rtfit.errors import ExitCode, ImageError  # noqa: E402
 from rtfit.integrator import mistakes as catalogue  # noqa: E402
 
@@ -80,6 +80,19 @@ def test_each_mistake_the_cpp_program_makes_is_named(mistake, mistakes_binary):
     if mistake in WHERE:
         assert d.paths[WHERE[mistake]] == d.differing, label
         assert d.path_summary.startswith(f"only pixels whose rays {_paths.WORDS[WHERE[mistake]]}")
+
+
+def test_an_ill_conditioned_mistake_is_named_at_the_scenes_full_depth(mistakes_binary, refract):
+    # Without the flip Schlick's F grows up to 32× per level inside glass: float32 and
+    # the C++ program's float64 part at many pixels past depth 2, which only the
+    # variant's own rounding spread accounts for.
+    assert refract.max_depth > 2
+    d = rtfit.diagnose(reference.run(refract, mistakes=("normal-not-flipped",)), refract)
+    assert d.verdict == "mistakes" and d.mistakes == ("normal-not-flipped",), d.lines()
+    named = next(c for c in d.candidates if c.mistakes == ("normal-not-flipped",))
+    assert 0 < named.widened <= MAX_WIDENED
+    # The well-conditioned variants' spread widens the tolerance at a few edge pixels only.
+    assert all(c.widened < 0.01 for c in d.candidates if c is not named), d.lines()
 
 
 @pytest.mark.parametrize("pair", [*PAIRS, *MORE_PAIRS], ids="+".join)

@@ -13,7 +13,11 @@ code of an 8-bit image's transfer). The verdict is one of:
 * ``"unexplained"``: none of the above.
 
 Every variant's effect is reported: the share of the pixels that differ from the
-course rules that it explains, and the RMS difference after it. Variants that do
+course rules that it explains, and the RMS difference after it. A variant that does
+not explain the image at TOLERANCE is judged again within its own rounding spread
+(:meth:`Variants.spread`), where that is wide at few enough pixels: a mistake that
+makes the tracer ill-conditioned (weights that grow level by level) cannot be
+rendered to TOLERANCE in float32 there. Variants that do
 not change the scene's render (glass mistakes without glass) are not tried in pairs,
 nor are pairs the renderer refuses. Differing pixels are grouped by a coarse class of
 their course ray tree (:mod:`rtfit.diagnosis._paths`).
@@ -49,7 +53,8 @@ from rtfit.diagnosis._agreement import MIN_AGREEING, TOLERANCE, Observed, observ
 from rtfit.errors import ImageError, RtfitError
 
 __all__ = ["Diagnosis", "Candidate", "Variants", "diagnose", "map_names", "VERDICTS",
-           "TOLERANCE", "MIN_AGREEING", "UNRELATED_AGREEING", "UNRELATED_CORRELATION"]
+           "TOLERANCE", "MIN_AGREEING", "UNRELATED_AGREEING", "UNRELATED_CORRELATION",
+           "MAX_WIDENED", "SPREAD_SAFETY", "SPREAD_ULPS"]
 
 VERDICTS = ("matches", "mistakes", "unexplained", "unrelated")
 #: An image is unrelated when no candidate makes more than this share of its pixels agree…
@@ -57,6 +62,18 @@ UNRELATED_AGREEING = 0.5
 #: … and none correlates with it more than this (a shifted or mirrored camera of the
 #: same scene still correlates; another scene does not).
 UNRELATED_CORRELATION = 0.5
+#: Each glass η of a variant's render is moved by this many float32 ulps (relative),
+#: once up and once down, to see how far float32 rounding moves the render: a change
+#: at the rounding level that changes no rule.
+SPREAD_ULPS = (4, -4)
+#: The tolerance grows by this multiple of the largest move: two samples of rounding's
+#: effect understate its range where the weights grow up to 32× per level.
+SPREAD_SAFETY = 16
+#: A variant is judged within its spread only where the spread widens the tolerance at
+#: no more than this share of the pixels: the image must then agree at TOLERANCE with
+#: at least MIN_AGREEING − MAX_WIDENED (59 %) of it, more than UNRELATED_AGREEING, so a
+#: variant whose render is rounding noise at most pixels explains nothing.
+MAX_WIDENED = 0.4
 
 
 @dataclass(frozen=True)
@@ -69,6 +86,7 @@ class Candidate:
     rms: float  # RMS difference from the image
     correlation: float
     changes: bool  # its render differs from the course rules' (at some pixel)
+    widened: float = 0.0  # share of the pixels judged within its rounding spread
 
     def matches(self) -> bool:
         return self.agreeing >= MIN_AGREEING
@@ -76,7 +94,8 @@ class Candidate:
     def to_json(self) -> dict[str, Any]:
         return {"mistakes": list(self.mistakes), "agreeing": self.agreeing,
                 "explained": self.explained, "rms": self.rms,
-                "correlation": self.correlation, "changes_render": self.changes}
+                "correlation": self.correlation, "changes_render": self.changes,
+                "widened": self.widened}
 
 
 @dataclass
@@ -215,11 +234,13 @@ class Variants:
         self._loaded: dict[int, tuple[Any, Any, Any]] = {}  # id(scene) -> (scene, R, settings)
         self._renders: dict[tuple[str, ...], np.ndarray | Exception] = {}
         self._changes: dict[tuple[str, ...], bool] = {}
+        self._spreads: dict[tuple[str, ...], np.ndarray | None] = {}
         self._classes: dict[str, np.ndarray] | None = None
 
     def draw(self, s: Any = None, made: tuple[str, ...] = (), max_depth: int | None = None,
-             shadows: bool = True) -> np.ndarray:
-        """``s`` (default: the scene) rendered with the mistakes ``made`` (not kept)."""
+             shadows: bool = True, eta_ulps: int = 0) -> np.ndarray:
+        """``s`` (default: the scene) rendered with the mistakes ``made`` (not kept), each
+        η moved by ``eta_ulps`` float32 ulps (relative)."""
         from rtfit.rendering import Renderer
 
         s = self.scene if s is None else s
@@ -232,7 +253,18 @@ class Variants:
             depth = settings.max_depth if max_depth is None else max_depth
             r.integrator.settings = dataclasses.replace(
                 settings, mistakes=frozenset(made), max_depth=depth, shadows=shadows)
-            return r.render()
+            if not eta_ulps:
+                return r.render()
+            etas = {k: float(r.params[k][0]) for k in _eta_keys(r)}
+            try:
+                for k, eta in etas.items():
+                    r.params[k] = eta * (1 + eta_ulps * 2.0 ** -23)
+                r.params.update()
+                return r.render()
+            finally:
+                for k, eta in etas.items():
+                    r.params[k] = eta
+                r.params.update()
         finally:
             self.count += 1
             self.seconds += time.perf_counter() - t0
@@ -263,6 +295,30 @@ class Variants:
                     np.abs(self.render(key) - self.render()) <= TOLERANCE).all()
         return self._changes[key]
 
+    def spread(self, made: tuple[str, ...]) -> np.ndarray | None:
+        """How far float32 rounding can move the render with the mistakes ``made``, value
+        by value: the largest move of two renders with each η moved by
+        :data:`SPREAD_ULPS` (the second only where the first widens the tolerance
+        anywhere; a value that turns NaN moves infinitely), once per set of mistakes.
+        None for a scene without glass (nothing to move)."""
+        key = tuple(sorted(made))
+        if key not in self._spreads:
+            picture = self.render(key)
+            _, r, _ = self._loaded[id(self.scene)]
+            spread = None
+            if _eta_keys(r):
+                spread = np.zeros_like(picture)
+                for ulps in SPREAD_ULPS:
+                    other = self.draw(made=key, eta_ulps=ulps)
+                    with np.errstate(invalid="ignore"):
+                        move = np.where(np.isnan(picture) & np.isnan(other), 0.0,
+                                        np.nan_to_num(np.abs(other - picture), nan=np.inf))
+                    spread = np.maximum(spread, move)
+                    if not (SPREAD_SAFETY * spread > TOLERANCE).any():
+                        break
+            self._spreads[key] = spread
+        return self._spreads[key]
+
     def classes(self) -> dict[str, np.ndarray]:
         """Each path class's (H, W) mask (:func:`rtfit.diagnosis._paths.classify`)."""
         if self._classes is None:
@@ -271,6 +327,11 @@ class Variants:
                 lambda s, max_depth=None, shadows=True: self.draw(s, max_depth=max_depth,
                                                                    shadows=shadows))
         return self._classes
+
+
+def _eta_keys(renderer: Any) -> list[str]:
+    """The scene parameters that are a glass material's η."""
+    return [k for k in renderer.params.keys() if k.endswith(".eta")]
 
 
 def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
@@ -285,11 +346,27 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
     differing = ~agree0
     n_diff = int(np.count_nonzero(differing))
 
-    def candidate(made: tuple[str, ...], picture: np.ndarray) -> Candidate:
-        ok = observed.agrees(picture)
+    def candidate(made: tuple[str, ...], picture: np.ndarray,
+                  widen: np.ndarray | None = None) -> Candidate:
+        ok = observed.agrees(picture, widen)
         explained = (float(np.count_nonzero(ok & differing)) / n_diff) if n_diff else 1.0
+        widened = 0.0 if widen is None else float(
+            (widen > TOLERANCE).any(axis=-1).mean())
         return Candidate(made, float(ok.mean()), explained, observed.rms(picture),
-                         observed.correlation(picture), variants.changes(made))
+                         observed.correlation(picture), variants.changes(made), widened)
+
+    def within_spread(c: Candidate, picture: np.ndarray) -> Candidate:
+        """``c`` judged again within its render's rounding spread, where that can make
+        it match and widens the tolerance at few enough pixels."""
+        if c.matches() or not c.changes or c.agreeing < MIN_AGREEING - MAX_WIDENED:
+            return c
+        spread = variants.spread(c.mistakes)
+        if spread is None:
+            return c
+        widen = SPREAD_SAFETY * spread
+        if (widen > TOLERANCE).any(axis=-1).mean() > MAX_WIDENED:
+            return c
+        return candidate(c.mistakes, picture, widen)
 
     base = candidate((), course)
     candidates = [base]
@@ -307,6 +384,12 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                 skipped[m] = "does not change this scene's render"
             singles.append(c)
         matching = [c for c in singles if c.changes and c.matches()]
+        if not matching:  # then within each one's own rounding spread
+            widened = {c.mistakes: within_spread(c, variants.render(c.mistakes))
+                       for c in singles}
+            candidates = [widened.get(c.mistakes, c) for c in candidates]
+            singles = [widened[c.mistakes] for c in singles]
+            matching = [c for c in singles if c.changes and c.matches()]
         if matching:
             found = max(matching, key=lambda c: (c.agreeing, -c.rms))
         else:

@@ -127,31 +127,37 @@ class Observed:
         hi = np.where(v + slack >= 1, np.inf, v + slack + tol).astype(np.float32)
         return lo, hi
 
-    def agrees(self, render: np.ndarray) -> np.ndarray:
-        """(H, W) mask of the pixels where ``render`` explains this image (every channel)."""
+    def agrees(self, render: np.ndarray, widen: np.ndarray | None = None) -> np.ndarray:
+        """(H, W) mask of the pixels where ``render`` explains this image (every channel);
+        ``widen`` (like ``render``) is added to :data:`TOLERANCE` value by value (a
+        render's own rounding spread)."""
         r = np.asarray(render, dtype=np.float32)
         v = self.values
+        extra: Any = 0.0 if widen is None else np.asarray(widen, dtype=np.float32)
         if self._bounds is not None and r.shape == v.shape:
             lo, hi = self._bounds  # NaN in the render agrees with nothing here
-            return _every_channel((r >= lo) & (r <= hi))
+            if widen is None:
+                return _every_channel((r >= lo) & (r <= hi))
+            return _every_channel((r >= lo - extra) & (r <= hi + extra))
         with np.errstate(invalid="ignore"):
             if self.levels is None:
-                tol: Any = TOLERANCE
+                tol: Any = TOLERANCE + extra
                 if self.eps > FLOAT_EPS["float"]:  # relative to the pixel's largest channel
-                    tol = TOLERANCE + self.eps * np.abs(np.nan_to_num(r)).max(
+                    tol = tol + self.eps * np.abs(np.nan_to_num(r)).max(
                         axis=-1, keepdims=True)
                 close = np.abs(v - r) <= tol
                 if self._finite is not None or not np.isfinite(r).all():
                     close |= np.isnan(v) & np.isnan(r)
                 return _every_channel(close)
             slack = 0.5 / self.levels + CODE_ROUNDING
+            tol = TOLERANCE + extra
             if self.transfer == "linear":
-                lo = np.clip(r - TOLERANCE, 0.0, 1.0) - slack
-                hi = np.clip(r + TOLERANCE, 0.0, 1.0) + slack
+                lo = np.clip(r - tol, 0.0, 1.0) - slack
+                hi = np.clip(r + tol, 0.0, 1.0) + slack
             else:
                 encode = _encoder(self.transfer)
-                lo = encode(np.clip(r - TOLERANCE, 0.0, 1.0)) - slack
-                hi = encode(np.clip(r + TOLERANCE, 0.0, 1.0)) + slack
+                lo = encode(np.clip(r - tol, 0.0, 1.0)) - slack
+                hi = encode(np.clip(r + tol, 0.0, 1.0)) + slack
             return _every_channel((v >= lo) & (v <= hi))
 
     def _pairs(self, render: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
