@@ -368,17 +368,6 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             return c
         return candidate(c.mistakes, picture, widen)
 
-    def pair_candidates(pairs: Iterable[tuple[str, str]]) -> list[Candidate]:
-        """The pairs' candidates, without those the course plugin refuses."""
-        out = []
-        for made in pairs:
-            try:
-                picture = variants.render(made)
-            except (RtfitError, ValueError):
-                continue
-            out.append(candidate(made, picture))
-        return out
-
     base = candidate((), course)
     candidates = [base]
     skipped: dict[str, str] = {}
@@ -395,27 +384,23 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                 skipped[m] = "does not change this scene's render"
             singles.append(c)
         matching = [c for c in singles if c.changes and c.matches()]
-        by_spread = False
         if not matching:  # then within each one's own rounding spread
             widened = {c.mistakes: within_spread(c, variants.render(c.mistakes))
                        for c in singles}
             candidates = [widened.get(c.mistakes, c) for c in candidates]
             singles = [widened[c.mistakes] for c in singles]
             matching = [c for c in singles if c.changes and c.matches()]
-            by_spread = bool(matching)
-        applying = [c.mistakes[0] for c in singles if c.changes]
         if matching:
             found = max(matching, key=lambda c: (c.agreeing, -c.rms))
-            if by_spread:  # a pair with it that explains the image at TOLERANCE is sharper
-                named = found.mistakes[0]
-                pairs = pair_candidates((a, b) for a, b in itertools.combinations(applying, 2)
-                                        if named in (a, b))
-                candidates += pairs
-                matching = [c for c in pairs if c.matches()]
-                if matching:
-                    found = max(matching, key=lambda c: (c.agreeing, -c.rms))
         else:
-            pairs = pair_candidates(itertools.combinations(applying, 2))
+            pairs = []
+            applying = [c.mistakes[0] for c in singles if c.changes]
+            for a, b in itertools.combinations(applying, 2):
+                try:
+                    picture = variants.render((a, b))
+                except (RtfitError, ValueError):  # a pair the course plugin refuses
+                    continue
+                pairs.append(candidate((a, b), picture))
             candidates += pairs
             matching = [c for c in pairs if c.matches()]
             if matching:
