@@ -22,7 +22,7 @@ def test_the_fitting_benchmark_runs_quickly(tmp_path):
         assert data["speed"][key]["seconds"] > 0 and "renders" in data["speed"][key]["timing"]
     conv = data["convergence"]
     assert set(conv["eta"]["runs"]) == {"lm/fd", "lm/ad"} and set(conv["joint"]["runs"]) == {
-        "lm/fd", "lm/ad"}
+        "lm/fd"}
     assert conv["eta"]["runs"]["lm/fd"]["reached"]  # a noise-free target: η comes back
     text = load("fitting").summary(data)
     assert text.startswith("## 6. Fitting\n") and "| lm/ad |" in text

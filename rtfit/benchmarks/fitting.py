@@ -203,10 +203,9 @@ def convergence(quick: bool) -> dict[str, Any]:
     start = {"glass.eta": 1.48, "sphere0.radius": 1.01 * r0,
              "sphere0.center": tuple(np.array(ball.center) + [0.01 * r0, 0, 0.02 * r0])}
     params = ["glass.eta", "sphere0.center", "sphere0.radius"]
-    joint = {f"{solver}/{jac}": _to_reach(truth, jtarget, params, calibration.TABLE_ETA, start,
-                                          solver=solver, jacobian=jac, spp=16, patterns=1,
-                                          **extra)
-             for solver in solvers for jac in ("fd", "ad")}
+    joint = {f"{solver}/fd": _to_reach(truth, jtarget, params, calibration.TABLE_ETA, start,
+                                       solver=solver, spp=16, patterns=1, **extra)
+             for solver in solvers}
     return {"reach": REACH, "tail": TAIL, "diagnose": not quick,
             "eta": {"scene": "refract.cfg", "size": list(size), "spp": 16, "truth": 1.5,
                     "start": eta0, "runs": single},
@@ -214,7 +213,7 @@ def convergence(quick: bool) -> dict[str, Any]:
                       "truth": calibration.TABLE_ETA, "params": params,
                       "start": {k: v if isinstance(v, float) else list(v)
                                 for k, v in start.items()},
-                      "runs": joint}}
+                      "runs": joint, "ad": "not allowed: AD misses the motion of edges"}}
 
 
 def _cli(args: list[str], cwd: pathlib.Path) -> tuple[float, dict[str, Any]]:
@@ -390,7 +389,7 @@ def summary(data: dict[str, Any]) -> str:
         "",
         f"Joint fit of {', '.join(j['params'])} ({j['scene']}, {j['size'][0]}×{j['size'][1]}, "
         f"noise-free {j['spp']} spp, start η 1.48, centre off by 1 % and 2 % of the radius, "
-        f"radius 1 % large){'; AD is ' + j['ad'] if 'ad' in j else ''}:",
+        f"radius 1 % large); AD is {j['ad']}:",
         "",
         table(head, rows(j["runs"])),
         "",
