@@ -182,6 +182,20 @@ def one_line(err: str) -> str:
     return lines[0]
 
 
+def refused_writing_nothing(argv: list[str], folder: pathlib.Path, capsys) -> str:
+    """Run ``rtfit argv`` in process: bad input, one line on stderr, nothing on stdout and
+    nothing new in ``folder``; the line."""
+    from rtfit.cli import main
+    from rtfit.errors import ExitCode
+
+    before = sorted(p.name for p in folder.iterdir())
+    assert main(argv) == ExitCode.BAD_INPUT
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert sorted(p.name for p in folder.iterdir()) == before  # nothing written
+    return one_line(captured.err)
+
+
 def read_only_directory(path: pathlib.Path) -> pathlib.Path:
     path.mkdir()
     path.chmod(0o555)

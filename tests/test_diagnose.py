@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from helpers import ball_scene, one_line, rtfit_argv, run  # noqa: E402
+from helpers import ball_scene, refused_writing_nothing, rtfit_argv, run  # noqa: E402
 from test_mistakes import CASES, PAIRS, SIZE, case_scene  # noqa: E402
 
 import rtfit  # noqa: E402
@@ -293,20 +293,15 @@ def test_bad_input_is_one_line_and_writes_nothing(case, tmp_path, capsys, refrac
         cfg.write_text(rtfit.dump_cfg(refract) + "sphere center 0 0 0 radius -1 material red\n")
     else:
         image = tmp_path / "none.exr"
-    before = sorted(p.name for p in tmp_path.iterdir())
-    status = main(["diagnose", str(image), str(cfg), "--out", str(tmp_path / "maps"),
-                   "--json", str(tmp_path / "report.json")])
-    assert status == ExitCode.BAD_INPUT
-    captured = capsys.readouterr()
-    line = one_line(captured.err)
-    assert captured.out == ""
+    line = refused_writing_nothing(["diagnose", str(image), str(cfg), "--out",
+                                    str(tmp_path / "maps"), "--json",
+                                    str(tmp_path / "report.json")], tmp_path, capsys)
     expected = {"unreadable": f"rtfit diagnose: error: {image}: ",
                 "wrong size": f"rtfit diagnose: error: {image}: image is 32x24, but the "
                               "scene's image statement is 64x48",
                 "malformed cfg": f"{cfg}:",
                 "missing": f"rtfit diagnose: error: {image}: no such file"}[case]
     assert line.startswith(expected), line
-    assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written
 
 
 def test_the_library_refuses_a_wrong_size_in_one_line(refract):

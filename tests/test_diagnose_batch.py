@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from helpers import ball_scene, one_line  # noqa: E402
+from helpers import ball_scene, refused_writing_nothing  # noqa: E402
 from test_mistakes import PAIRS, SIZE  # noqa: E402
 
 import rtfit  # noqa: E402
@@ -131,17 +131,12 @@ def test_a_bad_image_in_a_batch_is_one_line_and_writes_nothing(case, tmp_path, c
     else:
         bad = tmp_path / "good.png"  # the same stem as good.pfm
         rtfit.write_image(bad, images["correct"])
-    before = sorted(p.name for p in tmp_path.iterdir())
-    status = main(["diagnose", str(good), str(bad), str(cfg), "--out", str(tmp_path / "maps"),
-                   "--json", str(tmp_path / "report.json")])
-    assert status == ExitCode.BAD_INPUT
-    captured = capsys.readouterr()
-    line = one_line(captured.err)
-    assert captured.out == ""
+    line = refused_writing_nothing(["diagnose", str(good), str(bad), str(cfg), "--out",
+                                    str(tmp_path / "maps"), "--json",
+                                    str(tmp_path / "report.json")], tmp_path, capsys)
     expected = {"unreadable": f"rtfit diagnose: error: {bad}: ",
                 "wrong size": f"rtfit diagnose: error: {bad}: image is 32x24, but the "
                               "scene's image statement is 64x48",
                 "colliding maps": f"rtfit diagnose: error: {good} and {bad} would share the "
                                   "difference map good-difference.png; rename one"}[case]
     assert line.startswith(expected), line
-    assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written
