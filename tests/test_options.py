@@ -247,11 +247,9 @@ def test_exit_codes_keep_their_values_and_meanings() -> None:
 # -- the seed plan ---------------------------------------------------------------------------
 
 def fit_seeds(base: int, patterns: int, valley: int, refits: int) -> list[int]:
-    """Every seed one fit can render with: its patterns (the polish doubles them while they
-    are fewer than its cap) and its valley judge's, in the first fit and every refit."""
-    from rtfit.fitting import _run
-
-    used = max(patterns, 2 * (_run.MAX_PATTERNS - 1), 2)  # 2: the noise check's pattern 1
+    """Every seed one fit can render with: its patterns and its valley judge's, in the
+    first fit and every refit."""
+    used = max(patterns, 2)  # 2: the noise check's pattern 1
     out = []
     for r in range(refits + 1):
         start = seeds.seed("refit", r, base)

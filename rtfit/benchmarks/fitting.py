@@ -216,6 +216,78 @@ def convergence(quick: bool) -> dict[str, Any]:
                       "runs": joint, "ad": "not allowed: AD misses the motion of edges"}}
 
 
+# the stages of a fit, each switched off in turn: (name, options, internal switches)
+STAGES = (("all stages", {}, ()), ("coarse level", {"coarse": False}, ()),
+          ("η scan", {}, ("eta_scan",)), ("FD steps chosen again", {}, ("steps_again",)),
+          ("rotated FD directions", {}, ("rotated",)),
+          ("noise-free refinement", {}, ("refine",)),
+          ("valley search", {"valley_patterns": 0}, ()),
+          ("staircase verdict", {}, ("staircase",)))
+
+
+def _without(switches: tuple[str, ...], fit: Any) -> Any:
+    """``fit()`` with the fitting stages named by ``switches`` switched off."""
+    from rtfit.fitting import _run
+
+    saved = _run.OFF
+    _run.OFF = frozenset(switches)
+    try:
+        return fit()
+    finally:
+        _run.OFF = saved
+
+
+def stages(quick: bool) -> dict[str, Any]:
+    """What each stage of a fit buys: representative fits with each stage switched off in
+    turn (|Δη|, within 2 SE, status, renders, seconds); a row with the baseline's renders
+    is a case where that stage did not run."""
+    import rtfit
+    from rtfit.fitting import make_photo_target
+
+    size = (48, 36) if quick else (120, 90)  # 120×90 at 16 spp: the coarse level is on
+    truth = calibration.TABLE_ETA
+    cases: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        d = pathlib.Path(tmp)
+        linear = calibration.stock_render(calibration.photo_scene(truth, size),
+                                          64 if quick else 256, seed=11)
+        photo = calibration.write_photo(d / "photo.jpg", linear, 0.8, 0.01, 3)
+        start = calibration.photo_scene(1.5, size)
+        side = calibration.table_scenes(start)[calibration.TABLE_ROWS[1]]
+        kw = dict(exposure="free", fresnel="exact", ray_offset="mitsuba")
+        joint = ["glass.eta", "sphere0.center", "sphere0.radius"]
+        refract = _refract(40, 30) if quick else _refract(80, 60)
+        clean = rtfit.render(refract)
+        small = _refract(48, 36) if quick else _refract(96, 72)
+        float_photo = make_photo_target(rtfit.render(small, spp=16), exposure=0.8,
+                                        noise=0.01, seed=1)
+        fits = {
+            "stock photo: η, exposure": (truth, lambda o: _quiet_fit(
+                start, photo, ["glass.eta"], **kw, **o)),
+            "stock photo: η, centre, radius, exposure (sphere 1 % aside)": (
+                truth, lambda o: _quiet_fit(side, photo, joint, **kw, **o)),
+            "refract.cfg noise-free from η₀ 1.45": (1.5, lambda o: _quiet_fit(
+                refract, clean, ["glass.eta"], init={"glass.eta": 1.45}, **o)),
+            "refract.cfg noise-free from η₀ at its bound": (1.5, lambda o: _quiet_fit(
+                refract, clean, ["glass.eta"], init={"glass.eta": 1.0}, **o)),
+            "refract.cfg photo from the truth": (1.5, lambda o: _quiet_fit(
+                small, float_photo, ["glass.eta"], exposure="free", **o))}
+        fits["stock photo: η, exposure"][1]({})  # warm-up: imports, compilation
+        for case, (eta, fit) in fits.items():
+            rows = {}
+            for name, options, switches in STAGES[:3] if quick else STAGES:
+                r = _without(switches, lambda fit=fit, options=options: fit(options))
+                se = r.stderr["glass.eta"]
+                rows[name] = {"error": abs(r["glass.eta"] - eta), "stderr": se,
+                              "within_2se": bool(abs(r["glass.eta"] - eta) < 2 * se),
+                              "status": r.status, "renders": r.renders,
+                              "seconds": r.seconds}
+            cases[case] = rows
+    return {"size": list(size), "refract_size": [refract.image.width, refract.image.height],
+            "photo_size": [small.image.width, small.image.height],
+            "load_average": list(os.getloadavg()), "cases": cases}
+
+
 def _cli(args: list[str], cwd: pathlib.Path) -> tuple[float, dict[str, Any]]:
     """Wall time of a whole ``rtfit fit`` process and its JSON."""
     out = cwd / f"fit_{len(list(cwd.glob('fit_*.json')))}.json"
@@ -282,6 +354,7 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     data["noise"] = noise(quick)
     data["convergence"] = convergence(quick)
     data["speed"] = speed(quick)
+    data["stages"] = stages(quick)
     return record(out_dir, "fitting", data, _chart)
 
 
@@ -376,6 +449,20 @@ def summary(data: dict[str, Any]) -> str:
                    r["mean_stderr"], f"{r['within_2se']}/{len(r['errors'])}"]
                   for r in data["noise"]["levels"]]
     w, h = sp["size"]
+    st = data.get("stages")
+    stage_blocks = [] if st is None else [
+        f"Stages: each stage of a fit switched off in turn (a row with the first row's "
+        f"renders: the stage did not run there); stock-Mitsuba 8-bit photos "
+        f"{st['size'][0]}×{st['size'][1]} (the joint fit from a scene file with the sphere 1 % "
+        f"of its radius to the side), refract.cfg noise-free at "
+        f"{st['refract_size'][0]}×{st['refract_size'][1]} (1 spp) and as an 8-bit photo at "
+        f"{st['photo_size'][0]}×{st['photo_size'][1]}; load average "
+        f"{', '.join(fmt(x) for x in st['load_average'])}:", "",
+        table(["case", "switched off", "abs(Δη)", "SE", "within 2 SE", "status", "renders",
+               "seconds"],
+              [[case, name, r["error"], r["stderr"], r["within_2se"], r["status"],
+                r["renders"], r["seconds"]]
+               for case, rows_ in st["cases"].items() for name, r in rows_.items()]), ""]
     return "\n".join([
         "## 6. Fitting",
         "",
@@ -413,4 +500,5 @@ def summary(data: dict[str, Any]) -> str:
         table(["σ (linear)", "target", "RMS error", "mean reported SE", "within 2 SE"],
               noise_rows),
         "",
+        *stage_blocks,
     ])

@@ -151,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
 
     scene = load_cfg(args.scene)
 
-    from rtfit.fitting import FitOptions, fit
+    from rtfit.fitting import FitOptions, FitStatus, fit
 
     settings = {name: getattr(args, name) for name in args.fit_options}
     with warnings.catch_warnings(record=True) as caught:
@@ -165,8 +165,8 @@ def run(args: argparse.Namespace) -> int:
     _write(args, result)  # before printing: a closed standard output must not lose them
     print(_messages.option_words(result.summary()), flush=True)
     if not result.converged:
-        what = "has no answer to use" if result.status in ("mismatch", "at_bound",
-                                                            "unidentifiable") \
+        what = "has no answer to use" if result.status in (
+            FitStatus.MISMATCH, FitStatus.AT_BOUND, FitStatus.UNIDENTIFIABLE) \
             else "did not converge"
         print(f"rtfit fit: the fit {what}: {_messages.cli_text(result.message)}",
               file=sys.stderr)

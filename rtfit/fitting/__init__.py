@@ -213,9 +213,11 @@ def _not_pixel_centres(result: FitResult) -> bool:
     without noise, is no pixel-centre render: a pixel-integrated one (rtfit's own at
     several samples per pixel). A render the fit explains nothing of, or an estimate at a
     bound, is no such mismatch."""
+    from rtfit.fitting._result import FitStatus
+
     d = result.diagnostics
-    return result.settings["spp"] == 1 and result.status == "mismatch" and d is not None \
-        and d.noise_source == "none" and not d.unexplained
+    return result.settings["spp"] == 1 and result.status is FitStatus.MISMATCH and \
+        d is not None and d.noise_source == "none" and not d.unexplained
 
 
 def _pixel_integrated(first: FitResult, problem: FitProblem,
@@ -245,6 +247,7 @@ def _report(result: FitResult, throw: bool) -> FitResult:
         MismatchWarning,
         PixelIntegratedWarning,
     )
+    from rtfit.fitting._result import FitStatus
 
     for note in result.warnings:
         if getattr(note, "code", None) == "pixel_integrated":
@@ -257,8 +260,9 @@ def _report(result: FitResult, throw: bool) -> FitResult:
         warnings.warn(text, IdentifiabilityWarning, stacklevel=3)
     if result.converged and result.diagnostics is not None and result.diagnostics.mismatch:
         warnings.warn(result.diagnostics.text(), MismatchWarning, stacklevel=3)
-    if not result.converged and result.status != "unidentifiable" and throw:
-        what = "has no answer to use" if result.status in ("mismatch", "at_bound") \
+    if not result.converged and result.status is not FitStatus.UNIDENTIFIABLE and throw:
+        what = "has no answer to use" if result.status in (FitStatus.MISMATCH,
+                                                            FitStatus.AT_BOUND) \
             else "did not converge"
         raise ConvergenceError(f"the fit {what}: {result.message}", result)
     return result

@@ -56,7 +56,7 @@ class Clock:
         return out
 
 
-@dataclass
+@dataclass(frozen=True)
 class Level:
     name: str
     model: RenderModel

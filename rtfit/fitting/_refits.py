@@ -34,7 +34,7 @@ import numpy as np
 from rtfit import seeds as seed_plan
 from rtfit.fitting import _steps
 from rtfit.fitting._problem import FitProblem
-from rtfit.fitting._result import FitNote, FitResult, FitStep, frozen
+from rtfit.fitting._result import FitNote, FitResult, FitStatus, FitStep, frozen
 
 REFIT_SEED_STRIDE = seed_plan.FIT_SPAN
 
@@ -62,7 +62,7 @@ def solve(problem: FitProblem, run: Callable[[FitProblem, Callable[[FitStep], No
 
 
 def _usable(result: FitResult) -> bool:
-    return result.status not in ("nonfinite", "unidentifiable") and all(
+    return result.status not in (FitStatus.NONFINITE, FitStatus.UNIDENTIFIABLE) and all(
         math.isfinite(result.estimates[n]) for n in result.names)
 
 
@@ -107,7 +107,7 @@ def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -
     converged = all(r.converged for r in results)
     failed = [r for r in results if not r.converged]
     if converged:
-        status, message = "converged", f"all {k} fits converged; {first.message}"
+        status, message = FitStatus.CONVERGED, f"all {k} fits converged; {first.message}"
     else:
         status = failed[0].status
         message = (f"{k - len(failed)} of {k} fits converged; {failed[0].message}")

@@ -187,11 +187,6 @@ class Residual:
         return Residual(model, self.params, self.target, self.used, self.free_gain,
                         self.loss, self.delta, self.scale)
 
-    def pattern_jacobians(self, y: np.ndarray) -> list[np.ndarray]:
-        """∂ψ/∂y of each of the model's sample patterns alone."""
-        out = self._patterns(y, jacobians=True)
-        return [] if out is None else out[2]
-
     def below(self, y_a: np.ndarray, y_b: np.ndarray, xtol: float, gain: bool = True) -> bool:
         """Whether y_a → y_b moves every parameter by less than ``xtol`` of its FD step
         (and, with ``gain``, the gain by less than ``xtol`` of a percent)."""

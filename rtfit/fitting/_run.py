@@ -1,4 +1,5 @@
-"""The stages of a fit: search, (η scan), final stage, error bars, diagnostics.
+"""A fit as a sequence of stages (:data:`STAGES`), each taking the fit's immutable
+:class:`State` and returning a new one.
 
 * **Levels.** The *final* level renders at the problem's size with its spp, each
   render and Jacobian the average of ``patterns`` sample patterns. When that is
@@ -10,19 +11,16 @@
   (``SCAN_RATIO``×), or does not converge, is each η scanned over [1.02, 3.0] at 24
   points uniform in 1/η on a cheap 1-spp copy, and the search repeated from the best
   point if that point fits better.
-* **Again near the answer.** FD steps are chosen at the start; when the search ends
-  where they would be chosen more than ``STEPS_AGAIN``× otherwise (a start at η's
-  bound), they are chosen there again and the search repeated. While the residual stays
-  above ``STAIRCASE_RATIO`` × the noise, each parameter is scanned within ±``LOCAL_REACH``
-  FD steps (a minimum closer than one FD step, which the FD Jacobian averages over).
+* **Steps again.** FD steps are chosen at the start; when the search ends where they
+  would be chosen more than ``STEPS_AGAIN``× otherwise (a start at η's bound), they are
+  chosen there again and the search repeated.
 * **Final stage.** On the final level, with FD steps along the principal axes of the
   search's Jacobian (:func:`_rotated`), Levenberg–Marquardt on the patterns' debiased
   loss (:meth:`rtfit.fitting._residual.Residual._loss`), kept inside the region where
-  the FD Jacobian holds (``LINEAR`` of every step); while the patterns' own Jacobians
-  disagree about the step by more than a standard error, the patterns are doubled (up to
-  ``MAX_PATTERNS``). A pixel-centre model (1 spp) keeps the search's answer. A target
-  without noise fitted by a one-pattern model (a render made with the model's samples)
-  is *refined* instead: FD steps shrink until the render matches to the staircase.
+  the FD Jacobian holds (``LINEAR`` of every step). A pixel-centre model (1 spp) keeps
+  the search's answer. A target without noise fitted by a one-pattern model (a render
+  made with the model's samples) is *refined* instead: FD steps shrink until the render
+  matches to the staircase.
 * **Valley search.** When two fitted parameters correlate beyond 0.95, the polish's
   end point is only where its patterns' staircase held it along their valley: the
   weakest direction is settled by its profile under a many-pattern loss
@@ -34,15 +32,20 @@
   its residual carried through the usual FD steps' Jacobian (:func:`_wide_covariance`).
 * **Error bars, diagnostics and verdict** at the final level: :mod:`rtfit.fitting._verdict`
   (with :mod:`rtfit.fitting._stats` and :mod:`rtfit.fitting._diagnose`).
+
+What each stage buys is measured by ``rtfit bench fitting`` (its *stages* table, each
+stage switched off in turn through :data:`OFF` or an option).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 import types
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -51,10 +54,11 @@ from rtfit import seeds
 from rtfit.fitting import _diagnose, _solve, _valley
 from rtfit.fitting._levels import Clock, Level, imports, make_level
 from rtfit.fitting._model import RenderModel
+from rtfit.fitting._options import FitOptions
 from rtfit.fitting._params import derivative
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, best_log_gain, loss_value
-from rtfit.fitting._result import FitResult, FitStep, frozen
+from rtfit.fitting._result import FitResult, FitStatus, FitStep, frozen
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import factor
 from rtfit.fitting._verdict import constant, failed, finish
@@ -71,9 +75,6 @@ COARSE_TOLERANCES = _solve.Tolerances(gtol=1.0, stol=4.0, xtol=1e-3)
 POLISH_TOLERANCES = _solve.Tolerances(gtol=0.25, stol=math.inf)
 POLISH_STEPS = 16
 LINEAR = 0.5
-# more patterns cost renders without shrinking the errors of the wrong-scene table's fits
-# (RESULTS.md §8): the valley's pattern error dominates them
-MAX_PATTERNS = 4
 REFINE_TOLERANCES = _solve.Tolerances(gtol=0.0, stol=0.0, xtol=1e-3, ctol=0.0)
 ROTATION_CAP = 3.0
 # a stall whose predicted remaining step is at most STAIRCASE standard errors, with the
@@ -82,13 +83,10 @@ ROTATION_CAP = 3.0
 # render against the 2×16-spp model: √1.5 of it), so the bar is the scan's, not 1
 STAIRCASE = 8.0
 STAIRCASE_VERDICT = SCAN_RATIO
-STAIRCASE_RATIO = 1.1  # the local scan runs while the residual is above this
 STEPS_AGAIN = 2.0  # FD steps this far from those at the search's end are chosen again
-LOCAL_PARAMS = 3  # fits of at most this many parameters get a local scan
-LOCAL_POINTS = 13  # ... of this many points per parameter
-LOCAL_REACH = 0.6  # ... within this many FD steps
-
-
+# stages switched off by name (the benchmark's ablation): "eta_scan", "steps_again",
+# "rotated", "refine", "staircase"
+OFF: frozenset[str] = frozenset()
 
 
 def _default_delta(problem: FitProblem) -> float:
@@ -111,34 +109,6 @@ def _nonfinite_message(level: Level, problem: FitProblem) -> str:
 
 
 # -- stages -------------------------------------------------------------------------------------
-
-
-def _solve_level(level: Level, theta: np.ndarray, log_gain: float, solver: Any,
-                 problem: FitProblem, tolerances: _solve.Tolerances, clock: Clock,
-                 progress: Callable[[FitStep], None] | None, limit: float | None = None,
-                 max_steps: int | None = None, name: str | None = None
-                 ) -> tuple[_solve.Outcome, Residual, np.ndarray, float]:
-    with clock.phase("solver"):
-        res = level.residual.preconditioned(theta, log_gain)
-
-        def report(step: _solve.Step) -> None:
-            if progress is not None:
-                progress(_fit_step(problem, res, clock, name or level.name, step.step,
-                                   step.loss, step.y, step.accepted))
-
-        floor = (2.0**-23 * float(np.sqrt(np.mean(level.residual.target ** 2)))) ** 2
-
-        def inside(y_a: np.ndarray, y_b: np.ndarray) -> bool:
-            # the render is linear in the gain: only the parameters need the FD's region
-            return res.below(y_a, y_b, limit, gain=False)
-
-        outcome = _solve.solve(res, res.y_of(theta, log_gain), solver,
-                               max_steps=max_steps or problem.options.max_steps,
-                               tolerances=tolerances, restarts=RESTARTS if res.q > 1 else 0,
-                               floor=floor, limit=None if limit is None else inside,
-                               on_step=report)
-        theta, log_gain = res.split(outcome.y)
-    return outcome, res, theta, log_gain
 
 
 def _fit_step(problem: FitProblem, res: Residual, clock: Clock, stage: str, step: int,
@@ -190,8 +160,8 @@ def _after_valley(outcome: _solve.Outcome, valley: _valley.Valley, at: _solve.Li
             f"{problem.options.valley_patterns}-pattern loss) moved {problem.names[j]} by "
             f"{moved[j]:+.3g}")
     out = dataclasses.replace(outcome, y=valley.y, at=at)
-    if outcome.status in ("converged", "stalled"):
-        return dataclasses.replace(out, status="converged",
+    if outcome.status in (FitStatus.CONVERGED, FitStatus.STALLED):
+        return dataclasses.replace(out, status=FitStatus.CONVERGED,
                                    reason=f"{text} to the minimum of its profile, the other "
                                           f"directions re-solved at each of its points")
     return dataclasses.replace(out, reason=f"{outcome.reason}; {text}")
@@ -213,7 +183,7 @@ def _verify_ad(level: Level, res: Residual, outcome: _solve.Outcome,
     if dec <= 2.0:
         return outcome
     return dataclasses.replace(
-        outcome, status="stalled", decrement=dec,
+        outcome, status=FitStatus.STALLED, decrement=dec,
         reason=(f"central differences at the end point of the AD Jacobian's fit put the "
                 f"minimum {dec:.3g} standard errors away "
                 f"(use jacobian='fd')"))
@@ -231,7 +201,8 @@ def _on_staircase(outcome: _solve.Outcome, res: Residual
     reason = (f"no step lowers the loss and the residual is at the noise; the solver's "
               f"model puts the minimum {outcome.decrement:.2g} standard errors away, on the "
               f"model's sampling staircase, and the error bars include that step")
-    return dataclasses.replace(outcome, status="converged", reason=reason), step / res.scale
+    return (dataclasses.replace(outcome, status=FitStatus.CONVERGED, reason=reason),
+            step / res.scale)
 
 
 def _wide_covariance(problem: FitProblem, wide: RenderModel, res: Residual,
@@ -268,20 +239,6 @@ def _noise_free(level: Level, theta: np.ndarray, log_gain: float,
     return bool(sigma <= 1e-5 * max(scale, 1e-12))  # NaN (unknown) is not noise-free
 
 
-def _jacobian_scatter(res: Residual, outcome: _solve.Outcome) -> float:
-    """How far apart (in standard errors) the Gauss–Newton steps at the solution are when
-    each sample pattern's Jacobian is used alone: the noise of the averaged Jacobian."""
-    r, jac = outcome.residual, outcome.jacobian
-    if r is None or jac is None or outcome.at is None:
-        return 0.0
-    s2 = max(outcome.at.sigma2(), 1e-300)
-    mean, *_ = np.linalg.lstsq(jac, -r, rcond=None)
-    worst = 0.0
-    for jk in res.pattern_jacobians(outcome.y):
-        step, *_ = np.linalg.lstsq(jk, -r, rcond=None)
-        move = jac @ (step - mean)
-        worst = max(worst, float(move @ move) / s2)
-    return math.sqrt(worst)
 
 
 def _quality(level: Level, theta: np.ndarray, log_gain: float, noise: float | None = None,
@@ -315,10 +272,10 @@ def _quality(level: Level, theta: np.ndarray, log_gain: float, noise: float | No
     return rms / max(expected, floor, 1e-12)
 
 
-def _scan(level: Level, problem: FitProblem, theta: np.ndarray, log_gain: float,
-          scans: dict[str, tuple[tuple[float, float], ...]]) -> tuple[np.ndarray, bool]:
-    """Scan each fitted η (24 points uniform in 1/η); the best point and whether it beats
-    the current one."""
+def _scan(level: Level, problem: FitProblem, theta: np.ndarray, log_gain: float
+          ) -> tuple[np.ndarray, tuple[tuple[str, tuple[tuple[float, float], ...]], ...], bool]:
+    """Scan each fitted η (24 points uniform in 1/η); the best point, each η's
+    ``(value, loss)`` points, and whether the best point beats the current one."""
     res = level.residual
     free = problem.free_gain
 
@@ -328,6 +285,7 @@ def _scan(level: Level, problem: FitProblem, theta: np.ndarray, log_gain: float,
         return loss_value(res.raw(image, lg), res.loss, res.delta)
 
     theta = theta.copy()
+    scans = []
     current = best = loss(theta)
     for j, q in enumerate(problem.params):
         if not q.is_eta:
@@ -346,40 +304,88 @@ def _scan(level: Level, problem: FitProblem, theta: np.ndarray, log_gain: float,
             if cost < best:
                 best, best_value = cost, value
         theta[j] = best_value
-        scans[q.name] = tuple(points)
-    return theta, best < 0.99 * current
+        scans.append((q.name, tuple(points)))
+    return theta, tuple(scans), best < 0.99 * current
 
 
-def _local_scan(level: Level, problem: FitProblem, theta: np.ndarray, log_gain: float
-                ) -> tuple[np.ndarray, bool]:
-    """Each fitted parameter on its own at ``LOCAL_POINTS`` points within ±``LOCAL_REACH``
-    FD steps: the FD Jacobian averages the loss over a step, so a minimum closer than
-    that to the search's end is found by looking (the best point, and whether it beats
-    the current one by more than the noise would)."""
-    res = level.residual
-
-    def loss(th: np.ndarray) -> float:
-        image = level.model.image(th)
-        lg = best_log_gain(image[res.used], res.target) if problem.free_gain else log_gain
-        return loss_value(res.raw(image, lg), res.loss, res.delta)
-
-    current = best = loss(theta)
-    best_theta = theta
-    steps = fd_steps(problem.scene, problem.params, theta, level.model.size)
-    for j, q in enumerate(problem.params):
-        for t in np.linspace(-LOCAL_REACH, LOCAL_REACH, LOCAL_POINTS):
-            trial = best_theta.copy()
-            trial[j] = theta[j] + t * steps[j]
-            if t == 0 or not q.lo < trial[j] < q.hi:
-                continue
-            cost = loss(trial)
-            if cost < best:
-                best, best_theta = cost, trial
-    return best_theta, best < 0.99 * current
 
 
-def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:
-    """Fit ``problem`` (see the module docstring); never raises for a failed fit."""
+# -- the state of a fit and its stages --------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Fit:
+    """What every stage of one fit shares and none changes."""
+
+    opts: FitOptions
+    clock: Clock
+    progress: Callable[[FitStep], None] | None
+    solver: Any  # the search's
+    polisher: Any  # the final stage's (Levenberg–Marquardt)
+    solver_name: str
+    delta: float  # the robust losses' scale
+
+
+@dataclass(frozen=True)
+class State:
+    """Where a fit stands between two stages; each stage returns a new one.
+
+    Attributes:
+        problem: the problem (its FD steps as last chosen).
+        search, final: the levels the search and the final stage fit.
+        theta, log_gain: the point.
+        outcome, res: the last solve's outcome and the residual it solved (None before
+            the search).
+        searched: the search's own outcome (its verdict may stand after the final stage).
+        history, steps, accepted: the losses after accepted steps and the step counts of
+            every solve so far.
+        scans: each scanned η's ``(value, loss)`` points.
+        extra: covariances (in v = y/scale) the error bars gain beyond the Jacobian's.
+        wide: a noise-free fit's model with the usual FD steps (before its refinement).
+        valley, moved, valley_searched: the valley search's result, how far it moved the
+            estimates, and whether it ran.
+    """
+
+    problem: FitProblem
+    search: Level
+    final: Level
+    theta: np.ndarray
+    log_gain: float
+    outcome: _solve.Outcome | None = None
+    res: Residual | None = None
+    searched: _solve.Outcome | None = None
+    history: tuple[float, ...] = ()
+    steps: int = 0
+    accepted: int = 0
+    scans: tuple[tuple[str, tuple[tuple[float, float], ...]], ...] = ()
+    extra: tuple[np.ndarray, ...] = ()
+    wide: RenderModel | None = None
+    valley: _valley.Valley | None = None
+    moved: np.ndarray | None = None
+    valley_searched: bool = False
+
+    @property
+    def failed(self) -> bool:
+        return self.outcome is not None and self.outcome.status is FitStatus.NONFINITE
+
+    def counted(self, other: State) -> State:
+        """This state with ``other``'s losses and step counts (a later solve's)."""
+        return dataclasses.replace(self, history=other.history, steps=other.steps,
+                                   accepted=other.accepted)
+
+
+def _with_model(level: Level, model: RenderModel) -> Level:
+    return dataclasses.replace(level, model=model, residual=level.residual.with_model(model))
+
+
+def _is_constant(level: Level) -> bool:
+    target = level.residual.target
+    return target.size == 0 or bool(np.all(np.isfinite(target)) and np.ptp(target) == 0)
+
+
+def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
+           ) -> tuple[Fit, State]:
+    """The levels, the solvers (compiled) and the starting point, its gain the best one."""
     from rtfit import bridge
 
     clock = Clock()
@@ -399,226 +405,276 @@ def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) 
         final = make_level(problem, "final", 1, spp, clock, delta, patterns=patterns)
         coarse_spp = max(spp // 4, 1)
         search = (make_level(problem, "coarse", 2, coarse_spp, clock, delta,
-                         patterns=patterns if coarse_spp > 1 else 1) if coarse else final)
+                             patterns=patterns if coarse_spp > 1 else 1) if coarse else final)
     with clock.phase("compile"):
         _solve.warm_up(solver, final.residual.q)
         _solve.warm_up(polisher, final.residual.q)
+    fit = Fit(opts, clock, progress, solver, polisher, solver_name, delta)
     theta = np.array(problem.theta0, dtype=np.float64)
-    target = search.residual.target
-    if target.size == 0 or (np.all(np.isfinite(target)) and np.ptp(target) == 0):
-        return constant(problem, final, theta, clock, solver_name, delta)
-    with clock.phase("solver"):
-        log_gain = (best_log_gain(search.model.image(theta)[search.residual.used], target)
-                    if problem.free_gain else 0.0)
-    scans: dict[str, tuple[tuple[float, float], ...]] = {}
-    has_eta = any(q.is_eta for q in problem.params)
-    history: list[float] = []
-    counts = [0, 0]  # steps, accepted
-    scan_level: list[Level] = []
-
-    def scan(level: Level, theta: np.ndarray, log_gain: float
-             ) -> tuple[np.ndarray, float, bool]:
+    log_gain = 0.0
+    if problem.free_gain and not _is_constant(search):
         with clock.phase("solver"):
-            if not scan_level:
-                k = factor(width, height, SCAN_PIXELS)
-                scan_level.append(make_level(problem, "scan", k, 1, clock, delta))
-            best, better = _scan(scan_level[0], problem, theta, log_gain, scans)
-            if better and problem.free_gain:
-                log_gain = best_log_gain(level.model.image(best)[level.residual.used],
-                                         level.residual.target)
-        return best, log_gain, better
-
-    def stage(level: Level, theta: np.ndarray, log_gain: float, polish: bool
-              ) -> tuple[_solve.Outcome, Residual, np.ndarray, float]:
-        if polish:
-            tol, use, limit, steps, name = POLISH_TOLERANCES, polisher, LINEAR, POLISH_STEPS, \
-                "polish"
-        else:
-            tol = COARSE_TOLERANCES if level is not final and level.name == "coarse" \
-                else _solve.Tolerances()
-            use, limit, steps, name = solver, None, None, level.name
-        out = _solve_level(level, theta, log_gain, use, problem, tol, clock, progress,
-                           limit=limit, max_steps=steps, name=name)
-        if polish and out[0].status == "max_steps":  # its budget is not max_steps: say so
-            out = (dataclasses.replace(out[0], reason=(
-                f"the polish ran out of its {POLISH_STEPS} steps (Levenberg-Marquardt; the "
-                f"search's step budget is {problem.options.max_steps})")), *out[1:])
-        history.extend(out[0].history)
-        counts[0] += out[0].steps
-        counts[1] += out[0].accepted
-        return out
-
-    if opts.scan is True and has_eta:
-        theta, log_gain, _ = scan(search, theta, log_gain)
-    outcome, res, theta, log_gain = stage(search, theta, log_gain, polish=False)
-    if outcome.status != "nonfinite" and opts.scan == "auto" and has_eta:
-        with clock.phase("solver"):
-            poor = outcome.status != "converged" or \
-                _quality(search, theta, log_gain, opts.noise, opts.target_spp) > SCAN_RATIO
-        if poor:
-            best, best_gain, better = scan(search, theta, log_gain)
-            if better:
-                outcome, res, theta, log_gain = stage(search, best, best_gain, polish=False)
-    if outcome.status != "nonfinite":
-        # FD steps are chosen at the start; a start far from the answer (η at its bound)
-        # gives steps that do not fit it: choose them again there and search again
-        # (not at a bound, where a step kept inside it is none: the verdict sees the bound)
-        here = fd_steps(problem.scene, problem.params, theta, problem.size)
-        ratio = here / np.maximum(problem.steps, 1e-300)
-        if np.all(here > 0) and np.any((ratio > STEPS_AGAIN) | (ratio < 1 / STEPS_AGAIN)):
-            problem = dataclasses.replace(problem, steps=frozen(here))
-            for level in {id(search): search, id(final): final}.values():
-                level.model = level.model.with_steps(
-                    fd_steps(problem.scene, problem.params, theta, level.model.size))
-                level.residual = level.residual.with_model(level.model)
-            outcome, res, theta, log_gain = stage(search, theta, log_gain, polish=False)
-    if outcome.status != "nonfinite" and opts.scan is not False and len(problem.params) <= \
-            LOCAL_PARAMS:
-        with clock.phase("solver"):
-            above = _quality(search, theta, log_gain, opts.noise, opts.target_spp) > \
-                STAIRCASE_RATIO
-            best, better = _local_scan(search, problem, theta, log_gain) if above \
-                else (theta, False)
-        if better:
-            outcome, res, theta, log_gain = stage(search, best, log_gain, polish=False)
-
-    def refine(theta: np.ndarray, log_gain: float, outcome: _solve.Outcome, res: Residual
-               ) -> tuple[_solve.Outcome, Residual, np.ndarray, float]:
-        """A target without noise (a render) is fitted down to the model's float32
-        precision: rounds of the search solver with FD steps shrinking from an eighth of
-        the usual ones, so that the Jacobian becomes the local derivative of the render
-        between sample flips, until the loss is zero or the steps reach 1e-6 of the usual
-        ones. The search's status stands unless a round does better."""
-        nonlocal final
-        h0 = final.model.steps
-        steps = h0 / 8
-        best = (outcome, res, theta, log_gain)
-        level = final
-        while np.all(steps >= 1e-6 * h0) and best[0].history[-1] > 0.0:
-            model = final.model.with_steps(steps)
-            level = Level(final.name, model, final.residual.with_model(model), final.mask,
-                           final.image, final.quantisation)
-            out = _solve_level(level, best[2], best[3], solver, problem, REFINE_TOLERANCES,
-                               clock, progress, name="refine")
-            history.extend(out[0].history)
-            counts[0] += out[0].steps
-            counts[1] += out[0].accepted
-            if out[0].status == "nonfinite":
-                break
-            moved = np.abs(out[2] - best[2])
-            if out[0].accepted and out[0].history[-1] < best[0].history[-1]:
-                done = dataclasses.replace(
-                    out[0], status="converged",
-                    reason="refined to the model's precision (a target without noise): FD "
-                           "steps shrunk until no step lowers the loss")
-                best = (done, *out[1:])
-                final = level
-            steps = np.clip(4 * moved, steps / 64, steps / 8)
-        return best
-
-    def polish(theta: np.ndarray, log_gain: float
-               ) -> tuple[_solve.Outcome, Residual, np.ndarray, float]:
-        """Gauss–Newton on the final level; more sample patterns while their Jacobians
-        disagree by more than a standard error about the step."""
-        nonlocal final
-        moved: _solve.Outcome | None = None  # the last round that accepted a step
-        accepted = 0
-        while True:
-            out = stage(final, theta, log_gain, polish=True)
-            accepted += out[0].accepted
-            if moved is not None and out[0].accepted == 0 and out[0].status != "nonfinite":
-                # more patterns found no better point: the last round's verdict stands, at
-                # this round's linearization of the same point
-                return (dataclasses.replace(
-                    out[0], status=moved.status, accepted=accepted,
-                    reason=f"{moved.reason}; with {final.model.patterns} sample patterns no "
-                           f"step lowers the loss further"), *out[1:])
-            if out[0].accepted:
-                moved = out[0]
-            if out[0].status == "nonfinite" or final.model.patterns >= MAX_PATTERNS \
-                    or final.model.patterns < 2 or (out[0].status == "stalled"
-                                                    and out[0].accepted == 0):
-                return out
-            with clock.phase("solver"):
-                scatter = _jacobian_scatter(out[1], out[0])
-            if scatter <= 1.0:
-                return out
-            model = final.model.with_patterns(2 * final.model.patterns)
-            final = Level(final.name, model, final.residual.with_model(model), final.mask,
-                           final.image, final.quantisation)
-            if out[0].accepted:
-                theta, log_gain = out[2], out[3]
-
-    same_level = search is final
-    wide = None  # a noise-free fit's model with the usual FD steps, before refinement
-    if outcome.status != "nonfinite" and opts.jacobian == "fd":
-        final = _rotated(final, res, outcome)
-    if outcome.status != "nonfinite":
-        searched = outcome
-        if final.model.patterns == 1 and opts.target_spp is None and \
-                _noise_free(final, theta, log_gain, opts.noise):
-            wide = final.model
-            polished = refine(theta, log_gain, outcome, res)
-        elif final.model.spp > 1:
-            polished = polish(theta, log_gain)
-        else:  # pixel centres: the search's answer stands (no sampling error to average)
-            polished = (outcome, res, theta, log_gain)
-        if polished[0].status == "stalled" and polished[0].accepted == 0 and search.name == \
-                "coarse":
-            # the coarse answer lies outside the final level's linear region: search there
-            searched, res, theta, log_gain = stage(final, theta, log_gain, polish=False)
-            same_level = True  # the search's verdict is now the final level's own
-            if searched.status != "nonfinite":
-                polished = polish(theta, log_gain)
-        outcome = polished[0] if polished[0].status != "nonfinite" else searched
-        if polished[0].status != "nonfinite":
-            _, res, theta, log_gain = polished
-        if polished[0].accepted == 0 and polished[0].status != "nonfinite" and (
-                (same_level and searched.status == "converged")
-                or (searched.status == "stalled" and outcome.status == "converged")):
-            # the polish did not move: the search's verdict stands (the point, and its
-            # linearization in the polish's coordinates, are the same)
-            outcome = dataclasses.replace(outcome, status=searched.status,
-                                          reason=searched.reason)
-    valley, moved = None, None
-    searched = outcome.status != "nonfinite" and opts.valley_patterns > 0 and \
-        final.model.spp > 1 and final.model.patterns > 1 and opts.jacobian == "fd"
-    if searched:
-        # (one pattern: the target was rendered with the model's own samples)
-        with clock.phase("solver"):
-            judge = _valley.judge_model(final.model, opts.valley_patterns)
-
-            def on_point(k: int, loss: float, y: np.ndarray) -> None:
-                if progress is not None:
-                    progress(_fit_step(problem, res, clock, "valley", k, loss, y, False))
-
-            valley = _valley.search(res, res.with_model(judge), outcome, on_point)
-            if valley is not None:
-                found, log_gain = res.split(valley.y)
-                moved, theta = found - theta, found
-                outcome = _after_valley(outcome, valley, res.linearize(valley.y), problem,
-                                        moved)
-    staircase = []
-    if outcome.status == "stalled" and math.isfinite(outcome.decrement) and \
-            outcome.decrement <= STAIRCASE and outcome.at is not None:
-        with clock.phase("solver"):
-            quality = _quality(final, theta, log_gain, opts.noise, opts.target_spp)
-        if quality <= STAIRCASE_VERDICT:
-            outcome, step = _on_staircase(outcome, res)
-            staircase.append(np.outer(step, step))
-    if wide is not None and outcome.status != "nonfinite":
-        with clock.phase("statistics"):
-            staircase.append(_wide_covariance(problem, wide, res, theta, log_gain))
-    if outcome.status == "converged" and opts.jacobian == "ad":
-        outcome = _verify_ad(final, res, outcome, clock)
-    steps, accepted = counts
-    if outcome.status == "nonfinite":
-        level = final if res.model is final.model else search
-        return failed(problem, final, theta, log_gain, outcome,
-                       _nonfinite_message(level, problem), history, steps, accepted, clock,
-                       solver_name, delta, scans)
-    return finish(problem, final, res, outcome, theta, log_gain, history, steps, accepted,
-                   clock, solver_name, delta, scans, valley, moved, searched, staircase, wide)
+            log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
+                                     search.residual.target)
+    return fit, State(problem, search, final, theta, log_gain)
 
 
-# -- results ------------------------------------------------------------------------------------
+def _report_step(fit: Fit, problem: FitProblem, res: Residual, name: str,
+                 step: _solve.Step) -> None:
+    if fit.progress is not None:
+        fit.progress(_fit_step(problem, res, fit.clock, name, step.step, step.loss, step.y,
+                               step.accepted))
+
+
+def _inside(res: Residual, limit: float, y_a: np.ndarray, y_b: np.ndarray) -> bool:
+    # the render is linear in the gain: only the parameters need the FD's region
+    return res.below(y_a, y_b, limit, gain=False)
+
+
+def _solved(fit: Fit, state: State, level: Level, theta: np.ndarray, log_gain: float,
+            kind: str = "search") -> State:
+    """``state`` after one solve on ``level`` from ``theta``: the search's solver (its
+    tolerances coarser on the coarse level), the polish (Levenberg–Marquardt within the
+    FD's linear region, ``POLISH_STEPS`` steps) or a refinement round."""
+    problem = state.problem
+    tolerances, solver, limit, max_steps, name = {
+        "search": (COARSE_TOLERANCES if level.name == "coarse" else _solve.Tolerances(),
+                   fit.solver, None, problem.options.max_steps, level.name),
+        "polish": (POLISH_TOLERANCES, fit.polisher, LINEAR, POLISH_STEPS, "polish"),
+        "refine": (REFINE_TOLERANCES, fit.solver, None, problem.options.max_steps, "refine"),
+    }[kind]
+    with fit.clock.phase("solver"):
+        res = level.residual.preconditioned(theta, log_gain)
+        floor = (2.0**-23 * float(np.sqrt(np.mean(level.residual.target ** 2)))) ** 2
+        outcome = _solve.solve(
+            res, res.y_of(theta, log_gain), solver, max_steps=max_steps,
+            tolerances=tolerances, restarts=RESTARTS if res.q > 1 else 0, floor=floor,
+            limit=None if limit is None else functools.partial(_inside, res, limit),
+            on_step=functools.partial(_report_step, fit, problem, res, name))
+        theta, log_gain = res.split(outcome.y)
+    if kind == "polish" and outcome.status is FitStatus.MAX_STEPS:  # its own budget
+        outcome = dataclasses.replace(outcome, reason=(
+            f"the polish ran out of its {POLISH_STEPS} steps (Levenberg-Marquardt; the "
+            f"search's step budget is {problem.options.max_steps})"))
+    return dataclasses.replace(
+        state, outcome=outcome, res=res, theta=theta, log_gain=log_gain,
+        history=state.history + tuple(outcome.history), steps=state.steps + outcome.steps,
+        accepted=state.accepted + outcome.accepted)
+
+
+def _search(fit: Fit, state: State) -> State:
+    """The search: the chosen solver on the search level."""
+    return _solved(fit, state, state.search, state.theta, state.log_gain)
+
+
+def _has_eta(state: State) -> bool:
+    return any(q.is_eta for q in state.problem.params) and "eta_scan" not in OFF
+
+
+def _scanned(fit: Fit, state: State) -> tuple[State, bool]:
+    """Each fitted η scanned on a cheap 1-spp copy (:func:`_scan`): the state at the best
+    point, and whether that beats the current one."""
+    problem, search = state.problem, state.search
+    with fit.clock.phase("solver"):
+        width, height = problem.size
+        level = make_level(problem, "scan", factor(width, height, SCAN_PIXELS), 1, fit.clock,
+                           fit.delta)
+        best, points, better = _scan(level, problem, state.theta, state.log_gain)
+        log_gain = state.log_gain
+        if better and problem.free_gain:
+            log_gain = best_log_gain(search.model.image(best)[search.residual.used],
+                                     search.residual.target)
+    return dataclasses.replace(state, theta=best, log_gain=log_gain,
+                               scans=state.scans + points), better
+
+
+def _scan_first(fit: Fit, state: State) -> State:
+    """``scan=True``: each η scanned before the search."""
+    return _scanned(fit, state)[0] if fit.opts.scan is True and _has_eta(state) else state
+
+
+def _scan_if_poor(fit: Fit, state: State) -> State:
+    """``scan="auto"``: when the search did not converge or left the residual far above
+    the noise (``SCAN_RATIO``×), each η scanned, and the search repeated from the best
+    point if it fits better."""
+    if fit.opts.scan != "auto" or not _has_eta(state):
+        return state
+    with fit.clock.phase("solver"):
+        poor = state.outcome.status is not FitStatus.CONVERGED or _quality(
+            state.search, state.theta, state.log_gain, fit.opts.noise,
+            fit.opts.target_spp) > SCAN_RATIO
+    if not poor:
+        return state
+    scanned, better = _scanned(fit, state)
+    return _search(fit, scanned) if better else dataclasses.replace(state,
+                                                                    scans=scanned.scans)
+
+
+def _steps_again(fit: Fit, state: State) -> State:
+    """FD steps are chosen at the start; a start far from the answer (η at its bound)
+    gives steps that do not fit it: where they would be chosen more than
+    ``STEPS_AGAIN``× otherwise, they are chosen there again and the search repeated (not
+    at a bound, where a step kept inside it is none: the verdict sees the bound)."""
+    problem = state.problem
+    here = fd_steps(problem.scene, problem.params, state.theta, problem.size)
+    ratio = here / np.maximum(problem.steps, 1e-300)
+    if "steps_again" in OFF or not np.all(here > 0) or not np.any(
+            (ratio > STEPS_AGAIN) | (ratio < 1 / STEPS_AGAIN)):
+        return state
+
+    final = _with_model(state.final, state.final.model.with_steps(here))
+    search = final if state.search is state.final else _with_model(
+        state.search, state.search.model.with_steps(
+            fd_steps(problem.scene, problem.params, state.theta, state.search.model.size)))
+    return _search(fit, dataclasses.replace(
+        state, problem=dataclasses.replace(problem, steps=frozen(here)), search=search,
+        final=final))
+
+
+def _final_stage(fit: Fit, state: State) -> State:
+    """On the final level, with FD directions along the search's principal axes: a target
+    without noise fitted by a one-pattern model is refined (:func:`_refine`), a
+    pixel-integrated model polished, a pixel-centre model keeps the search's answer. A
+    final stage that did not move leaves the search's verdict standing."""
+    opts, same_level = fit.opts, state.search is state.final
+    final = state.final
+    if opts.jacobian == "fd" and "rotated" not in OFF:
+        final = _rotated(final, state.res, state.outcome)
+    state = dataclasses.replace(state, final=final, searched=state.outcome)
+    if final.model.patterns == 1 and opts.target_spp is None and "refine" not in OFF and \
+            _noise_free(final, state.theta, state.log_gain, opts.noise):
+        done = _refine(fit, dataclasses.replace(state, wide=final.model))
+    elif final.model.spp > 1:
+        done = _solved(fit, state, final, state.theta, state.log_gain, "polish")
+    else:  # pixel centres: the search's answer stands (no sampling error to average)
+        return state
+    if done.failed:
+        return state.counted(done)
+    out, searched = done.outcome, state.outcome
+    if out.accepted == 0 and (
+            (same_level and searched.status is FitStatus.CONVERGED)
+            or (searched.status is FitStatus.STALLED and out.status is FitStatus.CONVERGED)):
+        # the final stage did not move: the search's verdict stands (the point, and its
+        # linearization in the final stage's coordinates, are the same)
+        out = dataclasses.replace(out, status=searched.status, reason=searched.reason)
+    return dataclasses.replace(done, outcome=out)
+
+
+def _refine(fit: Fit, state: State) -> State:
+    """A target without noise (a render) fitted down to the model's float32 precision:
+    rounds of the search solver with FD steps shrinking from an eighth of the usual ones,
+    so that the Jacobian becomes the local derivative of the render between sample flips,
+    until the loss is zero or the steps reach 1e-6 of the usual ones. The search's status
+    stands unless a round does better."""
+    h0 = state.final.model.steps
+    steps = h0 / 8
+    best = last = state
+    while np.all(steps >= 1e-6 * h0) and best.outcome.history[-1] > 0.0:
+        level = _with_model(best.final, best.final.model.with_steps(steps))
+        last = _solved(fit, last, level, best.theta, best.log_gain, "refine")
+        if last.failed:
+            break
+        moved = np.abs(last.theta - best.theta)
+        if last.outcome.accepted and last.outcome.history[-1] < best.outcome.history[-1]:
+            best = dataclasses.replace(last, final=level, outcome=dataclasses.replace(
+                last.outcome, status=FitStatus.CONVERGED,
+                reason="refined to the model's precision (a target without noise): FD "
+                       "steps shrunk until no step lowers the loss"))
+        steps = np.clip(4 * moved, steps / 64, steps / 8)
+    return best.counted(last)
+
+
+def _valley_point(fit: Fit, state: State, k: int, loss: float, y: np.ndarray) -> None:
+    if fit.progress is not None:
+        fit.progress(_fit_step(state.problem, state.res, fit.clock, "valley", k, loss, y,
+                               False))
+
+
+def _valley_search(fit: Fit, state: State) -> State:
+    """When two fitted parameters correlate beyond 0.95, the weakest direction settled by
+    its profile under a many-pattern loss (:mod:`rtfit.fitting._valley`; pixel-integrated
+    models of several patterns with FD Jacobians: one pattern means a target rendered with
+    the model's own samples)."""
+    opts, model, res = fit.opts, state.final.model, state.res
+    if not (opts.valley_patterns > 0 and model.spp > 1 and model.patterns > 1
+            and opts.jacobian == "fd"):
+        return state
+    with fit.clock.phase("solver"):
+        judge = _valley.judge_model(model, opts.valley_patterns)
+        valley = _valley.search(res, res.with_model(judge), state.outcome,
+                                functools.partial(_valley_point, fit, state))
+        if valley is None:
+            return dataclasses.replace(state, valley_searched=True)
+        found, log_gain = res.split(valley.y)
+        moved = found - state.theta
+        outcome = _after_valley(state.outcome, valley, res.linearize(valley.y),
+                                state.problem, moved)
+    return dataclasses.replace(state, theta=found, log_gain=log_gain, outcome=outcome,
+                               valley=valley, moved=moved, valley_searched=True)
+
+
+def _staircase(fit: Fit, state: State) -> State:
+    """A stall within ``STAIRCASE`` standard errors of the solver's predicted minimum, with
+    the residual within ``STAIRCASE_VERDICT``× the noise, is a minimum of the sampled loss
+    (:func:`_on_staircase`)."""
+    out = state.outcome
+    if "staircase" in OFF or out.status is not FitStatus.STALLED or out.at is None or \
+            not out.decrement <= STAIRCASE:  # (NaN: no prediction)
+        return state
+    with fit.clock.phase("solver"):
+        quality = _quality(state.final, state.theta, state.log_gain, fit.opts.noise,
+                           fit.opts.target_spp)
+    if quality > STAIRCASE_VERDICT:
+        return state
+    outcome, step = _on_staircase(out, state.res)
+    return dataclasses.replace(state, outcome=outcome,
+                               extra=state.extra + (np.outer(step, step),))
+
+
+def _noise_free_bars(fit: Fit, state: State) -> State:
+    """A noise-free fit's error bars gain its residual's share (:func:`_wide_covariance`)."""
+    if state.wide is None:
+        return state
+    with fit.clock.phase("statistics"):
+        term = _wide_covariance(state.problem, state.wide, state.res, state.theta,
+                                state.log_gain)
+    return dataclasses.replace(state, extra=state.extra + (term,))
+
+
+def _check_ad(fit: Fit, state: State) -> State:
+    """An AD fit that converged, checked with central differences (:func:`_verify_ad`)."""
+    if fit.opts.jacobian != "ad" or state.outcome.status is not FitStatus.CONVERGED:
+        return state
+    return dataclasses.replace(state, outcome=_verify_ad(state.final, state.res,
+                                                         state.outcome, fit.clock))
+
+
+def _result(fit: Fit, state: State) -> FitResult:
+    """Error bars, diagnostics and the verdict (:mod:`rtfit.fitting._verdict`)."""
+    args = (list(state.history), state.steps, state.accepted, fit.clock, fit.solver_name,
+            fit.delta, dict(state.scans))
+    if state.failed:
+        level = state.final if state.res.model is state.final.model else state.search
+        return failed(state.problem, state.final, state.theta, state.log_gain, state.outcome,
+                      _nonfinite_message(level, state.problem), *args)
+    return finish(state.problem, state.final, state.res, state.outcome, state.theta,
+                  state.log_gain, *args, state.valley, state.moved, state.valley_searched,
+                  list(state.extra), state.wide)
+
+
+STAGES = (_scan_first, _search, _scan_if_poor, _steps_again, _final_stage, _valley_search,
+          _staircase, _noise_free_bars, _check_ad)
+
+
+def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:
+    """Fit ``problem``: its :data:`STAGES` in turn, each from the state the one before
+    left, until one fails (see the module docstring); never raises for a failed fit."""
+    fit, state = _start(problem, progress)
+    if _is_constant(state.search):
+        return constant(problem, state.final, state.theta, fit.clock, fit.solver_name,
+                        fit.delta)
+    for stage in STAGES:
+        state = stage(fit, state)
+        if state.failed:
+            break
+    return _result(fit, state)

@@ -39,6 +39,7 @@ import numpy as np
 
 from rtfit import modes
 from rtfit.errors import ParameterError
+from rtfit.fitting._result import FitStatus
 
 # optimistix's own Cauchy test would need every residual to settle; its tolerances are
 # kept tiny, and the statistical tests in `solve` end the solve instead
@@ -501,7 +502,8 @@ class Outcome:
 
     Attributes:
         y: the last accepted point; at: its :class:`Linearization`.
-        status: ``converged``, ``stalled``, ``max_steps`` or ``nonfinite``.
+        status: :class:`FitStatus` ``CONVERGED``, ``STALLED``, ``MAX_STEPS`` or
+            ``NONFINITE``.
         reason: why it ended, in words.
         steps: solver steps taken; accepted: how many accepted a new point.
         history: the loss at the start and at the accepted point after each step.
@@ -509,7 +511,7 @@ class Outcome:
     """
 
     y: np.ndarray
-    status: str
+    status: FitStatus
     reason: str
     steps: int
     accepted: int
@@ -556,7 +558,8 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
     here = problem.linearize(y)
     history = [here.loss]
     if not here.finite:
-        return Outcome(y, "nonfinite", "the residuals are not finite at the start", 0, 0,
+        return Outcome(y, FitStatus.NONFINITE, "the residuals are not finite at the start",
+                       0, 0,
                        history, here, seconds=time.perf_counter() - t0)
     failed = Linearization(1e300, np.concatenate([np.zeros(q), [math.sqrt(2e300)]]),
                            np.zeros((q + 1, q)), here.n)
@@ -609,12 +612,12 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
     last_step: np.ndarray | None = None
     while True:
         if steps >= max_steps:
-            status, reason = "max_steps", f"the step budget ({max_steps}) ran out"
+            status, reason = FitStatus.MAX_STEPS, f"the step budget ({max_steps}) ran out"
             break
         y_eval = state.y_eval
         outside = limit is not None and not limit(y, y_eval)
         if outside and rejections + 1 >= MAX_REJECTIONS:
-            status = "stalled"
+            status = FitStatus.STALLED
             reason = "the next step would leave the region where the Jacobian holds"
             break
         # a step beyond the region where the Jacobian holds is rejected unrendered: the
@@ -654,17 +657,17 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
             y, here = best[1], best[2]
             g_ok, _, dec = tests(None)
             if settled(dec, g_ok):
-                status = "converged"
+                status = FitStatus.CONVERGED
                 reason = (f"the loss no longer falls, {dec:.2g} standard errors from the "
                           f"minimum of the solver's model")
             else:
-                status = "stalled"
+                status = FitStatus.STALLED
                 reason = (f"the Gauss–Newton steps do not settle (the loss rose above its "
                           f"best point, {dec:.3g} standard errors from the minimum the model "
                           f"predicts)")
             break
         if g_ok and s_ok and (accepted > 0 or start_ok):
-            status = "converged"
+            status = FitStatus.CONVERGED
             reason = (f"the predicted remaining step is below {math.sqrt(tolerances.gtol):.2g} "
                       f"standard errors")
             break
@@ -680,11 +683,11 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
                 state = start(y)
                 continue
             if settled(dec, g_ok):
-                status = "converged"
+                status = FitStatus.CONVERGED
                 reason = (f"no smaller step lowers the loss, {dec:.2g} standard errors from "
                           f"the minimum of the solver's model")
             else:
-                status = "stalled"
+                status = FitStatus.STALLED
                 reason = (f"the solver stalled {dec:.3g} standard errors from the minimum "
                           f"its own model predicts: the trust region closed after "
                           f"{accepted} accepted step(s)")

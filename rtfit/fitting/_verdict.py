@@ -26,7 +26,7 @@ from rtfit.fitting._model import RenderModel
 from rtfit.fitting._params import FitParameter, resolve
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, loss_value, psi
-from rtfit.fitting._result import FitNote, FitResult, frozen
+from rtfit.fitting._result import FitNote, FitResult, FitStatus, frozen
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import factor
 
@@ -38,7 +38,7 @@ AT_BOUND = 0.1  # an estimate within this many FD steps of a bound is pinned the
 # the target's RMS) is seen in a speck only: not constrained by the image
 MIN_PIXELS = 16
 CHANGED = 1e-4
-_STOPPED = {"stalled": "stalled", "max_steps": "ran out of steps"}
+_STOPPED = {FitStatus.STALLED: "stalled", FitStatus.MAX_STEPS: "ran out of steps"}
 
 
 def _settings(problem: FitProblem, solver_name: str, delta: float) -> dict[str, Any]:
@@ -67,7 +67,7 @@ def _fitted_scene(problem: FitProblem, theta: np.ndarray) -> Any:
 
 
 def _empty_result(problem: FitProblem, final: Level, theta: np.ndarray, log_gain: float,
-                  status: str, message: str, history: list[float], steps: int, accepted: int,
+                  status: FitStatus, message: str, history: list[float], steps: int, accepted: int,
                   clock: Clock, solver_name: str, delta: float,
                   scans: dict[str, tuple[tuple[float, float], ...]],
                   unconstrained: tuple[str, ...] = ()) -> FitResult:
@@ -115,8 +115,8 @@ def constant(problem: FitProblem, final: Level, theta: np.ndarray, clock: Clock,
     else:
         what = (f"the target is constant (every used value is {float(target[0]):.6g}): it "
                 f"constrains none of the parameters")
-    return _empty_result(problem, final, theta, 0.0, "unidentifiable", what, [], 0, 0, clock,
-                         solver_name, delta, {}, unconstrained=problem.names)
+    return _empty_result(problem, final, theta, 0.0, FitStatus.UNIDENTIFIABLE, what, [], 0,
+                         0, clock, solver_name, delta, {}, unconstrained=problem.names)
 
 
 def failed(problem: FitProblem, final: Level, theta: np.ndarray, log_gain: float,
@@ -200,7 +200,7 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
                                        images, clock, delta)
     status, reason = outcome.status, outcome.reason
     unconstrained = unc.unconstrained
-    if status == "converged" and opts.jacobian == "fd":  # an AD Jacobian misses edges
+    if status is FitStatus.CONVERGED and opts.jacobian == "fd":  # an AD Jacobian misses edges
         unconstrained += _weak(problem, theta_bar, plain.stderr, unconstrained)
     specks = {} if opts.jacobian != "fd" else \
         _specks(problem, theta_bar, gain * jac_wide[res.used, :p], res, unconstrained)
@@ -213,26 +213,26 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
                                            f"(correlation {rho:+.5f}): the image fixes a "
                                            f"combination of them only"))
     pinned = _at_bound(problem, theta_bar, gain * jac_theta[res.used, :p],
-                       raw[res.used]) if status == "converged" else None
-    if status == "converged":
+                       raw[res.used]) if status is FitStatus.CONVERGED else None
+    if status is FitStatus.CONVERGED:
         if pinned:
-            status, reason = "at_bound", pinned
+            status, reason = FitStatus.AT_BOUND, pinned
             given.append(FitNote("at_bound", pinned))
         elif unconstrained:
-            status, reason = "unidentifiable", why
+            status, reason = FitStatus.UNIDENTIFIABLE, why
         elif diagnostics is not None and diagnostics.unexplained:
-            status, reason = "mismatch", diagnostics.unexplained_text()
+            status, reason = FitStatus.MISMATCH, diagnostics.unexplained_text()
             given.append(FitNote("unexplained", reason))
         elif diagnostics is not None and diagnostics.mismatch and \
                 diagnostics.noise_source == "none":
             # no noise in the target nor in the model: a residual beyond the staircase's
             # flips is the model's, and no error bar covers it
-            status, reason = "mismatch", diagnostics.text()
+            status, reason = FitStatus.MISMATCH, diagnostics.text()
             given.append(FitNote("mismatch", reason))
-    elif status in ("stalled", "max_steps") and unconstrained:
+    elif status in _STOPPED and unconstrained:
         # a loss the parameter hardly changes stops any solver: say why
-        status, reason = "unidentifiable", f"{why} (the solver {_STOPPED[status]})"
-    converged = status == "converged"
+        status, reason = FitStatus.UNIDENTIFIABLE, f"{why} (the solver {_STOPPED[status]})"
+    converged = status is FitStatus.CONVERGED
     message = reason if converged else f"{status}: {reason}"
     valley_info = None
     if valley is not None and moved is not None:
