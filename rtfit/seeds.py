@@ -7,7 +7,7 @@ render takes ``(base + start + stride · index) mod 2³²``:
 purpose          start       indices     stride  the renders
 ===============  ==========  ==========  ======  =============================================
 pattern          0           0..99       1       a fit's sample patterns (``patterns``, the
-                                                 polish's doubling, the noise check's second)
+                                                 noise check's second)
 valley           100         0..99       1       the valley search's judge patterns
                                                  (``valley_patterns``)
 refit            0           0..999      1000    the base seed of refit ``index`` (0: the

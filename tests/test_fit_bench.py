@@ -21,11 +21,14 @@ def test_the_fitting_benchmark_runs_quickly(tmp_path):
     for key in ("photo_warm", "photo_process", "joint_process"):
         assert data["speed"][key]["seconds"] > 0 and "renders" in data["speed"][key]["timing"]
     conv = data["convergence"]
-    assert set(conv["eta"]["runs"]) == {"lm/fd", "lm/ad"} and set(conv["joint"]["runs"]) == {
-        "lm/fd"}
+    assert set(conv["eta"]["runs"]) == set(conv["joint"]["runs"]) == {"lm/fd", "lm/ad"}
     assert conv["eta"]["runs"]["lm/fd"]["reached"]  # a noise-free target: η comes back
+    stages = data["stages"]["cases"]
+    assert len(stages) == 5 and all(list(rows) == ["all stages", "coarse level", "η scan"]
+                                    for rows in stages.values())
     text = load("fitting").summary(data)
     assert text.startswith("## 6. Fitting\n") and "| lm/ad |" in text
+    assert "| refract.cfg photo from the truth | η scan |" in text
 
 
 def test_the_calibration_benchmark_runs_quickly(tmp_path):

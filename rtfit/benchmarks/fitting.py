@@ -11,15 +11,20 @@
   1e-4 of the truth, for every solver and both Jacobian modes, on a noise-free 16-spp
   render of refract.cfg (80 × 60) fitted by the same model (``patterns=1``); and the
   same for a joint fit of η, the ball's centre and radius on the calibration photo scene
-  (80 × 60, FD only: AD misses moving edges). A fit that has reached is stopped
-  :data:`TAIL` renders later (the time to reach is what chart 6 measures; the long
+  (80 × 60, FD and AD). A fit that has reached is stopped
+  :data:`TAIL` seconds later (the time to reach is what chart 6 measures; the long
   refinements after it, up to thousands of renders for Adam and the AD Jacobians, are
   not): its status is then ``stopped``, and its final error, renders and seconds are
   those at the stop;
 * **speed** — a photo fit (200 × 150 stock-Mitsuba JPEG, η and exposure,
   16-spp model) warm in-process and as a whole ``rtfit fit`` process, and a whole-process
   joint fit of η, the sphere's centre and radius, camera fovy and the exposure, each
-  with its time split (imports, compilation, renders, solver, statistics).
+  with its time split (imports, compilation, renders, solver, statistics);
+* **stages** — what each stage of a fit buys (:data:`STAGES`): the fits of a stock-Mitsuba
+  photo (η and exposure; η, the ball's centre and radius and exposure from a scene file
+  with the sphere 1 % of its radius aside), of a noise-free refract.cfg render (from
+  η₀ 1.45 and from η's bound) and of a refract.cfg photo from the truth, each with one
+  stage switched off in turn.
 
 Charts: ``fitting.png``; :func:`summary` is ``RESULTS.md`` §6. ``quick``
 shrinks everything so that a test runs it: smaller images, fewer solvers, starts and
@@ -137,17 +142,17 @@ def noise(quick: bool) -> dict[str, Any]:
 
 
 REACH = 1e-4  # chart 6: renders and time until |η − truth| < REACH
-TAIL = 500  # renders a fit that has reached goes on before it is stopped
+TAIL = 10.0  # seconds a fit that has reached goes on before it is stopped
 
 
 class _Stop(Exception):
-    """Raised by the progress callback to end a fit :data:`TAIL` renders after reaching."""
+    """Raised by the progress callback to end a fit :data:`TAIL` seconds after reaching."""
 
 
 def _to_reach(scene: Any, target: np.ndarray, params: list[str], truth: float,
               init: dict[str, Any], **kw: Any) -> dict[str, Any]:
     """One fit, with the renders and seconds at the first step that brings η within
-    :data:`REACH` of the truth (None if none does); stopped :data:`TAIL` renders after
+    :data:`REACH` of the truth (None if none does); stopped :data:`TAIL` seconds after
     that step (status ``stopped``, the last step's values, renders and seconds)."""
     first: list[Any] = []
     last: list[Any] = []
@@ -158,7 +163,7 @@ def _to_reach(scene: Any, target: np.ndarray, params: list[str], truth: float,
         steps[0] += 1
         if not first and abs(step.values["glass.eta"] - truth) < REACH:
             first.append(step)
-        if first and step.renders > first[0].renders + TAIL:
+        if first and step.seconds > first[0].seconds + TAIL:
             raise _Stop
 
     try:
@@ -203,17 +208,18 @@ def convergence(quick: bool) -> dict[str, Any]:
     start = {"glass.eta": 1.48, "sphere0.radius": 1.01 * r0,
              "sphere0.center": tuple(np.array(ball.center) + [0.01 * r0, 0, 0.02 * r0])}
     params = ["glass.eta", "sphere0.center", "sphere0.radius"]
-    joint = {f"{solver}/fd": _to_reach(truth, jtarget, params, calibration.TABLE_ETA, start,
-                                       solver=solver, spp=16, patterns=1, **extra)
-             for solver in solvers}
-    return {"reach": REACH, "tail": TAIL, "diagnose": not quick,
+    joint = {f"{solver}/{jac}": _to_reach(truth, jtarget, params, calibration.TABLE_ETA,
+                                          start, solver=solver, jacobian=jac, spp=16,
+                                          patterns=1, **extra)
+             for solver in solvers for jac in ("fd", "ad")}
+    return {"reach": REACH, "tail_seconds": TAIL, "diagnose": not quick,
             "eta": {"scene": "refract.cfg", "size": list(size), "spp": 16, "truth": 1.5,
                     "start": eta0, "runs": single},
             "joint": {"scene": "calibration photo scene", "size": list(jsize), "spp": 16,
                       "truth": calibration.TABLE_ETA, "params": params,
                       "start": {k: v if isinstance(v, float) else list(v)
                                 for k, v in start.items()},
-                      "runs": joint, "ad": "not allowed: AD misses the motion of edges"}}
+                      "runs": joint}}
 
 
 # the stages of a fit, each switched off in turn: (name, options, internal switches)
@@ -429,6 +435,10 @@ def summary(data: dict[str, Any]) -> str:
     head = ["solver / Jacobian", f"renders to abs(Δη) < {reach:g}", "seconds to it",
             "final abs(Δη)", "status", "renders in all", "seconds in all"]
     e, j = conv["eta"], conv["joint"]
+    # (a record from before the tail was a time: renders, and the joint fit FD only)
+    tail = f"{fmt(conv['tail_seconds'])} s" if "tail_seconds" in conv else \
+        f"{conv.get('tail', 'no')} renders"
+    ad = f"AD is {j['ad']}" if "ad" in j else "each solver with FD and AD Jacobians"
     sp = data["speed"]
     speed_rows = []
     for key, label in (("photo_warm", "photo fit, warm in-process"),
@@ -469,14 +479,14 @@ def summary(data: dict[str, Any]) -> str:
         f"Renders and wall time until η first lies within {reach:g} of the truth (warm, in "
         f"process): `{e['scene']}` {e['size'][0]}×{e['size'][1]}, a noise-free {e['spp']}-spp "
         f"render fitted by the same model from η₀ = {e['start']}; a fit that has reached "
-        f"is stopped {conv.get('tail', 'no')} renders later (status `stopped`: the final "
-        f"columns are those at the stop):",
+        f"is stopped {tail} later (status `stopped`: the final columns are those at the "
+        f"stop):",
         "",
         table(head, rows(e["runs"])),
         "",
         f"Joint fit of {', '.join(j['params'])} ({j['scene']}, {j['size'][0]}×{j['size'][1]}, "
         f"noise-free {j['spp']} spp, start η 1.48, centre off by 1 % and 2 % of the radius, "
-        f"radius 1 % large); AD is {j['ad']}:",
+        f"radius 1 % large); {ad}:",
         "",
         table(head, rows(j["runs"])),
         "",

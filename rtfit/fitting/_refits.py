@@ -70,7 +70,7 @@ def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -
     """The mean of fits that differ only in their sample patterns (see the module
     docstring); render, residual, diagnostics, costs and the valley search's report are
     the first fit's."""
-    from rtfit.fitting._params import scene_values
+    from rtfit.fitting import _verdict
 
     first = results[0]
     k = len(results)
@@ -99,11 +99,6 @@ def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -
     se_noise = np.sqrt(part("stderr_noise"))
     p = len(names)
     estimates = mean[:p]
-    try:
-        scene = problem.scene.with_values(scene_values(problem.scene, problem.params,
-                                                       estimates))
-    except Exception:  # noqa: BLE001 (a value outside the representable range)
-        scene = None
     converged = all(r.converged for r in results)
     failed = [r for r in results if not r.converged]
     if converged:
@@ -140,7 +135,7 @@ def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -
         converged=converged, status=status, message=message,
         steps=sum(r.steps for r in results), accepted=sum(r.accepted for r in results),
         renders=sum(r.renders for r in results), seconds=seconds,
-        timing=mapping(timing), scene=scene,
+        timing=mapping(timing), scene=_verdict.fitted_scene(problem, estimates),
         settings=mapping(dict(first.settings) | {"seed": problem.options.seed,
                                                   "refits": k - 1, "seeds": used}),
         refits=tuple(mapping({"seed": s, "status": r.status, **dict(r.estimates),

@@ -1,40 +1,16 @@
 """A fit as a sequence of stages (:data:`STAGES`), each taking the fit's immutable
-:class:`State` and returning a new one.
+:class:`State` and returning a new one; each stage's docstring says what it does.
 
-* **Levels.** The *final* level renders at the problem's size with its spp, each
-  render and Jacobian the average of ``patterns`` sample patterns. When that is
-  expensive (more than ``COARSE_SAMPLES`` samples per render) the *search* runs on a
-  *coarse* level — the target box-downsampled 2×, a quarter of the samples per pixel —
-  and the final level only finishes; otherwise the search runs on the final level.
-* **Scan.** A fitted η has narrow basins. With ``scan="auto"`` the search starts from
-  the given values; only when it ends with a residual far above the noise expected
-  (``SCAN_RATIO``×), or does not converge, is each η scanned over [1.02, 3.0] at 24
-  points uniform in 1/η on a cheap 1-spp copy, and the search repeated from the best
-  point if that point fits better.
-* **Steps again.** FD steps are chosen at the start; when the search ends where they
-  would be chosen more than ``STEPS_AGAIN``× otherwise (a start at η's bound), they are
-  chosen there again and the search repeated.
-* **Final stage.** On the final level, with FD steps along the principal axes of the
-  search's Jacobian (:func:`_rotated`), Levenberg–Marquardt on the patterns' debiased
-  loss (:meth:`rtfit.fitting._residual.Residual._loss`), kept inside the region where
-  the FD Jacobian holds (``LINEAR`` of every step). A pixel-centre model (1 spp) keeps
-  the search's answer. A target without noise fitted by a one-pattern model (a render
-  made with the model's samples) is *refined* instead: FD steps shrink until the render
-  matches to the staircase.
-* **Valley search.** When two fitted parameters correlate beyond 0.95, the polish's
-  end point is only where its patterns' staircase held it along their valley: the
-  weakest direction is settled by its profile under a many-pattern loss
-  (:mod:`rtfit.fitting._valley`), whose width joins the error bars.
-* **Staircase.** A stall within ``STAIRCASE`` standard errors of the solver's predicted
-  minimum, with the residual within ``STAIRCASE_VERDICT``× the noise (the target's own
-  sampling on edges is not in its estimate), is a minimum of the sampled loss: converged,
-  its predicted step joining the error bars. A noise-free fit's error bars include
-  its residual carried through the usual FD steps' Jacobian (:func:`_wide_covariance`).
-* **Error bars, diagnostics and verdict** at the final level: :mod:`rtfit.fitting._verdict`
-  (with :mod:`rtfit.fitting._stats` and :mod:`rtfit.fitting._diagnose`).
-
-What each stage buys is measured by ``rtfit bench fitting`` (its *stages* table, each
-stage switched off in turn through :data:`OFF` or an option).
+The *final* level renders at the problem's size with its spp, each render and Jacobian
+the average of ``patterns`` sample patterns. When that is expensive (more than
+``COARSE_SAMPLES`` samples per render) the search runs on a *coarse* level — the target
+box-downsampled 2×, a quarter of the samples per pixel — and the final level only
+finishes. Then: an η scan where the search left the residual far above the noise, FD
+steps chosen again far from the start, the final stage (polish or noise-free
+refinement), the valley search, the staircase verdict; error bars, diagnostics and the
+verdict follow in :mod:`rtfit.fitting._verdict`. What each stage buys is measured by
+``rtfit bench fitting`` (its *stages* table: each stage switched off in turn through
+:data:`OFF` or an option).
 """
 
 from __future__ import annotations
@@ -276,14 +252,7 @@ def _scan(level: Level, problem: FitProblem, theta: np.ndarray, log_gain: float
           ) -> tuple[np.ndarray, tuple[tuple[str, tuple[tuple[float, float], ...]], ...], bool]:
     """Scan each fitted η (24 points uniform in 1/η); the best point, each η's
     ``(value, loss)`` points, and whether the best point beats the current one."""
-    res = level.residual
-    free = problem.free_gain
-
-    def loss(th: np.ndarray) -> float:
-        image = level.model.image(th)
-        lg = best_log_gain(image[res.used], res.target) if free else log_gain
-        return loss_value(res.raw(image, lg), res.loss, res.delta)
-
+    loss = functools.partial(_loss_at, level, problem.free_gain, log_gain)
     theta = theta.copy()
     scans = []
     current = best = loss(theta)
@@ -308,6 +277,12 @@ def _scan(level: Level, problem: FitProblem, theta: np.ndarray, log_gain: float
     return theta, tuple(scans), best < 0.99 * current
 
 
+def _loss_at(level: Level, free_gain: bool, log_gain: float, theta: np.ndarray) -> float:
+    """The level's loss at ``theta``, with the best gain there for a free exposure."""
+    res = level.residual
+    image = level.model.image(theta)
+    lg = best_log_gain(image[res.used], res.target) if free_gain else log_gain
+    return loss_value(res.raw(image, lg), res.loss, res.delta)
 
 
 # -- the state of a fit and its stages --------------------------------------------------------

@@ -55,7 +55,7 @@ def _mapping(names: tuple[str, ...], values: Any) -> types.MappingProxyType:
     return types.MappingProxyType({n: float(v) for n, v in zip(names, values, strict=True)})
 
 
-def _fitted_scene(problem: FitProblem, theta: np.ndarray) -> Any:
+def fitted_scene(problem: FitProblem, theta: np.ndarray) -> Any:
     from rtfit.fitting._params import scene_values
 
     if not np.all(np.isfinite(theta)):
@@ -101,7 +101,7 @@ def _empty_result(problem: FitProblem, final: Level, theta: np.ndarray, log_gain
         final_cost=history[-1] if history else math.nan,
         rms=math.sqrt(float(flat @ flat) / max(final.residual.n, 1)),
         render=frozen(render.astype(np.float32)), residual=frozen(residual.astype(np.float32)),
-        mask=frozen(final.mask), scene=_fitted_scene(problem, theta), diagnostics=None,
+        mask=frozen(final.mask), scene=fitted_scene(problem, theta), diagnostics=None,
         scan=types.MappingProxyType(scans), settings=types.MappingProxyType(
             _settings(problem, solver_name, delta)),
         warnings=problem.warnings)
@@ -260,7 +260,7 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
         timing=types.MappingProxyType(clock.total()), cost=tuple(history),
         final_cost=final_cost, rms=rms, render=frozen(mean_image.reshape(shape).astype(np.float32)),
         residual=frozen(raw.reshape(shape).astype(np.float32)), mask=frozen(final.mask),
-        scene=_fitted_scene(problem, theta_bar), diagnostics=diagnostics,
+        scene=fitted_scene(problem, theta_bar), diagnostics=diagnostics,
         scan=types.MappingProxyType(scans),
         settings=types.MappingProxyType(_settings(problem, solver_name, delta)),
         warnings=tuple(given), valley=valley_info)
