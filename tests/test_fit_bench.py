@@ -24,7 +24,7 @@ def test_the_fitting_benchmark_runs_quickly(tmp_path):
     assert set(conv["eta"]["runs"]) == set(conv["joint"]["runs"]) == {"lm/fd", "lm/ad"}
     assert conv["eta"]["runs"]["lm/fd"]["reached"]  # a noise-free target: η comes back
     stages = data["stages"]["cases"]
-    assert len(stages) == 5 and all(list(rows) == ["all stages", "coarse level", "η scan"]
+    assert len(stages) == 6 and all(list(rows) == ["all stages", "coarse level", "η scan"]
                                     for rows in stages.values())
     text = load("fitting").summary(data)
     assert text.startswith("## 6. Fitting\n") and "| lm/ad |" in text

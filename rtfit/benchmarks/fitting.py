@@ -23,8 +23,8 @@
 * **stages** — what each stage of a fit buys (:data:`STAGES`): the fits of a stock-Mitsuba
   photo (η and exposure; η, the ball's centre and radius and exposure from a scene file
   with the sphere 1 % of its radius aside), of a noise-free refract.cfg render (from
-  η₀ 1.45 and from η's bound) and of a refract.cfg photo from the truth, each with one
-  stage switched off in turn.
+  η₀ 1.45 and from η's bound; with a Huber loss and a free exposure from η₀ 1.49) and of
+  a refract.cfg photo from the truth, each with one stage switched off in turn.
 
 Charts: ``fitting.png``; :func:`summary` is ``RESULTS.md`` §6. ``quick``
 shrinks everything so that a test runs it: smaller images, fewer solvers, starts and
@@ -225,6 +225,7 @@ def convergence(quick: bool) -> dict[str, Any]:
 # the stages of a fit, each switched off in turn: (name, options, internal switches)
 STAGES = (("all stages", {}, ()), ("coarse level", {"coarse": False}, ()),
           ("η scan", {}, ("eta_scan",)), ("FD steps chosen again", {}, ("steps_again",)),
+          ("local scan", {}, ("local_scan",)),
           ("rotated FD directions", {}, ("rotated",)),
           ("noise-free refinement", {}, ("refine",)),
           ("valley search", {"valley_patterns": 0}, ()),
@@ -277,7 +278,11 @@ def stages(quick: bool) -> dict[str, Any]:
             "refract.cfg noise-free from η₀ at its bound": (1.5, lambda o: _quiet_fit(
                 refract, clean, ["glass.eta"], init={"glass.eta": 1.0}, **o)),
             "refract.cfg photo from the truth": (1.5, lambda o: _quiet_fit(
-                small, float_photo, ["glass.eta"], exposure="free", **o))}
+                small, float_photo, ["glass.eta"], exposure="free", **o)),
+            "refract.cfg noise-free, Huber loss, exposure free, from η₀ 1.49": (
+                1.5, lambda o: _quiet_fit(refract, clean, ["glass.eta"],
+                                          init={"glass.eta": 1.49}, exposure="free",
+                                          loss="huber", **o))}
         fits["stock photo: η, exposure"][1]({})  # warm-up: imports, compilation
         for case, (eta, fit) in fits.items():
             rows = {}

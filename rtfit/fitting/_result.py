@@ -190,7 +190,7 @@ class FitResult:
     def identifiable(self) -> bool:
         """True when the image constrains every parameter and separates every pair."""
         return not self.unconstrained and not self.degenerate and \
-            self.status != "unidentifiable"
+            self.status is not FitStatus.UNIDENTIFIABLE
 
     @property
     def ok(self) -> bool:

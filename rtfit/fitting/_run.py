@@ -6,11 +6,11 @@ the average of ``patterns`` sample patterns. When that is expensive (more than
 ``COARSE_SAMPLES`` samples per render) the search runs on a *coarse* level — the target
 box-downsampled 2×, a quarter of the samples per pixel — and the final level only
 finishes. Then: an η scan where the search left the residual far above the noise, FD
-steps chosen again far from the start, the final stage (polish or noise-free
-refinement), the valley search, the staircase verdict; error bars, diagnostics and the
-verdict follow in :mod:`rtfit.fitting._verdict`. What each stage buys is measured by
-``rtfit bench fitting`` (its *stages* table: each stage switched off in turn through
-:data:`OFF` or an option).
+steps chosen again far from the start, a scan within an FD step, the final stage
+(polish or noise-free refinement), the valley search, the staircase verdict; error bars,
+diagnostics and the verdict follow in :mod:`rtfit.fitting._verdict`. What each stage
+buys is measured by ``rtfit bench fitting`` (its *stages* table: each stage switched off
+in turn through :data:`OFF` or an option).
 """
 
 from __future__ import annotations
@@ -60,8 +60,12 @@ ROTATION_CAP = 3.0
 STAIRCASE = 8.0
 STAIRCASE_VERDICT = SCAN_RATIO
 STEPS_AGAIN = 2.0  # FD steps this far from those at the search's end are chosen again
+STAIRCASE_RATIO = 1.1  # the local scan runs while the residual is above this
+LOCAL_PARAMS = 3  # fits of at most this many parameters get a local scan
+LOCAL_POINTS = 13  # ... of this many points per parameter
+LOCAL_REACH = 0.6  # ... within this many FD steps
 # stages switched off by name (the benchmark's ablation): "eta_scan", "steps_again",
-# "rotated", "refine", "staircase"
+# "local_scan", "rotated", "refine", "staircase"
 OFF: frozenset[str] = frozenset()
 
 
@@ -311,7 +315,6 @@ class State:
         theta, log_gain: the point.
         outcome, res: the last solve's outcome and the residual it solved (None before
             the search).
-        searched: the search's own outcome (its verdict may stand after the final stage).
         history, steps, accepted: the losses after accepted steps and the step counts of
             every solve so far.
         scans: each scanned η's ``(value, loss)`` points.
@@ -328,7 +331,6 @@ class State:
     log_gain: float
     outcome: _solve.Outcome | None = None
     res: Residual | None = None
-    searched: _solve.Outcome | None = None
     history: tuple[float, ...] = ()
     steps: int = 0
     accepted: int = 0
@@ -506,6 +508,34 @@ def _steps_again(fit: Fit, state: State) -> State:
         final=final))
 
 
+def _local_scan(fit: Fit, state: State) -> State:
+    """While the residual stays above ``STAIRCASE_RATIO`` × the noise, each parameter of a
+    fit of at most ``LOCAL_PARAMS`` on its own at ``LOCAL_POINTS`` points within
+    ±``LOCAL_REACH`` FD steps: the FD Jacobian averages the loss over a step, so a minimum
+    closer than that to the search's end is found by looking; the search is repeated
+    from the best point if it beats the current one by more than the noise would."""
+    problem, level, theta = state.problem, state.search, state.theta
+    if fit.opts.scan is False or len(problem.params) > LOCAL_PARAMS or "local_scan" in OFF:
+        return state
+    with fit.clock.phase("solver"):
+        if _quality(level, theta, state.log_gain, fit.opts.noise,
+                    fit.opts.target_spp) <= STAIRCASE_RATIO:
+            return state
+        loss = functools.partial(_loss_at, level, problem.free_gain, state.log_gain)
+        current = best = loss(theta)
+        best_theta = theta
+        steps = fd_steps(problem.scene, problem.params, theta, level.model.size)
+        for j, q in enumerate(problem.params):
+            for t in np.linspace(-LOCAL_REACH, LOCAL_REACH, LOCAL_POINTS):
+                trial = best_theta.copy()
+                trial[j] = theta[j] + t * steps[j]
+                if t != 0 and q.lo < trial[j] < q.hi and (cost := loss(trial)) < best:
+                    best, best_theta = cost, trial
+    if not best < 0.99 * current:
+        return state
+    return _search(fit, dataclasses.replace(state, theta=best_theta))
+
+
 def _final_stage(fit: Fit, state: State) -> State:
     """On the final level, with FD directions along the search's principal axes: a target
     without noise fitted by a one-pattern model is refined (:func:`_refine`), a
@@ -515,7 +545,7 @@ def _final_stage(fit: Fit, state: State) -> State:
     final = state.final
     if opts.jacobian == "fd" and "rotated" not in OFF:
         final = _rotated(final, state.res, state.outcome)
-    state = dataclasses.replace(state, final=final, searched=state.outcome)
+    state = dataclasses.replace(state, final=final)
     if final.model.patterns == 1 and opts.target_spp is None and "refine" not in OFF and \
             _noise_free(final, state.theta, state.log_gain, opts.noise):
         done = _refine(fit, dataclasses.replace(state, wide=final.model))
@@ -637,8 +667,8 @@ def _result(fit: Fit, state: State) -> FitResult:
                   list(state.extra), state.wide)
 
 
-STAGES = (_scan_first, _search, _scan_if_poor, _steps_again, _final_stage, _valley_search,
-          _staircase, _noise_free_bars, _check_ad)
+STAGES = (_scan_first, _search, _scan_if_poor, _steps_again, _local_scan, _final_stage,
+          _valley_search, _staircase, _noise_free_bars, _check_ad)
 
 
 def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:
