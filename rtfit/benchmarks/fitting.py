@@ -253,7 +253,7 @@ def stages(quick: bool) -> dict[str, Any]:
 
     size = (48, 36) if quick else (120, 90)  # 120×90 at 16 spp: the coarse level is on
     truth = calibration.TABLE_ETA
-    cases: dict[str, Any] = {}
+    cases: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         d = pathlib.Path(tmp)
         linear = calibration.stock_render(calibration.photo_scene(truth, size),
@@ -284,16 +284,16 @@ def stages(quick: bool) -> dict[str, Any]:
                                           init={"glass.eta": 1.49}, exposure="free",
                                           loss="huber", **o))}
         fits["stock photo: η, exposure"][1]({})  # warm-up: imports, compilation
-        for case, (eta, fit) in fits.items():
-            rows = {}
+        for case, (eta, fit) in fits.items():  # (lists: the JSON keeps their order)
+            rows = []
             for name, options, switches in STAGES[:3] if quick else STAGES:
                 r = _without(switches, lambda fit=fit, options=options: fit(options))
                 se = r.stderr["glass.eta"]
-                rows[name] = {"error": abs(r["glass.eta"] - eta), "stderr": se,
-                              "within_2se": bool(abs(r["glass.eta"] - eta) < 2 * se),
-                              "status": r.status, "renders": r.renders,
-                              "seconds": r.seconds}
-            cases[case] = rows
+                rows.append({"off": name, "error": abs(r["glass.eta"] - eta), "stderr": se,
+                             "within_2se": bool(abs(r["glass.eta"] - eta) < 2 * se),
+                             "status": r.status, "renders": r.renders,
+                             "seconds": r.seconds})
+            cases.append({"case": case, "rows": rows})
     return {"size": list(size), "refract_size": [refract.image.width, refract.image.height],
             "photo_size": [small.image.width, small.image.height],
             "load_average": list(os.getloadavg()), "cases": cases}
@@ -475,9 +475,8 @@ def summary(data: dict[str, Any]) -> str:
         f"{', '.join(fmt(x) for x in st['load_average'])}:", "",
         table(["case", "switched off", "abs(Δη)", "SE", "within 2 SE", "status", "renders",
                "seconds"],
-              [[case, name, r["error"], r["stderr"], r["within_2se"], r["status"],
-                r["renders"], r["seconds"]]
-               for case, rows_ in st["cases"].items() for name, r in rows_.items()]), ""]
+              [[c["case"], r["off"], r["error"], r["stderr"], r["within_2se"], r["status"],
+                r["renders"], r["seconds"]] for c in st["cases"] for r in c["rows"]]), ""]
     return "\n".join([
         "## 6. Fitting",
         "",
