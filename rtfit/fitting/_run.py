@@ -129,83 +129,6 @@ def _rotated(level: Level, res: Residual, outcome: _solve.Outcome,
                   level.quantisation)
 
 
-def _after_valley(outcome: _solve.Outcome, valley: _valley.Valley, at: _solve.Linearization,
-                  problem: FitProblem, moved: np.ndarray) -> _solve.Outcome:
-    """The outcome at the valley search's point. The search found its profile's minimum
-    inside the points it measured, with the other directions re-solved at every point:
-    a polish that converged or stalled on its patterns' staircase has then reached a
-    minimum (one that ran out of steps keeps its status)."""
-    j = int(np.argmax(np.abs(moved) / np.maximum(problem.steps, 1e-300)))
-    text = (f"a valley search ({len(valley.profile)} points of a "
-            f"{problem.options.valley_patterns}-pattern loss) moved {problem.names[j]} by "
-            f"{moved[j]:+.3g}")
-    out = dataclasses.replace(outcome, y=valley.y, at=at)
-    if outcome.status in (FitStatus.CONVERGED, FitStatus.STALLED):
-        return dataclasses.replace(out, status=FitStatus.CONVERGED,
-                                   reason=f"{text} to the minimum of its profile, the other "
-                                          f"directions re-solved at each of its points")
-    return dataclasses.replace(out, reason=f"{outcome.reason}; {text}")
-
-
-def _verify_ad(level: Level, res: Residual, outcome: _solve.Outcome,
-               clock: Clock) -> _solve.Outcome:
-    """An AD Jacobian's edge terms approximate the motion of edges (quads' edges in
-    mirrors and through glass are not among them), so a fit with it can stop where
-    moving edges still pull: check the solution with central differences (2 renders a
-    parameter)."""
-    fd = level.model.with_jacobian("fd")
-    with clock.phase("solver"):
-        lin = res.with_model(fd).linearize(outcome.y)
-    if not lin.finite:
-        return outcome
-    d2 = lin.decrement2()
-    dec = math.sqrt(d2 / lin.sigma2()) if d2 > 0 else 0.0
-    if dec <= 2.0:
-        return outcome
-    return dataclasses.replace(
-        outcome, status=FitStatus.STALLED, decrement=dec,
-        reason=(f"central differences at the end point of the AD Jacobian's fit put the "
-                f"minimum {dec:.3g} standard errors away "
-                f"(use jacobian='fd')"))
-
-
-def _on_staircase(outcome: _solve.Outcome, res: Residual
-                  ) -> tuple[_solve.Outcome, np.ndarray]:
-    """A stall where the residual sits at the noise: no step lowers the loss, though the
-    solver's linear model puts its minimum a few standard errors away (the model's
-    sampling staircase, whose steps the FD Jacobian does not see). The point is a minimum
-    of the loss actually rendered; the predicted step (in v = y/scale) joins the error
-    bars, so that the minimum the model predicts lies within them."""
-    r, jac = outcome.residual, outcome.jacobian
-    step, *_ = np.linalg.lstsq(jac, -r, rcond=None)
-    reason = (f"no step lowers the loss and the residual is at the noise; the solver's "
-              f"model puts the minimum {outcome.decrement:.2g} standard errors away, on the "
-              f"model's sampling staircase, and the error bars include that step")
-    return (dataclasses.replace(outcome, status=FitStatus.CONVERGED, reason=reason),
-            step / res.scale)
-
-
-def _wide_covariance(problem: FitProblem, wide: RenderModel, res: Residual,
-                     theta: np.ndarray, log_gain: float) -> np.ndarray:
-    """The staircase's share of a noise-free fit's covariance (in v = y/scale): a model
-    sampled at pixel centres matches a target only to the pixels its staircase flips.
-    The whole residual, taken as one systematic error and carried through the usual FD
-    steps' Jacobian (whose secant sees edges move smoothly, as the flips do), bounds how
-    far the estimate may sit from where the flips vanish, ‖r‖² (JᵀJ)⁻¹, and as much from
-    where a mismatch leaves it (l2 fits; zero for the robust losses)."""
-    out = np.zeros((res.q, res.q))
-    r = res.raw(wide.image(theta), log_gain)
-    if res.loss != "l2":
-        return out  # a robust loss: the residual holds outliers the loss sets aside
-    jac = math.exp(log_gain) * wide.jacobian_at(theta)[res.used]
-    bread = np.linalg.pinv(jac.T @ jac)
-    cov = float(r @ r) * bread
-    v = res.y_of(theta, log_gain) / res.scale
-    chain = 1.0 / derivative(v[:res.p], res.params)
-    out[:res.p, :res.p] = cov * np.outer(chain, chain)
-    return out
-
-
 def _noise_free(level: Level, theta: np.ndarray, log_gain: float,
                 noise: float | None = None) -> bool:
     """Whether the target shows no noise where the render is locally linear: together with a
@@ -599,29 +522,46 @@ def _valley_search(fit: Fit, state: State) -> State:
     """When two fitted parameters correlate beyond 0.95, the weakest direction settled by
     its profile under a many-pattern loss (:mod:`rtfit.fitting._valley`; pixel-integrated
     models of several patterns with FD Jacobians: one pattern means a target rendered with
-    the model's own samples)."""
-    opts, model, res = fit.opts, state.final.model, state.res
+    the model's own samples). The search found its profile's minimum inside the points it
+    measured, the other directions re-solved at every point: a polish that converged or
+    stalled on its patterns' staircase has then reached a minimum (one that ran out of
+    steps keeps its status)."""
+    opts, model, res, problem, out = (fit.opts, state.final.model, state.res,
+                                      state.problem, state.outcome)
     if not (opts.valley_patterns > 0 and model.spp > 1 and model.patterns > 1
             and opts.jacobian == "fd"):
         return state
     with fit.clock.phase("solver"):
         judge = _valley.judge_model(model, opts.valley_patterns)
-        valley = _valley.search(res, res.with_model(judge), state.outcome,
+        valley = _valley.search(res, res.with_model(judge), out,
                                 functools.partial(_valley_point, fit, state))
         if valley is None:
             return dataclasses.replace(state, valley_searched=True)
         found, log_gain = res.split(valley.y)
         moved = found - state.theta
-        outcome = _after_valley(state.outcome, valley, res.linearize(valley.y),
-                                state.problem, moved)
-    return dataclasses.replace(state, theta=found, log_gain=log_gain, outcome=outcome,
+        j = int(np.argmax(np.abs(moved) / np.maximum(problem.steps, 1e-300)))
+        text = (f"a valley search ({len(valley.profile)} points of a "
+                f"{opts.valley_patterns}-pattern loss) moved {problem.names[j]} by "
+                f"{moved[j]:+.3g}")
+        if out.status in (FitStatus.CONVERGED, FitStatus.STALLED):
+            status, reason = FitStatus.CONVERGED, (
+                f"{text} to the minimum of its profile, the other directions re-solved at "
+                f"each of its points")
+        else:
+            status, reason = out.status, f"{out.reason}; {text}"
+        out = dataclasses.replace(out, y=valley.y, at=res.linearize(valley.y), status=status,
+                                  reason=reason)
+    return dataclasses.replace(state, theta=found, log_gain=log_gain, outcome=out,
                                valley=valley, moved=moved, valley_searched=True)
 
 
 def _staircase(fit: Fit, state: State) -> State:
     """A stall within ``STAIRCASE`` standard errors of the solver's predicted minimum, with
-    the residual within ``STAIRCASE_VERDICT``× the noise, is a minimum of the sampled loss
-    (:func:`_on_staircase`)."""
+    the residual within ``STAIRCASE_VERDICT``× the noise: no step lowers the loss, though
+    the solver's linear model puts its minimum a few standard errors away (the model's
+    sampling staircase, whose steps the FD Jacobian does not see). The point is a minimum
+    of the loss actually rendered: converged, the predicted step (in v = y/scale) joining
+    the error bars, so that the minimum the model predicts lies within them."""
     out = state.outcome
     if "staircase" in OFF or out.status is not FitStatus.STALLED or out.at is None or \
             not out.decrement <= STAIRCASE:  # (NaN: no prediction)
@@ -631,27 +571,57 @@ def _staircase(fit: Fit, state: State) -> State:
                            fit.opts.target_spp)
     if quality > STAIRCASE_VERDICT:
         return state
-    outcome, step = _on_staircase(out, state.res)
-    return dataclasses.replace(state, outcome=outcome,
-                               extra=state.extra + (np.outer(step, step),))
+    step = np.linalg.lstsq(out.jacobian, -out.residual, rcond=None)[0] / state.res.scale
+    reason = (f"no step lowers the loss and the residual is at the noise; the solver's "
+              f"model puts the minimum {out.decrement:.2g} standard errors away, on the "
+              f"model's sampling staircase, and the error bars include that step")
+    return dataclasses.replace(
+        state, outcome=dataclasses.replace(out, status=FitStatus.CONVERGED, reason=reason),
+        extra=state.extra + (np.outer(step, step),))
 
 
 def _noise_free_bars(fit: Fit, state: State) -> State:
-    """A noise-free fit's error bars gain its residual's share (:func:`_wide_covariance`)."""
-    if state.wide is None:
+    """The staircase's share of a noise-free fit's covariance (in v = y/scale): a model
+    sampled at pixel centres matches a target only to the pixels its staircase flips.
+    The whole residual, taken as one systematic error and carried through the usual FD
+    steps' Jacobian (whose secant sees edges move smoothly, as the flips do), bounds how
+    far the estimate may sit from where the flips vanish, ‖r‖² (JᵀJ)⁻¹, and as much from
+    where a mismatch leaves it (l2 fits; zero for the robust losses, whose residual holds
+    outliers the loss sets aside)."""
+    res, wide, theta, log_gain = state.res, state.wide, state.theta, state.log_gain
+    if wide is None:
         return state
+    term = np.zeros((res.q, res.q))
     with fit.clock.phase("statistics"):
-        term = _wide_covariance(state.problem, state.wide, state.res, state.theta,
-                                state.log_gain)
+        r = res.raw(wide.image(theta), log_gain)
+        if res.loss == "l2":
+            jac = math.exp(log_gain) * wide.jacobian_at(theta)[res.used]
+            chain = 1.0 / derivative((res.y_of(theta, log_gain) / res.scale)[:res.p],
+                                     res.params)
+            term[:res.p, :res.p] = float(r @ r) * np.linalg.pinv(jac.T @ jac) * np.outer(
+                chain, chain)
     return dataclasses.replace(state, extra=state.extra + (term,))
 
 
 def _check_ad(fit: Fit, state: State) -> State:
-    """An AD fit that converged, checked with central differences (:func:`_verify_ad`)."""
-    if fit.opts.jacobian != "ad" or state.outcome.status is not FitStatus.CONVERGED:
+    """An AD Jacobian's edge terms approximate the motion of edges (quads' edges in
+    mirrors and through glass are not among them), so a fit with it can stop where
+    moving edges still pull: a converged AD fit is checked with central differences (2
+    renders a parameter), and stalled if they put the minimum over 2 standard errors
+    away."""
+    out = state.outcome
+    if fit.opts.jacobian != "ad" or out.status is not FitStatus.CONVERGED:
         return state
-    return dataclasses.replace(state, outcome=_verify_ad(state.final, state.res,
-                                                         state.outcome, fit.clock))
+    with fit.clock.phase("solver"):
+        lin = state.res.with_model(state.final.model.with_jacobian("fd")).linearize(out.y)
+    d2 = lin.decrement2() if lin.finite else 0.0
+    dec = math.sqrt(d2 / lin.sigma2()) if d2 > 0 else 0.0
+    if dec <= 2.0:
+        return state
+    return dataclasses.replace(state, outcome=dataclasses.replace(
+        out, status=FitStatus.STALLED, decrement=dec,
+        reason=(f"central differences at the end point of the AD Jacobian's fit put the "
+                f"minimum {dec:.3g} standard errors away (use jacobian='fd')")))
 
 
 def _result(fit: Fit, state: State) -> FitResult:
