@@ -23,8 +23,8 @@
 * **stages** — what each stage of a fit buys (:data:`STAGES`): the fits of a stock-Mitsuba
   photo (η and exposure; η, the ball's centre and radius and exposure from a scene file
   with the sphere 1 % of its radius aside), of a noise-free refract.cfg render (from
-  η₀ 1.45 and from η's bound; with a Huber loss and a free exposure from η₀ 1.49) and of
-  a refract.cfg photo from the truth, each with one stage switched off in turn.
+  η₀ 1.45 and from η's bound; at pixel centres with a Huber loss and a free exposure
+  from η₀ 1.49) and of a refract.cfg photo from the truth, each with one stage switched off in turn.
 
 Charts: ``fitting.png``; :func:`summary` is ``RESULTS.md`` §6. ``quick``
 shrinks everything so that a test runs it: smaller images, fewer solvers, starts and
@@ -279,10 +279,10 @@ def stages(quick: bool) -> dict[str, Any]:
                 refract, clean, ["glass.eta"], init={"glass.eta": 1.0}, **o)),
             "refract.cfg photo from the truth": (1.5, lambda o: _quiet_fit(
                 small, float_photo, ["glass.eta"], exposure="free", **o)),
-            "refract.cfg noise-free, Huber loss, exposure free, from η₀ 1.49": (
-                1.5, lambda o: _quiet_fit(refract, clean, ["glass.eta"],
-                                          init={"glass.eta": 1.49}, exposure="free",
-                                          loss="huber", **o))}
+            "refract.cfg noise-free, pixel centres, Huber loss, exposure free, from η₀ "
+            "1.49": (1.5, lambda o: _quiet_fit(refract, clean, ["glass.eta"],
+                                               init={"glass.eta": 1.49}, exposure="free",
+                                               loss="huber", spp=1, **o))}
         fits["stock photo: η, exposure"][1]({})  # warm-up: imports, compilation
         for case, (eta, fit) in fits.items():  # (lists: the JSON keeps their order)
             rows = []
