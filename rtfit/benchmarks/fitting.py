@@ -11,15 +11,20 @@
   1e-4 of the truth, for every solver and both Jacobian modes, on a noise-free 16-spp
   render of refract.cfg (80 × 60) fitted by the same model (``patterns=1``); and the
   same for a joint fit of η, the ball's centre and radius on the calibration photo scene
-  (80 × 60, FD only: AD misses moving edges). A fit that has reached is stopped
-  :data:`TAIL` renders later (the time to reach is what chart 6 measures; the long
+  (80 × 60, FD and AD). A fit that has reached is stopped
+  :data:`TAIL` seconds later (the time to reach is what chart 6 measures; the long
   refinements after it, up to thousands of renders for Adam and the AD Jacobians, are
   not): its status is then ``stopped``, and its final error, renders and seconds are
   those at the stop;
 * **speed** — a photo fit (200 × 150 stock-Mitsuba JPEG, η and exposure,
   16-spp model) warm in-process and as a whole ``rtfit fit`` process, and a whole-process
   joint fit of η, the sphere's centre and radius, camera fovy and the exposure, each
-  with its time split (imports, compilation, renders, solver, statistics).
+  with its time split (imports, compilation, renders, solver, statistics);
+* **stages** — what each stage of a fit buys (:data:`STAGES`): the fits of a stock-Mitsuba
+  photo (η and exposure; η, the ball's centre and radius and exposure from a scene file
+  with the sphere 1 % of its radius aside), of a noise-free refract.cfg render (from
+  η₀ 1.45 and from η's bound; at pixel centres with a Huber loss and a free exposure
+  from η₀ 1.49) and of a refract.cfg photo from the truth, each with one stage switched off in turn.
 
 Charts: ``fitting.png``; :func:`summary` is ``RESULTS.md`` §6. ``quick``
 shrinks everything so that a test runs it: smaller images, fewer solvers, starts and
@@ -137,17 +142,17 @@ def noise(quick: bool) -> dict[str, Any]:
 
 
 REACH = 1e-4  # chart 6: renders and time until |η − truth| < REACH
-TAIL = 500  # renders a fit that has reached goes on before it is stopped
+TAIL = 10.0  # seconds a fit that has reached goes on before it is stopped
 
 
 class _Stop(Exception):
-    """Raised by the progress callback to end a fit :data:`TAIL` renders after reaching."""
+    """Raised by the progress callback to end a fit :data:`TAIL` seconds after reaching."""
 
 
 def _to_reach(scene: Any, target: np.ndarray, params: list[str], truth: float,
               init: dict[str, Any], **kw: Any) -> dict[str, Any]:
     """One fit, with the renders and seconds at the first step that brings η within
-    :data:`REACH` of the truth (None if none does); stopped :data:`TAIL` renders after
+    :data:`REACH` of the truth (None if none does); stopped :data:`TAIL` seconds after
     that step (status ``stopped``, the last step's values, renders and seconds)."""
     first: list[Any] = []
     last: list[Any] = []
@@ -158,7 +163,7 @@ def _to_reach(scene: Any, target: np.ndarray, params: list[str], truth: float,
         steps[0] += 1
         if not first and abs(step.values["glass.eta"] - truth) < REACH:
             first.append(step)
-        if first and step.renders > first[0].renders + TAIL:
+        if first and step.seconds > first[0].seconds + TAIL:
             raise _Stop
 
     try:
@@ -203,17 +208,95 @@ def convergence(quick: bool) -> dict[str, Any]:
     start = {"glass.eta": 1.48, "sphere0.radius": 1.01 * r0,
              "sphere0.center": tuple(np.array(ball.center) + [0.01 * r0, 0, 0.02 * r0])}
     params = ["glass.eta", "sphere0.center", "sphere0.radius"]
-    joint = {f"{solver}/fd": _to_reach(truth, jtarget, params, calibration.TABLE_ETA, start,
-                                       solver=solver, spp=16, patterns=1, **extra)
-             for solver in solvers}
-    return {"reach": REACH, "tail": TAIL, "diagnose": not quick,
+    joint = {f"{solver}/{jac}": _to_reach(truth, jtarget, params, calibration.TABLE_ETA,
+                                          start, solver=solver, jacobian=jac, spp=16,
+                                          patterns=1, **extra)
+             for solver in solvers for jac in ("fd", "ad")}
+    return {"reach": REACH, "tail_seconds": TAIL, "diagnose": not quick,
             "eta": {"scene": "refract.cfg", "size": list(size), "spp": 16, "truth": 1.5,
                     "start": eta0, "runs": single},
             "joint": {"scene": "calibration photo scene", "size": list(jsize), "spp": 16,
                       "truth": calibration.TABLE_ETA, "params": params,
                       "start": {k: v if isinstance(v, float) else list(v)
                                 for k, v in start.items()},
-                      "runs": joint, "ad": "not allowed: AD misses the motion of edges"}}
+                      "runs": joint}}
+
+
+# the stages of a fit, each switched off in turn: (name, options, internal switches)
+STAGES = (("all stages", {}, ()), ("coarse level", {"coarse": False}, ()),
+          ("η scan", {}, ("eta_scan",)), ("FD steps chosen again", {}, ("steps_again",)),
+          ("local scan", {}, ("local_scan",)),
+          ("rotated FD directions", {}, ("rotated",)),
+          ("noise-free refinement", {}, ("refine",)),
+          ("valley search", {"valley_patterns": 0}, ()),
+          ("staircase verdict", {}, ("staircase",)))
+
+
+def _without(switches: tuple[str, ...], fit: Any) -> Any:
+    """``fit()`` with the fitting stages named by ``switches`` switched off."""
+    from rtfit.fitting import _run
+
+    saved = _run.OFF
+    _run.OFF = frozenset(switches)
+    try:
+        return fit()
+    finally:
+        _run.OFF = saved
+
+
+def stages(quick: bool) -> dict[str, Any]:
+    """What each stage of a fit buys: representative fits with each stage switched off in
+    turn (|Δη|, within 2 SE, status, renders, seconds); a row with the baseline's renders
+    is a case where that stage did not run."""
+    import rtfit
+    from rtfit.fitting import make_photo_target
+
+    size = (48, 36) if quick else (120, 90)  # 120×90 at 16 spp: the coarse level is on
+    truth = calibration.TABLE_ETA
+    cases: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        d = pathlib.Path(tmp)
+        linear = calibration.stock_render(calibration.photo_scene(truth, size),
+                                          64 if quick else 256, seed=11)
+        photo = calibration.write_photo(d / "photo.jpg", linear, 0.8, 0.01, 3)
+        start = calibration.photo_scene(1.5, size)
+        side = calibration.table_scenes(start)[calibration.TABLE_ROWS[1]]
+        kw = dict(exposure="free", fresnel="exact", ray_offset="mitsuba")
+        joint = ["glass.eta", "sphere0.center", "sphere0.radius"]
+        refract = _refract(40, 30) if quick else _refract(80, 60)
+        clean = rtfit.render(refract)
+        small = _refract(48, 36) if quick else _refract(96, 72)
+        float_photo = make_photo_target(rtfit.render(small, spp=16), exposure=0.8,
+                                        noise=0.01, seed=1)
+        fits = {
+            "stock photo: η, exposure": (truth, lambda o: _quiet_fit(
+                start, photo, ["glass.eta"], **kw, **o)),
+            "stock photo: η, centre, radius, exposure (sphere 1 % aside)": (
+                truth, lambda o: _quiet_fit(side, photo, joint, **kw, **o)),
+            "refract.cfg noise-free from η₀ 1.45": (1.5, lambda o: _quiet_fit(
+                refract, clean, ["glass.eta"], init={"glass.eta": 1.45}, **o)),
+            "refract.cfg noise-free from η₀ at its bound": (1.5, lambda o: _quiet_fit(
+                refract, clean, ["glass.eta"], init={"glass.eta": 1.0}, **o)),
+            "refract.cfg photo from the truth": (1.5, lambda o: _quiet_fit(
+                small, float_photo, ["glass.eta"], exposure="free", **o)),
+            "refract.cfg noise-free, pixel centres, Huber loss, exposure free, from η₀ "
+            "1.49": (1.5, lambda o: _quiet_fit(refract, clean, ["glass.eta"],
+                                               init={"glass.eta": 1.49}, exposure="free",
+                                               loss="huber", spp=1, **o))}
+        fits["stock photo: η, exposure"][1]({})  # warm-up: imports, compilation
+        for case, (eta, fit) in fits.items():  # (lists: the JSON keeps their order)
+            rows = []
+            for name, options, switches in STAGES[:3] if quick else STAGES:
+                r = _without(switches, lambda fit=fit, options=options: fit(options))
+                se = r.stderr["glass.eta"]
+                rows.append({"off": name, "error": abs(r["glass.eta"] - eta), "stderr": se,
+                             "within_2se": bool(abs(r["glass.eta"] - eta) < 2 * se),
+                             "status": r.status, "renders": r.renders,
+                             "seconds": r.seconds})
+            cases.append({"case": case, "rows": rows})
+    return {"size": list(size), "refract_size": [refract.image.width, refract.image.height],
+            "photo_size": [small.image.width, small.image.height],
+            "load_average": list(os.getloadavg()), "cases": cases}
 
 
 def _cli(args: list[str], cwd: pathlib.Path) -> tuple[float, dict[str, Any]]:
@@ -282,6 +365,7 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     data["noise"] = noise(quick)
     data["convergence"] = convergence(quick)
     data["speed"] = speed(quick)
+    data["stages"] = stages(quick)
     return record(out_dir, "fitting", data, _chart)
 
 
@@ -356,6 +440,10 @@ def summary(data: dict[str, Any]) -> str:
     head = ["solver / Jacobian", f"renders to abs(Δη) < {reach:g}", "seconds to it",
             "final abs(Δη)", "status", "renders in all", "seconds in all"]
     e, j = conv["eta"], conv["joint"]
+    # (a record from before the tail was a time: renders, and the joint fit FD only)
+    tail = f"{fmt(conv['tail_seconds'])} s" if "tail_seconds" in conv else \
+        f"{conv.get('tail', 'no')} renders"
+    ad = f"AD is {j['ad']}" if "ad" in j else "each solver with FD and AD Jacobians"
     sp = data["speed"]
     speed_rows = []
     for key, label in (("photo_warm", "photo fit, warm in-process"),
@@ -376,20 +464,33 @@ def summary(data: dict[str, Any]) -> str:
                    r["mean_stderr"], f"{r['within_2se']}/{len(r['errors'])}"]
                   for r in data["noise"]["levels"]]
     w, h = sp["size"]
+    st = data.get("stages")
+    stage_blocks = [] if st is None else [
+        f"Stages: each stage of a fit switched off in turn (a row with the first row's "
+        f"renders: the stage did not run there); stock-Mitsuba 8-bit photos "
+        f"{st['size'][0]}×{st['size'][1]} (the joint fit from a scene file with the sphere 1 % "
+        f"of its radius to the side), refract.cfg noise-free at "
+        f"{st['refract_size'][0]}×{st['refract_size'][1]} (1 spp) and as an 8-bit photo at "
+        f"{st['photo_size'][0]}×{st['photo_size'][1]}; load average "
+        f"{', '.join(fmt(x) for x in st['load_average'])}:", "",
+        table(["case", "switched off", "abs(Δη)", "SE", "within 2 SE", "status", "renders",
+               "seconds"],
+              [[c["case"], r["off"], r["error"], r["stderr"], r["within_2se"], r["status"],
+                r["renders"], r["seconds"]] for c in st["cases"] for r in c["rows"]]), ""]
     return "\n".join([
         "## 6. Fitting",
         "",
         f"Renders and wall time until η first lies within {reach:g} of the truth (warm, in "
         f"process): `{e['scene']}` {e['size'][0]}×{e['size'][1]}, a noise-free {e['spp']}-spp "
         f"render fitted by the same model from η₀ = {e['start']}; a fit that has reached "
-        f"is stopped {conv.get('tail', 'no')} renders later (status `stopped`: the final "
-        f"columns are those at the stop):",
+        f"is stopped {tail} later (status `stopped`: the final columns are those at the "
+        f"stop):",
         "",
         table(head, rows(e["runs"])),
         "",
         f"Joint fit of {', '.join(j['params'])} ({j['scene']}, {j['size'][0]}×{j['size'][1]}, "
         f"noise-free {j['spp']} spp, start η 1.48, centre off by 1 % and 2 % of the radius, "
-        f"radius 1 % large); AD is {j['ad']}:",
+        f"radius 1 % large); {ad}:",
         "",
         table(head, rows(j["runs"])),
         "",
@@ -413,4 +514,5 @@ def summary(data: dict[str, Any]) -> str:
         table(["σ (linear)", "target", "RMS error", "mean reported SE", "within 2 SE"],
               noise_rows),
         "",
+        *stage_blocks,
     ])

@@ -34,7 +34,7 @@ import numpy as np
 from rtfit import seeds as seed_plan
 from rtfit.fitting import _steps
 from rtfit.fitting._problem import FitProblem
-from rtfit.fitting._result import FitNote, FitResult, FitStep, frozen
+from rtfit.fitting._result import FitNote, FitResult, FitStatus, FitStep, frozen
 
 REFIT_SEED_STRIDE = seed_plan.FIT_SPAN
 
@@ -62,7 +62,7 @@ def solve(problem: FitProblem, run: Callable[[FitProblem, Callable[[FitStep], No
 
 
 def _usable(result: FitResult) -> bool:
-    return result.status not in ("nonfinite", "unidentifiable") and all(
+    return result.status not in (FitStatus.NONFINITE, FitStatus.UNIDENTIFIABLE) and all(
         math.isfinite(result.estimates[n]) for n in result.names)
 
 
@@ -70,7 +70,7 @@ def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -
     """The mean of fits that differ only in their sample patterns (see the module
     docstring); render, residual, diagnostics, costs and the valley search's report are
     the first fit's."""
-    from rtfit.fitting._params import scene_values
+    from rtfit.fitting import _verdict
 
     first = results[0]
     k = len(results)
@@ -99,15 +99,10 @@ def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -
     se_noise = np.sqrt(part("stderr_noise"))
     p = len(names)
     estimates = mean[:p]
-    try:
-        scene = problem.scene.with_values(scene_values(problem.scene, problem.params,
-                                                       estimates))
-    except Exception:  # noqa: BLE001 (a value outside the representable range)
-        scene = None
     converged = all(r.converged for r in results)
     failed = [r for r in results if not r.converged]
     if converged:
-        status, message = "converged", f"all {k} fits converged; {first.message}"
+        status, message = FitStatus.CONVERGED, f"all {k} fits converged; {first.message}"
     else:
         status = failed[0].status
         message = (f"{k - len(failed)} of {k} fits converged; {failed[0].message}")
@@ -140,7 +135,7 @@ def combine(problem: FitProblem, results: Sequence[FitResult], seconds: float) -
         converged=converged, status=status, message=message,
         steps=sum(r.steps for r in results), accepted=sum(r.accepted for r in results),
         renders=sum(r.renders for r in results), seconds=seconds,
-        timing=mapping(timing), scene=scene,
+        timing=mapping(timing), scene=_verdict.fitted_scene(problem, estimates),
         settings=mapping(dict(first.settings) | {"seed": problem.options.seed,
                                                   "refits": k - 1, "seeds": used}),
         refits=tuple(mapping({"seed": s, "status": r.status, **dict(r.estimates),
