@@ -39,8 +39,19 @@ def test_the_calibration_benchmark_runs_quickly(tmp_path):
     inside = sum(abs(f["estimate"] - f["truth"]) < 2 * f["stderr"] for f in coverage["fits"])
     assert coverage["within_2se"] == inside and coverage["share"] == inside / 4
     assert data["coverage_relative"]["count"] == 1  # quick: one fit with rtfit's offset
-    assert set(data["table"]["rows"]) == set(data["table"]["rows_refits"]) == {"none"}
-    assert len(data["table"]["rows_refits"]["none"]["refits"]) == 2
+    table = data["table"]  # quick: one row, one seed, and that row without the valley search
+    assert [(f["row"], f["seed"]) for f in table["fits"]] == [("none", 0)]
+    assert set(table["rows_without_valley_search"]) == set(table["verdicts"]) == {"none"}
+    assert table["met"] == _meets(table["fits"], 1e-3, 2)
+    photos = data["photos"]  # quick: one physically based photo, fitted from two files
+    assert len(photos["photos"]) == 1 and photos["coverage"]["count"] == 2
+    assert photos["rough_met"] == _meets([p["rough"] for p in photos["photos"]], 2e-3, 3)
     text = load("calibration").summary(data)
-    assert "With `refits=1`" in text
     assert text.startswith("## 8. Calibration") and f"{coverage['within_2se']}/4" in text
+    assert "Physically based photos (1, 64×48" in text
+
+
+def _meets(fits, eta_bound, se_bound):
+    # the benchmark's verdict, recomputed from the fits it records
+    return all(f["converged"] and abs(f["estimate"] - f["truth"]) < eta_bound
+               and abs(f["estimate"] - f["truth"]) < se_bound * f["stderr"] for f in fits)

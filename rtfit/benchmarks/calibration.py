@@ -5,9 +5,9 @@ The "photos" are renders by Mitsuba's stock ``path`` integrator with its stock
 (η = 1.33, 1.5046, 1.8) before an emissive checker, 200 × 150,
 converged with 1024 spp, one render (its own Monte Carlo seed) per photo (``quick``:
 64 × 48 at 64 spp, two η, two photos each, one of them also fitted with rtfit's own
-ray offset, one table row on a 48 × 36 photo), then made photo-like — an
-exposure gain (0.6, 0.8, 1.0), sensor noise (σ = 0.01 linear, five seeds), 8-bit sRGB
-JPEG.
+ray offset, one table row on a 48 × 36 photo, one physically based photo at 64 × 48),
+then made photo-like — an exposure gain (0.6, 0.8, 1.0), sensor noise (σ = 0.01 linear,
+five seeds), 8-bit sRGB JPEG.
 
 * **coverage** — each photo is fitted with ``glass.eta`` and a free exposure
   (``fresnel="exact"``, the scene's geometry exact); the share of fits whose truth lies
@@ -15,14 +15,22 @@ JPEG.
   secondary-ray offset (``ray_offset="mitsuba"``), as the photos were made with it; the
   same fits with rtfit's own offset are recorded beside them (``coverage_relative``):
   Mitsuba's larger offset moves refracted rays and so shifts η low, an artefact of the
-  photo's renderer that no real photo has (``RESULTS.md`` §8 has the numbers);
-* **table** — the wrong-scene table: the scene file wrong by the sphere 1 % of its
-  radius to the side, 2 % nearer the camera, or its radius 1 % too large, fitted with
-  ``glass.eta``, ``sphere0.center``, ``sphere0.radius`` and a free exposure
-  (``ray_offset="mitsuba"``): as it is (the fit ends with a valley search, η, distance
-  and radius correlating beyond 0.95), with ``refits=REFITS`` (the mean of REFITS + 1
-  fits with other sample patterns, their spread in the error bars), with the model seeds
-  ``OTHER_SEEDS``, and without the valley search (``valley_patterns=0``).
+  photo's renderer that no real photo has;
+* **table** — the wrong-scene table: the scene file wrong as each row of
+  :data:`TABLE_ROWS` says (the sphere 1 % of its radius off along x, y or z, its radius
+  ±1 %, the camera's eye 1 % of its distance to the look-at point to the side, fovy
+  +0.3°), fitted with ``glass.eta``, a free exposure and the parameters of what is off
+  (:data:`TABLE_PARAMS`), ``ray_offset="mitsuba"``, with the model seeds
+  :data:`SEEDS` (the fit ends with a valley search where η and the geometry correlate
+  beyond 0.95), and with seed 0 without the valley search (``valley_patterns=0``).
+  Target: converged, η within 1e-3 of the truth and within 2 reported SE, every row
+  and seed;
+* **photos** — physically based photos (:mod:`rtfit.benchmarks._photos`: global
+  illumination, a small area light, a thin lens, a tone curve, JPEG) of two layouts,
+  η = :data:`PHOTO_ETAS`, fitted from a rough scene file (the ball's centre and radius
+  ~1 % off; ``glass.eta``, ``sphere0.center``, ``sphere0.radius``, exposure free) and
+  from the exact file (``glass.eta``, exposure free). Target for the rough fits:
+  converged, η within 2e-3 and within 3 reported SE.
 
 Results: ``calibration.json`` (every fit: estimate, error bar and its parts, status,
 renders, seconds) and ``calibration.png``; :func:`summary` is ``RESULTS.md`` §8.
@@ -46,11 +54,17 @@ ETAS = (1.33, 1.5046, 1.8)
 TABLE_ETA = 1.5046
 VARIANTS = ((0.8, 0), (0.6, 1), (1.0, 2), (0.8, 3), (0.6, 4))  # (exposure, noise seed)
 NOISE = 0.01
-REFITS = 3
-OTHER_SEEDS = [1, 2]  # the table again with these model seeds
-TABLE_ROWS = ("none", "sphere 1 % of its radius to the side",
-              "sphere 2 % of its radius nearer the camera", "radius 1 % too large")
-
+SEEDS = (0, 1, 2)  # the model seeds of the wrong-scene table
+SPHERE = ["glass.eta", "sphere0.center", "sphere0.radius"]
+TABLE_ROWS = ("none", "sphere +1 % of its radius along x", "sphere +1 % of its radius along y",
+              "sphere 1 % of its radius nearer the camera (z)", "radius +1 %", "radius −1 %",
+              "eye 1 % of its distance to the look-at point to the side", "fovy +0.3°")
+#: What each row fits besides the exposure.
+TABLE_PARAMS = dict.fromkeys(TABLE_ROWS[:6], SPHERE) | {
+    TABLE_ROWS[6]: ["glass.eta", "camera.eye"], TABLE_ROWS[7]: ["glass.eta", "camera.fovy"]}
+PHOTO_ETAS = tuple(float(e) for e in np.round(np.linspace(1.33, 1.75, 8), 4))
+PHOTO_EXPOSURES = (2.0, 2.4)  # the photos' gain, alternating (the stock renders are dim)
+PHOTO_SPP = 128
 
 def photo_scene(eta: float = TABLE_ETA, size: tuple[int, int] = (200, 150)) -> Any:
     """The photographed scene (rtfit's description of it)."""
@@ -121,13 +135,101 @@ def _coverage(fits: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def table_scenes(base: Any) -> dict[str, Any]:
-    """The four scene files of the wrong-scene table (the photo's scene, three wrong ones)."""
-    s = base.owner("sphere0")
+    """The scene files of the wrong-scene table: the photo's scene, then each one wrong."""
+    s, cam = base.owner("sphere0"), base.camera
     c, r = np.array(s.center), s.radius
+    eye, lookat = np.array(cam.eye), np.array(cam.lookat)
+    view = (lookat - eye) / np.linalg.norm(lookat - eye)
+    side = np.cross(view, np.array(cam.up))
+    side /= np.linalg.norm(side)
+    shift = 0.01 * float(np.linalg.norm(lookat - eye)) * side
     return {TABLE_ROWS[0]: base,
             TABLE_ROWS[1]: base.with_values({"sphere0.center": tuple(c + [0.01 * r, 0, 0])}),
-            TABLE_ROWS[2]: base.with_values({"sphere0.center": tuple(c + [0, 0, 0.02 * r])}),
-            TABLE_ROWS[3]: base.with_values({"sphere0.radius": 1.01 * r})}
+            TABLE_ROWS[2]: base.with_values({"sphere0.center": tuple(c + [0, 0.01 * r, 0])}),
+            TABLE_ROWS[3]: base.with_values({"sphere0.center": tuple(c + [0, 0, 0.01 * r])}),
+            TABLE_ROWS[4]: base.with_values({"sphere0.radius": 1.01 * r}),
+            TABLE_ROWS[5]: base.with_values({"sphere0.radius": 0.99 * r}),
+            TABLE_ROWS[6]: base.with_values({"camera.eye": tuple(eye + shift)}),
+            TABLE_ROWS[7]: base.with_values({"camera.fovy": cam.fovy + 0.3})}
+
+
+def _correlation(result: Any) -> dict[str, Any]:
+    return {"names": list(result.matrix_names),
+            "matrix": [[None if not math.isfinite(v) else float(v) for v in row]
+                       for row in result.correlation]}
+
+
+def _meets(fits: list[dict[str, Any]], eta_bound: float, se_bound: float) -> bool:
+    return all(f["converged"] and abs(f["error"]) < eta_bound
+               and abs(f["error"]) < se_bound * f["stderr"] for f in fits)
+
+
+def _table(path: pathlib.Path, base: Any, rows: tuple[str, ...],
+           seeds: tuple[int, ...]) -> dict[str, Any]:
+    scenes = table_scenes(base)
+    fits: list[dict[str, Any]] = []
+    searchless: dict[str, Any] = {}
+    for name in rows:
+        for seed in seeds:
+            r = _fit(scenes[name], path, TABLE_PARAMS[name], "mitsuba", seed=seed)
+            fits.append(_row(r, TABLE_ETA, row=name, seed=seed, correlation=_correlation(r)))
+        r = _fit(scenes[name], path, TABLE_PARAMS[name], "mitsuba", valley_patterns=0)
+        searchless[name] = _row(r, TABLE_ETA)
+    by_row = {name: [f for f in fits if f["row"] == name] for name in rows}
+    verdicts = {name: {"converged": all(f["converged"] for f in fs),
+                       "eta_within_1e-3": all(abs(f["error"]) < 1e-3 for f in fs),
+                       "truth_within_2se": all(f["within_2se"] for f in fs),
+                       "met": _meets(fs, 1e-3, 2)} for name, fs in by_row.items()}
+    return {"fits": fits, "verdicts": verdicts, "seeds": list(seeds),
+            "params": {name: TABLE_PARAMS[name] + ["exposure free"] for name in rows},
+            "converged": all(f["converged"] for f in fits),
+            "eta_within_1e-3": all(abs(f["error"]) < 1e-3 for f in fits),
+            "truth_within_2se": all(f["within_2se"] for f in fits),
+            "met": _meets(fits, 1e-3, 2),
+            "rows_without_valley_search": searchless}
+
+
+def _photo_row(result: Any, truth: float, **extra: Any) -> dict[str, Any]:
+    row = _row(result, truth, **extra)
+    return row | {"within_3se": bool(abs(row["error"]) < 3 * row["stderr"]),
+                  "within_2e-3": bool(abs(row["error"]) < 2e-3)}
+
+
+def _photos_part(tmp_dir: pathlib.Path, quick: bool) -> dict[str, Any]:
+    """Physically based photos, fitted from a rough and from the exact scene file."""
+    from rtfit.benchmarks import _photos
+
+    size = (64, 48) if quick else (320, 240)
+    spp = 16 if quick else PHOTO_SPP
+    etas = PHOTO_ETAS[3:4] if quick else PHOTO_ETAS
+    layouts = list(_photos.LAYOUTS)
+    photos: list[dict[str, Any]] = []
+    for i, eta in enumerate(etas):
+        layout, exposure = layouts[i % 2], PHOTO_EXPOSURES[(i // 2) % 2]
+        truth = _photos.scene(layout, eta, size)
+        t0 = time.perf_counter()
+        linear = _photos.render(truth, spp, seed=300 + i)
+        seconds = time.perf_counter() - t0
+        path = _photos.write(tmp_dir / f"pbr_{i}.jpg",
+                             _photos.camera_image(linear, exposure, NOISE, seed=i))
+        common = {"layout": layout, "exposure_truth": exposure, "photo": i}
+        rough = _photos.rough(truth, i)
+        r = _fit(rough, path, SPHERE, "mitsuba")
+        photo = {"layout": layout, "eta": eta, "render_seconds": seconds,
+                 "rough_file": {"center": list(rough.owner("sphere0").center),
+                               "radius": rough.owner("sphere0").radius},
+                 "rough": _photo_row(r, eta, **common, correlation=_correlation(r))}
+        r = _fit(truth.with_values({"glass.eta": 1.5}), path, ["glass.eta"], "mitsuba")
+        photo["exact"] = _photo_row(r, eta, **common)
+        photos.append(photo)
+    rough_fits = [p["rough"] for p in photos]
+    every = rough_fits + [p["exact"] for p in photos]
+    return {"photos": photos, "size": list(size), "spp": spp, "noise": NOISE,
+            "light_radius": _photos.LIGHT_RADIUS, "aperture": _photos.APERTURE,
+            "tone_shoulder": _photos.SHOULDER, "layouts": dict(_photos.LAYOUTS),
+            "rough_met": _meets(rough_fits, 2e-3, 3),
+            "exact_met": _meets([p["exact"] for p in photos], 2e-3, 3),
+            "coverage": _coverage(every)}
 
 
 def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
@@ -137,14 +239,12 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     etas = ETAS[1:] if quick else ETAS
     variants = VARIANTS[:2] if quick else VARIANTS
     rows = TABLE_ROWS[:1] if quick else TABLE_ROWS
+    seeds = SEEDS[:1] if quick else SEEDS
     data: dict[str, Any] = {"machine": machine_info(), "size": list(size), "stock_spp": spp,
                             "noise": NOISE, "quick": quick}
     fits: list[dict[str, Any]] = []
     fits_relative: list[dict[str, Any]] = []
-    table: dict[str, Any] = {}
-    refitted: dict[str, Any] = {}
-    searchless: dict[str, Any] = {}
-    seeded: list[dict[str, Any]] = []
+    t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         tmp_dir = pathlib.Path(tmp)
         stock_seconds = 0.0
@@ -165,44 +265,23 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
                     r = _fit(start, path, ["glass.eta"], offset)
                     out.append(_row(r, eta, exposure_truth=exposure, noise_seed=seed))
         data["stock_seconds"] = stock_seconds
+        data["coverage_seconds"] = time.perf_counter() - t_start
+        t0 = time.perf_counter()
         linear = stock_render(photo_scene(TABLE_ETA, table_size), spp, seed=200)
         path = write_photo(tmp_dir / "table.jpg", linear, 0.8, NOISE, 0)
-        scenes = table_scenes(photo_scene(1.5, table_size))
-        joint = ["glass.eta", "sphere0.center", "sphere0.radius"]
-        for name in rows:
-            r = _fit(scenes[name], path, joint, "mitsuba")
-            table[name] = _row(r, TABLE_ETA, correlation={
-                "names": list(r.matrix_names),
-                "matrix": [[None if not math.isfinite(v) else float(v) for v in row]
-                           for row in r.correlation]})
-            r = _fit(scenes[name], path, joint, "mitsuba", refits=1 if quick else REFITS)
-            refitted[name] = _row(r, TABLE_ETA, refits=[dict(f) for f in r.refits])
-            r = _fit(scenes[name], path, joint, "mitsuba", valley_patterns=0)
-            searchless[name] = _row(r, TABLE_ETA)
-            for seed in () if quick else OTHER_SEEDS:
-                r = _fit(scenes[name], path, joint, "mitsuba", seed=seed)
-                seeded.append(_row(r, TABLE_ETA, row=name, seed=seed))
+        data["table"] = _table(path, photo_scene(1.5, table_size), rows, seeds) | {
+            "size": list(table_size), "seconds": time.perf_counter() - t0}
+        t0 = time.perf_counter()
+        data["photos"] = _photos_part(tmp_dir, quick) | {"seconds": time.perf_counter() - t0}
     data["coverage"] = _coverage(fits) | {"ray_offset": "mitsuba"}
     data["coverage_relative"] = _coverage(fits_relative) | {"ray_offset": "relative"}
-    data["table"] = {"rows": table, "size": list(table_size),
-                     "params": ["glass.eta", "sphere0.center", "sphere0.radius",
-                                "exposure free"],
-                     "eta_within_1e-3": all(abs(t["error"]) < 1e-3 for t in table.values()),
-                     "truth_within_2se": all(t["within_2se"] for t in table.values()),
-                     "refits": REFITS if not quick else 1, "rows_refits": refitted,
-                     "refits_eta_within_1e-3": all(abs(t["error"]) < 1e-3
-                                                   for t in refitted.values()),
-                     "refits_truth_within_2se": all(t["within_2se"]
-                                                    for t in refitted.values()),
-                     "rows_without_valley_search": searchless,
-                     "other_seeds": OTHER_SEEDS if not quick else [],
-                     "rows_other_seeds": seeded}
+    data["seconds"] = time.perf_counter() - t_start
     return record(out_dir, "calibration", data, _chart)
 
 
 def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
     plt = pyplot()
-    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig, (a, b, c) = plt.subplots(1, 3, figsize=(17, 4.8))
     fits = data["coverage"]["fits"]
     z = [f["error_in_se"] if f["error_in_se"] is not None else np.nan for f in fits]
     labels = [f"η {f['truth']:g}\ng {f['exposure_truth']:g} s{f['noise_seed']}" for f in fits]
@@ -213,28 +292,38 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
     a.set_ylabel("(estimate − truth) / reported SE")
     cov = data["coverage"]
     a.set_title(f"η + exposure on stock-Mitsuba photos: {cov['within_2se']}/{cov['count']} "
-                f"within 2 SE")
-    rows = data["table"]["rows"]
-    names = list(rows)
-    errs = [rows[n]["error"] for n in names]
-    ses = [2 * rows[n]["stderr"] for n in names]
-    b.errorbar(range(len(names)), errs, yerr=ses, fmt="o", capsize=4, label="one fit")
-    plain = data["table"].get("rows_without_valley_search")
-    if plain:
-        b.errorbar([i - 0.15 for i in range(len(names))], [plain[n]["error"] for n in names],
-                   yerr=[2 * plain[n]["stderr"] for n in names], fmt="x", capsize=4,
-                   color="0.5", label="one fit, no valley search")
-    more = data["table"].get("rows_refits")
-    if more:
-        b.errorbar([i + 0.15 for i in range(len(names))], [more[n]["error"] for n in names],
-                   yerr=[2 * more[n]["stderr"] for n in names], fmt="s", capsize=4,
-                   label=f"mean of {data['table']['refits'] + 1} fits (refits)")
-        b.legend(fontsize=7)
+                f"within 2 SE", fontsize=9)
+    tab = data["table"]
+    names = list(tab["verdicts"])
+    for k, seed in enumerate(tab["seeds"]):
+        fs = [f for f in tab["fits"] if f["seed"] == seed]
+        b.errorbar([names.index(f["row"]) + 0.15 * (k - 1) for f in fs],
+                   [f["error"] for f in fs], yerr=[2 * f["stderr"] for f in fs], fmt="o",
+                   capsize=3, label=f"seed {seed}")
+    plain = tab["rows_without_valley_search"]
+    b.errorbar([i + 0.3 for i in range(len(names))], [plain[n]["error"] for n in names],
+               yerr=[2 * plain[n]["stderr"] for n in names], fmt="x", capsize=3,
+               color="0.5", label="seed 0, no valley search")
+    b.axhspan(-1e-3, 1e-3, color="C2", alpha=0.12, lw=0)
     b.axhline(0, color="k", lw=0.8)
+    b.legend(fontsize=7)
     b.set_xticks(range(len(names)), [n.replace(" of its", "\nof its") for n in names],
-                 fontsize=7)
-    b.set_ylabel("η − truth (bars: ±2 SE)")
-    b.set_title("wrong-scene table with η, sphere0.center, sphere0.radius, exposure fitted")
+                 fontsize=6, rotation=30, ha="right")
+    b.set_ylabel("η − truth (bars: ±2 SE; band: ±1e-3)")
+    b.set_title("wrong-scene table: η, exposure and what is off fitted", fontsize=9)
+    ph = data["photos"]["photos"]
+    for k, kind in enumerate(("rough", "exact")):
+        c.errorbar([i + 0.15 * k for i in range(len(ph))], [p[kind]["error"] for p in ph],
+                   yerr=[3 * p[kind]["stderr"] for p in ph], fmt="os"[k], capsize=3,
+                   label=f"{kind} scene file")
+    c.axhspan(-2e-3, 2e-3, color="C2", alpha=0.12, lw=0)
+    c.axhline(0, color="k", lw=0.8)
+    c.legend(fontsize=7)
+    c.set_xticks(range(len(ph)), [f"{p['layout']}\nη {p['eta']:g}" for p in ph], fontsize=6)
+    c.set_ylabel("η − truth (bars: ±3 SE; band: ±2e-3)")
+    w, h = data["photos"]["size"]
+    c.set_title(f"physically based {w}×{h} photos (GI, area light, thin lens, tone curve)",
+                fontsize=9)
     fig.suptitle(f"Calibration on {data['size'][0]}×{data['size'][1]} stock-Mitsuba photos "
                  f"({data['stock_spp']} spp, JPEG)")
     fig.tight_layout()
@@ -256,40 +345,41 @@ def _by_eta(cov: dict[str, Any]) -> list[list[Any]]:
             for truth, fits in by_eta.items()]
 
 
+def _yes(value: bool) -> str:
+    return "yes" if value else "no"
+
+
 def summary(data: dict[str, Any]) -> str:
-    """``RESULTS.md`` §8: coverage of the error bars and the wrong-scene table."""
-    cov, tab = data["coverage"], data["table"]
+    """``RESULTS.md`` §8: coverage of the error bars, the wrong-scene table, the
+    physically based photos."""
+    cov, tab, ph = data["coverage"], data["table"], data["photos"]
     eta_rows = _by_eta(cov)
     other = data.get("coverage_relative")
     if other:
         eta_rows += _by_eta(other)
+
     def line(name: str, how: str, r: dict[str, Any]) -> list[Any]:
         return [name, how, f"{r['estimate']:.5f}", r["error"], r["stderr"], r["error_in_se"],
-                r["valley_moved_eta"], r["status"], r["seconds"]]
+                r["valley_moved_eta"], r["status"], r["renders"], r["seconds"]]
 
-    table_rows = [line(name, "one fit", r) for name, r in tab["rows"].items()]
-    table_rows += [line(name, f"refits={tab['refits']}", r)
-                   for name, r in tab.get("rows_refits", {}).items()]
-    table_rows += [line(r["row"], f"seed {r['seed']}", r)
-                   for r in tab.get("rows_other_seeds", [])]
-    table_rows += [line(name, "no valley search", r)
-                   for name, r in tab.get("rows_without_valley_search", {}).items()]
-    seeded = list(tab["rows"].values()) + list(tab.get("rows_other_seeds", []))
-    seeds_text = ""
-    if tab.get("rows_other_seeds"):
-        seeds_text = (f" Over the model seeds 0, {', '.join(map(str, tab['other_seeds']))} "
-                      f"({len(seeded)} fits): η within 1e-3 in "
-                      f"{sum(abs(r['error']) < 1e-3 for r in seeded)}, the truth within 2 SE "
-                      f"in {sum(r['within_2se'] for r in seeded)}.")
-    plain = tab.get("rows_without_valley_search")
-    if plain:
-        seeds_text += (f" Without the valley search (`valley_patterns=0`): η within 1e-3 in "
-                       f"{sum(abs(r['error']) < 1e-3 for r in plain.values())} of "
-                       f"{len(plain)} rows, the truth within 2 SE in "
-                       f"{sum(r['within_2se'] for r in plain.values())}.")
+    verdict_rows = [[name, ", ".join(tab["params"][name]), _yes(v["converged"]),
+                     _yes(v["eta_within_1e-3"]), _yes(v["truth_within_2se"]), _yes(v["met"])]
+                    for name, v in tab["verdicts"].items()]
+    fit_rows = [line(f["row"], f"seed {f['seed']}", f) for f in tab["fits"]]
+    fit_rows += [line(name, "seed 0, no valley search", r)
+                 for name, r in tab["rows_without_valley_search"].items()]
+    plain = tab["rows_without_valley_search"]
+    photo_rows = [[p["layout"], f"{p['eta']:g}", kind, f"{p[kind]['estimate']:.5f}",
+                   abs(p[kind]["error"]), p[kind]["stderr"], p[kind]["error_in_se"],
+                   p[kind]["status"], p[kind]["seconds"], p[kind]["renders"]]
+                  for p in ph["photos"] for kind in ("rough", "exact")]
+    rough = [p["rough"] for p in ph["photos"]]
+    pc = ph["coverage"]
     w, h = data["size"]
-    tw, th = tab.get("size", data["size"])
+    tw, th = tab["size"]
+    pw, phh = ph["size"]
     table_photo = f", a {tw}×{th} photo" if [tw, th] != [w, h] else ""
+    n_fits = len(tab["fits"])
     return "\n".join([
         "## 8. Calibration of the error bars",
         "",
@@ -310,16 +400,41 @@ def summary(data: dict[str, Any]) -> str:
                "mean SE", "largest error / SE", "converged"], eta_rows),
         "",
         f"The wrong-scene table (η = {TABLE_ETA}{table_photo}): the scene file wrong as "
-        f"named, fitted "
-        f"with {', '.join(tab['params'])}. η within 1e-3 in every row: "
-        f"{fmt(tab['eta_within_1e-3'])}; the truth within 2 SE in every row: "
-        f"{fmt(tab['truth_within_2se'])}."
-        + (f" With `refits={tab['refits']}` (the mean of {tab['refits'] + 1} fits with "
-           f"other sample patterns, their spread in the error bars): η within 1e-3 "
-           f"{fmt(tab['refits_eta_within_1e-3'])}, the truth within 2 SE "
-           f"{fmt(tab['refits_truth_within_2se'])}." if "rows_refits" in tab else "")
-        + seeds_text,
+        f"named, fitted with η, a free exposure and the parameters of what is off, model "
+        f"seeds {', '.join(map(str, tab['seeds']))} ({n_fits} fits). Target: converged, η "
+        f"within 1e-3 and the truth within 2 reported SE in every row and seed: "
+        f"**{'met' if tab['met'] else 'not met'}** (converged {_yes(tab['converged'])}, "
+        f"within 1e-3 in {sum(abs(f['error']) < 1e-3 for f in tab['fits'])} of {n_fits}, "
+        f"within 2 SE in {sum(f['within_2se'] for f in tab['fits'])} of {n_fits}). "
+        f"Without the valley search (`valley_patterns=0`, seed 0): η within 1e-3 in "
+        f"{sum(abs(r['error']) < 1e-3 for r in plain.values())} of {len(plain)} rows, the "
+        f"truth within 2 SE in {sum(r['within_2se'] for r in plain.values())}.",
+        "",
+        table(["scene file", "fitted", "converged", "η within 1e-3", "within 2 SE",
+               "met (every seed)"], verdict_rows),
         "",
         table(["scene file", "fit", "fitted η", "error", "reported SE", "error / SE",
-               "valley search moved η", "status", "seconds"], table_rows),
+               "valley search moved η", "status", "renders", "seconds"], fit_rows),
+        "",
+        f"Physically based photos ({len(ph['photos'])}, {pw}×{phh}, two layouts: a ball over "
+        f"a checker floor, a smaller ball on a checkered table before a wall): stock Mitsuba "
+        f"`path` (global illumination), the point light a sphere light of radius "
+        f"{ph['light_radius']:g} and the same power, a `thinlens` camera (aperture radius "
+        f"{ph['aperture']:g}) focused at the ball, stock `dielectric`, {ph['spp']} spp, then "
+        f"gain, σ = {ph['noise']} noise, the tone curve y = (1 + 1/K)·x/(1 + x/K) with "
+        f"K = {ph['tone_shoulder']:g}, 8-bit sRGB JPEG. rtfit's model is the course's (local "
+        "illumination, a pinhole), `ray_offset=mitsuba`, exact Fresnel. From the rough file "
+        "(the ball's centre 1 % of its radius off, its radius ±1 %; η, the centre, the "
+        "radius and the exposure fitted), target converged, |Δη| < 2e-3 and within 3 SE: "
+        f"**{'met' if ph['rough_met'] else 'not met'}** ("
+        f"{sum(f['converged'] for f in rough)} converged, "
+        f"{sum(f['within_2e-3'] for f in rough)} within 2e-3, "
+        f"{sum(f['within_3se'] for f in rough)} within 3 SE, of {len(rough)}); from the "
+        f"exact file (η and the exposure): {'met' if ph['exact_met'] else 'not met'}. "
+        f"Coverage over these {pc['count']} fits: {pc['within_2se']}/{pc['count']} = "
+        f"{fmt(100 * pc['share'])} % within 2 SE (target ≥ {fmt(100 * pc['target'])} %: "
+        f"{'met' if pc['share'] >= pc['target'] else 'not met'}).",
+        "",
+        table(["layout", "η", "scene file", "fitted η", "abs(error)", "reported SE",
+               "error / SE", "status", "seconds", "renders"], photo_rows),
     ])
