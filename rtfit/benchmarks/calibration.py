@@ -66,6 +66,7 @@ PHOTO_ETAS = tuple(float(e) for e in np.round(np.linspace(1.33, 1.75, 8), 4))
 PHOTO_EXPOSURES = (2.0, 2.4)  # the photos' gain, alternating (the stock renders are dim)
 PHOTO_SPP = 128
 
+
 def photo_scene(eta: float = TABLE_ETA, size: tuple[int, int] = (200, 150)) -> Any:
     """The photographed scene (rtfit's description of it)."""
     import rtfit
@@ -294,7 +295,7 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
     a.set_title(f"η + exposure on stock-Mitsuba photos: {cov['within_2se']}/{cov['count']} "
                 f"within 2 SE", fontsize=9)
     tab = data["table"]
-    names = list(tab["verdicts"])
+    names = [n for n in TABLE_ROWS if n in tab["verdicts"]]  # the JSON sorts its keys
     for k, seed in enumerate(tab["seeds"]):
         fs = [f for f in tab["fits"] if f["seed"] == seed]
         b.errorbar([names.index(f["row"]) + 0.15 * (k - 1) for f in fs],
@@ -318,6 +319,14 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
                    label=f"{kind} scene file")
     c.axhspan(-2e-3, 2e-3, color="C2", alpha=0.12, lw=0)
     c.axhline(0, color="k", lw=0.8)
+    limit = 0.008  # a failed fit far off would hide the others: it is written at the edge
+    c.set_ylim(-limit, limit)
+    for i, p in enumerate(ph):
+        for k, kind in enumerate(("rough", "exact")):
+            if abs(p[kind]["error"]) > limit:
+                c.annotate(f"{p[kind]['error']:+.3g}\n({p[kind]['status']})",
+                           (i + 0.15 * k, math.copysign(0.9 * limit, p[kind]["error"])),
+                           fontsize=6, ha="center", va="center", color="C3")
     c.legend(fontsize=7)
     c.set_xticks(range(len(ph)), [f"{p['layout']}\nη {p['eta']:g}" for p in ph], fontsize=6)
     c.set_ylabel("η − truth (bars: ±3 SE; band: ±2e-3)")
@@ -345,6 +354,10 @@ def _by_eta(cov: dict[str, Any]) -> list[list[Any]]:
             for truth, fits in by_eta.items()]
 
 
+def _row_order(item: tuple[str, Any]) -> int:
+    return TABLE_ROWS.index(item[0]) if item[0] in TABLE_ROWS else len(TABLE_ROWS)
+
+
 def _yes(value: bool) -> str:
     return "yes" if value else "no"
 
@@ -364,10 +377,10 @@ def summary(data: dict[str, Any]) -> str:
 
     verdict_rows = [[name, ", ".join(tab["params"][name]), _yes(v["converged"]),
                      _yes(v["eta_within_1e-3"]), _yes(v["truth_within_2se"]), _yes(v["met"])]
-                    for name, v in tab["verdicts"].items()]
+                    for name, v in sorted(tab["verdicts"].items(), key=_row_order)]
     fit_rows = [line(f["row"], f"seed {f['seed']}", f) for f in tab["fits"]]
-    fit_rows += [line(name, "seed 0, no valley search", r)
-                 for name, r in tab["rows_without_valley_search"].items()]
+    fit_rows += [line(name, "seed 0, no valley search", r) for name, r in
+                 sorted(tab["rows_without_valley_search"].items(), key=_row_order)]
     plain = tab["rows_without_valley_search"]
     photo_rows = [[p["layout"], f"{p['eta']:g}", kind, f"{p[kind]['estimate']:.5f}",
                    abs(p[kind]["error"]), p[kind]["stderr"], p[kind]["error_in_se"],
