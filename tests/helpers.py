@@ -1,6 +1,7 @@
 """Helpers shared by the test files (pytest puts tests/ on ``sys.path``: ``from helpers import``).
 
-* scenes: the repository's ``scenes/`` folder and its ball scenes at other sizes;
+* scenes: the repository's ``scenes/`` folder and its ball scenes at other sizes, and
+  the scene on which each catalogued mistake shows (alone and in pairs);
 * independent float64 NumPy references (camera rays, Schlick and exact Fresnel) — they
   must not use ``rtfit.optics`` or the integrator, so that they check them;
 * real ``rtfit`` processes: the program's argv, running without root's file-mode
@@ -56,6 +57,59 @@ def ball_scene(name: str = "ball.cfg", size: tuple[int, int] | None = None, *,
     if max_depth is not None:
         scene = dataclasses.replace(scene, max_depth=max_depth)
     return scene.with_values(values) if values else scene
+
+
+# --- the mistakes' cases ------------------------------------------------------------------
+
+MISTAKE_SIZE = (64, 48)
+#: The scene (and max_depth, None: the scene's) on which each catalogued mistake shows.
+MISTAKE_CASES = {
+    "eta-not-inverted": ("refract.cfg", None),
+    # Inside the glass c = −d·N < 0, so Schlick's F = r0 + (1 − r0)(1 − c)^5 reaches 32 and
+    # the weights F and 1 − F grow by up to 32 (with opposite signs) per level: float32's
+    # rounding grows with them, and beyond depth 2 it exceeds the tolerance, where the C++
+    # program's float64 does not. Depth 2 still shows the mistake on every glass pixel.
+    "normal-not-flipped": ("refract.cfg", 2),
+    "no-tir": ("tir.cfg", None),  # refract.cfg has no total internal reflection
+    "fresnel-swapped": ("refract.cfg", None),
+    "no-one-minus-f": ("refract.cfg", None),
+    "schlick-wrong-cosine": ("refract.cfg", None),
+    "schlick-wrong-r0": ("refract.cfg", None),
+    "mirror-sign": ("reflect.cfg", None),
+    # At the scene's depth only the far end of the mirror corridor changes; at depth 0 every
+    # mirror shows a reflection instead of the background.
+    "depth-off-by-one": ("reflect.cfg", 0),
+    "glass-no-shadow": ("refract.cfg", None),
+    "ambient-per-light": ("refract.cfg", None),
+    "falloff-distance": ("refract.cfg", None),  # its lights made inverse_square (MISTAKE_EDITS)
+    "camera-handedness": ("reflect.cfg", None),
+    "fov-axis": ("refract.cfg", None),
+}
+#: Edits of a case's scene text: refract.cfg's lights made inverse_square, about as
+#: bright at the balls (some 10 units away) as before.
+MISTAKE_EDITS = {"falloff-distance": (
+    ("intensity 0.6 0.6 0.6", "intensity 60 60 60 falloff inverse_square"),
+    ("intensity 0.35 0.35 0.4", "intensity 35 35 40 falloff inverse_square"))}
+#: Pairs of mistakes made at once, and the scene that shows both.
+MISTAKE_PAIRS = {
+    ("eta-not-inverted", "glass-no-shadow"): "refract.cfg",
+    ("no-tir", "schlick-wrong-r0"): "tir.cfg",
+}
+
+
+def mistake_scene(mistake: str):
+    """The scene of ``MISTAKE_CASES[mistake]`` at ``MISTAKE_SIZE``."""
+    import rtfit
+
+    name, depth = MISTAKE_CASES[mistake]
+    scene = ball_scene(name, MISTAKE_SIZE, max_depth=depth)
+    if mistake not in MISTAKE_EDITS:
+        return scene
+    text = rtfit.dump_cfg(scene)
+    for old, new in MISTAKE_EDITS[mistake]:
+        assert old in text
+        text = text.replace(old, new)
+    return rtfit.parse_cfg(text)
 
 
 def small_refract(directory: pathlib.Path, width: int, height: int

@@ -2,7 +2,7 @@
 
 The images come from the independent C++ reference program (its mistakes build for
 the mistaken ones), never from rtfit: each catalogued mistake must be named, alone
-and in pairs, on the scene that shows it (tests/test_mistakes.py's cases); a correct
+and in pairs, on the scene that shows it (tests/helpers.py's MISTAKE_CASES); a correct
 image must match, as a float PFM and as an 8-bit PNG; an image of another scene is
 unrelated; a scene's own edit that no mistake makes is unexplained.
 """
@@ -17,8 +17,16 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from helpers import ball_scene, refused_writing_nothing, rtfit_argv, run  # noqa: E402
-from test_mistakes import CASES, PAIRS, SIZE, case_scene  # noqa: E402
+from helpers import (  # noqa: E402
+    MISTAKE_CASES,
+    MISTAKE_PAIRS,
+    MISTAKE_SIZE,
+    ball_scene,
+    mistake_scene,
+    refused_writing_nothing,
+    rtfit_argv,
+    run,
+)
 
 import rtfit  # noqa: E402
 from rtfit import reference  # noqa: E402
@@ -60,7 +68,7 @@ def mistakes_binary() -> pathlib.Path:
 
 @pytest.fixture(scope="module")
 def refract() -> rtfit.scene.Scene:
-    return ball_scene("refract.cfg", SIZE)
+    return ball_scene("refract.cfg", MISTAKE_SIZE)
 
 
 def write_cfg(directory: pathlib.Path, scene, name: str = "scene.cfg") -> pathlib.Path:
@@ -69,11 +77,11 @@ def write_cfg(directory: pathlib.Path, scene, name: str = "scene.cfg") -> pathli
     return path
 
 
-@pytest.mark.parametrize("mistake", list(CASES))
+@pytest.mark.parametrize("mistake", list(MISTAKE_CASES))
 def test_each_mistake_the_cpp_program_makes_is_named(mistake, mistakes_binary):
-    scene = case_scene(mistake)
+    scene = mistake_scene(mistake)
     d = rtfit.diagnose(reference.run(scene, mistakes=(mistake,)), scene)
-    label = f"{mistake} on {CASES[mistake][0]}: {d.lines()}"
+    label = f"{mistake} on {MISTAKE_CASES[mistake][0]}: {d.lines()}"
     assert d.verdict == "mistakes" and d.mistakes == (mistake,), label
     assert d.explained >= MIN_AGREEING and d.rms_after < d.rms_before / 10, label
     assert d.differing > 0 and sum(d.paths.values()) >= d.differing, label
@@ -95,9 +103,9 @@ def test_an_ill_conditioned_mistake_is_named_at_the_scenes_full_depth(mistakes_b
     assert all(c.widened < 0.01 for c in d.candidates if c is not named), d.lines()
 
 
-@pytest.mark.parametrize("pair", [*PAIRS, *MORE_PAIRS], ids="+".join)
+@pytest.mark.parametrize("pair", [*MISTAKE_PAIRS, *MORE_PAIRS], ids="+".join)
 def test_two_mistakes_at_once_are_named_together(pair, mistakes_binary):
-    scene = ball_scene({**PAIRS, **MORE_PAIRS}[pair], SIZE)
+    scene = ball_scene({**MISTAKE_PAIRS, **MORE_PAIRS}[pair], MISTAKE_SIZE)
     d = rtfit.diagnose(reference.run(scene, mistakes=pair), scene)
     assert d.verdict == "mistakes" and set(d.mistakes) == set(pair), d.lines()
     singles = {c.mistakes: c for c in d.candidates if len(c.mistakes) == 1}
@@ -140,7 +148,7 @@ def test_a_ppm_a_course_program_writes_is_read_as_its_linear_codes(tmp_path, ref
 def test_nan_pixels_agree_only_with_nan(mistakes_binary):
     # no-tir with exact Fresnel: the C++ program's F of sqrt(g² < 0) is NaN, and so are
     # the pixels whose trees meet total internal reflection; rtfit's too.
-    scene = ball_scene("tir.cfg", SIZE)
+    scene = ball_scene("tir.cfg", MISTAKE_SIZE)
     image = reference.run(scene, fresnel="exact", mistakes=("no-tir",))
     assert np.isnan(image).any()
     d = rtfit.diagnose(image, scene, fresnel="exact")
@@ -149,7 +157,7 @@ def test_nan_pixels_agree_only_with_nan(mistakes_binary):
 
 
 def test_a_mistake_in_an_8_bit_image_is_named(tmp_path, mistakes_binary):
-    scene = case_scene("mirror-sign")
+    scene = mistake_scene("mirror-sign")
     rtfit.write_image(tmp_path / "s.png", reference.run(scene, mistakes=("mirror-sign",)))
     d = rtfit.diagnose(tmp_path / "s.png", scene)
     assert (d.verdict, d.mistakes, d.kind) == ("mistakes", ("mirror-sign",), "8-bit")
@@ -162,7 +170,7 @@ def test_a_mistake_in_an_8_bit_image_is_named(tmp_path, mistakes_binary):
 
 
 def test_an_image_of_another_scene_is_unrelated(refract):
-    d = rtfit.diagnose(reference.run(ball_scene("reflect.cfg", SIZE)), refract)
+    d = rtfit.diagnose(reference.run(ball_scene("reflect.cfg", MISTAKE_SIZE)), refract)
     assert d.verdict == "unrelated" and d.mistakes == (), d.lines()
     assert d.differing > d.pixels / 2
 
@@ -190,9 +198,9 @@ def test_the_ray_tree_meets_what_the_cpp_program_meets(refract):
     # The camera ray's object, traced in float64 here, is the C++ program's first hit
     # (its --aov), but at the rims where the two programs' rounding differs.
     _, aov = reference.run_with_aov(refract)
-    first = np.full((SIZE[1], SIZE[0]), -1)
-    for y in range(SIZE[1]):
-        for x in range(SIZE[0]):
+    first = np.full((MISTAKE_SIZE[1], MISTAKE_SIZE[0]), -1)
+    for y in range(MISTAKE_SIZE[1]):
+        for x in range(MISTAKE_SIZE[0]):
             hit = _tree.nearest(refract, *_tree.camera_ray(refract, x, y))
             if hit is not None:
                 first[y, x] = refract.objects.index(hit[1])
@@ -272,7 +280,8 @@ def test_the_command_line_exit_status_json_and_difference_map(tmp_path, capsys, 
 
 def test_the_program_says_unrelated_with_status_3(tmp_path, refract):
     cfg = write_cfg(tmp_path, refract)
-    rtfit.write_image(tmp_path / "other.exr", reference.run(ball_scene("reflect.cfg", SIZE)))
+    other = reference.run(ball_scene("reflect.cfg", MISTAKE_SIZE))
+    rtfit.write_image(tmp_path / "other.exr", other)
     proc = run(rtfit_argv("diagnose", tmp_path / "other.exr", cfg, "--json", "-"))
     assert proc.returncode == ExitCode.FAILED, proc.stderr
     assert json.loads(proc.stdout)["verdict"] == "unrelated"

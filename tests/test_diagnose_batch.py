@@ -15,8 +15,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from helpers import ball_scene, refused_writing_nothing  # noqa: E402
-from test_mistakes import PAIRS, SIZE  # noqa: E402
+from helpers import MISTAKE_PAIRS, MISTAKE_SIZE, ball_scene, refused_writing_nothing  # noqa: E402
 
 import rtfit  # noqa: E402
 from rtfit import reference  # noqa: E402
@@ -24,12 +23,12 @@ from rtfit.cli import main  # noqa: E402
 from rtfit.diagnosis import map_names  # noqa: E402
 from rtfit.errors import ExitCode  # noqa: E402
 
-PAIR = next(p for p, name in PAIRS.items() if name == "refract.cfg")
+PAIR = next(p for p, name in MISTAKE_PAIRS.items() if name == "refract.cfg")
 
 
 @pytest.fixture(scope="module")
 def refract() -> rtfit.scene.Scene:
-    return ball_scene("refract.cfg", SIZE)
+    return ball_scene("refract.cfg", MISTAKE_SIZE)
 
 
 @pytest.fixture(scope="module")

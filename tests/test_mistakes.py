@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from helpers import ball_scene  # noqa: E402
+from helpers import MISTAKE_CASES, MISTAKE_PAIRS, MISTAKE_SIZE, ball_scene, mistake_scene  # noqa: E402
 from test_reference import CLASS_BOUNDS, MIN_AGREEING, TOLERANCE, classify  # noqa: E402
 
 import rtfit  # noqa: E402
@@ -25,39 +25,6 @@ from rtfit import reference  # noqa: E402
 from rtfit.errors import ReferenceProgramError, RenderError  # noqa: E402
 from rtfit.integrator import mistakes, rules  # noqa: E402
 
-SIZE = (64, 48)
-# The scene (and max_depth, None: the scene's) on which each mistake shows.
-CASES = {
-    "eta-not-inverted": ("refract.cfg", None),
-    # Inside the glass c = −d·N < 0, so Schlick's F = r0 + (1 − r0)(1 − c)^5 reaches 32 and
-    # the weights F and 1 − F grow by up to 32 (with opposite signs) per level: float32's
-    # rounding grows with them, and beyond depth 2 it exceeds the tolerance, where the C++
-    # program's float64 does not. Depth 2 still shows the mistake on every glass pixel.
-    "normal-not-flipped": ("refract.cfg", 2),
-    "no-tir": ("tir.cfg", None),  # refract.cfg has no total internal reflection
-    "fresnel-swapped": ("refract.cfg", None),
-    "no-one-minus-f": ("refract.cfg", None),
-    "schlick-wrong-cosine": ("refract.cfg", None),
-    "schlick-wrong-r0": ("refract.cfg", None),
-    "mirror-sign": ("reflect.cfg", None),
-    # At the scene's depth only the far end of the mirror corridor changes; at depth 0 every
-    # mirror shows a reflection instead of the background.
-    "depth-off-by-one": ("reflect.cfg", 0),
-    "glass-no-shadow": ("refract.cfg", None),
-    "ambient-per-light": ("refract.cfg", None),
-    "falloff-distance": ("refract.cfg", None),  # its lights made inverse_square (EDITS)
-    "camera-handedness": ("reflect.cfg", None),
-    "fov-axis": ("refract.cfg", None),
-}
-# Edits of a case's scene text: refract.cfg's lights made inverse_square, about as bright
-# at the balls (some 10 units away) as before.
-EDITS = {"falloff-distance": (
-    ("intensity 0.6 0.6 0.6", "intensity 60 60 60 falloff inverse_square"),
-    ("intensity 0.35 0.35 0.4", "intensity 35 35 40 falloff inverse_square"))}
-PAIRS = {
-    ("eta-not-inverted", "glass-no-shadow"): "refract.cfg",
-    ("no-tir", "schlick-wrong-r0"): "tir.cfg",
-}
 # A mistake is visible when more pixels than the agreement lets differ (1 − MIN_AGREEING),
 # twice over, change by more than VISIBLE from the correct render: ten times the agreement
 # tolerance, about 5 of 255 levels.
@@ -68,19 +35,6 @@ VISIBLE_SHARE = 2 * (1 - MIN_AGREEING)
 @pytest.fixture(scope="module")
 def mistakes_binary() -> pathlib.Path:
     return reference.build(mistakes=True)
-
-
-def case_scene(mistake: str):
-    """The scene of ``CASES[mistake]`` at ``SIZE``."""
-    name, depth = CASES[mistake]
-    scene = ball_scene(name, SIZE, max_depth=depth)
-    if mistake not in EDITS:
-        return scene
-    text = rtfit.dump_cfg(scene)
-    for old, new in EDITS[mistake]:
-        assert old in text
-        text = text.replace(old, new)
-    return rtfit.parse_cfg(text)
 
 
 def check_agreement(scene, made: tuple[str, ...], label: str) -> None:
@@ -108,7 +62,7 @@ def test_docstring_examples():
 
 
 def test_the_catalogue_names_each_mistake_once_with_its_rule():
-    assert set(CASES) == set(mistakes.IDS)
+    assert set(MISTAKE_CASES) == set(mistakes.IDS)
     assert len(mistakes.IDS) == len(mistakes.CATALOGUE)
     for m in mistakes.CATALOGUE:
         assert m.id.replace("-", "").isalnum() and m.id == m.id.lower(), m.id
@@ -116,15 +70,15 @@ def test_the_catalogue_names_each_mistake_once_with_its_rule():
         assert callable(getattr(rules, m.rule)), m.rule
 
 
-@pytest.mark.parametrize("mistake", list(CASES))
+@pytest.mark.parametrize("mistake", list(MISTAKE_CASES))
 def test_each_mistake_agrees_with_the_cpp_program(mistake, mistakes_binary):
-    check_agreement(case_scene(mistake), (mistake,), f"{mistake} on {CASES[mistake][0]}")
+    check_agreement(mistake_scene(mistake), (mistake,), f"{mistake} on {MISTAKE_CASES[mistake][0]}")
 
 
 def test_no_tir_with_exact_fresnel_is_nan_where_the_cpp_program_writes_nan(mistakes_binary):
     # Exact F of g = sqrt(g² < 0) is NaN in C++, and so is every pixel whose tree meets
     # total internal reflection; rtfit's pixels are NaN there too, and agree elsewhere.
-    scene = ball_scene("tir.cfg", SIZE)
+    scene = ball_scene("tir.cfg", MISTAKE_SIZE)
     ours = rtfit.render(scene, fresnel="exact", mistakes=("no-tir",))
     theirs = reference.run(scene, fresnel="exact", mistakes=("no-tir",))
     nan = np.isnan(theirs).any(axis=-1)
@@ -134,10 +88,10 @@ def test_no_tir_with_exact_fresnel_is_nan_where_the_cpp_program_writes_nan(mista
     assert np.count_nonzero(bad) <= (1 - MIN_AGREEING) * nan.size
 
 
-@pytest.mark.parametrize("pair", list(PAIRS), ids="+".join)
+@pytest.mark.parametrize("pair", list(MISTAKE_PAIRS), ids="+".join)
 def test_two_mistakes_at_once(pair, mistakes_binary):
-    scene = ball_scene(PAIRS[pair], SIZE)
-    check_agreement(scene, pair, f"{' + '.join(pair)} on {PAIRS[pair]}")
+    scene = ball_scene(MISTAKE_PAIRS[pair], MISTAKE_SIZE)
+    check_agreement(scene, pair, f"{' + '.join(pair)} on {MISTAKE_PAIRS[pair]}")
     # Each of the two shows: the pair differs from either alone.
     both = rtfit.render(scene, mistakes=pair)
     for one in pair:
@@ -146,13 +100,13 @@ def test_two_mistakes_at_once(pair, mistakes_binary):
 
 
 def test_no_mistakes_is_the_course_render():
-    scene = ball_scene("refract.cfg", SIZE)
+    scene = ball_scene("refract.cfg", MISTAKE_SIZE)
     np.testing.assert_array_equal(rtfit.render(scene, mistakes=()), rtfit.render(scene))
-    assert rtfit.Renderer(scene, size=SIZE).integrator.settings.mistakes == frozenset()
+    assert rtfit.Renderer(scene, size=MISTAKE_SIZE).integrator.settings.mistakes == frozenset()
 
 
 def test_an_unknown_mistake_is_refused_with_one_line(mistakes_binary, tmp_path):
-    scene = ball_scene("refract.cfg", SIZE)
+    scene = ball_scene("refract.cfg", MISTAKE_SIZE)
     for given in (["no-such-mistake"], "mirror-sign no-such-mistake"):
         with pytest.raises(RenderError) as info:
             rtfit.render(scene, mistakes=given)
@@ -185,11 +139,11 @@ def test_the_plain_program_has_no_mistakes(tmp_path):
 
 
 def test_settings_that_cannot_make_mistakes_are_refused():
-    scene = ball_scene("refract.cfg", SIZE)
+    scene = ball_scene("refract.cfg", MISTAKE_SIZE)
     with pytest.raises(rtfit.errors.RtfitError, match="mistakes need branching=deterministic"):
         rtfit.render(scene, branching="stochastic", mistakes=("no-tir",))
     with pytest.raises(rtfit.errors.RtfitError, match="schlick-wrong-r0 alter Schlick's F"):
         rtfit.render(scene, fresnel="exact", mistakes=("schlick-wrong-r0",))
-    r = rtfit.Renderer(scene, size=SIZE, mistakes=("no-tir",))
+    r = rtfit.Renderer(scene, size=MISTAKE_SIZE, mistakes=("no-tir",))
     with pytest.raises(RuntimeError, match="derivative renders do not make mistakes"):
         r.integrator.render_forward(r.mi_scene, r.params)
