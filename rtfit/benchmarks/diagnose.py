@@ -135,9 +135,10 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
         elif kind == "other":
             right = d.verdict == "unrelated"
         else:
-            right = d.verdict == "mistakes" and set(d.mistakes) == set(made)
+            right = set(made) in [set(e) for e in d.explanations]
         row = {"kind": kind, "mistakes": list(made), "visible": visible, "verdict": d.verdict,
-               "named": list(d.mistakes), "right": right, "explained": d.explained}
+               "named": list(d.mistakes), "ties": [list(t) for t in d.ties], "right": right,
+               "tied": right and bool(d.ties), "explained": d.explained}
         if not right and kind == "pair" and d.verdict == "mistakes":
             row["indistinguishable"] = _agree(variants.render(d.mistakes),
                                               variants.render(made))
@@ -150,15 +151,20 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
         picked = [r for r in rows if r["kind"] == kind and r["visible"] == visible]
         return [sum(r["right"] for r in picked), len(picked)]
 
+    def tied(kind: str) -> int:
+        return sum(r["tied"] for r in rows if r["kind"] == kind and r["visible"])
+
     out = {"scene": name, "size": list(size), "images": len(rows),
            "singles": score("single"), "invisible_singles": score("single", False),
-           "pairs": score("pair"), "pairs_refused": refused,
+           "pairs": score("pair"), "pairs_tied": tied("pair"), "singles_tied": tied("single"),
+           "pairs_refused": refused,
            "correct_matches": rows[0]["right"], "other_unrelated": rows[1]["right"],
            "misses": [r for r in rows if not r["right"]], "cases": rows,
            "cxx_seconds": cxx_seconds, "diagnose_seconds": seconds,
            "renders": sum(d.renders for d in results)}
     print(f"   {name} {size[0]}x{size[1]}: singles {out['singles']}, pairs {out['pairs']} "
-          f"({len(rows)} images in {seconds:.1f} s)", flush=True)
+          f"({out['pairs_tied']} among ties; {len(rows)} images in {seconds:.1f} s)",
+          flush=True)
     return out
 
 

@@ -115,6 +115,9 @@ class Diagnosis:
     rms_before: float
     rms_after: float
     candidates: list[Candidate]
+    #: other sets of mistakes whose renders explain the image as well (verdict
+    #: "mistakes"): on this scene they give the same image within what the file holds
+    ties: list[tuple[str, ...]] = field(default_factory=list)
     skipped: dict[str, str] = field(default_factory=dict)  # mistake id -> why not tried
     paths: dict[str, int] = field(default_factory=dict)  # class -> differing pixels in it
     path_summary: str = ""
@@ -133,12 +136,19 @@ class Diagnosis:
     seconds: float = field(default=0.0, compare=False)
 
     @property
+    def explanations(self) -> list[tuple[str, ...]]:
+        """Every equally good explanation, the named one first (none unless the verdict
+        is "mistakes")."""
+        return [self.mistakes, *self.ties] if self.verdict == "mistakes" else []
+
+    @property
     def pixels(self) -> int:
         return self.size[0] * self.size[1]
 
     def to_json(self) -> dict[str, Any]:
         return {
             "verdict": self.verdict, "mistakes": list(self.mistakes),
+            "explanations": [list(m) for m in self.explanations],
             "explained": self.explained, "image": self.image, "kind": self.kind,
             "size": list(self.size), "fresnel": self.fresnel,
             "tolerance": {"value": TOLERANCE, "min_agreeing": MIN_AGREEING},
@@ -164,7 +174,14 @@ class Diagnosis:
         share = self.differing / self.pixels
         out = [f"{head}: {self.differing} pixels ({100 * share:.1f} %) differ from the course "
                f"rules, RMS {self.rms_before:.3g}"]
-        if self.verdict == "mistakes":
+        if self.verdict == "mistakes" and self.ties:
+            out.append("  explained equally by " + " or by ".join(
+                " + ".join(m) for m in self.explanations) + ": the same image within what "
+                "the file holds on this scene")
+            out.append(f"  {' + '.join(self.mistakes)} (the fewest mistakes) explains "
+                       f"{100 * self.explained:.1f} % of the differing pixels, "
+                       f"RMS {self.rms_before:.3g} -> {self.rms_after:.3g}")
+        elif self.verdict == "mistakes":
             out.append(f"  explained by {' + '.join(self.mistakes)}: "
                        f"{100 * self.explained:.1f} % of the differing pixels, "
                        f"RMS {self.rms_before:.3g} -> {self.rms_after:.3g}")
@@ -334,6 +351,21 @@ def _eta_keys(renderer: Any) -> list[str]:
     return [k for k in renderer.params.keys() if k.endswith(".eta")]
 
 
+def _ranked(matching: list[Candidate]) -> tuple[Candidate, list[tuple[str, ...]]]:
+    """The explanation named among the ``matching`` candidates, and those that tie with
+    it: the fewest mistakes, then the least share judged within a rounding spread, then
+    the smallest RMS difference is named. Every other one explains the image as well,
+    unless the named one matches as it is (within its spread at no more pixels than the
+    agreement's allowance) and it only within its spread: a render that matches as it
+    is outranks one whose tolerance rounding widens."""
+    def widened(c: Candidate) -> bool:
+        return c.widened > 1 - MIN_AGREEING
+
+    named = min(matching, key=lambda c: (len(c.mistakes), c.widened, c.rms))
+    return named, [c.mistakes for c in sorted(matching, key=lambda c: (len(c.mistakes), c.rms))
+                   if c is not named and widened(c) <= widened(named)]
+
+
 def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                   want_map: bool) -> tuple[Diagnosis, np.ndarray | None]:
     """The diagnosis of one image, and (``want_map``) its difference map."""
@@ -372,6 +404,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
     candidates = [base]
     skipped: dict[str, str] = {}
     found: Candidate | None = base if base.matches() else None
+    ties: list[tuple[str, ...]] = []
     if found is None:
         singles = []
         for m in ids:
@@ -390,21 +423,24 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             candidates = [widened.get(c.mistakes, c) for c in candidates]
             singles = [widened[c.mistakes] for c in singles]
             matching = [c for c in singles if c.changes and c.matches()]
+        applying = [c.mistakes[0] for c in singles if c.changes]
         if matching:
-            found = max(matching, key=lambda c: (c.agreeing, -c.rms))
+            # A pair that adds a mistake to a matching single may give the same image.
+            tried = sorted({tuple(sorted((c.mistakes[0], b))) for c in matching
+                            for b in applying if b != c.mistakes[0]})
         else:
-            pairs = []
-            applying = [c.mistakes[0] for c in singles if c.changes]
-            for a, b in itertools.combinations(applying, 2):
-                try:
-                    picture = variants.render((a, b))
-                except (RtfitError, ValueError):  # a pair the course plugin refuses
-                    continue
-                pairs.append(candidate((a, b), picture))
-            candidates += pairs
-            matching = [c for c in pairs if c.matches()]
-            if matching:
-                found = max(matching, key=lambda c: (c.agreeing, -c.rms))
+            tried = list(itertools.combinations(applying, 2))
+        pairs = []
+        for pair in tried:
+            try:
+                picture = variants.render(pair)
+            except (RtfitError, ValueError):  # a pair the course plugin refuses
+                continue
+            pairs.append(within_spread(candidate(pair, picture), picture))
+        candidates += pairs
+        matching += [c for c in pairs if c.matches()]
+        if matching:
+            found, ties = _ranked(matching)
     if found is base:
         verdict = "matches"
     elif found is not None:
@@ -425,7 +461,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             c.explained for c in candidates), size=observed.size,
         image=observed.source, kind=observed.kind, fresnel=fresnel, differing=n_diff,
         rms_before=base.rms, rms_after=best.rms, candidates=candidates, skipped=skipped,
-        first_differing=first)
+        first_differing=first, ties=ties)
     if first is not None:
         x, y = first
         result.first_values = (_finite_or_none(observed.values[y, x]),
