@@ -31,7 +31,7 @@ from helpers import (  # noqa: E402
 import rtfit  # noqa: E402
 from rtfit import reference  # noqa: E402
 from rtfit.cli import main  # noqa: E402
-from rtfit.diagnosis import MAX_WIDENED, MIN_AGREEING, VERDICTS, _paths, _tree  # noqa: E402
+from rtfit.diagnosis import MAX_WIDENED, MIN_AGREEING, TOLERANCE, VERDICTS, _paths, _tree  # noqa: E402
 from rtfit.errors import ExitCode, ImageError  # noqa: E402
 from rtfit.integrator import mistakes as catalogue  # noqa: E402
 
@@ -99,8 +99,52 @@ def test_an_ill_conditioned_mistake_is_named_at_the_scenes_full_depth(mistakes_b
     assert d.verdict == "mistakes" and d.mistakes == ("normal-not-flipped",), d.lines()
     named = next(c for c in d.candidates if c.mistakes == ("normal-not-flipped",))
     assert 0 < named.widened <= MAX_WIDENED
+    # Pairs that add a mistake to it are judged within their spread too; those that
+    # explain the image as well are ties, each with the flip missing.
+    assert all("normal-not-flipped" in t for t in d.ties), d.lines()
     # The well-conditioned variants' spread widens the tolerance at a few edge pixels only.
-    assert all(c.widened < 0.01 for c in d.candidates if c is not named), d.lines()
+    assert all(c.widened < 0.01 for c in d.candidates
+               if "normal-not-flipped" not in c.mistakes), d.lines()
+
+
+def test_a_pair_with_the_ill_conditioned_mistake_is_named_at_full_depth(mistakes_binary,
+                                                                         refract):
+    pair = ("normal-not-flipped", "mirror-sign")
+    d = rtfit.diagnose(reference.run(refract, mistakes=pair), refract)
+    assert d.verdict == "mistakes" and set(d.mistakes) == set(pair), d.lines()
+    named = next(c for c in d.candidates if c.mistakes == d.mistakes)
+    assert 0 < named.widened <= MAX_WIDENED  # judged within its rounding spread
+    assert not any(c.matches() for c in d.candidates if len(c.mistakes) == 1)
+
+
+def test_a_pair_that_gives_a_singles_image_is_reported_as_a_tie(mistakes_binary):
+    # At reflect.cfg's depth one level more changes the corridor's far end at fewer
+    # pixels than the agreement lets differ: with the mirror's sign wrong too, the C++
+    # program's image is the sign mistake's, and both explain it.
+    scene = ball_scene("reflect.cfg", MISTAKE_SIZE)
+    image = reference.run(scene, mistakes=("mirror-sign", "depth-off-by-one"))
+    alone = reference.run(scene, mistakes=("mirror-sign",))
+    assert (np.abs(image - alone) <= TOLERANCE).all(axis=-1).mean() >= MIN_AGREEING
+    d = rtfit.diagnose(image, scene)
+    assert d.verdict == "mistakes" and d.mistakes == ("mirror-sign",), d.lines()
+    assert d.ties == [("depth-off-by-one", "mirror-sign")], d.lines()
+    assert d.lines()[1] == ("  explained equally by mirror-sign or by depth-off-by-one + "
+                            "mirror-sign: the same image within what the file holds on this "
+                            "scene")
+    assert d.to_json()["explanations"] == [["mirror-sign"], ["depth-off-by-one", "mirror-sign"]]
+
+
+def test_a_render_that_matches_as_it_is_has_no_tie_that_needs_its_spread(mistakes_binary,
+                                                                         refract):
+    # With the flip missing the glass pixels' float32 renders are rounding noise at full
+    # depth, so such a pair matches any image within its spread that agrees elsewhere;
+    # a pair whose render matches as it is outranks them.
+    pair = ("eta-not-inverted", "fresnel-swapped")
+    d = rtfit.diagnose(reference.run(refract, mistakes=pair), refract)
+    assert d.verdict == "mistakes" and set(d.mistakes) == set(pair), d.lines()
+    assert d.ties == [] and d.to_json()["explanations"] == [list(d.mistakes)]
+    loose = [c for c in d.candidates if c.matches() and c.widened > MAX_WIDENED / 10]
+    assert loose and all("normal-not-flipped" in c.mistakes for c in loose), d.lines()
 
 
 @pytest.mark.parametrize("pair", [*MISTAKE_PAIRS, *MORE_PAIRS], ids="+".join)
@@ -161,10 +205,12 @@ def test_a_mistake_in_an_8_bit_image_is_named(tmp_path, mistakes_binary):
     rtfit.write_image(tmp_path / "s.png", reference.run(scene, mistakes=("mirror-sign",)))
     d = rtfit.diagnose(tmp_path / "s.png", scene)
     assert (d.verdict, d.mistakes, d.kind) == ("mistakes", ("mirror-sign",), "8-bit")
-    # Only the mistakes asked for are tried; an unknown one is refused in one line.
+    # Only the mistakes asked for are tried (and the pair that adds one to the explaining
+    # single, which might tie); an unknown one is refused in one line.
     some = rtfit.diagnose(tmp_path / "s.png", scene, mistakes=["fov-axis", "mirror-sign"])
-    assert {c.mistakes for c in some.candidates} == {(), ("fov-axis",), ("mirror-sign",)}
-    assert some.mistakes == ("mirror-sign",)
+    assert {c.mistakes for c in some.candidates} == {
+        (), ("fov-axis",), ("mirror-sign",), ("fov-axis", "mirror-sign")}
+    assert some.mistakes == ("mirror-sign",) and some.ties == []
     with pytest.raises(rtfit.RtfitError, match=r"^unknown mistake 'typo'; valid: "):
         rtfit.diagnose(tmp_path / "s.png", scene, mistakes=["typo"])
 
@@ -257,10 +303,13 @@ def test_the_command_line_exit_status_json_and_difference_map(tmp_path, capsys, 
                    "--json", str(report)])
     assert status == ExitCode.FAILED
     text = capsys.readouterr().out
-    assert "explained by eta-not-inverted" in text
+    # One level deeper changes too few of refract.cfg's pixels to show: the same image.
+    assert ("explained equally by eta-not-inverted or by depth-off-by-one + eta-not-inverted"
+            in text)
     assert "only pixels whose rays pass through glass" in text
     data = json.loads(report.read_text())
     assert data["verdict"] == "mistakes" and data["mistakes"] == ["eta-not-inverted"]
+    assert data["explanations"] == [["eta-not-inverted"], ["depth-off-by-one", "eta-not-inverted"]]
     assert data["explained"] >= MIN_AGREEING and data["verdict"] in VERDICTS
     assert set(data["paths"]) == set(_paths.CLASSES)
     assert data["files"] == {"difference": str(out / "difference.png"), "json": str(report)}

@@ -48,16 +48,18 @@ def write_cfg(directory: pathlib.Path, scene) -> pathlib.Path:
 
 def test_a_batch_gives_the_single_results_and_renders_each_variant_once(refract, images):
     alone = [rtfit.diagnose(image, refract) for image in images.values()]
-    batch = rtfit.diagnose(list(images.values()), refract)
-    assert isinstance(batch, list) and batch == alone  # every field but the render counts
+    batch = rtfit.diagnose([*images.values(), images["single"], images["pair"]], refract)
+    assert isinstance(batch, list) and batch[:3] == alone  # every field but the render counts
+    assert batch[3:] == alone[1:] and batch[3].renders == batch[4].renders == 0
+    batch = batch[:3]
     assert [d.to_json()["verdict"] for d in batch] == ["matches", "mistakes", "mistakes"]
     assert batch[1].mistakes == ("mirror-sign",) and set(batch[2].mistakes) == set(PAIR)
     # Alone, each image renders the course rules, and what it needs of the variants; in
-    # the batch, each render is made once: in all, what the pair image needs alone.
+    # the batch, each render is made once (an image again renders nothing, above).
     assert alone[0].renders == batch[0].renders == 1
     assert batch[1].renders == alone[1].renders - 1  # the course render kept
-    assert batch[2].renders == alone[2].renders - alone[1].renders  # and singles, classes
-    assert sum(d.renders for d in batch) == alone[2].renders
+    # and the singles, the classes and the single's pairs that the pair image needs too
+    assert alone[2].renders - alone[1].renders <= batch[2].renders < alone[2].renders - 1
     assert all(0 < d.render_seconds <= d.seconds for d in alone)
     # Any iterable that is not a path or an array is a batch, of one image too.
     assert rtfit.diagnose(iter([images["correct"]]), refract) == [alone[0]]

@@ -5,12 +5,13 @@
   and a directional light, a wide image), at :data:`ACCURACY_SIZE`, images made by the
   C++ reference program's mistakes build: every catalogued mistake alone, and every pair
   of mistakes that both change the scene's render (pairs that rtfit or the C++ program
-  refuses are skipped and counted). A single is right when the verdict names exactly
-  it; one whose render agrees with the course rules' at
+  refuses are skipped and counted). A case is right when its ids are the named
+  explanation or one of those that tie with it (:attr:`~rtfit.diagnosis.Diagnosis.ties`,
+  counted); a single whose render agrees with the course rules' at
   :data:`~rtfit.diagnosis.MIN_AGREEING` of the pixels (it changes nothing, or fewer
   pixels than the agreement lets differ) is right when the image is called a match. A
-  pair is right when exactly its two ids are named; a miss whose named render agrees
-  with the pair's own rtfit render in the same way is marked indistinguishable.
+  miss whose named explanation's C++ image agrees with the case's in the same way
+  (float64: the two give the same image) is marked indistinguishable.
   The correct image must match, and an image of another course scene be unrelated.
   Each scene's images are one batch (:func:`rtfit.diagnose` with a list).
 * **Speed**: a teacher's batch of :data:`BATCH` 8-bit PNGs of ``scenes/refract.cfg`` at
@@ -128,7 +129,7 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
     # A single is visible when its render differs from the course rules' at more pixels
     # than the agreement allows (a change below that is a match, by design).
     shown = {m for m in changing if not _agree(variants.render((m,)), variants.render())}
-    for (kind, made), d in zip(cases, results, strict=True):
+    for (kind, made), d, image in zip(cases, results, images, strict=True):
         visible = kind == "pair" or (kind == "single" and made[0] in shown)
         if kind == "correct" or (kind == "single" and not visible):
             right = d.verdict == "matches"
@@ -140,8 +141,8 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
                "named": list(d.mistakes), "ties": [list(t) for t in d.ties], "right": right,
                "tied": right and bool(d.ties), "explained": d.explained}
         if not right and kind == "pair" and d.verdict == "mistakes":
-            row["indistinguishable"] = _agree(variants.render(d.mistakes),
-                                              variants.render(made))
+            row["indistinguishable"] = _agree(reference.run(scene, mistakes=d.mistakes),
+                                              image)
         rows.append(row)
         if not right:
             print(f"   {name}: {kind} {'+'.join(made) or '-'} called {d.verdict} "
@@ -300,12 +301,13 @@ def summary(data: dict[str, Any]) -> str:
         alike = sum(bool(r.get("indistinguishable")) for r in s["misses"])
         rows.append([s["scene"], f"{w}×{h}", f"{s['singles'][0]} / {s['singles'][1]}",
                      f"{s['invisible_singles'][0]} / {s['invisible_singles'][1]}",
-                     f"{s['pairs'][0]} / {s['pairs'][1]}", alike, len(s["pairs_refused"]),
+                     f"{s['pairs'][0]} / {s['pairs'][1]}", s["pairs_tied"], alike,
+                     len(s["pairs_refused"]),
                      s["correct_matches"], s["other_unrelated"], s["diagnose_seconds"]])
     misses = []
     for s in data["accuracy"]:
         for r in s["misses"]:
-            named = "+".join(r["named"]) or "—"
+            named = " or ".join("+".join(e) for e in [r["named"], *r["ties"]]) or "—"
             note = " (indistinguishable)" if r.get("indistinguishable") else ""
             misses.append([s["scene"], r["kind"], "+".join(r["mistakes"]) or "—",
                            f"{r['verdict']} {named}{note}"])
@@ -319,18 +321,21 @@ def summary(data: dict[str, Any]) -> str:
     parts = [
         "## 12. Diagnosis", "",
         "`rtfit diagnose` on images made by the C++ reference program's mistakes build "
-        f"({data['fresnel']} Fresnel). Per scene: every catalogued mistake alone (named "
-        "right when exactly it is named; one whose render agrees with the course rules' at "
-        "the share of pixels the diagnosis requires, changing nothing or too few pixels, "
-        "must be called a match) and every pair of mistakes that both change the render "
-        "(right when exactly its two ids are named; a miss is indistinguishable when the "
-        "named mistakes' render agrees with the pair's in the same way); the correct image "
+        f"({data['fresnel']} Fresnel). Per scene: every catalogued mistake alone and every "
+        "pair of mistakes that both change the render, each right when its ids are the "
+        "named explanation or one of those the diagnosis reports as explaining the image "
+        "equally well (a tie; such pairs are counted); a single whose render agrees with "
+        "the course rules' at the share of pixels the diagnosis requires (changing nothing "
+        "or too few pixels) must be called a match. A miss is indistinguishable when the "
+        "C++ program's image of the named mistakes agrees with the case's in the same way "
+        "(in float64 they give the same image). The correct image "
         "must match, another course scene's image be "
         "unrelated. `own` is this benchmark's scene (a glass prism, a mirror ball, an "
         "inverse-square and a directional light). Each scene's images are one batch; "
         "seconds are that batch's diagnosis.", "",
         table(["scene", "size", "singles named", "singles below the agreement matched",
-               "pairs named", "pair misses indistinguishable", "pairs refused",
+               "pairs named", "of them among ties", "misses indistinguishable",
+               "pairs refused",
                "correct matches", "other scene unrelated", "seconds"], rows),
         "",
         ("Misses:" if misses else "Misses: none."),

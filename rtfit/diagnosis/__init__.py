@@ -17,10 +17,19 @@ course rules that it explains, and the RMS difference after it. A variant that d
 not explain the image at TOLERANCE is judged again within its own rounding spread
 (:meth:`Variants.spread`), where that is wide at few enough pixels: a mistake that
 makes the tracer ill-conditioned (weights that grow level by level) cannot be
-rendered to TOLERANCE in float32 there. Variants that do
-not change the scene's render (glass mistakes without glass) are not tried in pairs,
-nor are pairs the renderer refuses. Differing pixels are grouped by a coarse class of
-their course ray tree (:mod:`rtfit.diagnosis._paths`).
+rendered to TOLERANCE in float32 there; pairs are judged the same way. Variants that
+do not change the scene's render (glass mistakes without glass) are not tried in pairs,
+nor are pairs the renderer refuses.
+
+Pairs are tried when no single mistake explains the image, and otherwise those that
+add a mistake to an explaining single (one that changes nothing there gives the same
+image). Of the candidates that explain it, the fewest mistakes is named (then the one
+judged within its spread at the fewest pixels, then the closest); every other one is
+reported as explaining it equally well (``ties``), unless the named one explains it
+as it is and that one only within its rounding spread.
+
+Differing pixels are grouped by a coarse class of their course ray tree
+(:mod:`rtfit.diagnosis._paths`).
 
 A batch (a list of images of one scene, a teacher's class) shares every render that
 does not depend on the image (:class:`Variants`): the course render, each mistake's
@@ -175,9 +184,13 @@ class Diagnosis:
         out = [f"{head}: {self.differing} pixels ({100 * share:.1f} %) differ from the course "
                f"rules, RMS {self.rms_before:.3g}"]
         if self.verdict == "mistakes" and self.ties:
+            named = next(c for c in self.candidates if c.mistakes == self.mistakes)
+            why = ("the same image within what the file holds on this scene"
+                   if named.widened <= 1 - MIN_AGREEING else
+                   f"at {100 * named.widened:.0f} % of the pixels float32 rounding, grown "
+                   "with the weights, cannot tell these renders apart")
             out.append("  explained equally by " + " or by ".join(
-                " + ".join(m) for m in self.explanations) + ": the same image within what "
-                "the file holds on this scene")
+                " + ".join(m) for m in self.explanations) + f": {why}")
             out.append(f"  {' + '.join(self.mistakes)} (the fewest mistakes) explains "
                        f"{100 * self.explained:.1f} % of the differing pixels, "
                        f"RMS {self.rms_before:.3g} -> {self.rms_after:.3g}")
