@@ -65,6 +65,7 @@ static const char *const MistakeIds[] = {
     "mirror-sign",          // mirror direction normalize(L + 2(L·N)N)
     "depth-off-by-one",     // recursion one level deeper than max_depth
     "glass-no-shadow",      // shadow rays pass through glass
+    "ray-offset-missing",   // secondary rays start at the hit itself (acne)
     "ambient-per-light",    // ka·Ia added in every light's term
     "falloff-distance",     // inverse_square lights divided by dist, not dist²
     "camera-handedness",    // right = normalize(up × f): the image mirrored
@@ -677,6 +678,7 @@ static const Real RayEpsilon = 1.0 / 65536.0;     // 2^-16
 static const Real ShadowEpsilon = 1.0 / 8192.0;   // 2^-13
 
 static vec3 offset_p(const vec3 &p, const vec3 &N, const vec3 &d, Real radius) {
+    if (mistake("ray-offset-missing")) return p;
     Real scale = std::max({std::fabs(p.x), std::fabs(p.y), std::fabs(p.z), radius});
     Real mag = scale * RayEpsilon;
     if (dot(N, d) < 0) mag = -mag;

@@ -80,6 +80,8 @@ MISTAKE_CASES = {
     # mirror shows a reflection instead of the background.
     "depth-off-by-one": ("reflect.cfg", 0),
     "glass-no-shadow": ("refract.cfg", None),
+    # Acne: where it shows depends on how each hit rounds (judged by its pattern).
+    "ray-offset-missing": ("reflect.cfg", None),
     "ambient-per-light": ("refract.cfg", None),
     "falloff-distance": ("refract.cfg", None),  # its lights made inverse_square (MISTAKE_EDITS)
     "camera-handedness": ("reflect.cfg", None),

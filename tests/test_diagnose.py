@@ -83,7 +83,12 @@ def test_each_mistake_the_cpp_program_makes_is_named(mistake, mistakes_binary):
     d = rtfit.diagnose(reference.run(scene, mistakes=(mistake,)), scene)
     label = f"{mistake} on {MISTAKE_CASES[mistake][0]}: {d.lines()}"
     assert d.verdict == "mistakes" and d.mistakes == (mistake,), label
-    assert d.explained >= MIN_AGREEING and d.rms_after < d.rms_before / 10, label
+    assert d.explained >= MIN_AGREEING, label
+    if mistake in catalogue.BY_PATTERN:  # where it shows, not its values (test_acne_…)
+        named = next(c for c in d.candidates if c.mistakes == (mistake,))
+        assert d.ties == [] and named.widened > MAX_WIDENED, label
+    else:
+        assert d.rms_after < d.rms_before / 10, label
     assert d.differing > 0 and sum(d.paths.values()) >= d.differing, label
     if mistake in WHERE:
         assert d.paths[WHERE[mistake]] == d.differing, label
@@ -132,6 +137,20 @@ def test_a_pair_that_gives_a_singles_image_is_reported_as_a_tie(mistakes_binary)
                             "mirror-sign: the same image within what the file holds on this "
                             "scene")
     assert d.to_json()["explanations"] == [["mirror-sign"], ["depth-off-by-one", "mirror-sign"]]
+
+
+def test_acne_is_judged_by_its_pattern_only_when_nothing_else_explains(mistakes_binary,
+                                                                        refract):
+    # Small shadow regions at 64x48 have as large a share of edge pixels as acne has: so
+    # acne is judged by where the image differs only after every mistake and pair by
+    # value. Glass that casts no shadow is named; acne is compared by its values alone.
+    d = rtfit.diagnose(reference.run(refract, mistakes=("glass-no-shadow",)), refract)
+    assert d.mistakes == ("glass-no-shadow",), d.lines()
+    assert all("ray-offset-missing" not in t for t in d.ties), d.lines()
+    acne = next(c for c in d.candidates if c.mistakes == ("ray-offset-missing",))
+    assert not acne.matches() and acne.widened == 0
+    assert not any("ray-offset-missing" in c.mistakes for c in d.candidates
+                   if len(c.mistakes) == 2)  # nor tried in pairs
 
 
 def test_a_render_that_matches_as_it_is_has_no_tie_that_needs_its_spread(mistakes_binary,

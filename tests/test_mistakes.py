@@ -22,6 +22,7 @@ from test_reference import CLASS_BOUNDS, MIN_AGREEING, TOLERANCE, classify  # no
 
 import rtfit  # noqa: E402
 from rtfit import reference  # noqa: E402
+from rtfit.diagnosis import ACNE_SPECKLE, Variants, _speckle  # noqa: E402
 from rtfit.errors import ReferenceProgramError, RenderError  # noqa: E402
 from rtfit.integrator import mistakes, rules  # noqa: E402
 
@@ -70,9 +71,32 @@ def test_the_catalogue_names_each_mistake_once_with_its_rule():
         assert callable(getattr(rules, m.rule)), m.rule
 
 
-@pytest.mark.parametrize("mistake", list(MISTAKE_CASES))
+@pytest.mark.parametrize("mistake", [m for m in MISTAKE_CASES if m not in mistakes.BY_PATTERN])
 def test_each_mistake_agrees_with_the_cpp_program(mistake, mistakes_binary):
     check_agreement(mistake_scene(mistake), (mistake,), f"{mistake} on {MISTAKE_CASES[mistake][0]}")
+
+
+@pytest.mark.parametrize("name", ["reflect.cfg", "refract.cfg"])
+def test_acne_agrees_with_the_cpp_program_where_it_shows(name, mistakes_binary):
+    # Without the offset a secondary ray meets the surface it leaves where the hit point
+    # rounds to its far side: float32 and float64 round differently, so the two show acne
+    # at different pixels. They agree on where it can show (surfaces, not the background),
+    # on how much of the image it covers, and that it is speckle.
+    scene = ball_scene(name, MISTAKE_SIZE)
+    made = ("ray-offset-missing",)
+    changed = {}
+    for label, image, correct in (
+            ("rtfit", rtfit.render(scene, mistakes=made), rtfit.render(scene)),
+            ("C++", reference.run(scene, mistakes=made), reference.run(scene))):
+        assert np.isfinite(image).all()
+        changed[label] = (np.abs(image - correct) > TOLERANCE).any(axis=-1)
+        assert changed[label].mean() > VISIBLE_SHARE, label
+        assert _speckle(changed[label]) >= ACNE_SPECKLE, label
+    background = Variants(scene, "schlick").classes()["background"]
+    assert not any((c & background).any() for c in changed.values())
+    share = {k: v.mean() for k, v in changed.items()}
+    # How many pixels a hit's rounding puts on the far side: within a factor of 2.
+    assert 0.5 < share["rtfit"] / share["C++"] < 2, share
 
 
 def test_no_tir_with_exact_fresnel_is_nan_where_the_cpp_program_writes_nan(mistakes_binary):

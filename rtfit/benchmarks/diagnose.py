@@ -5,9 +5,11 @@
   and a directional light, a wide image), at :data:`ACCURACY_SIZE`, images made by the
   C++ reference program's mistakes build: every catalogued mistake alone, and every pair
   of mistakes that both change the scene's render (pairs that rtfit or the C++ program
-  refuses are skipped and counted). A case is right when its ids are the named
-  explanation or one of those that tie with it (:attr:`~rtfit.diagnosis.Diagnosis.ties`,
-  counted); a single whose render agrees with the course rules' at
+  refuses are skipped and counted; a mistake judged by the pattern of the pixels it
+  changes, :data:`~rtfit.integrator.mistakes.BY_PATTERN`, is tried alone only). A case
+  is right when its ids are the named explanation or one of those that tie with it
+  (:attr:`~rtfit.diagnosis.Diagnosis.ties`, counted); a single whose render agrees with
+  the course rules' at
   :data:`~rtfit.diagnosis.MIN_AGREEING` of the pixels (it changes nothing, or fewer
   pixels than the agreement lets differ) is right when the image is called a match. A
   miss whose named explanation's C++ image agrees with the case's in the same way
@@ -112,7 +114,8 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
     images = [reference.run(scene), reference.run(_scene(OTHER[name], size))]
     for m in ids:
         images.append(reference.run(scene, mistakes=(m,)))
-    for pair in itertools.combinations(changing, 2):
+    paired = [m for m in changing if m not in catalogue.BY_PATTERN]  # judged alone only
+    for pair in itertools.combinations(paired, 2):
         try:
             variants.render(pair)
             image = reference.run(scene, mistakes=pair)
@@ -158,7 +161,7 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
     out = {"scene": name, "size": list(size), "images": len(rows),
            "singles": score("single"), "invisible_singles": score("single", False),
            "pairs": score("pair"), "pairs_tied": tied("pair"), "singles_tied": tied("single"),
-           "pairs_refused": refused,
+           "pairs_refused": refused, "alone_only": sorted(catalogue.BY_PATTERN & set(ids)),
            "correct_matches": rows[0]["right"], "other_unrelated": rows[1]["right"],
            "misses": [r for r in rows if not r["right"]], "cases": rows,
            "cxx_seconds": cxx_seconds, "diagnose_seconds": seconds,
@@ -322,7 +325,8 @@ def summary(data: dict[str, Any]) -> str:
         "## 12. Diagnosis", "",
         "`rtfit diagnose` on images made by the C++ reference program's mistakes build "
         f"({data['fresnel']} Fresnel). Per scene: every catalogued mistake alone and every "
-        "pair of mistakes that both change the render, each right when its ids are the "
+        "pair of mistakes that both change the render (but acne, judged by where it "
+        "shows, alone only), each right when its ids are the "
         "named explanation or one of those the diagnosis reports as explaining the image "
         "equally well (a tie; such pairs are counted); a single whose render agrees with "
         "the course rules' at the share of pixels the diagnosis requires (changing nothing "

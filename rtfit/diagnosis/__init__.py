@@ -63,7 +63,7 @@ from rtfit.errors import ImageError, RtfitError
 
 __all__ = ["Diagnosis", "Candidate", "Variants", "diagnose", "map_names", "VERDICTS",
            "TOLERANCE", "MIN_AGREEING", "UNRELATED_AGREEING", "UNRELATED_CORRELATION",
-           "MAX_WIDENED", "SPREAD_SAFETY", "SPREAD_ULPS"]
+           "MAX_WIDENED", "SPREAD_SAFETY", "SPREAD_ULPS", "ACNE_SPECKLE"]
 
 VERDICTS = ("matches", "mistakes", "unexplained", "unrelated")
 #: An image is unrelated when no candidate makes more than this share of its pixels agree…
@@ -83,6 +83,11 @@ SPREAD_SAFETY = 16
 #: at least MIN_AGREEING − MAX_WIDENED (59 %) of it, more than UNRELATED_AGREEING, so a
 #: variant whose render is rounding noise at most pixels explains nothing.
 MAX_WIDENED = 0.4
+#: Acne (``ray-offset-missing``) is judged by where the image differs: at least this
+#: share of the differing pixels must have a 4-neighbour that agrees. Acne's, in rtfit's
+#: float32 and the C++ program's float64 alike, are isolated or in small clusters; a
+#: mistaken rule's fill regions, whose edges hold a smaller share.
+ACNE_SPECKLE = 0.3
 
 
 @dataclass(frozen=True)
@@ -349,6 +354,13 @@ class Variants:
             self._spreads[key] = spread
         return self._spreads[key]
 
+    def speckle(self, made: tuple[str, ...]) -> float:
+        """:func:`_speckle` of the pixels where the mistakes ``made`` change the render."""
+        with np.errstate(invalid="ignore"):
+            close = (np.abs(self.render(made) - self.render()) <= TOLERANCE) | (
+                np.isnan(self.render(made)) & np.isnan(self.render()))
+        return _speckle(~close.all(axis=-1))
+
     def classes(self) -> dict[str, np.ndarray]:
         """Each path class's (H, W) mask (:func:`rtfit.diagnosis._paths.classify`)."""
         if self._classes is None:
@@ -357,6 +369,19 @@ class Variants:
                 lambda s, max_depth=None, shadows=True: self.draw(s, max_depth=max_depth,
                                                                    shadows=shadows))
         return self._classes
+
+
+def _speckle(mask: np.ndarray) -> float:
+    """The share of ``mask``'s pixels that have a 4-neighbour outside it (0 when empty)."""
+    n = np.count_nonzero(mask)
+    if not n:
+        return 0.0
+    padded = np.pad(mask, 1, constant_values=False)
+    h, w = mask.shape
+    inner = mask.copy()
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        inner &= padded[dy:dy + h, dx:dx + w]
+    return float(np.count_nonzero(mask & ~inner)) / n
 
 
 def _eta_keys(renderer: Any) -> list[str]:
@@ -413,6 +438,26 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             return c
         return candidate(c.mistakes, picture, widen)
 
+    def by_pattern(c: Candidate) -> Candidate:
+        """``c`` (``ray-offset-missing``) judged by where the image differs, not by how:
+        where secondary rays meet the surface they leave depends on how the hit point
+        rounds, so float32 and a float64 program show acne at different pixels, each
+        at a pixel's own value. It explains the pixels that differ from the course
+        rules when nearly all of them (MIN_AGREEING) lie where the camera ray meets a
+        surface, and they are speckle: at least ACNE_SPECKLE of them have a 4-neighbour
+        that agrees (a mistaken rule changes whole regions), as rtfit's acne render's
+        do on this scene."""
+        surface = ~variants.classes()["background"]
+        inside = differing & surface
+        if not (np.count_nonzero(inside) >= MIN_AGREEING * n_diff
+                and _speckle(differing) >= ACNE_SPECKLE
+                and variants.speckle(c.mistakes) >= ACNE_SPECKLE):
+            return c
+        ok = agree0 | inside
+        return dataclasses.replace(c, agreeing=float(ok.mean()),
+                                   explained=float(np.count_nonzero(inside)) / n_diff,
+                                   widened=float(surface.mean()))
+
     base = candidate((), course)
     candidates = [base]
     skipped: dict[str, str] = {}
@@ -436,7 +481,8 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             candidates = [widened.get(c.mistakes, c) for c in candidates]
             singles = [widened[c.mistakes] for c in singles]
             matching = [c for c in singles if c.changes and c.matches()]
-        applying = [c.mistakes[0] for c in singles if c.changes]
+        applying = [c.mistakes[0] for c in singles
+                    if c.changes and c.mistakes[0] not in catalogue.BY_PATTERN]
         if matching:
             # A pair that adds a mistake to a matching single may give the same image.
             tried = sorted({tuple(sorted((c.mistakes[0], b))) for c in matching
@@ -452,6 +498,12 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             pairs.append(within_spread(candidate(pair, picture), picture))
         candidates += pairs
         matching += [c for c in pairs if c.matches()]
+        if not matching:  # then the mistakes judged by the pattern of the pixels they change
+            for i, c in enumerate(candidates):
+                if c.mistakes and c.mistakes[0] in catalogue.BY_PATTERN and c.changes:
+                    candidates[i] = c = by_pattern(c)
+                    if c.matches():
+                        matching.append(c)
         if matching:
             found, ties = _ranked(matching)
     if found is base:

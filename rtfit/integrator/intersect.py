@@ -61,10 +61,12 @@ def spawn(hit: Hit, d: Any) -> Any:
 
 def ray_offset(K: Kernel, p: Any, radius: Any) -> Any:
     """How far secondary rays start off a hit at ``p`` (a sphere's ``radius``, 0 if flat)."""
+    from rtfit.integrator.rules import offset_rule  # (rules imports this module)
+
     extent = dr.max(dr.abs(dr.detach(p)))
     if K.settings.ray_offset == "mitsuba":
-        return (1.0 + extent) * limits.MITSUBA_RAY_EPSILON
-    return dr.maximum(extent, radius) * limits.RAY_EPSILON
+        return offset_rule((1.0 + extent) * limits.MITSUBA_RAY_EPSILON, K.settings)
+    return offset_rule(dr.maximum(extent, radius) * limits.RAY_EPSILON, K.settings)
 
 
 def intersect(K: Kernel, o: Any, d: Any, active: Any, coherent: bool = False) -> Hit:

@@ -72,6 +72,10 @@ CATALOGUE: tuple[Mistake, ...] = (
     Mistake("glass-no-shadow",
             "glass casts no shadow: shadow rays pass through glass",
             "local_illumination"),
+    Mistake("ray-offset-missing",
+            "secondary rays start exactly at the hit, not offset along the normal: they "
+            "can meet the surface they leave (acne)",
+            "offset_rule"),
     Mistake("ambient-per-light",
             "the ambient term is added once per light instead of once",
             "local_illumination"),
@@ -89,6 +93,10 @@ BY_ID: dict[str, Mistake] = {m.id: m for m in CATALOGUE}
 IDS: tuple[str, ...] = tuple(BY_ID)
 #: Mistakes that alter Schlick's approximation (they need fresnel="schlick").
 SCHLICK = frozenset({"schlick-wrong-cosine", "schlick-wrong-r0"})
+#: Mistakes whose effect depends on how each hit rounds: a float64 program shows them at
+#: other pixels than rtfit's float32, so a diagnosis judges them by the pattern of the
+#: pixels they change, and not in pairs.
+BY_PATTERN = frozenset({"ray-offset-missing"})
 #: Mistakes that alter how the glass rule orients, refracts and weighs.
 GLASS = frozenset(m.id for m in CATALOGUE if m.rule == "glass_rule")
 

@@ -142,6 +142,16 @@ def depth_limit(settings: Settings) -> int:
     return settings.max_depth
 
 
+def offset_rule(offset: Any, settings: Settings) -> Any:
+    """How far a hit's secondary rays start off it: ``offset``, by the course rule.
+
+    ``ray-offset-missing``: 0, they start on the surface and may meet it again (acne).
+    """
+    if "ray-offset-missing" in settings.mistakes:
+        return offset * 0.0
+    return offset
+
+
 def cut(K: Kernel, child: Child, k_child: Any) -> Any:
     """Children whose weight bound × the largest radiance is below the cut-off."""
     if K.cutoff <= 0:
