@@ -17,7 +17,7 @@ course rules that it explains, and the RMS difference after it. A variant that d
 not explain the image at TOLERANCE is judged again within its own rounding spread
 (:meth:`Variants.spread`), where that is wide at few enough pixels: a mistake that
 makes the tracer ill-conditioned (weights that grow level by level) cannot be
-rendered to TOLERANCE in float32 there; pairs are judged the same way. Variants that
+rendered to TOLERANCE in float32 there; so are pairs with such a mistake. Variants that
 do not change the scene's render (glass mistakes without glass) are not tried in pairs,
 nor are pairs the renderer refuses.
 
@@ -354,6 +354,14 @@ class Variants:
             self._spreads[key] = spread
         return self._spreads[key]
 
+    def ill_conditioned(self, mistake: str) -> bool:
+        """Whether the render with ``mistake`` alone has a rounding spread
+        (:meth:`spread`) that widens the tolerance at more pixels than the agreement
+        lets differ; the renders of pairs with it are then judged within theirs."""
+        spread = self.spread((mistake,))
+        return spread is not None and float(
+            (SPREAD_SAFETY * spread > TOLERANCE).any(axis=-1).mean()) > 1 - MIN_AGREEING
+
     def speckle(self, made: tuple[str, ...]) -> float:
         """:func:`_speckle` of the pixels where the mistakes ``made`` change the render."""
         with np.errstate(invalid="ignore"):
@@ -495,7 +503,11 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                 picture = variants.render(pair)
             except (RtfitError, ValueError):  # a pair the course plugin refuses
                 continue
-            pairs.append(within_spread(candidate(pair, picture), picture))
+            c = candidate(pair, picture)
+            # within its spread where a mistake of it is ill-conditioned on its own
+            if any(variants.ill_conditioned(m) for m in pair):
+                c = within_spread(c, picture)
+            pairs.append(c)
         candidates += pairs
         matching += [c for c in pairs if c.matches()]
         if not matching:  # then the mistakes judged by the pattern of the pixels they change
