@@ -387,3 +387,19 @@ def test_the_library_refuses_a_wrong_size_in_one_line(refract):
         rtfit.diagnose(np.zeros((24, 32, 3)), refract)
     with pytest.raises(ImageError, match=r"^an image must have shape \(H, W, 3\)"):
         rtfit.diagnose(np.zeros((48, 64)), refract)
+
+
+def test_possible_ties_are_screened_on_a_grid_of_pixels_only_in_large_images():
+    from rtfit.diagnosis import SCREEN_PIXELS, SCREEN_STEP
+    from rtfit.diagnosis._agreement import observe
+
+    assert observe(np.zeros((48, 64, 3))).sampled(SCREEN_STEP, SCREEN_PIXELS) is None
+    values = np.random.default_rng(0).random((480, 640, 3)).astype(np.float32)
+    grid = observe(values).sampled(SCREEN_STEP, SCREEN_PIXELS)
+    assert grid.values.shape == (120, 160, 3) and grid.kind == "float"
+    # A render off by more than the tolerance in its left half: a quarter-resolution grid
+    # sees the same share agree.
+    render = values.copy()
+    render[:, :320] += 0.1
+    assert grid.agrees(render[::SCREEN_STEP, ::SCREEN_STEP]).mean() == pytest.approx(
+        observe(values).agrees(render).mean(), abs=0.01)

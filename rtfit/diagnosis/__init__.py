@@ -23,10 +23,12 @@ nor are pairs the renderer refuses.
 
 Pairs are tried when no single mistake explains the image, and otherwise those that
 add a mistake to an explaining single (one that changes nothing there gives the same
-image). Of the candidates that explain it, the fewest mistakes is named (then the one
-judged within its spread at the fewest pixels, then the closest); every other one is
-reported as explaining it equally well (``ties``), unless the named one explains it
-as it is and that one only within its rounding spread.
+image; in a large image each is first compared on a grid of its pixels, SCREEN_STEP).
+Of the candidates that explain it, the fewest mistakes is named (then the one judged
+within its spread at the fewest pixels, then the closest); every other one is reported
+as explaining it equally well (``ties``), unless the named one explains it as it is
+and that one only within its rounding spread. Acne (``ray-offset-missing``) is judged
+by the pattern of the pixels it changes (ACNE_SPECKLE), last, and alone only.
 
 Differing pixels are grouped by a coarse class of their course ray tree
 (:mod:`rtfit.diagnosis._paths`).
@@ -63,7 +65,8 @@ from rtfit.errors import ImageError, RtfitError
 
 __all__ = ["Diagnosis", "Candidate", "Variants", "diagnose", "map_names", "VERDICTS",
            "TOLERANCE", "MIN_AGREEING", "UNRELATED_AGREEING", "UNRELATED_CORRELATION",
-           "MAX_WIDENED", "SPREAD_SAFETY", "SPREAD_ULPS", "ACNE_SPECKLE"]
+           "MAX_WIDENED", "SPREAD_SAFETY", "SPREAD_ULPS", "ACNE_SPECKLE", "SCREEN_STEP",
+           "SCREEN_MARGIN", "SCREEN_PIXELS"]
 
 VERDICTS = ("matches", "mistakes", "unexplained", "unrelated")
 #: An image is unrelated when no candidate makes more than this share of its pixels agree…
@@ -83,6 +86,13 @@ SPREAD_SAFETY = 16
 #: at least MIN_AGREEING − MAX_WIDENED (59 %) of it, more than UNRELATED_AGREEING, so a
 #: variant whose render is rounding noise at most pixels explains nothing.
 MAX_WIDENED = 0.4
+#: A pair that might tie with a matching single is compared in full only if it agrees at
+#: MIN_AGREEING − SCREEN_MARGIN of every SCREEN_STEP-th pixel, both ways, where those
+#: are at least SCREEN_PIXELS: the share on such a grid is within a few 0.001 of the
+#: whole image's (a region's area, sampled on a grid), far inside the margin.
+SCREEN_STEP = 4
+SCREEN_MARGIN = 0.05
+SCREEN_PIXELS = 10_000
 #: Acne (``ray-offset-missing``) is judged by where the image differs: at least this
 #: share of the differing pixels must have a 4-neighbour that agrees. Acne's, in rtfit's
 #: float32 and the C++ program's float64 alike, are isolated or in small clusters; a
@@ -270,6 +280,7 @@ class Variants:
         self._renders: dict[tuple[str, ...], np.ndarray | Exception] = {}
         self._changes: dict[tuple[str, ...], bool] = {}
         self._spreads: dict[tuple[str, ...], np.ndarray | None] = {}
+        self._ill: dict[str, bool] = {}
         self._classes: dict[str, np.ndarray] | None = None
 
     def draw(self, s: Any = None, made: tuple[str, ...] = (), max_depth: int | None = None,
@@ -358,9 +369,11 @@ class Variants:
         """Whether the render with ``mistake`` alone has a rounding spread
         (:meth:`spread`) that widens the tolerance at more pixels than the agreement
         lets differ; the renders of pairs with it are then judged within theirs."""
-        spread = self.spread((mistake,))
-        return spread is not None and float(
-            (SPREAD_SAFETY * spread > TOLERANCE).any(axis=-1).mean()) > 1 - MIN_AGREEING
+        if mistake not in self._ill:
+            spread = self.spread((mistake,))
+            self._ill[mistake] = spread is not None and float(
+                (SPREAD_SAFETY * spread > TOLERANCE).any(axis=-1).mean()) > 1 - MIN_AGREEING
+        return self._ill[mistake]
 
     def speckle(self, made: tuple[str, ...]) -> float:
         """:func:`_speckle` of the pixels where the mistakes ``made`` change the render."""
@@ -436,7 +449,8 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
     def within_spread(c: Candidate, picture: np.ndarray) -> Candidate:
         """``c`` judged again within its render's rounding spread, where that can make
         it match and widens the tolerance at few enough pixels."""
-        if c.matches() or not c.changes or c.agreeing < MIN_AGREEING - MAX_WIDENED:
+        if (c.matches() or not c.changes or c.agreeing < MIN_AGREEING - MAX_WIDENED
+                or c.mistakes[0] in catalogue.BY_PATTERN):  # acne: by_pattern
             return c
         spread = variants.spread(c.mistakes)
         if spread is None:
@@ -466,6 +480,17 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                                    explained=float(np.count_nonzero(inside)) / n_diff,
                                    widened=float(surface.mean()))
 
+    sample = observed.sampled(SCREEN_STEP, SCREEN_PIXELS)
+
+    def may_match(made: tuple[str, ...], picture: np.ndarray) -> bool:
+        """Whether a possible tie can match: not when it agrees at fewer than
+        MIN_AGREEING − SCREEN_MARGIN of every SCREEN_STEP-th pixel (both ways), where
+        those are at least SCREEN_PIXELS, and it is judged as it is."""
+        if sample is None or any(variants.ill_conditioned(m) for m in made):
+            return True
+        s = picture[::SCREEN_STEP, ::SCREEN_STEP]
+        return float(sample.agrees(s).mean()) >= MIN_AGREEING - SCREEN_MARGIN
+
     base = candidate((), course)
     candidates = [base]
     skipped: dict[str, str] = {}
@@ -491,6 +516,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             matching = [c for c in singles if c.changes and c.matches()]
         applying = [c.mistakes[0] for c in singles
                     if c.changes and c.mistakes[0] not in catalogue.BY_PATTERN]
+        screen = bool(matching)
         if matching:
             # A pair that adds a mistake to a matching single may give the same image.
             tried = sorted({tuple(sorted((c.mistakes[0], b))) for c in matching
@@ -502,6 +528,8 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             try:
                 picture = variants.render(pair)
             except (RtfitError, ValueError):  # a pair the course plugin refuses
+                continue
+            if screen and not may_match(pair, picture):
                 continue
             c = candidate(pair, picture)
             # within its spread where a mistake of it is ill-conditioned on its own

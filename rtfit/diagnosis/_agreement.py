@@ -98,6 +98,14 @@ class Observed:
         finite = np.isfinite(self.values)
         return None if finite.all() else finite
 
+    def sampled(self, step: int, least: int = 10_000) -> Observed | None:
+        """Every ``step``-th pixel of every ``step``-th row, compared the same way; None
+        when that leaves fewer than ``least`` pixels."""
+        values = self.values[::step, ::step]
+        if values.shape[0] * values.shape[1] < least:
+            return None
+        return Observed(values, self.levels, self.transfer, self.eps, self.source)
+
     def encode(self, render: np.ndarray) -> np.ndarray:
         """``render`` as this image would store it (before rounding to codes), float32."""
         r = np.asarray(render, dtype=np.float32)
