@@ -2,7 +2,7 @@
 
 The images come from the independent C++ reference program (its mistakes build for
 the mistaken ones), never from rtfit: each catalogued mistake must be named, alone
-and in pairs, on the scene that shows it (tests/test_mistakes.py's cases); a correct
+and in pairs, on the scene that shows it (tests/helpers.py's MISTAKE_CASES); a correct
 image must match, as a float PFM and as an 8-bit PNG; an image of another scene is
 unrelated; a scene's own edit that no mistake makes is unexplained.
 """
@@ -17,13 +17,21 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from helpers import ball_scene, refused_writing_nothing, rtfit_argv, run  # noqa: E402
-from test_mistakes import CASES, PAIRS, SIZE, case_scene  # noqa: E402
+from helpers import (  # noqa: E402
+    MISTAKE_CASES,
+    MISTAKE_PAIRS,
+    MISTAKE_SIZE,
+    ball_scene,
+    mistake_scene,
+    refused_writing_nothing,
+    rtfit_argv,
+    run,
+)
 
 import rtfit  # noqa: E402
 from rtfit import reference  # noqa: E402
 from rtfit.cli import main  # noqa: E402
-from rtfit.diagnosis import MAX_WIDENED, MIN_AGREEING, VERDICTS, _paths, _tree  # noqa: E402
+from rtfit.diagnosis import MAX_WIDENED, MIN_AGREEING, TOLERANCE, VERDICTS, _paths, _tree  # noqa: E402
 from rtfit.errors import ExitCode, ImageError  # noqa: E402
 from rtfit.integrator import mistakes as catalogue  # noqa: E402
 
@@ -60,7 +68,7 @@ def mistakes_binary() -> pathlib.Path:
 
 @pytest.fixture(scope="module")
 def refract() -> rtfit.scene.Scene:
-    return ball_scene("refract.cfg", SIZE)
+    return ball_scene("refract.cfg", MISTAKE_SIZE)
 
 
 def write_cfg(directory: pathlib.Path, scene, name: str = "scene.cfg") -> pathlib.Path:
@@ -69,13 +77,18 @@ def write_cfg(directory: pathlib.Path, scene, name: str = "scene.cfg") -> pathli
     return path
 
 
-@pytest.mark.parametrize("mistake", list(CASES))
+@pytest.mark.parametrize("mistake", list(MISTAKE_CASES))
 def test_each_mistake_the_cpp_program_makes_is_named(mistake, mistakes_binary):
-    scene = case_scene(mistake)
+    scene = mistake_scene(mistake)
     d = rtfit.diagnose(reference.run(scene, mistakes=(mistake,)), scene)
-    label = f"{mistake} on {CASES[mistake][0]}: {d.lines()}"
+    label = f"{mistake} on {MISTAKE_CASES[mistake][0]}: {d.lines()}"
     assert d.verdict == "mistakes" and d.mistakes == (mistake,), label
-    assert d.explained >= MIN_AGREEING and d.rms_after < d.rms_before / 10, label
+    assert d.explained >= MIN_AGREEING, label
+    if mistake in catalogue.BY_PATTERN:  # where it shows, not its values (test_acne_…)
+        named = next(c for c in d.candidates if c.mistakes == (mistake,))
+        assert d.ties == [] and named.widened > MAX_WIDENED, label
+    else:
+        assert d.rms_after < d.rms_before / 10, label
     assert d.differing > 0 and sum(d.paths.values()) >= d.differing, label
     if mistake in WHERE:
         assert d.paths[WHERE[mistake]] == d.differing, label
@@ -91,13 +104,71 @@ def test_an_ill_conditioned_mistake_is_named_at_the_scenes_full_depth(mistakes_b
     assert d.verdict == "mistakes" and d.mistakes == ("normal-not-flipped",), d.lines()
     named = next(c for c in d.candidates if c.mistakes == ("normal-not-flipped",))
     assert 0 < named.widened <= MAX_WIDENED
+    # Pairs that add a mistake to it are judged within their spread too; those that
+    # explain the image as well are ties, each with the flip missing.
+    assert all("normal-not-flipped" in t for t in d.ties), d.lines()
     # The well-conditioned variants' spread widens the tolerance at a few edge pixels only.
-    assert all(c.widened < 0.01 for c in d.candidates if c is not named), d.lines()
+    assert all(c.widened < 0.01 for c in d.candidates
+               if "normal-not-flipped" not in c.mistakes), d.lines()
 
 
-@pytest.mark.parametrize("pair", [*PAIRS, *MORE_PAIRS], ids="+".join)
+def test_a_pair_with_the_ill_conditioned_mistake_is_named_at_full_depth(mistakes_binary,
+                                                                         refract):
+    pair = ("normal-not-flipped", "mirror-sign")
+    d = rtfit.diagnose(reference.run(refract, mistakes=pair), refract)
+    assert d.verdict == "mistakes" and set(d.mistakes) == set(pair), d.lines()
+    named = next(c for c in d.candidates if c.mistakes == d.mistakes)
+    assert 0 < named.widened <= MAX_WIDENED  # judged within its rounding spread
+    assert not any(c.matches() for c in d.candidates if len(c.mistakes) == 1)
+
+
+def test_a_pair_that_gives_a_singles_image_is_reported_as_a_tie(mistakes_binary):
+    # At reflect.cfg's depth one level more changes the corridor's far end at fewer
+    # pixels than the agreement lets differ: with the mirror's sign wrong too, the C++
+    # program's image is the sign mistake's, and both explain it.
+    scene = ball_scene("reflect.cfg", MISTAKE_SIZE)
+    image = reference.run(scene, mistakes=("mirror-sign", "depth-off-by-one"))
+    alone = reference.run(scene, mistakes=("mirror-sign",))
+    assert (np.abs(image - alone) <= TOLERANCE).all(axis=-1).mean() >= MIN_AGREEING
+    d = rtfit.diagnose(image, scene)
+    assert d.verdict == "mistakes" and d.mistakes == ("mirror-sign",), d.lines()
+    assert d.ties == [("depth-off-by-one", "mirror-sign")], d.lines()
+    assert d.lines()[1] == ("  explained equally by mirror-sign or by depth-off-by-one + "
+                            "mirror-sign: the same image within what the file holds on this "
+                            "scene")
+    assert d.to_json()["explanations"] == [["mirror-sign"], ["depth-off-by-one", "mirror-sign"]]
+
+
+def test_acne_is_judged_by_its_pattern_only_when_nothing_else_explains(mistakes_binary,
+                                                                        refract):
+    # Small shadow regions at 64x48 have as large a share of edge pixels as acne has: so
+    # acne is judged by where the image differs only after every mistake and pair by
+    # value. Glass that casts no shadow is named; acne is compared by its values alone.
+    d = rtfit.diagnose(reference.run(refract, mistakes=("glass-no-shadow",)), refract)
+    assert d.mistakes == ("glass-no-shadow",), d.lines()
+    assert all("ray-offset-missing" not in t for t in d.ties), d.lines()
+    acne = next(c for c in d.candidates if c.mistakes == ("ray-offset-missing",))
+    assert not acne.matches() and acne.widened == 0
+    assert not any("ray-offset-missing" in c.mistakes for c in d.candidates
+                   if len(c.mistakes) == 2)  # nor tried in pairs
+
+
+def test_a_render_that_matches_as_it_is_has_no_tie_that_needs_its_spread(mistakes_binary,
+                                                                         refract):
+    # With the flip missing the glass pixels' float32 renders are rounding noise at full
+    # depth, so such a pair matches any image within its spread that agrees elsewhere;
+    # a pair whose render matches as it is outranks them.
+    pair = ("eta-not-inverted", "fresnel-swapped")
+    d = rtfit.diagnose(reference.run(refract, mistakes=pair), refract)
+    assert d.verdict == "mistakes" and set(d.mistakes) == set(pair), d.lines()
+    assert d.ties == [] and d.to_json()["explanations"] == [list(d.mistakes)]
+    loose = [c for c in d.candidates if c.matches() and c.widened > MAX_WIDENED / 10]
+    assert loose and all("normal-not-flipped" in c.mistakes for c in loose), d.lines()
+
+
+@pytest.mark.parametrize("pair", [*MISTAKE_PAIRS, *MORE_PAIRS], ids="+".join)
 def test_two_mistakes_at_once_are_named_together(pair, mistakes_binary):
-    scene = ball_scene({**PAIRS, **MORE_PAIRS}[pair], SIZE)
+    scene = ball_scene({**MISTAKE_PAIRS, **MORE_PAIRS}[pair], MISTAKE_SIZE)
     d = rtfit.diagnose(reference.run(scene, mistakes=pair), scene)
     assert d.verdict == "mistakes" and set(d.mistakes) == set(pair), d.lines()
     singles = {c.mistakes: c for c in d.candidates if len(c.mistakes) == 1}
@@ -140,7 +211,7 @@ def test_a_ppm_a_course_program_writes_is_read_as_its_linear_codes(tmp_path, ref
 def test_nan_pixels_agree_only_with_nan(mistakes_binary):
     # no-tir with exact Fresnel: the C++ program's F of sqrt(g² < 0) is NaN, and so are
     # the pixels whose trees meet total internal reflection; rtfit's too.
-    scene = ball_scene("tir.cfg", SIZE)
+    scene = ball_scene("tir.cfg", MISTAKE_SIZE)
     image = reference.run(scene, fresnel="exact", mistakes=("no-tir",))
     assert np.isnan(image).any()
     d = rtfit.diagnose(image, scene, fresnel="exact")
@@ -149,20 +220,22 @@ def test_nan_pixels_agree_only_with_nan(mistakes_binary):
 
 
 def test_a_mistake_in_an_8_bit_image_is_named(tmp_path, mistakes_binary):
-    scene = case_scene("mirror-sign")
+    scene = mistake_scene("mirror-sign")
     rtfit.write_image(tmp_path / "s.png", reference.run(scene, mistakes=("mirror-sign",)))
     d = rtfit.diagnose(tmp_path / "s.png", scene)
     assert (d.verdict, d.mistakes, d.kind) == ("mistakes", ("mirror-sign",), "8-bit")
-    # Only the mistakes asked for are tried; an unknown one is refused in one line.
+    # Only the mistakes asked for are tried (and the pair that adds one to the explaining
+    # single, which might tie); an unknown one is refused in one line.
     some = rtfit.diagnose(tmp_path / "s.png", scene, mistakes=["fov-axis", "mirror-sign"])
-    assert {c.mistakes for c in some.candidates} == {(), ("fov-axis",), ("mirror-sign",)}
-    assert some.mistakes == ("mirror-sign",)
+    assert {c.mistakes for c in some.candidates} == {
+        (), ("fov-axis",), ("mirror-sign",), ("fov-axis", "mirror-sign")}
+    assert some.mistakes == ("mirror-sign",) and some.ties == []
     with pytest.raises(rtfit.RtfitError, match=r"^unknown mistake 'typo'; valid: "):
         rtfit.diagnose(tmp_path / "s.png", scene, mistakes=["typo"])
 
 
 def test_an_image_of_another_scene_is_unrelated(refract):
-    d = rtfit.diagnose(reference.run(ball_scene("reflect.cfg", SIZE)), refract)
+    d = rtfit.diagnose(reference.run(ball_scene("reflect.cfg", MISTAKE_SIZE)), refract)
     assert d.verdict == "unrelated" and d.mistakes == (), d.lines()
     assert d.differing > d.pixels / 2
 
@@ -190,9 +263,9 @@ def test_the_ray_tree_meets_what_the_cpp_program_meets(refract):
     # The camera ray's object, traced in float64 here, is the C++ program's first hit
     # (its --aov), but at the rims where the two programs' rounding differs.
     _, aov = reference.run_with_aov(refract)
-    first = np.full((SIZE[1], SIZE[0]), -1)
-    for y in range(SIZE[1]):
-        for x in range(SIZE[0]):
+    first = np.full((MISTAKE_SIZE[1], MISTAKE_SIZE[0]), -1)
+    for y in range(MISTAKE_SIZE[1]):
+        for x in range(MISTAKE_SIZE[0]):
             hit = _tree.nearest(refract, *_tree.camera_ray(refract, x, y))
             if hit is not None:
                 first[y, x] = refract.objects.index(hit[1])
@@ -249,10 +322,13 @@ def test_the_command_line_exit_status_json_and_difference_map(tmp_path, capsys, 
                    "--json", str(report)])
     assert status == ExitCode.FAILED
     text = capsys.readouterr().out
-    assert "explained by eta-not-inverted" in text
+    # One level deeper changes too few of refract.cfg's pixels to show: the same image.
+    assert ("explained equally by eta-not-inverted or by depth-off-by-one + eta-not-inverted"
+            in text)
     assert "only pixels whose rays pass through glass" in text
     data = json.loads(report.read_text())
     assert data["verdict"] == "mistakes" and data["mistakes"] == ["eta-not-inverted"]
+    assert data["explanations"] == [["eta-not-inverted"], ["depth-off-by-one", "eta-not-inverted"]]
     assert data["explained"] >= MIN_AGREEING and data["verdict"] in VERDICTS
     assert set(data["paths"]) == set(_paths.CLASSES)
     assert data["files"] == {"difference": str(out / "difference.png"), "json": str(report)}
@@ -272,7 +348,8 @@ def test_the_command_line_exit_status_json_and_difference_map(tmp_path, capsys, 
 
 def test_the_program_says_unrelated_with_status_3(tmp_path, refract):
     cfg = write_cfg(tmp_path, refract)
-    rtfit.write_image(tmp_path / "other.exr", reference.run(ball_scene("reflect.cfg", SIZE)))
+    other = reference.run(ball_scene("reflect.cfg", MISTAKE_SIZE))
+    rtfit.write_image(tmp_path / "other.exr", other)
     proc = run(rtfit_argv("diagnose", tmp_path / "other.exr", cfg, "--json", "-"))
     assert proc.returncode == ExitCode.FAILED, proc.stderr
     assert json.loads(proc.stdout)["verdict"] == "unrelated"
@@ -310,3 +387,19 @@ def test_the_library_refuses_a_wrong_size_in_one_line(refract):
         rtfit.diagnose(np.zeros((24, 32, 3)), refract)
     with pytest.raises(ImageError, match=r"^an image must have shape \(H, W, 3\)"):
         rtfit.diagnose(np.zeros((48, 64)), refract)
+
+
+def test_possible_ties_are_screened_on_a_grid_of_pixels_only_in_large_images():
+    from rtfit.diagnosis import SCREEN_PIXELS, SCREEN_STEP
+    from rtfit.diagnosis._agreement import observe
+
+    assert observe(np.zeros((48, 64, 3))).sampled(SCREEN_STEP, SCREEN_PIXELS) is None
+    values = np.random.default_rng(0).random((480, 640, 3)).astype(np.float32)
+    grid = observe(values).sampled(SCREEN_STEP, SCREEN_PIXELS)
+    assert grid.values.shape == (120, 160, 3) and grid.kind == "float"
+    # A render off by more than the tolerance in its left half: a quarter-resolution grid
+    # sees the same share agree.
+    render = values.copy()
+    render[:, :320] += 0.1
+    assert grid.agrees(render[::SCREEN_STEP, ::SCREEN_STEP]).mean() == pytest.approx(
+        observe(values).agrees(render).mean(), abs=0.01)

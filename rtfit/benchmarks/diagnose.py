@@ -5,12 +5,15 @@
   and a directional light, a wide image), at :data:`ACCURACY_SIZE`, images made by the
   C++ reference program's mistakes build: every catalogued mistake alone, and every pair
   of mistakes that both change the scene's render (pairs that rtfit or the C++ program
-  refuses are skipped and counted). A single is right when the verdict names exactly
-  it; one whose render agrees with the course rules' at
+  refuses are skipped and counted; a mistake judged by the pattern of the pixels it
+  changes, :data:`~rtfit.integrator.mistakes.BY_PATTERN`, is tried alone only). A case
+  is right when its ids are the named explanation or one of those that tie with it
+  (:attr:`~rtfit.diagnosis.Diagnosis.ties`, counted); a single whose render agrees with
+  the course rules' at
   :data:`~rtfit.diagnosis.MIN_AGREEING` of the pixels (it changes nothing, or fewer
   pixels than the agreement lets differ) is right when the image is called a match. A
-  pair is right when exactly its two ids are named; a miss whose named render agrees
-  with the pair's own rtfit render in the same way is marked indistinguishable.
+  miss whose named explanation's C++ image agrees with the case's in the same way
+  (float64: the two give the same image) is marked indistinguishable.
   The correct image must match, and an image of another course scene be unrelated.
   Each scene's images are one batch (:func:`rtfit.diagnose` with a list).
 * **Speed**: a teacher's batch of :data:`BATCH` 8-bit PNGs of ``scenes/refract.cfg`` at
@@ -111,7 +114,8 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
     images = [reference.run(scene), reference.run(_scene(OTHER[name], size))]
     for m in ids:
         images.append(reference.run(scene, mistakes=(m,)))
-    for pair in itertools.combinations(changing, 2):
+    paired = [m for m in changing if m not in catalogue.BY_PATTERN]  # judged alone only
+    for pair in itertools.combinations(paired, 2):
         try:
             variants.render(pair)
             image = reference.run(scene, mistakes=pair)
@@ -128,19 +132,20 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
     # A single is visible when its render differs from the course rules' at more pixels
     # than the agreement allows (a change below that is a match, by design).
     shown = {m for m in changing if not _agree(variants.render((m,)), variants.render())}
-    for (kind, made), d in zip(cases, results, strict=True):
+    for (kind, made), d, image in zip(cases, results, images, strict=True):
         visible = kind == "pair" or (kind == "single" and made[0] in shown)
         if kind == "correct" or (kind == "single" and not visible):
             right = d.verdict == "matches"
         elif kind == "other":
             right = d.verdict == "unrelated"
         else:
-            right = d.verdict == "mistakes" and set(d.mistakes) == set(made)
+            right = set(made) in [set(e) for e in d.explanations]
         row = {"kind": kind, "mistakes": list(made), "visible": visible, "verdict": d.verdict,
-               "named": list(d.mistakes), "right": right, "explained": d.explained}
+               "named": list(d.mistakes), "ties": [list(t) for t in d.ties], "right": right,
+               "tied": right and bool(d.ties), "explained": d.explained}
         if not right and kind == "pair" and d.verdict == "mistakes":
-            row["indistinguishable"] = _agree(variants.render(d.mistakes),
-                                              variants.render(made))
+            row["indistinguishable"] = _agree(reference.run(scene, mistakes=d.mistakes),
+                                              image)
         rows.append(row)
         if not right:
             print(f"   {name}: {kind} {'+'.join(made) or '-'} called {d.verdict} "
@@ -150,15 +155,20 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
         picked = [r for r in rows if r["kind"] == kind and r["visible"] == visible]
         return [sum(r["right"] for r in picked), len(picked)]
 
+    def tied(kind: str) -> int:
+        return sum(r["tied"] for r in rows if r["kind"] == kind and r["visible"])
+
     out = {"scene": name, "size": list(size), "images": len(rows),
            "singles": score("single"), "invisible_singles": score("single", False),
-           "pairs": score("pair"), "pairs_refused": refused,
+           "pairs": score("pair"), "pairs_tied": tied("pair"), "singles_tied": tied("single"),
+           "pairs_refused": refused, "alone_only": sorted(catalogue.BY_PATTERN & set(ids)),
            "correct_matches": rows[0]["right"], "other_unrelated": rows[1]["right"],
            "misses": [r for r in rows if not r["right"]], "cases": rows,
            "cxx_seconds": cxx_seconds, "diagnose_seconds": seconds,
            "renders": sum(d.renders for d in results)}
     print(f"   {name} {size[0]}x{size[1]}: singles {out['singles']}, pairs {out['pairs']} "
-          f"({len(rows)} images in {seconds:.1f} s)", flush=True)
+          f"({out['pairs_tied']} among ties; {len(rows)} images in {seconds:.1f} s)",
+          flush=True)
     return out
 
 
@@ -294,12 +304,13 @@ def summary(data: dict[str, Any]) -> str:
         alike = sum(bool(r.get("indistinguishable")) for r in s["misses"])
         rows.append([s["scene"], f"{w}×{h}", f"{s['singles'][0]} / {s['singles'][1]}",
                      f"{s['invisible_singles'][0]} / {s['invisible_singles'][1]}",
-                     f"{s['pairs'][0]} / {s['pairs'][1]}", alike, len(s["pairs_refused"]),
+                     f"{s['pairs'][0]} / {s['pairs'][1]}", s["pairs_tied"], alike,
+                     len(s["pairs_refused"]),
                      s["correct_matches"], s["other_unrelated"], s["diagnose_seconds"]])
     misses = []
     for s in data["accuracy"]:
         for r in s["misses"]:
-            named = "+".join(r["named"]) or "—"
+            named = " or ".join("+".join(e) for e in [r["named"], *r["ties"]]) or "—"
             note = " (indistinguishable)" if r.get("indistinguishable") else ""
             misses.append([s["scene"], r["kind"], "+".join(r["mistakes"]) or "—",
                            f"{r['verdict']} {named}{note}"])
@@ -313,18 +324,22 @@ def summary(data: dict[str, Any]) -> str:
     parts = [
         "## 12. Diagnosis", "",
         "`rtfit diagnose` on images made by the C++ reference program's mistakes build "
-        f"({data['fresnel']} Fresnel). Per scene: every catalogued mistake alone (named "
-        "right when exactly it is named; one whose render agrees with the course rules' at "
-        "the share of pixels the diagnosis requires, changing nothing or too few pixels, "
-        "must be called a match) and every pair of mistakes that both change the render "
-        "(right when exactly its two ids are named; a miss is indistinguishable when the "
-        "named mistakes' render agrees with the pair's in the same way); the correct image "
+        f"({data['fresnel']} Fresnel). Per scene: every catalogued mistake alone and every "
+        "pair of mistakes that both change the render (but acne, judged by where it "
+        "shows, alone only), each right when its ids are the "
+        "named explanation or one of those the diagnosis reports as explaining the image "
+        "equally well (a tie; such pairs are counted); a single whose render agrees with "
+        "the course rules' at the share of pixels the diagnosis requires (changing nothing "
+        "or too few pixels) must be called a match. A miss is indistinguishable when the "
+        "C++ program's image of the named mistakes agrees with the case's in the same way "
+        "(in float64 they give the same image). The correct image "
         "must match, another course scene's image be "
         "unrelated. `own` is this benchmark's scene (a glass prism, a mirror ball, an "
         "inverse-square and a directional light). Each scene's images are one batch; "
         "seconds are that batch's diagnosis.", "",
         table(["scene", "size", "singles named", "singles below the agreement matched",
-               "pairs named", "pair misses indistinguishable", "pairs refused",
+               "pairs named", "of them among ties", "misses indistinguishable",
+               "pairs refused",
                "correct matches", "other scene unrelated", "seconds"], rows),
         "",
         ("Misses:" if misses else "Misses: none."),

@@ -17,10 +17,21 @@ course rules that it explains, and the RMS difference after it. A variant that d
 not explain the image at TOLERANCE is judged again within its own rounding spread
 (:meth:`Variants.spread`), where that is wide at few enough pixels: a mistake that
 makes the tracer ill-conditioned (weights that grow level by level) cannot be
-rendered to TOLERANCE in float32 there. Variants that do
-not change the scene's render (glass mistakes without glass) are not tried in pairs,
-nor are pairs the renderer refuses. Differing pixels are grouped by a coarse class of
-their course ray tree (:mod:`rtfit.diagnosis._paths`).
+rendered to TOLERANCE in float32 there; so are pairs with such a mistake. Variants that
+do not change the scene's render (glass mistakes without glass) are not tried in pairs,
+nor are pairs the renderer refuses.
+
+Pairs are tried when no single mistake explains the image, and otherwise those that
+add a mistake to an explaining single (one that changes nothing there gives the same
+image; in a large image each is first compared on a grid of its pixels, SCREEN_STEP).
+Of the candidates that explain it, the fewest mistakes is named (then the one judged
+within its spread at the fewest pixels, then the closest); every other one is reported
+as explaining it equally well (``ties``), unless the named one explains it as it is
+and that one only within its rounding spread. Acne (``ray-offset-missing``) is judged
+by the pattern of the pixels it changes (ACNE_SPECKLE), last, and alone only.
+
+Differing pixels are grouped by a coarse class of their course ray tree
+(:mod:`rtfit.diagnosis._paths`).
 
 A batch (a list of images of one scene, a teacher's class) shares every render that
 does not depend on the image (:class:`Variants`): the course render, each mistake's
@@ -54,7 +65,8 @@ from rtfit.errors import ImageError, RtfitError
 
 __all__ = ["Diagnosis", "Candidate", "Variants", "diagnose", "map_names", "VERDICTS",
            "TOLERANCE", "MIN_AGREEING", "UNRELATED_AGREEING", "UNRELATED_CORRELATION",
-           "MAX_WIDENED", "SPREAD_SAFETY", "SPREAD_ULPS"]
+           "MAX_WIDENED", "SPREAD_SAFETY", "SPREAD_ULPS", "ACNE_SPECKLE", "SCREEN_STEP",
+           "SCREEN_MARGIN", "SCREEN_PIXELS"]
 
 VERDICTS = ("matches", "mistakes", "unexplained", "unrelated")
 #: An image is unrelated when no candidate makes more than this share of its pixels agree…
@@ -74,6 +86,18 @@ SPREAD_SAFETY = 16
 #: at least MIN_AGREEING − MAX_WIDENED (59 %) of it, more than UNRELATED_AGREEING, so a
 #: variant whose render is rounding noise at most pixels explains nothing.
 MAX_WIDENED = 0.4
+#: A pair that might tie with a matching single is compared in full only if it agrees at
+#: MIN_AGREEING − SCREEN_MARGIN of every SCREEN_STEP-th pixel, both ways, where those
+#: are at least SCREEN_PIXELS: the share on such a grid is within a few 0.001 of the
+#: whole image's (a region's area, sampled on a grid), far inside the margin.
+SCREEN_STEP = 4
+SCREEN_MARGIN = 0.05
+SCREEN_PIXELS = 10_000
+#: Acne (``ray-offset-missing``) is judged by where the image differs: at least this
+#: share of the differing pixels must have a 4-neighbour that agrees. Acne's, in rtfit's
+#: float32 and the C++ program's float64 alike, are isolated or in small clusters; a
+#: mistaken rule's fill regions, whose edges hold a smaller share.
+ACNE_SPECKLE = 0.3
 
 
 @dataclass(frozen=True)
@@ -115,6 +139,9 @@ class Diagnosis:
     rms_before: float
     rms_after: float
     candidates: list[Candidate]
+    #: other sets of mistakes whose renders explain the image as well (verdict
+    #: "mistakes"): on this scene they give the same image within what the file holds
+    ties: list[tuple[str, ...]] = field(default_factory=list)
     skipped: dict[str, str] = field(default_factory=dict)  # mistake id -> why not tried
     paths: dict[str, int] = field(default_factory=dict)  # class -> differing pixels in it
     path_summary: str = ""
@@ -133,12 +160,19 @@ class Diagnosis:
     seconds: float = field(default=0.0, compare=False)
 
     @property
+    def explanations(self) -> list[tuple[str, ...]]:
+        """Every equally good explanation, the named one first (none unless the verdict
+        is "mistakes")."""
+        return [self.mistakes, *self.ties] if self.verdict == "mistakes" else []
+
+    @property
     def pixels(self) -> int:
         return self.size[0] * self.size[1]
 
     def to_json(self) -> dict[str, Any]:
         return {
             "verdict": self.verdict, "mistakes": list(self.mistakes),
+            "explanations": [list(m) for m in self.explanations],
             "explained": self.explained, "image": self.image, "kind": self.kind,
             "size": list(self.size), "fresnel": self.fresnel,
             "tolerance": {"value": TOLERANCE, "min_agreeing": MIN_AGREEING},
@@ -164,7 +198,18 @@ class Diagnosis:
         share = self.differing / self.pixels
         out = [f"{head}: {self.differing} pixels ({100 * share:.1f} %) differ from the course "
                f"rules, RMS {self.rms_before:.3g}"]
-        if self.verdict == "mistakes":
+        if self.verdict == "mistakes" and self.ties:
+            named = next(c for c in self.candidates if c.mistakes == self.mistakes)
+            why = ("the same image within what the file holds on this scene"
+                   if named.widened <= 1 - MIN_AGREEING else
+                   f"at {100 * named.widened:.0f} % of the pixels float32 rounding, grown "
+                   "with the weights, cannot tell these renders apart")
+            out.append("  explained equally by " + " or by ".join(
+                " + ".join(m) for m in self.explanations) + f": {why}")
+            out.append(f"  {' + '.join(self.mistakes)} (the fewest mistakes) explains "
+                       f"{100 * self.explained:.1f} % of the differing pixels, "
+                       f"RMS {self.rms_before:.3g} -> {self.rms_after:.3g}")
+        elif self.verdict == "mistakes":
             out.append(f"  explained by {' + '.join(self.mistakes)}: "
                        f"{100 * self.explained:.1f} % of the differing pixels, "
                        f"RMS {self.rms_before:.3g} -> {self.rms_after:.3g}")
@@ -235,6 +280,7 @@ class Variants:
         self._renders: dict[tuple[str, ...], np.ndarray | Exception] = {}
         self._changes: dict[tuple[str, ...], bool] = {}
         self._spreads: dict[tuple[str, ...], np.ndarray | None] = {}
+        self._ill: dict[str, bool] = {}
         self._classes: dict[str, np.ndarray] | None = None
 
     def draw(self, s: Any = None, made: tuple[str, ...] = (), max_depth: int | None = None,
@@ -319,6 +365,23 @@ class Variants:
             self._spreads[key] = spread
         return self._spreads[key]
 
+    def ill_conditioned(self, mistake: str) -> bool:
+        """Whether the render with ``mistake`` alone has a rounding spread
+        (:meth:`spread`) that widens the tolerance at more pixels than the agreement
+        lets differ; the renders of pairs with it are then judged within theirs."""
+        if mistake not in self._ill:
+            spread = self.spread((mistake,))
+            self._ill[mistake] = spread is not None and float(
+                (SPREAD_SAFETY * spread > TOLERANCE).any(axis=-1).mean()) > 1 - MIN_AGREEING
+        return self._ill[mistake]
+
+    def speckle(self, made: tuple[str, ...]) -> float:
+        """:func:`_speckle` of the pixels where the mistakes ``made`` change the render."""
+        with np.errstate(invalid="ignore"):
+            close = (np.abs(self.render(made) - self.render()) <= TOLERANCE) | (
+                np.isnan(self.render(made)) & np.isnan(self.render()))
+        return _speckle(~close.all(axis=-1))
+
     def classes(self) -> dict[str, np.ndarray]:
         """Each path class's (H, W) mask (:func:`rtfit.diagnosis._paths.classify`)."""
         if self._classes is None:
@@ -329,9 +392,37 @@ class Variants:
         return self._classes
 
 
+def _speckle(mask: np.ndarray) -> float:
+    """The share of ``mask``'s pixels that have a 4-neighbour outside it (0 when empty)."""
+    n = np.count_nonzero(mask)
+    if not n:
+        return 0.0
+    padded = np.pad(mask, 1, constant_values=False)
+    h, w = mask.shape
+    inner = mask.copy()
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        inner &= padded[dy:dy + h, dx:dx + w]
+    return float(np.count_nonzero(mask & ~inner)) / n
+
+
 def _eta_keys(renderer: Any) -> list[str]:
     """The scene parameters that are a glass material's η."""
     return [k for k in renderer.params.keys() if k.endswith(".eta")]
+
+
+def _ranked(matching: list[Candidate]) -> tuple[Candidate, list[tuple[str, ...]]]:
+    """The explanation named among the ``matching`` candidates, and those that tie with
+    it: the fewest mistakes, then the least share judged within a rounding spread, then
+    the smallest RMS difference is named. Every other one explains the image as well,
+    unless the named one matches as it is (within its spread at no more pixels than the
+    agreement's allowance) and it only within its spread: a render that matches as it
+    is outranks one whose tolerance rounding widens."""
+    def widened(c: Candidate) -> bool:
+        return c.widened > 1 - MIN_AGREEING
+
+    named = min(matching, key=lambda c: (len(c.mistakes), c.widened, c.rms))
+    return named, [c.mistakes for c in sorted(matching, key=lambda c: (len(c.mistakes), c.rms))
+                   if c is not named and widened(c) <= widened(named)]
 
 
 def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
@@ -358,7 +449,8 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
     def within_spread(c: Candidate, picture: np.ndarray) -> Candidate:
         """``c`` judged again within its render's rounding spread, where that can make
         it match and widens the tolerance at few enough pixels."""
-        if c.matches() or not c.changes or c.agreeing < MIN_AGREEING - MAX_WIDENED:
+        if (c.matches() or not c.changes or c.agreeing < MIN_AGREEING - MAX_WIDENED
+                or c.mistakes[0] in catalogue.BY_PATTERN):  # acne: by_pattern
             return c
         spread = variants.spread(c.mistakes)
         if spread is None:
@@ -368,10 +460,42 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             return c
         return candidate(c.mistakes, picture, widen)
 
+    def by_pattern(c: Candidate) -> Candidate:
+        """``c`` (``ray-offset-missing``) judged by where the image differs, not by how:
+        where secondary rays meet the surface they leave depends on how the hit point
+        rounds, so float32 and a float64 program show acne at different pixels, each
+        at a pixel's own value. It explains the pixels that differ from the course
+        rules when nearly all of them (MIN_AGREEING) lie where the camera ray meets a
+        surface, and they are speckle: at least ACNE_SPECKLE of them have a 4-neighbour
+        that agrees (a mistaken rule changes whole regions), as rtfit's acne render's
+        do on this scene."""
+        surface = ~variants.classes()["background"]
+        inside = differing & surface
+        if not (np.count_nonzero(inside) >= MIN_AGREEING * n_diff
+                and _speckle(differing) >= ACNE_SPECKLE
+                and variants.speckle(c.mistakes) >= ACNE_SPECKLE):
+            return c
+        ok = agree0 | inside
+        return dataclasses.replace(c, agreeing=float(ok.mean()),
+                                   explained=float(np.count_nonzero(inside)) / n_diff,
+                                   widened=float(surface.mean()))
+
+    sample = observed.sampled(SCREEN_STEP, SCREEN_PIXELS)
+
+    def may_match(made: tuple[str, ...], picture: np.ndarray) -> bool:
+        """Whether a possible tie can match: not when it agrees at fewer than
+        MIN_AGREEING − SCREEN_MARGIN of every SCREEN_STEP-th pixel (both ways), where
+        those are at least SCREEN_PIXELS, and it is judged as it is."""
+        if sample is None or any(variants.ill_conditioned(m) for m in made):
+            return True
+        s = picture[::SCREEN_STEP, ::SCREEN_STEP]
+        return float(sample.agrees(s).mean()) >= MIN_AGREEING - SCREEN_MARGIN
+
     base = candidate((), course)
     candidates = [base]
     skipped: dict[str, str] = {}
     found: Candidate | None = base if base.matches() else None
+    ties: list[tuple[str, ...]] = []
     if found is None:
         singles = []
         for m in ids:
@@ -390,21 +514,38 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             candidates = [widened.get(c.mistakes, c) for c in candidates]
             singles = [widened[c.mistakes] for c in singles]
             matching = [c for c in singles if c.changes and c.matches()]
+        applying = [c.mistakes[0] for c in singles
+                    if c.changes and c.mistakes[0] not in catalogue.BY_PATTERN]
+        screen = bool(matching)
         if matching:
-            found = max(matching, key=lambda c: (c.agreeing, -c.rms))
+            # A pair that adds a mistake to a matching single may give the same image.
+            tried = sorted({tuple(sorted((c.mistakes[0], b))) for c in matching
+                            for b in applying if b != c.mistakes[0]})
         else:
-            pairs = []
-            applying = [c.mistakes[0] for c in singles if c.changes]
-            for a, b in itertools.combinations(applying, 2):
-                try:
-                    picture = variants.render((a, b))
-                except (RtfitError, ValueError):  # a pair the course plugin refuses
-                    continue
-                pairs.append(candidate((a, b), picture))
-            candidates += pairs
-            matching = [c for c in pairs if c.matches()]
-            if matching:
-                found = max(matching, key=lambda c: (c.agreeing, -c.rms))
+            tried = list(itertools.combinations(applying, 2))
+        pairs = []
+        for pair in tried:
+            try:
+                picture = variants.render(pair)
+            except (RtfitError, ValueError):  # a pair the course plugin refuses
+                continue
+            if screen and not may_match(pair, picture):
+                continue
+            c = candidate(pair, picture)
+            # within its spread where a mistake of it is ill-conditioned on its own
+            if any(variants.ill_conditioned(m) for m in pair):
+                c = within_spread(c, picture)
+            pairs.append(c)
+        candidates += pairs
+        matching += [c for c in pairs if c.matches()]
+        if not matching:  # then the mistakes judged by the pattern of the pixels they change
+            for i, c in enumerate(candidates):
+                if c.mistakes and c.mistakes[0] in catalogue.BY_PATTERN and c.changes:
+                    candidates[i] = c = by_pattern(c)
+                    if c.matches():
+                        matching.append(c)
+        if matching:
+            found, ties = _ranked(matching)
     if found is base:
         verdict = "matches"
     elif found is not None:
@@ -425,7 +566,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             c.explained for c in candidates), size=observed.size,
         image=observed.source, kind=observed.kind, fresnel=fresnel, differing=n_diff,
         rms_before=base.rms, rms_after=best.rms, candidates=candidates, skipped=skipped,
-        first_differing=first)
+        first_differing=first, ties=ties)
     if first is not None:
         x, y = first
         result.first_values = (_finite_or_none(observed.values[y, x]),
