@@ -29,9 +29,13 @@ import sys
 import termios
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
+
+if TYPE_CHECKING:
+    from rtfit.reference import Aov
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCENES = ROOT / "scenes"
@@ -449,3 +453,55 @@ def forward_derivatives(renderer, directions: list[dict], spp: int = 1) -> list[
             dr.disable_grad(p[k])
         p.update()
     return out
+
+
+# -- agreement with the C++ program ----------------------------------------------------------
+
+# Agreement of rtfit (float32) with the C++ program (float64): per value, and the share
+# of pixels that must meet it (the rest: edges that rounding moves across a pixel centre)
+TOLERANCE = 2e-3
+MIN_AGREEING = 0.99
+
+# Thresholds for classifying a differing pixel.
+GRAZING_COS = 0.03       # |d·N| below this somewhere along the ray tree
+TERMINATOR_NSL = 0.03    # |Ns·L| below this at a shaded hit
+EDGE_CELLS = 0.03        # within this many cell sizes of a checker cell edge
+# Upper bounds, as fractions of all pixels, for each class of differing pixel.
+CLASS_BOUNDS = {
+    "silhouette": 0.01,
+    "shadow edge": 0.005,
+    "texture edge": 0.005,
+    "terminator": 0.005,
+    "grazing": 0.005,
+    "unexplained": 0.002,
+}
+
+
+def _differs_from_neighbour(a: np.ndarray) -> np.ndarray:
+    """True where ``a`` differs from any of its 8 neighbours."""
+    p = np.pad(a, 1, mode="edge")
+    h, w = a.shape
+    out = np.zeros(a.shape, dtype=bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            out |= p[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] != a
+    return out
+
+
+def classify(bad: np.ndarray, aov: Aov) -> dict[str, int]:
+    """Count the differing pixels ``bad`` by their likely cause, first matching class wins."""
+    classes = [
+        ("silhouette", _differs_from_neighbour(aov.tree_hash)
+         | _differs_from_neighbour(aov.first_id)),
+        ("shadow edge", _differs_from_neighbour(aov.shadow_hash)),
+        ("texture edge", _differs_from_neighbour(aov.cell_hash) | (aov.tree_edge < EDGE_CELLS)),
+        ("terminator", aov.min_nsl < TERMINATOR_NSL),
+        ("grazing", aov.tree_cos < GRAZING_COS),
+    ]
+    left = bad.copy()
+    counts = {}
+    for name, mask in classes:
+        counts[name] = int(np.count_nonzero(left & mask))
+        left &= ~mask
+    counts["unexplained"] = int(np.count_nonzero(left))
+    return counts

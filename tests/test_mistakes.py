@@ -17,8 +17,17 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from helpers import MISTAKE_CASES, MISTAKE_PAIRS, MISTAKE_SIZE, ball_scene, mistake_scene  # noqa: E402
-from test_reference import CLASS_BOUNDS, MIN_AGREEING, TOLERANCE, classify  # noqa: E402
+from helpers import (  # noqa: E402
+    CLASS_BOUNDS,
+    MIN_AGREEING,
+    MISTAKE_CASES,
+    MISTAKE_PAIRS,
+    MISTAKE_SIZE,
+    TOLERANCE,
+    ball_scene,
+    classify,
+    mistake_scene,
+)
 
 import rtfit  # noqa: E402
 from rtfit import reference  # noqa: E402

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from helpers import FRESNEL, camera_rays, r0  # noqa: E402
+from helpers import CLASS_BOUNDS, FRESNEL, MIN_AGREEING, TOLERANCE, camera_rays, classify, r0  # noqa: E402
 from scenegen import random_scene  # noqa: E402
 
 from rtfit import reference  # noqa: E402
@@ -30,10 +30,6 @@ SCENES = sorted((ROOT / "scenes").glob("*.cfg"))
 RANDOM_SEEDS = range(12)
 MODES = ("schlick", "exact")
 
-# Agreement of rtfit (float32) with the C++ program (float64): per value, and the share
-# of pixels that must meet it (the rest: edges that rounding moves across a pixel centre)
-TOLERANCE = 2e-3
-MIN_AGREEING = 0.99
 # The program computes in double and writes float32: its values carry one float32
 # rounding (u = 6e-8) of a double result; analytic answers here are float64 too.
 # one rounding of a value, with margin for the few roundings before it: 16 u
@@ -540,51 +536,6 @@ sphere center 1.2 0.5 -0.3 radius 0.9 material m
 # --------------------------------------------------------------------------------------------
 # Agreement with rtfit's course integrator
 # --------------------------------------------------------------------------------------------
-
-# Thresholds for classifying a differing pixel.
-GRAZING_COS = 0.03       # |d·N| below this somewhere along the ray tree
-TERMINATOR_NSL = 0.03    # |Ns·L| below this at a shaded hit
-EDGE_CELLS = 0.03        # within this many cell sizes of a checker cell edge
-# Upper bounds, as fractions of all pixels, for each class of differing pixel.
-CLASS_BOUNDS = {
-    "silhouette": 0.01,
-    "shadow edge": 0.005,
-    "texture edge": 0.005,
-    "terminator": 0.005,
-    "grazing": 0.005,
-    "unexplained": 0.002,
-}
-
-
-def _differs_from_neighbour(a: np.ndarray) -> np.ndarray:
-    """True where ``a`` differs from any of its 8 neighbours."""
-    p = np.pad(a, 1, mode="edge")
-    h, w = a.shape
-    out = np.zeros(a.shape, dtype=bool)
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            out |= p[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] != a
-    return out
-
-
-def classify(bad: np.ndarray, aov: reference.Aov) -> dict[str, int]:
-    """Count the differing pixels ``bad`` by their likely cause, first matching class wins."""
-    classes = [
-        ("silhouette", _differs_from_neighbour(aov.tree_hash)
-         | _differs_from_neighbour(aov.first_id)),
-        ("shadow edge", _differs_from_neighbour(aov.shadow_hash)),
-        ("texture edge", _differs_from_neighbour(aov.cell_hash) | (aov.tree_edge < EDGE_CELLS)),
-        ("terminator", aov.min_nsl < TERMINATOR_NSL),
-        ("grazing", aov.tree_cos < GRAZING_COS),
-    ]
-    left = bad.copy()
-    counts = {}
-    for name, mask in classes:
-        counts[name] = int(np.count_nonzero(left & mask))
-        left &= ~mask
-    counts["unexplained"] = int(np.count_nonzero(left))
-    return counts
-
 
 def check_agreement(scene, mode: str, label: str) -> None:
     import rtfit
