@@ -296,13 +296,18 @@ class _Rays:
         self.K, self.pixel, self.sub = K, pixel, sub
         self.records = self.src = self.parents = self.par = self.is_a = None
         self.silhouettes: footprint.Silhouettes | None = None
+        #: per lane, the glass sphere whose rim band the lane or an ancestor hit
+        #: (:attr:`~rtfit.integrator.footprint.Silhouettes.frozen`); None if none
+        self.frozen: Any = None
 
     def next_level(self, records: list, src: Any, na: int, parents: Any, par: Any,
-                   pixel: Any) -> None:
+                   pixel: Any, parent: Any) -> None:
         """The children ``src`` of the level just traced become the rays (a before b)."""
         self.records, self.src, self.parents, self.par = records, src, parents, par
         self.is_a = dr.arange(mi.UInt32, dr.width(src)) < dr.opaque(mi.UInt32, na)
         self.pixel, self.silhouettes = pixel, None
+        if self.frozen is not None:
+            self.frozen = dr.gather(mi.UInt32, self.frozen, parent)
 
     def add_twins(self, near: Any, silhouettes: footprint.Silhouettes) -> Any:
         """Append the twins of the rays ``near``; the lanes' sources (for other per-lane
@@ -318,6 +323,10 @@ class _Rays:
             if self.par is not None:
                 self.par = dr.gather(mi.UInt32, self.par, at)
         self.silhouettes = silhouettes
+        inherited = (dr.full(mi.UInt32, limits.NONE, dr.width(at)) if self.frozen is None
+                     else dr.gather(mi.UInt32, self.frozen, at))
+        self.frozen = dr.select(silhouettes.frozen != limits.NONE, silhouettes.frozen,
+                                inherited)
         return at
 
     def differentials(self) -> list[tuple[Any, Any]]:
@@ -421,6 +430,9 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
             o, d, w = rays(lanes)
             if rays.silhouettes is not None:
                 w = w * rays.silhouettes.weight(K, ctx, take, o, d)
+            if rays.frozen is not None:
+                ctx, o, d = _frozen(K, ctx, take(rays.frozen), take(rays.silhouettes.frozen)
+                                    if rays.silhouettes is not None else None, o, d)
             pix = take(pixel)
             if kind == "miss":
                 L = rules.terminate(w, bg)
@@ -463,10 +475,28 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
                 dr.scatter(at, dr.arange(mi.UInt32, m), lanes)
                 par = dr.gather(mi.UInt32, at, parent)
         pixel = dr.gather(mi.UInt32, pixel, parent)
-        rays.next_level(records, src, na, parents, par, pixel)
+        rays.next_level(records, src, na, parents, par, pixel, parent)
         if not K.deterministic:
             key = tuple(dr.gather(mi.UInt32, x, parent) for x in key)
         dr.eval(pixel, *(() if par is None else (par,)), *(() if K.deterministic else key))
+
+
+def _frozen(K: Kernel, ctx: Context, frozen: Any, now: Any, o: Any, d: Any
+            ) -> tuple[Context, Any, Any]:
+    """Lanes in (or descended from) a glass rim's band: that sphere's values detached,
+    and the ray detached where it enters the band (``now``)."""
+    if now is not None:
+        band = now != limits.NONE
+        o = dr.select(band, dr.detach(o), o)
+        d = dr.select(band, dr.detach(d), d)
+    values = dict(ctx.values)
+    for i, s in enumerate(K.t.spheres):
+        mine = frozen == i
+        for attr in ("centre", "radius"):
+            v = ctx.value(s, attr)
+            if dr.grad_enabled(v):
+                values[(id(s), attr)] = dr.select(mine, dr.detach(v), v)
+    return ctx.replace(values=types.MappingProxyType(values)), o, d
 
 
 def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, code: Any,

@@ -19,7 +19,9 @@ over a pixel (:data:`TEXTURE_PIXELS`), gives the checker's box filter (:func:`od
 For a shadow ray of a point the camera sees, the footprint converges to the point light,
 and each sphere or quad on the ray blocks the share of it it covers
 (:func:`visible_share`); a sphere's rim and a quad's edge, seen directly, in mirrors or
-through glass, count through twin rays (:func:`silhouettes`).
+through glass, count through twin rays (:func:`silhouettes`); a glass sphere's rim, across which the
+radiance is continuous but changes too fast to sample, through twins at either side of
+a band along it.
 """
 
 from __future__ import annotations
@@ -156,6 +158,11 @@ LARGEST = 0.25
 #: half-width
 TWIN_GAP = 0.05
 
+#: a glass sphere's rim band, inside and outside, in footprint half-widths: wide enough
+#: that the inside twin passes beyond the sliver in which the Fresnel term and the views
+#: through the glass change faster than a sample resolves
+GLASS_BAND = 4.0
+
 
 @dataclass
 class Silhouettes:
@@ -168,6 +175,16 @@ class Silhouettes:
     A lane's weight is multiplied by ``kept + sign·(c − c̄)`` (c̄ detached): 1 for the
     ray and 0 for its twins in value, and together the derivative
     dc·(L_inside − L_outside) of the box-filtered coverage.
+
+    A glass sphere's radiance is continuous across its rim (F = 1 at grazing), but
+    changes within a sliver of it faster than any sample resolves (the Fresnel term
+    goes as the square root of the distance from the rim, and the reflected and
+    refracted views are squeezed into it). There the inside twin passes a whole
+    half-width inside, and the rays that hit the band between it and the rim keep
+    their value but leave their derivative in the sphere's place and in the ray to the
+    twins (:attr:`frozen`): the band's radiance, moving with the rim, changes the
+    image by dc·(L(−width) − L_outside), which the twins sample once instead of the
+    band's steep derivative, point by point.
     """
 
     prim: Any  # the sphere or quad, per lane (primitive index; limits.NONE where none)
@@ -175,6 +192,9 @@ class Silhouettes:
     sign: Any  # +1 for inside twins, −1 for outside twins, 0 for the level's rays
     width: Any  # the footprint's half-width at the silhouette
     turn: Any  # twins: what their direction adds (0 elsewhere)
+    #: the glass sphere whose rim band a level's ray hits (limits.NONE elsewhere): its
+    #: derivative in that sphere and in the ray leaves to the twins
+    frozen: Any
 
     def weight(self, K: Any, ctx: Any, take: Any, o: Any, d: Any) -> Any:
         """The lanes' weight factor (differentiable in the rays and the spheres)."""
@@ -195,15 +215,10 @@ class Silhouettes:
 
 def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
     """Per sphere: (index, g, footprint half-width, the closest point's t, the first
-    surface's t, the outward direction there; where the rim is ahead).
-
-    Glass spheres have none: at a grazing hit F = 1 and the reflection goes on along
-    the ray, so the radiance is continuous across their silhouettes.
-    """
+    surface's t, the outward direction there; where the rim is ahead; whether it is
+    glass)."""
     glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
     for i, s in enumerate(K.t.spheres):
-        if s.mid in glass:
-            continue
         co = s.centre - o
         tc = dr.dot(co, d)
         perp = co - tc * d
@@ -214,7 +229,7 @@ def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
         width = footprint_at(tc)
         # (a footprint as wide as the sphere does not see a straight edge)
         yield (i, g, width, tc, dr.select(g < 0, t0, tc), -perp / dr.maximum(m, limits.TINY),
-               outside & (tc > 0) & (width < LARGEST * s.radius))
+               outside & (tc > 0) & (width < LARGEST * s.radius), s.mid in glass)
 
 
 def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
@@ -229,7 +244,7 @@ def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
         small = width < LARGEST * _shorter_side(f.A, f.B)
         # (not the quad a ray starts on)
         yield (first_flat + i, g, width, t, t, out,
-               small & (t > START * (1.0 + dr.max(dr.abs(o)))))
+               small & (t > START * (1.0 + dr.max(dr.abs(o)))), False)
 
 
 def _shorter_side(A: Any, B: Any) -> Any:
@@ -265,10 +280,10 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
     """The lanes with a silhouette in their footprint (detached): the lanes' sources (the
     level's rays, then their twins), and the level's :class:`Silhouettes`; None if none.
 
-    A sphere's rim (not glass: :func:`_sphere_rims`) or a quad's edge counts where the
-    ray passes it ahead within the footprint's half-width, nothing lies between, and the
-    ray does not start on or in the sphere (on the quad). Twins (weight 0) and their
-    descendants add no twins.
+    A sphere's rim or a quad's edge counts where the ray passes it ahead within the
+    footprint's half-width (a glass sphere's: within :data:`GLASS_BAND` of them), nothing
+    lies between, and the ray does not start on or in the sphere (on the quad). Twins
+    (weight 0) and their descendants add no twins.
     """
     from rtfit.integrator.intersect import occluded
 
@@ -285,9 +300,12 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
     t_turn = dr.zeros(mi.Float, n)
     t_block = dr.zeros(mi.Float, n)
     out_best = dr.zeros(mi.Vector3f, n)
+    glass_best = dr.full(mi.Bool, False, n)
     live = dr.max(w) > 0
     rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at)]
-    for index, g, width, tt, tb, out, ahead in rims:
+    for index, g, width, tt, tb, out, ahead, glass in rims:
+        if glass:
+            width = width * GLASS_BAND
         q = dr.abs(g) / dr.maximum(width, limits.TINY)
         ok = live & ahead & (q < closest) & (width > 0)
         best = dr.select(ok, index, best)
@@ -295,22 +313,25 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
         g_best, width_best = dr.select(ok, g, g_best), dr.select(ok, width, width_best)
         t_turn, t_block = dr.select(ok, tt, t_turn), dr.select(ok, tb, t_block)
         out_best = dr.select(ok, out, out_best)
+        glass_best = dr.select(ok, glass, glass_best)
     found = best != limits.NONE
     found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)
     best = dr.select(found, best, limits.NONE)
+    frozen = dr.select(found & glass_best & (g_best < 0), best, limits.NONE)
     # One kernel evaluates the mask and what the twins read (not one kernel each).
-    dr.schedule(best, g_best, width_best, t_turn, out_best)
+    dr.schedule(best, g_best, width_best, t_turn, out_best, glass_best, frozen)
     near = dr.compress(found)
     if dr.width(near) == 0:
         return None
     # Two twins pass just inside and just outside the edge: the radiance on either
-    # side at the edge itself (glass changes fast near its rim).
+    # side at the edge itself; inside a glass rim, at the band's inner side.
     g = dr.gather(mi.Float, g_best, near)
     width = dr.gather(mi.Float, width_best, near)
     t = dr.maximum(dr.gather(mi.Float, t_turn, near), limits.TINY)
     out = dr.gather(mi.Vector3f, out_best, near)
+    inside = dr.select(dr.gather(mi.Bool, glass_best, near), 1.0, TWIN_GAP)
     k = dr.width(near)
-    turns = [out * (-(g + side * TWIN_GAP * width) / t) for side in (1.0, -1.0)]
+    turns = [out * (-(g + gap * width) / t) for gap in (inside, -TWIN_GAP)]
     near2 = tables.concat([near, near])
     sil = Silhouettes(
         prim=tables.concat([best, dr.gather(mi.UInt32, best, near2)]),
@@ -319,5 +340,6 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
                         dr.full(mi.Float, -1.0, k)]),
         width=tables.concat([width_best, width, width]),
         turn=mi.Vector3f(*(tables.concat([dr.zeros(mi.Float, n), turns[0][c], turns[1][c]])
-                           for c in range(3))))
+                           for c in range(3))),
+        frozen=tables.concat([frozen, dr.full(mi.UInt32, limits.NONE, 2 * k)]))
     return near2, sil
