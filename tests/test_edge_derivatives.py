@@ -82,6 +82,21 @@ def test_checker_borders_seen_through_glass_move_with_eta():
     assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
 
 
+def test_a_glass_balls_radius_moves_the_band_along_its_rim():
+    """Across a glass ball's rim the radiance is continuous (F = 1 at grazing) but changes
+    within a sliver of it faster than samples resolve; the point samples' derivative there
+    (a square-root singularity, the views through the glass squeezed into the sliver) put
+    the rim's share of the derivative in the wrong pixels, and its image sum could take the
+    wrong sign."""
+    text = rtfit.scene_file("ball.cfg").read_text(encoding="utf-8")
+    scene = rtfit.parse_cfg(text.replace("max_depth 6", "max_depth 3"), "ball.cfg")
+    seen = _compare(scene, "sphere0.radius")
+    # Measured: 0.87 of the differences' own correlation with the rim's band, 0.69 with
+    # the point samples' derivative inside it; 0.8 leaves room for other CPUs' rounding.
+    assert seen["corr"] >= 0.8 * seen["self_corr"], (seen["corr"], seen["self_corr"])
+    assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
+
+
 def test_the_plugin_reports_and_keeps_its_edges_setting(lamp):
     from rtfit.rendering import Renderer
 

@@ -158,10 +158,11 @@ LARGEST = 0.25
 #: half-width
 TWIN_GAP = 0.05
 
-#: a glass sphere's rim band, inside and outside, in footprint half-widths: wide enough
-#: that the inside twin passes beyond the sliver in which the Fresnel term and the views
-#: through the glass change faster than a sample resolves
-GLASS_BAND = 4.0
+#: a glass sphere's rim band reaches this many pixels inside and outside its rim: the
+#: inside twin passes beyond the sliver in which the Fresnel term and the views through
+#: the glass change faster than samples resolve, while the band's rays, whose derivative
+#: the twins take, stay few (a compromise found by measurement: ``rtfit bench edges``)
+GLASS_BAND_PIXELS = 0.25
 
 
 @dataclass
@@ -281,7 +282,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
     level's rays, then their twins), and the level's :class:`Silhouettes`; None if none.
 
     A sphere's rim or a quad's edge counts where the ray passes it ahead within the
-    footprint's half-width (a glass sphere's: within :data:`GLASS_BAND` of them), nothing
+    footprint's half-width (a glass sphere's: within :data:`GLASS_BAND_PIXELS`), nothing
     lies between, and the ray does not start on or in the sphere (on the quad). Twins
     (weight 0) and their descendants add no twins.
     """
@@ -303,9 +304,10 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
     glass_best = dr.full(mi.Bool, False, n)
     live = dr.max(w) > 0
     rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at)]
+    band = GLASS_BAND_PIXELS * 2 * max(1, math.isqrt(K.spp))  # (in half-widths of a cell)
     for index, g, width, tt, tb, out, ahead, glass in rims:
         if glass:
-            width = width * GLASS_BAND
+            width = width * band
         q = dr.abs(g) / dr.maximum(width, limits.TINY)
         ok = live & ahead & (q < closest) & (width > 0)
         best = dr.select(ok, index, best)
