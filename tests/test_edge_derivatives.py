@@ -1,5 +1,6 @@
-"""Derivative renders see edges move: a sphere's rim, a checker's borders through glass,
-a shadow's boundary; ``edges=False`` differentiates the point samples alone."""
+"""Derivative renders see edges move: a sphere's rim (a glass sphere's too), a checker's
+borders through glass, a shadow's boundary (in a mirror too); ``edges=False``
+differentiates the point samples alone."""
 
 from __future__ import annotations
 
@@ -79,6 +80,31 @@ def test_checker_borders_seen_through_glass_move_with_eta():
     # weights change.
     assert seen["corr"] >= 0.8 * seen["self_corr"], (seen["corr"], seen["self_corr"])
     assert points["corr"] < 0.3, points["corr"]
+    assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
+
+
+#: FLOOR_CFG's ball before a mirror tilted to show the floor and the ball's shadow
+MIRROR_CFG = """image 48 36
+camera eye 0 2.5 7 lookat 0 0.8 0 up 0 1 0 fovy 40
+background 0.2 0.3 0.45
+ambient 0.1 0.1 0.1
+max_depth 2
+light point position 2 6 6 intensity 0.8 0.8 0.8
+material floor diffuse kd 0.9 0.9 0.85
+material red diffuse kd 0.8 0.15 0.1
+material mirror perfect_specular kr 0.9 0.9 0.9
+plane point 0 0 0 normal 0 1 0 material floor
+sphere center 0 0.7 1 radius 0.7 material red
+quad corner -4 0 -2 edge1 8 0 0 edge2 0 4 1.2 material mirror
+"""
+
+
+def test_a_shadows_boundary_seen_in_a_mirror_moves_with_the_ball():
+    scene = rtfit.parse_cfg(MIRROR_CFG, "mirror.cfg")
+    seen = _compare(scene, "sphere0.center:x")
+    # Measured: 0.97 of the differences' own correlation with the boundary's motion in
+    # the mirror counted, 0.88 without it.
+    assert seen["corr"] >= 0.93 * seen["self_corr"], (seen["corr"], seen["self_corr"])
     assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
 
 

@@ -524,9 +524,9 @@ def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, c
     alive = dr.full(mi.Bool, True, m)
     if kind == "local":
         if K.settings.edges:
-            # Shadows' boundaries count where the camera sees them (deeper, through glass,
-            # their first-order footprints are too narrow near caustics).
-            hit.width = take(foot[0]) if level == 0 else None
+            # Shadows' boundaries count at every depth: seen directly, in mirrors and
+            # through glass.
+            hit.width = take(foot[0])
             hit.uv_width = take(foot[1])
         if log is not None:
             ctx = ctx.replace(shadows=ShadowReplay([take(x) for x in log.masks]))

@@ -16,12 +16,12 @@ through reflection and refraction as ray differentials: the central difference o
 rays through the cell's sides, meeting the same surfaces by the same rules
 (:func:`spread`). On a surface it is a parallelogram; its extent along the texture axes,
 over a pixel (:data:`TEXTURE_PIXELS`), gives the checker's box filter (:func:`odd_share`).
-For a shadow ray of a point the camera sees, the footprint converges to the point light,
-and each sphere or quad on the ray blocks the share of it it covers
-(:func:`visible_share`); a sphere's rim and a quad's edge, seen directly, in mirrors or
-through glass, count through twin rays (:func:`silhouettes`); a glass sphere's rim, across which the
-radiance is continuous but changes too fast to sample, through twins at either side of
-a band along it.
+For a shadow ray of a point a sample sees (directly, in mirrors or through glass), the
+footprint converges to the point light, and each sphere or quad on the ray blocks the
+share of it it covers (:func:`visible_share`); a sphere's rim and a quad's edge, seen
+directly, in mirrors or through glass, count through twin rays (:func:`silhouettes`).
+Across a glass sphere's rim the radiance is continuous but changes too fast to sample:
+twins at either side of a band along it take its share.
 """
 
 from __future__ import annotations
