@@ -81,9 +81,10 @@ def at_hit(K: Any, spreads: list[Spread], want_uv: bool) -> tuple[Any, Any]:
     return width, (0.5 * cells) * (dr.abs(x.uv) + dr.abs(y.uv))
 
 
-#: the checker's box filter spans this many pixels on each axis (the rims' and shadows'
-#: terms keep the sample's cell): a sample sees the borders within a pixel of it, so that
-#: more samples, each with a smaller share, see each border move
+#: the checker's box filter spans this many pixels on each axis (quads' edges and
+#: shadows keep the sample's cell; spheres' rims: :data:`RIM_BAND_PIXELS`): a sample sees
+#: the borders within a pixel of it, so that more samples, each with a smaller share, see
+#: each border move
 TEXTURE_PIXELS = 1.0
 
 
@@ -158,11 +159,13 @@ LARGEST = 0.25
 #: half-width
 TWIN_GAP = 0.05
 
-#: a glass sphere's rim band reaches this many pixels inside and outside its rim: the
-#: inside twin passes beyond the sliver in which the Fresnel term and the views through
-#: the glass change faster than samples resolve, while the band's rays, whose derivative
-#: the twins take, stay few (a compromise found by measurement: ``rtfit bench edges``)
-GLASS_BAND_PIXELS = 0.25
+#: a sphere's rim counts for the samples this many pixels inside and outside it, not a
+#: sample's cell: more samples, each with a smaller share, see the rim move. Inside a
+#: glass sphere's rim the twin passes this far in, beyond the sliver in which the Fresnel
+#: term and the views through the glass change faster than samples resolve, while the
+#: band's rays, whose derivative the twins take, stay few (a compromise found by
+#: measurement: ``rtfit bench edges``)
+RIM_BAND_PIXELS = 0.25
 
 
 @dataclass
@@ -282,7 +285,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
     level's rays, then their twins), and the level's :class:`Silhouettes`; None if none.
 
     A sphere's rim or a quad's edge counts where the ray passes it ahead within the
-    footprint's half-width (a glass sphere's: within :data:`GLASS_BAND_PIXELS`), nothing
+    footprint's half-width (a sphere's: within :data:`RIM_BAND_PIXELS`), nothing
     lies between, and the ray does not start on or in the sphere (on the quad). Twins
     (weight 0) and their descendants add no twins.
     """
@@ -304,9 +307,9 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
     glass_best = dr.full(mi.Bool, False, n)
     live = dr.max(w) > 0
     rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at)]
-    band = GLASS_BAND_PIXELS * 2 * max(1, math.isqrt(K.spp))  # (in half-widths of a cell)
+    band = RIM_BAND_PIXELS * 2 * max(1, math.isqrt(K.spp))  # (in half-widths of a cell)
     for index, g, width, tt, tb, out, ahead, glass in rims:
-        if glass:
+        if index < len(K.t.spheres):
             width = width * band
         q = dr.abs(g) / dr.maximum(width, limits.TINY)
         ok = live & ahead & (q < closest) & (width > 0)
