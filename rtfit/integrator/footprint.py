@@ -83,9 +83,11 @@ def at_hit(K: Any, spreads: list[Spread], want_uv: bool) -> tuple[Any, Any]:
 
 #: the checker's box filter spans this many pixels on each axis (quads' edges and
 #: shadows keep the sample's cell; spheres' rims: :data:`RIM_BAND_PIXELS`): a sample sees
-#: the borders within a pixel of it, so that more samples, each with a smaller share, see
-#: each border move
-TEXTURE_PIXELS = 1.0
+#: the borders within half a pixel of it, so that more samples, each with a smaller share,
+#: see each border move. A wider filter reaches across the ends of what is seen of the
+#: checker (silhouettes before it, the rims of views through glass), where it smooths
+#: the values that a translated checker's image sum consists of
+TEXTURE_PIXELS = 0.5
 
 
 def _ramp_integral(x: Any) -> Any:
