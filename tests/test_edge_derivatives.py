@@ -1,5 +1,5 @@
 """Derivative renders see edges move: a sphere's rim (a glass sphere's too), a checker's
-borders through glass, a shadow's boundary (in a mirror too); ``edges=False``
+borders through glass, a shadow's boundary (in a mirror too), a plane's horizon; ``edges=False``
 differentiates the point samples alone."""
 
 from __future__ import annotations
@@ -105,6 +105,29 @@ def test_a_shadows_boundary_seen_in_a_mirror_moves_with_the_ball():
     # Measured: 0.97 of the differences' own correlation with the boundary's motion in
     # the mirror counted, 0.88 without it.
     assert seen["corr"] >= 0.93 * seen["self_corr"], (seen["corr"], seen["self_corr"])
+    assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
+
+
+#: a uniform floor under a directional light: raising the eye moves only its horizon
+HORIZON_CFG = """image 48 36
+camera eye 0 1.5 6 lookat 0 0.6 0 up 0 1 0 fovy 40
+background 0.2 0.3 0.45
+ambient 0.1 0.1 0.1
+max_depth 1
+light directional direction -0.3 -1 -0.5 intensity 0.8 0.8 0.8
+material floor diffuse kd 0.9 0.9 0.85
+plane point 0 0 0 normal 0 1 0 material floor
+"""
+
+
+def test_a_planes_horizon_moves_with_the_eye():
+    scene = rtfit.parse_cfg(HORIZON_CFG, "horizon.cfg")
+    seen = _compare(scene, "camera.eye:y")
+    # The horizon's term is a box filter over each sample's footprint, like a rim's: the
+    # image sum is its motion up to the samples' noise along it (measured 0.1 %); 5 % is
+    # the edge-derivative target.
+    assert abs(seen["sum"] - seen["fd_sum"]) <= 0.05 * abs(seen["fd_sum"]) + seen["fd_spread"]
+    assert seen["corr"] >= 0.9 * seen["self_corr"], (seen["corr"], seen["self_corr"])
     assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
 
 

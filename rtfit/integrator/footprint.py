@@ -19,7 +19,8 @@ over a pixel (:data:`TEXTURE_PIXELS`), gives the checker's box filter (:func:`od
 For a shadow ray of a point a sample sees (directly, in mirrors or through glass), the
 footprint converges to the point light, and each sphere or quad on the ray blocks the
 share of it it covers (:func:`visible_share`); a sphere's rim and a quad's edge, seen
-directly, in mirrors or through glass, count through twin rays (:func:`silhouettes`).
+directly, in mirrors or through glass, and a plane's horizon count through twin rays
+(:func:`silhouettes`).
 Across a glass sphere's rim the radiance is continuous but changes too fast to sample:
 twins at either side of a band along it take its share.
 """
@@ -193,7 +194,7 @@ class Silhouettes:
     band's steep derivative, point by point.
     """
 
-    prim: Any  # the sphere or quad, per lane (primitive index; limits.NONE where none)
+    prim: Any  # the sphere, quad or plane per lane (primitive index; limits.NONE: none)
     kept: Any  # 1 for the level's rays, 0 for twins
     sign: Any  # +1 for inside twins, −1 for outside twins, 0 for the level's rays
     width: Any  # the footprint's half-width at the silhouette
@@ -215,6 +216,9 @@ class Silhouettes:
             if f.kind == "quad":
                 values = [ctx.value(f, a) for a in ("origin", "A", "B", "normal", "h")]
                 g = dr.select(prim == first_flat + i, _flat_distance("quad", *values, o, d)[0], g)
+            elif f.kind == "plane":
+                normal, h = ctx.value(f, "normal"), ctx.value(f, "h")
+                g = dr.select(prim == first_flat + i, _horizon_distance(normal, h, o, d)[0], g)
         cover = -g / (2.0 * take(self.width))
         return take(self.kept) + take(self.sign) * (cover - dr.detach(cover))
 
@@ -253,6 +257,30 @@ def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
                small & (t > START * (1.0 + dr.max(dr.abs(o)))), False)
 
 
+def _horizon_distance(normal: Any, h: Any, o: Any, d: Any) -> tuple[Any, Any]:
+    """How far a ray's direction is from a plane's horizon (> 0: it leaves the plane's
+    side, and misses it), and the direction that increases it."""
+    side = dr.sign(dr.detach(dr.dot(normal, o) - h))
+    return side * dr.dot(normal, d), side * dr.detach(normal)
+
+
+def _plane_horizons(K: Any, o: Any, d: Any, footprint_far: Any) -> Any:
+    """Per plane: as :func:`_sphere_rims`, its horizon (at infinity: g and the width
+    are angles, and a twin turns by g itself)."""
+    first_flat = len(K.t.spheres)
+    for i, f in enumerate(K.t.flat_primitives):
+        if f.kind != "plane":
+            continue
+        g, out = _horizon_distance(f.normal, f.h, o, d)
+        width = footprint_far
+        # (what lies between: up to the plane's hit, or to infinity)
+        t_hit = (f.h - dr.dot(f.normal, o)) / dr.select(g < 0, dr.dot(f.normal, d), 1.0)
+        off = dr.abs(dr.dot(f.normal, o) - f.h) > START * (1.0 + dr.max(dr.abs(o)))
+        # (not the plane a ray starts on)
+        yield (first_flat + i, g, width, 1.0, dr.select(g < 0, t_hit, dr.inf), out,
+               off & (width < LARGEST), False)
+
+
 def _shorter_side(A: Any, B: Any) -> Any:
     """A quad's (or triangle's) shorter side, from its edge maps A, B (|A| = 1/length)."""
     return dr.detach(dr.minimum(dr.rcp(dr.norm(A)), dr.rcp(dr.norm(B))))
@@ -286,8 +314,8 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
     """The lanes with a silhouette in their footprint (detached): the lanes' sources (the
     level's rays, then their twins), and the level's :class:`Silhouettes`; None if none.
 
-    A sphere's rim or a quad's edge counts where the ray passes it ahead within the
-    footprint's half-width (a sphere's: within :data:`RIM_BAND_PIXELS`), nothing
+    A sphere's rim, a quad's edge or a plane's horizon counts where the ray passes it
+    ahead within the footprint's half-width (a sphere's: within :data:`RIM_BAND_PIXELS`), nothing
     lies between, and the ray does not start on or in the sphere (on the quad). Twins
     (weight 0) and their descendants add no twins.
     """
@@ -308,7 +336,9 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
     out_best = dr.zeros(mi.Vector3f, n)
     glass_best = dr.full(mi.Bool, False, n)
     live = dr.max(w) > 0
-    rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at)]
+    far = 0.5 * dr.maximum(dr.norm(dDx), dr.norm(dDy))  # (an angle: at infinity)
+    rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at),
+            *_plane_horizons(K, o, d, far)]
     band = RIM_BAND_PIXELS * 2 * max(1, math.isqrt(K.spp))  # (in half-widths of a cell)
     for index, g, width, tt, tb, out, ahead, glass in rims:
         if index < len(K.t.spheres):
@@ -322,7 +352,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
         out_best = dr.select(ok, out, out_best)
         glass_best = dr.select(ok, glass, glass_best)
     found = best != limits.NONE
-    found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)
+    found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)  # (horizons: at infinity)
     best = dr.select(found, best, limits.NONE)
     frozen = dr.select(found & glass_best & (g_best < 0), best, limits.NONE)
     # One kernel evaluates the mask and what the twins read (not one kernel each).
