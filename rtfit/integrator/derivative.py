@@ -405,7 +405,7 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
             o0, d0, w0 = rays(None, ad=False)
             diffs = rays.differentials() if K.settings.edges else None
             twins = (None if diffs is None
-                     else footprint.silhouettes(K, o0, d0, w0, diffs))
+                     else footprint.silhouettes(K, o0, d0, w0, diffs, level))
             if twins is not None:
                 at = rays.add_twins(*twins)
                 pixel = rays.pixel

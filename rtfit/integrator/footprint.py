@@ -162,6 +162,10 @@ LARGEST = 0.25
 #: half-width
 TWIN_GAP = 0.05
 
+#: planes' horizons count to this depth: seen directly and in one mirror or glass
+#: surface (deeper, first-order footprints of views into and out of glass overcount them)
+HORIZON_DEPTH = 1
+
 #: a sphere's rim counts for the samples this many pixels inside and outside it, not a
 #: sample's cell: more samples, each with a smaller share, see the rim move. Inside a
 #: glass sphere's rim the twin passes this far in, beyond the sliver in which the Fresnel
@@ -309,15 +313,16 @@ def _flat_distance(kind: str, origin: Any, A: Any, B: Any, normal: Any, h: Any, 
     return -inside, out, t, cos
 
 
-def silhouettes(K: Any, o: Any, d: Any, w: Any,
-                diffs: list[tuple[Any, Any]]) -> tuple[Any, Silhouettes] | None:
+def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
+                level: int) -> tuple[Any, Silhouettes] | None:
     """The lanes with a silhouette in their footprint (detached): the lanes' sources (the
     level's rays, then their twins), and the level's :class:`Silhouettes`; None if none.
 
-    A sphere's rim, a quad's edge or a plane's horizon counts where the ray passes it
-    ahead within the footprint's half-width (a sphere's: within :data:`RIM_BAND_PIXELS`), nothing
-    lies between, and the ray does not start on or in the sphere (on the quad). Twins
-    (weight 0) and their descendants add no twins.
+    A sphere's rim, a quad's edge or a plane's horizon (up to :data:`HORIZON_DEPTH`)
+    counts where the ray passes it ahead within the footprint's half-width (a sphere's:
+    within :data:`RIM_BAND_PIXELS`), nothing lies between, and the ray does not start on
+    or in the sphere (on the quad, the plane). Twins (weight 0) and their descendants add
+    no twins.
     """
     from rtfit.integrator.intersect import occluded
 
@@ -338,7 +343,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
     live = dr.max(w) > 0
     far = 0.5 * dr.maximum(dr.norm(dDx), dr.norm(dDy))  # (an angle: at infinity)
     rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at),
-            *_plane_horizons(K, o, d, far)]
+            *(_plane_horizons(K, o, d, far) if level <= HORIZON_DEPTH else ())]
     band = RIM_BAND_PIXELS * 2 * max(1, math.isqrt(K.spp))  # (in half-widths of a cell)
     for index, g, width, tt, tb, out, ahead, glass in rims:
         if index < len(K.t.spheres):
