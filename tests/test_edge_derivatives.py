@@ -102,7 +102,7 @@ quad corner -4 0 -2 edge1 8 0 0 edge2 0 4 1.2 material mirror
 def test_a_shadows_boundary_seen_in_a_mirror_moves_with_the_ball():
     scene = rtfit.parse_cfg(MIRROR_CFG, "mirror.cfg")
     seen = _compare(scene, "sphere0.center:x")
-    # Measured: 0.97 of the differences' own correlation with the boundary's motion in
+    # Measured: 0.99 of the differences' own correlation with the boundary's motion in
     # the mirror counted, 0.88 without it.
     assert seen["corr"] >= 0.93 * seen["self_corr"], (seen["corr"], seen["self_corr"])
     assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
