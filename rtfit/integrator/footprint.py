@@ -16,10 +16,13 @@ through reflection and refraction as ray differentials: the central difference o
 rays through the cell's sides, meeting the same surfaces by the same rules
 (:func:`spread`). On a surface it is a parallelogram; its extent along the texture axes,
 over a pixel (:data:`TEXTURE_PIXELS`), gives the checker's box filter (:func:`odd_share`).
-For a shadow ray of a point the camera sees, the footprint converges to the point light,
-and each sphere or quad on the ray blocks the share of it it covers
-(:func:`visible_share`); a sphere's rim and a quad's edge, seen directly, in mirrors or
-through glass, count through twin rays (:func:`silhouettes`).
+For a shadow ray of a point a sample sees (directly, in mirrors or through glass), the
+footprint converges to the point light, and each sphere or quad on the ray blocks the
+share of it it covers (:func:`visible_share`); a sphere's rim and a quad's edge, seen
+directly, in mirrors or through glass, and a plane's horizon count through twin rays
+(:func:`silhouettes`).
+Across a glass sphere's rim the radiance is continuous but changes too fast to sample:
+twins at either side of a band along it take its share.
 """
 
 from __future__ import annotations
@@ -79,10 +82,13 @@ def at_hit(K: Any, spreads: list[Spread], want_uv: bool) -> tuple[Any, Any]:
     return width, (0.5 * cells) * (dr.abs(x.uv) + dr.abs(y.uv))
 
 
-#: the checker's box filter spans this many pixels on each axis (the rims' and shadows'
-#: terms keep the sample's cell): a sample sees the borders within a pixel of it, so that
-#: more samples, each with a smaller share, see each border move
-TEXTURE_PIXELS = 1.0
+#: the checker's box filter spans this many pixels on each axis (quads' edges and
+#: shadows keep the sample's cell; spheres' rims: :data:`RIM_BAND_PIXELS`): a sample sees
+#: the borders within half a pixel of it, so that more samples, each with a smaller share,
+#: see each border move. A wider filter reaches across the ends of what is seen of the
+#: checker (silhouettes before it, the rims of views through glass), where it smooths
+#: the values that a translated checker's image sum consists of
+TEXTURE_PIXELS = 0.5
 
 
 def _ramp_integral(x: Any) -> Any:
@@ -156,6 +162,18 @@ LARGEST = 0.25
 #: half-width
 TWIN_GAP = 0.05
 
+#: planes' horizons count to this depth: seen directly and in one mirror or glass
+#: surface (deeper, first-order footprints of views into and out of glass overcount them)
+HORIZON_DEPTH = 1
+
+#: a sphere's rim counts for the samples this many pixels inside and outside it, not a
+#: sample's cell: more samples, each with a smaller share, see the rim move. Inside a
+#: glass sphere's rim the twin passes this far in, beyond the sliver in which the Fresnel
+#: term and the views through the glass change faster than samples resolve, while the
+#: band's rays, whose derivative the twins take, stay few (a compromise found by
+#: measurement: ``rtfit bench edges``)
+RIM_BAND_PIXELS = 0.25
+
 
 @dataclass
 class Silhouettes:
@@ -168,13 +186,26 @@ class Silhouettes:
     A lane's weight is multiplied by ``kept + sign·(c − c̄)`` (c̄ detached): 1 for the
     ray and 0 for its twins in value, and together the derivative
     dc·(L_inside − L_outside) of the box-filtered coverage.
+
+    A glass sphere's radiance is continuous across its rim (F = 1 at grazing), but
+    changes within a sliver of it faster than any sample resolves (the Fresnel term
+    goes as the square root of the distance from the rim, and the reflected and
+    refracted views are squeezed into it). There the inside twin passes a whole
+    half-width inside, and the rays that hit the band between it and the rim keep
+    their value but leave their derivative in the sphere's place and in the ray to the
+    twins (:attr:`frozen`): the band's radiance, moving with the rim, changes the
+    image by dc·(L(−width) − L_outside), which the twins sample once instead of the
+    band's steep derivative, point by point.
     """
 
-    prim: Any  # the sphere or quad, per lane (primitive index; limits.NONE where none)
+    prim: Any  # the sphere, quad or plane per lane (primitive index; limits.NONE: none)
     kept: Any  # 1 for the level's rays, 0 for twins
     sign: Any  # +1 for inside twins, −1 for outside twins, 0 for the level's rays
     width: Any  # the footprint's half-width at the silhouette
     turn: Any  # twins: what their direction adds (0 elsewhere)
+    #: the glass sphere whose rim band a level's ray hits (limits.NONE elsewhere): its
+    #: derivative in that sphere and in the ray leaves to the twins
+    frozen: Any
 
     def weight(self, K: Any, ctx: Any, take: Any, o: Any, d: Any) -> Any:
         """The lanes' weight factor (differentiable in the rays and the spheres)."""
@@ -189,21 +220,19 @@ class Silhouettes:
             if f.kind == "quad":
                 values = [ctx.value(f, a) for a in ("origin", "A", "B", "normal", "h")]
                 g = dr.select(prim == first_flat + i, _flat_distance("quad", *values, o, d)[0], g)
+            elif f.kind == "plane":
+                normal, h = ctx.value(f, "normal"), ctx.value(f, "h")
+                g = dr.select(prim == first_flat + i, _horizon_distance(normal, h, o, d)[0], g)
         cover = -g / (2.0 * take(self.width))
         return take(self.kept) + take(self.sign) * (cover - dr.detach(cover))
 
 
 def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
     """Per sphere: (index, g, footprint half-width, the closest point's t, the first
-    surface's t, the outward direction there; where the rim is ahead).
-
-    Glass spheres have none: at a grazing hit F = 1 and the reflection goes on along
-    the ray, so the radiance is continuous across their silhouettes.
-    """
+    surface's t, the outward direction there; where the rim is ahead; whether it is
+    glass)."""
     glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
     for i, s in enumerate(K.t.spheres):
-        if s.mid in glass:
-            continue
         co = s.centre - o
         tc = dr.dot(co, d)
         perp = co - tc * d
@@ -214,7 +243,7 @@ def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
         width = footprint_at(tc)
         # (a footprint as wide as the sphere does not see a straight edge)
         yield (i, g, width, tc, dr.select(g < 0, t0, tc), -perp / dr.maximum(m, limits.TINY),
-               outside & (tc > 0) & (width < LARGEST * s.radius))
+               outside & (tc > 0) & (width < LARGEST * s.radius), s.mid in glass)
 
 
 def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
@@ -229,7 +258,31 @@ def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
         small = width < LARGEST * _shorter_side(f.A, f.B)
         # (not the quad a ray starts on)
         yield (first_flat + i, g, width, t, t, out,
-               small & (t > START * (1.0 + dr.max(dr.abs(o)))))
+               small & (t > START * (1.0 + dr.max(dr.abs(o)))), False)
+
+
+def _horizon_distance(normal: Any, h: Any, o: Any, d: Any) -> tuple[Any, Any]:
+    """How far a ray's direction is from a plane's horizon (> 0: it leaves the plane's
+    side, and misses it), and the direction that increases it."""
+    side = dr.sign(dr.detach(dr.dot(normal, o) - h))
+    return side * dr.dot(normal, d), side * dr.detach(normal)
+
+
+def _plane_horizons(K: Any, o: Any, d: Any, footprint_far: Any) -> Any:
+    """Per plane: as :func:`_sphere_rims`, its horizon (at infinity: g and the width
+    are angles, and a twin turns by g itself)."""
+    first_flat = len(K.t.spheres)
+    for i, f in enumerate(K.t.flat_primitives):
+        if f.kind != "plane":
+            continue
+        g, out = _horizon_distance(f.normal, f.h, o, d)
+        width = footprint_far
+        # (what lies between: up to the plane's hit, or to infinity)
+        t_hit = (f.h - dr.dot(f.normal, o)) / dr.select(g < 0, dr.dot(f.normal, d), 1.0)
+        off = dr.abs(dr.dot(f.normal, o) - f.h) > START * (1.0 + dr.max(dr.abs(o)))
+        # (not the plane a ray starts on)
+        yield (first_flat + i, g, width, 1.0, dr.select(g < 0, t_hit, dr.inf), out,
+               off & (width < LARGEST), False)
 
 
 def _shorter_side(A: Any, B: Any) -> Any:
@@ -260,15 +313,16 @@ def _flat_distance(kind: str, origin: Any, A: Any, B: Any, normal: Any, h: Any, 
     return -inside, out, t, cos
 
 
-def silhouettes(K: Any, o: Any, d: Any, w: Any,
-                diffs: list[tuple[Any, Any]]) -> tuple[Any, Silhouettes] | None:
+def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
+                level: int) -> tuple[Any, Silhouettes] | None:
     """The lanes with a silhouette in their footprint (detached): the lanes' sources (the
     level's rays, then their twins), and the level's :class:`Silhouettes`; None if none.
 
-    A sphere's rim (not glass: :func:`_sphere_rims`) or a quad's edge counts where the
-    ray passes it ahead within the footprint's half-width, nothing lies between, and the
-    ray does not start on or in the sphere (on the quad). Twins (weight 0) and their
-    descendants add no twins.
+    A sphere's rim, a quad's edge or a plane's horizon (up to :data:`HORIZON_DEPTH`)
+    counts where the ray passes it ahead within the footprint's half-width (a sphere's:
+    within :data:`RIM_BAND_PIXELS`), nothing lies between, and the ray does not start on
+    or in the sphere (on the quad, the plane). Twins (weight 0) and their descendants add
+    no twins.
     """
     from rtfit.integrator.intersect import occluded
 
@@ -285,9 +339,15 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
     t_turn = dr.zeros(mi.Float, n)
     t_block = dr.zeros(mi.Float, n)
     out_best = dr.zeros(mi.Vector3f, n)
+    glass_best = dr.full(mi.Bool, False, n)
     live = dr.max(w) > 0
-    rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at)]
-    for index, g, width, tt, tb, out, ahead in rims:
+    far = 0.5 * dr.maximum(dr.norm(dDx), dr.norm(dDy))  # (an angle: at infinity)
+    rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at),
+            *(_plane_horizons(K, o, d, far) if level <= HORIZON_DEPTH else ())]
+    band = RIM_BAND_PIXELS * 2 * max(1, math.isqrt(K.spp))  # (in half-widths of a cell)
+    for index, g, width, tt, tb, out, ahead, glass in rims:
+        if index < len(K.t.spheres):
+            width = width * band
         q = dr.abs(g) / dr.maximum(width, limits.TINY)
         ok = live & ahead & (q < closest) & (width > 0)
         best = dr.select(ok, index, best)
@@ -295,22 +355,25 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
         g_best, width_best = dr.select(ok, g, g_best), dr.select(ok, width, width_best)
         t_turn, t_block = dr.select(ok, tt, t_turn), dr.select(ok, tb, t_block)
         out_best = dr.select(ok, out, out_best)
+        glass_best = dr.select(ok, glass, glass_best)
     found = best != limits.NONE
-    found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)
+    found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)  # (horizons: at infinity)
     best = dr.select(found, best, limits.NONE)
+    frozen = dr.select(found & glass_best & (g_best < 0), best, limits.NONE)
     # One kernel evaluates the mask and what the twins read (not one kernel each).
-    dr.schedule(best, g_best, width_best, t_turn, out_best)
+    dr.schedule(best, g_best, width_best, t_turn, out_best, glass_best, frozen)
     near = dr.compress(found)
     if dr.width(near) == 0:
         return None
     # Two twins pass just inside and just outside the edge: the radiance on either
-    # side at the edge itself (glass changes fast near its rim).
+    # side at the edge itself; inside a glass rim, at the band's inner side.
     g = dr.gather(mi.Float, g_best, near)
     width = dr.gather(mi.Float, width_best, near)
     t = dr.maximum(dr.gather(mi.Float, t_turn, near), limits.TINY)
     out = dr.gather(mi.Vector3f, out_best, near)
+    inside = dr.select(dr.gather(mi.Bool, glass_best, near), 1.0, TWIN_GAP)
     k = dr.width(near)
-    turns = [out * (-(g + side * TWIN_GAP * width) / t) for side in (1.0, -1.0)]
+    turns = [out * (-(g + gap * width) / t) for gap in (inside, -TWIN_GAP)]
     near2 = tables.concat([near, near])
     sil = Silhouettes(
         prim=tables.concat([best, dr.gather(mi.UInt32, best, near2)]),
@@ -319,5 +382,6 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any,
                         dr.full(mi.Float, -1.0, k)]),
         width=tables.concat([width_best, width, width]),
         turn=mi.Vector3f(*(tables.concat([dr.zeros(mi.Float, n), turns[0][c], turns[1][c]])
-                           for c in range(3))))
+                           for c in range(3))),
+        frozen=tables.concat([frozen, dr.full(mi.UInt32, limits.NONE, 2 * k)]))
     return near2, sil
