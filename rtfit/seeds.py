@@ -10,19 +10,17 @@ pattern          0           0..99       1       a fit's sample patterns (``patt
                                                  noise check's second)
 valley           100         0..99       1       the valley search's judge patterns
                                                  (``valley_patterns``)
-refit            0           0..999      1000    the base seed of refit ``index`` (0: the
-                                                 first fit); each runs the blocks above
 compare-course   0           0..999999   1       a comparison's course batches
 compare-stock    1_000_003   0..999999   1       its stock batches (and experiments)
 ===============  ==========  ==========  ======  =============================================
 
-The blocks of one group (a fit: pattern, valley, nested in refit; a comparison:
+The blocks of one group (a fit: pattern, valley; a comparison:
 compare-course, compare-stock) are disjoint by construction, which this module
 asserts when imported: two renders of one run never share a seed unless they are
 the same render. A block of stride 1 is consecutive, so a model whose first pattern
 is ``seed(purpose, 0, base)`` renders ``seed(purpose, k, base)`` as its pattern k.
 The options that count renders (``FitOptions.patterns``, ``valley_patterns``,
-``refits``, a comparison's batches) are bounded within their block's indices.
+a comparison's batches) are bounded within their block's indices.
 """
 
 from __future__ import annotations
@@ -43,16 +41,13 @@ class Block(NamedTuple):
         return range(self.start, self.start + self.stride * self.size, self.stride)
 
 
-#: A fit's span of offsets: every block it uses lies in ``0..FIT_SPAN-1``.
-FIT_SPAN = 1000
 PLAN: dict[str, Block] = {
     "pattern": Block(0, 100),
     "valley": Block(100, 100),
-    "refit": Block(0, 1000, FIT_SPAN),
     "compare-course": Block(0, 1_000_000),
     "compare-stock": Block(1_000_003, 1_000_000),
 }
-#: Purposes whose seeds meet within one run (a fit's blocks nest inside ``refit``).
+#: Purposes whose seeds meet within one run.
 GROUPS = {"fit": ("pattern", "valley"), "compare": ("compare-course", "compare-stock")}
 
 
@@ -60,8 +55,8 @@ def seed(purpose: str, index: int = 0, base: int = 0) -> int:
     """The 32-bit seed of render ``index`` of ``purpose`` in a run whose seed is ``base``.
 
     Examples:
-        >>> seed("pattern", 1, base=7), seed("valley", 0, base=7), seed("refit", 2, base=7)
-        (8, 107, 2007)
+        >>> seed("pattern", 1, base=7), seed("valley", 0, base=7)
+        (8, 107)
 
     Raises:
         ValueError: an unknown purpose, or an index outside its block.
@@ -75,14 +70,12 @@ def seed(purpose: str, index: int = 0, base: int = 0) -> int:
 
 
 def _disjoint() -> None:
-    """Within a group the blocks do not overlap; a fit's blocks fit in one refit stride."""
+    """Within a group the blocks do not overlap."""
     for group, purposes in GROUPS.items():
         spans = sorted((PLAN[p].start, PLAN[p].offsets()[-1], p) for p in purposes)
         for (_, end, a), (start, _, b) in zip(spans, spans[1:], strict=False):
             assert end < start, f"seed blocks {a} and {b} of {group} overlap"
         assert spans[-1][1] < SEED_RANGE, f"seed blocks of {group} wrap around"
-    assert all(PLAN[p].offsets()[-1] < FIT_SPAN for p in GROUPS["fit"])
-    assert PLAN["refit"].stride == FIT_SPAN and FIT_SPAN * PLAN["refit"].size <= SEED_RANGE
 
 
 _disjoint()

@@ -187,11 +187,12 @@ def test_a_valley_of_correlated_parameters_is_named_in_the_warnings():
 
     (text,) = warned(0.995)
     assert "glass.eta and sphere0.radius are correlated +0.9950" in text
-    assert "--valley-patterns 16" in text and "refits=4" in text
+    assert "--valley-patterns 16" in text and text.endswith("or fix one of them")
     (text,) = warned(0.995, searched="settled")
-    assert "valley search settled it" in text and "refits" not in text
+    assert "valley search settled it" in text and "fix one of them" not in text
     (text,) = warned(0.995, searched="failed")
-    assert "found no minimum" in text and "refits=4" in text and "valley-patterns" not in text
+    assert "found no minimum" in text and text.endswith("fix one of them")
+    assert "valley-patterns" not in text
     assert warned(-0.995)[0].startswith("glass.eta and sphere0.radius are correlated -0.9950")
     assert warned(0.98) == []
     assert warned(0.5, rho_gain=0.999) == []  # the exposure's own correlations are not a valley

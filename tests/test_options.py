@@ -198,7 +198,7 @@ def test_fit_options_parser_defaults_are_the_dataclass_defaults() -> None:
     offered = [f for f in dataclasses.fields(FitOptions) if f.metadata["help"] is not None]
     assert {f.name for f in offered} >= {"solver", "jacobian", "fresnel", "spp", "transfer",
                                          "exposure", "loss", "scan", "max_steps", "seed",
-                                         "patterns", "ray_offset", "refits", "valley_patterns"}
+                                         "patterns", "ray_offset", "valley_patterns"}
     assert set(defaults["fit_options"]) == {f.name for f in offered}
     for f in offered:
         assert defaults[f.name] == f.default, f.name
@@ -246,24 +246,18 @@ def test_exit_codes_keep_their_values_and_meanings() -> None:
 
 # -- the seed plan ---------------------------------------------------------------------------
 
-def fit_seeds(base: int, patterns: int, valley: int, refits: int) -> list[int]:
-    """Every seed one fit can render with: its patterns and its valley judge's, in the
-    first fit and every refit."""
+def fit_seeds(base: int, patterns: int, valley: int) -> list[int]:
+    """Every seed one fit can render with: its patterns and its valley judge's."""
     used = max(patterns, 2)  # 2: the noise check's pattern 1
-    out = []
-    for r in range(refits + 1):
-        start = seeds.seed("refit", r, base)
-        out += [seeds.seed("pattern", k, start) for k in range(used)]
-        out += [seeds.seed("valley", k, start) for k in range(valley)]
-    return out
+    return ([seeds.seed("pattern", k, base) for k in range(used)]
+            + [seeds.seed("valley", k, base) for k in range(valley)])
 
 
 @pytest.mark.parametrize("base", [0, 7, 2**31, seeds.SEED_RANGE - 1])
 def test_a_fits_seeds_are_disjoint_for_every_allowed_option(base: int) -> None:
     from rtfit.fitting import _options
 
-    worst = fit_seeds(base, _options.MAX_PATTERNS, _options.MAX_VALLEY_PATTERNS,
-                      _options.MAX_REFITS)
+    worst = fit_seeds(base, _options.MAX_PATTERNS, _options.MAX_VALLEY_PATTERNS)
     assert len(set(worst)) == len(worst)
     assert all(0 <= s < 2**32 for s in worst)
 
@@ -273,8 +267,7 @@ def test_options_that_would_leave_their_seed_block_are_refused() -> None:
 
     # 100 patterns would have rendered the valley judge's seeds
     assert _options.MAX_PATTERNS < seeds.PLAN["valley"].start
-    for name, value in (("patterns", 100), ("valley_patterns", 100), ("refits", 1000),
-                        ("seed", 2**32)):
+    for name, value in (("patterns", 100), ("valley_patterns", 100), ("seed", 2**32)):
         with pytest.raises(ParameterError, match=f"{name} must be"):
             FitOptions(**{name: value})
     with pytest.raises(ValueError, match="pattern seed index must be 0..99"):
@@ -282,11 +275,10 @@ def test_options_that_would_leave_their_seed_block_are_refused() -> None:
 
 
 def test_the_seed_plan_keeps_the_recorded_seeds() -> None:
-    # the recorded fits and comparisons rendered these: s + k, s + 100 + k, s + 1000 r
+    # the recorded fits and comparisons rendered these: s + k, s + 100 + k
     assert [seeds.seed("pattern", k, 5) for k in range(3)] == [5, 6, 7]
     assert [seeds.seed("valley", k, 5) for k in range(3)] == [105, 106, 107]
-    assert [seeds.seed("refit", r, 5) for r in range(3)] == [5, 1005, 2005]
-    assert seeds.seed("refit", 1, seeds.SEED_RANGE - 1) == 999  # wraps around
+    assert seeds.seed("valley", 1, seeds.SEED_RANGE - 1) == 100  # wraps around
     assert [seeds.seed("compare-course", k) for k in (0, 15)] == [0, 15]
     assert [seeds.seed("compare-stock", k) for k in (0, 15)] == [1_000_003, 1_000_018]
     # a model whose first pattern is a block's first seed renders the block's seeds

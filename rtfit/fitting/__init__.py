@@ -116,10 +116,9 @@ def __dir__() -> list[str]:
 
 def solve(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:
     """Fit a built :class:`FitProblem`; a failed fit is data in the result (no raise)."""
-    from rtfit.fitting import _refits
     from rtfit.fitting._run import run
 
-    return _refits.solve(problem, run, progress)
+    return run(problem, progress)
 
 
 def fit(scene: Scene | str | os.PathLike[str], target: Any,

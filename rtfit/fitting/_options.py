@@ -24,7 +24,6 @@ FIT_PIXELS = 320 * 240
 MAX_SPP = 4096
 MAX_STEPS = 100_000
 MAX_PATTERNS = 64
-MAX_REFITS = 64
 VALLEY_PATTERNS = 16
 MAX_VALLEY_PATTERNS = 64
 MAX_SEED = seeds.SEED_RANGE - 1
@@ -111,11 +110,6 @@ class FitOptions:
             about 1.5·10⁻⁵ of the scene's size) or ``"mitsuba"`` (stock Mitsuba's, about
             10⁻⁴: use it for targets rendered by stock Mitsuba, whose offset otherwise
             biases η by about −10⁻⁴; see :mod:`rtfit.integrator`).
-        refits: run the whole fit this many more times with other sample patterns and
-            return their mean, their spread joining the error bars (pixel-integrated
-            models only; see :mod:`rtfit.fitting._refits`): for fits along a valley of
-            correlated parameters, whose estimate one sample pattern decides by more
-            than one fit's error bars say (a valley warning names such pairs).
         valley_patterns: sample patterns of the valley search's loss (0: no search). When
             two fitted parameters correlate beyond 0.95, the fit ends with a search of
             their valley judged by that many patterns of its own, whose profile's width
@@ -158,10 +152,6 @@ class FitOptions:
                              "start (default {default}: rtfit's; mitsuba: stock Mitsuba's, "
                              "for targets that stock Mitsuba rendered)",
                              choices=modes.RAY_OFFSETS)
-    refits: int = option(0, "fit N more times with other sample patterns and report their "
-                         "mean, their spread joining the error bars (default {default}; for "
-                         "valleys of correlated parameters)", metavar="N",
-                         range=(0, MAX_REFITS))
     valley_patterns: int = option(VALLEY_PATTERNS, "sample patterns of the valley search "
                                   "that ends a fit whose parameters correlate beyond 0.95 "
                                   "(default {default}; 0: no search)", metavar="N",
@@ -210,4 +200,3 @@ class FitOptions:
 # Every seed a fit's options can ask for lies in its seed plan's blocks.
 assert MAX_PATTERNS <= seeds.PLAN["pattern"].size
 assert MAX_VALLEY_PATTERNS <= seeds.PLAN["valley"].size
-assert MAX_REFITS + 1 <= seeds.PLAN["refit"].size

@@ -117,9 +117,6 @@ class FitProblem:
             raise ParameterError("target_spp needs a pixel-integrated model of at least 2 "
                                  "sample patterns (spp > 1, patterns >= 2): their spread is "
                                  "the sampling error it scales to the target's spp")
-        if options.refits and spp == 1:
-            raise ParameterError("refits need a pixel-integrated model (spp > 1): at pixel "
-                                 "centres every sample pattern renders the same image")
         k = options.downsample
         if k is None:
             k = factor(width, height, FIT_PIXELS) if spp > 1 else 1

@@ -34,7 +34,7 @@ STATUSES = tuple(s.value for s in FitStatus)
 
 class FitNote(str):
     """A warning a fit gives: its text (the ``str`` itself) and a ``code`` naming its kind
-    (``"mismatch"``, ``"unconstrained"``, ``"degenerate"``, ``"valley"``, ``"refits"``,
+    (``"mismatch"``, ``"unconstrained"``, ``"degenerate"``, ``"valley"``,
     ``"target_size"``, ``"at_bound"``, ``"unexplained"``, ``"noise"``,
     ``"pixel_integrated"``)."""
 
@@ -122,8 +122,6 @@ class FitResult:
         scan: ``name -> ((value, loss), …)`` for each parameter that was scanned.
         settings: what the fit used (solver, jacobian, loss, fresnel, spp, size, …).
         warnings: the warnings given (:class:`FitNote`: text with a ``code``).
-        refits: with ``refits`` > 0, each fit's seed, status and estimates (the result
-            is their mean, see :mod:`rtfit.fitting._refits`); else empty.
         valley: when the fit ended with a valley search (:mod:`rtfit.fitting._valley`):
             ``moved`` (``name -> change`` of each estimate), ``t`` and ``sigma_t`` (the
             move and the vertex's scatter, in standard errors the Jacobian gives the
@@ -165,7 +163,6 @@ class FitResult:
     scan: Mapping[str, tuple[tuple[float, float], ...]] = field(repr=False, default_factory=dict)
     settings: Mapping[str, Any] = field(default_factory=dict)
     warnings: tuple[FitNote, ...] = ()
-    refits: tuple[Mapping[str, Any], ...] = ()
     valley: Mapping[str, Any] | None = None
 
     def __post_init__(self) -> None:
@@ -273,8 +270,6 @@ class FitResult:
             "diagnostics": None if self.diagnostics is None else self.diagnostics.to_json(),
             "settings": dict(self.settings),
             "warnings": [{"code": w.code, "text": str(w)} for w in self.warnings],
-            "refits": [{k: (v if isinstance(v, str) else _num(v)) for k, v in r.items()}
-                       for r in self.refits],
             "valley": None if self.valley is None else _json_valley(self.valley),
         }
 

@@ -47,7 +47,7 @@ def _settings(problem: FitProblem, solver_name: str, delta: float) -> dict[str, 
             "fresnel": o.fresnel, "ray_offset": o.ray_offset, "spp": o.spp,
             "exposure": o.exposure, "size": list(problem.size), "downsample": o.downsample,
             "seed": o.seed,
-            "patterns": o.patterns if o.spp > 1 else 1, "refits": o.refits,
+            "patterns": o.patterns if o.spp > 1 else 1,
             "valley_patterns": o.valley_patterns, "noise": o.noise, "target_spp": o.target_spp}
 
 
@@ -295,12 +295,12 @@ def valley_warnings(unc: _stats.Uncertainty, searched: str = "off") -> list[str]
                 out.append(head + "a valley search found no minimum of its profile within "
                            "reach, so along their combination the estimate depends on the "
                            "model's sample pattern and on the start by more than the error "
-                           "bars say; fit with refits=4 (--refits 4), or fix one of them")
+                           "bars say; fix one of them")
             else:
                 out.append(head + "along their combination the estimate depends on the "
                            "model's sample pattern and on the start by more than the error "
-                           "bars say; fit with valley_patterns=16 (--valley-patterns 16) or "
-                           "refits=4 (--refits 4), or fix one of them")
+                           "bars say; fit with valley_patterns=16 (--valley-patterns 16), "
+                           "or fix one of them")
     return out
 
 
