@@ -178,8 +178,3 @@ def fd_steps(scene: sc.Scene, params: Sequence[FitParameter], theta: np.ndarray,
             h = min(h, _ROOM * room)
         out.append(h)
     return np.asarray(out, dtype=np.float64)
-
-
-def is_geometry(q: FitParameter) -> bool:
-    """Objects, lights' positions and directions, and the camera."""
-    return q.kind == "vec3" or q.attribute in ("radius", "fovy")
