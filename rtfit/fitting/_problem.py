@@ -17,7 +17,7 @@ from rtfit.fitting import _steps
 from rtfit.fitting._options import FIT_PIXELS, PHOTO_SPP, FitOptions
 from rtfit.fitting._params import FitParameter, initial_values, resolve
 from rtfit.fitting._result import FitNote
-from rtfit.fitting._targets import Target, box, box_all, factor, load_mask, load_target
+from rtfit.fitting._targets import Target, box, box_all, factor, frozen, load_mask, load_target
 from rtfit.scene import Scene
 
 _DEFAULT_OPTIONS = FitOptions()
@@ -134,13 +134,13 @@ class FitProblem:
             excluded = ~box_all(~excluded, k)  # any clipped value spoils the average
             if quant is not None:  # the rounding of k² values averages down
                 quant = np.sqrt(box(quant * quant, k)) / k
-            tgt = Target(_frozen(image), tgt.bits, tgt.transfer)
+            tgt = Target(frozen(image), tgt.bits, tgt.transfer)
         opts = dataclasses.replace(options, spp=spp, downsample=k)
         size = (width // k, height // k)
         steps = _steps.fd_steps(scene, fitted, theta0, size)
-        return cls(scene, tgt, _frozen(pixel_mask), _frozen(excluded),
-                   None if quant is None else _frozen(quant), fitted, _frozen(theta0), opts,
-                   _frozen(steps), tuple(given))
+        return cls(scene, tgt, frozen(pixel_mask), frozen(excluded),
+                   None if quant is None else frozen(quant), fitted, frozen(theta0), opts,
+                   frozen(steps), tuple(given))
 
 
 def _check_size(scene: Scene, width: int, height: int, given: list[str]) -> None:
@@ -155,9 +155,3 @@ def _check_size(scene: Scene, width: int, height: int, given: list[str]) -> None
                  f"field of view changes, so the fit is probably wrong)")
     given.append(FitNote("target_size", text))
     warnings.warn(text, TargetSizeWarning, stacklevel=4)
-
-
-def _frozen(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, copy=True)
-    a.setflags(write=False)
-    return a

@@ -285,9 +285,3 @@ def _json_valley(valley: Mapping[str, Any]) -> dict[str, Any]:
 def _num(x: float) -> float | None:
     x = float(x)
     return x if math.isfinite(x) else None
-
-
-def frozen(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, copy=True)
-    a.setflags(write=False)
-    return a

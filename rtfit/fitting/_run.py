@@ -34,9 +34,9 @@ from rtfit.fitting._options import FitOptions
 from rtfit.fitting._params import derivative
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, best_log_gain, loss_value
-from rtfit.fitting._result import FitResult, FitStatus, FitStep, frozen
+from rtfit.fitting._result import FitResult, FitStatus, FitStep
 from rtfit.fitting._steps import fd_steps
-from rtfit.fitting._targets import factor
+from rtfit.fitting._targets import factor, frozen
 from rtfit.fitting._verdict import constant, failed, finish
 
 SCAN_ETA = (1.02, 3.0)

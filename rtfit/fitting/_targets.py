@@ -123,7 +123,7 @@ def load_target(target: Any, transfer: str = modes.DEFAULT_READ_TRANSFER) -> Tar
         image = imageio.read_image(target, transfer=transfer)[:, :, :3]
         eight = info.pixel_type in ("uint8", "int8")
         used = info.transfer if transfer == "auto" else transfer
-        return Target(_frozen(image), 8 if eight else None, used if eight else None)
+        return Target(frozen(image), 8 if eight else None, used if eight else None)
     if target is None or isinstance(target, str | bytes | bool | int | float):
         raise ImageError(f"a target must be an image file's path or an (H, W, 3) array, not "
                          f"{type(target).__name__}")
@@ -137,13 +137,13 @@ def load_target(target: Any, transfer: str = modes.DEFAULT_READ_TRANSFER) -> Tar
         used = "linear" if transfer == "linear" else "srgb"
         codes = arr.astype(np.float64) / 255.0
         decoded = codes if used == "linear" else imageio.srgb_decode(codes)
-        return Target(_frozen(decoded.astype(np.float32)), 8, used)
+        return Target(frozen(decoded.astype(np.float32)), 8, used)
     if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
         raise ImageError(f"a target image must be real numbers, not {arr.dtype}")
     image = arr.astype(np.float32)
     if transfer == "srgb":
         image = imageio.srgb_decode(np.clip(image, 0, 1)).astype(np.float32)
-    return Target(_frozen(image))
+    return Target(frozen(image))
 
 
 def load_mask(mask: Any, shape: tuple[int, int]) -> np.ndarray:
@@ -164,7 +164,7 @@ def load_mask(mask: Any, shape: tuple[int, int]) -> np.ndarray:
     out = np.asarray(arr, dtype=np.float32) >= 0.5
     if not out.any():
         raise ImageError("the mask selects no pixels (pixels >= 0.5 are used)")
-    return _frozen(out)
+    return frozen(out)
 
 
 def factor(width: int, height: int, pixels: int) -> int:
@@ -191,7 +191,8 @@ def box_all(mask: np.ndarray, k: int) -> np.ndarray:
     return mask.reshape(h, k, w, k, *mask.shape[2:]).all(axis=(1, 3))
 
 
-def _frozen(a: np.ndarray) -> np.ndarray:
+def frozen(a: np.ndarray) -> np.ndarray:
+    """A read-only copy of ``a``."""
     a = np.array(a, copy=True)
     a.setflags(write=False)
     return a

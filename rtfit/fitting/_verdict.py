@@ -26,9 +26,9 @@ from rtfit.fitting._model import RenderModel
 from rtfit.fitting._params import FitParameter, resolve
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, loss_value, psi
-from rtfit.fitting._result import FitNote, FitResult, FitStatus, frozen
+from rtfit.fitting._result import FitNote, FitResult, FitStatus
 from rtfit.fitting._steps import fd_steps
-from rtfit.fitting._targets import factor
+from rtfit.fitting._targets import factor, frozen
 
 DIAGNOSE_PIXELS = 100 * 75
 SUGGEST_STEP = 1.0  # FD steps of candidate parameters, in units of the usual ones
