@@ -78,7 +78,7 @@ def _default_delta(problem: FitProblem) -> float:
     return 0.02 * (top if top > 0 else 1.0)
 
 
-def _nonfinite_message(level: Level, problem: FitProblem) -> str:
+def _nonfinite_message(level: Level) -> str:
     if level.model.error is not None:
         return f"the renderer failed: {level.model.error}"
     bad = int(np.count_nonzero(~np.isfinite(level.residual.target)))
@@ -631,7 +631,7 @@ def _result(fit: Fit, state: State) -> FitResult:
     if state.failed:
         level = state.final if state.res.model is state.final.model else state.search
         return failed(state.problem, state.final, state.theta, state.log_gain, state.outcome,
-                      _nonfinite_message(level, state.problem), *args)
+                      _nonfinite_message(level), *args)
     return finish(state.problem, state.final, state.res, state.outcome, state.theta,
                   state.log_gain, *args, state.valley, state.moved, state.valley_searched,
                   list(state.extra), state.wide)
