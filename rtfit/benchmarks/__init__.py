@@ -298,8 +298,25 @@ def readme_block(datas: dict[str, dict[str, Any]]) -> str:
             f"`{c['ray_offset']}`, in {r['within_2se']} with rtfit's own. On the wrong-scene "
             f"table every row ends within 1e-3 of the truth: "
             f"{'yes' if tab['eta_within_1e-3'] else 'no'}; within 2 standard errors: "
-            f"{'yes' if tab['truth_within_2se'] else 'no'}.")
+            f"{'yes' if tab['truth_within_2se'] else 'no'}." + _photos_sentence(
+                datas["calibration"].get("photos")))
     return "\n\n".join(parts)
+
+
+def _photos_sentence(photos: dict[str, Any] | None) -> str:
+    """The README's sentence on the physically based photos (empty without them)."""
+    if not photos:
+        return ""
+
+    def good(fit: dict[str, Any]) -> bool:
+        return fit["converged"] and fit["within_2e-3"] and fit["within_3se"]
+
+    shots = photos["photos"]
+    rough = sum(good(s["rough"]) for s in shots)
+    exact = sum(good(s["exact"]) for s in shots)
+    return (f" On {len(shots)} physically based photos (global illumination, an area light, "
+            f"a thin lens, a tone curve, JPEG), fitted from a rough file, {rough} end "
+            f"converged within 2e-3 and 3 standard errors ({exact} from the exact file).")
 
 
 def update_readme(readme: pathlib.Path, datas: dict[str, dict[str, Any]]) -> bool:
