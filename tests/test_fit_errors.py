@@ -52,14 +52,15 @@ def test_the_covariance_of_a_linear_coefficient_is_the_closed_form():
     assert result.covariance[0, 0] == pytest.approx(se**2)
 
 
-def test_an_ad_jacobian_fit_of_a_noise_free_render_is_right_within_its_error_bars():
-    """The AD Jacobian includes the edges' motion, so the fit converges; on a noise-free
-    pixel-centre target its answer is as precise as the model's staircase, which its error
-    bars say (the truth within 2 of them; a fit with central differences is exact)."""
+def test_an_ad_jacobian_fit_of_a_render_of_stated_spp_is_right_within_its_error_bars():
+    """The AD Jacobian includes the edges' motion (the derivative of the pixel integral),
+    so a pixel-integrated fit of a 64-spp render, its noise known from ``target_spp``,
+    converges with the truth within 2 of its standard errors (calibrated error bars put
+    it there 95 % of the time; this seed's target is fixed, so the outcome is too)."""
     scene = rtfit.parse_cfg(BALL)
-    target = rtfit.render(scene)
-    kw = dict(init={"glass.eta": 1.53}, jacobian="ad", scan=False, diagnose=False)
-    result = rtfit.fit(scene, target, ["glass.eta"], **kw)
+    target = rtfit.render(scene, spp=64, seed=123)
+    result = rtfit.fit(scene, target, ["glass.eta"], init={"glass.eta": 1.53},
+                       jacobian="ad", target_spp=64)
     assert result.converged
     assert abs(result["glass.eta"] - 1.5) < 2 * result.stderr["glass.eta"], (
         result["glass.eta"], result.stderr["glass.eta"])
