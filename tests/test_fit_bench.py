@@ -24,11 +24,11 @@ def test_the_fitting_benchmark_runs_quickly(tmp_path):
     assert set(conv["eta"]["runs"]) == set(conv["joint"]["runs"]) == {"lm/fd", "lm/ad"}
     assert conv["eta"]["runs"]["lm/fd"]["reached"]  # a noise-free target: η comes back
     stages = data["stages"]["cases"]
-    assert len(stages) == 6 and all([r["off"] for r in c["rows"]] == [
-        "all stages", "coarse level", "η scan"] for c in stages)
+    assert [c["case"] for c in stages] == list(load("fitting").QUICK_STAGE_CASES)
+    assert all([r["off"] for r in c["rows"]] == ["all stages", "η scan"] for c in stages)
     text = load("fitting").summary(data)
     assert text.startswith("## 6. Fitting\n") and "| lm/ad |" in text
-    assert "| refract.cfg photo from the truth | η scan |" in text
+    assert "| refract.cfg noise-free from η₀ at its bound | η scan |" in text
 
 
 def test_the_calibration_benchmark_runs_quickly(tmp_path):

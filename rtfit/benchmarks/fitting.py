@@ -143,16 +143,17 @@ def noise(quick: bool) -> dict[str, Any]:
 
 REACH = 1e-4  # chart 6: renders and time until |η − truth| < REACH
 TAIL = 10.0  # seconds a fit that has reached goes on before it is stopped
+QUICK_TAIL = 1.0  # the same in a quick run
 
 
 class _Stop(Exception):
-    """Raised by the progress callback to end a fit :data:`TAIL` seconds after reaching."""
+    """Raised by the progress callback to end a fit some seconds after reaching."""
 
 
 def _to_reach(scene: Any, target: np.ndarray, params: list[str], truth: float,
-              init: dict[str, Any], **kw: Any) -> dict[str, Any]:
+              init: dict[str, Any], tail: float, **kw: Any) -> dict[str, Any]:
     """One fit, with the renders and seconds at the first step that brings η within
-    :data:`REACH` of the truth (None if none does); stopped :data:`TAIL` seconds after
+    :data:`REACH` of the truth (None if none does); stopped ``tail`` seconds after
     that step (status ``stopped``, the last step's values, renders and seconds)."""
     first: list[Any] = []
     last: list[Any] = []
@@ -163,7 +164,7 @@ def _to_reach(scene: Any, target: np.ndarray, params: list[str], truth: float,
         steps[0] += 1
         if not first and abs(step.values["glass.eta"] - truth) < REACH:
             first.append(step)
-        if first and step.seconds > first[0].seconds + TAIL:
+        if first and step.seconds > first[0].seconds + tail:
             raise _Stop
 
     try:
@@ -194,11 +195,12 @@ def convergence(quick: bool) -> dict[str, Any]:
     # quick: no diagnostics after the fits (they cost renders; chart 6 counts the
     # renders to reach)
     extra = {"diagnose": False} if quick else {}
+    tail = QUICK_TAIL if quick else TAIL
     single: dict[str, Any] = {}
     for solver in solvers:
         for jac in ("fd", "ad"):
             single[f"{solver}/{jac}"] = _to_reach(
-                scene, target, ["glass.eta"], 1.5, {"glass.eta": eta0}, solver=solver,
+                scene, target, ["glass.eta"], 1.5, {"glass.eta": eta0}, tail, solver=solver,
                 jacobian=jac, spp=16, patterns=1, **extra)
     jsize = (40, 30) if quick else (80, 60)
     truth = calibration.photo_scene(calibration.TABLE_ETA, jsize)
@@ -209,10 +211,10 @@ def convergence(quick: bool) -> dict[str, Any]:
              "sphere0.center": tuple(np.array(ball.center) + [0.01 * r0, 0, 0.02 * r0])}
     params = ["glass.eta", "sphere0.center", "sphere0.radius"]
     joint = {f"{solver}/{jac}": _to_reach(truth, jtarget, params, calibration.TABLE_ETA,
-                                          start, solver=solver, jacobian=jac, spp=16,
+                                          start, tail, solver=solver, jacobian=jac, spp=16,
                                           patterns=1, **extra)
              for solver in solvers for jac in ("fd", "ad")}
-    return {"reach": REACH, "tail_seconds": TAIL, "diagnose": not quick,
+    return {"reach": REACH, "tail_seconds": tail, "diagnose": not quick,
             "eta": {"scene": "refract.cfg", "size": list(size), "spp": 16, "truth": 1.5,
                     "start": eta0, "runs": single},
             "joint": {"scene": "calibration photo scene", "size": list(jsize), "spp": 16,
@@ -230,6 +232,10 @@ STAGES = (("all stages", {}, ()), ("coarse level", {"coarse": False}, ()),
           ("noise-free refinement", {}, ("refine",)),
           ("valley search", {"valley_patterns": 0}, ()),
           ("staircase verdict", {}, ("staircase",)))
+
+
+#: The stages table's cases in a quick run.
+QUICK_STAGE_CASES = ("stock photo: η, exposure", "refract.cfg noise-free from η₀ at its bound")
 
 
 def _without(switches: tuple[str, ...], fit: Any) -> Any:
@@ -283,10 +289,12 @@ def stages(quick: bool) -> dict[str, Any]:
             "1.49": (1.5, lambda o: _quiet_fit(refract, clean, ["glass.eta"],
                                                init={"glass.eta": 1.49}, exposure="free",
                                                loss="huber", spp=1, **o))}
+        if quick:  # one case of each target kind, the scan's row only
+            fits = {k: fits[k] for k in QUICK_STAGE_CASES}
         fits["stock photo: η, exposure"][1]({})  # warm-up: imports, compilation
         for case, (eta, fit) in fits.items():  # (lists: the JSON keeps their order)
             rows = []
-            for name, options, switches in STAGES[:3] if quick else STAGES:
+            for name, options, switches in (STAGES[0], STAGES[2]) if quick else STAGES:
                 r = _without(switches, lambda fit=fit, options=options: fit(options))
                 se = r.stderr["glass.eta"]
                 rows.append({"off": name, "error": abs(r["glass.eta"] - eta), "stderr": se,
