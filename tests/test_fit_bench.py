@@ -18,7 +18,7 @@ def test_the_fitting_benchmark_runs_quickly(tmp_path):
     assert json.loads((tmp_path / "fitting.json").read_text())["quick"] is True
     assert data["basin"]["default_converges_everywhere"]
     assert all(level["mean_stderr"] > 0 for level in data["noise"]["levels"])
-    for key in ("photo_warm", "photo_process", "joint_process"):
+    for key in ("photo_warm", "photo_process", "joint_warm", "joint_process"):
         assert data["speed"][key]["seconds"] > 0 and "renders" in data["speed"][key]["timing"]
     conv = data["convergence"]
     assert set(conv["eta"]["runs"]) == set(conv["joint"]["runs"]) == {"lm/fd", "lm/ad"}

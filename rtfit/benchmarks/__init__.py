@@ -284,8 +284,9 @@ def readme_block(datas: dict[str, dict[str, Any]]) -> str:
             f"**Fitting** (`RESULTS.md` §6). A {w} × {h} photo fit of η and the exposure "
             f"takes {fmt(pw['seconds'], 2)} s warm (target {fmt(pw['target_seconds'], 2)} s) "
             f"and {fmt(pp['seconds'], 2)} s as a whole `rtfit fit` process (target "
-            f"{fmt(pp['target_seconds'], 2)} s); a joint fit of η, a sphere's centre and "
-            f"radius, fovy and the exposure {fmt(jp['seconds'], 3)} s with its valley search "
+            f"{fmt(pp['target_seconds'], 2)} s); a joint fit of "
+            f"{', '.join(jp.get('params', ['η', 'centre', 'radius', 'fovy']))} and the "
+            f"exposure {fmt(jp['seconds'], 3)} s as a whole process, with its valley search "
             f"(target {fmt(jp['target_seconds'], 2)} s).")
     if "calibration" in datas:
         c, r = datas["calibration"]["coverage"], datas["calibration"]["coverage_relative"]

@@ -320,8 +320,16 @@ def _cli(args: list[str], cwd: pathlib.Path) -> tuple[float, dict[str, Any]]:
     return wall, json.loads(out.read_text())
 
 
+#: The joint fit of the speed table (the exposure free as well).
+JOINT = ("glass.eta", "sphere0.center", "sphere0.radius")
+#: Seconds each fit of the speed table should take at most.
+SPEED_TARGETS = {"photo_warm": 1.0, "photo_process": 2.5, "joint_warm": 3.0,
+                 "joint_process": 5.0}
+
+
 def speed(quick: bool) -> dict[str, Any]:
-    """The photo fit warm and whole-process; the joint fit whole-process (quick: warm)."""
+    """The photo fit (η, exposure) and the joint fit (:data:`JOINT`, exposure), each warm
+    in process and as a whole ``rtfit fit`` process (quick: the joint fit warm only)."""
     import rtfit
 
     size = (48, 36) if quick else (200, 150)
@@ -340,30 +348,31 @@ def speed(quick: bool) -> dict[str, Any]:
         out["photo_warm"] = {"seconds": warm.seconds, "timing": dict(warm.timing),
                              "renders": warm.renders, "estimate": warm["glass.eta"],
                              "stderr": warm.stderr["glass.eta"], "status": warm.status,
-                             "target_seconds": 3.0}
+                             "target_seconds": SPEED_TARGETS["photo_warm"]}
         args = [str(cfg), "--target", str(photo), "--fresnel", "exact", "--exposure", "free"]
         wall, data = _cli([*args, "--param", "glass.eta"], d)
         out["photo_process"] = {"seconds": wall, "timing": data["timing"],
-                                "renders": data["renders"], "status": data["status"],
-                                "target_seconds": 8.0}
-        joint = ["glass.eta", "sphere0.center", "sphere0.radius", "camera.fovy"]
-        if quick:  # one whole process (the photo fit's) shows that path runs; the
-            # valley search (tests of its own) would take half of this fit's renders
-            r = _quiet_fit(start, photo, joint, valley_patterns=0, **kw)
-            out["joint_process"] = {"seconds": r.seconds, "timing": dict(r.timing),
-                                    "renders": r.renders, "status": r.status,
-                                    "estimates": dict(r.estimates), "process": False,
-                                    "valley_patterns": 0}
+                                "renders": data["renders"], "status": data["status"]}
+        # quick: the valley search (tests of its own) would take half of the joint
+        # fit's renders
+        extra = {"valley_patterns": 0} if quick else {}
+        r = _quiet_fit(start, photo, JOINT, **extra, **kw)
+        out["joint_warm"] = {"seconds": r.seconds, "timing": dict(r.timing),
+                             "renders": r.renders, "status": r.status,
+                             "estimates": dict(r.estimates), **extra}
+        if quick:  # one whole process (the photo fit's) shows that path runs
+            out["joint_process"] = {**out["joint_warm"], "process": False}
         else:
-            wall, data = _cli([*args, *(a for p in joint for a in ("--param", p))], d)
+            wall, data = _cli([*args, *(a for p in JOINT for a in ("--param", p))], d)
             out["joint_process"] = {"seconds": wall, "timing": data["timing"],
                                     "renders": data["renders"], "status": data["status"],
                                     "estimates": {k: v["value"]
                                                   for k, v in data["params"].items()},
                                     "process": True}
-        out["joint_process"]["target_seconds"] = 20.0
-    for key in ("photo_warm", "photo_process", "joint_process"):
-        out[key]["met"] = bool(out[key]["seconds"] <= out[key]["target_seconds"])
+    for key, seconds in SPEED_TARGETS.items():
+        out[key]["target_seconds"] = seconds
+        out[key]["params"] = ["glass.eta"] if key.startswith("photo") else list(JOINT)
+        out[key]["met"] = bool(out[key]["seconds"] <= seconds)
     return out
 
 
@@ -417,7 +426,8 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
     ax.set_title("chart 6: time and renders to reach η (red: never)")
     ax = axes[1, 1]
     sp = data["speed"]
-    names = ["photo_warm", "photo_process", "joint_process"]
+    names = [n for n in ("photo_warm", "photo_process", "joint_warm", "joint_process")
+             if n in sp]
     parts = ("imports", "setup", "compile", "renders", "solver", "statistics", "diagnostics")
     bottom = np.zeros(len(names))
     for part in parts:
@@ -454,11 +464,14 @@ def summary(data: dict[str, Any]) -> str:
     ad = f"AD is {j['ad']}" if "ad" in j else "each solver with FD and AD Jacobians"
     sp = data["speed"]
     speed_rows = []
-    for key, label in (("photo_warm", "photo fit, warm in-process"),
-                       ("photo_process", "photo fit, whole `rtfit fit` process"),
-                       ("joint_process", "joint fit (η, centre, radius, fovy, exposure), "
-                        + ("whole process" if sp["joint_process"].get("process", True)
-                           else "warm in-process"))):
+    for key in ("photo_warm", "photo_process", "joint_warm", "joint_process"):
+        if key not in sp:
+            continue
+        fitted = ", ".join(sp[key].get("params", ["glass.eta"] if key.startswith("photo")
+                                       else ["η", "centre", "radius", "fovy"]))
+        how = "whole `rtfit fit` process" if key.endswith("process") and \
+            sp[key].get("process", True) else "warm in-process"
+        label = f"{key.split('_')[0]} fit ({fitted}, exposure), {how}"
         t = sp[key]["timing"]
         speed_rows.append([label, sp[key]["seconds"], sp[key]["target_seconds"],
                            sp[key]["met"], t.get("imports"), t.get("compile"),
