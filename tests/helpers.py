@@ -505,3 +505,17 @@ def classify(bad: np.ndarray, aov: Aov) -> dict[str, int]:
         left &= ~mask
     counts["unexplained"] = int(np.count_nonzero(left))
     return counts
+
+
+def quick_bench(name: str, out: pathlib.Path) -> dict:
+    """Run ``rtfit bench --quick NAME --out OUT`` as a process; check that it succeeded and
+    wrote its chart; return its JSON (a quick run's)."""
+    import json
+
+    proc = subprocess.run([sys.executable, "-m", "rtfit.cli", "bench", "--quick", name,
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert (out / f"{name}.png").stat().st_size > 1000
+    data = json.loads((out / f"{name}.json").read_text(encoding="utf-8"))
+    assert data["quick"] is True
+    return data

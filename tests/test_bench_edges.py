@@ -4,13 +4,11 @@ across seeds (the recorded numbers in reference/bench/edges.json come from a ful
 
 from __future__ import annotations
 
-import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from helpers import quick_bench
 
 from rtfit.benchmarks import NAMES, load
 from rtfit.benchmarks import edges as bench
@@ -19,12 +17,7 @@ from rtfit.benchmarks import edges as bench
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory) -> tuple[dict, str]:
     out = tmp_path_factory.mktemp("edges")
-    proc = subprocess.run([sys.executable, "-m", "rtfit.cli", "bench", "--quick", "edges",
-                           "--out", str(out)], capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    assert (out / "edges.png").stat().st_size > 1000
-    return (json.loads((out / "edges.json").read_text(encoding="utf-8")),
-            (out / "RESULTS.md").read_text(encoding="utf-8"))
+    return quick_bench("edges", out), (out / "RESULTS.md").read_text(encoding="utf-8")
 
 
 def test_the_cases_cover_every_parameter_kind_on_the_ball_and_course_scenes():

@@ -3,11 +3,8 @@ JSON alone (the recorded numbers in reference/bench/compare.json come from a ful
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-
 import pytest
+from helpers import quick_bench
 
 from rtfit.benchmarks import NAMES, load
 from rtfit.benchmarks import compare as bench
@@ -24,11 +21,7 @@ def test_the_full_run_has_enough_scenes_and_the_course_scenes():
 
 @pytest.mark.slow  # about 20 s: seven small comparisons
 def test_quick_compare_bench_writes_its_json_chart_and_section(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "rtfit.cli", "bench", "--quick", "compare",
-                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    data = json.loads((tmp_path / "compare.json").read_text(encoding="utf-8"))
-    assert data["quick"] is True and (tmp_path / "compare.png").stat().st_size > 1000
+    data = quick_bench("compare", tmp_path)
     # Every quick scene with each ray offset, then the power scenes.
     expected = len(bench.QUICK_AGREE) + 1
     for offset in bench.RAY_OFFSETS:

@@ -3,9 +3,7 @@ JSON alone (the recorded numbers in reference/bench/diagnose.json come from a fu
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
+from helpers import quick_bench
 
 from rtfit.benchmarks import NAMES, load
 from rtfit.benchmarks import diagnose as bench
@@ -20,11 +18,7 @@ def test_the_full_run_covers_the_catalogue_and_a_teachers_batch():
 
 
 def test_quick_diagnose_bench_writes_its_json_chart_and_section(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "rtfit.cli", "bench", "--quick", "diagnose",
-                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    data = json.loads((tmp_path / "diagnose.json").read_text(encoding="utf-8"))
-    assert data["quick"] is True and (tmp_path / "diagnose.png").stat().st_size > 1000
+    data = quick_bench("diagnose", tmp_path)
     assert len(data["machine"]["load_average_before"]) == 3
     assert [s["scene"] for s in data["accuracy"]] == [*bench.COURSE_SCENES, "own"]
     for s in data["accuracy"]:
