@@ -132,8 +132,12 @@ def rough(scene: Any, index: int) -> Any:
 
 
 def write(path: pathlib.Path, image: np.ndarray) -> pathlib.Path:
-    """The camera's image as an 8-bit sRGB JPEG, on disk at once (see
-    :func:`rtfit.benchmarks.calibration.write_photo`)."""
+    """``image`` (linear values) as an 8-bit sRGB JPEG, on disk at once.
+
+    ``rtfit bench`` runs a benchmark inside one output group (:func:`rtfit._atomic.outputs`),
+    which holds every file back until the benchmark ends; a scratch photo has to exist
+    now, so it is written from another thread (groups belong to their thread).
+    """
     import concurrent.futures
 
     import rtfit

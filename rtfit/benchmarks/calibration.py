@@ -38,7 +38,6 @@ renders, seconds) and ``calibration.png``; :func:`summary` is ``RESULTS.md`` §8
 
 from __future__ import annotations
 
-import concurrent.futures
 import math
 import pathlib
 import tempfile
@@ -87,19 +86,13 @@ def stock_render(scene: Any, spp: int, seed: int) -> np.ndarray:
 
 def write_photo(path: pathlib.Path, linear: np.ndarray, exposure: float, noise: float,
                 seed: int) -> pathlib.Path:
-    """A photo-like JPEG of a linear render (gain, noise, 8-bit sRGB), on disk at once.
-
-    ``rtfit bench`` runs a benchmark inside one output group (:func:`rtfit._atomic.outputs`),
-    which holds every file back until the benchmark ends; a scratch photo has to exist
-    now, so it is written from another thread (groups belong to their thread).
-    """
-    import rtfit
+    """A photo-like JPEG of a linear render (gain, noise, 8-bit sRGB), on disk at once
+    (:func:`rtfit.benchmarks._photos.write`)."""
+    from rtfit.benchmarks import _photos
     from rtfit.fitting import make_photo_target
 
-    image = make_photo_target(linear, exposure=exposure, noise=noise, seed=seed)
-    with concurrent.futures.ThreadPoolExecutor(1) as pool:
-        pool.submit(rtfit.write_image, path, image, transfer="srgb").result()
-    return path
+    return _photos.write(path, make_photo_target(linear, exposure=exposure, noise=noise,
+                                                 seed=seed))
 
 
 def _row(result: Any, truth: float, **extra: Any) -> dict[str, Any]:
