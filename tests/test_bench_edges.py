@@ -106,3 +106,15 @@ def test_a_rim_moving_is_the_edge_aware_derivative(quick):
     # here (the full run's target is 5 %).
     assert radius["ad_over_fd"] == pytest.approx(1.0, abs=0.15)
     assert radius["correlation_ad_fd"] >= 0.8 * radius["correlation_fd_fd"]
+
+
+def test_the_sums_bound_adds_the_differences_standard_error_to_the_tolerance():
+    # Six seeds' sums with mean 100 and standard deviation √50: standard error √50/√6 ≈ 2.89,
+    # so the bound is 5 % of 100 plus twice that, ≈ 10.8.
+    sums = [90.0, 110.0, 100.0, 100.0, 95.0, 105.0]
+    assert bench.standard_error(sums) == pytest.approx(math.sqrt(50 / 6))
+    assert bench.sum_within(110.0, sums) and bench.sum_within(89.5, sums)
+    assert not bench.sum_within(111.0, sums) and not bench.sum_within(-100.0, sums)
+    # Seeds that agree leave the 5 % alone.
+    assert bench.sum_within(104.9, [100.0] * 6) and not bench.sum_within(105.1, [100.0] * 6)
+    assert bench.FD_SUM_SEEDS[:2] == bench.FD_SEEDS and len(set(bench.FD_SUM_SEEDS)) >= 6

@@ -21,14 +21,15 @@ calibration benchmark (a glass ball before an emissive checker) and on an emissi
   numbers (the same seed on both sides), with the step a fit uses
   (:func:`rtfit.fitting._steps.fd_steps`: edges move by about half a pixel; 1 % for
   colours; where an object behind the camera makes a camera step degenerate,
-  :func:`camera_step`), for two seeds. Their mean is the reference, their difference
-  its noise;
+  :func:`camera_step`), for the seeds :data:`FD_SUM_SEEDS`. Their image sums' mean is
+  the reference, its standard error (their standard deviation over √seeds) its noise;
 * **per-pixel correlation** (Pearson, over every pixel and channel) of AD with the first
   seed's differences, and the differences' own seed-to-seed correlation — an unbiased
   derivative as noisy as one finite-difference estimate would reach the latter.
 
 The target an edge-aware derivative is judged by: the image-summed derivative within 5 %
-of the differences', and a per-pixel correlation at least 0.9 of their own.
+of the differences' plus twice their standard error (:func:`sum_within`), and a per-pixel
+correlation at least 0.9 of their own.
 """
 
 from __future__ import annotations
@@ -46,12 +47,20 @@ SIZE = (100, 75)
 AD_SPP = 64
 FD_SPP = 512
 FD_SEEDS = (11, 12)
+#: the seeds whose differences' image sums give the reference sum and its standard error
+#: (the first two are :data:`FD_SEEDS`, whose images the correlations compare): two
+#: seeds' difference is too rough a measure of the sums' noise, which in some rows is
+#: several times larger
+FD_SUM_SEEDS = (*FD_SEEDS, 13, 14, 15, 16)
 AD_SEED = 5
 QUICK_SIZE = (40, 30)
 QUICK_AD_SPP = 4
 QUICK_FD_SPP = 64
-#: the image-summed derivative within this share of the differences' ...
+#: the image-summed derivative within this share of the differences' (plus
+#: :data:`SUM_ERRORS` of their standard errors) ...
 SUM_TOLERANCE = 0.05
+#: ... plus this many standard errors of the differences' mean sum ...
+SUM_ERRORS = 2.0
 #: ... and a correlation with them at least this share of their own seed-to-seed one
 CORRELATION_SHARE = 0.9
 
@@ -119,6 +128,20 @@ def camera_step(scene: Any, attribute: str, size: tuple[int, int]) -> float | No
         return None
     distance = float(np.linalg.norm(np.subtract(cam.lookat, cam.eye)))
     return 0.5 * distance * 2 * math.tan(math.radians(cam.fovy) / 2) / size[1]
+
+
+def sum_within(ad_sum: float, fd_sums: list[float]) -> bool:
+    """Whether an image-summed AD derivative is within :data:`SUM_TOLERANCE` of the
+    differences' mean sum plus :data:`SUM_ERRORS` of its standard errors."""
+    mean = float(np.mean(fd_sums))
+    return bool(mean and abs(ad_sum - mean)
+                <= SUM_TOLERANCE * abs(mean) + SUM_ERRORS * standard_error(fd_sums))
+
+
+def standard_error(sums: list[float]) -> float:
+    """The standard error of the mean of ``sums`` (their sample standard deviation over
+    √count)."""
+    return float(np.std(sums, ddof=1) / math.sqrt(len(sums)))
 
 
 def correlation(a: np.ndarray, b: np.ndarray) -> float | None:
@@ -211,7 +234,7 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
     points, _ = Probe(scene, name, size, ad_spp, edges=False).ad(AD_SEED)
     t_points = time.perf_counter() - t1
     t2 = time.perf_counter()
-    fds = [probe.fd(fd_spp, s) for s in FD_SEEDS]
+    fds = [probe.fd(fd_spp, s) for s in FD_SUM_SEEDS]
     sums = [float(f.sum()) for f in fds]
     fd_sum = float(np.mean(sums))
     ad_sum = float(forward.sum())
@@ -228,14 +251,14 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
         "points_over_fd": float(points.sum()) / fd_sum if fd_sum else None,
         "points_correlation": correlation(points, fds[0]),
         "fd_sum": fd_sum, "fd_sums": sums, "fd_sum_spread": abs(sums[0] - sums[1]),
+        "fd_sum_error": standard_error(sums),
         "ad_over_fd": ad_sum / fd_sum if fd_sum else None,
         "correlation_ad_fd": corr, "correlation_fd_fd": self_corr,
         "correlation_share": (corr / self_corr if corr is not None and self_corr else None),
         "ad_seconds": t_ad, "points_seconds": t_points,
         "fd_seconds": time.perf_counter() - t2,
     }
-    row["sum_within_tolerance"] = bool(fd_sum and abs(ad_sum - fd_sum)
-                                       <= SUM_TOLERANCE * abs(fd_sum))
+    row["sum_within_tolerance"] = sum_within(ad_sum, sums)
     row["correlation_met"] = bool(row["correlation_share"] is not None
                                   and row["correlation_share"] >= CORRELATION_SHARE)
     row["met"] = row["sum_within_tolerance"] and row["correlation_met"]
@@ -250,8 +273,9 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     fd_spp = QUICK_FD_SPP if quick else FD_SPP
     data: dict[str, Any] = {"benchmark": "edges", "quick": quick, "machine": machine_info(),
                             "size": list(size), "ad_spp": ad_spp, "fd_spp": fd_spp,
-                            "fd_seeds": list(FD_SEEDS), "ad_seed": AD_SEED,
-                            "sum_tolerance": SUM_TOLERANCE,
+                            "fd_seeds": list(FD_SEEDS), "fd_sum_seeds": list(FD_SUM_SEEDS),
+                            "ad_seed": AD_SEED, "sum_tolerance": SUM_TOLERANCE,
+                            "sum_errors": SUM_ERRORS,
                             "correlation_share_target": CORRELATION_SHARE}
     rows = []
     t0 = time.perf_counter()
@@ -308,15 +332,16 @@ def summary(data: dict[str, Any]) -> str:
     rows = data["rows"]
     body = [[r["scene"], f"`{r['parameter']}`", r["step"], r.get("points_sum"),
              r["ad_forward_sum"], r["ad_reverse_sum"],
-             f"{fmt(r['fd_sum'])} ± {fmt(r['fd_sum_spread'] / 2, 2)}",
+             f"{fmt(r['fd_sum'])} ± {fmt(r['fd_sum_error'], 2)}",
              r["ad_over_fd"], r.get("points_correlation"), r["correlation_ad_fd"],
              r["correlation_fd_fd"], r["met"]] for r in rows]
-    noisy = [r for r in rows if r["fd_sum"] and r["fd_sum_spread"] / 2
+    noisy = [r for r in rows if r["fd_sum"] and r["fd_sum_error"]
              > data["sum_tolerance"] * abs(r["fd_sum"])]
     w, h = data["size"]
     worst = max(rows, key=lambda r: r["forward_reverse_relative"])
     within = [r for r in rows if r["sum_within_tolerance"]]
     correlated = [r for r in rows if r["correlation_met"]]
+    seeds, errors = data["fd_sum_seeds"], data["sum_errors"]
     return section(
         "## 11. Edge derivatives",
         f"Image-summed derivative (over pixels and channels) of {w}×{h} course renders: "
@@ -324,21 +349,22 @@ def summary(data: dict[str, Any]) -> str:
         f"`dr.backward` of the sum), with the motion of edges across each sample's "
         "footprint (`rtfit.integrator.footprint`) and without it (the point samples' own "
         f"derivative, `edges=False`), against central differences of {data['fd_spp']}-spp "
-        f"renders (common random numbers, the step a fit uses; mean of seeds "
-        f"{' and '.join(str(s) for s in data['fd_seeds'])} ± half their difference). "
-        "Correlations are per pixel and channel: AD against one seed's differences, and "
-        "the differences' own seed to seed. *met*: the sum within "
-        f"{fmt(100 * data['sum_tolerance'])} % and the correlation at least "
+        f"renders (common random numbers, the step a fit uses; the mean over {len(seeds)} "
+        f"seeds ({', '.join(str(s) for s in seeds)}) ± its standard error). "
+        "Correlations are per pixel and channel: AD against the first seed's differences, "
+        "and the first two seeds' differences with each other. *met*: the sum within "
+        f"{fmt(100 * data['sum_tolerance'])} % of the differences' plus {fmt(errors)} of "
+        "their standard errors (the reference's own noise), and the correlation at least "
         f"{fmt(data['correlation_share_target'])} of the differences' own.",
         table(["scene", "parameter", "step", "AD, point samples", "AD forward", "AD reverse",
                "differences", "AD / differences", "corr. point samples", "corr. AD",
                "corr. differences", "met"], body),
         f"**{data['met']} of {len(rows)}** rows meet the target; the image-summed AD "
-        f"derivative is within {fmt(100 * data['sum_tolerance'])} % of the differences' in "
-        f"{len(within)} and the correlation target is met in {len(correlated)}. Forward and "
+        f"derivative is within the sum's bound in {len(within)} and the correlation target "
+        f"is met in {len(correlated)}. Forward and "
         f"reverse mode differ by at most {fmt(worst['forward_reverse_relative'], 2)} "
         f"(relative, {_label(worst)}). In {len(noisy)} rows the differences' own sum is not "
-        f"known to {fmt(100 * data['sum_tolerance'])} % (half the seeds' difference is "
-        "larger): a translation's image sum is a small difference of the gains and losses "
-        "on either side of what moves.",
+        f"known to {fmt(100 * data['sum_tolerance'])} % (its standard error is larger): a "
+        "translation's image sum is a small difference of the gains and losses on either "
+        "side of what moves.",
     )
