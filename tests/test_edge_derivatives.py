@@ -131,6 +131,34 @@ def test_a_planes_horizon_moves_with_the_eye():
     assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
 
 
+#: HORIZON_CFG's floor seen through a glass ball: its η moves the horizon seen through the
+#: ball (into the glass and out again), the ball's shadow seen through it, and the
+#: Fresnel weights
+GLASS_HORIZON_CFG = """image 48 36
+camera eye 0 1.5 6 lookat 0 0.6 0 up 0 1 0 fovy 40
+background 0.2 0.3 0.45
+ambient 0.1 0.1 0.1
+max_depth 3
+light directional direction -0.3 -1 -0.5 intensity 0.8 0.8 0.8
+material floor diffuse kd 0.9 0.9 0.85
+material glass specular_refraction eta 1.5
+plane point 0 0 0 normal 0 1 0 material floor
+sphere center 0 1.1 0 radius 1 material glass
+"""
+
+
+def test_a_planes_horizon_seen_through_a_glass_ball_moves_with_eta():
+    scene = rtfit.parse_cfg(GLASS_HORIZON_CFG, "glass_horizon.cfg")
+    seen = _compare(scene, "glass.eta")
+    # Measured: the image sum within 1 % of the differences' and 0.97 of their own
+    # correlation; without the horizon seen out of the ball, half the sum and 0.74. The
+    # 5 % target (plus the differences' spread) and 0.9 of the correlation leave room for
+    # other CPUs' rounding.
+    assert abs(seen["sum"] - seen["fd_sum"]) <= 0.05 * abs(seen["fd_sum"]) + seen["fd_spread"]
+    assert seen["corr"] >= 0.9 * seen["self_corr"], (seen["corr"], seen["self_corr"])
+    assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
+
+
 def test_a_glass_balls_radius_moves_the_band_along_its_rim():
     """Across a glass ball's rim the radiance is continuous (F = 1 at grazing) but changes
     within a sliver of it faster than samples resolve; the point samples' derivative there

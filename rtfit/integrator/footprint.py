@@ -162,9 +162,10 @@ LARGEST = 0.25
 #: half-width
 TWIN_GAP = 0.05
 
-#: planes' horizons count to this depth: seen directly and in one mirror or glass
-#: surface (deeper, first-order footprints of views into and out of glass overcount them)
-HORIZON_DEPTH = 1
+#: planes' horizons count to this depth: seen directly, in one or two mirror or glass
+#: surfaces, and through a glass ball (into it and out again). Deeper views, through
+#: more glass surfaces, come out too wide in a first-order footprint and overcount them
+HORIZON_DEPTH = 2
 
 #: a sphere's rim counts for the samples this many pixels inside and outside it, not a
 #: sample's cell: more samples, each with a smaller share, see the rim move. Inside a
