@@ -353,8 +353,9 @@ def summary(data: dict[str, Any]) -> str:
         f"seeds ({', '.join(str(s) for s in seeds)}) ± its standard error). "
         "Correlations are per pixel and channel: AD against the first seed's differences, "
         "and the first two seeds' differences with each other. *met*: the sum within "
-        f"{fmt(100 * data['sum_tolerance'])} % of the differences' plus {fmt(errors)} of "
-        "their standard errors (the reference's own noise), and the correlation at least "
+        f"{fmt(100 * data['sum_tolerance'])} % of the differences' plus {fmt(errors)} "
+        "standard errors of their mean (the reference's own noise), and the correlation "
+        "at least "
         f"{fmt(data['correlation_share_target'])} of the differences' own.",
         table(["scene", "parameter", "step", "AD, point samples", "AD forward", "AD reverse",
                "differences", "AD / differences", "corr. point samples", "corr. AD",
