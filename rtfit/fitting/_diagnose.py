@@ -12,7 +12,10 @@
 * **Noise of the model**: the spread of the renders of different sample patterns.
 * **Mismatch**: the residual's RMS against √(σ_target² + σ_model²); and its
   structure: the correlation of neighbouring residuals (≈ 0 for noise, large when
-  edges or shading do not match) and the share of the residual on edge pixels. A
+  edges or shading do not match), the share of the residual on edge pixels, and its
+  smooth share, held by its means over ``SMOOTH_BLOCK``² pixels (1/``SMOOTH_BLOCK``²
+  for noise): light the model lacks (interreflection, a glow) spreads over large
+  regions, and the fitted parameters absorb it by more than their error bars say. A
   noise-free target fitted by a deterministic model matches on all but the few values
   its staircase flips (``EXACT_SHARE``), else it is a mismatch. A fitted render that
   explains less than ``EXPLAINED`` of the target's variance explains nothing.
@@ -25,15 +28,22 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
+
+from rtfit.fitting._stats import blocks
 
 FLAT = 2e-3
 EDGE_FRACTION = 0.1  # the pixels with the largest render gradient that count as edges
 MISMATCH = 2.0  # a residual RMS this many times the expected noise is a mismatch
 STRUCTURED = 0.5  # neighbour correlation of the residual beyond this is structure
 STRUCTURED_MISMATCH = 1.3  # ... together with an RMS this many times the noise
+# a residual beyond STRUCTURED_MISMATCH whose SMOOTH_BLOCK² means hold more than SMOOTH of
+# it is smooth: a mismatch the error bars do not cover (noise holds 1/SMOOTH_BLOCK²;
+# physically based photos 0.1 where η was right, 0.3 where it was off by 4 to 6 SE)
+SMOOTH_BLOCK = 16
+SMOOTH = 0.2
 GAIN_WORTH = 0.1  # suggest freeing a parameter that removes this share of the residual
 # a fitted render that explains less than this share of the target's variance (about its
 # mean) does not explain the target at all: pure noise, an unrelated image
@@ -69,6 +79,8 @@ class Diagnostics:
             neighbours.
         edge_share: share of the residual sum of squares on edge pixels (the
             ``EDGE_FRACTION`` with the largest render gradient).
+        smooth_share: share of the residual sum of squares held by its means over
+            ``SMOOTH_BLOCK``² pixels.
         mismatch: whether the residual is far above noise or structured.
         suggestions: parameters whose freeing would lower it most.
         explained: the share of the target's variance (about its mean) the fitted render
@@ -87,10 +99,16 @@ class Diagnostics:
     ratio: float
     neighbour_correlation: float
     edge_share: float
+    smooth_share: float
     mismatch: bool
     suggestions: tuple[Suggestion, ...] = field(default=())
     explained: float = math.nan
     noise_source: str = "estimated"
+
+    @property
+    def smooth(self) -> bool:
+        """The residual, beyond noise, is smooth (see :data:`SMOOTH`)."""
+        return bool(self.smooth_share > SMOOTH and self.ratio > STRUCTURED_MISMATCH)
 
     @property
     def unexplained(self) -> bool:
@@ -108,6 +126,11 @@ class Diagnostics:
         if self.neighbour_correlation > STRUCTURED:
             where.append(f"spatially structured (neighbour correlation "
                          f"{self.neighbour_correlation:.2f})")
+        if self.smooth:
+            where.append(f"smooth ({100 * self.smooth_share:.0f} % of it varies over more "
+                         f"than {SMOOTH_BLOCK} pixels: light the model lacks, such as "
+                         f"interreflection or a glow, which the fitted parameters absorb by "
+                         f"more than their error bars)")
         if self.edge_share > 2 * EDGE_FRACTION:
             where.append(f"{100 * self.edge_share:.0f} % of it on the "
                          f"{100 * EDGE_FRACTION:.0f} % of pixels at edges")
@@ -132,19 +155,17 @@ class Diagnostics:
         return out
 
     def to_json(self) -> dict:
-        return {"rms": _num(self.rms), "noise": _num(self.noise),
-                "quantisation": _num(self.quantisation), "model_noise": _num(self.model_noise),
-                "expected": _num(self.expected), "ratio": _num(self.ratio),
-                "neighbour_correlation": _num(self.neighbour_correlation),
-                "edge_share": _num(self.edge_share), "mismatch": bool(self.mismatch),
-                "explained": _num(self.explained), "noise_source": self.noise_source,
-                "suggestions": [{"name": s.name, "rms_after": _num(s.rms_after),
-                                 "share": _num(s.share)} for s in self.suggestions]}
+        return _json(self)
 
 
-def _num(x: float) -> float | None:
-    x = float(x)
-    return x if math.isfinite(x) else None
+def _json(x: object) -> object:
+    """A dataclass as a dict, its tuples as lists, non-finite numbers as None."""
+    if isinstance(x, (Diagnostics, Suggestion)):
+        return {f.name: _json(getattr(x, f.name)) for f in fields(x)}
+    if isinstance(x, tuple):
+        return [_json(v) for v in x]
+    finite = isinstance(x, (float, np.floating)) and math.isfinite(x)
+    return float(x) if finite else None if isinstance(x, (float, np.floating)) else x
 
 
 def target_noise(target: np.ndarray, render: np.ndarray, mask: np.ndarray,
@@ -190,15 +211,16 @@ def off_share(residual: np.ndarray, target: np.ndarray) -> float:
     return float(np.mean(np.abs(residual) > EXACT_VALUE * scale))
 
 
-def structure(residual: np.ndarray, render: np.ndarray, mask: np.ndarray) -> tuple[float,
-                                                                                     float]:
-    """(neighbour correlation, edge share) of an (H, W, 3) residual inside ``mask``."""
+def structure(residual: np.ndarray, render: np.ndarray, mask: np.ndarray
+              ) -> tuple[float, float, float]:
+    """(neighbour correlation, edge share, smooth share) of an (H, W, 3) residual inside
+    ``mask``."""
     r = np.where(mask[:, :, None], np.asarray(residual, dtype=np.float64), 0.0)
     num = float(np.sum(r[:, 1:] * r[:, :-1]) + np.sum(r[1:] * r[:-1]))
     pairs = (mask[:, 1:] & mask[:, :-1]).sum() + (mask[1:] & mask[:-1]).sum()
     energy = float(np.sum(r * r))
     if energy <= 0 or pairs == 0:
-        return 0.0, 0.0
+        return 0.0, 0.0, 0.0
     per_value = energy / (3 * mask.sum())
     corr = num / (3 * pairs) / per_value
     m = np.asarray(render, dtype=np.float64).mean(axis=2)
@@ -208,7 +230,11 @@ def structure(residual: np.ndarray, render: np.ndarray, mask: np.ndarray) -> tup
     edges = np.zeros(mask.shape, dtype=bool)
     edges[mask] = grad > cut
     share = float(np.sum(r[edges] ** 2)) / energy
-    return corr, share
+    used = np.flatnonzero(np.repeat(mask[:, :, None], 3, axis=2))
+    label = blocks(used, mask.shape[1], SMOOTH_BLOCK) * 3 + used % 3  # block and channel
+    sums, counts = np.bincount(label, r.reshape(-1)[used]), np.bincount(label)
+    smooth = float(np.sum(sums[counts > 0] ** 2 / counts[counts > 0])) / energy
+    return corr, share, smooth
 
 
 def suggest(columns: np.ndarray, names: Sequence[str], fitted: np.ndarray,
@@ -219,13 +245,11 @@ def suggest(columns: np.ndarray, names: Sequence[str], fitted: np.ndarray,
     n = r.size
     if ssr <= 0 or columns.size == 0:
         return ()
+    cols = columns
     if fitted.size:
         basis, _ = np.linalg.qr(fitted)
-        cols = columns - basis @ (basis.T @ columns)
-        r = r - basis @ (basis.T @ r)
+        cols, r = cols - basis @ (basis.T @ cols), r - basis @ (basis.T @ r)
         ssr = float(r @ r)
-    else:
-        cols = columns
     out = []
     for j, name in enumerate(names):
         c = cols[:, j]

@@ -106,8 +106,7 @@ def _sandwich(jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
     labels, inverse = np.unique(groups, return_inverse=True)
     scores = np.zeros((labels.size, q))
     np.add.at(scores, inverse, jac * r[:, None])
-    count = labels.size
-    meat = scores.T @ scores * (count / max(count - q, 1))
+    meat = scores.T @ scores * (labels.size / max(labels.size - q, 1))
     return bread @ meat @ bread
 
 
@@ -154,8 +153,7 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
     eig = np.linalg.eigvalsh(jtj_s)
     condition = float(eig[-1] / eig[0]) if eig[0] > 0 else math.inf
     bread = np.linalg.pinv(jtj_s) / np.outer(norms, norms)
-    n = r.size
-    s2 = float(r @ r) / max(n - len(keep), 1)
+    s2 = float(r @ r) / max(r.size - len(keep), 1)
     classic = s2 * bread
     robust = _sandwich(jk, r, groups, bread)
     lift = np.sqrt(np.maximum(1.0, np.diag(classic) / np.maximum(np.diag(robust), 1e-300)))
@@ -190,13 +188,8 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
     # whether the image separates two parameters is a property of its Jacobian: judged on
     # (JᵀJ)⁻¹, not on the sandwich, whose meat is rank-deficient when the residual lives in
     # a few blocks only (a noise-free target matched but for a few sample flips)
-    design = full(bread)
-    de = np.sqrt(np.clip(np.diag(design), 0, None))
-    degenerate = []
-    with np.errstate(invalid="ignore", divide="ignore"):
-        corr = design / np.outer(de, de)
-    for a in range(q):
-        for b in range(a + 1, q):
-            if np.isfinite(corr[a, b]) and abs(corr[a, b]) > DEGENERATE:
-                degenerate.append((names[a], names[b], float(corr[a, b])))
-    return Uncertainty(names, total, model, unconstrained, tuple(degenerate), condition)
+    corr = Uncertainty(names, full(bread), model).correlation
+    degenerate = tuple((names[a], names[b], float(corr[a, b])) for a in range(q)
+                       for b in range(a + 1, q)
+                       if np.isfinite(corr[a, b]) and abs(corr[a, b]) > DEGENERATE)
+    return Uncertainty(names, total, model, unconstrained, degenerate, condition)

@@ -139,7 +139,6 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
     model = final.model
     p = len(problem.params)
     names = problem.names
-    mnames = names + (("exposure",) if problem.free_gain else ())
     with clock.phase("statistics"):
         y = outcome.y
         r, jac_y = outcome.residual, outcome.jacobian
@@ -158,7 +157,7 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
         images = model.pattern_images(theta)
         mean_image = np.mean(images, axis=0)
         gain = math.exp(log_gain)
-        variance = None
+        variance = spread = None  # spread: each used value's variance over the patterns' mean
         if len(images) > 1:
             _, slope = psi(res.raw(mean_image, log_gain), res.loss, res.delta)
             spread = np.var(np.array(images)[:, res.used], axis=0, ddof=1) / len(images)
@@ -170,15 +169,14 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
         image_norm = float(np.linalg.norm(gain * mean_image[res.used]))
         groups = _stats.blocks(res.used, model.size[0])
         debias = None
-        if len(images) > 1:
-            pats = res._patterns(y, jacobians=True)
-            if pats is not None:
-                vals, _, cols = pats
-                k = len(vals)
-                mean_v, mean_c = np.mean(vals, axis=0), np.mean(cols, axis=0)
-                terms = sum((c - mean_c) * (val - mean_v)[:, None]
-                            for c, val in zip(cols, vals, strict=True)) / (k * (k - 1))
-                debias = terms * res.scale  # ∂/∂v, like jac_v
+        pats = None if spread is None else res._patterns(y, jacobians=True)
+        if pats is not None:
+            vals, _, cols = pats
+            k = len(vals)
+            mean_v, mean_c = np.mean(vals, axis=0), np.mean(cols, axis=0)
+            terms = sum((c - mean_c) * (val - mean_v)[:, None]
+                        for c, val in zip(cols, vals, strict=True)) / (k * (k - 1))
+            debias = terms * res.scale  # ∂/∂v, like jac_v
         extra = None if valley is None else valley.extra_covariance(res.scale)
         args = (problem.params, problem.free_gain, v, jac_v, r, groups, variance, sens,
                 image_norm, debias)
@@ -191,19 +189,18 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
         final_cost = loss_value(raw[res.used], res.loss, res.delta)
         rms = math.sqrt(float(raw[res.used] @ raw[res.used]) / max(res.n, 1))
         se, se_noise, se_model = unc.stderr, unc.stderr_noise, unc.stderr_model
-        theta_bar, gain_bar = theta, gain
     given = list(problem.warnings)
     diagnostics = None
     if opts.diagnose:
         with clock.phase("diagnostics"):
-            diagnostics = _diagnostics(problem, final, theta_bar, gain_bar, mean_image, raw,
-                                       images, clock, delta)
+            diagnostics = _diagnostics(problem, final, theta, gain, mean_image, raw,
+                                       spread, clock, delta)
     status, reason = outcome.status, outcome.reason
     unconstrained = unc.unconstrained
     if status is FitStatus.CONVERGED and opts.jacobian == "fd":  # an AD Jacobian misses edges
-        unconstrained += _weak(problem, theta_bar, plain.stderr, unconstrained)
+        unconstrained += _weak(problem, theta, plain.stderr, unconstrained)
     specks = {} if opts.jacobian != "fd" else \
-        _specks(problem, theta_bar, gain * jac_wide[res.used, :p], res, unconstrained)
+        _specks(problem, theta, gain * jac_wide[res.used, :p], res, unconstrained)
     unconstrained += tuple(specks)
     why = _unconstrained_text(unconstrained, tuple(specks.values()))
     if unconstrained:
@@ -212,7 +209,7 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
         given.append(FitNote("degenerate", f"{a} and {b} are not separately constrained "
                                            f"(correlation {rho:+.5f}): the image fixes a "
                                            f"combination of them only"))
-    pinned = _at_bound(problem, theta_bar, gain * jac_theta[res.used, :p],
+    pinned = _at_bound(problem, theta, gain * jac_theta[res.used, :p],
                        raw[res.used]) if status is FitStatus.CONVERGED else None
     if status is FitStatus.CONVERGED:
         if pinned:
@@ -224,9 +221,9 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
             status, reason = FitStatus.MISMATCH, diagnostics.unexplained_text()
             given.append(FitNote("unexplained", reason))
         elif diagnostics is not None and diagnostics.mismatch and \
-                diagnostics.noise_source == "none":
-            # no noise in the target nor in the model: a residual beyond the staircase's
-            # flips is the model's, and no error bar covers it
+                (diagnostics.noise_source == "none" or diagnostics.smooth):
+            # no noise in the target nor in the model (a residual beyond the staircase's
+            # flips is the model's), or a smooth residual: no error bar covers it
             status, reason = FitStatus.MISMATCH, diagnostics.text()
             given.append(FitNote("mismatch", reason))
     elif status in _STOPPED and unconstrained:
@@ -247,12 +244,12 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
         given.append(FitNote("mismatch", diagnostics.text()))
     shape = model.shape
     return FitResult(
-        names=names, estimates=_mapping(names, theta_bar), stderr=_mapping(names, se[:p]),
-        stderr_noise=_mapping(mnames, se_noise), stderr_model=_mapping(mnames, se_model),
+        names=names, estimates=_mapping(names, theta), stderr=_mapping(names, se[:p]),
+        stderr_noise=_mapping(unc.names, se_noise), stderr_model=_mapping(unc.names, se_model),
         steps_px=_mapping(names, se[:p] / problem.steps * _steps.PIXELS),
         initial=_mapping(names, problem.theta0),
-        exposure=gain_bar if problem.free_gain else 1.0,
-        exposure_stderr=float(se[p]) if problem.free_gain else None, matrix_names=mnames,
+        exposure=gain if problem.free_gain else 1.0,
+        exposure_stderr=float(se[p]) if problem.free_gain else None, matrix_names=unc.names,
         covariance=frozen(unc.covariance), correlation=frozen(unc.correlation),
         condition_number=unc.condition, unconstrained=unconstrained, degenerate=unc.degenerate,
         converged=converged, status=status, message=message, steps=steps,
@@ -260,7 +257,7 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
         timing=types.MappingProxyType(clock.total()), cost=tuple(history),
         final_cost=final_cost, rms=rms, render=frozen(mean_image.reshape(shape).astype(np.float32)),
         residual=frozen(raw.reshape(shape).astype(np.float32)), mask=frozen(final.mask),
-        scene=fitted_scene(problem, theta_bar), diagnostics=diagnostics,
+        scene=fitted_scene(problem, theta), diagnostics=diagnostics,
         scan=types.MappingProxyType(scans),
         settings=types.MappingProxyType(_settings(problem, solver_name, delta)),
         warnings=tuple(given), valley=valley_info)
@@ -276,32 +273,21 @@ def valley_warnings(unc: _stats.Uncertainty, searched: str = "off") -> list[str]
     valley search settles it (``searched``: ``"settled"``, ``"failed"`` — its profile
     had no minimum in reach — or ``"off"``); without one the warning says what to do.
     """
-    corr = unc.correlation
-    names = unc.names
+    corr, names = unc.correlation, unc.names
     seen = {(a, b) for a, b, _ in unc.degenerate}
-    out = []
-    for i in range(len(names)):
-        for j in range(i + 1, len(names)):
-            rho = corr[i, j]
-            if "exposure" in (names[i], names[j]) or (names[i], names[j]) in seen or \
-                    not (np.isfinite(rho) and abs(rho) > _stats.VALLEY):
-                continue
-            head = f"{names[i]} and {names[j]} are correlated {rho:+.4f}: "
-            if searched == "settled":
-                out.append(head + "the image fixes their combination far better than "
-                           "either; a valley search settled it, and the error bars include "
-                           "the width of its profile")
-            elif searched == "failed":
-                out.append(head + "a valley search found no minimum of its profile within "
-                           "reach, so along their combination the estimate depends on the "
-                           "model's sample pattern and on the start by more than the error "
-                           "bars say; fix one of them")
-            else:
-                out.append(head + "along their combination the estimate depends on the "
-                           "model's sample pattern and on the start by more than the error "
-                           "bars say; fit with valley_patterns=16 (--valley-patterns 16), "
-                           "or fix one of them")
-    return out
+    tail = {"settled": "the image fixes their combination far better than either; a valley "
+                       "search settled it, and the error bars include the width of its profile",
+            "failed": "a valley search found no minimum of its profile within reach, so "
+                      "along their combination the estimate depends on the model's sample "
+                      "pattern and on the start by more than the error bars say; fix one of "
+                      "them",
+            "off": "along their combination the estimate depends on the model's sample "
+                   "pattern and on the start by more than the error bars say; fit with "
+                   "valley_patterns=16 (--valley-patterns 16), or fix one of them"}[searched]
+    return [f"{a} and {b} are correlated {corr[i, j]:+.4f}: {tail}"
+            for i, a in enumerate(names) for j, b in enumerate(names)
+            if i < j and "exposure" not in (a, b) and (a, b) not in seen
+            and np.isfinite(corr[i, j]) and abs(corr[i, j]) > _stats.VALLEY]
 
 
 def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
@@ -379,7 +365,7 @@ def _unconstrained_text(names: tuple[str, ...], specks: tuple[str, ...] = ()) ->
 
 
 def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: float,
-                 mean_image: np.ndarray, raw: np.ndarray, images: list[np.ndarray],
+                 mean_image: np.ndarray, raw: np.ndarray, spread: np.ndarray | None,
                  clock: Clock, delta: float) -> _diagnose.Diagnostics:
     model = final.model
     res = final.residual
@@ -388,11 +374,8 @@ def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: flo
     used_mask = np.zeros(model.n_outputs, dtype=bool)
     used_mask[res.used] = True
     pixel_used = used_mask.reshape(shape).all(axis=2) & final.mask
-    sigma, source, floor = _target_sigma(problem, final, render, pixel_used, gain, images)
-    model_sigma = 0.0
-    if len(images) > 1:
-        spread = np.var(np.array(images)[:, res.used], axis=0, ddof=1) / len(images)
-        model_sigma = gain * math.sqrt(float(np.mean(spread)))
+    sigma, source, floor = _target_sigma(problem, final, render, pixel_used, gain, spread)
+    model_sigma = 0.0 if spread is None else gain * math.sqrt(float(np.mean(spread)))
     expected = math.hypot(sigma, model_sigma)  # NaN when the target's noise is unknown
     used_raw = raw[res.used]
     rms = math.sqrt(float(used_raw @ used_raw) / max(res.n, 1))
@@ -402,36 +385,36 @@ def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: flo
     explained = 1.0 - float(used_raw @ used_raw) / total if total > 0 else math.nan
     # no noise in the target nor in the model (a render fitted by a deterministic model):
     # it matches but for the pixels the staircase flips, or it does not match
-    exact = len(images) == 1 and source == "estimated" and sigma <= 1e-5 * scale
+    exact = spread is None and source == "estimated" and sigma <= 1e-5 * scale
     ratio = rms / max(expected, 1e-6 * scale) if expected > 0 and not exact else math.nan
-    corr, share = _diagnose.structure(raw.reshape(shape), render, pixel_used)
+    corr, share, smooth = _diagnose.structure(raw.reshape(shape), render, pixel_used)
     if exact:
         source = "none"
         mismatch = _diagnose.off_share(used_raw, res.target) > _diagnose.EXACT_SHARE
     else:
-        mismatch = bool(ratio > _diagnose.MISMATCH or (ratio > _diagnose.STRUCTURED_MISMATCH
-                                                       and corr > _diagnose.STRUCTURED))
+        mismatch = bool(ratio > _diagnose.MISMATCH or (
+            ratio > _diagnose.STRUCTURED_MISMATCH and (corr > _diagnose.STRUCTURED
+                                                       or smooth > _diagnose.SMOOTH)))
     suggestions: tuple[_diagnose.Suggestion, ...] = ()
     if mismatch:
         suggestions = _suggestions(problem, theta, gain, clock, delta, rms)
     return _diagnose.Diagnostics(rms, sigma, floor, model_sigma, expected, ratio, corr, share,
-                                 mismatch, suggestions, explained, source)
+                                 smooth, mismatch, suggestions, explained, source)
 
 
 def _target_sigma(problem: FitProblem, level: Level, render: np.ndarray, pixels: np.ndarray,
-                  gain: float, images: list[np.ndarray] | None = None
-                  ) -> tuple[float, str, float]:
+                  gain: float, spread: np.ndarray | None) -> tuple[float, str, float]:
     """(σ, its source, the 8-bit floor) of the target's noise per value: the ``noise``
-    option, the model's sampling error at ``target_spp`` (from the spread of the model's
-    ``images``, each of ``model.spp`` samples), or estimated from the target."""
+    option, the model's sampling error at ``target_spp`` (from ``spread``, the variance of
+    the mean of the model's patterns of ``model.spp`` samples each), or estimated from the
+    target."""
     opts = problem.options
     sigma, floor = _diagnose.target_noise(level.image, render, pixels, level.quantisation)
     if opts.noise is not None:
         return max(float(opts.noise), floor), "given", floor
-    if opts.target_spp is not None and images is not None and len(images) > 1:
-        used = level.residual.used
-        per_pattern = float(np.mean(np.var(np.array(images)[:, used], axis=0, ddof=1)))
-        at_target = per_pattern * level.model.spp / opts.target_spp
+    if opts.target_spp is not None and spread is not None:
+        model = level.model
+        at_target = float(np.mean(spread)) * model.patterns * model.spp / opts.target_spp
         return max(gain * math.sqrt(at_target), floor), "target_spp", floor
     return sigma, "estimated", floor
 
