@@ -22,6 +22,7 @@ from rtfit.fitting import (
     FitStatus,
     IdentifiabilityWarning,
     PixelIntegratedWarning,
+    _diagnose,
     make_photo_target,
 )
 
@@ -218,3 +219,47 @@ def test_target_spp_needs_a_pixel_integrated_model():
     with pytest.raises(ParameterError, match="target_spp needs a pixel-integrated model"):
         rtfit.fit(refract(64, 48), np.zeros((48, 64, 3), np.float32), ["glass.eta"],
                   target_spp=16, spp=1)
+
+
+def glow(width: int, height: int, amplitude: float, x: float, y: float,
+         radius: float) -> np.ndarray:
+    """A smooth additive glow (H × W × 1): a Gaussian of ``radius`` (share of the width)
+    at (x, y) (shares of the image): light the course's model has no term for, as an
+    interreflection puts it beside a glass ball."""
+    yy, xx = np.mgrid[0:height, 0:width]
+    d2 = (xx - x * width) ** 2 + (yy - y * height) ** 2
+    return (amplitude * np.exp(-d2 / (2 * (radius * width) ** 2)))[:, :, None]
+
+
+def test_the_smooth_share_of_noise_is_one_block_and_of_a_glow_most_of_it():
+    """Noise's means over 16×16 pixels hold 1/256 of it (σ of that share from 36
+    block-channel means: √(2·36)/9216 ≈ 9e-4; the bound leaves 3.3 of them); a glow
+    spread over 16 pixels holds far more than SMOOTH."""
+    mask = np.ones((48, 64), dtype=bool)
+    noise = np.random.default_rng(0).normal(0.0, 0.01, (48, 64, 3))
+    render = np.zeros((48, 64, 3))
+    smooth = _diagnose.structure(noise, render, mask)[2]
+    assert abs(smooth - 1 / 256) < 3e-3
+    bump = glow(64, 48, 0.1, 0.6, 0.5, 0.25) - 0.02  # about zero mean, as a fit leaves it
+    assert _diagnose.structure(noise + bump, render, mask)[2] > 2 * _diagnose.SMOOTH
+
+
+@pytest.mark.slow
+def test_a_glow_the_model_lacks_is_a_mismatch_not_a_confident_fit():
+    """A glow beside the big glass ball (as interreflection puts it, 0.1 bright, 10 % of
+    the width wide) shifts η by 5 of its standard errors, and the fit converged there
+    until its smooth residual was read as a mismatch: now it says so."""
+    linear = rtfit.render(refract(96, 72), spp=16) + glow(96, 72, 0.1, 0.62, 0.55, 0.1)
+    target = make_photo_target(linear.astype(np.float32), exposure=0.8, noise=0.01, seed=1)
+    r = rtfit.fit(refract(96, 72), target, ["glass.eta"], init={"glass.eta": 1.45},
+                  exposure="free", throw=False)
+    assert (r.status, "smooth" in r.message) == (FitStatus.MISMATCH, True), r.message
+    assert r.diagnostics.smooth_share > _diagnose.SMOOTH
+
+
+@pytest.mark.slow
+def test_a_noisy_photo_of_the_exact_scene_has_a_residual_that_is_not_smooth(photo):
+    """The photo of the scene itself: its residual is noise, its smooth share far below
+    the mismatch's (noise: 1/256)."""
+    r = photo_fit(photo, 1.5)
+    assert r.converged and r.diagnostics.smooth_share < 0.1 * _diagnose.SMOOTH
