@@ -30,7 +30,8 @@ five seeds), 8-bit sRGB JPEG.
   η = :data:`PHOTO_ETAS`, fitted from a rough scene file (the ball's centre and radius
   ~1 % off; ``glass.eta``, ``sphere0.center``, ``sphere0.radius``, exposure free) and
   from the exact file (``glass.eta``, exposure free). Target for the rough fits:
-  converged, η within 2e-3 and within 3 reported SE.
+  converged, η within 2e-3 and within 3 reported SE; for every fit: none converged yet
+  more than 3 SE off.
 
 Results: ``calibration.json`` (every fit: estimate, error bar and its parts, status,
 renders, seconds) and ``calibration.png``; :func:`summary` is ``RESULTS.md`` §8.
@@ -380,6 +381,8 @@ def summary(data: dict[str, Any]) -> str:
                    p[kind]["status"], p[kind]["seconds"], p[kind]["renders"]]
                   for p in ph["photos"] for kind in ("rough", "exact")]
     rough = [p["rough"] for p in ph["photos"]]
+    wrong = [f["converged"] and not f["within_3se"]
+             for f in rough + [p["exact"] for p in ph["photos"]]]
     pc = ph["coverage"]
     w, h = data["size"]
     tw, th = tab["size"]
@@ -439,7 +442,8 @@ def summary(data: dict[str, Any]) -> str:
         f"exact file (η and the exposure): {'met' if ph['exact_met'] else 'not met'}. "
         f"Coverage over these {pc['count']} fits: {pc['within_2se']}/{pc['count']} = "
         f"{fmt(100 * pc['share'])} % within 2 SE (target ≥ {fmt(100 * pc['target'])} %: "
-        f"{'met' if pc['share'] >= pc['target'] else 'not met'}).",
+        f"{'met' if pc['share'] >= pc['target'] else 'not met'}). Converged yet more than "
+        f"3 SE off (confidently wrong; target none): {sum(wrong)} of {len(wrong)}.",
         "",
         table(["layout", "η", "scene file", "fitted η", "abs(error)", "reported SE",
                "error / SE", "status", "seconds", "renders"], photo_rows),

@@ -40,8 +40,8 @@ MISMATCH = 2.0  # a residual RMS this many times the expected noise is a mismatc
 STRUCTURED = 0.5  # neighbour correlation of the residual beyond this is structure
 STRUCTURED_MISMATCH = 1.3  # ... together with an RMS this many times the noise
 # a residual beyond STRUCTURED_MISMATCH whose SMOOTH_BLOCK² means hold more than SMOOTH of
-# it is smooth: a mismatch the error bars do not cover (noise holds 1/SMOOTH_BLOCK²;
-# physically based photos 0.1 where η was right, 0.3 where it was off by 4 to 6 SE)
+# it is smooth: a mismatch the error bars do not cover (noise holds 1/SMOOTH_BLOCK²; on
+# path-traced photos 0.07-0.13 where η came out right, 0.34-0.38 where 4 to 6 SE off)
 SMOOTH_BLOCK = 16
 SMOOTH = 0.2
 GAIN_WORTH = 0.1  # suggest freeing a parameter that removes this share of the residual
@@ -213,8 +213,7 @@ def off_share(residual: np.ndarray, target: np.ndarray) -> float:
 
 def structure(residual: np.ndarray, render: np.ndarray, mask: np.ndarray
               ) -> tuple[float, float, float]:
-    """(neighbour correlation, edge share, smooth share) of an (H, W, 3) residual inside
-    ``mask``."""
+    """(neighbour correlation, edge share, smooth share) of an (H, W, 3) residual in mask."""
     r = np.where(mask[:, :, None], np.asarray(residual, dtype=np.float64), 0.0)
     num = float(np.sum(r[:, 1:] * r[:, :-1]) + np.sum(r[1:] * r[:-1]))
     pairs = (mask[:, 1:] & mask[:, :-1]).sum() + (mask[1:] & mask[:-1]).sum()

@@ -2,12 +2,13 @@
 
 A converged fit whose estimate sits at a bound is ``at_bound``; one with a parameter the
 image does not constrain (or whose error bar moves edges by more than ``WEAK`` of the
-image) ``unidentifiable``; one whose render explains less than
-:data:`rtfit.fitting._diagnose.EXPLAINED` of the target's variance, or that leaves a
-target without noise unmatched beyond its staircase's flips (deterministic model and
-target: no error bar covers that residual), ``mismatch``. A parameter whose FD step
-changes fewer than ``MIN_PIXELS`` pixels is ``unidentifiable`` also when the solver
-stalled on it or ran out of steps (its loss is a staircase of a few sample flips).
+image) ``unidentifiable``; one whose render explains less than ``_diagnose.EXPLAINED``
+of the target's variance, that leaves a target without noise unmatched beyond its
+staircase's flips, or whose residual beyond noise is smooth (``_diagnose.SMOOTH``:
+light the model lacks, which the parameters absorb), ``mismatch``: no error bar covers
+such a residual. A parameter whose FD step changes fewer than ``MIN_PIXELS`` pixels is
+``unidentifiable`` also when the solver stalled on it or ran out of steps (its loss is a
+staircase of a few sample flips).
 """
 
 from __future__ import annotations
