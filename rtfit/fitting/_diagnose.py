@@ -127,10 +127,10 @@ class Diagnostics:
             where.append(f"spatially structured (neighbour correlation "
                          f"{self.neighbour_correlation:.2f})")
         if self.smooth:
-            where.append(f"smooth ({100 * self.smooth_share:.0f} % of it varies over more "
-                         f"than {SMOOTH_BLOCK} pixels: light the model lacks, such as "
-                         f"interreflection or a glow, which the fitted parameters absorb by "
-                         f"more than their error bars)")
+            where.append(f"smooth (its means over {SMOOTH_BLOCK}×{SMOOTH_BLOCK} pixels hold "
+                         f"{100 * self.smooth_share:.0f} % of it: light the model lacks, such "
+                         f"as interreflection or a glow, which the fitted parameters can "
+                         f"absorb beyond their error bars)")
         if self.edge_share > 2 * EDGE_FRACTION:
             where.append(f"{100 * self.edge_share:.0f} % of it on the "
                          f"{100 * EDGE_FRACTION:.0f} % of pixels at edges")
@@ -164,8 +164,8 @@ def _json(x: object) -> object:
         return {f.name: _json(getattr(x, f.name)) for f in fields(x)}
     if isinstance(x, tuple):
         return [_json(v) for v in x]
-    finite = isinstance(x, (float, np.floating)) and math.isfinite(x)
-    return float(x) if finite else None if isinstance(x, (float, np.floating)) else x
+    number = isinstance(x, (float, np.floating))
+    return (float(x) if math.isfinite(x) else None) if number else x
 
 
 def target_noise(target: np.ndarray, render: np.ndarray, mask: np.ndarray,
