@@ -263,3 +263,23 @@ def test_a_noisy_photo_of_the_exact_scene_has_a_residual_that_is_not_smooth(phot
     the mismatch's (noise: 1/256)."""
     r = photo_fit(photo, 1.5)
     assert r.converged and r.diagnostics.smooth_share < 0.1 * _diagnose.SMOOTH
+
+
+@pytest.mark.slow
+def test_the_command_line_exits_3_for_a_glow_the_model_lacks(tmp_path, capsys):
+    """The glow's photo as an 8-bit sRGB PNG, fitted by ``rtfit fit``: exit status 3 (no
+    converged answer), the mismatch and its reason in the JSON."""
+    scene = tmp_path / "scene.cfg"
+    scene.write_text(TEXT.replace("image 640 480", "image 96 72"))
+    linear = rtfit.render(refract(96, 72), spp=16) + glow(96, 72, 0.1, 0.62, 0.55, 0.1)
+    target = tmp_path / "glow.png"
+    rtfit.write_image(target, make_photo_target(linear.astype(np.float32), exposure=0.8,
+                                                noise=0.01, seed=1), transfer="srgb")
+    out = tmp_path / "fit.json"
+    code = main(["fit", str(scene), "--target", str(target), "--param", "glass.eta",
+                 "--init", "glass.eta=1.45", "--exposure", "free", "--json", str(out), "-q"])
+    capsys.readouterr()
+    data = json.loads(out.read_text())
+    assert (code, data["status"], data["diagnostics"]["smooth_share"] > _diagnose.SMOOTH) == \
+        (3, "mismatch", True)
+    assert "mismatch" in [w["code"] for w in data["warnings"]]
