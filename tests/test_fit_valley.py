@@ -60,7 +60,7 @@ def test_the_profile_widens_the_error_bars_and_never_narrows_them():
     scale = np.array([1.0, 1.0, 0.5])
 
     def valley(curvature: float, sigma_t: float) -> _valley.Valley:
-        return _valley.Valley(np.zeros(3), 0.0, sigma_t, curvature, (), direction, 0)
+        return _valley.Valley(np.zeros(3), 0.0, sigma_t, curvature, (), direction, 0, 0.0)
 
     d = direction / scale
     np.testing.assert_allclose(valley(0.25, 0.0).extra_covariance(scale), 3.0 * np.outer(d, d))

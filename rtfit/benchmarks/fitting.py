@@ -250,47 +250,59 @@ def _without(switches: tuple[str, ...], fit: Any) -> Any:
         _run.OFF = saved
 
 
+def _stage_sizes(quick: bool) -> tuple[tuple[int, int], ...]:
+    """The stages table's sizes: the stock photo (at 120×90 and 16 spp the coarse level is
+    on), the noise-free refract.cfg render, the refract.cfg photo."""
+    return ((48, 36), (40, 30), (48, 36)) if quick else ((120, 90), (80, 60), (96, 72))
+
+
+def stage_cases(d: pathlib.Path, quick: bool) -> dict[str, tuple[float, Any]]:
+    """The stages table's cases (photos written to ``d``): name -> (the true η,
+    ``fit(options)``)."""
+    import rtfit
+    from rtfit.fitting import make_photo_target
+
+    size, refract_size, photo_size = _stage_sizes(quick)
+    truth = calibration.TABLE_ETA
+    linear = calibration.stock_render(calibration.photo_scene(truth, size),
+                                      64 if quick else 256, seed=11)
+    photo = calibration.write_photo(d / "photo.jpg", linear, 0.8, 0.01, 3)
+    start = calibration.photo_scene(1.5, size)
+    side = calibration.table_scenes(start)[calibration.TABLE_ROWS[1]]
+    kw = dict(exposure="free", fresnel="exact", ray_offset="mitsuba")
+    joint = ["glass.eta", "sphere0.center", "sphere0.radius"]
+    refract = _refract(*refract_size)
+    clean = rtfit.render(refract)
+    small = _refract(*photo_size)
+    float_photo = make_photo_target(rtfit.render(small, spp=16), exposure=0.8,
+                                    noise=0.01, seed=1)
+    fits = {
+        "stock photo: η, exposure": (truth, lambda o: _quiet_fit(
+            start, photo, ["glass.eta"], **kw, **o)),
+        "stock photo: η, centre, radius, exposure (sphere 1 % aside)": (
+            truth, lambda o: _quiet_fit(side, photo, joint, **kw, **o)),
+        "refract.cfg noise-free from η₀ 1.45": (1.5, lambda o: _quiet_fit(
+            refract, clean, ["glass.eta"], init={"glass.eta": 1.45}, **o)),
+        "refract.cfg noise-free from η₀ at its bound": (1.5, lambda o: _quiet_fit(
+            refract, clean, ["glass.eta"], init={"glass.eta": 1.0}, **o)),
+        "refract.cfg photo from the truth": (1.5, lambda o: _quiet_fit(
+            small, float_photo, ["glass.eta"], exposure="free", **o)),
+        "refract.cfg noise-free, pixel centres, Huber loss, exposure free, from η₀ "
+        "1.49": (1.5, lambda o: _quiet_fit(refract, clean, ["glass.eta"],
+                                           init={"glass.eta": 1.49}, exposure="free",
+                                           loss="huber", spp=1, **o))}
+    if quick:  # one case of each target kind, the scan's row only
+        fits = {k: fits[k] for k in QUICK_STAGE_CASES}
+    return fits
+
+
 def stages(quick: bool) -> dict[str, Any]:
     """What each stage of a fit buys: representative fits with each stage switched off in
     turn (|Δη|, within 2 SE, status, renders, seconds); a row with the baseline's renders
     is a case where that stage did not run."""
-    import rtfit
-    from rtfit.fitting import make_photo_target
-
-    size = (48, 36) if quick else (120, 90)  # 120×90 at 16 spp: the coarse level is on
-    truth = calibration.TABLE_ETA
     cases: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        d = pathlib.Path(tmp)
-        linear = calibration.stock_render(calibration.photo_scene(truth, size),
-                                          64 if quick else 256, seed=11)
-        photo = calibration.write_photo(d / "photo.jpg", linear, 0.8, 0.01, 3)
-        start = calibration.photo_scene(1.5, size)
-        side = calibration.table_scenes(start)[calibration.TABLE_ROWS[1]]
-        kw = dict(exposure="free", fresnel="exact", ray_offset="mitsuba")
-        joint = ["glass.eta", "sphere0.center", "sphere0.radius"]
-        refract = _refract(40, 30) if quick else _refract(80, 60)
-        clean = rtfit.render(refract)
-        small = _refract(48, 36) if quick else _refract(96, 72)
-        float_photo = make_photo_target(rtfit.render(small, spp=16), exposure=0.8,
-                                        noise=0.01, seed=1)
-        fits = {
-            "stock photo: η, exposure": (truth, lambda o: _quiet_fit(
-                start, photo, ["glass.eta"], **kw, **o)),
-            "stock photo: η, centre, radius, exposure (sphere 1 % aside)": (
-                truth, lambda o: _quiet_fit(side, photo, joint, **kw, **o)),
-            "refract.cfg noise-free from η₀ 1.45": (1.5, lambda o: _quiet_fit(
-                refract, clean, ["glass.eta"], init={"glass.eta": 1.45}, **o)),
-            "refract.cfg noise-free from η₀ at its bound": (1.5, lambda o: _quiet_fit(
-                refract, clean, ["glass.eta"], init={"glass.eta": 1.0}, **o)),
-            "refract.cfg photo from the truth": (1.5, lambda o: _quiet_fit(
-                small, float_photo, ["glass.eta"], exposure="free", **o)),
-            "refract.cfg noise-free, pixel centres, Huber loss, exposure free, from η₀ "
-            "1.49": (1.5, lambda o: _quiet_fit(refract, clean, ["glass.eta"],
-                                               init={"glass.eta": 1.49}, exposure="free",
-                                               loss="huber", spp=1, **o))}
-        if quick:  # one case of each target kind, the scan's row only
-            fits = {k: fits[k] for k in QUICK_STAGE_CASES}
+        fits = stage_cases(pathlib.Path(tmp), quick)
         fits["stock photo: η, exposure"][1]({})  # warm-up: imports, compilation
         for case, (eta, fit) in fits.items():  # (lists: the JSON keeps their order)
             rows = []
@@ -302,9 +314,9 @@ def stages(quick: bool) -> dict[str, Any]:
                              "status": r.status, "renders": r.renders,
                              "seconds": r.seconds})
             cases.append({"case": case, "rows": rows})
-    return {"size": list(size), "refract_size": [refract.image.width, refract.image.height],
-            "photo_size": [small.image.width, small.image.height],
-            "load_average": list(os.getloadavg()), "cases": cases}
+    size, refract_size, photo_size = _stage_sizes(quick)
+    return {"size": list(size), "refract_size": list(refract_size),
+            "photo_size": list(photo_size), "load_average": list(os.getloadavg()), "cases": cases}
 
 
 def _cli(args: list[str], cwd: pathlib.Path) -> tuple[float, dict[str, Any]]:
@@ -327,24 +339,36 @@ SPEED_TARGETS = {"photo_warm": 1.0, "photo_process": 2.5, "joint_warm": 3.0,
                  "joint_process": 5.0}
 
 
-def speed(quick: bool) -> dict[str, Any]:
-    """The photo fit (η, exposure) and the joint fit (:data:`JOINT`, exposure), each warm
-    in process and as a whole ``rtfit fit`` process (quick: the joint fit warm only)."""
+def speed_case(d: pathlib.Path, quick: bool) -> tuple[Any, pathlib.Path, pathlib.Path]:
+    """The speed table's photo (a stock-Mitsuba JPEG in ``d``), the scene file it is
+    fitted from (written to ``d``, η 1.5) and that scene."""
     import rtfit
 
     size = (48, 36) if quick else (200, 150)
-    out: dict[str, Any] = {"size": list(size)}
+    truth = calibration.photo_scene(calibration.TABLE_ETA, size)
+    linear = calibration.stock_render(truth, 32 if quick else 256, seed=7)
+    photo = calibration.write_photo(d / "photo.jpg", linear, 0.8, 0.01, 1)
+    cfg = d / "photo.cfg"
+    cfg.write_text(rtfit.dump_cfg(calibration.photo_scene(1.5, size)))
+    return rtfit.load_cfg(cfg), cfg, photo
+
+
+def speed_fit(start: Any, photo: pathlib.Path, joint: bool, **options: Any) -> Any:
+    """One fit of the speed table, in process: η and exposure, or (``joint``)
+    :data:`JOINT` and exposure."""
+    params = list(JOINT) if joint else ["glass.eta"]
+    return _quiet_fit(start, photo, params, exposure="free", fresnel="exact", **options)
+
+
+def speed(quick: bool) -> dict[str, Any]:
+    """The photo fit (η, exposure) and the joint fit (:data:`JOINT`, exposure), each warm
+    in process and as a whole ``rtfit fit`` process (quick: the joint fit warm only)."""
+    out: dict[str, Any] = {"size": [48, 36] if quick else [200, 150]}
     with tempfile.TemporaryDirectory() as tmp:
         d = pathlib.Path(tmp)
-        truth = calibration.photo_scene(calibration.TABLE_ETA, size)
-        linear = calibration.stock_render(truth, 32 if quick else 256, seed=7)
-        photo = calibration.write_photo(d / "photo.jpg", linear, 0.8, 0.01, 1)
-        cfg = d / "photo.cfg"
-        cfg.write_text(rtfit.dump_cfg(calibration.photo_scene(1.5, size)))
-        start = rtfit.load_cfg(cfg)
-        kw = dict(exposure="free", fresnel="exact")
-        _quiet_fit(start, photo, ["glass.eta"], **kw)  # warm-up: imports, compilation
-        warm = _quiet_fit(start, photo, ["glass.eta"], **kw)
+        start, cfg, photo = speed_case(d, quick)
+        speed_fit(start, photo, False)  # warm-up: imports, compilation
+        warm = speed_fit(start, photo, False)
         out["photo_warm"] = {"seconds": warm.seconds, "timing": dict(warm.timing),
                              "renders": warm.renders, "estimate": warm["glass.eta"],
                              "stderr": warm.stderr["glass.eta"], "status": warm.status,
@@ -356,7 +380,7 @@ def speed(quick: bool) -> dict[str, Any]:
         # quick: the valley search (tests of its own) would take half of the joint
         # fit's renders
         extra = {"valley_patterns": 0} if quick else {}
-        r = _quiet_fit(start, photo, JOINT, **extra, **kw)
+        r = speed_fit(start, photo, True, **extra)
         out["joint_warm"] = {"seconds": r.seconds, "timing": dict(r.timing),
                              "renders": r.renders, "status": r.status,
                              "estimates": dict(r.estimates), **extra}

@@ -394,15 +394,15 @@ def _scan_first(fit: Fit, state: State) -> State:
 
 
 def _scan_if_poor(fit: Fit, state: State) -> State:
-    """``scan="auto"``: when the search did not converge or left the residual far above
-    the noise (``SCAN_RATIO``×), each η scanned, and the search repeated from the best
-    point if it fits better."""
+    """``scan="auto"``: when the search left the residual far above the noise
+    (``SCAN_RATIO``×: a search that stopped short of its tolerances with the residual at
+    the noise explains the image, and the later stages go on from there), each η
+    scanned, and the search repeated from the best point if it fits better."""
     if fit.opts.scan != "auto" or not _has_eta(state):
         return state
     with fit.clock.phase("solver"):
-        poor = state.outcome.status is not FitStatus.CONVERGED or _quality(
-            state.search, state.theta, state.log_gain, fit.opts.noise,
-            fit.opts.target_spp) > SCAN_RATIO
+        poor = _quality(state.search, state.theta, state.log_gain, fit.opts.noise,
+                        fit.opts.target_spp) > SCAN_RATIO
     if not poor:
         return state
     scanned, better = _scanned(fit, state)
@@ -523,9 +523,10 @@ def _valley_search(fit: Fit, state: State) -> State:
     its profile under a many-pattern loss (:mod:`rtfit.fitting._valley`; pixel-integrated
     models of several patterns with FD Jacobians: one pattern means a target rendered with
     the model's own samples). The search found its profile's minimum inside the points it
-    measured, the other directions re-solved at every point: a polish that converged or
-    stalled on its patterns' staircase has then reached a minimum (one that ran out of
-    steps keeps its status)."""
+    measured, the other directions re-solved at every point: a minimum, when the polish
+    converged or stalled on its patterns' staircase, or ran out of steps with the other
+    directions' last correction at the found point within the solver's staircase
+    tolerance (√ctol standard errors)."""
     opts, model, res, problem, out = (fit.opts, state.final.model, state.res,
                                       state.problem, state.outcome)
     if not (opts.valley_patterns > 0 and model.spp > 1 and model.patterns > 1
@@ -543,7 +544,9 @@ def _valley_search(fit: Fit, state: State) -> State:
         text = (f"a valley search ({len(valley.profile)} points of a "
                 f"{opts.valley_patterns}-pattern loss) moved {problem.names[j]} by "
                 f"{moved[j]:+.3g}")
-        if out.status in (FitStatus.CONVERGED, FitStatus.STALLED):
+        if out.status in (FitStatus.CONVERGED, FitStatus.STALLED) or (
+                out.status is FitStatus.MAX_STEPS
+                and valley.strong ** 2 <= _solve.Tolerances().ctol):
             status, reason = FitStatus.CONVERGED, (
                 f"{text} to the minimum of its profile, the other directions re-solved at "
                 f"each of its points")

@@ -64,6 +64,8 @@ class Valley:
         profile: ``(t, loss / σ²)`` of every point measured.
         direction: one unit of t in the polish's coordinates.
         renders: renders the search made.
+        strong: the last correction of the other directions at the new point (the
+            polish's patterns), in standard errors: how far their re-solve is from settled.
     """
 
     y: np.ndarray
@@ -73,6 +75,7 @@ class Valley:
     profile: tuple[tuple[float, float], ...]
     direction: np.ndarray
     renders: int
+    strong: float
 
     def extra_covariance(self, scale: np.ndarray) -> np.ndarray:
         """Covariance (in the preconditioned problem's v = y/scale) to add to the
@@ -121,7 +124,7 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
     unit = math.sqrt(s2) / s[-1] * vt[-1]
     y0 = outcome.y
     renders0 = judge.model.renders + res.model.renders
-    seen: dict[float, tuple[float, np.ndarray]] = {}
+    seen: dict[float, tuple[float, np.ndarray, float]] = {}
 
     def strong_step(values: list[np.ndarray]) -> np.ndarray:
         """The Gauss–Newton step of the strong directions for these patterns' residuals."""
@@ -132,15 +135,17 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         for _ in range(CORRECTIONS):
             out = res._patterns(y, jacobians=False)
             if out is None:
-                seen[t] = (math.nan, y)
+                seen[t] = (math.nan, y, math.nan)
                 return
             y = y + strong_step(out[0])
+        left = strong.T @ np.mean(out[0], axis=0)  # the last correction, in standard errors
+        settled = math.sqrt(float(left @ left) / s2)
         out = judge._patterns(y, jacobians=False)
         if out is None:
-            seen[t] = (math.nan, y)
+            seen[t] = (math.nan, y, math.nan)
             return
         projected = [v - strong @ (strong.T @ v) for v in out[0]]
-        seen[t] = (Residual._loss(projected) / s2, y + strong_step(out[0]))
+        seen[t] = (Residual._loss(projected) / s2, y + strong_step(out[0]), settled)
         if on_point is not None:
             on_point(len(seen), seen[t][0] * s2, seen[t][1])
 
@@ -166,15 +171,16 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
             point(hi + SPACING)
             continue
         vertex, var, curvature = fit
-        # the parabola is judged where it rises RISE above its vertex: a flat profile
-        # needs points further out than the judge's staircase noise
+        # the parabola is judged where it rises RISE above its vertex, on both sides: a
+        # flat profile needs points further out than the judge's staircase noise
         reach = min(math.sqrt(2 * RISE / curvature), MAX_REACH)
-        if reach <= window + 1e-9:
+        short = (vertex - reach < lo, vertex + reach > hi)
+        if reach <= window + 1e-9 and not any(short):
             break
-        window = reach
-        if vertex - reach < lo:
+        window = max(window, reach)
+        if short[0]:
             point(lo - SPACING)
-        if vertex + reach > hi:
+        if short[1]:
             point(hi + SPACING)
     else:
         return None
@@ -200,10 +206,10 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         return None
     return Valley(seen[vertex][1], float(vertex), math.sqrt(var), float(curvature),
                   tuple((float(t), float(seen[t][0])) for t in sorted(seen)), unit,
-                  judge.model.renders + res.model.renders - renders0)
+                  judge.model.renders + res.model.renders - renders0, seen[vertex][2])
 
 
-def _around_lowest(seen: dict[float, tuple[float, np.ndarray]], window: float
+def _around_lowest(seen: dict[float, tuple[float, np.ndarray, float]], window: float
                    ) -> tuple[np.ndarray, int, tuple[float, float, float] | None] | None:
     """The profile's points t in order, the lowest one's index, and :func:`_parabola`
     through the points within ``window`` of it (its vertex as a t); None when a point
