@@ -415,6 +415,19 @@ def test_a_target_of_another_size_warns():
         rtfit.fit(refract(), wide, ["glass.eta"], throw=False, max_steps=2, diagnose=False)
 
 
+def test_eta_is_scanned_only_where_the_search_leaves_the_residual_far_above_the_noise():
+    """A search stopped by its step budget at the truth of a noisy photo explains the image:
+    no scan for another basin. From η's bound the residual is far above the noise: the
+    scan finds the basin."""
+    scene = refract(48, 36)
+    photo = make_photo_target(rtfit.render(scene, spp=16), exposure=0.8, noise=0.01, seed=1)
+    kw = dict(exposure="free", throw=False, diagnose=False)
+    stopped = rtfit.fit(scene, photo, ["glass.eta"], max_steps=1, **kw)
+    assert not stopped.scan
+    bound = rtfit.fit(scene, photo, ["glass.eta"], init={"glass.eta": 1.0}, **kw)
+    assert "glass.eta" in bound.scan and bound["glass.eta"] == pytest.approx(1.5, abs=0.01)
+
+
 # -- failures: as data and as exceptions ------------------------------------------------------
 
 
