@@ -72,7 +72,6 @@ class RenderModel(ForwardModel):
     Attributes:
         renders: renders this model made (an AD Jacobian is one, whatever its columns);
             a copy counts its own from zero, and :attr:`tally` counts them all.
-        render_seconds: wall time spent in them.
     """
 
     def __init__(self, scene: sc.Scene, params: Sequence[FitParameter], *,
@@ -102,7 +101,6 @@ class RenderModel(ForwardModel):
         self.mi_params = self.mi.traverse(self.mi_scene)
         self.tally = Tally() if tally is None else tally
         self.renders = 0
-        self.render_seconds = 0.0
         self._images: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self._jacobians: OrderedDict[bytes, np.ndarray] = OrderedDict()
 
@@ -170,7 +168,6 @@ class RenderModel(ForwardModel):
     def _count(self, t0: float) -> None:
         seconds = time.perf_counter() - t0
         self.renders += 1
-        self.render_seconds += seconds
         self.tally.renders += 1
         self.tally.seconds += seconds
 
@@ -179,7 +176,6 @@ class RenderModel(ForwardModel):
         counting its own renders from zero."""
         other = copy.copy(self)
         other.renders = 0
-        other.render_seconds = 0.0
         return other
 
     def with_patterns(self, patterns: int) -> RenderModel:

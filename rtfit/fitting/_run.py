@@ -142,8 +142,6 @@ def _noise_free(level: Level, theta: np.ndarray, log_gain: float,
     return bool(sigma <= 1e-5 * max(scale, 1e-12))  # NaN (unknown) is not noise-free
 
 
-
-
 def _quality(level: Level, theta: np.ndarray, log_gain: float, noise: float | None = None,
              target_spp: int | None = None) -> float:
     """Residual RMS over the noise expected from the target (``noise``, or the model's own
@@ -512,12 +510,6 @@ def _refine(fit: Fit, state: State) -> State:
     return best.counted(last)
 
 
-def _valley_point(fit: Fit, state: State, k: int, loss: float, y: np.ndarray) -> None:
-    if fit.progress is not None:
-        fit.progress(_fit_step(state.problem, state.res, fit.clock, "valley", k, loss, y,
-                               False))
-
-
 def _valley_search(fit: Fit, state: State) -> State:
     """When two fitted parameters correlate beyond 0.95, the weakest direction settled by
     its profile under a many-pattern loss (:mod:`rtfit.fitting._valley`; pixel-integrated
@@ -534,8 +526,8 @@ def _valley_search(fit: Fit, state: State) -> State:
         return state
     with fit.clock.phase("solver"):
         judge = _valley.judge_model(model, opts.valley_patterns)
-        valley = _valley.search(res, res.with_model(judge), out,
-                                functools.partial(_valley_point, fit, state))
+        valley = _valley.search(res, res.with_model(judge), out, functools.partial(
+            _report_step, fit, problem, res, "valley"))
         if valley is None:
             return dataclasses.replace(state, valley_searched=True)
         found, log_gain = res.split(valley.y)

@@ -18,11 +18,11 @@ the loss is judged with ``valley_patterns`` sample patterns of its own (seeds
 would otherwise pull the judge back to where the polish stopped), the strong part of the
 residual projected out and the patterns' spread debiased (:meth:`Residual._loss`).
 Points ``SPACING`` apart are added on the lower side until the lowest one is inside, and
-further out until the points reach ``RISE`` above the vertex. The least-squares parabola
-through them gives the estimate (its vertex) and two error terms J does not know: the
-profile's width (1/curvature, in units of J's variance along the direction) and the
-vertex's scatter from the points' deviations about the parabola (the judge's own
-staircase). Both join the error bars (:meth:`Valley.extra_covariance`).
+further out until they reach where the parabola rises ``RISE`` above its vertex, on both
+sides. The least-squares parabola through them gives the estimate (its vertex) and two
+error terms J does not know: the profile's width (1/curvature, in units of J's variance
+along the direction) and the vertex's scatter from the points' deviations about the
+parabola (the judge's own staircase). Both join the error bars (:meth:`Valley.extra_covariance`).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ import numpy as np
 from rtfit import seeds
 from rtfit.fitting._model import RenderModel
 from rtfit.fitting._residual import Residual
-from rtfit.fitting._solve import Outcome
+from rtfit.fitting._solve import Outcome, Step
 
 # a fit searches its weakest direction when a pair of fitted parameters correlates beyond
 # this (on the wrong-scene table, RESULTS.md §8, η and a sphere's radius correlate beyond it
@@ -107,10 +107,10 @@ def judge_model(model: RenderModel, patterns: int) -> RenderModel:
 
 
 def search(res: Residual, judge: Residual, outcome: Outcome,
-           on_point: Callable[[int, float, np.ndarray], None] | None = None) -> Valley | None:
+           on_point: Callable[[Step], None] | None = None) -> Valley | None:
     """The valley search from the polish's end point (see the module docstring); None
     when there is no valley, or its profile has no minimum within ``MAX_POINTS``.
-    ``on_point(k, loss, y)`` is called after each point of the profile."""
+    ``on_point`` is given each point of the profile as a (not accepted) step."""
     jac, at = outcome.jacobian, outcome.at
     if jac is None or at is None or not correlated(jac, res.p):
         return None
@@ -147,7 +147,7 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         projected = [v - strong @ (strong.T @ v) for v in out[0]]
         seen[t] = (Residual._loss(projected) / s2, y + strong_step(out[0]), settled)
         if on_point is not None:
-            on_point(len(seen), seen[t][0] * s2, seen[t][1])
+            on_point(Step(len(seen), seen[t][0] * s2, seen[t][1], False, 0.0))
 
     for k in range(-2, 3):
         point(k * SPACING)
