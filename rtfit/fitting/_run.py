@@ -142,8 +142,6 @@ def _noise_free(level: Level, theta: np.ndarray, log_gain: float,
     return bool(sigma <= 1e-5 * max(scale, 1e-12))  # NaN (unknown) is not noise-free
 
 
-
-
 def _quality(level: Level, theta: np.ndarray, log_gain: float, noise: float | None = None,
              target_spp: int | None = None) -> float:
     """Residual RMS over the noise expected from the target (``noise``, or the model's own
@@ -394,15 +392,15 @@ def _scan_first(fit: Fit, state: State) -> State:
 
 
 def _scan_if_poor(fit: Fit, state: State) -> State:
-    """``scan="auto"``: when the search did not converge or left the residual far above
-    the noise (``SCAN_RATIO``×), each η scanned, and the search repeated from the best
-    point if it fits better."""
+    """``scan="auto"``: when the search left the residual far above the noise
+    (``SCAN_RATIO``×: a search that stopped short of its tolerances with the residual at
+    the noise explains the image, and the later stages go on from there), each η
+    scanned, and the search repeated from the best point if it fits better."""
     if fit.opts.scan != "auto" or not _has_eta(state):
         return state
     with fit.clock.phase("solver"):
-        poor = state.outcome.status is not FitStatus.CONVERGED or _quality(
-            state.search, state.theta, state.log_gain, fit.opts.noise,
-            fit.opts.target_spp) > SCAN_RATIO
+        poor = _quality(state.search, state.theta, state.log_gain, fit.opts.noise,
+                        fit.opts.target_spp) > SCAN_RATIO
     if not poor:
         return state
     scanned, better = _scanned(fit, state)
@@ -512,20 +510,15 @@ def _refine(fit: Fit, state: State) -> State:
     return best.counted(last)
 
 
-def _valley_point(fit: Fit, state: State, k: int, loss: float, y: np.ndarray) -> None:
-    if fit.progress is not None:
-        fit.progress(_fit_step(state.problem, state.res, fit.clock, "valley", k, loss, y,
-                               False))
-
-
 def _valley_search(fit: Fit, state: State) -> State:
     """When two fitted parameters correlate beyond 0.95, the weakest direction settled by
     its profile under a many-pattern loss (:mod:`rtfit.fitting._valley`; pixel-integrated
     models of several patterns with FD Jacobians: one pattern means a target rendered with
     the model's own samples). The search found its profile's minimum inside the points it
-    measured, the other directions re-solved at every point: a polish that converged or
-    stalled on its patterns' staircase has then reached a minimum (one that ran out of
-    steps keeps its status)."""
+    measured, the other directions re-solved at every point: a minimum, when the polish
+    converged or stalled on its patterns' staircase, or ran out of steps with the other
+    directions' last correction at the found point within the solver's staircase
+    tolerance (√ctol standard errors)."""
     opts, model, res, problem, out = (fit.opts, state.final.model, state.res,
                                       state.problem, state.outcome)
     if not (opts.valley_patterns > 0 and model.spp > 1 and model.patterns > 1
@@ -533,8 +526,8 @@ def _valley_search(fit: Fit, state: State) -> State:
         return state
     with fit.clock.phase("solver"):
         judge = _valley.judge_model(model, opts.valley_patterns)
-        valley = _valley.search(res, res.with_model(judge), out,
-                                functools.partial(_valley_point, fit, state))
+        valley = _valley.search(res, res.with_model(judge), out, functools.partial(
+            _report_step, fit, problem, res, "valley"))
         if valley is None:
             return dataclasses.replace(state, valley_searched=True)
         found, log_gain = res.split(valley.y)
@@ -543,7 +536,9 @@ def _valley_search(fit: Fit, state: State) -> State:
         text = (f"a valley search ({len(valley.profile)} points of a "
                 f"{opts.valley_patterns}-pattern loss) moved {problem.names[j]} by "
                 f"{moved[j]:+.3g}")
-        if out.status in (FitStatus.CONVERGED, FitStatus.STALLED):
+        if out.status in (FitStatus.CONVERGED, FitStatus.STALLED) or (
+                out.status is FitStatus.MAX_STEPS
+                and valley.strong ** 2 <= _solve.Tolerances().ctol):
             status, reason = FitStatus.CONVERGED, (
                 f"{text} to the minimum of its profile, the other directions re-solved at "
                 f"each of its points")
