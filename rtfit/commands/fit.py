@@ -148,7 +148,9 @@ def run(args: argparse.Namespace) -> int:
                     "--save-residual": args.save_residual, "--save-scene": args.save_scene})
 
     from rtfit.cfg import load_cfg
+    from rtfit.fitting import _solve
 
+    _solve.preload()  # JAX loads while the scene and the target are read
     scene = load_cfg(args.scene)
 
     from rtfit.fitting import FitOptions, FitStatus, fit

@@ -67,16 +67,12 @@ class Level:
 
 
 def imports(clock: Clock) -> None:
+    """Mitsuba, with JAX loading in the background (the first solver step waits for it)."""
     with clock.phase("imports"):
-        import equinox  # noqa: F401
-        import jax  # noqa: F401
-        import lineax  # noqa: F401
-        import optimistix  # noqa: F401
-
         from rtfit import _mitsuba
 
+        _solve.preload()
         _mitsuba.mitsuba()
-        _solve.configure_cache()
 
 
 def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,

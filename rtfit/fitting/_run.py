@@ -286,13 +286,10 @@ def _is_constant(level: Level) -> bool:
 def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
            ) -> tuple[Fit, State]:
     """The levels, the solvers (compiled) and the starting point, its gain the best one."""
-    from rtfit import bridge
-
     clock = Clock()
     imports(clock)
     opts = problem.options
     with clock.phase("setup"):
-        bridge.enable_x64()
         solver, solver_name = _solve.make_solver(opts.solver)
         polisher, _ = _solve.make_solver("lm")
         delta = _default_delta(problem)
@@ -306,16 +303,16 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
         coarse_spp = max(spp // 4, 1)
         search = (make_level(problem, "coarse", 2, coarse_spp, clock, delta,
                              patterns=patterns if coarse_spp > 1 else 1) if coarse else final)
-    with clock.phase("compile"):
-        _solve.warm_up(solver, final.residual.q)
-        _solve.warm_up(polisher, final.residual.q)
-    fit = Fit(opts, clock, progress, solver, polisher, solver_name, delta)
     theta = np.array(problem.theta0, dtype=np.float64)
     log_gain = 0.0
     if problem.free_gain and not _is_constant(search):
         with clock.phase("solver"):
             log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
                                      search.residual.target)
+    with clock.phase("compile"):  # after the first render: JAX loads meanwhile
+        _solve.warm_up(solver, final.residual.q)
+        _solve.warm_up(polisher, final.residual.q)
+    fit = Fit(opts, clock, progress, solver, polisher, solver_name, delta)
     return fit, State(problem, search, final, theta, log_gain)
 
 

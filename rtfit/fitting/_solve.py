@@ -27,9 +27,11 @@ the start is ``nonfinite``.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import pathlib
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -110,10 +112,71 @@ def configure_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+# -- JAX, set up in the background ---------------------------------------------------------
+
+_jax_thread: threading.Thread | None = None
+_jax_error: list[BaseException] = []
+_jax_lock = threading.Lock()
+
+
+def _set_up_jax() -> None:
+    try:
+        from jax import export  # noqa: F401
+
+        from rtfit import bridge
+
+        bridge.enable_x64()
+        configure_cache()
+        try:  # what JAX's LAPACK kernels load when a step first runs
+            import scipy.linalg.cython_blas  # noqa: F401
+            import scipy.linalg.cython_lapack  # noqa: F401
+        except ImportError:
+            pass
+    except BaseException as exc:  # noqa: BLE001 (raised again by the thread that waits)
+        _jax_error.append(exc)
+
+
+def preload() -> None:
+    """Start importing and setting up JAX in a background thread (once per process): the
+    caller loads the scene and renders meanwhile (Dr.Jit releases the GIL while it
+    renders). :func:`solve` and :func:`warm_up` wait for it."""
+    global _jax_thread
+    with _jax_lock:
+        if _jax_thread is None:
+            _jax_thread = threading.Thread(target=_set_up_jax, name="rtfit-jax")
+            _jax_thread.start()
+
+
+def _wait_for_jax() -> None:
+    preload()
+    _jax_thread.join()
+    if _jax_error:
+        raise _jax_error[0]
+
+
 # -- solvers ------------------------------------------------------------------------------
 
-_lm_class: Any = None
-_solvers: dict[str, Any] = {}
+#: the named solvers: (a least-squares solver, uses a trial point's Jacobian only if its
+#: step accepts the point); optimistix's classes: AbstractLeastSquaresSolver,
+#: AbstractGaussNewton or AbstractQuasiNewton
+_KINDS = {"lm": (True, True), "gauss-newton": (True, True), "dogleg": (True, True),
+          "bfgs": (False, True), "adam": (False, False)}
+_solvers: dict[str, Solver] = {}
+
+
+@dataclass(frozen=True, eq=False)
+class Solver:
+    """A solver as the driver uses it. A named solver's optimistix object is made only
+    when its steps are traced: steps stored on disk run with JAX alone."""
+
+    name: str
+    least_squares: bool
+    lazy: bool
+    given: Any = None  # a solver object of the caller's
+
+    @functools.cached_property
+    def optimistix(self) -> Any:
+        return self.given if self.given is not None else _new_solver(self.name)
 
 
 def _define_lm() -> Any:
@@ -161,22 +224,24 @@ def _quiet(**kwargs: Any) -> None:
     """optimistix's ``verbose`` hook: rtfit reports progress itself."""
 
 
-def make_solver(solver: Any) -> tuple[Any, str]:
-    """An optimistix solver object and its name, from a name (:data:`rtfit.modes.SOLVERS`)
-    or a solver object (any ``optimistix.AbstractLeastSquaresSolver`` or
+def make_solver(solver: Any) -> tuple[Solver, str]:
+    """A :class:`Solver` and its name, from a name (:data:`rtfit.modes.SOLVERS`) or a
+    solver object (any ``optimistix.AbstractLeastSquaresSolver`` or
     ``AbstractMinimiser``; its tolerances are its own)."""
-    import optimistix as optx
-
     if solver is None:
         solver = "lm"
     if not isinstance(solver, str):
+        import optimistix as optx
+
         if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
             raise ParameterError(f"solver must be one of {', '.join(modes.SOLVERS)} or an "
                                  f"optimistix least-squares solver or minimiser, not {solver!r}")
-        return solver, type(solver).__name__
+        lazy = isinstance(solver, optx.AbstractGaussNewton | optx.AbstractQuasiNewton)
+        return Solver(type(solver).__name__, isinstance(
+            solver, optx.AbstractLeastSquaresSolver), lazy, solver), type(solver).__name__
     name = modes.check("solver", solver, modes.SOLVERS, ParameterError)
     if name not in _solvers:  # one object per name: its jitted steps are reused
-        _solvers[name] = _new_solver(name)
+        _solvers[name] = Solver(name, *_KINDS[name])
     return _solvers[name], name
 
 
@@ -184,11 +249,8 @@ def _new_solver(name: str) -> Any:
     import lineax as lx
     import optimistix as optx
 
-    global _lm_class
     if name == "lm":
-        if _lm_class is None:
-            _lm_class = _define_lm()
-        return _lm_class(RTOL, ATOL)
+        return _define_lm()(RTOL, ATOL)
     if name == "gauss-newton":
         return optx.GaussNewton(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
     if name == "dogleg":
@@ -198,19 +260,6 @@ def _new_solver(name: str) -> Any:
     import optax
 
     return optx.OptaxMinimiser(optax.adam(ADAM_LEARNING_RATE), RTOL, ATOL, norm=optx.rms_norm)
-
-
-def _lazy(solver: Any) -> bool:
-    """Solvers whose step uses a trial point's Jacobian only if the step accepts it."""
-    import optimistix as optx
-
-    return isinstance(solver, optx.AbstractGaussNewton | optx.AbstractQuasiNewton)
-
-
-def _least_squares(solver: Any) -> bool:
-    import optimistix as optx
-
-    return isinstance(solver, optx.AbstractLeastSquaresSolver)
 
 
 # -- the compact problem on the JAX side ----------------------------------------------------
@@ -402,20 +451,20 @@ def _stored(name: str, fn: Any, q: int) -> pathlib.Path | None:
     return root.parent / "steps" / f"{name}-{fn.__name__}-q{q}-{digest}.stablehlo"
 
 
-def _compiled(solver: Any, fn: Any, q: int) -> _Steps:
+def _compiled(solver: Solver, fn: Any, q: int) -> _Steps:
     """The steps of ``solver`` for q unknowns: this process's, the stored ones, or traced.
 
     The stored form is :meth:`jax.export.Exported.serialize`'s: the StableHLO program
     and its signature, data that XLA compiles (no Python objects are unpickled).
     """
+    _wait_for_jax()
     from jax import export
 
     key = (id(solver), fn, q)
     hit = _steps.get(key)
     if hit is not None:
         return hit[1]
-    name = next((n for n, obj in _solvers.items() if obj is solver), None)
-    path = None if name is None else _stored(name, fn, q)
+    path = None if solver.given is not None else _stored(solver.name, fn, q)
     exported = None
     if path is not None and path.is_file():
         try:
@@ -423,7 +472,7 @@ def _compiled(solver: Any, fn: Any, q: int) -> _Steps:
         except Exception:  # noqa: BLE001 (stale or damaged: trace again)
             exported = None
     if exported is None:
-        exported = _trace(solver, fn, q)
+        exported = _trace(solver.optimistix, fn, q)
         if path is not None:
             try:
                 # no VJP is stored (vjp_order 0): the steps are never differentiated
@@ -463,9 +512,9 @@ def _read_steps(data: bytes) -> tuple[Any, ...]:
     return tuple(out)
 
 
-def warm_up(solver: Any, q: int) -> None:
+def warm_up(solver: Solver, q: int) -> None:
     """Load or trace, and compile, ``solver``'s steps for q unknowns."""
-    steps = _compiled(solver, _lsq_fn if _least_squares(solver) else _min_fn, q)
+    steps = _compiled(solver, _lsq_fn if solver.least_squares else _min_fn, q)
     y, args = _example(q)
     steps.step(y, args, steps.init(y, args))
 
@@ -529,7 +578,7 @@ class Outcome:
         return None if self.at is None else self.at.jacobian
 
 
-def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
+def solve(problem: Problem, y0: np.ndarray, solver: Solver, *, max_steps: int,
           tolerances: Tolerances = Tolerances(), restarts: int = 0, floor: float = 0.0,
           limit: Callable[[np.ndarray, np.ndarray], bool] | None = None,
           on_step: Callable[[Step], None] | None = None) -> Outcome:
@@ -538,7 +587,7 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
     Args:
         problem: the residual (its ``evaluate``, ``linearize`` and ``below``).
         y0: the start.
-        solver: an optimistix least-squares solver or minimiser.
+        solver: the solver (:func:`make_solver`).
         max_steps: the step budget.
         tolerances: the termination tests.
         restarts: fresh starts of the solver allowed after a trust-region collapse that
@@ -550,12 +599,12 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
         on_step: called after each step.
     """
     t0 = time.perf_counter()
-    fn = _lsq_fn if _least_squares(solver) else _min_fn
-    lazy = _lazy(solver)
+    fn = _lsq_fn if solver.least_squares else _min_fn
+    lazy = solver.lazy
     q = len(y0)
-    compiled = _compiled(solver, fn, q)
     y = np.asarray(y0, dtype=np.float64)
     here = problem.linearize(y)
+    compiled = _compiled(solver, fn, q)  # after the first renders: JAX may still load
     history = [here.loss]
     if not here.finite:
         return Outcome(y, FitStatus.NONFINITE, "the residuals are not finite at the start",
