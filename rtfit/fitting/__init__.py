@@ -3,10 +3,7 @@
 :func:`fit` renders the scene with the ``course`` integrator, compares the render
 with the target value by value, and solves the least-squares problem with an
 optimistix solver. Any fittable parameter (scenes/README.md §4.2) can be fitted, alone or
-together with others and with an unknown exposure: materials (``glass.eta``,
-``mirror.kr:grey``), lights (``light0.intensity``, ``light0.position``), objects
-(``sphere0.center``, ``sphere0.radius``, ``quad0.corner``), the camera
-(``camera.fovy``, ``camera.eye``), ``background`` and ``ambient``.
+together with others and with an unknown exposure.
 
 Example::
 
@@ -18,26 +15,13 @@ Example::
                        exposure="free")                  # then η, with the geometry free
     print(result.summary())
 
-The pieces, for custom workflows:
-
-* :class:`FitOptions` — how to fit (immutable); :class:`FitProblem` — what to fit:
-  the scene, the target, the fitted parameters and their starts, checked
-  (``FitProblem.build``);
-* :class:`RenderModel` — a function of the fitted values to a render and its
-  Jacobian, nothing else (a :class:`rtfit.bridge.ForwardModel`);
-* :func:`solve` — the stages of a fit on a problem (:mod:`rtfit.fitting._run`):
-  the solver steps are optimistix's, fed with the renders of the points they ask for;
-* :class:`FitResult` — estimates, error bars, convergence, diagnostics, the fitted
-  scene; :class:`Diagnostics` — noise, residual structure and what to free.
-
-How the error bars are made (noise, correlated residuals, the model's own sampling
-error) is described in :mod:`rtfit.fitting._stats`; when the solver counts as
-converged in :mod:`rtfit.fitting._solve`; how a valley of strongly correlated
-parameters is settled in :mod:`rtfit.fitting._valley`; how a mismatch is recognised in
-:mod:`rtfit.fitting._diagnose`. Measured accuracy, coverage of the error bars,
-basins of convergence and speed are recorded by ``rtfit bench fitting`` and
-``rtfit bench calibration`` in ``reference/bench/fitting.json`` and
-``reference/bench/calibration.json``.
+For custom workflows: :class:`FitOptions` (how to fit), :meth:`FitProblem.build` (what
+to fit, checked), :class:`RenderModel` (fitted values to a render and its Jacobian),
+:func:`solve` (the stages of a fit on a problem) and :class:`FitResult`. The error bars
+are described in :mod:`rtfit.fitting._stats`, convergence in :mod:`rtfit.fitting._solve`,
+valleys of correlated parameters in :mod:`rtfit.fitting._valley`, mismatches in
+:mod:`rtfit.fitting._diagnose`; measured accuracy, coverage and speed in
+``reference/bench/fitting.json`` and ``reference/bench/calibration.json``.
 """
 
 from __future__ import annotations
@@ -50,7 +34,8 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 from rtfit.errors import ConvergenceError, IdentifiabilityError, ParameterError
-from rtfit.fitting._options import FIT_PIXELS, PHOTO_SPP, FitOptions
+from rtfit.fitting._options import FIT_PIXELS as FIT_PIXELS
+from rtfit.fitting._options import PHOTO_SPP, FitOptions
 
 if TYPE_CHECKING:
     from rtfit.fitting._problem import FitProblem
@@ -72,33 +57,7 @@ _LAZY = {
     "Target": "_targets", "load_target": "_targets", "make_photo_target": "_targets",
 }
 
-__all__ = [
-    "FIT_PIXELS",
-    "PHOTO_SPP",
-    "STATUSES",
-    "Diagnostics",
-    "FitNote",
-    "FitOptions",
-    "FitParameter",
-    "FitProblem",
-    "FitResult",
-    "FitStatus",
-    "FitStep",
-    "FitWarning",
-    "IdentifiabilityWarning",
-    "MismatchWarning",
-    "PixelIntegratedWarning",
-    "RenderModel",
-    "Suggestion",
-    "Target",
-    "TargetSizeWarning",
-    "fit",
-    "load_target",
-    "make_photo_target",
-    "resolve",
-    "solve",
-    "valid_names",
-]
+__all__ = sorted([*_LAZY, "FIT_PIXELS", "PHOTO_SPP", "FitOptions", "fit", "solve"])
 
 
 def __getattr__(name: str) -> Any:
@@ -133,51 +92,35 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
     """Fit scene parameters so that the course render matches ``target``.
 
     Args:
-        scene: a :class:`~rtfit.scene.Scene` or the path of a ``.cfg`` file; its values
-            are the start and the values of everything not fitted.
-        target: the image to match: an array (H, W, 3) (float: linear; ``uint8``: 8-bit
-            codes) or an image file. A target of another size than the scene's image is
-            matched by rendering at the target's size (a :class:`TargetSizeWarning` says
-            so; another aspect ratio also changes the horizontal field of view).
-        params: parameter names (scenes/README.md §4.2), with selectors (see
-            :mod:`rtfit.fitting._params`):
-            ``glass.eta``, ``mirror.kr`` (3 channels), ``mirror.kr:grey`` (one value),
-            ``sphere0.center`` (x, y, z), ``sphere0.center:z``, ``camera.fovy`` …
+        scene: a :class:`~rtfit.scene.Scene` or a ``.cfg`` path: the start, and the values
+            of everything not fitted.
+        target: an image file or an (H, W, 3) array (float: linear; ``uint8``: 8-bit
+            codes). Another size than the scene's is rendered at the target's size
+            (:class:`TargetSizeWarning`).
+        params: parameter names with selectors (:mod:`rtfit.fitting._params`):
+            ``glass.eta``, ``mirror.kr:grey``, ``sphere0.center:z``, ``camera.fovy`` …
         init: starting values ``{name: value}`` overriding the scene's.
-        bounds: ``{name: (lo, hi)}`` replacing the default constraints (η > 1, kr in
-            [0, 1], colours ≥ 0, radius > 0, fovy in (0, 180)); None leaves a side open.
-        mask: an image or (H, W) array; pixels ≥ 0.5 are fitted, the rest ignored.
-            Values of an 8-bit target at its ceiling (clipped highlights) are always left
-            out.
-        options: a :class:`FitOptions`; ``settings`` (its field names as keywords:
-            ``exposure="free"``, ``spp=16``, ``solver="dogleg"`` …) replace its fields.
+        bounds: ``{name: (lo, hi)}`` replacing the default constraints; None leaves a side
+            open.
+        mask: an image or (H, W) array; pixels ≥ 0.5 are fitted. Values of an 8-bit
+            target at its ceiling (clipped) are always left out.
+        options: a :class:`FitOptions`; ``settings`` (its fields as keywords:
+            ``exposure="free"``, ``spp=16`` …) replace its fields.
         progress: called after each solver step with a :class:`FitStep`.
-        throw: raise on failure (see *Raises*); with False the failure is in the result.
-
-    Returns:
-        A :class:`FitResult`.
+        throw: raise on failure; with False the failure is in the result.
 
     Raises:
-        ParameterError: an unknown parameter (the message lists the valid ones and
-            suggests the nearest), a bad option, init or bound.
-        ImageError: an unreadable target or mask, or one of the wrong shape.
-        ConvergenceError: (``throw``) the solver stalled, ran out of steps or met
-            non-finite residuals, an estimate ended at a bound (status ``at_bound``) or
-            the fitted render explains almost none of the target (``mismatch``: pure
-            noise, an unrelated image); ``.result`` holds the :class:`FitResult`.
+        ParameterError: an unknown parameter (with the nearest valid one), a bad option,
+            init or bound. ImageError: an unreadable or misshapen target or mask.
+        ConvergenceError: (``throw``) not converged, or status ``at_bound`` or
+            ``mismatch``; ``.result`` holds the :class:`FitResult`.
         IdentifiabilityError: (``throw``) the image does not constrain a parameter or
-            does not separate two (a hidden mirror, η before a uniform backdrop, η and
-            the exposure where only their product shows, a constant target);
-            ``.result`` holds the :class:`FitResult`. With ``throw=False`` an
-            :class:`IdentifiabilityWarning` is given instead.
+            separate two; without ``throw`` an :class:`IdentifiabilityWarning`.
 
-    Warnings:
-        :class:`MismatchWarning` when the residual is far above the noise expected
-        from the target and the model, or spatially structured; it names the
-        parameters whose freeing would lower it most (see :mod:`rtfit.fitting._diagnose`).
-        :class:`PixelIntegratedWarning` when ``spp`` was left to its default, the target
-        is float, shows no noise and a model of pixel centres could not match it: the
-        result is then that of a fit with :data:`PHOTO_SPP` samples per pixel.
+    Warnings: :class:`MismatchWarning` when the residual is far above the expected noise
+    or structured; :class:`PixelIntegratedWarning` when ``spp`` was left to its default
+    and a noise-free float target was fitted again with :data:`PHOTO_SPP` samples per
+    pixel, a model of pixel centres not matching it.
     """
     unknown = sorted(set(settings) - set(FitOptions.fields()))
     if unknown:

@@ -66,55 +66,34 @@ def integer_problem(name: str, value: Any, low: int, high: int | None) -> str | 
 
 @dataclass(frozen=True)
 class FitOptions:
-    """How to fit (immutable; every field is also a keyword of :func:`rtfit.fit`).
+    """How to fit (immutable; every field is also a keyword of :func:`rtfit.fit`; the
+    ``help`` of each field says what it does).
 
     Attributes:
-        solver: ``"lm"`` (Levenberg–Marquardt, default), ``"gauss-newton"``,
-            ``"dogleg"``, ``"bfgs"``, ``"adam"`` (a first-order baseline), or an
-            optimistix solver object.
-        jacobian: ``"fd"`` (default: central differences over a step that moves edges
-            by about a pixel, with common random numbers) or ``"ad"`` (Dr.Jit forward
-            AD, edges included: :mod:`rtfit.integrator.footprint`).
-        fresnel: ``"schlick"`` (the course) or ``"exact"`` (handout eq. 11).
-        spp: samples per pixel of the model; None: 1 for a float target with a fixed
-            exposure (as ``rtfit.render`` makes them), else :data:`PHOTO_SPP`; a float
-            target without noise that the 1-spp model cannot match (a render of several
-            samples per pixel) is fitted again with :data:`PHOTO_SPP`.
-        transfer: decoding of an image file: ``"auto"`` (its metadata; 8-bit without
-            metadata is sRGB), ``"srgb"`` or ``"linear"``.
-        exposure: ``"fixed"`` or ``"free"`` (an unknown gain on the render, fitted).
-        loss: ``"l2"``, ``"huber"`` or ``"cauchy"`` (robust to outliers).
+        solver: a name of :data:`rtfit.modes.SOLVERS` (``"adam"``: a first-order
+            baseline) or an optimistix solver object.
+        jacobian: ``"fd"`` (central differences over a step that moves edges by about a
+            pixel, common random numbers) or ``"ad"`` (:mod:`rtfit.integrator.footprint`).
+        spp: None: 1 for a float target with a fixed exposure, else :data:`PHOTO_SPP`; a
+            noise-free float target the 1-spp model cannot match is fitted again with
+            :data:`PHOTO_SPP`.
         loss_scale: δ of the robust losses (linear units); default 2 % of the target's
             99th percentile.
-        scan: ``"auto"``: scan each fitted η over [1.02, 3] only when the first solve
-            leaves the residual far above noise (the basin was not known); True: scan
-            first; False: never.
-        downsample: fit a k×k box-downsampled copy of the target (k divides its size);
-            None: for pixel-integrated models the smallest k that leaves at most
-            :data:`FIT_PIXELS` pixels, else 1.
-        max_steps: the solver's step budget per stage.
-        seed: the model's sample pattern.
-        patterns: sample patterns (seeds ``rtfit.seeds.seed("pattern", k, seed)``) that
-            the final renders and Jacobians average, ``patterns × spp`` samples per pixel;
-            their spread measures the model's own sampling error (pixel-integrated models
-            only; use 1 for a target rendered by rtfit with the model's spp and seed).
-        coarse: ``"auto"``: solve a 2×-downsampled, 4×-fewer-sample copy first when
-            the full problem is expensive; True/False force it.
+        downsample: fit a k×k box-downsampled copy (k divides the size); None: for
+            pixel-integrated models the smallest k leaving at most :data:`FIT_PIXELS`
+            pixels, else 1.
+        patterns: sample patterns (seeds ``rtfit.seeds.seed("pattern", k, seed)``) the
+            final renders and Jacobians average; their spread is the model's own error
+            (pixel-integrated models only).
+        coarse: ``"auto"``: solve a 2×-downsampled, 4×-fewer-sample copy first when the
+            full problem is expensive; True/False force it.
         diagnose: estimate noise and look for model mismatch after the fit.
-        noise: the target's noise σ per value (linear units); None: estimated from the
-            target (:func:`rtfit.fitting._diagnose.target_noise`).
-        target_spp: the target is a render with this many samples per pixel: its noise is
-            the model's own sampling error at that spp (the model then renders
-            :data:`PHOTO_SPP` spp unless ``spp`` says).
-        ray_offset: the model's secondary-ray offset rule, ``"relative"`` (rtfit's,
-            about 1.5·10⁻⁵ of the scene's size) or ``"mitsuba"`` (stock Mitsuba's, about
-            10⁻⁴: use it for targets rendered by stock Mitsuba, whose offset otherwise
-            biases η by about −10⁻⁴; see :mod:`rtfit.integrator`).
-        valley_patterns: sample patterns of the valley search's loss (0: no search). When
-            two fitted parameters correlate beyond 0.95, the fit ends with a search of
-            their valley judged by that many patterns of its own, whose profile's width
-            joins the error bars (pixel-integrated models of more than one pattern with FD
-            Jacobians only; see :mod:`rtfit.fitting._valley`).
+        noise: None: estimated (:func:`rtfit.fitting._diagnose.target_noise`).
+        ray_offset: ``"mitsuba"`` for targets rendered by stock Mitsuba, whose offset
+            otherwise biases η by about −10⁻⁴ (:mod:`rtfit.integrator`).
+        valley_patterns: when two parameters correlate beyond 0.95 the fit ends with a
+            search of their valley judged by that many patterns (0: none), its profile's
+            width joining the error bars (:mod:`rtfit.fitting._valley`).
     """
 
     solver: Any = option(modes.DEFAULT_SOLVER, "solver of the search (default {default}: "

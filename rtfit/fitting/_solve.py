@@ -1,28 +1,21 @@
 """The solvers of a fit: optimistix objects driven step by step, and honest termination.
 
-Renders happen on the host, so the JAX side never calls back into them. Each
-optimistix step evaluates its function (and, for Gauss–Newton-type solvers, its
-Jacobian) at one point, the state's ``y_eval``. The driver renders the residual r
-and the Jacobian J there first and hands the step the same information in compact
-form: with the thin QR factorisation J = QR, the q+1 numbers ρ = (Qᵀr, ‖r − QQᵀr‖)
-and R make ``fn(y) = ρ + [R; 0](y − y_eval)`` a function whose value and Jacobian at
-``y_eval`` give exactly the loss ½‖r‖², the gradient Jᵀr and the Gauss–Newton
-matrix JᵀJ that the full residual gives. The jitted steps are therefore tiny, do not
-depend on the image size, contain no host callbacks, and the solver objects are
-optimistix's own; each is traced once, exported with ``jax.export`` and kept on disk
-(:class:`_Steps`), so a later process neither traces nor compiles it again.
+Renders happen on the host; each optimistix step sees the residual r and Jacobian J at
+its point ``y_eval`` in compact form: with the thin QR factorisation J = QR, the q+1
+numbers ρ = (Qᵀr, ‖r − QQᵀr‖) and R make ``fn(y) = ρ + [R; 0](y − y_eval)`` a function
+with the loss ½‖r‖², the gradient Jᵀr and the Gauss–Newton matrix JᵀJ of the full
+residual at ``y_eval``. The jitted steps are therefore tiny, independent of the image
+size and free of host callbacks; each is traced once, exported with ``jax.export`` and
+kept on disk (:class:`_Steps`). A solver that uses a trial point's Jacobian only on
+acceptance runs its step with the loss alone first, and renders the Jacobian only when
+that step accepts.
 
-A Gauss–Newton-type or quasi-Newton step uses the Jacobian of a trial point only if
-it accepts the point, so the driver first runs the step with the loss alone; only
-when that step accepts does it render the Jacobian and run the step again.
-
-Termination (:func:`solve`): a fit has *converged* when, at the last accepted
-point, the Gauss–Newton model predicts that the rest of the way to its minimum is
-below ``gtol`` standard errors, the last accepted step was below ``stol`` standard
-errors, and the point was reached by an accepted step (or the start already passed
-both tests). A trust region that collapses before that, or a run of rejected steps,
-is a *stall*; a step budget that runs out is ``max_steps``; a non-finite residual at
-the start is ``nonfinite``.
+Termination (:func:`solve`): *converged* when, at the last accepted point, the
+Gauss–Newton model predicts the rest of the way to its minimum below ``gtol`` standard
+errors, the last accepted step was below ``stol`` standard errors, and the point was
+reached by an accepted step (or the start passed both tests). A trust region that
+collapses before that, or a run of rejected steps, is a *stall*; a spent step budget
+``max_steps``; a non-finite residual at the start ``nonfinite``.
 """
 
 from __future__ import annotations
@@ -32,16 +25,18 @@ import math
 import os
 import pathlib
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from rtfit import modes
 from rtfit.errors import ParameterError
 from rtfit.fitting._result import FitStatus
+
+if TYPE_CHECKING:
+    from rtfit.fitting._residual import Residual
 
 # optimistix's own Cauchy test would need every residual to settle; its tolerances are
 # kept tiny, and the statistical tests in `solve` end the solve instead
@@ -57,25 +52,18 @@ _OUTSIDE = 1e12  # the loss a step outside the allowed region is rejected with (
 
 @dataclass(frozen=True)
 class Tolerances:
-    """When a solve ends, in units of the standard error σ at the current point.
-
-    Attributes:
-        gtol: the Gauss–Newton step still predicted must be below √gtol standard errors
-            (the fit then takes that last step itself, averaged over sample patterns).
-        stol: the last accepted step must be below √stol standard errors.
-        xtol: a proposed step below ``xtol`` of every parameter's FD step is no move at
-            all (the trust region has collapsed).
-    """
+    """When a solve ends, in units of the standard error σ at the current point: the
+    Gauss–Newton step still predicted below √gtol (the fit then takes that last step
+    itself) and the last accepted step below √stol; a proposed step below ``xtol`` of
+    every FD step is no move at all (the trust region has collapsed); after a collapse
+    the point is a minimum when the model's lies within √ctol (on a sample pattern's fine
+    staircase no smaller step lowers the loss); ``rise``: a solver that accepts every step
+    (Gauss–Newton) is stopped when the loss rises that many σ² above its best point."""
 
     gtol: float = 0.25
     stol: float = 1.0
     xtol: float = 1e-4
-    #: after a trust-region collapse: the point counts as a minimum when the model's
-    #: minimum lies within √ctol standard errors (on the fine staircase of a sample
-    #: pattern no smaller step lowers the loss)
     ctol: float = 9.0
-    #: a solver that accepts every step (Gauss–Newton) is stopped when the loss rises this
-    #: many σ² above the best point seen (it is then not settling), None: never
     rise: float | None = None
 
 
@@ -267,19 +255,9 @@ def _new_solver(name: str) -> Any:
 
 @dataclass(frozen=True, eq=False)
 class Linearization:
-    """The residual at a point in the compact form the jitted steps take.
-
-    With the thin QR factorisation J = QR of the (n × q) Jacobian, ``rho`` = (ρ, ρ₊)
-    and ``big`` = [R; 0] satisfy ½‖rho‖² = ``loss``, bigᵀrho = the gradient and
-    bigᵀbig = JᵀJ; ``fn(y) = rho + big (y − y_eval)`` then has the loss, gradient and
-    Gauss–Newton matrix of the full residual at ``y_eval``.
-
-    Attributes:
-        loss: the loss at the point.
-        rho, big: see above.
-        n: the number of residuals (for the noise variance σ² = 2·loss/(n − q)).
-        residual, jacobian: r and J themselves (for statistics), or None.
-    """
+    """The residual at a point in the compact form the jitted steps take (the module
+    docstring): ½‖rho‖² = ``loss``, bigᵀrho = the gradient, bigᵀbig = JᵀJ; ``n`` residuals
+    (σ² = 2·loss/(n − q)); ``residual`` and ``jacobian``: r and J themselves, or None."""
 
     loss: float
     rho: np.ndarray
@@ -366,14 +344,10 @@ class _State:
 
 
 class _Steps:
-    """One solver's ``init`` and ``step`` for q unknowns as jitted functions of arrays alone.
-
-    optimistix states hold traced jaxprs (static data compared by identity), so the steps
-    are traced once per solver and q, with the state flattened to its arrays, and exported
-    (``jax.export``). For the named solvers the exported steps are kept beside JAX's
-    persistent compilation cache (:func:`cache_directory`): a later process loads them
-    instead of tracing optimistix again, and XLA's own cache supplies the machine code.
-    """
+    """One solver's ``init`` and ``step`` for q unknowns as jitted functions of arrays
+    alone: optimistix states hold traced jaxprs (compared by identity), so the steps are
+    traced once per solver and q, the state flattened to its arrays, and exported; a named
+    solver's are stored beside JAX's compilation cache (:func:`cache_directory`)."""
 
     def __init__(self, init: Callable[..., Any], step: Callable[..., Any]):
         import jax
@@ -452,11 +426,8 @@ def _stored(name: str, fn: Any, q: int) -> pathlib.Path | None:
 
 
 def _compiled(solver: Solver, fn: Any, q: int) -> _Steps:
-    """The steps of ``solver`` for q unknowns: this process's, the stored ones, or traced.
-
-    The stored form is :meth:`jax.export.Exported.serialize`'s: the StableHLO program
-    and its signature, data that XLA compiles (no Python objects are unpickled).
-    """
+    """The steps of ``solver`` for q unknowns: this process's, the stored ones (StableHLO
+    that XLA compiles, :meth:`jax.export.Exported.serialize`: nothing unpickled), or traced."""
     _wait_for_jax()
     from jax import export
 
@@ -490,26 +461,20 @@ def _compiled(solver: Solver, fn: Any, q: int) -> _Steps:
 
 
 def _write_steps(blobs: tuple[bytes | bytearray, ...]) -> bytes:
-    """The serialized exports, each preceded by its length (8 bytes, little-endian)."""
-    return b"".join(len(b).to_bytes(8, "little") + bytes(b) for b in blobs)
+    """The serialized ``init`` (after its length: 8 bytes, little-endian), then ``step``."""
+    init, step = (bytes(b) for b in blobs)
+    return len(init).to_bytes(8, "little") + init + step
 
 
 def _read_steps(data: bytes) -> tuple[Any, ...]:
     """The exports :func:`_write_steps` stored (``init``, ``step``)."""
     from jax import export
 
-    out = []
-    at = 0
-    while at < len(data):
-        size = int.from_bytes(data[at:at + 8], "little")
-        blob = data[at + 8:at + 8 + size]
-        if len(blob) != size:
-            raise ValueError("truncated steps file")
-        out.append(export.deserialize(bytearray(blob)))
-        at += 8 + size
-    if len(out) != 2:
-        raise ValueError(f"a steps file holds 2 exports, not {len(out)}")
-    return tuple(out)
+    size = int.from_bytes(data[:8], "little")
+    if len(data) <= 8 + size:
+        raise ValueError("truncated steps file")
+    return export.deserialize(bytearray(data[8:8 + size])), \
+        export.deserialize(bytearray(data[8 + size:]))
 
 
 def warm_up(solver: Solver, q: int) -> None:
@@ -522,18 +487,6 @@ def warm_up(solver: Solver, q: int) -> None:
 # -- the driver -----------------------------------------------------------------------------
 
 
-class Problem:
-    """What :func:`solve` needs from a residual (:class:`rtfit.fitting._residual.Residual`)."""
-
-    q: int  # unknowns
-
-    def evaluate(self, y: np.ndarray) -> float: ...  # pragma: no cover
-
-    def linearize(self, y: np.ndarray) -> Linearization: ...  # pragma: no cover
-
-    def below(self, y_a: np.ndarray, y_b: np.ndarray, xtol: float) -> bool: ...  # pragma: no cover
-
-
 @dataclass
 class Step:
     """What the driver reports after each solver step."""
@@ -542,7 +495,6 @@ class Step:
     loss: float
     y: np.ndarray
     accepted: bool
-    seconds: float
 
 
 @dataclass
@@ -556,7 +508,6 @@ class Outcome:
         reason: why it ended, in words.
         steps: solver steps taken; accepted: how many accepted a new point.
         history: the loss at the start and at the accepted point after each step.
-        decrement: the predicted remaining step, in standard errors.
     """
 
     y: np.ndarray
@@ -566,8 +517,6 @@ class Outcome:
     accepted: int
     history: list[float] = field(default_factory=list)
     at: Linearization | None = None
-    decrement: float = math.nan
-    seconds: float = 0.0
 
     @property
     def residual(self) -> np.ndarray | None:
@@ -578,7 +527,7 @@ class Outcome:
         return None if self.at is None else self.at.jacobian
 
 
-def solve(problem: Problem, y0: np.ndarray, solver: Solver, *, max_steps: int,
+def solve(problem: Residual, y0: np.ndarray, solver: Solver, *, max_steps: int,
           tolerances: Tolerances = Tolerances(), restarts: int = 0, floor: float = 0.0,
           limit: Callable[[np.ndarray, np.ndarray], bool] | None = None,
           on_step: Callable[[Step], None] | None = None) -> Outcome:
@@ -598,7 +547,6 @@ def solve(problem: Problem, y0: np.ndarray, solver: Solver, *, max_steps: int,
             solve then ends as ``stalled``).
         on_step: called after each step.
     """
-    t0 = time.perf_counter()
     fn = _lsq_fn if solver.least_squares else _min_fn
     lazy = solver.lazy
     q = len(y0)
@@ -608,8 +556,7 @@ def solve(problem: Problem, y0: np.ndarray, solver: Solver, *, max_steps: int,
     history = [here.loss]
     if not here.finite:
         return Outcome(y, FitStatus.NONFINITE, "the residuals are not finite at the start",
-                       0, 0,
-                       history, here, seconds=time.perf_counter() - t0)
+                       0, 0, history, here)
     failed = Linearization(1e300, np.concatenate([np.zeros(q), [math.sqrt(2e300)]]),
                            np.zeros((q + 1, q)), here.n)
     known: dict[bytes, tuple[float, Linearization | None]] = {y.tobytes(): (here.loss, here)}
@@ -631,10 +578,6 @@ def solve(problem: Problem, y0: np.ndarray, solver: Solver, *, max_steps: int,
                 known.pop(next(iter(known)))
             known[key] = (loss, lin)
         return loss, lin
-
-    def run_step(state: _State, y: np.ndarray, y_eval: np.ndarray, rho: np.ndarray,
-                 big: np.ndarray) -> tuple[np.ndarray, _State]:
-        return compiled.step(y, (rho, big, y_eval), state)
 
     def start(y: np.ndarray) -> _State:
         return compiled.init(y, (here.rho, here.big, y))
@@ -676,12 +619,12 @@ def solve(problem: Problem, y0: np.ndarray, solver: Solver, *, max_steps: int,
         new_y = new_state = None
         if lin_e is None:  # decide on the loss alone; render the Jacobian only if accepted
             rho, big = _stub(loss_e, q)
-            new_y, new_state = run_step(state, y, y_eval, rho, big)
+            new_y, new_state = compiled.step(y, (rho, big, y_eval), state)
             if new_state.num_accepted_steps > state.num_accepted_steps and not outside:
                 new_y = new_state = None
                 loss_e, lin_e = at(y_eval, with_jacobian=True)
         if new_state is None:
-            new_y, new_state = run_step(state, y, y_eval, lin_e.rho, lin_e.big)
+            new_y, new_state = compiled.step(y, (lin_e.rho, lin_e.big, y_eval), state)
         steps += 1
         moved = not np.array_equal(new_y, y)
         if moved:
@@ -697,7 +640,7 @@ def solve(problem: Problem, y0: np.ndarray, solver: Solver, *, max_steps: int,
         state = new_state
         history.append(here.loss)
         if on_step is not None:
-            on_step(Step(steps, here.loss, y.copy(), moved, time.perf_counter() - t0))
+            on_step(Step(steps, here.loss, y.copy(), moved))
         g_ok, s_ok, dec = tests(last_step)
         if here.loss < best[0]:
             best = (here.loss, y, here)
@@ -741,5 +684,4 @@ def solve(problem: Problem, y0: np.ndarray, solver: Solver, *, max_steps: int,
                           f"its own model predicts: the trust region closed after "
                           f"{accepted} accepted step(s)")
             break
-    return Outcome(y, status, reason, steps, accepted, history, here, dec,
-                   time.perf_counter() - t0)
+    return Outcome(y, status, reason, steps, accepted, history, here)
