@@ -20,7 +20,7 @@ from rtfit.fitting._params import FitParameter
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, used_indices
 from rtfit.fitting._steps import fd_steps
-from rtfit.fitting._targets import box, box_all
+from rtfit.fitting._targets import downsampled
 
 
 class Clock:
@@ -82,12 +82,8 @@ def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,
     values = problem.theta0 if values is None else values
     width, height = problem.size
     size = (width // k, height // k)
-    image = box(np.asarray(problem.target.image, dtype=np.float64), k)
-    mask = box_all(np.asarray(problem.mask), k)
-    excluded = ~box_all(~np.asarray(problem.excluded), k)
-    quant = problem.quantisation
-    if quant is not None and k > 1:
-        quant = np.sqrt(box(quant * quant, k)) / k
+    image, mask, excluded, quant = downsampled(problem.target.image, problem.mask,
+                                               problem.excluded, problem.quantisation, k)
     used = used_indices(mask, excluded)
     steps = fd_steps(problem.scene, params, values, size)
     opts = problem.options

@@ -35,21 +35,11 @@ def option(default: Any, help: str | tuple[str, str] | None = None, *,
            choices: tuple[str, ...] | None = None, optional: bool = False,
            real: bool = False) -> Any:
     """A :class:`FitOptions` field: ``default`` with what it accepts and how ``rtfit fit``
-    offers it.
-
-    Args:
-        default: the field's default.
-        help: the command line's help text; ``{default}`` is replaced by the default.
-            None: the field has no command-line option.
-        flag: the option (default ``--`` and the field's name with ``-`` for ``_``); a
-            pair ``(on, off)`` for a True/False/"auto" field: two exclusive flags setting
-            True and False, ``help`` then a pair too.
-        metavar: the option's placeholder (``N``).
-        range: an integer field's ``(low, high)``, high None for no upper limit.
-        choices: a string field's allowed values.
-        optional: None is allowed too (``range`` fields).
-        real: a field that is None or a finite number >= 0 (the command line reads a float).
-    """
+    offers it: ``help`` (``{default}`` replaced; None: no command-line option), ``flag``
+    (default ``--field-name``; a pair ``(on, off)`` of exclusive flags for a
+    True/False/"auto" field, ``help`` then a pair too), ``metavar``, an integer's
+    ``range`` ``(low, high)`` (high None: no limit), a string's ``choices``, ``optional``
+    (None allowed too) and ``real`` (None or a finite number >= 0)."""
     meta = {"help": help, "flag": flag, "metavar": metavar, "range": range,
             "choices": choices, "optional": optional, "real": real}
     return dataclasses.field(default=default, metadata=meta)

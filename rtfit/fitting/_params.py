@@ -29,6 +29,7 @@ bound) or u (none). The default bounds are the schema's (:class:`rtfit.scene.Bou
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 from collections.abc import Mapping, Sequence
@@ -47,18 +48,10 @@ _INSIDE = 1e-4
 
 @dataclass(frozen=True)
 class FitParameter:
-    """One fitted scalar.
-
-    Attributes:
-        name: the reported name (``glass.eta``, ``sphere0.center:x``, ``mirror.kr:grey``).
-        source: the scene parameter it changes (``sphere0.center``).
-        components: indices into the source's value that it sets (all of them for
-            ``:grey``; ``()`` for a scalar parameter).
-        lo, hi: bounds of the physical value (either may be infinite).
-        attribute: the source's attribute (``eta``, ``center``, ``fovy`` …).
-        kind: the source's value kind (``vec3``, ``rgb``, ``pos``, ``deg``).
-        unit: the source is a direction (normalised after each change).
-    """
+    """One fitted scalar ``name`` (``sphere0.center:x``): the ``components`` of the scene
+    parameter ``source`` it sets (all three for ``:grey``, ``()`` for a scalar), the bounds
+    of its physical value, the source's ``attribute`` (``eta``, ``center`` …) and value
+    ``kind`` (``vec3``, ``rgb`` …); ``unit``: the source is a direction (normalised)."""
 
     name: str
     source: str
@@ -74,16 +67,12 @@ class FitParameter:
         return self.attribute == "eta"
 
 
-def _selectors(p: sc.Parameter) -> tuple[str, ...]:
-    return p.kind.selectors
-
-
 def valid_names(scene: sc.Scene) -> list[str]:
     """Every request the scene accepts, without and with selectors."""
     out = []
     for name, p in scene.parameters().items():
         out.append(name)
-        out += [f"{name}:{s}" for s in _selectors(p)]
+        out += [f"{name}:{s}" for s in p.kind.selectors]
     return out
 
 
@@ -105,26 +94,15 @@ def _is_unit(scene: sc.Scene, p: sc.Parameter) -> bool:
     return bool(spec is not None and spec.unit)
 
 
-def _split(request: str) -> tuple[str, str]:
-    name, _, selector = request.partition(":")
-    return name, selector
-
-
 def resolve(scene: sc.Scene, requests: Sequence[str] | str,
             bounds: Mapping[str, tuple[float | None, float | None]] | None = None
             ) -> tuple[FitParameter, ...]:
-    """Turn parameter requests into fitted scalars (see the module docstring).
-
-    Args:
-        scene: the scene whose parameters are fitted.
-        requests: names such as ``"glass.eta"``, ``"sphere0.center"``, ``"mirror.kr:grey"``.
-        bounds: optional ``{name: (lo, hi)}`` replacing default bounds; ``name`` is a
-            request or a fitted scalar's name; ``None`` leaves a side open.
+    """Parameter requests as fitted scalars (the module docstring); ``bounds``
+    ``{request or scalar: (lo, hi)}`` replace the defaults, ``None`` leaving a side open.
 
     Raises:
-        ParameterError: an unknown name (the message lists the valid ones and suggests
-            the nearest), a selector the value does not have, a parameter requested
-            twice, a material no object uses, or bad bounds.
+        ParameterError: an unknown name (with the valid ones and the nearest), a selector
+            the value lacks, a request given twice, a material no object uses, bad bounds.
     """
     if isinstance(requests, str):
         requests = [requests]
@@ -138,7 +116,7 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
     used = {o.material for o in scene.objects}
     out: list[FitParameter] = []
     for request in requests:
-        name, selector = _split(request)
+        name, _, selector = request.partition(":")
         p = table.get(name)
         if p is None:
             raise _unknown(request, scene)
@@ -158,7 +136,7 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
 def _expand(scene: sc.Scene, p: sc.Parameter, request: str,
             selector: str) -> list[FitParameter]:
     lo, hi = p.bounds.lo, p.bounds.hi
-    selectors = _selectors(p)
+    selectors = p.kind.selectors
     unit = _is_unit(scene, p)
 
     def one(label: str, components: tuple[int, ...]) -> FitParameter:
@@ -170,7 +148,7 @@ def _expand(scene: sc.Scene, p: sc.Parameter, request: str,
                                  f"selector")
         return [one(p.name, ())]
     if not selector:
-        axes = [i for i in range(3)]
+        axes = list(range(3))
         if unit:  # a direction: hold its largest component, fit the other two
             largest = max(range(3), key=lambda i: (abs(p.value[i]), -i))
             axes.remove(largest)
@@ -217,8 +195,7 @@ def _apply_bounds(params: list[FitParameter],
             raise ParameterError(f"bounds for {q.name} must be (lo, hi), not {b!r}") from None
         if math.isnan(lo) or math.isnan(hi) or not lo < hi:
             raise ParameterError(f"bounds for {q.name} must have lo < hi, not ({lo}, {hi})")
-        out.append(FitParameter(q.name, q.source, q.components, lo, hi, q.attribute,
-                                q.kind, q.unit))
+        out.append(dataclasses.replace(q, lo=lo, hi=hi))
     return out
 
 
@@ -230,13 +207,12 @@ def _component_value(value: Sequence[float], q: FitParameter) -> float:
 
 def initial_values(scene: sc.Scene, params: Sequence[FitParameter],
                    init: Mapping[str, Any] | None = None) -> np.ndarray:
-    """Starting physical values: ``init`` (by fitted name or source name) or the scene's.
-
-    A source's init is one number (all components) or a full value (3 numbers).
+    """Starting physical values: ``init`` (by fitted or source name; a source's is one
+    number for all components or all 3) or the scene's.
 
     Raises:
-        ParameterError: an init for a parameter that is not fitted, a value of the
-            wrong length or not finite, or one outside the parameter's bounds.
+        ParameterError: an init for a parameter not fitted, of the wrong length, not
+            finite or outside the bounds.
     """
     table = scene.parameters()
     if init is not None and not isinstance(init, Mapping):
@@ -305,52 +281,40 @@ def scene_values(scene: sc.Scene, params: Sequence[FitParameter],
 # -- reparameterisation ---------------------------------------------------------------------
 
 
+def _each(x: np.ndarray, params: Sequence[FitParameter], both: Any, low: Any, high: Any,
+          free: Any = None) -> np.ndarray:
+    """``f(x, q)`` for each value, ``f`` chosen by which of its bounds are finite (``free``
+    for none: the value itself when None)."""
+    out = np.empty(len(params))
+    for i, (xi, q) in enumerate(zip(np.asarray(x, dtype=np.float64), params, strict=True)):
+        lo, hi = math.isfinite(q.lo), math.isfinite(q.hi)
+        f = both if lo and hi else low if lo else high if hi else free
+        out[i] = xi if f is None else f(xi, q)
+    return out
+
+
 def to_physical(u: np.ndarray, params: Sequence[FitParameter]) -> np.ndarray:
     """Physical values from unconstrained ``u``."""
-    out = np.empty(len(params))
-    for i, (ui, q) in enumerate(zip(np.asarray(u, dtype=np.float64), params, strict=True)):
-        if math.isfinite(q.lo) and math.isfinite(q.hi):
-            out[i] = q.lo + (q.hi - q.lo) * _sigmoid(ui)
-        elif math.isfinite(q.lo):
-            out[i] = q.lo + _softplus(ui)
-        elif math.isfinite(q.hi):
-            out[i] = q.hi - _softplus(-ui)
-        else:
-            out[i] = ui
-    return out
+    return _each(u, params, lambda u, q: q.lo + (q.hi - q.lo) * _sigmoid(u),
+                 lambda u, q: q.lo + _softplus(u), lambda u, q: q.hi - _softplus(-u))
 
 
 def to_unconstrained(x: np.ndarray, params: Sequence[FitParameter]) -> np.ndarray:
     """The inverse of :func:`to_physical` (values strictly inside their bounds)."""
-    out = np.empty(len(params))
-    for i, (xi, q) in enumerate(zip(np.asarray(x, dtype=np.float64), params, strict=True)):
-        if math.isfinite(q.lo) and math.isfinite(q.hi):
-            # a value the sigmoid rounded onto its bound stays a finite u
-            t = min(max((xi - q.lo) / (q.hi - q.lo), 1e-15), 1 - 1e-15)
-            out[i] = math.log(t) - math.log1p(-t)
-        elif math.isfinite(q.lo):
-            out[i] = _softplus_inv(max(xi - q.lo, 1e-300))
-        elif math.isfinite(q.hi):
-            out[i] = -_softplus_inv(max(q.hi - xi, 1e-300))
-        else:
-            out[i] = xi
-    return out
+    return _each(x, params, _logit, lambda x, q: _softplus_inv(max(x - q.lo, 1e-300)),
+                 lambda x, q: -_softplus_inv(max(q.hi - x, 1e-300)))
 
 
 def derivative(u: np.ndarray, params: Sequence[FitParameter]) -> np.ndarray:
     """dθ/du of :func:`to_physical` at ``u``."""
-    out = np.empty(len(params))
-    for i, (ui, q) in enumerate(zip(np.asarray(u, dtype=np.float64), params, strict=True)):
-        if math.isfinite(q.lo) and math.isfinite(q.hi):
-            s = _sigmoid(ui)
-            out[i] = (q.hi - q.lo) * s * (1 - s)
-        elif math.isfinite(q.lo):
-            out[i] = _sigmoid(ui)
-        elif math.isfinite(q.hi):
-            out[i] = _sigmoid(-ui)
-        else:
-            out[i] = 1.0
-    return out
+    return _each(u, params, lambda u, q: (q.hi - q.lo) * _sigmoid(u) * (1 - _sigmoid(u)),
+                 lambda u, q: _sigmoid(u), lambda u, q: _sigmoid(-u), lambda u, q: 1.0)
+
+
+def _logit(x: float, q: FitParameter) -> float:
+    # a value the sigmoid rounded onto its bound stays a finite u
+    t = min(max((x - q.lo) / (q.hi - q.lo), 1e-15), 1 - 1e-15)
+    return math.log(t) - math.log1p(-t)
 
 
 def _sigmoid(u: float) -> float:

@@ -17,7 +17,7 @@ from rtfit.fitting import _steps
 from rtfit.fitting._options import FIT_PIXELS, PHOTO_SPP, FitOptions
 from rtfit.fitting._params import FitParameter, initial_values, resolve
 from rtfit.fitting._result import FitNote
-from rtfit.fitting._targets import Target, box, box_all, factor, frozen, load_mask, load_target
+from rtfit.fitting._targets import Target, downsampled, factor, frozen, load_mask, load_target
 from rtfit.scene import Scene
 
 _DEFAULT_OPTIONS = FitOptions()
@@ -46,22 +46,12 @@ class PixelIntegratedWarning(FitWarning):
 
 @dataclass(frozen=True, eq=False)
 class FitProblem:
-    """Everything a fit works on, checked and immutable (build it with :meth:`build`).
-
-    Attributes:
-        scene: the scene (the start, and the values of everything not fitted).
-        target: the target at the fitted size (after any downsampling).
-        mask: (H, W) pixels used.
-        excluded: (H, W, 3) values left out although their pixel is used: 8-bit values
-            at the ceiling, whose true value is unknown (clipped highlights).
-        quantisation: (H, W, 3) standard deviation of the 8-bit rounding at the fitted
-            size, or None for float targets.
-        params: the fitted scalars.
-        theta0: their starting values (read-only).
-        options: the options, with ``spp`` and ``downsample`` resolved.
-        steps: central-difference steps at the fitted size (physical units).
-        warnings: what :meth:`build` warned about.
-    """
+    """Everything a fit works on, checked and immutable (build it with :meth:`build`),
+    at the fitted size (after any downsampling): the (H, W) ``mask`` of pixels used, the
+    (H, W, 3) values ``excluded`` though their pixel is used (8-bit values at the ceiling:
+    clipped), the 8-bit rounding's σ (``quantisation``; None for float targets), the
+    starts ``theta0``, the ``options`` with ``spp`` and ``downsample`` resolved, the
+    central-difference ``steps`` and the ``warnings`` :meth:`build` gave."""
 
     scene: Scene
     target: Target
@@ -123,18 +113,13 @@ class FitProblem:
         elif width % k or height % k:
             raise ParameterError(f"downsample must divide the target's size {width}x{height}, "
                                  f"not {k}")
-        excluded = tgt.saturated()
-        quant = tgt.quantisation_sigma()
+        image, pixel_mask, excluded, quant = downsampled(
+            tgt.image, pixel_mask, tgt.saturated(), tgt.quantisation_sigma(), k)
+        if not pixel_mask.any():
+            raise ParameterError(f"the mask selects no whole {k}x{k} block of pixels; "
+                                 f"use downsample=1")
         if k > 1:
-            image = box(np.asarray(tgt.image, dtype=np.float64), k).astype(np.float32)
-            pixel_mask = box_all(pixel_mask, k)
-            if not pixel_mask.any():
-                raise ParameterError(f"the mask selects no whole {k}x{k} block of pixels; "
-                                     f"use downsample=1")
-            excluded = ~box_all(~excluded, k)  # any clipped value spoils the average
-            if quant is not None:  # the rounding of k² values averages down
-                quant = np.sqrt(box(quant * quant, k)) / k
-            tgt = Target(frozen(image), tgt.bits, tgt.transfer)
+            tgt = Target(frozen(image.astype(np.float32)), tgt.bits, tgt.transfer)
         opts = dataclasses.replace(options, spp=spp, downsample=k)
         size = (width // k, height // k)
         steps = _steps.fd_steps(scene, fitted, theta0, size)

@@ -12,6 +12,7 @@ the host in float64.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -26,11 +27,9 @@ PRECONDITION = 10.0
 
 
 def psi(r: np.ndarray, loss: str, delta: float) -> tuple[np.ndarray, np.ndarray]:
-    """Residuals whose half sum of squares is the loss, ½Σψ(r)² = Σρ(r), and dψ/dr.
-
-    l2: ρ = r²/2. huber: ρ = r²/2 for |r| ≤ δ, δ|r| − δ²/2 beyond. cauchy:
-    ρ = δ²/2 · log(1 + (r/δ)²). ψ keeps the sign of r and is smooth at 0.
-    """
+    """ψ(r), with ½Σψ(r)² = Σρ(r) the loss, and dψ/dr (ψ keeps r's sign, smooth at 0):
+    l2 ρ = r²/2; huber ρ = r²/2 for |r| ≤ δ, δ|r| − δ²/2 beyond; cauchy
+    ρ = δ²/2 · log(1 + (r/δ)²)."""
     r = np.asarray(r, dtype=np.float64)
     if loss == "l2":
         return r, np.ones_like(r)
@@ -58,17 +57,10 @@ def loss_value(r: np.ndarray, loss: str, delta: float) -> float:
 
 @dataclass(frozen=True, eq=False)
 class Residual:
-    """The residual of one level of a fit (see the module docstring).
-
-    Attributes:
-        model: the render model.
-        params: the fitted scalars.
-        target: the used target values (flat, float64).
-        used: indices of the used values in the flat (H·W·3) image.
-        free_gain: whether a log gain follows the parameters in v.
-        loss, delta: the robust loss and its scale.
-        scale: the preconditioning D of y = D ⊙ v.
-    """
+    """The residual of one level of a fit (the module docstring): ``target`` holds the used
+    values (flat, float64), ``used`` their indices in the flat (H·W·3) image, ``scale``
+    the preconditioning D of y = D ⊙ v; with ``free_gain`` a log gain follows the
+    parameters in v."""
 
     model: RenderModel
     params: tuple[FitParameter, ...]
@@ -105,8 +97,7 @@ class Residual:
         return v * self.scale
 
     def with_scale(self, scale: np.ndarray) -> Residual:
-        return Residual(self.model, self.params, self.target, self.used, self.free_gain,
-                        self.loss, self.delta, np.asarray(scale, dtype=np.float64))
+        return dataclasses.replace(self, scale=np.asarray(scale, dtype=np.float64))
 
     def preconditioned(self, theta: np.ndarray, log_gain: float) -> Residual:
         """This residual with D set so that every column of ∂r/∂y has norm PRECONDITION at
@@ -149,11 +140,9 @@ class Residual:
 
     @staticmethod
     def _loss(values: list[np.ndarray]) -> float:
-        """½‖mean ψ‖², less the part the patterns' own spread adds to it: an unbiased
-        estimate of the loss of the model's expectation (the render with infinitely many
-        samples). A finite sample pattern adds its variance to every value's squared
-        residual; that variance changes with the parameters, so left in, it pulls the
-        minimum towards parameters that render with less sampling noise."""
+        """½‖mean ψ‖² less the patterns' own variance in it: an unbiased estimate of the
+        loss of the model's expectation (left in, the variance, which changes with the
+        parameters, pulls the minimum towards those that render with less noise)."""
         mean = np.mean(values, axis=0)
         loss = 0.5 * float(mean @ mean)
         k = len(values)
@@ -184,8 +173,7 @@ class Residual:
         return compress(r, jac, gradient, self._loss(values))
 
     def with_model(self, model: RenderModel) -> Residual:
-        return Residual(model, self.params, self.target, self.used, self.free_gain,
-                        self.loss, self.delta, self.scale)
+        return dataclasses.replace(self, model=model)
 
     def below(self, y_a: np.ndarray, y_b: np.ndarray, xtol: float, gain: bool = True) -> bool:
         """Whether y_a → y_b moves every parameter by less than ``xtol`` of its FD step

@@ -56,20 +56,11 @@ def note(code: str, text: str) -> FitNote:
 
 @dataclass(frozen=True)
 class FitStep:
-    """What the ``progress`` callback of :func:`rtfit.fit` receives after each solver step.
-
-    Attributes:
-        stage: ``"coarse"`` or ``"final"`` (the search at that resolution), ``"polish"``,
-            ``"refine"`` or ``"valley"`` (a point of the valley search's profile).
-        step: the step number within the stage (1, 2, …).
-        cost: the loss at the last accepted point (the valley search: the profile's loss
-            at the point, the strong directions' part projected out).
-        values: ``name -> value`` at the last accepted point.
-        exposure: the gain there (None when the exposure is fixed).
-        accepted: whether this step moved to a new point.
-        seconds: time since the fit started.
-        renders: renders made so far (all stages).
-    """
+    """What the ``progress`` callback of :func:`rtfit.fit` receives after each solver step:
+    the ``stage`` (``"coarse"``, ``"final"``, ``"polish"``, ``"refine"`` or ``"valley"``: a
+    point of the valley's profile), the step number in it, the loss (``cost``), ``values``
+    and gain (``exposure``, None when fixed) at the last accepted point, whether this step
+    moved, the seconds since the fit started and the renders made so far."""
 
     stage: str
     step: int
@@ -86,47 +77,33 @@ class FitResult:
     """The outcome of :func:`rtfit.fit` (immutable; arrays are read-only).
 
     Attributes:
-        names: fitted parameter names, in order (``glass.eta``, ``sphere0.center:x`` …);
-            each is a valid ``params`` entry.
+        names: fitted parameter names, in order; each is a valid ``params`` entry.
         estimates: ``name -> value``; ``result[name]`` is the same.
-        stderr: ``name -> standard error`` (noise, correlated residuals and the
-            model's own sampling error together; NaN when undefined).
-        stderr_noise, stderr_model: its two parts (``name -> value``).
-        steps_px: ``name -> stderr`` in units of the parameter's FD step, which moves
-            edges by about a pixel: how strongly the image pins it down.
-        initial: ``name -> starting value`` (before any scan).
+        stderr: ``name -> standard error`` (noise, correlated residuals and the model's
+            own sampling error; NaN when undefined); stderr_noise, stderr_model: its parts.
+        steps_px: stderr in units of the parameter's FD step (which moves edges by about a
+            pixel): how strongly the image pins it down.
+        initial: the starting values (before any scan).
         exposure, exposure_stderr: the gain on the render (1.0 and None when fixed).
-        matrix_names: rows and columns of ``covariance`` and ``correlation``.
-        covariance, correlation: of the estimates (exposure as a gain).
-        condition_number: of the column-normalised JᵀJ (large: parameters trade off).
-        unconstrained: names the image does not constrain (no visible effect).
-        degenerate: pairs ``(a, b, ρ)`` the image does not separate (|ρ| > 0.999).
-        converged: True for a minimum actually reached (see :mod:`rtfit.fitting._solve`).
-        status: a :class:`FitStatus` (a ``str``: one of :data:`STATUSES`).
-        message: the status in words.
-        steps: solver steps taken (all stages); accepted: steps that moved.
-        renders: renders made (Jacobians, scans and error bars included).
-        seconds: wall time of the whole fit; timing: its split (``imports``,
-            ``setup``, ``compile``, ``renders``, ``solver``, ``statistics``,
-            ``diagnostics``).
-        cost: the loss at the start and after each accepted step.
-        final_cost: the loss at the solution; rms: RMS of the residual there.
-        render: the final render (H, W, 3), linear, before the exposure gain (the
-            average of the sample patterns used for the error bars).
-        residual: ``exposure · render − target`` (H, W, 3); zero where not used.
-        mask: the (H, W) pixels used (all channels of a pixel may still be left out
-            where saturated).
+        matrix_names: rows and columns of ``covariance`` and ``correlation`` (exposure as a
+            gain); condition_number: of the column-normalised JᵀJ.
+        unconstrained: names the image does not constrain; degenerate: pairs ``(a, b, ρ)``
+            it does not separate (|ρ| > 0.999).
+        converged: a minimum actually reached (:mod:`rtfit.fitting._solve`); status: a
+            :class:`FitStatus`; message: the status in words.
+        steps, accepted, renders: solver steps, steps that moved, renders made.
+        seconds: wall time of the whole fit; timing: its split by phase.
+        cost: the loss at the start and after each accepted step; final_cost, rms: the
+            loss and the residual's RMS at the solution.
+        render: the final render (H, W, 3), linear, before the gain (the average of the
+            sample patterns); residual: ``exposure · render − target`` (zero where not
+            used); mask: the (H, W) pixels used.
         scene: the scene with the fitted values (start a next fit from it).
-        diagnostics: noise, residual structure, suggestions
-            (:class:`~rtfit.fitting.Diagnostics`), or None.
-        scan: ``name -> ((value, loss), …)`` for each parameter that was scanned.
-        settings: what the fit used (solver, jacobian, loss, fresnel, spp, size, …).
-        warnings: the warnings given (:class:`FitNote`: text with a ``code``).
-        valley: when the fit ended with a valley search (:mod:`rtfit.fitting._valley`):
-            ``moved`` (``name -> change`` of each estimate), ``t`` and ``sigma_t`` (the
-            move and the vertex's scatter, in standard errors the Jacobian gives the
-            valley), ``curvature`` (the profile's, 1: as the Jacobian predicts),
-            ``profile`` (``(t, loss / σ²)`` pairs) and ``renders``; else None.
+        diagnostics: noise, residual structure, suggestions, or None.
+        scan: ``name -> ((value, loss), …)`` for each scanned parameter.
+        settings: what the fit used; warnings: the :class:`FitNote` s given.
+        valley: the valley search's (:mod:`rtfit.fitting._valley`) ``moved``, ``t``,
+            ``sigma_t``, ``curvature``, ``profile`` and ``renders``, or None.
     """
 
     names: tuple[str, ...]
@@ -229,14 +206,11 @@ class FitResult:
         return "\n".join(lines)
 
     def _pairs(self) -> list[tuple[str, str, float]]:
-        out = []
         names = self.matrix_names
-        for a in range(len(names)):
-            for b in range(a + 1, len(names)):
-                value = float(self.correlation[a, b])
-                if math.isfinite(value):
-                    out.append((names[a], names[b], value))
-        return sorted(out, key=lambda t: -abs(t[2]))
+        rows, cols = np.triu_indices(len(names), 1)
+        out = [(names[a], names[b], float(self.correlation[a, b]))
+               for a, b in zip(rows, cols, strict=True)]
+        return sorted((t for t in out if math.isfinite(t[2])), key=lambda t: -abs(t[2]))
 
     def to_json(self) -> dict[str, Any]:
         """The result as JSON-ready data (the ``rtfit fit --json`` layout)."""

@@ -508,6 +508,7 @@ class Outcome:
         reason: why it ended, in words.
         steps: solver steps taken; accepted: how many accepted a new point.
         history: the loss at the start and at the accepted point after each step.
+        decrement: the predicted remaining step, in standard errors.
     """
 
     y: np.ndarray
@@ -517,6 +518,7 @@ class Outcome:
     accepted: int
     history: list[float] = field(default_factory=list)
     at: Linearization | None = None
+    decrement: float = math.nan
 
     @property
     def residual(self) -> np.ndarray | None:
@@ -684,4 +686,4 @@ def solve(problem: Residual, y0: np.ndarray, solver: Solver, *, max_steps: int,
                           f"its own model predicts: the trust region closed after "
                           f"{accepted} accepted step(s)")
             break
-    return Outcome(y, status, reason, steps, accepted, history, here)
+    return Outcome(y, status, reason, steps, accepted, history, here, dec)

@@ -16,13 +16,9 @@ from rtfit.errors import ImageError
 
 @dataclass(frozen=True, eq=False)
 class Target:
-    """A target image as the fit sees it.
-
-    Attributes:
-        image: linear float32 (H, W, 3), read-only.
-        bits: 8 for 8-bit files or ``uint8`` arrays (quantised: a photo), None for floats.
-        transfer: how 8-bit codes were decoded (``srgb``, ``linear``, ``gamma G``), or None.
-    """
+    """A target image as the fit sees it: linear float32 (H, W, 3), read-only; ``bits``
+    8 for 8-bit files or ``uint8`` arrays (a photo), None for floats; ``transfer``: how
+    8-bit codes were decoded (``srgb``, ``linear``, ``gamma G``), or None."""
 
     image: np.ndarray
     bits: int | None = None
@@ -45,13 +41,11 @@ class Target:
             return np.full(x.shape, step / np.sqrt(12.0))
         if self.transfer and self.transfer.startswith("gamma"):
             g = float(self.transfer.split()[1])
-            e = np.power(x, 1.0 / g)
-            lo, hi = np.power(np.clip(e - step / 2, 0, 1), g), np.power(np.clip(e + step / 2,
-                                                                                0, 1), g)
+            encode, decode = (lambda v: np.power(v, 1.0 / g)), (lambda e: np.power(e, g))
         else:
-            e = srgb_encode(x)
-            lo, hi = srgb_decode(np.clip(e - step / 2, 0, 1)), srgb_decode(np.clip(e + step / 2,
-                                                                                   0, 1))
+            encode, decode = srgb_encode, srgb_decode
+        e = encode(x)
+        lo, hi = (decode(np.clip(e + d, 0, 1)) for d in (-step / 2, step / 2))
         return (hi - lo) / np.sqrt(12.0)
 
     def saturated(self) -> np.ndarray:
@@ -63,19 +57,15 @@ class Target:
 
 def make_photo_target(image: Any, *, exposure: float = 0.8, noise: float = 0.01,
                       seed: int = 0) -> np.ndarray:
-    """Make a render look like a photo: gain, sensor noise, 8-bit sRGB quantisation.
+    """Make a render look like a photo: times ``exposure``, plus Gaussian noise of σ
+    ``noise`` (linear units), clamped to [0, 1] and quantised to 8-bit sRGB codes.
 
-    The linear image is multiplied by ``exposure``, Gaussian noise of standard
-    deviation ``noise`` (linear units) is added, and the result is clamped to [0, 1],
-    sRGB-encoded and quantised to 8 bits, as a camera JPEG/PNG would be.
+    Returns the *linear* float32 image that reading such a file gives back
+    (``rtfit.write_image(path, it, transfer="srgb")`` writes those codes exactly).
 
     Raises:
         ImageError: ``exposure`` not finite and > 0, ``noise`` not finite and >= 0,
             ``seed`` not an integer >= 0, or an image that is not real numbers (H, W[, C]).
-
-    Returns:
-        The *linear* float32 image that reading such an 8-bit sRGB file gives back
-        (``rtfit.write_image(path, it, transfer="srgb")`` writes those codes exactly).
     """
     from rtfit.imageio import srgb_decode, srgb_encode
     from rtfit.scene import is_integer
@@ -102,13 +92,9 @@ def make_photo_target(image: Any, *, exposure: float = 0.8, noise: float = 0.01,
 
 
 def load_target(target: Any, transfer: str = modes.DEFAULT_READ_TRANSFER) -> Target:
-    """A target as the fit sees it (:class:`Target`).
-
-    Args:
-        target: a path (read with OpenImageIO honouring its colour-space metadata; 8-bit
-            without metadata is sRGB), a :class:`Target`, or an array: float arrays are
-            linear, ``uint8`` arrays are 8-bit codes (sRGB unless ``transfer="linear"``).
-        transfer: ``"auto"``, ``"srgb"`` or ``"linear"``; overrides the file's metadata.
+    """A target as the fit sees it, from a path (its colour-space metadata honoured;
+    8-bit without it is sRGB), a :class:`Target` or an array (float: linear; ``uint8``:
+    8-bit codes, sRGB unless ``transfer="linear"``); ``transfer`` overrides the metadata.
 
     Raises:
         ImageError: an unreadable file, a bad transfer or an array of the wrong shape.
@@ -189,6 +175,18 @@ def box_all(mask: np.ndarray, k: int) -> np.ndarray:
         return mask
     h, w = mask.shape[0] // k, mask.shape[1] // k
     return mask.reshape(h, k, w, k, *mask.shape[2:]).all(axis=(1, 3))
+
+
+def downsampled(image: np.ndarray, mask: np.ndarray, excluded: np.ndarray,
+                quantisation: np.ndarray | None, k: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """A target's image (float64), mask, left-out values and 8-bit rounding σ, k× box-
+    downsampled: a coarse value is left out when any of its fine ones is, and the rounding
+    of k² values averages down."""
+    image = box(np.asarray(image, dtype=np.float64), k)
+    if k > 1 and quantisation is not None:
+        quantisation = np.sqrt(box(quantisation * quantisation, k)) / k
+    return image, box_all(np.asarray(mask), k), ~box_all(~np.asarray(excluded), k), quantisation
 
 
 def frozen(a: np.ndarray) -> np.ndarray:
