@@ -303,6 +303,7 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
         coarse_spp = max(spp // 4, 1)
         search = (make_level(problem, "coarse", 2, coarse_spp, clock, delta,
                              patterns=patterns if coarse_spp > 1 else 1) if coarse else final)
+        _solve.warm_up_later((solver, polisher), final.residual.q)
     theta = np.array(problem.theta0, dtype=np.float64)
     log_gain = 0.0
     if problem.free_gain and not _is_constant(search):

@@ -477,11 +477,31 @@ def _read_steps(data: bytes) -> tuple[Any, ...]:
         export.deserialize(bytearray(data[8 + size:]))
 
 
+_warm: set[tuple[int, int]] = set()
+_warm_lock = threading.Lock()
+
+
 def warm_up(solver: Solver, q: int) -> None:
-    """Load or trace, and compile, ``solver``'s steps for q unknowns."""
-    steps = _compiled(solver, _lsq_fn if solver.least_squares else _min_fn, q)
-    y, args = _example(q)
-    steps.step(y, args, steps.init(y, args))
+    """Load or trace, and compile, ``solver``'s steps for q unknowns (once)."""
+    with _warm_lock:
+        if (id(solver), q) not in _warm:
+            steps = _compiled(solver, _lsq_fn if solver.least_squares else _min_fn, q)
+            y, args = _example(q)
+            steps.step(y, args, steps.init(y, args))
+            _warm.add((id(solver), q))
+
+
+def warm_up_later(solvers: tuple[Solver, ...], q: int) -> None:
+    """:func:`warm_up` of each solver in a background thread; a later ``warm_up`` of the
+    same waits for it."""
+    def run() -> None:
+        try:
+            for solver in solvers:
+                warm_up(solver, q)
+        except Exception:  # noqa: BLE001 (the caller's own warm_up meets it again, and raises)
+            pass
+
+    threading.Thread(target=run, name="rtfit-steps").start()
 
 
 # -- the driver -----------------------------------------------------------------------------
