@@ -57,14 +57,12 @@ class Tolerances:
     itself) and the last accepted step below √stol; a proposed step below ``xtol`` of
     every FD step is no move at all (the trust region has collapsed); after a collapse
     the point is a minimum when the model's lies within √ctol (on a sample pattern's fine
-    staircase no smaller step lowers the loss); ``rise``: a solver that accepts every step
-    (Gauss–Newton) is stopped when the loss rises that many σ² above its best point."""
+    staircase no smaller step lowers the loss)."""
 
     gtol: float = 0.25
     stol: float = 1.0
     xtol: float = 1e-4
     ctol: float = 9.0
-    rise: float | None = None
 
 
 def cache_directory() -> pathlib.Path | None:
@@ -167,10 +165,44 @@ class Solver:
         return self.given if self.given is not None else _new_solver(self.name)
 
 
-def _define_lm() -> Any:
+def make_solver(solver: Any) -> tuple[Solver, str]:
+    """A :class:`Solver` and its name, from a name (:data:`rtfit.modes.SOLVERS`) or a
+    solver object (any ``optimistix.AbstractLeastSquaresSolver`` or
+    ``AbstractMinimiser``; its tolerances are its own)."""
+    if solver is None:
+        solver = "lm"
+    if not isinstance(solver, str):
+        import optimistix as optx
+
+        if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
+            raise ParameterError(f"solver must be one of {', '.join(modes.SOLVERS)} or an "
+                                 f"optimistix least-squares solver or minimiser, not {solver!r}")
+        lazy = isinstance(solver, optx.AbstractGaussNewton | optx.AbstractQuasiNewton)
+        return Solver(type(solver).__name__, isinstance(
+            solver, optx.AbstractLeastSquaresSolver), lazy, solver), type(solver).__name__
+    name = modes.check("solver", solver, modes.SOLVERS, ParameterError)
+    if name not in _solvers:  # one object per name: its jitted steps are reused
+        _solvers[name] = Solver(name, *_KINDS[name])
+    return _solvers[name], name
+
+
+def _new_solver(name: str) -> Any:
+    """The optimistix object of a named solver (Levenberg–Marquardt last)."""
     import jax.numpy as jnp
     import lineax as lx
     import optimistix as optx
+
+    if name == "gauss-newton":
+        return optx.GaussNewton(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
+    if name == "dogleg":
+        return optx.Dogleg(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
+    if name == "bfgs":
+        return optx.BFGS(RTOL, ATOL, norm=optx.rms_norm)
+    if name == "adam":
+        import optax
+
+        return optx.OptaxMinimiser(optax.adam(ADAM_LEARNING_RATE), RTOL, ATOL,
+                                   norm=optx.rms_norm)
 
     class _FlooredTrustRegion(optx.ClassicalTrustRegion):
         """optimistix's trust region, with the LM damping kept above a floor."""
@@ -203,51 +235,9 @@ def _define_lm() -> Any:
             self.norm = optx.rms_norm
             self.descent = optx.DampedNewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
             self.search = _FlooredTrustRegion()
-            self.verbose = _quiet
+            self.verbose = lambda **kwargs: None  # rtfit reports progress itself
 
-    return LevenbergMarquardt
-
-
-def _quiet(**kwargs: Any) -> None:
-    """optimistix's ``verbose`` hook: rtfit reports progress itself."""
-
-
-def make_solver(solver: Any) -> tuple[Solver, str]:
-    """A :class:`Solver` and its name, from a name (:data:`rtfit.modes.SOLVERS`) or a
-    solver object (any ``optimistix.AbstractLeastSquaresSolver`` or
-    ``AbstractMinimiser``; its tolerances are its own)."""
-    if solver is None:
-        solver = "lm"
-    if not isinstance(solver, str):
-        import optimistix as optx
-
-        if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
-            raise ParameterError(f"solver must be one of {', '.join(modes.SOLVERS)} or an "
-                                 f"optimistix least-squares solver or minimiser, not {solver!r}")
-        lazy = isinstance(solver, optx.AbstractGaussNewton | optx.AbstractQuasiNewton)
-        return Solver(type(solver).__name__, isinstance(
-            solver, optx.AbstractLeastSquaresSolver), lazy, solver), type(solver).__name__
-    name = modes.check("solver", solver, modes.SOLVERS, ParameterError)
-    if name not in _solvers:  # one object per name: its jitted steps are reused
-        _solvers[name] = Solver(name, *_KINDS[name])
-    return _solvers[name], name
-
-
-def _new_solver(name: str) -> Any:
-    import lineax as lx
-    import optimistix as optx
-
-    if name == "lm":
-        return _define_lm()(RTOL, ATOL)
-    if name == "gauss-newton":
-        return optx.GaussNewton(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
-    if name == "dogleg":
-        return optx.Dogleg(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
-    if name == "bfgs":
-        return optx.BFGS(RTOL, ATOL, norm=optx.rms_norm)
-    import optax
-
-    return optx.OptaxMinimiser(optax.adam(ADAM_LEARNING_RATE), RTOL, ATOL, norm=optx.rms_norm)
+    return LevenbergMarquardt(RTOL, ATOL)
 
 
 # -- the compact problem on the JAX side ----------------------------------------------------
@@ -613,14 +603,8 @@ def solve(problem: Residual, y0: np.ndarray, solver: Solver, *, max_steps: int,
             return g, g, dec
         return g, here.move2(step) <= tolerances.stol * s2, dec
 
-    def settled(dec: float, g_ok: bool) -> bool:
-        """A minimum on a staircase: reached by an accepted step and within √ctol of the
-        model's minimum, or passing the gradient test."""
-        return (accepted > 0 and dec * dec <= tolerances.ctol) or g_ok
-
     state = start(y)
     steps = accepted = accepted_since_start = rejections = 0
-    best = (here.loss, y, here)
     g_ok, s_ok, dec = tests(None)
     start_ok = g_ok
     last_step: np.ndarray | None = None
@@ -664,22 +648,6 @@ def solve(problem: Residual, y0: np.ndarray, solver: Solver, *, max_steps: int,
         if on_step is not None:
             on_step(Step(steps, here.loss, y.copy(), moved))
         g_ok, s_ok, dec = tests(last_step)
-        if here.loss < best[0]:
-            best = (here.loss, y, here)
-        elif tolerances.rise is not None and \
-                here.loss > best[0] + tolerances.rise * here.sigma2(floor):
-            y, here = best[1], best[2]
-            g_ok, _, dec = tests(None)
-            if settled(dec, g_ok):
-                status = FitStatus.CONVERGED
-                reason = (f"the loss no longer falls, {dec:.2g} standard errors from the "
-                          f"minimum of the solver's model")
-            else:
-                status = FitStatus.STALLED
-                reason = (f"the Gauss–Newton steps do not settle (the loss rose above its "
-                          f"best point, {dec:.3g} standard errors from the minimum the model "
-                          f"predicts)")
-            break
         if g_ok and s_ok and (accepted > 0 or start_ok):
             status = FitStatus.CONVERGED
             reason = (f"the predicted remaining step is below {math.sqrt(tolerances.gtol):.2g} "
@@ -696,7 +664,9 @@ def solve(problem: Residual, y0: np.ndarray, solver: Solver, *, max_steps: int,
                 accepted_since_start = rejections = 0
                 state = start(y)
                 continue
-            if settled(dec, g_ok):
+            # a minimum on a staircase: reached by an accepted step and within √ctol of the
+            # model's minimum, or passing the gradient test
+            if (accepted > 0 and dec * dec <= tolerances.ctol) or g_ok:
                 status = FitStatus.CONVERGED
                 reason = (f"no smaller step lowers the loss, {dec:.2g} standard errors from "
                           f"the minimum of the solver's model")
