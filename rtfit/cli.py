@@ -166,9 +166,10 @@ def main(argv: Sequence[str] | None = None, *, handle_signals: bool | None = Non
     swallowed = streams.unreported()
     if status == EXIT_OK and swallowed is not None:  # --help > /dev/full
         status = _error(prog, _os_message(swallowed))
-    if handle_signals and "drjit" in sys.modules:
-        # Every output is written and synced: skip Dr.Jit's and Mitsuba's teardown
-        # at interpreter exit (a large part of a short command's time).
+    if handle_signals and ("drjit" in sys.modules or "jax" in sys.modules):
+        # Every output is written and synced: skip Dr.Jit's, Mitsuba's and JAX's teardown
+        # at interpreter exit (a large part of a short command's time), and any import of
+        # JAX still running in the background.
         os._exit(status)
     return status
 
