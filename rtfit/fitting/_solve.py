@@ -509,17 +509,10 @@ class Step:
 
 @dataclass
 class Outcome:
-    """How a solve ended.
-
-    Attributes:
-        y: the last accepted point; at: its :class:`Linearization`.
-        status: :class:`FitStatus` ``CONVERGED``, ``STALLED``, ``MAX_STEPS`` or
-            ``NONFINITE``.
-        reason: why it ended, in words.
-        steps: solver steps taken; accepted: how many accepted a new point.
-        history: the loss at the start and at the accepted point after each step.
-        decrement: the predicted remaining step, in standard errors.
-    """
+    """How a solve ended: the last accepted point ``y`` and its :class:`Linearization`
+    ``at``, the status (``CONVERGED``, ``STALLED``, ``MAX_STEPS`` or ``NONFINITE``) and its
+    ``reason``, the steps taken and accepted, the loss at the start and after each step
+    (``history``), and the predicted remaining step in standard errors (``decrement``)."""
 
     y: np.ndarray
     status: FitStatus
@@ -543,14 +536,9 @@ def solve(problem: Residual, y0: np.ndarray, solver: Solver, *, max_steps: int,
           tolerances: Tolerances = Tolerances(), restarts: int = 0, floor: float = 0.0,
           limit: Callable[[np.ndarray, np.ndarray], bool] | None = None,
           on_step: Callable[[Step], None] | None = None) -> Outcome:
-    """Minimise the loss from ``y0`` with the optimistix ``solver`` (see the module docstring).
+    """Minimise the loss of ``problem`` from ``y0`` with ``solver`` (the module docstring).
 
     Args:
-        problem: the residual (its ``evaluate``, ``linearize`` and ``below``).
-        y0: the start.
-        solver: the solver (:func:`make_solver`).
-        max_steps: the step budget.
-        tolerances: the termination tests.
         restarts: fresh starts of the solver allowed after a trust-region collapse that
             followed accepted steps (with several parameters, one on a fine staircase
             must not freeze the others).
