@@ -33,10 +33,10 @@ import numpy as np
 
 from rtfit import modes
 from rtfit.errors import ParameterError
-from rtfit.fitting._result import FitStatus
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # imported when used: the command line starts JAX's loading first
     from rtfit.fitting._residual import Residual
+    from rtfit.fitting._result import FitStatus
 
 # optimistix's own Cauchy test would need every residual to settle; its tolerances are
 # kept tiny, and the statistical tests in `solve` end the solve instead
@@ -547,6 +547,8 @@ def solve(problem: Residual, y0: np.ndarray, solver: Solver, *, max_steps: int,
             solve then ends as ``stalled``).
         on_step: called after each step.
     """
+    from rtfit.fitting._result import FitStatus
+
     fn = _lsq_fn if solver.least_squares else _min_fn
     lazy = solver.lazy
     q = len(y0)
