@@ -113,11 +113,6 @@ def _set_up_jax() -> None:
 
         bridge.enable_x64()
         configure_cache()
-        try:  # what JAX's LAPACK kernels load when a step first runs
-            import scipy.linalg.cython_blas  # noqa: F401
-            import scipy.linalg.cython_lapack  # noqa: F401
-        except ImportError:
-            pass
     except BaseException as exc:  # noqa: BLE001 (raised again by the thread that waits)
         _jax_error.append(exc)
 
