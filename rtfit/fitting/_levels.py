@@ -67,7 +67,7 @@ class Level:
 
 
 def imports(clock: Clock) -> None:
-    """Mitsuba, with JAX loading in the background (the first solver step waits for it)."""
+    """Mitsuba, with JAX loading in the background (the solver steps wait for it)."""
     with clock.phase("imports"):
         from rtfit import _mitsuba
 
