@@ -147,11 +147,13 @@ def run(args: argparse.Namespace) -> int:
                    {"--json": args.json, "--save-render": args.save_render,
                     "--save-residual": args.save_residual, "--save-scene": args.save_scene})
 
+    from rtfit import _mitsuba
     from rtfit.cfg import load_cfg
     from rtfit.fitting import _solve
 
-    _solve.preload()  # JAX loads while the scene and the target are read
     scene = load_cfg(args.scene)
+    _mitsuba.mitsuba()  # first: Mitsuba and JAX never initialise at the same time
+    _solve.preload()  # JAX loads while the target is read and the first renders run
 
     from rtfit.fitting import FitOptions, FitStatus, fit
 

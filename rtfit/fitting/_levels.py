@@ -67,12 +67,12 @@ class Level:
 
 
 def imports(clock: Clock) -> None:
-    """Mitsuba, with JAX loading in the background (the solver steps wait for it)."""
+    """Mitsuba, then JAX loading in the background (the solver steps wait for it)."""
     with clock.phase("imports"):
         from rtfit import _mitsuba
 
+        _mitsuba.mitsuba()  # first: the two never initialise at the same time
         _solve.preload()
-        _mitsuba.mitsuba()
 
 
 def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,

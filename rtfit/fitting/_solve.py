@@ -119,8 +119,15 @@ def _set_up_jax() -> None:
 
 def preload() -> None:
     """Start importing and setting up JAX in a background thread (once per process): the
-    caller loads the scene and renders meanwhile (Dr.Jit releases the GIL while it
-    renders). :func:`solve` and :func:`warm_up` wait for it."""
+    caller reads the target and renders meanwhile (Dr.Jit releases the GIL while it
+    renders). :func:`solve` and :func:`warm_up` wait for it.
+
+    Python 3.11 breaks when two threads build Python ASTs at once ("AST constructor
+    recursion depth mismatch"): Mitsuba's import does (``drjit.syntax``), and so does
+    ``numpy.ma``'s, which JAX imports; so Mitsuba is imported before this is called, and
+    ``numpy.ma`` here, before the thread starts."""
+    import numpy.ma  # noqa: F401
+
     global _jax_thread
     with _jax_lock:
         if _jax_thread is None:
