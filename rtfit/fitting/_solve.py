@@ -35,7 +35,6 @@ from rtfit import modes
 from rtfit.errors import ParameterError
 
 if TYPE_CHECKING:  # imported when used: the command line starts JAX's loading first
-    from rtfit.fitting._residual import Residual
     from rtfit.fitting._result import FitStatus
 
 # optimistix's own Cauchy test would need every residual to settle; its tolerances are
@@ -534,11 +533,12 @@ class Outcome:
         return None if self.at is None else self.at.jacobian
 
 
-def solve(problem: Residual, y0: np.ndarray, solver: Solver, *, max_steps: int,
+def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
           tolerances: Tolerances = Tolerances(), restarts: int = 0, floor: float = 0.0,
           limit: Callable[[np.ndarray, np.ndarray], bool] | None = None,
           on_step: Callable[[Step], None] | None = None) -> Outcome:
-    """Minimise the loss of ``problem`` from ``y0`` with ``solver`` (the module docstring).
+    """Minimise the loss of ``problem`` (a :class:`rtfit.fitting._residual.Residual`) from
+    ``y0`` with ``solver`` (the module docstring).
 
     Args:
         restarts: fresh starts of the solver allowed after a trust-region collapse that
