@@ -1,45 +1,41 @@
 """The solvers of a fit: optimistix objects driven step by step, and honest termination.
 
-Renders happen on the host, so the JAX side never calls back into them. Each
-optimistix step evaluates its function (and, for Gauss–Newton-type solvers, its
-Jacobian) at one point, the state's ``y_eval``. The driver renders the residual r
-and the Jacobian J there first and hands the step the same information in compact
-form: with the thin QR factorisation J = QR, the q+1 numbers ρ = (Qᵀr, ‖r − QQᵀr‖)
-and R make ``fn(y) = ρ + [R; 0](y − y_eval)`` a function whose value and Jacobian at
-``y_eval`` give exactly the loss ½‖r‖², the gradient Jᵀr and the Gauss–Newton
-matrix JᵀJ that the full residual gives. The jitted steps are therefore tiny, do not
-depend on the image size, contain no host callbacks, and the solver objects are
-optimistix's own; each is traced once, exported with ``jax.export`` and kept on disk
-(:class:`_Steps`), so a later process neither traces nor compiles it again.
+Renders happen on the host; each optimistix step sees the residual r and Jacobian J at
+its point ``y_eval`` in compact form: with the thin QR factorisation J = QR, the q+1
+numbers ρ = (Qᵀr, ‖r − QQᵀr‖) and R make ``fn(y) = ρ + [R; 0](y − y_eval)`` a function
+with the loss ½‖r‖², the gradient Jᵀr and the Gauss–Newton matrix JᵀJ of the full
+residual at ``y_eval``. The jitted steps are therefore tiny, independent of the image
+size and free of host callbacks; each is traced once, exported with ``jax.export`` and
+kept on disk (:class:`_Steps`). A solver that uses a trial point's Jacobian only on
+acceptance runs its step with the loss alone first, and renders the Jacobian only when
+that step accepts.
 
-A Gauss–Newton-type or quasi-Newton step uses the Jacobian of a trial point only if
-it accepts the point, so the driver first runs the step with the loss alone; only
-when that step accepts does it render the Jacobian and run the step again.
-
-Termination (:func:`solve`): a fit has *converged* when, at the last accepted
-point, the Gauss–Newton model predicts that the rest of the way to its minimum is
-below ``gtol`` standard errors, the last accepted step was below ``stol`` standard
-errors, and the point was reached by an accepted step (or the start already passed
-both tests). A trust region that collapses before that, or a run of rejected steps,
-is a *stall*; a step budget that runs out is ``max_steps``; a non-finite residual at
-the start is ``nonfinite``.
+Termination (:func:`solve`): *converged* when, at the last accepted point, the
+Gauss–Newton model predicts the rest of the way to its minimum below ``gtol`` standard
+errors, the last accepted step was below ``stol`` standard errors, and the point was
+reached by an accepted step (or the start passed both tests). A trust region that
+collapses before that, or a run of rejected steps, is a *stall*; a spent step budget
+``max_steps``; a non-finite residual at the start ``nonfinite``.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import pathlib
-import time
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from rtfit import modes
 from rtfit.errors import ParameterError
-from rtfit.fitting._result import FitStatus
+
+if TYPE_CHECKING:  # imported when used: the command line starts JAX's loading first
+    from rtfit.fitting._result import FitStatus
 
 # optimistix's own Cauchy test would need every residual to settle; its tolerances are
 # kept tiny, and the statistical tests in `solve` end the solve instead
@@ -55,26 +51,17 @@ _OUTSIDE = 1e12  # the loss a step outside the allowed region is rejected with (
 
 @dataclass(frozen=True)
 class Tolerances:
-    """When a solve ends, in units of the standard error σ at the current point.
-
-    Attributes:
-        gtol: the Gauss–Newton step still predicted must be below √gtol standard errors
-            (the fit then takes that last step itself, averaged over sample patterns).
-        stol: the last accepted step must be below √stol standard errors.
-        xtol: a proposed step below ``xtol`` of every parameter's FD step is no move at
-            all (the trust region has collapsed).
-    """
+    """When a solve ends, in units of the standard error σ at the current point: the
+    Gauss–Newton step still predicted below √gtol (the fit then takes that last step
+    itself) and the last accepted step below √stol; a proposed step below ``xtol`` of
+    every FD step is no move at all (the trust region has collapsed); after a collapse
+    the point is a minimum when the model's lies within √ctol (on a sample pattern's fine
+    staircase no smaller step lowers the loss)."""
 
     gtol: float = 0.25
     stol: float = 1.0
     xtol: float = 1e-4
-    #: after a trust-region collapse: the point counts as a minimum when the model's
-    #: minimum lies within √ctol standard errors (on the fine staircase of a sample
-    #: pattern no smaller step lowers the loss)
     ctol: float = 9.0
-    #: a solver that accepts every step (Gauss–Newton) is stopped when the loss rises this
-    #: many σ² above the best point seen (it is then not settling), None: never
-    rise: float | None = None
 
 
 def cache_directory() -> pathlib.Path | None:
@@ -110,16 +97,113 @@ def configure_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+# -- JAX, set up in the background ---------------------------------------------------------
+
+_jax_thread: threading.Thread | None = None
+_jax_error: list[BaseException] = []
+_jax_lock = threading.Lock()
+
+
+def _set_up_jax() -> None:
+    try:
+        from jax import export  # noqa: F401
+
+        from rtfit import bridge
+
+        bridge.enable_x64()
+        configure_cache()
+    except BaseException as exc:  # noqa: BLE001 (raised again by the thread that waits)
+        _jax_error.append(exc)
+
+
+def preload() -> None:
+    """Start importing and setting up JAX in a background thread (once per process): the
+    caller reads the target and renders meanwhile (Dr.Jit releases the GIL while it
+    renders). :func:`solve` and :func:`warm_up` wait for it.
+
+    Python 3.11 breaks when two threads build Python ASTs at once ("AST constructor
+    recursion depth mismatch"): Mitsuba's import does (``drjit.syntax``), and so does
+    ``numpy.ma``'s, which JAX imports; so Mitsuba is imported before this is called, and
+    ``numpy.ma`` here, before the thread starts."""
+    import numpy.ma  # noqa: F401
+
+    global _jax_thread
+    with _jax_lock:
+        if _jax_thread is None:
+            _jax_thread = threading.Thread(target=_set_up_jax, name="rtfit-jax")
+            _jax_thread.start()
+
+
+def _wait_for_jax() -> None:
+    preload()
+    _jax_thread.join()
+    if _jax_error:
+        raise _jax_error[0]
+
+
 # -- solvers ------------------------------------------------------------------------------
 
-_lm_class: Any = None
-_solvers: dict[str, Any] = {}
+#: the named solvers: (a least-squares solver, uses a trial point's Jacobian only if its
+#: step accepts the point); optimistix's classes: AbstractLeastSquaresSolver,
+#: AbstractGaussNewton or AbstractQuasiNewton
+_KINDS = {"lm": (True, True), "gauss-newton": (True, True), "dogleg": (True, True),
+          "bfgs": (False, True), "adam": (False, False)}
+_solvers: dict[str, Solver] = {}
 
 
-def _define_lm() -> Any:
+@dataclass(frozen=True, eq=False)
+class Solver:
+    """A solver as the driver uses it. A named solver's optimistix object is made only
+    when its steps are traced: steps stored on disk run with JAX alone."""
+
+    name: str
+    least_squares: bool
+    lazy: bool
+    given: Any = None  # a solver object of the caller's
+
+    @functools.cached_property
+    def optimistix(self) -> Any:
+        return self.given if self.given is not None else _new_solver(self.name)
+
+
+def make_solver(solver: Any) -> tuple[Solver, str]:
+    """A :class:`Solver` and its name, from a name (:data:`rtfit.modes.SOLVERS`) or a
+    solver object (any ``optimistix.AbstractLeastSquaresSolver`` or
+    ``AbstractMinimiser``; its tolerances are its own)."""
+    if solver is None:
+        solver = "lm"
+    if not isinstance(solver, str):
+        import optimistix as optx
+
+        if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
+            raise ParameterError(f"solver must be one of {', '.join(modes.SOLVERS)} or an "
+                                 f"optimistix least-squares solver or minimiser, not {solver!r}")
+        lazy = isinstance(solver, optx.AbstractGaussNewton | optx.AbstractQuasiNewton)
+        return Solver(type(solver).__name__, isinstance(
+            solver, optx.AbstractLeastSquaresSolver), lazy, solver), type(solver).__name__
+    name = modes.check("solver", solver, modes.SOLVERS, ParameterError)
+    if name not in _solvers:  # one object per name: its jitted steps are reused
+        _solvers[name] = Solver(name, *_KINDS[name])
+    return _solvers[name], name
+
+
+def _new_solver(name: str) -> Any:
+    """The optimistix object of a named solver (Levenberg–Marquardt last)."""
     import jax.numpy as jnp
     import lineax as lx
     import optimistix as optx
+
+    if name == "gauss-newton":
+        return optx.GaussNewton(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
+    if name == "dogleg":
+        return optx.Dogleg(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
+    if name == "bfgs":
+        return optx.BFGS(RTOL, ATOL, norm=optx.rms_norm)
+    if name == "adam":
+        import optax
+
+        return optx.OptaxMinimiser(optax.adam(ADAM_LEARNING_RATE), RTOL, ATOL,
+                                   norm=optx.rms_norm)
 
     class _FlooredTrustRegion(optx.ClassicalTrustRegion):
         """optimistix's trust region, with the LM damping kept above a floor."""
@@ -152,65 +236,9 @@ def _define_lm() -> Any:
             self.norm = optx.rms_norm
             self.descent = optx.DampedNewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
             self.search = _FlooredTrustRegion()
-            self.verbose = _quiet
+            self.verbose = lambda **kwargs: None  # rtfit reports progress itself
 
-    return LevenbergMarquardt
-
-
-def _quiet(**kwargs: Any) -> None:
-    """optimistix's ``verbose`` hook: rtfit reports progress itself."""
-
-
-def make_solver(solver: Any) -> tuple[Any, str]:
-    """An optimistix solver object and its name, from a name (:data:`rtfit.modes.SOLVERS`)
-    or a solver object (any ``optimistix.AbstractLeastSquaresSolver`` or
-    ``AbstractMinimiser``; its tolerances are its own)."""
-    import optimistix as optx
-
-    if solver is None:
-        solver = "lm"
-    if not isinstance(solver, str):
-        if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
-            raise ParameterError(f"solver must be one of {', '.join(modes.SOLVERS)} or an "
-                                 f"optimistix least-squares solver or minimiser, not {solver!r}")
-        return solver, type(solver).__name__
-    name = modes.check("solver", solver, modes.SOLVERS, ParameterError)
-    if name not in _solvers:  # one object per name: its jitted steps are reused
-        _solvers[name] = _new_solver(name)
-    return _solvers[name], name
-
-
-def _new_solver(name: str) -> Any:
-    import lineax as lx
-    import optimistix as optx
-
-    global _lm_class
-    if name == "lm":
-        if _lm_class is None:
-            _lm_class = _define_lm()
-        return _lm_class(RTOL, ATOL)
-    if name == "gauss-newton":
-        return optx.GaussNewton(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
-    if name == "dogleg":
-        return optx.Dogleg(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
-    if name == "bfgs":
-        return optx.BFGS(RTOL, ATOL, norm=optx.rms_norm)
-    import optax
-
-    return optx.OptaxMinimiser(optax.adam(ADAM_LEARNING_RATE), RTOL, ATOL, norm=optx.rms_norm)
-
-
-def _lazy(solver: Any) -> bool:
-    """Solvers whose step uses a trial point's Jacobian only if the step accepts it."""
-    import optimistix as optx
-
-    return isinstance(solver, optx.AbstractGaussNewton | optx.AbstractQuasiNewton)
-
-
-def _least_squares(solver: Any) -> bool:
-    import optimistix as optx
-
-    return isinstance(solver, optx.AbstractLeastSquaresSolver)
+    return LevenbergMarquardt(RTOL, ATOL)
 
 
 # -- the compact problem on the JAX side ----------------------------------------------------
@@ -218,19 +246,9 @@ def _least_squares(solver: Any) -> bool:
 
 @dataclass(frozen=True, eq=False)
 class Linearization:
-    """The residual at a point in the compact form the jitted steps take.
-
-    With the thin QR factorisation J = QR of the (n × q) Jacobian, ``rho`` = (ρ, ρ₊)
-    and ``big`` = [R; 0] satisfy ½‖rho‖² = ``loss``, bigᵀrho = the gradient and
-    bigᵀbig = JᵀJ; ``fn(y) = rho + big (y − y_eval)`` then has the loss, gradient and
-    Gauss–Newton matrix of the full residual at ``y_eval``.
-
-    Attributes:
-        loss: the loss at the point.
-        rho, big: see above.
-        n: the number of residuals (for the noise variance σ² = 2·loss/(n − q)).
-        residual, jacobian: r and J themselves (for statistics), or None.
-    """
+    """The residual at a point in the compact form the jitted steps take (the module
+    docstring): ½‖rho‖² = ``loss``, bigᵀrho = the gradient, bigᵀbig = JᵀJ; ``n`` residuals
+    (σ² = 2·loss/(n − q)); ``residual`` and ``jacobian``: r and J themselves, or None."""
 
     loss: float
     rho: np.ndarray
@@ -317,14 +335,10 @@ class _State:
 
 
 class _Steps:
-    """One solver's ``init`` and ``step`` for q unknowns as jitted functions of arrays alone.
-
-    optimistix states hold traced jaxprs (static data compared by identity), so the steps
-    are traced once per solver and q, with the state flattened to its arrays, and exported
-    (``jax.export``). For the named solvers the exported steps are kept beside JAX's
-    persistent compilation cache (:func:`cache_directory`): a later process loads them
-    instead of tracing optimistix again, and XLA's own cache supplies the machine code.
-    """
+    """One solver's ``init`` and ``step`` for q unknowns as jitted functions of arrays
+    alone: optimistix states hold traced jaxprs (compared by identity), so the steps are
+    traced once per solver and q, the state flattened to its arrays, and exported; a named
+    solver's are stored beside JAX's compilation cache (:func:`cache_directory`)."""
 
     def __init__(self, init: Callable[..., Any], step: Callable[..., Any]):
         import jax
@@ -402,20 +416,17 @@ def _stored(name: str, fn: Any, q: int) -> pathlib.Path | None:
     return root.parent / "steps" / f"{name}-{fn.__name__}-q{q}-{digest}.stablehlo"
 
 
-def _compiled(solver: Any, fn: Any, q: int) -> _Steps:
-    """The steps of ``solver`` for q unknowns: this process's, the stored ones, or traced.
-
-    The stored form is :meth:`jax.export.Exported.serialize`'s: the StableHLO program
-    and its signature, data that XLA compiles (no Python objects are unpickled).
-    """
+def _compiled(solver: Solver, fn: Any, q: int) -> _Steps:
+    """The steps of ``solver`` for q unknowns: this process's, the stored ones (StableHLO
+    that XLA compiles, :meth:`jax.export.Exported.serialize`: nothing unpickled), or traced."""
+    _wait_for_jax()
     from jax import export
 
     key = (id(solver), fn, q)
     hit = _steps.get(key)
     if hit is not None:
         return hit[1]
-    name = next((n for n, obj in _solvers.items() if obj is solver), None)
-    path = None if name is None else _stored(name, fn, q)
+    path = None if solver.given is not None else _stored(solver.name, fn, q)
     exported = None
     if path is not None and path.is_file():
         try:
@@ -423,7 +434,7 @@ def _compiled(solver: Any, fn: Any, q: int) -> _Steps:
         except Exception:  # noqa: BLE001 (stale or damaged: trace again)
             exported = None
     if exported is None:
-        exported = _trace(solver, fn, q)
+        exported = _trace(solver.optimistix, fn, q)
         if path is not None:
             try:
                 # no VJP is stored (vjp_order 0): the steps are never differentiated
@@ -441,48 +452,50 @@ def _compiled(solver: Any, fn: Any, q: int) -> _Steps:
 
 
 def _write_steps(blobs: tuple[bytes | bytearray, ...]) -> bytes:
-    """The serialized exports, each preceded by its length (8 bytes, little-endian)."""
-    return b"".join(len(b).to_bytes(8, "little") + bytes(b) for b in blobs)
+    """The serialized ``init`` (after its length: 8 bytes, little-endian), then ``step``."""
+    init, step = (bytes(b) for b in blobs)
+    return len(init).to_bytes(8, "little") + init + step
 
 
 def _read_steps(data: bytes) -> tuple[Any, ...]:
     """The exports :func:`_write_steps` stored (``init``, ``step``)."""
     from jax import export
 
-    out = []
-    at = 0
-    while at < len(data):
-        size = int.from_bytes(data[at:at + 8], "little")
-        blob = data[at + 8:at + 8 + size]
-        if len(blob) != size:
-            raise ValueError("truncated steps file")
-        out.append(export.deserialize(bytearray(blob)))
-        at += 8 + size
-    if len(out) != 2:
-        raise ValueError(f"a steps file holds 2 exports, not {len(out)}")
-    return tuple(out)
+    size = int.from_bytes(data[:8], "little")
+    if len(data) <= 8 + size:
+        raise ValueError("truncated steps file")
+    return export.deserialize(bytearray(data[8:8 + size])), \
+        export.deserialize(bytearray(data[8 + size:]))
 
 
-def warm_up(solver: Any, q: int) -> None:
-    """Load or trace, and compile, ``solver``'s steps for q unknowns."""
-    steps = _compiled(solver, _lsq_fn if _least_squares(solver) else _min_fn, q)
-    y, args = _example(q)
-    steps.step(y, args, steps.init(y, args))
+_warm: set[tuple[int, int]] = set()
+_warm_lock = threading.Lock()
+
+
+def warm_up(solver: Solver, q: int) -> None:
+    """Load or trace, and compile, ``solver``'s steps for q unknowns (once)."""
+    with _warm_lock:
+        if (id(solver), q) not in _warm:
+            steps = _compiled(solver, _lsq_fn if solver.least_squares else _min_fn, q)
+            y, args = _example(q)
+            steps.step(y, args, steps.init(y, args))
+            _warm.add((id(solver), q))
+
+
+def warm_up_later(solvers: tuple[Solver, ...], q: int) -> None:
+    """:func:`warm_up` of each solver in a background thread; a later ``warm_up`` of the
+    same waits for it."""
+    def run() -> None:
+        try:
+            for solver in solvers:
+                warm_up(solver, q)
+        except Exception:  # noqa: BLE001 (the caller's own warm_up meets it again, and raises)
+            pass
+
+    threading.Thread(target=run, name="rtfit-steps").start()
 
 
 # -- the driver -----------------------------------------------------------------------------
-
-
-class Problem:
-    """What :func:`solve` needs from a residual (:class:`rtfit.fitting._residual.Residual`)."""
-
-    q: int  # unknowns
-
-    def evaluate(self, y: np.ndarray) -> float: ...  # pragma: no cover
-
-    def linearize(self, y: np.ndarray) -> Linearization: ...  # pragma: no cover
-
-    def below(self, y_a: np.ndarray, y_b: np.ndarray, xtol: float) -> bool: ...  # pragma: no cover
 
 
 @dataclass
@@ -493,22 +506,14 @@ class Step:
     loss: float
     y: np.ndarray
     accepted: bool
-    seconds: float
 
 
 @dataclass
 class Outcome:
-    """How a solve ended.
-
-    Attributes:
-        y: the last accepted point; at: its :class:`Linearization`.
-        status: :class:`FitStatus` ``CONVERGED``, ``STALLED``, ``MAX_STEPS`` or
-            ``NONFINITE``.
-        reason: why it ended, in words.
-        steps: solver steps taken; accepted: how many accepted a new point.
-        history: the loss at the start and at the accepted point after each step.
-        decrement: the predicted remaining step, in standard errors.
-    """
+    """How a solve ended: the last accepted point ``y`` and its :class:`Linearization`
+    ``at``, the status (``CONVERGED``, ``STALLED``, ``MAX_STEPS`` or ``NONFINITE``) and its
+    ``reason``, the steps taken and accepted, the loss at the start and after each step
+    (``history``), and the predicted remaining step in standard errors (``decrement``)."""
 
     y: np.ndarray
     status: FitStatus
@@ -518,7 +523,6 @@ class Outcome:
     history: list[float] = field(default_factory=list)
     at: Linearization | None = None
     decrement: float = math.nan
-    seconds: float = 0.0
 
     @property
     def residual(self) -> np.ndarray | None:
@@ -529,18 +533,14 @@ class Outcome:
         return None if self.at is None else self.at.jacobian
 
 
-def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
+def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
           tolerances: Tolerances = Tolerances(), restarts: int = 0, floor: float = 0.0,
           limit: Callable[[np.ndarray, np.ndarray], bool] | None = None,
           on_step: Callable[[Step], None] | None = None) -> Outcome:
-    """Minimise the loss from ``y0`` with the optimistix ``solver`` (see the module docstring).
+    """Minimise the loss of ``problem`` (a :class:`rtfit.fitting._residual.Residual`) from
+    ``y0`` with ``solver`` (the module docstring).
 
     Args:
-        problem: the residual (its ``evaluate``, ``linearize`` and ``below``).
-        y0: the start.
-        solver: an optimistix least-squares solver or minimiser.
-        max_steps: the step budget.
-        tolerances: the termination tests.
         restarts: fresh starts of the solver allowed after a trust-region collapse that
             followed accepted steps (with several parameters, one on a fine staircase
             must not freeze the others).
@@ -549,18 +549,18 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
             solve then ends as ``stalled``).
         on_step: called after each step.
     """
-    t0 = time.perf_counter()
-    fn = _lsq_fn if _least_squares(solver) else _min_fn
-    lazy = _lazy(solver)
+    from rtfit.fitting._result import FitStatus
+
+    fn = _lsq_fn if solver.least_squares else _min_fn
+    lazy = solver.lazy
     q = len(y0)
-    compiled = _compiled(solver, fn, q)
     y = np.asarray(y0, dtype=np.float64)
     here = problem.linearize(y)
+    compiled = _compiled(solver, fn, q)  # after the first renders: JAX may still load
     history = [here.loss]
     if not here.finite:
         return Outcome(y, FitStatus.NONFINITE, "the residuals are not finite at the start",
-                       0, 0,
-                       history, here, seconds=time.perf_counter() - t0)
+                       0, 0, history, here)
     failed = Linearization(1e300, np.concatenate([np.zeros(q), [math.sqrt(2e300)]]),
                            np.zeros((q + 1, q)), here.n)
     known: dict[bytes, tuple[float, Linearization | None]] = {y.tobytes(): (here.loss, here)}
@@ -583,10 +583,6 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
             known[key] = (loss, lin)
         return loss, lin
 
-    def run_step(state: _State, y: np.ndarray, y_eval: np.ndarray, rho: np.ndarray,
-                 big: np.ndarray) -> tuple[np.ndarray, _State]:
-        return compiled.step(y, (rho, big, y_eval), state)
-
     def start(y: np.ndarray) -> _State:
         return compiled.init(y, (here.rho, here.big, y))
 
@@ -599,14 +595,8 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
             return g, g, dec
         return g, here.move2(step) <= tolerances.stol * s2, dec
 
-    def settled(dec: float, g_ok: bool) -> bool:
-        """A minimum on a staircase: reached by an accepted step and within √ctol of the
-        model's minimum, or passing the gradient test."""
-        return (accepted > 0 and dec * dec <= tolerances.ctol) or g_ok
-
     state = start(y)
     steps = accepted = accepted_since_start = rejections = 0
-    best = (here.loss, y, here)
     g_ok, s_ok, dec = tests(None)
     start_ok = g_ok
     last_step: np.ndarray | None = None
@@ -627,12 +617,12 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
         new_y = new_state = None
         if lin_e is None:  # decide on the loss alone; render the Jacobian only if accepted
             rho, big = _stub(loss_e, q)
-            new_y, new_state = run_step(state, y, y_eval, rho, big)
+            new_y, new_state = compiled.step(y, (rho, big, y_eval), state)
             if new_state.num_accepted_steps > state.num_accepted_steps and not outside:
                 new_y = new_state = None
                 loss_e, lin_e = at(y_eval, with_jacobian=True)
         if new_state is None:
-            new_y, new_state = run_step(state, y, y_eval, lin_e.rho, lin_e.big)
+            new_y, new_state = compiled.step(y, (lin_e.rho, lin_e.big, y_eval), state)
         steps += 1
         moved = not np.array_equal(new_y, y)
         if moved:
@@ -648,24 +638,8 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
         state = new_state
         history.append(here.loss)
         if on_step is not None:
-            on_step(Step(steps, here.loss, y.copy(), moved, time.perf_counter() - t0))
+            on_step(Step(steps, here.loss, y.copy(), moved))
         g_ok, s_ok, dec = tests(last_step)
-        if here.loss < best[0]:
-            best = (here.loss, y, here)
-        elif tolerances.rise is not None and \
-                here.loss > best[0] + tolerances.rise * here.sigma2(floor):
-            y, here = best[1], best[2]
-            g_ok, _, dec = tests(None)
-            if settled(dec, g_ok):
-                status = FitStatus.CONVERGED
-                reason = (f"the loss no longer falls, {dec:.2g} standard errors from the "
-                          f"minimum of the solver's model")
-            else:
-                status = FitStatus.STALLED
-                reason = (f"the Gauss–Newton steps do not settle (the loss rose above its "
-                          f"best point, {dec:.3g} standard errors from the minimum the model "
-                          f"predicts)")
-            break
         if g_ok and s_ok and (accepted > 0 or start_ok):
             status = FitStatus.CONVERGED
             reason = (f"the predicted remaining step is below {math.sqrt(tolerances.gtol):.2g} "
@@ -682,7 +656,9 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
                 accepted_since_start = rejections = 0
                 state = start(y)
                 continue
-            if settled(dec, g_ok):
+            # a minimum on a staircase: reached by an accepted step and within √ctol of the
+            # model's minimum, or passing the gradient test
+            if (accepted > 0 and dec * dec <= tolerances.ctol) or g_ok:
                 status = FitStatus.CONVERGED
                 reason = (f"no smaller step lowers the loss, {dec:.2g} standard errors from "
                           f"the minimum of the solver's model")
@@ -692,5 +668,4 @@ def solve(problem: Problem, y0: np.ndarray, solver: Any, *, max_steps: int,
                           f"its own model predicts: the trust region closed after "
                           f"{accepted} accepted step(s)")
             break
-    return Outcome(y, status, reason, steps, accepted, history, here, dec,
-                   time.perf_counter() - t0)
+    return Outcome(y, status, reason, steps, accepted, history, here, dec)
