@@ -147,7 +147,7 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         projected = [v - strong @ (strong.T @ v) for v in out[0]]
         seen[t] = (Residual._loss(projected) / s2, y + strong_step(out[0]), settled)
         if on_point is not None:
-            on_point(Step(len(seen), seen[t][0] * s2, seen[t][1], False, 0.0))
+            on_point(Step(len(seen), seen[t][0] * s2, seen[t][1], False))
 
     for k in range(-2, 3):
         point(k * SPACING)
