@@ -65,6 +65,7 @@ static const char *const MistakeIds[] = {
     "mirror-sign",          // mirror direction normalize(L + 2(L·N)N)
     "depth-off-by-one",     // recursion one level deeper than max_depth
     "glass-no-shadow",      // shadow rays pass through glass
+    "shadow-transmits",     // shadow rays attenuated by glass (1 - F) and mirrors (kr)
     "ray-offset-missing",   // secondary rays start at the hit itself (acne)
     "ambient-per-light",    // ka·Ia added in every light's term
     "falloff-distance",     // inverse_square lights divided by dist, not dist²
@@ -805,6 +806,9 @@ public:
 private:
     bool intersect(const Ray &ray, HitRecord &record) const;
     bool occluded(const Ray &ray) const;
+#ifdef RTFIT_MISTAKES
+    vec3 transmitted(const Ray &ray) const;
+#endif
     vec3 localIllumination(const Material &m, const HitRecord &record, const vec3 &hitPos,
                            const Ray &ray, Aov *aov) const;
     bool checkerCell(const Object &obj, const HitRecord &record, const vec3 &hitPos,
@@ -853,6 +857,46 @@ bool RecursiveRayTracer::occluded(const Ray &ray) const {
     }
     return false;
 }
+
+#ifdef RTFIT_MISTAKES
+// shadow-transmits: the product over every surface crossing of the shadow ray within
+// (0, tmax) (both of a sphere's): glass lets 1 - F through, Schlick's F at the ray's
+// cosine |d·N| (1 with glass-no-shadow too), a mirror its kr, anything else nothing.
+vec3 RecursiveRayTracer::transmitted(const Ray &ray) const {
+    counters.shadow_rays++;
+    vec3 through(1, 1, 1);
+    const vec3 &o = ray.o, &d = ray.d;
+    for (const Object &obj : scene_.objects) {
+        std::vector<std::pair<Real, vec3>> crossings;  // t and the normal there
+        if (obj.kind == Object::Sphere) {
+            const vec3 oc = o - obj.a;
+            const Real b = dot(oc, d), disc = b * b - dot(oc, oc) + obj.radius * obj.radius;
+            if (disc >= 0) {
+                for (Real t : {-b - std::sqrt(disc), -b + std::sqrt(disc)})
+                    if (t > 0 && t < ray.tmax)
+                        crossings.push_back({t, (ray.getPosition(t) - obj.a) / obj.radius});
+            }
+        } else {
+            HitRecord rec;
+            if (intersectObject(obj, ray, ray.tmax, rec)) crossings.push_back({rec.t, rec.normal});
+        }
+        const Material &m = scene_.materials[obj.material];
+        for (const auto &crossing : crossings) {
+            if (m.type == Material::Specular_Refraction_Type) {
+                if (mistake("glass-no-shadow")) continue;
+                const Real r = (m.eta - 1) / (m.eta + 1), r0 = r * r;
+                const Real kr = r0 + (1 - r0) * std::pow(1 - std::fabs(dot(d, crossing.second)), 5);
+                through = through * (1 - kr);
+            } else if (m.type == Material::Perfect_Specular_Type) {
+                through = mul(through, m.kr);
+            } else {
+                return vec3();
+            }
+        }
+    }
+    return through;
+}
+#endif
 
 // SPEC 2.6: true when the hit lies in an odd checker cell (colour2). *edge receives the
 // distance to the nearest cell edge in cell units.
@@ -919,15 +963,25 @@ vec3 RecursiveRayTracer::localIllumination(const Material &m, const HitRecord &r
         const Real NsL = dot(Ns, L);
         if (aov) aov->min_nsl = std::min(aov->min_nsl, std::fabs(NsL));
         if (NsL <= 0) continue;
-        const bool blocked = occluded(shadow);
-        if (aov) Aov::mix(aov->vis_hash, blocked ? 2u : 1u);
-        if (blocked) continue;
+        vec3 through(1, 1, 1);  // what of the light reaches the hit
+#ifdef RTFIT_MISTAKES
+        if (mistake("shadow-transmits")) {
+            through = transmitted(shadow);
+            if (aov) Aov::mix(aov->vis_hash, isZero(through) ? 2u : 1u);
+            if (isZero(through)) continue;
+        } else
+#endif
+        {
+            const bool blocked = occluded(shadow);
+            if (aov) Aov::mix(aov->vis_hash, blocked ? 2u : 1u);
+            if (blocked) continue;
+        }
         vec3 term = kd * NsL;
         if (m.type == Material::Blinn_Phong_Type) {
             const vec3 H = normalize(L + V);
             term += ks * std::pow(std::max<Real>(0, dot(Ns, H)), m.shininess);
         }
-        I += mul(Il, term);
+        I += mul(mul(Il, through), term);
     }
     return I;
 }

@@ -84,6 +84,7 @@ MISTAKE_CASES = {
     # mirror shows a reflection instead of the background.
     "depth-off-by-one": ("reflect.cfg", 0),
     "glass-no-shadow": ("refract.cfg", None),
+    "shadow-transmits": ("refract.cfg", None),
     # Acne: where it shows depends on how each hit rounds (judged by its pattern).
     "ray-offset-missing": ("reflect.cfg", None),
     "ambient-per-light": ("refract.cfg", None),
@@ -100,6 +101,7 @@ MISTAKE_EDITS = {"falloff-distance": (
 MISTAKE_PAIRS = {
     ("eta-not-inverted", "glass-no-shadow"): "refract.cfg",
     ("no-tir", "schlick-wrong-r0"): "tir.cfg",
+    ("shadow-transmits", "mirror-sign"): "reflect.cfg",
 }
 
 

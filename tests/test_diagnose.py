@@ -38,7 +38,7 @@ from rtfit.integrator import mistakes as catalogue  # noqa: E402
 # Mistakes whose differing pixels all have rays that meet one kind of material.
 WHERE = {**{m: "glass" for m in catalogue.GLASS},
          "fresnel-swapped": "glass", "no-one-minus-f": "glass", "mirror-sign": "mirror",
-         "glass-no-shadow": "shadowed"}
+         "glass-no-shadow": "shadowed", "shadow-transmits": "shadowed"}
 MORE_PAIRS = {("camera-handedness", "ambient-per-light"): "reflect.cfg"}
 # A scene no other test renders: a mirror quad, a glass triangle, a checkered emitter, a
 # directional and an inverse-square light, a glossy ball, and a square image.

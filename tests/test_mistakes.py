@@ -85,6 +85,16 @@ def test_each_mistake_agrees_with_the_cpp_program(mistake, mistakes_binary):
     check_agreement(mistake_scene(mistake), (mistake,), f"{mistake} on {MISTAKE_CASES[mistake][0]}")
 
 
+def test_shadow_rays_pass_mirrors_by_their_kr(mistakes_binary):
+    # On reflect.cfg only mirrors cast shadows (one of them tinted, kr 0.8 0.88 0.9):
+    # with the mistake they pass kr of the light, so the shadows take the mirror's colour.
+    scene = ball_scene("reflect.cfg", MISTAKE_SIZE)
+    made = ("shadow-transmits",)
+    check_agreement(scene, made, "shadow-transmits on reflect.cfg")
+    # It only lets light into shadows: no pixel darkens.
+    assert (rtfit.render(scene, mistakes=made) >= rtfit.render(scene) - TOLERANCE).all()
+
+
 @pytest.mark.parametrize("name", ["reflect.cfg", "refract.cfg"])
 def test_acne_agrees_with_the_cpp_program_where_it_shows(name, mistakes_binary):
     # Without the offset a secondary ray meets the surface it leaves where the hit point

@@ -72,6 +72,12 @@ CATALOGUE: tuple[Mistake, ...] = (
     Mistake("glass-no-shadow",
             "glass casts no shadow: shadow rays pass through glass",
             "local_illumination"),
+    Mistake("shadow-transmits",
+            "shadow rays pass through glass and mirrors, attenuated instead of blocked: "
+            "by 1 - F at each glass surface they cross (Schlick's F at the shadow ray's "
+            "cosine |d.N|, the ray not bent) and by a mirror's kr, so a coloured mirror "
+            "casts a coloured shadow",
+            "local_illumination"),
     Mistake("ray-offset-missing",
             "secondary rays start exactly at the hit, not offset along the normal: they "
             "can meet the surface they leave (acne)",

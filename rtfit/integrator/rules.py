@@ -242,6 +242,51 @@ def _occluded_past_glass(K: Kernel, o: Any, d: Any, tmax: Any, active: Any) -> A
     return out[2]
 
 
+def _transmittance(K: Kernel, ctx: Context, o: Any, d: Any, tmax: Any, active: Any) -> Any:
+    """``shadow-transmits``: what of a light reaches the end of the shadow ray (o, d, tmax)
+    through the specular surfaces on it: at each glass surface it crosses 1 − F, Schlick's
+    F at the ray's cosine |d·N| (the same r0 from either side; with ``glass-no-shadow``,
+    1), at each mirror its kr; 0 past any other surface. The search steps past each
+    specular surface it meets."""
+    t = K.t
+    n = dr.width(active)
+    glass = t.by_code.get(plugins.GLASS, [])
+    mirror = t.by_code.get(plugins.MIRROR, [])
+    keep_glass = "glass-no-shadow" in K.settings.mistakes
+    if not K.settings.shadows:
+        return dr.full(mi.Color3f, 1.0, n)
+
+    def cond(o: Any, tmax: Any, seen: Any, going: Any) -> Any:
+        return going
+
+    def body(o: Any, tmax: Any, seen: Any, going: Any) -> tuple[Any, Any, Any, Any]:
+        hit = intersect(K, o, d, going)
+        near = going & hit.valid & (hit.t < tmax)
+        factor = dr.zeros(mi.Color3f, n)
+        through = mi.Bool(False)
+        if glass:
+            is_g = among(hit.mid, glass)
+            F = 0.0 if keep_glass else optics.fresnel_schlick(
+                pick(ctx, hit.mid, glass, "eta", mi.Float(1.5)), dr.abs(dr.dot(d, hit.N)))
+            factor = dr.select(is_g, mi.Color3f(1.0 - F), factor)
+            through |= is_g
+        if mirror:
+            is_m = among(hit.mid, mirror)
+            factor = dr.select(is_m, pick(ctx, hit.mid, mirror, "kr", mi.Color3f(0.0)), factor)
+            through |= is_m
+        seen = dr.select(near, seen * factor, seen)
+        through &= near
+        past = spawn(hit, d)
+        tmax = dr.select(through, tmax - dr.norm(past - o), tmax)
+        return dr.select(through, past, o), tmax, seen, through
+
+    with dr.suspend_grad():
+        out = dr.while_loop((mi.Point3f(dr.detach(o)), mi.Float(dr.detach(tmax)),
+                             dr.full(mi.Color3f, 1.0, n), mi.Bool(active)), cond, body,
+                            label="shadow through specular surfaces")
+    return out[2]
+
+
 def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Material],
                        active: Any) -> tuple[Any, Any]:
     """Ambient plus shadow-tested point and directional lights; no recursion."""
@@ -272,14 +317,18 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
         NL = dr.dot(Ns, Ldir)
         lit = mask & (NL > 0)
 
-        def visible() -> tuple[Any]:
-            blocked = _visibility(K, ctx, o, sd, tmax, lit)
+        def shading() -> Any:
             value = kd * NL
             if ks is not None:
                 H = dr.normalize(Ldir + V)
                 NH = dr.dot(Ns, H)
                 value += ks * dr.select(NH > 0, dr.power(dr.maximum(NH, limits.TINY), shininess),
                                         0.0)
+            return value
+
+        def visible() -> tuple[Any]:
+            blocked = _visibility(K, ctx, o, sd, tmax, lit)
+            value = shading()
             if hit.width is None:
                 return (dr.select(~blocked, Il * value, 0.0),)
             # The shadow's borders moving across the footprint (value 0).
@@ -288,7 +337,11 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
             moved = footprint.visible_share(K, ctx, o, sd, tmax, across, to_point)
             return (Il * value * (dr.select(~blocked, 1.0, 0.0) + moved),)
 
-        (value,) = when(ctx, lit, visible, (dr.zeros(mi.Color3f, n),))
+        def transmitted() -> tuple[Any]:  # shadow-transmits (primal renders only)
+            return (Il * shading() * _transmittance(K, ctx, o, sd, tmax, lit),)
+
+        shaded = transmitted if "shadow-transmits" in K.settings.mistakes else visible
+        (value,) = when(ctx, lit, shaded, (dr.zeros(mi.Color3f, n),))
         return value, lit
 
     def point(pos: Any, Il: Any, inverse_square: Any, mask: Any) -> tuple[Any, Any]:
