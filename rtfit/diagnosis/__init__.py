@@ -65,8 +65,8 @@ from rtfit.errors import ImageError, RtfitError
 
 __all__ = ["Diagnosis", "Candidate", "Variants", "diagnose", "map_names", "VERDICTS",
            "TOLERANCE", "MIN_AGREEING", "UNRELATED_AGREEING", "UNRELATED_CORRELATION",
-           "MAX_WIDENED", "SPREAD_SAFETY", "SPREAD_ULPS", "ACNE_SPECKLE", "SCREEN_STEP",
-           "SCREEN_MARGIN", "SCREEN_PIXELS"]
+           "MAX_WIDENED", "TIE_MARGIN", "SPREAD_SAFETY", "SPREAD_ULPS", "ACNE_SPECKLE",
+           "SCREEN_STEP", "SCREEN_MARGIN", "SCREEN_PIXELS"]
 
 VERDICTS = ("matches", "mistakes", "unexplained", "unrelated")
 #: An image is unrelated when no candidate makes more than this share of its pixels agree…
@@ -93,6 +93,10 @@ MAX_WIDENED = 0.4
 SCREEN_STEP = 4
 SCREEN_MARGIN = 0.05
 SCREEN_PIXELS = 10_000
+#: A candidate judged within its rounding spread at more pixels than the agreement lets
+#: differ ties with a named one judged so too only where it agrees with the image at
+#: MIN_AGREEING − TIE_MARGIN (and gives the image the named one's rules give).
+TIE_MARGIN = 0.05
 #: Acne (``ray-offset-missing``) is judged by where the image differs: at least this
 #: share of the differing pixels must have a 4-neighbour that agrees. Acne's, in rtfit's
 #: float32 and the C++ program's float64 alike, are isolated or in small clusters; a
@@ -199,11 +203,18 @@ class Diagnosis:
         out = [f"{head}: {self.differing} pixels ({100 * share:.1f} %) differ from the course "
                f"rules, RMS {self.rms_before:.3g}"]
         if self.verdict == "mistakes" and self.ties:
+            from rtfit.integrator.mistakes import BY_PATTERN
+
             named = next(c for c in self.candidates if c.mistakes == self.mistakes)
-            why = ("the same image within what the file holds on this scene"
-                   if named.widened <= 1 - MIN_AGREEING else
-                   f"at {100 * named.widened:.0f} % of the pixels float32 rounding, grown "
-                   "with the weights, cannot tell these renders apart")
+            if named.widened <= 1 - MIN_AGREEING:
+                why = "the same image within what the file holds on this scene"
+            elif set(self.mistakes) & BY_PATTERN:
+                why = ("the same image on this scene but for the acne, judged by where it "
+                       "shows")
+            else:
+                why = (f"at {100 * named.widened:.0f} % of the pixels float32 rounding, grown "
+                       "with the weights, cannot tell these renders apart, and cut at the "
+                       "depths it resolves they render the same")
             out.append("  explained equally by " + " or by ".join(
                 " + ".join(m) for m in self.explanations) + f": {why}")
             out.append(f"  {' + '.join(self.mistakes)} (the fewest mistakes) explains "
@@ -277,9 +288,10 @@ class Variants:
         self.count = 0
         self.seconds = 0.0
         self._loaded: dict[int, tuple[Any, Any, Any]] = {}  # id(scene) -> (scene, R, settings)
-        self._renders: dict[tuple[str, ...], np.ndarray | Exception] = {}
+        self._renders: dict[tuple[tuple[str, ...], int | None], np.ndarray | Exception] = {}
         self._changes: dict[tuple[str, ...], bool] = {}
-        self._spreads: dict[tuple[str, ...], np.ndarray | None] = {}
+        self._spreads: dict[tuple[tuple[str, ...], int | None], np.ndarray | None] = {}
+        self._backgrounds: dict[tuple[str, ...], np.ndarray] = {}
         self._ill: dict[str, bool] = {}
         self._classes: dict[str, np.ndarray] | None = None
 
@@ -315,19 +327,21 @@ class Variants:
             self.count += 1
             self.seconds += time.perf_counter() - t0
 
-    def render(self, made: tuple[str, ...] = ()) -> np.ndarray:
-        """The scene with the mistakes ``made``, rendered once.
+    def render(self, made: tuple[str, ...] = (), max_depth: int | None = None) -> np.ndarray:
+        """The scene with the mistakes ``made`` (cut at ``max_depth``, default the
+        scene's), rendered once.
 
         Raises:
             RtfitError, ValueError: the course plugin refuses them (again at every call).
         """
         key = tuple(sorted(made))
-        if key not in self._renders:
+        at = (key, max_depth)
+        if at not in self._renders:
             try:
-                self._renders[key] = self.draw(made=key)
+                self._renders[at] = self.draw(made=key, max_depth=max_depth)
             except (RtfitError, ValueError) as exc:
-                self._renders[key] = exc
-        picture = self._renders[key]
+                self._renders[at] = exc
+        picture = self._renders[at]
         if isinstance(picture, Exception):
             raise picture
         return picture
@@ -341,39 +355,86 @@ class Variants:
                     np.abs(self.render(key) - self.render()) <= TOLERANCE).all()
         return self._changes[key]
 
-    def spread(self, made: tuple[str, ...]) -> np.ndarray | None:
-        """How far float32 rounding can move the render with the mistakes ``made``, value
-        by value: the largest move of two renders with each η moved by
-        :data:`SPREAD_ULPS` (the second only where the first widens the tolerance
-        anywhere; a value that turns NaN moves infinitely), once per set of mistakes.
-        None for a scene without glass (nothing to move)."""
+    def spread(self, made: tuple[str, ...], max_depth: int | None = None
+               ) -> np.ndarray | None:
+        """How far float32 rounding can move the render with the mistakes ``made`` (cut
+        at ``max_depth``), value by value: the largest move of two renders with each η
+        moved by :data:`SPREAD_ULPS` (the second only where the first widens the
+        tolerance anywhere; a value that turns NaN moves infinitely), once per set of
+        mistakes and depth. None for a scene without glass (nothing to move)."""
         key = tuple(sorted(made))
-        if key not in self._spreads:
-            picture = self.render(key)
+        if (key, max_depth) not in self._spreads:
+            picture = self.render(key, max_depth)
             _, r, _ = self._loaded[id(self.scene)]
             spread = None
             if _eta_keys(r):
                 spread = np.zeros_like(picture)
                 for ulps in SPREAD_ULPS:
-                    other = self.draw(made=key, eta_ulps=ulps)
+                    other = self.draw(made=key, max_depth=max_depth, eta_ulps=ulps)
                     with np.errstate(invalid="ignore"):
                         move = np.where(np.isnan(picture) & np.isnan(other), 0.0,
                                         np.nan_to_num(np.abs(other - picture), nan=np.inf))
                     spread = np.maximum(spread, move)
                     if not (SPREAD_SAFETY * spread > TOLERANCE).any():
                         break
-            self._spreads[key] = spread
-        return self._spreads[key]
+            self._spreads[(key, max_depth)] = spread
+        return self._spreads[(key, max_depth)]
+
+    def _resolved(self, made: tuple[str, ...], max_depth: int | None = None) -> bool:
+        """Whether float32 resolves the render with the mistakes ``made`` (cut at
+        ``max_depth``): its rounding spread (:meth:`spread`) widens the tolerance at no
+        more pixels than the agreement lets differ."""
+        spread = self.spread(made, max_depth)
+        return spread is None or float(
+            (SPREAD_SAFETY * spread > TOLERANCE).any(axis=-1).mean()) <= 1 - MIN_AGREEING
 
     def ill_conditioned(self, mistake: str) -> bool:
         """Whether the render with ``mistake`` alone has a rounding spread
         (:meth:`spread`) that widens the tolerance at more pixels than the agreement
         lets differ; the renders of pairs with it are then judged within theirs."""
         if mistake not in self._ill:
-            spread = self.spread((mistake,))
-            self._ill[mistake] = spread is not None and float(
-                (SPREAD_SAFETY * spread > TOLERANCE).any(axis=-1).mean()) > 1 - MIN_AGREEING
+            self._ill[mistake] = not self._resolved((mistake,))
         return self._ill[mistake]
+
+    def same_rules(self, a: tuple[str, ...], b: tuple[str, ...]) -> bool:
+        """Whether the mistakes ``a`` and ``b`` give this scene the same image, as far
+        as float32 resolves: their renders agree at MIN_AGREEING of the pixels within
+        TOLERANCE at the deepest depth (the scene's, or less, down to 1) at which float32
+        resolves both (:meth:`_resolved`); False when it resolves them at none. Where
+        weights grow level by level the full-depth renders are rounding noise at many
+        pixels, but the levels below still tell two rules apart."""
+        if tuple(sorted(a)) == tuple(sorted(b)):
+            return True
+        full = self.scene.max_depth
+        for depth in range(full, min(full, 1) - 1, -1):
+            at = None if depth == full else depth
+            try:
+                if not (self._resolved(a, at) and self._resolved(b, at)):
+                    continue
+                x, y = self.render(a, at), self.render(b, at)
+            except (RtfitError, ValueError):
+                return False
+            with np.errstate(invalid="ignore"):
+                close = (np.abs(x - y) <= TOLERANCE) | (np.isnan(x) & np.isnan(y))
+            return bool(close.all(axis=-1).mean() >= MIN_AGREEING)
+        return False
+
+    def surface(self, made: tuple[str, ...] = ()) -> np.ndarray:
+        """(H, W) mask of the pixels whose camera ray meets a surface, with the camera
+        mistakes among ``made`` (every other mistake leaves the camera rays alone)."""
+        from rtfit.integrator.mistakes import CAMERA
+
+        key = tuple(sorted(set(made) & CAMERA))
+        if key not in self._backgrounds:
+            if not key:
+                self._backgrounds[key] = ~self.classes()["background"]
+            else:
+                white = dataclasses.replace(self.scene, background=(0.0, 0.0, 0.0),
+                                            materials=tuple(_paths._white(m)
+                                                            for m in self.scene.materials))
+                self._backgrounds[key] = (self.draw(white, made=key, max_depth=0) > 0
+                                          ).any(axis=-1)
+        return self._backgrounds[key]
 
     def speckle(self, made: tuple[str, ...]) -> float:
         """:func:`_speckle` of the pixels where the mistakes ``made`` change the render."""
@@ -410,19 +471,46 @@ def _eta_keys(renderer: Any) -> list[str]:
     return [k for k in renderer.params.keys() if k.endswith(".eta")]
 
 
-def _ranked(matching: list[Candidate]) -> tuple[Candidate, list[tuple[str, ...]]]:
-    """The explanation named among the ``matching`` candidates, and those that tie with
-    it: the fewest mistakes, then the least share judged within a rounding spread, then
-    the smallest RMS difference is named. Every other one explains the image as well,
-    unless the named one matches as it is (within its spread at no more pixels than the
-    agreement's allowance) and it only within its spread: a render that matches as it
-    is outranks one whose tolerance rounding widens."""
+def _same(variants: Variants, a: tuple[str, ...], b: tuple[str, ...]) -> bool:
+    """Whether the mistakes ``a`` and ``b`` give the same image: the same mistakes judged
+    by their pattern, and the rest the same rules as far as float32 resolves them
+    (:meth:`Variants.same_rules`)."""
+    from rtfit.integrator.mistakes import BY_PATTERN
+
+    if set(a) & BY_PATTERN != set(b) & BY_PATTERN:
+        return False
+    return variants.same_rules(tuple(m for m in a if m not in BY_PATTERN),
+                               tuple(m for m in b if m not in BY_PATTERN))
+
+
+def _ranked(matching: list[Candidate], candidates: list[Candidate], variants: Variants
+            ) -> tuple[Candidate, list[tuple[str, ...]]]:
+    """The explanation named among the ``matching`` candidates, and the ``candidates``
+    that tie with it: the fewest mistakes, then the least share judged within a
+    rounding spread (or by a pattern), then the smallest RMS difference is named.
+
+    A candidate that matches as it is (judged within its spread, or by a pattern, at no
+    more pixels than the agreement's allowance) ties. One judged so at more pixels ties
+    only with a named one judged so too, when it agrees with the image at MIN_AGREEING
+    − TIE_MARGIN and its mistakes give the image the named ones give (:func:`_same`):
+    where rounding hides the difference, a wide tolerance would let rules that differ
+    explain the image."""
     def widened(c: Candidate) -> bool:
         return c.widened > 1 - MIN_AGREEING
 
     named = min(matching, key=lambda c: (len(c.mistakes), c.widened, c.rms))
-    return named, [c.mistakes for c in sorted(matching, key=lambda c: (len(c.mistakes), c.rms))
-                   if c is not named and widened(c) <= widened(named)]
+    ties = []
+    for c in sorted(candidates, key=lambda c: (len(c.mistakes), c.rms)):
+        if c is named or not c.mistakes or not c.changes:
+            continue
+        if not widened(c):
+            tie = c.matches()
+        else:
+            tie = (widened(named) and c.agreeing >= MIN_AGREEING - TIE_MARGIN
+                   and _same(variants, c.mistakes, named.mistakes))
+        if tie:
+            ties.append(c.mistakes)
+    return named, ties
 
 
 def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
@@ -479,6 +567,29 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
         return dataclasses.replace(c, agreeing=float(ok.mean()),
                                    explained=float(np.count_nonzero(inside)) / n_diff,
                                    widened=float(surface.mean()))
+
+    def by_pattern_on(c: Candidate, pattern: str) -> Candidate | None:
+        """The mistake ``pattern`` (acne) on top of the single ``c`` (judged as it is), as
+        :func:`by_pattern` judges it alone, with ``c``'s render in place of the course
+        rules': ``c`` must explain, by its values, more of the pixels that differ from
+        the course rules than the agreement lets differ, and the pixels where the image
+        differs from ``c``'s render must nearly all lie where its camera rays meet a
+        surface, and be speckle. None otherwise. Its ``rms`` is ``c``'s; its ``widened``
+        the share left to the pattern."""
+        ok = observed.agrees(variants.render(c.mistakes))
+        if np.count_nonzero(ok & differing) <= (1 - MIN_AGREEING) * ok.size:
+            return None
+        off = ~ok
+        surface = variants.surface(c.mistakes)
+        inside = off & surface
+        if not (np.count_nonzero(inside) >= MIN_AGREEING * np.count_nonzero(off)
+                and _speckle(off) >= ACNE_SPECKLE
+                and variants.speckle((pattern,)) >= ACNE_SPECKLE):
+            return None
+        agree = ok | inside
+        explained = float(np.count_nonzero(agree & differing)) / n_diff
+        return Candidate(tuple(sorted((pattern, *c.mistakes))), float(agree.mean()), explained,
+                         c.rms, c.correlation, True, float(off.mean()))
 
     sample = observed.sampled(SCREEN_STEP, SCREEN_PIXELS)
 
@@ -538,14 +649,26 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             pairs.append(c)
         candidates += pairs
         matching += [c for c in pairs if c.matches()]
-        if not matching:  # then the mistakes judged by the pattern of the pixels they change
+        if not matching:  # then the mistakes judged by the pattern of the pixels they change,
+            # on top of a single that explains part of the image by its values, or alone
+            patterned = [m for m in ids if m in catalogue.BY_PATTERN and m not in skipped
+                         and variants.changes((m,))]
+            for m in patterned:
+                for c in singles:
+                    if (c.changes and c.mistakes[0] not in catalogue.BY_PATTERN
+                            and not variants.ill_conditioned(c.mistakes[0])):
+                        pair = by_pattern_on(c, m)
+                        if pair is not None:
+                            candidates.append(pair)
+                            matching.append(pair)
+        if not matching:
             for i, c in enumerate(candidates):
                 if c.mistakes and c.mistakes[0] in catalogue.BY_PATTERN and c.changes:
                     candidates[i] = c = by_pattern(c)
                     if c.matches():
                         matching.append(c)
         if matching:
-            found, ties = _ranked(matching)
+            found, ties = _ranked(matching, candidates, variants)
     if found is base:
         verdict = "matches"
     elif found is not None:

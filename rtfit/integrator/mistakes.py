@@ -103,6 +103,8 @@ SCHLICK = frozenset({"schlick-wrong-cosine", "schlick-wrong-r0"})
 #: other pixels than rtfit's float32, so a diagnosis judges them by the pattern of the
 #: pixels they change, and not in pairs.
 BY_PATTERN = frozenset({"ray-offset-missing"})
+#: Mistakes that alter the camera rays (the pixels where they meet a surface).
+CAMERA = frozenset(m.id for m in CATALOGUE if m.rule == "camera_rule")
 #: Mistakes that alter how the glass rule orients, refracts and weighs.
 GLASS = frozenset(m.id for m in CATALOGUE if m.rule == "glass_rule")
 
