@@ -403,3 +403,43 @@ def test_possible_ties_are_screened_on_a_grid_of_pixels_only_in_large_images():
     render[:, :320] += 0.1
     assert grid.agrees(render[::SCREEN_STEP, ::SCREEN_STEP]).mean() == pytest.approx(
         observe(values).agrees(render).mean(), abs=0.01)
+
+
+@pytest.mark.parametrize("pair,name", [
+    (("camera-handedness", "ray-offset-missing"), "reflect.cfg"),
+    (("mirror-sign", "ray-offset-missing"), "reflect.cfg"),
+    (("eta-not-inverted", "ray-offset-missing"), "refract.cfg"),
+    (("ray-offset-missing", "shadow-transmits"), "refract.cfg")], ids=lambda p: "+".join(p)
+    if isinstance(p, tuple) else p)
+def test_acne_is_named_on_top_of_a_second_mistake(pair, name, mistakes_binary):
+    # The second mistake explains part of the image by its values; what differs from its
+    # render is acne's speckle, on surfaces.
+    scene = ball_scene(name, MISTAKE_SIZE)
+    d = rtfit.diagnose(reference.run(scene, mistakes=pair), scene)
+    assert d.verdict == "mistakes" and d.mistakes == pair and d.ties == [], d.lines()
+    assert d.explained >= MIN_AGREEING, d.lines()
+    other = next(m for m in pair if m != "ray-offset-missing")
+    single = next(c for c in d.candidates if c.mistakes == (other,))
+    assert not single.matches() and single.explained < d.explained
+
+
+def test_ties_are_only_mistakes_that_render_the_same(mistakes_binary, refract):
+    # At full depth the missing flip makes float32 renders rounding noise at many glass
+    # pixels, where any pair with it matches within its spread. The C++ program's image of
+    # eta-not-inverted + normal-not-flipped is normal-not-flipped's alone: the two, and
+    # depth-off-by-one with the flip missing, are the ties (cut at the depths float32
+    # resolves they render the same); a wrong r0 with it changes the image and is none.
+    pair = ("eta-not-inverted", "normal-not-flipped")
+    image = reference.run(refract, mistakes=pair)
+    d = rtfit.diagnose(image, refract)
+    assert d.verdict == "mistakes" and d.mistakes == ("normal-not-flipped",), d.lines()
+    assert pair in d.ties, d.lines()
+    assert ("normal-not-flipped", "schlick-wrong-r0") not in d.ties, d.lines()
+    r0 = next(c for c in d.candidates if c.mistakes == ("normal-not-flipped",
+                                                        "schlick-wrong-r0"))
+    assert r0.matches()  # within its spread it would explain the image
+    for tie in d.explanations:  # each gives the C++ program's image
+        theirs = reference.run(refract, mistakes=tie)
+        assert (np.abs(theirs - image) <= TOLERANCE).all(axis=-1).mean() >= MIN_AGREEING, tie
+    assert "cannot tell these renders apart, and cut at the depths it resolves they render " \
+           "the same" in d.lines()[1]

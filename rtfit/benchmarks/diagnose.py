@@ -5,8 +5,9 @@
   and a directional light, a wide image), at :data:`ACCURACY_SIZE`, images made by the
   C++ reference program's mistakes build: every catalogued mistake alone, and every pair
   of mistakes that both change the scene's render (pairs that rtfit or the C++ program
-  refuses are skipped and counted; a mistake judged by the pattern of the pixels it
-  changes, :data:`~rtfit.integrator.mistakes.BY_PATTERN`, is tried alone only). A case
+  refuses are skipped and counted; acne, judged by the pattern of the pixels it
+  changes, :data:`~rtfit.integrator.mistakes.BY_PATTERN`, is paired with each of the
+  others). A case
   is right when its ids are the named explanation or one of those that tie with it
   (:attr:`~rtfit.diagnosis.Diagnosis.ties`, counted); a single whose render agrees with
   the course rules' at
@@ -114,8 +115,10 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
     images = [reference.run(scene), reference.run(_scene(OTHER[name], size))]
     for m in ids:
         images.append(reference.run(scene, mistakes=(m,)))
-    paired = [m for m in changing if m not in catalogue.BY_PATTERN]  # judged alone only
-    for pair in itertools.combinations(paired, 2):
+    paired = [m for m in changing if m not in catalogue.BY_PATTERN]
+    with_pattern = [tuple(sorted((p, m))) for p in changing if p in catalogue.BY_PATTERN
+                    for m in paired]
+    for pair in [*itertools.combinations(paired, 2), *with_pattern]:
         try:
             variants.render(pair)
             image = reference.run(scene, mistakes=pair)
@@ -155,13 +158,19 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
         picked = [r for r in rows if r["kind"] == kind and r["visible"] == visible]
         return [sum(r["right"] for r in picked), len(picked)]
 
+    def score_pattern(rows: list[dict[str, Any]]) -> list[int]:
+        picked = [r for r in rows if r["kind"] == "pair"
+                  and set(r["mistakes"]) & catalogue.BY_PATTERN]
+        return [sum(r["right"] for r in picked), len(picked)]
+
     def tied(kind: str) -> int:
         return sum(r["tied"] for r in rows if r["kind"] == kind and r["visible"])
 
     out = {"scene": name, "size": list(size), "images": len(rows),
            "singles": score("single"), "invisible_singles": score("single", False),
            "pairs": score("pair"), "pairs_tied": tied("pair"), "singles_tied": tied("single"),
-           "pairs_refused": refused, "alone_only": sorted(catalogue.BY_PATTERN & set(ids)),
+           "pairs_refused": refused, "by_pattern": sorted(catalogue.BY_PATTERN & set(ids)),
+           "pattern_pairs": score_pattern(rows),
            "correct_matches": rows[0]["right"], "other_unrelated": rows[1]["right"],
            "misses": [r for r in rows if not r["right"]], "cases": rows,
            "cxx_seconds": cxx_seconds, "diagnose_seconds": seconds,
@@ -304,7 +313,8 @@ def summary(data: dict[str, Any]) -> str:
         alike = sum(bool(r.get("indistinguishable")) for r in s["misses"])
         rows.append([s["scene"], f"{w}×{h}", f"{s['singles'][0]} / {s['singles'][1]}",
                      f"{s['invisible_singles'][0]} / {s['invisible_singles'][1]}",
-                     f"{s['pairs'][0]} / {s['pairs'][1]}", s["pairs_tied"], alike,
+                     f"{s['pairs'][0]} / {s['pairs'][1]}",
+                     f"{s['pattern_pairs'][0]} / {s['pattern_pairs'][1]}", s["pairs_tied"], alike,
                      len(s["pairs_refused"]),
                      s["correct_matches"], s["other_unrelated"], s["diagnose_seconds"]])
     misses = []
@@ -325,8 +335,9 @@ def summary(data: dict[str, Any]) -> str:
         "## 12. Diagnosis", "",
         "`rtfit diagnose` on images made by the C++ reference program's mistakes build "
         f"({data['fresnel']} Fresnel). Per scene: every catalogued mistake alone and every "
-        "pair of mistakes that both change the render (but acne, judged by where it "
-        "shows, alone only), each right when its ids are the "
+        "pair of mistakes that both change the render (acne's pairs, judged by where it "
+        "shows on top of the other mistake's render, counted apart too), each right when "
+        "its ids are the "
         "named explanation or one of those the diagnosis reports as explaining the image "
         "equally well (a tie; such pairs are counted); a single whose render agrees with "
         "the course rules' at the share of pixels the diagnosis requires (changing nothing "
@@ -338,7 +349,8 @@ def summary(data: dict[str, Any]) -> str:
         "inverse-square and a directional light). Each scene's images are one batch; "
         "seconds are that batch's diagnosis.", "",
         table(["scene", "size", "singles named", "singles below the agreement matched",
-               "pairs named", "of them among ties", "misses indistinguishable",
+               "pairs named", "of them with acne", "of them among ties",
+               "misses indistinguishable",
                "pairs refused",
                "correct matches", "other scene unrelated", "seconds"], rows),
         "",

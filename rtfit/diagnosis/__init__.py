@@ -25,10 +25,14 @@ Pairs are tried when no single mistake explains the image, and otherwise those t
 add a mistake to an explaining single (one that changes nothing there gives the same
 image; in a large image each is first compared on a grid of its pixels, SCREEN_STEP).
 Of the candidates that explain it, the fewest mistakes is named (then the one judged
-within its spread at the fewest pixels, then the closest); every other one is reported
-as explaining it equally well (``ties``), unless the named one explains it as it is
-and that one only within its rounding spread. Acne (``ray-offset-missing``) is judged
-by the pattern of the pixels it changes (ACNE_SPECKLE), last, and alone only.
+within its spread at the fewest pixels, then the closest); another one is reported as
+explaining it equally well (``ties``) when it explains it as it is, or, with a named one
+judged within its spread too, when it nearly does within its own (TIE_MARGIN) and both
+render the same where float32 resolves them (:meth:`Variants.same_rules`: cut at the
+deepest depth at which neither's rounding spread is wide). Acne (``ray-offset-missing``)
+is judged by the pattern of the pixels it changes (ACNE_SPECKLE), last: on top of a
+single mistake whose render (resolved by float32) explains part of the image by its
+values, the one that leaves the fewest pixels to acne; else alone.
 
 Differing pixels are grouped by a coarse class of their course ray tree
 (:mod:`rtfit.diagnosis._paths`).

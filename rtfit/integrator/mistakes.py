@@ -101,7 +101,7 @@ IDS: tuple[str, ...] = tuple(BY_ID)
 SCHLICK = frozenset({"schlick-wrong-cosine", "schlick-wrong-r0"})
 #: Mistakes whose effect depends on how each hit rounds: a float64 program shows them at
 #: other pixels than rtfit's float32, so a diagnosis judges them by the pattern of the
-#: pixels they change, and not in pairs.
+#: pixels they change (alone, or where the image differs from another mistake's render).
 BY_PATTERN = frozenset({"ray-offset-missing"})
 #: Mistakes that alter the camera rays (the pixels where they meet a surface).
 CAMERA = frozenset(m.id for m in CATALOGUE if m.rule == "camera_rule")
