@@ -220,6 +220,14 @@ def _visibility(K: Kernel, ctx: Context, o: Any, sd: Any, tmax: Any, lit: Any) -
     return blocked
 
 
+def _step_past(hit: Hit, d: Any) -> Any:
+    """Where a shadow ray's search goes on past a surface it passes: the hit moved to
+    ``d``'s side by its secondary rays' offset, and at least by the course rule's for a
+    flat surface (``ray-offset-missing`` makes theirs 0, and the search must move on)."""
+    step = dr.maximum(hit.offset, dr.max(dr.abs(hit.p)) * limits.RAY_EPSILON)
+    return dr.fma(dr.mulsign(step, dr.dot(hit.N, d)), hit.N, hit.p)
+
+
 def _occluded_past_glass(K: Kernel, o: Any, d: Any, tmax: Any, active: Any) -> Any:
     """``glass-no-shadow``: True where a surface other than glass lies on the ray within
     (0, tmax); the nearest-hit search steps past each glass surface it meets."""
@@ -233,7 +241,7 @@ def _occluded_past_glass(K: Kernel, o: Any, d: Any, tmax: Any, active: Any) -> A
         hit = intersect(K, o, d, going)
         near = going & hit.valid & (hit.t < tmax)
         through = near & among(hit.mid, glass)
-        past = spawn(hit, d)
+        past = _step_past(hit, d)
         tmax = dr.select(through, tmax - dr.norm(past - o), tmax)
         return dr.select(through, past, o), tmax, blocked | (near & ~through), through
 
@@ -276,7 +284,7 @@ def _transmittance(K: Kernel, ctx: Context, o: Any, d: Any, tmax: Any, active: A
             through |= is_m
         seen = dr.select(near, seen * factor, seen)
         through &= near
-        past = spawn(hit, d)
+        past = _step_past(hit, d)
         tmax = dr.select(through, tmax - dr.norm(past - o), tmax)
         return dr.select(through, past, o), tmax, seen, through
 
