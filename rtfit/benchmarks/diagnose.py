@@ -12,7 +12,8 @@
   (:attr:`~rtfit.diagnosis.Diagnosis.ties`, counted); a single whose render agrees with
   the course rules' at
   :data:`~rtfit.diagnosis.MIN_AGREEING` of the pixels (it changes nothing, or fewer
-  pixels than the agreement lets differ) is right when the image is called a match. A
+  pixels than the agreement lets differ) is right when the image is called a match, and
+  a pair with such a mistake also when the other one is named alone. A
   miss whose named explanation's C++ image agrees with the case's in the same way
   (float64: the two give the same image) is marked indistinguishable.
   The correct image must match, and an image of another course scene be unrelated.
@@ -142,7 +143,10 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
         elif kind == "other":
             right = d.verdict == "unrelated"
         else:
-            right = set(made) in [set(e) for e in d.explanations]
+            named = [set(e) for e in d.explanations]
+            # a pair with a mistake that alone shows at too few pixels: or the other alone
+            right = set(made) in named or (kind == "pair" and bool(set(made) - shown)
+                                           and set(made) & shown in named)
         row = {"kind": kind, "mistakes": list(made), "visible": visible, "verdict": d.verdict,
                "named": list(d.mistakes), "ties": [list(t) for t in d.ties], "right": right,
                "tied": right and bool(d.ties), "explained": d.explained}
@@ -341,7 +345,8 @@ def summary(data: dict[str, Any]) -> str:
         "named explanation or one of those the diagnosis reports as explaining the image "
         "equally well (a tie; such pairs are counted); a single whose render agrees with "
         "the course rules' at the share of pixels the diagnosis requires (changing nothing "
-        "or too few pixels) must be called a match. A miss is indistinguishable when the "
+        "or too few pixels) must be called a match, and a pair with such a mistake may be "
+        "called the other mistake alone. A miss is indistinguishable when the "
         "C++ program's image of the named mistakes agrees with the case's in the same way "
         "(in float64 they give the same image). The correct image "
         "must match, another course scene's image be "

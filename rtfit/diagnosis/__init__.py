@@ -31,8 +31,9 @@ judged within its spread too, when it nearly does within its own (TIE_MARGIN) an
 render the same where float32 resolves them (:meth:`Variants.same_rules`: cut at the
 deepest depth at which neither's rounding spread is wide). Acne (``ray-offset-missing``)
 is judged by the pattern of the pixels it changes (ACNE_SPECKLE), last: on top of a
-single mistake whose render (resolved by float32) explains part of the image by its
-values, the one that leaves the fewest pixels to acne; else alone.
+single mistake whose render (resolved by float32) explains by its values more of the
+image than acne alone leaves explained, the one that leaves the fewest pixels to acne;
+else alone.
 
 Differing pixels are grouped by a coarse class of their course ray tree
 (:mod:`rtfit.diagnosis._paths`).
@@ -575,15 +576,22 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
     def by_pattern_on(c: Candidate, pattern: str) -> Candidate | None:
         """The mistake ``pattern`` (acne) on top of the single ``c`` (judged as it is), as
         :func:`by_pattern` judges it alone, with ``c``'s render in place of the course
-        rules': ``c`` must explain, by its values, more of the pixels that differ from
-        the course rules than the agreement lets differ, and the pixels where the image
-        differs from ``c``'s render must nearly all lie where its camera rays meet a
-        surface, and be speckle. None otherwise. Its ``rms`` is ``c``'s; its ``widened``
-        the share left to the pattern."""
-        ok = observed.agrees(variants.render(c.mistakes))
-        if np.count_nonzero(ok & differing) <= (1 - MIN_AGREEING) * ok.size:
+        rules'. A pixel is explained by its value where the image agrees with ``c``'s
+        render or with rtfit's render of the two (where acne's rounding happens to agree);
+        the rest are left to the pattern: they must be fewer, by more than the
+        agreement's allowance, than those acne alone leaves (the course rules' render or
+        acne's), nearly all lie where ``c``'s camera rays meet a surface, and be speckle.
+        None otherwise. Its ``rms`` is ``c``'s; its ``widened`` the share left to the
+        pattern."""
+        try:
+            both = variants.render((pattern, *c.mistakes))
+        except (RtfitError, ValueError):
             return None
+        ok = observed.agrees(variants.render(c.mistakes)) | observed.agrees(both)
+        alone = agree0 | observed.agrees(variants.render((pattern,)))
         off = ~ok
+        if np.count_nonzero(off) >= np.count_nonzero(~alone) - (1 - MIN_AGREEING) * ok.size:
+            return None
         surface = variants.surface(c.mistakes)
         inside = off & surface
         if not (np.count_nonzero(inside) >= MIN_AGREEING * np.count_nonzero(off)
