@@ -437,7 +437,10 @@ def test_ties_are_only_mistakes_that_render_the_same(mistakes_binary, refract):
     assert ("normal-not-flipped", "schlick-wrong-r0") not in d.ties, d.lines()
     r0 = next(c for c in d.candidates if c.mistakes == ("normal-not-flipped",
                                                         "schlick-wrong-r0"))
-    assert r0.matches()  # within its spread it would explain the image
+    assert r0.matches()  # within its spread it explains the image: reported, not a tie
+    assert ("normal-not-flipped", "schlick-wrong-r0") in d.possible, d.lines()
+    assert any(line.startswith("  not ruled out, as float32 rounding hides how they differ")
+               for line in d.lines()), d.lines()
     for tie in d.explanations:  # each gives the C++ program's image
         theirs = reference.run(refract, mistakes=tie)
         assert (np.abs(theirs - image) <= TOLERANCE).all(axis=-1).mean() >= MIN_AGREEING, tie

@@ -148,7 +148,8 @@ def scene_accuracy(name: str, quick: bool) -> dict[str, Any]:
             right = set(made) in named or (kind == "pair" and bool(set(made) - shown)
                                            and set(made) & shown in named)
         row = {"kind": kind, "mistakes": list(made), "visible": visible, "verdict": d.verdict,
-               "named": list(d.mistakes), "ties": [list(t) for t in d.ties], "right": right,
+               "named": list(d.mistakes), "ties": [list(t) for t in d.ties],
+               "possible": [list(t) for t in d.possible], "right": right,
                "tied": right and bool(d.ties), "explained": d.explained}
         if not right and kind == "pair" and d.verdict == "mistakes":
             row["indistinguishable"] = _agree(reference.run(scene, mistakes=d.mistakes),
@@ -326,6 +327,8 @@ def summary(data: dict[str, Any]) -> str:
         for r in s["misses"]:
             named = " or ".join("+".join(e) for e in [r["named"], *r["ties"]]) or "—"
             note = " (indistinguishable)" if r.get("indistinguishable") else ""
+            if r.get("possible"):
+                note += " (not ruled out: " + ", ".join("+".join(e) for e in r["possible"]) + ")"
             misses.append([s["scene"], r["kind"], "+".join(r["mistakes"]) or "—",
                            f"{r['verdict']} {named}{note}"])
     sp = data["speed"]

@@ -151,6 +151,10 @@ class Diagnosis:
     #: other sets of mistakes whose renders explain the image as well (verdict
     #: "mistakes"): on this scene they give the same image within what the file holds
     ties: list[tuple[str, ...]] = field(default_factory=list)
+    #: other sets of mistakes that explain the image within their rounding spread, as
+    #: the named one does, but render otherwise where float32 resolves them (verdict
+    #: "mistakes"): float32 cannot rule them out
+    possible: list[tuple[str, ...]] = field(default_factory=list)
     skipped: dict[str, str] = field(default_factory=dict)  # mistake id -> why not tried
     paths: dict[str, int] = field(default_factory=dict)  # class -> differing pixels in it
     path_summary: str = ""
@@ -182,6 +186,7 @@ class Diagnosis:
         return {
             "verdict": self.verdict, "mistakes": list(self.mistakes),
             "explanations": [list(m) for m in self.explanations],
+            "possible": [list(m) for m in self.possible],
             "explained": self.explained, "image": self.image, "kind": self.kind,
             "size": list(self.size), "fresnel": self.fresnel,
             "tolerance": {"value": TOLERANCE, "min_agreeing": MIN_AGREEING},
@@ -229,10 +234,13 @@ class Diagnosis:
             out.append(f"  explained by {' + '.join(self.mistakes)}: "
                        f"{100 * self.explained:.1f} % of the differing pixels, "
                        f"RMS {self.rms_before:.3g} -> {self.rms_after:.3g}")
-        elif self.verdict == "unrelated":
+        if self.possible:
+            out.append("  not ruled out, as float32 rounding hides how they differ at this "
+                       "depth: " + " or ".join(" + ".join(m) for m in self.possible))
+        if self.verdict == "unrelated":
             out.append("  unrelated: neither the course rules nor any catalogued mistake "
                        "comes near; an image of another scene?")
-        else:
+        elif self.verdict == "unexplained":
             out.append("  unexplained: no catalogued mistake, alone or in pairs, explains it")
         if self.path_summary:
             out.append(f"  where: {self.path_summary}")
@@ -504,7 +512,7 @@ def _ranked(matching: list[Candidate], candidates: list[Candidate], variants: Va
         return c.widened > 1 - MIN_AGREEING
 
     named = min(matching, key=lambda c: (len(c.mistakes), c.widened, c.rms))
-    ties = []
+    ties, possible = [], []
     for c in sorted(candidates, key=lambda c: (len(c.mistakes), c.rms)):
         if c is named or not c.mistakes or not c.changes:
             continue
@@ -513,9 +521,11 @@ def _ranked(matching: list[Candidate], candidates: list[Candidate], variants: Va
         else:
             tie = (widened(named) and c.agreeing >= MIN_AGREEING - TIE_MARGIN
                    and _same(variants, c.mistakes, named.mistakes))
+            if not tie and widened(named) and c.matches():
+                possible.append(c.mistakes)
         if tie:
             ties.append(c.mistakes)
-    return named, ties
+    return named, ties, possible
 
 
 def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
@@ -619,6 +629,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
     skipped: dict[str, str] = {}
     found: Candidate | None = base if base.matches() else None
     ties: list[tuple[str, ...]] = []
+    possible: list[tuple[str, ...]] = []
     if found is None:
         singles = []
         for m in ids:
@@ -680,7 +691,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                     if c.matches():
                         matching.append(c)
         if matching:
-            found, ties = _ranked(matching, candidates, variants)
+            found, ties, possible = _ranked(matching, candidates, variants)
     if found is base:
         verdict = "matches"
     elif found is not None:
@@ -701,7 +712,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             c.explained for c in candidates), size=observed.size,
         image=observed.source, kind=observed.kind, fresnel=fresnel, differing=n_diff,
         rms_before=base.rms, rms_after=best.rms, candidates=candidates, skipped=skipped,
-        first_differing=first, ties=ties)
+        first_differing=first, ties=ties, possible=possible)
     if first is not None:
         x, y = first
         result.first_values = (_finite_or_none(observed.values[y, x]),
