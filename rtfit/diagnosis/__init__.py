@@ -583,7 +583,8 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                                    explained=float(np.count_nonzero(inside)) / n_diff,
                                    widened=float(surface.mean()))
 
-    def by_pattern_on(c: Candidate, pattern: str) -> Candidate | None:
+    def by_pattern_on(c: Candidate, pattern: str, widen: np.ndarray | None = None
+                      ) -> Candidate | None:
         """The mistake ``pattern`` (acne) on top of the single ``c`` (judged as it is), as
         :func:`by_pattern` judges it alone, with ``c``'s render in place of the course
         rules'. A pixel is explained by its value where the image agrees with ``c``'s
@@ -592,12 +593,13 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
         agreement's allowance, than those acne alone leaves (the course rules' render or
         acne's), nearly all lie where ``c``'s camera rays meet a surface, and be speckle.
         None otherwise. Its ``rms`` is ``c``'s; its ``widened`` the share left to the
-        pattern."""
+        pattern. ``widen``: ``c``'s renders judged within it (:meth:`Variants.spread`)."""
         try:
             both = variants.render((pattern, *c.mistakes))
         except (RtfitError, ValueError):
             return None
-        ok = observed.agrees(variants.render(c.mistakes)) | observed.agrees(both)
+        ok = (observed.agrees(variants.render(c.mistakes), widen)
+              | observed.agrees(both, widen))
         alone = agree0 | observed.agrees(variants.render((pattern,)))
         off = ~ok
         if np.count_nonzero(off) >= np.count_nonzero(~alone) - (1 - MIN_AGREEING) * ok.size:
@@ -612,6 +614,23 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
         explained = float(np.count_nonzero(agree & differing)) / n_diff
         return Candidate(tuple(sorted((pattern, *c.mistakes))), float(agree.mean()), explained,
                          c.rms, c.correlation, True, float(off.mean()))
+
+    def unresolved_under_pattern(named: Candidate, singles: list[Candidate]
+                                 ) -> list[tuple[str, ...]]:
+        """With acne named on top of a mistake: acne on top of each mistake that float32
+        does not resolve (:meth:`Variants.ill_conditioned`; never named so), where
+        :func:`by_pattern_on` accepts it with its renders judged within their rounding
+        spread: float32 cannot rule them out."""
+        pattern = next(m for m in named.mistakes if m in catalogue.BY_PATTERN)
+        out = []
+        for c in singles:
+            m = c.mistakes[0]
+            if m in catalogue.BY_PATTERN or not c.changes or not variants.ill_conditioned(m):
+                continue
+            spread = variants.spread((m,))
+            if spread is not None and by_pattern_on(c, pattern, SPREAD_SAFETY * spread):
+                out.append(tuple(sorted((pattern, m))))
+        return out
 
     sample = observed.sampled(SCREEN_STEP, SCREEN_PIXELS)
 
@@ -692,6 +711,8 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                         matching.append(c)
         if matching:
             found, ties, possible = _ranked(matching, candidates, variants)
+            if len(found.mistakes) == 2 and set(found.mistakes) & catalogue.BY_PATTERN:
+                possible += unresolved_under_pattern(found, singles)
     if found is base:
         verdict = "matches"
     elif found is not None:
