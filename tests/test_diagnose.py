@@ -446,3 +446,16 @@ def test_ties_are_only_mistakes_that_render_the_same(mistakes_binary, refract):
         assert (np.abs(theirs - image) <= TOLERANCE).all(axis=-1).mean() >= MIN_AGREEING, tie
     assert "cannot tell these renders apart, and cut at the depths it resolves they render " \
            "the same" in d.lines()[1]
+
+
+def test_acne_on_top_of_a_mistake_float32_does_not_resolve_is_not_ruled_out(mistakes_binary,
+                                                                            refract):
+    # At full depth the missing flip's render is rounding noise at many glass pixels:
+    # acne on top of it is never named (its spread would take any speckle for acne), but
+    # the report says that float32 cannot rule it out.
+    pair = ("normal-not-flipped", "ray-offset-missing")
+    d = rtfit.diagnose(reference.run(refract, mistakes=pair), refract)
+    assert d.verdict == "mistakes" and pair not in d.explanations, d.lines()
+    assert pair in d.possible, d.lines()
+    assert d.lines()[2] == ("  not ruled out, as float32 rounding hides how they differ at "
+                            "this depth: normal-not-flipped + ray-offset-missing"), d.lines()
