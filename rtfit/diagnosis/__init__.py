@@ -29,7 +29,9 @@ within its spread at the fewest pixels, then the closest); another one is report
 explaining it equally well (``ties``) when it explains it as it is, or, with a named one
 judged within its spread too, when it nearly does within its own (TIE_MARGIN) and both
 render the same where float32 resolves them (:meth:`Variants.same_rules`: cut at the
-deepest depth at which neither's rounding spread is wide). Acne (``ray-offset-missing``)
+deepest depth at which neither's rounding spread is wide); one that matches within its
+spread but renders otherwise there is reported as not ruled out (``possible``), as is
+acne on top of a mistake float32 does not resolve. Acne (``ray-offset-missing``)
 is judged by the pattern of the pixels it changes (ACNE_SPECKLE), last: on top of a
 single mistake whose render (resolved by float32) explains by its values more of the
 image than acne alone leaves explained, the one that leaves the fewest pixels to acne;
