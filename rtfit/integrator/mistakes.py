@@ -72,6 +72,12 @@ CATALOGUE: tuple[Mistake, ...] = (
     Mistake("glass-no-shadow",
             "glass casts no shadow: shadow rays pass through glass",
             "local_illumination"),
+    Mistake("shadow-transmits",
+            "shadow rays pass through glass and mirrors, attenuated instead of blocked: "
+            "by 1 - F at each glass surface they cross (Schlick's F at the shadow ray's "
+            "cosine |d.N|, the ray not bent) and by a mirror's kr, so a coloured mirror "
+            "casts a coloured shadow",
+            "local_illumination"),
     Mistake("ray-offset-missing",
             "secondary rays start exactly at the hit, not offset along the normal: they "
             "can meet the surface they leave (acne)",
@@ -95,8 +101,10 @@ IDS: tuple[str, ...] = tuple(BY_ID)
 SCHLICK = frozenset({"schlick-wrong-cosine", "schlick-wrong-r0"})
 #: Mistakes whose effect depends on how each hit rounds: a float64 program shows them at
 #: other pixels than rtfit's float32, so a diagnosis judges them by the pattern of the
-#: pixels they change, and not in pairs.
+#: pixels they change (alone, or where the image differs from another mistake's render).
 BY_PATTERN = frozenset({"ray-offset-missing"})
+#: Mistakes that alter the camera rays (the pixels where they meet a surface).
+CAMERA = frozenset(m.id for m in CATALOGUE if m.rule == "camera_rule")
 #: Mistakes that alter how the glass rule orients, refracts and weighs.
 GLASS = frozenset(m.id for m in CATALOGUE if m.rule == "glass_rule")
 

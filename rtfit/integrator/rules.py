@@ -220,6 +220,14 @@ def _visibility(K: Kernel, ctx: Context, o: Any, sd: Any, tmax: Any, lit: Any) -
     return blocked
 
 
+def _step_past(hit: Hit, d: Any) -> Any:
+    """Where a shadow ray's search goes on past a surface it passes: the hit moved to
+    ``d``'s side by its secondary rays' offset, and at least by the course rule's for a
+    flat surface (``ray-offset-missing`` makes theirs 0, and the search must move on)."""
+    step = dr.maximum(hit.offset, dr.max(dr.abs(hit.p)) * limits.RAY_EPSILON)
+    return dr.fma(dr.mulsign(step, dr.dot(hit.N, d)), hit.N, hit.p)
+
+
 def _occluded_past_glass(K: Kernel, o: Any, d: Any, tmax: Any, active: Any) -> Any:
     """``glass-no-shadow``: True where a surface other than glass lies on the ray within
     (0, tmax); the nearest-hit search steps past each glass surface it meets."""
@@ -233,12 +241,57 @@ def _occluded_past_glass(K: Kernel, o: Any, d: Any, tmax: Any, active: Any) -> A
         hit = intersect(K, o, d, going)
         near = going & hit.valid & (hit.t < tmax)
         through = near & among(hit.mid, glass)
-        past = spawn(hit, d)
+        past = _step_past(hit, d)
         tmax = dr.select(through, tmax - dr.norm(past - o), tmax)
         return dr.select(through, past, o), tmax, blocked | (near & ~through), through
 
     out = dr.while_loop((mi.Point3f(o), mi.Float(tmax), dr.full(mi.Bool, False, n),
                          mi.Bool(active)), cond, body, label="shadow past glass")
+    return out[2]
+
+
+def _transmittance(K: Kernel, ctx: Context, o: Any, d: Any, tmax: Any, active: Any) -> Any:
+    """``shadow-transmits``: what of a light reaches the end of the shadow ray (o, d, tmax)
+    through the specular surfaces on it: at each glass surface it crosses 1 − F, Schlick's
+    F at the ray's cosine |d·N| (the same r0 from either side; with ``glass-no-shadow``,
+    1), at each mirror its kr; 0 past any other surface. The search steps past each
+    specular surface it meets."""
+    t = K.t
+    n = dr.width(active)
+    glass = t.by_code.get(plugins.GLASS, [])
+    mirror = t.by_code.get(plugins.MIRROR, [])
+    keep_glass = "glass-no-shadow" in K.settings.mistakes
+    if not K.settings.shadows:
+        return dr.full(mi.Color3f, 1.0, n)
+
+    def cond(o: Any, tmax: Any, seen: Any, going: Any) -> Any:
+        return going
+
+    def body(o: Any, tmax: Any, seen: Any, going: Any) -> tuple[Any, Any, Any, Any]:
+        hit = intersect(K, o, d, going)
+        near = going & hit.valid & (hit.t < tmax)
+        factor = dr.zeros(mi.Color3f, n)
+        through = mi.Bool(False)
+        if glass:
+            is_g = among(hit.mid, glass)
+            F = 0.0 if keep_glass else optics.fresnel_schlick(
+                pick(ctx, hit.mid, glass, "eta", mi.Float(1.5)), dr.abs(dr.dot(d, hit.N)))
+            factor = dr.select(is_g, mi.Color3f(1.0 - F), factor)
+            through |= is_g
+        if mirror:
+            is_m = among(hit.mid, mirror)
+            factor = dr.select(is_m, pick(ctx, hit.mid, mirror, "kr", mi.Color3f(0.0)), factor)
+            through |= is_m
+        seen = dr.select(near, seen * factor, seen)
+        through &= near
+        past = _step_past(hit, d)
+        tmax = dr.select(through, tmax - dr.norm(past - o), tmax)
+        return dr.select(through, past, o), tmax, seen, through
+
+    with dr.suspend_grad():
+        out = dr.while_loop((mi.Point3f(dr.detach(o)), mi.Float(dr.detach(tmax)),
+                             dr.full(mi.Color3f, 1.0, n), mi.Bool(active)), cond, body,
+                            label="shadow through specular surfaces")
     return out[2]
 
 
@@ -272,14 +325,18 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
         NL = dr.dot(Ns, Ldir)
         lit = mask & (NL > 0)
 
-        def visible() -> tuple[Any]:
-            blocked = _visibility(K, ctx, o, sd, tmax, lit)
+        def shading() -> Any:
             value = kd * NL
             if ks is not None:
                 H = dr.normalize(Ldir + V)
                 NH = dr.dot(Ns, H)
                 value += ks * dr.select(NH > 0, dr.power(dr.maximum(NH, limits.TINY), shininess),
                                         0.0)
+            return value
+
+        def visible() -> tuple[Any]:
+            blocked = _visibility(K, ctx, o, sd, tmax, lit)
+            value = shading()
             if hit.width is None:
                 return (dr.select(~blocked, Il * value, 0.0),)
             # The shadow's borders moving across the footprint (value 0).
@@ -288,7 +345,11 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
             moved = footprint.visible_share(K, ctx, o, sd, tmax, across, to_point)
             return (Il * value * (dr.select(~blocked, 1.0, 0.0) + moved),)
 
-        (value,) = when(ctx, lit, visible, (dr.zeros(mi.Color3f, n),))
+        def transmitted() -> tuple[Any]:  # shadow-transmits (primal renders only)
+            return (Il * shading() * _transmittance(K, ctx, o, sd, tmax, lit),)
+
+        shaded = transmitted if "shadow-transmits" in K.settings.mistakes else visible
+        (value,) = when(ctx, lit, shaded, (dr.zeros(mi.Color3f, n),))
         return value, lit
 
     def point(pos: Any, Il: Any, inverse_square: Any, mask: Any) -> tuple[Any, Any]:
