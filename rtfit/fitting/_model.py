@@ -166,10 +166,9 @@ class RenderModel(ForwardModel):
         return self.image(theta), self.jacobian_at(theta)
 
     def _count(self, t0: float) -> None:
-        seconds = time.perf_counter() - t0
         self.renders += 1
         self.tally.renders += 1
-        self.tally.seconds += seconds
+        self.tally.seconds += time.perf_counter() - t0
 
     def _copy(self) -> RenderModel:
         """A shallow copy sharing the Mitsuba scene, the memoised renders and the tally,

@@ -145,9 +145,8 @@ class Residual:
         parameters, pulls the minimum towards those that render with less noise)."""
         mean = np.mean(values, axis=0)
         loss = 0.5 * float(mean @ mean)
-        k = len(values)
-        if k > 1:
-            loss -= 0.5 * float(np.sum(np.var(values, axis=0, ddof=1))) / k
+        if len(values) > 1:
+            loss -= 0.5 * float(np.sum(np.var(values, axis=0, ddof=1))) / len(values)
         return loss
 
     def evaluate(self, y: np.ndarray) -> float:

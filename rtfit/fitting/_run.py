@@ -308,7 +308,10 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
         with clock.phase("solver"):
             log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
                                      search.residual.target)
-    with clock.phase("compile"):  # after the first render: JAX loads meanwhile
+    if opts.scan is not True and not _is_constant(search):  # the search's first renders
+        with clock.phase("solver"):  # while JAX loads: its own call finds them memoised
+            search.residual.preconditioned(theta, log_gain)
+    with clock.phase("compile"):  # after the first renders: JAX loads meanwhile
         _solve.warm_up(solver, final.residual.q)
         _solve.warm_up(polisher, final.residual.q)
     fit = Fit(opts, clock, progress, solver, polisher, solver_name, delta)

@@ -266,17 +266,18 @@ class Linearization:
         return bool(math.isfinite(self.loss) and np.all(np.isfinite(self.rho))
                     and np.all(np.isfinite(self.big)))
 
+    @functools.cached_property
+    def _total(self) -> float:  # asked at every step of a solve
+        return 2.0 * self.loss if self.residual is None else float(self.residual @ self.residual)
+
     def sigma2(self, floor: float = 0.0) -> float:
         """The residual variance per value (of the mean residual where known: a debiased
         loss says how well the model's expectation fits, not how noisy the data are)."""
-        total = float(self.residual @ self.residual) if self.residual is not None \
-            else 2.0 * self.loss
-        return max(total / max(self.n - self.q, 1), floor)
+        return max(self._total / max(self.n - self.q, 1), floor)
 
     def decrement2(self) -> float:
         """Twice the decrease the Gauss–Newton model still predicts (ρ's head, squared)."""
-        head = self.rho[:-1]
-        return float(head @ head)
+        return float(self.rho[:-1] @ self.rho[:-1])
 
     def move2(self, step: np.ndarray) -> float:
         """‖J·step‖²."""
@@ -591,9 +592,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
         d2 = here.decrement2()
         g = d2 <= tolerances.gtol * s2
         dec = math.sqrt(d2 / s2)
-        if step is None:
-            return g, g, dec
-        return g, here.move2(step) <= tolerances.stol * s2, dec
+        return g, (g if step is None else here.move2(step) <= tolerances.stol * s2), dec
 
     state = start(y)
     steps = accepted = accepted_since_start = rejections = 0
