@@ -1,11 +1,11 @@
 """How well rtfit's AD sees each pixel-integrated derivative (``rtfit bench edges``).
 
 For one parameter θ of each kind (``glass.eta``, ``mirror.kr:grey``, a diffuse ``kd``, a
-sphere's centre and radius, a quad's corner, the camera's eye and ``fovy``, a light's
-position) on the course scenes (``crosscheck.cfg``: glass and mirror balls before an
-emissive checker; ``refract.cfg``; ``reflect.cfg``), on the photo scene of the
-calibration benchmark (a glass ball before an emissive checker) and on an emissive ball
-(:data:`LAMP_CFG`), at a small size:
+sphere's centre (a glass and a mirror ball's) and radius, a quad's corner, the camera's
+eye and ``fovy``, a light's position) on the course scenes (``crosscheck.cfg``: glass
+and mirror balls before an emissive checker; ``refract.cfg``; ``reflect.cfg``), on the
+photo scene of the calibration benchmark (a glass ball before an emissive checker) and
+on an emissive ball (:data:`LAMP_CFG`), at a small size:
 
 * **AD, forward**: Dr.Jit forward mode through ``mi.render`` (``dr.forward``) of an
   ``AD_SPP`` render, edges included (:mod:`rtfit.integrator.footprint`); θ enters the
@@ -83,8 +83,8 @@ sphere center -1.1 0.2 0 radius 0.9 material lamp
 #: (label, scene: a file in scenes/, "photo" or "lamp", parameters), in the table's order
 CASES = (
     ("ball", "crosscheck.cfg", ("glass.eta", "mirror.kr:grey", "sphere0.center:x",
-                                "sphere0.radius", "quad0.corner:x", "camera.eye:x",
-                                "camera.fovy")),
+                                "sphere0.radius", "sphere1.center:x", "quad0.corner:x",
+                                "camera.eye:x", "camera.fovy")),
     ("photo", "photo", ("glass.eta", "sphere0.center:x", "sphere0.radius", "camera.fovy")),
     ("refract", "refract.cfg", ("glass.eta", "mirror.kr:grey", "red.kd:grey",
                                 "sphere0.center:x", "sphere0.radius", "camera.eye:x",

@@ -231,11 +231,11 @@ class Silhouettes:
         return take(self.kept) + take(self.sign) * (cover - dr.detach(cover))
 
 
-#: mirror spheres' rims have a band (:func:`_banded`) up to this depth: seen directly.
-#: Seen through glass, where the ray that reaches the rim turns with the parameters
-#: too, the band's frozen derivative measured worse than the point samples' own
-#: (``rtfit bench edges``)
-MIRROR_BAND_DEPTH = 0
+#: mirror spheres' rims have a band (:func:`_banded`) up to this depth: seen directly
+#: and in one reflection (a mirror's, the outside of a glass ball). Seen through glass,
+#: where the ray that reaches the rim turns with the parameters too, the band's frozen
+#: derivative measured worse than the point samples' own (``rtfit bench edges``)
+MIRROR_BAND_DEPTH = 1
 
 
 def _banded(K: Any, level: int) -> set[int]:
