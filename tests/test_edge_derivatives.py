@@ -212,23 +212,3 @@ def test_silhouette_twins_and_their_descendants_carry_no_value():
     ad = dr.grad(image).numpy().astype(np.float64)
     assert abs(ad.sum() / fd.sum() - 1) < 0.005, (ad.sum(), fd.sum())
 
-
-
-#: the lamp scene's ball as a mirror: near its rim the reflection squeezes the checker
-#: and the background past the rim into a sliver along it
-MIRROR_BALL_CFG = bench.LAMP_CFG.format(w=SIZE[0], h=SIZE[1]).replace(
-    "material lamp emissive radiance 2 1.6 1.2", "material lamp perfect_specular kr 0.8 0.8 0.8")
-
-
-def test_a_mirror_balls_motion_moves_the_band_along_its_rim():
-    """A mirror sphere's reflection turns as the square root of the distance from its rim:
-    the point samples' derivative inside the rim is steep there, and summed over the
-    samples it overshot the image's change by a third."""
-    scene = rtfit.parse_cfg(MIRROR_BALL_CFG, "mirror_ball.cfg")
-    seen = _compare(scene, "sphere0.center:x")
-    # Measured: the image sum within 2 % of the differences' (a third over without the
-    # band), the correlation 0.92 of their own. The 5 % target plus the differences'
-    # spread, and 0.85 of the correlation, leave room for other CPUs' rounding.
-    assert abs(seen["sum"] - seen["fd_sum"]) <= 0.05 * abs(seen["fd_sum"]) + seen["fd_spread"]
-    assert seen["corr"] >= 0.85 * seen["self_corr"], (seen["corr"], seen["self_corr"])
-    assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)

@@ -296,7 +296,7 @@ class _Rays:
         self.K, self.pixel, self.sub = K, pixel, sub
         self.records = self.src = self.parents = self.par = self.is_a = None
         self.silhouettes: footprint.Silhouettes | None = None
-        #: per lane, the sphere whose rim band the lane or an ancestor hit
+        #: per lane, the glass sphere whose rim band the lane or an ancestor hit
         #: (:attr:`~rtfit.integrator.footprint.Silhouettes.frozen`); None if none
         self.frozen: Any = None
 
@@ -483,7 +483,7 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
 
 def _frozen(K: Kernel, ctx: Context, frozen: Any, now: Any, o: Any, d: Any
             ) -> tuple[Context, Any, Any]:
-    """Lanes in (or descended from) a banded rim's band: that sphere's values detached,
+    """Lanes in (or descended from) a glass rim's band: that sphere's values detached,
     and the ray detached where it enters the band (``now``)."""
     if now is not None:
         band = now != limits.NONE

@@ -21,9 +21,8 @@ footprint converges to the point light, and each sphere or quad on the ray block
 share of it it covers (:func:`visible_share`); a sphere's rim and a quad's edge, seen
 directly, in mirrors or through glass, and a plane's horizon count through twin rays
 (:func:`silhouettes`).
-Across a glass sphere's rim the radiance is continuous but changes too fast to sample,
-and a mirror sphere's reflection squeezes the view past its rim into a sliver along it:
-twins at either side of a band along such a rim take its share.
+Across a glass sphere's rim the radiance is continuous but changes too fast to sample:
+twins at either side of a band along it take its share.
 """
 
 from __future__ import annotations
@@ -170,10 +169,10 @@ HORIZON_DEPTH = 2
 
 #: a sphere's rim counts for the samples this many pixels inside and outside it, not a
 #: sample's cell: more samples, each with a smaller share, see the rim move. Inside a
-#: banded rim (:func:`_banded`) the twin passes this far in, beyond the sliver in which
-#: the Fresnel term and the views through the glass or in the mirror change faster than
-#: samples resolve, while the band's rays, whose derivative the twins take, stay few
-#: (a compromise found by measurement: ``rtfit bench edges``)
+#: glass sphere's rim the twin passes this far in, beyond the sliver in which the Fresnel
+#: term and the views through the glass change faster than samples resolve, while the
+#: band's rays, whose derivative the twins take, stay few (a compromise found by
+#: measurement: ``rtfit bench edges``)
 RIM_BAND_PIXELS = 0.25
 
 
@@ -192,9 +191,7 @@ class Silhouettes:
     A glass sphere's radiance is continuous across its rim (F = 1 at grazing), but
     changes within a sliver of it faster than any sample resolves (the Fresnel term
     goes as the square root of the distance from the rim, and the reflected and
-    refracted views are squeezed into it); a mirror sphere's reflection turns as the
-    square root of the distance from its rim, which squeezes the view past the rim into
-    such a sliver (:func:`_banded`). There the inside twin passes a whole
+    refracted views are squeezed into it). There the inside twin passes a whole
     half-width inside, and the rays that hit the band between it and the rim keep
     their value but leave their derivative in the sphere's place and in the ray to the
     twins (:attr:`frozen`): the band's radiance, moving with the rim, changes the
@@ -207,8 +204,8 @@ class Silhouettes:
     sign: Any  # +1 for inside twins, −1 for outside twins, 0 for the level's rays
     width: Any  # the footprint's half-width at the silhouette
     turn: Any  # twins: what their direction adds (0 elsewhere)
-    #: the glass (or mirror) sphere whose rim band a level's ray hits (limits.NONE
-    #: elsewhere): its derivative in that sphere and in the ray leaves to the twins
+    #: the glass sphere whose rim band a level's ray hits (limits.NONE elsewhere): its
+    #: derivative in that sphere and in the ray leaves to the twins
     frozen: Any
 
     def weight(self, K: Any, ctx: Any, take: Any, o: Any, d: Any) -> Any:
@@ -231,25 +228,11 @@ class Silhouettes:
         return take(self.kept) + take(self.sign) * (cover - dr.detach(cover))
 
 
-#: mirror spheres' rims have a band (:func:`_banded`) up to this depth: seen directly
-#: and in one reflection (a mirror's, the outside of a glass ball). Seen through glass,
-#: where the ray that reaches the rim turns with the parameters too, the band's frozen
-#: derivative measured worse than the point samples' own (``rtfit bench edges``)
-MIRROR_BAND_DEPTH = 1
-
-
-def _banded(K: Any, level: int) -> set[int]:
-    """The materials whose spheres' rims have a band: glass, and mirrors up to
-    :data:`MIRROR_BAND_DEPTH`."""
-    codes = (plugins.GLASS, plugins.MIRROR) if level <= MIRROR_BAND_DEPTH else (plugins.GLASS,)
-    return {m.index for code in codes for m in K.t.by_code.get(code, [])}
-
-
-def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
+def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
     """Per sphere: (index, g, footprint half-width, the closest point's t, the first
-    surface's t, the outward direction there; where the rim is ahead; whether its rim
-    has a band, :func:`_banded`)."""
-    banded = _banded(K, level)
+    surface's t, the outward direction there; where the rim is ahead; whether it is
+    glass)."""
+    glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
     for i, s in enumerate(K.t.spheres):
         co = s.centre - o
         tc = dr.dot(co, d)
@@ -261,7 +244,7 @@ def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
         width = footprint_at(tc)
         # (a footprint as wide as the sphere does not see a straight edge)
         yield (i, g, width, tc, dr.select(g < 0, t0, tc), -perp / dr.maximum(m, limits.TINY),
-               outside & (tc > 0) & (width < LARGEST * s.radius), s.mid in banded)
+               outside & (tc > 0) & (width < LARGEST * s.radius), s.mid in glass)
 
 
 def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
@@ -357,13 +340,13 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     t_turn = dr.zeros(mi.Float, n)
     t_block = dr.zeros(mi.Float, n)
     out_best = dr.zeros(mi.Vector3f, n)
-    band_best = dr.full(mi.Bool, False, n)
+    glass_best = dr.full(mi.Bool, False, n)
     live = dr.max(w) > 0
     far = 0.5 * dr.maximum(dr.norm(dDx), dr.norm(dDy))  # (an angle: at infinity)
-    rims = [*_sphere_rims(K, o, d, footprint_at, level), *_quad_rims(K, o, d, footprint_at),
+    rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at),
             *(_plane_horizons(K, o, d, far) if level <= HORIZON_DEPTH else ())]
     band = RIM_BAND_PIXELS * 2 * max(1, math.isqrt(K.spp))  # (in half-widths of a cell)
-    for index, g, width, tt, tb, out, ahead, has_band in rims:
+    for index, g, width, tt, tb, out, ahead, glass in rims:
         if index < len(K.t.spheres):
             width = width * band
         q = dr.abs(g) / dr.maximum(width, limits.TINY)
@@ -373,23 +356,23 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
         g_best, width_best = dr.select(ok, g, g_best), dr.select(ok, width, width_best)
         t_turn, t_block = dr.select(ok, tt, t_turn), dr.select(ok, tb, t_block)
         out_best = dr.select(ok, out, out_best)
-        band_best = dr.select(ok, has_band, band_best)
+        glass_best = dr.select(ok, glass, glass_best)
     found = best != limits.NONE
     found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)  # (horizons: at infinity)
     best = dr.select(found, best, limits.NONE)
-    frozen = dr.select(found & band_best & (g_best < 0), best, limits.NONE)
+    frozen = dr.select(found & glass_best & (g_best < 0), best, limits.NONE)
     # One kernel evaluates the mask and what the twins read (not one kernel each).
-    dr.schedule(best, g_best, width_best, t_turn, out_best, band_best, frozen)
+    dr.schedule(best, g_best, width_best, t_turn, out_best, glass_best, frozen)
     near = dr.compress(found)
     if dr.width(near) == 0:
         return None
     # Two twins pass just inside and just outside the edge: the radiance on either
-    # side at the edge itself; inside a banded rim, at the band's inner side.
+    # side at the edge itself; inside a glass rim, at the band's inner side.
     g = dr.gather(mi.Float, g_best, near)
     width = dr.gather(mi.Float, width_best, near)
     t = dr.maximum(dr.gather(mi.Float, t_turn, near), limits.TINY)
     out = dr.gather(mi.Vector3f, out_best, near)
-    inside = dr.select(dr.gather(mi.Bool, band_best, near), 1.0, TWIN_GAP)
+    inside = dr.select(dr.gather(mi.Bool, glass_best, near), 1.0, TWIN_GAP)
     k = dr.width(near)
     turns = [out * (-(g + gap * width) / t) for gap in (inside, -TWIN_GAP)]
     near2 = tables.concat([near, near])
