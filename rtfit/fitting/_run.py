@@ -78,34 +78,14 @@ def _default_delta(problem: FitProblem) -> float:
     return 0.02 * (top if top > 0 else 1.0)
 
 
-def _nonfinite_message(level: Level) -> str:
-    if level.model.error is not None:
-        return f"the renderer failed: {level.model.error}"
-    bad = int(np.count_nonzero(~np.isfinite(level.residual.target)))
-    if bad:
-        return (f"the residuals are not finite: the target has {bad} non-finite value(s) "
-                f"inside the mask")
-    return "the residuals are not finite at the starting point"
-
-
 # -- stages -------------------------------------------------------------------------------------
 
 
-def _fit_step(problem: FitProblem, res: Residual, clock: Clock, stage: str, step: int,
-              loss: float, y: np.ndarray, accepted: bool) -> FitStep:
-    t, g = res.split(y)
-    return FitStep(stage, step, loss, types.MappingProxyType(
-        {q.name: float(v) for q, v in zip(problem.params, t, strict=True)}),
-        math.exp(g) if problem.free_gain else None, accepted,
-        time.perf_counter() - clock.start, clock.renders())
-
-
-def _rotated(level: Level, res: Residual, outcome: _solve.Outcome,
-             cap: float = ROTATION_CAP) -> Level:
+def _rotated(level: Level, res: Residual, outcome: _solve.Outcome) -> Level:
     """The level with its FD directions along the principal axes of the Jacobian found
-    by the search (the gain projected out), each step scaled so that it changes the
-    image about as much as one FD step of the strongest axis (at most ``cap`` times the
-    parameters' own steps): a valley's own change is measured, not left as the small
+    by the search (the gain projected out), each step scaled so that it changes the image
+    about as much as one FD step of the strongest axis (at most ``ROTATION_CAP`` times
+    the parameters' own steps): a valley's own change is measured, not left as the small
     remainder of large columns."""
     jac = outcome.jacobian
     if jac is None or res.p < 2:
@@ -122,19 +102,16 @@ def _rotated(level: Level, res: Residual, outcome: _solve.Outcome,
         cols = cols - g @ np.linalg.lstsq(g, cols, rcond=None)[0]
     w, vec = np.linalg.eigh(cols.T @ cols)
     lam = w / w.max()
-    scale = np.minimum(cap, 1.0 / np.sqrt(np.maximum(lam, 1e-12)))
+    scale = np.minimum(ROTATION_CAP, 1.0 / np.sqrt(np.maximum(lam, 1e-12)))
     directions = (vec * scale) * h[:, None]
-    model = level.model.with_directions(directions)
-    return Level(level.name, model, level.residual.with_model(model), level.mask, level.image,
-                  level.quantisation)
+    return _with_model(level, level.model.with_directions(directions))
 
 
-def _noise_free(level: Level, theta: np.ndarray, log_gain: float,
-                noise: float | None = None) -> bool:
+def _noise_free(level: Level, theta: np.ndarray, log_gain: float) -> bool:
     """Whether the target shows no noise where the render is locally linear: together with a
     model of one sample pattern, a target that this model can match exactly (a render
     made with the same samples)."""
-    if level.quantisation is not None or noise:
+    if level.quantisation is not None:
         return False
     image = math.exp(log_gain) * level.model.image(theta).reshape(level.model.shape)
     sigma, _ = _diagnose.target_noise(level.image, image, level.mask, None)
@@ -142,10 +119,9 @@ def _noise_free(level: Level, theta: np.ndarray, log_gain: float,
     return bool(sigma <= 1e-5 * max(scale, 1e-12))  # NaN (unknown) is not noise-free
 
 
-def _quality(level: Level, theta: np.ndarray, log_gain: float, noise: float | None = None,
-             target_spp: int | None = None) -> float:
-    """Residual RMS over the noise expected from the target (``noise``, or the model's own
-    sampling error at ``target_spp``, or estimated) and the model's sampling."""
+def _quality(opts: FitOptions, level: Level, theta: np.ndarray, log_gain: float) -> float:
+    """Residual RMS over the noise expected from the target (the ``noise`` option, or the
+    model's own sampling error at ``target_spp``, or estimated) and the model's sampling."""
     model = level.model
     res = level.residual
     image = model.image(theta)
@@ -164,10 +140,10 @@ def _quality(level: Level, theta: np.ndarray, log_gain: float, noise: float | No
         other = model.image(theta, seed=seeds.seed("pattern", 1, model.seed))
         d = gain * (other - image)[res.used]
         per_pattern = model_sigma = math.sqrt(0.5 * float(d @ d) / max(d.size, 1))
-    if noise is not None:
-        sigma = max(noise, sigma if level.quantisation is not None else 0.0)
-    elif target_spp is not None:
-        sigma = per_pattern * math.sqrt(model.spp / target_spp)
+    if opts.noise is not None:
+        sigma = max(opts.noise, sigma if level.quantisation is not None else 0.0)
+    elif opts.target_spp is not None:
+        sigma = per_pattern * math.sqrt(model.spp / opts.target_spp)
     expected = math.hypot(sigma, model_sigma)
     floor = 1e-3 * math.sqrt(float(res.target @ res.target) / max(res.n, 1))
     return rms / max(expected, floor, 1e-12)
@@ -318,13 +294,11 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
 def _report_step(fit: Fit, problem: FitProblem, res: Residual, name: str,
                  step: _solve.Step) -> None:
     if fit.progress is not None:
-        fit.progress(_fit_step(problem, res, fit.clock, name, step.step, step.loss, step.y,
-                               step.accepted))
-
-
-def _inside(res: Residual, limit: float, y_a: np.ndarray, y_b: np.ndarray) -> bool:
-    # the render is linear in the gain: only the parameters need the FD's region
-    return res.below(y_a, y_b, limit, gain=False)
+        t, g = res.split(step.y)
+        fit.progress(FitStep(name, step.step, step.loss, types.MappingProxyType(
+            {q.name: float(v) for q, v in zip(problem.params, t, strict=True)}),
+            math.exp(g) if problem.free_gain else None, step.accepted,
+            time.perf_counter() - fit.clock.start, fit.clock.renders()))
 
 
 def _solved(fit: Fit, state: State, level: Level, theta: np.ndarray, log_gain: float,
@@ -345,7 +319,9 @@ def _solved(fit: Fit, state: State, level: Level, theta: np.ndarray, log_gain: f
         outcome = _solve.solve(
             res, res.y_of(theta, log_gain), solver, max_steps=max_steps,
             tolerances=tolerances, restarts=RESTARTS if res.q > 1 else 0, floor=floor,
-            limit=None if limit is None else functools.partial(_inside, res, limit),
+            # the render is linear in the gain: only the parameters need the FD's region
+            limit=None if limit is None else functools.partial(res.below, xtol=limit,
+                                                               gain=False),
             on_step=functools.partial(_report_step, fit, problem, res, name))
         theta, log_gain = res.split(outcome.y)
     if kind == "polish" and outcome.status is FitStatus.MAX_STEPS:  # its own budget
@@ -397,8 +373,7 @@ def _scan_if_poor(fit: Fit, state: State) -> State:
     if fit.opts.scan != "auto" or not _has_eta(state):
         return state
     with fit.clock.phase("solver"):
-        poor = _quality(state.search, state.theta, state.log_gain, fit.opts.noise,
-                        fit.opts.target_spp) > SCAN_RATIO
+        poor = _quality(fit.opts, state.search, state.theta, state.log_gain) > SCAN_RATIO
     if not poor:
         return state
     scanned, better = _scanned(fit, state)
@@ -437,8 +412,7 @@ def _local_scan(fit: Fit, state: State) -> State:
     if fit.opts.scan is False or len(problem.params) > LOCAL_PARAMS or "local_scan" in OFF:
         return state
     with fit.clock.phase("solver"):
-        if _quality(level, theta, state.log_gain, fit.opts.noise,
-                    fit.opts.target_spp) <= STAIRCASE_RATIO:
+        if _quality(fit.opts, level, theta, state.log_gain) <= STAIRCASE_RATIO:
             return state
         loss = functools.partial(_loss_at, level, problem.free_gain, state.log_gain)
         current = best = loss(theta)
@@ -465,8 +439,8 @@ def _final_stage(fit: Fit, state: State) -> State:
     if opts.jacobian == "fd" and "rotated" not in OFF:
         final = _rotated(final, state.res, state.outcome)
     state = dataclasses.replace(state, final=final)
-    if final.model.patterns == 1 and opts.target_spp is None and "refine" not in OFF and \
-            _noise_free(final, state.theta, state.log_gain, opts.noise):
+    if final.model.patterns == 1 and opts.target_spp is None and not opts.noise and \
+            "refine" not in OFF and _noise_free(final, state.theta, state.log_gain):
         done = _refine(fit, dataclasses.replace(state, wide=final.model))
     elif final.model.spp > 1:
         done = _solved(fit, state, final, state.theta, state.log_gain, "polish")
@@ -560,8 +534,7 @@ def _staircase(fit: Fit, state: State) -> State:
             not out.decrement <= STAIRCASE:  # (NaN: no prediction)
         return state
     with fit.clock.phase("solver"):
-        quality = _quality(state.final, state.theta, state.log_gain, fit.opts.noise,
-                           fit.opts.target_spp)
+        quality = _quality(fit.opts, state.final, state.theta, state.log_gain)
     if quality > STAIRCASE_VERDICT:
         return state
     step = np.linalg.lstsq(out.jacobian, -out.residual, rcond=None)[0] / state.res.scale
@@ -617,32 +590,19 @@ def _check_ad(fit: Fit, state: State) -> State:
                 f"minimum {dec:.3g} standard errors away (use jacobian='fd')")))
 
 
-def _result(fit: Fit, state: State) -> FitResult:
-    """Error bars, diagnostics and the verdict (:mod:`rtfit.fitting._verdict`)."""
-    args = (list(state.history), state.steps, state.accepted, fit.clock, fit.solver_name,
-            fit.delta, dict(state.scans))
-    if state.failed:
-        level = state.final if state.res.model is state.final.model else state.search
-        return failed(state.problem, state.final, state.theta, state.log_gain, state.outcome,
-                      _nonfinite_message(level), *args)
-    return finish(state.problem, state.final, state.res, state.outcome, state.theta,
-                  state.log_gain, *args, state.valley, state.moved, state.valley_searched,
-                  list(state.extra), state.wide)
-
-
 STAGES = (_scan_first, _search, _scan_if_poor, _steps_again, _local_scan, _final_stage,
           _valley_search, _staircase, _noise_free_bars, _check_ad)
 
 
 def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:
     """Fit ``problem``: its :data:`STAGES` in turn, each from the state the one before
-    left, until one fails (see the module docstring); never raises for a failed fit."""
+    left, until one fails (see the module docstring); never raises for a failed fit. Error
+    bars, diagnostics and the verdict: :mod:`rtfit.fitting._verdict`."""
     fit, state = _start(problem, progress)
     if _is_constant(state.search):
-        return constant(problem, state.final, state.theta, fit.clock, fit.solver_name,
-                        fit.delta)
+        return constant(fit, state)
     for stage in STAGES:
         state = stage(fit, state)
         if state.failed:
-            break
-    return _result(fit, state)
+            return failed(fit, state)
+    return finish(fit, state)

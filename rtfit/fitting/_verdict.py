@@ -17,19 +17,21 @@ import dataclasses
 import math
 import time
 import types
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from rtfit.fitting import _diagnose, _solve, _stats, _steps, _valley
+from rtfit.fitting import _diagnose, _stats, _steps
 from rtfit.fitting._levels import Clock, Level, make_level, start
-from rtfit.fitting._model import RenderModel
 from rtfit.fitting._params import FitParameter, resolve
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, loss_value, psi
 from rtfit.fitting._result import FitNote, FitResult, FitStatus
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import factor, frozen
+
+if TYPE_CHECKING:
+    from rtfit.fitting._run import Fit, State
 
 DIAGNOSE_PIXELS = 100 * 75
 SUGGEST_STEP = 1.0  # FD steps of candidate parameters, in units of the usual ones
@@ -40,16 +42,6 @@ AT_BOUND = 0.1  # an estimate within this many FD steps of a bound is pinned the
 MIN_PIXELS = 16
 CHANGED = 1e-4
 _STOPPED = {FitStatus.STALLED: "stalled", FitStatus.MAX_STEPS: "ran out of steps"}
-
-
-def _settings(problem: FitProblem, solver_name: str, delta: float) -> dict[str, Any]:
-    o = problem.options
-    return {"solver": solver_name, "jacobian": o.jacobian, "loss": o.loss, "loss_scale": delta,
-            "fresnel": o.fresnel, "ray_offset": o.ray_offset, "spp": o.spp,
-            "exposure": o.exposure, "size": list(problem.size), "downsample": o.downsample,
-            "seed": o.seed,
-            "patterns": o.patterns if o.spp > 1 else 1,
-            "valley_patterns": o.valley_patterns, "noise": o.noise, "target_spp": o.target_spp}
 
 
 def _mapping(names: tuple[str, ...], values: Any) -> types.MappingProxyType:
@@ -67,11 +59,31 @@ def fitted_scene(problem: FitProblem, theta: np.ndarray) -> Any:
         return None
 
 
-def _empty_result(problem: FitProblem, final: Level, theta: np.ndarray, log_gain: float,
-                  status: FitStatus, message: str, history: list[float], steps: int, accepted: int,
-                  clock: Clock, solver_name: str, delta: float,
-                  scans: dict[str, tuple[tuple[float, float], ...]],
+def _result(fit: Fit, state: State, gain: float, **fields: Any) -> FitResult:
+    """A :class:`FitResult` of ``fields`` and what every result says of the fit."""
+    problem, o, clock = state.problem, state.problem.options, fit.clock
+    names = problem.names
+    settings = {"solver": fit.solver_name, "jacobian": o.jacobian, "loss": o.loss,
+                "loss_scale": fit.delta, "fresnel": o.fresnel, "ray_offset": o.ray_offset,
+                "spp": o.spp, "exposure": o.exposure, "size": list(problem.size),
+                "downsample": o.downsample, "seed": o.seed,
+                "patterns": o.patterns if o.spp > 1 else 1,
+                "valley_patterns": o.valley_patterns, "noise": o.noise,
+                "target_spp": o.target_spp}
+    return FitResult(
+        names=names, estimates=_mapping(names, state.theta),
+        initial=_mapping(names, problem.theta0), exposure=gain if problem.free_gain else 1.0,
+        matrix_names=names + (("exposure",) if problem.free_gain else ()),
+        steps=state.steps, accepted=state.accepted, renders=clock.renders(),
+        seconds=time.perf_counter() - clock.start, timing=types.MappingProxyType(clock.total()),
+        cost=tuple(state.history), mask=frozen(state.final.mask),
+        scene=fitted_scene(problem, state.theta), scan=types.MappingProxyType(dict(state.scans)),
+        settings=types.MappingProxyType(settings), **fields)
+
+
+def _empty_result(fit: Fit, state: State, status: FitStatus, message: str,
                   unconstrained: tuple[str, ...] = ()) -> FitResult:
+    problem, final, theta, log_gain = state.problem, state.final, state.theta, state.log_gain
     names = problem.names
     q = len(names) + problem.free_gain
     nan = np.full(q, np.nan)
@@ -80,62 +92,56 @@ def _empty_result(problem: FitProblem, final: Level, theta: np.ndarray, log_gain
         image = final.model.image(theta) if np.all(np.isfinite(theta)) else None
     except Exception:  # noqa: BLE001
         image = None
-    gain = math.exp(log_gain) if math.isfinite(log_gain) else math.nan
     shape = final.model.shape
     render = np.full(shape, np.nan) if image is None else image.reshape(shape)
     residual = np.zeros(shape)
     flat = residual.reshape(-1)
     if image is not None:
         flat[final.residual.used] = final.residual.raw(image, log_gain)
-    return FitResult(
-        names=names, estimates=_mapping(names, theta), stderr=_mapping(names, nan[:len(names)]),
-        stderr_noise=_mapping(mnames, nan), stderr_model=_mapping(mnames, nan),
-        steps_px=_mapping(names, nan[:len(names)]),
-        initial=_mapping(names, problem.theta0),
-        exposure=gain if problem.free_gain else 1.0,
-        exposure_stderr=math.nan if problem.free_gain else None, matrix_names=mnames,
+    return _result(
+        fit, state, math.exp(log_gain) if math.isfinite(log_gain) else math.nan,
+        stderr=_mapping(names, nan[:len(names)]), stderr_noise=_mapping(mnames, nan),
+        stderr_model=_mapping(mnames, nan), steps_px=_mapping(names, nan[:len(names)]),
+        exposure_stderr=math.nan if problem.free_gain else None,
         covariance=frozen(np.full((q, q), np.nan)), correlation=frozen(np.full((q, q), np.nan)),
         condition_number=math.nan, unconstrained=unconstrained, degenerate=(),
-        converged=False, status=status, message=message, steps=steps, accepted=accepted,
-        renders=clock.renders(), seconds=time.perf_counter() - clock.start,
-        timing=types.MappingProxyType(clock.total()), cost=tuple(history),
-        final_cost=history[-1] if history else math.nan,
+        converged=False, status=status, message=message,
+        final_cost=state.history[-1] if state.history else math.nan,
         rms=math.sqrt(float(flat @ flat) / max(final.residual.n, 1)),
         render=frozen(render.astype(np.float32)), residual=frozen(residual.astype(np.float32)),
-        mask=frozen(final.mask), scene=fitted_scene(problem, theta), diagnostics=None,
-        scan=types.MappingProxyType(scans), settings=types.MappingProxyType(
-            _settings(problem, solver_name, delta)),
-        warnings=problem.warnings)
+        diagnostics=None, warnings=problem.warnings)
 
 
-def constant(problem: FitProblem, final: Level, theta: np.ndarray, clock: Clock,
-              solver_name: str, delta: float) -> FitResult:
-    target = final.residual.target
+def constant(fit: Fit, state: State) -> FitResult:
+    """The result for a target that constrains nothing: empty, or one value throughout."""
+    target = state.final.residual.target
     if target.size == 0:
         what = "no value of the target can be used (the mask is empty or every value is clipped)"
     else:
         what = (f"the target is constant (every used value is {float(target[0]):.6g}): it "
                 f"constrains none of the parameters")
-    return _empty_result(problem, final, theta, 0.0, FitStatus.UNIDENTIFIABLE, what, [], 0,
-                         0, clock, solver_name, delta, {}, unconstrained=problem.names)
+    return _empty_result(fit, state, FitStatus.UNIDENTIFIABLE, what,
+                         unconstrained=state.problem.names)
 
 
-def failed(problem: FitProblem, final: Level, theta: np.ndarray, log_gain: float,
-            outcome: _solve.Outcome, message: str, history: list[float], steps: int,
-            accepted: int, clock: Clock, solver_name: str, delta: float,
-            scans: dict[str, tuple[tuple[float, float], ...]]) -> FitResult:
-    return _empty_result(problem, final, theta, log_gain, outcome.status, message, history,
-                         steps, accepted, clock, solver_name, delta, scans)
+def failed(fit: Fit, state: State) -> FitResult:
+    """The result for a fit whose renders or residuals were not finite."""
+    level = state.final if state.res.model is state.final.model else state.search
+    if level.model.error is not None:
+        message = f"the renderer failed: {level.model.error}"
+    elif bad := int(np.count_nonzero(~np.isfinite(level.residual.target))):
+        message = (f"the residuals are not finite: the target has {bad} non-finite value(s) "
+                   f"inside the mask")
+    else:
+        message = "the residuals are not finite at the starting point"
+    return _empty_result(fit, state, state.outcome.status, message)
 
 
-def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Outcome,
-            theta: np.ndarray, log_gain: float, history: list[float], steps: int,
-            accepted: int, clock: Clock, solver_name: str, delta: float,
-            scans: dict[str, tuple[tuple[float, float], ...]],
-            valley: _valley.Valley | None = None,
-            moved: np.ndarray | None = None, searched: bool = False,
-            staircase: list[np.ndarray] | None = None,
-            wide: RenderModel | None = None) -> FitResult:
+def finish(fit: Fit, state: State) -> FitResult:
+    """Error bars, diagnostics and the verdict of a fit that ran every stage."""
+    problem, final, res, outcome = state.problem, state.final, state.res, state.outcome
+    theta, log_gain, valley, wide = state.theta, state.log_gain, state.valley, state.wide
+    clock, delta = fit.clock, fit.delta
     opts = problem.options
     model = final.model
     p = len(problem.params)
@@ -182,9 +188,9 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
         args = (problem.params, problem.free_gain, v, jac_v, r, groups, variance, sens,
                 image_norm, debias)
         plain = _stats.uncertainty(*args, extra)  # what the image constrains
-        for more in staircase or ():
+        for more in state.extra:
             extra = more + (0.0 if extra is None else extra)
-        unc = _stats.uncertainty(*args, extra) if staircase else plain
+        unc = _stats.uncertainty(*args, extra) if state.extra else plain
         raw = np.zeros(model.n_outputs)
         raw[res.used] = res.raw(mean_image, log_gain)
         final_cost = loss_value(raw[res.used], res.loss, res.delta)
@@ -233,34 +239,27 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
     converged = status is FitStatus.CONVERGED
     message = reason if converged else f"{status}: {reason}"
     valley_info = None
-    if valley is not None and moved is not None:
+    if valley is not None and state.moved is not None:
         valley_info = types.MappingProxyType({
-            "moved": _mapping(names, moved), "t": valley.t, "sigma_t": valley.sigma_t,
+            "moved": _mapping(names, state.moved), "t": valley.t, "sigma_t": valley.sigma_t,
             "curvature": valley.curvature, "profile": valley.profile,
             "renders": valley.renders})
     if model.spp > 1:
-        state = "settled" if valley is not None else "failed" if searched else "off"
-        given.extend(FitNote("valley", w) for w in valley_warnings(unc, state))
+        how = "settled" if valley is not None else "failed" if state.valley_searched else "off"
+        given.extend(FitNote("valley", w) for w in valley_warnings(unc, how))
     if diagnostics is not None and diagnostics.mismatch and converged:
         given.append(FitNote("mismatch", diagnostics.text()))
     shape = model.shape
-    return FitResult(
-        names=names, estimates=_mapping(names, theta), stderr=_mapping(names, se[:p]),
+    return _result(
+        fit, state, gain, stderr=_mapping(names, se[:p]),
         stderr_noise=_mapping(unc.names, se_noise), stderr_model=_mapping(unc.names, se_model),
         steps_px=_mapping(names, se[:p] / problem.steps * _steps.PIXELS),
-        initial=_mapping(names, problem.theta0),
-        exposure=gain if problem.free_gain else 1.0,
-        exposure_stderr=float(se[p]) if problem.free_gain else None, matrix_names=unc.names,
+        exposure_stderr=float(se[p]) if problem.free_gain else None,
         covariance=frozen(unc.covariance), correlation=frozen(unc.correlation),
         condition_number=unc.condition, unconstrained=unconstrained, degenerate=unc.degenerate,
-        converged=converged, status=status, message=message, steps=steps,
-        accepted=accepted, renders=clock.renders(), seconds=time.perf_counter() - clock.start,
-        timing=types.MappingProxyType(clock.total()), cost=tuple(history),
-        final_cost=final_cost, rms=rms, render=frozen(mean_image.reshape(shape).astype(np.float32)),
-        residual=frozen(raw.reshape(shape).astype(np.float32)), mask=frozen(final.mask),
-        scene=fitted_scene(problem, theta), diagnostics=diagnostics,
-        scan=types.MappingProxyType(scans),
-        settings=types.MappingProxyType(_settings(problem, solver_name, delta)),
+        converged=converged, status=status, message=message, final_cost=final_cost, rms=rms,
+        render=frozen(mean_image.reshape(shape).astype(np.float32)),
+        residual=frozen(raw.reshape(shape).astype(np.float32)), diagnostics=diagnostics,
         warnings=tuple(given), valley=valley_info)
 
 
