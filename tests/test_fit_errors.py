@@ -221,7 +221,8 @@ def test_an_exactly_fitted_value_is_constrained_whatever_steps_refined_it():
     y = res.y_of(np.asarray(problem.theta0))
     outcome = _solve.Outcome(y=y, status="converged", reason="constructed", steps=0,
                              accepted=0, history=[0.0], at=res.linearize(y))
-    result = _verdict.finish(problem, final, res, outcome, np.asarray(problem.theta0), 0.0,
-                          [0.0], 0, 0, clock, "lm", delta, {})
+    fit = _run.Fit(problem.options, clock, None, None, None, "lm", delta)
+    result = _verdict.finish(fit, _run.State(problem, final, final, np.asarray(problem.theta0),
+                                             0.0, outcome, res, history=(0.0,)))
     assert result.unconstrained == () and result.identifiable
     assert result.rms == 0.0 and math.isfinite(result.stderr["floor.kd:grey"])

@@ -200,9 +200,7 @@ def _apply_bounds(params: list[FitParameter],
 
 
 def _component_value(value: Sequence[float], q: FitParameter) -> float:
-    if not q.components:
-        return float(value[0])
-    return float(np.mean([value[c] for c in q.components]))
+    return float(np.mean([value[c] for c in q.components or (0,)]))
 
 
 def initial_values(scene: sc.Scene, params: Sequence[FitParameter],

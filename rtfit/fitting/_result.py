@@ -49,11 +49,6 @@ class FitNote(str):
         return FitNote, (self.code, str(self))
 
 
-def note(code: str, text: str) -> FitNote:
-    """``text`` as a :class:`FitNote` of ``code`` (a note keeps its own code)."""
-    return text if isinstance(text, FitNote) else FitNote(code, text)
-
-
 @dataclass(frozen=True)
 class FitStep:
     """What the ``progress`` callback of :func:`rtfit.fit` receives after each solver step:
@@ -144,7 +139,8 @@ class FitResult:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "status", FitStatus(self.status))
-        object.__setattr__(self, "warnings", tuple(note("fit", w) for w in self.warnings))
+        object.__setattr__(self, "warnings", tuple(  # a plain text is a note of code "fit"
+            w if isinstance(w, FitNote) else FitNote("fit", w) for w in self.warnings))
 
     def __getitem__(self, name: str) -> float:
         """The estimate of a fitted parameter; a name without its selector

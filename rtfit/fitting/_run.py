@@ -149,35 +149,6 @@ def _quality(opts: FitOptions, level: Level, theta: np.ndarray, log_gain: float)
     return rms / max(expected, floor, 1e-12)
 
 
-def _scan(level: Level, problem: FitProblem, theta: np.ndarray, log_gain: float
-          ) -> tuple[np.ndarray, tuple[tuple[str, tuple[tuple[float, float], ...]], ...], bool]:
-    """Scan each fitted η (24 points uniform in 1/η); the best point, each η's
-    ``(value, loss)`` points, and whether the best point beats the current one."""
-    loss = functools.partial(_loss_at, level, problem.free_gain, log_gain)
-    theta = theta.copy()
-    scans = []
-    current = best = loss(theta)
-    for j, q in enumerate(problem.params):
-        if not q.is_eta:
-            continue
-        lo = max(SCAN_ETA[0], q.lo + 1e-3 * (1 + abs(q.lo)))
-        hi = min(SCAN_ETA[1], q.hi - 1e-3 * (1 + abs(q.hi)))
-        if not lo < hi:
-            continue
-        points = []
-        best_value = theta[j]
-        for value in 1.0 / np.linspace(1.0 / lo, 1.0 / hi, SCAN_POINTS):
-            trial = theta.copy()
-            trial[j] = value
-            cost = loss(trial)
-            points.append((float(value), float(cost)))
-            if cost < best:
-                best, best_value = cost, value
-        theta[j] = best_value
-        scans.append((q.name, tuple(points)))
-    return theta, tuple(scans), best < 0.99 * current
-
-
 def _loss_at(level: Level, free_gain: bool, log_gain: float, theta: np.ndarray) -> float:
     """The level's loss at ``theta``, with the best gain there for a free exposure."""
     res = level.residual
@@ -344,20 +315,43 @@ def _has_eta(state: State) -> bool:
 
 
 def _scanned(fit: Fit, state: State) -> tuple[State, bool]:
-    """Each fitted η scanned on a cheap 1-spp copy (:func:`_scan`): the state at the best
-    point, and whether that beats the current one."""
+    """Each fitted η scanned on a cheap 1-spp copy (``SCAN_POINTS`` points uniform in
+    1/η): the state at the best point (its ``(value, loss)`` points in ``scans``), and
+    whether that beats the current one."""
     problem, search = state.problem, state.search
     with fit.clock.phase("solver"):
         width, height = problem.size
         level = make_level(problem, "scan", factor(width, height, SCAN_PIXELS), 1, fit.clock,
                            fit.delta)
-        best, points, better = _scan(level, problem, state.theta, state.log_gain)
+        loss = functools.partial(_loss_at, level, problem.free_gain, state.log_gain)
+        theta = state.theta.copy()
+        scans = []
+        current = best = loss(theta)
+        for j, q in enumerate(problem.params):
+            if not q.is_eta:
+                continue
+            lo = max(SCAN_ETA[0], q.lo + 1e-3 * (1 + abs(q.lo)))
+            hi = min(SCAN_ETA[1], q.hi - 1e-3 * (1 + abs(q.hi)))
+            if not lo < hi:
+                continue
+            points = []
+            best_value = theta[j]
+            for value in 1.0 / np.linspace(1.0 / lo, 1.0 / hi, SCAN_POINTS):
+                trial = theta.copy()
+                trial[j] = value
+                cost = loss(trial)
+                points.append((float(value), float(cost)))
+                if cost < best:
+                    best, best_value = cost, value
+            theta[j] = best_value
+            scans.append((q.name, tuple(points)))
+        better = best < 0.99 * current
         log_gain = state.log_gain
         if better and problem.free_gain:
-            log_gain = best_log_gain(search.model.image(best)[search.residual.used],
+            log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
                                      search.residual.target)
-    return dataclasses.replace(state, theta=best, log_gain=log_gain,
-                               scans=state.scans + points), better
+    return dataclasses.replace(state, theta=theta, log_gain=log_gain,
+                               scans=state.scans + tuple(scans)), better
 
 
 def _scan_first(fit: Fit, state: State) -> State:

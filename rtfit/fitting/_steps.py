@@ -45,7 +45,6 @@ class _View:
         self.forward = look / self.distance
         self.height = int(size[1])
         self.tan = math.tan(math.radians(cam.fovy) / 2)
-        self.up_norm = float(np.linalg.norm(cam.up))
         self.fovy = float(cam.fovy)
         right = np.cross(self.forward, np.array(cam.up, dtype=np.float64))
         self.right = right / np.linalg.norm(right)

@@ -158,17 +158,13 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
             return None
         ts, i, fit = found
         lo, hi = float(ts[0]), float(ts[-1])
-        if i == 0:
-            point(lo - SPACING)
-            continue
-        if i == ts.size - 1:
-            point(hi + SPACING)
-            continue
-        if fit is None or not lo <= fit[0] <= hi:
-            # a dip of the judge's staircase, or a minimum beyond the points: look on
-            # both sides
-            point(lo - SPACING)
-            point(hi + SPACING)
+        if i in (0, ts.size - 1) or fit is None or not lo <= fit[0] <= hi:
+            # the lowest point at an end: beyond it; a dip of the judge's staircase, or a
+            # minimum beyond the points: on both sides
+            if i != ts.size - 1:
+                point(lo - SPACING)
+            if i != 0:
+                point(hi + SPACING)
             continue
         vertex, var, curvature = fit
         # the parabola is judged where it rises RISE above its vertex, on both sides: a
