@@ -115,25 +115,15 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
                 pattern_variance: np.ndarray | None, sensitivity: np.ndarray,
                 image_norm: float, debias: np.ndarray | None = None,
                 extra: np.ndarray | None = None) -> Uncertainty:
-    """The covariance at v̂ (see the module docstring).
-
-    Args:
-        params: the fitted scalars; ``free_gain``: a log gain follows them in v.
-        v: v̂ (unconstrained parameters, log gain).
-        jac: ∂r/∂v at v̂ (n × q).
-        r: the residual at v̂.
-        groups: the block of each residual (:func:`blocks`).
-        pattern_variance: the variance of each residual owed to the model's sampling
-            (v/P), or None for a deterministic model.
-        sensitivity: the render's change for one FD step of each parameter (its norm).
-        image_norm: the norm of the (gain-scaled) render, for the sensitivity floor.
-        debias: per value, its term of the patterns' spread correction of the gradient
-            (n × q); that correction is itself estimated from the patterns, and its noise
-            joins the model's share.
-        extra: covariance (v coordinates, q × q) the model owes beyond what J says: the
-            valley search's (:meth:`rtfit.fitting._valley.Valley.extra_covariance`); it
-            joins the model's share and the total.
-    """
+    """The covariance at v̂ (see the module docstring) of the fitted ``params`` (a log gain
+    follows them in v when ``free_gain``), from ``jac`` = ∂r/∂v (n × q) and the residual
+    ``r`` at v̂, in the blocks ``groups`` (:func:`blocks`). The model's share:
+    ``pattern_variance``, each residual's variance owed to its sampling (v/P; None for a
+    deterministic model); ``debias`` (n × q), each value's term of the patterns' spread
+    correction of the gradient, whose noise joins the total too, as does ``extra`` (q × q
+    in v), what the model owes beyond what J says (the valley search's,
+    :meth:`rtfit.fitting._valley.Valley.extra_covariance`). ``sensitivity``: the render's
+    change (its norm) for one FD step of each parameter, against ``image_norm``."""
     p = len(params)
     q = p + (1 if free_gain else 0)
     names = tuple(x.name for x in params) + (("exposure",) if free_gain else ())
@@ -161,17 +151,12 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
     if pattern_variance is None:
         model_k = np.zeros_like(total_k)
     else:
-        weighted = jk * pattern_variance[:, None]
-        model_k = bread @ (jk.T @ weighted) @ bread
-    if debias is not None:  # the correction's own noise: its values are independent
-        dk = debias[:, keep]
-        noise_k = bread @ (dk.T @ dk) @ bread
-        model_k = model_k + noise_k
-        total_k = total_k + noise_k
-    if extra is not None:
-        ek = extra[np.ix_(keep, keep)]
-        model_k = model_k + ek
-        total_k = total_k + ek
+        model_k = bread @ (jk.T @ (jk * pattern_variance[:, None])) @ bread
+    # the correction's own noise (its values are independent), then the extra covariance
+    for more in (None if debias is None else bread @ (debias[:, keep].T @ debias[:, keep])
+                 @ bread, None if extra is None else extra[np.ix_(keep, keep)]):
+        if more is not None:
+            model_k, total_k = model_k + more, total_k + more
     # to physical units: dθ/du for the parameters, d(gain)/d(log gain) = gain
     chain = np.ones(q)
     chain[:p] = derivative(v[:p], params)

@@ -131,21 +131,19 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         return -v_strong @ ((strong.T @ np.mean(values, axis=0)) / s_strong)
 
     def point(t: float) -> None:
-        y = y0 + t * unit
+        y, out = y0 + t * unit, None
         for _ in range(CORRECTIONS):
-            out = res._patterns(y, jacobians=False)
-            if out is None:
-                seen[t] = (math.nan, y, math.nan)
-                return
+            if (out := res._patterns(y, jacobians=False)) is None:
+                break
             y = y + strong_step(out[0])
-        left = strong.T @ np.mean(out[0], axis=0)  # the last correction, in standard errors
-        settled = math.sqrt(float(left @ left) / s2)
-        out = judge._patterns(y, jacobians=False)
-        if out is None:
+        judged = None if out is None else judge._patterns(y, jacobians=False)
+        if judged is None:  # a render failed
             seen[t] = (math.nan, y, math.nan)
             return
-        projected = [v - strong @ (strong.T @ v) for v in out[0]]
-        seen[t] = (Residual._loss(projected) / s2, y + strong_step(out[0]), settled)
+        left = strong.T @ np.mean(out[0], axis=0)  # the last correction, in standard errors
+        projected = [v - strong @ (strong.T @ v) for v in judged[0]]
+        seen[t] = (Residual._loss(projected) / s2, y + strong_step(judged[0]),
+                   math.sqrt(float(left @ left) / s2))
         if on_point is not None:
             on_point(Step(len(seen), seen[t][0] * s2, seen[t][1], False))
 

@@ -141,12 +141,8 @@ def finish(fit: Fit, state: State) -> FitResult:
     """Error bars, diagnostics and the verdict of a fit that ran every stage."""
     problem, final, res, outcome = state.problem, state.final, state.res, state.outcome
     theta, log_gain, valley, wide = state.theta, state.log_gain, state.valley, state.wide
-    clock, delta = fit.clock, fit.delta
-    opts = problem.options
-    model = final.model
-    p = len(problem.params)
-    names = problem.names
-    with clock.phase("statistics"):
+    opts, model, p, names = problem.options, final.model, len(problem.params), problem.names
+    with fit.clock.phase("statistics"):
         y = outcome.y
         r, jac_y = outcome.residual, outcome.jacobian
         if model.shrunk:
@@ -199,9 +195,9 @@ def finish(fit: Fit, state: State) -> FitResult:
     given = list(problem.warnings)
     diagnostics = None
     if opts.diagnose:
-        with clock.phase("diagnostics"):
+        with fit.clock.phase("diagnostics"):
             diagnostics = _diagnostics(problem, final, theta, gain, mean_image, raw,
-                                       spread, clock, delta)
+                                       spread, fit.clock, fit.delta)
     status, reason = outcome.status, outcome.reason
     unconstrained = unc.unconstrained
     if status is FitStatus.CONVERGED and opts.jacobian == "fd":  # an AD Jacobian misses edges
@@ -216,10 +212,8 @@ def finish(fit: Fit, state: State) -> FitResult:
         given.append(FitNote("degenerate", f"{a} and {b} are not separately constrained "
                                            f"(correlation {rho:+.5f}): the image fixes a "
                                            f"combination of them only"))
-    pinned = _at_bound(problem, theta, gain * jac_theta[res.used, :p],
-                       raw[res.used]) if status is FitStatus.CONVERGED else None
     if status is FitStatus.CONVERGED:
-        if pinned:
+        if pinned := _at_bound(problem, theta, gain * jac_theta[res.used, :p], raw[res.used]):
             status, reason = FitStatus.AT_BOUND, pinned
             given.append(FitNote("at_bound", pinned))
         elif unconstrained:
@@ -249,7 +243,6 @@ def finish(fit: Fit, state: State) -> FitResult:
         given.extend(FitNote("valley", w) for w in valley_warnings(unc, how))
     if diagnostics is not None and diagnostics.mismatch and converged:
         given.append(FitNote("mismatch", diagnostics.text()))
-    shape = model.shape
     return _result(
         fit, state, gain, stderr=_mapping(names, se[:p]),
         stderr_noise=_mapping(unc.names, se_noise), stderr_model=_mapping(unc.names, se_model),
@@ -258,8 +251,8 @@ def finish(fit: Fit, state: State) -> FitResult:
         covariance=frozen(unc.covariance), correlation=frozen(unc.correlation),
         condition_number=unc.condition, unconstrained=unconstrained, degenerate=unc.degenerate,
         converged=converged, status=status, message=message, final_cost=final_cost, rms=rms,
-        render=frozen(mean_image.reshape(shape).astype(np.float32)),
-        residual=frozen(raw.reshape(shape).astype(np.float32)), diagnostics=diagnostics,
+        render=frozen(mean_image.reshape(model.shape).astype(np.float32)),
+        residual=frozen(raw.reshape(model.shape).astype(np.float32)), diagnostics=diagnostics,
         warnings=tuple(given), valley=valley_info)
 
 
