@@ -184,24 +184,19 @@ def _pixel_integrated(first: FitResult, problem: FitProblem,
 
 def _report(result: FitResult, throw: bool) -> FitResult:
     """Warn about (or raise for) what went wrong; return the result otherwise."""
-    from rtfit.fitting._problem import (
-        IdentifiabilityWarning,
-        MismatchWarning,
-        PixelIntegratedWarning,
-    )
+    from rtfit.fitting import _problem
     from rtfit.fitting._result import FitStatus
 
     for note in result.warnings:
         if getattr(note, "code", None) == "pixel_integrated":
-            warnings.warn(str(note), PixelIntegratedWarning, stacklevel=3)
-    text = None
+            warnings.warn(str(note), _problem.PixelIntegratedWarning, stacklevel=3)
     if not result.identifiable:
         text = next((w for w in result.warnings if "constrain" in w), result.message)
         if throw:
             raise IdentifiabilityError(text, result)
-        warnings.warn(text, IdentifiabilityWarning, stacklevel=3)
+        warnings.warn(text, _problem.IdentifiabilityWarning, stacklevel=3)
     if result.converged and result.diagnostics is not None and result.diagnostics.mismatch:
-        warnings.warn(result.diagnostics.text(), MismatchWarning, stacklevel=3)
+        warnings.warn(result.diagnostics.text(), _problem.MismatchWarning, stacklevel=3)
     if not result.converged and result.status is not FitStatus.UNIDENTIFIABLE and throw:
         what = "has no answer to use" if result.status in (FitStatus.MISMATCH,
                                                             FitStatus.AT_BOUND) \

@@ -120,11 +120,10 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
         p = table.get(name)
         if p is None:
             raise _unknown(request, scene)
-        if p.owner and p.owner != "camera" and isinstance(scene.owner(p.owner),
-                                                            sc.MATERIAL_CLASSES):
-            if p.owner not in used:
-                raise ParameterError(f"{request}: no object uses material {p.owner!r}, so "
-                                     f"no image can constrain it")
+        if p.owner and p.owner != "camera" and p.owner not in used and isinstance(
+                scene.owner(p.owner), sc.MATERIAL_CLASSES):
+            raise ParameterError(f"{request}: no object uses material {p.owner!r}, so no "
+                                 f"image can constrain it")
         out += _expand(scene, p, request, selector)
     _check_overlap(out)
     if bounds is not None and not isinstance(bounds, Mapping):

@@ -256,8 +256,8 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
             log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
                                      search.residual.target)
     with clock.phase("compile"):  # after the first render: JAX loads meanwhile
-        _solve.warm_up(solver, final.residual.q)
-        _solve.warm_up(polisher, final.residual.q)
+        for each in (solver, polisher):
+            _solve.warm_up(each, final.residual.q)
     fit = Fit(opts, clock, progress, solver, polisher, solver_name, delta)
     return fit, State(problem, search, final, theta, log_gain)
 
@@ -491,7 +491,8 @@ def _valley_search(fit: Fit, state: State) -> State:
             and opts.jacobian == "fd"):
         return state
     with fit.clock.phase("solver"):
-        judge = _valley.judge_model(model, opts.valley_patterns)
+        judge = model.with_patterns(opts.valley_patterns).with_seed(  # the search's own
+            seeds.seed("valley", 0, model.seed))
         valley = _valley.search(res, res.with_model(judge), out, functools.partial(
             _report_step, fit, problem, res, "valley"))
         if valley is None:

@@ -165,9 +165,8 @@ def fd_steps(scene: sc.Scene, params: Sequence[FitParameter], theta: np.ndarray,
         elif q.attribute == "eta":
             radius = max((_projected_radius(view, o) for o in scene.objects
                           if o.material == q.source.partition(".")[0]), default=0.0)
-            h = ETA_STEP_RANGE[1] if radius <= 0 else min(max(PIXELS / radius,
-                                                              ETA_STEP_RANGE[0]),
-                                                          ETA_STEP_RANGE[1])
+            h = min(max(PIXELS / radius, ETA_STEP_RANGE[0]), ETA_STEP_RANGE[1]) \
+                if radius > 0 else ETA_STEP_RANGE[1]
         elif q.attribute == "check_size":
             h = SMOOTH_STEP * abs(t)
         else:

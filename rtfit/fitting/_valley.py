@@ -33,8 +33,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtfit import seeds
-from rtfit.fitting._model import RenderModel
 from rtfit.fitting._residual import Residual
 from rtfit.fitting._solve import Outcome, Step
 
@@ -99,11 +97,6 @@ def correlated(jac: np.ndarray, p: int, limit: float = CORRELATION) -> bool:
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = np.abs(cov / np.outer(d, d))[:p, :p] - np.eye(p)
     return bool(np.nanmax(corr) > limit)
-
-
-def judge_model(model: RenderModel, patterns: int) -> RenderModel:
-    """The model with ``patterns`` sample patterns of the valley search's own."""
-    return model.with_patterns(patterns).with_seed(seeds.seed("valley", 0, model.seed))
 
 
 def search(res: Residual, judge: Residual, outcome: Outcome,

@@ -291,14 +291,9 @@ def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
     shadow)."""
     size = WEAK * max(problem.size)
     steps = _open_steps(problem, theta)
-    out = []
-    for j, q in enumerate(problem.params):
-        if q.name in known or not math.isfinite(se[j]):
-            continue
-        span = q.hi - q.lo
-        if se[j] > size * steps[j] or (math.isfinite(span) and se[j] > 0.5 * span):
-            out.append(q.name)
-    return tuple(out)
+    return tuple(q.name for j, q in enumerate(problem.params)
+                 if q.name not in known and math.isfinite(se[j]) and (
+                     se[j] > size * steps[j] or se[j] > 0.5 * (q.hi - q.lo)))
 
 
 def _specks(problem: FitProblem, theta: np.ndarray, jac: np.ndarray, res: Residual,
@@ -367,7 +362,16 @@ def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: flo
     used_mask = np.zeros(model.n_outputs, dtype=bool)
     used_mask[res.used] = True
     pixel_used = used_mask.reshape(shape).all(axis=2) & final.mask
-    sigma, source, floor = _target_sigma(problem, final, render, pixel_used, gain, spread)
+    # the target's noise per value: the noise option, the model's sampling error at
+    # target_spp (spread: the variance of the mean of the model's patterns), or estimated
+    opts = problem.options
+    sigma, floor = _diagnose.target_noise(final.image, render, pixel_used, final.quantisation)
+    source = "estimated"
+    if opts.noise is not None:
+        sigma, source = max(float(opts.noise), floor), "given"
+    elif opts.target_spp is not None and spread is not None:
+        at_target = float(np.mean(spread)) * model.patterns * model.spp / opts.target_spp
+        sigma, source = max(gain * math.sqrt(at_target), floor), "target_spp"
     model_sigma = 0.0 if spread is None else gain * math.sqrt(float(np.mean(spread)))
     expected = math.hypot(sigma, model_sigma)  # NaN when the target's noise is unknown
     used_raw = raw[res.used]
@@ -395,35 +399,16 @@ def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: flo
                                  smooth, mismatch, suggestions, explained, source)
 
 
-def _target_sigma(problem: FitProblem, level: Level, render: np.ndarray, pixels: np.ndarray,
-                  gain: float, spread: np.ndarray | None) -> tuple[float, str, float]:
-    """(σ, its source, the 8-bit floor) of the target's noise per value: the ``noise``
-    option, the model's sampling error at ``target_spp`` (from ``spread``, the variance of
-    the mean of the model's patterns of ``model.spp`` samples each), or estimated from the
-    target."""
-    opts = problem.options
-    sigma, floor = _diagnose.target_noise(level.image, render, pixels, level.quantisation)
-    if opts.noise is not None:
-        return max(float(opts.noise), floor), "given", floor
-    if opts.target_spp is not None and spread is not None:
-        model = level.model
-        at_target = float(np.mean(spread)) * model.patterns * model.spp / opts.target_spp
-        return max(gain * math.sqrt(at_target), floor), "target_spp", floor
-    return sigma, "estimated", floor
-
-
 def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clock,
                  delta: float, rms: float) -> tuple[_diagnose.Suggestion, ...]:
     """Forward-difference columns of candidate parameters on a cheap copy."""
     names = _diagnose.candidates(problem.scene, problem.names, problem.free_gain)
     extra: list[FitParameter] = []
-    for name in names:
-        if name == "exposure":
-            continue
+    for name in (n for n in names if n != "exposure"):
         try:
             extra += resolve(problem.scene, [name])
         except Exception:  # noqa: BLE001 (a name this scene cannot fit)
-            continue
+            pass
     params = tuple(problem.params) + tuple(extra)
     width, height = problem.size
     k = factor(width, height, DIAGNOSE_PIXELS)
