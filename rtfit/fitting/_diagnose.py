@@ -268,40 +268,23 @@ def candidates(scene, fitted: Sequence[str], free_gain: bool) -> list[str]:  # n
     refractive indices, mirrors and light intensities (as single scalars)."""
     from rtfit import scene as sc
 
-    taken = set(fitted)
-    sources = {n.partition(":")[0] for n in fitted}
-    out: list[str] = []
-
-    def add(name: str) -> None:
-        if name not in taken and name.partition(":")[0] not in sources:
-            out.append(name)
-
-    add("camera.fovy")
-    for axis in "xyz":
-        add(f"camera.eye:{axis}")
-    for axis in "xy":
-        add(f"camera.lookat:{axis}")
+    names = ["camera.fovy", *(f"camera.eye:{a}" for a in "xyz"),
+             *(f"camera.lookat:{a}" for a in "xy")]
     for obj in scene.objects:
         if isinstance(obj, sc.Sphere):
-            for axis in "xyz":
-                add(f"{obj.name}.center:{axis}")
-            add(f"{obj.name}.radius")
+            names += [*(f"{obj.name}.center:{a}" for a in "xyz"), f"{obj.name}.radius"]
         elif isinstance(obj, sc.Quad):
-            for axis in "xyz":
-                add(f"{obj.name}.corner:{axis}")
+            names += [f"{obj.name}.corner:{a}" for a in "xyz"]
         elif isinstance(obj, sc.Plane):
             axis = "xyz"[max(range(3), key=lambda i: abs(obj.normal[i]))]
-            add(f"{obj.name}.point:{axis}")
+            names.append(f"{obj.name}.point:{axis}")
     used = {o.material for o in scene.objects}
     for m in scene.materials:
-        if m.name not in used:
-            continue
-        if isinstance(m, sc.SpecularRefraction):
-            add(f"{m.name}.eta")
-        elif isinstance(m, sc.PerfectSpecular):
-            add(f"{m.name}.kr:grey")
-    for light in scene.lights:
-        add(f"{light.name}.intensity:grey")
-    if not free_gain:
-        out.append("exposure")
-    return out
+        if m.name in used and isinstance(m, sc.SpecularRefraction):
+            names.append(f"{m.name}.eta")
+        elif m.name in used and isinstance(m, sc.PerfectSpecular):
+            names.append(f"{m.name}.kr:grey")
+    names += [f"{light.name}.intensity:grey" for light in scene.lights]
+    sources = {n.partition(":")[0] for n in fitted}  # a value fitted in part is taken
+    out = [n for n in names if n not in fitted and n.partition(":")[0] not in sources]
+    return out if free_gain else [*out, "exposure"]

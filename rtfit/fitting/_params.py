@@ -78,8 +78,7 @@ def valid_names(scene: sc.Scene) -> list[str]:
 
 def _unknown(request: str, scene: sc.Scene) -> ParameterError:
     params = scene.parameters()
-    choices = valid_names(scene)
-    near = difflib.get_close_matches(request, choices, n=1, cutoff=0.6)
+    near = difflib.get_close_matches(request, valid_names(scene), n=1, cutoff=0.6)
     hint = f"; did you mean {near[0]!r}? " if near else "; "
     listed = ", ".join(params) if params else "(none)"
     return ParameterError(f"unknown parameter {request!r}{hint}valid parameters of this "

@@ -217,8 +217,7 @@ class FitResult:
                            "stderr_pixels": _num(self.steps_px.get(n, math.nan)),
                            "initial": _num(self.initial[n])} for n in self.names},
             "exposure": _num(self.exposure),
-            "exposure_stderr": None if self.exposure_stderr is None
-            else _num(self.exposure_stderr),
+            "exposure_stderr": _num(self.exposure_stderr),
             "converged": bool(self.converged),
             "identifiable": bool(self.identifiable),
             "status": self.status.value,
@@ -252,6 +251,5 @@ def _json_valley(valley: Mapping[str, Any]) -> dict[str, Any]:
             "renders": int(valley["renders"])}
 
 
-def _num(x: float) -> float | None:
-    x = float(x)
-    return x if math.isfinite(x) else None
+def _num(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)

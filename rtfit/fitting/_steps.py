@@ -54,12 +54,9 @@ class _View:
     def pixel_angle(self) -> float:
         return 2.0 * self.tan / self.height
 
-    def depth(self, point: Sequence[float]) -> float:
-        d = float(np.dot(np.asarray(point, dtype=np.float64) - self.eye, self.forward))
-        return max(abs(d), 1e-3 * self.distance)
-
     def footprint(self, point: Sequence[float]) -> float:
-        return self.depth(point) * self.pixel_angle
+        d = float(np.dot(np.asarray(point, dtype=np.float64) - self.eye, self.forward))
+        return max(abs(d), 1e-3 * self.distance) * self.pixel_angle
 
 
 def _vertices(obj: sc.Object) -> list[np.ndarray]:

@@ -333,10 +333,8 @@ def _at_bound(problem: FitProblem, theta: np.ndarray, jac: np.ndarray,
     step = np.linalg.lstsq(jac, -r, rcond=None)[0] if ok else np.zeros(len(theta))
     for j, q in enumerate(problem.params):
         for side, bound in (("lower", q.lo), ("upper", q.hi)):
-            if not math.isfinite(bound):
-                continue
             beyond = (theta[j] + step[j] - bound) * (1 if side == "upper" else -1) >= 0
-            if abs(theta[j] - bound) <= AT_BOUND * steps[j] or beyond:
+            if math.isfinite(bound) and (abs(theta[j] - bound) <= AT_BOUND * steps[j] or beyond):
                 return (f"{q.name} ended at its {side} bound {bound:g}: the loss falls "
                         f"towards the bound, so the minimum is not inside the range; check "
                         f"the scene, the target or the bound")
