@@ -122,8 +122,7 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
     and a noise-free float target was fitted again with :data:`PHOTO_SPP` samples per
     pixel, a model of pixel centres not matching it.
     """
-    unknown = sorted(set(settings) - set(FitOptions.fields()))
-    if unknown:
+    if unknown := sorted(set(settings) - set(FitOptions.fields())):
         raise ParameterError(f"fit() got unknown option(s) {', '.join(unknown)}; options: "
                              f"{', '.join(FitOptions.fields())}")
     if options is None:

@@ -95,8 +95,7 @@ class FitProblem:
         theta0 = initial_values(scene, fitted, init)
         tgt = load_target(target, options.transfer)
         height, width = tgt.image.shape[:2]
-        given: list[str] = []
-        _check_size(scene, width, height, given)
+        given = _check_size(scene, width, height)
         pixel_mask = (np.ones((height, width), dtype=bool) if mask is None
                       else load_mask(mask, (height, width)))
         spp = options.spp
@@ -128,15 +127,16 @@ class FitProblem:
                    frozen(steps), tuple(given))
 
 
-def _check_size(scene: Scene, width: int, height: int, given: list[str]) -> None:
+def _check_size(scene: Scene, width: int, height: int) -> list[str]:
+    """The note (and warning) for a target of another size than the scene's image."""
     sw, sh = scene.image.width, scene.image.height
     if (sw, sh) == (width, height):
-        return
+        return []
     same_aspect = abs(width * sh - height * sw) <= max(sw, sh) // 100 + 1
     text = (f"the target is {width}x{height} but the scene's image is {sw}x{sh}; "
             f"rendering at {width}x{height}")
     if not same_aspect:
         text += (f" (aspect {width / height:.3f} instead of {sw / sh:.3f}: the horizontal "
                  f"field of view changes, so the fit is probably wrong)")
-    given.append(FitNote("target_size", text))
     warnings.warn(text, TargetSizeWarning, stacklevel=4)
+    return [FitNote("target_size", text)]

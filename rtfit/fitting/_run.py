@@ -122,8 +122,7 @@ def _noise_free(level: Level, theta: np.ndarray, log_gain: float) -> bool:
 def _quality(opts: FitOptions, level: Level, theta: np.ndarray, log_gain: float) -> float:
     """Residual RMS over the noise expected from the target (the ``noise`` option, or the
     model's own sampling error at ``target_spp``, or estimated) and the model's sampling."""
-    model = level.model
-    res = level.residual
+    model, res = level.model, level.residual
     image = model.image(theta)
     raw = res.raw(image, log_gain)
     rms = math.sqrt(float(raw @ raw) / max(raw.size, 1))
@@ -320,8 +319,7 @@ def _scanned(fit: Fit, state: State) -> tuple[State, bool]:
     whether that beats the current one."""
     problem, search = state.problem, state.search
     with fit.clock.phase("solver"):
-        width, height = problem.size
-        level = make_level(problem, "scan", factor(width, height, SCAN_PIXELS), 1, fit.clock,
+        level = make_level(problem, "scan", factor(*problem.size, SCAN_PIXELS), 1, fit.clock,
                            fit.delta)
         loss = functools.partial(_loss_at, level, problem.free_gain, state.log_gain)
         theta = state.theta.copy()

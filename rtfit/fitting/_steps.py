@@ -111,8 +111,7 @@ def _motion(scene: sc.Scene, q: FitParameter, value: float, size: tuple[int, int
         moved = scene.with_values(scene_values(scene, [q], [t]))
         view = _View(moved, size)
         owner = q.source.partition(".")[0]
-        objects = (moved.objects if owner == "camera"
-                   else [moved.owner(owner)])
+        objects = moved.objects if owner == "camera" else [moved.owner(owner)]
         points = [p for o in objects if not isinstance(o, sc.Plane) for p in _outline(o, view)]
         if not points:
             return 0.0
@@ -139,12 +138,8 @@ def _geometry_step(view: _View, scene: sc.Scene, q: FitParameter, value: float,
     rate = _motion(scene, q, value, size)
     # what is seen through glass moves faster than the outline: never more than a
     # footprint at the nearest depth of what moves
-    if q.attribute == "fovy":
-        near = math.inf
-    elif item is None:
-        near = view.pixel_angle * view.distance
-    else:
-        near = min(view.footprint(v) for v in _vertices(item))
+    near = math.inf if q.attribute == "fovy" else view.pixel_angle * view.distance \
+        if item is None else min(view.footprint(v) for v in _vertices(item))
     if not rate > 0:
         return PIXELS * (near if math.isfinite(near) else view.fovy / view.height)
     return PIXELS * min(1.0 / rate, near)

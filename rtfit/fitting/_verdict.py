@@ -143,8 +143,7 @@ def finish(fit: Fit, state: State) -> FitResult:
     theta, log_gain, valley, wide = state.theta, state.log_gain, state.valley, state.wide
     opts, model, p, names = problem.options, final.model, len(problem.params), problem.names
     with fit.clock.phase("statistics"):
-        y = outcome.y
-        r, jac_y = outcome.residual, outcome.jacobian
+        y, r, jac_y = outcome.y, outcome.residual, outcome.jacobian
         if model.shrunk:
             # error bars and identifiability over the standard steps: a refinement's
             # steps end below the float32 resolution of the values, where differences
@@ -177,9 +176,8 @@ def finish(fit: Fit, state: State) -> FitResult:
             vals, _, cols = pats
             k = len(vals)
             mean_v, mean_c = np.mean(vals, axis=0), np.mean(cols, axis=0)
-            terms = sum((c - mean_c) * (val - mean_v)[:, None]
-                        for c, val in zip(cols, vals, strict=True)) / (k * (k - 1))
-            debias = terms * res.scale  # ∂/∂v, like jac_v
+            debias = sum((c - mean_c) * (val - mean_v)[:, None]  # ∂/∂v, like jac_v
+                         for c, val in zip(cols, vals, strict=True)) / (k * (k - 1)) * res.scale
         extra = None if valley is None else valley.extra_covariance(res.scale)
         args = (problem.params, problem.free_gain, v, jac_v, r, groups, variance, sens,
                 image_norm, debias)
@@ -232,12 +230,9 @@ def finish(fit: Fit, state: State) -> FitResult:
         status, reason = FitStatus.UNIDENTIFIABLE, f"{why} (the solver {_STOPPED[status]})"
     converged = status is FitStatus.CONVERGED
     message = reason if converged else f"{status}: {reason}"
-    valley_info = None
-    if valley is not None and state.moved is not None:
-        valley_info = types.MappingProxyType({
-            "moved": _mapping(names, state.moved), "t": valley.t, "sigma_t": valley.sigma_t,
-            "curvature": valley.curvature, "profile": valley.profile,
-            "renders": valley.renders})
+    valley_info = None if valley is None else types.MappingProxyType({
+        "moved": _mapping(names, state.moved), "t": valley.t, "sigma_t": valley.sigma_t,
+        "curvature": valley.curvature, "profile": valley.profile, "renders": valley.renders})
     if model.spp > 1:
         how = "settled" if valley is not None else "failed" if state.valley_searched else "off"
         given.extend(FitNote("valley", w) for w in valley_warnings(unc, how))
@@ -353,9 +348,7 @@ def _unconstrained_text(names: tuple[str, ...], specks: tuple[str, ...] = ()) ->
 def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: float,
                  mean_image: np.ndarray, raw: np.ndarray, spread: np.ndarray | None,
                  clock: Clock, delta: float) -> _diagnose.Diagnostics:
-    model = final.model
-    res = final.residual
-    shape = model.shape
+    model, res, shape = final.model, final.residual, final.model.shape
     render = (gain * mean_image).reshape(shape)
     used_mask = np.zeros(model.n_outputs, dtype=bool)
     used_mask[res.used] = True
@@ -408,8 +401,7 @@ def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clo
         except Exception:  # noqa: BLE001 (a name this scene cannot fit)
             pass
     params = tuple(problem.params) + tuple(extra)
-    width, height = problem.size
-    k = factor(width, height, DIAGNOSE_PIXELS)
+    k = factor(*problem.size, DIAGNOSE_PIXELS)
     values = np.concatenate([theta, [start(problem, q) for q in extra]])
     level = make_level(problem, "diagnose", k, max(min(int(problem.options.spp), 16), 1), clock,
                    delta, params=params, values=values)
