@@ -88,8 +88,7 @@ def _unknown(request: str, scene: sc.Scene) -> ParameterError:
 def _is_unit(scene: sc.Scene, p: sc.Parameter) -> bool:
     if not p.owner or p.owner == "camera":
         return False
-    item = scene.owner(p.owner)
-    spec = sc.schema(type(item)).get(p.attribute)
+    spec = sc.schema(type(scene.owner(p.owner))).get(p.attribute)
     return bool(spec is not None and spec.unit)
 
 
@@ -103,9 +102,7 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
         ParameterError: an unknown name (with the valid ones and the nearest), a selector
             the value lacks, a request given twice, a material no object uses, bad bounds.
     """
-    if isinstance(requests, str):
-        requests = [requests]
-    requests = [str(r).strip() for r in requests]
+    requests = [str(r).strip() for r in ([requests] if isinstance(requests, str) else requests)]
     twice = next((r for i, r in enumerate(requests) if r in requests[:i]), None)
     if twice is not None:
         raise ParameterError(f"parameter {twice} is given twice; give it once")
@@ -116,8 +113,7 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
     out: list[FitParameter] = []
     for request in requests:
         name, _, selector = request.partition(":")
-        p = table.get(name)
-        if p is None:
+        if (p := table.get(name)) is None:
             raise _unknown(request, scene)
         if p.owner and p.owner != "camera" and p.owner not in used and isinstance(
                 scene.owner(p.owner), sc.MATERIAL_CLASSES):

@@ -5,12 +5,9 @@ The *final* level renders at the problem's size with its spp, each render and Ja
 the average of ``patterns`` sample patterns. When that is expensive (more than
 ``COARSE_SAMPLES`` samples per render) the search runs on a *coarse* level — the target
 box-downsampled 2×, a quarter of the samples per pixel — and the final level only
-finishes. Then: an η scan where the search left the residual far above the noise, FD
-steps chosen again far from the start, a scan within an FD step, the final stage
-(polish or noise-free refinement), the valley search, the staircase verdict; error bars,
-diagnostics and the verdict follow in :mod:`rtfit.fitting._verdict`. What each stage
-buys is measured by ``rtfit bench fitting`` (its *stages* table: each stage switched off
-in turn through :data:`OFF` or an option).
+finishes. Error bars, diagnostics and the verdict follow in :mod:`rtfit.fitting._verdict`.
+What each stage buys is measured by ``rtfit bench fitting`` (its *stages* table: each
+stage switched off in turn through :data:`OFF` or an option).
 """
 
 from __future__ import annotations
@@ -53,10 +50,9 @@ POLISH_STEPS = 16
 LINEAR = 0.5
 REFINE_TOLERANCES = _solve.Tolerances(gtol=0.0, stol=0.0, xtol=1e-3, ctol=0.0)
 ROTATION_CAP = 3.0
-# a stall whose predicted remaining step is at most STAIRCASE standard errors, with the
-# residual at most STAIRCASE_VERDICT times the noise, is a minimum on the staircase: the
+# the staircase verdict's bar on the residual (:func:`_staircase`) is the scan's, not 1: the
 # noise estimate (flat regions) misses the target's own sampling error on edges (a 64-spp
-# render against the 2×16-spp model: √1.5 of it), so the bar is the scan's, not 1
+# render against the 2×16-spp model: √1.5 of it)
 STAIRCASE = 8.0
 STAIRCASE_VERDICT = SCAN_RATIO
 STEPS_AGAIN = 2.0  # FD steps this far from those at the search's end are chosen again

@@ -34,7 +34,6 @@ if TYPE_CHECKING:
     from rtfit.fitting._run import Fit, State
 
 DIAGNOSE_PIXELS = 100 * 75
-SUGGEST_STEP = 1.0  # FD steps of candidate parameters, in units of the usual ones
 WEAK = 0.25  # an error bar of FD steps moving edges by this share of the image: no constraint
 AT_BOUND = 0.1  # an estimate within this many FD steps of a bound is pinned there
 # a parameter whose FD step changes fewer pixels than this (each by more than CHANGED of
@@ -263,15 +262,14 @@ def valley_warnings(unc: _stats.Uncertainty, searched: str = "off") -> list[str]
     """
     corr, names = unc.correlation, unc.names
     seen = {(a, b) for a, b, _ in unc.degenerate}
+    loose = ("along their combination the estimate depends on the model's sample pattern "
+             "and on the start by more than the error bars say; ")
     tail = {"settled": "the image fixes their combination far better than either; a valley "
                        "search settled it, and the error bars include the width of its profile",
             "failed": "a valley search found no minimum of its profile within reach, so "
-                      "along their combination the estimate depends on the model's sample "
-                      "pattern and on the start by more than the error bars say; fix one of "
-                      "them",
-            "off": "along their combination the estimate depends on the model's sample "
-                   "pattern and on the start by more than the error bars say; fit with "
-                   "valley_patterns=16 (--valley-patterns 16), or fix one of them"}[searched]
+                      f"{loose}fix one of them",
+            "off": f"{loose}fit with valley_patterns=16 (--valley-patterns 16), or fix one of "
+                   "them"}[searched]
     return [f"{a} and {b} are correlated {corr[i, j]:+.4f}: {tail}"
             for i, a in enumerate(names) for j, b in enumerate(names)
             if i < j and "exposure" not in (a, b) and (a, b) not in seen
@@ -408,8 +406,9 @@ def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clo
     model, res = level.model, level.residual
     base = model.image(values)[res.used]
     cols = []
-    for j, h in enumerate(model.steps * SUGGEST_STEP):  # a wide secant: the sampling's
-        if not h > 0:                                  # staircase hardly shows in it
+    # the usual FD steps: a wide secant, in which the sampling's staircase hardly shows
+    for j, h in enumerate(model.steps):
+        if not h > 0:
             cols.append(np.zeros_like(base))  # a value at its bound: no room for a secant
             continue
         e = np.zeros_like(values)
