@@ -45,9 +45,7 @@ STRUCTURED_MISMATCH = 1.3  # ... together with an RMS this many times the noise
 SMOOTH_BLOCK = 16
 SMOOTH = 0.2
 GAIN_WORTH = 0.1  # suggest freeing a parameter that removes this share of the residual
-# a fitted render that explains less than this share of the target's variance (about its
-# mean) does not explain the target at all: pure noise, an unrelated image
-EXPLAINED = 0.5
+EXPLAINED = 0.5  # of the target's variance about its mean; below: noise, an unrelated image
 # a noise-free target matches a deterministic model exactly but for pixels its staircase
 # flips; residuals beyond EXACT_VALUE of the target's RMS on more than EXACT_SHARE of the
 # values are a mismatch (a pixel-integrated target fitted at pixel centres: every edge)

@@ -474,11 +474,9 @@ def _valley_search(fit: Fit, state: State) -> State:
     """When two fitted parameters correlate beyond 0.95, the weakest direction settled by
     its profile under a many-pattern loss (:mod:`rtfit.fitting._valley`; pixel-integrated
     models of several patterns with FD Jacobians: one pattern means a target rendered with
-    the model's own samples). The search found its profile's minimum inside the points it
-    measured, the other directions re-solved at every point: a minimum, when the polish
+    the model's own samples). The profile's minimum is one of the fit when the polish
     converged or stalled on its patterns' staircase, or ran out of steps with the other
-    directions' last correction at the found point within the solver's staircase
-    tolerance (√ctol standard errors)."""
+    directions' last correction there within √ctol standard errors."""
     opts, model, res, problem, out = (fit.opts, state.final.model, state.res,
                                       state.problem, state.outcome)
     if not (opts.valley_patterns > 0 and model.spp > 1 and model.patterns > 1

@@ -43,12 +43,9 @@ from rtfit.fitting._params import FitParameter, derivative
 
 BLOCK = 8
 DEGENERATE = 0.999
-# beyond this correlation a pixel-sampled model's pattern moves the estimates along the
-# pair's valley by more than the error bars (see rtfit.fitting._verdict.valley_warnings)
-VALLEY = 0.99
+VALLEY = 0.99  # a pair's valley to warn of (rtfit.fitting._verdict.valley_warnings)
 NOTABLE = 0.5  # correlations worth a line in the summary
-# a parameter whose FD step moves the render by less than this (relative to the render's
-# norm: ~20 float32 rounding steps) is not constrained by the image
+# unconstrained below this change of the render (relative to its norm: ~20 float32 roundings)
 _SENSITIVITY_FLOOR = 20 * 2.0**-24
 
 

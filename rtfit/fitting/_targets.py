@@ -136,10 +136,8 @@ def load_mask(mask: Any, shape: tuple[int, int]) -> np.ndarray:
     """A boolean (H, W) mask: pixels whose value (mean over channels) is ≥ 0.5."""
     from rtfit import imageio
 
-    if isinstance(mask, str | os.PathLike):
-        arr = imageio.read_image(mask, transfer="linear")
-    else:
-        arr = np.asarray(mask)
+    arr = imageio.read_image(mask, transfer="linear") if isinstance(mask, str | os.PathLike) \
+        else np.asarray(mask)
     if arr.dtype == bool:
         arr = arr.astype(np.float32)
     if arr.ndim == 3:

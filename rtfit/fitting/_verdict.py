@@ -251,15 +251,11 @@ def finish(fit: Fit, state: State) -> FitResult:
 
 
 def valley_warnings(unc: _stats.Uncertainty, searched: str = "off") -> list[str]:
-    """Pairs of fitted parameters correlated beyond ``_stats.VALLEY`` (and not degenerate).
-
-    Along such a valley the image changes so little that a pixel-sampled model's own
-    staircase (edges crossing its fixed sample positions) decides where the solver stops:
-    on the calibration photos of ``rtfit bench calibration``, η fitted with a sphere's
-    centre and radius moved by several standard errors with the model's seed alone. A
-    valley search settles it (``searched``: ``"settled"``, ``"failed"`` — its profile
-    had no minimum in reach — or ``"off"``); without one the warning says what to do.
-    """
+    """Pairs of fitted parameters correlated beyond ``_stats.VALLEY`` (and not degenerate),
+    along whose valley a pixel-sampled model's own staircase decides where the solver stops
+    (:mod:`rtfit.fitting._valley`): a valley search settles it (``searched``:
+    ``"settled"``, ``"failed"`` — its profile had no minimum in reach — or ``"off"``);
+    without one the warning says what to do."""
     corr, names = unc.correlation, unc.names
     seen = {(a, b) for a, b, _ in unc.degenerate}
     loose = ("along their combination the estimate depends on the model's sample pattern "
