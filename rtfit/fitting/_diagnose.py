@@ -46,11 +46,8 @@ SMOOTH_BLOCK = 16
 SMOOTH = 0.2
 GAIN_WORTH = 0.1  # suggest freeing a parameter that removes this share of the residual
 EXPLAINED = 0.5  # of the target's variance about its mean; below: noise, an unrelated image
-# a noise-free target matches a deterministic model exactly but for pixels its staircase
-# flips; residuals beyond EXACT_VALUE of the target's RMS on more than EXACT_SHARE of the
-# values are a mismatch (a pixel-integrated target fitted at pixel centres: every edge)
-EXACT_VALUE = 1e-4
-EXACT_SHARE = 0.1
+EXACT_VALUE = 1e-4  # a noise-free target's residual beyond this share of its RMS: unmatched
+EXACT_SHARE = 0.1  # more values unmatched: a mismatch (a pixel-integrated target: every edge)
 
 
 @dataclass(frozen=True)

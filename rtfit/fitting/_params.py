@@ -150,8 +150,7 @@ def _expand(scene: sc.Scene, p: sc.Parameter, request: str,
     if selector == "grey" and p.kind.name == "rgb":
         return [one(f"{p.name}:grey", (0, 1, 2))]
     if selector in selectors[:3]:
-        i = selectors.index(selector)
-        return [one(f"{p.name}:{selector}", (i,))]
+        return [one(f"{p.name}:{selector}", (selectors.index(selector),))]
     raise ParameterError(f"{request!r}: unknown selector {selector!r} for {p.name} "
                          f"({p.kind.name}); use one of "
                          f"{', '.join(':' + s for s in selectors)}")

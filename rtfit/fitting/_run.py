@@ -86,11 +86,8 @@ def _rotated(level: Level, res: Residual, outcome: _solve.Outcome) -> Level:
     jac = outcome.jacobian
     if jac is None or res.p < 2:
         return level
-    p = res.p
-    h = level.model.steps
-    y = outcome.y
-    v = y / res.scale
-    dtheta = derivative(v[:p], res.params)
+    p, h = res.p, level.model.steps
+    dtheta = derivative((outcome.y / res.scale)[:p], res.params)
     # ∂r/∂(θ/h): columns per FD step
     cols = jac[:, :p] * res.scale[:p] / dtheta * h
     if res.free_gain:
@@ -422,8 +419,7 @@ def _final_stage(fit: Fit, state: State) -> State:
     without noise fitted by a one-pattern model is refined (:func:`_refine`), a
     pixel-integrated model polished, a pixel-centre model keeps the search's answer. A
     final stage that did not move leaves the search's verdict standing."""
-    opts, same_level = fit.opts, state.search is state.final
-    final = state.final
+    opts, same_level, final = fit.opts, state.search is state.final, state.final
     if opts.jacobian == "fd" and "rotated" not in OFF:
         final = _rotated(final, state.res, state.outcome)
     state = dataclasses.replace(state, final=final)

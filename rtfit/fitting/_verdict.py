@@ -36,10 +36,8 @@ if TYPE_CHECKING:
 DIAGNOSE_PIXELS = 100 * 75
 WEAK = 0.25  # an error bar of FD steps moving edges by this share of the image: no constraint
 AT_BOUND = 0.1  # an estimate within this many FD steps of a bound is pinned there
-# a parameter whose FD step changes fewer pixels than this (each by more than CHANGED of
-# the target's RMS) is seen in a speck only: not constrained by the image
-MIN_PIXELS = 16
-CHANGED = 1e-4
+MIN_PIXELS = 16  # fewer pixels changed by an FD step: a speck (:func:`_specks`)
+CHANGED = 1e-4  # ... each by more than this share of the target's RMS
 _STOPPED = {FitStatus.STALLED: "stalled", FitStatus.MAX_STEPS: "ran out of steps"}
 
 
@@ -365,8 +363,7 @@ def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: flo
     centred = res.target - float(np.mean(res.target)) if res.n else res.target
     total = float(centred @ centred)
     explained = 1.0 - float(used_raw @ used_raw) / total if total > 0 else math.nan
-    # no noise in the target nor in the model (a render fitted by a deterministic model):
-    # it matches but for the pixels the staircase flips, or it does not match
+    # no noise in the target nor in the model: a render fitted by a deterministic model
     exact = spread is None and source == "estimated" and sigma <= 1e-5 * scale
     ratio = rms / max(expected, 1e-6 * scale) if expected > 0 and not exact else math.nan
     corr, share, smooth = _diagnose.structure(raw.reshape(shape), render, pixel_used)
