@@ -22,7 +22,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from rtfit import scene as sc
-from rtfit.fitting._params import FitParameter
+from rtfit.fitting._params import FitParameter, scene_values
 
 # relative steps of coefficients that move no edge (colours, intensities, shininess)
 SMOOTH_STEP = 1e-2
@@ -103,8 +103,6 @@ def _pixels(view: _View, points: list[np.ndarray]) -> np.ndarray:
 
 def _motion(scene: sc.Scene, q: FitParameter, value: float, size: tuple[int, int]) -> float:
     """Pixels the outlines move per unit of ``q`` (the largest over the points it moves)."""
-    from rtfit.fitting._params import scene_values
-
     eps = 1e-6 * max(abs(value), 1.0)
     images = []
     for t in (value - eps, value + eps):

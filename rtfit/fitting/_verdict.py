@@ -23,7 +23,7 @@ import numpy as np
 
 from rtfit.fitting import _diagnose, _stats, _steps
 from rtfit.fitting._levels import Clock, Level, make_level, start
-from rtfit.fitting._params import FitParameter, resolve
+from rtfit.fitting._params import FitParameter, resolve, scene_values
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, loss_value, psi
 from rtfit.fitting._result import FitNote, FitResult, FitStatus
@@ -46,8 +46,6 @@ def _mapping(names: tuple[str, ...], values: Any) -> types.MappingProxyType:
 
 
 def fitted_scene(problem: FitProblem, theta: np.ndarray) -> Any:
-    from rtfit.fitting._params import scene_values
-
     if not np.all(np.isfinite(theta)):
         return None
     try:
@@ -82,9 +80,8 @@ def _empty_result(fit: Fit, state: State, status: FitStatus, message: str,
                   unconstrained: tuple[str, ...] = ()) -> FitResult:
     problem, final, theta, log_gain = state.problem, state.final, state.theta, state.log_gain
     names = problem.names
-    q = len(names) + problem.free_gain
-    nan = np.full(q, np.nan)
     mnames = names + (("exposure",) if problem.free_gain else ())
+    nan = np.full(len(mnames), np.nan)
     try:
         image = final.model.image(theta) if np.all(np.isfinite(theta)) else None
     except Exception:  # noqa: BLE001
@@ -100,7 +97,7 @@ def _empty_result(fit: Fit, state: State, status: FitStatus, message: str,
         stderr=_mapping(names, nan[:len(names)]), stderr_noise=_mapping(mnames, nan),
         stderr_model=_mapping(mnames, nan), steps_px=_mapping(names, nan[:len(names)]),
         exposure_stderr=math.nan if problem.free_gain else None,
-        covariance=frozen(np.full((q, q), np.nan)), correlation=frozen(np.full((q, q), np.nan)),
+        covariance=frozen(np.outer(nan, nan)), correlation=frozen(np.outer(nan, nan)),
         condition_number=math.nan, unconstrained=unconstrained, degenerate=(),
         converged=False, status=status, message=message,
         final_cost=state.history[-1] if state.history else math.nan,
