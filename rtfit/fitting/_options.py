@@ -141,8 +141,7 @@ class FitOptions:
                                                     and not isinstance(value, str)):
                 modes.check(f.name, value, meta["choices"], ParameterError)
             if meta["range"] is not None and not (value is None and meta["optional"]):
-                problem = integer_problem(f.name, value, *meta["range"])
-                if problem is not None:
+                if (problem := integer_problem(f.name, value, *meta["range"])) is not None:
                     raise ParameterError(problem)
                 if value is not None:  # numpy integers are accepted and kept as int
                     object.__setattr__(self, f.name, int(value))

@@ -69,11 +69,8 @@ class FitParameter:
 
 def valid_names(scene: sc.Scene) -> list[str]:
     """Every request the scene accepts, without and with selectors."""
-    out = []
-    for name, p in scene.parameters().items():
-        out.append(name)
-        out += [f"{name}:{s}" for s in p.kind.selectors]
-    return out
+    return [n for name, p in scene.parameters().items()
+            for n in (name, *(f"{name}:{s}" for s in p.kind.selectors))]
 
 
 def _unknown(request: str, scene: sc.Scene) -> ParameterError:

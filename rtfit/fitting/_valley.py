@@ -108,12 +108,10 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
     if jac is None or at is None or not correlated(jac, res.p):
         return None
     u_mat, s, vt = np.linalg.svd(jac, full_matrices=False)
-    if not (s[-1] > 0 and np.all(np.isfinite(s))):
+    s2 = at.sigma2()
+    if not (s[-1] > 0 and np.all(np.isfinite(s)) and s2 > 0):
         return None
     strong, s_strong, v_strong = u_mat[:, :-1], s[:-1], vt[:-1].T
-    s2 = at.sigma2()
-    if not s2 > 0:
-        return None
     unit = math.sqrt(s2) / s[-1] * vt[-1]
     y0 = outcome.y
     renders0 = judge.model.renders + res.model.renders

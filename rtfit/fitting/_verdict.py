@@ -371,9 +371,7 @@ def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: flo
         mismatch = bool(ratio > _diagnose.MISMATCH or (
             ratio > _diagnose.STRUCTURED_MISMATCH and (corr > _diagnose.STRUCTURED
                                                        or smooth > _diagnose.SMOOTH)))
-    suggestions: tuple[_diagnose.Suggestion, ...] = ()
-    if mismatch:
-        suggestions = _suggestions(problem, theta, gain, clock, delta, rms)
+    suggestions = _suggestions(problem, theta, gain, clock, delta, rms) if mismatch else ()
     return _diagnose.Diagnostics(rms, sigma, floor, model_sigma, expected, ratio, corr, share,
                                  smooth, mismatch, suggestions, explained, source)
 
