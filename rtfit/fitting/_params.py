@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -166,11 +166,7 @@ def _check_overlap(params: list[FitParameter]) -> None:
 def _apply_bounds(params: list[FitParameter],
                   bounds: Mapping[str, tuple[float | None, float | None]],
                   requests: Sequence[str]) -> list[FitParameter]:
-    known = {q.name for q in params} | {q.source for q in params} | set(requests)
-    for name in bounds:
-        if name not in known:
-            raise ParameterError(f"bounds given for {name!r}, which is not fitted; fitted: "
-                                 f"{', '.join(q.name for q in params)}")
+    _only_fitted("bounds", bounds, params, requests)
     out = []
     for q in params:
         b = bounds.get(q.name, bounds.get(q.source))
@@ -187,6 +183,15 @@ def _apply_bounds(params: list[FitParameter],
             raise ParameterError(f"bounds for {q.name} must have lo < hi, not ({lo}, {hi})")
         out.append(dataclasses.replace(q, lo=lo, hi=hi))
     return out
+
+
+def _only_fitted(what: str, names: Iterable[str], params: Sequence[FitParameter],
+                 also: Sequence[str] = ()) -> None:
+    """Raise unless each of ``names`` is a fitted scalar, its source or one of ``also``."""
+    known = {q.name for q in params} | {q.source for q in params} | set(also)
+    if (name := next((n for n in names if n not in known), None)) is not None:
+        raise ParameterError(f"{what} given for {name!r}, which is not fitted; fitted: "
+                             f"{', '.join(q.name for q in params)}")
 
 
 def _component_value(value: Sequence[float], q: FitParameter) -> float:
@@ -207,17 +212,13 @@ def initial_values(scene: sc.Scene, params: Sequence[FitParameter],
         raise ParameterError(f"init must map parameter names to values ({{'glass.eta': 1.4}}), "
                              f"not {type(init).__name__}")
     init = dict(init or {})
-    names = {q.name for q in params} | {q.source for q in params}
-    for name in init:
-        if name not in names:
-            raise ParameterError(f"initial value given for {name!r}, which is not fitted; "
-                                 f"fitted: {', '.join(q.name for q in params)}")
+    _only_fitted("initial value", init, params)
     out = []
     for q in params:
-        size = len(table[q.source].value)
         if q.name in init:
             value = _numbers(q.name, init[q.name], 1)[0]
         elif q.source in init:
+            size = len(table[q.source].value)
             value = _component_value(_numbers(q.source, init[q.source], size), q)
         else:
             value = _inside(q, _component_value(table[q.source].value, q))
