@@ -17,7 +17,7 @@ import dataclasses
 import math
 import time
 import types
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -30,8 +30,7 @@ from rtfit.fitting._result import FitNote, FitResult, FitStatus
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import factor, frozen
 
-if TYPE_CHECKING:
-    from rtfit.fitting._run import Fit, State
+Fit = State = Any  # rtfit.fitting._run's (it imports this module, so they are not imported)
 
 DIAGNOSE_PIXELS = 100 * 75
 WEAK = 0.25  # an error bar of FD steps moving edges by this share of the image: no constraint
