@@ -122,8 +122,7 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
     and a noise-free float target was fitted again with :data:`PHOTO_SPP` samples per
     pixel, a model of pixel centres not matching it.
     """
-    unknown = sorted(set(settings) - set(FitOptions.fields()))
-    if unknown:
+    if unknown := sorted(set(settings) - set(FitOptions.fields())):
         raise ParameterError(f"fit() got unknown option(s) {', '.join(unknown)}; options: "
                              f"{', '.join(FitOptions.fields())}")
     if options is None:
@@ -184,24 +183,19 @@ def _pixel_integrated(first: FitResult, problem: FitProblem,
 
 def _report(result: FitResult, throw: bool) -> FitResult:
     """Warn about (or raise for) what went wrong; return the result otherwise."""
-    from rtfit.fitting._problem import (
-        IdentifiabilityWarning,
-        MismatchWarning,
-        PixelIntegratedWarning,
-    )
+    from rtfit.fitting import _problem
     from rtfit.fitting._result import FitStatus
 
     for note in result.warnings:
         if getattr(note, "code", None) == "pixel_integrated":
-            warnings.warn(str(note), PixelIntegratedWarning, stacklevel=3)
-    text = None
+            warnings.warn(str(note), _problem.PixelIntegratedWarning, stacklevel=3)
     if not result.identifiable:
         text = next((w for w in result.warnings if "constrain" in w), result.message)
         if throw:
             raise IdentifiabilityError(text, result)
-        warnings.warn(text, IdentifiabilityWarning, stacklevel=3)
+        warnings.warn(text, _problem.IdentifiabilityWarning, stacklevel=3)
     if result.converged and result.diagnostics is not None and result.diagnostics.mismatch:
-        warnings.warn(result.diagnostics.text(), MismatchWarning, stacklevel=3)
+        warnings.warn(result.diagnostics.text(), _problem.MismatchWarning, stacklevel=3)
     if not result.converged and result.status is not FitStatus.UNIDENTIFIABLE and throw:
         what = "has no answer to use" if result.status in (FitStatus.MISMATCH,
                                                             FitStatus.AT_BOUND) \

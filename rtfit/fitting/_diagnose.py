@@ -40,19 +40,13 @@ MISMATCH = 2.0  # a residual RMS this many times the expected noise is a mismatc
 STRUCTURED = 0.5  # neighbour correlation of the residual beyond this is structure
 STRUCTURED_MISMATCH = 1.3  # ... together with an RMS this many times the noise
 # a residual beyond STRUCTURED_MISMATCH whose SMOOTH_BLOCK² means hold more than SMOOTH of
-# it is smooth: a mismatch the error bars do not cover (noise holds 1/SMOOTH_BLOCK²; on
-# path-traced photos 0.07-0.13 where η came out right, 0.34-0.38 where 4 to 6 SE off)
+# it is smooth: a mismatch the error bars do not cover (noise holds 1/SMOOTH_BLOCK²)
 SMOOTH_BLOCK = 16
 SMOOTH = 0.2
 GAIN_WORTH = 0.1  # suggest freeing a parameter that removes this share of the residual
-# a fitted render that explains less than this share of the target's variance (about its
-# mean) does not explain the target at all: pure noise, an unrelated image
-EXPLAINED = 0.5
-# a noise-free target matches a deterministic model exactly but for pixels its staircase
-# flips; residuals beyond EXACT_VALUE of the target's RMS on more than EXACT_SHARE of the
-# values are a mismatch (a pixel-integrated target fitted at pixel centres: every edge)
-EXACT_VALUE = 1e-4
-EXACT_SHARE = 0.1
+EXPLAINED = 0.5  # of the target's variance about its mean; below: noise, an unrelated image
+EXACT_VALUE = 1e-4  # a noise-free target's residual beyond this share of its RMS: unmatched
+EXACT_SHARE = 0.1  # more values unmatched: a mismatch (a pixel-integrated target: every edge)
 
 
 @dataclass(frozen=True)
@@ -268,40 +262,23 @@ def candidates(scene, fitted: Sequence[str], free_gain: bool) -> list[str]:  # n
     refractive indices, mirrors and light intensities (as single scalars)."""
     from rtfit import scene as sc
 
-    taken = set(fitted)
-    sources = {n.partition(":")[0] for n in fitted}
-    out: list[str] = []
-
-    def add(name: str) -> None:
-        if name not in taken and name.partition(":")[0] not in sources:
-            out.append(name)
-
-    add("camera.fovy")
-    for axis in "xyz":
-        add(f"camera.eye:{axis}")
-    for axis in "xy":
-        add(f"camera.lookat:{axis}")
+    names = ["camera.fovy", *(f"camera.eye:{a}" for a in "xyz"),
+             *(f"camera.lookat:{a}" for a in "xy")]
     for obj in scene.objects:
         if isinstance(obj, sc.Sphere):
-            for axis in "xyz":
-                add(f"{obj.name}.center:{axis}")
-            add(f"{obj.name}.radius")
+            names += [*(f"{obj.name}.center:{a}" for a in "xyz"), f"{obj.name}.radius"]
         elif isinstance(obj, sc.Quad):
-            for axis in "xyz":
-                add(f"{obj.name}.corner:{axis}")
+            names += [f"{obj.name}.corner:{a}" for a in "xyz"]
         elif isinstance(obj, sc.Plane):
             axis = "xyz"[max(range(3), key=lambda i: abs(obj.normal[i]))]
-            add(f"{obj.name}.point:{axis}")
+            names.append(f"{obj.name}.point:{axis}")
     used = {o.material for o in scene.objects}
     for m in scene.materials:
-        if m.name not in used:
-            continue
-        if isinstance(m, sc.SpecularRefraction):
-            add(f"{m.name}.eta")
-        elif isinstance(m, sc.PerfectSpecular):
-            add(f"{m.name}.kr:grey")
-    for light in scene.lights:
-        add(f"{light.name}.intensity:grey")
-    if not free_gain:
-        out.append("exposure")
-    return out
+        if m.name in used and isinstance(m, sc.SpecularRefraction):
+            names.append(f"{m.name}.eta")
+        elif m.name in used and isinstance(m, sc.PerfectSpecular):
+            names.append(f"{m.name}.kr:grey")
+    names += [f"{light.name}.intensity:grey" for light in scene.lights]
+    sources = {n.partition(":")[0] for n in fitted}  # a value fitted in part is taken
+    out = [n for n in names if n not in fitted and n.partition(":")[0] not in sources]
+    return out if free_gain else [*out, "exposure"]

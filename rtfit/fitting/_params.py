@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -69,17 +69,13 @@ class FitParameter:
 
 def valid_names(scene: sc.Scene) -> list[str]:
     """Every request the scene accepts, without and with selectors."""
-    out = []
-    for name, p in scene.parameters().items():
-        out.append(name)
-        out += [f"{name}:{s}" for s in p.kind.selectors]
-    return out
+    return [n for name, p in scene.parameters().items()
+            for n in (name, *(f"{name}:{s}" for s in p.kind.selectors))]
 
 
 def _unknown(request: str, scene: sc.Scene) -> ParameterError:
     params = scene.parameters()
-    choices = valid_names(scene)
-    near = difflib.get_close_matches(request, choices, n=1, cutoff=0.6)
+    near = difflib.get_close_matches(request, valid_names(scene), n=1, cutoff=0.6)
     hint = f"; did you mean {near[0]!r}? " if near else "; "
     listed = ", ".join(params) if params else "(none)"
     return ParameterError(f"unknown parameter {request!r}{hint}valid parameters of this "
@@ -89,8 +85,7 @@ def _unknown(request: str, scene: sc.Scene) -> ParameterError:
 def _is_unit(scene: sc.Scene, p: sc.Parameter) -> bool:
     if not p.owner or p.owner == "camera":
         return False
-    item = scene.owner(p.owner)
-    spec = sc.schema(type(item)).get(p.attribute)
+    spec = sc.schema(type(scene.owner(p.owner))).get(p.attribute)
     return bool(spec is not None and spec.unit)
 
 
@@ -104,9 +99,7 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
         ParameterError: an unknown name (with the valid ones and the nearest), a selector
             the value lacks, a request given twice, a material no object uses, bad bounds.
     """
-    if isinstance(requests, str):
-        requests = [requests]
-    requests = [str(r).strip() for r in requests]
+    requests = [str(r).strip() for r in ([requests] if isinstance(requests, str) else requests)]
     twice = next((r for i, r in enumerate(requests) if r in requests[:i]), None)
     if twice is not None:
         raise ParameterError(f"parameter {twice} is given twice; give it once")
@@ -117,14 +110,12 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
     out: list[FitParameter] = []
     for request in requests:
         name, _, selector = request.partition(":")
-        p = table.get(name)
-        if p is None:
+        if (p := table.get(name)) is None:
             raise _unknown(request, scene)
-        if p.owner and p.owner != "camera" and isinstance(scene.owner(p.owner),
-                                                            sc.MATERIAL_CLASSES):
-            if p.owner not in used:
-                raise ParameterError(f"{request}: no object uses material {p.owner!r}, so "
-                                     f"no image can constrain it")
+        if p.owner and p.owner != "camera" and p.owner not in used and isinstance(
+                scene.owner(p.owner), sc.MATERIAL_CLASSES):
+            raise ParameterError(f"{request}: no object uses material {p.owner!r}, so no "
+                                 f"image can constrain it")
         out += _expand(scene, p, request, selector)
     _check_overlap(out)
     if bounds is not None and not isinstance(bounds, Mapping):
@@ -156,8 +147,7 @@ def _expand(scene: sc.Scene, p: sc.Parameter, request: str,
     if selector == "grey" and p.kind.name == "rgb":
         return [one(f"{p.name}:grey", (0, 1, 2))]
     if selector in selectors[:3]:
-        i = selectors.index(selector)
-        return [one(f"{p.name}:{selector}", (i,))]
+        return [one(f"{p.name}:{selector}", (selectors.index(selector),))]
     raise ParameterError(f"{request!r}: unknown selector {selector!r} for {p.name} "
                          f"({p.kind.name}); use one of "
                          f"{', '.join(':' + s for s in selectors)}")
@@ -176,11 +166,7 @@ def _check_overlap(params: list[FitParameter]) -> None:
 def _apply_bounds(params: list[FitParameter],
                   bounds: Mapping[str, tuple[float | None, float | None]],
                   requests: Sequence[str]) -> list[FitParameter]:
-    known = {q.name for q in params} | {q.source for q in params} | set(requests)
-    for name in bounds:
-        if name not in known:
-            raise ParameterError(f"bounds given for {name!r}, which is not fitted; fitted: "
-                                 f"{', '.join(q.name for q in params)}")
+    _only_fitted("bounds", bounds, params, requests)
     out = []
     for q in params:
         b = bounds.get(q.name, bounds.get(q.source))
@@ -199,10 +185,17 @@ def _apply_bounds(params: list[FitParameter],
     return out
 
 
+def _only_fitted(what: str, names: Iterable[str], params: Sequence[FitParameter],
+                 also: Sequence[str] = ()) -> None:
+    """Raise unless each of ``names`` is a fitted scalar, its source or one of ``also``."""
+    known = {q.name for q in params} | {q.source for q in params} | set(also)
+    if (name := next((n for n in names if n not in known), None)) is not None:
+        raise ParameterError(f"{what} given for {name!r}, which is not fitted; fitted: "
+                             f"{', '.join(q.name for q in params)}")
+
+
 def _component_value(value: Sequence[float], q: FitParameter) -> float:
-    if not q.components:
-        return float(value[0])
-    return float(np.mean([value[c] for c in q.components]))
+    return float(np.mean([value[c] for c in q.components or (0,)]))
 
 
 def initial_values(scene: sc.Scene, params: Sequence[FitParameter],
@@ -219,17 +212,13 @@ def initial_values(scene: sc.Scene, params: Sequence[FitParameter],
         raise ParameterError(f"init must map parameter names to values ({{'glass.eta': 1.4}}), "
                              f"not {type(init).__name__}")
     init = dict(init or {})
-    names = {q.name for q in params} | {q.source for q in params}
-    for name in init:
-        if name not in names:
-            raise ParameterError(f"initial value given for {name!r}, which is not fitted; "
-                                 f"fitted: {', '.join(q.name for q in params)}")
+    _only_fitted("initial value", init, params)
     out = []
     for q in params:
-        size = len(table[q.source].value)
         if q.name in init:
             value = _numbers(q.name, init[q.name], 1)[0]
         elif q.source in init:
+            size = len(table[q.source].value)
             value = _component_value(_numbers(q.source, init[q.source], size), q)
         else:
             value = _inside(q, _component_value(table[q.source].value, q))

@@ -49,11 +49,6 @@ class FitNote(str):
         return FitNote, (self.code, str(self))
 
 
-def note(code: str, text: str) -> FitNote:
-    """``text`` as a :class:`FitNote` of ``code`` (a note keeps its own code)."""
-    return text if isinstance(text, FitNote) else FitNote(code, text)
-
-
 @dataclass(frozen=True)
 class FitStep:
     """What the ``progress`` callback of :func:`rtfit.fit` receives after each solver step:
@@ -144,7 +139,8 @@ class FitResult:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "status", FitStatus(self.status))
-        object.__setattr__(self, "warnings", tuple(note("fit", w) for w in self.warnings))
+        object.__setattr__(self, "warnings", tuple(  # a plain text is a note of code "fit"
+            w if isinstance(w, FitNote) else FitNote("fit", w) for w in self.warnings))
 
     def __getitem__(self, name: str) -> float:
         """The estimate of a fitted parameter; a name without its selector
@@ -221,20 +217,15 @@ class FitResult:
                            "stderr_pixels": _num(self.steps_px.get(n, math.nan)),
                            "initial": _num(self.initial[n])} for n in self.names},
             "exposure": _num(self.exposure),
-            "exposure_stderr": None if self.exposure_stderr is None
-            else _num(self.exposure_stderr),
-            "converged": bool(self.converged),
-            "identifiable": bool(self.identifiable),
+            "exposure_stderr": _num(self.exposure_stderr),
+            **{k: bool(getattr(self, k)) for k in ("converged", "identifiable")},
             "status": self.status.value,
             "message": self.message,
-            "steps": int(self.steps),
-            "accepted": int(self.accepted),
-            "renders": int(self.renders),
+            **{k: int(getattr(self, k)) for k in ("steps", "accepted", "renders")},
             "seconds": _num(self.seconds),
             "timing": {k: _num(v) for k, v in self.timing.items()},
             "cost": [_num(c) for c in self.cost],
-            "final_cost": _num(self.final_cost),
-            "rms": _num(self.rms),
+            **{k: _num(getattr(self, k)) for k in ("final_cost", "rms")},
             "correlation": {"names": list(self.matrix_names),
                             "matrix": [[_num(v) for v in row] for row in self.correlation]},
             "condition_number": _num(self.condition_number),
@@ -256,6 +247,5 @@ def _json_valley(valley: Mapping[str, Any]) -> dict[str, Any]:
             "renders": int(valley["renders"])}
 
 
-def _num(x: float) -> float | None:
-    x = float(x)
-    return x if math.isfinite(x) else None
+def _num(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)

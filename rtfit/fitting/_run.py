@@ -5,12 +5,9 @@ The *final* level renders at the problem's size with its spp, each render and Ja
 the average of ``patterns`` sample patterns. When that is expensive (more than
 ``COARSE_SAMPLES`` samples per render) the search runs on a *coarse* level — the target
 box-downsampled 2×, a quarter of the samples per pixel — and the final level only
-finishes. Then: an η scan where the search left the residual far above the noise, FD
-steps chosen again far from the start, a scan within an FD step, the final stage
-(polish or noise-free refinement), the valley search, the staircase verdict; error bars,
-diagnostics and the verdict follow in :mod:`rtfit.fitting._verdict`. What each stage
-buys is measured by ``rtfit bench fitting`` (its *stages* table: each stage switched off
-in turn through :data:`OFF` or an option).
+finishes. Error bars, diagnostics and the verdict follow in :mod:`rtfit.fitting._verdict`.
+What each stage buys is measured by ``rtfit bench fitting`` (its *stages* table: each
+stage switched off in turn through :data:`OFF` or an option).
 """
 
 from __future__ import annotations
@@ -53,10 +50,9 @@ POLISH_STEPS = 16
 LINEAR = 0.5
 REFINE_TOLERANCES = _solve.Tolerances(gtol=0.0, stol=0.0, xtol=1e-3, ctol=0.0)
 ROTATION_CAP = 3.0
-# a stall whose predicted remaining step is at most STAIRCASE standard errors, with the
-# residual at most STAIRCASE_VERDICT times the noise, is a minimum on the staircase: the
+# the staircase verdict's bar on the residual (:func:`_staircase`) is the scan's, not 1: the
 # noise estimate (flat regions) misses the target's own sampling error on edges (a 64-spp
-# render against the 2×16-spp model: √1.5 of it), so the bar is the scan's, not 1
+# render against the 2×16-spp model: √1.5 of it)
 STAIRCASE = 8.0
 STAIRCASE_VERDICT = SCAN_RATIO
 STEPS_AGAIN = 2.0  # FD steps this far from those at the search's end are chosen again
@@ -78,43 +74,20 @@ def _default_delta(problem: FitProblem) -> float:
     return 0.02 * (top if top > 0 else 1.0)
 
 
-def _nonfinite_message(level: Level) -> str:
-    if level.model.error is not None:
-        return f"the renderer failed: {level.model.error}"
-    bad = int(np.count_nonzero(~np.isfinite(level.residual.target)))
-    if bad:
-        return (f"the residuals are not finite: the target has {bad} non-finite value(s) "
-                f"inside the mask")
-    return "the residuals are not finite at the starting point"
-
-
 # -- stages -------------------------------------------------------------------------------------
 
 
-def _fit_step(problem: FitProblem, res: Residual, clock: Clock, stage: str, step: int,
-              loss: float, y: np.ndarray, accepted: bool) -> FitStep:
-    t, g = res.split(y)
-    return FitStep(stage, step, loss, types.MappingProxyType(
-        {q.name: float(v) for q, v in zip(problem.params, t, strict=True)}),
-        math.exp(g) if problem.free_gain else None, accepted,
-        time.perf_counter() - clock.start, clock.renders())
-
-
-def _rotated(level: Level, res: Residual, outcome: _solve.Outcome,
-             cap: float = ROTATION_CAP) -> Level:
+def _rotated(level: Level, res: Residual, outcome: _solve.Outcome) -> Level:
     """The level with its FD directions along the principal axes of the Jacobian found
-    by the search (the gain projected out), each step scaled so that it changes the
-    image about as much as one FD step of the strongest axis (at most ``cap`` times the
-    parameters' own steps): a valley's own change is measured, not left as the small
+    by the search (the gain projected out), each step scaled so that it changes the image
+    about as much as one FD step of the strongest axis (at most ``ROTATION_CAP`` times
+    the parameters' own steps): a valley's own change is measured, not left as the small
     remainder of large columns."""
     jac = outcome.jacobian
     if jac is None or res.p < 2:
         return level
-    p = res.p
-    h = level.model.steps
-    y = outcome.y
-    v = y / res.scale
-    dtheta = derivative(v[:p], res.params)
+    p, h = res.p, level.model.steps
+    dtheta = derivative((outcome.y / res.scale)[:p], res.params)
     # ∂r/∂(θ/h): columns per FD step
     cols = jac[:, :p] * res.scale[:p] / dtheta * h
     if res.free_gain:
@@ -122,19 +95,16 @@ def _rotated(level: Level, res: Residual, outcome: _solve.Outcome,
         cols = cols - g @ np.linalg.lstsq(g, cols, rcond=None)[0]
     w, vec = np.linalg.eigh(cols.T @ cols)
     lam = w / w.max()
-    scale = np.minimum(cap, 1.0 / np.sqrt(np.maximum(lam, 1e-12)))
+    scale = np.minimum(ROTATION_CAP, 1.0 / np.sqrt(np.maximum(lam, 1e-12)))
     directions = (vec * scale) * h[:, None]
-    model = level.model.with_directions(directions)
-    return Level(level.name, model, level.residual.with_model(model), level.mask, level.image,
-                  level.quantisation)
+    return _with_model(level, level.model.with_directions(directions))
 
 
-def _noise_free(level: Level, theta: np.ndarray, log_gain: float,
-                noise: float | None = None) -> bool:
+def _noise_free(level: Level, theta: np.ndarray, log_gain: float) -> bool:
     """Whether the target shows no noise where the render is locally linear: together with a
     model of one sample pattern, a target that this model can match exactly (a render
     made with the same samples)."""
-    if level.quantisation is not None or noise:
+    if level.quantisation is not None:
         return False
     image = math.exp(log_gain) * level.model.image(theta).reshape(level.model.shape)
     sigma, _ = _diagnose.target_noise(level.image, image, level.mask, None)
@@ -142,12 +112,10 @@ def _noise_free(level: Level, theta: np.ndarray, log_gain: float,
     return bool(sigma <= 1e-5 * max(scale, 1e-12))  # NaN (unknown) is not noise-free
 
 
-def _quality(level: Level, theta: np.ndarray, log_gain: float, noise: float | None = None,
-             target_spp: int | None = None) -> float:
-    """Residual RMS over the noise expected from the target (``noise``, or the model's own
-    sampling error at ``target_spp``, or estimated) and the model's sampling."""
-    model = level.model
-    res = level.residual
+def _quality(opts: FitOptions, level: Level, theta: np.ndarray, log_gain: float) -> float:
+    """Residual RMS over the noise expected from the target (the ``noise`` option, or the
+    model's own sampling error at ``target_spp``, or estimated) and the model's sampling."""
+    model, res = level.model, level.residual
     image = model.image(theta)
     raw = res.raw(image, log_gain)
     rms = math.sqrt(float(raw @ raw) / max(raw.size, 1))
@@ -164,42 +132,13 @@ def _quality(level: Level, theta: np.ndarray, log_gain: float, noise: float | No
         other = model.image(theta, seed=seeds.seed("pattern", 1, model.seed))
         d = gain * (other - image)[res.used]
         per_pattern = model_sigma = math.sqrt(0.5 * float(d @ d) / max(d.size, 1))
-    if noise is not None:
-        sigma = max(noise, sigma if level.quantisation is not None else 0.0)
-    elif target_spp is not None:
-        sigma = per_pattern * math.sqrt(model.spp / target_spp)
+    if opts.noise is not None:
+        sigma = max(opts.noise, sigma if level.quantisation is not None else 0.0)
+    elif opts.target_spp is not None:
+        sigma = per_pattern * math.sqrt(model.spp / opts.target_spp)
     expected = math.hypot(sigma, model_sigma)
     floor = 1e-3 * math.sqrt(float(res.target @ res.target) / max(res.n, 1))
     return rms / max(expected, floor, 1e-12)
-
-
-def _scan(level: Level, problem: FitProblem, theta: np.ndarray, log_gain: float
-          ) -> tuple[np.ndarray, tuple[tuple[str, tuple[tuple[float, float], ...]], ...], bool]:
-    """Scan each fitted η (24 points uniform in 1/η); the best point, each η's
-    ``(value, loss)`` points, and whether the best point beats the current one."""
-    loss = functools.partial(_loss_at, level, problem.free_gain, log_gain)
-    theta = theta.copy()
-    scans = []
-    current = best = loss(theta)
-    for j, q in enumerate(problem.params):
-        if not q.is_eta:
-            continue
-        lo = max(SCAN_ETA[0], q.lo + 1e-3 * (1 + abs(q.lo)))
-        hi = min(SCAN_ETA[1], q.hi - 1e-3 * (1 + abs(q.hi)))
-        if not lo < hi:
-            continue
-        points = []
-        best_value = theta[j]
-        for value in 1.0 / np.linspace(1.0 / lo, 1.0 / hi, SCAN_POINTS):
-            trial = theta.copy()
-            trial[j] = value
-            cost = loss(trial)
-            points.append((float(value), float(cost)))
-            if cost < best:
-                best, best_value = cost, value
-        theta[j] = best_value
-        scans.append((q.name, tuple(points)))
-    return theta, tuple(scans), best < 0.99 * current
 
 
 def _loss_at(level: Level, free_gain: bool, log_gain: float, theta: np.ndarray) -> float:
@@ -312,8 +251,8 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
         with clock.phase("solver"):  # while JAX loads: its own call finds them memoised
             search.residual.preconditioned(theta, log_gain)
     with clock.phase("compile"):  # after the first renders: JAX loads meanwhile
-        _solve.warm_up(solver, final.residual.q)
-        _solve.warm_up(polisher, final.residual.q)
+        for each in (solver, polisher):
+            _solve.warm_up(each, final.residual.q)
     fit = Fit(opts, clock, progress, solver, polisher, solver_name, delta)
     return fit, State(problem, search, final, theta, log_gain)
 
@@ -321,13 +260,11 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
 def _report_step(fit: Fit, problem: FitProblem, res: Residual, name: str,
                  step: _solve.Step) -> None:
     if fit.progress is not None:
-        fit.progress(_fit_step(problem, res, fit.clock, name, step.step, step.loss, step.y,
-                               step.accepted))
-
-
-def _inside(res: Residual, limit: float, y_a: np.ndarray, y_b: np.ndarray) -> bool:
-    # the render is linear in the gain: only the parameters need the FD's region
-    return res.below(y_a, y_b, limit, gain=False)
+        t, g = res.split(step.y)
+        fit.progress(FitStep(name, step.step, step.loss, types.MappingProxyType(
+            {q.name: float(v) for q, v in zip(problem.params, t, strict=True)}),
+            math.exp(g) if problem.free_gain else None, step.accepted,
+            time.perf_counter() - fit.clock.start, fit.clock.renders()))
 
 
 def _solved(fit: Fit, state: State, level: Level, theta: np.ndarray, log_gain: float,
@@ -348,7 +285,9 @@ def _solved(fit: Fit, state: State, level: Level, theta: np.ndarray, log_gain: f
         outcome = _solve.solve(
             res, res.y_of(theta, log_gain), solver, max_steps=max_steps,
             tolerances=tolerances, restarts=RESTARTS if res.q > 1 else 0, floor=floor,
-            limit=None if limit is None else functools.partial(_inside, res, limit),
+            # the render is linear in the gain: only the parameters need the FD's region
+            limit=None if limit is None else functools.partial(res.below, xtol=limit,
+                                                               gain=False),
             on_step=functools.partial(_report_step, fit, problem, res, name))
         theta, log_gain = res.split(outcome.y)
     if kind == "polish" and outcome.status is FitStatus.MAX_STEPS:  # its own budget
@@ -371,20 +310,42 @@ def _has_eta(state: State) -> bool:
 
 
 def _scanned(fit: Fit, state: State) -> tuple[State, bool]:
-    """Each fitted η scanned on a cheap 1-spp copy (:func:`_scan`): the state at the best
-    point, and whether that beats the current one."""
+    """Each fitted η scanned on a cheap 1-spp copy (``SCAN_POINTS`` points uniform in
+    1/η): the state at the best point (its ``(value, loss)`` points in ``scans``), and
+    whether that beats the current one."""
     problem, search = state.problem, state.search
     with fit.clock.phase("solver"):
-        width, height = problem.size
-        level = make_level(problem, "scan", factor(width, height, SCAN_PIXELS), 1, fit.clock,
+        level = make_level(problem, "scan", factor(*problem.size, SCAN_PIXELS), 1, fit.clock,
                            fit.delta)
-        best, points, better = _scan(level, problem, state.theta, state.log_gain)
+        loss = functools.partial(_loss_at, level, problem.free_gain, state.log_gain)
+        theta = state.theta.copy()
+        scans = []
+        current = best = loss(theta)
+        for j, q in enumerate(problem.params):
+            if not q.is_eta:
+                continue
+            lo = max(SCAN_ETA[0], q.lo + 1e-3 * (1 + abs(q.lo)))
+            hi = min(SCAN_ETA[1], q.hi - 1e-3 * (1 + abs(q.hi)))
+            if not lo < hi:
+                continue
+            points = []
+            best_value = theta[j]
+            for value in 1.0 / np.linspace(1.0 / lo, 1.0 / hi, SCAN_POINTS):
+                trial = theta.copy()
+                trial[j] = value
+                cost = loss(trial)
+                points.append((float(value), float(cost)))
+                if cost < best:
+                    best, best_value = cost, value
+            theta[j] = best_value
+            scans.append((q.name, tuple(points)))
+        better = best < 0.99 * current
         log_gain = state.log_gain
         if better and problem.free_gain:
-            log_gain = best_log_gain(search.model.image(best)[search.residual.used],
+            log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
                                      search.residual.target)
-    return dataclasses.replace(state, theta=best, log_gain=log_gain,
-                               scans=state.scans + points), better
+    return dataclasses.replace(state, theta=theta, log_gain=log_gain,
+                               scans=state.scans + tuple(scans)), better
 
 
 def _scan_first(fit: Fit, state: State) -> State:
@@ -400,8 +361,7 @@ def _scan_if_poor(fit: Fit, state: State) -> State:
     if fit.opts.scan != "auto" or not _has_eta(state):
         return state
     with fit.clock.phase("solver"):
-        poor = _quality(state.search, state.theta, state.log_gain, fit.opts.noise,
-                        fit.opts.target_spp) > SCAN_RATIO
+        poor = _quality(fit.opts, state.search, state.theta, state.log_gain) > SCAN_RATIO
     if not poor:
         return state
     scanned, better = _scanned(fit, state)
@@ -440,8 +400,7 @@ def _local_scan(fit: Fit, state: State) -> State:
     if fit.opts.scan is False or len(problem.params) > LOCAL_PARAMS or "local_scan" in OFF:
         return state
     with fit.clock.phase("solver"):
-        if _quality(level, theta, state.log_gain, fit.opts.noise,
-                    fit.opts.target_spp) <= STAIRCASE_RATIO:
+        if _quality(fit.opts, level, theta, state.log_gain) <= STAIRCASE_RATIO:
             return state
         loss = functools.partial(_loss_at, level, problem.free_gain, state.log_gain)
         current = best = loss(theta)
@@ -463,13 +422,12 @@ def _final_stage(fit: Fit, state: State) -> State:
     without noise fitted by a one-pattern model is refined (:func:`_refine`), a
     pixel-integrated model polished, a pixel-centre model keeps the search's answer. A
     final stage that did not move leaves the search's verdict standing."""
-    opts, same_level = fit.opts, state.search is state.final
-    final = state.final
+    opts, same_level, final = fit.opts, state.search is state.final, state.final
     if opts.jacobian == "fd" and "rotated" not in OFF:
         final = _rotated(final, state.res, state.outcome)
     state = dataclasses.replace(state, final=final)
-    if final.model.patterns == 1 and opts.target_spp is None and "refine" not in OFF and \
-            _noise_free(final, state.theta, state.log_gain, opts.noise):
+    if final.model.patterns == 1 and opts.target_spp is None and not opts.noise and \
+            "refine" not in OFF and _noise_free(final, state.theta, state.log_gain):
         done = _refine(fit, dataclasses.replace(state, wide=final.model))
     elif final.model.spp > 1:
         done = _solved(fit, state, final, state.theta, state.log_gain, "polish")
@@ -515,18 +473,17 @@ def _valley_search(fit: Fit, state: State) -> State:
     """When two fitted parameters correlate beyond 0.95, the weakest direction settled by
     its profile under a many-pattern loss (:mod:`rtfit.fitting._valley`; pixel-integrated
     models of several patterns with FD Jacobians: one pattern means a target rendered with
-    the model's own samples). The search found its profile's minimum inside the points it
-    measured, the other directions re-solved at every point: a minimum, when the polish
+    the model's own samples). The profile's minimum is one of the fit when the polish
     converged or stalled on its patterns' staircase, or ran out of steps with the other
-    directions' last correction at the found point within the solver's staircase
-    tolerance (√ctol standard errors)."""
+    directions' last correction there within √ctol standard errors."""
     opts, model, res, problem, out = (fit.opts, state.final.model, state.res,
                                       state.problem, state.outcome)
     if not (opts.valley_patterns > 0 and model.spp > 1 and model.patterns > 1
             and opts.jacobian == "fd"):
         return state
     with fit.clock.phase("solver"):
-        judge = _valley.judge_model(model, opts.valley_patterns)
+        judge = model.with_patterns(opts.valley_patterns).with_seed(  # the search's own
+            seeds.seed("valley", 0, model.seed))
         valley = _valley.search(res, res.with_model(judge), out, functools.partial(
             _report_step, fit, problem, res, "valley"))
         if valley is None:
@@ -563,8 +520,7 @@ def _staircase(fit: Fit, state: State) -> State:
             not out.decrement <= STAIRCASE:  # (NaN: no prediction)
         return state
     with fit.clock.phase("solver"):
-        quality = _quality(state.final, state.theta, state.log_gain, fit.opts.noise,
-                           fit.opts.target_spp)
+        quality = _quality(fit.opts, state.final, state.theta, state.log_gain)
     if quality > STAIRCASE_VERDICT:
         return state
     step = np.linalg.lstsq(out.jacobian, -out.residual, rcond=None)[0] / state.res.scale
@@ -620,32 +576,19 @@ def _check_ad(fit: Fit, state: State) -> State:
                 f"minimum {dec:.3g} standard errors away (use jacobian='fd')")))
 
 
-def _result(fit: Fit, state: State) -> FitResult:
-    """Error bars, diagnostics and the verdict (:mod:`rtfit.fitting._verdict`)."""
-    args = (list(state.history), state.steps, state.accepted, fit.clock, fit.solver_name,
-            fit.delta, dict(state.scans))
-    if state.failed:
-        level = state.final if state.res.model is state.final.model else state.search
-        return failed(state.problem, state.final, state.theta, state.log_gain, state.outcome,
-                      _nonfinite_message(level), *args)
-    return finish(state.problem, state.final, state.res, state.outcome, state.theta,
-                  state.log_gain, *args, state.valley, state.moved, state.valley_searched,
-                  list(state.extra), state.wide)
-
-
 STAGES = (_scan_first, _search, _scan_if_poor, _steps_again, _local_scan, _final_stage,
           _valley_search, _staircase, _noise_free_bars, _check_ad)
 
 
 def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:
     """Fit ``problem``: its :data:`STAGES` in turn, each from the state the one before
-    left, until one fails (see the module docstring); never raises for a failed fit."""
+    left, until one fails (see the module docstring); never raises for a failed fit. Error
+    bars, diagnostics and the verdict: :mod:`rtfit.fitting._verdict`."""
     fit, state = _start(problem, progress)
     if _is_constant(state.search):
-        return constant(problem, state.final, state.theta, fit.clock, fit.solver_name,
-                        fit.delta)
+        return constant(fit, state)
     for stage in STAGES:
         state = stage(fit, state)
         if state.failed:
-            break
-    return _result(fit, state)
+            return failed(fit, state)
+    return finish(fit, state)

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from rtfit import scene as sc
-from rtfit.fitting._params import FitParameter
+from rtfit.fitting._params import FitParameter, scene_values
 
 # relative steps of coefficients that move no edge (colours, intensities, shininess)
 SMOOTH_STEP = 1e-2
@@ -45,7 +45,6 @@ class _View:
         self.forward = look / self.distance
         self.height = int(size[1])
         self.tan = math.tan(math.radians(cam.fovy) / 2)
-        self.up_norm = float(np.linalg.norm(cam.up))
         self.fovy = float(cam.fovy)
         right = np.cross(self.forward, np.array(cam.up, dtype=np.float64))
         self.right = right / np.linalg.norm(right)
@@ -55,12 +54,9 @@ class _View:
     def pixel_angle(self) -> float:
         return 2.0 * self.tan / self.height
 
-    def depth(self, point: Sequence[float]) -> float:
-        d = float(np.dot(np.asarray(point, dtype=np.float64) - self.eye, self.forward))
-        return max(abs(d), 1e-3 * self.distance)
-
     def footprint(self, point: Sequence[float]) -> float:
-        return self.depth(point) * self.pixel_angle
+        d = float(np.dot(np.asarray(point, dtype=np.float64) - self.eye, self.forward))
+        return max(abs(d), 1e-3 * self.distance) * self.pixel_angle
 
 
 def _vertices(obj: sc.Object) -> list[np.ndarray]:
@@ -107,16 +103,13 @@ def _pixels(view: _View, points: list[np.ndarray]) -> np.ndarray:
 
 def _motion(scene: sc.Scene, q: FitParameter, value: float, size: tuple[int, int]) -> float:
     """Pixels the outlines move per unit of ``q`` (the largest over the points it moves)."""
-    from rtfit.fitting._params import scene_values
-
     eps = 1e-6 * max(abs(value), 1.0)
     images = []
     for t in (value - eps, value + eps):
         moved = scene.with_values(scene_values(scene, [q], [t]))
         view = _View(moved, size)
         owner = q.source.partition(".")[0]
-        objects = (moved.objects if owner == "camera"
-                   else [moved.owner(owner)])
+        objects = moved.objects if owner == "camera" else [moved.owner(owner)]
         points = [p for o in objects if not isinstance(o, sc.Plane) for p in _outline(o, view)]
         if not points:
             return 0.0
@@ -143,12 +136,8 @@ def _geometry_step(view: _View, scene: sc.Scene, q: FitParameter, value: float,
     rate = _motion(scene, q, value, size)
     # what is seen through glass moves faster than the outline: never more than a
     # footprint at the nearest depth of what moves
-    if q.attribute == "fovy":
-        near = math.inf
-    elif item is None:
-        near = view.pixel_angle * view.distance
-    else:
-        near = min(view.footprint(v) for v in _vertices(item))
+    near = math.inf if q.attribute == "fovy" else view.pixel_angle * view.distance \
+        if item is None else min(view.footprint(v) for v in _vertices(item))
     if not rate > 0:
         return PIXELS * (near if math.isfinite(near) else view.fovy / view.height)
     return PIXELS * min(1.0 / rate, near)
@@ -166,9 +155,8 @@ def fd_steps(scene: sc.Scene, params: Sequence[FitParameter], theta: np.ndarray,
         elif q.attribute == "eta":
             radius = max((_projected_radius(view, o) for o in scene.objects
                           if o.material == q.source.partition(".")[0]), default=0.0)
-            h = ETA_STEP_RANGE[1] if radius <= 0 else min(max(PIXELS / radius,
-                                                              ETA_STEP_RANGE[0]),
-                                                          ETA_STEP_RANGE[1])
+            h = min(max(PIXELS / radius, ETA_STEP_RANGE[0]), ETA_STEP_RANGE[1]) \
+                if radius > 0 else ETA_STEP_RANGE[1]
         elif q.attribute == "check_size":
             h = SMOOTH_STEP * abs(t)
         else:

@@ -33,8 +33,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtfit import seeds
-from rtfit.fitting._model import RenderModel
 from rtfit.fitting._residual import Residual
 from rtfit.fitting._solve import Outcome, Step
 
@@ -101,11 +99,6 @@ def correlated(jac: np.ndarray, p: int, limit: float = CORRELATION) -> bool:
     return bool(np.nanmax(corr) > limit)
 
 
-def judge_model(model: RenderModel, patterns: int) -> RenderModel:
-    """The model with ``patterns`` sample patterns of the valley search's own."""
-    return model.with_patterns(patterns).with_seed(seeds.seed("valley", 0, model.seed))
-
-
 def search(res: Residual, judge: Residual, outcome: Outcome,
            on_point: Callable[[Step], None] | None = None) -> Valley | None:
     """The valley search from the polish's end point (see the module docstring); None
@@ -115,12 +108,10 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
     if jac is None or at is None or not correlated(jac, res.p):
         return None
     u_mat, s, vt = np.linalg.svd(jac, full_matrices=False)
-    if not (s[-1] > 0 and np.all(np.isfinite(s))):
+    s2 = at.sigma2()
+    if not (s[-1] > 0 and np.all(np.isfinite(s)) and s2 > 0):
         return None
     strong, s_strong, v_strong = u_mat[:, :-1], s[:-1], vt[:-1].T
-    s2 = at.sigma2()
-    if not s2 > 0:
-        return None
     unit = math.sqrt(s2) / s[-1] * vt[-1]
     y0 = outcome.y
     renders0 = judge.model.renders + res.model.renders
@@ -131,21 +122,19 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         return -v_strong @ ((strong.T @ np.mean(values, axis=0)) / s_strong)
 
     def point(t: float) -> None:
-        y = y0 + t * unit
+        y, out = y0 + t * unit, None
         for _ in range(CORRECTIONS):
-            out = res._patterns(y, jacobians=False)
-            if out is None:
-                seen[t] = (math.nan, y, math.nan)
-                return
+            if (out := res._patterns(y, jacobians=False)) is None:
+                break
             y = y + strong_step(out[0])
-        left = strong.T @ np.mean(out[0], axis=0)  # the last correction, in standard errors
-        settled = math.sqrt(float(left @ left) / s2)
-        out = judge._patterns(y, jacobians=False)
-        if out is None:
+        judged = None if out is None else judge._patterns(y, jacobians=False)
+        if judged is None:  # a render failed
             seen[t] = (math.nan, y, math.nan)
             return
-        projected = [v - strong @ (strong.T @ v) for v in out[0]]
-        seen[t] = (Residual._loss(projected) / s2, y + strong_step(out[0]), settled)
+        left = strong.T @ np.mean(out[0], axis=0)  # the last correction, in standard errors
+        projected = [v - strong @ (strong.T @ v) for v in judged[0]]
+        seen[t] = (Residual._loss(projected) / s2, y + strong_step(judged[0]),
+                   math.sqrt(float(left @ left) / s2))
         if on_point is not None:
             on_point(Step(len(seen), seen[t][0] * s2, seen[t][1], False))
 
@@ -158,17 +147,13 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
             return None
         ts, i, fit = found
         lo, hi = float(ts[0]), float(ts[-1])
-        if i == 0:
-            point(lo - SPACING)
-            continue
-        if i == ts.size - 1:
-            point(hi + SPACING)
-            continue
-        if fit is None or not lo <= fit[0] <= hi:
-            # a dip of the judge's staircase, or a minimum beyond the points: look on
-            # both sides
-            point(lo - SPACING)
-            point(hi + SPACING)
+        if i in (0, ts.size - 1) or fit is None or not lo <= fit[0] <= hi:
+            # the lowest point at an end: beyond it; a dip of the judge's staircase, or a
+            # minimum beyond the points: on both sides
+            if i != ts.size - 1:
+                point(lo - SPACING)
+            if i != 0:
+                point(hi + SPACING)
             continue
         vertex, var, curvature = fit
         # the parabola is judged where it rises RISE above its vertex, on both sides: a

@@ -21,35 +21,23 @@ from typing import Any
 
 import numpy as np
 
-from rtfit.fitting import _diagnose, _solve, _stats, _steps, _valley
+from rtfit.fitting import _diagnose, _stats, _steps
 from rtfit.fitting._levels import Clock, Level, make_level, start
-from rtfit.fitting._model import RenderModel
-from rtfit.fitting._params import FitParameter, resolve
+from rtfit.fitting._params import FitParameter, resolve, scene_values
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, loss_value, psi
 from rtfit.fitting._result import FitNote, FitResult, FitStatus
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import factor, frozen
 
+Fit = State = Any  # rtfit.fitting._run's (it imports this module, so they are not imported)
+
 DIAGNOSE_PIXELS = 100 * 75
-SUGGEST_STEP = 1.0  # FD steps of candidate parameters, in units of the usual ones
 WEAK = 0.25  # an error bar of FD steps moving edges by this share of the image: no constraint
 AT_BOUND = 0.1  # an estimate within this many FD steps of a bound is pinned there
-# a parameter whose FD step changes fewer pixels than this (each by more than CHANGED of
-# the target's RMS) is seen in a speck only: not constrained by the image
-MIN_PIXELS = 16
-CHANGED = 1e-4
+MIN_PIXELS = 16  # fewer pixels changed by an FD step: a speck (:func:`_specks`)
+CHANGED = 1e-4  # ... each by more than this share of the target's RMS
 _STOPPED = {FitStatus.STALLED: "stalled", FitStatus.MAX_STEPS: "ran out of steps"}
-
-
-def _settings(problem: FitProblem, solver_name: str, delta: float) -> dict[str, Any]:
-    o = problem.options
-    return {"solver": solver_name, "jacobian": o.jacobian, "loss": o.loss, "loss_scale": delta,
-            "fresnel": o.fresnel, "ray_offset": o.ray_offset, "spp": o.spp,
-            "exposure": o.exposure, "size": list(problem.size), "downsample": o.downsample,
-            "seed": o.seed,
-            "patterns": o.patterns if o.spp > 1 else 1,
-            "valley_patterns": o.valley_patterns, "noise": o.noise, "target_spp": o.target_spp}
 
 
 def _mapping(names: tuple[str, ...], values: Any) -> types.MappingProxyType:
@@ -57,8 +45,6 @@ def _mapping(names: tuple[str, ...], values: Any) -> types.MappingProxyType:
 
 
 def fitted_scene(problem: FitProblem, theta: np.ndarray) -> Any:
-    from rtfit.fitting._params import scene_values
-
     if not np.all(np.isfinite(theta)):
         return None
     try:
@@ -67,82 +53,90 @@ def fitted_scene(problem: FitProblem, theta: np.ndarray) -> Any:
         return None
 
 
-def _empty_result(problem: FitProblem, final: Level, theta: np.ndarray, log_gain: float,
-                  status: FitStatus, message: str, history: list[float], steps: int, accepted: int,
-                  clock: Clock, solver_name: str, delta: float,
-                  scans: dict[str, tuple[tuple[float, float], ...]],
-                  unconstrained: tuple[str, ...] = ()) -> FitResult:
+def _result(fit: Fit, state: State, gain: float, **fields: Any) -> FitResult:
+    """A :class:`FitResult` of ``fields`` and what every result says of the fit."""
+    problem, o, clock = state.problem, state.problem.options, fit.clock
     names = problem.names
-    q = len(names) + problem.free_gain
-    nan = np.full(q, np.nan)
+    settings = {"solver": fit.solver_name, "jacobian": o.jacobian, "loss": o.loss,
+                "loss_scale": fit.delta, "fresnel": o.fresnel, "ray_offset": o.ray_offset,
+                "spp": o.spp, "exposure": o.exposure, "size": list(problem.size),
+                "downsample": o.downsample, "seed": o.seed,
+                "patterns": o.patterns if o.spp > 1 else 1,
+                "valley_patterns": o.valley_patterns, "noise": o.noise,
+                "target_spp": o.target_spp}
+    return FitResult(
+        names=names, estimates=_mapping(names, state.theta),
+        initial=_mapping(names, problem.theta0), exposure=gain if problem.free_gain else 1.0,
+        matrix_names=names + (("exposure",) if problem.free_gain else ()),
+        steps=state.steps, accepted=state.accepted, renders=clock.renders(),
+        seconds=time.perf_counter() - clock.start, timing=types.MappingProxyType(clock.total()),
+        cost=tuple(state.history), mask=frozen(state.final.mask),
+        scene=fitted_scene(problem, state.theta), scan=types.MappingProxyType(dict(state.scans)),
+        settings=types.MappingProxyType(settings), **fields)
+
+
+def _empty_result(fit: Fit, state: State, status: FitStatus, message: str,
+                  unconstrained: tuple[str, ...] = ()) -> FitResult:
+    problem, final, theta, log_gain = state.problem, state.final, state.theta, state.log_gain
+    names = problem.names
     mnames = names + (("exposure",) if problem.free_gain else ())
+    nan = np.full(len(mnames), np.nan)
     try:
         image = final.model.image(theta) if np.all(np.isfinite(theta)) else None
     except Exception:  # noqa: BLE001
         image = None
-    gain = math.exp(log_gain) if math.isfinite(log_gain) else math.nan
     shape = final.model.shape
     render = np.full(shape, np.nan) if image is None else image.reshape(shape)
     residual = np.zeros(shape)
     flat = residual.reshape(-1)
     if image is not None:
         flat[final.residual.used] = final.residual.raw(image, log_gain)
-    return FitResult(
-        names=names, estimates=_mapping(names, theta), stderr=_mapping(names, nan[:len(names)]),
-        stderr_noise=_mapping(mnames, nan), stderr_model=_mapping(mnames, nan),
-        steps_px=_mapping(names, nan[:len(names)]),
-        initial=_mapping(names, problem.theta0),
-        exposure=gain if problem.free_gain else 1.0,
-        exposure_stderr=math.nan if problem.free_gain else None, matrix_names=mnames,
-        covariance=frozen(np.full((q, q), np.nan)), correlation=frozen(np.full((q, q), np.nan)),
+    return _result(
+        fit, state, math.exp(log_gain) if math.isfinite(log_gain) else math.nan,
+        stderr=_mapping(names, nan[:len(names)]), stderr_noise=_mapping(mnames, nan),
+        stderr_model=_mapping(mnames, nan), steps_px=_mapping(names, nan[:len(names)]),
+        exposure_stderr=math.nan if problem.free_gain else None,
+        covariance=frozen(np.outer(nan, nan)), correlation=frozen(np.outer(nan, nan)),
         condition_number=math.nan, unconstrained=unconstrained, degenerate=(),
-        converged=False, status=status, message=message, steps=steps, accepted=accepted,
-        renders=clock.renders(), seconds=time.perf_counter() - clock.start,
-        timing=types.MappingProxyType(clock.total()), cost=tuple(history),
-        final_cost=history[-1] if history else math.nan,
+        converged=False, status=status, message=message,
+        final_cost=state.history[-1] if state.history else math.nan,
         rms=math.sqrt(float(flat @ flat) / max(final.residual.n, 1)),
         render=frozen(render.astype(np.float32)), residual=frozen(residual.astype(np.float32)),
-        mask=frozen(final.mask), scene=fitted_scene(problem, theta), diagnostics=None,
-        scan=types.MappingProxyType(scans), settings=types.MappingProxyType(
-            _settings(problem, solver_name, delta)),
-        warnings=problem.warnings)
+        diagnostics=None, warnings=problem.warnings)
 
 
-def constant(problem: FitProblem, final: Level, theta: np.ndarray, clock: Clock,
-              solver_name: str, delta: float) -> FitResult:
-    target = final.residual.target
+def constant(fit: Fit, state: State) -> FitResult:
+    """The result for a target that constrains nothing: empty, or one value throughout."""
+    target = state.final.residual.target
     if target.size == 0:
         what = "no value of the target can be used (the mask is empty or every value is clipped)"
     else:
         what = (f"the target is constant (every used value is {float(target[0]):.6g}): it "
                 f"constrains none of the parameters")
-    return _empty_result(problem, final, theta, 0.0, FitStatus.UNIDENTIFIABLE, what, [], 0,
-                         0, clock, solver_name, delta, {}, unconstrained=problem.names)
+    return _empty_result(fit, state, FitStatus.UNIDENTIFIABLE, what,
+                         unconstrained=state.problem.names)
 
 
-def failed(problem: FitProblem, final: Level, theta: np.ndarray, log_gain: float,
-            outcome: _solve.Outcome, message: str, history: list[float], steps: int,
-            accepted: int, clock: Clock, solver_name: str, delta: float,
-            scans: dict[str, tuple[tuple[float, float], ...]]) -> FitResult:
-    return _empty_result(problem, final, theta, log_gain, outcome.status, message, history,
-                         steps, accepted, clock, solver_name, delta, scans)
+def failed(fit: Fit, state: State) -> FitResult:
+    """The result for a fit whose renders or residuals were not finite."""
+    level = state.final if state.res.model is state.final.model else state.search
+    if level.model.error is not None:
+        message = f"the renderer failed: {level.model.error}"
+    elif bad := int(np.count_nonzero(~np.isfinite(level.residual.target))):
+        message = (f"the residuals are not finite: the target has {bad} non-finite value(s) "
+                   f"inside the mask")
+    else:
+        message = "the residuals are not finite at the starting point"
+    return _empty_result(fit, state, state.outcome.status, message)
 
 
-def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Outcome,
-            theta: np.ndarray, log_gain: float, history: list[float], steps: int,
-            accepted: int, clock: Clock, solver_name: str, delta: float,
-            scans: dict[str, tuple[tuple[float, float], ...]],
-            valley: _valley.Valley | None = None,
-            moved: np.ndarray | None = None, searched: bool = False,
-            staircase: list[np.ndarray] | None = None,
-            wide: RenderModel | None = None) -> FitResult:
-    opts = problem.options
-    model = final.model
-    p = len(problem.params)
-    names = problem.names
-    with clock.phase("statistics"):
-        y = outcome.y
-        r, jac_y = outcome.residual, outcome.jacobian
+def finish(fit: Fit, state: State) -> FitResult:
+    """Error bars, diagnostics and the verdict of a fit that ran every stage."""
+    problem, final, res, outcome = state.problem, state.final, state.res, state.outcome
+    theta, log_gain, valley, wide = state.theta, state.log_gain, state.valley, state.wide
+    opts, model, p, names = problem.options, final.model, len(problem.params), problem.names
+    with fit.clock.phase("statistics"):
+        y, r, jac_y = outcome.y, outcome.residual, outcome.jacobian
         if model.shrunk:
             # error bars and identifiability over the standard steps: a refinement's
             # steps end below the float32 resolution of the values, where differences
@@ -175,16 +169,15 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
             vals, _, cols = pats
             k = len(vals)
             mean_v, mean_c = np.mean(vals, axis=0), np.mean(cols, axis=0)
-            terms = sum((c - mean_c) * (val - mean_v)[:, None]
-                        for c, val in zip(cols, vals, strict=True)) / (k * (k - 1))
-            debias = terms * res.scale  # ∂/∂v, like jac_v
+            debias = sum((c - mean_c) * (val - mean_v)[:, None]  # ∂/∂v, like jac_v
+                         for c, val in zip(cols, vals, strict=True)) / (k * (k - 1)) * res.scale
         extra = None if valley is None else valley.extra_covariance(res.scale)
         args = (problem.params, problem.free_gain, v, jac_v, r, groups, variance, sens,
                 image_norm, debias)
         plain = _stats.uncertainty(*args, extra)  # what the image constrains
-        for more in staircase or ():
+        for more in state.extra:
             extra = more + (0.0 if extra is None else extra)
-        unc = _stats.uncertainty(*args, extra) if staircase else plain
+        unc = _stats.uncertainty(*args, extra) if state.extra else plain
         raw = np.zeros(model.n_outputs)
         raw[res.used] = res.raw(mean_image, log_gain)
         final_cost = loss_value(raw[res.used], res.loss, res.delta)
@@ -193,9 +186,9 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
     given = list(problem.warnings)
     diagnostics = None
     if opts.diagnose:
-        with clock.phase("diagnostics"):
+        with fit.clock.phase("diagnostics"):
             diagnostics = _diagnostics(problem, final, theta, gain, mean_image, raw,
-                                       spread, clock, delta)
+                                       spread, fit.clock, fit.delta)
     status, reason = outcome.status, outcome.reason
     unconstrained = unc.unconstrained
     if status is FitStatus.CONVERGED and opts.jacobian == "fd":  # an AD Jacobian misses edges
@@ -210,10 +203,8 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
         given.append(FitNote("degenerate", f"{a} and {b} are not separately constrained "
                                            f"(correlation {rho:+.5f}): the image fixes a "
                                            f"combination of them only"))
-    pinned = _at_bound(problem, theta, gain * jac_theta[res.used, :p],
-                       raw[res.used]) if status is FitStatus.CONVERGED else None
     if status is FitStatus.CONVERGED:
-        if pinned:
+        if pinned := _at_bound(problem, theta, gain * jac_theta[res.used, :p], raw[res.used]):
             status, reason = FitStatus.AT_BOUND, pinned
             given.append(FitNote("at_bound", pinned))
         elif unconstrained:
@@ -232,59 +223,43 @@ def finish(problem: FitProblem, final: Level, res: Residual, outcome: _solve.Out
         status, reason = FitStatus.UNIDENTIFIABLE, f"{why} (the solver {_STOPPED[status]})"
     converged = status is FitStatus.CONVERGED
     message = reason if converged else f"{status}: {reason}"
-    valley_info = None
-    if valley is not None and moved is not None:
-        valley_info = types.MappingProxyType({
-            "moved": _mapping(names, moved), "t": valley.t, "sigma_t": valley.sigma_t,
-            "curvature": valley.curvature, "profile": valley.profile,
-            "renders": valley.renders})
+    valley_info = None if valley is None else types.MappingProxyType({
+        "moved": _mapping(names, state.moved), "t": valley.t, "sigma_t": valley.sigma_t,
+        "curvature": valley.curvature, "profile": valley.profile, "renders": valley.renders})
     if model.spp > 1:
-        state = "settled" if valley is not None else "failed" if searched else "off"
-        given.extend(FitNote("valley", w) for w in valley_warnings(unc, state))
+        how = "settled" if valley is not None else "failed" if state.valley_searched else "off"
+        given.extend(FitNote("valley", w) for w in valley_warnings(unc, how))
     if diagnostics is not None and diagnostics.mismatch and converged:
         given.append(FitNote("mismatch", diagnostics.text()))
-    shape = model.shape
-    return FitResult(
-        names=names, estimates=_mapping(names, theta), stderr=_mapping(names, se[:p]),
+    return _result(
+        fit, state, gain, stderr=_mapping(names, se[:p]),
         stderr_noise=_mapping(unc.names, se_noise), stderr_model=_mapping(unc.names, se_model),
         steps_px=_mapping(names, se[:p] / problem.steps * _steps.PIXELS),
-        initial=_mapping(names, problem.theta0),
-        exposure=gain if problem.free_gain else 1.0,
-        exposure_stderr=float(se[p]) if problem.free_gain else None, matrix_names=unc.names,
+        exposure_stderr=float(se[p]) if problem.free_gain else None,
         covariance=frozen(unc.covariance), correlation=frozen(unc.correlation),
         condition_number=unc.condition, unconstrained=unconstrained, degenerate=unc.degenerate,
-        converged=converged, status=status, message=message, steps=steps,
-        accepted=accepted, renders=clock.renders(), seconds=time.perf_counter() - clock.start,
-        timing=types.MappingProxyType(clock.total()), cost=tuple(history),
-        final_cost=final_cost, rms=rms, render=frozen(mean_image.reshape(shape).astype(np.float32)),
-        residual=frozen(raw.reshape(shape).astype(np.float32)), mask=frozen(final.mask),
-        scene=fitted_scene(problem, theta), diagnostics=diagnostics,
-        scan=types.MappingProxyType(scans),
-        settings=types.MappingProxyType(_settings(problem, solver_name, delta)),
+        converged=converged, status=status, message=message, final_cost=final_cost, rms=rms,
+        render=frozen(mean_image.reshape(model.shape).astype(np.float32)),
+        residual=frozen(raw.reshape(model.shape).astype(np.float32)), diagnostics=diagnostics,
         warnings=tuple(given), valley=valley_info)
 
 
 def valley_warnings(unc: _stats.Uncertainty, searched: str = "off") -> list[str]:
-    """Pairs of fitted parameters correlated beyond ``_stats.VALLEY`` (and not degenerate).
-
-    Along such a valley the image changes so little that a pixel-sampled model's own
-    staircase (edges crossing its fixed sample positions) decides where the solver stops:
-    on the calibration photos of ``rtfit bench calibration``, η fitted with a sphere's
-    centre and radius moved by several standard errors with the model's seed alone. A
-    valley search settles it (``searched``: ``"settled"``, ``"failed"`` — its profile
-    had no minimum in reach — or ``"off"``); without one the warning says what to do.
-    """
+    """Pairs of fitted parameters correlated beyond ``_stats.VALLEY`` (and not degenerate),
+    along whose valley a pixel-sampled model's own staircase decides where the solver stops
+    (:mod:`rtfit.fitting._valley`): a valley search settles it (``searched``:
+    ``"settled"``, ``"failed"`` — its profile had no minimum in reach — or ``"off"``);
+    without one the warning says what to do."""
     corr, names = unc.correlation, unc.names
     seen = {(a, b) for a, b, _ in unc.degenerate}
+    loose = ("along their combination the estimate depends on the model's sample pattern "
+             "and on the start by more than the error bars say; ")
     tail = {"settled": "the image fixes their combination far better than either; a valley "
                        "search settled it, and the error bars include the width of its profile",
             "failed": "a valley search found no minimum of its profile within reach, so "
-                      "along their combination the estimate depends on the model's sample "
-                      "pattern and on the start by more than the error bars say; fix one of "
-                      "them",
-            "off": "along their combination the estimate depends on the model's sample "
-                   "pattern and on the start by more than the error bars say; fit with "
-                   "valley_patterns=16 (--valley-patterns 16), or fix one of them"}[searched]
+                      f"{loose}fix one of them",
+            "off": f"{loose}fit with valley_patterns=16 (--valley-patterns 16), or fix one of "
+                   "them"}[searched]
     return [f"{a} and {b} are correlated {corr[i, j]:+.4f}: {tail}"
             for i, a in enumerate(names) for j, b in enumerate(names)
             if i < j and "exposure" not in (a, b) and (a, b) not in seen
@@ -299,14 +274,9 @@ def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
     shadow)."""
     size = WEAK * max(problem.size)
     steps = _open_steps(problem, theta)
-    out = []
-    for j, q in enumerate(problem.params):
-        if q.name in known or not math.isfinite(se[j]):
-            continue
-        span = q.hi - q.lo
-        if se[j] > size * steps[j] or (math.isfinite(span) and se[j] > 0.5 * span):
-            out.append(q.name)
-    return tuple(out)
+    return tuple(q.name for j, q in enumerate(problem.params)
+                 if q.name not in known and math.isfinite(se[j]) and (
+                     se[j] > size * steps[j] or se[j] > 0.5 * (q.hi - q.lo)))
 
 
 def _specks(problem: FitProblem, theta: np.ndarray, jac: np.ndarray, res: Residual,
@@ -346,10 +316,8 @@ def _at_bound(problem: FitProblem, theta: np.ndarray, jac: np.ndarray,
     step = np.linalg.lstsq(jac, -r, rcond=None)[0] if ok else np.zeros(len(theta))
     for j, q in enumerate(problem.params):
         for side, bound in (("lower", q.lo), ("upper", q.hi)):
-            if not math.isfinite(bound):
-                continue
             beyond = (theta[j] + step[j] - bound) * (1 if side == "upper" else -1) >= 0
-            if abs(theta[j] - bound) <= AT_BOUND * steps[j] or beyond:
+            if math.isfinite(bound) and (abs(theta[j] - bound) <= AT_BOUND * steps[j] or beyond):
                 return (f"{q.name} ended at its {side} bound {bound:g}: the loss falls "
                         f"towards the bound, so the minimum is not inside the range; check "
                         f"the scene, the target or the bound")
@@ -368,14 +336,21 @@ def _unconstrained_text(names: tuple[str, ...], specks: tuple[str, ...] = ()) ->
 def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: float,
                  mean_image: np.ndarray, raw: np.ndarray, spread: np.ndarray | None,
                  clock: Clock, delta: float) -> _diagnose.Diagnostics:
-    model = final.model
-    res = final.residual
-    shape = model.shape
+    model, res, shape = final.model, final.residual, final.model.shape
     render = (gain * mean_image).reshape(shape)
     used_mask = np.zeros(model.n_outputs, dtype=bool)
     used_mask[res.used] = True
     pixel_used = used_mask.reshape(shape).all(axis=2) & final.mask
-    sigma, source, floor = _target_sigma(problem, final, render, pixel_used, gain, spread)
+    # the target's noise per value: the noise option, the model's sampling error at
+    # target_spp (spread: the variance of the mean of the model's patterns), or estimated
+    opts = problem.options
+    sigma, floor = _diagnose.target_noise(final.image, render, pixel_used, final.quantisation)
+    source = "estimated"
+    if opts.noise is not None:
+        sigma, source = max(float(opts.noise), floor), "given"
+    elif opts.target_spp is not None and spread is not None:
+        at_target = float(np.mean(spread)) * model.patterns * model.spp / opts.target_spp
+        sigma, source = max(gain * math.sqrt(at_target), floor), "target_spp"
     model_sigma = 0.0 if spread is None else gain * math.sqrt(float(np.mean(spread)))
     expected = math.hypot(sigma, model_sigma)  # NaN when the target's noise is unknown
     used_raw = raw[res.used]
@@ -384,8 +359,7 @@ def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: flo
     centred = res.target - float(np.mean(res.target)) if res.n else res.target
     total = float(centred @ centred)
     explained = 1.0 - float(used_raw @ used_raw) / total if total > 0 else math.nan
-    # no noise in the target nor in the model (a render fitted by a deterministic model):
-    # it matches but for the pixels the staircase flips, or it does not match
+    # no noise in the target nor in the model: a render fitted by a deterministic model
     exact = spread is None and source == "estimated" and sigma <= 1e-5 * scale
     ratio = rms / max(expected, 1e-6 * scale) if expected > 0 and not exact else math.nan
     corr, share, smooth = _diagnose.structure(raw.reshape(shape), render, pixel_used)
@@ -396,28 +370,9 @@ def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: flo
         mismatch = bool(ratio > _diagnose.MISMATCH or (
             ratio > _diagnose.STRUCTURED_MISMATCH and (corr > _diagnose.STRUCTURED
                                                        or smooth > _diagnose.SMOOTH)))
-    suggestions: tuple[_diagnose.Suggestion, ...] = ()
-    if mismatch:
-        suggestions = _suggestions(problem, theta, gain, clock, delta, rms)
+    suggestions = _suggestions(problem, theta, gain, clock, delta, rms) if mismatch else ()
     return _diagnose.Diagnostics(rms, sigma, floor, model_sigma, expected, ratio, corr, share,
                                  smooth, mismatch, suggestions, explained, source)
-
-
-def _target_sigma(problem: FitProblem, level: Level, render: np.ndarray, pixels: np.ndarray,
-                  gain: float, spread: np.ndarray | None) -> tuple[float, str, float]:
-    """(σ, its source, the 8-bit floor) of the target's noise per value: the ``noise``
-    option, the model's sampling error at ``target_spp`` (from ``spread``, the variance of
-    the mean of the model's patterns of ``model.spp`` samples each), or estimated from the
-    target."""
-    opts = problem.options
-    sigma, floor = _diagnose.target_noise(level.image, render, pixels, level.quantisation)
-    if opts.noise is not None:
-        return max(float(opts.noise), floor), "given", floor
-    if opts.target_spp is not None and spread is not None:
-        model = level.model
-        at_target = float(np.mean(spread)) * model.patterns * model.spp / opts.target_spp
-        return max(gain * math.sqrt(at_target), floor), "target_spp", floor
-    return sigma, "estimated", floor
 
 
 def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clock,
@@ -425,24 +380,22 @@ def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clo
     """Forward-difference columns of candidate parameters on a cheap copy."""
     names = _diagnose.candidates(problem.scene, problem.names, problem.free_gain)
     extra: list[FitParameter] = []
-    for name in names:
-        if name == "exposure":
-            continue
+    for name in (n for n in names if n != "exposure"):
         try:
             extra += resolve(problem.scene, [name])
         except Exception:  # noqa: BLE001 (a name this scene cannot fit)
-            continue
+            pass
     params = tuple(problem.params) + tuple(extra)
-    width, height = problem.size
-    k = factor(width, height, DIAGNOSE_PIXELS)
+    k = factor(*problem.size, DIAGNOSE_PIXELS)
     values = np.concatenate([theta, [start(problem, q) for q in extra]])
     level = make_level(problem, "diagnose", k, max(min(int(problem.options.spp), 16), 1), clock,
                    delta, params=params, values=values)
     model, res = level.model, level.residual
     base = model.image(values)[res.used]
     cols = []
-    for j, h in enumerate(model.steps * SUGGEST_STEP):  # a wide secant: the sampling's
-        if not h > 0:                                  # staircase hardly shows in it
+    # the usual FD steps: a wide secant, in which the sampling's staircase hardly shows
+    for j, h in enumerate(model.steps):
+        if not h > 0:
             cols.append(np.zeros_like(base))  # a value at its bound: no room for a secant
             continue
         e = np.zeros_like(values)
