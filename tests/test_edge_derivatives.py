@@ -41,6 +41,15 @@ def _compare(scene, name: str, edges: bool = True) -> dict:
             "self_corr": bench.correlation(fds[0], fds[1])}
 
 
+def _assert_meets(seen: dict, corr_share: float = 0.9) -> None:
+    """The edge-derivative target (the image sum within 5 % of the differences', plus
+    their own seed-to-seed spread; the correlation at least ``corr_share`` of theirs),
+    and forward equal to reverse: the same float32 derivatives summed in another order."""
+    assert abs(seen["sum"] - seen["fd_sum"]) <= 0.05 * abs(seen["fd_sum"]) + seen["fd_spread"]
+    assert seen["corr"] >= corr_share * seen["self_corr"], (seen["corr"], seen["self_corr"])
+    assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
+
+
 @pytest.fixture(scope="module")
 def lamp():
     return rtfit.parse_cfg(bench.LAMP_CFG.format(w=SIZE[0], h=SIZE[1]), "lamp.cfg")
@@ -53,10 +62,7 @@ def test_a_uniform_emitters_radius_moves_only_its_rim(lamp):
     # The rim's term is a box filter over each of 16 samples' footprints: its image sum
     # is the rim's motion up to the samples' noise along it (≈2 % at this size). 5 % is the
     # edge-derivative target; the differences' own seed-to-seed spread is added to it.
-    assert abs(seen["sum"] - seen["fd_sum"]) <= 0.05 * abs(seen["fd_sum"]) + seen["fd_spread"]
-    assert seen["corr"] >= 0.85 * seen["self_corr"]
-    # forward and reverse mode: the same derivatives summed in another order (float32)
-    assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
+    _assert_meets(seen, corr_share=0.85)
 
 
 def test_a_balls_motion_moves_its_rim_its_shadow_and_the_floor_past_it():
@@ -126,9 +132,7 @@ def test_a_planes_horizon_moves_with_the_eye():
     # The horizon's term is a box filter over each sample's footprint, like a rim's: the
     # image sum is its motion up to the samples' noise along it (measured 0.1 %); 5 % is
     # the edge-derivative target.
-    assert abs(seen["sum"] - seen["fd_sum"]) <= 0.05 * abs(seen["fd_sum"]) + seen["fd_spread"]
-    assert seen["corr"] >= 0.9 * seen["self_corr"], (seen["corr"], seen["self_corr"])
-    assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
+    _assert_meets(seen)
 
 
 #: HORIZON_CFG's floor seen through a glass ball: its η moves the horizon seen through the
@@ -154,9 +158,7 @@ def test_a_planes_horizon_seen_through_a_glass_ball_moves_with_eta():
     # correlation; without the horizon seen out of the ball, half the sum and 0.74. The
     # 5 % target (plus the differences' spread) and 0.9 of the correlation leave room for
     # other CPUs' rounding.
-    assert abs(seen["sum"] - seen["fd_sum"]) <= 0.05 * abs(seen["fd_sum"]) + seen["fd_spread"]
-    assert seen["corr"] >= 0.9 * seen["self_corr"], (seen["corr"], seen["self_corr"])
-    assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
+    _assert_meets(seen)
 
 
 def test_a_glass_balls_radius_moves_the_band_along_its_rim():
