@@ -207,7 +207,8 @@ def _visibility(K: Kernel, ctx: Context, o: Any, sd: Any, tmax: Any, lit: Any) -
     n = dr.width(lit)
     test = occluded
     if "glass-no-shadow" in K.settings.mistakes and K.t.has_glass:
-        test = _occluded_past_glass
+        def test(K: Kernel, o: Any, d: Any, tmax: Any, active: Any) -> Any:
+            return dr.all(_transmittance(K, ctx, o, d, tmax, active, mirrors=False) == 0.0)
     if not K.settings.shadows:  # every light seen
         blocked = dr.full(mi.Bool, False, n)
     else:
@@ -228,38 +229,18 @@ def _step_past(hit: Hit, d: Any) -> Any:
     return dr.fma(dr.mulsign(step, dr.dot(hit.N, d)), hit.N, hit.p)
 
 
-def _occluded_past_glass(K: Kernel, o: Any, d: Any, tmax: Any, active: Any) -> Any:
-    """``glass-no-shadow``: True where a surface other than glass lies on the ray within
-    (0, tmax); the nearest-hit search steps past each glass surface it meets."""
-    glass = K.t.by_code[plugins.GLASS]
-    n = dr.width(active)
-
-    def cond(o: Any, tmax: Any, blocked: Any, going: Any) -> Any:
-        return going
-
-    def body(o: Any, tmax: Any, blocked: Any, going: Any) -> tuple[Any, Any, Any, Any]:
-        hit = intersect(K, o, d, going)
-        near = going & hit.valid & (hit.t < tmax)
-        through = near & among(hit.mid, glass)
-        past = _step_past(hit, d)
-        tmax = dr.select(through, tmax - dr.norm(past - o), tmax)
-        return dr.select(through, past, o), tmax, blocked | (near & ~through), through
-
-    out = dr.while_loop((mi.Point3f(o), mi.Float(tmax), dr.full(mi.Bool, False, n),
-                         mi.Bool(active)), cond, body, label="shadow past glass")
-    return out[2]
-
-
-def _transmittance(K: Kernel, ctx: Context, o: Any, d: Any, tmax: Any, active: Any) -> Any:
-    """``shadow-transmits``: what of a light reaches the end of the shadow ray (o, d, tmax)
-    through the specular surfaces on it: at each glass surface it crosses 1 − F, Schlick's
-    F at the ray's cosine |d·N| (the same r0 from either side; with ``glass-no-shadow``,
-    1), at each mirror its kr; 0 past any other surface. The search steps past each
-    specular surface it meets."""
+def _transmittance(K: Kernel, ctx: Context, o: Any, d: Any, tmax: Any, active: Any,
+                   mirrors: bool = True) -> Any:
+    """What of a light reaches the end of the shadow ray (o, d, tmax) through the glass
+    (and, with ``mirrors``, the mirrors) on it: at each glass surface it crosses 1 − F,
+    Schlick's F at the ray's cosine |d·N| (the same r0 from either side; with
+    ``glass-no-shadow``, 1), at each mirror its kr; 0 past any other surface. The search
+    steps past each such surface it meets. ``shadow-transmits`` shades by it, and
+    ``glass-no-shadow`` alone blocks where it is 0 (``mirrors=False``)."""
     t = K.t
     n = dr.width(active)
     glass = t.by_code.get(plugins.GLASS, [])
-    mirror = t.by_code.get(plugins.MIRROR, [])
+    mirror = t.by_code.get(plugins.MIRROR, []) if mirrors else []
     keep_glass = "glass-no-shadow" in K.settings.mistakes
     if not K.settings.shadows:
         return dr.full(mi.Color3f, 1.0, n)
