@@ -122,3 +122,33 @@ def test_copies_of_a_model_add_their_renders_to_one_tally():
     other.jacobian_at(theta)  # 2 patterns x 2 sides
     assert (model.renders, other.renders, model.tally.renders) == (1, 4, 5)
     assert model.tally is other.tally
+
+
+def test_an_ad_fit_from_a_rough_file_ends_at_a_minimum_with_central_differences_bars(
+        tmp_path):
+    """Notebook 03's joint fit at 64×48: a stock-Mitsuba photo of the calibration ball
+    (η 1.5046, exposure 0.8, σ = 0.01, 8-bit JPEG) and a scene file with the ball a few
+    hundredths off, its radius 4 % small and fovy half a degree wide. Where the AD fit
+    stops, central differences put their model's minimum about 3 standard errors away,
+    on the sampling staircase: the step they predict does not lower the loss rendered,
+    so the fit ends converged (it stalled when that distance alone was the test). Its
+    error bars come from those central differences, whose secant sees the staircase's
+    edges as the FD fit's do: no parameter's is below 0.9 of the FD fit's (the AD
+    Jacobian's larger columns gave bars 0.67–0.86 of them on 3 of the 5)."""
+    from rtfit.benchmarks.calibration import photo_scene, stock_render, write_photo
+
+    truth = {"glass.eta": 1.5046, "sphere0.center:x": -0.2, "sphere0.center:y": -0.1,
+             "sphere0.radius": 1.3, "camera.fovy": 40.0}
+    photo = write_photo(tmp_path / "photo.jpg", stock_render(photo_scene(1.5046, (64, 48)),
+                                                             256, 5), 0.8, 0.01, 2)
+    rough = photo_scene(1.45, (64, 48)).with_values(
+        {"sphere0.center": (-0.15, -0.07, 0.0), "sphere0.radius": 1.25, "camera.fovy": 40.5})
+    kw = dict(exposure="free", fresnel="exact", throw=False)
+    ad = rtfit.fit(rough, photo, list(truth), jacobian="ad", **kw)
+    assert ad.converged, ad.message
+    for name, value in truth.items():  # calibrated error bars: 3 SE, as the notebook's
+        assert abs(ad[name] - value) < 3 * ad.stderr[name], (name, ad[name], ad.stderr[name])
+    fd = rtfit.fit(rough, photo, list(truth), **kw)
+    assert fd.converged, fd.message
+    ratio = {n: ad.stderr[n] / fd.stderr[n] for n in truth}
+    assert all(v > 0.9 for v in ratio.values()), ratio

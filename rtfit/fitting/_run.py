@@ -50,6 +50,7 @@ POLISH_STEPS = 16
 LINEAR = 0.5
 REFINE_TOLERANCES = _solve.Tolerances(gtol=0.0, stol=0.0, xtol=1e-3, ctol=0.0)
 ROTATION_CAP = 3.0
+AD_CHECK = 2.0  # standard errors from the FD model's minimum a converged AD fit may stop
 # the staircase verdict's bar on the residual (:func:`_staircase`) is the scan's, not 1: the
 # noise estimate (flat regions) misses the target's own sampling error on edges (a 64-spp
 # render against the 2×16-spp model: √1.5 of it)
@@ -556,24 +557,45 @@ def _noise_free_bars(fit: Fit, state: State) -> State:
 
 
 def _check_ad(fit: Fit, state: State) -> State:
-    """An AD Jacobian's edge terms approximate the motion of edges (quads' edges in
-    mirrors and through glass are not among them), so a fit with it can stop where
-    moving edges still pull: a converged AD fit is checked with central differences (2
-    renders a parameter), and stalled if they put the minimum over 2 standard errors
-    away."""
+    """An AD Jacobian's edge terms approximate the motion of edges (quads' edges in mirrors
+    and through glass are not among them), so an AD fit's end point is linearised again
+    with central differences (2 renders a parameter and pattern), whose Jacobian then gives
+    the error bars: its secant sees the sampling staircase's edges as an FD fit's does.
+    A converged fit whose FD model puts the minimum within ``AD_CHECK`` standard errors
+    stands. Otherwise the FD model's predicted step is rendered: one that does not lower
+    the loss, with the residual at the noise, leaves a minimum of the loss rendered
+    (:func:`_staircase`); one that does, or a fit that did not converge, goes on with the
+    polish on central differences from there, and :func:`_staircase` judges where it stops."""
     out = state.outcome
-    if fit.opts.jacobian != "ad" or out.status is not FitStatus.CONVERGED:
+    if fit.opts.jacobian != "ad":
         return state
+    base = state.final.model if state.wide is None else state.wide  # (before a refinement)
+    final = _with_model(state.final, base.with_jacobian("fd"))
+    res = state.res.with_model(final.model)
     with fit.clock.phase("solver"):
-        lin = state.res.with_model(state.final.model.with_jacobian("fd")).linearize(out.y)
-    d2 = lin.decrement2() if lin.finite else 0.0
-    dec = math.sqrt(d2 / lin.sigma2()) if d2 > 0 else 0.0
-    if dec <= 2.0:
+        lin = res.linearize(out.y)
+    if not lin.finite:
         return state
-    return dataclasses.replace(state, outcome=dataclasses.replace(
-        out, status=FitStatus.STALLED, decrement=dec,
-        reason=(f"central differences at the end point of the AD Jacobian's fit put the "
-                f"minimum {dec:.3g} standard errors away (use jacobian='fd')")))
+    d2 = lin.decrement2()
+    dec = math.sqrt(d2 / lin.sigma2()) if d2 > 0 else 0.0
+    state = dataclasses.replace(state, final=final, res=res,
+                                outcome=dataclasses.replace(out, at=lin, decrement=dec))
+    if out.status is FitStatus.CONVERGED and dec <= AD_CHECK:
+        return dataclasses.replace(state, outcome=dataclasses.replace(
+            state.outcome, reason=f"{out.reason}; central differences at its end put their "
+                                  f"model's minimum {dec:.2g} standard errors away"))
+    step = np.linalg.lstsq(lin.jacobian, -lin.residual, rcond=None)[0]
+    with fit.clock.phase("solver"):
+        lowers = res.evaluate(out.y + step) < lin.loss
+    if not lowers:
+        judged = _staircase(fit, dataclasses.replace(state, outcome=dataclasses.replace(
+            state.outcome, status=FitStatus.STALLED)))
+        if judged.outcome.status is FitStatus.CONVERGED:
+            return judged
+    done = _staircase(fit, _solved(fit, state, final, state.theta, state.log_gain, "polish"))
+    return dataclasses.replace(done, outcome=dataclasses.replace(done.outcome, reason=(
+        f"continued with central differences from the end of the AD Jacobian's fit "
+        f"({dec:.2g} standard errors from their model's minimum): {done.outcome.reason}")))
 
 
 STAGES = (_scan_first, _search, _scan_if_poor, _steps_again, _local_scan, _final_stage,

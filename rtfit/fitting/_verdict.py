@@ -191,9 +191,10 @@ def finish(fit: Fit, state: State) -> FitResult:
                                        spread, fit.clock, fit.delta)
     status, reason = outcome.status, outcome.reason
     unconstrained = unc.unconstrained
-    if status is FitStatus.CONVERGED and opts.jacobian == "fd":  # an AD Jacobian misses edges
+    # the final model's Jacobian: an AD fit's end is linearised with FD (_run._check_ad)
+    if status is FitStatus.CONVERGED and model.jacobian == "fd":  # AD misses edges
         unconstrained += _weak(problem, theta, plain.stderr, unconstrained)
-    specks = {} if opts.jacobian != "fd" else \
+    specks = {} if model.jacobian != "fd" else \
         _specks(problem, theta, gain * jac_wide[res.used, :p], res, unconstrained)
     unconstrained += tuple(specks)
     why = _unconstrained_text(unconstrained, tuple(specks.values()))
