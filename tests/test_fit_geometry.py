@@ -133,8 +133,10 @@ def test_an_ad_fit_from_a_rough_file_ends_at_a_minimum_with_central_differences_
     on the sampling staircase: the step they predict does not lower the loss rendered,
     so the fit ends converged (it stalled when that distance alone was the test). Its
     error bars come from those central differences, whose secant sees the staircase's
-    edges as the FD fit's do: no parameter's is below 0.9 of the FD fit's (the AD
-    Jacobian's larger columns gave bars 0.67–0.86 of them on 3 of the 5)."""
+    edges as the FD fit's do, not from the AD Jacobian, whose larger columns give
+    smaller bars: no parameter's is below 0.9 of the FD fit's (two FD linearisations a
+    few standard errors apart, their columns alike to within their sampling error, a few
+    per cent; the staircase's step only widens them)."""
     from rtfit.benchmarks.calibration import photo_scene, stock_render, write_photo
 
     truth = {"glass.eta": 1.5046, "sphere0.center:x": -0.2, "sphere0.center:y": -0.1,
