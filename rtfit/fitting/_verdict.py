@@ -17,7 +17,7 @@ import dataclasses
 import math
 import time
 import types
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -30,7 +30,8 @@ from rtfit.fitting._result import FitNote, FitResult, FitStatus
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import factor, frozen
 
-Fit = State = Any  # rtfit.fitting._run's (it imports this module, so they are not imported)
+if TYPE_CHECKING:  # _run imports this module
+    from rtfit.fitting._run import Fit, State
 
 DIAGNOSE_PIXELS = 100 * 75
 WEAK = 0.25  # an error bar of FD steps moving edges by this share of the image: no constraint
