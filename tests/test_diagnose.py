@@ -61,6 +61,24 @@ sphere center 1.6 0.6 1.8 radius 0.5 material floor
 """
 
 
+def _close(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        return ((np.abs(a - b) <= TOLERANCE) | (np.isnan(a) & np.isnan(b))).all(axis=-1)
+
+
+def _same_but_for_acne(scene, image, made, other) -> bool:
+    """Whether the C++ program's image with the mistakes ``other`` (acne among them)
+    differs from ``image`` (made with ``made`` and acne) only where acne shows in either
+    (where each differs from its mistakes' image without acne), but for the agreement's
+    allowance."""
+    acne = "ray-offset-missing"
+    theirs = reference.run(scene, mistakes=other)
+    plain = {m: reference.run(scene, mistakes=tuple(x for x in m if x != acne))
+             for m in (tuple(made), tuple(other))}
+    shows = ~_close(image, plain[tuple(made)]) | ~_close(theirs, plain[tuple(other)])
+    return np.count_nonzero(~_close(theirs, image) & ~shows) <= (1 - MIN_AGREEING) * shows.size
+
+
 @pytest.fixture(scope="module")
 def mistakes_binary() -> pathlib.Path:
     return reference.build(mistakes=True)
@@ -80,13 +98,16 @@ def write_cfg(directory: pathlib.Path, scene, name: str = "scene.cfg") -> pathli
 @pytest.mark.parametrize("mistake", list(MISTAKE_CASES))
 def test_each_mistake_the_cpp_program_makes_is_named(mistake, mistakes_binary):
     scene = mistake_scene(mistake)
-    d = rtfit.diagnose(reference.run(scene, mistakes=(mistake,)), scene)
+    image = reference.run(scene, mistakes=(mistake,))
+    d = rtfit.diagnose(image, scene)
     label = f"{mistake} on {MISTAKE_CASES[mistake][0]}: {d.lines()}"
     assert d.verdict == "mistakes" and d.mistakes == (mistake,), label
     assert d.explained >= MIN_AGREEING, label
     if mistake in catalogue.BY_PATTERN:  # where it shows, not its values (test_acne_…)
         named = next(c for c in d.candidates if c.mistakes == (mistake,))
-        assert d.ties == [] and named.widened > MAX_WIDENED, label
+        assert named.widened > MAX_WIDENED, label
+        for tie in d.ties:  # the same image but for the acne (at the allowance)
+            assert _same_but_for_acne(scene, image, (), tie), (tie, label)
     else:
         assert d.rms_after < d.rms_before / 10, label
     assert d.differing > 0 and sum(d.paths.values()) >= d.differing, label

@@ -585,27 +585,26 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                                    explained=float(np.count_nonzero(inside)) / n_diff,
                                    widened=float(surface.mean()))
 
+    left_alone = ~(agree0 | observed.agrees(variants.render(("ray-offset-missing",)))
+                   ) if "ray-offset-missing" in ids else differing
+
     def by_pattern_on(c: Candidate, pattern: str, widen: np.ndarray | None = None
                       ) -> Candidate | None:
-        """The mistake ``pattern`` (acne) on top of the single ``c`` (judged as it is), as
-        :func:`by_pattern` judges it alone, with ``c``'s render in place of the course
-        rules'. A pixel is explained by its value where the image agrees with ``c``'s
-        render or with rtfit's render of the two (where acne's rounding happens to agree);
-        the rest are left to the pattern: they must be fewer, by more than the
-        agreement's allowance, than those acne alone leaves (the course rules' render or
-        acne's), nearly all lie where ``c``'s camera rays meet a surface, and be speckle.
-        None otherwise. Its ``rms`` is ``c``'s; its ``widened`` the share left to the
-        pattern. ``widen``: ``c``'s renders judged within it (:meth:`Variants.spread`)."""
+        """The mistake ``pattern`` (acne) on top of the single ``c``, as :func:`by_pattern`
+        judges it alone, with ``c``'s render in place of the course rules'. A pixel is
+        explained by its value where the image agrees with ``c``'s render or with rtfit's
+        render of the two (where acne's rounding happens to agree); the rest are left to
+        the pattern: nearly all must lie where ``c``'s camera rays meet a surface, and be
+        speckle. None otherwise. Its ``rms`` is ``c``'s; its ``widened`` the share left to
+        the pattern (:func:`beats_pattern` says whether that names it). ``widen``: ``c``'s
+        renders judged within it (:meth:`Variants.spread`)."""
         try:
             both = variants.render((pattern, *c.mistakes))
         except (RtfitError, ValueError):
             return None
         ok = (observed.agrees(variants.render(c.mistakes), widen)
               | observed.agrees(both, widen))
-        alone = agree0 | observed.agrees(variants.render((pattern,)))
         off = ~ok
-        if np.count_nonzero(off) >= np.count_nonzero(~alone) - (1 - MIN_AGREEING) * ok.size:
-            return None
         surface = variants.surface(c.mistakes)
         inside = off & surface
         if not (np.count_nonzero(inside) >= MIN_AGREEING * np.count_nonzero(off)
@@ -616,6 +615,23 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
         explained = float(np.count_nonzero(agree & differing)) / n_diff
         return Candidate(tuple(sorted((pattern, *c.mistakes))), float(agree.mean()), explained,
                          c.rms, c.correlation, True, float(off.mean()))
+
+    def beats_pattern(pair: Candidate) -> bool:
+        """Whether acne on top of a mistake (:func:`by_pattern_on`) leaves fewer pixels to
+        the pattern than acne alone does (the course rules' render or acne's explaining
+        the rest), by more than the agreement's allowance: only then is the mistake
+        under it named."""
+        return pair.widened < float(left_alone.mean()) - (1 - MIN_AGREEING)
+
+    def pattern_ties(named: Candidate, pairs: list[Candidate]) -> list[tuple[str, ...]]:
+        """With acne named (alone or on top of a mistake): the others of acne on top of a
+        single (:func:`by_pattern_on`) that leave to the pattern no more pixels than the
+        named one does, give or take the agreement's allowance. Their renders differ
+        only where acne shows in the image (or at fewer pixels than that allowance): the
+        image cannot tell them apart."""
+        left = named.widened if len(named.mistakes) == 2 else float(left_alone.mean())
+        return [p.mistakes for p in sorted(pairs, key=lambda p: p.widened)
+                if p.mistakes != named.mistakes and p.widened <= left + (1 - MIN_AGREEING)]
 
     def unresolved_under_pattern(named: Candidate, singles: list[Candidate]
                                  ) -> list[tuple[str, ...]]:
@@ -630,8 +646,11 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             if m in catalogue.BY_PATTERN or not c.changes or not variants.ill_conditioned(m):
                 continue
             spread = variants.spread((m,))
-            if spread is not None and by_pattern_on(c, pattern, SPREAD_SAFETY * spread):
-                out.append(tuple(sorted((pattern, m))))
+            pair = None if spread is None else by_pattern_on(c, pattern,
+                                                             SPREAD_SAFETY * spread)
+            if (pair is not None and pair.mistakes != named.mistakes
+                    and beats_pattern(pair)):
+                out.append(pair.mistakes)
         return out
 
     sample = observed.sampled(SCREEN_STEP, SCREEN_PIXELS)
@@ -651,6 +670,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
     found: Candidate | None = base if base.matches() else None
     ties: list[tuple[str, ...]] = []
     possible: list[tuple[str, ...]] = []
+    patterned_pairs: list[Candidate] = []  # acne on top of a single, by_pattern_on
     if found is None:
         singles = []
         for m in ids:
@@ -699,10 +719,12 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                          and variants.changes((m,))]
             for m in patterned:
                 for c in singles:
-                    if (c.changes and c.mistakes[0] not in catalogue.BY_PATTERN
-                            and not variants.ill_conditioned(c.mistakes[0])):
+                    if c.changes and c.mistakes[0] not in catalogue.BY_PATTERN:
                         pair = by_pattern_on(c, m)
-                        if pair is not None:
+                        if pair is None:
+                            continue
+                        patterned_pairs.append(pair)
+                        if beats_pattern(pair):
                             candidates.append(pair)
                             matching.append(pair)
         if not matching:
@@ -713,8 +735,12 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                         matching.append(c)
         if matching:
             found, ties, possible = _ranked(matching, candidates, variants)
+            if set(found.mistakes) & catalogue.BY_PATTERN:
+                ties += [t for t in pattern_ties(found, patterned_pairs) if t not in ties]
             if len(found.mistakes) == 2 and set(found.mistakes) & catalogue.BY_PATTERN:
-                possible += unresolved_under_pattern(found, singles)
+                possible += [p for p in unresolved_under_pattern(found, singles)
+                             if p not in ties]
+        candidates += [p for p in patterned_pairs if p not in candidates]
     if found is base:
         verdict = "matches"
     elif found is not None:
