@@ -480,3 +480,22 @@ def test_acne_on_top_of_a_mistake_float32_does_not_resolve_is_not_ruled_out(mist
     assert pair in d.possible, d.lines()
     assert d.lines()[2] == ("  not ruled out, as float32 rounding hides how they differ at "
                             "this depth: normal-not-flipped + ray-offset-missing"), d.lines()
+
+
+@pytest.mark.parametrize("pair,name", [
+    (("ray-offset-missing", "schlick-wrong-cosine"), "refract.cfg"),
+    (("normal-not-flipped", "ray-offset-missing"), "own")], ids=lambda p: "+".join(p)
+    if isinstance(p, tuple) else p)
+def test_acne_over_a_mistake_whose_pixels_it_covers_is_a_tie(pair, name, mistakes_binary):
+    # The second mistake shows only where acne shows too (glass, whose every ray may
+    # meet the surface it leaves): acne alone and acne on top of it leave the same
+    # pixels to acne's speckle, so both are reported, each the same image but for the acne.
+    scene = rtfit.parse_cfg(OWN_SCENE) if name == "own" else ball_scene(name, MISTAKE_SIZE)
+    image = reference.run(scene, mistakes=pair)
+    d = rtfit.diagnose(image, scene)
+    assert d.verdict == "mistakes" and pair in d.explanations, d.lines()
+    assert all("ray-offset-missing" in e for e in d.explanations), d.lines()
+    assert d.lines()[1].endswith("the same image on this scene but for the acne, judged by "
+                                 "where it shows"), d.lines()
+    for other in d.explanations:
+        assert _same_but_for_acne(scene, image, pair, other), (other, d.lines())

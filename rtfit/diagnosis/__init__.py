@@ -33,9 +33,12 @@ deepest depth at which neither's rounding spread is wide); one that matches with
 spread but renders otherwise there is reported as not ruled out (``possible``), as is
 acne on top of a mistake float32 does not resolve. Acne (``ray-offset-missing``)
 is judged by the pattern of the pixels it changes (ACNE_SPECKLE), last: on top of a
-single mistake whose render (resolved by float32) explains by its values more of the
-image than acne alone leaves explained, the one that leaves the fewest pixels to acne;
-else alone.
+single mistake whose render (as it is) explains by its values more of the image than
+acne alone does, by more than the agreement's allowance, the one that leaves the fewest
+pixels to acne; else alone. Acne on top of another single that leaves to acne no more
+pixels than the named one, give or take that allowance, ties with it: where a mistake
+shows only where acne shows too (glass whose every ray may meet the surface it leaves),
+the image cannot tell whether it is there.
 
 Differing pixels are grouped by a coarse class of their course ray tree
 (:mod:`rtfit.diagnosis._paths`).
@@ -740,7 +743,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             if len(found.mistakes) == 2 and set(found.mistakes) & catalogue.BY_PATTERN:
                 possible += [p for p in unresolved_under_pattern(found, singles)
                              if p not in ties]
-        candidates += [p for p in patterned_pairs if p not in candidates]
+        candidates += [p for p in patterned_pairs if p.mistakes in ties and p not in candidates]
     if found is base:
         verdict = "matches"
     elif found is not None:
