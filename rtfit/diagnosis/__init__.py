@@ -59,6 +59,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import os
 import time
@@ -588,8 +589,12 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                                    explained=float(np.count_nonzero(inside)) / n_diff,
                                    widened=float(surface.mean()))
 
-    left_alone = ~(agree0 | observed.agrees(variants.render(("ray-offset-missing",)))
-                   ) if "ray-offset-missing" in ids else differing
+    @functools.cache
+    def left_alone() -> float:
+        """The share of the pixels that acne alone leaves to its pattern: those that
+        neither the course rules' render nor rtfit's acne render explains."""
+        acne = next(iter(catalogue.BY_PATTERN))
+        return float((differing & ~observed.agrees(variants.render((acne,)))).mean())
 
     def by_pattern_on(c: Candidate, pattern: str, widen: np.ndarray | None = None
                       ) -> Candidate | None:
@@ -624,7 +629,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
         the pattern than acne alone does (the course rules' render or acne's explaining
         the rest), by more than the agreement's allowance: only then is the mistake
         under it named."""
-        return pair.widened < float(left_alone.mean()) - (1 - MIN_AGREEING)
+        return pair.widened < left_alone() - (1 - MIN_AGREEING)
 
     def pattern_ties(named: Candidate, pairs: list[Candidate]) -> list[tuple[str, ...]]:
         """With acne named (alone or on top of a mistake): the others of acne on top of a
@@ -632,7 +637,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
         named one does, give or take the agreement's allowance. Their renders differ
         only where acne shows in the image (or at fewer pixels than that allowance): the
         image cannot tell them apart."""
-        left = named.widened if len(named.mistakes) == 2 else float(left_alone.mean())
+        left = named.widened if len(named.mistakes) == 2 else left_alone()
         return [p.mistakes for p in sorted(pairs, key=lambda p: p.widened)
                 if p.mistakes != named.mistakes and p.widened <= left + (1 - MIN_AGREEING)]
 
