@@ -49,9 +49,11 @@ def test_the_calibration_benchmark_runs_quickly(tmp_path):
     photos = data["photos"]  # quick: one physically based photo, fitted from two files
     assert len(photos["photos"]) == 1 and photos["coverage"]["count"] == 2
     assert photos["rough_met"] == _meets([p["rough"] for p in photos["photos"]], 2e-3, 3)
+    for row in (photos["photos"][0][kind] for kind in ("rough", "exact")):  # why each ended
+        assert row["message"] and 0 <= row["smooth_share"] <= 1 and row["noise_ratio"] > 0
     text = load("calibration").summary(data)
     assert text.startswith("## 8. Calibration") and f"{coverage['within_2se']}/4" in text
-    assert "Physically based photos (1, 64×48" in text
+    assert "Physically based photos (1, 64×48" in text and "| smooth share |" in text
 
 
 def _meets(fits, eta_bound, se_bound):

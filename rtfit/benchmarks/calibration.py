@@ -34,7 +34,8 @@ five seeds), 8-bit sRGB JPEG.
   more than 3 SE off.
 
 Results: ``calibration.json`` (every fit: estimate, error bar and its parts, status,
-renders, seconds) and ``calibration.png``; :func:`summary` is ``RESULTS.md`` §8.
+renders, seconds; each photo fit also its message and its residual's smooth share and
+RMS over the expected noise) and ``calibration.png``; :func:`summary` is ``RESULTS.md`` §8.
 """
 
 from __future__ import annotations
@@ -185,9 +186,15 @@ def _table(path: pathlib.Path, base: Any, rows: tuple[str, ...],
 
 
 def _photo_row(result: Any, truth: float, **extra: Any) -> dict[str, Any]:
+    """A photo fit's row: :func:`_row`, the targets met, and why the fit ended (its message;
+    the residual's smooth share and its RMS over the expected noise, the numbers behind a
+    ``mismatch``)."""
     row = _row(result, truth, **extra)
+    d = result.diagnostics
     return row | {"within_3se": bool(abs(row["error"]) < 3 * row["stderr"]),
-                  "within_2e-3": bool(abs(row["error"]) < 2e-3)}
+                  "within_2e-3": bool(abs(row["error"]) < 2e-3), "message": result.message,
+                  "smooth_share": None if d is None else d.smooth_share,
+                  "noise_ratio": None if d is None else d.ratio}
 
 
 def _photos_part(tmp_dir: pathlib.Path, quick: bool) -> dict[str, Any]:
@@ -378,7 +385,9 @@ def summary(data: dict[str, Any]) -> str:
     plain = tab["rows_without_valley_search"]
     photo_rows = [[p["layout"], f"{p['eta']:g}", kind, f"{p[kind]['estimate']:.5f}",
                    abs(p[kind]["error"]), p[kind]["stderr"], p[kind]["error_in_se"],
-                   p[kind]["status"], p[kind]["seconds"], p[kind]["renders"]]
+                   # a record made before the smooth share was kept shows —
+                   p[kind]["status"], p[kind].get("smooth_share"), p[kind]["seconds"],
+                   p[kind]["renders"]]
                   for p in ph["photos"] for kind in ("rough", "exact")]
     rough = [p["rough"] for p in ph["photos"]]
     wrong = [f["converged"] and not f["within_3se"]
@@ -446,5 +455,5 @@ def summary(data: dict[str, Any]) -> str:
         f"3 SE off (confidently wrong; target none): {sum(wrong)} of {len(wrong)}.",
         "",
         table(["layout", "η", "scene file", "fitted η", "abs(error)", "reported SE",
-               "error / SE", "status", "seconds", "renders"], photo_rows),
+               "error / SE", "status", "smooth share", "seconds", "renders"], photo_rows),
     ])
