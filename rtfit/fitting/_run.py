@@ -310,43 +310,58 @@ def _has_eta(state: State) -> bool:
     return any(q.is_eta for q in state.problem.params) and "eta_scan" not in OFF
 
 
-def _scanned(fit: Fit, state: State) -> tuple[State, bool]:
+def _scanned(fit: Fit, state: State, origins: tuple[np.ndarray, ...] = ()
+             ) -> tuple[State, bool]:
     """Each fitted η scanned on a cheap 1-spp copy (``SCAN_POINTS`` points uniform in
-    1/η): the state at the best point (its ``(value, loss)`` points in ``scans``), and
+    1/η), the other parameters held at the current point or at each of ``origins``: the
+    state at the best point (the ``(value, loss)`` points of its scans in ``scans``), and
     whether that beats the current one."""
     problem, search = state.problem, state.search
     with fit.clock.phase("solver"):
         level = make_level(problem, "scan", factor(*problem.size, SCAN_PIXELS), 1, fit.clock,
                            fit.delta)
         loss = functools.partial(_loss_at, level, problem.free_gain, state.log_gain)
-        theta = state.theta.copy()
-        scans = []
-        current = best = loss(theta)
-        for j, q in enumerate(problem.params):
-            if not q.is_eta:
-                continue
-            lo = max(SCAN_ETA[0], q.lo + 1e-3 * (1 + abs(q.lo)))
-            hi = min(SCAN_ETA[1], q.hi - 1e-3 * (1 + abs(q.hi)))
-            if not lo < hi:
-                continue
-            points = []
-            best_value = theta[j]
-            for value in 1.0 / np.linspace(1.0 / lo, 1.0 / hi, SCAN_POINTS):
-                trial = theta.copy()
-                trial[j] = value
-                cost = loss(trial)
-                points.append((float(value), float(cost)))
-                if cost < best:
-                    best, best_value = cost, value
-            theta[j] = best_value
-            scans.append((q.name, tuple(points)))
+        current = loss(state.theta)
+        best, theta, scans = current, state.theta, ()
+        for k, origin in enumerate((state.theta, *origins)):
+            here, point, lines = _scan_from(problem, loss, origin.copy(),
+                                            current if k == 0 else None)
+            if here < best or k == 0:
+                best, theta, scans = here, point, lines
         better = best < 0.99 * current
         log_gain = state.log_gain
         if better and problem.free_gain:
             log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
                                      search.residual.target)
     return dataclasses.replace(state, theta=theta, log_gain=log_gain,
-                               scans=state.scans + tuple(scans)), better
+                               scans=state.scans + scans), better
+
+
+def _scan_from(problem: FitProblem, loss: Callable[[np.ndarray], float], theta: np.ndarray,
+               start: float | None) -> tuple[float, np.ndarray, tuple]:
+    """Each η of ``theta`` in turn set to the best of its scan (``start``: the loss at
+    ``theta``, rendered when None): the best loss, its point and the scans' points."""
+    best = loss(theta) if start is None else start
+    scans = []
+    for j, q in enumerate(problem.params):
+        if not q.is_eta:
+            continue
+        lo = max(SCAN_ETA[0], q.lo + 1e-3 * (1 + abs(q.lo)))
+        hi = min(SCAN_ETA[1], q.hi - 1e-3 * (1 + abs(q.hi)))
+        if not lo < hi:
+            continue
+        points = []
+        best_value = theta[j]
+        for value in 1.0 / np.linspace(1.0 / lo, 1.0 / hi, SCAN_POINTS):
+            trial = theta.copy()
+            trial[j] = value
+            cost = loss(trial)
+            points.append((float(value), float(cost)))
+            if cost < best:
+                best, best_value = cost, value
+        theta[j] = best_value
+        scans.append((q.name, tuple(points)))
+    return best, theta, tuple(scans)
 
 
 def _scan_first(fit: Fit, state: State) -> State:
@@ -358,14 +373,16 @@ def _scan_if_poor(fit: Fit, state: State) -> State:
     """``scan="auto"``: when the search left the residual far above the noise
     (``SCAN_RATIO``×: a search that stopped short of its tolerances with the residual at
     the noise explains the image, and the later stages go on from there), each η
-    scanned, and the search repeated from the best point if it fits better."""
+    scanned beside the search's end and beside the start (a search from an η far off can
+    bend the other parameters to fit that η, hiding the right one from a scan beside
+    them), and the search repeated from the best point if it fits better."""
     if fit.opts.scan != "auto" or not _has_eta(state):
         return state
     with fit.clock.phase("solver"):
         poor = _quality(fit.opts, state.search, state.theta, state.log_gain) > SCAN_RATIO
     if not poor:
         return state
-    scanned, better = _scanned(fit, state)
+    scanned, better = _scanned(fit, state, (state.problem.theta0,))
     return _search(fit, scanned) if better else dataclasses.replace(state,
                                                                     scans=scanned.scans)
 
