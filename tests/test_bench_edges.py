@@ -37,9 +37,11 @@ def test_quick_run_has_every_row_and_its_section(quick):
     expected = [(label, name) for label, _, names in bench.QUICK_CASES for name in names]
     assert [(r["scene"], r["parameter"]) for r in data["rows"]] == expected
     for r in data["rows"]:
-        for key in ("ad_forward_sum", "ad_reverse_sum", "fd_sum", "step"):
+        for key in ("ad_forward_sum", "ad_reverse_sum", "fd_sum", "fd_half_sum", "step"):
             assert math.isfinite(r[key]), (r["parameter"], key)
         assert r["step"] > 0 and r["correlation_fd_fd"] is not None
+        assert r["step"] == r["fit_step"] and r["fd_spp"] == data["fd_spp"]  # none finer
+        assert r["step_converged"] == bench.step_converged(r["fd_sums"], r["fd_half_sums"])
         assert r["met"] == (r["sum_within_tolerance"] and r["correlation_met"])
     assert data["met"] == sum(r["met"] for r in data["rows"])
     section = load("edges").summary(data).strip()
@@ -118,3 +120,19 @@ def test_the_sums_bound_adds_the_differences_standard_error_to_the_tolerance():
     # Seeds that agree leave the 5 % alone.
     assert bench.sum_within(104.9, [100.0] * 6) and not bench.sum_within(105.1, [100.0] * 6)
     assert bench.FD_SUM_SEEDS[:2] == bench.FD_SEEDS and len(set(bench.FD_SUM_SEEDS)) >= 6
+
+
+def test_a_reference_is_converged_in_its_step_when_its_half_steps_differences_agree():
+    sums = [90.0, 110.0, 100.0, 100.0, 95.0, 105.0]  # standard error √(50/6) ≈ 2.89
+    # The means' difference against 5 % of 100 plus twice √2 · 2.89 ≈ 13.2.
+    assert bench.step_converged(sums, [s + 13.0 for s in sums])
+    assert not bench.step_converged(sums, [s + 13.5 for s in sums])
+    assert not bench.step_converged(sums, [s - 13.5 for s in sums])
+
+
+def test_finer_steps_name_rows_of_the_table():
+    rows = {(label, name) for label, _, names in bench.CASES for name in names}
+    assert set(bench.FINER_STEPS) <= rows
+    assert all(isinstance(k, int) and k > 1 for k in bench.FINER_STEPS.values())
+    quick = {(label, name) for label, _, names in bench.QUICK_CASES for name in names}
+    assert not set(bench.FINER_STEPS) & quick  # the quick run's rows use a fit's step

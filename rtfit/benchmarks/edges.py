@@ -22,7 +22,14 @@ on an emissive ball (:data:`LAMP_CFG`), at a small size:
   (:func:`rtfit.fitting._steps.fd_steps`: edges move by about half a pixel; 1 % for
   colours; where an object behind the camera makes a camera step degenerate,
   :func:`camera_step`), for the seeds :data:`FD_SUM_SEEDS`. Their image sums' mean is
-  the reference, its standard error (their standard deviation over √seeds) its noise;
+  the reference, its standard error (their standard deviation over √seeds) its noise.
+  Where the image sum's differences still change at a fraction of that step
+  (:data:`FINER_STEPS`: the ball scene's ``fovy``, whose differences grow as the step
+  shrinks down to an eighth of it), the reference takes that fraction of the step and as
+  many times the samples (its noise, edge samples crossing, grows as the step shrinks);
+* **half-step check**: the same differences at half the reference's step (same samples
+  and seeds): a reference is converged in its step when the two agree within the sum's
+  bound (:func:`step_converged`);
 * **per-pixel correlation** (Pearson, over every pixel and channel) of AD with the first
   seed's differences, and the differences' own seed-to-seed correlation — an unbiased
   derivative as noisy as one finite-difference estimate would reach the latter.
@@ -63,6 +70,11 @@ SUM_TOLERANCE = 0.05
 SUM_ERRORS = 2.0
 #: ... and a correlation with them at least this share of their own seed-to-seed one
 CORRELATION_SHARE = 0.9
+
+#: (scene label, parameter): how many times smaller than a fit's the reference's step is,
+#: with as many times :data:`FD_SPP` samples: rows whose differences' sum is not converged
+#: at a fit's step (their half-step check disagrees)
+FINER_STEPS = {("ball", "camera.fovy"): 8}
 
 #: a fit's camera step below this share of :func:`camera_step` is degenerate (an object
 #: behind the camera projects to infinity); :func:`camera_step` replaces it
@@ -136,6 +148,15 @@ def sum_within(ad_sum: float, fd_sums: list[float]) -> bool:
     mean = float(np.mean(fd_sums))
     return bool(mean and abs(ad_sum - mean)
                 <= SUM_TOLERANCE * abs(mean) + SUM_ERRORS * standard_error(fd_sums))
+
+
+def step_converged(sums: list[float], half_sums: list[float]) -> bool:
+    """Whether the differences at half the step agree with the reference's within
+    :data:`SUM_TOLERANCE` of the reference plus :data:`SUM_ERRORS` standard errors of the
+    two means' difference."""
+    mean, half = float(np.mean(sums)), float(np.mean(half_sums))
+    error = math.hypot(standard_error(sums), standard_error(half_sums))
+    return bool(abs(half - mean) <= SUM_TOLERANCE * abs(mean) + SUM_ERRORS * error)
 
 
 def standard_error(sums: list[float]) -> float:
@@ -228,6 +249,8 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
     """One row of the table: AD (forward and reverse) against finite differences."""
     t0 = time.perf_counter()
     probe = Probe(scene, name, size, ad_spp)
+    fit_step, finer = probe.step, FINER_STEPS.get((label, name), 1)
+    probe.step, fd_spp = fit_step / finer, fd_spp * finer
     forward, reverse = probe.ad(AD_SEED)
     t_ad = time.perf_counter() - t0
     t1 = time.perf_counter()
@@ -236,13 +259,16 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
     t2 = time.perf_counter()
     fds = [probe.fd(fd_spp, s) for s in FD_SUM_SEEDS]
     sums = [float(f.sum()) for f in fds]
+    probe.step /= 2
+    half_sums = [float(probe.fd(fd_spp, s).sum()) for s in FD_SUM_SEEDS]
+    probe.step *= 2
     fd_sum = float(np.mean(sums))
     ad_sum = float(forward.sum())
     corr = correlation(forward, fds[0])
     self_corr = correlation(fds[0], fds[1])
     row = {
         "scene": label, "parameter": name, "value": probe.theta, "step": probe.step,
-        "step_source": probe.step_source,
+        "step_source": probe.step_source, "fit_step": fit_step, "fd_spp": fd_spp,
         "ad_forward_sum": ad_sum, "ad_reverse_sum": reverse,
         "ad_forward_abs_sum": float(np.abs(forward).sum()),
         "forward_reverse_relative": (abs(ad_sum - reverse) / max(abs(ad_sum), abs(reverse))
@@ -252,6 +278,9 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
         "points_correlation": correlation(points, fds[0]),
         "fd_sum": fd_sum, "fd_sums": sums, "fd_sum_spread": abs(sums[0] - sums[1]),
         "fd_sum_error": standard_error(sums),
+        "fd_half_sums": half_sums, "fd_half_sum": float(np.mean(half_sums)),
+        "fd_half_error": standard_error(half_sums),
+        "step_converged": step_converged(sums, half_sums),
         "ad_over_fd": ad_sum / fd_sum if fd_sum else None,
         "correlation_ad_fd": corr, "correlation_fd_fd": self_corr,
         "correlation_share": (corr / self_corr if corr is not None and self_corr else None),
@@ -333,8 +362,9 @@ def summary(data: dict[str, Any]) -> str:
     body = [[r["scene"], f"`{r['parameter']}`", r["step"], r.get("points_sum"),
              r["ad_forward_sum"], r["ad_reverse_sum"],
              f"{fmt(r['fd_sum'])} ± {fmt(r['fd_sum_error'], 2)}",
-             r["ad_over_fd"], r.get("points_correlation"), r["correlation_ad_fd"],
-             r["correlation_fd_fd"], r["met"]] for r in rows]
+             f"{fmt(r['fd_half_sum'])} ± {fmt(r['fd_half_error'], 2)}", r["ad_over_fd"],
+             r.get("points_correlation"), r["correlation_ad_fd"], r["correlation_fd_fd"],
+             r["met"]] for r in rows]
     noisy = [r for r in rows if r["fd_sum"] and r["fd_sum_error"]
              > data["sum_tolerance"] * abs(r["fd_sum"])]
     w, h = data["size"]
@@ -342,6 +372,8 @@ def summary(data: dict[str, Any]) -> str:
     within = [r for r in rows if r["sum_within_tolerance"]]
     correlated = [r for r in rows if r["correlation_met"]]
     seeds, errors = data["fd_sum_seeds"], data["sum_errors"]
+    finer = [r for r in rows if r["step"] < r["fit_step"]]
+    unconverged = [_label(r) for r in rows if not r["step_converged"]]
     return section(
         "## 11. Edge derivatives",
         f"Image-summed derivative (over pixels and channels) of {w}×{h} course renders: "
@@ -350,7 +382,11 @@ def summary(data: dict[str, Any]) -> str:
         "footprint (`rtfit.integrator.footprint`) and without it (the point samples' own "
         f"derivative, `edges=False`), against central differences of {data['fd_spp']}-spp "
         f"renders (common random numbers, the step a fit uses; the mean over {len(seeds)} "
-        f"seeds ({', '.join(str(s) for s in seeds)}) ± its standard error). "
+        f"seeds ({', '.join(str(s) for s in seeds)}) ± its standard error; "
+        + "".join(f"{_label(r)}: {fmt(r['fit_step'] / r['step'])} times smaller a step "
+                  f"and {r['fd_spp']} spp, as its differences change at a fit's step; "
+                  for r in finer)
+        + "*half step*: the same differences at half the step). "
         "Correlations are per pixel and channel: AD against the first seed's differences, "
         "and the first two seeds' differences with each other. *met*: the sum within "
         f"{fmt(100 * data['sum_tolerance'])} % of the differences' plus {fmt(errors)} "
@@ -358,13 +394,16 @@ def summary(data: dict[str, Any]) -> str:
         "at least "
         f"{fmt(data['correlation_share_target'])} of the differences' own.",
         table(["scene", "parameter", "step", "AD, point samples", "AD forward", "AD reverse",
-               "differences", "AD / differences", "corr. point samples", "corr. AD",
-               "corr. differences", "met"], body),
+               "differences", "half step", "AD / differences", "corr. point samples",
+               "corr. AD", "corr. differences", "met"], body),
         f"**{data['met']} of {len(rows)}** rows meet the target; the image-summed AD "
         f"derivative is within the sum's bound in {len(within)} and the correlation target "
         f"is met in {len(correlated)}. Forward and "
         f"reverse mode differ by at most {fmt(worst['forward_reverse_relative'], 2)} "
-        f"(relative, {_label(worst)}). In {len(noisy)} rows the differences' own sum is not "
+        f"(relative, {_label(worst)}). The half step's differences agree with the "
+        f"reference's within that bound in {len(rows) - len(unconverged)} rows"
+        + (f" (not in {', '.join(unconverged)})" if unconverged else "")
+        + f". In {len(noisy)} rows the differences' own sum is not "
         f"known to {fmt(100 * data['sum_tolerance'])} % (its standard error is larger): a "
         "translation's image sum is a small difference of the gains and losses on either "
         "side of what moves.",
