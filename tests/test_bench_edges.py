@@ -124,10 +124,13 @@ def test_the_sums_bound_adds_the_differences_standard_error_to_the_tolerance():
 
 def test_a_reference_is_converged_in_its_step_when_its_half_steps_differences_agree():
     sums = [90.0, 110.0, 100.0, 100.0, 95.0, 105.0]  # standard error √(50/6) ≈ 2.89
-    # The means' difference against 5 % of 100 plus twice √2 · 2.89 ≈ 13.2.
-    assert bench.step_converged(sums, [s + 13.0 for s in sums])
-    assert not bench.step_converged(sums, [s + 13.5 for s in sums])
-    assert not bench.step_converged(sums, [s - 13.5 for s in sums])
+    # The means' difference against 1 % of 100 plus twice √2 · 2.89 ≈ 9.17.
+    assert bench.step_converged(sums, [s + 9.1 for s in sums])
+    assert not bench.step_converged(sums, [s + 9.3 for s in sums])
+    assert not bench.step_converged(sums, [s - 9.3 for s in sums])
+    # Seeds that agree leave the 1 %.
+    assert bench.step_converged([100.0] * 6, [100.9] * 6)
+    assert not bench.step_converged([100.0] * 6, [101.1] * 6)
 
 
 def test_finer_steps_name_rows_of_the_table():

@@ -25,11 +25,12 @@ on an emissive ball (:data:`LAMP_CFG`), at a small size:
   the reference, its standard error (their standard deviation over √seeds) its noise.
   Where the image sum's differences still change at a fraction of that step
   (:data:`FINER_STEPS`: the ball scene's ``fovy``, whose differences grow as the step
-  shrinks down to an eighth of it), the reference takes that fraction of the step and as
-  many times the samples (its noise, edge samples crossing, grows as the step shrinks);
+  shrinks down to an eighth of it; the refraction scene's glass ball's radius), the
+  reference takes that fraction of the step and as many times the samples (its noise,
+  from the samples an edge crosses, grows as the step shrinks);
 * **half-step check**: the same differences at half the reference's step (same samples
-  and seeds): a reference is converged in its step when the two agree within the sum's
-  bound (:func:`step_converged`);
+  and seeds): a reference is converged in its step when the two agree
+  (:func:`step_converged`);
 * **per-pixel correlation** (Pearson, over every pixel and channel) of AD with the first
   seed's differences, and the differences' own seed-to-seed correlation — an unbiased
   derivative as noisy as one finite-difference estimate would reach the latter.
@@ -71,10 +72,14 @@ SUM_ERRORS = 2.0
 #: ... and a correlation with them at least this share of their own seed-to-seed one
 CORRELATION_SHARE = 0.9
 
+#: a reference is converged in its step when half the step changes its sum by less than
+#: this share (a fifth of :data:`SUM_TOLERANCE`: the step's bias takes at most a fifth of
+#: the target) plus :data:`SUM_ERRORS` standard errors
+STEP_TOLERANCE = 0.01
 #: (scene label, parameter): how many times smaller than a fit's the reference's step is,
 #: with as many times :data:`FD_SPP` samples: rows whose differences' sum is not converged
-#: at a fit's step (their half-step check disagrees)
-FINER_STEPS = {("ball", "camera.fovy"): 8}
+#: at a fit's step (:func:`step_converged`), and is at this one
+FINER_STEPS = {("ball", "camera.fovy"): 8, ("refract", "sphere0.radius"): 2}
 
 #: a fit's camera step below this share of :func:`camera_step` is degenerate (an object
 #: behind the camera projects to infinity); :func:`camera_step` replaces it
@@ -152,11 +157,11 @@ def sum_within(ad_sum: float, fd_sums: list[float]) -> bool:
 
 def step_converged(sums: list[float], half_sums: list[float]) -> bool:
     """Whether the differences at half the step agree with the reference's within
-    :data:`SUM_TOLERANCE` of the reference plus :data:`SUM_ERRORS` standard errors of the
+    :data:`STEP_TOLERANCE` of the reference plus :data:`SUM_ERRORS` standard errors of the
     two means' difference."""
     mean, half = float(np.mean(sums)), float(np.mean(half_sums))
     error = math.hypot(standard_error(sums), standard_error(half_sums))
-    return bool(abs(half - mean) <= SUM_TOLERANCE * abs(mean) + SUM_ERRORS * error)
+    return bool(abs(half - mean) <= STEP_TOLERANCE * abs(mean) + SUM_ERRORS * error)
 
 
 def standard_error(sums: list[float]) -> float:
