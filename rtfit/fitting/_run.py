@@ -565,7 +565,8 @@ def _noise_free_bars(fit: Fit, state: State) -> State:
     with fit.clock.phase("statistics"):
         r = res.raw(wide.image(theta), log_gain)
         if res.loss == "l2":
-            jac = math.exp(log_gain) * wide.jacobian_at(theta)[res.used]
+            fd = wide if wide.jacobian == "fd" else wide.with_jacobian("fd")  # AD fits too
+            jac = math.exp(log_gain) * fd.jacobian_at(theta)[res.used]
             chain = 1.0 / derivative((res.y_of(theta, log_gain) / res.scale)[:res.p],
                                      res.params)
             term[:res.p, :res.p] = float(r @ r) * np.linalg.pinv(jac.T @ jac) * np.outer(
