@@ -20,6 +20,7 @@ collapses before that, or a run of rejected steps, is a *stall*; a spent step bu
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import os
@@ -97,6 +98,56 @@ def configure_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+# -- numpy's BLAS threads ------------------------------------------------------------------
+
+_BLAS_THREADS = (("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+                 ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+                 ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+                 ("openblas_get_num_threads", "openblas_set_num_threads"))
+
+
+@functools.cache
+def _openblas() -> tuple[Any, Any] | None:
+    """The thread-count getter and setter of the OpenBLAS that numpy loaded (found among
+    the process's mapped libraries), or None (another BLAS, or not Linux)."""
+    import ctypes
+
+    try:
+        with open("/proc/self/maps", encoding="utf-8", errors="replace") as maps:
+            paths = {line.split()[-1] for line in maps if "openblas" in line.lower()}
+    except OSError:
+        return None
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get, put in _BLAS_THREADS:
+            if hasattr(lib, get) and hasattr(lib, put):
+                getter, setter = getattr(lib, get), getattr(lib, put)
+                getter.restype, setter.argtypes, setter.restype = ctypes.c_int, [ctypes.c_int], None
+                return getter, setter
+    return None
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Any:
+    """numpy's OpenBLAS limited to one thread while the block runs, its own count restored
+    after (process-wide while it lasts). A fit's matrices are tall and thin (pixels ×
+    parameters), and its QR factorisations and products gain little from more threads,
+    which spin while other work (Dr.Jit's renders, other processes) holds the cores."""
+    blas = _openblas()
+    before = blas[0]() if blas is not None else 1
+    if before == 1:
+        yield
+        return
+    blas[1](1)
+    try:
+        yield
+    finally:
+        blas[1](before)
+
+
 # -- JAX, set up in the background ---------------------------------------------------------
 
 _jax_thread: threading.Thread | None = None
@@ -122,9 +173,10 @@ def preload() -> None:
     renders). :func:`solve` and :func:`warm_up` wait for it.
 
     Python 3.11 breaks when two threads build Python ASTs at once ("AST constructor
-    recursion depth mismatch"): Mitsuba's import does (``drjit.syntax``), and so does
-    ``numpy.ma``'s, which JAX imports; so Mitsuba is imported before this is called, and
-    ``numpy.ma`` here, before the thread starts."""
+    recursion depth mismatch"): Mitsuba's import and rtfit's integrator do
+    (``drjit.syntax``), and so does ``numpy.ma``'s, which JAX imports; JAX's import builds
+    none beside it, so ``numpy.ma`` is imported here, before the thread starts, and JAX
+    may then load while Mitsuba does."""
     import numpy.ma  # noqa: F401
 
     global _jax_thread
