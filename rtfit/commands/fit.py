@@ -151,8 +151,8 @@ def run(args: argparse.Namespace) -> int:
     from rtfit.cfg import load_cfg
     from rtfit.fitting import _solve
 
-    _solve.preload()  # JAX loads while Mitsuba does, the target is read and renders run
     scene = load_cfg(args.scene)
+    _solve.preload()  # JAX loads while Mitsuba does, the target is read and renders run
     _mitsuba.mitsuba()
 
     from rtfit.fitting import FitOptions, FitStatus, fit

@@ -157,12 +157,17 @@ _jax_lock = threading.Lock()
 
 def _set_up_jax() -> None:
     try:
+        import jax
+        import scipy.linalg.cython_lapack  # noqa: F401 (JAX's CPU LAPACK kernels)
         from jax import export  # noqa: F401
 
         from rtfit import bridge
 
         bridge.enable_x64()
         configure_cache()
+        # what a solver step's first lowering loads (those kernels, JAX's MLIR dialects,
+        # its CPU backend) is loaded here rather than while the fit waits for that step
+        jax.jit(lambda x: x + 1.0).lower(np.zeros(1))
     except BaseException as exc:  # noqa: BLE001 (raised again by the thread that waits)
         _jax_error.append(exc)
 
