@@ -500,3 +500,22 @@ def test_mitsubas_ray_offset_removes_the_bias_it_puts_into_stock_targets():
     assert 5e-5 < shift < 5e-4
     assert abs(fits["mitsuba"]["glass.eta"] - 1.5) < COVERAGE * fits["mitsuba"].stderr[
         "glass.eta"]
+
+
+def test_a_fit_runs_numpys_openblas_on_one_thread_and_restores_its_count():
+    from rtfit.fitting import _solve
+
+    blas = _solve._openblas()
+    assert blas is not None  # numpy's wheel bundles OpenBLAS
+    get, put = blas
+    before = get()
+    put(2)
+    seen = []
+    try:
+        target = rtfit.render(refract(40, 30))
+        rtfit.fit(refract(40, 30), target, ["glass.eta"], init={"glass.eta": 1.45},
+                  diagnose=False, progress=lambda step: seen.append(get()))
+        assert seen and set(seen) == {1}
+        assert get() == 2
+    finally:
+        put(before)
