@@ -17,9 +17,9 @@
   not): its status is then ``stopped``, and its final error, renders and seconds are
   those at the stop;
 * **speed** — a photo fit (200 × 150 stock-Mitsuba JPEG, η and exposure,
-  16-spp model) warm in-process and as a whole ``rtfit fit`` process, and a whole-process
-  joint fit of η, the sphere's centre and radius, camera fovy and the exposure, each
-  with its time split (imports, compilation, renders, solver, statistics);
+  16-spp model) and a joint fit of :data:`JOINT` and the exposure, each warm in-process
+  and as a whole ``rtfit fit`` process (quick: the joint fit warm only), each with its
+  time split (imports, compilation, renders, solver, statistics);
 * **stages** — what each stage of a fit buys (:data:`STAGES`): the fits of a stock-Mitsuba
   photo (η and exposure; η, the ball's centre and radius and exposure from a scene file
   with the sphere 1 % of its radius aside), of a noise-free refract.cfg render (from
