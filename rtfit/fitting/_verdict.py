@@ -17,7 +17,7 @@ import dataclasses
 import math
 import time
 import types
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -27,11 +27,9 @@ from rtfit.fitting._params import FitParameter, resolve, scene_values
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, loss_value, psi
 from rtfit.fitting._result import FitNote, FitResult, FitStatus
+from rtfit.fitting._state import Fit, State
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import factor, frozen
-
-if TYPE_CHECKING:  # _run imports this module
-    from rtfit.fitting._run import Fit, State
 
 DIAGNOSE_PIXELS = 100 * 75
 WEAK = 0.25  # an error bar of FD steps moving edges by this share of the image: no constraint
