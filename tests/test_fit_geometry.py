@@ -7,11 +7,13 @@ edge that moves — its silhouette and the checker edges seen through it.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from helpers import ball_scene
 
 import rtfit
-from rtfit.fitting import RenderModel, make_photo_target, resolve
+from rtfit.fitting import MismatchWarning, RenderModel, make_photo_target, resolve
 from rtfit.fitting._params import initial_values
 from rtfit.fitting._steps import fd_steps
 
@@ -154,3 +156,33 @@ def test_an_ad_fit_from_a_rough_file_ends_at_a_minimum_with_central_differences_
     assert fd.converged, fd.message
     ratio = {n: ad.stderr[n] / fd.stderr[n] for n in truth}
     assert all(v > 0.9 for v in ratio.values()), ratio
+
+
+def test_eta_is_scanned_beside_the_file_values_where_the_search_bent_the_ball(tmp_path):
+    """A physically based photo (the calibration bench's floor layout, η 1.33, 96×72) and
+    a scene file with the ball 1 % of its radius off and η 1.5: the joint search bends
+    the ball's centre and radius to fit an η near 1.46 and stops with the residual far
+    above the noise. A scan of η beside that bent ball finds nothing better; the scan
+    beside the file's own values finds the photo's η, and the search from there
+    converges on it."""
+    from rtfit.benchmarks import _photos
+
+    truth = _photos.scene("floor", 1.33, (96, 72))
+    photo = _photos.write(tmp_path / "photo.jpg", _photos.camera_image(
+        _photos.render(truth, 16, seed=300), 2.0, 0.01, seed=0))
+    rough = _photos.rough(truth, 0)  # η 1.5, centre and radius 1 % of the radius off
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = rtfit.fit(rough, photo, ["glass.eta", "sphere0.center", "sphere0.radius"],
+                           exposure="free", fresnel="exact", ray_offset="mitsuba",
+                           throw=False)
+    assert result.converged, result.message
+    eta, se = result["glass.eta"], result.stderr["glass.eta"]
+    assert abs(eta - 1.33) < 3 * se, (eta, se)  # calibrated error bars: 3 SE, as the bench's
+    # the kept scan is the one that found the basin: its lowest point is the grid point
+    # beside 1.33 (the grid, uniform in 1/η, is 0.05 apart in η there)
+    value, _ = min(result.scan["glass.eta"], key=lambda point: point[1])
+    assert abs(value - 1.33) < 0.05, value
+    # the photo's global illumination and area light, which the model lacks, leave the
+    # residual above the noise at the end too: the fit says so
+    assert any(issubclass(w.category, MismatchWarning) for w in caught), caught
