@@ -40,7 +40,8 @@ def test_quick_run_has_every_row_and_its_section(quick):
         for key in ("ad_forward_sum", "ad_reverse_sum", "fd_sum", "fd_half_sum", "step"):
             assert math.isfinite(r[key]), (r["parameter"], key)
         assert r["step"] > 0 and r["correlation_fd_fd"] is not None
-        assert r["step"] == r["fit_step"] and r["fd_spp"] == data["fd_spp"]  # none finer
+        # the quick run leaves REFERENCES to the full run: a fit's step and FD_SPP throughout
+        assert r["step"] == r["fit_step"] and r["fd_spp"] == data["fd_spp"]
         assert r["step_converged"] == bench.step_converged(r["fd_sums"], r["fd_half_sums"])
         assert r["met"] == (r["sum_within_tolerance"] and r["correlation_met"])
     assert data["met"] == sum(r["met"] for r in data["rows"])
@@ -133,9 +134,10 @@ def test_a_reference_is_converged_in_its_step_when_its_half_steps_differences_ag
     assert not bench.step_converged([100.0] * 6, [101.1] * 6)
 
 
-def test_finer_steps_name_rows_of_the_table():
+def test_own_references_name_rows_of_the_table():
     rows = {(label, name) for label, _, names in bench.CASES for name in names}
-    assert set(bench.FINER_STEPS) <= rows
-    assert all(isinstance(k, int) and k > 1 for k in bench.FINER_STEPS.values())
-    quick = {(label, name) for label, _, names in bench.QUICK_CASES for name in names}
-    assert not set(bench.FINER_STEPS) & quick  # the quick run's rows use a fit's step
+    assert set(bench.REFERENCES) <= rows
+    for divisor, samples in bench.REFERENCES.values():
+        # a finer step takes at least as many times the samples; no entry is a no-op
+        assert isinstance(divisor, int) and isinstance(samples, int)
+        assert 1 <= divisor <= samples and samples > 1

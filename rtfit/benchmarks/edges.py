@@ -23,11 +23,14 @@ on an emissive ball (:data:`LAMP_CFG`), at a small size:
   colours; where an object behind the camera makes a camera step degenerate,
   :func:`camera_step`), for the seeds :data:`FD_SUM_SEEDS`. Their image sums' mean is
   the reference, its standard error (their standard deviation over √seeds) its noise.
-  Where the image sum's differences still change at a fraction of that step
-  (:data:`FINER_STEPS`: the ball scene's ``fovy``, whose differences grow as the step
-  shrinks down to an eighth of it; the refraction scene's glass ball's radius), the
-  reference takes that fraction of the step and as many times the samples (its noise,
-  from the samples an edge crosses, grows as the step shrinks);
+  :data:`REFERENCES` makes some rows' references otherwise: where the image sum's
+  differences still change at a fraction of that step (the ball scene's ``fovy``, whose
+  differences grow as the step shrinks down to an eighth of it; the refraction scene's
+  glass ball's radius), the reference takes that fraction of the step and as many times
+  the samples (its noise, from the samples an edge crosses, grows as the step shrinks);
+  where the differences' noise alone hides whether they are converged (the emissive
+  ball's centre: a translation's image sum is a small difference of the gains and losses
+  on either side of the rim), the reference takes more samples at a fit's step;
 * **half-step check**: the same differences at half the reference's step (same samples
   and seeds): a reference is converged in its step when the two agree
   (:func:`step_converged`);
@@ -76,10 +79,13 @@ CORRELATION_SHARE = 0.9
 #: this share (a fifth of :data:`SUM_TOLERANCE`: the step's bias takes at most a fifth of
 #: the target) plus :data:`SUM_ERRORS` standard errors
 STEP_TOLERANCE = 0.01
-#: (scene label, parameter): how many times smaller than a fit's the reference's step is,
-#: with as many times :data:`FD_SPP` samples: rows whose differences' sum is not converged
-#: at a fit's step (:func:`step_converged`), and is at this one
-FINER_STEPS = {("ball", "camera.fovy"): 8, ("refract", "sphere0.radius"): 2}
+#: (scene label, parameter): (how many times smaller than a fit's the full run's reference
+#: step is, how many times :data:`FD_SPP` samples it takes): rows whose differences' sum is not
+#: converged at a fit's step (:func:`step_converged`) and is at a finer one, with as many
+#: times the samples; rows whose differences at :data:`FD_SPP` are too noisy to tell, with
+#: more samples at a fit's step
+REFERENCES = {("ball", "camera.fovy"): (8, 8), ("refract", "sphere0.radius"): (2, 2),
+              ("lamp", "sphere0.center:x"): (1, 8)}
 
 #: a fit's camera step below this share of :func:`camera_step` is degenerate (an object
 #: behind the camera projects to infinity); :func:`camera_step` replaces it
@@ -250,12 +256,13 @@ class Probe:
 
 
 def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: int,
-            fd_spp: int) -> dict[str, Any]:
-    """One row of the table: AD (forward and reverse) against finite differences."""
+            fd_spp: int, reference: tuple[int, int] = (1, 1)) -> dict[str, Any]:
+    """One row of the table: AD (forward and reverse) against finite differences, whose
+    step is a fit's over ``reference[0]`` with ``reference[1]`` times ``fd_spp`` samples."""
     t0 = time.perf_counter()
     probe = Probe(scene, name, size, ad_spp)
-    fit_step, finer = probe.step, FINER_STEPS.get((label, name), 1)
-    probe.step, fd_spp = fit_step / finer, fd_spp * finer
+    fit_step, (divisor, samples) = probe.step, reference
+    probe.step, fd_spp = fit_step / divisor, fd_spp * samples
     forward, reverse = probe.ad(AD_SEED)
     t_ad = time.perf_counter() - t0
     t1 = time.perf_counter()
@@ -313,9 +320,11 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
                             "correlation_share_target": CORRELATION_SHARE}
     rows = []
     t0 = time.perf_counter()
+    references = {} if quick else REFERENCES  # the quick run tests the harness alone
     for label, source, names in QUICK_CASES if quick else CASES:
         scene = _scene(source, size)
-        rows += [measure(label, scene, name, size, ad_spp, fd_spp) for name in names]
+        rows += [measure(label, scene, name, size, ad_spp, fd_spp,
+                         references.get((label, name), (1, 1))) for name in names]
     data["rows"] = rows
     data["seconds"] = time.perf_counter() - t0
     data["met"] = sum(r["met"] for r in rows)
@@ -324,6 +333,15 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
 
 def _label(row: dict[str, Any]) -> str:
     return f"{row['scene']}: {row['parameter']}"
+
+
+def _reference(row: dict[str, Any]) -> str:
+    """How a row's reference differs from the others' (a finer step, more samples)."""
+    if row["step"] < row["fit_step"]:
+        return (f"{_label(row)}: {fmt(row['fit_step'] / row['step'])} times smaller a step "
+                f"and {row['fd_spp']} spp, as its differences change at a fit's step; ")
+    return (f"{_label(row)}: {row['fd_spp']} spp at a fit's step, as fewer samples' "
+            "noise hides whether its differences change there; ")
 
 
 def chart(data: dict[str, Any], path: pathlib.Path) -> None:
@@ -377,7 +395,7 @@ def summary(data: dict[str, Any]) -> str:
     within = [r for r in rows if r["sum_within_tolerance"]]
     correlated = [r for r in rows if r["correlation_met"]]
     seeds, errors = data["fd_sum_seeds"], data["sum_errors"]
-    finer = [r for r in rows if r["step"] < r["fit_step"]]
+    own = [r for r in rows if r["step"] < r["fit_step"] or r["fd_spp"] > data["fd_spp"]]
     unconverged = [_label(r) for r in rows if not r["step_converged"]]
     return section(
         "## 11. Edge derivatives",
@@ -388,9 +406,7 @@ def summary(data: dict[str, Any]) -> str:
         f"derivative, `edges=False`), against central differences of {data['fd_spp']}-spp "
         f"renders (common random numbers, the step a fit uses; the mean over {len(seeds)} "
         f"seeds ({', '.join(str(s) for s in seeds)}) ± its standard error; "
-        + "".join(f"{_label(r)}: {fmt(r['fit_step'] / r['step'])} times smaller a step "
-                  f"and {r['fd_spp']} spp, as its differences change at a fit's step; "
-                  for r in finer)
+        + "".join(_reference(r) for r in own)
         + "*half step*: the same differences at half the step). "
         "Correlations are per pixel and channel: AD against the first seed's differences, "
         "and the first two seeds' differences with each other. *met*: the sum within "
