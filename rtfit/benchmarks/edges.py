@@ -26,11 +26,13 @@ on an emissive ball (:data:`LAMP_CFG`), at a small size:
   :data:`REFERENCES` makes some rows' references otherwise: where the image sum's
   differences still change at a fraction of that step (the ball scene's ``fovy``, whose
   differences grow as the step shrinks down to an eighth of it; the refraction scene's
-  glass ball's radius), the reference takes that fraction of the step and as many times
-  the samples (its noise, from the samples an edge crosses, grows as the step shrinks);
-  where the differences' noise alone hides whether they are converged (the emissive
-  ball's centre: a translation's image sum is a small difference of the gains and losses
-  on either side of the rim), the reference takes more samples at a fit's step;
+  glass ball's radius), the reference takes that fraction of the step and at least as
+  many times the samples (its noise, from the samples an edge crosses, grows as the step
+  shrinks); where the differences' noise alone hides whether they are converged (a
+  translation's image sum is a small difference of the gains and losses on either side
+  of what moves: the emissive ball's centre, the camera's eye), the reference takes more
+  samples at a fit's step; where more samples show that they are not (the reflection
+  scene's mirror ball's centre, the ball scene's quad's corner), both;
 * **half-step check**: the same differences at half the reference's step (same samples
   and seeds): a reference is converged in its step when the two agree
   (:func:`step_converged`);
@@ -81,10 +83,12 @@ CORRELATION_SHARE = 0.9
 STEP_TOLERANCE = 0.01
 #: (scene label, parameter): (how many times smaller than a fit's the full run's reference
 #: step is, how many times :data:`FD_SPP` samples it takes): rows whose differences' sum is not
-#: converged at a fit's step (:func:`step_converged`) and is at a finer one, with as many
-#: times the samples; rows whose differences at :data:`FD_SPP` are too noisy to tell, with
-#: more samples at a fit's step
+#: converged at a fit's step (:func:`step_converged`) and is at a finer one, with at least
+#: as many times the samples; rows whose differences at :data:`FD_SPP` are too noisy to
+#: tell, with more samples at a fit's step
 REFERENCES = {("ball", "camera.fovy"): (8, 8), ("refract", "sphere0.radius"): (2, 2),
+              ("ball", "quad0.corner:x"): (2, 8), ("reflect", "sphere0.center:x"): (2, 8),
+              ("ball", "camera.eye:x"): (1, 8), ("reflect", "camera.eye:x"): (1, 8),
               ("lamp", "sphere0.center:x"): (1, 8)}
 
 #: a fit's camera step below this share of :func:`camera_step` is degenerate (an object
