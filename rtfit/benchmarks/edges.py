@@ -31,8 +31,9 @@ on an emissive ball (:data:`LAMP_CFG`), at a small size:
   shrinks); where the differences' noise alone hides whether they are converged (a
   translation's image sum is a small difference of the gains and losses on either side
   of what moves: the emissive ball's centre, the camera's eye), the reference takes more
-  samples at a fit's step; where more samples show that they are not (the reflection
-  scene's mirror ball's centre, the ball scene's quad's corner), both;
+  samples at a fit's step; where more samples show that they are not, both (the ball
+  scene's quad's corner at half the step; the reflection scene's mirror ball's centre,
+  whose differences shrink as the step does down to a quarter of it);
 * **half-step check**: the same differences at half the reference's step (same samples
   and seeds): a reference is converged in its step when the two agree
   (:func:`step_converged`);
@@ -87,7 +88,7 @@ STEP_TOLERANCE = 0.01
 #: as many times the samples; rows whose differences at :data:`FD_SPP` are too noisy to
 #: tell, with more samples at a fit's step
 REFERENCES = {("ball", "camera.fovy"): (8, 8), ("refract", "sphere0.radius"): (2, 2),
-              ("ball", "quad0.corner:x"): (2, 8), ("reflect", "sphere0.center:x"): (2, 8),
+              ("ball", "quad0.corner:x"): (2, 8), ("reflect", "sphere0.center:x"): (4, 8),
               ("ball", "camera.eye:x"): (1, 8), ("reflect", "camera.eye:x"): (1, 8),
               ("lamp", "sphere0.center:x"): (1, 8)}
 
