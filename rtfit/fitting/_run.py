@@ -262,12 +262,9 @@ def _scanned(fit: Fit, state: State, origins: tuple[np.ndarray, ...] = ()
                            fit.delta)
         loss = functools.partial(_loss_at, level, problem.free_gain, state.log_gain)
         current = loss(state.theta)
-        best, theta, scans = current, state.theta, ()
-        for k, origin in enumerate((state.theta, *origins)):
-            here, point, lines = _scan_from(problem, loss, origin.copy(),
-                                            current if k == 0 else None)
-            if here < best or k == 0:
-                best, theta, scans = here, point, lines
+        tried = [_scan_from(problem, loss, state.theta.copy(), current),
+                 *(_scan_from(problem, loss, origin.copy(), loss(origin)) for origin in origins)]
+        best, theta, scans = min(tried, key=lambda scanned: scanned[0])  # ties: the first
         better = best < 0.99 * current
         log_gain = state.log_gain
         if better and problem.free_gain:
@@ -278,10 +275,9 @@ def _scanned(fit: Fit, state: State, origins: tuple[np.ndarray, ...] = ()
 
 
 def _scan_from(problem: FitProblem, loss: Callable[[np.ndarray], float], theta: np.ndarray,
-               start: float | None) -> tuple[float, np.ndarray, tuple]:
-    """Each η of ``theta`` in turn set to the best of its scan (``start``: the loss at
-    ``theta``, rendered when None): the best loss, its point and the scans' points."""
-    best = loss(theta) if start is None else start
+               best: float) -> tuple[float, np.ndarray, tuple]:
+    """Each η of ``theta`` (whose loss is ``best``) in turn set to the best of its scan:
+    the best loss, its point and the scans' points."""
     scans = []
     for j, q in enumerate(problem.params):
         if not q.is_eta:
