@@ -248,16 +248,17 @@ class Probe:
         self.assign(self.values(self.theta))  # no gradient-tracked values left behind
         return forward, reverse
 
-    def fd(self, spp: int, seed: int) -> np.ndarray:
-        """Central differences of ``spp`` renders at θ ± step, both with ``seed``."""
-        r = self.renderer
+    def fd(self, spp: int, seed: int, share: float = 1.0) -> np.ndarray:
+        """Central differences of ``spp`` renders at θ ± ``share``·step, both with
+        ``seed``."""
+        r, step = self.renderer, share * self.step
         out = []
-        for theta in (self.theta + self.step, self.theta - self.step):
+        for theta in (self.theta + step, self.theta - step):
             self.assign(self.values(theta))
             out.append(r.integrator.render_image(r.mi_scene, seed=seed, spp=spp).image
                        .astype(np.float64))
         self.assign(self.values(self.theta))
-        return (out[0] - out[1]) / (2 * self.step)
+        return (out[0] - out[1]) / (2 * step)
 
 
 def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: int,
@@ -276,9 +277,7 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
     t2 = time.perf_counter()
     fds = [probe.fd(fd_spp, s) for s in FD_SUM_SEEDS]
     sums = [float(f.sum()) for f in fds]
-    probe.step /= 2
-    half_sums = [float(probe.fd(fd_spp, s).sum()) for s in FD_SUM_SEEDS]
-    probe.step *= 2
+    half_sums = [float(probe.fd(fd_spp, s, 0.5).sum()) for s in FD_SUM_SEEDS]
     fd_sum = float(np.mean(sums))
     ad_sum = float(forward.sum())
     corr = correlation(forward, fds[0])
