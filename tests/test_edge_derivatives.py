@@ -138,15 +138,8 @@ def test_a_planes_horizon_moves_with_the_eye():
 #: HORIZON_CFG's floor seen through a glass ball: its η moves the horizon seen through the
 #: ball (into the glass and out again), the ball's shadow seen through it, and the
 #: Fresnel weights
-GLASS_HORIZON_CFG = """image 48 36
-camera eye 0 1.5 6 lookat 0 0.6 0 up 0 1 0 fovy 40
-background 0.2 0.3 0.45
-ambient 0.1 0.1 0.1
-max_depth 3
-light directional direction -0.3 -1 -0.5 intensity 0.8 0.8 0.8
-material floor diffuse kd 0.9 0.9 0.85
+GLASS_HORIZON_CFG = HORIZON_CFG.replace("max_depth 1", "max_depth 3") + """\
 material glass specular_refraction eta 1.5
-plane point 0 0 0 normal 0 1 0 material floor
 sphere center 0 1.1 0 radius 1 material glass
 """
 
