@@ -161,7 +161,7 @@ def test_an_ad_fit_from_a_rough_file_ends_at_a_minimum_with_central_differences_
 def test_eta_is_scanned_beside_the_file_values_where_the_search_bent_the_ball(tmp_path):
     """A physically based photo (the calibration bench's floor layout, η 1.33, 96×72) and
     a scene file with the ball 1 % of its radius off and η 1.5: the joint search bends
-    the ball's centre and radius to fit an η near 1.46 and stops with the residual far
+    the ball's centre and radius to fit an η far from the photo's and stops with the residual far
     above the noise. A scan of η beside that bent ball finds nothing better; the scan
     beside the file's own values finds the photo's η, and the search from there
     converges on it."""
