@@ -90,8 +90,15 @@ class SignalExit:
         if atomic is not None:
             atomic.abandon()
         clear = "\r\x1b[K" if _isatty(2) else ""  # over a progress bar
+        # the line is the last on stderr: what other threads write until the process ends
+        # (a fit's progress, while stdout is flushed) goes to the null device
         try:
-            os.write(2, f"{clear}{self.command}: {what}\n".encode())
+            stderr = os.dup(2)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 2)
+        except OSError:
+            stderr = 2
+        try:
+            os.write(stderr, f"{clear}{self.command}: {what}\n".encode())
         except OSError:
             pass
         flush = threading.Thread(target=_flush_stdout, daemon=True)
