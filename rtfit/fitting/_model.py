@@ -1,25 +1,18 @@
 """The forward model of a fit: fitted values θ → a course render, and its Jacobian.
 
-:class:`RenderModel` loads the scene into Mitsuba once, for one image size and
-sample count, and renders it with ``mi.render(scene, params, spp, seed)`` after
-putting the values of θ into the Mitsuba parameters (through
-:meth:`rtfit.scene.Scene.with_values` and :func:`rtfit.translate.mitsuba_values`,
-so every scene attribute reaches Mitsuba the way the translation puts it there).
+:class:`RenderModel` loads the scene into Mitsuba once, for one image size and sample
+count, and renders it after putting θ into the Mitsuba parameters through
+:meth:`rtfit.scene.Scene.with_values` and :func:`rtfit.translate.mitsuba_values` (so
+every attribute reaches Mitsuba the way the translation puts it there). Jacobians:
 
-Jacobians:
+* ``"fd"`` — central differences over steps that move edges by about a pixel
+  (:mod:`rtfit.fitting._steps`), one sample pattern on both sides, 2 renders per
+  parameter; they include the motion of edges;
+* ``"ad"`` — Dr.Jit forward-mode AD, one differentiated render for all parameters,
+  edges included (:mod:`rtfit.integrator.footprint`).
 
-* ``"fd"`` — central differences with fixed steps that move edges by about a pixel
-  (:mod:`rtfit.fitting._steps`), with the same sample positions on both sides
-  (the seed is fixed), 2 renders per parameter. They include the motion of edges:
-  silhouettes, checker edges, edges seen through glass;
-* ``"ad"`` — Dr.Jit forward-mode AD, one differentiated render for all parameters
-  (a column each), including the motion of edges across each sample's footprint
-  (:mod:`rtfit.integrator.footprint`).
-
-The model knows nothing of solvers: it is a function of θ (and of the seed of the
-sample pattern). Renders are memoised by their exact inputs, so the render at a
-solution, its Jacobian and the final report share work; a finite-difference Jacobian
-also serves points within a twentieth of its steps (:meth:`RenderModel.pattern_jacobians`).
+The model knows nothing of solvers. Renders are memoised by their exact inputs, and a
+finite-difference Jacobian also serves nearby points (:meth:`RenderModel.pattern_jacobians`).
 """
 
 from __future__ import annotations
@@ -56,17 +49,11 @@ class RenderModel(ForwardModel):
 
     Args:
         scene: the scene; its values are used for everything not fitted.
-        params: the fitted scalars.
         size: ``(width, height)`` of the render.
         spp: samples per pixel (1: pixel centres; more: stratified, box-filtered).
-        seed: the first sample pattern.
-        patterns: how many sample patterns (``rtfit.seeds.seed("pattern", k, seed)``) each render
-            averages: ``patterns`` × ``spp`` samples per pixel in all, and
-            :meth:`pattern_images` gives the patterns one by one.
-        fresnel: ``"schlick"`` or ``"exact"``.
+        patterns: how many sample patterns (``rtfit.seeds.seed("pattern", k, seed)``) each
+            render averages; :meth:`pattern_images` gives them one by one.
         steps: central-difference steps, one per parameter (physical units).
-        jacobian: ``"fd"`` or ``"ad"``.
-        ray_offset: the integrator's secondary-ray offset rule.
         tally: where this model and its copies add their renders (default: a new one).
 
     Attributes:
@@ -137,7 +124,7 @@ class RenderModel(ForwardModel):
                             for k in range(self.patterns)], axis=0)
         theta = np.asarray(theta, dtype=np.float64)
         seed = int(seed) % seeds.SEED_RANGE
-        key = theta.astype(np.float32).tobytes() + seed.to_bytes(8, "little", signed=True)
+        key = _key(theta, seed)
         hit = self._images.get(key)
         if hit is not None:
             self._images.move_to_end(key)
@@ -170,52 +157,45 @@ class RenderModel(ForwardModel):
         self.tally.renders += 1
         self.tally.seconds += time.perf_counter() - t0
 
-    def _copy(self) -> RenderModel:
-        """A shallow copy sharing the Mitsuba scene, the memoised renders and the tally,
-        counting its own renders from zero."""
+    def _copy(self, **attributes: Any) -> RenderModel:
+        """A shallow copy with ``attributes`` set, sharing the Mitsuba scene, the memoised
+        renders and the tally and counting its own renders from zero; any attribute but
+        ``patterns`` changes the Jacobians, so the copy memoises its own."""
         other = copy.copy(self)
         other.renders = 0
+        other.__dict__.update(attributes)
+        if set(attributes) - {"patterns"}:
+            other._jacobians = OrderedDict()
         return other
 
     def with_patterns(self, patterns: int) -> RenderModel:
         """The same model averaging ``patterns`` sample patterns (sharing its renders)."""
-        other = self._copy()
-        other.patterns = int(patterns)
-        return other
+        return self._copy(patterns=int(patterns))
 
     def with_seed(self, seed: int) -> RenderModel:
         """The same model with its patterns starting at ``seed``."""
-        other = self._copy()
-        other.seed = int(seed) % seeds.SEED_RANGE
-        other._jacobians = OrderedDict()
-        return other
+        return self._copy(seed=int(seed) % seeds.SEED_RANGE)
 
     def with_steps(self, steps: np.ndarray) -> RenderModel:
         """The same model with other central-difference steps (along each parameter)."""
-        other = self._copy()
-        other.steps = np.asarray(steps, dtype=np.float64)
-        other.shrunk = True
-        other.directions = None
-        other._jacobians = OrderedDict()
-        return other
+        return self._copy(steps=np.asarray(steps, dtype=np.float64), shrunk=True,
+                          directions=None)
 
     def with_jacobian(self, jacobian: str) -> RenderModel:
         """The same model with another Jacobian mode (``"fd"`` or ``"ad"``)."""
-        other = self._copy()
-        other.jacobian = jacobian
-        other._jacobians = OrderedDict()
-        return other
+        return self._copy(jacobian=jacobian)
 
     def with_directions(self, directions: np.ndarray) -> RenderModel:
         """The same model differencing along the columns of ``directions`` (p × p, physical
-        units) instead of along each parameter with its step; J = D·directions⁻¹ with D
-        the differences. Along a valley — a combination of parameters that barely changes
-        the image — the image's own change is then measured, instead of being the small
-        remainder of large columns that the FD's curvature error does not cancel."""
-        other = self._copy()
-        other.directions = np.array(directions, dtype=np.float64)
-        other._jacobians = OrderedDict()
-        return other
+        units) instead of along each parameter; J = D·directions⁻¹ with D the differences.
+        Along a valley the image's own change is then measured, not the small remainder
+        of large columns that the FD's curvature error does not cancel."""
+        return self._copy(directions=np.array(directions, dtype=np.float64))
+
+    @property
+    def _vectors(self) -> np.ndarray:
+        """The central differences' half-steps, as columns (physical units)."""
+        return np.diag(self.steps) if self.directions is None else self.directions
 
     def jacobian_at(self, theta: Sequence[float]) -> np.ndarray:
         """d(render)/dθ (n_outputs × n_params), averaged over the model's patterns."""
@@ -225,16 +205,15 @@ class RenderModel(ForwardModel):
         """d(render)/dθ of each sample pattern (by the model's Jacobian mode).
 
         A central difference over ±h of a pixel-integrated render is the secant of the
-        anti-aliased image across that interval, so one taken within :data:`REUSE` of every
-        step from θ serves at θ as well as a new one would (its centre moves edges by a few
-        hundredths of a pixel): the solvers' last small steps and the error bars then reuse
-        it instead of rendering 2 per parameter and pattern.
+        anti-aliased image across that interval, so one centred within :data:`REUSE` of
+        every step from θ serves at θ as well as a new one would: the solvers' last small
+        steps and the error bars reuse it instead of rendering 2 per parameter and pattern.
         """
         theta = np.asarray(theta, dtype=np.float64)
         out = []
         for k in range(self.patterns):
             seed = seeds.seed("pattern", k, self.seed)
-            key = theta.astype(np.float32).tobytes() + seed.to_bytes(8, "little", signed=True)
+            key = _key(theta, seed)
             hit = self._jacobians.get(key) or self._nearby_jacobian(theta, seed)
             if hit is None:
                 jac = (self._jacobian_ad(theta, seed) if self.jacobian == "ad"
@@ -257,36 +236,25 @@ class RenderModel(ForwardModel):
             # shrunk below the sample staircase, the secant jumps whenever an edge crosses
             # a sample at either end of its interval
             return None
-        vectors = np.diag(self.steps) if self.directions is None else self.directions
-        reach = REUSE * np.max(np.abs(vectors), axis=1)
-        best = None
-        for centre, s, jac in self._jacobians.values():
-            gap = np.abs(centre - theta)
-            if s == seed and np.all(gap <= reach):
-                d = float(np.max(gap / np.maximum(reach, 1e-300)))
-                if best is None or d < best[0]:
-                    best = (d, (centre, s, jac))
-        return None if best is None else best[1]
+        reach = REUSE * np.max(np.abs(self._vectors), axis=1)
+        near = [(float(np.max(np.abs(c - theta) / np.maximum(reach, 1e-300))), (c, s, jac))
+                for c, s, jac in self._jacobians.values()
+                if s == seed and np.all(np.abs(c - theta) <= reach)]
+        return min(near, key=lambda d_hit: d_hit[0])[1] if near else None
 
     def _jacobian_fd(self, theta: np.ndarray, seed: int) -> np.ndarray:
         """Central differences with one sample pattern on both sides (common random
         numbers), along each parameter or along :attr:`directions`."""
-        vectors = np.diag(self.steps) if self.directions is None else self.directions
-        cols = []
-        for e in vectors.T:
-            cols.append((self.image(theta + e, seed, keep=False)
-                         - self.image(theta - e, seed, keep=False)) / 2.0)
+        vectors = self._vectors
+        cols = [(self.image(theta + e, seed, keep=False)
+                 - self.image(theta - e, seed, keep=False)) / 2.0 for e in vectors.T]
         return np.stack(cols, axis=1) @ np.linalg.inv(vectors)
 
     def _jacobian_ad(self, theta: np.ndarray, seed: int) -> np.ndarray:
-        """Forward-mode AD: each parameter's tangent pushed through its Mitsuba values.
-
-        The tangent of every Mitsuba value is a central difference of
-        :func:`rtfit.translate.mitsuba_values` in float64 (they are smooth functions of
-        the parameters), so this needs no second mapping from the scene to Mitsuba. One
-        differentiated render serves every column (one source per parameter); its
-        samples are those ``mi.render`` gives its derivative render.
-        """
+        """Forward-mode AD: one differentiated render for every column, each parameter's
+        tangent of the Mitsuba values a float64 central difference of
+        :func:`rtfit.translate.mitsuba_values` (smooth in the parameters), so no second
+        mapping from the scene to Mitsuba is needed."""
         mi = self.mi
         base = self._mitsuba_values(theta)
         slopes = []
@@ -304,6 +272,10 @@ class RenderModel(ForwardModel):
         self._count(t0)
         self._assign(base)  # leave no gradient-tracked values behind
         return np.stack(cols, axis=1)
+
+
+def _key(theta: np.ndarray, seed: int) -> bytes:
+    return theta.astype(np.float32).tobytes() + seed.to_bytes(8, "little", signed=True)
 
 
 def _array(value: Any) -> np.ndarray:
