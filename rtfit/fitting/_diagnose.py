@@ -1,27 +1,24 @@
 """Does the model fit the target? Noise level, residual structure, and what to free.
 
 * **Noise of the target**: where the fitted render is locally linear (its difference
-  from the mean of its four neighbours is below ``FLAT`` of the image's range: flat
-  regions and smooth shading), the target's difference from the mean of its four
-  neighbours is noise alone; its robust (MAD) spread, divided by √(1 + 1/4), estimates
-  the per-value noise σ (NaN where too few values are locally linear). An 8-bit target
-  cannot be known better than its rounding, so σ is at least the quantisation floor
-  (one code step at each value's level over √12).
-  The ``noise`` option replaces the estimate; with ``target_spp`` (a render of that
-  many samples per pixel) it is the model's own sampling error at that spp.
+  from the mean of its four neighbours below ``FLAT`` of the image's range), the
+  target's such difference is noise alone; its MAD spread over √(1 + 1/4) estimates σ
+  per value (NaN where too few values are locally linear), never below an 8-bit
+  target's rounding (one code step at each value's level over √12). The ``noise``
+  option replaces the estimate; ``target_spp`` makes it the model's own sampling error
+  at that many samples per pixel.
 * **Noise of the model**: the spread of the renders of different sample patterns.
-* **Mismatch**: the residual's RMS against √(σ_target² + σ_model²); and its
-  structure: the correlation of neighbouring residuals (≈ 0 for noise, large when
-  edges or shading do not match), the share of the residual on edge pixels, and its
-  smooth share, held by its means over ``SMOOTH_BLOCK``² pixels (1/``SMOOTH_BLOCK``²
-  for noise): light the model lacks (interreflection, a glow) spreads over large
-  regions, and the fitted parameters absorb it by more than their error bars say. A
-  noise-free target fitted by a deterministic model matches on all but the few values
-  its staircase flips (``EXACT_SHARE``), else it is a mismatch. A fitted render that
-  explains less than ``EXPLAINED`` of the target's variance explains nothing.
-* **What to free**: for parameters that were not fitted, the fall of the residual
-  sum of squares if each were freed, from its forward-difference column with the
-  fitted columns projected out: (j⊥ᵀ r)² / ‖j⊥‖².
+* **Mismatch**: the residual's RMS against √(σ_target² + σ_model²), and its structure:
+  the correlation of neighbouring residuals (≈ 0 for noise), its share on edge pixels,
+  and its smooth share, held by its means over ``SMOOTH_BLOCK``² pixels
+  (1/``SMOOTH_BLOCK``² for noise; light the model lacks spreads over large regions and
+  the fitted parameters absorb it beyond their error bars). A noise-free target fitted
+  by a deterministic model must match on all but the few values its staircase flips
+  (``EXACT_SHARE``). A fitted render that explains less than ``EXPLAINED`` of the
+  target's variance explains nothing.
+* **What to free**: for parameters not fitted, the fall of the residual sum of squares
+  if each were freed, (j⊥ᵀ r)² / ‖j⊥‖² with j⊥ its forward-difference column with the
+  fitted columns projected out.
 """
 
 from __future__ import annotations
@@ -64,25 +61,20 @@ class Diagnostics:
 
     Attributes:
         rms: the residual RMS (linear units; used values).
-        noise: the target's estimated noise σ (per value).
-        quantisation: the 8-bit rounding floor of σ (0 for float targets).
-        model_noise: the model's sampling noise (per value, of the reported render).
-        expected: √(noise² + model_noise²).
-        ratio: rms / expected.
+        noise: the target's noise σ per value; quantisation: its 8-bit rounding floor (0
+            for float targets); model_noise: the model's sampling noise per value.
+        expected: √(noise² + model_noise²); ratio: rms / expected.
         neighbour_correlation: of the residual, between horizontal and vertical
-            neighbours.
-        edge_share: share of the residual sum of squares on edge pixels (the
-            ``EDGE_FRACTION`` with the largest render gradient).
-        smooth_share: share of the residual sum of squares held by its means over
-            ``SMOOTH_BLOCK``² pixels.
+            neighbours; edge_share: its share on the ``EDGE_FRACTION`` of pixels with the
+            largest render gradient; smooth_share: the share its means over
+            ``SMOOTH_BLOCK``² pixels hold (each of the residual sum of squares).
         mismatch: whether the residual is far above noise or structured.
         suggestions: parameters whose freeing would lower it most.
-        explained: the share of the target's variance (about its mean) the fitted render
-            explains, 1 − Σr²/Σ(t − t̄)².
-        noise_source: where ``noise`` comes from: ``"estimated"`` (from the target),
-            ``"given"`` (the ``noise`` option), ``"target_spp"`` (the model's sampling error
-            at the target's samples per pixel) or ``"none"`` (a noise-free target matched
-            by a deterministic model, judged by the share of values it does not match).
+        explained: 1 − Σr²/Σ(t − t̄)², the share of the target's variance explained.
+        noise_source: ``"estimated"`` (from the target), ``"given"`` (the ``noise``
+            option), ``"target_spp"`` (the model's sampling error at the target's spp) or
+            ``"none"`` (a noise-free target matched by a deterministic model, judged by
+            the share of values it does not match).
     """
 
     rms: float
@@ -175,9 +167,10 @@ def target_noise(target: np.ndarray, render: np.ndarray, mask: np.ndarray,
     if quantisation is not None:
         q = quantisation[mask]
         floor = float(np.sqrt(np.mean(q * q))) if q.size else 0.0
+    unknown = (floor if floor > 0 else math.nan), floor  # too few values to estimate it
     h, w = mask.shape
     if h < 3 or w < 3:
-        return (floor if floor > 0 else math.nan), floor
+        return unknown
     t = np.asarray(target, dtype=np.float64)
     m = np.asarray(render, dtype=np.float64)
     span = float(np.ptp(m[mask])) if mask.any() else 0.0
@@ -192,7 +185,7 @@ def target_noise(target: np.ndarray, render: np.ndarray, mask: np.ndarray,
     flat = (np.abs(laplace(m)) < FLAT * span) & inner[:, :, None]
     d = laplace(t)[flat]
     if d.size < 50:
-        return (floor if floor > 0 else math.nan), floor
+        return unknown
     sigma = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(1.25)
     return max(sigma, floor), floor
 

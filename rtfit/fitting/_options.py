@@ -56,34 +56,25 @@ def integer_problem(name: str, value: Any, low: int, high: int | None) -> str | 
 
 @dataclass(frozen=True)
 class FitOptions:
-    """How to fit (immutable; every field is also a keyword of :func:`rtfit.fit`; the
-    ``help`` of each field says what it does).
+    """How to fit (immutable; every field is also a keyword of :func:`rtfit.fit`, and the
+    ``help`` of each field says what it does). Beyond that help:
 
     Attributes:
-        solver: a name of :data:`rtfit.modes.SOLVERS` (``"adam"``: a first-order
-            baseline) or an optimistix solver object.
-        jacobian: ``"fd"`` (central differences over a step that moves edges by about a
-            pixel, common random numbers) or ``"ad"`` (:mod:`rtfit.integrator.footprint`).
-        spp: None: 1 for a float target with a fixed exposure, else :data:`PHOTO_SPP`; a
-            noise-free float target the 1-spp model cannot match is fitted again with
-            :data:`PHOTO_SPP`.
+        solver: also an optimistix solver object (``"adam"``: a first-order baseline).
+        jacobian: ``"fd"``: central differences over a step that moves edges by about a
+            pixel, common random numbers; ``"ad"``: :mod:`rtfit.integrator.footprint`.
         loss_scale: δ of the robust losses (linear units); default 2 % of the target's
             99th percentile.
         downsample: fit a k×k box-downsampled copy (k divides the size); None: for
             pixel-integrated models the smallest k leaving at most :data:`FIT_PIXELS`
             pixels, else 1.
-        patterns: sample patterns (seeds ``rtfit.seeds.seed("pattern", k, seed)``) the
-            final renders and Jacobians average; their spread is the model's own error
-            (pixel-integrated models only).
+        patterns: seeds ``rtfit.seeds.seed("pattern", k, seed)``, for the final renders
+            and Jacobians of pixel-integrated models.
         coarse: ``"auto"``: solve a 2×-downsampled, 4×-fewer-sample copy first when the
             full problem is expensive; True/False force it.
         diagnose: estimate noise and look for model mismatch after the fit.
-        noise: None: estimated (:func:`rtfit.fitting._diagnose.target_noise`).
-        ray_offset: ``"mitsuba"`` for targets rendered by stock Mitsuba, whose offset
-            otherwise biases η by about −10⁻⁴ (:mod:`rtfit.integrator`).
-        valley_patterns: when two parameters correlate beyond 0.95 the fit ends with a
-            search of their valley judged by that many patterns (0: none), its profile's
-            width joining the error bars (:mod:`rtfit.fitting._valley`).
+        noise: None: :func:`rtfit.fitting._diagnose.target_noise`.
+        ray_offset: :mod:`rtfit.integrator`; valley_patterns: :mod:`rtfit.fitting._valley`.
     """
 
     solver: Any = option(modes.DEFAULT_SOLVER, "solver of the search (default {default}: "

@@ -1,34 +1,27 @@
 """Error bars of a fit: noise, correlated residuals and the model's own sampling error.
 
-At the solution v̂ (unconstrained parameters and log gain) with Jacobian J = ∂r/∂v
-and residual r — both of the model averaged over its sample patterns — the
-covariance is the cluster-robust ("sandwich") estimate
+At the solution v̂ (unconstrained parameters and log gain) with Jacobian J = ∂r/∂v and
+residual r, both of the model averaged over its sample patterns, the covariance is the
+cluster-robust ("sandwich") estimate
 
     (JᵀJ)⁻¹ [Σ_b (J_bᵀ r_b)(J_bᵀ r_b)ᵀ] (JᵀJ)⁻¹ · B/(B − q)
 
-over B blocks of ``BLOCK``×``BLOCK`` pixels, never taken below the classic
-s²(JᵀJ)⁻¹ parameter by parameter. It holds when residuals are correlated within a
-block (JPEG's 8×8 blocks, demosaicing, edges that do not quite match) and when their
-size varies from value to value (8-bit steps, noise that grows with brightness, and
-the model's own sampling error, which sits on edges — exactly where the Jacobian is
-large, so the classic estimate misses it).
+over B blocks of ``BLOCK``×``BLOCK`` pixels, never below the classic s²(JᵀJ)⁻¹ parameter
+by parameter. It holds when residuals correlate within a block (JPEG, demosaicing, edges
+that do not quite match) and when their size varies (8-bit steps, noise that grows with
+brightness, the model's sampling error, which sits on edges where J is large).
 
-The model's share is reported apart: a pixel-integrated model renders each pixel
-from a finite sample pattern, and the variance v of each value across the model's
-patterns, divided by their number, is the variance of the averaged render; pushed
-through the fit, (JᵀJ)⁻¹ Jᵀ diag(v/P) J (JᵀJ)⁻¹ is the covariance the estimate owes
-to the model's sampling. The fit removes the bias that this variance would add to the
-loss (:meth:`rtfit.fitting._residual.Residual._loss`) with a correction estimated from
-the same patterns; that correction's own noise, value by value, is added to both the
-model's share and the total. After a valley search, the width of its measured profile
-and the scatter of its vertex, which J does not know, join both as well
-(:mod:`rtfit.fitting._valley`). Standard errors are carried to physical units through
-the reparameterisation's derivative.
+The model's share is reported apart: with v the variance of each value across the
+model's P patterns, (JᵀJ)⁻¹ Jᵀ diag(v/P) J (JᵀJ)⁻¹ is what the estimate owes to the
+model's sampling. The noise of the correction that debiases the loss for this variance
+(:meth:`rtfit.fitting._residual.Residual._loss`), and after a valley search the width of
+its profile and the scatter of its vertex (:mod:`rtfit.fitting._valley`), join both the
+model's share and the total. Standard errors reach physical units through the
+reparameterisation's derivative.
 
-Identifiability: a parameter whose FD step changes the render by less than a few
-float32 rounding steps is *unconstrained*; two parameters whose columns of J are
-correlated beyond ``DEGENERATE`` in (JᵀJ)⁻¹ are *not separately constrained* (the image
-fixes a combination only).
+A parameter whose FD step changes the render by less than a few float32 roundings is
+*unconstrained*; two whose estimates correlate beyond ``DEGENERATE`` in (JᵀJ)⁻¹ are *not
+separately constrained* (the image fixes a combination only).
 """
 
 from __future__ import annotations
@@ -112,15 +105,13 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
                 pattern_variance: np.ndarray | None, sensitivity: np.ndarray,
                 image_norm: float, debias: np.ndarray | None = None,
                 extra: np.ndarray | None = None) -> Uncertainty:
-    """The covariance at v̂ (see the module docstring) of the fitted ``params`` (a log gain
-    follows them in v when ``free_gain``), from ``jac`` = ∂r/∂v (n × q) and the residual
-    ``r`` at v̂, in the blocks ``groups`` (:func:`blocks`). The model's share:
-    ``pattern_variance``, each residual's variance owed to its sampling (v/P; None for a
-    deterministic model); ``debias`` (n × q), each value's term of the patterns' spread
-    correction of the gradient, whose noise joins the total too, as does ``extra`` (q × q
-    in v), what the model owes beyond what J says (the valley search's,
-    :meth:`rtfit.fitting._valley.Valley.extra_covariance`). ``sensitivity``: the render's
-    change (its norm) for one FD step of each parameter, against ``image_norm``."""
+    """The covariance at v̂ (the module docstring) of ``params`` (a log gain follows them
+    in v when ``free_gain``), from ``jac`` = ∂r/∂v (n × q) and ``r`` in the blocks
+    ``groups`` (:func:`blocks`). The model's share: ``pattern_variance`` (v/P per value;
+    None for a deterministic model), ``debias`` (n × q, each value's term of the gradient's
+    spread correction) and ``extra`` (q × q in v, from
+    :meth:`rtfit.fitting._valley.Valley.extra_covariance`). ``sensitivity``: the norm of
+    the render's change for one FD step of each parameter, against ``image_norm``."""
     p = len(params)
     q = p + (1 if free_gain else 0)
     names = tuple(x.name for x in params) + (("exposure",) if free_gain else ())
@@ -145,10 +136,8 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
     robust = _sandwich(jk, r, groups, bread)
     lift = np.sqrt(np.maximum(1.0, np.diag(classic) / np.maximum(np.diag(robust), 1e-300)))
     total_k = robust * np.outer(lift, lift)
-    if pattern_variance is None:
-        model_k = np.zeros_like(total_k)
-    else:
-        model_k = bread @ (jk.T @ (jk * pattern_variance[:, None])) @ bread
+    model_k = (np.zeros_like(total_k) if pattern_variance is None
+               else bread @ (jk.T @ (jk * pattern_variance[:, None])) @ bread)
     # the correction's own noise (its values are independent), then the extra covariance
     for more in (None if debias is None else bread @ (debias[:, keep].T @ debias[:, keep])
                  @ bread, None if extra is None else extra[np.ix_(keep, keep)]):

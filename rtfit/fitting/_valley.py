@@ -2,27 +2,24 @@
 
 Where fitted parameters are strongly correlated (η, a sphere's distance and radius),
 the image changes so little along their valley that a pixel-sampled model's staircase
-— edges crossing its fixed sample positions — decides where Levenberg–Marquardt stops:
-on the calibration photo (``rtfit bench calibration``, RESULTS.md §8) many standard
-errors along it, by the model's seed and by the start. The FD Jacobian, whose steps move
-edges by half a pixel, misjudges the valley too: its weakest column is the small
-remainder of large ones, and the profile measured along it is several times flatter
-than the Jacobian says.
+(edges crossing its fixed sample positions) decides where Levenberg–Marquardt stops
+along it, by the model's seed and by the start (``rtfit bench calibration``,
+RESULTS.md §8). The FD Jacobian misjudges the valley too: its weakest column is the
+small remainder of large ones.
 
-So after the polish, with the Jacobian J = UΣVᵀ at its end point, the search walks the
-weakest direction (the last column of V, in units t of the standard error that J gives
-it) and measures the *profile* there: at each t the other directions are re-solved
-(``CORRECTIONS`` Gauss–Newton steps with J's strong part, on the polish's patterns), and
-the loss is judged with ``valley_patterns`` sample patterns of its own (seeds
-``rtfit.seeds.seed("valley", k, seed)``, disjoint from the polish's, whose staircase
-would otherwise pull the judge back to where the polish stopped), the strong part of the
-residual projected out and the patterns' spread debiased (:meth:`Residual._loss`).
-Points ``SPACING`` apart are added on the lower side until the lowest one is inside, and
-further out until they reach where the parabola rises ``RISE`` above its vertex, on both
-sides. The least-squares parabola through them gives the estimate (its vertex) and two
-error terms J does not know: the profile's width (1/curvature, in units of J's variance
-along the direction) and the vertex's scatter from the points' deviations about the
-parabola (the judge's own staircase). Both join the error bars (:meth:`Valley.extra_covariance`).
+So after the polish, with J = UΣVᵀ at its end point, the search walks the weakest
+direction (the last column of V, in units t of the standard error J gives it) and
+measures the *profile* there: at each t the other directions are re-solved
+(``CORRECTIONS`` Gauss–Newton steps with J's strong part, on the polish's patterns) and
+the loss is judged by ``valley_patterns`` patterns of its own (seeds
+``rtfit.seeds.seed("valley", k, seed)``, so that the polish's staircase does not pull it
+back), the strong part of the residual projected out and the patterns' spread debiased
+(:meth:`Residual._loss`). Points ``SPACING`` apart are added until the lowest one is
+inside and they reach where the parabola rises ``RISE`` above its vertex on both sides.
+The least-squares parabola through them gives the estimate (its vertex) and two error
+terms J does not know, which join the error bars (:meth:`Valley.extra_covariance`): the
+profile's width (1/curvature, in units of J's variance along the direction) and the
+vertex's scatter about the parabola (the judge's own staircase).
 """
 
 from __future__ import annotations
@@ -37,8 +34,7 @@ from rtfit.fitting._residual import Residual
 from rtfit.fitting._solve import Outcome, Step
 
 # a fit searches its weakest direction when a pair of fitted parameters correlates beyond
-# this (on the wrong-scene table, RESULTS.md §8, η and a sphere's radius correlate beyond it
-# and stop standard errors off without the search)
+# this (η and a sphere's radius do on the wrong-scene table, RESULTS.md §8)
 CORRELATION = 0.95
 SPACING = 4.0  # between profile points, in standard errors that J gives the direction
 WINDOW = 3  # points within this many spacings of the lowest one shape the parabola
