@@ -96,16 +96,14 @@ class Residual:
         v = np.concatenate([u, [log_gain]]) if self.free_gain else u
         return v * self.scale
 
-    def with_scale(self, scale: np.ndarray) -> Residual:
-        return dataclasses.replace(self, scale=np.asarray(scale, dtype=np.float64))
-
     def preconditioned(self, theta: np.ndarray, log_gain: float) -> Residual:
         """This residual with D set so that every column of ∂r/∂y has norm PRECONDITION at
         (θ, log gain) (1 where a column is zero or not finite)."""
-        unit = self.with_scale(np.ones(self.q))
+        unit = dataclasses.replace(self, scale=np.ones(self.q))
         jac = unit.linearize(unit.y_of(theta, log_gain)).jacobian
         norms = np.linalg.norm(jac, axis=0) / PRECONDITION
-        return self.with_scale(np.where(np.isfinite(norms) & (norms > 0), norms, 1.0))
+        return dataclasses.replace(self, scale=np.where(np.isfinite(norms) & (norms > 0),
+                                                        norms, 1.0))
 
     # -- evaluations --------------------------------------------------------------------
 
@@ -188,9 +186,7 @@ def best_log_gain(image: np.ndarray, target: np.ndarray) -> float:
     ok = np.isfinite(image) & np.isfinite(target)
     num = float(np.dot(image[ok], target[ok]))
     den = float(np.dot(image[ok], image[ok]))
-    if den <= 0 or num <= 0:
-        return 0.0
-    return math.log(num / den)
+    return 0.0 if den <= 0 or num <= 0 else math.log(num / den)
 
 
 def used_indices(mask: np.ndarray, exclude: np.ndarray | None = None) -> np.ndarray:

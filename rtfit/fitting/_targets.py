@@ -58,9 +58,8 @@ class Target:
 def make_photo_target(image: Any, *, exposure: float = 0.8, noise: float = 0.01,
                       seed: int = 0) -> np.ndarray:
     """Make a render look like a photo: times ``exposure``, plus Gaussian noise of σ
-    ``noise`` (linear units), clamped to [0, 1] and quantised to 8-bit sRGB codes.
-
-    Returns the *linear* float32 image that reading such a file gives back
+    ``noise`` (linear units), clamped to [0, 1] and quantised to 8-bit sRGB codes; returns
+    the *linear* float32 image that reading such a file gives back
     (``rtfit.write_image(path, it, transfer="srgb")`` writes those codes exactly).
 
     Raises:
@@ -161,18 +160,17 @@ def factor(width: int, height: int, pixels: int) -> int:
 
 def box(image: np.ndarray, k: int) -> np.ndarray:
     """Box-downsample (H, W, C) by k: a pixel-integrated image stays pixel-integrated."""
-    if k == 1:
-        return image
-    h, w = image.shape[0] // k, image.shape[1] // k
-    return image.reshape(h, k, w, k, -1).mean(axis=(1, 3), dtype=np.float64)
+    return image if k == 1 else _tiles(image, k).mean(axis=(1, 3), dtype=np.float64)
 
 
 def box_all(mask: np.ndarray, k: int) -> np.ndarray:
     """A coarse value is used when all of its k×k fine values are."""
-    if k == 1:
-        return mask
-    h, w = mask.shape[0] // k, mask.shape[1] // k
-    return mask.reshape(h, k, w, k, *mask.shape[2:]).all(axis=(1, 3))
+    return mask if k == 1 else _tiles(mask, k).all(axis=(1, 3))
+
+
+def _tiles(a: np.ndarray, k: int) -> np.ndarray:
+    """``a`` (H, W, …) as (H/k, k, W/k, k, …): its k×k tiles along axes 1 and 3."""
+    return a.reshape(a.shape[0] // k, k, a.shape[1] // k, k, *a.shape[2:])
 
 
 def downsampled(image: np.ndarray, mask: np.ndarray, excluded: np.ndarray,
