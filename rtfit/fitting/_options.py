@@ -45,15 +45,6 @@ def option(default: Any, help: str | tuple[str, str] | None = None, *,
     return dataclasses.field(default=default, metadata=meta)
 
 
-def integer_problem(name: str, value: Any, low: int, high: int | None) -> str | None:
-    """Why ``value`` is not an integer in ``low..high`` (one line), or None when it is."""
-    if is_integer(value) and low <= value and (high is None or value <= high):
-        return None
-    kind = {0: "a non-negative integer", 1: "a positive integer"}.get(low, "an integer")
-    limits = f"{low}..{high}" if high is not None else (f">= {low}" if low > 1 else "")
-    return f"{name} must be {kind}{' ' + limits if limits else ''}, not {value!r}"
-
-
 @dataclass(frozen=True)
 class FitOptions:
     """How to fit (immutable; every field is also a keyword of :func:`rtfit.fit`, and the
@@ -132,10 +123,14 @@ class FitOptions:
                                                     and not isinstance(value, str)):
                 modes.check(f.name, value, meta["choices"], ParameterError)
             if meta["range"] is not None and not (value is None and meta["optional"]):
-                if (problem := integer_problem(f.name, value, *meta["range"])) is not None:
-                    raise ParameterError(problem)
-                if value is not None:  # numpy integers are accepted and kept as int
-                    object.__setattr__(self, f.name, int(value))
+                low, high = meta["range"]
+                if not (is_integer(value) and low <= value and (high is None or value <= high)):
+                    kind = {0: "a non-negative", 1: "a positive"}.get(low, "an")
+                    limits = f" {low}..{high}" if high is not None else (
+                        f" >= {low}" if low > 1 else "")
+                    raise ParameterError(f"{f.name} must be {kind} integer{limits}, not "
+                                         f"{value!r}")
+                object.__setattr__(self, f.name, int(value))  # a numpy integer kept as int
         if self.noise is not None and (isinstance(self.noise, bool) or not isinstance(
                 self.noise, int | float) or not math.isfinite(self.noise) or self.noise < 0):
             raise ParameterError(f"noise must be a finite number >= 0, not {self.noise!r}")

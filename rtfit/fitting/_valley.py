@@ -146,22 +146,19 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         if i in (0, ts.size - 1) or fit is None or not lo <= fit[0] <= hi:
             # the lowest point at an end: beyond it; a dip of the judge's staircase, or a
             # minimum beyond the points: on both sides
-            if i != ts.size - 1:
-                point(lo - SPACING)
-            if i != 0:
-                point(hi + SPACING)
-            continue
-        vertex, var, curvature = fit
-        # the parabola is judged where it rises RISE above its vertex, on both sides: a
-        # flat profile needs points further out than the judge's staircase noise
-        reach = min(math.sqrt(2 * RISE / curvature), MAX_REACH)
-        short = (vertex - reach < lo, vertex + reach > hi)
-        if reach <= window + 1e-9 and not any(short):
-            break
-        window = max(window, reach)
-        if short[0]:
+            extend = (i != ts.size - 1, i != 0)
+        else:
+            vertex, var, curvature = fit
+            # the parabola is judged where it rises RISE above its vertex, on both sides: a
+            # flat profile needs points further out than the judge's staircase noise
+            reach = min(math.sqrt(2 * RISE / curvature), MAX_REACH)
+            extend = (vertex - reach < lo, vertex + reach > hi)
+            if reach <= window + 1e-9 and not any(extend):
+                break
+            window = max(window, reach)
+        if extend[0]:
             point(lo - SPACING)
-        if short[1]:
+        if extend[1]:
             point(hi + SPACING)
     else:
         return None
