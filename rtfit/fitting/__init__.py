@@ -17,11 +17,10 @@ Example::
 
 For custom workflows: :class:`FitOptions` (how to fit), :meth:`FitProblem.build` (what
 to fit, checked), :class:`RenderModel` (fitted values to a render and its Jacobian),
-:func:`solve` (the stages of a fit on a problem) and :class:`FitResult`. The error bars
-are described in :mod:`rtfit.fitting._stats`, convergence in :mod:`rtfit.fitting._solve`,
-valleys of correlated parameters in :mod:`rtfit.fitting._valley`, mismatches in
-:mod:`rtfit.fitting._diagnose`; measured accuracy, coverage and speed in
-``reference/bench/fitting.json`` and ``reference/bench/calibration.json``.
+:func:`solve` (a built problem's fit) and :class:`FitResult`. Error bars:
+:mod:`rtfit.fitting._stats`; convergence: :mod:`rtfit.fitting._solve`; valleys:
+:mod:`rtfit.fitting._valley`; mismatches: :mod:`rtfit.fitting._diagnose`; measured
+accuracy, coverage and speed: ``reference/bench/fitting.json`` and ``calibration.json``.
 """
 
 from __future__ import annotations
@@ -45,15 +44,12 @@ if TYPE_CHECKING:
 # The rest is imported when first asked for: ``rtfit.fitting._options`` (which the
 # command line reads while it builds its parser) stays light.
 _LAZY = {
-    "Diagnostics": "_diagnose", "Suggestion": "_diagnose",
-    "RenderModel": "_model",
+    "Diagnostics": "_diagnose", "Suggestion": "_diagnose", "RenderModel": "_model",
     "FitParameter": "_params", "resolve": "_params", "valid_names": "_params",
-    "FitProblem": "_problem", "FitWarning": "_problem",
-    "IdentifiabilityWarning": "_problem", "MismatchWarning": "_problem",
-    "PixelIntegratedWarning": "_problem",
-    "TargetSizeWarning": "_problem",
-    "STATUSES": "_result", "FitResult": "_result", "FitStep": "_result",
-    "FitStatus": "_result", "FitNote": "_result",
+    "FitProblem": "_problem", "FitWarning": "_problem", "IdentifiabilityWarning": "_problem",
+    "MismatchWarning": "_problem", "PixelIntegratedWarning": "_problem",
+    "TargetSizeWarning": "_problem", "STATUSES": "_result", "FitResult": "_result",
+    "FitStep": "_result", "FitStatus": "_result", "FitNote": "_result",
     "Target": "_targets", "load_target": "_targets", "make_photo_target": "_targets",
 }
 
@@ -171,16 +167,15 @@ def _pixel_integrated(first: FitResult, problem: FitProblem,
     from rtfit.fitting._result import FitNote
 
     result = solve(problem, progress)
+    hint = "for a render of N samples per pixel give target_spp=N (--target-spp N)"
     why = FitNote("pixel_integrated", (
         f"the target shows no noise, yet a model of pixel centres (1 spp) leaves a "
         f"residual beyond the few pixels its staircase flips (RMS "
         f"{first.diagnostics.rms:.3g}): it is pixel-integrated, and was fitted again with "
-        f"{PHOTO_SPP} samples per pixel; for a render of N samples per pixel give "
-        f"target_spp=N (--target-spp N)"))
+        f"{PHOTO_SPP} samples per pixel; {hint}"))
     message = result.message
     if not result.converged:
-        message += ("; the target is pixel-integrated: for a render of N samples per pixel "
-                    "give target_spp=N (--target-spp N)")
+        message += f"; the target is pixel-integrated: {hint}"
     return dataclasses.replace(result, warnings=(why, *result.warnings), message=message)
 
 
