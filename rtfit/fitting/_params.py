@@ -1,8 +1,8 @@
-"""Fitted parameters: names (scenes/README.md §4.2) with selectors, bounds, starting values,
-reparameterisation.
+"""Fitted parameters: names with selectors, bounds, starting values, reparameterisation.
 
-A request names a fittable scene parameter (:meth:`rtfit.scene.Scene.parameters`),
-optionally with a selector; each request becomes one or more fitted scalars:
+A request names a fittable scene parameter (scenes/README.md §4.2,
+:meth:`rtfit.scene.Scene.parameters`), optionally with a selector; each request becomes
+one or more fitted scalars:
 
 ========================  ==================================================================
 request                   fitted scalars
@@ -19,12 +19,11 @@ request                   fitted scalars
 A fitted scalar's name is itself a valid request, so a result's names can be passed
 back as ``params``, ``init`` or ``bounds`` keys.
 
-Constraints are reparameterisations, never clipping: the solver works on an
-unconstrained u and the physical value is ``lo + (hi − lo)·sigmoid(u)`` (two
-bounds), ``lo + softplus(u)`` (a lower bound), ``hi − softplus(−u)`` (an upper
-bound) or u (none). The default bounds are the schema's (:class:`rtfit.scene.Bounds`):
-η > 1, kr in [0, 1], colours ≥ 0, radius and other positive sizes > 0, fovy in
-(0, 180), positions free.
+Constraints are reparameterisations, never clipping: the solver works on an unconstrained
+u and the physical value is ``lo + (hi − lo)·sigmoid(u)`` (two bounds), ``lo + softplus(u)``
+(a lower bound), ``hi − softplus(−u)`` (an upper bound) or u (none). The default bounds
+are the schema's (:class:`rtfit.scene.Bounds`): η > 1, kr in [0, 1], colours ≥ 0, radius
+and other positive sizes > 0, fovy in (0, 180), positions free.
 """
 
 from __future__ import annotations
@@ -167,22 +166,20 @@ def _apply_bounds(params: list[FitParameter],
                   bounds: Mapping[str, tuple[float | None, float | None]],
                   requests: Sequence[str]) -> list[FitParameter]:
     _only_fitted("bounds", bounds, params, requests)
-    out = []
-    for q in params:
-        b = bounds.get(q.name, bounds.get(q.source))
-        if b is None:
-            out.append(q)
-            continue
-        try:
-            lo, hi = b
-            lo = -_INF if lo is None else float(lo)
-            hi = _INF if hi is None else float(hi)
-        except (TypeError, ValueError):
-            raise ParameterError(f"bounds for {q.name} must be (lo, hi), not {b!r}") from None
-        if math.isnan(lo) or math.isnan(hi) or not lo < hi:
-            raise ParameterError(f"bounds for {q.name} must have lo < hi, not ({lo}, {hi})")
-        out.append(dataclasses.replace(q, lo=lo, hi=hi))
-    return out
+    return [q if (b := bounds.get(q.name, bounds.get(q.source))) is None else _bounded(q, b)
+            for q in params]
+
+
+def _bounded(q: FitParameter, b: Any) -> FitParameter:
+    try:
+        lo, hi = b
+        lo = -_INF if lo is None else float(lo)
+        hi = _INF if hi is None else float(hi)
+    except (TypeError, ValueError):
+        raise ParameterError(f"bounds for {q.name} must be (lo, hi), not {b!r}") from None
+    if math.isnan(lo) or math.isnan(hi) or not lo < hi:
+        raise ParameterError(f"bounds for {q.name} must have lo < hi, not ({lo}, {hi})")
+    return dataclasses.replace(q, lo=lo, hi=hi)
 
 
 def _only_fitted(what: str, names: Iterable[str], params: Sequence[FitParameter],
@@ -272,8 +269,8 @@ def scene_values(scene: sc.Scene, params: Sequence[FitParameter],
 
 def _each(x: np.ndarray, params: Sequence[FitParameter], both: Any, low: Any, high: Any,
           free: Any = None) -> np.ndarray:
-    """``f(x, q)`` for each value, ``f`` chosen by which of its bounds are finite (``free``
-    for none: the value itself when None)."""
+    """``f(x, q)`` for each value, ``f`` chosen by which of its bounds are finite (``free``,
+    or the value itself, for none)."""
     out = np.empty(len(params))
     for i, (xi, q) in enumerate(zip(np.asarray(x, dtype=np.float64), params, strict=True)):
         lo, hi = math.isfinite(q.lo), math.isfinite(q.hi)
