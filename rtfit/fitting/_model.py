@@ -120,8 +120,7 @@ class RenderModel(ForwardModel):
         if seed is None:
             if self.patterns == 1:
                 return self.image(theta, self.seed, keep=keep)
-            return np.mean([self.image(theta, seeds.seed("pattern", k, self.seed), keep=keep)
-                            for k in range(self.patterns)], axis=0)
+            return np.mean(self.pattern_images(theta, keep=keep), axis=0)
         theta = np.asarray(theta, dtype=np.float64)
         seed = int(seed) % seeds.SEED_RANGE
         key = _key(theta, seed)
@@ -141,10 +140,12 @@ class RenderModel(ForwardModel):
                 self._images.popitem(last=False)
         return out
 
-    def pattern_images(self, theta: Sequence[float]) -> list[np.ndarray]:
+    def pattern_images(self, theta: Sequence[float], *, keep: bool = True) -> list[np.ndarray]:
         """The render of each of the model's sample patterns at θ."""
-        return [self.image(theta, seeds.seed("pattern", k, self.seed))
-                for k in range(self.patterns)]
+        return [self.image(theta, seed, keep=keep) for seed in self._seeds()]
+
+    def _seeds(self) -> list[int]:
+        return [seeds.seed("pattern", k, self.seed) for k in range(self.patterns)]
 
     def _evaluate(self, theta: np.ndarray) -> np.ndarray:
         return self.image(theta)
@@ -211,8 +212,7 @@ class RenderModel(ForwardModel):
         """
         theta = np.asarray(theta, dtype=np.float64)
         out = []
-        for k in range(self.patterns):
-            seed = seeds.seed("pattern", k, self.seed)
+        for seed in self._seeds():
             key = _key(theta, seed)
             hit = self._jacobians.get(key) or self._nearby_jacobian(theta, seed)
             if hit is None:
