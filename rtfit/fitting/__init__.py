@@ -94,17 +94,16 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
         scene: a :class:`~rtfit.scene.Scene` or a ``.cfg`` path: the start, and the values
             of everything not fitted.
         target: an image file or an (H, W, 3) array (float: linear; ``uint8``: 8-bit
-            codes). Another size than the scene's is rendered at the target's size
-            (:class:`TargetSizeWarning`).
+            codes), rendered at its own size (:class:`TargetSizeWarning`).
         params: parameter names with selectors (:mod:`rtfit.fitting._params`):
             ``glass.eta``, ``mirror.kr:grey``, ``sphere0.center:z``, ``camera.fovy`` …
         init: starting values ``{name: value}`` overriding the scene's.
         bounds: ``{name: (lo, hi)}`` replacing the default constraints; None leaves a side
             open.
-        mask: an image or (H, W) array; pixels ≥ 0.5 are fitted. Values of an 8-bit
-            target at its ceiling (clipped) are always left out.
-        options: a :class:`FitOptions`; ``settings`` (its fields as keywords:
-            ``exposure="free"``, ``spp=16`` …) replace its fields.
+        mask: an image or (H, W) array; pixels ≥ 0.5 are fitted (an 8-bit target's
+            clipped values never are).
+        options: a :class:`FitOptions`, whose fields ``settings`` (``exposure="free"``,
+            ``spp=16`` …) replace.
         progress: called after each solver step with a :class:`FitStep`.
         throw: raise on failure; with False the failure is in the result.
 
@@ -117,9 +116,9 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
             separate two; without ``throw`` an :class:`IdentifiabilityWarning`.
 
     Warnings: :class:`MismatchWarning` when the residual is far above the expected noise
-    or structured; :class:`PixelIntegratedWarning` when ``spp`` was left to its default
-    and a noise-free float target was fitted again with :data:`PHOTO_SPP` samples per
-    pixel, a model of pixel centres not matching it.
+    or structured; :class:`PixelIntegratedWarning` when a noise-free float target that a
+    model of pixel centres cannot match was fitted again with :data:`PHOTO_SPP` samples
+    per pixel (``spp`` left to its default).
     """
     if unknown := sorted(set(settings) - set(FitOptions.fields())):
         raise ParameterError(f"fit() got unknown option(s) {', '.join(unknown)}; options: "
@@ -162,8 +161,8 @@ def _not_pixel_centres(result: FitResult) -> bool:
 
 def _pixel_integrated(first: FitResult, problem: FitProblem,
                       progress: Callable[[FitStep], None] | None) -> FitResult:
-    """The fit again with a pixel-integrated model of ``PHOTO_SPP`` samples per pixel, its
-    warnings led by why (the first fit's own, at pixel centres, are set aside)."""
+    """The fit of ``problem`` (a pixel-integrated model), its warnings led by why: the
+    first fit's own, at pixel centres, are set aside."""
     from rtfit.fitting._result import FitNote
 
     result = solve(problem, progress)

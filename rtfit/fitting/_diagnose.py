@@ -227,11 +227,9 @@ def suggest(columns: np.ndarray, names: Sequence[str], fitted: np.ndarray,
             r: np.ndarray, top: int = 3) -> tuple[Suggestion, ...]:
     """Candidates whose freeing lowers ‖r‖² most (each on its own), with the fitted
     columns projected out."""
-    ssr = float(r @ r)
-    n = r.size
+    ssr, n, cols = float(r @ r), r.size, columns
     if ssr <= 0 or columns.size == 0:
         return ()
-    cols = columns
     if fitted.size:
         basis, _ = np.linalg.qr(fitted)
         cols, r = cols - basis @ (basis.T @ cols), r - basis @ (basis.T @ r)

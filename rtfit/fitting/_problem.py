@@ -119,12 +119,11 @@ class FitProblem:
                                  f"use downsample=1")
         if k > 1:
             tgt = Target(frozen(image.astype(np.float32)), tgt.bits, tgt.transfer)
-        opts = dataclasses.replace(options, spp=spp, downsample=k)
-        size = (width // k, height // k)
-        steps = _steps.fd_steps(scene, fitted, theta0, size)
+        steps = _steps.fd_steps(scene, fitted, theta0, (width // k, height // k))
         return cls(scene, tgt, frozen(pixel_mask), frozen(excluded),
-                   None if quant is None else frozen(quant), fitted, frozen(theta0), opts,
-                   frozen(steps), tuple(given))
+                   None if quant is None else frozen(quant), fitted, frozen(theta0),
+                   dataclasses.replace(options, spp=spp, downsample=k), frozen(steps),
+                   tuple(given))
 
 
 def _check_size(scene: Scene, width: int, height: int) -> list[str]:

@@ -1,13 +1,11 @@
 """The residual of a fit: solver coordinates y → robust, masked residuals and their Jacobian.
 
-The unknowns are v = (u, [log gain]) — u the unconstrained fitted parameters
-(:mod:`rtfit.fitting._params`), the log of the exposure gain when it is free — and
-the solver sees y = D ⊙ v with a fixed diagonal D that gives every Jacobian column
-the same norm at the start (so Levenberg–Marquardt's damping λI treats the
-parameters alike). The residual on the used values (mask, not saturated) is
-ψ(w · (g · render(θ) − target)) with ψ the robust loss (``l2``: ψ(r) = r); its
-Jacobian is the chain rule through ψ, the gain and the reparameterisation, all on
-the host in float64.
+The unknowns are v = (u, [log gain]): u the unconstrained fitted parameters
+(:mod:`rtfit.fitting._params`), then the log of the exposure gain when it is free. The
+solver sees y = D ⊙ v, a fixed diagonal D giving every Jacobian column the same norm at
+the start (so Levenberg–Marquardt's damping λI treats the parameters alike). The residual
+on the used values (mask, not saturated) is ψ(g · render(θ) − target), ψ the robust loss;
+its Jacobian is the chain rule through ψ, the gain and the reparameterisation, in float64.
 """
 
 from __future__ import annotations
@@ -44,8 +42,7 @@ def psi(r: np.ndarray, loss: str, delta: float) -> tuple[np.ndarray, np.ndarray]
     log = np.log1p(np.where(small, 1.0, x2))
     root = np.sqrt(log)
     value = np.where(small, r * (1 - x2 / 4), np.sign(r) * delta * root)
-    slope = np.where(small, 1 - 0.75 * x2, (a / delta) / (np.where(small, 1.0, root)
-                                                         * (1 + x2)))
+    slope = np.where(small, 1 - 0.75 * x2, (a / delta) / (root * (1 + x2)))
     return value, slope
 
 
