@@ -44,16 +44,10 @@ _SENSITIVITY_FLOOR = 20 * 2.0**-24
 
 @dataclass(frozen=True, eq=False)
 class Uncertainty:
-    """Covariances (physical units; the exposure as a gain) and what they imply.
-
-    Attributes:
-        names: the rows and columns (parameters, then ``exposure`` when free).
-        covariance: the total.
-        model: the model's sampling share of it.
-        unconstrained: parameters the image does not constrain.
-        degenerate: pairs ``(a, b, ρ)`` with |ρ| > ``DEGENERATE``.
-        condition: condition number of the column-normalised JᵀJ.
-    """
+    """The ``covariance`` (physical units; the exposure as a gain) over ``names``
+    (parameters, then ``exposure`` when free) and its ``model`` sampling share; the
+    parameters the image leaves ``unconstrained``, the ``degenerate`` pairs ``(a, b, ρ)``
+    with |ρ| > ``DEGENERATE``, and the ``condition`` number of the column-normalised JᵀJ."""
 
     names: tuple[str, ...]
     covariance: np.ndarray

@@ -137,8 +137,6 @@ def load_mask(mask: Any, shape: tuple[int, int]) -> np.ndarray:
 
     arr = imageio.read_image(mask, transfer="linear") if isinstance(mask, str | os.PathLike) \
         else np.asarray(mask)
-    if arr.dtype == bool:
-        arr = arr.astype(np.float32)
     if arr.ndim == 3:
         arr = arr.astype(np.float32).mean(axis=2)
     if arr.ndim != 2 or arr.shape != shape:

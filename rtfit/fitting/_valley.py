@@ -47,20 +47,13 @@ REFINEMENTS = 4  # points added between the others while the vertex is uncertain
 
 @dataclass(frozen=True)
 class Valley:
-    """What the valley search found.
-
-    Attributes:
-        y: the new point (the polish's coordinates).
-        t: how far along the weakest direction it lies from the polish's end point, in
-            standard errors that the Jacobian gives that direction.
-        sigma_t: the vertex's own scatter (same units).
-        curvature: the profile's curvature (1: as the Jacobian predicts).
-        profile: ``(t, loss / σ²)`` of every point measured.
-        direction: one unit of t in the polish's coordinates.
-        renders: renders the search made.
-        strong: the last correction of the other directions at the new point (the
-            polish's patterns), in standard errors: how far their re-solve is from settled.
-    """
+    """What the valley search found: the new point ``y`` (the polish's coordinates), ``t``
+    units of ``direction`` (one standard error that the Jacobian gives the weakest
+    direction) from the polish's end point, with the vertex's own scatter ``sigma_t`` (same
+    units); the profile's ``curvature`` (1: as the Jacobian predicts) and its points
+    ``(t, loss / σ²)``; the ``renders`` it made; ``strong``: the last correction of the
+    other directions at ``y`` (the polish's patterns), in standard errors, i.e. how far
+    their re-solve is from settled."""
 
     y: np.ndarray
     t: float
