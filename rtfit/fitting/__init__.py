@@ -123,21 +123,16 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
     if unknown := sorted(set(settings) - set(FitOptions.fields())):
         raise ParameterError(f"fit() got unknown option(s) {', '.join(unknown)}; options: "
                              f"{', '.join(FitOptions.fields())}")
-    if options is None:
-        options = FitOptions(**settings)
-    elif not isinstance(options, FitOptions):
+    if options is not None and not isinstance(options, FitOptions):
         raise ParameterError(f"options must be a FitOptions (or give its fields as keywords: "
                              f"fit(..., spp=2)), not {type(options).__name__}")
-    elif settings:
-        options = dataclasses.replace(options, **settings)
-    from rtfit.fitting._problem import FitProblem
+    options = dataclasses.replace(options or FitOptions(), **settings)
+    from rtfit.fitting._problem import FitProblem, TargetSizeWarning
 
     problem = FitProblem.build(scene, target, params, init=init, bounds=bounds, mask=mask,
                                options=options)
     result = solve(problem, progress)
     if options.spp is None and _not_pixel_centres(result):
-        from rtfit.fitting._problem import TargetSizeWarning
-
         with warnings.catch_warnings():  # the first build said it
             warnings.simplefilter("ignore", TargetSizeWarning)
             again = FitProblem.build(problem.scene, problem.target, params, init=init,

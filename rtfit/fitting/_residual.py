@@ -172,8 +172,7 @@ class Residual:
     def below(self, y_a: np.ndarray, y_b: np.ndarray, xtol: float, gain: bool = True) -> bool:
         """Whether y_a → y_b moves every parameter by less than ``xtol`` of its FD step
         (and, with ``gain``, the gain by less than ``xtol`` of a percent)."""
-        t_a, g_a = self.split(y_a)
-        t_b, g_b = self.split(y_b)
+        (t_a, g_a), (t_b, g_b) = self.split(y_a), self.split(y_b)
         ok = bool(np.all(np.abs(t_b - t_a) <= xtol * self.model.steps))
         return ok and (not gain or abs(g_b - g_a) <= xtol * 1e-2)
 
