@@ -189,8 +189,7 @@ def _report(result: FitResult, throw: bool) -> FitResult:
     if result.converged and result.diagnostics is not None and result.diagnostics.mismatch:
         warnings.warn(result.diagnostics.text(), _problem.MismatchWarning, stacklevel=3)
     if not result.converged and result.status is not FitStatus.UNIDENTIFIABLE and throw:
-        what = "has no answer to use" if result.status in (FitStatus.MISMATCH,
-                                                            FitStatus.AT_BOUND) \
-            else "did not converge"
+        no_answer = result.status in (FitStatus.MISMATCH, FitStatus.AT_BOUND)
+        what = "has no answer to use" if no_answer else "did not converge"
         raise ConvergenceError(f"the fit {what}: {result.message}", result)
     return result

@@ -89,7 +89,7 @@ class RenderModel(ForwardModel):
         self.tally = Tally() if tally is None else tally
         self.renders = 0
         self._images: OrderedDict[bytes, np.ndarray] = OrderedDict()
-        self._jacobians: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        self._jacobians: OrderedDict[bytes, tuple[np.ndarray, int, np.ndarray]] = OrderedDict()
 
     @property
     def shape(self) -> tuple[int, int, int]:

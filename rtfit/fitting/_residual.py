@@ -154,8 +154,7 @@ class Residual:
         patterns' spread, see :meth:`_loss`), with the mean residual and Jacobian."""
         out = self._patterns(y, jacobians=True)
         if out is None:
-            nan = np.full((self.n, self.q), np.nan)
-            return compress(np.full(self.n, np.nan), nan)
+            return compress(np.full(self.n, np.nan), np.full((self.n, self.q), np.nan))
         values, _, cols = out
         r = np.mean(values, axis=0)
         jac = np.mean(cols, axis=0)

@@ -138,11 +138,7 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
         if more is not None:
             model_k, total_k = model_k + more, total_k + more
     # to physical units: dθ/du for the parameters, d(gain)/d(log gain) = gain
-    chain = np.ones(q)
-    chain[:p] = derivative(v[:p], params)
-    if free_gain:
-        chain[p] = math.exp(v[p])
-    c = chain[keep]
+    c = np.append(derivative(v[:p], params), [math.exp(v[p])] if free_gain else [])[keep]
 
     def full(block: np.ndarray) -> np.ndarray:
         out = np.full((q, q), np.nan)

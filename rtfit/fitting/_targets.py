@@ -50,9 +50,7 @@ class Target:
 
     def saturated(self) -> np.ndarray:
         """(H, W, 3) values at the 8-bit ceiling (clipped: their true value is unknown)."""
-        if self.bits is None:
-            return np.zeros(self.image.shape, dtype=bool)
-        return self.image >= 1.0 - 1e-6
+        return (self.image >= 1.0 - 1e-6) if self.photo else np.zeros(self.image.shape, bool)
 
 
 def make_photo_target(image: Any, *, exposure: float = 0.8, noise: float = 0.01,
