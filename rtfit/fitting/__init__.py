@@ -98,12 +98,10 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
         params: parameter names with selectors (:mod:`rtfit.fitting._params`):
             ``glass.eta``, ``mirror.kr:grey``, ``sphere0.center:z``, ``camera.fovy`` …
         init: starting values ``{name: value}`` overriding the scene's.
-        bounds: ``{name: (lo, hi)}`` replacing the default constraints; None leaves a side
-            open.
+        bounds: ``{name: (lo, hi)}`` replacing the default constraints (None: a side open).
         mask: an image or (H, W) array; pixels ≥ 0.5 are fitted (an 8-bit target's
             clipped values never are).
-        options: a :class:`FitOptions`, whose fields ``settings`` (``exposure="free"``,
-            ``spp=16`` …) replace.
+        options: a :class:`FitOptions`; ``settings`` (``spp=16`` …) replace its fields.
         progress: called after each solver step with a :class:`FitStep`.
         throw: raise on failure; with False the failure is in the result.
 

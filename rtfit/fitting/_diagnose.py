@@ -207,8 +207,7 @@ def structure(residual: np.ndarray, render: np.ndarray, mask: np.ndarray
     energy = float(np.sum(r * r))
     if energy <= 0 or pairs == 0:
         return 0.0, 0.0, 0.0
-    per_value = energy / (3 * mask.sum())
-    corr = num / (3 * pairs) / per_value
+    corr = num / (3 * pairs) / (energy / (3 * mask.sum()))  # over the mean square
     m = np.asarray(render, dtype=np.float64).mean(axis=2)
     gy, gx = np.gradient(m)
     grad = np.hypot(gx, gy)[mask]

@@ -50,15 +50,13 @@ class FitOptions:
 
     Attributes:
         solver: also an optimistix solver object (``"adam"``: a first-order baseline).
-        jacobian: ``"fd"``: central differences over a step that moves edges by about a
-            pixel, common random numbers; ``"ad"``: :mod:`rtfit.integrator.footprint`.
+        jacobian: :mod:`rtfit.fitting._model`.
         loss_scale: δ of the robust losses (linear units); default 2 % of the target's
             99th percentile.
         downsample: fit a k×k box-downsampled copy (k divides the size); None: for
             pixel-integrated models the smallest k leaving at most :data:`FIT_PIXELS`
             pixels, else 1.
-        patterns: seeds ``rtfit.seeds.seed("pattern", k, seed)``, for the final renders
-            and Jacobians of pixel-integrated models.
+        patterns: for the final renders and Jacobians of pixel-integrated models.
         coarse: ``"auto"``: solve a 2×-downsampled, 4×-fewer-sample copy first when the
             full problem is expensive; True/False force it.
         diagnose: estimate noise and look for model mismatch after the fit.

@@ -73,10 +73,9 @@ def valid_names(scene: sc.Scene) -> list[str]:
 
 
 def _unknown(request: str, scene: sc.Scene) -> ParameterError:
-    params = scene.parameters()
     near = difflib.get_close_matches(request, valid_names(scene), n=1, cutoff=0.6)
     hint = f"; did you mean {near[0]!r}? " if near else "; "
-    listed = ", ".join(params) if params else "(none)"
+    listed = ", ".join(scene.parameters()) or "(none)"
     return ParameterError(f"unknown parameter {request!r}{hint}valid parameters of this "
                           f"scene: {listed} (vec3 take :x :y :z, rgb :r :g :b :grey)")
 
@@ -99,8 +98,7 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
             the value lacks, a request given twice, a material no object uses, bad bounds.
     """
     requests = [str(r).strip() for r in ([requests] if isinstance(requests, str) else requests)]
-    twice = next((r for i, r in enumerate(requests) if r in requests[:i]), None)
-    if twice is not None:
+    if (twice := next((r for i, r in enumerate(requests) if r in requests[:i]), None)) is not None:
         raise ParameterError(f"parameter {twice} is given twice; give it once")
     if not requests:
         raise ParameterError("no parameters to fit; name at least one, e.g. glass.eta")
