@@ -240,14 +240,10 @@ def _numbers(name: str, value: Any, n: int) -> list[float]:
 
 def _inside(q: FitParameter, value: float) -> float:
     """A value on a finite bound, moved slightly inside."""
-    if math.isfinite(q.lo) and math.isfinite(q.hi):
-        eps = _INSIDE * (q.hi - q.lo)
-        return min(max(value, q.lo + eps), q.hi - eps)
-    if math.isfinite(q.lo):
-        return max(value, q.lo + _INSIDE * max(1.0, abs(q.lo)))
-    if math.isfinite(q.hi):
-        return min(value, q.hi - _INSIDE * max(1.0, abs(q.hi)))
-    return value
+    eps = _INSIDE * (q.hi - q.lo)
+    return float(_each([value], [q], lambda x, q: min(max(x, q.lo + eps), q.hi - eps),
+                       lambda x, q: max(x, q.lo + _INSIDE * max(1.0, abs(q.lo))),
+                       lambda x, q: min(x, q.hi - _INSIDE * max(1.0, abs(q.hi))))[0])
 
 
 def scene_values(scene: sc.Scene, params: Sequence[FitParameter],
