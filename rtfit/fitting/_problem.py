@@ -1,5 +1,4 @@
-"""The immutable description of a fit: :class:`FitProblem`, with its :class:`FitOptions`
-(defined in :mod:`rtfit.fitting._options`)."""
+"""The immutable description of a fit, :class:`FitProblem`, and the warnings a fit gives."""
 
 from __future__ import annotations
 
@@ -12,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from rtfit.cfg import load_cfg
 from rtfit.errors import ParameterError
 from rtfit.fitting import _steps
 from rtfit.fitting._options import FIT_PIXELS, PHOTO_SPP, FitOptions
@@ -88,8 +88,6 @@ class FitProblem:
             ImageError: an unreadable target or mask, or one of the wrong shape.
         """
         if not isinstance(scene, Scene):
-            from rtfit.cfg import load_cfg
-
             scene = load_cfg(scene)
         fitted = resolve(scene, params, bounds)
         theta0 = initial_values(scene, fitted, init)
@@ -131,10 +129,9 @@ def _check_size(scene: Scene, width: int, height: int) -> list[str]:
     sw, sh = scene.image.width, scene.image.height
     if (sw, sh) == (width, height):
         return []
-    same_aspect = abs(width * sh - height * sw) <= max(sw, sh) // 100 + 1
     text = (f"the target is {width}x{height} but the scene's image is {sw}x{sh}; "
             f"rendering at {width}x{height}")
-    if not same_aspect:
+    if abs(width * sh - height * sw) > max(sw, sh) // 100 + 1:  # another aspect ratio
         text += (f" (aspect {width / height:.3f} instead of {sw / sh:.3f}: the horizontal "
                  f"field of view changes, so the fit is probably wrong)")
     warnings.warn(text, TargetSizeWarning, stacklevel=4)

@@ -148,10 +148,8 @@ def load_mask(mask: Any, shape: tuple[int, int]) -> np.ndarray:
 
 def factor(width: int, height: int, pixels: int) -> int:
     """The smallest k dividing both sides with (W/k)·(H/k) ≤ pixels (1 if none does)."""
-    for k in range(1, min(width, height) + 1):
-        if width % k == 0 and height % k == 0 and (width // k) * (height // k) <= pixels:
-            return k
-    return 1
+    return next((k for k in range(1, min(width, height) + 1) if width % k == 0
+                 and height % k == 0 and (width // k) * (height // k) <= pixels), 1)
 
 
 def box(image: np.ndarray, k: int) -> np.ndarray:
