@@ -141,10 +141,9 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
 
 
 def _not_pixel_centres(result: FitResult) -> bool:
-    """Whether a fit at pixel centres (1 spp) ended a mismatch only because the target,
-    without noise, is no pixel-centre render: a pixel-integrated one (rtfit's own at
-    several samples per pixel). A render the fit explains nothing of, or an estimate at a
-    bound, is no such mismatch."""
+    """Whether a fit at pixel centres (1 spp) ended a mismatch only because its noise-free
+    target is pixel-integrated (as rtfit's own renders at several samples per pixel are);
+    a fit that explains nothing of the target is no such mismatch."""
     from rtfit.fitting._result import FitStatus
 
     d = result.diagnostics

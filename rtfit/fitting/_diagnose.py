@@ -156,13 +156,9 @@ def _json(x: object) -> object:
 
 def target_noise(target: np.ndarray, render: np.ndarray, mask: np.ndarray,
                  quantisation: np.ndarray | None = None) -> tuple[float, float]:
-    """(σ, quantisation floor) of the target's noise per value; see the module docstring.
-
-    Args:
-        target, render: (H, W, 3) linear images (the render as fitted, gain included).
-        mask: (H, W) used pixels.
-        quantisation: per-value σ of the 8-bit rounding, or None.
-    """
+    """(σ, quantisation floor) of the target's noise per value (the module docstring), from
+    (H, W, 3) linear images (the render as fitted, gain included), the (H, W) used pixels
+    ``mask`` and each value's 8-bit rounding σ (``quantisation``; None for float targets)."""
     floor = 0.0
     if quantisation is not None:
         q = quantisation[mask]
@@ -243,8 +239,7 @@ def suggest(columns: np.ndarray, names: Sequence[str], fitted: np.ndarray,
         share = gain / ssr if ssr > 0 else 0.0
         if share >= GAIN_WORTH:
             out.append(Suggestion(name, math.sqrt(max(ssr - gain, 0.0) / n), share))
-    out.sort(key=lambda s: -s.share)
-    return tuple(out[:top])
+    return tuple(sorted(out, key=lambda s: -s.share)[:top])
 
 
 def candidates(scene, fitted: Sequence[str], free_gain: bool) -> list[str]:  # noqa: ANN001

@@ -303,9 +303,8 @@ def _slopes(base: dict[str, Any], plus: dict[str, Any], minus: dict[str, Any],
 
 def linearise(mi: Any, mi_params: Any, base: dict[str, Any], plus: dict[str, Any],
               minus: dict[str, Any], eps: float) -> Any:
-    """Put ``v0 + δ·v'`` into ``mi_params`` for every value (``v'`` the central difference
-    of ``plus`` and ``minus`` over ``2·eps``) and return δ: a differentiated variable at 0
-    (:func:`linearise_along` with one tangent)."""
+    """:func:`linearise_along` with one tangent, the central difference of ``plus`` and
+    ``minus`` over ``2·eps``: returns its δ."""
     return linearise_along(mi, mi_params, base, [_slopes(base, plus, minus, eps)])[0]
 
 
