@@ -167,8 +167,7 @@ def target_noise(target: np.ndarray, render: np.ndarray, mask: np.ndarray,
     h, w = mask.shape
     if h < 3 or w < 3:
         return unknown
-    t = np.asarray(target, dtype=np.float64)
-    m = np.asarray(render, dtype=np.float64)
+    t, m = (np.asarray(x, dtype=np.float64) for x in (target, render))
     span = float(np.ptp(m[mask])) if mask.any() else 0.0
     span = span if span > 0 else 1.0
 

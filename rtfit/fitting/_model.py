@@ -130,8 +130,8 @@ class RenderModel(ForwardModel):
             return hit
         t0 = time.perf_counter()
         self._assign(self._mitsuba_values(theta))
-        img = self.mi.render(self.mi_scene, self.mi_params, spp=self.spp, seed=seed)
-        out = np.asarray(img, dtype=np.float64).reshape(-1)
+        out = np.asarray(self.mi.render(self.mi_scene, self.mi_params, spp=self.spp, seed=seed),
+                         dtype=np.float64).reshape(-1)
         out.setflags(write=False)
         self._count(t0)
         if keep:
@@ -255,19 +255,14 @@ class RenderModel(ForwardModel):
         tangent of the Mitsuba values a float64 central difference of
         :func:`rtfit.translate.mitsuba_values` (smooth in the parameters), so no second
         mapping from the scene to Mitsuba is needed."""
-        mi = self.mi
         base = self._mitsuba_values(theta)
-        slopes = []
-        for j in range(len(self.params)):
-            eps = 1e-6 * max(abs(theta[j]), 1.0)
-            e = np.zeros_like(theta)
-            e[j] = eps
-            slopes.append(_slopes(base, self._mitsuba_values(theta + e),
-                                  self._mitsuba_values(theta - e), eps))
+        offsets = np.diag(1e-6 * np.maximum(np.abs(theta), 1.0))  # a row per parameter
+        slopes = [_slopes(base, self._mitsuba_values(theta + e), self._mitsuba_values(theta - e),
+                          e[j]) for j, e in enumerate(offsets)]
         t0 = time.perf_counter()
-        deltas = linearise_along(mi, self.mi_params, base, slopes)
+        deltas = linearise_along(self.mi, self.mi_params, base, slopes)
         images = self.mi_scene.integrator().render_forward_columns(
-            self.mi_scene, deltas, seed=mi.sample_tea_32(seed, 1)[0], spp=self.spp)
+            self.mi_scene, deltas, seed=self.mi.sample_tea_32(seed, 1)[0], spp=self.spp)
         cols = [np.asarray(img, dtype=np.float64).reshape(-1) for img in images]
         self._count(t0)
         self._assign(base)  # leave no gradient-tracked values behind

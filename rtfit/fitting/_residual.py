@@ -156,8 +156,7 @@ class Residual:
         if out is None:
             return compress(np.full(self.n, np.nan), np.full((self.n, self.q), np.nan))
         values, _, cols = out
-        r = np.mean(values, axis=0)
-        jac = np.mean(cols, axis=0)
+        r, jac = np.mean(values, axis=0), np.mean(cols, axis=0)
         gradient = jac.T @ r
         k = len(values)
         if k > 1:  # the gradient of the spread term of the loss

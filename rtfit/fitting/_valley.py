@@ -102,7 +102,6 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         return None
     strong, s_strong, v_strong = u_mat[:, :-1], s[:-1], vt[:-1].T
     unit = math.sqrt(s2) / s[-1] * vt[-1]
-    y0 = outcome.y
     renders0 = judge.model.renders + res.model.renders
     seen: dict[float, tuple[float, np.ndarray, float]] = {}
 
@@ -111,7 +110,7 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         return -v_strong @ ((strong.T @ np.mean(values, axis=0)) / s_strong)
 
     def point(t: float) -> None:
-        y, out = y0 + t * unit, None
+        y, out = outcome.y + t * unit, None
         for _ in range(CORRECTIONS):
             if (out := res._patterns(y, jacobians=False)) is None:
                 break
