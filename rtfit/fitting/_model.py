@@ -203,13 +203,11 @@ class RenderModel(ForwardModel):
         return np.mean(self.pattern_jacobians(theta), axis=0)
 
     def pattern_jacobians(self, theta: Sequence[float]) -> list[np.ndarray]:
-        """d(render)/dθ of each sample pattern (by the model's Jacobian mode).
-
-        A central difference over ±h of a pixel-integrated render is the secant of the
-        anti-aliased image across that interval, so one centred within :data:`REUSE` of
-        every step from θ serves at θ as well as a new one would: the solvers' last small
-        steps and the error bars reuse it instead of rendering 2 per parameter and pattern.
-        """
+        """d(render)/dθ of each sample pattern (by the model's Jacobian mode). A central
+        difference over ±h of a pixel-integrated render is the secant of the anti-aliased
+        image across that interval, so one centred within :data:`REUSE` of every step from θ
+        serves at θ as well as a new one would: the solvers' last small steps and the error
+        bars reuse it instead of rendering 2 per parameter and pattern."""
         theta = np.asarray(theta, dtype=np.float64)
         out = []
         for seed in self._seeds():
