@@ -17,11 +17,10 @@ Example::
 
 For custom workflows: :class:`FitOptions` (how to fit), :meth:`FitProblem.build` (what
 to fit, checked), :class:`RenderModel` (fitted values to a render and its Jacobian),
-:func:`solve` (the stages of a fit on a problem) and :class:`FitResult`. The error bars
-are described in :mod:`rtfit.fitting._stats`, convergence in :mod:`rtfit.fitting._solve`,
-valleys of correlated parameters in :mod:`rtfit.fitting._valley`, mismatches in
-:mod:`rtfit.fitting._diagnose`; measured accuracy, coverage and speed in
-``reference/bench/fitting.json`` and ``reference/bench/calibration.json``.
+:func:`solve` (a built problem's fit) and :class:`FitResult`. Error bars:
+:mod:`rtfit.fitting._stats`; convergence: :mod:`rtfit.fitting._solve`; valleys:
+:mod:`rtfit.fitting._valley`; mismatches: :mod:`rtfit.fitting._diagnose`; measured
+accuracy, coverage and speed: ``reference/bench/fitting.json`` and ``calibration.json``.
 """
 
 from __future__ import annotations
@@ -45,15 +44,12 @@ if TYPE_CHECKING:
 # The rest is imported when first asked for: ``rtfit.fitting._options`` (which the
 # command line reads while it builds its parser) stays light.
 _LAZY = {
-    "Diagnostics": "_diagnose", "Suggestion": "_diagnose",
-    "RenderModel": "_model",
+    "Diagnostics": "_diagnose", "Suggestion": "_diagnose", "RenderModel": "_model",
     "FitParameter": "_params", "resolve": "_params", "valid_names": "_params",
-    "FitProblem": "_problem", "FitWarning": "_problem",
-    "IdentifiabilityWarning": "_problem", "MismatchWarning": "_problem",
-    "PixelIntegratedWarning": "_problem",
-    "TargetSizeWarning": "_problem",
-    "STATUSES": "_result", "FitResult": "_result", "FitStep": "_result",
-    "FitStatus": "_result", "FitNote": "_result",
+    "FitProblem": "_problem", "FitWarning": "_problem", "IdentifiabilityWarning": "_problem",
+    "MismatchWarning": "_problem", "PixelIntegratedWarning": "_problem",
+    "TargetSizeWarning": "_problem", "STATUSES": "_result", "FitResult": "_result",
+    "FitStep": "_result", "FitStatus": "_result", "FitNote": "_result",
     "Target": "_targets", "load_target": "_targets", "make_photo_target": "_targets",
 }
 
@@ -98,17 +94,14 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
         scene: a :class:`~rtfit.scene.Scene` or a ``.cfg`` path: the start, and the values
             of everything not fitted.
         target: an image file or an (H, W, 3) array (float: linear; ``uint8``: 8-bit
-            codes). Another size than the scene's is rendered at the target's size
-            (:class:`TargetSizeWarning`).
+            codes), rendered at its own size (:class:`TargetSizeWarning`).
         params: parameter names with selectors (:mod:`rtfit.fitting._params`):
             ``glass.eta``, ``mirror.kr:grey``, ``sphere0.center:z``, ``camera.fovy`` …
         init: starting values ``{name: value}`` overriding the scene's.
-        bounds: ``{name: (lo, hi)}`` replacing the default constraints; None leaves a side
-            open.
-        mask: an image or (H, W) array; pixels ≥ 0.5 are fitted. Values of an 8-bit
-            target at its ceiling (clipped) are always left out.
-        options: a :class:`FitOptions`; ``settings`` (its fields as keywords:
-            ``exposure="free"``, ``spp=16`` …) replace its fields.
+        bounds: ``{name: (lo, hi)}`` replacing the default constraints (None: a side open).
+        mask: an image or (H, W) array; pixels ≥ 0.5 are fitted (an 8-bit target's
+            clipped values never are).
+        options: a :class:`FitOptions`; ``settings`` (``spp=16`` …) replace its fields.
         progress: called after each solver step with a :class:`FitStep`.
         throw: raise on failure; with False the failure is in the result.
 
@@ -121,28 +114,23 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
             separate two; without ``throw`` an :class:`IdentifiabilityWarning`.
 
     Warnings: :class:`MismatchWarning` when the residual is far above the expected noise
-    or structured; :class:`PixelIntegratedWarning` when ``spp`` was left to its default
-    and a noise-free float target was fitted again with :data:`PHOTO_SPP` samples per
-    pixel, a model of pixel centres not matching it.
+    or structured; :class:`PixelIntegratedWarning` when a noise-free float target that a
+    model of pixel centres cannot match was fitted again with :data:`PHOTO_SPP` samples
+    per pixel (``spp`` left to its default).
     """
     if unknown := sorted(set(settings) - set(FitOptions.fields())):
         raise ParameterError(f"fit() got unknown option(s) {', '.join(unknown)}; options: "
                              f"{', '.join(FitOptions.fields())}")
-    if options is None:
-        options = FitOptions(**settings)
-    elif not isinstance(options, FitOptions):
+    if options is not None and not isinstance(options, FitOptions):
         raise ParameterError(f"options must be a FitOptions (or give its fields as keywords: "
                              f"fit(..., spp=2)), not {type(options).__name__}")
-    elif settings:
-        options = dataclasses.replace(options, **settings)
-    from rtfit.fitting._problem import FitProblem
+    options = dataclasses.replace(options or FitOptions(), **settings)
+    from rtfit.fitting._problem import FitProblem, TargetSizeWarning
 
     problem = FitProblem.build(scene, target, params, init=init, bounds=bounds, mask=mask,
                                options=options)
     result = solve(problem, progress)
     if options.spp is None and _not_pixel_centres(result):
-        from rtfit.fitting._problem import TargetSizeWarning
-
         with warnings.catch_warnings():  # the first build said it
             warnings.simplefilter("ignore", TargetSizeWarning)
             again = FitProblem.build(problem.scene, problem.target, params, init=init,
@@ -153,10 +141,9 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
 
 
 def _not_pixel_centres(result: FitResult) -> bool:
-    """Whether a fit at pixel centres (1 spp) ended a mismatch only because the target,
-    without noise, is no pixel-centre render: a pixel-integrated one (rtfit's own at
-    several samples per pixel). A render the fit explains nothing of, or an estimate at a
-    bound, is no such mismatch."""
+    """Whether a fit at pixel centres (1 spp) ended a mismatch only because its noise-free
+    target is pixel-integrated (as rtfit's own renders at several samples per pixel are);
+    a fit that explains nothing of the target is no such mismatch."""
     from rtfit.fitting._result import FitStatus
 
     d = result.diagnostics
@@ -166,21 +153,20 @@ def _not_pixel_centres(result: FitResult) -> bool:
 
 def _pixel_integrated(first: FitResult, problem: FitProblem,
                       progress: Callable[[FitStep], None] | None) -> FitResult:
-    """The fit again with a pixel-integrated model of ``PHOTO_SPP`` samples per pixel, its
-    warnings led by why (the first fit's own, at pixel centres, are set aside)."""
+    """The fit of ``problem`` (a pixel-integrated model), its warnings led by why: the
+    first fit's own, at pixel centres, are set aside."""
     from rtfit.fitting._result import FitNote
 
     result = solve(problem, progress)
+    hint = "for a render of N samples per pixel give target_spp=N (--target-spp N)"
     why = FitNote("pixel_integrated", (
         f"the target shows no noise, yet a model of pixel centres (1 spp) leaves a "
         f"residual beyond the few pixels its staircase flips (RMS "
         f"{first.diagnostics.rms:.3g}): it is pixel-integrated, and was fitted again with "
-        f"{PHOTO_SPP} samples per pixel; for a render of N samples per pixel give "
-        f"target_spp=N (--target-spp N)"))
+        f"{PHOTO_SPP} samples per pixel; {hint}"))
     message = result.message
     if not result.converged:
-        message += ("; the target is pixel-integrated: for a render of N samples per pixel "
-                    "give target_spp=N (--target-spp N)")
+        message += f"; the target is pixel-integrated: {hint}"
     return dataclasses.replace(result, warnings=(why, *result.warnings), message=message)
 
 
@@ -200,8 +186,7 @@ def _report(result: FitResult, throw: bool) -> FitResult:
     if result.converged and result.diagnostics is not None and result.diagnostics.mismatch:
         warnings.warn(result.diagnostics.text(), _problem.MismatchWarning, stacklevel=3)
     if not result.converged and result.status is not FitStatus.UNIDENTIFIABLE and throw:
-        what = "has no answer to use" if result.status in (FitStatus.MISMATCH,
-                                                            FitStatus.AT_BOUND) \
-            else "did not converge"
+        no_answer = result.status in (FitStatus.MISMATCH, FitStatus.AT_BOUND)
+        what = "has no answer to use" if no_answer else "did not converge"
         raise ConvergenceError(f"the fit {what}: {result.message}", result)
     return result

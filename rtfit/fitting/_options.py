@@ -1,9 +1,7 @@
-"""How to fit: :class:`FitOptions`, whose fields carry their own help, range and choices.
-
-Each field's ``metadata`` (:func:`option`) is the one home of what the field accepts:
-``FitOptions`` checks its values against it, and ``rtfit fit`` builds its options
-from it (flag, help, default, range, choices). This module imports nothing heavy, so
-the command line can read it while it builds its parser.
+"""How to fit: :class:`FitOptions`, whose fields' ``metadata`` (:func:`option`) is the one
+home of what each accepts: ``FitOptions`` checks its values against it, and ``rtfit fit``
+builds its options from it (flag, help, default, range, choices). This module imports
+nothing heavy, so the command line can read it while it builds its parser.
 """
 
 from __future__ import annotations
@@ -45,45 +43,25 @@ def option(default: Any, help: str | tuple[str, str] | None = None, *,
     return dataclasses.field(default=default, metadata=meta)
 
 
-def integer_problem(name: str, value: Any, low: int, high: int | None) -> str | None:
-    """Why ``value`` is not an integer in ``low..high`` (one line), or None when it is."""
-    if is_integer(value) and low <= value and (high is None or value <= high):
-        return None
-    kind = {0: "a non-negative integer", 1: "a positive integer"}.get(low, "an integer")
-    limits = f"{low}..{high}" if high is not None else (f">= {low}" if low > 1 else "")
-    return f"{name} must be {kind}{' ' + limits if limits else ''}, not {value!r}"
-
-
 @dataclass(frozen=True)
 class FitOptions:
-    """How to fit (immutable; every field is also a keyword of :func:`rtfit.fit`; the
-    ``help`` of each field says what it does).
+    """How to fit (immutable; every field is also a keyword of :func:`rtfit.fit`, and the
+    ``help`` of each field says what it does). Beyond that help:
 
     Attributes:
-        solver: a name of :data:`rtfit.modes.SOLVERS` (``"adam"``: a first-order
-            baseline) or an optimistix solver object.
-        jacobian: ``"fd"`` (central differences over a step that moves edges by about a
-            pixel, common random numbers) or ``"ad"`` (:mod:`rtfit.integrator.footprint`).
-        spp: None: 1 for a float target with a fixed exposure, else :data:`PHOTO_SPP`; a
-            noise-free float target the 1-spp model cannot match is fitted again with
-            :data:`PHOTO_SPP`.
+        solver: also an optimistix solver object (``"adam"``: a first-order baseline).
+        jacobian: :mod:`rtfit.fitting._model`.
         loss_scale: δ of the robust losses (linear units); default 2 % of the target's
             99th percentile.
         downsample: fit a k×k box-downsampled copy (k divides the size); None: for
             pixel-integrated models the smallest k leaving at most :data:`FIT_PIXELS`
             pixels, else 1.
-        patterns: sample patterns (seeds ``rtfit.seeds.seed("pattern", k, seed)``) the
-            final renders and Jacobians average; their spread is the model's own error
-            (pixel-integrated models only).
+        patterns: for the final renders and Jacobians of pixel-integrated models.
         coarse: ``"auto"``: solve a 2×-downsampled, 4×-fewer-sample copy first when the
             full problem is expensive; True/False force it.
         diagnose: estimate noise and look for model mismatch after the fit.
-        noise: None: estimated (:func:`rtfit.fitting._diagnose.target_noise`).
-        ray_offset: ``"mitsuba"`` for targets rendered by stock Mitsuba, whose offset
-            otherwise biases η by about −10⁻⁴ (:mod:`rtfit.integrator`).
-        valley_patterns: when two parameters correlate beyond 0.95 the fit ends with a
-            search of their valley judged by that many patterns (0: none), its profile's
-            width joining the error bars (:mod:`rtfit.fitting._valley`).
+        noise: None: :func:`rtfit.fitting._diagnose.target_noise`.
+        ray_offset: :mod:`rtfit.integrator`; valley_patterns: :mod:`rtfit.fitting._valley`.
     """
 
     solver: Any = option(modes.DEFAULT_SOLVER, "solver of the search (default {default}: "
@@ -141,10 +119,14 @@ class FitOptions:
                                                     and not isinstance(value, str)):
                 modes.check(f.name, value, meta["choices"], ParameterError)
             if meta["range"] is not None and not (value is None and meta["optional"]):
-                if (problem := integer_problem(f.name, value, *meta["range"])) is not None:
-                    raise ParameterError(problem)
-                if value is not None:  # numpy integers are accepted and kept as int
-                    object.__setattr__(self, f.name, int(value))
+                low, high = meta["range"]
+                if not (is_integer(value) and low <= value and (high is None or value <= high)):
+                    kind = {0: "a non-negative", 1: "a positive"}.get(low, "an")
+                    limits = f" {low}..{high}" if high is not None else (
+                        f" >= {low}" if low > 1 else "")
+                    raise ParameterError(f"{f.name} must be {kind} integer{limits}, not "
+                                         f"{value!r}")
+                object.__setattr__(self, f.name, int(value))  # a numpy integer kept as int
         if self.noise is not None and (isinstance(self.noise, bool) or not isinstance(
                 self.noise, int | float) or not math.isfinite(self.noise) or self.noise < 0):
             raise ParameterError(f"noise must be a finite number >= 0, not {self.noise!r}")

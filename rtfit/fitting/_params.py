@@ -1,8 +1,8 @@
-"""Fitted parameters: names (scenes/README.md §4.2) with selectors, bounds, starting values,
-reparameterisation.
+"""Fitted parameters: names with selectors, bounds, starting values, reparameterisation.
 
-A request names a fittable scene parameter (:meth:`rtfit.scene.Scene.parameters`),
-optionally with a selector; each request becomes one or more fitted scalars:
+A request names a fittable scene parameter (scenes/README.md §4.2,
+:meth:`rtfit.scene.Scene.parameters`), optionally with a selector; each request becomes
+one or more fitted scalars:
 
 ========================  ==================================================================
 request                   fitted scalars
@@ -19,12 +19,11 @@ request                   fitted scalars
 A fitted scalar's name is itself a valid request, so a result's names can be passed
 back as ``params``, ``init`` or ``bounds`` keys.
 
-Constraints are reparameterisations, never clipping: the solver works on an
-unconstrained u and the physical value is ``lo + (hi − lo)·sigmoid(u)`` (two
-bounds), ``lo + softplus(u)`` (a lower bound), ``hi − softplus(−u)`` (an upper
-bound) or u (none). The default bounds are the schema's (:class:`rtfit.scene.Bounds`):
-η > 1, kr in [0, 1], colours ≥ 0, radius and other positive sizes > 0, fovy in
-(0, 180), positions free.
+Constraints are reparameterisations, never clipping: the solver works on an unconstrained
+u and the physical value is ``lo + (hi − lo)·sigmoid(u)`` (two bounds), ``lo + softplus(u)``
+(a lower bound), ``hi − softplus(−u)`` (an upper bound) or u (none). The default bounds
+are the schema's (:class:`rtfit.scene.Bounds`): η > 1, kr in [0, 1], colours ≥ 0, radius
+and other positive sizes > 0, fovy in (0, 180), positions free.
 """
 
 from __future__ import annotations
@@ -74,10 +73,9 @@ def valid_names(scene: sc.Scene) -> list[str]:
 
 
 def _unknown(request: str, scene: sc.Scene) -> ParameterError:
-    params = scene.parameters()
     near = difflib.get_close_matches(request, valid_names(scene), n=1, cutoff=0.6)
     hint = f"; did you mean {near[0]!r}? " if near else "; "
-    listed = ", ".join(params) if params else "(none)"
+    listed = ", ".join(scene.parameters()) or "(none)"
     return ParameterError(f"unknown parameter {request!r}{hint}valid parameters of this "
                           f"scene: {listed} (vec3 take :x :y :z, rgb :r :g :b :grey)")
 
@@ -100,8 +98,7 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
             the value lacks, a request given twice, a material no object uses, bad bounds.
     """
     requests = [str(r).strip() for r in ([requests] if isinstance(requests, str) else requests)]
-    twice = next((r for i, r in enumerate(requests) if r in requests[:i]), None)
-    if twice is not None:
+    if (twice := next((r for i, r in enumerate(requests) if r in requests[:i]), None)) is not None:
         raise ParameterError(f"parameter {twice} is given twice; give it once")
     if not requests:
         raise ParameterError("no parameters to fit; name at least one, e.g. glass.eta")
@@ -167,22 +164,20 @@ def _apply_bounds(params: list[FitParameter],
                   bounds: Mapping[str, tuple[float | None, float | None]],
                   requests: Sequence[str]) -> list[FitParameter]:
     _only_fitted("bounds", bounds, params, requests)
-    out = []
-    for q in params:
-        b = bounds.get(q.name, bounds.get(q.source))
-        if b is None:
-            out.append(q)
-            continue
-        try:
-            lo, hi = b
-            lo = -_INF if lo is None else float(lo)
-            hi = _INF if hi is None else float(hi)
-        except (TypeError, ValueError):
-            raise ParameterError(f"bounds for {q.name} must be (lo, hi), not {b!r}") from None
-        if math.isnan(lo) or math.isnan(hi) or not lo < hi:
-            raise ParameterError(f"bounds for {q.name} must have lo < hi, not ({lo}, {hi})")
-        out.append(dataclasses.replace(q, lo=lo, hi=hi))
-    return out
+    return [q if (b := bounds.get(q.name, bounds.get(q.source))) is None else _bounded(q, b)
+            for q in params]
+
+
+def _bounded(q: FitParameter, b: Any) -> FitParameter:
+    try:
+        lo, hi = b
+        lo = -_INF if lo is None else float(lo)
+        hi = _INF if hi is None else float(hi)
+    except (TypeError, ValueError):
+        raise ParameterError(f"bounds for {q.name} must be (lo, hi), not {b!r}") from None
+    if math.isnan(lo) or math.isnan(hi) or not lo < hi:
+        raise ParameterError(f"bounds for {q.name} must have lo < hi, not ({lo}, {hi})")
+    return dataclasses.replace(q, lo=lo, hi=hi)
 
 
 def _only_fitted(what: str, names: Iterable[str], params: Sequence[FitParameter],
@@ -245,14 +240,10 @@ def _numbers(name: str, value: Any, n: int) -> list[float]:
 
 def _inside(q: FitParameter, value: float) -> float:
     """A value on a finite bound, moved slightly inside."""
-    if math.isfinite(q.lo) and math.isfinite(q.hi):
-        eps = _INSIDE * (q.hi - q.lo)
-        return min(max(value, q.lo + eps), q.hi - eps)
-    if math.isfinite(q.lo):
-        return max(value, q.lo + _INSIDE * max(1.0, abs(q.lo)))
-    if math.isfinite(q.hi):
-        return min(value, q.hi - _INSIDE * max(1.0, abs(q.hi)))
-    return value
+    eps = _INSIDE * (q.hi - q.lo)
+    return float(_each([value], [q], lambda x, q: min(max(x, q.lo + eps), q.hi - eps),
+                       lambda x, q: max(x, q.lo + _INSIDE * max(1.0, abs(q.lo))),
+                       lambda x, q: min(x, q.hi - _INSIDE * max(1.0, abs(q.hi))))[0])
 
 
 def scene_values(scene: sc.Scene, params: Sequence[FitParameter],
@@ -272,8 +263,8 @@ def scene_values(scene: sc.Scene, params: Sequence[FitParameter],
 
 def _each(x: np.ndarray, params: Sequence[FitParameter], both: Any, low: Any, high: Any,
           free: Any = None) -> np.ndarray:
-    """``f(x, q)`` for each value, ``f`` chosen by which of its bounds are finite (``free``
-    for none: the value itself when None)."""
+    """``f(x, q)`` for each value, ``f`` chosen by which of its bounds are finite (``free``,
+    or the value itself, for none)."""
     out = np.empty(len(params))
     for i, (xi, q) in enumerate(zip(np.asarray(x, dtype=np.float64), params, strict=True)):
         lo, hi = math.isfinite(q.lo), math.isfinite(q.hi)

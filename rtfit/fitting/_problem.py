@@ -1,5 +1,4 @@
-"""The immutable description of a fit: :class:`FitProblem`, with its :class:`FitOptions`
-(defined in :mod:`rtfit.fitting._options`)."""
+"""The immutable description of a fit, :class:`FitProblem`, and the warnings a fit gives."""
 
 from __future__ import annotations
 
@@ -12,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from rtfit.cfg import load_cfg
 from rtfit.errors import ParameterError
 from rtfit.fitting import _steps
 from rtfit.fitting._options import FIT_PIXELS, PHOTO_SPP, FitOptions
@@ -88,8 +88,6 @@ class FitProblem:
             ImageError: an unreadable target or mask, or one of the wrong shape.
         """
         if not isinstance(scene, Scene):
-            from rtfit.cfg import load_cfg
-
             scene = load_cfg(scene)
         fitted = resolve(scene, params, bounds)
         theta0 = initial_values(scene, fitted, init)
@@ -119,12 +117,11 @@ class FitProblem:
                                  f"use downsample=1")
         if k > 1:
             tgt = Target(frozen(image.astype(np.float32)), tgt.bits, tgt.transfer)
-        opts = dataclasses.replace(options, spp=spp, downsample=k)
-        size = (width // k, height // k)
-        steps = _steps.fd_steps(scene, fitted, theta0, size)
+        steps = _steps.fd_steps(scene, fitted, theta0, (width // k, height // k))
         return cls(scene, tgt, frozen(pixel_mask), frozen(excluded),
-                   None if quant is None else frozen(quant), fitted, frozen(theta0), opts,
-                   frozen(steps), tuple(given))
+                   None if quant is None else frozen(quant), fitted, frozen(theta0),
+                   dataclasses.replace(options, spp=spp, downsample=k), frozen(steps),
+                   tuple(given))
 
 
 def _check_size(scene: Scene, width: int, height: int) -> list[str]:
@@ -132,10 +129,9 @@ def _check_size(scene: Scene, width: int, height: int) -> list[str]:
     sw, sh = scene.image.width, scene.image.height
     if (sw, sh) == (width, height):
         return []
-    same_aspect = abs(width * sh - height * sw) <= max(sw, sh) // 100 + 1
     text = (f"the target is {width}x{height} but the scene's image is {sw}x{sh}; "
             f"rendering at {width}x{height}")
-    if not same_aspect:
+    if abs(width * sh - height * sw) > max(sw, sh) // 100 + 1:  # another aspect ratio
         text += (f" (aspect {width / height:.3f} instead of {sw / sh:.3f}: the horizontal "
                  f"field of view changes, so the fit is probably wrong)")
     warnings.warn(text, TargetSizeWarning, stacklevel=4)

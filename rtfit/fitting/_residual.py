@@ -1,13 +1,11 @@
 """The residual of a fit: solver coordinates y → robust, masked residuals and their Jacobian.
 
-The unknowns are v = (u, [log gain]) — u the unconstrained fitted parameters
-(:mod:`rtfit.fitting._params`), the log of the exposure gain when it is free — and
-the solver sees y = D ⊙ v with a fixed diagonal D that gives every Jacobian column
-the same norm at the start (so Levenberg–Marquardt's damping λI treats the
-parameters alike). The residual on the used values (mask, not saturated) is
-ψ(w · (g · render(θ) − target)) with ψ the robust loss (``l2``: ψ(r) = r); its
-Jacobian is the chain rule through ψ, the gain and the reparameterisation, all on
-the host in float64.
+The unknowns are v = (u, [log gain]): u the unconstrained fitted parameters
+(:mod:`rtfit.fitting._params`), then the log of the exposure gain when it is free. The
+solver sees y = D ⊙ v, a fixed diagonal D giving every Jacobian column the same norm at
+the start (so Levenberg–Marquardt's damping λI treats the parameters alike). The residual
+on the used values (mask, not saturated) is ψ(g · render(θ) − target), ψ the robust loss;
+its Jacobian is the chain rule through ψ, the gain and the reparameterisation, in float64.
 """
 
 from __future__ import annotations
@@ -44,8 +42,7 @@ def psi(r: np.ndarray, loss: str, delta: float) -> tuple[np.ndarray, np.ndarray]
     log = np.log1p(np.where(small, 1.0, x2))
     root = np.sqrt(log)
     value = np.where(small, r * (1 - x2 / 4), np.sign(r) * delta * root)
-    slope = np.where(small, 1 - 0.75 * x2, (a / delta) / (np.where(small, 1.0, root)
-                                                         * (1 + x2)))
+    slope = np.where(small, 1 - 0.75 * x2, (a / delta) / (root * (1 + x2)))
     return value, slope
 
 
@@ -96,16 +93,14 @@ class Residual:
         v = np.concatenate([u, [log_gain]]) if self.free_gain else u
         return v * self.scale
 
-    def with_scale(self, scale: np.ndarray) -> Residual:
-        return dataclasses.replace(self, scale=np.asarray(scale, dtype=np.float64))
-
     def preconditioned(self, theta: np.ndarray, log_gain: float) -> Residual:
         """This residual with D set so that every column of ∂r/∂y has norm PRECONDITION at
         (θ, log gain) (1 where a column is zero or not finite)."""
-        unit = self.with_scale(np.ones(self.q))
+        unit = dataclasses.replace(self, scale=np.ones(self.q))
         jac = unit.linearize(unit.y_of(theta, log_gain)).jacobian
         norms = np.linalg.norm(jac, axis=0) / PRECONDITION
-        return self.with_scale(np.where(np.isfinite(norms) & (norms > 0), norms, 1.0))
+        return dataclasses.replace(self, scale=np.where(np.isfinite(norms) & (norms > 0),
+                                                        norms, 1.0))
 
     # -- evaluations --------------------------------------------------------------------
 
@@ -159,11 +154,9 @@ class Residual:
         patterns' spread, see :meth:`_loss`), with the mean residual and Jacobian."""
         out = self._patterns(y, jacobians=True)
         if out is None:
-            nan = np.full((self.n, self.q), np.nan)
-            return compress(np.full(self.n, np.nan), nan)
+            return compress(np.full(self.n, np.nan), np.full((self.n, self.q), np.nan))
         values, _, cols = out
-        r = np.mean(values, axis=0)
-        jac = np.mean(cols, axis=0)
+        r, jac = np.mean(values, axis=0), np.mean(cols, axis=0)
         gradient = jac.T @ r
         k = len(values)
         if k > 1:  # the gradient of the spread term of the loss
@@ -177,8 +170,7 @@ class Residual:
     def below(self, y_a: np.ndarray, y_b: np.ndarray, xtol: float, gain: bool = True) -> bool:
         """Whether y_a → y_b moves every parameter by less than ``xtol`` of its FD step
         (and, with ``gain``, the gain by less than ``xtol`` of a percent)."""
-        t_a, g_a = self.split(y_a)
-        t_b, g_b = self.split(y_b)
+        (t_a, g_a), (t_b, g_b) = self.split(y_a), self.split(y_b)
         ok = bool(np.all(np.abs(t_b - t_a) <= xtol * self.model.steps))
         return ok and (not gain or abs(g_b - g_a) <= xtol * 1e-2)
 
@@ -188,9 +180,7 @@ def best_log_gain(image: np.ndarray, target: np.ndarray) -> float:
     ok = np.isfinite(image) & np.isfinite(target)
     num = float(np.dot(image[ok], target[ok]))
     den = float(np.dot(image[ok], image[ok]))
-    if den <= 0 or num <= 0:
-        return 0.0
-    return math.log(num / den)
+    return 0.0 if den <= 0 or num <= 0 else math.log(num / den)
 
 
 def used_indices(mask: np.ndarray, exclude: np.ndarray | None = None) -> np.ndarray:

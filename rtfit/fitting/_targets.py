@@ -50,17 +50,14 @@ class Target:
 
     def saturated(self) -> np.ndarray:
         """(H, W, 3) values at the 8-bit ceiling (clipped: their true value is unknown)."""
-        if self.bits is None:
-            return np.zeros(self.image.shape, dtype=bool)
-        return self.image >= 1.0 - 1e-6
+        return (self.image >= 1.0 - 1e-6) if self.photo else np.zeros(self.image.shape, bool)
 
 
 def make_photo_target(image: Any, *, exposure: float = 0.8, noise: float = 0.01,
                       seed: int = 0) -> np.ndarray:
     """Make a render look like a photo: times ``exposure``, plus Gaussian noise of σ
-    ``noise`` (linear units), clamped to [0, 1] and quantised to 8-bit sRGB codes.
-
-    Returns the *linear* float32 image that reading such a file gives back
+    ``noise`` (linear units), clamped to [0, 1] and quantised to 8-bit sRGB codes; returns
+    the *linear* float32 image that reading such a file gives back
     (``rtfit.write_image(path, it, transfer="srgb")`` writes those codes exactly).
 
     Raises:
@@ -138,8 +135,6 @@ def load_mask(mask: Any, shape: tuple[int, int]) -> np.ndarray:
 
     arr = imageio.read_image(mask, transfer="linear") if isinstance(mask, str | os.PathLike) \
         else np.asarray(mask)
-    if arr.dtype == bool:
-        arr = arr.astype(np.float32)
     if arr.ndim == 3:
         arr = arr.astype(np.float32).mean(axis=2)
     if arr.ndim != 2 or arr.shape != shape:
@@ -153,26 +148,23 @@ def load_mask(mask: Any, shape: tuple[int, int]) -> np.ndarray:
 
 def factor(width: int, height: int, pixels: int) -> int:
     """The smallest k dividing both sides with (W/k)·(H/k) ≤ pixels (1 if none does)."""
-    for k in range(1, min(width, height) + 1):
-        if width % k == 0 and height % k == 0 and (width // k) * (height // k) <= pixels:
-            return k
-    return 1
+    return next((k for k in range(1, min(width, height) + 1) if width % k == 0
+                 and height % k == 0 and (width // k) * (height // k) <= pixels), 1)
 
 
 def box(image: np.ndarray, k: int) -> np.ndarray:
     """Box-downsample (H, W, C) by k: a pixel-integrated image stays pixel-integrated."""
-    if k == 1:
-        return image
-    h, w = image.shape[0] // k, image.shape[1] // k
-    return image.reshape(h, k, w, k, -1).mean(axis=(1, 3), dtype=np.float64)
+    return image if k == 1 else _tiles(image, k).mean(axis=(1, 3), dtype=np.float64)
 
 
 def box_all(mask: np.ndarray, k: int) -> np.ndarray:
     """A coarse value is used when all of its k×k fine values are."""
-    if k == 1:
-        return mask
-    h, w = mask.shape[0] // k, mask.shape[1] // k
-    return mask.reshape(h, k, w, k, *mask.shape[2:]).all(axis=(1, 3))
+    return mask if k == 1 else _tiles(mask, k).all(axis=(1, 3))
+
+
+def _tiles(a: np.ndarray, k: int) -> np.ndarray:
+    """``a`` (H, W, …) as (H/k, k, W/k, k, …): its k×k tiles along axes 1 and 3."""
+    return a.reshape(a.shape[0] // k, k, a.shape[1] // k, k, *a.shape[2:])
 
 
 def downsampled(image: np.ndarray, mask: np.ndarray, excluded: np.ndarray,

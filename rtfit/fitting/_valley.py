@@ -2,27 +2,24 @@
 
 Where fitted parameters are strongly correlated (η, a sphere's distance and radius),
 the image changes so little along their valley that a pixel-sampled model's staircase
-— edges crossing its fixed sample positions — decides where Levenberg–Marquardt stops:
-on the calibration photo (``rtfit bench calibration``, RESULTS.md §8) many standard
-errors along it, by the model's seed and by the start. The FD Jacobian, whose steps move
-edges by half a pixel, misjudges the valley too: its weakest column is the small
-remainder of large ones, and the profile measured along it is several times flatter
-than the Jacobian says.
+(edges crossing its fixed sample positions) decides where Levenberg–Marquardt stops
+along it, by the model's seed and by the start (``rtfit bench calibration``,
+RESULTS.md §8). The FD Jacobian misjudges the valley too: its weakest column is the
+small remainder of large ones.
 
-So after the polish, with the Jacobian J = UΣVᵀ at its end point, the search walks the
-weakest direction (the last column of V, in units t of the standard error that J gives
-it) and measures the *profile* there: at each t the other directions are re-solved
-(``CORRECTIONS`` Gauss–Newton steps with J's strong part, on the polish's patterns), and
-the loss is judged with ``valley_patterns`` sample patterns of its own (seeds
-``rtfit.seeds.seed("valley", k, seed)``, disjoint from the polish's, whose staircase
-would otherwise pull the judge back to where the polish stopped), the strong part of the
-residual projected out and the patterns' spread debiased (:meth:`Residual._loss`).
-Points ``SPACING`` apart are added on the lower side until the lowest one is inside, and
-further out until they reach where the parabola rises ``RISE`` above its vertex, on both
-sides. The least-squares parabola through them gives the estimate (its vertex) and two
-error terms J does not know: the profile's width (1/curvature, in units of J's variance
-along the direction) and the vertex's scatter from the points' deviations about the
-parabola (the judge's own staircase). Both join the error bars (:meth:`Valley.extra_covariance`).
+So after the polish, with J = UΣVᵀ at its end point, the search walks the weakest
+direction (the last column of V, in units t of the standard error J gives it) and
+measures the *profile* there: at each t the other directions are re-solved
+(``CORRECTIONS`` Gauss–Newton steps with J's strong part, on the polish's patterns) and
+the loss is judged by ``valley_patterns`` patterns of its own (seeds
+``rtfit.seeds.seed("valley", k, seed)``, so that the polish's staircase does not pull it
+back), the strong part of the residual projected out and the patterns' spread debiased
+(:meth:`Residual._loss`). Points ``SPACING`` apart are added until the lowest one is
+inside and they reach where the parabola rises ``RISE`` above its vertex on both sides.
+The least-squares parabola through them gives the estimate (its vertex) and two error
+terms J does not know, which join the error bars (:meth:`Valley.extra_covariance`): the
+profile's width (1/curvature, in units of J's variance along the direction) and the
+vertex's scatter about the parabola (the judge's own staircase).
 """
 
 from __future__ import annotations
@@ -37,8 +34,7 @@ from rtfit.fitting._residual import Residual
 from rtfit.fitting._solve import Outcome, Step
 
 # a fit searches its weakest direction when a pair of fitted parameters correlates beyond
-# this (on the wrong-scene table, RESULTS.md §8, η and a sphere's radius correlate beyond it
-# and stop standard errors off without the search)
+# this (η and a sphere's radius do on the wrong-scene table, RESULTS.md §8)
 CORRELATION = 0.95
 SPACING = 4.0  # between profile points, in standard errors that J gives the direction
 WINDOW = 3  # points within this many spacings of the lowest one shape the parabola
@@ -51,20 +47,13 @@ REFINEMENTS = 4  # points added between the others while the vertex is uncertain
 
 @dataclass(frozen=True)
 class Valley:
-    """What the valley search found.
-
-    Attributes:
-        y: the new point (the polish's coordinates).
-        t: how far along the weakest direction it lies from the polish's end point, in
-            standard errors that the Jacobian gives that direction.
-        sigma_t: the vertex's own scatter (same units).
-        curvature: the profile's curvature (1: as the Jacobian predicts).
-        profile: ``(t, loss / σ²)`` of every point measured.
-        direction: one unit of t in the polish's coordinates.
-        renders: renders the search made.
-        strong: the last correction of the other directions at the new point (the
-            polish's patterns), in standard errors: how far their re-solve is from settled.
-    """
+    """What the valley search found: the new point ``y`` (the polish's coordinates), ``t``
+    units of ``direction`` (one standard error that the Jacobian gives the weakest
+    direction) from the polish's end point, with the vertex's own scatter ``sigma_t`` (same
+    units); the profile's ``curvature`` (1: as the Jacobian predicts) and its points
+    ``(t, loss / σ²)``; the ``renders`` it made; ``strong``: the last correction of the
+    other directions at ``y`` (the polish's patterns), in standard errors, i.e. how far
+    their re-solve is from settled."""
 
     y: np.ndarray
     t: float
@@ -113,7 +102,6 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         return None
     strong, s_strong, v_strong = u_mat[:, :-1], s[:-1], vt[:-1].T
     unit = math.sqrt(s2) / s[-1] * vt[-1]
-    y0 = outcome.y
     renders0 = judge.model.renders + res.model.renders
     seen: dict[float, tuple[float, np.ndarray, float]] = {}
 
@@ -122,7 +110,7 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         return -v_strong @ ((strong.T @ np.mean(values, axis=0)) / s_strong)
 
     def point(t: float) -> None:
-        y, out = y0 + t * unit, None
+        y, out = outcome.y + t * unit, None
         for _ in range(CORRECTIONS):
             if (out := res._patterns(y, jacobians=False)) is None:
                 break
@@ -150,22 +138,19 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         if i in (0, ts.size - 1) or fit is None or not lo <= fit[0] <= hi:
             # the lowest point at an end: beyond it; a dip of the judge's staircase, or a
             # minimum beyond the points: on both sides
-            if i != ts.size - 1:
-                point(lo - SPACING)
-            if i != 0:
-                point(hi + SPACING)
-            continue
-        vertex, var, curvature = fit
-        # the parabola is judged where it rises RISE above its vertex, on both sides: a
-        # flat profile needs points further out than the judge's staircase noise
-        reach = min(math.sqrt(2 * RISE / curvature), MAX_REACH)
-        short = (vertex - reach < lo, vertex + reach > hi)
-        if reach <= window + 1e-9 and not any(short):
-            break
-        window = max(window, reach)
-        if short[0]:
+            extend = (i != ts.size - 1, i != 0)
+        else:
+            vertex, var, curvature = fit
+            # the parabola is judged where it rises RISE above its vertex, on both sides: a
+            # flat profile needs points further out than the judge's staircase noise
+            reach = min(math.sqrt(2 * RISE / curvature), MAX_REACH)
+            extend = (vertex - reach < lo, vertex + reach > hi)
+            if reach <= window + 1e-9 and not any(extend):
+                break
+            window = max(window, reach)
+        if extend[0]:
             point(lo - SPACING)
-        if short[1]:
+        if extend[1]:
             point(hi + SPACING)
     else:
         return None
