@@ -7,13 +7,14 @@ edge that moves — its silhouette and the checker edges seen through it.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
-from helpers import ball_scene
+from helpers import SCENES, ball_scene
 
 import rtfit
-from rtfit.fitting import MismatchWarning, RenderModel, make_photo_target, resolve
+from rtfit.fitting import FitStatus, MismatchWarning, RenderModel, make_photo_target, resolve
 from rtfit.fitting._params import initial_values
 from rtfit.fitting._steps import fd_steps
 
@@ -186,3 +187,24 @@ def test_eta_is_scanned_beside_the_file_values_where_the_search_bent_the_ball(tm
     # the photo's global illumination and area light, which the model lacks, leave the
     # residual above the noise at the end too: the fit says so
     assert any(issubclass(w.category, MismatchWarning) for w in caught), caught
+
+
+def test_a_search_bent_into_another_basin_with_the_residual_at_the_noise_does_not_end_there():
+    """rtfit's own 64-spp render of scenes/photo.cfg at 64×48 with η 1.33, made a photo
+    (exposure 0.8, σ = 0.01), fitted jointly from the file's η 1.5: the search moves the
+    ball back and enlarges it to fit η near 1.41, the residual at the noise as at the
+    truth, where the fit's own two-pattern loss does not tell the two apart. The scan
+    beside the file's ball finds the photo's η, the search from there ends at it, and a
+    16-pattern loss prefers that end by many times the spread the noise gives the
+    difference: the estimate is the truth within 3 SE (calibrated error bars), not the
+    other basin's η 40 SE away that the fit once called converged."""
+    scene = rtfit.load_cfg(SCENES / "photo.cfg")
+    scene = dataclasses.replace(scene, image=dataclasses.replace(scene.image, width=64,
+                                                                 height=48))
+    target = make_photo_target(rtfit.render(scene.with_values({"glass.eta": 1.33}), spp=64),
+                               exposure=0.8, noise=0.01)
+    result = rtfit.fit(scene, target, ["glass.eta", "sphere0.center", "sphere0.radius"],
+                       exposure="free", throw=False)
+    eta, se = result["glass.eta"], result.stderr["glass.eta"]
+    assert abs(eta - 1.33) < 3 * se, (eta, se, result.status, result.message)
+    assert result.status is not FitStatus.AMBIGUOUS, result.message

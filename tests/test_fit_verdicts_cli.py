@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import re
 
 import pytest
 
@@ -133,3 +134,35 @@ def test_a_robust_loss_stopped_off_a_noise_free_answer_is_no_converged_fit(tmp_p
     err = capsys.readouterr().err
     assert (code, data["status"]) == (3, "mismatch")
     assert "local minimum" in err
+
+
+def test_two_basins_of_eta_the_noise_does_not_tell_apart_exit_3_naming_both(tmp_path, capsys):
+    """rtfit's own 64-spp render of scenes/photo.cfg at 64×48 with η 1.33, made a photo
+    with noise σ = 0.1, fitted jointly from the file's η 1.5: the search bends the ball
+    (back and larger) to fit an η near 1.4, and the search from the scan beside the
+    file's ball ends near 1.33. At this noise their 16-pattern losses differ by less
+    than 3 times the spread the noise gives the difference: the fit is ambiguous, not
+    converged, and says both values of η and their losses on one line."""
+    import rtfit
+    from rtfit.fitting import make_photo_target
+
+    text = (SCENES / "photo.cfg").read_text().replace("image 200 150", "image 64 48")
+    scene = tmp_path / "photo.cfg"
+    scene.write_text(text)
+    truth = rtfit.parse_cfg(text).with_values({"glass.eta": 1.33})
+    target = tmp_path / "photo.png"
+    rtfit.write_image(target, make_photo_target(rtfit.render(truth, spp=64), exposure=0.8,
+                                                noise=0.1), transfer="srgb")
+    out = tmp_path / "fit.json"
+    code = main(["fit", str(scene), "--target", str(target), "--param", "glass.eta",
+                 "--param", "sphere0.center", "--param", "sphere0.radius", "--exposure",
+                 "free", "--json", str(out), "-q"])
+    err = capsys.readouterr().err.strip().splitlines()
+    data = json.loads(out.read_text())
+    assert (code, data["status"], data["converged"]) == (3, "ambiguous", False), err
+    line = err[-1]
+    assert line.startswith("rtfit fit: the fit has no answer to use: ambiguous: two answers "
+                           "explain the image equally well"), line
+    values = [float(v) for v in re.findall(r"glass\.eta = ([0-9.]+) \(loss [0-9.]+\)", line)]
+    assert len(values) == 2 and min(values) < 1.36 < max(values), line
+    assert [w["code"] for w in data["warnings"]].count("ambiguous") == 1, data["warnings"]

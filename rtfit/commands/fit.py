@@ -12,8 +12,9 @@ so an interrupted fit leaves earlier files as they were.
 Exit status (:class:`rtfit.errors.ExitCode`): OK when the fit converged and the
 image constrains every parameter; FAILED when it did not converge (stalled, ran
 out of steps, met non-finite values), a parameter or pair of parameters is not
-constrained, an estimate ended at a bound or the scene does not explain the target
-(the outputs are still written); BAD_INPUT; INTERRUPTED.
+constrained, an estimate ended at a bound, the scene does not explain the target or
+two values of η explain it equally well (the outputs are still written); BAD_INPUT;
+INTERRUPTED.
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "first, then η, or all together.",
         epilog=exit_statuses({
             ExitCode.OK: "converged and every parameter constrained",
-            ExitCode.FAILED: "not converged or not constrained (outputs still written)",
+            ExitCode.FAILED: "not converged, not constrained or ambiguous (outputs still "
+                             "written)",
             ExitCode.BAD_INPUT: "bad input", ExitCode.INTERRUPTED: "interrupted"}) + ".")
     p.add_argument("scene", metavar="SCENE.cfg", help="the scene file (its values are the start)")
     p.add_argument("--target", required=True, metavar="IMAGE",
@@ -170,7 +172,8 @@ def run(args: argparse.Namespace) -> int:
     print(_messages.option_words(result.summary()), flush=True)
     if not result.converged:
         what = "has no answer to use" if result.status in (
-            FitStatus.MISMATCH, FitStatus.AT_BOUND, FitStatus.UNIDENTIFIABLE) \
+            FitStatus.MISMATCH, FitStatus.AT_BOUND, FitStatus.UNIDENTIFIABLE,
+            FitStatus.AMBIGUOUS) \
             else "did not converge"
         print(f"rtfit fit: the fit {what}: {_messages.cli_text(result.message)}",
               file=sys.stderr)

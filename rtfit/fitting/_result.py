@@ -26,6 +26,7 @@ class FitStatus(enum.StrEnum):
     UNIDENTIFIABLE = "unidentifiable"  # the image does not constrain a parameter
     MISMATCH = "mismatch"  # the scene does not explain the target at any parameter value
     AT_BOUND = "at_bound"  # an estimate ended pinned at one of its bounds
+    AMBIGUOUS = "ambiguous"  # two answers in different basins explain the image equally well
 
 
 #: What ``FitResult.status`` can be.
@@ -36,7 +37,7 @@ class FitNote(str):
     """A warning a fit gives: its text (the ``str`` itself) and a ``code`` naming its kind
     (``"mismatch"``, ``"unconstrained"``, ``"degenerate"``, ``"valley"``,
     ``"target_size"``, ``"at_bound"``, ``"unexplained"``, ``"noise"``,
-    ``"pixel_integrated"``)."""
+    ``"pixel_integrated"``, ``"ambiguous"``)."""
 
     code: str
 

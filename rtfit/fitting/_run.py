@@ -28,7 +28,7 @@ from rtfit.fitting._model import RenderModel
 from rtfit.fitting._options import FitOptions
 from rtfit.fitting._params import derivative
 from rtfit.fitting._problem import FitProblem
-from rtfit.fitting._residual import Residual, best_log_gain, loss_value
+from rtfit.fitting._residual import Residual, best_log_gain, loss_value, psi
 from rtfit.fitting._result import FitResult, FitStatus, FitStep
 from rtfit.fitting._state import Fit, State
 from rtfit.fitting._steps import fd_steps
@@ -60,6 +60,10 @@ STAIRCASE_RATIO = 1.1  # the local scan runs while the residual is above this
 LOCAL_PARAMS = 3  # fits of at most this many parameters get a local scan
 LOCAL_POINTS = 13  # ... of this many points per parameter
 LOCAL_REACH = 0.6  # ... within this many FD steps
+BASIN_STEPS = 3.0  # another parameter moved this many FD steps: the search may have bent it
+BASIN_MARGIN = 1.1  # the start's scan competes with a best loss within this of the end's
+BASIN_PATTERNS = 16  # patterns of the loss judging two ends
+BASIN_SIGMAS = 3.0  # a loss lower by this many standard deviations of the difference decides
 # stages switched off by name (the benchmark's ablation): "eta_scan", "steps_again",
 # "local_scan", "rotated", "refine", "staircase"
 OFF: frozenset[str] = frozenset()
@@ -256,22 +260,33 @@ def _scanned(fit: Fit, state: State, origins: tuple[np.ndarray, ...] = ()
     1/η), the other parameters held at the current point or at each of ``origins``: the
     state at the best point (the ``(value, loss)`` points of its scans in ``scans``), and
     whether that beats the current one."""
-    problem, search = state.problem, state.search
+    problem = state.problem
     with fit.clock.phase("solver"):
-        level = make_level(problem, "scan", factor(*problem.size, SCAN_PIXELS), 1, fit.clock,
-                           fit.delta)
-        loss = functools.partial(_loss_at, level, problem.free_gain, state.log_gain)
+        loss = _scan_loss(fit, state)
         current = loss(state.theta)
         tried = [_scan_from(problem, loss, state.theta.copy(), current),
                  *(_scan_from(problem, loss, origin.copy(), loss(origin)) for origin in origins)]
         best, theta, scans = min(tried, key=lambda scanned: scanned[0])  # ties: the first
         better = best < 0.99 * current
-        log_gain = state.log_gain
-        if better and problem.free_gain:
-            log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
-                                     search.residual.target)
-    return dataclasses.replace(state, theta=theta, log_gain=log_gain,
-                               scans=state.scans + scans), better
+        moved = _moved_to(state, theta) if better else dataclasses.replace(state, theta=theta)
+    return dataclasses.replace(moved, scans=state.scans + scans), better
+
+
+def _moved_to(state: State, theta: np.ndarray) -> State:
+    """``state`` at ``theta``, a free exposure's gain the best one there."""
+    search, log_gain = state.search, state.log_gain
+    if state.problem.free_gain:
+        log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
+                                 search.residual.target)
+    return dataclasses.replace(state, theta=theta, log_gain=log_gain)
+
+
+def _scan_loss(fit: Fit, state: State) -> Callable[[np.ndarray], float]:
+    """The loss on a cheap 1-spp copy of the target (``SCAN_PIXELS``)."""
+    problem = state.problem
+    level = make_level(problem, "scan", factor(*problem.size, SCAN_PIXELS), 1, fit.clock,
+                       fit.delta)
+    return functools.partial(_loss_at, level, problem.free_gain, state.log_gain)
 
 
 def _scan_from(problem: FitProblem, loss: Callable[[np.ndarray], float], theta: np.ndarray,
@@ -321,6 +336,62 @@ def _scan_if_poor(fit: Fit, state: State) -> State:
     scanned, better = _scanned(fit, state, (state.problem.theta0,))
     return _search(fit, scanned) if better else dataclasses.replace(state,
                                                                     scans=scanned.scans)
+
+
+def _other_basin(fit: Fit, state: State) -> State:
+    """A search that moved a parameter besides η by more than ``BASIN_STEPS`` FD steps
+    may have bent it to fit the start's η (a ball's distance and size trade against its
+    η) into another basin than the truth's, with the residual at the noise: each η is
+    scanned beside the start. When the scan's best lies more than a scan interval from
+    the fit's η and fits the scan's copy within ``BASIN_MARGIN`` of the end, the search is
+    repeated from there and the two ends judged by a ``BASIN_PATTERNS``-pattern loss on
+    the final level: one lower by ``BASIN_SIGMAS`` standard deviations of the difference
+    (√Σc² of the values' shares c of it, which the noise and the sampling make random)
+    is kept; two within them both explain the image (``State.ambiguous``: the lower one
+    kept)."""
+    problem, theta = state.problem, state.theta
+    eta = np.array([q.is_eta for q in problem.params])
+    moved = np.abs(theta - problem.theta0) / np.maximum(problem.steps, 1e-300)
+    if fit.opts.scan != "auto" or not _has_eta(state) or state.scans or \
+            not np.any(moved[~eta] > BASIN_STEPS):
+        return state
+    interval = (1 / SCAN_ETA[0] - 1 / SCAN_ETA[1]) / (SCAN_POINTS - 1)
+    with fit.clock.phase("solver"):
+        loss = _scan_loss(fit, state)
+        best, start, scans = _scan_from(problem, loss, problem.theta0.copy(), math.inf)
+        state = dataclasses.replace(state, scans=scans)
+        if not (np.any(np.abs(1 / start[eta] - 1 / theta[eta]) > interval)
+                and best < BASIN_MARGIN * loss(theta)):
+            return state
+    other = _search(fit, _moved_to(state, start))
+    if other.failed:
+        return state.counted(other)
+    with fit.clock.phase("solver"):
+        model = state.final.model
+        judge = model.with_patterns(BASIN_PATTERNS if model.spp > 1 else 1).with_seed(
+            seeds.seed("valley", 0, model.seed))  # the valley search's judge patterns
+        res = state.final.residual.with_model(judge)
+        shares = []
+        for each in (state, other):
+            image = judge.image(each.theta)
+            lg = best_log_gain(image[res.used], res.target) if problem.free_gain \
+                else each.log_gain
+            shares.append(0.5 * psi(res.raw(image, lg), res.loss, res.delta)[0] ** 2)
+    losses = [float(np.sum(share)) for share in shares]
+    spread = float(np.linalg.norm(shares[0] - shares[1]))
+    kept = (other if losses[1] < losses[0] else state).counted(other)
+    difference = abs(losses[0] - losses[1])
+    if difference > BASIN_SIGMAS * spread:
+        return kept
+    j = int(np.argmax(eta))
+    both = " and ".join(f"{problem.params[j].name} = {each.theta[j]:.5g} (loss {value:.6g})"
+                        for value, each in sorted(zip(losses, (state, other), strict=True),
+                                                  key=lambda pair: pair[0]))
+    return dataclasses.replace(kept, ambiguous=(
+        f"two answers explain the image equally well, {both}: their losses differ by "
+        f"{difference:.2g}, {difference / spread:.2g} times the spread the noise and the "
+        f"model's sampling give the difference ({BASIN_SIGMAS:g} would decide); fix or bound "
+        f"another parameter, or start nearer one of them"))
 
 
 def _steps_again(fit: Fit, state: State) -> State:
@@ -552,8 +623,8 @@ def _check_ad(fit: Fit, state: State) -> State:
         f"({dec:.2g} standard errors from their model's minimum): {done.outcome.reason}")))
 
 
-STAGES = (_scan_first, _search, _scan_if_poor, _steps_again, _local_scan, _final_stage,
-          _valley_search, _staircase, _noise_free_bars, _check_ad)
+STAGES = (_scan_first, _search, _scan_if_poor, _other_basin, _steps_again, _local_scan,
+          _final_stage, _valley_search, _staircase, _noise_free_bars, _check_ad)
 
 
 def run(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:

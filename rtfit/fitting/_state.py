@@ -49,6 +49,7 @@ class State:
         wide: a noise-free fit's model with the usual FD steps (before its refinement).
         valley, moved, valley_searched: the valley search's result, how far it moved the
             estimates, and whether it ran.
+        ambiguous: why two search ends in different basins both explain the image, or None.
     """
 
     problem: FitProblem
@@ -67,6 +68,7 @@ class State:
     valley: _valley.Valley | None = None
     moved: np.ndarray | None = None
     valley_searched: bool = False
+    ambiguous: str | None = None
 
     @property
     def failed(self) -> bool:

@@ -8,7 +8,9 @@ staircase's flips, or whose residual beyond noise is smooth (``_diagnose.SMOOTH`
 light the model lacks, which the parameters absorb), ``mismatch``: no error bar covers
 such a residual. A parameter whose FD step changes fewer than ``MIN_PIXELS`` pixels is
 ``unidentifiable`` also when the solver stalled on it or ran out of steps (its loss is a
-staircase of a few sample flips).
+staircase of a few sample flips). A converged fit whose search found two ends in different
+basins of η that explain the image equally well (:func:`rtfit.fitting._run._other_basin`) is
+``ambiguous``.
 """
 
 from __future__ import annotations
@@ -218,6 +220,9 @@ def finish(fit: Fit, state: State) -> FitResult:
             # flips is the model's), or a smooth residual: no error bar covers it
             status, reason = FitStatus.MISMATCH, diagnostics.text()
             given.append(FitNote("mismatch", reason))
+        elif state.ambiguous:
+            status, reason = FitStatus.AMBIGUOUS, state.ambiguous
+            given.append(FitNote("ambiguous", reason))
     elif status in _STOPPED and unconstrained:
         # a loss the parameter hardly changes stops any solver: say why
         status, reason = FitStatus.UNIDENTIFIABLE, f"{why} (the solver {_STOPPED[status]})"
