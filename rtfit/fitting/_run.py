@@ -64,8 +64,8 @@ BASIN_STEPS = 3.0  # another parameter moved this many FD steps: the search may 
 BASIN_MARGIN = 1.1  # the start's scan competes with a best loss within this of the end's
 BASIN_PATTERNS = 16  # patterns of the loss judging two ends
 BASIN_SIGMAS = 3.0  # a loss lower by this many standard deviations of the difference decides
-# stages switched off by name (the benchmark's ablation): "eta_scan", "steps_again",
-# "local_scan", "rotated", "refine", "staircase"
+# stages switched off by name (the benchmark's ablation): "eta_scan" (the check of another
+# basin too), "steps_again", "local_scan", "rotated", "refine", "staircase"
 OFF: frozenset[str] = frozenset()
 
 

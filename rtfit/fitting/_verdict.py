@@ -222,10 +222,11 @@ def finish(fit: Fit, state: State) -> FitResult:
             given.append(FitNote("mismatch", reason))
         elif state.ambiguous:
             status, reason = FitStatus.AMBIGUOUS, state.ambiguous
-            given.append(FitNote("ambiguous", reason))
     elif status in _STOPPED and unconstrained:
         # a loss the parameter hardly changes stops any solver: say why
         status, reason = FitStatus.UNIDENTIFIABLE, f"{why} (the solver {_STOPPED[status]})"
+    if state.ambiguous:
+        given.append(FitNote("ambiguous", state.ambiguous))
     converged = status is FitStatus.CONVERGED
     message = reason if converged else f"{status}: {reason}"
     valley_info = None if valley is None else types.MappingProxyType({
