@@ -344,11 +344,11 @@ def _other_basin(fit: Fit, state: State) -> State:
     η) into another basin than the truth's, with the residual at the noise: each η is
     scanned beside the start. When the scan's best lies more than a scan interval from
     the fit's η and fits the scan's copy within ``BASIN_MARGIN`` of the end, the search is
-    repeated from there and the two ends judged by a ``BASIN_PATTERNS``-pattern loss on
-    the final level: one lower by ``BASIN_SIGMAS`` standard deviations of the difference
-    (√Σc² of the values' shares c of it, which the noise and the sampling make random)
-    is kept; two within them both explain the image (``State.ambiguous``: the lower one
-    kept)."""
+    repeated from there; ending as far from the fit's η, the two ends are judged by a
+    ``BASIN_PATTERNS``-pattern loss on the final level: one lower by ``BASIN_SIGMAS``
+    standard deviations of the difference (√Σc² of the values' shares c of it, which the
+    noise and the sampling make random) is kept; two within them both explain the image
+    (``State.ambiguous``: the lower one kept)."""
     problem, theta = state.problem, state.theta
     eta = np.array([q.is_eta for q in problem.params])
     moved = np.abs(theta - problem.theta0) / np.maximum(problem.steps, 1e-300)
@@ -356,15 +356,17 @@ def _other_basin(fit: Fit, state: State) -> State:
             not np.any(moved[~eta] > BASIN_STEPS):
         return state
     interval = (1 / SCAN_ETA[0] - 1 / SCAN_ETA[1]) / (SCAN_POINTS - 1)
+    def apart(a: np.ndarray) -> bool:  # η more than a scan interval from the fit's
+        return bool(np.any(np.abs(1 / a[eta] - 1 / theta[eta]) > interval))
+
     with fit.clock.phase("solver"):
         loss = _scan_loss(fit, state)
         best, start, scans = _scan_from(problem, loss, problem.theta0.copy(), math.inf)
         state = dataclasses.replace(state, scans=scans)
-        if not (np.any(np.abs(1 / start[eta] - 1 / theta[eta]) > interval)
-                and best < BASIN_MARGIN * loss(theta)):
+        if not (apart(start) and best < BASIN_MARGIN * loss(theta)):
             return state
     other = _search(fit, _moved_to(state, start))
-    if other.failed:
+    if other.failed or not apart(other.theta):  # (back in the fit's basin)
         return state.counted(other)
     with fit.clock.phase("solver"):
         model = state.final.model
