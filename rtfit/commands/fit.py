@@ -157,7 +157,8 @@ def run(args: argparse.Namespace) -> int:
     _solve.preload()  # JAX loads while Mitsuba does, the target is read and renders run
     _mitsuba.mitsuba()
 
-    from rtfit.fitting import FitOptions, FitStatus, fit
+    from rtfit.fitting import FitOptions, fit
+    from rtfit.fitting._result import NO_ANSWER
 
     settings = {name: getattr(args, name) for name in args.fit_options}
     with warnings.catch_warnings(record=True) as caught:
@@ -171,10 +172,7 @@ def run(args: argparse.Namespace) -> int:
     _write(args, result)  # before printing: a closed standard output must not lose them
     print(_messages.option_words(result.summary()), flush=True)
     if not result.converged:
-        what = "has no answer to use" if result.status in (
-            FitStatus.MISMATCH, FitStatus.AT_BOUND, FitStatus.UNIDENTIFIABLE,
-            FitStatus.AMBIGUOUS) \
-            else "did not converge"
+        what = "has no answer to use" if result.status in NO_ANSWER else "did not converge"
         print(f"rtfit fit: the fit {what}: {_messages.cli_text(result.message)}",
               file=sys.stderr)
         return ExitCode.FAILED

@@ -173,7 +173,7 @@ def _pixel_integrated(first: FitResult, problem: FitProblem,
 def _report(result: FitResult, throw: bool) -> FitResult:
     """Warn about (or raise for) what went wrong; return the result otherwise."""
     from rtfit.fitting import _problem
-    from rtfit.fitting._result import FitStatus
+    from rtfit.fitting._result import NO_ANSWER, FitStatus
 
     for note in result.warnings:
         if getattr(note, "code", None) == "pixel_integrated":
@@ -186,7 +186,6 @@ def _report(result: FitResult, throw: bool) -> FitResult:
     if result.converged and result.diagnostics is not None and result.diagnostics.mismatch:
         warnings.warn(result.diagnostics.text(), _problem.MismatchWarning, stacklevel=3)
     if not result.converged and result.status is not FitStatus.UNIDENTIFIABLE and throw:
-        no_answer = result.status in (FitStatus.MISMATCH, FitStatus.AT_BOUND)
-        what = "has no answer to use" if no_answer else "did not converge"
+        what = "has no answer to use" if result.status in NO_ANSWER else "did not converge"
         raise ConvergenceError(f"the fit {what}: {result.message}", result)
     return result

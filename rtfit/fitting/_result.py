@@ -31,6 +31,9 @@ class FitStatus(enum.StrEnum):
 
 #: What ``FitResult.status`` can be.
 STATUSES = tuple(s.value for s in FitStatus)
+#: Statuses whose estimate is no answer to use (not merely unfinished).
+NO_ANSWER = frozenset({FitStatus.MISMATCH, FitStatus.AT_BOUND, FitStatus.UNIDENTIFIABLE,
+                       FitStatus.AMBIGUOUS})
 
 
 class FitNote(str):
