@@ -19,6 +19,7 @@ Exposure = Literal["fixed", "free"]
 ReadTransfer = Literal["auto", "srgb", "linear"]  # decoding a target image
 WriteTransfer = Literal["linear", "srgb"]  # encoding an 8-bit output
 RayOffset = Literal["relative", "mitsuba"]  # secondary-ray origins (integrator docs)
+Precision = Literal["single", "double"]  # the primal kernel's floating-point values
 
 FRESNELS: tuple[str, ...] = get_args(Fresnel)
 BRANCHINGS: tuple[str, ...] = get_args(Branching)
@@ -30,6 +31,7 @@ EXPOSURES: tuple[str, ...] = get_args(Exposure)
 READ_TRANSFERS: tuple[str, ...] = get_args(ReadTransfer)
 WRITE_TRANSFERS: tuple[str, ...] = get_args(WriteTransfer)
 RAY_OFFSETS: tuple[str, ...] = get_args(RayOffset)
+PRECISIONS: tuple[str, ...] = get_args(Precision)
 
 # The defaults of the fit's choices (the scene's and renderer's are at the end).
 DEFAULT_SOLVER = "lm"
@@ -59,4 +61,5 @@ def check(name: str, value: object, choices: tuple[str, ...],
 DEFAULT_FRESNEL = "schlick"
 DEFAULT_BRANCHING = "deterministic"
 DEFAULT_RAY_OFFSET = "relative"
+DEFAULT_PRECISION = "single"
 DEFAULT_FALLOFF = "none"

@@ -40,9 +40,11 @@ class Camera:
         self.width, self.height = (int(v) for v in sensor.film().crop_size())
 
     def directions(self, x: Any, y: Any, width: int | None = None,
-                   height: int | None = None) -> Any:
-        """Unit directions through image positions (x, y) ∈ [0, W] × [0, H] (Float64)."""
-        return mi.Vector3f(self._unit64(x, y, width or self.width, height or self.height))
+                   height: int | None = None, double: bool = False) -> Any:
+        """Unit directions through image positions (x, y) ∈ [0, W] × [0, H] (Float64),
+        rounded to float32 unless ``double``."""
+        unit = self._unit64(x, y, width or self.width, height or self.height)
+        return unit if double else mi.Vector3f(unit)
 
     def _unit64(self, x: Any, y: Any, width: int, height: int) -> Any:
         tx = self.tan_x
@@ -68,13 +70,15 @@ class Camera:
             return mi.Vector3f(dx), mi.Vector3f(dy)
 
     def ray(self, pixel: Any, sub: Any, spp: int, seed: Any,
-            shift: Any = None) -> tuple[Any, Any]:
-        """Ray of sample ``sub`` of ``pixel`` (``shift``: :func:`pixel_shift`, if known)."""
+            shift: Any = None, double: bool = False) -> tuple[Any, Any]:
+        """Ray of sample ``sub`` of ``pixel`` (``shift``: :func:`pixel_shift`, if known),
+        in float32, or float64 where ``double``."""
         fx, fy = sample_offset(pixel, sub, spp, seed, shift)
         x = mi.Float64(pixel % self.width) + fx
         y = mi.Float64(pixel // self.width) + fy
-        d = self.directions(x, y)
-        return dr.zeros(mi.Point3f, dr.width(d)) + self.eye, d
+        d = self.directions(x, y, double=double)
+        eye = mi.Point3d(self.eye) if double else self.eye
+        return dr.zeros(type(eye), dr.width(d)) + eye, d
 
 
 def _coprime_step(n: int) -> int:

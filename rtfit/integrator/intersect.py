@@ -86,17 +86,17 @@ def intersect(K: Kernel, o: Any, d: Any, active: Any, coherent: bool = False) ->
 
 def search(K: Kernel, o: Any, d: Any, active: Any, coherent: bool) -> Found:
     """The nearest hit and its primitive."""
-    t_ = K.t
+    t_, R = K.t, K.real
     n = dr.width(active)
-    inf = dr.full(mi.Float, dr.inf, n)
+    inf = dr.full(R.Float, dr.inf, n)
     hit = Hit(valid=dr.full(mi.Bool, False, n), t=inf, mid=dr.zeros(mi.UInt32, n),
-              N=dr.zeros(mi.Vector3f, n), p=dr.zeros(mi.Point3f, n),
-              uv=dr.zeros(mi.Point2f, n) if t_.any_checker else None,
-              offset=dr.zeros(mi.Float, n))
+              N=dr.zeros(R.Vector3, n), p=dr.zeros(R.Point3, n),
+              uv=dr.zeros(R.Point2, n) if t_.any_checker else None,
+              offset=dr.zeros(R.Float, n))
     pid = dr.full(mi.UInt32, limits.NONE, n)
-    centre = dr.zeros(mi.Point3f, n)
-    radius = dr.zeros(mi.Float, n)  # a sphere's radius, or 0 on a flat hit
-    h = dr.zeros(mi.Float, n)
+    centre = dr.zeros(R.Point3, n)
+    radius = dr.zeros(R.Float, n)  # a sphere's radius, or 0 on a flat hit
+    h = dr.zeros(R.Float, n)
     embree = mi.Bool(False)
     if t_.embree is not None:
         embree, radius = _embree_hit(K, hit, o, d, active, coherent)
@@ -111,7 +111,7 @@ def search(K: Kernel, o: Any, d: Any, active: Any, coherent: bool) -> Found:
         radius = dr.select(ok, s.radius, radius)
     first_flat = len(t_.spheres)
     for i, f in enumerate(t_.flat_primitives):
-        t, ok, uv = _flat_t(o, d, f, hit.uv is not None)
+        t, ok, uv = _flat_t(o, d, f, None if hit.uv is None else type(hit.uv))
         ok &= t < hit.t
         hit.valid |= ok
         hit.t = dr.select(ok, t, hit.t)
@@ -266,14 +266,15 @@ def _sphere_t(o: Any, d: Any, c: Any, r: Any) -> tuple[Any, Any]:
     return t, real & (t > 0)
 
 
-def _flat_t(o: Any, d: Any, f: Flat, want_uv: bool) -> tuple[Any, Any, Any]:
+def _flat_t(o: Any, d: Any, f: Flat, uv_type: type | None) -> tuple[Any, Any, Any]:
+    """t along the ray to the flat ``f``, whether it hits, and (of ``uv_type``) its uv."""
     t = (f.h - dr.dot(f.normal, o)) / dr.dot(f.normal, d)
     ok = t > 0
     uv = None
     if f.kind == "plane":
-        if want_uv:
+        if uv_type is not None:
             p = dr.fma(d, t, o)
-            uv = mi.Point2f(p[f.axes[0]], p[f.axes[1]])
+            uv = uv_type(p[f.axes[0]], p[f.axes[1]])
         return t, ok, uv
     w = dr.fma(d, t, o) - f.origin
     s, v = dr.dot(w, f.A), dr.dot(w, f.B)
@@ -283,10 +284,10 @@ def _flat_t(o: Any, d: Any, f: Flat, want_uv: bool) -> tuple[Any, Any, Any]:
         ok &= (s >= 0) & (v >= 0) & (s + v <= 1)
     else:
         ok &= s * s + v * v <= 1
-    if want_uv:
+    if uv_type is not None:
         if f.kind == "disk":  # Mitsuba's disk: (radius, angle / 2π)
             phi = dr.atan2(v, s) * (0.5 / math.pi)
-            uv = mi.Point2f(dr.sqrt(s * s + v * v), dr.select(phi < 0, phi + 1, phi))
+            uv = uv_type(dr.sqrt(s * s + v * v), dr.select(phi < 0, phi + 1, phi))
         else:
             uv = f.uv0 + s * f.du + v * f.dv
     return t, ok, uv
@@ -302,6 +303,6 @@ def occluded(K: Kernel, o: Any, d: Any, tmax: Any, active: Any) -> Any:
         t0, t1, real = _sphere_roots(o, d, s.centre, s.radius)
         blocked |= real & (((t0 > 0) & (t0 < tmax)) | ((t1 > 0) & (t1 < tmax)))
     for f in K.t.flat_primitives:
-        t, ok, _ = _flat_t(o, d, f, False)
+        t, ok, _ = _flat_t(o, d, f, None)
         blocked |= ok & (t < tmax)
     return blocked & active

@@ -46,13 +46,17 @@ class Settings:
     #: shadow rays are tested (False: every light reaches every surface it faces; the
     #: path classes of :mod:`rtfit.diagnosis` compare the two)
     shadows: bool = True
+    #: the primal kernel's values: float32 (``"single"``) or float64 (``"double"``;
+    #: primal renders of analytic scenes only, see :class:`Reals`)
+    precision: str = modes.DEFAULT_PRECISION
 
     def __post_init__(self) -> None:
         if not 0 <= self.max_depth <= limits.MAX_DEPTH:
             raise ValueError(f"course: max_depth must be 0..{limits.MAX_DEPTH}, "
                              f"not {self.max_depth}")
         for name, choices in (("fresnel", modes.FRESNELS), ("branching", modes.BRANCHINGS),
-                              ("ray_offset", modes.RAY_OFFSETS)):
+                              ("ray_offset", modes.RAY_OFFSETS),
+                              ("precision", modes.PRECISIONS)):
             modes.check(f"course: {name}", getattr(self, name), choices)
         if not (math.isfinite(self.cutoff) and self.cutoff >= 0):
             raise ValueError(f"course: cutoff must be a finite number >= 0, not {self.cutoff}")
@@ -77,7 +81,37 @@ class Settings:
                    planes=frozenset(str(props.get("planes", "")).split()),
                    edges=bool(props.get("edges", cls.edges)),
                    mistakes=frozenset(str(props.get("mistakes", "")).split()),
-                   shadows=bool(props.get("shadows", cls.shadows)))
+                   shadows=bool(props.get("shadows", cls.shadows)),
+                   precision=str(props.get("precision", cls.precision)))
+
+
+@dataclass(frozen=True)
+class Reals:
+    """The array types of the kernel's real values: rays, weights, hits, radiance.
+
+    ``"single"``: Mitsuba's float32 types. ``"double"``: their float64 counterparts
+    (the variant stays llvm_ad_rgb; the scene's float32 coefficients are widened where
+    they meet these values), so that rounding stays far below the agreement tolerance
+    where weights grow level by level; the image is rounded to float32 at the end.
+    """
+
+    Float: type
+    Point2: type
+    Vector2: type
+    Point3: type
+    Vector3: type
+    Color3: type
+
+    @property
+    def double(self) -> bool:
+        return self.Float is mi.Float64
+
+
+def reals(precision: str) -> Reals:
+    """The :class:`Reals` of ``precision`` (``"single"`` or ``"double"``)."""
+    if precision == "double":
+        return Reals(mi.Float64, mi.Point2d, mi.Vector2d, mi.Point3d, mi.Vector3d, mi.Color3d)
+    return Reals(mi.Float, mi.Point2f, mi.Vector2f, mi.Point3f, mi.Vector3f, mi.Color3f)
 
 
 @dataclass(frozen=True)
@@ -160,6 +194,7 @@ class Kernel:
     geometry_grad: bool
     radiance_bound: float = 0.0  # the weight cut-off's bounds
     gain: float = 1.0
+    real: Reals = field(default_factory=lambda: reals("single"))  # the values' types
 
     @property
     def fresnel(self) -> str:
@@ -177,7 +212,7 @@ class Kernel:
         return dataclasses.replace(self, D=depth, spp=spp)
 
     def camera_ray(self, pixel: Any, sub: Any, shift: Any = None) -> tuple[Any, Any]:
-        return self.camera.ray(pixel, sub, self.spp, self.seed, shift)
+        return self.camera.ray(pixel, sub, self.spp, self.seed, shift, self.real.double)
 
     def light_chunks(self) -> int:
         """Lanes per sample that share its lights (1 unless the light table is long)."""
@@ -196,8 +231,20 @@ class Kernel:
 
 def make_kernel(settings: Settings, scene: mi.Scene, sensor: Any, seed: int,
                 spp: int) -> Kernel:
-    """The kernel of one render of ``scene`` through ``sensor``."""
+    """The kernel of one render of ``scene`` through ``sensor``.
+
+    Raises:
+        ValueError: double precision on a scene whose shapes need Embree.
+    """
+    real = reals(settings.precision)
     t = SceneTables(scene, settings.planes)
+    if real.double:
+        if not t.analytic:
+            raise ValueError(
+                "course: precision=double needs a scene of spheres, planes, disks, quads "
+                f"and triangles of analytic cost <= {limits.ANALYTIC_BUDGET:g} (this one's "
+                "shapes are found by Embree, in float32)")
+        t.widen(real)
     flags = mi.RayFlags.Minimal | mi.RayFlags.DetachShape
     if t.any_checker:
         flags |= mi.RayFlags.UV
@@ -214,4 +261,4 @@ def make_kernel(settings: Settings, scene: mi.Scene, sensor: Any, seed: int,
         bounds = {"radiance_bound": t.largest_radiance(), "gain": t.largest_gain()}
     return Kernel(scene, t, Camera(sensor), dr.opaque(mi.UInt32, seed), int(spp), settings,
                   settings.max_depth, t.background_radiance(), flags, light_table, table_kinds,
-                  geometry_grad, **bounds)
+                  geometry_grad, real=real, **bounds)

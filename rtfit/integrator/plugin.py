@@ -94,6 +94,10 @@ def _make_class() -> type:
                 backward(self._kernel(scene, sensor, seed, spp), grad_in)
 
         def _primal_only(self) -> None:
+            if self.settings.precision != "single":
+                raise RuntimeError(f"course: derivative renders are single precision "
+                                   f"(precision={self.settings.precision}); render with "
+                                   "precision=single")
             if self.settings.mistakes:
                 raise RuntimeError("course: derivative renders do not make mistakes (mistakes "
                                    f"{' '.join(sorted(self.settings.mistakes))}); render "
@@ -107,7 +111,7 @@ def _make_class() -> type:
             made = f", mistakes={' '.join(sorted(s.mistakes))}" if s.mistakes else ""
             return (f"CourseIntegrator[max_depth={s.max_depth}, fresnel={s.fresnel}, "
                     f"branching={s.branching}, cutoff={s.cutoff}, ray_offset={s.ray_offset}, "
-                    f"edges={s.edges}{made}]")
+                    f"edges={s.edges}, precision={s.precision}{made}]")
 
         # -- rtfit's interface --------------------------------------------------------------
         def render_image(self, scene: mi.Scene, sensor: Any = 0, seed: int = 0, spp: int = 0,

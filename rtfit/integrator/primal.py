@@ -20,23 +20,25 @@ from rtfit import plugins
 from rtfit.integrator import rules
 from rtfit.integrator.camera import pixel_shift
 from rtfit.integrator.intersect import intersect, spawn
-from rtfit.integrator.kernel import Chunk, Context, Kernel
+from rtfit.integrator.kernel import Chunk, Context, Kernel, Reals
 
-_PENDING: dict[str, type] = {}
+_PENDING: dict[tuple[str, type], type] = {}
 
 
-def _pending_type() -> type:
-    """A pending ray on a lane's local-memory stack (one class per Mitsuba variant)."""
-    variant = mi.variant()
-    if variant not in _PENDING:
+def _pending_type(real: Reals) -> type:
+    """A pending ray on a lane's local-memory stack (one class per Mitsuba variant and
+    precision)."""
+    key = (mi.variant(), real.Float)
+    if key not in _PENDING:
         class Pending:
-            DRJIT_STRUCT = {"o": mi.Point3f, "d": mi.Vector3f, "w": mi.Color3f, "k": mi.UInt32}
+            DRJIT_STRUCT = {"o": real.Point3, "d": real.Vector3, "w": real.Color3,
+                            "k": mi.UInt32}
 
             def __init__(self, o: Any = None, d: Any = None, w: Any = None, k: Any = None):
                 self.o, self.d, self.w, self.k = o, d, w, k
 
-        _PENDING[variant] = Pending
-    return _PENDING[variant]
+        _PENDING[key] = Pending
+    return _PENDING[key]
 
 
 @dataclass
@@ -77,7 +79,8 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
     D = K.D
     multi = s1 - s0 > 1
     branching = K.t.has_glass and K.deterministic and D > 0
-    Pending = _pending_type()
+    R = K.real
+    Pending = _pending_type(R)
     stack = dr.alloc_local(Pending, D) if branching else None
     bg = K.background
     pixels = lanes
@@ -101,8 +104,8 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
     shift = pixel_shift(pixel, K.spp, K.seed) if multi else None
     o, d = K.camera_ray(pixel, sub, shift)
     key0, key1 = rules.sample_key(pixel, sub) if not K.deterministic else (mi.UInt32(0),) * 2
-    start = LoopState(o, d, dr.full(mi.Color3f, 1.0, lanes), dr.zeros(mi.UInt32, lanes),
-                      dr.full(mi.Bool, True, lanes), dr.zeros(mi.Color3f, lanes),
+    start = LoopState(o, d, dr.full(R.Color3, 1.0, lanes), dr.zeros(mi.UInt32, lanes),
+                      dr.full(mi.Bool, True, lanes), dr.zeros(R.Color3, lanes),
                       dr.zeros(mi.UInt64, lanes))
     if stack is not None:
         start.sp, start.stack = dr.zeros(mi.UInt32, lanes), stack
@@ -159,8 +162,8 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
                 return e.o, e.d, e.w, e.k
 
             e = rules.when(ctx, pop, read, (
-                dr.zeros(mi.Point3f, lanes), dr.zeros(mi.Vector3f, lanes),
-                dr.zeros(mi.Color3f, lanes), dr.zeros(mi.UInt32, lanes)))
+                dr.zeros(R.Point3, lanes), dr.zeros(R.Vector3, lanes),
+                dr.zeros(R.Color3, lanes), dr.zeros(mi.UInt32, lanes)))
             next_o = dr.select(pop, e[0], next_o)
             next_d = dr.select(pop, e[1], next_d)
             next_w = dr.select(pop, e[2], next_w)
@@ -173,7 +176,7 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
             sub = dr.select(done, sub + 1, sub)
             again = done & (sub < last)
             co, cd = rules.when(ctx, again, lambda: K.camera_ray(pixel, sub, shift),
-                                (dr.zeros(mi.Point3f, lanes), dr.zeros(mi.Vector3f, lanes)))
+                                (dr.zeros(R.Point3, lanes), dr.zeros(R.Vector3, lanes)))
             next_o = dr.select(again, co, next_o)
             next_d = dr.select(again, cd, next_d)
             next_w = dr.select(again, 1.0, next_w)
@@ -192,7 +195,8 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         return (s,)
 
     (end,) = dr.while_loop((start,), cond, body, label="course")
-    sums = (end.L, end.rays, end.shadows if end.shadows is not None
+    L = mi.Color3f(end.L) if R.double else end.L  # the image in float32
+    sums = (L, end.rays, end.shadows if end.shadows is not None
             else dr.zeros(mi.UInt64, lanes))
     if chunks == 1:
         return sums

@@ -54,14 +54,16 @@ class Child:
 
 
 def when(ctx: Context, mask: Any, fn: Callable[[], tuple], zeros: tuple) -> tuple:
-    """``fn()`` where ``mask`` holds, ``zeros`` elsewhere.
+    """``fn()`` where ``mask`` holds, ``zeros`` elsewhere (of the types of ``zeros``).
 
     A symbolic branch, which packets of lanes without such a lane skip entirely; with
     ``ctx.select``, a select.
     """
     if ctx.select:
         return tuple(dr.select(mask, v, z) for v, z in zip(fn(), zeros, strict=True))
-    return dr.if_stmt((), mask, fn, lambda: tuple(type(z)(z) for z in zeros), mode="symbolic")
+    return dr.if_stmt((), mask, lambda: tuple(type(z)(v) for v, z in zip(fn(), zeros,
+                                                                            strict=True)),
+                      lambda: tuple(type(z)(z) for z in zeros), mode="symbolic")
 
 
 # ---------------------------------------------------------------------------- material lookups
@@ -183,7 +185,7 @@ def radiance(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, active: Any,
     if emissive:
         (Le,) = when(ctx, is_code(plugins.EMISSIVE) & owner, lambda: (w * _checker_colour(
             ctx, hit, emissive, "radiance", "radiance2"),),
-            (dr.zeros(mi.Color3f, n),))
+            (dr.zeros(K.real.Color3, n),))
         L += Le
     local = t.by_code.get(plugins.LOCAL, [])
     if local:
@@ -193,7 +195,7 @@ def radiance(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, active: Any,
             I, ns = local_illumination(K, ctx, hit, d, local, is_l)
             return w * I, ns
 
-        Ll, nshadow = when(ctx, is_l, shade, (dr.zeros(mi.Color3f, n), dr.zeros(mi.UInt32, n)))
+        Ll, nshadow = when(ctx, is_l, shade, (dr.zeros(K.real.Color3, n), dr.zeros(mi.UInt32, n)))
         L += Ll
     return L, nshadow
 
@@ -243,7 +245,7 @@ def _transmittance(K: Kernel, ctx: Context, o: Any, d: Any, tmax: Any, active: A
     mirror = t.by_code.get(plugins.MIRROR, []) if mirrors else []
     keep_glass = "glass-no-shadow" in K.settings.mistakes
     if not K.settings.shadows:
-        return dr.full(mi.Color3f, 1.0, n)
+        return dr.full(K.real.Color3, 1.0, n)
 
     def cond(o: Any, tmax: Any, seen: Any, going: Any) -> Any:
         return going
@@ -251,13 +253,13 @@ def _transmittance(K: Kernel, ctx: Context, o: Any, d: Any, tmax: Any, active: A
     def body(o: Any, tmax: Any, seen: Any, going: Any) -> tuple[Any, Any, Any, Any]:
         hit = intersect(K, o, d, going)
         near = going & hit.valid & (hit.t < tmax)
-        factor = dr.zeros(mi.Color3f, n)
+        factor = dr.zeros(K.real.Color3, n)
         through = mi.Bool(False)
         if glass:
             is_g = among(hit.mid, glass)
             F = 0.0 if keep_glass else optics.fresnel_schlick(
                 pick(ctx, hit.mid, glass, "eta", mi.Float(1.5)), dr.abs(dr.dot(d, hit.N)))
-            factor = dr.select(is_g, mi.Color3f(1.0 - F), factor)
+            factor = dr.select(is_g, K.real.Color3(1.0 - F), factor)
             through |= is_g
         if mirror:
             is_m = among(hit.mid, mirror)
@@ -270,8 +272,8 @@ def _transmittance(K: Kernel, ctx: Context, o: Any, d: Any, tmax: Any, active: A
         return dr.select(through, past, o), tmax, seen, through
 
     with dr.suspend_grad():
-        out = dr.while_loop((mi.Point3f(dr.detach(o)), mi.Float(dr.detach(tmax)),
-                             dr.full(mi.Color3f, 1.0, n), mi.Bool(active)), cond, body,
+        out = dr.while_loop((K.real.Point3(dr.detach(o)), K.real.Float(dr.detach(tmax)),
+                             dr.full(K.real.Color3, 1.0, n), mi.Bool(active)), cond, body,
                             label="shadow through specular surfaces")
     return out[2]
 
@@ -285,7 +287,7 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
     N = hit.N
     Ns = dr.select(dr.dot(d, N) < 0, N, -N)
     V = -d
-    I = dr.zeros(mi.Color3f, n)
+    I = dr.zeros(K.real.Color3, n)
     if t.ambient is not None:
         explicit = [m for m in items if not m.bsdf.ka_follows_kd]
         ka = kd
@@ -330,7 +332,7 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
             return (Il * shading() * _transmittance(K, ctx, o, sd, tmax, lit),)
 
         shaded = transmitted if "shadow-transmits" in K.settings.mistakes else visible
-        (value,) = when(ctx, lit, shaded, (dr.zeros(mi.Color3f, n),))
+        (value,) = when(ctx, lit, shaded, (dr.zeros(K.real.Color3, n),))
         return value, lit
 
     def point(pos: Any, Il: Any, inverse_square: Any, mask: Any) -> tuple[Any, Any]:
@@ -348,7 +350,7 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
 
     def directional(Ldir: Any, Il: Any, mask: Any) -> tuple[Any, Any]:
         o = spawn(hit, Ldir)
-        return term(Ldir, Il, o, Ldir, dr.full(mi.Float, dr.inf, n), mask, False)
+        return term(Ldir, Il, o, Ldir, dr.full(K.real.Float, dr.inf, n), mask, False)
 
     nshadow = dr.zeros(mi.UInt32, n)
     if K.light_table is None:
@@ -498,8 +500,8 @@ def children(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, k: Any, key: Any
     lose = "no-tir" in mistakes and t.has_glass  # b.lost comes out of the branch too
     n = dr.width(active)
     none = dr.full(mi.Bool, False, n)
-    a = Child(d, dr.zeros(mi.Color3f, n), none)
-    b = Child(d, dr.zeros(mi.Color3f, n), none)
+    a = Child(d, dr.zeros(K.real.Color3, n), none)
+    b = Child(d, dr.zeros(K.real.Color3, n), none)
     here = active & hit.valid
 
     def is_code(c: int) -> Any:
@@ -509,7 +511,7 @@ def children(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, k: Any, key: Any
     is_g = is_code(plugins.GLASS) if t.has_glass else none
 
     def specular() -> tuple[Any, ...]:
-        ra = rb = Child(d, dr.zeros(mi.Color3f, n), none)
+        ra = rb = Child(d, dr.zeros(K.real.Color3, n), none)
         if t.has_mirror:
             kr = pick(ctx, hit.mid, t.by_code[plugins.MIRROR], "kr", mi.Color3f(0.0))
             ra = mirror_rule(d, hit, w, kr, mistakes)
@@ -536,7 +538,7 @@ def children(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, k: Any, key: Any
         return ra.d, ra.w, ra.mask, rb.d, rb.w, rb.mask, *lost
 
     if t.has_mirror or t.has_glass:
-        zeros = (dr.zeros(mi.Vector3f, n), dr.zeros(mi.Color3f, n), none)
+        zeros = (dr.zeros(K.real.Vector3, n), dr.zeros(K.real.Color3, n), none)
         out = when(ctx, is_m | is_g, specular, zeros + zeros + ((none,) if lose else ()))
         a, b = Child(*out[:3]), Child(*out[3:6])
         if lose:

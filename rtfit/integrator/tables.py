@@ -11,6 +11,7 @@ primitive's values are differentiable functions of the shape's parameters
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -193,6 +194,20 @@ class SceneTables:
         if not self.analytic:
             self.embree = shapes.EmbreeTables(all_shapes, known)
         self._lights(scene, P)
+
+    def widen(self, real: Any) -> None:
+        """The analytic primitives' values as ``real``'s types (:class:`~rtfit.integrator.
+        kernel.Reals`): float64 for a double-precision render."""
+        def vector(v: Any, kind: type) -> Any:
+            return None if v is None else kind(v)
+
+        self.spheres = [dataclasses.replace(s, centre=real.Point3(s.centre),
+                                            radius=real.Float(s.radius)) for s in self.spheres]
+        self.flats, self.planes = ([dataclasses.replace(
+            f, origin=real.Point3(f.origin), normal=real.Vector3(f.normal), h=real.Float(f.h),
+            A=vector(f.A, real.Vector3), B=vector(f.B, real.Vector3),
+            uv0=vector(f.uv0, real.Point2), du=vector(f.du, real.Vector2),
+            dv=vector(f.dv, real.Vector2)) for f in flats] for flats in (self.flats, self.planes))
 
     @property
     def flat_primitives(self) -> list[Flat]:
