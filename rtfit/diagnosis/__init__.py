@@ -228,9 +228,8 @@ class Diagnosis:
                 why = ("the same image on this scene but for the acne, judged by where it "
                        "shows")
             else:
-                why = (f"at {100 * named.widened:.0f} % of the pixels float32 rounding, grown "
-                       "with the weights, cannot tell these renders apart, and cut at the "
-                       "depths it resolves they render the same")
+                why = (f"at {100 * named.widened:.0f} % of the pixels float32 rounding cannot "
+                       "tell these renders apart, and elsewhere they render the same")
             out.append("  explained equally by " + " or by ".join(
                 " + ".join(m) for m in self.explanations) + f": {why}")
             out.append(f"  {' + '.join(self.mistakes)} (the fewest mistakes) explains "
@@ -241,8 +240,9 @@ class Diagnosis:
                        f"{100 * self.explained:.1f} % of the differing pixels, "
                        f"RMS {self.rms_before:.3g} -> {self.rms_after:.3g}")
         if self.possible:
-            out.append("  not ruled out, as float32 rounding hides how they differ at this "
-                       "depth: " + " or ".join(" + ".join(m) for m in self.possible))
+            out.append("  not ruled out, as the pixels judged within rounding or by acne's "
+                       "pattern hide how they differ: "
+                       + " or ".join(" + ".join(m) for m in self.possible))
         if self.verdict == "unrelated":
             out.append("  unrelated: neither the course rules nor any catalogued mistake "
                        "comes near; an image of another scene?")
@@ -307,17 +307,17 @@ class Variants:
         self.count = 0
         self.seconds = 0.0
         self._loaded: dict[int, tuple[Any, Any, Any]] = {}  # id(scene) -> (scene, R, settings)
-        self._renders: dict[tuple[tuple[str, ...], int | None], np.ndarray | Exception] = {}
+        self._renders: dict[tuple[tuple[str, ...], str], np.ndarray | Exception] = {}
         self._changes: dict[tuple[str, ...], bool] = {}
-        self._spreads: dict[tuple[tuple[str, ...], int | None], np.ndarray | None] = {}
+        self._spreads: dict[tuple[str, ...], np.ndarray | None] = {}
         self._backgrounds: dict[tuple[str, ...], np.ndarray] = {}
         self._ill: dict[str, bool] = {}
         self._classes: dict[str, np.ndarray] | None = None
 
     def draw(self, s: Any = None, made: tuple[str, ...] = (), max_depth: int | None = None,
-             shadows: bool = True, eta_ulps: int = 0) -> np.ndarray:
+             shadows: bool = True, eta_ulps: int = 0, precision: str = "single") -> np.ndarray:
         """``s`` (default: the scene) rendered with the mistakes ``made`` (not kept), each
-        η moved by ``eta_ulps`` float32 ulps (relative)."""
+        η moved by ``eta_ulps`` float32 ulps (relative), in ``precision``."""
         from rtfit.rendering import Renderer
 
         s = self.scene if s is None else s
@@ -329,7 +329,8 @@ class Variants:
             _, r, settings = self._loaded[id(s)]
             depth = settings.max_depth if max_depth is None else max_depth
             r.integrator.settings = dataclasses.replace(
-                settings, mistakes=frozenset(made), max_depth=depth, shadows=shadows)
+                settings, mistakes=frozenset(made), max_depth=depth, shadows=shadows,
+                precision=precision)
             if not eta_ulps:
                 return r.render()
             etas = {k: float(r.params[k][0]) for k in _eta_keys(r)}
@@ -346,24 +347,45 @@ class Variants:
             self.count += 1
             self.seconds += time.perf_counter() - t0
 
-    def render(self, made: tuple[str, ...] = (), max_depth: int | None = None) -> np.ndarray:
-        """The scene with the mistakes ``made`` (cut at ``max_depth``, default the
-        scene's), rendered once.
+    def render(self, made: tuple[str, ...] = ()) -> np.ndarray:
+        """The scene with the mistakes ``made``, rendered once: in double precision where
+        one of them is ill-conditioned (:meth:`ill_conditioned`) and the scene's shapes
+        allow it (:meth:`double`), else in single.
 
         Raises:
             RtfitError, ValueError: the course plugin refuses them (again at every call).
         """
         key = tuple(sorted(made))
-        at = (key, max_depth)
+        return self._render(key, "double" if self.double(key) else "single")
+
+    def _render(self, key: tuple[str, ...], precision: str) -> np.ndarray:
+        at = (key, precision)
         if at not in self._renders:
             try:
-                self._renders[at] = self.draw(made=key, max_depth=max_depth)
+                self._renders[at] = self.draw(made=key, precision=precision)
             except (RtfitError, ValueError) as exc:
                 self._renders[at] = exc
         picture = self._renders[at]
         if isinstance(picture, Exception):
             raise picture
         return picture
+
+    def double(self, made: tuple[str, ...]) -> bool:
+        """Whether :meth:`render` renders the mistakes ``made`` in double precision: one
+        of them is ill-conditioned and the course plugin renders them so (not on a scene
+        whose shapes need Embree)."""
+        key = tuple(sorted(made))
+        if not any(self.ill_conditioned(m) for m in key):
+            return False
+        try:
+            self._render(key, "double")
+        except (RtfitError, ValueError):
+            try:
+                self._render(key, "single")
+            except (RtfitError, ValueError):  # refused in either: the refusal
+                return True
+            return False
+        return True
 
     def changes(self, made: tuple[str, ...]) -> bool:
         """Whether the mistakes ``made`` change the scene's render (at some pixel)."""
@@ -374,69 +396,62 @@ class Variants:
                     np.abs(self.render(key) - self.render()) <= TOLERANCE).all()
         return self._changes[key]
 
-    def spread(self, made: tuple[str, ...], max_depth: int | None = None
-               ) -> np.ndarray | None:
-        """How far float32 rounding can move the render with the mistakes ``made`` (cut
-        at ``max_depth``), value by value: the largest move of two renders with each η
+    def spread(self, made: tuple[str, ...]) -> np.ndarray | None:
+        """How far float32 rounding can move the single-precision render with the
+        mistakes ``made``, value by value: the largest move of two renders with each η
         moved by :data:`SPREAD_ULPS` (the second only where the first widens the
         tolerance anywhere; a value that turns NaN moves infinitely), once per set of
-        mistakes and depth. None for a scene without glass (nothing to move)."""
+        mistakes. None for a scene without glass (nothing to move)."""
         key = tuple(sorted(made))
-        if (key, max_depth) not in self._spreads:
-            picture = self.render(key, max_depth)
+        if key not in self._spreads:
+            picture = self._render(key, "single")
             _, r, _ = self._loaded[id(self.scene)]
             spread = None
             if _eta_keys(r):
                 spread = np.zeros_like(picture)
                 for ulps in SPREAD_ULPS:
-                    other = self.draw(made=key, max_depth=max_depth, eta_ulps=ulps)
+                    other = self.draw(made=key, eta_ulps=ulps)
                     with np.errstate(invalid="ignore"):
                         move = np.where(np.isnan(picture) & np.isnan(other), 0.0,
                                         np.nan_to_num(np.abs(other - picture), nan=np.inf))
                     spread = np.maximum(spread, move)
                     if not (SPREAD_SAFETY * spread > TOLERANCE).any():
                         break
-            self._spreads[(key, max_depth)] = spread
-        return self._spreads[(key, max_depth)]
-
-    def _resolved(self, made: tuple[str, ...], max_depth: int | None = None) -> bool:
-        """Whether float32 resolves the render with the mistakes ``made`` (cut at
-        ``max_depth``): its rounding spread (:meth:`spread`) widens the tolerance at no
-        more pixels than the agreement lets differ."""
-        spread = self.spread(made, max_depth)
-        return spread is None or float(
-            (SPREAD_SAFETY * spread > TOLERANCE).any(axis=-1).mean()) <= 1 - MIN_AGREEING
+            self._spreads[key] = spread
+        return self._spreads[key]
 
     def ill_conditioned(self, mistake: str) -> bool:
-        """Whether the render with ``mistake`` alone has a rounding spread
-        (:meth:`spread`) that widens the tolerance at more pixels than the agreement
-        lets differ; the renders of pairs with it are then judged within theirs."""
+        """Whether float32 does not resolve the render with ``mistake`` alone: its
+        rounding spread (:meth:`spread`) widens the tolerance at more pixels than the
+        agreement lets differ. Its renders, and those of pairs with it, are then made in
+        double precision (:meth:`render`). False for a mistake the plugin refuses, and
+        for one judged by the pattern of the pixels it changes (acne)."""
+        from rtfit.integrator.mistakes import BY_PATTERN
+
+        if mistake in BY_PATTERN:  # judged by where it shows, not by its values
+            return False
         if mistake not in self._ill:
-            self._ill[mistake] = not self._resolved((mistake,))
+            try:
+                spread = self.spread((mistake,))
+            except (RtfitError, ValueError):
+                spread = None
+            self._ill[mistake] = spread is not None and float(
+                (SPREAD_SAFETY * spread > TOLERANCE).any(axis=-1).mean()) > 1 - MIN_AGREEING
         return self._ill[mistake]
 
     def same_rules(self, a: tuple[str, ...], b: tuple[str, ...]) -> bool:
-        """Whether the mistakes ``a`` and ``b`` give this scene the same image, as far
-        as float32 resolves: their renders agree at MIN_AGREEING of the pixels within
-        TOLERANCE at the deepest depth (the scene's, or less, down to 1) at which float32
-        resolves both (:meth:`_resolved`); False when it resolves them at none. Where
-        weights grow level by level the full-depth renders are rounding noise at many
-        pixels, but the levels below still tell two rules apart."""
+        """Whether the mistakes ``a`` and ``b`` give this scene the same image: their
+        renders agree at MIN_AGREEING of the pixels within TOLERANCE (False when the
+        plugin refuses one)."""
         if tuple(sorted(a)) == tuple(sorted(b)):
             return True
-        full = self.scene.max_depth
-        for depth in range(full, min(full, 1) - 1, -1):
-            at = None if depth == full else depth
-            try:
-                if not (self._resolved(a, at) and self._resolved(b, at)):
-                    continue
-                x, y = self.render(a, at), self.render(b, at)
-            except (RtfitError, ValueError):
-                return False
-            with np.errstate(invalid="ignore"):
-                close = (np.abs(x - y) <= TOLERANCE) | (np.isnan(x) & np.isnan(y))
-            return bool(close.all(axis=-1).mean() >= MIN_AGREEING)
-        return False
+        try:
+            x, y = self.render(a), self.render(b)
+        except (RtfitError, ValueError):
+            return False
+        with np.errstate(invalid="ignore"):
+            close = (np.abs(x - y) <= TOLERANCE) | (np.isnan(x) & np.isnan(y))
+        return bool(close.all(axis=-1).mean() >= MIN_AGREEING)
 
     def surface(self, made: tuple[str, ...] = ()) -> np.ndarray:
         """(H, W) mask of the pixels whose camera ray meets a surface, with the camera
@@ -556,10 +571,12 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                          observed.correlation(picture), variants.changes(made), widened)
 
     def within_spread(c: Candidate, picture: np.ndarray) -> Candidate:
-        """``c`` judged again within its render's rounding spread, where that can make
-        it match and widens the tolerance at few enough pixels."""
+        """``c`` judged again within its single-precision render's rounding spread,
+        where that can make it match and widens the tolerance at few enough pixels
+        (not a render made in double precision, judged as it is)."""
         if (c.matches() or not c.changes or c.agreeing < MIN_AGREEING - MAX_WIDENED
-                or c.mistakes[0] in catalogue.BY_PATTERN):  # acne: by_pattern
+                or c.mistakes[0] in catalogue.BY_PATTERN  # acne: by_pattern
+                or variants.double(c.mistakes)):  # resolved as it is
             return c
         spread = variants.spread(c.mistakes)
         if spread is None:
@@ -596,22 +613,19 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
         acne = next(iter(catalogue.BY_PATTERN))
         return float((differing & ~observed.agrees(variants.render((acne,)))).mean())
 
-    def by_pattern_on(c: Candidate, pattern: str, widen: np.ndarray | None = None
-                      ) -> Candidate | None:
+    def by_pattern_on(c: Candidate, pattern: str) -> Candidate | None:
         """The mistake ``pattern`` (acne) on top of the single ``c``, as :func:`by_pattern`
         judges it alone, with ``c``'s render in place of the course rules'. A pixel is
         explained by its value where the image agrees with ``c``'s render or with rtfit's
         render of the two (where acne's rounding happens to agree); the rest are left to
         the pattern: nearly all must lie where ``c``'s camera rays meet a surface, and be
         speckle. None otherwise. Its ``rms`` is ``c``'s; its ``widened`` the share left to
-        the pattern (:func:`beats_pattern` says whether that names it). ``widen``: ``c``'s
-        renders judged within it (:meth:`Variants.spread`)."""
+        the pattern (:func:`beats_pattern` says whether that names it)."""
         try:
             both = variants.render((pattern, *c.mistakes))
         except (RtfitError, ValueError):
             return None
-        ok = (observed.agrees(variants.render(c.mistakes), widen)
-              | observed.agrees(both, widen))
+        ok = observed.agrees(variants.render(c.mistakes)) | observed.agrees(both)
         off = ~ok
         surface = variants.surface(c.mistakes)
         inside = off & surface
@@ -641,33 +655,13 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
         return [p.mistakes for p in sorted(pairs, key=lambda p: p.widened)
                 if p.mistakes != named.mistakes and p.widened <= left + (1 - MIN_AGREEING)]
 
-    def unresolved_under_pattern(named: Candidate, singles: list[Candidate]
-                                 ) -> list[tuple[str, ...]]:
-        """With acne named on top of a mistake: acne on top of each mistake that float32
-        does not resolve (:meth:`Variants.ill_conditioned`; never named so), where
-        :func:`by_pattern_on` accepts it with its renders judged within their rounding
-        spread: float32 cannot rule them out."""
-        pattern = next(m for m in named.mistakes if m in catalogue.BY_PATTERN)
-        out = []
-        for c in singles:
-            m = c.mistakes[0]
-            if m in catalogue.BY_PATTERN or not c.changes or not variants.ill_conditioned(m):
-                continue
-            spread = variants.spread((m,))
-            pair = None if spread is None else by_pattern_on(c, pattern,
-                                                             SPREAD_SAFETY * spread)
-            if (pair is not None and pair.mistakes != named.mistakes
-                    and beats_pattern(pair)):
-                out.append(pair.mistakes)
-        return out
-
     sample = observed.sampled(SCREEN_STEP, SCREEN_PIXELS)
 
     def may_match(made: tuple[str, ...], picture: np.ndarray) -> bool:
         """Whether a possible tie can match: not when it agrees at fewer than
         MIN_AGREEING − SCREEN_MARGIN of every SCREEN_STEP-th pixel (both ways), where
-        those are at least SCREEN_PIXELS, and it is judged as it is."""
-        if sample is None or any(variants.ill_conditioned(m) for m in made):
+        those are at least SCREEN_PIXELS."""
+        if sample is None:
             return True
         s = picture[::SCREEN_STEP, ::SCREEN_STEP]
         return float(sample.agrees(s).mean()) >= MIN_AGREEING - SCREEN_MARGIN
@@ -714,11 +708,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                 continue
             if screen and not may_match(pair, picture):
                 continue
-            c = candidate(pair, picture)
-            # within its spread where a mistake of it is ill-conditioned on its own
-            if any(variants.ill_conditioned(m) for m in pair):
-                c = within_spread(c, picture)
-            pairs.append(c)
+            pairs.append(candidate(pair, picture))
         candidates += pairs
         matching += [c for c in pairs if c.matches()]
         if not matching:  # then the mistakes judged by the pattern of the pixels they change,
@@ -745,9 +735,6 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             found, ties, possible = _ranked(matching, candidates, variants)
             if set(found.mistakes) & catalogue.BY_PATTERN:
                 ties += [t for t in pattern_ties(found, patterned_pairs) if t not in ties]
-            if len(found.mistakes) == 2 and set(found.mistakes) & catalogue.BY_PATTERN:
-                possible += [p for p in unresolved_under_pattern(found, singles)
-                             if p not in ties]
         candidates += [p for p in patterned_pairs if p.mistakes in ties and p not in candidates]
     if found is base:
         verdict = "matches"
