@@ -31,7 +31,15 @@ from helpers import (  # noqa: E402
 import rtfit  # noqa: E402
 from rtfit import reference  # noqa: E402
 from rtfit.cli import main  # noqa: E402
-from rtfit.diagnosis import MAX_WIDENED, MIN_AGREEING, TOLERANCE, VERDICTS, _paths, _tree  # noqa: E402
+from rtfit.diagnosis import (  # noqa: E402
+    MAX_WIDENED,
+    MIN_AGREEING,
+    TOLERANCE,
+    VERDICTS,
+    Variants,
+    _paths,
+    _tree,
+)
 from rtfit.errors import ExitCode, ImageError  # noqa: E402
 from rtfit.integrator import mistakes as catalogue  # noqa: E402
 
@@ -118,15 +126,19 @@ def test_each_mistake_the_cpp_program_makes_is_named(mistake, mistakes_binary):
 
 def test_an_ill_conditioned_mistake_is_named_at_the_scenes_full_depth(mistakes_binary, refract):
     # Without the flip Schlick's F grows up to 32× per level inside glass: float32 and
-    # the C++ program's float64 part at many pixels past depth 2, which only the
-    # variant's own rounding spread accounts for.
+    # the C++ program's float64 part at many pixels past depth 2. The diagnosis renders
+    # the mistake, and every pair with it, in double precision, judged as it is.
     assert refract.max_depth > 2
+    variants = Variants(refract, "schlick")
     d = rtfit.diagnose(reference.run(refract, mistakes=("normal-not-flipped",)), refract)
     assert d.verdict == "mistakes" and d.mistakes == ("normal-not-flipped",), d.lines()
+    assert variants.ill_conditioned("normal-not-flipped")
+    assert variants.double(("normal-not-flipped",))
+    assert variants.double(("mirror-sign", "normal-not-flipped"))
+    assert not variants.double(("mirror-sign",)) and not variants.double(())
     named = next(c for c in d.candidates if c.mistakes == ("normal-not-flipped",))
-    assert 0 < named.widened <= MAX_WIDENED
-    # Pairs that add a mistake to it are judged within their spread too; those that
-    # explain the image as well are ties, each with the flip missing.
+    assert named.widened == 0 and named.explained >= MIN_AGREEING
+    # Pairs that explain the image as well are ties, each with the flip missing.
     assert all("normal-not-flipped" in t for t in d.ties), d.lines()
     # The well-conditioned variants' spread widens the tolerance at a few edge pixels only.
     assert all(c.widened < 0.01 for c in d.candidates
@@ -139,7 +151,7 @@ def test_a_pair_with_the_ill_conditioned_mistake_is_named_at_full_depth(mistakes
     d = rtfit.diagnose(reference.run(refract, mistakes=pair), refract)
     assert d.verdict == "mistakes" and set(d.mistakes) == set(pair), d.lines()
     named = next(c for c in d.candidates if c.mistakes == d.mistakes)
-    assert 0 < named.widened <= MAX_WIDENED  # judged within its rounding spread
+    assert named.widened == 0  # rendered in double precision, judged as it is
     assert not any(c.matches() for c in d.candidates if len(c.mistakes) == 1)
 
 
@@ -174,17 +186,17 @@ def test_acne_is_judged_by_its_pattern_only_when_nothing_else_explains(mistakes_
                    if len(c.mistakes) == 2)  # nor tried in pairs
 
 
-def test_a_render_that_matches_as_it_is_has_no_tie_that_needs_its_spread(mistakes_binary,
-                                                                         refract):
+def test_pairs_with_an_ill_conditioned_mistake_are_judged_as_they_are(mistakes_binary,
+                                                                      refract):
     # With the flip missing the glass pixels' float32 renders are rounding noise at full
-    # depth, so such a pair matches any image within its spread that agrees elsewhere;
-    # a pair whose render matches as it is outranks them.
+    # depth; rendered in double precision, its pairs match only an image they explain by
+    # their values, and none is judged within a rounding spread.
     pair = ("eta-not-inverted", "fresnel-swapped")
     d = rtfit.diagnose(reference.run(refract, mistakes=pair), refract)
     assert d.verdict == "mistakes" and set(d.mistakes) == set(pair), d.lines()
     assert d.ties == [] and d.to_json()["explanations"] == [list(d.mistakes)]
-    loose = [c for c in d.candidates if c.matches() and c.widened > MAX_WIDENED / 10]
-    assert loose and all("normal-not-flipped" in c.mistakes for c in loose), d.lines()
+    assert not any(c.matches() for c in d.candidates if "normal-not-flipped" in c.mistakes)
+    assert all(c.widened <= 1 - MIN_AGREEING for c in d.candidates), d.lines()
 
 
 @pytest.mark.parametrize("pair", [*MISTAKE_PAIRS, *MORE_PAIRS], ids="+".join)
@@ -445,11 +457,10 @@ def test_acne_is_named_on_top_of_a_second_mistake(pair, name, mistakes_binary):
 
 
 def test_ties_are_only_mistakes_that_render_the_same(mistakes_binary, refract):
-    # At full depth the missing flip makes float32 renders rounding noise at many glass
-    # pixels, where any pair with it matches within its spread. The C++ program's image of
-    # eta-not-inverted + normal-not-flipped is normal-not-flipped's alone: the two, and
-    # depth-off-by-one with the flip missing, are the ties (cut at the depths float32
-    # resolves they render the same); a wrong r0 with it changes the image and is none.
+    # The C++ program's image of eta-not-inverted + normal-not-flipped is
+    # normal-not-flipped's alone (inside the glass the flip's absence leaves n = η): the
+    # two, and depth-off-by-one with the flip missing, are the ties; a wrong r0 with it
+    # changes the image, which double precision resolves: neither a tie nor possible.
     pair = ("eta-not-inverted", "normal-not-flipped")
     image = reference.run(refract, mistakes=pair)
     d = rtfit.diagnose(image, refract)
@@ -458,28 +469,21 @@ def test_ties_are_only_mistakes_that_render_the_same(mistakes_binary, refract):
     assert ("normal-not-flipped", "schlick-wrong-r0") not in d.ties, d.lines()
     r0 = next(c for c in d.candidates if c.mistakes == ("normal-not-flipped",
                                                         "schlick-wrong-r0"))
-    assert r0.matches()  # within its spread it explains the image: reported, not a tie
-    assert ("normal-not-flipped", "schlick-wrong-r0") in d.possible, d.lines()
-    assert any(line.startswith("  not ruled out, as float32 rounding hides how they differ")
-               for line in d.lines()), d.lines()
+    assert not r0.matches() and d.possible == [], d.lines()
     for tie in d.explanations:  # each gives the C++ program's image
         theirs = reference.run(refract, mistakes=tie)
         assert (np.abs(theirs - image) <= TOLERANCE).all(axis=-1).mean() >= MIN_AGREEING, tie
-    assert "cannot tell these renders apart, and cut at the depths it resolves they render " \
-           "the same" in d.lines()[1]
+    assert d.lines()[1].endswith("the same image within what the file holds on this scene")
 
 
-def test_acne_on_top_of_a_mistake_float32_does_not_resolve_is_not_ruled_out(mistakes_binary,
-                                                                            refract):
-    # At full depth the missing flip's render is rounding noise at many glass pixels:
-    # acne on top of it is never named (its spread would take any speckle for acne), but
-    # the report says that float32 cannot rule it out.
+def test_acne_on_top_of_an_ill_conditioned_mistake_is_named(mistakes_binary, refract):
+    # At full depth the missing flip's float32 render is rounding noise at many glass
+    # pixels; in double precision it explains the image by its values but for acne's
+    # speckle, which leaves fewer pixels to acne than any other mistake under it.
     pair = ("normal-not-flipped", "ray-offset-missing")
     d = rtfit.diagnose(reference.run(refract, mistakes=pair), refract)
-    assert d.verdict == "mistakes" and pair not in d.explanations, d.lines()
-    assert pair in d.possible, d.lines()
-    assert d.lines()[2] == ("  not ruled out, as float32 rounding hides how they differ at "
-                            "this depth: normal-not-flipped + ray-offset-missing"), d.lines()
+    assert d.verdict == "mistakes" and d.mistakes == pair, d.lines()
+    assert d.explained >= MIN_AGREEING, d.lines()
 
 
 @pytest.mark.parametrize("pair,name", [

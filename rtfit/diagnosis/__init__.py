@@ -309,7 +309,7 @@ class Variants:
         self._loaded: dict[int, tuple[Any, Any, Any]] = {}  # id(scene) -> (scene, R, settings)
         self._renders: dict[tuple[tuple[str, ...], str], np.ndarray | Exception] = {}
         self._changes: dict[tuple[str, ...], bool] = {}
-        self._spreads: dict[tuple[str, ...], np.ndarray | None] = {}
+        self._spreads: dict[tuple[tuple[str, ...], str], np.ndarray | None] = {}
         self._backgrounds: dict[tuple[str, ...], np.ndarray] = {}
         self._ill: dict[str, bool] = {}
         self._classes: dict[str, np.ndarray] | None = None
@@ -374,8 +374,10 @@ class Variants:
         """Whether :meth:`render` renders the mistakes ``made`` in double precision: one
         of them is ill-conditioned and the course plugin renders them so (not on a scene
         whose shapes need Embree)."""
+        from rtfit.integrator.mistakes import BY_PATTERN
+
         key = tuple(sorted(made))
-        if not any(self.ill_conditioned(m) for m in key):
+        if set(key) & BY_PATTERN or not any(self.ill_conditioned(m) for m in key):
             return False
         try:
             self._render(key, "double")
@@ -396,29 +398,35 @@ class Variants:
                     np.abs(self.render(key) - self.render()) <= TOLERANCE).all()
         return self._changes[key]
 
-    def spread(self, made: tuple[str, ...]) -> np.ndarray | None:
-        """How far float32 rounding can move the single-precision render with the
-        mistakes ``made``, value by value: the largest move of two renders with each η
-        moved by :data:`SPREAD_ULPS` (the second only where the first widens the
-        tolerance anywhere; a value that turns NaN moves infinitely), once per set of
-        mistakes. None for a scene without glass (nothing to move)."""
+    def spread(self, made: tuple[str, ...], precision: str | None = None
+               ) -> np.ndarray | None:
+        """How far float32 rounding can move the render with the mistakes ``made`` in
+        ``precision`` (default: :meth:`render`'s), value by value: the largest move of
+        two renders with each η moved by :data:`SPREAD_ULPS` (the second only where the
+        first widens the tolerance anywhere; a value that turns NaN moves infinitely),
+        once per set of mistakes and precision. In single precision that is the
+        rounding of every step; in double, that of the scene's float32 values (the
+        student's program reads them in double), which matters where values are huge.
+        None for a scene without glass (nothing to move)."""
         key = tuple(sorted(made))
-        if key not in self._spreads:
-            picture = self._render(key, "single")
+        if precision is None:
+            precision = "double" if self.double(key) else "single"
+        if (key, precision) not in self._spreads:
+            picture = self._render(key, precision)
             _, r, _ = self._loaded[id(self.scene)]
             spread = None
             if _eta_keys(r):
                 spread = np.zeros_like(picture)
                 for ulps in SPREAD_ULPS:
-                    other = self.draw(made=key, eta_ulps=ulps)
+                    other = self.draw(made=key, eta_ulps=ulps, precision=precision)
                     with np.errstate(invalid="ignore"):
                         move = np.where(np.isnan(picture) & np.isnan(other), 0.0,
                                         np.nan_to_num(np.abs(other - picture), nan=np.inf))
                     spread = np.maximum(spread, move)
                     if not (SPREAD_SAFETY * spread > TOLERANCE).any():
                         break
-            self._spreads[key] = spread
-        return self._spreads[key]
+            self._spreads[(key, precision)] = spread
+        return self._spreads[(key, precision)]
 
     def ill_conditioned(self, mistake: str) -> bool:
         """Whether float32 does not resolve the render with ``mistake`` alone: its
@@ -432,7 +440,7 @@ class Variants:
             return False
         if mistake not in self._ill:
             try:
-                spread = self.spread((mistake,))
+                spread = self.spread((mistake,), "single")
             except (RtfitError, ValueError):
                 spread = None
             self._ill[mistake] = spread is not None and float(
@@ -571,12 +579,11 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                          observed.correlation(picture), variants.changes(made), widened)
 
     def within_spread(c: Candidate, picture: np.ndarray) -> Candidate:
-        """``c`` judged again within its single-precision render's rounding spread,
-        where that can make it match and widens the tolerance at few enough pixels
-        (not a render made in double precision, judged as it is)."""
+        """``c`` judged again within its render's rounding spread (:meth:`Variants.
+        spread`), where that can make it match and widens the tolerance at few enough
+        pixels."""
         if (c.matches() or not c.changes or c.agreeing < MIN_AGREEING - MAX_WIDENED
-                or c.mistakes[0] in catalogue.BY_PATTERN  # acne: by_pattern
-                or variants.double(c.mistakes)):  # resolved as it is
+                or c.mistakes[0] in catalogue.BY_PATTERN):  # acne: by_pattern
             return c
         spread = variants.spread(c.mistakes)
         if spread is None:
@@ -708,7 +715,11 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
                 continue
             if screen and not may_match(pair, picture):
                 continue
-            pairs.append(candidate(pair, picture))
+            c = candidate(pair, picture)
+            # within its spread where it is rendered in double (huge values)
+            if variants.double(pair):
+                c = within_spread(c, picture)
+            pairs.append(c)
         candidates += pairs
         matching += [c for c in pairs if c.matches()]
         if not matching:  # then the mistakes judged by the pattern of the pixels they change,
@@ -735,6 +746,7 @@ def _diagnose_one(observed: Observed, variants: Variants, ids: tuple[str, ...],
             found, ties, possible = _ranked(matching, candidates, variants)
             if set(found.mistakes) & catalogue.BY_PATTERN:
                 ties += [t for t in pattern_ties(found, patterned_pairs) if t not in ties]
+                possible = [p for p in possible if p not in ties]
         candidates += [p for p in patterned_pairs if p.mistakes in ties and p not in candidates]
     if found is base:
         verdict = "matches"
