@@ -13,13 +13,19 @@ code of an 8-bit image's transfer). The verdict is one of:
 * ``"unexplained"``: none of the above.
 
 Every variant's effect is reported: the share of the pixels that differ from the
-course rules that it explains, and the RMS difference after it. A variant that does
-not explain the image at TOLERANCE is judged again within its own rounding spread
-(:meth:`Variants.spread`), where that is wide at few enough pixels: a mistake that
-makes the tracer ill-conditioned (weights that grow level by level) cannot be
-rendered to TOLERANCE in float32 there; so are pairs with such a mistake. Variants that
-do not change the scene's render (glass mistakes without glass) are not tried in pairs,
-nor are pairs the renderer refuses.
+course rules that it explains, and the RMS difference after it. A mistake that makes
+the tracer ill-conditioned (weights that grow level by level, up to 32× per level
+when the normal is not flipped inside glass) cannot be rendered to TOLERANCE in
+float32: where its float32 render's rounding spread (:meth:`Variants.spread`) is wide
+at more pixels than the agreement lets differ (:meth:`Variants.ill_conditioned`),
+it and every pair with it (but acne's, judged by its pattern) are rendered in double
+precision (the course plugin's ``precision="double"``, as the student's program
+computes), on scenes whose shapes the kernel intersects itself. A variant that does
+not explain the image at TOLERANCE is judged again within its own rounding spread,
+where that is wide at few enough pixels (in double, that of the scene's float32
+values, which matters only where values grow huge). Variants that do not change the
+scene's render (glass mistakes without glass) are not tried in pairs, nor are pairs
+the renderer refuses.
 
 Pairs are tried when no single mistake explains the image, and otherwise those that
 add a mistake to an explaining single (one that changes nothing there gives the same
@@ -27,11 +33,10 @@ image; in a large image each is first compared on a grid of its pixels, SCREEN_S
 Of the candidates that explain it, the fewest mistakes is named (then the one judged
 within its spread at the fewest pixels, then the closest); another one is reported as
 explaining it equally well (``ties``) when it explains it as it is, or, with a named one
-judged within its spread too, when it nearly does within its own (TIE_MARGIN) and both
-render the same where float32 resolves them (:meth:`Variants.same_rules`: cut at the
-deepest depth at which neither's rounding spread is wide); one that matches within its
-spread but renders otherwise there is reported as not ruled out (``possible``), as is
-acne on top of a mistake float32 does not resolve. Acne (``ray-offset-missing``)
+judged within its spread (or by acne's pattern) too, when it nearly does within its
+own (TIE_MARGIN) and both render the same (:meth:`Variants.same_rules`); one that
+matches so but renders otherwise is reported as not ruled out (``possible``). Acne
+(``ray-offset-missing``)
 is judged by the pattern of the pixels it changes (ACNE_SPECKLE), last: on top of a
 single mistake whose render (as it is) explains by its values more of the image than
 acne alone does, by more than the agreement's allowance, the one that leaves the fewest
@@ -157,9 +162,9 @@ class Diagnosis:
     #: other sets of mistakes whose renders explain the image as well (verdict
     #: "mistakes"): on this scene they give the same image within what the file holds
     ties: list[tuple[str, ...]] = field(default_factory=list)
-    #: other sets of mistakes that explain the image within their rounding spread, as
-    #: the named one does, but render otherwise where float32 resolves them (verdict
-    #: "mistakes"): float32 cannot rule them out
+    #: other sets of mistakes that explain the image within their rounding spread or by
+    #: acne's pattern, as the named one does, but render otherwise (verdict
+    #: "mistakes"): the pixels so judged cannot rule them out
     possible: list[tuple[str, ...]] = field(default_factory=list)
     skipped: dict[str, str] = field(default_factory=dict)  # mistake id -> why not tried
     paths: dict[str, int] = field(default_factory=dict)  # class -> differing pixels in it
@@ -228,8 +233,8 @@ class Diagnosis:
                 why = ("the same image on this scene but for the acne, judged by where it "
                        "shows")
             else:
-                why = (f"at {100 * named.widened:.0f} % of the pixels float32 rounding cannot "
-                       "tell these renders apart, and elsewhere they render the same")
+                why = (f"at {100 * named.widened:.0f} % of the pixels rounding cannot tell "
+                       "these renders apart, and elsewhere they render the same")
             out.append("  explained equally by " + " or by ".join(
                 " + ".join(m) for m in self.explanations) + f": {why}")
             out.append(f"  {' + '.join(self.mistakes)} (the fewest mistakes) explains "
@@ -515,8 +520,7 @@ def _eta_keys(renderer: Any) -> list[str]:
 
 def _same(variants: Variants, a: tuple[str, ...], b: tuple[str, ...]) -> bool:
     """Whether the mistakes ``a`` and ``b`` give the same image: the same mistakes judged
-    by their pattern, and the rest the same rules as far as float32 resolves them
-    (:meth:`Variants.same_rules`)."""
+    by their pattern, and the rest the same rules (:meth:`Variants.same_rules`)."""
     from rtfit.integrator.mistakes import BY_PATTERN
 
     if set(a) & BY_PATTERN != set(b) & BY_PATTERN:

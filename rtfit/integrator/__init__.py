@@ -60,6 +60,13 @@ reference/bench/RESULTS.md §2 (throughput) and §9 (kernel targets).
    * - ``mistakes``
      - string (default empty): space-separated ids of common mistakes to make in place
        of the course rules (:mod:`~rtfit.integrator.mistakes`; primal renders only)
+   * - ``precision``
+     - ``"single"`` (default) or ``"double"``: the primal kernel's rays, hits, weights
+       and sums in float32 or float64 (the scene's float32 values widened; the image
+       rounded to float32 at the end), for rules whose weights grow level by level
+       (:class:`~rtfit.integrator.kernel.Reals`); primal renders of scenes whose
+       shapes the kernel intersects itself only (derivative renders, and scenes whose
+       bounded shapes Embree finds, refuse it)
 """
 
 from __future__ import annotations

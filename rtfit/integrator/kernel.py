@@ -2,11 +2,12 @@
 (:class:`Context`).
 
 The plugin's properties become :class:`Settings`; a render builds one :class:`Kernel`
-from them, the scene and the sensor. Each traced call of the rules receives a
-:class:`Context`, an immutable value passed down the calls: whether branches are
-symbolic or selects, the share of the light table a lane shades, the shadow-ray
-record or replay of a derivative level, and the differentiated coefficients bound for
-a group of lanes. Nothing the rules read is changed while they are traced.
+from them, the scene and the sensor, with the array types of its values
+(:class:`Reals`: float32, or float64 for ``precision="double"``). Each traced call of
+the rules receives a :class:`Context`, an immutable value passed down the calls: whether
+branches are symbolic or selects, the share of the light table a lane shades, the
+shadow-ray record or replay of a derivative level, and the differentiated coefficients
+bound for a group of lanes. Nothing the rules read is changed while they are traced.
 """
 
 from __future__ import annotations

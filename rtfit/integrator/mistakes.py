@@ -19,6 +19,12 @@ A refracted direction computed from a negative g² (``no-tir``) is, in C++, made
 at once with its weight times the background. With exact Fresnel the NaN g also makes
 F NaN, and the pixel NaN, as in C++.
 
+With ``normal-not-flipped`` Schlick's F reaches 32 inside glass, and the weights F and
+1 − F grow by up to 32× per level with opposite signs: a float32 render is rounding
+noise at many glass pixels beyond depth 2, where the C++ program's double is not.
+The plugin's ``precision="double"`` renders such a mistake in float64 (primal renders of
+analytic scenes), which :mod:`rtfit.diagnosis` uses for it and its pairs.
+
 The C++ reference program implements each mistake independently: built with
 ``-DRTFIT_MISTAKES`` (``rtfit.reference.build(mistakes=True)``), it accepts
 ``--mistake ID`` once per mistake (reference/README.md); tests/test_mistakes.py

@@ -5,7 +5,9 @@ local illumination) times the ray's weight, and its children. The lane continues
 one child and pushes the other onto a stack in Dr.Jit local memory (``max_depth``
 slots); when nothing is left it starts the pixel's next sample, whose camera ray it
 generates itself, so lanes never wait for a pixel's samples. With a long light table a
-pixel may run on several lanes, each shading a share of the lights.
+pixel may run on several lanes, each shading a share of the lights. The loop's values
+are of the kernel's :class:`~rtfit.integrator.kernel.Reals` (float32, or float64 with
+``precision="double"``); the sums it returns are float32.
 """
 
 from __future__ import annotations
