@@ -378,7 +378,10 @@ class Variants:
     def double(self, made: tuple[str, ...]) -> bool:
         """Whether :meth:`render` renders the mistakes ``made`` in double precision: one
         of them is ill-conditioned and the course plugin renders them so (not on a scene
-        whose shapes need Embree)."""
+        whose shapes need Embree). Never with acne among them: where acne shows follows
+        how each hit rounds, and in double it would show nearer where the student's
+        program shows it than in the float32 renders of acne's other pairs, which
+        :func:`_diagnose_one` weighs against it by the pixels they leave to its pattern."""
         from rtfit.integrator.mistakes import BY_PATTERN
 
         key = tuple(sorted(made))
