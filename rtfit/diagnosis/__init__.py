@@ -36,8 +36,8 @@ explaining it equally well (``ties``) when it explains it as it is, or, with a n
 judged within its spread (or by acne's pattern) too, when it nearly does within its
 own (TIE_MARGIN) and both render the same (:meth:`Variants.same_rules`); one that
 matches so but renders otherwise is reported as not ruled out (``possible``). Acne
-(``ray-offset-missing``)
-is judged by the pattern of the pixels it changes (ACNE_SPECKLE), last: on top of a
+(``ray-offset-missing``) is judged by the pattern of the pixels it changes
+(ACNE_SPECKLE), last: on top of a
 single mistake whose render (as it is) explains by its values more of the image than
 acne alone does, by more than the agreement's allowance, the one that leaves the fewest
 pixels to acne; else alone. Acne on top of another single that leaves to acne no more
@@ -364,6 +364,7 @@ class Variants:
         return self._render(key, "double" if self.double(key) else "single")
 
     def _render(self, key: tuple[str, ...], precision: str) -> np.ndarray:
+        """The render of the (sorted) mistakes ``key`` in ``precision``, made once."""
         at = (key, precision)
         if at not in self._renders:
             try:
