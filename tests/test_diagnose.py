@@ -190,13 +190,15 @@ def test_pairs_with_an_ill_conditioned_mistake_are_judged_as_they_are(mistakes_b
                                                                       refract):
     # With the flip missing the glass pixels' float32 renders are rounding noise at full
     # depth; rendered in double precision, its pairs match only an image they explain by
-    # their values, and none is judged within a rounding spread.
+    # their values (judged within a spread at many pixels only where their values grow
+    # huge, as with the refracted ray weighted by 1), none this one.
     pair = ("eta-not-inverted", "fresnel-swapped")
     d = rtfit.diagnose(reference.run(refract, mistakes=pair), refract)
     assert d.verdict == "mistakes" and set(d.mistakes) == set(pair), d.lines()
     assert d.ties == [] and d.to_json()["explanations"] == [list(d.mistakes)]
     assert not any(c.matches() for c in d.candidates if "normal-not-flipped" in c.mistakes)
-    assert all(c.widened <= 1 - MIN_AGREEING for c in d.candidates), d.lines()
+    assert all("normal-not-flipped" in c.mistakes for c in d.candidates
+               if c.widened > 1 - MIN_AGREEING), d.lines()
 
 
 @pytest.mark.parametrize("pair", [*MISTAKE_PAIRS, *MORE_PAIRS], ids="+".join)
