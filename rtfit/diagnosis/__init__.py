@@ -302,7 +302,8 @@ class Variants:
 
     One :class:`~rtfit.rendering.Renderer` per scene (the course plugin's settings
     replaced per render; Dr.Jit caches the kernels). :meth:`render` keeps each set of
-    mistakes' render (and a refusal), :meth:`classes` the path classes; ``count`` and
+    mistakes' render (and a refusal), in double precision where float32 does not
+    resolve it (:meth:`double`), :meth:`classes` the path classes; ``count`` and
     ``seconds`` say how many renders were made and how long they took.
     """
 
