@@ -478,6 +478,18 @@ def test_ties_are_only_mistakes_that_render_the_same(mistakes_binary, refract):
     assert d.lines()[1].endswith("the same image within what the file holds on this scene")
 
 
+def test_a_pair_float32_cannot_tell_from_the_ill_conditioned_mistake_is_named(mistakes_binary,
+                                                                              refract):
+    # Schlick's r0 wrong too changes the glass pixels by less than float32's rounding of
+    # the flip's missing, grown over five levels: in double precision it is named.
+    pair = ("normal-not-flipped", "schlick-wrong-r0")
+    d = rtfit.diagnose(reference.run(refract, mistakes=pair), refract)
+    assert d.verdict == "mistakes" and d.mistakes == pair, d.lines()
+    assert d.ties == [] and d.possible == [], d.lines()
+    alone = next(c for c in d.candidates if c.mistakes == ("normal-not-flipped",))
+    assert not alone.matches(), d.lines()
+
+
 def test_acne_on_top_of_an_ill_conditioned_mistake_is_named(mistakes_binary, refract):
     # At full depth the missing flip's float32 render is rounding noise at many glass
     # pixels; in double precision it explains the image by its values but for acne's
