@@ -137,7 +137,8 @@ class Renderer:
 
     ``mistakes`` (ids of :mod:`rtfit.integrator.mistakes`, or one space-separated
     string) renders with those common mistakes in place of the course rules (primal
-    renders with deterministic branching only).
+    renders with deterministic branching only). ``precision="double"`` renders in float64
+    (primal renders of analytic scenes only; the image is float32).
 
     Threads: renders are serialised by a process-wide lock in the integrator, so
     two threads may render the same scene or share one ``Renderer``; their renders
@@ -156,11 +157,13 @@ class Renderer:
                  max_depth: int | None = None, variant: str | None = None,
                  size: tuple[int, int] | None = None, cutoff: float = 0.0,
                  ray_offset: str = modes.DEFAULT_RAY_OFFSET, edges: bool = True,
-                 mistakes: str | Iterable[str] = ()):
+                 mistakes: str | Iterable[str] = (),
+                 precision: str = modes.DEFAULT_PRECISION):
         from rtfit import _mitsuba
         from rtfit.translate import INTEGRATOR_ID, image_size, load, to_mitsuba
 
         self.spp = check_spp(spp)
+        modes.check("precision", precision, modes.PRECISIONS, RenderError)
         if size is not None:
             size = image_size(size, RenderError)
         if isinstance(cutoff, bool) or not isinstance(cutoff, numbers.Real) or not (
@@ -183,6 +186,8 @@ class Renderer:
                 description[INTEGRATOR_ID]["edges"] = False
             if made:
                 description[INTEGRATOR_ID]["mistakes"] = " ".join(sorted(made))
+            if precision != modes.DEFAULT_PRECISION:
+                description[INTEGRATOR_ID]["precision"] = precision
             self.mi_scene = load(description)
         except RtfitError:
             raise
@@ -223,7 +228,8 @@ def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1,
            max_depth: int | None = None, seed: int = 0,
            variant: str | None = None, size: tuple[int, int] | None = None,
            cutoff: float = 0.0, ray_offset: str = modes.DEFAULT_RAY_OFFSET,
-           mistakes: str | Iterable[str] = ()) -> np.ndarray:
+           mistakes: str | Iterable[str] = (),
+           precision: str = modes.DEFAULT_PRECISION) -> np.ndarray:
     """Render a scene with the course integrator.
 
     Args:
@@ -243,11 +249,13 @@ def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1,
             start (:mod:`rtfit.integrator`); ``"mitsuba"`` renders as stock Mitsuba does.
         mistakes: ids of common mistakes (:mod:`rtfit.integrator.mistakes`) to make in
             place of the course rules, or one space-separated string; none by default.
+        precision: ``"single"`` (default) or ``"double"``: float64 arithmetic in the
+            kernel (analytic scenes only).
 
     Returns:
         Linear RGB, float32, shape (H, W, 3).
     """
     renderer = Renderer(scene_or_path, spp=spp, fresnel=fresnel, branching=branching,
                         max_depth=max_depth, variant=variant, size=size, cutoff=cutoff,
-                        ray_offset=ray_offset, mistakes=mistakes)
+                        ray_offset=ray_offset, mistakes=mistakes, precision=precision)
     return renderer.render(seed)

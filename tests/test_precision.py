@@ -8,7 +8,6 @@ program's mistakes build (which works in double) by the agreement rule.
 
 from __future__ import annotations
 
-import dataclasses
 import pathlib
 import sys
 
@@ -31,10 +30,7 @@ def mistakes_binary() -> pathlib.Path:
 
 
 def _renderer(scene, precision: str, made: tuple[str, ...] = ()) -> rtfit.Renderer:
-    r = rtfit.Renderer(scene)
-    r.integrator.settings = dataclasses.replace(r.integrator.settings, precision=precision,
-                                                mistakes=frozenset(made))
-    return r
+    return rtfit.Renderer(scene, precision=precision, mistakes=made)
 
 
 def _differing(ours: np.ndarray, theirs: np.ndarray) -> float:
@@ -75,6 +71,8 @@ def test_the_precision_property_is_validated():
     with pytest.raises(RuntimeError) as info:
         mi.load_dict({"type": "course", "precision": "quad"})
     assert "course: precision must be one of single, double, not 'quad'" in str(info.value)
+    with pytest.raises(rtfit.RtfitError, match="^precision must be one of single, double, not 'quad'$"):
+        rtfit.Renderer(ball_scene("refract.cfg", (8, 6)), precision="quad")
 
 
 def test_double_is_refused_for_derivative_renders():
