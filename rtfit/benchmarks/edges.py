@@ -11,8 +11,9 @@ on an emissive ball (:data:`LAMP_CFG`), at a small size:
   ``AD_SPP`` render, edges included (:mod:`rtfit.integrator.footprint`); θ enters the
   Mitsuba parameters as ``v0 + δ·v'`` with ``δ`` the
   differentiated variable (at 0) and ``v'`` the tangent of
-  :func:`rtfit.translate.mitsuba_values` (a float64 central difference: the values are
-  smooth functions of θ), as a fit's AD Jacobian does. The image-summed derivative is
+  :func:`rtfit.translate.mitsuba_values` (a central difference over
+  :func:`rtfit.fitting._model.tangent_step`: the values are smooth functions of θ), as
+  a fit's AD Jacobian does. The image-summed derivative is
   the sum of the derivative image over pixels and channels;
 * **AD, reverse**: ``dr.backward`` of the image's sum, same render and seed;
 * **AD, point samples**: forward mode with ``edges=False``: the point samples' own
@@ -226,9 +227,9 @@ class Probe:
 
     def linearised(self) -> Any:
         """Put ``v0 + δ·v'`` into the parameters; return δ (grad-enabled, at 0)."""
-        from rtfit.fitting._model import linearise
+        from rtfit.fitting._model import linearise, tangent_step
 
-        eps = 1e-6 * max(abs(self.theta), 1.0)
+        eps = tangent_step(self.theta)
         return linearise(self.mi, self.renderer.params, self.values(self.theta),
                          self.values(self.theta + eps), self.values(self.theta - eps), eps)
 

@@ -282,8 +282,9 @@ class RenderModel(ForwardModel):
         """Forward-mode AD: each parameter's tangent pushed through its Mitsuba values.
 
         The tangent of every Mitsuba value is a central difference of
-        :func:`rtfit.translate.mitsuba_values` in float64 (they are smooth functions of
-        the parameters), so this needs no second mapping from the scene to Mitsuba. One
+        :func:`rtfit.translate.mitsuba_values` over :func:`tangent_step` (they are smooth
+        functions of the parameters), so this needs no second mapping from the scene to
+        Mitsuba. One
         differentiated render serves every column (one source per parameter); its
         samples are those ``mi.render`` gives its derivative render.
         """
@@ -291,7 +292,7 @@ class RenderModel(ForwardModel):
         base = self._mitsuba_values(theta)
         slopes = []
         for j in range(len(self.params)):
-            eps = 1e-6 * max(abs(theta[j]), 1.0)
+            eps = tangent_step(theta[j])
             e = np.zeros_like(theta)
             e[j] = eps
             slopes.append(_slopes(base, self._mitsuba_values(theta + e),
@@ -321,6 +322,19 @@ def _owned(mi: Any, values: np.ndarray) -> Any:
     out = mi.Float(values.astype(np.float32).tolist())
     dr.make_opaque(out)
     return out
+
+
+#: the step of the tangents' central differences, relative to max(|θ|, 1). Mitsuba's
+#: transforms and vertices are float32: each side's rounding (half an ulp of the value)
+#: over a step of 1e-6 puts errors of a few per cent into the slope of a sphere's centre
+#: or a quad's corner; at 1e-3 they are below 1e-4, and the values are linear in θ
+#: (translations, scales, vertices) or smooth (the camera's look-at, its field of view)
+TANGENT_STEP = 1e-3
+
+
+def tangent_step(theta: float) -> float:
+    """The central-difference step of θ's Mitsuba values' tangents."""
+    return TANGENT_STEP * max(abs(theta), 1.0)
 
 
 def _slopes(base: dict[str, Any], plus: dict[str, Any], minus: dict[str, Any],
