@@ -33,6 +33,7 @@ import mitsuba as mi
 from rtfit import plugins
 from rtfit.errors import RenderError
 from rtfit.integrator import footprint, limits, rules, tables
+from rtfit.integrator.camera import sample_offset
 from rtfit.integrator.intersect import Found, Hit, attach, ray_offset, search, spawn
 from rtfit.integrator.kernel import Context, Kernel, ShadowRecord, ShadowReplay
 
@@ -179,7 +180,7 @@ class _Packed:
 
 
 def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]] | None,
-                  key: Any, level: int, kept: Any = None
+                  key: Any, level: int, kept: Any = None, room: Any = None
                   ) -> tuple[Found, Any, ShadowRecord | None, tuple | None, list,
                              tuple[Any, Any]]:
     """A level's nearest hits, material codes, shadow tests, children, group masks
@@ -194,7 +195,8 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
     pass read these results instead of re-tracing the level's rays; the children's
     derivatives are attached to these values where the next level reads them. ``kept``
     (silhouette twins: 0, the level's rays: 1) scales the children's recorded weights:
-    a twin's descendants carry no value, only its weight's derivative.
+    a twin's descendants carry no value, only its weight's derivative. ``room``: the
+    samples' distances from the image's sides (:func:`footprint.side_share`).
     """
     with dr.suspend_grad():
         n = dr.width(o)
@@ -213,7 +215,7 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
         if diffs is not None:
             spread = [footprint.spread(K, found, o, d, w, k, key, alive, code, dO, dD,
                                        specular) for dO, dD in diffs]
-            foot = footprint.at_hit(K, spread, hit0.uv is not None)
+            foot = footprint.at_hit(K, spread, hit0.uv is not None, room)
         children = None
         if specular:
             # No shadow log inside: real branches.
@@ -296,6 +298,15 @@ class _Rays:
         self.K, self.pixel, self.sub = K, pixel, sub
         self.records = self.src = self.parents = self.par = self.is_a = None
         self.silhouettes: footprint.Silhouettes | None = None
+        #: per lane, its sample's distances from the image's nearest sides along x and
+        #: y (pixels; edges only)
+        self.room: Any = None
+        if K.settings.edges:
+            W, H = K.camera.width, K.camera.height
+            fx, fy = sample_offset(pixel, sub, K.spp, K.seed)
+            x, y = mi.Float64(pixel % W) + fx, mi.Float64(pixel // W) + fy
+            self.room = mi.Vector2f(mi.Float(dr.minimum(x, W - x)),
+                                    mi.Float(dr.minimum(y, H - y)))
         #: per lane, the glass sphere whose rim band the lane or an ancestor hit
         #: (:attr:`~rtfit.integrator.footprint.Silhouettes.frozen`); None if none
         self.frozen: Any = None
@@ -308,6 +319,8 @@ class _Rays:
         self.pixel, self.silhouettes = pixel, None
         if self.frozen is not None:
             self.frozen = dr.gather(mi.UInt32, self.frozen, parent)
+        if self.room is not None:
+            self.room = dr.gather(mi.Vector2f, self.room, parent)
 
     def add_twins(self, near: Any, silhouettes: footprint.Silhouettes) -> Any:
         """Append the twins of the rays ``near``; the lanes' sources (for other per-lane
@@ -323,6 +336,8 @@ class _Rays:
             if self.par is not None:
                 self.par = dr.gather(mi.UInt32, self.par, at)
         self.silhouettes = silhouettes
+        if self.room is not None:
+            self.room = dr.gather(mi.Vector2f, self.room, at)
         inherited = (dr.full(mi.UInt32, limits.NONE, dr.width(at)) if self.frozen is None
                      else dr.gather(mi.UInt32, self.frozen, at))
         self.frozen = dr.select(silhouettes.frozen != limits.NONE, silhouettes.frozen,
@@ -405,7 +420,7 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
             o0, d0, w0 = rays(None, ad=False)
             diffs = rays.differentials() if K.settings.edges else None
             twins = (None if diffs is None
-                     else footprint.silhouettes(K, o0, d0, w0, diffs, level))
+                     else footprint.silhouettes(K, o0, d0, w0, diffs, level, rays.room))
             if twins is not None:
                 at = rays.add_twins(*twins)
                 pixel = rays.pixel
@@ -415,7 +430,7 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
                 diffs = rays.differentials()
         found, code, log, children, masks, foot = _level_search(
             K, o0, d0, w0, diffs, key, level,
-            None if rays.silhouettes is None else rays.silhouettes.kept)
+            None if rays.silhouettes is None else rays.silhouettes.kept, rays.room)
         spec = None  # the specular group: its lanes, width and differentiated children
         outputs = []  # the groups' radiance and pixels (forward columns)
         for kind, lanes in _groups(masks):

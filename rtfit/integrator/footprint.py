@@ -70,16 +70,44 @@ def spread(K: Any, found: Found, o: Any, d: Any, w: Any, k: Any, key: Any, alive
                   None if a1 is None else a1 - a2, None if b1 is None else b1 - b2)
 
 
-def at_hit(K: Any, spreads: list[Spread], want_uv: bool) -> tuple[Any, Any]:
-    """The footprint at the hits: its half-width (world units) and its half-extents along
-    the texture axes (the box around the parallelogram that :data:`TEXTURE_PIXELS`
-    pixels map to; ``spreads`` are over one sample's cell)."""
+def at_hit(K: Any, spreads: list[Spread], want_uv: bool, room: Any = None
+           ) -> tuple[Any, Any]:
+    """The footprint at the hits: its half-width (world units) and the checker's box
+    filter: its half-extents along the texture axes (x, y: the box around the
+    parallelogram that :data:`TEXTURE_PIXELS` pixels map to, shrunk near the image's
+    sides, :func:`side_share`) and its derivative's gain (z). ``spreads`` are over one
+    sample's cell; ``room``: the samples' distances from the image's sides (pixels)."""
     x, y = spreads
     width = 0.5 * dr.maximum(dr.norm(x.p), dr.norm(y.p))
     if not want_uv:
         return width, None
-    cells = TEXTURE_PIXELS * max(1, math.isqrt(K.spp))
-    return width, (0.5 * cells) * (dr.abs(x.uv) + dr.abs(y.uv))
+    per_pixel = max(1, math.isqrt(K.spp))
+    extent = (0.5 * TEXTURE_PIXELS * per_pixel) * (dr.abs(x.uv) + dr.abs(y.uv))
+    keep, gain = 1.0, 1.0
+    if room is not None:
+        # How far the box reaches along the image's axes (pixels): the image of its
+        # corners through the inverse of the texture coordinates' change per pixel.
+        det = dr.maximum(dr.abs(x.uv.x * y.uv.y - y.uv.x * x.uv.y), limits.TINY) * per_pixel
+        keep, gain = side_share(room, (dr.abs(y.uv.y) * extent.x + dr.abs(y.uv.x) * extent.y) / det,
+                                (dr.abs(x.uv.y) * extent.x + dr.abs(x.uv.x) * extent.y) / det)
+    return width, mi.Vector3f(extent.x * keep, extent.y * keep, gain)
+
+
+def side_share(room: Any, reach_x: Any, reach_y: Any) -> tuple[Any, Any]:
+    """How much of a box filter a sample keeps near the image's sides, and the gain of
+    its derivative.
+
+    A sample's filter reaching ``reach_x``, ``reach_y`` pixels along the image's axes sees
+    the edges within it. Within that reach of a side (``room``: the sample's distances
+    from the nearest side along x and y, in pixels) it would see edges beyond the side,
+    which the image does not contain, and fewer samples would see the edges just inside
+    it. There the filter shrinks about the sample to the side (by ``keep``: its distance
+    over the reach) and its derivative counts ``gain`` = 2·keep times that of the shrunk
+    filter: every edge inside the image is seen in full, none beyond it (exactly so where
+    the filter's extent towards the side is a box)."""
+    keep = dr.minimum(dr.minimum(room.x / dr.maximum(reach_x, limits.TINY),
+                                 room.y / dr.maximum(reach_y, limits.TINY)), 1.0)
+    return keep, dr.select(keep < 1.0, 2.0 * keep, 1.0)
 
 
 #: the checker's box filter spans this many pixels on each axis (quads' edges and
@@ -102,13 +130,15 @@ def _filtered_wave(x: Any, h: Any) -> Any:
     return (_ramp_integral(x + h) - _ramp_integral(x - h)) / (2.0 * h)
 
 
-def odd_share(uv: Any, size: Any, extent: Any) -> Any:
-    """The share of the footprint (half-extents ``extent``, texture units) on the checker's
-    odd cells: value 0, derivative that of the box-filtered checker."""
-    h = dr.maximum(dr.detach(extent) / size, limits.TINY)
+def odd_share(uv: Any, size: Any, box: Any) -> Any:
+    """The share of the footprint (half-extents ``box.x``, ``box.y``, texture units) on
+    the checker's odd cells: value 0, derivative that of the box-filtered checker times
+    ``box.z`` (:func:`at_hit`)."""
+    box = dr.detach(box)
+    hx, hy = (dr.maximum(e / size, limits.TINY) for e in (box.x, box.y))
     x, y = uv.x / size, uv.y / size
-    share = 0.5 * (1.0 - _filtered_wave(x, h.x) * _filtered_wave(y, h.y))
-    return share - dr.detach(share)
+    share = 0.5 * (1.0 - _filtered_wave(x, hx) * _filtered_wave(y, hy))
+    return (share - dr.detach(share)) * box.z
 
 
 def _covered(depth: Any, half_width: Any) -> Any:
@@ -202,7 +232,9 @@ class Silhouettes:
     prim: Any  # the sphere, quad or plane per lane (primitive index; limits.NONE: none)
     kept: Any  # 1 for the level's rays, 0 for twins
     sign: Any  # +1 for inside twins, −1 for outside twins, 0 for the level's rays
-    width: Any  # the footprint's half-width at the silhouette
+    #: the half-width in the coverage c: the footprint's at the silhouette, near the
+    #: image's sides the band the lane sees over its derivative's gain (:func:`side_share`)
+    width: Any
     turn: Any  # twins: what their direction adds (0 elsewhere)
     #: the glass sphere whose rim band a level's ray hits (limits.NONE elsewhere): its
     #: derivative in that sphere and in the ray leaves to the twins
@@ -231,7 +263,8 @@ class Silhouettes:
 def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
     """Per sphere: (index, g, footprint half-width, the closest point's t, the first
     surface's t, the outward direction there; where the rim is ahead; whether it is
-    glass)."""
+    glass; how g changes with the ray (a function of its change in origin and
+    direction))."""
     glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
     for i, s in enumerate(K.t.spheres):
         co = s.centre - o
@@ -243,8 +276,10 @@ def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
         t0 = tc - dr.sqrt(dr.maximum(dr.square(s.radius) - m * m, 0.0))  # its entry
         width = footprint_at(tc)
         # (a footprint as wide as the sphere does not see a straight edge)
-        yield (i, g, width, tc, dr.select(g < 0, t0, tc), -perp / dr.maximum(m, limits.TINY),
-               outside & (tc > 0) & (width < LARGEST * s.radius), s.mid in glass)
+        out = -perp / dr.maximum(m, limits.TINY)
+        yield (i, g, width, tc, dr.select(g < 0, t0, tc), out,
+               outside & (tc > 0) & (width < LARGEST * s.radius), s.mid in glass,
+               lambda dO, dD, out=out, tc=tc: dr.dot(out, dr.fma(dD, tc, dO)))
 
 
 def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
@@ -257,9 +292,17 @@ def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
         g, out, t, cos = _flat_distance("quad", f.origin, f.A, f.B, f.normal, f.h, o, d)
         width = footprint_at(t) / dr.maximum(dr.abs(cos), 0.05)
         small = width < LARGEST * _shorter_side(f.A, f.B)
+        # (the ray's shift at the plane, slid along the ray onto it)
+        along = dr.dot(out, d) / dr.select(dr.abs(cos) > 0.05, cos, dr.sign(cos) * 0.05)
+
+        def rate(dO: Any, dD: Any, out: Any = out, t: Any = t, along: Any = along,
+                 normal: Any = f.normal) -> Any:
+            shift = dr.fma(dD, t, dO)
+            return dr.dot(out, shift) - along * dr.dot(normal, shift)
+
         # (not the quad a ray starts on)
         yield (first_flat + i, g, width, t, t, out,
-               small & (t > START * (1.0 + dr.max(dr.abs(o)))), False)
+               small & (t > START * (1.0 + dr.max(dr.abs(o)))), False, rate)
 
 
 def _horizon_distance(normal: Any, h: Any, o: Any, d: Any) -> tuple[Any, Any]:
@@ -283,7 +326,7 @@ def _plane_horizons(K: Any, o: Any, d: Any, footprint_far: Any) -> Any:
         off = dr.abs(dr.dot(f.normal, o) - f.h) > START * (1.0 + dr.max(dr.abs(o)))
         # (not the plane a ray starts on)
         yield (first_flat + i, g, width, 1.0, dr.select(g < 0, t_hit, dr.inf), out,
-               off & (width < LARGEST), False)
+               off & (width < LARGEST), False, lambda dO, dD, out=out: dr.dot(out, dD))
 
 
 def _shorter_side(A: Any, B: Any) -> Any:
@@ -315,15 +358,16 @@ def _flat_distance(kind: str, origin: Any, A: Any, B: Any, normal: Any, h: Any, 
 
 
 def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
-                level: int) -> tuple[Any, Silhouettes] | None:
+                level: int, room: Any = None) -> tuple[Any, Silhouettes] | None:
     """The lanes with a silhouette in their footprint (detached): the lanes' sources (the
     level's rays, then their twins), and the level's :class:`Silhouettes`; None if none.
 
     A sphere's rim, a quad's edge or a plane's horizon (up to :data:`HORIZON_DEPTH`)
     counts where the ray passes it ahead within the footprint's half-width (a sphere's:
-    within :data:`RIM_BAND_PIXELS`), nothing lies between, and the ray does not start on
-    or in the sphere (on the quad, the plane). Twins (weight 0) and their descendants add
-    no twins.
+    within :data:`RIM_BAND_PIXELS`; near the image's sides, ``room`` (pixels) from them,
+    less: :func:`side_share`), nothing lies between, and the ray does not start on or in
+    the sphere (on the quad, the plane). Twins (weight 0) and their descendants add no
+    twins.
     """
     from rtfit.integrator.intersect import occluded
 
@@ -336,7 +380,9 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     best = dr.full(mi.UInt32, limits.NONE, n)
     closest = dr.full(mi.Float, 1.0, n)  # |g| / width of the best so far
     g_best = dr.zeros(mi.Float, n)
-    width_best = dr.full(mi.Float, 1.0, n)
+    width_best = dr.full(mi.Float, 1.0, n)  # the band's half-width
+    reach_best = dr.full(mi.Float, 1.0, n)  # how far from the edge the lane sees it
+    weight_best = dr.full(mi.Float, 1.0, n)  # Silhouettes.width
     t_turn = dr.zeros(mi.Float, n)
     t_block = dr.zeros(mi.Float, n)
     out_best = dr.zeros(mi.Vector3f, n)
@@ -345,15 +391,28 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     far = 0.5 * dr.maximum(dr.norm(dDx), dr.norm(dDy))  # (an angle: at infinity)
     rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at),
             *(_plane_horizons(K, o, d, far) if level <= HORIZON_DEPTH else ())]
-    band = RIM_BAND_PIXELS * 2 * max(1, math.isqrt(K.spp))  # (in half-widths of a cell)
-    for index, g, width, tt, tb, out, ahead, glass in rims:
+    per_pixel = max(1, math.isqrt(K.spp))
+    band = RIM_BAND_PIXELS * 2 * per_pixel  # (in half-widths of a cell)
+    for index, g, width, tt, tb, out, ahead, glass, rate in rims:
         if index < len(K.t.spheres):
             width = width * band
-        q = dr.abs(g) / dr.maximum(width, limits.TINY)
+        reach, gain = width, 1.0
+        if room is not None:
+            # How far along the image's axes (pixels) the edge's points the band sees lie
+            # from the sample: g changes by (gx, gy) per cell, and the nearest point of
+            # the edge is g·(gx, gy)/|(gx, gy)|² cells away.
+            gx, gy = (rate(dO, dD) for dO, dD in diffs)
+            across = dr.maximum(dr.fma(gx, gx, gy * gy), limits.TINY) * per_pixel
+            keep, gain = side_share(room, width * dr.abs(gx) / across,
+                                    width * dr.abs(gy) / across)
+            reach = width * keep
+        q = dr.abs(g) / dr.maximum(reach, limits.TINY)
         ok = live & ahead & (q < closest) & (width > 0)
         best = dr.select(ok, index, best)
         closest = dr.select(ok, q, closest)
         g_best, width_best = dr.select(ok, g, g_best), dr.select(ok, width, width_best)
+        reach_best = dr.select(ok, reach, reach_best)
+        weight_best = dr.select(ok, reach / gain, weight_best)
         t_turn, t_block = dr.select(ok, tt, t_turn), dr.select(ok, tb, t_block)
         out_best = dr.select(ok, out, out_best)
         glass_best = dr.select(ok, glass, glass_best)
@@ -362,26 +421,30 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     best = dr.select(found, best, limits.NONE)
     frozen = dr.select(found & glass_best & (g_best < 0), best, limits.NONE)
     # One kernel evaluates the mask and what the twins read (not one kernel each).
-    dr.schedule(best, g_best, width_best, t_turn, out_best, glass_best, frozen)
+    dr.schedule(best, g_best, width_best, reach_best, weight_best, t_turn, out_best,
+                glass_best, frozen)
     near = dr.compress(found)
     if dr.width(near) == 0:
         return None
     # Two twins pass just inside and just outside the edge: the radiance on either
-    # side at the edge itself; inside a glass rim, at the band's inner side.
+    # side at the edge itself; inside a glass rim, at the inner side of the band the
+    # lane sees.
     g = dr.gather(mi.Float, g_best, near)
     width = dr.gather(mi.Float, width_best, near)
+    weight = dr.gather(mi.Float, weight_best, near)
     t = dr.maximum(dr.gather(mi.Float, t_turn, near), limits.TINY)
     out = dr.gather(mi.Vector3f, out_best, near)
-    inside = dr.select(dr.gather(mi.Bool, glass_best, near), 1.0, TWIN_GAP)
+    inside = dr.select(dr.gather(mi.Bool, glass_best, near),
+                       dr.gather(mi.Float, reach_best, near), TWIN_GAP * width)
     k = dr.width(near)
-    turns = [out * (-(g + gap * width) / t) for gap in (inside, -TWIN_GAP)]
+    turns = [out * (-(g + gap) / t) for gap in (inside, -TWIN_GAP * width)]
     near2 = tables.concat([near, near])
     sil = Silhouettes(
         prim=tables.concat([best, dr.gather(mi.UInt32, best, near2)]),
         kept=tables.concat([dr.full(mi.Float, 1.0, n), dr.zeros(mi.Float, 2 * k)]),
         sign=tables.concat([dr.zeros(mi.Float, n), dr.full(mi.Float, 1.0, k),
                         dr.full(mi.Float, -1.0, k)]),
-        width=tables.concat([width_best, width, width]),
+        width=tables.concat([weight_best, weight, weight]),
         turn=mi.Vector3f(*(tables.concat([dr.zeros(mi.Float, n), turns[0][c], turns[1][c]])
                            for c in range(3))),
         frozen=tables.concat([frozen, dr.full(mi.UInt32, limits.NONE, 2 * k)]))
