@@ -141,3 +141,25 @@ def test_own_references_name_rows_of_the_table():
         # a finer step takes at least as many times the samples; no entry is a no-op
         assert isinstance(divisor, int) and isinstance(samples, int)
         assert 1 <= divisor <= samples and samples > 1
+
+
+@pytest.mark.parametrize(("label", "name"), [("lamp", "sphere0.center:x"),
+                                             ("lamp", "sphere0.radius"),
+                                             ("ball", "quad0.corner:x")])
+def test_the_probes_tangents_are_the_values_slopes(label, name):
+    """The probe (as a fit's AD Jacobian) moves Mitsuba's float32 transforms and vertices
+    along the central difference of their values: its step keeps their rounding out of
+    the slope (each value's moves by exactly 1 per unit of θ, or not at all)."""
+    from rtfit.fitting._model import _slopes, tangent_step
+
+    source = {"lamp": "lamp", "ball": "crosscheck.cfg"}[label]
+    probe = bench.Probe(bench._scene(source, bench.QUICK_SIZE), name, bench.QUICK_SIZE, 1)
+    eps = tangent_step(probe.theta)
+    slopes = _slopes(probe.values(probe.theta), probe.values(probe.theta + eps),
+                     probe.values(probe.theta - eps), eps)
+    moved = np.concatenate([np.ravel(s) for s in slopes.values()])
+    moved = moved[np.abs(moved) > 0.5]
+    assert moved.size > 0
+    # Each side's value is rounded by half a float32 ulp (6e-8 of |v|), the two over a
+    # step of 2e-3·max(|θ|, 1): at most 6e-5 of the slope here (|v| ≤ max(|θ|, 1)).
+    np.testing.assert_allclose(np.abs(moved), 1.0, atol=2e-4)

@@ -207,3 +207,30 @@ def test_silhouette_twins_and_their_descendants_carry_no_value():
     ad = dr.grad(image).numpy().astype(np.float64)
     assert abs(ad.sum() / fd.sum() - 1) < 0.005, (ad.sum(), fd.sum())
 
+
+
+def test_an_edge_along_the_images_side_counts_in_full():
+    """An emitter's edge runs down the image a twentieth of a pixel inside its left side.
+    Its motion changes the pixel-integrated image by the contrast times its length in
+    pixels; a sample's band reaching past the side would count the edge beyond it, and
+    fewer samples would see it inside (a third of it lost here)."""
+    import math
+
+    W, H = 96, 72
+    tan_x = math.tan(math.radians(20)) * W / H
+    pixel = 2 * tan_x * 9 / W  # (world units at the emitter, 9 from the eye)
+    edge = -9 * tan_x + 0.05 * pixel
+    cfg = f"""image {W} {H}
+camera eye 0 0 6 lookat 0 0 0 up 0 1 0 fovy 40
+background 0.5 0.5 0.5
+max_depth 1
+material lamp emissive radiance 2 2 2
+quad corner {edge!r} -10 -3 edge1 20 0 0 edge2 0 20 0 material lamp
+"""
+    scene = rtfit.parse_cfg(cfg, "side.cfg")
+    forward, reverse = bench.Probe(scene, "quad0.corner:x", (W, H), AD_SPP).ad(bench.AD_SEED)
+    exact = -3 * (2 - 0.5) * H / pixel  # (three channels; the edge uncovers the background)
+    # The few samples per row that see the edge within half a cell of it make the sum's
+    # noise a few per cent; 12 % leaves about four times that.
+    assert forward.sum() == pytest.approx(exact, rel=0.12)
+    assert reverse == pytest.approx(forward.sum(), rel=1e-4)
