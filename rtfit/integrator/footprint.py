@@ -23,6 +23,9 @@ directly, in mirrors or through glass, and a plane's horizon count through twin 
 (:func:`silhouettes`).
 Across a glass sphere's rim the radiance is continuous but changes too fast to sample:
 twins at either side of a band along it take its share.
+Near the image's sides a sample's filter shrinks to stay inside the image, and its
+derivative counts more (:func:`side_share`): the image contains the edges inside its
+sides, in full, and none beyond them.
 """
 
 from __future__ import annotations
