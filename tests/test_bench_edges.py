@@ -43,6 +43,9 @@ def test_quick_run_has_every_row_and_its_section(quick):
         # the quick run leaves REFERENCES to the full run: a fit's step and FD_SPP throughout
         assert r["step"] == r["fit_step"] and r["fd_spp"] == data["fd_spp"]
         assert r["step_converged"] == bench.step_converged(r["fd_sums"], r["fd_half_sums"])
+        # the AD sums over seeds start with the row's own render
+        assert len(r["ad_seed_sums"]) == 1 + len(bench.AD_SPREAD_SEEDS)
+        assert r["ad_seed_sums"][0] == r["ad_forward_sum"]
         assert r["met"] == (r["sum_within_tolerance"] and r["correlation_met"])
     assert data["met"] == sum(r["met"] for r in data["rows"])
     section = load("edges").summary(data).strip()

@@ -16,6 +16,8 @@ on an emissive ball (:data:`LAMP_CFG`), at a small size:
   a fit's AD Jacobian does. The image-summed derivative is
   the sum of the derivative image over pixels and channels;
 * **AD, reverse**: ``dr.backward`` of the image's sum, same render and seed;
+* **AD over seeds**: the forward-mode image sum's mean over :data:`AD_SEED` and
+  :data:`AD_SPREAD_SEEDS` ± its standard error: one AD render's own noise;
 * **AD, point samples**: forward mode with ``edges=False``: the point samples' own
   derivative, which misses every edge's motion;
 * **finite differences**: central differences of ``FD_SPP`` renders with common random
@@ -68,6 +70,10 @@ FD_SEEDS = (11, 12)
 #: several times larger
 FD_SUM_SEEDS = (*FD_SEEDS, 13, 14, 15, 16)
 AD_SEED = 5
+#: further seeds of the AD render (forward mode): the mean of its image sums over them and
+#: :data:`AD_SEED`, with its standard error, shows how much of a row's miss is one AD
+#: render's own noise (a row's AD, as a fit's Jacobian, is one render's)
+AD_SPREAD_SEEDS = (6, 7, 8, 9, 10)
 QUICK_SIZE = (40, 30)
 QUICK_AD_SPP = 4
 QUICK_FD_SPP = 64
@@ -233,8 +239,8 @@ class Probe:
         return linearise(self.mi, self.renderer.params, self.values(self.theta),
                          self.values(self.theta + eps), self.values(self.theta - eps), eps)
 
-    def ad(self, seed: int) -> tuple[np.ndarray, float]:
-        """The forward-mode derivative image and the reverse-mode derivative of its sum."""
+    def forward(self, seed: int) -> np.ndarray:
+        """The forward-mode derivative image."""
         import drjit as dr
 
         mi, r = self.mi, self.renderer
@@ -242,6 +248,15 @@ class Probe:
         image = mi.render(r.mi_scene, r.params, spp=r.spp, seed=seed)
         dr.forward(delta)
         forward = np.asarray(dr.grad(image), dtype=np.float64)
+        self.assign(self.values(self.theta))  # no gradient-tracked values left behind
+        return forward
+
+    def ad(self, seed: int) -> tuple[np.ndarray, float]:
+        """The forward-mode derivative image and the reverse-mode derivative of its sum."""
+        import drjit as dr
+
+        mi, r = self.mi, self.renderer
+        forward = self.forward(seed)
         delta = self.linearised()
         image = mi.render(r.mi_scene, r.params, spp=r.spp, seed=seed)
         dr.backward(dr.sum(image, axis=None))
@@ -272,6 +287,7 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
     probe.step, fd_spp = fit_step / divisor, fd_spp * samples
     forward, reverse = probe.ad(AD_SEED)
     t_ad = time.perf_counter() - t0
+    ad_sums = [float(forward.sum())] + [float(probe.forward(s).sum()) for s in AD_SPREAD_SEEDS]
     t1 = time.perf_counter()
     points, _ = Probe(scene, name, size, ad_spp, edges=False).ad(AD_SEED)
     t_points = time.perf_counter() - t1
@@ -287,6 +303,8 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
         "scene": label, "parameter": name, "value": probe.theta, "step": probe.step,
         "step_source": probe.step_source, "fit_step": fit_step, "fd_spp": fd_spp,
         "ad_forward_sum": ad_sum, "ad_reverse_sum": reverse,
+        "ad_seed_sums": ad_sums, "ad_sum_mean": float(np.mean(ad_sums)),
+        "ad_sum_error": standard_error(ad_sums),
         "ad_forward_abs_sum": float(np.abs(forward).sum()),
         "forward_reverse_relative": (abs(ad_sum - reverse) / max(abs(ad_sum), abs(reverse))
                                      if max(abs(ad_sum), abs(reverse)) > 0 else 0.0),
@@ -320,7 +338,8 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     data: dict[str, Any] = {"benchmark": "edges", "quick": quick, "machine": machine_info(),
                             "size": list(size), "ad_spp": ad_spp, "fd_spp": fd_spp,
                             "fd_seeds": list(FD_SEEDS), "fd_sum_seeds": list(FD_SUM_SEEDS),
-                            "ad_seed": AD_SEED, "sum_tolerance": SUM_TOLERANCE,
+                            "ad_seed": AD_SEED, "ad_spread_seeds": list(AD_SPREAD_SEEDS),
+                            "sum_tolerance": SUM_TOLERANCE,
                             "sum_errors": SUM_ERRORS,
                             "correlation_share_target": CORRELATION_SHARE}
     rows = []
@@ -389,6 +408,7 @@ def summary(data: dict[str, Any]) -> str:
     rows = data["rows"]
     body = [[r["scene"], f"`{r['parameter']}`", r["step"], r.get("points_sum"),
              r["ad_forward_sum"], r["ad_reverse_sum"],
+             f"{fmt(r['ad_sum_mean'])} ± {fmt(r['ad_sum_error'], 2)}",
              f"{fmt(r['fd_sum'])} ± {fmt(r['fd_sum_error'], 2)}",
              f"{fmt(r['fd_half_sum'])} ± {fmt(r['fd_half_error'], 2)}", r["ad_over_fd"],
              r.get("points_correlation"), r["correlation_ad_fd"], r["correlation_fd_fd"],
@@ -402,6 +422,9 @@ def summary(data: dict[str, Any]) -> str:
     seeds, errors = data["fd_sum_seeds"], data["sum_errors"]
     own = [r for r in rows if r["step"] < r["fit_step"] or r["fd_spp"] > data["fd_spp"]]
     unconverged = [_label(r) for r in rows if not r["step_converged"]]
+    noise = [_label(r) for r in rows if not r["sum_within_tolerance"]
+             and sum_within(r["ad_sum_mean"], r["fd_sums"])]
+    ad_seeds = [data["ad_seed"], *data["ad_spread_seeds"]]
     return section(
         "## 11. Edge derivatives",
         f"Image-summed derivative (over pixels and channels) of {w}×{h} course renders: "
@@ -420,11 +443,16 @@ def summary(data: dict[str, Any]) -> str:
         "at least "
         f"{fmt(data['correlation_share_target'])} of the differences' own.",
         table(["scene", "parameter", "step", "AD, point samples", "AD forward", "AD reverse",
-               "differences", "half step", "AD / differences", "corr. point samples",
-               "corr. AD", "corr. differences", "met"], body),
+               "AD over seeds", "differences", "half step", "AD / differences",
+               "corr. point samples", "corr. AD", "corr. differences", "met"], body),
         f"**{data['met']} of {len(rows)}** rows meet the target; the image-summed AD "
         f"derivative is within the sum's bound in {len(within)} and the correlation target "
-        f"is met in {len(correlated)}. Forward and "
+        f"is met in {len(correlated)}. *AD over seeds*: the forward sum's mean over seeds "
+        f"{', '.join(str(s) for s in ad_seeds)} ± its standard error; of the rows whose "
+        "sum misses "
+        f"the bound, the mean is within it in {len(noise)}"
+        + (f" ({', '.join(noise)}: one AD render's noise)" if noise else "")
+        + ". Forward and "
         f"reverse mode differ by at most {fmt(worst['forward_reverse_relative'], 2)} "
         f"(relative, {_label(worst)}). The half step's differences agree with the "
         f"reference's within that bound in {len(rows) - len(unconverged)} rows"
