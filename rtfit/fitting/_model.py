@@ -250,11 +250,11 @@ class RenderModel(ForwardModel):
 
     def _jacobian_ad(self, theta: np.ndarray, seed: int) -> np.ndarray:
         """Forward-mode AD: one differentiated render for every column, each parameter's
-        tangent of the Mitsuba values a float64 central difference of
-        :func:`rtfit.translate.mitsuba_values` (smooth in the parameters), so no second
-        mapping from the scene to Mitsuba is needed."""
+        tangent of the Mitsuba values a central difference of
+        :func:`rtfit.translate.mitsuba_values` over :func:`tangent_step` (smooth in the
+        parameters), so no second mapping from the scene to Mitsuba is needed."""
         base = self._mitsuba_values(theta)
-        offsets = np.diag(1e-6 * np.maximum(np.abs(theta), 1.0))  # a row per parameter
+        offsets = np.diag([tangent_step(t) for t in theta])  # a row per parameter
         slopes = [_slopes(base, self._mitsuba_values(theta + e), self._mitsuba_values(theta - e),
                           e[j]) for j, e in enumerate(offsets)]
         t0 = time.perf_counter()
@@ -286,6 +286,19 @@ def _owned(mi: Any, values: np.ndarray) -> Any:
     out = mi.Float(values.astype(np.float32).tolist())
     dr.make_opaque(out)
     return out
+
+
+#: the step of the tangents' central differences, relative to max(|θ|, 1). Mitsuba's
+#: transforms and vertices are float32: each side's rounding (half an ulp of the value)
+#: over a step of 1e-6 puts errors of a few per cent into the slope of a sphere's centre
+#: or a quad's corner; at 1e-3 they are below 1e-4, and the values are linear in θ
+#: (translations, scales, vertices) or smooth (the camera's look-at, its field of view)
+TANGENT_STEP = 1e-3
+
+
+def tangent_step(theta: float) -> float:
+    """The central-difference step of θ's Mitsuba values' tangents."""
+    return TANGENT_STEP * max(abs(theta), 1.0)
 
 
 def _slopes(base: dict[str, Any], plus: dict[str, Any], minus: dict[str, Any],
