@@ -71,7 +71,8 @@ def test_the_precision_property_is_validated():
     with pytest.raises(RuntimeError) as info:
         mi.load_dict({"type": "course", "precision": "quad"})
     assert "course: precision must be one of single, double, not 'quad'" in str(info.value)
-    with pytest.raises(rtfit.RtfitError, match="^precision must be one of single, double, not 'quad'$"):
+    with pytest.raises(rtfit.RtfitError,
+                       match="^precision must be one of single, double, not 'quad'$"):
         rtfit.Renderer(ball_scene("refract.cfg", (8, 6)), precision="quad")
 
 
