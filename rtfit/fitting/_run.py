@@ -41,7 +41,9 @@ SCAN_PIXELS = 160 * 120
 SCAN_RATIO = 1.5
 COARSE_SAMPLES = 150_000
 RESTARTS = 2
-COARSE_TOLERANCES = _solve.Tolerances(gtol=1.0, stol=4.0, xtol=1e-3)
+# the coarse search ends where its next step is a tenth of an FD step: the polish takes
+# such steps on the final level
+COARSE_TOLERANCES = _solve.Tolerances(gtol=1.0, stol=4.0, xtol=0.1)
 # the polish: Levenberg–Marquardt on the final level, inside the region where the FD
 # Jacobian describes the smooth part of the render (steps below LINEAR of every FD step)
 POLISH_TOLERANCES = _solve.Tolerances(gtol=0.25, stol=math.inf)

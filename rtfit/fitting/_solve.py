@@ -601,7 +601,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
     Args:
         restarts: fresh starts of the solver allowed after a trust-region collapse that
             followed accepted steps (with several parameters, one on a fine staircase
-            must not freeze the others).
+            must not freeze the others); none whose first proposal is one just rejected.
         floor: the smallest residual variance σ² the tests use (rounding).
         limit: ``limit(y, y_eval)`` is False for a proposal the solve must not make (the
             solve then ends as ``stalled``).
@@ -656,6 +656,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
     g_ok, s_ok, dec = tests(None)
     start_ok = g_ok
     last_step: np.ndarray | None = None
+    first_rejected: np.ndarray | None = None  # the first proposal rejected since a move
     while True:
         if steps >= max_steps:
             status, reason = FitStatus.MAX_STEPS, f"the step budget ({max_steps}) ran out"
@@ -689,8 +690,11 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
             accepted += 1
             accepted_since_start += 1
             rejections = 0
+            first_rejected = None
         else:
             rejections += 1
+            if first_rejected is None and not np.array_equal(y_eval, y):
+                first_rejected = y_eval
         state = new_state
         history.append(here.loss)
         if on_step is not None:
@@ -707,10 +711,16 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
             collapsed = problem.below(y, proposal, tolerances.xtol) or \
                 here.move2(proposal - y) <= tolerances.gtol * here.sigma2(floor)
         if collapsed:
-            if restarts > 0 and accepted_since_start > 0:
+            fresh = start(y) if restarts > 0 and accepted_since_start > 0 else None
+            # a fresh start (its first step evaluates y itself) whose first proposal is
+            # no move from one just rejected repeats the rejections that just ended
+            if fresh is not None and not (first_rejected is not None and problem.below(
+                    first_rejected, compiled.step(y, (here.rho, here.big, y), fresh)[1].y_eval,
+                    tolerances.xtol)):
                 restarts -= 1
                 accepted_since_start = rejections = 0
-                state = start(y)
+                first_rejected = None
+                state = fresh
                 continue
             # a minimum on a staircase: reached by an accepted step and within √ctol of the
             # model's minimum, or passing the gradient test
