@@ -41,12 +41,12 @@ SCAN_PIXELS = 160 * 120
 SCAN_RATIO = 1.5
 COARSE_SAMPLES = 150_000
 RESTARTS = 2
-# the coarse search ends where its next step is a tenth of an FD step: the polish takes
-# such steps on the final level
+# the coarse search ends at steps below a tenth of an FD step (the polish takes them)
 COARSE_TOLERANCES = _solve.Tolerances(gtol=1.0, stol=4.0, xtol=0.1)
 # the polish: Levenberg–Marquardt on the final level, inside the region where the FD
-# Jacobian describes the smooth part of the render (steps below LINEAR of every FD step)
-POLISH_TOLERANCES = _solve.Tolerances(gtol=0.25, stol=math.inf)
+# Jacobian describes the smooth part of the render (steps below LINEAR of every FD step);
+# after a rejection, no step within one standard error (the patterns' staircase decides)
+POLISH_TOLERANCES = _solve.Tolerances(gtol=0.25, stol=math.inf, retry=1.0)
 POLISH_STEPS = 16
 LINEAR = 0.5
 REFINE_TOLERANCES = _solve.Tolerances(gtol=0.0, stol=0.0, xtol=1e-3, ctol=0.0)
@@ -186,13 +186,13 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
         _solve.warm_up_later((solver, polisher), final.residual.q)
     theta = np.array(problem.theta0, dtype=np.float64)
     log_gain = 0.0
-    if problem.free_gain and not _is_constant(search):
-        with clock.phase("solver"):
-            log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
-                                     search.residual.target)
-    if opts.scan is not True and not _is_constant(search):  # the search's first renders
-        with clock.phase("solver"):  # while JAX loads: its own call finds them memoised
-            search.residual.preconditioned(theta, log_gain)
+    if not _is_constant(search):
+        with clock.phase("solver"):  # the search's first renders, while JAX loads
+            if problem.free_gain:
+                log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
+                                         search.residual.target)
+            if opts.scan is not True:  # its own call finds them memoised
+                search.residual.preconditioned(theta, log_gain)
     with clock.phase("compile"):  # after the first renders: JAX loads meanwhile
         for each in (solver, polisher):
             _solve.warm_up(each, final.residual.q)
@@ -336,7 +336,6 @@ def _steps_again(fit: Fit, state: State) -> State:
     if "steps_again" in OFF or not np.all(here > 0) or not np.any(
             (ratio > STEPS_AGAIN) | (ratio < 1 / STEPS_AGAIN)):
         return state
-
     final = _with_model(state.final, state.final.model.with_steps(here))
     search = final if state.search is state.final else _with_model(
         state.search, state.search.model.with_steps(

@@ -57,12 +57,14 @@ class Tolerances:
     itself) and the last accepted step below √stol; a proposed step below ``xtol`` of
     every FD step is no move at all (the trust region has collapsed); after a collapse
     the point is a minimum when the model's lies within √ctol (on a sample pattern's fine
-    staircase no smaller step lowers the loss)."""
+    staircase no smaller step lowers the loss); after a rejected step, a proposal that
+    moves the image by at most √max(gtol, retry) standard errors is not tried."""
 
     gtol: float = 0.25
     stol: float = 1.0
     xtol: float = 1e-4
     ctol: float = 9.0
+    retry: float = 0.0
 
 
 def cache_directory() -> pathlib.Path | None:
@@ -609,12 +611,11 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
     """
     from rtfit.fitting._result import FitStatus
 
-    fn = _lsq_fn if solver.least_squares else _min_fn
-    lazy = solver.lazy
-    q = len(y0)
+    q, lazy = len(y0), solver.lazy
     y = np.asarray(y0, dtype=np.float64)
     here = problem.linearize(y)
-    compiled = _compiled(solver, fn, q)  # after the first renders: JAX may still load
+    # after the first renders: JAX may still load
+    compiled = _compiled(solver, _lsq_fn if solver.least_squares else _min_fn, q)
     history = [here.loss]
     if not here.finite:
         return Outcome(y, FitStatus.NONFINITE, "the residuals are not finite at the start",
@@ -656,7 +657,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
     g_ok, s_ok, dec = tests(None)
     start_ok = g_ok
     last_step: np.ndarray | None = None
-    first_rejected: np.ndarray | None = None  # the first proposal rejected since a move
+    first_rejected = y  # the first proposal rejected since the last move or restart
     while True:
         if steps >= max_steps:
             status, reason = FitStatus.MAX_STEPS, f"the step budget ({max_steps}) ran out"
@@ -690,10 +691,9 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
             accepted += 1
             accepted_since_start += 1
             rejections = 0
-            first_rejected = None
         else:
             rejections += 1
-            if first_rejected is None and not np.array_equal(y_eval, y):
+            if rejections == 1:
                 first_rejected = y_eval
         state = new_state
         history.append(here.loss)
@@ -709,17 +709,16 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
         collapsed = rejections >= MAX_REJECTIONS
         if not moved and not collapsed:
             collapsed = problem.below(y, proposal, tolerances.xtol) or \
-                here.move2(proposal - y) <= tolerances.gtol * here.sigma2(floor)
+                here.move2(proposal - y) <= max(tolerances.gtol, tolerances.retry) * \
+                here.sigma2(floor)
         if collapsed:
-            fresh = start(y) if restarts > 0 and accepted_since_start > 0 else None
-            # a fresh start (its first step evaluates y itself) whose first proposal is
-            # no move from one just rejected repeats the rejections that just ended
-            if fresh is not None and not (first_rejected is not None and problem.below(
-                    first_rejected, compiled.step(y, (here.rho, here.big, y), fresh)[1].y_eval,
-                    tolerances.xtol)):
+            # a fresh start (its first step evaluates y itself) whose first proposal is no
+            # move from the first one rejected would repeat the rejections that just ended
+            if restarts > 0 and accepted_since_start > 0 and not problem.below(
+                    first_rejected, compiled.step(y, (here.rho, here.big, y),
+                                                  fresh := start(y))[1].y_eval, tolerances.xtol):
                 restarts -= 1
                 accepted_since_start = rejections = 0
-                first_rejected = None
                 state = fresh
                 continue
             # a minimum on a staircase: reached by an accepted step and within √ctol of the
