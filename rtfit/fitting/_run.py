@@ -42,7 +42,7 @@ SCAN_RATIO = 1.5
 COARSE_SAMPLES = 150_000
 RESTARTS = 2
 # the coarse search ends at steps below a tenth of an FD step (the polish takes them)
-COARSE_TOLERANCES = _solve.Tolerances(gtol=1.0, stol=4.0, xtol=0.1)
+COARSE_TOLERANCES = _solve.Tolerances(gtol=1.0, stol=4.0, xtol=0.1, retry=1.0)
 # the polish: Levenberg–Marquardt on the final level, inside the region where the FD
 # Jacobian describes the smooth part of the render (steps below LINEAR of every FD step);
 # after a rejection, no step within one standard error (the patterns' staircase decides)

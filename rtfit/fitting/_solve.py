@@ -58,7 +58,8 @@ class Tolerances:
     every FD step is no move at all (the trust region has collapsed); after a collapse
     the point is a minimum when the model's lies within √ctol (on a sample pattern's fine
     staircase no smaller step lowers the loss); after a rejected step, a proposal that
-    moves the image by at most √max(gtol, retry) standard errors is not tried."""
+    moves the image by at most √max(gtol, retry) standard errors is not tried, nor (retry
+    > 0) a fresh start whose first proposal is no move from the first one rejected."""
 
     gtol: float = 0.25
     stol: float = 1.0
@@ -603,7 +604,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
     Args:
         restarts: fresh starts of the solver allowed after a trust-region collapse that
             followed accepted steps (with several parameters, one on a fine staircase
-            must not freeze the others); none whose first proposal is one just rejected.
+            must not freeze the others; see :class:`Tolerances`, ``retry``).
         floor: the smallest residual variance σ² the tests use (rounding).
         limit: ``limit(y, y_eval)`` is False for a proposal the solve must not make (the
             solve then ends as ``stalled``).
@@ -714,12 +715,13 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
         if collapsed:
             # a fresh start (its first step evaluates y itself) whose first proposal is no
             # move from the first one rejected would repeat the rejections that just ended
-            if restarts > 0 and accepted_since_start > 0 and not problem.below(
-                    first_rejected, compiled.step(y, (here.rho, here.big, y),
-                                                  fresh := start(y))[1].y_eval, tolerances.xtol):
+            if restarts > 0 and accepted_since_start > 0 and not (
+                    tolerances.retry > 0 and problem.below(first_rejected, compiled.step(
+                        y, (here.rho, here.big, y), start(y))[1].y_eval,
+                        tolerances.xtol)):
                 restarts -= 1
                 accepted_since_start = rejections = 0
-                state = fresh
+                state = start(y)
                 continue
             # a minimum on a staircase: reached by an accepted step and within √ctol of the
             # model's minimum, or passing the gradient test
