@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtfit.fitting import _solve
 from rtfit.fitting._model import RenderModel, Tally
 from rtfit.fitting._params import FitParameter
 from rtfit.fitting._problem import FitProblem
@@ -34,19 +33,16 @@ class Clock:
         self.split = dict.fromkeys(self.PHASES, 0.0)
         self.tally = Tally()
 
-    def rendered(self) -> float:
-        return self.tally.seconds
-
     def renders(self) -> int:
         return self.tally.renders
 
     @contextlib.contextmanager
     def phase(self, name: str) -> Iterator[None]:
-        t, r = time.perf_counter(), self.rendered()
+        t, r = time.perf_counter(), self.tally.seconds
         try:
             yield
         finally:
-            spent = self.rendered() - r
+            spent = self.tally.seconds - r
             self.split[name] += time.perf_counter() - t - spent
             self.split["renders"] += spent
 
@@ -64,15 +60,6 @@ class Level:
     mask: np.ndarray
     image: np.ndarray  # the level's target (H, W, 3), float64
     quantisation: np.ndarray | None
-
-
-def imports(clock: Clock) -> None:
-    """Mitsuba, then JAX loading in the background (the solver steps wait for it)."""
-    with clock.phase("imports"):
-        from rtfit import _mitsuba
-
-        _mitsuba.mitsuba()  # first: the two never initialise at the same time
-        _solve.preload()
 
 
 def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,

@@ -23,7 +23,7 @@ import numpy as np
 
 from rtfit import seeds
 from rtfit.fitting import _diagnose, _solve, _valley
-from rtfit.fitting._levels import Clock, Level, imports, make_level
+from rtfit.fitting._levels import Clock, Level, make_level
 from rtfit.fitting._model import RenderModel
 from rtfit.fitting._options import FitOptions
 from rtfit.fitting._params import derivative
@@ -151,9 +151,6 @@ def _loss_at(level: Level, free_gain: bool, log_gain: float, theta: np.ndarray) 
     return loss_value(res.raw(image, lg), res.loss, res.delta)
 
 
-# -- the state of a fit and its stages --------------------------------------------------------
-
-
 def _with_model(level: Level, model: RenderModel) -> Level:
     return dataclasses.replace(level, model=model, residual=level.residual.with_model(model))
 
@@ -167,7 +164,11 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
            ) -> tuple[Fit, State]:
     """The levels, the solvers (compiled) and the starting point, its gain the best one."""
     clock = Clock()
-    imports(clock)
+    with clock.phase("imports"):  # Mitsuba first (the two never initialise at once), then
+        from rtfit import _mitsuba
+
+        _mitsuba.mitsuba()  # JAX loading in the background (the solver steps wait for it)
+        _solve.preload()
     opts = problem.options
     with clock.phase("setup"):
         solver, solver_name = _solve.make_solver(opts.solver)

@@ -685,8 +685,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
         steps += 1
         moved = not np.array_equal(new_y, y)
         if moved:
-            _, lin_new = at(new_y, with_jacobian=True)
-            here = lin_new
+            here = at(new_y, with_jacobian=True)[1]
             last_step = new_y - y
             y = new_y
             accepted += 1
@@ -694,8 +693,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
             rejections = 0
         else:
             rejections += 1
-            if rejections == 1:
-                first_rejected = y_eval
+            first_rejected = y_eval if rejections == 1 else first_rejected
         state = new_state
         history.append(here.loss)
         if on_step is not None:
