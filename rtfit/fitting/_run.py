@@ -23,7 +23,7 @@ import numpy as np
 
 from rtfit import seeds
 from rtfit.fitting import _diagnose, _solve, _valley
-from rtfit.fitting._levels import Clock, Level, imports, make_level
+from rtfit.fitting._levels import Clock, Level, make_level
 from rtfit.fitting._model import RenderModel
 from rtfit.fitting._options import FitOptions
 from rtfit.fitting._params import derivative
@@ -41,10 +41,12 @@ SCAN_PIXELS = 160 * 120
 SCAN_RATIO = 1.5
 COARSE_SAMPLES = 150_000
 RESTARTS = 2
-COARSE_TOLERANCES = _solve.Tolerances(gtol=1.0, stol=4.0, xtol=1e-3)
+# the coarse search ends at steps below a tenth of an FD step (the polish takes them)
+COARSE_TOLERANCES = _solve.Tolerances(gtol=1.0, stol=4.0, xtol=0.1, retry=1.0)
 # the polish: Levenberg–Marquardt on the final level, inside the region where the FD
-# Jacobian describes the smooth part of the render (steps below LINEAR of every FD step)
-POLISH_TOLERANCES = _solve.Tolerances(gtol=0.25, stol=math.inf)
+# Jacobian describes the smooth part of the render (steps below LINEAR of every FD step);
+# after a rejection, no step within one standard error (the patterns' staircase decides)
+POLISH_TOLERANCES = _solve.Tolerances(gtol=0.25, stol=math.inf, retry=1.0)
 POLISH_STEPS = 16
 LINEAR = 0.5
 REFINE_TOLERANCES = _solve.Tolerances(gtol=0.0, stol=0.0, xtol=1e-3, ctol=0.0)
@@ -153,9 +155,6 @@ def _loss_at(level: Level, free_gain: bool, log_gain: float, theta: np.ndarray) 
     return loss_value(res.raw(image, lg), res.loss, res.delta)
 
 
-# -- the state of a fit and its stages --------------------------------------------------------
-
-
 def _with_model(level: Level, model: RenderModel) -> Level:
     return dataclasses.replace(level, model=model, residual=level.residual.with_model(model))
 
@@ -169,7 +168,11 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
            ) -> tuple[Fit, State]:
     """The levels, the solvers (compiled) and the starting point, its gain the best one."""
     clock = Clock()
-    imports(clock)
+    with clock.phase("imports"):  # Mitsuba first (the two never initialise at once), then
+        from rtfit import _mitsuba
+
+        _mitsuba.mitsuba()  # JAX loading in the background (the solver steps wait for it)
+        _solve.preload()
     opts = problem.options
     with clock.phase("setup"):
         solver, solver_name = _solve.make_solver(opts.solver)
@@ -188,13 +191,13 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
         _solve.warm_up_later((solver, polisher), final.residual.q)
     theta = np.array(problem.theta0, dtype=np.float64)
     log_gain = 0.0
-    if problem.free_gain and not _is_constant(search):
-        with clock.phase("solver"):
-            log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
-                                     search.residual.target)
-    if opts.scan is not True and not _is_constant(search):  # the search's first renders
-        with clock.phase("solver"):  # while JAX loads: its own call finds them memoised
-            search.residual.preconditioned(theta, log_gain)
+    if not _is_constant(search):
+        with clock.phase("solver"):  # the search's first renders, while JAX loads
+            if problem.free_gain:
+                log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
+                                         search.residual.target)
+            if opts.scan is not True:  # its own call finds them memoised
+                search.residual.preconditioned(theta, log_gain)
     with clock.phase("compile"):  # after the first renders: JAX loads meanwhile
         for each in (solver, polisher):
             _solve.warm_up(each, final.residual.q)
@@ -407,7 +410,6 @@ def _steps_again(fit: Fit, state: State) -> State:
     if "steps_again" in OFF or not np.all(here > 0) or not np.any(
             (ratio > STEPS_AGAIN) | (ratio < 1 / STEPS_AGAIN)):
         return state
-
     final = _with_model(state.final, state.final.model.with_steps(here))
     search = final if state.search is state.final else _with_model(
         state.search, state.search.model.with_steps(

@@ -57,12 +57,15 @@ class Tolerances:
     itself) and the last accepted step below √stol; a proposed step below ``xtol`` of
     every FD step is no move at all (the trust region has collapsed); after a collapse
     the point is a minimum when the model's lies within √ctol (on a sample pattern's fine
-    staircase no smaller step lowers the loss)."""
+    staircase no smaller step lowers the loss); after a rejected step, a proposal that
+    moves the image by at most √max(gtol, retry) standard errors is not tried, nor (retry
+    > 0) a fresh start whose first proposal is no move from the first one rejected."""
 
     gtol: float = 0.25
     stol: float = 1.0
     xtol: float = 1e-4
     ctol: float = 9.0
+    retry: float = 0.0
 
 
 def cache_directory() -> pathlib.Path | None:
@@ -601,7 +604,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
     Args:
         restarts: fresh starts of the solver allowed after a trust-region collapse that
             followed accepted steps (with several parameters, one on a fine staircase
-            must not freeze the others).
+            must not freeze the others; see :class:`Tolerances`, ``retry``).
         floor: the smallest residual variance σ² the tests use (rounding).
         limit: ``limit(y, y_eval)`` is False for a proposal the solve must not make (the
             solve then ends as ``stalled``).
@@ -609,12 +612,11 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
     """
     from rtfit.fitting._result import FitStatus
 
-    fn = _lsq_fn if solver.least_squares else _min_fn
-    lazy = solver.lazy
-    q = len(y0)
+    q, lazy = len(y0), solver.lazy
     y = np.asarray(y0, dtype=np.float64)
     here = problem.linearize(y)
-    compiled = _compiled(solver, fn, q)  # after the first renders: JAX may still load
+    # after the first renders: JAX may still load
+    compiled = _compiled(solver, _lsq_fn if solver.least_squares else _min_fn, q)
     history = [here.loss]
     if not here.finite:
         return Outcome(y, FitStatus.NONFINITE, "the residuals are not finite at the start",
@@ -656,6 +658,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
     g_ok, s_ok, dec = tests(None)
     start_ok = g_ok
     last_step: np.ndarray | None = None
+    first_rejected = y  # the first proposal rejected since the last move or restart
     while True:
         if steps >= max_steps:
             status, reason = FitStatus.MAX_STEPS, f"the step budget ({max_steps}) ran out"
@@ -682,8 +685,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
         steps += 1
         moved = not np.array_equal(new_y, y)
         if moved:
-            _, lin_new = at(new_y, with_jacobian=True)
-            here = lin_new
+            here = at(new_y, with_jacobian=True)[1]
             last_step = new_y - y
             y = new_y
             accepted += 1
@@ -691,6 +693,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
             rejections = 0
         else:
             rejections += 1
+            first_rejected = y_eval if rejections == 1 else first_rejected
         state = new_state
         history.append(here.loss)
         if on_step is not None:
@@ -705,9 +708,15 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
         collapsed = rejections >= MAX_REJECTIONS
         if not moved and not collapsed:
             collapsed = problem.below(y, proposal, tolerances.xtol) or \
-                here.move2(proposal - y) <= tolerances.gtol * here.sigma2(floor)
+                here.move2(proposal - y) <= max(tolerances.gtol, tolerances.retry) * \
+                here.sigma2(floor)
         if collapsed:
-            if restarts > 0 and accepted_since_start > 0:
+            # a fresh start (its first step evaluates y itself) whose first proposal is no
+            # move from the first one rejected would repeat the rejections that just ended
+            if restarts > 0 and accepted_since_start > 0 and not (
+                    tolerances.retry > 0 and problem.below(first_rejected, compiled.step(
+                        y, (here.rho, here.big, y), start(y))[1].y_eval,
+                        tolerances.xtol)):
                 restarts -= 1
                 accepted_since_start = rejections = 0
                 state = start(y)
