@@ -6,10 +6,22 @@ cluster-robust ("sandwich") estimate
 
     (JᵀJ)⁻¹ [Σ_b (J_bᵀ r_b)(J_bᵀ r_b)ᵀ] (JᵀJ)⁻¹ · B/(B − q)
 
-over B blocks of ``BLOCK``×``BLOCK`` pixels, never below the classic s²(JᵀJ)⁻¹ parameter
-by parameter. It holds when residuals correlate within a block (JPEG, demosaicing, edges
+over B square blocks of pixels, never below the classic s²(JᵀJ)⁻¹ parameter by
+parameter. It holds when residuals correlate within a block (JPEG, demosaicing, edges
 that do not quite match) and when their size varies (8-bit steps, noise that grows with
 brightness, the model's sampling error, which sits on edges where J is large).
+
+The block's side is chosen by the data, as block-bootstrap and HAC practice do: the
+sandwich is formed over blocks of ``BLOCK``·2ᵏ pixels (k < ``BLOCK_SIZES``) while at least
+``MIN_BLOCKS`` blocks remain, and the side doubles while some parameter's variance grows
+by more than ``GROWTH_Z`` times its own sampling error (the scatter of the blocks'
+terms). Residual correlated over more than a block (light the model lacks, spread over
+large regions) puts correlated terms in neighbouring blocks, which the smaller blocks
+miss; there the variance grows with the side until the blocks hold the correlation, or
+until too few blocks remain to estimate it. White noise gives each side the same
+expectation, so the side stays at ``BLOCK`` unless its noise alone clears the threshold,
+rarely and then by a small step; ``MIN_BLOCKS`` keeps the chosen estimate's own
+sampling error of the standard error near 1/√(2·``MIN_BLOCKS``) or below.
 
 The model's share is reported apart: with v the variance of each value across the
 model's P patterns, (JᵀJ)⁻¹ Jᵀ diag(v/P) J (JᵀJ)⁻¹ is what the estimate owes to the
@@ -34,7 +46,10 @@ import numpy as np
 
 from rtfit.fitting._params import FitParameter, derivative
 
-BLOCK = 8
+BLOCK = 8  # the smallest block's side in pixels
+BLOCK_SIZES = 4  # sides BLOCK·2ᵏ, k < BLOCK_SIZES: 8, 16, 32, 64 pixels
+MIN_BLOCKS = 40  # a larger side only while this many blocks hold used values
+GROWTH_Z = 2.0  # the side doubles while a variance grows by GROWTH_Z of its sampling error
 DEGENERATE = 0.999
 VALLEY = 0.99  # a pair's valley to warn of (rtfit.fitting._verdict.valley_warnings)
 NOTABLE = 0.5  # correlations worth a line in the summary
@@ -47,7 +62,8 @@ class Uncertainty:
     """The ``covariance`` (physical units; the exposure as a gain) over ``names``
     (parameters, then ``exposure`` when free) and its ``model`` sampling share; the
     parameters the image leaves ``unconstrained``, the ``degenerate`` pairs ``(a, b, ρ)``
-    with |ρ| > ``DEGENERATE``, and the ``condition`` number of the column-normalised JᵀJ."""
+    with |ρ| > ``DEGENERATE``, the ``condition`` number of the column-normalised JᵀJ, and
+    the ``block`` side (pixels) of the sandwich's blocks."""
 
     names: tuple[str, ...]
     covariance: np.ndarray
@@ -55,6 +71,7 @@ class Uncertainty:
     unconstrained: tuple[str, ...] = ()
     degenerate: tuple[tuple[str, str, float], ...] = ()
     condition: float = math.nan
+    block: int = BLOCK
 
     @property
     def stderr(self) -> np.ndarray:
@@ -77,21 +94,43 @@ class Uncertainty:
 
 
 def blocks(used: np.ndarray, width: int, block: int = BLOCK) -> np.ndarray:
-    """The block number of each used value (flat indices into an (H, W, 3) image)."""
+    """The block number of each used value (flat indices into an (H, W, 3) image), the
+    blocks numbered along a Z-order curve: ``label >> 2k`` numbers the blocks 2ᵏ times
+    larger."""
     pixel = used // 3
-    row, col = pixel // width, pixel % width
-    nbx = -(-width // block)
-    return (row // block) * nbx + col // block
+    row, col = pixel // width // block, pixel % width // block
+    code = np.zeros_like(row)
+    for bit in range(int(max(row.max(initial=0), col.max(initial=0))).bit_length()):
+        code |= ((col >> bit) & 1) << (2 * bit) | ((row >> bit) & 1) << (2 * bit + 1)
+    return code
 
 
 def _sandwich(jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
-              bread: np.ndarray) -> np.ndarray:
+              bread: np.ndarray) -> tuple[np.ndarray, int]:
+    """The sandwich over the blocks of the side the data choose (the module docstring),
+    and that side in pixels; ``groups`` from :func:`blocks`."""
     q = jac.shape[1]
-    labels, inverse = np.unique(groups, return_inverse=True)
-    scores = np.zeros((labels.size, q))
+    finest, inverse = np.unique(groups, return_inverse=True)
+    scores = np.zeros((finest.size, q))
     np.add.at(scores, inverse, jac * r[:, None])
-    meat = scores.T @ scores * (labels.size / max(labels.size - q, 1))
-    return bread @ meat @ bread
+    chosen = variance = None
+    for k in range(BLOCK_SIZES):
+        labels, inverse = np.unique(finest >> (2 * k), return_inverse=True)
+        if k and labels.size < MIN_BLOCKS:
+            break
+        terms = np.zeros((labels.size, q))
+        np.add.at(terms, inverse, scores)
+        terms = terms @ bread  # each block's term of the parameters' deviation
+        factor = labels.size / max(labels.size - q, 1)
+        squares = terms**2
+        v = squares.sum(axis=0) * factor
+        with np.errstate(invalid="ignore", divide="ignore"):
+            error = np.sqrt(np.sum((squares - squares.mean(axis=0)) ** 2, axis=0)) \
+                * factor / v
+        if chosen is not None and not np.any(v > variance * (1 + GROWTH_Z * error)):
+            break
+        chosen, variance, side = terms.T @ terms * factor, v, BLOCK << k
+    return chosen, side
 
 
 def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
@@ -127,7 +166,7 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
     bread = np.linalg.pinv(jtj_s) / np.outer(norms, norms)
     s2 = float(r @ r) / max(r.size - len(keep), 1)
     classic = s2 * bread
-    robust = _sandwich(jk, r, groups, bread)
+    robust, side = _sandwich(jk, r, groups, bread)
     lift = np.sqrt(np.maximum(1.0, np.diag(classic) / np.maximum(np.diag(robust), 1e-300)))
     total_k = robust * np.outer(lift, lift)
     model_k = (np.zeros_like(total_k) if pattern_variance is None
@@ -153,4 +192,4 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
     degenerate = tuple((names[a], names[b], float(corr[a, b])) for a in range(q)
                        for b in range(a + 1, q)
                        if np.isfinite(corr[a, b]) and abs(corr[a, b]) > DEGENERATE)
-    return Uncertainty(names, total, model, unconstrained, degenerate, condition)
+    return Uncertainty(names, total, model, unconstrained, degenerate, condition, side)
