@@ -51,9 +51,15 @@ def test_the_calibration_benchmark_runs_quickly(tmp_path):
     assert photos["rough_met"] == _meets([p["rough"] for p in photos["photos"]], 2e-3, 3)
     for row in (photos["photos"][0][kind] for kind in ("rough", "exact")):  # why each ended
         assert row["message"] and 0 <= row["smooth_share"] <= 1 and row["noise_ratio"] > 0
+    # the first rough fit again as a whole `rtfit fit` process: the same fit (its renders)
+    process, rough = photos["process"], photos["photos"][0]["rough"]
+    assert (process["status"], process["renders"]) == (rough["status"], rough["renders"])
+    assert process["met"] == (process["status"] == "converged"
+                              and process["seconds"] <= process["target_seconds"])
     text = load("calibration").summary(data)
     assert text.startswith("## 8. Calibration") and f"{coverage['within_2se']}/4" in text
     assert "Physically based photos (1, 64×48" in text and "| smooth share |" in text
+    assert f"{process['renders']} renders, {process['status']}; target converged" in text
 
 
 def _meets(fits, eta_bound, se_bound):

@@ -31,7 +31,9 @@ five seeds), 8-bit sRGB JPEG.
   ~1 % off; ``glass.eta``, ``sphere0.center``, ``sphere0.radius``, exposure free) and
   from the exact file (``glass.eta``, exposure free). Target for the rough fits:
   converged, η within 2e-3 and within 3 reported SE; for every fit: none converged yet
-  more than 3 SE off.
+  more than 3 SE off. The first floor photo's rough fit is also timed as a whole
+  ``rtfit fit`` process (the CLI in a subprocess, from the rough file written out):
+  target converged within :data:`PROCESS_TARGET` seconds.
 
 Results: ``calibration.json`` (every fit: estimate, error bar and its parts, status,
 renders, seconds; each photo fit also its message and its residual's smooth share and
@@ -66,6 +68,8 @@ TABLE_PARAMS = dict.fromkeys(TABLE_ROWS[:6], SPHERE) | {
 PHOTO_ETAS = tuple(float(e) for e in np.round(np.linspace(1.33, 1.75, 8), 4))
 PHOTO_EXPOSURES = (2.0, 2.4)  # the photos' gain, alternating (the stock renders are dim)
 PHOTO_SPP = 128
+#: Seconds a whole ``rtfit fit`` process of a photo from its rough file should take.
+PROCESS_TARGET = 10.0
 
 
 def photo_scene(eta: float = TABLE_ETA, size: tuple[int, int] = (200, 150)) -> Any:
@@ -197,6 +201,23 @@ def _photo_row(result: Any, truth: float, **extra: Any) -> dict[str, Any]:
                   "noise_ratio": None if d is None else d.ratio}
 
 
+def _process_fit(tmp_dir: pathlib.Path, rough: Any, photo: pathlib.Path) -> dict[str, Any]:
+    """The rough fit of ``photo`` as a whole ``rtfit fit`` process: its wall time, renders,
+    status and η, against :data:`PROCESS_TARGET`."""
+    import rtfit
+    from rtfit.benchmarks.fitting import _cli
+
+    cfg = tmp_dir / "rough.cfg"
+    cfg.write_text(rtfit.dump_cfg(rough))
+    wall, data = _cli([str(cfg), "--target", str(photo), "--fresnel", "exact", "--exposure",
+                       "free", "--ray-offset", "mitsuba",
+                       *(a for p in SPHERE for a in ("--param", p))], tmp_dir)
+    return {"seconds": wall, "renders": data["renders"], "status": data["status"],
+            "timing": data["timing"], "estimate": data["params"]["glass.eta"]["value"],
+            "params": SPHERE + ["exposure free"], "target_seconds": PROCESS_TARGET,
+            "met": bool(data["status"] == "converged" and wall <= PROCESS_TARGET)}
+
+
 def _photos_part(tmp_dir: pathlib.Path, quick: bool) -> dict[str, Any]:
     """Physically based photos, fitted from a rough and from the exact scene file."""
     from rtfit.benchmarks import _photos
@@ -224,6 +245,8 @@ def _photos_part(tmp_dir: pathlib.Path, quick: bool) -> dict[str, Any]:
         r = _fit(truth.with_values({"glass.eta": 1.5}), path, ["glass.eta"], "mitsuba")
         photo["exact"] = _photo_row(r, eta, **common)
         photos.append(photo)
+        if i == 0:
+            process = _process_fit(tmp_dir, rough, path) | {"layout": layout, "photo": i}
     rough_fits = [p["rough"] for p in photos]
     every = rough_fits + [p["exact"] for p in photos]
     return {"photos": photos, "size": list(size), "spp": spp, "noise": NOISE,
@@ -231,7 +254,7 @@ def _photos_part(tmp_dir: pathlib.Path, quick: bool) -> dict[str, Any]:
             "tone_shoulder": _photos.SHOULDER, "layouts": dict(_photos.LAYOUTS),
             "rough_met": _meets(rough_fits, 2e-3, 3),
             "exact_met": _meets([p["exact"] for p in photos], 2e-3, 3),
-            "coverage": _coverage(every)}
+            "coverage": _coverage(every), "process": process}
 
 
 def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
@@ -393,6 +416,12 @@ def summary(data: dict[str, Any]) -> str:
     wrong = [f["converged"] and not f["within_3se"]
              for f in rough + [p["exact"] for p in ph["photos"]]]
     pc = ph["coverage"]
+    pr = ph.get("process")  # a record made before the process was timed has none
+    process = "" if pr is None else (
+        f" The {pr['layout']} photo {pr['photo']}'s rough fit as a whole `rtfit fit` process "
+        f"(the CLI in a subprocess, imports included): {fmt(pr['seconds'])} s, "
+        f"{pr['renders']} renders, {pr['status']}; target converged within "
+        f"{fmt(pr['target_seconds'])} s: **{'met' if pr['met'] else 'not met'}**.")
     w, h = data["size"]
     tw, th = tab["size"]
     pw, phh = ph["size"]
@@ -452,7 +481,7 @@ def summary(data: dict[str, Any]) -> str:
         f"Coverage over these {pc['count']} fits: {pc['within_2se']}/{pc['count']} = "
         f"{fmt(100 * pc['share'])} % within 2 SE (target ≥ {fmt(100 * pc['target'])} %: "
         f"{'met' if pc['share'] >= pc['target'] else 'not met'}). Converged yet more than "
-        f"3 SE off (confidently wrong; target none): {sum(wrong)} of {len(wrong)}.",
+        f"3 SE off (confidently wrong; target none): {sum(wrong)} of {len(wrong)}." + process,
         "",
         table(["layout", "η", "scene file", "fitted η", "abs(error)", "reported SE",
                "error / SE", "status", "smooth share", "seconds", "renders"], photo_rows),

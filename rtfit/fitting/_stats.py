@@ -49,7 +49,7 @@ from rtfit.fitting._params import FitParameter, derivative
 BLOCK = 8  # the smallest block's side in pixels
 BLOCK_SIZES = 4  # sides BLOCK·2ᵏ, k < BLOCK_SIZES: 8, 16, 32, 64 pixels
 MIN_BLOCKS = 40  # a larger side only while this many blocks hold used values
-GROWTH_Z = 2.0  # the side doubles while a variance grows by GROWTH_Z of its sampling error
+GROWTH_Z = 3.0  # the side doubles while a variance grows by GROWTH_Z of its sampling error
 DEGENERATE = 0.999
 VALLEY = 0.99  # a pair's valley to warn of (rtfit.fitting._verdict.valley_warnings)
 NOTABLE = 0.5  # correlations worth a line in the summary

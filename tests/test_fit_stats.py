@@ -1,0 +1,73 @@
+"""The error bars' block side (``rtfit.fitting._stats``) on synthetic residuals.
+
+A 320×240 image's two fitted parameters act evenly over it (an offset and a horizontal
+ramp), so every block carries a like share of each score and the sandwich's own sampling
+error follows from the number of blocks alone.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter
+
+from rtfit.fitting import _stats
+from rtfit.fitting._params import FitParameter
+
+W, H = 320, 240
+USED = np.arange(H * W * 3)
+PARAMS = [FitParameter(name, name, (), -math.inf, math.inf, "value", "float")
+          for name in ("offset", "ramp")]
+RAMP = np.repeat(np.broadcast_to(np.linspace(-0.5, 0.5, W), (H, W))[:, :, None], 3, axis=2)
+JAC = np.stack([np.ones(H * W * 3), RAMP.ravel()], axis=1)
+
+
+def _uncertainty(r: np.ndarray) -> _stats.Uncertainty:
+    return _stats.uncertainty(PARAMS, False, np.zeros(2), JAC, r, _stats.blocks(USED, W),
+                              None, np.ones(2), 1.0)
+
+
+def _classic(r: np.ndarray) -> np.ndarray:
+    s2 = float(r @ r) / (r.size - 2)
+    return np.sqrt(s2 * np.diag(np.linalg.inv(JAC.T @ JAC)))
+
+
+def test_a_larger_block_numbers_the_smaller_ones_merged():
+    # the Z-order numbering: dropping two bits per doubling gives the larger blocks
+    for k in (1, 2, 3):
+        assert np.array_equal(_stats.blocks(USED, W, _stats.BLOCK << k),
+                              _stats.blocks(USED, W) >> (2 * k))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_white_noise_keeps_the_smallest_blocks_and_the_classic_error(seed):
+    r = np.random.default_rng(seed).normal(0, 0.01, H * W * 3)
+    unc = _uncertainty(r)
+    assert unc.block == _stats.BLOCK
+    # the sandwich over 40 × 30 = 1200 blocks estimates an SE with a relative sampling
+    # error of 1/√(2·B_eff): B_eff = 1200 for the offset, 1200·E[x²]²/E[x⁴] = 1200·5/9 for
+    # the ramp (its scores weigh the sides more), ≈ 2.7 %; never below the classic SE,
+    # and at most 4 of those above it
+    ratio = unc.stderr / _classic(r)
+    assert np.all(ratio >= 1 - 1e-12) and np.all(ratio < 1 + 4 / math.sqrt(2 * 1200 * 5 / 9))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_smooth_residual_widens_the_error_bars(seed, monkeypatch):
+    rng = np.random.default_rng(seed)
+    # correlated over ~20 pixels (a Gaussian filter of σ = 10 px), with a little white noise
+    field = gaussian_filter(rng.normal(0, 1, (H, W)), 10)
+    r = (np.repeat(field[:, :, None] / field.std() * 0.01, 3, axis=2).ravel()
+         + rng.normal(0, 0.003, H * W * 3))
+    chosen = _uncertainty(r)
+    monkeypatch.setattr(_stats, "BLOCK_SIZES", 1)  # the smallest blocks only
+    small = _uncertainty(r)
+    assert small.block == _stats.BLOCK and chosen.block > _stats.BLOCK
+    # blocks of side s hold the correlation of neighbouring 8-pixel blocks: for a
+    # correlation far longer than s each SE would grow as s/8 (4× at 32 pixels); at ~20
+    # pixels it grows less, but at least 2× for both parameters
+    assert np.all(chosen.stderr >= 2 * small.stderr)
+    # and never beyond what the largest blocks allowed (at least MIN_BLOCKS of them) give
+    assert (W // chosen.block) * (H // chosen.block) >= _stats.MIN_BLOCKS
