@@ -24,9 +24,18 @@ RAMP = np.repeat(np.broadcast_to(np.linspace(-0.5, 0.5, W), (H, W))[:, :, None],
 JAC = np.stack([np.ones(H * W * 3), RAMP.ravel()], axis=1)
 
 
-def _uncertainty(r: np.ndarray) -> _stats.Uncertainty:
-    return _stats.uncertainty(PARAMS, False, np.zeros(2), JAC, r, _stats.blocks(USED, W),
+def _uncertainty(r: np.ndarray, jac: np.ndarray = JAC) -> _stats.Uncertainty:
+    return _stats.uncertainty(PARAMS, False, np.zeros(2), jac, r, _stats.blocks(USED, W),
                               None, np.ones(2), 1.0)
+
+
+def _smooth(seed: int) -> np.ndarray:
+    """A residual correlated over ~20 pixels (white noise through a Gaussian filter of
+    σ = 10 px), with a little white noise."""
+    rng = np.random.default_rng(seed)
+    field = gaussian_filter(rng.normal(0, 1, (H, W)), 10)
+    return (np.repeat(field[:, :, None] / field.std() * 0.01, 3, axis=2).ravel()
+            + rng.normal(0, 0.003, H * W * 3))
 
 
 def _classic(r: np.ndarray) -> np.ndarray:
@@ -56,11 +65,7 @@ def test_white_noise_keeps_the_smallest_blocks_and_the_classic_error(seed):
 
 @pytest.mark.parametrize("seed", range(3))
 def test_a_smooth_residual_widens_the_error_bars(seed, monkeypatch):
-    rng = np.random.default_rng(seed)
-    # correlated over ~20 pixels (a Gaussian filter of σ = 10 px), with a little white noise
-    field = gaussian_filter(rng.normal(0, 1, (H, W)), 10)
-    r = (np.repeat(field[:, :, None] / field.std() * 0.01, 3, axis=2).ravel()
-         + rng.normal(0, 0.003, H * W * 3))
+    r = _smooth(seed)
     chosen = _uncertainty(r)
     monkeypatch.setattr(_stats, "BLOCK_SIZES", 1)  # the smallest blocks only
     small = _uncertainty(r)
@@ -71,3 +76,17 @@ def test_a_smooth_residual_widens_the_error_bars(seed, monkeypatch):
     assert np.all(chosen.stderr >= 2 * small.stderr)
     # and never beyond what the largest blocks allowed (at least MIN_BLOCKS of them) give
     assert (W // chosen.block) * (H // chosen.block) >= _stats.MIN_BLOCKS
+
+
+def test_scores_that_cancel_in_larger_blocks_keep_the_smaller_blocks_variance(monkeypatch):
+    # the second parameter's column flips sign from one 8-pixel block to the next: on a
+    # smooth residual its scores cancel in every larger block, while the offset's grow
+    rows, cols = np.mgrid[0:H, 0:W] // _stats.BLOCK
+    flips = np.repeat((1.0 - 2 * ((rows + cols) % 2))[:, :, None], 3, axis=2).ravel()
+    jac = np.stack([np.ones(H * W * 3), flips], axis=1)
+    r = _smooth(0)
+    chosen = _uncertainty(r, jac)
+    monkeypatch.setattr(_stats, "BLOCK_SIZES", 1)
+    small = _uncertainty(r, jac)
+    assert chosen.block > _stats.BLOCK and chosen.stderr[0] >= 2 * small.stderr[0]
+    assert chosen.stderr[1] >= small.stderr[1] * (1 - 1e-12)  # rounding of the rescaling

@@ -18,10 +18,13 @@ by more than ``GROWTH_Z`` times its own sampling error (the scatter of the block
 terms). Residual correlated over more than a block (light the model lacks, spread over
 large regions) puts correlated terms in neighbouring blocks, which the smaller blocks
 miss; there the variance grows with the side until the blocks hold the correlation, or
-until too few blocks remain to estimate it. White noise gives each side the same
-expectation, so the side stays at ``BLOCK`` unless its noise alone clears the threshold,
-rarely and then by a small step; ``MIN_BLOCKS`` keeps the chosen estimate's own
-sampling error of the standard error near 1/√(2·``MIN_BLOCKS``) or below.
+until too few blocks remain to estimate it. Each parameter's variance is the largest
+over the sides up to the chosen one (a parameter whose scores cancel between
+neighbouring blocks, as on both sides of an edge, keeps the smaller blocks'). White
+noise gives each side the same expectation, so the side stays at ``BLOCK`` unless its
+noise alone clears the threshold, rarely and then by a small step; ``MIN_BLOCKS`` keeps
+the chosen estimate's own sampling error of the standard error near
+1/√(2·``MIN_BLOCKS``) or below.
 
 The model's share is reported apart: with v the variance of each value across the
 model's P patterns, (JᵀJ)⁻¹ Jᵀ diag(v/P) J (JᵀJ)⁻¹ is what the estimate owes to the
@@ -113,7 +116,7 @@ def _sandwich(jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
     finest, inverse = np.unique(groups, return_inverse=True)
     scores = np.zeros((finest.size, q))
     np.add.at(scores, inverse, jac * r[:, None])
-    chosen = variance = None
+    chosen = variance = floor = None
     for k in range(BLOCK_SIZES):
         labels, inverse = np.unique(finest >> (2 * k), return_inverse=True)
         if k and labels.size < MIN_BLOCKS:
@@ -130,7 +133,11 @@ def _sandwich(jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
         if chosen is not None and not np.any(v > variance * (1 + GROWTH_Z * error)):
             break
         chosen, variance, side = terms.T @ terms * factor, v, BLOCK << k
-    return chosen, side
+        floor = v if floor is None else np.maximum(floor, v)
+    # a parameter whose scores cancel between neighbouring blocks keeps the smaller
+    # blocks' variance
+    lift = np.sqrt(floor / np.maximum(variance, 1e-300))
+    return chosen * np.outer(lift, lift), side
 
 
 def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
