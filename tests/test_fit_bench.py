@@ -59,7 +59,7 @@ def test_the_calibration_benchmark_runs_quickly(tmp_path):
     text = load("calibration").summary(data)
     assert text.startswith("## 8. Calibration") and f"{coverage['within_2se']}/4" in text
     assert "Physically based photos (1, 64×48" in text and "| smooth share |" in text
-    assert f"{process['renders']} renders, {process['status']}; target converged" in text
+    assert f"{process['renders']} renders, {process['status']}, the machine" in text
 
 
 def _meets(fits, eta_bound, se_bound):

@@ -43,6 +43,7 @@ RMS over the expected noise) and ``calibration.png``; :func:`summary` is ``RESUL
 from __future__ import annotations
 
 import math
+import os
 import pathlib
 import tempfile
 import time
@@ -215,6 +216,7 @@ def _process_fit(tmp_dir: pathlib.Path, rough: Any, photo: pathlib.Path) -> dict
     return {"seconds": wall, "renders": data["renders"], "status": data["status"],
             "timing": data["timing"], "estimate": data["params"]["glass.eta"]["value"],
             "params": SPHERE + ["exposure free"], "target_seconds": PROCESS_TARGET,
+            "load_average": list(os.getloadavg()), "cpus": os.cpu_count(),
             "met": bool(data["status"] == "converged" and wall <= PROCESS_TARGET)}
 
 
@@ -420,7 +422,8 @@ def summary(data: dict[str, Any]) -> str:
     process = "" if pr is None else (
         f" The {pr['layout']} photo {pr['photo']}'s rough fit as a whole `rtfit fit` process "
         f"(the CLI in a subprocess, imports included): {fmt(pr['seconds'])} s, "
-        f"{pr['renders']} renders, {pr['status']}; target converged within "
+        f"{pr['renders']} renders, {pr['status']}, the machine's load average "
+        f"{fmt(pr['load_average'][0])} on {pr['cpus']} CPUs; target converged within "
         f"{fmt(pr['target_seconds'])} s: **{'met' if pr['met'] else 'not met'}**.")
     w, h = data["size"]
     tw, th = tab["size"]
