@@ -75,7 +75,7 @@ def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,
     steps = fd_steps(problem.scene, params, values, size)
     opts = problem.options
     model = RenderModel(problem.scene, params, size=size, spp=spp, seed=opts.seed,
-                        patterns=patterns, fresnel=opts.fresnel, steps=steps,
+                        patterns=patterns if spp > 1 else 1, fresnel=opts.fresnel, steps=steps,
                         jacobian=opts.jacobian, ray_offset=opts.ray_offset,
                         tally=clock.tally)
     residual = Residual(model, params, image.reshape(-1)[used], used, problem.free_gain,

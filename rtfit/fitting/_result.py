@@ -220,8 +220,7 @@ class FitResult:
                            "stderr_model": _num(self.stderr_model[n]),
                            "stderr_pixels": _num(self.steps_px.get(n, math.nan)),
                            "initial": _num(self.initial[n])} for n in self.names},
-            "exposure": _num(self.exposure),
-            "exposure_stderr": _num(self.exposure_stderr),
+            **{k: _num(getattr(self, k)) for k in ("exposure", "exposure_stderr")},
             **{k: bool(getattr(self, k)) for k in ("converged", "identifiable")},
             "status": self.status.value,
             "message": self.message,
@@ -239,16 +238,12 @@ class FitResult:
             "diagnostics": None if self.diagnostics is None else self.diagnostics.to_json(),
             "settings": dict(self.settings),
             "warnings": [{"code": w.code, "text": str(w)} for w in self.warnings],
-            "valley": None if self.valley is None else _json_valley(self.valley),
+            "valley": None if self.valley is None else {
+                "moved": {k: _num(v) for k, v in self.valley["moved"].items()},
+                **{k: _num(self.valley[k]) for k in ("t", "sigma_t", "curvature")},
+                "profile": [[_num(t), _num(v)] for t, v in self.valley["profile"]],
+                "renders": int(self.valley["renders"])},
         }
-
-
-def _json_valley(valley: Mapping[str, Any]) -> dict[str, Any]:
-    return {"moved": {k: _num(v) for k, v in valley["moved"].items()},
-            "t": _num(valley["t"]), "sigma_t": _num(valley["sigma_t"]),
-            "curvature": _num(valley["curvature"]),
-            "profile": [[_num(t), _num(v)] for t, v in valley["profile"]],
-            "renders": int(valley["renders"])}
 
 
 def _num(x: float | None) -> float | None:

@@ -89,7 +89,7 @@ def _rotated(level: Level, res: Residual, outcome: _solve.Outcome) -> Level:
     about as much as one FD step of the strongest axis (at most ``ROTATION_CAP`` times
     the parameters' own steps): a valley's own change is measured, not left as the small
     remainder of large columns."""
-    jac = outcome.jacobian
+    jac = None if outcome.at is None else outcome.at.jacobian
     if jac is None or res.p < 2:
         return level
     p, h = res.p, level.model.steps
@@ -178,16 +178,13 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
         solver, solver_name = _solve.make_solver(opts.solver)
         polisher, _ = _solve.make_solver("lm")
         delta = _default_delta(problem)
-        width, height = problem.size
-        spp = int(opts.spp)
-        patterns = opts.patterns if spp > 1 else 1
+        (width, height), spp = problem.size, int(opts.spp)
         coarse = opts.coarse is True or (
             opts.coarse == "auto" and width * height * spp > COARSE_SAMPLES and spp >= 4)
         coarse = coarse and width % 2 == 0 and height % 2 == 0 and min(width, height) >= 32
-        final = make_level(problem, "final", 1, spp, clock, delta, patterns=patterns)
-        coarse_spp = max(spp // 4, 1)
-        search = (make_level(problem, "coarse", 2, coarse_spp, clock, delta,
-                             patterns=patterns if coarse_spp > 1 else 1) if coarse else final)
+        final = make_level(problem, "final", 1, spp, clock, delta, patterns=opts.patterns)
+        search = make_level(problem, "coarse", 2, max(spp // 4, 1), clock, delta,
+                            patterns=opts.patterns) if coarse else final
         _solve.warm_up_later((solver, polisher), final.residual.q)
     theta = np.array(problem.theta0, dtype=np.float64)
     log_gain = 0.0
@@ -552,7 +549,7 @@ def _staircase(fit: Fit, state: State) -> State:
         quality = _quality(fit.opts, state.final, state.theta, state.log_gain)
     if quality > STAIRCASE_VERDICT:
         return state
-    step = np.linalg.lstsq(out.jacobian, -out.residual, rcond=None)[0] / state.res.scale
+    step = np.linalg.lstsq(out.at.jacobian, -out.at.residual, rcond=None)[0] / state.res.scale
     reason = (f"no step lowers the loss and the residual is at the noise; the solver's "
               f"model puts the minimum {out.decrement:.2g} standard errors away, on the "
               f"model's sampling staircase, and the error bars include that step")

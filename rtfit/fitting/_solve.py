@@ -76,9 +76,8 @@ def cache_directory() -> pathlib.Path | None:
     if root == "":
         return None
     if root is None:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"),
-                                                                 ".cache")
-        root = os.path.join(base, "rtfit")
+        root = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"),
+                            "rtfit")
     return pathlib.Path(root) / "jax"
 
 
@@ -253,10 +252,9 @@ def _new_solver(name: str) -> Any:
     import lineax as lx
     import optimistix as optx
 
-    if name == "gauss-newton":
-        return optx.GaussNewton(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
-    if name == "dogleg":
-        return optx.Dogleg(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
+    if name in ("gauss-newton", "dogleg"):
+        kind = optx.GaussNewton if name == "gauss-newton" else optx.Dogleg
+        return kind(RTOL, ATOL, norm=optx.rms_norm, linear_solver=lx.SVD())
     if name == "bfgs":
         return optx.BFGS(RTOL, ATOL, norm=optx.rms_norm)
     if name == "adam":
@@ -408,14 +406,16 @@ class _Steps:
         self._step = jax.jit(step)
 
     def init(self, y: np.ndarray, args: tuple[np.ndarray, ...]) -> _State:
-        y_eval, accepted, *leaves = self._init(y, *args)
-        return _State(np.asarray(y_eval, dtype=np.float64), int(accepted), tuple(leaves))
+        return _state(*self._init(y, *args))
 
     def step(self, y: np.ndarray, args: tuple[np.ndarray, ...], state: _State
              ) -> tuple[np.ndarray, _State]:
-        new_y, y_eval, accepted, *leaves = self._step(y, *args, *state.leaves)
-        return (np.asarray(new_y, dtype=np.float64),
-                _State(np.asarray(y_eval, dtype=np.float64), int(accepted), tuple(leaves)))
+        new_y, *rest = self._step(y, *args, *state.leaves)
+        return np.asarray(new_y, dtype=np.float64), _state(*rest)
+
+
+def _state(y_eval: Any, accepted: Any, *leaves: Any) -> _State:
+    return _State(np.asarray(y_eval, dtype=np.float64), int(accepted), leaves)
 
 
 _steps: dict[Any, tuple[Any, _Steps]] = {}
@@ -489,9 +489,15 @@ def _compiled(solver: Solver, fn: Any, q: int) -> _Steps:
         return hit[1]
     path = None if solver.given is not None else _stored(solver.name, fn, q)
     exported = None
+    # the file: the serialized ``init`` after its length (8 bytes, little-endian), then ``step``
     if path is not None and path.is_file():
         try:
-            exported = _read_steps(path.read_bytes())
+            data = path.read_bytes()
+            size = int.from_bytes(data[:8], "little")
+            if len(data) <= 8 + size:
+                raise ValueError("truncated steps file")
+            exported = (export.deserialize(bytearray(data[8:8 + size])),
+                        export.deserialize(bytearray(data[8 + size:])))
         except Exception:  # noqa: BLE001 (stale or damaged: trace again)
             exported = None
     if exported is None:
@@ -499,34 +505,17 @@ def _compiled(solver: Solver, fn: Any, q: int) -> _Steps:
         if path is not None:
             try:
                 # no VJP is stored (vjp_order 0): the steps are never differentiated
-                data = _write_steps(tuple(export.Exported.serialize(e) for e in exported))
+                init, step = (bytes(export.Exported.serialize(e)) for e in exported)
                 from rtfit import _atomic
 
                 path.parent.mkdir(parents=True, exist_ok=True)
                 with _atomic.replacing(path) as tmp:
-                    tmp.write_bytes(data)
+                    tmp.write_bytes(len(init).to_bytes(8, "little") + init + step)
             except (OSError, ImportError):
                 pass  # no cache (or no flatbuffers to write it): trace again next time
     steps = _Steps(exported[0].call, exported[1].call)
     _steps[key] = (solver, steps)  # keeps the solver alive, so its id stays unique
     return steps
-
-
-def _write_steps(blobs: tuple[bytes | bytearray, ...]) -> bytes:
-    """The serialized ``init`` (after its length: 8 bytes, little-endian), then ``step``."""
-    init, step = (bytes(b) for b in blobs)
-    return len(init).to_bytes(8, "little") + init + step
-
-
-def _read_steps(data: bytes) -> tuple[Any, ...]:
-    """The exports :func:`_write_steps` stored (``init``, ``step``)."""
-    from jax import export
-
-    size = int.from_bytes(data[:8], "little")
-    if len(data) <= 8 + size:
-        raise ValueError("truncated steps file")
-    return export.deserialize(bytearray(data[8:8 + size])), \
-        export.deserialize(bytearray(data[8 + size:]))
 
 
 _warm: set[tuple[int, int]] = set()
@@ -585,14 +574,6 @@ class Outcome:
     at: Linearization | None = None
     decrement: float = math.nan
 
-    @property
-    def residual(self) -> np.ndarray | None:
-        return None if self.at is None else self.at.residual
-
-    @property
-    def jacobian(self) -> np.ndarray | None:
-        return None if self.at is None else self.at.jacobian
-
 
 def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
           tolerances: Tolerances = Tolerances(), restarts: int = 0, floor: float = 0.0,
@@ -612,8 +593,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
     """
     from rtfit.fitting._result import FitStatus
 
-    q, lazy = len(y0), solver.lazy
-    y = np.asarray(y0, dtype=np.float64)
+    q, lazy, y = len(y0), solver.lazy, np.asarray(y0, dtype=np.float64)
     here = problem.linearize(y)
     # after the first renders: JAX may still load
     compiled = _compiled(solver, _lsq_fn if solver.least_squares else _min_fn, q)
@@ -647,16 +627,14 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
         return compiled.init(y, (here.rho, here.big, y))
 
     def tests(step: np.ndarray | None) -> tuple[bool, bool, float]:
-        s2 = here.sigma2(floor)
-        d2 = here.decrement2()
+        s2, d2 = here.sigma2(floor), here.decrement2()
         g = d2 <= tolerances.gtol * s2
-        dec = math.sqrt(d2 / s2)
-        return g, (g if step is None else here.move2(step) <= tolerances.stol * s2), dec
+        return g, (g if step is None else here.move2(step) <= tolerances.stol * s2), \
+            math.sqrt(d2 / s2)
 
     state = start(y)
     steps = accepted = accepted_since_start = rejections = 0
-    g_ok, s_ok, dec = tests(None)
-    start_ok = g_ok
+    start_ok, _, dec = tests(None)
     last_step: np.ndarray | None = None
     first_rejected = y  # the first proposal rejected since the last move or restart
     while True:
@@ -685,12 +663,8 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
         steps += 1
         moved = not np.array_equal(new_y, y)
         if moved:
-            here = at(new_y, with_jacobian=True)[1]
-            last_step = new_y - y
-            y = new_y
-            accepted += 1
-            accepted_since_start += 1
-            rejections = 0
+            here, last_step, y = at(new_y, with_jacobian=True)[1], new_y - y, new_y
+            accepted, accepted_since_start, rejections = accepted + 1, accepted_since_start + 1, 0
         else:
             rejections += 1
             first_rejected = y_eval if rejections == 1 else first_rejected

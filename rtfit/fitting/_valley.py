@@ -93,7 +93,8 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
     """The valley search from the polish's end point (see the module docstring); None
     when there is no valley, or its profile has no minimum within ``MAX_POINTS``.
     ``on_point`` is given each point of the profile as a (not accepted) step."""
-    jac, at = outcome.jacobian, outcome.at
+    at = outcome.at
+    jac = None if at is None else at.jacobian
     if jac is None or at is None or not correlated(jac, res.p):
         return None
     u_mat, s, vt = np.linalg.svd(jac, full_matrices=False)

@@ -15,6 +15,7 @@ basins of η that explain the image equally well (:func:`rtfit.fitting._run._oth
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -82,10 +83,9 @@ def _empty_result(fit: Fit, state: State, status: FitStatus, message: str,
     names = problem.names
     mnames = names + (("exposure",) if problem.free_gain else ())
     nan = np.full(len(mnames), np.nan)
-    try:
+    image = None
+    with contextlib.suppress(Exception):
         image = final.model.image(theta) if np.all(np.isfinite(theta)) else None
-    except Exception:  # noqa: BLE001
-        image = None
     shape = final.model.shape
     render = np.full(shape, np.nan) if image is None else image.reshape(shape)
     residual = np.zeros(shape)
@@ -137,7 +137,8 @@ def finish(fit: Fit, state: State) -> FitResult:
     theta, log_gain, valley, wide = state.theta, state.log_gain, state.valley, state.wide
     opts, model, p, names = problem.options, final.model, len(problem.params), problem.names
     with fit.clock.phase("statistics"):
-        y, r, jac_y = outcome.y, outcome.residual, outcome.jacobian
+        y, at = outcome.y, outcome.at
+        r, jac_y = (None, None) if at is None else (at.residual, at.jacobian)
         if model.shrunk:
             # error bars and identifiability over the standard steps: a refinement's
             # steps end below the float32 resolution of the values, where differences
@@ -387,10 +388,8 @@ def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clo
     names = _diagnose.candidates(problem.scene, problem.names, problem.free_gain)
     extra: list[FitParameter] = []
     for name in (n for n in names if n != "exposure"):
-        try:
+        with contextlib.suppress(Exception):  # a name this scene cannot fit
             extra += resolve(problem.scene, [name])
-        except Exception:  # noqa: BLE001 (a name this scene cannot fit)
-            pass
     params = tuple(problem.params) + tuple(extra)
     k = factor(*problem.size, DIAGNOSE_PIXELS)
     values = np.concatenate([theta, [start(problem, q) for q in extra]])
