@@ -47,9 +47,7 @@ class Clock:
             self.split["renders"] += spent
 
     def total(self) -> dict[str, float]:
-        out = dict(self.split)
-        out["total"] = time.perf_counter() - self.start
-        return out
+        return {**self.split, "total": time.perf_counter() - self.start}
 
 
 @dataclass(frozen=True)
@@ -81,8 +79,3 @@ def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,
     residual = Residual(model, params, image.reshape(-1)[used], used, problem.free_gain,
                         opts.loss, delta, np.ones(len(params) + problem.free_gain))
     return Level(name, model, residual, mask, image, quant)
-
-
-def start(problem: FitProblem, q: FitParameter) -> float:
-    value = problem.scene.parameters()[q.source].value
-    return float(np.mean([value[c] for c in q.components])) if q.components else value[0]

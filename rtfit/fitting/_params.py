@@ -189,7 +189,7 @@ def _only_fitted(what: str, names: Iterable[str], params: Sequence[FitParameter]
                              f"{', '.join(q.name for q in params)}")
 
 
-def _component_value(value: Sequence[float], q: FitParameter) -> float:
+def component_value(value: Sequence[float], q: FitParameter) -> float:
     return float(np.mean([value[c] for c in q.components or (0,)]))
 
 
@@ -214,9 +214,9 @@ def initial_values(scene: sc.Scene, params: Sequence[FitParameter],
             value = _numbers(q.name, init[q.name], 1)[0]
         elif q.source in init:
             size = len(table[q.source].value)
-            value = _component_value(_numbers(q.source, init[q.source], size), q)
+            value = component_value(_numbers(q.source, init[q.source], size), q)
         else:
-            value = _inside(q, _component_value(table[q.source].value, q))
+            value = _inside(q, component_value(table[q.source].value, q))
         if not q.lo <= value <= q.hi:
             raise ParameterError(f"initial {q.name} = {value:g} is outside its bounds "
                                  f"[{q.lo:g}, {q.hi:g}]")

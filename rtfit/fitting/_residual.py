@@ -109,8 +109,8 @@ class Residual:
         return math.exp(log_gain) * image[self.used] - self.target
 
     def _patterns(self, y: np.ndarray, jacobians: bool
-                  ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]] | None:
-        """ψ, dψ/dr and (with ``jacobians``) ∂ψ/∂y for each of the model's patterns."""
+                  ) -> tuple[list[np.ndarray], list[np.ndarray]] | None:
+        """ψ and (with ``jacobians``) ∂ψ/∂y for each of the model's patterns."""
         theta, log_gain = self.split(y)
         try:
             images = self.model.pattern_images(theta)
@@ -119,19 +119,18 @@ class Residual:
             self.model._record(exc)
             return None
         gain = math.exp(log_gain)
-        values, slopes, cols = [], [], []
+        values, cols = [], []
         v = np.asarray(y, dtype=np.float64) / self.scale
         chain = derivative(v[:self.p], self.params)
         for k, image in enumerate(images):
             value, slope = psi(self.raw(image, log_gain), self.loss, self.delta)
             values.append(value)
-            slopes.append(slope)
             if jacobians:
                 c = gain * jacs[k][self.used] * chain
                 if self.free_gain:
                     c = np.concatenate([c, (gain * image[self.used])[:, None]], axis=1)
                 cols.append(slope[:, None] * c / self.scale)
-        return values, slopes, cols
+        return values, cols
 
     @staticmethod
     def _loss(values: list[np.ndarray]) -> float:
@@ -155,7 +154,7 @@ class Residual:
         out = self._patterns(y, jacobians=True)
         if out is None:
             return compress(np.full(self.n, np.nan), np.full((self.n, self.q), np.nan))
-        values, _, cols = out
+        values, cols = out
         r, jac = np.mean(values, axis=0), np.mean(cols, axis=0)
         gradient = jac.T @ r
         k = len(values)

@@ -199,8 +199,7 @@ class FitResult:
         lines.append(f"{state}: {self.steps} steps ({self.accepted} accepted), "
                      f"{self.renders} renders, {self.seconds:.2f} s, rms residual "
                      f"{self.rms:.3g}")
-        if self.diagnostics is not None and math.isfinite(self.diagnostics.expected):
-            d = self.diagnostics
+        if (d := self.diagnostics) is not None and math.isfinite(d.expected):
             lines.append(f"noise {d.expected:.2g} expected (target {d.noise:.2g}, model "
                          f"{d.model_noise:.2g}): residual/noise {d.ratio:.2f}")
         return "\n".join(lines)

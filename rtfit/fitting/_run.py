@@ -100,10 +100,8 @@ def _rotated(level: Level, res: Residual, outcome: _solve.Outcome) -> Level:
         g = jac[:, p:]
         cols = cols - g @ np.linalg.lstsq(g, cols, rcond=None)[0]
     w, vec = np.linalg.eigh(cols.T @ cols)
-    lam = w / w.max()
-    scale = np.minimum(ROTATION_CAP, 1.0 / np.sqrt(np.maximum(lam, 1e-12)))
-    directions = (vec * scale) * h[:, None]
-    return _with_model(level, level.model.with_directions(directions))
+    scale = np.minimum(ROTATION_CAP, 1.0 / np.sqrt(np.maximum(w / w.max(), 1e-12)))
+    return _with_model(level, level.model.with_directions((vec * scale) * h[:, None]))
 
 
 def _noise_free(level: Level, theta: np.ndarray, log_gain: float) -> bool:
@@ -121,11 +119,10 @@ def _noise_free(level: Level, theta: np.ndarray, log_gain: float) -> bool:
 def _quality(opts: FitOptions, level: Level, theta: np.ndarray, log_gain: float) -> float:
     """Residual RMS over the noise expected from the target (the ``noise`` option, or the
     model's own sampling error at ``target_spp``, or estimated) and the model's sampling."""
-    model, res = level.model, level.residual
+    model, res, gain = level.model, level.residual, math.exp(log_gain)
     image = model.image(theta)
     raw = res.raw(image, log_gain)
     rms = math.sqrt(float(raw @ raw) / max(raw.size, 1))
-    gain = math.exp(log_gain)
     render = (gain * image).reshape(model.shape)
     sigma, _ = _diagnose.target_noise(level.image, render, level.mask, level.quantisation)
     sigma = 0.0 if math.isnan(sigma) else sigma
@@ -186,8 +183,7 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
         search = make_level(problem, "coarse", 2, max(spp // 4, 1), clock, delta,
                             patterns=opts.patterns) if coarse else final
         _solve.warm_up_later((solver, polisher), final.residual.q)
-    theta = np.array(problem.theta0, dtype=np.float64)
-    log_gain = 0.0
+    theta, log_gain = np.array(problem.theta0, dtype=np.float64), 0.0
     if not _is_constant(search):
         with clock.phase("solver"):  # the search's first renders, while JAX loads
             if problem.free_gain:
@@ -214,9 +210,9 @@ def _report_step(fit: Fit, problem: FitProblem, res: Residual, name: str,
 
 def _solved(fit: Fit, state: State, level: Level, theta: np.ndarray, log_gain: float,
             kind: str = "search") -> State:
-    """``state`` after one solve on ``level`` from ``theta``: the search's solver (its
-    tolerances coarser on the coarse level), the polish (Levenberg–Marquardt within the
-    FD's linear region, ``POLISH_STEPS`` steps) or a refinement round."""
+    """``state`` after one solve on ``level`` from ``theta``: the search's (coarser on the
+    coarse level), the polish (Levenberg–Marquardt within the FD's linear region) or a
+    refinement round."""
     problem = state.problem
     tolerances, solver, limit, max_steps, name = {
         "search": (COARSE_TOLERANCES if level.name == "coarse" else _solve.Tolerances(),
@@ -496,12 +492,12 @@ def _refine(fit: Fit, state: State) -> State:
 
 
 def _valley_search(fit: Fit, state: State) -> State:
-    """When two fitted parameters correlate beyond 0.95, the weakest direction settled by
-    its profile under a many-pattern loss (:mod:`rtfit.fitting._valley`; pixel-integrated
-    models of several patterns with FD Jacobians: one pattern means a target rendered with
-    the model's own samples). The profile's minimum is one of the fit when the polish
-    converged or stalled on its patterns' staircase, or ran out of steps with the other
-    directions' last correction there within √ctol standard errors."""
+    """When two fitted parameters correlate beyond ``_valley.CORRELATION``, the weakest
+    direction settled by its profile under a many-pattern loss (:mod:`rtfit.fitting._valley`;
+    pixel-integrated models of several patterns with FD Jacobians: one pattern means a
+    target rendered with the model's own samples). The profile's minimum is the fit's
+    unless the polish ran out of steps with the other directions' last correction there
+    beyond √ctol standard errors."""
     opts, model, res, problem, out = (fit.opts, state.final.model, state.res,
                                       state.problem, state.outcome)
     if not (opts.valley_patterns > 0 and model.spp > 1 and model.patterns > 1
@@ -560,12 +556,11 @@ def _staircase(fit: Fit, state: State) -> State:
 
 def _noise_free_bars(fit: Fit, state: State) -> State:
     """The staircase's share of a noise-free fit's covariance (in v = y/scale): a model
-    sampled at pixel centres matches a target only to the pixels its staircase flips.
-    The whole residual, taken as one systematic error and carried through the usual FD
-    steps' Jacobian (whose secant sees edges move smoothly, as the flips do), bounds how
-    far the estimate may sit from where the flips vanish, ‖r‖² (JᵀJ)⁻¹, and as much from
-    where a mismatch leaves it (l2 fits; zero for the robust losses, whose residual holds
-    outliers the loss sets aside)."""
+    sampled at pixel centres matches a target only to the pixels its staircase flips. The
+    whole residual as one systematic error through the usual FD steps' Jacobian (whose
+    secant sees edges move smoothly, as the flips do), ‖r‖² (JᵀJ)⁻¹, bounds how far the
+    estimate may sit from where the flips vanish (l2 fits; zero for the robust losses,
+    whose residual holds outliers the loss sets aside)."""
     res, wide, theta, log_gain = state.res, state.wide, state.theta, state.log_gain
     if wide is None:
         return state
@@ -583,15 +578,13 @@ def _noise_free_bars(fit: Fit, state: State) -> State:
 
 
 def _check_ad(fit: Fit, state: State) -> State:
-    """An AD Jacobian's edge terms approximate the motion of edges (quads' edges in mirrors
-    and through glass are not among them), so an AD fit's end point is linearised again
-    with central differences (2 renders a parameter and pattern), whose Jacobian then gives
-    the error bars: its secant sees the sampling staircase's edges as an FD fit's does.
-    A converged fit whose FD model puts the minimum within ``AD_CHECK`` standard errors
-    stands. Otherwise the FD model's predicted step is rendered: one that does not lower
-    the loss, with the residual at the noise, leaves a minimum of the loss rendered
-    (:func:`_staircase`); one that does, or a fit that did not converge, goes on with the
-    polish on central differences from there, and :func:`_staircase` judges where it stops."""
+    """An AD fit's end point linearised again with central differences, whose Jacobian
+    gives the error bars (AD's edge terms only approximate edges' motion and miss quads'
+    edges in mirrors and through glass; the FD secant sees the staircase as an FD fit's
+    does). A converged fit whose FD model puts the minimum within ``AD_CHECK`` standard
+    errors stands; otherwise the FD model's step is rendered: one that does not lower the
+    loss, with the residual at the noise, leaves a minimum (:func:`_staircase`); else the
+    polish goes on with central differences from there, :func:`_staircase` judging its end."""
     out = state.outcome
     if fit.opts.jacobian != "ad":
         return state

@@ -10,12 +10,11 @@ kept on disk (:class:`_Steps`). A solver that uses a trial point's Jacobian only
 acceptance runs its step with the loss alone first, and renders the Jacobian only when
 that step accepts.
 
-Termination (:func:`solve`): *converged* when, at the last accepted point, the
-Gauss–Newton model predicts the rest of the way to its minimum below ``gtol`` standard
-errors, the last accepted step was below ``stol`` standard errors, and the point was
-reached by an accepted step (or the start passed both tests). A trust region that
-collapses before that, or a run of rejected steps, is a *stall*; a spent step budget
-``max_steps``; a non-finite residual at the start ``nonfinite``.
+Termination (:func:`solve`, :class:`Tolerances`): *converged* when, at the last accepted
+point, the Gauss–Newton model predicts the rest of the way to its minimum below ``gtol``
+and the last accepted step was below ``stol`` (or the start passed both tests). A trust
+region that collapses before that, or a run of rejected steps, is a *stall*; a spent step
+budget ``max_steps``; a non-finite residual at the start ``nonfinite``.
 """
 
 from __future__ import annotations
@@ -175,15 +174,12 @@ def _set_up_jax() -> None:
 
 
 def preload() -> None:
-    """Start importing and setting up JAX in a background thread (once per process): the
-    caller reads the target and renders meanwhile (Dr.Jit releases the GIL while it
-    renders). :func:`solve` and :func:`warm_up` wait for it.
-
-    Python 3.11 breaks when two threads build Python ASTs at once ("AST constructor
-    recursion depth mismatch"): Mitsuba's import and rtfit's integrator do
-    (``drjit.syntax``), and so does ``numpy.ma``'s, which JAX imports; JAX's import builds
-    none beside it, so ``numpy.ma`` is imported here, before the thread starts, and JAX
-    may then load while Mitsuba does."""
+    """Start importing and setting up JAX in a background thread (once per process) while
+    the caller reads the target and renders (Dr.Jit releases the GIL); :func:`solve` and
+    :func:`warm_up` wait for it. Python 3.11 breaks when two threads build ASTs at once
+    ("AST constructor recursion depth mismatch"), as Mitsuba's import, rtfit's integrator
+    (``drjit.syntax``) and ``numpy.ma``'s import do; JAX's builds none beside its
+    ``numpy.ma``, so that is imported here first, and JAX may then load while Mitsuba does."""
     import numpy.ma  # noqa: F401
 
     global _jax_thread
@@ -202,9 +198,7 @@ def _wait_for_jax() -> None:
 
 # -- solvers ------------------------------------------------------------------------------
 
-#: the named solvers: (a least-squares solver, uses a trial point's Jacobian only if its
-#: step accepts the point); optimistix's classes: AbstractLeastSquaresSolver,
-#: AbstractGaussNewton or AbstractQuasiNewton
+#: the named solvers' (least_squares, lazy): see :class:`Solver`
 _KINDS = {"lm": (True, True), "gauss-newton": (True, True), "dogleg": (True, True),
           "bfgs": (False, True), "adam": (False, False)}
 _solvers: dict[str, Solver] = {}
@@ -212,8 +206,10 @@ _solvers: dict[str, Solver] = {}
 
 @dataclass(frozen=True, eq=False)
 class Solver:
-    """A solver as the driver uses it. A named solver's optimistix object is made only
-    when its steps are traced: steps stored on disk run with JAX alone."""
+    """A solver as the driver uses it: ``least_squares`` (an optimistix
+    AbstractLeastSquaresSolver), ``lazy`` (AbstractGaussNewton or AbstractQuasiNewton: it uses
+    a trial point's Jacobian only if its step accepts the point). A named solver's optimistix
+    object is made only when its steps are traced: steps stored on disk run with JAX alone."""
 
     name: str
     least_squares: bool
@@ -394,10 +390,8 @@ class _State:
 
 
 class _Steps:
-    """One solver's ``init`` and ``step`` for q unknowns as jitted functions of arrays
-    alone: optimistix states hold traced jaxprs (compared by identity), so the steps are
-    traced once per solver and q, the state flattened to its arrays, and exported; a named
-    solver's are stored beside JAX's compilation cache (:func:`cache_directory`)."""
+    """One solver's ``init`` and ``step`` for q unknowns, jitted functions of arrays alone
+    (optimistix states hold traced jaxprs, compared by identity: :func:`_compiled`)."""
 
     def __init__(self, init: Callable[..., Any], step: Callable[..., Any]):
         import jax
@@ -479,7 +473,8 @@ def _stored(name: str, fn: Any, q: int) -> pathlib.Path | None:
 
 def _compiled(solver: Solver, fn: Any, q: int) -> _Steps:
     """The steps of ``solver`` for q unknowns: this process's, the stored ones (StableHLO
-    that XLA compiles, :meth:`jax.export.Exported.serialize`: nothing unpickled), or traced."""
+    that XLA compiles, :meth:`jax.export.Exported.serialize`: nothing unpickled; a named
+    solver's, beside JAX's compilation cache), or traced once per solver and q."""
     _wait_for_jax()
     from jax import export
 

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from rtfit.fitting import _diagnose, _stats, _steps
-from rtfit.fitting._levels import Clock, Level, make_level, start
-from rtfit.fitting._params import FitParameter, resolve, scene_values
+from rtfit.fitting._levels import Clock, Level, make_level
+from rtfit.fitting._params import FitParameter, component_value, resolve, scene_values
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, loss_value, psi
 from rtfit.fitting._result import FitNote, FitResult, FitStatus
@@ -149,11 +149,9 @@ def finish(fit: Fit, state: State) -> FitResult:
         if r is None or jac_y is None:
             lin = res.linearize(y)
             r, jac_y = lin.residual, lin.jacobian
-        jac_v = jac_y * res.scale  # ∂r/∂v
-        v = y / res.scale
+        jac_v, v = jac_y * res.scale, y / res.scale  # ∂r/∂v at v
         images = model.pattern_images(theta)
-        mean_image = np.mean(images, axis=0)
-        gain = math.exp(log_gain)
+        mean_image, gain = np.mean(images, axis=0), math.exp(log_gain)
         variance = spread = None  # spread: each used value's variance over the patterns' mean
         if len(images) > 1:
             _, slope = psi(res.raw(mean_image, log_gain), res.loss, res.delta)
@@ -166,9 +164,8 @@ def finish(fit: Fit, state: State) -> FitResult:
         image_norm = float(np.linalg.norm(gain * mean_image[res.used]))
         groups = _stats.blocks(res.used, model.size[0])
         debias = None
-        pats = None if spread is None else res._patterns(y, jacobians=True)
-        if pats is not None:
-            vals, _, cols = pats
+        if (pats := None if spread is None else res._patterns(y, jacobians=True)) is not None:
+            vals, cols = pats
             k = len(vals)
             mean_v, mean_c = np.mean(vals, axis=0), np.mean(cols, axis=0)
             debias = sum((c - mean_c) * (val - mean_v)[:, None]  # ∂/∂v, like jac_v
@@ -191,8 +188,7 @@ def finish(fit: Fit, state: State) -> FitResult:
         with fit.clock.phase("diagnostics"):
             diagnostics = _diagnostics(problem, final, theta, gain, mean_image, raw,
                                        spread, fit.clock, fit.delta)
-    status, reason = outcome.status, outcome.reason
-    unconstrained = unc.unconstrained
+    status, reason, unconstrained = outcome.status, outcome.reason, unc.unconstrained
     # the final model's Jacobian: an AD fit's end is linearised with FD (_run._check_ad)
     if status is FitStatus.CONVERGED and model.jacobian == "fd":  # AD misses edges
         unconstrained += _weak(problem, theta, plain.stderr, unconstrained)
@@ -297,12 +293,10 @@ def _specks(problem: FitProblem, theta: np.ndarray, jac: np.ndarray, res: Residu
     moved = np.abs(jac * _open_steps(problem, theta)) > CHANGED * scale  # (near a bound too)
     pixel = res.used // 3
     total = np.unique(pixel).size
-    out = {}
-    for j, q in enumerate(problem.params):
-        count = np.unique(pixel[moved[:, j]]).size
-        if q.name not in known and count < min(MIN_PIXELS, total):
-            out[q.name] = f"{q.name} changes only {count} of the {total} pixels of the render"
-    return out
+    counts = [np.unique(pixel[moved[:, j]]).size for j in range(len(problem.params))]
+    return {q.name: f"{q.name} changes only {count} of the {total} pixels of the render"
+            for q, count in zip(problem.params, counts, strict=True)
+            if q.name not in known and count < min(MIN_PIXELS, total)}
 
 
 def _open_steps(problem: FitProblem, theta: np.ndarray) -> np.ndarray:
@@ -392,7 +386,8 @@ def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clo
             extra += resolve(problem.scene, [name])
     params = tuple(problem.params) + tuple(extra)
     k = factor(*problem.size, DIAGNOSE_PIXELS)
-    values = np.concatenate([theta, [start(problem, q) for q in extra]])
+    table = problem.scene.parameters()
+    values = np.concatenate([theta, [component_value(table[q.source].value, q) for q in extra]])
     level = make_level(problem, "diagnose", k, max(min(int(problem.options.spp), 16), 1), clock,
                    delta, params=params, values=values)
     model, res = level.model, level.residual
@@ -411,8 +406,7 @@ def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clo
     cols = np.stack(cols, axis=1)
     r = gain * base - res.target
     p = len(problem.params)
-    fitted = np.concatenate([cols[:, :p], cols[:, -1:]], axis=1) if problem.free_gain \
-        else cols[:, :p]
+    fitted = cols[:, [*range(p), -1]] if problem.free_gain else cols[:, :p]
     cand = cols[:, p:] if "exposure" in names else cols[:, p:-1]
     cand_names = [q.name for q in extra] + (["exposure"] if "exposure" in names else [])
     found = _diagnose.suggest(cand, cand_names, fitted, r)
