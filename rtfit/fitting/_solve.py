@@ -360,7 +360,7 @@ def compress(r: np.ndarray, jac: np.ndarray, gradient: np.ndarray | None = None,
 
 
 def _stub(loss: float, q: int) -> tuple[np.ndarray, np.ndarray]:
-    """The loss at a trial point without its Jacobian (for the accept/reject decision)."""
+    """(ρ, big) of a loss without its Jacobian (a trial point's, to accept or reject it)."""
     rho = np.zeros(q + 1)
     rho[-1] = math.sqrt(max(2.0 * loss, 0.0))  # a debiased loss may dip below zero
     return rho, np.zeros((q + 1, q))
@@ -596,8 +596,7 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
     if not here.finite:
         return Outcome(y, FitStatus.NONFINITE, "the residuals are not finite at the start",
                        0, 0, history, here)
-    failed = Linearization(1e300, np.concatenate([np.zeros(q), [math.sqrt(2e300)]]),
-                           np.zeros((q + 1, q)), here.n)
+    failed = Linearization(1e300, *_stub(1e300, q), here.n)
     known: dict[bytes, tuple[float, Linearization | None]] = {y.tobytes(): (here.loss, here)}
 
     def at(point: np.ndarray, with_jacobian: bool) -> tuple[float, Linearization | None]:
