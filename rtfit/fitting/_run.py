@@ -297,13 +297,11 @@ def _scan_from(problem: FitProblem, loss: Callable[[np.ndarray], float], theta: 
         hi = min(SCAN_ETA[1], q.hi - 1e-3 * (1 + abs(q.hi)))
         if not lo < hi:
             continue
-        points = []
-        best_value = theta[j]
+        points, best_value = [], theta[j]
         for value in 1.0 / np.linspace(1.0 / lo, 1.0 / hi, SCAN_POINTS):
             trial = theta.copy()
             trial[j] = value
-            cost = loss(trial)
-            points.append((float(value), float(cost)))
+            points.append((float(value), float(cost := loss(trial))))
             if cost < best:
                 best, best_value = cost, value
         theta[j] = best_value
@@ -317,10 +315,9 @@ def _scan_first(fit: Fit, state: State) -> State:
 
 
 def _scan_if_poor(fit: Fit, state: State) -> State:
-    """``scan="auto"``: when the search left the residual far above the noise
-    (``SCAN_RATIO``×: a search that stopped short of its tolerances with the residual at
-    the noise explains the image, and the later stages go on from there), each η
-    scanned beside the search's end and beside the start (a search from an η far off can
+    """``scan="auto"``: when the search left the residual above ``SCAN_RATIO``× the noise
+    (at the noise, a search that stopped short of its tolerances explains the image), each
+    η scanned beside the search's end and beside the start (a search from an η far off can
     bend the other parameters to fit that η, hiding the right one from a scan beside
     them), and the search repeated from the best point if it fits better."""
     if fit.opts.scan != "auto" or not _has_eta(state):
@@ -417,7 +414,7 @@ def _local_scan(fit: Fit, state: State) -> State:
     fit of at most ``LOCAL_PARAMS`` on its own at ``LOCAL_POINTS`` points within
     ±``LOCAL_REACH`` FD steps: the FD Jacobian averages the loss over a step, so a minimum
     closer than that to the search's end is found by looking; the search is repeated
-    from the best point if it beats the current one by more than the noise would."""
+    from the best point if its loss is lower than the current one's by more than 1 %."""
     problem, level, theta = state.problem, state.search, state.theta
     if fit.opts.scan is False or len(problem.params) > LOCAL_PARAMS or "local_scan" in OFF:
         return state
