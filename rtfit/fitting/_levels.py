@@ -47,9 +47,7 @@ class Clock:
             self.split["renders"] += spent
 
     def total(self) -> dict[str, float]:
-        out = dict(self.split)
-        out["total"] = time.perf_counter() - self.start
-        return out
+        return {**self.split, "total": time.perf_counter() - self.start}
 
 
 @dataclass(frozen=True)
@@ -75,14 +73,9 @@ def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,
     steps = fd_steps(problem.scene, params, values, size)
     opts = problem.options
     model = RenderModel(problem.scene, params, size=size, spp=spp, seed=opts.seed,
-                        patterns=patterns, fresnel=opts.fresnel, steps=steps,
+                        patterns=patterns if spp > 1 else 1, fresnel=opts.fresnel, steps=steps,
                         jacobian=opts.jacobian, ray_offset=opts.ray_offset,
                         tally=clock.tally)
     residual = Residual(model, params, image.reshape(-1)[used], used, problem.free_gain,
                         opts.loss, delta, np.ones(len(params) + problem.free_gain))
     return Level(name, model, residual, mask, image, quant)
-
-
-def start(problem: FitProblem, q: FitParameter) -> float:
-    value = problem.scene.parameters()[q.source].value
-    return float(np.mean([value[c] for c in q.components])) if q.components else value[0]

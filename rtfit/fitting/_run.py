@@ -89,7 +89,7 @@ def _rotated(level: Level, res: Residual, outcome: _solve.Outcome) -> Level:
     about as much as one FD step of the strongest axis (at most ``ROTATION_CAP`` times
     the parameters' own steps): a valley's own change is measured, not left as the small
     remainder of large columns."""
-    jac = outcome.jacobian
+    jac = None if outcome.at is None else outcome.at.jacobian
     if jac is None or res.p < 2:
         return level
     p, h = res.p, level.model.steps
@@ -100,10 +100,8 @@ def _rotated(level: Level, res: Residual, outcome: _solve.Outcome) -> Level:
         g = jac[:, p:]
         cols = cols - g @ np.linalg.lstsq(g, cols, rcond=None)[0]
     w, vec = np.linalg.eigh(cols.T @ cols)
-    lam = w / w.max()
-    scale = np.minimum(ROTATION_CAP, 1.0 / np.sqrt(np.maximum(lam, 1e-12)))
-    directions = (vec * scale) * h[:, None]
-    return _with_model(level, level.model.with_directions(directions))
+    scale = np.minimum(ROTATION_CAP, 1.0 / np.sqrt(np.maximum(w / w.max(), 1e-12)))
+    return _with_model(level, level.model.with_directions((vec * scale) * h[:, None]))
 
 
 def _noise_free(level: Level, theta: np.ndarray, log_gain: float) -> bool:
@@ -121,11 +119,10 @@ def _noise_free(level: Level, theta: np.ndarray, log_gain: float) -> bool:
 def _quality(opts: FitOptions, level: Level, theta: np.ndarray, log_gain: float) -> float:
     """Residual RMS over the noise expected from the target (the ``noise`` option, or the
     model's own sampling error at ``target_spp``, or estimated) and the model's sampling."""
-    model, res = level.model, level.residual
+    model, res, gain = level.model, level.residual, math.exp(log_gain)
     image = model.image(theta)
     raw = res.raw(image, log_gain)
     rms = math.sqrt(float(raw @ raw) / max(raw.size, 1))
-    gain = math.exp(log_gain)
     render = (gain * image).reshape(model.shape)
     sigma, _ = _diagnose.target_noise(level.image, render, level.mask, level.quantisation)
     sigma = 0.0 if math.isnan(sigma) else sigma
@@ -178,19 +175,15 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
         solver, solver_name = _solve.make_solver(opts.solver)
         polisher, _ = _solve.make_solver("lm")
         delta = _default_delta(problem)
-        width, height = problem.size
-        spp = int(opts.spp)
-        patterns = opts.patterns if spp > 1 else 1
+        (width, height), spp = problem.size, int(opts.spp)
         coarse = opts.coarse is True or (
             opts.coarse == "auto" and width * height * spp > COARSE_SAMPLES and spp >= 4)
         coarse = coarse and width % 2 == 0 and height % 2 == 0 and min(width, height) >= 32
-        final = make_level(problem, "final", 1, spp, clock, delta, patterns=patterns)
-        coarse_spp = max(spp // 4, 1)
-        search = (make_level(problem, "coarse", 2, coarse_spp, clock, delta,
-                             patterns=patterns if coarse_spp > 1 else 1) if coarse else final)
+        final = make_level(problem, "final", 1, spp, clock, delta, patterns=opts.patterns)
+        search = make_level(problem, "coarse", 2, max(spp // 4, 1), clock, delta,
+                            patterns=opts.patterns) if coarse else final
         _solve.warm_up_later((solver, polisher), final.residual.q)
-    theta = np.array(problem.theta0, dtype=np.float64)
-    log_gain = 0.0
+    theta, log_gain = np.array(problem.theta0, dtype=np.float64), 0.0
     if not _is_constant(search):
         with clock.phase("solver"):  # the search's first renders, while JAX loads
             if problem.free_gain:
@@ -217,9 +210,9 @@ def _report_step(fit: Fit, problem: FitProblem, res: Residual, name: str,
 
 def _solved(fit: Fit, state: State, level: Level, theta: np.ndarray, log_gain: float,
             kind: str = "search") -> State:
-    """``state`` after one solve on ``level`` from ``theta``: the search's solver (its
-    tolerances coarser on the coarse level), the polish (Levenberg–Marquardt within the
-    FD's linear region, ``POLISH_STEPS`` steps) or a refinement round."""
+    """``state`` after one solve on ``level`` from ``theta``: the search's (coarser on the
+    coarse level), the polish (Levenberg–Marquardt within the FD's linear region) or a
+    refinement round."""
     problem = state.problem
     tolerances, solver, limit, max_steps, name = {
         "search": (COARSE_TOLERANCES if level.name == "coarse" else _solve.Tolerances(),
@@ -304,13 +297,11 @@ def _scan_from(problem: FitProblem, loss: Callable[[np.ndarray], float], theta: 
         hi = min(SCAN_ETA[1], q.hi - 1e-3 * (1 + abs(q.hi)))
         if not lo < hi:
             continue
-        points = []
-        best_value = theta[j]
+        points, best_value = [], theta[j]
         for value in 1.0 / np.linspace(1.0 / lo, 1.0 / hi, SCAN_POINTS):
             trial = theta.copy()
             trial[j] = value
-            cost = loss(trial)
-            points.append((float(value), float(cost)))
+            points.append((float(value), float(cost := loss(trial))))
             if cost < best:
                 best, best_value = cost, value
         theta[j] = best_value
@@ -324,10 +315,9 @@ def _scan_first(fit: Fit, state: State) -> State:
 
 
 def _scan_if_poor(fit: Fit, state: State) -> State:
-    """``scan="auto"``: when the search left the residual far above the noise
-    (``SCAN_RATIO``×: a search that stopped short of its tolerances with the residual at
-    the noise explains the image, and the later stages go on from there), each η
-    scanned beside the search's end and beside the start (a search from an η far off can
+    """``scan="auto"``: when the search left the residual above ``SCAN_RATIO``× the noise
+    (at the noise, a search that stopped short of its tolerances explains the image), each
+    η scanned beside the search's end and beside the start (a search from an η far off can
     bend the other parameters to fit that η, hiding the right one from a scan beside
     them), and the search repeated from the best point if it fits better."""
     if fit.opts.scan != "auto" or not _has_eta(state):
@@ -424,7 +414,7 @@ def _local_scan(fit: Fit, state: State) -> State:
     fit of at most ``LOCAL_PARAMS`` on its own at ``LOCAL_POINTS`` points within
     ±``LOCAL_REACH`` FD steps: the FD Jacobian averages the loss over a step, so a minimum
     closer than that to the search's end is found by looking; the search is repeated
-    from the best point if it beats the current one by more than the noise would."""
+    from the best point if its loss is lower than the current one's by more than 1 %."""
     problem, level, theta = state.problem, state.search, state.theta
     if fit.opts.scan is False or len(problem.params) > LOCAL_PARAMS or "local_scan" in OFF:
         return state
@@ -499,12 +489,12 @@ def _refine(fit: Fit, state: State) -> State:
 
 
 def _valley_search(fit: Fit, state: State) -> State:
-    """When two fitted parameters correlate beyond 0.95, the weakest direction settled by
-    its profile under a many-pattern loss (:mod:`rtfit.fitting._valley`; pixel-integrated
-    models of several patterns with FD Jacobians: one pattern means a target rendered with
-    the model's own samples). The profile's minimum is one of the fit when the polish
-    converged or stalled on its patterns' staircase, or ran out of steps with the other
-    directions' last correction there within √ctol standard errors."""
+    """When two fitted parameters correlate beyond ``_valley.CORRELATION``, the weakest
+    direction settled by its profile under a many-pattern loss (:mod:`rtfit.fitting._valley`;
+    pixel-integrated models of several patterns with FD Jacobians: one pattern means a
+    target rendered with the model's own samples). The profile's minimum is the fit's
+    unless the polish ran out of steps with the other directions' last correction there
+    beyond √ctol standard errors."""
     opts, model, res, problem, out = (fit.opts, state.final.model, state.res,
                                       state.problem, state.outcome)
     if not (opts.valley_patterns > 0 and model.spp > 1 and model.patterns > 1
@@ -552,7 +542,7 @@ def _staircase(fit: Fit, state: State) -> State:
         quality = _quality(fit.opts, state.final, state.theta, state.log_gain)
     if quality > STAIRCASE_VERDICT:
         return state
-    step = np.linalg.lstsq(out.jacobian, -out.residual, rcond=None)[0] / state.res.scale
+    step = np.linalg.lstsq(out.at.jacobian, -out.at.residual, rcond=None)[0] / state.res.scale
     reason = (f"no step lowers the loss and the residual is at the noise; the solver's "
               f"model puts the minimum {out.decrement:.2g} standard errors away, on the "
               f"model's sampling staircase, and the error bars include that step")
@@ -563,12 +553,11 @@ def _staircase(fit: Fit, state: State) -> State:
 
 def _noise_free_bars(fit: Fit, state: State) -> State:
     """The staircase's share of a noise-free fit's covariance (in v = y/scale): a model
-    sampled at pixel centres matches a target only to the pixels its staircase flips.
-    The whole residual, taken as one systematic error and carried through the usual FD
-    steps' Jacobian (whose secant sees edges move smoothly, as the flips do), bounds how
-    far the estimate may sit from where the flips vanish, ‖r‖² (JᵀJ)⁻¹, and as much from
-    where a mismatch leaves it (l2 fits; zero for the robust losses, whose residual holds
-    outliers the loss sets aside)."""
+    sampled at pixel centres matches a target only to the pixels its staircase flips. The
+    whole residual as one systematic error through the usual FD steps' Jacobian (whose
+    secant sees edges move smoothly, as the flips do), ‖r‖² (JᵀJ)⁻¹, bounds how far the
+    estimate may sit from where the flips vanish (l2 fits; zero for the robust losses,
+    whose residual holds outliers the loss sets aside)."""
     res, wide, theta, log_gain = state.res, state.wide, state.theta, state.log_gain
     if wide is None:
         return state
@@ -586,15 +575,13 @@ def _noise_free_bars(fit: Fit, state: State) -> State:
 
 
 def _check_ad(fit: Fit, state: State) -> State:
-    """An AD Jacobian's edge terms approximate the motion of edges (quads' edges in mirrors
-    and through glass are not among them), so an AD fit's end point is linearised again
-    with central differences (2 renders a parameter and pattern), whose Jacobian then gives
-    the error bars: its secant sees the sampling staircase's edges as an FD fit's does.
-    A converged fit whose FD model puts the minimum within ``AD_CHECK`` standard errors
-    stands. Otherwise the FD model's predicted step is rendered: one that does not lower
-    the loss, with the residual at the noise, leaves a minimum of the loss rendered
-    (:func:`_staircase`); one that does, or a fit that did not converge, goes on with the
-    polish on central differences from there, and :func:`_staircase` judges where it stops."""
+    """An AD fit's end point linearised again with central differences, whose Jacobian
+    gives the error bars (AD's edge terms only approximate edges' motion and miss quads'
+    edges in mirrors and through glass; the FD secant sees the staircase as an FD fit's
+    does). A converged fit whose FD model puts the minimum within ``AD_CHECK`` standard
+    errors stands; otherwise the FD model's step is rendered: one that does not lower the
+    loss, with the residual at the noise, leaves a minimum (:func:`_staircase`); else the
+    polish goes on with central differences from there, :func:`_staircase` judging its end."""
     out = state.outcome
     if fit.opts.jacobian != "ad":
         return state
