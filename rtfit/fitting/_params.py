@@ -154,8 +154,7 @@ def _check_overlap(params: list[FitParameter]) -> None:
     seen: dict[tuple[str, int], str] = {}
     for q in params:
         for c in q.components or (-1,):
-            other = seen.get((q.source, c))
-            if other is not None:
+            if (other := seen.get((q.source, c))) is not None:
                 raise ParameterError(f"parameter {q.name} overlaps {other}; fit each value once")
             seen[(q.source, c)] = q.name
 

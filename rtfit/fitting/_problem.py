@@ -96,10 +96,8 @@ class FitProblem:
         given = _check_size(scene, width, height)
         pixel_mask = (np.ones((height, width), dtype=bool) if mask is None
                       else load_mask(mask, (height, width)))
-        spp = options.spp
-        if spp is None:
-            spp = PHOTO_SPP if (tgt.photo or options.exposure == "free"
-                                or options.target_spp is not None) else 1
+        photo = tgt.photo or options.exposure == "free" or options.target_spp is not None
+        spp = options.spp if options.spp is not None else (PHOTO_SPP if photo else 1)
         if options.target_spp is not None and (spp == 1 or options.patterns < 2):
             raise ParameterError("target_spp needs a pixel-integrated model of at least 2 "
                                  "sample patterns (spp > 1, patterns >= 2): their spread is "

@@ -333,15 +333,14 @@ def _scan_if_poor(fit: Fit, state: State) -> State:
 
 def _other_basin(fit: Fit, state: State) -> State:
     """A search that moved a parameter besides η by more than ``BASIN_STEPS`` FD steps
-    may have bent it to fit the start's η (a ball's distance and size trade against its
-    η) into another basin than the truth's, with the residual at the noise: each η is
-    scanned beside the start. When the scan's best lies more than a scan interval from
-    the fit's η and fits the scan's copy within ``BASIN_MARGIN`` of the end, the search is
-    repeated from there; ending as far from the fit's η, the two ends are judged by a
-    ``BASIN_PATTERNS``-pattern loss on the final level: one lower by ``BASIN_SIGMAS``
-    standard deviations of the difference (√Σc² of the values' shares c of it, which the
-    noise and the sampling make random) is kept; two within them both explain the image
-    (``State.ambiguous``: the lower one kept)."""
+    may have bent it to the start's η (a ball's distance and size trade against its η),
+    into another basin than the truth's with the residual at the noise: each η is scanned
+    beside the start. A best more than a scan interval from the fit's η and within
+    ``BASIN_MARGIN`` of the end's loss on the scan's copy starts the search again; if that
+    ends as far away, a ``BASIN_PATTERNS``-pattern loss on the final level judges the two
+    ends: one lower by ``BASIN_SIGMAS`` standard deviations of the difference (√Σc² of the
+    values' shares c, random through the noise and the sampling) is kept, else both
+    explain the image (``State.ambiguous``; the lower one kept)."""
     problem, theta = state.problem, state.theta
     eta = np.array([q.is_eta for q in problem.params])
     moved = np.abs(theta - problem.theta0) / np.maximum(problem.steps, 1e-300)

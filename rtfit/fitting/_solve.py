@@ -85,10 +85,8 @@ def configure_cache() -> None:
     a later process loads the solver steps instead of compiling them."""
     import jax
 
-    if jax.config.jax_compilation_cache_dir:
-        return
     path = cache_directory()
-    if path is None:
+    if jax.config.jax_compilation_cache_dir or path is None:
         return
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -225,8 +223,7 @@ def make_solver(solver: Any) -> tuple[Solver, str]:
     """A :class:`Solver` and its name, from a name (:data:`rtfit.modes.SOLVERS`) or a
     solver object (any ``optimistix.AbstractLeastSquaresSolver`` or
     ``AbstractMinimiser``; its tolerances are its own)."""
-    if solver is None:
-        solver = "lm"
+    solver = "lm" if solver is None else solver
     if not isinstance(solver, str):
         import optimistix as optx
 

@@ -11,20 +11,15 @@ parameter. It holds when residuals correlate within a block (JPEG, demosaicing, 
 that do not quite match) and when their size varies (8-bit steps, noise that grows with
 brightness, the model's sampling error, which sits on edges where J is large).
 
-The block's side is chosen by the data, as block-bootstrap and HAC practice do: the
-sandwich is formed over blocks of ``BLOCK``·2ᵏ pixels (k < ``BLOCK_SIZES``) while at least
-``MIN_BLOCKS`` blocks remain, and the side doubles while some parameter's variance grows
-by more than ``GROWTH_Z`` times its own sampling error (the scatter of the blocks'
-terms). Residual correlated over more than a block (light the model lacks, spread over
-large regions) puts correlated terms in neighbouring blocks, which the smaller blocks
-miss; there the variance grows with the side until the blocks hold the correlation, or
-until too few blocks remain to estimate it. Each parameter's variance is the largest
-over the sides up to the chosen one (a parameter whose scores cancel between
-neighbouring blocks, as on both sides of an edge, keeps the smaller blocks'). White
-noise gives each side the same expectation, so the side stays at ``BLOCK`` unless its
-noise alone clears the threshold, rarely and then by a small step; ``MIN_BLOCKS`` keeps
-the chosen estimate's own sampling error of the standard error near
-1/√(2·``MIN_BLOCKS``) or below.
+The block's side is chosen by the data, as block-bootstrap and HAC practice do: from
+``BLOCK`` pixels it doubles (at most ``BLOCK_SIZES`` sides, each leaving ``MIN_BLOCKS``
+blocks, which keeps the standard error's own sampling error near 1/√(2·``MIN_BLOCKS``))
+while some parameter's variance grows by more than ``GROWTH_Z`` times its sampling error
+(the scatter of the blocks' terms). Residual correlated beyond a block (light the model
+lacks) correlates neighbouring blocks' terms, which larger blocks hold; white noise gives
+each side the same expectation. Each parameter's variance is the largest over the sides
+up to the chosen one (one whose scores cancel between neighbouring blocks, as on both
+sides of an edge, keeps the smaller blocks').
 
 The model's share is reported apart: with v the variance of each value across the
 model's P patterns, (JᵀJ)⁻¹ Jᵀ diag(v/P) J (JᵀJ)⁻¹ is what the estimate owes to the
@@ -134,8 +129,6 @@ def _sandwich(jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
             break
         chosen, variance, side = terms.T @ terms * factor, v, BLOCK << k
         floor = v if floor is None else np.maximum(floor, v)
-    # a parameter whose scores cancel between neighbouring blocks keeps the smaller
-    # blocks' variance
     lift = np.sqrt(floor / np.maximum(variance, 1e-300))
     return chosen * np.outer(lift, lift), side
 
@@ -153,7 +146,7 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
     :meth:`rtfit.fitting._valley.Valley.extra_covariance`). ``sensitivity``: the norm of
     the render's change for one FD step of each parameter, against ``image_norm``."""
     p = len(params)
-    q = p + (1 if free_gain else 0)
+    q = p + bool(free_gain)
     names = tuple(x.name for x in params) + (("exposure",) if free_gain else ())
     nan = np.full((q, q), np.nan)
     if not (np.all(np.isfinite(jac)) and np.all(np.isfinite(r))):
