@@ -1,21 +1,19 @@
 """Does the model fit the target? Noise level, residual structure, and what to free.
 
 * **Noise of the target**: where the fitted render is locally linear (its difference
-  from the mean of its four neighbours below ``FLAT`` of the image's range), the
-  target's such difference is noise alone; its MAD spread over √(1 + 1/4) estimates σ
-  per value (NaN where too few values are locally linear), never below an 8-bit
-  target's rounding (one code step at each value's level over √12). The ``noise``
-  option replaces the estimate; ``target_spp`` makes it the model's own sampling error
-  at that many samples per pixel.
+  from the mean of its four neighbours below ``FLAT`` of the image's range), the target's such
+  difference is noise alone; its MAD spread over √(1 + 1/4) estimates σ per value (NaN where too
+  few values are locally linear), never below an 8-bit target's rounding (one code step at each
+  value's level over √12). The ``noise`` option replaces the estimate; ``target_spp`` makes it
+  the model's own sampling error at that many samples per pixel.
 * **Noise of the model**: the spread of the renders of different sample patterns.
 * **Mismatch**: the residual's RMS against √(σ_target² + σ_model²), and its structure:
-  the correlation of neighbouring residuals (≈ 0 for noise), its share on edge pixels,
-  and its smooth share, held by its means over ``SMOOTH_BLOCK``² pixels
-  (1/``SMOOTH_BLOCK``² for noise; light the model lacks spreads over large regions and
-  the fitted parameters absorb it beyond their error bars). A noise-free target fitted
-  by a deterministic model must match on all but the few values its staircase flips
-  (``EXACT_SHARE``). A fitted render that explains less than ``EXPLAINED`` of the
-  target's variance explains nothing.
+  the correlation of neighbouring residuals (≈ 0 for noise), its share on edge pixels, and its
+  smooth share, held by its means over ``SMOOTH_BLOCK``² pixels (1/``SMOOTH_BLOCK``² for noise;
+  light the model lacks spreads over large regions and the fitted parameters absorb it beyond
+  their error bars). A noise-free target fitted by a deterministic model must match on all but
+  the few values its staircase flips (``EXACT_SHARE``). A fitted render that explains less than
+  ``EXPLAINED`` of the target's variance explains nothing.
 * **What to free**: for parameters not fitted, the fall of the residual sum of squares
   if each were freed, (j⊥ᵀ r)² / ‖j⊥‖² with j⊥ its forward-difference column with the
   fitted columns projected out.
@@ -175,8 +173,7 @@ def target_noise(target: np.ndarray, render: np.ndarray, mask: np.ndarray,
         c = x[1:-1, 1:-1]
         return c - 0.25 * (x[:-2, 1:-1] + x[2:, 1:-1] + x[1:-1, :-2] + x[1:-1, 2:])
 
-    inner = mask[1:-1, 1:-1] & mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] \
-        & mask[1:-1, 2:]
+    inner = mask[1:-1, 1:-1] & mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:]
     flat = (np.abs(laplace(m)) < FLAT * span) & inner[:, :, None]
     d = laplace(t)[flat]
     if d.size < 50:

@@ -179,8 +179,7 @@ class RenderModel(ForwardModel):
 
     def with_steps(self, steps: np.ndarray) -> RenderModel:
         """The same model with other central-difference steps (along each parameter)."""
-        return self._copy(steps=np.asarray(steps, dtype=np.float64), shrunk=True,
-                          directions=None)
+        return self._copy(steps=np.asarray(steps, dtype=np.float64), shrunk=True, directions=None)
 
     def with_jacobian(self, jacobian: str) -> RenderModel:
         """The same model with another Jacobian mode (``"fd"`` or ``"ad"``)."""

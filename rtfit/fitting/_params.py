@@ -121,8 +121,7 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
     return tuple(_apply_bounds(out, bounds or {}, requests))
 
 
-def _expand(scene: sc.Scene, p: sc.Parameter, request: str,
-            selector: str) -> list[FitParameter]:
+def _expand(scene: sc.Scene, p: sc.Parameter, request: str, selector: str) -> list[FitParameter]:
     lo, hi = p.bounds.lo, p.bounds.hi
     selectors = p.kind.selectors
     unit = _is_unit(scene, p)

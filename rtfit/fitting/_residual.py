@@ -25,9 +25,8 @@ PRECONDITION = 10.0
 
 
 def psi(r: np.ndarray, loss: str, delta: float) -> tuple[np.ndarray, np.ndarray]:
-    """ψ(r), with ½Σψ(r)² = Σρ(r) the loss, and dψ/dr (ψ keeps r's sign, smooth at 0):
-    l2 ρ = r²/2; huber ρ = r²/2 for |r| ≤ δ, δ|r| − δ²/2 beyond; cauchy
-    ρ = δ²/2 · log(1 + (r/δ)²)."""
+    """ψ(r), with ½Σψ(r)² = Σρ(r) the loss, and dψ/dr (ψ keeps r's sign, smooth at 0): l2
+    ρ = r²/2; huber ρ = r²/2 for |r| ≤ δ, δ|r| − δ²/2 beyond; cauchy ρ = δ²/2 · log(1 + (r/δ)²)."""
     r = np.asarray(r, dtype=np.float64)
     if loss == "l2":
         return r, np.ones_like(r)
@@ -35,8 +34,7 @@ def psi(r: np.ndarray, loss: str, delta: float) -> tuple[np.ndarray, np.ndarray]
     if loss == "huber":
         big = a > delta
         root = np.sqrt(np.where(big, 2 * delta * a - delta * delta, 1.0))
-        return (np.where(big, np.sign(r) * root, r),
-                np.where(big, delta / root, 1.0))
+        return (np.where(big, np.sign(r) * root, r), np.where(big, delta / root, 1.0))
     x2 = (r / delta) ** 2
     small = x2 < 1e-8
     log = np.log1p(np.where(small, 1.0, x2))

@@ -38,9 +38,8 @@ NO_ANSWER = frozenset({FitStatus.MISMATCH, FitStatus.AT_BOUND, FitStatus.UNIDENT
 
 class FitNote(str):
     """A warning a fit gives: its text (the ``str`` itself) and a ``code`` naming its kind
-    (``"mismatch"``, ``"unconstrained"``, ``"degenerate"``, ``"valley"``,
-    ``"target_size"``, ``"at_bound"``, ``"unexplained"``, ``"noise"``,
-    ``"pixel_integrated"``, ``"ambiguous"``)."""
+    (``"mismatch"``, ``"unconstrained"``, ``"degenerate"``, ``"valley"``, ``"target_size"``,
+    ``"at_bound"``, ``"unexplained"``, ``"noise"``, ``"pixel_integrated"``, ``"ambiguous"``)."""
 
     code: str
 
@@ -151,8 +150,7 @@ class FitResult:
         (``mirror.kr`` for ``mirror.kr:grey``) names its only fitted component."""
         if name in self.estimates:
             return self.estimates[name]
-        parts = [k for k in self.estimates if isinstance(name, str) and
-                 k.startswith(name + ":")]
+        parts = [k for k in self.estimates if isinstance(name, str) and k.startswith(name + ":")]
         if len(parts) == 1:
             return self.estimates[parts[0]]
         if parts:

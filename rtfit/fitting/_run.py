@@ -161,8 +161,7 @@ def _is_constant(level: Level) -> bool:
     return target.size == 0 or bool(np.all(np.isfinite(target)) and np.ptp(target) == 0)
 
 
-def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None
-           ) -> tuple[Fit, State]:
+def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None) -> tuple[Fit, State]:
     """The levels, the solvers (compiled) and the starting point, its gain the best one."""
     clock = Clock()
     with clock.phase("imports"):  # Mitsuba first (the two never initialise at once), then
@@ -250,8 +249,7 @@ def _has_eta(state: State) -> bool:
     return any(q.is_eta for q in state.problem.params) and "eta_scan" not in OFF
 
 
-def _scanned(fit: Fit, state: State, origins: tuple[np.ndarray, ...] = ()
-             ) -> tuple[State, bool]:
+def _scanned(fit: Fit, state: State, origins: tuple[np.ndarray, ...] = ()) -> tuple[State, bool]:
     """Each fitted η scanned on a cheap 1-spp copy (``SCAN_POINTS`` points uniform in
     1/η), the other parameters held at the current point or at each of ``origins``: the
     state at the best point (the ``(value, loss)`` points of its scans in ``scans``), and
@@ -280,8 +278,7 @@ def _moved_to(state: State, theta: np.ndarray) -> State:
 def _scan_loss(fit: Fit, state: State) -> Callable[[np.ndarray], float]:
     """The loss on a cheap 1-spp copy of the target (``SCAN_PIXELS``)."""
     problem = state.problem
-    level = make_level(problem, "scan", factor(*problem.size, SCAN_PIXELS), 1, fit.clock,
-                       fit.delta)
+    level = make_level(problem, "scan", factor(*problem.size, SCAN_PIXELS), 1, fit.clock, fit.delta)
     return functools.partial(_loss_at, level, problem.free_gain, state.log_gain)
 
 
@@ -327,8 +324,7 @@ def _scan_if_poor(fit: Fit, state: State) -> State:
     if not poor:
         return state
     scanned, better = _scanned(fit, state, (state.problem.theta0,))
-    return _search(fit, scanned) if better else dataclasses.replace(state,
-                                                                    scans=scanned.scans)
+    return _search(fit, scanned) if better else dataclasses.replace(state, scans=scanned.scans)
 
 
 def _other_basin(fit: Fit, state: State) -> State:
@@ -368,8 +364,7 @@ def _other_basin(fit: Fit, state: State) -> State:
         shares = []
         for each in (state, other):
             image = judge.image(each.theta)
-            lg = best_log_gain(image[res.used], res.target) if problem.free_gain \
-                else each.log_gain
+            lg = best_log_gain(image[res.used], res.target) if problem.free_gain else each.log_gain
             shares.append(0.5 * psi(res.raw(image, lg), res.loss, res.delta)[0] ** 2)
     losses = [float(np.sum(share)) for share in shares]
     spread = float(np.linalg.norm(shares[0] - shares[1]))
@@ -566,8 +561,7 @@ def _noise_free_bars(fit: Fit, state: State) -> State:
         if res.loss == "l2":
             fd = wide if wide.jacobian == "fd" else wide.with_jacobian("fd")  # AD fits too
             jac = math.exp(log_gain) * fd.jacobian_at(theta)[res.used]
-            chain = 1.0 / derivative((res.y_of(theta, log_gain) / res.scale)[:res.p],
-                                     res.params)
+            chain = 1.0 / derivative((res.y_of(theta, log_gain) / res.scale)[:res.p], res.params)
             term[:res.p, :res.p] = float(r @ r) * np.linalg.pinv(jac.T @ jac) * np.outer(
                 chain, chain)
     return dataclasses.replace(state, extra=state.extra + (term,))

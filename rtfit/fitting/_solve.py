@@ -253,8 +253,7 @@ def _new_solver(name: str) -> Any:
     if name == "adam":
         import optax
 
-        return optx.OptaxMinimiser(optax.adam(ADAM_LEARNING_RATE), RTOL, ATOL,
-                                   norm=optx.rms_norm)
+        return optx.OptaxMinimiser(optax.adam(ADAM_LEARNING_RATE), RTOL, ATOL, norm=optx.rms_norm)
 
     class _FlooredTrustRegion(optx.ClassicalTrustRegion):
         """optimistix's trust region, with the LM damping kept above a floor."""
@@ -446,8 +445,7 @@ def _trace(solver: Any, fn: Any, q: int) -> tuple[Any, Any]:
         return (new_y, *extract(new_y, new_state))
 
     leaves = jax.tree_util.tree_leaves(dynamic)
-    return (export.export(jax.jit(init))(y, *args),
-            export.export(jax.jit(step))(y, *args, *leaves))
+    return (export.export(jax.jit(init))(y, *args), export.export(jax.jit(step))(y, *args, *leaves))
 
 
 def _stored(name: str, fn: Any, q: int) -> pathlib.Path | None:

@@ -92,9 +92,8 @@ class Uncertainty:
 
 
 def blocks(used: np.ndarray, width: int, block: int = BLOCK) -> np.ndarray:
-    """The block number of each used value (flat indices into an (H, W, 3) image), the
-    blocks numbered along a Z-order curve: ``label >> 2k`` numbers the blocks 2ᵏ times
-    larger."""
+    """The block number of each used value (flat indices into an (H, W, 3) image), the blocks
+    numbered along a Z-order curve: ``label >> 2k`` numbers the blocks 2ᵏ times larger."""
     pixel = used // 3
     row, col = pixel // width // block, pixel % width // block
     code = np.zeros_like(row)
@@ -123,8 +122,7 @@ def _sandwich(jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
         squares = terms**2
         v = squares.sum(axis=0) * factor
         with np.errstate(invalid="ignore", divide="ignore"):
-            error = np.sqrt(np.sum((squares - squares.mean(axis=0)) ** 2, axis=0)) \
-                * factor / v
+            error = np.sqrt(np.sum((squares - squares.mean(axis=0)) ** 2, axis=0)) * factor / v
         if chosen is not None and not np.any(v > variance * (1 + GROWTH_Z * error)):
             break
         chosen, variance, side = terms.T @ terms * factor, v, BLOCK << k

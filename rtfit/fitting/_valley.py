@@ -47,13 +47,12 @@ REFINEMENTS = 4  # points added between the others while the vertex is uncertain
 
 @dataclass(frozen=True)
 class Valley:
-    """What the valley search found: the new point ``y`` (the polish's coordinates), ``t``
-    units of ``direction`` (one standard error that the Jacobian gives the weakest
-    direction) from the polish's end point, with the vertex's own scatter ``sigma_t`` (same
-    units); the profile's ``curvature`` (1: as the Jacobian predicts) and its points
-    ``(t, loss / σ²)``; the ``renders`` it made; ``strong``: the last correction of the
-    other directions at ``y`` (the polish's patterns), in standard errors, i.e. how far
-    their re-solve is from settled."""
+    """What the valley search found: the new point ``y`` (the polish's coordinates), ``t`` units
+    of ``direction`` (one standard error that the Jacobian gives the weakest direction) from the
+    polish's end point, with the vertex's own scatter ``sigma_t`` (same units); the profile's
+    ``curvature`` (1: as the Jacobian predicts) and its points ``(t, loss / σ²)``; the
+    ``renders`` it made; ``strong``: the last correction of the other directions at ``y`` (the
+    polish's patterns), in standard errors, i.e. how far their re-solve is from settled."""
 
     y: np.ndarray
     t: float

@@ -271,10 +271,9 @@ def valley_warnings(unc: _stats.Uncertainty, searched: str = "off") -> list[str]
 
 def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
           known: tuple[str, ...]) -> tuple[str, ...]:
-    """Fitted parameters whose error bar is as wide as what they could be: it moves edges
-    by more than a quarter of the image's size (``WEAK``), or spans half the range their
-    bounds allow (a glass the camera does not see, whose η only faintly changes a
-    shadow)."""
+    """Fitted parameters whose error bar is as wide as what they could be: it moves edges by
+    more than a quarter of the image's size (``WEAK``), or spans half the range their bounds
+    allow (a glass the camera does not see, whose η only faintly changes a shadow)."""
     size = WEAK * max(problem.size)
     steps = _open_steps(problem, theta)
     return tuple(q.name for j, q in enumerate(problem.params)
@@ -306,8 +305,7 @@ def _open_steps(problem: FitProblem, theta: np.ndarray) -> np.ndarray:
     return fd_steps(problem.scene, params, theta, problem.size)
 
 
-def _at_bound(problem: FitProblem, theta: np.ndarray, jac: np.ndarray,
-              r: np.ndarray) -> str | None:
+def _at_bound(problem: FitProblem, theta: np.ndarray, jac: np.ndarray, r: np.ndarray) -> str | None:
     """Why an estimate is pinned at one of its bounds, or None: it lies within a tenth of
     its FD step of the bound, or (l2 fits) the Gauss–Newton step of the physical
     parameters (``jac`` = ∂r/∂θ at the residual ``r``) would cross it (the
