@@ -121,8 +121,7 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
     return tuple(_apply_bounds(out, bounds or {}, requests))
 
 
-def _expand(scene: sc.Scene, p: sc.Parameter, request: str,
-            selector: str) -> list[FitParameter]:
+def _expand(scene: sc.Scene, p: sc.Parameter, request: str, selector: str) -> list[FitParameter]:
     lo, hi = p.bounds.lo, p.bounds.hi
     selectors = p.kind.selectors
     unit = _is_unit(scene, p)
@@ -154,8 +153,7 @@ def _check_overlap(params: list[FitParameter]) -> None:
     seen: dict[tuple[str, int], str] = {}
     for q in params:
         for c in q.components or (-1,):
-            other = seen.get((q.source, c))
-            if other is not None:
+            if (other := seen.get((q.source, c))) is not None:
                 raise ParameterError(f"parameter {q.name} overlaps {other}; fit each value once")
             seen[(q.source, c)] = q.name
 

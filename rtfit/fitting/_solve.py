@@ -85,10 +85,8 @@ def configure_cache() -> None:
     a later process loads the solver steps instead of compiling them."""
     import jax
 
-    if jax.config.jax_compilation_cache_dir:
-        return
     path = cache_directory()
-    if path is None:
+    if jax.config.jax_compilation_cache_dir or path is None:
         return
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -225,8 +223,7 @@ def make_solver(solver: Any) -> tuple[Solver, str]:
     """A :class:`Solver` and its name, from a name (:data:`rtfit.modes.SOLVERS`) or a
     solver object (any ``optimistix.AbstractLeastSquaresSolver`` or
     ``AbstractMinimiser``; its tolerances are its own)."""
-    if solver is None:
-        solver = "lm"
+    solver = "lm" if solver is None else solver
     if not isinstance(solver, str):
         import optimistix as optx
 
@@ -256,8 +253,7 @@ def _new_solver(name: str) -> Any:
     if name == "adam":
         import optax
 
-        return optx.OptaxMinimiser(optax.adam(ADAM_LEARNING_RATE), RTOL, ATOL,
-                                   norm=optx.rms_norm)
+        return optx.OptaxMinimiser(optax.adam(ADAM_LEARNING_RATE), RTOL, ATOL, norm=optx.rms_norm)
 
     class _FlooredTrustRegion(optx.ClassicalTrustRegion):
         """optimistix's trust region, with the LM damping kept above a floor."""
@@ -449,8 +445,7 @@ def _trace(solver: Any, fn: Any, q: int) -> tuple[Any, Any]:
         return (new_y, *extract(new_y, new_state))
 
     leaves = jax.tree_util.tree_leaves(dynamic)
-    return (export.export(jax.jit(init))(y, *args),
-            export.export(jax.jit(step))(y, *args, *leaves))
+    return (export.export(jax.jit(init))(y, *args), export.export(jax.jit(step))(y, *args, *leaves))
 
 
 def _stored(name: str, fn: Any, q: int) -> pathlib.Path | None:
