@@ -144,12 +144,20 @@ def _quality(opts: FitOptions, level: Level, theta: np.ndarray, log_gain: float)
     return rms / max(expected, floor, 1e-12)
 
 
+def _raw_at(model: RenderModel, res: Residual, free_gain: bool, log_gain: float,
+            theta: np.ndarray) -> np.ndarray:
+    """The raw residual of ``model``'s image at ``theta``, with the best gain there for a
+    free exposure."""
+    image = model.image(theta)
+    lg = best_log_gain(image[res.used], res.target) if free_gain else log_gain
+    return res.raw(image, lg)
+
+
 def _loss_at(level: Level, free_gain: bool, log_gain: float, theta: np.ndarray) -> float:
     """The level's loss at ``theta``, with the best gain there for a free exposure."""
     res = level.residual
-    image = level.model.image(theta)
-    lg = best_log_gain(image[res.used], res.target) if free_gain else log_gain
-    return loss_value(res.raw(image, lg), res.loss, res.delta)
+    return loss_value(_raw_at(level.model, res, free_gain, log_gain, theta), res.loss,
+                      res.delta)
 
 
 def _with_model(level: Level, model: RenderModel) -> Level:
@@ -361,11 +369,8 @@ def _other_basin(fit: Fit, state: State) -> State:
         judge = model.with_patterns(BASIN_PATTERNS if model.spp > 1 else 1).with_seed(
             seeds.seed("valley", 0, model.seed))  # the valley search's judge patterns
         res = state.final.residual.with_model(judge)
-        shares = []
-        for each in (state, other):
-            image = judge.image(each.theta)
-            lg = best_log_gain(image[res.used], res.target) if problem.free_gain else each.log_gain
-            shares.append(0.5 * psi(res.raw(image, lg), res.loss, res.delta)[0] ** 2)
+        shares = [0.5 * psi(_raw_at(judge, res, problem.free_gain, each.log_gain, each.theta),
+                            res.loss, res.delta)[0] ** 2 for each in (state, other)]
     losses = [float(np.sum(share)) for share in shares]
     spread = float(np.linalg.norm(shares[0] - shares[1]))
     kept = (other if losses[1] < losses[0] else state).counted(other)
