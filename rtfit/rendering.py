@@ -194,6 +194,12 @@ class Renderer:
         except Exception as exc:  # Mitsuba reports plugin errors as RuntimeError
             raise TranslationError(str(exc).strip().splitlines()[-1]) from None
         self.integrator = self.mi_scene.integrator()
+        if precision != modes.DEFAULT_PRECISION:
+            from rtfit.integrator.kernel import SceneTables, double_refusal
+
+            why = double_refusal(SceneTables(self.mi_scene, self.integrator.settings.planes))
+            if why is not None:
+                raise RenderError(why)
         self.params = self.mi.traverse(self.mi_scene)
         self.params.__class__ = _checked_parameters(type(self.params))
         film = self.mi_scene.sensors()[0].film()

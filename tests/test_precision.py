@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from helpers import MIN_AGREEING, MISTAKE_SIZE, TOLERANCE, ball_scene  # noqa: E402
+from helpers import MIN_AGREEING, MISTAKE_SIZE, SCENES, TOLERANCE, ball_scene  # noqa: E402
 
 import rtfit  # noqa: E402
 from rtfit import reference  # noqa: E402
@@ -85,16 +85,40 @@ def test_double_is_refused_for_derivative_renders():
             call()
 
 
-def test_double_is_refused_where_embree_finds_the_hits():
-    # Beyond the analytic budget the bounded shapes are Embree's, in float32.
+def _many_spheres() -> str:
     spheres = "\n".join(f"sphere center {i % 10 - 4.5} {i // 10 * 0.5} -3 radius 0.2 material m"
                         for i in range(70))
-    scene = rtfit.parse_cfg(f"image 8 6\ncamera eye 0 1 6 lookat 0 1 0 up 0 1 0 fovy 40\n"
-                            f"light point position 0 5 5 intensity 1 1 1\n"
-                            f"material m diffuse kd 0.5 0.5 0.5\n{spheres}\n")
+    return (f"image 8 6\ncamera eye 0 1 6 lookat 0 1 0 up 0 1 0 fovy 40\n"
+            f"light point position 0 5 5 intensity 1 1 1\n"
+            f"material m diffuse kd 0.5 0.5 0.5\n{spheres}\n")
+
+
+def test_double_is_refused_where_embree_finds_the_hits():
+    # Beyond the analytic budget the bounded shapes are Embree's, in float32.
+    scene = rtfit.parse_cfg(_many_spheres())
     assert isinstance(_renderer(scene, "single").render(), np.ndarray)
-    with pytest.raises(ValueError) as info:
-        _renderer(scene, "double").render()
+    with pytest.raises(rtfit.RtfitError) as info:  # refused before any render
+        _renderer(scene, "double")
     message = str(info.value)
     assert message.startswith("course: precision=double needs a scene of spheres, planes")
     assert "\n" not in message
+
+
+def test_rtfit_render_takes_the_precision(tmp_path, capsys):
+    from rtfit.cli import main
+    from rtfit.imageio import read_image
+
+    out = tmp_path / "double.exr"
+    cfg = str(SCENES / "refract.cfg")
+    assert main(["render", cfg, "-o", str(out), "--size", "16x12", "--precision", "double",
+                 "-q"]) == 0
+    expected = rtfit.render(cfg, size=(16, 12), precision="double")
+    np.testing.assert_array_equal(read_image(out), expected)  # EXR float32: lossless
+    many = tmp_path / "many.cfg"
+    many.write_text(_many_spheres())
+    assert main(["render", str(many), "-o", str(tmp_path / "no.exr"), "--precision",
+                 "double"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("rtfit render: error: course: precision=double needs") and \
+        err.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["double.exr", "many.cfg"]

@@ -214,6 +214,13 @@ def add_ray_offset(p: argparse.ArgumentParser, help: str | None = None) -> None:
                                 "rtfit's; mitsuba: as stock Mitsuba does)")
 
 
+def add_precision(p: argparse.ArgumentParser) -> None:
+    """``--precision``: the kernel's arithmetic (:data:`rtfit.modes.PRECISIONS`)."""
+    p.add_argument("--precision", default=modes.DEFAULT_PRECISION, choices=modes.PRECISIONS,
+                   help=f"the kernel's arithmetic (default {modes.DEFAULT_PRECISION}: float32; "
+                        "double: float64, slower, for ill-conditioned scenes)")
+
+
 def add_max_depth(p: argparse.ArgumentParser, what: str = "recursion depth limit",
                   note: str = "") -> None:
     """``--max-depth D``: 0..:data:`rtfit.scene.MAX_DEPTH`, default the scene's."""

@@ -40,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _args.add_fresnel(p)
     _args.add_branching(p)
     _args.add_ray_offset(p)
+    _args.add_precision(p)
     _args.add_max_depth(p)
     _args.add_size(p)
     _args.add_seed(p)
@@ -85,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
 
     renderer = Renderer(scene, spp=args.spp, fresnel=args.fresnel, branching=args.branching,
                         max_depth=args.max_depth, size=args.size, variant=args.variant,
-                        ray_offset=args.ray_offset)
+                        ray_offset=args.ray_offset, precision=args.precision)
     if args.quiet or not _is_terminal(sys.stderr):  # no bar
         image = renderer.render(seed=args.seed)
     else:

@@ -230,6 +230,15 @@ class Kernel:
                          valid)
 
 
+def double_refusal(tables: SceneTables) -> str | None:
+    """Why a scene with these tables cannot render in double precision (None: it can)."""
+    if tables.analytic:
+        return None
+    return ("course: precision=double needs a scene of spheres, planes, disks, quads and "
+            f"triangles of analytic cost <= {limits.ANALYTIC_BUDGET:g} (this one's shapes are "
+            "found by Embree, in float32)")
+
+
 def make_kernel(settings: Settings, scene: mi.Scene, sensor: Any, seed: int,
                 spp: int) -> Kernel:
     """The kernel of one render of ``scene`` through ``sensor``.
@@ -240,11 +249,8 @@ def make_kernel(settings: Settings, scene: mi.Scene, sensor: Any, seed: int,
     real = reals(settings.precision)
     t = SceneTables(scene, settings.planes)
     if real.double:
-        if not t.analytic:
-            raise ValueError(
-                "course: precision=double needs a scene of spheres, planes, disks, quads "
-                f"and triangles of analytic cost <= {limits.ANALYTIC_BUDGET:g} (this one's "
-                "shapes are found by Embree, in float32)")
+        if (why := double_refusal(t)) is not None:
+            raise ValueError(why)
         t.widen(real)
     flags = mi.RayFlags.Minimal | mi.RayFlags.DetachShape
     if t.any_checker:
