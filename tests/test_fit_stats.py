@@ -90,3 +90,30 @@ def test_scores_that_cancel_in_larger_blocks_keep_the_smaller_blocks_variance(mo
     small = _uncertainty(r, jac)
     assert chosen.block > _stats.BLOCK and chosen.stderr[0] >= 2 * small.stderr[0]
     assert chosen.stderr[1] >= small.stderr[1] * (1 - 1e-12)  # rounding of the rescaling
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_model_share_counts_a_pixels_channels_erring_together(seed):
+    # each of P = 2 patterns errs by one N(0, σ²) draw per pixel, the same in all three
+    # channels (they share the pixel's samples): the mean of the patterns errs by σ²/P per
+    # pixel, so the share is exactly √(3σ²/P · (JᵀJ)⁻¹) (JᵀJ sums 3 like rows a pixel);
+    # one draw per value and pattern gives the per-pixel variances P − 1 = 1 degree of
+    # freedom each, over 76 800 pixels: the SE within 1/√(2·76 800·5/9) ≈ 0.34 % (the
+    # ramp's weights as for the sandwich), 2 % is 6 of those (a sum over values, blind
+    # to the channels' correlation, gives 1/√3 of it)
+    sigma, patterns = 0.01, 2
+    draws = np.random.default_rng(seed).normal(0, sigma, (patterns, H * W))
+    errors = np.repeat(draws, 3, axis=1)
+    deviations = errors - errors.mean(axis=0)
+    r = np.random.default_rng(seed + 10).normal(0, sigma, H * W * 3) + errors.mean(axis=0)
+    unc = _stats.uncertainty(PARAMS, False, np.zeros(2), JAC, r, _stats.blocks(USED, W),
+                             deviations, np.ones(2), 1.0, pixels=_stats.blocks(USED, W, 1))
+    closed = np.sqrt(3 * sigma**2 / patterns * np.diag(np.linalg.inv(JAC.T @ JAC)))
+    assert unc.stderr_model == pytest.approx(closed, rel=0.02)
+
+
+def test_the_pixel_sums_add_each_pixels_values():
+    pixels = _stats.blocks(USED, W, 1)
+    sums = _stats.pixel_sums(JAC, pixels)
+    assert sums.shape == (H * W, 2)
+    assert np.allclose(np.sort(sums[:, 1]), np.sort(3 * RAMP[:, :, 0].ravel()))

@@ -21,13 +21,19 @@ each side the same expectation. Each parameter's variance is the largest over th
 up to the chosen one (one whose scores cancel between neighbouring blocks, as on both
 sides of an edge, keeps the smaller blocks').
 
-The model's share is reported apart: with v the variance of each value across the
-model's P patterns, (JᵀJ)⁻¹ Jᵀ diag(v/P) J (JᵀJ)⁻¹ is what the estimate owes to the
-model's sampling. The noise of the correction that debiases the loss for this variance
-(:meth:`rtfit.fitting._residual.Residual._loss`), and after a valley search the width of
-its profile and the scatter of its vertex (:mod:`rtfit.fitting._valley`), join both the
-model's share and the total. Standard errors reach physical units through the
-reparameterisation's derivative.
+The model's share is reported apart: with d_k the deviation of pattern k's residual from
+the mean of the model's P patterns and J_x the rows of pixel x,
+
+    (JᵀJ)⁻¹ [Σ_x Σ_k (J_xᵀ d_k,x)(J_xᵀ d_k,x)ᵀ / (P(P − 1))] (JᵀJ)⁻¹
+
+is what the estimate owes to the model's sampling. It sums over pixels, not values: a
+pixel's three channels share its samples and err together (a sample crossing an edge moves
+all three), which a sum over values, each with its own variance, misses. The noise of the
+correction that debiases the loss for this variance
+(:meth:`rtfit.fitting._residual.Residual._loss`), summed over pixels likewise, and after a
+valley search the width of its profile and the scatter of its vertex
+(:mod:`rtfit.fitting._valley`), join both the model's share and the total. Standard errors
+reach physical units through the reparameterisation's derivative.
 
 A parameter whose FD step changes the render by less than a few float32 roundings is
 *unconstrained*; two whose estimates correlate beyond ``DEGENERATE`` in (JᵀJ)⁻¹ are *not
@@ -131,16 +137,27 @@ def _sandwich(jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
     return chosen * np.outer(lift, lift), side
 
 
+def pixel_sums(rows: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """``rows`` (one per used value) summed over each pixel's values, ``pixels`` the pixel
+    of each value (:func:`blocks` with a side of 1)."""
+    _, inverse = np.unique(pixels, return_inverse=True)
+    sums = np.zeros((int(inverse.max(initial=-1)) + 1,) + rows.shape[1:])
+    np.add.at(sums, inverse, rows)
+    return sums
+
+
 def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
                 jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
-                pattern_variance: np.ndarray | None, sensitivity: np.ndarray,
+                deviations: np.ndarray | None, sensitivity: np.ndarray,
                 image_norm: float, debias: np.ndarray | None = None,
-                extra: np.ndarray | None = None) -> Uncertainty:
+                extra: np.ndarray | None = None, pixels: np.ndarray | None = None
+                ) -> Uncertainty:
     """The covariance at v̂ (the module docstring) of ``params`` (a log gain follows them
     in v when ``free_gain``), from ``jac`` = ∂r/∂v (n × q) and ``r`` in the blocks
-    ``groups`` (:func:`blocks`). The model's share: ``pattern_variance`` (v/P per value;
-    None for a deterministic model), ``debias`` (n × q, each value's term of the gradient's
-    spread correction) and ``extra`` (q × q in v, from
+    ``groups`` (:func:`blocks`). The model's share: ``deviations`` (P × n, each pattern's
+    residual less the patterns' mean; None for a deterministic model), ``debias`` (n × q,
+    each value's term of the gradient's spread correction), both summed over ``pixels``
+    (the pixel of each value; default: each value its own), and ``extra`` (q × q in v, from
     :meth:`rtfit.fitting._valley.Valley.extra_covariance`). ``sensitivity``: the norm of
     the render's change for one FD step of each parameter, against ``image_norm``."""
     p = len(params)
@@ -167,11 +184,16 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
     robust, side = _sandwich(jk, r, groups, bread)
     lift = np.sqrt(np.maximum(1.0, np.diag(classic) / np.maximum(np.diag(robust), 1e-300)))
     total_k = robust * np.outer(lift, lift)
-    model_k = (np.zeros_like(total_k) if pattern_variance is None
-               else bread @ (jk.T @ (jk * pattern_variance[:, None])) @ bread)
-    # the correction's own noise (its values are independent), then the extra covariance
-    for more in (None if debias is None else bread @ (debias[:, keep].T @ debias[:, keep])
-                 @ bread, None if extra is None else extra[np.ix_(keep, keep)]):
+    pixels = np.arange(r.size) if pixels is None else pixels
+    model_k = np.zeros_like(total_k)
+    if deviations is not None and len(deviations) > 1:
+        scores = [pixel_sums(jk * d[:, None], pixels) for d in deviations]
+        meat = sum(s.T @ s for s in scores) / (len(deviations) * (len(deviations) - 1))
+        model_k = bread @ meat @ bread
+    # the correction's own noise (independent between pixels), then the extra covariance
+    summed = None if debias is None else pixel_sums(debias[:, keep], pixels)
+    for more in (None if summed is None else bread @ (summed.T @ summed) @ bread,
+                 None if extra is None else extra[np.ix_(keep, keep)]):
         if more is not None:
             model_k, total_k = model_k + more, total_k + more
     # to physical units: dθ/du for the parameters, d(gain)/d(log gain) = gain

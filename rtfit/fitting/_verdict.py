@@ -152,11 +152,12 @@ def finish(fit: Fit, state: State) -> FitResult:
         jac_v, v = jac_y * res.scale, y / res.scale  # ∂r/∂v at v
         images = model.pattern_images(theta)
         mean_image, gain = np.mean(images, axis=0), math.exp(log_gain)
-        variance = spread = None  # spread: each used value's variance over the patterns' mean
+        deviations = spread = None  # spread: each used value's variance over the patterns' mean
         if len(images) > 1:
             _, slope = psi(res.raw(mean_image, log_gain), res.loss, res.delta)
-            spread = np.var(np.array(images)[:, res.used], axis=0, ddof=1) / len(images)
-            variance = (gain * slope) ** 2 * spread
+            used_images = np.array(images)[:, res.used]
+            spread = np.var(used_images, axis=0, ddof=1) / len(images)
+            deviations = gain * slope * (used_images - mean_image[res.used])
         jac_theta = model.jacobian_at(theta)
         # one standard FD step (half a pixel of motion), whatever steps a refinement used
         jac_wide = jac_theta if wide is None else wide.jacobian_at(theta)
@@ -171,12 +172,13 @@ def finish(fit: Fit, state: State) -> FitResult:
             debias = sum((c - mean_c) * (val - mean_v)[:, None]  # ∂/∂v, like jac_v
                          for c, val in zip(cols, vals, strict=True)) / (k * (k - 1)) * res.scale
         extra = None if valley is None else valley.extra_covariance(res.scale)
-        args = (problem.params, problem.free_gain, v, jac_v, r, groups, variance, sens,
+        args = (problem.params, problem.free_gain, v, jac_v, r, groups, deviations, sens,
                 image_norm, debias)
-        plain = _stats.uncertainty(*args, extra)  # what the image constrains
+        pixels = _stats.blocks(res.used, model.size[0], 1)
+        plain = _stats.uncertainty(*args, extra, pixels)  # what the image constrains
         for more in state.extra:
             extra = more + (0.0 if extra is None else extra)
-        unc = _stats.uncertainty(*args, extra) if state.extra else plain
+        unc = _stats.uncertainty(*args, extra, pixels) if state.extra else plain
         raw = np.zeros(model.n_outputs)
         raw[res.used] = res.raw(mean_image, log_gain)
         final_cost = loss_value(raw[res.used], res.loss, res.delta)
