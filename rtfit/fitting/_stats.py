@@ -6,10 +6,11 @@ cluster-robust ("sandwich") estimate
 
     (JᵀJ)⁻¹ [Σ_b (J_bᵀ r_b)(J_bᵀ r_b)ᵀ] (JᵀJ)⁻¹ · B/(B − q)
 
-over B square blocks of pixels, never below the classic s²(JᵀJ)⁻¹ parameter by
-parameter. It holds when residuals correlate within a block (JPEG, demosaicing, edges
-that do not quite match) and when their size varies (8-bit steps, noise that grows with
-brightness, the model's sampling error, which sits on edges where J is large).
+over B square blocks of pixels, never below the classic s²(JᵀJ)⁻¹ nor the model's share
+(below) parameter by parameter. It holds when residuals correlate within a block (JPEG,
+demosaicing, edges that do not quite match) and when their size varies (8-bit steps, noise
+that grows with brightness, the model's sampling error, which sits on edges where J is
+large).
 
 The block's side is chosen by the data, as block-bootstrap and HAC practice do: from
 ``BLOCK`` pixels it doubles (at most ``BLOCK_SIZES`` sides, each leaving ``MIN_BLOCKS``
@@ -182,14 +183,16 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
     s2 = float(r @ r) / max(r.size - len(keep), 1)
     classic = s2 * bread
     robust, side = _sandwich(jk, r, groups, bread)
-    lift = np.sqrt(np.maximum(1.0, np.diag(classic) / np.maximum(np.diag(robust), 1e-300)))
-    total_k = robust * np.outer(lift, lift)
     pixels = np.arange(r.size) if pixels is None else pixels
-    model_k = np.zeros_like(total_k)
+    model_k = np.zeros_like(robust)
     if deviations is not None and len(deviations) > 1:
         scores = [pixel_sums(jk * d[:, None], pixels) for d in deviations]
         meat = sum(s.T @ s for s in scores) / (len(deviations) * (len(deviations) - 1))
         model_k = bread @ meat @ bread
+    # never below the classic estimate, nor below the model's share (one of its parts)
+    floor = np.maximum(np.diag(classic), np.diag(model_k))
+    lift = np.sqrt(np.maximum(1.0, floor / np.maximum(np.diag(robust), 1e-300)))
+    total_k = robust * np.outer(lift, lift)
     # the correction's own noise (independent between pixels), then the extra covariance
     summed = None if debias is None else pixel_sums(debias[:, keep], pixels)
     for more in (None if summed is None else bread @ (summed.T @ summed) @ bread,
