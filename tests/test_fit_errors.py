@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 from helpers import SCENES
+from scipy.stats import chi2
 
 import rtfit
 from rtfit.errors import IdentifiabilityError
@@ -64,6 +65,25 @@ def test_an_ad_jacobian_fit_of_a_render_of_stated_spp_is_right_within_its_error_
     assert result.converged
     assert abs(result["glass.eta"] - 1.5) < 2 * result.stderr["glass.eta"], (
         result["glass.eta"], result.stderr["glass.eta"])
+
+
+def test_the_models_share_of_the_error_bar_is_the_scatter_of_its_sample_patterns():
+    """Fitted with eight model seeds to one 256-spp target, η scatters by the model's own
+    sampling alone (16 spp, 2 patterns): the reported share must be that scatter. Eight
+    estimates give its variance with 7 degrees of freedom, s²/σ² ~ χ²₇/7, so the mean
+    share (whose own spread over the seeds is a few %) must lie within the 0.1 % and
+    99.9 % points of that ratio; every error bar holds its model's share."""
+    scene = rtfit.parse_cfg(BALL)
+    target = rtfit.render(scene, spp=256, seed=123)
+    fits = [rtfit.fit(scene, target, ["glass.eta"], init={"glass.eta": 1.5}, spp=16, seed=s,
+                      target_spp=256, valley_patterns=0) for s in range(8)]
+    assert all(f.converged for f in fits)
+    scatter = np.var([f["glass.eta"] for f in fits], ddof=1)
+    share = np.mean([f.stderr_model["glass.eta"] for f in fits])
+    low, high = (chi2.ppf(q, 7) / 7 for q in (0.001, 0.999))
+    assert low < scatter / share**2 < high, (math.sqrt(scatter), share)
+    # (to the rounding of the lift that puts a total below the share at it)
+    assert all(f.stderr["glass.eta"] >= f.stderr_model["glass.eta"] * (1 - 1e-9) for f in fits)
 
 
 def test_an_all_black_target_is_unidentifiable():

@@ -117,3 +117,16 @@ def test_the_pixel_sums_add_each_pixels_values():
     sums = _stats.pixel_sums(JAC, pixels)
     assert sums.shape == (H * W, 2)
     assert np.allclose(np.sort(sums[:, 1]), np.sort(3 * RAMP[:, :, 0].ravel()))
+
+
+def test_the_error_bar_is_never_below_the_models_share():
+    # a residual far below the patterns' spread (a sandwich the few noisy pixels' cancelling
+    # scores leave small): the total is lifted to the share, its noise share 0
+    rng = np.random.default_rng(3)
+    errors = np.repeat(rng.normal(0, 0.01, (2, H * W)), 3, axis=1)
+    unc = _stats.uncertainty(PARAMS, False, np.zeros(2), JAC, rng.normal(0, 1e-4, H * W * 3),
+                             _stats.blocks(USED, W), errors - errors.mean(axis=0), np.ones(2),
+                             1.0, pixels=_stats.blocks(USED, W, 1))
+    assert np.all(unc.stderr_model > 10 * _classic(rng.normal(0, 1e-4, H * W * 3)))
+    assert unc.stderr == pytest.approx(unc.stderr_model, rel=1e-9)  # rounding of the lift
+    assert np.all(unc.stderr_noise < 1e-6 * unc.stderr)
