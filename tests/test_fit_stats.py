@@ -107,13 +107,13 @@ def test_the_model_share_counts_a_pixels_channels_erring_together(seed):
     deviations = errors - errors.mean(axis=0)
     r = np.random.default_rng(seed + 10).normal(0, sigma, H * W * 3) + errors.mean(axis=0)
     unc = _stats.uncertainty(PARAMS, False, np.zeros(2), JAC, r, _stats.blocks(USED, W),
-                             deviations, np.ones(2), 1.0, pixels=_stats.blocks(USED, W, 1))
+                             deviations, np.ones(2), 1.0, pixels=USED // 3)
     closed = np.sqrt(3 * sigma**2 / patterns * np.diag(np.linalg.inv(JAC.T @ JAC)))
     assert unc.stderr_model == pytest.approx(closed, rel=0.02)
 
 
 def test_the_pixel_sums_add_each_pixels_values():
-    pixels = _stats.blocks(USED, W, 1)
+    pixels = USED // 3
     sums = _stats.pixel_sums(JAC, pixels)
     assert sums.shape == (H * W, 2)
     assert np.allclose(np.sort(sums[:, 1]), np.sort(3 * RAMP[:, :, 0].ravel()))
@@ -126,7 +126,7 @@ def test_the_error_bar_is_never_below_the_models_share():
     errors = np.repeat(rng.normal(0, 0.01, (2, H * W)), 3, axis=1)
     unc = _stats.uncertainty(PARAMS, False, np.zeros(2), JAC, rng.normal(0, 1e-4, H * W * 3),
                              _stats.blocks(USED, W), errors - errors.mean(axis=0), np.ones(2),
-                             1.0, pixels=_stats.blocks(USED, W, 1))
+                             1.0, pixels=USED // 3)
     assert np.all(unc.stderr_model > 10 * _classic(rng.normal(0, 1e-4, H * W * 3)))
     assert unc.stderr == pytest.approx(unc.stderr_model, rel=1e-9)  # rounding of the lift
     assert np.all(unc.stderr_noise < 1e-6 * unc.stderr)

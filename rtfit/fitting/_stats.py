@@ -139,12 +139,13 @@ def _sandwich(jac: np.ndarray, r: np.ndarray, groups: np.ndarray,
 
 
 def pixel_sums(rows: np.ndarray, pixels: np.ndarray) -> np.ndarray:
-    """``rows`` (one per used value) summed over each pixel's values, ``pixels`` the pixel
-    of each value (:func:`blocks` with a side of 1)."""
-    _, inverse = np.unique(pixels, return_inverse=True)
-    sums = np.zeros((int(inverse.max(initial=-1)) + 1,) + rows.shape[1:])
-    np.add.at(sums, inverse, rows)
-    return sums
+    """``rows`` (one per used value) summed over each run of values of one pixel,
+    ``pixels`` the pixel of each value (a pixel's used values are consecutive: the flat
+    index of an (H, W, 3) image over 3)."""
+    if not len(rows):
+        return rows[:0]
+    starts = np.flatnonzero(np.concatenate([[True], pixels[1:] != pixels[:-1]]))
+    return np.add.reduceat(rows, starts, axis=0)
 
 
 def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
@@ -158,7 +159,7 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
     ``groups`` (:func:`blocks`). The model's share: ``deviations`` (P × n, each pattern's
     residual less the patterns' mean; None for a deterministic model), ``debias`` (n × q,
     each value's term of the gradient's spread correction), both summed over ``pixels``
-    (the pixel of each value; default: each value its own), and ``extra`` (q × q in v, from
+    (:func:`pixel_sums`; default: each value its own pixel), and ``extra`` (q × q in v, from
     :meth:`rtfit.fitting._valley.Valley.extra_covariance`). ``sensitivity``: the norm of
     the render's change for one FD step of each parameter, against ``image_norm``."""
     p = len(params)

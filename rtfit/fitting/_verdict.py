@@ -174,7 +174,7 @@ def finish(fit: Fit, state: State) -> FitResult:
         extra = None if valley is None else valley.extra_covariance(res.scale)
         args = (problem.params, problem.free_gain, v, jac_v, r, groups, deviations, sens,
                 image_norm, debias)
-        pixels = _stats.blocks(res.used, model.size[0], 1)
+        pixels = res.used // 3  # a pixel's channels share its samples
         plain = _stats.uncertainty(*args, extra, pixels)  # what the image constrains
         for more in state.extra:
             extra = more + (0.0 if extra is None else extra)
