@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 import pytest
-from helpers import SCENES
+from helpers import SCENES, ball_scene
 from scipy.stats import chi2
 
 import rtfit
@@ -189,6 +189,21 @@ def test_a_wrong_radius_is_reported_with_the_parameter_to_free():
     assert d.suggestions[0].name == "sphere0.radius" and d.suggestions[0].share > 0.5
     assert d.suggestions[0].rms_after < 0.7 * d.rms  # (moving the ball nearer does much the same)
     assert "residual RMS" in str(record[0].message)
+
+
+def test_a_wrong_ambient_light_is_named_as_the_value_to_free():
+    """The scene file's ambient light is 0.1 where the photo's is 0.16: fitting η alone
+    leaves a residual on every diffuse surface, which freeing the ambient would remove."""
+    truth = ball_scene("refract.cfg", (64, 48)).with_values({"ambient": (0.16,) * 3})
+    wrong = truth.with_values({"ambient": (0.1,) * 3})
+    target = make_photo_target(rtfit.render(truth, spp=64, seed=4), exposure=1.0,
+                               noise=0.005, seed=1)
+    r = rtfit.fit(wrong, target, ["glass.eta"], spp=16, throw=False)
+    d = r.diagnostics
+    assert r.status == "mismatch" and "freeing ambient:grey" in r.message
+    assert d.mismatch and d.suggestions[0].name == "ambient:grey"
+    # it explains most of the residual (three quarters here), more than any light's intensity
+    assert d.suggestions[0].share > 0.5 and d.suggestions[0].share > d.suggestions[1].share
 
 
 def test_a_valley_of_correlated_parameters_is_named_in_the_warnings():

@@ -240,7 +240,9 @@ def suggest(columns: np.ndarray, names: Sequence[str], fitted: np.ndarray,
 
 def candidates(scene, fitted: Sequence[str], free_gain: bool) -> list[str]:  # noqa: ANN001
     """Parameters worth trying when a fit does not match: geometry, camera, other
-    refractive indices, mirrors and light intensities (as single scalars)."""
+    refractive indices, mirrors and light intensities (as single scalars), the background
+    and, where diffuse or glossy surfaces are seen, the ambient light (one grey value when
+    its channels are equal, else each channel)."""
     from rtfit import scene as sc
 
     names = ["camera.fovy", *(f"camera.eye:{a}" for a in "xyz"),
@@ -260,6 +262,11 @@ def candidates(scene, fitted: Sequence[str], free_gain: bool) -> list[str]:  # n
         elif m.name in used and isinstance(m, sc.PerfectSpecular):
             names.append(f"{m.name}.kr:grey")
     names += [f"{light.name}.intensity:grey" for light in scene.lights]
+    lit = any(isinstance(m, (sc.Diffuse, sc.BlinnPhong)) for m in scene.materials
+              if m.name in used)
+    for key in ("background", "ambient")[:1 + lit]:  # ambient lights the diffuse only
+        value = getattr(scene, key)
+        names += [f"{key}:grey"] if len(set(value)) == 1 else [f"{key}:{c}" for c in "rgb"]
     sources = {n.partition(":")[0] for n in fitted}  # a value fitted in part is taken
     out = [n for n in names if n not in fitted and n.partition(":")[0] not in sources]
     return out if free_gain else [*out, "exposure"]
