@@ -307,7 +307,7 @@ class _Rays:
             x, y = mi.Float64(pixel % W) + fx, mi.Float64(pixel // W) + fy
             self.room = mi.Vector2f(mi.Float(dr.minimum(x, W - x)),
                                     mi.Float(dr.minimum(y, H - y)))
-        #: per lane, the glass sphere whose rim band the lane or an ancestor hit
+        #: per lane, the glass or mirror sphere whose rim band the lane or an ancestor hit
         #: (:attr:`~rtfit.integrator.footprint.Silhouettes.frozen`); None if none
         self.frozen: Any = None
 
@@ -498,8 +498,8 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
 
 def _frozen(K: Kernel, ctx: Context, frozen: Any, now: Any, o: Any, d: Any
             ) -> tuple[Context, Any, Any]:
-    """Lanes in (or descended from) a glass rim's band: that sphere's values detached,
-    and the ray detached where it enters the band (``now``)."""
+    """Lanes in (or descended from) a glass or mirror sphere's rim band: that sphere's
+    values detached, and the ray detached where it enters the band (``now``)."""
     if now is not None:
         band = now != limits.NONE
         o = dr.select(band, dr.detach(o), o)

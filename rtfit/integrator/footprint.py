@@ -21,8 +21,9 @@ footprint converges to the point light, and each sphere or quad on the ray block
 share of it it covers (:func:`visible_share`); a sphere's rim and a quad's edge, seen
 directly, in mirrors or through glass, and a plane's horizon count through twin rays
 (:func:`silhouettes`).
-Across a glass sphere's rim the radiance is continuous but changes too fast to sample:
-twins at either side of a band along it take its share.
+Inside a glass or mirror sphere's rim the radiance changes too fast to sample (the views
+through and in it are squeezed into a sliver): twins at either side of a band along it
+take its share.
 Near the image's sides a sample's filter shrinks to stay inside the image, and its
 derivative counts more (:func:`side_share`): the image contains the edges inside its
 sides, in full, and none beyond them.
@@ -208,6 +209,16 @@ HORIZON_DEPTH = 2
 #: measurement: ``rtfit bench edges``)
 RIM_BAND_PIXELS = 0.25
 
+#: a mirror sphere's rim band, in pixels inside and outside it (:data:`RIM_BAND_PIXELS`
+#: for other spheres). The view in a mirror sphere turns by twice the angle of incidence's
+#: complement, as the square root of the distance from the rim: what lies beside and
+#: behind the sphere is squeezed into a ring a pixel or two wide, whose edges no
+#: footprint resolves, and which moves with the sphere. The inside twin passes this far
+#: in, past most of the ring (a compromise found by measurement: narrower bands leave
+#: the ring's motion to footprints too wide to see it, wider ones freeze the views beyond
+#: it, which do not move with the sphere alone)
+MIRROR_BAND_PIXELS = 1.0
+
 
 @dataclass
 class Silhouettes:
@@ -224,8 +235,9 @@ class Silhouettes:
     A glass sphere's radiance is continuous across its rim (F = 1 at grazing), but
     changes within a sliver of it faster than any sample resolves (the Fresnel term
     goes as the square root of the distance from the rim, and the reflected and
-    refracted views are squeezed into it). There the inside twin passes a whole
-    half-width inside, and the rays that hit the band between it and the rim keep
+    refracted views are squeezed into it); so does a mirror sphere's, whose view turns
+    as that square root (:data:`MIRROR_BAND_PIXELS`). There the inside twin passes a
+    whole half-width inside, and the rays that hit the band between it and the rim keep
     their value but leave their derivative in the sphere's place and in the ray to the
     twins (:attr:`frozen`): the band's radiance, moving with the rim, changes the
     image by dc·(L(−width) − L_outside), which the twins sample once instead of the
@@ -239,8 +251,8 @@ class Silhouettes:
     #: image's sides the band the lane sees over its derivative's gain (:func:`side_share`)
     width: Any
     turn: Any  # twins: what their direction adds (0 elsewhere)
-    #: the glass sphere whose rim band a level's ray hits (limits.NONE elsewhere): its
-    #: derivative in that sphere and in the ray leaves to the twins
+    #: the glass or mirror sphere whose rim band a level's ray hits (limits.NONE
+    #: elsewhere): its derivative in that sphere and in the ray leaves to the twins
     frozen: Any
 
     def weight(self, K: Any, ctx: Any, take: Any, o: Any, d: Any) -> Any:
@@ -264,11 +276,14 @@ class Silhouettes:
 
 
 def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
-    """Per sphere: (index, g, footprint half-width, the closest point's t, the first
-    surface's t, the outward direction there; where the rim is ahead; whether it is
-    glass; how g changes with the ray (a function of its change in origin and
-    direction))."""
+    """Per sphere: (index, g, the rim band's half-width (:data:`RIM_BAND_PIXELS`,
+    :data:`MIRROR_BAND_PIXELS`), the closest point's t, the first surface's t, the
+    outward direction there; where the rim is ahead; whether its band is frozen (glass
+    and mirrors, :attr:`Silhouettes.frozen`); how g changes with the ray (a function of
+    its change in origin and direction))."""
     glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
+    mirror = {m.index for m in K.t.by_code.get(plugins.MIRROR, [])}
+    cells = 2 * max(1, math.isqrt(K.spp))  # (a pixel in half-widths of a cell)
     for i, s in enumerate(K.t.spheres):
         co = s.centre - o
         tc = dr.dot(co, d)
@@ -280,8 +295,9 @@ def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
         width = footprint_at(tc)
         # (a footprint as wide as the sphere does not see a straight edge)
         out = -perp / dr.maximum(m, limits.TINY)
-        yield (i, g, width, tc, dr.select(g < 0, t0, tc), out,
-               outside & (tc > 0) & (width < LARGEST * s.radius), s.mid in glass,
+        band = MIRROR_BAND_PIXELS if s.mid in mirror else RIM_BAND_PIXELS
+        yield (i, g, width * (band * cells), tc, dr.select(g < 0, t0, tc), out,
+               outside & (tc > 0) & (width < LARGEST * s.radius), s.mid in (glass | mirror),
                lambda dO, dD, out=out, tc=tc: dr.dot(out, dr.fma(dD, tc, dO)))
 
 
@@ -367,10 +383,10 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
 
     A sphere's rim, a quad's edge or a plane's horizon (up to :data:`HORIZON_DEPTH`)
     counts where the ray passes it ahead within the footprint's half-width (a sphere's:
-    within :data:`RIM_BAND_PIXELS`; near the image's sides, ``room`` (pixels) from them,
-    less: :func:`side_share`), nothing lies between, and the ray does not start on or in
-    the sphere (on the quad, the plane). Twins (weight 0) and their descendants add no
-    twins.
+    within :data:`RIM_BAND_PIXELS` or :data:`MIRROR_BAND_PIXELS`; near the image's sides,
+    ``room`` (pixels) from them, less: :func:`side_share`), nothing lies between, and the
+    ray does not start on or in the sphere (on the quad, the plane). Twins (weight 0) and
+    their descendants add no twins.
     """
     from rtfit.integrator.intersect import occluded
 
@@ -389,16 +405,13 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     t_turn = dr.zeros(mi.Float, n)
     t_block = dr.zeros(mi.Float, n)
     out_best = dr.zeros(mi.Vector3f, n)
-    glass_best = dr.full(mi.Bool, False, n)
+    steep_best = dr.full(mi.Bool, False, n)  # a glass or mirror sphere's rim
     live = dr.max(w) > 0
     far = 0.5 * dr.maximum(dr.norm(dDx), dr.norm(dDy))  # (an angle: at infinity)
     rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at),
             *(_plane_horizons(K, o, d, far) if level <= HORIZON_DEPTH else ())]
     per_pixel = max(1, math.isqrt(K.spp))
-    band = RIM_BAND_PIXELS * 2 * per_pixel  # (in half-widths of a cell)
-    for index, g, width, tt, tb, out, ahead, glass, rate in rims:
-        if index < len(K.t.spheres):
-            width = width * band
+    for index, g, width, tt, tb, out, ahead, steep, rate in rims:
         reach, gain = width, 1.0
         if room is not None:
             # How far along the image's axes (pixels) the edge's points the band sees lie
@@ -418,26 +431,26 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
         weight_best = dr.select(ok, reach / gain, weight_best)
         t_turn, t_block = dr.select(ok, tt, t_turn), dr.select(ok, tb, t_block)
         out_best = dr.select(ok, out, out_best)
-        glass_best = dr.select(ok, glass, glass_best)
+        steep_best = dr.select(ok, steep, steep_best)
     found = best != limits.NONE
     found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)  # (horizons: at infinity)
     best = dr.select(found, best, limits.NONE)
-    frozen = dr.select(found & glass_best & (g_best < 0), best, limits.NONE)
+    frozen = dr.select(found & steep_best & (g_best < 0), best, limits.NONE)
     # One kernel evaluates the mask and what the twins read (not one kernel each).
     dr.schedule(best, g_best, width_best, reach_best, weight_best, t_turn, out_best,
-                glass_best, frozen)
+                steep_best, frozen)
     near = dr.compress(found)
     if dr.width(near) == 0:
         return None
     # Two twins pass just inside and just outside the edge: the radiance on either
-    # side at the edge itself; inside a glass rim, at the inner side of the band the
-    # lane sees.
+    # side at the edge itself; inside a glass or mirror rim, at the inner side of the
+    # band the lane sees.
     g = dr.gather(mi.Float, g_best, near)
     width = dr.gather(mi.Float, width_best, near)
     weight = dr.gather(mi.Float, weight_best, near)
     t = dr.maximum(dr.gather(mi.Float, t_turn, near), limits.TINY)
     out = dr.gather(mi.Vector3f, out_best, near)
-    inside = dr.select(dr.gather(mi.Bool, glass_best, near),
+    inside = dr.select(dr.gather(mi.Bool, steep_best, near),
                        dr.gather(mi.Float, reach_best, near), TWIN_GAP * width)
     k = dr.width(near)
     turns = [out * (-(g + gap) / t) for gap in (inside, -TWIN_GAP * width)]
