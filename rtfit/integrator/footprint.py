@@ -209,15 +209,16 @@ HORIZON_DEPTH = 2
 #: measurement: ``rtfit bench edges``)
 RIM_BAND_PIXELS = 0.25
 
-#: a mirror sphere's rim band, in pixels inside and outside it (:data:`RIM_BAND_PIXELS`
-#: for other spheres). The view in a mirror sphere turns by twice the angle of incidence's
-#: complement, as the square root of the distance from the rim: what lies beside and
-#: behind the sphere is squeezed into a ring a pixel or two wide, whose edges no
-#: footprint resolves, and which moves with the sphere. The inside twin passes this far
-#: in, past most of the ring (a compromise found by measurement: narrower bands leave
-#: the ring's motion to footprints too wide to see it, wider ones freeze the views beyond
-#: it, which do not move with the sphere alone)
-MIRROR_BAND_PIXELS = 1.0
+#: a mirror sphere's rim band reaches this share of its radius inside and outside the rim
+#: (at least :data:`RIM_BAND_PIXELS`). The view in a mirror sphere turns by twice the
+#: angle of incidence's complement, which grows as the square root of the distance from
+#: the rim: what lies beside and behind the sphere is squeezed into a thin ring along
+#: it, whose edges no footprint resolves, and which moves with the sphere. The inside twin
+#: passes this far in, where the view has turned by about 50° (a compromise found by
+#: measurement, the same at several image sizes: narrower bands leave the ring's motion
+#: to footprints too wide to see it, wider ones freeze views that do not move with the
+#: sphere alone)
+MIRROR_BAND = 0.1
 
 
 @dataclass
@@ -236,7 +237,7 @@ class Silhouettes:
     changes within a sliver of it faster than any sample resolves (the Fresnel term
     goes as the square root of the distance from the rim, and the reflected and
     refracted views are squeezed into it); so does a mirror sphere's, whose view turns
-    as that square root (:data:`MIRROR_BAND_PIXELS`). There the inside twin passes a
+    as that square root (:data:`MIRROR_BAND`). There the inside twin passes a
     whole half-width inside, and the rays that hit the band between it and the rim keep
     their value but leave their derivative in the sphere's place and in the ray to the
     twins (:attr:`frozen`): the band's radiance, moving with the rim, changes the
@@ -277,7 +278,7 @@ class Silhouettes:
 
 def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
     """Per sphere: (index, g, the rim band's half-width (:data:`RIM_BAND_PIXELS`,
-    :data:`MIRROR_BAND_PIXELS`), the closest point's t, the first surface's t, the
+    :data:`MIRROR_BAND`), the closest point's t, the first surface's t, the
     outward direction there; where the rim is ahead; whether its band is frozen (glass
     and mirrors, :attr:`Silhouettes.frozen`); how g changes with the ray (a function of
     its change in origin and direction))."""
@@ -295,8 +296,10 @@ def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
         width = footprint_at(tc)
         # (a footprint as wide as the sphere does not see a straight edge)
         out = -perp / dr.maximum(m, limits.TINY)
-        band = MIRROR_BAND_PIXELS if s.mid in mirror else RIM_BAND_PIXELS
-        yield (i, g, width * (band * cells), tc, dr.select(g < 0, t0, tc), out,
+        band = width * (RIM_BAND_PIXELS * cells)
+        if s.mid in mirror:
+            band = dr.maximum(band, MIRROR_BAND * s.radius)
+        yield (i, g, band, tc, dr.select(g < 0, t0, tc), out,
                outside & (tc > 0) & (width < LARGEST * s.radius), s.mid in (glass | mirror),
                lambda dO, dD, out=out, tc=tc: dr.dot(out, dr.fma(dD, tc, dO)))
 
@@ -383,7 +386,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
 
     A sphere's rim, a quad's edge or a plane's horizon (up to :data:`HORIZON_DEPTH`)
     counts where the ray passes it ahead within the footprint's half-width (a sphere's:
-    within :data:`RIM_BAND_PIXELS` or :data:`MIRROR_BAND_PIXELS`; near the image's sides,
+    within :data:`RIM_BAND_PIXELS` or :data:`MIRROR_BAND`; near the image's sides,
     ``room`` (pixels) from them, less: :func:`side_share`), nothing lies between, and the
     ray does not start on or in the sphere (on the quad, the plane). Twins (weight 0) and
     their descendants add no twins.
