@@ -169,6 +169,36 @@ def test_a_glass_balls_radius_moves_the_band_along_its_rim():
     assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
 
 
+#: a mirror ball before an emissive checker: moving it moves its rim and the ring along
+#: the rim that what lies beside and behind it is squeezed into
+MIRROR_BALL_CFG = """image 64 48
+camera eye 0 0.3 6 lookat 0 0 0 up 0 1 0 fovy 40
+background 0.6 0.4 0.2
+max_depth 2
+material backdrop emissive radiance 0.9 0.9 0.9 radiance2 0.1 0.15 0.5 check_size 0.5
+material mirror perfect_specular kr 0.8 0.8 0.8
+quad corner -5 -3.5 -3 edge1 10 0 0 edge2 0 7 0 material backdrop
+sphere center 0.3 0 0 radius 0.9 material mirror
+"""
+
+
+def test_a_mirror_balls_motion_moves_the_ring_along_its_rim():
+    """The view in a mirror ball turns as the square root of the distance from its rim:
+    the checker beside and behind it is squeezed into a ring too thin for footprints to
+    see its borders move (a rim band of a quarter pixel, with the ring's motion left to
+    them, made the image sum 2.3 times the differences')."""
+    size = (64, 48)
+    scene = rtfit.parse_cfg(MIRROR_BALL_CFG, "mirror_ball.cfg")
+    probe = bench.Probe(scene, "sphere0.center:x", size, AD_SPP)
+    ad = [float(probe.forward(seed).sum()) for seed in (5, 6, 7, 8)]
+    fd = [float(probe.fd(1024, seed).sum()) for seed in (11, 12, 13, 14)]
+    # Measured: AD −108 ± 1.0 (six seeds), the differences −105.4 ± 0.3 (and the same at
+    # half the step). The 5 % target plus twice the two means' combined standard error
+    # (the AD renders' noise and the differences').
+    error = np.hypot(bench.standard_error(ad), bench.standard_error(fd))
+    assert abs(np.mean(ad) - np.mean(fd)) <= 0.05 * abs(np.mean(fd)) + 2 * error, (ad, fd)
+
+
 def test_the_plugin_reports_and_keeps_its_edges_setting(lamp):
     from rtfit.rendering import Renderer
 
