@@ -209,15 +209,15 @@ HORIZON_DEPTH = 2
 #: measurement: ``rtfit bench edges``)
 RIM_BAND_PIXELS = 0.25
 
-#: a mirror sphere's rim band reaches this share of its radius inside and outside the rim
-#: (at least :data:`RIM_BAND_PIXELS`). The view in a mirror sphere turns by twice the
-#: angle of incidence's complement, which grows as the square root of the distance from
-#: the rim: what lies beside and behind the sphere is squeezed into a thin ring along
-#: it, whose edges no footprint resolves, and which moves with the sphere. The inside twin
-#: passes this far in, where the view has turned by about 50° (a compromise found by
-#: measurement, the same at several image sizes: narrower bands leave the ring's motion
-#: to footprints too wide to see it, wider ones freeze views that do not move with the
-#: sphere alone)
+#: a mirror sphere's rim, seen directly, counts for the rays this share of its radius
+#: inside and outside it (at least :data:`RIM_BAND_PIXELS`). The view in a mirror sphere
+#: turns by twice the angle of incidence's complement, which grows as the square root of
+#: the distance from the rim: what lies beside and behind the sphere is squeezed into a
+#: thin ring along it, whose edges no footprint resolves, and which moves with the
+#: sphere. The inside twin passes this far in, where the view has turned by about 50° (a
+#: compromise found by measurement, the same at several image sizes: narrower bands leave
+#: the ring's motion to footprints too wide to see it, wider ones freeze views that do
+#: not move with the sphere alone)
 MIRROR_BAND = 0.1
 
 
@@ -236,9 +236,9 @@ class Silhouettes:
     A glass sphere's radiance is continuous across its rim (F = 1 at grazing), but
     changes within a sliver of it faster than any sample resolves (the Fresnel term
     goes as the square root of the distance from the rim, and the reflected and
-    refracted views are squeezed into it); so does a mirror sphere's, whose view turns
-    as that square root (:data:`MIRROR_BAND`). There the inside twin passes a
-    whole half-width inside, and the rays that hit the band between it and the rim keep
+    refracted views are squeezed into it); so does a mirror sphere's seen directly,
+    whose view turns as that square root (:data:`MIRROR_BAND`). There the inside twin
+    passes a whole half-width inside, and the rays that hit the band between it and the rim keep
     their value but leave their derivative in the sphere's place and in the ray to the
     twins (:attr:`frozen`): the band's radiance, moving with the rim, changes the
     image by dc·(L(−width) − L_outside), which the twins sample once instead of the
@@ -276,14 +276,17 @@ class Silhouettes:
         return take(self.kept) + take(self.sign) * (cover - dr.detach(cover))
 
 
-def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
-    """Per sphere: (index, g, the rim band's half-width (:data:`RIM_BAND_PIXELS`,
-    :data:`MIRROR_BAND`), the closest point's t, the first surface's t, the
-    outward direction there; where the rim is ahead; whether its band is frozen (glass
-    and mirrors, :attr:`Silhouettes.frozen`); how g changes with the ray (a function of
-    its change in origin and direction))."""
+def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
+    """Per sphere: (index, g, the rim band's half-width (:data:`RIM_BAND_PIXELS`;
+    :data:`MIRROR_BAND` for mirrors the ``level``'s rays see directly), the closest
+    point's t, the first surface's t, the outward direction there; where the rim is
+    ahead; whether its band is frozen (glass, and mirrors seen directly:
+    :attr:`Silhouettes.frozen`); how g changes with the ray (a function of its change in
+    origin and direction))."""
     glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
-    mirror = {m.index for m in K.t.by_code.get(plugins.MIRROR, [])}
+    # (seen directly: behind a mirror or glass, the ray also carries the derivatives of
+    # what it met there, which a frozen band would drop with the ring's)
+    mirror = {m.index for m in K.t.by_code.get(plugins.MIRROR, [])} if level == 0 else set()
     cells = 2 * max(1, math.isqrt(K.spp))  # (a pixel in half-widths of a cell)
     for i, s in enumerate(K.t.spheres):
         co = s.centre - o
@@ -411,7 +414,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     steep_best = dr.full(mi.Bool, False, n)  # a glass or mirror sphere's rim
     live = dr.max(w) > 0
     far = 0.5 * dr.maximum(dr.norm(dDx), dr.norm(dDy))  # (an angle: at infinity)
-    rims = [*_sphere_rims(K, o, d, footprint_at), *_quad_rims(K, o, d, footprint_at),
+    rims = [*_sphere_rims(K, o, d, footprint_at, level), *_quad_rims(K, o, d, footprint_at),
             *(_plane_horizons(K, o, d, far) if level <= HORIZON_DEPTH else ())]
     per_pixel = max(1, math.isqrt(K.spp))
     for index, g, width, tt, tb, out, ahead, steep, rate in rims:
