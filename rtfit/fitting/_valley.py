@@ -16,8 +16,9 @@ the loss is judged by ``valley_patterns`` patterns of its own (seeds
 back), the strong part of the residual projected out and the patterns' spread debiased
 (:meth:`Residual._loss`). Points ``SPACING`` apart are added until the lowest one is
 inside and they reach where the parabola rises ``RISE`` above its vertex on both sides.
-The least-squares parabola through them gives the estimate (its vertex) and two error
-terms J does not know, which join the error bars (:meth:`Valley.extra_covariance`): the
+The least-squares parabola through them gives the estimate (its vertex; the point there is
+read off straight lines in t through the re-solved points near it, not rendered) and two
+error terms J does not know, which join the error bars (:meth:`Valley.extra_covariance`): the
 profile's width (1/curvature, in units of J's variance along the direction) and the
 vertex's scatter about the parabola (the judge's own staircase).
 """
@@ -42,7 +43,6 @@ CORRECTIONS = 2
 MAX_POINTS = 24
 RISE = 8.0  # loss / σ² the parabola should rise across the points it is fitted to
 MAX_REACH = 40.0
-REFINEMENTS = 4  # points added between the others while the vertex is uncertain
 
 
 @dataclass(frozen=True)
@@ -51,8 +51,9 @@ class Valley:
     of ``direction`` (one standard error that the Jacobian gives the weakest direction) from the
     polish's end point, with the vertex's own scatter ``sigma_t`` (same units); the profile's
     ``curvature`` (1: as the Jacobian predicts) and its points ``(t, loss / σ²)``; the
-    ``renders`` it made; ``strong``: the last correction of the other directions at ``y`` (the
-    polish's patterns), in standard errors, i.e. how far their re-solve is from settled."""
+    ``renders`` it made; ``strong``: the last correction of the other directions (the polish's
+    patterns) in standard errors, i.e. how far their re-solve is from settled, at ``y`` as
+    read off the points near it."""
 
     y: np.ndarray
     t: float
@@ -154,29 +155,22 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
             point(hi + SPACING)
     else:
         return None
-    # a vertex known to worse than half a spacing: points in between, nearest it first
-    half = SPACING / 2
-    for _ in range(REFINEMENTS):
-        if var <= (half / 2) ** 2 or len(seen) >= MAX_POINTS:
-            break
-        below = math.floor(vertex / half) * half
-        for t in (below, below + half, below - half, below + 2 * half):
-            if t not in seen:
-                point(t)
-                break
-        found = _around_lowest(seen, window)
-        if found is None:
-            return None
-        ts, _, fit = found
-        if fit is None or not ts[0] <= fit[0] <= ts[-1]:
-            break
-        vertex, var, curvature = fit
-    point(vertex)
-    if not math.isfinite(seen[vertex][0]):
-        return None
-    return Valley(seen[vertex][1], float(vertex), math.sqrt(var), float(curvature),
+    y, strong_v = _at_vertex(seen, vertex, window)
+    return Valley(y, float(vertex), math.sqrt(var), float(curvature),
                   tuple((float(t), float(seen[t][0])) for t in sorted(seen)), unit,
-                  judge.model.renders + res.model.renders - renders0, seen[vertex][2])
+                  judge.model.renders + res.model.renders - renders0, strong_v)
+
+
+def _at_vertex(seen: dict[float, tuple[float, np.ndarray, float]], vertex: float,
+               window: float) -> tuple[np.ndarray, float]:
+    """The corrected point and the last correction's size at ``vertex``: straight lines in
+    t fitted through the points within ``window`` of it."""
+    ts = np.array([t for t in sorted(seen) if abs(t - vertex) <= window])
+    x = np.stack([ts - vertex, np.ones_like(ts)], axis=1)
+    ys = np.array([seen[t][1] for t in ts])
+    strong = np.array([seen[t][2] for t in ts])
+    return (np.linalg.lstsq(x, ys, rcond=None)[0][1],
+            max(float(np.linalg.lstsq(x, strong, rcond=None)[0][1]), 0.0))
 
 
 def _around_lowest(seen: dict[float, tuple[float, np.ndarray, float]], window: float
