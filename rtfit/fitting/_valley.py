@@ -41,7 +41,7 @@ SPACING = 4.0  # between profile points, in standard errors that J gives the dir
 WINDOW = 3  # points within this many spacings of the lowest one shape the parabola
 CORRECTIONS = 2
 MAX_POINTS = 24
-RISE = 8.0  # loss / σ² the parabola should rise across the points it is fitted to
+RISE = 4.0  # loss / σ² the parabola should rise across the points it is fitted to
 MAX_REACH = 40.0
 
 
