@@ -15,7 +15,9 @@ five seeds), 8-bit sRGB JPEG.
   secondary-ray offset (``ray_offset="mitsuba"``), as the photos were made with it; the
   same fits with rtfit's own offset are recorded beside them (``coverage_relative``):
   Mitsuba's larger offset moves refracted rays and so shifts η low, an artefact of the
-  photo's renderer that no real photo has;
+  photo's renderer that no real photo has. Each photo's fits use its own model seed (its
+  index), so that the model's sampling error, a part of every error bar, differs between
+  trials as the photos' noise does (one seed for all would give every fit the same error);
 * **table** — the wrong-scene table: the scene file wrong as each row of
   :data:`TABLE_ROWS` says (the sphere 1 % of its radius off along x, y or z, its radius
   ±1 %, the camera's eye 1 % of its distance to the look-at point to the side, fovy
@@ -29,7 +31,8 @@ five seeds), 8-bit sRGB JPEG.
   illumination, a small area light, a thin lens, a tone curve, JPEG) of two layouts,
   η = :data:`PHOTO_ETAS`, fitted from a rough scene file (the ball's centre and radius
   ~1 % off; ``glass.eta``, ``sphere0.center``, ``sphere0.radius``, exposure free) and
-  from the exact file (``glass.eta``, exposure free). Target for the rough fits:
+  from the exact file (``glass.eta``, exposure free), each photo's fits with its own model
+  seed (its index). Target for the rough fits:
   converged, η within 2e-3 and within 3 reported SE; for every fit: none converged yet
   more than 3 SE off. The first floor photo's rough fit is also timed as a whole
   ``rtfit fit`` process (the CLI in a subprocess, from the rough file written out):
@@ -237,14 +240,14 @@ def _photos_part(tmp_dir: pathlib.Path, quick: bool) -> dict[str, Any]:
         seconds = time.perf_counter() - t0
         path = _photos.write(tmp_dir / f"pbr_{i}.jpg",
                              _photos.camera_image(linear, exposure, NOISE, seed=i))
-        common = {"layout": layout, "exposure_truth": exposure, "photo": i}
+        common = {"layout": layout, "exposure_truth": exposure, "photo": i, "model_seed": i}
         rough = _photos.rough(truth, i)
-        r = _fit(rough, path, SPHERE, "mitsuba")
+        r = _fit(rough, path, SPHERE, "mitsuba", seed=i)
         photo = {"layout": layout, "eta": eta, "render_seconds": seconds,
                  "rough_file": {"center": list(rough.owner("sphere0").center),
                                "radius": rough.owner("sphere0").radius},
                  "rough": _photo_row(r, eta, **common, correlation=_correlation(r))}
-        r = _fit(truth.with_values({"glass.eta": 1.5}), path, ["glass.eta"], "mitsuba")
+        r = _fit(truth.with_values({"glass.eta": 1.5}), path, ["glass.eta"], "mitsuba", seed=i)
         photo["exact"] = _photo_row(r, eta, **common)
         photos.append(photo)
         if i == 0:
@@ -277,7 +280,7 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
         stock_seconds = 0.0
         for i, eta in enumerate(etas):
             start = photo_scene(1.5, size)  # the scene file's η: a nominal value
-            for exposure, seed in variants:
+            for k, (exposure, seed) in enumerate(variants):
                 # every photo its own stock render: the renders' own Monte Carlo error
                 # varies from photo to photo as a camera's would, so the fits are
                 # independent trials of the error bars
@@ -289,8 +292,10 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
                 for offset, out in (("mitsuba", fits), ("relative", fits_relative)):
                     if quick and offset == "relative" and fits_relative:
                         continue  # quick: one fit with rtfit's own offset shows that runs
-                    r = _fit(start, path, ["glass.eta"], offset)
-                    out.append(_row(r, eta, exposure_truth=exposure, noise_seed=seed))
+                    model_seed = i * len(variants) + k
+                    r = _fit(start, path, ["glass.eta"], offset, seed=model_seed)
+                    out.append(_row(r, eta, exposure_truth=exposure, noise_seed=seed,
+                                    model_seed=model_seed))
         data["stock_seconds"] = stock_seconds
         data["coverage_seconds"] = time.perf_counter() - t_start
         t0 = time.perf_counter()
@@ -435,7 +440,9 @@ def summary(data: dict[str, Any]) -> str:
         "",
         f"Stock-Mitsuba photos ({w}×{h}, `path` + `dielectric` at {data['stock_spp']} spp, one "
         f"render per photo, exposure gain, σ = {data['noise']} noise, 8-bit sRGB JPEG) fitted "
-        "with `glass.eta` and a free exposure, exact Fresnel, the geometry exact. Coverage: "
+        "with `glass.eta` and a free exposure, exact Fresnel, the geometry exact"
+        + (", each photo with its own model seed" if "model_seed" in cov["fits"][0] else "")
+        + ". Coverage: "
         f"**{cov['within_2se']}/{cov['count']} = {fmt(100 * cov['share'])} %** within 2 "
         f"reported SE (target ≥ {fmt(100 * cov['target'])} %: "
         f"{'met' if cov['share'] >= cov['target'] else 'not met'}), the model using "
@@ -473,7 +480,9 @@ def summary(data: dict[str, Any]) -> str:
         f"{ph['aperture']:g}) focused at the ball, stock `dielectric`, {ph['spp']} spp, then "
         f"gain, σ = {ph['noise']} noise, the tone curve y = (1 + 1/K)·x/(1 + x/K) with "
         f"K = {ph['tone_shoulder']:g}, 8-bit sRGB JPEG. rtfit's model is the course's (local "
-        "illumination, a pinhole), `ray_offset=mitsuba`, exact Fresnel. From the rough file "
+        "illumination, a pinhole), `ray_offset=mitsuba`, exact Fresnel"
+        + (", each photo's fits with its own model seed" if "model_seed" in rough[0] else "")
+        + ". From the rough file "
         "(the ball's centre 1 % of its radius off, its radius ±1 %; η, the centre, the "
         "radius and the exposure fitted), target converged, |Δη| < 2e-3 and within 3 SE: "
         f"**{'met' if ph['rough_met'] else 'not met'}** ("
