@@ -202,7 +202,9 @@ def test_a_wrong_ambient_light_is_named_as_the_value_to_free():
     d = r.diagnostics
     assert r.status == "mismatch" and "freeing ambient:grey" in r.message
     assert d.mismatch and d.suggestions[0].name == "ambient:grey"
-    # it explains most of the residual (three quarters here), more than any light's intensity
+    # Measured: 0.75 of the residual, the next candidate (a light's intensity) 0.54. Shares
+    # are ratios of projections of a residual far above the noise, which other CPUs'
+    # rounding moves by far less than the gap to 0.5 or to the runner-up.
     assert d.suggestions[0].share > 0.5 and d.suggestions[0].share > d.suggestions[1].share
 
 

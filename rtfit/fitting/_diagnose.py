@@ -264,7 +264,7 @@ def candidates(scene, fitted: Sequence[str], free_gain: bool) -> list[str]:  # n
     names += [f"{light.name}.intensity:grey" for light in scene.lights]
     lit = any(isinstance(m, (sc.Diffuse, sc.BlinnPhong)) for m in scene.materials
               if m.name in used)
-    for key in ("background", "ambient")[:1 + lit]:  # ambient lights the diffuse only
+    for key in ["background"] + (["ambient"] if lit else []):  # ambient lights those only
         value = getattr(scene, key)
         names += [f"{key}:grey"] if len(set(value)) == 1 else [f"{key}:{c}" for c in "rgb"]
     sources = {n.partition(":")[0] for n in fitted}  # a value fitted in part is taken
