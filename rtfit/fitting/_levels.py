@@ -1,23 +1,26 @@
-"""A fit's levels (the target at one size, its render model and residual) and its clock.
-
-A *level* is the target box-downsampled k× with the render model and the residual that
-fit it; :class:`Clock` splits a fit's wall time by phase, render time counted apart, and
-counts the renders of every model it was given.
-"""
+"""Where a fit stands: its levels (the target box-downsampled k×, with the render model
+and the residual that fit it), its :class:`Clock`, what its stages share (:class:`Fit`)
+and the state each stage passes on (:class:`State`); the stages are
+:mod:`rtfit.fitting._run`'s."""
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from rtfit.fitting import _solve, _valley
 from rtfit.fitting._model import RenderModel, Tally
+from rtfit.fitting._options import FitOptions
 from rtfit.fitting._params import FitParameter
 from rtfit.fitting._problem import FitProblem
-from rtfit.fitting._residual import Residual, used_indices
+from rtfit.fitting._residual import Residual
+from rtfit.fitting._result import FitStatus, FitStep
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import downsampled
 
@@ -32,9 +35,6 @@ class Clock:
         self.start = time.perf_counter()
         self.split = dict.fromkeys(self.PHASES, 0.0)
         self.tally = Tally()
-
-    def renders(self) -> int:
-        return self.tally.renders
 
     @contextlib.contextmanager
     def phase(self, name: str) -> Iterator[None]:
@@ -69,7 +69,7 @@ def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,
     size = (width // k, height // k)
     image, mask, excluded, quant = downsampled(problem.target.image, problem.mask,
                                                problem.excluded, problem.quantisation, k)
-    used = used_indices(mask, excluded)
+    used = np.flatnonzero((np.repeat(mask[:, :, None], 3, axis=2) & ~excluded).reshape(-1))
     steps = fd_steps(problem.scene, params, values, size)
     opts = problem.options
     model = RenderModel(problem.scene, params, size=size, spp=spp, seed=opts.seed,
@@ -79,3 +79,64 @@ def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,
     residual = Residual(model, params, image.reshape(-1)[used], used, problem.free_gain,
                         opts.loss, delta, np.ones(len(params) + problem.free_gain))
     return Level(name, model, residual, mask, image, quant)
+
+
+@dataclass(frozen=True)
+class Fit:
+    """What every stage of one fit shares and none changes."""
+
+    opts: FitOptions
+    clock: Clock
+    progress: Callable[[FitStep], None] | None
+    solver: Any  # the search's
+    polisher: Any  # the final stage's (Levenberg–Marquardt)
+    solver_name: str
+    delta: float  # the robust losses' scale
+
+
+@dataclass(frozen=True)
+class State:
+    """Where a fit stands between two stages; each stage returns a new one.
+
+    Attributes:
+        problem: the problem (its FD steps as last chosen).
+        search, final: the levels the search and the final stage fit.
+        theta, log_gain: the point.
+        outcome, res: the last solve's outcome and the residual it solved (None before
+            the search).
+        history, steps, accepted: the losses after accepted steps and the step counts of
+            every solve so far.
+        scans: each scanned η's ``(value, loss)`` points.
+        extra: covariances (in v = y/scale) the error bars gain beyond the Jacobian's.
+        wide: a noise-free fit's model with the usual FD steps (before its refinement).
+        valley, moved, valley_searched: the valley search's result, how far it moved the
+            estimates, and whether it ran.
+        ambiguous: why two search ends in different basins both explain the image, or None.
+    """
+
+    problem: FitProblem
+    search: Level
+    final: Level
+    theta: np.ndarray
+    log_gain: float
+    outcome: _solve.Outcome | None = None
+    res: Residual | None = None
+    history: tuple[float, ...] = ()
+    steps: int = 0
+    accepted: int = 0
+    scans: tuple[tuple[str, tuple[tuple[float, float], ...]], ...] = ()
+    extra: tuple[np.ndarray, ...] = ()
+    wide: RenderModel | None = None
+    valley: _valley.Valley | None = None
+    moved: np.ndarray | None = None
+    valley_searched: bool = False
+    ambiguous: str | None = None
+
+    @property
+    def failed(self) -> bool:
+        return self.outcome is not None and self.outcome.status is FitStatus.NONFINITE
+
+    def counted(self, other: State) -> State:
+        """This state with ``other``'s losses and step counts (a later solve's)."""
+        return dataclasses.replace(self, history=other.history, steps=other.steps,
+                                   accepted=other.accepted)

@@ -95,23 +95,16 @@ class RenderModel(ForwardModel):
     def shape(self) -> tuple[int, int, int]:
         return (self.size[1], self.size[0], 3)
 
-    # -- values -----------------------------------------------------------------------
-
-    def scene_at(self, theta: Sequence[float]) -> sc.Scene:
-        """The scene with the fitted values θ (validated like a parsed scene)."""
-        return self.scene.with_values(scene_values(self.scene, self.params, theta))
-
     def _mitsuba_values(self, theta: Sequence[float]) -> dict[str, Any]:
         from rtfit.translate import mitsuba_values
 
-        return mitsuba_values(self.scene_at(theta), self.sources, self.size)
+        scene = self.scene.with_values(scene_values(self.scene, self.params, theta))  # validated
+        return mitsuba_values(scene, self.sources, self.size)
 
     def _assign(self, values: dict[str, Any]) -> None:
         for key, value in values.items():
             self.mi_params[key] = value
         self.mi_params.update()
-
-    # -- renders ----------------------------------------------------------------------
 
     def image(self, theta: Sequence[float], seed: int | None = None, *,
               keep: bool = True) -> np.ndarray:

@@ -20,11 +20,8 @@ PHOTO_SPP = 16
 #: Pixel-integrated fits run on a box-downsampled copy of at most this many pixels.
 FIT_PIXELS = 320 * 240
 MAX_SPP = 4096
-MAX_STEPS = 100_000
 MAX_PATTERNS = 64
-VALLEY_PATTERNS = 16
 MAX_VALLEY_PATTERNS = 64
-MAX_SEED = seeds.SEED_RANGE - 1
 
 
 def option(default: Any, help: str | tuple[str, str] | None = None, *,
@@ -87,9 +84,9 @@ class FitOptions:
         "solve leaves the residual far above noise)", "never scan eta"))
     downsample: int | None = option(None, range=(1, None), optional=True)
     max_steps: int = option(64, "step budget of each solver stage (default {default})",
-                            metavar="N", range=(1, MAX_STEPS))
+                            metavar="N", range=(1, 100_000))
     seed: int = option(0, "the model's first sample pattern (default {default})",
-                       metavar="S", range=(0, MAX_SEED))
+                       metavar="S", range=(0, seeds.SEED_RANGE - 1))
     patterns: int = option(2, "sample patterns the final renders average (default "
                            "{default}; their spread is the model's own error)", metavar="N",
                            range=(1, MAX_PATTERNS))
@@ -99,7 +96,7 @@ class FitOptions:
                              "start (default {default}: rtfit's; mitsuba: stock Mitsuba's, "
                              "for targets that stock Mitsuba rendered)",
                              choices=modes.RAY_OFFSETS)
-    valley_patterns: int = option(VALLEY_PATTERNS, "sample patterns of the valley search "
+    valley_patterns: int = option(16, "sample patterns of the valley search "
                                   "that ends a fit whose parameters correlate beyond 0.95 "
                                   "(default {default}; 0: no search)", metavar="N",
                                   range=(0, MAX_VALLEY_PATTERNS))
@@ -124,8 +121,7 @@ class FitOptions:
                     kind = {0: "a non-negative", 1: "a positive"}.get(low, "an")
                     limits = f" {low}..{high}" if high is not None else (
                         f" >= {low}" if low > 1 else "")
-                    raise ParameterError(f"{f.name} must be {kind} integer{limits}, not "
-                                         f"{value!r}")
+                    raise ParameterError(f"{f.name} must be {kind} integer{limits}, not {value!r}")
                 object.__setattr__(self, f.name, int(value))  # a numpy integer kept as int
         if self.noise is not None and (isinstance(self.noise, bool) or not isinstance(
                 self.noise, int | float) or not math.isfinite(self.noise) or self.noise < 0):
@@ -133,8 +129,7 @@ class FitOptions:
         if self.loss_scale is not None and not (isinstance(self.loss_scale, int | float)
                                                 and math.isfinite(self.loss_scale)
                                                 and self.loss_scale > 0):
-            raise ParameterError(f"loss_scale must be a positive number, not "
-                                 f"{self.loss_scale!r}")
+            raise ParameterError(f"loss_scale must be a positive number, not {self.loss_scale!r}")
         for name in ("scan", "coarse"):
             if getattr(self, name) not in (True, False, "auto"):
                 raise ParameterError(f"{name} must be True, False or 'auto', not "

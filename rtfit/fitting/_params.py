@@ -40,7 +40,6 @@ import numpy as np
 from rtfit import scene as sc
 from rtfit.errors import ParameterError
 
-_INF = math.inf
 # starting values this close to a finite bound are moved inside (u would be infinite)
 _INSIDE = 1e-4
 
@@ -118,7 +117,10 @@ def resolve(scene: sc.Scene, requests: Sequence[str] | str,
     if bounds is not None and not isinstance(bounds, Mapping):
         raise ParameterError(f"bounds must map parameter names to (lo, hi) "
                              f"({{'glass.eta': (1.2, 2.0)}}), not {type(bounds).__name__}")
-    return tuple(_apply_bounds(out, bounds or {}, requests))
+    bounds = bounds or {}
+    _only_fitted("bounds", bounds, out, requests)
+    return tuple(q if (b := bounds.get(q.name, bounds.get(q.source))) is None else _bounded(q, b)
+                 for q in out)
 
 
 def _expand(scene: sc.Scene, p: sc.Parameter, request: str, selector: str) -> list[FitParameter]:
@@ -131,8 +133,7 @@ def _expand(scene: sc.Scene, p: sc.Parameter, request: str, selector: str) -> li
 
     if not selectors:
         if selector:
-            raise ParameterError(f"{request!r}: {p.name} is a single number; it takes no "
-                                 f"selector")
+            raise ParameterError(f"{request!r}: {p.name} is a single number; it takes no selector")
         return [one(p.name, ())]
     if not selector:
         axes = list(range(3))
@@ -158,19 +159,11 @@ def _check_overlap(params: list[FitParameter]) -> None:
             seen[(q.source, c)] = q.name
 
 
-def _apply_bounds(params: list[FitParameter],
-                  bounds: Mapping[str, tuple[float | None, float | None]],
-                  requests: Sequence[str]) -> list[FitParameter]:
-    _only_fitted("bounds", bounds, params, requests)
-    return [q if (b := bounds.get(q.name, bounds.get(q.source))) is None else _bounded(q, b)
-            for q in params]
-
-
 def _bounded(q: FitParameter, b: Any) -> FitParameter:
     try:
         lo, hi = b
-        lo = -_INF if lo is None else float(lo)
-        hi = _INF if hi is None else float(hi)
+        lo = -math.inf if lo is None else float(lo)
+        hi = math.inf if hi is None else float(hi)
     except (TypeError, ValueError):
         raise ParameterError(f"bounds for {q.name} must be (lo, hi), not {b!r}") from None
     if math.isnan(lo) or math.isnan(hi) or not lo < hi:

@@ -78,8 +78,6 @@ class Residual:
     def n(self) -> int:
         return int(self.used.size)
 
-    # -- coordinates --------------------------------------------------------------------
-
     def split(self, y: np.ndarray) -> tuple[np.ndarray, float]:
         """Physical θ and the log gain at y."""
         v = np.asarray(y, dtype=np.float64) / self.scale
@@ -99,8 +97,6 @@ class Residual:
         norms = np.linalg.norm(jac, axis=0) / PRECONDITION
         return dataclasses.replace(self, scale=np.where(np.isfinite(norms) & (norms > 0),
                                                         norms, 1.0))
-
-    # -- evaluations --------------------------------------------------------------------
 
     def raw(self, image: np.ndarray, log_gain: float) -> np.ndarray:
         """g · render − target on the used values."""
@@ -178,13 +174,3 @@ def best_log_gain(image: np.ndarray, target: np.ndarray) -> float:
     num = float(np.dot(image[ok], target[ok]))
     den = float(np.dot(image[ok], image[ok]))
     return 0.0 if den <= 0 or num <= 0 else math.log(num / den)
-
-
-def used_indices(mask: np.ndarray, exclude: np.ndarray | None = None) -> np.ndarray:
-    """Flat indices of the used values: (H, W) mask, repeated over channels, minus
-    ``exclude`` (H, W, 3)."""
-    keep = np.repeat(mask[:, :, None], 3, axis=2)
-    if exclude is not None:
-        keep = keep & ~exclude
-    return np.flatnonzero(keep.reshape(-1))
-

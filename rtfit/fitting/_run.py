@@ -23,14 +23,13 @@ import numpy as np
 
 from rtfit import seeds
 from rtfit.fitting import _diagnose, _solve, _valley
-from rtfit.fitting._levels import Clock, Level, make_level
+from rtfit.fitting._levels import Clock, Fit, Level, State, make_level
 from rtfit.fitting._model import RenderModel
 from rtfit.fitting._options import FitOptions
 from rtfit.fitting._params import derivative
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, best_log_gain, loss_value, psi
 from rtfit.fitting._result import FitResult, FitStatus, FitStep
-from rtfit.fitting._state import Fit, State
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import factor, frozen
 from rtfit.fitting._verdict import constant, failed, finish
@@ -212,7 +211,7 @@ def _report_step(fit: Fit, problem: FitProblem, res: Residual, name: str,
         fit.progress(FitStep(name, step.step, step.loss, types.MappingProxyType(
             {q.name: float(v) for q, v in zip(problem.params, t, strict=True)}),
             math.exp(g) if problem.free_gain else None, step.accepted,
-            time.perf_counter() - fit.clock.start, fit.clock.renders()))
+            time.perf_counter() - fit.clock.start, fit.clock.tally.renders))
 
 
 def _solved(fit: Fit, state: State, level: Level, theta: np.ndarray, log_gain: float,

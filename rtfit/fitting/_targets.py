@@ -152,31 +152,24 @@ def factor(width: int, height: int, pixels: int) -> int:
                  and height % k == 0 and (width // k) * (height // k) <= pixels), 1)
 
 
-def box(image: np.ndarray, k: int) -> np.ndarray:
-    """Box-downsample (H, W, C) by k: a pixel-integrated image stays pixel-integrated."""
-    return image if k == 1 else _tiles(image, k).mean(axis=(1, 3), dtype=np.float64)
-
-
-def box_all(mask: np.ndarray, k: int) -> np.ndarray:
-    """A coarse value is used when all of its k×k fine values are."""
-    return mask if k == 1 else _tiles(mask, k).all(axis=(1, 3))
-
-
-def _tiles(a: np.ndarray, k: int) -> np.ndarray:
-    """``a`` (H, W, …) as (H/k, k, W/k, k, …): its k×k tiles along axes 1 and 3."""
-    return a.reshape(a.shape[0] // k, k, a.shape[1] // k, k, *a.shape[2:])
-
-
 def downsampled(image: np.ndarray, mask: np.ndarray, excluded: np.ndarray,
                 quantisation: np.ndarray | None, k: int
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """A target's image (float64), mask, left-out values and 8-bit rounding σ, k× box-
-    downsampled: a coarse value is left out when any of its fine ones is, and the rounding
-    of k² values averages down."""
-    image = box(np.asarray(image, dtype=np.float64), k)
-    if k > 1 and quantisation is not None:
-        quantisation = np.sqrt(box(quantisation * quantisation, k)) / k
-    return image, box_all(np.asarray(mask), k), ~box_all(~np.asarray(excluded), k), quantisation
+    downsampled (a pixel-integrated image stays pixel-integrated): a coarse value is used
+    when all of its k×k fine ones are, left out when any is, and the rounding of k² values
+    averages down."""
+    image, mask, kept = np.asarray(image, dtype=np.float64), np.asarray(mask), ~np.asarray(excluded)
+    if k > 1:
+        def tiles(a: np.ndarray) -> np.ndarray:  # (H/k, k, W/k, k, …): the k×k tiles
+            return a.reshape(a.shape[0] // k, k, a.shape[1] // k, k, *a.shape[2:])
+
+        image = tiles(image).mean(axis=(1, 3), dtype=np.float64)
+        mask, kept = tiles(mask).all(axis=(1, 3)), tiles(kept).all(axis=(1, 3))
+        if quantisation is not None:
+            quantisation = np.sqrt(tiles(quantisation * quantisation).mean(
+                axis=(1, 3), dtype=np.float64)) / k
+    return image, mask, ~kept, quantisation
 
 
 def frozen(a: np.ndarray) -> np.ndarray:

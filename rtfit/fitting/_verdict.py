@@ -25,12 +25,11 @@ from typing import Any
 import numpy as np
 
 from rtfit.fitting import _diagnose, _stats, _steps
-from rtfit.fitting._levels import Clock, Level, make_level
+from rtfit.fitting._levels import Clock, Fit, Level, State, make_level
 from rtfit.fitting._params import FitParameter, component_value, resolve, scene_values
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, loss_value, psi
 from rtfit.fitting._result import FitNote, FitResult, FitStatus
-from rtfit.fitting._state import Fit, State
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import factor, frozen
 
@@ -70,7 +69,7 @@ def _result(fit: Fit, state: State, gain: float, **fields: Any) -> FitResult:
         names=names, estimates=_mapping(names, state.theta),
         initial=_mapping(names, problem.theta0), exposure=gain if problem.free_gain else 1.0,
         matrix_names=names + (("exposure",) if problem.free_gain else ()),
-        steps=state.steps, accepted=state.accepted, renders=clock.renders(),
+        steps=state.steps, accepted=state.accepted, renders=clock.tally.renders,
         seconds=time.perf_counter() - clock.start, timing=types.MappingProxyType(clock.total()),
         cost=tuple(state.history), mask=frozen(state.final.mask),
         scene=fitted_scene(problem, state.theta), scan=types.MappingProxyType(dict(state.scans)),
