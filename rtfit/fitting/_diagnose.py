@@ -262,8 +262,7 @@ def candidates(scene, fitted: Sequence[str], free_gain: bool) -> list[str]:  # n
         elif m.name in used and isinstance(m, sc.PerfectSpecular):
             names.append(f"{m.name}.kr:grey")
     names += [f"{light.name}.intensity:grey" for light in scene.lights]
-    lit = any(isinstance(m, (sc.Diffuse, sc.BlinnPhong)) for m in scene.materials
-              if m.name in used)
+    lit = any(isinstance(m, (sc.Diffuse, sc.BlinnPhong)) for m in scene.materials if m.name in used)
     for key in ["background"] + (["ambient"] if lit else []):  # ambient lights those only
         value = getattr(scene, key)
         names += [f"{key}:grey"] if len(set(value)) == 1 else [f"{key}:{c}" for c in "rgb"]

@@ -79,9 +79,6 @@ def _default_delta(problem: FitProblem) -> float:
     return 0.02 * (top if top > 0 else 1.0)
 
 
-# -- stages -------------------------------------------------------------------------------------
-
-
 def _rotated(level: Level, res: Residual, outcome: _solve.Outcome) -> Level:
     """The level with its FD directions along the principal axes of the Jacobian found
     by the search (the gain projected out), each step scaled so that it changes the image
@@ -155,8 +152,7 @@ def _raw_at(model: RenderModel, res: Residual, free_gain: bool, log_gain: float,
 def _loss_at(level: Level, free_gain: bool, log_gain: float, theta: np.ndarray) -> float:
     """The level's loss at ``theta``, with the best gain there for a free exposure."""
     res = level.residual
-    return loss_value(_raw_at(level.model, res, free_gain, log_gain, theta), res.loss,
-                      res.delta)
+    return loss_value(_raw_at(level.model, res, free_gain, log_gain, theta), res.loss, res.delta)
 
 
 def _with_model(level: Level, model: RenderModel) -> Level:
@@ -189,19 +185,16 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None) -> t
         search = make_level(problem, "coarse", 2, max(spp // 4, 1), clock, delta,
                             patterns=opts.patterns) if coarse else final
         _solve.warm_up_later((solver, polisher), final.residual.q)
-    theta, log_gain = np.array(problem.theta0, dtype=np.float64), 0.0
+    state = State(problem, search, final, np.array(problem.theta0, dtype=np.float64), 0.0)
     if not _is_constant(search):
         with clock.phase("solver"):  # the search's first renders, while JAX loads
-            if problem.free_gain:
-                log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
-                                         search.residual.target)
+            state = _moved_to(state, state.theta)
             if opts.scan is not True:  # its own call finds them memoised
-                search.residual.preconditioned(theta, log_gain)
+                search.residual.preconditioned(state.theta, state.log_gain)
     with clock.phase("compile"):  # after the first renders: JAX loads meanwhile
         for each in (solver, polisher):
             _solve.warm_up(each, final.residual.q)
-    fit = Fit(opts, clock, progress, solver, polisher, solver_name, delta)
-    return fit, State(problem, search, final, theta, log_gain)
+    return Fit(opts, clock, progress, solver, polisher, solver_name, delta), state
 
 
 def _report_step(fit: Fit, problem: FitProblem, res: Residual, name: str,

@@ -99,10 +99,8 @@ def configure_cache() -> None:
 
 # -- numpy's BLAS threads ------------------------------------------------------------------
 
-_BLAS_THREADS = (("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-                 ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
-                 ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
-                 ("openblas_get_num_threads", "openblas_set_num_threads"))
+_BLAS_THREADS = tuple((f"{lib}_get_num_threads{end}", f"{lib}_set_num_threads{end}")
+                      for lib in ("scipy_openblas", "openblas") for end in ("64_", ""))
 
 
 @functools.cache
@@ -598,15 +596,11 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
         key = point.tobytes()
         loss, lin = known.get(key, (None, None))
         if loss is None or (with_jacobian and lin is None):
-            if with_jacobian:
+            if with_jacobian:  # a failed trial point is a rejected one
                 lin = problem.linearize(point)
-                if not lin.finite:  # a failed trial point is a rejected one
-                    lin = failed
-                loss = lin.loss
-            else:
-                loss = problem.evaluate(point)
-                if not math.isfinite(loss):
-                    loss, lin = failed.loss, failed
+                loss, lin = (lin.loss, lin) if lin.finite else (failed.loss, failed)
+            elif not math.isfinite(loss := problem.evaluate(point)):
+                loss, lin = failed.loss, failed
             if len(known) > 8:
                 known.pop(next(iter(known)))
             known[key] = (loss, lin)
