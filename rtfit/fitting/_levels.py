@@ -1,7 +1,6 @@
-"""Where a fit stands: its levels (the target box-downsampled k×, with the render model
-and the residual that fit it), its :class:`Clock`, what its stages share (:class:`Fit`)
-and the state each stage passes on (:class:`State`); the stages are
-:mod:`rtfit.fitting._run`'s."""
+"""Where a fit stands: its levels (the target box-downsampled k×, with the render model and the
+residual that fit it), its :class:`Clock`, what its stages share (:class:`Fit`) and the state each
+stage passes on (:class:`State`); the stages are :mod:`rtfit.fitting._run`'s."""
 
 from __future__ import annotations
 
@@ -65,8 +64,7 @@ def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,
            values: np.ndarray | None = None, patterns: int = 1) -> Level:
     params = problem.params if params is None else params
     values = problem.theta0 if values is None else values
-    width, height = problem.size
-    size = (width // k, height // k)
+    size = (problem.size[0] // k, problem.size[1] // k)
     image, mask, excluded, quant = downsampled(problem.target.image, problem.mask,
                                                problem.excluded, problem.quantisation, k)
     used = np.flatnonzero((np.repeat(mask[:, :, None], 3, axis=2) & ~excluded).reshape(-1))
@@ -96,41 +94,25 @@ class Fit:
 
 @dataclass(frozen=True)
 class State:
-    """Where a fit stands between two stages; each stage returns a new one.
+    """Where a fit stands between two stages; each stage returns a new one."""
 
-    Attributes:
-        problem: the problem (its FD steps as last chosen).
-        search, final: the levels the search and the final stage fit.
-        theta, log_gain: the point.
-        outcome, res: the last solve's outcome and the residual it solved (None before
-            the search).
-        history, steps, accepted: the losses after accepted steps and the step counts of
-            every solve so far.
-        scans: each scanned η's ``(value, loss)`` points.
-        extra: covariances (in v = y/scale) the error bars gain beyond the Jacobian's.
-        wide: a noise-free fit's model with the usual FD steps (before its refinement).
-        valley, moved, valley_searched: the valley search's result, how far it moved the
-            estimates, and whether it ran.
-        ambiguous: why two search ends in different basins both explain the image, or None.
-    """
-
-    problem: FitProblem
-    search: Level
-    final: Level
-    theta: np.ndarray
+    problem: FitProblem  # its FD steps as last chosen
+    search: Level  # the level the search fits
+    final: Level  # the level the final stage fits
+    theta: np.ndarray  # the point
     log_gain: float
-    outcome: _solve.Outcome | None = None
-    res: Residual | None = None
-    history: tuple[float, ...] = ()
-    steps: int = 0
+    outcome: _solve.Outcome | None = None  # the last solve's (None before the search)
+    res: Residual | None = None  # the residual it solved
+    history: tuple[float, ...] = ()  # the losses after accepted steps of every solve so far
+    steps: int = 0  # the step counts of every solve so far
     accepted: int = 0
-    scans: tuple[tuple[str, tuple[tuple[float, float], ...]], ...] = ()
-    extra: tuple[np.ndarray, ...] = ()
-    wide: RenderModel | None = None
-    valley: _valley.Valley | None = None
-    moved: np.ndarray | None = None
-    valley_searched: bool = False
-    ambiguous: str | None = None
+    scans: tuple[tuple[str, tuple[tuple[float, float], ...]], ...] = ()  # η's (value, loss)
+    extra: tuple[np.ndarray, ...] = ()  # covariances (in v) the error bars gain beyond J's
+    wide: RenderModel | None = None  # a noise-free fit's model with the usual FD steps
+    valley: _valley.Valley | None = None  # the valley search's result
+    moved: np.ndarray | None = None  # how far it moved the estimates
+    valley_searched: bool = False  # whether it ran
+    ambiguous: str | None = None  # why two ends in different basins both explain the image
 
     @property
     def failed(self) -> bool:

@@ -1,8 +1,7 @@
-"""How to fit: :class:`FitOptions`, whose fields' ``metadata`` (:func:`option`) is the one
-home of what each accepts: ``FitOptions`` checks its values against it, and ``rtfit fit``
-builds its options from it (flag, help, default, range, choices). This module imports
-nothing heavy, so the command line can read it while it builds its parser.
-"""
+"""How to fit: :class:`FitOptions`, whose fields' ``metadata`` (:func:`option`) is the one home of
+what each accepts: ``FitOptions`` checks its values against it, and ``rtfit fit`` builds its options
+from it (flag, help, default, range, choices). This module imports nothing heavy, so the command
+line can read it while it builds its parser."""
 
 from __future__ import annotations
 

@@ -142,8 +142,7 @@ def _quality(opts: FitOptions, level: Level, theta: np.ndarray, log_gain: float)
 
 def _raw_at(model: RenderModel, res: Residual, free_gain: bool, log_gain: float,
             theta: np.ndarray) -> np.ndarray:
-    """The raw residual of ``model``'s image at ``theta``, with the best gain there for a
-    free exposure."""
+    """The raw residual of ``model``'s image at ``theta`` (a free exposure's best gain there)."""
     image = model.image(theta)
     lg = best_log_gain(image[res.used], res.target) if free_gain else log_gain
     return res.raw(image, lg)

@@ -306,10 +306,6 @@ class Linearization:
     jacobian: np.ndarray | None = None
 
     @property
-    def q(self) -> int:
-        return int(self.big.shape[1])
-
-    @property
     def finite(self) -> bool:
         return bool(math.isfinite(self.loss) and np.all(np.isfinite(self.rho))
                     and np.all(np.isfinite(self.big)))
@@ -321,7 +317,7 @@ class Linearization:
     def sigma2(self, floor: float = 0.0) -> float:
         """The residual variance per value (of the mean residual where known: a debiased
         loss says how well the model's expectation fits, not how noisy the data are)."""
-        return max(self._total / max(self.n - self.q, 1), floor)
+        return max(self._total / max(self.n - self.big.shape[1], 1), floor)
 
     def decrement2(self) -> float:
         """Twice the decrease the Gauss–Newton model still predicts (ρ's head, squared)."""
@@ -524,11 +520,9 @@ def warm_up_later(solvers: tuple[Solver, ...], q: int) -> None:
     """:func:`warm_up` of each solver in a background thread; a later ``warm_up`` of the
     same waits for it."""
     def run() -> None:
-        try:
+        with contextlib.suppress(Exception):  # the caller's own warm_up meets it again, raising
             for solver in solvers:
                 warm_up(solver, q)
-        except Exception:  # noqa: BLE001 (the caller's own warm_up meets it again, and raises)
-            pass
 
     threading.Thread(target=run, name="rtfit-steps").start()
 

@@ -94,8 +94,7 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
     when there is no valley, or its profile has no minimum within ``MAX_POINTS``.
     ``on_point`` is given each point of the profile as a (not accepted) step."""
     at = outcome.at
-    jac = None if at is None else at.jacobian
-    if jac is None or at is None or not correlated(jac, res.p):
+    if at is None or (jac := at.jacobian) is None or not correlated(jac, res.p):
         return None
     u_mat, s, vt = np.linalg.svd(jac, full_matrices=False)
     s2 = at.sigma2()

@@ -45,15 +45,6 @@ def _mapping(names: tuple[str, ...], values: Any) -> types.MappingProxyType:
     return types.MappingProxyType({n: float(v) for n, v in zip(names, values, strict=True)})
 
 
-def fitted_scene(problem: FitProblem, theta: np.ndarray) -> Any:
-    if not np.all(np.isfinite(theta)):
-        return None
-    try:
-        return problem.scene.with_values(scene_values(problem.scene, problem.params, theta))
-    except Exception:  # noqa: BLE001 (a value outside the representable range)
-        return None
-
-
 def _result(fit: Fit, state: State, gain: float, **fields: Any) -> FitResult:
     """A :class:`FitResult` of ``fields`` and what every result says of the fit."""
     problem, o, clock = state.problem, state.problem.options, fit.clock
@@ -65,6 +56,11 @@ def _result(fit: Fit, state: State, gain: float, **fields: Any) -> FitResult:
                 "patterns": o.patterns if o.spp > 1 else 1,
                 "valley_patterns": o.valley_patterns, "noise": o.noise,
                 "target_spp": o.target_spp}
+    scene = None
+    with contextlib.suppress(Exception):  # a value outside the representable range
+        if np.all(np.isfinite(state.theta)):
+            scene = problem.scene.with_values(scene_values(problem.scene, problem.params,
+                                                           state.theta))
     return FitResult(
         names=names, estimates=_mapping(names, state.theta),
         initial=_mapping(names, problem.theta0), exposure=gain if problem.free_gain else 1.0,
@@ -72,7 +68,7 @@ def _result(fit: Fit, state: State, gain: float, **fields: Any) -> FitResult:
         steps=state.steps, accepted=state.accepted, renders=clock.tally.renders,
         seconds=time.perf_counter() - clock.start, timing=types.MappingProxyType(clock.total()),
         cost=tuple(state.history), mask=frozen(state.final.mask),
-        scene=fitted_scene(problem, state.theta), scan=types.MappingProxyType(dict(state.scans)),
+        scene=scene, scan=types.MappingProxyType(dict(state.scans)),
         settings=types.MappingProxyType(settings), **fields)
 
 
