@@ -174,8 +174,7 @@ def target_noise(target: np.ndarray, render: np.ndarray, mask: np.ndarray,
         return c - 0.25 * (x[:-2, 1:-1] + x[2:, 1:-1] + x[1:-1, :-2] + x[1:-1, 2:])
 
     inner = mask[1:-1, 1:-1] & mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:]
-    flat = (np.abs(laplace(m)) < FLAT * span) & inner[:, :, None]
-    d = laplace(t)[flat]
+    d = laplace(t)[(np.abs(laplace(m)) < FLAT * span) & inner[:, :, None]]
     if d.size < 50:
         return unknown
     sigma = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(1.25)
@@ -200,8 +199,7 @@ def structure(residual: np.ndarray, render: np.ndarray, mask: np.ndarray
     if energy <= 0 or pairs == 0:
         return 0.0, 0.0, 0.0
     corr = num / (3 * pairs) / (energy / (3 * mask.sum()))  # over the mean square
-    m = np.asarray(render, dtype=np.float64).mean(axis=2)
-    gy, gx = np.gradient(m)
+    gy, gx = np.gradient(np.asarray(render, dtype=np.float64).mean(axis=2))
     grad = np.hypot(gx, gy)[mask]
     cut = np.quantile(grad, 1 - EDGE_FRACTION) if grad.size else 0.0
     edges = np.zeros(mask.shape, dtype=bool)

@@ -138,8 +138,7 @@ def _expand(scene: sc.Scene, p: sc.Parameter, request: str, selector: str) -> li
     if not selector:
         axes = list(range(3))
         if unit:  # a direction: hold its largest component, fit the other two
-            largest = max(range(3), key=lambda i: (abs(p.value[i]), -i))
-            axes.remove(largest)
+            axes.remove(max(range(3), key=lambda i: (abs(p.value[i]), -i)))
         return [one(f"{p.name}:{selectors[i]}", (i,)) for i in axes]
     if selector == "grey" and p.kind.name == "rgb":
         return [one(f"{p.name}:grey", (0, 1, 2))]

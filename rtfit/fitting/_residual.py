@@ -81,13 +81,11 @@ class Residual:
     def split(self, y: np.ndarray) -> tuple[np.ndarray, float]:
         """Physical θ and the log gain at y."""
         v = np.asarray(y, dtype=np.float64) / self.scale
-        theta = to_physical(v[:self.p], self.params)
-        return theta, (float(v[self.p]) if self.free_gain else 0.0)
+        return to_physical(v[:self.p], self.params), (float(v[self.p]) if self.free_gain else 0.0)
 
     def y_of(self, theta: np.ndarray, log_gain: float = 0.0) -> np.ndarray:
         u = to_unconstrained(theta, self.params)
-        v = np.concatenate([u, [log_gain]]) if self.free_gain else u
-        return v * self.scale
+        return (np.concatenate([u, [log_gain]]) if self.free_gain else u) * self.scale
 
     def preconditioned(self, theta: np.ndarray, log_gain: float) -> Residual:
         """This residual with D set so that every column of ∂r/∂y has norm PRECONDITION at
@@ -114,8 +112,7 @@ class Residual:
             return None
         gain = math.exp(log_gain)
         values, cols = [], []
-        v = np.asarray(y, dtype=np.float64) / self.scale
-        chain = derivative(v[:self.p], self.params)
+        chain = derivative((np.asarray(y, dtype=np.float64) / self.scale)[:self.p], self.params)
         for k, image in enumerate(images):
             value, slope = psi(self.raw(image, log_gain), self.loss, self.delta)
             values.append(value)

@@ -89,9 +89,8 @@ def _rotated(level: Level, res: Residual, outcome: _solve.Outcome) -> Level:
     if jac is None or res.p < 2:
         return level
     p, h = res.p, level.model.steps
-    dtheta = derivative((outcome.y / res.scale)[:p], res.params)
     # ∂r/∂(θ/h): columns per FD step
-    cols = jac[:, :p] * res.scale[:p] / dtheta * h
+    cols = jac[:, :p] * res.scale[:p] / derivative((outcome.y / res.scale)[:p], res.params) * h
     if res.free_gain:
         g = jac[:, p:]
         cols = cols - g @ np.linalg.lstsq(g, cols, rcond=None)[0]
@@ -144,8 +143,7 @@ def _raw_at(model: RenderModel, res: Residual, free_gain: bool, log_gain: float,
             theta: np.ndarray) -> np.ndarray:
     """The raw residual of ``model``'s image at ``theta`` (a free exposure's best gain there)."""
     image = model.image(theta)
-    lg = best_log_gain(image[res.used], res.target) if free_gain else log_gain
-    return res.raw(image, lg)
+    return res.raw(image, best_log_gain(image[res.used], res.target) if free_gain else log_gain)
 
 
 def _loss_at(level: Level, free_gain: bool, log_gain: float, theta: np.ndarray) -> float:

@@ -181,8 +181,7 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
     eig = np.linalg.eigvalsh(jtj_s)
     condition = float(eig[-1] / eig[0]) if eig[0] > 0 else math.inf
     bread = np.linalg.pinv(jtj_s) / np.outer(norms, norms)
-    s2 = float(r @ r) / max(r.size - len(keep), 1)
-    classic = s2 * bread
+    classic = float(r @ r) / max(r.size - len(keep), 1) * bread
     robust, side = _sandwich(jk, r, groups, bread)
     pixels = np.arange(r.size) if pixels is None else pixels
     model_k = np.zeros_like(robust)

@@ -69,8 +69,7 @@ class Valley:
         Jacobian's: the profile's width beyond the one unit of t that J gives the
         direction, and the vertex's scatter."""
         d = self.direction / scale
-        var = max(1.0 / self.curvature, 1.0) - 1.0 + self.sigma_t ** 2
-        return var * np.outer(d, d)
+        return (max(1.0 / self.curvature, 1.0) - 1.0 + self.sigma_t ** 2) * np.outer(d, d)
 
 
 def correlated(jac: np.ndarray, p: int, limit: float = CORRELATION) -> bool:
@@ -84,8 +83,7 @@ def correlated(jac: np.ndarray, p: int, limit: float = CORRELATION) -> bool:
         return False
     d = np.sqrt(np.abs(np.diag(cov)))
     with np.errstate(invalid="ignore", divide="ignore"):
-        corr = np.abs(cov / np.outer(d, d))[:p, :p] - np.eye(p)
-    return bool(np.nanmax(corr) > limit)
+        return bool(np.nanmax(np.abs(cov / np.outer(d, d))[:p, :p] - np.eye(p)) > limit)
 
 
 def search(res: Residual, judge: Residual, outcome: Outcome,

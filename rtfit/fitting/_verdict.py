@@ -271,11 +271,10 @@ def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
     """Fitted parameters whose error bar is as wide as what they could be: it moves edges by
     more than a quarter of the image's size (``WEAK``), or spans half the range their bounds
     allow (a glass the camera does not see, whose η only faintly changes a shadow)."""
-    size = WEAK * max(problem.size)
     steps = _open_steps(problem, theta)
     return tuple(q.name for j, q in enumerate(problem.params)
                  if q.name not in known and math.isfinite(se[j]) and (
-                     se[j] > size * steps[j] or se[j] > 0.5 * (q.hi - q.lo)))
+                     se[j] > WEAK * max(problem.size) * steps[j] or se[j] > 0.5 * (q.hi - q.lo)))
 
 
 def _specks(problem: FitProblem, theta: np.ndarray, jac: np.ndarray, res: Residual,
@@ -399,11 +398,10 @@ def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clo
                             - model.image(values - e)[res.used]) / (2 * h))
     cols.append(base * gain)  # the exposure
     cols = np.stack(cols, axis=1)
-    r = gain * base - res.target
     p = len(problem.params)
     fitted = cols[:, [*range(p), -1]] if problem.free_gain else cols[:, :p]
     cand = cols[:, p:] if "exposure" in names else cols[:, p:-1]
     cand_names = [q.name for q in extra] + (["exposure"] if "exposure" in names else [])
-    found = _diagnose.suggest(cand, cand_names, fitted, r)
+    found = _diagnose.suggest(cand, cand_names, fitted, gain * base - res.target)
     return tuple(_diagnose.Suggestion(s.name, rms * math.sqrt(max(1 - s.share, 0.0)), s.share)
                  for s in found)
