@@ -15,7 +15,7 @@
   the few values its staircase flips (``EXACT_SHARE``). A fitted render that explains less than
   ``EXPLAINED`` of the target's variance explains nothing.
 * **What to free**: for parameters not fitted, the fall of the residual sum of squares
-  if each were freed, (j⊥ᵀ r)² / ‖j⊥‖² with j⊥ its forward-difference column with the
+  if each were freed, (j⊥ᵀ r)² / ‖j⊥‖² with j⊥ its central-difference column with the
   fitted columns projected out.
 """
 

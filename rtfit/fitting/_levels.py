@@ -68,12 +68,11 @@ def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,
     image, mask, excluded, quant = downsampled(problem.target.image, problem.mask,
                                                problem.excluded, problem.quantisation, k)
     used = np.flatnonzero((np.repeat(mask[:, :, None], 3, axis=2) & ~excluded).reshape(-1))
-    steps = fd_steps(problem.scene, params, values, size)
     opts = problem.options
     model = RenderModel(problem.scene, params, size=size, spp=spp, seed=opts.seed,
-                        patterns=patterns if spp > 1 else 1, fresnel=opts.fresnel, steps=steps,
-                        jacobian=opts.jacobian, ray_offset=opts.ray_offset,
-                        tally=clock.tally)
+                        patterns=patterns if spp > 1 else 1, fresnel=opts.fresnel,
+                        steps=fd_steps(problem.scene, params, values, size),
+                        jacobian=opts.jacobian, ray_offset=opts.ray_offset, tally=clock.tally)
     residual = Residual(model, params, image.reshape(-1)[used], used, problem.free_gain,
                         opts.loss, delta, np.ones(len(params) + problem.free_gain))
     return Level(name, model, residual, mask, image, quant)

@@ -117,8 +117,7 @@ class RenderModel(ForwardModel):
         theta = np.asarray(theta, dtype=np.float64)
         seed = int(seed) % seeds.SEED_RANGE
         key = _key(theta, seed)
-        hit = self._images.get(key)
-        if hit is not None:
+        if (hit := self._images.get(key)) is not None:
             self._images.move_to_end(key)
             return hit
         t0 = time.perf_counter()

@@ -468,8 +468,7 @@ def _compiled(solver: Solver, fn: Any, q: int) -> _Steps:
     from jax import export
 
     key = (id(solver), fn, q)
-    hit = _steps.get(key)
-    if hit is not None:
+    if (hit := _steps.get(key)) is not None:
         return hit[1]
     path = None if solver.given is not None else _stored(solver.name, fn, q)
     exported = None

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from rtfit.fitting import _diagnose, _stats, _steps
-from rtfit.fitting._levels import Clock, Fit, Level, State, make_level
+from rtfit.fitting._levels import Clock, Fit, State, make_level
 from rtfit.fitting._params import FitParameter, component_value, resolve, scene_values
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, loss_value, psi
@@ -75,8 +75,7 @@ def _result(fit: Fit, state: State, gain: float, **fields: Any) -> FitResult:
 def _empty_result(fit: Fit, state: State, status: FitStatus, message: str,
                   unconstrained: tuple[str, ...] = ()) -> FitResult:
     problem, final, theta, log_gain = state.problem, state.final, state.theta, state.log_gain
-    names = problem.names
-    mnames = names + (("exposure",) if problem.free_gain else ())
+    names, mnames = problem.names, problem.names + (("exposure",) if problem.free_gain else ())
     nan = np.full(len(mnames), np.nan)
     image = None
     with contextlib.suppress(Exception):
@@ -158,7 +157,6 @@ def finish(fit: Fit, state: State) -> FitResult:
         jac_wide = jac_theta if wide is None else wide.jacobian_at(theta)
         sens = np.linalg.norm(gain * jac_wide[res.used], axis=0) * problem.steps
         image_norm = float(np.linalg.norm(gain * mean_image[res.used]))
-        groups = _stats.blocks(res.used, model.size[0])
         debias = None
         if (pats := None if spread is None else res._patterns(y, jacobians=True)) is not None:
             vals, cols = pats
@@ -167,8 +165,8 @@ def finish(fit: Fit, state: State) -> FitResult:
             debias = sum((c - mean_c) * (val - mean_v)[:, None]  # ∂/∂v, like jac_v
                          for c, val in zip(cols, vals, strict=True)) / (k * (k - 1)) * res.scale
         extra = None if valley is None else valley.extra_covariance(res.scale)
-        args = (problem.params, problem.free_gain, v, jac_v, r, groups, deviations, sens,
-                image_norm, debias)
+        args = (problem.params, problem.free_gain, v, jac_v, r,
+                _stats.blocks(res.used, model.size[0]), deviations, sens, image_norm, debias)
         pixels = res.used // 3  # a pixel's channels share its samples
         plain = _stats.uncertainty(*args, extra, pixels)  # what the image constrains
         for more in state.extra:
@@ -183,8 +181,7 @@ def finish(fit: Fit, state: State) -> FitResult:
     diagnostics = None
     if opts.diagnose:
         with fit.clock.phase("diagnostics"):
-            diagnostics = _diagnostics(problem, final, theta, gain, mean_image, raw,
-                                       spread, fit.clock, fit.delta)
+            diagnostics = _diagnostics(fit, state, gain, mean_image, raw, spread)
     status, reason, unconstrained = outcome.status, outcome.reason, unc.unconstrained
     # the final model's Jacobian: an AD fit's end is linearised with FD (_run._check_ad)
     if status is FitStatus.CONVERGED and model.jacobian == "fd":  # AD misses edges
@@ -328,9 +325,9 @@ def _unconstrained_text(names: tuple[str, ...], specks: tuple[str, ...] = ()) ->
             f"{'it' if one else 'them'} or use another image")
 
 
-def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: float,
-                 mean_image: np.ndarray, raw: np.ndarray, spread: np.ndarray | None,
-                 clock: Clock, delta: float) -> _diagnose.Diagnostics:
+def _diagnostics(fit: Fit, state: State, gain: float, mean_image: np.ndarray, raw: np.ndarray,
+                 spread: np.ndarray | None) -> _diagnose.Diagnostics:
+    problem, final, theta = state.problem, state.final, state.theta
     model, res, shape = final.model, final.residual, final.model.shape
     render = (gain * mean_image).reshape(shape)
     used_mask = np.zeros(model.n_outputs, dtype=bool)
@@ -365,14 +362,14 @@ def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: flo
         mismatch = bool(ratio > _diagnose.MISMATCH or (
             ratio > _diagnose.STRUCTURED_MISMATCH and (corr > _diagnose.STRUCTURED
                                                        or smooth > _diagnose.SMOOTH)))
-    suggestions = _suggestions(problem, theta, gain, clock, delta, rms) if mismatch else ()
+    suggestions = _suggestions(problem, theta, gain, fit.clock, fit.delta, rms) if mismatch else ()
     return _diagnose.Diagnostics(rms, sigma, floor, model_sigma, expected, ratio, corr, share,
                                  smooth, mismatch, suggestions, explained, source)
 
 
 def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clock,
                  delta: float, rms: float) -> tuple[_diagnose.Suggestion, ...]:
-    """Forward-difference columns of candidate parameters on a cheap copy."""
+    """Central-difference columns of candidate parameters on a cheap copy."""
     names = _diagnose.candidates(problem.scene, problem.names, problem.free_gain)
     extra: list[FitParameter] = []
     for name in (n for n in names if n != "exposure"):
