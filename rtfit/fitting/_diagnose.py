@@ -15,7 +15,7 @@
   the few values its staircase flips (``EXACT_SHARE``). A fitted render that explains less than
   ``EXPLAINED`` of the target's variance explains nothing.
 * **What to free**: for parameters not fitted, the fall of the residual sum of squares
-  if each were freed, (j⊥ᵀ r)² / ‖j⊥‖² with j⊥ its forward-difference column with the
+  if each were freed, (j⊥ᵀ r)² / ‖j⊥‖² with j⊥ its central-difference column with the
   fitted columns projected out.
 """
 
@@ -174,8 +174,7 @@ def target_noise(target: np.ndarray, render: np.ndarray, mask: np.ndarray,
         return c - 0.25 * (x[:-2, 1:-1] + x[2:, 1:-1] + x[1:-1, :-2] + x[1:-1, 2:])
 
     inner = mask[1:-1, 1:-1] & mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:]
-    flat = (np.abs(laplace(m)) < FLAT * span) & inner[:, :, None]
-    d = laplace(t)[flat]
+    d = laplace(t)[(np.abs(laplace(m)) < FLAT * span) & inner[:, :, None]]
     if d.size < 50:
         return unknown
     sigma = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(1.25)
@@ -200,8 +199,7 @@ def structure(residual: np.ndarray, render: np.ndarray, mask: np.ndarray
     if energy <= 0 or pairs == 0:
         return 0.0, 0.0, 0.0
     corr = num / (3 * pairs) / (energy / (3 * mask.sum()))  # over the mean square
-    m = np.asarray(render, dtype=np.float64).mean(axis=2)
-    gy, gx = np.gradient(m)
+    gy, gx = np.gradient(np.asarray(render, dtype=np.float64).mean(axis=2))
     grad = np.hypot(gx, gy)[mask]
     cut = np.quantile(grad, 1 - EDGE_FRACTION) if grad.size else 0.0
     edges = np.zeros(mask.shape, dtype=bool)
@@ -262,8 +260,7 @@ def candidates(scene, fitted: Sequence[str], free_gain: bool) -> list[str]:  # n
         elif m.name in used and isinstance(m, sc.PerfectSpecular):
             names.append(f"{m.name}.kr:grey")
     names += [f"{light.name}.intensity:grey" for light in scene.lights]
-    lit = any(isinstance(m, (sc.Diffuse, sc.BlinnPhong)) for m in scene.materials
-              if m.name in used)
+    lit = any(isinstance(m, (sc.Diffuse, sc.BlinnPhong)) for m in scene.materials if m.name in used)
     for key in ["background"] + (["ambient"] if lit else []):  # ambient lights those only
         value = getattr(scene, key)
         names += [f"{key}:grey"] if len(set(value)) == 1 else [f"{key}:{c}" for c in "rgb"]

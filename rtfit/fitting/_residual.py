@@ -78,18 +78,14 @@ class Residual:
     def n(self) -> int:
         return int(self.used.size)
 
-    # -- coordinates --------------------------------------------------------------------
-
     def split(self, y: np.ndarray) -> tuple[np.ndarray, float]:
         """Physical θ and the log gain at y."""
         v = np.asarray(y, dtype=np.float64) / self.scale
-        theta = to_physical(v[:self.p], self.params)
-        return theta, (float(v[self.p]) if self.free_gain else 0.0)
+        return to_physical(v[:self.p], self.params), (float(v[self.p]) if self.free_gain else 0.0)
 
     def y_of(self, theta: np.ndarray, log_gain: float = 0.0) -> np.ndarray:
         u = to_unconstrained(theta, self.params)
-        v = np.concatenate([u, [log_gain]]) if self.free_gain else u
-        return v * self.scale
+        return (np.concatenate([u, [log_gain]]) if self.free_gain else u) * self.scale
 
     def preconditioned(self, theta: np.ndarray, log_gain: float) -> Residual:
         """This residual with D set so that every column of ∂r/∂y has norm PRECONDITION at
@@ -99,8 +95,6 @@ class Residual:
         norms = np.linalg.norm(jac, axis=0) / PRECONDITION
         return dataclasses.replace(self, scale=np.where(np.isfinite(norms) & (norms > 0),
                                                         norms, 1.0))
-
-    # -- evaluations --------------------------------------------------------------------
 
     def raw(self, image: np.ndarray, log_gain: float) -> np.ndarray:
         """g · render − target on the used values."""
@@ -118,8 +112,7 @@ class Residual:
             return None
         gain = math.exp(log_gain)
         values, cols = [], []
-        v = np.asarray(y, dtype=np.float64) / self.scale
-        chain = derivative(v[:self.p], self.params)
+        chain = derivative((np.asarray(y, dtype=np.float64) / self.scale)[:self.p], self.params)
         for k, image in enumerate(images):
             value, slope = psi(self.raw(image, log_gain), self.loss, self.delta)
             values.append(value)
@@ -178,13 +171,3 @@ def best_log_gain(image: np.ndarray, target: np.ndarray) -> float:
     num = float(np.dot(image[ok], target[ok]))
     den = float(np.dot(image[ok], image[ok]))
     return 0.0 if den <= 0 or num <= 0 else math.log(num / den)
-
-
-def used_indices(mask: np.ndarray, exclude: np.ndarray | None = None) -> np.ndarray:
-    """Flat indices of the used values: (H, W) mask, repeated over channels, minus
-    ``exclude`` (H, W, 3)."""
-    keep = np.repeat(mask[:, :, None], 3, axis=2)
-    if exclude is not None:
-        keep = keep & ~exclude
-    return np.flatnonzero(keep.reshape(-1))
-

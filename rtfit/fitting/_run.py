@@ -23,14 +23,13 @@ import numpy as np
 
 from rtfit import seeds
 from rtfit.fitting import _diagnose, _solve, _valley
-from rtfit.fitting._levels import Clock, Level, make_level
+from rtfit.fitting._levels import Clock, Fit, Level, State, make_level
 from rtfit.fitting._model import RenderModel
 from rtfit.fitting._options import FitOptions
 from rtfit.fitting._params import derivative
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, best_log_gain, loss_value, psi
 from rtfit.fitting._result import FitResult, FitStatus, FitStep
-from rtfit.fitting._state import Fit, State
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import factor, frozen
 from rtfit.fitting._verdict import constant, failed, finish
@@ -80,9 +79,6 @@ def _default_delta(problem: FitProblem) -> float:
     return 0.02 * (top if top > 0 else 1.0)
 
 
-# -- stages -------------------------------------------------------------------------------------
-
-
 def _rotated(level: Level, res: Residual, outcome: _solve.Outcome) -> Level:
     """The level with its FD directions along the principal axes of the Jacobian found
     by the search (the gain projected out), each step scaled so that it changes the image
@@ -93,9 +89,8 @@ def _rotated(level: Level, res: Residual, outcome: _solve.Outcome) -> Level:
     if jac is None or res.p < 2:
         return level
     p, h = res.p, level.model.steps
-    dtheta = derivative((outcome.y / res.scale)[:p], res.params)
     # ∂r/∂(θ/h): columns per FD step
-    cols = jac[:, :p] * res.scale[:p] / dtheta * h
+    cols = jac[:, :p] * res.scale[:p] / derivative((outcome.y / res.scale)[:p], res.params) * h
     if res.free_gain:
         g = jac[:, p:]
         cols = cols - g @ np.linalg.lstsq(g, cols, rcond=None)[0]
@@ -146,18 +141,15 @@ def _quality(opts: FitOptions, level: Level, theta: np.ndarray, log_gain: float)
 
 def _raw_at(model: RenderModel, res: Residual, free_gain: bool, log_gain: float,
             theta: np.ndarray) -> np.ndarray:
-    """The raw residual of ``model``'s image at ``theta``, with the best gain there for a
-    free exposure."""
+    """The raw residual of ``model``'s image at ``theta`` (a free exposure's best gain there)."""
     image = model.image(theta)
-    lg = best_log_gain(image[res.used], res.target) if free_gain else log_gain
-    return res.raw(image, lg)
+    return res.raw(image, best_log_gain(image[res.used], res.target) if free_gain else log_gain)
 
 
 def _loss_at(level: Level, free_gain: bool, log_gain: float, theta: np.ndarray) -> float:
     """The level's loss at ``theta``, with the best gain there for a free exposure."""
     res = level.residual
-    return loss_value(_raw_at(level.model, res, free_gain, log_gain, theta), res.loss,
-                      res.delta)
+    return loss_value(_raw_at(level.model, res, free_gain, log_gain, theta), res.loss, res.delta)
 
 
 def _with_model(level: Level, model: RenderModel) -> Level:
@@ -190,19 +182,16 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None) -> t
         search = make_level(problem, "coarse", 2, max(spp // 4, 1), clock, delta,
                             patterns=opts.patterns) if coarse else final
         _solve.warm_up_later((solver, polisher), final.residual.q)
-    theta, log_gain = np.array(problem.theta0, dtype=np.float64), 0.0
+    state = State(problem, search, final, np.array(problem.theta0, dtype=np.float64), 0.0)
     if not _is_constant(search):
         with clock.phase("solver"):  # the search's first renders, while JAX loads
-            if problem.free_gain:
-                log_gain = best_log_gain(search.model.image(theta)[search.residual.used],
-                                         search.residual.target)
+            state = _moved_to(state, state.theta)
             if opts.scan is not True:  # its own call finds them memoised
-                search.residual.preconditioned(theta, log_gain)
+                search.residual.preconditioned(state.theta, state.log_gain)
     with clock.phase("compile"):  # after the first renders: JAX loads meanwhile
         for each in (solver, polisher):
             _solve.warm_up(each, final.residual.q)
-    fit = Fit(opts, clock, progress, solver, polisher, solver_name, delta)
-    return fit, State(problem, search, final, theta, log_gain)
+    return Fit(opts, clock, progress, solver, polisher, solver_name, delta), state
 
 
 def _report_step(fit: Fit, problem: FitProblem, res: Residual, name: str,
@@ -212,7 +201,7 @@ def _report_step(fit: Fit, problem: FitProblem, res: Residual, name: str,
         fit.progress(FitStep(name, step.step, step.loss, types.MappingProxyType(
             {q.name: float(v) for q, v in zip(problem.params, t, strict=True)}),
             math.exp(g) if problem.free_gain else None, step.accepted,
-            time.perf_counter() - fit.clock.start, fit.clock.renders()))
+            time.perf_counter() - fit.clock.start, fit.clock.tally.renders))
 
 
 def _solved(fit: Fit, state: State, level: Level, theta: np.ndarray, log_gain: float,

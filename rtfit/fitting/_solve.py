@@ -99,10 +99,8 @@ def configure_cache() -> None:
 
 # -- numpy's BLAS threads ------------------------------------------------------------------
 
-_BLAS_THREADS = (("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-                 ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
-                 ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
-                 ("openblas_get_num_threads", "openblas_set_num_threads"))
+_BLAS_THREADS = tuple((f"{lib}_get_num_threads{end}", f"{lib}_set_num_threads{end}")
+                      for lib in ("scipy_openblas", "openblas") for end in ("64_", ""))
 
 
 @functools.cache
@@ -308,10 +306,6 @@ class Linearization:
     jacobian: np.ndarray | None = None
 
     @property
-    def q(self) -> int:
-        return int(self.big.shape[1])
-
-    @property
     def finite(self) -> bool:
         return bool(math.isfinite(self.loss) and np.all(np.isfinite(self.rho))
                     and np.all(np.isfinite(self.big)))
@@ -323,7 +317,7 @@ class Linearization:
     def sigma2(self, floor: float = 0.0) -> float:
         """The residual variance per value (of the mean residual where known: a debiased
         loss says how well the model's expectation fits, not how noisy the data are)."""
-        return max(self._total / max(self.n - self.q, 1), floor)
+        return max(self._total / max(self.n - self.big.shape[1], 1), floor)
 
     def decrement2(self) -> float:
         """Twice the decrease the Gauss–Newton model still predicts (ρ's head, squared)."""
@@ -474,8 +468,7 @@ def _compiled(solver: Solver, fn: Any, q: int) -> _Steps:
     from jax import export
 
     key = (id(solver), fn, q)
-    hit = _steps.get(key)
-    if hit is not None:
+    if (hit := _steps.get(key)) is not None:
         return hit[1]
     path = None if solver.given is not None else _stored(solver.name, fn, q)
     exported = None
@@ -526,11 +519,9 @@ def warm_up_later(solvers: tuple[Solver, ...], q: int) -> None:
     """:func:`warm_up` of each solver in a background thread; a later ``warm_up`` of the
     same waits for it."""
     def run() -> None:
-        try:
+        with contextlib.suppress(Exception):  # the caller's own warm_up meets it again, raising
             for solver in solvers:
                 warm_up(solver, q)
-        except Exception:  # noqa: BLE001 (the caller's own warm_up meets it again, and raises)
-            pass
 
     threading.Thread(target=run, name="rtfit-steps").start()
 
@@ -598,15 +589,11 @@ def solve(problem: Any, y0: np.ndarray, solver: Solver, *, max_steps: int,
         key = point.tobytes()
         loss, lin = known.get(key, (None, None))
         if loss is None or (with_jacobian and lin is None):
-            if with_jacobian:
+            if with_jacobian:  # a failed trial point is a rejected one
                 lin = problem.linearize(point)
-                if not lin.finite:  # a failed trial point is a rejected one
-                    lin = failed
-                loss = lin.loss
-            else:
-                loss = problem.evaluate(point)
-                if not math.isfinite(loss):
-                    loss, lin = failed.loss, failed
+                loss, lin = (lin.loss, lin) if lin.finite else (failed.loss, failed)
+            elif not math.isfinite(loss := problem.evaluate(point)):
+                loss, lin = failed.loss, failed
             if len(known) > 8:
                 known.pop(next(iter(known)))
             known[key] = (loss, lin)

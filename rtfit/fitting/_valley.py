@@ -69,8 +69,7 @@ class Valley:
         Jacobian's: the profile's width beyond the one unit of t that J gives the
         direction, and the vertex's scatter."""
         d = self.direction / scale
-        var = max(1.0 / self.curvature, 1.0) - 1.0 + self.sigma_t ** 2
-        return var * np.outer(d, d)
+        return (max(1.0 / self.curvature, 1.0) - 1.0 + self.sigma_t ** 2) * np.outer(d, d)
 
 
 def correlated(jac: np.ndarray, p: int, limit: float = CORRELATION) -> bool:
@@ -84,8 +83,7 @@ def correlated(jac: np.ndarray, p: int, limit: float = CORRELATION) -> bool:
         return False
     d = np.sqrt(np.abs(np.diag(cov)))
     with np.errstate(invalid="ignore", divide="ignore"):
-        corr = np.abs(cov / np.outer(d, d))[:p, :p] - np.eye(p)
-    return bool(np.nanmax(corr) > limit)
+        return bool(np.nanmax(np.abs(cov / np.outer(d, d))[:p, :p] - np.eye(p)) > limit)
 
 
 def search(res: Residual, judge: Residual, outcome: Outcome,
@@ -94,8 +92,7 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
     when there is no valley, or its profile has no minimum within ``MAX_POINTS``.
     ``on_point`` is given each point of the profile as a (not accepted) step."""
     at = outcome.at
-    jac = None if at is None else at.jacobian
-    if jac is None or at is None or not correlated(jac, res.p):
+    if at is None or (jac := at.jacobian) is None or not correlated(jac, res.p):
         return None
     u_mat, s, vt = np.linalg.svd(jac, full_matrices=False)
     s2 = at.sigma2()

@@ -25,12 +25,11 @@ from typing import Any
 import numpy as np
 
 from rtfit.fitting import _diagnose, _stats, _steps
-from rtfit.fitting._levels import Clock, Level, make_level
+from rtfit.fitting._levels import Clock, Fit, State, make_level
 from rtfit.fitting._params import FitParameter, component_value, resolve, scene_values
 from rtfit.fitting._problem import FitProblem
 from rtfit.fitting._residual import Residual, loss_value, psi
 from rtfit.fitting._result import FitNote, FitResult, FitStatus
-from rtfit.fitting._state import Fit, State
 from rtfit.fitting._steps import fd_steps
 from rtfit.fitting._targets import factor, frozen
 
@@ -46,15 +45,6 @@ def _mapping(names: tuple[str, ...], values: Any) -> types.MappingProxyType:
     return types.MappingProxyType({n: float(v) for n, v in zip(names, values, strict=True)})
 
 
-def fitted_scene(problem: FitProblem, theta: np.ndarray) -> Any:
-    if not np.all(np.isfinite(theta)):
-        return None
-    try:
-        return problem.scene.with_values(scene_values(problem.scene, problem.params, theta))
-    except Exception:  # noqa: BLE001 (a value outside the representable range)
-        return None
-
-
 def _result(fit: Fit, state: State, gain: float, **fields: Any) -> FitResult:
     """A :class:`FitResult` of ``fields`` and what every result says of the fit."""
     problem, o, clock = state.problem, state.problem.options, fit.clock
@@ -66,22 +56,26 @@ def _result(fit: Fit, state: State, gain: float, **fields: Any) -> FitResult:
                 "patterns": o.patterns if o.spp > 1 else 1,
                 "valley_patterns": o.valley_patterns, "noise": o.noise,
                 "target_spp": o.target_spp}
+    scene = None
+    with contextlib.suppress(Exception):  # a value outside the representable range
+        if np.all(np.isfinite(state.theta)):
+            scene = problem.scene.with_values(scene_values(problem.scene, problem.params,
+                                                           state.theta))
     return FitResult(
         names=names, estimates=_mapping(names, state.theta),
         initial=_mapping(names, problem.theta0), exposure=gain if problem.free_gain else 1.0,
         matrix_names=names + (("exposure",) if problem.free_gain else ()),
-        steps=state.steps, accepted=state.accepted, renders=clock.renders(),
+        steps=state.steps, accepted=state.accepted, renders=clock.tally.renders,
         seconds=time.perf_counter() - clock.start, timing=types.MappingProxyType(clock.total()),
         cost=tuple(state.history), mask=frozen(state.final.mask),
-        scene=fitted_scene(problem, state.theta), scan=types.MappingProxyType(dict(state.scans)),
+        scene=scene, scan=types.MappingProxyType(dict(state.scans)),
         settings=types.MappingProxyType(settings), **fields)
 
 
 def _empty_result(fit: Fit, state: State, status: FitStatus, message: str,
                   unconstrained: tuple[str, ...] = ()) -> FitResult:
     problem, final, theta, log_gain = state.problem, state.final, state.theta, state.log_gain
-    names = problem.names
-    mnames = names + (("exposure",) if problem.free_gain else ())
+    names, mnames = problem.names, problem.names + (("exposure",) if problem.free_gain else ())
     nan = np.full(len(mnames), np.nan)
     image = None
     with contextlib.suppress(Exception):
@@ -163,7 +157,6 @@ def finish(fit: Fit, state: State) -> FitResult:
         jac_wide = jac_theta if wide is None else wide.jacobian_at(theta)
         sens = np.linalg.norm(gain * jac_wide[res.used], axis=0) * problem.steps
         image_norm = float(np.linalg.norm(gain * mean_image[res.used]))
-        groups = _stats.blocks(res.used, model.size[0])
         debias = None
         if (pats := None if spread is None else res._patterns(y, jacobians=True)) is not None:
             vals, cols = pats
@@ -172,8 +165,8 @@ def finish(fit: Fit, state: State) -> FitResult:
             debias = sum((c - mean_c) * (val - mean_v)[:, None]  # ∂/∂v, like jac_v
                          for c, val in zip(cols, vals, strict=True)) / (k * (k - 1)) * res.scale
         extra = None if valley is None else valley.extra_covariance(res.scale)
-        args = (problem.params, problem.free_gain, v, jac_v, r, groups, deviations, sens,
-                image_norm, debias)
+        args = (problem.params, problem.free_gain, v, jac_v, r,
+                _stats.blocks(res.used, model.size[0]), deviations, sens, image_norm, debias)
         pixels = res.used // 3  # a pixel's channels share its samples
         plain = _stats.uncertainty(*args, extra, pixels)  # what the image constrains
         for more in state.extra:
@@ -188,8 +181,7 @@ def finish(fit: Fit, state: State) -> FitResult:
     diagnostics = None
     if opts.diagnose:
         with fit.clock.phase("diagnostics"):
-            diagnostics = _diagnostics(problem, final, theta, gain, mean_image, raw,
-                                       spread, fit.clock, fit.delta)
+            diagnostics = _diagnostics(fit, state, gain, mean_image, raw, spread)
     status, reason, unconstrained = outcome.status, outcome.reason, unc.unconstrained
     # the final model's Jacobian: an AD fit's end is linearised with FD (_run._check_ad)
     if status is FitStatus.CONVERGED and model.jacobian == "fd":  # AD misses edges
@@ -276,11 +268,10 @@ def _weak(problem: FitProblem, theta: np.ndarray, se: np.ndarray,
     """Fitted parameters whose error bar is as wide as what they could be: it moves edges by
     more than a quarter of the image's size (``WEAK``), or spans half the range their bounds
     allow (a glass the camera does not see, whose η only faintly changes a shadow)."""
-    size = WEAK * max(problem.size)
     steps = _open_steps(problem, theta)
     return tuple(q.name for j, q in enumerate(problem.params)
                  if q.name not in known and math.isfinite(se[j]) and (
-                     se[j] > size * steps[j] or se[j] > 0.5 * (q.hi - q.lo)))
+                     se[j] > WEAK * max(problem.size) * steps[j] or se[j] > 0.5 * (q.hi - q.lo)))
 
 
 def _specks(problem: FitProblem, theta: np.ndarray, jac: np.ndarray, res: Residual,
@@ -334,9 +325,9 @@ def _unconstrained_text(names: tuple[str, ...], specks: tuple[str, ...] = ()) ->
             f"{'it' if one else 'them'} or use another image")
 
 
-def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: float,
-                 mean_image: np.ndarray, raw: np.ndarray, spread: np.ndarray | None,
-                 clock: Clock, delta: float) -> _diagnose.Diagnostics:
+def _diagnostics(fit: Fit, state: State, gain: float, mean_image: np.ndarray, raw: np.ndarray,
+                 spread: np.ndarray | None) -> _diagnose.Diagnostics:
+    problem, final, theta = state.problem, state.final, state.theta
     model, res, shape = final.model, final.residual, final.model.shape
     render = (gain * mean_image).reshape(shape)
     used_mask = np.zeros(model.n_outputs, dtype=bool)
@@ -371,14 +362,14 @@ def _diagnostics(problem: FitProblem, final: Level, theta: np.ndarray, gain: flo
         mismatch = bool(ratio > _diagnose.MISMATCH or (
             ratio > _diagnose.STRUCTURED_MISMATCH and (corr > _diagnose.STRUCTURED
                                                        or smooth > _diagnose.SMOOTH)))
-    suggestions = _suggestions(problem, theta, gain, clock, delta, rms) if mismatch else ()
+    suggestions = _suggestions(problem, theta, gain, fit.clock, fit.delta, rms) if mismatch else ()
     return _diagnose.Diagnostics(rms, sigma, floor, model_sigma, expected, ratio, corr, share,
                                  smooth, mismatch, suggestions, explained, source)
 
 
 def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clock,
                  delta: float, rms: float) -> tuple[_diagnose.Suggestion, ...]:
-    """Forward-difference columns of candidate parameters on a cheap copy."""
+    """Central-difference columns of candidate parameters on a cheap copy."""
     names = _diagnose.candidates(problem.scene, problem.names, problem.free_gain)
     extra: list[FitParameter] = []
     for name in (n for n in names if n != "exposure"):
@@ -404,11 +395,10 @@ def _suggestions(problem: FitProblem, theta: np.ndarray, gain: float, clock: Clo
                             - model.image(values - e)[res.used]) / (2 * h))
     cols.append(base * gain)  # the exposure
     cols = np.stack(cols, axis=1)
-    r = gain * base - res.target
     p = len(problem.params)
     fitted = cols[:, [*range(p), -1]] if problem.free_gain else cols[:, :p]
     cand = cols[:, p:] if "exposure" in names else cols[:, p:-1]
     cand_names = [q.name for q in extra] + (["exposure"] if "exposure" in names else [])
-    found = _diagnose.suggest(cand, cand_names, fitted, r)
+    found = _diagnose.suggest(cand, cand_names, fitted, gain * base - res.target)
     return tuple(_diagnose.Suggestion(s.name, rms * math.sqrt(max(1 - s.share, 0.0)), s.share)
                  for s in found)
