@@ -185,7 +185,7 @@ sphere center 0.3 0 0 radius 0.9 material mirror
 def test_a_mirror_balls_motion_moves_the_ring_along_its_rim():
     """The view in a mirror ball turns as the square root of the distance from its rim:
     the checker beside and behind it is squeezed into a ring too thin for footprints to
-    see its borders move (a rim band of a quarter pixel, with the ring's motion left to
+    see its borders move (a rim band of a fraction of a pixel, with the ring's motion left to
     them, made the image sum 2.3 times the differences')."""
     size = (64, 48)
     scene = rtfit.parse_cfg(MIRROR_BALL_CFG, "mirror_ball.cfg")

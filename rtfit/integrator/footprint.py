@@ -201,13 +201,12 @@ TWIN_GAP = 0.05
 #: more glass surfaces, come out too wide in a first-order footprint and overcount them
 HORIZON_DEPTH = 2
 
-#: a sphere's rim counts for the samples this many pixels inside and outside it, not a
-#: sample's cell: more samples, each with a smaller share, see the rim move. Inside a
-#: glass sphere's rim the twin passes this far in, beyond the sliver in which the Fresnel
-#: term and the views through the glass change faster than samples resolve, while the
-#: band's rays, whose derivative the twins take, stay few (a compromise found by
-#: measurement: ``rtfit bench edges``)
-RIM_BAND_PIXELS = 0.25
+#: a sphere's rim (but a glass sphere's: :data:`GLASS_BAND`) counts for the samples this
+#: many pixels inside and outside it, not a sample's cell: more samples, each with a
+#: smaller share, see the rim move, and one render's sum of their shares varies less
+#: (chosen by measurement with ``rtfit bench edges``: wider bands spread the rim's motion
+#: over more pixels than the image's own derivative covers)
+RIM_BAND_PIXELS = 0.4
 
 #: a mirror sphere's rim, seen directly, counts for the rays this share of its radius
 #: inside and outside it (at least :data:`RIM_BAND_PIXELS`). The view in a mirror sphere
@@ -219,6 +218,16 @@ RIM_BAND_PIXELS = 0.25
 #: the ring's motion to footprints too wide to see it, wider ones freeze views that do
 #: not move with the sphere alone)
 MIRROR_BAND = 0.1
+
+#: a glass sphere's rim counts for the rays this share of its radius inside and outside
+#: it, at every depth and whatever the image's size. Inside the rim the twin passes this
+#: far in, beyond the sliver in which the Fresnel term and the views through the glass
+#: change faster than samples resolve (the sliver is a share of the radius, as the
+#: mirror's ring is); the band's rays, whose derivative the twins take, stay few. The
+#: twin's view there crosses the squeezed image of what lies behind the sphere, so the
+#: derivative of a translated glass ball changes fast with this share (chosen by
+#: measurement with ``rtfit bench edges`` at two image sizes, where both agree)
+GLASS_BAND = 0.015
 
 
 @dataclass
@@ -278,7 +287,8 @@ class Silhouettes:
 
 def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
     """Per sphere: (index, g, the rim band's half-width (:data:`RIM_BAND_PIXELS`;
-    :data:`MIRROR_BAND` for mirrors the ``level``'s rays see directly), the closest
+    :data:`GLASS_BAND` for glass; :data:`MIRROR_BAND` for mirrors the ``level``'s rays
+    see directly), the closest
     point's t, the first surface's t, the outward direction there; where the rim is
     ahead; whether its band is frozen (glass, and mirrors seen directly:
     :attr:`Silhouettes.frozen`); how g changes with the ray (a function of its change in
@@ -300,6 +310,8 @@ def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
         # (a footprint as wide as the sphere does not see a straight edge)
         out = -perp / dr.maximum(m, limits.TINY)
         band = width * (RIM_BAND_PIXELS * cells)
+        if s.mid in glass:
+            band = GLASS_BAND * s.radius
         if s.mid in mirror:
             band = dr.maximum(band, MIRROR_BAND * s.radius)
         yield (i, g, band, tc, dr.select(g < 0, t0, tc), out,
@@ -389,8 +401,9 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
 
     A sphere's rim, a quad's edge or a plane's horizon (up to :data:`HORIZON_DEPTH`)
     counts where the ray passes it ahead within the footprint's half-width (a sphere's:
-    within :data:`RIM_BAND_PIXELS` or :data:`MIRROR_BAND`; near the image's sides,
-    ``room`` (pixels) from them, less: :func:`side_share`), nothing lies between, and the
+    within :data:`RIM_BAND_PIXELS`, :data:`GLASS_BAND` or :data:`MIRROR_BAND`; near the
+    image's sides, ``room`` (pixels) from them, less: :func:`side_share`), nothing lies
+    between, and the
     ray does not start on or in the sphere (on the quad, the plane). Twins (weight 0) and
     their descendants add no twins.
     """
