@@ -403,9 +403,8 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     counts where the ray passes it ahead within the footprint's half-width (a sphere's:
     within :data:`RIM_BAND_PIXELS`, :data:`GLASS_BAND` or :data:`MIRROR_BAND`; near the
     image's sides, ``room`` (pixels) from them, less: :func:`side_share`), nothing lies
-    between, and the
-    ray does not start on or in the sphere (on the quad, the plane). Twins (weight 0) and
-    their descendants add no twins.
+    between, and the ray does not start on or in the sphere (on the quad, the plane).
+    Twins (weight 0) and their descendants add no twins.
     """
     from rtfit.integrator.intersect import occluded
 
