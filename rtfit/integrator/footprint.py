@@ -288,11 +288,10 @@ class Silhouettes:
 def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
     """Per sphere: (index, g, the rim band's half-width (:data:`RIM_BAND_PIXELS`;
     :data:`GLASS_BAND` for glass; :data:`MIRROR_BAND` for mirrors the ``level``'s rays
-    see directly), the closest
-    point's t, the first surface's t, the outward direction there; where the rim is
-    ahead; whether its band is frozen (glass, and mirrors seen directly:
-    :attr:`Silhouettes.frozen`); how g changes with the ray (a function of its change in
-    origin and direction))."""
+    see directly), the closest point's t, the first surface's t, the outward direction
+    there; where the rim is ahead; whether its band is frozen (glass, and mirrors seen
+    directly: :attr:`Silhouettes.frozen`); how g changes with the ray (a function of its
+    change in origin and direction))."""
     glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
     # (seen directly: behind a mirror or glass, the ray also carries the derivatives of
     # what it met there, which a frozen band would drop with the ring's)
