@@ -251,10 +251,16 @@ def _uv_map(K: Kernel, ctx: Context, pid: Any, p: Any) -> Any:
 
 
 def _sphere_roots(o: Any, d: Any, c: Any, r: Any) -> tuple[Any, Any, Any]:
-    """Both roots t0 ≤ t1 of |o + t·d − c| = r, and whether they exist."""
+    """Both roots t0 ≤ t1 of |o + t·d − c| = r (d a unit vector), and whether they exist.
+
+    The discriminant is r² − |oc − (oc·d)·d|², the squared half-chord: b² − (|oc|² − r²)
+    rounds relative to |oc|², not r², so that a distant sphere's rim would take rays that
+    pass just outside it, at cosines −d·N of ~10⁻³ whose derivatives are a false hit's.
+    The ray's distance from the centre is the one the rims' silhouette tests read.
+    """
     oc = o - c
     b = dr.dot(oc, d)
-    disc = dr.fma(b, b, r * r - dr.squared_norm(oc))
+    disc = r * r - dr.squared_norm(oc - b * d)
     sq = dr.sqrt(dr.maximum(disc, 0.0))
     return -b - sq, sq - b, disc >= 0
 
