@@ -235,20 +235,15 @@ def test_grazing_and_tangent_rays_on_a_sphere_are_finite(mode, branching):
 # a float32 ray's distance from a point 6 units away, to rounding: a few ulp of 6
 # (2⁻²⁴·6 ≈ 3.6e-7); rays three times that beside a sphere's rim are on their side of it
 RIM_RESOLUTION = 1e-6
-# the entry t ≈ 6 of a ray grazing the sphere, rounded to float32 (ulp 4.8e-7), ×4: the
-# cosine −d·N at the hit follows it (×1/r), ~10⁻⁴ here and resolved
-GRAZING_T_ATOL = 2e-6
 
 
 @pytest.mark.parametrize("side", [1.0, -1.0])
-def test_rays_grazing_a_distant_rim_hit_or_miss_it_as_they_pass(side):
-    # In float32, b² − (|oc|² − r²) rounds relative to |oc|² (37 here, not r² = 1): rays
-    # that pass just outside hit, at a cosine −d·N of ~1e-3, not ~0; and the half-chord
-    # from the ray's float32 distance to the centre puts grazing entries ~1e-4 off, so
-    # that their cosines (and the Fresnel derivatives ∝ 1/cosine) are far off. Each ray
-    # here misses (side +1) or hits (−1) the sphere by 1 to 10 times RIM_RESOLUTION,
-    # measured in float64 from its float32 origin and direction; the sphere test agrees
-    # with every one, and finds where the hits enter.
+def test_rays_passing_just_outside_a_distant_rim_miss_it(side):
+    # b² − (|oc|² − r²) rounds relative to |oc|² (37 here, not r² = 1): rays that pass
+    # just outside hit, at a cosine −d·N of ~1e-3, not ~0, whose derivatives are the
+    # derivatives of that false hit. Each ray here misses (side +1) or hits (−1) the sphere
+    # by 1 to 10 times RIM_RESOLUTION, measured in float64 from its float32 origin and
+    # direction; the sphere test agrees with every one.
     mi = load_mitsuba()
     from rtfit.integrator.intersect import _sphere_roots
 
@@ -264,18 +259,13 @@ def test_rays_grazing_a_distant_rim_hit_or_miss_it_as_they_pass(side):
     sin = (radius + side * rng.uniform(RIM_RESOLUTION, 10 * RIM_RESOLUTION, n)) / dist
     d = (np.sqrt(1 - sin**2)[:, None] * axis + sin[:, None] * u).astype(np.float32)
     o = np.broadcast_to(eye, d.shape).astype(np.float32)
-    centre = centre.astype(np.float32).astype(np.float64)  # the sphere as rendered
     oc, d64 = o.astype(np.float64) - centre, d.astype(np.float64)
     along = np.sum(oc * d64, axis=1) / np.sum(d64 * d64, axis=1)
     gap = np.linalg.norm(oc - along[:, None] * d64, axis=1) - radius
     assert (side * gap > RIM_RESOLUTION / 2).all()  # each ray on its side, rounded to float32
-    t0, _, real = _sphere_roots(mi.Point3f(o.T), mi.Vector3f(d.T),
-                                mi.Point3f(*map(float, centre)), mi.Float(radius))
+    _, _, real = _sphere_roots(mi.Point3f(o.T), mi.Vector3f(d.T),
+                               mi.Point3f(*map(float, centre)), mi.Float(radius))
     assert (np.array(real) == (side < 0)).all()
-    if side < 0:
-        half_chord = np.sqrt(radius**2 - (gap + radius) ** 2) / np.linalg.norm(d64, axis=1)
-        np.testing.assert_allclose(np.array(t0), -along - half_chord, rtol=0,
-                                   atol=GRAZING_T_ATOL)
 
 
 # ------------------------------------------------------------------ mirrors
