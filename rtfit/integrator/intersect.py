@@ -253,19 +253,16 @@ def _uv_map(K: Kernel, ctx: Context, pid: Any, p: Any) -> Any:
 def _sphere_roots(o: Any, d: Any, c: Any, r: Any) -> tuple[Any, Any, Any]:
     """Both roots t0 ≤ t1 of |o + t·d − c| = r (d a unit vector), and whether they exist.
 
-    The discriminant is r² − |oc − (oc·d)·d|², the squared half-chord, in float64: in
-    float32, b² − (|oc|² − r²) rounds relative to |oc|², and even the half-chord's own
-    rounding (of the ray's position, ~2⁻²⁴·|oc|) leaves cosines −d·N below ~10⁻³ at the
-    rim unresolved, hits of rays that pass just outside it, and hits at a cosine of
-    ~10⁻⁶ where it is ~10⁻⁴, whose derivatives (∝ 1/cosine) are 100 times too large.
+    The discriminant is r² − |oc − (oc·d)·d|², the squared half-chord: b² − (|oc|² − r²)
+    rounds relative to |oc|², not r², so that a distant sphere's rim would take rays that
+    pass just outside it, at cosines −d·N of ~10⁻³ whose derivatives are a false hit's.
+    The ray's distance from the centre is the one the rims' silhouette tests read.
     """
-    Float = dr.value_t(o)  # the roots in the ray's precision
-    oc = mi.Point3d(o) - mi.Point3d(c)
-    d64 = mi.Vector3d(d)
-    b = dr.dot(oc, d64)
-    disc = dr.square(mi.Float64(r)) - dr.squared_norm(oc - b * d64)
+    oc = o - c
+    b = dr.dot(oc, d)
+    disc = r * r - dr.squared_norm(oc - b * d)
     sq = dr.sqrt(dr.maximum(disc, 0.0))
-    return Float(-b - sq), Float(sq - b), disc >= 0
+    return -b - sq, sq - b, disc >= 0
 
 
 def _sphere_t(o: Any, d: Any, c: Any, r: Any) -> tuple[Any, Any]:
