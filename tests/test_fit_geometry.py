@@ -64,7 +64,7 @@ def test_a_joint_fit_of_eta_and_the_ball_position_from_a_noise_free_target():
     # an exact model's residual is zero at the truth; the staircase of 16 samples a pixel
     # leaves a few sample flips, which the refined FD steps resolve to well under a
     # hundredth of a pixel's footprint (0.06 here) and η to the noise-free bound
-    assert abs(result["glass.eta"] - 1.5) < 2e-5  # test_fit.NOISE_FREE_ETA
+    assert abs(result["glass.eta"] - 1.5) < 2e-5  # refined to its staircase
     assert abs(result["sphere0.center:x"] + 0.3) < 1e-3
     assert abs(result["sphere0.center:y"]) < 1e-3
 

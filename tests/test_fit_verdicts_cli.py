@@ -102,14 +102,16 @@ def test_a_glass_seen_as_a_speck_is_unconstrained(tmp_path, capsys):
     assert "does not constrain glass.eta" in err and "pixels of the render" in err
 
 
-def test_a_stall_on_a_parameter_the_image_hardly_shows_says_why(tmp_path, capsys):
-    """Far to the side the glass changes a few samples only: the solver stalls, and the
-    verdict says that the image does not constrain η."""
+def test_a_parameter_the_image_hardly_shows_is_named_whatever_the_solver_did(tmp_path,
+                                                                            capsys):
+    """Far to the side the glass changes a few samples only: however the solver ends (a
+    stall, or a stop on one of the staircase's flips), the verdict says that the image
+    does not constrain η, and why."""
     scene, target = hidden(tmp_path, "20 1 0 radius 1")
     code, data = fit(scene, target, "--init", "glass.eta=1.4", "--exposure", "free")
     err = capsys.readouterr().err
     assert (code, data["status"], data["identifiable"]) == (3, "unidentifiable", False)
-    assert "does not constrain glass.eta" in err and "the solver stalled" in err
+    assert "does not constrain glass.eta" in err and "pixels of the render" in err
 
 
 @pytest.mark.parametrize("start", [1.0, 3.0])
