@@ -42,8 +42,8 @@ LINEAR_EXACT = 1e-5
 # test's own) changes those, moving the end by a share of the staircase's step: the fit's
 # noise-free error bar (its whole residual through the FD Jacobian) states that precision,
 # so the estimate is held to 2 of its own standard errors (plus LINEAR_EXACT where the
-# residual vanishes and the bar is 0), and that bar to a share of η
-# that still pins it to its third decimal
+# residual vanishes and the bar is 0), and that bar to a share of η that still pins it to
+# its third decimal (:func:`within_its_own_bar`)
 NOISE_FREE_BAR = 3e-3
 # A 1-spp fit from afar stops on the staircase of pixel centres that the edges seen
 # through the glass cross: at 80×60, 1e-3 of η moves them by ~1/40 pixel (the η FD
@@ -272,13 +272,19 @@ def test_load_target_honours_metadata_and_raw_codes(tmp_path):
 # -- recovery -------------------------------------------------------------------------------
 
 
+def within_its_own_bar(result, bar: float) -> None:
+    """η of a fit to refract.cfg (η 1.5) within 2 of its own standard errors (plus
+    LINEAR_EXACT), and that error bar at most ``bar``."""
+    se = result.stderr["glass.eta"]
+    assert abs(result["glass.eta"] - 1.5) <= 2 * se + LINEAR_EXACT and se <= bar, se
+
+
 @pytest.mark.parametrize("start", [1.1, 1.8, 2.5])
 def test_eta_from_a_noise_free_pixel_integrated_target(start):
     target = rtfit.render(refract(), spp=16)  # seed 0: the model's own first pattern
     result = rtfit.fit(refract(eta=start), target, ["glass.eta"], spp=16, patterns=1)
     assert result.converged and result.status == "converged", result.message
-    se = result.stderr["glass.eta"]
-    assert abs(result["glass.eta"] - 1.5) <= 2 * se + LINEAR_EXACT and se <= NOISE_FREE_BAR, se
+    within_its_own_bar(result, NOISE_FREE_BAR)
     assert result.initial["glass.eta"] == pytest.approx(start)
 
 
@@ -378,9 +384,7 @@ def test_every_solver_recovers_eta(solver):
     r = rtfit.fit(refract(), target, ["glass.eta"], init={"glass.eta": 1.42}, solver=solver,
                   scan=False, diagnose=False, max_steps=16)
     assert r.converged, r.message
-    # (each solver's stop on the staircase: within its own error bars)
-    se = r.stderr["glass.eta"]
-    assert abs(r["glass.eta"] - 1.5) <= 2 * se + LINEAR_EXACT and se <= PIXEL_CENTRE_BAR, se
+    within_its_own_bar(r, PIXEL_CENTRE_BAR)  # each solver's stop on the staircase
     assert r.settings["solver"] == solver
 
 

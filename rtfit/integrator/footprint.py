@@ -308,9 +308,7 @@ def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
         width = footprint_at(tc)
         # (a footprint as wide as the sphere does not see a straight edge)
         out = -perp / dr.maximum(m, limits.TINY)
-        band = width * (RIM_BAND_PIXELS * cells)
-        if s.mid in glass:
-            band = GLASS_BAND * s.radius
+        band = GLASS_BAND * s.radius if s.mid in glass else width * (RIM_BAND_PIXELS * cells)
         if s.mid in mirror:
             band = dr.maximum(band, MIRROR_BAND * s.radius)
         yield (i, g, band, tc, dr.select(g < 0, t0, tc), out,
