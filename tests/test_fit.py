@@ -448,9 +448,11 @@ def test_a_step_budget_that_runs_out():
     kw = dict(init={"glass.eta": 1.3}, scan=False, max_steps=1, diagnose=False)
     r = rtfit.fit(refract(), target, ["glass.eta"], throw=False, **kw)
     assert not r.converged and r.status == "max_steps" and "step budget" in r.message
-    with pytest.raises(ConvergenceError, match="did not converge") as info:
+    assert not r.message.startswith(r.status), r.message  # printed after the status
+    with pytest.raises(ConvergenceError, match="did not converge: max_steps: ") as info:
         rtfit.fit(refract(), target, ["glass.eta"], **kw)
     assert isinstance(info.value.result, FitResult) and not info.value.result.converged
+    assert str(info.value).count("max_steps") == 1, info.value
 
 
 def test_nan_residuals_and_masked_nan():

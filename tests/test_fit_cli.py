@@ -79,7 +79,8 @@ def test_a_fit_that_does_not_converge_exits_3_and_still_writes_json(files, capsy
                          "--no-scan", "--max-steps", "1", "--json", out_json, "--quiet"))
     captured = capsys.readouterr()
     assert code == 3
-    assert "did not converge" in captured.err and "step budget" in captured.err
+    assert "did not converge: max_steps: " in captured.err and "step budget" in captured.err
+    assert captured.err.count("max_steps") == 1, captured.err  # the status once
     assert "step   1" not in captured.err  # --quiet
     data = json.loads(out_json.read_text())
     assert data["converged"] is False and data["status"] == "max_steps"

@@ -80,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
         "seconds": result.seconds, "ok": bool(result.ok)}, sort_keys=True)
     print(f"pictures are in {out.resolve()}")
     if not result.ok:
-        print(f"rtfit demo: the fit failed: {result.message}", file=sys.stderr)
+        why = result.message if result.converged else f"{result.status}: {result.message}"
+        print(f"rtfit demo: the fit failed: {why}", file=sys.stderr)
         return ExitCode.FAILED
     return ExitCode.OK

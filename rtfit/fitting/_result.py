@@ -88,7 +88,8 @@ class FitResult:
         unconstrained: names the image does not constrain; degenerate: pairs ``(a, b, ρ)``
             it does not separate (|ρ| > 0.999).
         converged: a minimum actually reached (:mod:`rtfit.fitting._solve`); status: a
-            :class:`FitStatus`; message: the status in words.
+            :class:`FitStatus`; message: why the fit ended so, in words (without the
+            status word, which ``status`` holds).
         steps, accepted, renders: solver steps, steps that moved, renders made.
         seconds: wall time of the whole fit; timing: its split by phase.
         cost: the loss at the start and after each accepted step; final_cost, rms: the

@@ -219,7 +219,6 @@ def finish(fit: Fit, state: State) -> FitResult:
     if state.ambiguous:
         given.append(FitNote("ambiguous", state.ambiguous))
     converged = status is FitStatus.CONVERGED
-    message = reason if converged else f"{status}: {reason}"
     valley_info = None if valley is None else types.MappingProxyType({
         "moved": _mapping(names, state.moved), "t": valley.t, "sigma_t": valley.sigma_t,
         "curvature": valley.curvature, "profile": valley.profile, "renders": valley.renders})
@@ -235,7 +234,7 @@ def finish(fit: Fit, state: State) -> FitResult:
         exposure_stderr=float(se[p]) if problem.free_gain else None,
         covariance=frozen(unc.covariance), correlation=frozen(unc.correlation),
         condition_number=unc.condition, unconstrained=unconstrained, degenerate=unc.degenerate,
-        converged=converged, status=status, message=message, final_cost=final_cost, rms=rms,
+        converged=converged, status=status, message=reason, final_cost=final_cost, rms=rms,
         render=frozen(mean_image.reshape(model.shape).astype(np.float32)),
         residual=frozen(raw.reshape(model.shape).astype(np.float32)), diagnostics=diagnostics,
         warnings=tuple(given), valley=valley_info)
