@@ -368,6 +368,19 @@ def test_the_result_is_frozen_and_reports_its_history_timing_and_scene():
     assert "glass.eta" in r.summary() and "±" in r.summary()
 
 
+def test_the_summary_says_when_the_target_is_taken_as_noise_free():
+    exact = rtfit.fit(refract(), rtfit.render(refract()), ["glass.eta"], init={"glass.eta": 1.45})
+    assert exact.diagnostics.noise_source == "none", exact.diagnostics
+    assert "no noise expected: the target shows none" in exact.summary(), exact.summary()
+    sampled = rtfit.fit(refract(), rtfit.render(refract(), spp=16), ["glass.eta"], spp=4,
+                        noise=0.0, init={"glass.eta": 1.45}, throw=False)
+    d = sampled.diagnostics
+    assert d.noise == 0 and d.model_noise > 0 and d.expected == d.model_noise, d
+    line = sampled.summary().splitlines()[-1]
+    assert "(the model's sampling alone, the target taken as noise-free)" in line, line
+    assert "target 0" not in sampled.summary() + exact.summary()
+
+
 def test_fits_are_deterministic():
     target = make_photo_target(rtfit.render(refract(), spp=32, seed=5), noise=0.01, seed=1)
     kw = dict(exposure="free", solver="gauss-newton", diagnose=False)  # (the fits alone)

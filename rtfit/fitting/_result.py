@@ -198,9 +198,14 @@ class FitResult:
         lines.append(f"{state}: {self.steps} steps ({self.accepted} accepted), "
                      f"{self.renders} renders, {self.seconds:.2f} s, rms residual "
                      f"{self.rms:.3g}")
-        if (d := self.diagnostics) is not None and math.isfinite(d.expected):
-            lines.append(f"noise {d.expected:.2g} expected (target {d.noise:.2g}, model "
-                         f"{d.model_noise:.2g}): residual/noise {d.ratio:.2f}")
+        if (d := self.diagnostics) is not None and d.noise_source == "none":
+            lines.append("no noise expected: the target shows none and the model renders one "
+                         "sample pattern")
+        elif d is not None and math.isfinite(d.expected):
+            parts = (f"target {d.noise:.2g}, model {d.model_noise:.2g}" if d.noise > 0 else
+                     "the model's sampling alone, the target taken as noise-free")
+            lines.append(f"noise {d.expected:.2g} expected ({parts}): residual/noise "
+                         f"{d.ratio:.2f}")
         return "\n".join(lines)
 
     def _pairs(self) -> list[tuple[str, str, float]]:
