@@ -238,12 +238,15 @@ RIM_RESOLUTION = 1e-6
 
 
 @pytest.mark.parametrize("side", [1.0, -1.0])
-def test_rays_passing_just_outside_a_distant_rim_miss_it(side):
+@pytest.mark.parametrize("path", ["analytic", "embree"])
+def test_rays_passing_just_outside_a_distant_rim_miss_it(side, path):
     # b² − (|oc|² − r²) rounds relative to |oc|² (37 here, not r² = 1): rays that pass
     # just outside hit, at a cosine −d·N of ~1e-3, not ~0, whose derivatives are the
     # derivatives of that false hit. Each ray here misses (side +1) or hits (−1) the sphere
     # by 1 to 10 times RIM_RESOLUTION, measured in float64 from its float32 origin and
-    # direction; the sphere test agrees with every one.
+    # direction; the sphere test agrees with every one: rtfit's own (analytic scenes) and
+    # Mitsuba's preliminary intersection, which finds the hits of scenes beyond the
+    # analytic budget (it solves from the ray's point nearest the centre).
     mi = load_mitsuba()
     from rtfit.integrator.intersect import _sphere_roots
 
@@ -263,8 +266,14 @@ def test_rays_passing_just_outside_a_distant_rim_miss_it(side):
     along = np.sum(oc * d64, axis=1) / np.sum(d64 * d64, axis=1)
     gap = np.linalg.norm(oc - along[:, None] * d64, axis=1) - radius
     assert (side * gap > RIM_RESOLUTION / 2).all()  # each ray on its side, rounded to float32
-    _, _, real = _sphere_roots(mi.Point3f(o.T), mi.Vector3f(d.T),
-                               mi.Point3f(*map(float, centre)), mi.Float(radius))
+    if path == "analytic":
+        _, _, real = _sphere_roots(mi.Point3f(o.T), mi.Vector3f(d.T),
+                                   mi.Point3f(*map(float, centre)), mi.Float(radius))
+    else:
+        scene = mi.load_dict({"type": "scene", "ball": {
+            "type": "sphere", "center": [float(x) for x in centre], "radius": radius}})
+        real = scene.ray_intersect_preliminary(mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T)))
+        real = real.is_valid()
     assert (np.array(real) == (side < 0)).all()
 
 
