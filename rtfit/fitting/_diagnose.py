@@ -181,6 +181,12 @@ def target_noise(target: np.ndarray, render: np.ndarray, mask: np.ndarray,
     return max(sigma, floor), floor
 
 
+def pattern_sigma(images: np.ndarray) -> float:
+    """One sample pattern's sampling error per value, from renders of two or more patterns
+    (the rows of ``images``): the RMS over the values of their standard deviation."""
+    return math.sqrt(float(np.mean(np.var(images, axis=0, ddof=1))))
+
+
 def off_share(residual: np.ndarray, target: np.ndarray) -> float:
     """The share of values whose residual exceeds ``EXACT_VALUE`` of the target's RMS."""
     if residual.size == 0:

@@ -113,7 +113,10 @@ def _noise_free(level: Level, theta: np.ndarray, log_gain: float) -> bool:
 
 def _quality(opts: FitOptions, level: Level, theta: np.ndarray, log_gain: float) -> float:
     """Residual RMS over the noise expected from the target (the ``noise`` option, or the
-    model's own sampling error at ``target_spp``, or estimated) and the model's sampling."""
+    model's own sampling error at ``target_spp``, or estimated) and the model's sampling.
+    Unlike the diagnostics' (:func:`rtfit.fitting._verdict._diagnostics`), a one-pattern
+    model's sampling error counts here (against a second pattern), and a given noise does
+    not replace an 8-bit target's estimate that exceeds it."""
     model, res, gain = level.model, level.residual, math.exp(log_gain)
     image = model.image(theta)
     raw = res.raw(image, log_gain)
@@ -122,14 +125,11 @@ def _quality(opts: FitOptions, level: Level, theta: np.ndarray, log_gain: float)
     sigma, _ = _diagnose.target_noise(level.image, render, level.mask, level.quantisation)
     sigma = 0.0 if math.isnan(sigma) else sigma
     per_pattern = model_sigma = 0.0  # the sampling error of one pattern, of their mean
-    if model.spp > 1 and model.patterns > 1:
-        images = np.array(model.pattern_images(theta))[:, res.used]
-        per_pattern = gain * math.sqrt(float(np.mean(np.var(images, axis=0, ddof=1))))
+    if model.spp > 1:  # (one pattern: against a second one)
+        images = model.pattern_images(theta) if model.patterns > 1 else \
+            [image, model.image(theta, seed=seeds.seed("pattern", 1, model.seed))]
+        per_pattern = gain * _diagnose.pattern_sigma(np.array(images)[:, res.used])
         model_sigma = per_pattern / math.sqrt(model.patterns)
-    elif model.spp > 1:
-        other = model.image(theta, seed=seeds.seed("pattern", 1, model.seed))
-        d = gain * (other - image)[res.used]
-        per_pattern = model_sigma = math.sqrt(0.5 * float(d @ d) / max(d.size, 1))
     if opts.noise is not None:
         sigma = max(opts.noise, sigma if level.quantisation is not None else 0.0)
     elif opts.target_spp is not None:

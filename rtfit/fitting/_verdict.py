@@ -146,11 +146,11 @@ def finish(fit: Fit, state: State) -> FitResult:
         jac_v, v = jac_y * res.scale, y / res.scale  # ∂r/∂v at v
         images = model.pattern_images(theta)
         mean_image, gain = np.mean(images, axis=0), math.exp(log_gain)
-        deviations = spread = None  # spread: each used value's variance over the patterns' mean
+        deviations = per_pattern = None  # per_pattern: one pattern's sampling error (no gain)
         if len(images) > 1:
             _, slope = psi(res.raw(mean_image, log_gain), res.loss, res.delta)
             used_images = np.array(images)[:, res.used]
-            spread = np.var(used_images, axis=0, ddof=1) / len(images)
+            per_pattern = _diagnose.pattern_sigma(used_images)
             deviations = gain * slope * (used_images - mean_image[res.used])
         jac_theta = model.jacobian_at(theta)
         # one standard FD step (half a pixel of motion), whatever steps a refinement used
@@ -158,7 +158,7 @@ def finish(fit: Fit, state: State) -> FitResult:
         sens = np.linalg.norm(gain * jac_wide[res.used], axis=0) * problem.steps
         image_norm = float(np.linalg.norm(gain * mean_image[res.used]))
         debias = None
-        if (pats := None if spread is None else res._patterns(y, jacobians=True)) is not None:
+        if (pats := None if per_pattern is None else res._patterns(y, jacobians=True)) is not None:
             vals, cols = pats
             k = len(vals)
             mean_v, mean_c = np.mean(vals, axis=0), np.mean(cols, axis=0)
@@ -181,7 +181,7 @@ def finish(fit: Fit, state: State) -> FitResult:
     diagnostics = None
     if opts.diagnose:
         with fit.clock.phase("diagnostics"):
-            diagnostics = _diagnostics(fit, state, gain, mean_image, raw, spread)
+            diagnostics = _diagnostics(fit, state, gain, mean_image, raw, per_pattern)
     status, reason, unconstrained = outcome.status, outcome.reason, unc.unconstrained
     # the final model's Jacobian: an AD fit's end is linearised with FD (_run._check_ad)
     if status is FitStatus.CONVERGED and model.jacobian == "fd":  # AD misses edges
@@ -325,7 +325,10 @@ def _unconstrained_text(names: tuple[str, ...], specks: tuple[str, ...] = ()) ->
 
 
 def _diagnostics(fit: Fit, state: State, gain: float, mean_image: np.ndarray, raw: np.ndarray,
-                 spread: np.ndarray | None) -> _diagnose.Diagnostics:
+                 per_pattern: float | None) -> _diagnose.Diagnostics:
+    """The fit's :class:`_diagnose.Diagnostics`; ``per_pattern``: one sample pattern's
+    sampling error per value before the gain (:func:`_diagnose.pattern_sigma`), None for
+    a model of one pattern (deterministic: no sampling error of its own)."""
     problem, final, theta = state.problem, state.final, state.theta
     model, res, shape = final.model, final.residual, final.model.shape
     render = (gain * mean_image).reshape(shape)
@@ -333,16 +336,16 @@ def _diagnostics(fit: Fit, state: State, gain: float, mean_image: np.ndarray, ra
     used_mask[res.used] = True
     pixel_used = used_mask.reshape(shape).all(axis=2) & final.mask
     # the target's noise per value: the noise option, the model's sampling error at
-    # target_spp (spread: the variance of the mean of the model's patterns), or estimated
+    # target_spp, or estimated
     opts = problem.options
     sigma, floor = _diagnose.target_noise(final.image, render, pixel_used, final.quantisation)
     source = "estimated"
     if opts.noise is not None:
         sigma, source = max(float(opts.noise), floor), "given"
-    elif opts.target_spp is not None and spread is not None:
-        at_target = float(np.mean(spread)) * model.patterns * model.spp / opts.target_spp
-        sigma, source = max(gain * math.sqrt(at_target), floor), "target_spp"
-    model_sigma = 0.0 if spread is None else gain * math.sqrt(float(np.mean(spread)))
+    elif opts.target_spp is not None and per_pattern is not None:
+        at_target = gain * per_pattern * math.sqrt(model.spp / opts.target_spp)
+        sigma, source = max(at_target, floor), "target_spp"
+    model_sigma = 0.0 if per_pattern is None else gain * per_pattern / math.sqrt(model.patterns)
     expected = math.hypot(sigma, model_sigma)  # NaN when the target's noise is unknown
     used_raw = raw[res.used]
     rms = math.sqrt(float(used_raw @ used_raw) / max(res.n, 1))
@@ -351,7 +354,7 @@ def _diagnostics(fit: Fit, state: State, gain: float, mean_image: np.ndarray, ra
     total = float(centred @ centred)
     explained = 1.0 - float(used_raw @ used_raw) / total if total > 0 else math.nan
     # no noise in the target nor in the model: a render fitted by a deterministic model
-    exact = spread is None and source == "estimated" and sigma <= 1e-5 * scale
+    exact = per_pattern is None and source == "estimated" and sigma <= 1e-5 * scale
     ratio = rms / max(expected, 1e-6 * scale) if expected > 0 and not exact else math.nan
     corr, share, smooth = _diagnose.structure(raw.reshape(shape), render, pixel_used)
     if exact:
