@@ -229,6 +229,14 @@ MIRROR_BAND = 0.1
 #: measurement with ``rtfit bench edges`` at two image sizes, where both agree)
 GLASS_BAND = 0.015
 
+#: a mirror sphere's rim seen behind a mirror or through glass counts for the rays this
+#: many pixels inside and outside it, and its band is frozen: rays grazing it carry
+#: derivatives of the hit that grow as one over the cosine, which single samples make
+#: into outliers. The band is thin: a frozen band also drops the derivatives of what the
+#: ray met before (the views through the glass that moves it), which wider bands lose
+#: in measurable share (chosen by measurement with ``rtfit bench edges``)
+DEEP_MIRROR_BAND_PIXELS = 0.012
+
 
 @dataclass
 class Silhouettes:
@@ -287,15 +295,13 @@ class Silhouettes:
 
 def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
     """Per sphere: (index, g, the rim band's half-width (:data:`RIM_BAND_PIXELS`;
-    :data:`GLASS_BAND` for glass; :data:`MIRROR_BAND` for mirrors the ``level``'s rays
-    see directly), the closest point's t, the first surface's t, the outward direction
-    there; where the rim is ahead; whether its band is frozen (glass, and mirrors seen
-    directly: :attr:`Silhouettes.frozen`); how g changes with the ray (a function of its
-    change in origin and direction))."""
+    :data:`GLASS_BAND` for glass; for mirrors :data:`MIRROR_BAND` where the ``level``'s
+    rays see them directly, :data:`DEEP_MIRROR_BAND_PIXELS` deeper), the closest point's
+    t, the first surface's t, the outward direction there; where the rim is ahead;
+    whether its band is frozen (glass and mirrors: :attr:`Silhouettes.frozen`); how g
+    changes with the ray (a function of its change in origin and direction))."""
     glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
-    # (seen directly: behind a mirror or glass, the ray also carries the derivatives of
-    # what it met there, which a frozen band would drop with the ring's)
-    mirror = {m.index for m in K.t.by_code.get(plugins.MIRROR, [])} if level == 0 else set()
+    mirror = {m.index for m in K.t.by_code.get(plugins.MIRROR, [])}
     cells = 2 * max(1, math.isqrt(K.spp))  # (a pixel in half-widths of a cell)
     for i, s in enumerate(K.t.spheres):
         co = s.centre - o
@@ -310,7 +316,8 @@ def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
         out = -perp / dr.maximum(m, limits.TINY)
         band = GLASS_BAND * s.radius if s.mid in glass else width * (RIM_BAND_PIXELS * cells)
         if s.mid in mirror:
-            band = dr.maximum(band, MIRROR_BAND * s.radius)
+            band = (dr.maximum(band, MIRROR_BAND * s.radius) if level == 0
+                    else width * (DEEP_MIRROR_BAND_PIXELS * cells))
         yield (i, g, band, tc, dr.select(g < 0, t0, tc), out,
                outside & (tc > 0) & (width < LARGEST * s.radius), s.mid in (glass | mirror),
                lambda dO, dD, out=out, tc=tc: dr.dot(out, dr.fma(dD, tc, dO)))
