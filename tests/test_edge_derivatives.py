@@ -199,6 +199,23 @@ def test_a_mirror_balls_motion_moves_the_ring_along_its_rim():
     assert abs(np.mean(ad) - np.mean(fd)) <= 0.05 * abs(np.mean(fd)) + 2 * error, (ad, fd)
 
 
+def test_a_mirror_balls_rim_seen_through_glass_gives_no_outliers():
+    """Seen in or through glass, rays that graze a mirror ball's rim carry derivatives of
+    the hit that grow as one over the cosine; where a sample lands close enough to the
+    rim, one pixel's derivative is many times any pixel's in the differences. The rim's
+    thin frozen band (:data:`~rtfit.integrator.footprint.DEEP_MIRROR_BAND_PIXELS`) leaves
+    them to its twins."""
+    scene = bench._scene("refract.cfg", bench.SIZE)
+    probe = bench.Probe(scene, "glass.eta", bench.SIZE, bench.AD_SPP)
+    peak = np.abs(probe.fd(bench.FD_SPP, bench.FD_SEEDS[0]).sum(axis=2)).max()
+    # Measured over seeds 5-16: the largest pixel at most 1.33 times the differences'
+    # largest, and 16 times it at seed 6 without the band. Twice leaves room for other
+    # CPUs' rounding and for the differences' own noise at this sample count.
+    for seed in (5, 6):
+        ad = np.abs(probe.forward(seed).sum(axis=2)).max()
+        assert ad <= 2 * peak, (seed, ad, peak)
+
+
 def test_the_plugin_reports_and_keeps_its_edges_setting(lamp):
     from rtfit.rendering import Renderer
 

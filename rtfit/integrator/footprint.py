@@ -229,12 +229,12 @@ MIRROR_BAND = 0.1
 #: measurement with ``rtfit bench edges`` at two image sizes, where both agree)
 GLASS_BAND = 0.015
 
-#: a mirror sphere's rim seen behind a mirror or through glass counts for the rays this
-#: many pixels inside and outside it, and its band is frozen: rays grazing it carry
+#: a mirror sphere's rim seen in a mirror or through glass counts for the rays this many
+#: pixels inside and outside it, and its band is frozen: rays grazing it carry
 #: derivatives of the hit that grow as one over the cosine, which single samples make
-#: into outliers. The band is thin: a frozen band also drops the derivatives of what the
-#: ray met before (the views through the glass that moves it), which wider bands lose
-#: in measurable share (chosen by measurement with ``rtfit bench edges``)
+#: into outliers. The band is thin: there, behind surfaces that bend the footprints, the
+#: image sum of a frozen band's derivative drifts from the differences' as the band
+#: widens (chosen by measurement with ``rtfit bench edges``)
 DEEP_MIRROR_BAND_PIXELS = 0.012
 
 
