@@ -9,6 +9,7 @@ import warnings
 
 import numpy as np
 import pytest
+from helpers import forward_derivatives
 
 import rtfit
 from rtfit.rendering import Renderer
@@ -96,3 +97,18 @@ def test_a_new_scene_on_reused_ids_renders_its_own_materials(limits):
     for c in (0.25, 0.5, 0.75):
         image = Renderer(rtfit.parse_cfg(text.format(c=c), "ids.cfg")).render()
         np.testing.assert_array_equal(image[3, 4], np.float32([c, c, c]))
+
+
+def test_a_derivative_render_beyond_the_analytic_budget_warns_once_of_missing_edge_terms(
+        monkeypatch, limits):
+    from rtfit.integrator import EdgeTermsWarning
+
+    scene = _scene()
+    small = (32, 24)
+    with pytest.warns(EdgeTermsWarning, match="no edge terms") as caught:
+        forward_derivatives(Renderer(scene, size=small), [{"glass.eta": 1.0}] * 2)
+    assert sum(w.category is EdgeTermsWarning for w in caught) == 1  # once per scene
+    monkeypatch.setattr(limits, "ANALYTIC_BUDGET", 1e18)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", EdgeTermsWarning)
+        forward_derivatives(Renderer(scene, size=small), [{"glass.eta": 1.0}])

@@ -24,7 +24,9 @@ The package's modules:
 * :mod:`~rtfit.integrator.footprint` — the edges derivative renders see move: checker
   borders, shadow boundaries, spheres' rims and quads' edges across each sample's
   footprint, seen directly and through mirrors and glass;
-* :mod:`~rtfit.integrator.schedule` — primal renders in pieces; the ray-tree warning;
+* :mod:`~rtfit.integrator.schedule` — primal renders in pieces; the ray-tree warning and
+  the edge-terms warning (a derivative render of a scene beyond the analytic budget,
+  which Embree intersects, has no edge terms for its spheres and quads);
 * :mod:`~rtfit.integrator.plugin` — the Mitsuba plugin, built and registered per variant.
 
 Deterministic branching doubles the rays at every glass hit: a sample can trace up to
@@ -92,15 +94,16 @@ from rtfit.integrator.limits import (
 )
 from rtfit.integrator.plugin import Result, integrator_class, register
 from rtfit.integrator.rules import glass_rule, mirror_rule
-from rtfit.integrator.schedule import RayTreeWarning, estimate_tree
+from rtfit.integrator.schedule import EdgeTermsWarning, RayTreeWarning, estimate_tree
 from rtfit.integrator.shapes import PrecisionWarning
 
 __all__ = [
     "ANALYTIC_BUDGET", "COST", "LIGHTS_PER_LANE", "MAX_DEPTH", "MAX_LEVEL_RAYS",
     "MAX_LIGHT_CHUNKS", "MITSUBA_RAY_EPSILON", "PASS_SAMPLES", "PIECE_SECONDS", "RAY_EPSILON",
     "SHADOW_EPSILON", "SINGLE_PIECE_SAMPLES", "TREE_WARN_RAYS", "UNROLL_LIGHTS", "Camera",
-    "CourseIntegrator", "PrecisionWarning", "RayTreeWarning", "Result", "estimate_tree",
-    "glass_rule", "integrator_class", "mirror_rule", "pixel_shift", "register", "sample_offset",
+    "CourseIntegrator", "EdgeTermsWarning", "PrecisionWarning", "RayTreeWarning", "Result",
+    "estimate_tree", "glass_rule", "integrator_class", "mirror_rule", "pixel_shift", "register",
+    "sample_offset",
 ]
 
 

@@ -75,25 +75,24 @@ def _make_class() -> type:
 
         def render_forward(self, scene: mi.Scene, params: Any, sensor: Any = 0,
                            seed: Any = 0, spp: int = 0) -> mi.TensorXf:
-            self._primal_only()
             with _lock, dr.resume_grad():
-                return forward_columns(self._kernel(scene, sensor, seed, spp))[0]
+                return forward_columns(self._derivative_kernel(scene, sensor, seed, spp))[0]
 
         def render_forward_columns(self, scene: mi.Scene, sources: list[Any], sensor: Any = 0,
                                    seed: Any = 0, spp: int = 0) -> list[mi.TensorXf]:
             """The image's forward-mode derivative along each of ``sources`` (grad-enabled
             variables at 0 that the scene's parameters depend on), from one render."""
-            self._primal_only()
             with _lock, dr.resume_grad():
-                return forward_columns(self._kernel(scene, sensor, seed, spp), sources)
+                return forward_columns(self._derivative_kernel(scene, sensor, seed, spp),
+                                       sources)
 
         def render_backward(self, scene: mi.Scene, params: Any, grad_in: mi.TensorXf,
                             sensor: Any = 0, seed: Any = 0, spp: int = 0) -> None:
-            self._primal_only()
             with _lock, dr.resume_grad():
-                backward(self._kernel(scene, sensor, seed, spp), grad_in)
+                backward(self._derivative_kernel(scene, sensor, seed, spp), grad_in)
 
-        def _primal_only(self) -> None:
+        def _derivative_kernel(self, scene: mi.Scene, sensor: Any, seed: Any,
+                               spp: int) -> Kernel:
             if self.settings.precision != "single":
                 raise RuntimeError(f"course: derivative renders are single precision "
                                    f"(precision={self.settings.precision}); render with "
@@ -102,6 +101,9 @@ def _make_class() -> type:
                 raise RuntimeError("course: derivative renders do not make mistakes (mistakes "
                                    f"{' '.join(sorted(self.settings.mistakes))}); render "
                                    "without them")
+            K = self._kernel(scene, sensor, seed, spp)
+            schedule.check_edges(K, self.memory)
+            return K
 
         def aov_names(self) -> list[str]:
             return []

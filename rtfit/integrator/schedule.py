@@ -1,4 +1,4 @@
-"""The piece scheduler of primal renders, and the ray-tree size check.
+"""The piece scheduler of primal renders; the ray-tree size and edge-terms checks.
 
 A render runs as one kernel when it is small, or known (from this scene's last render
 at this size) to take at most two pieces' time. Otherwise it runs in pieces of whole
@@ -30,12 +30,17 @@ class RayTreeWarning(UserWarning):
     """A sample's deterministic ray tree can grow beyond ``TREE_WARN_RAYS`` rays."""
 
 
+class EdgeTermsWarning(UserWarning):
+    """A derivative render of a scene intersected by Embree: its bounded shapes' edges
+    (spheres' rims and shadows, quads' edges) get no edge terms."""
+
+
 @dataclass
 class Memory:
     """What an integrator remembers between renders."""
 
     rates: dict[tuple, float] = field(default_factory=dict)  # seconds per sample
-    warned: set[tuple[int, int]] = field(default_factory=set)  # (scene, depth) warned of
+    warned: set[tuple[int, Any]] = field(default_factory=set)  # (scene, depth or check)
 
 
 def render(K: Kernel, memory: Memory,
@@ -125,6 +130,22 @@ def check_tree(K: Kernel, memory: Memory) -> None:
             f"rays (deterministic branching doubles the rays at every glass hit); lower "
             "max_depth, use branching='stochastic', or set the weight cut-off",
             RayTreeWarning, stacklevel=5)
+
+
+def check_edges(K: Kernel, memory: Memory) -> None:
+    """Warn once per scene when a derivative render with edge terms meets a scene beyond
+    the analytic budget: :mod:`~rtfit.integrator.footprint` draws rims, shadows and quads'
+    edges from the analytic primitives, which such a scene does not list."""
+    key = (id(K.scene), "edges")
+    if not K.settings.edges or K.t.analytic or key in memory.warned:
+        return
+    memory.warned.add(key)
+    warnings.warn(
+        f"course: this scene's shapes cost {K.t.cost:g}, beyond the analytic budget "
+        f"({limits.ANALYTIC_BUDGET:g}), so Embree intersects them and derivative renders "
+        "include no edge terms for their spheres' rims and shadows or quads' edges (the "
+        "motion of those edges is missing); use fewer shapes, or finite differences",
+        EdgeTermsWarning, stacklevel=5)
 
 
 def estimate_tree(K: Kernel, depths: tuple[int, int] = (8, 10)) -> float:
