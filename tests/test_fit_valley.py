@@ -42,17 +42,21 @@ def test_the_parabola_through_the_profile_gives_its_vertex_and_the_vertex_scatte
     assert _valley._parabola(t[:3], t[:3] ** 2) is None  # too few points to judge scatter
 
 
-def test_the_point_at_the_vertex_is_read_off_the_profile_points_near_it():
-    a, b = np.array([1.0, -2.0, 0.5]), np.array([0.25, 0.1, -0.05])
-    seen = {t: (0.0, a + b * t, 0.5 + 0.1 * t) for t in (-8.0, -4.0, 0.0, 4.0, 8.0)}
-    seen[40.0] = (0.0, np.full(3, 1e6), 1e6)  # beyond the window: left out
-    y, strong = _valley._at_vertex(seen, 2.5, 12.0)
+def test_a_point_is_read_off_the_profile_points_near_it():
+    a, b, unit = np.array([1.0, -2.0, 0.5]), np.array([0.25, 0.1, -0.05]), np.ones(3)
+    seen = {t: (a + b * t, 0.5 + 0.1 * t) for t in (-8.0, -4.0, 0.0, 4.0, 8.0)}
+    seen[40.0] = (np.full(3, 1e6), 1e6)  # beyond the window: left out
+    y, strong = _valley._on_lines(seen, 2.5, 12.0, unit)
     # straight lines through points on a straight line, float64: exact to ~1e3 ulp
     np.testing.assert_allclose(y, a + 2.5 * b, rtol=1e-12, atol=1e-12)
     assert strong == pytest.approx(0.75, abs=1e-12)
     # a correction's size is never negative where its line crosses zero
-    seen = {t: (0.0, a, max(1.0 - t, 0.0)) for t in (-2.0, -1.0, 0.0, 1.0)}
-    assert _valley._at_vertex(seen, 3.0, 12.0)[1] == 0.0
+    seen = {t: (a, max(1.0 - t, 0.0)) for t in (-2.0, -1.0, 0.0, 1.0)}
+    assert _valley._on_lines(seen, 3.0, 12.0, unit)[1] == 0.0
+    # from one point: that point moved along the direction, its correction's size kept
+    y, strong = _valley._on_lines({0.0: (a, 0.5)}, -4.0, 12.0, unit)
+    np.testing.assert_allclose(y, a - 4.0, rtol=1e-15)
+    assert strong == pytest.approx(0.5, abs=1e-15)
 
 
 def test_a_valley_is_a_pair_of_fitted_parameters_correlated_beyond_the_limit():

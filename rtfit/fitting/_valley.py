@@ -9,15 +9,17 @@ small remainder of large ones.
 
 So after the polish, with J = UΣVᵀ at its end point, the search walks the weakest
 direction (the last column of V, in units t of the standard error J gives it) and
-measures the *profile* there: at each t the other directions are re-solved
-(``CORRECTIONS`` Gauss–Newton steps with J's strong part, on the polish's patterns) and
-the loss is judged by ``valley_patterns`` patterns of its own (seeds
+measures the *profile* there: each point is read off straight lines in t through the
+re-solved points before it (the first, t = 0, is the polish's end), its other directions
+re-solved once more (a Gauss–Newton step with J's strong part, on the polish's patterns),
+and the loss there judged by ``valley_patterns`` patterns of its own (seeds
 ``rtfit.seeds.seed("valley", k, seed)``, so that the polish's staircase does not pull it
 back), the strong part of the residual projected out and the patterns' spread debiased
-(:meth:`Residual._loss`). Points ``SPACING`` apart are added until the lowest one is
-inside and they reach where the parabola rises ``RISE`` above its vertex on both sides.
+(:meth:`Residual._loss`). Points ``SPACING`` apart, outwards from t = 0, are added until
+the lowest one is inside and they reach where the parabola rises ``RISE`` above its vertex
+on both sides.
 The least-squares parabola through them gives the estimate (its vertex; the point there is
-read off straight lines in t through the re-solved points near it, not rendered) and two
+read off the straight lines through the re-solved points near it, not rendered) and two
 error terms J does not know, which join the error bars (:meth:`Valley.extra_covariance`): the
 profile's width (1/curvature, in units of J's variance along the direction) and the
 vertex's scatter about the parabola (the judge's own staircase).
@@ -39,7 +41,6 @@ from rtfit.fitting._solve import Outcome, Step
 CORRELATION = 0.95
 SPACING = 4.0  # between profile points, in standard errors that J gives the direction
 WINDOW = 3  # points within this many spacings of the lowest one shape the parabola
-CORRECTIONS = 2
 MAX_POINTS = 24
 RISE = 4.0  # loss / σ² the parabola should rise across the points it is fitted to
 MAX_REACH = 40.0
@@ -51,9 +52,9 @@ class Valley:
     of ``direction`` (one standard error that the Jacobian gives the weakest direction) from the
     polish's end point, with the vertex's own scatter ``sigma_t`` (same units); the profile's
     ``curvature`` (1: as the Jacobian predicts) and its points ``(t, loss / σ²)``; the
-    ``renders`` it made; ``strong``: the last correction of the other directions (the polish's
-    patterns) in standard errors, i.e. how far their re-solve is from settled, at ``y`` as
-    read off the points near it."""
+    ``renders`` it made; ``strong``: the correction of the other directions (the polish's
+    patterns) in standard errors at the points read off their neighbours, i.e. how far their
+    re-solve is from settled, at ``y`` as read off the points near it."""
 
     y: np.ndarray
     t: float
@@ -89,7 +90,8 @@ def correlated(jac: np.ndarray, p: int, limit: float = CORRELATION) -> bool:
 def search(res: Residual, judge: Residual, outcome: Outcome,
            on_point: Callable[[Step], None] | None = None) -> Valley | None:
     """The valley search from the polish's end point (see the module docstring); None
-    when there is no valley, or its profile has no minimum within ``MAX_POINTS``.
+    when there is no valley, a render fails, or the profile has no minimum within
+    ``MAX_POINTS``.
     ``on_point`` is given each point of the profile as a (not accepted) step."""
     at = outcome.at
     if at is None or (jac := at.jacobian) is None or not correlated(jac, res.p):
@@ -101,37 +103,37 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
     strong, s_strong, v_strong = u_mat[:, :-1], s[:-1], vt[:-1].T
     unit = math.sqrt(s2) / s[-1] * vt[-1]
     renders0 = judge.model.renders + res.model.renders
-    seen: dict[float, tuple[float, np.ndarray, float]] = {}
+    seen: dict[float, tuple[float, np.ndarray, float]] = {}  # t: loss, judged point, size
+    floor: dict[float, tuple[np.ndarray, float]] = {}  # t: the polish's re-solved point, size
 
     def strong_step(values: list[np.ndarray]) -> np.ndarray:
         """The Gauss–Newton step of the strong directions for these patterns' residuals."""
         return -v_strong @ ((strong.T @ np.mean(values, axis=0)) / s_strong)
 
-    def point(t: float) -> None:
-        y, out = outcome.y + t * unit, None
-        for _ in range(CORRECTIONS):
-            if (out := res._patterns(y, jacobians=False)) is None:
-                break
-            y = y + strong_step(out[0])
-        judged = None if out is None else judge._patterns(y, jacobians=False)
-        if judged is None:  # a render failed
-            seen[t] = (math.nan, y, math.nan)
-            return
-        left = strong.T @ np.mean(out[0], axis=0)  # the last correction, in standard errors
+    def point(t: float) -> bool:
+        """The point at t: read off the polish's re-solved points near it, re-solved once
+        more with the polish's patterns, then judged (false: a render failed)."""
+        y = outcome.y + t * unit if not floor else _on_lines(floor, t, window, unit)[0]
+        if (out := res._patterns(y, jacobians=False)) is None:
+            return False
+        left = strong.T @ np.mean(out[0], axis=0)  # the correction, in standard errors
+        y = y + strong_step(out[0])
+        if (judged := judge._patterns(y, jacobians=False)) is None:
+            return False
         projected = [v - strong @ (strong.T @ v) for v in judged[0]]
-        seen[t] = (Residual._loss(projected) / s2, y + strong_step(judged[0]),
-                   math.sqrt(float(left @ left) / s2))
+        size = math.sqrt(float(left @ left) / s2)
+        seen[t] = (Residual._loss(projected) / s2, y + strong_step(judged[0]), size)
+        floor[t] = (y, size)
         if on_point is not None:
             on_point(Step(len(seen), seen[t][0] * s2, seen[t][1], False))
+        return True
 
-    for k in range(-2, 3):
-        point(k * SPACING)
     window = WINDOW * SPACING
+    # outwards from the polish's end, each point read off those before it
+    if not all(point(k * SPACING) for k in (0, -1, 1, -2, 2)):
+        return None
     while len(seen) <= MAX_POINTS:
-        found = _around_lowest(seen, window)
-        if found is None:
-            return None
-        ts, i, fit = found
+        ts, i, fit = _around_lowest(seen, window)
         lo, hi = float(ts[0]), float(ts[-1])
         if i in (0, ts.size - 1) or fit is None or not lo <= fit[0] <= hi:
             # the lowest point at an end: beyond it; a dip of the judge's staircase, or a
@@ -146,39 +148,35 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
             if reach <= window + 1e-9 and not any(extend):
                 break
             window = max(window, reach)
-        if extend[0]:
-            point(lo - SPACING)
-        if extend[1]:
-            point(hi + SPACING)
+        if (extend[0] and not point(lo - SPACING)) or (extend[1] and not point(hi + SPACING)):
+            return None
     else:
         return None
-    y, strong_v = _at_vertex(seen, vertex, window)
+    y, strong_v = _on_lines({t: v[1:] for t, v in seen.items()}, vertex, window, unit)
     return Valley(y, float(vertex), math.sqrt(var), float(curvature),
                   tuple((float(t), float(seen[t][0])) for t in sorted(seen)), unit,
                   judge.model.renders + res.model.renders - renders0, strong_v)
 
 
-def _at_vertex(seen: dict[float, tuple[float, np.ndarray, float]], vertex: float,
-               window: float) -> tuple[np.ndarray, float]:
-    """The corrected point and the last correction's size at ``vertex``: straight lines in
-    t fitted through the points within ``window`` of it."""
-    ts = np.array([t for t in sorted(seen) if abs(t - vertex) <= window])
-    x = np.stack([ts - vertex, np.ones_like(ts)], axis=1)
-    ys = np.array([seen[t][1] for t in ts])
-    strong = np.array([seen[t][2] for t in ts])
-    return (np.linalg.lstsq(x, ys, rcond=None)[0][1],
-            max(float(np.linalg.lstsq(x, strong, rcond=None)[0][1]), 0.0))
+def _on_lines(points: dict[float, tuple[np.ndarray, float]], t: float, window: float,
+              unit: np.ndarray) -> tuple[np.ndarray, float]:
+    """A point and a correction's size at ``t``, from ``points`` (t: point, size): straight
+    lines in t fitted through those within ``window`` of it (through one: that point moved
+    along ``unit``, its size kept)."""
+    ts = np.array([s for s in sorted(points) if abs(s - t) <= window])
+    x = np.stack([ts - t, np.ones_like(ts)], axis=1)[:, 1 if ts.size == 1 else 0:]
+    ys = np.array([points[s][0] - s * unit for s in ts])
+    sizes = np.array([points[s][1] for s in ts])
+    return (np.linalg.lstsq(x, ys, rcond=None)[0][-1] + t * unit,
+            max(float(np.linalg.lstsq(x, sizes, rcond=None)[0][-1]), 0.0))
 
 
 def _around_lowest(seen: dict[float, tuple[float, np.ndarray, float]], window: float
-                   ) -> tuple[np.ndarray, int, tuple[float, float, float] | None] | None:
+                   ) -> tuple[np.ndarray, int, tuple[float, float, float] | None]:
     """The profile's points t in order, the lowest one's index, and :func:`_parabola`
-    through the points within ``window`` of it (its vertex as a t); None when a point
-    failed to render."""
+    through the points within ``window`` of it (its vertex as a t)."""
     ts = np.array(sorted(seen))
     ls = np.array([seen[t][0] for t in ts])
-    if not np.all(np.isfinite(ls)):
-        return None
     i = int(np.argmin(ls))
     centre = float(ts[i])
     near = np.abs(ts - centre) <= window
