@@ -39,7 +39,7 @@ from rtfit.fitting._solve import Outcome, Step
 # a fit searches its weakest direction when a pair of fitted parameters correlates beyond
 # this (η and a sphere's radius do on the wrong-scene table, RESULTS.md §8)
 CORRELATION = 0.95
-SPACING = 4.0  # between profile points, in standard errors that J gives the direction
+SPACING = 6.0  # between profile points, in standard errors that J gives the direction
 WINDOW = 3  # points within this many spacings of the lowest one shape the parabola
 MAX_POINTS = 24
 RISE = 4.0  # loss / σ² the parabola should rise across the points it is fitted to
