@@ -74,6 +74,30 @@ def test_a_start_beyond_the_truth_reaches_it(photo):
     assert off_by(photo_fit(photo, 2.5)) < WITHIN
 
 
+@pytest.mark.slow
+def test_a_camera_fitted_with_eta_from_its_true_value_or_beside_it_reaches_one_answer(
+        tmp_path):
+    """η and the fov of a stock-Mitsuba photo of a glass ball (200×150, their correlation
+    about −0.2): started at the true fov or 0.3° from it, the two fits of one photo and
+    one model seed end apart by the staircase alone, well within one standard error
+    (rounding on another CPU moves an end by a few tenths of one), with alike error bars.
+    FD directions rotated along the search's axes where nothing correlates stalled the
+    start at the truth 2.3 standard errors away, its error bar tripled."""
+    from rtfit.benchmarks import calibration
+
+    size = (200, 150)
+    linear = calibration.stock_render(calibration.photo_scene(calibration.TABLE_ETA, size),
+                                      256, seed=500)
+    path = calibration.write_photo(tmp_path / "photo.jpg", linear, 0.8, 0.01, 50)
+    exact = calibration.photo_scene(1.5, size)
+    fits = [rtfit.fit(scene, path, ["glass.eta", "camera.fovy"], exposure="free",
+                      fresnel="exact", ray_offset="mitsuba", throw=False)
+            for scene in (exact, exact.with_values({"camera.fovy": 40.3}))]
+    assert all(r.status == FitStatus.CONVERGED for r in fits)
+    (a, b), (sa, sb) = [r["glass.eta"] for r in fits], [r.stderr["glass.eta"] for r in fits]
+    assert abs(a - b) < min(sa, sb) and max(sa, sb) < 1.5 * min(sa, sb)
+
+
 def test_a_pixel_integrated_float_target_fitted_at_pixel_centres_is_a_mismatch(tmp_path):
     """rtfit's own 16-spp EXR fitted by a 1-spp model: the target shows no noise, so a
     residual on every edge is no staircase, and no error bar covers it."""

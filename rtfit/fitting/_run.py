@@ -50,6 +50,10 @@ POLISH_STEPS = 16
 LINEAR = 0.5
 REFINE_TOLERANCES = _solve.Tolerances(gtol=0.0, stol=0.0, xtol=1e-3, ctol=0.0)
 ROTATION_CAP = 3.0
+# FD directions are rotated only where a pair of fitted parameters correlates beyond this in
+# the search's Jacobian: without a valley there is no small remainder to measure, and the
+# rotated steps' own staircase could stall the polish
+ROTATION_CORRELATION = 0.5
 AD_CHECK = 2.0  # standard errors from the FD model's minimum a converged AD fit may stop
 # the staircase verdict's bar on the residual (:func:`_staircase`) is the scan's, not 1: the
 # noise estimate (flat regions) misses the target's own sampling error on edges (a 64-spp
@@ -80,13 +84,14 @@ def _default_delta(problem: FitProblem) -> float:
 
 
 def _rotated(level: Level, res: Residual, outcome: _solve.Outcome) -> Level:
-    """The level with its FD directions along the principal axes of the Jacobian found
-    by the search (the gain projected out), each step scaled so that it changes the image
+    """Where two fitted parameters correlate beyond ``ROTATION_CORRELATION``, the level
+    with its FD directions along the principal axes of the Jacobian found by the search
+    (the gain projected out), each step scaled so that it changes the image
     about as much as one FD step of the strongest axis (at most ``ROTATION_CAP`` times
     the parameters' own steps): a valley's own change is measured, not left as the small
     remainder of large columns."""
     jac = None if outcome.at is None else outcome.at.jacobian
-    if jac is None or res.p < 2:
+    if jac is None or not _valley.correlated(jac, res.p, ROTATION_CORRELATION):
         return level
     p, h = res.p, level.model.steps
     # ∂r/∂(θ/h): columns per FD step
@@ -425,7 +430,8 @@ def _local_scan(fit: Fit, state: State) -> State:
 
 
 def _final_stage(fit: Fit, state: State) -> State:
-    """On the final level, with FD directions along the search's principal axes: a target
+    """On the final level, with FD directions along the search's principal axes where
+    fitted parameters correlate (:func:`_rotated`): a target
     without noise fitted by a one-pattern model is refined (:func:`_refine`), a
     pixel-integrated model polished, a pixel-centre model keeps the search's answer. A
     final stage that did not move leaves the search's verdict standing."""
