@@ -3,7 +3,8 @@ does not show, estimates at a bound, starts anywhere inside the bounds, float ta
 with a noise model, noise-free targets whose error bars include the staircase, the
 status as an enum and warnings with codes.
 
-The scene is scenes/refract.cfg at 64×48 or 96×72 (true η 1.5).
+The scene is scenes/refract.cfg at 64×48 or 96×72 (true η 1.5), and once the
+calibration benchmark's photo scene (a glass ball, stock-Mitsuba photo, 200×150).
 """
 
 from __future__ import annotations
@@ -82,7 +83,7 @@ def test_a_camera_fitted_with_eta_from_its_true_value_or_beside_it_reaches_one_a
     one model seed end apart by the staircase alone, well within one standard error
     (rounding on another CPU moves an end by a few tenths of one), with alike error bars.
     FD directions rotated along the search's axes where nothing correlates stalled the
-    start at the truth 2.3 standard errors away, its error bar tripled."""
+    start at the truth standard errors away, its error bar inflated."""
     from rtfit.benchmarks import calibration
 
     size = (200, 150)
