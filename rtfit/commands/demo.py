@@ -80,7 +80,6 @@ def run(args: argparse.Namespace) -> int:
         "seconds": result.seconds, "ok": bool(result.ok)}, sort_keys=True)
     print(f"pictures are in {out.resolve()}")
     if not result.ok:
-        why = result.message if result.converged else f"{result.status}: {result.message}"
-        print(f"rtfit demo: the fit failed: {why}", file=sys.stderr)
+        print(f"rtfit demo: the fit failed: {result.ending}", file=sys.stderr)
         return ExitCode.FAILED
     return ExitCode.OK

@@ -173,8 +173,8 @@ def run(args: argparse.Namespace) -> int:
     print(_messages.option_words(result.summary()), flush=True)
     if not result.converged:
         what = "has no answer to use" if result.status in NO_ANSWER else "did not converge"
-        why = _messages.cli_text(result.message)
-        print(f"rtfit fit: the fit {what}: {result.status}: {why}", file=sys.stderr)
+        print(f"rtfit fit: the fit {what}: {_messages.cli_text(result.ending)}",
+              file=sys.stderr)
         return ExitCode.FAILED
     if not result.identifiable:
         problems = list(result.unconstrained) + [f"{a} and {b} together"

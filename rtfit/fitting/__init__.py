@@ -187,5 +187,5 @@ def _report(result: FitResult, throw: bool) -> FitResult:
         warnings.warn(result.diagnostics.text(), _problem.MismatchWarning, stacklevel=3)
     if not result.converged and result.status is not FitStatus.UNIDENTIFIABLE and throw:
         what = "has no answer to use" if result.status in NO_ANSWER else "did not converge"
-        raise ConvergenceError(f"the fit {what}: {result.status}: {result.message}", result)
+        raise ConvergenceError(f"the fit {what}: {result.ending}", result)
     return result

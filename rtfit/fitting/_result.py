@@ -89,7 +89,8 @@ class FitResult:
             it does not separate (|ρ| > 0.999).
         converged: a minimum actually reached (:mod:`rtfit.fitting._solve`); status: a
             :class:`FitStatus`; message: why the fit ended so, in words (without the
-            status word, which ``status`` holds).
+            status word, which ``status`` holds); ending: the message after the status, unless
+            converged.
         steps, accepted, renders: solver steps, steps that moved, renders made.
         seconds: wall time of the whole fit; timing: its split by phase.
         cost: the loss at the start and after each accepted step; final_cost, rms: the
@@ -169,6 +170,11 @@ class FitResult:
     def ok(self) -> bool:
         """Converged and identifiable: an answer to use."""
         return self.converged and self.identifiable
+
+    @property
+    def ending(self) -> str:
+        """Why the fit ended: the message, after the status where it did not converge."""
+        return self.message if self.converged else f"{self.status}: {self.message}"
 
     def summary(self) -> str:
         """A table ``name  estimate  ± stderr`` with its parts, the notable correlations

@@ -255,10 +255,10 @@ def _sphere_roots(o: Any, d: Any, c: Any, r: Any) -> tuple[Any, Any, Any]:
 
     The discriminant is r² − |oc − (oc·d)·d|², the squared half-chord: b² − (|oc|² − r²)
     rounds relative to |oc|², not r², so that a distant sphere's rim would take rays that
-    pass just outside it, at cosines −d·N of ~10⁻³ whose derivatives are a false hit's.
+    pass just outside it, at false cosines −d·N whose derivatives are a false hit's.
     The ray's distance from the centre is the one the rims' silhouette tests read. A ray
     tangent to rounding (discriminant 0) misses: its hit would have a cosine of rounding
-    noise (~10⁻⁷) and Fresnel derivatives (∝ 1/cosine) to match, where its radiance is
+    noise and Fresnel derivatives (∝ 1/cosine) to match, where its radiance is
     the miss's (F = 1, R = d).
     """
     oc = o - c
