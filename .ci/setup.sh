@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set-up for rtfit: a libLLVM >= 17 for Dr.Jit's CPU backend, then .venv with rtfit editable.
-# (--no-compile: Python compiles what is imported, on first import, instead of every file)
+# The installed packages are byte-compiled once, here, in parallel: where PYTHONDONTWRITEBYTECODE
+# is set, Python would otherwise compile JAX's sources again at every start of every process.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -40,4 +41,7 @@ if [ ! -x .venv/bin/python ]; then
     "$PYTHON" -m venv .venv
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check --no-compile -e '.[test,bench]'
+site=$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+.venv/bin/python -m compileall -q -j 0 "$site" >/dev/null \
+    || echo "setup: some installed files were not byte-compiled; they compile when imported"
 echo "setup: done (.venv ready)"
