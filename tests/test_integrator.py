@@ -351,6 +351,38 @@ def test_changing_a_parameter_compiles_no_new_kernel():
     assert hist and not compiled, compiled
 
 
+def test_renders_of_new_values_replay_one_recording_and_a_new_layout_records_again():
+    """``render`` replays the kernels recorded at a layout's first render: with new values
+    and seeds its images are, bit for bit, those of ``render_image`` (traced every time);
+    a quad's corner moved off its parallelogram (two triangles to the kernel) is a new
+    layout, recorded and rendered as such."""
+    import mitsuba as mi
+
+    body = ("material floor diffuse kd 0.8 0.8 0.8 kd2 0.2 0.2 0.2 check_size 0.5\n"
+            "material glass specular_refraction eta 1.5\n"
+            "quad corner -2 -2 0 edge1 4 0 0 edge2 0 4 0 material floor\n"
+            "sphere center 0 0 1 radius 0.8 material glass\n"
+            "light point position 2 3 5 intensity 1 1 1")
+    r = Renderer(cfg(body, ambient="0.1 0.1 0.1"), spp=4)
+    frozen = r.integrator.frozen
+    images = []
+    for eta, seed in ((1.5, 0), (1.6, 3), (1.33, 1)):
+        r.params["glass.eta"] = eta
+        r.params.update()
+        images.append(np.array(r.render_tensor(seed=seed)))
+        assert np.array_equal(images[-1], r.render(seed=seed))
+    assert frozen.recordings == 1
+    assert not np.array_equal(images[0], images[1])
+    corners = np.array(r.params["quad0.vertex_positions"]).reshape(-1, 3)
+    corners[2, 2] += 1.0  # the corner opposite the first one, towards the camera
+    r.params["quad0.vertex_positions"] = mi.Float(corners.ravel())
+    r.params.update()
+    moved = np.array(r.render_tensor(seed=1))
+    assert frozen.recordings == 2
+    assert np.array_equal(moved, r.render(seed=1))
+    assert not np.array_equal(moved, images[2])
+
+
 def test_unsupported_variant_is_one_clear_error():
     from rtfit.errors import RenderError
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import re
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -67,7 +68,7 @@ class RenderModel(ForwardModel):
                  jacobian: str = modes.DEFAULT_JACOBIAN,
                  ray_offset: str = modes.DEFAULT_RAY_OFFSET, tally: Tally | None = None):
         from rtfit import _mitsuba
-        from rtfit.translate import load, to_mitsuba
+        from rtfit.translate import load, mitsuba_keys, to_mitsuba
 
         width, height = int(size[0]), int(size[1])
         super().__init__(len(params), width * height * 3)
@@ -86,6 +87,9 @@ class RenderModel(ForwardModel):
         self.mi_scene = load(to_mitsuba(scene, fresnel=fresnel, spp=self.spp, size=self.size,
                                         ray_offset=ray_offset))
         self.mi_params = self.mi.traverse(self.mi_scene)
+        # only the values a fit sets: update() then visits those alone
+        self.mi_params.keep([re.escape(k) + "$" for name in self.sources
+                             for k in mitsuba_keys(scene, name)])
         self.tally = Tally() if tally is None else tally
         self.renders = 0
         self._images: OrderedDict[bytes, np.ndarray] = OrderedDict()
@@ -122,7 +126,7 @@ class RenderModel(ForwardModel):
             return hit
         t0 = time.perf_counter()
         self._assign(self._mitsuba_values(theta))
-        out = np.asarray(self.mi.render(self.mi_scene, self.mi_params, spp=self.spp, seed=seed),
+        out = np.asarray(self.mi_scene.integrator().render(self.mi_scene, seed=seed, spp=self.spp),
                          dtype=np.float64).reshape(-1)
         out.setflags(write=False)
         self._count(t0)

@@ -20,6 +20,8 @@ The package's modules:
 * :mod:`~rtfit.integrator.mistakes` — the catalogue of common mistakes the rules can make;
 * :mod:`~rtfit.integrator.intersect` and :mod:`~rtfit.integrator.rules` — the rules;
 * :mod:`~rtfit.integrator.primal` — primal renders: one loop, a lane per pixel;
+  :mod:`~rtfit.integrator.frozen` — their kernels recorded once per layout and replayed
+  for new values (``render``);
 * :mod:`~rtfit.integrator.derivative` — derivative renders, level by level;
 * :mod:`~rtfit.integrator.footprint` — the edges derivative renders see move: checker
   borders, shadow boundaries, spheres' rims and quads' edges across each sample's

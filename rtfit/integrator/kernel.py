@@ -226,8 +226,7 @@ class Kernel:
         """The material type code of each hit (None when the scene has one type)."""
         if len(self.t.by_code) <= 1:
             return None
-        return dr.gather(mi.UInt32, mi.UInt32([m.bsdf.code for m in self.t.materials]), mid,
-                         valid)
+        return dr.gather(mi.UInt32, self.t.codes, mid, valid)
 
 
 def double_refusal(tables: SceneTables) -> str | None:

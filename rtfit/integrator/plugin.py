@@ -20,6 +20,7 @@ import numpy as np
 from rtfit import _mitsuba
 from rtfit.integrator import rules, schedule
 from rtfit.integrator.derivative import backward, forward_columns
+from rtfit.integrator.frozen import Freezer
 from rtfit.integrator.kernel import Kernel, Settings, make_kernel
 
 #: Renders are serialised: one at a time in the process.
@@ -61,13 +62,15 @@ def _make_class() -> type:
             super().__init__(props)
             self.settings = Settings.from_props(props)
             self.memory = schedule.Memory()
+            #: primal renders (``render``) replay the kernels recorded for their layout
+            self.frozen = Freezer(lambda K: schedule.whole(K)[0])
 
         # -- Mitsuba's integrator interface ---------------------------------------------
         def render(self, scene: mi.Scene, sensor: Any = 0, seed: Any = 0, spp: int = 0,
                    develop: bool = True, evaluate: bool = True) -> mi.TensorXf:
             with _lock, dr.suspend_grad():
                 image = schedule.render(self._kernel(scene, sensor, seed, spp), self.memory,
-                                        None)[0]
+                                        None, self.frozen)[0]
                 # Evaluate now, whatever ``evaluate`` says: the kernel may call into the
                 # scene's ray-tracing structures, which must still exist when it runs.
                 dr.eval(image)

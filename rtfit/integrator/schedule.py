@@ -43,9 +43,22 @@ class Memory:
     warned: set[tuple[int, Any]] = field(default_factory=set)  # (scene, depth or check)
 
 
-def render(K: Kernel, memory: Memory,
-           progress: Callable[[int, int], None] | None) -> tuple[Any, int, int]:
-    """The image (an evaluated-on-demand tensor), nearest-hit rays and shadow rays."""
+def whole(K: Kernel) -> tuple[Any, Any, Any]:
+    """The image of a render in one piece, and each pixel's ray counts (not evaluated)."""
+    W, H, spp = K.camera.width, K.camera.height, K.spp
+    L, rays, shadows = primal(K, W * H, 0, 0, spp, chunks=K.light_chunks())
+    if spp > 1:
+        L = L / spp
+    return mi.TensorXf(dr.ravel(L), shape=(H, W, 3)), rays, shadows
+
+
+def render(K: Kernel, memory: Memory, progress: Callable[[int, int], None] | None,
+           image: Callable[[Kernel], Any] | None = None) -> tuple[Any, int, int]:
+    """The image (an evaluated-on-demand tensor), nearest-hit rays and shadow rays.
+
+    With ``image`` (K → the image of :func:`whole`, evaluated), a render in one piece
+    is that image, and counts no rays (0, 0).
+    """
     W, H, spp = K.camera.width, K.camera.height, K.spp
     total = W * H * spp
     passes = [(s, min(s + limits.PASS_SAMPLES, spp)) for s in range(0, spp, limits.PASS_SAMPLES)]
@@ -57,16 +70,17 @@ def render(K: Kernel, memory: Memory,
     started = time.perf_counter()
     if len(passes) == 1 and (total * weight <= limits.SINGLE_PIECE_SAMPLES or (
             known is not None and known * total <= 2 * limits.PIECE_SECONDS)):
-        L, rays, shadows = primal(K, W * H, 0, 0, spp, chunks=chunks)
-        if spp > 1:
-            L = L / spp
-        image = mi.TensorXf(dr.ravel(L), shape=(H, W, 3))
-        dr.schedule(image, rays, shadows)
-        n_rays, n_shadows = int(dr.sum(rays)[0]), int(dr.sum(shadows)[0])
+        if image is not None:
+            out, n_rays, n_shadows = image(K), 0, 0
+            dr.sync_thread()  # the rate below counts the kernels' time
+        else:
+            out, rays, shadows = whole(K)
+            dr.schedule(out, rays, shadows)
+            n_rays, n_shadows = int(dr.sum(rays)[0]), int(dr.sum(shadows)[0])
         memory.rates[key] = (time.perf_counter() - started) / total
         if progress is not None:
             progress(total, total)
-        return image, n_rays, n_shadows
+        return out, n_rays, n_shadows
 
     acc = np.zeros((H, W, 3), dtype=np.float64 if len(passes) > 1 else np.float32)
     n_rays = n_shadows = done = 0

@@ -165,6 +165,7 @@ class SceneTables:
         self.by_code: dict[int, list[Material]] = {}
         for m in self.materials:
             self.by_code.setdefault(m.bsdf.code, []).append(m)
+        self.codes = mi.UInt32([m.bsdf.code for m in self.materials])  # by material index
         self.any_checker = any(getattr(m.bsdf, "has_checker", False) for m in self.materials)
         self.has_glass = plugins.GLASS in self.by_code
         self.has_mirror = plugins.MIRROR in self.by_code
