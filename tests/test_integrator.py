@@ -351,18 +351,23 @@ def test_changing_a_parameter_compiles_no_new_kernel():
     assert hist and not compiled, compiled
 
 
-def test_renders_of_new_values_replay_one_recording_and_a_new_layout_records_again():
+@pytest.mark.parametrize("lights", [1, 9])  # unrolled, or a light table
+def test_renders_of_new_values_replay_one_recording_and_a_new_layout_records_again(lights):
     """``render`` replays the kernels recorded at a layout's first render: with new values
     and seeds its images are, bit for bit, those of ``render_image`` (traced every time);
     a quad's corner moved off its parallelogram (two triangles to the kernel) is a new
     layout, recorded and rendered as such."""
     import mitsuba as mi
 
+    from rtfit.integrator import UNROLL_LIGHTS
+
+    assert lights == 1 or lights > UNROLL_LIGHTS
     body = ("material floor diffuse kd 0.8 0.8 0.8 kd2 0.2 0.2 0.2 check_size 0.5\n"
             "material glass specular_refraction eta 1.5\n"
             "quad corner -2 -2 0 edge1 4 0 0 edge2 0 4 0 material floor\n"
             "sphere center 0 0 1 radius 0.8 material glass\n"
-            "light point position 2 3 5 intensity 1 1 1")
+            + "".join(f"light point position {i} 3 5 intensity 0.5 0.5 0.5\n"
+                      for i in range(lights)))
     r = Renderer(cfg(body, ambient="0.1 0.1 0.1"), spp=4)
     frozen = r.integrator.frozen
     images = []

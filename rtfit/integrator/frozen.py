@@ -62,7 +62,7 @@ def _walk(x: Any, key: list, arrays: list, seen: dict[int, int]) -> None:
         seen[id(x)] = len(seen)
         fields = (vars(x) if not dataclasses.is_dataclass(x)
                   else {f.name: getattr(x, f.name) for f in dataclasses.fields(x)})
-        key.append((type(x).__qualname__, tuple(fields)))
+        key.append((type(x), tuple(fields)))
         for name, v in fields.items():
             if (type(x).__name__, name) in _UNREAD:
                 key.append(type(v).__name__)

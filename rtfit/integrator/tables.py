@@ -255,8 +255,10 @@ class SceneTables:
         il = [e.intensity for e in lights]
         table_pos = np.array([np.array(v).ravel() for v in where], dtype=np.float32).reshape(-1, 3)
         table_il = np.array([np.array(v).ravel() for v in il], dtype=np.float32).reshape(-1, 3)
-        pos = [mi.Float(np.ascontiguousarray(table_pos[:, i])) for i in range(3)]
-        cil = [mi.Float(np.ascontiguousarray(table_il[:, i])) for i in range(3)]
+        # from lists: arrays in Dr.Jit's own memory (one made from NumPy reads NumPy's,
+        # whose alignment varies from render to render, and with it the kernels)
+        pos = [mi.Float(table_pos[:, i].tolist()) for i in range(3)]
+        cil = [mi.Float(table_il[:, i].tolist()) for i in range(3)]
         for i, (v, c) in enumerate(zip(where, il, strict=True)):
             for src, dst in ((v, pos), (c, cil)):
                 if dr.grad_enabled(src):
