@@ -24,6 +24,9 @@ from rtfit.integrator.kernel import Kernel
 
 #: Frozen functions kept per integrator (one per kernel layout).
 KEEP = 8
+#: A layout recorded this many times (its inputs keep changing in ways that need a
+#: new trace) renders as usual from then on.
+RECORDINGS = 4
 #: Mitsuba objects the rules do not read while tracing (the values they stand for are
 #: in the kernel): ``Kernel.scene``, ``SceneTables.background``.
 _UNREAD = {("Kernel", "scene"), ("SceneTables", "background")}
@@ -98,19 +101,26 @@ class Freezer:
             return self._fn(K)
         frozen = self._frozen.get(key)
         if frozen is None:
-            frozen = self._frozen[key] = dr.freeze(self._trace, limit=KEEP, warn_after=KEEP)
+            frozen = self._frozen[key] = dr.freeze(self._trace, limit=RECORDINGS,
+                                                   warn_after=RECORDINGS + 1)
             if len(self._frozen) > KEEP:
                 self._frozen.popitem(last=False)
         self._frozen.move_to_end(key)
         self._kernel = K
         try:
-            return frozen(arrays)
+            out = frozen(arrays)
         except RuntimeError:  # the trace read an array that is no input: render as usual
-            del self._frozen[key]
-            self._refused.add(key)
+            self._refuse(key)
             return self._fn(K)
         finally:
             self._kernel = None
+        if frozen.n_recordings >= RECORDINGS:
+            self._refuse(key)
+        return out
+
+    def _refuse(self, key: tuple) -> None:
+        del self._frozen[key]
+        self._refused.add(key)
 
     def _trace(self, arrays: list[Any]) -> Any:
         # The arrays are the kernel's own (updated in place where dr.freeze makes them
