@@ -6,7 +6,9 @@ and its Dr.Jit arrays, with those of the materials and lights its rules read, th
 inputs of a frozen function. The first render of a key traces the loop; later ones
 with the same key launch the recorded kernels on the new inputs, without tracing it
 again. Only scenes whose shapes the kernel intersects itself are frozen (Embree's
-scene is no input); a kernel holding a value of an unknown kind is rendered as usual.
+scene is no input), and renders without the weight cut-off (its bounds are read from
+the scene's values at every render, so nearly every render would be a new key); a
+kernel holding a value of an unknown kind is rendered as usual.
 """
 
 from __future__ import annotations
@@ -91,7 +93,7 @@ class Freezer:
 
     def __call__(self, K: Kernel) -> Any:
         """``fn(K)``, from the frozen kernels of K's key where it has them."""
-        if not K.t.analytic:
+        if not K.t.analytic or K.cutoff > 0:
             return self._fn(K)
         try:
             key, arrays = split(K)
