@@ -353,10 +353,10 @@ def test_changing_a_parameter_compiles_no_new_kernel():
 
 @pytest.mark.parametrize("lights", [1, 9])  # unrolled, or a light table
 def test_renders_of_new_values_replay_one_recording_and_a_new_layout_records_again(lights):
-    """``render`` replays the kernels recorded at a layout's first render: with new values
-    and seeds its images are, bit for bit, those of ``render_image`` (traced every time);
-    a quad's corner moved off its parallelogram (two triangles to the kernel) is a new
-    layout, recorded and rendered as such."""
+    """``render`` records a layout's kernels at its second render and replays them: with
+    new values and seeds its images are, bit for bit, those of ``render_image`` (traced
+    every time); a quad's corner moved off its parallelogram (two triangles to the
+    kernel) is a new layout, recorded and rendered as such."""
     import mitsuba as mi
 
     from rtfit.integrator import UNROLL_LIGHTS
@@ -382,10 +382,11 @@ def test_renders_of_new_values_replay_one_recording_and_a_new_layout_records_aga
     corners[2, 2] += 1.0  # the corner opposite the first one, towards the camera
     r.params["quad0.vertex_positions"] = mi.Float(corners.ravel())
     r.params.update()
-    moved = np.array(r.render_tensor(seed=1))
+    for seed in (1, 2):
+        moved = np.array(r.render_tensor(seed=seed))
+        assert np.array_equal(moved, r.render(seed=seed))
     assert frozen.recordings == 2
-    assert np.array_equal(moved, r.render(seed=1))
-    assert not np.array_equal(moved, images[2])
+    assert not np.array_equal(np.array(r.render_tensor(seed=1)), images[2])
 
 
 def test_unsupported_variant_is_one_clear_error():

@@ -3,12 +3,13 @@
 A render builds its :class:`~rtfit.integrator.kernel.Kernel` as always; the kernel's
 Python values (sizes, counts, flags, settings, the scene tables' layout) form a key
 and its Dr.Jit arrays, with those of the materials and lights its rules read, the
-inputs of a frozen function. The first render of a key traces the loop; later ones
-with the same key launch the recorded kernels on the new inputs, without tracing it
-again. Only scenes whose shapes the kernel intersects itself are frozen (Embree's
-scene is no input), and renders without the weight cut-off (its bounds are read from
-the scene's values at every render, so nearly every render would be a new key); a
-kernel holding a value of an unknown kind is rendered as usual.
+inputs of a frozen function. A key's first render is traced as usual (a render made
+once costs no recording), its second is recorded, and later ones launch the recorded
+kernels on the new inputs without tracing the loop again. Only scenes whose shapes
+the kernel intersects itself are frozen (Embree's scene is no input), and renders
+without the weight cut-off (its bounds are read from the scene's values at every
+render, so nearly every render would be a new key); a kernel holding a value of an
+unknown kind is rendered as usual.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 
 from rtfit.integrator.kernel import Kernel
 
-#: Frozen functions kept per integrator (one per kernel layout).
+#: Keys (kernel layouts) and their frozen functions kept per integrator.
 KEEP = 8
 #: A layout recorded this many times (its inputs keep changing in ways that need a
 #: new trace) renders as usual from then on.
@@ -89,7 +90,7 @@ class Freezer:
     @property
     def recordings(self) -> int:
         """Traces recorded by the frozen functions kept."""
-        return sum(f.n_recordings for f in self._frozen.values())
+        return sum(f.n_recordings for f in self._frozen.values() if f is not None)
 
     def __call__(self, K: Kernel) -> Any:
         """``fn(K)``, from the frozen kernels of K's key where it has them."""
@@ -101,13 +102,16 @@ class Freezer:
             return self._fn(K)
         if key in self._refused:
             return self._fn(K)
-        frozen = self._frozen.get(key)
+        if key not in self._frozen:  # the key's first render
+            self._frozen[key] = None
+            if len(self._frozen) > KEEP:
+                self._frozen.popitem(last=False)
+            return self._fn(K)
+        self._frozen.move_to_end(key)
+        frozen = self._frozen[key]
         if frozen is None:
             frozen = self._frozen[key] = dr.freeze(self._trace, limit=RECORDINGS,
                                                    warn_after=RECORDINGS + 1)
-            if len(self._frozen) > KEEP:
-                self._frozen.popitem(last=False)
-        self._frozen.move_to_end(key)
         self._kernel = K
         try:
             out = frozen(arrays)
