@@ -169,6 +169,28 @@ def test_a_glass_balls_radius_moves_the_band_along_its_rim():
     assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
 
 
+def test_a_glass_balls_translation_does_not_depend_on_its_rim_bands_width(monkeypatch):
+    """A glass ball's rim band ends where the views through the glass are squeezed, their
+    checker's borders closer than a footprint. The rays inside the band's end count the
+    borders' motion through the footprint's box filter; its inside twin, reading the
+    checker point by point, saw whichever border the band's width put it on, and the
+    image sum of a translated ball swung with that width. Reading the box-filtered
+    checker, the twin meets those rays."""
+    from rtfit.integrator import footprint
+
+    probe = bench.Probe(bench._scene("photo", bench.SIZE), "sphere0.center:x", bench.SIZE,
+                        bench.AD_SPP)
+    sums = []
+    for band in (0.0125, 0.03):
+        monkeypatch.setattr(footprint, "GLASS_BAND", band)
+        sums.append(np.mean([probe.forward(seed).sum() for seed in (5, 6)]))
+    # Measured: the two sums 2 % apart (-655, -641; the differences at an eighth of a
+    # fit's step -615), 49 % with the twin reading the checker point by point (-779,
+    # -475). Both bands see the same samples, so their sums' noise is mostly shared; a
+    # tenth leaves room for other CPUs' rounding and is a fifth of the swing.
+    assert sums[0] == pytest.approx(sums[1], rel=0.1), sums
+
+
 #: a mirror ball before an emissive checker: moving it moves its rim and the ring along
 #: the rim that what lies beside and behind it is squeezed into
 MIRROR_BALL_CFG = """image 64 48

@@ -310,6 +310,9 @@ class _Rays:
         #: per lane, the glass or mirror sphere whose rim band the lane or an ancestor hit
         #: (:attr:`~rtfit.integrator.footprint.Silhouettes.frozen`); None if none
         self.frozen: Any = None
+        #: per lane, whether it is a twin of a glass sphere's rim or descends from one
+        #: (:attr:`~rtfit.integrator.footprint.Silhouettes.glass`); None if none
+        self.twin: Any = None
 
     def next_level(self, records: list, src: Any, na: int, parents: Any, par: Any,
                    pixel: Any, parent: Any) -> None:
@@ -319,6 +322,8 @@ class _Rays:
         self.pixel, self.silhouettes = pixel, None
         if self.frozen is not None:
             self.frozen = dr.gather(mi.UInt32, self.frozen, parent)
+        if self.twin is not None:
+            self.twin = dr.gather(mi.Bool, self.twin, parent)
         if self.room is not None:
             self.room = dr.gather(mi.Vector2f, self.room, parent)
 
@@ -342,6 +347,8 @@ class _Rays:
                      else dr.gather(mi.UInt32, self.frozen, at))
         self.frozen = dr.select(silhouettes.frozen != limits.NONE, silhouettes.frozen,
                                 inherited)
+        twin = silhouettes.glass
+        self.twin = twin if self.twin is None else twin | dr.gather(mi.Bool, self.twin, at)
         return at
 
     def differentials(self) -> list[tuple[Any, Any]]:
@@ -453,7 +460,8 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
                 L = rules.terminate(w, bg)
             else:
                 L, spec = _shade_group(K, ctx, kind, level, found, code, log, children, key,
-                                       take, m, lanes, o, d, w, bg, spec, foot)
+                                       take, m, lanes, o, d, w, bg, spec, foot,
+                                       take(rays.twin))
             if tangents is not None:
                 outputs.append((L, pix))
             elif dr.grad_enabled(L):
@@ -517,9 +525,12 @@ def _frozen(K: Kernel, ctx: Context, frozen: Any, now: Any, o: Any, d: Any
 def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, code: Any,
                  log: ShadowRecord | None, children: tuple | None, key: Any, take: Any,
                  m: int, lanes: Any, o: Any, d: Any, w: Any, bg: Any,
-                 spec: tuple | None, foot: tuple[Any, Any]) -> tuple[Any, tuple | None]:
+                 spec: tuple | None, foot: tuple[Any, Any], twin: Any
+                 ) -> tuple[Any, tuple | None]:
     """A hit group's differentiated radiance: shading (``"local"``) or the background
-    of children that end here (``"specular"``); and the specular group's children."""
+    of children that end here (``"specular"``); and the specular group's children.
+    ``twin``: the lanes that are twins of glass spheres' rims or descend from one (None
+    if none)."""
     # Only what the group's rules read is gathered.
     h0, radius = found.hit, take(found.radius)
     p = take(h0.p)
@@ -543,6 +554,7 @@ def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, c
             # through glass.
             hit.width = take(foot[0])
             hit.uv_width = take(foot[1])
+            hit.twin = twin
         if log is not None:
             ctx = ctx.replace(shadows=ShadowReplay([take(x) for x in log.masks]))
         L, _ = rules.radiance(K, ctx, hit, d, w, alive, cg)

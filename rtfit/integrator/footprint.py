@@ -134,15 +134,20 @@ def _filtered_wave(x: Any, h: Any) -> Any:
     return (_ramp_integral(x + h) - _ramp_integral(x - h)) / (2.0 * h)
 
 
-def odd_share(uv: Any, size: Any, box: Any) -> Any:
+def box_share(uv: Any, size: Any, box: Any) -> Any:
     """The share of the footprint (half-extents ``box.x``, ``box.y``, texture units) on
-    the checker's odd cells: value 0, derivative that of the box-filtered checker times
-    ``box.z`` (:func:`at_hit`)."""
+    the checker's odd cells."""
     box = dr.detach(box)
     hx, hy = (dr.maximum(e / size, limits.TINY) for e in (box.x, box.y))
     x, y = uv.x / size, uv.y / size
-    share = 0.5 * (1.0 - _filtered_wave(x, hx) * _filtered_wave(y, hy))
-    return (share - dr.detach(share)) * box.z
+    return 0.5 * (1.0 - _filtered_wave(x, hx) * _filtered_wave(y, hy))
+
+
+def odd_share(uv: Any, size: Any, box: Any) -> Any:
+    """:func:`box_share`: value 0, derivative that of the box-filtered checker times
+    ``box.z`` (:func:`at_hit`)."""
+    share = box_share(uv, size, box)
+    return (share - dr.detach(share)) * dr.detach(box.z)
 
 
 def _covered(depth: Any, half_width: Any) -> Any:
@@ -225,8 +230,10 @@ MIRROR_BAND = 0.1
 #: change faster than samples resolve (the sliver is a share of the radius, as the
 #: mirror's ring is); the band's rays, whose derivative the twins take, stay few. The
 #: twin's view there crosses the squeezed image of what lies behind the sphere, so the
-#: derivative of a translated glass ball changes fast with this share (chosen by
-#: measurement with ``rtfit bench edges`` at two image sizes, where both agree)
+#: derivative of a glass ball translated before a lit checker changes fast with this
+#: share (before an emitter's checker, which its twins read box-filtered, much less;
+#: chosen by measurement with ``rtfit bench edges`` at two image sizes, where both
+#: agree)
 GLASS_BAND = 0.015
 
 #: a mirror sphere's rim seen in a mirror or through glass counts for the rays this many
@@ -272,6 +279,9 @@ class Silhouettes:
     #: the glass or mirror sphere whose rim band a level's ray hits (limits.NONE
     #: elsewhere): its derivative in that sphere and in the ray leaves to the twins
     frozen: Any
+    #: the twins of a glass sphere's rim: they and their descendants see the checker
+    #: box-filtered over their footprint (:attr:`~rtfit.integrator.intersect.Hit.twin`)
+    glass: Any
 
     def weight(self, K: Any, ctx: Any, take: Any, o: Any, d: Any) -> Any:
         """The lanes' weight factor (differentiable in the rays and the spheres)."""
@@ -458,9 +468,14 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)  # (horizons: at infinity)
     best = dr.select(found, best, limits.NONE)
     frozen = dr.select(found & steep_best & (g_best < 0), best, limits.NONE)
+    glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
+    glass_rim = dr.full(mi.Bool, False, n)
+    for i, s in enumerate(K.t.spheres):
+        if s.mid in glass:
+            glass_rim |= best == i
     # One kernel evaluates the mask and what the twins read (not one kernel each).
     dr.schedule(best, g_best, width_best, reach_best, weight_best, t_turn, out_best,
-                steep_best, frozen)
+                steep_best, frozen, glass_rim)
     near = dr.compress(found)
     if dr.width(near) == 0:
         return None
@@ -485,5 +500,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
         width=tables.concat([weight_best, weight, weight]),
         turn=mi.Vector3f(*(tables.concat([dr.zeros(mi.Float, n), turns[0][c], turns[1][c]])
                            for c in range(3))),
-        frozen=tables.concat([frozen, dr.full(mi.UInt32, limits.NONE, 2 * k)]))
+        frozen=tables.concat([frozen, dr.full(mi.UInt32, limits.NONE, 2 * k)]),
+        glass=tables.concat([dr.full(mi.Bool, False, n),
+                             *[dr.gather(mi.Bool, glass_rim, near)] * 2]))
     return near2, sil

@@ -40,6 +40,9 @@ class Hit:
     #: and its half-extents along the texture axes (:mod:`~rtfit.integrator.footprint`)
     width: Any = None
     uv_width: Any = None
+    #: derivative renders: lanes that are twins of a glass sphere's rim or descend from
+    #: one, which read the checker box-filtered over the footprint (None if none)
+    twin: Any = None
 
 
 @dataclass

@@ -93,11 +93,18 @@ def among(mid: Any, items: list[Material]) -> Any:
 
 
 def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
-                    second: str) -> Any:
+                    second: str, filter_twins: bool = False) -> Any:
     """``base`` of the hit's material, or ``second`` on the odd cells of its checker.
 
     With the hit's footprint (derivative renders), the colour's derivative includes
-    the motion of the checker's borders across it (:func:`footprint.odd_share`).
+    the motion of the checker's borders across it (:func:`footprint.odd_share`). With
+    ``filter_twins`` (emitters), the twins of a glass sphere's rim (:attr:`Hit.twin`) see
+    the checker box-filtered over it. The rim's band ends where the views through the
+    glass are squeezed, their borders closer than a footprint: the inside twin's value
+    multiplies the rim's motion, and the rays beside it count the motion of the borders
+    through that filter, which the twin's value then meets. (A lit checker's twins read
+    it point by point: filtered, the image sum of a glass ball translated over a lit
+    floor drifted from the differences'.)
     """
     mid = hit.mid
     colour = pick(ctx, mid, items, base, mi.Color3f(0.0))
@@ -111,6 +118,9 @@ def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
     if hit.uv_width is None:
         return picked
     moved = footprint.odd_share(hit.uv, dr.detach(size), hit.uv_width)
+    if hit.twin is not None and filter_twins:
+        share = dr.detach(footprint.box_share(hit.uv, size, hit.uv_width))
+        picked = dr.select(hit.twin & odd_ok, dr.fma(share, other - colour, colour), picked)
     return picked + dr.select(odd_ok, moved * dr.detach(other - colour), 0.0)
 
 
@@ -184,7 +194,7 @@ def radiance(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, active: Any,
     emissive = t.by_code.get(plugins.EMISSIVE, [])
     if emissive:
         (Le,) = when(ctx, is_code(plugins.EMISSIVE) & owner, lambda: (w * _checker_colour(
-            ctx, hit, emissive, "radiance", "radiance2"),),
+            ctx, hit, emissive, "radiance", "radiance2", filter_twins=True),),
             (dr.zeros(K.real.Color3, n),))
         L += Le
     local = t.by_code.get(plugins.LOCAL, [])
