@@ -36,7 +36,9 @@ on an emissive ball (:data:`LAMP_CFG`), at a small size:
   of what moves: the emissive ball's centre, the camera's eye), the reference takes more
   samples at a fit's step; where more samples show that they are not, both (the ball
   scene's quad's corner at half the step; the reflection scene's mirror ball's centre,
-  whose differences shrink as the step does down to a quarter of it);
+  whose differences shrink as the step does down to a quarter of it); where a fit's
+  step smears each pixel's differences (a glass ball's centre: the checker seen through
+  the glass moves farther than the ball over it), an eighth of the step;
 * **half-step check**: the same differences at half the reference's step (same samples
   and seeds): a reference is converged in its step when the two agree
   (:func:`step_converged`);
@@ -93,11 +95,15 @@ STEP_TOLERANCE = 0.01
 #: step is, how many times :data:`FD_SPP` samples it takes): rows whose differences' sum is not
 #: converged at a fit's step (:func:`step_converged`) and is at a finer one, with at least
 #: as many times the samples; rows whose differences at :data:`FD_SPP` are too noisy to
-#: tell, with more samples at a fit's step
+#: tell, with more samples at a fit's step; rows whose differences at a fit's step
+#: smear each pixel's derivative (a glass ball's translation: the checker seen through it
+#: moves farther than the ball over the step), at a finer step with as many times the
+#: samples
 REFERENCES = {("ball", "camera.fovy"): (8, 8), ("refract", "sphere0.radius"): (2, 2),
               ("ball", "quad0.corner:x"): (2, 8), ("reflect", "sphere0.center:x"): (4, 8),
               ("ball", "camera.eye:x"): (1, 8), ("reflect", "camera.eye:x"): (1, 8),
-              ("lamp", "sphere0.center:x"): (1, 8)}
+              ("lamp", "sphere0.center:x"): (1, 8), ("ball", "sphere0.center:x"): (8, 8),
+              ("photo", "sphere0.center:x"): (8, 8), ("refract", "sphere0.center:x"): (8, 8)}
 
 #: a fit's camera step below this share of :func:`camera_step` is degenerate (an object
 #: behind the camera projects to infinity); :func:`camera_step` replaces it
