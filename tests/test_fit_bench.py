@@ -20,6 +20,7 @@ def test_the_fitting_benchmark_runs_quickly(tmp_path):
     assert all(level["mean_stderr"] > 0 for level in data["noise"]["levels"])
     for key in ("photo_warm", "photo_process", "joint_warm", "joint_process"):
         assert data["speed"][key]["seconds"] > 0 and "renders" in data["speed"][key]["timing"]
+        assert data["speed"][key]["seconds"] == min(data["speed"][key]["runs"])
     conv = data["convergence"]
     assert set(conv["eta"]["runs"]) == set(conv["joint"]["runs"]) == {"lm/fd", "lm/ad"}
     assert conv["eta"]["runs"]["lm/fd"]["reached"]  # a noise-free target: η comes back

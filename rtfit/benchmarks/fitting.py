@@ -18,8 +18,9 @@
   those at the stop;
 * **speed** — a photo fit (200 × 150 stock-Mitsuba JPEG, η and exposure,
   16-spp model) and a joint fit of :data:`JOINT` and the exposure, each warm in-process
-  and as a whole ``rtfit fit`` process (quick: the joint fit warm only), each with its
-  time split (imports, compilation, renders, solver, statistics);
+  and as a whole ``rtfit fit`` process (quick: the joint fit warm only), each the
+  fastest of :data:`SPEED_RUNS` runs (all recorded), with its time split (imports,
+  compilation, renders, solver, statistics);
 * **stages** — what each stage of a fit buys (:data:`STAGES`): the fits of a stock-Mitsuba
   photo (η and exposure; η, the ball's centre and radius and exposure from a scene file
   with the sphere 1 % of its radius aside), of a noise-free refract.cfg render (from
@@ -337,6 +338,17 @@ JOINT = ("glass.eta", "sphere0.center", "sphere0.radius")
 #: Seconds each fit of the speed table should take at most.
 SPEED_TARGETS = {"photo_warm": 1.0, "photo_process": 2.5, "joint_warm": 3.0,
                  "joint_process": 5.0}
+#: Runs of each fit of the speed table (quick: one); the table gives the fastest, as
+#: other work on the machine only ever slows a run down, and records every run's time.
+SPEED_RUNS = 3
+
+
+def _fastest(run_once: Any, seconds: Any, runs: int) -> tuple[Any, list[float]]:
+    """The fastest of ``runs`` results of ``run_once()`` by ``seconds(result)``, and
+    every run's seconds."""
+    results = [run_once() for _ in range(runs)]
+    times = [float(seconds(r)) for r in results]
+    return results[int(np.argmin(times))], times
 
 
 def speed_case(d: pathlib.Path, quick: bool) -> tuple[Any, pathlib.Path, pathlib.Path]:
@@ -367,28 +379,33 @@ def speed(quick: bool) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         d = pathlib.Path(tmp)
         start, cfg, photo = speed_case(d, quick)
+        runs = 1 if quick else SPEED_RUNS
         speed_fit(start, photo, False)  # warm-up: imports, compilation
-        warm = speed_fit(start, photo, False)
-        out["photo_warm"] = {"seconds": warm.seconds, "timing": dict(warm.timing),
-                             "renders": warm.renders, "estimate": warm["glass.eta"],
-                             "stderr": warm.stderr["glass.eta"], "status": warm.status,
-                             "target_seconds": SPEED_TARGETS["photo_warm"]}
+        warm, times = _fastest(lambda: speed_fit(start, photo, False),
+                               lambda r: r.seconds, runs)
+        out["photo_warm"] = {"seconds": warm.seconds, "runs": times,
+                             "timing": dict(warm.timing), "renders": warm.renders,
+                             "estimate": warm["glass.eta"], "stderr": warm.stderr["glass.eta"],
+                             "status": warm.status}
         args = [str(cfg), "--target", str(photo), "--fresnel", "exact", "--exposure", "free"]
-        wall, data = _cli([*args, "--param", "glass.eta"], d)
-        out["photo_process"] = {"seconds": wall, "timing": data["timing"],
+        (wall, data), times = _fastest(lambda: _cli([*args, "--param", "glass.eta"], d),
+                                       lambda r: r[0], runs)
+        out["photo_process"] = {"seconds": wall, "runs": times, "timing": data["timing"],
                                 "renders": data["renders"], "status": data["status"]}
         # quick: the valley search (tests of its own) would take half of the joint
         # fit's renders
         extra = {"valley_patterns": 0} if quick else {}
-        r = speed_fit(start, photo, True, **extra)
-        out["joint_warm"] = {"seconds": r.seconds, "timing": dict(r.timing),
+        r, times = _fastest(lambda: speed_fit(start, photo, True, **extra),
+                            lambda r: r.seconds, runs)
+        out["joint_warm"] = {"seconds": r.seconds, "runs": times, "timing": dict(r.timing),
                              "renders": r.renders, "status": r.status,
                              "estimates": dict(r.estimates), **extra}
         if quick:  # one whole process (the photo fit's) shows that path runs
             out["joint_process"] = {**out["joint_warm"], "process": False}
         else:
-            wall, data = _cli([*args, *(a for p in JOINT for a in ("--param", p))], d)
-            out["joint_process"] = {"seconds": wall, "timing": data["timing"],
+            joint_args = [*args, *(a for p in JOINT for a in ("--param", p))]
+            (wall, data), times = _fastest(lambda: _cli(joint_args, d), lambda r: r[0], runs)
+            out["joint_process"] = {"seconds": wall, "runs": times, "timing": data["timing"],
                                     "renders": data["renders"], "status": data["status"],
                                     "estimates": {k: v["value"]
                                                   for k, v in data["params"].items()},
@@ -487,6 +504,7 @@ def summary(data: dict[str, Any]) -> str:
         f"{conv.get('tail', 'no')} renders"
     ad = f"AD is {j['ad']}" if "ad" in j else "each solver with FD and AD Jacobians"
     sp = data["speed"]
+    speed_runs = max(len(sp[k].get("runs", [0])) for k in SPEED_TARGETS if k in sp)
     speed_rows = []
     for key in ("photo_warm", "photo_process", "joint_warm", "joint_process"):
         if key not in sp:
@@ -497,7 +515,9 @@ def summary(data: dict[str, Any]) -> str:
             sp[key].get("process", True) else "warm in-process"
         label = f"{key.split('_')[0]} fit ({fitted}, exposure), {how}"
         t = sp[key]["timing"]
-        speed_rows.append([label, sp[key]["seconds"], sp[key]["target_seconds"],
+        speed_rows.append([label, sp[key]["seconds"],
+                           ", ".join(fmt(x) for x in sp[key].get("runs", [sp[key]["seconds"]])),
+                           sp[key]["target_seconds"],
                            sp[key]["met"], t.get("imports"), t.get("compile"),
                            t.get("renders"), t.get("solver"), sp[key]["renders"]])
     basin = data["basin"]
@@ -540,10 +560,11 @@ def summary(data: dict[str, Any]) -> str:
         table(head, rows(j["runs"])),
         "",
         f"Speed on a {w}×{h} stock-Mitsuba JPEG, η and a free exposure, 16-spp "
-        "model; seconds, with the split of the fit's own time:",
+        f"model; seconds, the fastest of {speed_runs} runs (*all runs*: each run's), with "
+        "the split of the fastest fit's own time:",
         "",
-        table(["fit", "seconds", "target", "met", "imports", "compile", "renders", "solver",
-               "renders made"], speed_rows),
+        table(["fit", "seconds", "all runs", "target", "met", "imports", "compile",
+               "renders", "solver", "renders made"], speed_rows),
         "",
         f"Basin: final η from up to {len(basin['starts'])} starts η₀ in "
         f"[{min(basin['starts']):g}, {max(basin['starts']):g}] (column *starts*), "
