@@ -287,8 +287,9 @@ def readme_block(datas: dict[str, dict[str, Any]]) -> str:
             f"{fmt(pp['target_seconds'], 2)} s); a joint fit of "
             f"{', '.join(jp.get('params', ['η', 'centre', 'radius', 'fovy']))} and the "
             f"exposure {fmt(jp['seconds'], 3)} s as a whole process, with its valley search "
-            f"(target {fmt(jp['target_seconds'], 2)} s); each the fastest of "
-            f"{len(pw.get('runs', [0]))} runs.")
+            f"(target {fmt(jp['target_seconds'], 2)} s)"
+            + (f"; each the fastest of {n} runs." if (n := len(pw.get("runs", [0]))) > 1
+               else "."))
     if "calibration" in datas:
         c, r = datas["calibration"]["coverage"], datas["calibration"]["coverage_relative"]
         tab = datas["calibration"]["table"]

@@ -560,8 +560,9 @@ def summary(data: dict[str, Any]) -> str:
         table(head, rows(j["runs"])),
         "",
         f"Speed on a {w}×{h} stock-Mitsuba JPEG, η and a free exposure, 16-spp "
-        f"model; seconds, the fastest of {speed_runs} runs (*all runs*: each run's), with "
-        "the split of the fastest fit's own time:",
+        "model; seconds"
+        + (f", the fastest of {speed_runs} runs (*all runs*: each run's)" if speed_runs > 1
+           else "") + ", with the split of the fit's own time:",
         "",
         table(["fit", "seconds", "all runs", "target", "met", "imports", "compile",
                "renders", "solver", "renders made"], speed_rows),
