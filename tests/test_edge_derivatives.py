@@ -238,6 +238,25 @@ def test_a_mirror_balls_rim_seen_through_glass_gives_no_outliers():
         assert ad <= 2 * peak, (seed, ad, peak)
 
 
+def test_a_rim_behind_a_glass_balls_rim_band_does_not_unfreeze_it():
+    """A lane sees the rim nearest it in its band's units. Inside a glass ball's rim band,
+    an opaque ball's rim behind the glass, nearer in those units but hidden by it,
+    used to take the lane's place, and the occlusion test then dropped both: the lane
+    was neither frozen nor twinned, and its grazing hit's derivative (one over the
+    cosine) made one pixel an outlier. A primitive the lane hits hides the rims behind it
+    from the choice."""
+    scene = bench._scene("refract.cfg", bench.SIZE)
+    probe = bench.Probe(scene, "sphere0.center:x", bench.SIZE, bench.AD_SPP)
+    probe.step /= 8  # (the row's reference step: the view through the glass moves fast)
+    peak = np.abs(probe.fd(bench.FD_SPP, bench.FD_SEEDS[0]).sum(axis=2)).max()
+    # Measured at seed 9: the largest pixel 1.03 times the differences' largest (304.5
+    # against 60.3, at pixel (34, 45) on the ball's left rim, 5.0 times, with the hidden
+    # rim taking the lane). Twice leaves room for other CPUs' rounding and for the
+    # differences' own noise at this sample count.
+    ad = np.abs(probe.forward(9).sum(axis=2)).max()
+    assert ad <= 2 * peak, (ad, peak)
+
+
 def test_the_plugin_reports_and_keeps_its_edges_setting(lamp):
     from rtfit.rendering import Renderer
 

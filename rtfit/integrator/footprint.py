@@ -418,6 +418,8 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     within :data:`RIM_BAND_PIXELS`, :data:`GLASS_BAND` or :data:`MIRROR_BAND`; near the
     image's sides, ``room`` (pixels) from them, less: :func:`side_share`), nothing lies
     between, and the ray does not start on or in the sphere (on the quad, the plane).
+    A lane counts the edge nearest it in its band's units, of those that no primitive
+    the lane hits before them hides.
     Twins (weight 0) and their descendants add no twins.
     """
     from rtfit.integrator.intersect import occluded
@@ -455,7 +457,12 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
                                     width * dr.abs(gy) / across)
             reach = width * keep
         q = dr.abs(g) / dr.maximum(reach, limits.TINY)
-        ok = live & ahead & (q < closest) & (width > 0)
+        # A ray that hits the best so far (g < 0) hides every edge behind it, and one
+        # that hits this primitive before the best so far hides that.
+        chosen = best != limits.NONE
+        hidden = chosen & (g_best < 0) & (tb > t_block)
+        hides = chosen & (g < 0) & (tb < t_block)
+        ok = live & ahead & (width > 0) & (q < 1.0) & (((q < closest) & ~hidden) | hides)
         best = dr.select(ok, index, best)
         closest = dr.select(ok, q, closest)
         g_best, width_best = dr.select(ok, g, g_best), dr.select(ok, width, width_best)
