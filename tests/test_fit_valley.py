@@ -110,8 +110,14 @@ def test_the_search_settles_the_valley_whichever_distance_the_scene_file_gives(p
     the search, where the polish stops along the valley depends on the start and on the
     model's patterns by several of its error bars (the wrong-scene table); with it,
     both fits agree within their error bars and contain the truth."""
+    steps: list = []
     exact = _fit(_ball(1.5), photo)
-    nearer = _fit(_ball(1.5, z=0.026), photo)
+    nearer = _fit(_ball(1.5, z=0.026), photo, progress=steps.append)
+    # the valley's point is linearised with the polish end's differences (the search moved
+    # along the valley, a small part of a step): after its last profile point, the fit
+    # renders that point's two patterns and no Jacobian (20 more renders without)
+    last = [s for s in steps if s.stage == "valley"][-1]
+    assert nearer.renders - last.renders == 2
     for r in (exact, nearer):
         # a polish that ran out of steps keeps that status after the search (the
         # calibration benchmark: 1 of 32 such fits)

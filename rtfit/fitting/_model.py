@@ -83,6 +83,7 @@ class RenderModel(ForwardModel):
         self.jacobian = jacobian
         self.directions: np.ndarray | None = None
         self.shrunk = False  # steps other than those that move edges by half a pixel
+        self.reuse = REUSE
         self.sources = tuple(dict.fromkeys(q.source for q in self.params))
         self.mi_scene = load(to_mitsuba(scene, fresnel=fresnel, spp=self.spp, size=self.size,
                                         ray_offset=ray_offset))
@@ -157,11 +158,11 @@ class RenderModel(ForwardModel):
     def _copy(self, **attributes: Any) -> RenderModel:
         """A shallow copy with ``attributes`` set, sharing the Mitsuba scene, the memoised
         renders and the tally and counting its own renders from zero; any attribute but
-        ``patterns`` changes the Jacobians, so the copy memoises its own."""
+        ``patterns`` and ``reuse`` changes the Jacobians, so the copy memoises its own."""
         other = copy.copy(self)
         other.renders = 0
         other.__dict__.update(attributes)
-        if set(attributes) - {"patterns"}:
+        if set(attributes) - {"patterns", "reuse"}:
             other._jacobians = OrderedDict()
         return other
 
@@ -176,6 +177,11 @@ class RenderModel(ForwardModel):
     def with_steps(self, steps: np.ndarray) -> RenderModel:
         """The same model with other central-difference steps (along each parameter)."""
         return self._copy(steps=np.asarray(steps, dtype=np.float64), shrunk=True, directions=None)
+
+    def with_reuse(self, reuse: float) -> RenderModel:
+        """The same model (sharing its renders and Jacobians) letting a finite-difference
+        Jacobian centred within ``reuse`` of every step from θ serve at θ."""
+        return self._copy(reuse=float(reuse))
 
     def with_jacobian(self, jacobian: str) -> RenderModel:
         """The same model with another Jacobian mode (``"fd"`` or ``"ad"``)."""
@@ -200,9 +206,10 @@ class RenderModel(ForwardModel):
     def pattern_jacobians(self, theta: Sequence[float]) -> list[np.ndarray]:
         """d(render)/dθ of each sample pattern (by the model's Jacobian mode). A central
         difference over ±h of a pixel-integrated render is the secant of the anti-aliased
-        image across that interval, so one centred within :data:`REUSE` of every step from θ
-        serves at θ as well as a new one would: the solvers' last small steps and the error
-        bars reuse it instead of rendering 2 per parameter and pattern."""
+        image across that interval, so one centred within :attr:`reuse` (:data:`REUSE`
+        unless :meth:`with_reuse` says) of every step from θ serves at θ as well as a new
+        one would: the solvers' last small steps and the error bars reuse it instead of
+        rendering 2 per parameter and pattern."""
         theta = np.asarray(theta, dtype=np.float64)
         out = []
         for seed in self._seeds():
@@ -222,14 +229,14 @@ class RenderModel(ForwardModel):
 
     def _nearby_jacobian(self, theta: np.ndarray, seed: int
                          ) -> tuple[np.ndarray, int, np.ndarray] | None:
-        """A finite-difference Jacobian of pattern ``seed`` centred within :data:`REUSE` of
+        """A finite-difference Jacobian of pattern ``seed`` centred within :attr:`reuse` of
         every step from θ (the nearest), or None."""
         if self.jacobian != "fd" or self.spp == 1 or self.shrunk:
             # AD is the derivative at its point; at pixel centres (1 spp), and over steps
             # shrunk below the sample staircase, the secant jumps whenever an edge crosses
             # a sample at either end of its interval
             return None
-        reach = REUSE * np.max(np.abs(self._vectors), axis=1)
+        reach = self.reuse * np.max(np.abs(self._vectors), axis=1)
         near = [(float(np.max(np.abs(c - theta) / np.maximum(reach, 1e-300))), (c, s, jac))
                 for c, s, jac in self._jacobians.values()
                 if s == seed and np.all(np.abs(c - theta) <= reach)]

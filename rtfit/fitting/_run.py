@@ -54,6 +54,9 @@ ROTATION_CAP = 3.0
 # the search's Jacobian: without a valley there is no small remainder to measure, and the
 # rotated steps' own staircase could stall the polish
 ROTATION_CORRELATION = 0.5
+# the valley's point takes the polish end's differences when it lies within this many steps of
+# their centre (it moved along the valley, where the image barely changes)
+VALLEY_REUSE = 0.5
 AD_CHECK = 2.0  # standard errors from the FD model's minimum a converged AD fit may stop
 # the staircase verdict's bar on the residual (:func:`_staircase`) is the scan's, not 1: the
 # noise estimate (flat regions) misses the target's own sampling error on edges (a 64-spp
@@ -488,7 +491,8 @@ def _valley_search(fit: Fit, state: State) -> State:
     pixel-integrated models of several patterns with FD Jacobians: one pattern means a
     target rendered with the model's own samples). The profile's minimum is the fit's
     unless the polish ran out of steps with the other directions' last correction there
-    beyond √ctol standard errors."""
+    beyond √ctol standard errors. The point there is linearised with the polish end's
+    differences when it lies within ``VALLEY_REUSE`` of their steps from their centre."""
     opts, model, res, problem, out = (fit.opts, state.final.model, state.res,
                                       state.problem, state.outcome)
     if not (opts.valley_patterns > 0 and model.spp > 1 and model.patterns > 1
@@ -515,10 +519,13 @@ def _valley_search(fit: Fit, state: State) -> State:
                 f"each of its points")
         else:
             status, reason = out.status, f"{out.reason}; {text}"
+        model = model.with_reuse(VALLEY_REUSE)
+        res = res.with_model(model)
         out = dataclasses.replace(out, y=valley.y, at=res.linearize(valley.y), status=status,
                                   reason=reason)
-    return dataclasses.replace(state, theta=found, log_gain=log_gain, outcome=out,
-                               valley=valley, moved=moved, valley_searched=True)
+    return dataclasses.replace(state, final=_with_model(state.final, model), res=res,
+                               theta=found, log_gain=log_gain, outcome=out, valley=valley,
+                               moved=moved, valley_searched=True)
 
 
 def _staircase(fit: Fit, state: State) -> State:
