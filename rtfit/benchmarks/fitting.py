@@ -25,7 +25,8 @@
   photo (η and exposure; η, the ball's centre and radius and exposure from a scene file
   with the sphere 1 % of its radius aside), of a noise-free refract.cfg render (from
   η₀ 1.45 and from η's bound; at pixel centres with a Huber loss and a free exposure
-  from η₀ 1.49) and of a refract.cfg photo from the truth, each with one stage switched off in turn.
+  from η₀ 1.49) and of a refract.cfg photo (from the truth and from η's bound), each with
+  one stage switched off in turn.
 
 Charts: ``fitting.png``; :func:`summary` is ``RESULTS.md`` §6. ``quick``
 shrinks everything so that a test runs it: smaller images, fewer solvers, starts and
@@ -288,6 +289,9 @@ def stage_cases(d: pathlib.Path, quick: bool) -> dict[str, tuple[float, Any]]:
             refract, clean, ["glass.eta"], init={"glass.eta": 1.0}, **o)),
         "refract.cfg photo from the truth": (1.5, lambda o: _quiet_fit(
             small, float_photo, ["glass.eta"], exposure="free", **o)),
+        "refract.cfg photo from η₀ at its bound": (1.5, lambda o: _quiet_fit(
+            small, float_photo, ["glass.eta"], init={"glass.eta": 1.0}, exposure="free",
+            **o)),
         "refract.cfg noise-free, pixel centres, Huber loss, exposure free, from η₀ "
         "1.49": (1.5, lambda o: _quiet_fit(refract, clean, ["glass.eta"],
                                            init={"glass.eta": 1.49}, exposure="free",
