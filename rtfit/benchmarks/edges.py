@@ -36,9 +36,11 @@ on an emissive ball (:data:`LAMP_CFG`), at a small size:
   of what moves: the emissive ball's centre, the camera's eye), the reference takes more
   samples at a fit's step; where more samples show that they are not, both (the ball
   scene's quad's corner at half the step; the reflection scene's mirror ball's centre,
-  whose differences shrink as the step does down to a quarter of it); where a fit's
-  step smears each pixel's differences (a glass ball's centre: the checker seen through
-  the glass moves farther than the ball over it), an eighth of the step;
+  whose differences shrink as the step does down to a quarter of it; the ball scene's
+  mirror ball's centre, whose differences grow as the step shrinks down to a quarter of
+  it); where a fit's step smears each pixel's differences (a glass ball's centre: the
+  checker seen through the glass moves farther than the ball over it), an eighth of the
+  step;
 * **half-step check**: the same differences at half the reference's step (same samples
   and seeds): a reference is converged in its step when the two agree
   (:func:`step_converged`);
@@ -103,7 +105,8 @@ REFERENCES = {("ball", "camera.fovy"): (8, 8), ("refract", "sphere0.radius"): (2
               ("ball", "quad0.corner:x"): (2, 8), ("reflect", "sphere0.center:x"): (4, 8),
               ("ball", "camera.eye:x"): (1, 8), ("reflect", "camera.eye:x"): (1, 8),
               ("lamp", "sphere0.center:x"): (1, 8), ("ball", "sphere0.center:x"): (8, 8),
-              ("photo", "sphere0.center:x"): (8, 8), ("refract", "sphere0.center:x"): (8, 8)}
+              ("photo", "sphere0.center:x"): (8, 8), ("refract", "sphere0.center:x"): (8, 8),
+              ("ball", "sphere1.center:x"): (4, 8)}
 
 #: a fit's camera step below this share of :func:`camera_step` is degenerate (an object
 #: behind the camera projects to infinity); :func:`camera_step` replaces it
