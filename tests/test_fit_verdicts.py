@@ -10,6 +10,7 @@ calibration benchmark's photo scene (a glass ball, stock-Mitsuba photo, 200×150
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 
 import numpy as np
@@ -195,6 +196,18 @@ def test_a_noise_free_fit_stuck_on_the_staircase_has_error_bars_that_reach_the_t
     r = rtfit.fit(refract(64, 48), target, ["glass.eta"], init={"glass.eta": 1.3},
                   throw=False)
     assert off_by(r) < WITHIN
+
+
+def test_a_fit_that_matches_its_target_exactly_knows_its_value_to_the_renderers_float32():
+    """Started at the truth of a noise-free render, the model reproduces the target bit for
+    bit: the error bar is the spread of one float32 ulp of η (the renderer's resolution of
+    the value), not zero."""
+    target = rtfit.render(refract(64, 48))
+    r = rtfit.fit(refract(64, 48), target, ["glass.eta"], throw=False)
+    assert r.rms == 0.0 and r["glass.eta"] == 1.5
+    # the same renderer on the same machine: exact on every CPU; the bar's only term
+    resolution = float(np.spacing(np.float32(1.5))) / math.sqrt(12)
+    assert r.stderr["glass.eta"] == pytest.approx(resolution, rel=1e-6)
 
 
 def test_a_converged_noise_free_fit_does_not_say_it_stalled():

@@ -34,7 +34,9 @@ correction that debiases the loss for this variance
 (:meth:`rtfit.fitting._residual.Residual._loss`), summed over pixels likewise, and after a
 valley search the width of its profile and the scatter of its vertex
 (:mod:`rtfit.fitting._valley`), join both the model's share and the total. Standard errors
-reach physical units through the reparameterisation's derivative.
+reach physical units through the reparameterisation's derivative. The renderer holds each
+value in float32, so the total never falls below one ulp's uniform spread (ulp/√12): a
+fit that matches its target exactly knows its values no better.
 
 A parameter whose FD step changes the render by less than a few float32 roundings is
 *unconstrained*; two whose estimates correlate beyond ``DEGENERATE`` in (JᵀJ)⁻¹ are *not
@@ -49,7 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtfit.fitting._params import FitParameter, derivative
+from rtfit.fitting._params import FitParameter, derivative, to_physical
 
 BLOCK = 8  # the smallest block's side in pixels
 BLOCK_SIZES = 4  # sides BLOCK·2ᵏ, k < BLOCK_SIZES: 8, 16, 32, 64 pixels
@@ -208,6 +210,9 @@ def uncertainty(params: Sequence[FitParameter], free_gain: bool, v: np.ndarray,
         return out
 
     total, model = full(total_k), full(model_k)
+    # the renderer's float32 resolution of each value, uniform over one ulp
+    ulp = np.spacing(np.abs(to_physical(v[:p], params)).astype(np.float32)).astype(np.float64)
+    total[np.arange(p), np.arange(p)] += ulp ** 2 / 12.0
     # whether the image separates two parameters is a property of its Jacobian: judged on
     # (JᵀJ)⁻¹, not on the sandwich, whose meat is rank-deficient when the residual lives in
     # a few blocks only (a noise-free target matched but for a few sample flips)
