@@ -67,8 +67,16 @@ def test_a_start_at_the_lower_bound_reaches_the_truth(photo):
 @pytest.mark.slow
 def test_a_start_at_the_truth_converges(photo):
     """No step lowers the loss at the truth, though the solver's linear model puts its
-    minimum a few standard errors away (the model's sampling staircase)."""
-    assert photo_fit(photo, 1.5).status == FitStatus.CONVERGED
+    minimum a few standard errors away (the model's sampling staircase); a many-pattern
+    loss judges that minimum lower and the polish goes on from it, so the fit ends where a
+    start beyond the truth does, with as narrow an error bar."""
+    at, beyond = photo_fit(photo, 1.5), photo_fit(photo, 2.5)
+    assert at.status == FitStatus.CONVERGED
+    se = math.hypot(at.stderr["glass.eta"], beyond.stderr["glass.eta"])
+    assert abs(at["glass.eta"] - beyond["glass.eta"]) < 2 * se
+    # a stall's bar that takes in the predicted step: 2.4 times the other's here; the
+    # judged fit's 1.1 (bars of fits from different starts vary by a few ten per cent)
+    assert at.stderr["glass.eta"] < 1.5 * beyond.stderr["glass.eta"]
 
 
 @pytest.mark.slow

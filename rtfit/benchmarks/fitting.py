@@ -233,7 +233,8 @@ STAGES = (("all stages", {}, ()), ("coarse level", {"coarse": False}, ()),
           ("rotated FD directions", {}, ("rotated",)),
           ("noise-free refinement", {}, ("refine",)),
           ("valley search", {"valley_patterns": 0}, ()),
-          ("staircase verdict", {}, ("staircase",)))
+          ("staircase verdict", {}, ("staircase",)),
+          ("staircase judge", {}, ("staircase_judge",)))
 
 
 #: The stages table's cases in a quick run.

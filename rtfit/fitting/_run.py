@@ -63,6 +63,8 @@ AD_CHECK = 2.0  # standard errors from the FD model's minimum a converged AD fit
 # render against the 2×16-spp model: √1.5 of it)
 STAIRCASE = 8.0
 STAIRCASE_VERDICT = SCAN_RATIO
+STAIRCASE_JUDGED = 2.0  # a stall's predicted minimum this many SE away is judged (below: bars)
+STAIRCASE_SIGMAS = 2.0  # ... and taken when its judged loss is lower by this many SD
 STEPS_AGAIN = 2.0  # FD steps this far from those at the search's end are chosen again
 STAIRCASE_RATIO = 1.1  # the local scan runs while the residual is above this
 LOCAL_PARAMS = 3  # fits of at most this many parameters get a local scan
@@ -73,7 +75,8 @@ BASIN_MARGIN = 1.1  # the start's scan competes with a best loss within this of 
 BASIN_PATTERNS = 16  # patterns of the loss judging two ends
 BASIN_SIGMAS = 3.0  # a loss lower by this many standard deviations of the difference decides
 # stages switched off by name (the benchmark's ablation): "eta_scan" (the check of another
-# basin too), "steps_again", "local_scan", "rotated", "refine", "staircase"
+# basin too), "steps_again", "local_scan", "rotated", "refine", "staircase" (and with it
+# "staircase_judge", its judge alone)
 OFF: frozenset[str] = frozenset()
 
 
@@ -362,14 +365,8 @@ def _other_basin(fit: Fit, state: State) -> State:
     if other.failed or not apart(other.theta):  # (back in the fit's basin)
         return state.counted(other)
     with fit.clock.phase("solver"):
-        model = state.final.model
-        judge = model.with_patterns(BASIN_PATTERNS if model.spp > 1 else 1).with_seed(
-            seeds.seed("valley", 0, model.seed))  # the valley search's judge patterns
-        res = state.final.residual.with_model(judge)
-        shares = [0.5 * psi(_raw_at(judge, res, problem.free_gain, each.log_gain, each.theta),
-                            res.loss, res.delta)[0] ** 2 for each in (state, other)]
-    losses = [float(np.sum(share)) for share in shares]
-    spread = float(np.linalg.norm(shares[0] - shares[1]))
+        losses, spread = _judged(state, [(state.theta, state.log_gain),
+                                         (other.theta, other.log_gain)])
     kept = (other if losses[1] < losses[0] else state).counted(other)
     difference = abs(losses[0] - losses[1])
     if difference > BASIN_SIGMAS * spread:
@@ -383,6 +380,20 @@ def _other_basin(fit: Fit, state: State) -> State:
         f"{difference:.2g}, {difference / spread:.2g} times the spread the noise and the "
         f"model's sampling give the difference ({BASIN_SIGMAS:g} would decide); fix or bound "
         f"another parameter, or start nearer one of them"))
+
+
+def _judged(state: State, points: list[tuple[np.ndarray, float]]) -> tuple[list[float], float]:
+    """The losses of two points (θ, log gain; a free exposure's best gain at each) under
+    ``BASIN_PATTERNS`` patterns of the final level's model (one at pixel centres; the valley
+    search's judge seeds), and the standard deviation of their difference that the noise
+    and the sampling give it (√Σc² of the values' shares c)."""
+    model, free_gain = state.final.model, state.problem.free_gain
+    judge = model.with_patterns(BASIN_PATTERNS if model.spp > 1 else 1).with_seed(
+        seeds.seed("valley", 0, model.seed))
+    res = state.final.residual.with_model(judge)
+    shares = [0.5 * psi(_raw_at(judge, res, free_gain, log_gain, theta), res.loss,
+                        res.delta)[0] ** 2 for theta, log_gain in points]
+    return [float(np.sum(share)) for share in shares], float(np.linalg.norm(shares[0] - shares[1]))
 
 
 def _steps_again(fit: Fit, state: State) -> State:
@@ -528,13 +539,17 @@ def _valley_search(fit: Fit, state: State) -> State:
                                moved=moved, valley_searched=True)
 
 
-def _staircase(fit: Fit, state: State) -> State:
+def _staircase(fit: Fit, state: State, judge: bool = True) -> State:
     """A stall within ``STAIRCASE`` standard errors of the solver's predicted minimum, with
     the residual within ``STAIRCASE_VERDICT``× the noise: no step lowers the loss, though
     the solver's linear model puts its minimum a few standard errors away (the model's
-    sampling staircase, whose steps the FD Jacobian does not see). The point is a minimum
-    of the loss actually rendered: converged, the predicted step (in v = y/scale) joining
-    the error bars, so that the minimum the model predicts lies within them."""
+    sampling staircase, whose steps the FD Jacobian does not see). Where that minimum is
+    more than ``STAIRCASE_JUDGED`` standard errors away (pixel-integrated models), a
+    :func:`_judged` loss compares it with the stall: lower by ``STAIRCASE_SIGMAS`` standard
+    deviations of the difference, the polish starts again from it (its end judged here
+    once more, without a judge). Otherwise the point is a minimum of the loss actually
+    rendered: converged, the predicted step (in v = y/scale) joining the error bars, so
+    that the minimum the model predicts lies within them."""
     out = state.outcome
     if "staircase" in OFF or out.status is not FitStatus.STALLED or out.at is None or \
             not out.decrement <= STAIRCASE:  # (NaN: no prediction)
@@ -543,10 +558,28 @@ def _staircase(fit: Fit, state: State) -> State:
         quality = _quality(fit.opts, state.final, state.theta, state.log_gain)
     if quality > STAIRCASE_VERDICT:
         return state
-    step = np.linalg.lstsq(out.at.jacobian, -out.at.residual, rcond=None)[0] / state.res.scale
+    step = np.linalg.lstsq(out.at.jacobian, -out.at.residual, rcond=None)[0]
+    if judge and out.decrement > STAIRCASE_JUDGED and state.final.model.spp > 1 and \
+            "staircase_judge" not in OFF:
+        theta, log_gain = state.res.split(out.y + step)
+        with fit.clock.phase("solver"):
+            (here, there), spread = _judged(state, [(state.theta, state.log_gain),
+                                                    (theta, log_gain)])
+        if here - there > STAIRCASE_SIGMAS * spread:
+            done = _solved(fit, state, state.final, theta, log_gain, "polish")
+            if done.failed:
+                return state.counted(done)
+            done = _staircase(fit, done, judge=False)
+            return dataclasses.replace(done, outcome=dataclasses.replace(
+                done.outcome, reason=(
+                    f"a {BASIN_PATTERNS}-pattern loss put the solver's predicted minimum, "
+                    f"{out.decrement:.2g} standard errors from where no step lowered the "
+                    f"loss, lower by {(here - there) / spread:.2g} standard deviations of "
+                    f"the difference; polished from there: {done.outcome.reason}")))
     reason = (f"no step lowers the loss and the residual is at the noise; the solver's "
               f"model puts the minimum {out.decrement:.2g} standard errors away, on the "
               f"model's sampling staircase, and the error bars include that step")
+    step = step / state.res.scale
     return dataclasses.replace(
         state, outcome=dataclasses.replace(out, status=FitStatus.CONVERGED, reason=reason),
         extra=state.extra + (np.outer(step, step),))
