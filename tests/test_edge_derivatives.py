@@ -322,3 +322,38 @@ quad corner {edge!r} -10 -3 edge1 20 0 0 edge2 0 20 0 material lamp
     # noise a few per cent; 12 % leaves about four times that.
     assert forward.sum() == pytest.approx(exact, rel=0.12)
     assert reverse == pytest.approx(forward.sum(), rel=1e-4)
+
+
+def test_a_shadows_boundary_along_the_images_side_counts_in_full():
+    """A quad out of view shades a lit checkered wall up to a twentieth of a pixel inside
+    the image's left side; the checker's borders cross the shadow's boundary. Moving the
+    quad moves the boundary: the image changes by the lit wall's mean contrast times the
+    boundary's length in pixels. A shadow's band reaching past the side would count the
+    boundary beyond it, and fewer samples would see it inside (a third of it lost here)."""
+    import math
+
+    W, H = 96, 72
+    tan_y = math.tan(math.radians(20))
+    pixel = 2 * tan_y * W / H * 9 / W  # (world units on the wall, 9 from the eye)
+    # The light comes in at 45°: the quad's edge, 2 nearer the camera, shades the wall 2
+    # further right; two periods of the checker span the image's height.
+    edge = -9 * tan_y * W / H + 0.05 * pixel - 2
+    cfg = f"""image {W} {H}
+camera eye 0 0 6 lookat 0 0 0 up 0 1 0 fovy 40
+background 0.5 0.5 0.5
+max_depth 1
+light directional direction 1 0 -1 intensity 1 1 1
+material wall diffuse kd 0.9 0.9 0.9 kd2 0.2 0.2 0.2 check_size {2 * tan_y * 9 / 4!r}
+material shade diffuse kd 0.5 0.5 0.5
+quad corner -30 -10 -1 edge1 {edge + 30!r} 0 0 edge2 0 20 0 material shade
+quad corner -10 -10 -3 edge1 20 0 0 edge2 0 20 0 material wall
+"""
+    scene = rtfit.parse_cfg(cfg, "shadow-side.cfg")
+    forward, reverse = bench.Probe(scene, "quad0.corner:x", (W, H), AD_SPP).ad(bench.AD_SEED)
+    # (three channels, cos 45°, the checker's two colours down the boundary in equal parts)
+    exact = -3 * math.sqrt(0.5) * (0.9 + 0.2) / 2 * H / pixel
+    # The few samples per row that see the boundary within a spacing of it make the sum
+    # noisy: over seeds 5 to 16 it lies within 3.5 % of the exact change, with a standard
+    # deviation of 2 %; 8 % is four of those (without the side's share: a third short).
+    assert forward.sum() == pytest.approx(exact, rel=0.08)
+    assert reverse == pytest.approx(forward.sum(), rel=1e-4)

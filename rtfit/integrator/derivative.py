@@ -182,10 +182,11 @@ class _Packed:
 def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]] | None,
                   key: Any, level: int, kept: Any = None, room: Any = None
                   ) -> tuple[Found, Any, ShadowRecord | None, tuple | None, list,
-                             tuple[Any, Any]]:
+                             tuple[Any, Any, Any]]:
     """A level's nearest hits, material codes, shadow tests, children, group masks
-    (:func:`_group_masks`) and the samples' footprints at the hits (half-width, and
-    half-extents in texture units; :mod:`~rtfit.integrator.footprint`).
+    (:func:`_group_masks`) and the samples' footprints at the hits (half-width,
+    half-extents in texture units, and :attr:`~rtfit.integrator.intersect.Hit.cell`;
+    :mod:`~rtfit.integrator.footprint`).
 
     Everything that has no derivative, and the values the next level needs, runs first,
     detached, as one evaluated kernel: the nearest-hit search, the shadow rays of lights
@@ -211,11 +212,12 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
             rules.radiance(K, Context(select=True, shadows=log), hit0, d, w, alive, code)
         k = dr.full(mi.UInt32, level, n)
         specular = level < K.D and (K.t.has_mirror or K.t.has_glass)
-        foot, spread = (None, None), None
+        foot, spread = (None, None, None), None
         if diffs is not None:
             spread = [footprint.spread(K, found, o, d, w, k, key, alive, code, dO, dD,
                                        specular) for dO, dD in diffs]
-            foot = footprint.at_hit(K, spread, hit0.uv is not None, room)
+            foot = (*footprint.at_hit(K, spread, hit0.uv is not None, room),
+                    None if room is None else (spread[0].p, spread[1].p, room))
         children = None
         if specular:
             # No shadow log inside: real branches.
@@ -234,7 +236,7 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
         groups = _group_masks(K, hit0, code)
         dr.eval(*fields, *(() if log is None else log.masks), *(m for _, m in groups),
                 *(() if children is None else (*children[0], *children[1:])),
-                *(x for x in foot if x is not None))
+                *(x for x in foot[:2] if x is not None), *(() if foot[2] is None else foot[2][:2]))
     return found, code, log, children, groups, foot
 
 
@@ -525,7 +527,7 @@ def _frozen(K: Kernel, ctx: Context, frozen: Any, now: Any, o: Any, d: Any
 def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, code: Any,
                  log: ShadowRecord | None, children: tuple | None, key: Any, take: Any,
                  m: int, lanes: Any, o: Any, d: Any, w: Any, bg: Any,
-                 spec: tuple | None, foot: tuple[Any, Any], twin: Any
+                 spec: tuple | None, foot: tuple[Any, Any, Any], twin: Any
                  ) -> tuple[Any, tuple | None]:
     """A hit group's differentiated radiance: shading (``"local"``) or the background
     of children that end here (``"specular"``); and the specular group's children.
@@ -554,6 +556,7 @@ def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, c
             # through glass.
             hit.width = take(foot[0])
             hit.uv_width = take(foot[1])
+            hit.cell = None if foot[2] is None else tuple(take(x) for x in foot[2])
             hit.twin = twin
         if log is not None:
             ctx = ctx.replace(shadows=ShadowReplay([take(x) for x in log.masks]))

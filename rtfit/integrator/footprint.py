@@ -114,12 +114,12 @@ def side_share(room: Any, reach_x: Any, reach_y: Any) -> tuple[Any, Any]:
     return keep, dr.select(keep < 1.0, 2.0 * keep, 1.0)
 
 
-#: the checker's box filter spans this many pixels on each axis (quads' edges and
-#: shadows keep the sample's cell; spheres' rims: :data:`RIM_BAND_PIXELS`): a sample sees
-#: the borders within half a pixel of it, so that more samples, each with a smaller share,
-#: see each border move. A wider filter reaches across the ends of what is seen of the
-#: checker (silhouettes before it, the rims of views through glass), where it smooths
-#: the values that a translated checker's image sum consists of
+#: the checker's box filter spans this many pixels on each axis (quads' edges keep the
+#: sample's cell, shadows :data:`SHADOW_CELLS`; spheres' rims: :data:`RIM_BAND_PIXELS`):
+#: a sample sees the borders within half a pixel of it, so that more samples, each with
+#: a smaller share, see each border move. A wider filter reaches across the ends of what
+#: is seen of the checker (silhouettes before it, the rims of views through glass), where
+#: it smooths the values that a translated checker's image sum consists of
 TEXTURE_PIXELS = 0.5
 
 
@@ -157,19 +157,45 @@ def _covered(depth: Any, half_width: Any) -> Any:
 
 
 def visible_share(K: Any, ctx: Any, o: Any, sd: Any, tmax: Any, width: Any,
-                  to_point: bool) -> Any:
+                  to_point: bool, cell: Any) -> Any:
     """The share of a shadow ray's footprint no sphere or bounded flat covers: value 0,
     derivative that of the box-filtered visibility.
 
     ``width`` is the footprint's half-width at ``o``; towards a point light (at ``tmax``)
     the cone converges to the light, towards a directional light it keeps its width.
     A blocker counts where the footprint is narrower than :data:`LARGEST` of its size.
+    Its filter spans :data:`SHADOW_CELLS` sample spacings on either side of its edge,
+    measured by how far the edge's distance changes over one spacing along the image's
+    axes (``cell``: :attr:`~rtfit.integrator.intersect.Hit.cell`), and shrinks near the
+    image's sides as a checker's does (:func:`side_share`): a shadow's boundary inside
+    the image counts in full, one beyond it not at all. (A triangle's filter keeps the
+    footprint's width: its nearest edge is not known.)
     """
     share = dr.full(mi.Float, 1.0, dr.width(o))
     width = dr.detach(width)
+    per_pixel = max(1, math.isqrt(K.spp))
+    dpx, dpy, room = cell
 
     def width_at(t: Any) -> Any:
         return width * (1.0 - t / tmax) if to_point else width
+
+    def free(g: Any, half: Any, rate: Any) -> Any:
+        """The share of the footprint ``g`` inside a blocker's edge that the blocker
+        leaves free; ``rate(δ)``: g's change as ``o`` moves by δ (None: a footprint
+        ``half`` wide)."""
+        if rate is None:
+            return 1.0 - _covered(g, half)
+        gx, gy = dr.detach(rate(dpx)), dr.detach(rate(dpy))
+        band = SHADOW_CELLS * (dr.abs(gx) + dr.abs(gy))
+        across = dr.maximum(dr.fma(gx, gx, gy * gy), limits.TINY) * per_pixel
+        keep, gain = side_share(room, band * dr.abs(gx) / across, band * dr.abs(gy) / across)
+        share = 1.0 - _covered(g, band * keep)
+        return dr.detach(share) + gain * (share - dr.detach(share))
+
+    def cone(t: Any, delta: Any) -> Any:
+        """How the shadow ray at ``t`` moves, across itself, as ``o`` moves by δ."""
+        moved = delta - dr.dot(delta, sd) * sd
+        return moved * (1.0 - t / tmax) if to_point else moved
 
     for s in K.t.spheres:
         c, r = ctx.value(s, "centre"), ctx.value(s, "radius")
@@ -177,18 +203,38 @@ def visible_share(K: Any, ctx: Any, o: Any, sd: Any, tmax: Any, width: Any,
         at_c = width_at(dr.detach(tc))
         # (a footprint as wide as the blocker does not see a straight edge)
         ahead = (tc > 0) & (tc < tmax) & (at_c < LARGEST * dr.detach(r))
-        miss = dr.norm(o + tc * sd - c)
-        share *= dr.select(ahead, 1.0 - _covered(r - miss, at_c), 1.0)
+        off = o + tc * sd - c
+        miss = dr.norm(off)
+        out = dr.detach(off) / dr.maximum(dr.detach(miss), limits.TINY)
+        share *= dr.select(ahead, free(r - miss, at_c, lambda delta, out=out, tc=tc:
+                                       -dr.dot(out, cone(dr.detach(tc), delta))), 1.0)
     for f in K.t.flat_primitives:
         if f.kind not in ("quad", "triangle"):
             continue
         values = [ctx.value(f, a) for a in ("origin", "A", "B", "normal", "h")]
-        g, _, t, cos = _flat_distance(f.kind, *values, o, sd)
+        g, out, t, cos = _flat_distance(f.kind, *values, o, sd)
         on_plane = width_at(dr.detach(t)) / dr.maximum(dr.abs(dr.detach(cos)), 0.05)
         ahead = (t > 0) & (t < tmax) & (on_plane < LARGEST * _shorter_side(*values[1:3]))
-        share *= dr.select(ahead, 1.0 - _covered(-g, on_plane), 1.0)
+        normal = dr.detach(values[3])
+        slant = dr.select(dr.abs(cos) > 0.05, cos, dr.sign(cos) * 0.05)
+
+        def rate(delta: Any, out: Any = out, t: Any = t, normal: Any = normal,
+                 slant: Any = slant) -> Any:
+            # (the shift slid along the shadow ray onto the plane)
+            moved = cone(dr.detach(t), delta)
+            shift = moved - (dr.dot(normal, moved) / dr.detach(slant)) * sd
+            return dr.dot(dr.detach(out), shift)
+
+        share *= dr.select(ahead, free(-g, on_plane, None if out is None else rate), 1.0)
     return share - dr.detach(share)
 
+
+#: a shadow's boundary counts for the samples within about this many sample spacings of
+#: it: its distance's change over a spacing along the image's x and along its y, summed
+#: (:func:`visible_share`; chosen by measurement with ``rtfit bench edges``: half a
+#: spacing leaves each boundary to fewer samples, whose sums vary more; two lose part of
+#: the boundaries' motion under a camera's translation)
+SHADOW_CELLS = 1.0
 
 #: rays within this distance (relative to their origin's magnitude) of a quad start on it
 START = 1e-4

@@ -40,6 +40,10 @@ class Hit:
     #: and its half-extents along the texture axes (:mod:`~rtfit.integrator.footprint`)
     width: Any = None
     uv_width: Any = None
+    #: derivative renders: the hit's change over one sample spacing along the image's x
+    #: and y (world units), and the sample's distances from the image's sides (pixels;
+    #: :func:`~rtfit.integrator.footprint.side_share`); None without them
+    cell: Any = None
     #: derivative renders: lanes that are twins of a glass sphere's rim or descend from
     #: one, which read the checker box-filtered over the footprint (None if none)
     twin: Any = None

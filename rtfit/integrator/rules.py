@@ -335,7 +335,8 @@ def local_illumination(K: Kernel, ctx: Context, hit: Hit, d: Any, items: list[Ma
             # The shadow's borders moving across the footprint (value 0).
             across = hit.width * dr.sqrt(dr.abs(dr.dot(Ns, sd)) / dr.maximum(
                 dr.abs(dr.dot(Ns, d)), 0.05))
-            moved = footprint.visible_share(K, ctx, o, sd, tmax, across, to_point)
+            moved = footprint.visible_share(K, ctx, o, sd, tmax, across, to_point,
+                                            hit.cell)
             return (Il * value * (dr.select(~blocked, 1.0, 0.0) + moved),)
 
         def transmitted() -> tuple[Any]:  # shadow-transmits (primal renders only)
