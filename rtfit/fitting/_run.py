@@ -565,7 +565,7 @@ def _staircase(fit: Fit, state: State, judge: bool = True) -> State:
         with fit.clock.phase("solver"):
             (here, there), spread = _judged(state, [(state.theta, state.log_gain),
                                                     (theta, log_gain)])
-        if here - there > STAIRCASE_SIGMAS * spread:
+        if (lower := here - there) > STAIRCASE_SIGMAS * spread:
             done = _solved(fit, state, state.final, theta, log_gain, "polish")
             if done.failed:
                 return state.counted(done)
@@ -574,7 +574,7 @@ def _staircase(fit: Fit, state: State, judge: bool = True) -> State:
                 done.outcome, reason=(
                     f"a {BASIN_PATTERNS}-pattern loss put the solver's predicted minimum, "
                     f"{out.decrement:.2g} standard errors from where no step lowered the "
-                    f"loss, lower by {(here - there) / spread:.2g} standard deviations of "
+                    f"loss, lower by {lower / max(spread, 1e-300):.2g} standard deviations of "
                     f"the difference; polished from there: {done.outcome.reason}")))
     reason = (f"no step lowers the loss and the residual is at the noise; the solver's "
               f"model puts the minimum {out.decrement:.2g} standard errors away, on the "
