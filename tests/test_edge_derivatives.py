@@ -4,6 +4,8 @@ differentiates the point samples alone."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -302,8 +304,6 @@ def test_an_edge_along_the_images_side_counts_in_full():
     Its motion changes the pixel-integrated image by the contrast times its length in
     pixels; a sample's band reaching past the side would count the edge beyond it, and
     fewer samples would see it inside (a third of it lost here)."""
-    import math
-
     W, H = 96, 72
     tan_x = math.tan(math.radians(20)) * W / H
     pixel = 2 * tan_x * 9 / W  # (world units at the emitter, 9 from the eye)
@@ -330,8 +330,6 @@ def test_a_shadows_boundary_along_the_images_side_counts_in_full():
     quad moves the boundary: the image changes by the lit wall's mean contrast times the
     boundary's length in pixels. A shadow's band reaching past the side would count the
     boundary beyond it, and fewer samples would see it inside (a third of it lost here)."""
-    import math
-
     W, H = 96, 72
     tan_y = math.tan(math.radians(20))
     pixel = 2 * tan_y * W / H * 9 / W  # (world units on the wall, 9 from the eye)
