@@ -114,6 +114,17 @@ def side_share(room: Any, reach_x: Any, reach_y: Any) -> tuple[Any, Any]:
     return keep, dr.select(keep < 1.0, 2.0 * keep, 1.0)
 
 
+def edge_side_share(room: Any, half_width: Any, gx: Any, gy: Any, per_pixel: int
+                    ) -> tuple[Any, Any]:
+    """:func:`side_share` of a band ``half_width`` wide on either side of an edge whose
+    distance g changes by (gx, gy) per sample cell along the image's axes: the edge's
+    nearest point is g·(gx, gy)/|(gx, gy)|² cells away, so the band reaches
+    ``half_width``·|gx|/|(gx, gy)|² cells along x (and likewise along y), ``per_pixel``
+    cells to a pixel."""
+    across = dr.maximum(dr.fma(gx, gx, gy * gy), limits.TINY) * per_pixel
+    return side_share(room, half_width * dr.abs(gx) / across, half_width * dr.abs(gy) / across)
+
+
 #: the checker's box filter spans this many pixels on each axis (quads' edges keep the
 #: sample's cell, shadows :data:`SHADOW_CELLS`; spheres' rims: :data:`RIM_BAND_PIXELS`):
 #: a sample sees the borders within half a pixel of it, so that more samples, each with
@@ -187,8 +198,7 @@ def visible_share(K: Any, ctx: Any, o: Any, sd: Any, tmax: Any, width: Any,
             return 1.0 - _covered(g, half)
         gx, gy = dr.detach(rate(dpx)), dr.detach(rate(dpy))
         band = SHADOW_CELLS * (dr.abs(gx) + dr.abs(gy))
-        across = dr.maximum(dr.fma(gx, gx, gy * gy), limits.TINY) * per_pixel
-        keep, gain = side_share(room, band * dr.abs(gx) / across, band * dr.abs(gy) / across)
+        keep, gain = edge_side_share(room, band, gx, gy, per_pixel)
         share = 1.0 - _covered(g, band * keep)
         return dr.detach(share) + gain * (share - dr.detach(share))
 
@@ -494,13 +504,8 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     for index, g, width, tt, tb, out, ahead, steep, rate in rims:
         reach, gain = width, 1.0
         if room is not None:
-            # How far along the image's axes (pixels) the edge's points the band sees lie
-            # from the sample: g changes by (gx, gy) per cell, and the nearest point of
-            # the edge is g·(gx, gy)/|(gx, gy)|² cells away.
             gx, gy = (rate(dO, dD) for dO, dD in diffs)
-            across = dr.maximum(dr.fma(gx, gx, gy * gy), limits.TINY) * per_pixel
-            keep, gain = side_share(room, width * dr.abs(gx) / across,
-                                    width * dr.abs(gy) / across)
+            keep, gain = edge_side_share(room, width, gx, gy, per_pixel)
             reach = width * keep
         q = dr.abs(g) / dr.maximum(reach, limits.TINY)
         # A ray that hits the best so far (g < 0) hides every edge behind it, and one
