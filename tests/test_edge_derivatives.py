@@ -259,6 +259,23 @@ def test_a_rim_behind_a_glass_balls_rim_band_does_not_unfreeze_it():
     assert ad <= 2 * peak, (ad, peak)
 
 
+def test_a_glass_balls_rim_in_a_wide_footprint_gives_no_outliers():
+    """Behind glass and a mirror a footprint can be wider than a glass ball it meets,
+    too wide for twins; a ray that grazes that ball's rim there carried its hit's
+    derivative (one over the cosine) on, and one sample made its pixel an outlier. The
+    rim's band freezes such rays without twins."""
+    scene = bench._scene("refract.cfg", bench.SIZE)
+    probe = bench.Probe(scene, "sphere0.center:x", bench.SIZE, bench.AD_SPP)
+    probe.step /= 8  # (the row's reference step: the view through the glass moves fast)
+    peak = np.abs(probe.fd(bench.FD_SPP, bench.FD_SEEDS[0]).sum(axis=2)).max()
+    # Measured at seed 21: the largest pixel 1.01 times the differences' largest, and
+    # 8.4 times it (pixel (38, 44), one sample grazing the small glass ball seen through
+    # the large one and the mirror) without the frozen band. Twice leaves room for other
+    # CPUs' rounding and for the differences' own noise at this sample count.
+    ad = np.abs(probe.forward(21).sum(axis=2)).max()
+    assert ad <= 2 * peak, (ad, peak)
+
+
 def test_the_plugin_reports_and_keeps_its_edges_setting(lamp):
     from rtfit.rendering import Renderer
 
