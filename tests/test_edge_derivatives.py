@@ -259,11 +259,12 @@ def test_a_rim_behind_a_glass_balls_rim_band_does_not_unfreeze_it():
     assert ad <= 2 * peak, (ad, peak)
 
 
-def test_a_glass_balls_rim_in_a_wide_footprint_gives_no_outliers():
+def test_a_ray_grazing_a_glass_ball_without_twins_gives_no_outliers():
     """Behind glass and a mirror a footprint can be wider than a glass ball it meets,
-    too wide for twins; a ray that grazes that ball's rim there carried its hit's
-    derivative (one over the cosine) on, and one sample made its pixel an outlier. The
-    rim's band freezes such rays without twins."""
+    too wide for twins, or another edge nearer in its band's units can take a lane's
+    twins; a ray that grazed that ball's rim there carried its hit's derivative (one over
+    the cosine) on, and one sample made its pixel an outlier. A ray that hits a glass or
+    mirror ball within its rim band is frozen whether or not the band has twins there."""
     scene = bench._scene("refract.cfg", bench.SIZE)
     probe = bench.Probe(scene, "sphere0.center:x", bench.SIZE, bench.AD_SPP)
     probe.step /= 8  # (the row's reference step: the view through the glass moves fast)

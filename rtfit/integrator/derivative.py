@@ -182,11 +182,12 @@ class _Packed:
 def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]] | None,
                   key: Any, level: int, kept: Any = None, room: Any = None
                   ) -> tuple[Found, Any, ShadowRecord | None, tuple | None, list,
-                             tuple[Any, Any, Any]]:
+                             tuple[Any, Any, Any], Any]:
     """A level's nearest hits, material codes, shadow tests, children, group masks
-    (:func:`_group_masks`) and the samples' footprints at the hits (half-width,
+    (:func:`_group_masks`), the samples' footprints at the hits (half-width,
     half-extents in texture units, and :attr:`~rtfit.integrator.intersect.Hit.cell`;
-    :mod:`~rtfit.integrator.footprint`).
+    :mod:`~rtfit.integrator.footprint`) and the rays that graze a glass or mirror
+    sphere (:func:`footprint.grazed`; None without footprints).
 
     Everything that has no derivative, and the values the next level needs, runs first,
     detached, as one evaluated kernel: the nearest-hit search, the shadow rays of lights
@@ -212,8 +213,9 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
             rules.radiance(K, Context(select=True, shadows=log), hit0, d, w, alive, code)
         k = dr.full(mi.UInt32, level, n)
         specular = level < K.D and (K.t.has_mirror or K.t.has_glass)
-        foot, spread = (None, None, None), None
+        foot, spread, grazing = (None, None, None), None, None
         if diffs is not None:
+            grazing = footprint.grazed(K, o, d, found.pid, diffs, level)
             spread = [footprint.spread(K, found, o, d, w, k, key, alive, code, dO, dD,
                                        specular) for dO, dD in diffs]
             foot = (*footprint.at_hit(K, spread, hit0.uv is not None, room),
@@ -235,9 +237,10 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
                   *(() if hit0.uv is None else (hit0.uv,)), *(() if code is None else (code,))]
         groups = _group_masks(K, hit0, code)
         dr.eval(*fields, *(() if log is None else log.masks), *(m for _, m in groups),
+                *(() if grazing is None else (grazing,)),
                 *(() if children is None else (*children[0], *children[1:])),
                 *(x for x in foot[:2] if x is not None), *(() if foot[2] is None else foot[2][:2]))
-    return found, code, log, children, groups, foot
+    return found, code, log, children, groups, foot, grazing
 
 
 def _record(hit: Hit, a: rules.Child, b: rules.Child) -> list[Any]:
@@ -312,6 +315,9 @@ class _Rays:
         #: per lane, the glass or mirror sphere whose rim band the lane or an ancestor hit
         #: (:attr:`~rtfit.integrator.footprint.Silhouettes.frozen`); None if none
         self.frozen: Any = None
+        #: per lane, the sphere whose rim band the lane itself enters (the level's share
+        #: of :attr:`frozen`); None if none
+        self.now: Any = None
         #: per lane, whether it is a twin of a glass sphere's rim or descends from one
         #: (:attr:`~rtfit.integrator.footprint.Silhouettes.glass`); None if none
         self.twin: Any = None
@@ -321,7 +327,7 @@ class _Rays:
         """The children ``src`` of the level just traced become the rays (a before b)."""
         self.records, self.src, self.parents, self.par = records, src, parents, par
         self.is_a = dr.arange(mi.UInt32, dr.width(src)) < dr.opaque(mi.UInt32, na)
-        self.pixel, self.silhouettes = pixel, None
+        self.pixel, self.silhouettes, self.now = pixel, None, None
         if self.frozen is not None:
             self.frozen = dr.gather(mi.UInt32, self.frozen, parent)
         if self.twin is not None:
@@ -347,11 +353,19 @@ class _Rays:
             self.room = dr.gather(mi.Vector2f, self.room, at)
         inherited = (dr.full(mi.UInt32, limits.NONE, dr.width(at)) if self.frozen is None
                      else dr.gather(mi.UInt32, self.frozen, at))
-        self.frozen = dr.select(silhouettes.frozen != limits.NONE, silhouettes.frozen,
-                                inherited)
+        self.now = silhouettes.frozen
+        self.frozen = dr.select(self.now != limits.NONE, self.now, inherited)
         twin = silhouettes.glass
         self.twin = twin if self.twin is None else twin | dr.gather(mi.Bool, self.twin, at)
         return at
+
+    def freeze(self, grazing: Any) -> None:
+        """Freeze the lanes that graze a glass or mirror sphere (:func:`footprint.grazed`)
+        where the level's twins froze none."""
+        self.now = (grazing if self.now is None
+                    else dr.select(self.now != limits.NONE, self.now, grazing))
+        self.frozen = (self.now if self.frozen is None
+                       else dr.select(self.now != limits.NONE, self.now, self.frozen))
 
     def differentials(self) -> list[tuple[Any, Any]]:
         """The level's rays' differentials (origin, direction) over one sample spacing
@@ -437,9 +451,11 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
                     key = tuple(dr.gather(mi.UInt32, x, at) for x in key)
                 o0, d0, w0 = rays(None, ad=False)
                 diffs = rays.differentials()
-        found, code, log, children, masks, foot = _level_search(
+        found, code, log, children, masks, foot, grazing = _level_search(
             K, o0, d0, w0, diffs, key, level,
             None if rays.silhouettes is None else rays.silhouettes.kept, rays.room)
+        if grazing is not None:
+            rays.freeze(grazing)
         spec = None  # the specular group: its lanes, width and differentiated children
         outputs = []  # the groups' radiance and pixels (forward columns)
         for kind, lanes in _groups(masks):
@@ -455,8 +471,7 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
             if rays.silhouettes is not None:
                 w = w * rays.silhouettes.weight(K, ctx, take, o, d)
             if rays.frozen is not None:
-                ctx, o, d = _frozen(K, ctx, take(rays.frozen), take(rays.silhouettes.frozen)
-                                    if rays.silhouettes is not None else None, o, d)
+                ctx, o, d = _frozen(K, ctx, take(rays.frozen), take(rays.now), o, d)
             pix = take(pixel)
             if kind == "miss":
                 L = rules.terminate(w, bg)

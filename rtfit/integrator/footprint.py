@@ -359,37 +359,70 @@ class Silhouettes:
         return take(self.kept) + take(self.sign) * (cover - dr.detach(cover))
 
 
-def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
-    """Per sphere: (index, g, the rim band's half-width (:data:`RIM_BAND_PIXELS`;
+def _footprint_at(diffs: list[tuple[Any, Any]]) -> Any:
+    """The footprint's half-width at t along the rays, from their ``diffs``."""
+    (dOx, dDx), (dOy, dDy) = diffs
+    return lambda t: 0.5 * dr.maximum(dr.norm(dr.fma(dDx, t, dOx)), dr.norm(dr.fma(dDy, t, dOy)))
+
+
+def _steep(K: Any) -> tuple[set, set]:
+    """The material indices of glass and of mirrors."""
+    return ({m.index for m in K.t.by_code.get(plugins.GLASS, [])},
+            {m.index for m in K.t.by_code.get(plugins.MIRROR, [])})
+
+
+def _rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
+    """Per sphere: (index, sphere, g, its rim band's half-width (:data:`RIM_BAND_PIXELS`;
     :data:`GLASS_BAND` for glass; for mirrors :data:`MIRROR_BAND` where the ``level``'s
     rays see them directly, :data:`DEEP_MIRROR_BAND_PIXELS` deeper), the closest point's
-    t, the first surface's t, the outward direction there; where the rim is ahead;
-    whether its band is frozen (glass and mirrors: :attr:`Silhouettes.frozen`); whether
-    the footprint is too wide for twins (glass and mirrors: then only frozen); how g
-    changes with the ray (a function of its change in origin and direction))."""
-    glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
-    mirror = {m.index for m in K.t.by_code.get(plugins.MIRROR, [])}
+    t, the footprint's half-width there, the outward direction there, whether the ray
+    starts outside, whether the sphere is glass or a mirror)."""
+    glass, mirror = _steep(K)
     cells = 2 * max(1, math.isqrt(K.spp))  # (a pixel in half-widths of a cell)
     for i, s in enumerate(K.t.spheres):
         co = s.centre - o
         tc = dr.dot(co, d)
         perp = co - tc * d
         m = dr.norm(perp)
-        g = m - s.radius
         outside = dr.squared_norm(co) > dr.square(s.radius * (1.0 + 1e-4))
-        t0 = tc - dr.sqrt(dr.maximum(dr.square(s.radius) - m * m, 0.0))  # its entry
         width = footprint_at(tc)
-        # (a footprint as wide as the sphere does not see a straight edge)
-        out = -perp / dr.maximum(m, limits.TINY)
         band = GLASS_BAND * s.radius if s.mid in glass else width * (RIM_BAND_PIXELS * cells)
         if s.mid in mirror:
             band = (dr.maximum(band, MIRROR_BAND * s.radius) if level == 0
                     else width * (DEEP_MIRROR_BAND_PIXELS * cells))
-        steep = s.mid in (glass | mirror)
-        small = width < LARGEST * s.radius
+        yield (i, s, m - s.radius, band, tc, width, -perp / dr.maximum(m, limits.TINY),
+               outside, s.mid in (glass | mirror))
+
+
+def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
+    """Per sphere: (index, g, the rim band's half-width (:func:`_rims`), the closest
+    point's t, the first surface's t, the outward direction there; where the rim is
+    ahead; whether its band is frozen (glass and mirrors: :attr:`Silhouettes.frozen`);
+    how g changes with the ray (a function of its change in origin and direction))."""
+    for i, s, g, band, tc, width, out, outside, steep in _rims(K, o, d, footprint_at, level):
+        m = g + s.radius
+        t0 = tc - dr.sqrt(dr.maximum(dr.square(s.radius) - m * m, 0.0))  # its entry
+        # (a footprint as wide as the sphere does not see a straight edge)
         yield (i, g, band, tc, dr.select(g < 0, t0, tc), out,
-               outside & (tc > 0) & (small | steep), steep, ~small if steep else False,
+               outside & (tc > 0) & (width < LARGEST * s.radius), steep,
                lambda dO, dD, out=out, tc=tc: dr.dot(out, dr.fma(dD, tc, dO)))
+
+
+def grazed(K: Any, o: Any, d: Any, pid: Any, diffs: list[tuple[Any, Any]], level: int) -> Any:
+    """Per ray: the glass or mirror sphere it hits (``pid``, its nearest hit) from outside
+    within the sphere's rim band, limits.NONE elsewhere. Such rays are frozen
+    (:attr:`Silhouettes.frozen`) whether or not the band has twins there (another edge
+    may be nearer in its band's units; the footprint may be too wide for a straight
+    edge): the derivative of a hit that grazes the sphere grows as one over the cosine,
+    and a single sample would make its pixel an outlier."""
+    glass, mirror = _steep(K)
+    if not any(s.mid in (glass | mirror) for s in K.t.spheres):
+        return None
+    out = dr.full(mi.UInt32, limits.NONE, dr.width(o))
+    for i, _, g, band, _, _, _, outside, steep in _rims(K, o, d, _footprint_at(diffs), level):
+        if steep:
+            out = dr.select((pid == i) & outside & (g > -band), i, out)
+    return out
 
 
 def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
@@ -412,7 +445,7 @@ def _quad_rims(K: Any, o: Any, d: Any, footprint_at: Any) -> Any:
 
         # (not the quad a ray starts on)
         yield (first_flat + i, g, width, t, t, out,
-               small & (t > START * (1.0 + dr.max(dr.abs(o)))), False, False, rate)
+               small & (t > START * (1.0 + dr.max(dr.abs(o)))), False, rate)
 
 
 def _horizon_distance(normal: Any, h: Any, o: Any, d: Any) -> tuple[Any, Any]:
@@ -436,7 +469,7 @@ def _plane_horizons(K: Any, o: Any, d: Any, footprint_far: Any) -> Any:
         off = dr.abs(dr.dot(f.normal, o) - f.h) > START * (1.0 + dr.max(dr.abs(o)))
         # (not the plane a ray starts on)
         yield (first_flat + i, g, width, 1.0, dr.select(g < 0, t_hit, dr.inf), out,
-               off & (width < LARGEST), False, False, lambda dO, dD, out=out: dr.dot(out, dD))
+               off & (width < LARGEST), False, lambda dO, dD, out=out: dr.dot(out, dD))
 
 
 def _shorter_side(A: Any, B: Any) -> Any:
@@ -479,18 +512,13 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     between, and the ray does not start on or in the sphere (on the quad, the plane).
     A lane counts the edge nearest it in its band's units, of those that no primitive
     the lane hits before them hides.
-    Where a glass or mirror sphere's footprint is too wide for a straight edge, its band
-    still freezes the rays that hit it (:attr:`Silhouettes.frozen`), without twins: the
-    derivative of a hit that grazes the sphere grows as one over the cosine.
     Twins (weight 0) and their descendants add no twins.
     """
     from rtfit.integrator.intersect import occluded
 
     n = dr.width(o)
-    (dOx, dDx), (dOy, dDy) = diffs
-
-    def footprint_at(t: Any) -> Any:
-        return 0.5 * dr.maximum(dr.norm(dr.fma(dDx, t, dOx)), dr.norm(dr.fma(dDy, t, dOy)))
+    (_, dDx), (_, dDy) = diffs
+    footprint_at = _footprint_at(diffs)
 
     best = dr.full(mi.UInt32, limits.NONE, n)
     closest = dr.full(mi.Float, 1.0, n)  # |g| / width of the best so far
@@ -502,13 +530,12 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     t_block = dr.zeros(mi.Float, n)
     out_best = dr.zeros(mi.Vector3f, n)
     steep_best = dr.full(mi.Bool, False, n)  # a glass or mirror sphere's rim
-    wide_best = dr.full(mi.Bool, False, n)  # ... in a footprint too wide for twins
     live = dr.max(w) > 0
     far = 0.5 * dr.maximum(dr.norm(dDx), dr.norm(dDy))  # (an angle: at infinity)
     rims = [*_sphere_rims(K, o, d, footprint_at, level), *_quad_rims(K, o, d, footprint_at),
             *(_plane_horizons(K, o, d, far) if level <= HORIZON_DEPTH else ())]
     per_pixel = max(1, math.isqrt(K.spp))
-    for index, g, width, tt, tb, out, ahead, steep, wide, rate in rims:
+    for index, g, width, tt, tb, out, ahead, steep, rate in rims:
         reach, gain = width, 1.0
         if room is not None:
             gx, gy = (rate(dO, dD) for dO, dD in diffs)
@@ -521,8 +548,6 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
         hidden = chosen & (g_best < 0) & (tb > t_block)
         hides = chosen & (g < 0) & (tb < t_block)
         ok = live & ahead & (width > 0) & (q < 1.0) & (((q < closest) & ~hidden) | hides)
-        if steep:  # (a footprint too wide for twins: its band freezes the rays that hit it)
-            ok &= ~wide | (g < 0)
         best = dr.select(ok, index, best)
         closest = dr.select(ok, q, closest)
         g_best, width_best = dr.select(ok, g, g_best), dr.select(ok, width, width_best)
@@ -531,29 +556,21 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
         t_turn, t_block = dr.select(ok, tt, t_turn), dr.select(ok, tb, t_block)
         out_best = dr.select(ok, out, out_best)
         steep_best = dr.select(ok, steep, steep_best)
-        wide_best = dr.select(ok, wide, wide_best) if steep else wide_best & ~ok
     found = best != limits.NONE
     found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)  # (horizons: at infinity)
     best = dr.select(found, best, limits.NONE)
     frozen = dr.select(found & steep_best & (g_best < 0), best, limits.NONE)
-    glass = {m.index for m in K.t.by_code.get(plugins.GLASS, [])}
+    glass, _ = _steep(K)
     glass_rim = dr.full(mi.Bool, False, n)
     for i, s in enumerate(K.t.spheres):
         if s.mid in glass:
             glass_rim |= best == i
     # One kernel evaluates the mask and what the twins read (not one kernel each).
-    twinned = found & ~wide_best
     dr.schedule(best, g_best, width_best, reach_best, weight_best, t_turn, out_best,
-                steep_best, frozen, glass_rim, twinned)
-    if not dr.any(found):
+                steep_best, frozen, glass_rim)
+    near = dr.compress(found)
+    if dr.width(near) == 0:
         return None
-    near = dr.compress(twinned)
-    k = dr.width(near)
-    if k == 0:  # (only frozen bands)
-        return near, Silhouettes(prim=best, kept=dr.full(mi.Float, 1.0, n),
-                                 sign=dr.zeros(mi.Float, n), width=weight_best,
-                                 turn=dr.zeros(mi.Vector3f, n), frozen=frozen,
-                                 glass=dr.full(mi.Bool, False, n))
     # Two twins pass just inside and just outside the edge: the radiance on either
     # side at the edge itself; inside a glass or mirror rim, at the inner side of the
     # band the lane sees.
@@ -564,6 +581,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     out = dr.gather(mi.Vector3f, out_best, near)
     inside = dr.select(dr.gather(mi.Bool, steep_best, near),
                        dr.gather(mi.Float, reach_best, near), TWIN_GAP * width)
+    k = dr.width(near)
     turns = [out * (-(g + gap) / t) for gap in (inside, -TWIN_GAP * width)]
     near2 = tables.concat([near, near])
     sil = Silhouettes(
