@@ -269,12 +269,15 @@ def test_a_ray_grazing_a_glass_ball_without_twins_gives_no_outliers():
     probe = bench.Probe(scene, "sphere0.center:x", bench.SIZE, bench.AD_SPP)
     probe.step /= 8  # (the row's reference step: the view through the glass moves fast)
     peak = np.abs(probe.fd(bench.FD_SPP, bench.FD_SEEDS[0]).sum(axis=2)).max()
-    # Measured at seed 21: the largest pixel 1.01 times the differences' largest, and
-    # 8.4 times it (pixel (38, 44), one sample grazing the small glass ball seen through
-    # the large one and the mirror) without the frozen band. Twice leaves room for other
-    # CPUs' rounding and for the differences' own noise at this sample count.
-    ad = np.abs(probe.forward(21).sum(axis=2)).max()
-    assert ad <= 2 * peak, (ad, peak)
+    # Measured: the largest pixel 1.01 times the differences' largest at seed 21 and
+    # 1.06 at seed 28; without the frozen band 8.4 times (seed 21, pixel (38, 44): the
+    # footprint too wide) and 3.4 times (seed 28, pixel (47, 73): a diffuse ball's rim
+    # nearer), one sample each grazing the small glass ball seen through the large one
+    # and in the mirror. Twice leaves room for other CPUs' rounding and for the
+    # differences' own noise at this sample count.
+    for seed in (21, 28):
+        ad = np.abs(probe.forward(seed).sum(axis=2)).max()
+        assert ad <= 2 * peak, (seed, ad, peak)
 
 
 def test_the_plugin_reports_and_keeps_its_edges_setting(lamp):
