@@ -209,18 +209,26 @@ sphere center 0.3 0 0 radius 0.9 material mirror
 def test_a_mirror_balls_motion_moves_the_ring_along_its_rim():
     """The view in a mirror ball turns as the square root of the distance from its rim:
     the checker beside and behind it is squeezed into a ring too thin for footprints to
-    see its borders move (a rim band of a fraction of a pixel, with the ring's motion left to
-    them, made the image sum 2.3 times the differences')."""
+    see its borders move. The rim's band is frozen and its twins, which read the checker
+    box-filtered over their footprint, put the ring's motion on its borders, pixel by
+    pixel as the differences do (a band of a tenth of the radius, read point by point,
+    spread it evenly over the band's width)."""
     size = (64, 48)
     scene = rtfit.parse_cfg(MIRROR_BALL_CFG, "mirror_ball.cfg")
     probe = bench.Probe(scene, "sphere0.center:x", size, AD_SPP)
-    ad = [float(probe.forward(seed).sum()) for seed in (5, 6, 7, 8)]
-    fd = [float(probe.fd(1024, seed).sum()) for seed in (11, 12, 13, 14)]
-    # Measured: AD −108 ± 1.0 (six seeds), the differences −105.4 ± 0.3 (and the same at
-    # half the step). The 5 % target plus twice the two means' combined standard error
+    ads = [probe.forward(seed) for seed in (5, 6, 7, 8)]
+    fds = [probe.fd(1024, seed) for seed in (11, 12, 13, 14)]
+    ad, fd = [float(x.sum()) for x in ads], [float(x.sum()) for x in fds]
+    # Measured: AD −102.3 ± 7.4 (seeds 5–10), the differences −105.4 ± 0.3 (−104.9 ± 0.7
+    # at half the step). The 5 % target plus twice the two means' combined standard error
     # (the AD renders' noise and the differences').
     error = np.hypot(bench.standard_error(ad), bench.standard_error(fd))
     assert abs(np.mean(ad) - np.mean(fd)) <= 0.05 * abs(np.mean(fd)) + 2 * error, (ad, fd)
+    # Measured: the four renders' mean correlates with the differences per pixel at
+    # 0.94 (0.83 with the wide band read point by point), their own seed to seed
+    # correlation 1.0; the benchmark's target share of it.
+    corr = bench.correlation(np.mean(ads, axis=0), fds[0])
+    assert corr >= bench.CORRELATION_SHARE * bench.correlation(fds[0], fds[1]), corr
 
 
 def test_a_mirror_balls_rim_seen_through_glass_gives_no_outliers():

@@ -318,8 +318,8 @@ class _Rays:
         #: per lane, the sphere whose rim band the lane itself enters (the level's share
         #: of :attr:`frozen`); None if none
         self.now: Any = None
-        #: per lane, whether it is a twin of a glass sphere's rim or descends from one
-        #: (:attr:`~rtfit.integrator.footprint.Silhouettes.glass`); None if none
+        #: per lane, whose rim's twin it is or descends from
+        #: (:attr:`~rtfit.integrator.footprint.Silhouettes.kind`); None if none
         self.twin: Any = None
 
     def next_level(self, records: list, src: Any, na: int, parents: Any, par: Any,
@@ -331,7 +331,7 @@ class _Rays:
         if self.frozen is not None:
             self.frozen = dr.gather(mi.UInt32, self.frozen, parent)
         if self.twin is not None:
-            self.twin = dr.gather(mi.Bool, self.twin, parent)
+            self.twin = dr.gather(mi.UInt32, self.twin, parent)
         if self.room is not None:
             self.room = dr.gather(mi.Vector2f, self.room, parent)
 
@@ -355,8 +355,9 @@ class _Rays:
                      else dr.gather(mi.UInt32, self.frozen, at))
         self.now = silhouettes.frozen
         self.frozen = dr.select(self.now != limits.NONE, self.now, inherited)
-        twin = silhouettes.glass
-        self.twin = twin if self.twin is None else twin | dr.gather(mi.Bool, self.twin, at)
+        twin = silhouettes.kind
+        self.twin = (twin if self.twin is None
+                     else dr.maximum(twin, dr.gather(mi.UInt32, self.twin, at)))
         return at
 
     def freeze(self, grazing: Any) -> None:
@@ -546,8 +547,7 @@ def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, c
                  ) -> tuple[Any, tuple | None]:
     """A hit group's differentiated radiance: shading (``"local"``) or the background
     of children that end here (``"specular"``); and the specular group's children.
-    ``twin``: the lanes that are twins of glass spheres' rims or descend from one (None
-    if none)."""
+    ``twin``: per lane, whose rim's twin it is or descends from (None if none)."""
     # Only what the group's rules read is gathered.
     h0, radius = found.hit, take(found.radius)
     p = take(h0.p)

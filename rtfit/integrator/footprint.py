@@ -262,23 +262,19 @@ TWIN_GAP = 0.05
 #: more glass surfaces, come out too wide in a first-order footprint and overcount them
 HORIZON_DEPTH = 2
 
-#: a sphere's rim (but a glass sphere's: :data:`GLASS_BAND`) counts for the samples this
+#: a sphere's rim (but a glass sphere's: :data:`GLASS_BAND`; a mirror sphere's seen in a
+#: mirror or through glass: :data:`DEEP_MIRROR_BAND_PIXELS`) counts for the samples this
 #: many pixels inside and outside it, not a sample's cell: more samples, each with a
 #: smaller share, see the rim move, and one render's sum of their shares varies less
 #: (chosen by measurement with ``rtfit bench edges``: wider bands spread the rim's motion
-#: over more pixels than the image's own derivative covers)
+#: over more pixels than the image's own derivative covers). A mirror sphere's view turns
+#: by twice the angle of incidence's complement, which grows as the square root of the
+#: distance from the rim: what lies beside and behind it is squeezed into a thin ring
+#: along the rim that moves with the sphere, whose borders no footprint resolves; its
+#: band is frozen, and its twins read the checker, lit or emissive, box-filtered over
+#: their footprint (:data:`MIRROR_TWIN`), which puts the ring's motion on its borders as
+#: the differences do
 RIM_BAND_PIXELS = 0.4
-
-#: a mirror sphere's rim, seen directly, counts for the rays this share of its radius
-#: inside and outside it (at least :data:`RIM_BAND_PIXELS`). The view in a mirror sphere
-#: turns by twice the angle of incidence's complement, which grows as the square root of
-#: the distance from the rim: what lies beside and behind the sphere is squeezed into a
-#: thin ring along it, whose edges no footprint resolves, and which moves with the
-#: sphere. The inside twin passes this far in, where the view has turned by about 50° (a
-#: compromise found by measurement, the same at several image sizes: narrower bands leave
-#: the ring's motion to footprints too wide to see it, wider ones freeze views that do
-#: not move with the sphere alone)
-MIRROR_BAND = 0.1
 
 #: a glass sphere's rim counts for the rays this share of its radius inside and outside
 #: it, at every depth and whatever the image's size. Inside the rim the twin passes this
@@ -301,6 +297,10 @@ GLASS_BAND = 0.015
 DEEP_MIRROR_BAND_PIXELS = 0.012
 
 
+#: :attr:`Silhouettes.kind`: a glass sphere's rim's twin, a mirror sphere's seen directly
+GLASS_TWIN, MIRROR_TWIN = 1, 2
+
+
 @dataclass
 class Silhouettes:
     """Rays whose footprint a sphere's silhouette crosses, and their twins.
@@ -317,7 +317,7 @@ class Silhouettes:
     changes within a sliver of it faster than any sample resolves (the Fresnel term
     goes as the square root of the distance from the rim, and the reflected and
     refracted views are squeezed into it); so does a mirror sphere's seen directly,
-    whose view turns as that square root (:data:`MIRROR_BAND`). There the inside twin
+    whose view turns as that square root (see :data:`RIM_BAND_PIXELS`). There the inside twin
     passes a whole half-width inside, and the rays that hit the band between it and the rim keep
     their value but leave their derivative in the sphere's place and in the ray to the
     twins (:attr:`frozen`): the band's radiance, moving with the rim, changes the
@@ -335,9 +335,11 @@ class Silhouettes:
     #: the glass or mirror sphere whose rim band a level's ray hits (limits.NONE
     #: elsewhere): its derivative in that sphere and in the ray leaves to the twins
     frozen: Any
-    #: the twins of a glass sphere's rim: they and their descendants see the checker
-    #: box-filtered over their footprint (:attr:`~rtfit.integrator.intersect.Hit.twin`)
-    glass: Any
+    #: per lane, whose rim's twin it is: :data:`GLASS_TWIN` (they and their descendants
+    #: see an emitter's checker box-filtered over their footprint), :data:`MIRROR_TWIN` (a
+    #: mirror sphere's seen directly: a lit checker too), 0 for none
+    #: (:attr:`~rtfit.integrator.intersect.Hit.twin`)
+    kind: Any
 
     def weight(self, K: Any, ctx: Any, take: Any, o: Any, d: Any) -> Any:
         """The lanes' weight factor (differentiable in the rays and the spheres)."""
@@ -373,8 +375,8 @@ def _steep(K: Any) -> tuple[set, set]:
 
 def _rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
     """Per sphere: (index, sphere, g, its rim band's half-width (:data:`RIM_BAND_PIXELS`;
-    :data:`GLASS_BAND` for glass; for mirrors :data:`MIRROR_BAND` where the ``level``'s
-    rays see them directly, :data:`DEEP_MIRROR_BAND_PIXELS` deeper), the closest point's
+    :data:`GLASS_BAND` for glass; :data:`DEEP_MIRROR_BAND_PIXELS` for mirrors the
+    ``level``'s rays do not see directly), the closest point's
     t, the footprint's half-width there, the outward direction there, whether the ray
     starts outside, whether the sphere is glass or a mirror)."""
     glass, mirror = _steep(K)
@@ -387,9 +389,8 @@ def _rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
         outside = dr.squared_norm(co) > dr.square(s.radius * (1.0 + 1e-4))
         width = footprint_at(tc)
         band = GLASS_BAND * s.radius if s.mid in glass else width * (RIM_BAND_PIXELS * cells)
-        if s.mid in mirror:
-            band = (dr.maximum(band, MIRROR_BAND * s.radius) if level == 0
-                    else width * (DEEP_MIRROR_BAND_PIXELS * cells))
+        if s.mid in mirror and level > 0:
+            band = width * (DEEP_MIRROR_BAND_PIXELS * cells)
         yield (i, s, m - s.radius, band, tc, width, -perp / dr.maximum(m, limits.TINY),
                outside, s.mid in (glass | mirror))
 
@@ -507,8 +508,8 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
 
     A sphere's rim, a quad's edge or a plane's horizon (up to :data:`HORIZON_DEPTH`)
     counts where the ray passes it ahead within the footprint's half-width (a sphere's:
-    within :data:`RIM_BAND_PIXELS`, :data:`GLASS_BAND` or :data:`MIRROR_BAND`; near the
-    image's sides, ``room`` (pixels) from them, less: :func:`side_share`), nothing lies
+    within :data:`RIM_BAND_PIXELS`, :data:`GLASS_BAND` or :data:`DEEP_MIRROR_BAND_PIXELS`;
+    near the image's sides, ``room`` (pixels) from them, less: :func:`side_share`), nothing lies
     between, and the ray does not start on or in the sphere (on the quad, the plane).
     A lane counts the edge nearest it in its band's units, of those that no primitive
     the lane hits before them hides.
@@ -560,14 +561,16 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)  # (horizons: at infinity)
     best = dr.select(found, best, limits.NONE)
     frozen = dr.select(found & steep_best & (g_best < 0), best, limits.NONE)
-    glass, _ = _steep(K)
-    glass_rim = dr.full(mi.Bool, False, n)
+    glass, mirror = _steep(K)
+    kind = dr.zeros(mi.UInt32, n)
     for i, s in enumerate(K.t.spheres):
         if s.mid in glass:
-            glass_rim |= best == i
+            kind = dr.select(best == i, GLASS_TWIN, kind)
+        elif s.mid in mirror and level == 0:
+            kind = dr.select(best == i, MIRROR_TWIN, kind)
     # One kernel evaluates the mask and what the twins read (not one kernel each).
     dr.schedule(best, g_best, width_best, reach_best, weight_best, t_turn, out_best,
-                steep_best, frozen, glass_rim)
+                steep_best, frozen, kind)
     near = dr.compress(found)
     if dr.width(near) == 0:
         return None
@@ -593,6 +596,5 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
         turn=mi.Vector3f(*(tables.concat([dr.zeros(mi.Float, n), turns[0][c], turns[1][c]])
                            for c in range(3))),
         frozen=tables.concat([frozen, dr.full(mi.UInt32, limits.NONE, 2 * k)]),
-        glass=tables.concat([dr.full(mi.Bool, False, n),
-                             *[dr.gather(mi.Bool, glass_rim, near)] * 2]))
+        kind=tables.concat([dr.zeros(mi.UInt32, n), *[dr.gather(mi.UInt32, kind, near)] * 2]))
     return near2, sil

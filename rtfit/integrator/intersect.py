@@ -44,8 +44,9 @@ class Hit:
     #: and y (world units), and the sample's distances from the image's sides (pixels;
     #: :func:`~rtfit.integrator.footprint.side_share`); None without them
     cell: Any = None
-    #: derivative renders: lanes that are twins of a glass sphere's rim or descend from
-    #: one, which read the checker box-filtered over the footprint (None if none)
+    #: derivative renders: per lane, whose rim's twin it is or descends from
+    #: (:attr:`~rtfit.integrator.footprint.Silhouettes.kind`), which decides whether it
+    #: reads a checker box-filtered over the footprint (None if none)
     twin: Any = None
 
 

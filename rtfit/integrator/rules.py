@@ -98,13 +98,14 @@ def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
 
     With the hit's footprint (derivative renders), the colour's derivative includes
     the motion of the checker's borders across it (:func:`footprint.odd_share`). With
-    ``filter_twins`` (emitters), the twins of a glass sphere's rim (:attr:`Hit.twin`) see
-    the checker box-filtered over it. The rim's band ends where the views through the
-    glass are squeezed, their borders closer than a footprint: the inside twin's value
-    multiplies the rim's motion, and the rays beside it count the motion of the borders
-    through that filter, which the twin's value then meets. (A lit checker's twins read
-    it point by point: filtered, the image sum of a glass ball translated over a lit
-    floor drifted from the differences'.)
+    ``filter_twins`` (emitters), the twins of a glass sphere's rim and of a mirror
+    sphere's seen directly (:attr:`Hit.twin`) see the checker box-filtered over it; without
+    it (a lit checker), a mirror's twins only. The rim's band ends where the views
+    through the glass or in the mirror are squeezed, their borders closer than a
+    footprint: the inside twin's value multiplies the rim's motion, and the rays beside it
+    count the motion of the borders through that filter, which the twin's value then
+    meets. (A glass rim's twins read a lit checker point by point: filtered, the image sum
+    of a glass ball translated over a lit floor drifted from the differences'.)
     """
     mid = hit.mid
     colour = pick(ctx, mid, items, base, mi.Color3f(0.0))
@@ -118,9 +119,10 @@ def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
     if hit.uv_width is None:
         return picked
     moved = footprint.odd_share(hit.uv, dr.detach(size), hit.uv_width)
-    if hit.twin is not None and filter_twins:
+    if hit.twin is not None:
+        filtered = hit.twin > 0 if filter_twins else hit.twin == footprint.MIRROR_TWIN
         share = dr.detach(footprint.box_share(hit.uv, size, hit.uv_width))
-        picked = dr.select(hit.twin & odd_ok, dr.fma(share, other - colour, colour), picked)
+        picked = dr.select(filtered & odd_ok, dr.fma(share, other - colour, colour), picked)
     return picked + dr.select(odd_ok, moved * dr.detach(other - colour), 0.0)
 
 
