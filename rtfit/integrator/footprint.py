@@ -376,9 +376,9 @@ def _steep(K: Any) -> tuple[set, set]:
 def _rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
     """Per sphere: (index, sphere, g, its rim band's half-width (:data:`RIM_BAND_PIXELS`;
     :data:`GLASS_BAND` for glass; :data:`DEEP_MIRROR_BAND_PIXELS` for mirrors the
-    ``level``'s rays do not see directly), the closest point's
-    t, the footprint's half-width there, the outward direction there, whether the ray
-    starts outside, whether the sphere is glass or a mirror)."""
+    ``level``'s rays do not see directly), the closest point's t, the footprint's
+    half-width there, the outward direction there, whether the ray starts outside,
+    whether the sphere is glass or a mirror)."""
     glass, mirror = _steep(K)
     cells = 2 * max(1, math.isqrt(K.spp))  # (a pixel in half-widths of a cell)
     for i, s in enumerate(K.t.spheres):
