@@ -313,7 +313,7 @@ class _Rays:
             self.room = mi.Vector2f(mi.Float(dr.minimum(x, W - x)),
                                     mi.Float(dr.minimum(y, H - y)))
         #: per lane, the glass or mirror sphere whose rim band the lane or an ancestor hit
-        #: (:attr:`~rtfit.integrator.footprint.Silhouettes.frozen`); None if none
+        #: (:func:`~rtfit.integrator.footprint.grazed`); None if none
         self.frozen: Any = None
         #: per lane, the sphere whose rim band the lane itself enters (the level's share
         #: of :attr:`frozen`); None if none
@@ -351,22 +351,18 @@ class _Rays:
         self.silhouettes = silhouettes
         if self.room is not None:
             self.room = dr.gather(mi.Vector2f, self.room, at)
-        inherited = (dr.full(mi.UInt32, limits.NONE, dr.width(at)) if self.frozen is None
-                     else dr.gather(mi.UInt32, self.frozen, at))
-        self.now = silhouettes.frozen
-        self.frozen = dr.select(self.now != limits.NONE, self.now, inherited)
+        if self.frozen is not None:
+            self.frozen = dr.gather(mi.UInt32, self.frozen, at)
         twin = silhouettes.kind
         self.twin = (twin if self.twin is None
                      else dr.maximum(twin, dr.gather(mi.UInt32, self.twin, at)))
         return at
 
     def freeze(self, grazing: Any) -> None:
-        """Freeze the lanes that graze a glass or mirror sphere (:func:`footprint.grazed`)
-        where the level's twins froze none."""
-        self.now = (grazing if self.now is None
-                    else dr.select(self.now != limits.NONE, self.now, grazing))
-        self.frozen = (self.now if self.frozen is None
-                       else dr.select(self.now != limits.NONE, self.now, self.frozen))
+        """Freeze the lanes that graze a glass or mirror sphere (:func:`footprint.grazed`)."""
+        self.now = grazing
+        self.frozen = (grazing if self.frozen is None
+                       else dr.select(grazing != limits.NONE, grazing, self.frozen))
 
     def differentials(self) -> list[tuple[Any, Any]]:
         """The level's rays' differentials (origin, direction) over one sample spacing

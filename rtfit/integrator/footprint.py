@@ -317,12 +317,12 @@ class Silhouettes:
     changes within a sliver of it faster than any sample resolves (the Fresnel term
     goes as the square root of the distance from the rim, and the reflected and
     refracted views are squeezed into it); so does a mirror sphere's seen directly,
-    whose view turns as that square root (see :data:`RIM_BAND_PIXELS`). There the inside twin
-    passes a whole half-width inside, and the rays that hit the band between it and the rim keep
-    their value but leave their derivative in the sphere's place and in the ray to the
-    twins (:attr:`frozen`): the band's radiance, moving with the rim, changes the
-    image by dc·(L(−width) − L_outside), which the twins sample once instead of the
-    band's steep derivative, point by point.
+    whose view turns as that square root (see :data:`RIM_BAND_PIXELS`). There the inside
+    twin passes a whole half-width inside, and the rays that hit the band between it and
+    the rim keep their value but leave their derivative in the sphere's place and in the
+    ray to the twins (they are frozen: :func:`grazed`): the band's radiance, moving with
+    the rim, changes the image by dc·(L(−width) − L_outside), which the twins sample once
+    instead of the band's steep derivative, point by point.
     """
 
     prim: Any  # the sphere, quad or plane per lane (primitive index; limits.NONE: none)
@@ -332,9 +332,6 @@ class Silhouettes:
     #: image's sides the band the lane sees over its derivative's gain (:func:`side_share`)
     width: Any
     turn: Any  # twins: what their direction adds (0 elsewhere)
-    #: the glass or mirror sphere whose rim band a level's ray hits (limits.NONE
-    #: elsewhere): its derivative in that sphere and in the ray leaves to the twins
-    frozen: Any
     #: per lane, whose rim's twin it is: :data:`GLASS_TWIN` (they and their descendants
     #: see an emitter's checker box-filtered over their footprint), :data:`MIRROR_TWIN` (a
     #: mirror sphere's seen directly: a lit checker too), 0 for none
@@ -398,7 +395,7 @@ def _rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
 def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
     """Per sphere: (index, g, the rim band's half-width (:func:`_rims`), the closest
     point's t, the first surface's t, the outward direction there; where the rim is
-    ahead; whether its band is frozen (glass and mirrors: :attr:`Silhouettes.frozen`);
+    ahead; whether it is a glass or mirror sphere's (its band frozen: :func:`grazed`);
     how g changes with the ray (a function of its change in origin and direction))."""
     for i, s, g, band, tc, width, out, outside, steep in _rims(K, o, d, footprint_at, level):
         m = g + s.radius
@@ -411,11 +408,12 @@ def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
 
 def grazed(K: Any, o: Any, d: Any, pid: Any, diffs: list[tuple[Any, Any]], level: int) -> Any:
     """Per ray: the glass or mirror sphere it hits (``pid``, its nearest hit) from outside
-    within the sphere's rim band, limits.NONE elsewhere. Such rays are frozen
-    (:attr:`Silhouettes.frozen`) whether or not the band has twins there (another edge
-    may be nearer in its band's units; the footprint may be too wide for a straight
-    edge): the derivative of a hit that grazes the sphere grows as one over the cosine,
-    and a single sample would make its pixel an outlier."""
+    within the sphere's rim band, limits.NONE elsewhere (None if the scene has no such
+    sphere). Such rays are frozen: their derivative in that sphere and in the ray leaves
+    to the band's twins (:class:`Silhouettes`), and where the band has none there
+    (another edge nearer in its band's units, a footprint too wide for a straight edge),
+    it is dropped: the derivative of a hit that grazes the sphere grows as one over the
+    cosine, and a single sample would make its pixel an outlier."""
     glass, mirror = _steep(K)
     if not any(s.mid in (glass | mirror) for s in K.t.spheres):
         return None
@@ -560,7 +558,6 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     found = best != limits.NONE
     found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)  # (horizons: at infinity)
     best = dr.select(found, best, limits.NONE)
-    frozen = dr.select(found & steep_best & (g_best < 0), best, limits.NONE)
     glass, mirror = _steep(K)
     kind = dr.zeros(mi.UInt32, n)
     for i, s in enumerate(K.t.spheres):
@@ -570,7 +567,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
             kind = dr.select(best == i, MIRROR_TWIN, kind)
     # One kernel evaluates the mask and what the twins read (not one kernel each).
     dr.schedule(best, g_best, width_best, reach_best, weight_best, t_turn, out_best,
-                steep_best, frozen, kind)
+                steep_best, kind)
     near = dr.compress(found)
     if dr.width(near) == 0:
         return None
@@ -595,6 +592,5 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
         width=tables.concat([weight_best, weight, weight]),
         turn=mi.Vector3f(*(tables.concat([dr.zeros(mi.Float, n), turns[0][c], turns[1][c]])
                            for c in range(3))),
-        frozen=tables.concat([frozen, dr.full(mi.UInt32, limits.NONE, 2 * k)]),
         kind=tables.concat([dr.zeros(mi.UInt32, n), *[dr.gather(mi.UInt32, kind, near)] * 2]))
     return near2, sil
