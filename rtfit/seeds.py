@@ -1,7 +1,10 @@
 """Every seed rtfit derives from a run's seed, from one plan: (purpose, index) → 32 bits.
 
-A purpose owns a block of offsets from the run's seed ``base``; its ``index``-th
-render takes ``(base + start + stride · index) mod 2³²``:
+A run's seed ``s`` (a fit's ``seed`` option) becomes its ``base`` = :func:`run_base` (s)
+= s · :data:`RUN_MULTIPLIER` mod 2³², which keeps 0 and spreads nearby seeds far
+apart, so that fits whose seeds differ by less than :data:`DISTINCT_RUNS` share no
+render's seed: each is an independent trial. A purpose owns a block of offsets from
+``base``; its ``index``-th render takes ``(base + start + stride · index) mod 2³²``:
 
 ===============  ==========  ==========  ======  =============================================
 purpose          start       indices     stride  the renders
@@ -28,6 +31,10 @@ from __future__ import annotations
 from typing import NamedTuple
 
 SEED_RANGE = 2**32  # renders take 32-bit seeds
+#: An odd multiplier (a bijection of the 32-bit seeds) near 2³² over the golden ratio.
+RUN_MULTIPLIER = 0x9E3779B1
+#: Runs whose seeds differ by less than this get bases at least :data:`RUN_SPAN` apart.
+DISTINCT_RUNS = 2**20
 
 
 class Block(NamedTuple):
@@ -49,6 +56,18 @@ PLAN: dict[str, Block] = {
 }
 #: Purposes whose seeds meet within one run.
 GROUPS = {"fit": ("pattern", "valley"), "compare": ("compare-course", "compare-stock")}
+#: The offsets one fit's blocks span from its base.
+RUN_SPAN = max(PLAN[p].offsets()[-1] for p in GROUPS["fit"]) + 1
+
+
+def run_base(seed: int) -> int:
+    """The base of the run whose seed is ``seed``: ``seed · RUN_MULTIPLIER mod 2³²``.
+
+    Examples:
+        >>> run_base(0), run_base(1)
+        (0, 2654435761)
+    """
+    return (int(seed) * RUN_MULTIPLIER) % SEED_RANGE
 
 
 def seed(purpose: str, index: int = 0, base: int = 0) -> int:

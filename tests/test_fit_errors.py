@@ -86,6 +86,19 @@ def test_the_models_share_of_the_error_bar_is_the_scatter_of_its_sample_patterns
     assert all(f.stderr["glass.eta"] >= f.stderr_model["glass.eta"] * (1 - 1e-9) for f in fits)
 
 
+def test_a_fits_models_render_the_patterns_of_its_seeds_base():
+    from rtfit import seeds
+    from rtfit.fitting import FitOptions, FitProblem
+    from rtfit.fitting._levels import Clock, make_level
+
+    scene = rtfit.parse_cfg(BALL)
+    problem = FitProblem.build(scene, np.full((48, 64, 3), 0.5, np.float32), ["glass.eta"],
+                               options=FitOptions(seed=3))
+    level = make_level(problem, "final", 1, 4, Clock(), 0.1, patterns=2)
+    assert level.model._seeds() == [seeds.seed("pattern", k, seeds.run_base(3))
+                                    for k in range(2)]
+
+
 def test_an_all_black_target_is_unidentifiable():
     scene = rtfit.parse_cfg(BALL)
     with pytest.warns(IdentifiabilityWarning, match="constant"):

@@ -262,6 +262,20 @@ def test_a_fits_seeds_are_disjoint_for_every_allowed_option(base: int) -> None:
     assert all(0 <= s < 2**32 for s in worst)
 
 
+def test_fits_with_nearby_seeds_share_no_render_seed() -> None:
+    """Bases of seeds d apart lie d · RUN_MULTIPLIER apart (mod 2³²): every d below
+    DISTINCT_RUNS keeps them a fit's whole span apart, so nearby seeds are independent."""
+    from rtfit.fitting import _options
+
+    assert seeds.run_base(0) == 0  # seed 0 renders the recorded seeds
+    d = np.arange(1, seeds.DISTINCT_RUNS, dtype=np.uint64)
+    gap = (d * np.uint64(seeds.RUN_MULTIPLIER)) % np.uint64(seeds.SEED_RANGE)
+    assert int(np.minimum(gap, np.uint64(seeds.SEED_RANGE) - gap).min()) >= seeds.RUN_SPAN
+    worst = [set(fit_seeds(seeds.run_base(s), _options.MAX_PATTERNS,
+                           _options.MAX_VALLEY_PATTERNS)) for s in range(4)]
+    assert all(not a & b for i, a in enumerate(worst) for b in worst[i + 1:])
+
+
 def test_options_that_would_leave_their_seed_block_are_refused() -> None:
     from rtfit.fitting import _options
 

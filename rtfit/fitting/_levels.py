@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from rtfit import seeds
 from rtfit.fitting import _solve, _valley
 from rtfit.fitting._model import RenderModel, Tally
 from rtfit.fitting._options import FitOptions
@@ -69,7 +70,8 @@ def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,
                                                problem.excluded, problem.quantisation, k)
     used = np.flatnonzero((np.repeat(mask[:, :, None], 3, axis=2) & ~excluded).reshape(-1))
     opts = problem.options
-    model = RenderModel(problem.scene, params, size=size, spp=spp, seed=opts.seed,
+    model = RenderModel(problem.scene, params, size=size, spp=spp,
+                        seed=seeds.run_base(opts.seed),
                         patterns=patterns if spp > 1 else 1, fresnel=opts.fresnel,
                         steps=fd_steps(problem.scene, params, values, size),
                         jacobian=opts.jacobian, ray_offset=opts.ray_offset, tally=clock.tally)

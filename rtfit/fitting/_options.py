@@ -84,7 +84,8 @@ class FitOptions:
     downsample: int | None = option(None, range=(1, None), optional=True)
     max_steps: int = option(64, "step budget of each solver stage (default {default})",
                             metavar="N", range=(1, 100_000))
-    seed: int = option(0, "the model's first sample pattern (default {default})",
+    seed: int = option(0, "seed of the model's sample patterns (default {default}; fits "
+                       "with seeds less than 2**20 apart share none)",
                        metavar="S", range=(0, seeds.SEED_RANGE - 1))
     patterns: int = option(2, "sample patterns the final renders average (default "
                            "{default}; their spread is the model's own error)", metavar="N",
