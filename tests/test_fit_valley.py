@@ -146,6 +146,27 @@ def test_the_search_settles_the_valley_whichever_distance_the_scene_file_gives(p
     assert np.sign(m["glass.eta"]) == np.sign(m["sphere0.radius"]) != 0
 
 
+def test_the_search_renders_only_what_its_points_change(photo, monkeypatch):
+    """After its first point the search renders the pixels the polish's differences
+    changed (and their neighbours): the fit is the one whole renders give, bit for bit."""
+    from rtfit.fitting._model import RenderModel
+
+    regions = []
+    with_region = RenderModel.with_region
+
+    def spy(model, region):
+        regions.append(region.pixels.size / (model.size[0] * model.size[1]))
+        return with_region(model, region)
+
+    monkeypatch.setattr(RenderModel, "with_region", spy)
+    part = _fit(_ball(1.5), photo, valley_patterns=4)
+    monkeypatch.setattr(RenderModel, "with_region", lambda model, region: model)
+    whole = _fit(_ball(1.5), photo, valley_patterns=4)
+    assert part.valley is not None and len(regions) == 2 and max(regions) < 0.5
+    assert (part.estimates, part.stderr, part.renders) == (whole.estimates, whole.stderr,
+                                                          whole.renders)
+
+
 def test_valley_patterns_must_be_a_small_non_negative_integer(photo):
     for value in (-1, 65, True, 2.0):
         with pytest.raises(ParameterError, match="valley_patterns must be"):

@@ -41,6 +41,21 @@ def test_cutoff_must_be_a_finite_number_at_least_zero(cutoff):
         Renderer("scenes/reflect.cfg", cutoff=cutoff, size=(8, 6))
 
 
+@pytest.mark.parametrize("spp", [1, 16])
+def test_a_subset_render_gives_its_pixels_a_whole_renders_values(monkeypatch, integrator, spp):
+    """Pixels anywhere in the image, in one piece and in pieces of 32 pixels: bit for bit
+    (sample positions are hashes of pixel, sample and seed)."""
+    r = Renderer("scenes/refract.cfg", spp=spp, size=(64, 48))
+    whole = r.render(seed=5).reshape(-1, 3)
+    pixels = np.random.default_rng(1).choice(64 * 48, 700, replace=False).astype(np.uint32)
+    render = r.integrator.render_pixels
+    for _ in range(3):  # the first traced, the second recorded, the third replayed
+        np.testing.assert_array_equal(render(r.mi_scene, pixels, seed=5, spp=spp),
+                                      whole[pixels])
+    monkeypatch.setattr(integrator, "SINGLE_PIECE_SAMPLES", 32 * spp)
+    np.testing.assert_array_equal(render(r.mi_scene, pixels, seed=5, spp=spp), whole[pixels])
+
+
 def test_progress_reports_samples_and_pieces_do_not_change_the_image(monkeypatch, integrator):
     scene = rtfit.load_cfg("scenes/refract.cfg")
     whole = Renderer(scene, spp=4, size=(96, 72)).render(seed=3)  # one piece

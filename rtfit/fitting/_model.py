@@ -84,6 +84,7 @@ class RenderModel(ForwardModel):
         self.directions: np.ndarray | None = None
         self.shrunk = False  # steps other than those that move edges by half a pixel
         self.reuse = REUSE
+        self.region: Region | None = None
         self.sources = tuple(dict.fromkeys(q.source for q in self.params))
         self.mi_scene = load(to_mitsuba(scene, fresnel=fresnel, spp=self.spp, size=self.size,
                                         ray_offset=ray_offset))
@@ -125,10 +126,20 @@ class RenderModel(ForwardModel):
         if (hit := self._images.get(key)) is not None:
             self._images.move_to_end(key)
             return hit
+        region = self.region
+        base = None if region is None or np.array_equal(theta, region.base) or \
+            not region.holds(theta, self._vectors) else self.image(region.base, seed)
         t0 = time.perf_counter()
         self._assign(self._mitsuba_values(theta))
-        out = np.asarray(self.mi_scene.integrator().render(self.mi_scene, seed=seed, spp=self.spp),
-                         dtype=np.float64).reshape(-1)
+        integrator = self.mi_scene.integrator()
+        if base is None:
+            out = np.asarray(integrator.render(self.mi_scene, seed=seed, spp=self.spp),
+                             dtype=np.float64).reshape(-1)
+        else:
+            out = base.reshape(-1, 3).copy()
+            out[region.pixels] = integrator.render_pixels(self.mi_scene, region.pixels,
+                                                          seed=seed, spp=self.spp)
+            out = out.reshape(-1)
         out.setflags(write=False)
         self._count(t0)
         if keep:
@@ -182,6 +193,11 @@ class RenderModel(ForwardModel):
         """The same model (sharing its renders and Jacobians) letting a finite-difference
         Jacobian centred within ``reuse`` of every step from θ serve at θ."""
         return self._copy(reuse=float(reuse))
+
+    def with_region(self, region: Region) -> RenderModel:
+        """The same model (sharing its renders) rendering only ``region``'s pixels at the
+        points it holds, the rest taken from its base render."""
+        return self._copy(region=region)
 
     def with_jacobian(self, jacobian: str) -> RenderModel:
         """The same model with another Jacobian mode (``"fd"`` or ``"ad"``)."""
@@ -267,6 +283,37 @@ class RenderModel(ForwardModel):
         self._count(t0)
         self._assign(base)  # leave no gradient-tracked values behind
         return np.stack(cols, axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Region:
+    """The pixels (flat indices) where renders near ``base`` can differ from its render:
+    those where a central difference along some column of the model's half-steps
+    changed the image, and their neighbours (:func:`region`). A move Δθ = Σ cⱼ·vⱼ along
+    those columns with Σ |cⱼ| ≤ 1 carries every edge no further than one of them does
+    (edges move linearly); a point is held within ``REGION_REACH`` of that."""
+
+    pixels: np.ndarray
+    base: np.ndarray
+
+    def holds(self, theta: np.ndarray, vectors: np.ndarray) -> bool:
+        c = np.linalg.solve(vectors, np.asarray(theta, dtype=np.float64) - self.base)
+        return bool(np.sum(np.abs(c)) <= REGION_REACH)
+
+
+#: A region holds the points within this fraction of its steps' reach (see :class:`Region`).
+REGION_REACH = 0.5
+
+
+def region(changed: np.ndarray, base: np.ndarray) -> Region:
+    """The :class:`Region` of the (H, W) pixels that ``changed`` over the steps at
+    ``base`` and of their four neighbours."""
+    grown = changed.copy()
+    grown[1:] |= changed[:-1]
+    grown[:-1] |= changed[1:]
+    grown[:, 1:] |= changed[:, :-1]
+    grown[:, :-1] |= changed[:, 1:]
+    return Region(np.flatnonzero(grown).astype(np.uint32), np.array(base, dtype=np.float64))
 
 
 def _key(theta: np.ndarray, seed: int) -> bytes:

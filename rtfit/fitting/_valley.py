@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rtfit.fitting._model import region
 from rtfit.fitting._residual import Residual
 from rtfit.fitting._solve import Outcome, Step
 
@@ -102,7 +103,6 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         return None
     strong, s_strong, v_strong = u_mat[:, :-1], s[:-1], vt[:-1].T
     unit = math.sqrt(s2) / s[-1] * vt[-1]
-    renders0 = judge.model.renders + res.model.renders
     seen: dict[float, tuple[float, np.ndarray, float]] = {}  # t: loss, judged point, size
     floor: dict[float, tuple[np.ndarray, float]] = {}  # t: the polish's re-solved point, size
 
@@ -129,6 +129,19 @@ def search(res: Residual, judge: Residual, outcome: Outcome,
         return True
 
     window = WINDOW * SPACING
+    # the first point (re-solved from the polish's end, whose renders it has) is each
+    # model's base: the points after it render the pixels that the steps change
+    first = res._patterns(outcome.y, jacobians=False)
+    if first is None:
+        return None
+    width, height = res.model.size
+    changed = np.zeros(width * height, dtype=bool)
+    changed[res.used[np.any(jac[:, :res.p] != 0, axis=1)] // 3] = True
+    changed = changed.reshape(height, width)
+    y0 = outcome.y + strong_step(first[0])
+    res = res.with_model(res.model.with_region(region(changed, res.split(outcome.y)[0])))
+    judge = judge.with_model(judge.model.with_region(region(changed, judge.split(y0)[0])))
+    renders0 = judge.model.renders + res.model.renders
     # outwards from the polish's end, each point read off those before it
     if not all(point(k * SPACING) for k in (0, -1, 1, -2, 2)):
         return None

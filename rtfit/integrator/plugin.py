@@ -18,7 +18,7 @@ import mitsuba as mi
 import numpy as np
 
 from rtfit import _mitsuba
-from rtfit.integrator import rules, schedule
+from rtfit.integrator import limits, rules, schedule
 from rtfit.integrator.derivative import backward, forward_columns
 from rtfit.integrator.frozen import Freezer
 from rtfit.integrator.kernel import Kernel, Settings, make_kernel
@@ -64,6 +64,7 @@ def _make_class() -> type:
             self.memory = schedule.Memory()
             #: primal renders (``render``) replay the kernels recorded for their layout
             self.frozen = Freezer(lambda K: schedule.whole(K)[0])
+            self.frozen_subsets = Freezer(schedule.subset)
 
         # -- Mitsuba's integrator interface ---------------------------------------------
         def render(self, scene: mi.Scene, sensor: Any = 0, seed: Any = 0, spp: int = 0,
@@ -130,6 +131,24 @@ def _make_class() -> type:
                 image, rays, shadows = schedule.render(
                     self._kernel(scene, sensor, seed, spp), self.memory, progress)
                 return Result(np.array(image, dtype=np.float32), rays, shadows)
+
+        def render_pixels(self, scene: mi.Scene, pixels: np.ndarray, sensor: Any = 0,
+                          seed: int = 0, spp: int = 0) -> np.ndarray:
+            """The (n, 3) float32 values of the pixels ``pixels`` (flat indices): those a
+            whole render gives them, bit for bit (in pieces of at most
+            ``limits.SINGLE_PIECE_SAMPLES`` samples)."""
+            with _lock, dr.suspend_grad():
+                K = self._kernel(scene, sensor, seed, spp)
+                rows = np.asarray(pixels, dtype=np.uint32)
+                piece = max(1, limits.SINGLE_PIECE_SAMPLES // (K.spp * K.light_chunks()))
+                out = []
+                for at in range(0, rows.size, piece):
+                    part = rows[at:at + piece]
+                    values = self.frozen_subsets(dataclasses.replace(
+                        K, rows=mi.UInt32(part), lanes=int(part.size)))
+                    dr.eval(values)
+                    out.append(np.array(values, dtype=np.float32).reshape(-1, 3))
+                return np.concatenate(out) if out else np.zeros((0, 3), np.float32)
 
         def _kernel(self, scene: mi.Scene, sensor: Any, seed: Any, spp: int) -> Kernel:
             return kernel(self.settings, self.memory, scene, sensor, seed, spp)

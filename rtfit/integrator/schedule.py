@@ -52,6 +52,13 @@ def whole(K: Kernel) -> tuple[Any, Any, Any]:
     return mi.TensorXf(dr.ravel(L), shape=(H, W, 3)), rays, shadows
 
 
+def subset(K: Kernel) -> Any:
+    """The flat (n·3) radiance of the pixels ``K.rows`` (``K.lanes`` of them), not
+    evaluated: the values a whole render gives them."""
+    L, _, _ = primal(K, K.lanes, 0, 0, K.spp, rows=K.rows, chunks=K.light_chunks())
+    return dr.ravel(L / K.spp if K.spp > 1 else L)
+
+
 def render(K: Kernel, memory: Memory, progress: Callable[[int, int], None] | None,
            image: Callable[[Kernel], Any] | None = None) -> tuple[Any, int, int]:
     """The image (an evaluated-on-demand tensor), nearest-hit rays and shadow rays.
