@@ -549,8 +549,15 @@ def _staircase(fit: Fit, state: State, judge: bool = True) -> State:
     deviations of the difference, the polish starts again from it (its end judged here
     once more, without a judge). Otherwise the point is a minimum of the loss actually
     rendered: converged, the predicted step (in v = y/scale) joining the error bars, so
-    that the minimum the model predicts lies within them."""
+    that the minimum the model predicts lies within them. A converged pixel-integrated
+    fit's bars take its predicted remaining step likewise (where no smaller step lowered
+    the loss, up to √ctol standard errors; the valley search's bars have their own)."""
     out = state.outcome
+    if out.status is FitStatus.CONVERGED and out.at is not None and out.decrement > 0 and \
+            state.final.model.spp > 1 and state.valley is None and "staircase" not in OFF:
+        step = np.linalg.lstsq(out.at.jacobian, -out.at.residual, rcond=None)[0]
+        step = step / state.res.scale
+        return dataclasses.replace(state, extra=state.extra + (np.outer(step, step),))
     if "staircase" in OFF or out.status is not FitStatus.STALLED or out.at is None or \
             not out.decrement <= STAIRCASE:  # (NaN: no prediction)
         return state
