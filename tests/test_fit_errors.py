@@ -86,6 +86,41 @@ def test_the_models_share_of_the_error_bar_is_the_scatter_of_its_sample_patterns
     assert all(f.stderr["glass.eta"] >= f.stderr_model["glass.eta"] * (1 - 1e-9) for f in fits)
 
 
+def test_a_converged_fits_error_bars_reach_the_minimum_its_solver_predicts():
+    """Where no smaller step lowers the sampled loss, a polish up to 3 standard errors from
+    the minimum its linear model predicts is converged: its error bar on η must reach that
+    minimum, as a stall's does. (Which seeds stop where depends on the CPU's rounding; on
+    an AVX2 machine seed 1 stops 2.9 standard errors away, beyond its bar without the step.)"""
+    import warnings
+
+    from rtfit.fitting import FitOptions, FitProblem, _run, _verdict
+
+    scene = ball_scene("photo.cfg", (100, 76), values={"glass.eta": 1.5046})
+    target = make_photo_target(rtfit.render(scene, spp=64, fresnel="exact", seed=9),
+                               exposure=0.8, noise=0.01, seed=0)
+    end = _run.STAGES.index(_run._staircase)
+    for seed in range(4):
+        problem = FitProblem.build(scene.with_values({"glass.eta": 1.5}), target,
+                                   ["glass.eta"], options=FitOptions(
+                                       exposure="free", fresnel="exact", seed=seed))
+        fit, state = _run._start(problem, None)
+        for stage in _run.STAGES[:end]:
+            state = stage(fit, state)
+        out = state.outcome
+        if out.status != "converged":
+            continue
+        step = np.linalg.lstsq(out.at.jacobian, -out.at.residual, rcond=None)[0]
+        predicted = state.res.split(out.y + step)[0][0] - state.theta[0]
+        for stage in _run.STAGES[end:]:
+            state = stage(fit, state)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            result = _verdict.finish(fit, state)
+        assert result.converged
+        # (the bar's square is J's variance plus the step's: at least the step)
+        assert result.stderr["glass.eta"] >= abs(predicted) * (1 - 1e-9), (seed, predicted)
+
+
 def test_a_fits_models_render_the_patterns_of_its_seeds_base():
     from rtfit import seeds
     from rtfit.fitting import FitOptions, FitProblem
