@@ -126,9 +126,11 @@ class RenderModel(ForwardModel):
         if (hit := self._images.get(key)) is not None:
             self._images.move_to_end(key)
             return hit
-        region = self.region
-        base = None if region is None or np.array_equal(theta, region.base) or \
-            not region.holds(theta, self._vectors) else self.image(region.base, seed)
+        region, base = self.region, None
+        if region is not None and not np.array_equal(theta, region.base) and \
+                region.holds(theta, self._vectors) and \
+                (base := region.images.get(seed)) is None:
+            base = region.images[seed] = self.image(region.base, seed)
         t0 = time.perf_counter()
         self._assign(self._mitsuba_values(theta))
         integrator = self.mi_scene.integrator()
@@ -291,10 +293,12 @@ class Region:
     those where a central difference along some column of the model's half-steps
     changed the image, and their neighbours (:func:`region`). A move Δθ = Σ cⱼ·vⱼ along
     those columns with Σ |cⱼ| ≤ 1 carries every edge no further than one of them does
-    (edges move linearly); a point is held within ``REGION_REACH`` of that."""
+    (edges move linearly); a point is held within ``REGION_REACH`` of that. ``images``:
+    the base's render by seed, kept while the region is."""
 
     pixels: np.ndarray
     base: np.ndarray
+    images: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)
 
     def holds(self, theta: np.ndarray, vectors: np.ndarray) -> bool:
         c = np.linalg.solve(vectors, np.asarray(theta, dtype=np.float64) - self.base)

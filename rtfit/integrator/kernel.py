@@ -196,8 +196,8 @@ class Kernel:
     radiance_bound: float = 0.0  # the weight cut-off's bounds
     gain: float = 1.0
     real: Reals = field(default_factory=lambda: reals("single"))  # the values' types
-    rows: Any = None  # a subset render's pixel indices (UInt32), and their count:
-    lanes: int = 0
+    rows: Any = None  # a subset render's pixel indices (UInt32) ...
+    lanes: int = 0  # ... and their count
 
     @property
     def fresnel(self) -> str:
