@@ -89,8 +89,8 @@ def test_the_models_share_of_the_error_bar_is_the_scatter_of_its_sample_patterns
 def test_a_converged_fits_error_bars_reach_the_minimum_its_solver_predicts():
     """Where no smaller step lowers the sampled loss, a polish up to 3 standard errors from
     the minimum its linear model predicts is converged: its error bar on η must reach that
-    minimum, as a stall's does. (Which seeds stop where depends on the CPU's rounding; on
-    an AVX2 machine seed 1 stops 2.9 standard errors away, beyond its bar without the step.)"""
+    minimum, as a stall's does. (Which seeds stop where depends on the CPU's rounding; the
+    bound holds for every converged one, and some stop beyond their bar without the step.)"""
     import warnings
 
     from rtfit.fitting import FitOptions, FitProblem, _run, _verdict
