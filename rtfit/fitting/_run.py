@@ -555,9 +555,7 @@ def _staircase(fit: Fit, state: State, judge: bool = True) -> State:
     out = state.outcome
     if out.status is FitStatus.CONVERGED and out.at is not None and out.decrement > 0 and \
             state.final.model.spp > 1 and state.valley is None and "staircase" not in OFF:
-        step = np.linalg.lstsq(out.at.jacobian, -out.at.residual, rcond=None)[0]
-        step = step / state.res.scale
-        return dataclasses.replace(state, extra=state.extra + (np.outer(step, step),))
+        return _bars_with_step(state, out.at.gauss_newton_step())
     if "staircase" in OFF or out.status is not FitStatus.STALLED or out.at is None or \
             not out.decrement <= STAIRCASE:  # (NaN: no prediction)
         return state
@@ -565,7 +563,7 @@ def _staircase(fit: Fit, state: State, judge: bool = True) -> State:
         quality = _quality(fit.opts, state.final, state.theta, state.log_gain)
     if quality > STAIRCASE_VERDICT:
         return state
-    step = np.linalg.lstsq(out.at.jacobian, -out.at.residual, rcond=None)[0]
+    step = out.at.gauss_newton_step()
     if judge and out.decrement > STAIRCASE_JUDGED and state.final.model.spp > 1 and \
             "staircase_judge" not in OFF:
         theta, log_gain = state.res.split(out.y + step)
@@ -586,10 +584,15 @@ def _staircase(fit: Fit, state: State, judge: bool = True) -> State:
     reason = (f"no step lowers the loss and the residual is at the noise; the solver's "
               f"model puts the minimum {out.decrement:.2g} standard errors away, on the "
               f"model's sampling staircase, and the error bars include that step")
+    return _bars_with_step(dataclasses.replace(state, outcome=dataclasses.replace(
+        out, status=FitStatus.CONVERGED, reason=reason)), step)
+
+
+def _bars_with_step(state: State, step: np.ndarray) -> State:
+    """``state`` with the solver's predicted ``step`` (its coordinates y) joining the error
+    bars, as a covariance in v = y/scale."""
     step = step / state.res.scale
-    return dataclasses.replace(
-        state, outcome=dataclasses.replace(out, status=FitStatus.CONVERGED, reason=reason),
-        extra=state.extra + (np.outer(step, step),))
+    return dataclasses.replace(state, extra=state.extra + (np.outer(step, step),))
 
 
 def _noise_free_bars(fit: Fit, state: State) -> State:
@@ -640,7 +643,7 @@ def _check_ad(fit: Fit, state: State) -> State:
         return dataclasses.replace(state, outcome=dataclasses.replace(
             state.outcome, reason=f"{out.reason}; central differences at its end put their "
                                   f"model's minimum {dec:.2g} standard errors away"))
-    step = np.linalg.lstsq(lin.jacobian, -lin.residual, rcond=None)[0]
+    step = lin.gauss_newton_step()
     with fit.clock.phase("solver"):
         lowers = res.evaluate(out.y + step) < lin.loss
     if not lowers:

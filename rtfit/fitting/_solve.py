@@ -323,6 +323,11 @@ class Linearization:
         """Twice the decrease the Gauss–Newton model still predicts (ρ's head, squared)."""
         return float(self.rho[:-1] @ self.rho[:-1])
 
+    def gauss_newton_step(self) -> np.ndarray:
+        """The step to the minimum of the linear model, −J⁺r (``residual`` and
+        ``jacobian`` known)."""
+        return np.linalg.lstsq(self.jacobian, -self.residual, rcond=None)[0]
+
     def move2(self, step: np.ndarray) -> float:
         """‖J·step‖²."""
         m = self.big @ step

@@ -197,7 +197,7 @@ class Kernel:
     gain: float = 1.0
     real: Reals = field(default_factory=lambda: reals("single"))  # the values' types
     rows: Any = None  # a subset render's pixel indices (UInt32) ...
-    lanes: int = 0  # ... and their count
+    lanes: int = 0  # ... and their count (part of a frozen subset render's key)
 
     @property
     def fresnel(self) -> str:
