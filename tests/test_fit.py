@@ -530,9 +530,9 @@ def test_mitsubas_ray_offset_removes_the_bias_it_puts_into_stock_targets():
 
 
 def test_a_fit_runs_numpys_openblas_on_one_thread_and_restores_its_count():
-    from rtfit.fitting import _solve
+    from rtfit import _runtime
 
-    blas = _solve._openblas()
+    blas = _runtime._openblas()
     assert blas is not None  # numpy's wheel bundles OpenBLAS
     get, put = blas
     before = get()

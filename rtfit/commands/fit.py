@@ -149,12 +149,11 @@ def run(args: argparse.Namespace) -> int:
                    {"--json": args.json, "--save-render": args.save_render,
                     "--save-residual": args.save_residual, "--save-scene": args.save_scene})
 
-    from rtfit import _mitsuba
+    from rtfit import _mitsuba, _runtime
     from rtfit.cfg import load_cfg
-    from rtfit.fitting import _solve
 
     scene = load_cfg(args.scene)
-    _solve.preload()  # JAX loads while Mitsuba does, the target is read and renders run
+    _runtime.preload()  # JAX loads while Mitsuba does, the target is read and renders run
     _mitsuba.mitsuba()
 
     from rtfit.fitting import FitOptions, fit

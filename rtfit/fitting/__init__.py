@@ -71,9 +71,9 @@ def __dir__() -> list[str]:
 
 def solve(problem: FitProblem, progress: Callable[[FitStep], None] | None = None) -> FitResult:
     """Fit a built :class:`FitProblem`; a failed fit is data in the result (no raise).
-    numpy's OpenBLAS runs on one thread meanwhile (:func:`rtfit.fitting._solve.one_blas_thread`)."""
+    numpy's OpenBLAS runs on one thread meanwhile (:func:`rtfit._runtime.one_blas_thread`)."""
+    from rtfit._runtime import one_blas_thread
     from rtfit.fitting._run import run
-    from rtfit.fitting._solve import one_blas_thread
 
     with one_blas_thread():
         return run(problem, progress)

@@ -21,7 +21,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rtfit import seeds
+from rtfit import _runtime, seeds
 from rtfit.fitting import _diagnose, _solve, _valley
 from rtfit.fitting._levels import Clock, Fit, Level, State, make_level
 from rtfit.fitting._model import RenderModel
@@ -179,7 +179,7 @@ def _start(problem: FitProblem, progress: Callable[[FitStep], None] | None) -> t
         from rtfit import _mitsuba
 
         _mitsuba.mitsuba()  # JAX loading in the background (the solver steps wait for it)
-        _solve.preload()
+        _runtime.preload()
     opts = problem.options
     with clock.phase("setup"):
         solver, solver_name = _solve.make_solver(opts.solver)
