@@ -295,6 +295,25 @@ def test_the_plugin_reports_and_keeps_its_edges_setting(lamp):
     assert "edges=True" in str(Renderer(lamp).integrator)
 
 
+def test_a_models_point_derivatives_leave_the_plugins_edges_on(lamp):
+    """A fit's model asks one render for the point samples' own derivative (the plugin's
+    ``edges`` replaced for that render alone): a uniform emitter's radius changes none of
+    them, while the plugin's own derivative, before and after, sees its rim move."""
+    from rtfit.fitting._model import RenderModel
+    from rtfit.fitting._params import initial_values, resolve
+    from rtfit.fitting._steps import fd_steps
+
+    params = resolve(lamp, ["sphere0.radius"])
+    theta = initial_values(lamp, params)
+    model = RenderModel(lamp, params, size=SIZE, spp=AD_SPP, jacobian="ad",
+                        steps=fd_steps(lamp, params, theta, SIZE))
+    before = model.jacobian_at(theta)
+    points = model.with_point_derivatives().jacobian_at(theta)
+    after = model.with_seed(1).jacobian_at(theta)
+    assert not np.any(points)
+    assert abs(before.sum()) > 10 and abs(after.sum()) > 10, (before.sum(), after.sum())
+
+
 def test_silhouette_twins_and_their_descendants_carry_no_value():
     """The image is linear in the backdrop's radiance, so central differences over two
     renders with the same samples are its exact derivative. The AD derivative's box

@@ -206,6 +206,20 @@ def test_a_noise_free_fit_stuck_on_the_staircase_has_error_bars_that_reach_the_t
     assert off_by(r) < WITHIN
 
 
+@pytest.mark.parametrize("solver", ["gauss-newton", "dogleg"])
+@pytest.mark.parametrize("start", [1.44, 1.83])
+def test_a_noise_free_fit_that_ends_on_a_flip_has_error_bars_that_reach_the_truth(solver,
+                                                                                 start):
+    """These solvers' refinements can end with a sample exactly on an edge: no central
+    difference across the flip sees the smooth residual left, and the bar from the flips
+    alone was a third to a quarter of the error (η a few 10⁻⁷–10⁻⁶ off). The point samples'
+    own derivative sees it; its step joins the bars."""
+    target = rtfit.render(refract(80, 60))
+    r = rtfit.fit(refract(80, 60), target, ["glass.eta"], init={"glass.eta": start},
+                  solver=solver, throw=False)
+    assert r.status == FitStatus.CONVERGED and off_by(r) < WITHIN, (r["glass.eta"], r.stderr)
+
+
 def test_a_fit_that_matches_its_target_exactly_knows_its_value_to_the_renderers_float32():
     """Started at the truth of a noise-free render, the model reproduces the target bit for
     bit: the error bar is the spread of one float32 ulp of η (the renderer's resolution of

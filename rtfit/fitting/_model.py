@@ -81,6 +81,7 @@ class RenderModel(ForwardModel):
         self.patterns = int(patterns)
         self.steps = np.asarray(steps, dtype=np.float64)
         self.jacobian = jacobian
+        self.edges = True  # AD Jacobians: with the motion of edges
         self.directions: np.ndarray | None = None
         self.shrunk = False  # steps other than those that move edges by half a pixel
         self.reuse = REUSE
@@ -205,6 +206,11 @@ class RenderModel(ForwardModel):
         """The same model with another Jacobian mode (``"fd"`` or ``"ad"``)."""
         return self._copy(jacobian=jacobian)
 
+    def with_point_derivatives(self) -> RenderModel:
+        """The same model whose Jacobian is the point samples' own derivative (AD without
+        the motion of edges): the render's derivative between sample flips."""
+        return self._copy(jacobian="ad", edges=False)
+
     def with_directions(self, directions: np.ndarray) -> RenderModel:
         """The same model differencing along the columns of ``directions`` (p × p, physical
         units) instead of along each parameter; J = D·directions⁻¹ with D the differences.
@@ -280,7 +286,9 @@ class RenderModel(ForwardModel):
         t0 = time.perf_counter()
         deltas = linearise_along(self.mi, self.mi_params, base, slopes)
         images = self.mi_scene.integrator().render_forward_columns(
-            self.mi_scene, deltas, seed=self.mi.sample_tea_32(seed, 1)[0], spp=self.spp)
+            self.mi_scene, deltas, spp=self.spp, edges=self.edges,
+            # (point derivatives: those of the pattern's own samples)
+            seed=self.mi.sample_tea_32(seed, 1)[0] if self.edges else seed)
         cols = [np.asarray(img, dtype=np.float64).reshape(-1) for img in images]
         self._count(t0)
         self._assign(base)  # leave no gradient-tracked values behind

@@ -601,19 +601,30 @@ def _noise_free_bars(fit: Fit, state: State) -> State:
     whole residual as one systematic error through the usual FD steps' Jacobian (whose
     secant sees edges move smoothly, as the flips do), ‖r‖² (JᵀJ)⁻¹, bounds how far the
     estimate may sit from where the flips vanish (l2 fits; zero for the robust losses,
-    whose residual holds outliers the loss sets aside)."""
+    whose residual holds outliers the loss sets aside). An estimate on a flip itself can
+    leave a smooth residual that the point samples' own derivative, which no central
+    difference across the flip gives, still reduces: its Gauss–Newton step, where rendered
+    it lowers the loss, joins the bars too."""
     res, wide, theta, log_gain = state.res, state.wide, state.theta, state.log_gain
     if wide is None:
         return state
     term = np.zeros((res.q, res.q))
+    p, gain = res.p, math.exp(log_gain)
     with fit.clock.phase("statistics"):
         r = res.raw(wide.image(theta), log_gain)
         if res.loss == "l2":
             fd = wide if wide.jacobian == "fd" else wide.with_jacobian("fd")  # AD fits too
-            jac = math.exp(log_gain) * fd.jacobian_at(theta)[res.used]
-            chain = 1.0 / derivative((res.y_of(theta, log_gain) / res.scale)[:res.p], res.params)
-            term[:res.p, :res.p] = float(r @ r) * np.linalg.pinv(jac.T @ jac) * np.outer(
-                chain, chain)
+            jac = gain * fd.jacobian_at(theta)[res.used]
+            chain = 1.0 / derivative((res.y_of(theta, log_gain) / res.scale)[:p], res.params)
+            term[:p, :p] = float(r @ r) * np.linalg.pinv(jac.T @ jac) * np.outer(chain, chain)
+            points = gain * wide.with_point_derivatives().jacobian_at(theta)[res.used]
+            step = np.linalg.lstsq(points, -r, rcond=None)[0]
+            there = theta + step
+            if np.any(step) and all(q.lo < t < q.hi for q, t in zip(res.params, there,
+                                                                       strict=True)):
+                moved = res.raw(wide.image(there, keep=False), log_gain)
+                if moved @ moved < r @ r:
+                    term[:p, :p] += np.outer(step * chain, step * chain)
     return dataclasses.replace(state, extra=state.extra + (term,))
 
 

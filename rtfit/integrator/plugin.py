@@ -83,12 +83,18 @@ def _make_class() -> type:
                 return forward_columns(self._derivative_kernel(scene, sensor, seed, spp))[0]
 
         def render_forward_columns(self, scene: mi.Scene, sources: list[Any], sensor: Any = 0,
-                                   seed: Any = 0, spp: int = 0) -> list[mi.TensorXf]:
+                                   seed: Any = 0, spp: int = 0,
+                                   edges: bool | None = None) -> list[mi.TensorXf]:
             """The image's forward-mode derivative along each of ``sources`` (grad-enabled
-            variables at 0 that the scene's parameters depend on), from one render."""
+            variables at 0 that the scene's parameters depend on), from one render;
+            ``edges`` replaces the plugin's setting for it (False: the point samples' own
+            derivative)."""
             with _lock, dr.resume_grad():
-                return forward_columns(self._derivative_kernel(scene, sensor, seed, spp),
-                                       sources)
+                K = self._derivative_kernel(scene, sensor, seed, spp)
+                if edges is not None and edges != K.settings.edges:
+                    K = dataclasses.replace(K, settings=dataclasses.replace(K.settings,
+                                                                            edges=edges))
+                return forward_columns(K, sources)
 
         def render_backward(self, scene: mi.Scene, params: Any, grad_in: mi.TensorXf,
                             sensor: Any = 0, seed: Any = 0, spp: int = 0) -> None:
