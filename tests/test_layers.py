@@ -19,7 +19,7 @@ PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "rtfit"
 #: Each module may import (at module level) only modules of a lower layer or its own.
 LAYERS = (
     ("rtfit.errors", "rtfit.modes", "rtfit.optics", "rtfit._atomic", "rtfit._signals",
-     "rtfit._compare_stats", "rtfit.bridge", "rtfit._paths", "rtfit.seeds"),
+     "rtfit._compare_stats", "rtfit.bridge", "rtfit._paths", "rtfit.seeds", "rtfit._runtime"),
     ("rtfit._llvm", "rtfit.scene"),
     ("rtfit.cfg", "rtfit._mitsuba", "rtfit.imageio"),
     ("rtfit.translate", "rtfit.schlick_bsdf", "rtfit.reference", "rtfit.xml",
