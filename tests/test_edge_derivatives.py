@@ -240,8 +240,8 @@ def test_a_mirror_balls_rim_seen_through_glass_gives_no_outliers():
     scene = bench._scene("refract.cfg", bench.SIZE)
     probe = bench.Probe(scene, "glass.eta", bench.SIZE, bench.AD_SPP)
     peak = np.abs(probe.fd(bench.FD_SPP, bench.FD_SEEDS[0]).sum(axis=2)).max()
-    # Measured over seeds 5-16: the largest pixel at most 1.33 times the differences'
-    # largest, and 16 times it at seed 6 without the band. Twice leaves room for other
+    # Measured over seeds 5-16: the largest pixel at most 1.28 times the differences'
+    # largest, and 16.5 times it at seed 6 without the band. Twice leaves room for other
     # CPUs' rounding and for the differences' own noise at this sample count.
     for seed in (5, 6):
         ad = np.abs(probe.forward(seed).sum(axis=2)).max()
