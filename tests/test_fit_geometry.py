@@ -193,6 +193,34 @@ def test_eta_is_scanned_beside_the_file_values_where_the_search_bent_the_ball(tm
     assert any(issubclass(w.category, MismatchWarning) for w in caught), caught
 
 
+def test_a_stall_above_the_noise_that_a_many_pattern_loss_confirms_is_converged(tmp_path):
+    """The calibration bench's physically based floor photo of η 1.45 (320×240), fitted
+    from its rough file: the polish stalls a few standard errors from its model's minimum,
+    the residual far above the noise (the photo's global illumination, area light and
+    lens, which the model lacks). A 16-pattern loss does not find that predicted minimum
+    lower, so the stall is a minimum: converged, its predicted step in the error bars (the
+    residual at the noise was required before, and the fit ended stalled)."""
+    from rtfit.benchmarks import _photos, calibration
+
+    i = 2  # the bench's third photo: layout, exposure and seeds as it makes them
+    eta = calibration.PHOTO_ETAS[i]
+    truth = _photos.scene("floor", eta, (320, 240))
+    photo = _photos.write(tmp_path / "photo.jpg", _photos.camera_image(
+        _photos.render(truth, calibration.PHOTO_SPP, seed=300 + i),
+        calibration.PHOTO_EXPOSURES[(i // 2) % 2], calibration.NOISE, seed=i))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = rtfit.fit(_photos.rough(truth, i), photo, calibration.SPHERE,
+                           exposure="free", fresnel="exact", ray_offset="mitsuba", seed=i,
+                           throw=False)
+    assert result.converged, result.message
+    # the bench's targets for such photos: within 2e-3 and 3 reported SE
+    error, se = abs(result["glass.eta"] - eta), result.stderr["glass.eta"]
+    assert error < 2e-3 and error < 3 * se, (result["glass.eta"], se)
+    # and the residual the model leaves is said
+    assert any(issubclass(w.category, MismatchWarning) for w in caught), caught
+
+
 def test_a_search_bent_into_another_basin_with_the_residual_at_the_noise_does_not_end_there():
     """rtfit's own 64-spp render of scenes/photo.cfg at 64×48 with η 1.33, made a photo
     (exposure 0.8, σ = 0.01), fitted jointly from the file's η 1.5: the search moves the

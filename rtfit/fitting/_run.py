@@ -540,16 +540,18 @@ def _valley_search(fit: Fit, state: State) -> State:
 
 
 def _staircase(fit: Fit, state: State, judge: bool = True) -> State:
-    """A stall within ``STAIRCASE`` standard errors of the solver's predicted minimum, with
-    the residual within ``STAIRCASE_VERDICT``× the noise: no step lowers the loss, though
-    the solver's linear model puts its minimum a few standard errors away (the model's
-    sampling staircase, whose steps the FD Jacobian does not see). Where that minimum is
-    more than ``STAIRCASE_JUDGED`` standard errors away (pixel-integrated models), a
-    :func:`_judged` loss compares it with the stall: lower by ``STAIRCASE_SIGMAS`` standard
-    deviations of the difference, the polish starts again from it (its end judged here
-    once more, without a judge). Otherwise the point is a minimum of the loss actually
-    rendered: converged, the predicted step (in v = y/scale) joining the error bars, so
-    that the minimum the model predicts lies within them. A converged pixel-integrated
+    """A stall within ``STAIRCASE`` standard errors of the solver's predicted minimum: no
+    step lowers the loss, though the solver's linear model puts its minimum a few standard
+    errors away (the model's sampling staircase, whose steps the FD Jacobian does not see).
+    Where that minimum is more than ``STAIRCASE_JUDGED`` standard errors away
+    (pixel-integrated models), a :func:`_judged` loss compares it with the stall: lower by
+    ``STAIRCASE_SIGMAS`` standard deviations of the difference, the polish starts again from
+    it (its end judged here once more, without a judge). Otherwise, where the judge found it
+    no lower or the residual is within ``STAIRCASE_VERDICT``× the noise (nearer minima are
+    not judged), the point is a minimum of the loss actually rendered: converged, the
+    predicted step (in v = y/scale) joining the error bars, so that the minimum the model
+    predicts lies within them; a residual above the noise is the diagnostics' to judge
+    (:mod:`rtfit.fitting._verdict`). A converged pixel-integrated
     fit's bars take its predicted remaining step likewise (where no smaller step lowered
     the loss, up to √ctol standard errors; the valley search's bars have their own)."""
     out = state.outcome
@@ -561,11 +563,12 @@ def _staircase(fit: Fit, state: State, judge: bool = True) -> State:
         return state
     with fit.clock.phase("solver"):
         quality = _quality(fit.opts, state.final, state.theta, state.log_gain)
-    if quality > STAIRCASE_VERDICT:
+    judged = judge and out.decrement > STAIRCASE_JUDGED and state.final.model.spp > 1 and \
+        "staircase_judge" not in OFF
+    if quality > STAIRCASE_VERDICT and not judged:
         return state
     step = out.at.gauss_newton_step()
-    if judge and out.decrement > STAIRCASE_JUDGED and state.final.model.spp > 1 and \
-            "staircase_judge" not in OFF:
+    if judged:
         theta, log_gain = state.res.split(out.y + step)
         with fit.clock.phase("solver"):
             (here, there), spread = _judged(state, [(state.theta, state.log_gain),
@@ -581,9 +584,14 @@ def _staircase(fit: Fit, state: State, judge: bool = True) -> State:
                     f"{out.decrement:.2g} standard errors from where no step lowered the "
                     f"loss, lower by {lower / max(spread, 1e-300):.2g} standard deviations of "
                     f"the difference; polished from there: {done.outcome.reason}")))
-    reason = (f"no step lowers the loss and the residual is at the noise; the solver's "
-              f"model puts the minimum {out.decrement:.2g} standard errors away, on the "
-              f"model's sampling staircase, and the error bars include that step")
+    if quality <= STAIRCASE_VERDICT:
+        reason = (f"no step lowers the loss and the residual is at the noise; the solver's "
+                  f"model puts the minimum {out.decrement:.2g} standard errors away, on the "
+                  f"model's sampling staircase, and the error bars include that step")
+    else:
+        reason = (f"no step lowers the loss, and a {BASIN_PATTERNS}-pattern loss does not put "
+                  f"the solver's predicted minimum, {out.decrement:.2g} standard errors "
+                  f"away, lower; the error bars include that step")
     return _bars_with_step(dataclasses.replace(state, outcome=dataclasses.replace(
         out, status=FitStatus.CONVERGED, reason=reason)), step)
 
