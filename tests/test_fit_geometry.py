@@ -198,8 +198,7 @@ def test_a_stall_above_the_noise_that_a_many_pattern_loss_confirms_is_converged(
     from its rough file: the polish stalls a few standard errors from its model's minimum,
     the residual far above the noise (the photo's global illumination, area light and
     lens, which the model lacks). A 16-pattern loss does not find that predicted minimum
-    lower, so the stall is a minimum: converged, its predicted step in the error bars (the
-    residual at the noise was required before, and the fit ended stalled)."""
+    lower, so the stall is a minimum: converged, its predicted step in the error bars."""
     from rtfit.benchmarks import _photos, calibration
 
     i = 2  # the bench's third photo: layout, exposure and seeds as it makes them

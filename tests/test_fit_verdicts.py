@@ -212,8 +212,8 @@ def test_a_noise_free_fit_that_ends_on_a_flip_has_error_bars_that_reach_the_trut
                                                                                  start):
     """These solvers' refinements can end with a sample exactly on an edge: no central
     difference across the flip sees the smooth residual left, and the bar from the flips
-    alone was a third to a quarter of the error (η a few 10⁻⁷–10⁻⁶ off). The point samples'
-    own derivative sees it; its step joins the bars."""
+    alone falls short of the distance to the truth. The point samples' own derivative sees
+    that residual; its step joins the bars. (3 SE: the module's bound.)"""
     target = rtfit.render(refract(80, 60))
     r = rtfit.fit(refract(80, 60), target, ["glass.eta"], init={"glass.eta": start},
                   solver=solver, throw=False)
