@@ -67,6 +67,35 @@ def test_a_uniform_emitters_radius_moves_only_its_rim(lamp):
     _assert_meets(seen, corr_share=0.85)
 
 
+#: an emissive ball before black: a pixel shows both only where its rim crosses it
+BLACK_LAMP_CFG = """image 48 36
+camera eye 0 0 6 lookat 0 0 0 up 0 1 0 fovy 40
+background 0 0 0
+max_depth 1
+material lamp emissive radiance 1 1 1
+sphere center 0.13 0.07 0 radius 1.1 material lamp
+"""
+
+
+@pytest.mark.parametrize("name", ["sphere0.radius", "sphere0.center:x"])
+def test_a_rims_motion_lands_in_the_pixels_it_crosses(name):
+    """Samples within the rim's band on either side see it move; their derivative goes to
+    the pixel of the rim's nearest point, not to the sample's own (which would put a tenth
+    of it in the pixels beside the rim's). What may land outside the rim's pixels: where
+    the nearest point on the rim's tangent line falls past a pixel's corner that the rim
+    misses by less than the curve's sag over the band (< 0.01 pixel at this radius), and
+    pixels the rim crosses within 1/32 pixel of a corner, which the 32×32-sample coverage
+    does not show mixed; 2 % bounds both."""
+    scene = rtfit.parse_cfg(BLACK_LAMP_CFG, "lamp.cfg")
+    probe = bench.Probe(scene, name, SIZE, AD_SPP)
+    ad = np.abs(probe.forward(bench.AD_SEED)).sum(axis=-1)
+    r = probe.renderer
+    coverage = r.integrator.render_image(r.mi_scene, seed=3, spp=1024).image[..., 0]
+    crossed = (coverage > 0) & (coverage < 1)
+    assert ad.sum() > 10
+    assert ad[~crossed].sum() < 0.02 * ad.sum(), ad[~crossed].sum() / ad.sum()
+
+
 def test_a_balls_motion_moves_its_rim_its_shadow_and_the_floor_past_it():
     scene = rtfit.parse_cfg(FLOOR_CFG, "floor.cfg")
     points = _compare(scene, "sphere0.center:x", edges=False)
@@ -110,7 +139,7 @@ quad corner -4 0 -2 edge1 8 0 0 edge2 0 4 1.2 material mirror
 def test_a_shadows_boundary_seen_in_a_mirror_moves_with_the_ball():
     scene = rtfit.parse_cfg(MIRROR_CFG, "mirror.cfg")
     seen = _compare(scene, "sphere0.center:x")
-    # Measured: 0.99 of the differences' own correlation with the boundary's motion in
+    # Measured: 0.98 of the differences' own correlation with the boundary's motion in
     # the mirror counted, 0.88 without it.
     assert seen["corr"] >= 0.93 * seen["self_corr"], (seen["corr"], seen["self_corr"])
     assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)
@@ -132,7 +161,7 @@ def test_a_planes_horizon_moves_with_the_eye():
     scene = rtfit.parse_cfg(HORIZON_CFG, "horizon.cfg")
     seen = _compare(scene, "camera.eye:y")
     # The horizon's term is a box filter over each sample's footprint, like a rim's: the
-    # image sum is its motion up to the samples' noise along it (measured 0.1 %); 5 % is
+    # image sum is its motion up to the samples' noise along it (measured 1.3 %); 5 % is
     # the edge-derivative target.
     _assert_meets(seen)
 
@@ -149,7 +178,7 @@ sphere center 0 1.1 0 radius 1 material glass
 def test_a_planes_horizon_seen_through_a_glass_ball_moves_with_eta():
     scene = rtfit.parse_cfg(GLASS_HORIZON_CFG, "glass_horizon.cfg")
     seen = _compare(scene, "glass.eta")
-    # Measured: the image sum within 1 % of the differences' and 0.97 of their own
+    # Measured: the image sum within 2 % of the differences' and 0.94 of their own
     # correlation; without the horizon seen out of the ball, half the sum and 0.74. The
     # 5 % target (plus the differences' spread) and 0.9 of the correlation leave room for
     # other CPUs' rounding.
@@ -165,7 +194,7 @@ def test_a_glass_balls_radius_moves_the_band_along_its_rim():
     text = rtfit.scene_file("ball.cfg").read_text(encoding="utf-8")
     scene = rtfit.parse_cfg(text.replace("max_depth 6", "max_depth 3"), "ball.cfg")
     seen = _compare(scene, "sphere0.radius")
-    # Measured: 0.87 of the differences' own correlation with the rim's band, 0.69 with
+    # Measured: 0.89 of the differences' own correlation with the rim's band, 0.69 with
     # the point samples' derivative inside it; 0.8 leaves room for other CPUs' rounding.
     assert seen["corr"] >= 0.8 * seen["self_corr"], (seen["corr"], seen["self_corr"])
     assert seen["reverse"] == pytest.approx(seen["sum"], rel=1e-4)

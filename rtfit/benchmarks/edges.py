@@ -99,12 +99,13 @@ STEP_TOLERANCE = 0.01
 #: as many times the samples; rows whose differences at :data:`FD_SPP` are too noisy to
 #: tell, with more samples at a fit's step; rows whose differences at a fit's step
 #: smear each pixel's derivative (a glass ball's translation: the checker seen through it
-#: moves farther than the ball over the step), at a finer step with as many times the
-#: samples
+#: moves farther than the ball over the step; the lamp's rim moves half a pixel), at a
+#: finer step with as many times the samples
 REFERENCES = {("ball", "camera.fovy"): (8, 8), ("refract", "sphere0.radius"): (2, 2),
               ("ball", "quad0.corner:x"): (2, 8), ("reflect", "sphere0.center:x"): (4, 8),
               ("ball", "camera.eye:x"): (1, 8), ("reflect", "camera.eye:x"): (1, 8),
-              ("lamp", "sphere0.center:x"): (1, 8), ("ball", "sphere0.center:x"): (8, 8),
+              ("lamp", "sphere0.center:x"): (4, 8), ("lamp", "sphere0.radius"): (4, 8),
+              ("ball", "sphere0.center:x"): (8, 8),
               ("photo", "sphere0.center:x"): (8, 8), ("refract", "sphere0.center:x"): (8, 8),
               ("ball", "sphere1.center:x"): (4, 8)}
 
@@ -372,7 +373,8 @@ def _reference(row: dict[str, Any]) -> str:
     """How a row's reference differs from the others' (a finer step, more samples)."""
     if row["step"] < row["fit_step"]:
         return (f"{_label(row)}: {fmt(row['fit_step'] / row['step'])} times smaller a step "
-                f"and {row['fd_spp']} spp, as its differences change at a fit's step; ")
+                f"and {row['fd_spp']} spp, as its differences change at a fit's step (in their "
+                "sum or pixel by pixel); ")
     return (f"{_label(row)}: {row['fd_spp']} spp at a fit's step, as fewer samples' "
             "noise hides whether its differences change there; ")
 

@@ -301,17 +301,22 @@ class _Rays:
 
     def __init__(self, K: Kernel, pixel: Any, sub: Any):
         self.K, self.pixel, self.sub = K, pixel, sub
+        #: per lane, the pixel its radiance goes to: its sample's, a twin's its edge's
+        self.target = pixel
         self.records = self.src = self.parents = self.par = self.is_a = None
         self.silhouettes: footprint.Silhouettes | None = None
         #: per lane, its sample's distances from the image's nearest sides along x and
         #: y (pixels; edges only)
         self.room: Any = None
+        #: per lane, its sample's position in the image (pixels; edges only)
+        self.position: Any = None
         if K.settings.edges:
             W, H = K.camera.width, K.camera.height
             fx, fy = sample_offset(pixel, sub, K.spp, K.seed)
             x, y = mi.Float64(pixel % W) + fx, mi.Float64(pixel // W) + fy
             self.room = mi.Vector2f(mi.Float(dr.minimum(x, W - x)),
                                     mi.Float(dr.minimum(y, H - y)))
+            self.position = mi.Vector2f(mi.Float(x), mi.Float(y))
         #: per lane, the glass or mirror sphere whose rim band the lane or an ancestor hit
         #: (:func:`~rtfit.integrator.footprint.grazed`); None if none
         self.frozen: Any = None
@@ -327,20 +332,30 @@ class _Rays:
         """The children ``src`` of the level just traced become the rays (a before b)."""
         self.records, self.src, self.parents, self.par = records, src, parents, par
         self.is_a = dr.arange(mi.UInt32, dr.width(src)) < dr.opaque(mi.UInt32, na)
-        self.pixel, self.silhouettes, self.now = pixel, None, None
+        self.pixel = self.target = pixel
+        self.silhouettes, self.now = None, None
         if self.frozen is not None:
             self.frozen = dr.gather(mi.UInt32, self.frozen, parent)
         if self.twin is not None:
             self.twin = dr.gather(mi.UInt32, self.twin, parent)
         if self.room is not None:
             self.room = dr.gather(mi.Vector2f, self.room, parent)
+            self.position = dr.gather(mi.Vector2f, self.position, parent)
 
     def add_twins(self, near: Any, silhouettes: footprint.Silhouettes) -> Any:
-        """Append the twins of the rays ``near``; the lanes' sources (for other per-lane
-        arrays to follow)."""
+        """Append the twins of the rays ``near``, each in the pixel of its edge's point
+        nearest its sample; the lanes' sources (for other per-lane arrays to follow)."""
         n = dr.width(self.pixel)
         at = tables.concat([dr.arange(mi.UInt32, n), near])
         self.pixel = dr.gather(mi.UInt32, self.pixel, at)
+        self.target = dr.gather(mi.UInt32, self.target, at)
+        if self.position is not None:
+            self.position = dr.gather(mi.Vector2f, self.position, at)
+            W, H = self.K.camera.width, self.K.camera.height
+            edge = self.position + silhouettes.shift
+            x = dr.clip(mi.Int32(dr.floor(edge.x)), 0, W - 1)
+            y = dr.clip(mi.Int32(dr.floor(edge.y)), 0, H - 1)
+            self.target = dr.select(silhouettes.kept > 0, self.target, mi.UInt32(y * W + x))
         if self.records is None:
             self.sub = dr.gather(mi.UInt32, self.sub, at)
         else:
@@ -443,7 +458,7 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
                      else footprint.silhouettes(K, o0, d0, w0, diffs, level, rays.room))
             if twins is not None:
                 at = rays.add_twins(*twins)
-                pixel = rays.pixel
+                pixel = rays.target
                 if not K.deterministic:
                     key = tuple(dr.gather(mi.UInt32, x, at) for x in key)
                 o0, d0, w0 = rays(None, ad=False)

@@ -311,7 +311,9 @@ class Silhouettes:
     c = −g/(2·width), g the ray's distance from the sphere's surface (> 0 outside).
     A lane's weight is multiplied by ``kept + sign·(c − c̄)`` (c̄ detached): 1 for the
     ray and 0 for its twins in value, and together the derivative
-    dc·(L_inside − L_outside) of the box-filtered coverage.
+    dc·(L_inside − L_outside) of the box-filtered coverage. The twins' derivative goes
+    to the pixel of the edge's point nearest the ray's sample (g over its rate of change
+    across the image, :attr:`shift`), the pixel whose integral the edge's motion changes.
 
     A glass sphere's radiance is continuous across its rim (F = 1 at grazing), but
     changes within a sliver of it faster than any sample resolves (the Fresnel term
@@ -332,6 +334,9 @@ class Silhouettes:
     #: image's sides the band the lane sees over its derivative's gain (:func:`side_share`)
     width: Any
     turn: Any  # twins: what their direction adds (0 elsewhere)
+    #: twins: from the sample to the edge's nearest point, in pixels along the image's
+    #: axes (0 elsewhere); the twins' derivative goes to that point's pixel
+    shift: Any
     #: per lane, whose rim's twin it is: :data:`GLASS_TWIN` (they and their descendants
     #: see an emitter's checker box-filtered over their footprint), :data:`MIRROR_TWIN` (a
     #: mirror sphere's seen directly: a lit checker too), 0 for none
@@ -534,10 +539,11 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     rims = [*_sphere_rims(K, o, d, footprint_at, level), *_quad_rims(K, o, d, footprint_at),
             *(_plane_horizons(K, o, d, far) if level <= HORIZON_DEPTH else ())]
     per_pixel = max(1, math.isqrt(K.spp))
+    shift_best = dr.zeros(mi.Vector2f, n)
     for index, g, width, tt, tb, out, ahead, steep, rate in rims:
         reach, gain = width, 1.0
+        gx, gy = (rate(dO, dD) for dO, dD in diffs)
         if room is not None:
-            gx, gy = (rate(dO, dD) for dO, dD in diffs)
             keep, gain = edge_side_share(room, width, gx, gy, per_pixel)
             reach = width * keep
         q = dr.abs(g) / dr.maximum(reach, limits.TINY)
@@ -555,6 +561,8 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
         t_turn, t_block = dr.select(ok, tt, t_turn), dr.select(ok, tb, t_block)
         out_best = dr.select(ok, out, out_best)
         steep_best = dr.select(ok, steep, steep_best)
+        to_edge = -g / (dr.maximum(dr.fma(gx, gx, gy * gy), limits.TINY) * per_pixel)
+        shift_best = dr.select(ok, mi.Vector2f(gx, gy) * to_edge, shift_best)
     found = best != limits.NONE
     found &= ~occluded(K, o, d, t_block * (1.0 - 1e-4), found)  # (horizons: at infinity)
     best = dr.select(found, best, limits.NONE)
@@ -567,7 +575,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
             kind = dr.select(best == i, MIRROR_TWIN, kind)
     # One kernel evaluates the mask and what the twins read (not one kernel each).
     dr.schedule(best, g_best, width_best, reach_best, weight_best, t_turn, out_best,
-                steep_best, kind)
+                steep_best, kind, shift_best)
     near = dr.compress(found)
     if dr.width(near) == 0:
         return None
@@ -592,5 +600,8 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
         width=tables.concat([weight_best, weight, weight]),
         turn=mi.Vector3f(*(tables.concat([dr.zeros(mi.Float, n), turns[0][c], turns[1][c]])
                            for c in range(3))),
-        kind=tables.concat([dr.zeros(mi.UInt32, n), *[dr.gather(mi.UInt32, kind, near)] * 2]))
+        kind=tables.concat([dr.zeros(mi.UInt32, n), *[dr.gather(mi.UInt32, kind, near)] * 2]),
+        shift=mi.Vector2f(*(tables.concat([dr.zeros(mi.Float, n),
+                                           *[dr.gather(mi.Float, shift_best[c], near)] * 2])
+                            for c in range(2))))
     return near2, sil
