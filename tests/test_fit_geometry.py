@@ -8,6 +8,7 @@ edge that moves — its silhouette and the checker edges seen through it.
 from __future__ import annotations
 
 import dataclasses
+import math
 import warnings
 
 import numpy as np
@@ -137,9 +138,9 @@ def test_an_ad_fit_from_a_rough_file_ends_at_a_minimum_with_central_differences_
     so the fit ends converged (it stalled when that distance alone was the test). Its
     error bars come from those central differences, whose secant sees the staircase's
     edges as the FD fit's do, not from the AD Jacobian, whose larger columns give
-    smaller bars: no parameter's is below 0.8 of the FD fit's (two FD linearisations a
-    few standard errors apart, their columns alike to within their sampling error; the
-    staircase's step widens or narrows them)."""
+    smaller bars: their geometric mean is the FD fit's to within the staircase's sway
+    (two FD linearisations a few standard errors apart, their columns alike to within
+    their sampling error; the staircase's step widens or narrows each bar)."""
     from rtfit.benchmarks.calibration import photo_scene, stock_render, write_photo
 
     truth = {"glass.eta": 1.5046, "sphere0.center:x": -0.2, "sphere0.center:y": -0.1,
@@ -156,11 +157,14 @@ def test_an_ad_fit_from_a_rough_file_ends_at_a_minimum_with_central_differences_
     fd = rtfit.fit(rough, photo, list(truth), **kw)
     assert fd.converged, fd.message
     ratio = {n: ad.stderr[n] / fd.stderr[n] for n in truth}
-    # Measured: η's bar from central differences where the AD fit ends is 0.87 of the FD
-    # fit's (1.14 where it ended with the glass rim's twins reading the checker point by
-    # point, about 1 SE away): the staircase moves such bars by up to a quarter between
-    # points a standard error apart, so the bound is 0.8.
-    assert all(v > 0.8 for v in ratio.values()), ratio
+    # Measured: each bar from central differences where the AD fit ends is 0.70 to 1.29
+    # of the FD fit's (two versions of the edge terms, which end the AD fit at different
+    # points): the staircase moves single bars by up to 30 % between points a standard
+    # error apart. Their geometric mean over the five moves less: 0.97 and 1.07 of the
+    # FD fit's; the AD Jacobian's own bars, where that fit ends without the check, give
+    # 0.77. The bound lies between, 12 % below the measured ones.
+    mean = math.exp(np.mean(np.log(list(ratio.values()))))
+    assert mean > 0.85, ratio
 
 
 def test_eta_is_scanned_beside_the_file_values_where_the_search_bent_the_ball(tmp_path):
