@@ -80,8 +80,8 @@ sphere center 0.13 0.07 0 radius 1.1 material lamp
 @pytest.mark.parametrize("name", ["sphere0.radius", "sphere0.center:x"])
 def test_a_rims_motion_lands_in_the_pixels_it_crosses(name):
     """Samples within the rim's band on either side see it move; their derivative goes to
-    the pixel of the rim's nearest point, not to the sample's own (which would put a tenth
-    of it in the pixels beside the rim's). What may land outside the rim's pixels: where
+    the pixel of the rim's nearest point, not to the sample's own, which may lie beside
+    the rim's pixels. What may land outside the rim's pixels: where
     the nearest point on the rim's tangent line falls past a pixel's corner that the rim
     misses by less than the curve's sag over the band (< 0.01 pixel at this radius), and
     pixels the rim crosses within 1/32 pixel of a corner, which the 32×32-sample coverage
@@ -93,6 +93,8 @@ def test_a_rims_motion_lands_in_the_pixels_it_crosses(name):
     coverage = r.integrator.render_image(r.mi_scene, seed=3, spp=1024).image[..., 0]
     crossed = (coverage > 0) & (coverage < 1)
     assert ad.sum() > 10
+    # Measured: 0.3 % (radius) and 0.4 % (centre) outside; 10 % and 12 % with each
+    # twin's derivative in its sample's pixel.
     assert ad[~crossed].sum() < 0.02 * ad.sum(), ad[~crossed].sum() / ad.sum()
 
 

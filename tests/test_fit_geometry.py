@@ -162,7 +162,7 @@ def test_an_ad_fit_from_a_rough_file_ends_at_a_minimum_with_central_differences_
     # points): the staircase moves single bars by up to 30 % between points a standard
     # error apart. Their geometric mean over the five moves less: 0.97 and 1.07 of the
     # FD fit's; the AD Jacobian's own bars, where that fit ends without the check, give
-    # 0.77. The bound lies between, 12 % below the measured ones.
+    # 0.77. The bound lies between, 12 % below the lower of the measured ones.
     mean = math.exp(np.mean(np.log(list(ratio.values()))))
     assert mean > 0.85, ratio
 

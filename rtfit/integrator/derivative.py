@@ -301,7 +301,7 @@ class _Rays:
 
     def __init__(self, K: Kernel, pixel: Any, sub: Any):
         self.K, self.pixel, self.sub = K, pixel, sub
-        #: per lane, the pixel its radiance goes to: its sample's, a twin's its edge's
+        #: per lane, the pixel its radiance goes to: its sample's (a twin's: its edge's)
         self.target = pixel
         self.records = self.src = self.parents = self.par = self.is_a = None
         self.silhouettes: footprint.Silhouettes | None = None
