@@ -98,6 +98,37 @@ def test_a_rims_motion_lands_in_the_pixels_it_crosses(name):
     assert ad[~crossed].sum() < 0.02 * ad.sum(), ad[~crossed].sum() / ad.sum()
 
 
+#: an emissive checker filling a tilted camera's view: its borders are the only edges
+CHECKER_CFG = """image 48 36
+camera eye 0.13 0.07 5 lookat 0.13 0.07 0 up 0.15 1 0 fovy 40
+background 0 0 0
+max_depth 1
+material backdrop emissive radiance 0.9 0.9 0.9 radiance2 0.1 0.1 0.1 check_size 0.5
+quad corner -10 -10 0 edge1 20 0 0 edge2 0 20 0 material backdrop
+"""
+
+
+@pytest.mark.parametrize("name", ["camera.eye:x", "camera.fovy"])
+def test_an_emitters_checker_borders_motion_lands_in_the_pixels_they_cross(name):
+    """Each sample sees the borders within its box filter (half a pixel wide) move; their
+    motion goes to the pixel of each family's nearest border, not to the sample's own,
+    which may lie beside the border's pixels. What may land elsewhere: borders within
+    1/32 pixel of a pixel's corner or side, which the 32×32-sample render does not show
+    mixed; 2 % bounds it."""
+    scene = rtfit.parse_cfg(CHECKER_CFG, "checker.cfg")
+    probe = bench.Probe(scene, name, SIZE, AD_SPP)
+    forward, reverse = probe.ad(bench.AD_SEED)
+    ad = np.abs(forward).sum(axis=-1)
+    r = probe.renderer
+    value = r.integrator.render_image(r.mi_scene, seed=3, spp=1024).image[..., 0]
+    crossed = (value > 0.1 + 1e-4) & (value < 0.9 - 1e-4)  # (the two radiances, 0.1, 0.9)
+    assert ad.sum() > 10
+    # Measured: 0.1 % outside for both; 7.5 % and 7.7 % with the borders' motion in the
+    # samples' pixels.
+    assert ad[~crossed].sum() < 0.02 * ad.sum(), ad[~crossed].sum() / ad.sum()
+    assert reverse == pytest.approx(float(forward.sum()), rel=1e-4)
+
+
 def test_a_balls_motion_moves_its_rim_its_shadow_and_the_floor_past_it():
     scene = rtfit.parse_cfg(FLOOR_CFG, "floor.cfg")
     points = _compare(scene, "sphere0.center:x", edges=False)

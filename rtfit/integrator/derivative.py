@@ -213,13 +213,14 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
             rules.radiance(K, Context(select=True, shadows=log), hit0, d, w, alive, code)
         k = dr.full(mi.UInt32, level, n)
         specular = level < K.D and (K.t.has_mirror or K.t.has_glass)
-        foot, spread, grazing = (None, None, None), None, None
+        foot, spread, grazing = (None, None, None, None), None, None
         if diffs is not None:
             grazing = footprint.grazed(K, o, d, found.pid, diffs, level)
             spread = [footprint.spread(K, found, o, d, w, k, key, alive, code, dO, dD,
                                        specular) for dO, dD in diffs]
             foot = (*footprint.at_hit(K, spread, hit0.uv is not None, room),
-                    None if room is None else (spread[0].p, spread[1].p, room))
+                    None if room is None else (spread[0].p, spread[1].p, room),
+                    None if hit0.uv is None else (spread[0].uv, spread[1].uv))
         children = None
         if specular:
             # No shadow log inside: real branches.
@@ -239,7 +240,8 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
         dr.eval(*fields, *(() if log is None else log.masks), *(m for _, m in groups),
                 *(() if grazing is None else (grazing,)),
                 *(() if children is None else (*children[0], *children[1:])),
-                *(x for x in foot[:2] if x is not None), *(() if foot[2] is None else foot[2][:2]))
+                *(x for x in foot[:2] if x is not None), *(() if foot[2] is None else foot[2][:2]),
+                *(foot[3] or ()))
     return found, code, log, children, groups, foot, grazing
 
 
@@ -485,20 +487,23 @@ def _levels(K: Kernel, pixel: Any, sub: Any, key: Any, adjoint: Any = None,
             if rays.frozen is not None:
                 ctx, o, d = _frozen(K, ctx, take(rays.frozen), take(rays.now), o, d)
             pix = take(pixel)
+            parts = []  # what goes to other pixels: (radiance, pixels)
             if kind == "miss":
                 L = rules.terminate(w, bg)
             else:
-                L, spec = _shade_group(K, ctx, kind, level, found, code, log, children, key,
-                                       take, m, lanes, o, d, w, bg, spec, foot,
-                                       take(rays.twin))
-            if tangents is not None:
-                outputs.append((L, pix))
-            elif dr.grad_enabled(L):
-                # The image's adjoint at each ray's pixel: what the scatter's backward pass
-                # would gather, without forming the image (only its derivative is wanted).
-                dr.set_grad(L, dr.gather(mi.Color3f, adjoint, pix))
-                dr.enqueue(dr.ADMode.Backward, L)
-                enqueued.append(L)
+                L, spec, parts = _shade_group(K, ctx, kind, level, found, code, log, children,
+                                              key, take, m, lanes, o, d, w, bg, spec, foot,
+                                              take(rays.twin), take(rays.position))
+            for radiance, to in ((L, pix), *parts):
+                if tangents is not None:
+                    outputs.append((radiance, to))
+                elif dr.grad_enabled(radiance):
+                    # The image's adjoint at each ray's pixel: what the scatter's backward
+                    # pass would gather, without forming the image (only its derivative is
+                    # wanted).
+                    dr.set_grad(radiance, dr.gather(mi.Color3f, adjoint, to))
+                    dr.enqueue(dr.ADMode.Backward, radiance)
+                    enqueued.append(radiance)
         if tangents is not None:
             leaves = tangents.level(outputs, None if spec is None else spec[2])
             if spec is not None and leaves is not None:
@@ -554,11 +559,14 @@ def _frozen(K: Kernel, ctx: Context, frozen: Any, now: Any, o: Any, d: Any
 def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, code: Any,
                  log: ShadowRecord | None, children: tuple | None, key: Any, take: Any,
                  m: int, lanes: Any, o: Any, d: Any, w: Any, bg: Any,
-                 spec: tuple | None, foot: tuple[Any, Any, Any], twin: Any
-                 ) -> tuple[Any, tuple | None]:
+                 spec: tuple | None, foot: tuple[Any, Any, Any, Any], twin: Any,
+                 position: Any) -> tuple[Any, tuple | None, list]:
     """A hit group's differentiated radiance: shading (``"local"``) or the background
-    of children that end here (``"specular"``); and the specular group's children.
-    ``twin``: per lane, whose rim's twin it is or descends from (None if none)."""
+    of children that end here (``"specular"``); the specular group's children; and what
+    goes to other pixels than the lanes' own: an emitter's checker borders' motion, as
+    (radiance, the borders' pixels) (:func:`footprint.border_shares`; ``position``: the
+    lanes' samples' image positions, None without edges). ``twin``: per lane, whose rim's
+    twin it is or descends from (None if none)."""
     # Only what the group's rules read is gathered.
     h0, radius = found.hit, take(found.radius)
     p = take(h0.p)
@@ -584,10 +592,21 @@ def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, c
             hit.uv_width = take(foot[1])
             hit.cell = None if foot[2] is None else tuple(take(x) for x in foot[2])
             hit.twin = twin
+            if foot[3] is not None and position is not None:
+                per_pixel = max(1, math.isqrt(K.spp))
+                hit.uv_rate = tuple(take(x) * per_pixel for x in foot[3])
         if log is not None:
             ctx = ctx.replace(shadows=ShadowReplay([take(x) for x in log.masks]))
-        L, _ = rules.radiance(K, ctx, hit, d, w, alive, cg)
-        return L, spec
+        borders: list | None = None if hit.uv_rate is None else []
+        L, _ = rules.radiance(K, ctx, hit, d, w, alive, cg, borders)
+        W, H = K.camera.width, K.camera.height
+        parts = []
+        for term, shift in borders or ():
+            at = position + shift
+            x = dr.clip(mi.Int32(dr.floor(at.x)), 0, W - 1)
+            y = dr.clip(mi.Int32(dr.floor(at.y)), 0, H - 1)
+            parts.append((term, mi.UInt32(y * W + x)))
+        return L, spec, parts
     k = dr.full(mi.UInt32, level, m)
     kg = key if K.deterministic else tuple(take(x) for x in key)
     a, b = rules.children(K, ctx, hit, d, w, k, kg, alive, cg)
@@ -601,4 +620,4 @@ def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, c
               for v in _record(hit, a, b)]
         if any(x is not None for x in ad):
             spec = (lanes, m, ad)
-    return L, spec
+    return L, spec, []

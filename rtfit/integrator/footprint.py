@@ -9,7 +9,10 @@ sample's footprint, and keep the point sample's value:
     value = f(x),   derivative = d/dθ [f ⊛ box_footprint](x).
 
 Summed over the samples near an edge, that derivative is the jump times the edge's
-motion, as for the pixel integral; renders (their values) do not change.
+motion, as for the pixel integral; renders (their values) do not change. The motion goes
+to the pixel that holds the edge, whichever sample saw it: a twin's (:class:`Silhouettes`)
+and an emitter's checker borders' (:func:`border_shares`); a lit checker's stays in its
+sample's pixel.
 
 The footprint is the cell of one sample (a pixel over √spp on each axis) carried
 through reflection and refraction as ray differentials: the central difference of the
@@ -159,6 +162,28 @@ def odd_share(uv: Any, size: Any, box: Any) -> Any:
     ``box.z`` (:func:`at_hit`)."""
     share = box_share(uv, size, box)
     return (share - dr.detach(share)) * dr.detach(box.z)
+
+
+def border_shares(uv: Any, size: Any, box: Any, rates: tuple[Any, Any]
+                  ) -> list[tuple[Any, Any]]:
+    """:func:`odd_share` split by the checker's two families of borders (along u, along
+    v): per family its term (value 0; the two derivatives sum to ``odd_share``'s) and
+    the image shift, in pixels, from the sample to the family's nearest border, from the
+    texture coordinates' change over a pixel along the image's x and y (``rates``)."""
+    box = dr.detach(box)
+    size = dr.detach(size)
+    hx, hy = (dr.maximum(e / size, limits.TINY) for e in (box.x, box.y))
+    x, y = uv.x / size, uv.y / size
+    wx, wy = _filtered_wave(x, hx), _filtered_wave(y, hy)
+    terms = (-0.5 * (wx - dr.detach(wx)) * dr.detach(wy) * box.z,
+             -0.5 * dr.detach(wx) * (wy - dr.detach(wy)) * box.z)
+    rx, ry = rates
+    out = []
+    for term, at, a, b in zip(terms, (x, y), (rx.x, rx.y), (ry.x, ry.y), strict=True):
+        at = dr.detach(at)
+        to_border = (dr.round(at) - at) * size / dr.maximum(dr.fma(a, a, b * b), limits.TINY)
+        out.append((term, mi.Vector2f(a, b) * to_border))
+    return out
 
 
 def _covered(depth: Any, half_width: Any) -> Any:

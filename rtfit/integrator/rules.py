@@ -93,7 +93,8 @@ def among(mid: Any, items: list[Material]) -> Any:
 
 
 def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
-                    second: str, filter_twins: bool = False) -> Any:
+                    second: str, filter_twins: bool = False, borders: list | None = None
+                    ) -> Any:
     """``base`` of the hit's material, or ``second`` on the odd cells of its checker.
 
     With the hit's footprint (derivative renders), the colour's derivative includes
@@ -106,6 +107,10 @@ def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
     count the motion of the borders through that filter, which the twin's value then
     meets. (A glass rim's twins read a lit checker point by point: filtered, the image sum
     of a glass ball translated over a lit floor drifted from the differences'.)
+    With ``borders`` (a list) and the hit's :attr:`Hit.uv_rate`, the borders' motion is
+    not in the colour returned: it is appended to ``borders``, per family of borders its
+    colour term and the shift to the pixel it goes to
+    (:func:`footprint.border_shares`).
     """
     mid = hit.mid
     colour = pick(ctx, mid, items, base, mi.Color3f(0.0))
@@ -123,6 +128,10 @@ def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
         filtered = hit.twin > 0 if filter_twins else hit.twin == footprint.MIRROR_TWIN
         share = dr.detach(footprint.box_share(hit.uv, size, hit.uv_width))
         picked = dr.select(filtered & odd_ok, dr.fma(share, other - colour, colour), picked)
+    if borders is not None and hit.uv_rate is not None:
+        for term, shift in footprint.border_shares(hit.uv, size, hit.uv_width, hit.uv_rate):
+            borders.append((dr.select(odd_ok, term * dr.detach(other - colour), 0.0), shift))
+        return picked
     return picked + dr.select(odd_ok, moved * dr.detach(other - colour), 0.0)
 
 
@@ -181,8 +190,11 @@ def cut(K: Kernel, child: Child, k_child: Any) -> Any:
 
 
 def radiance(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, active: Any,
-             code: Any) -> tuple[Any, Any]:
-    """w × (background on a miss, emission, local illumination); and the shadow rays."""
+             code: Any, borders: list | None = None) -> tuple[Any, Any]:
+    """w × (background on a miss, emission, local illumination); and the shadow rays.
+    With ``borders`` (a list), an emitter's checker borders' motion is appended to it as
+    (w × its colour term, the shift to its pixel) and left out of the radiance
+    (:func:`_checker_colour`)."""
     t = K.t
     n = dr.width(active)
     owner = ctx.owner(active)
@@ -195,10 +207,14 @@ def radiance(K: Kernel, ctx: Context, hit: Hit, d: Any, w: Any, active: Any,
 
     emissive = t.by_code.get(plugins.EMISSIVE, [])
     if emissive:
-        (Le,) = when(ctx, is_code(plugins.EMISSIVE) & owner, lambda: (w * _checker_colour(
-            ctx, hit, emissive, "radiance", "radiance2", filter_twins=True),),
+        lit = is_code(plugins.EMISSIVE) & owner
+        moved: list | None = None if borders is None else []
+        (Le,) = when(ctx, lit, lambda: (w * _checker_colour(
+            ctx, hit, emissive, "radiance", "radiance2", filter_twins=True, borders=moved),),
             (dr.zeros(K.real.Color3, n),))
         L += Le
+        for term, shift in moved or ():
+            borders.append((dr.select(lit, w * term, 0.0), shift))
     local = t.by_code.get(plugins.LOCAL, [])
     if local:
         is_l = is_code(plugins.LOCAL)
