@@ -99,13 +99,16 @@ STEP_TOLERANCE = 0.01
 #: as many times the samples; rows whose differences at :data:`FD_SPP` are too noisy to
 #: tell, with more samples at a fit's step; rows whose differences at a fit's step
 #: smear each pixel's derivative (a glass ball's translation: the checker seen through it
-#: moves farther than the ball over the step; the lamp's rim moves half a pixel), at a
-#: finer step with as many times the samples
+#: moves farther than the ball over the step; the emitters' edges, which AD puts in the
+#: pixels that hold them, the lamp's rim and the ball and photo scenes' checker borders,
+#: move half a pixel), at a finer step with as many times the samples
 REFERENCES = {("ball", "camera.fovy"): (8, 8), ("refract", "sphere0.radius"): (2, 2),
-              ("ball", "quad0.corner:x"): (2, 8), ("reflect", "sphere0.center:x"): (4, 8),
-              ("ball", "camera.eye:x"): (1, 8), ("reflect", "camera.eye:x"): (1, 8),
+              ("ball", "quad0.corner:x"): (4, 8), ("reflect", "sphere0.center:x"): (4, 8),
+              ("ball", "camera.eye:x"): (4, 8), ("reflect", "camera.eye:x"): (1, 8),
               ("lamp", "sphere0.center:x"): (4, 8), ("lamp", "sphere0.radius"): (4, 8),
-              ("ball", "sphere0.center:x"): (8, 8),
+              ("ball", "sphere0.center:x"): (8, 8), ("ball", "glass.eta"): (4, 8),
+              ("ball", "sphere0.radius"): (4, 8), ("photo", "glass.eta"): (4, 8),
+              ("photo", "sphere0.radius"): (4, 8), ("photo", "camera.fovy"): (4, 8),
               ("photo", "sphere0.center:x"): (8, 8), ("refract", "sphere0.center:x"): (8, 8),
               ("ball", "sphere1.center:x"): (4, 8)}
 

@@ -48,12 +48,10 @@ class Hit:
     #: (:attr:`~rtfit.integrator.footprint.Silhouettes.kind`), which decides whether it
     #: reads a checker box-filtered over the footprint (None if none)
     twin: Any = None
-    #: derivative renders: the texture coordinates' change over one pixel along
-    #: the image's x and y, and the sample's position in the image (pixels); with them an
-    #: emitter's checker borders' motion goes to the borders' pixels
-    #: (:func:`~rtfit.integrator.footprint.border_shares`); None without them
+    #: derivative renders: the texture coordinates' change over one pixel along the
+    #: image's x and y; with it an emitter's checker borders' motion goes to the borders'
+    #: pixels (:func:`~rtfit.integrator.footprint.border_shares`); None without it
     uv_rate: Any = None
-    position: Any = None
 
 
 @dataclass
