@@ -291,6 +291,15 @@ def _join(x: Any, y: Any) -> Any:
     return tables.concat([x, y])
 
 
+def _pixel_at(K: Kernel, at: Any) -> Any:
+    """The index of the pixel holding the image position ``at`` (pixels), clamped to the
+    image."""
+    W, H = K.camera.width, K.camera.height
+    x = dr.clip(mi.Int32(dr.floor(at.x)), 0, W - 1)
+    y = dr.clip(mi.Int32(dr.floor(at.y)), 0, H - 1)
+    return mi.UInt32(y * W + x)
+
+
 class _Rays:
     """A level's rays: camera rays at level 0, then the parent level's children.
 
@@ -353,11 +362,8 @@ class _Rays:
         self.target = dr.gather(mi.UInt32, self.target, at)
         if self.position is not None:
             self.position = dr.gather(mi.Vector2f, self.position, at)
-            W, H = self.K.camera.width, self.K.camera.height
-            edge = self.position + silhouettes.shift
-            x = dr.clip(mi.Int32(dr.floor(edge.x)), 0, W - 1)
-            y = dr.clip(mi.Int32(dr.floor(edge.y)), 0, H - 1)
-            self.target = dr.select(silhouettes.kept > 0, self.target, mi.UInt32(y * W + x))
+            edge = _pixel_at(self.K, self.position + silhouettes.shift)
+            self.target = dr.select(silhouettes.kept > 0, self.target, edge)
         if self.records is None:
             self.sub = dr.gather(mi.UInt32, self.sub, at)
         else:
@@ -599,14 +605,7 @@ def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, c
             ctx = ctx.replace(shadows=ShadowReplay([take(x) for x in log.masks]))
         borders: list | None = None if hit.uv_rate is None else []
         L, _ = rules.radiance(K, ctx, hit, d, w, alive, cg, borders)
-        W, H = K.camera.width, K.camera.height
-        parts = []
-        for term, shift in borders or ():
-            at = position + shift
-            x = dr.clip(mi.Int32(dr.floor(at.x)), 0, W - 1)
-            y = dr.clip(mi.Int32(dr.floor(at.y)), 0, H - 1)
-            parts.append((term, mi.UInt32(y * W + x)))
-        return L, spec, parts
+        return L, spec, [(term, _pixel_at(K, position + shift)) for term, shift in borders or ()]
     k = dr.full(mi.UInt32, level, m)
     kg = key if K.deterministic else tuple(take(x) for x in key)
     a, b = rules.children(K, ctx, hit, d, w, k, kg, alive, cg)
