@@ -123,7 +123,6 @@ def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
     picked = plugins.checker_pick(hit.uv, size, colour, other, odd_ok)
     if hit.uv_width is None:
         return picked
-    moved = footprint.odd_share(hit.uv, dr.detach(size), hit.uv_width)
     if hit.twin is not None:
         filtered = hit.twin > 0 if filter_twins else hit.twin == footprint.MIRROR_TWIN
         share = dr.detach(footprint.box_share(hit.uv, size, hit.uv_width))
@@ -132,6 +131,7 @@ def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
         for term, shift in footprint.border_shares(hit.uv, size, hit.uv_width, hit.uv_rate):
             borders.append((dr.select(odd_ok, term * dr.detach(other - colour), 0.0), shift))
         return picked
+    moved = footprint.odd_share(hit.uv, dr.detach(size), hit.uv_width)
     return picked + dr.select(odd_ok, moved * dr.detach(other - colour), 0.0)
 
 
