@@ -282,11 +282,6 @@ LARGEST = 0.25
 #: half-width
 TWIN_GAP = 0.05
 
-#: planes' horizons count to this depth: seen directly, in one or two mirror or glass
-#: surfaces, and through a glass ball (into it and out again). Deeper views, through
-#: more glass surfaces, come out too wide in a first-order footprint and overcount them
-HORIZON_DEPTH = 2
-
 #: a sphere's rim (but a glass sphere's: :data:`GLASS_BAND`; a mirror sphere's seen in a
 #: mirror or through glass: :data:`DEEP_MIRROR_BAND_PIXELS`) counts for the samples this
 #: many pixels inside and outside it, not a sample's cell: more samples, each with a
@@ -534,13 +529,13 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     """The lanes with a silhouette in their footprint (detached): the lanes' sources (the
     level's rays, then their twins), and the level's :class:`Silhouettes`; None if none.
 
-    A sphere's rim, a quad's edge or a plane's horizon (up to :data:`HORIZON_DEPTH`)
-    counts where the ray passes it ahead within the footprint's half-width (a sphere's:
-    within :data:`RIM_BAND_PIXELS`, :data:`GLASS_BAND` or :data:`DEEP_MIRROR_BAND_PIXELS`;
-    near the image's sides, ``room`` (pixels) from them, less: :func:`side_share`), nothing lies
-    between, and the ray does not start on or in the sphere (on the quad, the plane).
-    A lane counts the edge nearest it in its band's units, of those that no primitive
-    the lane hits before them hides.
+    A sphere's rim, a quad's edge or a plane's horizon counts where the ray passes it
+    ahead within the footprint's half-width (a sphere's: within :data:`RIM_BAND_PIXELS`,
+    :data:`GLASS_BAND` or :data:`DEEP_MIRROR_BAND_PIXELS`; near the image's sides,
+    ``room`` (pixels) from them, less: :func:`side_share`), nothing lies between, and the
+    ray does not start on or in the sphere (on the quad, the plane). A lane counts the
+    edge nearest it in its band's units, of those that no primitive the lane hits before
+    them hides.
     Twins (weight 0) and their descendants add no twins.
     """
     from rtfit.integrator.intersect import occluded
@@ -562,7 +557,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
     live = dr.max(w) > 0
     far = 0.5 * dr.maximum(dr.norm(dDx), dr.norm(dDy))  # (an angle: at infinity)
     rims = [*_sphere_rims(K, o, d, footprint_at, level), *_quad_rims(K, o, d, footprint_at),
-            *(_plane_horizons(K, o, d, far) if level <= HORIZON_DEPTH else ())]
+            *_plane_horizons(K, o, d, far)]
     per_pixel = max(1, math.isqrt(K.spp))
     shift_best = dr.zeros(mi.Vector2f, n)
     for index, g, width, tt, tb, out, ahead, steep, rate in rims:
