@@ -218,6 +218,22 @@ def test_a_planes_horizon_seen_through_a_glass_ball_moves_with_eta():
     _assert_meets(seen)
 
 
+def test_a_planes_horizon_seen_through_more_than_two_glass_surfaces_moves_with_fovy():
+    """In refract.cfg at 100×75, the rows below the small glass ball's centre see the
+    floor's horizon through more than two glass surfaces (the small glass ball and the
+    water ball beside it): a zoom moves it there too."""
+    probe = bench.Probe(rtfit.load_cfg(rtfit.scene_file("refract.cfg")), "camera.fovy",
+                        bench.SIZE, bench.AD_SPP)
+    rows, cols = slice(60, 68), slice(12, 36)
+    ad = [probe.forward(seed).sum(axis=-1)[rows, cols].sum() for seed in (20, 21, 22, 23)]
+    fd = np.mean([probe.fd(512, seed).sum(axis=-1)[rows, cols].sum() for seed in (11, 12)])
+    # Measured: the mean of four renders' sums -8.2 (the renders' standard deviation 0.9,
+    # so the mean's 0.45), the differences' -8.85 (their two seeds within 0.2); with the
+    # horizon counted only through up to two surfaces, -4.4. 20 % of the differences is
+    # 4 of the mean's standard errors.
+    assert abs(np.mean(ad) - fd) <= 0.2 * abs(fd), (ad, fd)
+
+
 def test_a_glass_balls_radius_moves_the_band_along_its_rim():
     """Across a glass ball's rim the radiance is continuous (F = 1 at grazing) but changes
     within a sliver of it faster than samples resolve; the point samples' derivative there
