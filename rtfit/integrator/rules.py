@@ -125,13 +125,14 @@ def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
         return picked
     if hit.twin is not None:
         filtered = hit.twin > 0 if filter_twins else hit.twin == footprint.MIRROR_TWIN
-        share = dr.detach(footprint.box_share(hit.uv, size, hit.uv_width))
+        share = dr.detach(footprint.box_share(hit.uv, size, hit.uv_width, hit.uv_probes))
         picked = dr.select(filtered & odd_ok, dr.fma(share, other - colour, colour), picked)
     if borders is not None and hit.uv_rate is not None:
-        for term, shift in footprint.border_shares(hit.uv, size, hit.uv_width, hit.uv_rate):
+        for term, shift in footprint.border_shares(hit.uv, size, hit.uv_width, hit.uv_rate,
+                                                   hit.uv_probes):
             borders.append((dr.select(odd_ok, term * dr.detach(other - colour), 0.0), shift))
         return picked
-    moved = footprint.odd_share(hit.uv, dr.detach(size), hit.uv_width)
+    moved = footprint.odd_share(hit.uv, dr.detach(size), hit.uv_width, hit.uv_probes)
     return picked + dr.select(odd_ok, moved * dr.detach(other - colour), 0.0)
 
 
