@@ -101,6 +101,28 @@ def test_correlation_is_pearson_over_pixels_and_channels():
     assert bench.correlation(a, b) == pytest.approx(np.corrcoef(a.ravel(), b.ravel())[0, 1])
 
 
+def test_the_block_error_counts_a_bias_and_not_the_noise():
+    rng = np.random.default_rng(4)
+    truth = rng.normal(size=(30, 40, 3))
+
+    def noisy(count, sd, shift=0.0):
+        return [truth + shift + rng.normal(scale=sd, size=truth.shape) for _ in range(count)]
+
+    # 48 blocks of 75 pixel-channels: the signal's squared block sums are about
+    # 48·(75 + 12.5) ≈ 4200, the two means' difference has a variance of 25 per block.
+    # Two noisy estimates of one image: the noise's expected share is taken out, and what
+    # is left scatters about 0 by √(48·2·25²)/4200 ≈ 0.06.
+    unbiased = bench.block_error(noisy(6, 1.0), noisy(6, 1.0))
+    assert abs(unbiased) < 0.25, unbiased
+    # A bias of 0.1 in every pixel-channel: 7.5 per block, 48·7.5²/4200 ≈ 0.64 (± 0.1).
+    biased = bench.block_error(noisy(6, 1.0, shift=0.1), noisy(6, 1.0))
+    assert biased > 0.3, biased
+    # Identical estimates: exactly none; a half-size copy: a quarter of the energy.
+    assert bench.block_error([truth] * 3, [truth] * 3) == pytest.approx(0.0, abs=1e-12)
+    assert bench.block_error([0.5 * truth] * 3, [truth] * 3) == pytest.approx(0.25)
+    assert bench.block_error([truth] * 3, [np.zeros_like(truth)] * 3) is None
+
+
 @pytest.mark.slow
 def test_a_rim_moving_is_the_edge_aware_derivative(quick):
     data, _ = quick

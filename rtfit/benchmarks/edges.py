@@ -89,6 +89,9 @@ SUM_ERRORS = 2.0
 #: ... and a correlation with them at least this share of their own seed-to-seed one
 CORRELATION_SHARE = 0.9
 
+#: :func:`block_error`'s blocks are this many pixels on a side
+BLOCK = 5
+
 #: a reference is converged in its step when half the step changes its sum by less than
 #: this share (a fifth of :data:`SUM_TOLERANCE`: the step's bias takes at most a fifth of
 #: the target) plus :data:`SUM_ERRORS` standard errors
@@ -202,6 +205,24 @@ def standard_error(sums: list[float]) -> float:
     return float(np.std(sums, ddof=1) / math.sqrt(len(sums)))
 
 
+def block_error(ads: list[np.ndarray], fds: list[np.ndarray]) -> float | None:
+    """How far the mean of AD renders is from the differences' mean, block by block: over
+    :data:`BLOCK` × :data:`BLOCK` pixel blocks (channels summed), the squared difference
+    of the two means' block sums less its expected value from their noise (the variances
+    of the means), summed and over the differences' squared block sums (None when they
+    are all zero). Unlike the image sum, an error in one block cannot offset another's."""
+    def blocks(images: list[np.ndarray]) -> np.ndarray:
+        x = np.asarray(images, dtype=np.float64).sum(axis=-1)
+        h, w = (x.shape[1] // BLOCK) * BLOCK, (x.shape[2] // BLOCK) * BLOCK
+        return x[:, :h, :w].reshape(len(x), h // BLOCK, BLOCK, w // BLOCK, BLOCK).sum((2, 4))
+
+    a, f = blocks(ads), blocks(fds)
+    noise = a.var(axis=0, ddof=1) / len(a) + f.var(axis=0, ddof=1) / len(f)
+    scale = float(np.sum(f.mean(axis=0) ** 2))
+    excess = float(np.sum((a.mean(axis=0) - f.mean(axis=0)) ** 2 - noise))
+    return excess / scale if scale > 0 else None
+
+
 def correlation(a: np.ndarray, b: np.ndarray) -> float | None:
     """Pearson correlation of two derivative images over every pixel and channel (None
     when either is constant)."""
@@ -301,7 +322,8 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
     probe.step, fd_spp = fit_step / divisor, fd_spp * samples
     forward, reverse = probe.ad(AD_SEED)
     t_ad = time.perf_counter() - t0
-    ad_sums = [float(forward.sum())] + [float(probe.forward(s).sum()) for s in AD_SPREAD_SEEDS]
+    ads = [forward] + [probe.forward(s) for s in AD_SPREAD_SEEDS]
+    ad_sums = [float(a.sum()) for a in ads]
     t1 = time.perf_counter()
     points, _ = Probe(scene, name, size, ad_spp, edges=False).ad(AD_SEED)
     t_points = time.perf_counter() - t1
@@ -333,6 +355,7 @@ def measure(label: str, scene: Any, name: str, size: tuple[int, int], ad_spp: in
         "ad_over_fd": ad_sum / fd_sum if fd_sum else None,
         "correlation_ad_fd": corr, "correlation_fd_fd": self_corr,
         "correlation_share": (corr / self_corr if corr is not None and self_corr else None),
+        "block_error": block_error(ads, fds),
         "ad_seconds": t_ad, "points_seconds": t_points,
         "fd_seconds": time.perf_counter() - t2,
     }
@@ -355,7 +378,7 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
                             "ad_seed": AD_SEED, "ad_spread_seeds": list(AD_SPREAD_SEEDS),
                             "sum_tolerance": SUM_TOLERANCE,
                             "sum_errors": SUM_ERRORS,
-                            "correlation_share_target": CORRELATION_SHARE}
+                            "correlation_share_target": CORRELATION_SHARE, "block": BLOCK}
     rows = []
     t0 = time.perf_counter()
     references = {} if quick else REFERENCES  # the quick run tests the harness alone
@@ -427,7 +450,7 @@ def summary(data: dict[str, Any]) -> str:
              f"{fmt(r['fd_sum'])} ± {fmt(r['fd_sum_error'], 2)}",
              f"{fmt(r['fd_half_sum'])} ± {fmt(r['fd_half_error'], 2)}", r["ad_over_fd"],
              r.get("points_correlation"), r["correlation_ad_fd"], r["correlation_fd_fd"],
-             r["met"]] for r in rows]
+             r.get("block_error"), r["met"]] for r in rows]
     noisy = [r for r in rows if r["fd_sum"] and r["fd_sum_error"]
              > data["sum_tolerance"] * abs(r["fd_sum"])]
     w, h = data["size"]
@@ -440,6 +463,7 @@ def summary(data: dict[str, Any]) -> str:
     noise = [_label(r) for r in rows if not r["sum_within_tolerance"]
              and sum_within(r["ad_sum_mean"], r["fd_sums"])]
     ad_seeds = [data["ad_seed"], *data["ad_spread_seeds"]]
+    block = data.get("block", BLOCK)
     return section(
         "## 11. Edge derivatives",
         f"Image-summed derivative (over pixels and channels) of {w}×{h} course renders: "
@@ -456,10 +480,16 @@ def summary(data: dict[str, Any]) -> str:
         f"{fmt(100 * data['sum_tolerance'])} % of the differences' plus {fmt(errors)} "
         "standard errors of their mean (the reference's own noise), and the correlation "
         "at least "
-        f"{fmt(data['correlation_share_target'])} of the differences' own.",
+        f"{fmt(data['correlation_share_target'])} of the differences' own. *block error*: "
+        f"over {block}×{block}-pixel blocks, the squared difference of the AD renders' "
+        "mean (the seeds of *AD over seeds*) and the differences' mean, less what their noise "
+        "accounts for, over the differences' squared block sums (0: AD and the differences "
+        "agree block by block; not a target: an error in one block cannot offset another's "
+        "as in the image sum).",
         table(["scene", "parameter", "step", "AD, point samples", "AD forward", "AD reverse",
                "AD over seeds", "differences", "half step", "AD / differences",
-               "corr. point samples", "corr. AD", "corr. differences", "met"], body),
+               "corr. point samples", "corr. AD", "corr. differences", "block error", "met"],
+              body),
         f"**{data['met']} of {len(rows)}** rows meet the target; the image-summed AD "
         f"derivative is within the sum's bound in {len(within)} and the correlation target "
         f"is met in {len(correlated)}. *AD over seeds*: the forward sum's mean over seeds "
