@@ -86,9 +86,8 @@ def at_hit(K: Any, spreads: list[Spread], want_uv: bool, room: Any = None
     image's sides (:func:`side_share`), as :data:`PROBES` boxes along its longer side:
     per probe its half-extents along the texture axes (x, y) and its derivative's gain
     (z); and the probes' spacing, half the longer side over :data:`PROBES`, in texture
-    coordinates (x, y) and in pixels along the image's axes (z, w). ``spreads`` are over
-    one sample's cell; ``room``: the samples' distances from the image's sides
-    (pixels)."""
+    coordinates. ``spreads`` are over one sample's cell; ``room``: the samples'
+    distances from the image's sides (pixels)."""
     x, y = spreads
     width = 0.5 * dr.maximum(dr.norm(x.p), dr.norm(y.p))
     if not want_uv:
@@ -107,16 +106,24 @@ def at_hit(K: Any, spreads: list[Spread], want_uv: bool, room: Any = None
     longer = dr.select(along_x, x.uv, y.uv) * (half / PROBES)
     shorter = dr.select(along_x, y.uv, x.uv) * half
     box = dr.abs(longer) + dr.abs(shorter)
-    step = 0.5 * TEXTURE_PIXELS / PROBES
-    return width, mi.Vector3f(box.x * keep, box.y * keep, gain), mi.Vector4f(
-        longer.x * keep, longer.y * keep, dr.select(along_x, step, 0.0) * keep,
-        dr.select(along_x, 0.0, step) * keep)
+    return width, mi.Vector3f(box.x * keep, box.y * keep, gain), longer * keep
 
 
 #: the checker's box filter over a footprint is this many boxes along the footprint's
 #: longer side: a footprint squeezed along a diagonal of the checker's cells covers far
-#: less of them than the box around it
+#: less of them than the box around it. (An emitter's borders, which go to their own
+#: pixels, and the twins' values keep the box around the probes (:func:`around`): there
+#: the sharper filter made one render's image sum two to three times noisier.)
 PROBES = 4
+
+
+def around(box: Any, probes: Any) -> Any:
+    """The box around all of a footprint's probes (:func:`at_hit`): one box filter over
+    the footprint's parallelogram and beyond it."""
+    if probes is None:
+        return box
+    return mi.Vector3f(box.x + (PROBES - 1) * dr.abs(probes.x),
+                       box.y + (PROBES - 1) * dr.abs(probes.y), box.z)
 
 
 def _probe_offsets() -> list[float]:
@@ -172,14 +179,13 @@ def _filtered_wave(x: Any, h: Any) -> Any:
     return (_ramp_integral(x + h) - _ramp_integral(x - h)) / (2.0 * h)
 
 
-def _probes(uv: Any, probes: Any) -> list[tuple[Any, Any]]:
-    """Per probe of the footprint (:func:`at_hit`): its texture coordinates and its
-    offset from the sample in pixels (zero offsets and ``uv`` alone without ``probes``)."""
+def _probes(uv: Any, probes: Any) -> list[Any]:
+    """The texture coordinates of the footprint's probes (:func:`at_hit`; ``uv`` alone
+    without ``probes``)."""
     if probes is None:
-        return [(uv, mi.Vector2f(0.0))]
-    probes = dr.detach(probes)
-    return [(uv + mi.Vector2f(probes.x, probes.y) * s, mi.Vector2f(probes.z, probes.w) * s)
-            for s in _probe_offsets()]
+        return [uv]
+    step = dr.detach(probes)
+    return [uv + step * s for s in _probe_offsets()]
 
 
 def box_share(uv: Any, size: Any, box: Any, probes: Any = None) -> Any:
@@ -189,7 +195,7 @@ def box_share(uv: Any, size: Any, box: Any, probes: Any = None) -> Any:
     hx, hy = (dr.maximum(e / size, limits.TINY) for e in (box.x, box.y))
     share = 0.0
     points = _probes(uv, probes)
-    for at, _ in points:
+    for at in points:
         x, y = at.x / size, at.y / size
         share += 0.5 * (1.0 - _filtered_wave(x, hx) * _filtered_wave(y, hy))
     return share / len(points)
@@ -202,29 +208,26 @@ def odd_share(uv: Any, size: Any, box: Any, probes: Any = None) -> Any:
     return (share - dr.detach(share)) * dr.detach(box.z)
 
 
-def border_shares(uv: Any, size: Any, box: Any, rates: tuple[Any, Any], probes: Any = None
+def border_shares(uv: Any, size: Any, box: Any, rates: tuple[Any, Any]
                   ) -> list[tuple[Any, Any]]:
-    """:func:`odd_share` split by probe and by the checker's two families of borders
-    (along u, along v): per probe and family its term (value 0; the derivatives sum to
-    ``odd_share``'s) and the image shift, in pixels, from the sample to the family's
-    border nearest the probe, from the texture coordinates' change over a pixel along
-    the image's x and y (``rates``)."""
+    """:func:`odd_share` of one box (:func:`around` the probes) split by the checker's two
+    families of borders (along u, along v): per family its term (value 0; the two
+    derivatives sum to ``odd_share``'s) and the image shift, in pixels, from the sample
+    to the family's nearest border, from the texture coordinates' change over a pixel
+    along the image's x and y (``rates``)."""
     box = dr.detach(box)
     size = dr.detach(size)
     hx, hy = (dr.maximum(e / size, limits.TINY) for e in (box.x, box.y))
+    x, y = uv.x / size, uv.y / size
+    wx, wy = _filtered_wave(x, hx), _filtered_wave(y, hy)
+    terms = (-0.5 * (wx - dr.detach(wx)) * dr.detach(wy) * box.z,
+             -0.5 * dr.detach(wx) * (wy - dr.detach(wy)) * box.z)
     rx, ry = rates
-    points = _probes(uv, probes)
     out = []
-    for at_uv, offset in points:
-        x, y = at_uv.x / size, at_uv.y / size
-        wx, wy = _filtered_wave(x, hx), _filtered_wave(y, hy)
-        scale = box.z * (-0.5 / len(points))
-        terms = ((wx - dr.detach(wx)) * dr.detach(wy) * scale,
-                 dr.detach(wx) * (wy - dr.detach(wy)) * scale)
-        for term, at, a, b in zip(terms, (x, y), (rx.x, rx.y), (ry.x, ry.y), strict=True):
-            at = dr.detach(at)
-            to_border = (dr.round(at) - at) * size / dr.maximum(dr.fma(a, a, b * b), limits.TINY)
-            out.append((term, offset + mi.Vector2f(a, b) * to_border))
+    for term, at, a, b in zip(terms, (x, y), (rx.x, rx.y), (ry.x, ry.y), strict=True):
+        at = dr.detach(at)
+        to_border = (dr.round(at) - at) * size / dr.maximum(dr.fma(a, a, b * b), limits.TINY)
+        out.append((term, mi.Vector2f(a, b) * to_border))
     return out
 
 

@@ -125,11 +125,12 @@ def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
         return picked
     if hit.twin is not None:
         filtered = hit.twin > 0 if filter_twins else hit.twin == footprint.MIRROR_TWIN
-        share = dr.detach(footprint.box_share(hit.uv, size, hit.uv_width, hit.uv_probes))
+        around = footprint.around(hit.uv_width, hit.uv_probes)
+        share = dr.detach(footprint.box_share(hit.uv, size, around))
         picked = dr.select(filtered & odd_ok, dr.fma(share, other - colour, colour), picked)
     if borders is not None and hit.uv_rate is not None:
-        for term, shift in footprint.border_shares(hit.uv, size, hit.uv_width, hit.uv_rate,
-                                                   hit.uv_probes):
+        around = footprint.around(hit.uv_width, hit.uv_probes)
+        for term, shift in footprint.border_shares(hit.uv, size, around, hit.uv_rate):
             borders.append((dr.select(odd_ok, term * dr.detach(other - colour), 0.0), shift))
         return picked
     moved = footprint.odd_share(hit.uv, dr.detach(size), hit.uv_width, hit.uv_probes)
