@@ -213,14 +213,14 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
             rules.radiance(K, Context(select=True, shadows=log), hit0, d, w, alive, code)
         k = dr.full(mi.UInt32, level, n)
         specular = level < K.D and (K.t.has_mirror or K.t.has_glass)
-        foot, spread, grazing = (None, None, None, None, None), None, None
+        foot, spread, grazing = (None, None, None, None), None, None
         if diffs is not None:
             grazing = footprint.grazed(K, o, d, found.pid, diffs, level)
             spread = [footprint.spread(K, found, o, d, w, k, key, alive, code, dO, dD,
                                        specular) for dO, dD in diffs]
-            width, box, probes = footprint.at_hit(K, spread, hit0.uv is not None, room)
-            foot = (width, box, None if room is None else (spread[0].p, spread[1].p, room),
-                    None if hit0.uv is None else (spread[0].uv, spread[1].uv), probes)
+            foot = (*footprint.at_hit(K, spread, hit0.uv is not None, room),
+                    None if room is None else (spread[0].p, spread[1].p, room),
+                    None if hit0.uv is None else (spread[0].uv, spread[1].uv))
         children = None
         if specular:
             # No shadow log inside: real branches.
@@ -240,8 +240,8 @@ def _level_search(K: Kernel, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]
         dr.eval(*fields, *(() if log is None else log.masks), *(m for _, m in groups),
                 *(() if grazing is None else (grazing,)),
                 *(() if children is None else (*children[0], *children[1:])),
-                *(x for x in (*foot[:2], foot[4]) if x is not None),
-                *(() if foot[2] is None else foot[2][:2]), *(foot[3] or ()))
+                *(x for x in foot[:2] if x is not None), *(() if foot[2] is None else foot[2][:2]),
+                *(foot[3] or ()))
     return found, code, log, children, groups, foot, grazing
 
 
@@ -565,7 +565,7 @@ def _frozen(K: Kernel, ctx: Context, frozen: Any, now: Any, o: Any, d: Any
 def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, code: Any,
                  log: ShadowRecord | None, children: tuple | None, key: Any, take: Any,
                  m: int, lanes: Any, o: Any, d: Any, w: Any, bg: Any,
-                 spec: tuple | None, foot: tuple[Any, Any, Any, Any, Any], twin: Any,
+                 spec: tuple | None, foot: tuple[Any, Any, Any, Any], twin: Any,
                  position: Any) -> tuple[Any, tuple | None, list]:
     """A hit group's differentiated radiance: shading (``"local"``) or the background
     of children that end here (``"specular"``); the specular group's children; and what
@@ -596,7 +596,6 @@ def _shade_group(K: Kernel, ctx: Context, kind: str, level: int, found: Found, c
             # through glass.
             hit.width = take(foot[0])
             hit.uv_width = take(foot[1])
-            hit.uv_probes = None if foot[4] is None else take(foot[4])
             hit.cell = None if foot[2] is None else tuple(take(x) for x in foot[2])
             hit.twin = twin
             if foot[3] is not None and position is not None:

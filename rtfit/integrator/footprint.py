@@ -17,9 +17,8 @@ sample's pixel.
 The footprint is the cell of one sample (a pixel over √spp on each axis) carried
 through reflection and refraction as ray differentials: the central difference of the
 rays through the cell's sides, meeting the same surfaces by the same rules
-(:func:`spread`). On a surface it is a parallelogram; over a pixel
-(:data:`TEXTURE_PIXELS`), boxes along the texture axes that cover it along its longer
-side (:data:`PROBES`) give the checker's box filter (:func:`odd_share`).
+(:func:`spread`). On a surface it is a parallelogram; its extent along the texture axes,
+over a pixel (:data:`TEXTURE_PIXELS`), gives the checker's box filter (:func:`odd_share`).
 For a shadow ray of a point a sample sees (directly, in mirrors or through glass), the
 footprint converges to the point light, and each sphere or quad on the ray blocks the
 share of it it covers (:func:`visible_share`); a sphere's rim and a quad's edge, seen
@@ -79,22 +78,18 @@ def spread(K: Any, found: Found, o: Any, d: Any, w: Any, k: Any, key: Any, alive
 
 
 def at_hit(K: Any, spreads: list[Spread], want_uv: bool, room: Any = None
-           ) -> tuple[Any, Any, Any]:
-    """The footprint at the hits: its half-width (world units), the checker's box filter
-    and where its probes lie (:func:`box_share`). The filter covers the parallelogram
-    that :data:`TEXTURE_PIXELS` pixels map to in texture coordinates, shrunk near the
-    image's sides (:func:`side_share`), as :data:`PROBES` boxes along its longer side:
-    per probe its half-extents along the texture axes (x, y) and its derivative's gain
-    (z); and the probes' spacing, half the longer side over :data:`PROBES`, in texture
-    coordinates. ``spreads`` are over one sample's cell; ``room``: the samples'
-    distances from the image's sides (pixels)."""
+           ) -> tuple[Any, Any]:
+    """The footprint at the hits: its half-width (world units) and the checker's box
+    filter: its half-extents along the texture axes (x, y: the box around the
+    parallelogram that :data:`TEXTURE_PIXELS` pixels map to, shrunk near the image's
+    sides, :func:`side_share`) and its derivative's gain (z). ``spreads`` are over one
+    sample's cell; ``room``: the samples' distances from the image's sides (pixels)."""
     x, y = spreads
     width = 0.5 * dr.maximum(dr.norm(x.p), dr.norm(y.p))
     if not want_uv:
-        return width, None, None
+        return width, None
     per_pixel = max(1, math.isqrt(K.spp))
-    half = 0.5 * TEXTURE_PIXELS * per_pixel
-    extent = half * (dr.abs(x.uv) + dr.abs(y.uv))
+    extent = (0.5 * TEXTURE_PIXELS * per_pixel) * (dr.abs(x.uv) + dr.abs(y.uv))
     keep, gain = 1.0, 1.0
     if room is not None:
         # How far the box reaches along the image's axes (pixels): the image of its
@@ -102,33 +97,7 @@ def at_hit(K: Any, spreads: list[Spread], want_uv: bool, room: Any = None
         det = dr.maximum(dr.abs(x.uv.x * y.uv.y - y.uv.x * x.uv.y), limits.TINY) * per_pixel
         keep, gain = side_share(room, (dr.abs(y.uv.y) * extent.x + dr.abs(y.uv.x) * extent.y) / det,
                                 (dr.abs(x.uv.y) * extent.x + dr.abs(x.uv.x) * extent.y) / det)
-    along_x = dr.abs(x.uv.x) + dr.abs(x.uv.y) >= dr.abs(y.uv.x) + dr.abs(y.uv.y)
-    longer = dr.select(along_x, x.uv, y.uv) * (half / PROBES)
-    shorter = dr.select(along_x, y.uv, x.uv) * half
-    box = dr.abs(longer) + dr.abs(shorter)
-    return width, mi.Vector3f(box.x * keep, box.y * keep, gain), longer * keep
-
-
-#: the checker's box filter over a footprint is this many boxes along the footprint's
-#: longer side: a footprint squeezed along a diagonal of the checker's cells covers far
-#: less of them than the box around it. (An emitter's borders, which go to their own
-#: pixels, and the twins' values keep the box around the probes (:func:`around`): there
-#: the sharper filter made one render's image sum two to three times noisier.)
-PROBES = 4
-
-
-def around(box: Any, probes: Any) -> Any:
-    """The box around all of a footprint's probes (:func:`at_hit`): one box filter over
-    the footprint's parallelogram and beyond it."""
-    if probes is None:
-        return box
-    return mi.Vector3f(box.x + (PROBES - 1) * dr.abs(probes.x),
-                       box.y + (PROBES - 1) * dr.abs(probes.y), box.z)
-
-
-def _probe_offsets() -> list[float]:
-    """The probes' positions along the footprint's longer side, in probe spacings."""
-    return [2.0 * k - (PROBES - 1) for k in range(PROBES)]
+    return width, mi.Vector3f(extent.x * keep, extent.y * keep, gain)
 
 
 def side_share(room: Any, reach_x: Any, reach_y: Any) -> tuple[Any, Any]:
@@ -179,42 +148,28 @@ def _filtered_wave(x: Any, h: Any) -> Any:
     return (_ramp_integral(x + h) - _ramp_integral(x - h)) / (2.0 * h)
 
 
-def _probes(uv: Any, probes: Any) -> list[Any]:
-    """The texture coordinates of the footprint's probes (:func:`at_hit`; ``uv`` alone
-    without ``probes``)."""
-    if probes is None:
-        return [uv]
-    step = dr.detach(probes)
-    return [uv + step * s for s in _probe_offsets()]
-
-
-def box_share(uv: Any, size: Any, box: Any, probes: Any = None) -> Any:
-    """The share of the footprint (per probe half-extents ``box.x``, ``box.y``, texture
-    units; the probes: :func:`at_hit`) on the checker's odd cells."""
+def box_share(uv: Any, size: Any, box: Any) -> Any:
+    """The share of the footprint (half-extents ``box.x``, ``box.y``, texture units) on
+    the checker's odd cells."""
     box = dr.detach(box)
     hx, hy = (dr.maximum(e / size, limits.TINY) for e in (box.x, box.y))
-    share = 0.0
-    points = _probes(uv, probes)
-    for at in points:
-        x, y = at.x / size, at.y / size
-        share += 0.5 * (1.0 - _filtered_wave(x, hx) * _filtered_wave(y, hy))
-    return share / len(points)
+    x, y = uv.x / size, uv.y / size
+    return 0.5 * (1.0 - _filtered_wave(x, hx) * _filtered_wave(y, hy))
 
 
-def odd_share(uv: Any, size: Any, box: Any, probes: Any = None) -> Any:
+def odd_share(uv: Any, size: Any, box: Any) -> Any:
     """:func:`box_share`: value 0, derivative that of the box-filtered checker times
     ``box.z`` (:func:`at_hit`)."""
-    share = box_share(uv, size, box, probes)
+    share = box_share(uv, size, box)
     return (share - dr.detach(share)) * dr.detach(box.z)
 
 
 def border_shares(uv: Any, size: Any, box: Any, rates: tuple[Any, Any]
                   ) -> list[tuple[Any, Any]]:
-    """:func:`odd_share` of one box (:func:`around` the probes) split by the checker's two
-    families of borders (along u, along v): per family its term (value 0; the two
-    derivatives sum to ``odd_share``'s) and the image shift, in pixels, from the sample
-    to the family's nearest border, from the texture coordinates' change over a pixel
-    along the image's x and y (``rates``)."""
+    """:func:`odd_share` split by the checker's two families of borders (along u, along
+    v): per family its term (value 0; the two derivatives sum to ``odd_share``'s) and
+    the image shift, in pixels, from the sample to the family's nearest border, from the
+    texture coordinates' change over a pixel along the image's x and y (``rates``)."""
     box = dr.detach(box)
     size = dr.detach(size)
     hx, hy = (dr.maximum(e / size, limits.TINY) for e in (box.x, box.y))

@@ -40,9 +40,6 @@ class Hit:
     #: and its half-extents along the texture axes (:mod:`~rtfit.integrator.footprint`)
     width: Any = None
     uv_width: Any = None
-    #: derivative renders: where the checker's box filter's probes lie
-    #: (:func:`~rtfit.integrator.footprint.at_hit`); None without them
-    uv_probes: Any = None
     #: derivative renders: the hit's change over one sample spacing along the image's x
     #: and y (world units), and the sample's distances from the image's sides (pixels;
     #: :func:`~rtfit.integrator.footprint.side_share`); None without them

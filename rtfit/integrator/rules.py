@@ -125,15 +125,13 @@ def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
         return picked
     if hit.twin is not None:
         filtered = hit.twin > 0 if filter_twins else hit.twin == footprint.MIRROR_TWIN
-        around = footprint.around(hit.uv_width, hit.uv_probes)
-        share = dr.detach(footprint.box_share(hit.uv, size, around))
+        share = dr.detach(footprint.box_share(hit.uv, size, hit.uv_width))
         picked = dr.select(filtered & odd_ok, dr.fma(share, other - colour, colour), picked)
     if borders is not None and hit.uv_rate is not None:
-        around = footprint.around(hit.uv_width, hit.uv_probes)
-        for term, shift in footprint.border_shares(hit.uv, size, around, hit.uv_rate):
+        for term, shift in footprint.border_shares(hit.uv, size, hit.uv_width, hit.uv_rate):
             borders.append((dr.select(odd_ok, term * dr.detach(other - colour), 0.0), shift))
         return picked
-    moved = footprint.odd_share(hit.uv, dr.detach(size), hit.uv_width, hit.uv_probes)
+    moved = footprint.odd_share(hit.uv, dr.detach(size), hit.uv_width)
     return picked + dr.select(odd_ok, moved * dr.detach(other - colour), 0.0)
 
 
