@@ -108,7 +108,7 @@ STEP_TOLERANCE = 0.01
 REFERENCES = {("ball", "camera.fovy"): (8, 8), ("refract", "sphere0.radius"): (2, 2),
               ("ball", "quad0.corner:x"): (4, 8), ("reflect", "sphere0.center:x"): (4, 8),
               ("ball", "camera.eye:x"): (4, 8), ("reflect", "camera.eye:x"): (1, 8),
-              ("refract", "camera.eye:x"): (1, 8),
+              ("refract", "camera.eye:x"): (1, 8), ("refract", "light0.position:x"): (1, 8),
               ("lamp", "sphere0.center:x"): (4, 8), ("lamp", "sphere0.radius"): (4, 8),
               ("ball", "sphere0.center:x"): (8, 8), ("ball", "glass.eta"): (4, 8),
               ("ball", "sphere0.radius"): (4, 8), ("photo", "glass.eta"): (4, 8),
