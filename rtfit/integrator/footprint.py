@@ -148,13 +148,20 @@ def _filtered_wave(x: Any, h: Any) -> Any:
     return (_ramp_integral(x + h) - _ramp_integral(x - h)) / (2.0 * h)
 
 
-def box_share(uv: Any, size: Any, box: Any) -> Any:
-    """The share of the footprint (half-extents ``box.x``, ``box.y``, texture units) on
-    the checker's odd cells."""
+def _waves(uv: Any, size: Any, box: Any) -> tuple[Any, Any, Any, Any]:
+    """The texture coordinates in checker cells (x, y) and the square waves along them,
+    box-filtered over the footprint (half-extents ``box.x``, ``box.y``, texture units)."""
     box = dr.detach(box)
     hx, hy = (dr.maximum(e / size, limits.TINY) for e in (box.x, box.y))
     x, y = uv.x / size, uv.y / size
-    return 0.5 * (1.0 - _filtered_wave(x, hx) * _filtered_wave(y, hy))
+    return x, y, _filtered_wave(x, hx), _filtered_wave(y, hy)
+
+
+def box_share(uv: Any, size: Any, box: Any) -> Any:
+    """The share of the footprint (half-extents ``box.x``, ``box.y``, texture units) on
+    the checker's odd cells."""
+    _, _, wx, wy = _waves(uv, size, box)
+    return 0.5 * (1.0 - wx * wy)
 
 
 def odd_share(uv: Any, size: Any, box: Any) -> Any:
@@ -170,13 +177,11 @@ def border_shares(uv: Any, size: Any, box: Any, rates: tuple[Any, Any]
     v): per family its term (value 0; the two derivatives sum to ``odd_share``'s) and
     the image shift, in pixels, from the sample to the family's nearest border, from the
     texture coordinates' change over a pixel along the image's x and y (``rates``)."""
-    box = dr.detach(box)
     size = dr.detach(size)
-    hx, hy = (dr.maximum(e / size, limits.TINY) for e in (box.x, box.y))
-    x, y = uv.x / size, uv.y / size
-    wx, wy = _filtered_wave(x, hx), _filtered_wave(y, hy)
-    terms = (-0.5 * (wx - dr.detach(wx)) * dr.detach(wy) * box.z,
-             -0.5 * dr.detach(wx) * (wy - dr.detach(wy)) * box.z)
+    x, y, wx, wy = _waves(uv, size, box)
+    gain = dr.detach(box.z)
+    terms = (-0.5 * (wx - dr.detach(wx)) * dr.detach(wy) * gain,
+             -0.5 * dr.detach(wx) * (wy - dr.detach(wy)) * gain)
     rx, ry = rates
     out = []
     for term, at, a, b in zip(terms, (x, y), (rx.x, rx.y), (ry.x, ry.y), strict=True):
