@@ -146,6 +146,22 @@ def test_the_search_settles_the_valley_whichever_distance_the_scene_file_gives(p
     assert np.sign(m["glass.eta"]) == np.sign(m["sphere0.radius"]) != 0
 
 
+def test_an_ad_fit_settles_the_valley_too(photo):
+    """An AD fit from the file with the ball 2 % of its radius nearer. The AD Jacobian's
+    edge terms are a few percent off, and along the valley (η, distance, radius: the
+    image barely changes) such an error moves where the solver stops by many standard
+    errors. Without the search this fit ended 5.3 of its standard errors low in η and
+    6.7 in the radius, converged; with it, 0.8 and 0.8."""
+    r = _fit(_ball(1.5, z=0.026), photo, jacobian="ad")
+    assert r.converged, r.message
+    assert r.valley is not None and len(r.valley["profile"]) >= 5
+    # Bound: 3 standard errors, as the calibrated bars' elsewhere in the suite; the
+    # search's vertex scatters with the judge's staircase, which another machine's float
+    # rounding moves (seeds 0 and 1 of this fit end 0.8 and 2.5 low)
+    assert abs(r["glass.eta"] - ETA) < 3 * r.stderr["glass.eta"]
+    assert abs(r["sphere0.radius"] - 1.3) < 3 * r.stderr["sphere0.radius"]
+
+
 def test_the_search_renders_only_what_its_points_change(photo, monkeypatch):
     """After its first point the search renders the pixels the polish's differences
     changed (and their neighbours): the fit is the one whole renders give, bit for bit."""

@@ -499,15 +499,16 @@ def _refine(fit: Fit, state: State) -> State:
 def _valley_search(fit: Fit, state: State) -> State:
     """When two fitted parameters correlate beyond ``_valley.CORRELATION``, the weakest
     direction settled by its profile under a many-pattern loss (:mod:`rtfit.fitting._valley`;
-    pixel-integrated models of several patterns with FD Jacobians: one pattern means a
-    target rendered with the model's own samples). The profile's minimum is the fit's
-    unless the polish ran out of steps with the other directions' last correction there
-    beyond √ctol standard errors. The point there is linearised with the polish end's
-    differences when it lies within ``VALLEY_REUSE`` of their steps from their centre."""
+    pixel-integrated models of several patterns: one pattern means a target rendered with
+    the model's own samples), with FD or AD Jacobians (small errors in AD's edge terms
+    move where the solver stops along the valley by several of its standard errors). The
+    profile's minimum is the fit's unless the polish ran out of steps with the other
+    directions' last correction there beyond √ctol standard errors. The point there is
+    linearised with the polish end's differences when it lies within ``VALLEY_REUSE`` of
+    their steps from their centre."""
     opts, model, res, problem, out = (fit.opts, state.final.model, state.res,
                                       state.problem, state.outcome)
-    if not (opts.valley_patterns > 0 and model.spp > 1 and model.patterns > 1
-            and opts.jacobian == "fd"):
+    if not (opts.valley_patterns > 0 and model.spp > 1 and model.patterns > 1):
         return state
     with fit.clock.phase("solver"):
         judge = model.with_patterns(opts.valley_patterns).with_seed(  # the search's own

@@ -4,8 +4,8 @@ Where fitted parameters are strongly correlated (η, a sphere's distance and rad
 the image changes so little along their valley that a pixel-sampled model's staircase
 (edges crossing its fixed sample positions) decides where Levenberg–Marquardt stops
 along it, by the model's seed and by the start (``rtfit bench calibration``,
-RESULTS.md §8). The FD Jacobian misjudges the valley too: its weakest column is the
-small remainder of large ones.
+RESULTS.md §8). The Jacobian misjudges the valley too: its weakest column is the
+small remainder of large ones (an FD secant's staircase, AD's edge terms' small errors).
 
 So after the polish, with J = UΣVᵀ at its end point, the search walks the weakest
 direction (the last column of V, in units t of the standard error J gives it) and
