@@ -23,6 +23,7 @@ from rtfit.fitting import (
     FitOptions,
     FitStatus,
     IdentifiabilityWarning,
+    MismatchWarning,
     PixelIntegratedWarning,
     _diagnose,
     make_photo_target,
@@ -128,6 +129,26 @@ def test_a_pixel_integrated_float_target_is_fitted_pixel_integrated_by_default(t
                       throw=False)
     assert (r.settings["spp"], [w.code for w in r.warnings][:1]) == (16, ["pixel_integrated"])
     assert r.ok and off_by(r) < WITHIN
+
+
+def test_a_noisy_pixel_integrated_float_target_is_fitted_pixel_integrated_by_default():
+    """A photo passed as a float array (what make_photo_target returns: a 64-spp render,
+    noise, 8-bit steps) with a fixed exposure: the default model of pixel centres leaves a
+    residual 5 times the noise on every edge, and that residual pulled its estimates 2.9
+    (η) and 6 (the ambient light) standard errors low, converged. The fit is made again
+    pixel-integrated, counting both fits' renders, and says why."""
+    clean = rtfit.render(refract(64, 48), spp=64, seed=3)
+    target = make_photo_target(clean, exposure=1.0, noise=0.01, seed=1)
+    for name, start, truth in (("glass.eta", {"glass.eta": 1.45}, 1.5),
+                               ("ambient:grey", {"ambient": (0.05,) * 3}, 0.1)):
+        with pytest.warns(PixelIntegratedWarning, match="times the target's noise"):
+            r = rtfit.fit(refract(64, 48).with_values(start), target, [name], throw=False)
+        assert r.converged and r.settings["spp"] == 16, r.message
+        assert abs(r[name] - truth) < WITHIN * r.stderr[name], (name, r[name], r.stderr[name])
+        with pytest.warns(MismatchWarning, match="x the noise expected"):
+            pixel_centres = rtfit.fit(refract(64, 48).with_values(start), target, [name],
+                                      spp=1, throw=False)
+        assert r.renders > pixel_centres.renders  # the first fit's renders count
 
 
 def test_a_render_of_stated_spp_is_fitted_within_its_error_bars(tmp_path):

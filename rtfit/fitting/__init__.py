@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import os
+import types
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
@@ -114,9 +115,9 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
             separate two; without ``throw`` an :class:`IdentifiabilityWarning`.
 
     Warnings: :class:`MismatchWarning` when the residual is far above the expected noise
-    or structured; :class:`PixelIntegratedWarning` when a noise-free float target that a
-    model of pixel centres cannot match was fitted again with :data:`PHOTO_SPP` samples
-    per pixel (``spp`` left to its default).
+    or structured; :class:`PixelIntegratedWarning` when a float target that a model of
+    pixel centres cannot match (noise-free, or beyond its noise) was fitted again with
+    :data:`PHOTO_SPP` samples per pixel (``spp`` left to its default).
     """
     if unknown := sorted(set(settings) - set(FitOptions.fields())):
         raise ParameterError(f"fit() got unknown option(s) {', '.join(unknown)}; options: "
@@ -141,33 +142,49 @@ def fit(scene: Scene | str | os.PathLike[str], target: Any,
 
 
 def _not_pixel_centres(result: FitResult) -> bool:
-    """Whether a fit at pixel centres (1 spp) ended a mismatch only because its noise-free
-    target is pixel-integrated (as rtfit's own renders at several samples per pixel are);
-    a fit that explains nothing of the target is no such mismatch."""
+    """Whether a fit at pixel centres (1 spp) may have missed its target only because the
+    target is pixel-integrated (rtfit's own renders at several samples per pixel, a photo
+    passed as a float array): it ended a mismatch with a noise-free target, or converged
+    with a residual beyond a noisy target's noise, which a pixel-integrated target leaves
+    on every edge and which biases the estimate beyond its error bars. A fit that explains
+    nothing of the target is no such mismatch."""
     from rtfit.fitting._result import FitStatus
 
     d = result.diagnostics
-    return result.settings["spp"] == 1 and result.status is FitStatus.MISMATCH and \
-        d is not None and d.noise_source == "none" and not d.unexplained
+    if result.settings["spp"] != 1 or d is None or d.unexplained:
+        return False
+    if d.noise_source == "none":
+        return result.status is FitStatus.MISMATCH
+    return result.status is FitStatus.CONVERGED and d.mismatch
 
 
 def _pixel_integrated(first: FitResult, problem: FitProblem,
                       progress: Callable[[FitStep], None] | None) -> FitResult:
     """The fit of ``problem`` (a pixel-integrated model), its warnings led by why: the
-    first fit's own, at pixel centres, are set aside."""
+    first fit's own, at pixel centres, are set aside; its renders and time count."""
     from rtfit.fitting._result import FitNote
 
     result = solve(problem, progress)
     hint = "for a render of N samples per pixel give target_spp=N (--target-spp N)"
-    why = FitNote("pixel_integrated", (
-        f"the target shows no noise, yet a model of pixel centres (1 spp) leaves a "
-        f"residual beyond the few pixels its staircase flips (RMS "
-        f"{first.diagnostics.rms:.3g}): it is pixel-integrated, and was fitted again with "
-        f"{PHOTO_SPP} samples per pixel; {hint}"))
+    d = first.diagnostics
+    if d.noise_source == "none":
+        seen = (f"the target shows no noise, yet a model of pixel centres (1 spp) leaves a "
+                f"residual beyond the few pixels its staircase flips (RMS {d.rms:.3g}): it "
+                f"is pixel-integrated")
+    else:
+        seen = (f"a model of pixel centres (1 spp) leaves a residual {d.ratio:.2g} times the "
+                f"target's noise (RMS {d.rms:.3g}), as a pixel-integrated target does")
+    why = FitNote("pixel_integrated", f"{seen}, and was fitted again with {PHOTO_SPP} "
+                                      f"samples per pixel; {hint}")
     message = result.message
     if not result.converged:
         message += f"; the target is pixel-integrated: {hint}"
-    return dataclasses.replace(result, warnings=(why, *result.warnings), message=message)
+    timing = {k: first.timing.get(k, 0.0) + result.timing.get(k, 0.0)
+              for k in {**first.timing, **result.timing}}
+    return dataclasses.replace(result, warnings=(why, *result.warnings), message=message,
+                               renders=first.renders + result.renders,
+                               seconds=first.seconds + result.seconds,
+                               timing=types.MappingProxyType(timing))
 
 
 def _report(result: FitResult, throw: bool) -> FitResult:
