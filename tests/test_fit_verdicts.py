@@ -65,6 +65,33 @@ def test_a_start_at_the_lower_bound_reaches_the_truth(photo):
     assert off_by(photo_fit(photo, 1.0)) < WITHIN
 
 
+def test_a_colour_or_a_mirrors_kr_started_on_a_bound_reaches_the_truth():
+    """rtfit's own 16-spp render (the red ball's kd grey 0.5, the mirror's kr 0.9, the
+    ambient light 0.1), each fitted from a file with it on a bound. Near a bound the value
+    is exponential in the solver's unconstrained one: from 1e-4 inside it the first step's
+    linear model overshot and every smaller one changed the image too little to try (kd,
+    kr from 1: stalled at the start), or a step landed in the far bound's flat tail (kr
+    from 0: at_bound at 1). Each now converges, and the three starts of kr end together."""
+    scene = refract(64, 48).with_values({"red.kd": (0.5,) * 3})
+    target = rtfit.render(scene, spp=16, seed=3)
+    ends = []
+    for name, source, start, truth in (("red.kd:grey", "red.kd", 0.0, 0.5),
+                                        ("ambient:grey", "ambient", 0.0, 0.1),
+                                        ("mirror.kr:grey", "mirror.kr", 0.0, 0.9),
+                                        ("mirror.kr:grey", "mirror.kr", 1.0, 0.9),
+                                        ("mirror.kr:grey", "mirror.kr", 0.5, 0.9)):
+        r = rtfit.fit(scene.with_values({source: (start,) * 3}), target, [name],
+                      target_spp=16, throw=False)
+        assert r.converged, (name, start, r.message)
+        assert abs(r[name] - truth) < WITHIN * r.stderr[name], (name, start, r[name])
+        if source == "mirror.kr":
+            ends.append((r[name], r.stderr[name]))
+    # one target, one model seed: the ends differ by the staircase only (measured: within
+    # 0.08 of a standard error), far less than the bars, whatever another CPU's rounding
+    (a, sa), *others = ends
+    assert all(abs(b - a) < math.hypot(sa, sb) for b, sb in others), ends
+
+
 @pytest.mark.slow
 def test_a_start_at_the_truth_converges(photo):
     """No step lowers the loss at the truth, though the solver's linear model puts its

@@ -40,8 +40,9 @@ import numpy as np
 from rtfit import scene as sc
 from rtfit.errors import ParameterError
 
-# starting values this close to a finite bound are moved inside (u would be infinite)
-_INSIDE = 1e-4
+# starting values this close to a finite bound are moved inside (u would be infinite;
+# nearer, a value exponential in u moves too little for any step the solver may take)
+_INSIDE = 1e-2
 
 
 @dataclass(frozen=True)

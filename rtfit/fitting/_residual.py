@@ -157,6 +157,20 @@ class Residual:
     def with_model(self, model: RenderModel) -> Residual:
         return dataclasses.replace(self, model=model)
 
+    def within_reach(self, y_a: np.ndarray, y_b: np.ndarray, reach: float) -> bool:
+        """Whether y_a → y_b moves each bounded parameter's unconstrained value u away from
+        its nearer bound by at most ``reach`` (near a bound the value is exponential in u,
+        and a step's linear model of it holds only so far; towards the bound, a minimum
+        beyond it must be reached)."""
+        u_a = np.asarray(y_a, dtype=np.float64)[:self.p] / self.scale[:self.p]
+        moved = np.asarray(y_b, dtype=np.float64)[:self.p] / self.scale[:self.p] - u_a
+        for q, u, m in zip(self.params, u_a, moved, strict=True):
+            lo, hi = math.isfinite(q.lo), math.isfinite(q.hi)
+            near_lo = lo and (not hi or u < 0)  # (two bounds: u = 0 is their middle)
+            if (lo or hi) and (m if near_lo else -m) > reach:
+                return False
+        return True
+
     def below(self, y_a: np.ndarray, y_b: np.ndarray, xtol: float, gain: bool = True) -> bool:
         """Whether y_a → y_b moves every parameter by less than ``xtol`` of its FD step
         (and, with ``gain``, the gain by less than ``xtol`` of a percent)."""

@@ -48,6 +48,11 @@ COARSE_TOLERANCES = _solve.Tolerances(gtol=1.0, stol=4.0, xtol=0.1, retry=1.0)
 POLISH_TOLERANCES = _solve.Tolerances(gtol=0.25, stol=math.inf, retry=1.0)
 POLISH_STEPS = 16
 LINEAR = 0.5
+# a solver step moves a bounded parameter's unconstrained value away from its nearer bound by
+# at most this much: near a bound, where the value is exponential in it, a larger step leaves
+# where the linear model holds (from a start on a bound it overshoots, or lands in the far
+# bound's flat tail)
+BOUNDED_REACH = 2.0
 REFINE_TOLERANCES = _solve.Tolerances(gtol=0.0, stol=0.0, xtol=1e-3, ctol=0.0)
 ROTATION_CAP = 3.0
 # FD directions are rotated only where a pair of fitted parameters correlates beyond this in
@@ -234,8 +239,7 @@ def _solved(fit: Fit, state: State, level: Level, theta: np.ndarray, log_gain: f
             res, res.y_of(theta, log_gain), solver, max_steps=max_steps,
             tolerances=tolerances, restarts=RESTARTS if res.q > 1 else 0, floor=floor,
             # the render is linear in the gain: only the parameters need the FD's region
-            limit=None if limit is None else functools.partial(res.below, xtol=limit,
-                                                               gain=False),
+            limit=functools.partial(_allowed, res, limit),
             on_step=functools.partial(_report_step, fit, problem, res, name))
         theta, log_gain = res.split(outcome.y)
     if kind == "polish" and outcome.status is FitStatus.MAX_STEPS:  # its own budget
@@ -246,6 +250,16 @@ def _solved(fit: Fit, state: State, level: Level, theta: np.ndarray, log_gain: f
         state, outcome=outcome, res=res, theta=theta, log_gain=log_gain,
         history=state.history + tuple(outcome.history), steps=state.steps + outcome.steps,
         accepted=state.accepted + outcome.accepted)
+
+
+def _allowed(res: Residual, region: float | None, y_a: np.ndarray, y_b: np.ndarray) -> bool:
+    """Whether a solve may propose y_a → y_b: moving each bounded parameter's
+    unconstrained value away from its nearer bound by at most ``BOUNDED_REACH``
+    (:meth:`Residual.within_reach`), and (``region``) each parameter by less than
+    that share of its FD step (the render is linear in the gain: only the parameters
+    need the FD's region)."""
+    return res.within_reach(y_a, y_b, BOUNDED_REACH) and (
+        region is None or res.below(y_a, y_b, xtol=region, gain=False))
 
 
 def _search(fit: Fit, state: State) -> State:
