@@ -24,8 +24,8 @@ five seeds), 8-bit sRGB JPEG.
   +0.3°), fitted with ``glass.eta``, a free exposure and the parameters of what is off
   (:data:`TABLE_PARAMS`), ``ray_offset="mitsuba"``, with the model seeds
   :data:`SEEDS` (the fit ends with a valley search where η and the geometry correlate
-  beyond 0.95), and with seed 0 without the valley search (``valley_patterns=0``) and
-  with the AD Jacobian (``jacobian="ad"``).
+  beyond 0.95), with seed 0 without the valley search (``valley_patterns=0``), and with
+  the AD Jacobian (``jacobian="ad"``) and each seed.
   Target: converged, η within 1e-3 of the truth and within 2 reported SE, every row
   and seed;
 * **photos** — physically based photos (:mod:`rtfit.benchmarks._photos`: global
@@ -174,15 +174,17 @@ def _table(path: pathlib.Path, base: Any, rows: tuple[str, ...],
     scenes = table_scenes(base)
     fits: list[dict[str, Any]] = []
     searchless: dict[str, Any] = {}
-    with_ad: dict[str, Any] = {}
+    with_ad: list[dict[str, Any]] = []
     for name in rows:
         for seed in seeds:
             r = _fit(scenes[name], path, TABLE_PARAMS[name], "mitsuba", seed=seed)
             fits.append(_row(r, TABLE_ETA, row=name, seed=seed, correlation=_correlation(r)))
         r = _fit(scenes[name], path, TABLE_PARAMS[name], "mitsuba", valley_patterns=0)
         searchless[name] = _row(r, TABLE_ETA)
-        r = _fit(scenes[name], path, TABLE_PARAMS[name], "mitsuba", jacobian="ad")
-        with_ad[name] = _row(r, TABLE_ETA)
+        for seed in seeds:
+            r = _fit(scenes[name], path, TABLE_PARAMS[name], "mitsuba", seed=seed,
+                     jacobian="ad")
+            with_ad.append(_row(r, TABLE_ETA, row=name, seed=seed))
     by_row = {name: [f for f in fits if f["row"] == name] for name in rows}
     verdicts = {name: {"converged": all(f["converged"] for f in fs),
                        "eta_within_1e-3": all(abs(f["error"]) < 1e-3 for f in fs),
@@ -340,10 +342,10 @@ def _chart(data: dict[str, Any], path: pathlib.Path) -> None:
     b.errorbar([i + 0.3 for i in range(len(names))], [plain[n]["error"] for n in names],
                yerr=[2 * plain[n]["stderr"] for n in names], fmt="x", capsize=3,
                color="0.5", label="seed 0, no valley search")
-    if ad := tab.get("rows_with_ad"):
-        b.errorbar([i + 0.4 for i in range(len(names))], [ad[n]["error"] for n in names],
-                   yerr=[2 * ad[n]["stderr"] for n in names], fmt="s", capsize=3,
-                   color="C3", label="seed 0, AD Jacobian")
+    if ad := [f for f in tab.get("rows_with_ad", []) if f["seed"] == tab["seeds"][0]]:
+        b.errorbar([names.index(f["row"]) + 0.4 for f in ad], [f["error"] for f in ad],
+                   yerr=[2 * f["stderr"] for f in ad], fmt="s", capsize=3, color="C3",
+                   label=f"seed {tab['seeds'][0]}, AD Jacobian")
     b.axhspan(-1e-3, 1e-3, color="C2", alpha=0.12, lw=0)
     b.axhline(0, color="k", lw=0.8)
     b.legend(fontsize=7)
@@ -421,15 +423,15 @@ def summary(data: dict[str, Any]) -> str:
     fit_rows += [line(name, "seed 0, no valley search", r) for name, r in
                  sorted(tab["rows_without_valley_search"].items(), key=_row_order)]
     plain = tab["rows_without_valley_search"]
-    ad = tab.get("rows_with_ad", {})  # a record made before the AD rows has none
-    fit_rows += [line(name, "seed 0, AD Jacobian", r)
-                 for name, r in sorted(ad.items(), key=_row_order)]
+    ad = tab.get("rows_with_ad", [])  # a record made before the AD rows has none
+    fit_rows += [line(f["row"], f"seed {f['seed']}, AD Jacobian", f) for f in ad]
     ad_text = "" if not ad else (
-        f" With the AD Jacobian (`jacobian=\"ad\"`, seed 0): converged in "
-        f"{sum(r['converged'] for r in ad.values())} of {len(ad)} rows, η within 1e-3 in "
-        f"{sum(abs(r['error']) < 1e-3 for r in ad.values())}, the truth within 2 SE in "
-        f"{sum(r['within_2se'] for r in ad.values())} and within 3 SE in "
-        f"{sum(abs(r['error']) < 3 * r['stderr'] for r in ad.values())}.")
+        f" With the AD Jacobian (`jacobian=\"ad\"`, the same seeds): converged in "
+        f"{sum(f['converged'] for f in ad)} of {len(ad)} fits, η within 1e-3 in "
+        f"{sum(abs(f['error']) < 1e-3 for f in ad)}, the truth within 2 SE in "
+        f"{sum(f['within_2se'] for f in ad)} and within 3 SE in "
+        f"{sum(abs(f['error']) < 3 * f['stderr'] for f in ad)}; target met: "
+        f"{_yes(_meets(ad, 1e-3, 2))}.")
     photo_rows = [[p["layout"], f"{p['eta']:g}", kind, f"{p[kind]['estimate']:.5f}",
                    abs(p[kind]["error"]), p[kind]["stderr"], p[kind]["error_in_se"],
                    # a record made before the smooth share was kept shows —
