@@ -173,9 +173,10 @@ def _pixel_integrated(first: FitResult, problem: FitProblem,
                 f"is pixel-integrated")
     else:
         seen = (f"a model of pixel centres (1 spp) leaves a residual {d.ratio:.2g} times the "
-                f"target's noise (RMS {d.rms:.3g}), as a pixel-integrated target does")
-    why = FitNote("pixel_integrated", f"{seen}, and was fitted again with {PHOTO_SPP} "
-                                      f"samples per pixel; {hint}")
+                f"target's noise (RMS {d.rms:.3g}), as it does on the edges of a "
+                f"pixel-integrated target")
+    why = FitNote("pixel_integrated", f"{seen}: the target was fitted again with "
+                                      f"{PHOTO_SPP} samples per pixel; {hint}")
     message = result.message
     if not result.converged:
         message += f"; the target is pixel-integrated: {hint}"

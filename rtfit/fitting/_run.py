@@ -238,7 +238,6 @@ def _solved(fit: Fit, state: State, level: Level, theta: np.ndarray, log_gain: f
         outcome = _solve.solve(
             res, res.y_of(theta, log_gain), solver, max_steps=max_steps,
             tolerances=tolerances, restarts=RESTARTS if res.q > 1 else 0, floor=floor,
-            # the render is linear in the gain: only the parameters need the FD's region
             limit=functools.partial(_allowed, res, limit),
             on_step=functools.partial(_report_step, fit, problem, res, name))
         theta, log_gain = res.split(outcome.y)
