@@ -179,12 +179,11 @@ def _table(path: pathlib.Path, base: Any, rows: tuple[str, ...],
         for seed in seeds:
             r = _fit(scenes[name], path, TABLE_PARAMS[name], "mitsuba", seed=seed)
             fits.append(_row(r, TABLE_ETA, row=name, seed=seed, correlation=_correlation(r)))
-        r = _fit(scenes[name], path, TABLE_PARAMS[name], "mitsuba", valley_patterns=0)
-        searchless[name] = _row(r, TABLE_ETA)
-        for seed in seeds:
             r = _fit(scenes[name], path, TABLE_PARAMS[name], "mitsuba", seed=seed,
                      jacobian="ad")
             with_ad.append(_row(r, TABLE_ETA, row=name, seed=seed))
+        r = _fit(scenes[name], path, TABLE_PARAMS[name], "mitsuba", valley_patterns=0)
+        searchless[name] = _row(r, TABLE_ETA)
     by_row = {name: [f for f in fits if f["row"] == name] for name in rows}
     verdicts = {name: {"converged": all(f["converged"] for f in fs),
                        "eta_within_1e-3": all(abs(f["error"]) < 1e-3 for f in fs),
