@@ -150,8 +150,8 @@ def test_an_ad_fit_settles_the_valley_too(photo):
     """An AD fit from the file with the ball 2 % of its radius nearer. The AD Jacobian's
     edge terms are a few percent off, and along the valley (η, distance, radius: the
     image barely changes) such an error moves where the solver stops by many standard
-    errors. Without the search this fit ended 5.3 of its standard errors low in η and
-    6.7 in the radius, converged; with it, 0.8 and 0.8."""
+    errors: without the search this fit ended far outside its error bars in η and the
+    radius, converged."""
     r = _fit(_ball(1.5, z=0.026), photo, jacobian="ad")
     assert r.converged, r.message
     assert r.valley is not None and len(r.valley["profile"]) >= 5

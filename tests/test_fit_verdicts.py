@@ -161,8 +161,8 @@ def test_a_pixel_integrated_float_target_is_fitted_pixel_integrated_by_default(t
 def test_a_noisy_pixel_integrated_float_target_is_fitted_pixel_integrated_by_default():
     """A photo passed as a float array (what make_photo_target returns: a 64-spp render,
     noise, 8-bit steps) with a fixed exposure: the default model of pixel centres leaves a
-    residual 5 times the noise on every edge, and that residual pulled its estimates 2.9
-    (η) and 6 (the ambient light) standard errors low, converged. The fit is made again
+    residual several times the noise on every edge, which pulled its estimates of η and
+    of the ambient light several standard errors low, converged. The fit is made again
     pixel-integrated, counting both fits' renders, and says why."""
     clean = rtfit.render(refract(64, 48), spp=64, seed=3)
     target = make_photo_target(clean, exposure=1.0, noise=0.01, seed=1)
@@ -171,6 +171,7 @@ def test_a_noisy_pixel_integrated_float_target_is_fitted_pixel_integrated_by_def
         with pytest.warns(PixelIntegratedWarning, match="times the target's noise"):
             r = rtfit.fit(refract(64, 48).with_values(start), target, [name], throw=False)
         assert r.converged and r.settings["spp"] == 16, r.message
+        # WITHIN: 3 standard errors (measured here: 1.5 for η, 0.7 for the ambient light)
         assert abs(r[name] - truth) < WITHIN * r.stderr[name], (name, r[name], r.stderr[name])
         with pytest.warns(MismatchWarning, match="x the noise expected"):
             pixel_centres = rtfit.fit(refract(64, 48).with_values(start), target, [name],
