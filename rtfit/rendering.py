@@ -138,7 +138,10 @@ class Renderer:
     ``mistakes`` (ids of :mod:`rtfit.integrator.mistakes`, or one space-separated
     string) renders with those common mistakes in place of the course rules (primal
     renders with deterministic branching only). ``precision="double"`` renders in float64
-    (primal renders of analytic scenes only; the image is float32).
+    (primal renders of analytic scenes only; the image is float32). ``prefilter=True``
+    reads checkers box-filtered over each sample's cell, carried through mirrors and
+    glass (:mod:`rtfit.integrator.primal`; primal renders of analytic scenes, single
+    precision): less noise, and an image continuous in what moves the checker's borders.
 
     Threads: renders are serialised by a process-wide lock in the integrator, so
     two threads may render the same scene or share one ``Renderer``; their renders
@@ -158,12 +161,16 @@ class Renderer:
                  size: tuple[int, int] | None = None, cutoff: float = 0.0,
                  ray_offset: str = modes.DEFAULT_RAY_OFFSET, edges: bool = True,
                  mistakes: str | Iterable[str] = (),
-                 precision: str = modes.DEFAULT_PRECISION):
+                 precision: str = modes.DEFAULT_PRECISION, prefilter: bool = False):
         from rtfit import _mitsuba
         from rtfit.translate import INTEGRATOR_ID, image_size, load, to_mitsuba
 
         self.spp = check_spp(spp)
         modes.check("precision", precision, modes.PRECISIONS, RenderError)
+        if not isinstance(prefilter, bool):
+            raise RenderError(f"prefilter must be True or False, not {prefilter!r}")
+        if prefilter and precision != modes.DEFAULT_PRECISION:
+            raise RenderError(f"prefilter needs precision={modes.DEFAULT_PRECISION}")
         if size is not None:
             size = image_size(size, RenderError)
         if isinstance(cutoff, bool) or not isinstance(cutoff, numbers.Real) or not (
@@ -188,16 +195,19 @@ class Renderer:
                 description[INTEGRATOR_ID]["mistakes"] = " ".join(sorted(made))
             if precision != modes.DEFAULT_PRECISION:
                 description[INTEGRATOR_ID]["precision"] = precision
+            if prefilter:
+                description[INTEGRATOR_ID]["prefilter"] = True
             self.mi_scene = load(description)
         except RtfitError:
             raise
         except Exception as exc:  # Mitsuba reports plugin errors as RuntimeError
             raise TranslationError(str(exc).strip().splitlines()[-1]) from None
         self.integrator = self.mi_scene.integrator()
-        if precision != modes.DEFAULT_PRECISION:
-            from rtfit.integrator.kernel import SceneTables, double_refusal
+        if precision != modes.DEFAULT_PRECISION or prefilter:
+            from rtfit.integrator.kernel import SceneTables, analytic_refusal
 
-            why = double_refusal(SceneTables(self.mi_scene, self.integrator.settings.planes))
+            why = analytic_refusal(SceneTables(self.mi_scene, self.integrator.settings.planes),
+                                   "prefilter" if prefilter else "precision=double")
             if why is not None:
                 raise RenderError(why)
         self.params = self.mi.traverse(self.mi_scene)
@@ -235,7 +245,7 @@ def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1,
            variant: str | None = None, size: tuple[int, int] | None = None,
            cutoff: float = 0.0, ray_offset: str = modes.DEFAULT_RAY_OFFSET,
            mistakes: str | Iterable[str] = (),
-           precision: str = modes.DEFAULT_PRECISION) -> np.ndarray:
+           precision: str = modes.DEFAULT_PRECISION, prefilter: bool = False) -> np.ndarray:
     """Render a scene with the course integrator.
 
     Args:
@@ -257,11 +267,13 @@ def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1,
             place of the course rules, or one space-separated string; none by default.
         precision: ``"single"`` (default) or ``"double"``: float64 arithmetic in the
             kernel (analytic scenes only).
+        prefilter: read checkers box-filtered over each sample's cell (:class:`Renderer`).
 
     Returns:
         Linear RGB, float32, shape (H, W, 3).
     """
     renderer = Renderer(scene_or_path, spp=spp, fresnel=fresnel, branching=branching,
                         max_depth=max_depth, variant=variant, size=size, cutoff=cutoff,
-                        ray_offset=ray_offset, mistakes=mistakes, precision=precision)
+                        ray_offset=ray_offset, mistakes=mistakes, precision=precision,
+                        prefilter=prefilter)
     return renderer.render(seed)

@@ -32,7 +32,7 @@ from rtfit import _atomic, _paths
 
 #: Every benchmark, in the order of RESULTS.md (charts 1–7, then the kernel targets).
 NAMES = ("accuracy", "throughput", "reference", "depth", "fresnel", "fitting", "calibration",
-         "startup", "integrator", "compare", "edges", "diagnose")
+         "startup", "integrator", "compare", "edges", "diagnose", "prefilter")
 
 
 def load(name: str) -> Any:

@@ -41,6 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     _args.add_branching(p)
     _args.add_ray_offset(p)
     _args.add_precision(p)
+    p.add_argument("--prefilter", action="store_true",
+                   help="read checkers box-filtered over each sample's cell (less noise; "
+                        "single precision)")
     _args.add_max_depth(p)
     _args.add_size(p)
     _args.add_seed(p)
@@ -86,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
 
     renderer = Renderer(scene, spp=args.spp, fresnel=args.fresnel, branching=args.branching,
                         max_depth=args.max_depth, size=args.size, variant=args.variant,
-                        ray_offset=args.ray_offset, precision=args.precision)
+                        ray_offset=args.ray_offset, precision=args.precision,
+                        prefilter=args.prefilter)
     if args.quiet or not _is_terminal(sys.stderr):  # no bar
         image = renderer.render(seed=args.seed)
     else:

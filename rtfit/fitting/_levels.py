@@ -74,7 +74,8 @@ def make_level(problem: FitProblem, name: str, k: int, spp: int, clock: Clock,
                         seed=seeds.run_base(opts.seed),
                         patterns=patterns if spp > 1 else 1, fresnel=opts.fresnel,
                         steps=fd_steps(problem.scene, params, values, size),
-                        jacobian=opts.jacobian, ray_offset=opts.ray_offset, tally=clock.tally)
+                        jacobian=opts.jacobian, ray_offset=opts.ray_offset,
+                        prefilter=opts.prefilter and spp > 1, tally=clock.tally)
     residual = Residual(model, params, image.reshape(-1)[used], used, problem.free_gain,
                         opts.loss, delta, np.ones(len(params) + problem.free_gain))
     return Level(name, model, residual, mask, image, quant)

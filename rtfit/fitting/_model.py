@@ -55,6 +55,8 @@ class RenderModel(ForwardModel):
         patterns: how many sample patterns (``rtfit.seeds.seed("pattern", k, seed)``) each
             render averages; :meth:`pattern_images` gives them one by one.
         steps: central-difference steps, one per parameter (physical units).
+        prefilter: renders read checkers box-filtered over each sample's cell
+            (:mod:`rtfit.integrator.primal`).
         tally: where this model and its copies add their renders (default: a new one).
 
     Attributes:
@@ -66,9 +68,10 @@ class RenderModel(ForwardModel):
                  size: tuple[int, int], spp: int, seed: int = 0, patterns: int = 1,
                  fresnel: str = modes.DEFAULT_FRESNEL, steps: np.ndarray,
                  jacobian: str = modes.DEFAULT_JACOBIAN,
-                 ray_offset: str = modes.DEFAULT_RAY_OFFSET, tally: Tally | None = None):
+                 ray_offset: str = modes.DEFAULT_RAY_OFFSET, prefilter: bool = False,
+                 tally: Tally | None = None):
         from rtfit import _mitsuba
-        from rtfit.translate import load, mitsuba_keys, to_mitsuba
+        from rtfit.translate import INTEGRATOR_ID, load, mitsuba_keys, to_mitsuba
 
         width, height = int(size[0]), int(size[1])
         super().__init__(len(params), width * height * 3)
@@ -87,8 +90,11 @@ class RenderModel(ForwardModel):
         self.reuse = REUSE
         self.region: Region | None = None
         self.sources = tuple(dict.fromkeys(q.source for q in self.params))
-        self.mi_scene = load(to_mitsuba(scene, fresnel=fresnel, spp=self.spp, size=self.size,
-                                        ray_offset=ray_offset))
+        description = to_mitsuba(scene, fresnel=fresnel, spp=self.spp, size=self.size,
+                                 ray_offset=ray_offset)
+        if prefilter:
+            description[INTEGRATOR_ID]["prefilter"] = True
+        self.mi_scene = load(description)
         self.mi_params = self.mi.traverse(self.mi_scene)
         # only the values a fit sets: update() then visits those alone
         self.mi_params.keep([re.escape(k) + "$" for name in self.sources

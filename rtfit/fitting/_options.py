@@ -96,6 +96,10 @@ class FitOptions:
                              "start (default {default}: rtfit's; mitsuba: stock Mitsuba's, "
                              "for targets that stock Mitsuba rendered)",
                              choices=modes.RAY_OFFSETS)
+    prefilter: bool = option(False, flag=("--prefilter", "--no-prefilter"), help=(
+        "pixel-integrated models read checkers box-filtered over each sample's cell: "
+        "less noise, and no staircase where checker borders move",
+        "read checkers point by point (the default)"))
     valley_patterns: int = option(16, "sample patterns of the valley search "
                                   "that ends a fit whose parameters correlate beyond 0.95 "
                                   "(default {default}; 0: no search)", metavar="N",
@@ -134,8 +138,10 @@ class FitOptions:
             if getattr(self, name) not in (True, False, "auto"):
                 raise ParameterError(f"{name} must be True, False or 'auto', not "
                                      f"{getattr(self, name)!r}")
-        if not isinstance(self.diagnose, bool):
-            raise ParameterError(f"diagnose must be True or False, not {self.diagnose!r}")
+        for name in ("diagnose", "prefilter"):
+            if not isinstance(getattr(self, name), bool):
+                raise ParameterError(f"{name} must be True or False, not "
+                                     f"{getattr(self, name)!r}")
 
     @classmethod
     def fields(cls) -> tuple[str, ...]:

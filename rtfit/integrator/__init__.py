@@ -71,6 +71,11 @@ reference/bench/RESULTS.md §2 (throughput) and §9 (kernel targets).
        (:class:`~rtfit.integrator.kernel.Reals`); primal renders of scenes whose
        shapes the kernel intersects itself only (derivative renders, and scenes whose
        bounded shapes Embree finds, refuse it)
+   * - ``prefilter``
+     - bool (default false): primal renders read checkers box-filtered over each
+       sample's cell, carried through mirrors and glass as ray differentials
+       (:mod:`~rtfit.integrator.primal`); single precision, scenes whose shapes the
+       kernel intersects itself
 """
 
 from __future__ import annotations

@@ -164,6 +164,31 @@ def box_share(uv: Any, size: Any, box: Any) -> Any:
     return 0.5 * (1.0 - wx * wy)
 
 
+#: a prefiltered render's cell (a parallelogram along the texture axes) is read as this
+#: many slices along its longer side, each through its bounding box (:func:`cell_share`)
+CELL_SLICES = 4
+
+#: a prefiltered render reads the checker point by point where its cell's extent along
+#: a texture axis reaches this many checker squares: a cell so wide (near a rim, seen
+#: through glass, or at a grazing angle) maps to no parallelogram, and its box filter
+#: would stray from the pixel's integral
+CELL_LIMIT = 1.0
+
+
+def cell_share(uv: Any, size: Any, ax: Any, ay: Any) -> tuple[Any, Any]:
+    """The share of the parallelogram uv + s·ax + t·ay (s, t ∈ [−½, ½], texture units)
+    on the checker's odd cells, :data:`CELL_SLICES` slices along its longer side each
+    read through its bounding box (:func:`box_share`), and where the parallelogram is
+    small enough to be read so (:data:`CELL_LIMIT`)."""
+    longer = dr.squared_norm(ax) >= dr.squared_norm(ay)
+    a, b = dr.select(longer, ax, ay), dr.select(longer, ay, ax)
+    half = 0.5 * (dr.abs(a) * (1.0 / CELL_SLICES) + dr.abs(b))
+    share = 0.0
+    for i in range(CELL_SLICES):
+        share += box_share(dr.fma(a, (i + 0.5) / CELL_SLICES - 0.5, uv), size, half)
+    return share * (1.0 / CELL_SLICES), dr.max(dr.abs(a) + dr.abs(b)) < CELL_LIMIT * size
+
+
 def odd_share(uv: Any, size: Any, box: Any) -> Any:
     """:func:`box_share`: value 0, derivative that of the box-filtered checker times
     ``box.z`` (:func:`at_hit`)."""

@@ -52,6 +52,9 @@ class Hit:
     #: image's x and y; with it an emitter's checker borders' motion goes to the borders'
     #: pixels (:func:`~rtfit.integrator.footprint.border_shares`); None without it
     uv_rate: Any = None
+    #: prefiltered primal renders: the half-extents (x, y) along the texture axes of the
+    #: box that the sample's cell maps to, over which the checker is read; None without
+    uv_box: Any = None
 
 
 @dataclass
@@ -259,6 +262,22 @@ def _uv_map(K: Kernel, ctx: Context, pid: Any, p: Any) -> Any:
         else:
             continue
         out = dr.select(pid == first_flat + i, mapped, out)
+    return out
+
+
+def uv_change(K: Kernel, pid: Any, dp: Any) -> Any:
+    """How a flat's texture coordinates change with its point moving by ``dp`` along it
+    (0 on spheres and disks, whose mapping is not linear)."""
+    first_flat = len(K.t.spheres)
+    out = dr.zeros(mi.Vector2f, dr.width(pid))
+    for i, f in enumerate(K.t.flat_primitives):
+        if f.kind == "plane":
+            change = mi.Vector2f(dp[f.axes[0]], dp[f.axes[1]])
+        elif f.du is not None and f.kind != "disk":
+            change = dr.dot(dp, f.A) * f.du + dr.dot(dp, f.B) * f.dv
+        else:
+            continue
+        out = dr.select(pid == first_flat + i, change, out)
     return out
 
 

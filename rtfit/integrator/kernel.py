@@ -50,6 +50,9 @@ class Settings:
     #: the primal kernel's values: float32 (``"single"``) or float64 (``"double"``;
     #: primal renders of analytic scenes only, see :class:`Reals`)
     precision: str = modes.DEFAULT_PRECISION
+    #: primal renders read checkers box-filtered over each sample's cell, carried through
+    #: mirrors and glass as ray differentials (:func:`~rtfit.integrator.primal.primal`)
+    prefilter: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.max_depth <= limits.MAX_DEPTH:
@@ -65,6 +68,8 @@ class Settings:
             catalogue.parse(self.mistakes)
         except ValueError as exc:
             raise ValueError(f"course: {exc}") from None
+        if self.prefilter and self.precision != "single":
+            raise ValueError("course: prefilter needs precision=single")
         if self.mistakes and self.branching != "deterministic":
             raise ValueError("course: mistakes need branching=deterministic")
         schlick = sorted(self.mistakes & catalogue.SCHLICK)
@@ -83,7 +88,8 @@ class Settings:
                    edges=bool(props.get("edges", cls.edges)),
                    mistakes=frozenset(str(props.get("mistakes", "")).split()),
                    shadows=bool(props.get("shadows", cls.shadows)),
-                   precision=str(props.get("precision", cls.precision)))
+                   precision=str(props.get("precision", cls.precision)),
+                   prefilter=bool(props.get("prefilter", cls.prefilter)))
 
 
 @dataclass(frozen=True)
@@ -231,11 +237,12 @@ class Kernel:
         return dr.gather(mi.UInt32, self.t.codes, mid, valid)
 
 
-def double_refusal(tables: SceneTables) -> str | None:
-    """Why a scene with these tables cannot render in double precision (None: it can)."""
+def analytic_refusal(tables: SceneTables, option: str = "precision=double") -> str | None:
+    """Why a scene with these tables cannot render with ``option``, which needs analytic
+    shapes (None: it can)."""
     if tables.analytic:
         return None
-    return ("course: precision=double needs a scene of spheres, planes, disks, quads and "
+    return (f"course: {option} needs a scene of spheres, planes, disks, quads and "
             f"triangles of analytic cost <= {limits.ANALYTIC_BUDGET:g} (this one's shapes are "
             "found by Embree, in float32)")
 
@@ -250,7 +257,7 @@ def make_kernel(settings: Settings, scene: mi.Scene, sensor: Any, seed: int,
     real = reals(settings.precision)
     t = SceneTables(scene, settings.planes)
     if real.double:
-        if (why := double_refusal(t)) is not None:
+        if (why := analytic_refusal(t)) is not None:
             raise ValueError(why)
         t.widen(real)
     flags = mi.RayFlags.Minimal | mi.RayFlags.DetachShape

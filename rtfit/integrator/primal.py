@@ -8,39 +8,121 @@ generates itself, so lanes never wait for a pixel's samples. With a long light t
 pixel may run on several lanes, each shading a share of the lights. The loop's values
 are of the kernel's :class:`~rtfit.integrator.kernel.Reals` (float32, or float64 with
 ``precision="double"``); the sums it returns are float32.
+
+With ``prefilter`` (analytic scenes with a checker, float32), each ray also carries its
+differentials over the sample's cell, from the camera through every mirror and glass
+hit to first order, and a checker reads the share of the cell's parallelogram on its
+odd squares (:func:`~rtfit.integrator.footprint.cell_share`) instead of the one point:
+the image is then continuous in what moves the checker's borders, seen directly and
+through mirrors and glass, and its samples' mean keeps the pixel's integral where the
+cells map affinely onto the checker.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import drjit as dr
 import mitsuba as mi
 
-from rtfit import plugins
-from rtfit.integrator import rules
-from rtfit.integrator.camera import pixel_shift
-from rtfit.integrator.intersect import intersect, spawn
+from rtfit import optics, plugins
+from rtfit.integrator import intersect, limits, rules
+from rtfit.integrator.camera import pixel_shift, sample_offset
+from rtfit.integrator.intersect import search, spawn
 from rtfit.integrator.kernel import Chunk, Context, Kernel, Reals
 
 _PENDING: dict[tuple[str, type], type] = {}
 
 
-def _pending_type(real: Reals) -> type:
-    """A pending ray on a lane's local-memory stack (one class per Mitsuba variant and
-    precision)."""
-    key = (mi.variant(), real.Float)
+def _pending_type(real: Reals, differentials: bool) -> type:
+    """A pending ray on a lane's local-memory stack, with its differentials if asked (one
+    class per Mitsuba variant, precision and layout)."""
+    key = (mi.variant(), real.Float, differentials)
     if key not in _PENDING:
-        class Pending:
-            DRJIT_STRUCT = {"o": real.Point3, "d": real.Vector3, "w": real.Color3,
-                            "k": mi.UInt32}
+        fields = {"o": real.Point3, "d": real.Vector3, "w": real.Color3, "k": mi.UInt32}
+        if differentials:
+            fields |= dict.fromkeys(_DIFFERENTIALS, real.Vector3)
 
-            def __init__(self, o: Any = None, d: Any = None, w: Any = None, k: Any = None):
-                self.o, self.d, self.w, self.k = o, d, w, k
+        class Pending:
+            DRJIT_STRUCT = fields
+
+            def __init__(self, **values: Any):
+                for name in fields:
+                    setattr(self, name, values.get(name))
 
         _PENDING[key] = Pending
     return _PENDING[key]
+
+
+#: a ray's differentials over one sample cell: origin and direction, along x and along y
+_DIFFERENTIALS = ("dox", "ddx", "doy", "ddy")
+
+
+def _cell(K: Kernel) -> float:
+    """A sample's cell along each image axis, in pixels (its area: 1/spp of a pixel)."""
+    return 1.0 / math.sqrt(K.spp)
+
+
+def _camera_differentials(K: Kernel, d: Any) -> tuple[Any, ...]:
+    """(dox, ddx, doy, ddy) of a camera ray along ``d``: its direction's change over one
+    cell (d = v/|v|, v = forward + a·right + b·up, |v| = 1/(d·forward))."""
+    cam, cell = K.camera, _cell(K)
+    tx = mi.Float(cam.tan_x)
+    ty = tx * (cam.height / cam.width)
+    d = mi.Vector3f(d)
+    scale = dr.dot(d, mi.Vector3f(cam.forward)) * cell
+    right, up = mi.Vector3f(cam.right), mi.Vector3f(cam.up)
+    ddx = (scale * (2.0 * tx / cam.width)) * (right - d * dr.dot(d, right))
+    ddy = (scale * (-2.0 * ty / cam.height)) * (up - d * dr.dot(d, up))
+    zero = dr.zeros(mi.Vector3f, dr.width(d))
+    return zero, ddx, zero, ddy
+
+
+def _to_cell_centre(K: Kernel, pixel: Any, sub: Any, shift: Any) -> Any:
+    """From a sample to its cell's centre, in cells along x and y: its cell of the k×k
+    grid (a square count k² of samples: the cells tile the pixel, so that their box
+    filters sum to its integral), else 0 (the cell centred on the sample)."""
+    k = math.isqrt(K.spp)
+    if k * k != K.spp:
+        return dr.zeros(mi.Vector2f, dr.width(pixel))
+    x, y = sample_offset(pixel, sub, K.spp, K.seed, shift)
+    x, y = x * k, y * k
+    return mi.Vector2f(dr.floor(x) + 0.5 - x, dr.floor(y) + 0.5 - y)
+
+
+def _prefiltered(K: Kernel, found: Any, d: Any, diffs: tuple[Any, ...]
+                 ) -> tuple[Any, Any, Any]:
+    """The cell's parallelogram at the hit along the texture axes (its two sides), and
+    both children's differentials (dox, ddx, doy, ddy) each: the rays' differentials
+    carried to the hit's tangent plane and through the mirror's or the glass's rule to
+    first order (Igehy 1999)."""
+    hit = found.hit
+    N = hit.N  # outward (spheres), the flat's normal
+    cos = dr.dot(d, N)
+    cos = dr.select(dr.abs(cos) > limits.TINY, cos, limits.TINY)
+    sphere = found.radius > 0
+    inv_r = dr.select(sphere, dr.rcp(dr.maximum(found.radius, limits.TINY)), 0.0)
+    eta = rules.pick(Context(), hit.mid, K.t.by_code.get(plugins.GLASS, []), "eta",
+                     mi.Float(1.5))
+    n, Nf = optics.orient_for_refraction(d, N, eta)
+    c = -dr.dot(d, Nf)
+    g = dr.safe_sqrt(n * n + c * c - 1.0)
+    sides, a, b = [], [], []
+    for dO, dD in (diffs[:2], diffs[2:]):
+        dP = dr.fma(dD, hit.t, dO)
+        dP = dr.fma(d, -dr.dot(dP, N) / cos, dP)  # onto the tangent plane
+        dN = dP * inv_r  # (0 on flats)
+        dNf = dr.select(dr.dot(Nf, N) < 0, -dN, dN)
+        dcos = dr.dot(dD, N) + dr.dot(d, dN)
+        a += [dP, dD - 2.0 * (dcos * N + dr.dot(d, N) * dN)]
+        dc = -(dr.dot(dD, Nf) + dr.dot(d, dNf))
+        dg = c * dc / dr.maximum(g, limits.TINY)
+        b += [dP, (dD + (dc - dg) * Nf + (c - g) * dNf) / n]
+        if hit.uv is not None:
+            sides.append(intersect.uv_change(K, found.pid, dP))
+    return (tuple(sides) if sides else None), tuple(a), tuple(b)
 
 
 @dataclass
@@ -65,6 +147,11 @@ class LoopState:
     sub: Any = None  # the sample (several samples per lane)
     key0: Any = None  # the sample's key (stochastic branching)
     key1: Any = None
+    dox: Any = None  # the ray's differentials (prefiltered renders: _DIFFERENTIALS)
+    ddx: Any = None
+    doy: Any = None
+    ddy: Any = None
+    centre: Any = None  # from the sample to its cell's centre (several samples per lane)
 
 
 def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
@@ -82,7 +169,8 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
     multi = s1 - s0 > 1
     branching = K.t.has_glass and K.deterministic and D > 0
     R = K.real
-    Pending = _pending_type(R)
+    filtered = K.settings.prefilter and K.t.any_checker and K.t.analytic
+    Pending = _pending_type(R, filtered)
     stack = dr.alloc_local(Pending, D) if branching else None
     bg = K.background
     pixels = lanes
@@ -117,6 +205,10 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         start.sub = sub
     if not K.deterministic:
         start.key0, start.key1 = key0, key1
+    if filtered:
+        start.dox, start.ddx, start.doy, start.ddy = _camera_differentials(K, d)
+        if multi:
+            start.centre = _to_cell_centre(K, pixel, sub, shift)
 
     def cond(s: LoopState) -> Any:
         return s.alive
@@ -126,10 +218,22 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         sub = sub0 if s.sub is None else s.sub
         stack, sp = s.stack, s.sp
         key = (key0 if s.key0 is None else s.key0, key1 if s.key1 is None else s.key1)
-        hit = intersect(K, o, d, alive, coherent=not (branching or multi))
+        coherent = not (branching or multi)
+        if filtered:
+            found = search(K, o, d, alive, coherent)
+            hit = found.hit
+            code = K.codes(hit.valid, hit.mid)
+            sides, diff_a, diff_b = _prefiltered(
+                K, found, d, tuple(getattr(s, name) for name in _DIFFERENTIALS))
+            if sides is not None:
+                ax, ay = sides
+                centre = 0.0 if s.centre is None else s.centre.x * ax + s.centre.y * ay
+                hit.uv_box = (centre, ax, ay)
+        else:
+            hit = intersect.intersect(K, o, d, alive, coherent)
+            code = K.codes(hit.valid, hit.mid)
         owner = ctx.owner(alive)
         s.rays += dr.select(owner, 1, 0)
-        code = K.codes(hit.valid, hit.mid)
         Lh, ns = rules.radiance(K, ctx, hit, d, w, alive, code)
         L = s.L + Lh
         if s.shadows is not None:
@@ -146,12 +250,15 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         next_o = dr.select(a.mask, oa, ob)
         next_d = dr.select(a.mask, a.d, b.d)
         next_w = dr.select(a.mask, a.w, b.w)
+        if filtered:
+            next_diffs = [dr.select(a.mask, x, y) for x, y in zip(diff_a, diff_b, strict=True)]
         more = a.mask | b.mask
         if stack is not None:
             push = a.mask & b.mask
 
             def write() -> tuple:
-                stack.write(Pending(ob, b.d, b.w, kc), sp, push)
+                extra = dict(zip(_DIFFERENTIALS, diff_b, strict=True)) if filtered else {}
+                stack.write(Pending(o=ob, d=b.d, w=b.w, k=kc, **extra), sp, push)
                 return ()
 
             rules.when(ctx, push, write, ())
@@ -161,15 +268,20 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
 
             def read() -> tuple:
                 e = stack.read(sp, pop)
-                return e.o, e.d, e.w, e.k
+                return (e.o, e.d, e.w, e.k,
+                        *(getattr(e, name) for name in _DIFFERENTIALS if filtered))
 
             e = rules.when(ctx, pop, read, (
                 dr.zeros(R.Point3, lanes), dr.zeros(R.Vector3, lanes),
-                dr.zeros(R.Color3, lanes), dr.zeros(mi.UInt32, lanes)))
+                dr.zeros(R.Color3, lanes), dr.zeros(mi.UInt32, lanes),
+                *(dr.zeros(R.Vector3, lanes) for _ in _DIFFERENTIALS if filtered)))
             next_o = dr.select(pop, e[0], next_o)
             next_d = dr.select(pop, e[1], next_d)
             next_w = dr.select(pop, e[2], next_w)
             kc = dr.select(pop, e[3], kc)
+            if filtered:
+                next_diffs = [dr.select(pop, x, y) for x, y in zip(e[4:], next_diffs,
+                                                                   strict=True)]
             more |= pop
         done = alive & ~more
         if ray_cap:
@@ -183,6 +295,11 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
             next_d = dr.select(again, cd, next_d)
             next_w = dr.select(again, 1.0, next_w)
             kc = dr.select(again, 0, kc)
+            if filtered:
+                cam = _camera_differentials(K, cd)
+                next_diffs = [dr.select(again, x, y) for x, y in zip(cam, next_diffs,
+                                                                     strict=True)]
+                s.centre = dr.select(again, _to_cell_centre(K, pixel, sub, shift), s.centre)
             if stack is not None:
                 sp = dr.select(again, 0, sp)
             if not K.deterministic:
@@ -192,6 +309,8 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
             done &= ~again
             s.sub = sub
         s.o, s.d, s.w, s.k, s.alive, s.L = next_o, next_d, next_w, kc, alive & ~done, L
+        if filtered:
+            s.dox, s.ddx, s.doy, s.ddy = next_diffs
         if stack is not None:
             s.sp = sp
         return (s,)

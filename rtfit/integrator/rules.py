@@ -121,6 +121,10 @@ def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
     other = pick(ctx, mid, checkered, second, mi.Color3f(0.0))
     odd_ok = among(mid, checkered)
     picked = plugins.checker_pick(hit.uv, size, colour, other, odd_ok)
+    if hit.uv_box is not None:
+        centre, ax, ay = hit.uv_box
+        share, small = footprint.cell_share(hit.uv + centre, size, ax, ay)
+        picked = dr.select(odd_ok & small, dr.fma(share, other - colour, colour), picked)
     if hit.uv_width is None:
         return picked
     if hit.twin is not None:
