@@ -1,9 +1,10 @@
-"""Prefiltered primal renders: checkers read box-filtered over each sample's cell.
+"""Prefiltered primal renders: checkers read box-filtered over each sample's cell,
+spheres' rims shared with twin rays.
 
 The cell's parallelogram is carried from the camera through mirrors and glass as ray
 differentials; its samples' mean keeps the pixel's integral where the cells map
 affinely onto the checker, with less noise than point samples, and the image no longer
-jumps where a checker border crosses a sample.
+jumps where a checker border or a sphere's rim crosses a sample.
 """
 
 from __future__ import annotations
@@ -72,6 +73,25 @@ def test_the_image_is_continuous_where_checker_borders_move():
     assert changes[False] > 0.03  # the jump this test exists to rule out
     # measured 0.0023: |dI/dη| (≲ 30 at a border through the glass) times the step
     assert changes[True] < 0.01
+
+
+def test_the_image_is_continuous_where_a_spheres_rim_moves():
+    # An emissive ball before an emissive checker: its radius moves its rim alone. Point
+    # samples jump by a sample's share of the contrast between them (about 1.9/16) where
+    # the rim crosses one; with the twin rays on the rim's other side the image changes
+    # by the contrast times the rim's motion (0.005 pixels here).
+    from rtfit.benchmarks import edges
+
+    scene = rtfit.parse_cfg(edges.LAMP_CFG.format(w=SIZE[0], h=SIZE[1]), "lamp.cfg")
+    radius = scene.owner("sphere0").radius
+    changes = {}
+    for prefilter in (False, True):
+        a, b = (rtfit.Renderer(scene.with_values({"sphere0.radius": r}), spp=SPP,
+                               prefilter=prefilter).render(seed=3).astype(np.float64)
+                for r in (radius, radius * (1 + 5e-4)))
+        changes[prefilter] = float(np.abs(b - a).max())
+    assert changes[False] > 0.1  # the jump this test exists to rule out
+    assert changes[True] < 0.05  # measured 0.013
 
 
 def _many_spheres() -> str:
@@ -153,6 +173,6 @@ def test_the_prefilter_benchmark_runs_quickly(tmp_path):
         assert r["prefiltered"]["seconds"] > 0 and r["point"]["seconds"] > 0
     # quick: one row, one seed, both models, both photos
     assert [(f["target"], f["prefilter"]) for f in data["fits"]] == [
-        ("stock", False), ("stock", True), ("rtfit", False), ("rtfit", True)]
+        ("stock 200", False), ("stock 200", True), ("rtfit", False), ("rtfit", True)]
     assert [s["fits"] for s in data["fit_summary"]] == [1, 1, 1, 1]
     assert bench.summary(data).startswith("## 13. Prefiltered renders")

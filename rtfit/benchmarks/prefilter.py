@@ -3,7 +3,8 @@
 * **Renders**: the photo scene of the calibration benchmark (an emissive checker seen
   directly and through a glass ball), ``scenes/refract.cfg`` and ``scenes/reflect.cfg``
   (a lit floor seen directly, in mirrors and through glass) at 100×75, 16 spp, point
-  sampled and prefiltered (``prefilter=True``): each render's RMS error against the
+  sampled and prefiltered (``prefilter=True``: checkers box-filtered over each sample's
+  cell, spheres' rims shared with twin rays): each render's RMS error against the
   pixel integral (the mean of two 4096-spp point renders), the bias (the RMS error of
   the renders' mean over :data:`SEEDS` less what their noise accounts for), and the
   warm render time of each, timed side by side.
@@ -11,9 +12,10 @@
   moves by 1e-4 (point samples jump where a checker border crosses one).
 * **Fits**: the wrong-scene fits of the calibration benchmark (η, the ball's centre and
   radius and a free exposure, 200×150, model seeds :data:`FIT_SEEDS`) for the rows
-  :data:`FIT_ROWS`, with the model point sampled and prefiltered, on the calibration's
-  stock-Mitsuba photo and on a photo made the same way from rtfit's own render (the
-  model's physics exactly): η's error, its SE, status, renders and seconds.
+  :data:`FIT_ROWS`, with the model point sampled and prefiltered, on stock-Mitsuba photos
+  made as the calibration's (its photo and another render, :data:`PHOTO_SEEDS`) and on a
+  photo made the same way from rtfit's own render (the model's physics exactly): η's
+  error, its SE, status, renders and seconds.
 """
 
 from __future__ import annotations
@@ -35,7 +37,9 @@ SCENE_NAMES = ("photo", "refract.cfg", "reflect.cfg")
 STEP = 1e-4  # of η, for the continuity row
 FIT_ROWS = ("none", "radius −1 %")
 FIT_SEEDS = (0, 1, 2, 3)
-PHOTO_SEED = 200  # the calibration table's photo
+#: the stock photos' render seeds: the calibration table's photo, and one more (the fits of
+#: one photo share its noise)
+PHOTO_SEEDS = (200, 201)
 
 
 def _scene(name: str, size: tuple[int, int]) -> Any:
@@ -111,7 +115,7 @@ def _fits(photo: pathlib.Path, base: Any, rows: tuple[str, ...],
 
 
 def fit_rows(size: tuple[int, int], stock_spp: int, rows: tuple[str, ...],
-             seeds: tuple[int, ...]) -> list[dict[str, Any]]:
+             seeds: tuple[int, ...], photo_seeds: tuple[int, ...]) -> list[dict[str, Any]]:
     from rtfit.benchmarks import calibration
     from rtfit.rendering import Renderer
 
@@ -119,12 +123,13 @@ def fit_rows(size: tuple[int, int], stock_spp: int, rows: tuple[str, ...],
     base = calibration.photo_scene(1.5, size)  # the scene file's nominal η
     with tempfile.TemporaryDirectory() as tmp:
         fits = []
-        for target in ("stock", "rtfit"):
-            if target == "stock":
-                linear = calibration.stock_render(truth, stock_spp, seed=PHOTO_SEED)
+        targets = [(f"stock {seed}", seed) for seed in photo_seeds] + [("rtfit", photo_seeds[0])]
+        for target, seed in targets:
+            if target.startswith("stock"):
+                linear = calibration.stock_render(truth, stock_spp, seed=seed)
             else:
                 linear = Renderer(truth, spp=stock_spp, fresnel="exact",
-                                  ray_offset="mitsuba").render(seed=PHOTO_SEED)
+                                  ray_offset="mitsuba").render(seed=seed)
             path = calibration.write_photo(pathlib.Path(tmp) / f"{target}.jpg", linear, 0.8,
                                            calibration.NOISE, 0)
             fits += _fits(path, base, rows, seeds, target)
@@ -163,8 +168,9 @@ def run(out_dir: pathlib.Path, quick: bool = False) -> dict[str, Any]:
     fit_seeds = FIT_SEEDS[:1] if quick else FIT_SEEDS
     data["fit_size"] = list(fit_size)
     data["fit_stock_spp"] = 64 if quick else 1024
+    data["photo_seeds"] = list(PHOTO_SEEDS[:1] if quick else PHOTO_SEEDS)
     data["fits"] = fit_rows(fit_size, data["fit_stock_spp"], FIT_ROWS[:1] if quick else FIT_ROWS,
-                            fit_seeds)
+                            fit_seeds, tuple(data["photo_seeds"]))
     data["fit_summary"] = _summarise(data["fits"])
     data["seconds"] = time.perf_counter() - t0
     return record(out_dir, "prefilter", data, chart)
@@ -221,7 +227,8 @@ def summary(data: dict[str, Any]) -> str:
         "## 13. Prefiltered renders",
         f"Renders at {w}×{h}, {data['spp']} spp, point sampled and prefiltered "
         "(`prefilter=True`: checkers box-filtered over each sample's cell, carried through "
-        "mirrors and glass): each render's RMS error against the pixel integral (the mean of "
+        "mirrors and glass, spheres' rims shared with twin rays): each render's RMS error "
+        "against the pixel integral (the mean of "
         f"two {data['reference_spp']}-spp point renders; its own noise counts in the bias), "
         f"the bias (the error of the mean of {len(data['seeds'])} renders less their noise), "
         "and the warm render time, timed side by side:",
@@ -233,9 +240,10 @@ def summary(data: dict[str, Any]) -> str:
         f"The wrong-scene fits of RESULTS.md §8 (η, the ball's centre and radius, a free "
         f"exposure; {fw}×{fh}; rows {', '.join(dict.fromkeys(f['row'] for f in data['fits']))}; "
         f"model seeds {', '.join(str(s) for s in dict.fromkeys(f['seed'] for f in data['fits']))}"
-        ") with the model point sampled and prefiltered, on the stock-Mitsuba photo of "
-        "RESULTS.md §8 and on a photo made the same way from rtfit's own render (`rtfit`: the "
-        "model's physics exactly):",
+        ") with the model point sampled and prefiltered, on stock-Mitsuba photos made as "
+        f"in RESULTS.md §8 (`stock S`: render seed S; {data['photo_seeds'][0]} is its photo) "
+        "and on a photo made the same way from rtfit's own render (`rtfit`: the model's "
+        "physics exactly):",
         table(["photo", "model", "converged", "η within 1e-3", "within 2 SE", "mean error",
                "RMS error", "mean SE", "renders", "seconds"], fits),
     )

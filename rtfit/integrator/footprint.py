@@ -169,24 +169,27 @@ def box_share(uv: Any, size: Any, box: Any) -> Any:
 CELL_SLICES = 4
 
 #: a prefiltered render reads the checker point by point where its cell's extent along
-#: a texture axis reaches this many checker squares: a cell so wide (near a rim, seen
-#: through glass, or at a grazing angle) maps to no parallelogram, and its box filter
-#: would stray from the pixel's integral
+#: a texture axis reaches twice this many checker squares, and box-filtered below this
+#: many, in proportion between: a cell so wide (near a rim, seen through glass, or at a
+#: grazing angle) maps to no parallelogram, and its box filter would stray from the
+#: pixel's integral; the blend keeps the image continuous where a cell's extent crosses
+#: the limit
 CELL_LIMIT = 1.0
 
 
 def cell_share(uv: Any, size: Any, ax: Any, ay: Any) -> tuple[Any, Any]:
     """The share of the parallelogram uv + s·ax + t·ay (s, t ∈ [−½, ½], texture units)
     on the checker's odd cells, :data:`CELL_SLICES` slices along its longer side each
-    read through its bounding box (:func:`box_share`), and where the parallelogram is
-    small enough to be read so (:data:`CELL_LIMIT`)."""
+    read through its bounding box (:func:`box_share`), and the weight of that share
+    against the point's own square (1 up to :data:`CELL_LIMIT`, 0 from twice it)."""
     longer = dr.squared_norm(ax) >= dr.squared_norm(ay)
     a, b = dr.select(longer, ax, ay), dr.select(longer, ay, ax)
     half = 0.5 * (dr.abs(a) * (1.0 / CELL_SLICES) + dr.abs(b))
     share = 0.0
     for i in range(CELL_SLICES):
         share += box_share(dr.fma(a, (i + 0.5) / CELL_SLICES - 0.5, uv), size, half)
-    return share * (1.0 / CELL_SLICES), dr.max(dr.abs(a) + dr.abs(b)) < CELL_LIMIT * size
+    extent = dr.max(dr.abs(a) + dr.abs(b)) / (CELL_LIMIT * size)
+    return share * (1.0 / CELL_SLICES), dr.clip(2.0 - extent, 0.0, 1.0)
 
 
 def odd_share(uv: Any, size: Any, box: Any) -> Any:

@@ -12,10 +12,12 @@ are of the kernel's :class:`~rtfit.integrator.kernel.Reals` (float32, or float64
 With ``prefilter`` (analytic scenes with a checker, float32), each ray also carries its
 differentials over the sample's cell, from the camera through every mirror and glass
 hit to first order, and a checker reads the share of the cell's parallelogram on its
-odd squares (:func:`~rtfit.integrator.footprint.cell_share`) instead of the one point:
-the image is then continuous in what moves the checker's borders, seen directly and
-through mirrors and glass, and its samples' mean keeps the pixel's integral where the
-cells map affinely onto the checker.
+odd squares (:func:`~rtfit.integrator.footprint.cell_share`) instead of the one point;
+a ray whose cell a sphere's rim crosses shares its weight with a twin on the rim's
+other side (:func:`_rim_twin`). The image is then continuous in what moves the
+checker's borders and the spheres' rims, seen directly and through mirrors and glass
+(where cells are small enough to map onto the checker), and its samples' mean keeps
+the pixel's integral where the cells map affinely onto the checker.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import drjit as dr
 import mitsuba as mi
 
 from rtfit import optics, plugins
-from rtfit.integrator import intersect, limits, rules
+from rtfit.integrator import footprint, intersect, limits, rules
 from rtfit.integrator.camera import pixel_shift, sample_offset
 from rtfit.integrator.intersect import search, spawn
 from rtfit.integrator.kernel import Chunk, Context, Kernel, Reals
@@ -43,7 +45,7 @@ def _pending_type(real: Reals, differentials: bool) -> type:
     if key not in _PENDING:
         fields = {"o": real.Point3, "d": real.Vector3, "w": real.Color3, "k": mi.UInt32}
         if differentials:
-            fields |= dict.fromkeys(_DIFFERENTIALS, real.Vector3)
+            fields |= dict.fromkeys(_DIFFERENTIALS, real.Vector3) | {"twin": mi.UInt32}
 
         class Pending:
             DRJIT_STRUCT = fields
@@ -125,6 +127,46 @@ def _prefiltered(K: Kernel, found: Any, d: Any, diffs: tuple[Any, ...]
     return (tuple(sides) if sides else None), tuple(a), tuple(b)
 
 
+def _rim_twin(K: Kernel, o: Any, d: Any, diffs: tuple[Any, ...]) -> tuple[Any, ...]:
+    """The sphere whose rim lies within the ray's cell (the nearest in units of the
+    cell's half-extent h across the rim; limits.NONE if none), the share of the ray's
+    weight the ray keeps, the twin's direction (the ray turned to the rim's other side,
+    as far from it), and the ray's distance along itself to the rim and from the sphere.
+
+    The ray and its twin see either side of the rim, each weighted by the share of the
+    cell on its side, c = clip(½ − g/(2h)) for the sphere's side (g: the ray's distance
+    from the sphere, > 0 outside): as c(−g) = 1 − c(g), a ray at g and one at −g together
+    weigh each side's radiance as the samples on that side do, so the band's integral is
+    kept, and the image changes continuously as the rim moves across the samples."""
+    n = dr.width(o)
+    best = dr.full(mi.UInt32, limits.NONE, n)
+    closest = dr.full(mi.Float, 1.0, n)
+    g_best, h_best = dr.zeros(mi.Float, n), dr.ones(mi.Float, n)
+    t_best = dr.zeros(mi.Float, n)
+    out_best = dr.zeros(mi.Vector3f, n)
+    dox, ddx, doy, ddy = diffs
+    for i, sph in enumerate(K.t.spheres):
+        co = sph.centre - o
+        tc = dr.dot(co, d)
+        perp = co - tc * d
+        m = dr.norm(perp)
+        out = -perp / dr.maximum(m, limits.TINY)
+        g = m - sph.radius
+        h = 0.5 * (dr.abs(dr.dot(out, dr.fma(ddx, tc, dox)))
+                   + dr.abs(dr.dot(out, dr.fma(ddy, tc, doy))))
+        outside = dr.squared_norm(co) > dr.square(sph.radius * (1.0 + 1e-4))
+        q = dr.abs(g) / dr.maximum(h, limits.TINY)
+        ok = outside & (tc > 0) & (h > 0) & (h < footprint.LARGEST * sph.radius) & (q < closest)
+        best = dr.select(ok, i, best)
+        closest = dr.select(ok, q, closest)
+        g_best, h_best = dr.select(ok, g, g_best), dr.select(ok, h, h_best)
+        t_best, out_best = dr.select(ok, tc, t_best), dr.select(ok, out, out_best)
+    c = dr.clip(0.5 - g_best / (2.0 * h_best), 0.0, 1.0)
+    keep = dr.select(g_best < 0, c, 1.0 - c)
+    twin = dr.normalize(dr.fma(out_best, -2.0 * g_best / dr.maximum(t_best, limits.TINY), d))
+    return best, keep, twin, t_best, g_best
+
+
 @dataclass
 class LoopState:
     """What a lane carries from one iteration to the next.
@@ -152,6 +194,7 @@ class LoopState:
     doy: Any = None
     ddy: Any = None
     centre: Any = None  # from the sample to its cell's centre (several samples per lane)
+    twin: Any = None  # the ray is a rim's twin, which adds no twin (prefiltered renders)
 
 
 def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
@@ -170,8 +213,10 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
     branching = K.t.has_glass and K.deterministic and D > 0
     R = K.real
     filtered = K.settings.prefilter and K.t.any_checker and K.t.analytic
+    twins = filtered and bool(K.t.spheres)
     Pending = _pending_type(R, filtered)
-    stack = dr.alloc_local(Pending, D) if branching else None
+    slots = (D if branching else 0) + (D + 1 if twins else 0)
+    stack = dr.alloc_local(Pending, slots) if slots else None
     bg = K.background
     pixels = lanes
     lane = dr.arange(mi.UInt32, lanes)
@@ -209,6 +254,8 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         start.dox, start.ddx, start.doy, start.ddy = _camera_differentials(K, d)
         if multi:
             start.centre = _to_cell_centre(K, pixel, sub, shift)
+        if twins:
+            start.twin = dr.full(mi.Bool, False, lanes)
 
     def cond(s: LoopState) -> Any:
         return s.alive
@@ -220,11 +267,11 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         key = (key0 if s.key0 is None else s.key0, key1 if s.key1 is None else s.key1)
         coherent = not (branching or multi)
         if filtered:
+            diffs = tuple(getattr(s, name) for name in _DIFFERENTIALS)
             found = search(K, o, d, alive, coherent)
             hit = found.hit
             code = K.codes(hit.valid, hit.mid)
-            sides, diff_a, diff_b = _prefiltered(
-                K, found, d, tuple(getattr(s, name) for name in _DIFFERENTIALS))
+            sides, diff_a, diff_b = _prefiltered(K, found, d, diffs)
             if sides is not None:
                 ax, ay = sides
                 centre = 0.0 if s.centre is None else s.centre.x * ax + s.centre.y * ay
@@ -232,6 +279,13 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         else:
             hit = intersect.intersect(K, o, d, alive, coherent)
             code = K.codes(hit.valid, hit.mid)
+        if twins:
+            rim, keep, twin_d, t_rim, g = _rim_twin(K, o, d, diffs)
+            # (the rim is seen: the ray hits its sphere first, or passes it unblocked)
+            seen = dr.select(g < 0, found.pid == rim, ~(hit.valid & (hit.t < t_rim)))
+            twinned = alive & ~s.twin & (rim != limits.NONE) & seen
+            twin_w = w * (1.0 - keep)
+            w = dr.select(twinned, w * keep, w)
         owner = ctx.owner(alive)
         s.rays += dr.select(owner, 1, 0)
         Lh, ns = rules.radiance(K, ctx, hit, d, w, alive, code)
@@ -253,34 +307,45 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         if filtered:
             next_diffs = [dr.select(a.mask, x, y) for x, y in zip(diff_a, diff_b, strict=True)]
         more = a.mask | b.mask
+        next_twin = None
         if stack is not None:
-            push = a.mask & b.mask
+            extra = ({"twin": dr.zeros(mi.UInt32, lanes)} if filtered else {})
+            pushes = [(a.mask & b.mask, Pending(o=ob, d=b.d, w=b.w, k=kc, **extra, **(
+                dict(zip(_DIFFERENTIALS, diff_b, strict=True)) if filtered else {})))]
+            if twins:
+                pushes.append((twinned, Pending(o=o, d=twin_d, w=twin_w, k=k,
+                                                twin=dr.ones(mi.UInt32, lanes),
+                                                **dict(zip(_DIFFERENTIALS, diffs,
+                                                           strict=True)))))
+            for push, pending in pushes:
 
-            def write() -> tuple:
-                extra = dict(zip(_DIFFERENTIALS, diff_b, strict=True)) if filtered else {}
-                stack.write(Pending(o=ob, d=b.d, w=b.w, k=kc, **extra), sp, push)
-                return ()
+                def write(push: Any = push, pending: Any = pending, at: Any = sp) -> tuple:
+                    stack.write(pending, at, push)
+                    return ()
 
-            rules.when(ctx, push, write, ())
-            sp = dr.select(push, sp + 1, sp)
+                rules.when(ctx, push, write, ())
+                sp = dr.select(push, sp + 1, sp)
             pop = ~more & (sp > 0) & alive
             sp = dr.select(pop, sp - 1, sp)
 
             def read() -> tuple:
                 e = stack.read(sp, pop)
                 return (e.o, e.d, e.w, e.k,
-                        *(getattr(e, name) for name in _DIFFERENTIALS if filtered))
+                        *((e.twin, *(getattr(e, name) for name in _DIFFERENTIALS))
+                          if filtered else ()))
 
             e = rules.when(ctx, pop, read, (
                 dr.zeros(R.Point3, lanes), dr.zeros(R.Vector3, lanes),
                 dr.zeros(R.Color3, lanes), dr.zeros(mi.UInt32, lanes),
-                *(dr.zeros(R.Vector3, lanes) for _ in _DIFFERENTIALS if filtered)))
+                *((dr.zeros(mi.UInt32, lanes),
+                   *(dr.zeros(R.Vector3, lanes) for _ in _DIFFERENTIALS)) if filtered else ())))
             next_o = dr.select(pop, e[0], next_o)
             next_d = dr.select(pop, e[1], next_d)
             next_w = dr.select(pop, e[2], next_w)
             kc = dr.select(pop, e[3], kc)
             if filtered:
-                next_diffs = [dr.select(pop, x, y) for x, y in zip(e[4:], next_diffs,
+                next_twin = pop & (e[4] > 0)
+                next_diffs = [dr.select(pop, x, y) for x, y in zip(e[5:], next_diffs,
                                                                    strict=True)]
             more |= pop
         done = alive & ~more
@@ -311,6 +376,8 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         s.o, s.d, s.w, s.k, s.alive, s.L = next_o, next_d, next_w, kc, alive & ~done, L
         if filtered:
             s.dox, s.ddx, s.doy, s.ddy = next_diffs
+        if twins:
+            s.twin = next_twin
         if stack is not None:
             s.sp = sp
         return (s,)

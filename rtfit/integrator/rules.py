@@ -123,8 +123,9 @@ def _checker_colour(ctx: Context, hit: Hit, items: list[Material], base: str,
     picked = plugins.checker_pick(hit.uv, size, colour, other, odd_ok)
     if hit.uv_box is not None:
         centre, ax, ay = hit.uv_box
-        share, small = footprint.cell_share(hit.uv + centre, size, ax, ay)
-        picked = dr.select(odd_ok & small, dr.fma(share, other - colour, colour), picked)
+        share, weight = footprint.cell_share(hit.uv + centre, size, ax, ay)
+        filtered = dr.fma(share, other - colour, colour)
+        picked = dr.select(odd_ok, dr.fma(weight, filtered - picked, picked), picked)
     if hit.uv_width is None:
         return picked
     if hit.twin is not None:
