@@ -52,8 +52,9 @@ class Hit:
     #: image's x and y; with it an emitter's checker borders' motion goes to the borders'
     #: pixels (:func:`~rtfit.integrator.footprint.border_shares`); None without it
     uv_rate: Any = None
-    #: prefiltered primal renders: the half-extents (x, y) along the texture axes of the
-    #: box that the sample's cell maps to, over which the checker is read; None without
+    #: prefiltered primal renders: the sample's cell on the texture, a parallelogram (its
+    #: centre's offset from ``uv``, and its two sides), over which the checker is read
+    #: (:func:`~rtfit.integrator.footprint.cell_share`); None without
     uv_box: Any = None
 
 
@@ -248,16 +249,17 @@ def attach(K: Kernel, ctx: Context, found: Found, o: Any, d: Any,
                dr.select(hit.valid, p, p0), uv, hit.offset)
 
 
-def _uv_map(K: Kernel, ctx: Context, pid: Any, p: Any) -> Any:
+def _uv_map(K: Kernel, ctx: Context, pid: Any, p: Any, change: bool = False) -> Any:
     """The texture mapping of the flat ``pid`` at ``p`` (0 elsewhere), differentiable in
-    the point and the flat."""
+    the point and the flat; with ``change``, how it changes with its point moving by
+    ``p`` along it (0 on disks too, whose mapping is not linear)."""
     first_flat = len(K.t.spheres)
     out = dr.zeros(mi.Vector2f, dr.width(pid))
     for i, f in enumerate(K.t.flat_primitives):
         if f.kind == "plane":
             mapped = mi.Vector2f(p[f.axes[0]], p[f.axes[1]])
         elif f.du is not None and f.kind != "disk":
-            q = p - ctx.value(f, "origin")
+            q = p if change else p - ctx.value(f, "origin")
             mapped = dr.dot(q, ctx.value(f, "A")) * f.du + dr.dot(q, ctx.value(f, "B")) * f.dv
         else:
             continue
@@ -267,18 +269,8 @@ def _uv_map(K: Kernel, ctx: Context, pid: Any, p: Any) -> Any:
 
 def uv_change(K: Kernel, pid: Any, dp: Any) -> Any:
     """How a flat's texture coordinates change with its point moving by ``dp`` along it
-    (0 on spheres and disks, whose mapping is not linear)."""
-    first_flat = len(K.t.spheres)
-    out = dr.zeros(mi.Vector2f, dr.width(pid))
-    for i, f in enumerate(K.t.flat_primitives):
-        if f.kind == "plane":
-            change = mi.Vector2f(dp[f.axes[0]], dp[f.axes[1]])
-        elif f.du is not None and f.kind != "disk":
-            change = dr.dot(dp, f.A) * f.du + dr.dot(dp, f.B) * f.dv
-        else:
-            continue
-        out = dr.select(pid == first_flat + i, change, out)
-    return out
+    (0 on spheres and disks)."""
+    return _uv_map(K, Context(), pid, dp, change=True)
 
 
 def _sphere_roots(o: Any, d: Any, c: Any, r: Any) -> tuple[Any, Any, Any]:

@@ -51,7 +51,8 @@ class Settings:
     #: primal renders of analytic scenes only, see :class:`Reals`)
     precision: str = modes.DEFAULT_PRECISION
     #: primal renders read checkers box-filtered over each sample's cell, carried through
-    #: mirrors and glass as ray differentials (:func:`~rtfit.integrator.primal.primal`)
+    #: mirrors and glass as ray differentials, and share spheres' rims with twin rays
+    #: (:mod:`~rtfit.integrator.primal`)
     prefilter: bool = False
 
     def __post_init__(self) -> None:

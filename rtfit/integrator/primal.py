@@ -44,7 +44,7 @@ def _pending_type(real: Reals, differentials: bool) -> type:
     key = (mi.variant(), real.Float, differentials)
     if key not in _PENDING:
         fields = {"o": real.Point3, "d": real.Vector3, "w": real.Color3, "k": mi.UInt32}
-        if differentials:
+        if differentials:  # (the twin flag a UInt32: a Bool in local memory fails to compile)
             fields |= dict.fromkeys(_DIFFERENTIALS, real.Vector3) | {"twin": mi.UInt32}
 
         class Pending:
