@@ -140,8 +140,9 @@ class Renderer:
     renders with deterministic branching only). ``precision="double"`` renders in float64
     (primal renders of analytic scenes only; the image is float32). ``prefilter=True``
     reads checkers box-filtered over each sample's cell, carried through mirrors and
-    glass (:mod:`rtfit.integrator.primal`; primal renders of analytic scenes, single
-    precision): less noise, and an image continuous in what moves the checker's borders.
+    glass, and shares spheres' rims with twin rays (:mod:`rtfit.integrator.primal`;
+    primal renders of analytic scenes, single precision): less noise, and an image
+    continuous in what moves the checker's borders and the rims.
 
     Threads: renders are serialised by a process-wide lock in the integrator, so
     two threads may render the same scene or share one ``Renderer``; their renders
@@ -267,7 +268,8 @@ def render(scene_or_path: sc.Scene | str | os.PathLike, spp: int = 1,
             place of the course rules, or one space-separated string; none by default.
         precision: ``"single"`` (default) or ``"double"``: float64 arithmetic in the
             kernel (analytic scenes only).
-        prefilter: read checkers box-filtered over each sample's cell (:class:`Renderer`).
+        prefilter: read checkers box-filtered over each sample's cell and share spheres'
+            rims with twin rays (:class:`Renderer`).
 
     Returns:
         Linear RGB, float32, shape (H, W, 3).

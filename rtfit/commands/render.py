@@ -42,8 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _args.add_ray_offset(p)
     _args.add_precision(p)
     p.add_argument("--prefilter", action="store_true",
-                   help="read checkers box-filtered over each sample's cell (less noise; "
-                        "single precision)")
+                   help="read checkers box-filtered over each sample's cell and share "
+                        "spheres' rims with twin rays (less noise; single precision)")
     _args.add_max_depth(p)
     _args.add_size(p)
     _args.add_seed(p)

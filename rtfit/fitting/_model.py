@@ -55,8 +55,8 @@ class RenderModel(ForwardModel):
         patterns: how many sample patterns (``rtfit.seeds.seed("pattern", k, seed)``) each
             render averages; :meth:`pattern_images` gives them one by one.
         steps: central-difference steps, one per parameter (physical units).
-        prefilter: renders read checkers box-filtered over each sample's cell
-            (:mod:`rtfit.integrator.primal`).
+        prefilter: renders read checkers box-filtered over each sample's cell and share
+            spheres' rims with twin rays (:mod:`rtfit.integrator.primal`).
         tally: where this model and its copies add their renders (default: a new one).
 
     Attributes:

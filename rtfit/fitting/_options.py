@@ -97,8 +97,9 @@ class FitOptions:
                              "for targets that stock Mitsuba rendered)",
                              choices=modes.RAY_OFFSETS)
     prefilter: bool = option(False, flag=("--prefilter", "--no-prefilter"), help=(
-        "pixel-integrated models read checkers box-filtered over each sample's cell: "
-        "less noise, and no staircase where checker borders move",
+        "pixel-integrated models read checkers box-filtered over each sample's cell and "
+        "share spheres' rims with twin rays: less noise, and no staircase where checker "
+        "borders or rims move, at a higher cost per render",
         "read checkers point by point (the default)"))
     valley_patterns: int = option(16, "sample patterns of the valley search "
                                   "that ends a fit whose parameters correlate beyond 0.95 "

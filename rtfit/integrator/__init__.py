@@ -73,9 +73,9 @@ reference/bench/RESULTS.md §2 (throughput) and §9 (kernel targets).
        bounded shapes Embree finds, refuse it)
    * - ``prefilter``
      - bool (default false): primal renders read checkers box-filtered over each
-       sample's cell, carried through mirrors and glass as ray differentials
-       (:mod:`~rtfit.integrator.primal`); single precision, scenes whose shapes the
-       kernel intersects itself
+       sample's cell, carried through mirrors and glass as ray differentials, and share
+       spheres' rims with twin rays (:mod:`~rtfit.integrator.primal`); single precision,
+       scenes whose shapes the kernel intersects itself
 """
 
 from __future__ import annotations
