@@ -309,18 +309,19 @@ def primal(K: Kernel, lanes: int, pixel0: int, s0: int, s1: int,
         more = a.mask | b.mask
         next_twin = None
         if stack is not None:
-            extra = ({"twin": dr.zeros(mi.UInt32, lanes)} if filtered else {})
-            pushes = [(a.mask & b.mask, Pending(o=ob, d=b.d, w=b.w, k=kc, **extra, **(
-                dict(zip(_DIFFERENTIALS, diff_b, strict=True)) if filtered else {})))]
-            if twins:
-                pushes.append((twinned, Pending(o=o, d=twin_d, w=twin_w, k=k,
-                                                twin=dr.ones(mi.UInt32, lanes),
-                                                **dict(zip(_DIFFERENTIALS, diffs,
-                                                           strict=True)))))
-            for push, pending in pushes:
+            def pending(o: Any, d: Any, w: Any, k: Any, diffs: Any, twin: int) -> Any:
+                if not filtered:
+                    return Pending(o=o, d=d, w=w, k=k)
+                return Pending(o=o, d=d, w=w, k=k, twin=dr.full(mi.UInt32, twin, lanes),
+                               **dict(zip(_DIFFERENTIALS, diffs, strict=True)))
 
-                def write(push: Any = push, pending: Any = pending, at: Any = sp) -> tuple:
-                    stack.write(pending, at, push)
+            pushes = [(a.mask & b.mask, pending(ob, b.d, b.w, kc, filtered and diff_b, 0))]
+            if twins:
+                pushes.append((twinned, pending(o, twin_d, twin_w, k, diffs, 1)))
+            for push, ray in pushes:
+
+                def write(push: Any = push, ray: Any = ray, at: Any = sp) -> tuple:
+                    stack.write(ray, at, push)
                     return ()
 
                 rules.when(ctx, push, write, ())
