@@ -52,10 +52,10 @@ def test_a_prefiltered_render_keeps_the_pixel_integral_with_less_noise(name):
     reference = rtfit.Renderer(scene, size=SIZE, spp=REFERENCE_SPP).render(seed=99)
     point, _ = _errors(scene, False, reference.astype(np.float64))
     filtered, bias = _errors(scene, True, reference.astype(np.float64))
-    # Measured: the filtered render's error 0.45-0.75 of a point render's, its bias
-    # 0.12-0.17 of it (where cells seen through the glass are not affine), with the
+    # Measured: the filtered render's error 0.36-0.66 of a point render's, its bias
+    # 0.13-0.14 of it (where cells seen through the glass are not affine), with the
     # reference's own noise (1/16 of a point render's) in it. The bounds: no noisier
-    # than point samples, and a bias under twice the largest measured.
+    # than point samples, and a bias under 2.5 times the largest measured.
     assert filtered < point
     assert bias < 0.35 * point
 
