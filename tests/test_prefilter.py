@@ -176,3 +176,22 @@ def test_the_prefilter_benchmark_runs_quickly(tmp_path):
         ("stock 200", False), ("stock 200", True), ("rtfit", False), ("rtfit", True)]
     assert [s["fits"] for s in data["fit_summary"]] == [1, 1, 1, 1]
     assert bench.summary(data).startswith("## 13. Prefiltered renders")
+
+
+def test_a_prefiltered_render_of_new_values_is_a_fresh_renders_image():
+    # Primal kernels are recorded once per layout and replayed for new values: a render
+    # after new camera, sphere and glass values equals a fresh renderer's of them.
+    from rtfit.translate import mitsuba_values
+
+    scene = rtfit.load_cfg(SCENES / "refract.cfg")
+    names = ["camera.fovy", "sphere0.radius", "glass.eta"]
+    r = rtfit.Renderer(scene, size=(32, 24), spp=4, prefilter=True)
+    first = r.render()
+    moved = scene.with_values({"camera.fovy": 41.0, "sphere0.radius": 1.15, "glass.eta": 1.6})
+    for key, value in mitsuba_values(moved, names, (32, 24)).items():
+        r.params[key] = value
+    r.params.update()
+    again = r.render()
+    fresh = rtfit.Renderer(moved, size=(32, 24), spp=4, prefilter=True).render()
+    assert np.array_equal(again, fresh)
+    assert not np.array_equal(again, first)
