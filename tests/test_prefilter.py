@@ -195,3 +195,14 @@ def test_a_prefiltered_render_of_new_values_is_a_fresh_renders_image():
     fresh = rtfit.Renderer(moved, size=(32, 24), spp=4, prefilter=True).render()
     assert np.array_equal(again, fresh)
     assert not np.array_equal(again, first)
+
+
+def test_a_model_of_pixel_centres_is_not_prefiltered():
+    # A noise-free 1-spp float target is a render of pixel centres: its model renders
+    # them too, point by point, whatever prefilter asks, and the result says so.
+    scene = rtfit.parse_cfg((SCENES / "refract.cfg").read_text()
+                            .replace("image 640 480", "image 32 24"))
+    result = rtfit.fit(scene, rtfit.render(scene), ["glass.eta"], init={"glass.eta": 1.45},
+                       prefilter=True, throw=False)
+    assert result.settings["spp"] == 1
+    assert result.settings["prefilter"] is False

@@ -54,7 +54,8 @@ def _result(fit: Fit, state: State, gain: float, **fields: Any) -> FitResult:
                 "spp": o.spp, "exposure": o.exposure, "size": list(problem.size),
                 "downsample": o.downsample, "seed": o.seed,
                 "patterns": o.patterns if o.spp > 1 else 1,
-                "valley_patterns": o.valley_patterns, "prefilter": o.prefilter,
+                "valley_patterns": o.valley_patterns,
+                "prefilter": o.prefilter and o.spp > 1,  # (pixel-integrated models only)
                 "noise": o.noise,
                 "target_spp": o.target_spp}
     scene = None
