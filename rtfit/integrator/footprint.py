@@ -416,7 +416,7 @@ class Silhouettes:
         return take(self.kept) + take(self.sign) * (cover - dr.detach(cover))
 
 
-def _footprint_at(diffs: list[tuple[Any, Any]]) -> Any:
+def half_width_at(diffs: list[tuple[Any, Any]]) -> Any:
     """The footprint's half-width at t along the rays, from their ``diffs``."""
     (dOx, dDx), (dOy, dDy) = diffs
     return lambda t: 0.5 * dr.maximum(dr.norm(dr.fma(dDx, t, dOx)), dr.norm(dr.fma(dDy, t, dOy)))
@@ -428,7 +428,7 @@ def _steep(K: Any) -> tuple[set, set]:
             {m.index for m in K.t.by_code.get(plugins.MIRROR, [])})
 
 
-def _rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
+def rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
     """Per sphere: (index, sphere, g, its rim band's half-width (:data:`RIM_BAND_PIXELS`;
     :data:`GLASS_BAND` for glass; :data:`DEEP_MIRROR_BAND_PIXELS` for mirrors the
     ``level``'s rays do not see directly), the closest point's t, the footprint's
@@ -451,11 +451,11 @@ def _rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
 
 
 def _sphere_rims(K: Any, o: Any, d: Any, footprint_at: Any, level: int) -> Any:
-    """Per sphere: (index, g, the rim band's half-width (:func:`_rims`), the closest
+    """Per sphere: (index, g, the rim band's half-width (:func:`rims`), the closest
     point's t, the first surface's t, the outward direction there; where the rim is
     ahead; whether it is a glass or mirror sphere's (its band frozen: :func:`grazed`);
     how g changes with the ray (a function of its change in origin and direction))."""
-    for i, s, g, band, tc, width, out, outside, steep in _rims(K, o, d, footprint_at, level):
+    for i, s, g, band, tc, width, out, outside, steep in rims(K, o, d, footprint_at, level):
         m = g + s.radius
         t0 = tc - dr.sqrt(dr.maximum(dr.square(s.radius) - m * m, 0.0))  # its entry
         # (a footprint as wide as the sphere does not see a straight edge)
@@ -476,7 +476,7 @@ def grazed(K: Any, o: Any, d: Any, pid: Any, diffs: list[tuple[Any, Any]], level
     if not any(s.mid in (glass | mirror) for s in K.t.spheres):
         return None
     out = dr.full(mi.UInt32, limits.NONE, dr.width(o))
-    for i, _, g, band, _, _, _, outside, steep in _rims(K, o, d, _footprint_at(diffs), level):
+    for i, _, g, band, _, _, _, outside, steep in rims(K, o, d, half_width_at(diffs), level):
         if steep:
             out = dr.select((pid == i) & outside & (g > -band), i, out)
     return out
@@ -575,7 +575,7 @@ def silhouettes(K: Any, o: Any, d: Any, w: Any, diffs: list[tuple[Any, Any]],
 
     n = dr.width(o)
     (_, dDx), (_, dDy) = diffs
-    footprint_at = _footprint_at(diffs)
+    footprint_at = half_width_at(diffs)
 
     best = dr.full(mi.UInt32, limits.NONE, n)
     closest = dr.full(mi.Float, 1.0, n)  # |g| / width of the best so far

@@ -145,16 +145,10 @@ def _rim_twin(K: Kernel, o: Any, d: Any, diffs: tuple[Any, ...]) -> tuple[Any, .
     t_best = dr.zeros(mi.Float, n)
     out_best = dr.zeros(mi.Vector3f, n)
     dox, ddx, doy, ddy = diffs
-    for i, sph in enumerate(K.t.spheres):
-        co = sph.centre - o
-        tc = dr.dot(co, d)
-        perp = co - tc * d
-        m = dr.norm(perp)
-        out = -perp / dr.maximum(m, limits.TINY)
-        g = m - sph.radius
+    width_at = footprint.half_width_at([(dox, ddx), (doy, ddy)])
+    for i, sph, g, _, tc, _, out, outside, _ in footprint.rims(K, o, d, width_at, 0):
         h = 0.5 * (dr.abs(dr.dot(out, dr.fma(ddx, tc, dox)))
                    + dr.abs(dr.dot(out, dr.fma(ddy, tc, doy))))
-        outside = dr.squared_norm(co) > dr.square(sph.radius * (1.0 + 1e-4))
         q = dr.abs(g) / dr.maximum(h, limits.TINY)
         ok = outside & (tc > 0) & (h > 0) & (h < footprint.LARGEST * sph.radius) & (q < closest)
         best = dr.select(ok, i, best)
